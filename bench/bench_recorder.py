@@ -5,12 +5,14 @@ wall time, issue 5).
 Both runs use the same seed, start and backend, so they take the same steps; the
 recorded run's time includes opening the stream, logging the scene and the image,
 and flushing and closing the file. Runs alternate (null, rerun, null, ...) so that
-a machine shared with other work slows both alike. The backend is the field model
-(``--backend model``, no MuJoCo): the fastest loop, so the largest relative overhead.
-Two recorder modes are timed: batched (rows sent as columns; what ``--rrd`` alone
-uses) and live (each row logged as it happens; what a viewer gets).
+a machine shared with other work slows both alike. The default backend is the field
+model (no MuJoCo); ``--backend twin`` also logs the MuJoCo geometry and the three moving
+gantry bodies, and its 5-step trial is the shorter of the two, so it is the harder case.
+Two recorder modes are timed: batched (rows sent as columns at the end; what ``--rrd``
+alone uses) and live (rows sent at most 0.2 s after they are logged; what a viewer
+gets, here streamed to a file so that no viewer's rendering competes for the CPU).
 
-    python bench/bench_recorder.py [--repeats 15] [--particles 2500] [--backend model|twin]
+    python bench/bench_recorder.py [--repeats 21] [--particles 2500] [--backend model|twin]
     OPENBLAS_NUM_THREADS=2 python bench/bench_recorder.py     # with threaded BLAS
 """
 
@@ -65,7 +67,7 @@ def one_run(scene, image, backend_name: str, n_particles: int, recorder_factory,
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--repeats", type=int, default=15)
+    p.add_argument("--repeats", type=int, default=21)
     p.add_argument("--particles", type=int, default=2500)
     p.add_argument("--backend", default="model")
     p.add_argument("--scene", default="large-delrin-fresh")
@@ -108,12 +110,16 @@ def main(argv=None) -> int:
           f"{steps.pop()} steps, median of {a.repeats} interleaved runs; file {size / 1e3:.0f} kB; "
           f"BLAS threads {os.environ['OPENBLAS_NUM_THREADS']}")
     w0, c0 = statistics.median(wall["null recorder"]), statistics.median(cpu["null recorder"])
-    print(f"  {'':24s} {'wall ms':>9s} {'added':>9s} {'overhead':>9s}   {'CPU ms':>9s} {'overhead':>9s}")
+    print(f"  {'':24s} {'wall ms':>9s} {'added':>9s} {'overhead':>9s} {'paired':>9s}   {'CPU ms':>9s} {'overhead':>9s}")
     for k in kinds:
         w, c = statistics.median(wall[k]), statistics.median(cpu[k])
-        print(f"  {k:24s} {w * 1e3:9.1f} {(w - w0) * 1e3:+9.1f} {100 * (w - w0) / w0:+8.1f}%   "
+        # each repeat ran null, batched, live back to back: the median of those pairs' ratios
+        # cancels the machine's slow drifts, which the ratio of medians does not
+        paired = statistics.median(x / y for x, y in zip(wall[k], wall["null recorder"])) - 1.0
+        print(f"  {k:24s} {w * 1e3:9.1f} {(w - w0) * 1e3:+9.1f} {100 * (w - w0) / w0:+8.1f}% {100 * paired:+8.1f}%   "
               f"{c * 1e3:9.1f} {100 * (c - c0) / c0:+8.1f}%")
-    print("  target: wall-time overhead <= +20 % (CPU time counts rerun's own threads too)")
+    print("  target: wall-time overhead <= +20 % ('paired': median over repeats of recorded / null run; "
+          "CPU time counts rerun's own threads too)")
     for f in tmp.glob("*.rrd"):
         f.unlink()
     tmp.rmdir()

@@ -53,3 +53,20 @@ def read_rrd(path) -> Recording:
         for i in range(rb.num_rows):
             out.rows[entity].append(Row(steps[i], sims[i], {n: values[n][i] for n in comps}))
     return out
+
+
+def read_blueprint(path) -> dict:
+    """The file's (single) blueprint: {entity: {component: value}} at the last ``blueprint``
+    time each entity was written, with the timelines each entity was written on under
+    ``"timelines"``."""
+    reader = RrdReader(str(path))
+    (store,) = reader.blueprints()
+    out: dict = defaultdict(dict)
+    for chunk in reader.stream(store=store):
+        rb = chunk.to_record_batch()
+        entity = chunk.entity_path.lstrip("/")
+        for n in rb.schema.names:
+            if ":" in n:
+                out[entity][n] = rb.column(n).to_pylist()[-1]
+        out[entity].setdefault("timelines", set()).update(chunk.timeline_names)
+    return dict(out)

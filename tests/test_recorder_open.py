@@ -183,3 +183,29 @@ def test_both_recorders_satisfy_the_estimators_protocol(scene, tmp_path):
     rec = RerunRecorder(trec.open_recording(rrd=tmp_path / "p.rrd"), owns_stream=True)
     assert isinstance(rec, er.Recorder) and isinstance(NoRecording(), er.Recorder)
     rec.close()
+
+
+def _batcher_threads() -> int:
+    from pathlib import Path
+
+    return sum("ChunkBatcher" in p.read_text() for p in Path("/proc/self/task").glob("*/comm"))
+
+
+def test_closed_recordings_leave_no_threads_behind(scene, tmp_path):
+    """A table run opens one recording per trial; rerun keeps a dropped stream's threads
+    (and a blueprint stream's, forever) unless they are released. 2 threads a stream."""
+    import gc
+    from pathlib import Path
+
+    if not Path("/proc/self/task").is_dir():
+        pytest.skip("counts the process's threads through /proc/self/task (Linux only)")
+    recorder_for_trial(tmp_path, "warm", "up", 0, scene=scene).close()
+    gc.collect()
+    before = _batcher_threads()
+    for i in range(8):
+        recorder_for_trial(tmp_path, "cond", "ctl", i, scene=scene).close()
+    gc.collect()
+    trec.release_closed_recordings(wait=True)
+    # 8 recordings with a blueprint each would have left 8-16 batcher threads
+    assert _batcher_threads() <= before + 1
+    assert len(list(tmp_path.glob("cond-ctl-*.rrd"))) == 8

@@ -10,7 +10,7 @@ import pytest
 
 from estimator.image import ElectricImage
 from tests.helpers import cylinder, make_scene, sphere
-from tests.rrd_read import read_rrd
+from tests.rrd_read import read_blueprint, read_rrd
 from twin import rerun_scene as rs
 from twin.model_backend import ModelBackend
 from twin.recorder import RerunRecorder, open_recording
@@ -152,6 +152,32 @@ def test_truth_and_image_are_static_and_kept_apart(run):
     assert not any(e.startswith("truth") for e in r.rows)
     assert rs.IMAGE_AVE in r.static and rs.IMAGE_VAR in r.static
     assert r.n_blueprints == 1
+
+
+def test_prepared_blueprint_writes_the_blueprint_rerun_writes(tmp_path):
+    """The recordings send the default blueprint as chunks converted once
+    (rs.PreparedBlueprint); the file must hold what rerun's own conversion of the same
+    blueprint writes, entity by entity and value by value."""
+    import rerun as rr
+
+    scene = make_scene(sphere("target", material="delrin"))
+    plain = rs.default_blueprint(scene)
+    assert isinstance(rs.prepared_blueprint(plain), rs.PreparedBlueprint)   # the fast path is the one in use
+    ours = tmp_path / "prepared.rrd"
+    open_recording(rrd=ours, blueprint=plain).disconnect()
+    theirs = tmp_path / "plain.rrd"
+    rec = rr.RecordingStream("electrolocation")
+    rec.set_sinks(rr.FileSink(str(theirs)), default_blueprint=plain)
+    rec.disconnect()
+    a, b = read_blueprint(ours), read_blueprint(theirs)
+    assert len(a) > 10 and set(a) == set(b)
+    for entity in a:
+        assert "blueprint" in a[entity].pop("timelines") & b[entity].pop("timelines")
+        assert a[entity] == b[entity], entity
+    # and twice in a row (a table run opens one recording per trial): the chunks are reusable
+    again = tmp_path / "again.rrd"
+    open_recording(rrd=again, blueprint=plain).disconnect()
+    assert {e: {k: v for k, v in c.items() if k != "timelines"} for e, c in read_blueprint(again).items()} == a
 
 
 def test_random_walk_has_no_votes(tmp_path):

@@ -17,11 +17,14 @@ import functools
 import math
 import os
 import sys
+import threading
+import time
 import uuid
 from pathlib import Path
 
 import numpy as np
 import rerun as rr
+from rerun.chunk import Chunk
 
 from twin import rerun_scene as rs
 
@@ -83,9 +86,9 @@ def covariance_ellipse(centre_m, cov_m2, *, sigmas: float = ELLIPSE_SIGMAS) -> n
 
 
 @functools.cache
-def _style_logs() -> tuple:
-    """((path, archetype), ...): the static styles every recording starts with."""
-    return (
+def _style_chunks() -> tuple:
+    """The static styles every recording starts with, as chunks (twin.rerun_scene.static_chunks)."""
+    return rs.static_chunks((
         (rs.VOLTS, rr.SeriesLines(names="mean reading [V]")),
         (rs.SATURATED, rr.SeriesPoints(names="saturated (1 = at the rail)", markers="cross")),
         (rs.SPREAD, rr.SeriesLines(names="sqrt(trace P) [mm]")),
@@ -97,14 +100,14 @@ def _style_logs() -> tuple:
         (rs.PATH, rr.LineStrips2D.from_fields(colors=[PATH_RGBA], radii=[-1.0])),
         (rs.ELECTRODES, rr.Points3D.from_fields(colors=list(rs.ELECTRODE_RGBA), radii=[0.002],
                                                 labels=list(rs.ELECTRODE_ORDER))),
-    )
+    ))
 
 
 _IMAGE_CACHE: dict[int, tuple] = {}
 
 
-def _image_logs(image) -> tuple:
-    """((path, Tensor), (path, Tensor)) for an ElectricImage, converted once per image object
+def _image_chunks(image) -> tuple:
+    """The two static tensor chunks of an ElectricImage, converted once per image object
     (a table run hands every trial of a condition the same image)."""
     hit = _IMAGE_CACHE.get(id(image))
     if hit is not None and hit[0] is image:
@@ -115,69 +118,135 @@ def _image_logs(image) -> tuple:
     v = float(np.nanmax(var)) if np.any(np.isfinite(var)) else 0.0
     a, v = a or 1.0, v or 1.0
     names = ["x_s", "y_s"]
-    logs = ((rs.IMAGE_AVE, rr.Tensor(ave, dim_names=names, value_range=(-a, a))),
-            (rs.IMAGE_VAR, rr.Tensor(var, dim_names=names, value_range=(0.0, v))))
+    logs = rs.static_chunks(((rs.IMAGE_AVE, rr.Tensor(ave, dim_names=names, value_range=(-a, a))),
+                             (rs.IMAGE_VAR, rr.Tensor(var, dim_names=names, value_range=(0.0, v)))))
     while len(_IMAGE_CACHE) >= 8:
         _IMAGE_CACHE.pop(next(iter(_IMAGE_CACHE)))
     _IMAGE_CACHE[id(image)] = (image, logs)
     return logs
 
 
-class _Emitter:
-    """Logs one row per call: at once (``live``, for a viewer watching), or kept and sent
-    as columns (``rr.send_columns``) every ``flush_every`` steps and at ``flush()``
-    (a file only: far less work per step, the same recording)."""
+@functools.lru_cache(maxsize=16)
+def _truth_chunks(x_m: float, y_m: float) -> tuple:
+    return rs.static_chunks(((rs.TRUTH, rr.Points2D([[x_m, y_m]], colors=[TRUTH_RGBA], radii=[-6.0],
+                                                    labels=["truth"])),))
 
-    def __init__(self, rec: rr.RecordingStream, *, live: bool, flush_every: int = 64):
+
+_COMPONENT_TYPES: dict = {}
+
+
+def _described(archetype, name: str, data) -> rr.DescribedComponentBatch:
+    """Field ``name`` of ``archetype`` holding ``data``, as the component batch that
+    ``archetype.from_fields(**{name: data})`` would carry, without building the whole
+    archetype each time: the descriptor of (archetype, field) and its batch type
+    (``rr.components.<Component>Batch``) are looked up once. ``.partition()`` makes a column."""
+    hit = _COMPONENT_TYPES.get((archetype, name))
+    if hit is None:
+        (batch,) = archetype.from_fields(**{name: data}).as_component_batches()
+        descriptor = batch.component_descriptor()
+        batch_type = getattr(rr.components, f"{descriptor.component_type.rsplit('.', 1)[-1]}Batch", None)
+        if batch_type is not None:
+            _COMPONENT_TYPES[(archetype, name)] = (batch_type, descriptor)
+        return batch                  # (a field whose batch type is not found is built in full each time)
+    batch_type, descriptor = hit
+    return rr.DescribedComponentBatch(batch_type(data), descriptor)
+
+
+class _Emitter:
+    """Keeps the rows logged and sends them as columns: one ``send_chunks`` call for all
+    entities, each entity one chunk with its own ``step`` and ``sim_time`` per row.
+
+    Batched (a file only): every ``flush_every`` steps and at ``flush()``.
+    Live (a viewer watching): at most ``max_delay_s`` (0.2 s, the batching delay rerun
+    itself applies by default) after a row was logged, by the next call after that or,
+    while the run waits (a gantry move on the rig), by a background timer. Converting
+    rows in bulk costs a fraction of logging them one by one (``rec.log``: about 60 us
+    a row when warm, several times that between the loop's numerical work, 14 rows a
+    step); on the twin, whose trials take a tenth of a second, a run goes out in one or
+    two sends.
+    """
+
+    def __init__(self, rec: rr.RecordingStream, *, live: bool, flush_every: int = 64,
+                 max_delay_s: float = 0.2):
         self.rec, self.live, self.flush_every = rec, live, int(flush_every)
+        self.max_delay_s = float(max_delay_s)
         self.step, self.t_s = 0, 0.0
         self._rows: dict = {}
         self._steps_kept: set[int] = set()
+        self._first_row_at: float | None = None     # monotonic time of the oldest unsent row
+        self._lock = threading.RLock()              # the timer thread flushes too
+        self._stop = threading.Event()
+        self._timer: threading.Thread | None = None
 
     def set_time(self, step: int, t_s: float) -> None:
         self.step, self.t_s = int(step), float(t_s)
-        if self.live:
-            self.rec.set_time(rs.STEP, sequence=self.step)
-            self.rec.set_time(rs.SIM_TIME, duration=self.t_s)
-        elif self.step not in self._steps_kept:
+        if not self.live and self.step not in self._steps_kept:
             if len(self._steps_kept) >= self.flush_every:
                 self.flush()
             self._steps_kept.add(self.step)
 
     def __call__(self, entity: str, archetype, **fields) -> None:
-        if self.live:
-            self.rec.log(entity, archetype.from_fields(**fields))
-            return
-        key = (entity, archetype)
-        buf = self._rows.get(key)
-        if buf is None:
-            buf = self._rows[key] = ([], [], {name: [] for name in fields})
-        if fields.keys() != buf[2].keys():
-            raise ValueError(f"recorder: {entity} logged with fields {sorted(fields)}, "
-                             f"earlier with {sorted(buf[2])}")
-        buf[0].append(self.step)
-        buf[1].append(self.t_s)
-        for name, batch in fields.items():
-            buf[2][name].append(batch)
+        with self._lock:
+            key = (entity, archetype)
+            buf = self._rows.get(key)
+            if buf is None:
+                buf = self._rows[key] = ([], [], {name: [] for name in fields})
+            if fields.keys() != buf[2].keys():
+                raise ValueError(f"recorder: {entity} logged with fields {sorted(fields)}, "
+                                 f"earlier with {sorted(buf[2])}")
+            buf[0].append(self.step)
+            buf[1].append(self.t_s)
+            for name, batch in fields.items():
+                buf[2][name].append(batch)
+            if not self.live:
+                return
+            now = time.monotonic()
+            if self._first_row_at is None:
+                self._first_row_at = now
+                if self._timer is None:
+                    self._timer = threading.Thread(target=self._idle_flusher, name="rerun-recorder-flush",
+                                                   daemon=True)
+                    self._timer.start()
+            elif now - self._first_row_at >= self.max_delay_s:
+                self.flush()
+
+    def _idle_flusher(self) -> None:
+        """Sends rows that have waited ``max_delay_s`` while no new row came to send them."""
+        while not self._stop.wait(self.max_delay_s / 2):
+            with self._lock:
+                if self._first_row_at is not None and time.monotonic() - self._first_row_at >= self.max_delay_s:
+                    self.flush()
+
+    def stop(self) -> None:
+        """Stop the timer (then ``flush()`` sends what is left)."""
+        self._stop.set()
+        if self._timer is not None:
+            self._timer.join()
+            self._timer = None
 
     def flush(self) -> None:
-        indexes: dict = {}       # entities logged together share their time columns
-        for (entity, archetype), (steps, times, fields) in self._rows.items():
-            key = (tuple(steps), tuple(times))
-            if key not in indexes:
-                indexes[key] = [rr.TimeColumn(rs.STEP, sequence=np.array(steps, np.int64)),
-                                rr.TimeColumn(rs.SIM_TIME, duration=np.array(times, np.float64))]
-            columns = []
-            for name, batches in fields.items():
-                lengths = [len(b) for b in batches]
-                if all(isinstance(b, np.ndarray) for b in batches):
-                    data = np.concatenate(batches)
-                else:
-                    data = [item for b in batches for item in b]
-                columns.extend(archetype.columns(**{name: data}).partition(lengths))
-            self.rec.send_columns(entity, indexes=indexes[key], columns=columns)
-        self._rows.clear()
-        self._steps_kept.clear()
+        with self._lock:
+            chunks = []
+            indexes: dict = {}       # entities logged together share their time columns
+            for (entity, archetype), (steps, times, fields) in self._rows.items():
+                key = (tuple(steps), tuple(times))
+                if key not in indexes:
+                    indexes[key] = [rr.TimeColumn(rs.STEP, sequence=np.array(steps, np.int64)),
+                                    rr.TimeColumn(rs.SIM_TIME, duration=np.array(times, np.float64))]
+                columns = []
+                for name, batches in fields.items():
+                    lengths = [len(b) for b in batches]
+                    if all(isinstance(b, np.ndarray) for b in batches):
+                        data = np.concatenate(batches)
+                    else:
+                        data = [item for b in batches for item in b]
+                    columns.append(_described(archetype, name, data).partition(lengths))
+                chunks.append(Chunk.from_columns(entity, indexes[key], columns))
+            self._rows.clear()
+            self._steps_kept.clear()
+            self._first_row_at = None
+            if chunks:
+                self.rec.send_chunks(chunks)     # one call for every entity
 
 
 class RerunRecorder:
@@ -187,9 +256,10 @@ class RerunRecorder:
         rec: the stream to log to; its sinks (file, viewer) are the caller's choice.
         scene: the scene, if known before ``scene()`` is called (for electrode offsets).
         owns_stream: ``close()`` also disconnects the stream (set by :func:`open_recording` users).
-        live: log each row as it happens (a viewer is watching). With ``live=False`` rows
-            are batched into columns and reach the stream every 64 steps and at ``close()``;
-            use it when the stream goes only to a file.
+        live: a viewer is watching: rows reach the stream at most 0.2 s after they are
+            logged. With ``live=False`` rows are batched into columns and reach the
+            stream every 64 steps and at ``close()``; use it when the stream goes only
+            to a file.
     """
 
     def __init__(self, rec: rr.RecordingStream, *, scene=None, owns_stream: bool = False, live: bool = True):
@@ -209,8 +279,7 @@ class RerunRecorder:
     def _log_styles(self) -> None:
         """Colours, sizes and names, once and static: each step then logs only what changed
         (a component logged static holds at every time; rerun merges it with the timed ones)."""
-        for path, arch in _style_logs():
-            self.rec.log(path, arch, static=True)
+        self.rec.send_chunks(_style_chunks())
 
     # --------------------------------------------------------------- Recorder protocol
     def set_time(self, step: int, sim_time_s: float) -> None:
@@ -221,13 +290,11 @@ class RerunRecorder:
         self._geometry, self.geometry_paths = rs.log_scene(self.rec, scene, backend)
 
     def image(self, image) -> None:
-        for path, arch in _image_logs(image):
-            self.rec.log(path, arch, static=True)
+        self.rec.send_chunks(_image_chunks(image))
 
     def truth(self, truth_xy_m) -> None:
-        xy = np.asarray(truth_xy_m, float).reshape(1, 2)
-        self.rec.log(rs.TRUTH, rr.Points2D(xy, colors=[TRUTH_RGBA], radii=[-6.0], labels=["truth"]),
-                     static=True)
+        x, y = (float(v) for v in np.asarray(truth_xy_m, float).reshape(2))
+        self.rec.send_chunks(_truth_chunks(x, y))
 
     def carriage(self, xy_m, backend) -> None:
         rs.log_carriage(self._emit, np.asarray(xy_m, float), backend, self._scene, self._geometry)
@@ -265,6 +332,7 @@ class RerunRecorder:
         self._closed = True
         if self._owns:
             atexit.unregister(self.close)
+        self._emit.stop()
         self._emit.flush()
         if self._owns and not self._emit.live:
             self.rec.disconnect()          # a file only: disconnecting flushes and closes it
@@ -314,6 +382,65 @@ def _spawn_viewer(port: int) -> str | None:
     return None
 
 
+class _Releaser:
+    """Frees what rerun leaves behind a closed recording, on a background thread.
+
+    rerun-sdk 0.41 keeps a dropped stream's batcher and stream threads (two a stream)
+    until an orphan sweep, which only ``rr.init()`` runs, and keeps a blueprint stream
+    alive after its data went to a recording until the blueprint stream is disconnected.
+    A process opening one recording per trial (``table1 --rrd-dir``, a sweep worker,
+    ``bench/bench_recorder.py``) would pile up thousands of idle threads, which slow the
+    rest of the process down (measured: a twin trial 10-40 % slower after 60 recordings).
+    Tearing a stream down takes about 0.4 ms and releases the GIL, so it is done here,
+    off the run's thread: :func:`open_recording` hands over its blueprint streams and
+    asks for a sweep before each new stream (as ``rr.init()`` sweeps). A stream that is
+    still referenced (open or not) is kept.
+    """
+
+    def __init__(self):
+        self._lock = threading.Lock()        # one sweep at a time; guards the list
+        self._streams: list = []
+        self._due = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def submit(self, streams=()) -> None:
+        with self._lock:
+            self._streams.extend(streams)
+            if self._thread is None or not self._thread.is_alive():
+                self._thread = threading.Thread(target=self._serve, name="rerun-releaser", daemon=True)
+                self._thread.start()
+        self._due.set()
+
+    def _serve(self) -> None:
+        while True:
+            self._due.wait()
+            self._due.clear()
+            self.run()
+
+    def run(self) -> None:
+        """Disconnect the handed-over streams and sweep the orphans, now, on this thread."""
+        from rerun import bindings
+
+        with self._lock:
+            while self._streams:
+                self._streams.pop().disconnect()
+            sweep = getattr(bindings, "flush_and_cleanup_orphaned_recordings", None)
+            if sweep is not None:
+                sweep()
+
+
+_RELEASER = _Releaser()
+
+
+def release_closed_recordings(*, wait: bool = False) -> None:
+    """Free the threads of recordings nothing holds any more (see :class:`_Releaser`):
+    in the background, or before returning with ``wait=True``."""
+    if wait:
+        _RELEASER.run()
+    else:
+        _RELEASER.submit()
+
+
 def open_recording(app_id: str = APP_ID, *, rrd=None, spawn: bool = False, connect: str | None = None,
                    name: str | None = None, blueprint=None,
                    port: int = VIEWER_PORT) -> rr.RecordingStream | None:
@@ -348,7 +475,11 @@ def open_recording(app_id: str = APP_ID, *, rrd=None, spawn: bool = False, conne
         return None
     rec = rr.RecordingStream(app_id, recording_id=uuid.uuid4())
     try:
-        rec.set_sinks(*sinks, default_blueprint=blueprint)
+        prepared = rs.prepared_blueprint(blueprint)
+        try:
+            rec.set_sinks(*sinks, default_blueprint=prepared)
+        finally:
+            _RELEASER.submit(prepared.take_streams() if isinstance(prepared, rs.PreparedBlueprint) else ())
     except (OSError, RuntimeError, ValueError) as exc:
         raise RecordingError(f"cannot open the recording ({rrd or ''} {' '.join(urls)}): {exc}") from None
     if name:

@@ -18,6 +18,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 import rerun.encodings as rre
+from rerun.chunk import Chunk
 
 from twin.scene import Scene
 
@@ -68,6 +69,18 @@ def _fill(alpha8: int):
     return rr.components.FillMode.Solid if alpha8 >= 250 else rr.components.FillMode.TransparentFillMajorWireframe
 
 
+def static_chunks(logs) -> tuple[Chunk, ...]:
+    """``(path, archetype)`` pairs as static rerun chunks, one per entity: the same data
+    ``rec.log(path, archetype, static=True)`` would send, converted once. A recording sends
+    a whole tuple in one ``rec.send_chunks`` call (chunks are immutable and can be sent to
+    any number of recordings), which costs far less than one ``log`` call per entity."""
+    out = []
+    for path, arch in logs:
+        columns = [b.partition([len(b.as_arrow_array())]) for b in arch.as_component_batches()]
+        out.append(Chunk.from_columns(path, [], columns))
+    return tuple(out)
+
+
 # ----------------------------------------------------------------- MuJoCo access
 
 def mujoco_of(backend):
@@ -103,18 +116,27 @@ def electrode_tips_m(xy_m, backend, scene: Scene | None) -> np.ndarray:
     return np.array([base + off[n] for n in ELECTRODE_ORDER])
 
 
-_GEOMETRY_CACHE: dict[bytes, list] = {}
+_GEOMETRY_CACHE: dict[bytes, tuple] = {}
+_SETUP_CACHE: dict[bytes, tuple] = {}
 _CACHE_MAX = 8
 
 
+@functools.cache
+def _size_attributes(model_type) -> tuple[str, ...]:
+    """The model's size fields (nq, nbody, nsensordata, ...): what an MjData's layout depends on."""
+    return tuple(a for a in dir(model_type) if a.startswith("n") and not a.startswith(("name", "numeric_")))
+
+
 def _model_fingerprint(m) -> bytes:
-    """A digest of everything the static drawing depends on: same digest, same drawing."""
+    """A digest of everything the drawing and the scratch MjData depend on: same digest,
+    same drawing, and an MjData of one model fits the other."""
     h = hashlib.blake2b(digest_size=16)
     for a in (m.geom_type, m.geom_size, m.geom_pos, m.geom_quat, m.geom_rgba, m.geom_matid, m.geom_bodyid,
               m.geom_dataid, m.body_parentid, m.body_weldid, m.body_pos, m.body_quat, m.mat_rgba,
-              m.mesh_vert, m.mesh_face):
+              m.mesh_vert, m.mesh_face, m.site_bodyid):
         h.update(np.ascontiguousarray(a).tobytes())
     h.update(bytes(m.names))
+    h.update(repr([v for v in (getattr(m, a) for a in _size_attributes(type(m))) if isinstance(v, int)]).encode())
     return h.digest()
 
 
@@ -127,22 +149,33 @@ class _Geoms:
         import mujoco
 
         self.mujoco, self.m = mujoco, model
-        self.d = mujoco.MjData(model)        # a scratch copy: never disturb the twin's data
+        self.key = _model_fingerprint(model)
+        setup = _SETUP_CACHE.get(self.key)
+        if setup is None:
+            setup = self._setup(model)
+            while len(_SETUP_CACHE) >= _CACHE_MAX:
+                _SETUP_CACHE.pop(next(iter(_SETUP_CACHE)))
+            _SETUP_CACHE[self.key] = setup
+        # The scratch MjData (never disturb the twin's data) is shared by models of the same
+        # content, as a table run's per-trial twins are: MjData depends only on the model's sizes.
+        self.d, self._site_ids, self.body_entity = setup
         self.d.qpos[:] = data.qpos
         mujoco.mj_kinematics(model, self.d)
-        m = model
+
+    def _setup(self, m) -> tuple:
+        mujoco = self.mujoco
         site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "carriage_centre")
         carriage_body = int(m.site_bodyid[site]) if site >= 0 else \
             mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "carriage")
         sites = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, n) for n in ELECTRODE_ORDER]
-        self._site_ids = np.array(sites) if min(sites) >= 0 else None
-        self.body_entity: dict[int, str] = {}
+        body_entity: dict[int, str] = {}
         for g in range(m.ngeom):
             b = int(m.geom_bodyid[g])
-            if int(m.body_weldid[b]) != 0 and b not in self.body_entity:
+            if int(m.body_weldid[b]) != 0 and b not in body_entity:
                 name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or f"body_{b}"
-                self.body_entity[b] = CARRIAGE if b == carriage_body else \
+                body_entity[b] = CARRIAGE if b == carriage_body else \
                     f"{GANTRY}/{rr.escape_entity_path_part(name)}"
+        return mujoco.MjData(m), (np.array(sites) if min(sites) >= 0 else None), body_entity
 
     def _name(self, g: int) -> str:
         return self.mujoco.mj_id2name(self.m, self.mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom_{g}"
@@ -172,19 +205,19 @@ class _Geoms:
     def log_static(self, rec) -> list[str]:
         """Log every geom once (static); returns the entity paths.
 
-        The archetypes (converted data) are kept per model content, so the many recordings
+        The chunks (converted data) are kept per model content, so the many recordings
         of a table run, each with its own twin of the same scene, convert them once.
         """
-        key = _model_fingerprint(self.m)
-        logs = _GEOMETRY_CACHE.get(key)
-        if logs is None:
+        key = self.key
+        hit = _GEOMETRY_CACHE.get(key)
+        if hit is None:
             logs = self._static_logs()
+            hit = ([path for path, _ in logs], static_chunks(logs))
             while len(_GEOMETRY_CACHE) >= _CACHE_MAX:
                 _GEOMETRY_CACHE.pop(next(iter(_GEOMETRY_CACHE)))
-            _GEOMETRY_CACHE[key] = logs
-        for path, arch in logs:
-            rec.log(path, arch, static=True)
-        return [path for path, _ in logs]
+            _GEOMETRY_CACHE[key] = hit
+        rec.send_chunks(hit[1])
+        return list(hit[0])
 
     def _static_logs(self) -> list:
         mj, m, d = self.mujoco, self.m, self.d
@@ -316,25 +349,27 @@ def _description_logs(scene: Scene) -> tuple:
 
 
 @functools.lru_cache(maxsize=16)
-def _frame_logs(scene: Scene) -> tuple:
+def _description_chunks(scene: Scene) -> tuple:
+    return static_chunks(_description_logs(scene))
+
+
+@functools.lru_cache(maxsize=16)
+def _frame_chunks(scene: Scene) -> tuple:
     ws = scene.workspace
-    return ((WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP),
-            (WORKSPACE, rr.Boxes2D(mins=[[ws.x_min_m, ws.y_min_m]],
-                                   sizes=[[ws.x_max_m - ws.x_min_m, ws.y_max_m - ws.y_min_m]],
-                                   colors=[(150, 150, 150, 255)], radii=[-1.0])))
+    return static_chunks(((WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP),
+                          (WORKSPACE, rr.Boxes2D(mins=[[ws.x_min_m, ws.y_min_m]],
+                                                 sizes=[[ws.x_max_m - ws.x_min_m, ws.y_max_m - ws.y_min_m]],
+                                                 colors=[(150, 150, 150, 255)], radii=[-1.0]))))
 
 
 def log_scene(rec, scene: Scene, backend=None):
     """Log the static world once. Returns (geometry, logged entity paths); ``geometry`` is
     the MuJoCo geom set (for :func:`log_carriage`) or None when drawn from the scene."""
-    for path, arch in _frame_logs(scene):
-        rec.log(path, arch, static=True)
+    rec.send_chunks(_frame_chunks(scene))
     md = mujoco_of(backend)
     if md is None:
-        logs = _description_logs(scene)
-        for path, arch in logs:
-            rec.log(path, arch, static=True)
-        return None, [path for path, _ in logs]
+        rec.send_chunks(_description_chunks(scene))
+        return None, [path for path, _ in _description_logs(scene)]
     geoms = _Geoms(*md)
     return geoms, geoms.log_static(rec)
 
@@ -392,3 +427,81 @@ def default_blueprint(scene: Scene | None = None) -> rrb.Blueprint:
                 row_shares=[3, 2]),
             column_shares=[1, 1]),
         collapse_panels=False)
+
+
+class PreparedBlueprint:
+    """A blueprint converted to rerun chunks once, to start any number of recordings with.
+
+    rerun converts a blueprint's archetypes again for every stream it is given to
+    (``set_sinks(default_blueprint=...)``): about 4 ms here, a twentieth of a short
+    twin trial. This keeps the chunks of one conversion and hands them to each new
+    blueprint stream in a single ``send_chunks`` call. The rows are the blueprint's own,
+    on the ``blueprint`` timeline at 0 as rerun writes them, without rerun's automatic
+    ``log_time``/``log_tick`` columns (the viewer reads a blueprint on ``blueprint``).
+
+    It works through the protocol rerun-sdk 0.41 applies to a ``BlueprintLike``
+    (``to_blueprint()``, then ``_log_to_stream(stream)``, which calls only
+    ``stream.log(path, archetype)``); ``tests/test_recorder_rrd.py`` checks that a file
+    gets the same blueprint either way. If that protocol changes, building one raises
+    TypeError and :func:`prepared_blueprint` falls back to the plain blueprint.
+
+    Once the recording's ``set_sinks`` has returned, disconnect the blueprint streams
+    :meth:`take_streams` hands back: rerun keeps each alive (two threads) after its data
+    went to the recording until it is disconnected, and no orphan sweep frees it.
+    """
+
+    def __init__(self, blueprint):
+        logs = []
+
+        class _Capture:
+            def log(self, path, arch, *args, **kwargs):
+                if args or kwargs:
+                    raise TypeError(f"blueprint log of {path!r} with options {args} {kwargs}")
+                logs.append((path, arch))
+
+        blueprint.to_blueprint()._log_to_stream(_Capture())
+        if not logs:
+            raise TypeError("the blueprint logged nothing")
+        index = [rr.TimeColumn("blueprint", sequence=[0])]
+        self.blueprint = blueprint
+        self._streams: list = []
+        self.chunks = tuple(
+            Chunk.from_columns(path, index, [b.partition([len(b.as_arrow_array())])
+                                             for b in arch.as_component_batches()])
+            for path, arch in logs)
+
+    def to_blueprint(self) -> "PreparedBlueprint":
+        return self
+
+    def _log_to_stream(self, stream) -> None:
+        stream.send_chunks(self.chunks)
+        self._streams.append(stream)
+
+    def take_streams(self) -> list:
+        """The blueprint streams rerun made from this blueprint since the last call, to be
+        disconnected (twin.recorder does it off the run's thread)."""
+        taken, self._streams = self._streams, []
+        return taken
+
+
+_PREPARED: dict[int, tuple] = {}
+
+
+def prepared_blueprint(blueprint):
+    """``blueprint`` as a :class:`PreparedBlueprint`, converted once per blueprint object
+    (``default_blueprint`` hands out one object per scene); the blueprint itself when it
+    cannot be prepared. None stays None."""
+    if blueprint is None or isinstance(blueprint, PreparedBlueprint):
+        return blueprint
+    hit = _PREPARED.get(id(blueprint))
+    if hit is not None and hit[0] is blueprint:
+        return hit[1]
+    try:
+        prepared = PreparedBlueprint(blueprint)
+    except (TypeError, AttributeError):
+        prepared = blueprint
+    while len(_PREPARED) >= 16:
+        _PREPARED.pop(next(iter(_PREPARED)))
+    _PREPARED[id(blueprint)] = (blueprint, prepared)
+    return prepared
+
