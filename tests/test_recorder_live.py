@@ -23,10 +23,15 @@ from twin.model_backend import ModelBackend
 from twin.recorder import RerunRecorder
 
 
-def _drain(storage, tmp_path, name):
-    """What a memory sink holds so far, read back as a recording."""
+def _drain(storage, tmp_path, name, recorder=None):
+    """What a memory sink holds so far, read back as a recording (taken between two of the
+    recorder's sends, never in the middle of one)."""
     path = tmp_path / name
-    path.write_bytes(storage.drain_as_bytes())
+    if recorder is None:
+        path.write_bytes(storage.drain_as_bytes())
+    else:
+        with recorder._emit._lock:
+            path.write_bytes(storage.drain_as_bytes())
     return read_rrd(path)
 
 
@@ -42,32 +47,63 @@ def test_a_live_recorder_delivers_rows_within_its_delay(tmp_path):
     backend = ModelBackend(scene, np.random.default_rng(0))
     rec.set_time(1, 0.25)
     meas = backend.measure(1)
+    t_logged = time.monotonic()
     rec.reading(meas)
-    time.sleep(4 * delay)                     # nothing else is logged: the timer must send it
-    got = _drain(storage, tmp_path, "a.rrd")
+    while time.monotonic() - t_logged < 4 * delay and rec._emit._rows:   # nothing else is logged:
+        time.sleep(0.005)                                                 # the timer must send it
+    assert time.monotonic() - t_logged < delay + 0.08         # on time, not a poll period late
+    got = _drain(storage, tmp_path, "a.rrd", rec)
     assert got.steps(rs.VOLTS).tolist() == [1]
     assert got.column(rs.VOLTS, "Scalars:scalars") == [[pytest.approx(float(meas.mean_v))]]
     assert got.rows[rs.VOLTS][0].sim_time_s == pytest.approx(0.25)
     # a busy run (a row every delay/10) gets its early rows out while it is still logging
     pts = np.random.default_rng(1).normal(size=(M, 2)) * 0.01
     t0 = time.monotonic()
+    logged_at = {}
     step = 1
     while time.monotonic() - t0 < 5 * delay:
         step += 1
         rec.set_time(step, 0.25 * step)
+        logged_at[step] = time.monotonic()
         rec.reading(meas)
         rec.belief(pts, pts.mean(0), np.cov(pts.T), 0.01)
         time.sleep(delay / 10)
-    got = _drain(storage, tmp_path, "b.rrd")
+    got = _drain(storage, tmp_path, "b.rrd", rec)
+    now = time.monotonic()
     sent = got.steps(rs.VOLTS).tolist()
     assert sent and sent[0] == 2                          # step 1 was sent once, not again
-    assert max(sent) >= step - 15                         # at most ~delay behind the run
+    overdue = [k for k, t in logged_at.items() if now - t > 2 * delay]
+    assert overdue and max(sent) >= max(overdue)          # nothing older than the delay is held back
     # a send may fall between a step's reading and its belief
     belief_steps = got.steps(rs.PARTICLES).tolist()
     assert belief_steps == sent[:len(belief_steps)] and len(sent) - len(belief_steps) <= 1
     assert [len(p) for p in got.column(rs.PARTICLES, "Points2D:positions")] == [M] * len(belief_steps)
     rec.close()
     assert not rec._emit._timer                          # the timer thread is gone
+    rec.set_time(99, 9.9)
+    rec.reading(meas)                                    # after close: sent at once
+    assert _drain(storage, tmp_path, "c.rrd").steps(rs.VOLTS).tolist()[-1] == 99
+
+
+def test_the_idle_timer_ends_and_starts_again(tmp_path):
+    scene = make_scene(sphere("target", material="delrin"))
+    stream = rr.RecordingStream("electrolocation")
+    storage = stream.memory_recording()
+    rec = RerunRecorder(stream, scene=scene, live=True)
+    rec._emit._IDLE_EXIT_S = 0.2
+    meas = ModelBackend(scene, np.random.default_rng(0)).measure(1)
+    rec.set_time(1, 0.1)
+    rec.reading(meas)
+    deadline = time.monotonic() + 5
+    while rec._emit._timer is not None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert rec._emit._timer is None                      # sent, then idle: the thread ended
+    rec.set_time(2, 0.2)
+    rec.reading(meas)
+    assert rec._emit._timer is not None                  # a new row starts it again
+    time.sleep(3 * rec._emit.max_delay_s)
+    assert _drain(storage, tmp_path, "a.rrd", rec).steps(rs.VOLTS).tolist() == [1, 2]
+    rec.close()
 
 
 def test_a_batched_recorder_keeps_rows_until_close(tmp_path):

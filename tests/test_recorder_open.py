@@ -209,3 +209,38 @@ def test_closed_recordings_leave_no_threads_behind(scene, tmp_path):
     # 8 recordings with a blueprint each would have left 8-16 batcher threads
     assert _batcher_threads() <= before + 1
     assert len(list(tmp_path.glob("cond-ctl-*.rrd"))) == 8
+
+
+def test_freeing_recordings_keeps_a_global_rr_init_recording(scene, tmp_path):
+    """rerun's orphan sweep would drop a global recording set by rr.init() that only rerun
+    holds; ours must leave a user's own logging alone."""
+    import rerun as rr
+
+    mine = tmp_path / "mine.rrd"
+    rr.init("someone-else")
+    try:
+        rr.save(str(mine))
+        rr.log("user/before", rr.Points2D([[0.0, 0.0]]))
+        recorder_for_trial(tmp_path, "cond", "ctl", 0, scene=scene).close()
+        trec.release_closed_recordings(wait=True)
+        assert rr.get_global_data_recording() is not None
+        rr.log("user/after", rr.Points2D([[1.0, 1.0]]))
+        rr.get_global_data_recording().disconnect()
+    finally:
+        rr.set_global_data_recording(None)
+    assert {"user/before", "user/after"} <= read_rrd(mine).entities()
+
+
+def test_an_open_recorder_holds_the_sweep_back(scene, tmp_path, monkeypatch):
+    """While a recorder is open (its viewer may be slow or unreachable: the sweep flushes
+    every stream and would block on it), closed recordings wait to be freed."""
+    from rerun import bindings
+
+    calls = []
+    monkeypatch.setattr(bindings, "flush_and_cleanup_orphaned_recordings", lambda: calls.append(1))
+    open_one = recorder_for_trial(tmp_path, "cond", "ctl", 1, scene=scene)
+    trec.release_closed_recordings(wait=True)
+    assert calls == []
+    open_one.close()
+    trec.release_closed_recordings(wait=True)
+    assert calls == [1]

@@ -66,11 +66,13 @@ def drive(recorder, scene, rng, *, n_steps=6, votes=True):
 
 @pytest.fixture(scope="module", params=[True, False], ids=["live", "batched"])
 def run(tmp_path_factory, request):
-    """The same run logged row by row (a viewer watching) and batched into columns (a file)."""
+    """The same run sent as it goes in many small sends (live, here with no delay: every
+    row goes out with the next one) and batched into columns at the end (a file)."""
     scene = make_scene(sphere("target", x=10, y=-5, material="440C"), cylinder("post", x=-40, y=30, material="pvc"))
     path = tmp_path_factory.mktemp("rrd") / "run.rrd"
     rec = RerunRecorder(open_recording(rrd=path, blueprint=rs.default_blueprint(scene)), owns_stream=True,
                         live=request.param)
+    rec._emit.max_delay_s = 0.0
     sent = drive(rec, scene, np.random.default_rng(3))
     rec.close()
     return scene, sent, read_rrd(path)

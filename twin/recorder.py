@@ -20,6 +20,7 @@ import sys
 import threading
 import time
 import uuid
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -175,7 +176,8 @@ class _Emitter:
         self._steps_kept: set[int] = set()
         self._first_row_at: float | None = None     # monotonic time of the oldest unsent row
         self._lock = threading.RLock()              # the timer thread flushes too
-        self._stop = threading.Event()
+        self._wake = threading.Condition(self._lock)
+        self._stopped = False
         self._timer: threading.Thread | None = None
 
     def set_time(self, step: int, t_s: float) -> None:
@@ -198,31 +200,53 @@ class _Emitter:
             buf[1].append(self.t_s)
             for name, batch in fields.items():
                 buf[2][name].append(batch)
-            if not self.live:
+            if self._stopped:             # logged after close(): nothing will send it later
+                self.flush()
+            elif not self.live:
                 return
-            now = time.monotonic()
-            if self._first_row_at is None:
-                self._first_row_at = now
+            elif self._first_row_at is None:
+                self._first_row_at = time.monotonic()
                 if self._timer is None:
-                    self._timer = threading.Thread(target=self._idle_flusher, name="rerun-recorder-flush",
+                    self._timer = threading.Thread(target=self._timed_flusher, name="rerun-recorder-flush",
                                                    daemon=True)
                     self._timer.start()
-            elif now - self._first_row_at >= self.max_delay_s:
+                else:
+                    self._wake.notify()
+            elif time.monotonic() - self._first_row_at >= self.max_delay_s:
                 self.flush()
 
-    def _idle_flusher(self) -> None:
-        """Sends rows that have waited ``max_delay_s`` while no new row came to send them."""
-        while not self._stop.wait(self.max_delay_s / 2):
-            with self._lock:
-                if self._first_row_at is not None and time.monotonic() - self._first_row_at >= self.max_delay_s:
+    _IDLE_EXIT_S = 1.0
+
+    def _timed_flusher(self) -> None:
+        """Sends rows when they have waited ``max_delay_s`` and no new row came to send them
+        (the run is waiting, e.g. on a gantry move). Ends after a second with nothing to send,
+        so that a recorder nobody closes is not kept alive by it; the next row starts it again."""
+        with self._lock:
+            idle_since = time.monotonic()
+            while not self._stopped:
+                now = time.monotonic()
+                if self._first_row_at is None:
+                    if now - idle_since >= self._IDLE_EXIT_S:
+                        break
+                    self._wake.wait(self._IDLE_EXIT_S - (now - idle_since))
+                    continue
+                due = self._first_row_at + self.max_delay_s
+                if now >= due:
                     self.flush()
+                    idle_since = time.monotonic()
+                else:
+                    self._wake.wait(due - now)
+            self._timer = None
 
     def stop(self) -> None:
-        """Stop the timer (then ``flush()`` sends what is left)."""
-        self._stop.set()
-        if self._timer is not None:
-            self._timer.join()
-            self._timer = None
+        """No more timed sends (``close()``; then ``flush()`` sends what is left, and rows
+        logged later go out at once)."""
+        with self._lock:
+            self._stopped = True
+            self._wake.notify_all()
+            timer = self._timer
+        if timer is not None and timer is not threading.current_thread():
+            timer.join()
 
     def flush(self) -> None:
         with self._lock:
@@ -249,6 +273,13 @@ class _Emitter:
                 self.rec.send_chunks(chunks)     # one call for every entity
 
 
+def _send_held_rows(emitter_ref) -> None:
+    emitter = emitter_ref()
+    if emitter is not None:
+        emitter.stop()
+        emitter.flush()
+
+
 class RerunRecorder:
     """Logs one localisation run to ``rec`` (see docs/rerun.md for what goes where).
 
@@ -260,6 +291,9 @@ class RerunRecorder:
             logged. With ``live=False`` rows are batched into columns and reach the
             stream every 64 steps and at ``close()``; use it when the stream goes only
             to a file.
+
+    Rows carry their own ``step`` and ``sim_time``; the recorder does not set the
+    stream's time (other logging to a caller's stream keeps its own timelines).
     """
 
     def __init__(self, rec: rr.RecordingStream, *, scene=None, owns_stream: bool = False, live: bool = True):
@@ -275,6 +309,8 @@ class RerunRecorder:
         self._log_styles()
         if owns_stream:       # a caller that forgets close() still gets a complete file at exit
             atexit.register(self.close)
+        else:                 # and rows still held go to the caller's stream (held weakly)
+            atexit.register(_send_held_rows, weakref.ref(self._emit))
 
     def _log_styles(self) -> None:
         """Colours, sizes and names, once and static: each step then logs only what changed
@@ -336,13 +372,16 @@ class RerunRecorder:
         self._emit.flush()
         if self._owns and not self._emit.live:
             self.rec.disconnect()          # a file only: disconnecting flushes and closes it
-            return
-        try:
-            self.rec.flush(timeout_sec=timeout_s)
-        except RuntimeError as exc:
-            print(f"electrolocate: recording not fully delivered: {exc}", file=sys.stderr)
+        else:
+            try:
+                self.rec.flush(timeout_sec=timeout_s)
+            except RuntimeError as exc:
+                print(f"electrolocate: recording not fully delivered: {exc}", file=sys.stderr)
+            if self._owns:
+                self.rec.disconnect()
         if self._owns:
-            self.rec.disconnect()
+            _LIVE_STREAMS.discard(self.rec)
+            release_closed_recordings()    # frees earlier closed recordings, in the background
 
     def __enter__(self):
         return self
@@ -392,20 +431,33 @@ class _Releaser:
     ``bench/bench_recorder.py``) would pile up thousands of idle threads, which slow the
     rest of the process down (measured: a twin trial 10-40 % slower after 60 recordings).
     Tearing a stream down takes about 0.4 ms and releases the GIL, so it is done here,
-    off the run's thread: :func:`open_recording` hands over its blueprint streams and
-    asks for a sweep before each new stream (as ``rr.init()`` sweeps). A stream that is
-    still referenced (open or not) is kept.
+    off the run's thread: :func:`open_recording` hands over its blueprint streams (ours:
+    always safe to disconnect) once ``set_sinks`` has returned, and ``RerunRecorder.close()``
+    asks for a sweep, which frees the streams of the recorders closed before it (a table
+    run keeps at most one closed stream's threads).
+
+    rerun's sweep is process-wide: it flushes every recording, unsets the global one and
+    drops every recording nothing else holds. So it runs only while it cannot touch
+    anything but our own closed streams: no global or thread-local rerun recording is set
+    (``rr.init()`` users keep theirs), and every stream :func:`open_recording` made has been
+    closed by its recorder (a live stream to a slow or unreachable viewer would block the
+    flush). Otherwise it waits for the next request. A stream the caller made and keeps
+    open elsewhere in the process is flushed by it (up to about a second if its viewer is
+    unreachable), never dropped. A failure is reported once on stderr and the sweeps stop.
     """
 
     def __init__(self):
-        self._lock = threading.Lock()        # one sweep at a time; guards the list
+        self._lock = threading.Lock()        # guards the list; never held across a rerun call
         self._streams: list = []
+        self._sweep_asked = False
         self._due = threading.Event()
         self._thread: threading.Thread | None = None
+        self._failed = False
 
-    def submit(self, streams=()) -> None:
+    def submit(self, streams=(), *, sweep: bool = False) -> None:
         with self._lock:
             self._streams.extend(streams)
+            self._sweep_asked |= sweep
             if self._thread is None or not self._thread.is_alive():
                 self._thread = threading.Thread(target=self._serve, name="rerun-releaser", daemon=True)
                 self._thread.start()
@@ -417,28 +469,52 @@ class _Releaser:
             self._due.clear()
             self.run()
 
-    def run(self) -> None:
-        """Disconnect the handed-over streams and sweep the orphans, now, on this thread."""
-        from rerun import bindings
-
+    def run(self, *, sweep: bool = False) -> None:
+        """Disconnect the handed-over streams and, if asked and safe, sweep the orphans:
+        now, on this thread."""
         with self._lock:
-            while self._streams:
-                self._streams.pop().disconnect()
-            sweep = getattr(bindings, "flush_and_cleanup_orphaned_recordings", None)
-            if sweep is not None:
-                sweep()
+            streams, self._streams = self._streams, []
+            sweep, self._sweep_asked = sweep or self._sweep_asked, False
+        try:
+            for stream in streams:
+                stream.disconnect()
+            if sweep and not self._failed and self._sweep_is_safe():
+                from rerun import bindings
+
+                sweep = getattr(bindings, "flush_and_cleanup_orphaned_recordings", None)
+                if sweep is not None:
+                    sweep()
+        except Exception as exc:  # noqa: BLE001 - housekeeping must never take a run down
+            if not self._failed:
+                print(f"electrolocate: could not free closed rerun recordings ({exc}); "
+                      f"their threads stay until the process exits", file=sys.stderr)
+            self._failed = True
+
+    @staticmethod
+    def _sweep_is_safe() -> bool:
+        if rr.get_global_data_recording() is not None or rr.get_thread_local_data_recording() is not None:
+            return False
+        return not list(_LIVE_STREAMS)
+
+    def reset_after_fork(self) -> None:
+        self._lock = threading.Lock()
+        self._streams, self._thread = [], None
+        self._due = threading.Event()
 
 
 _RELEASER = _Releaser()
+_LIVE_STREAMS: "weakref.WeakSet[rr.RecordingStream]" = weakref.WeakSet()   # made here, not yet closed
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_RELEASER.reset_after_fork)
 
 
 def release_closed_recordings(*, wait: bool = False) -> None:
     """Free the threads of recordings nothing holds any more (see :class:`_Releaser`):
     in the background, or before returning with ``wait=True``."""
     if wait:
-        _RELEASER.run()
+        _RELEASER.run(sweep=True)
     else:
-        _RELEASER.submit()
+        _RELEASER.submit(sweep=True)
 
 
 def open_recording(app_id: str = APP_ID, *, rrd=None, spawn: bool = False, connect: str | None = None,
@@ -484,6 +560,7 @@ def open_recording(app_id: str = APP_ID, *, rrd=None, spawn: bool = False, conne
         raise RecordingError(f"cannot open the recording ({rrd or ''} {' '.join(urls)}): {exc}") from None
     if name:
         rec.send_recording_name(name)
+    _LIVE_STREAMS.add(rec)
     return rec
 
 

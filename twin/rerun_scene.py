@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import threading
 
 import numpy as np
 import rerun as rr
@@ -117,7 +118,7 @@ def electrode_tips_m(xy_m, backend, scene: Scene | None) -> np.ndarray:
 
 
 _GEOMETRY_CACHE: dict[bytes, tuple] = {}
-_SETUP_CACHE: dict[bytes, tuple] = {}
+_SETUP_CACHE: dict[tuple, tuple] = {}
 _CACHE_MAX = 8
 
 
@@ -150,14 +151,16 @@ class _Geoms:
 
         self.mujoco, self.m = mujoco, model
         self.key = _model_fingerprint(model)
-        setup = _SETUP_CACHE.get(self.key)
+        setup_key = (self.key, threading.get_ident())
+        setup = _SETUP_CACHE.get(setup_key)
         if setup is None:
             setup = self._setup(model)
             while len(_SETUP_CACHE) >= _CACHE_MAX:
                 _SETUP_CACHE.pop(next(iter(_SETUP_CACHE)))
-            _SETUP_CACHE[self.key] = setup
+            _SETUP_CACHE[setup_key] = setup
         # The scratch MjData (never disturb the twin's data) is shared by models of the same
-        # content, as a table run's per-trial twins are: MjData depends only on the model's sizes.
+        # content, as a table run's per-trial twins are (MjData depends only on the model's
+        # sizes), within one thread: recorders in two threads never write to the same one.
         self.d, self._site_ids, self.body_entity = setup
         self.d.qpos[:] = data.qpos
         mujoco.mj_kinematics(model, self.d)
@@ -498,7 +501,7 @@ def prepared_blueprint(blueprint):
         return hit[1]
     try:
         prepared = PreparedBlueprint(blueprint)
-    except (TypeError, AttributeError):
+    except Exception:  # noqa: BLE001 - any change in rerun's internals: rerun converts it itself
         prepared = blueprint
     while len(_PREPARED) >= 16:
         _PREPARED.pop(next(iter(_PREPARED)))
