@@ -39,7 +39,7 @@ from estimator.controllers import make_controller  # noqa: E402
 from estimator.image import ElectricImage  # noqa: E402
 from estimator.loop import LoopConfig, localise  # noqa: E402
 from estimator.recorder import NullRecorder  # noqa: E402
-from twin.recorder import RerunRecorder, open_recording  # noqa: E402
+from twin.recorder import RerunRecorder, open_recording, release_closed_recordings  # noqa: E402
 from twin.rerun_scene import default_blueprint  # noqa: E402
 from twin.scene import load_scene  # noqa: E402
 
@@ -60,6 +60,9 @@ def one_run(scene, image, backend_name: str, n_particles: int, recorder_factory,
                    recorder=rec, scene=scene)
     if hasattr(rec, "close"):
         rec.close()
+        # close() leaves freeing rerun's threads of earlier recordings to a background thread;
+        # wait for it here, so that a recorded run pays for it in full and no other run does
+        release_closed_recordings(wait=True)
     dt, dc = time.perf_counter() - t0, time.process_time() - c0
     backend.close()
     return dt, dc, res.steps
