@@ -104,15 +104,15 @@ def _style_chunks() -> tuple:
     ))
 
 
-_IMAGE_CACHE: dict[int, tuple] = {}
+_IMAGE_CACHE = rs.BoundedCache(8)
 
 
 def _image_chunks(image) -> tuple:
     """The two static tensor chunks of an ElectricImage, converted once per image object
     (a table run hands every trial of a condition the same image)."""
-    hit = _IMAGE_CACHE.get(id(image))
-    if hit is not None and hit[0] is image:
-        return hit[1]
+    hit = _IMAGE_CACHE.of(image)
+    if hit is not None:
+        return hit
     ave = np.asarray(image.ave_v, np.float32)
     var = np.asarray(image.var_v, np.float32)
     a = float(np.nanmax(np.abs(ave))) if np.any(np.isfinite(ave)) else 0.0
@@ -121,10 +121,7 @@ def _image_chunks(image) -> tuple:
     names = ["x_s", "y_s"]
     logs = rs.static_chunks(((rs.IMAGE_AVE, rr.Tensor(ave, dim_names=names, value_range=(-a, a))),
                              (rs.IMAGE_VAR, rr.Tensor(var, dim_names=names, value_range=(0.0, v)))))
-    while len(_IMAGE_CACHE) >= 8:
-        _IMAGE_CACHE.pop(next(iter(_IMAGE_CACHE)))
-    _IMAGE_CACHE[id(image)] = (image, logs)
-    return logs
+    return _IMAGE_CACHE.put_for(image, logs)
 
 
 @functools.lru_cache(maxsize=16)
@@ -248,6 +245,11 @@ class _Emitter:
         if timer is not None and timer is not threading.current_thread():
             timer.join()
 
+    def finish(self) -> None:
+        """``stop()``, then send what is left."""
+        self.stop()
+        self.flush()
+
     def flush(self) -> None:
         with self._lock:
             chunks = []
@@ -276,8 +278,7 @@ class _Emitter:
 def _send_held_rows(emitter_ref) -> None:
     emitter = emitter_ref()
     if emitter is not None:
-        emitter.stop()
-        emitter.flush()
+        emitter.finish()
 
 
 class RerunRecorder:
@@ -368,8 +369,7 @@ class RerunRecorder:
         self._closed = True
         if self._owns:
             atexit.unregister(self.close)
-        self._emit.stop()
-        self._emit.flush()
+        self._emit.finish()
         if self._owns and not self._emit.live:
             self.rec.disconnect()          # a file only: disconnecting flushes and closes it
         else:
@@ -481,9 +481,9 @@ class _Releaser:
             if sweep and not self._failed and self._sweep_is_safe():
                 from rerun import bindings
 
-                sweep = getattr(bindings, "flush_and_cleanup_orphaned_recordings", None)
-                if sweep is not None:
-                    sweep()
+                sweep_orphans = getattr(bindings, "flush_and_cleanup_orphaned_recordings", None)
+                if sweep_orphans is not None:
+                    sweep_orphans()
         except Exception as exc:  # noqa: BLE001 - housekeeping must never take a run down
             if not self._failed:
                 print(f"electrolocate: could not free closed rerun recordings ({exc}); "

@@ -70,16 +70,42 @@ def _fill(alpha8: int):
     return rr.components.FillMode.Solid if alpha8 >= 250 else rr.components.FillMode.TransparentFillMajorWireframe
 
 
-def static_chunks(logs) -> tuple[Chunk, ...]:
-    """``(path, archetype)`` pairs as static rerun chunks, one per entity: the same data
-    ``rec.log(path, archetype, static=True)`` would send, converted once. A recording sends
-    a whole tuple in one ``rec.send_chunks`` call (chunks are immutable and can be sent to
-    any number of recordings), which costs far less than one ``log`` call per entity."""
+def static_chunks(logs, indexes=()) -> tuple[Chunk, ...]:
+    """``(path, archetype)`` pairs as one-row rerun chunks, one per entity: static (the
+    same data ``rec.log(path, archetype, static=True)`` would send), or at the one time
+    ``indexes`` give. Converted once, a recording sends a whole tuple in one
+    ``rec.send_chunks`` call (chunks are immutable and can be sent to any number of
+    recordings), which costs far less than one ``log`` call per entity."""
     out = []
     for path, arch in logs:
         columns = [b.partition([len(b.as_arrow_array())]) for b in arch.as_component_batches()]
-        out.append(Chunk.from_columns(path, [], columns))
+        out.append(Chunk.from_columns(path, list(indexes), columns))
     return tuple(out)
+
+
+class BoundedCache(dict):
+    """A dict that forgets its oldest entries beyond ``limit`` (the per-process caches of
+    converted drawings, images and blueprints)."""
+
+    def __init__(self, limit: int):
+        super().__init__()
+        self.limit = int(limit)
+
+    def put(self, key, value):
+        while len(self) >= self.limit:
+            self.pop(next(iter(self)))
+        self[key] = value
+        return value
+
+    def of(self, obj):
+        """What :meth:`put_for` stored for this very object (keyed by ``id``, checked by
+        identity, so a new object at a recycled address is a miss), or None."""
+        hit = self.get(id(obj))
+        return hit[1] if hit is not None and hit[0] is obj else None
+
+    def put_for(self, obj, value):
+        self.put(id(obj), (obj, value))
+        return value
 
 
 # ----------------------------------------------------------------- MuJoCo access
@@ -117,9 +143,8 @@ def electrode_tips_m(xy_m, backend, scene: Scene | None) -> np.ndarray:
     return np.array([base + off[n] for n in ELECTRODE_ORDER])
 
 
-_GEOMETRY_CACHE: dict[bytes, tuple] = {}
-_SETUP_CACHE: dict[tuple, tuple] = {}
-_CACHE_MAX = 8
+_GEOMETRY_CACHE = BoundedCache(8)      # model fingerprint -> (paths, chunks)
+_SETUP_CACHE = BoundedCache(8)         # (model fingerprint, thread) -> (MjData, site ids, body entities)
 
 
 @functools.cache
@@ -152,12 +177,7 @@ class _Geoms:
         self.mujoco, self.m = mujoco, model
         self.key = _model_fingerprint(model)
         setup_key = (self.key, threading.get_ident())
-        setup = _SETUP_CACHE.get(setup_key)
-        if setup is None:
-            setup = self._setup(model)
-            while len(_SETUP_CACHE) >= _CACHE_MAX:
-                _SETUP_CACHE.pop(next(iter(_SETUP_CACHE)))
-            _SETUP_CACHE[setup_key] = setup
+        setup = _SETUP_CACHE.get(setup_key) or _SETUP_CACHE.put(setup_key, self._setup(model))
         # The scratch MjData (never disturb the twin's data) is shared by models of the same
         # content, as a table run's per-trial twins are (MjData depends only on the model's
         # sizes), within one thread: recorders in two threads never write to the same one.
@@ -211,14 +231,10 @@ class _Geoms:
         The chunks (converted data) are kept per model content, so the many recordings
         of a table run, each with its own twin of the same scene, convert them once.
         """
-        key = self.key
-        hit = _GEOMETRY_CACHE.get(key)
+        hit = _GEOMETRY_CACHE.get(self.key)
         if hit is None:
             logs = self._static_logs()
-            hit = ([path for path, _ in logs], static_chunks(logs))
-            while len(_GEOMETRY_CACHE) >= _CACHE_MAX:
-                _GEOMETRY_CACHE.pop(next(iter(_GEOMETRY_CACHE)))
-            _GEOMETRY_CACHE[key] = hit
+            hit = _GEOMETRY_CACHE.put(self.key, ([path for path, _ in logs], static_chunks(logs)))
         rec.send_chunks(hit[1])
         return list(hit[0])
 
@@ -465,13 +481,9 @@ class PreparedBlueprint:
         blueprint.to_blueprint()._log_to_stream(_Capture())
         if not logs:
             raise TypeError("the blueprint logged nothing")
-        index = [rr.TimeColumn("blueprint", sequence=[0])]
         self.blueprint = blueprint
         self._streams: list = []
-        self.chunks = tuple(
-            Chunk.from_columns(path, index, [b.partition([len(b.as_arrow_array())])
-                                             for b in arch.as_component_batches()])
-            for path, arch in logs)
+        self.chunks = static_chunks(logs, indexes=[rr.TimeColumn("blueprint", sequence=[0])])
 
     def to_blueprint(self) -> "PreparedBlueprint":
         return self
@@ -487,7 +499,7 @@ class PreparedBlueprint:
         return taken
 
 
-_PREPARED: dict[int, tuple] = {}
+_PREPARED = BoundedCache(16)
 
 
 def prepared_blueprint(blueprint):
@@ -496,15 +508,12 @@ def prepared_blueprint(blueprint):
     cannot be prepared. None stays None."""
     if blueprint is None or isinstance(blueprint, PreparedBlueprint):
         return blueprint
-    hit = _PREPARED.get(id(blueprint))
-    if hit is not None and hit[0] is blueprint:
-        return hit[1]
+    hit = _PREPARED.of(blueprint)
+    if hit is not None:
+        return hit
     try:
         prepared = PreparedBlueprint(blueprint)
     except Exception:  # noqa: BLE001 - any change in rerun's internals: rerun converts it itself
         prepared = blueprint
-    while len(_PREPARED) >= 16:
-        _PREPARED.pop(next(iter(_PREPARED)))
-    _PREPARED[id(blueprint)] = (blueprint, prepared)
-    return prepared
+    return _PREPARED.put_for(blueprint, prepared)
 
