@@ -340,6 +340,11 @@ class GrblClient:
             self.command(line)
             self._wait_motion_end(line, timeout_s=60.0 * dist / feed_mm_per_min * 1.5 + self.move_margin_s)
             reached = self.position_mm()
+            for _ in range(3):    # a report made before the dwell's ok may come in after it: ask again
+                if self.last_status.state != "Run":
+                    break
+                time.sleep(self.poll_s)
+                reached = self.position_mm()
             if self.last_status.state != "Idle":
                 raise RigError(f"the move ended in state {self.last_status.state}, not Idle", port=self.url,
                                command=line)

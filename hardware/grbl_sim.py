@@ -53,6 +53,7 @@ class GrblQuirks:
     drop_status: int = 0                 # the next N '?' go unanswered
     error_on_move: int | None = None     # answer the next G0/G1 with error:N
     alarm_mid_move: int | None = None    # raise ALARM:N in the middle of the next move
+    run_reports_after_dwell: int = 0     # the next N reports after a dwell's ok still say Run (made before it)
     version: str = "1.1h"
     empty_line_ok: bool = True           # an empty line gets its own ok (real GRBL)
 
@@ -94,6 +95,7 @@ class GrblSim:
         self.hold = False
         self.blocked = False           # after a critical alarm: only 0x18 is heard
         self.moving = False
+        self._stale_run = 0                  # reports still to say Run (quirk run_reports_after_dwell)
         self._motion_done = threading.Condition(self._lock)
         self._move_from = self._move_to = None
         self._move_t0 = self._move_dur = 0.0
@@ -167,7 +169,8 @@ class GrblSim:
             if self.quirks.drop_status > 0:
                 self.quirks.drop_status -= 1
                 return
-            self._out(self.status_report())
+            with self._lock:      # written before any later change of state (a move's end, a dwell's ok)
+                self._out(self.status_report())
         elif c == FEED_HOLD:
             with self._lock:
                 if self.moving or self.state == "Run":
@@ -183,6 +186,9 @@ class GrblSim:
     def status_report(self) -> str:
         with self._lock:
             state = self.state
+            if self._stale_run > 0 and state == "Idle":
+                self._stale_run -= 1
+                state = "Run"
             if state == "Hold":
                 state = "Hold:1" if self.moving else "Hold:0"
             m = self.mpos_mm()
@@ -286,6 +292,8 @@ class GrblSim:
         if 4 in g:
             self._wait_idle()      # GRBL's dwell synchronises with the planner: ok only after motion
             time.sleep(vals.get("P", 0.0))
+            with self._lock:
+                self._stale_run = self.quirks.run_reports_after_dwell
             return "ok"
         if "F" in vals:
             if vals["F"] <= 0:

@@ -19,6 +19,7 @@ from hardware.grbl import (
     SoftLimits,
 )
 from hardware.grbl_sim import GrblQuirks, GrblSim
+from hardware.link import RigError
 from hardware.link import ProtocolError, ReplyTimeout
 from hardware.virtual import PtyDevice
 from tests.helpers import served
@@ -167,6 +168,17 @@ def test_idle_before_motion_does_not_end_the_move_early(rig_factory):
     reached = client.move_to(-180.0, -140.0, feed_mm_per_min=6000)
     assert reached == pytest.approx((-180.0, -140.0), abs=1e-3)
     assert sim.backend.xy == pytest.approx([0.020, -0.010])   # tank = (machine - origin) * sign
+
+
+def test_a_late_run_report_after_the_dwell_is_asked_again_not_fatal(rig_factory):
+    q = GrblQuirks(run_reports_after_dwell=2, min_move_s=0.02)
+    sim, dev, client = rig_factory(quirks=q)
+    client.connect()
+    assert client.move_to(-180.0, -140.0, feed_mm_per_min=6000) == pytest.approx((-180.0, -140.0), abs=1e-3)
+    assert client.last_status.state == "Idle"
+    q.run_reports_after_dwell = 50                  # a controller that keeps saying Run: that is an error
+    with pytest.raises(RigError, match="ended in state Run"):
+        client.move_to(-170.0, -140.0, feed_mm_per_min=6000)
 
 
 def test_unanswered_status_is_resent_a_bounded_number_of_times(rig_factory):
