@@ -1,18 +1,33 @@
 """Recording overhead: a 2,500-particle min-variance localisation with the null
-recorder against the same run logged to an ``.rrd`` file (target: at most 20 % more
-wall time, issue 5).
+recorder against the same run logged to rerun (target: at most 20 % more wall time,
+issue 5).
 
-Both runs use the same seed, start and backend, so they take the same steps; the
-recorded run's time includes opening the stream, logging the scene and the image,
-and flushing and closing the file. Runs alternate (null, rerun, null, ...) so that
-a machine shared with other work slows both alike. The default backend is the field
-model (no MuJoCo); ``--backend twin`` also logs the MuJoCo geometry and the three moving
-gantry bodies, and its 5-step trial is the shorter of the two, so it is the harder case.
-Two recorder modes are timed: batched (rows sent as columns at the end; what ``--rrd``
-alone uses) and live (rows sent at most 0.2 s after they are logged; what a viewer
-gets, here streamed to a file so that no viewer's rendering competes for the CPU).
+Both runs use the same seed, start and backend, so they take the same steps. Runs
+alternate (null, batched, live, null, ...) so that a machine shared with other work
+slows all alike; "paired" is the median over repeats of recorded / null time, which
+cancels the machine's slow drifts. Recorders are made as the commands make them:
+``--rrd`` alone (batched: rows sent as columns at the end) and live (rows sent at most 0.2 s after they are logged, as a viewer gets them; here
+streamed to a file so that no viewer's rendering competes for the CPU). Both finish in
+the background, as the commands do, so three times are taken:
+
+* **returned**: from making the recorder until ``close()`` returns, i.e. until the
+  localisation's caller has its result and every row has been converted and handed to
+  rerun (all of the recorder's own work);
+* **complete**: until the file is written and closed and rerun's threads are freed
+  (``wait_for_recordings()``): what a single run that then exits waits for;
+* **in a table**: ``--sequence`` trials back to back, each to its own file, until all are
+  complete, as ``table1 --rrd-dir`` runs them in one process: each file is completed
+  while the next trial runs.
+
+``--table STARTS`` also times Table I's own trials (its 8 conditions, STARTS starts each,
+both controllers; 5 interleaved repeats) with and without a recording per trial, the
+workload of ``table1 --rrd-dir`` in one process.
+
+The default backend is the field model (no MuJoCo); ``--backend twin`` also logs the
+MuJoCo geometry and the three moving gantry bodies.
 
     python bench/bench_recorder.py [--repeats 21] [--particles 2500] [--backend model|twin]
+                                   [--start=X_MM,Y_MM] [--sequence 4] [--table STARTS]
     OPENBLAS_NUM_THREADS=2 python bench/bench_recorder.py     # with threaded BLAS
 """
 
@@ -39,7 +54,7 @@ from estimator.controllers import make_controller  # noqa: E402
 from estimator.image import ElectricImage  # noqa: E402
 from estimator.loop import LoopConfig, localise  # noqa: E402
 from estimator.recorder import NullRecorder  # noqa: E402
-from twin.recorder import RerunRecorder, open_recording, release_closed_recordings  # noqa: E402
+from twin.recorder import RerunRecorder, open_recording, wait_for_recordings  # noqa: E402
 from twin.rerun_scene import default_blueprint  # noqa: E402
 from twin.scene import load_scene  # noqa: E402
 
@@ -48,7 +63,7 @@ START_XY_M = np.array([0.030, -0.025])
 
 def one_run(scene, image, backend_name: str, n_particles: int, recorder_factory, seed: int,
             start_xy_m=START_XY_M):
-    """(wall s, CPU s of the whole process, all threads, steps) of one localisation."""
+    """(returned s, complete s, CPU s of the whole process, steps) of one localisation."""
     rng = np.random.default_rng(seed)
     args = argparse.Namespace(backend=backend_name, rig=None, limits=None, noise_free=False)
     backend = make_backend(backend_name, scene, args, rng)
@@ -58,14 +73,81 @@ def one_run(scene, image, backend_name: str, n_particles: int, recorder_factory,
     res = localise(backend, image, scene.prior_box, make_controller("min-variance"), rng,
                    config=LoopConfig(n_particles=n_particles), truth_xy_m=scene.truth_xy_m,
                    recorder=rec, scene=scene)
+    returned = complete = None
     if hasattr(rec, "close"):
         rec.close()
-        # close() leaves freeing rerun's threads of earlier recordings to a background thread;
-        # wait for it here, so that a recorded run pays for it in full and no other run does
-        release_closed_recordings(wait=True)
-    dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        returned = time.perf_counter() - t0
+        if wait_for_recordings():
+            raise SystemExit("bench_recorder: a recording could not be written")
+    complete = time.perf_counter() - t0
+    dc = time.process_time() - c0
     backend.close()
-    return dt, dc, res.steps
+    return returned or complete, complete, dc, res.steps
+
+
+def sequence_run(scene, image, backend_name: str, n_particles: int, recorder_factory, seed: int, start_xy_m,
+                 n: int) -> float:
+    """Wall s of ``n`` localisations back to back (each with its own recorder), until every
+    recording is complete: recordings finish in the background while the next trial runs."""
+    t0 = time.perf_counter()
+    for _ in range(n):
+        rng = np.random.default_rng(seed)
+        args = argparse.Namespace(backend=backend_name, rig=None, limits=None, noise_free=False)
+        backend = make_backend(backend_name, scene, args, rng)
+        backend.move_to(start_xy_m)
+        rec = recorder_factory()
+        localise(backend, image, scene.prior_box, make_controller("min-variance"), rng,
+                 config=LoopConfig(n_particles=n_particles), truth_xy_m=scene.truth_xy_m, recorder=rec, scene=scene)
+        if hasattr(rec, "close"):
+            rec.close()
+        backend.close()
+    if wait_for_recordings():
+        raise SystemExit("bench_recorder: a recording could not be written")
+    return time.perf_counter() - t0
+
+
+def table_specs(backend_name: str, n_particles: int, starts: int, rrd_dir: Path | None, *, seed: int = 0):
+    """The trials of Table I (its 8 conditions, ``starts`` starts each, both controllers), as
+    ``table1 --workers 1`` makes them, each recorded to ``rrd_dir`` (``--rrd-dir``) or not."""
+    from estimator.experiments import TABLE1_CONDITIONS, TrialSpec, stable_id, starts_for
+    specs = []
+    for cond in TABLE1_CONDITIONS:
+        scene = load_scene(cond)
+        image = _IMAGES.setdefault(cond, ElectricImage.from_model(scene))
+        cid = stable_id(cond)
+        for si, st in enumerate(starts_for(cid, scene, starts, seed)):
+            for ctrl in ("random-walk", "min-variance"):
+                rrd = None if rrd_dir is None else str(rrd_dir / f"{cond}-{ctrl}-{si:03d}.rrd")
+                specs.append(TrialSpec(cond, ctrl, si, (float(st[0] * 1e3), float(st[1] * 1e3)),
+                                       (seed, cid, si, stable_id(ctrl)), backend_name, "", "fast", n_particles,
+                                       False, rrd, None, scene_obj=scene, image_obj=image, rrd_background=True))
+    return specs
+
+
+_IMAGES: dict = {}
+
+
+def table_run(specs) -> tuple[dict, list]:
+    """Wall s per controller (each trial from its start until its recorder is closed; the last
+    recording's finishing counted too), and the step counts."""
+    from estimator.experiments import run_trial
+    by: dict = {}
+    steps = []
+    for spec in specs:
+        t0 = time.perf_counter()
+        rec = run_trial(spec)
+        by[spec.controller] = by.get(spec.controller, 0.0) + time.perf_counter() - t0
+        steps.append(rec["steps"])
+    t0 = time.perf_counter()
+    if wait_for_recordings():
+        raise SystemExit("bench_recorder: a recording could not be written")
+    by["finishing the last"] = time.perf_counter() - t0
+    return by, steps
+
+
+def _paired(xs, ys) -> float:
+    """Median over repeats of x / y, minus one."""
+    return statistics.median(x / y for x, y in zip(xs, ys)) - 1.0
 
 
 def main(argv=None) -> int:
@@ -76,57 +158,103 @@ def main(argv=None) -> int:
     p.add_argument("--scene", default="large-delrin-fresh")
     p.add_argument("--seed", type=int, default=11)
     p.add_argument("--start", default=f"{START_XY_M[0] * 1e3:g},{START_XY_M[1] * 1e3:g}", metavar="X_MM,Y_MM",
-                   help="carriage start (sets how many steps the trial takes)")
+                   help="carriage start (sets how many steps the trial takes); --start=-30,-30 for a "
+                        "negative first value")
+    p.add_argument("--sequence", type=int, default=4, metavar="N",
+                   help="trials back to back for the table-run figure (0: skip it)")
+    p.add_argument("--table", type=int, default=0, metavar="STARTS",
+                   help="also time Table I's trials (8 conditions x STARTS starts x 2 controllers) with and "
+                        "without --rrd-dir, 5 interleaved repeats (0: skip)")
     a = p.parse_args(argv)
     start = np.array([float(v) for v in a.start.split(",")]) * 1e-3
     scene = load_scene(a.scene)
     image = ElectricImage.from_model(scene)
     tmp = Path(tempfile.mkdtemp(prefix="bench_rrd_"))
     counter = iter(range(10**6))
+    blueprint = default_blueprint(scene)
 
-    def rerun_factory(live: bool):
-        def make():
-            path = tmp / f"run{next(counter)}.rrd"
-            # as the CLI opens it (recorder_from_args): with the default blueprint
-            return RerunRecorder(open_recording(rrd=path, blueprint=default_blueprint(scene)), scene=scene,
-                                 owns_stream=True, live=live)
-        return make
+    def batched():          # as `--rrd FILE` makes it (twin.recorder.recorder_from_args)
+        return RerunRecorder(open_recording(rrd=tmp / f"run{next(counter)}.rrd", blueprint=blueprint), scene=scene,
+                             owns_stream=True, live=False, finish_in_background=True)
 
-    kinds = {"null recorder": NullRecorder,
-             "rerun, batched (--rrd)": rerun_factory(False),
-             "rerun, live (viewer)": rerun_factory(True)}
+    def live():             # as `--connect URL` makes it, but to a file
+        return RerunRecorder(open_recording(rrd=tmp / f"run{next(counter)}.rrd", blueprint=blueprint), scene=scene,
+                             owns_stream=True, live=True, finish_in_background=True)
+
+    kinds = {"null recorder": NullRecorder, "rerun, batched (--rrd)": batched, "rerun, live (viewer)": live}
     for make in kinds.values():                          # warm-up: imports, caches, first conversions
         one_run(scene, image, a.backend, a.particles, make, a.seed, start)
-    wall = {k: [] for k in kinds}
+    ret = {k: [] for k in kinds}
+    done = {k: [] for k in kinds}
     cpu = {k: [] for k in kinds}
+    seq = {"null recorder": [], "rerun, batched (--rrd)": []}
     steps = set()
     for _ in range(a.repeats):                           # interleaved, so machine load hits all alike
         for k, make in kinds.items():
-            w, c, s = one_run(scene, image, a.backend, a.particles, make, a.seed, start)
-            wall[k].append(w)
+            r, d, c, s = one_run(scene, image, a.backend, a.particles, make, a.seed, start)
+            ret[k].append(r)
+            done[k].append(d)
             cpu[k].append(c)
             steps.add(s)
+        if a.sequence > 0:
+            for k in seq:
+                seq[k].append(sequence_run(scene, image, a.backend, a.particles, kinds[k], a.seed, start,
+                                           a.sequence))
     if len(steps) != 1:
         raise SystemExit(f"bench_recorder: runs took different step counts {sorted(steps)}; not comparable")
     size = statistics.median(f.stat().st_size for f in tmp.glob("*.rrd"))
     print(f"scene {scene.name}, backend {a.backend}, {a.particles} particles, min-variance, "
           f"{steps.pop()} steps, median of {a.repeats} interleaved runs; file {size / 1e3:.0f} kB; "
           f"BLAS threads {os.environ['OPENBLAS_NUM_THREADS']}")
-    w0, c0 = statistics.median(wall["null recorder"]), statistics.median(cpu["null recorder"])
-    print(f"  {'':24s} {'wall ms':>9s} {'added':>9s} {'overhead':>9s} {'paired':>9s}   {'CPU ms':>9s} {'overhead':>9s}")
+    null = "null recorder"
+    w0, c0 = statistics.median(ret[null]), statistics.median(cpu[null])
+    print(f"  {'':24s} {'returned':>9s} {'added':>8s} {'paired':>8s}   {'complete':>9s} {'paired':>8s}   "
+          f"{'CPU ms':>7s} {'overhead':>8s}")
     for k in kinds:
-        w, c = statistics.median(wall[k]), statistics.median(cpu[k])
-        # each repeat ran null, batched, live back to back: the median of those pairs' ratios
-        # cancels the machine's slow drifts, which the ratio of medians does not
-        paired = statistics.median(x / y for x, y in zip(wall[k], wall["null recorder"])) - 1.0
-        print(f"  {k:24s} {w * 1e3:9.1f} {(w - w0) * 1e3:+9.1f} {100 * (w - w0) / w0:+8.1f}% {100 * paired:+8.1f}%   "
-              f"{c * 1e3:9.1f} {100 * (c - c0) / c0:+8.1f}%")
-    print("  target: wall-time overhead <= +20 % ('paired': median over repeats of recorded / null run; "
-          "CPU time counts rerun's own threads too)")
+        w, d, c = statistics.median(ret[k]), statistics.median(done[k]), statistics.median(cpu[k])
+        print(f"  {k:24s} {w * 1e3:7.1f}ms {(w - w0) * 1e3:+6.1f}ms {100 * _paired(ret[k], ret[null]):+7.1f}%   "
+              f"{d * 1e3:7.1f}ms {100 * _paired(done[k], ret[null]):+7.1f}%   "
+              f"{c * 1e3:7.1f} {100 * (c - c0) / c0:+7.1f}%")
+    if a.sequence > 0:
+        s0, s1 = statistics.median(seq[null]), statistics.median(seq["rerun, batched (--rrd)"])
+        print(f"  in a table, {a.sequence} trials back to back until every file is complete: "
+              f"{s0 * 1e3:.0f} ms -> {s1 * 1e3:.0f} ms, {100 * _paired(seq['rerun, batched (--rrd)'], seq[null]):+.1f}% "
+              f"paired ({(s1 - s0) * 1e3 / a.sequence:+.1f} ms a trial)")
+    print("  target: wall-time overhead <= +20 %. returned: until close() returns (the run's result and "
+          "all of the recorder's conversion); complete: until the file is closed and rerun's threads are "
+          "freed; CPU: the whole process, rerun's threads too")
+    if a.table > 0:
+        _table_figure(a, tmp)
     for f in tmp.glob("*.rrd"):
         f.unlink()
     tmp.rmdir()
     return 0
+
+
+def _table_figure(a, tmp: Path) -> None:
+    plain = table_specs(a.backend, a.particles, a.table, None)
+    recorded = table_specs(a.backend, a.particles, a.table, tmp)
+    table_run(recorded[:2])                               # warm-up
+    runs = {"null": [], "rrd": []}
+    steps = None
+    for _ in range(5):
+        for k, specs in (("null", plain), ("rrd", recorded)):
+            by, st = table_run(specs)
+            if steps is not None and st != steps:
+                raise SystemExit("bench_recorder: table trials took different steps with and without recording")
+            steps = st
+            runs[k].append(by)
+    print(f"Table I's trials, backend {a.backend}: {len(plain)} trials (8 conditions x {a.table} starts x "
+          f"2 controllers), {sum(steps)} steps, median of 5 interleaved runs, each trial to its own file:")
+    for ctrl in ("random-walk", "min-variance", "all"):
+        def total(by):
+            return sum(v for k, v in by.items() if ctrl == "all" or k == ctrl)
+        t0 = statistics.median(total(by) for by in runs["null"])
+        t1 = statistics.median(total(by) for by in runs["rrd"])
+        pair = _paired([total(by) for by in runs["rrd"]], [total(by) for by in runs["null"]])
+        n = sum(1 for s in plain if ctrl == "all" or s.controller == ctrl)
+        print(f"  {ctrl:13s} {n:3d} trials  {t0:7.2f} s -> {t1:7.2f} s  {100 * pair:+6.1f}% paired  "
+              f"({(t1 - t0) * 1e3 / n:+.1f} ms a trial)")
 
 
 if __name__ == "__main__":

@@ -104,6 +104,21 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        code = _run(args)
+    finally:
+        unwritten = _wait_for_recordings()
+    return code or (1 if unwritten else 0)
+
+
+def _wait_for_recordings() -> list:
+    """Recordings finish in the background (twin.recorder): wait for them, so that every
+    file is complete when the command returns. Nothing to wait for when none was made."""
+    recorder = sys.modules.get("twin.recorder")
+    return recorder.wait_for_recordings() if recorder is not None else []
+
+
+def _run(args) -> int:
+    try:
         return int(args.func(args) or 0)
     except Exception as exc:
         bad_input, failed = _user_errors()

@@ -20,6 +20,7 @@ import argparse
 import functools
 import json
 import os
+import sys
 import zlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -92,6 +93,7 @@ class TrialSpec:
     paper_filter: bool = False
     rrd_path: str | None = None       # write this trial's rerun recording here
     rrd_connect: str | None = None    # and/or stream it to a viewer at this URL
+    rrd_background: bool = False      # finish the recording in the background (a run in this process only)
     scene_obj: object = None          # a Scene shipped with the spec (sweep variants); else load `condition`
     image_obj: object = None          # an ElectricImage shipped with the spec; else load `image_path`
     key_prefix: str = ""
@@ -126,7 +128,8 @@ def run_trial(spec: TrialSpec) -> dict:
         stream = open_recording(rrd=spec.rrd_path, connect=spec.rrd_connect, blueprint=default_blueprint(scene),
                                 name=f"{scene.name} {spec.controller} #{spec.start_index}")
         if stream is not None:
-            recorder = RerunRecorder(stream, scene=scene, owns_stream=True, live=bool(spec.rrd_connect))
+            recorder = RerunRecorder(stream, scene=scene, owns_stream=True, live=bool(spec.rrd_connect),
+                                     finish_in_background=spec.rrd_background)
     backend = build_backend(spec.backend, scene, backend_rng, start_xy_m=start, rig=spec.rig)
     try:
         backend.move_to(start)       # a no-op where the backend honours the start; timing is by difference
@@ -320,6 +323,9 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
                            f"{bad[0].reason}")
     # 2. trials
     specs, wanted_keys = {}, set()
+    # in this process, a trial's recording is finished by a background thread while the next
+    # trial runs (twin.recorder); a worker process finishes its own before it returns
+    inline = ex_spec.kind == "inline"
     for cond in conditions:
         scene = load_scene(cond)
         cid = stable_id(Path(cond).stem)
@@ -333,7 +339,8 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
                     rrd, connect = _first_rrd_path(first_rrd, out, cond), rrd_connect
                 s = TrialSpec(cond, ctrl, si, (float(st[0] * 1e3), float(st[1] * 1e3)),
                               (seed, cid, si, stable_id(ctrl)), backend, img_paths[cond], method, n_particles,
-                              paper_filter, rrd, connect, scene_obj=scene, image_obj=images[cond], rig=rig)
+                              paper_filter, rrd, connect, scene_obj=scene, image_obj=images[cond], rig=rig,
+                              rrd_background=inline)
                 wanted_keys.add(s.key)
                 if s.key not in log.done:
                     specs[s.key] = s
@@ -341,6 +348,8 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     with log:
         run_keyed(run_trial, specs, executor_spec=ex_spec, on_result=log.write, on_failure=log.fail,
                   on_progress=bar.update)
+    if inline and "twin.recorder" in sys.modules:
+        sys.modules["twin.recorder"].wait_for_recordings()      # every file complete before the tables
     bar.close()
     failures = log.failures
     recs = [t for t in log.records() if t["key"] in wanted_keys]  # a resume with fewer starts: only these

@@ -43,6 +43,7 @@ def test_rrd_argument_writes_a_file(scene, tmp_path):
     rec.scene(scene, None)
     rec.close()
     rec.close()  # twice is harmless
+    assert trec.wait_for_recordings() == []     # the command's recorder finishes in the background
     r = read_rrd(out)
     assert "world/objects/target" in r.static and r.n_blueprints == 1
 
@@ -146,6 +147,7 @@ def test_recorder_from_args_takes_the_scene_positionally(scene, tmp_path):
     rec = recorder_from_args(_args("--rrd", str(out)), scene)
     rec.scene(scene, None)
     rec.close()
+    assert trec.wait_for_recordings() == []
     assert "world/objects/target" in read_rrd(out).static
 
 
@@ -244,3 +246,17 @@ def test_an_open_recorder_holds_the_sweep_back(scene, tmp_path, monkeypatch):
     open_one.close()
     trec.release_closed_recordings(wait=True)
     assert calls == [1]
+
+
+@pytest.mark.parametrize("where", ["a directory", "under a file"])
+def test_an_unwritable_rrd_path_is_one_clear_error_naming_it(scene, tmp_path, where):
+    if where == "a directory":
+        bad = tmp_path / "adir.rrd"
+        bad.mkdir()
+    else:
+        (tmp_path / "plain").write_text("not a folder")
+        bad = tmp_path / "plain" / "run.rrd"
+    with pytest.raises(SystemExit) as err:
+        recorder_from_args(_args("--rrd", str(bad)), scene)
+    message = str(err.value)
+    assert str(bad) in message and message.startswith("electrolocate: ") and "\n" not in message

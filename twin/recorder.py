@@ -13,6 +13,7 @@ nothing and costs nothing. ``table1 --rrd-dir DIR`` uses :func:`recorder_for_tri
 from __future__ import annotations
 
 import atexit
+import contextlib
 import functools
 import math
 import os
@@ -292,12 +293,17 @@ class RerunRecorder:
             logged. With ``live=False`` rows are batched into columns and reach the
             stream every 64 steps and at ``close()``; use it when the stream goes only
             to a file.
+        finish_in_background: ``close()`` (of an owned stream) hands rerun's part of the
+            ending (writing the file and its index, delivering to a viewer, freeing the
+            stream) to a background thread and returns; :func:`wait_for_recordings`
+            waits for it, and so does the process before it exits.
 
     Rows carry their own ``step`` and ``sim_time``; the recorder does not set the
     stream's time (other logging to a caller's stream keeps its own timelines).
     """
 
-    def __init__(self, rec: rr.RecordingStream, *, scene=None, owns_stream: bool = False, live: bool = True):
+    def __init__(self, rec: rr.RecordingStream, *, scene=None, owns_stream: bool = False, live: bool = True,
+                 finish_in_background: bool = False):
         if not isinstance(rec, rr.RecordingStream):
             raise TypeError(f"RerunRecorder needs an rr.RecordingStream, got {type(rec).__name__}")
         self.rec = rec
@@ -306,10 +312,12 @@ class RerunRecorder:
         self._geometry = None
         self._owns = owns_stream
         self._closed = False
+        self.finish_in_background = bool(finish_in_background)
         self.geometry_paths: list[str] = []
         self._log_styles()
         if owns_stream:       # a caller that forgets close() still gets a complete file at exit
-            atexit.register(self.close)
+            self._close_at_exit = functools.partial(self.close, wait=True)
+            atexit.register(self._close_at_exit)
         else:                 # and rows still held go to the caller's stream (held weakly)
             atexit.register(_send_held_rows, weakref.ref(self._emit))
 
@@ -359,29 +367,30 @@ class RerunRecorder:
         self._emit(rs.PATH, rr.LineStrips2D, strips=[np.array(path_xy_m, float)])
 
     # --------------------------------------------------------------- lifetime
-    def close(self, *, timeout_s: float = 10.0) -> None:
+    def close(self, *, wait: bool | None = None, timeout_s: float = 10.0) -> None:
         """Flush everything logged; disconnect the stream if this recorder owns it.
 
-        A viewer that cannot be reached costs one line on stderr, not a traceback.
+        ``wait`` (default: not ``finish_in_background``): return only once an owned
+        stream's file is complete and its viewer served; else this is done in the
+        background (:func:`wait_for_recordings`). Rows are always converted and handed
+        to the stream here. A viewer that cannot be reached costs one line on stderr,
+        not a traceback.
         """
         if self._closed:
             return
         self._closed = True
         if self._owns:
-            atexit.unregister(self.close)
+            atexit.unregister(self._close_at_exit)
         self._emit.finish()
-        if self._owns and not self._emit.live:
-            self.rec.disconnect()          # a file only: disconnecting flushes and closes it
-        else:
-            try:
-                self.rec.flush(timeout_sec=timeout_s)
-            except RuntimeError as exc:
-                print(f"electrolocate: recording not fully delivered: {exc}", file=sys.stderr)
-            if self._owns:
-                self.rec.disconnect()
-        if self._owns:
-            _LIVE_STREAMS.discard(self.rec)
-            release_closed_recordings()    # frees earlier closed recordings, in the background
+        if not self._owns:
+            _deliver(self.rec, timeout_s)
+            return
+        job = functools.partial(_finish_stream, self.rec, self._emit.live, timeout_s)
+        if self.finish_in_background if wait is None else not wait:
+            _RELEASER.submit(jobs=[job], sweep=True)
+            return
+        job()
+        release_closed_recordings()    # frees earlier closed recordings, in the background
 
     def __enter__(self):
         return self
@@ -421,41 +430,100 @@ def _spawn_viewer(port: int) -> str | None:
     return None
 
 
-class _Releaser:
-    """Frees what rerun leaves behind a closed recording, on a background thread.
+def _file_sink(rrd) -> "rr.FileSink":
+    """A file sink for ``rrd``, its folder made. A path that cannot be written fails here,
+    with a message naming it, before any stream exists (rerun itself creates the file
+    only when the sink is attached)."""
+    path = Path(rrd)
 
-    rerun-sdk 0.41 keeps a dropped stream's batcher and stream threads (two a stream)
-    until an orphan sweep, which only ``rr.init()`` runs, and keeps a blueprint stream
-    alive after its data went to a recording until the blueprint stream is disconnected.
-    A process opening one recording per trial (``table1 --rrd-dir``, a sweep worker,
-    ``bench/bench_recorder.py``) would pile up thousands of idle threads, which slow the
-    rest of the process down (measured: a twin trial 10-40 % slower after 60 recordings).
-    Tearing a stream down takes about 0.4 ms and releases the GIL, so it is done here,
-    off the run's thread: :func:`open_recording` hands over its blueprint streams (ours:
-    always safe to disconnect) once ``set_sinks`` has returned, and ``RerunRecorder.close()``
-    asks for a sweep, which frees the streams of the recorders closed before it (a table
-    run keeps at most one closed stream's threads).
+    def cannot(why) -> RecordingError:
+        return RecordingError(f"--rrd {str(path)!r}: cannot write the recording: {why}")
+
+    if path.is_dir():
+        raise cannot("it is a folder")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise cannot(exc) from None
+    if not os.access(path.parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise cannot("permission denied")
+    return rr.FileSink(str(path))
+
+
+def _set_sinks(rec: rr.RecordingStream, sinks: list, blueprint) -> None:
+    """``rec.set_sinks(*sinks)`` with ``blueprint`` as the default (converted once, see
+    twin.rerun_scene.PreparedBlueprint); the blueprint streams it made go to the releaser."""
+    prepared = rs.prepared_blueprint(blueprint)
+    try:
+        rec.set_sinks(*sinks, default_blueprint=prepared)
+    finally:
+        if isinstance(prepared, rs.PreparedBlueprint):
+            _RELEASER.submit(prepared.take_streams())
+
+
+def _deliver(rec: rr.RecordingStream, timeout_s: float) -> None:
+    try:
+        rec.flush(timeout_sec=timeout_s)
+    except RuntimeError as exc:
+        print(f"electrolocate: recording not fully delivered: {exc}", file=sys.stderr)
+
+
+def _finish_stream(rec: rr.RecordingStream, live: bool, timeout_s: float) -> None:
+    """The end of an owned stream: deliver to a viewer, then disconnect (which completes a file)."""
+    try:
+        if live:
+            _deliver(rec, timeout_s)
+        rec.disconnect()       # a file: flushes it, writes its index and closes it
+    finally:
+        _LIVE_STREAMS.discard(rec)
+
+
+class _Releaser:
+    """Does what rerun needs after a recording ends, on a background thread.
+
+    * **Finishing** recorders closed with ``finish_in_background``: deliver to a viewer,
+      then disconnect (rerun then writes the file's index and closes it). This is rerun's
+      own work (2-5 ms a recording) and releases the GIL, so it runs beside whatever the
+      process does next (the next trial of a table, a command's figures), one recording
+      after another. :func:`wait_for_recordings` waits for it, and so does the process at
+      exit. A recording that fails to finish is reported on stderr and by
+      :func:`wait_for_recordings`.
+    * **Freeing threads.** rerun-sdk 0.41 keeps a dropped stream's batcher and stream
+      threads (two a stream) until an orphan sweep, which only ``rr.init()`` runs, and
+      keeps a blueprint stream alive after its data went to a recording until the
+      blueprint stream is disconnected. A process opening one recording per trial
+      (``table1 --rrd-dir``, a sweep worker, ``bench/bench_recorder.py``) would pile up
+      thousands of idle threads, which slow the rest of the process down (measured: a
+      twin trial 10-40 % slower after 60 recordings). So blueprint streams are handed
+      over here once ``set_sinks`` has returned, and a closed recorder asks for a sweep,
+      which frees the streams of the recorders closed before it (a table run keeps at
+      most one closed stream's threads).
 
     rerun's sweep is process-wide: it flushes every recording, unsets the global one and
     drops every recording nothing else holds. So it runs only while it cannot touch
     anything but our own closed streams: no global or thread-local rerun recording is set
-    (``rr.init()`` users keep theirs), and every stream :func:`open_recording` made has been
-    closed by its recorder (a live stream to a slow or unreachable viewer would block the
-    flush). Otherwise it waits for the next request. A stream the caller made and keeps
-    open elsewhere in the process is flushed by it (up to about a second if its viewer is
-    unreachable), never dropped. A failure is reported once on stderr and the sweeps stop.
+    (``rr.init()`` users keep theirs), and every stream made here has been closed by its
+    recorder (a live stream to a slow or unreachable viewer would block the flush).
+    Otherwise it waits for the next request. A stream the caller made and keeps open
+    elsewhere in the process is flushed by it (up to about a second if its viewer is
+    unreachable), never dropped. A failure of the housekeeping is reported once on
+    stderr and the sweeps stop.
     """
 
     def __init__(self):
-        self._lock = threading.Lock()        # guards the list; never held across a rerun call
+        self._lock = threading.Lock()        # guards the lists; never held across a rerun call
+        self._work = threading.Lock()        # one thread at a time does the work, in order
+        self._jobs: list = []
         self._streams: list = []
         self._sweep_asked = False
         self._due = threading.Event()
         self._thread: threading.Thread | None = None
         self._failed = False
+        self.errors: list[str] = []          # recordings that failed to finish, until taken
 
-    def submit(self, streams=(), *, sweep: bool = False) -> None:
+    def submit(self, streams=(), *, jobs=(), sweep: bool = False) -> None:
         with self._lock:
+            self._jobs.extend(jobs)
             self._streams.extend(streams)
             self._sweep_asked |= sweep
             if self._thread is None or not self._thread.is_alive():
@@ -470,25 +538,53 @@ class _Releaser:
             self.run()
 
     def run(self, *, sweep: bool = False) -> None:
-        """Disconnect the handed-over streams and, if asked and safe, sweep the orphans:
-        now, on this thread."""
-        with self._lock:
-            streams, self._streams = self._streams, []
-            sweep, self._sweep_asked = sweep or self._sweep_asked, False
+        """Finish the recordings handed over, disconnect the blueprint streams and, if
+        asked and safe, sweep the orphans: now, on this thread, until nothing is left."""
+        with self._work:
+            while True:
+                with self._lock:
+                    jobs, self._jobs = self._jobs, []
+                    streams, self._streams = self._streams, []
+                    if not (jobs or streams):
+                        sweep, self._sweep_asked = sweep or self._sweep_asked, False
+                        break
+                for job in jobs:
+                    try:
+                        job()
+                    except Exception as exc:  # noqa: BLE001 - one recording's failure must not stop the rest
+                        error = f"a recording could not be finished: {exc}"
+                        with contextlib.suppress(ValueError, OSError):   # stderr may be closed at exit
+                            print(f"electrolocate: {error}", file=sys.stderr)
+                        with self._lock:
+                            self.errors.append(error)
+                self._disconnect(streams)
+            if sweep:
+                self._sweep()
+
+    def _disconnect(self, streams) -> None:
         try:
             for stream in streams:
                 stream.disconnect()
-            if sweep and not self._failed and self._sweep_is_safe():
-                from rerun import bindings
-
-                sweep_orphans = getattr(bindings, "flush_and_cleanup_orphaned_recordings", None)
-                if sweep_orphans is not None:
-                    sweep_orphans()
         except Exception as exc:  # noqa: BLE001 - housekeeping must never take a run down
-            if not self._failed:
-                print(f"electrolocate: could not free closed rerun recordings ({exc}); "
-                      f"their threads stay until the process exits", file=sys.stderr)
-            self._failed = True
+            self._report(exc)
+
+    def _sweep(self) -> None:
+        if self._failed or not self._sweep_is_safe():
+            return
+        try:
+            from rerun import bindings
+
+            sweep_orphans = getattr(bindings, "flush_and_cleanup_orphaned_recordings", None)
+            if sweep_orphans is not None:
+                sweep_orphans()
+        except Exception as exc:  # noqa: BLE001 - housekeeping must never take a run down
+            self._report(exc)
+
+    def _report(self, exc) -> None:
+        if not self._failed:
+            print(f"electrolocate: could not free closed rerun recordings ({exc}); "
+                  f"their threads stay until the process exits", file=sys.stderr)
+        self._failed = True
 
     @staticmethod
     def _sweep_is_safe() -> bool:
@@ -497,8 +593,8 @@ class _Releaser:
         return not list(_LIVE_STREAMS)
 
     def reset_after_fork(self) -> None:
-        self._lock = threading.Lock()
-        self._streams, self._thread = [], None
+        self._lock, self._work = threading.Lock(), threading.Lock()
+        self._jobs, self._streams, self._thread = [], [], None
         self._due = threading.Event()
 
 
@@ -510,11 +606,32 @@ if hasattr(os, "register_at_fork"):
 
 def release_closed_recordings(*, wait: bool = False) -> None:
     """Free the threads of recordings nothing holds any more (see :class:`_Releaser`):
-    in the background, or before returning with ``wait=True``."""
+    in the background, or before returning with ``wait=True`` (which also finishes every
+    recording closed in the background)."""
     if wait:
         _RELEASER.run(sweep=True)
     else:
         _RELEASER.submit(sweep=True)
+
+
+def wait_for_recordings() -> list[str]:
+    """Wait until every recording closed with ``finish_in_background`` is complete (its
+    file written and closed, its viewer served) and freed. Returns what went wrong since
+    the last call, one message per recording that failed to finish (also printed on
+    stderr when it happened); an empty list when all went well."""
+    _RELEASER.run(sweep=True)
+    with _RELEASER._lock:
+        errors, _RELEASER.errors = _RELEASER.errors, []
+    return errors
+
+
+def _wait_at_exit() -> None:
+    # registered after rerun's own exit handler (rerun is imported first), so it runs before it
+    with contextlib.suppress(Exception):
+        wait_for_recordings()
+
+
+atexit.register(_wait_at_exit)
 
 
 def open_recording(app_id: str = APP_ID, *, rrd=None, spawn: bool = False, connect: str | None = None,
@@ -528,12 +645,7 @@ def open_recording(app_id: str = APP_ID, *, rrd=None, spawn: bool = False, conne
     """
     sinks = []
     if rrd:
-        path = Path(rrd)
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            sinks.append(rr.FileSink(str(path)))
-        except (OSError, RuntimeError) as exc:
-            raise RecordingError(f"--rrd {str(path)!r}: cannot write the recording: {exc}") from None
+        sinks.append(_file_sink(rrd))
     urls = []
     if spawn:
         url = _spawn_viewer(port)
@@ -551,13 +663,10 @@ def open_recording(app_id: str = APP_ID, *, rrd=None, spawn: bool = False, conne
         return None
     rec = rr.RecordingStream(app_id, recording_id=uuid.uuid4())
     try:
-        prepared = rs.prepared_blueprint(blueprint)
-        try:
-            rec.set_sinks(*sinks, default_blueprint=prepared)
-        finally:
-            _RELEASER.submit(prepared.take_streams() if isinstance(prepared, rs.PreparedBlueprint) else ())
+        _set_sinks(rec, sinks, blueprint)
     except (OSError, RuntimeError, ValueError) as exc:
-        raise RecordingError(f"cannot open the recording ({rrd or ''} {' '.join(urls)}): {exc}") from None
+        where = ", ".join([str(rrd)] * bool(rrd) + urls)
+        raise RecordingError(f"cannot open the recording ({where}): {exc}") from None
     if name:
         rec.send_recording_name(name)
     _LIVE_STREAMS.add(rec)
@@ -584,8 +693,10 @@ def recorder_from_args(args, scene=None, *, app_id: str = APP_ID, suffix: str | 
     can run), else a :class:`RerunRecorder` that owns its stream. ``suffix`` (e.g. a
     condition name) goes into the file name, ``run.rrd`` -> ``run-<suffix>.rrd``, and
     into the recording's name, so that several runs of one command stay apart.
-    Call ``close()`` on the result (or use it in a ``with``) to flush.
-    Bad arguments exit with a one-line message naming the option.
+    Call ``close()`` on the result (or use it in a ``with``): it hands the stream's
+    ending to a background thread (``finish_in_background``), so call
+    :func:`wait_for_recordings` before reading the file (``electrolocate``'s ``main``
+    does, before it returns). Bad arguments exit with a one-line message naming the option.
     """
     rrd, spawn, connect = getattr(args, "rrd", None), bool(getattr(args, "spawn", False)), \
         getattr(args, "connect", None)
@@ -593,16 +704,17 @@ def recorder_from_args(args, scene=None, *, app_id: str = APP_ID, suffix: str | 
         return NoRecording()
     name = " ".join(p for p in (getattr(args, "command", None) or app_id,
                                 getattr(scene, "name", None), suffix) if p)
+    blueprint = rs.default_blueprint(scene)
     try:
         rec = open_recording(app_id, rrd=_with_suffix(rrd, suffix), spawn=spawn, connect=connect, name=name,
-                             blueprint=rs.default_blueprint(scene))
+                             blueprint=blueprint)
     except RecordingError as exc:
         raise SystemExit(f"electrolocate: {exc}") from None
     if rec is None:
         return NoRecording()
     # a viewer watches only if one was reached: --connect, or --spawn where a viewer runs
     live = bool(connect) or (spawn and _can_show_viewer())
-    return RerunRecorder(rec, scene=scene, owns_stream=True, live=live)
+    return RerunRecorder(rec, scene=scene, owns_stream=True, live=live, finish_in_background=True)
 
 
 def trial_rrd_path(rrd_dir, condition: str, controller: str, index: int) -> Path:
@@ -611,12 +723,14 @@ def trial_rrd_path(rrd_dir, condition: str, controller: str, index: int) -> Path
 
 
 def recorder_for_trial(rrd_dir, condition: str, controller: str, index: int, *, scene=None,
-                       app_id: str = APP_ID) -> "RerunRecorder":
+                       app_id: str = APP_ID, finish_in_background: bool = False) -> "RerunRecorder":
     """A recorder writing one trial to :func:`trial_rrd_path` (for ``table1 --rrd-dir DIR``).
 
-    Takes only plain values, so a worker process can build its own.
+    Takes only plain values, so a worker process can build its own. A worker process
+    should keep ``finish_in_background`` off: its pool may stop it without running the
+    exit handlers that complete background work.
     """
     path = trial_rrd_path(rrd_dir, condition, controller, index)
     rec = open_recording(app_id, rrd=path, name=f"{condition} {controller} #{int(index)}",
                          blueprint=rs.default_blueprint(scene))
-    return RerunRecorder(rec, scene=scene, owns_stream=True, live=False)
+    return RerunRecorder(rec, scene=scene, owns_stream=True, live=False, finish_in_background=finish_in_background)

@@ -466,7 +466,9 @@ class PreparedBlueprint:
 
     Once the recording's ``set_sinks`` has returned, disconnect the blueprint streams
     :meth:`take_streams` hands back: rerun keeps each alive (two threads) after its data
-    went to the recording until it is disconnected, and no orphan sweep frees it.
+    went to the recording until it is disconnected, and no orphan sweep frees it. The
+    streams are kept per thread, so that a recording opened on one thread never hands
+    over a blueprint stream another thread is still sending.
     """
 
     def __init__(self, blueprint):
@@ -482,7 +484,7 @@ class PreparedBlueprint:
         if not logs:
             raise TypeError("the blueprint logged nothing")
         self.blueprint = blueprint
-        self._streams: list = []
+        self._local = threading.local()
         self.chunks = static_chunks(logs, indexes=[rr.TimeColumn("blueprint", sequence=[0])])
 
     def to_blueprint(self) -> "PreparedBlueprint":
@@ -490,12 +492,19 @@ class PreparedBlueprint:
 
     def _log_to_stream(self, stream) -> None:
         stream.send_chunks(self.chunks)
-        self._streams.append(stream)
+        self._thread_streams().append(stream)
+
+    def _thread_streams(self) -> list:
+        streams = getattr(self._local, "streams", None)
+        if streams is None:
+            streams = self._local.streams = []
+        return streams
 
     def take_streams(self) -> list:
-        """The blueprint streams rerun made from this blueprint since the last call, to be
-        disconnected (twin.recorder does it off the run's thread)."""
-        taken, self._streams = self._streams, []
+        """The blueprint streams rerun made from this blueprint on this thread since the last
+        call, to be disconnected (twin.recorder does it off the run's thread)."""
+        taken = self._thread_streams()
+        self._local.streams = []
         return taken
 
 

@@ -1,0 +1,98 @@
+"""Recordings finished in the background: close() returns at once, the file is complete
+after wait_for_recordings(), at the end of a table run, and at process exit."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from tests.helpers import make_scene, sphere
+from tests.rrd_read import read_rrd
+from twin import recorder as trec
+from twin import rerun_scene as rs
+from twin.recorder import RerunRecorder, open_recording, trial_rrd_path, wait_for_recordings
+
+
+def _log_three_steps(rec, scene):
+    rec.scene(scene, None)
+    for step in (1, 2, 3):
+        rec.set_time(step, 0.1 * step)
+        rec.reading(type("M", (), {"mean_v": 0.5 * step, "saturated": False})())
+        rec.belief(np.full((7, 2), 0.01 * step), np.zeros(2), np.eye(2) * 1e-4, 0.01)
+
+
+def test_close_returns_before_the_file_is_finished_and_wait_completes_it(tmp_path):
+    scene = make_scene(sphere("target", x=5, y=5, material="delrin"))
+    path = tmp_path / "bg.rrd"
+    rec = RerunRecorder(open_recording(rrd=path, blueprint=rs.default_blueprint(scene)), scene=scene,
+                        owns_stream=True, live=False, finish_in_background=True)
+    _log_three_steps(rec, scene)
+    with trec._RELEASER._work:              # the background thread cannot finish anything meanwhile
+        rec.close()
+        assert rec.rec in trec._LIVE_STREAMS, "close() finished the stream itself instead of handing it over"
+    assert wait_for_recordings() == []
+    assert rec.rec not in trec._LIVE_STREAMS
+    r = read_rrd(path)
+    assert sorted(r.steps(rs.VOLTS)) == [1, 2, 3]
+    assert [len(row.values["Points2D:positions"]) for row in r.rows[rs.PARTICLES]] == [7, 7, 7]
+    assert r.n_blueprints == 1 and "world/objects/target" in r.static
+
+
+def test_close_with_wait_finishes_at_once(tmp_path):
+    scene = make_scene(sphere("target", x=5, y=5, material="delrin"))
+    path = tmp_path / "sync.rrd"
+    rec = RerunRecorder(open_recording(rrd=path), scene=scene, owns_stream=True, live=False,
+                        finish_in_background=True)
+    _log_three_steps(rec, scene)
+    with trec._RELEASER._work:              # no background help: close(wait=True) must do it all
+        rec.close(wait=True)
+        assert rec.rec not in trec._LIVE_STREAMS
+        assert sorted(read_rrd(path).steps(rs.VOLTS)) == [1, 2, 3]
+
+
+def test_a_failure_while_finishing_is_reported_once(capsys):
+    def broken():
+        raise RuntimeError("disk on fire")
+
+    trec._RELEASER.submit(jobs=[broken])
+    assert wait_for_recordings() == ["a recording could not be finished: disk on fire"]
+    assert "disk on fire" in capsys.readouterr().err
+    assert wait_for_recordings() == []
+
+
+def test_process_exit_completes_a_recording_closed_in_the_background(tmp_path):
+    path = tmp_path / "exit.rrd"
+    code = ("import sys, numpy as np, argparse; from tests.helpers import make_scene, sphere; "
+            "from twin.recorder import recorder_from_args; "
+            "s = make_scene(sphere('target', x=5, y=5, material='delrin')); "
+            "r = recorder_from_args(argparse.Namespace(rrd=sys.argv[1], spawn=False, connect=None), s); "
+            "assert r.finish_in_background; r.scene(s, None); "
+            "[(r.set_time(k, 0.1 * k), r.belief(np.zeros((5, 2)), np.zeros(2), np.eye(2), 0.0)) for k in (1, 2)]; "
+            "r.close()")                     # and exit at once, without waiting
+    p = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    r = read_rrd(path)
+    assert sorted(r.steps(rs.PARTICLES)) == [1, 2] and "world/objects/target" in r.static
+
+
+def test_a_table_run_in_this_process_leaves_every_trial_file_complete(tmp_path, monkeypatch):
+    from estimator.experiments import run_table
+    out, rrd_dir = tmp_path / "t", tmp_path / "rrd"
+    waited = []
+
+    def wait():
+        waited.append(len(list(rrd_dir.glob("*.rrd"))))
+        return wait_for_recordings()
+
+    monkeypatch.setattr(trec, "wait_for_recordings", wait)
+    run_table(["small-steel-fresh"], out, trials=2, backend="model", progress=False, n_particles=300,
+              workers=1, rrd_dir=rrd_dir)
+    assert waited == [4], "run_table did not wait for the trials' recordings once they were all closed"
+    trials = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
+    assert len(trials) == 4
+    for t in trials:             # read at once: run_table must have waited for the background finishing
+        r = read_rrd(trial_rrd_path(rrd_dir, "small-steel-fresh", t["controller"], t["start_index"]))
+        assert sorted(r.steps(rs.VOLTS)) == list(range(1, t["steps"] + 1))
+        logged = [row.values["Scalars:scalars"][0] for row in sorted(r.rows[rs.VOLTS], key=lambda row: row.step)]
+        np.testing.assert_allclose(logged, [np.mean(v) for v in t["readings_v"]], rtol=1e-12)
