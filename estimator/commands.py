@@ -119,8 +119,9 @@ def run_locate(args, scene, *, history=None):
     start = args.start if getattr(args, "start", None) is not None else scene.start_box.sample(rng, 1)[0]
     from estimator.recorder import TeeRecorder
     rec = TeeRecorder(history, _recorder(args, scene))
-    backend = build_backend(args.backend, scene, backend_rng, start_xy_m=start, rig=rig)
-    try:
+    backend = None
+    try:                 # the recording is closed (and its file completed) however this ends
+        backend = build_backend(args.backend, scene, backend_rng, start_xy_m=start, rig=rig)
         backend.move_to(start)
         cfg = LoopConfig(n_particles=getattr(args, "particles", 2500), n_readings=getattr(args, "readings", 1),
                          resampler=getattr(args, "resampler", "multinomial"),
@@ -132,7 +133,8 @@ def run_locate(args, scene, *, history=None):
         except LocaliseAborted as exc:  # keep what was done: the caller reports it and exits non-zero
             res = exc.partial
     finally:
-        backend.close()
+        if backend is not None:
+            backend.close()
         rec.close()
     out = res.to_json()
     out.update(controller=args.controller, scene=scene.name, seed=args.seed, backend=args.backend,

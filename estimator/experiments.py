@@ -121,17 +121,20 @@ def run_trial(spec: TrialSpec) -> dict:
         scene, image = _load(spec.condition, spec.image_path)
     _, backend_rng, rng = streams(np.random.SeedSequence(list(spec.seed)))
     start = np.array(spec.start_mm) * 1e-3
-    recorder = None
-    if spec.rrd_path or spec.rrd_connect:
-        from twin.recorder import RerunRecorder, open_recording
-        from twin.rerun_scene import default_blueprint
-        stream = open_recording(rrd=spec.rrd_path, connect=spec.rrd_connect, blueprint=default_blueprint(scene),
-                                name=f"{scene.name} {spec.controller} #{spec.start_index}")
-        if stream is not None:
-            recorder = RerunRecorder(stream, scene=scene, owns_stream=True, live=bool(spec.rrd_connect),
-                                     finish_in_background=spec.rrd_background)
     backend = build_backend(spec.backend, scene, backend_rng, start_xy_m=start, rig=spec.rig)
+    recorder = None
     try:
+        # opened after the backend: the last trial's recording, finished in the background,
+        # is meanwhile done (opening a stream waits for that, see twin.recorder._RERUN_LOCK)
+        if spec.rrd_path or spec.rrd_connect:
+            from twin.recorder import RerunRecorder, open_recording
+            from twin.rerun_scene import default_blueprint
+            stream = open_recording(rrd=spec.rrd_path, connect=spec.rrd_connect,
+                                    blueprint=default_blueprint(scene),
+                                    name=f"{scene.name} {spec.controller} #{spec.start_index}")
+            if stream is not None:
+                recorder = RerunRecorder(stream, scene=scene, owns_stream=True, live=bool(spec.rrd_connect),
+                                         finish_in_background=spec.rrd_background)
         backend.move_to(start)       # a no-op where the backend honours the start; timing is by difference
         res = localise(backend, image, scene.prior_box, make_controller(spec.controller, method=spec.method),
                        rng, config=LoopConfig(n_particles=spec.n_particles, paper_filter=spec.paper_filter),

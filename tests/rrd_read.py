@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections import defaultdict
 from dataclasses import dataclass, field
 
@@ -33,8 +34,22 @@ class Recording:
         return np.array([r.step for r in self.rows[entity]])
 
 
-def read_rrd(path) -> Recording:
-    reader = RrdReader(str(path))
+def _reader(path, complete: bool = True) -> RrdReader:
+    """A reader for a complete file: rerun only warns about a file without its footer index
+    (one that was never finished); here that is an error, unless ``complete=False`` (a file
+    rerun writes without one, as a server's ``--save`` does)."""
+    from rerun import bindings
+    if not complete:
+        return RrdReader(str(path))
+    if not bindings.check_for_rrd_footer(str(path)):
+        raise AssertionError(f"{path}: no RRD footer: the recording was not finished")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        return RrdReader(str(path))
+
+
+def read_rrd(path, *, complete: bool = True) -> Recording:
+    reader = _reader(path, complete)
     out = Recording(n_blueprints=len(reader.blueprints()))
     for chunk in reader.stream():
         rb = chunk.to_record_batch()
@@ -55,11 +70,11 @@ def read_rrd(path) -> Recording:
     return out
 
 
-def read_blueprint(path) -> dict:
+def read_blueprint(path, *, complete: bool = True) -> dict:
     """The file's (single) blueprint: {entity: {component: value}} at the last ``blueprint``
     time each entity was written, with the timelines each entity was written on under
     ``"timelines"``."""
-    reader = RrdReader(str(path))
+    reader = _reader(path, complete)
     (store,) = reader.blueprints()
     out: dict = defaultdict(dict)
     for chunk in reader.stream(store=store):

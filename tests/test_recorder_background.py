@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from tests.helpers import make_scene, sphere
 from tests.rrd_read import read_rrd
@@ -63,8 +64,10 @@ def test_a_failure_while_finishing_is_reported_once(capsys):
 
 def test_process_exit_completes_a_recording_closed_in_the_background(tmp_path):
     path = tmp_path / "exit.rrd"
-    code = ("import sys, numpy as np, argparse; from tests.helpers import make_scene, sphere; "
+    code = ("import sys, numpy as np, argparse, rerun as rr; from tests.helpers import make_scene, sphere; "
             "from twin.recorder import recorder_from_args; "
+            "rr.unregister_shutdown(); "     # rerun's own exit handler would finish the file too: test ours
+
             "s = make_scene(sphere('target', x=5, y=5, material='delrin')); "
             "r = recorder_from_args(argparse.Namespace(rrd=sys.argv[1], spawn=False, connect=None), s); "
             "assert r.finish_in_background; r.scene(s, None); "
@@ -74,6 +77,27 @@ def test_process_exit_completes_a_recording_closed_in_the_background(tmp_path):
     assert p.returncode == 0, p.stderr
     r = read_rrd(path)
     assert sorted(r.steps(rs.PARTICLES)) == [1, 2] and "world/objects/target" in r.static
+
+
+def test_many_recordings_finished_in_the_background_back_to_back_neither_hang_nor_go_missing(tmp_path):
+    """rerun-sdk 0.41 deadlocked when a stream was opened while the background thread swept
+    (after 1-37 recordings); twin.recorder._RERUN_LOCK keeps the two apart."""
+    code = ("import sys, faulthandler, numpy as np; faulthandler.dump_traceback_later(100, exit=True); "
+            "from tests.helpers import make_scene, sphere; from twin import recorder as trec, rerun_scene as rs; "
+            "s = make_scene(sphere('target', x=5, y=5, material='delrin')); bp = rs.default_blueprint(s)\n"
+            "for i in range(200):\n"
+            "    r = trec.RerunRecorder(trec.open_recording(rrd=f'{sys.argv[1]}/r{i:03d}.rrd', blueprint=bp), "
+            "scene=s, owns_stream=True, live=False, finish_in_background=True)\n"
+            "    r.scene(s, None); r.set_time(1, 0.1); r.belief(np.full((5, 2), i), np.zeros(2), np.eye(2), 0.0)\n"
+            "    r.close()\n"
+            "assert trec.wait_for_recordings() == []\n")
+    p = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, timeout=150)
+    assert p.returncode == 0, p.stderr[-2000:]
+    files = sorted(tmp_path.glob("r*.rrd"))
+    assert len(files) == 200
+    for i in (0, 99, 199):
+        rows = read_rrd(files[i]).rows[rs.PARTICLES]
+        assert len(rows) == 1 and rows[0].values["Points2D:positions"][0] == [i, i]
 
 
 def test_a_table_run_in_this_process_leaves_every_trial_file_complete(tmp_path, monkeypatch):
@@ -96,3 +120,13 @@ def test_a_table_run_in_this_process_leaves_every_trial_file_complete(tmp_path, 
         assert sorted(r.steps(rs.VOLTS)) == list(range(1, t["steps"] + 1))
         logged = [row.values["Scalars:scalars"][0] for row in sorted(r.rows[rs.VOLTS], key=lambda row: row.step)]
         np.testing.assert_allclose(logged, [np.mean(v) for v in t["readings_v"]], rtol=1e-12)
+
+
+def test_a_command_that_fails_after_opening_its_recording_still_completes_it(tmp_path):
+    from estimator.cli import main
+    path = tmp_path / "early.rrd"
+    with pytest.raises(SystemExit, match="--backend rig needs --rig"):
+        main(["locate", "large-delrin-fresh", "--backend", "rig", "--image", "model", "--rrd", str(path)])
+    assert not list(trec._LIVE_STREAMS), "the command left its recording open"
+    r = read_rrd(path)                                       # complete: it has its footer
+    assert r.n_blueprints == 1 and rs.VOLTS in r.static       # the blueprint and the styles, no rows

@@ -170,16 +170,16 @@ def test_connect_streams_a_whole_localisation_to_a_running_server(tmp_path):
         deadline = time.monotonic() + 20           # the server writes what it has received
         while time.monotonic() < deadline:
             try:
-                r = read_rrd(saved)
+                r = read_rrd(saved, complete=False)
                 if len(r.rows.get(rs.VOLTS, [])) >= res["steps"]:
                     break
             except Exception:  # noqa: BLE001 - a file still being written reads as corrupt
                 pass
             time.sleep(0.2)
-    r = read_rrd(saved)
+    r = read_rrd(saved, complete=False)
     assert sorted(r.steps(rs.VOLTS)) == list(range(1, res["steps"] + 1))
     volts = [v[0] for v in r.column(rs.VOLTS, "Scalars:scalars")]
     np.testing.assert_allclose(volts, [np.mean(v) for v in res["readings_v"]], rtol=1e-12)
     assert [len(p) for p in r.column(rs.PARTICLES, "Points2D:positions")] == [500] * (res["steps"] + 1)
     assert "world/objects/target" in r.static
-    assert len(read_blueprint(saved)) > 10          # the default layout came along
+    assert len(read_blueprint(saved, complete=False)) > 10          # the default layout came along

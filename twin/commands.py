@@ -117,13 +117,15 @@ def cmd_image(args) -> int:
     args.limits = scene.survey_box
     from twin.recorder import recorder_from_args
     recorder = recorder_from_args(args, scene)
-    backend = make_backend(args.backend, scene, args, rng)
-    try:
+    backend = None
+    try:                 # the recording is closed (and its file completed) however this ends
+        backend = make_backend(args.backend, scene, args, rng)
         img = record_image(backend, scene, n_readings=args.readings, rng=rng,
                            progress=not args.no_progress and sys.stderr.isatty(),
                            step_m=None if args.step_mm is None else args.step_mm * 1e-3, recorder=recorder)
     finally:
-        backend.close()
+        if backend is not None:
+            backend.close()
         recorder.close()
     out = img.save(args.out)
     print(f"wrote {out} ({len(img.x_m)} x {len(img.y_m)} points, {args.readings} readings each, "

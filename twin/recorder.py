@@ -177,6 +177,10 @@ class _Emitter:
         self._wake = threading.Condition(self._lock)
         self._stopped = False
         self._timer: threading.Thread | None = None
+        # Batched, the chunks sent are kept until the stream is finished: the last reference
+        # to their Python-owned (pyarrow) buffers is then dropped by Python, not by rerun's
+        # file writer, which would have to wait for the GIL to free them.
+        self._sent: list = []
 
     def set_time(self, step: int, t_s: float) -> None:
         self.step, self.t_s = int(step), float(t_s)
@@ -274,6 +278,14 @@ class _Emitter:
             self._first_row_at = None
             if chunks:
                 self.rec.send_chunks(chunks)     # one call for every entity
+                if not self.live:
+                    self._sent.extend(chunks)
+
+    def take_sent(self) -> list:
+        """The chunks kept since the last call (batched mode), handed to whoever finishes the stream."""
+        with self._lock:
+            taken, self._sent = self._sent, []
+            return taken
 
 
 def _send_held_rows(emitter_ref) -> None:
@@ -385,11 +397,12 @@ class RerunRecorder:
         if not self._owns:
             _deliver(self.rec, timeout_s)
             return
-        job = functools.partial(_finish_stream, self.rec, self._emit.live, timeout_s)
+        job = functools.partial(_finish_stream, self.rec, self._emit.live, timeout_s, self._emit.take_sent())
         if self.finish_in_background if wait is None else not wait:
             _RELEASER.submit(jobs=[job], sweep=True)
             return
-        job()
+        with _RERUN_LOCK:
+            job()
         release_closed_recordings()    # frees earlier closed recordings, in the background
 
     def __enter__(self):
@@ -445,8 +458,11 @@ def _file_sink(rrd) -> "rr.FileSink":
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise cannot(exc) from None
-    if not os.access(path.parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
-        raise cannot("permission denied")
+    try:
+        with open(path, "ab"):       # can it be written? (appending keeps what is there until rerun writes)
+            pass
+    except OSError as exc:
+        raise cannot(exc.strerror or exc) from None
     return rr.FileSink(str(path))
 
 
@@ -468,8 +484,9 @@ def _deliver(rec: rr.RecordingStream, timeout_s: float) -> None:
         print(f"electrolocate: recording not fully delivered: {exc}", file=sys.stderr)
 
 
-def _finish_stream(rec: rr.RecordingStream, live: bool, timeout_s: float) -> None:
-    """The end of an owned stream: deliver to a viewer, then disconnect (which completes a file)."""
+def _finish_stream(rec: rr.RecordingStream, live: bool, timeout_s: float, keep=()) -> None:
+    """The end of an owned stream: deliver to a viewer, then disconnect (which completes a file).
+    ``keep``: chunks to hold until then (see _Emitter); they go when the job does."""
     try:
         if live:
             _deliver(rec, timeout_s)
@@ -548,35 +565,50 @@ class _Releaser:
                     if not (jobs or streams):
                         sweep, self._sweep_asked = sweep or self._sweep_asked, False
                         break
-                for job in jobs:
-                    try:
-                        job()
-                    except Exception as exc:  # noqa: BLE001 - one recording's failure must not stop the rest
-                        error = f"a recording could not be finished: {exc}"
-                        with contextlib.suppress(ValueError, OSError):   # stderr may be closed at exit
-                            print(f"electrolocate: {error}", file=sys.stderr)
+                try:
+                    while jobs:
+                        self._finish(jobs[0])
+                        jobs.pop(0)
+                    self._disconnect(streams)
+                    streams = []
+                finally:                     # interrupted (Ctrl-C): what is left is done next time
+                    if jobs or streams:
                         with self._lock:
-                            self.errors.append(error)
-                self._disconnect(streams)
+                            self._jobs[:0], self._streams[:0] = jobs, streams
             if sweep:
                 self._sweep()
 
+    def _finish(self, job) -> None:
+        try:
+            with _RERUN_LOCK:
+                job()
+        except Exception as exc:  # noqa: BLE001 - one recording's failure must not stop the rest
+            error = f"a recording could not be finished: {exc}"
+            with contextlib.suppress(ValueError, OSError):   # stderr may be closed at exit
+                print(f"electrolocate: {error}", file=sys.stderr)
+            with self._lock:
+                self.errors.append(error)
+
     def _disconnect(self, streams) -> None:
         try:
-            for stream in streams:
-                stream.disconnect()
+            with _RERUN_LOCK:
+                for stream in streams:
+                    stream.disconnect()
         except Exception as exc:  # noqa: BLE001 - housekeeping must never take a run down
             self._report(exc)
 
     def _sweep(self) -> None:
-        if self._failed or not self._sweep_is_safe():
+        if self._failed:
             return
         try:
-            from rerun import bindings
+            with _RERUN_LOCK:         # no stream half made meanwhile: the check holds while it sweeps
+                if not self._sweep_is_safe():
+                    return
+                from rerun import bindings
 
-            sweep_orphans = getattr(bindings, "flush_and_cleanup_orphaned_recordings", None)
-            if sweep_orphans is not None:
-                sweep_orphans()
+                sweep_orphans = getattr(bindings, "flush_and_cleanup_orphaned_recordings", None)
+                if sweep_orphans is not None:
+                    sweep_orphans()
         except Exception as exc:  # noqa: BLE001 - housekeeping must never take a run down
             self._report(exc)
 
@@ -593,11 +625,20 @@ class _Releaser:
         return not list(_LIVE_STREAMS)
 
     def reset_after_fork(self) -> None:
+        global _RERUN_LOCK
+        _RERUN_LOCK = threading.Lock()
         self._lock, self._work = threading.Lock(), threading.Lock()
         self._jobs, self._streams, self._thread = [], [], None
         self._due = threading.Event()
 
 
+# rerun-sdk 0.41 deadlocks if one thread holds the GIL while it waits on rerun's registry of
+# recordings (creating a stream does) while another holds that registry while it waits on a file
+# sink (the orphan sweep does), whose writer thread waits on the GIL to free Python-owned (pyarrow)
+# buffers. So creating a stream, tearing one down and sweeping take this lock, which a thread
+# waits on with the GIL released. Found by a review: back-to-back recordings finished in the
+# background hung after 1-37 of them.
+_RERUN_LOCK = threading.Lock()
 _RELEASER = _Releaser()
 _LIVE_STREAMS: "weakref.WeakSet[rr.RecordingStream]" = weakref.WeakSet()   # made here, not yet closed
 if hasattr(os, "register_at_fork"):
@@ -661,15 +702,16 @@ def open_recording(app_id: str = APP_ID, *, rrd=None, spawn: bool = False, conne
                                  f"expected e.g. rerun+http://127.0.0.1:{port}/proxy") from None
     if not sinks:
         return None
-    rec = rr.RecordingStream(app_id, recording_id=uuid.uuid4())
-    try:
-        _set_sinks(rec, sinks, blueprint)
-    except (OSError, RuntimeError, ValueError) as exc:
-        where = ", ".join([str(rrd)] * bool(rrd) + urls)
-        raise RecordingError(f"cannot open the recording ({where}): {exc}") from None
-    if name:
-        rec.send_recording_name(name)
-    _LIVE_STREAMS.add(rec)
+    with _RERUN_LOCK:        # never while the releaser tears a stream down or sweeps (see _RERUN_LOCK)
+        rec = rr.RecordingStream(app_id, recording_id=uuid.uuid4())
+        try:
+            _set_sinks(rec, sinks, blueprint)
+        except (OSError, RuntimeError, ValueError) as exc:
+            where = ", ".join([str(rrd)] * bool(rrd) + urls)
+            raise RecordingError(f"cannot open the recording ({where}): {exc}") from None
+        if name:
+            rec.send_recording_name(name)
+        _LIVE_STREAMS.add(rec)
     return rec
 
 
