@@ -61,28 +61,43 @@ from twin.scene import load_scene  # noqa: E402
 START_XY_M = np.array([0.030, -0.025])
 
 
-def one_run(scene, image, backend_name: str, n_particles: int, recorder_factory, seed: int,
-            start_xy_m=START_XY_M):
-    """(returned s, complete s, CPU s of the whole process, steps) of one localisation."""
+def _backend_at(scene, backend_name: str, seed: int, start_xy_m):
+    """A fresh backend with its carriage at the start, and the generator the run goes on with."""
     rng = np.random.default_rng(seed)
     args = argparse.Namespace(backend=backend_name, rig=None, limits=None, noise_free=False)
     backend = make_backend(backend_name, scene, args, rng)
     backend.move_to(start_xy_m)
+    return backend, rng
+
+
+def _localise(scene, image, backend, rng, n_particles: int, recorder):
+    return localise(backend, image, scene.prior_box, make_controller("min-variance"), rng,
+                    config=LoopConfig(n_particles=n_particles), truth_xy_m=scene.truth_xy_m,
+                    recorder=recorder, scene=scene)
+
+
+def _all_recordings_complete() -> None:
+    if wait_for_recordings():
+        raise SystemExit("bench_recorder: a recording could not be written")
+
+
+def one_run(scene, image, backend_name: str, n_particles: int, recorder_factory, seed: int,
+            start_xy_m=START_XY_M):
+    """(returned s, complete s, CPU s of the whole process, steps) of one localisation."""
+    backend, rng = _backend_at(scene, backend_name, seed, start_xy_m)
     t0, c0 = time.perf_counter(), time.process_time()
     rec = recorder_factory()
-    res = localise(backend, image, scene.prior_box, make_controller("min-variance"), rng,
-                   config=LoopConfig(n_particles=n_particles), truth_xy_m=scene.truth_xy_m,
-                   recorder=rec, scene=scene)
-    returned = complete = None
-    if hasattr(rec, "close"):
+    res = _localise(scene, image, backend, rng, n_particles, rec)
+    recorded = hasattr(rec, "close")
+    if recorded:
         rec.close()
-        returned = time.perf_counter() - t0
-        if wait_for_recordings():
-            raise SystemExit("bench_recorder: a recording could not be written")
+    returned = time.perf_counter() - t0
+    if recorded:
+        _all_recordings_complete()
     complete = time.perf_counter() - t0
     dc = time.process_time() - c0
     backend.close()
-    return returned or complete, complete, dc, res.steps
+    return returned, complete, dc, res.steps
 
 
 def sequence_run(scene, image, backend_name: str, n_particles: int, recorder_factory, seed: int, start_xy_m,
@@ -91,37 +106,26 @@ def sequence_run(scene, image, backend_name: str, n_particles: int, recorder_fac
     recording is complete: recordings finish in the background while the next trial runs."""
     t0 = time.perf_counter()
     for _ in range(n):
-        rng = np.random.default_rng(seed)
-        args = argparse.Namespace(backend=backend_name, rig=None, limits=None, noise_free=False)
-        backend = make_backend(backend_name, scene, args, rng)
-        backend.move_to(start_xy_m)
+        backend, rng = _backend_at(scene, backend_name, seed, start_xy_m)
         rec = recorder_factory()
-        localise(backend, image, scene.prior_box, make_controller("min-variance"), rng,
-                 config=LoopConfig(n_particles=n_particles), truth_xy_m=scene.truth_xy_m, recorder=rec, scene=scene)
+        _localise(scene, image, backend, rng, n_particles, rec)
         if hasattr(rec, "close"):
             rec.close()
         backend.close()
-    if wait_for_recordings():
-        raise SystemExit("bench_recorder: a recording could not be written")
+    _all_recordings_complete()
     return time.perf_counter() - t0
 
 
 def table_specs(backend_name: str, n_particles: int, starts: int, rrd_dir: Path | None, *, seed: int = 0):
     """The trials of Table I (its 8 conditions, ``starts`` starts each, both controllers), as
     ``table1 --workers 1`` makes them, each recorded to ``rrd_dir`` (``--rrd-dir``) or not."""
-    from estimator.experiments import TABLE1_CONDITIONS, TrialSpec, stable_id, starts_for
-    specs = []
-    for cond in TABLE1_CONDITIONS:
-        scene = load_scene(cond)
-        image = _IMAGES.setdefault(cond, ElectricImage.from_model(scene))
-        cid = stable_id(cond)
-        for si, st in enumerate(starts_for(cid, scene, starts, seed)):
-            for ctrl in ("random-walk", "min-variance"):
-                rrd = None if rrd_dir is None else str(rrd_dir / f"{cond}-{ctrl}-{si:03d}.rrd")
-                specs.append(TrialSpec(cond, ctrl, si, (float(st[0] * 1e3), float(st[1] * 1e3)),
-                                       (seed, cid, si, stable_id(ctrl)), backend_name, "", "fast", n_particles,
-                                       False, rrd, None, scene_obj=scene, image_obj=image, rrd_background=True))
-    return specs
+    from estimator.experiments import TABLE1_CONDITIONS, table_trial_specs
+    from twin.recorder import trial_rrd_path
+    images = {c: ("", _IMAGES.setdefault(c, ElectricImage.from_model(load_scene(c)))) for c in TABLE1_CONDITIONS}
+    return table_trial_specs(TABLE1_CONDITIONS, starts, seed, ("random-walk", "min-variance"), backend=backend_name,
+                             images=images, n_particles=n_particles, rrd_background=True,
+                             rrd_for=None if rrd_dir is None else
+                             (lambda cond, ctrl, si: (str(trial_rrd_path(rrd_dir, cond, ctrl, si)), None)))
 
 
 _IMAGES: dict = {}
@@ -139,8 +143,7 @@ def table_run(specs) -> tuple[dict, list]:
         by[spec.controller] = by.get(spec.controller, 0.0) + time.perf_counter() - t0
         steps.append(rec["steps"])
     t0 = time.perf_counter()
-    if wait_for_recordings():
-        raise SystemExit("bench_recorder: a recording could not be written")
+    _all_recordings_complete()
     by["finishing the last"] = time.perf_counter() - t0
     return by, steps
 

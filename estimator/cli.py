@@ -103,18 +103,12 @@ def _user_errors() -> tuple[tuple[type, ...], tuple[type, ...]]:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from estimator.recorder import wait_for_recordings
     try:
         code = _run(args)
-    finally:
-        unwritten = _wait_for_recordings()
+    finally:             # recordings finish in the background: every file complete on return
+        unwritten = wait_for_recordings()
     return code or (1 if unwritten else 0)
-
-
-def _wait_for_recordings() -> list:
-    """Recordings finish in the background (twin.recorder): wait for them, so that every
-    file is complete when the command returns. Nothing to wait for when none was made."""
-    recorder = sys.modules.get("twin.recorder")
-    return recorder.wait_for_recordings() if recorder is not None else []
 
 
 def _run(args) -> int:

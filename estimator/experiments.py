@@ -20,7 +20,6 @@ import argparse
 import functools
 import json
 import os
-import sys
 import zlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -266,6 +265,29 @@ class TrialLog:
         self._lock.close()
 
 
+def table_trial_specs(conditions, trials: int, seed: int, controllers, *, backend: str, images: dict,
+                      method: str = "fast", n_particles: int = 2500, paper_filter: bool = False,
+                      rig: str | None = None, rrd_background: bool = False, rrd_for=None) -> list[TrialSpec]:
+    """Every trial of a table, in order: for each condition, ``trials`` starts (:func:`starts_for`),
+    each run by every controller. ``images``: condition -> (image path, ElectricImage) shipped
+    in the specs; ``rrd_for(condition, controller, start_index)`` -> (rrd path, viewer URL) or
+    (None, None), the trial's recording."""
+    from twin.scene import load_scene
+    out = []
+    for cond in conditions:
+        scene = load_scene(cond)
+        cid = stable_id(Path(cond).stem)
+        image_path, image = images[cond]
+        for si, st in enumerate(starts_for(cid, scene, trials, seed)):
+            for ctrl in controllers:
+                rrd, connect = rrd_for(cond, ctrl, si) if rrd_for is not None else (None, None)
+                out.append(TrialSpec(cond, ctrl, si, (float(st[0] * 1e3), float(st[1] * 1e3)),
+                                     (seed, cid, si, stable_id(ctrl)), backend, image_path, method, n_particles,
+                                     paper_filter, rrd, connect, scene_obj=scene, image_obj=image, rig=rig,
+                                     rrd_background=rrd_background))
+    return out
+
+
 def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, workers: int = 1,
               resume: bool = False, backend: str = "twin", seed: int = 0, method: str = "fast",
               n_particles: int = 2500, executor_spec=None, progress: bool = True,
@@ -325,34 +347,31 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
         raise TableError(f"could not record the electric image for {', '.join(f.key[6:] for f in bad)}: "
                            f"{bad[0].reason}")
     # 2. trials
-    specs, wanted_keys = {}, set()
     # in this process, a trial's recording is finished by a background thread while the next
     # trial runs (twin.recorder); a worker process finishes its own before it returns
     inline = ex_spec.kind == "inline"
-    for cond in conditions:
-        scene = load_scene(cond)
-        cid = stable_id(Path(cond).stem)
-        for si, st in enumerate(starts_for(cid, scene, trials, seed)):
-            for ctrl in controllers:
-                rrd, connect = None, None
-                if rrd_dir is not None:
-                    from twin.recorder import trial_rrd_path
-                    rrd = str(trial_rrd_path(rrd_dir, Path(cond).stem, ctrl, si))
-                elif si == 0 and ctrl == "min-variance":
-                    rrd, connect = _first_rrd_path(first_rrd, out, cond), rrd_connect
-                s = TrialSpec(cond, ctrl, si, (float(st[0] * 1e3), float(st[1] * 1e3)),
-                              (seed, cid, si, stable_id(ctrl)), backend, img_paths[cond], method, n_particles,
-                              paper_filter, rrd, connect, scene_obj=scene, image_obj=images[cond], rig=rig,
-                              rrd_background=inline)
-                wanted_keys.add(s.key)
-                if s.key not in log.done:
-                    specs[s.key] = s
+
+    def rrd_for(cond, ctrl, si):
+        if rrd_dir is not None:
+            from twin.recorder import trial_rrd_path
+            return str(trial_rrd_path(rrd_dir, Path(cond).stem, ctrl, si)), None
+        if si == 0 and ctrl == "min-variance":
+            return _first_rrd_path(first_rrd, out, cond), rrd_connect
+        return None, None
+
+    all_specs = table_trial_specs(conditions, trials, seed, controllers, backend=backend,
+                                  images={c: (img_paths[c], images[c]) for c in conditions}, method=method,
+                                  n_particles=n_particles, paper_filter=paper_filter, rig=rig,
+                                  rrd_background=inline, rrd_for=rrd_for)
+    wanted_keys = {s.key for s in all_specs}
+    specs = {s.key: s for s in all_specs if s.key not in log.done}
     bar = _bar(len(specs), "trials", progress)
     with log:
         run_keyed(run_trial, specs, executor_spec=ex_spec, on_result=log.write, on_failure=log.fail,
                   on_progress=bar.update)
-    if inline and "twin.recorder" in sys.modules:
-        sys.modules["twin.recorder"].wait_for_recordings()      # every file complete before the tables
+    if inline:
+        from estimator.recorder import wait_for_recordings
+        wait_for_recordings()      # every file complete before the tables (failures went to stderr)
     bar.close()
     failures = log.failures
     recs = [t for t in log.records() if t["key"] in wanted_keys]  # a resume with fewer starts: only these

@@ -8,6 +8,7 @@ metres (tank frame), covariances in m^2, times in seconds.
 
 from __future__ import annotations
 
+import sys
 from typing import Protocol, runtime_checkable
 
 
@@ -117,3 +118,10 @@ class TeeRecorder:
             close = getattr(r, "close", None)
             if close is not None:
                 close()
+
+
+def wait_for_recordings() -> list[str]:
+    """Wait for the recordings that finish in the background (``twin.recorder``) and return
+    their failures; nothing to wait for (and rerun never imported) when no recording was made."""
+    recorder = sys.modules.get("twin.recorder")
+    return recorder.wait_for_recordings() if recorder is not None else []

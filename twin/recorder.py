@@ -612,6 +612,11 @@ class _Releaser:
         except Exception as exc:  # noqa: BLE001 - housekeeping must never take a run down
             self._report(exc)
 
+    def take_errors(self) -> list[str]:
+        with self._lock:
+            errors, self.errors = self.errors, []
+        return errors
+
     def _report(self, exc) -> None:
         if not self._failed:
             print(f"electrolocate: could not free closed rerun recordings ({exc}); "
@@ -661,9 +666,7 @@ def wait_for_recordings() -> list[str]:
     the last call, one message per recording that failed to finish (also printed on
     stderr when it happened); an empty list when all went well."""
     _RELEASER.run(sweep=True)
-    with _RELEASER._lock:
-        errors, _RELEASER.errors = _RELEASER.errors, []
-    return errors
+    return _RELEASER.take_errors()
 
 
 def _wait_at_exit() -> None:
