@@ -13,8 +13,9 @@ the background, as the commands do, so three times are taken:
 * **returned**: from making the recorder until ``close()`` returns, i.e. until the
   localisation's caller has its result and every row has been converted and handed to
   rerun (all of the recorder's own work);
-* **complete**: until the file is written and closed and rerun's threads are freed
-  (``wait_for_recordings()``): what a single run that then exits waits for;
+* **complete**: until the file is written, its footer index too, and closed
+  (``wait_for_recordings()``): what a single run waits for before it can hand the file on
+  (freeing the closed stream's threads is left to the background, as in the commands);
 * **in a table**: ``--sequence`` trials back to back, each to its own file, until all are
   complete, as ``table1 --rrd-dir`` runs them in one process: each file is completed
   while the next trial runs.
@@ -224,8 +225,7 @@ def main(argv=None) -> int:
               f"{s0 * 1e3:.0f} ms -> {s1 * 1e3:.0f} ms, {100 * _paired(seq['rerun, batched (--rrd)'], seq[null]):+.1f}% "
               f"paired ({(s1 - s0) * 1e3 / a.sequence:+.1f} ms a trial)")
     print("  target: wall-time overhead <= +20 %. returned: until close() returns (the run's result and "
-          "all of the recorder's conversion); complete: until the file is closed and rerun's threads are "
-          "freed; CPU: the whole process, rerun's threads too")
+          "all of the recorder's conversion); complete: until the file is written and closed; CPU: the whole process, rerun's threads too")
     if a.table > 0:
         _table_figure(a, tmp)
     for f in tmp.glob("*.rrd"):

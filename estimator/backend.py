@@ -103,10 +103,10 @@ def check_limits(limits: Box, xy_m) -> np.ndarray:
     """Return xy as a (2,) float array, or raise WorkspaceError naming the value and the limits."""
     xy = np.asarray(xy_m, dtype=float).reshape(-1)
     if xy.shape != (2,) or not np.all(np.isfinite(xy)):
-        raise WorkspaceError(f"target position must be two finite numbers, got {xy_m!r}")
+        raise WorkspaceError(f"carriage position must be two finite numbers, got {xy_m!r}")
     if not bool(limits.contains(xy)):
         raise WorkspaceError(
-            f"target ({xy[0]*1e3:.2f}, {xy[1]*1e3:.2f}) mm is outside the workspace "
+            f"carriage position ({xy[0]*1e3:.2f}, {xy[1]*1e3:.2f}) mm is outside the workspace "
             f"x [{limits.x_min_m*1e3:g}, {limits.x_max_m*1e3:g}] mm, "
             f"y [{limits.y_min_m*1e3:g}, {limits.y_max_m*1e3:g}] mm; nothing was moved")
     return xy

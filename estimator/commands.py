@@ -115,8 +115,15 @@ def run_locate(args, scene, *, history=None):
                          f"{getattr(args, 'readings', 1)}")
     image_rng, backend_rng, rng = streams(args.seed)
     rig = getattr(args, "rig", None)
-    image = _image(args.image, scene, args.backend, image_rng, quiet=getattr(args, "json", False), rig=rig)
     start = args.start if getattr(args, "start", None) is not None else scene.start_box.sample(rng, 1)[0]
+    if getattr(args, "start", None) is not None and not bool(scene.workspace.contains(list(map(float, start)))):
+        from estimator.backend import WorkspaceError
+        ws = scene.workspace
+        raise WorkspaceError(f"--start {start[0] * 1e3:g},{start[1] * 1e3:g}: the carriage start is outside the "
+                             f"workspace x [{ws.x_min_m * 1e3:g}, {ws.x_max_m * 1e3:g}] mm, "
+                             f"y [{ws.y_min_m * 1e3:g}, {ws.y_max_m * 1e3:g}] mm of scene {scene.name!r}; "
+                             f"nothing was moved")
+    image = _image(args.image, scene, args.backend, image_rng, quiet=getattr(args, "json", False), rig=rig)
     from estimator.recorder import TeeRecorder
     rec = TeeRecorder(history, _recorder(args, scene))
     backend = None
@@ -129,7 +136,8 @@ def run_locate(args, scene, *, history=None):
         try:
             res = localise(backend, image, scene.prior_box,
                            make_controller(args.controller, method=getattr(args, "method", "fast")), rng,
-                           config=cfg, truth_xy_m=scene.truth_xy_m, recorder=rec, scene=scene)
+                           config=cfg, truth_xy_m=scene.truth_xy_m, record_truth=args.backend != "rig",
+                           recorder=rec, scene=scene)
         except LocaliseAborted as exc:  # keep what was done: the caller reports it and exits non-zero
             res = exc.partial
     finally:

@@ -137,7 +137,8 @@ def run_trial(spec: TrialSpec) -> dict:
         backend.move_to(start)       # a no-op where the backend honours the start; timing is by difference
         res = localise(backend, image, scene.prior_box, make_controller(spec.controller, method=spec.method),
                        rng, config=LoopConfig(n_particles=spec.n_particles, paper_filter=spec.paper_filter),
-                       truth_xy_m=scene.truth_xy_m, scene=scene, recorder=recorder)
+                       truth_xy_m=scene.truth_xy_m, record_truth=spec.backend != "rig", scene=scene,
+                       recorder=recorder)
     finally:
         backend.close()
         if recorder is not None:

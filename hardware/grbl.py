@@ -309,7 +309,7 @@ class GrblClient:
     def check_target(self, x_mm: float, y_mm: float) -> None:
         """Raise SoftLimitError if (x, y) is not finite or outside the soft limits."""
         if not (math.isfinite(x_mm) and math.isfinite(y_mm)) or not self.soft_limits.contains(x_mm, y_mm):
-            raise SoftLimitError(f"{self.url}: target ({x_mm!r}, {y_mm!r}) mm is outside the soft limits "
+            raise SoftLimitError(f"{self.url}: move target ({x_mm!r}, {y_mm!r}) mm is outside the soft limits "
                                  f"{self.soft_limits}; nothing was sent")
 
     def move_to(self, x_mm: float, y_mm: float, *, feed_mm_per_min: float) -> tuple[float, float]:

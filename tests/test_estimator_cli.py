@@ -78,7 +78,10 @@ def test_a_condition_draws_the_same_trials_alone_or_with_others(tmp_path):
 
 @pytest.mark.parametrize("argv,needle,code", [
     (["locate", "large-delrin-fresh", "--image", "nothere.npz"], "no such electric image", 2),
-    (["locate", "large-delrin-fresh", "--start", "500,0", "--backend", "model"], "outside the workspace", 2),
+    (["locate", "large-delrin-fresh", "--start", "500,0", "--backend", "model"],
+     "--start 500,0: the carriage start is outside the workspace", 2),
+    (["locate", "large-delrin-fresh", "--start", "500,0", "--image", "record", "--backend", "model"],
+     "--start 500,0", 2),                  # refused before the image is surveyed
     (["locate", "large-delrin-fresh", "--particles", "0", "--backend", "model"], "--particles >= 10", 2),
     (["locate", "large-delrin-fresh", "--backend", "model", "--rrd", "."], "--rrd '.': cannot write the recording", 1),
     (["table1", "--conditions", "large-delrn-fresh", "--backend", "model"], "large-delrn-fresh", 2),

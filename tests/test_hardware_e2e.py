@@ -188,6 +188,11 @@ def test_table1_runs_over_the_virtual_rig(tmp_path):
         assert r.returncode == 0, r.stderr
         lines = (out / "trials.jsonl").read_text().splitlines()
         assert len(lines) == 2 and (out / "images" / "small-delrin-fresh.npz").exists()
+        from tests.rrd_read import read_rrd
+        from twin import rerun_scene as rs
+        recording = read_rrd(out / "recordings" / "small-delrin-fresh.rrd")    # the first min-variance trial
+        assert len(recording.steps(rs.PARTICLES)) >= 2, "the rig trial's recording has no belief rows"
+        assert rs.TRUTH not in recording.static and rs.TRUTH not in recording.rows   # a rig knows no truth
         r2 = run_cli("table1", "--backend", "rig", "--rig", str(cfg), "--trials", "1", "--workers", "2",
                      "--conditions", "small-delrin-fresh", "--out", str(tmp_path / "t2"), "--no-progress")
         assert r2.returncode == 2 and "one trial at a time" in r2.stderr

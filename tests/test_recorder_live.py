@@ -183,3 +183,24 @@ def test_connect_streams_a_whole_localisation_to_a_running_server(tmp_path):
     assert [len(p) for p in r.column(rs.PARTICLES, "Points2D:positions")] == [500] * (res["steps"] + 1)
     assert "world/objects/target" in r.static
     assert len(read_blueprint(saved, complete=False)) > 10          # the default layout came along
+
+
+def test_a_viewer_that_cannot_be_reached_is_reported_and_the_file_beside_it_completed(tmp_path, capsys):
+    """--connect to a port nobody listens on: the run is not stopped, the --rrd file is
+    complete, and the failure is reported (stderr, and wait_for_recordings, so that the
+    command exits non-zero) rather than lost."""
+    from twin.recorder import open_recording, wait_for_recordings
+    with socket.socket() as s:                   # a free port: nothing listens there
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    path = tmp_path / "beside.rrd"
+    rec = RerunRecorder(open_recording(rrd=path, connect=f"rerun+http://127.0.0.1:{port}/proxy"),
+                        owns_stream=True, live=True)
+    for step in (1, 2):
+        rec.set_time(step, 0.1 * step)
+        rec.belief(np.full((5, 2), 0.01 * step), np.zeros(2), np.eye(2) * 1e-4, 0.01)
+    rec.close(wait=True, timeout_s=0.5)
+    errors = wait_for_recordings()
+    assert len(errors) == 1 and "the viewer did not get the whole recording" in errors[0], errors
+    assert "the viewer did not get the whole recording" in capsys.readouterr().err
+    assert sorted(read_rrd(path).steps(rs.PARTICLES)) == [1, 2]

@@ -260,3 +260,4 @@ def test_an_unwritable_rrd_path_is_one_clear_error_naming_it(scene, tmp_path, wh
         recorder_from_args(_args("--rrd", str(bad)), scene)
     message = str(err.value)
     assert str(bad) in message and message.startswith("electrolocate: ") and "\n" not in message
+    assert ("it is a folder" if where == "a directory" else "is a file, not a folder") in message

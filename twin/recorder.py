@@ -385,8 +385,9 @@ class RerunRecorder:
         ``wait`` (default: not ``finish_in_background``): return only once an owned
         stream's file is complete and its viewer served; else this is done in the
         background (:func:`wait_for_recordings`). Rows are always converted and handed
-        to the stream here. A viewer that cannot be reached costs one line on stderr,
-        not a traceback.
+        to the stream here. A viewer that cannot be reached, or a file that cannot be
+        finished, costs one line on stderr, not a traceback, and is among what
+        :func:`wait_for_recordings` returns next (so the command exits non-zero).
         """
         if self._closed:
             return
@@ -401,8 +402,7 @@ class RerunRecorder:
         if self.finish_in_background if wait is None else not wait:
             _RELEASER.submit(jobs=[job], sweep=True)
             return
-        with _RERUN_LOCK:
-            job()
+        _RELEASER.finish_now(job)
         release_closed_recordings()    # frees earlier closed recordings, in the background
 
     def __enter__(self):
@@ -454,6 +454,11 @@ def _file_sink(rrd) -> "rr.FileSink":
 
     if path.is_dir():
         raise cannot("it is a folder")
+    for parent in path.parents:           # the nearest existing ancestor must be a folder
+        if parent.exists():
+            if not parent.is_dir():
+                raise cannot(f"{str(parent)!r} is a file, not a folder")
+            break
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -486,13 +491,21 @@ def _deliver(rec: rr.RecordingStream, timeout_s: float) -> None:
 
 def _finish_stream(rec: rr.RecordingStream, live: bool, timeout_s: float, keep=()) -> None:
     """The end of an owned stream: deliver to a viewer, then disconnect (which completes a file).
-    ``keep``: chunks to hold until then (see _Emitter); they go when the job does."""
+    ``keep``: chunks to hold until then (see _Emitter); they go when the job does. Raises
+    RecordingError, once the stream is disconnected, if a viewer did not get everything."""
+    undelivered = None
     try:
         if live:
-            _deliver(rec, timeout_s)
+            try:
+                rec.flush(timeout_sec=timeout_s)
+            except RuntimeError as exc:
+                undelivered = exc
         rec.disconnect()       # a file: flushes it, writes its index and closes it
     finally:
         _LIVE_STREAMS.discard(rec)
+    if undelivered is not None:
+        raise RecordingError(f"the viewer did not get the whole recording ({undelivered}); "
+                             f"an --rrd file written beside it is complete")
 
 
 class _Releaser:
@@ -530,6 +543,7 @@ class _Releaser:
     def __init__(self):
         self._lock = threading.Lock()        # guards the lists; never held across a rerun call
         self._work = threading.Lock()        # one thread at a time does the work, in order
+        self._sweeping = threading.Lock()    # and one sweeps (after the work, outside _work)
         self._jobs: list = []
         self._streams: list = []
         self._sweep_asked = False
@@ -554,16 +568,22 @@ class _Releaser:
             self._due.clear()
             self.run()
 
-    def run(self, *, sweep: bool = False) -> None:
-        """Finish the recordings handed over, disconnect the blueprint streams and, if
-        asked and safe, sweep the orphans: now, on this thread, until nothing is left."""
+    def run(self, *, sweep: bool | None = None) -> None:
+        """Finish the recordings handed over and disconnect the blueprint streams, now, on
+        this thread, until nothing is left; then sweep the orphans if safe and ``sweep`` is
+        True, or None and a closed recorder asked for it. With ``sweep=False`` a sweep asked
+        for is left to the background thread (the files are complete without it)."""
         with self._work:
             while True:
                 with self._lock:
                     jobs, self._jobs = self._jobs, []
                     streams, self._streams = self._streams, []
                     if not (jobs or streams):
-                        sweep, self._sweep_asked = sweep or self._sweep_asked, False
+                        asked = self._sweep_asked
+                        if sweep is not False:
+                            sweep, self._sweep_asked = bool(sweep) or asked, False
+                        elif asked:
+                            self._due.set()          # the background thread sweeps
                         break
                 try:
                     while jobs:
@@ -575,8 +595,12 @@ class _Releaser:
                     if jobs or streams:
                         with self._lock:
                             self._jobs[:0], self._streams[:0] = jobs, streams
-            if sweep:
-                self._sweep()
+        if sweep:
+            self._sweep()
+
+    def finish_now(self, job) -> None:
+        """Run one finishing job on this thread, its failure reported as for background jobs."""
+        self._finish(job)
 
     def _finish(self, job) -> None:
         try:
@@ -601,7 +625,7 @@ class _Releaser:
         if self._failed:
             return
         try:
-            with _RERUN_LOCK:         # no stream half made meanwhile: the check holds while it sweeps
+            with self._sweeping, _RERUN_LOCK:    # no stream half made meanwhile: the check holds
                 if not self._sweep_is_safe():
                     return
                 from rerun import bindings
@@ -632,7 +656,7 @@ class _Releaser:
     def reset_after_fork(self) -> None:
         global _RERUN_LOCK
         _RERUN_LOCK = threading.Lock()
-        self._lock, self._work = threading.Lock(), threading.Lock()
+        self._lock, self._work, self._sweeping = threading.Lock(), threading.Lock(), threading.Lock()
         self._jobs, self._streams, self._thread = [], [], None
         self._due = threading.Event()
 
@@ -662,17 +686,19 @@ def release_closed_recordings(*, wait: bool = False) -> None:
 
 def wait_for_recordings() -> list[str]:
     """Wait until every recording closed with ``finish_in_background`` is complete (its
-    file written and closed, its viewer served) and freed. Returns what went wrong since
-    the last call, one message per recording that failed to finish (also printed on
-    stderr when it happened); an empty list when all went well."""
-    _RELEASER.run(sweep=True)
+    file written and closed, its viewer served). Returns what went wrong since the last
+    call, one message per recording that failed to finish (also printed on stderr when it
+    happened); an empty list when all went well. Freeing the closed streams' threads is
+    left to the background thread (:func:`release_closed_recordings` with ``wait=True``
+    waits for that too); the process does it before it exits."""
+    _RELEASER.run(sweep=False)
     return _RELEASER.take_errors()
 
 
 def _wait_at_exit() -> None:
     # registered after rerun's own exit handler (rerun is imported first), so it runs before it
     with contextlib.suppress(Exception):
-        wait_for_recordings()
+        _RELEASER.run(sweep=True)
 
 
 atexit.register(_wait_at_exit)
