@@ -14,17 +14,20 @@ from estimator.controllers import CONTROLLERS
 def add_commands(sub) -> None:
     p = sub.add_parser("locate", help="localise the target (or the map origin) with the particle filter")
     p.add_argument("scene", metavar="SCENE", help="built-in scene name or path to a TOML file")
-    p.add_argument("--controller", choices=CONTROLLERS, default="min-variance")
-    p.add_argument("--method", choices=("fast", "exact"), default="fast", help="min-variance voting method")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--controller", choices=CONTROLLERS, default="min-variance",
+                   help="how the next move is chosen (default: min-variance, the paper's)")
+    p.add_argument("--method", choices=("fast", "exact"), default="fast",
+                   help="min-variance voting method (default: fast)")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random stream (default 0)")
     p.add_argument("--start", type=parse_xy_mm, metavar="X_MM,Y_MM",
                    help="carriage start [mm] (default: drawn uniformly in the start box)")
     p.add_argument("--image", default="model", metavar="model|record|FILE.npz",
                    help="electric image: 'model' (field solver, the paper's future-work option; default), "
                         "'record' (survey the grid with this backend first), or an npz from 'electrolocate image'")
-    p.add_argument("--particles", type=int, default=2500)
+    p.add_argument("--particles", type=int, default=2500, help="particles M (default 2500)")
     p.add_argument("--readings", type=int, default=1, help="readings per step (default 1)")
-    p.add_argument("--resampler", choices=("multinomial", "systematic"), default="multinomial")
+    p.add_argument("--resampler", choices=("multinomial", "systematic"), default="multinomial",
+                   help="(default: multinomial)")
     p.add_argument("--paper-filter", action="store_true",
                    help="the paper's plain update (no kernel smoothing, tempering or depletion guard)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -34,9 +37,10 @@ def add_commands(sub) -> None:
     p.set_defaults(func=cmd_locate)
 
     p = sub.add_parser("demo", help="full localisation on the default scene, with its pictures")
-    p.add_argument("--out", default="electrolocate-demo", metavar="DIR")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--controller", choices=CONTROLLERS, default="min-variance")
+    p.add_argument("--out", default="electrolocate-demo", metavar="DIR",
+                   help="where the pictures and result.json go (default: electrolocate-demo)")
+    p.add_argument("--seed", type=int, default=0, help="(default 0)")
+    p.add_argument("--controller", choices=CONTROLLERS, default="min-variance", help="(default: min-variance)")
     p.add_argument("--image", default="record", metavar="model|record|FILE.npz",
                    help="electric image (default: record it with the backend first)")
     add_backend_argument(p, default="twin")
@@ -47,7 +51,8 @@ def add_commands(sub) -> None:
                            ("table2", "Table II: global localisation in the six-cylinder map")):
         p = sub.add_parser(name, help=helptext)
         p.add_argument("--trials", type=int, default=50, help="start positions per condition (default 50)")
-        p.add_argument("--out", default=f"{name}-out", metavar="DIR")
+        p.add_argument("--out", default=f"{name}-out", metavar="DIR",
+                       help=f"output folder: tables, trials.jsonl, figures, images, recordings (default: {name}-out)")
         p.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
         p.add_argument("--scheduler", metavar="tcp://HOST:PORT|local:N",
                        help="run trials on a Dask cluster (local:N starts a LocalCluster of N workers)")
@@ -55,9 +60,9 @@ def add_commands(sub) -> None:
         p.add_argument("--controllers", default="random-walk,min-variance", metavar="A,B",
                        help="controllers to compare (default: the paper's two; also expected-variance)")
         p.add_argument("--resume", action="store_true", help="skip trials already in DIR/trials.jsonl")
-        p.add_argument("--seed", type=int, default=0)
-        p.add_argument("--method", choices=("fast", "exact"), default="fast")
-        p.add_argument("--particles", type=int, default=2500)
+        p.add_argument("--seed", type=int, default=0, help="(default 0)")
+        p.add_argument("--method", choices=("fast", "exact"), default="fast", help="(default: fast)")
+        p.add_argument("--particles", type=int, default=2500, help="particles M (default 2500)")
         p.add_argument("--conditions", metavar="A,B", help="only these scenes (default: the paper's)")
         p.add_argument("--paper-filter", action="store_true",
                        help="the paper's plain update (no kernel smoothing, tempering or depletion guard)")

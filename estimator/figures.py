@@ -1,7 +1,7 @@
 """Electric-image figures in the style of the paper's Fig. 3 and Fig. 5.
 
 Grey map from black (-10 V) to white (+10 V), dashed contours every 500 mV,
-emitters as red squares and sensors as green diamonds. For a target scene the
+emitters as red squares and sensors as green diamonds (with a legend). For a target scene the
 axes are the target position in the sensor frame (the electrodes drawn where
 they are relative to the carriage centre); for a map scene they are the
 carriage position over the map, with the objects outlined.
@@ -31,24 +31,25 @@ def plot_image(ax, image: ElectricImage, scene, *, title: str | None = None, rai
         # grid value at sensor-frame s was read with the carriage at truth - s
         tx, ty = scene.truth_xy_m * 1e3
         x_mm, y_mm, ave = (tx - x_mm)[::-1], (ty - y_mm)[::-1], ave[::-1, ::-1]
+    # imshow's extent is the outer edges of the pixels; the grid values are at their centres
     art = ax.imshow(ave.T, origin="lower", cmap="gray", vmin=-rail, vmax=rail, interpolation="bilinear",
-                    extent=[x_mm[0], x_mm[-1], y_mm[0], y_mm[-1]])
+                    extent=[*_pixel_edges(x_mm), *_pixel_edges(y_mm)])
     vmax = float(np.nanmax(np.abs(ave))) if np.isfinite(ave).any() else 0.0
     n = int(math.floor(min(vmax, rail) / contour_step_v))
     if n >= 1:
         levels = [k * contour_step_v for k in range(-n, n + 1) if k != 0]
         ax.contour(x_mm, y_mm, ave.T, levels=levels, colors="tab:blue", linestyles="dashed",
-                   linewidths=0.3, alpha=0.45)
+                   linewidths=0.45, alpha=0.7)
     if scene.task == "map":
         for o in scene.objects:
             ax.add_patch(plt.Circle((o.position_m[0] * 1e3, o.position_m[1] * 1e3), o.radius_m * 1e3,
                                     fill=False, color="gold", lw=1.2))
     elif show_electrodes:
         offs = scene.electrodes.offsets_m()
-        for key in ("emitter_pos", "emitter_neg"):
-            ax.plot(*(offs[key][:2] * 1e3), "s", color="red", ms=6)
-        for key in ("sensor_a", "sensor_b"):
-            ax.plot(*(offs[key][:2] * 1e3), "D", color="limegreen", ms=6)
+        emit = np.array([offs[k][:2] for k in ("emitter_pos", "emitter_neg")]) * 1e3
+        sens = np.array([offs[k][:2] for k in ("sensor_a", "sensor_b")]) * 1e3
+        ax.plot(emit[:, 0], emit[:, 1], "s", color="red", ms=6, ls="none", label="emitters")
+        ax.plot(sens[:, 0], sens[:, 1], "D", color="limegreen", ms=6, ls="none", label="sensors")
     ax.set_aspect("equal")
     frame = "carriage" if scene.task == "map" else "target - carriage"
     ax.set_xlabel(f"x [mm], {frame}")
@@ -57,11 +58,24 @@ def plot_image(ax, image: ElectricImage, scene, *, title: str | None = None, rai
     return art
 
 
+def _pixel_edges(centres_mm) -> tuple[float, float]:
+    """The outer edges of a row of pixels centred on ``centres_mm`` (evenly spaced)."""
+    c = np.asarray(centres_mm, float)
+    half = 0.5 * (c[-1] - c[0]) / (len(c) - 1) if len(c) > 1 else 0.5
+    return float(c[0] - half), float(c[-1] + half)
+
+
+def _electrode_legend(ax) -> None:
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="upper right", fontsize=6, framealpha=0.8, handletextpad=0.2, borderpad=0.3)
+
+
 def save_image_png(image: ElectricImage, scene, path: str | Path, *, title: str | None = None) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(5.2, 4.4), dpi=120)
     art = plot_image(ax, image, scene, title=title)
+    _electrode_legend(ax)
     fig.colorbar(art, ax=ax, label="sensor output [V]")
     fig.tight_layout()
     fig.savefig(path)
@@ -81,6 +95,8 @@ def plot_images(images: dict, path: str | Path, *, ncols: int = 4) -> Path:
     art = None
     for k, (ax, (label, (img, scene))) in enumerate(zip(axes.flat, images.items())):
         art = plot_image(ax, img, scene, title=label)
+        if k == 0:
+            _electrode_legend(ax)
         if k % ncols:
             ax.set_ylabel("")
     for ax in list(axes.flat)[n:]:

@@ -9,6 +9,7 @@ reply lines, a wrong protocol version, an error reply.
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,8 +42,9 @@ class BoardSim:
     """
 
     def __init__(self, backend, *, gain: float, name: str = "electrosense-virtual",
-                 quirks: BoardQuirks | None = None, rail_v: float = RAIL_V):
+                 quirks: BoardQuirks | None = None, rail_v: float = RAIL_V, realtime: bool = False):
         self.backend, self.gain, self.name, self.rail_v = backend, float(gain), name, float(rail_v)
+        self.realtime = bool(realtime)       # a measurement takes as long as the backend says it does
         self.quirks = quirks or BoardQuirks()
         self.log = BoardSimLog()
         self._write = None
@@ -114,7 +116,10 @@ class BoardSim:
             if not 1 <= n <= MAX_READINGS:
                 self._reply(["ERR 4 n out of range"])
                 return
+            t0 = time.monotonic()
             m = self.backend.measure(n)
+            if self.realtime and np.isfinite(m.duration_s):
+                time.sleep(max(0.0, float(m.duration_s) - (time.monotonic() - t0)))
             r = np.asarray(m.readings_v, float)
             sat = int(np.sum(np.abs(r) >= self.rail_v - 1e-9))
             var = float(r.var(ddof=1)) if n > 1 else 0.0

@@ -24,6 +24,10 @@ def add_commands(sub) -> None:
     p.add_argument("--write-config", metavar="FILE", help="write a rig.toml pointing at the two ports")
     p.add_argument("--only", choices=("gantry", "board"), help="serve only one of the two devices")
     p.add_argument("--homed", action="store_true", help="start homed (Idle) rather than in the Alarm state")
+    p.add_argument("--realtime", action="store_true",
+                   help="moves and measurements take as long as on a real rig (a move its length at the feed "
+                        "rate, capped at $110/$111; a measurement the twin's duration for it). Default: as fast "
+                        "as the twin computes, so a rehearsal's move and measure times are near zero")
     p.add_argument("--quirk", action="append", default=[], metavar="NAME=VALUE",
                    help="switch on a firmware quirk of the simulated controller, e.g. idle_before_motion_s=0.05, "
                         "min_move_s=0.2, drop_status=3 (see hardware.grbl_sim.GrblQuirks); repeatable")
@@ -103,7 +107,7 @@ def _virtual_rig(args) -> int:
             return 2
         raise
     rig = VirtualRig(backend, gain=scene.amplifier.gain, gantry=args.only != "board", board=args.only != "gantry",
-                     homed=args.homed, grbl_quirks=quirks)
+                     homed=args.homed, grbl_quirks=quirks, realtime=args.realtime)
 
     def _term(signum, frame):
         raise KeyboardInterrupt
@@ -164,6 +168,8 @@ def _rig_check(args) -> int:
         for k, label in KEY_SETTINGS.items():
             if k in rig.settings:
                 print(f"  ${k}={rig.settings[k]:g}  {label}")
+        for warning in rig.warnings:
+            print(f"  warning: {warning}")
         mm = g.position_mm()
         xy = cfg.frame.to_tank_m(mm) + 0.0   # no "-0.000"
         print(f"  position: machine ({mm[0]:.3f}, {mm[1]:.3f}) mm = tank ({xy[0]*1e3:.3f}, {xy[1]*1e3:.3f}) mm")

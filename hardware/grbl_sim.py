@@ -54,6 +54,7 @@ class GrblQuirks:
     error_on_move: int | None = None     # answer the next G0/G1 with error:N
     alarm_mid_move: int | None = None    # raise ALARM:N in the middle of the next move
     run_reports_after_dwell: int = 0     # the next N reports after a dwell's ok still say Run (made before it)
+    realtime: bool = False               # a move lasts its length at the feed, capped at $110/$111 (no accel.)
     version: str = "1.1h"
     empty_line_ok: bool = True           # an empty line gets its own ok (real GRBL)
 
@@ -338,6 +339,19 @@ class GrblSim:
         threading.Thread(target=self._run_move, args=(np.array(start_mm, float), np.array(target_mm, float),
                                                       feed_mm_per_min, gen), daemon=True).start()
 
+    def _travel_s(self, start_mm, target_mm, feed_mm_per_min: float) -> float:
+        """How long GRBL takes for the move at ``feed_mm_per_min``, each axis capped at its max
+        rate ($110, $111; acceleration left out)."""
+        d = np.abs(np.asarray(target_mm, float) - np.asarray(start_mm, float))
+        length = float(np.hypot(*d))
+        if length == 0.0:
+            return 0.0
+        speed = feed_mm_per_min / 60.0                           # mm/s along the path
+        for axis, key in ((0, 110), (1, 111)):
+            if d[axis] > 0:
+                speed = min(speed, self.settings[key] / 60.0 * length / d[axis])
+        return length / speed
+
     def _run_move(self, start_mm, target_mm, feed, gen) -> None:
         q = self.quirks
         if q.idle_before_motion_s > 0:
@@ -351,7 +365,8 @@ class GrblSim:
                 self.state = "Run"
             self._move_from, self._move_to = start_mm, target_mm
             self._move_t0 = time.monotonic()
-            self._move_dur = max(q.min_move_s, 1e-3)
+            self._move_dur = max(q.min_move_s, self._travel_s(start_mm, target_mm, feed) if q.realtime else 0.0,
+                                 1e-3)
         t0 = time.monotonic()
         alarm = None
         if q.alarm_mid_move is not None:

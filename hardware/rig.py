@@ -72,6 +72,7 @@ class RigBackend(BackendBookkeeping):
         self._measure_s = 0.0
         self._pos = np.full(2, np.nan)
         self.settings: dict[int, float] = {}
+        self.warnings: list[str] = []       # what connect() found doubtful but not wrong
         if connect:
             self.connect()
 
@@ -83,6 +84,7 @@ class RigBackend(BackendBookkeeping):
             s = self.settings = self.gantry.settings()
             if int(s.get(13, 0)):
                 raise RigError("the controller reports inches ($13=1); set $13=0", port=self.gantry.url)
+            self.warnings = feed_warnings(self.config, s)
             if self.config.home and int(s.get(22, 0)) & 1:
                 self.gantry.home()
             elif self.gantry.last_status is not None and self.gantry.last_status.state == "Alarm":
@@ -156,12 +158,27 @@ class RigBackend(BackendBookkeeping):
         self.close()
 
 
+def feed_warnings(config, settings: dict[int, float]) -> list[str]:
+    """The config's feed rate against the controller's per-axis max rates ($110, $111): GRBL
+    silently moves no faster than those, so a higher ``feed_mm_per_min`` only misleads."""
+    out = []
+    for axis, key in (("x", 110), ("y", 111)):
+        rate = settings.get(key)
+        if rate is not None and config.feed_mm_per_min > rate:
+            out.append(f"{config.source}: [gantry] feed_mm_per_min = {config.feed_mm_per_min:g} exceeds the "
+                       f"controller's {axis} max rate ${key}={rate:g} mm/min; GRBL moves no faster than that")
+    return out
+
+
 def backend_from_args(scene: Scene, args, rng: np.random.Generator) -> RigBackend:
     """``--backend rig --rig RIG.toml``. ``rng`` is unused: the rig's noise is physical."""
     path = getattr(args, "rig", None)
     if not path:
         raise SystemExit("electrolocate: --backend rig needs --rig RIG.toml (see hardware/rig.example.toml)")
-    return RigBackend(load_rig_config(path), scene=scene, limits=getattr(args, "limits", None))
+    backend = RigBackend(load_rig_config(path), scene=scene, limits=getattr(args, "limits", None))
+    for warning in backend.warnings:
+        print(f"electrolocate: warning: {warning}", file=sys.stderr)
+    return backend
 
 
 __all__ = ["RigBackend", "backend_from_args"]

@@ -11,6 +11,8 @@ pointing at the two ports.
 
 from __future__ import annotations
 
+import dataclasses
+
 import errno
 import os
 import select
@@ -88,21 +90,26 @@ class VirtualRig:
         gain: the board's amplifier gain (the scene's).
         frame: tank <-> machine mapping of the virtual gantry.
         gantry, board: build only one of the two devices if False.
+        realtime: moves and measurements take as long as on a real rig (a move its length at
+            the feed rate, capped at the max rates; a measurement the backend's duration for
+            it), so that a rehearsal's wall times mean something. Off: as fast as the backend.
     """
 
     def __init__(self, backend, *, gain: float, frame: MachineFrame = VIRTUAL_FRAME,
                  grbl_quirks: GrblQuirks | None = None, board_quirks: BoardQuirks | None = None,
                  grbl_settings: dict | None = None, wco_mm=(0.0, 0.0, 0.0), gantry: bool = True, board: bool = True,
-                 homed: bool = False):
+                 homed: bool = False, realtime: bool = False):
         self.backend, self.frame = backend, frame
         self.grbl = self.board = None
         self.gantry_dev = self.board_dev = None
         settings = {130: VIRTUAL_TRAVEL_MM, 131: VIRTUAL_TRAVEL_MM, **(grbl_settings or {})}
         if gantry:
+            if realtime:
+                grbl_quirks = dataclasses.replace(grbl_quirks or GrblQuirks(), realtime=True)
             self.grbl = GrblSim(backend, frame, settings=settings, quirks=grbl_quirks, wco_mm=wco_mm, homed=homed)
             self.gantry_dev = PtyDevice(self.grbl, name="gantry")
         if board:
-            self.board = BoardSim(backend, gain=gain, quirks=board_quirks)
+            self.board = BoardSim(backend, gain=gain, quirks=board_quirks, realtime=realtime)
             self.board_dev = PtyDevice(self.board, name="board")
 
     @property
@@ -122,7 +129,7 @@ class VirtualRig:
         soft = SoftLimits(-VIRTUAL_TRAVEL_MM + 1, -1.0, -VIRTUAL_TRAVEL_MM + 1, -1.0)
         kw = dict(gantry=PortConfig(gantry_port or self.gantry_path or "<none>"),
                   board=PortConfig(board_port or self.board_path or "<none>"), frame=self.frame,
-                  workspace=ws, soft_limits=soft, feed_mm_per_min=6000.0, home=True, unlock=False)
+                  workspace=ws, soft_limits=soft, feed_mm_per_min=3000.0, home=True, unlock=False)
         kw.update(overrides)
         return RigConfig(**kw)
 

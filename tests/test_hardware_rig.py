@@ -108,6 +108,25 @@ def test_measurement_matches_the_backend_behind_the_rig(scene):
         vr.close()
 
 
+def test_a_feed_above_the_controllers_max_rates_is_warned_about(scene):
+    # GRBL caps each axis at its $110 / $111 max rate; the virtual controller reports 5000 mm/min
+    for feed, expected in ((3000.0, []), (6000.0, ["$110=5000", "$111=5000"])):
+        be, vr, r = make_rig(scene, feed_mm_per_min=feed)
+        try:
+            assert [w.split(" max rate ")[1].split(" ")[0] for w in r.warnings] == expected
+            assert all("feed_mm_per_min = 6000" in w for w in r.warnings)
+        finally:
+            r.close()
+            vr.close()
+    be = ModelBackend(scene, np.random.default_rng(0))
+    with VirtualRig(be, gain=scene.amplifier.gain) as vr:       # the config it writes is within them
+        r = RigBackend(vr.config(), scene=scene)
+        try:
+            assert r.warnings == []
+        finally:
+            r.close()
+
+
 def test_alarm_at_connect_needs_home_or_unlock(scene):
     be = ModelBackend(scene, np.random.default_rng(0))
     with VirtualRig(be, gain=scene.amplifier.gain, grbl_settings={22: 0}) as vr:  # no homing, starts Idle
@@ -192,3 +211,24 @@ def test_the_contract_holds_over_the_virtual_rig_with_the_mujoco_twin(scene):
                 r.close()
     finally:
         be.close()
+
+
+def test_a_realtime_virtual_rig_takes_a_real_rigs_time(scene):
+    # --realtime: a move lasts at least its length at the feed rate (here below the 5000 mm/min
+    # max rates), a measurement at least the backend's own duration for it. Lower bounds only:
+    # a loaded machine can make either longer, never shorter.
+    be = ModelBackend(scene, np.random.default_rng(0))
+    ref = ModelBackend(scene, np.random.default_rng(0)).measure(5).duration_s
+    with VirtualRig(be, gain=scene.amplifier.gain, homed=True, realtime=True) as vr:
+        r = RigBackend(vr.config(feed_mm_per_min=1500.0, status_timeout_s=0.1), scene=scene)
+        try:
+            r.move_to([0.0, 0.0])
+            m0, t0 = r.move_time_s, r.measure_time_s
+            r.move_to([0.015, 0.020])                      # 25 mm at 25 mm/s
+            r.measure(5)
+            assert r.move_time_s - m0 >= 1.0 - 0.02
+            assert ref > 0 and r.measure_time_s - t0 >= ref - 0.02
+        finally:
+            r.close()
+    assert vr.grbl._travel_s([0, 0], [30, 40], 6000.0) == pytest.approx(0.5)       # 50 mm at 100 mm/s
+    assert vr.grbl._travel_s([0, 0], [30, 40], 9000.0) == pytest.approx(40 / (5000 / 60))   # y at its max rate
