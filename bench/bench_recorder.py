@@ -15,7 +15,9 @@ the background, as the commands do, so three times are taken:
   rerun (all of the recorder's own work);
 * **complete**: until the file is written, its footer index too, and closed
   (``wait_for_recordings()``): what a single run waits for before it can hand the file on
-  (freeing the closed stream's threads is left to the background, as in the commands);
+  (freeing the closed stream's threads is left to the background, as in the commands; the
+  bench waits for that after each sample, outside the timing, so that it never runs into the
+  next one);
 * **in a table**: ``--sequence`` trials back to back, each to its own file, until all are
   complete, as ``table1 --rrd-dir`` runs them in one process: each file is completed
   while the next trial runs.
@@ -55,7 +57,8 @@ from estimator.controllers import make_controller  # noqa: E402
 from estimator.image import ElectricImage  # noqa: E402
 from estimator.loop import LoopConfig, localise  # noqa: E402
 from estimator.recorder import NullRecorder  # noqa: E402
-from twin.recorder import RerunRecorder, open_recording, wait_for_recordings  # noqa: E402
+from twin.recorder import (RerunRecorder, open_recording, release_closed_recordings,  # noqa: E402
+                           wait_for_recordings)
 from twin.rerun_scene import default_blueprint  # noqa: E402
 from twin.scene import load_scene  # noqa: E402
 
@@ -82,6 +85,12 @@ def _all_recordings_complete() -> None:
         raise SystemExit("bench_recorder: a recording could not be written")
 
 
+def _settle() -> None:
+    """Outside the timed part: free what the closed recordings left (the background sweep),
+    so that it does not run into the next sample, recorded or not."""
+    release_closed_recordings(wait=True)
+
+
 def one_run(scene, image, backend_name: str, n_particles: int, recorder_factory, seed: int,
             start_xy_m=START_XY_M):
     """(returned s, complete s, CPU s of the whole process, steps) of one localisation."""
@@ -98,6 +107,7 @@ def one_run(scene, image, backend_name: str, n_particles: int, recorder_factory,
     complete = time.perf_counter() - t0
     dc = time.process_time() - c0
     backend.close()
+    _settle()
     return returned, complete, dc, res.steps
 
 
@@ -114,7 +124,9 @@ def sequence_run(scene, image, backend_name: str, n_particles: int, recorder_fac
             rec.close()
         backend.close()
     _all_recordings_complete()
-    return time.perf_counter() - t0
+    elapsed = time.perf_counter() - t0
+    _settle()
+    return elapsed
 
 
 def table_specs(backend_name: str, n_particles: int, starts: int, rrd_dir: Path | None, *, seed: int = 0):
@@ -146,6 +158,7 @@ def table_run(specs) -> tuple[dict, list]:
     t0 = time.perf_counter()
     _all_recordings_complete()
     by["finishing the last"] = time.perf_counter() - t0
+    _settle()
     return by, steps
 
 

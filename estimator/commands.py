@@ -259,6 +259,10 @@ def cmd_table(args) -> int:
               f"see {Path(args.out) / 'failed.jsonl'}", file=sys.stderr)
     for k, v in res["paths"].items():
         print(f"wrote {v}")
+    if res["recording_errors"]:
+        print(f"electrolocate {args.table}: {len(res['recording_errors'])} recording(s) not complete: "
+              f"{res['recording_errors'][0]}", file=sys.stderr)
+        return 1
     return 0
 
 

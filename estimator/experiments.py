@@ -141,12 +141,19 @@ def run_trial(spec: TrialSpec) -> dict:
                        recorder=recorder)
     finally:
         backend.close()
+        recording_error = None
         if recorder is not None:
-            recorder.close()
+            from twin.recorder import RecordingError
+            try:
+                recorder.close()          # a worker finishes its file here; in-process, in the background
+            except RecordingError as exc:  # the trial stands; the table run reports the recording
+                recording_error = str(exc)
     rec = res.to_json()
     rec.update(key=spec.key, condition=spec.condition, controller=spec.controller,
                start_index=spec.start_index, start_mm=list(spec.start_mm), seed=list(spec.seed),
                backend=spec.backend, method=spec.method, scene=scene.name, paper_filter=spec.paper_filter)
+    if recording_error is not None:
+        rec["recording_error"] = recording_error
     return rec
 
 
@@ -294,7 +301,8 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
               n_particles: int = 2500, executor_spec=None, progress: bool = True,
               controllers=CONTROLLER_ORDER, paper_filter: bool = False, rrd_dir=None,
               first_rrd=None, rrd_connect: str | None = None, rig: str | None = None) -> dict:
-    """Run a table's trials and write its files; returns {'rows', 'paths', 'trials', 'failures'}.
+    """Run a table's trials and write its files; returns {'rows', 'paths', 'trials', 'failures',
+    'recording_errors'} (recordings that could not be completed, one line each).
 
     ``executor_spec``: an :class:`estimator.executors.ExecutorSpec` (local processes or a
     Dask cluster); default ``workers`` local processes. Recordings: every trial into
@@ -367,12 +375,20 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     wanted_keys = {s.key for s in all_specs}
     specs = {s.key: s for s in all_specs if s.key not in log.done}
     bar = _bar(len(specs), "trials", progress)
+    recording_errors: list[str] = []
+
+    def keep(key, record):
+        error = record.pop("recording_error", None)     # not part of the trial's result
+        if error is not None:
+            recording_errors.append(f"{key}: {error}")
+        log.write(key, record)
+
     with log:
-        run_keyed(run_trial, specs, executor_spec=ex_spec, on_result=log.write, on_failure=log.fail,
+        run_keyed(run_trial, specs, executor_spec=ex_spec, on_result=keep, on_failure=log.fail,
                   on_progress=bar.update)
     if inline:
         from estimator.recorder import wait_for_recordings
-        wait_for_recordings()      # every file complete before the tables (failures went to stderr)
+        recording_errors += wait_for_recordings()   # every file complete before the tables
     bar.close()
     failures = log.failures
     recs = [t for t in log.records() if t["key"] in wanted_keys]  # a resume with fewer starts: only these
@@ -393,7 +409,8 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     paths["images"] = plot_images(imgs, out / "images.png")
     paths["summary"] = plot_summary(recs, out / "summary.png", controllers=controllers)
     log.release()
-    return {"rows": rows, "paths": paths, "trials": recs, "failures": failures}
+    return {"rows": rows, "paths": paths, "trials": recs, "failures": failures,
+            "recording_errors": recording_errors}
 
 
 def _record_image_job(job) -> str:

@@ -123,6 +123,7 @@ class GrblClient:
         self.wco_mm: tuple[float, ...] | None = None
         self.messages: list[str] = []          # push messages ([MSG:...] etc.), newest last
         self.needs_position = True             # after a reset, the position must be re-read first
+        self.max_rates_mm_per_min: tuple = (None, None)   # $110, $111 once settings() has read them
         self._modal_set = False
 
     # --- connection ----------------------------------------------------------
@@ -255,8 +256,11 @@ class GrblClient:
                 got.append(msg)
 
     def settings(self) -> dict[int, float]:
-        """The ``$$`` settings, number -> value."""
-        return {m.number: m.value for m in self.command("$$") if isinstance(m, gp.Setting)}
+        """The ``$$`` settings, number -> value. The max rates ($110, $111) are kept: a move's
+        time-out allows for GRBL moving slower than the feed asked for."""
+        s = {m.number: m.value for m in self.command("$$") if isinstance(m, gp.Setting)}
+        self.max_rates_mm_per_min = (s.get(110), s.get(111))
+        return s
 
     def status(self) -> gp.Status:
         """Ask ``?`` and return the report; re-send after ``status_timeout_s``, a bounded number of times."""
@@ -333,12 +337,13 @@ class GrblClient:
                 raise GrblAlarm(None, port=self.url, command=line,
                                 detail="; home ($H) or unlock ($X) before moving")
             start = self.last_status.machine_mm(self.wco_mm) if self.last_status else None
-            dist = math.hypot(x_mm - start[0], y_mm - start[1]) if start else 1000.0
+            expected_s = (gp.travel_time_s(start, (x_mm, y_mm), feed_mm_per_min, *self.max_rates_mm_per_min)
+                          if start else 60.0 * 1000.0 / feed_mm_per_min)
             if not self._modal_set:
                 self.command("G21 G90")
                 self._modal_set = True
             self.command(line)
-            self._wait_motion_end(line, timeout_s=60.0 * dist / feed_mm_per_min * 1.5 + self.move_margin_s)
+            self._wait_motion_end(line, timeout_s=expected_s * 1.5 + self.move_margin_s)
             reached = self.position_mm()
             for _ in range(3):    # a report made before the dwell's ok may come in after it: ask again
                 if self.last_status.state != "Run":

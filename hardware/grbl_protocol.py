@@ -8,6 +8,7 @@ arbitrary bytes). The meaning tables are GRBL 1.1's own, from its
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 
@@ -77,6 +78,22 @@ STATUS_QUERY = b"?"
 FEED_HOLD = b"!"
 CYCLE_START = b"~"
 SOFT_RESET = b"\x18"
+
+
+def travel_time_s(start_mm, target_mm, feed_mm_per_min: float, max_rate_x: float | None = None,
+                  max_rate_y: float | None = None) -> float:
+    """How long GRBL takes for a straight XY move at ``feed_mm_per_min``: it slows the whole
+    move until no axis exceeds its max rate ($110, $111, mm/min; None: no cap). Acceleration
+    is left out, so a real move takes a little longer."""
+    dx, dy = abs(float(target_mm[0]) - float(start_mm[0])), abs(float(target_mm[1]) - float(start_mm[1]))
+    length = math.hypot(dx, dy)
+    if length == 0.0:
+        return 0.0
+    speed = feed_mm_per_min                                   # mm/min along the path
+    for d, rate in ((dx, max_rate_x), (dy, max_rate_y)):
+        if d > 0 and rate is not None and rate > 0:
+            speed = min(speed, rate * length / d)
+    return 60.0 * length / speed
 
 
 def error_meaning(code: int) -> str:

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hardware.config import MachineFrame
-from hardware.grbl_protocol import FEED_HOLD, CYCLE_START, SOFT_RESET, STATUS_QUERY
+from hardware.grbl_protocol import FEED_HOLD, CYCLE_START, SOFT_RESET, STATUS_QUERY, travel_time_s
 
 DEFAULT_SETTINGS: dict[int, float] = {
     0: 10, 1: 25, 2: 0, 3: 0, 4: 0, 5: 0, 6: 0, 10: 1, 11: 0.010, 12: 0.002, 13: 0, 20: 1, 21: 0, 22: 1,
@@ -98,6 +98,8 @@ class GrblSim:
         self.moving = False
         self._stale_run = 0                  # reports still to say Run (quirk run_reports_after_dwell)
         self._motion_done = threading.Condition(self._lock)
+        self._paused = False           # a move stopped by a feed hold, waiting for a cycle start
+        self._held_at = 0.0            # since when
         self._move_from = self._move_to = None
         self._move_t0 = self._move_dur = 0.0
         self.feed = 0.0
@@ -134,7 +136,8 @@ class GrblSim:
         """(3,) machine position now [mm] (linear interpolation while a move runs)."""
         with self._lock:
             if self.moving and self._move_from is not None:
-                f = min(1.0, (time.monotonic() - self._move_t0) / max(self._move_dur, 1e-9))
+                now = self._held_at if self._paused else time.monotonic()
+                f = min(1.0, (now - self._move_t0) / max(self._move_dur, 1e-9))
                 xy = self._move_from + f * (self._move_to - self._move_from)
             else:
                 xy = self.frame.to_machine_mm(self.backend.position())
@@ -191,7 +194,7 @@ class GrblSim:
                 self._stale_run -= 1
                 state = "Run"
             if state == "Hold":
-                state = "Hold:1" if self.moving else "Hold:0"
+                state = "Hold:1" if self.moving and not self._paused else "Hold:0"
             m = self.mpos_mm()
             self._reports += 1
             if int(self.settings[10]) & 1:
@@ -340,17 +343,28 @@ class GrblSim:
                                                       feed_mm_per_min, gen), daemon=True).start()
 
     def _travel_s(self, start_mm, target_mm, feed_mm_per_min: float) -> float:
-        """How long GRBL takes for the move at ``feed_mm_per_min``, each axis capped at its max
-        rate ($110, $111; acceleration left out)."""
-        d = np.abs(np.asarray(target_mm, float) - np.asarray(start_mm, float))
-        length = float(np.hypot(*d))
-        if length == 0.0:
-            return 0.0
-        speed = feed_mm_per_min / 60.0                           # mm/s along the path
-        for axis, key in ((0, 110), (1, 111)):
-            if d[axis] > 0:
-                speed = min(speed, self.settings[key] / 60.0 * length / d[axis])
-        return length / speed
+        """How long the move takes at ``feed_mm_per_min``, capped at $110 / $111."""
+        return travel_time_s(start_mm, target_mm, feed_mm_per_min, self.settings[110], self.settings[111])
+
+    def _wait_out_move(self, gen: int) -> None:
+        """Until the move's duration is over, in short slices: a reset ends it at once, and a
+        feed hold stops it where it is (the reported position stands still, ``Hold:0``) until
+        a cycle start resumes it."""
+        with self._lock:
+            while gen == self._gen:
+                if self.hold:
+                    if not self._paused:
+                        self._paused, self._held_at = True, time.monotonic()
+                    self._motion_done.wait(0.01)
+                    continue
+                if self._paused:                 # resumed: the time held does not count
+                    self._move_t0 += time.monotonic() - self._held_at
+                    self._paused = False
+                left = self._move_t0 + self._move_dur - time.monotonic()
+                if left <= 0:
+                    break
+                self._motion_done.wait(min(left, 0.01))
+            self._paused = False
 
     def _run_move(self, start_mm, target_mm, feed, gen) -> None:
         q = self.quirks
@@ -380,9 +394,8 @@ class GrblSim:
             except Exception as exc:   # the world failed (a twin that did not settle): stop as at a limit
                 self._out(f"[MSG:backend fault: {str(exc)[:80]}]")
                 alarm = 1
-        rest = self._move_dur - (time.monotonic() - t0)
-        if rest > 0 and alarm is None:
-            time.sleep(rest)
+        if alarm is None:
+            self._wait_out_move(gen)
         if alarm is not None:
             self._critical_alarm(alarm)
         with self._lock:

@@ -160,13 +160,14 @@ class RigBackend(BackendBookkeeping):
 
 def feed_warnings(config, settings: dict[int, float]) -> list[str]:
     """The config's feed rate against the controller's per-axis max rates ($110, $111): GRBL
-    silently moves no faster than those, so a higher ``feed_mm_per_min`` only misleads."""
+    silently slows a move until no axis exceeds its rate, so a higher ``feed_mm_per_min`` misleads."""
     out = []
     for axis, key in (("x", 110), ("y", 111)):
         rate = settings.get(key)
         if rate is not None and config.feed_mm_per_min > rate:
             out.append(f"{config.source}: [gantry] feed_mm_per_min = {config.feed_mm_per_min:g} exceeds the "
-                       f"controller's {axis} max rate ${key}={rate:g} mm/min; GRBL moves no faster than that")
+                       f"controller's {axis} max rate ${key}={rate:g} mm/min; GRBL slows any move whose {axis} "
+                       f"part would go faster than that")
     return out
 
 

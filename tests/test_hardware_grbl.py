@@ -319,3 +319,60 @@ def test_moves_reach_their_targets_whatever_the_quirks(rig_factory, idle, drops,
         reached = client.move_to(x, y, feed_mm_per_min=6000)
         assert reached == pytest.approx((x, y), abs=0.6e-3)   # GRBL rounds the target to 0.001 mm
         assert sim.backend.xy == pytest.approx(FRAME.to_tank_m([round(x, 3), round(y, 3)]), abs=1e-9)
+
+
+def test_a_move_slowed_by_the_max_rates_is_waited_for(rig_factory):
+    # feed 6000 mm/min asked, but $110 = $111 = 1200 mm/min: GRBL takes 30 mm in 1.5 s. The
+    # client's time-out must allow for that (it allowed 1.5 x the feed's 0.3 s + margin).
+    sim, dev, client = rig_factory(quirks=GrblQuirks(realtime=True), settings={110: 1200.0, 111: 1200.0},
+                                   move_margin_s=0.3)
+    client.connect()
+    assert client.settings()[110] == 1200.0
+    client.move_to(-190.0, -150.0, feed_mm_per_min=6000)
+    t0 = time.monotonic()
+    assert client.move_to(-160.0, -150.0, feed_mm_per_min=6000) == pytest.approx((-160.0, -150.0), abs=1e-3)
+    assert time.monotonic() - t0 >= 1.5 - 0.05          # the simulated controller did take its time
+
+
+def test_travel_time_caps_each_axis_at_its_max_rate():
+    assert gp.travel_time_s((0, 0), (30, 40), 6000.0) == pytest.approx(0.5)             # 50 mm at 100 mm/s
+    assert gp.travel_time_s((0, 0), (30, 40), 6000.0, 5000.0, 5000.0) == pytest.approx(0.5)  # no axis over
+    assert gp.travel_time_s((0, 0), (30, 40), 9000.0, 5000.0, 5000.0) == pytest.approx(40 / (5000 / 60))
+    assert gp.travel_time_s((5, 5), (5, 5), 100.0, 1.0, 1.0) == 0.0
+
+
+def test_a_feed_hold_stops_a_realtime_move_where_it_is_and_a_reset_ends_it():
+    sim = GrblSim(Carriage(), FRAME, quirks=GrblQuirks(realtime=True), homed=True)
+    sim.attach(lambda data: None)
+
+    def state_and_x():
+        report = gp.parse_line(sim.status_report().encode())
+        return (report.state, report.substate), report.machine_mm(None)[0]
+
+    def wait_for(pred, timeout=5.0):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if pred():
+                return True
+            time.sleep(0.01)
+        return False
+
+    sim.receive(b"G53 G1 X-190 Y-150 F600\n")                   # 10 mm at 10 mm/s: a second
+    assert wait_for(lambda: state_and_x()[0][0] == "Run")
+    time.sleep(0.3)
+    sim.receive(gp.FEED_HOLD)
+    assert wait_for(lambda: state_and_x()[0] == ("Hold", 0))    # stopped, ready to resume
+    held_at = state_and_x()[1]
+    time.sleep(0.3)
+    assert state_and_x()[1] == pytest.approx(held_at, abs=1e-9) and -200.0 < held_at < -190.0
+    sim.receive(gp.CYCLE_START)                                  # resumes: the rest of the second
+    assert wait_for(lambda: state_and_x()[0][0] == "Run")
+    assert wait_for(lambda: state_and_x()[0][0] == "Idle", timeout=3.0)
+    assert state_and_x()[1] == pytest.approx(-190.0, abs=1e-3)
+
+    sim.receive(b"G53 G1 X-170 Y-150 F60\n")                    # 20 mm at 1 mm/s: 20 s
+    assert wait_for(lambda: state_and_x()[0][0] == "Run")
+    t0 = time.monotonic()
+    sim.receive(gp.SOFT_RESET)                                   # ends it now, in Alarm (position lost)
+    assert wait_for(lambda: not sim.moving, timeout=2.0) and time.monotonic() - t0 < 2.0
+    assert state_and_x()[0][0] == "Alarm"

@@ -54,31 +54,31 @@ def test_close_with_wait_finishes_at_once(tmp_path):
 
 def test_wait_returns_with_the_file_complete_without_waiting_for_the_thread_sweep(tmp_path, monkeypatch):
     import threading
+
+    from rerun import bindings
     sweeping, release = threading.Event(), threading.Event()
 
-    def slow_sweep(self):                   # stands in for rerun's orphan sweep, held until released
+    def slow_sweep():                       # rerun's orphan sweep, held until released
         sweeping.set()
         release.wait(60)
 
-    monkeypatch.setattr(trec._Releaser, "_sweep", slow_sweep)
+    monkeypatch.setattr(bindings, "flush_and_cleanup_orphaned_recordings", slow_sweep)
     scene = make_scene(sphere("target", x=5, y=5, material="delrin"))
     path = tmp_path / "nosweep.rrd"
     rec = RerunRecorder(open_recording(rrd=path), scene=scene, owns_stream=True, live=False,
                         finish_in_background=True)
     _log_three_steps(rec, scene)
+    errors, done = [], threading.Event()
+    waiting = threading.Thread(target=lambda: errors.extend(wait_for_recordings() or ["none"]))
+    waiter = threading.Thread(target=lambda: (trec.release_closed_recordings(wait=True), done.set()))
     try:
         rec.close()                         # asks for a sweep, which the background thread does
-        errors = []
-        waiting = threading.Thread(target=lambda: errors.extend(wait_for_recordings() or ["none"]))
-        waiting.start()
+        assert sweeping.wait(10), "the sweep asked for was never done"
+        waiting.start()                     # the sweep is under way (and holds rerun's lock)
         waiting.join(10)
         assert not waiting.is_alive(), "wait_for_recordings() waited for the thread sweep"
         assert errors == ["none"]
         assert sorted(read_rrd(path).steps(rs.VOLTS)) == [1, 2, 3]     # complete, footer and all
-        assert sweeping.wait(10), "the sweep asked for was never done"
-        assert not release.is_set()
-        done = threading.Event()
-        waiter = threading.Thread(target=lambda: (trec.release_closed_recordings(wait=True), done.set()))
         waiter.start()
         assert not done.wait(0.3), "release_closed_recordings(wait=True) did not wait for the sweep"
     finally:

@@ -38,6 +38,8 @@ def _drain(storage, tmp_path, name, recorder=None):
 def test_a_live_recorder_delivers_rows_within_its_delay(tmp_path):
     """Rows reach the stream at most max_delay_s after they are logged: sent by the next
     call once due, or by the idle timer while the run waits (a gantry move)."""
+    from twin.recorder import release_closed_recordings
+    release_closed_recordings(wait=True)      # no housekeeping left by earlier tests runs into the timing
     scene = make_scene(sphere("target", material="delrin"))
     stream = rr.RecordingStream("electrolocation")
     storage = stream.memory_recording()
@@ -185,22 +187,46 @@ def test_connect_streams_a_whole_localisation_to_a_running_server(tmp_path):
     assert len(read_blueprint(saved, complete=False)) > 10          # the default layout came along
 
 
-def test_a_viewer_that_cannot_be_reached_is_reported_and_the_file_beside_it_completed(tmp_path, capsys):
-    """--connect to a port nobody listens on: the run is not stopped, the --rrd file is
-    complete, and the failure is reported (stderr, and wait_for_recordings, so that the
-    command exits non-zero) rather than lost."""
-    from twin.recorder import open_recording, wait_for_recordings
+def _free_port() -> int:
     with socket.socket() as s:                   # a free port: nothing listens there
         s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    path = tmp_path / "beside.rrd"
-    rec = RerunRecorder(open_recording(rrd=path, connect=f"rerun+http://127.0.0.1:{port}/proxy"),
-                        owns_stream=True, live=True)
-    for step in (1, 2):
-        rec.set_time(step, 0.1 * step)
-        rec.belief(np.full((5, 2), 0.01 * step), np.zeros(2), np.eye(2) * 1e-4, 0.01)
-    rec.close(wait=True, timeout_s=0.5)
-    errors = wait_for_recordings()
-    assert len(errors) == 1 and "the viewer did not get the whole recording" in errors[0], errors
+        return s.getsockname()[1]
+
+
+def test_a_viewer_that_cannot_be_reached_is_reported_and_the_trials_and_files_kept(tmp_path, capsys):
+    """table1 --connect to a port nobody listens on: the trials run and are counted, the
+    recording file is complete, and the failure is returned (so that the command exits 1)
+    and said on stderr, not lost."""
+    from estimator.experiments import run_table
+    res = run_table(("large-delrin-fresh",), tmp_path / "t", trials=1, backend="model", progress=False,
+                    n_particles=300, controllers=("min-variance",),
+                    rrd_connect=f"rerun+http://127.0.0.1:{_free_port()}/proxy")
+    assert len(res["trials"]) == 1 and not res["failures"]
+    assert len(res["recording_errors"]) == 1, res["recording_errors"]
+    assert "the viewer did not get the whole recording" in res["recording_errors"][0]
     assert "the viewer did not get the whole recording" in capsys.readouterr().err
-    assert sorted(read_rrd(path).steps(rs.PARTICLES)) == [1, 2]
+    assert len(read_rrd(tmp_path / "t" / "recordings" / "large-delrin-fresh.rrd").steps(rs.PARTICLES)) >= 2
+
+
+def test_a_recording_finished_at_once_raises_what_went_wrong():
+    from twin.recorder import _RELEASER, RecordingError
+
+    def disk_full():
+        raise OSError(28, "No space left on device")
+
+    with pytest.raises(RecordingError, match="a recording could not be finished: .*No space left"):
+        _RELEASER.finish_now(disk_full)
+
+
+@pytest.mark.slow
+def test_a_worker_trial_keeps_its_result_when_its_viewer_cannot_be_reached(tmp_path):
+    """A trial whose recording is finished in the trial (worker processes do) reports the
+    failure in its record instead of failing."""
+    from estimator.executors import ExecutorSpec
+    from estimator.experiments import run_table
+    res = run_table(("large-delrin-fresh",), tmp_path / "t", trials=1, backend="model", progress=False,
+                    n_particles=300, controllers=("min-variance",), executor_spec=ExecutorSpec(inline=False),
+                    rrd_connect=f"rerun+http://127.0.0.1:{_free_port()}/proxy")
+    assert len(res["trials"]) == 1 and not res["failures"]
+    assert len(res["recording_errors"]) == 1 and "viewer did not get" in res["recording_errors"][0]
+    assert "recording_error" not in res["trials"][0]

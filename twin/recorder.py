@@ -386,8 +386,9 @@ class RerunRecorder:
         stream's file is complete and its viewer served; else this is done in the
         background (:func:`wait_for_recordings`). Rows are always converted and handed
         to the stream here. A viewer that cannot be reached, or a file that cannot be
-        finished, costs one line on stderr, not a traceback, and is among what
-        :func:`wait_for_recordings` returns next (so the command exits non-zero).
+        finished: in the background, one line on stderr, not a traceback, and among what
+        :func:`wait_for_recordings` returns next (so the command exits non-zero); with
+        ``wait``, RecordingError (the stream is disconnected all the same).
         """
         if self._closed:
             return
@@ -505,7 +506,12 @@ def _finish_stream(rec: rr.RecordingStream, live: bool, timeout_s: float, keep=(
         _LIVE_STREAMS.discard(rec)
     if undelivered is not None:
         raise RecordingError(f"the viewer did not get the whole recording ({undelivered}); "
-                             f"an --rrd file written beside it is complete")
+                             f"a file written beside it, if any, is complete")
+
+
+def _failure_text(exc: Exception) -> str:
+    """One line for a recording that went wrong at its end."""
+    return str(exc) if isinstance(exc, RecordingError) else f"a recording could not be finished: {exc}"
 
 
 class _Releaser:
@@ -550,6 +556,7 @@ class _Releaser:
         self._due = threading.Event()
         self._thread: threading.Thread | None = None
         self._failed = False
+        self._no_more_sweeps = False         # set at exit
         self.errors: list[str] = []          # recordings that failed to finish, until taken
 
     def submit(self, streams=(), *, jobs=(), sweep: bool = False) -> None:
@@ -598,16 +605,23 @@ class _Releaser:
         if sweep:
             self._sweep()
 
-    def finish_now(self, job) -> None:
-        """Run one finishing job on this thread, its failure reported as for background jobs."""
-        self._finish(job)
+    @staticmethod
+    def finish_now(job) -> None:
+        """Run one finishing job on this thread; its failure is raised as RecordingError."""
+        try:
+            with _RERUN_LOCK:
+                job()
+        except RecordingError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - said as a recording error, for the caller to report
+            raise RecordingError(_failure_text(exc)) from exc
 
     def _finish(self, job) -> None:
         try:
             with _RERUN_LOCK:
                 job()
         except Exception as exc:  # noqa: BLE001 - one recording's failure must not stop the rest
-            error = f"a recording could not be finished: {exc}"
+            error = _failure_text(exc)
             with contextlib.suppress(ValueError, OSError):   # stderr may be closed at exit
                 print(f"electrolocate: {error}", file=sys.stderr)
             with self._lock:
@@ -622,11 +636,9 @@ class _Releaser:
             self._report(exc)
 
     def _sweep(self) -> None:
-        if self._failed:
-            return
         try:
             with self._sweeping, _RERUN_LOCK:    # no stream half made meanwhile: the check holds
-                if not self._sweep_is_safe():
+                if self._failed or self._no_more_sweeps or not self._sweep_is_safe():
                     return
                 from rerun import bindings
 
@@ -635,6 +647,12 @@ class _Releaser:
                     sweep_orphans()
         except Exception as exc:  # noqa: BLE001 - housekeeping must never take a run down
             self._report(exc)
+
+    def stop_sweeping(self) -> None:
+        """No sweep from now on; returns once a sweep under way has ended (at exit, before
+        rerun's own shutdown, which frees what is left)."""
+        with self._sweeping:
+            self._no_more_sweeps = True
 
     def take_errors(self) -> list[str]:
         with self._lock:
@@ -690,15 +708,18 @@ def wait_for_recordings() -> list[str]:
     call, one message per recording that failed to finish (also printed on stderr when it
     happened); an empty list when all went well. Freeing the closed streams' threads is
     left to the background thread (:func:`release_closed_recordings` with ``wait=True``
-    waits for that too); the process does it before it exits."""
+    waits for that too)."""
     _RELEASER.run(sweep=False)
     return _RELEASER.take_errors()
 
 
 def _wait_at_exit() -> None:
-    # registered after rerun's own exit handler (rerun is imported first), so it runs before it
+    # registered after rerun's own exit handler (rerun is imported first), so it runs before it:
+    # every file complete; no more sweeps (the threads go with the process; rerun's shutdown
+    # frees what it holds), and none running when rerun's shutdown starts
     with contextlib.suppress(Exception):
-        _RELEASER.run(sweep=True)
+        _RELEASER.run(sweep=False)
+        _RELEASER.stop_sweeping()
 
 
 atexit.register(_wait_at_exit)
