@@ -20,6 +20,7 @@ import argparse
 import functools
 import json
 import os
+import sys
 import zlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -140,14 +141,18 @@ def run_trial(spec: TrialSpec) -> dict:
                        truth_xy_m=scene.truth_xy_m, record_truth=spec.backend != "rig", scene=scene,
                        recorder=recorder)
     finally:
-        backend.close()
-        recording_error = None
-        if recorder is not None:
-            from twin.recorder import RecordingError
-            try:
-                recorder.close()          # a worker finishes its file here; in-process, in the background
-            except RecordingError as exc:  # the trial stands; the table run reports the recording
-                recording_error = str(exc)
+        recording_error, failing = None, sys.exc_info()[1]   # failing: the trial's own error, if any
+        try:
+            backend.close()
+        finally:
+            if recorder is not None:
+                from twin.recorder import RecordingError
+                try:
+                    recorder.close()       # a worker finishes its file here; in-process, in the background
+                except RecordingError as exc:  # the trial stands; the table run reports the recording
+                    recording_error = str(exc)
+                    if failing is not None:    # the trial failed too: say it here, or it is lost
+                        print(f"electrolocate: {spec.key}: {exc}", file=sys.stderr)
     rec = res.to_json()
     rec.update(key=spec.key, condition=spec.condition, controller=spec.controller,
                start_index=spec.start_index, start_mm=list(spec.start_mm), seed=list(spec.seed),
@@ -376,6 +381,10 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     specs = {s.key: s for s in all_specs if s.key not in log.done}
     bar = _bar(len(specs), "trials", progress)
     recording_errors: list[str] = []
+    if inline and "twin.recorder" in sys.modules:    # a failure left from before this run is not this run's
+        from estimator.recorder import wait_for_recordings
+        for old in wait_for_recordings():
+            print(f"electrolocate: (an earlier recording) {old}", file=sys.stderr)
 
     def keep(key, record):
         error = record.pop("recording_error", None)     # not part of the trial's result

@@ -249,11 +249,24 @@ class GrblClient:
                                    port=self.url, command=line)
             msg = self._parse(raw, line)
             if isinstance(msg, gp.Ok):
+                self._note_setting(line)
                 return got
             if isinstance(msg, gp.Error):
                 raise GrblCommandError(msg.code, port=self.url, command=line)
             if not isinstance(msg, gp.Blank):
                 got.append(msg)
+
+    def _note_setting(self, line: str) -> None:
+        """A max rate set with ``$110=...`` / ``$111=...`` (and accepted) replaces the one kept."""
+        key, sep, value = line.strip().partition("=")
+        if sep and key in ("$110", "$111"):
+            try:
+                rate = float(value)
+            except ValueError:
+                return
+            rates = list(self.max_rates_mm_per_min)
+            rates[key == "$111"] = rate
+            self.max_rates_mm_per_min = tuple(rates)
 
     def settings(self) -> dict[int, float]:
         """The ``$$`` settings, number -> value. The max rates ($110, $111) are kept: a move's
@@ -337,8 +350,9 @@ class GrblClient:
                 raise GrblAlarm(None, port=self.url, command=line,
                                 detail="; home ($H) or unlock ($X) before moving")
             start = self.last_status.machine_mm(self.wco_mm) if self.last_status else None
+            slowest = min([feed_mm_per_min] + [r for r in self.max_rates_mm_per_min if r])
             expected_s = (gp.travel_time_s(start, (x_mm, y_mm), feed_mm_per_min, *self.max_rates_mm_per_min)
-                          if start else 60.0 * 1000.0 / feed_mm_per_min)
+                          if start else 60.0 * 1000.0 / slowest)      # position unknown: 1 m at worst
             if not self._modal_set:
                 self.command("G21 G90")
                 self._modal_set = True

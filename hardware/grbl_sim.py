@@ -176,8 +176,8 @@ class GrblSim:
             with self._lock:      # written before any later change of state (a move's end, a dwell's ok)
                 self._out(self.status_report())
         elif c == FEED_HOLD:
-            with self._lock:
-                if self.moving or self.state == "Run":
+            with self._lock:                     # (ignored in Alarm, as by GRBL)
+                if (self.moving or self.state == "Run") and self.state != "Alarm":
                     self.hold = True
                     self.state = "Hold"
         elif c == CYCLE_START:
@@ -347,9 +347,9 @@ class GrblSim:
         return travel_time_s(start_mm, target_mm, feed_mm_per_min, self.settings[110], self.settings[111])
 
     def _wait_out_move(self, gen: int) -> None:
-        """Until the move's duration is over, in short slices: a reset ends it at once, and a
-        feed hold stops it where it is (the reported position stands still, ``Hold:0``) until
-        a cycle start resumes it."""
+        """Until the move's duration is over, in short slices: a reset ends it at once, the
+        carriage where it had got to, and a feed hold stops it where it is (the reported
+        position stands still, ``Hold:0``) until a cycle start resumes it."""
         with self._lock:
             while gen == self._gen:
                 if self.hold:
@@ -364,7 +364,16 @@ class GrblSim:
                 if left <= 0:
                     break
                 self._motion_done.wait(min(left, 0.01))
+            stopped = None
+            if gen != self._gen:                 # reset mid-move: the carriage stops where it is
+                stopped = self.mpos_mm()[:2]     # (at the hold's point if it was held)
+                self._move_from = self._move_to = stopped
             self._paused = False
+        if stopped is not None:                  # the world goes there too (it went to the target)
+            try:
+                self.backend.move_to(self.frame.to_tank_m(stopped))
+            except Exception:  # noqa: BLE001 - best effort; the controller is in Alarm anyway
+                pass
 
     def _run_move(self, start_mm, target_mm, feed, gen) -> None:
         q = self.quirks

@@ -215,6 +215,9 @@ def test_soft_limit_alarm_blocks_until_reset_then_position_is_reread(rig_factory
     assert exc.value.code == 2 and "Soft limit alarm" in str(exc.value) and dev.path in str(exc.value)
     assert "re-read" in str(exc.value)
     assert gp.SOFT_RESET in sim.log.realtime[1:]
+    end = time.monotonic() + 2.0          # the reset byte is logged as it arrives, then carried out
+    while sim.blocked and time.monotonic() < end:
+        time.sleep(0.01)
     assert sim.state == "Alarm" and not sim.blocked
     # Locked: no move until the user unlocks, and nothing is sent for it.
     n = len(sim.log.lines)
@@ -328,6 +331,8 @@ def test_a_move_slowed_by_the_max_rates_is_waited_for(rig_factory):
                                    move_margin_s=0.3)
     client.connect()
     assert client.settings()[110] == 1200.0
+    client.command("$111=1200")                          # a rate set later is kept as well
+    assert client.max_rates_mm_per_min == (1200.0, 1200.0)
     client.move_to(-190.0, -150.0, feed_mm_per_min=6000)
     t0 = time.monotonic()
     assert client.move_to(-160.0, -150.0, feed_mm_per_min=6000) == pytest.approx((-160.0, -150.0), abs=1e-3)
@@ -357,7 +362,7 @@ def test_a_feed_hold_stops_a_realtime_move_where_it_is_and_a_reset_ends_it():
             time.sleep(0.01)
         return False
 
-    sim.receive(b"G53 G1 X-190 Y-150 F600\n")                   # 10 mm at 10 mm/s: a second
+    sim.receive(b"G53 G1 X-190 Y-150 F200\n")                   # 10 mm at 3.3 mm/s: 3 s
     assert wait_for(lambda: state_and_x()[0][0] == "Run")
     time.sleep(0.3)
     sim.receive(gp.FEED_HOLD)
@@ -365,14 +370,33 @@ def test_a_feed_hold_stops_a_realtime_move_where_it_is_and_a_reset_ends_it():
     held_at = state_and_x()[1]
     time.sleep(0.3)
     assert state_and_x()[1] == pytest.approx(held_at, abs=1e-9) and -200.0 < held_at < -190.0
-    sim.receive(gp.CYCLE_START)                                  # resumes: the rest of the second
+    sim.receive(gp.CYCLE_START)                                  # resumes: the rest of the move
     assert wait_for(lambda: state_and_x()[0][0] == "Run")
-    assert wait_for(lambda: state_and_x()[0][0] == "Idle", timeout=3.0)
+    assert wait_for(lambda: state_and_x()[0][0] == "Idle", timeout=6.0)
     assert state_and_x()[1] == pytest.approx(-190.0, abs=1e-3)
 
     sim.receive(b"G53 G1 X-170 Y-150 F60\n")                    # 20 mm at 1 mm/s: 20 s
     assert wait_for(lambda: state_and_x()[0][0] == "Run")
+    time.sleep(0.2)
+    sim.receive(gp.FEED_HOLD)                                    # held, then reset (what abort() does)
+    assert wait_for(lambda: state_and_x()[0] == ("Hold", 0))
+    held_at = state_and_x()[1]
     t0 = time.monotonic()
-    sim.receive(gp.SOFT_RESET)                                   # ends it now, in Alarm (position lost)
+    sim.receive(gp.SOFT_RESET)                                   # ends it now, where it was held
     assert wait_for(lambda: not sim.moving, timeout=2.0) and time.monotonic() - t0 < 2.0
-    assert state_and_x()[0][0] == "Alarm"
+    assert -190.0 < held_at < -170.0
+    assert state_and_x()[1] == pytest.approx(held_at, abs=1e-3)  # not at the target
+    assert state_and_x()[0][0] == "Idle"                          # a reset in a hold raises no alarm
+    sim.receive(gp.FEED_HOLD)
+    assert state_and_x()[0][0] == "Idle"                          # nothing to hold
+
+    start = state_and_x()[1]
+    sim.receive(b"G53 G1 X-150 Y-150 F60\n")                    # and a reset while it runs
+    assert wait_for(lambda: state_and_x()[0][0] == "Run")
+    time.sleep(0.2)
+    sim.receive(gp.SOFT_RESET)
+    assert wait_for(lambda: not sim.moving, timeout=2.0)
+    assert state_and_x()[0][0] == "Alarm"                         # position lost: GRBL's ALARM:3
+    assert start < state_and_x()[1] < start + 1.0                # about 0.2 mm along, not at -150
+    sim.receive(gp.FEED_HOLD)
+    assert state_and_x()[0][0] == "Alarm"                         # a hold is ignored in Alarm

@@ -83,7 +83,8 @@ def test_wait_returns_with_the_file_complete_without_waiting_for_the_thread_swee
         assert not done.wait(0.3), "release_closed_recordings(wait=True) did not wait for the sweep"
     finally:
         release.set()
-    waiter.join(10)
+    if waiter.is_alive() or done.is_set():
+        waiter.join(10)
     assert done.is_set()
 
 
@@ -147,7 +148,8 @@ def test_a_table_run_in_this_process_leaves_every_trial_file_complete(tmp_path, 
     monkeypatch.setattr(trec, "wait_for_recordings", wait)
     run_table(["small-steel-fresh"], out, trials=2, backend="model", progress=False, n_particles=300,
               workers=1, rrd_dir=rrd_dir)
-    assert waited == [4], "run_table did not wait for the trials' recordings once they were all closed"
+    # once before the trials (what an earlier run left is not this run's), once after them all
+    assert waited == [0, 4], "run_table did not wait for the trials' recordings once they were all closed"
     trials = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
     assert len(trials) == 4
     for t in trials:             # read at once: run_table must have waited for the background finishing

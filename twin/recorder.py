@@ -328,7 +328,7 @@ class RerunRecorder:
         self.geometry_paths: list[str] = []
         self._log_styles()
         if owns_stream:       # a caller that forgets close() still gets a complete file at exit
-            self._close_at_exit = functools.partial(self.close, wait=True)
+            self._close_at_exit = functools.partial(_close_reporting, self)
             atexit.register(self._close_at_exit)
         else:                 # and rows still held go to the caller's stream (held weakly)
             atexit.register(_send_held_rows, weakref.ref(self._emit))
@@ -403,14 +403,29 @@ class RerunRecorder:
         if self.finish_in_background if wait is None else not wait:
             _RELEASER.submit(jobs=[job], sweep=True)
             return
-        _RELEASER.finish_now(job)
-        release_closed_recordings()    # frees earlier closed recordings, in the background
+        try:
+            _RELEASER.finish_now(job)
+        finally:
+            release_closed_recordings()    # frees this and earlier closed recordings, in the background
 
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:                    # the block's own error goes on; the recording's is reported
+            _close_reporting(self, wait=None)
+
+
+def _close_reporting(recorder: "RerunRecorder", *, wait: bool | None = True) -> None:
+    """``recorder.close(wait=wait)``, a RecordingError said in one line on stderr and kept for
+    :func:`wait_for_recordings` instead of raised (at exit, or while another error is on its
+    way out)."""
+    try:
+        recorder.close(wait=wait)
+    except RecordingError as exc:
+        _RELEASER.report(str(exc))
 
 
 # ------------------------------------------------------------------- opening streams
@@ -621,11 +636,14 @@ class _Releaser:
             with _RERUN_LOCK:
                 job()
         except Exception as exc:  # noqa: BLE001 - one recording's failure must not stop the rest
-            error = _failure_text(exc)
-            with contextlib.suppress(ValueError, OSError):   # stderr may be closed at exit
-                print(f"electrolocate: {error}", file=sys.stderr)
-            with self._lock:
-                self.errors.append(error)
+            self.report(_failure_text(exc))
+
+    def report(self, error: str) -> None:
+        """One recording's failure: a line on stderr, and kept for :func:`wait_for_recordings`."""
+        with contextlib.suppress(ValueError, OSError):   # stderr may be closed at exit
+            print(f"electrolocate: {error}", file=sys.stderr)
+        with self._lock:
+            self.errors.append(error)
 
     def _disconnect(self, streams) -> None:
         try:
@@ -717,9 +735,11 @@ def _wait_at_exit() -> None:
     # registered after rerun's own exit handler (rerun is imported first), so it runs before it:
     # every file complete; no more sweeps (the threads go with the process; rerun's shutdown
     # frees what it holds), and none running when rerun's shutdown starts
-    with contextlib.suppress(Exception):
-        _RELEASER.run(sweep=False)
+    try:
         _RELEASER.stop_sweeping()
+        _RELEASER.run(sweep=False)
+    except Exception:  # noqa: BLE001 - nothing may be raised at exit
+        pass
 
 
 atexit.register(_wait_at_exit)
