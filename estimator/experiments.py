@@ -122,7 +122,7 @@ def run_trial(spec: TrialSpec) -> dict:
     _, backend_rng, rng = streams(np.random.SeedSequence(list(spec.seed)))
     start = np.array(spec.start_mm) * 1e-3
     backend = build_backend(spec.backend, scene, backend_rng, start_xy_m=start, rig=spec.rig)
-    recorder = None
+    recorder, failing = None, None
     try:
         # opened after the backend: the last trial's recording, finished in the background,
         # is meanwhile done (opening a stream waits for that, see twin.recorder._RERUN_LOCK)
@@ -140,10 +140,16 @@ def run_trial(spec: TrialSpec) -> dict:
                        rng, config=LoopConfig(n_particles=spec.n_particles, paper_filter=spec.paper_filter),
                        truth_xy_m=scene.truth_xy_m, record_truth=spec.backend != "rig", scene=scene,
                        recorder=recorder)
+    except BaseException as exc:
+        failing = exc                      # the trial's own error (it goes on up)
+        raise
     finally:
-        recording_error, failing = None, sys.exc_info()[1]   # failing: the trial's own error, if any
+        recording_error = None
         try:
             backend.close()
+        except BaseException as exc:
+            failing = failing or exc
+            raise
         finally:
             if recorder is not None:
                 from twin.recorder import RecordingError
@@ -381,10 +387,10 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     specs = {s.key: s for s in all_specs if s.key not in log.done}
     bar = _bar(len(specs), "trials", progress)
     recording_errors: list[str] = []
-    if inline and "twin.recorder" in sys.modules:    # a failure left from before this run is not this run's
+    earlier: list[str] = []
+    if inline and "twin.recorder" in sys.modules:    # failures left from before this run are not its own:
         from estimator.recorder import wait_for_recordings
-        for old in wait_for_recordings():
-            print(f"electrolocate: (an earlier recording) {old}", file=sys.stderr)
+        earlier = wait_for_recordings()              # set aside, put back at the end for their caller
 
     def keep(key, record):
         error = record.pop("recording_error", None)     # not part of the trial's result
@@ -398,6 +404,9 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     if inline:
         from estimator.recorder import wait_for_recordings
         recording_errors += wait_for_recordings()   # every file complete before the tables
+        if earlier:
+            from twin.recorder import return_errors
+            return_errors(earlier)
     bar.close()
     failures = log.failures
     recs = [t for t in log.records() if t["key"] in wanted_keys]  # a resume with fewer starts: only these

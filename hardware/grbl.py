@@ -257,9 +257,16 @@ class GrblClient:
                 got.append(msg)
 
     def _note_setting(self, line: str) -> None:
-        """A max rate set with ``$110=...`` / ``$111=...`` (and accepted) replaces the one kept."""
-        key, sep, value = line.strip().partition("=")
-        if sep and key in ("$110", "$111"):
+        """A max rate set with ``$110=...`` / ``$111=...`` (and accepted) replaces the one kept;
+        after ``$RST=...`` (settings restored to defaults) they are read again."""
+        key, sep, value = (part.strip() for part in line.partition("="))
+        if sep and key.upper() == "$RST":
+            self.max_rates_mm_per_min = (None, None)
+            try:
+                self.settings()
+            except RigError:
+                pass                       # not known: a move's time-out is then the feed's
+        elif sep and key in ("$110", "$111"):
             try:
                 rate = float(value)
             except ValueError:

@@ -99,6 +99,7 @@ class GrblSim:
         self._stale_run = 0                  # reports still to say Run (quirk run_reports_after_dwell)
         self._motion_done = threading.Condition(self._lock)
         self._paused = False           # a move stopped by a feed hold, waiting for a cycle start
+        self._stopping = False         # a move ended by a reset, its thread not yet done
         self._held_at = 0.0            # since when
         self._move_from = self._move_to = None
         self._move_t0 = self._move_dur = 0.0
@@ -176,8 +177,8 @@ class GrblSim:
             with self._lock:      # written before any later change of state (a move's end, a dwell's ok)
                 self._out(self.status_report())
         elif c == FEED_HOLD:
-            with self._lock:                     # (ignored in Alarm, as by GRBL)
-                if (self.moving or self.state == "Run") and self.state != "Alarm":
+            with self._lock:                     # (ignored in Alarm, as by GRBL, and by a reset move)
+                if (self.moving or self.state == "Run") and self.state != "Alarm" and not self._stopping:
                     self.hold = True
                     self.state = "Hold"
         elif c == CYCLE_START:
@@ -203,7 +204,8 @@ class GrblSim:
             else:
                 pos = "WPos:" + ",".join(f"{v - o:.3f}" for v, o in zip(m, self.wco_mm))
                 wco = ("|WCO:" + ",".join(f"{v:.3f}" for v in self.wco_mm)) if self._reports % 10 == 1 else ""
-            return f"<{state}|{pos}|Bf:15,128|FS:{self.feed if self.moving else 0:.0f},0{wco}>"
+            feed = self.feed if self.moving and not self._stopping else 0
+            return f"<{state}|{pos}|Bf:15,128|FS:{feed:.0f},0{wco}>"
 
     def _reset(self) -> None:
         with self._lock:
@@ -214,7 +216,9 @@ class GrblSim:
                     self._lines.get_nowait()
                 except queue.Empty:
                     break
-            alarm3 = self.moving and not self.hold
+            alarm3 = self.moving and not self.hold and not self._stopping
+            if self.moving:
+                self._stopping = True        # the move thread is stopping it (see _wait_out_move)
             self.blocked = False
             self.hold = False
             self._modal_feed = None
@@ -272,6 +276,9 @@ class GrblSim:
             self._wait_idle()
             with self._lock:
                 self.state = "Idle"
+            return "ok"
+        if line in ("$RST=$", "$RST=*"):    # settings back to the firmware's defaults
+            self.settings = dict(DEFAULT_SETTINGS)
             return "ok"
         m = re.fullmatch(r"\$(\d+)=(-?\d*\.?\d+)", line)
         if m:
@@ -372,8 +379,8 @@ class GrblSim:
         if stopped is not None:                  # the world goes there too (it went to the target)
             try:
                 self.backend.move_to(self.frame.to_tank_m(stopped))
-            except Exception:  # noqa: BLE001 - best effort; the controller is in Alarm anyway
-                pass
+            except Exception as exc:  # noqa: BLE001 - said, as a failed move is
+                self._out(f"[MSG:backend fault: {str(exc)[:80]}]")
 
     def _run_move(self, start_mm, target_mm, feed, gen) -> None:
         q = self.quirks
@@ -381,7 +388,7 @@ class GrblSim:
             time.sleep(q.idle_before_motion_s)   # state still Idle: the planner has not started
         with self._lock:
             if gen != self._gen:
-                self.moving = False
+                self.moving = self._stopping = False
                 self._motion_done.notify_all()
                 return
             if not self.hold:
@@ -408,7 +415,7 @@ class GrblSim:
         if alarm is not None:
             self._critical_alarm(alarm)
         with self._lock:
-            self.moving = False
+            self.moving = self._stopping = False
             self._move_from = None
             if self.state == "Run":
                 self.state = "Idle"

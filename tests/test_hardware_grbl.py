@@ -331,8 +331,12 @@ def test_a_move_slowed_by_the_max_rates_is_waited_for(rig_factory):
                                    move_margin_s=0.3)
     client.connect()
     assert client.settings()[110] == 1200.0
-    client.command("$111=1200")                          # a rate set later is kept as well
+    client.command("$111 = 1200")                        # a rate set later is kept as well
     assert client.max_rates_mm_per_min == (1200.0, 1200.0)
+    client.command("$RST=$")                             # defaults back: read again
+    assert client.max_rates_mm_per_min == (5000.0, 5000.0)
+    client.command("$110=1200")
+    client.command("$111=1200")
     client.move_to(-190.0, -150.0, feed_mm_per_min=6000)
     t0 = time.monotonic()
     assert client.move_to(-160.0, -150.0, feed_mm_per_min=6000) == pytest.approx((-160.0, -150.0), abs=1e-3)
@@ -400,3 +404,37 @@ def test_a_feed_hold_stops_a_realtime_move_where_it_is_and_a_reset_ends_it():
     assert start < state_and_x()[1] < start + 1.0                # about 0.2 mm along, not at -150
     sim.receive(gp.FEED_HOLD)
     assert state_and_x()[0][0] == "Alarm"                         # a hold is ignored in Alarm
+
+
+def test_a_move_being_stopped_by_a_reset_takes_no_hold_and_raises_no_alarm():
+    # The carriage is taken back to where a reset stopped it; while that takes time (a twin
+    # settling), a feed hold or a second reset must not act on the move that is ending.
+    class SlowCarriage(Carriage):
+        def move_to(self, xy):
+            time.sleep(0.4)
+            return super().move_to(xy)
+
+    sim = GrblSim(SlowCarriage(), FRAME, quirks=GrblQuirks(realtime=True), homed=True)
+    sim.attach(lambda data: None)
+    sim.receive(b"G53 G1 X-180 Y-150 F60\n")
+    deadline = time.monotonic() + 5
+    while not (sim.moving and sim.state == "Run") and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.6)                                  # past the world's own 0.4 s move to the target
+    sim.receive(gp.FEED_HOLD)
+    while "Hold:0" not in sim.status_report() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    sim.receive(gp.SOFT_RESET)                       # clean: in a hold; the move-back now runs
+    time.sleep(0.05)
+    assert sim.moving                                # still taking the carriage back
+    sim.receive(gp.FEED_HOLD)
+    sim.receive(gp.SOFT_RESET)                       # abort() then a wake: a second reset
+    assert sim.state == "Idle" and not sim.hold, sim.status_report()
+    assert "FS:0," in sim.status_report()
+    while sim.moving and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert sim.state == "Idle" and not sim.hold
+    sim.receive(b"G53 G1 X-199 Y-150 F6000\n")       # and it moves again
+    while sim.state != "Run" and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert sim.state == "Run"

@@ -83,8 +83,7 @@ def test_wait_returns_with_the_file_complete_without_waiting_for_the_thread_swee
         assert not done.wait(0.3), "release_closed_recordings(wait=True) did not wait for the sweep"
     finally:
         release.set()
-    if waiter.is_alive() or done.is_set():
-        waiter.join(10)
+    waiter.join(10)
     assert done.is_set()
 
 
@@ -167,3 +166,17 @@ def test_a_command_that_fails_after_opening_its_recording_still_completes_it(tmp
     assert not list(trec._LIVE_STREAMS), "the command left its recording open"
     r = read_rrd(path)                                       # complete: it has its footer
     assert r.n_blueprints == 1 and rs.VOLTS in r.static       # the blueprint and the styles, no rows
+
+
+def test_a_table_run_neither_counts_nor_loses_an_earlier_recordings_failure(tmp_path, capsys):
+    from estimator.experiments import run_table
+
+    def broken():
+        raise RuntimeError("an earlier recording's disk on fire")
+
+    trec._RELEASER.submit(jobs=[broken])           # a failure before the table run, not yet collected
+    res = run_table(["small-steel-fresh"], tmp_path / "t", trials=1, backend="model", progress=False,
+                    n_particles=300, controllers=("min-variance",))
+    assert res["recording_errors"] == [] and len(res["trials"]) == 1
+    assert wait_for_recordings() == ["a recording could not be finished: an earlier recording's disk on fire"]
+    assert wait_for_recordings() == []

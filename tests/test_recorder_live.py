@@ -38,8 +38,19 @@ def _drain(storage, tmp_path, name, recorder=None):
 def test_a_live_recorder_delivers_rows_within_its_delay(tmp_path):
     """Rows reach the stream at most max_delay_s after they are logged: sent by the next
     call once due, or by the idle timer while the run waits (a gantry move)."""
+    import gc
+
     from twin.recorder import release_closed_recordings
     release_closed_recordings(wait=True)      # no housekeeping left by earlier tests runs into the timing
+    gc.collect()                              # nor a full collection of the whole suite's heap
+    gc.disable()
+    try:
+        _check_live_delivery(tmp_path)
+    finally:
+        gc.enable()
+
+
+def _check_live_delivery(tmp_path):
     scene = make_scene(sphere("target", material="delrin"))
     stream = rr.RecordingStream("electrolocation")
     storage = stream.memory_recording()

@@ -395,18 +395,27 @@ class RerunRecorder:
         self._closed = True
         if self._owns:
             atexit.unregister(self._close_at_exit)
-        self._emit.finish()
+        unsent = None
+        try:
+            self._emit.finish()
+        except Exception as exc:  # noqa: BLE001 - the stream is finished all the same, then this is said
+            unsent = RecordingError(f"rows logged to the recording could not be sent: {exc}")
         if not self._owns:
             _deliver(self.rec, timeout_s)
-            return
-        job = functools.partial(_finish_stream, self.rec, self._emit.live, timeout_s, self._emit.take_sent())
-        if self.finish_in_background if wait is None else not wait:
+        elif self.finish_in_background if wait is None else not wait:
+            job = functools.partial(_finish_stream, self.rec, self._emit.live, timeout_s, self._emit.take_sent())
             _RELEASER.submit(jobs=[job], sweep=True)
+            if unsent is not None:
+                _RELEASER.report(str(unsent))
             return
-        try:
-            _RELEASER.finish_now(job)
-        finally:
-            release_closed_recordings()    # frees this and earlier closed recordings, in the background
+        else:
+            job = functools.partial(_finish_stream, self.rec, self._emit.live, timeout_s, self._emit.take_sent())
+            try:
+                _RELEASER.finish_now(job)
+            finally:
+                release_closed_recordings()    # frees this and earlier closed recordings, in the background
+        if unsent is not None:
+            raise unsent
 
     def __enter__(self):
         return self
@@ -718,6 +727,13 @@ def release_closed_recordings(*, wait: bool = False) -> None:
         _RELEASER.run(sweep=True)
     else:
         _RELEASER.submit(sweep=True)
+
+
+def return_errors(errors) -> None:
+    """Put back failures taken with :func:`wait_for_recordings` on someone else's behalf, for
+    that caller's next call to return (``run_table`` takes those of earlier recordings)."""
+    with _RELEASER._lock:
+        _RELEASER.errors[:0] = list(errors)
 
 
 def wait_for_recordings() -> list[str]:
