@@ -109,6 +109,21 @@ def _image(spec: str, scene, backend_name: str, rng, *, quiet=False, rig=None):
     return img
 
 
+def _check_start(start, scene, rig_path=None) -> None:
+    """--start inside the scene's workspace (and a rig's), before any image survey or move."""
+    from estimator.backend import WorkspaceError
+    boxes = [(f"the workspace of scene {scene.name!r}", scene.workspace)]
+    if rig_path:
+        from hardware.config import load_rig_config
+        cfg = load_rig_config(rig_path)
+        boxes.append((f"the [workspace] of {cfg.source}", cfg.limits))
+    for what, ws in boxes:
+        if not bool(ws.contains(list(map(float, start)))):
+            raise WorkspaceError(f"--start {start[0] * 1e3:g},{start[1] * 1e3:g}: the carriage start is outside "
+                                 f"{what}, x [{ws.x_min_m * 1e3:g}, {ws.x_max_m * 1e3:g}] mm, "
+                                 f"y [{ws.y_min_m * 1e3:g}, {ws.y_max_m * 1e3:g}] mm; nothing was moved")
+
+
 def run_locate(args, scene, *, history=None):
     from estimator.controllers import make_controller
     from estimator.experiments import build_backend, streams
@@ -121,13 +136,8 @@ def run_locate(args, scene, *, history=None):
     image_rng, backend_rng, rng = streams(args.seed)
     rig = getattr(args, "rig", None)
     start = args.start if getattr(args, "start", None) is not None else scene.start_box.sample(rng, 1)[0]
-    if getattr(args, "start", None) is not None and not bool(scene.workspace.contains(list(map(float, start)))):
-        from estimator.backend import WorkspaceError
-        ws = scene.workspace
-        raise WorkspaceError(f"--start {start[0] * 1e3:g},{start[1] * 1e3:g}: the carriage start is outside the "
-                             f"workspace x [{ws.x_min_m * 1e3:g}, {ws.x_max_m * 1e3:g}] mm, "
-                             f"y [{ws.y_min_m * 1e3:g}, {ws.y_max_m * 1e3:g}] mm of scene {scene.name!r}; "
-                             f"nothing was moved")
+    if getattr(args, "start", None) is not None:
+        _check_start(start, scene, rig if args.backend == "rig" else None)
     image = _image(args.image, scene, args.backend, image_rng, quiet=getattr(args, "json", False), rig=rig)
     from estimator.recorder import TeeRecorder
     rec = TeeRecorder(history, _recorder(args, scene))

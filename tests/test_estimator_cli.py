@@ -97,6 +97,22 @@ def test_bad_input_gives_one_line_not_a_traceback(tmp_path, argv, needle, code):
     assert len(p.stderr.strip().splitlines()) == 1
 
 
+def test_a_start_outside_the_rigs_workspace_is_refused_before_anything_connects(tmp_path):
+    # the rig's [workspace] (tank x in [-60, 0] mm here) is narrower than the scene's: a start in
+    # the scene's but not the rig's is refused at once, naming the file, before any survey or port
+    import subprocess
+    import sys
+    from pathlib import Path
+    example = Path(__file__).resolve().parents[1] / "hardware" / "rig.example.toml"
+    rig = tmp_path / "narrow.toml"
+    rig.write_text(example.read_text().replace("x_mm = [-270.0, -150.0]", "x_mm = [-270.0, -210.0]"))
+    p = subprocess.run([sys.executable, "-m", "estimator.cli", "locate", "large-delrin-fresh", "--backend", "rig",
+                        "--rig", str(rig), "--start", "30,0", "--image", "record"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2, p.stderr
+    assert "--start 30,0" in p.stderr and str(rig) in p.stderr and "[workspace]" in p.stderr, p.stderr
+
+
 def test_two_runs_cannot_share_an_output_folder(tmp_path):
     from estimator.experiments import TableError, TrialLog
     first = TrialLog(tmp_path, resume=False)
