@@ -134,7 +134,10 @@ def table_specs(backend_name: str, n_particles: int, starts: int, rrd_dir: Path 
     ``table1 --workers 1`` makes them, each recorded to ``rrd_dir`` (``--rrd-dir``) or not."""
     from estimator.experiments import TABLE1_CONDITIONS, table_trial_specs
     from twin.recorder import trial_rrd_path
-    images = {c: ("", _IMAGES.setdefault(c, ElectricImage.from_model(load_scene(c)))) for c in TABLE1_CONDITIONS}
+    for c in TABLE1_CONDITIONS:
+        if c not in _IMAGES:
+            _IMAGES[c] = ElectricImage.from_model(load_scene(c))
+    images = {c: ("", _IMAGES[c]) for c in TABLE1_CONDITIONS}
     return table_trial_specs(TABLE1_CONDITIONS, starts, seed, ("random-walk", "min-variance"), backend=backend_name,
                              images=images, n_particles=n_particles, rrd_background=True,
                              rrd_for=None if rrd_dir is None else

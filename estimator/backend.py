@@ -79,12 +79,16 @@ class Backend(Protocol):
 
 
 class BackendBookkeeping:
-    """What every backend keeps the same way: its limits and the time it spent moving and
-    measuring. A backend sets ``_limits`` and adds to ``_move_s`` and ``_measure_s``."""
+    """What every backend keeps the same way: its limits, the time it spent moving and
+    measuring, and whether its world is simulated. A backend sets ``_limits`` and adds to
+    ``_move_s`` and ``_measure_s``."""
 
     _limits: Box
     _move_s: float = 0.0
     _measure_s: float = 0.0
+    # The world is simulated, so a scene's truth is a fact of it (recorded as truth/target); a
+    # real rig sets this False: there the truth is only the placement its scene file states.
+    simulated: bool = True
 
     @property
     def limits(self) -> Box:

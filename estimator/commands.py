@@ -151,8 +151,7 @@ def run_locate(args, scene, *, history=None):
         try:
             res = localise(backend, image, scene.prior_box,
                            make_controller(args.controller, method=getattr(args, "method", "fast")), rng,
-                           config=cfg, truth_xy_m=scene.truth_xy_m, record_truth=args.backend != "rig",
-                           recorder=rec, scene=scene)
+                           config=cfg, truth_xy_m=scene.truth_xy_m, recorder=rec, scene=scene)
         except LocaliseAborted as exc:  # keep what was done: the caller reports it and exits non-zero
             res = exc.partial
     finally:

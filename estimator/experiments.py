@@ -138,8 +138,7 @@ def run_trial(spec: TrialSpec) -> dict:
         backend.move_to(start)       # a no-op where the backend honours the start; timing is by difference
         res = localise(backend, image, scene.prior_box, make_controller(spec.controller, method=spec.method),
                        rng, config=LoopConfig(n_particles=spec.n_particles, paper_filter=spec.paper_filter),
-                       truth_xy_m=scene.truth_xy_m, record_truth=spec.backend != "rig", scene=scene,
-                       recorder=recorder)
+                       truth_xy_m=scene.truth_xy_m, scene=scene, recorder=recorder)
     except BaseException as exc:
         failing = exc                      # the trial's own error (it goes on up)
         raise
@@ -386,11 +385,10 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     wanted_keys = {s.key for s in all_specs}
     specs = {s.key: s for s in all_specs if s.key not in log.done}
     bar = _bar(len(specs), "trials", progress)
+    from estimator.recorder import wait_for_recordings
     recording_errors: list[str] = []
-    earlier: list[str] = []
-    if inline and "twin.recorder" in sys.modules:    # failures left from before this run are not its own:
-        from estimator.recorder import wait_for_recordings
-        earlier = wait_for_recordings()              # set aside, put back at the end for their caller
+    # failures left from before this run are not its own: set aside, put back at the end for their caller
+    earlier = wait_for_recordings() if inline else []
 
     def keep(key, record):
         error = record.pop("recording_error", None)     # not part of the trial's result
@@ -402,7 +400,6 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
         run_keyed(run_trial, specs, executor_spec=ex_spec, on_result=keep, on_failure=log.fail,
                   on_progress=bar.update)
     if inline:
-        from estimator.recorder import wait_for_recordings
         recording_errors += wait_for_recordings()   # every file complete before the tables
         if earlier:
             from twin.recorder import return_errors

@@ -97,8 +97,7 @@ class LocaliseAborted(RuntimeError):
 
 
 def localise(backend, image, prior, controller, rng: np.random.Generator, *,
-             config: LoopConfig = LoopConfig(), truth_xy_m=None, record_truth: bool = True, recorder=None,
-             scene=None) -> TrialResult:
+             config: LoopConfig = LoopConfig(), truth_xy_m=None, recorder=None, scene=None) -> TrialResult:
     """Run the sense-move loop from wherever the backend's carriage is.
 
     Args:
@@ -107,9 +106,8 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
         prior: twin.scene.Box, where the particles start (``scene.prior_box``).
         controller: RandomWalk or MinVariance (estimator.controllers).
         rng: the one generator for particles, options and the random walk.
-        truth_xy_m: (2,) truth for the error, if known.
-        record_truth: also hand the truth to the recorder (``truth/target``). Off on a real rig,
-            where the truth is only the placement the scene file states, not a simulated fact.
+        truth_xy_m: (2,) truth for the error, if known; handed to the recorder too
+            (``truth/target``) unless the backend is not ``simulated`` (a real rig).
         recorder: estimator.recorder.Recorder; default records nothing.
     """
     from estimator.backend import BackendError
@@ -123,7 +121,7 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
     if scene is not None:
         rec.scene(scene, backend)
     rec.image(image)
-    if truth_xy_m is not None and record_truth:
+    if truth_xy_m is not None and getattr(backend, "simulated", True):
         rec.truth(np.asarray(truth_xy_m, float))
     here = np.asarray(backend.position(), float)
     rec.carriage(here, backend)

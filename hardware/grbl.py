@@ -357,9 +357,10 @@ class GrblClient:
                 raise GrblAlarm(None, port=self.url, command=line,
                                 detail="; home ($H) or unlock ($X) before moving")
             start = self.last_status.machine_mm(self.wco_mm) if self.last_status else None
-            slowest = min([feed_mm_per_min] + [r for r in self.max_rates_mm_per_min if r])
-            expected_s = (gp.travel_time_s(start, (x_mm, y_mm), feed_mm_per_min, *self.max_rates_mm_per_min)
-                          if start else 60.0 * 1000.0 / slowest)      # position unknown: 1 m at worst
+            if start:
+                expected_s = gp.travel_time_s(start, (x_mm, y_mm), feed_mm_per_min, *self.max_rates_mm_per_min)
+            else:                                                     # position unknown: 1 m at worst
+                expected_s = 60.0 * 1000.0 / min([feed_mm_per_min] + [r for r in self.max_rates_mm_per_min if r])
             if not self._modal_set:
                 self.command("G21 G90")
                 self._modal_set = True

@@ -397,7 +397,6 @@ class GrblSim:
             self._move_t0 = time.monotonic()
             self._move_dur = max(q.min_move_s, self._travel_s(start_mm, target_mm, feed) if q.realtime else 0.0,
                                  1e-3)
-        t0 = time.monotonic()
         alarm = None
         if q.alarm_mid_move is not None:
             alarm, q.alarm_mid_move = q.alarm_mid_move, None
@@ -412,7 +411,7 @@ class GrblSim:
                 alarm = 1
         if alarm is None:
             self._wait_out_move(gen)
-        if alarm is not None:
+        else:
             self._critical_alarm(alarm)
         with self._lock:
             self.moving = self._stopping = False

@@ -44,6 +44,8 @@ class RigBackend(BackendBookkeeping):
         connect: open and prepare both devices now (wake, check versions, home or check lock).
     """
 
+    simulated = False            # a real world (or the virtual rig, which stands in for one): no truth known
+
     def __init__(self, config: RigConfig, *, scene: Scene | None = None, limits: Box | None = None,
                  connect: bool = True):
         self.config = config

@@ -198,12 +198,6 @@ def test_connect_streams_a_whole_localisation_to_a_running_server(tmp_path):
     assert len(read_blueprint(saved, complete=False)) > 10          # the default layout came along
 
 
-def _free_port() -> int:
-    with socket.socket() as s:                   # a free port: nothing listens there
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_a_viewer_that_cannot_be_reached_is_reported_and_the_trials_and_files_kept(tmp_path, capsys):
     """table1 --connect to a port nobody listens on: the trials run and are counted, the
     recording file is complete, and the failure is returned (so that the command exits 1)

@@ -402,14 +402,13 @@ class RerunRecorder:
             unsent = RecordingError(f"rows logged to the recording could not be sent: {exc}")
         if not self._owns:
             _deliver(self.rec, timeout_s)
-        elif self.finish_in_background if wait is None else not wait:
-            job = functools.partial(_finish_stream, self.rec, self._emit.live, timeout_s, self._emit.take_sent())
-            _RELEASER.submit(jobs=[job], sweep=True)
-            if unsent is not None:
-                _RELEASER.report(str(unsent))
-            return
         else:
             job = functools.partial(_finish_stream, self.rec, self._emit.live, timeout_s, self._emit.take_sent())
+            if self.finish_in_background if wait is None else not wait:
+                _RELEASER.submit(jobs=[job], sweep=True)
+                if unsent is not None:
+                    _RELEASER.report(str(unsent))
+                return
             try:
                 _RELEASER.finish_now(job)
             finally:
@@ -642,10 +641,9 @@ class _Releaser:
 
     def _finish(self, job) -> None:
         try:
-            with _RERUN_LOCK:
-                job()
-        except Exception as exc:  # noqa: BLE001 - one recording's failure must not stop the rest
-            self.report(_failure_text(exc))
+            self.finish_now(job)
+        except RecordingError as exc:       # one recording's failure must not stop the rest
+            self.report(str(exc))
 
     def report(self, error: str) -> None:
         """One recording's failure: a line on stderr, and kept for :func:`wait_for_recordings`."""
