@@ -21,13 +21,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from reference_minvar import reference_decision  # noqa: E402
 
-from estimator.controllers import MinVariance  # noqa: E402
-from estimator.image import ElectricImage  # noqa: E402
-from estimator.loop import LoopConfig, localise  # noqa: E402
-from estimator.particles import ParticleFilter  # noqa: E402
-from estimator.recorder import HistoryRecorder  # noqa: E402
-from twin.model_backend import ModelBackend  # noqa: E402
-from twin.scene import load_scene  # noqa: E402
+from electrolocation.estimator.controllers import MinVariance  # noqa: E402
+from electrolocation.twin.images import model_image
+from electrolocation.estimator.loop import LoopConfig, localise  # noqa: E402
+from electrolocation.estimator.particles import ParticleFilter  # noqa: E402
+from electrolocation.estimator.recorder import HistoryRecorder  # noqa: E402
+from electrolocation.twin.model_backend import ModelBackend  # noqa: E402
+from electrolocation.models.scene import load_scene  # noqa: E402
 
 
 def recorded_states(scenes, n_states, m, max_steps=12):
@@ -39,7 +39,7 @@ def recorded_states(scenes, n_states, m, max_steps=12):
             scene = load_scene(name)
             s += 1
             rng = np.random.default_rng(s)
-            im = ElectricImage.from_model(scene, n_readings=10, rng=rng, off_grid="baseline")
+            im = model_image(scene, n_readings=10, rng=rng, off_grid="baseline")
             b = ModelBackend(scene, rng, start_xy_m=scene.start_box.sample(rng, 1)[0])
             h = HistoryRecorder()
             localise(b, im, scene.prior_box, MinVariance("fast"), rng, recorder=h,
@@ -82,7 +82,7 @@ def main():
     t_fast, d_fast = timed(lambda: MinVariance("fast").choose(pf, options, None), max(a.repeats, 20))
     print(f"one decision, M = {m}, 16 options, all particles voting (median):")
     print(f"  reference (bench/reference_minvar.py): {t_ref * 1e3:9.1f} ms   choice {i_ref}")
-    print(f"  exact  (estimator.controllers):        {t_exact * 1e3:9.1f} ms   choice {d_exact.index}   "
+    print(f"  exact  (electrolocation.estimator.controllers):        {t_exact * 1e3:9.1f} ms   choice {d_exact.index}   "
           f"{t_ref / t_exact:6.1f}x faster than the reference")
     print(f"  fast   (default):                      {t_fast * 1e3:9.1f} ms   choice {d_fast.index}   "
           f"{t_ref / t_fast:6.1f}x faster than the reference, {t_exact / t_fast:.1f}x than exact")

@@ -16,8 +16,8 @@ import time
 
 import numpy as np
 
-from twin.field import FieldModel, contrast_cylinder
-from twin.scene import load_scene
+from electrolocation.twin.field import FieldModel, contrast_cylinder
+from electrolocation.models.scene import load_scene
 
 
 def reference_signal(fm: FieldModel, xy_m: np.ndarray) -> np.ndarray:

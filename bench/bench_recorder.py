@@ -52,15 +52,15 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from estimator.cli import make_backend  # noqa: E402
-from estimator.controllers import make_controller  # noqa: E402
-from estimator.image import ElectricImage  # noqa: E402
-from estimator.loop import LoopConfig, localise  # noqa: E402
-from estimator.recorder import NullRecorder  # noqa: E402
-from twin.recorder import (RerunRecorder, open_recording, release_closed_recordings,  # noqa: E402
+from electrolocation.lab.cli import make_backend  # noqa: E402
+from electrolocation.estimator.controllers import make_controller  # noqa: E402
+from electrolocation.twin.images import model_image
+from electrolocation.estimator.loop import LoopConfig, localise  # noqa: E402
+from electrolocation.estimator.recorder import NullRecorder  # noqa: E402
+from electrolocation.lab.recording import (RerunRecorder, open_recording, release_closed_recordings,  # noqa: E402
                            wait_for_recordings)
-from twin.rerun_scene import default_blueprint  # noqa: E402
-from twin.scene import load_scene  # noqa: E402
+from electrolocation.lab.rerun_scene import default_blueprint  # noqa: E402
+from electrolocation.models.scene import load_scene  # noqa: E402
 
 START_XY_M = np.array([0.030, -0.025])
 
@@ -132,11 +132,11 @@ def sequence_run(scene, image, backend_name: str, n_particles: int, recorder_fac
 def table_specs(backend_name: str, n_particles: int, starts: int, rrd_dir: Path | None, *, seed: int = 0):
     """The trials of Table I (its 8 conditions, ``starts`` starts each, both controllers), as
     ``table1 --workers 1`` makes them, each recorded to ``rrd_dir`` (``--rrd-dir``) or not."""
-    from estimator.experiments import TABLE1_CONDITIONS, table_trial_specs
-    from twin.recorder import trial_rrd_path
+    from electrolocation.lab.experiments import TABLE1_CONDITIONS, table_trial_specs
+    from electrolocation.lab.recording import trial_rrd_path
     for c in TABLE1_CONDITIONS:
         if c not in _IMAGES:
-            _IMAGES[c] = ElectricImage.from_model(load_scene(c))
+            _IMAGES[c] = model_image(load_scene(c))
     images = {c: ("", _IMAGES[c]) for c in TABLE1_CONDITIONS}
     return table_trial_specs(TABLE1_CONDITIONS, starts, seed, ("random-walk", "min-variance"), backend=backend_name,
                              images=images, n_particles=n_particles, rrd_background=True,
@@ -150,7 +150,7 @@ _IMAGES: dict = {}
 def table_run(specs) -> tuple[dict, list]:
     """Wall s per controller (each trial from its start until its recorder is closed; the last
     recording's finishing counted too), and the step counts."""
-    from estimator.experiments import run_trial
+    from electrolocation.lab.experiments import run_trial
     by: dict = {}
     steps = []
     for spec in specs:
@@ -188,12 +188,12 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     start = np.array([float(v) for v in a.start.split(",")]) * 1e-3
     scene = load_scene(a.scene)
-    image = ElectricImage.from_model(scene)
+    image = model_image(scene)
     tmp = Path(tempfile.mkdtemp(prefix="bench_rrd_"))
     counter = iter(range(10**6))
     blueprint = default_blueprint(scene)
 
-    def batched():          # as `--rrd FILE` makes it (twin.recorder.recorder_from_args)
+    def batched():          # as `--rrd FILE` makes it (electrolocation.lab.recording.recorder_from_args)
         return RerunRecorder(open_recording(rrd=tmp / f"run{next(counter)}.rrd", blueprint=blueprint), scene=scene,
                              owns_stream=True, live=False, finish_in_background=True)
 

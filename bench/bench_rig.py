@@ -16,10 +16,10 @@ import time
 
 import numpy as np
 
-from hardware.rig import RigBackend
-from hardware.virtual import VirtualRig
-from twin.model_backend import ModelBackend
-from twin.scene import load_scene
+from electrolocation.hardware.rig import RigBackend
+from electrolocation.hardware.virtual import VirtualRig
+from electrolocation.twin.model_backend import ModelBackend
+from electrolocation.models.scene import load_scene
 
 
 def steps(backend, n: int, rng: np.random.Generator) -> float:

@@ -18,9 +18,9 @@ import statistics
 import tempfile
 import time
 
-from estimator.executors import ExecutorSpec
-from estimator.sweep import run_sweep
-from estimator.sweep_spec import parse_sweep
+from electrolocation.lab.executors import ExecutorSpec
+from electrolocation.lab.sweep import run_sweep
+from electrolocation.lab.sweep_spec import parse_sweep
 
 SWEEP = """
 [sweep]

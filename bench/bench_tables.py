@@ -29,7 +29,7 @@ def main():
     total = 0.0
     for table in ("table1", "table2"):
         t = time.perf_counter()
-        r = subprocess.run([sys.executable, "-m", "estimator.cli", table, "--backend", a.backend,
+        r = subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", table, "--backend", a.backend,
                             "--workers", str(a.workers), "--trials", str(a.trials), "--out", str(out / table),
                             "--no-progress"], capture_output=True, text=True)
         dt = time.perf_counter() - t

@@ -5,7 +5,7 @@
 A cycle is what the estimator's loop does at each step: a 10 mm move (settled to
 0.1 mm and 1 mm/s) and 10 readings (each a 70 ms measurement window). Figures are
 medians over ``--runs`` runs, all measured in this one process: the six-cylinder
-scene and a generated 200-object scene (``twin.mjcf.crowded_scene``), plus the
+scene and a generated 200-object scene (``electrolocation.twin.mjcf.crowded_scene``), plus the
 same cycle on the ModelBackend (no dynamics) as the reference. Targets (issue 3):
 >= 200x real time (six cylinders), >= 50x (200 objects).
 """
@@ -18,10 +18,10 @@ import time
 
 import numpy as np
 
-from twin.backend import TwinBackend
-from twin.mjcf import crowded_scene
-from twin.model_backend import ModelBackend
-from twin.scene import load_scene
+from electrolocation.twin.backend import TwinBackend
+from electrolocation.twin.mjcf import crowded_scene
+from electrolocation.twin.model_backend import ModelBackend
+from electrolocation.models.scene import load_scene
 
 
 def cycle_ratio(backend, cycles: int) -> tuple[float, float]:

@@ -1,6 +1,6 @@
 """Reference: a straightforward numpy implementation of one min-variance decision (paper IV).
 
-Written from the paper's text, independently of estimator.controllers: for
+Written from the paper's text, independently of electrolocation.estimator.controllers: for
 every voter particle and every option, simulate the expected observation,
 reweight the cloud with the Gaussian likelihood (censored at the rails), take
 the spatial variance (trace of the weighted covariance, np.cov) and vote.

@@ -1,8 +1,8 @@
 """The one interface between the estimator and the world.
 
-The twin (``twin.backend.TwinBackend``), the field-model backend
-(``twin.model_backend.ModelBackend``) and the physical rig
-(``hardware.rig.RigBackend``) all satisfy :class:`Backend`; the estimator never
+The twin (``electrolocation.twin.backend.TwinBackend``), the field-model backend
+(``electrolocation.twin.model_backend.ModelBackend``) and the physical rig
+(``electrolocation.hardware.rig.RigBackend``) all satisfy :class:`Backend`; the estimator never
 asks which one it has. Positions are the carriage centre in the tank frame [m].
 """
 
@@ -13,7 +13,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from twin.scene import Box
+from electrolocation.models.scene import Box
 
 
 class WorkspaceError(ValueError):

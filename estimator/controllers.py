@@ -10,7 +10,7 @@ by default) assumes the truth is at its own position p_j. For option k it
 takes the expected observation z_jk = ave(p_j - c_k) and reweights the cloud
 with it: w_i = N(z_jk; ave(p_i - c_k), var(p_i - c_k)), or, when z_jk is at a
 rail, the censored weight Phi((ave_i - rail)/sd_i) (the same saturation
-policy as the real update, estimator.particles). Its cost for option k is the
+policy as the real update, electrolocation.estimator.particles). Its cost for option k is the
 spatial variance the reweighted cloud would have, trace(P_jk); it votes for
 the option of least cost, and the option with most votes wins (ties: lowest
 index, so "stay" wins ties). The paper resamples the simulated cloud before
@@ -43,8 +43,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import ndtr
 
-from estimator.particles import RAIL_TOL_V
-from twin.scene import Box
+from electrolocation.estimator.particles import RAIL_TOL_V
+from electrolocation.models.scene import Box
 
 N_OPTIONS = 16
 OPTION_HALF_SIDE_M = 0.010

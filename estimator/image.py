@@ -14,8 +14,10 @@ Off-grid policy (a sensor-frame point outside the recorded grid):
   from the image itself (the median variance over the cells whose mean is
   within the linear range, |ave| < rail / 2). Far from the target the
   perturbation is below the noise, which is what the image edge shows.
-* ``"model"``: the field model of the image's scene (``scene`` text in the npz)
-  through the noise-free electronics, with the amplifier's noise variance.
+* ``"model"``: a model of the readings off the grid, handed in as ``off_grid_model``
+  (a function of sensor-frame points returning ave and var). The physics layer builds
+  it from the image's scene (``electrolocation.twin.images``: ``model_image`` and
+  ``load_image``); the estimator itself never imports the physics.
 
 Variance floor: every variance returned is at least ``var_floor_frac`` (0.5)
 times the baseline variance, and at least ``1e-8`` V^2. Ten readings per cell
@@ -26,7 +28,8 @@ saturated cell has almost none; an over-confident cell would veto the truth.
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -50,12 +53,18 @@ class ElectricImage:
     off_grid: str = "baseline"      # see the module docstring
     var_floor_frac: float = 0.5     # variance floor as a fraction of the baseline variance
     rail_v: float | None = None     # sensor rail [V]; default: the image scene's, else 10 V
+    # off_grid="model": (N, 2) sensor-frame points [m] -> (ave (N,) [V], var (N,) [V^2])
+    off_grid_model: Callable | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self):
         if self.rail_v is None:
             object.__setattr__(self, "rail_v", _rail_from_scene(self.scene_text))
         if self.off_grid not in OFF_GRID_POLICIES:
             raise ImageError(f"ElectricImage.off_grid must be one of {OFF_GRID_POLICIES}, got {self.off_grid!r}")
+        if self.off_grid == "model" and self.off_grid_model is None:
+            raise ImageError("ElectricImage: off_grid='model' needs an off_grid_model (an image with that policy "
+                             "is loaded with electrolocation.twin.images.load_image, which builds it from the "
+                             "image's scene)")
         if not (0 <= self.var_floor_frac <= 1):
             raise ImageError(f"ElectricImage.var_floor_frac must be in [0, 1], got {self.var_floor_frac!r}")
         if not (np.isfinite(self.rail_v) and self.rail_v > 0):
@@ -100,16 +109,6 @@ class ElectricImage:
         return RegularGridInterpolator((self.x_m, self.y_m), stack, method="linear",
                                        bounds_error=False, fill_value=np.nan)
 
-    @functools.cached_property
-    def _model(self):
-        if not self.scene_text:
-            raise ImageError("off_grid='model' needs the scene text in the image (npz key 'scene')")
-        from twin.electronics import Electronics
-        from twin.field import FieldModel
-        from twin.scene import parse_scene
-        scene = parse_scene(self.scene_text, source="<image scene>")
-        return FieldModel(scene), Electronics(scene.amplifier)
-
     def inside(self, rel_xy_m) -> np.ndarray:
         """(..., 2) sensor-frame points -> (...) bool, on the recorded grid (edges included)."""
         p = np.asarray(rel_xy_m, float)
@@ -153,20 +152,17 @@ class ElectricImage:
                 ave = np.where(out_idx, 0.0, ave)
                 var = np.where(out_idx, self.baseline_var_v2, var)
             else:
-                field, elec = self._model
-                ave = ave.copy()
-                var = var.copy()
-                ave[out_idx] = elec.output_v(field.sensor_frame_signal_v(p[out_idx]))
-                var[out_idx] = elec.noise_v ** 2
+                ave, var = ave.copy(), var.copy()
+                ave[out_idx], var[out_idx] = self.off_grid_model(p[out_idx])
         var = np.maximum(var, self.var_floor_v2)
         return ave.reshape(shape), var.reshape(shape)
 
     @functools.cached_property
     def _grad_images(self):
         """Two images whose ave is d ave/dx and d ave/dy [V/m] (central differences)."""
-        from dataclasses import replace
         gx, gy = np.gradient(self.ave_v, self.x_m, self.y_m)
-        return tuple(replace(self, ave_v=g, var_v=np.zeros_like(g), off_grid="baseline", var_floor_frac=0.0)
+        return tuple(replace(self, ave_v=g, var_v=np.zeros_like(g), off_grid="baseline", var_floor_frac=0.0,
+                             off_grid_model=None)
                      for g in (gx, gy))
 
     def gradient_sq(self, rel_xy_m) -> np.ndarray:
@@ -177,50 +173,12 @@ class ElectricImage:
 
     def with_policy(self, *, off_grid: str | None = None, var_floor_frac: float | None = None) -> "ElectricImage":
         """A copy with another off-grid policy or variance floor."""
-        from dataclasses import replace
         kw = {}
         if off_grid is not None:
             kw["off_grid"] = off_grid
         if var_floor_frac is not None:
             kw["var_floor_frac"] = var_floor_frac
         return replace(self, **kw)
-
-    # ------------------------------------------------------------------ model image
-    @classmethod
-    def from_model(cls, scene, *, step_m: float | None = None, half_width_m: float | None = None,
-                   n_readings: int = 0, rng: np.random.Generator | None = None,
-                   off_grid: str = "model") -> "ElectricImage":
-        """An image computed from the field solver instead of recorded (paper VII's future work).
-
-        Noise-free by default: ave is the settled electronics output (clipped at
-        the rails) and var the amplifier's noise variance. With ``n_readings``
-        and ``rng`` each cell instead holds the mean and sample variance of that
-        many simulated readings, like a recorded image without the robot.
-        Off the grid it uses the model too, unless told otherwise.
-        """
-        from twin.electronics import Electronics
-        from twin.field import FieldModel
-        step = scene.image_grid.step_m if step_m is None else float(step_m)
-        half = scene.image_grid.half_width_m if half_width_m is None else float(half_width_m)
-        n = int(round(2 * half / step)) + 1
-        axis = np.linspace(-half, half, n)
-        gx, gy = np.meshgrid(axis, axis, indexing="ij")
-        rel = np.column_stack([gx.ravel(), gy.ravel()])
-        elec = Electronics(scene.amplifier, scene.electrodes.drive_hz)
-        signal = FieldModel(scene).sensor_frame_signal_v(rel)
-        if n_readings:
-            if rng is None:
-                raise ValueError("from_model: n_readings needs an rng")
-            if n_readings < 2:
-                raise ValueError(f"from_model: n_readings must be >= 2 for a variance, got {n_readings}")
-            r = elec.readings(signal, int(n_readings), rng)
-            ave, var = r.mean(axis=-1), r.var(axis=-1, ddof=1)
-        else:
-            ave = elec.output_v(signal)
-            var = np.full(ave.shape, elec.noise_v ** 2)
-        return cls(x_m=axis, y_m=axis.copy(), ave_v=ave.reshape(n, n), var_v=var.reshape(n, n),
-                   scene_text=scene.text, n_readings=int(n_readings), off_grid=off_grid,
-                   rail_v=scene.amplifier.rail_v)
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
@@ -232,23 +190,25 @@ class ElectricImage:
         return path
 
     @classmethod
-    def load(cls, path: str | Path, *, off_grid: str | None = None,
-             var_floor_frac: float | None = None) -> "ElectricImage":
+    def load(cls, path: str | Path, *, off_grid: str | None = None, var_floor_frac: float | None = None,
+             model_for: Callable[[str], Callable] | None = None) -> "ElectricImage":
         """Read an npz; the off-grid policy and variance floor saved with it, unless overridden
-        (files without them: ``baseline`` and 0.5)."""
+        (files without them: ``baseline`` and 0.5). An image whose policy is ``"model"`` gets
+        its ``off_grid_model`` from ``model_for(scene_text)``
+        (``electrolocation.twin.images.load_image`` passes the field model's)."""
         path = Path(path)
         try:
             with np.load(path, allow_pickle=False) as z:
                 missing = [k for k in ("x_mm", "y_mm", "ave_v", "var_v") if k not in z.files]
                 if missing:
                     raise ImageError(f"{path}: not an electric image, missing keys {missing}")
-                return cls(x_m=z["x_mm"] / 1e3, y_m=z["y_mm"] / 1e3, ave_v=z["ave_v"], var_v=z["var_v"],
-                           scene_text=str(z["scene"]) if "scene" in z.files else "",
-                           n_readings=int(z["n_readings"]) if "n_readings" in z.files else 0,
-                           off_grid=off_grid if off_grid is not None else
-                           (str(z["off_grid"]) if "off_grid" in z.files else "baseline"),
-                           var_floor_frac=var_floor_frac if var_floor_frac is not None else
-                           (float(z["var_floor_frac"]) if "var_floor_frac" in z.files else 0.5))
+                kw = dict(x_m=z["x_mm"] / 1e3, y_m=z["y_mm"] / 1e3, ave_v=z["ave_v"], var_v=z["var_v"],
+                          scene_text=str(z["scene"]) if "scene" in z.files else "",
+                          n_readings=int(z["n_readings"]) if "n_readings" in z.files else 0,
+                          off_grid=off_grid if off_grid is not None else
+                          (str(z["off_grid"]) if "off_grid" in z.files else "baseline"),
+                          var_floor_frac=var_floor_frac if var_floor_frac is not None else
+                          (float(z["var_floor_frac"]) if "var_floor_frac" in z.files else 0.5))
         except (OSError, ValueError) as exc:
             if isinstance(exc, ImageError):
                 raise
@@ -256,10 +216,16 @@ class ElectricImage:
                 raise ImageError(f"{path}: no such electric image file") from None
             raise ImageError(f"{path}: not an electric image (.npz from `electrolocate image`): "
                              f"{type(exc).__name__}") from None
+        if kw["off_grid"] == "model":
+            if model_for is None or not kw["scene_text"]:
+                raise ImageError(f"{path}: off-grid policy 'model' needs a model of the image's scene "
+                                 f"(load it with electrolocation.twin.images.load_image)")
+            kw["off_grid_model"] = model_for(kw["scene_text"])
+        return cls(**kw)
 
 
 def _rail_from_scene(text: str) -> float:
     if not text:
         return 10.0
-    from twin.scene import parse_scene
+    from electrolocation.models.scene import parse_scene
     return parse_scene(text, source="<image scene>").amplifier.rail_v

@@ -20,9 +20,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from estimator.controllers import make_options
-from estimator.particles import ParticleFilter
-from estimator.recorder import NullRecorder
+from electrolocation.estimator.controllers import make_options
+from electrolocation.estimator.particles import ParticleFilter
+from electrolocation.estimator.recorder import NullRecorder
 
 STOP_SPREAD_M = 0.010
 FAIL_ERROR_M = 0.015
@@ -101,16 +101,16 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
     """Run the sense-move loop from wherever the backend's carriage is.
 
     Args:
-        backend: any estimator.backend.Backend.
+        backend: any electrolocation.estimator.backend.Backend.
         image: the ElectricImage predicting readings.
-        prior: twin.scene.Box, where the particles start (``scene.prior_box``).
-        controller: RandomWalk or MinVariance (estimator.controllers).
+        prior: electrolocation.models.scene.Box, where the particles start (``scene.prior_box``).
+        controller: RandomWalk or MinVariance (electrolocation.estimator.controllers).
         rng: the one generator for particles, options and the random walk.
         truth_xy_m: (2,) truth for the error, if known; handed to the recorder too
             (``truth/target``) unless the backend is not ``simulated`` (a real rig).
-        recorder: estimator.recorder.Recorder; default records nothing.
+        recorder: electrolocation.estimator.recorder.Recorder; default records nothing.
     """
-    from estimator.backend import BackendError
+    from electrolocation.estimator.backend import BackendError
     rec = recorder or NullRecorder()
     m0, t0 = backend.move_time_s, backend.measure_time_s
     clock0 = backend.clock_s

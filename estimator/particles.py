@@ -51,8 +51,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import log_ndtr, logsumexp
 
-from estimator.image import ElectricImage
-from twin.scene import Box
+from electrolocation.estimator.image import ElectricImage
+from electrolocation.models.scene import Box
 
 RAIL_TOL_V = 1e-6
 RESAMPLERS = ("multinomial", "systematic")

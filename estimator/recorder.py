@@ -1,6 +1,6 @@
 """What the sense-move loop reports as it runs, for a viewer or a log.
 
-The loop calls these methods at fixed moments (see estimator.loop); a
+The loop calls these methods at fixed moments (see electrolocation.estimator.loop); a
 recorder that wraps an ``rr.RecordingStream`` lives with the rerun code, and
 :class:`NullRecorder` does nothing at no cost. Arguments are SI: positions in
 metres (tank frame), covariances in m^2, times in seconds.
@@ -121,7 +121,7 @@ class TeeRecorder:
 
 
 def wait_for_recordings() -> list[str]:
-    """Wait for the recordings that finish in the background (``twin.recorder``) and return
+    """Wait for the recordings that finish in the background (``electrolocation.lab.recording``) and return
     their failures; nothing to wait for (and rerun never imported) when no recording was made."""
-    recorder = sys.modules.get("twin.recorder")
+    recorder = sys.modules.get("electrolocation.lab.recording")
     return recorder.wait_for_recordings() if recorder is not None else []

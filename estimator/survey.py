@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from estimator.backend import Backend
-from estimator.image import ElectricImage
+from electrolocation.estimator.backend import Backend
+from electrolocation.estimator.image import ElectricImage
 
 
 def serpentine(nx: int, ny: int) -> list[tuple[int, int]]:
@@ -29,12 +29,12 @@ def record_image(backend: Backend, scene, *, n_readings: int = 10, rng=None, pro
     """Drive ``backend`` over the scene's image grid and return the mean/variance image.
 
     Args:
-        backend: anything satisfying :class:`estimator.backend.Backend` whose limits
+        backend: anything satisfying :class:`electrolocation.estimator.backend.Backend` whose limits
             include ``scene.survey_box``.
-        scene: the :class:`twin.scene.Scene` (gives the grid and the truth position).
+        scene: the :class:`electrolocation.models.scene.Scene` (gives the grid and the truth position).
         n_readings: readings per grid point (the paper took 10).
         step_m: grid step override (default the scene's).
-        recorder: an :class:`estimator.recorder.Recorder`; each grid stop is one step
+        recorder: an :class:`electrolocation.estimator.recorder.Recorder`; each grid stop is one step
             (carriage and readings), and the finished image is logged at the end.
     """
     if n_readings < 2:

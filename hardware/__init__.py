@@ -7,5 +7,4 @@
 - ``config``: the rig config file and the tank <-> machine frame;
 - ``rig``: ``RigBackend``, the estimator's backend on the rig;
 - ``grbl_sim``, ``board_sim``, ``virtual``: the simulated devices and the virtual rig on pseudo-terminals;
-- ``commands``: CLI ``virtual-rig`` and ``rig-check``.
 """

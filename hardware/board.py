@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hardware.link import LineLink, ProtocolError, ReplyTimeout, RigError, describe
+from electrolocation.hardware.link import LineLink, ProtocolError, ReplyTimeout, RigError, describe
 
 PROTOCOL = "EBP"          # electrosense board protocol
 PROTOCOL_VERSION = 1

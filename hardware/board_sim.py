@@ -1,6 +1,6 @@
 """A simulated electrosense sensor board (protocol EBP/1, ``hardware/PROTOCOL.md``).
 
-Readings come from any :class:`estimator.backend.Backend`'s ``measure(n)``:
+Readings come from any :class:`electrolocation.estimator.backend.Backend`'s ``measure(n)``:
 the twin's field solver and electronics chain, wherever the simulated gantry
 has put the carriage. Faults for the tests (:class:`BoardQuirks`): corrupted
 reply lines, a wrong protocol version, an error reply.
@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hardware.board import MAX_READINGS, PROTOCOL, PROTOCOL_VERSION, frame_line
+from electrolocation.hardware.board import MAX_READINGS, PROTOCOL, PROTOCOL_VERSION, frame_line
 
 RAIL_V = 10.0  # the amplifier output saturates at +/-10 V (paper III-B)
 

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hardware.grbl import SoftLimits
-from twin.scene import Box
+from electrolocation.hardware.grbl import SoftLimits
+from electrolocation.models.scene import Box
 
 
 class RigConfigError(ValueError):

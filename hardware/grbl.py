@@ -25,7 +25,7 @@ The quirks of real firmware it handles:
 
 Moves are in machine coordinates [mm]. Every target is checked against the
 client's soft limits before a single byte is written; the frame mapping from the
-tank lives in :mod:`hardware.rig`.
+tank lives in :mod:`electrolocation.hardware.rig`.
 """
 
 from __future__ import annotations
@@ -34,8 +34,8 @@ import math
 import time
 from dataclasses import dataclass
 
-from hardware import grbl_protocol as gp
-from hardware.link import (DeviceGone, LineLink, ProtocolError, ReplyTimeout, RigError, SoftLimitError,
+from electrolocation.hardware import grbl_protocol as gp
+from electrolocation.hardware.link import (DeviceGone, LineLink, ProtocolError, ReplyTimeout, RigError, SoftLimitError,
                            describe)
 
 CRITICAL_ALARMS = (1, 2)  # hard and soft limit: GRBL ignores everything but a reset after these

@@ -1,4 +1,4 @@
-"""A simulated GRBL 1.1 controller driving any :class:`estimator.backend.Backend`.
+"""A simulated GRBL 1.1 controller driving any :class:`electrolocation.estimator.backend.Backend`.
 
 It speaks the subset the client uses (``$$``, ``$H``, ``$X``, ``G21``, ``G90``,
 ``G53``, ``G0``/``G1`` with X, Y, F, ``G4 P``, the real-time bytes ``?``, ``!``,
@@ -31,8 +31,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hardware.config import MachineFrame
-from hardware.grbl_protocol import FEED_HOLD, CYCLE_START, SOFT_RESET, STATUS_QUERY, travel_time_s
+from electrolocation.hardware.config import MachineFrame
+from electrolocation.hardware.grbl_protocol import FEED_HOLD, CYCLE_START, SOFT_RESET, STATUS_QUERY, travel_time_s
 
 DEFAULT_SETTINGS: dict[int, float] = {
     0: 10, 1: 25, 2: 0, 3: 0, 4: 0, 5: 0, 6: 0, 10: 1, 11: 0.010, 12: 0.002, 13: 0, 20: 1, 21: 0, 22: 1,

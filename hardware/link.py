@@ -16,7 +16,7 @@ import time
 
 import serial
 
-from estimator.backend import BackendError, WorkspaceError
+from electrolocation.estimator.backend import BackendError, WorkspaceError
 
 MAX_LINE_BYTES = 1024  # longer than any reply of either device; garbage past this is a protocol error
 

@@ -1,11 +1,11 @@
 """``RigBackend``: the physical rig (GRBL gantry + sensor board) as an estimator backend.
 
-It satisfies :class:`estimator.backend.Backend`, so the estimator runs on it
+It satisfies :class:`electrolocation.estimator.backend.Backend`, so the estimator runs on it
 unchanged. Positions are the carriage centre in the tank frame [m]; the rig
 config maps them to machine coordinates. Every commanded position is checked
 twice before a byte is written: against the run's workspace (``limits``,
 WorkspaceError) and, in machine coordinates, against the soft limits
-(SoftLimitError, in :class:`hardware.grbl.GrblClient`).
+(SoftLimitError, in :class:`electrolocation.hardware.grbl.GrblClient`).
 
 On any error or Ctrl-C inside a move or a measurement, the gantry gets a feed
 hold and a soft reset (if it still answers) before the exception propagates;
@@ -19,12 +19,12 @@ import time
 
 import numpy as np
 
-from estimator.backend import BackendBookkeeping, Measurement, check_limits
-from hardware.board import BoardClient
-from hardware.config import RigConfig, load_rig_config
-from hardware.grbl import GrblClient
-from hardware.link import RigError
-from twin.scene import Box, Scene
+from electrolocation.estimator.backend import BackendBookkeeping, Measurement, check_limits
+from electrolocation.hardware.board import BoardClient
+from electrolocation.hardware.config import RigConfig, load_rig_config
+from electrolocation.hardware.grbl import GrblClient
+from electrolocation.hardware.link import RigError
+from electrolocation.models.scene import Box, Scene
 
 
 def _intersect(a: Box, b: Box) -> Box | None:

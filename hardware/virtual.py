@@ -3,9 +3,9 @@
 :class:`PtyDevice` serves one simulator (``receive(bytes)``, ``attach(write)``)
 on the master side of a pseudo-terminal; clients open the slave path with
 ``serial.serial_for_url`` exactly as they would a USB port. :class:`VirtualRig`
-puts a :class:`~hardware.grbl_sim.GrblSim` and a
-:class:`~hardware.board_sim.BoardSim` in front of one backend (the MuJoCo twin,
-or any other :class:`estimator.backend.Backend`) and can write a rig config
+puts a :class:`~electrolocation.hardware.grbl_sim.GrblSim` and a
+:class:`~electrolocation.hardware.board_sim.BoardSim` in front of one backend (the MuJoCo twin,
+or any other :class:`electrolocation.estimator.backend.Backend`) and can write a rig config
 pointing at the two ports.
 """
 
@@ -19,10 +19,10 @@ import select
 import threading
 import tty
 
-from hardware.board_sim import BoardQuirks, BoardSim
-from hardware.config import MachineFrame, PortConfig, RigConfig, format_rig_config
-from hardware.grbl import SoftLimits
-from hardware.grbl_sim import GrblQuirks, GrblSim
+from electrolocation.hardware.board_sim import BoardQuirks, BoardSim
+from electrolocation.hardware.config import MachineFrame, PortConfig, RigConfig, format_rig_config
+from electrolocation.hardware.grbl import SoftLimits
+from electrolocation.hardware.grbl_sim import GrblQuirks, GrblSim
 
 
 class PtyDevice:

@@ -2,7 +2,7 @@
 
 import contextlib
 
-from twin.scene import parse_scene
+from electrolocation.models.scene import parse_scene
 
 BASE = """
 [scene]

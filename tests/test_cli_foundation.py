@@ -5,12 +5,12 @@ import sys
 import numpy as np
 import pytest
 
-from twin.field import FieldModel
-from twin.scene import load_scene
+from electrolocation.twin.field import FieldModel
+from electrolocation.models.scene import load_scene
 
 
 def run(*args, check=True):
-    p = subprocess.run([sys.executable, "-m", "estimator.cli", *args], capture_output=True, text=True, timeout=120)
+    p = subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", *args], capture_output=True, text=True, timeout=120)
     if check and p.returncode != 0:
         raise AssertionError(f"exit {p.returncode}\n{p.stdout}\n{p.stderr}")
     return p
@@ -74,7 +74,7 @@ def test_image_npz_round_trip(tmp_path):
 def test_view_without_display_says_so_in_one_line(monkeypatch):
     import os
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    p = subprocess.run([sys.executable, "-m", "estimator.cli", "view", "large-steel-fresh"], capture_output=True,
+    p = subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", "view", "large-steel-fresh"], capture_output=True,
                        text=True, timeout=120, env=env)
     assert p.returncode == 1
     assert p.stderr.strip().count("\n") == 0 and "no display" in p.stderr and "--png" in p.stderr

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from twin.electronics import Electronics
-from twin.scene import Amplifier
+from electrolocation.twin.electronics import Electronics
+from electrolocation.models.scene import Amplifier
 
 
 def chain(gain=1e4, nin=0.3e-6, nout=0.4):

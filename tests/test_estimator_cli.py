@@ -8,7 +8,7 @@ import pytest
 
 
 def run(*args, timeout=240):
-    return subprocess.run([sys.executable, "-m", "estimator.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", *args], capture_output=True, text=True,
                           timeout=timeout)
 
 
@@ -67,7 +67,7 @@ def test_demo_runs(tmp_path):
 
 
 def test_a_condition_draws_the_same_trials_alone_or_with_others(tmp_path):
-    from estimator.experiments import run_table
+    from electrolocation.lab.experiments import run_table
     kw = dict(trials=2, backend="model", progress=False, n_particles=300)
     both = run_table(("small-steel-fresh", "large-delrin-fresh"), tmp_path / "both", **kw)["trials"]
     alone = run_table(("large-delrin-fresh",), tmp_path / "alone", **kw)["trials"]
@@ -90,7 +90,7 @@ def test_a_condition_draws_the_same_trials_alone_or_with_others(tmp_path):
 def test_bad_input_gives_one_line_not_a_traceback(tmp_path, argv, needle, code):
     import subprocess
     import sys
-    p = subprocess.run([sys.executable, "-m", "estimator.cli", *argv, *(["--out", str(tmp_path / "o")]
+    p = subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", *argv, *(["--out", str(tmp_path / "o")]
                         if argv[0] == "table1" else [])], capture_output=True, text=True, timeout=120)
     assert p.returncode == code, p.stderr
     assert needle in p.stderr and "Traceback" not in p.stderr
@@ -106,7 +106,7 @@ def test_a_start_outside_the_rigs_workspace_is_refused_before_anything_connects(
     example = Path(__file__).resolve().parents[1] / "hardware" / "rig.example.toml"
     rig = tmp_path / "narrow.toml"
     rig.write_text(example.read_text().replace("x_mm = [-270.0, -150.0]", "x_mm = [-270.0, -210.0]"))
-    p = subprocess.run([sys.executable, "-m", "estimator.cli", "locate", "large-delrin-fresh", "--backend", "rig",
+    p = subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", "locate", "large-delrin-fresh", "--backend", "rig",
                         "--rig", str(rig), "--start", "30,0", "--image", "record"],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 2, p.stderr
@@ -114,7 +114,7 @@ def test_a_start_outside_the_rigs_workspace_is_refused_before_anything_connects(
 
 
 def test_two_runs_cannot_share_an_output_folder(tmp_path):
-    from estimator.experiments import TableError, TrialLog
+    from electrolocation.lab.experiments import TableError, TrialLog
     first = TrialLog(tmp_path, resume=False)
     with pytest.raises(TableError, match="in use by another run"):
         TrialLog(tmp_path, resume=True)
@@ -122,7 +122,7 @@ def test_two_runs_cannot_share_an_output_folder(tmp_path):
 
 
 def test_table_resume_with_another_seed_is_refused_and_fewer_starts_reported(tmp_path):
-    from estimator.experiments import TableError, run_table
+    from electrolocation.lab.experiments import TableError, run_table
     kw = dict(backend="model", progress=False, n_particles=200)
     run_table(("large-delrin-fresh",), tmp_path, trials=2, seed=0, **kw)
     with pytest.raises(TableError, match="seed"):

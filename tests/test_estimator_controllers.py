@@ -6,13 +6,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.stats import norm
 
-from estimator.controllers import (MinVariance, RandomWalk, _predictions, costs_exact, make_options)
-from estimator.image import ElectricImage
-from estimator.loop import LoopConfig, localise
-from estimator.particles import ParticleFilter
-from estimator.recorder import HistoryRecorder
-from twin.model_backend import ModelBackend
-from twin.scene import Box, load_scene
+from electrolocation.estimator.controllers import (MinVariance, RandomWalk, _predictions, costs_exact, make_options)
+from electrolocation.twin.images import model_image
+from electrolocation.estimator.loop import LoopConfig, localise
+from electrolocation.estimator.particles import ParticleFilter
+from electrolocation.estimator.recorder import HistoryRecorder
+from electrolocation.twin.model_backend import ModelBackend
+from electrolocation.models.scene import Box, load_scene
 
 WS = Box(-0.06, 0.06, -0.06, 0.06)
 
@@ -48,7 +48,7 @@ def _brute_costs(pf, options, rail):
 def _belief(scene_name="small-steel-fresh", n=120, seed=0):
     scene = load_scene(scene_name)
     rng = np.random.default_rng(seed)
-    im = ElectricImage.from_model(scene, n_readings=10, rng=rng, off_grid="baseline")
+    im = model_image(scene, n_readings=10, rng=rng, off_grid="baseline")
     pf = ParticleFilter(im, scene.prior_box, rng, n_particles=n)
     return scene, pf, rng
 
@@ -80,7 +80,7 @@ def _recorded_states(scenes, n_particles, seeds):
         scene = load_scene(name)
         for s in seeds:
             rng = np.random.default_rng(s)
-            im = ElectricImage.from_model(scene, n_readings=10, rng=rng, off_grid="baseline")
+            im = model_image(scene, n_readings=10, rng=rng, off_grid="baseline")
             start = scene.start_box.sample(rng, 1)[0]
             b = ModelBackend(scene, rng, start_xy_m=start)
             h = HistoryRecorder()
@@ -126,7 +126,7 @@ def test_random_walk_uses_the_generator():
 
 
 def test_expected_variance_minimises_the_belief_weighted_brute_force_cost():
-    from estimator.controllers import ExpectedVariance
+    from electrolocation.estimator.controllers import ExpectedVariance
     scene, pf, rng = _belief(n=150, seed=4)   # equal weights, as after the loop's resampling
     opts = make_options([0.01, 0.015], scene.workspace, rng)
     brute = _brute_costs(pf, opts, 10.0).mean(axis=1)
@@ -136,7 +136,7 @@ def test_expected_variance_minimises_the_belief_weighted_brute_force_cost():
 
 
 def test_expected_variance_picks_the_informative_move():
-    from estimator.controllers import ExpectedVariance
+    from electrolocation.estimator.controllers import ExpectedVariance
     scene, pf, rng = _belief("large-steel-fresh", n=400)
     pf.particles[:200] = [0.03, 0.0]
     pf.particles[200:] = [-0.03, 0.0]

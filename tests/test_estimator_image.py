@@ -4,10 +4,12 @@ import numpy as np
 import pytest
 from scipy.interpolate import RegularGridInterpolator
 
-from estimator.image import ElectricImage, ImageError
-from twin.electronics import Electronics
-from twin.field import FieldModel
-from twin.scene import load_scene
+from electrolocation.estimator.image import ElectricImage, ImageError
+
+from electrolocation.twin.images import load_image, model_image
+from electrolocation.twin.electronics import Electronics
+from electrolocation.twin.field import FieldModel
+from electrolocation.models.scene import load_scene
 
 
 def _image(ave, var, x=None, y=None, **kw):
@@ -55,7 +57,7 @@ def test_off_grid_baseline_policy_and_variance_floor():
 
 def test_model_policy_and_model_image_follow_the_field_solver():
     scene = load_scene("large-steel-fresh")
-    im = ElectricImage.from_model(scene)
+    im = model_image(scene)
     elec = Electronics(scene.amplifier)
     fm = FieldModel(scene)
     nodes = np.array([[im.x_m[3], im.y_m[20]], [im.x_m[15], im.y_m[15]], [im.x_m[27], im.y_m[9]]])
@@ -71,7 +73,7 @@ def test_model_policy_and_model_image_follow_the_field_solver():
 
 def test_round_trip_and_bad_images():
     scene = load_scene("small-delrin-fresh")
-    im = ElectricImage.from_model(scene, n_readings=10, rng=np.random.default_rng(0))
+    im = model_image(scene, n_readings=10, rng=np.random.default_rng(0))
     assert np.all(np.abs(im.ave_v) <= scene.amplifier.rail_v)
     with pytest.raises(ImageError, match="off_grid"):
         _image(np.zeros((3, 3)), np.ones((3, 3)), off_grid="nearest")
@@ -81,9 +83,9 @@ def test_round_trip_and_bad_images():
 
 def test_npz_round_trip(tmp_path):
     scene = load_scene("small-delrin-fresh")
-    im = ElectricImage.from_model(scene)
+    im = model_image(scene)
     path = im.save(tmp_path / "i.npz")
-    back = ElectricImage.load(path)
+    back = load_image(path)
     p = np.random.default_rng(3).uniform(-0.05, 0.05, size=(50, 2))
     # the off-grid policy travels with the file; an explicit one overrides it
     assert back.off_grid == im.off_grid == "model"

@@ -3,19 +3,20 @@
 import numpy as np
 import pytest
 
-from estimator.controllers import MinVariance, RandomWalk
-from estimator.image import ElectricImage
-from estimator.loop import LoopConfig, localise
-from estimator.recorder import HistoryRecorder
-from twin.model_backend import ModelBackend
-from twin.scene import load_scene
+from electrolocation.estimator.controllers import MinVariance, RandomWalk
+from electrolocation.estimator.image import ElectricImage
+from electrolocation.twin.images import model_image
+from electrolocation.estimator.loop import LoopConfig, localise
+from electrolocation.estimator.recorder import HistoryRecorder
+from electrolocation.twin.model_backend import ModelBackend
+from electrolocation.models.scene import load_scene
 
 
 @pytest.fixture(scope="module")
 def large_steel():
     scene = load_scene("large-steel-fresh")
     # fine noise-free model image covering every particle-carriage offset: no off-grid
-    return scene, ElectricImage.from_model(scene, step_m=0.002, half_width_m=0.12)
+    return scene, model_image(scene, step_m=0.002, half_width_m=0.12)
 
 
 @pytest.mark.parametrize("start_mm", [(-40, -40), (-40, 40), (40, -40), (40, 40), (0, 0), (0, 45), (45, 0)])
@@ -84,13 +85,12 @@ def test_fails_when_the_final_error_exceeds_15_mm(large_steel):
 
 
 def test_a_backend_fault_mid_run_keeps_the_result_up_to_the_last_step():
-    from estimator.backend import BackendError
-    from estimator.controllers import make_controller
-    from estimator.image import ElectricImage
-    from estimator.loop import LocaliseAborted, LoopConfig, localise
-    from estimator.recorder import HistoryRecorder
-    from twin.model_backend import ModelBackend
-    from twin.scene import load_scene
+    from electrolocation.estimator.backend import BackendError
+    from electrolocation.estimator.controllers import make_controller
+    from electrolocation.estimator.loop import LocaliseAborted, LoopConfig, localise
+    from electrolocation.estimator.recorder import HistoryRecorder
+    from electrolocation.twin.model_backend import ModelBackend
+    from electrolocation.models.scene import load_scene
 
     class Flaky(ModelBackend):
         calls = 0
@@ -106,7 +106,7 @@ def test_a_backend_fault_mid_run_keeps_the_result_up_to_the_last_step():
     b = Flaky(scene, np.random.default_rng(1), start_xy_m=[0.05, -0.05])
     hist = HistoryRecorder()
     with pytest.raises(LocaliseAborted, match="disappeared") as info:
-        localise(b, ElectricImage.from_model(scene), scene.prior_box, make_controller("random-walk"), rng,
+        localise(b, model_image(scene), scene.prior_box, make_controller("random-walk"), rng,
                  config=LoopConfig(n_particles=300, stop_spread_m=1e-6), truth_xy_m=scene.truth_xy_m,
                  recorder=hist)
     part = info.value.partial

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
-from estimator.image import ElectricImage
-from estimator.particles import ParticleFilter, log_likelihood
-from twin.scene import Box
+from electrolocation.estimator.image import ElectricImage
+from electrolocation.estimator.particles import ParticleFilter, log_likelihood
+from electrolocation.models.scene import Box
 
 BOX = Box(-0.06, 0.06, -0.06, 0.06)
 

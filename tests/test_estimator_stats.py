@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from estimator.stats import table_rows, to_csv, to_markdown
+from electrolocation.lab.stats import table_rows, to_csv, to_markdown
 
 
 def T(cond, i, ctrl, ok, err, steps):

@@ -3,7 +3,7 @@ import signal
 
 import pytest
 
-from estimator.executors import ExecutorSpec, Failure, run_keyed
+from electrolocation.lab.executors import ExecutorSpec, Failure, run_keyed
 
 
 def square(x):

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from tests.helpers import cylinder, make_scene, sphere
-from twin.field import FieldModel, contrast_cylinder, contrast_sphere, emitter_current_a
+from electrolocation.twin.field import FieldModel, contrast_cylinder, contrast_sphere, emitter_current_a
 
 STEEL, DELRIN = "440C", "delrin"
 

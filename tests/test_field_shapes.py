@@ -5,8 +5,8 @@ import pytest
 import trimesh
 
 from tests.helpers import BASE, sphere
-from twin.field import FieldModel, depolarisation_factors, polarisation_tensor
-from twin.scene import load_scene, mesh_ellipsoid, parse_scene
+from electrolocation.twin.field import FieldModel, depolarisation_factors, polarisation_tensor
+from electrolocation.models.scene import load_scene, mesh_ellipsoid, parse_scene
 
 
 def scene_with(obj_toml):
@@ -87,7 +87,7 @@ def test_builtin_mesh_scene_breaks_the_fourfold_symmetry():
 
 
 def test_bad_mesh_file_is_named(tmp_path):
-    from twin.scene import SceneError
+    from electrolocation.models.scene import SceneError
     bad = tmp_path / "bad.stl"
     bad.write_text("not a mesh")
     obj = f'\n[[objects]]\nname = "m"\nshape = "mesh"\nmesh = "{bad}"\nmaterial = "440C"\nposition_mm = [0, 0, -80]\n'

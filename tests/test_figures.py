@@ -6,8 +6,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from estimator.figures import plot_image, save_image_png  # noqa: E402
-from estimator.image import ElectricImage  # noqa: E402
+from electrolocation.lab.figures import plot_image, save_image_png  # noqa: E402
+from electrolocation.estimator.image import ElectricImage  # noqa: E402
 from tests.helpers import make_scene, sphere  # noqa: E402
 
 

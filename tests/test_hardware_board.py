@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from estimator.backend import Measurement
-from hardware.board import (
+from electrolocation.estimator.backend import Measurement
+from electrolocation.hardware.board import (
     BoardClient,
     BoardError,
     BoardParseError,
@@ -22,9 +22,9 @@ from hardware.board import (
     frame_line,
     parse_board_line,
 )
-from hardware.board_sim import BoardQuirks, BoardSim
-from hardware.link import LineLink, ProtocolError, ReplyTimeout
-from hardware.virtual import PtyDevice
+from electrolocation.hardware.board_sim import BoardQuirks, BoardSim
+from electrolocation.hardware.link import LineLink, ProtocolError, ReplyTimeout
+from electrolocation.hardware.virtual import PtyDevice
 from tests.helpers import served
 
 

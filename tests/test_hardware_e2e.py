@@ -10,14 +10,16 @@ from pathlib import Path
 
 import numpy as np
 
-from estimator.image import ElectricImage
+from electrolocation.estimator.image import ElectricImage
+
+from electrolocation.twin.images import model_image
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
 
 
 def start_virtual_rig(scene: str, config: Path, seed: int, backend: str = "model") -> subprocess.Popen:
-    p = subprocess.Popen([sys.executable, "-m", "estimator.cli", "virtual-rig", scene, "--backend", backend,
+    p = subprocess.Popen([sys.executable, "-m", "electrolocation.lab.cli", "virtual-rig", scene, "--backend", backend,
                           "--seed", str(seed), "--write-config", str(config)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
     t = time.monotonic()
@@ -32,7 +34,7 @@ def start_virtual_rig(scene: str, config: Path, seed: int, backend: str = "model
 
 
 def run_cli(*args, timeout=120):
-    return subprocess.run([sys.executable, "-m", "estimator.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", *args], capture_output=True, text=True,
                           env=ENV, cwd=ROOT, timeout=timeout)
 
 
@@ -69,12 +71,12 @@ def test_sense_move_sequence_through_the_virtual_rig_matches_the_direct_twin():
     # resolution (0.001 mm, plus the same again for the 0.001 mm rounding of the commanded target), and
     # the readings within what that position difference can change: |grad v| * |dxy|, the gradient
     # taken from the field model by central differences (the noise draws are the same on both sides).
-    from hardware.rig import RigBackend
-    from hardware.virtual import VirtualRig
-    from twin.backend import TwinBackend
-    from twin.electronics import Electronics
-    from twin.field import FieldModel
-    from twin.scene import load_scene
+    from electrolocation.hardware.rig import RigBackend
+    from electrolocation.hardware.virtual import VirtualRig
+    from electrolocation.twin.backend import TwinBackend
+    from electrolocation.twin.electronics import Electronics
+    from electrolocation.twin.field import FieldModel
+    from electrolocation.models.scene import load_scene
 
     scene = load_scene("small-steel-fresh")
     direct = TwinBackend(scene, np.random.default_rng(11))
@@ -105,7 +107,7 @@ def test_sense_move_sequence_through_the_virtual_rig_matches_the_direct_twin():
 
 
 def test_virtual_rig_quirk_option():
-    from hardware.commands import _quirks
+    from electrolocation.lab.commands.rig import _quirks
     q = _quirks(["idle_before_motion_s=0.05", "drop_status=3", "boot_banner=true", "version=1.1f"])
     assert (q.idle_before_motion_s, q.drop_status, q.boot_banner, q.version) == (0.05, 3, True, "1.1f")
     p = run_cli("virtual-rig", "small-delrin-fresh", "--backend", "model", "--quirk", "nonsense=1")
@@ -141,16 +143,15 @@ def test_localisation_through_the_virtual_rig_ends_at_the_direct_twins_estimate(
     # position difference can change which particles survive (measured: the unrounded twin ends 0.1 to
     # 4 mm away). The reference is therefore the direct twin seen at that resolution; the serial path
     # must then add nothing at all: same steps, same path, same estimate.
-    from estimator.controllers import make_controller
-    from estimator.image import ElectricImage
-    from estimator.loop import LoopConfig, localise
-    from hardware.rig import RigBackend
-    from hardware.virtual import VIRTUAL_FRAME, VirtualRig
-    from twin.backend import TwinBackend
-    from twin.scene import load_scene
+    from electrolocation.estimator.controllers import make_controller
+    from electrolocation.estimator.loop import LoopConfig, localise
+    from electrolocation.hardware.rig import RigBackend
+    from electrolocation.hardware.virtual import VIRTUAL_FRAME, VirtualRig
+    from electrolocation.twin.backend import TwinBackend
+    from electrolocation.models.scene import load_scene
 
     scene = load_scene("small-steel-fresh")
-    image = ElectricImage.from_model(scene)
+    image = model_image(scene)
     cfg = LoopConfig(n_particles=1000)
     for seed in (0, 1):
         start = scene.start_box.sample(np.random.default_rng(100 + seed), 1)[0]
@@ -189,7 +190,7 @@ def test_table1_runs_over_the_virtual_rig(tmp_path):
         lines = (out / "trials.jsonl").read_text().splitlines()
         assert len(lines) == 2 and (out / "images" / "small-delrin-fresh.npz").exists()
         from tests.rrd_read import read_rrd
-        from twin import rerun_scene as rs
+        from electrolocation.lab import rerun_scene as rs
         recording = read_rrd(out / "recordings" / "small-delrin-fresh.rrd")    # the first min-variance trial
         assert len(recording.steps(rs.PARTICLES)) >= 2, "the rig trial's recording has no belief rows"
         assert rs.TRUTH not in recording.static and rs.TRUTH not in recording.rows   # a rig knows no truth

@@ -12,14 +12,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hardware import grbl_protocol as gp
-from hardware.config import PortConfig
-from hardware.grbl import GrblClient, SoftLimits
-from hardware.link import DeviceGone, ReplyTimeout, RigError
-from hardware.rig import RigBackend
-from hardware.virtual import PtyDevice, VirtualRig
-from twin.model_backend import ModelBackend
-from twin.scene import load_scene
+from electrolocation.hardware import grbl_protocol as gp
+from electrolocation.hardware.config import PortConfig
+from electrolocation.hardware.grbl import GrblClient, SoftLimits
+from electrolocation.hardware.link import DeviceGone, ReplyTimeout, RigError
+from electrolocation.hardware.rig import RigBackend
+from electrolocation.hardware.virtual import PtyDevice, VirtualRig
+from electrolocation.twin.model_backend import ModelBackend
+from electrolocation.models.scene import load_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -44,7 +44,7 @@ def test_gantry_reply_timeout_names_port_and_command():
         with pytest.raises(ReplyTimeout) as exc:
             client.connect()
         assert dev.path in str(exc.value) and "soft reset" in str(exc.value)
-        from hardware.link import LineLink
+        from electrolocation.hardware.link import LineLink
         client.link = client.link or LineLink(dev.path)
         with pytest.raises(ReplyTimeout) as exc:
             client.command("$$")
@@ -65,7 +65,7 @@ def test_partial_line_then_silence_is_a_timeout_not_a_hang():
 
     dev = PtyDevice(Half(), name="half")
     client = GrblClient(dev.path, soft_limits=SoftLimits(-10, 0, -10, 0), reply_timeout_s=0.2)
-    from hardware.link import LineLink
+    from electrolocation.hardware.link import LineLink
     client.link = LineLink(dev.path)
     try:
         t = time.monotonic()
@@ -79,7 +79,7 @@ def test_partial_line_then_silence_is_a_timeout_not_a_hang():
 
 def _spawn_virtual_rig(only: str) -> tuple[subprocess.Popen, dict]:
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    p = subprocess.Popen([sys.executable, "-m", "estimator.cli", "virtual-rig", "small-delrin-fresh",
+    p = subprocess.Popen([sys.executable, "-m", "electrolocation.lab.cli", "virtual-rig", "small-delrin-fresh",
                           "--backend", "model", "--only", only, "--homed"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
     ports = {}
@@ -177,8 +177,8 @@ def scripted():
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from hardware.board import BoardClient  # noqa: E402
-from hardware.link import LineLink  # noqa: E402
+from electrolocation.hardware.board import BoardClient  # noqa: E402
+from electrolocation.hardware.link import LineLink  # noqa: E402
 
 REPLY = st.lists(st.sampled_from([b"ok", b"error:9", b"ALARM:1", b"<Idle|MPos:0.000,0.000,0.000>", b"[MSG:x]",
                                   b"Grbl 1.1h ['$' for help]", b"\r", b"\n", b"<Run|MPos:1,", b"R 0 1.0*0000"])
@@ -225,7 +225,7 @@ def test_ctrl_c_during_a_move_holds_and_resets_the_controller():
     import _thread
     import threading
 
-    from hardware.grbl_sim import GrblQuirks
+    from electrolocation.hardware.grbl_sim import GrblQuirks
     scene = load_scene("small-delrin-fresh")
     be = ModelBackend(scene, np.random.default_rng(0))
     with VirtualRig(be, gain=scene.amplifier.gain, grbl_quirks=GrblQuirks(min_move_s=1.0)) as vr:
@@ -245,11 +245,11 @@ def test_ctrl_c_during_a_move_holds_and_resets_the_controller():
 
 
 def test_board_vanishing_mid_localisation_keeps_the_recording_and_the_history(tmp_path):
-    from estimator.controllers import make_controller
-    from estimator.image import ElectricImage
-    from estimator.loop import LocaliseAborted, LoopConfig, localise
-    from estimator.recorder import HistoryRecorder, TeeRecorder
-    from twin.recorder import RerunRecorder, open_recording
+    from electrolocation.estimator.controllers import make_controller
+    from electrolocation.twin.images import model_image
+    from electrolocation.estimator.loop import LocaliseAborted, LoopConfig, localise
+    from electrolocation.estimator.recorder import HistoryRecorder, TeeRecorder
+    from electrolocation.lab.recording import RerunRecorder, open_recording
 
     scene = load_scene("small-delrin-fresh")
     proc, ports = _spawn_virtual_rig("board")
@@ -274,7 +274,7 @@ def test_board_vanishing_mid_localisation_keeps_the_recording_and_the_history(tm
         rig = RigBackend(vr.config(board=PortConfig(ports["board"]), status_timeout_s=0.1, board_timeout_s=0.5),
                          scene=scene)
         with pytest.raises(LocaliseAborted, match="sensor board") as info:
-            localise(rig, ElectricImage.from_model(scene), scene.prior_box, make_controller("random-walk"),
+            localise(rig, model_image(scene), scene.prior_box, make_controller("random-walk"),
                      np.random.default_rng(1), config=LoopConfig(n_particles=300, stop_spread_m=1e-6),
                      truth_xy_m=scene.truth_xy_m, recorder=rec, scene=scene)
         assert isinstance(info.value.__cause__, DeviceGone)

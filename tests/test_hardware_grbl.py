@@ -9,21 +9,21 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hardware import grbl_protocol as gp
-from hardware.config import MachineFrame
-from hardware.grbl import (
+from electrolocation.hardware import grbl_protocol as gp
+from electrolocation.hardware.config import MachineFrame
+from electrolocation.hardware.grbl import (
     GrblAlarm,
     GrblClient,
     GrblCommandError,
     GrblVersionError,
     SoftLimits,
 )
-from hardware.grbl_sim import GrblQuirks, GrblSim
-from hardware.link import RigError
-from hardware.link import ProtocolError, ReplyTimeout
-from hardware.virtual import PtyDevice
+from electrolocation.hardware.grbl_sim import GrblQuirks, GrblSim
+from electrolocation.hardware.link import RigError
+from electrolocation.hardware.link import ProtocolError, ReplyTimeout
+from electrolocation.hardware.virtual import PtyDevice
 from tests.helpers import served
-from twin.scene import Box
+from electrolocation.models.scene import Box
 
 FRAME = MachineFrame(origin_mm=(-200.0, -150.0), sign=(1, -1))
 WIDE = SoftLimits(-399.0, -1.0, -399.0, -1.0)
@@ -300,7 +300,7 @@ def test_garbage_from_the_controller_is_a_protocol_error_not_a_hang():
     client = GrblClient(dev.path, soft_limits=WIDE, boot_timeout_s=0.3, reply_timeout_s=0.3)
     try:
         client.link = None
-        from hardware.link import LineLink
+        from electrolocation.hardware.link import LineLink
         client.link = LineLink(dev.path, name="gantry controller")
         with pytest.raises(ProtocolError, match="longer than"):
             client.command("$$")

@@ -9,13 +9,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from estimator.backend import Backend, WorkspaceError, check_backend
-from hardware.config import MachineFrame, RigConfigError, load_rig_config, parse_rig_config
-from hardware.grbl_sim import GrblQuirks
-from hardware.rig import RigBackend
-from hardware.virtual import VirtualRig
-from twin.model_backend import ModelBackend
-from twin.scene import Box, load_scene
+from electrolocation.estimator.backend import Backend, WorkspaceError, check_backend
+from electrolocation.hardware.config import MachineFrame, RigConfigError, load_rig_config, parse_rig_config
+from electrolocation.hardware.grbl_sim import GrblQuirks
+from electrolocation.hardware.rig import RigBackend
+from electrolocation.hardware.virtual import VirtualRig
+from electrolocation.twin.model_backend import ModelBackend
+from electrolocation.models.scene import Box, load_scene
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "hardware" / "rig.example.toml"
 
@@ -196,7 +196,7 @@ def test_frame_box_round_trip():
 def test_the_contract_holds_over_the_virtual_rig_with_the_mujoco_twin(scene):
     import argparse
 
-    from hardware.commands import _world
+    from electrolocation.lab.commands.rig import _world
     be = _world(argparse.Namespace(backend="twin", seed=0), scene)
     try:
         with VirtualRig(be, gain=scene.amplifier.gain) as vr:

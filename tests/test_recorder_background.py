@@ -10,9 +10,9 @@ import pytest
 
 from tests.helpers import make_scene, sphere
 from tests.rrd_read import read_rrd
-from twin import recorder as trec
-from twin import rerun_scene as rs
-from twin.recorder import RerunRecorder, open_recording, trial_rrd_path, wait_for_recordings
+from electrolocation.lab import recording as trec
+from electrolocation.lab import rerun_scene as rs
+from electrolocation.lab.recording import RerunRecorder, open_recording, trial_rrd_path, wait_for_recordings
 
 
 def _log_three_steps(rec, scene):
@@ -100,7 +100,7 @@ def test_a_failure_while_finishing_is_reported_once(capsys):
 def test_process_exit_completes_a_recording_closed_in_the_background(tmp_path):
     path = tmp_path / "exit.rrd"
     code = ("import sys, numpy as np, argparse, rerun as rr; from tests.helpers import make_scene, sphere; "
-            "from twin.recorder import recorder_from_args; "
+            "from electrolocation.lab.recording import recorder_from_args; "
             "rr.unregister_shutdown(); "     # rerun's own exit handler would finish the file too: test ours
 
             "s = make_scene(sphere('target', x=5, y=5, material='delrin')); "
@@ -116,9 +116,9 @@ def test_process_exit_completes_a_recording_closed_in_the_background(tmp_path):
 
 def test_many_recordings_finished_in_the_background_back_to_back_neither_hang_nor_go_missing(tmp_path):
     """rerun-sdk 0.41 deadlocked when a stream was opened while the background thread swept
-    (after 1-37 recordings); twin.recorder._RERUN_LOCK keeps the two apart."""
+    (after 1-37 recordings); electrolocation.lab.recording._RERUN_LOCK keeps the two apart."""
     code = ("import sys, faulthandler, numpy as np; faulthandler.dump_traceback_later(100, exit=True); "
-            "from tests.helpers import make_scene, sphere; from twin import recorder as trec, rerun_scene as rs; "
+            "from tests.helpers import make_scene, sphere; from electrolocation.lab import recording as trec, rerun_scene as rs; "
             "s = make_scene(sphere('target', x=5, y=5, material='delrin')); bp = rs.default_blueprint(s)\n"
             "for i in range(200):\n"
             "    r = trec.RerunRecorder(trec.open_recording(rrd=f'{sys.argv[1]}/r{i:03d}.rrd', blueprint=bp), "
@@ -136,7 +136,7 @@ def test_many_recordings_finished_in_the_background_back_to_back_neither_hang_no
 
 
 def test_a_table_run_in_this_process_leaves_every_trial_file_complete(tmp_path, monkeypatch):
-    from estimator.experiments import run_table
+    from electrolocation.lab.experiments import run_table
     out, rrd_dir = tmp_path / "t", tmp_path / "rrd"
     waited = []
 
@@ -159,7 +159,7 @@ def test_a_table_run_in_this_process_leaves_every_trial_file_complete(tmp_path, 
 
 
 def test_a_command_that_fails_after_opening_its_recording_still_completes_it(tmp_path):
-    from estimator.cli import main
+    from electrolocation.lab.cli import main
     path = tmp_path / "early.rrd"
     with pytest.raises(SystemExit, match="--backend rig needs --rig"):
         main(["locate", "large-delrin-fresh", "--backend", "rig", "--image", "model", "--rrd", str(path)])
@@ -169,7 +169,7 @@ def test_a_command_that_fails_after_opening_its_recording_still_completes_it(tmp
 
 
 def test_a_table_run_neither_counts_nor_loses_an_earlier_recordings_failure(tmp_path, capsys):
-    from estimator.experiments import run_table
+    from electrolocation.lab.experiments import run_table
 
     def broken():
         raise RuntimeError("an earlier recording's disk on fire")

@@ -8,7 +8,7 @@ from tests.rrd_read import read_rrd
 
 def test_image_recording_has_every_stop_and_the_image(tmp_path):
     npz, rrd = tmp_path / "img.npz", tmp_path / "img.rrd"
-    p = subprocess.run([sys.executable, "-m", "estimator.cli", "image", "small-steel-fresh", "--out", str(npz),
+    p = subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", "image", "small-steel-fresh", "--out", str(npz),
                         "--step-mm", "16", "--readings", "3", "--backend", "model", "--rrd", str(rrd)],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr

@@ -18,9 +18,9 @@ import rerun as rr
 from tests.helpers import make_scene, sphere
 from tests.rrd_read import read_blueprint, read_rrd
 from tests.test_recorder_rrd import M, drive
-from twin import rerun_scene as rs
-from twin.model_backend import ModelBackend
-from twin.recorder import RerunRecorder
+from electrolocation.lab import rerun_scene as rs
+from electrolocation.twin.model_backend import ModelBackend
+from electrolocation.lab.recording import RerunRecorder
 
 
 def _drain(storage, tmp_path, name, recorder=None):
@@ -40,7 +40,7 @@ def test_a_live_recorder_delivers_rows_within_its_delay(tmp_path):
     call once due, or by the idle timer while the run waits (a gantry move)."""
     import gc
 
-    from twin.recorder import release_closed_recordings
+    from electrolocation.lab.recording import release_closed_recordings
     release_closed_recordings(wait=True)      # no housekeeping left by earlier tests runs into the timing
     gc.collect()                              # nor a full collection of the whole suite's heap
     gc.disable()
@@ -175,7 +175,7 @@ def rerun_server(save_path):
 def test_connect_streams_a_whole_localisation_to_a_running_server(tmp_path):
     saved = tmp_path / "server.rrd"
     with rerun_server(saved) as url:
-        out = subprocess.run([sys.executable, "-m", "estimator.cli", "locate", "large-delrin-fresh",
+        out = subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", "locate", "large-delrin-fresh",
                               "--backend", "model", "--start", "30,-25", "--json", "--particles", "500",
                               "--connect", url], capture_output=True, text=True, timeout=300)
         assert out.returncode == 0, out.stderr
@@ -202,7 +202,7 @@ def test_a_viewer_that_cannot_be_reached_is_reported_and_the_trials_and_files_ke
     """table1 --connect to a port nobody listens on: the trials run and are counted, the
     recording file is complete, and the failure is returned (so that the command exits 1)
     and said on stderr, not lost."""
-    from estimator.experiments import run_table
+    from electrolocation.lab.experiments import run_table
     res = run_table(("large-delrin-fresh",), tmp_path / "t", trials=1, backend="model", progress=False,
                     n_particles=300, controllers=("min-variance",),
                     rrd_connect=f"rerun+http://127.0.0.1:{_free_port()}/proxy")
@@ -214,7 +214,7 @@ def test_a_viewer_that_cannot_be_reached_is_reported_and_the_trials_and_files_ke
 
 
 def test_a_recording_finished_at_once_raises_what_went_wrong():
-    from twin.recorder import _RELEASER, RecordingError
+    from electrolocation.lab.recording import _RELEASER, RecordingError
 
     def disk_full():
         raise OSError(28, "No space left on device")
@@ -227,8 +227,8 @@ def test_a_recording_finished_at_once_raises_what_went_wrong():
 def test_a_worker_trial_keeps_its_result_when_its_viewer_cannot_be_reached(tmp_path):
     """A trial whose recording is finished in the trial (worker processes do) reports the
     failure in its record instead of failing."""
-    from estimator.executors import ExecutorSpec
-    from estimator.experiments import run_table
+    from electrolocation.lab.executors import ExecutorSpec
+    from electrolocation.lab.experiments import run_table
     res = run_table(("large-delrin-fresh",), tmp_path / "t", trials=1, backend="model", progress=False,
                     n_particles=300, controllers=("min-variance",), executor_spec=ExecutorSpec(inline=False),
                     rrd_connect=f"rerun+http://127.0.0.1:{_free_port()}/proxy")

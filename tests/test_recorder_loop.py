@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 
 from tests.rrd_read import read_rrd
-from twin import rerun_scene as rs
-from twin.recorder import RerunRecorder, open_recording
+from electrolocation.lab import rerun_scene as rs
+from electrolocation.lab.recording import RerunRecorder, open_recording
 
-loop = pytest.importorskip("estimator.loop")
-from estimator.controllers import make_controller  # noqa: E402
-from estimator.image import ElectricImage  # noqa: E402
-from twin.model_backend import ModelBackend  # noqa: E402
-from twin.scene import load_scene  # noqa: E402
+loop = pytest.importorskip("electrolocation.estimator.loop")
+from electrolocation.estimator.controllers import make_controller  # noqa: E402
+from electrolocation.twin.images import model_image
+from electrolocation.twin.model_backend import ModelBackend  # noqa: E402
+from electrolocation.models.scene import load_scene  # noqa: E402
 
 M = 600
 
@@ -23,7 +23,7 @@ M = 600
 @pytest.fixture(scope="module", params=["min-variance", "random-walk"])
 def trial(request, tmp_path_factory):
     scene = load_scene("large-delrin-fresh")
-    image = ElectricImage.from_model(scene)
+    image = model_image(scene)
     rng = np.random.default_rng(20)
     backend = ModelBackend(scene, rng)
     backend.move_to([0.035, -0.030])
@@ -80,7 +80,7 @@ def test_votes_only_for_min_variance(trial):
 @pytest.mark.skipif(not hasattr(loop, "localise"), reason="no loop")
 def test_locate_cli_writes_a_recording(tmp_path):
     out = tmp_path / "cli.rrd"
-    p = subprocess.run([sys.executable, "-m", "estimator.cli", "locate", "large-delrin-fresh", "--backend", "model", "--image", "model",
+    p = subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", "locate", "large-delrin-fresh", "--backend", "model", "--image", "model",
                         "--particles", "400", "--seed", "3", "--json", "--rrd", str(out)],
                        capture_output=True, text=True, timeout=300)
     if "not supported" in p.stderr or "not wired" in p.stderr:

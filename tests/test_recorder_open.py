@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 from matplotlib.path import Path as PolyPath
 
-from estimator.cli import add_recording_arguments
+from electrolocation.lab.cli import add_recording_arguments
 from tests.helpers import make_scene, sphere
 from tests.rrd_read import read_rrd
-from twin import recorder as trec
-from twin import rerun_scene as rs
-from twin.recorder import (NoRecording, RerunRecorder, covariance_ellipse, recorder_for_trial,
+from electrolocation.lab import recording as trec
+from electrolocation.lab import rerun_scene as rs
+from electrolocation.lab.recording import (NoRecording, RerunRecorder, covariance_ellipse, recorder_for_trial,
                            recorder_from_args, trial_rrd_path)
 
 
@@ -28,7 +28,7 @@ def scene():
 
 
 def test_no_recording_arguments_give_a_null_recorder(scene):
-    er = pytest.importorskip("estimator.recorder")
+    er = pytest.importorskip("electrolocation.estimator.recorder")
     rec = recorder_from_args(_args(), app_id="electrolocation", scene=scene)
     assert isinstance(rec, er.NullRecorder) and isinstance(rec, er.Recorder)
     with rec:
@@ -125,7 +125,7 @@ def test_covariance_ellipse_refuses_nan():
 
 def test_mesh_target_is_drawn_where_its_ellipsoid_is():
     trimesh = pytest.importorskip("trimesh")
-    from twin.scene import load_scene
+    from electrolocation.models.scene import load_scene
     scene = load_scene("capsule-steel-fresh")
     obj = scene.objects[0]
     arch = rs._object_archetype(obj, scene.water_depth_m, rs.CONDUCTOR_RGBA)
@@ -155,8 +155,8 @@ def test_recorder_without_a_twin_never_imports_mujoco():
     """Recording a field-model run (or a rig run) must not pull in MuJoCo."""
     import subprocess
     import sys
-    code = ("import sys, numpy as np; from twin.recorder import RerunRecorder, open_recording; "
-            "from twin.model_backend import ModelBackend; from tests.helpers import make_scene, sphere; "
+    code = ("import sys, numpy as np; from electrolocation.lab.recording import RerunRecorder, open_recording; "
+            "from electrolocation.twin.model_backend import ModelBackend; from tests.helpers import make_scene, sphere; "
             "s = make_scene(sphere('t', material='delrin')); b = ModelBackend(s, np.random.default_rng(0)); "
             "r = RerunRecorder(open_recording(rrd=sys.argv[1]), owns_stream=True); r.scene(s, b); "
             "r.carriage(b.position(), b); r.close(); sys.exit(1 if 'mujoco' in sys.modules else 0)")
@@ -171,7 +171,7 @@ def test_a_forgotten_close_still_completes_the_file(tmp_path):
     import subprocess
     import sys
     out = tmp_path / "forgot.rrd"
-    code = ("import sys, numpy as np, argparse; from twin.recorder import recorder_from_args; "
+    code = ("import sys, numpy as np, argparse; from electrolocation.lab.recording import recorder_from_args; "
             "r = recorder_from_args(argparse.Namespace(rrd=sys.argv[1], spawn=False, connect=None)); "
             "[(r.set_time(k, 0.1 * k), r.belief(np.zeros((5, 2)), np.zeros(2), np.eye(2) * 1e-6, 0.001)) "
             "for k in range(3)]")
@@ -181,7 +181,7 @@ def test_a_forgotten_close_still_completes_the_file(tmp_path):
 
 
 def test_both_recorders_satisfy_the_estimators_protocol(scene, tmp_path):
-    er = pytest.importorskip("estimator.recorder")
+    er = pytest.importorskip("electrolocation.estimator.recorder")
     rec = RerunRecorder(trec.open_recording(rrd=tmp_path / "p.rrd"), owns_stream=True)
     assert isinstance(rec, er.Recorder) and isinstance(NoRecording(), er.Recorder)
     rec.close()

@@ -8,12 +8,12 @@ expected values are the ones the sequence itself handed over.
 import numpy as np
 import pytest
 
-from estimator.image import ElectricImage
+from electrolocation.estimator.image import ElectricImage
 from tests.helpers import cylinder, make_scene, sphere
 from tests.rrd_read import read_blueprint, read_rrd
-from twin import rerun_scene as rs
-from twin.model_backend import ModelBackend
-from twin.recorder import RerunRecorder, open_recording
+from electrolocation.lab import rerun_scene as rs
+from electrolocation.twin.model_backend import ModelBackend
+from electrolocation.lab.recording import RerunRecorder, open_recording
 
 M = 300
 

@@ -5,11 +5,11 @@ import pytest
 
 from tests.helpers import cylinder, make_scene, sphere
 from tests.rrd_read import read_rrd
-from twin import rerun_scene as rs
-from twin.recorder import RerunRecorder, open_recording
+from electrolocation.lab import rerun_scene as rs
+from electrolocation.lab.recording import RerunRecorder, open_recording
 
 mujoco = pytest.importorskip("mujoco")
-from twin.backend import TwinBackend  # noqa: E402
+from electrolocation.twin.backend import TwinBackend  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -76,7 +76,7 @@ def test_moving_parts_are_drawn_in_their_body_frames(recorded):
 
 def test_twin_mesh_target_is_drawn_where_its_ellipsoid_is(tmp_path):
     trimesh = pytest.importorskip("trimesh")
-    from twin.scene import load_scene
+    from electrolocation.models.scene import load_scene
     scene = load_scene("capsule-steel-fresh")
     backend = TwinBackend(scene, np.random.default_rng(0))
     rec = RerunRecorder(open_recording(rrd=tmp_path / "mesh.rrd"), owns_stream=True, live=False)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from tests.helpers import BASE, cylinder, make_scene, sphere
-from twin.scene import SceneError, builtin_scenes, load_scene, parse_scene
+from electrolocation.models.scene import SceneError, builtin_scenes, load_scene, parse_scene
 
 PAPER = ["small-steel-fresh", "small-delrin-fresh", "large-steel-fresh", "large-delrin-fresh",
          "small-steel-salt", "small-delrin-salt", "large-steel-salt", "large-delrin-salt"]

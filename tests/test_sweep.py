@@ -8,9 +8,9 @@ import time
 import psutil
 import pytest
 
-from estimator.executors import ExecutorSpec
-from estimator.sweep import run_sweep
-from estimator.sweep_spec import parse_sweep
+from electrolocation.lab.executors import ExecutorSpec
+from electrolocation.lab.sweep import run_sweep
+from electrolocation.lab.sweep_spec import parse_sweep
 
 TINY = """
 [sweep]
@@ -61,7 +61,7 @@ def test_a_worker_killed_mid_sweep_loses_nothing(tmp_path):
     f = tmp_path / "sweep.toml"
     f.write_text(TINY.format(trials=6).replace("particles = [400]", "particles = [2500]"))
     out = tmp_path / "out"
-    cli = subprocess.Popen([sys.executable, "-m", "estimator.cli", "sweep", str(f), "--out", str(out),
+    cli = subprocess.Popen([sys.executable, "-m", "electrolocation.lab.cli", "sweep", str(f), "--out", str(out),
                             "--workers", "2", "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                            text=True)
     jsonl = out / "trials.jsonl"
@@ -89,7 +89,7 @@ def test_a_worker_killed_mid_sweep_loses_nothing(tmp_path):
 
 
 def test_resume_with_other_settings_is_refused(tmp_path):
-    from estimator.experiments import TableError
+    from electrolocation.lab.experiments import TableError
     sweep = parse_sweep(TINY.format(trials=1))
     run_sweep(sweep, tmp_path, progress=False)
     other = parse_sweep(TINY.format(trials=1).replace("seeds = [3]", "seeds = [4]"))

@@ -1,7 +1,7 @@
 import pytest
 
-from estimator.sweep_spec import parse_sweep
-from twin.scene import SceneError, load_scene, models_dir
+from electrolocation.lab.sweep_spec import parse_sweep
+from electrolocation.models.scene import SceneError, load_scene, models_dir
 
 BASE = """
 [sweep]
@@ -14,7 +14,7 @@ trials = 3
 
 
 def test_example_sweep_parses():
-    from estimator.sweep_spec import load_sweep
+    from electrolocation.lab.sweep_spec import load_sweep
     sw = load_sweep(models_dir() / "sweeps" / "gain-x-controller.toml")
     assert sw.scene.name == "large-delrin-fresh"
     assert [k for k, _ in sw.grid] == ["amplifier.gain"]
@@ -72,7 +72,7 @@ def test_repeated_grid_values_are_refused():
 
 
 def test_close_grid_values_stay_apart():
-    from estimator.sweep import sweep_specs
+    from electrolocation.lab.sweep import sweep_specs
     sw = parse_sweep(BASE.replace("particles = [500, 2500]", "particles = [500]")
                      + '[grid]\n"amplifier.gain" = [1234567, 1234568]\n')
     specs, _ = sweep_specs(sw, {0: None, 1: None})

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from twin.scene import load_scene
-from twin.sim import SettleError, Twin
+from electrolocation.models.scene import load_scene
+from electrolocation.twin.sim import SettleError, Twin
 
 
 @pytest.fixture(scope="module")

@@ -5,10 +5,10 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from estimator.backend import WorkspaceError, check_backend
-from twin.backend import TwinBackend, backend_from_args
-from twin.model_backend import ModelBackend
-from twin.scene import Box, load_scene
+from electrolocation.estimator.backend import WorkspaceError, check_backend
+from electrolocation.twin.backend import TwinBackend, backend_from_args
+from electrolocation.twin.model_backend import ModelBackend
+from electrolocation.models.scene import Box, load_scene
 
 
 @pytest.fixture(scope="module")

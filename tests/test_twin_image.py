@@ -2,10 +2,10 @@
 
 import numpy as np
 
-from estimator.survey import record_image
-from twin.backend import TwinBackend
-from twin.model_backend import ModelBackend
-from twin.scene import load_scene
+from electrolocation.estimator.survey import record_image
+from electrolocation.twin.backend import TwinBackend
+from electrolocation.twin.model_backend import ModelBackend
+from electrolocation.models.scene import load_scene
 
 
 def test_twin_image_matches_model_image_within_noise():

@@ -4,9 +4,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from twin import mjcf
-from twin.scene import builtin_scenes, load_scene
-from twin.sim import Twin
+from electrolocation.twin import mjcf
+from electrolocation.models.scene import builtin_scenes, load_scene
+from electrolocation.twin.sim import Twin
 
 SCENES = sorted(builtin_scenes())
 
@@ -82,7 +82,7 @@ def test_electrodes_follow_the_scene_and_tank_refits():
 def test_a_scene_beyond_the_slides_is_refused():
     scene = load_scene("global-six-cylinders")
     from dataclasses import replace
-    from twin.scene import ImageGrid
+    from electrolocation.models.scene import ImageGrid
     wide = replace(scene, image_grid=ImageGrid(half_width_m=0.30, step_m=0.01))
     with pytest.raises(ValueError, match="travels"):
         mjcf.build_spec(wide)

@@ -2,8 +2,8 @@
 
 import pytest
 
-from twin.render import NoGLError, has_display, render_png, view
-from twin.scene import load_scene
+from electrolocation.twin.render import NoGLError, has_display, render_png, view
+from electrolocation.models.scene import load_scene
 
 
 def test_render_png_draws_the_scene(tmp_path):

@@ -6,9 +6,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from twin.field import FieldModel
-from twin.scene import load_scene
-from twin.sim import Twin
+from electrolocation.twin.field import FieldModel
+from electrolocation.models.scene import load_scene
+from electrolocation.twin.sim import Twin
 
 
 @pytest.fixture

@@ -1,1 +1,1 @@
-"""The physics: field solver, electronics chain, scenes, and the MuJoCo twin."""
+"""The physics: field solver, electronics chain, the MuJoCo model and simulation, the twin and field-model backends, and the model-based electric image."""

@@ -1,4 +1,4 @@
-"""``TwinBackend``: the estimator's :class:`estimator.backend.Backend` on the MuJoCo twin.
+"""``TwinBackend``: the estimator's :class:`electrolocation.estimator.backend.Backend` on the MuJoCo twin.
 
 The carriage really moves: ``move_to`` sets the slides' PID setpoints and steps
 MuJoCo until the carriage has settled (within ``settle_tol_m`` of the target and
@@ -7,7 +7,7 @@ error included. ``measure(n)`` holds the carriage for one measurement window per
 reading (``scene.amplifier.window_s``, seven low-pass time constants), stepping the
 simulation through it, then reads the ``field_signal`` sensor where the carriage
 is and passes it through the foundation's electronics chain
-(:class:`twin.electronics.Electronics`) with the run's generator.
+(:class:`electrolocation.twin.electronics.Electronics`) with the run's generator.
 
 Time is simulated time: ``move_time_s`` is the time spent moving and settling,
 ``measure_time_s`` the time spent in measurement windows, ``clock_s`` their sum
@@ -18,9 +18,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from estimator.backend import BackendBookkeeping, BackendError, Measurement, check_limits
-from twin.scene import Box, Scene
-from twin.sim import SettleError, Twin
+from electrolocation.estimator.backend import BackendBookkeeping, BackendError, Measurement, check_limits
+from electrolocation.models.scene import Box, Scene
+from electrolocation.twin.sim import SettleError, Twin
 
 
 class TwinBackend(BackendBookkeeping):

@@ -37,7 +37,7 @@ import math
 import numpy as np
 from scipy.signal import lfilter
 
-from twin.scene import Amplifier
+from electrolocation.models.scene import Amplifier
 
 
 class Electronics:

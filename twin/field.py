@@ -73,7 +73,7 @@ import math
 
 import numpy as np
 
-from twin.scene import Scene
+from electrolocation.models.scene import Scene
 
 _FOUR_PI = 4.0 * math.pi
 

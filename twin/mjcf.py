@@ -28,7 +28,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from twin.scene import Scene, SceneObject, models_dir
+from electrolocation.models.scene import Scene, SceneObject, models_dir
 
 ELECTRODE_SITES = ("emitter_pos", "emitter_neg", "sensor_a", "sensor_b")
 CARRIAGE_SITE = "carriage_centre"
@@ -130,14 +130,14 @@ def _check_slides(spec: mujoco.MjSpec, scene: Scene) -> None:
 def _mesh_vertices_principal(obj: SceneObject) -> tuple[np.ndarray, np.ndarray]:
     """A mesh target's STL, loaded with trimesh, in its principal frame [m]: (vertices, faces).
 
-    The scene keeps the inertia-equivalent ellipsoid (``twin.scene.mesh_ellipsoid``):
+    The scene keeps the inertia-equivalent ellipsoid (``electrolocation.models.scene.mesh_ellipsoid``):
     ``rotation`` maps its principal axes to the tank frame and ``position_m`` is the
     centre of mass, so the vertices are re-expressed about the centre of mass along
     the same principal axes.
     """
     import trimesh
 
-    from twin.scene import mesh_ellipsoid
+    from electrolocation.models.scene import mesh_ellipsoid
 
     mesh = trimesh.load(obj.mesh_file, force="mesh")
     mesh.apply_scale(obj.mesh_scale)
@@ -230,7 +230,7 @@ def compile_spec(spec: mujoco.MjSpec) -> mujoco.MjModel:
     """``spec.compile()`` with any Python sensor callback lifted meanwhile.
 
     The compiler runs a forward pass on a model that has no Python object yet; a
-    Python sensor callback (twin.sim's dispatcher) cannot be called on it and the
+    Python sensor callback (electrolocation.twin.sim's dispatcher) cannot be called on it and the
     compile fails with "Python exception raised".
     """
     callback = mujoco.get_mjcb_sensor()
@@ -257,7 +257,7 @@ def crowded_scene(base: Scene, n_objects: int = 200, *, pitch_m: float = 0.022) 
     Delrin vertical cylinders, ``pitch_m`` apart, centred on the tank; the lattice
     must fit within the tank with the object radii.
     """
-    from twin.scene import MATERIALS_S_PER_M
+    from electrolocation.models.scene import MATERIALS_S_PER_M
 
     n_side = math.ceil(math.sqrt(n_objects))
     half = (n_side - 1) * pitch_m / 2

@@ -13,10 +13,10 @@ import math
 
 import numpy as np
 
-from estimator.backend import BackendBookkeeping, Measurement, check_limits
-from twin.electronics import Electronics
-from twin.field import FieldModel
-from twin.scene import Box, Scene
+from electrolocation.estimator.backend import BackendBookkeeping, Measurement, check_limits
+from electrolocation.twin.electronics import Electronics
+from electrolocation.twin.field import FieldModel
+from electrolocation.models.scene import Box, Scene
 
 
 class ModelBackend(BackendBookkeeping):

@@ -3,7 +3,7 @@
 ``view(scene)`` opens ``mujoco.viewer`` where a display exists. ``render_png``
 renders offscreen. MuJoCo picks its OpenGL backend once per process, when it is
 imported (``MUJOCO_GL``), so the PNG is rendered in a child process
-(``python -m twin.render``) that tries ``MUJOCO_GL=egl`` and then ``osmesa``
+(``python -m electrolocation.twin.render``) that tries ``MUJOCO_GL=egl`` and then ``osmesa``
 (or only the backend the caller set in ``MUJOCO_GL``). If none works, a
 RuntimeError says so in one line.
 """
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from twin.scene import Scene
+from electrolocation.models.scene import Scene
 
 GL_BACKENDS = ("egl", "osmesa")
 
@@ -39,7 +39,7 @@ def view(scene: Scene, *, start_xy_m=None) -> None:
                            "use --png FILE to render headless")
     import mujoco.viewer
 
-    from twin.sim import Twin
+    from electrolocation.twin.sim import Twin
 
     twin = Twin(scene, start_xy_m=start_xy_m)
     twin.sensors_every_step = True           # the viewer's sensor panel shows the live field signal
@@ -53,7 +53,7 @@ def _render_here(scene: Scene, path: Path, width: int, height: int, camera: str,
     """Render in this process with whatever GL backend MuJoCo already picked."""
     import mujoco
 
-    from twin.sim import Twin
+    from electrolocation.twin.sim import Twin
 
     twin = Twin(scene, start_xy_m=start_xy_m)
     try:
@@ -95,7 +95,7 @@ def render_png(scene: Scene, path, *, width: int = 960, height: int = 720, camer
         env.pop("PYOPENGL_PLATFORM", None)
         env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH", "")) if p)
         try:
-            proc = subprocess.run([sys.executable, "-m", "twin.render"], input=payload, env=env,
+            proc = subprocess.run([sys.executable, "-m", "electrolocation.twin.render"], input=payload, env=env,
                                   capture_output=True, timeout=timeout_s)
         except subprocess.TimeoutExpired:
             errors.append(f"{gl}: timed out after {timeout_s:g} s")

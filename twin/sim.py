@@ -3,11 +3,11 @@
 The field sensor. ``field_signal`` (dim 1) is a MuJoCo ``user`` sensor on the
 carriage: its value in ``data.sensordata`` is the field solver's noise-free
 differential signal dphi(sensor_a) - dphi(sensor_b) [V]
-(:meth:`twin.field.FieldModel.site_signal_v`), computed from the electrode sites'
+(:meth:`electrolocation.twin.field.FieldModel.site_signal_v`), computed from the electrode sites'
 ``data.site_xpos`` and the object bodies' ``data.xpos`` in that very ``MjData``, and
 summed over every object in the scene. ``field_output`` is the same after the
 amplifier's gain and rails (noise free). Noise is added by the backend
-(:mod:`twin.backend`) from the run's generator.
+(:mod:`electrolocation.twin.backend`) from the run's generator.
 
 MuJoCo has one sensor callback per process (``mujoco.set_mjcb_sensor``); this
 module has a single dispatcher that looks the calling ``MjModel`` up in a
@@ -18,7 +18,7 @@ while it is needed (during :meth:`Twin.sense`, or while a twin has
 ``sensors_every_step`` on) and the previous callback is put back afterwards,
 because while any Python sensor callback is installed MuJoCo cannot compile a
 model with user sensors (the compiler's forward pass has no Python model to pass):
-:func:`twin.mjcf.compile_spec` lifts it for the compile.
+:func:`electrolocation.twin.mjcf.compile_spec` lifts it for the compile.
 
 Speed. Evaluating the field in Python at every ``mj_step`` would cost far more than
 the step itself (see ``bench/bench_twin.py``), and nothing reads the sensor while the
@@ -37,10 +37,10 @@ import weakref
 import mujoco
 import numpy as np
 
-from twin import mjcf
-from twin.electronics import Electronics
-from twin.field import FieldModel
-from twin.scene import Scene
+from electrolocation.twin import mjcf
+from electrolocation.twin.electronics import Electronics
+from electrolocation.twin.field import FieldModel
+from electrolocation.models.scene import Scene
 
 _REGISTRY: "weakref.WeakValueDictionary[int, Twin]" = weakref.WeakValueDictionary()
 _STAGE_POS = int(mujoco.mjtStage.mjSTAGE_POS)
@@ -132,7 +132,7 @@ class Twin:
         """Evaluate the sensors (the field solver) at every mj_step; off by default.
 
         While on, the dispatcher stays installed; compile other models that have
-        user sensors with :func:`twin.mjcf.compile_spec` meanwhile.
+        user sensors with :func:`electrolocation.twin.mjcf.compile_spec` meanwhile.
         """
         return self._every_step
 

@@ -7,8 +7,8 @@ import sys
 from pathlib import Path
 
 
-from estimator.cli import add_backend_argument, add_recording_arguments, parse_xy_mm
-from estimator.controllers import CONTROLLERS
+from electrolocation.lab.cli import add_backend_argument, add_recording_arguments, parse_xy_mm
+from electrolocation.estimator.controllers import CONTROLLERS
 
 
 def add_commands(sub) -> None:
@@ -85,20 +85,20 @@ def add_commands(sub) -> None:
 
 def _recorder(args, scene, *, suffix=None):
     """The rerun recorder asked for with --rrd/--spawn/--connect (a no-op recorder if none)."""
-    from twin.recorder import recorder_from_args
+    from electrolocation.lab.recording import recorder_from_args
     return recorder_from_args(args, scene, suffix=suffix)
 
 
 def _image(spec: str, scene, backend_name: str, rng, *, quiet=False, rig=None):
-    from estimator.experiments import survey
-    from estimator.image import ElectricImage
+    from electrolocation.lab.experiments import survey
+    from electrolocation.twin.images import model_image, load_image
     if spec == "model":
-        return ElectricImage.from_model(scene)
+        return model_image(scene)
     if spec == "record":
         return survey(backend_name, scene, rng, rig=rig, progress=not quiet and sys.stderr.isatty())
-    img = ElectricImage.load(spec)
+    img = load_image(spec)
     if img.scene_text:
-        from twin.scene import parse_scene
+        from electrolocation.models.scene import parse_scene
         try:
             name = parse_scene(img.scene_text, source=spec).name
         except ValueError:
@@ -111,10 +111,10 @@ def _image(spec: str, scene, backend_name: str, rng, *, quiet=False, rig=None):
 
 def _check_start(start, scene, rig_path=None) -> None:
     """--start inside the scene's workspace (and a rig's), before any image survey or move."""
-    from estimator.backend import WorkspaceError
+    from electrolocation.estimator.backend import WorkspaceError
     boxes = [(f"the workspace of scene {scene.name!r}", scene.workspace)]
     if rig_path:
-        from hardware.config import load_rig_config
+        from electrolocation.hardware.config import load_rig_config
         cfg = load_rig_config(rig_path)
         boxes.append((f"the [workspace] of {cfg.source}", cfg.limits))
     for what, ws in boxes:
@@ -125,12 +125,12 @@ def _check_start(start, scene, rig_path=None) -> None:
 
 
 def run_locate(args, scene, *, history=None):
-    from estimator.controllers import make_controller
-    from estimator.experiments import build_backend, streams
-    from estimator.loop import LocaliseAborted, LoopConfig, localise
+    from electrolocation.estimator.controllers import make_controller
+    from electrolocation.lab.experiments import build_backend, streams
+    from electrolocation.estimator.loop import LocaliseAborted, LoopConfig, localise
     n_particles = getattr(args, "particles", 2500)
     if n_particles < 10 or getattr(args, "readings", 1) < 1:
-        from estimator.backend import UsageError
+        from electrolocation.estimator.backend import UsageError
         raise UsageError(f"need --particles >= 10 and --readings >= 1, got {n_particles} and "
                          f"{getattr(args, 'readings', 1)}")
     image_rng, backend_rng, rng = streams(args.seed)
@@ -139,7 +139,7 @@ def run_locate(args, scene, *, history=None):
     if getattr(args, "start", None) is not None:
         _check_start(start, scene, rig if args.backend == "rig" else None)
     image = _image(args.image, scene, args.backend, image_rng, quiet=getattr(args, "json", False), rig=rig)
-    from estimator.recorder import TeeRecorder
+    from electrolocation.estimator.recorder import TeeRecorder
     rec = TeeRecorder(history, _recorder(args, scene))
     backend = None
     try:                 # the recording is closed (and its file completed) however this ends
@@ -165,9 +165,9 @@ def run_locate(args, scene, *, history=None):
 
 
 def cmd_locate(args) -> int:
-    from estimator.experiments import BackendUnavailable
-    from estimator.recorder import HistoryRecorder
-    from twin.scene import load_scene
+    from electrolocation.lab.experiments import BackendUnavailable
+    from electrolocation.estimator.recorder import HistoryRecorder
+    from electrolocation.models.scene import load_scene
     scene = load_scene(args.scene)
     hist = HistoryRecorder() if args.png else None
     try:
@@ -176,7 +176,7 @@ def cmd_locate(args) -> int:
         print(f"electrolocate: {exc}", file=sys.stderr)
         return 2
     if args.png and hist.beliefs:
-        from estimator.figures_loc import plot_sequence
+        from electrolocation.lab.figures_loc import plot_sequence
         plot_sequence(hist, image, scene, args.png, truth_xy_m=scene.truth_xy_m,
                       title=f"{scene.name}, {args.controller}")
     if args.json:
@@ -200,11 +200,11 @@ def cmd_locate(args) -> int:
 def cmd_demo(args) -> int:
     import argparse
 
-    from estimator.experiments import BackendUnavailable
-    from estimator.figures import save_image_png
-    from estimator.figures_loc import plot_sequence
-    from estimator.recorder import HistoryRecorder
-    from twin.scene import DEFAULT_SCENE, load_scene
+    from electrolocation.lab.experiments import BackendUnavailable
+    from electrolocation.lab.figures import save_image_png
+    from electrolocation.lab.figures_loc import plot_sequence
+    from electrolocation.estimator.recorder import HistoryRecorder
+    from electrolocation.models.scene import DEFAULT_SCENE, load_scene
     scene = load_scene(DEFAULT_SCENE)
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -228,11 +228,11 @@ def cmd_demo(args) -> int:
 
 
 def cmd_table(args) -> int:
-    from estimator.experiments import TABLE1_CONDITIONS, TABLE2_CONDITIONS, BackendUnavailable, TableError, run_table
+    from electrolocation.lab.experiments import TABLE1_CONDITIONS, TABLE2_CONDITIONS, BackendUnavailable, TableError, run_table
     conds = TABLE1_CONDITIONS if args.table == "table1" else TABLE2_CONDITIONS
     if args.conditions:
         conds = tuple(c.strip() for c in args.conditions.split(",") if c.strip())
-    from estimator.executors import ExecutorSpec
+    from electrolocation.lab.executors import ExecutorSpec
     try:
         ex_spec = ExecutorSpec(workers=args.workers, scheduler=args.scheduler)
     except ValueError as exc:
@@ -244,7 +244,7 @@ def cmd_table(args) -> int:
         return 2
     connect = args.connect
     if args.spawn:
-        from twin.recorder import VIEWER_PORT, _spawn_viewer
+        from electrolocation.lab.recording import VIEWER_PORT, _spawn_viewer
         connect = _spawn_viewer(VIEWER_PORT) or connect
     try:
         ctrls = tuple(c.strip() for c in args.controllers.split(",") if c.strip())
@@ -278,10 +278,10 @@ def cmd_table(args) -> int:
 def cmd_sweep(args) -> int:
     from dataclasses import replace
 
-    from estimator.cli import BACKENDS
-    from estimator.executors import ExecutorSpec
-    from estimator.sweep import run_sweep
-    from estimator.sweep_spec import load_sweep
+    from electrolocation.lab.cli import BACKENDS
+    from electrolocation.lab.executors import ExecutorSpec
+    from electrolocation.lab.sweep import run_sweep
+    from electrolocation.lab.sweep_spec import load_sweep
     sweep = load_sweep(args.sweep_file)
     if args.backend:
         sweep = replace(sweep, backend=args.backend)
@@ -294,7 +294,7 @@ def cmd_sweep(args) -> int:
     except ValueError as exc:
         print(f"electrolocate sweep: {exc}", file=sys.stderr)
         return 2
-    from estimator.experiments import BackendUnavailable, TableError
+    from electrolocation.lab.experiments import BackendUnavailable, TableError
     try:
         res = run_sweep(sweep, args.out, executor_spec=ex_spec, resume=args.resume, progress=not args.no_progress)
     except (BackendUnavailable, TableError) as exc:

@@ -97,7 +97,7 @@ class Electrodes:
     depth_m: float = 0.050                 # tips below the surface; our choice (tank is 160 mm deep)
     wire_diameter_m: float = 0.38e-3       # paper III-A: 0.38 mm silver wire
     exposed_length_m: float = 2.0e-3       # bare tip beyond the glass pipette; our choice
-    interface_impedance_ohm: float = 1000.0  # Ag/AgCl-water interface per electrode at 1 kHz, see twin.field
+    interface_impedance_ohm: float = 1000.0  # Ag/AgCl-water interface per electrode at 1 kHz, see electrolocation.twin.field
     drive_v_rms: float = 2.0               # paper III-A: 2 V RMS biphasic square wave
     drive_hz: float = 1000.0               # paper III-A: 1 kHz
 
@@ -550,11 +550,11 @@ def _overlap(a: SceneObject, b: SceneObject) -> bool:
 
 def scenes_dir() -> Path:
     """The built-in scene folder, whether installed or run from a checkout."""
-    return Path(str(resources.files("models") / "scenes"))
+    return Path(str(resources.files("electrolocation.models") / "scenes"))
 
 
 def models_dir() -> Path:
-    return Path(str(resources.files("models")))
+    return Path(str(resources.files("electrolocation.models")))
 
 
 def builtin_scenes() -> dict[str, Path]:

@@ -3,7 +3,7 @@
 For each scene variant the electric image is obtained once (recorded on the
 sweep's backend, or from the field model) and shipped inside each trial's spec
 to whichever worker runs it: local processes or a Dask cluster (see
-:mod:`estimator.executors`). The start positions are drawn once from the base
+:mod:`electrolocation.lab.executors`). The start positions are drawn once from the base
 scene's start box and are the same in every cell. A trial's seed is a function
 of (sweep seed, variant, particle count, start, controller), never of the
 worker that runs it, so ``--workers 1``, ``--workers 2`` and a Dask cluster
@@ -23,10 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
-from estimator.executors import ExecutorSpec, run_keyed
-from estimator.experiments import TableError, TrialLog, TrialSpec, _bar, run_trial, stable_id
-from estimator.image import ElectricImage
-from estimator.sweep_spec import Sweep
+from electrolocation.lab.executors import ExecutorSpec, run_keyed
+from electrolocation.lab.experiments import TableError, TrialLog, TrialSpec, _bar, run_trial, stable_id
+from electrolocation.estimator.image import ElectricImage
+from electrolocation.twin.images import model_image, load_image
+from electrolocation.lab.sweep_spec import Sweep
 
 
 def _variant_image(job) -> ElectricImage:
@@ -34,8 +35,8 @@ def _variant_image(job) -> ElectricImage:
     if how == "model":
         # off the grid: the baseline policy, as for a recorded image (a variant's own scene
         # text does not exist, so the image could not re-create its model on reload)
-        return ElectricImage.from_model(scene, off_grid="baseline")
-    from estimator.experiments import survey
+        return model_image(scene, off_grid="baseline")
+    from electrolocation.lab.experiments import survey
     return survey(backend, scene, np.random.default_rng(np.random.SeedSequence(list(seed))), n_readings=n)
 
 
@@ -85,7 +86,7 @@ def run_sweep(sweep: Sweep, out_dir, *, executor_spec: ExecutorSpec = ExecutorSp
         sid = stable_id(variant_label(params))
         paths[vi] = out / "images" / f"variant-{sid:08x}.npz"
         if resume and paths[vi].exists():
-            images[vi] = ElectricImage.load(paths[vi])
+            images[vi] = load_image(paths[vi])
         else:
             jobs[str(vi)] = (scene, sweep.image, sweep.backend, (0x1A6E, sid), sweep.image_readings)
 

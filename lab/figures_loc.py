@@ -17,7 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from estimator.stats import CONTROLLER_ORDER, SHORT  # noqa: E402
+from electrolocation.lab.stats import CONTROLLER_ORDER, SHORT  # noqa: E402
 
 
 def _snapshots(n: int, k: int) -> list[int]:

@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 
-from estimator.cli import add_backend_argument, add_recording_arguments, make_backend, parse_xy_mm
+from electrolocation.lab.cli import add_backend_argument, add_recording_arguments, make_backend, parse_xy_mm
 
 
 def add_commands(sub) -> None:
@@ -45,8 +45,8 @@ def add_commands(sub) -> None:
 
 
 def cmd_view(args) -> int:
-    from twin import render
-    from twin.scene import load_scene
+    from electrolocation.twin import render
+    from electrolocation.models.scene import load_scene
     scene = load_scene(args.scene)
     try:
         if args.png:
@@ -66,7 +66,7 @@ def cmd_view(args) -> int:
 
 
 def cmd_scenes(args) -> int:
-    from twin.scene import builtin_scenes, load_scene
+    from electrolocation.models.scene import builtin_scenes, load_scene
     for name, path in builtin_scenes().items():
         s = load_scene(path)
         print(f"{name:24s} {s.description}")
@@ -74,9 +74,9 @@ def cmd_scenes(args) -> int:
 
 
 def cmd_reading(args) -> int:
-    from twin.electronics import Electronics
-    from twin.field import FieldModel
-    from twin.scene import load_scene
+    from electrolocation.twin.electronics import Electronics
+    from electrolocation.twin.field import FieldModel
+    from electrolocation.models.scene import load_scene
     scene = load_scene(args.scene)
     box = scene.tank_box
     if not bool(box.contains(args.at)):
@@ -101,9 +101,9 @@ def cmd_reading(args) -> int:
 
 
 def cmd_image(args) -> int:
-    from estimator.figures import save_image_png
-    from estimator.survey import record_image
-    from twin.scene import load_scene
+    from electrolocation.lab.figures import save_image_png
+    from electrolocation.estimator.survey import record_image
+    from electrolocation.models.scene import load_scene
     scene = load_scene(args.scene)
     if args.readings < 2:
         print("electrolocate image: --readings must be >= 2 (a variance needs two)", file=sys.stderr)
@@ -112,10 +112,10 @@ def cmd_image(args) -> int:
         print(f"electrolocate image: --step-mm must be in (0, {2*scene.image_grid.half_width_m*1e3:g}]",
               file=sys.stderr)
         return 2
-    from estimator.experiments import backend_stream
+    from electrolocation.lab.experiments import backend_stream
     rng = backend_stream(args.seed)  # the stream a virtual rig started with the same --seed draws from
     args.limits = scene.survey_box
-    from twin.recorder import recorder_from_args
+    from electrolocation.lab.recording import recorder_from_args
     recorder = recorder_from_args(args, scene)
     backend = None
     try:                 # the recording is closed (and its file completed) however this ends

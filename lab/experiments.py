@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from estimator.stats import CONTROLLER_ORDER, table_rows, to_csv, to_markdown
+from electrolocation.lab.stats import CONTROLLER_ORDER, table_rows, to_csv, to_markdown
 
 TABLE1_CONDITIONS = ("small-steel-fresh", "small-delrin-fresh", "large-steel-fresh", "large-delrin-fresh",
                      "small-steel-salt", "small-delrin-salt", "large-steel-salt", "large-delrin-salt")
@@ -58,8 +58,8 @@ def backend_stream(seed) -> np.random.Generator:
 
 
 def build_backend(name: str, scene, rng, *, limits=None, start_xy_m=None, rig=None):
-    """The backend registered as ``name`` (estimator.cli.BACKENDS), with a clear error if absent."""
-    from estimator.cli import BACKENDS, make_backend
+    """The backend registered as ``name`` (electrolocation.lab.cli.BACKENDS), with a clear error if absent."""
+    from electrolocation.lab.cli import BACKENDS, make_backend
     args = argparse.Namespace(backend=name, rig=rig, limits=limits, noise_free=False,
                               start=None if start_xy_m is None else np.asarray(start_xy_m, float))
     try:
@@ -71,7 +71,7 @@ def build_backend(name: str, scene, rng, *, limits=None, start_xy_m=None, rig=No
 
 def survey(backend_name: str, scene, rng, *, n_readings: int = 10, rig=None, progress: bool = False):
     """Record ``scene``'s electric image with a fresh backend of that name over its survey box."""
-    from estimator.survey import record_image
+    from electrolocation.estimator.survey import record_image
     b = build_backend(backend_name, scene, rng, limits=scene.survey_box, rig=rig)
     try:
         return record_image(b, scene, n_readings=n_readings, rng=rng, progress=progress)
@@ -106,15 +106,15 @@ class TrialSpec:
 
 @functools.lru_cache(maxsize=16)
 def _load(condition: str, image_path: str):
-    from estimator.image import ElectricImage
-    from twin.scene import load_scene
-    return load_scene(condition), ElectricImage.load(image_path)
+    from electrolocation.twin.images import load_image
+    from electrolocation.models.scene import load_scene
+    return load_scene(condition), load_image(image_path)
 
 
 def run_trial(spec: TrialSpec) -> dict:
     """Run one trial; returns its JSON record (TrialResult.to_json plus the spec)."""
-    from estimator.controllers import make_controller
-    from estimator.loop import LoopConfig, localise
+    from electrolocation.estimator.controllers import make_controller
+    from electrolocation.estimator.loop import LoopConfig, localise
     if spec.scene_obj is not None and spec.image_obj is not None:
         scene, image = spec.scene_obj, spec.image_obj
     else:
@@ -125,10 +125,10 @@ def run_trial(spec: TrialSpec) -> dict:
     recorder, failing = None, None
     try:
         # opened after the backend: the last trial's recording, finished in the background,
-        # is meanwhile done (opening a stream waits for that, see twin.recorder._RERUN_LOCK)
+        # is meanwhile done (opening a stream waits for that, see electrolocation.lab.recording._RERUN_LOCK)
         if spec.rrd_path or spec.rrd_connect:
-            from twin.recorder import RerunRecorder, open_recording
-            from twin.rerun_scene import default_blueprint
+            from electrolocation.lab.recording import RerunRecorder, open_recording
+            from electrolocation.lab.rerun_scene import default_blueprint
             stream = open_recording(rrd=spec.rrd_path, connect=spec.rrd_connect,
                                     blueprint=default_blueprint(scene),
                                     name=f"{scene.name} {spec.controller} #{spec.start_index}")
@@ -151,7 +151,7 @@ def run_trial(spec: TrialSpec) -> dict:
             raise
         finally:
             if recorder is not None:
-                from twin.recorder import RecordingError
+                from electrolocation.lab.recording import RecordingError
                 try:
                     recorder.close()       # a worker finishes its file here; in-process, in the background
                 except RecordingError as exc:  # the trial stands; the table run reports the recording
@@ -174,7 +174,7 @@ def record_condition_image(condition: str, backend: str, seed: tuple[int, ...], 
     Returns the :class:`ElectricImage` (so a worker on another machine sends it back
     rather than writing to its own disk).
     """
-    from twin.scene import load_scene
+    from electrolocation.models.scene import load_scene
     img = survey(backend, load_scene(condition), np.random.default_rng(np.random.SeedSequence(list(seed))),
                  n_readings=n_readings, rig=rig)
     if path is not None:
@@ -290,7 +290,7 @@ def table_trial_specs(conditions, trials: int, seed: int, controllers, *, backen
     each run by every controller. ``images``: condition -> (image path, ElectricImage) shipped
     in the specs; ``rrd_for(condition, controller, start_index)`` -> (rrd path, viewer URL) or
     (None, None), the trial's recording."""
-    from twin.scene import load_scene
+    from electrolocation.models.scene import load_scene
     out = []
     for cond in conditions:
         scene = load_scene(cond)
@@ -314,14 +314,14 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     """Run a table's trials and write its files; returns {'rows', 'paths', 'trials', 'failures',
     'recording_errors'} (recordings that could not be completed, one line each).
 
-    ``executor_spec``: an :class:`estimator.executors.ExecutorSpec` (local processes or a
+    ``executor_spec``: an :class:`electrolocation.lab.executors.ExecutorSpec` (local processes or a
     Dask cluster); default ``workers`` local processes. Recordings: every trial into
     ``rrd_dir`` if given; otherwise the first trial of each condition (start 0,
     min-variance) into ``first_rrd`` (a folder, or a FILE.rrd stem suffixed with the
     condition; default ``OUT/recordings``), and streamed to ``rrd_connect`` if set.
     """
-    from estimator.executors import ExecutorSpec, run_keyed
-    from twin.scene import load_scene
+    from electrolocation.lab.executors import ExecutorSpec, run_keyed
+    from electrolocation.models.scene import load_scene
     ex_spec = executor_spec or ExecutorSpec(workers=max(1, int(workers)))
     if trials < 1:
         raise ValueError(f"trials must be >= 1, got {trials}")
@@ -342,13 +342,13 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
         n_particles=n_particles, paper_filter=paper_filter, scenes={c: load_scene(c).text for c in conditions}))
     # 1. images, in parallel, reused on resume; recorded on the workers, saved here, and
     #    shipped inside every trial's spec (a remote worker needs no shared disk)
-    from estimator.image import ElectricImage
+    from electrolocation.twin.images import load_image
     img_paths, img_jobs, images = {}, {}, {}
     for cond in conditions:
         p = out / "images" / f"{Path(cond).stem}.npz"
         img_paths[cond] = str(p)
         if resume and p.exists():
-            images[cond] = ElectricImage.load(p)
+            images[cond] = load_image(p)
         else:
             img_jobs[f"image/{cond}"] = (cond, backend, (seed, stable_id(Path(cond).stem), 0x1A6E), None, 10, rig)
 
@@ -367,12 +367,12 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
                            f"{bad[0].reason}")
     # 2. trials
     # in this process, a trial's recording is finished by a background thread while the next
-    # trial runs (twin.recorder); a worker process finishes its own before it returns
+    # trial runs (electrolocation.lab.recording); a worker process finishes its own before it returns
     inline = ex_spec.kind == "inline"
 
     def rrd_for(cond, ctrl, si):
         if rrd_dir is not None:
-            from twin.recorder import trial_rrd_path
+            from electrolocation.lab.recording import trial_rrd_path
             return str(trial_rrd_path(rrd_dir, Path(cond).stem, ctrl, si)), None
         if si == 0 and ctrl == "min-variance":
             return _first_rrd_path(first_rrd, out, cond), rrd_connect
@@ -385,7 +385,7 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     wanted_keys = {s.key for s in all_specs}
     specs = {s.key: s for s in all_specs if s.key not in log.done}
     bar = _bar(len(specs), "trials", progress)
-    from estimator.recorder import wait_for_recordings
+    from electrolocation.estimator.recorder import wait_for_recordings
     recording_errors: list[str] = []
     # failures left from before this run are not its own: set aside, put back at the end for their caller
     earlier = wait_for_recordings() if inline else []
@@ -402,7 +402,7 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     if inline:
         recording_errors += wait_for_recordings()   # every file complete before the tables
         if earlier:
-            from twin.recorder import return_errors
+            from electrolocation.lab.recording import return_errors
             return_errors(earlier)
     bar.close()
     failures = log.failures
@@ -417,9 +417,8 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
                f"see failed.jsonl (`--resume` retries them).\n")
     paths["md"].write_text(md, encoding="utf-8")
     paths["csv"].write_text(to_csv(rows), encoding="utf-8")
-    from estimator.figures import plot_images
-    from estimator.figures_loc import plot_summary
-    from estimator.image import ElectricImage
+    from electrolocation.lab.figures import plot_images
+    from electrolocation.lab.figures_loc import plot_summary
     imgs = {Path(c).stem: (images[c], load_scene(c)) for c in conditions}
     paths["images"] = plot_images(imgs, out / "images.png")
     paths["summary"] = plot_summary(recs, out / "summary.png", controllers=controllers)

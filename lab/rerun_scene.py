@@ -3,7 +3,7 @@ the electrode tips, and the default viewer layout (blueprint).
 
 Geometry comes from the MuJoCo model when the backend has one (the twin), and
 from the scene description otherwise (the field-model backend, the rig). All
-positions are in the tank frame, metres, z up (see twin.scene).
+positions are in the tank frame, metres, z up (see electrolocation.models.scene).
 
 Entity paths are part of the recording's public face (``docs/rerun.md``); they
 are named once, here.
@@ -21,7 +21,7 @@ import rerun.blueprint as rrb
 import rerun.encodings as rre
 from rerun.chunk import Chunk
 
-from twin.scene import Scene
+from electrolocation.models.scene import Scene
 
 # ----------------------------------------------------------------- entity paths
 WORLD = "world"
@@ -322,7 +322,7 @@ def _quat_xyzw(rotation_matrix) -> np.ndarray:
 
 
 def _object_archetype(obj, depth_m: float, rgba):
-    """One scene object as drawn from its description (shapes of twin.scene.SHAPES)."""
+    """One scene object as drawn from its description (shapes of electrolocation.models.scene.SHAPES)."""
     x, y, z = obj.position_m
     fill = _fill(rgba[3])
     if obj.shape == "sphere":
@@ -335,11 +335,11 @@ def _object_archetype(obj, depth_m: float, rgba):
                                quaternions=[rr.Quaternion(xyzw=_quat_xyzw(obj.rotation_matrix))],
                                colors=[rgba], fill_mode=fill)
     if obj.shape == "mesh":
-        # The scene keeps rotation = R_place @ R_principal (twin.scene.mesh_ellipsoid); undo the
+        # The scene keeps rotation = R_place @ R_principal (electrolocation.models.scene.mesh_ellipsoid); undo the
         # principal-axes part to place the mesh itself, centre of mass at position_m.
         import trimesh
 
-        from twin.scene import mesh_ellipsoid
+        from electrolocation.models.scene import mesh_ellipsoid
         mesh = trimesh.load(obj.mesh_file, force="mesh")
         mesh.apply_scale(obj.mesh_scale)
         _, principal = mesh_ellipsoid(obj.mesh_file, scale_m=obj.mesh_scale)
@@ -396,7 +396,7 @@ def log_scene(rec, scene: Scene, backend=None):
 def log_carriage(emit, xy_m, backend, scene: Scene | None, geometry) -> None:
     """The carriage pose and the electrode tips, at the current time.
 
-    ``emit(entity, archetype, **fields)`` logs one row (twin.recorder's emitter): each
+    ``emit(entity, archetype, **fields)`` logs one row (electrolocation.lab.recording's emitter): each
     field is that row's batch, e.g. ``positions=(4, 3)``.
     """
     md = mujoco_of(backend) if geometry is not None else None
@@ -409,7 +409,7 @@ def log_carriage(emit, xy_m, backend, scene: Scene | None, geometry) -> None:
         emit(CARRIAGE, rr.Transform3D, translation=np.array([[float(xy_m[0]), float(xy_m[1]), 0.0]]))
     if tips is None:
         tips = electrode_tips_m(xy_m, backend, scene)
-    # colours, radii and labels of the tips are logged once, static (twin.recorder)
+    # colours, radii and labels of the tips are logged once, static (electrolocation.lab.recording)
     emit(ELECTRODES, rr.Points3D, positions=tips)
 
 
@@ -502,7 +502,7 @@ class PreparedBlueprint:
 
     def take_streams(self) -> list:
         """The blueprint streams rerun made from this blueprint on this thread since the last
-        call, to be disconnected (twin.recorder does it off the run's thread)."""
+        call, to be disconnected (electrolocation.lab.recording does it off the run's thread)."""
         taken = self._thread_streams()
         self._local.streams = []
         return taken

@@ -30,7 +30,7 @@ def add_commands(sub) -> None:
                         "as the twin computes, so a rehearsal's move and measure times are near zero")
     p.add_argument("--quirk", action="append", default=[], metavar="NAME=VALUE",
                    help="switch on a firmware quirk of the simulated controller, e.g. idle_before_motion_s=0.05, "
-                        "min_move_s=0.2, drop_status=3 (see hardware.grbl_sim.GrblQuirks); repeatable")
+                        "min_move_s=0.2, drop_status=3 (see electrolocation.hardware.grbl_sim.GrblQuirks); repeatable")
     p.set_defaults(func=_virtual_rig)
     add_rig_check(sub)
 
@@ -40,12 +40,12 @@ def _world(args, scene):
     (or, for the twin, as far as its slides travel); the run's own limits are the rig config's."""
     import numpy as np
 
-    from estimator.cli import make_backend
-    from twin.scene import Box
+    from electrolocation.lab.cli import make_backend
+    from electrolocation.models.scene import Box
 
     def build(limits):
         ns = argparse.Namespace(**vars(args), limits=limits)
-        from estimator.experiments import backend_stream
+        from electrolocation.lab.experiments import backend_stream
         # the same noise stream a local backend of `locate --seed N` would draw from
         return make_backend(args.backend, scene, ns, backend_stream(args.seed))
 
@@ -65,7 +65,7 @@ def _quirks(items):
     """['name=value', ...] -> GrblQuirks, each value converted to the field's type."""
     import dataclasses
 
-    from hardware.grbl_sim import GrblQuirks
+    from electrolocation.hardware.grbl_sim import GrblQuirks
     q = GrblQuirks()
     fields = {f.name: f for f in dataclasses.fields(q)}
     for item in items:
@@ -89,8 +89,8 @@ def _quirks(items):
 
 
 def _virtual_rig(args) -> int:
-    from hardware.virtual import VirtualRig
-    from twin.scene import load_scene
+    from electrolocation.hardware.virtual import VirtualRig
+    from electrolocation.models.scene import load_scene
 
     scene = load_scene(args.scene)
     try:
@@ -101,7 +101,7 @@ def _virtual_rig(args) -> int:
     try:
         backend = _world(args, scene)
     except ModuleNotFoundError as exc:
-        if args.backend == "twin" and exc.name and exc.name.startswith(("twin", "mujoco")):
+        if args.backend == "twin" and exc.name and exc.name.startswith(("electrolocation.twin", "mujoco")):
             print(f"electrolocate: the MuJoCo twin backend is not available ({exc}); use --backend model",
                   file=sys.stderr)
             return 2
@@ -151,10 +151,10 @@ KEY_SETTINGS = {10: "status report mask (1: MPos)", 13: "report inches (must be 
 
 
 def _rig_check(args) -> int:
-    from estimator.cli import parse_xy_mm
-    from hardware.config import RigConfigError, load_rig_config
-    from hardware.link import RigError
-    from hardware.rig import RigBackend
+    from electrolocation.lab.cli import parse_xy_mm
+    from electrolocation.hardware.config import RigConfigError, load_rig_config
+    from electrolocation.hardware.link import RigError
+    from electrolocation.hardware.rig import RigBackend
 
     try:
         cfg = load_rig_config(args.rig)

@@ -1,9 +1,9 @@
 """Recording a localisation to rerun: an ``.rrd`` file, a spawned viewer, or a running one.
 
 :class:`RerunRecorder` implements the estimator's ``Recorder`` protocol
-(``estimator.recorder``) on an ``rr.RecordingStream`` it is given; nothing here
+(``electrolocation.estimator.recorder``) on an ``rr.RecordingStream`` it is given; nothing here
 logs to rerun's global stream. The entity paths and timelines are listed in
-``docs/rerun.md`` and named in :mod:`twin.rerun_scene`.
+``docs/rerun.md`` and named in :mod:`electrolocation.lab.rerun_scene`.
 
 The commands build their recorder with :func:`recorder_from_args` (``--rrd``,
 ``--spawn``, ``--connect``); with none of them they get a recorder that does
@@ -28,9 +28,8 @@ import numpy as np
 import rerun as rr
 from rerun.chunk import Chunk
 
-from twin import rerun_scene as rs
-
-from estimator.recorder import NullRecorder
+from electrolocation.lab import rerun_scene as rs
+from electrolocation.estimator.recorder import NullRecorder
 
 APP_ID = "electrolocation"
 VIEWER_PORT = 9876
@@ -53,7 +52,7 @@ class RecordingError(ValueError):
 
 
 class NoRecording(NullRecorder):
-    """Records nothing (an ``estimator.recorder.NullRecorder``); has ``close()`` and works
+    """Records nothing (an ``electrolocation.estimator.recorder.NullRecorder``); has ``close()`` and works
     as a context manager, like RerunRecorder."""
 
     def close(self) -> None:
@@ -89,7 +88,7 @@ def covariance_ellipse(centre_m, cov_m2, *, sigmas: float = ELLIPSE_SIGMAS) -> n
 
 @functools.cache
 def _style_chunks() -> tuple:
-    """The static styles every recording starts with, as chunks (twin.rerun_scene.static_chunks)."""
+    """The static styles every recording starts with, as chunks (electrolocation.lab.rerun_scene.static_chunks)."""
     return rs.static_chunks((
         (rs.VOLTS, rr.SeriesLines(names="mean reading [V]")),
         (rs.SATURATED, rr.SeriesPoints(names="saturated (1 = at the rail)", markers="cross")),
@@ -497,7 +496,7 @@ def _file_sink(rrd) -> "rr.FileSink":
 
 def _set_sinks(rec: rr.RecordingStream, sinks: list, blueprint) -> None:
     """``rec.set_sinks(*sinks)`` with ``blueprint`` as the default (converted once, see
-    twin.rerun_scene.PreparedBlueprint); the blueprint streams it made go to the releaser."""
+    electrolocation.lab.rerun_scene.PreparedBlueprint); the blueprint streams it made go to the releaser."""
     prepared = rs.prepared_blueprint(blueprint)
     try:
         rec.set_sinks(*sinks, default_blueprint=prepared)

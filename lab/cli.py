@@ -11,20 +11,20 @@ import argparse
 import importlib
 import sys
 
-from twin.scene import SceneError
+from electrolocation.models.scene import SceneError
 
 # Modules with ``add_commands(subparsers)``; each parser sets ``func(args) -> int``.
 COMMAND_MODULES = (
-    "estimator.commands",
-    "twin.commands",
-    "hardware.commands",
+    "electrolocation.lab.commands.localise",
+    "electrolocation.lab.commands.twin",
+    "electrolocation.lab.commands.rig",
 )
 
 # --backend NAME -> "module:callable"; the callable is factory(scene, args, rng) -> Backend.
 BACKENDS = {
-    "twin": "twin.backend:backend_from_args",
-    "model": "twin.model_backend:backend_from_args",
-    "rig": "hardware.rig:backend_from_args",
+    "twin": "electrolocation.twin.backend:backend_from_args",
+    "model": "electrolocation.twin.model_backend:backend_from_args",
+    "rig": "electrolocation.hardware.rig:backend_from_args",
 }
 
 
@@ -86,14 +86,14 @@ def _user_errors() -> tuple[tuple[type, ...], tuple[type, ...]]:
     Classes of modules that were never imported cannot have been raised, so they are
     looked up in ``sys.modules`` rather than imported here.
     """
-    from estimator.backend import BackendError, UsageError, WorkspaceError
-    from estimator.image import ImageError
+    from electrolocation.estimator.backend import BackendError, UsageError, WorkspaceError
+    from electrolocation.estimator.image import ImageError
     bad_input = [SceneError, ImageError, WorkspaceError, UsageError]
     failed = [BackendError]
-    for mod, name, kind in (("hardware.config", "RigConfigError", bad_input),
-                            ("twin.recorder", "RecordingError", bad_input),
-                            ("estimator.executors", "ExecutorError", failed),
-                            ("estimator.experiments", "TableError", failed)):
+    for mod, name, kind in (("electrolocation.hardware.config", "RigConfigError", bad_input),
+                            ("electrolocation.lab.recording", "RecordingError", bad_input),
+                            ("electrolocation.lab.executors", "ExecutorError", failed),
+                            ("electrolocation.lab.experiments", "TableError", failed)):
         cls = getattr(sys.modules.get(mod), name, None)
         if cls is not None:
             kind.append(cls)
@@ -103,7 +103,7 @@ def _user_errors() -> tuple[tuple[type, ...], tuple[type, ...]]:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    from estimator.recorder import wait_for_recordings
+    from electrolocation.estimator.recorder import wait_for_recordings
     try:
         code = _run(args)
     finally:             # recordings finish in the background: every file complete on return

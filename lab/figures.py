@@ -18,7 +18,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from estimator.image import ElectricImage  # noqa: E402
+from electrolocation.estimator.image import ElectricImage  # noqa: E402
 
 
 def plot_image(ax, image: ElectricImage, scene, *, title: str | None = None, rail_v: float | None = None,

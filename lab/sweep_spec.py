@@ -31,7 +31,7 @@ import tomllib
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from twin.scene import Scene, SceneError, builtin_scenes, load_scene
+from electrolocation.models.scene import Scene, SceneError, builtin_scenes, load_scene
 
 CONTROLLERS = ("random-walk", "min-variance", "min-variance-exact", "expected-variance")
 

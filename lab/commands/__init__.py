@@ -1,0 +1,1 @@
+"""The ``electrolocate`` subcommands, one module per area: localise, tables, twin, rig."""
