@@ -78,8 +78,9 @@ class TrialResult:
             "spread_mm": float(self.spread_m) * 1e3,
             "path_mm": [[float(x) * 1e3, float(y) * 1e3] for x, y in self.path_m],
             "readings_v": [[float(v) for v in r] for r in self.readings_v],
-            "move_time_s": float(self.move_time_s),
-            "measure_time_s": float(self.measure_time_s),
+            # times to the microsecond: a clock's sum is not more exact than that
+            "move_time_s": round(float(self.move_time_s), 6),
+            "measure_time_s": round(float(self.measure_time_s), 6),
             "n_nan": int(self.n_nan), "n_fallback": int(self.n_fallback),
             "n_censored": int(self.n_censored),
         }

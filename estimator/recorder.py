@@ -8,7 +8,6 @@ metres (tank frame), covariances in m^2, times in seconds.
 
 from __future__ import annotations
 
-import sys
 from typing import Protocol, runtime_checkable
 
 
@@ -118,10 +117,3 @@ class TeeRecorder:
             close = getattr(r, "close", None)
             if close is not None:
                 close()
-
-
-def wait_for_recordings() -> list[str]:
-    """Wait for the recordings that finish in the background (``electrolocation.lab.recording``) and return
-    their failures; nothing to wait for (and rerun never imported) when no recording was made."""
-    recorder = sys.modules.get("electrolocation.lab.recording")
-    return recorder.wait_for_recordings() if recorder is not None else []

@@ -16,7 +16,6 @@ already there), ``table1.md`` / ``table1.csv`` (or table2), ``images.png``
 
 from __future__ import annotations
 
-import argparse
 import functools
 import json
 import os
@@ -27,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from electrolocation.estimator.backend import UsageError
+from electrolocation.lab.backends import build_backend, streams, survey
 from electrolocation.lab.stats import CONTROLLER_ORDER, table_rows, to_csv, to_markdown
 
 TABLE1_CONDITIONS = ("small-steel-fresh", "small-delrin-fresh", "large-steel-fresh", "large-delrin-fresh",
@@ -34,49 +35,8 @@ TABLE1_CONDITIONS = ("small-steel-fresh", "small-delrin-fresh", "large-steel-fre
 TABLE2_CONDITIONS = ("global-six-cylinders",)
 
 
-class BackendUnavailable(RuntimeError):
-    pass
-
-
 class TableError(RuntimeError):
     """A table run could not go on (an electric image could not be recorded)."""
-
-
-def streams(seed) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator]:
-    """Three independent generators from one seed: (image survey, backend noise, estimator).
-
-    The backend's noise has its own stream so that a backend elsewhere (the virtual
-    rig's twin, started with the same ``--seed``) draws exactly what a local one would.
-    """
-    ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
-    return tuple(np.random.default_rng(c) for c in ss.spawn(3))
-
-
-def backend_stream(seed) -> np.random.Generator:
-    """The backend-noise generator of :func:`streams` (for a backend served elsewhere)."""
-    return streams(seed)[1]
-
-
-def build_backend(name: str, scene, rng, *, limits=None, start_xy_m=None, rig=None):
-    """The backend registered as ``name`` (electrolocation.lab.cli.BACKENDS), with a clear error if absent."""
-    from electrolocation.lab.cli import BACKENDS, make_backend
-    args = argparse.Namespace(backend=name, rig=rig, limits=limits, noise_free=False,
-                              start=None if start_xy_m is None else np.asarray(start_xy_m, float))
-    try:
-        return make_backend(name, scene, args, rng)
-    except ModuleNotFoundError as exc:
-        raise BackendUnavailable(f"backend {name!r} is not available here ({BACKENDS.get(name)}: {exc}); "
-                                 f"try --backend model") from None
-
-
-def survey(backend_name: str, scene, rng, *, n_readings: int = 10, rig=None, progress: bool = False):
-    """Record ``scene``'s electric image with a fresh backend of that name over its survey box."""
-    from electrolocation.estimator.survey import record_image
-    b = build_backend(backend_name, scene, rng, limits=scene.survey_box, rig=rig)
-    try:
-        return record_image(b, scene, n_readings=n_readings, rng=rng, progress=progress)
-    finally:
-        b.close()
 
 
 @dataclass(frozen=True)
@@ -93,7 +53,6 @@ class TrialSpec:
     paper_filter: bool = False
     rrd_path: str | None = None       # write this trial's rerun recording here
     rrd_connect: str | None = None    # and/or stream it to a viewer at this URL
-    rrd_background: bool = False      # finish the recording in the background (a run in this process only)
     scene_obj: object = None          # a Scene shipped with the spec (sweep variants); else load `condition`
     image_obj: object = None          # an ElectricImage shipped with the spec; else load `image_path`
     key_prefix: str = ""
@@ -124,8 +83,6 @@ def run_trial(spec: TrialSpec) -> dict:
     backend = build_backend(spec.backend, scene, backend_rng, start_xy_m=start, rig=spec.rig)
     recorder, failing = None, None
     try:
-        # opened after the backend: the last trial's recording, finished in the background,
-        # is meanwhile done (opening a stream waits for that, see electrolocation.lab.recording._RERUN_LOCK)
         if spec.rrd_path or spec.rrd_connect:
             from electrolocation.lab.recording import RerunRecorder, open_recording
             from electrolocation.lab.rerun_scene import default_blueprint
@@ -133,8 +90,7 @@ def run_trial(spec: TrialSpec) -> dict:
                                     blueprint=default_blueprint(scene),
                                     name=f"{scene.name} {spec.controller} #{spec.start_index}")
             if stream is not None:
-                recorder = RerunRecorder(stream, scene=scene, owns_stream=True, live=bool(spec.rrd_connect),
-                                         finish_in_background=spec.rrd_background)
+                recorder = RerunRecorder(stream, scene=scene, owns_stream=True, live=bool(spec.rrd_connect))
         backend.move_to(start)       # a no-op where the backend honours the start; timing is by difference
         res = localise(backend, image, scene.prior_box, make_controller(spec.controller, method=spec.method),
                        rng, config=LoopConfig(n_particles=spec.n_particles, paper_filter=spec.paper_filter),
@@ -153,7 +109,7 @@ def run_trial(spec: TrialSpec) -> dict:
             if recorder is not None:
                 from electrolocation.lab.recording import RecordingError
                 try:
-                    recorder.close()       # a worker finishes its file here; in-process, in the background
+                    recorder.close()       # the file is complete when this returns
                 except RecordingError as exc:  # the trial stands; the table run reports the recording
                     recording_error = str(exc)
                     if failing is not None:    # the trial failed too: say it here, or it is lost
@@ -220,7 +176,7 @@ class TrialLog:
     again on resume).
     """
 
-    def __init__(self, out_dir, *, resume: bool, manifest: dict | None = None):
+    def __init__(self, out_dir, *, resume: bool, manifest: dict | None = None, overwrite: bool = False):
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         self.path, self.failed_path = out / "trials.jsonl", out / "failed.jsonl"
@@ -232,9 +188,14 @@ class TrialLog:
             fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             self._lock.close()
-            raise TableError(f"{out} is in use by another run (its .lock is held); wait for it or "
+            raise UsageError(f"{out} is in use by another run (its .lock is held); wait for it or "
                              f"choose another --out") from None
         if not resume:
+            finished = read_trials(self.path)
+            if finished and not overwrite:
+                self._lock.close()
+                raise UsageError(f"{out} already holds {len(finished)} finished trial(s) ({self.path}); "
+                                 f"--resume carries that run on, --overwrite replaces it, or choose another --out")
             for p in (self.path, self.failed_path):
                 if p.exists():
                     p.unlink()
@@ -260,7 +221,7 @@ class TrialLog:
             diff = sorted(k for k in set(old) | set(manifest) if old.get(k) != manifest.get(k))
             if diff:
                 self._lock.close()
-                raise TableError(f"{path.parent}: --resume with other settings than the run it would continue "
+                raise UsageError(f"{path.parent}: --resume with other settings than the run it would continue "
                                  f"({', '.join(f'{k}: {old.get(k)!r} -> {manifest.get(k)!r}' for k in diff)}); "
                                  f"use the same ones, or another --out")
         path.write_text(json.dumps(manifest, indent=1), encoding="utf-8")
@@ -285,7 +246,7 @@ class TrialLog:
 
 def table_trial_specs(conditions, trials: int, seed: int, controllers, *, backend: str, images: dict,
                       method: str = "fast", n_particles: int = 2500, paper_filter: bool = False,
-                      rig: str | None = None, rrd_background: bool = False, rrd_for=None) -> list[TrialSpec]:
+                      rig: str | None = None, rrd_for=None) -> list[TrialSpec]:
     """Every trial of a table, in order: for each condition, ``trials`` starts (:func:`starts_for`),
     each run by every controller. ``images``: condition -> (image path, ElectricImage) shipped
     in the specs; ``rrd_for(condition, controller, start_index)`` -> (rrd path, viewer URL) or
@@ -301,13 +262,13 @@ def table_trial_specs(conditions, trials: int, seed: int, controllers, *, backen
                 rrd, connect = rrd_for(cond, ctrl, si) if rrd_for is not None else (None, None)
                 out.append(TrialSpec(cond, ctrl, si, (float(st[0] * 1e3), float(st[1] * 1e3)),
                                      (seed, cid, si, stable_id(ctrl)), backend, image_path, method, n_particles,
-                                     paper_filter, rrd, connect, scene_obj=scene, image_obj=image, rig=rig,
-                                     rrd_background=rrd_background))
+                                     paper_filter, rrd, connect, scene_obj=scene, image_obj=image, rig=rig))
     return out
 
 
 def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, workers: int = 1,
-              resume: bool = False, backend: str = "twin", seed: int = 0, method: str = "fast",
+              resume: bool = False, overwrite: bool = False, backend: str = "twin", seed: int = 0,
+              method: str = "fast",
               n_particles: int = 2500, executor_spec=None, progress: bool = True,
               controllers=CONTROLLER_ORDER, paper_filter: bool = False, rrd_dir=None,
               first_rrd=None, rrd_connect: str | None = None, rig: str | None = None) -> dict:
@@ -326,18 +287,18 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     if trials < 1:
         raise ValueError(f"trials must be >= 1, got {trials}")
     if backend == "rig" and ex_spec.kind != "inline":
-        raise TableError("a rig runs one trial at a time: use --workers 1 (and no --scheduler) with --backend rig")
+        raise UsageError("a rig runs one trial at a time: use --workers 1 (and no --scheduler) with --backend rig")
     for cond in conditions:          # a typo stops the run here, not inside a worker
         load_scene(cond)
     stems = [Path(c).stem for c in conditions]
     if len(set(stems)) != len(stems):
-        raise TableError(f"two conditions share a file name ({', '.join(conditions)}): their images and "
+        raise UsageError(f"two conditions share a file name ({', '.join(conditions)}): their images and "
                          f"seeds would clash; rename one")
     out = Path(out_dir)
     (out / "images").mkdir(parents=True, exist_ok=True)
     # everything a trial depends on but its key; the number of starts may grow on resume
     # (the starts are drawn in order, so the first N stay the same)
-    log = TrialLog(out, resume=resume, manifest=dict(
+    log = TrialLog(out, resume=resume, overwrite=overwrite, manifest=dict(
         table=table, conditions=list(conditions), seed=seed, backend=backend, method=method,
         n_particles=n_particles, paper_filter=paper_filter, scenes={c: load_scene(c).text for c in conditions}))
     # 1. images, in parallel, reused on resume; recorded on the workers, saved here, and
@@ -366,9 +327,6 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
         raise TableError(f"could not record the electric image for {', '.join(f.key[6:] for f in bad)}: "
                            f"{bad[0].reason}")
     # 2. trials
-    # in this process, a trial's recording is finished by a background thread while the next
-    # trial runs (electrolocation.lab.recording); a worker process finishes its own before it returns
-    inline = ex_spec.kind == "inline"
 
     def rrd_for(cond, ctrl, si):
         if rrd_dir is not None:
@@ -381,14 +339,11 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     all_specs = table_trial_specs(conditions, trials, seed, controllers, backend=backend,
                                   images={c: (img_paths[c], images[c]) for c in conditions}, method=method,
                                   n_particles=n_particles, paper_filter=paper_filter, rig=rig,
-                                  rrd_background=inline, rrd_for=rrd_for)
+                                  rrd_for=rrd_for)
     wanted_keys = {s.key for s in all_specs}
     specs = {s.key: s for s in all_specs if s.key not in log.done}
     bar = _bar(len(specs), "trials", progress)
-    from electrolocation.estimator.recorder import wait_for_recordings
     recording_errors: list[str] = []
-    # failures left from before this run are not its own: set aside, put back at the end for their caller
-    earlier = wait_for_recordings() if inline else []
 
     def keep(key, record):
         error = record.pop("recording_error", None)     # not part of the trial's result
@@ -399,11 +354,6 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     with log:
         run_keyed(run_trial, specs, executor_spec=ex_spec, on_result=keep, on_failure=log.fail,
                   on_progress=bar.update)
-    if inline:
-        recording_errors += wait_for_recordings()   # every file complete before the tables
-        if earlier:
-            from electrolocation.lab.recording import return_errors
-            return_errors(earlier)
     bar.close()
     failures = log.failures
     recs = [t for t in log.records() if t["key"] in wanted_keys]  # a resume with fewer starts: only these
@@ -411,7 +361,8 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     rows = table_rows(recs, controllers=controllers)
     title = {"table1": "Table I: target electrolocation", "table2": "Table II: global localisation"}.get(table, table)
     paths = {"md": out / f"{table}.md", "csv": out / f"{table}.csv"}
-    md = to_markdown(rows, title=f"{title} (backend {backend}, {trials} starts per condition and controller)")
+    md = to_markdown(rows, title=f"{title} (backend {backend}, {trials} starts per condition and controller)",
+                     table=table)
     if failures:
         md += (f"\n{len(failures)} trial(s) could not be run and are not counted above; "
                f"see failed.jsonl (`--resume` retries them).\n")

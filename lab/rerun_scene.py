@@ -12,14 +12,11 @@ are named once, here.
 from __future__ import annotations
 
 import functools
-import hashlib
-import threading
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 import rerun.encodings as rre
-from rerun.chunk import Chunk
 
 from electrolocation.models.scene import Scene
 
@@ -70,44 +67,6 @@ def _fill(alpha8: int):
     return rr.components.FillMode.Solid if alpha8 >= 250 else rr.components.FillMode.TransparentFillMajorWireframe
 
 
-def static_chunks(logs, indexes=()) -> tuple[Chunk, ...]:
-    """``(path, archetype)`` pairs as one-row rerun chunks, one per entity: static (the
-    same data ``rec.log(path, archetype, static=True)`` would send), or at the one time
-    ``indexes`` give. Converted once, a recording sends a whole tuple in one
-    ``rec.send_chunks`` call (chunks are immutable and can be sent to any number of
-    recordings), which costs far less than one ``log`` call per entity."""
-    out = []
-    for path, arch in logs:
-        columns = [b.partition([len(b.as_arrow_array())]) for b in arch.as_component_batches()]
-        out.append(Chunk.from_columns(path, list(indexes), columns))
-    return tuple(out)
-
-
-class BoundedCache(dict):
-    """A dict that forgets its oldest entries beyond ``limit`` (the per-process caches of
-    converted drawings, images and blueprints)."""
-
-    def __init__(self, limit: int):
-        super().__init__()
-        self.limit = int(limit)
-
-    def put(self, key, value):
-        while len(self) >= self.limit:
-            self.pop(next(iter(self)))
-        self[key] = value
-        return value
-
-    def of(self, obj):
-        """What :meth:`put_for` stored for this very object (keyed by ``id``, checked by
-        identity, so a new object at a recycled address is a miss), or None."""
-        hit = self.get(id(obj))
-        return hit[1] if hit is not None and hit[0] is obj else None
-
-    def put_for(self, obj, value):
-        self.put(id(obj), (obj, value))
-        return value
-
-
 # ----------------------------------------------------------------- MuJoCo access
 
 def mujoco_of(backend):
@@ -143,29 +102,6 @@ def electrode_tips_m(xy_m, backend, scene: Scene | None) -> np.ndarray:
     return np.array([base + off[n] for n in ELECTRODE_ORDER])
 
 
-_GEOMETRY_CACHE = BoundedCache(8)      # model fingerprint -> (paths, chunks)
-_SETUP_CACHE = BoundedCache(8)         # (model fingerprint, thread) -> (MjData, site ids, body entities)
-
-
-@functools.cache
-def _size_attributes(model_type) -> tuple[str, ...]:
-    """The model's size fields (nq, nbody, nsensordata, ...): what an MjData's layout depends on."""
-    return tuple(a for a in dir(model_type) if a.startswith("n") and not a.startswith(("name", "numeric_")))
-
-
-def _model_fingerprint(m) -> bytes:
-    """A digest of everything the drawing and the scratch MjData depend on: same digest,
-    same drawing, and an MjData of one model fits the other."""
-    h = hashlib.blake2b(digest_size=16)
-    for a in (m.geom_type, m.geom_size, m.geom_pos, m.geom_quat, m.geom_rgba, m.geom_matid, m.geom_bodyid,
-              m.geom_dataid, m.body_parentid, m.body_weldid, m.body_pos, m.body_quat, m.mat_rgba,
-              m.mesh_vert, m.mesh_face, m.site_bodyid):
-        h.update(np.ascontiguousarray(a).tobytes())
-    h.update(bytes(m.names))
-    h.update(repr([v for v in (getattr(m, a) for a in _size_attributes(type(m))) if isinstance(v, int)]).encode())
-    return h.digest()
-
-
 class _Geoms:
     """The MuJoCo model's geoms as rerun archetypes, split into static ones (welded to
     the world) and moving ones (drawn in their body's frame, which is logged as a
@@ -175,13 +111,8 @@ class _Geoms:
         import mujoco
 
         self.mujoco, self.m = mujoco, model
-        self.key = _model_fingerprint(model)
-        setup_key = (self.key, threading.get_ident())
-        setup = _SETUP_CACHE.get(setup_key) or _SETUP_CACHE.put(setup_key, self._setup(model))
-        # The scratch MjData (never disturb the twin's data) is shared by models of the same
-        # content, as a table run's per-trial twins are (MjData depends only on the model's
-        # sizes), within one thread: recorders in two threads never write to the same one.
-        self.d, self._site_ids, self.body_entity = setup
+        # a scratch MjData for the drawing's kinematics: the twin's own data is never disturbed
+        self.d, self._site_ids, self.body_entity = self._setup(model)
         self.d.qpos[:] = data.qpos
         mujoco.mj_kinematics(model, self.d)
 
@@ -226,17 +157,11 @@ class _Geoms:
         return f"{base}/{kind}"
 
     def log_static(self, rec) -> list[str]:
-        """Log every geom once (static); returns the entity paths.
-
-        The chunks (converted data) are kept per model content, so the many recordings
-        of a table run, each with its own twin of the same scene, convert them once.
-        """
-        hit = _GEOMETRY_CACHE.get(self.key)
-        if hit is None:
-            logs = self._static_logs()
-            hit = _GEOMETRY_CACHE.put(self.key, ([path for path, _ in logs], static_chunks(logs)))
-        rec.send_chunks(hit[1])
-        return list(hit[0])
+        """Log every geom once (static); returns the entity paths."""
+        logs = self._static_logs()
+        for path, arch in logs:
+            rec.log(path, arch, static=True)
+        return [path for path, _ in logs]
 
     def _static_logs(self) -> list:
         mj, m, d = self.mujoco, self.m, self.d
@@ -350,7 +275,6 @@ def _object_archetype(obj, depth_m: float, rgba):
     raise ValueError(f"object {obj.name!r}: no drawing for shape {obj.shape!r}")
 
 
-@functools.lru_cache(maxsize=16)
 def _description_logs(scene: Scene) -> tuple:
     """The static world drawn from the scene description: ((path, archetype), ...)."""
     depth = scene.water_depth_m
@@ -367,28 +291,20 @@ def _description_logs(scene: Scene) -> tuple:
     return tuple(logs)
 
 
-@functools.lru_cache(maxsize=16)
-def _description_chunks(scene: Scene) -> tuple:
-    return static_chunks(_description_logs(scene))
-
-
-@functools.lru_cache(maxsize=16)
-def _frame_chunks(scene: Scene) -> tuple:
-    ws = scene.workspace
-    return static_chunks(((WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP),
-                          (WORKSPACE, rr.Boxes2D(mins=[[ws.x_min_m, ws.y_min_m]],
-                                                 sizes=[[ws.x_max_m - ws.x_min_m, ws.y_max_m - ws.y_min_m]],
-                                                 colors=[(150, 150, 150, 255)], radii=[-1.0]))))
-
-
 def log_scene(rec, scene: Scene, backend=None):
     """Log the static world once. Returns (geometry, logged entity paths); ``geometry`` is
     the MuJoCo geom set (for :func:`log_carriage`) or None when drawn from the scene."""
-    rec.send_chunks(_frame_chunks(scene))
+    ws = scene.workspace
+    rec.log(WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    rec.log(WORKSPACE, rr.Boxes2D(mins=[[ws.x_min_m, ws.y_min_m]], sizes=[[ws.x_max_m - ws.x_min_m,
+                                                                            ws.y_max_m - ws.y_min_m]],
+                                  colors=[(150, 150, 150, 255)], radii=[-1.0]), static=True)
     md = mujoco_of(backend)
     if md is None:
-        rec.send_chunks(_description_chunks(scene))
-        return None, [path for path, _ in _description_logs(scene)]
+        logs = _description_logs(scene)
+        for path, arch in logs:
+            rec.log(path, arch, static=True)
+        return None, [path for path, _ in logs]
     geoms = _Geoms(*md)
     return geoms, geoms.log_static(rec)
 
@@ -448,81 +364,12 @@ def default_blueprint(scene: Scene | None = None) -> rrb.Blueprint:
         collapse_panels=False)
 
 
-class PreparedBlueprint:
-    """A blueprint converted to rerun chunks once, to start any number of recordings with.
-
-    rerun converts a blueprint's archetypes again for every stream it is given to
-    (``set_sinks(default_blueprint=...)``): about 4 ms here, a twentieth of a short
-    twin trial. This keeps the chunks of one conversion and hands them to each new
-    blueprint stream in a single ``send_chunks`` call. The rows are the blueprint's own,
-    on the ``blueprint`` timeline at 0 as rerun writes them, without rerun's automatic
-    ``log_time``/``log_tick`` columns (the viewer reads a blueprint on ``blueprint``).
-
-    It works through the protocol rerun-sdk 0.41 applies to a ``BlueprintLike``
-    (``to_blueprint()``, then ``_log_to_stream(stream)``, which calls only
-    ``stream.log(path, archetype)``); ``tests/test_recorder_rrd.py`` checks that a file
-    gets the same blueprint either way. If that protocol changes, building one raises
-    TypeError and :func:`prepared_blueprint` falls back to the plain blueprint.
-
-    Once the recording's ``set_sinks`` has returned, disconnect the blueprint streams
-    :meth:`take_streams` hands back: rerun keeps each alive (two threads) after its data
-    went to the recording until it is disconnected, and no orphan sweep frees it. The
-    streams are kept per thread, so that a recording opened on one thread never hands
-    over a blueprint stream another thread is still sending.
-    """
-
-    def __init__(self, blueprint):
-        logs = []
-
-        class _Capture:
-            def log(self, path, arch, *args, **kwargs):
-                if args or kwargs:
-                    raise TypeError(f"blueprint log of {path!r} with options {args} {kwargs}")
-                logs.append((path, arch))
-
-        blueprint.to_blueprint()._log_to_stream(_Capture())
-        if not logs:
-            raise TypeError("the blueprint logged nothing")
-        self.blueprint = blueprint
-        self._local = threading.local()
-        self.chunks = static_chunks(logs, indexes=[rr.TimeColumn("blueprint", sequence=[0])])
-
-    def to_blueprint(self) -> "PreparedBlueprint":
-        return self
-
-    def _log_to_stream(self, stream) -> None:
-        stream.send_chunks(self.chunks)
-        self._thread_streams().append(stream)
-
-    def _thread_streams(self) -> list:
-        streams = getattr(self._local, "streams", None)
-        if streams is None:
-            streams = self._local.streams = []
-        return streams
-
-    def take_streams(self) -> list:
-        """The blueprint streams rerun made from this blueprint on this thread since the last
-        call, to be disconnected (electrolocation.lab.recording does it off the run's thread)."""
-        taken = self._thread_streams()
-        self._local.streams = []
-        return taken
-
-
-_PREPARED = BoundedCache(16)
-
-
-def prepared_blueprint(blueprint):
-    """``blueprint`` as a :class:`PreparedBlueprint`, converted once per blueprint object
-    (``default_blueprint`` hands out one object per scene); the blueprint itself when it
-    cannot be prepared. None stays None."""
-    if blueprint is None or isinstance(blueprint, PreparedBlueprint):
-        return blueprint
-    hit = _PREPARED.of(blueprint)
-    if hit is not None:
-        return hit
-    try:
-        prepared = PreparedBlueprint(blueprint)
-    except Exception:  # noqa: BLE001 - any change in rerun's internals: rerun converts it itself
-        prepared = blueprint
-    return _PREPARED.put_for(blueprint, prepared)
-
+def log_image(rec, image) -> None:
+    """The electric image the filter uses, as two static tensors indexed [x_s, y_s]."""
+    ave = np.asarray(image.ave_v, np.float32)
+    var = np.asarray(image.var_v, np.float32)
+    a = float(np.nanmax(np.abs(ave))) if np.any(np.isfinite(ave)) else 0.0
+    v = float(np.nanmax(var)) if np.any(np.isfinite(var)) else 0.0
+    names = ["x_s", "y_s"]
+    rec.log(IMAGE_AVE, rr.Tensor(ave, dim_names=names, value_range=(-(a or 1.0), a or 1.0)), static=True)
+    rec.log(IMAGE_VAR, rr.Tensor(var, dim_names=names, value_range=(0.0, v or 1.0)), static=True)

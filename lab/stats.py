@@ -95,21 +95,36 @@ def describe(condition: str) -> tuple[str, str]:
     return condition, ""
 
 
-def to_markdown(rows, *, title: str = "") -> str:
-    out = []
-    if title:
-        out += [f"{title}", ""]
-    out += ["| Target | Water | Controller | Success trials (failures) | Mean error [mm] | Median error [mm] "
-            "| Mean steps | Median steps |",
-            "|---|---|---|---|---|---|---|---|"]
+SUCCESS_RULE = ("A trial succeeds if it stops (sqrt(trace P) <= 10 mm) within 35 steps with its estimate "
+                "within 15 mm of the truth; otherwise it is a failure (paper V-D, VI-B).")
+_STAT_RULE = ("Mean error and mean steps: over the starts where every controller succeeded (paper VI-B); "
+              "medians: over all trials, failures included.")
+
+
+def to_markdown(rows, *, title: str = "", table: str = "table1") -> str:
+    """A Table I-style table (target and water columns) or, for ``table="table2"``, a Table II-style
+    one (the map localisation: no target or water), each with its own legend."""
+    out = [title, ""] if title else []
+    stats = "| Success trials (failures) | Mean error [mm] | Median error [mm] | Mean steps | Median steps |"
+    if table == "table2":
+        out += ["| Map | Controller " + stats, "|---|---|---|---|---|---|---|"]
+    else:
+        out += ["| Target | Water | Controller " + stats, "|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        tgt, water = ("Overall", "") if r.condition == "overall" else describe(r.condition)
-        out.append(f"| {tgt} | {water} | {SHORT.get(r.controller, r.controller)} | {r.success} ({r.failures}) "
-                   f"| {_f(r.mean_error_mm)} | {_f(r.median_error_mm)} | {_f(r.mean_steps)} "
-                   f"| {_f(r.median_steps)} |")
-    out += ["", "Mean error and mean steps: over the starts where every controller succeeded "
-            "(paper VI-B); medians: over all trials. P = plastic (Delrin), S = steel (440C); "
-            "large = 38.1 mm, small = 12.7 mm; fresh = 160 uS/cm, salt = 56,000 uS/cm."]
+        cells = f"{SHORT.get(r.controller, r.controller)} | {r.success} ({r.failures}) | {_f(r.mean_error_mm)} " \
+                f"| {_f(r.median_error_mm)} | {_f(r.mean_steps)} | {_f(r.median_steps)} |"
+        if table == "table2":
+            out.append(f"| {'Overall' if r.condition == 'overall' else r.condition} | {cells}")
+        else:
+            tgt, water = ("Overall", "") if r.condition == "overall" else describe(r.condition)
+            out.append(f"| {tgt} | {water} | {cells}")
+    out += ["", SUCCESS_RULE + " " + _STAT_RULE]
+    if table == "table2":
+        out.append("Global localisation (paper VI-C): the carriage localises itself against the six-cylinder "
+                   "map; the error is that of the estimated map origin.")
+    else:
+        out.append("P = plastic (Delrin), S = steel (440C); large = 38.1 mm, small = 12.7 mm; "
+                   "fresh = 160 uS/cm, salt = 56,000 uS/cm.")
     return "\n".join(out) + "\n"
 
 

@@ -72,10 +72,11 @@ def sweep_specs(sweep: Sweep, images: dict[int, ElectricImage]) -> tuple[dict[st
 
 
 def run_sweep(sweep: Sweep, out_dir, *, executor_spec: ExecutorSpec = ExecutorSpec(), resume: bool = False,
+              overwrite: bool = False,
               progress: bool = True) -> dict:
     out = Path(out_dir)
     (out / "images").mkdir(parents=True, exist_ok=True)
-    log = TrialLog(out, resume=resume, manifest={"sweep": sweep.text, "backend": sweep.backend})
+    log = TrialLog(out, resume=resume, overwrite=overwrite, manifest={"sweep": sweep.text, "backend": sweep.backend})
     (out / "sweep.toml").write_text(sweep.text, encoding="utf-8")
 
     # 1. one image per scene variant (reused on resume)

@@ -82,10 +82,10 @@ def test_a_condition_draws_the_same_trials_alone_or_with_others(tmp_path):
      "--start 500,0: the carriage start is outside the workspace", 2),
     (["locate", "large-delrin-fresh", "--start", "500,0", "--image", "record", "--backend", "model"],
      "--start 500,0", 2),                  # refused before the image is surveyed
-    (["locate", "large-delrin-fresh", "--particles", "0", "--backend", "model"], "--particles >= 10", 2),
-    (["locate", "large-delrin-fresh", "--backend", "model", "--rrd", "."], "--rrd '.': cannot write the recording", 1),
+    (["locate", "large-delrin-fresh", "--particles", "0", "--backend", "model"], "--particles: must be >= 10", 2),
+    (["locate", "large-delrin-fresh", "--backend", "model", "--rrd", "."], "--rrd '.': is a folder", 2),
     (["table1", "--conditions", "large-delrn-fresh", "--backend", "model"], "large-delrn-fresh", 2),
-    (["table1", "--trials", "0", "--backend", "model"], "--trials >= 1", 2),
+    (["table1", "--trials", "0", "--backend", "model"], "--trials: must be >= 1", 2),
 ])
 def test_bad_input_gives_one_line_not_a_traceback(tmp_path, argv, needle, code):
     import subprocess
@@ -114,18 +114,20 @@ def test_a_start_outside_the_rigs_workspace_is_refused_before_anything_connects(
 
 
 def test_two_runs_cannot_share_an_output_folder(tmp_path):
-    from electrolocation.lab.experiments import TableError, TrialLog
+    from electrolocation.estimator.backend import UsageError
+    from electrolocation.lab.experiments import TrialLog
     first = TrialLog(tmp_path, resume=False)
-    with pytest.raises(TableError, match="in use by another run"):
+    with pytest.raises(UsageError, match="in use by another run"):
         TrialLog(tmp_path, resume=True)
     del first
 
 
 def test_table_resume_with_another_seed_is_refused_and_fewer_starts_reported(tmp_path):
-    from electrolocation.lab.experiments import TableError, run_table
+    from electrolocation.estimator.backend import UsageError
+    from electrolocation.lab.experiments import run_table
     kw = dict(backend="model", progress=False, n_particles=200)
     run_table(("large-delrin-fresh",), tmp_path, trials=2, seed=0, **kw)
-    with pytest.raises(TableError, match="seed"):
+    with pytest.raises(UsageError, match="seed"):
         run_table(("large-delrin-fresh",), tmp_path, trials=2, seed=5, resume=True, **kw)
     fewer = run_table(("large-delrin-fresh",), tmp_path, trials=1, seed=0, resume=True, **kw)
     assert len(fewer["trials"]) == 2 and all(t["start_index"] == 0 for t in fewer["trials"])

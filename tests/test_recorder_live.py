@@ -23,109 +23,46 @@ from electrolocation.twin.model_backend import ModelBackend
 from electrolocation.lab.recording import RerunRecorder
 
 
-def _drain(storage, tmp_path, name, recorder=None):
-    """What a memory sink holds so far, read back as a recording (taken between two of the
-    recorder's sends, never in the middle of one)."""
+def _drain(storage, tmp_path, name):
+    """What a memory sink holds so far, read back as a recording."""
     path = tmp_path / name
-    if recorder is None:
-        path.write_bytes(storage.drain_as_bytes())
-    else:
-        with recorder._emit._lock:
-            path.write_bytes(storage.drain_as_bytes())
+    path.write_bytes(storage.drain_as_bytes())
     return read_rrd(path)
 
 
-def test_a_live_recorder_delivers_rows_within_its_delay(tmp_path):
-    """Rows reach the stream at most max_delay_s after they are logged: sent by the next
-    call once due, or by the idle timer while the run waits (a gantry move)."""
-    import gc
-
-    from electrolocation.lab.recording import release_closed_recordings
-    release_closed_recordings(wait=True)      # no housekeeping left by earlier tests runs into the timing
-    gc.collect()                              # nor a full collection of the whole suite's heap
-    gc.disable()
-    try:
-        _check_live_delivery(tmp_path)
-    finally:
-        gc.enable()
-
-
-def _check_live_delivery(tmp_path):
+def test_a_live_recorder_sends_each_row_as_it_is_logged(tmp_path):
+    """A viewer watching sees each row once the recorder call that logged it returns: no row
+    waits for the next one, nor for the end of the run."""
     scene = make_scene(sphere("target", material="delrin"))
     stream = rr.RecordingStream("electrolocation")
     storage = stream.memory_recording()
     rec = RerunRecorder(stream, scene=scene, live=True)
-    delay = rec._emit.max_delay_s
-    assert 0 < delay <= 0.25
-    backend = ModelBackend(scene, np.random.default_rng(0))
+    meas = ModelBackend(scene, np.random.default_rng(0)).measure(1)
     rec.set_time(1, 0.25)
-    meas = backend.measure(1)
-    t_logged = time.monotonic()
     rec.reading(meas)
-    while time.monotonic() - t_logged < 4 * delay and rec._emit._rows:   # nothing else is logged:
-        time.sleep(0.005)                                                 # the timer must send it
-    assert time.monotonic() - t_logged < delay + 0.08         # on time, not a poll period late
-    got = _drain(storage, tmp_path, "a.rrd", rec)
+    stream.flush()
+    got = _drain(storage, tmp_path, "a.rrd")
     assert got.steps(rs.VOLTS).tolist() == [1]
     assert got.column(rs.VOLTS, "Scalars:scalars") == [[pytest.approx(float(meas.mean_v))]]
     assert got.rows[rs.VOLTS][0].sim_time_s == pytest.approx(0.25)
-    # a busy run (a row every delay/10) gets its early rows out while it is still logging
     pts = np.random.default_rng(1).normal(size=(M, 2)) * 0.01
-    t0 = time.monotonic()
-    logged_at = {}
-    step = 1
-    while time.monotonic() - t0 < 5 * delay:
-        step += 1
-        rec.set_time(step, 0.25 * step)
-        logged_at[step] = time.monotonic()
-        rec.reading(meas)
-        rec.belief(pts, pts.mean(0), np.cov(pts.T), 0.01)
-        time.sleep(delay / 10)
-    got = _drain(storage, tmp_path, "b.rrd", rec)
-    now = time.monotonic()
-    sent = got.steps(rs.VOLTS).tolist()
-    assert sent and sent[0] == 2                          # step 1 was sent once, not again
-    overdue = [k for k, t in logged_at.items() if now - t > 2 * delay]
-    assert overdue and max(sent) >= max(overdue)          # nothing older than the delay is held back
-    # a send may fall between a step's reading and its belief
-    belief_steps = got.steps(rs.PARTICLES).tolist()
-    assert belief_steps == sent[:len(belief_steps)] and len(sent) - len(belief_steps) <= 1
-    assert [len(p) for p in got.column(rs.PARTICLES, "Points2D:positions")] == [M] * len(belief_steps)
-    rec.close()
-    assert not rec._emit._timer                          # the timer thread is gone
-    rec.set_time(99, 9.9)
-    rec.reading(meas)                                    # after close: sent at once
-    assert _drain(storage, tmp_path, "c.rrd").steps(rs.VOLTS).tolist()[-1] == 99
-
-
-def test_the_idle_timer_ends_and_starts_again(tmp_path):
-    scene = make_scene(sphere("target", material="delrin"))
-    stream = rr.RecordingStream("electrolocation")
-    storage = stream.memory_recording()
-    rec = RerunRecorder(stream, scene=scene, live=True)
-    rec._emit._IDLE_EXIT_S = 0.2
-    meas = ModelBackend(scene, np.random.default_rng(0)).measure(1)
-    rec.set_time(1, 0.1)
-    rec.reading(meas)
-    deadline = time.monotonic() + 5
-    while rec._emit._timer is not None and time.monotonic() < deadline:
-        time.sleep(0.02)
-    assert rec._emit._timer is None                      # sent, then idle: the thread ended
-    rec.set_time(2, 0.2)
-    rec.reading(meas)
-    assert rec._emit._timer is not None                  # a new row starts it again
-    time.sleep(3 * rec._emit.max_delay_s)
-    assert _drain(storage, tmp_path, "a.rrd", rec).steps(rs.VOLTS).tolist() == [1, 2]
+    rec.set_time(2, 0.5)
+    rec.belief(pts, pts.mean(0), np.cov(pts.T), 0.01)
+    stream.flush()
+    got = _drain(storage, tmp_path, "b.rrd")
+    assert got.steps(rs.PARTICLES).tolist() == [2] and not got.rows[rs.VOLTS]    # step 1 sent once, not again
+    assert [len(p) for p in got.column(rs.PARTICLES, "Points2D:positions")] == [M]
     rec.close()
 
 
 def test_a_batched_recorder_keeps_rows_until_close(tmp_path):
-    """The counterpart: with live=False nothing timed reaches the stream before flush."""
+    """The counterpart: with live=False nothing reaches the stream before close."""
     scene = make_scene(sphere("target", material="delrin"))
     stream = rr.RecordingStream("electrolocation")
     storage = stream.memory_recording()
     rec = RerunRecorder(stream, scene=scene, live=False)
     drive(rec, scene, np.random.default_rng(2), n_steps=3)
+    stream.flush()
     assert not _drain(storage, tmp_path, "a.rrd").rows
     rec.close()
     assert sorted(_drain(storage, tmp_path, "b.rrd").steps(rs.VOLTS)) == [1, 2, 3]
@@ -198,10 +135,10 @@ def test_connect_streams_a_whole_localisation_to_a_running_server(tmp_path):
     assert len(read_blueprint(saved, complete=False)) > 10          # the default layout came along
 
 
-def test_a_viewer_that_cannot_be_reached_is_reported_and_the_trials_and_files_kept(tmp_path, capsys):
+def test_a_viewer_that_cannot_be_reached_is_reported_and_the_trials_and_files_kept(tmp_path):
     """table1 --connect to a port nobody listens on: the trials run and are counted, the
-    recording file is complete, and the failure is returned (so that the command exits 1)
-    and said on stderr, not lost."""
+    recording file is complete, and the failure is returned (so that the command says it and
+    exits 1), not lost."""
     from electrolocation.lab.experiments import run_table
     res = run_table(("large-delrin-fresh",), tmp_path / "t", trials=1, backend="model", progress=False,
                     n_particles=300, controllers=("min-variance",),
@@ -209,18 +146,17 @@ def test_a_viewer_that_cannot_be_reached_is_reported_and_the_trials_and_files_ke
     assert len(res["trials"]) == 1 and not res["failures"]
     assert len(res["recording_errors"]) == 1, res["recording_errors"]
     assert "the viewer did not get the whole recording" in res["recording_errors"][0]
-    assert "the viewer did not get the whole recording" in capsys.readouterr().err
     assert len(read_rrd(tmp_path / "t" / "recordings" / "large-delrin-fresh.rrd").steps(rs.PARTICLES)) >= 2
 
 
-def test_a_recording_finished_at_once_raises_what_went_wrong():
-    from electrolocation.lab.recording import _RELEASER, RecordingError
-
-    def disk_full():
-        raise OSError(28, "No space left on device")
-
-    with pytest.raises(RecordingError, match="a recording could not be finished: .*No space left"):
-        _RELEASER.finish_now(disk_full)
+def test_closing_a_recording_whose_viewer_cannot_be_reached_raises_what_went_wrong():
+    from electrolocation.lab.recording import RecordingError, open_recording
+    stream = open_recording(connect=f"rerun+http://127.0.0.1:{_free_port()}/proxy")
+    rec = RerunRecorder(stream, owns_stream=True, live=True)
+    rec.set_time(1, 0.1)
+    rec.reading(ModelBackend(make_scene(sphere("t", material="delrin")), np.random.default_rng(0)).measure(1))
+    with pytest.raises(RecordingError, match="the viewer did not get the whole recording"):
+        rec.close(timeout_s=1.0)
 
 
 @pytest.mark.slow

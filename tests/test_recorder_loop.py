@@ -74,7 +74,7 @@ def test_votes_only_for_min_variance(trial):
         # votes are weights x M summed over the 16 options: they add up to M
         assert all(len(lab) == 16 and abs(sum(float(v) for v in lab) - M) <= 16 for lab in labels)
     else:
-        assert all(lab == [] for lab in labels)
+        assert all(lab is None for lab in labels)           # no labels logged at all
 
 
 @pytest.mark.skipif(not hasattr(loop, "localise"), reason="no loop")

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from matplotlib.path import Path as PolyPath
 
-from electrolocation.lab.cli import add_recording_arguments
+from electrolocation.estimator.backend import UsageError
+from electrolocation.lab.args import add_recording_arguments
 from tests.helpers import make_scene, sphere
 from tests.rrd_read import read_rrd
 from electrolocation.lab import recording as trec
@@ -43,8 +44,7 @@ def test_rrd_argument_writes_a_file(scene, tmp_path):
     rec.scene(scene, None)
     rec.close()
     rec.close()  # twice is harmless
-    assert trec.wait_for_recordings() == []     # the command's recorder finishes in the background
-    r = read_rrd(out)
+    r = read_rrd(out)                           # complete once close() returned
     assert "world/objects/target" in r.static and r.n_blueprints == 1
 
 
@@ -77,8 +77,8 @@ def test_spawn_without_a_display_still_writes_the_file(scene, monkeypatch, tmp_p
     assert out.is_file()
 
 
-def test_a_bad_connect_url_exits_with_one_line_naming_it(scene):
-    with pytest.raises(SystemExit) as exc:
+def test_a_bad_connect_url_is_one_line_naming_it(scene):
+    with pytest.raises(UsageError) as exc:
         recorder_from_args(_args("--connect", "localhost:9876"), app_id="electrolocation", scene=scene)
     msg = str(exc.value)
     assert "--connect" in msg and "localhost:9876" in msg and "rerun+http://" in msg and "\n" not in msg
@@ -147,7 +147,6 @@ def test_recorder_from_args_takes_the_scene_positionally(scene, tmp_path):
     rec = recorder_from_args(_args("--rrd", str(out)), scene)
     rec.scene(scene, None)
     rec.close()
-    assert trec.wait_for_recordings() == []
     assert "world/objects/target" in read_rrd(out).static
 
 
@@ -187,15 +186,15 @@ def test_both_recorders_satisfy_the_estimators_protocol(scene, tmp_path):
     rec.close()
 
 
-def _batcher_threads() -> int:
+def _threads() -> int:
     from pathlib import Path
+    return len(list(Path("/proc/self/task").iterdir()))
 
-    return sum("ChunkBatcher" in p.read_text() for p in Path("/proc/self/task").glob("*/comm"))
 
-
-def test_closed_recordings_leave_no_threads_behind(scene, tmp_path):
-    """A table run opens one recording per trial; rerun keeps a dropped stream's threads
-    (and a blueprint stream's, forever) unless they are released. 2 threads a stream."""
+def test_closed_recordings_free_their_stream_threads(scene, tmp_path):
+    """rerun-sdk 0.41 keeps two threads of every closed stream until an orphan sweep; the
+    recorder runs one when it closes its stream. (The blueprint stream each recording makes,
+    two threads more, is not freed: rerun's public API gives no handle to it; docs/rerun.md.)"""
     import gc
     from pathlib import Path
 
@@ -203,14 +202,13 @@ def test_closed_recordings_leave_no_threads_behind(scene, tmp_path):
         pytest.skip("counts the process's threads through /proc/self/task (Linux only)")
     recorder_for_trial(tmp_path, "warm", "up", 0, scene=scene).close()
     gc.collect()
-    before = _batcher_threads()
-    for i in range(8):
+    before = _threads()
+    for i in range(10):
         recorder_for_trial(tmp_path, "cond", "ctl", i, scene=scene).close()
     gc.collect()
-    trec.release_closed_recordings(wait=True)
-    # 8 recordings with a blueprint each would have left 8-16 batcher threads
-    assert _batcher_threads() <= before + 1
-    assert len(list(tmp_path.glob("cond-ctl-*.rrd"))) == 8
+    grown = _threads() - before
+    assert grown <= 2 * 10 + 2, f"{grown} threads more after 10 recordings: the closed streams' were not freed"
+    assert len(list(tmp_path.glob("cond-ctl-*.rrd"))) == 10
 
 
 def test_freeing_recordings_keeps_a_global_rr_init_recording(scene, tmp_path):
@@ -224,7 +222,6 @@ def test_freeing_recordings_keeps_a_global_rr_init_recording(scene, tmp_path):
         rr.save(str(mine))
         rr.log("user/before", rr.Points2D([[0.0, 0.0]]))
         recorder_for_trial(tmp_path, "cond", "ctl", 0, scene=scene).close()
-        trec.release_closed_recordings(wait=True)
         assert rr.get_global_data_recording() is not None
         rr.log("user/after", rr.Points2D([[1.0, 1.0]]))
         rr.get_global_data_recording().disconnect()
@@ -235,16 +232,15 @@ def test_freeing_recordings_keeps_a_global_rr_init_recording(scene, tmp_path):
 
 def test_an_open_recorder_holds_the_sweep_back(scene, tmp_path, monkeypatch):
     """While a recorder is open (its viewer may be slow or unreachable: the sweep flushes
-    every stream and would block on it), closed recordings wait to be freed."""
+    every stream and would block on it), closing another one does not sweep."""
     from rerun import bindings
 
     calls = []
     monkeypatch.setattr(bindings, "flush_and_cleanup_orphaned_recordings", lambda: calls.append(1))
     open_one = recorder_for_trial(tmp_path, "cond", "ctl", 1, scene=scene)
-    trec.release_closed_recordings(wait=True)
+    recorder_for_trial(tmp_path, "cond", "ctl", 2, scene=scene).close()
     assert calls == []
     open_one.close()
-    trec.release_closed_recordings(wait=True)
     assert calls == [1]
 
 
@@ -256,8 +252,8 @@ def test_an_unwritable_rrd_path_is_one_clear_error_naming_it(scene, tmp_path, wh
     else:
         (tmp_path / "plain").write_text("not a folder")
         bad = tmp_path / "plain" / "run.rrd"
-    with pytest.raises(SystemExit) as err:
+    with pytest.raises(UsageError) as err:
         recorder_from_args(_args("--rrd", str(bad)), scene)
     message = str(err.value)
-    assert str(bad) in message and message.startswith("electrolocate: ") and "\n" not in message
-    assert ("it is a folder" if where == "a directory" else "is a file, not a folder") in message
+    assert str(bad) in message and message.startswith("--rrd ") and "\n" not in message
+    assert ("is a folder, expected a file name" if where == "a directory" else "is a file, not a folder") in message

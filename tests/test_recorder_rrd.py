@@ -66,13 +66,12 @@ def drive(recorder, scene, rng, *, n_steps=6, votes=True):
 
 @pytest.fixture(scope="module", params=[True, False], ids=["live", "batched"])
 def run(tmp_path_factory, request):
-    """The same run sent as it goes in many small sends (live, here with no delay: every
-    row goes out with the next one) and batched into columns at the end (a file)."""
+    """The same run sent as it goes, one row at a time (live) and batched into columns at the
+    end (a file)."""
     scene = make_scene(sphere("target", x=10, y=-5, material="440C"), cylinder("post", x=-40, y=30, material="pvc"))
     path = tmp_path_factory.mktemp("rrd") / "run.rrd"
     rec = RerunRecorder(open_recording(rrd=path, blueprint=rs.default_blueprint(scene)), owns_stream=True,
                         live=request.param)
-    rec._emit.max_delay_s = 0.0
     sent = drive(rec, scene, np.random.default_rng(3))
     rec.close()
     return scene, sent, read_rrd(path)
@@ -156,30 +155,14 @@ def test_truth_and_image_are_static_and_kept_apart(run):
     assert r.n_blueprints == 1
 
 
-def test_prepared_blueprint_writes_the_blueprint_rerun_writes(tmp_path):
-    """The recordings send the default blueprint as chunks converted once
-    (rs.PreparedBlueprint); the file must hold what rerun's own conversion of the same
-    blueprint writes, entity by entity and value by value."""
-    import rerun as rr
-
+def test_the_file_carries_the_default_layout(tmp_path):
+    """One blueprint, the default layout's: its views by name."""
     scene = make_scene(sphere("target", material="delrin"))
-    plain = rs.default_blueprint(scene)
-    assert isinstance(rs.prepared_blueprint(plain), rs.PreparedBlueprint)   # the fast path is the one in use
-    ours = tmp_path / "prepared.rrd"
-    open_recording(rrd=ours, blueprint=plain).disconnect()
-    theirs = tmp_path / "plain.rrd"
-    rec = rr.RecordingStream("electrolocation")
-    rec.set_sinks(rr.FileSink(str(theirs)), default_blueprint=plain)
-    rec.disconnect()
-    a, b = read_blueprint(ours), read_blueprint(theirs)
-    assert len(a) > 10 and set(a) == set(b)
-    for entity in a:
-        assert "blueprint" in a[entity].pop("timelines") & b[entity].pop("timelines")
-        assert a[entity] == b[entity], entity
-    # and twice in a row (a table run opens one recording per trial): the chunks are reusable
-    again = tmp_path / "again.rrd"
-    open_recording(rrd=again, blueprint=plain).disconnect()
-    assert {e: {k: v for k, v in c.items() if k != "timelines"} for e, c in read_blueprint(again).items()} == a
+    path = tmp_path / "layout.rrd"
+    open_recording(rrd=path, blueprint=rs.default_blueprint(scene)).disconnect()
+    bp = read_blueprint(path)
+    names = {n for comps in bp.values() for n in comps.get("ViewBlueprint:display_name") or []}
+    assert {"Tank", "Belief and path (top view)", "Electric image ave"} <= names, names
 
 
 def test_random_walk_has_no_votes(tmp_path):
@@ -189,8 +172,8 @@ def test_random_walk_has_no_votes(tmp_path):
     drive(rec, scene, np.random.default_rng(0), n_steps=3, votes=False)
     rec.close()
     r = read_rrd(path)
-    labels = r.column(rs.OPTIONS, "Points2D:labels")
-    assert len(labels) == 2 and all(lab == [] for lab in labels)
+    assert len(r.rows[rs.OPTIONS]) == 2
+    assert all(row.values.get("Points2D:labels") is None for row in r.rows[rs.OPTIONS])
 
 
 def test_styles_are_static_and_steps_carry_only_data(run):
@@ -204,9 +187,9 @@ def test_batched_rows_reach_the_file_every_64_steps(tmp_path):
     """A long run in batched mode is not held in memory to the end."""
     scene = make_scene(sphere("target", material="delrin"))
     rec = RerunRecorder(open_recording(rrd=tmp_path / "long.rrd"), owns_stream=True, live=False)
-    rec._emit.flush_every = 16
+    rec.flush_every = 16
     drive(rec, scene, np.random.default_rng(1), n_steps=20)
-    kept = {s for (entity, _), (steps, _, _) in rec._emit._rows.items() for s in steps}
+    kept = {s for (steps, _, _) in rec._rows._rows.values() for s in steps}
     assert kept and min(kept) >= 16        # steps 0..15 went out already
     rec.close()
     assert sorted(read_rrd(tmp_path / "long.rrd").steps(rs.VOLTS)) == list(range(1, 21))

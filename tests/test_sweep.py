@@ -89,9 +89,9 @@ def test_a_worker_killed_mid_sweep_loses_nothing(tmp_path):
 
 
 def test_resume_with_other_settings_is_refused(tmp_path):
-    from electrolocation.lab.experiments import TableError
+    from electrolocation.estimator.backend import UsageError
     sweep = parse_sweep(TINY.format(trials=1))
     run_sweep(sweep, tmp_path, progress=False)
     other = parse_sweep(TINY.format(trials=1).replace("seeds = [3]", "seeds = [4]"))
-    with pytest.raises(TableError, match="other settings"):
+    with pytest.raises(UsageError, match="other settings"):
         run_sweep(other, tmp_path, resume=True, progress=False)

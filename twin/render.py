@@ -88,12 +88,10 @@ def render_png(scene: Scene, path, *, width: int = 960, height: int = 720, camer
     backends = (wanted,) if wanted in GL_BACKENDS else GL_BACKENDS
     payload = pickle.dumps((scene, str(path), int(width), int(height), camera,
                             None if start_xy_m is None else np.asarray(start_xy_m, float)))
-    root = str(Path(__file__).resolve().parent.parent)
     errors = []
     for gl in backends:
         env = dict(os.environ, MUJOCO_GL=gl)
         env.pop("PYOPENGL_PLATFORM", None)
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH", "")) if p)
         try:
             proc = subprocess.run([sys.executable, "-m", "electrolocation.twin.render"], input=payload, env=env,
                                   capture_output=True, timeout=timeout_s)

@@ -8,6 +8,8 @@ import signal
 import sys
 import time
 
+from electrolocation.lab.args import int_at_least, parse_xy_mm
+
 
 def add_commands(sub) -> None:
     p = sub.add_parser(
@@ -40,12 +42,11 @@ def _world(args, scene):
     (or, for the twin, as far as its slides travel); the run's own limits are the rig config's."""
     import numpy as np
 
-    from electrolocation.lab.cli import make_backend
+    from electrolocation.lab.backends import backend_stream, make_backend
     from electrolocation.models.scene import Box
 
     def build(limits):
         ns = argparse.Namespace(**vars(args), limits=limits)
-        from electrolocation.lab.experiments import backend_stream
         # the same noise stream a local backend of `locate --seed N` would draw from
         return make_backend(args.backend, scene, ns, backend_stream(args.seed))
 
@@ -98,6 +99,9 @@ def _virtual_rig(args) -> int:
     except ValueError as exc:
         print(f"electrolocate virtual-rig: {exc}", file=sys.stderr)
         return 2
+    if args.write_config:
+        from electrolocation.lab.outputs import check_output_file
+        check_output_file("--write-config", args.write_config)
     try:
         backend = _world(args, scene)
     except ModuleNotFoundError as exc:
@@ -119,8 +123,9 @@ def _virtual_rig(args) -> int:
         if rig.board_path:
             print(f"board: {rig.board_path}")
         if args.write_config:
-            rig.write_config(args.write_config)
-            print(f"config: {args.write_config}")
+            from electrolocation.lab.outputs import save_or_rescue
+            where, _ = save_or_rescue(rig.write_config, args.write_config, "the rig config")
+            print(f"config: {where}")
         print("serving; Ctrl-C to stop", flush=True)
         while True:
             time.sleep(0.2)
@@ -139,8 +144,9 @@ def add_rig_check(sub) -> None:
                     "board's identity. With --goto, move there (tank frame, checked against the limits first); "
                     "with --measure N, take N readings there.")
     p.add_argument("rig", metavar="RIG.toml", help="rig config file")
-    p.add_argument("--goto", metavar="X_MM,Y_MM", help="move the carriage there (tank frame, mm)")
-    p.add_argument("--measure", type=int, metavar="N", help="take N readings where the carriage is")
+    p.add_argument("--goto", type=parse_xy_mm, metavar="X_MM,Y_MM",
+                   help="move the carriage there (tank frame, mm), e.g. --goto -30,10")
+    p.add_argument("--measure", type=int_at_least(1), metavar="N", help="take N readings where the carriage is")
     p.set_defaults(func=_rig_check)
 
 
@@ -151,17 +157,14 @@ KEY_SETTINGS = {10: "status report mask (1: MPos)", 13: "report inches (must be 
 
 
 def _rig_check(args) -> int:
-    from electrolocation.lab.cli import parse_xy_mm
-    from electrolocation.hardware.config import RigConfigError, load_rig_config
-    from electrolocation.hardware.link import RigError
+    from electrolocation.estimator.backend import check_limits
+    from electrolocation.hardware.config import load_rig_config
     from electrolocation.hardware.rig import RigBackend
 
-    try:
-        cfg = load_rig_config(args.rig)
-        rig = RigBackend(cfg)
-    except (RigConfigError, RigError) as exc:
-        print(f"electrolocate rig-check: {exc}", file=sys.stderr)
-        return 2
+    cfg = load_rig_config(args.rig)           # a bad file: exit 2, before any port is opened
+    if args.goto is not None:                 # a --goto outside the workspace, too
+        check_limits(cfg.limits, args.goto)
+    rig = RigBackend(cfg)
     try:
         g = rig.gantry
         print(f"gantry {cfg.gantry.port}: Grbl {g.welcome.version}, state {g.last_status.state}")
@@ -177,19 +180,13 @@ def _rig_check(args) -> int:
         lim = rig.limits
         print(f"limits (tank frame): x [{lim.x_min_m*1e3:g}, {lim.x_max_m*1e3:g}] mm, "
               f"y [{lim.y_min_m*1e3:g}, {lim.y_max_m*1e3:g}] mm")
-        if args.goto:
-            reached = rig.move_to(parse_xy_mm(args.goto))
+        if args.goto is not None:
+            reached = rig.move_to(args.goto)
             print(f"reached tank ({reached[0]*1e3:.3f}, {reached[1]*1e3:.3f}) mm")
         if args.measure:
             m = rig.measure(args.measure)
             sat = " (saturated)" if m.saturated else ""
             print(f"{args.measure} readings: mean {m.mean_v:+.4f} V, sd {m.var_v ** 0.5:.4f} V{sat}")
         return 0
-    except RigError as exc:
-        print(f"electrolocate rig-check: {exc}", file=sys.stderr)
-        return 1
-    except ValueError as exc:   # WorkspaceError / SoftLimitError, bad --goto
-        print(f"electrolocate rig-check: {exc}", file=sys.stderr)
-        return 2
     finally:
         rig.close()

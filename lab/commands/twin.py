@@ -1,4 +1,4 @@
-"""CLI commands of the twin: ``scenes``, ``reading``, ``image``, ``view``."""
+"""``scenes``, ``reading``, ``image`` and ``view``: the scenes and the twin, one reading or image at a time."""
 
 from __future__ import annotations
 
@@ -7,7 +7,8 @@ import sys
 
 import numpy as np
 
-from electrolocation.lab.cli import add_backend_argument, add_recording_arguments, make_backend, parse_xy_mm
+from electrolocation.lab.args import (add_backend_argument, add_recording_arguments, check_common, int_at_least,
+                                      parse_xy_mm, positive_float)
 
 
 def add_commands(sub) -> None:
@@ -17,44 +18,53 @@ def add_commands(sub) -> None:
     p = sub.add_parser("reading", help="one sensor reading with the carriage at a position")
     p.add_argument("scene", metavar="SCENE", help="built-in scene name or path to a TOML file")
     p.add_argument("--at", required=True, type=parse_xy_mm, metavar="X_MM,Y_MM",
-                   help="carriage centre in the tank frame [mm]")
+                   help="carriage centre in the tank frame [mm], e.g. --at -30,10")
     p.add_argument("--noise-free", action="store_true", help="no noise: the settled output")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="(default 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_reading)
 
     p = sub.add_parser("image", help="record an electric image on the paper's protocol (V-C)")
-    p.add_argument("scene", metavar="SCENE")
-    p.add_argument("--out", required=True, metavar="FILE.npz")
-    p.add_argument("--step-mm", type=float, default=None, help="grid step (default: the scene's, 4 mm)")
-    p.add_argument("--readings", type=int, default=10, help="readings per grid point (default 10)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("scene", metavar="SCENE", help="built-in scene name or path to a TOML file")
+    p.add_argument("--out", required=True, metavar="FILE.npz", help="where the image goes")
+    p.add_argument("--step-mm", type=positive_float, default=None, help="grid step (default: the scene's, 4 mm)")
+    p.add_argument("--readings", type=int_at_least(2), default=10, help="readings per grid point (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="(default 0)")
     p.add_argument("--png", metavar="FILE", help="also draw the image like the paper's Fig. 5")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_backend_argument(p, default="twin")
     add_recording_arguments(p)
     p.set_defaults(func=cmd_image)
 
     p = sub.add_parser("view", help="open the MuJoCo viewer on a scene, or render it to a PNG")
-    p.add_argument("scene", metavar="SCENE")
+    p.add_argument("scene", metavar="SCENE", help="built-in scene name or path to a TOML file")
     p.add_argument("--png", metavar="FILE", help="render headless to FILE instead of opening a viewer")
-    p.add_argument("--camera", default="overview", choices=["overview", "closeup", "top"])
-    p.add_argument("--size", default="960x720", metavar="WxH")
-    p.add_argument("--at", type=parse_xy_mm, default=None, metavar="X_MM,Y_MM", help="carriage start position")
+    p.add_argument("--camera", default="overview", choices=["overview", "closeup", "top"],
+                   help="(default: overview)")
+    p.add_argument("--size", default="960x720", metavar="WxH", help="PNG size (default 960x720)")
+    p.add_argument("--at", type=parse_xy_mm, default=None, metavar="X_MM,Y_MM",
+                   help="carriage position [mm] (default: the tank centre)")
     p.set_defaults(func=cmd_view)
 
 
 def cmd_view(args) -> int:
-    from electrolocation.twin import render
+    from electrolocation.estimator.backend import UsageError
     from electrolocation.models.scene import load_scene
+    from electrolocation.twin import render
     scene = load_scene(args.scene)
+    if args.png:
+        from electrolocation.lab.outputs import check_output_file
+        try:
+            w, h = (int(v) for v in args.size.lower().split("x"))
+        except ValueError:
+            raise UsageError(f"--size must be WxH, got {args.size!r}") from None
+        if not (16 <= w <= 1920 and 16 <= h <= 1080):
+            raise UsageError(f"--size must be within 16..1920 x 16..1080, got {args.size!r}")
+        check_output_file("--png", args.png)
+    if args.at is not None and not bool(scene.tank_box.contains(args.at)):
+        raise UsageError(f"--at {args.at[0]*1e3:g},{args.at[1]*1e3:g}: puts the electrodes outside the tank")
     try:
         if args.png:
-            try:
-                w, h = (int(v) for v in args.size.lower().split("x"))
-            except ValueError:
-                print(f"electrolocate view: --size must be WxH, got {args.size!r}", file=sys.stderr)
-                return 2
             render.render_png(scene, args.png, width=w, height=h, camera=args.camera, start_xy_m=args.at)
             print(f"wrote {args.png}")
         else:
@@ -74,15 +84,15 @@ def cmd_scenes(args) -> int:
 
 
 def cmd_reading(args) -> int:
+    from electrolocation.estimator.backend import UsageError
+    from electrolocation.models.scene import load_scene
     from electrolocation.twin.electronics import Electronics
     from electrolocation.twin.field import FieldModel
-    from electrolocation.models.scene import load_scene
     scene = load_scene(args.scene)
     box = scene.tank_box
     if not bool(box.contains(args.at)):
-        print(f"electrolocate reading: --at {args.at[0]*1e3:g},{args.at[1]*1e3:g} mm puts the electrodes "
-              f"outside the tank (carriage must stay within +/-{box.x_max_m*1e3:.0f} mm)", file=sys.stderr)
-        return 2
+        raise UsageError(f"--at {args.at[0]*1e3:g},{args.at[1]*1e3:g} mm puts the electrodes outside the tank "
+                         f"(carriage must stay within +/-{box.x_max_m*1e3:.0f} mm)")
     signal = float(FieldModel(scene).carriage_signal_v(args.at[None])[0])
     el = Electronics(scene.amplifier, scene.electrodes.drive_hz)
     if args.noise_free:
@@ -101,21 +111,22 @@ def cmd_reading(args) -> int:
 
 
 def cmd_image(args) -> int:
-    from electrolocation.lab.figures import save_image_png
+    from electrolocation.estimator.backend import UsageError
     from electrolocation.estimator.survey import record_image
+    from electrolocation.lab.backends import backend_stream, make_backend
+    from electrolocation.lab.figures import save_image_png
+    from electrolocation.lab.outputs import check_output_file, save_or_rescue
+    from electrolocation.lab.recording import recorder_from_args
     from electrolocation.models.scene import load_scene
     scene = load_scene(args.scene)
-    if args.readings < 2:
-        print("electrolocate image: --readings must be >= 2 (a variance needs two)", file=sys.stderr)
-        return 2
-    if args.step_mm is not None and not (0 < args.step_mm <= 2 * scene.image_grid.half_width_m * 1e3):
-        print(f"electrolocate image: --step-mm must be in (0, {2*scene.image_grid.half_width_m*1e3:g}]",
-              file=sys.stderr)
-        return 2
-    from electrolocation.lab.experiments import backend_stream
+    if args.step_mm is not None and not args.step_mm <= 2 * scene.image_grid.half_width_m * 1e3:
+        raise UsageError(f"--step-mm must be in (0, {2*scene.image_grid.half_width_m*1e3:g}], got {args.step_mm:g}")
+    check_common(args)
+    check_output_file("--out", args.out)
+    if args.png:
+        check_output_file("--png", args.png)
     rng = backend_stream(args.seed)  # the stream a virtual rig started with the same --seed draws from
     args.limits = scene.survey_box
-    from electrolocation.lab.recording import recorder_from_args
     recorder = recorder_from_args(args, scene)
     backend = None
     try:                 # the recording is closed (and its file completed) however this ends
@@ -127,10 +138,11 @@ def cmd_image(args) -> int:
         if backend is not None:
             backend.close()
         recorder.close()
-    out = img.save(args.out)
-    print(f"wrote {out} ({len(img.x_m)} x {len(img.y_m)} points, {args.readings} readings each, "
+    where, ok = save_or_rescue(img.save, args.out, "the electric image")
+    print(f"wrote {where} ({len(img.x_m)} x {len(img.y_m)} points, {args.readings} readings each, "
           f"backend {args.backend})")
     if args.png:
-        print(f"wrote {save_image_png(img, scene, args.png)}")
-    return 0
-
+        where_png, ok_png = save_or_rescue(lambda p: save_image_png(img, scene, p), args.png, "the image figure")
+        print(f"wrote {where_png}")
+        ok = ok and ok_png
+    return 0 if ok else 1

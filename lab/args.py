@@ -1,0 +1,103 @@
+"""Arguments the commands share: coordinates, counts, backends, recordings.
+
+Coordinates are typed the way people type them: ``--at -30,10`` works as well as
+``--at=-30,10`` (argparse alone takes a value that starts with ``-`` for an option;
+:func:`join_negative_values` fixes that before parsing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+
+import numpy as np
+
+from electrolocation.lab.backends import BACKENDS
+
+# an X,Y value: two numbers separated by a comma (either may be negative)
+_UNSIGNED = r"(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+_NUMBER = rf"[-+]?{_UNSIGNED}"
+_XY = re.compile(rf"^\s*{_NUMBER}\s*,\s*{_NUMBER}\s*$")
+_NEGATIVE_NUMBER = re.compile(rf"^-{_UNSIGNED}$")
+
+
+def join_negative_values(argv: list[str], options_with_values: set[str]) -> list[str]:
+    """``['--at', '-30,10']`` -> ``['--at=-30,10']`` for every option that takes a value, when
+    the value is a number or an X,Y pair that argparse would take for an option."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        tok = argv[i]
+        if tok in options_with_values and i + 1 < len(argv):
+            nxt = argv[i + 1]
+            if nxt.startswith("-") and (_XY.match(nxt) or _NEGATIVE_NUMBER.match(nxt)):
+                out.append(f"{tok}={nxt}")
+                i += 2
+                continue
+        out.append(tok)
+        i += 1
+    return out
+
+
+def parse_xy_mm(text: str):
+    """'X,Y' in mm -> (2,) metres; a clear argparse error otherwise."""
+    parts = []
+    if _XY.match(str(text)):
+        parts = [float(p) for p in str(text).split(",")]
+    if len(parts) != 2 or not all(np.isfinite(parts)):
+        raise argparse.ArgumentTypeError(f"expected X_MM,Y_MM (two numbers, e.g. -30,10), got {text!r}")
+    return np.array(parts) * 1e-3
+
+
+def int_at_least(lowest: int):
+    """An argparse type: an integer >= ``lowest``."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if value < lowest:
+            raise argparse.ArgumentTypeError(f"must be >= {lowest}, got {value}")
+        return value
+    parse.__name__ = f"integer >= {lowest}"
+    return parse
+
+
+def positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (np.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def add_backend_argument(p: argparse.ArgumentParser, default: str = "twin") -> None:
+    p.add_argument("--backend", choices=sorted(BACKENDS), default=default,
+                   help=f"where readings come from (default: {default})")
+    p.add_argument("--rig", metavar="RIG.toml", help="rig config file, needed with --backend rig")
+
+
+def add_recording_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("recording (rerun)")
+    g.add_argument("--rrd", metavar="FILE", help="write a rerun recording to FILE")
+    g.add_argument("--spawn", action="store_true", help="open a rerun viewer and stream to it")
+    g.add_argument("--connect", metavar="URL", help="stream to a running rerun viewer at URL")
+
+
+def check_common(args) -> None:
+    """Checks every command's shared options before any work: ``--backend rig`` has ``--rig``
+    (a readable config), ``--rrd`` can be written, ``--connect`` is a viewer URL."""
+    from electrolocation.estimator.backend import UsageError
+    if getattr(args, "backend", None) == "rig" and "rig" in vars(args):
+        if not args.rig:
+            raise UsageError("--backend rig needs --rig RIG.toml (start from hardware/rig.example.toml)")
+        from electrolocation.hardware.config import load_rig_config
+        load_rig_config(args.rig)
+    if getattr(args, "rrd", None):
+        from electrolocation.lab.outputs import check_output_file
+        check_output_file("--rrd", args.rrd)
+    if getattr(args, "connect", None):
+        from electrolocation.lab.recording import check_connect_url
+        check_connect_url(args.connect)

@@ -1,0 +1,74 @@
+"""The backends the command line and the experiments can run on, by name, and the seeds' streams.
+
+``BACKENDS`` maps each ``--backend`` name to ``"module:factory"``; a factory is
+``factory(scene, args, rng) -> Backend`` (``args`` a namespace with ``limits``, ``start``,
+``noise_free``, ``rig``). They are imported lazily, so a command pulls in only what it needs
+(mujoco for the twin, pyserial for the rig).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+import numpy as np
+
+from electrolocation.estimator.backend import UsageError
+
+BACKENDS = {
+    "twin": "electrolocation.twin.backend:backend_from_args",
+    "model": "electrolocation.twin.model_backend:backend_from_args",
+    "rig": "electrolocation.hardware.rig:backend_from_args",
+}
+
+
+class BackendUnavailable(UsageError):
+    """The backend asked for cannot be built here (its package is missing)."""
+
+
+def make_backend(name: str, scene, args, rng):
+    """Build the backend called ``name`` for ``scene`` (see BACKENDS)."""
+    try:
+        target = BACKENDS[name]
+    except KeyError:
+        raise UsageError(f"unknown backend {name!r}; choose from {', '.join(BACKENDS)}") from None
+    if name == "rig" and not getattr(args, "rig", None):
+        raise UsageError("--backend rig needs --rig RIG.toml (start from hardware/rig.example.toml)")
+    mod, _, attr = target.partition(":")
+    return getattr(importlib.import_module(mod), attr)(scene, args, rng)
+
+
+def streams(seed) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator]:
+    """Three independent generators from one seed: (image survey, backend noise, estimator).
+
+    The backend's noise has its own stream so that a backend elsewhere (the virtual
+    rig's twin, started with the same ``--seed``) draws exactly what a local one would.
+    """
+    ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
+    return tuple(np.random.default_rng(c) for c in ss.spawn(3))
+
+
+def backend_stream(seed) -> np.random.Generator:
+    """The backend-noise generator of :func:`streams` (for a backend served elsewhere)."""
+    return streams(seed)[1]
+
+
+def build_backend(name: str, scene, rng, *, limits=None, start_xy_m=None, rig=None):
+    """The backend registered as ``name`` (BACKENDS), with a clear error if it cannot be built here."""
+    args = argparse.Namespace(backend=name, rig=rig, limits=limits, noise_free=False,
+                              start=None if start_xy_m is None else np.asarray(start_xy_m, float))
+    try:
+        return make_backend(name, scene, args, rng)
+    except ModuleNotFoundError as exc:
+        raise BackendUnavailable(f"backend {name!r} is not available here ({BACKENDS.get(name)}: {exc}); "
+                                 f"try --backend model") from None
+
+
+def survey(backend_name: str, scene, rng, *, n_readings: int = 10, rig=None, progress: bool = False):
+    """Record ``scene``'s electric image with a fresh backend of that name over its survey box."""
+    from electrolocation.estimator.survey import record_image
+    b = build_backend(backend_name, scene, rng, limits=scene.survey_box, rig=rig)
+    try:
+        return record_image(b, scene, n_readings=n_readings, rng=rng, progress=progress)
+    finally:
+        b.close()

@@ -1,0 +1,127 @@
+"""``table1``, ``table2`` and ``sweep``: many trials, run by an executor, into an output folder."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from electrolocation.estimator.controllers import CONTROLLERS
+from electrolocation.lab.args import add_backend_argument, add_recording_arguments, check_common, int_at_least
+from electrolocation.lab.stats import SUCCESS_RULE
+
+
+def _add_run_arguments(p, *, out_required: bool = False, out_default: str | None = None) -> None:
+    if out_required:
+        p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    else:
+        p.add_argument("--out", default=out_default, metavar="DIR",
+                       help=f"output folder: tables, trials.jsonl, figures, images, recordings (default: {out_default})")
+    p.add_argument("--workers", type=int_at_least(1), default=1, help="local worker processes (default 1)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT|local:N",
+                   help="run trials on a Dask cluster (local:N starts a LocalCluster of N workers)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--resume", action="store_true", help="carry on the run in DIR: skip the trials already in "
+                                                         "DIR/trials.jsonl")
+    g.add_argument("--overwrite", action="store_true", help="replace the trials already in DIR (without it, and "
+                                                            "without --resume, a folder with trials is refused)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def add_commands(sub) -> None:
+    for name, helptext in (("table1", "Table I: the eight target conditions, both controllers"),
+                           ("table2", "Table II: global localisation in the six-cylinder map")):
+        p = sub.add_parser(name, help=helptext, description=helptext + ". " + SUCCESS_RULE)
+        p.add_argument("--trials", type=int_at_least(1), default=50,
+                       help="start positions per condition (default 50)")
+        _add_run_arguments(p, out_default=f"{name}-out")
+        p.add_argument("--rrd-dir", metavar="DIR", help="write a rerun recording of every trial into DIR")
+        p.add_argument("--controllers", default="random-walk,min-variance", metavar="A,B",
+                       help=f"controllers to compare (default: the paper's two; any of {', '.join(CONTROLLERS)})")
+        p.add_argument("--seed", type=int, default=0, help="(default 0)")
+        p.add_argument("--method", choices=("fast", "exact"), default="fast", help="(default: fast)")
+        p.add_argument("--particles", type=int_at_least(10), default=2500, help="particles M (default 2500)")
+        p.add_argument("--conditions", metavar="A,B", help="only these scenes (default: the paper's)")
+        p.add_argument("--paper-filter", action="store_true",
+                       help="the paper's plain update (no kernel smoothing, tempering or depletion guard)")
+        add_backend_argument(p, default="twin")
+        add_recording_arguments(p)
+        p.set_defaults(func=cmd_table, table=name)
+
+    p = sub.add_parser("sweep", help="a grid of scene parameters x controllers x particle counts x seeds")
+    p.add_argument("sweep_file", metavar="SWEEP.toml")
+    _add_run_arguments(p, out_required=True)
+    p.add_argument("--backend", choices=("twin", "model", "rig"), default=None,
+                   help="override the sweep file's backend")
+    p.set_defaults(func=cmd_sweep)
+
+
+def _executor(args):
+    from electrolocation.estimator.backend import UsageError
+    from electrolocation.lab.executors import ExecutorSpec
+    try:
+        return ExecutorSpec(workers=args.workers, scheduler=args.scheduler)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def cmd_table(args) -> int:
+    from electrolocation.estimator.backend import UsageError
+    from electrolocation.lab.experiments import TABLE1_CONDITIONS, TABLE2_CONDITIONS, run_table
+    from electrolocation.lab.outputs import check_output_dir
+    conds = TABLE1_CONDITIONS if args.table == "table1" else TABLE2_CONDITIONS
+    if args.conditions:
+        conds = tuple(c.strip() for c in args.conditions.split(",") if c.strip())
+    ctrls = tuple(c.strip() for c in args.controllers.split(",") if c.strip())
+    bad = [c for c in ctrls if c not in CONTROLLERS]
+    if bad or not ctrls:
+        raise UsageError(f"--controllers: unknown controller(s) {bad}; choose from {', '.join(CONTROLLERS)}")
+    ex_spec = _executor(args)
+    check_common(args)
+    check_output_dir("--out", args.out)
+    if args.rrd_dir:
+        check_output_dir("--rrd-dir", args.rrd_dir)
+    connect = args.connect
+    if args.spawn:
+        from electrolocation.lab.recording import spawn_viewer
+        connect = spawn_viewer() or connect
+    res = run_table(conds, args.out, table=args.table, trials=args.trials, executor_spec=ex_spec,
+                    controllers=ctrls, resume=args.resume, overwrite=args.overwrite, backend=args.backend,
+                    seed=args.seed, method=args.method, n_particles=args.particles,
+                    progress=not args.no_progress, paper_filter=args.paper_filter, rrd_dir=args.rrd_dir,
+                    first_rrd=args.rrd, rrd_connect=connect, rig=args.rig)
+    print(res["paths"]["md"].read_text(encoding="utf-8"))
+    for v in res["paths"].values():
+        print(f"wrote {v}")
+    code = 0
+    if res["failures"]:
+        print(f"electrolocate {args.table}: {len(res['failures'])} trial(s) failed to run; "
+              f"see {Path(args.out) / 'failed.jsonl'}", file=sys.stderr)
+        code = 1
+    if res["recording_errors"]:
+        print(f"electrolocate {args.table}: {len(res['recording_errors'])} recording(s) not complete: "
+              f"{res['recording_errors'][0]}", file=sys.stderr)
+        code = 1
+    return code
+
+
+def cmd_sweep(args) -> int:
+    from dataclasses import replace
+
+    from electrolocation.lab.outputs import check_output_dir
+    from electrolocation.lab.sweep import run_sweep
+    from electrolocation.lab.sweep_spec import load_sweep
+    sweep = load_sweep(args.sweep_file)
+    if args.backend:
+        sweep = replace(sweep, backend=args.backend)
+    ex_spec = _executor(args)
+    check_output_dir("--out", args.out)
+    res = run_sweep(sweep, args.out, executor_spec=ex_spec, resume=args.resume, overwrite=args.overwrite,
+                    progress=not args.no_progress)
+    print(res["paths"]["md"].read_text(encoding="utf-8"))
+    for v in res["paths"].values():
+        print(f"wrote {v}")
+    if res["failures"]:
+        print(f"electrolocate sweep: {len(res['failures'])} trial(s) failed to run; see "
+              f"{Path(args.out) / 'failed.jsonl'}", file=sys.stderr)
+        return 1
+    return 0
