@@ -43,3 +43,46 @@ def test_the_saved_figure_names_the_electrode_markers(tmp_path):
     plt.close(fig)
     out = save_image_png(_image(), scene, tmp_path / "img.png")
     assert out.stat().st_size > 10_000
+
+
+def _drawn_lines(ax):
+    """(level, spacing of its set, (N, 2) vertices in mm) of every contour line drawn on ax."""
+    from matplotlib.contour import ContourSet
+    out = []
+    for cs in (c for c in ax.get_children() if isinstance(c, ContourSet)):
+        levels = list(cs.levels)
+        step = min(np.diff(sorted(levels))) if len(levels) > 1 else 2.0
+        for level, path in zip(levels, cs.get_paths()):
+            if len(path.vertices):
+                out.append((level, step, path.vertices))
+    return out
+
+
+def test_contour_lines_never_merge_into_a_band_on_steep_slopes():
+    """Neighbouring dashed lines of a set stay at least 1 % of the image's width apart: a line of
+    spacing D drawn where the image changes by s V/mm has its neighbours D / s away. The paper's
+    0.5 V lines on the large steel sphere's image (up to 2.5 V/mm at the lobes' flanks) would be
+    0.2 mm apart there."""
+    from scipy.interpolate import RegularGridInterpolator
+
+    from electrolocation.models.scene import load_scene
+    from electrolocation.twin.images import model_image
+    scene = load_scene("large-steel-fresh")
+    image = model_image(scene)
+    fig, ax = plt.subplots()
+    plot_image(ax, image, scene)
+    x, y = image.x_m * 1e3, image.y_m * 1e3
+    gx, gy = np.gradient(image.ave_v, x, y)
+    slope = RegularGridInterpolator((x, y), np.hypot(gx, gy))
+    gap = 0.01 * (x[-1] - x[0])
+    lines = _drawn_lines(ax)
+    levels = {lv for lv, _, _ in lines}
+    assert {0.5, 1.5, -0.5} <= levels and {2.0, -2.0} <= levels      # the paper's 0.5 V where readable
+    for level, step, verts in lines:
+        inside = (verts[:, 0] > x[0]) & (verts[:, 0] < x[-1]) & (verts[:, 1] > y[0]) & (verts[:, 1] < y[-1])
+        s = slope(verts[inside])
+        assert np.all(step / np.maximum(s, 1e-12) >= 0.999 * gap), (level, step, float(s.max()))
+    # a 0.66 V region is a mid grey on the fixed +/-10 V scale, not white
+    art = ax.get_images()[0]
+    assert 0.4 < art.cmap(art.norm(0.66))[0] < 0.65
+    plt.close(fig)
