@@ -46,8 +46,8 @@ def contour_sets(ave_v, x_mm, y_mm, rail_v: float, *, fine_v: float = FINE_STEP_
     is_coarse = [abs(lv / coarse_v - round(lv / coarse_v)) < 1e-9 for lv in levels]
     fine = [lv for lv, c in zip(levels, is_coarse) if not c]
     coarse = [lv for lv, c in zip(levels, is_coarse) if c]
-    fine_ok = slope <= fine_v / gap_mm
-    coarse_ok = slope <= coarse_v / gap_mm
+    fine_ok = _erode(slope <= fine_v / gap_mm)
+    coarse_ok = _erode(slope <= coarse_v / gap_mm)
     thinned = bool(levels) and not fine_ok.all()
     sets = []
     if thinned:
@@ -58,6 +58,16 @@ def contour_sets(ave_v, x_mm, y_mm, rail_v: float, *, fine_v: float = FINE_STEP_
     elif levels:
         sets.append((levels, ave))
     return sets, thinned
+
+
+def _erode(ok: np.ndarray) -> np.ndarray:
+    """``ok`` where the node and its eight neighbours are ok: a line drawn between nodes stays clear."""
+    padded = np.pad(ok, 1, constant_values=True)
+    out = np.ones_like(ok)
+    for i in range(3):
+        for j in range(3):
+            out &= padded[i:i + ok.shape[0], j:j + ok.shape[1]]
+    return out
 
 
 def plot_image(ax, image: ElectricImage, scene, *, title: str | None = None, rail_v: float | None = None,

@@ -199,6 +199,94 @@ class SceneObject:
 
 
 @dataclass(frozen=True)
+class Imperfections:
+    """What makes a real rig differ from the ideal twin (the ``[imperfections]`` table).
+
+    Every magnitude is off at zero; ``enabled = false`` (``--ideal``) turns them all off. The
+    defaults are a plausible rig, each with its source and plausible range below (SI here; the
+    scene file's keys are in um, mm, uV and minutes, as named). ``electrolocation.twin.realism``
+    simulates them, identically in the field-model and the MuJoCo backends.
+    """
+
+    enabled: bool = True
+    # Sensor misalignment: the x offset (along the emitter axis) of sensor_a from sensor_b. Off the
+    # emitters' bisector the unperturbed field no longer cancels: 1 um gives 0.34 uV at the input in
+    # fresh water (2 V drive, twin.field). Paper III-A: the tips were "positioned to give identical
+    # readings", so to within what nulling against the ~0.4 V noise resolves at gain 5e4 (8 uV at
+    # the input): |m| <= ~25 um. Default 5 um.
+    sensor_misalignment_m: float = 5e-6
+    # Baseline offset at the start of each run, sd, input-referred: what re-nulling leaves of the
+    # common-mode error (the amplifier's finite CMRR, 80-100 dB at 1 kHz for an instrumentation
+    # amplifier, times a common-mode potential of ~0.1-1 V, nulled by the tip positioning, then
+    # changing as the tips' interface impedances polarise). Range 0-5 uV. Default 0.5 uV.
+    baseline_offset_sd_v: float = 0.5e-6
+    # Baseline drift: a random walk of that common-mode error, input-referred, per sqrt(minute)
+    # (electrode polarisation and temperature). Range 0-2 uV/sqrt(min). Default 0.2 uV/sqrt(min).
+    baseline_drift_v_per_sqrt_s: float = 0.2e-6 / math.sqrt(60.0)
+    # Water temperature: a random walk (a tank of ~90 l exchanging heat with the room over hours;
+    # a 1 degC/h room swing reaches the water attenuated). Range 0-0.05 degC/sqrt(min). Default 0.01.
+    temperature_drift_c_per_sqrt_s: float = 0.01 / math.sqrt(60.0)
+    # Conductivity per degC, relative: ~2 %/degC for NaCl solutions near 25 degC (textbook value
+    # used for conductivity temperature compensation). Range 1.8-2.2 %/degC.
+    conductivity_temp_coeff_per_c: float = 0.02
+    # Target placement: the target is put back on its stand by hand before each trial, a few mm
+    # off where the image was recorded (paper V-D: "placed at the center"). sd per axis. Range 0-5 mm.
+    placement_sd_m: float = 2e-3
+    # and its height on the stand, sd. Range 0-3 mm. Default 1 mm.
+    placement_depth_sd_m: float = 1e-3
+    # Carriage backlash between the lead-screw nut and the screw: the encoder on the motor shaft does
+    # not see it, so the carriage lags the reported position by half of it against the last motion.
+    # 0.02 mm (preloaded nut) to 0.2 mm (plain nut). Default 0.05 mm.
+    backlash_m: float = 0.05e-3
+    # Cumulative lead error of the screw: accuracy class C7 ball screws +/-50 um per 300 mm, rolled
+    # lead screws 100-200 um per 300 mm. Range 0-200 um/300 mm. Default 50 um/300 mm.
+    lead_error_per_m: float = 50e-6 / 0.3
+    # Periodic error once per turn of the 8 mm-lead screw (wobble, eccentricity). Range 0-25 um.
+    # Default 10 um.
+    screw_wobble_m: float = 10e-6
+    # Motor interference: extra reading noise while the slides draw current, input-referred, rms per
+    # ampere of motor current (PWM and brush noise of the drivers coupling into the electrode leads;
+    # README "Grounds"). At a move's end the PID still drives the settling; held, it draws almost
+    # none. Range 0-20 uV/A. Default 2 uV/A.
+    motor_interference_v_per_a: float = 2e-6
+
+    _OFF_WHEN_ZERO = ("sensor_misalignment_m", "baseline_offset_sd_v", "baseline_drift_v_per_sqrt_s",
+                      "temperature_drift_c_per_sqrt_s", "placement_sd_m", "placement_depth_sd_m", "backlash_m",
+                      "lead_error_per_m", "screw_wobble_m", "motor_interference_v_per_a")
+
+    def __post_init__(self):
+        for name in (*self._OFF_WHEN_ZERO, "conductivity_temp_coeff_per_c"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"Imperfections.{name} must be >= 0, got {v!r}")
+
+    @property
+    def active(self) -> bool:
+        """Any imperfection is on."""
+        return self.enabled and any(getattr(self, n) for n in self._OFF_WHEN_ZERO)
+
+    @classmethod
+    def ideal(cls) -> "Imperfections":
+        return cls(enabled=False)
+
+
+# [imperfections] keys: scene-file key -> (field, scale to SI)
+IMPERFECTION_KEYS = {
+    "sensor_misalignment_um": ("sensor_misalignment_m", 1e-6),
+    "baseline_offset_sd_uv": ("baseline_offset_sd_v", 1e-6),
+    "baseline_drift_uv_per_sqrt_min": ("baseline_drift_v_per_sqrt_s", 1e-6 / math.sqrt(60.0)),
+    "temperature_drift_c_per_sqrt_min": ("temperature_drift_c_per_sqrt_s", 1.0 / math.sqrt(60.0)),
+    "conductivity_temp_coeff_per_c": ("conductivity_temp_coeff_per_c", 1.0),
+    "placement_sd_mm": ("placement_sd_m", 1e-3),
+    "placement_depth_sd_mm": ("placement_depth_sd_m", 1e-3),
+    "backlash_mm": ("backlash_m", 1e-3),
+    "lead_error_um_per_300mm": ("lead_error_per_m", 1e-6 / 0.3),
+    "screw_wobble_um": ("screw_wobble_m", 1e-6),
+    "motor_interference_uv_per_a": ("motor_interference_v_per_a", 1e-6),
+}
+
+
+@dataclass(frozen=True)
 class ImageGrid:
     """The electric-image grid (paper V-C): target positions in the sensor frame [m]."""
 
@@ -228,6 +316,7 @@ class Scene:
     image_grid: ImageGrid
     description: str = ""
     boundary_images: bool = False
+    imperfections: Imperfections = Imperfections()
     # "target": the first object is a target to localise (Table I);
     # "map": the whole layout is a map the robot localises itself in (Table II).
     task: str = "target"
@@ -273,6 +362,15 @@ class Scene:
     def with_amplifier(self, **changes) -> "Scene":
         return replace(self, amplifier=replace(self.amplifier, **changes))
 
+    @property
+    def ideal(self) -> bool:
+        """No imperfection is simulated (``[imperfections] enabled = false``, or all zero)."""
+        return not self.imperfections.active
+
+    def as_ideal(self) -> "Scene":
+        """This scene with every imperfection off (``--ideal``)."""
+        return replace(self, imperfections=Imperfections.ideal())
+
 
 # --------------------------------------------------------------------------- loading
 
@@ -290,6 +388,7 @@ _SCHEMA: dict[str, dict[str, type | tuple]] = {
     "workspace": {"x_mm": list, "y_mm": list},
     "start": {"x_mm": list, "y_mm": list},
     "image": {"half_width_mm": (int, float), "step_mm": (int, float)},
+    "imperfections": {"enabled": bool, **{k: (int, float) for k in IMPERFECTION_KEYS}},
 }
 _OBJECT_KEYS = {"name": str, "shape": str, "material": str, "conductivity_us_per_cm": (int, float),
                 "diameter_mm": (int, float), "position_mm": list, "semi_axes_mm": list,
@@ -485,6 +584,12 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
                 raise _fail(source, where, f"overlaps object {other.name!r}")
         objects.append(obj)
 
+    imp_raw = raw.get("imperfections", {})
+    imperfections = Imperfections(
+        enabled=imp_raw.get("enabled", True),
+        **{field: _positive(source, f"imperfections.{key}", imp_raw[key], allow_zero=True) * scale
+           for key, (field, scale) in IMPERFECTION_KEYS.items() if key in imp_raw})
+
     task = sc.get("task", "target")
     if task not in ("target", "map"):
         raise _fail(source, "scene.task", f"expected 'target' or 'map', got {task!r}")
@@ -492,7 +597,7 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
                  water_conductivity_s_per_m=sigma_w, tank_size_m=tank_m, water_depth_m=depth,
                  electrodes=electrodes, amplifier=amp, objects=tuple(objects), workspace=workspace,
                  start_box=start_box, image_grid=grid, boundary_images=tk.get("boundary_images", False),
-                 task=task, source=source, text=text)
+                 imperfections=imperfections, task=task, source=source, text=text)
 
 
 def _rotation(source, where, euler) -> np.ndarray:

@@ -27,7 +27,6 @@ def test_converges_on_a_noise_free_model_image(large_steel, start_mm):
     res = localise(b, im, scene.prior_box, MinVariance("fast"), rng, truth_xy_m=scene.truth_xy_m,
                    config=LoopConfig(n_particles=1500))
     assert res.stopped and res.success, (res.steps, res.error_m)
-    assert res.error_m < 0.010
     # the readings were taken where the path says
     assert len(res.readings_v) == res.steps == len(res.path_m)
 

@@ -21,11 +21,16 @@ interface impedance Z_i of each tip:
     I = V / (R_water + 2 Z_i).
 
 This is why fresh and salt water give different fields for a physical reason:
-in fresh water (160 uS/cm, R_water ~ 30 kOhm) the water limits the current and
-I / sigma_w, which sets the field, is large; in marine water (56,000 uS/cm,
-R_water ~ 86 Ohm) the interface impedance limits the current (~1 mA), and
-I / sigma_w is about 23 times smaller. Z_i = 1 kOhm per tip is the order of a
-chlorided silver wire of this area (0.024 cm^2, ~20 Ohm cm^2 at 1 kHz).
+in fresh water (160 uS/cm, R_water ~ 30 kOhm) the water limits the current, so
+I / sigma_w, which sets the field, does not depend on the conductivity; in marine
+water (56,000 uS/cm, R_water ~ 86 Ohm) the interface impedance takes part of the
+drive (I = 12 mA, not the 23 mA the water alone would pass), and I / sigma_w is
+about half the fresh-water value. Z_i = 40 Ohm per tip is a chlorided silver wire
+of this area (0.024 cm^2) at ~1 Ohm cm^2, the order of a non-polarisable Ag/AgCl
+interface at 1 kHz (range 0.3-10 Ohm cm^2, so 12-400 Ohm, and 0.85-0.15 of the
+fresh-water field per volt). With it, the large spheres in marine water need about
+twice the fresh gain, as the paper's Fig. 5 used the same gain setting for every
+condition but the small spheres in salt water, which took ten times more (VI-A).
 
 Objects. A sphere of radius a and contrast chi = (sigma_t - sigma_w) /
 (sigma_t + 2 sigma_w) in the local field E_f becomes a dipole (paper Eq. 1):
@@ -39,11 +44,27 @@ a mesh target (STL, loaded with trimesh) is replaced by its inertia-equivalent
 ellipsoid, exact for an ellipsoid and a fair first approximation for compact
 convex shapes.
 
-A vertical cylinder spanning the water column (section VI-C) uses the 2-D
-analogue with chi2 = (sigma_t - sigma_w) / (sigma_t + sigma_w) and horizontal
-components only, E_h taken at the electrode depth:
+A vertical cylinder spanning the water column (section VI-C) is resolved in
+depth. A long cylinder in a transverse field that varies slowly along it polarises
+locally like the infinite one, whose 2-D potential chi2 a^2 E_h . r_h / |r_h|^2
+(chi2 = (sigma_t - sigma_w) / (sigma_t + sigma_w)) is the field of a line of point
+dipoles of density q(z) = chi2 a^2 E_h(z) / 2 (integrating the point-dipole kernel
+along an infinite line gives 2 r_h / |r_h|^2). So each column is that line over
+the water depth, -D <= z <= 0, with E_h(z) the emitters' horizontal field at each
+height on the axis:
 
-    dphi(r) = chi2 a^2 E_h . r_h / |r_h|^2.
+    dphi(r) = int_{-D}^{0} q(z) . r_h / (|r_h|^2 + (z_r - z)^2)^(3/2) dz,
+
+by Gauss-Legendre quadrature in theta = atan((z - z_r) / rho_0), which takes out
+the kernel's peak at the sensor depth (16 nodes on each side of it, on the scale rho_0 of
+the nearest sensor's distance from the axis; tested against
+scipy's adaptive quadrature). With ``boundary_images`` the insulating surface and
+floor add the column's first mirror images, as they do the emitters'. The 2-D form
+with E_h at the electrode depth, used before, overstates the reading: the field of
+point emitters falls off above and below their depth, and the column ends at the
+surface and the floor. Over the six-cylinder map, where the 2-D reading is over a tenth of
+its peak (and no electrode touches a column), the depth-resolved one is 0.15-0.9 of it, a
+median of about 0.5 (tests/test_field_shapes.py).
 
 A scene's perturbation is the sum over its objects: first order, object-object
 interaction (the dipole of one object polarising another) is neglected. For two
@@ -76,6 +97,11 @@ import numpy as np
 from electrolocation.models.scene import Scene
 
 _FOUR_PI = 4.0 * math.pi
+# Depth quadrature of a vertical column: Gauss-Legendre nodes on each side of the sensors'
+# depth, in theta = atan((z - z_r) / rho_0), rho_0 the nearest sensor's distance from the axis
+# (module docstring). 16 a side: within 1e-5 of scipy's adaptive quadrature (tests/test_field_shapes.py).
+COLUMN_NODES = 16
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(COLUMN_NODES)
 
 
 def contrast_sphere(sigma_t, sigma_w):
@@ -218,20 +244,17 @@ class FieldModel:
         c = self.centres_m if centres_m is None else np.asarray(centres_m, float)
         if c.ndim == 2:
             c = np.broadcast_to(c[None], (points.shape[0],) + c.shape)
-        # the field at each object: spheres at their centre, cylinders at electrode depth
         cyl = self.is_cylinder
-        c_eval = c
-        if cyl.any():
-            c_eval = c.copy()
-            c_eval[:, cyl, 2] = ep[:, :, 2]
-        e_f = self.field(c_eval, ep, en)                      # (N,K,3)
-        out = np.zeros(points.shape[:2])
         sph = ~cyl
+        out = np.zeros(points.shape[:2])
+        if cyl.any():
+            out += self._columns(points, ep, en, c[:, cyl])
         if sph.any():
+            e_f = self.field(c[:, sph], ep, en)                   # (N,Ks,3) at each centre
             if self._isotropic:
-                p = e_f[:, sph] * self._iso_strength[None, :, None]   # (N,Ks,3) dipole terms
+                p = e_f * self._iso_strength[None, :, None]         # (N,Ks,3) dipole terms
             else:
-                p = np.einsum("kij,nkj->nki", self.tensors[sph], e_f[:, sph])
+                p = np.einsum("kij,nkj->nki", self.tensors[sph], e_f)
             cs = c[:, sph]
             centres = [cs]
             moments = [p]
@@ -251,12 +274,57 @@ class FieldModel:
                 r2 = dx * dx + dy * dy + dz * dz
                 dot = dx * pi[:, None, :, 0] + dy * pi[:, None, :, 1] + dz * pi[:, None, :, 2]
                 out += (dot / (r2 * np.sqrt(r2))).sum(-1)
-        if cyl.any():
-            st = self.strength[cyl][None, None, :]
-            ehx, ehy = e_f[:, None, cyl, 0], e_f[:, None, cyl, 1]     # (N,1,Kc)
-            dx = points[:, :, None, 0] - c[:, None, cyl, 0]           # (N,P,Kc)
-            dy = points[:, :, None, 1] - c[:, None, cyl, 1]
-            out += (st * (dx * ehx + dy * ehy) / (dx * dx + dy * dy)).sum(-1)
+        return out
+
+    def _column_nodes(self, z_ref, rho0) -> tuple[np.ndarray, np.ndarray]:
+        """Heights z (n, Kc, 2Q) and weights of the depth quadrature over -D <= z <= 0, dense
+        around each pose's sensor depth ``z_ref`` (n,) on the scale ``rho0`` (n, Kc): the
+        nearest sensor's horizontal distance from each column's axis."""
+        d = self.depth_m
+        zr = z_ref[:, None, None]
+        r0 = rho0[..., None]
+        out_z, out_w = [], []
+        for lo, hi in ((np.arctan((-d - zr) / r0), np.zeros_like(r0)), (np.zeros_like(r0), np.arctan(-zr / r0))):
+            half = (hi - lo) / 2
+            th = half * _GL_X + (hi + lo) / 2
+            out_z.append(zr + r0 * np.tan(th))
+            out_w.append(_GL_W * half * r0 / np.cos(th) ** 2)
+        return np.concatenate(out_z, axis=-1), np.concatenate(out_w, axis=-1)
+
+    def _columns(self, points, ep, en, c, *, block: int = 2_000_000) -> np.ndarray:
+        """(N, P) perturbation of the vertical columns at ``c`` (N, Kc, 3) (module docstring)."""
+        n_pose, n_pts = points.shape[:2]
+        st = 0.5 * self.strength[self.is_cylinder]                      # q = chi2 a^2 E_h / 2
+        kc = len(st)
+        out = np.zeros((n_pose, n_pts))
+        step = max(1, block // (kc * 2 * COLUMN_NODES * n_pts))
+        for s in range(0, n_pose, step):
+            pts, cc = points[s:s + step], c[s:s + step]
+            n = len(pts)
+            rho = np.hypot(pts[:, :, None, 0] - cc[:, None, :, 0], pts[:, :, None, 1] - cc[:, None, :, 1])
+            rho0 = np.maximum(rho.min(axis=1), self.radius_m[self.is_cylinder][None, :])   # (n, Kc)
+            z, w = self._column_nodes(pts[..., 2].mean(axis=1), rho0)           # (n, Kc, Q2)
+            # the emitters' horizontal field on each column's axis, at the nodes: (n, Kc, Q2)
+            ex = ey = 0.0
+            for src, sign in ((ep[s:s + step, 0], 1.0), (en[s:s + step, 0], -1.0)):    # (n, 3) tips
+                for img in self._source_images(src):
+                    hx = cc[:, :, None, 0] - img[:, None, None, 0]                 # (n, Kc, 1)
+                    hy = cc[:, :, None, 1] - img[:, None, None, 1]
+                    hz = z - img[:, None, None, 2]                                 # (n, Kc, Q2)
+                    r2 = hx * hx + hy * hy + hz * hz
+                    g = sign / (r2 * np.sqrt(r2))
+                    ex = ex + hx * g
+                    ey = ey + hy * g
+            scale = self.k * st[None, :, None] * w
+            qx, qy = scale * ex, scale * ey                                         # (n, Kc, Q2)
+            dx = (pts[:, :, None, 0] - cc[:, None, :, 0])[..., None]            # (n, P, Kc, 1)
+            dy = (pts[:, :, None, 1] - cc[:, None, :, 1])[..., None]
+            rho2 = dx * dx + dy * dy
+            heights = [z] if not self.images else [z, -z, -2.0 * self.depth_m - z]   # the column and its mirrors
+            for zz in heights:
+                dz = pts[:, :, None, None, 2] - zz[:, None, :, :]              # (n, P, Kc, Q2)
+                r2 = rho2 + dz * dz
+                out[s:s + step] += ((dx * qx[:, None] + dy * qy[:, None]) / (r2 * np.sqrt(r2))).sum(axis=(2, 3))
         return out
 
     def site_signal_v(self, emitter_pos, emitter_neg, sensor_a, sensor_b, centres_m=None):
