@@ -79,6 +79,19 @@ def add_backend_argument(p: argparse.ArgumentParser, default: str = "twin") -> N
     p.add_argument("--rig", metavar="RIG.toml", help="rig config file, needed with --backend rig")
 
 
+def add_ideal_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--ideal", action="store_true",
+                   help="the ideal twin: every imperfection of the scene off (placement, positioning, misalignment, "
+                        "drift, interference; the scene's [imperfections] table)")
+
+
+def scene_from_args(args, key: str = "scene"):
+    """The scene the command names, ideal with ``--ideal``."""
+    from electrolocation.models.scene import load_scene
+    scene = load_scene(getattr(args, key))
+    return scene.as_ideal() if getattr(args, "ideal", False) else scene
+
+
 def add_recording_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("recording (rerun)")
     g.add_argument("--rrd", metavar="FILE", help="write a rerun recording to FILE")

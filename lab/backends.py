@@ -53,9 +53,14 @@ def backend_stream(seed) -> np.random.Generator:
     return streams(seed)[1]
 
 
-def build_backend(name: str, scene, rng, *, limits=None, start_xy_m=None, rig=None):
-    """The backend registered as ``name`` (BACKENDS), with a clear error if it cannot be built here."""
-    args = argparse.Namespace(backend=name, rig=rig, limits=limits, noise_free=False,
+def build_backend(name: str, scene, rng, *, limits=None, start_xy_m=None, rig=None, place_target: bool = True):
+    """The backend registered as ``name`` (BACKENDS), with a clear error if it cannot be built here.
+
+    ``place_target``: the target is put back by hand for this run, off where the image was
+    recorded, by the scene's placement error (twin.realism); an image survey defines the
+    image's frame, so it is not.
+    """
+    args = argparse.Namespace(backend=name, rig=rig, limits=limits, noise_free=False, place_target=place_target,
                               start=None if start_xy_m is None else np.asarray(start_xy_m, float))
     try:
         return make_backend(name, scene, args, rng)
@@ -67,8 +72,22 @@ def build_backend(name: str, scene, rng, *, limits=None, start_xy_m=None, rig=No
 def survey(backend_name: str, scene, rng, *, n_readings: int = 10, rig=None, progress: bool = False):
     """Record ``scene``'s electric image with a fresh backend of that name over its survey box."""
     from electrolocation.estimator.survey import record_image
-    b = build_backend(backend_name, scene, rng, limits=scene.survey_box, rig=rig)
+    b = build_backend(backend_name, scene, rng, limits=scene.survey_box, rig=rig, place_target=False)
     try:
         return record_image(b, scene, n_readings=n_readings, rng=rng, progress=progress)
     finally:
         b.close()
+
+
+def truth_of(backend, scene) -> np.ndarray:
+    """What a run is scored against: a simulated backend's own truth (the target as placed for
+    this run, twin.realism), else the placement the scene states (a real rig)."""
+    own = getattr(backend, "truth_xy_m", None) if getattr(backend, "simulated", True) else None
+    return np.asarray(scene.truth_xy_m if own is None else own, float)
+
+
+def rig_draw(backend) -> dict | None:
+    """The run's draw of the scene's imperfections (placement, temperature, baseline), if any."""
+    rig = getattr(backend, "rig", None)
+    describe = getattr(rig, "describe", None)
+    return describe() if callable(describe) and getattr(rig, "active", False) else None

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from electrolocation.estimator.backend import UsageError
-from electrolocation.lab.backends import build_backend, streams, survey
+from electrolocation.lab.backends import build_backend, rig_draw, streams, survey, truth_of
 from electrolocation.lab.stats import CONTROLLER_ORDER, table_rows, to_csv, to_markdown
 
 TABLE1_CONDITIONS = ("small-steel-fresh", "small-delrin-fresh", "large-steel-fresh", "large-delrin-fresh",
@@ -57,17 +57,24 @@ class TrialSpec:
     image_obj: object = None          # an ElectricImage shipped with the spec; else load `image_path`
     key_prefix: str = ""
     rig: str | None = None            # rig config path, for backend "rig"
+    ideal: bool = False               # every imperfection of the scene off (--ideal)
 
     @property
     def key(self) -> str:
         return f"{self.key_prefix}{self.condition}/{self.start_index:03d}/{self.controller}"
 
 
-@functools.lru_cache(maxsize=16)
-def _load(condition: str, image_path: str):
-    from electrolocation.twin.images import load_image
+def condition_scene(condition: str, ideal: bool = False):
+    """The scene of a condition (a built-in name or a path), with its imperfections off if ``ideal``."""
     from electrolocation.models.scene import load_scene
-    return load_scene(condition), load_image(image_path)
+    scene = load_scene(condition)
+    return scene.as_ideal() if ideal else scene
+
+
+@functools.lru_cache(maxsize=16)
+def _load(condition: str, image_path: str, ideal: bool):
+    from electrolocation.twin.images import load_image
+    return condition_scene(condition, ideal), load_image(image_path)
 
 
 def run_trial(spec: TrialSpec) -> dict:
@@ -77,7 +84,7 @@ def run_trial(spec: TrialSpec) -> dict:
     if spec.scene_obj is not None and spec.image_obj is not None:
         scene, image = spec.scene_obj, spec.image_obj
     else:
-        scene, image = _load(spec.condition, spec.image_path)
+        scene, image = _load(spec.condition, spec.image_path, spec.ideal)
     _, backend_rng, rng = streams(np.random.SeedSequence(list(spec.seed)))
     start = np.array(spec.start_mm) * 1e-3
     backend = build_backend(spec.backend, scene, backend_rng, start_xy_m=start, rig=spec.rig)
@@ -94,7 +101,7 @@ def run_trial(spec: TrialSpec) -> dict:
         backend.move_to(start)       # a no-op where the backend honours the start; timing is by difference
         res = localise(backend, image, scene.prior_box, make_controller(spec.controller, method=spec.method),
                        rng, config=LoopConfig(n_particles=spec.n_particles, paper_filter=spec.paper_filter),
-                       truth_xy_m=scene.truth_xy_m, scene=scene, recorder=recorder)
+                       truth_xy_m=truth_of(backend, scene), scene=scene, recorder=recorder)
     except BaseException as exc:
         failing = exc                      # the trial's own error (it goes on up)
         raise
@@ -118,20 +125,22 @@ def run_trial(spec: TrialSpec) -> dict:
     rec.update(key=spec.key, condition=spec.condition, controller=spec.controller,
                start_index=spec.start_index, start_mm=list(spec.start_mm), seed=list(spec.seed),
                backend=spec.backend, method=spec.method, scene=scene.name, paper_filter=spec.paper_filter)
+    draw = rig_draw(backend)
+    if draw is not None:
+        rec["rig"] = draw
     if recording_error is not None:
         rec["recording_error"] = recording_error
     return rec
 
 
 def record_condition_image(condition: str, backend: str, seed: tuple[int, ...], path: str | None = None,
-                           n_readings: int = 10, rig: str | None = None):
+                           n_readings: int = 10, rig: str | None = None, ideal: bool = False):
     """Record a condition's electric image with ``backend``; save it to ``path`` if given.
 
     Returns the :class:`ElectricImage` (so a worker on another machine sends it back
     rather than writing to its own disk).
     """
-    from electrolocation.models.scene import load_scene
-    img = survey(backend, load_scene(condition), np.random.default_rng(np.random.SeedSequence(list(seed))),
+    img = survey(backend, condition_scene(condition, ideal), np.random.default_rng(np.random.SeedSequence(list(seed))),
                  n_readings=n_readings, rig=rig)
     if path is not None:
         img.save(path)
@@ -246,15 +255,14 @@ class TrialLog:
 
 def table_trial_specs(conditions, trials: int, seed: int, controllers, *, backend: str, images: dict,
                       method: str = "fast", n_particles: int = 2500, paper_filter: bool = False,
-                      rig: str | None = None, rrd_for=None) -> list[TrialSpec]:
+                      rig: str | None = None, rrd_for=None, ideal: bool = False) -> list[TrialSpec]:
     """Every trial of a table, in order: for each condition, ``trials`` starts (:func:`starts_for`),
     each run by every controller. ``images``: condition -> (image path, ElectricImage) shipped
     in the specs; ``rrd_for(condition, controller, start_index)`` -> (rrd path, viewer URL) or
     (None, None), the trial's recording."""
-    from electrolocation.models.scene import load_scene
     out = []
     for cond in conditions:
-        scene = load_scene(cond)
+        scene = condition_scene(cond, ideal)
         cid = stable_id(Path(cond).stem)
         image_path, image = images[cond]
         for si, st in enumerate(starts_for(cid, scene, trials, seed)):
@@ -262,7 +270,8 @@ def table_trial_specs(conditions, trials: int, seed: int, controllers, *, backen
                 rrd, connect = rrd_for(cond, ctrl, si) if rrd_for is not None else (None, None)
                 out.append(TrialSpec(cond, ctrl, si, (float(st[0] * 1e3), float(st[1] * 1e3)),
                                      (seed, cid, si, stable_id(ctrl)), backend, image_path, method, n_particles,
-                                     paper_filter, rrd, connect, scene_obj=scene, image_obj=image, rig=rig))
+                                     paper_filter, rrd, connect, scene_obj=scene, image_obj=image, rig=rig,
+                                     ideal=ideal))
     return out
 
 
@@ -271,7 +280,7 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
               method: str = "fast",
               n_particles: int = 2500, executor_spec=None, progress: bool = True,
               controllers=CONTROLLER_ORDER, paper_filter: bool = False, rrd_dir=None,
-              first_rrd=None, rrd_connect: str | None = None, rig: str | None = None) -> dict:
+              first_rrd=None, rrd_connect: str | None = None, rig: str | None = None, ideal: bool = False) -> dict:
     """Run a table's trials and write its files; returns {'rows', 'paths', 'trials', 'failures',
     'recording_errors'} (recordings that could not be completed, one line each).
 
@@ -300,7 +309,8 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     # (the starts are drawn in order, so the first N stay the same)
     log = TrialLog(out, resume=resume, overwrite=overwrite, manifest=dict(
         table=table, conditions=list(conditions), seed=seed, backend=backend, method=method,
-        n_particles=n_particles, paper_filter=paper_filter, scenes={c: load_scene(c).text for c in conditions}))
+        n_particles=n_particles, paper_filter=paper_filter, scenes={c: load_scene(c).text for c in conditions},
+        **({"ideal": True} if ideal else {})))
     # 1. images, in parallel, reused on resume; recorded on the workers, saved here, and
     #    shipped inside every trial's spec (a remote worker needs no shared disk)
     from electrolocation.twin.images import load_image
@@ -311,7 +321,8 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
         if resume and p.exists():
             images[cond] = load_image(p)
         else:
-            img_jobs[f"image/{cond}"] = (cond, backend, (seed, stable_id(Path(cond).stem), 0x1A6E), None, 10, rig)
+            img_jobs[f"image/{cond}"] = (cond, backend, (seed, stable_id(Path(cond).stem), 0x1A6E), None, 10, rig,
+                                         ideal)
 
     def keep_image(key, img):
         cond = key[len("image/"):]
@@ -339,7 +350,7 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     all_specs = table_trial_specs(conditions, trials, seed, controllers, backend=backend,
                                   images={c: (img_paths[c], images[c]) for c in conditions}, method=method,
                                   n_particles=n_particles, paper_filter=paper_filter, rig=rig,
-                                  rrd_for=rrd_for)
+                                  rrd_for=rrd_for, ideal=ideal)
     wanted_keys = {s.key for s in all_specs}
     specs = {s.key: s for s in all_specs if s.key not in log.done}
     bar = _bar(len(specs), "trials", progress)
@@ -370,7 +381,7 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     paths["csv"].write_text(to_csv(rows), encoding="utf-8")
     from electrolocation.lab.figures import plot_images
     from electrolocation.lab.figures_loc import plot_summary
-    imgs = {Path(c).stem: (images[c], load_scene(c)) for c in conditions}
+    imgs = {Path(c).stem: (images[c], condition_scene(c, ideal)) for c in conditions}
     paths["images"] = plot_images(imgs, out / "images.png")
     paths["summary"] = plot_summary(recs, out / "summary.png", controllers=controllers)
     log.release()

@@ -23,6 +23,8 @@ y_mm = [-60, 60]
 [image]
 half_width_mm = 60
 step_mm = 4
+[imperfections]
+enabled = {imperfect}
 """
 
 
@@ -50,8 +52,10 @@ position_mm = [{x}, {y}]
 """
 
 
-def make_scene(*objects, water=160, gain=5e4, images="false", task="target", name="t"):
-    return parse_scene(BASE.format(name=name, water=water, gain=gain, images=images, task=task) + "".join(objects))
+def make_scene(*objects, water=160, gain=5e4, images="false", task="target", name="t", imperfect=False):
+    """A small scene; the ideal twin unless ``imperfect`` (the [imperfections] defaults)."""
+    return parse_scene(BASE.format(name=name, water=water, gain=gain, images=images, task=task,
+                                   imperfect="true" if imperfect else "false") + "".join(objects))
 
 
 @contextlib.contextmanager

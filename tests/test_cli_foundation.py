@@ -23,7 +23,7 @@ def test_scenes_lists_builtins():
 
 
 def test_reading_json_noise_free_matches_field_model():
-    p = run("reading", "large-steel-fresh", "--at", "30,-22", "--noise-free", "--json")
+    p = run("reading", "large-steel-fresh", "--at", "30,-22", "--noise-free", "--json", "--ideal")
     d = json.loads(p.stdout)
     s = load_scene("large-steel-fresh")
     sig = FieldModel(s).carriage_signal_v(np.array([[0.030, -0.022]]))[0]
@@ -32,7 +32,7 @@ def test_reading_json_noise_free_matches_field_model():
 
 
 def test_reading_on_symmetry_axis_is_zero():
-    d = json.loads(run("reading", "large-steel-fresh", "--at", "0,33", "--noise-free", "--json").stdout)
+    d = json.loads(run("reading", "large-steel-fresh", "--at", "0,33", "--noise-free", "--json", "--ideal").stdout)
     assert d["volts"] == pytest.approx(0.0, abs=1e-9)
 
 

@@ -12,7 +12,7 @@ from electrolocation.models.scene import load_scene, mesh_ellipsoid, parse_scene
 
 
 def scene_with(obj_toml):
-    return parse_scene(BASE.format(name="t", water=160, gain=5e4, images="false", task="target") + obj_toml)
+    return parse_scene(BASE.format(name="t", water=160, gain=5e4, images="false", task="target", imperfect="false") + obj_toml)
 
 
 def ellipsoid(a, b, c, euler=(0, 0, 0), cond=1e8, z=-80.0):

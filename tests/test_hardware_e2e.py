@@ -18,9 +18,9 @@ ROOT = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
 
 
-def start_virtual_rig(scene: str, config: Path, seed: int, backend: str = "model") -> subprocess.Popen:
+def start_virtual_rig(scene: str, config: Path, seed: int, backend: str = "model", *extra) -> subprocess.Popen:
     p = subprocess.Popen([sys.executable, "-m", "electrolocation.lab.cli", "virtual-rig", scene, "--backend", backend,
-                          "--seed", str(seed), "--write-config", str(config)],
+                          "--seed", str(seed), "--write-config", str(config), *extra],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
     t = time.monotonic()
     while time.monotonic() - t < 60:
@@ -43,10 +43,10 @@ def test_image_through_the_virtual_rig_equals_the_direct_backend(tmp_path):
     # text over the sensor protocol, and every grid point (20 mm multiples) is exact at GRBL's 0.001 mm;
     # only the mm <-> m round trip of the positions leaves a last-bit difference (~1e-15 relative).
     cfg = tmp_path / "rig.toml"
-    proc = start_virtual_rig("small-delrin-fresh", cfg, seed=3)
+    proc = start_virtual_rig("small-delrin-fresh", cfg, 3, "model", "--ideal")   # transport only: the ideal twin
     try:
         common = ["image", "small-delrin-fresh", "--step-mm", "20", "--readings", "3", "--seed", "3",
-                  "--no-progress"]
+                  "--no-progress", "--ideal"]
         rig = run_cli(*common, "--backend", "rig", "--rig", str(cfg), "--out", str(tmp_path / "rig.npz"))
         assert rig.returncode == 0, rig.stderr
     finally:
@@ -78,7 +78,7 @@ def test_sense_move_sequence_through_the_virtual_rig_matches_the_direct_twin():
     from electrolocation.twin.field import FieldModel
     from electrolocation.models.scene import load_scene
 
-    scene = load_scene("small-steel-fresh")
+    scene = load_scene("small-steel-fresh").as_ideal()      # transport only: the ideal twin
     direct = TwinBackend(scene, np.random.default_rng(11))
     behind = TwinBackend(scene, np.random.default_rng(11))
     fm, el = FieldModel(scene), Electronics(scene.amplifier)
@@ -150,7 +150,7 @@ def test_localisation_through_the_virtual_rig_ends_at_the_direct_twins_estimate(
     from electrolocation.twin.backend import TwinBackend
     from electrolocation.models.scene import load_scene
 
-    scene = load_scene("small-steel-fresh")
+    scene = load_scene("small-steel-fresh").as_ideal()      # transport only: the ideal twin
     image = model_image(scene)
     cfg = LoopConfig(n_particles=1000)
     for seed in (0, 1):

@@ -77,7 +77,7 @@ def test_moving_parts_are_drawn_in_their_body_frames(recorded):
 def test_twin_mesh_target_is_drawn_where_its_ellipsoid_is(tmp_path):
     trimesh = pytest.importorskip("trimesh")
     from electrolocation.models.scene import load_scene
-    scene = load_scene("capsule-steel-fresh")
+    scene = load_scene("capsule-steel-fresh").as_ideal()   # the target where the scene puts it
     backend = TwinBackend(scene, np.random.default_rng(0))
     rec = RerunRecorder(open_recording(rrd=tmp_path / "mesh.rrd"), owns_stream=True, live=False)
     rec.scene(scene, backend)

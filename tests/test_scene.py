@@ -53,7 +53,7 @@ def _err(text):
 
 
 def good(**kw):
-    return BASE.format(name="t", water=160, gain=kw.get("gain", 5e4), images="false", task="target")
+    return BASE.format(name="t", water=160, gain=kw.get("gain", 5e4), images="false", task="target", imperfect="false")
 
 
 def test_unknown_key_named():

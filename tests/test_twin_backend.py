@@ -13,7 +13,7 @@ from electrolocation.models.scene import Box, load_scene
 
 @pytest.fixture(scope="module")
 def scene():
-    return load_scene("small-steel-fresh")
+    return load_scene("small-steel-fresh").as_ideal()     # exact checks: the ideal twin
 
 
 def test_contract(scene):

@@ -20,6 +20,7 @@ import numpy as np
 
 from electrolocation.estimator.backend import BackendBookkeeping, BackendError, Measurement, check_limits
 from electrolocation.models.scene import Box, Scene
+from electrolocation.twin.realism import RigState
 from electrolocation.twin.sim import SettleError, Twin
 
 
@@ -27,7 +28,7 @@ class TwinBackend(BackendBookkeeping):
     def __init__(self, scene: Scene, rng: np.random.Generator, *, start_xy_m=None,
                  limits: Box | None = None, noise_free: bool = False,
                  settle_tol_m: float = 1e-4, settle_speed_m_per_s: float = 1e-3,
-                 check_every: int = 5):
+                 check_every: int = 5, place_target: bool = True):
         self.scene = scene
         self.rng = rng
         self.noise_free = bool(noise_free)
@@ -36,7 +37,8 @@ class TwinBackend(BackendBookkeeping):
         self.settle_speed_m_per_s = float(settle_speed_m_per_s)
         self.check_every = int(check_every)
         start = check_limits(self._limits, self._limits.center_m if start_xy_m is None else start_xy_m)
-        self.twin = Twin(scene, start_xy_m=start)
+        self.rig = RigState(scene, rng, place_target=place_target)
+        self.twin = Twin(self.rig.scene, start_xy_m=start, rig=self.rig)
         lo, hi = self.twin.joint_range_m[:, 0], self.twin.joint_range_m[:, 1]
         lim = self._limits
         if lim.x_min_m < lo[0] or lim.x_max_m > hi[0] or lim.y_min_m < lo[1] or lim.y_max_m > hi[1]:
@@ -55,14 +57,21 @@ class TwinBackend(BackendBookkeeping):
     def position(self) -> np.ndarray:
         return self.twin.position()
 
+    @property
+    def truth_xy_m(self) -> np.ndarray:
+        """Where the target really is in this run (placed by hand; the map origin for a map)."""
+        return self.rig.truth_xy_m
+
     def move_to(self, xy_m) -> np.ndarray:
         xy = check_limits(self._limits, xy_m)
+        self.rig.moved(self.twin.position(), xy)
         try:
-            self._move_s += self.twin.move_to(xy, tol_m=self.settle_tol_m,
-                                              speed_tol_m_per_s=self.settle_speed_m_per_s,
-                                              check_every=self.check_every)
+            dt = self.twin.move_to(xy, tol_m=self.settle_tol_m, speed_tol_m_per_s=self.settle_speed_m_per_s,
+                                   check_every=self.check_every)
         except SettleError as exc:
             raise BackendError(f"twin: {exc}") from None
+        self._move_s += dt
+        self.rig.advance(dt)
         self.n_moves += 1
         return self.twin.position()
 
@@ -73,8 +82,14 @@ class TwinBackend(BackendBookkeeping):
         signals = np.empty(n)
         duration = 0.0
         for i in range(n):
-            duration += self.twin.hold(self.electronics.window_s)
+            dt = self.twin.hold(self.electronics.window_s)
+            duration += dt
+            self.rig.advance(dt)
             signals[i] = self.twin.sense()[0]
+            if self.rig.active and not self.noise_free:     # the motors' interference over the window
+                sd = self.rig.interference_sd_v(self.twin.motor_current_a())
+                if sd > 0:
+                    signals[i] += self.rng.normal(0.0, sd)
         if self.noise_free:
             r = np.asarray(self.electronics.output_v(signals), float)
         else:
@@ -103,4 +118,5 @@ def backend_from_args(scene: Scene, args, rng: np.random.Generator) -> TwinBacke
     """The ``--backend twin`` factory: honours ``args.limits`` (a Box), ``args.noise_free``, ``args.start``."""
     return TwinBackend(scene, rng, start_xy_m=getattr(args, "start", None),
                        limits=getattr(args, "limits", None),
-                       noise_free=bool(getattr(args, "noise_free", False)))
+                       noise_free=bool(getattr(args, "noise_free", False)),
+                       place_target=bool(getattr(args, "place_target", True)))

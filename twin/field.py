@@ -300,7 +300,6 @@ class FieldModel:
         step = max(1, block // (kc * 2 * COLUMN_NODES * n_pts))
         for s in range(0, n_pose, step):
             pts, cc = points[s:s + step], c[s:s + step]
-            n = len(pts)
             rho = np.hypot(pts[:, :, None, 0] - cc[:, None, :, 0], pts[:, :, None, 1] - cc[:, None, :, 1])
             rho0 = np.maximum(rho.min(axis=1), self.radius_m[self.is_cylinder][None, :])   # (n, Kc)
             z, w = self._column_nodes(pts[..., 2].mean(axis=1), rho0)           # (n, Kc, Q2)

@@ -94,8 +94,11 @@ class Twin:
     ``x`` and ``y`` measure exactly that (qpos = 0 at the tank centre).
     """
 
-    def __init__(self, scene: Scene, *, start_xy_m=None):
+    def __init__(self, scene: Scene, *, start_xy_m=None, rig=None):
+        """``rig``: a :class:`electrolocation.twin.realism.RigState` whose imperfections the field
+        sensor reads with (true electrode positions, misalignment, the water now, the baseline)."""
         self.scene = scene
+        self.rig = rig
         self.model = mjcf.build_model(scene)
         self.data = mujoco.MjData(self.model)
         self.field = FieldModel(scene)
@@ -173,6 +176,10 @@ class Twin:
         """(2,) carriage centre now [m] (the slide joints' positions)."""
         return self.data.qpos[self._qadr].copy()
 
+    def motor_current_a(self) -> np.ndarray:
+        """(2,) the slides' motor currents now [A] (the dcmotor's third activation state)."""
+        return self.data.act[self.model.actuator_actadr[self._act] + 2].copy()
+
     def velocity(self) -> np.ndarray:
         """(2,) carriage velocity [m/s]."""
         return self.data.qvel[self._vadr].copy()
@@ -227,7 +234,11 @@ class Twin:
     def _fill_sensors(self, d: mujoco.MjData) -> None:
         sites = d.site_xpos[self._site_ids]
         centres = d.xpos[self._object_bodies]
-        s = self.field.site_signal_v(sites[0], sites[1], sites[2], sites[3], centres)
+        if self.rig is not None and self.rig.active:
+            tips = self.rig.true_tips(*sites, d.qpos[self._qadr])
+            s = self.rig.sites_signal_v(*tips, centres)
+        else:
+            s = self.field.site_signal_v(sites[0], sites[1], sites[2], sites[3], centres)
         d.sensordata[self._sig_adr] = s
         d.sensordata[self._out_adr] = float(self.electronics.output_v(s))
 

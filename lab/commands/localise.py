@@ -5,9 +5,11 @@ from __future__ import annotations
 import json
 import sys
 
+import numpy as np
+
 from electrolocation.estimator.controllers import CONTROLLERS
-from electrolocation.lab.args import (add_backend_argument, add_recording_arguments, check_common, int_at_least,
-                                      parse_xy_mm)
+from electrolocation.lab.args import (add_backend_argument, add_ideal_argument, add_recording_arguments, check_common,
+                                      int_at_least, parse_xy_mm, scene_from_args)
 from electrolocation.lab.stats import SUCCESS_RULE
 
 IMAGE_HELP = ("electric image: 'model' (the field solver's, the paper's future-work option), 'record' "
@@ -37,6 +39,7 @@ def add_commands(sub) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--png", metavar="FILE", help="Fig. 6-style snapshot sequence")
     add_backend_argument(p, default="twin")
+    add_ideal_argument(p)
     add_recording_arguments(p)
     p.set_defaults(func=cmd_locate)
 
@@ -50,6 +53,7 @@ def add_commands(sub) -> None:
     p.add_argument("--image", default="record", metavar="model|record|FILE.npz",
                    help=IMAGE_HELP + " (default: record)")
     add_backend_argument(p, default="twin")
+    add_ideal_argument(p)
     add_recording_arguments(p)
     p.set_defaults(func=cmd_demo)
 
@@ -111,7 +115,7 @@ def run_locate(args, scene, *, history=None, image=None):
     from electrolocation.estimator.controllers import make_controller
     from electrolocation.estimator.loop import LocaliseAborted, LoopConfig, localise
     from electrolocation.estimator.recorder import TeeRecorder
-    from electrolocation.lab.backends import build_backend, streams
+    from electrolocation.lab.backends import build_backend, rig_draw, streams, truth_of
     from electrolocation.lab.recording import recorder_from_args
     image_rng, backend_rng, rng = streams(args.seed)
     rig = getattr(args, "rig", None)
@@ -124,13 +128,14 @@ def run_locate(args, scene, *, history=None, image=None):
     try:                 # the recording is closed (and its file completed) however this ends
         backend = build_backend(args.backend, scene, backend_rng, start_xy_m=start, rig=rig)
         backend.move_to(start)
+        truth = truth_of(backend, scene)
         cfg = LoopConfig(n_particles=getattr(args, "particles", 2500), n_readings=getattr(args, "readings", 1),
                          resampler=getattr(args, "resampler", "multinomial"),
                          paper_filter=bool(getattr(args, "paper_filter", False)))
         try:
             res = localise(backend, image, scene.prior_box,
                            make_controller(args.controller, method=getattr(args, "method", "fast")), rng,
-                           config=cfg, truth_xy_m=scene.truth_xy_m, recorder=rec, scene=scene)
+                           config=cfg, truth_xy_m=truth, recorder=rec, scene=scene)
         except LocaliseAborted as exc:  # keep what was done: the caller reports it and exits non-zero
             res = exc.partial
     finally:
@@ -139,14 +144,16 @@ def run_locate(args, scene, *, history=None, image=None):
         rec.close()
     out = res.to_json()
     out.update(controller=args.controller, scene=scene.name, seed=args.seed, backend=args.backend,
-               start_mm=[float(v) * 1e3 for v in start], truth_mm=[float(v) * 1e3 for v in scene.truth_xy_m])
+               start_mm=[float(v) * 1e3 for v in start], truth_mm=[float(v) * 1e3 for v in truth])
+    draw = rig_draw(backend)
+    if draw is not None:
+        out["rig"] = draw
     return res, out, image
 
 
 def cmd_locate(args) -> int:
     from electrolocation.estimator.recorder import HistoryRecorder
-    from electrolocation.models.scene import load_scene
-    scene = load_scene(args.scene)
+    scene = scene_from_args(args)
     image = check_locate(args, scene)
     hist = HistoryRecorder() if args.png else None
     res, out, image = run_locate(args, scene, history=hist, image=image)
@@ -155,7 +162,8 @@ def cmd_locate(args) -> int:
         from electrolocation.lab.figures_loc import plot_sequence
         from electrolocation.lab.outputs import save_or_rescue
         title = f"{scene.name}, {args.controller}"
-        where, ok = save_or_rescue(lambda p: plot_sequence(hist, image, scene, p, truth_xy_m=scene.truth_xy_m,
+        truth = np.array(out["truth_mm"]) * 1e-3
+        where, ok = save_or_rescue(lambda p: plot_sequence(hist, image, scene, p, truth_xy_m=truth,
                                                            title=title), args.png, "the --png figure")
         code = 0 if ok else 1
     if args.json:
@@ -185,6 +193,8 @@ def cmd_demo(args) -> int:
     from electrolocation.lab.outputs import check_output_dir, save_or_rescue
     from electrolocation.models.scene import DEFAULT_SCENE, load_scene
     scene = load_scene(DEFAULT_SCENE)
+    if args.ideal:
+        scene = scene.as_ideal()
     ns = argparse.Namespace(**vars(args))
     ns.start, ns.json, ns.method, ns.png = None, False, "fast", None
     out_dir = check_output_dir("--out", args.out)
@@ -193,7 +203,7 @@ def cmd_demo(args) -> int:
     res, out, image = run_locate(ns, scene, history=hist, image=image)
     written = [save_or_rescue(lambda p: save_image_png(image, scene, p, title=f"electric image, {scene.name}"),
                               out_dir / "image.png", "the electric image figure"),
-               save_or_rescue(lambda p: plot_sequence(hist, image, scene, p, truth_xy_m=scene.truth_xy_m,
+               save_or_rescue(lambda p: plot_sequence(hist, image, scene, p, truth_xy_m=np.array(out["truth_mm"]) * 1e-3,
                                                       title=f"{scene.name}, {args.controller}, backend {args.backend}"),
                               out_dir / "localisation.png", "the localisation figure"),
                save_or_rescue(lambda p: p.write_text(json.dumps(out, indent=1), encoding="utf-8"),

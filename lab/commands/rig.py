@@ -26,6 +26,8 @@ def add_commands(sub) -> None:
     p.add_argument("--write-config", metavar="FILE", help="write a rig.toml pointing at the two ports")
     p.add_argument("--only", choices=("gantry", "board"), help="serve only one of the two devices")
     p.add_argument("--homed", action="store_true", help="start homed (Idle) rather than in the Alarm state")
+    p.add_argument("--ideal", action="store_true",
+                   help="serve the ideal twin: every imperfection of the scene off (the scene's [imperfections])")
     p.add_argument("--realtime", action="store_true",
                    help="moves and measurements take as long as on a real rig (a move its length at the feed "
                         "rate, capped at $110/$111; a measurement the twin's duration for it). Default: as fast "
@@ -94,6 +96,8 @@ def _virtual_rig(args) -> int:
     from electrolocation.models.scene import load_scene
 
     scene = load_scene(args.scene)
+    if args.ideal:
+        scene = scene.as_ideal()
     try:
         quirks = _quirks(args.quirk)
     except ValueError as exc:

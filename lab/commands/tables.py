@@ -6,7 +6,8 @@ import sys
 from pathlib import Path
 
 from electrolocation.estimator.controllers import CONTROLLERS
-from electrolocation.lab.args import add_backend_argument, add_recording_arguments, check_common, int_at_least
+from electrolocation.lab.args import (add_backend_argument, add_ideal_argument, add_recording_arguments, check_common,
+                                      int_at_least)
 from electrolocation.lab.stats import SUCCESS_RULE
 
 
@@ -44,6 +45,7 @@ def add_commands(sub) -> None:
         p.add_argument("--paper-filter", action="store_true",
                        help="the paper's plain update (no kernel smoothing, tempering or depletion guard)")
         add_backend_argument(p, default="twin")
+        add_ideal_argument(p)
         add_recording_arguments(p)
         p.set_defaults(func=cmd_table, table=name)
 
@@ -88,7 +90,7 @@ def cmd_table(args) -> int:
                     controllers=ctrls, resume=args.resume, overwrite=args.overwrite, backend=args.backend,
                     seed=args.seed, method=args.method, n_particles=args.particles,
                     progress=not args.no_progress, paper_filter=args.paper_filter, rrd_dir=args.rrd_dir,
-                    first_rrd=args.rrd, rrd_connect=connect, rig=args.rig)
+                    first_rrd=args.rrd, rrd_connect=connect, rig=args.rig, ideal=args.ideal)
     print(res["paths"]["md"].read_text(encoding="utf-8"))
     for v in res["paths"].values():
         print(f"wrote {v}")

@@ -7,8 +7,8 @@ import sys
 
 import numpy as np
 
-from electrolocation.lab.args import (add_backend_argument, add_recording_arguments, check_common, int_at_least,
-                                      parse_xy_mm, positive_float)
+from electrolocation.lab.args import (add_backend_argument, add_ideal_argument, add_recording_arguments, check_common,
+                                      int_at_least, parse_xy_mm, positive_float, scene_from_args)
 
 
 def add_commands(sub) -> None:
@@ -22,6 +22,7 @@ def add_commands(sub) -> None:
     p.add_argument("--noise-free", action="store_true", help="no noise: the settled output")
     p.add_argument("--seed", type=int, default=0, help="(default 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    add_ideal_argument(p)
     p.set_defaults(func=cmd_reading)
 
     p = sub.add_parser("image", help="record an electric image on the paper's protocol (V-C)")
@@ -33,6 +34,7 @@ def add_commands(sub) -> None:
     p.add_argument("--png", metavar="FILE", help="also draw the image like the paper's Fig. 5")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_backend_argument(p, default="twin")
+    add_ideal_argument(p)
     add_recording_arguments(p)
     p.set_defaults(func=cmd_image)
 
@@ -85,20 +87,20 @@ def cmd_scenes(args) -> int:
 
 def cmd_reading(args) -> int:
     from electrolocation.estimator.backend import UsageError
-    from electrolocation.models.scene import load_scene
     from electrolocation.twin.electronics import Electronics
-    from electrolocation.twin.field import FieldModel
-    scene = load_scene(args.scene)
+    from electrolocation.twin.realism import RigState
+    scene = scene_from_args(args)
     box = scene.tank_box
     if not bool(box.contains(args.at)):
         raise UsageError(f"--at {args.at[0]*1e3:g},{args.at[1]*1e3:g} mm puts the electrodes outside the tank "
                          f"(carriage must stay within +/-{box.x_max_m*1e3:.0f} mm)")
-    signal = float(FieldModel(scene).carriage_signal_v(args.at[None])[0])
+    rng = np.random.default_rng(args.seed)
+    signal = RigState(scene, rng).carriage_signal_v(args.at)    # the target as placed for this reading
     el = Electronics(scene.amplifier, scene.electrodes.drive_hz)
     if args.noise_free:
         volts = float(el.output_v(signal))
     else:
-        volts = float(el.readings(np.asarray(signal), 1, np.random.default_rng(args.seed))[0])
+        volts = float(el.readings(np.asarray(signal), 1, rng)[0])
     out = {"volts": volts, "saturated": bool(el.is_saturated(volts)), "signal_v": signal,
            "noise_v": 0.0 if args.noise_free else el.noise_v, "at_mm": [float(v) for v in args.at * 1e3],
            "scene": scene.name}
@@ -117,8 +119,7 @@ def cmd_image(args) -> int:
     from electrolocation.lab.figures import save_image_png
     from electrolocation.lab.outputs import check_output_file, save_or_rescue
     from electrolocation.lab.recording import recorder_from_args
-    from electrolocation.models.scene import load_scene
-    scene = load_scene(args.scene)
+    scene = scene_from_args(args)
     if args.step_mm is not None and not args.step_mm <= 2 * scene.image_grid.half_width_m * 1e3:
         raise UsageError(f"--step-mm must be in (0, {2*scene.image_grid.half_width_m*1e3:g}], got {args.step_mm:g}")
     check_common(args)
@@ -127,6 +128,7 @@ def cmd_image(args) -> int:
         check_output_file("--png", args.png)
     rng = backend_stream(args.seed)  # the stream a virtual rig started with the same --seed draws from
     args.limits = scene.survey_box
+    args.place_target = False           # the survey defines the image's frame: the target where the scene puts it
     recorder = recorder_from_args(args, scene)
     backend = None
     try:                 # the recording is closed (and its file completed) however this ends
