@@ -39,3 +39,25 @@ def test_sample_level_noise_matches_closed_form_statistics():
     r = np.array([el.reading_samples(2e-4, rng, sample_rate_hz=100e3) for _ in range(300)])
     assert r.mean() == pytest.approx(float(el.output_v(2e-4)), abs=4 * el.noise_v / np.sqrt(300))
     assert r.std() == pytest.approx(el.noise_v, rel=0.15)
+
+
+@pytest.mark.parametrize("name", ["small-steel-fresh", "large-delrin-fresh", "large-steel-salt", "large-delrin-salt",
+                                  "global-six-cylinders", "small-steel-salt"])
+def test_the_two_modes_agree_in_every_built_in_scene_but_the_small_marine_ones(name):
+    """A 2 V reading, 1,200 times in each mode: the means agree within 1 % (plus the sampling
+    error of the means) wherever the amplified per-sample input noise stays inside the rails;
+    in the small-sphere marine scenes (gain 1e6: ~19 V rms a sample) the rails clip it sample
+    by sample and the sample-level reading falls to about 0.8 V (README, twin.electronics)."""
+    from electrolocation.models.scene import load_scene
+    s = load_scene(name)
+    el = Electronics(s.amplifier)
+    rng = np.random.default_rng(1)
+    sig = 2.0 / s.amplifier.gain
+    n = 1200
+    closed = el.readings(np.asarray(sig), n, rng)
+    samples = np.array([el.reading_samples(sig, rng) for _ in range(n)])
+    sem = np.hypot(closed.std(), samples.std()) / np.sqrt(n)
+    if name.startswith("small") and name.endswith("salt"):
+        assert samples.mean() < 0.5 * closed.mean()
+    else:
+        assert abs(samples.mean() - closed.mean()) <= 0.01 * 2.0 + 3 * sem, (samples.mean(), closed.mean(), sem)
