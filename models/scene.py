@@ -177,6 +177,7 @@ class SceneObject:
     rotation: tuple[float, ...] | None = None
     mesh_file: str | None = None
     mesh_scale: float = 1e-3
+    group: str | None = None   # objects built and drawn together (a [[clutter]] table's name), see models.clutter
 
     def __post_init__(self):
         if self.shape not in SHAPES:
@@ -293,7 +294,7 @@ _SCHEMA: dict[str, dict[str, type | tuple]] = {
 }
 _OBJECT_KEYS = {"name": str, "shape": str, "material": str, "conductivity_us_per_cm": (int, float),
                 "diameter_mm": (int, float), "position_mm": list, "semi_axes_mm": list,
-                "euler_deg": list, "mesh": str, "mesh_unit_mm": (int, float)}
+                "euler_deg": list, "mesh": str, "mesh_unit_mm": (int, float), "group": str}
 _REQUIRED = {"scene": ("name",), "water": ("conductivity_us_per_cm", "depth_mm"),
              "amplifier": ("gain", "input_noise_uv", "output_noise_mv"),
              "workspace": ("x_mm", "y_mm"), "image": ("half_width_mm", "step_mm")}
@@ -342,7 +343,7 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise SceneError(f"{source}: not valid TOML: {exc}") from None
-    known = set(_SCHEMA) | {"objects"}
+    known = set(_SCHEMA) | {"objects", "clutter"}
     for table in raw:
         if table not in known:
             raise _fail(source, table, f"unknown table; expected one of {sorted(known)}")
@@ -417,6 +418,7 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
     if not isinstance(objs_raw, list) or not objs_raw:
         raise _fail(source, "objects", "expected at least one [[objects]] entry")
     objects: list[SceneObject] = []
+    names: set[str] = set()
     for i, o in enumerate(objs_raw):
         where = f"objects[{i}]"
         if not isinstance(o, dict):
@@ -475,15 +477,22 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
         if solid and z + half_z > -electrodes.depth_m:
             raise _fail(source, f"{where}.position_mm",
                         f"{o['shape']} top is above the electrode tips: the carriage would hit it")
-        if any(p.name == name for p in objects):
+        if name in names:
             raise _fail(source, f"{where}.name", f"duplicate object name {name!r}")
+        names.add(name)
         obj = SceneObject(name=name, shape=o["shape"], position_m=pos, radius_m=radius,
                           conductivity_s_per_m=sigma_t, material=o.get("material"), semi_axes_m=semi,
-                          rotation=rot, mesh_file=mesh_file, mesh_scale=mesh_scale)
-        for other in objects:
-            if _overlap(obj, other):
-                raise _fail(source, where, f"overlaps object {other.name!r}")
+                          rotation=rot, mesh_file=mesh_file, mesh_scale=mesh_scale, group=o.get("group"))
         objects.append(obj)
+    # overlaps and generated clutter (models.clutter): spatial look-ups, not every pair
+    from electrolocation.models import clutter
+    hit = clutter.first_overlap(objects)
+    if hit is not None:
+        j, i = hit
+        raise _fail(source, f"objects[{j}] ({objects[j].name})", f"overlaps object {objects[i].name!r}")
+    if "clutter" in raw:
+        objects += clutter.clutter_objects(raw["clutter"], source=source, placed=objects, tank_m=tank_m,
+                                           water_depth_m=depth, electrode_depth_m=electrodes.depth_m)
 
     task = sc.get("task", "target")
     if task not in ("target", "map"):
@@ -538,14 +547,6 @@ def mesh_ellipsoid(path: str, *, scale_m: float = 1e-3, source: str = "") -> tup
     if np.linalg.det(axes) < 0:
         axes[:, 0] *= -1
     return tuple(float(v) for v in np.sqrt(semi2)), axes
-
-
-def _overlap(a: SceneObject, b: SceneObject) -> bool:
-    pa, pb = np.array(a.position_m), np.array(b.position_m)
-    if a.shape != "cylinder" and b.shape != "cylinder":
-        return float(np.linalg.norm(pa - pb)) < a.radius_m + b.radius_m
-    # any cylinder spans the column: compare horizontal distance
-    return float(np.linalg.norm(pa[:2] - pb[:2])) < a.radius_m + b.radius_m
 
 
 def scenes_dir() -> Path:
