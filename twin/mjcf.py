@@ -13,6 +13,16 @@ a stand ``object/<name>/stand`` from the floor to its underside (visual only:
 paper V-B, the stand's own signature was negligible). Lights and
 cameras are added here, in the scene, not in the parts.
 
+Objects of a group (a scene's ``[[clutter]]`` table, electrolocation.models.clutter) are built for
+numbers: all the geoms of a group hang from one static body ``clutter/<group>`` (each geom still
+named ``object/<name>``, its world position the object's centre), share two materials
+(``clutter/<group>/conductor``, ``.../insulator``) and have no stands. One body per object costs
+MuJoCo about 0.25 us per body at every step (10,000 bodies: 2.6 ms a step, a sense-move cycle
+below real time) and MjSpec's add_body slows down quadratically once a child spec is attached;
+a static body of 10,000 geoms costs nothing per step (sleeping is on) and builds in about a
+second (bench/bench_twin.py). :func:`object_position_ids` says where each object's centre is
+found in ``MjData``.
+
 The electrode sites and pipettes are refitted to ``scene.electrodes`` (spacing,
 depth, wire), and the water and glass to ``scene.tank_size_m`` and
 ``scene.water_depth_m``. Nothing collides (contacts are off in gantry.xml);
@@ -37,6 +47,7 @@ MOTORS = ("x_motor", "y_motor")
 FIELD_SENSOR = "field_signal"
 OUTPUT_SENSOR = "field_output"
 OBJECT_PREFIX = "object/"
+GROUP_PREFIX = "clutter/"       # the static body of a group of objects: clutter/<group>
 TANK_PREFIX = "tank/"
 STAND_RADIUS_M = 0.003          # 6 mm acrylic rod; our choice (paper V-B: "a small stand")
 
@@ -155,6 +166,58 @@ def _add_stand(body: mujoco.MjsBody, spec: mujoco.MjSpec, name: str, bottom_rel_
                       fromto=[0.0, 0.0, floor_rel_m, 0.0, 0.0, bottom_rel_m], rgba=list(_STAND_RGBA))
 
 
+def _add_grouped(spec: mujoco.MjSpec, scene: Scene, obj: SceneObject, bodies: dict) -> None:
+    """A grouped object: a geom on its group's static body, shared materials, no stand."""
+    body = bodies.get(obj.group)
+    if body is None:
+        body = bodies[obj.group] = spec.worldbody.add_body(name=GROUP_PREFIX + obj.group)
+        for kind, rgba in (("conductor", _CONDUCTOR_RGBA), ("insulator", _INSULATOR_RGBA)):
+            mat = spec.add_material(name=f"{GROUP_PREFIX}{obj.group}/{kind}", rgba=rgba)
+            if kind == "conductor":
+                mat.specular, mat.shininess = 0.8, 0.8
+    kind = "conductor" if obj.conductivity_s_per_m > scene.water_conductivity_s_per_m else "insulator"
+    common = dict(name=object_body_name(obj.name), default=spec.find_default("object"),
+                  material=f"{GROUP_PREFIX}{obj.group}/{kind}")
+    x, y, z = obj.position_m
+    if obj.shape == "cylinder":
+        body.add_geom(type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[obj.radius_m, scene.water_depth_m / 2, 0.0],
+                      pos=[x, y, -scene.water_depth_m / 2], **common)
+    elif obj.shape == "sphere":
+        body.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[obj.radius_m, 0.0, 0.0], pos=[x, y, z], **common)
+    elif obj.shape == "ellipsoid":
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, obj.rotation_matrix.ravel())
+        body.add_geom(type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, size=list(obj.semi_axes_m), pos=[x, y, z], quat=quat,
+                      **common)
+    else:
+        raise ValueError(f"object {obj.name!r}: a {obj.shape} cannot be in a group (group {obj.group!r})")
+
+
+def object_position_ids(model: mujoco.MjModel, scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """Where each scene object's centre is in MjData: (ids (K,), is_geom (K,) bool).
+
+    An ungrouped object's centre is its body's ``xpos[id]``; a grouped one's its geom's
+    ``geom_xpos[id]``. An id of -1 means the model lacks the object.
+    """
+    is_geom = np.array([o.group is not None for o in scene.objects], dtype=bool)
+    kinds = (mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_GEOM)
+    ids = np.array([mujoco.mj_name2id(model, kinds[int(g)], object_body_name(o.name))
+                    for o, g in zip(scene.objects, is_geom)], dtype=int)
+    return ids, is_geom
+
+
+def object_centres(data: mujoco.MjData, ids: np.ndarray, is_geom: np.ndarray) -> np.ndarray:
+    """(K, 3) object centres [m] in ``data`` (see :func:`object_position_ids`)."""
+    if not is_geom.any():
+        return data.xpos[ids]
+    if is_geom.all():
+        return data.geom_xpos[ids]
+    out = np.empty((len(ids), 3))
+    out[~is_geom] = data.xpos[ids[~is_geom]]
+    out[is_geom] = data.geom_xpos[ids[is_geom]]
+    return out
+
+
 def _add_object(spec: mujoco.MjSpec, scene: Scene, obj: SceneObject) -> None:
     name = object_body_name(obj.name)
     conductor = obj.conductivity_s_per_m > scene.water_conductivity_s_per_m
@@ -212,16 +275,22 @@ def build_spec(scene: Scene) -> mujoco.MjSpec:
     spec.modelname = f"electrolocation_{scene.name}"
     _check_slides(spec, scene)
     _fit_electrodes(spec, scene)
-    tank = mujoco.MjSpec.from_file(str(tank_path()))
-    spec.attach(tank, prefix=TANK_PREFIX, frame=spec.worldbody.add_frame(name="tank_mount"))
-    _fit_tank(spec, scene)
     obj_default = spec.add_default("object", spec.default)
     obj_default.geom.contype = 0
     obj_default.geom.conaffinity = 0
     obj_default.geom.density = 0
     obj_default.geom.group = 1
+    # the objects go in before the tank is attached: after an attach, each add_body takes longer
+    # the more bodies there are (4,000 bodies: 0.6 s instead of 0.06 s; mujoco 4.1)
+    groups: dict = {}
     for obj in scene.objects:
-        _add_object(spec, scene, obj)
+        if obj.group is None:
+            _add_object(spec, scene, obj)
+        else:
+            _add_grouped(spec, scene, obj, groups)
+    tank = mujoco.MjSpec.from_file(str(tank_path()))
+    spec.attach(tank, prefix=TANK_PREFIX, frame=spec.worldbody.add_frame(name="tank_mount"))
+    _fit_tank(spec, scene)
     _add_scene_dressing(spec, scene)
     return spec
 

@@ -104,8 +104,8 @@ class Twin:
         obj = mujoco.mjtObj
         self._site_ids = np.array([mujoco.mj_name2id(m, obj.mjOBJ_SITE, n) for n in mjcf.ELECTRODE_SITES])
         self._carriage_site = mujoco.mj_name2id(m, obj.mjOBJ_SITE, mjcf.CARRIAGE_SITE)
-        self._object_bodies = np.array([mujoco.mj_name2id(m, obj.mjOBJ_BODY, mjcf.object_body_name(o.name))
-                                        for o in scene.objects], dtype=int)
+        # ungrouped objects' centres are their bodies' xpos, grouped ones' their geoms' geom_xpos
+        self._object_ids, self._object_is_geom = mjcf.object_position_ids(m, scene)
         jids = [mujoco.mj_name2id(m, obj.mjOBJ_JOINT, n) for n in mjcf.SLIDE_JOINTS]
         self._qadr = np.array([m.jnt_qposadr[j] for j in jids])
         self._vadr = np.array([m.jnt_dofadr[j] for j in jids])
@@ -115,7 +115,7 @@ class Twin:
         s_sig = mujoco.mj_name2id(m, obj.mjOBJ_SENSOR, mjcf.FIELD_SENSOR)
         s_out = mujoco.mj_name2id(m, obj.mjOBJ_SENSOR, mjcf.OUTPUT_SENSOR)
         self._sig_adr, self._out_adr = int(m.sensor_adr[s_sig]), int(m.sensor_adr[s_out])
-        if min(self._site_ids.min(), self._object_bodies.min(initial=0), min(jids), self._act.min(),
+        if min(self._site_ids.min(), self._object_ids.min(initial=0), min(jids), self._act.min(),
                s_sig, s_out, self._carriage_site) < 0:
             raise ValueError(f"scene {scene.name!r}: the assembled model lacks a named element the twin needs")
         self.timestep_s = float(m.opt.timestep)
@@ -226,7 +226,7 @@ class Twin:
     # ------------------------------------------------------------------ sensing
     def _fill_sensors(self, d: mujoco.MjData) -> None:
         sites = d.site_xpos[self._site_ids]
-        centres = d.xpos[self._object_bodies]
+        centres = mjcf.object_centres(d, self._object_ids, self._object_is_geom)
         s = self.field.site_signal_v(sites[0], sites[1], sites[2], sites[3], centres)
         d.sensordata[self._sig_adr] = s
         d.sensordata[self._out_adr] = float(self.electronics.output_v(s))
@@ -256,7 +256,7 @@ class Twin:
 
     def object_centres_m(self) -> np.ndarray:
         """(K, 3) object body positions [m], in the scene's object order."""
-        return self.data.xpos[self._object_bodies].copy()
+        return mjcf.object_centres(self.data, self._object_ids, self._object_is_geom)
 
     def warnings(self) -> dict[str, int]:
         return model_warnings(self.data)
