@@ -24,6 +24,7 @@ from electrolocation.models.scene import Scene
 WORLD = "world"
 TANK = "world/tank"
 OBJECTS = "world/objects"
+CLUTTER = "world/clutter"          # a group's objects: world/clutter/<group>/<kind>, one batch each
 CARRIAGE = "world/carriage"
 GANTRY = "world/gantry"
 ELECTRODES = "world/electrodes"
@@ -40,6 +41,8 @@ SATURATED = "sensor/saturated"
 IMAGE_AVE = "image/ave"
 IMAGE_VAR = "image/var"
 TRUTH = "truth/target"
+TRUTH_OBJECTS = "truth/objects"    # the map command: every true object, one batch
+FOUND = "found"                    # the map command: found/<k> each found object, found/<k>/ellipse
 
 STEP = "step"            # timeline: sense-move step (sequence); 0 is the prior
 SIM_TIME = "sim_time"    # timeline: backend clock since the run started (duration)
@@ -61,6 +64,11 @@ _BOARD_Z_M = 0.050
 
 def object_entity(name: str) -> str:
     return f"{OBJECTS}/{rr.escape_entity_path_part(name)}"
+
+
+def group_entity(group: str, kind: str) -> str:
+    """The batch of a group's objects of one kind (``spheres``, ``ellipsoids``, ``cylinders``)."""
+    return f"{CLUTTER}/{rr.escape_entity_path_part(group)}/{kind}"
 
 
 def _fill(alpha8: int):
@@ -113,6 +121,12 @@ class _Geoms:
         self.mujoco, self.m = mujoco, model
         # a scratch MjData for the drawing's kinematics: the twin's own data is never disturbed
         self.d, self._site_ids, self.body_entity = self._setup(model)
+        # static bodies holding a group's objects (electrolocation.twin.mjcf: clutter/<group>)
+        self.group_of_body = {}
+        for b in range(model.nbody):
+            bname = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) or ""
+            if bname.startswith("clutter/") and int(model.body_weldid[b]) == 0:
+                self.group_of_body[b] = bname[len("clutter/"):]
         self.d.qpos[:] = data.qpos
         mujoco.mj_kinematics(model, self.d)
 
@@ -143,6 +157,8 @@ class _Geoms:
         entity per kind of shape (``world/tank/boxes``), its instances labelled with the
         geom names (drawn see-through if any of them is). Meshes are always their own entity."""
         b = int(self.m.geom_bodyid[g])
+        if b in self.group_of_body:
+            return group_entity(self.group_of_body[b], kind)
         parts = [rr.escape_entity_path_part(p) for p in name.split("/") if p]
         if b not in self.body_entity and parts[0] == "object" and len(parts) > 1:
             return "/".join([OBJECTS, *parts[1:]])
@@ -169,28 +185,32 @@ class _Geoms:
         kinds = {int(getattr(G, k)): v for k, v in self._KINDS.items()}
         rgba = np.where((m.geom_matid >= 0)[:, None], m.mat_rgba[np.maximum(m.geom_matid, 0)], m.geom_rgba)
         rgba8 = np.round(np.clip(rgba, 0.0, 1.0) * 255).astype(np.uint8)
-        groups: dict[tuple[str, str, bool], list] = {}
+        moving = np.array([int(b) in self.body_entity for b in m.geom_bodyid], dtype=bool)
+        # in a moving body's frame its own pose; in the world the world pose (one conversion for all)
+        pos = np.where(moving[:, None], m.geom_pos, d.geom_xpos).astype(float)
+        from scipy.spatial.transform import Rotation
+        xyzw_world = Rotation.from_matrix(np.asarray(d.geom_xmat, float).reshape(-1, 3, 3)).as_quat()
+        xyzw = np.where(moving[:, None], np.asarray(m.geom_quat, float)[:, [1, 2, 3, 0]], xyzw_world)
+        groups: dict[tuple[str, str], list[int]] = {}
+        names = []
         for g in range(m.ngeom):
             kind = kinds.get(int(m.geom_type[g]))
+            names.append(self._name(g))
             if kind is None:
                 continue  # planes, height fields, SDFs: nothing a tank scene uses
-            b = int(m.geom_bodyid[g])
-            if b in self.body_entity:         # in the moving body's frame
-                pos, quat = np.array(m.geom_pos[g], float), np.array(m.geom_quat[g], float)
-            else:                             # in the world
-                pos, quat = np.array(d.geom_xpos[g], float), np.zeros(4)
-                mj.mju_mat2Quat(quat, np.array(d.geom_xmat[g], float))
-            name = self._name(g)
-            groups.setdefault((self._entity(g, name, kind), kind), []).append(
-                (g, name, pos, quat, np.array(m.geom_size[g], float), rgba8[g]))
-        return [(path, self._archetype(kind, items)) for (path, kind), items in groups.items()]
+            groups.setdefault((self._entity(g, names[g], kind), kind), []).append(g)
+        out = []
+        for (path, kind), idx in groups.items():
+            idx = np.array(idx)
+            labels = [names[g] for g in idx]
+            if path.startswith(CLUTTER + "/"):    # a group's instances by their scene names
+                labels = [n[len("object/"):] if n.startswith("object/") else n for n in labels]
+            out.append((path, self._archetype(kind, idx, labels, pos[idx], xyzw[idx],
+                                              np.asarray(m.geom_size[idx], float), rgba8[idx])))
+        return out
 
-    def _archetype(self, kind: str, items):
+    def _archetype(self, kind: str, idx, names, pos, xyzw, size, rgba):
         mj, m = self.mujoco, self.m
-        _, names, pos, quat, size, rgba = (list(col) for col in zip(*items))
-        pos, size, rgba = np.array(pos), np.array(size), np.array(rgba)
-        wxyz = np.array(quat)
-        xyzw = wxyz[:, [1, 2, 3, 0]]
         fill = _fill(int(rgba[:, 3].min()))
         common = dict(colors=rgba, labels=names, fill_mode=fill)
         if kind == "spheres":
@@ -201,8 +221,8 @@ class _Geoms:
             return rr.Boxes3D(half_sizes=size, centers=pos, quaternions=xyzw, **common)
         if kind == "cylinders":
             return rr.Cylinders3D(lengths=2 * size[:, 1], radii=size[:, 0], centers=pos, quaternions=xyzw, **common)
-        rots = np.empty((len(items), 9))
-        for i, q in enumerate(wxyz):
+        rots = np.empty((len(idx), 9))
+        for i, q in enumerate(xyzw[:, [3, 0, 1, 2]]):
             mj.mju_quat2Mat(rots[i], q)
         rots = rots.reshape(-1, 3, 3)
         if kind == "capsules":
@@ -210,7 +230,7 @@ class _Geoms:
             start = pos - rots[:, :, 2] * size[:, 1:2]
             return rr.Capsules3D(lengths=2 * size[:, 1], radii=size[:, 0], translations=start, quaternions=xyzw,
                                  **common)
-        (g,), (rot,) = [it[0] for it in items], rots   # a mesh entity holds one geom
+        (g,), (rot,) = idx, rots   # a mesh entity holds one geom
         mid = int(m.geom_dataid[g])
         va, vn = int(m.mesh_vertadr[mid]), int(m.mesh_vertnum[mid])
         fa, fn = int(m.mesh_faceadr[mid]), int(m.mesh_facenum[mid])
@@ -275,6 +295,28 @@ def _object_archetype(obj, depth_m: float, rgba):
     raise ValueError(f"object {obj.name!r}: no drawing for shape {obj.shape!r}")
 
 
+_GROUP_KINDS = {"sphere": "spheres", "ellipsoid": "ellipsoids", "cylinder": "cylinders"}
+
+
+def _group_archetype(kind: str, objs, depth_m: float, sigma_w: float):
+    """A group's objects of one kind as one batch of instances, labelled with their names."""
+    centres = np.array([o.position_m for o in objs], float)
+    rgba = np.array([CONDUCTOR_RGBA if o.conductivity_s_per_m > sigma_w else INSULATOR_RGBA for o in objs],
+                    np.uint8)
+    common = dict(colors=rgba, labels=[o.name for o in objs], fill_mode=_fill(255))
+    if kind == "spheres":
+        r = np.array([o.radius_m for o in objs])
+        return rr.Ellipsoids3D(half_sizes=np.repeat(r[:, None], 3, axis=1), centers=centres, **common)
+    if kind == "ellipsoids":
+        from scipy.spatial.transform import Rotation
+        rot = np.array([o.rotation_matrix for o in objs])
+        return rr.Ellipsoids3D(half_sizes=np.array([o.semi_axes_m for o in objs]), centers=centres,
+                               quaternions=Rotation.from_matrix(rot).as_quat(), **common)
+    centres[:, 2] = -depth_m / 2        # vertical cylinders through the water column
+    return rr.Cylinders3D(lengths=np.full(len(objs), depth_m), radii=np.array([o.radius_m for o in objs]),
+                          centers=centres, **common)
+
+
 def _description_logs(scene: Scene) -> tuple:
     """The static world drawn from the scene description: ((path, archetype), ...)."""
     depth = scene.water_depth_m
@@ -282,10 +324,16 @@ def _description_logs(scene: Scene) -> tuple:
     logs = [(f"{TANK}/boxes",        # the same path as the twin's tank geoms
              rr.Boxes3D(half_sizes=[[tx / 2, ty / 2, depth / 2]], centers=[[0.0, 0.0, -depth / 2]],
                         colors=[WATER_RGBA], labels=["water"], fill_mode=_fill(WATER_RGBA[3])))]
+    grouped: dict[tuple[str, str], list] = {}
     for obj in scene.objects:
         conductor = obj.conductivity_s_per_m > scene.water_conductivity_s_per_m
+        if obj.group is not None and obj.shape in _GROUP_KINDS:
+            grouped.setdefault((obj.group, _GROUP_KINDS[obj.shape]), []).append(obj)
+            continue
         logs.append((object_entity(obj.name),
                      _object_archetype(obj, depth, CONDUCTOR_RGBA if conductor else INSULATOR_RGBA)))
+    for (group, kind), objs in grouped.items():
+        logs.append((group_entity(group, kind), _group_archetype(kind, objs, depth, scene.water_conductivity_s_per_m)))
     logs.append((f"{CARRIAGE}/boxes", rr.Boxes3D(half_sizes=[_BOARD_HALF_M], centers=[[0.0, 0.0, _BOARD_Z_M]],
                                                  colors=[BOARD_RGBA], labels=["breadboard"])))
     return tuple(logs)
