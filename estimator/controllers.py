@@ -78,6 +78,8 @@ def _predictions(pf, options_xy_m):
     p = pf.particles
     rel = p[None, :, :] - np.asarray(options_xy_m, float)[:, None, :]
     ave, var = pf.image.lookup(rel)
+    if getattr(pf, "clutter", None) is not None:      # the known clutter's reading at each option
+        ave = pf.clutter.predict_ave(ave, options_xy_m, pf.image.rail_v)
     q = p - p.mean(axis=0)
     mom = np.column_stack([np.ones(len(p)), q, (q ** 2).sum(axis=1)])
     return ave, var, mom

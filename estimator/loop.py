@@ -98,7 +98,8 @@ class LocaliseAborted(RuntimeError):
 
 
 def localise(backend, image, prior, controller, rng: np.random.Generator, *,
-             config: LoopConfig = LoopConfig(), truth_xy_m=None, recorder=None, scene=None) -> TrialResult:
+             config: LoopConfig = LoopConfig(), truth_xy_m=None, recorder=None, scene=None,
+             clutter=None) -> TrialResult:
     """Run the sense-move loop from wherever the backend's carriage is.
 
     Args:
@@ -110,6 +111,8 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
         truth_xy_m: (2,) truth for the error, if known; handed to the recorder too
             (``truth/target``) unless the backend is not ``simulated`` (a real rig).
         recorder: electrolocation.estimator.recorder.Recorder; default records nothing.
+        clutter: electrolocation.estimator.clutter.ClutterModel, objects other than the target
+            (known clutter's readings, or a robust likelihood); default none.
     """
     from electrolocation.estimator.backend import BackendError
     rec = recorder or NullRecorder()
@@ -117,7 +120,7 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
     clock0 = backend.clock_s
     plain = dict(smooth=False, temper_sigma=None, ess_min_frac=0.0) if config.paper_filter else {}
     pf = ParticleFilter(image, prior, rng, n_particles=config.n_particles, jitter_m=config.jitter_m,
-                        resampler=config.resampler, **plain)
+                        resampler=config.resampler, clutter=clutter, **plain)
     rec.set_time(0, 0.0)
     if scene is not None:
         rec.scene(scene, backend)

@@ -107,7 +107,8 @@ class ParticleFilter:
 
     def __init__(self, image: ElectricImage, prior: Box, rng: np.random.Generator, *,
                  n_particles: int = 2500, jitter_m: float = 1e-3, resampler: str = "multinomial",
-                 temper_sigma: float | None = 3.0, smooth: bool = True, ess_min_frac: float = 0.02):
+                 temper_sigma: float | None = 3.0, smooth: bool = True, ess_min_frac: float = 0.02,
+                 clutter=None):
         if n_particles < 2:
             raise ValueError(f"ParticleFilter: n_particles must be >= 2, got {n_particles}")
         if resampler not in RESAMPLERS:
@@ -115,6 +116,8 @@ class ParticleFilter:
         if not (jitter_m >= 0):
             raise ValueError(f"ParticleFilter: jitter_m must be >= 0, got {jitter_m!r}")
         self.image = image
+        # objects other than the target (electrolocation.estimator.clutter.ClutterModel); None: none
+        self.clutter = clutter
         self.prior = prior
         self.rng = rng
         self.jitter_m = float(jitter_m)
@@ -145,6 +148,8 @@ class ParticleFilter:
         """(M,) predicted ave [V] and var [V^2] with the carriage at (2,) position."""
         rel = self.particles - np.asarray(carriage_xy_m, float)[None, :]
         ave, var = self.image.lookup(rel)
+        if self.clutter is not None:
+            ave = self.clutter.predict_ave(ave, carriage_xy_m, self.image.rail_v)
         if self.smooth:
             var = var + self.image.gradient_sq(rel) * self.bandwidth_m() ** 2
         return ave, var
@@ -170,7 +175,7 @@ class ParticleFilter:
                 temper = (r_min / self.temper_sigma) ** 2
                 var = var * temper
                 self.n_tempered += 1
-        ll = log_likelihood(z, ave, var, rail_v=rail)
+        ll = (self.clutter.log_likelihood if self.clutter is not None else log_likelihood)(z, ave, var, rail_v=rail)
         ll = np.where(np.isnan(ll), -np.inf, ll)
         beta = self._beta(ll)
         if beta < 1.0:

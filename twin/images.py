@@ -23,30 +23,35 @@ class SceneModel:
     points: the ``off_grid_model`` of a model image. A callable object (not a closure) so that
     an image carrying it can be pickled to a worker process."""
 
-    def __init__(self, scene: Scene):
+    def __init__(self, scene: Scene, linear: bool = False):
         self.scene = scene
+        self.linear = bool(linear)          # gain only, no rails (a known-clutter target image)
         self._field = FieldModel(scene)
         self._electronics = Electronics(scene.amplifier, scene.electrodes.drive_hz)
 
     def __call__(self, rel_xy_m) -> tuple[np.ndarray, np.ndarray]:
         """(N, 2) sensor-frame points [m] -> ave (N,) [V], var (N,) [V^2]."""
         rel = np.atleast_2d(np.asarray(rel_xy_m, float))
-        ave = np.asarray(self._electronics.output_v(self._field.sensor_frame_signal_v(rel)), float)
+        signal = self._field.sensor_frame_signal_v(rel)
+        ave = signal * self.scene.amplifier.gain if self.linear else self._electronics.output_v(signal)
+        ave = np.asarray(ave, float)
         return ave, np.full(ave.shape, self._electronics.noise_v ** 2)
 
     def __reduce__(self):
-        return SceneModel, (self.scene,)
+        return SceneModel, (self.scene, self.linear)
 
 
 def model_image(scene: Scene, *, step_m: float | None = None, half_width_m: float | None = None,
                 n_readings: int = 0, rng: np.random.Generator | None = None,
-                off_grid: str = "model") -> ElectricImage:
+                off_grid: str = "model", linear: bool = False) -> ElectricImage:
     """An image computed from the field solver instead of recorded.
 
     Noise-free by default: ave is the settled electronics output (clipped at the rails) and
     var the amplifier's noise variance. With ``n_readings`` and ``rng`` each cell instead holds
     the mean and sample variance of that many simulated readings, like a recorded image
-    without the robot. Off the grid it uses the model too, unless told otherwise.
+    without the robot. Off the grid it uses the model too, unless told otherwise. ``linear``:
+    ave is the gain times the signal, without the rails (for known clutter, whose reading is
+    added before the rails clip the sum: electrolocation.estimator.clutter).
     """
     step = scene.image_grid.step_m if step_m is None else float(step_m)
     half = scene.image_grid.half_width_m if half_width_m is None else float(half_width_m)
@@ -63,13 +68,16 @@ def model_image(scene: Scene, *, step_m: float | None = None, half_width_m: floa
             raise ValueError(f"model_image: n_readings must be >= 2 for a variance, got {n_readings}")
         r = elec.readings(signal, int(n_readings), rng)
         ave, var = r.mean(axis=-1), r.var(axis=-1, ddof=1)
+    elif linear:
+        ave = signal * scene.amplifier.gain
+        var = np.full(ave.shape, elec.noise_v ** 2)
     else:
         ave = elec.output_v(signal)
         var = np.full(ave.shape, elec.noise_v ** 2)
     return ElectricImage(x_m=axis, y_m=axis.copy(), ave_v=ave.reshape(n, n), var_v=var.reshape(n, n),
                          scene_text=scene.text, n_readings=int(n_readings), off_grid=off_grid,
                          rail_v=scene.amplifier.rail_v,
-                         off_grid_model=SceneModel(scene) if off_grid == "model" else None)
+                         off_grid_model=SceneModel(scene, linear) if off_grid == "model" else None)
 
 
 def load_image(path: str | Path, *, off_grid: str | None = None,
@@ -78,3 +86,56 @@ def load_image(path: str | Path, *, off_grid: str | None = None,
     its off-grid policy is ``"model"``."""
     return ElectricImage.load(path, off_grid=off_grid, var_floor_frac=var_floor_frac,
                               model_for=lambda text: SceneModel(parse_scene(text, source=f"{path} (its scene)")))
+
+
+# ------------------------------------------------------------------------------ a target among clutter
+
+def target_alone(scene: Scene) -> Scene:
+    """The scene with its target only (the first object): what a target's image is made of
+    when the other objects are clutter (the paper records each target's image alone, V-C)."""
+    from dataclasses import replace
+    return replace(scene, objects=scene.objects[:1], text="", name=f"{scene.name} (target alone)")
+
+
+class ClutterBackground:
+    """The known clutter's reading: carriage positions (n, 2) [m] -> (n,) output [V] of every
+    object but the target, gain applied, rails not (they clip the sum with the target's part).
+
+    Positions seen before are not computed again (the path revisits its places: the "stay" option,
+    each step's candidates around the carriage).
+    """
+
+    def __init__(self, scene: Scene):
+        from dataclasses import replace
+        self.scene = scene
+        self._field = FieldModel(replace(scene, objects=scene.objects[1:])) if len(scene.objects) > 1 else None
+        self._gain = scene.amplifier.gain
+        self._cache: dict[tuple[float, float], float] = {}
+
+    def __call__(self, carriage_xy_m) -> np.ndarray:
+        xy = np.atleast_2d(np.asarray(carriage_xy_m, float))
+        if self._field is None:
+            return np.zeros(len(xy))
+        keys = [(round(float(x), 9), round(float(y), 9)) for x, y in xy]
+        todo = [i for i, k in enumerate(keys) if k not in self._cache]
+        if todo:
+            values = self._field.carriage_signal_v(xy[todo]) * self._gain
+            for i, v in zip(todo, values):
+                self._cache[keys[i]] = float(v)
+        return np.array([self._cache[k] for k in keys])
+
+    def __reduce__(self):
+        return ClutterBackground, (self.scene,)
+
+
+def clutter_setup(scene: Scene, mode: str, *, image=None):
+    """(image, ClutterModel) for localising ``scene``'s target among its other objects.
+
+    ``image``: an image of the target alone to use (ignore/unknown); default the model's. Known
+    clutter needs the model's image without rails, so it always makes its own.
+    """
+    from electrolocation.estimator.clutter import ClutterModel
+    alone = target_alone(scene)
+    if mode == "known":
+        return model_image(alone, linear=True), ClutterModel("known", background=ClutterBackground(scene))
+    return (image if image is not None else model_image(alone)), ClutterModel(mode)

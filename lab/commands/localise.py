@@ -34,6 +34,11 @@ def add_commands(sub) -> None:
                    help="(default: multinomial)")
     p.add_argument("--paper-filter", action="store_true",
                    help="the paper's plain update (no kernel smoothing, tempering or depletion guard)")
+    p.add_argument("--clutter", choices=("known", "unknown", "ignore"), default=None,
+                   help="the scene's objects other than the target are clutter: 'known' (their map is given; the "
+                        "filter predicts clutter plus target), 'unknown' (a Student-t likelihood robust to what the "
+                        "target's image does not explain), 'ignore' (the target's image alone); docs/clutter.md. "
+                        "Default: none (the model image is made of the whole scene around the true target)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--png", metavar="FILE", help="Fig. 6-style snapshot sequence")
     add_backend_argument(p, default="twin")
@@ -92,16 +97,37 @@ def check_start(start, scene, rig_path=None) -> None:
                                  f"y [{ws.y_min_m * 1e3:g}, {ws.y_max_m * 1e3:g}] mm; nothing was moved")
 
 
+def check_clutter(args, scene) -> None:
+    """--clutter against the scene and --image, before any work."""
+    from electrolocation.estimator.backend import UsageError
+    mode = getattr(args, "clutter", None)
+    if mode is None:
+        return
+    if scene.task != "target":
+        raise UsageError(f"--clutter {mode}: scene {scene.name!r} is a map (task 'map'): every object is part of "
+                         f"the map, none is clutter")
+    if mode == "known" and args.image != "model":
+        raise UsageError(f"--clutter known adds the stones' readings to the target's before the rails clip them, "
+                         f"so it needs the model's image of the target (--image model), not {args.image!r}")
+    if args.image == "record" and len(scene.objects) > 1:
+        raise UsageError(f"--clutter {mode} --image record: a survey of scene {scene.name!r} would record the clutter "
+                         f"too; use --image model, or an image of the target alone (--image FILE)")
+
+
 def check_locate(args, scene):
     """Everything ``locate``/``demo`` could refuse, before any work: the shared options, the start,
     the outputs, and an image file (read here, returned, so it is read once)."""
     check_common(args)
+    check_clutter(args, scene)
     if getattr(args, "start", None) is not None:
         check_start(args.start, scene, args.rig if args.backend == "rig" else None)
     if getattr(args, "png", None):
         from electrolocation.lab.outputs import check_output_file
         check_output_file("--png", args.png)
     if args.image not in ("model", "record"):
+        if getattr(args, "clutter", None):          # an image of the target alone
+            from electrolocation.twin.images import target_alone
+            return read_image_for(args.image, target_alone(scene))
         return read_image_for(args.image, scene)
     return None
 
@@ -116,7 +142,11 @@ def run_locate(args, scene, *, history=None, image=None):
     image_rng, backend_rng, rng = streams(args.seed)
     rig = getattr(args, "rig", None)
     start = args.start if getattr(args, "start", None) is not None else scene.start_box.sample(rng, 1)[0]
-    if image is None:
+    mode, clutter = getattr(args, "clutter", None), None
+    if mode is not None:
+        from electrolocation.twin.images import clutter_setup
+        image, clutter = clutter_setup(scene, mode, image=image)
+    elif image is None:
         image = load_image_for(args.image, scene, args.backend, image_rng, quiet=getattr(args, "json", False),
                                rig=rig)
     rec = TeeRecorder(history, recorder_from_args(args, scene))
@@ -130,7 +160,7 @@ def run_locate(args, scene, *, history=None, image=None):
         try:
             res = localise(backend, image, scene.prior_box,
                            make_controller(args.controller, method=getattr(args, "method", "fast")), rng,
-                           config=cfg, truth_xy_m=scene.truth_xy_m, recorder=rec, scene=scene)
+                           config=cfg, truth_xy_m=scene.truth_xy_m, recorder=rec, scene=scene, clutter=clutter)
         except LocaliseAborted as exc:  # keep what was done: the caller reports it and exits non-zero
             res = exc.partial
     finally:
@@ -138,7 +168,7 @@ def run_locate(args, scene, *, history=None, image=None):
             backend.close()
         rec.close()
     out = res.to_json()
-    out.update(controller=args.controller, scene=scene.name, seed=args.seed, backend=args.backend,
+    out.update(controller=args.controller, scene=scene.name, seed=args.seed, backend=args.backend, clutter=mode,
                start_mm=[float(v) * 1e3 for v in start], truth_mm=[float(v) * 1e3 for v in scene.truth_xy_m])
     return res, out, image
 
@@ -148,6 +178,10 @@ def cmd_locate(args) -> int:
     from electrolocation.models.scene import load_scene
     scene = load_scene(args.scene)
     image = check_locate(args, scene)
+    if args.clutter is None and scene.task == "target" and len(scene.objects) > 1 and not args.json:
+        print(f"electrolocate locate: note: scene {scene.name!r} has {len(scene.objects) - 1} object(s) besides the "
+              f"target, built into the model image where they lie around the true target; --clutter "
+              f"known|unknown|ignore treats them as clutter", file=sys.stderr)
     hist = HistoryRecorder() if args.png else None
     res, out, image = run_locate(args, scene, history=hist, image=image)
     code = 0
