@@ -139,3 +139,36 @@ def clutter_setup(scene: Scene, mode: str, *, image=None):
     if mode == "known":
         return model_image(alone, linear=True), ClutterModel("known", background=ClutterBackground(scene))
     return (image if image is not None else model_image(alone)), ClutterModel(mode)
+
+
+# ------------------------------------------------------------------------------ mapping
+
+MAP_REFERENCE_DIAMETER_M = 0.0127     # amplitude 1 = the paper's small sphere (12.7 mm) ...
+MAP_REFERENCE_SIGMA_S_PER_M = 1e8     # ... as a perfect conductor (chi = 1)
+
+
+def map_atoms(scene: Scene, *, depths_below_tips_m=(0.012, 0.022, 0.035, 0.055), half_width_m: float = 0.12,
+              step_m: float = 0.002):
+    """The mapping dictionary (electrolocation.estimator.mapping.Atoms) for ``scene``'s water and
+    electrodes: the image, gain applied and no rails, of a 12.7 mm perfect conductor with its
+    centre at each depth below the electrode tips (levels that fit the water), on a 2 mm grid of
+    +/-120 mm (beyond it a reference sphere reads below a tenth of the noise at the default gain)."""
+    from dataclasses import replace
+
+    from electrolocation.estimator.mapping import Atoms
+    from electrolocation.models.scene import ImageGrid, SceneObject
+    from electrolocation.twin.field import contrast_sphere
+    a = MAP_REFERENCE_DIAMETER_M / 2
+    depths, images = [], []
+    for d in depths_below_tips_m:
+        z = -(scene.electrodes.depth_m + d)
+        if d < a or z - a < -scene.water_depth_m:
+            continue
+        ref = SceneObject(name="reference", shape="sphere", position_m=(0.0, 0.0, z), radius_m=a,
+                          conductivity_s_per_m=MAP_REFERENCE_SIGMA_S_PER_M)
+        s = replace(scene, objects=(ref,), task="target", text="", name=f"{scene.name} (map reference)",
+                    image_grid=ImageGrid(half_width_m, step_m))
+        depths.append(-z)
+        images.append(model_image(s, off_grid="baseline", linear=True))
+    chi = float(contrast_sphere(MAP_REFERENCE_SIGMA_S_PER_M, scene.water_conductivity_s_per_m))
+    return Atoms(tuple(depths), tuple(images), reference="12.7 mm perfect conductor", strength_m3=chi * a ** 3)

@@ -79,7 +79,7 @@ def cmd_scenes(args) -> int:
     from electrolocation.models.scene import builtin_scenes, load_scene
     for name, path in builtin_scenes().items():
         s = load_scene(path)
-        print(f"{name:24s} {s.description}")
+        print(f"{name:32s} {len(s.objects):6d} object{'s' if len(s.objects) != 1 else ' '}  {s.description}")
     return 0
 
 

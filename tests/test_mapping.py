@@ -1,0 +1,144 @@
+"""Mapping every object: the metric on hand-computed cases, the dictionary fit on exact data, and
+``electrolocate map`` end to end on a two-object scene (fast settings)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from electrolocation.estimator import mapping as em
+from electrolocation.lab.cli import main
+
+
+# ----------------------------------------------------------------- the metric, by hand
+
+def test_ospa_hand_cases():
+    # identical sets: 0; both empty: 0; one empty: the cutoff
+    assert em.ospa([[0, 0], [10, 0]], [[10, 0], [0, 0]], cutoff=20) == 0.0
+    assert em.ospa(np.zeros((0, 2)), np.zeros((0, 2)), cutoff=20) == 0.0
+    assert em.ospa(np.zeros((0, 2)), [[1, 1]], cutoff=20) == 20.0
+    # one match 3-4-5 away and one object missed: (5 + 20) / 2 with p = 1
+    assert em.ospa([[3, 4]], [[0, 0], [100, 100]], cutoff=20) == pytest.approx(12.5)
+    # p = 2: sqrt((5^2 + 20^2) / 2)
+    assert em.ospa([[3, 4]], [[0, 0], [100, 100]], cutoff=20, p=2) == pytest.approx(np.sqrt((25 + 400) / 2))
+    # the distance is cut at the cutoff, and the assignment is the optimal one, not the greedy one:
+    # found at 0 and 9; truth at 5 and 14. Greedy pairs (9, 5) = 4 then (0, 14) = 14: 18;
+    # optimal (0, 5) + (9, 14) = 10, so OSPA = 10 / 2 = 5
+    assert em.ospa([[0, 0], [9, 0]], [[5, 0], [14, 0]], cutoff=20) == pytest.approx(5.0)
+    assert em.ospa([[0, 0]], [[50, 0]], cutoff=20) == pytest.approx(20.0)
+
+
+def test_precision_recall_hand_cases():
+    found, truth = [[0, 0], [30, 0], [100, 0]], [[2, 0], [31, 0]]
+    r = em.precision_recall(found, truth, threshold=15)
+    assert (r["matched"], r["precision"], r["recall"]) == (2, pytest.approx(2 / 3), 1.0)
+    assert r["mean_error"] == pytest.approx(1.5)
+    # one found object cannot match two truths; the matching maximises the pairs within the threshold:
+    # found 0 and 12, truth 10 and -2: (0, -2) and (12, 10), both within 15
+    r = em.precision_recall([[0, 0], [12, 0]], [[10, 0], [-2, 0]], threshold=15)
+    assert r["matched"] == 2 and r["mean_error"] == pytest.approx(2.0)
+    r = em.precision_recall([[0, 0]], [[20, 0]], threshold=15)
+    assert r["matched"] == 0 and r["precision"] == 0.0 and r["recall"] == 0.0
+
+
+def test_raster_covers_the_box_in_a_boustrophedon():
+    from electrolocation.models.scene import Box
+    p = em.raster_path(Box(-0.1, 0.1, -0.1, 0.1), 0.02)
+    assert len(p) == 121 and np.allclose(p[:11, 1], -0.1) and np.allclose(p[11:22, 0], p[:11, 0][::-1])
+    assert np.all(np.linalg.norm(np.diff(p, axis=0), axis=1) <= 0.02 + 1e-12)
+
+
+# ----------------------------------------------------------------- the fit
+
+def test_the_fit_finds_objects_in_exact_readings():
+    """Readings made by the dictionary itself (two objects, no noise): found where they are."""
+    from electrolocation.models.scene import Box, load_scene
+    from electrolocation.twin.images import map_atoms
+    scene = load_scene("large-delrin-fresh")
+    atoms = map_atoms(scene)
+    truth = [em.FoundObject(np.array([0.021, -0.013]), 0, 1.5), em.FoundObject(np.array([-0.032, 0.027]), 1, -2.0)]
+    c = em.raster_path(Box(-0.06, 0.06, -0.06, 0.06), 0.012)
+    z = em.predict(truth, atoms, c, scene.amplifier.rail_v)
+    grid = em.candidate_grid(Box(-0.06, 0.06, -0.06, 0.06), 0.003, 0.0)
+    found = em.fit_map(c, z, atoms, grid, sigma_v=0.4, rail_v=scene.amplifier.rail_v)
+    assert len(found) == 2
+    got = sorted(found, key=lambda o: o.amplitude)
+    assert np.allclose(got[0].xy_m, truth[1].xy_m, atol=2e-4) and got[0].level == 1
+    assert np.allclose(got[1].xy_m, truth[0].xy_m, atol=2e-4) and got[1].level == 0
+    assert got[0].amplitude == pytest.approx(-2.0, rel=1e-2) and got[1].amplitude == pytest.approx(1.5, rel=1e-2)
+
+
+# ----------------------------------------------------------------- the command
+
+TWO = """
+[scene]
+name = "two-spheres"
+task = "target"
+[water]
+conductivity_us_per_cm = 160
+depth_mm = 160
+[amplifier]
+gain = 50000
+input_noise_uv = 0.3
+output_noise_mv = 400
+[workspace]
+x_mm = [-50, 50]
+y_mm = [-50, 50]
+[image]
+half_width_mm = 50
+step_mm = 4
+[[objects]]
+name = "steel"
+shape = "sphere"
+material = "440C"
+diameter_mm = 19.05
+position_mm = [20, 15, -63]
+[[objects]]
+name = "delrin"
+shape = "sphere"
+material = "delrin"
+diameter_mm = 25.4
+position_mm = [-25, -20, -66]
+"""
+
+
+def test_map_end_to_end_on_two_objects(tmp_path, capsys):
+    scene = tmp_path / "two.toml"
+    scene.write_text(TWO)
+    png, rrd = tmp_path / "map.png", tmp_path / "map.rrd"
+    code = main(["map", str(scene), "--controller", "raster", "--spacing-mm", "12.5", "--json",
+                 "--png", str(png), "--rrd", str(rrd)])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    res = json.loads(out)
+    assert res["steps"] == 81 and res["score"]["recall"] == 1.0 and res["score"]["precision"] == 1.0
+    found = sorted(res["objects"], key=lambda o: o["x_mm"])
+    assert found[0]["x_mm"] == pytest.approx(-25, abs=2) and found[0]["y_mm"] == pytest.approx(-20, abs=2)
+    assert found[0]["contrast"] == "insulator" and found[1]["contrast"] == "conductor"
+    assert all(0 < o["sd_mm"] < 5 for o in found)
+    assert png.stat().st_size > 10_000
+    from tests.rrd_read import read_rrd
+    r = read_rrd(rrd)
+    assert "truth/objects" in r.static and {"found/0", "found/1"} <= set(r.static)
+
+
+def test_map_information_explorer_runs(tmp_path, capsys):
+    scene = tmp_path / "two.toml"
+    scene.write_text(TWO)
+    code = main(["map", str(scene), "--steps", "25", "--json"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    res = json.loads(out)
+    assert 20 <= res["steps"] <= 25 and res["controller"] == "information"
+    assert set(res["score"]) >= {"ospa_mm", "precision", "recall"}
+
+
+@pytest.mark.parametrize("argv,words", [
+    (["map", "large-delrin-fresh", "--spacing-mm", "0.5"], "--spacing-mm"),
+    (["map", "large-delrin-fresh", "--start", "500,0"], "--start"),
+    (["scene", "large-delrin-fresh", "--out", "x.toml"], "--expand"),
+])
+def test_bad_options_are_one_line_exit_2(capsys, argv, words):
+    code = main(argv)
+    _, err = capsys.readouterr()
+    assert code == 2 and words in err and len(err.strip().splitlines()) == 1
