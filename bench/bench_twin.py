@@ -5,9 +5,10 @@
 A cycle is what the estimator's loop does at each step: a 10 mm move (settled to
 0.1 mm and 1 mm/s) and 10 readings (each a 70 ms measurement window). Figures are
 medians over ``--runs`` runs, all measured in this one process: the six-cylinder
-scene and a generated 200-object scene (``electrolocation.twin.mjcf.crowded_scene``), plus the
-same cycle on the ModelBackend (no dynamics) as the reference. Targets (issue 3):
->= 200x real time (six cylinders), >= 50x (200 objects).
+scene, a generated 200-object scene (``electrolocation.twin.mjcf.crowded_scene``) and the
+10,000-pebble gravel bed (``gravel-10000-large-steel-fresh``), plus the same cycle on the
+ModelBackend (no dynamics) as the reference. Targets: >= 200x real time (six cylinders), >= 50x
+(200 objects), >= 10x (10,001 objects).
 """
 
 from __future__ import annotations
@@ -56,8 +57,9 @@ def main(argv=None) -> int:
     ap.add_argument("--cycles", type=int, default=20)
     args = ap.parse_args(argv)
     six = load_scene("global-six-cylinders")
-    scenes = {"six cylinders": six, "200 objects": crowded_scene(six, 200)}
-    targets = {"six cylinders": 200.0, "200 objects": 50.0}
+    scenes = {"six cylinders": six, "200 objects": crowded_scene(six, 200),
+              "10,001 objects": load_scene("gravel-10000-large-steel-fresh")}
+    targets = {"six cylinders": 200.0, "200 objects": 50.0, "10,001 objects": 10.0}
     rows = {}
     for label, scene in scenes.items():
         b = TwinBackend(scene, np.random.default_rng(0), limits=scene.survey_box)
