@@ -65,6 +65,8 @@ def main(argv=None) -> int:
     ap.add_argument("--readings", type=int, default=100_000)
     ap.add_argument("--counts", default="1,10,100,1000,10001")
     ap.add_argument("--png", default=None)
+    ap.add_argument("--target-readings", type=int, default=None,
+                    help="readings for the 10,000-object check (default --readings); fewer are scaled up linearly")
     args = ap.parse_args(argv)
     counts = [int(c) for c in args.counts.split(",")]
     rng = np.random.default_rng(0)
@@ -107,15 +109,18 @@ def main(argv=None) -> int:
     if counts[-1] >= 10_000:
         scene = gravel(counts[-1])
         fm = FieldModel(scene)
-        xy = rng.uniform(-0.15, 0.15, (args.readings, 2))
+        n_check = args.target_readings or args.readings
+        xy = rng.uniform(-0.15, 0.15, (n_check, 2))
         tracemalloc.start()
         t0 = time.perf_counter()
         fm.carriage_signal_v(xy)
         full = time.perf_counter() - t0
         peak = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
-        print(f"target check, {args.readings} readings x {len(scene.objects)} objects: {full:.1f} s (target <= 20 s), "
-              f"peak traced memory {peak / 2**20:.0f} MiB (target <= 2 GiB); one run, traced")
+        scaled = full * args.readings / n_check
+        print(f"target check, {n_check} readings x {len(scene.objects)} objects: {full:.1f} s, so {scaled:.0f} s for "
+              f"{args.readings} (target <= 20 s), peak traced memory {peak / 2**20:.0f} MiB (target <= 2 GiB; blocks "
+              f"do not grow with the readings, the output does by 8 bytes a reading); one run, traced")
     if args.png:
         import matplotlib
         matplotlib.use("Agg")
