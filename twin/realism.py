@@ -115,7 +115,9 @@ class RigState:
         if not self.active:
             return self._field
         sigma = self.conductivity_s_per_m
-        if self._field is None or abs(sigma / self._field_sigma - 1.0) > 1e-6:
+        # rebuilt when the water has changed by 1e-4 (0.005 degC): a stale field is off by less
+        # than that, far below the noise, and a 10,000-object scene is not rebuilt every reading
+        if self._field is None or abs(sigma / self._field_sigma - 1.0) > 1e-4:
             self._field = FieldModel(replace(self.scene, water_conductivity_s_per_m=sigma))
             self._field_sigma = sigma
         return self._field
