@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "electrolocation.lab.commands.localise",
     "electrolocation.lab.commands.tables",
     "electrolocation.lab.commands.twin",
+    "electrolocation.lab.commands.calibrate",
     "electrolocation.lab.commands.rig",
     "electrolocation.lab.commands.mapping",
 )

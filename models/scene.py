@@ -210,7 +210,8 @@ class Imperfections:
     """
 
     enabled: bool = True
-    # Sensor misalignment: the x offset (along the emitter axis) of sensor_a from sensor_b. Off the
+    # Sensor misalignment: the x offset (along the emitter axis) of sensor_a from sensor_b, either
+    # sign (the baseline's sign follows it). Off the
     # emitters' bisector the unperturbed field no longer cancels: 1 um gives 0.34 uV at the input in
     # fresh water (2 V drive, twin.field). Paper III-A: the tips were "positioned to give identical
     # readings", so to within what nulling against the ~0.4 V noise resolves at gain 5e4 (8 uV at
@@ -258,8 +259,9 @@ class Imperfections:
     def __post_init__(self):
         for name in (*self._OFF_WHEN_ZERO, "conductivity_temp_coeff_per_c"):
             v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"Imperfections.{name} must be >= 0, got {v!r}")
+            if not math.isfinite(v) or (v < 0 and name != "sensor_misalignment_m"):
+                raise ValueError(f"Imperfections.{name} must be {'finite' if name == 'sensor_misalignment_m' else '>= 0'}, "
+                                 f"got {v!r}")
 
     @property
     def active(self) -> bool:
@@ -596,7 +598,8 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
     imp_raw = raw.get("imperfections", {})
     imperfections = Imperfections(
         enabled=imp_raw.get("enabled", True),
-        **{field: _positive(source, f"imperfections.{key}", imp_raw[key], allow_zero=True) * scale
+        **{field: (float(imp_raw[key]) if key == "sensor_misalignment_um" else
+                   _positive(source, f"imperfections.{key}", imp_raw[key], allow_zero=True)) * scale
            for key, (field, scale) in IMPERFECTION_KEYS.items() if key in imp_raw})
 
     task = sc.get("task", "target")
