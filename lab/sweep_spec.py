@@ -20,7 +20,8 @@ Grid keys speak the scene file's units: ``amplifier.gain``,
 ``amplifier.input_noise_uv``, ``amplifier.output_noise_mv``,
 ``water.conductivity_us_per_cm``, ``target.diameter_mm`` (a sphere keeps its top
 where it was, so the gap under the electrodes stays the paper's 3 mm) and
-``target.conductivity_us_per_cm``.
+``target.conductivity_us_per_cm``, and every ``imperfections.<key>`` of the scene's
+``[imperfections]`` table (e.g. ``imperfections.baseline_drift_uv_per_sqrt_min``).
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ import tomllib
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from electrolocation.models.scene import Scene, SceneError, builtin_scenes, load_scene
+from electrolocation.models.scene import IMPERFECTION_KEYS, Scene, SceneError, builtin_scenes, load_scene
 
 CONTROLLERS = ("random-walk", "min-variance", "min-variance-exact", "expected-variance")
 
@@ -67,6 +68,12 @@ def _target_conductivity(scene, v):
     return replace(scene, objects=(t,) + scene.objects[1:])
 
 
+def _imperfection(field: str, scale: float, signed: bool = False):
+    def set_(scene, v):
+        return replace(scene, imperfections=replace(scene.imperfections, enabled=True, **{field: float(v) * scale}))
+    return set_, ((lambda v: math.isfinite(v)) if signed else (lambda v: v >= 0))
+
+
 PARAMETERS = {
     "amplifier.gain": (_gain, lambda v: v > 0),
     "amplifier.input_noise_uv": (_input_noise, lambda v: v >= 0),
@@ -74,6 +81,9 @@ PARAMETERS = {
     "water.conductivity_us_per_cm": (_water, lambda v: v > 0),
     "target.diameter_mm": (_target_diameter, lambda v: v > 0),
     "target.conductivity_us_per_cm": (_target_conductivity, lambda v: v >= 0),
+    # every [imperfections] key, in the scene file's units (models.scene.IMPERFECTION_KEYS)
+    **{f"imperfections.{key}": _imperfection(field, scale, signed=key == "sensor_misalignment_um")
+       for key, (field, scale) in IMPERFECTION_KEYS.items()},
 }
 
 

@@ -2,6 +2,8 @@
 numbers to rounding, for every shape, with and without the boundary images, with objects moved,
 and on one thread or two."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -57,7 +59,7 @@ def test_the_paper_scenes_take_the_direct_path_unchanged():
 
 
 def test_a_mesh_target_is_summed_by_its_tensor():
-    fm = FieldModel(load_scene("capsule-steel-fresh"))
+    fm = FieldModel(replace(load_scene("capsule-steel-fresh"), boundary_images=False))   # _solid_block: free space
     pts, ep, en = _poses(fm, 50, np.random.default_rng(0))
     direct = fm.perturbation(pts, ep, en)
     solid = field._solid_block(fm, pts, ep, en, fm.centres_m, field._Block(fm, np.arange(1), True))

@@ -79,10 +79,15 @@ the large sphere's centre 72 mm down) the images change the applied field at
 the target by 2-5 %, but the differential reading by more, since the direct
 terms at the two sensors largely cancel: a median of 19 % where the reading
 exceeds a tenth of its peak, 4 % of the peak in rms over the image
-(large-steel-fresh). They are off by default because the paper's model (Eq. 1,
-Fig. 3(A)) is the free-space one and its images match it; turn them on per
-scene with ``[tank] boundary_images = true``. The images are not iterated
-(a second reflection is smaller by another factor of ~(D / 2D)^2), and default; the walls, 375 mm away, are neglected always (below 0.1 %).
+(large-steel-fresh), and they end the large Delrin sphere's reliable range (|mean|
+> 3 sigma) at about 50 mm instead of 60 mm on the diagonals, which is what the paper
+found on its rig ("within roughly 45 mm", VI-B; docs/fidelity.md). The Table I
+and Table II scenes have them on, as the real tank does; the many-object clutter
+scenes keep them off (the mirrors triple the terms of their field sums);
+``[tank] boundary_images = false`` gives the paper's free-space model (Eq. 1,
+Fig. 3(A)), and is the default of a scene file that does not say. The images are
+not iterated (a second reflection is smaller by another factor of ~(D / 2D)^2);
+the walls, 375 mm away, are neglected always (below 0.1 %).
 
 The differential signal is dphi(sensor_a) - dphi(sensor_b): with no object
 both sensors sit on the emitters' bisector and read the same potential.
