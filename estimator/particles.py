@@ -41,7 +41,19 @@ the reading ``ave(p - c)`` with variance ``var(p - c)`` (the electric image).
   crosses it where there are none: the cloud collapses onto a wrong spot.
   ``smooth=False`` gives the paper's plain update.
 * Resampling: multinomial (the paper's roulette wheel) or systematic, then
-  1 mm Gaussian jitter (paper IV), clipped to the prior box.
+  1 mm Gaussian jitter (paper IV), clipped to the prior box (``jitter="fixed"``, default).
+* ``jitter="adaptive"``: a regularised resampling kernel that shrinks with the cloud instead
+  (Liu and West's kernel for a static parameter, J. Liu and M. West, "Combined parameter and
+  state estimation in simulation-based filtering", 2001). The target does not move, so the
+  kernel should add diversity without adding variance: with P the weighted covariance before
+  resampling and mu its mean, each resampled particle becomes
+  ``mu + A (p - mu) + Q^(1/2) eps``, Q = h^2 P (eigenvalues capped at ``jitter_m^2``, so a
+  broad cloud is jittered no more than the paper's 1 mm), A P A^T + Q = P, and h = M^(-1/6)
+  (Silverman's optimal bandwidth for a Gaussian kernel in 2-D; 0.27 at M = 2,500). The mean and
+  covariance are kept; the fixed jitter's floor of sqrt(2) mm under sqrt(trace P) is gone. The
+  kernel smoothing then uses this kernel's size instead of 1 mm.
+* Any update can weigh its readings with another image than the filter's own (``image=``):
+  gain switching hands in the image of the gain a reading was taken at.
 """
 
 from __future__ import annotations
@@ -56,6 +68,7 @@ from electrolocation.models.scene import Box
 
 RAIL_TOL_V = 1e-6
 RESAMPLERS = ("multinomial", "systematic")
+JITTERS = ("fixed", "adaptive")
 _LOG_2PI = float(np.log(2 * np.pi))
 
 
@@ -107,13 +120,17 @@ class ParticleFilter:
 
     def __init__(self, image: ElectricImage, prior: Box, rng: np.random.Generator, *,
                  n_particles: int = 2500, jitter_m: float = 1e-3, resampler: str = "multinomial",
-                 temper_sigma: float | None = 3.0, smooth: bool = True, ess_min_frac: float = 0.02):
+                 temper_sigma: float | None = 3.0, smooth: bool = True, ess_min_frac: float = 0.02,
+                 jitter: str = "fixed"):
         if n_particles < 2:
             raise ValueError(f"ParticleFilter: n_particles must be >= 2, got {n_particles}")
         if resampler not in RESAMPLERS:
             raise ValueError(f"ParticleFilter: resampler must be one of {RESAMPLERS}, got {resampler!r}")
         if not (jitter_m >= 0):
             raise ValueError(f"ParticleFilter: jitter_m must be >= 0, got {jitter_m!r}")
+        if jitter not in JITTERS:
+            raise ValueError(f"ParticleFilter: jitter must be one of {JITTERS}, got {jitter!r}")
+        self.jitter = jitter
         self.image = image
         self.prior = prior
         self.rng = rng
@@ -138,29 +155,45 @@ class ParticleFilter:
 
     def bandwidth_m(self) -> float:
         """Kernel half-width h [m] a particle stands for (module docstring)."""
-        spacing_sq = 6.0 * max(np.trace(self.cov()), 0.0) / self.n
-        return float(np.sqrt(0.25 * spacing_sq + self.jitter_m ** 2))
+        cov = self.cov()
+        spacing_sq = 6.0 * max(np.trace(cov), 0.0) / self.n
+        if self.jitter == "adaptive":
+            kernel_sq = float(np.mean(self._kernel(cov)[0]))
+        else:
+            kernel_sq = self.jitter_m ** 2
+        return float(np.sqrt(0.25 * spacing_sq + kernel_sq))
 
-    def predict(self, carriage_xy_m) -> tuple[np.ndarray, np.ndarray]:
-        """(M,) predicted ave [V] and var [V^2] with the carriage at (2,) position."""
+    def _kernel(self, cov):
+        """The adaptive kernel for covariance ``cov``: (eigenvalues of Q, eigenvalues of P, eigenvectors)."""
+        lam, vec = np.linalg.eigh(0.5 * (cov + cov.T))
+        lam = np.maximum(lam, 0.0)
+        h_sq = float(self.n) ** (-1.0 / 3.0)          # h = M^(-1/6), Silverman in 2-D
+        q = np.minimum(h_sq * lam, self.jitter_m ** 2)
+        return q, lam, vec
+
+    def predict(self, carriage_xy_m, image: ElectricImage | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(M,) predicted ave [V] and var [V^2] with the carriage at (2,) position (with ``image``,
+        or the filter's own)."""
+        image = self.image if image is None else image
         rel = self.particles - np.asarray(carriage_xy_m, float)[None, :]
-        ave, var = self.image.lookup(rel)
+        ave, var = image.lookup(rel)
         if self.smooth:
-            var = var + self.image.gradient_sq(rel) * self.bandwidth_m() ** 2
+            var = var + image.gradient_sq(rel) * self.bandwidth_m() ** 2
         return ave, var
 
-    def update(self, readings_v, carriage_xy_m) -> UpdateInfo:
-        """Weight the particles by readings taken with the carriage at ``carriage_xy_m``."""
+    def update(self, readings_v, carriage_xy_m, image: ElectricImage | None = None) -> UpdateInfo:
+        """Weight the particles by readings taken with the carriage at ``carriage_xy_m``, predicted
+        by ``image`` (default the filter's own; gain switching passes the image of the reading's gain)."""
         z = np.atleast_1d(np.asarray(readings_v, float)).ravel()
         ok = np.isfinite(z)
         n_nan = int((~ok).sum())
         self.n_nan += n_nan
         z = z[ok]
-        rail = self.image.rail_v
+        rail = (self.image if image is None else image).rail_v
         n_cens = int((np.abs(z) >= rail - RAIL_TOL_V).sum())
         if z.size == 0:
             return UpdateInfo(0, n_nan, 0, False, self.ess(), float("nan"))
-        ave, var = self.predict(carriage_xy_m)
+        ave, var = self.predict(carriage_xy_m) if image is None else self.predict(carriage_xy_m, image)
         temper = 1.0
         free = z[np.abs(z) < rail - RAIL_TOL_V]
         if self.temper_sigma is not None and free.size:
@@ -228,7 +261,10 @@ class ParticleFilter:
         return float(np.sqrt(max(np.trace(self.cov()), 0.0)))
 
     def resample(self) -> None:
-        """Importance resampling, then jitter; leaves equal weights."""
+        """Importance resampling, then jitter (fixed or adaptive); leaves equal weights."""
+        if self.jitter == "adaptive":
+            self._resample_adaptive()
+            return
         w = self.weights
         c = np.cumsum(w)
         c[-1] = 1.0
@@ -244,3 +280,26 @@ class ParticleFilter:
             p = p + self.rng.normal(0.0, self.jitter_m, p.shape)
         self.particles = self.prior.clip(p)
         self.log_w = np.full(m, -np.log(m))
+
+    def _indices(self) -> np.ndarray:
+        w = self.weights
+        c = np.cumsum(w)
+        c[-1] = 1.0
+        m = self.n
+        if self.resampler == "multinomial":
+            u = self.rng.random(m)
+        else:
+            u = (self.rng.random() + np.arange(m)) / m
+        return np.minimum(np.searchsorted(c, u, side="right"), m - 1)
+
+    def _resample_adaptive(self) -> None:
+        """Resampling with the Liu-West kernel (module docstring): mean and covariance kept."""
+        mu, cov = self.mean(), self.cov()
+        q, lam, vec = self._kernel(cov)
+        shrink = np.sqrt(np.where(lam > 0, 1.0 - q / np.where(lam > 0, lam, 1.0), 1.0))
+        a = (vec * shrink) @ vec.T
+        root_q = (vec * np.sqrt(q)) @ vec.T
+        p = self.particles[self._indices()]
+        p = mu + (p - mu) @ a.T + self.rng.normal(0.0, 1.0, p.shape) @ root_q.T
+        self.particles = self.prior.clip(p)
+        self.log_w = np.full(self.n, -np.log(self.n))
