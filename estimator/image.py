@@ -171,6 +171,35 @@ class ElectricImage:
         gx, gy = (g.lookup(p)[0] for g in self._grad_images)
         return np.where(self.inside(p), gx ** 2 + gy ** 2, 0.0)
 
+    def gradient(self, rel_xy_m) -> np.ndarray:
+        """(..., 2) d ave / d(x, y) [V/m] at (..., 2) sensor-frame points.
+
+        On the grid: the central-difference gradient images (one-sided at the edges, as
+        ``np.gradient``), interpolated bilinearly, the same slopes :meth:`gradient_sq` gives the
+        filter's kernel smoothing. Off the grid: the slope of what :meth:`lookup` returns
+        there: 0 for the ``"baseline"`` policy (a constant), and for ``"model"`` a central
+        difference of the off-grid model (half a grid step). Used by the Cramer-Rao bound
+        (``electrolocation.estimator.crb``).
+        """
+        p = np.asarray(rel_xy_m, float)
+        shape = p.shape[:-1]
+        p = p.reshape(-1, 2)
+        gx, gy = (g.lookup(p)[0] for g in self._grad_images)
+        out = np.column_stack([gx, gy])
+        outside = ~self.inside(p)
+        if outside.any():
+            out[outside] = 0.0
+            if self.off_grid == "model":
+                q = p[outside]
+                hx = 0.5 * float(np.min(np.diff(self.x_m)))
+                hy = 0.5 * float(np.min(np.diff(self.y_m)))
+                for axis, h in ((0, hx), (1, hy)):
+                    d = np.zeros(2)
+                    d[axis] = h
+                    hi, lo = self.off_grid_model(q + d)[0], self.off_grid_model(q - d)[0]
+                    out[outside, axis] = (np.asarray(hi, float) - np.asarray(lo, float)) / (2 * h)
+        return out.reshape(shape + (2,))
+
     def with_policy(self, *, off_grid: str | None = None, var_floor_frac: float | None = None) -> "ElectricImage":
         """A copy with another off-grid policy or variance floor."""
         kw = {}
@@ -222,6 +251,49 @@ class ElectricImage:
                                  f"(load it with electrolocation.twin.images.load_image)")
             kw["off_grid_model"] = model_for(kw["scene_text"])
         return cls(**kw)
+
+
+@dataclass(frozen=True)
+class GainImages:
+    """One scene's electric images at several amplifier gains (paper VII: a high gain for detection,
+    a low one for precision). ``gains[i]`` is the total amplifier gain ``images[i]`` was recorded
+    (or modelled) at; the first is the gain a run starts at, the scene's own. The filter weighs
+    each reading with the image of the gain it was taken at (:func:`electrolocation.estimator.loop.localise`).
+    """
+
+    gains: tuple[float, ...]
+    images: tuple[ElectricImage, ...]
+
+    def __post_init__(self):
+        gains = tuple(float(g) for g in self.gains)
+        object.__setattr__(self, "gains", gains)
+        object.__setattr__(self, "images", tuple(self.images))
+        if not gains or len(gains) != len(self.images):
+            raise ImageError(f"GainImages: need one image per gain, got {len(gains)} gain(s) and "
+                             f"{len(self.images)} image(s)")
+        if not all(np.isfinite(g) and g > 0 for g in gains):
+            raise ImageError(f"GainImages.gains must be > 0, got {gains}")
+        if len(set(gains)) != len(gains):
+            raise ImageError(f"GainImages.gains repeats a gain: {gains}")
+        for im in self.images:
+            if not isinstance(im, ElectricImage):
+                raise ImageError(f"GainImages.images: expected ElectricImage, got {type(im).__name__}")
+        rails = {float(im.rail_v) for im in self.images}
+        if len(rails) != 1:
+            raise ImageError(f"GainImages: the images have different rails {sorted(rails)}")
+
+    @classmethod
+    def single(cls, image: ElectricImage, gain: float = 1.0) -> "GainImages":
+        return cls((float(gain),), (image,))
+
+    def __len__(self) -> int:
+        return len(self.gains)
+
+    def image_for(self, gain: float) -> ElectricImage:
+        for g, im in zip(self.gains, self.images):
+            if abs(g - float(gain)) <= 1e-9 * max(abs(g), 1.0):
+                return im
+        raise ImageError(f"no electric image for gain {gain!r} (have {', '.join(f'{g:g}' for g in self.gains)})")
 
 
 def _rail_from_scene(text: str) -> float:

@@ -5,6 +5,21 @@ sqrt(trace P) <= 10 mm (the estimate is the particle mean); otherwise
 resample, draw 16 options, let the controller choose one and move there. The
 update always uses the position the backend reports it reached.
 
+Beyond the paper (all off by default, where the loop is the paper's):
+
+* ``stop_rule="unimodal"`` stops only when the spread is under the threshold and the cloud is
+  one mode (:mod:`electrolocation.estimator.stopping`); ``stop_spread_m`` sets the threshold.
+* ``jitter="adaptive"``: the filter's regularised resampling kernel instead of the 1 mm jitter
+  (:mod:`electrolocation.estimator.particles`).
+* Gain switching: given a :class:`electrolocation.estimator.image.GainImages` instead of one
+  image, each option is a move and a gain: the 16 positions once for every gain (option
+  ``k`` is position ``k % 16`` at gain ``k // 16``). When the chosen gain differs from the
+  present one the loop calls ``backend.set_gain`` (the settling it costs is the backend's
+  time) before moving, and every reading is weighed with the image of the gain it was taken at.
+  The loop starts by setting the first gain (the scene's).
+* Every result carries the Cramer-Rao bound of its readings (:mod:`electrolocation.estimator.crb`):
+  ``crb_mm`` at the truth (when known) and ``crb_belief_mm`` over the final belief.
+
 ``steps`` counts measurement updates: a trial that stops on its first reading
 has taken 1 step. A trial fails if it has not stopped within ``max_steps``
 (35) updates, or if its final error exceeds 15 mm. Estimate and P are those
@@ -20,9 +35,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from electrolocation.estimator import crb
 from electrolocation.estimator.controllers import make_options
-from electrolocation.estimator.particles import ParticleFilter
+from electrolocation.estimator.image import GainImages
+from electrolocation.estimator.particles import JITTERS, ParticleFilter
 from electrolocation.estimator.recorder import NullRecorder
+from electrolocation.estimator.stopping import STOP_RULES, should_stop
 
 STOP_SPREAD_M = 0.010
 FAIL_ERROR_M = 0.015
@@ -39,8 +57,14 @@ class LoopConfig:
     jitter_m: float = 1e-3
     resampler: str = "multinomial"
     paper_filter: bool = False         # the paper's plain update: no smoothing, tempering or depletion guard
+    stop_rule: str = "trace"           # "trace" (the paper's) or "unimodal" (and the cloud is one mode)
+    jitter: str = "fixed"              # "fixed" (jitter_m, the paper's 1 mm) or "adaptive" (regularised kernel)
 
     def __post_init__(self):
+        if self.stop_rule not in STOP_RULES:
+            raise ValueError(f"LoopConfig.stop_rule must be one of {STOP_RULES}, got {self.stop_rule!r}")
+        if self.jitter not in JITTERS:
+            raise ValueError(f"LoopConfig.jitter must be one of {JITTERS}, got {self.jitter!r}")
         for name in ("n_particles", "max_steps", "n_readings"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"LoopConfig.{name} must be >= 1, got {getattr(self, name)!r}")
@@ -102,8 +126,9 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
     """Run the sense-move loop from wherever the backend's carriage is.
 
     Args:
-        backend: any electrolocation.estimator.backend.Backend.
-        image: the ElectricImage predicting readings.
+        backend: any electrolocation.estimator.backend.Backend (with ``set_gain`` for gain switching).
+        image: the ElectricImage predicting readings, or a GainImages (gain switching; the
+            first gain is where the run starts).
         prior: electrolocation.models.scene.Box, where the particles start (``scene.prior_box``).
         controller: RandomWalk or MinVariance (electrolocation.estimator.controllers).
         rng: the one generator for particles, options and the random walk.
@@ -116,8 +141,12 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
     m0, t0 = backend.move_time_s, backend.measure_time_s
     clock0 = backend.clock_s
     plain = dict(smooth=False, temper_sigma=None, ess_min_frac=0.0) if config.paper_filter else {}
+    images = image if isinstance(image, GainImages) else GainImages.single(image)
+    switching = len(images) > 1
+    gain_i = 0
+    image = images.images[0]
     pf = ParticleFilter(image, prior, rng, n_particles=config.n_particles, jitter_m=config.jitter_m,
-                        resampler=config.resampler, **plain)
+                        resampler=config.resampler, jitter=config.jitter, **plain)
     rec.set_time(0, 0.0)
     if scene is not None:
         rec.scene(scene, backend)
@@ -130,28 +159,47 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
     path, readings = [here.copy()], []
     stopped, n_cens = False, 0
     estimate, spread = pf.mean(), pf.spread_m()
+    belief = (pf.particles, pf.weights)
     steps = 0
     aborted = None
+    taken: list[crb.Step] = []
+    gains_used: list[float] = []
     try:
+        if switching:
+            backend.set_gain(images.gains[0])
         for step in range(1, config.max_steps + 1):
             steps = step
             meas = backend.measure(config.n_readings)
             rec.set_time(step, backend.clock_s - clock0)
             rec.reading(meas)
             readings.append(np.asarray(meas.readings_v, float))
-            info = pf.update(meas.readings_v, here)
+            info = pf.update(meas.readings_v, here, image=image if switching else None)
+            taken.append(crb.Step(image, here.copy(), info.n_used))
+            gains_used.append(images.gains[gain_i])
             n_cens += info.n_censored
             estimate, cov = pf.mean(), pf.cov()
             spread = float(np.sqrt(max(np.trace(cov), 0.0)))
+            belief = (pf.particles, pf.weights)
+            stop = (spread <= config.stop_spread_m if config.stop_rule == "trace" else
+                    should_stop(config.stop_rule, spread, config.stop_spread_m, *belief))
             pf.resample()
             rec.belief(pf.particles, estimate, cov, spread)
-            if spread <= config.stop_spread_m:
+            if stop:
                 stopped = True
                 break
             if step == config.max_steps:
                 break
             options = make_options(here, backend.limits, rng)
-            decision = controller.choose(pf, options, rng)
+            if switching:
+                n_pos = len(options)
+                options = np.tile(options, (len(images), 1))
+                decision = controller.choose(pf, options, rng, [im for im in images.images for _ in range(n_pos)])
+                new_gain = decision.index // n_pos
+                if new_gain != gain_i:
+                    backend.set_gain(images.gains[new_gain])
+                    gain_i, image = new_gain, images.images[new_gain]
+            else:
+                decision = controller.choose(pf, options, rng)
             rec.options(options, decision.index, decision.votes)
             here = np.asarray(backend.move_to(options[decision.index]), float)
             rec.set_time(step, backend.clock_s - clock0)
@@ -167,15 +215,27 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
         error, success = float("nan"), stopped
     if aborted is not None:
         steps, success = len(readings), False
+    meta = {} if aborted is None else {"aborted": str(aborted)}
+    meta.update(bound_fields(taken, prior, truth_xy_m, *belief))
+    if switching:
+        meta["gains"] = [float(g) for g in gains_used]
     result = TrialResult(steps=steps, stopped=stopped, success=bool(success), estimate_m=estimate,
                          error_m=error, spread_m=spread, path_m=np.array(path), readings_v=readings,
                          move_time_s=_safe_clock(backend, "move_time_s") - m0,
                          measure_time_s=_safe_clock(backend, "measure_time_s") - t0,
                          n_nan=pf.n_nan, n_fallback=pf.n_fallback, n_censored=n_cens,
-                         meta={} if aborted is None else {"aborted": str(aborted)})
+                         meta=meta)
     if aborted is not None:
         raise LocaliseAborted(f"the run stopped after {len(readings)} reading(s): {aborted}", result) from aborted
     return result
+
+
+def bound_fields(steps, prior, truth_xy_m, particles, weights) -> dict:
+    """``crb_mm`` (at the truth; None if unknown) and ``crb_belief_mm`` of the readings taken."""
+    def mm(v):
+        return round(float(v) * 1e3, 6) if np.isfinite(v) else None
+    at_truth = None if truth_xy_m is None else mm(crb.bound_at(steps, prior, truth_xy_m))
+    return {"crb_mm": at_truth, "crb_belief_mm": mm(crb.bound_over_belief(steps, prior, particles, weights))}
 
 
 def _safe_clock(backend, name: str) -> float:

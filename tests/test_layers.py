@@ -26,6 +26,7 @@ ALLOWED = {layer: set(ORDER[:i]) for i, layer in enumerate(ORDER)}
 PURE = ["electrolocation.models.scene", "electrolocation.estimator.backend", "electrolocation.estimator.image",
         "electrolocation.estimator.survey", "electrolocation.estimator.particles",
         "electrolocation.estimator.controllers", "electrolocation.estimator.loop",
+        "electrolocation.estimator.crb", "electrolocation.estimator.stopping",
         "electrolocation.estimator.recorder", "electrolocation.twin.field",
         "electrolocation.twin.electronics", "electrolocation.twin.model_backend",
         "electrolocation.twin.images"]

@@ -1,0 +1,156 @@
+"""The Cramer-Rao bound on the position error: the yardstick for the estimator's accuracy.
+
+Measurement model, the filter's own (:mod:`electrolocation.estimator.particles`): with the
+carriage at ``c`` and the truth at ``theta`` one reading is ``z ~ N(ave(theta - c), var(theta - c))``,
+censored at +/- rail (a reading at the rail only says the value is beyond it).
+
+Fisher information of one reading about theta (2 x 2)::
+
+    I(theta) = kappa(ave, sd) * g g^T / var,        g = grad ave (theta - c)
+
+with g the image's slope in the sensor frame (:meth:`ElectricImage.gradient`; the sensor-frame
+point moves one for one with theta) and ``kappa`` in [0, 1] the share of a Gaussian's
+information about its mean that survives censoring at both rails (a Tobit model)::
+
+    kappa = Phi(b) - Phi(a) - (b phi(b) - a phi(a)) + phi(a)^2 / Phi(a) + phi(b)^2 / Phi(-b),
+    a = (-rail - ave) / sd,  b = (rail - ave) / sd.
+
+The first two terms are the readings inside the rails, the last two the readings at each rail.
+Far inside the rails kappa = 1; a saturated lobe carries almost nothing, which is why a lower
+gain can be worth more there. The slope of the variance is left out: a recorded var is a
+10-reading estimate whose slope is noise, and the model's var does not depend on position.
+
+Prior: the particles start uniform in a box. A uniform density has no finite Fisher information
+(its edges break Van Trees' regularity condition), so the Gaussian of the same covariance stands
+in for it: ``J_prior = diag(12 / W_x^2, 12 / W_y^2)``. It is exact for the linear-Gaussian case and
+is negligible once a few informative readings are in.
+
+The Bayesian (Van Trees) bound: ``E[(est - theta)(est - theta)^T] >= J^-1`` with
+``J = J_prior + E_theta[sum_i n_i I_i(theta)]`` over the readings taken (n_i readings at step i, at
+the carriage position and amplifier gain of that step). This module reports ``sqrt(trace J^-1)``,
+the bound on the rms position error [m], in two forms:
+
+* :func:`bound_at` ``(steps, prior, truth)``: the information evaluated at the true position,
+  the per-trial yardstick (what an efficient estimator's rms error would be on this path);
+* :func:`bound_over_belief` ``(steps, prior, particles, weights)``: its expectation over the
+  belief, what the filter itself can know about its own accuracy.
+
+For a 2-D Gaussian error of covariance C the median of |error| is 0.83 sqrt(trace C) when C is
+isotropic, so an efficient estimator has a median error / CRB ratio of about 0.83.
+
+The paths are chosen by the controller from earlier readings; the bound still holds with the
+information averaged over the readings (Van Trees for adaptive designs), and a single trial's
+value is one sample of it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import log_ndtr, ndtr
+
+from electrolocation.estimator.image import ElectricImage
+from electrolocation.models.scene import Box
+
+_LOG_2PI = float(np.log(2 * np.pi))
+
+
+@dataclass(frozen=True)
+class Step:
+    """Readings taken at one place: the image of the gain they were taken at, where the
+    carriage was [m], and how many readings entered the update."""
+
+    image: ElectricImage
+    carriage_xy_m: np.ndarray
+    n_readings: int = 1
+
+
+def censoring_factor(ave_v, sd_v, rail_v: float) -> np.ndarray:
+    """kappa (module docstring): the fraction of a Gaussian's information about its mean left
+    after censoring at +/- rail_v. Broadcasts over ave_v and sd_v."""
+    ave = np.asarray(ave_v, float)
+    sd = np.asarray(sd_v, float)
+    a = (-rail_v - ave) / sd
+    b = (rail_v - ave) / sd
+    log_phi_a = -0.5 * a ** 2 - 0.5 * _LOG_2PI
+    log_phi_b = -0.5 * b ** 2 - 0.5 * _LOG_2PI
+    inner = ndtr(b) - ndtr(a) - (b * np.exp(log_phi_b) - a * np.exp(log_phi_a))
+    at_lo = np.exp(2 * log_phi_a - log_ndtr(a))
+    at_hi = np.exp(2 * log_phi_b - log_ndtr(-b))
+    return np.clip(inner + at_lo + at_hi, 0.0, 1.0)
+
+
+def fisher_reading(image: ElectricImage, rel_xy_m) -> np.ndarray:
+    """(..., 2, 2) Fisher information [1/m^2] of one reading about the truth, with the truth at
+    ``rel_xy_m`` (..., 2) in the sensor frame (truth minus carriage)."""
+    rel = np.asarray(rel_xy_m, float)
+    ave, var = image.lookup(rel)
+    g = image.gradient(rel)
+    k = censoring_factor(ave, np.sqrt(var), float(image.rail_v)) / var
+    return k[..., None, None] * g[..., :, None] * g[..., None, :]
+
+
+def prior_information(prior: Box) -> np.ndarray:
+    """(2, 2) information [1/m^2] of the Gaussian with the covariance of the uniform prior box."""
+    wx, wy = prior.x_max_m - prior.x_min_m, prior.y_max_m - prior.y_min_m
+    return np.diag([12.0 / wx ** 2, 12.0 / wy ** 2])
+
+
+def information(steps: Sequence[Step], points_xy_m, weights=None) -> np.ndarray:
+    """(2, 2) sum over steps of n_i times the Fisher information, averaged over ``points_xy_m``
+    ((N, 2) or (2,) candidate truths [m]) with ``weights`` (default equal)."""
+    pts = np.atleast_2d(np.asarray(points_xy_m, float))
+    w = np.full(len(pts), 1.0 / len(pts)) if weights is None else np.asarray(weights, float) / np.sum(weights)
+    total = np.zeros((2, 2))
+    for st in steps:
+        if st.n_readings <= 0:
+            continue
+        rel = pts - np.asarray(st.carriage_xy_m, float)[None, :]
+        total += st.n_readings * np.einsum("n,nij->ij", w, fisher_reading(st.image, rel))
+    return total
+
+
+def bound_m(j) -> float:
+    """sqrt(trace J^-1) [m] for a (2, 2) information matrix; inf if J is singular."""
+    j = np.asarray(j, float)
+    try:
+        c = np.linalg.inv(j)
+    except np.linalg.LinAlgError:
+        return float("inf")
+    t = float(np.trace(c))
+    return float(np.sqrt(t)) if np.isfinite(t) and t >= 0 else float("inf")
+
+
+def bound_at(steps: Sequence[Step], prior: Box, truth_xy_m) -> float:
+    """The bound [m] with the information taken at the truth."""
+    return bound_m(prior_information(prior) + information(steps, truth_xy_m))
+
+
+def bound_over_belief(steps: Sequence[Step], prior: Box, particles_xy_m, weights=None) -> float:
+    """The bound [m] with the information averaged over the belief (particles and weights)."""
+    return bound_m(prior_information(prior) + information(steps, particles_xy_m, weights))
+
+
+def information_map(image: ElectricImage, rel_xy_m, *, cross_m: float = 0.005) -> tuple[np.ndarray, np.ndarray]:
+    """What a reading tells about the target, at each sensor-frame point (..., 2) (truth minus
+    carriage): the picture of where the sensor is worth moving to.
+
+    Returns (trace I, lambda_min) [1/m^2]. ``trace I`` is one reading's information there. One
+    scalar reading only informs along the image's slope (its I is rank one, smallest eigenvalue
+    0 everywhere), so ``lambda_min`` is per reading for a small cross of five readings, here and
+    ``cross_m`` away along +/-x and +/-y (one option step): how well the neighbourhood pins the
+    target down in its worst direction.
+    """
+    rel = np.asarray(rel_xy_m, float)
+    f = fisher_reading(image, rel)
+    tr = f[..., 0, 0] + f[..., 1, 1]
+    total = f.copy()
+    for d in ((cross_m, 0.0), (-cross_m, 0.0), (0.0, cross_m), (0.0, -cross_m)):
+        total = total + fisher_reading(image, rel + np.array(d))
+    total = total / 5.0
+    t2 = total[..., 0, 0] + total[..., 1, 1]
+    det = total[..., 0, 0] * total[..., 1, 1] - total[..., 0, 1] * total[..., 1, 0]
+    disc = np.sqrt(np.maximum(0.25 * t2 ** 2 - det, 0.0))
+    return tr, np.maximum(0.5 * t2 - disc, 0.0)

@@ -1,0 +1,169 @@
+"""The Cramer-Rao bound: closed form on a linear-Gaussian image, the censoring factor against a
+quadrature, the bound against the Monte-Carlo error of a near-efficient filter, and the loop's
+crb_mm against the closed form."""
+
+import numpy as np
+import pytest
+from scipy import integrate
+from scipy.stats import norm
+
+from electrolocation.estimator import crb
+from electrolocation.estimator.backend import BackendBookkeeping, Measurement, check_limits
+from electrolocation.estimator.controllers import RandomWalk
+from electrolocation.estimator.image import ElectricImage
+from electrolocation.estimator.loop import LoopConfig, localise
+from electrolocation.estimator.particles import ParticleFilter
+from electrolocation.models.scene import Box
+
+SLOPE_V_PER_M = 100.0      # 0.1 V/mm along x, nothing along y
+SD_V = 0.4
+PRIOR = Box(-0.06, 0.06, -0.06, 0.06)
+
+
+def linear_image(slope=SLOPE_V_PER_M, sd=SD_V, rail=1e3):
+    """ave = slope * x_s everywhere the particles can be (+/-200 mm), var = sd^2, rails far away."""
+    ax = np.linspace(-0.2, 0.2, 101)
+    gx, _ = np.meshgrid(ax, ax, indexing="ij")
+    return ElectricImage(x_m=ax, y_m=ax.copy(), ave_v=slope * gx, var_v=np.full(gx.shape, sd ** 2), rail_v=rail)
+
+
+def closed_form_j(n_readings):
+    """Information of the linear-Gaussian case: the prior box's Gaussian equivalent plus n b^2/sd^2 in x."""
+    w = PRIOR.x_max_m - PRIOR.x_min_m
+    return np.diag([12 / w ** 2 + n_readings * SLOPE_V_PER_M ** 2 / SD_V ** 2, 12 / w ** 2])
+
+
+def test_bound_matches_the_linear_gaussian_closed_form():
+    im = linear_image()
+    rng = np.random.default_rng(0)
+    steps = [crb.Step(im, rng.uniform(-0.05, 0.05, 2), n) for n in (1, 3, 2, 5)]
+    truth = np.array([0.004, -0.011])
+    j = crb.prior_information(PRIOR) + crb.information(steps, truth)
+    np.testing.assert_allclose(j, closed_form_j(11), rtol=1e-9, atol=1e-6)
+    expected = np.sqrt(np.trace(np.linalg.inv(closed_form_j(11))))
+    assert crb.bound_at(steps, PRIOR, truth) == pytest.approx(expected, rel=1e-9)
+    # a constant slope: the same information wherever the belief is
+    cloud = rng.uniform(-0.03, 0.03, (500, 2))
+    assert crb.bound_over_belief(steps, PRIOR, cloud) == pytest.approx(expected, rel=1e-9)
+
+
+def _censored_fisher_by_quadrature(mu, sd, rail):
+    """E[(d/dmu log p(y; mu))^2] of a Gaussian censored at +/-rail, by quadrature and a numerical
+    derivative of each outcome's log-probability."""
+    h = 1e-5 * sd
+
+    def logp_inside(z, m):
+        return norm.logpdf(z, m, sd)
+
+    def score_sq_inside(z):
+        d = (logp_inside(z, mu + h) - logp_inside(z, mu - h)) / (2 * h)
+        return d ** 2 * np.exp(logp_inside(z, mu))
+
+    inside, _ = integrate.quad(score_sq_inside, -rail, rail, limit=200, points=[mu] if -rail < mu < rail else None)
+    out = inside
+    for logp in (lambda m: norm.logsf(rail, m, sd), lambda m: norm.logcdf(-rail, m, sd)):
+        d = (logp(mu + h) - logp(mu - h)) / (2 * h)
+        out += d ** 2 * np.exp(logp(mu))
+    return out
+
+
+@pytest.mark.parametrize("mu,sd", [(0.0, 0.4), (9.5, 0.4), (10.0, 0.4), (10.6, 0.5), (-9.8, 1.0), (3.0, 2.4),
+                                   (-10.0, 2.4)])
+def test_censoring_factor_matches_a_quadrature(mu, sd):
+    kappa = float(crb.censoring_factor(mu, sd, 10.0))
+    assert kappa == pytest.approx(_censored_fisher_by_quadrature(mu, sd, 10.0) * sd ** 2, rel=1e-4, abs=1e-7)
+    assert 0.0 <= kappa <= 1.0
+
+
+def test_a_saturated_lobe_carries_less_information():
+    flat = np.linspace(-0.06, 0.06, 61)
+    gx, _ = np.meshgrid(flat, flat, indexing="ij")
+    steep = ElectricImage(x_m=flat, y_m=flat.copy(), ave_v=np.clip(400.0 * gx, -10, 10),
+                          var_v=np.full(gx.shape, 0.16), rail_v=10.0)
+    tr_lin, _ = crb.information_map(steep, np.array([0.0, 0.0]))
+    tr_near, _ = crb.information_map(steep, np.array([0.0245, 0.0]))    # ave = 9.8 V, the slope intact
+    tr_sat, _ = crb.information_map(steep, np.array([0.04, 0.0]))       # on the plateau
+    assert tr_sat == 0.0
+    assert 0.0 < tr_near < tr_lin
+
+
+class LinearWorld(BackendBookkeeping):
+    """A world whose reading is SLOPE * (truth_x - carriage_x) + noise: the linear-Gaussian case."""
+
+    def __init__(self, truth, rng, start=(0.0, 0.0)):
+        self._limits = PRIOR
+        self.truth, self.rng = np.asarray(truth, float), rng
+        self._pos = np.asarray(start, float)
+        self._move_s = self._measure_s = 0.0
+
+    def position(self):
+        return self._pos.copy()
+
+    def move_to(self, xy_m):
+        self._pos = check_limits(self._limits, xy_m)
+        self._move_s += 0.1
+        return self._pos.copy()
+
+    def measure(self, n):
+        r = SLOPE_V_PER_M * (self.truth[0] - self._pos[0]) + SD_V * self.rng.standard_normal(int(n))
+        self._measure_s += 0.07 * n
+        return Measurement(r, float(r.mean()), float(r.var(ddof=1)) if n > 1 else 0.0, False, 0.07 * n,
+                           self._pos.copy())
+
+    @property
+    def clock_s(self):
+        return self._move_s + self._measure_s
+
+    def close(self):
+        pass
+
+
+def test_the_loop_reports_the_closed_form_bound():
+    im = linear_image()
+    rng = np.random.default_rng(3)
+    truth = [0.012, -0.02]
+    cfg = LoopConfig(n_particles=500, max_steps=6, n_readings=3, stop_spread_m=1e-9)
+    res = localise(LinearWorld(truth, rng), im, PRIOR, RandomWalk(), rng, config=cfg, truth_xy_m=truth)
+    assert res.steps == 6
+    expected = np.sqrt(np.trace(np.linalg.inv(closed_form_j(18)))) * 1e3
+    assert res.to_json()["crb_mm"] == pytest.approx(expected, rel=1e-6)
+    assert res.to_json()["crb_belief_mm"] == pytest.approx(expected, rel=1e-6)
+
+
+def _mc_mse_x(jitter, trials=100, m=1000, steps=6, n=3, seed=0):
+    im = linear_image()
+    truth = np.array([0.0031, 0.0])
+    errs = []
+    for t in range(trials):
+        rng = np.random.default_rng([seed, t])
+        cfg = LoopConfig(n_particles=m, max_steps=steps, n_readings=n, stop_spread_m=1e-9, paper_filter=True,
+                         jitter=jitter)
+        res = localise(LinearWorld(truth, rng), im, PRIOR, RandomWalk(), rng, config=cfg, truth_xy_m=truth)
+        errs.append(res.estimate_m[0] - truth[0])
+    return float(np.mean(np.square(errs)))
+
+
+def test_monte_carlo_error_of_a_near_efficient_filter_meets_the_bound():
+    """Linear-Gaussian readings, the plain update and the adaptive kernel through the whole loop
+    (resampling every step): the filter is close to efficient, so its mean squared x error over
+    many runs is the bound's x variance."""
+    bound_x = np.linalg.inv(closed_form_j(18))[0, 0]
+    mse = _mc_mse_x("adaptive")
+    # 100 runs: the MSE is known to about +/-14 % (1 sd); the bound is a lower bound
+    assert 0.7 * bound_x <= mse <= 1.45 * bound_x, (mse / bound_x)
+
+
+def test_a_single_update_is_efficient_too():
+    """Sixteen readings in one update of the plain filter (no resampling): MSE = bound."""
+    im = linear_image()
+    truth = np.array([-0.0047, 0.01])
+    errs = []
+    for t in range(200):
+        rng = np.random.default_rng([7, t])
+        pf = ParticleFilter(im, PRIOR, rng, n_particles=4000, smooth=False, temper_sigma=None, ess_min_frac=0.0)
+        c = np.array([0.02, 0.0])
+        z = SLOPE_V_PER_M * (truth[0] - c[0]) + SD_V * rng.standard_normal(16)
+        pf.update(z, c)
+        errs.append(pf.mean()[0] - truth[0])
+    bound_x = np.linalg.inv(closed_form_j(16))[0, 0]
+    assert np.mean(np.square(errs)) == pytest.approx(bound_x, rel=0.25)
