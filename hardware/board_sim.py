@@ -104,9 +104,14 @@ class BoardSim:
             except ValueError:
                 self._reply([f"ERR 2 bad gain {args[0][:20]}"])
                 return
-            if g != self.gain:
+            if g != self.gain and not (hasattr(self.backend, "set_gain") and np.isfinite(g) and g > 0):
                 self._reply([f"ERR 3 the virtual board has gain {self.gain!r} only"])
             else:
+                if g != self.gain:       # a backend that can switch its amplifier (gain switching)
+                    settle = self.backend.set_gain(g)
+                    self.gain = g
+                    if self.realtime:
+                        time.sleep(max(0.0, float(settle)))
                 self._reply([f"OK GAIN {self.gain!r}"])
         elif verb == "MEAS" and len(args) == 1:
             if not args[0].isdigit():

@@ -139,6 +139,21 @@ class RigBackend(BackendBookkeeping):
         return Measurement(readings_v=m.readings_v, mean_v=m.mean_v, var_v=m.var_v, saturated=sat,
                            duration_s=max(time.monotonic() - t, 1e-9), position_m=self._pos.copy())
 
+    def set_gain(self, gain: float) -> float:
+        """Set the amplifier gain through the board's ``GAIN`` command (gain switching); returns
+        the wall time it took (each later reading waits out the low-pass on the board)."""
+        t = time.monotonic()
+        try:
+            got = self.board.set_gain(gain)
+        finally:
+            dt = time.monotonic() - t
+            self._measure_s += dt
+        if abs(got - float(gain)) > 1e-9 * abs(float(gain)):
+            raise RigError(f"the sensor board set gain {got:g} when asked for {float(gain):g}; gain switching "
+                           f"needs the gains its electric images were made for", port=self.board.url,
+                           command=f"GAIN {float(gain)!r}")
+        return dt
+
     @property
     def clock_s(self) -> float:
         return time.monotonic() - self._t0

@@ -64,11 +64,16 @@ def build_backend(name: str, scene, rng, *, limits=None, start_xy_m=None, rig=No
                                  f"try --backend model") from None
 
 
-def survey(backend_name: str, scene, rng, *, n_readings: int = 10, rig=None, progress: bool = False):
-    """Record ``scene``'s electric image with a fresh backend of that name over its survey box."""
+def survey(backend_name: str, scene, rng, *, n_readings: int = 10, rig=None, progress: bool = False,
+           gain: float | None = None):
+    """Record ``scene``'s electric image with a fresh backend of that name over its survey box.
+    ``gain``: set the amplifier to this total gain first (``backend.set_gain``; on the rig, the
+    board's GAIN command), for an image at another gain than the backend starts with."""
     from electrolocation.estimator.survey import record_image
     b = build_backend(backend_name, scene, rng, limits=scene.survey_box, rig=rig)
     try:
+        if gain is not None:
+            b.set_gain(gain)
         return record_image(b, scene, n_readings=n_readings, rng=rng, progress=progress)
     finally:
         b.close()

@@ -66,6 +66,15 @@ class TwinBackend(BackendBookkeeping):
         self.n_moves += 1
         return self.twin.position()
 
+    def set_gain(self, gain: float) -> float:
+        """Switch the amplifier gain (gain switching): the carriage is held while the electronics
+        settle (simulated time, counted as measuring)."""
+        dt = self.electronics.set_gain(gain)
+        if dt > 0:
+            dt = self.twin.hold(dt)
+        self._measure_s += dt
+        return dt
+
     def measure(self, n: int) -> Measurement:
         n = int(n)
         if n < 1:

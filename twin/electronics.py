@@ -33,17 +33,35 @@ Two modes, which agree (tests/test_electronics.py):
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 from scipy.signal import lfilter
 
 from electrolocation.models.scene import Amplifier
 
+# A gain step (gain switching, paper VII): the gain stage switches and recovers first (a
+# small-signal relay's operate time or a programmable-gain amplifier's overload recovery;
+# datasheet figures 0.01-5 ms), then the RC low-pass moves from the old settled level to the new
+# one, e^(-t/tau): within 0.09 % after 7 tau, the settling a reading's window allows.
+GAIN_SWITCH_S = 1e-3
+
 
 class Electronics:
     def __init__(self, amplifier: Amplifier, drive_hz: float = 1000.0):
         self.amp = amplifier
         self.drive_hz = float(drive_hz)
+
+    def set_gain(self, gain: float) -> float:
+        """Switch the amplifier to ``gain``; returns the settling time [s] before the next reading
+        is the settled output at the new gain (GAIN_SWITCH_S + 7 tau; 0 if the gain is unchanged)."""
+        g = float(gain)
+        if not (math.isfinite(g) and g > 0):
+            raise ValueError(f"Electronics.set_gain: gain must be > 0, got {gain!r}")
+        if g == self.amp.gain:
+            return 0.0
+        self.amp = replace(self.amp, gain=g)
+        return GAIN_SWITCH_S + 7.0 * self.amp.lowpass_tau_s
 
     @property
     def noise_v(self) -> float:

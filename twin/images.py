@@ -8,11 +8,13 @@ the electronics chain turn a scene into one.
 
 from __future__ import annotations
 
+import re
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from electrolocation.estimator.image import ElectricImage
+from electrolocation.estimator.image import ElectricImage, GainImages
 from electrolocation.models.scene import Scene, parse_scene
 from electrolocation.twin.electronics import Electronics
 from electrolocation.twin.field import FieldModel
@@ -78,3 +80,43 @@ def load_image(path: str | Path, *, off_grid: str | None = None,
     its off-grid policy is ``"model"``."""
     return ElectricImage.load(path, off_grid=off_grid, var_floor_frac=var_floor_frac,
                               model_for=lambda text: SceneModel(parse_scene(text, source=f"{path} (its scene)")))
+
+
+_TABLE = re.compile(r"^\s*\[\s*([A-Za-z0-9_.]+)\s*\]", re.M)
+_GAIN_LINE = re.compile(r"^(\s*gain\s*=\s*)([^#\n]*?)(\s*(?:#.*)?)$", re.M)
+
+
+def scene_at_gain(scene: Scene, gain: float) -> Scene:
+    """The scene with its amplifier at another total ``gain``, its text rewritten to match (an
+    image made for it names the gain it was made at, and an image's model is rebuilt from that
+    text). Only the ``gain`` line of the ``[amplifier]`` table changes; the result is parsed
+    again and checked to differ from ``scene`` in the gain alone."""
+    g = float(gain)
+    if not (np.isfinite(g) and g > 0):
+        raise ValueError(f"scene_at_gain: gain must be > 0, got {gain!r}")
+    if g == scene.amplifier.gain:
+        return scene
+    if not scene.text:
+        return scene.with_amplifier(gain=g)
+    text = scene.text
+    heads = list(_TABLE.finditer(text))
+    for i, h in enumerate(heads):
+        if h.group(1) == "amplifier":
+            end = heads[i + 1].start() if i + 1 < len(heads) else len(text)
+            body = text[h.end():end]
+            m = _GAIN_LINE.search(body)
+            if m is None:
+                break
+            body = body[:m.start(2)] + repr(g) + body[m.end(2):]
+            new = parse_scene(text[:h.end()] + body + text[end:], source=scene.source)
+            if replace(new, text="") != replace(scene.with_amplifier(gain=g), text=""):
+                break
+            return new
+    raise ValueError(f"{scene.source}: could not set the amplifier gain in the scene's text (no single "
+                     f"'gain = ...' line in its [amplifier] table)")
+
+
+def model_gain_images(scene: Scene, gains, **kw) -> GainImages:
+    """Model images (:func:`model_image`, keywords passed on) of ``scene`` at each total gain."""
+    gains = tuple(float(g) for g in gains)
+    return GainImages(gains, tuple(model_image(scene_at_gain(scene, g), **kw) for g in gains))

@@ -53,6 +53,12 @@ class ModelBackend(BackendBookkeeping):
         self._pos = xy
         return self._pos.copy()
 
+    def set_gain(self, gain: float) -> float:
+        """Switch the amplifier gain (gain switching); the electronics' settling is time spent measuring."""
+        dt = self.electronics.set_gain(gain)
+        self._measure_s += dt
+        return dt
+
     def signal_v(self) -> float:
         return float(self.field.carriage_signal_v(self._pos[None])[0])
 
