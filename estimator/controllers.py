@@ -33,6 +33,28 @@ Two methods give the same decision rule:
   observations do not depend on the voter and are summed directly.
   Agreement with ``exact`` is measured by tests/test_estimator_controllers.py
   and bench/bench_controller.py on belief states from real runs.
+
+``info-gain`` (beyond the paper; section IV says controller #2 "attempts to maximize the
+expected information gain", which the vote approximates) picks the option whose next reading
+has the greatest mutual information with the target position, the expected reduction of the
+belief's entropy: I_k = H(z_k) - H(z_k | theta). Under the particle belief z_k is the mixture
+sum_i w_i N(ave_ik, var_ik), censored at the rails like the real update (the readings at each
+rail are atoms of probability P_hi = sum_i w_i Phi((ave_ik - rail)/sd_ik), and the mirror at
+-rail). ``H(z | theta) = sum_i w_i h(ave_ik, sd_ik)`` is closed form (the entropy of one censored
+Gaussian: its part inside the rails plus its two atoms). ``H(z)`` is the mixture's: its density
+inside the rails is evaluated on the fast vote's z-grid (spacing sd_min / 4 over [-rail, +rail])
+and integrated by the trapezoid rule (-p log p), plus -P log P for the atoms. A Gaussian of
+width >= 4 grid steps is integrated to far below the differences between options.
+
+* ``exact``: the mixture density summed over every particle at every grid node (K x G x M
+  Gaussians).
+* ``fast`` (default): the same density by the fast vote's binning (linear in z and in log sd,
+  one matrix product per sd class): about 0.5 % wider kernels, nothing else.
+
+Gain switching: every controller accepts ``option_images``, one image per option (an option is
+then a move and the amplifier gain to read at, each with the image of its gain); the costs and
+the information of each option are predicted with its own image. Without it every option uses
+the filter's image, exactly as before.
 """
 
 from __future__ import annotations
@@ -41,14 +63,14 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import ndtr
+from scipy.special import ndtr, xlogy
 
 from electrolocation.estimator.particles import RAIL_TOL_V
 from electrolocation.models.scene import Box
 
 N_OPTIONS = 16
 OPTION_HALF_SIDE_M = 0.010
-CONTROLLERS = ("random-walk", "min-variance", "expected-variance")
+CONTROLLERS = ("random-walk", "min-variance", "expected-variance", "info-gain")
 METHODS = ("fast", "exact")
 
 
@@ -69,15 +91,35 @@ class Decision:
 class RandomWalk:
     name = "random-walk"
 
-    def choose(self, pf, options_xy_m, rng: np.random.Generator) -> Decision:
+    def choose(self, pf, options_xy_m, rng: np.random.Generator, option_images=None) -> Decision:
         return Decision(int(rng.integers(len(options_xy_m))))
 
 
-def _predictions(pf, options_xy_m):
+def _lookup(pf, rel, option_images):
+    """ave, var (K, M) at rel (K, M, 2): the filter's image, or each option's own."""
+    if option_images is None:
+        return pf.image.lookup(rel)
+    if len(option_images) != len(rel):
+        raise ValueError(f"option_images: {len(option_images)} image(s) for {len(rel)} option(s)")
+    ave, var = np.empty(rel.shape[:2]), np.empty(rel.shape[:2])
+    groups: dict[int, list[int]] = {}
+    for k, im in enumerate(option_images):
+        groups.setdefault(id(im), []).append(k)
+    for ks in groups.values():
+        ave[ks], var[ks] = option_images[ks[0]].lookup(rel[ks])
+    return ave, var
+
+
+def _sd_base(pf, option_images) -> float:
+    images = [pf.image] if option_images is None else option_images
+    return float(np.sqrt(min(im.var_floor_v2 for im in images)))
+
+
+def _predictions(pf, options_xy_m, option_images=None):
     """ave, var (K, M) of every particle for every option, and (M, 4) centred moments."""
     p = pf.particles
     rel = p[None, :, :] - np.asarray(options_xy_m, float)[:, None, :]
-    ave, var = pf.image.lookup(rel)
+    ave, var = _lookup(pf, rel, option_images)
     q = p - p.mean(axis=0)
     mom = np.column_stack([np.ones(len(p)), q, (q ** 2).sum(axis=1)])
     return ave, var, mom
@@ -187,15 +229,15 @@ class MinVariance:
             raise ValueError(f"MinVariance: method must be one of {METHODS}, got {method!r}")
         self.method = method
 
-    def costs(self, pf, options_xy_m) -> np.ndarray:
+    def costs(self, pf, options_xy_m, option_images=None) -> np.ndarray:
         """(K, M) cost of each option for each voter."""
-        ave, var, mom = _predictions(pf, options_xy_m)
+        ave, var, mom = _predictions(pf, options_xy_m, option_images)
         if self.method == "fast":
-            return costs_fast(ave, var, mom, rail_v=pf.image.rail_v, sd_base=float(np.sqrt(pf.image.var_floor_v2)))
+            return costs_fast(ave, var, mom, rail_v=pf.image.rail_v, sd_base=_sd_base(pf, option_images))
         return costs_exact(ave, var, mom, rail_v=pf.image.rail_v)
 
-    def choose(self, pf, options_xy_m, rng: np.random.Generator) -> Decision:
-        c = self.costs(pf, options_xy_m)
+    def choose(self, pf, options_xy_m, rng: np.random.Generator, option_images=None) -> Decision:
+        c = self.costs(pf, options_xy_m, option_images)
         c = np.where(np.isfinite(c), c, np.inf)
         best = np.argmin(c, axis=0)
         w = pf.weights
@@ -216,12 +258,147 @@ class ExpectedVariance(MinVariance):
 
     name = "expected-variance"
 
-    def choose(self, pf, options_xy_m, rng: np.random.Generator) -> Decision:
-        c = self.costs(pf, options_xy_m)
+    def choose(self, pf, options_xy_m, rng: np.random.Generator, option_images=None) -> Decision:
+        c = self.costs(pf, options_xy_m, option_images)
         w = pf.weights
         expected = np.where(np.isfinite(c), c, np.nan) @ w / np.sum(w)
         expected = np.where(np.isfinite(expected), expected, np.inf)
         return Decision(int(np.argmin(expected)), None)
+
+
+_SQRT_2PI = float(np.sqrt(2 * np.pi))
+
+
+def _z_grid(rail_v: float, sd_base: float, oversample: float = 4.0, max_grid: int = 1024):
+    """(n, h): the z-grid over [-rail, +rail] with spacing sd_base / oversample (at most max_grid nodes)."""
+    n = int(min(max_grid, np.ceil(2 * rail_v * oversample / sd_base) + 1))
+    return n, 2 * rail_v / (n - 1)
+
+
+def _trapezoid(n: int, h: float) -> np.ndarray:
+    t = np.full(n, h)
+    t[[0, -1]] = 0.5 * h
+    return t
+
+
+def conditional_entropy(ave, sd, rail_v: float) -> np.ndarray:
+    """Entropy [nats] of one Gaussian N(ave, sd^2) censored at +/- rail: its density inside the
+    rails plus its two atoms (broadcasts)."""
+    ave, sd = np.broadcast_arrays(np.asarray(ave, float), np.asarray(sd, float))
+    out = np.log(sd) + 0.5 * np.log(2 * np.pi * np.e)      # a Gaussian far inside both rails
+    near = (rail_v - np.abs(ave)) < 9.0 * sd                # the rest (Phi(-9) ~ 1e-19)
+    if near.any():
+        a_, s_ = ave[near], sd[near]
+        a = (-rail_v - a_) / s_
+        b = (rail_v - a_) / s_
+        pa, pb = ndtr(a), ndtr(b)
+        phia, phib = np.exp(-0.5 * a ** 2) / _SQRT_2PI, np.exp(-0.5 * b ** 2) / _SQRT_2PI
+        inside = pb - pa
+        h_in = inside * (np.log(s_) + 0.5 * np.log(2 * np.pi)) + 0.5 * (inside - (b * phib - a * phia))
+        p_hi = ndtr(-b)
+        out = out.copy()
+        out[near] = h_in - xlogy(p_hi, p_hi) - xlogy(pa, pa)
+    return out
+
+
+def _density_exact(ave, sd, w, n_grid, h, rail_v, chunk: int = 64) -> np.ndarray:
+    """(K, G) sum_i w_i N(z_g; ave_ki, sd_ki^2) at every grid node, summed directly."""
+    k_opts, m = ave.shape
+    zg = -rail_v + np.arange(n_grid) * h
+    out = np.empty((k_opts, n_grid))
+    inv = 1.0 / sd
+    coef = w[None, :] * inv / _SQRT_2PI
+    for s in range(0, n_grid, chunk):
+        z = zg[s:s + chunk]
+        g = np.exp(-0.5 * ((z[None, :, None] - ave[:, None, :]) * inv[:, None, :]) ** 2)
+        out[:, s:s + chunk] = np.einsum("kgm,km->kg", g, coef)
+    return out
+
+
+def _density_fast(ave, sd, w, n_grid_in, h, rail_v, base, class_step: float = 0.15) -> np.ndarray:
+    """The same (K, G) density by linear binning in z and in log sd, one matrix product per class.
+    Predictions beyond a rail (none from a clipped image) are binned on nodes added past it."""
+    k_opts, m = ave.shape
+    ext = int(min(np.ceil(max(float(np.abs(ave).max()) - rail_v, 0.0) / h), n_grid_in))
+    n_grid = n_grid_in + 2 * ext
+    fz = np.clip((ave + rail_v) / h + ext, 0.0, n_grid - 1.0)
+    gz = np.minimum(fz.astype(np.intp), n_grid - 2)
+    tz = fz - gz
+    fc = np.log(sd / base) / np.log1p(class_step)
+    c_lo = int(np.floor(fc.min()))
+    n_cls = int(np.floor(fc.max())) - c_lo + 2
+    gc = np.minimum(fc.astype(np.intp) - c_lo, n_cls - 2)
+    tc = fc - c_lo - gc
+    kk = np.arange(k_opts)[:, None]
+    ww = np.broadcast_to(w[None, :], ave.shape)
+    idx, wt = [], []
+    for dc, wc in ((0, 1 - tc), (1, tc)):
+        for dz, wz in ((0, 1 - tz), (1, tz)):
+            idx.append(((gc + dc) * k_opts * n_grid + kk * n_grid + gz + dz).ravel())
+            wt.append((wc * wz * ww).ravel())
+    binned = np.bincount(np.concatenate(idx), weights=np.concatenate(wt),
+                         minlength=n_cls * k_opts * n_grid).reshape(n_cls, k_opts, n_grid)
+    out = np.zeros((k_opts, n_grid))
+    for c in range(n_cls):
+        b = binned[c]
+        if b.any():
+            out += b @ _class_kernel(n_grid, h, base * (1 + class_step) ** (c + c_lo))
+    return out[:, ext:ext + n_grid_in] / _SQRT_2PI
+
+
+def mutual_information(ave, var, weights, *, rail_v: float, method: str = "fast", sd_base: float | None = None,
+                       oversample: float = 4.0, max_grid: int = 1024) -> np.ndarray:
+    """(K,) mutual information [nats] between option k's next reading and the target position,
+    under the particle belief (module docstring). ``ave``, ``var``: (K, M) predictions;
+    ``weights``: (M,) belief weights; ``sd_base``: a lower bound of every sd (fixes the grid)."""
+    if method not in METHODS:
+        raise ValueError(f"mutual_information: method must be one of {METHODS}, got {method!r}")
+    ave = np.asarray(ave, float)
+    sd = np.sqrt(np.asarray(var, float))
+    w = np.asarray(weights, float)
+    w = w / w.sum()
+    sd_min = float(sd.min())
+    base = sd_min if sd_base is None or sd_base > sd_min else float(sd_base)
+    n_grid, h = _z_grid(rail_v, base, oversample, max_grid)
+    h_cond = conditional_entropy(ave, sd, rail_v) @ w
+    near = (rail_v - np.abs(ave)) < 9.0 * sd
+    p_hi, p_lo = np.zeros(len(ave)), np.zeros(len(ave))
+    if near.any():
+        kk, mm = np.nonzero(near)
+        a_, s_ = ave[near], sd[near]
+        p_hi = np.bincount(kk, weights=ndtr((a_ - rail_v) / s_) * w[mm], minlength=len(ave))
+        p_lo = np.bincount(kk, weights=ndtr((-rail_v - a_) / s_) * w[mm], minlength=len(ave))
+    if method == "fast":
+        dens = _density_fast(ave, sd, w, n_grid, h, rail_v, base)
+    else:
+        dens = _density_exact(ave, sd, w, n_grid, h, rail_v)
+    dens = np.maximum(dens, 0.0)
+    h_z = -(xlogy(dens, dens) @ _trapezoid(n_grid, h)) - xlogy(p_hi, p_hi) - xlogy(p_lo, p_lo)
+    return h_z - h_cond
+
+
+class InfoGain:
+    """Beyond the paper: the option of greatest expected information gain (module docstring)."""
+
+    name = "info-gain"
+
+    def __init__(self, method: str = "fast"):
+        if method not in METHODS:
+            raise ValueError(f"InfoGain: method must be one of {METHODS}, got {method!r}")
+        self.method = method
+
+    def gains(self, pf, options_xy_m, option_images=None) -> np.ndarray:
+        """(K,) expected information gain [nats] of each option."""
+        p = pf.particles
+        rel = p[None, :, :] - np.asarray(options_xy_m, float)[:, None, :]
+        ave, var = _lookup(pf, rel, option_images)
+        return mutual_information(ave, var, pf.weights, rail_v=pf.image.rail_v, method=self.method,
+                                  sd_base=_sd_base(pf, option_images))
+
+    def choose(self, pf, options_xy_m, rng: np.random.Generator, option_images=None) -> Decision:
+        g = self.gains(pf, options_xy_m, option_images)
+        g = np.where(np.isfinite(g), g, -np.inf)
+        return Decision(int(np.argmax(g)), None)
 
 
 def make_controller(name: str, *, method: str = "fast"):
@@ -231,4 +408,6 @@ def make_controller(name: str, *, method: str = "fast"):
         return MinVariance(method)
     if name == "expected-variance":
         return ExpectedVariance(method)
+    if name == "info-gain":
+        return InfoGain(method)
     raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")

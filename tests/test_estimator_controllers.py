@@ -142,3 +142,117 @@ def test_expected_variance_picks_the_informative_move():
     pf.particles[200:] = [-0.03, 0.0]
     opts = np.array([[0.0, 0.0], [0.01, 0.0], [0.0, 0.01]])
     assert ExpectedVariance("exact").choose(pf, opts, rng).index == 2
+
+
+# ------------------------------------------------------------------ information gain
+
+from electrolocation.estimator.controllers import InfoGain, mutual_information  # noqa: E402
+
+
+@pytest.mark.parametrize("method", ["fast", "exact"])
+@pytest.mark.parametrize("slope,sd", [(1.0, 0.5), (0.3, 0.5), (2.0, 0.4)])
+def test_mutual_information_of_a_linear_gaussian_reading(method, slope, sd):
+    """theta ~ N(0, 1), z = slope theta + N(0, sd^2): I = 0.5 log(1 + slope^2 / sd^2) (closed form)."""
+    theta = np.random.default_rng(0).standard_normal(20000)
+    ave = (slope * theta)[None]
+    mi = mutual_information(ave, np.full_like(ave, sd ** 2), np.ones(theta.size), rail_v=10.0, method=method)
+    assert mi[0] == pytest.approx(0.5 * np.log1p(slope ** 2 / sd ** 2), rel=0.02)
+
+
+@pytest.mark.parametrize("method", ["fast", "exact"])
+def test_mutual_information_of_two_separated_spots_is_one_bit_and_censoring_counts(method):
+    w = np.array([0.5, 0.5])
+    two = mutual_information(np.array([[-3.0, 3.0]]), np.full((1, 2), 0.16), w, rail_v=10.0, method=method)
+    assert two[0] == pytest.approx(np.log(2), rel=1e-6)
+    # one spot tells nothing, wherever it reads (inside, at or beyond a rail)
+    for a in (0.0, 9.9, 10.0, -10.4):
+        one = mutual_information(np.array([[a, a]]), np.full((1, 2), 0.16), w, rail_v=10.0, method=method)
+        assert abs(one[0]) < 2e-3
+    # two spots both far beyond the same rail read the same (the rail): nothing to learn
+    sat = mutual_information(np.array([[14.0, 20.0]]), np.full((1, 2), 0.16), w, rail_v=10.0, method=method)
+    assert abs(sat[0]) < 1e-6
+
+
+def test_info_gain_picks_the_informative_move():
+    scene, pf, rng = _belief("large-steel-fresh", n=400)
+    pf.particles[:200] = [0.03, 0.0]
+    pf.particles[200:] = [-0.03, 0.0]
+    opts = np.array([[0.0, 0.0], [0.01, 0.0], [0.0, 0.01]])
+    for method in ("fast", "exact"):
+        g = InfoGain(method).gains(pf, opts)
+        assert int(np.argmax(g)) == 2
+        assert g[2] == pytest.approx(np.log(2), rel=0.05) and g[0] < 0.05
+
+
+def _recorded_states_of(controller, scenes, n_particles, seeds, gains=False):
+    """Belief states and options from real runs of ``controller`` (model backend); with
+    ``gains``, runs that switch between the scene's gain and a tenth of it."""
+    from electrolocation.twin.images import model_gain_images
+    states = []
+    for name in scenes:
+        scene = load_scene(name)
+        for s in seeds:
+            rng = np.random.default_rng(s)
+            if gains:
+                g = scene.amplifier.gain
+                im = model_gain_images(scene, (g, g / 10), n_readings=10, rng=rng, off_grid="baseline")
+            else:
+                im = model_image(scene, n_readings=10, rng=rng, off_grid="baseline")
+            b = ModelBackend(scene, rng, start_xy_m=scene.start_box.sample(rng, 1)[0])
+            h = HistoryRecorder()
+            localise(b, im, scene.prior_box, controller, rng, recorder=h,
+                     config=LoopConfig(n_particles=n_particles, max_steps=12, jitter="adaptive",
+                                       stop_spread_m=0.003))
+            by_step = {bl["step"]: bl for bl in h.beliefs}
+            for d in h.decisions:
+                images = None
+                if gains:
+                    n_pos = len(d["options"]) // 2
+                    images = [im.images[k // n_pos] for k in range(len(d["options"]))]
+                states.append((im.images[0] if gains else im, by_step[d["step"]]["particles"], d["options"], images))
+    return states
+
+
+def _agreement_info(states):
+    same = 0
+    for im, particles, options, images in states:
+        pf = ParticleFilter(im, WS, np.random.default_rng(0), n_particles=len(particles))
+        pf.particles = particles
+        same += InfoGain("exact").choose(pf, options, None, images).index == \
+            InfoGain("fast").choose(pf, options, None, images).index
+    return same / len(states)
+
+
+def test_info_gain_fast_agrees_with_exact_on_recorded_states_small():
+    states = _recorded_states_of(InfoGain("fast"), ["large-delrin-fresh", "small-steel-salt"], 500, [1, 2, 3])
+    states += _recorded_states_of(InfoGain("fast"), ["small-steel-fresh"], 500, [4], gains=True)
+    assert len(states) >= 20
+    assert _agreement_info(states) >= 0.97
+
+
+@pytest.mark.slow
+def test_info_gain_fast_agrees_with_exact_on_recorded_states_full():
+    scenes = ["large-delrin-fresh", "small-steel-fresh", "large-steel-salt", "small-delrin-salt"]
+    states = _recorded_states_of(InfoGain("fast"), scenes, 2500, [11, 12, 13, 14])
+    states += _recorded_states_of(InfoGain("fast"), scenes, 2500, [15], gains=True)
+    assert len(states) >= 60
+    assert _agreement_info(states) >= 0.97
+
+
+@pytest.mark.parametrize("make", [lambda: MinVariance("exact"), lambda: InfoGain("exact")])
+def test_each_option_is_predicted_with_its_own_image(make):
+    """Options with the filter's image give the same as no option images; options with another
+    image give what a filter holding that image gives."""
+    from electrolocation.twin.images import scene_at_gain
+    scene, pf, rng = _belief("small-steel-fresh", n=150, seed=5)
+    low = model_image(scene_at_gain(scene, scene.amplifier.gain / 10), off_grid="baseline")
+    opts = make_options([0.01, -0.02], scene.workspace, rng)
+    ctrl = make()
+    score = ctrl.costs if isinstance(ctrl, MinVariance) else ctrl.gains
+    np.testing.assert_allclose(score(pf, opts, [pf.image] * len(opts)), score(pf, opts), rtol=1e-12)
+    pf_low = ParticleFilter(low, scene.prior_box, rng, n_particles=pf.n)
+    pf_low.particles = pf.particles
+    both = np.vstack([opts, opts])
+    mixed = score(pf, both, [pf.image] * len(opts) + [low] * len(opts))
+    np.testing.assert_allclose(mixed[len(opts):], score(pf_low, opts), rtol=1e-9)
+    np.testing.assert_allclose(mixed[:len(opts)], score(pf, opts), rtol=1e-9)
