@@ -12,6 +12,12 @@ Output folder: ``images/NAME.npz`` per condition, ``trials.jsonl`` (one line
 per trial, appended and flushed as each finishes; ``resume`` skips keys
 already there), ``table1.md`` / ``table1.csv`` (or table2), ``images.png``
 (Fig. 5 style) and ``summary.png``.
+
+Beyond the paper: the stop rule and threshold, the jitter and gain switching (amplifier gains
+as factors of each scene's; the image of every further gain is recorded as
+``images/NAME-gainF.npz``) apply to every controller of a run; or a run takes ``arms``, labelled
+configurations (:class:`Arm`) run side by side on the same starts and per-trial seeds (a
+controller's seed does not depend on its arm), each trial keyed ``LABEL/condition/start/controller``.
 """
 
 from __future__ import annotations
@@ -57,10 +63,49 @@ class TrialSpec:
     image_obj: object = None          # an ElectricImage shipped with the spec; else load `image_path`
     key_prefix: str = ""
     rig: str | None = None            # rig config path, for backend "rig"
+    stop_rule: str = "trace"          # the loop's stop rule (estimator.stopping)
+    stop_mm: float = 10.0             # its threshold on sqrt(trace P)
+    jitter: str = "fixed"             # "fixed" (1 mm) or "adaptive"
+    gain_factors: tuple[float, ...] = (1.0,)   # gain switching: the gains, as factors of the scene's
+    gain_images: tuple = ()           # the ElectricImages of gain_factors[1:], shipped with the spec
+    arm: str = ""                     # the label of the configuration this trial belongs to, if any
 
     @property
     def key(self) -> str:
         return f"{self.key_prefix}{self.condition}/{self.start_index:03d}/{self.controller}"
+
+
+@dataclass(frozen=True)
+class Arm:
+    """A labelled estimator configuration for a table run (``run_table(arms=...)``)."""
+
+    label: str
+    controller: str
+    stop_rule: str = "trace"
+    stop_mm: float = 10.0
+    jitter: str = "fixed"
+    gain_factors: tuple[float, ...] = (1.0,)
+    paper_filter: bool = False
+
+    def __post_init__(self):
+        from electrolocation.estimator.controllers import CONTROLLERS
+        from electrolocation.estimator.particles import JITTERS
+        from electrolocation.estimator.stopping import STOP_RULES
+        object.__setattr__(self, "gain_factors", tuple(float(f) for f in self.gain_factors))
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"Arm {self.label!r}: unknown controller {self.controller!r}")
+        if self.stop_rule not in STOP_RULES or self.jitter not in JITTERS or not self.stop_mm > 0:
+            raise ValueError(f"Arm {self.label!r}: bad stop rule, threshold or jitter")
+        if not self.gain_factors or self.gain_factors[0] != 1.0:
+            raise ValueError(f"Arm {self.label!r}: the first gain factor must be 1, got {self.gain_factors}")
+        if "/" in self.label:
+            raise ValueError(f"Arm {self.label!r}: a label cannot hold '/'")
+
+
+def gain_image_path(image_path: str, factor: float) -> str:
+    """Where a condition's image at ``factor`` times its gain sits beside the one at its own gain."""
+    p = Path(image_path)
+    return str(p.with_name(f"{p.stem}-gain{factor:g}{p.suffix}"))
 
 
 @functools.lru_cache(maxsize=16)
@@ -78,6 +123,11 @@ def run_trial(spec: TrialSpec) -> dict:
         scene, image = spec.scene_obj, spec.image_obj
     else:
         scene, image = _load(spec.condition, spec.image_path)
+    if len(spec.gain_factors) > 1:
+        from electrolocation.estimator.image import GainImages
+        extra = spec.gain_images or tuple(_load(spec.condition, gain_image_path(spec.image_path, f))[1]
+                                          for f in spec.gain_factors[1:])
+        image = GainImages(tuple(scene.amplifier.gain * f for f in spec.gain_factors), (image, *extra))
     _, backend_rng, rng = streams(np.random.SeedSequence(list(spec.seed)))
     start = np.array(spec.start_mm) * 1e-3
     backend = build_backend(spec.backend, scene, backend_rng, start_xy_m=start, rig=spec.rig)
@@ -93,7 +143,9 @@ def run_trial(spec: TrialSpec) -> dict:
                 recorder = RerunRecorder(stream, scene=scene, owns_stream=True, live=bool(spec.rrd_connect))
         backend.move_to(start)       # a no-op where the backend honours the start; timing is by difference
         res = localise(backend, image, scene.prior_box, make_controller(spec.controller, method=spec.method),
-                       rng, config=LoopConfig(n_particles=spec.n_particles, paper_filter=spec.paper_filter),
+                       rng, config=LoopConfig(n_particles=spec.n_particles, paper_filter=spec.paper_filter,
+                                              stop_rule=spec.stop_rule, stop_spread_m=spec.stop_mm * 1e-3,
+                                              jitter=spec.jitter),
                        truth_xy_m=scene.truth_xy_m, scene=scene, recorder=recorder)
     except BaseException as exc:
         failing = exc                      # the trial's own error (it goes on up)
@@ -118,21 +170,31 @@ def run_trial(spec: TrialSpec) -> dict:
     rec.update(key=spec.key, condition=spec.condition, controller=spec.controller,
                start_index=spec.start_index, start_mm=list(spec.start_mm), seed=list(spec.seed),
                backend=spec.backend, method=spec.method, scene=scene.name, paper_filter=spec.paper_filter)
+    rec.update(stop_rule=spec.stop_rule, stop_mm=spec.stop_mm, jitter=spec.jitter,
+               gain_factors=list(spec.gain_factors))
+    if spec.arm:
+        rec["arm"] = spec.arm
     if recording_error is not None:
         rec["recording_error"] = recording_error
     return rec
 
 
 def record_condition_image(condition: str, backend: str, seed: tuple[int, ...], path: str | None = None,
-                           n_readings: int = 10, rig: str | None = None):
-    """Record a condition's electric image with ``backend``; save it to ``path`` if given.
+                           n_readings: int = 10, rig: str | None = None, gain_factor: float = 1.0):
+    """Record a condition's electric image with ``backend`` (at ``gain_factor`` times the scene's
+    gain); save it to ``path`` if given.
 
     Returns the :class:`ElectricImage` (so a worker on another machine sends it back
     rather than writing to its own disk).
     """
     from electrolocation.models.scene import load_scene
-    img = survey(backend, load_scene(condition), np.random.default_rng(np.random.SeedSequence(list(seed))),
-                 n_readings=n_readings, rig=rig)
+    scene, gain = load_scene(condition), None
+    if gain_factor != 1.0:
+        from electrolocation.twin.images import scene_at_gain
+        gain = scene.amplifier.gain * float(gain_factor)
+        scene = scene_at_gain(scene, gain)
+    img = survey(backend, scene, np.random.default_rng(np.random.SeedSequence(list(seed))),
+                 n_readings=n_readings, rig=rig, gain=gain)
     if path is not None:
         img.save(path)
     return img
@@ -246,23 +308,31 @@ class TrialLog:
 
 def table_trial_specs(conditions, trials: int, seed: int, controllers, *, backend: str, images: dict,
                       method: str = "fast", n_particles: int = 2500, paper_filter: bool = False,
-                      rig: str | None = None, rrd_for=None) -> list[TrialSpec]:
+                      rig: str | None = None, rrd_for=None, arms=None, gain_images=None) -> list[TrialSpec]:
     """Every trial of a table, in order: for each condition, ``trials`` starts (:func:`starts_for`),
-    each run by every controller. ``images``: condition -> (image path, ElectricImage) shipped
-    in the specs; ``rrd_for(condition, controller, start_index)`` -> (rrd path, viewer URL) or
-    (None, None), the trial's recording."""
+    each run by every controller (or every :class:`Arm` of ``arms``). ``images``: condition ->
+    (image path, ElectricImage) shipped in the specs; ``gain_images``: condition -> {gain factor:
+    ElectricImage} for the arms that switch gains; ``rrd_for(condition, controller, start_index)``
+    -> (rrd path, viewer URL) or (None, None), the trial's recording."""
     from electrolocation.models.scene import load_scene
+    if arms is None:
+        arms = [Arm("", c, paper_filter=paper_filter) for c in controllers]
     out = []
     for cond in conditions:
         scene = load_scene(cond)
         cid = stable_id(Path(cond).stem)
         image_path, image = images[cond]
         for si, st in enumerate(starts_for(cid, scene, trials, seed)):
-            for ctrl in controllers:
-                rrd, connect = rrd_for(cond, ctrl, si) if rrd_for is not None else (None, None)
+            for arm in arms:
+                ctrl = arm.controller
+                rrd, connect = rrd_for(cond, ctrl, si) if rrd_for is not None and not arm.label else (None, None)
+                extra = tuple(gain_images[cond][f] for f in arm.gain_factors[1:]) if len(arm.gain_factors) > 1 else ()
                 out.append(TrialSpec(cond, ctrl, si, (float(st[0] * 1e3), float(st[1] * 1e3)),
                                      (seed, cid, si, stable_id(ctrl)), backend, image_path, method, n_particles,
-                                     paper_filter, rrd, connect, scene_obj=scene, image_obj=image, rig=rig))
+                                     arm.paper_filter, rrd, connect, scene_obj=scene, image_obj=image, rig=rig,
+                                     key_prefix=f"{arm.label}/" if arm.label else "", stop_rule=arm.stop_rule,
+                                     stop_mm=float(arm.stop_mm), jitter=arm.jitter, gain_factors=arm.gain_factors,
+                                     gain_images=extra, arm=arm.label))
     return out
 
 
@@ -271,9 +341,15 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
               method: str = "fast",
               n_particles: int = 2500, executor_spec=None, progress: bool = True,
               controllers=CONTROLLER_ORDER, paper_filter: bool = False, rrd_dir=None,
-              first_rrd=None, rrd_connect: str | None = None, rig: str | None = None) -> dict:
+              first_rrd=None, rrd_connect: str | None = None, rig: str | None = None,
+              stop_rule: str = "trace", stop_mm: float = 10.0, jitter: str = "fixed",
+              gain_factors=(1.0,), arms=None) -> dict:
     """Run a table's trials and write its files; returns {'rows', 'paths', 'trials', 'failures',
     'recording_errors'} (recordings that could not be completed, one line each).
+
+    ``stop_rule``, ``stop_mm``, ``jitter`` and ``gain_factors`` apply to every controller; or
+    ``arms`` (a list of :class:`Arm`) replaces ``controllers`` and those four (and
+    ``paper_filter``) with labelled configurations side by side.
 
     ``executor_spec``: an :class:`electrolocation.lab.executors.ExecutorSpec` (local processes or a
     Dask cluster); default ``workers`` local processes. Recordings: every trial into
@@ -294,17 +370,35 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     if len(set(stems)) != len(stems):
         raise UsageError(f"two conditions share a file name ({', '.join(conditions)}): their images and "
                          f"seeds would clash; rename one")
+    settings = dict(stop_rule=stop_rule, stop_mm=float(stop_mm), jitter=jitter,
+                    gain_factors=tuple(float(f) for f in gain_factors))
+    labelled = arms is not None
+    if arms is None:
+        arms = [Arm("", c, paper_filter=paper_filter, **settings) for c in controllers]
+    else:
+        arms = list(arms)
+        if not arms or len({a.label for a in arms}) != len(arms) or not all(a.label for a in arms):
+            raise UsageError("run_table: arms need distinct, non-empty labels")
+    factors = sorted({f for a in arms for f in a.gain_factors if f != 1.0})
     out = Path(out_dir)
     (out / "images").mkdir(parents=True, exist_ok=True)
     # everything a trial depends on but its key; the number of starts may grow on resume
-    # (the starts are drawn in order, so the first N stay the same)
-    log = TrialLog(out, resume=resume, overwrite=overwrite, manifest=dict(
-        table=table, conditions=list(conditions), seed=seed, backend=backend, method=method,
-        n_particles=n_particles, paper_filter=paper_filter, scenes={c: load_scene(c).text for c in conditions}))
+    # (the starts are drawn in order, so the first N stay the same). Settings beyond the
+    # paper's enter only when they are not the default, so older folders resume as before.
+    manifest = dict(table=table, conditions=list(conditions), seed=seed, backend=backend, method=method,
+                    n_particles=n_particles, paper_filter=paper_filter,
+                    scenes={c: load_scene(c).text for c in conditions})
+    if labelled:
+        manifest["arms"] = [asdict(a) for a in arms]
+    else:
+        defaults = dict(stop_rule="trace", stop_mm=10.0, jitter="fixed", gain_factors=(1.0,))
+        manifest.update({k: v for k, v in settings.items() if v != defaults[k]})
+    log = TrialLog(out, resume=resume, overwrite=overwrite, manifest=manifest)
     # 1. images, in parallel, reused on resume; recorded on the workers, saved here, and
     #    shipped inside every trial's spec (a remote worker needs no shared disk)
     from electrolocation.twin.images import load_image
     img_paths, img_jobs, images = {}, {}, {}
+    gain_imgs: dict[str, dict[float, object]] = {c: {} for c in conditions}
     for cond in conditions:
         p = out / "images" / f"{Path(cond).stem}.npz"
         img_paths[cond] = str(p)
@@ -312,9 +406,20 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
             images[cond] = load_image(p)
         else:
             img_jobs[f"image/{cond}"] = (cond, backend, (seed, stable_id(Path(cond).stem), 0x1A6E), None, 10, rig)
+        for f in factors:
+            pf = Path(gain_image_path(str(p), f))
+            if resume and pf.exists():
+                gain_imgs[cond][f] = load_image(pf)
+            else:
+                img_jobs[f"image/{cond}@{f!r}"] = (cond, backend, (seed, stable_id(Path(cond).stem), 0x1A6E,
+                                                                   stable_id(f"gain {f!r}")), None, 10, rig, f)
 
     def keep_image(key, img):
-        cond = key[len("image/"):]
+        cond, _, factor = key[len("image/"):].partition("@")
+        if factor:
+            img.save(gain_image_path(img_paths[cond], float(factor)))
+            gain_imgs[cond][float(factor)] = img
+            return
         img.save(img_paths[cond])
         images[cond] = img
 
@@ -339,7 +444,7 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     all_specs = table_trial_specs(conditions, trials, seed, controllers, backend=backend,
                                   images={c: (img_paths[c], images[c]) for c in conditions}, method=method,
                                   n_particles=n_particles, paper_filter=paper_filter, rig=rig,
-                                  rrd_for=rrd_for)
+                                  rrd_for=rrd_for, arms=arms, gain_images=gain_imgs)
     wanted_keys = {s.key for s in all_specs}
     specs = {s.key: s for s in all_specs if s.key not in log.done}
     bar = _bar(len(specs), "trials", progress)
@@ -357,8 +462,11 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     bar.close()
     failures = log.failures
     recs = [t for t in log.records() if t["key"] in wanted_keys]  # a resume with fewer starts: only these
-    recs.sort(key=lambda t: (list(conditions).index(t["condition"]), t["start_index"], t["controller"]))
-    rows = table_rows(recs, controllers=controllers)
+    recs.sort(key=lambda t: (list(conditions).index(t["condition"]), t["start_index"], t.get("arm", ""),
+                             t["controller"]))
+    by = "arm" if labelled else "controller"
+    columns = [a.label for a in arms] if labelled else list(controllers)
+    rows = table_rows(recs, controllers=columns, by=by)
     title = {"table1": "Table I: target electrolocation", "table2": "Table II: global localisation"}.get(table, table)
     paths = {"md": out / f"{table}.md", "csv": out / f"{table}.csv"}
     md = to_markdown(rows, title=f"{title} (backend {backend}, {trials} starts per condition and controller)",
@@ -372,13 +480,13 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     from electrolocation.lab.figures_loc import plot_summary
     imgs = {Path(c).stem: (images[c], load_scene(c)) for c in conditions}
     paths["images"] = plot_images(imgs, out / "images.png")
-    paths["summary"] = plot_summary(recs, out / "summary.png", controllers=controllers)
+    paths["summary"] = plot_summary(recs, out / "summary.png", controllers=columns, by=by)
     log.release()
     return {"rows": rows, "paths": paths, "trials": recs, "failures": failures,
             "recording_errors": recording_errors}
 
 
-def _record_image_job(job) -> str:
+def _record_image_job(job):
     return record_condition_image(*job)
 
 

@@ -107,8 +107,9 @@ def plot_sequence(history, image, scene, path, *, truth_xy_m=None, panels: int =
     return path
 
 
-def plot_summary(trials, path, *, controllers=CONTROLLER_ORDER) -> Path:
-    """Error and steps per condition and controller (box plots over all trials)."""
+def plot_summary(trials, path, *, controllers=CONTROLLER_ORDER, by: str = "controller") -> Path:
+    """Error and steps per condition and controller (box plots over all trials); ``by="arm"``:
+    per labelled configuration instead."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     conds = []
@@ -116,11 +117,14 @@ def plot_summary(trials, path, *, controllers=CONTROLLER_ORDER) -> Path:
         if t["condition"] not in conds:
             conds.append(t["condition"])
     fig, axes = plt.subplots(1, 2, figsize=(max(7, 1.6 * len(conds) + 3), 4.2), dpi=110, layout="constrained")
-    colors = {"random-walk": "tab:orange", "min-variance": "tab:blue", "expected-variance": "tab:green"}
+    colors = {"random-walk": "tab:orange", "min-variance": "tab:blue", "expected-variance": "tab:green",
+              "info-gain": "tab:purple"}
+    if by != "controller":
+        colors = {c: plt.get_cmap("tab20")(i % 20) for i, c in enumerate(controllers)}
     width = 0.8 / max(1, len(controllers))
     for ax, field, label in ((axes[0], "error_mm", "final error [mm]"), (axes[1], "steps", "steps")):
         for k, ctrl in enumerate(controllers):
-            data = [[t[field] for t in trials if t["condition"] == c and t["controller"] == ctrl
+            data = [[t[field] for t in trials if t["condition"] == c and t.get(by) == ctrl
                      and t[field] is not None] or [np.nan] for c in conds]
             pos = np.arange(len(conds)) + (k - (len(controllers) - 1) / 2) * width
             bp = ax.boxplot(data, positions=pos, widths=width * 0.9, patch_artist=True, showfliers=True,

@@ -8,11 +8,12 @@ import sys
 from electrolocation.estimator.controllers import CONTROLLERS
 from electrolocation.lab.args import (add_backend_argument, add_recording_arguments, check_common, int_at_least,
                                       parse_xy_mm)
+from electrolocation.lab.profiles import add_profile_arguments, resolve_profile
 from electrolocation.lab.stats import SUCCESS_RULE
 
 IMAGE_HELP = ("electric image: 'model' (the field solver's, the paper's future-work option), 'record' "
               "(survey the grid with this backend first), or an npz from 'electrolocate image' (it must have "
-              "been made for this scene's setup)")
+              "been made for this scene's setup; with --gains, one npz per gain, comma-separated)")
 
 
 def add_commands(sub) -> None:
@@ -20,10 +21,10 @@ def add_commands(sub) -> None:
                        description="One localisation (paper section IV): sense, update the belief, move, until "
                                    "sqrt(trace P) <= 10 mm or 35 steps. " + SUCCESS_RULE)
     p.add_argument("scene", metavar="SCENE", help="built-in scene name or path to a TOML file")
-    p.add_argument("--controller", choices=CONTROLLERS, default="min-variance",
-                   help="how the next move is chosen (default: min-variance, the paper's)")
+    p.add_argument("--controller", choices=CONTROLLERS, default=None,
+                   help="how the next move is chosen (default: the profile's; paper: min-variance)")
     p.add_argument("--method", choices=("fast", "exact"), default="fast",
-                   help="min-variance voting method (default: fast)")
+                   help="min-variance, expected-variance and info-gain method (default: fast)")
     p.add_argument("--seed", type=int, default=0, help="seed of every random stream (default 0)")
     p.add_argument("--start", type=parse_xy_mm, metavar="X_MM,Y_MM",
                    help="carriage start [mm], e.g. --start -20,15 (default: drawn uniformly in the start box)")
@@ -36,6 +37,7 @@ def add_commands(sub) -> None:
                    help="the paper's plain update (no kernel smoothing, tempering or depletion guard)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--png", metavar="FILE", help="Fig. 6-style snapshot sequence")
+    add_profile_arguments(p)
     add_backend_argument(p, default="twin")
     add_recording_arguments(p)
     p.set_defaults(func=cmd_locate)
@@ -46,24 +48,66 @@ def add_commands(sub) -> None:
     p.add_argument("--out", default="electrolocate-demo", metavar="DIR",
                    help="where the pictures and result.json go (default: electrolocate-demo)")
     p.add_argument("--seed", type=int, default=0, help="(default 0)")
-    p.add_argument("--controller", choices=CONTROLLERS, default="min-variance", help="(default: min-variance)")
+    p.add_argument("--controller", choices=CONTROLLERS, default=None,
+                   help="(default: the profile's; paper: min-variance)")
     p.add_argument("--image", default="record", metavar="model|record|FILE.npz",
                    help=IMAGE_HELP + " (default: record)")
+    add_profile_arguments(p)
     add_backend_argument(p, default="twin")
     add_recording_arguments(p)
     p.set_defaults(func=cmd_demo)
 
 
-def load_image_for(spec: str, scene, backend_name: str, rng, *, quiet=False, rig=None):
+def load_image_for(spec: str, scene, backend_name: str, rng, *, quiet=False, rig=None, gains=(1.0,)):
     """The image ``--image`` names, for ``scene``: made by the field model, recorded with the
-    backend, or read from a file (which must have been made for this scene's setup)."""
+    backend, or read from a file (which must have been made for this scene's setup). With more
+    than one gain factor, a GainImages: one image per gain (modelled, recorded at each gain, or
+    one file per gain)."""
     from electrolocation.lab.backends import survey
-    from electrolocation.twin.images import model_image
+    from electrolocation.twin.images import model_gain_images, model_image, scene_at_gain
+    if len(gains) > 1:
+        from electrolocation.estimator.image import GainImages
+        absolute = tuple(scene.amplifier.gain * f for f in gains)
+        if spec == "model":
+            return model_gain_images(scene, absolute)
+        if spec == "record":
+            return GainImages(absolute, tuple(
+                survey(backend_name, scene_at_gain(scene, g), rng, rig=rig, gain=g,
+                       progress=not quiet and sys.stderr.isatty()) for g in absolute))
+        return read_gain_images_for(spec, scene, gains)
     if spec == "model":
         return model_image(scene)
     if spec == "record":
         return survey(backend_name, scene, rng, rig=rig, progress=not quiet and sys.stderr.isatty())
     return read_image_for(spec, scene)
+
+
+def read_gain_images_for(spec: str, scene, gains):
+    """``--image A.npz,B.npz`` with ``--gains``: one file per gain, each matched to its gain by the
+    scene it was made for."""
+    from electrolocation.estimator.image import GainImages, ImageError, check_image_for_scene
+    from electrolocation.models.scene import SceneError, parse_scene
+    from electrolocation.twin.images import load_image, scene_at_gain
+    absolute = [scene.amplifier.gain * f for f in gains]
+    found = {}
+    for path in (p.strip() for p in spec.split(",") if p.strip()):
+        img = load_image(path)
+        try:
+            g = parse_scene(img.scene_text, source=f"{path} (its scene)").amplifier.gain if img.scene_text else None
+        except SceneError as exc:
+            raise ImageError(f"--image {path}: its scene cannot be read ({exc})") from None
+        match = [a for a in absolute if g is not None and abs(a - g) <= 1e-9 * a]
+        if not match:
+            raise ImageError(f"--image {path}: made at gain {g if g is None else f'{g:g}'}, not at one of the "
+                             f"--gains ({', '.join(f'{a:g}' for a in absolute)})")
+        for warning in check_image_for_scene(img, scene_at_gain(scene, match[0]), source=f"--image {path}"):
+            print(f"electrolocate: warning: --image {path}: {warning}", file=sys.stderr)
+        found[match[0]] = img
+    missing = [a for a in absolute if a not in found]
+    if missing:
+        raise ImageError(f"--image: no electric image for gain {', '.join(f'{a:g}' for a in missing)}; with --gains "
+                         f"give one npz per gain, comma-separated (or --image model|record)")
+    return GainImages(tuple(absolute), tuple(found[a] for a in absolute))
 
 
 def read_image_for(path: str, scene):
@@ -102,6 +146,9 @@ def check_locate(args, scene):
         from electrolocation.lab.outputs import check_output_file
         check_output_file("--png", args.png)
     if args.image not in ("model", "record"):
+        gains = getattr(args, "gains", None) or (1.0,)
+        if len(gains) > 1:
+            return read_gain_images_for(args.image, scene, gains)
         return read_image_for(args.image, scene)
     return None
 
@@ -116,9 +163,10 @@ def run_locate(args, scene, *, history=None, image=None):
     image_rng, backend_rng, rng = streams(args.seed)
     rig = getattr(args, "rig", None)
     start = args.start if getattr(args, "start", None) is not None else scene.start_box.sample(rng, 1)[0]
+    gains = tuple(getattr(args, "gains", None) or (1.0,))
     if image is None:
         image = load_image_for(args.image, scene, args.backend, image_rng, quiet=getattr(args, "json", False),
-                               rig=rig)
+                               rig=rig, gains=gains)
     rec = TeeRecorder(history, recorder_from_args(args, scene))
     backend = None
     try:                 # the recording is closed (and its file completed) however this ends
@@ -126,7 +174,10 @@ def run_locate(args, scene, *, history=None, image=None):
         backend.move_to(start)
         cfg = LoopConfig(n_particles=getattr(args, "particles", 2500), n_readings=getattr(args, "readings", 1),
                          resampler=getattr(args, "resampler", "multinomial"),
-                         paper_filter=bool(getattr(args, "paper_filter", False)))
+                         paper_filter=bool(getattr(args, "paper_filter", False)),
+                         stop_spread_m=float(getattr(args, "stop_mm", None) or 10.0) * 1e-3,
+                         stop_rule=getattr(args, "stop_rule", None) or "trace",
+                         jitter=getattr(args, "jitter", None) or "fixed")
         try:
             res = localise(backend, image, scene.prior_box,
                            make_controller(args.controller, method=getattr(args, "method", "fast")), rng,
@@ -140,12 +191,21 @@ def run_locate(args, scene, *, history=None, image=None):
     out = res.to_json()
     out.update(controller=args.controller, scene=scene.name, seed=args.seed, backend=args.backend,
                start_mm=[float(v) * 1e3 for v in start], truth_mm=[float(v) * 1e3 for v in scene.truth_xy_m])
-    return res, out, image
+    out.update(profile=getattr(args, "profile", None) or "paper", stop_rule=cfg.stop_rule,
+               stop_mm=cfg.stop_spread_m * 1e3, jitter=cfg.jitter, gain_factors=list(gains))
+    return res, out, first_image(image)
+
+
+def first_image(image):
+    """The image a run starts with (the scene's gain), for the figures."""
+    from electrolocation.estimator.image import GainImages
+    return image.images[0] if isinstance(image, GainImages) else image
 
 
 def cmd_locate(args) -> int:
     from electrolocation.estimator.recorder import HistoryRecorder
     from electrolocation.models.scene import load_scene
+    resolve_profile(args)
     scene = load_scene(args.scene)
     image = check_locate(args, scene)
     hist = HistoryRecorder() if args.png else None
@@ -164,7 +224,8 @@ def cmd_locate(args) -> int:
         verdict = "SUCCESS" if res.success else "FAILURE"
         print(f"{scene.name} / {args.controller} / backend {args.backend}: {verdict} after {res.steps} steps, "
               f"estimate ({out['estimate_mm'][0]:.1f}, {out['estimate_mm'][1]:.1f}) mm, "
-              f"error {out['error_mm']:.1f} mm, spread {out['spread_mm']:.1f} mm, "
+              f"error {out['error_mm']:.1f} mm (Cramer-Rao bound {_mm(out.get('crb_mm'))}), "
+              f"spread {out['spread_mm']:.1f} mm, "
               f"moving {res.move_time_s:.1f} s, measuring {res.measure_time_s:.1f} s "
               f"({'wall time' if args.backend == 'rig' else 'simulated'})")
         if args.png and hist.beliefs:
@@ -176,6 +237,10 @@ def cmd_locate(args) -> int:
     return code
 
 
+def _mm(v) -> str:
+    return "-" if v is None else f"{v:.2f} mm"
+
+
 def cmd_demo(args) -> int:
     import argparse
 
@@ -184,6 +249,7 @@ def cmd_demo(args) -> int:
     from electrolocation.lab.figures_loc import plot_sequence
     from electrolocation.lab.outputs import check_output_dir, save_or_rescue
     from electrolocation.models.scene import DEFAULT_SCENE, load_scene
+    resolve_profile(args)
     scene = load_scene(DEFAULT_SCENE)
     ns = argparse.Namespace(**vars(args))
     ns.start, ns.json, ns.method, ns.png = None, False, "fast", None

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from electrolocation.estimator.controllers import CONTROLLERS
 from electrolocation.lab.args import add_backend_argument, add_recording_arguments, check_common, int_at_least
+from electrolocation.lab.profiles import add_profile_arguments, resolve_profile
 from electrolocation.lab.stats import SUCCESS_RULE
 
 
@@ -35,14 +36,16 @@ def add_commands(sub) -> None:
                        help="start positions per condition (default 50)")
         _add_run_arguments(p, out_default=f"{name}-out")
         p.add_argument("--rrd-dir", metavar="DIR", help="write a rerun recording of every trial into DIR")
-        p.add_argument("--controllers", default="random-walk,min-variance", metavar="A,B",
-                       help=f"controllers to compare (default: the paper's two; any of {', '.join(CONTROLLERS)})")
+        p.add_argument("--controllers", default=None, metavar="A,B",
+                       help=f"controllers to compare (default: the profile's; paper: random-walk,min-variance; "
+                            f"any of {', '.join(CONTROLLERS)})")
         p.add_argument("--seed", type=int, default=0, help="(default 0)")
         p.add_argument("--method", choices=("fast", "exact"), default="fast", help="(default: fast)")
         p.add_argument("--particles", type=int_at_least(10), default=2500, help="particles M (default 2500)")
         p.add_argument("--conditions", metavar="A,B", help="only these scenes (default: the paper's)")
         p.add_argument("--paper-filter", action="store_true",
                        help="the paper's plain update (no kernel smoothing, tempering or depletion guard)")
+        add_profile_arguments(p, table=True)
         add_backend_argument(p, default="twin")
         add_recording_arguments(p)
         p.set_defaults(func=cmd_table, table=name)
@@ -68,6 +71,7 @@ def cmd_table(args) -> int:
     from electrolocation.estimator.backend import UsageError
     from electrolocation.lab.experiments import TABLE1_CONDITIONS, TABLE2_CONDITIONS, run_table
     from electrolocation.lab.outputs import check_output_dir
+    resolve_profile(args, table=True)
     conds = TABLE1_CONDITIONS if args.table == "table1" else TABLE2_CONDITIONS
     if args.conditions:
         conds = tuple(c.strip() for c in args.conditions.split(",") if c.strip())
@@ -88,7 +92,8 @@ def cmd_table(args) -> int:
                     controllers=ctrls, resume=args.resume, overwrite=args.overwrite, backend=args.backend,
                     seed=args.seed, method=args.method, n_particles=args.particles,
                     progress=not args.no_progress, paper_filter=args.paper_filter, rrd_dir=args.rrd_dir,
-                    first_rrd=args.rrd, rrd_connect=connect, rig=args.rig)
+                    first_rrd=args.rrd, rrd_connect=connect, rig=args.rig, stop_rule=args.stop_rule,
+                    stop_mm=args.stop_mm, jitter=args.jitter, gain_factors=args.gains)
     print(res["paths"]["md"].read_text(encoding="utf-8"))
     for v in res["paths"].values():
         print(f"wrote {v}")

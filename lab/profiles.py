@@ -1,0 +1,107 @@
+"""Estimator profiles: the settings that decide how a run localises, under one name.
+
+``--profile paper`` (the default) is the paper's protocol (section IV, V-D): min-variance voting
+(random walk beside it in the tables), one amplifier gain, stop when sqrt(trace P) <= 10 mm, the
+1 mm jitter. ``--profile precise`` is the configuration measured best against the accuracy
+targets in docs/estimator.md ("Beyond the paper: accuracy"). Any option given on the command
+line wins over its profile's value (``--profile precise --controller min-variance``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from dataclasses import dataclass
+
+from electrolocation.estimator.controllers import CONTROLLERS
+from electrolocation.estimator.particles import JITTERS
+from electrolocation.estimator.stopping import STOP_RULES
+
+MAX_GAINS = 4
+
+
+@dataclass(frozen=True)
+class Profile:
+    name: str
+    controller: str                   # locate, demo
+    controllers: tuple[str, ...]      # table1, table2
+    gain_factors: tuple[float, ...]   # amplifier gains, as factors of the scene's; the first is where a run starts
+    stop_rule: str
+    stop_mm: float
+    jitter: str
+
+    def __post_init__(self):
+        if self.controller not in CONTROLLERS or not set(self.controllers) <= set(CONTROLLERS):
+            raise ValueError(f"Profile {self.name!r}: unknown controller")
+        if self.stop_rule not in STOP_RULES or self.jitter not in JITTERS:
+            raise ValueError(f"Profile {self.name!r}: bad stop rule or jitter")
+        if self.gain_factors[0] != 1.0 or not self.stop_mm > 0:
+            raise ValueError(f"Profile {self.name!r}: the first gain factor must be 1 and stop_mm > 0")
+
+
+PROFILES = {
+    "paper": Profile("paper", "min-variance", ("random-walk", "min-variance"), (1.0,), "trace", 10.0, "fixed"),
+    "precise": Profile("precise", "info-gain", ("info-gain",), (1.0, 0.1), "unimodal", 1.5, "adaptive"),
+}
+
+
+def parse_gains(text: str) -> tuple[float, ...]:
+    """``--gains 1,0.1`` -> (1.0, 0.1): amplifier gains as factors of the scene's, 1 first."""
+    parts = [p.strip() for p in str(text).split(",")]
+    try:
+        vals = [float(p) for p in parts]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected factors of the scene's gain separated by commas, e.g. 1,0.1; "
+                                         f"got {text!r}") from None
+    if not all(math.isfinite(v) and v > 0 for v in vals):
+        raise argparse.ArgumentTypeError(f"every gain factor must be > 0, got {text!r}")
+    if len(set(vals)) != len(vals):
+        raise argparse.ArgumentTypeError(f"a gain factor is repeated in {text!r}")
+    if 1.0 not in vals:
+        raise argparse.ArgumentTypeError(f"the factors must include 1 (the scene's gain, where a run starts), "
+                                         f"got {text!r}")
+    if len(vals) > MAX_GAINS:
+        raise argparse.ArgumentTypeError(f"at most {MAX_GAINS} gains, got {len(vals)} in {text!r}")
+    vals.remove(1.0)
+    return (1.0, *vals)
+
+
+def add_profile_arguments(p: argparse.ArgumentParser, *, table: bool = False) -> None:
+    """--profile, --stop-mm, --stop-rule, --gains, --jitter (defaults: the profile's)."""
+    from electrolocation.lab.args import positive_float
+    g = p.add_argument_group("estimator profile (any option given wins over the profile's value)")
+    g.add_argument("--profile", choices=sorted(PROFILES), default="paper",
+                   help="paper: the paper's protocol (default); precise: the configuration measured best "
+                        "against the accuracy targets (" + _describe(PROFILES["precise"], table) + ")")
+    g.add_argument("--stop-mm", type=positive_float, default=None, metavar="T",
+                   help="stop when sqrt(trace P) <= T mm (paper: 10)")
+    g.add_argument("--stop-rule", choices=STOP_RULES, default=None,
+                   help="trace: the spread alone (paper); unimodal: and the cloud is one mode")
+    g.add_argument("--gains", type=parse_gains, default=None, metavar="F1,F2",
+                   help="amplifier gains to choose from, as factors of the scene's (paper: 1, no switching; "
+                        "e.g. 1,0.1: the scene's gain and a tenth of it)")
+    g.add_argument("--jitter", choices=JITTERS, default=None,
+                   help="fixed: the paper's 1 mm after resampling; adaptive: a kernel that shrinks with the cloud")
+
+
+def _describe(pr: Profile, table: bool) -> str:
+    ctrl = ",".join(pr.controllers) if table else pr.controller
+    return (f"{ctrl}, gains {','.join(f'{f:g}' for f in pr.gain_factors)}, stop rule {pr.stop_rule} at "
+            f"{pr.stop_mm:g} mm, jitter {pr.jitter}")
+
+
+def resolve_profile(args, *, table: bool = False) -> Profile:
+    """Fill the options left unset from ``args.profile`` and return the profile. Sets
+    ``args.controller`` (or ``args.controllers`` for a table, as 'A,B'), ``stop_mm``,
+    ``stop_rule``, ``gains`` and ``jitter``."""
+    pr = PROFILES[getattr(args, "profile", None) or "paper"]
+    if table:
+        if getattr(args, "controllers", None) is None:
+            args.controllers = ",".join(pr.controllers)
+    elif getattr(args, "controller", None) is None:
+        args.controller = pr.controller
+    for name, value in (("stop_mm", pr.stop_mm), ("stop_rule", pr.stop_rule), ("gains", pr.gain_factors),
+                        ("jitter", pr.jitter)):
+        if getattr(args, name, None) is None:
+            setattr(args, name, value)
+    return pr
