@@ -89,8 +89,8 @@ _GAIN_LINE = re.compile(r"^(\s*gain\s*=\s*)([^#\n]*?)(\s*(?:#.*)?)$", re.M)
 def scene_at_gain(scene: Scene, gain: float) -> Scene:
     """The scene with its amplifier at another total ``gain``, its text rewritten to match (an
     image made for it names the gain it was made at, and an image's model is rebuilt from that
-    text). Only the ``gain`` line of the ``[amplifier]`` table changes; the result is parsed
-    again and checked to differ from ``scene`` in the gain alone."""
+    text). Every other field is the scene's own (a scene changed in memory stays so); only the
+    ``gain`` line of the text's ``[amplifier]`` table changes, checked by parsing it again."""
     g = float(gain)
     if not (np.isfinite(g) and g > 0):
         raise ValueError(f"scene_at_gain: gain must be > 0, got {gain!r}")
@@ -108,10 +108,11 @@ def scene_at_gain(scene: Scene, gain: float) -> Scene:
             if m is None:
                 break
             body = body[:m.start(2)] + repr(g) + body[m.end(2):]
-            new = parse_scene(text[:h.end()] + body + text[end:], source=scene.source)
-            if replace(new, text="") != replace(scene.with_amplifier(gain=g), text=""):
+            new_text = text[:h.end()] + body + text[end:]
+            out = replace(scene.with_amplifier(gain=g), text=new_text)
+            if parse_scene(new_text, source=scene.source).amplifier != out.amplifier:
                 break
-            return new
+            return out
     raise ValueError(f"{scene.source}: could not set the amplifier gain in the scene's text (no single "
                      f"'gain = ...' line in its [amplifier] table)")
 
