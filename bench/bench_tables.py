@@ -2,9 +2,13 @@
 
 Runs the two commands as a user would, with ``--workers`` (default 2), and
 prints wall time per table, the total, and the peak resident memory of the
-largest process (parent or a worker).
+largest process (parent or a worker). ``--controllers``, ``--profile`` and ``--gains`` are
+passed on: ``--controllers random-walk,min-variance,expected-variance,info-gain --gains 1,0.1``
+runs every controller with gain switching (an image per gain recorded), the accuracy issue's
+workload (target <= 6 min).
 
     PYTHONPATH=. python bench/bench_tables.py [--backend twin] [--workers 2] [--trials 50] [--out DIR]
+        [--controllers A,B] [--profile paper|precise] [--gains 1,0.1]
 """
 
 from __future__ import annotations
@@ -24,14 +28,21 @@ def main():
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--trials", type=int, default=50)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--controllers", default=None, help="passed on to table1/table2")
+    ap.add_argument("--profile", default=None, help="passed on to table1/table2")
+    ap.add_argument("--gains", default=None, help="passed on to table1/table2")
     a = ap.parse_args()
+    passed = [arg for name in ("controllers", "profile", "gains") if getattr(a, name)
+              for arg in (f"--{name}", getattr(a, name))]
+    heavy = bool(a.gains and "," in a.gains) or a.profile == "precise"
+    target = "<= 6 min, all controllers with gain switching" if heavy else "<= 15 min"
     out = Path(a.out or tempfile.mkdtemp(prefix="bench-tables-"))
     total = 0.0
     for table in ("table1", "table2"):
         t = time.perf_counter()
         r = subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", table, "--backend", a.backend,
                             "--workers", str(a.workers), "--trials", str(a.trials), "--out", str(out / table),
-                            "--no-progress"], capture_output=True, text=True)
+                            "--no-progress", *passed], capture_output=True, text=True)
         dt = time.perf_counter() - t
         total += dt
         if r.returncode != 0:
@@ -40,7 +51,7 @@ def main():
         n = len((out / table / "trials.jsonl").read_text().splitlines())
         print(f"{table}: {n} trials in {dt:7.1f} s ({a.backend}, {a.workers} workers)")
     peak_kib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    print(f"total {total:7.1f} s = {total / 60:.1f} min (target <= 15 min); "
+    print(f"total {total:7.1f} s = {total / 60:.1f} min (target {target}); "
           f"peak RSS of the largest process {peak_kib / 1024:.0f} MiB (target <= 2048 MiB)")
     print(f"outputs in {out}")
 
