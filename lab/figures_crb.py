@@ -89,6 +89,10 @@ def plot_error_against_steps(summary_rows, path, *, targets_mm: dict | None = No
             ax.axhline(targets_mm[g], color="red", lw=0.7, ls="--", label=f"target {targets_mm[g]:g} mm (3 % of D)")
         ax.axvline(8, color="red", lw=0.7, ls=":", label="target: 8 steps")
         ax.set_yscale("log")
+        from matplotlib.ticker import FormatStrFormatter
+        ax.yaxis.set_major_formatter(FormatStrFormatter("%g"))
+        ax.yaxis.set_minor_formatter(FormatStrFormatter("%g"))
+        ax.tick_params(axis="y", which="minor", labelsize=6)
         ax.set_xlabel("median steps")
         ax.set_ylabel("median error [mm] (bar down to the median CRB)")
         ax.set_title(f"{g} spheres", fontsize=9)
