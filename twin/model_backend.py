@@ -70,6 +70,12 @@ class ModelBackend(BackendBookkeeping):
         """Where the target really is in this run (placed by hand; the map origin for a map)."""
         return self.rig.truth_xy_m
 
+    def set_gain(self, gain: float) -> float:
+        """Switch the amplifier gain (gain switching); the electronics' settling is time spent measuring."""
+        dt = self.electronics.set_gain(gain)
+        self._measure_s += dt
+        return dt
+
     def signal_v(self) -> float:
         if self.rig.active:
             return self.rig.carriage_signal_v(self._pos)
