@@ -107,8 +107,11 @@ from electrolocation.models.scene import Scene
 _FOUR_PI = 4.0 * math.pi
 # Depth quadrature of a vertical column: Gauss-Legendre nodes on each side of the sensors'
 # depth, in theta = atan((z - z_r) / rho_0), rho_0 the nearest sensor's distance from the axis
-# (module docstring). 16 a side: within 1e-5 of scipy's adaptive quadrature (tests/test_field_shapes.py).
-COLUMN_NODES = 16
+# (module docstring). 10 a side: within 1e-5 of scipy's adaptive quadrature at every pose of
+# tests/test_field_shapes.py, and within 4e-7 of the map's peak over 150 random poses of the
+# six-column map (bench/bench_field.py's reference), far below the noise (~1e-3 of the peak);
+# 16 a side gave 4e-9 at 1.65x the cost, 8 gave 2e-6 at 0.8x.
+COLUMN_NODES = 10
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(COLUMN_NODES)
 
 
