@@ -18,8 +18,19 @@ The quirks of real firmware it handles:
 * a ``?`` can go unanswered: it is re-sent after ``status_timeout_s``, at most
   ``status_retries`` times, then the client gives up with an error naming the port;
 * ``ALARM:1`` / ``ALARM:2`` (hard / soft limit) block everything, even ``?``,
-  until a soft reset: the client resets, and re-reads the position before
-  anything else may move;
+  until a soft reset, and the firmware throws away a reset that arrives before it
+  has printed ``[MSG:Reset to continue]`` (it pauses 500 ms after every ``ALARM:N``
+  and then clears any reset already received): the client waits for that message,
+  then resets, re-sends the reset if no banner comes (a bounded number of times),
+  and re-reads the position before anything else may move; the controller stays
+  locked (Alarm) until it is homed or unlocked;
+* every other alarm (ALARM:3 for a reset during motion, ALARM:6-10 for a failed
+  homing) resets the firmware by itself after the pause: the client waits for that
+  banner; ALARM:1, 3 and 6-10 mean the position is likely lost
+  (:attr:`GrblClient.position_lost`) until the next successful homing;
+* a reset sent while the controller is moving (the client connecting to a
+  controller someone else left running) raises ALARM:3: :meth:`wake` keeps it in
+  :attr:`GrblClient.wake_alarm` instead of dropping it;
 * a report may give ``WPos`` rather than ``MPos``: the last ``WCO`` is kept and
   machine positions are MPos = WPos + WCO.
 
@@ -39,6 +50,8 @@ from electrolocation.hardware.link import (DeviceGone, LineLink, ProtocolError, 
                            describe)
 
 CRITICAL_ALARMS = (1, 2)  # hard and soft limit: GRBL ignores everything but a reset after these
+POSITION_LOST_ALARMS = (1, 3, 6, 7, 8, 9, 10)   # sudden stop, or counters left mid-homing
+RESET_PROMPT = "Reset to continue"
 
 
 class GrblCommandError(RigError):
@@ -100,12 +113,15 @@ class GrblClient:
         poll_s: interval between ``?`` while a move runs (GRBL asks for at most 5-10 Hz on real hardware).
         move_margin_s: added to the move's nominal duration to get its timeout.
         settle_s: after the banner, how long the line must stay quiet before the client goes on.
+        alarm_timeout_s: after ``ALARM:N``, how long to wait for ``[MSG:Reset to continue]`` (critical
+            alarms) or for the banner of the firmware's own reset (the others); the firmware pauses 500 ms.
+        reset_tries: soft resets sent (each waiting ``boot_timeout_s`` for the banner) before giving up.
     """
 
     def __init__(self, url: str, *, soft_limits: SoftLimits, baud: int = 115200, reply_timeout_s: float = 2.0,
                  status_timeout_s: float = 0.25, status_retries: int = 4, boot_timeout_s: float = 2.5,
                  poll_s: float = 0.1, move_margin_s: float = 10.0, home_timeout_s: float = 120.0,
-                 settle_s: float = 0.2):
+                 settle_s: float = 0.2, alarm_timeout_s: float = 2.0, reset_tries: int = 3):
         self.url = url
         self.baud = baud
         self.soft_limits = soft_limits
@@ -117,6 +133,8 @@ class GrblClient:
         self.move_margin_s = move_margin_s
         self.home_timeout_s = home_timeout_s
         self.settle_s = settle_s
+        self.alarm_timeout_s = alarm_timeout_s
+        self.reset_tries = int(reset_tries)
         self.link: LineLink | None = None
         self.welcome: gp.Welcome | None = None
         self.last_status: gp.Status | None = None
@@ -124,6 +142,9 @@ class GrblClient:
         self.messages: list[str] = []          # push messages ([MSG:...] etc.), newest last
         self.needs_position = True             # after a reset, the position must be re-read first
         self.max_rates_mm_per_min: tuple = (None, None)   # $110, $111 once settings() has read them
+        self.wake_alarm: int | None = None     # an ALARM:N the wake's reset raised (3: it cut a motion short)
+        self.position_lost: str | None = None  # why the reported position is not to be trusted, until homed
+        self._alarms_seen: list[int] = []
         self._modal_set = False
 
     # --- connection ----------------------------------------------------------
@@ -137,21 +158,21 @@ class GrblClient:
         return self.welcome
 
     def wake(self) -> gp.Welcome:
-        """Soft-reset (0x18) and wait for the banner; one more reset if none comes."""
-        link = self._require_link()
-        for _ in range(2):
-            link.write(gp.SOFT_RESET, command="soft reset (0x18)")
-            welcome = self._wait_welcome(self.boot_timeout_s, "soft reset (0x18)")
-            if welcome is not None:
-                break
-        else:
+        """Soft-reset (0x18) and wait for the banner; one more reset if none comes.
+
+        A controller that was moving answers the reset with ``ALARM:3`` (motion cut short) before
+        its banner: that is kept in :attr:`wake_alarm` and the position is marked as lost."""
+        self._require_link()
+        self._alarms_seen = []
+        welcome = self._reset_until_banner("soft reset (0x18)", tries=2)
+        if welcome is None:
             raise ReplyTimeout(f"no GRBL banner within {self.boot_timeout_s:g} s of two soft resets "
                                "(is this a GRBL controller, at the right baud rate?)",
                                port=self.url, command="soft reset (0x18)")
         # A controller that was still booting when the port opened prints a second banner (its boot one
         # and the reset's, in either order): take every banner until the line has been quiet a moment.
         while True:
-            later = self._wait_welcome(self.settle_s, "soft reset (0x18)")
+            later = self._await_banner(self.settle_s, "soft reset (0x18)")
             if later is None:
                 break
             welcome = later
@@ -159,11 +180,20 @@ class GrblClient:
             raise GrblVersionError(f"this client speaks GRBL 1.1, the controller is Grbl {welcome.version}",
                                    port=self.url, command="soft reset (0x18)")
         self.welcome = welcome
+        self.wake_alarm = self._alarms_seen[-1] if self._alarms_seen else None
+        if self.wake_alarm is not None:
+            self._note_alarm(self.wake_alarm)
         self.needs_position = True
         self._modal_set = False
         return welcome
 
-    def _wait_welcome(self, timeout_s: float, command: str) -> gp.Welcome | None:
+    def _note_alarm(self, code: int) -> None:
+        if code in POSITION_LOST_ALARMS:
+            self.position_lost = f"ALARM:{code}: {gp.alarm_meaning(code)}"
+
+    def _await_banner(self, timeout_s: float, command: str) -> gp.Welcome | None:
+        """Read until the banner (None if it does not come within ``timeout_s``). Alarms on the way are
+        noted; a ``[MSG:Reset to continue]`` means the controller now waits for a reset, so one is sent."""
         end = time.monotonic() + timeout_s
         while True:
             line = self.link.read_line(end - time.monotonic(), command=command)
@@ -175,8 +205,38 @@ class GrblClient:
                 continue  # boot noise (bootloader bytes at the wrong baud) before the banner
             if isinstance(msg, gp.Welcome):
                 return msg
+            if isinstance(msg, gp.Alarm):
+                self._alarms_seen.append(msg.code)
+            elif isinstance(msg, gp.Feedback):
+                self.messages.append(f"[{msg.kind}:{msg.text}]")
+                if msg.text == RESET_PROMPT:
+                    self.link.write(gp.SOFT_RESET, command=command)
+                    end = max(end, time.monotonic() + self.boot_timeout_s)
+
+    def _reset_until_banner(self, command: str, *, tries: int) -> gp.Welcome | None:
+        """Soft resets until a banner comes, at most ``tries``, each waiting ``boot_timeout_s``."""
+        for _ in range(max(1, tries)):
+            self.link.write(gp.SOFT_RESET, command=command)
+            welcome = self._await_banner(self.boot_timeout_s, command)
+            if welcome is not None:
+                return welcome
+        return None
+
+    def _await_reset_prompt(self, timeout_s: float, command: str) -> bool:
+        """After ALARM:1/2: read until ``[MSG:Reset to continue]`` (True) or ``timeout_s`` (False)."""
+        end = time.monotonic() + timeout_s
+        while True:
+            line = self.link.read_line(end - time.monotonic(), command=command)
+            if line is None:
+                return False
+            try:
+                msg = gp.parse_line(line)
+            except gp.GrblParseError:
+                continue
             if isinstance(msg, gp.Feedback):
                 self.messages.append(f"[{msg.kind}:{msg.text}]")
+                if msg.text == RESET_PROMPT:
+                    return True
 
     def close(self) -> None:
         if self.link is not None:
@@ -212,21 +272,37 @@ class GrblClient:
         return msg
 
     def _on_alarm(self, code: int, command: str):
-        """Handle ``ALARM:N``: reset if GRBL now ignores everything, re-read the position, raise."""
+        """Handle ``ALARM:N``: see the controller through its reset, re-read the position, raise.
+
+        ALARM:1/2: GRBL pauses ~500 ms, prints ``[MSG:Reset to continue]`` and only then listens for a
+        reset (one sent earlier is thrown away): wait for the message, then reset, re-sending the
+        reset while no banner comes. Any other alarm: GRBL resets itself after the pause; wait for
+        the banner. The pending line's ``ok``, which comes after the reset, is passed over."""
         detail = ""
-        if code in CRITICAL_ALARMS:
-            try:
-                self.link.write(gp.SOFT_RESET, command="soft reset (0x18) after ALARM")
-                if self._wait_welcome(self.boot_timeout_s, "soft reset (0x18) after ALARM") is None:
-                    detail = "; no banner after the soft reset"
-                else:
-                    self.needs_position = True
-                    self._modal_set = False
-                    xy = self.position_mm()
-                    detail = (f"; the controller was reset and its position re-read: ({xy[0]:.3f}, {xy[1]:.3f}) mm; "
-                              "it stays locked until you home ($H) or unlock ($X)")
-            except RigError as exc:
-                detail = f"; recovery after the alarm failed: {exc}"
+        what = "soft reset (0x18) after ALARM"
+        self._note_alarm(code)
+        try:
+            if code in CRITICAL_ALARMS:
+                prompted = self._await_reset_prompt(self.alarm_timeout_s, what)
+                welcome = self._reset_until_banner(what, tries=self.reset_tries)
+                if welcome is None:
+                    seen = "" if prompted else f" ([MSG:{RESET_PROMPT}] did not come within {self.alarm_timeout_s:g} s)"
+                    detail = f"; no banner after {self.reset_tries} soft resets{seen}"
+            else:
+                welcome = self._await_banner(self.alarm_timeout_s + self.boot_timeout_s, what)
+                if welcome is None:
+                    detail = "; the controller did not reset itself after the alarm (no banner)"
+            if welcome is not None:
+                self.needs_position = True
+                self._modal_set = False
+                xy = self.position_mm()
+                state = self.last_status.state if self.last_status else "unknown"
+                lost = " (likely wrong: the motion was stopped dead)" if code in POSITION_LOST_ALARMS else ""
+                detail = (f"; the controller was reset and its position re-read: ({xy[0]:.3f}, {xy[1]:.3f}) mm{lost}; "
+                          f"it is locked ({state}) until you home it ($H, home = true in the rig config) "
+                          "or unlock it ($X, unlock = true)")
+        except RigError as exc:
+            detail = f"; recovery after the alarm failed: {exc}"
         raise GrblAlarm(code, port=self.url, command=command, detail=detail)
 
     # --- commands ----------------------------------------------------------------
@@ -261,9 +337,13 @@ class GrblClient:
         after ``$RST=...`` (settings restored to defaults) they are read again."""
         key, sep, value = (part.strip() for part in line.partition("="))
         if sep and key.upper() == "$RST":
+            # GRBL resets itself after $RST=: bytes sent before its banner are thrown away
             self.max_rates_mm_per_min = (None, None)
+            self.needs_position = True
+            self._modal_set = False
             try:
-                self.settings()
+                if self._await_banner(self.boot_timeout_s, line) is not None:
+                    self.settings()
             except RigError:
                 pass                       # not known: a move's time-out is then the feed's
         elif sep and key in ("$110", "$111"):
@@ -321,6 +401,7 @@ class GrblClient:
             self.abort()
             raise
         self._modal_set = False
+        self.position_lost = None
         return self.position_mm()
 
     def unlock(self) -> None:
@@ -438,8 +519,11 @@ class GrblClient:
                 if isinstance(msg, gp.Status) and ((msg.state == "Hold" and msg.substate == 0)
                                                    or msg.state in ("Idle", "Alarm")):
                     break
+            self._alarms_seen = []
             link.write(gp.SOFT_RESET, command="soft reset (0x18)")
-            self._wait_welcome(min(self.boot_timeout_s, 1.0), "soft reset (0x18)")
+            self._await_banner(min(self.boot_timeout_s, 1.0) + self.alarm_timeout_s, "soft reset (0x18)")
+            for code in self._alarms_seen:          # ALARM:3: the reset stopped a motion dead
+                self._note_alarm(code)
             link.drain(quiet_s=0.05, max_s=0.3)
         except (RigError, OSError):
             pass

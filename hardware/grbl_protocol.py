@@ -166,6 +166,14 @@ class StartupLine:
 
 
 @dataclass(frozen=True)
+class StoredLine:
+    """``$N0=G21``: a startup line as ``$N`` lists it."""
+
+    number: int
+    text: str
+
+
+@dataclass(frozen=True)
 class Blank:
     pass
 
@@ -203,6 +211,7 @@ _WELCOME_RE = re.compile(r"Grbl (\d+)\.(\d+)([a-z]?) \['\$' for help\]\Z")
 _CODE_RE = re.compile(r"(error|ALARM):(\d{1,3})\Z")
 _SETTING_RE = re.compile(rf"\$(\d{{1,3}})=({_NUM})\Z")
 _FEEDBACK_RE = re.compile(r"\[([A-Za-z0-9.]+):(.*)\]\Z")
+_STORED_RE = re.compile(r"\$N(\d)=(.*)\Z")
 
 
 def _vector(text: str, line: str) -> tuple[float, ...]:
@@ -270,6 +279,9 @@ def parse_line(raw: bytes):
     m = _SETTING_RE.match(line)
     if m:
         return Setting(int(m.group(1)), float(m.group(2)))
+    m = _STORED_RE.match(line)
+    if m:
+        return StoredLine(int(m.group(1)), m.group(2))
     m = _FEEDBACK_RE.match(line)
     if m:
         return Feedback(m.group(1), m.group(2))

@@ -34,21 +34,26 @@ class PtyDevice:
         tty.setraw(self._slave)          # no echo, no line discipline: bytes pass as on a USB-serial port
         self.path = os.ttyname(self._slave)
         self._stop = threading.Event()
+        self._wlock = threading.Lock()
         self._thread = threading.Thread(target=self._serve, name=f"pty-{name}", daemon=True)
         sim.attach(self._write)
         self._thread.start()
 
     def _write(self, data: bytes) -> None:
+        # Under the lock close() takes: once the fds are closed their numbers are reused by the next
+        # pseudo-terminal, and a late write from this device's simulator must not land there.
         view = memoryview(data)
-        while view and not self._stop.is_set():
-            try:
-                k = os.write(self.master, view)
-            except BlockingIOError:
-                select.select([], [self.master], [], 0.05)
-                continue
-            except OSError:
-                return
-            view = view[k:]
+        with self._wlock:
+            while view and not self._stop.is_set():
+                try:
+                    k = os.write(self.master, view)
+                except BlockingIOError:
+                    select.select([], [self.master], [], 0.05)
+                    continue
+                except OSError:
+                    return
+                view = view[k:]
+
 
     def _serve(self) -> None:
         while not self._stop.is_set():
@@ -68,11 +73,12 @@ class PtyDevice:
         self._stop.set()
         self._thread.join(timeout=1.0)
         self.sim.stop()
-        for fd in (self.master, self._slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
+        with self._wlock:
+            for fd in (self.master, self._slave):
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
 
 
 # Machine geometry of the virtual gantry: 800 x 800 mm of travel (over a 750 mm tank), homed at the
@@ -90,9 +96,9 @@ class VirtualRig:
         gain: the board's amplifier gain (the scene's).
         frame: tank <-> machine mapping of the virtual gantry.
         gantry, board: build only one of the two devices if False.
-        realtime: moves and measurements take as long as on a real rig (a move its length at
-            the feed rate, capped at the max rates; a measurement the backend's duration for
-            it), so that a rehearsal's wall times mean something. Off: as fast as the backend.
+        realtime: moves and measurements take as long as on a real rig (a move its firmware
+            trapezoid, homing its phases at the homing rates; a measurement the backend's duration
+            for it), so that a rehearsal's wall times mean something. Off: as fast as the backend.
     """
 
     def __init__(self, backend, *, gain: float, frame: MachineFrame = VIRTUAL_FRAME,

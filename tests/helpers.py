@@ -71,3 +71,47 @@ def served(serve):
         for dev, client in made:
             client.close()
             dev.close()
+
+
+class RawPort:
+    """The host end of a device's pseudo-terminal, with no client in between: bytes out, and the
+    lines that come back with the time each arrived (``time.monotonic()``)."""
+
+    def __init__(self, path: str):
+        import serial
+        self.ser = serial.serial_for_url(path, timeout=0.005)
+        self._buf = b""
+        self.got: list[tuple[float, str]] = []        # every line read so far
+
+    def send(self, data: bytes) -> float:
+        import time
+        self.ser.write(data)
+        self.ser.flush()
+        return time.monotonic()
+
+    def lines(self, timeout_s: float, until=None) -> list[tuple[float, str]]:
+        """Lines (time, text without CR LF) until ``until(text)`` is true for one, or ``timeout_s``
+        has passed; the matching line is included."""
+        import time
+        out = []
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            chunk = self.ser.read(4096)
+            if chunk:
+                self._buf += chunk
+            while b"\n" in self._buf:
+                raw, self._buf = self._buf.split(b"\n", 1)
+                item = (time.monotonic(), raw.rstrip(b"\r").decode("ascii", "replace"))
+                out.append(item)
+                self.got.append(item)
+                if until is not None and until(item[1]):
+                    return out
+        return out
+
+    def ask(self, data: bytes, until, timeout_s: float = 2.0) -> list[str]:
+        """Send ``data`` and return the text of the lines up to the one ``until`` accepts."""
+        self.send(data)
+        return [text for _, text in self.lines(timeout_s, until)]
+
+    def close(self) -> None:
+        self.ser.close()

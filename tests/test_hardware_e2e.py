@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import subprocess
 import sys
@@ -67,10 +68,12 @@ def test_rig_backend_needs_a_config(tmp_path):
 
 def test_sense_move_sequence_through_the_virtual_rig_matches_the_direct_twin():
     # The same moves and measurements, with the same seed, on the MuJoCo twin directly and on the twin
-    # behind the virtual rig's serial ports. The positions must agree within the status reports'
-    # resolution (0.001 mm, plus the same again for the 0.001 mm rounding of the commanded target), and
-    # the readings within what that position difference can change: |grad v| * |dxy|, the gradient
-    # taken from the field model by central differences (the noise draws are the same on both sides).
+    # behind the virtual rig's serial ports (started homed: homing would take the carriage away). The
+    # rig reports GRBL's step counters: the target on whole steps (1/80 mm), printed to 0.001 mm. The
+    # twin behind it is sent to that step position, so the two twins' carriages differ by at most half a
+    # step (the commanded targets) plus both settling errors (0.1 mm tolerance each); the readings differ
+    # by at most what that position difference can change: |grad v| * |dxy|, the gradient taken from
+    # the field model by central differences (the noise draws are the same on both sides).
     from electrolocation.hardware.rig import RigBackend
     from electrolocation.hardware.virtual import VirtualRig
     from electrolocation.twin.backend import TwinBackend
@@ -84,14 +87,16 @@ def test_sense_move_sequence_through_the_virtual_rig_matches_the_direct_twin():
     fm, el = FieldModel(scene), Electronics(scene.amplifier)
     rng = np.random.default_rng(2)
     try:
-        with VirtualRig(behind, gain=scene.amplifier.gain) as vr:
-            rig = RigBackend(vr.config(status_timeout_s=0.2), scene=scene)
+        with VirtualRig(behind, gain=scene.amplifier.gain, homed=True) as vr:
+            rig = RigBackend(vr.config(status_timeout_s=0.2, home=False), scene=scene)
             try:
                 assert np.allclose(rig.position(), direct.position(), atol=1e-6)
                 for _ in range(8):
                     target = np.clip(direct.position() + rng.uniform(-0.010, 0.010, 2), -0.045, 0.045)
-                    a, b = direct.move_to(target), rig.move_to(target)
-                    assert np.abs(a - b).max() <= 1.6e-6, (a, b)
+                    a, reported = direct.move_to(target), rig.move_to(target)
+                    assert np.abs(reported - target).max() <= (0.5 / 80 + 0.5e-3) * 1e-3, (reported, target)
+                    b = behind.position()                            # where the rig's carriage really is
+                    assert np.abs(a - b).max() <= (0.5 / 80) * 1e-3 + 2e-4 + 1e-9, (a, b)
                     ma, mb = direct.measure(5), rig.measure(5)
                     h = 1e-5
                     grad = [(fm.carriage_signal_v((a + d)[None])[0] - fm.carriage_signal_v((a - d)[None])[0]) / (2 * h)
@@ -114,35 +119,51 @@ def test_virtual_rig_quirk_option():
     assert p.returncode == 2 and "nonsense" in p.stderr
 
 
-class AtStatusResolution:
-    """A backend seen the way GRBL reports it: targets and positions rounded to 0.001 mm in machine
-    coordinates (``N_DECIMAL_COORDVALUE_MM = 3`` in GRBL 1.1), through the same frame as the rig."""
+class AsGrblReportsIt:
+    """A backend seen the way GRBL 1.1 drives and reports it, through the same frame as the rig: a
+    target is sent with 3 decimals (the client's G53 G1 X%.3f), moved to on whole steps (lround(mm x 80),
+    $100 = $101 = 80 steps/mm), and the position reported is the step counters printed to 3 decimals,
+    rounded half up on the magnitude (printFloat), not where the carriage settled. A target on the
+    current step is no move (the planner drops the empty block)."""
+
+    STEPS_PER_MM = 80
 
     def __init__(self, backend, frame):
         self.b, self.frame = backend, frame
+        self._steps = self._to_steps(frame.to_machine_mm(backend.position()))
 
     def __getattr__(self, name):
         return getattr(self.b, name)
 
-    def _q(self, xy):
-        mm = self.frame.to_machine_mm(xy)
-        return self.frame.to_tank_m([float(f"{mm[0]:.3f}"), float(f"{mm[1]:.3f}")])
+    def _to_steps(self, mm):
+        return [int(math.copysign(math.floor(abs(v) * self.STEPS_PER_MM + 0.5), v)) for v in mm]
+
+    def _tank(self, steps, printed: bool):
+        mm = [s / self.STEPS_PER_MM for s in steps]
+        if printed:
+            mm = [math.copysign(math.floor(abs(v) * 1000 + 0.5), v) / 1000 for v in mm]
+        return self.frame.to_tank_m(mm)
 
     def position(self):
-        return self._q(self.b.position())
+        return self._tank(self._steps, printed=True)
 
     def move_to(self, xy):
-        self.b.move_to(self._q(xy))
+        mm = self.frame.to_machine_mm(xy)
+        steps = self._to_steps([float(f"{mm[0]:.3f}"), float(f"{mm[1]:.3f}")])
+        if steps != self._steps:                   # a move shorter than a step does not move at all
+            self._steps = steps
+            self.b.move_to(self._tank(self._steps, printed=False))
         return self.position()
 
 
 def test_localisation_through_the_virtual_rig_ends_at_the_direct_twins_estimate():
     # The sense-move loop on the MuJoCo twin directly, and on the same twin (same seed) behind the
-    # virtual rig's two serial ports. The rig sees positions only to the status reports' 0.001 mm, and
-    # the particle filter's resampling is a discontinuous function of the weights, so a sub-micrometre
-    # position difference can change which particles survive (measured: the unrounded twin ends 0.1 to
-    # 4 mm away). The reference is therefore the direct twin seen at that resolution; the serial path
-    # must then add nothing at all: same steps, same path, same estimate.
+    # virtual rig's two serial ports. The rig moves to whole steps and reports its step counters to
+    # 0.001 mm, and the particle filter's resampling is a discontinuous function of the weights, so a
+    # sub-micrometre position difference can change which particles survive (measured: the unrounded
+    # twin ends 0.1 to 4 mm away). The reference is therefore the direct twin driven and seen the way
+    # GRBL drives and reports it; the serial path must then add nothing at all: same steps, same path,
+    # same estimate.
     from electrolocation.estimator.controllers import make_controller
     from electrolocation.estimator.loop import LoopConfig, localise
     from electrolocation.hardware.rig import RigBackend
@@ -157,15 +178,15 @@ def test_localisation_through_the_virtual_rig_ends_at_the_direct_twins_estimate(
         start = scene.start_box.sample(np.random.default_rng(100 + seed), 1)[0]
         direct = TwinBackend(scene, np.random.default_rng(seed), start_xy_m=start)
         try:
-            a = localise(AtStatusResolution(direct, VIRTUAL_FRAME), image, scene.prior_box,
+            a = localise(AsGrblReportsIt(direct, VIRTUAL_FRAME), image, scene.prior_box,
                          make_controller("min-variance"), np.random.default_rng(1000 + seed), config=cfg,
                          truth_xy_m=scene.truth_xy_m)
         finally:
             direct.close()
         behind = TwinBackend(scene, np.random.default_rng(seed), start_xy_m=start)
         try:
-            with VirtualRig(behind, gain=scene.amplifier.gain, homed=True) as vr:
-                rig = RigBackend(vr.config(status_timeout_s=0.2), scene=scene)
+            with VirtualRig(behind, gain=scene.amplifier.gain, homed=True) as vr:   # homing would move it
+                rig = RigBackend(vr.config(status_timeout_s=0.2, home=False), scene=scene)
                 try:
                     b = localise(rig, image, scene.prior_box, make_controller("min-variance"),
                                  np.random.default_rng(1000 + seed), config=cfg, truth_xy_m=scene.truth_xy_m)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -29,6 +30,12 @@ FRAME = MachineFrame(origin_mm=(-200.0, -150.0), sign=(1, -1))
 WIDE = SoftLimits(-399.0, -1.0, -399.0, -1.0)
 
 
+def on_step(mm: float, steps_per_mm: float = 80.0) -> float:
+    """Where GRBL puts a target sent with 3 decimals: the nearest whole step, halves away from zero."""
+    v = round(mm, 3) * steps_per_mm
+    return math.copysign(math.floor(abs(v) + 0.5), v) / steps_per_mm
+
+
 class Carriage:
     """A minimal backend: the carriage goes where it is told (within +/-100 mm of the tank origin)."""
 
@@ -50,7 +57,7 @@ class Carriage:
 def serve(quirks=None, settings=None, wco_mm=(0.0, 0.0, 0.0), homed=True, soft=WIDE, **client_kw):
     sim = GrblSim(Carriage(), FRAME, quirks=quirks, settings=settings, wco_mm=wco_mm, homed=homed)
     dev = PtyDevice(sim, name="gantry")
-    kw = dict(status_timeout_s=0.1, status_retries=3, boot_timeout_s=0.5, reply_timeout_s=0.5, poll_s=0.01,
+    kw = dict(status_timeout_s=0.1, status_retries=3, boot_timeout_s=1.5, reply_timeout_s=0.5, poll_s=0.01,
               move_margin_s=2.0)
     kw.update(client_kw)
     client = GrblClient(dev.path, soft_limits=soft, **kw)
@@ -229,22 +236,32 @@ def test_soft_limit_alarm_blocks_until_reset_then_position_is_reread(rig_factory
 
 
 def test_simulated_soft_limit_alarm_ignores_status_queries_until_reset():
-    sim = GrblSim(Carriage(), FRAME, settings={130: 100.0}, homed=True)
+    # report_alarm_message pauses, then [MSG:Reset to continue]; then nothing, not even '?', is
+    # answered until a reset; the offending line's ok comes after the reset, before the banner.
+    sim = GrblSim(Carriage(), FRAME, settings={130: 100.0}, homed=True, quirks=GrblQuirks(alarm_pause_s=0.1))
     out = []
     sim.attach(out.append)
-    sim.receive(b"G21 G90\nG53 G1 X-150 Y-150 F6000\n")
-    t = time.monotonic()
-    while not sim.blocked and time.monotonic() - t < 2:
-        time.sleep(0.01)
-    assert b"ALARM:2\r\n" in b"".join(out)
-    out.clear()
-    sim.receive(b"?")
-    time.sleep(0.05)
-    assert out == []
-    sim.receive(b"\x18")
-    sim.receive(b"?")
-    assert b"<Alarm|" in b"".join(out)
-    sim.stop()
+    try:
+        sim.receive(b"G21 G90\nG53 G1 X-150 Y-150 F6000\n")
+        t = time.monotonic()
+        while not sim.blocked and time.monotonic() - t < 2:
+            time.sleep(0.01)
+        assert b"".join(out) == b"ok\r\nALARM:2\r\n[MSG:Reset to continue]\r\n"
+        out.clear()
+        sim.receive(b"?")
+        time.sleep(0.05)
+        assert out == []
+        sim.receive(b"\x18")
+        while b"unlock]" not in b"".join(out) and time.monotonic() - t < 3:
+            time.sleep(0.01)
+        assert b"".join(out) == b"ok\r\n\r\nGrbl 1.1h ['$' for help]\r\n[MSG:'$H'|'$X' to unlock]\r\n"
+        out.clear()
+        sim.receive(b"?")
+        while not out and time.monotonic() - t < 3:
+            time.sleep(0.01)
+        assert b"".join(out).startswith(b"<Alarm|MPos:-200.000,-150.000,0.000|")   # the '?' in the lock: never
+    finally:
+        sim.stop()
 
 
 def test_homing_only_where_enabled(rig_factory):
@@ -320,8 +337,10 @@ def test_moves_reach_their_targets_whatever_the_quirks(rig_factory, idle, drops,
     for x, y in targets:
         q.drop_status = drops            # up to 2 unanswered '?' per move, within the 3 retries
         reached = client.move_to(x, y, feed_mm_per_min=6000)
-        assert reached == pytest.approx((x, y), abs=0.6e-3)   # GRBL rounds the target to 0.001 mm
-        assert sim.backend.xy == pytest.approx(FRAME.to_tank_m([round(x, 3), round(y, 3)]), abs=1e-9)
+        # the client sends 3 decimals; GRBL moves to whole steps (lround(mm x $100), 80 steps/mm here) and
+        # prints them to 3 decimals: within half a step and half a printed digit of the target
+        assert reached == pytest.approx((x, y), abs=0.5 / 80 + 0.5e-3)
+        assert sim.backend.xy == pytest.approx(FRAME.to_tank_m([on_step(x), on_step(y)]), abs=1e-9)
 
 
 def test_a_move_slowed_by_the_max_rates_is_waited_for(rig_factory):
@@ -351,7 +370,7 @@ def test_travel_time_caps_each_axis_at_its_max_rate():
 
 
 def test_a_feed_hold_stops_a_realtime_move_where_it_is_and_a_reset_ends_it():
-    sim = GrblSim(Carriage(), FRAME, quirks=GrblQuirks(realtime=True), homed=True)
+    sim = GrblSim(Carriage(), FRAME, quirks=GrblQuirks(realtime=True, alarm_pause_s=0.1), homed=True)
     sim.attach(lambda data: None)
 
     def state_and_x():
@@ -387,23 +406,26 @@ def test_a_feed_hold_stops_a_realtime_move_where_it_is_and_a_reset_ends_it():
     held_at = state_and_x()[1]
     t0 = time.monotonic()
     sim.receive(gp.SOFT_RESET)                                   # ends it now, where it was held
-    assert wait_for(lambda: not sim.moving, timeout=2.0) and time.monotonic() - t0 < 2.0
+    assert wait_for(lambda: not sim.moving and sim.state == "Idle", timeout=2.0) and time.monotonic() - t0 < 2.0
     assert -190.0 < held_at < -170.0
     assert state_and_x()[1] == pytest.approx(held_at, abs=1e-3)  # not at the target
     assert state_and_x()[0][0] == "Idle"                          # a reset in a hold raises no alarm
-    sim.receive(gp.FEED_HOLD)
-    assert state_and_x()[0][0] == "Idle"                          # nothing to hold
+    sim.receive(gp.FEED_HOLD)                                    # a hold in Idle: Hold:0 at once (GRBL)
+    assert wait_for(lambda: state_and_x()[0] == ("Hold", 0))
+    sim.receive(gp.CYCLE_START)                                  # nothing queued: back to Idle
+    assert wait_for(lambda: state_and_x()[0][0] == "Idle")
 
     start = state_and_x()[1]
     sim.receive(b"G53 G1 X-150 Y-150 F60\n")                    # and a reset while it runs
     assert wait_for(lambda: state_and_x()[0][0] == "Run")
     time.sleep(0.2)
     sim.receive(gp.SOFT_RESET)
-    assert wait_for(lambda: not sim.moving, timeout=2.0)
-    assert state_and_x()[0][0] == "Alarm"                         # position lost: GRBL's ALARM:3
+    assert wait_for(lambda: not sim.moving and sim.state == "Alarm", timeout=2.0)   # GRBL's ALARM:3
     assert start < state_and_x()[1] < start + 1.0                # about 0.2 mm along, not at -150
     sim.receive(gp.FEED_HOLD)
+    time.sleep(0.05)
     assert state_and_x()[0][0] == "Alarm"                         # a hold is ignored in Alarm
+    sim.stop()
 
 
 def test_a_move_being_stopped_by_a_reset_takes_no_hold_and_raises_no_alarm():
@@ -414,27 +436,31 @@ def test_a_move_being_stopped_by_a_reset_takes_no_hold_and_raises_no_alarm():
             time.sleep(0.4)
             return super().move_to(xy)
 
-    sim = GrblSim(SlowCarriage(), FRAME, quirks=GrblQuirks(realtime=True), homed=True)
-    sim.attach(lambda data: None)
-    sim.receive(b"G53 G1 X-180 Y-150 F60\n")
-    deadline = time.monotonic() + 5
-    while not (sim.moving and sim.state == "Run") and time.monotonic() < deadline:
-        time.sleep(0.01)
-    time.sleep(0.6)                                  # past the world's own 0.4 s move to the target
-    sim.receive(gp.FEED_HOLD)
-    while "Hold:0" not in sim.status_report() and time.monotonic() < deadline:
-        time.sleep(0.01)
-    sim.receive(gp.SOFT_RESET)                       # clean: in a hold; the move-back now runs
-    time.sleep(0.05)
-    assert sim.moving                                # still taking the carriage back
-    sim.receive(gp.FEED_HOLD)
-    sim.receive(gp.SOFT_RESET)                       # abort() then a wake: a second reset
-    assert sim.state == "Idle" and not sim.hold, sim.status_report()
-    assert "FS:0," in sim.status_report()
-    while sim.moving and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert sim.state == "Idle" and not sim.hold
-    sim.receive(b"G53 G1 X-199 Y-150 F6000\n")       # and it moves again
-    while sim.state != "Run" and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert sim.state == "Run"
+    sim = GrblSim(SlowCarriage(), FRAME, quirks=GrblQuirks(realtime=True, alarm_pause_s=0.1), homed=True)
+    out = []
+    sim.attach(out.append)
+
+    def wait_for(pred, timeout=5.0):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end and not pred():
+            time.sleep(0.01)
+        return pred()
+
+    try:
+        sim.receive(b"G53 G1 X-180 Y-150 F60\n")
+        assert wait_for(lambda: sim.state == "Run")
+        time.sleep(0.6)                              # past the world's own 0.4 s move to the target
+        sim.receive(gp.FEED_HOLD)
+        assert wait_for(lambda: "Hold:0" in sim.status_report())
+        sim.receive(gp.SOFT_RESET)                   # clean: in a hold; the move-back now runs
+        assert wait_for(lambda: sim.state == "Idle", timeout=1.0)
+        assert sim.moving                            # still taking the carriage back
+        sim.receive(gp.FEED_HOLD)
+        sim.receive(gp.SOFT_RESET)                   # abort() then a wake: a second reset
+        assert wait_for(lambda: not sim.moving and sim.state == "Idle" and out.count(b"\r\n") >= 2)
+        assert b"ALARM" not in b"".join(out)        # neither reset found a motion to cut short
+        assert "FS:0," in sim.status_report()
+        sim.receive(b"G53 G1 X-199 Y-150 F6000\n")   # and it moves again
+        assert wait_for(lambda: sim.state == "Run")
+    finally:
+        sim.stop()

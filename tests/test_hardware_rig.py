@@ -28,7 +28,7 @@ def scene():
 def make_rig(scene, seed=0, quirks=None, **cfg):
     be = ModelBackend(scene, np.random.default_rng(seed))
     vr = VirtualRig(be, gain=scene.amplifier.gain, grbl_quirks=quirks)
-    kw = dict(status_timeout_s=0.1, boot_timeout_s=0.5, reply_timeout_s=0.5, board_timeout_s=0.5)
+    kw = dict(status_timeout_s=0.1, boot_timeout_s=1.5, reply_timeout_s=0.5, board_timeout_s=0.5)
     kw.update(cfg)
     rig = RigBackend(vr.config(**kw), scene=scene)
     return be, vr, rig
@@ -157,8 +157,8 @@ def test_nothing_is_sent_for_a_target_outside_the_limits(shared_rig, x, y):
     lim = r.limits
     inside = lim.x_min_m <= x <= lim.x_max_m and lim.y_min_m <= y <= lim.y_max_m
     n = len(vr.grbl.log.received)
-    if inside:
-        assert r.move_to([x, y]) == pytest.approx([x, y], abs=0.6e-6)
+    if inside:   # GRBL moves to whole steps (80/mm) and prints 3 decimals: half a step and half a digit
+        assert r.move_to([x, y]) == pytest.approx([x, y], abs=(0.5 / 80 + 0.5e-3) * 1e-3)
     else:
         with pytest.raises(WorkspaceError):
             r.move_to([x, y])
@@ -203,10 +203,12 @@ def test_the_contract_holds_over_the_virtual_rig_with_the_mujoco_twin(scene):
             r = RigBackend(vr.config(status_timeout_s=0.2), scene=scene)
             try:
                 check_backend(r)
-                # the twin's residual settling error shows through the status report, to 0.001 mm
+                # GRBL reports its step counters (open loop), not where the carriage settled: the target
+                # on whole steps (here exact: -397.7 and -368.9 mm are multiples of 1/80 mm), while the
+                # twin's carriage sits within its settling tolerance (0.1 mm) of it
                 reached = r.move_to([0.0123, -0.0211])
-                assert reached == pytest.approx(be.position(), abs=0.6e-6)
-                assert reached == pytest.approx([0.0123, -0.0211], abs=0.2e-3)
+                assert reached == pytest.approx([0.0123, -0.0211], abs=1e-9)
+                assert np.linalg.norm(be.position() - reached) <= 1e-4 + 1e-9
             finally:
                 r.close()
     finally:
@@ -226,9 +228,9 @@ def test_a_realtime_virtual_rig_takes_a_real_rigs_time(scene):
             m0, t0 = r.move_time_s, r.measure_time_s
             r.move_to([0.015, 0.020])                      # 25 mm at 25 mm/s
             r.measure(5)
-            assert r.move_time_s - m0 >= 1.0 - 0.02
+            # GRBL's trapezoid: along (0.6, 0.8) the acceleration is min(500/0.6, 500/0.8) = 625 mm/s^2,
+            # so 25 mm at 25 mm/s takes L/v + v/a = 1 + 0.04 s, plus the $1 = 25 ms step-idle delay
+            assert r.move_time_s - m0 >= 1.0 + 0.04 + 0.025 - 0.02
             assert ref > 0 and r.measure_time_s - t0 >= ref - 0.02
         finally:
             r.close()
-    assert vr.grbl._travel_s([0, 0], [30, 40], 6000.0) == pytest.approx(0.5)       # 50 mm at 100 mm/s
-    assert vr.grbl._travel_s([0, 0], [30, 40], 9000.0) == pytest.approx(40 / (5000 / 60))   # y at its max rate

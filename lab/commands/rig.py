@@ -25,9 +25,10 @@ def add_commands(sub) -> None:
     p.add_argument("--only", choices=("gantry", "board"), help="serve only one of the two devices")
     p.add_argument("--homed", action="store_true", help="start homed (Idle) rather than in the Alarm state")
     p.add_argument("--realtime", action="store_true",
-                   help="moves and measurements take as long as on a real rig (a move its length at the feed "
-                        "rate, capped at $110/$111; a measurement the twin's duration for it). Default: as fast "
-                        "as the twin computes, so a rehearsal's move and measure times are near zero")
+                   help="moves, homing and measurements take as long as on a real rig (a move GRBL's "
+                        "accelerated profile at $110-$121; homing its seek, locate and pull-off phases at "
+                        "$24/$25 with the $26 debounces; a measurement the twin's duration for it). Default: "
+                        "motion is instant, so a rehearsal's move and measure times are near zero")
     p.add_argument("--quirk", action="append", default=[], metavar="NAME=VALUE",
                    help="switch on a firmware quirk of the simulated controller, e.g. idle_before_motion_s=0.05, "
                         "min_move_s=0.2, drop_status=3 (see electrolocation.hardware.grbl_sim.GrblQuirks); repeatable")

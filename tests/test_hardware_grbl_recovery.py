@@ -1,0 +1,138 @@
+"""The gantry client through GRBL's alarms and resets, over pseudo-terminals: recovering from ALARM:1/2
+the way the firmware allows, and an ALARM:3 met while connecting."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from electrolocation.hardware.config import MachineFrame
+from electrolocation.hardware.grbl import GrblAlarm, GrblClient, SoftLimits
+from electrolocation.hardware.grbl_sim import GrblQuirks, GrblSim
+from electrolocation.hardware.virtual import PtyDevice
+from electrolocation.models.scene import Box
+
+FRAME = MachineFrame(origin_mm=(-200.0, -150.0), sign=(1, -1))
+WIDE = SoftLimits(-399.0, -1.0, -399.0, -1.0)
+PAUSE_S = 0.2                     # the firmware's 500 ms after ALARM:N, shortened
+
+
+class Carriage:
+    def __init__(self):
+        self.limits = Box(-0.1, 0.1, -0.1, 0.1)
+        self.xy = np.zeros(2)
+
+    def position(self):
+        return self.xy.copy()
+
+    def move_to(self, xy):
+        xy = np.asarray(xy, float)
+        if not self.limits.contains(xy):
+            raise ValueError("outside")
+        self.xy = xy
+        return xy.copy()
+
+
+class Timed:
+    """Wraps a simulator: the time of every byte in and every line out (to check what came when)."""
+
+    def __init__(self, sim):
+        self.sim, self.events = sim, []
+        rx, out = sim.receive, sim._out
+
+        def receive(data):
+            for b in data:
+                self.events.append((time.monotonic(), "in", bytes([b])))
+            rx(data)
+
+        def emit(text):
+            self.events.append((time.monotonic(), "out", text))
+            out(text)
+        sim.receive, sim._out = receive, emit
+
+    def first(self, kind, what, after=0.0):
+        return next(t for t, k, w in self.events if k == kind and w == what and t >= after)
+
+
+@pytest.fixture
+def gantry():
+    made = []
+
+    def make(*, quirks=None, settings=None, homed=True):
+        q = quirks or GrblQuirks()
+        q.alarm_pause_s = PAUSE_S
+        sim = GrblSim(Carriage(), FRAME, settings=settings, quirks=q, homed=homed)
+        timed = Timed(sim)
+        dev = PtyDevice(sim, name="gantry")
+        client = GrblClient(dev.path, soft_limits=WIDE, status_timeout_s=0.1, boot_timeout_s=1.5,
+                            reply_timeout_s=0.5, poll_s=0.01, move_margin_s=2.0, alarm_timeout_s=2.0)
+        made.append((dev, client))
+        return sim, timed, client
+
+    yield make
+    for dev, client in made:
+        client.close()
+        dev.close()
+
+
+def test_after_alarm2_the_client_resets_only_once_the_controller_listens_and_rereads_the_position(gantry):
+    # GRBL's travel in x is 180 mm, less than the client's soft limits allow: the move gets ALARM:2.
+    sim, timed, client = gantry(settings={130: 180.0})
+    client.connect()
+    t_start = time.monotonic()
+    with pytest.raises(GrblAlarm) as exc:
+        client.move_to(-190.0, -150.0, feed_mm_per_min=6000)
+    msg = str(exc.value)
+    assert exc.value.code == 2 and "re-read: (-200.000, -150.000) mm" in msg and "locked (Alarm)" in msg
+    t_alarm = timed.first("out", "ALARM:2", t_start)
+    t_prompt = timed.first("out", "[MSG:Reset to continue]", t_start)
+    resets = [t for t, k, w in timed.events if k == "in" and w == b"\x18" and t > t_alarm]
+    assert t_prompt - t_alarm >= PAUSE_S - 0.01
+    assert resets and resets[0] >= t_prompt            # none thrown away in the pause
+    assert sim.state == "Alarm" and not sim.blocked
+    assert client.position_lost is None                # a soft limit keeps the position
+    client.unlock()
+    assert client.move_to(-170.0, -150.0, feed_mm_per_min=6000) == pytest.approx((-170.0, -150.0), abs=1e-3)
+
+
+def test_after_alarm1_the_position_is_reread_and_marked_as_lost_until_homed(gantry):
+    sim, timed, client = gantry(quirks=GrblQuirks(alarm_mid_move=1, min_move_s=0.2))
+    client.connect()
+    with pytest.raises(GrblAlarm) as exc:
+        client.move_to(-180.0, -150.0, feed_mm_per_min=6000)
+    assert exc.value.code == 1 and "re-read" in str(exc.value) and "locked (Alarm)" in str(exc.value)
+    x, _ = client.position_mm()
+    assert -200.0 < x < -180.0                           # stopped part-way, as reported
+    assert client.position_lost.startswith("ALARM:1")
+    client.home()
+    assert client.position_lost is None and client.position_mm() == pytest.approx((-1.0, -1.0))
+
+
+def test_a_controller_that_never_asks_for_a_reset_is_reset_anyway_a_bounded_number_of_times(gantry):
+    # A firmware that printed no [MSG:Reset to continue] (a fork, or a lost line): the client waits
+    # alarm_timeout_s for it, then resets, and re-sends the reset while no banner comes.
+    sim, timed, client = gantry(settings={130: 180.0})
+    client.connect()
+    real_out = sim._out
+    sim._out = lambda text: None if text == "[MSG:Reset to continue]" else real_out(text)
+    client.alarm_timeout_s = 0.3
+    with pytest.raises(GrblAlarm) as exc:
+        client.move_to(-190.0, -150.0, feed_mm_per_min=6000)
+    assert "re-read" in str(exc.value)
+
+
+def test_connecting_to_a_moving_controller_reports_the_alarm3_its_reset_raises(gantry):
+    sim, timed, client = gantry(quirks=GrblQuirks(realtime=True))
+    sim.receive(b"G53 G1 X-100 Y-150 F600\n")           # someone else's long move (10 s), under way
+    deadline = time.monotonic() + 5
+    while sim.stepper.leg is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    client.connect()
+    assert client.wake_alarm == 3, sim.log.lines
+    assert client.position_lost.startswith("ALARM:3") and client.last_status.state == "Alarm"
+    assert -200.0 < client.position_mm()[0] < -150.0      # where the reset stopped it, not at the target
+    sim.quirks.realtime = False                          # (homing instantly)
+    client.home()
+    assert client.position_lost is None
