@@ -70,6 +70,9 @@ class PortConfig:
     baud: int = 115200
 
 
+HOME_MODES = (True, False, "once")
+
+
 @dataclass(frozen=True)
 class RigConfig:
     gantry: PortConfig
@@ -78,7 +81,7 @@ class RigConfig:
     workspace: SoftLimits          # where a run may take the carriage [machine mm]
     soft_limits: SoftLimits        # the hard fence every command is checked against [machine mm]
     feed_mm_per_min: float = 3000.0
-    home: bool = True              # $H at connect, if the controller has homing enabled ($22=1)
+    home: bool | str = "once"      # $H at connect (needs $22=1): True every time, "once" only if in Alarm, False never
     unlock: bool = False           # $X at connect if in Alarm; only when you know the position is right
     gain: float | None = None      # sensor-board gain to set at connect (None: leave as it is)
     status_timeout_s: float = 0.25
@@ -94,6 +97,8 @@ class RigConfig:
         if not (s.x_min_mm <= w.x_min_mm and w.x_max_mm <= s.x_max_mm
                 and s.y_min_mm <= w.y_min_mm and w.y_max_mm <= s.y_max_mm):
             raise RigConfigError(f"{self.source}: [workspace] {w} must lie inside [soft_limits] {s}")
+        if self.home not in HOME_MODES or isinstance(self.home, (int, float)) and not isinstance(self.home, bool):
+            raise RigConfigError(f"{self.source}: [gantry] home must be true, false or \"once\", got {self.home!r}")
         if not (math.isfinite(self.feed_mm_per_min) and self.feed_mm_per_min > 0):
             raise RigConfigError(f"{self.source}: [gantry] feed_mm_per_min must be > 0, got {self.feed_mm_per_min!r}")
         for name in ("status_timeout_s", "reply_timeout_s", "boot_timeout_s", "board_timeout_s"):
@@ -121,6 +126,13 @@ def _get(table: dict, key: str, kind, source: str, section: str, default=None, r
     if not isinstance(v, kind) or (kind is int and isinstance(v, bool)):
         raise RigConfigError(f"{source}: [{section}] {key} must be {kind.__name__}, got {v!r}")
     return v
+
+
+def _home(table: dict, source: str) -> bool | str:
+    v = table.get("home", "once")
+    if v is True or v is False or v == "once":
+        return v
+    raise RigConfigError(f"{source}: [gantry] home must be true, false or \"once\", got {v!r}")
 
 
 def _range(table: dict, key: str, source: str, section: str) -> tuple[float, float]:
@@ -193,7 +205,7 @@ def parse_rig_config(text: str, source: str = "<memory>") -> RigConfig:
             frame=MachineFrame((float(origin[0]), float(origin[1])), (int(sign[0]), int(sign[1]))),
             workspace=_limits(doc, "workspace", source), soft_limits=_limits(doc, "soft_limits", source),
             feed_mm_per_min=_get(g, "feed_mm_per_min", float, source, "gantry", 3000.0),
-            home=_get(g, "home", bool, source, "gantry", True),
+            home=_home(g, source),
             unlock=_get(g, "unlock", bool, source, "gantry", False),
             gain=gain,
             status_timeout_s=_get(g, "status_timeout_ms", float, source, "gantry", 250.0) / 1e3,
@@ -218,6 +230,10 @@ def load_rig_config(path: str | Path) -> RigConfig:
     return parse_rig_config(text, str(path))
 
 
+def _toml_home(home) -> str:
+    return '"once"' if home == "once" else str(bool(home)).lower()
+
+
 def format_rig_config(cfg: RigConfig, *, comment: str = "") -> str:
     """TOML text that :func:`parse_rig_config` reads back to ``cfg``."""
     def rng(lim: SoftLimits, axis: str) -> str:
@@ -226,7 +242,7 @@ def format_rig_config(cfg: RigConfig, *, comment: str = "") -> str:
     head = "".join(f"# {line}\n" for line in comment.splitlines())
     gain = f"gain = {cfg.gain!r}\n" if cfg.gain is not None else ""
     return (f"{head}[gantry]\nport = \"{cfg.gantry.port}\"\nbaud = {cfg.gantry.baud}\n"
-            f"feed_mm_per_min = {cfg.feed_mm_per_min!r}\nhome = {str(cfg.home).lower()}\n"
+            f"feed_mm_per_min = {cfg.feed_mm_per_min!r}\nhome = {_toml_home(cfg.home)}\n"
             f"unlock = {str(cfg.unlock).lower()}\nstatus_timeout_ms = {cfg.status_timeout_s * 1e3!r}\n"
             f"status_retries = {cfg.status_retries}\nreply_timeout_s = {cfg.reply_timeout_s!r}\n"
             f"boot_timeout_s = {cfg.boot_timeout_s!r}\n\n"

@@ -75,30 +75,52 @@ class RigBackend(BackendBookkeeping):
         self._pos = np.full(2, np.nan)
         self.settings: dict[int, float] = {}
         self.warnings: list[str] = []       # what connect() found doubtful but not wrong
+        self.notes: list[str] = []          # what connect() did (homed, unlocked, skipped homing)
         if connect:
             self.connect()
 
     # --- setup -----------------------------------------------------------------
 
     def connect(self) -> None:
+        """Wake the controller, read its settings, home it or check the lock (see :func:`homing_needed`),
+        then connect the board. What was found doubtful goes to ``warnings``, what was done to ``notes``."""
         try:
-            self.gantry.connect()
-            s = self.settings = self.gantry.settings()
+            g = self.gantry
+            g.connect()
+            s = self.settings = g.settings()
             if int(s.get(13, 0)):
-                raise RigError("the controller reports inches ($13=1); set $13=0", port=self.gantry.url)
+                raise RigError("the controller reports inches ($13=1); set $13=0", port=g.url)
             self.warnings = feed_warnings(self.config, s)
-            if self.config.home and int(s.get(22, 0)) & 1:
-                self.gantry.home()
-            elif self.gantry.last_status is not None and self.gantry.last_status.state == "Alarm":
+            cut_short = g.wake_alarm is not None
+            if cut_short:
+                self.warnings.append(
+                    f"{g.url}: the controller was busy when connected: the soft reset raised "
+                    f"ALARM:{g.wake_alarm} ({g.position_lost or 'see GRBL alarm codes'}); its position is unknown "
+                    "until it is homed")
+            state = g.last_status.state if g.last_status is not None else "unknown"
+            reason = homing_needed(self.config.home, s, state)
+            if reason:
+                t = time.monotonic()
+                g.home()
+                self.notes.append(f"homed ($H, {time.monotonic() - t:.1f} s): {reason}")
+            elif g.last_status is not None and g.last_status.state == "Alarm":
                 if not self.config.unlock:
-                    raise RigError("the controller is locked in the Alarm state; home it (home = true, needs "
-                                   "$22=1) or, if you know its position is right, set unlock = true in "
-                                   f"{self.config.source}", port=self.gantry.url)
-                self.gantry.unlock()
+                    why = " after the reset cut a motion short (ALARM:3)" if cut_short else ""
+                    raise RigError(f"the controller is locked in the Alarm state{why}; home it (home = true or "
+                                   "\"once\", needs $22=1) or, if you know its position is right, set unlock = true in "
+                                   f"{self.config.source}", port=g.url)
+                g.unlock()
+                self.notes.append("unlocked ($X, unlock = true) without homing")
+                if g.position_lost:
+                    self.warnings.append(f"{g.url}: unlocked as unlock = true says, but the position is not known "
+                                         f"({g.position_lost}); home the controller before trusting it")
+            elif self.config.home == "once" and int(s.get(22, 0)) & 1:
+                self.notes.append("not homed: home = \"once\" and the controller is Idle, so it has been homed "
+                                  "(or unlocked with $X) since it was powered up")
             self.board.connect()
             if self.config.gain is not None:
                 self.board.set_gain(self.config.gain)
-            self._pos = self.config.frame.to_tank_m(self.gantry.position_mm())
+            self._pos = self.config.frame.to_tank_m(g.position_mm())
         except BaseException:
             self.gantry.abort()
             self.close()
@@ -160,6 +182,23 @@ class RigBackend(BackendBookkeeping):
         self.close()
 
 
+def homing_needed(home, settings: dict[int, float], state: str) -> str:
+    """Why ``$H`` is due at connect ("" if not), for the config's ``home`` setting.
+
+    GRBL cannot say whether it has been homed since power-up, but with homing enabled ($22=1) the
+    firmware powers up in Alarm (HOMING_INIT_LOCK, on in the default build) and stays there through
+    soft resets until ``$H`` or ``$X``; any alarm since (a limit, a reset during a move) puts it back.
+    So ``home = "once"`` homes when the controller reports Alarm, and trusts an Idle one: it was homed,
+    or someone unlocked it with ``$X``, since power-up. ``home = true`` homes every time."""
+    if not int(settings.get(22, 0)) & 1 or home is False:
+        return ""
+    if home is True:
+        return "home = true homes at every connect"
+    if state == "Alarm":
+        return "home = \"once\" and the controller is in Alarm (not homed since power-up, or an alarm since)"
+    return ""
+
+
 def feed_warnings(config, settings: dict[int, float]) -> list[str]:
     """The config's feed rate against the controller's per-axis max rates ($110, $111): GRBL
     silently slows a move until no axis exceeds its rate, so a higher ``feed_mm_per_min`` misleads."""
@@ -184,4 +223,4 @@ def backend_from_args(scene: Scene, args, rng: np.random.Generator) -> RigBacken
     return backend
 
 
-__all__ = ["RigBackend", "backend_from_args"]
+__all__ = ["RigBackend", "backend_from_args", "homing_needed"]

@@ -135,7 +135,7 @@ class VirtualRig:
         soft = SoftLimits(-VIRTUAL_TRAVEL_MM + 1, -1.0, -VIRTUAL_TRAVEL_MM + 1, -1.0)
         kw = dict(gantry=PortConfig(gantry_port or self.gantry_path or "<none>"),
                   board=PortConfig(board_port or self.board_path or "<none>"), frame=self.frame,
-                  workspace=ws, soft_limits=soft, feed_mm_per_min=3000.0, home=True, unlock=False)
+                  workspace=ws, soft_limits=soft, feed_mm_per_min=3000.0, home="once", unlock=False)
         kw.update(overrides)
         return RigConfig(**kw)
 

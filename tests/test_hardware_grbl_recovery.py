@@ -1,18 +1,23 @@
-"""The gantry client through GRBL's alarms and resets, over pseudo-terminals: recovering from ALARM:1/2
-the way the firmware allows, and an ALARM:3 met while connecting."""
+"""The gantry client and the rig backend through GRBL's alarms, resets and homing, over pseudo-terminals:
+recovering from ALARM:1/2 the way the firmware allows, an ALARM:3 met while connecting, and
+``home = "once"``."""
 
 from __future__ import annotations
 
+import argparse
 import time
 
 import numpy as np
 import pytest
 
-from electrolocation.hardware.config import MachineFrame
+from electrolocation.hardware.config import MachineFrame, RigConfigError, format_rig_config, parse_rig_config
 from electrolocation.hardware.grbl import GrblAlarm, GrblClient, SoftLimits
 from electrolocation.hardware.grbl_sim import GrblQuirks, GrblSim
-from electrolocation.hardware.virtual import PtyDevice
-from electrolocation.models.scene import Box
+from electrolocation.hardware.link import RigError
+from electrolocation.hardware.rig import RigBackend, homing_needed
+from electrolocation.hardware.virtual import PtyDevice, VirtualRig
+from electrolocation.models.scene import Box, load_scene
+from electrolocation.twin.model_backend import ModelBackend
 
 FRAME = MachineFrame(origin_mm=(-200.0, -150.0), sign=(1, -1))
 WIDE = SoftLimits(-399.0, -1.0, -399.0, -1.0)
@@ -136,3 +141,117 @@ def test_connecting_to_a_moving_controller_reports_the_alarm3_its_reset_raises(g
     sim.quirks.realtime = False                          # (homing instantly)
     client.home()
     assert client.position_lost is None
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return load_scene("small-delrin-fresh")
+
+
+def busy_virtual_rig(scene):
+    vr = VirtualRig(ModelBackend(scene, np.random.default_rng(0)), gain=scene.amplifier.gain, homed=True,
+                    grbl_quirks=GrblQuirks(realtime=True, alarm_pause_s=PAUSE_S))
+    vr.grbl.receive(b"G53 G1 X-450 Y-350 F300\n")       # 57 mm at 5 mm/s: 11 s
+    deadline = time.monotonic() + 2
+    while vr.grbl.stepper.leg is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    vr.grbl.quirks.realtime = False                      # (the move under way keeps its pace; homing is instant)
+    return vr
+
+
+def cfg_kw(**kw):
+    return dict(status_timeout_s=0.1, boot_timeout_s=1.5, reply_timeout_s=0.5, board_timeout_s=0.5, **kw)
+
+
+def test_the_rig_says_when_connecting_cut_a_motion_short(scene, tmp_path):
+    with busy_virtual_rig(scene) as vr:                 # not homed again, locked: refused, with the reason
+        with pytest.raises(RigError, match=r"cut a motion short \(ALARM:3\)"):
+            RigBackend(vr.config(**cfg_kw(home=False, unlock=False)), scene=scene)
+    with busy_virtual_rig(scene) as vr:                 # unlocked as asked: said to be unknown
+        r = RigBackend(vr.config(**cfg_kw(home=False, unlock=True)), scene=scene)
+        try:
+            assert any("ALARM:3" in w for w in r.warnings)
+            assert any("not known" in w and "home" in w for w in r.warnings)
+        finally:
+            r.close()
+    with busy_virtual_rig(scene) as vr:                 # home = "once": the Alarm state homes it
+        r = RigBackend(vr.config(**cfg_kw(home="once")), scene=scene)
+        try:
+            assert "$H" in vr.grbl.log.lines and r.gantry.position_lost is None
+            assert any(n.startswith("homed") for n in r.notes)
+        finally:
+            r.close()
+
+
+def test_rig_check_prints_the_cut_short_motion_and_the_untrusted_position(scene, tmp_path, capsys):
+    from electrolocation.lab.commands.rig import _rig_check
+    with busy_virtual_rig(scene) as vr:
+        path = tmp_path / "rig.toml"
+        vr.write_config(path, **cfg_kw(home=False, unlock=True))
+        assert _rig_check(argparse.Namespace(rig=str(path), goto=None, measure=None)) == 0
+    out = capsys.readouterr().out
+    assert "warning:" in out and "ALARM:3" in out
+    assert "not to be trusted until homed" in out
+
+
+# --- home = "once" --------------------------------------------------------------------------------------
+
+BASE = """
+[gantry]
+port = "/dev/null"
+{home}
+[board]
+port = "/dev/null"
+[frame]
+tank_origin_machine_mm = [-210.0, -190.0]
+[workspace]
+x_mm = [-270.0, -150.0]
+y_mm = [-250.0, -130.0]
+[soft_limits]
+x_mm = [-395.0, -5.0]
+y_mm = [-395.0, -5.0]
+"""
+
+
+@pytest.mark.parametrize("line, expected", [("", "once"), ('home = "once"', "once"), ("home = true", True),
+                                            ("home = false", False)])
+def test_home_takes_true_false_or_once_and_once_is_the_default(line, expected):
+    cfg = parse_rig_config(BASE.format(home=line), "rig.toml")
+    assert cfg.home == expected
+    assert parse_rig_config(format_rig_config(cfg), "again.toml").home == expected
+
+
+@pytest.mark.parametrize("line", ['home = "always"', "home = 1", 'home = ""'])
+def test_a_bad_home_names_the_file_and_the_key(line):
+    with pytest.raises(RigConfigError, match=r"my-rig\.toml: \[gantry\] home must be true, false or \"once\""):
+        parse_rig_config(BASE.format(home=line), "my-rig.toml")
+
+
+def test_the_homing_rule():
+    on, off = {22: 1}, {22: 0}
+    assert homing_needed("once", on, "Alarm") and not homing_needed("once", on, "Idle")
+    assert homing_needed(True, on, "Idle") and homing_needed(True, on, "Alarm")
+    assert not homing_needed(False, on, "Alarm") and not homing_needed("once", off, "Alarm")
+
+
+def test_home_once_homes_a_fresh_controller_and_not_a_homed_one(scene):
+    be = ModelBackend(scene, np.random.default_rng(0))
+    with VirtualRig(be, gain=scene.amplifier.gain) as vr:           # powered up: Alarm
+        homings = lambda: vr.grbl.log.lines.count("$H")             # noqa: E731
+        r = RigBackend(vr.config(**cfg_kw(home="once")), scene=scene)
+        r.close()
+        assert homings() == 1
+        r = RigBackend(vr.config(**cfg_kw(home="once")), scene=scene)   # Idle since: homed before
+        assert any("not homed" in n for n in r.notes)
+        r.close()
+        assert homings() == 1
+        r = RigBackend(vr.config(**cfg_kw(home=True)), scene=scene)     # true: every connect
+        r.close()
+        assert homings() == 2
+        vr.grbl.receive(b"G53 G0 X10\n")                             # a soft-limit alarm: Alarm again
+        deadline = time.monotonic() + 2
+        while not vr.grbl.blocked and time.monotonic() < deadline:
+            time.sleep(0.01)
+        r = RigBackend(vr.config(**cfg_kw(home="once")), scene=scene)
+        r.close()
+        assert homings() == 3

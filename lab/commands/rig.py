@@ -169,11 +169,15 @@ def _rig_check(args) -> int:
         for k, label in KEY_SETTINGS.items():
             if k in rig.settings:
                 print(f"  ${k}={rig.settings[k]:g}  {label}")
+        for note in getattr(rig, "notes", []):
+            print(f"  {note}")
         for warning in rig.warnings:
             print(f"  warning: {warning}")
         mm = g.position_mm()
         xy = cfg.frame.to_tank_m(mm) + 0.0   # no "-0.000"
-        print(f"  position: machine ({mm[0]:.3f}, {mm[1]:.3f}) mm = tank ({xy[0]*1e3:.3f}, {xy[1]*1e3:.3f}) mm")
+        untrusted = f" (not to be trusted until homed: {g.position_lost})" if getattr(g, "position_lost", None) else ""
+        print(f"  position: machine ({mm[0]:.3f}, {mm[1]:.3f}) mm = tank ({xy[0]*1e3:.3f}, {xy[1]*1e3:.3f}) mm"
+              f"{untrusted}")
         print(f"board {cfg.board.port}: " + " ".join(f"{k}={v}" for k, v in rig.board.ident.fields))
         lim = rig.limits
         print(f"limits (tank frame): x [{lim.x_min_m*1e3:g}, {lim.x_max_m*1e3:g}] mm, "
