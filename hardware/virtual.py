@@ -7,6 +7,11 @@ puts a :class:`~electrolocation.hardware.grbl_sim.GrblSim` and a
 :class:`~electrolocation.hardware.board_sim.BoardSim` in front of one backend (the MuJoCo twin,
 or any other :class:`electrolocation.estimator.backend.Backend`) and can write a rig config
 pointing at the two ports.
+
+With ``follow`` (``virtual-rig SCENE --only board --follow RIG.toml``) the gantry is a real one:
+a :class:`GantryRelay` on a third pseudo-terminal passes every byte between the client and the real
+controller, and moves the backend's carriage to each position the controller reports, before the
+client sees the report; the simulated board then reads the twin where the real carriage is.
 """
 
 from __future__ import annotations
@@ -19,10 +24,15 @@ import select
 import threading
 import tty
 
+import numpy as np
+import serial
+
+from electrolocation.hardware import grbl_protocol as gp
 from electrolocation.hardware.board_sim import BoardQuirks, BoardSim
 from electrolocation.hardware.config import MachineFrame, PortConfig, RigConfig, format_rig_config
 from electrolocation.hardware.grbl import SoftLimits
 from electrolocation.hardware.grbl_sim import GrblQuirks, GrblSim
+from electrolocation.hardware.link import DeviceGone
 
 
 class PtyDevice:
@@ -54,7 +64,6 @@ class PtyDevice:
                     return
                 view = view[k:]
 
-
     def _serve(self) -> None:
         while not self._stop.is_set():
             try:
@@ -81,6 +90,93 @@ class PtyDevice:
                     pass
 
 
+class GantryRelay:
+    """Between a client (on a pseudo-terminal, through :class:`PtyDevice`) and a real GRBL controller
+    at ``url``: bytes pass unchanged both ways; each status report's machine position (MPos, or WPos
+    plus the last WCO) moves ``backend``'s carriage there (through ``frame``, clipped to the backend's
+    limits) before the report is passed on, so a reading taken after a move is taken where the
+    real carriage stopped. ``reports`` counts the reports seen, ``clipped`` those outside the backend."""
+
+    def __init__(self, backend, frame: MachineFrame, url: str, *, baud: int = 115200):
+        self.backend, self.frame, self.url = backend, frame, url
+        try:
+            self.ser = serial.serial_for_url(url, baudrate=baud, timeout=0.02, write_timeout=1.0)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise DeviceGone(f"cannot open the gantry controller to follow: {exc}", port=url) from None
+        self.wco_mm = None
+        self.reports = self.clipped = 0
+        self._at = None
+        self._write = None
+        self._buf = bytearray()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._from_controller, name="gantry-relay", daemon=True)
+
+    def attach(self, write) -> None:
+        self._write = write
+        self._thread.start()
+
+    def receive(self, data: bytes) -> None:
+        """From the client: to the controller as it is."""
+        try:
+            self.ser.write(data)
+        except (serial.SerialException, OSError):
+            pass                                   # the controller is gone; the client will time out
+
+    def _from_controller(self) -> None:
+        while not self._stop.is_set():
+            try:
+                chunk = self.ser.read(max(1, self.ser.in_waiting))
+            except (serial.SerialException, OSError, TypeError):
+                return
+            if not chunk:
+                continue
+            self._buf += chunk
+            while b"\n" in self._buf:
+                line, _, rest = bytes(self._buf).partition(b"\n")
+                self._buf = bytearray(rest)
+                self._follow(line.rstrip(b"\r"))
+                if self._write is not None:
+                    self._write(line + b"\n")
+            if len(self._buf) > 4096 and self._write is not None:     # no newline in sight: pass it on
+                self._write(bytes(self._buf))
+                self._buf.clear()
+
+    def _follow(self, line: bytes) -> None:
+        try:
+            msg = gp.parse_line(line)
+        except gp.GrblParseError:
+            return
+        if not isinstance(msg, gp.Status):
+            return
+        if msg.wco_mm is not None:
+            self.wco_mm = msg.wco_mm
+        mpos = msg.machine_mm(self.wco_mm)
+        if mpos is None:
+            return
+        self.reports += 1
+        tank = self.frame.to_tank_m(np.asarray(mpos[:2], float))
+        lim = self.backend.limits
+        clipped = np.array([min(max(tank[0], lim.x_min_m), lim.x_max_m), min(max(tank[1], lim.y_min_m), lim.y_max_m)])
+        if not np.allclose(clipped, tank, atol=1e-12):
+            self.clipped += 1
+        if self._at is not None and np.allclose(self._at, clipped, atol=1e-12):
+            return
+        try:
+            self.backend.move_to(clipped)
+            self._at = clipped
+        except Exception:  # noqa: BLE001 - the world failing must not stop the relay
+            self._at = None
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=1.0)
+        try:
+            self.ser.close()
+        except (serial.SerialException, OSError):
+            pass
+
+
 # Machine geometry of the virtual gantry: 800 x 800 mm of travel (over a 750 mm tank), homed at the
 # (+x, +y) corner so that machine coordinates run negative; the tank centre sits at (-410, -390) mm and
 # the tank's y axis points along machine -y (a table whose y carriage is mounted the other way round).
@@ -99,14 +195,20 @@ class VirtualRig:
         realtime: moves and measurements take as long as on a real rig (a move its firmware
             trapezoid, homing its phases at the homing rates; a measurement the backend's duration
             for it), so that a rehearsal's wall times mean something. Off: as fast as the backend.
+        follow: a real rig's config: instead of a simulated controller, a :class:`GantryRelay` to
+            its gantry port, through its frame (the board is simulated); :meth:`config` then
+            returns that rig's config with the relay's and the virtual board's ports.
     """
 
     def __init__(self, backend, *, gain: float, frame: MachineFrame = VIRTUAL_FRAME,
                  grbl_quirks: GrblQuirks | None = None, board_quirks: BoardQuirks | None = None,
                  grbl_settings: dict | None = None, wco_mm=(0.0, 0.0, 0.0), gantry: bool = True, board: bool = True,
-                 homed: bool = False, realtime: bool = False):
+                 homed: bool = False, realtime: bool = False, follow: RigConfig | None = None):
+        if follow is not None:
+            frame, gantry = follow.frame, False
         self.backend, self.frame = backend, frame
-        self.grbl = self.board = None
+        self.follow = follow
+        self.grbl = self.board = self.relay = None
         self.gantry_dev = self.board_dev = None
         settings = {130: VIRTUAL_TRAVEL_MM, 131: VIRTUAL_TRAVEL_MM, **(grbl_settings or {})}
         if gantry:
@@ -114,6 +216,9 @@ class VirtualRig:
                 grbl_quirks = dataclasses.replace(grbl_quirks or GrblQuirks(), realtime=True)
             self.grbl = GrblSim(backend, frame, settings=settings, quirks=grbl_quirks, wco_mm=wco_mm, homed=homed)
             self.gantry_dev = PtyDevice(self.grbl, name="gantry")
+        if follow is not None:
+            self.relay = GantryRelay(backend, follow.frame, follow.gantry.port, baud=follow.gantry.baud)
+            self.gantry_dev = PtyDevice(self.relay, name="gantry-relay")
         if board:
             self.board = BoardSim(backend, gain=gain, quirks=board_quirks, realtime=realtime)
             self.board_dev = PtyDevice(self.board, name="board")
@@ -129,7 +234,11 @@ class VirtualRig:
     def config(self, *, workspace_tank=None, gantry_port: str | None = None, board_port: str | None = None,
                **overrides) -> RigConfig:
         """A rig config for these ports. ``workspace_tank``: a Box in the tank frame [m]
-        (default: the backend's limits); soft limits are the virtual machine's travel less 1 mm."""
+        (default: the backend's limits); soft limits are the virtual machine's travel less 1 mm.
+        Following a real rig: that rig's config, with the relay's and the virtual board's ports."""
+        if self.follow is not None:
+            return dataclasses.replace(self.follow, gantry=PortConfig(gantry_port or self.gantry_path),
+                                       board=PortConfig(board_port or self.board_path or "<none>"), **overrides)
         box = workspace_tank or self.backend.limits
         ws = self.frame.box_to_machine(box)
         soft = SoftLimits(-VIRTUAL_TRAVEL_MM + 1, -1.0, -VIRTUAL_TRAVEL_MM + 1, -1.0)

@@ -23,6 +23,11 @@ def add_commands(sub) -> None:
                         "without dynamics (default: twin)")
     p.add_argument("--write-config", metavar="FILE", help="write a rig.toml pointing at the two ports")
     p.add_argument("--only", choices=("gantry", "board"), help="serve only one of the two devices")
+    p.add_argument("--follow", metavar="RIG.toml",
+                   help="rehearse a real gantry with the simulated board: serve the board and a third "
+                        "pseudo-terminal that relays to the gantry port of RIG.toml, moving the twin's "
+                        "carriage to every position the real controller reports (through RIG.toml's "
+                        "[frame]); --write-config then writes RIG.toml with the relay's and the board's ports")
     p.add_argument("--homed", action="store_true", help="start homed (Idle) rather than in the Alarm state")
     p.add_argument("--realtime", action="store_true",
                    help="moves, homing and measurements take as long as on a real rig (a move GRBL's "
@@ -90,6 +95,7 @@ def _quirks(items):
 
 
 def _virtual_rig(args) -> int:
+    from electrolocation.hardware.link import RigError
     from electrolocation.hardware.virtual import VirtualRig
     from electrolocation.models.scene import load_scene
 
@@ -99,6 +105,18 @@ def _virtual_rig(args) -> int:
     except ValueError as exc:
         print(f"electrolocate virtual-rig: {exc}", file=sys.stderr)
         return 2
+    follow = None
+    if getattr(args, "follow", None):
+        from electrolocation.hardware.config import RigConfigError, load_rig_config
+        if args.only == "gantry":
+            print("electrolocate virtual-rig: --follow serves the board in front of a real gantry; "
+                  "it cannot go with --only gantry", file=sys.stderr)
+            return 2
+        try:
+            follow = load_rig_config(args.follow)
+        except RigConfigError as exc:
+            print(f"electrolocate virtual-rig: {exc}", file=sys.stderr)
+            return 2
     try:
         backend = _world(args, scene)
     except ModuleNotFoundError as exc:
@@ -107,8 +125,13 @@ def _virtual_rig(args) -> int:
                   file=sys.stderr)
             return 2
         raise
-    rig = VirtualRig(backend, gain=scene.amplifier.gain, gantry=args.only != "board", board=args.only != "gantry",
-                     homed=args.homed, grbl_quirks=quirks, realtime=args.realtime)
+    try:
+        rig = VirtualRig(backend, gain=scene.amplifier.gain, gantry=args.only != "board", board=args.only != "gantry",
+                         homed=args.homed, grbl_quirks=quirks, realtime=args.realtime, follow=follow)
+    except RigError as exc:                      # the real controller to follow cannot be opened
+        print(f"electrolocate virtual-rig: {exc}", file=sys.stderr)
+        backend.close()
+        return 2
 
     def _term(signum, frame):
         raise KeyboardInterrupt
@@ -116,7 +139,8 @@ def _virtual_rig(args) -> int:
     signal.signal(signal.SIGTERM, _term)
     try:
         if rig.gantry_path:
-            print(f"gantry: {rig.gantry_path}")
+            following = f" (relay to {follow.gantry.port})" if follow is not None else ""
+            print(f"gantry: {rig.gantry_path}{following}")
         if rig.board_path:
             print(f"board: {rig.board_path}")
         if args.write_config:
