@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from electrolocation.estimator.image import ElectricImage
 
@@ -113,8 +114,12 @@ def test_sense_move_sequence_through_the_virtual_rig_matches_the_direct_twin():
 
 def test_virtual_rig_quirk_option():
     from electrolocation.lab.commands.rig import _quirks
-    q = _quirks(["idle_before_motion_s=0.05", "drop_status=3", "boot_banner=true", "version=1.1f"])
+    q = _quirks(["idle_before_motion_s=0.05", "drop_status=3", "boot_banner=true", "version=1.1f",
+                 "homing_cycles=Z,XY", "alarm_pause_s=0.1"])
     assert (q.idle_before_motion_s, q.drop_status, q.boot_banner, q.version) == (0.05, 3, True, "1.1f")
+    assert (q.homing_cycles, q.alarm_pause_s) == ("Z,XY", 0.1)
+    with pytest.raises(ValueError, match="homing_cycles"):
+        _quirks(["homing_cycles=XQ"])
     p = run_cli("virtual-rig", "small-delrin-fresh", "--backend", "model", "--quirk", "nonsense=1")
     assert p.returncode == 2 and "nonsense" in p.stderr
 

@@ -203,6 +203,15 @@ def test_homing_without_a_switch_fails_with_alarm9(rigs):
     assert r.report().startswith("<Alarm|")
 
 
+def test_the_stock_build_homes_z_first_and_leaves_unhomed_axes_alone(rigs):
+    r = rigs(homed=False, homing_cycles="Z,XY")
+    assert r.cmd("$H") == ["ok"]
+    assert mpos(r.report()) == (-1.0, -1.0, -1.0)
+    r2 = rigs(homed=False, homing_cycles="X")                # an X-only build: Y keeps its count
+    assert r2.cmd("$H") == ["ok"]
+    assert mpos(r2.report()) == (-1.0, -150.0, 0.0)
+
+
 def test_homing_needs_22(rigs):
     r = rigs(settings={22: 0, 20: 0})
     assert r.cmd("$H") == ["error:5"]

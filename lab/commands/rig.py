@@ -88,6 +88,9 @@ def _quirks(items):
                 value = int(text)
             else:
                 value = float(text)
+            if name == "homing_cycles":
+                from electrolocation.hardware.grbl_motion import parse_homing_cycles
+                parse_homing_cycles(value)
         except (KeyError, ValueError):
             raise ValueError(f"--quirk {item!r}: bad value for {name}") from None
         setattr(q, name, value)
