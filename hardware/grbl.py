@@ -193,8 +193,10 @@ class GrblClient:
 
     def _await_banner(self, timeout_s: float, command: str) -> gp.Welcome | None:
         """Read until the banner (None if it does not come within ``timeout_s``). Alarms on the way are
-        noted; a ``[MSG:Reset to continue]`` means the controller now waits for a reset, so one is sent."""
+        noted; a ``[MSG:Reset to continue]`` means the controller now waits for a reset, so one is sent
+        (and the wait extended by ``boot_timeout_s``), at most ``reset_tries`` times."""
         end = time.monotonic() + timeout_s
+        prompts = 0
         while True:
             line = self.link.read_line(end - time.monotonic(), command=command)
             if line is None:
@@ -209,7 +211,8 @@ class GrblClient:
                 self._alarms_seen.append(msg.code)
             elif isinstance(msg, gp.Feedback):
                 self.messages.append(f"[{msg.kind}:{msg.text}]")
-                if msg.text == RESET_PROMPT:
+                if msg.text == RESET_PROMPT and prompts < self.reset_tries:
+                    prompts += 1
                     self.link.write(gp.SOFT_RESET, command=command)
                     end = max(end, time.monotonic() + self.boot_timeout_s)
 

@@ -181,6 +181,7 @@ from electrolocation.hardware.board import BoardClient  # noqa: E402
 from electrolocation.hardware.link import LineLink  # noqa: E402
 
 REPLY = st.lists(st.sampled_from([b"ok", b"error:9", b"ALARM:1", b"<Idle|MPos:0.000,0.000,0.000>", b"[MSG:x]",
+                                  b"[MSG:Reset to continue]",
                                   b"Grbl 1.1h ['$' for help]", b"\r", b"\n", b"<Run|MPos:1,", b"R 0 1.0*0000"])
                  | st.binary(max_size=40), max_size=6).map(b"".join)
 
@@ -191,7 +192,8 @@ def test_any_reply_bytes_give_a_result_or_a_rig_error(scripted, reply):
     sim, dev = scripted
     sim.reply = reply
     client = GrblClient(dev.path, soft_limits=SoftLimits(-10, 0, -10, 0), reply_timeout_s=0.05,
-                        status_timeout_s=0.03, status_retries=1, boot_timeout_s=0.05)
+                        status_timeout_s=0.03, status_retries=1, boot_timeout_s=0.05,
+                        alarm_timeout_s=0.05)
     client.link = LineLink(dev.path, name="gantry controller")
     try:
         t = time.monotonic()
