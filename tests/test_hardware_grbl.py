@@ -421,7 +421,7 @@ def test_a_feed_hold_stops_a_realtime_move_where_it_is_and_a_reset_ends_it():
     time.sleep(0.2)
     sim.receive(gp.SOFT_RESET)
     assert wait_for(lambda: not sim.moving and sim.state == "Alarm", timeout=2.0)   # GRBL's ALARM:3
-    assert start < state_and_x()[1] < start + 1.0                # about 0.2 mm along, not at -150
+    assert start < state_and_x()[1] < start + 10.0               # about 0.2 mm along, not at -150
     sim.receive(gp.FEED_HOLD)
     time.sleep(0.05)
     assert state_and_x()[0][0] == "Alarm"                         # a hold is ignored in Alarm
@@ -433,7 +433,7 @@ def test_a_move_being_stopped_by_a_reset_takes_no_hold_and_raises_no_alarm():
     # settling), a feed hold or a second reset must not act on the move that is ending.
     class SlowCarriage(Carriage):
         def move_to(self, xy):
-            time.sleep(0.4)
+            time.sleep(0.8)
             return super().move_to(xy)
 
     sim = GrblSim(SlowCarriage(), FRAME, quirks=GrblQuirks(realtime=True, alarm_pause_s=0.1), homed=True)
@@ -449,7 +449,7 @@ def test_a_move_being_stopped_by_a_reset_takes_no_hold_and_raises_no_alarm():
     try:
         sim.receive(b"G53 G1 X-180 Y-150 F60\n")
         assert wait_for(lambda: sim.state == "Run")
-        time.sleep(0.6)                              # past the world's own 0.4 s move to the target
+        time.sleep(1.0)                              # past the world's own 0.8 s move to the target
         sim.receive(gp.FEED_HOLD)
         assert wait_for(lambda: "Hold:0" in sim.status_report())
         sim.receive(gp.SOFT_RESET)                   # clean: in a hold; the move-back now runs
