@@ -132,9 +132,10 @@ def home(sim) -> None:
         sim._sync_positions()
         sim.stepper.world_paused = False
         sim._cv.notify_all()
-    deadline = time.monotonic() + 30.0
-    while not sim.stepper.world_synced() and time.monotonic() < deadline and not sim._stopped:
-        sim._wait(0.01)
+    deadline = time.monotonic() + 30.0                  # the world's carriage follows before the ok
+    with sim._cv:
+        while not sim.stepper.world_synced() and time.monotonic() < deadline and not sim._stopped:
+            sim._cv.wait(0.01)
 
 
 def _homing_moved(sim, phase, start_phys, travelled_mm: float, spm) -> None:

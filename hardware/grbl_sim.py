@@ -32,7 +32,7 @@ import numpy as np
 from electrolocation.hardware import grbl_format as fmt
 from electrolocation.hardware import grbl_gcode as gc
 from electrolocation.hardware.config import MachineFrame
-from electrolocation.hardware.grbl_motion import axis_settings, mm_of, steps_of
+from electrolocation.hardware.grbl_motion import axis_settings, mm_of, parse_homing_cycles, steps_of
 from electrolocation.hardware.grbl_stepper import PLANNER_BLOCKS, Stepper
 from electrolocation.hardware.grbl_control import Abort
 from electrolocation.hardware.grbl_system import execute_gcode, system_line
@@ -92,6 +92,7 @@ class GrblSim:
         self.backend, self.frame = backend, frame
         self.settings = {**DEFAULT_SETTINGS, **(settings or {})}
         self.quirks = quirks or GrblQuirks()
+        parse_homing_cycles(self.quirks.homing_cycles)          # a bad value is an error now, not at $H
         self.log = GrblSimLog()
         self._write = None
         self._wlock = threading.Lock()
@@ -458,7 +459,14 @@ class GrblSim:
         """``system_execute_startup``: each stored ``$N`` line, reported as ``>line:ok``."""
         for text in self.startup_lines:
             if text:
-                status = self._gcode_line(text)
+                try:
+                    status = self._gcode_line(text)
+                except Abort:
+                    raise
+                except Exception as exc:  # noqa: BLE001 - as in _main_loop
+                    self.faults.append(exc)
+                    self._out(f"[MSG:simulator fault: {type(exc).__name__}: {str(exc)[:60]}]")
+                    status = 20
                 self._out(f">{text}:" + ("ok" if status == 0 else f"error:{status}"))
 
     def _mc_reset_now(self) -> None:
