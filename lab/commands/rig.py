@@ -25,13 +25,19 @@ def add_commands(sub) -> None:
                         "without dynamics (default: twin)")
     p.add_argument("--write-config", metavar="FILE", help="write a rig.toml pointing at the two ports")
     p.add_argument("--only", choices=("gantry", "board"), help="serve only one of the two devices")
+    p.add_argument("--follow", metavar="RIG.toml",
+                   help="rehearse a real gantry with the simulated board: serve the board and a third "
+                        "pseudo-terminal that relays to the gantry port of RIG.toml, moving the twin's "
+                        "carriage to every position the real controller reports (through RIG.toml's "
+                        "[frame]); --write-config then writes RIG.toml with the relay's and the board's ports")
     p.add_argument("--homed", action="store_true", help="start homed (Idle) rather than in the Alarm state")
     p.add_argument("--ideal", action="store_true",
                    help="serve the ideal twin: every imperfection of the scene off (the scene's [imperfections])")
     p.add_argument("--realtime", action="store_true",
-                   help="moves and measurements take as long as on a real rig (a move its length at the feed "
-                        "rate, capped at $110/$111; a measurement the twin's duration for it). Default: as fast "
-                        "as the twin computes, so a rehearsal's move and measure times are near zero")
+                   help="moves, homing and measurements take as long as on a real rig (a move GRBL's "
+                        "accelerated profile at $110-$121; homing its seek, locate and pull-off phases at "
+                        "$24/$25 with the $26 debounces; a measurement the twin's duration for it). Default: "
+                        "motion is instant, so a rehearsal's move and measure times are near zero")
     p.add_argument("--quirk", action="append", default=[], metavar="NAME=VALUE",
                    help="switch on a firmware quirk of the simulated controller, e.g. idle_before_motion_s=0.05, "
                         "min_move_s=0.2, drop_status=3 (see electrolocation.hardware.grbl_sim.GrblQuirks); repeatable")
@@ -85,6 +91,9 @@ def _quirks(items):
                 value = int(text)
             else:
                 value = float(text)
+            if name == "homing_cycles":
+                from electrolocation.hardware.grbl_motion import parse_homing_cycles
+                parse_homing_cycles(value)
         except (KeyError, ValueError):
             raise ValueError(f"--quirk {item!r}: bad value for {name}") from None
         setattr(q, name, value)
@@ -92,6 +101,7 @@ def _quirks(items):
 
 
 def _virtual_rig(args) -> int:
+    from electrolocation.hardware.link import RigError
     from electrolocation.hardware.virtual import VirtualRig
     from electrolocation.models.scene import load_scene
 
@@ -103,6 +113,18 @@ def _virtual_rig(args) -> int:
     except ValueError as exc:
         print(f"electrolocate virtual-rig: {exc}", file=sys.stderr)
         return 2
+    follow = None
+    if getattr(args, "follow", None):
+        from electrolocation.hardware.config import RigConfigError, load_rig_config
+        if args.only == "gantry":
+            print("electrolocate virtual-rig: --follow serves the board in front of a real gantry; "
+                  "it cannot go with --only gantry", file=sys.stderr)
+            return 2
+        try:
+            follow = load_rig_config(args.follow)
+        except RigConfigError as exc:
+            print(f"electrolocate virtual-rig: {exc}", file=sys.stderr)
+            return 2
     if args.write_config:
         from electrolocation.lab.outputs import check_output_file
         check_output_file("--write-config", args.write_config)
@@ -114,8 +136,13 @@ def _virtual_rig(args) -> int:
                   file=sys.stderr)
             return 2
         raise
-    rig = VirtualRig(backend, gain=scene.amplifier.gain, gantry=args.only != "board", board=args.only != "gantry",
-                     homed=args.homed, grbl_quirks=quirks, realtime=args.realtime)
+    try:
+        rig = VirtualRig(backend, gain=scene.amplifier.gain, gantry=args.only != "board", board=args.only != "gantry",
+                         homed=args.homed, grbl_quirks=quirks, realtime=args.realtime, follow=follow)
+    except RigError as exc:                      # the real controller to follow cannot be opened
+        print(f"electrolocate virtual-rig: {exc}", file=sys.stderr)
+        backend.close()
+        return 2
 
     def _term(signum, frame):
         raise KeyboardInterrupt
@@ -123,7 +150,8 @@ def _virtual_rig(args) -> int:
     signal.signal(signal.SIGTERM, _term)
     try:
         if rig.gantry_path:
-            print(f"gantry: {rig.gantry_path}")
+            following = f" (relay to {follow.gantry.port})" if follow is not None else ""
+            print(f"gantry: {rig.gantry_path}{following}")
         if rig.board_path:
             print(f"board: {rig.board_path}")
         if args.write_config:
@@ -175,11 +203,15 @@ def _rig_check(args) -> int:
         for k, label in KEY_SETTINGS.items():
             if k in rig.settings:
                 print(f"  ${k}={rig.settings[k]:g}  {label}")
+        for note in getattr(rig, "notes", []):
+            print(f"  {note}")
         for warning in rig.warnings:
             print(f"  warning: {warning}")
         mm = g.position_mm()
         xy = cfg.frame.to_tank_m(mm) + 0.0   # no "-0.000"
-        print(f"  position: machine ({mm[0]:.3f}, {mm[1]:.3f}) mm = tank ({xy[0]*1e3:.3f}, {xy[1]*1e3:.3f}) mm")
+        untrusted = f" (not to be trusted until homed: {g.position_lost})" if getattr(g, "position_lost", None) else ""
+        print(f"  position: machine ({mm[0]:.3f}, {mm[1]:.3f}) mm = tank ({xy[0]*1e3:.3f}, {xy[1]*1e3:.3f}) mm"
+              f"{untrusted}")
         print(f"board {cfg.board.port}: " + " ".join(f"{k}={v}" for k, v in rig.board.ident.fields))
         lim = rig.limits
         print(f"limits (tank frame): x [{lim.x_min_m*1e3:g}, {lim.x_max_m*1e3:g}] mm, "
