@@ -475,6 +475,21 @@ def write_docs(args, out: Path, rel: dict, t_ideal, t_default, sens, prior, timi
                      f"{_f(_steps_median(rs, 'random-walk'), 0)} / {_f(_steps_median(rs, 'min-variance'), 0)} |")
         L.append("")
 
+    # where failures start
+    groups = {}
+    if any(r["condition"] == LDF for r in t_default):
+        groups[f"Table I, defaults ({args.table1_backend})"] = [r for r in t_default if r["condition"] == LDF]
+    if sens.get("all-max"):
+        groups[f"all imperfections at the top ({args.sensitivity_backend})"] = sens["all-max"]
+    if prior:
+        groups[f"prior +/-100 mm ({args.sensitivity_backend})"] = [r for r in prior
+                                                                    if float(r["half_width_mm"]) == 100.0]
+    if groups:
+        L += ["## Where the failures start", "",
+              "Large Delrin sphere in fresh water. The paper explains its random walk's failures by the starts "
+              "beyond the 45 mm reliable range (VI-B).", ""]
+        L += start_radius_lines(groups)
+
     # conclusion
     L += ["## Conclusion", ""]
     L += conclusion(t_ideal, t_default, panels, prior, args)
@@ -482,6 +497,19 @@ def write_docs(args, out: Path, rel: dict, t_ideal, t_default, sens, prior, timi
     doc.parent.mkdir(parents=True, exist_ok=True)
     doc.write_text(text, encoding="utf-8")
     return text
+
+
+def start_radius_lines(groups: dict) -> list[str]:
+    """Failures by where the trial started: within the paper's 45 mm of the target, or beyond."""
+    L = ["| trials | controller | starts within 45 mm: failures (out of steps / wrong stop) | "
+         "starts beyond 45 mm: failures (out of steps / wrong stop) |", "|---|---|---|---|"]
+    for label, recs in groups.items():
+        for c in CTRL2:
+            rs = [r for r in recs if r["controller"] == c]
+            near = [r for r in rs if math.hypot(*r["start_mm"]) < 45]
+            far = [r for r in rs if math.hypot(*r["start_mm"]) >= 45]
+            L.append(f"| {label} | {SHORT[c]} | {_kinds_short(kind_counts(near))} | {_kinds_short(kind_counts(far))} |")
+    return L + [""]
 
 
 def _kinds_short(k):
