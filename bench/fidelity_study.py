@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from dataclasses import replace
@@ -83,6 +84,12 @@ class Timer:
     def __init__(self, out: Path, resume: bool):
         self.path = out / "timing.json"
         self.data = json.loads(self.path.read_text()) if resume and self.path.exists() else {}
+
+    def mark(self, key: str, keep_first: bool) -> None:
+        """Wall-clock time (UTC) of the study's first start (kept over resumes) or last finish."""
+        if not (keep_first and key in self.data.get("clock", {})):
+            self.data.setdefault("clock", {})[key] = time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime())
+            self.path.write_text(json.dumps(self.data, indent=1))
 
     def record(self, part: str, seconds: float, new_trials: int, total_trials: int) -> None:
         """A resumed part adds this run's time to the time its earlier runs took."""
@@ -345,10 +352,7 @@ def write_docs(args, out: Path, rel: dict, t_ideal, t_default, sens, prior, timi
     sens_png = Path(args.sensitivity_png)
 
     def link(p: Path) -> str:
-        try:
-            return str(p.resolve().relative_to(base.resolve()))
-        except ValueError:
-            return str(p)
+        return os.path.relpath(p.resolve(), base.resolve())
 
     scene_link = link(Path(__file__).resolve().parent.parent / "models" / "scene.py")
     L = []
@@ -360,11 +364,19 @@ def write_docs(args, out: Path, rel: dict, t_ideal, t_default, sens, prior, timi
           f"**{args.sensitivity_backend}** backend (the field model behind the twin's sensor, without MuJoCo's "
           f"carriage dynamics; the imperfections are simulated identically in both, `twin/realism.py`), "
           f"seed {args.seed}.", ""]
-    if timing:
-        tot = sum(v["wall_s"] for v in timing.values())
-        L += ["Wall time on the shared 2-core machine (`--workers " + str(args.workers) + "`): " +
-              ", ".join(f"{k} {v['wall_s'] / 60:.1f} min ({v['trials']} trials)" for k, v in timing.items()) +
-              f"; {tot / 60:.0f} min in all.", ""]
+    parts = {k: v for k, v in timing.items() if k != "clock"}
+    if parts:
+        tot = sum(v["wall_s"] for v in parts.values())
+        clock = timing.get("clock", {})
+        span = ""
+        if "first start" in clock and "last finish" in clock:
+            t0, t1 = (time.mktime(time.strptime(clock[k], "%Y-%m-%d %H:%M:%S")) for k in ("first start", "last finish"))
+            span = (f" From the first start ({clock['first start']} UTC) to the last finish "
+                    f"({clock['last finish']} UTC): {(t1 - t0) / 60:.0f} min, resumes and pauses included.")
+        L += ["Wall time on the shared 2-core machine, loaded by other work (`--workers " + str(args.workers) +
+              "`): " + ", ".join(f"{k} {v['wall_s'] / 60:.1f} min ({v['trials']} trials)" for k, v in parts.items())
+              + f"; {tot / 60:.0f} min in all (a part counts only the run that finished it, not an interrupted one before it)."
+              + span, ""]
     L += ["The paper's pattern (section VI-B, Table I; large Delrin sphere in fresh water): the random walk "
           "fails 15 of 50 starts, \"in almost all of the failure trials the robot took more than 35 steps\"; "
           "min-variance fails 1 of 50; about 10 steps; a mean error of 2-3 mm (VII) and a median error of "
@@ -575,10 +587,55 @@ def conclusion(t_ideal, t_default, panels, prior, args) -> list[str]:
     return L
 
 
-# The reading of the numbers above. It is prose, written for the full-size run recorded in this page;
-# a rerun that changes the verdicts above must be read against it.
+# The reading of the numbers above. It is prose, written for the full-size run recorded in this page
+# (seed 0, 50 Table I starts, 50 sensitivity starts); a rerun that changes the lines above must be
+# read against it.
 CONCLUSION_TEXT = """\
-**Verdict.** See the measured lines above; the reading below is written for them.
+**Verdict: the paper's pattern is not reproduced, by the default twin or by any setting inside the
+plausible ranges.** On the large Delrin sphere the random walk fails a few per cent of the starts, not
+30 %; min-variance fails about as often, not 15 times less; min-variance's median is 4-6 steps, below
+the paper's "about 10" (the random walk's 6-9 is inside 6-12). Over all eight conditions at the
+defaults, min-variance fails *more* often than the random walk (see the Overall rows), and the
+expected-variance controller least. Why, from the figures:
+
+1. *The imperfections make the twin wrong, not lost, and they do not favour the active controller.* At
+   their defaults they change Table I by a failure or two, inside the binomial noise (the "off" and
+   "default" rows; the sensitivity figure's default bars against its "off" bar). One at a time at the
+   top of its range, none takes the random walk above 7/50 (baseline offset 5 uV); the ones that hurt
+   most hurt min-variance more (target placement 5 mm: 10/50, its depth 3 mm: 9/50), the opposite of
+   the paper's contrast. All at the top together take *both* controllers to about 30 %, and nearly all
+   of those failures are wrong stops: a target put back off the spot where the image was recorded, a
+   misaligned sensor's or a drifting baseline's offset and the screw's errors make the readings
+   disagree with the image by an amount the filter puts down to the target's position, so the cloud
+   converges, confidently, somewhere else. None of them shortens the image's reach, so none makes the
+   random walk wander for 35 steps.
+2. *The reach is now the paper's, and the random walk still finds the target.* With the tank's
+   insulating surface and floor (the Table I scenes) the expected reliable region is a disc ending at
+   about 51 mm, only 2 % of it beyond 45 mm: the paper's "within roughly 45 mm", where the free-space
+   model reached 60 mm. Yet most starts beyond 45 mm succeed (the start-radius table: on the twin at
+   the defaults the random walk fails 3 of its 19 far starts; the paper's 15 failures would need most
+   of its ~24 far starts to fail). Two reasons: 35 random-walk steps (15 of the 16 options a move
+   uniform in a 20 mm square) spread the carriage by about 33 mm per axis, so from 45-78 mm it usually
+   reaches the disc; and before it does, readings near zero are informative too: inside a +/-60 mm
+   prior they rule out the particles near the carriage, so when a signal comes the cloud is already
+   small and stops within a few steps.
+3. *A wider prior gives the paper's failure kind, not its contrast.* With +/-100 mm (the paper's
+   "central 200 mm region"; the paper does not state its prior) the random walk's failures grow and are
+   mostly out of steps, as the paper's were, and they come from the far starts; but min-variance's are
+   out of steps too and at least as many: the wide prior does not let the active controller rescue the
+   runs the random walk loses.
+
+Draw-to-draw noise is larger than one bar suggests: min-variance at the defaults failed 2/50, 4/50
+and 10/50 in three independent draws of starts and noise (the sensitivity defaults, Table I on the twin,
+the +/-60 mm prior row), so a difference of a few failures between two bars, even up to 8, is not by
+itself evidence. That
+does not change the verdict: no draw comes near 15 against 1.
+
+What would produce the paper's numbers lies outside what the twin models with plausible values: the
+paper's own filter and random-walk implementation (its prior, its resampling, how its random walk met
+the workspace edges), a real image less informative at its edges than its Fig. 5(d) shows, or chance
+(the paper's 15/50 has a 95 % interval of 19-44 %, its 1/50 one of 0-10 %). The study does not tune
+parameters beyond their ranges to hit the paper's figures.
 """
 
 
@@ -630,6 +687,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     timer = Timer(out, args.resume)
+    timer.mark("first start", keep_first=True)
     try:
         t0 = time.perf_counter()
         fresh = not all((out / "reliable" / f"boundary-{s}.npz").exists() for s in ("on", "off")) or not args.resume
@@ -663,6 +721,8 @@ def main(argv=None) -> int:
     except (UsageError, TableError) as exc:
         print(f"fidelity_study: {exc}", file=sys.stderr)
         return 2 if isinstance(exc, UsageError) else 1
+    if args.parts:
+        timer.mark("last finish", keep_first=False)
     plot_reliable(rel, Path(args.reliable_png))
     plot_sensitivity(sensitivity_points(sens), Path(args.sensitivity_png), args.sensitivity_trials,
                      args.sensitivity_backend)
