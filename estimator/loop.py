@@ -12,6 +12,10 @@ of the weighted cloud just after the update (the expectation of the
 resampled cloud's, without its sampling noise).
 
 The loop runs unchanged against any backend; it never asks which one it has.
+Its pieces (:func:`new_filter`, :func:`sense_update`, :func:`stop_reached`,
+:func:`choose_move`, :func:`trial_outcome`) are public for callers that drive
+the steps themselves (``electrolocation.lab.gym_env``); :func:`localise` is
+built from them, so both apply the same rules.
 """
 
 from __future__ import annotations
@@ -97,6 +101,61 @@ class LocaliseAborted(RuntimeError):
         self.partial = partial
 
 
+@dataclass(frozen=True)
+class Sensed:
+    """One sense step (:func:`sense_update`): the measurement and the belief just after its update.
+
+    ``estimate_m`` and ``cov_m2`` are those of the weighted cloud before resampling (the loop's
+    convention); ``particles_m`` and ``weights`` are that weighted cloud (the filter itself holds
+    the resampled one afterwards)."""
+
+    measurement: object                # the backend's Measurement
+    update: object                     # the filter's UpdateInfo
+    estimate_m: np.ndarray             # (2,)
+    cov_m2: np.ndarray                 # (2, 2)
+    spread_m: float                    # sqrt(trace P)
+    particles_m: np.ndarray            # (M, 2) before resampling
+    weights: np.ndarray                # (M,) before resampling
+
+
+def new_filter(image, prior, rng: np.random.Generator, config: LoopConfig = LoopConfig()) -> ParticleFilter:
+    """The particle filter a run starts from: M particles uniform over ``prior``, drawn from ``rng``."""
+    plain = dict(smooth=False, temper_sigma=None, ess_min_frac=0.0) if config.paper_filter else {}
+    return ParticleFilter(image, prior, rng, n_particles=config.n_particles, jitter_m=config.jitter_m,
+                          resampler=config.resampler, **plain)
+
+
+def sense_update(backend, pf: ParticleFilter, here_xy_m, config: LoopConfig = LoopConfig()) -> Sensed:
+    """Measure where the carriage is (``config.n_readings`` readings), update the belief, resample."""
+    meas = backend.measure(config.n_readings)
+    info = pf.update(meas.readings_v, here_xy_m)
+    particles, weights = pf.particles, pf.weights
+    estimate, cov = pf.mean(), pf.cov()
+    spread = float(np.sqrt(max(np.trace(cov), 0.0)))
+    pf.resample()
+    return Sensed(meas, info, estimate, cov, spread, particles, weights)
+
+
+def stop_reached(spread_m: float, config: LoopConfig = LoopConfig()) -> bool:
+    """The paper's stop rule: sqrt(trace P) <= ``config.stop_spread_m`` (10 mm)."""
+    return spread_m <= config.stop_spread_m
+
+
+def choose_move(pf: ParticleFilter, here_xy_m, limits, controller, rng: np.random.Generator):
+    """Draw the 16 options around the carriage and let ``controller`` pick: (options (16, 2), Decision)."""
+    options = make_options(here_xy_m, limits, rng)
+    return options, controller.choose(pf, options, rng)
+
+
+def trial_outcome(estimate_m, truth_xy_m, stopped: bool, config: LoopConfig = LoopConfig()) -> tuple[float, bool]:
+    """(error [m], success): success is a stop with the estimate within ``config.fail_error_m``
+    (15 mm) of the truth; without a truth the error is NaN and success is the stop alone."""
+    if truth_xy_m is None:
+        return float("nan"), bool(stopped)
+    error = float(np.linalg.norm(np.asarray(estimate_m, float) - np.asarray(truth_xy_m, float)))
+    return error, bool(stopped and error <= config.fail_error_m)
+
+
 def localise(backend, image, prior, controller, rng: np.random.Generator, *,
              config: LoopConfig = LoopConfig(), truth_xy_m=None, recorder=None, scene=None) -> TrialResult:
     """Run the sense-move loop from wherever the backend's carriage is.
@@ -115,9 +174,7 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
     rec = recorder or NullRecorder()
     m0, t0 = backend.move_time_s, backend.measure_time_s
     clock0 = backend.clock_s
-    plain = dict(smooth=False, temper_sigma=None, ess_min_frac=0.0) if config.paper_filter else {}
-    pf = ParticleFilter(image, prior, rng, n_particles=config.n_particles, jitter_m=config.jitter_m,
-                        resampler=config.resampler, **plain)
+    pf = new_filter(image, prior, rng, config)
     rec.set_time(0, 0.0)
     if scene is not None:
         rec.scene(scene, backend)
@@ -135,23 +192,19 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
     try:
         for step in range(1, config.max_steps + 1):
             steps = step
-            meas = backend.measure(config.n_readings)
+            sensed = sense_update(backend, pf, here, config)
             rec.set_time(step, backend.clock_s - clock0)
-            rec.reading(meas)
-            readings.append(np.asarray(meas.readings_v, float))
-            info = pf.update(meas.readings_v, here)
-            n_cens += info.n_censored
-            estimate, cov = pf.mean(), pf.cov()
-            spread = float(np.sqrt(max(np.trace(cov), 0.0)))
-            pf.resample()
+            rec.reading(sensed.measurement)
+            readings.append(np.asarray(sensed.measurement.readings_v, float))
+            n_cens += sensed.update.n_censored
+            estimate, cov, spread = sensed.estimate_m, sensed.cov_m2, sensed.spread_m
             rec.belief(pf.particles, estimate, cov, spread)
-            if spread <= config.stop_spread_m:
+            if stop_reached(spread, config):
                 stopped = True
                 break
             if step == config.max_steps:
                 break
-            options = make_options(here, backend.limits, rng)
-            decision = controller.choose(pf, options, rng)
+            options, decision = choose_move(pf, here, backend.limits, controller, rng)
             rec.options(options, decision.index, decision.votes)
             here = np.asarray(backend.move_to(options[decision.index]), float)
             rec.set_time(step, backend.clock_s - clock0)
@@ -160,11 +213,7 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
             rec.path(np.array(path))
     except BackendError as exc:
         aborted = exc
-    if truth_xy_m is not None:
-        error = float(np.linalg.norm(estimate - np.asarray(truth_xy_m, float)))
-        success = stopped and error <= config.fail_error_m
-    else:
-        error, success = float("nan"), stopped
+    error, success = trial_outcome(estimate, truth_xy_m, stopped, config)
     if aborted is not None:
         steps, success = len(readings), False
     result = TrialResult(steps=steps, stopped=stopped, success=bool(success), estimate_m=estimate,
