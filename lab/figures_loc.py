@@ -16,6 +16,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.patches import Circle  # noqa: E402
 
 from electrolocation.lab.stats import CONTROLLER_ORDER, SHORT  # noqa: E402
 
@@ -24,6 +25,55 @@ def _snapshots(n: int, k: int) -> list[int]:
     if n <= k:
         return list(range(n))
     return sorted({int(round(v)) for v in np.linspace(0, n - 1, k)})
+
+
+def top_view_extent_mm(scene, *, pad_m: float = 0.02) -> list[float]:
+    """[x0, x1, y0, y1] of the top view [mm]: the workspace and ``pad_m`` around it."""
+    ws = scene.workspace
+    return [(ws.x_min_m - pad_m) * 1e3, (ws.x_max_m + pad_m) * 1e3, (ws.y_min_m - pad_m) * 1e3,
+            (ws.y_max_m + pad_m) * 1e3]
+
+
+def draw_belief(ax, image, scene, carriage_xy_m, particles_m, path_m, *, truth_xy_m=None, estimate_m=None,
+                title: str = "", ext=None, grid_m=None) -> None:
+    """One Fig. 6 panel on ``ax``: contours of the expected reading with the carriage at
+    ``carriage_xy_m`` (2,), the particles (M, 2), the path so far (n, 2) [m], the truth, the
+    electrodes and, if given, the estimate as a red x."""
+    ext = top_view_extent_mm(scene) if ext is None else ext
+    if grid_m is None:
+        grid_m = (np.linspace(ext[0], ext[1], 121) * 1e-3, np.linspace(ext[2], ext[3], 121) * 1e-3)
+    gx, gy = grid_m
+    GX, GY = np.meshgrid(gx, gy, indexing="ij")
+    offs = scene.electrodes.offsets_m()
+    c = np.asarray(carriage_xy_m, float)
+    # expected reading over truth positions with the carriage at c
+    ave, _ = image.lookup(np.stack([GX - c[0], GY - c[1]], axis=-1))
+    lv = [v for v in np.arange(-10, 10.5, 1.0) if v != 0]
+    ax.contour(gx * 1e3, gy * 1e3, ave.T, levels=lv, colors="0.6", linewidths=0.5)
+    p = np.asarray(particles_m) * 1e3
+    ax.plot(p[:, 0], p[:, 1], ".", color="tab:blue", ms=1.0, alpha=0.5)
+    if len(path_m):
+        pa = np.asarray(path_m) * 1e3
+        ax.plot(pa[:, 0], pa[:, 1], "*", color="tab:orange", ms=6)
+        ax.plot(pa[:, 0], pa[:, 1], "-", color="tab:orange", lw=0.6)
+    if truth_xy_m is not None and scene.task == "target":
+        ax.add_patch(Circle(tuple(np.asarray(truth_xy_m) * 1e3), scene.target.radius_m * 1e3,
+                            fill=False, color="gold", lw=1.5))
+    elif truth_xy_m is not None:
+        ax.plot(*(np.asarray(truth_xy_m) * 1e3), "o", color="gold", ms=8, mfc="none")
+    for key in ("emitter_pos", "emitter_neg"):
+        ax.plot(*((c + offs[key][:2]) * 1e3), "s", color="red", ms=4)
+    for key in ("sensor_a", "sensor_b"):
+        ax.plot(*((c + offs[key][:2]) * 1e3), "D", color="limegreen", ms=4)
+    if estimate_m is not None:
+        e = np.asarray(estimate_m) * 1e3
+        ax.plot(e[0], e[1], "x", color="red", ms=9, mew=2)
+    if title:
+        ax.set_title(title, fontsize=8)
+    ax.set_xlim(ext[0], ext[1])
+    ax.set_ylim(ext[2], ext[3])
+    ax.set_aspect("equal")
+    ax.tick_params(labelsize=7)
 
 
 def plot_sequence(history, image, scene, path, *, truth_xy_m=None, panels: int = 9,
@@ -37,66 +87,22 @@ def plot_sequence(history, image, scene, path, *, truth_xy_m=None, panels: int =
     nrows = int(math.ceil(len(idx) / ncols))
     fig, axes = plt.subplots(nrows, ncols, figsize=(3.6 * ncols, 3.6 * nrows), dpi=110, squeeze=False,
                              layout="constrained")
-    ws = scene.workspace
-    pad = 0.02
-    ext = [(ws.x_min_m - pad) * 1e3, (ws.x_max_m + pad) * 1e3, (ws.y_min_m - pad) * 1e3, (ws.y_max_m + pad) * 1e3]
-    gx = np.linspace(ext[0], ext[1], 121) * 1e-3
-    gy = np.linspace(ext[2], ext[3], 121) * 1e-3
-    GX, GY = np.meshgrid(gx, gy, indexing="ij")
-    offs = scene.electrodes.offsets_m()
+    ext = top_view_extent_mm(scene)
+    grid_m = (np.linspace(ext[0], ext[1], 121) * 1e-3, np.linspace(ext[2], ext[3], 121) * 1e-3)
     carriages = [c for _, c in history.carriages]
     for n, (ax, bi) in enumerate(zip(axes.flat, idx)):
         b = beliefs[bi]
         c = b["carriage"] if b["carriage"] is not None else carriages[0]
-        # expected reading over truth positions with the carriage at c
-        ave, _ = image.lookup(np.stack([GX - c[0], GY - c[1]], axis=-1))
-        lv = [v for v in np.arange(-10, 10.5, 1.0) if v != 0]
-        ax.contour(gx * 1e3, gy * 1e3, ave.T, levels=lv, colors="0.6", linewidths=0.5)
-        p = b["particles"] * 1e3
-        ax.plot(p[:, 0], p[:, 1], ".", color="tab:blue", ms=1.0, alpha=0.5)
         upto = [x for s, x in history.carriages if s <= b["step"]]
-        if upto:
-            pa = np.array(upto) * 1e3
-            ax.plot(pa[:, 0], pa[:, 1], "*", color="tab:orange", ms=6)
-            ax.plot(pa[:, 0], pa[:, 1], "-", color="tab:orange", lw=0.6)
-        if truth_xy_m is not None and scene.task == "target":
-            ax.add_patch(plt.Circle(tuple(np.asarray(truth_xy_m) * 1e3), scene.target.radius_m * 1e3,
-                                    fill=False, color="gold", lw=1.5))
-        elif truth_xy_m is not None:
-            ax.plot(*(np.asarray(truth_xy_m) * 1e3), "o", color="gold", ms=8, mfc="none")
-        for key in ("emitter_pos", "emitter_neg"):
-            ax.plot(*((c + offs[key][:2]) * 1e3), "s", color="red", ms=4)
-        for key in ("sensor_a", "sensor_b"):
-            ax.plot(*((c + offs[key][:2]) * 1e3), "D", color="limegreen", ms=4)
-        if n == len(idx) - 1:
-            e = b["estimate"] * 1e3
-            ax.plot(e[0], e[1], "x", color="red", ms=9, mew=2)
         label = "initial belief" if b["step"] == 0 else f"after reading {b['step']}"
-        ax.set_title(f"({chr(65 + n)}) {label}, spread {b['spread'] * 1e3:.1f} mm", fontsize=8)
-        ax.set_xlim(ext[0], ext[1])
-        ax.set_ylim(ext[2], ext[3])
-        ax.set_aspect("equal")
-        ax.tick_params(labelsize=7)
+        draw_belief(ax, image, scene, c, b["particles"], np.array(upto).reshape(-1, 2), truth_xy_m=truth_xy_m,
+                    estimate_m=b["estimate"] if n == len(idx) - 1 else None,
+                    title=f"({chr(65 + n)}) {label}, spread {b['spread'] * 1e3:.1f} mm", ext=ext, grid_m=grid_m)
         if n % ncols == 0:
             ax.set_ylabel("y [mm], tank frame", fontsize=7)
         if n >= len(idx) - ncols:
             ax.set_xlabel("x [mm], tank frame", fontsize=7)
-    from matplotlib.lines import Line2D
-    handles = [Line2D([], [], ls="", marker=".", color="tab:blue", label="particles"),
-               Line2D([], [], ls="-", marker="*", color="tab:orange", label="carriage path"),
-               Line2D([], [], ls="", marker="o", mfc="none", color="gold", ms=8,
-                      label="true target" if scene.task == "target" else "true map origin"),
-               Line2D([], [], ls="", marker="x", color="red", mew=2, label="final estimate"),
-               Line2D([], [], ls="", marker="s", color="red", label="emitters"),
-               Line2D([], [], ls="", marker="D", color="limegreen", label="sensors"),
-               Line2D([], [], ls="-", color="0.6", lw=0.5, label="expected reading, 1 V steps")]
-    spare = list(axes.flat)[len(idx):]
-    for ax in spare:
-        ax.axis("off")
-    if spare:
-        spare[0].legend(handles=handles, loc="center", fontsize=8, frameon=False)
-    else:
-        fig.legend(handles=handles, loc="outside lower center", ncols=4, fontsize=7, frameon=False)
+    _legend(fig, axes, idx, scene)
     if len(beliefs) > len(idx):
         note = f"{len(idx)} of {len(beliefs)} beliefs shown"
         title = f"{title} ({note})" if title else note
@@ -105,6 +111,30 @@ def plot_sequence(history, image, scene, path, *, truth_xy_m=None, panels: int =
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+def legend_handles(scene) -> list:
+    """The Fig. 6 legend's entries."""
+    from matplotlib.lines import Line2D
+    return [Line2D([], [], ls="", marker=".", color="tab:blue", label="particles"),
+            Line2D([], [], ls="-", marker="*", color="tab:orange", label="carriage path"),
+            Line2D([], [], ls="", marker="o", mfc="none", color="gold", ms=8,
+                   label="true target" if scene.task == "target" else "true map origin"),
+            Line2D([], [], ls="", marker="x", color="red", mew=2, label="final estimate"),
+            Line2D([], [], ls="", marker="s", color="red", label="emitters"),
+            Line2D([], [], ls="", marker="D", color="limegreen", label="sensors"),
+            Line2D([], [], ls="-", color="0.6", lw=0.5, label="expected reading, 1 V steps")]
+
+
+def _legend(fig, axes, idx, scene) -> None:
+    handles = legend_handles(scene)
+    spare = list(axes.flat)[len(idx):]
+    for ax in spare:
+        ax.axis("off")
+    if spare:
+        spare[0].legend(handles=handles, loc="center", fontsize=8, frameon=False)
+    else:
+        fig.legend(handles=handles, loc="outside lower center", ncols=4, fontsize=7, frameon=False)
 
 
 def plot_summary(trials, path, *, controllers=CONTROLLER_ORDER) -> Path:
