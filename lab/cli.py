@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "electrolocation.lab.commands.tables",
     "electrolocation.lab.commands.twin",
     "electrolocation.lab.commands.rig",
+    "electrolocation.lab.commands.evaluate",
 )
 
 

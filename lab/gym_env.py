@@ -1,0 +1,397 @@
+"""Gymnasium environments for learned active sensing on the paper's task (sections IV, V-D).
+
+Importing this module registers two ids (Gymnasium 1.x has no plugin entry points, so the
+import is the registration; ``gymnasium.make("electrolocation.lab.gym_env:electrolocation/Localise-v0")``
+imports it for you):
+
+* ``electrolocation/Localise-v0``: one target, like Table I (default scene ``large-delrin-fresh``);
+* ``electrolocation/MapLocalise-v0``: the six-cylinder map, like Table II (``global-six-cylinders``).
+
+Both have ``max_episode_steps = 35``, the paper's limit. An episode is the paper's trial, with
+the project's own pieces: the particle filter, the 20 mm move square, the backends, the images,
+and the stop and success rules of ``electrolocation.estimator.loop``. One environment step is
+one paper step: move by the action, take a reading there, update the belief. The episode
+terminates when sqrt(trace P) <= 10 mm (a success if the estimate is then within 15 mm of the
+truth) and is truncated after the 35th reading. The first action moves the carriage from its
+start before the first reading; a zero first action reads at the start, as ``locate`` does.
+
+Spaces (docs/gym.md has the full table):
+
+* action: ``Box(-10, 10, (2,), float64)``, the move in mm. Values outside are clipped to the
+  box, and a move that would leave the workspace is clipped to it; ``info["clipped"]`` says so.
+* observation ``"belief"`` (default), a Dict: ``reading_v`` (1,), ``carriage_mm`` (2,),
+  ``mean_mm`` (2,), ``cov_mm2`` (3,) = (p_xx, p_xy, p_yy), ``histogram`` (8, 8), the weight of the
+  particles in 15 mm cells of a 120 mm square centred on the carriage ([x, y] index, x and y
+  increasing), and ``n_readings`` (1,). ``"reading"``: only ``reading_v``, ``carriage_mm`` and
+  ``n_readings``, for policies that keep their own memory.
+
+Rewards (``reward=``): ``"logdet"`` (default), the drop of ln det(P + (0.1 mm)^2 I) over the step,
+P in mm^2; ``"entropy"``, the drop of the Shannon entropy [nats] of the particle weights binned in
+2 mm cells over the prior box; ``"steps"``, -1 per reading and a further -35 for a stop more than
+15 mm from the truth (the return is then minus Table I's steps, failures counted as at least 35);
+or a callable ``reward(before, after) -> float`` of the two info dicts.
+
+``reset(seed=s)`` draws every stream as ``electrolocate locate --seed s`` does
+(``electrolocation.lab.backends.streams``: image, backend noise, estimator; the start from the
+estimator stream unless ``options={"start_mm": (x, y)}``), so the wrapped baselines
+(``electrolocation.lab.gym_policies``) reproduce ``locate``'s trials. ``reset()`` without a seed
+draws the next episode's seed from the environment's own generator.
+
+Not on this version yet, from the accuracy work: ``gain_switching=True`` (raises
+NotImplementedError) and ``info["crb_mm"]`` (absent); see :func:`_crb_mm`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+try:
+    import gymnasium as gym
+    from gymnasium import spaces
+except ImportError as exc:  # gymnasium is the optional extra [gym]
+    raise ImportError("electrolocation.lab.gym_env needs gymnasium: pip install 'electrolocation[gym]'") from exc
+
+from electrolocation.estimator.loop import (LoopConfig, new_filter, sense_update, stop_reached, trial_outcome)
+
+LOCALISE_ID = "electrolocation/Localise-v0"
+MAP_LOCALISE_ID = "electrolocation/MapLocalise-v0"
+ENV_IDS = (LOCALISE_ID, MAP_LOCALISE_ID)
+MAX_MOVE_MM = 10.0              # paper IV: options inside a 20 mm square around the carriage
+OBSERVATIONS = ("belief", "reading")
+REWARDS = ("logdet", "entropy", "steps")
+BACKENDS = ("model", "twin")
+HIST_CELLS = 8                  # histogram of the belief around the carriage: 8 x 8 cells ...
+HIST_HALF_WIDTH_MM = 60.0       # ... of 15 mm over +/-60 mm (the large sphere reads from ~45 mm, VI-B)
+ENTROPY_CELL_MM = 2.0           # cells of the "entropy" reward (twice the 1 mm jitter)
+LOGDET_FLOOR_MM2 = 0.01         # (0.1 mm)^2 added to P's diagonal: a collapsed cloud stays finite
+MOVE_TOL_MM = 1e-9              # rounding, not clipping: an option's move is 10 mm at most
+_DEFAULT_SCENE = {"target": "large-delrin-fresh", "map": "global-six-cylinders"}
+
+
+@dataclass(frozen=True)
+class Belief:
+    """:attr:`LocaliseEnv.belief`: what a policy acting on the belief may use."""
+
+    pf: object                      # the live ParticleFilter: read it, do not change it
+    carriage_xy_m: np.ndarray       # (2,) where the carriage is [m]
+    limits: object                  # the workspace Box
+    rng: np.random.Generator        # the episode's estimator stream
+    n_readings: int                 # readings so far (0 before the first step)
+
+
+def _crb_mm(env) -> float | None:
+    """Hook for the Cramér-Rao bound of the accuracy work (``estimator.crb``), not on this
+    version: returns None, and ``info`` then has no ``crb_mm``."""
+    return None
+
+
+class LocaliseEnv(gym.Env):
+    """The sense-move loop as a Gymnasium environment (module docstring).
+
+    Args:
+        scene: a built-in scene name, a scene file, or a Scene; default by ``task``.
+        task: ``"target"`` (Localise-v0) or ``"map"`` (MapLocalise-v0); the scene must be one.
+        backend: ``"model"`` (field model, no dynamics) or ``"twin"`` (MuJoCo).
+        image: ``"model"`` (the field solver's), ``"record"`` (surveyed once with the backend
+            when the environment is made, seed ``image_seed``), or an image file for the scene.
+        n_particles: M. observation, reward: see the module docstring.
+        max_steps: readings before truncation (the paper's 35).
+        render_mode: ``"rgb_array"`` (the Fig. 6 top view) or ``"rerun"`` (each episode streamed
+            to ``rrd`` = FILE, written as FILE-<seed>.rrd, and/or a viewer at ``connect``).
+    """
+
+    metadata = {"render_modes": ["rgb_array", "rerun"], "render_fps": 2}
+
+    def __init__(self, scene=None, *, task: str = "target", backend: str = "model", image="model",
+                 n_particles: int = 2500, gain_switching: bool = False, observation: str = "belief",
+                 reward="logdet", max_steps: int = LoopConfig.max_steps, paper_filter: bool = False,
+                 image_seed: int = 0, render_mode: str | None = None, rrd=None, connect: str | None = None):
+        from electrolocation.models.scene import Scene, load_scene
+        if gain_switching:
+            raise NotImplementedError("gain_switching=True needs the accuracy work (gain switching through the "
+                                      "backends), which this version does not have yet")
+        for name, value, allowed in (("task", task, ("target", "map")), ("backend", backend, BACKENDS),
+                                     ("observation", observation, OBSERVATIONS),
+                                     ("render_mode", render_mode, (None, *self.metadata["render_modes"]))):
+            if value not in allowed:
+                raise ValueError(f"LocaliseEnv: {name} must be one of {allowed}, got {value!r}")
+        if not (callable(reward) or reward in REWARDS):
+            raise ValueError(f"LocaliseEnv: reward must be one of {REWARDS} or a callable, got {reward!r}")
+        self.scene = scene if isinstance(scene, Scene) else load_scene(scene or _DEFAULT_SCENE[task])
+        if self.scene.task != task:
+            raise ValueError(f"LocaliseEnv: scene {self.scene.name!r} is a {self.scene.task} scene, this "
+                             f"environment localises a {'single target' if task == 'target' else 'map'}")
+        if render_mode == "rerun" and not (rrd or connect):
+            raise ValueError("LocaliseEnv: render_mode='rerun' needs rrd=FILE.rrd and/or connect=URL")
+        self.config = LoopConfig(n_particles=int(n_particles), max_steps=int(max_steps), paper_filter=paper_filter)
+        if self.config.n_particles < 2:
+            raise ValueError(f"LocaliseEnv: n_particles must be >= 2, got {n_particles!r}")
+        self.backend_name, self.observation, self.reward = backend, observation, reward
+        self.render_mode, self.rrd, self.connect = render_mode, rrd, connect
+        self.image = self._image(image, int(image_seed))
+        self.workspace, self.prior = self.scene.workspace, self.scene.prior_box
+        self.truth_xy_m = self.scene.truth_xy_m
+        self.action_space = spaces.Box(-MAX_MOVE_MM, MAX_MOVE_MM, (2,), np.float64)
+        self.observation_space = self._observation_space()
+        self._backend = self._pf = self._rng = self._recorder = None
+        self._frame_grid = None
+
+    # ------------------------------------------------------------------ set-up
+    def _image(self, spec, image_seed: int):
+        from electrolocation.lab.backends import streams
+        from electrolocation.lab.commands.localise import load_image_for
+        spec = str(spec) if isinstance(spec, Path) else spec
+        if not isinstance(spec, str):
+            return spec                                   # an ElectricImage
+        return load_image_for(spec, self.scene, self.backend_name, streams(image_seed)[0], quiet=True)
+
+    def _observation_space(self) -> spaces.Dict:
+        ws, pr, rail = self.workspace, self.prior, float(self.image.rail_v)
+
+        def box(low, high, shape):
+            return spaces.Box(np.broadcast_to(np.asarray(low, np.float32), shape),
+                              np.broadcast_to(np.asarray(high, np.float32), shape), shape, np.float32)
+
+        out = {"reading_v": box(-rail, rail, (1,)),
+               "carriage_mm": box(np.array([ws.x_min_m, ws.y_min_m]) * 1e3, np.array([ws.x_max_m, ws.y_max_m]) * 1e3,
+                                  (2,)),
+               "n_readings": box(0, self.config.max_steps, (1,))}
+        if self.observation == "belief":
+            # a distribution on [a, b] has variance <= (b - a)^2 / 4, and |p_xy| <= sqrt(p_xx p_yy)
+            vx, vy = ((pr.x_max_m - pr.x_min_m) * 1e3) ** 2 / 4, ((pr.y_max_m - pr.y_min_m) * 1e3) ** 2 / 4
+            vxy = np.sqrt(vx * vy)
+            out |= {"mean_mm": box(np.array([pr.x_min_m, pr.y_min_m]) * 1e3, np.array([pr.x_max_m, pr.y_max_m]) * 1e3,
+                                   (2,)),
+                    "cov_mm2": box([0.0, -vxy, 0.0], [vx, vxy, vy], (3,)),
+                    "histogram": box(0.0, 1.0, (HIST_CELLS, HIST_CELLS))}
+        return spaces.Dict(out)
+
+    # ------------------------------------------------------------------ the accessor
+    @property
+    def belief(self):
+        """What a policy acting on the belief may use (the wrapped baselines do): the live
+        ParticleFilter ``pf`` (read it; do not change it), the carriage ``carriage_xy_m`` [m],
+        the workspace ``limits``, ``n_readings`` so far, and ``rng``, the episode's estimator
+        stream (drawing from it, as ``locate``'s controllers do, changes what the filter draws
+        next, exactly as in ``locate``)."""
+        if self._pf is None:
+            raise RuntimeError("LocaliseEnv.belief: call reset() first")
+        return Belief(pf=self._pf, carriage_xy_m=self._here.copy(), limits=self._backend.limits, rng=self._rng,
+                      n_readings=self._n_readings)
+
+    @property
+    def path_m(self) -> np.ndarray:
+        """(n, 2) carriage positions where readings were taken this episode [m]."""
+        return np.array(self._path).reshape(-1, 2)
+
+    # ------------------------------------------------------------------ episode
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        from electrolocation.estimator.backend import WorkspaceError
+        from electrolocation.lab.backends import build_backend, streams
+        super().reset(seed=seed)
+        if seed is None:                       # the next episode, from the environment's own generator
+            seed = int(self.np_random.integers(2 ** 63 - 1))
+        options = dict(options or {})
+        start_mm = options.pop("start_mm", None)
+        if options:
+            raise ValueError(f"LocaliseEnv.reset: unknown option(s) {sorted(options)}; the one option is start_mm")
+        self._close_episode()
+        _, backend_rng, rng = streams(seed)
+        if start_mm is None:
+            start = self.scene.start_box.sample(rng, 1)[0]     # as locate draws it
+        else:
+            start = np.asarray(start_mm, float).reshape(2) * 1e-3
+            if not bool(self.workspace.contains(start)):
+                raise WorkspaceError(f"LocaliseEnv.reset: start_mm {tuple(start_mm)} is outside the workspace")
+        self.episode_seed, self._rng = seed, rng
+        self._backend = build_backend(self.backend_name, self.scene, backend_rng, start_xy_m=start)
+        self._backend.move_to(start)
+        self._pf = new_filter(self.image, self.prior, rng, self.config)
+        self._here = np.asarray(self._backend.position(), float)
+        self._path, self._n_readings, self._done = [], 0, False
+        self._reading_v = 0.0
+        self._estimate, self._cov = self._pf.mean(), self._pf.cov()
+        self._weighted = (self._pf.particles, self._pf.weights)
+        self._info = self._make_info(stopped=False, saturated=False, clip=(False, False), move_mm=np.zeros(2))
+        if self.render_mode == "rerun":
+            self._open_recording()
+        return self._obs(), dict(self._info)
+
+    def step(self, action):
+        if self._pf is None:
+            raise RuntimeError("LocaliseEnv.step: call reset() first")
+        if self._done:
+            raise RuntimeError("LocaliseEnv.step: the episode is over; call reset()")
+        a = np.asarray(action, float).reshape(-1)
+        if a.shape != (2,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"LocaliseEnv.step: the action must be two finite numbers (a move in mm), got {action!r}")
+        move = np.clip(a, -MAX_MOVE_MM, MAX_MOVE_MM)
+        clipped_action = bool(np.any(np.abs(a - move) > MOVE_TOL_MM))
+        target = self._here + move / 1000.0      # mm -> m; x * 1000 / 1000 round-trips more often than * 1e-3
+        inside = self._backend.limits.clip(target)
+        clipped_ws = bool(np.any(np.abs(target - inside) > MOVE_TOL_MM * 1e-3))
+        before, was = self._info, self._here.copy()
+        if not (self._n_readings == 0 and np.array_equal(inside, self._here)):   # a zero first move is no move
+            self._here = np.asarray(self._backend.move_to(inside), float)
+        self._path.append(self._here.copy())
+        sensed = sense_update(self._backend, self._pf, self._here, self.config)
+        self._n_readings += 1
+        self._reading_v = float(np.mean(sensed.measurement.readings_v))
+        self._estimate, self._cov = sensed.estimate_m, sensed.cov_m2
+        self._weighted = (sensed.particles_m, sensed.weights)
+        stopped = stop_reached(sensed.spread_m, self.config)
+        self._info = self._make_info(stopped=stopped, saturated=bool(sensed.measurement.saturated),
+                                     clip=(clipped_action, clipped_ws), move_mm=(self._here - was) * 1e3)
+        truncated = not stopped and self._n_readings >= self.config.max_steps
+        self._done = stopped or truncated
+        reward = self._reward(before, self._info)
+        if self._recorder is not None:
+            self._record_step(sensed)
+            if self._done:
+                self._close_recording()
+        return self._obs(), reward, bool(stopped), bool(truncated), dict(self._info)
+
+    # ------------------------------------------------------------------ observation, info, reward
+    def _obs(self) -> dict:
+        f32 = np.float32
+        obs = {"reading_v": np.array([self._reading_v], f32), "carriage_mm": (self._here * 1e3).astype(f32),
+               "n_readings": np.array([self._n_readings], f32)}
+        if self.observation == "belief":
+            p = self._cov * 1e6
+            obs |= {"mean_mm": (self._estimate * 1e3).astype(f32),
+                    "cov_mm2": np.array([p[0, 0], p[0, 1], p[1, 1]], f32),
+                    "histogram": belief_histogram(*self._weighted, self._here).astype(f32)}
+        space = self.observation_space.spaces
+        return {k: np.clip(v, space[k].low, space[k].high) for k, v in obs.items()}   # rounding only
+
+    def _make_info(self, *, stopped: bool, saturated: bool, clip, move_mm) -> dict:
+        spread = float(np.sqrt(max(np.trace(self._cov), 0.0)))
+        error, success = trial_outcome(self._estimate, self.truth_xy_m, stopped, self.config)
+        p = self._cov * 1e6 + LOGDET_FLOOR_MM2 * np.eye(2)
+        info = {"error_mm": error * 1e3, "spread_mm": spread * 1e3, "success": success, "stopped": bool(stopped),
+                "saturated": saturated, "clipped": bool(clip[0] or clip[1]), "clipped_action": bool(clip[0]),
+                "clipped_workspace": bool(clip[1]), "move_mm": np.asarray(move_mm, float).copy(),
+                "steps": self._n_readings, "estimate_mm": self._estimate * 1e3, "reading_v": self._reading_v,
+                "logdet_p": float(np.linalg.slogdet(p)[1]), "episode_seed": self.episode_seed}
+        if self.reward == "entropy":
+            info["entropy"] = grid_entropy(*self._weighted, self.prior)
+        crb = _crb_mm(self)
+        if crb is not None:
+            info["crb_mm"] = crb
+        return info
+
+    def _reward(self, before: dict, after: dict) -> float:
+        if callable(self.reward):
+            return float(self.reward(before, after))
+        if self.reward == "logdet":
+            return before["logdet_p"] - after["logdet_p"]
+        if self.reward == "entropy":
+            return before["entropy"] - after["entropy"]
+        wrong_stop = after["stopped"] and not after["success"]
+        return -1.0 - (self.config.max_steps if wrong_stop else 0.0)
+
+    # ------------------------------------------------------------------ rendering
+    def render(self):
+        if self.render_mode == "rgb_array":
+            return self._frame()
+        return None                            # "rerun" streams as the episode runs
+
+    def _frame(self) -> np.ndarray:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        from electrolocation.lab.figures_loc import draw_belief, top_view_extent_mm
+        if self._pf is None:
+            raise RuntimeError("LocaliseEnv.render: call reset() first")
+        fig = Figure(figsize=(4.8, 4.8), dpi=100, layout="constrained")
+        FigureCanvasAgg(fig)
+        ax = fig.add_subplot()
+        ext = top_view_extent_mm(self.scene)
+        if self._frame_grid is None:
+            self._frame_grid = (np.linspace(ext[0], ext[1], 121) * 1e-3, np.linspace(ext[2], ext[3], 121) * 1e-3)
+        info = self._info
+        draw_belief(ax, self.image, self.scene, self._here, self._pf.particles, self.path_m,
+                    truth_xy_m=self.truth_xy_m, estimate_m=self._estimate if self._n_readings else None,
+                    title=f"{self.scene.name}: {info['steps']} reading(s), spread {info['spread_mm']:.1f} mm",
+                    ext=ext, grid_m=self._frame_grid)
+        ax.set_xlabel("x [mm], tank frame", fontsize=7)
+        ax.set_ylabel("y [mm], tank frame", fontsize=7)
+        fig.canvas.draw()
+        return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+
+    def _open_recording(self) -> None:
+        from electrolocation.lab.recording import RerunRecorder, open_recording
+        from electrolocation.lab.rerun_scene import default_blueprint
+        rrd = None
+        if self.rrd:
+            p = Path(self.rrd)
+            rrd = p.with_name(f"{p.stem}-{self.episode_seed}{p.suffix or '.rrd'}")
+        stream = open_recording(rrd=rrd, connect=self.connect, blueprint=default_blueprint(self.scene),
+                                name=f"{self.scene.name} episode {self.episode_seed}")
+        rec = RerunRecorder(stream, scene=self.scene, owns_stream=True, live=bool(self.connect))
+        self._recorder, self._clock0 = rec, self._backend.clock_s
+        rec.set_time(0, 0.0)
+        rec.scene(self.scene, self._backend)
+        rec.image(self.image)
+        if getattr(self._backend, "simulated", True):
+            rec.truth(self.truth_xy_m)
+        rec.carriage(self._here, self._backend)
+        rec.belief(self._pf.particles, self._estimate, self._cov, self._info["spread_mm"] * 1e-3)
+
+    def _record_step(self, sensed) -> None:
+        rec, step, clock = self._recorder, self._n_readings, self._backend.clock_s - self._clock0
+        rec.set_time(step, clock)
+        rec.carriage(self._here, self._backend)
+        rec.path(self.path_m)
+        rec.reading(sensed.measurement)
+        rec.belief(self._pf.particles, sensed.estimate_m, sensed.cov_m2, sensed.spread_m)
+
+    def _close_recording(self) -> None:
+        rec, self._recorder = self._recorder, None
+        if rec is not None:
+            rec.close()
+
+    # ------------------------------------------------------------------ end
+    def _close_episode(self) -> None:
+        self._close_recording()
+        if self._backend is not None:
+            backend, self._backend = self._backend, None
+            backend.close()
+
+    def close(self) -> None:
+        self._close_episode()
+        self._pf = None
+        super().close()
+
+
+def belief_histogram(particles_m, weights, carriage_xy_m, *, cells: int = HIST_CELLS,
+                     half_width_mm: float = HIST_HALF_WIDTH_MM) -> np.ndarray:
+    """(cells, cells) weight of the particles (M, 2) [m] in the square of +/- ``half_width_mm``
+    centred on the carriage, [x, y] index; particles outside it count nowhere."""
+    cell_m = 2 * half_width_mm * 1e-3 / cells
+    f = np.floor((np.asarray(particles_m) - np.asarray(carriage_xy_m)) / cell_m).astype(np.intp) + cells // 2
+    ok = (f[:, 0] >= 0) & (f[:, 0] < cells) & (f[:, 1] >= 0) & (f[:, 1] < cells)
+    return np.bincount(f[ok, 0] * cells + f[ok, 1], weights=np.asarray(weights)[ok],
+                       minlength=cells * cells).reshape(cells, cells)
+
+
+def grid_entropy(particles_m, weights, box, *, cell_mm: float = ENTROPY_CELL_MM) -> float:
+    """Shannon entropy [nats] of the weights binned in ``cell_mm`` cells over ``box``."""
+    cell = cell_mm * 1e-3
+    nx = int(np.ceil((box.x_max_m - box.x_min_m) / cell))
+    ny = int(np.ceil((box.y_max_m - box.y_min_m) / cell))
+    p = np.asarray(particles_m)
+    ix = np.clip(((p[:, 0] - box.x_min_m) / cell).astype(np.intp), 0, nx - 1)
+    iy = np.clip(((p[:, 1] - box.y_min_m) / cell).astype(np.intp), 0, ny - 1)
+    mass = np.bincount(ix * ny + iy, weights=np.asarray(weights), minlength=nx * ny)
+    mass = mass[mass > 0] / mass.sum()
+    return float(-(mass * np.log(mass)).sum())
+
+
+for _id, _task in ((LOCALISE_ID, "target"), (MAP_LOCALISE_ID, "map")):
+    if _id not in gym.registry:
+        gym.register(id=_id, entry_point="electrolocation.lab.gym_env:LocaliseEnv",
+                     max_episode_steps=LoopConfig.max_steps, kwargs={"task": _task})
