@@ -371,10 +371,11 @@ def belief_histogram(particles_m, weights, carriage_xy_m, *, cells: int = HIST_C
                      half_width_mm: float = HIST_HALF_WIDTH_MM) -> np.ndarray:
     """(cells, cells) weight of the particles (M, 2) [m] in the square of +/- ``half_width_mm``
     centred on the carriage, [x, y] index; particles outside it count nowhere."""
-    cell_m = 2 * half_width_mm * 1e-3 / cells
-    f = np.floor((np.asarray(particles_m) - np.asarray(carriage_xy_m)) / cell_m).astype(np.intp) + cells // 2
-    ok = (f[:, 0] >= 0) & (f[:, 0] < cells) & (f[:, 1] >= 0) & (f[:, 1] < cells)
-    return np.bincount(f[ok, 0] * cells + f[ok, 1], weights=np.asarray(weights)[ok],
+    p, c = np.asarray(particles_m), np.asarray(carriage_xy_m)
+    k = cells / (2 * half_width_mm * 1e-3)
+    fx, fy = (p[:, 0] - c[0]) * k + cells / 2, (p[:, 1] - c[1]) * k + cells / 2
+    ok = (fx >= 0) & (fx < cells) & (fy >= 0) & (fy < cells)      # then truncation is the floor
+    return np.bincount(fx[ok].astype(np.intp) * cells + fy[ok].astype(np.intp), weights=np.asarray(weights)[ok],
                        minlength=cells * cells).reshape(cells, cells)
 
 

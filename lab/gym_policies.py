@@ -53,14 +53,15 @@ class BaselinePolicy:
 def belief_features(obs: dict) -> np.ndarray:
     """(F,) features of a ``"belief"`` observation, each of order 1: the belief mean relative to
     the carriage, its standard deviations and correlation, the reading and its size against the
-    rail (10 V), the 8 x 8 histogram (times 64, so uniform is 1), the readings so far / 35, and 1."""
+    rail (10 V), the square root of 64 x the 8 x 8 histogram (uniform: 1), the readings so far / 35, and 1."""
     c = np.asarray(obs["carriage_mm"], float)
     d = (np.asarray(obs["mean_mm"], float) - c) / SCALE_MM
     pxx, pxy, pyy = np.asarray(obs["cov_mm2"], float)
     sx, sy = np.sqrt(max(pxx, 0.0)), np.sqrt(max(pyy, 0.0))
     rho = pxy / (sx * sy) if sx * sy > 0 else 0.0
     z = float(np.asarray(obs["reading_v"]).ravel()[0]) / 10.0
-    hist = np.asarray(obs["histogram"], float).ravel() * obs["histogram"].size
+    h = np.asarray(obs["histogram"], float).ravel()
+    hist = np.sqrt(np.maximum(h, 0.0) * h.size)                  # uniform: 1; all in one cell: 8
     n = float(np.asarray(obs["n_readings"]).ravel()[0]) / 35.0
     return np.concatenate([d, [sx / SCALE_MM, sy / SCALE_MM, rho, z, abs(z)], hist, [n, 1.0]])
 

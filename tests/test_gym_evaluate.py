@@ -162,3 +162,27 @@ def test_a_file_that_is_not_a_policy_is_named(tmp_path):
     np.savez(bad, x_mm=np.arange(3))
     with pytest.raises(UsageError, match="image.npz: not a policy parameter file"):
         load_policy(str(bad))
+
+
+# ----------------------------------------------------------------- the CEM example
+
+@needs_gym
+def test_the_cem_example_runs_end_to_end_on_tiny_settings(tmp_path):
+    import importlib.util as iu
+    from pathlib import Path
+
+    from electrolocation.lab.gym_policies import LinearPolicy, load_policy
+    path = Path(__file__).resolve().parents[1] / "examples" / "train_cem.py"
+    spec = iu.spec_from_file_location("train_cem", path)
+    mod = iu.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "cem"
+    mod.main(["--out", str(out), "--workers", "1", "--iterations", "2", "--population", "3", "--elite", "1",
+              "--episodes", "1", "--particles", "50", "--eval-episodes", "2", "--eval-particles", "50"])
+    for name in ("policy.npz", "learning_curve.png", "evaluate.md", "evaluate.csv", "episodes.jsonl", "training.json"):
+        assert (out / name).stat().st_size > 0, name
+    assert isinstance(load_policy(str(out / "policy.npz")), LinearPolicy)
+    table = (out / "evaluate.md").read_text()
+    assert all(f"| {c} |" in table for c in ("learned", "rnd wlk", "min var", "exp var"))
+    curve = json.loads((out / "training.json").read_text())["curve"]
+    assert [c["iteration"] for c in curve] == [0, 1] and all(c["best"] >= c["elite_mean"] for c in curve)
