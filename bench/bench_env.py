@@ -103,6 +103,21 @@ class Parts:
 
 
 def parts_run(m: int, n_steps: int, seed: int) -> tuple[float, dict]:
+    """(wall time per step, {part: wall time per step}); also logsumexp calls per step."""
+    calls = [0]
+    saved = particles_module.logsumexp
+
+    def counted(*a, **kw):
+        calls[0] += 1
+        return saved(*a, **kw)
+    particles_module.logsumexp = counted
+    try:
+        return _parts_run(m, n_steps, seed, calls)
+    finally:
+        particles_module.logsumexp = saved
+
+
+def _parts_run(m: int, n_steps: int, seed: int, calls) -> tuple[float, dict]:
     env = gym.make(ENV_ID, n_particles=m)
     u = env.unwrapped
     parts = Parts()
@@ -121,22 +136,54 @@ def parts_run(m: int, n_steps: int, seed: int) -> tuple[float, dict]:
     env.close()
     per_step = {k: v / n_steps for k, v in parts.s.items()}
     per_step["rest"] = total / n_steps - sum(per_step.values())
+    per_step["logsumexp calls"] = calls[0] / n_steps
     return total / n_steps, per_step
 
 
 def numpy_logsumexp(a, axis=None, b=None, keepdims=False, return_sign=False):
-    """The plain max-shifted logsumexp (1-D use in the filter); -inf for an all -inf input."""
+    """The plain max-shifted logsumexp, for the 1-D use in the filter; -inf for an all -inf input."""
     a = np.asarray(a, float)
-    m = np.max(a, axis=axis, keepdims=True)
-    m = np.where(np.isfinite(m), m, 0.0)
-    out = np.log(np.sum(np.exp(a - m), axis=axis, keepdims=True)) + m
-    return out if keepdims else np.squeeze(out, axis=axis) if axis is not None else out.reshape(())[()]
+    m = np.max(a)
+    if not np.isfinite(m):
+        return m if m == -np.inf else np.nan
+    return float(m + np.log(np.sum(np.exp(a - m))))
 
 
-def median_of(fn, repeats) -> tuple[float, float]:
-    """Medians of the (wall, CPU) rates of ``repeats`` runs."""
-    vals = [fn(i) for i in range(repeats)]
-    return statistics.median(v[0] for v in vals), statistics.median(v[1] for v in vals)
+def inside_update(m: int, repeats: int) -> dict:
+    """Median time [s] of the pieces of one filter update, on the prior and the beliefs after 1..4 readings."""
+    env = gym.make(ENV_ID, n_particles=m).unwrapped
+    rng = np.random.default_rng(7)
+    states = []
+    for seed in range(3):                  # the prior and the beliefs after 1..4 readings, three episodes
+        env.reset(seed=seed)
+        for k in range(5):
+            if k:
+                env.step(rng.uniform(-10, 10, 2))
+            z = env._backend.measure(1).readings_v[0]        # the reading the next update would take
+            states.append((env._pf.particles.copy(), env._pf.log_w.copy(), env._here.copy(), z))
+    pf, image = env._pf, env.image
+    out = {k: [] for k in ("update", "lookup (ave, var)", "gradient_sq", "off-grid field model", "logsumexp")}
+
+    def t(fn):
+        t0 = time.perf_counter()
+        fn()
+        return time.perf_counter() - t0
+
+    off = []
+    for _ in range(repeats):
+        for parts, log_w, here, z in states:
+            rel = parts - here
+            inside = image.inside(rel)
+            off.append(1 - inside.mean())
+            out["lookup (ave, var)"].append(t(lambda: image.lookup(rel)))
+            out["gradient_sq"].append(t(lambda: image.gradient_sq(rel)))
+            out["off-grid field model"].append(t(lambda: image.off_grid_model(rel[~inside])) if (~inside).any() else 0.0)
+            out["logsumexp"].append(t(lambda: particles_module.logsumexp(log_w)))
+            pf.particles, pf.log_w = parts.copy(), log_w.copy()
+            out["update"].append(t(lambda: pf.update(np.array([z]), here)))
+    res = {k: statistics.median(v) for k, v in out.items()}
+    res["off-grid fraction"] = statistics.median(off)
+    return res
 
 
 def main():
@@ -147,42 +194,64 @@ def main():
     a = ap.parse_args()
     m, n, r = a.particles, a.steps, a.repeats
     print(f"M = {m}, {n} steps per run, median of {r} runs, model backend, scene {SCENE}, random actions")
-    print("rates per second of wall time, and (in brackets) of this process's CPU time: on a shared machine the "
-          "second is what the code costs, the first what it got")
-    ref, ref_cpu = median_of(lambda i: reference_readings_per_s(m, n, 100 + i), r)
-    wrapped, wrapped_cpu = median_of(lambda i: run_steps(gym.make(ENV_ID, n_particles=m), n, 200 + i), r)
-    bare, bare_cpu = median_of(lambda i: run_steps(gym.make(ENV_ID, n_particles=m).unwrapped, n, 300 + i), r)
-    print(f"reference  localise (random walk)      {ref:8.0f} readings/s ({ref_cpu:.0f})")
-    print(f"single     gymnasium.make              {wrapped:8.0f} steps/s    ({wrapped_cpu:.0f})   "
-          f"{wrapped / ref:.2f} x the reference ({wrapped_cpu / ref_cpu:.2f})")
-    print(f"single     LocaliseEnv (no wrappers)   {bare:8.0f} steps/s    ({bare_cpu:.0f})   "
-          f"{bare / ref:.2f} x the reference ({bare_cpu / ref_cpu:.2f})")
+    print("rates per second of wall time and, in brackets, of this process's CPU time (on a shared machine the "
+          "second is what the code costs, the first what it got); the runs of each kind are interleaved, so that "
+          "a change of load falls on all of them")
+
+    def vec(cls, i):
+        v = cls([functools.partial(gym.make, ENV_ID, n_particles=m) for _ in range(2)])
+        try:
+            return run_steps(v, n // 2, 500 + i)
+        finally:
+            v.close()
+
+    def what_if(i):
+        saved = particles_module.logsumexp
+        particles_module.logsumexp = numpy_logsumexp
+        try:
+            return run_steps(gym.make(ENV_ID, n_particles=m), n, 200 + i)
+        finally:
+            particles_module.logsumexp = saved
+
+    kinds = {
+        "reference": lambda i: reference_readings_per_s(m, n, 100 + i),
+        "single": lambda i: run_steps(gym.make(ENV_ID, n_particles=m), n, 200 + i),
+        "bare": lambda i: run_steps(gym.make(ENV_ID, n_particles=m).unwrapped, n, 300 + i),
+        "async": lambda i: vec(gym.vector.AsyncVectorEnv, i),
+        "sync": lambda i: vec(gym.vector.SyncVectorEnv, i),
+        "what-if": what_if,
+    }
+    got = {k: [] for k in kinds}
+    for i in range(r):
+        for k, fn in kinds.items():
+            got[k].append(fn(i))
+    wall = {k: statistics.median(v[0] for v in got[k]) for k in kinds}
+    cpu = {k: statistics.median(v[1] for v in got[k]) for k in kinds}
+    ref, ref_c = wall["reference"], cpu["reference"]
+    print(f"reference  localise (random walk)          {ref:6.0f} readings/s ({ref_c:.0f})")
+    for k, label in (("single", "gymnasium.make"), ("bare", "LocaliseEnv (no wrappers)")):
+        print(f"single     {label:32s} {wall[k]:6.0f} steps/s    ({cpu[k]:.0f})   {wall[k] / ref:.2f} x the reference "
+              f"({cpu[k] / ref_c:.2f})")
+    for k, label in (("async", "AsyncVectorEnv, 2 processes"), ("sync", "SyncVectorEnv, 2 envs, 1 process")):
+        print(f"vectorised {label:32s} {wall[k]:6.0f} steps/s            {wall[k] / wall['single']:.2f} x single (wall)")
+    print(f"what-if    numpy logsumexp in the filter    {wall['what-if']:6.0f} steps/s    ({cpu['what-if']:.0f})   "
+          f"{wall['what-if'] / wall['single']:.2f} x single ({cpu['what-if'] / cpu['single']:.2f})")
     runs = [parts_run(m, n, 400 + i) for i in range(r)]
     step_s = statistics.median(t for t, _ in runs)
-    print(f"parts of a step (median over runs; a step took {step_s * 1e3:.2f} ms with the timers on):")
+    print(f"parts of a step (median over runs; a step took {step_s * 1e3:.2f} ms of wall time with the timers on):")
     for k in (*Parts.NAMES, "rest"):
         v = statistics.median(p[k] for _, p in runs)
         print(f"  {k:12s} {v * 1e3:7.3f} ms  {100 * v / step_s:5.1f} %")
-    for kind, cls in (("async", gym.vector.AsyncVectorEnv), ("sync", gym.vector.SyncVectorEnv)):
-        def vec_run(i, cls=cls):
-            fns = [functools.partial(gym.make, ENV_ID, n_particles=m) for _ in range(2)]
-            v = cls(fns)
-            try:
-                return run_steps(v, n // 2, 500 + i)
-            finally:
-                v.close()
-        vs, _ = median_of(vec_run, r)
-        label = "AsyncVectorEnv, 2 processes" if kind == "async" else "SyncVectorEnv, 2 envs, 1 process"
-        print(f"vectorised {label:33s} {vs:6.0f} steps/s   {vs / wrapped:.2f} x single (wall)")
-    saved = particles_module.logsumexp
-    particles_module.logsumexp = numpy_logsumexp
-    try:
-        fast, fast_cpu = median_of(lambda i: run_steps(gym.make(ENV_ID, n_particles=m), n, 200 + i), r)
-    finally:
-        particles_module.logsumexp = saved
-    print(f"what-if    numpy logsumexp in the filter {fast:6.0f} steps/s    ({fast_cpu:.0f})   "
-          f"{fast / wrapped:.2f} x single ({fast_cpu / wrapped_cpu:.2f})")
-    print(f"target >= 500 steps/s single: {'met' if wrapped >= 500 else 'not met'} ({wrapped:.0f})")
+    lse = statistics.median(p["logsumexp calls"] for _, p in runs)
+    ins = inside_update(m, r)
+    print(f"inside one update (isolated, median; {100 * ins['off-grid fraction']:.0f} % of the particles off the "
+          f"image grid):")
+    for k in ("update", "lookup (ave, var)", "gradient_sq", "off-grid field model", "logsumexp"):
+        print(f"  {k:22s} {ins[k] * 1e3:7.3f} ms" + (f"  per call; {lse:.1f} calls per step (normalising, the depletion "
+                                                     f"guard's ESS, and its bisection when it acts)"
+                                                     if k == "logsumexp" else ""))
+    print(f"target >= 500 steps/s single: {'met' if wall['single'] >= 500 else 'not met'} ({wall['single']:.0f} "
+          f"wall, {cpu['single']:.0f} CPU)")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Train a small policy with the cross-entropy method, then compare it with the paper's controllers.
 
-    python examples/train_cem.py [--out cem-out] [--workers 2] [--iterations 10] ...
+    python examples/train_cem.py [--out cem-out] [--workers 2] [--iterations 8] ...
 
 The policy is ``electrolocation.lab.gym_policies.LinearPolicy`` (146 numbers: a move of
 10 mm x tanh(W @ features) from the belief summary; ``--hidden H`` for a one-hidden-layer MLP).
@@ -103,7 +103,7 @@ def steps_objective(record: dict) -> float:
     return -record["steps"] - (35 if wrong else 0)
 
 
-def plot_curve(curve, evaluation: dict, path: Path, title: str) -> None:
+def plot_curve(curve, evaluation: dict, path: Path, title: str, *, episodes: int, particles: int) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -117,7 +117,7 @@ def plot_curve(curve, evaluation: dict, path: Path, title: str) -> None:
               "learned": "tab:blue"}
     for name, value in evaluation.items():
         ax.axhline(value, ls="--" if name != "learned" else ":", lw=1, color=colors.get(name, "k"),
-                   label=f"{name}: {value:.1f} (evaluation, 200 episodes, M = 2,500)")
+                   label=f"{name}: {value:.1f} (evaluation, {episodes} episodes, M = {particles:,})")
     ax.set_xlabel("CEM iteration")
     ax.set_ylabel("mean return: -(readings) - 35 per wrong stop")
     ax.set_title(title, fontsize=9)
@@ -154,10 +154,10 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=Path("cem-out"))
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0, help="the CEM's own draws")
-    ap.add_argument("--iterations", type=int, default=10)
+    ap.add_argument("--iterations", type=int, default=8)
     ap.add_argument("--population", type=int, default=16)
     ap.add_argument("--elite", type=int, default=4)
-    ap.add_argument("--episodes", type=int, default=6, help="episodes per candidate per iteration")
+    ap.add_argument("--episodes", type=int, default=5, help="episodes per candidate per iteration")
     ap.add_argument("--particles", type=int, default=500, help="M while training")
     ap.add_argument("--init-std", type=float, default=0.5)
     ap.add_argument("--extra-std", type=float, default=0.1, help="noise added to the refit, falling to 0")
@@ -188,7 +188,8 @@ def main(argv=None):
                  for label in ("learned", *BASELINES)}
     plot_curve(curve, objective, a.out / "learning_curve.png",
                f"CEM, linear policy, {SCENE}: {a.population} candidates x {a.episodes} episodes, M = {a.particles}"
-               if not a.hidden else f"CEM, MLP ({a.hidden} hidden), {SCENE}")
+               if not a.hidden else f"CEM, MLP ({a.hidden} hidden), {SCENE}", episodes=a.eval_episodes,
+               particles=a.eval_particles)
     (a.out / "training.json").write_text(json.dumps({"curve": curve, "evaluation_objective": objective,
                                                       "train_s": t_train, "evaluate_s": t_eval,
                                                       "settings": policy.meta}, indent=1), encoding="utf-8")
