@@ -141,12 +141,22 @@ class LocaliseEnv(gym.Env):
 
     # ------------------------------------------------------------------ set-up
     def _image(self, spec, image_seed: int):
+        import warnings
+
+        from electrolocation.estimator.image import check_image_for_scene
         from electrolocation.lab.backends import streams
         from electrolocation.lab.commands.localise import load_image_for
         spec = str(spec) if isinstance(spec, Path) else spec
-        if not isinstance(spec, str):
-            return spec                                   # an ElectricImage
-        return load_image_for(spec, self.scene, self.backend_name, streams(image_seed)[0], quiet=True)
+        if spec in ("model", "record"):
+            return load_image_for(spec, self.scene, self.backend_name, streams(image_seed)[0], quiet=True)
+        if isinstance(spec, str):
+            from electrolocation.twin.images import load_image
+            image, source = load_image(spec), f"LocaliseEnv image={spec!r}"
+        else:
+            image, source = spec, "LocaliseEnv: the image given"    # an ElectricImage
+        for warning in check_image_for_scene(image, self.scene, source=source):
+            warnings.warn(f"{source}: {warning}", stacklevel=3)
+        return image
 
     def _observation_space(self) -> spaces.Dict:
         ws, pr, rail = self.workspace, self.prior, float(self.image.rail_v)

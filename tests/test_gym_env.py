@@ -351,6 +351,28 @@ def test_rerun_mode_needs_a_sink():
         LocaliseEnv(render_mode="rerun", n_particles=M)
 
 
+# ----------------------------------------------------------------- backends and images
+
+def test_on_the_twin_a_step_moves_the_carriage_by_the_action():
+    env = make(backend="twin")
+    obs, _ = env.reset(seed=0, options={"start_mm": (-20.0, 10.0)})
+    obs, _, _, _, info = env.step(np.array([5.0, -3.0]))
+    # the PID settles within 0.1 mm of the target (TwinBackend.settle_tol_m); info says where it got to
+    np.testing.assert_allclose(obs["carriage_mm"], [-15.0, 7.0], atol=0.1)
+    np.testing.assert_allclose(info["move_mm"], obs["carriage_mm"] - [-20.0, 10.0], atol=1e-4)
+    env.close()
+
+
+def test_an_image_file_must_fit_the_scene(tmp_path):
+    from electrolocation.estimator.image import ImageError
+    from electrolocation.models.scene import load_scene
+    from electrolocation.twin.images import model_image
+    path = model_image(load_scene("large-delrin-fresh")).save(tmp_path / "img.npz")
+    assert make(image=str(path)).unwrapped.image.ave_v.shape == (31, 31)
+    with pytest.raises(ImageError, match="image=.*another setup than scene 'small-steel-fresh'"):
+        make(image=str(path), scene="small-steel-fresh")
+
+
 # ----------------------------------------------------------------- arguments and the accuracy hooks
 
 @pytest.mark.parametrize("kw,match", [(dict(backend="rig"), "backend"), (dict(observation="all"), "observation"),
