@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "electrolocation.lab.commands.calibrate",
     "electrolocation.lab.commands.rig",
     "electrolocation.lab.commands.mapping",
+    "electrolocation.lab.commands.evaluate",
 )
 
 
