@@ -19,11 +19,17 @@ Spaces (docs/gym.md has the full table):
 
 * action: ``Box(-10, 10, (2,), float64)``, the move in mm. Values outside are clipped to the
   box, and a move that would leave the workspace is clipped to it; ``info["clipped"]`` says so.
+  With ``gain_switching``, a Dict: ``move`` (that Box) and ``gain``, ``Discrete(G)``, the index of
+  the amplifier gain to read at (gain ``k`` is ``gain_factors[k]`` x the scene's; 0 is the
+  scene's, where an episode starts). A change of gain calls ``backend.set_gain`` before the
+  move (its settling is the backend's measuring time) and the reading is weighed with that
+  gain's image, as ``electrolocation.estimator.loop.localise`` does with a GainImages.
 * observation ``"belief"`` (default), a Dict: ``reading_v`` (1,), ``carriage_mm`` (2,),
   ``mean_mm`` (2,), ``cov_mm2`` (3,) = (p_xx, p_xy, p_yy), ``histogram`` (8, 8), the weight of the
   particles in 15 mm cells of a 120 mm square centred on the carriage ([x, y] index, x and y
   increasing), and ``n_readings`` (1,). ``"reading"``: only ``reading_v``, ``carriage_mm`` and
-  ``n_readings``, for policies that keep their own memory.
+  ``n_readings``, for policies that keep their own memory. With ``gain_switching`` both add
+  ``gain_index`` (1,), the gain the last reading was taken at.
 
 Rewards (``reward=``): ``"logdet"`` (default), the drop of ln det(P + (0.1 mm)^2 I) over the step,
 P in mm^2; ``"entropy"``, the drop of the Shannon entropy [nats] of the particle weights binned in
@@ -37,8 +43,12 @@ estimator stream unless ``options={"start_mm": (x, y)}``), so the wrapped baseli
 (``electrolocation.lab.gym_policies``) reproduce ``locate``'s trials. ``reset()`` without a seed
 draws the next episode's seed from the environment's own generator.
 
-Not on this version yet, from the accuracy work: ``gain_switching=True`` (raises
-NotImplementedError) and ``info["crb_mm"]`` (absent); see :func:`_crb_mm`.
+The truth an episode is scored against is the target as the backend placed it for this
+episode (``electrolocation.lab.backends.truth_of``: the scene's placement error, twin.realism),
+as ``locate`` scores it; ``ideal=True`` runs the ideal twin (every imperfection off, the target
+where the scene states it). ``info["crb_mm"]`` is the Cramer-Rao bound of the readings so far at
+that truth (the loop's bookkeeping, ``electrolocation.estimator.crb``); the last step of an
+episode adds ``crb_belief_mm``, the bound over the final belief, as in ``locate``'s record.
 """
 
 from __future__ import annotations
@@ -54,7 +64,9 @@ try:
 except ImportError as exc:  # gymnasium is the optional extra [gym]
     raise ImportError("electrolocation.lab.gym_env needs gymnasium: pip install 'electrolocation[gym]'") from exc
 
-from electrolocation.estimator.loop import (LoopConfig, new_filter, sense_update, stop_reached, trial_outcome)
+from electrolocation.estimator import crb
+from electrolocation.estimator.loop import (LoopConfig, as_gain_images, new_filter, sense_update, stop_reached,
+                                            switch_gain, trial_outcome)
 
 LOCALISE_ID = "electrolocation/Localise-v0"
 MAP_LOCALISE_ID = "electrolocation/MapLocalise-v0"
@@ -80,12 +92,28 @@ class Belief:
     limits: object                  # the workspace Box
     rng: np.random.Generator        # the episode's estimator stream
     n_readings: int                 # readings so far (0 before the first step)
+    images: object = None           # the GainImages with gain switching, else None
+    gain_index: int = 0             # the gain the backend is at (an index into images.gains)
 
 
-def _crb_mm(env) -> float | None:
-    """Hook for the Cramér-Rao bound of the accuracy work (``estimator.crb``), not on this
-    version: returns None, and ``info`` then has no ``crb_mm``."""
-    return None
+def _gain_factors(gain_switching) -> tuple[float, ...]:
+    """``gain_switching`` as gain factors: False, one gain; True, the precise profile's (1, 0.1);
+    or the factors themselves (1 first), checked as ``--gains`` checks them."""
+    import argparse
+
+    from electrolocation.lab.profiles import PROFILES, parse_gains
+    if gain_switching is False or gain_switching is None:
+        return (1.0,)
+    if gain_switching is True:
+        return PROFILES["precise"].gain_factors
+    try:
+        factors = parse_gains(",".join(str(float(f)) for f in gain_switching))
+    except (TypeError, ValueError, argparse.ArgumentTypeError) as exc:
+        raise ValueError(f"LocaliseEnv: gain_switching must be True/False or gain factors including 1, "
+                         f"got {gain_switching!r} ({exc})") from None
+    if len(factors) < 2:
+        raise ValueError(f"LocaliseEnv: gain_switching needs at least two gain factors, got {gain_switching!r}")
+    return factors
 
 
 class LocaliseEnv(gym.Env):
@@ -96,7 +124,11 @@ class LocaliseEnv(gym.Env):
         task: ``"target"`` (Localise-v0) or ``"map"`` (MapLocalise-v0); the scene must be one.
         backend: ``"model"`` (field model, no dynamics) or ``"twin"`` (MuJoCo).
         image: ``"model"`` (the field solver's), ``"record"`` (surveyed once with the backend
-            when the environment is made, seed ``image_seed``), or an image file for the scene.
+            when the environment is made, seed ``image_seed``), or an image file for the scene
+            (with gain switching: one file per gain, comma-separated, or a GainImages).
+        gain_switching: False (one gain), True (the precise profile's gains, 1 and 0.1 x the
+            scene's), or the gain factors (1 first); the action then chooses the gain too.
+        ideal: the ideal twin (``Scene.as_ideal``: every imperfection of the scene off).
         n_particles: M. observation, reward: see the module docstring.
         max_steps: readings before truncation (the paper's 35).
         render_mode: ``"rgb_array"`` (the Fig. 6 top view) or ``"rerun"`` (each episode streamed
@@ -106,13 +138,12 @@ class LocaliseEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array", "rerun"], "render_fps": 2}
 
     def __init__(self, scene=None, *, task: str = "target", backend: str = "model", image="model",
-                 n_particles: int = 2500, gain_switching: bool = False, observation: str = "belief",
+                 n_particles: int = 2500, gain_switching=False, observation: str = "belief",
                  reward="logdet", max_steps: int = LoopConfig.max_steps, paper_filter: bool = False,
-                 image_seed: int = 0, render_mode: str | None = None, rrd=None, connect: str | None = None):
+                 ideal: bool = False, image_seed: int = 0, render_mode: str | None = None, rrd=None,
+                 connect: str | None = None):
         from electrolocation.models.scene import Scene, load_scene
-        if gain_switching:
-            raise NotImplementedError("gain_switching=True needs the accuracy work (gain switching through the "
-                                      "backends), which this version does not have yet")
+        self.gain_factors = _gain_factors(gain_switching)
         for name, value, allowed in (("task", task, ("target", "map")), ("backend", backend, BACKENDS),
                                      ("observation", observation, OBSERVATIONS),
                                      ("render_mode", render_mode, (None, *self.metadata["render_modes"]))):
@@ -121,6 +152,8 @@ class LocaliseEnv(gym.Env):
         if not (callable(reward) or reward in REWARDS):
             raise ValueError(f"LocaliseEnv: reward must be one of {REWARDS} or a callable, got {reward!r}")
         self.scene = scene if isinstance(scene, Scene) else load_scene(scene or _DEFAULT_SCENE[task])
+        if ideal:
+            self.scene = self.scene.as_ideal()
         if self.scene.task != task:
             raise ValueError(f"LocaliseEnv: scene {self.scene.name!r} is a {self.scene.task} scene, this "
                              f"environment localises a {'single target' if task == 'target' else 'map'}")
@@ -131,10 +164,14 @@ class LocaliseEnv(gym.Env):
             raise ValueError(f"LocaliseEnv: n_particles must be >= 2, got {n_particles!r}")
         self.backend_name, self.observation, self.reward = backend, observation, reward
         self.render_mode, self.rrd, self.connect = render_mode, rrd, connect
-        self.image = self._image(image, int(image_seed))
+        self.images = as_gain_images(self._image(image, int(image_seed)))
+        self.switching = len(self.images) > 1
+        self.image = self.images.images[0]                 # the scene's gain, where an episode starts
         self.workspace, self.prior = self.scene.workspace, self.scene.prior_box
-        self.truth_xy_m = self.scene.truth_xy_m
-        self.action_space = spaces.Box(-MAX_MOVE_MM, MAX_MOVE_MM, (2,), np.float64)
+        self.truth_xy_m = np.asarray(self.scene.truth_xy_m, float)   # until reset places the target
+        move_space = spaces.Box(-MAX_MOVE_MM, MAX_MOVE_MM, (2,), np.float64)
+        self.action_space = (spaces.Dict({"move": move_space, "gain": spaces.Discrete(len(self.images))})
+                             if self.switching else move_space)
         self.observation_space = self._observation_space()
         self._backend = self._pf = self._rng = self._recorder = None
         self._frame_grid = None
@@ -146,9 +183,23 @@ class LocaliseEnv(gym.Env):
         from electrolocation.estimator.image import check_image_for_scene
         from electrolocation.lab.backends import streams
         from electrolocation.lab.commands.localise import load_image_for
+        from electrolocation.estimator.image import GainImages
         spec = str(spec) if isinstance(spec, Path) else spec
         if spec in ("model", "record"):
-            return load_image_for(spec, self.scene, self.backend_name, streams(image_seed)[0], quiet=True)
+            return load_image_for(spec, self.scene, self.backend_name, streams(image_seed)[0], quiet=True,
+                                  gains=self.gain_factors)
+        if isinstance(spec, GainImages):
+            want = tuple(self.scene.amplifier.gain * f for f in self.gain_factors)
+            if len(spec) != len(want) or not np.allclose(spec.gains, want, rtol=1e-9, atol=0):
+                raise ValueError(f"LocaliseEnv: the GainImages given are at gains {spec.gains}, the environment's "
+                                 f"gain factors {self.gain_factors} make {want}")
+            return spec
+        if len(self.gain_factors) > 1:
+            if not isinstance(spec, str):
+                raise ValueError("LocaliseEnv: with gain_switching, image must be 'model', 'record', image files "
+                                 "(one per gain, comma-separated) or a GainImages")
+            from electrolocation.lab.commands.localise import read_gain_images_for
+            return read_gain_images_for(spec, self.scene, self.gain_factors)
         if isinstance(spec, str):
             from electrolocation.twin.images import load_image
             image, source = load_image(spec), f"LocaliseEnv image={spec!r}"
@@ -169,6 +220,8 @@ class LocaliseEnv(gym.Env):
                "carriage_mm": box(np.array([ws.x_min_m, ws.y_min_m]) * 1e3, np.array([ws.x_max_m, ws.y_max_m]) * 1e3,
                                   (2,)),
                "n_readings": box(0, self.config.max_steps, (1,))}
+        if self.switching:
+            out["gain_index"] = box(0, len(self.images) - 1, (1,))
         if self.observation == "belief":
             # a distribution on [a, b] has variance <= (b - a)^2 / 4, and |p_xy| <= sqrt(p_xx p_yy)
             vx, vy = ((pr.x_max_m - pr.x_min_m) * 1e3) ** 2 / 4, ((pr.y_max_m - pr.y_min_m) * 1e3) ** 2 / 4
@@ -190,7 +243,8 @@ class LocaliseEnv(gym.Env):
         if self._pf is None:
             raise RuntimeError("LocaliseEnv.belief: call reset() first")
         return Belief(pf=self._pf, carriage_xy_m=self._here.copy(), limits=self._backend.limits, rng=self._rng,
-                      n_readings=self._n_readings)
+                      n_readings=self._n_readings, images=self.images if self.switching else None,
+                      gain_index=self._gain_i)
 
     @property
     def path_m(self) -> np.ndarray:
@@ -220,7 +274,10 @@ class LocaliseEnv(gym.Env):
         self._backend = build_backend(self.backend_name, self.scene, backend_rng, start_xy_m=start)
         self._backend.move_to(start)
         self.truth_xy_m = truth_of(self._backend, self.scene)        # the target as placed for this episode
-        self._pf = new_filter(self.image, self.prior, rng, self.config)
+        self._pf = new_filter(self.images, self.prior, rng, self.config)
+        self._gain_i, self._taken = 0, []
+        if self.switching:                                           # as localise starts: the first gain
+            self._backend.set_gain(self.images.gains[0])
         self._here = np.asarray(self._backend.position(), float)
         self._path, self._n_readings, self._done = [], 0, False
         self._reading_v = 0.0
@@ -236,6 +293,16 @@ class LocaliseEnv(gym.Env):
             raise RuntimeError("LocaliseEnv.step: call reset() first")
         if self._done:
             raise RuntimeError("LocaliseEnv.step: the episode is over; call reset()")
+        gain = self._gain_i
+        if self.switching:
+            if not (isinstance(action, dict) and set(action) == {"move", "gain"}):
+                raise ValueError(f"LocaliseEnv.step: with gain_switching the action is a dict with 'move' (mm, (2,)) "
+                                 f"and 'gain' (an index < {len(self.images)}), got {action!r}")
+            g = np.asarray(action["gain"]).reshape(-1)
+            if g.shape != (1,) or not float(g[0]).is_integer() or not 0 <= int(g[0]) < len(self.images):
+                raise ValueError(f"LocaliseEnv.step: the action's gain must be an index 0..{len(self.images) - 1}, "
+                                 f"got {action['gain']!r}")
+            gain, action = int(g[0]), action["move"]
         a = np.asarray(action, float).reshape(-1)
         if a.shape != (2,) or not np.all(np.isfinite(a)):
             raise ValueError(f"LocaliseEnv.step: the action must be two finite numbers (a move in mm), got {action!r}")
@@ -245,19 +312,23 @@ class LocaliseEnv(gym.Env):
         inside = self._backend.limits.clip(target)
         clipped_ws = bool(np.any(np.abs(target - inside) > MOVE_TOL_MM * 1e-3))
         before, was = self._info, self._here.copy()
+        self._gain_i = switch_gain(self._backend, self.images, self._gain_i, gain)   # before the move, as localise
         if not (self._n_readings == 0 and np.array_equal(inside, self._here)):   # a zero first move is no move
             self._here = np.asarray(self._backend.move_to(inside), float)
         self._path.append(self._here.copy())
-        sensed = sense_update(self._backend, self._pf, self._here, self.config)
+        sensed = sense_update(self._backend, self._pf, self._here, self.config,
+                              image=self.images.images[self._gain_i] if self.switching else None)
+        self._taken.append(sensed.bound_step)
         self._n_readings += 1
         self._reading_v = float(np.mean(sensed.measurement.readings_v))
         self._estimate, self._cov = sensed.estimate_m, sensed.cov_m2
         self._weighted = (sensed.particles_m, sensed.weights)
         stopped = stop_reached(sensed.spread_m, self.config, sensed.particles_m, sensed.weights)
-        self._info = self._make_info(stopped=stopped, saturated=bool(sensed.measurement.saturated),
-                                     clip=(clipped_action, clipped_ws), move_mm=(self._here - was) * 1e3)
         truncated = not stopped and self._n_readings >= self.config.max_steps
         self._done = stopped or truncated
+        self._info = self._make_info(stopped=stopped, saturated=bool(sensed.measurement.saturated),
+                                     clip=(clipped_action, clipped_ws), move_mm=(self._here - was) * 1e3,
+                                     final=self._done)
         reward = self._reward(before, self._info)
         if self._recorder is not None:
             self._record_step(sensed)
@@ -270,6 +341,8 @@ class LocaliseEnv(gym.Env):
         f32 = np.float32
         obs = {"reading_v": np.array([self._reading_v], f32), "carriage_mm": (self._here * 1e3).astype(f32),
                "n_readings": np.array([self._n_readings], f32)}
+        if self.switching:
+            obs["gain_index"] = np.array([self._gain_i], f32)
         if self.observation == "belief":
             p = self._cov * 1e6
             obs |= {"mean_mm": (self._estimate * 1e3).astype(f32),
@@ -278,7 +351,7 @@ class LocaliseEnv(gym.Env):
         space = self.observation_space.spaces
         return {k: np.clip(v, space[k].low, space[k].high) for k, v in obs.items()}   # rounding only
 
-    def _make_info(self, *, stopped: bool, saturated: bool, clip, move_mm) -> dict:
+    def _make_info(self, *, stopped: bool, saturated: bool, clip, move_mm, final: bool = False) -> dict:
         spread = float(np.sqrt(max(np.trace(self._cov), 0.0)))
         error, success = trial_outcome(self._estimate, self.truth_xy_m, stopped, self.config)
         p = self._cov * 1e6 + LOGDET_FLOOR_MM2 * np.eye(2)
@@ -289,9 +362,12 @@ class LocaliseEnv(gym.Env):
                 "logdet_p": float(np.linalg.slogdet(p)[1]), "episode_seed": self.episode_seed}
         if self.reward == "entropy":
             info["entropy"] = grid_entropy(*self._weighted, self.prior)
-        crb = _crb_mm(self)
-        if crb is not None:
-            info["crb_mm"] = crb
+        info["crb_mm"] = _mm6(crb.bound_at(self._taken, self.prior, self.truth_xy_m))
+        if final:
+            info["crb_belief_mm"] = _mm6(crb.bound_over_belief(self._taken, self.prior, *self._weighted))
+        if self.switching:
+            info["gain_index"] = int(self._gain_i)
+            info["gain"] = float(self.images.gains[self._gain_i])
         return info
 
     def _reward(self, before: dict, after: dict) -> float:
@@ -376,6 +452,11 @@ class LocaliseEnv(gym.Env):
         self._close_episode()
         self._pf = None
         super().close()
+
+
+def _mm6(v) -> float | None:
+    """A bound [m] in mm, rounded as ``locate``'s record rounds it (to 1e-6 mm); None if infinite."""
+    return round(float(v) * 1e3, 6) if np.isfinite(v) else None
 
 
 def belief_histogram(particles_m, weights, carriage_xy_m, *, cells: int = HIST_CELLS,

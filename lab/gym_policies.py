@@ -4,8 +4,8 @@ A policy is a callable ``policy(observation, env) -> action``: the move in mm, (
 the environment (wrapped or not; ``env.unwrapped.belief`` is the documented accessor of the
 belief). ``electrolocate evaluate`` takes a policy as
 
-* a baseline name, ``random-walk``, ``min-variance`` or ``expected-variance`` (any controller of
-  ``electrolocation.estimator.controllers``): :class:`BaselinePolicy`;
+* a baseline name, ``random-walk``, ``min-variance``, ``expected-variance`` or ``info-gain`` (any
+  controller of ``electrolocation.estimator.controllers``): :class:`BaselinePolicy`;
 * ``module:callable``: a policy callable, or a class whose no-argument instance is one;
 * a parameter file (``.npz``) written by :meth:`LinearPolicy.save` / :meth:`MLPPolicy.save`
   (``examples/train_cem.py`` writes one).
@@ -35,6 +35,8 @@ class BaselinePolicy:
     Before the first reading it stays (``locate`` reads at its start first); afterwards it draws
     the 16 options from the episode's estimator stream and lets the controller choose, exactly as
     ``electrolocation.estimator.loop.localise`` does, so on the same seed it gives ``locate``'s trial.
+    On an environment with gain switching the options are the 16 moves at every gain, and the
+    action is ``{"move": ..., "gain": ...}`` (``locate --gains``).
     It needs the environment itself (``SyncVectorEnv``'s ``envs[i]``, not an ``AsyncVectorEnv``).
     """
 
@@ -45,9 +47,11 @@ class BaselinePolicy:
     def __call__(self, observation, env) -> np.ndarray:
         b = env.unwrapped.belief
         if b.n_readings == 0:
-            return np.zeros(2)
-        options, decision, _ = choose_move(b.pf, b.carriage_xy_m, b.limits, self.controller, b.rng)
-        return (options[decision.index] - b.carriage_xy_m) * 1e3
+            move, gain = np.zeros(2), b.gain_index
+        else:
+            options, decision, gain = choose_move(b.pf, b.carriage_xy_m, b.limits, self.controller, b.rng, b.images)
+            move = (options[decision.index] - b.carriage_xy_m) * 1e3
+        return move if b.images is None else {"move": move, "gain": int(gain)}
 
 
 def belief_features(obs: dict) -> np.ndarray:

@@ -3,7 +3,6 @@ and the baselines reproducing ``locate`` on the same seeds."""
 
 import argparse
 import functools
-import re
 import warnings
 from pathlib import Path
 
@@ -12,7 +11,6 @@ import pytest
 
 gym = pytest.importorskip("gymnasium")
 
-from electrolocation.lab import gym_env  # noqa: E402
 from electrolocation.lab.gym_env import LOCALISE_ID, MAP_LOCALISE_ID, LocaliseEnv  # noqa: E402
 from electrolocation.lab.gym_policies import BaselinePolicy, run_episode  # noqa: E402
 
@@ -153,13 +151,28 @@ def test_a_start_can_be_given_and_is_checked():
 
 # ----------------------------------------------------------------- the baselines are locate
 
-def _locate(scene_name, controller, seed, start=None):
+def _locate(scene_name, controller, seed, start=None, gains=None, ideal=False):
     from electrolocation.lab.commands.localise import run_locate
     from electrolocation.models.scene import load_scene
     ns = argparse.Namespace(seed=seed, start=start, image="model", backend="model", controller=controller,
                             method="fast", particles=M, readings=1, resampler="multinomial", paper_filter=False,
-                            json=True, rrd=None, spawn=False, connect=None)
-    return run_locate(ns, load_scene(scene_name))[1]
+                            json=True, rrd=None, spawn=False, connect=None, gains=gains)
+    scene = load_scene(scene_name)
+    return run_locate(ns, scene.as_ideal() if ideal else scene)[1]
+
+
+def _same_trial(ep, want):
+    info = ep["info"]
+    assert info["steps"] == want["steps"] and info["success"] == want["success"]
+    assert info["stopped"] == want["stopped"]
+    # the move goes through mm and back: the same positions to rounding (most runs bit for bit)
+    np.testing.assert_allclose(ep["path_mm"], want["path_mm"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(info["estimate_mm"], want["estimate_mm"], rtol=0, atol=1e-6)
+    assert info["error_mm"] == pytest.approx(want["error_mm"], abs=1e-6)
+    assert info["spread_mm"] == pytest.approx(want["spread_mm"], abs=1e-6)
+    # the bound from the loop's bookkeeping, at the placed target and over the final belief
+    assert info["crb_mm"] == pytest.approx(want["crb_mm"], rel=1e-9)
+    assert info["crb_belief_mm"] == pytest.approx(want["crb_belief_mm"], rel=1e-9)
 
 
 @pytest.mark.parametrize("env_id,scene", [(LOCALISE_ID, "large-delrin-fresh"), (LOCALISE_ID, "small-steel-salt"),
@@ -170,14 +183,15 @@ def test_a_wrapped_baseline_gives_locates_trial_on_the_same_seed(env_id, scene, 
     for seed in (0, 1):
         want = _locate(scene, controller, seed)
         ep = run_episode(env, BaselinePolicy(controller), seed=seed)
-        info = ep["info"]
-        assert info["steps"] == want["steps"] and info["success"] == want["success"]
-        assert info["stopped"] == want["stopped"]
-        # the move goes through mm and back: the same positions to rounding (most runs bit for bit)
-        np.testing.assert_allclose(ep["path_mm"], want["path_mm"], rtol=0, atol=1e-9)
-        np.testing.assert_allclose(info["estimate_mm"], want["estimate_mm"], rtol=0, atol=1e-6)
-        assert info["error_mm"] == pytest.approx(want["error_mm"], abs=1e-6)
-        assert info["spread_mm"] == pytest.approx(want["spread_mm"], abs=1e-6)
+        _same_trial(ep, want)
+        np.testing.assert_allclose(env.unwrapped.truth_xy_m * 1e3, want["truth_mm"], rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("scene", ["large-delrin-fresh", "small-steel-salt"])
+def test_the_info_gain_baseline_gives_locates_trial_on_the_same_seed(scene):
+    env = make(scene=scene)
+    for seed in (0, 1):
+        _same_trial(run_episode(env, BaselinePolicy("info-gain"), seed=seed), _locate(scene, "info-gain", seed))
 
 
 def test_a_given_start_is_locates_start_option():
@@ -384,13 +398,116 @@ def test_bad_arguments_are_named(kw, match):
         LocaliseEnv(**kw)
 
 
-def test_gain_switching_says_it_needs_the_accuracy_work():
-    with pytest.raises(NotImplementedError, match="accuracy"):
-        LocaliseEnv(gain_switching=True)
+# ----------------------------------------------------------------- truth, the ideal twin, the bound
 
-
-def test_no_crb_until_the_accuracy_work_provides_it():
+def test_the_episode_is_scored_against_the_target_as_placed():
+    from electrolocation.models.scene import load_scene
+    stated = np.asarray(load_scene("large-delrin-fresh").truth_xy_m, float)
     env = make()
-    _, info = env.reset(seed=0)
-    assert "crb_mm" not in info and gym_env._crb_mm(env.unwrapped) is None
-    assert re.search(r"crb_mm.*accuracy", (ROOT / "docs" / "gym.md").read_text(), re.S)
+    placed = []
+    for seed in (0, 1):
+        env.reset(seed=seed)
+        truth = env.unwrapped.truth_xy_m.copy()
+        placed.append(truth)
+        _, _, _, _, info = env.step(np.zeros(2))
+        assert info["error_mm"] == pytest.approx(np.linalg.norm(info["estimate_mm"] - truth * 1e3), abs=1e-9)
+        assert info["error_mm"] != pytest.approx(np.linalg.norm(info["estimate_mm"] - stated * 1e3), abs=1e-6)
+    # the scene's placement error puts the target off where it is stated, differently per episode
+    assert not np.allclose(placed[0], stated, atol=1e-6) and not np.allclose(placed[0], placed[1], atol=1e-6)
+
+
+def test_ideal_puts_the_target_where_the_scene_states_it_and_is_locate_ideal():
+    from electrolocation.models.scene import load_scene
+    env = make(ideal=True)
+    ep = run_episode(env, BaselinePolicy("min-variance"), seed=3)
+    np.testing.assert_array_equal(env.unwrapped.truth_xy_m, load_scene("large-delrin-fresh").truth_xy_m)
+    _same_trial(ep, _locate("large-delrin-fresh", "min-variance", 3, ideal=True))
+
+
+def test_the_bound_starts_at_the_priors_and_never_rises():
+    env = make()
+    _, info = env.reset(seed=2)
+    pr = env.unwrapped.prior
+    wx, wy = pr.x_max_m - pr.x_min_m, pr.y_max_m - pr.y_min_m
+    # no reading yet: the bound of the uniform prior box's covariance, sqrt((wx^2 + wy^2) / 12)
+    assert info["crb_mm"] == pytest.approx(np.sqrt((wx ** 2 + wy ** 2) / 12) * 1e3, abs=1e-6)   # to its rounding
+    assert "crb_belief_mm" not in info
+    bounds, policy, done = [info["crb_mm"]], BaselinePolicy("min-variance"), False
+    while not done:
+        _, _, term, trunc, info = env.step(policy(None, env))
+        bounds.append(info["crb_mm"])
+        done = term or trunc
+    # each reading adds a positive semi-definite information term: the bound cannot rise
+    assert all(b1 <= b0 * (1 + 1e-12) for b0, b1 in zip(bounds, bounds[1:]))
+    assert bounds[-1] < bounds[0] and info["crb_belief_mm"] > 0
+
+
+# ----------------------------------------------------------------- gain switching
+
+def test_gain_switching_adds_a_gain_choice_and_passes_check_env():
+    env = make(gain_switching=True)
+    space = env.unwrapped.action_space
+    assert isinstance(space, gym.spaces.Dict) and space["gain"] == gym.spaces.Discrete(2)
+    assert space["move"] == gym.spaces.Box(-10, 10, (2,), np.float64)
+    assert env.unwrapped.images.gains == pytest.approx([env.unwrapped.scene.amplifier.gain,
+                                                        0.1 * env.unwrapped.scene.amplifier.gain])
+    quiet_check_env(env.unwrapped, skip_render_check=True)
+    assert "gain_index" in env.unwrapped.observation_space.spaces
+    assert LocaliseEnv(n_particles=M).action_space == gym.spaces.Box(-10, 10, (2,), np.float64)
+
+
+def test_a_gain_change_sets_the_backends_gain_and_weighs_the_reading_with_its_image():
+    env = make(gain_switching=(1.0, 0.1)).unwrapped
+    env.reset(seed=4, options={"start_mm": (-20.0, 10.0)})
+    g0 = env.scene.amplifier.gain
+    assert env._backend.electronics.amp.gain == g0
+    _, _, _, _, info = env.step({"move": np.zeros(2), "gain": 0})
+    assert info["gain_index"] == 0 and env._taken[-1].image is env.images.images[0]
+    t0 = env._backend.measure_time_s
+    _, _, _, _, info = env.step({"move": np.zeros(2), "gain": 1})
+    assert env._backend.electronics.amp.gain == pytest.approx(0.1 * g0) and info["gain"] == pytest.approx(0.1 * g0)
+    assert info["gain_index"] == 1
+    switched = env._backend.measure_time_s - t0
+    # the filter weighed this reading, and the bound counts it, with the low gain's image
+    assert env._taken[-1].image is env.images.images[1]
+    assert env.images.images[1] is not env.images.images[0]
+    # the switch costs the electronics' settling on the measuring clock, 1 ms + 7 low-pass time
+    # constants (twin.electronics); staying at the gain costs only the reading
+    from electrolocation.twin.electronics import GAIN_SWITCH_S
+    t1 = env._backend.measure_time_s
+    env.step({"move": np.zeros(2), "gain": 1})
+    stayed = env._backend.measure_time_s - t1
+    assert switched - stayed == pytest.approx(GAIN_SWITCH_S + 7 * env.scene.amplifier.lowpass_tau_s, rel=1e-9)
+
+
+@pytest.mark.parametrize("controller", ["info-gain", "min-variance"])
+def test_a_baseline_with_gain_switching_gives_locate_gains_trial(controller):
+    env = make(gain_switching=(1.0, 0.1))
+    for seed in (0, 5):
+        want = _locate("large-delrin-fresh", controller, seed, gains=(1.0, 0.1))
+        policy, obs, gains, done = BaselinePolicy(controller), env.reset(seed=seed)[0], [], False
+        path = []
+        while not done:
+            obs, _, term, trunc, info = env.step(policy(obs, env))
+            gains.append(info["gain"])
+            done = term or trunc
+        _same_trial({"info": info, "path_mm": env.unwrapped.path_m * 1e3}, want)
+        assert gains == pytest.approx(want["gains"], rel=1e-12)
+
+
+def test_gain_switching_refuses_a_bare_move_and_bad_gains():
+    env = make(gain_switching=True)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="dict with 'move'"):
+        env.step(np.zeros(2))
+    with pytest.raises(ValueError, match="gain must be an index"):
+        env.step({"move": np.zeros(2), "gain": 2})
+    with pytest.raises(ValueError, match="gain_switching"):
+        LocaliseEnv(gain_switching=(0.5, 0.1))           # no 1: the scene's gain, where a run starts
+
+
+def test_the_docs_describe_the_wired_hooks():
+    doc = (ROOT / "docs" / "gym.md").read_text()
+    assert "until the accuracy work" not in doc and "NotImplementedError" not in doc
+    for word in ("crb_mm", "gain_switching", "truth_of", "ideal", "info-gain"):
+        assert word in doc, word
