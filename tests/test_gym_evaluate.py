@@ -66,9 +66,9 @@ def test_without_gymnasium_everything_else_runs_and_evaluate_says_what_is_missin
 needs_gym = pytest.mark.skipif(importlib.util.find_spec("gymnasium") is None, reason="needs gymnasium ([gym])")
 
 
-def _locate_json(capsys, controller, seed):
+def _locate_json(capsys, controller, seed, *more):
     code, out, err = cli(capsys, "locate", "large-delrin-fresh", "--backend", "model", "--image", "model",
-                         "--controller", controller, "--seed", str(seed), "--particles", M, "--json")
+                         "--controller", controller, "--seed", str(seed), "--particles", M, "--json", *more)
     assert code == 0, err
     return json.loads(out)
 
@@ -95,6 +95,29 @@ def test_evaluate_writes_the_table_and_its_episodes_are_locates_runs(capsys, tmp
         assert np.ptp(np.array(e["path_mm"]), axis=0).max() == 0
     csv = (out / "evaluate.csv").read_text().splitlines()
     assert csv[0].startswith("condition,controller") and len(csv) == 3
+
+
+@needs_gym
+def test_evaluate_with_gains_runs_info_gain_as_locate_gains_does(capsys, tmp_path):
+    out = tmp_path / "ev"
+    code, _, err = cli(capsys, "evaluate", "info-gain", "--gains", "1,0.1", "--episodes", "1", "--seed", "2",
+                       "--particles", M, "--out", str(out), "--no-progress")
+    assert code == 0, err
+    (e,) = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    want = _locate_json(capsys, "info-gain", 2, "--gains", "1,0.1")
+    assert (e["steps"], e["success"]) == (want["steps"], want["success"])
+    np.testing.assert_allclose(e["path_mm"], want["path_mm"], rtol=0, atol=1e-9)
+    assert e["crb_mm"] == pytest.approx(want["crb_mm"], rel=1e-9)
+    np.testing.assert_allclose(e["truth_mm"], want["truth_mm"], rtol=0, atol=1e-9)
+
+
+@needs_gym
+def test_evaluate_refuses_a_move_only_policy_file_with_gains(capsys, tmp_path):
+    from electrolocation.lab.gym_policies import N_FEATURES, LinearPolicy
+    path = LinearPolicy(np.zeros((2, N_FEATURES))).save(tmp_path / "linear.npz")
+    code, _, err = cli(capsys, "evaluate", str(path), "--gains", "1,0.1", "--out", str(tmp_path / "ev"))
+    assert code == 2 and "chooses a move only" in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "ev").exists()
 
 
 @needs_gym

@@ -13,10 +13,11 @@ import sys
 from pathlib import Path
 
 from electrolocation.lab.args import int_at_least
+from electrolocation.lab.profiles import parse_gains
 from electrolocation.lab.stats import SUCCESS_RULE
 
 ENV_DEFAULT = "electrolocation/Localise-v0"
-POLICY_HELP = ("a baseline (random-walk, min-variance, expected-variance), module:callable (a policy "
+POLICY_HELP = ("a baseline (random-walk, min-variance, expected-variance, info-gain), module:callable (a policy "
                "f(observation, env) -> move [mm], or a class making one), or a parameter file (.npz, "
                "e.g. from examples/train_cem.py); several are compared on the same episodes")
 
@@ -39,6 +40,10 @@ def add_commands(sub) -> None:
     p.add_argument("--image", default="model", metavar="model|record|FILE.npz",
                    help="electric image (default: model; record surveys it once with --backend, seed 0)")
     p.add_argument("--particles", type=int_at_least(10), default=2500, help="particles M (default 2500)")
+    p.add_argument("--gains", type=parse_gains, default=None, metavar="F1,F2",
+                   help="gain switching: amplifier gains as factors of the scene's, 1 first (e.g. 1,0.1); the "
+                        "action chooses a move and a gain (a baseline's options are the moves at every gain)")
+    p.add_argument("--ideal", action="store_true", help="the ideal twin: every imperfection of the scene off")
     p.add_argument("--out", default="evaluate-out", metavar="DIR",
                    help="output folder: evaluate.md, evaluate.csv, episodes.jsonl (default: evaluate-out)")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier evaluation in DIR (without it, a "
@@ -64,11 +69,15 @@ def check_evaluate(args):
     from electrolocation.estimator.backend import UsageError
     _gym()                                # first: without gymnasium nothing below can be imported
     from electrolocation.lab.gym_env import ENV_IDS
-    from electrolocation.lab.gym_policies import load_policy, policy_label
+    from electrolocation.lab.gym_policies import LinearPolicy, MLPPolicy, load_policy, policy_label
     from electrolocation.lab.outputs import check_output_dir
     if args.env not in ENV_IDS:
         raise UsageError(f"--env {args.env!r}: not an electrolocation environment; choose from {', '.join(ENV_IDS)}")
     kwargs = dict(backend=args.backend, image=args.image, n_particles=args.particles)
+    if args.gains and len(args.gains) > 1:
+        kwargs["gain_switching"] = list(args.gains)
+    if args.ideal:
+        kwargs["ideal"] = True
     if args.scene:
         from electrolocation.models.scene import load_scene
         scene = load_scene(args.scene)
@@ -78,14 +87,22 @@ def check_evaluate(args):
                              f"{'a map' if task == 'map' else 'one target'}")
         kwargs["scene"] = args.scene
     if args.image not in ("model", "record"):
-        from electrolocation.lab.commands.localise import read_image_for
+        from electrolocation.lab.commands.localise import read_gain_images_for, read_image_for
         from electrolocation.models.scene import load_scene
-        read_image_for(args.image, load_scene(args.scene or _default_scene(args.env)))
+        scene = load_scene(args.scene or _default_scene(args.env))
+        scene = scene.as_ideal() if args.ideal else scene
+        if "gain_switching" in kwargs:
+            read_gain_images_for(args.image, scene, args.gains)
+        else:
+            read_image_for(args.image, scene)
     labels = [policy_label(p) for p in args.policies]
     if len(set(labels)) != len(labels):
         raise UsageError(f"two policies share a name ({', '.join(labels)}); give each once")
     for spec in args.policies:
-        load_policy(spec)
+        policy = load_policy(spec)
+        if "gain_switching" in kwargs and isinstance(policy, (LinearPolicy, MLPPolicy)):
+            raise UsageError(f"--gains: the parameter file {spec!r} holds a policy that chooses a move only; with "
+                             f"gain switching the action is {{'move': ..., 'gain': ...}}; run it without --gains")
     out = check_output_dir("--out", args.out)
     if (out / "episodes.jsonl").exists() and not args.overwrite:
         raise UsageError(f"{out} already holds an evaluation ({out / 'episodes.jsonl'}); --overwrite replaces it, "
@@ -116,6 +133,8 @@ def episode_job(job) -> dict:
             "start_index": index, "seed": seed, "success": bool(info["success"]),
             "stopped": bool(info["stopped"]), "error_mm": float(info["error_mm"]), "steps": int(info["steps"]),
             "spread_mm": float(info["spread_mm"]), "estimate_mm": [float(v) for v in info["estimate_mm"]],
+            "crb_mm": info.get("crb_mm"), "crb_belief_mm": info.get("crb_belief_mm"),
+            "truth_mm": [float(v) * 1e3 for v in env.unwrapped.truth_xy_m],
             "path_mm": ep["path_mm"].tolist(), "return": ep["return"], "policy": spec, "env": env_id}
 
 
