@@ -480,19 +480,20 @@ def test_a_gain_change_sets_the_backends_gain_and_weighs_the_reading_with_its_im
     assert switched - stayed == pytest.approx(GAIN_SWITCH_S + 7 * env.scene.amplifier.lowpass_tau_s, rel=1e-9)
 
 
-@pytest.mark.parametrize("controller", ["info-gain", "min-variance"])
+@pytest.mark.parametrize("controller", ["info-gain", "random-walk"])
 def test_a_baseline_with_gain_switching_gives_locate_gains_trial(controller):
     env = make(gain_switching=(1.0, 0.1))
     for seed in (0, 5):
         want = _locate("large-delrin-fresh", controller, seed, gains=(1.0, 0.1))
         policy, obs, gains, done = BaselinePolicy(controller), env.reset(seed=seed)[0], [], False
-        path = []
         while not done:
             obs, _, term, trunc, info = env.step(policy(obs, env))
             gains.append(info["gain"])
             done = term or trunc
         _same_trial({"info": info, "path_mm": env.unwrapped.path_m * 1e3}, want)
         assert gains == pytest.approx(want["gains"], rel=1e-12)
+        if controller == "random-walk":                   # it picks the gain at random: both are used
+            assert len(set(gains)) == 2
 
 
 def test_gain_switching_refuses_a_bare_move_and_bad_gains():
