@@ -27,6 +27,10 @@ of the weighted cloud just after the update (the expectation of the
 resampled cloud's, without its sampling noise).
 
 The loop runs unchanged against any backend; it never asks which one it has.
+Its pieces (:func:`new_filter`, :func:`sense_update`, :func:`stop_reached`,
+:func:`choose_move`, :func:`switch_gain`, :func:`trial_outcome`) are public for callers that
+drive the steps themselves (``electrolocation.lab.gym_env``); :func:`localise` is built from
+them, so both apply the same filter, gain switching, stop, success and Cramer-Rao rules.
 """
 
 from __future__ import annotations
@@ -121,6 +125,106 @@ class LocaliseAborted(RuntimeError):
         self.partial = partial
 
 
+@dataclass(frozen=True)
+class Sensed:
+    """One sense step (:func:`sense_update`): the measurement and the belief just after its update.
+
+    ``estimate_m`` and ``cov_m2`` are those of the weighted cloud before resampling (the loop's
+    convention); ``particles_m`` and ``weights`` are that weighted cloud (the filter itself holds
+    the resampled one afterwards); ``bound_step`` is the step's entry for the Cramer-Rao bound
+    (the image of the gain the readings were taken at, where, how many entered the update)."""
+
+    measurement: object                # the backend's Measurement
+    update: object                     # the filter's UpdateInfo
+    estimate_m: np.ndarray             # (2,)
+    cov_m2: np.ndarray                 # (2, 2)
+    spread_m: float                    # sqrt(trace P)
+    particles_m: np.ndarray            # (M, 2) before resampling
+    weights: np.ndarray                # (M,) before resampling
+    bound_step: crb.Step
+
+
+def as_gain_images(image) -> GainImages:
+    """``image`` as a GainImages: itself, or one ElectricImage as a single gain."""
+    return image if isinstance(image, GainImages) else GainImages.single(image)
+
+
+def new_filter(image, prior, rng: np.random.Generator, config: LoopConfig = LoopConfig(), *,
+               clutter=None) -> ParticleFilter:
+    """The particle filter a run starts from: M particles uniform over ``prior``, drawn from ``rng``,
+    with ``config``'s jitter and filter settings and ``clutter``'s likelihood. ``image``: an
+    ElectricImage, or a GainImages (gain switching; the filter holds the first gain's image).
+    Gain switching with known clutter is refused (ValueError) before anything is drawn."""
+    images = as_gain_images(image)
+    if len(images) > 1 and clutter is not None and clutter.mode == "known":
+        raise ValueError("gain switching with known clutter is not supported: the clutter's reading is "
+                         "computed at the scene's gain only; use one gain, or clutter 'ignore'/'unknown'")
+    plain = dict(smooth=False, temper_sigma=None, ess_min_frac=0.0) if config.paper_filter else {}
+    return ParticleFilter(images.images[0], prior, rng, n_particles=config.n_particles, jitter_m=config.jitter_m,
+                          resampler=config.resampler, jitter=config.jitter, clutter=clutter, **plain)
+
+
+def sense_update(backend, pf: ParticleFilter, here_xy_m, config: LoopConfig = LoopConfig(), *,
+                 image=None) -> Sensed:
+    """Measure where the carriage is (``config.n_readings`` readings), update the belief, resample.
+    ``image``: the image of the gain the backend is at now (gain switching); None weighs the
+    readings with the filter's own image."""
+    meas = backend.measure(config.n_readings)
+    info = pf.update(meas.readings_v, here_xy_m, image=image)
+    step = crb.Step(pf.image if image is None else image, np.array(here_xy_m, float), info.n_used)
+    particles, weights = pf.particles, pf.weights
+    estimate, cov = pf.mean(), pf.cov()
+    spread = float(np.sqrt(max(np.trace(cov), 0.0)))
+    pf.resample()
+    return Sensed(meas, info, estimate, cov, spread, particles, weights, step)
+
+
+def stop_reached(spread_m: float, config: LoopConfig = LoopConfig(), particles_m=None, weights=None) -> bool:
+    """``config``'s stop rule: ``"trace"``, sqrt(trace P) <= ``config.stop_spread_m`` (the paper's,
+    10 mm); ``"unimodal"``, that and the weighted cloud (``particles_m``, ``weights``, as in
+    :class:`Sensed`, before resampling) is one mode (:mod:`electrolocation.estimator.stopping`)."""
+    if config.stop_rule == "trace":
+        return bool(spread_m <= config.stop_spread_m)
+    if particles_m is None or weights is None:
+        raise ValueError(f"stop_reached: the stop rule {config.stop_rule!r} needs the weighted cloud "
+                         f"(particles_m, weights)")
+    return bool(should_stop(config.stop_rule, spread_m, config.stop_spread_m, particles_m, weights))
+
+
+def choose_move(pf: ParticleFilter, here_xy_m, limits, controller, rng: np.random.Generator, images=None):
+    """Draw the 16 options around the carriage and let ``controller`` pick.
+
+    Returns (options, Decision, gain index). With ``images`` a GainImages of more than one gain,
+    each option is a move and a gain: the 16 positions once for every gain (option ``k`` is
+    position ``k % 16`` at gain ``k // 16``, weighed by the controller with that gain's image),
+    and the gain index is the chosen option's; otherwise the options are the 16 positions and
+    the gain index is 0."""
+    options = make_options(here_xy_m, limits, rng)
+    if images is None or len(images) == 1:
+        return options, controller.choose(pf, options, rng), 0
+    n_pos = len(options)
+    options = np.tile(options, (len(images), 1))
+    decision = controller.choose(pf, options, rng, [im for im in images.images for _ in range(n_pos)])
+    return options, decision, decision.index // n_pos
+
+
+def switch_gain(backend, images: GainImages, gain_i: int, new_gain: int) -> int:
+    """Set the backend to gain ``new_gain`` of ``images`` if it is not at it already (``gain_i``);
+    the settling it costs is the backend's time. Returns the gain index now set."""
+    if new_gain != gain_i:
+        backend.set_gain(images.gains[new_gain])
+    return int(new_gain)
+
+
+def trial_outcome(estimate_m, truth_xy_m, stopped: bool, config: LoopConfig = LoopConfig()) -> tuple[float, bool]:
+    """(error [m], success): success is a stop with the estimate within ``config.fail_error_m``
+    (15 mm) of the truth; without a truth the error is NaN and success is the stop alone."""
+    if truth_xy_m is None:
+        return float("nan"), bool(stopped)
+    error = float(np.linalg.norm(np.asarray(estimate_m, float) - np.asarray(truth_xy_m, float)))
+    return error, bool(stopped and error <= config.fail_error_m)
+
+
 def localise(backend, image, prior, controller, rng: np.random.Generator, *,
              config: LoopConfig = LoopConfig(), truth_xy_m=None, recorder=None, scene=None,
              clutter=None) -> TrialResult:
@@ -143,16 +247,11 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
     rec = recorder or NullRecorder()
     m0, t0 = backend.move_time_s, backend.measure_time_s
     clock0 = backend.clock_s
-    plain = dict(smooth=False, temper_sigma=None, ess_min_frac=0.0) if config.paper_filter else {}
-    images = image if isinstance(image, GainImages) else GainImages.single(image)
+    images = as_gain_images(image)
     switching = len(images) > 1
-    if switching and clutter is not None and clutter.mode == "known":
-        raise ValueError("gain switching with known clutter is not supported: the clutter's reading is "
-                         "computed at the scene's gain only; use one gain, or clutter 'ignore'/'unknown'")
+    pf = new_filter(images, prior, rng, config, clutter=clutter)     # refuses known clutter with switching
     gain_i = 0
     image = images.images[0]
-    pf = ParticleFilter(image, prior, rng, n_particles=config.n_particles, jitter_m=config.jitter_m,
-                        resampler=config.resampler, jitter=config.jitter, clutter=clutter, **plain)
     rec.set_time(0, 0.0)
     if scene is not None:
         rec.scene(scene, backend)
@@ -175,37 +274,25 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
             backend.set_gain(images.gains[0])
         for step in range(1, config.max_steps + 1):
             steps = step
-            meas = backend.measure(config.n_readings)
+            sensed = sense_update(backend, pf, here, config, image=image if switching else None)
             rec.set_time(step, backend.clock_s - clock0)
-            rec.reading(meas)
-            readings.append(np.asarray(meas.readings_v, float))
-            info = pf.update(meas.readings_v, here, image=image if switching else None)
-            taken.append(crb.Step(image, here.copy(), info.n_used))
+            rec.reading(sensed.measurement)
+            readings.append(np.asarray(sensed.measurement.readings_v, float))
+            taken.append(sensed.bound_step)
             gains_used.append(images.gains[gain_i])
-            n_cens += info.n_censored
-            estimate, cov = pf.mean(), pf.cov()
-            spread = float(np.sqrt(max(np.trace(cov), 0.0)))
-            belief = (pf.particles, pf.weights)
-            stop = (spread <= config.stop_spread_m if config.stop_rule == "trace" else
-                    should_stop(config.stop_rule, spread, config.stop_spread_m, *belief))
-            pf.resample()
+            n_cens += sensed.update.n_censored
+            estimate, cov, spread = sensed.estimate_m, sensed.cov_m2, sensed.spread_m
+            belief = (sensed.particles_m, sensed.weights)
             rec.belief(pf.particles, estimate, cov, spread)
-            if stop:
+            if stop_reached(spread, config, *belief):
                 stopped = True
                 break
             if step == config.max_steps:
                 break
-            options = make_options(here, backend.limits, rng)
-            if switching:
-                n_pos = len(options)
-                options = np.tile(options, (len(images), 1))
-                decision = controller.choose(pf, options, rng, [im for im in images.images for _ in range(n_pos)])
-                new_gain = decision.index // n_pos
-                if new_gain != gain_i:
-                    backend.set_gain(images.gains[new_gain])
-                    gain_i, image = new_gain, images.images[new_gain]
-            else:
-                decision = controller.choose(pf, options, rng)
+            options, decision, new_gain = choose_move(pf, here, backend.limits, controller, rng,
+                                                      images if switching else None)
+            gain_i = switch_gain(backend, images, gain_i, new_gain)
+            image = images.images[gain_i]
             rec.options(options, decision.index, decision.votes)
             here = np.asarray(backend.move_to(options[decision.index]), float)
             rec.set_time(step, backend.clock_s - clock0)
@@ -214,11 +301,7 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
             rec.path(np.array(path))
     except BackendError as exc:
         aborted = exc
-    if truth_xy_m is not None:
-        error = float(np.linalg.norm(estimate - np.asarray(truth_xy_m, float)))
-        success = stopped and error <= config.fail_error_m
-    else:
-        error, success = float("nan"), stopped
+    error, success = trial_outcome(estimate, truth_xy_m, stopped, config)
     if aborted is not None:
         steps, success = len(readings), False
     meta = {} if aborted is None else {"aborted": str(aborted)}

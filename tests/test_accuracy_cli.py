@@ -79,6 +79,7 @@ def test_locate_with_the_precise_profile(capsys):
     assert "gains" not in rec and rec["stop_rule"] == "unimodal"
 
 
+@pytest.mark.slow
 def test_table1_with_the_precise_profile_records_an_image_per_gain(capsys, tmp_path):
     out = tmp_path / "t"
     code, text, err = cli(capsys, "table1", "--backend", "model", "--profile", "precise", "--trials", "1",

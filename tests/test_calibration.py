@@ -98,6 +98,7 @@ def test_bad_free_keys_and_an_image_of_another_setup_are_usage_errors(tmp_path, 
     assert "another setup" in capsys.readouterr().err or "map" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_calibrate_through_the_virtual_rig(tmp_path):
     """Record on the rig (a virtual one serving a rig that differs from the scene), then fit."""
     truth = tmp_path / "truth.toml"

@@ -66,6 +66,7 @@ def test_demo_runs(tmp_path):
     assert (tmp_path / "d" / "localisation.png").exists() and (tmp_path / "d" / "image.png").exists()
 
 
+@pytest.mark.slow
 def test_a_condition_draws_the_same_trials_alone_or_with_others(tmp_path):
     from electrolocation.lab.experiments import run_table
     kw = dict(trials=2, backend="model", progress=False, n_particles=300)
@@ -122,6 +123,7 @@ def test_two_runs_cannot_share_an_output_folder(tmp_path):
     del first
 
 
+@pytest.mark.slow
 def test_table_resume_with_another_seed_is_refused_and_fewer_starts_reported(tmp_path):
     from electrolocation.estimator.backend import UsageError
     from electrolocation.lab.experiments import run_table

@@ -103,6 +103,7 @@ def _agreement(states):
     return same / len(states)
 
 
+@pytest.mark.slow
 def test_fast_agrees_with_exact_on_recorded_states_small():
     states = _recorded_states(["large-delrin-fresh", "small-steel-salt"], 500, [1, 2, 3])
     assert len(states) >= 20

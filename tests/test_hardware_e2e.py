@@ -205,6 +205,7 @@ def test_localisation_through_the_virtual_rig_ends_at_the_direct_twins_estimate(
         assert [r.tolist() for r in b.readings_v] == [r.tolist() for r in a.readings_v]
 
 
+@pytest.mark.slow
 def test_table1_runs_over_the_virtual_rig(tmp_path):
     cfg = tmp_path / "rig.toml"
     proc = start_virtual_rig("small-delrin-fresh", cfg, seed=2)

@@ -135,6 +135,7 @@ def test_connect_streams_a_whole_localisation_to_a_running_server(tmp_path):
     assert len(read_blueprint(saved, complete=False)) > 10          # the default layout came along
 
 
+@pytest.mark.slow
 def test_a_viewer_that_cannot_be_reached_is_reported_and_the_trials_and_files_kept(tmp_path):
     """table1 --connect to a port nobody listens on: the trials run and are counted, the
     recording file is complete, and the failure is returned (so that the command says it and
@@ -149,6 +150,7 @@ def test_a_viewer_that_cannot_be_reached_is_reported_and_the_trials_and_files_ke
     assert len(read_rrd(tmp_path / "t" / "recordings" / "large-delrin-fresh.rrd").steps(rs.PARTICLES)) >= 2
 
 
+@pytest.mark.slow
 def test_closing_a_recording_whose_viewer_cannot_be_reached_raises_what_went_wrong():
     from electrolocation.lab.recording import RecordingError, open_recording
     stream = open_recording(connect=f"rerun+http://127.0.0.1:{_free_port()}/proxy")

@@ -31,6 +31,7 @@ def per_trial(res):
     return {t["key"]: (t["steps"], t["estimate_mm"], t["error_mm"], t["path_mm"]) for t in res["trials"]}
 
 
+@pytest.mark.slow
 def test_same_results_on_one_two_workers_and_a_local_cluster(tmp_path):
     sweep = parse_sweep(TINY.format(trials=2))
     runs = {}
@@ -57,6 +58,7 @@ def test_summary_and_resume(tmp_path):
     assert len(keys) == len(set(keys)) == 8
 
 
+@pytest.mark.slow
 def test_a_worker_killed_mid_sweep_loses_nothing(tmp_path):
     f = tmp_path / "sweep.toml"
     f.write_text(TINY.format(trials=6).replace("particles = [400]", "particles = [2500]"))

@@ -1,0 +1,258 @@
+"""Gymnasium environment steps per second on the model backend, single and vectorised, with the
+cost of each part of a step.
+
+    python bench/bench_env.py [--particles 2500] [--steps 300] [--repeats 5]
+
+Target: >= 500 steps/s single at M = 2,500. Every figure is the median of ``--repeats`` runs of
+``--steps`` steps (random actions, seeded; auto-resets included). Measured in the same run:
+
+* reference: the loop itself, ``estimator.loop.localise`` with the random walk on the same
+  backend and image, in readings per second (the same filter work without the environment);
+* single: ``gymnasium.make`` (its wrappers included) and the bare ``LocaliseEnv``;
+* parts: in one single-env run, the time spent in the backend (move and measurement), the filter's
+  update, the estimate (mean and P), the resampling, and the observation summary (observation
+  dict, histogram, info); the rest is the environment's bookkeeping and Gymnasium's wrappers;
+* vectorised: ``AsyncVectorEnv`` with 2 processes (and ``SyncVectorEnv`` with 2, for comparison),
+  in environment steps per second summed over the sub-envs;
+* what-if: the single env with ``scipy.special.logsumexp`` in ``estimator.particles`` replaced, in
+  this process only, by a plain numpy one (same maths, other rounding; the package keeps scipy's).
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import statistics
+import time
+
+import numpy as np
+
+import gymnasium as gym
+
+import electrolocation.lab.gym_env  # noqa: F401 - registers the ids
+from electrolocation.estimator import particles as particles_module
+from electrolocation.estimator.controllers import RandomWalk
+from electrolocation.estimator.loop import LoopConfig, localise
+from electrolocation.models.scene import load_scene
+from electrolocation.twin.images import model_image
+from electrolocation.twin.model_backend import ModelBackend
+
+ENV_ID = "electrolocation.lab.gym_env:electrolocation/Localise-v0"
+SCENE = "large-delrin-fresh"
+
+
+def run_steps(env, n_steps: int, seed: int) -> tuple[float, float]:
+    """(steps per second of wall time, of this process's CPU time) over ``n_steps`` random
+    actions (resets when an episode ends; summed over the sub-envs of a vector env)."""
+    env.action_space.seed(seed)
+    env.reset(seed=seed)
+    t, c = time.perf_counter(), time.process_time()
+    for _ in range(n_steps):
+        _, _, term, trunc, _ = env.step(env.action_space.sample())
+        if np.any(term) or np.any(trunc):
+            if not hasattr(env, "num_envs"):     # a vector env resets its own sub-envs
+                env.reset()
+    n = n_steps * getattr(env, "num_envs", 1)
+    return n / (time.perf_counter() - t), n / (time.process_time() - c)
+
+
+def reference_readings_per_s(m: int, n_steps: int, seed: int) -> tuple[float, float]:
+    """The loop's own speed: localise with the random walk, readings per second (wall, CPU)."""
+    scene, image = load_scene(SCENE), model_image(load_scene(SCENE))
+    rng = np.random.default_rng(seed)
+    readings, t, c = 0, time.perf_counter(), time.process_time()
+    while readings < n_steps:
+        b = ModelBackend(scene, rng, start_xy_m=scene.start_box.sample(rng, 1)[0])
+        res = localise(b, image, scene.prior_box, RandomWalk(), rng, config=LoopConfig(n_particles=m))
+        readings += res.steps
+    return readings / (time.perf_counter() - t), readings / (time.process_time() - c)
+
+
+class Parts:
+    """Time spent in each part of a step, by wrapping the live objects' methods."""
+
+    NAMES = ("backend", "update", "estimate", "resample", "observation")
+
+    def __init__(self):
+        self.s = dict.fromkeys(self.NAMES, 0.0)
+
+    def wrap(self, obj, attr, part):
+        fn = getattr(obj, attr)
+        if getattr(fn, "_bench_part", None):
+            return
+
+        @functools.wraps(fn)
+        def timed(*a, **kw):
+            t = time.perf_counter()
+            try:
+                return fn(*a, **kw)
+            finally:
+                self.s[part] += time.perf_counter() - t
+        timed._bench_part = part
+        setattr(obj, attr, timed)
+
+    def instrument(self, u):
+        for attr in ("move_to", "measure"):
+            self.wrap(u._backend, attr, "backend")
+        self.wrap(u._pf, "update", "update")
+        self.wrap(u._pf, "mean", "estimate")
+        self.wrap(u._pf, "cov", "estimate")
+        self.wrap(u._pf, "resample", "resample")
+        self.wrap(u, "_obs", "observation")
+        self.wrap(u, "_make_info", "observation")
+
+
+def parts_run(m: int, n_steps: int, seed: int) -> tuple[float, dict]:
+    """(wall time per step, {part: wall time per step}); also logsumexp calls per step."""
+    calls = [0]
+    saved = particles_module.logsumexp
+
+    def counted(*a, **kw):
+        calls[0] += 1
+        return saved(*a, **kw)
+    particles_module.logsumexp = counted
+    try:
+        return _parts_run(m, n_steps, seed, calls)
+    finally:
+        particles_module.logsumexp = saved
+
+
+def _parts_run(m: int, n_steps: int, seed: int, calls) -> tuple[float, dict]:
+    env = gym.make(ENV_ID, n_particles=m)
+    u = env.unwrapped
+    parts = Parts()
+    env.action_space.seed(seed)
+    env.reset(seed=seed)
+    parts.instrument(u)
+    parts.s = dict.fromkeys(Parts.NAMES, 0.0)
+    total = 0.0
+    for _ in range(n_steps):
+        t = time.perf_counter()
+        _, _, term, trunc, _ = env.step(env.action_space.sample())
+        total += time.perf_counter() - t
+        if term or trunc:
+            env.reset()
+            parts.instrument(u)
+    env.close()
+    per_step = {k: v / n_steps for k, v in parts.s.items()}
+    per_step["rest"] = total / n_steps - sum(per_step.values())
+    per_step["logsumexp calls"] = calls[0] / n_steps
+    return total / n_steps, per_step
+
+
+def numpy_logsumexp(a, axis=None, b=None, keepdims=False, return_sign=False):
+    """The plain max-shifted logsumexp, for the 1-D use in the filter; -inf for an all -inf input."""
+    a = np.asarray(a, float)
+    m = np.max(a)
+    if not np.isfinite(m):
+        return m if m == -np.inf else np.nan
+    return float(m + np.log(np.sum(np.exp(a - m))))
+
+
+def inside_update(m: int, repeats: int) -> dict:
+    """Median time [s] of the pieces of one filter update, on the prior and the beliefs after 1..4 readings."""
+    env = gym.make(ENV_ID, n_particles=m).unwrapped
+    rng = np.random.default_rng(7)
+    states = []
+    for seed in range(3):                  # the prior and the beliefs after 1..4 readings, three episodes
+        env.reset(seed=seed)
+        for k in range(5):
+            if k:
+                env.step(rng.uniform(-10, 10, 2))
+            z = env._backend.measure(1).readings_v[0]        # the reading the next update would take
+            states.append((env._pf.particles.copy(), env._pf.log_w.copy(), env._here.copy(), z))
+    pf, image = env._pf, env.image
+    out = {k: [] for k in ("update", "lookup (ave, var)", "gradient_sq", "off-grid field model", "logsumexp")}
+
+    def t(fn):
+        t0 = time.perf_counter()
+        fn()
+        return time.perf_counter() - t0
+
+    off = []
+    for _ in range(repeats):
+        for parts, log_w, here, z in states:
+            rel = parts - here
+            inside = image.inside(rel)
+            off.append(1 - inside.mean())
+            out["lookup (ave, var)"].append(t(lambda: image.lookup(rel)))
+            out["gradient_sq"].append(t(lambda: image.gradient_sq(rel)))
+            out["off-grid field model"].append(t(lambda: image.off_grid_model(rel[~inside])) if (~inside).any() else 0.0)
+            out["logsumexp"].append(t(lambda: particles_module.logsumexp(log_w)))
+            pf.particles, pf.log_w = parts.copy(), log_w.copy()
+            out["update"].append(t(lambda: pf.update(np.array([z]), here)))
+    res = {k: statistics.median(v) for k, v in out.items()}
+    res["off-grid fraction"] = statistics.median(off)
+    return res
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--particles", type=int, default=2500)
+    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--repeats", type=int, default=5)
+    a = ap.parse_args()
+    m, n, r = a.particles, a.steps, a.repeats
+    print(f"M = {m}, {n} steps per run, median of {r} runs, model backend, scene {SCENE}, random actions")
+    print("rates per second of wall time and, in brackets, of this process's CPU time (on a shared machine the "
+          "second is what the code costs, the first what it got); the runs of each kind are interleaved, so that "
+          "a change of load falls on all of them")
+
+    def vec(cls, i):
+        v = cls([functools.partial(gym.make, ENV_ID, n_particles=m) for _ in range(2)])
+        try:
+            return run_steps(v, n // 2, 500 + i)
+        finally:
+            v.close()
+
+    def what_if(i):
+        saved = particles_module.logsumexp
+        particles_module.logsumexp = numpy_logsumexp
+        try:
+            return run_steps(gym.make(ENV_ID, n_particles=m), n, 200 + i)
+        finally:
+            particles_module.logsumexp = saved
+
+    kinds = {
+        "reference": lambda i: reference_readings_per_s(m, n, 100 + i),
+        "single": lambda i: run_steps(gym.make(ENV_ID, n_particles=m), n, 200 + i),
+        "bare": lambda i: run_steps(gym.make(ENV_ID, n_particles=m).unwrapped, n, 300 + i),
+        "async": lambda i: vec(gym.vector.AsyncVectorEnv, i),
+        "sync": lambda i: vec(gym.vector.SyncVectorEnv, i),
+        "what-if": what_if,
+    }
+    got = {k: [] for k in kinds}
+    for i in range(r):
+        for k, fn in kinds.items():
+            got[k].append(fn(i))
+    wall = {k: statistics.median(v[0] for v in got[k]) for k in kinds}
+    cpu = {k: statistics.median(v[1] for v in got[k]) for k in kinds}
+    ref, ref_c = wall["reference"], cpu["reference"]
+    print(f"reference  localise (random walk)          {ref:6.0f} readings/s ({ref_c:.0f})")
+    for k, label in (("single", "gymnasium.make"), ("bare", "LocaliseEnv (no wrappers)")):
+        print(f"single     {label:32s} {wall[k]:6.0f} steps/s    ({cpu[k]:.0f})   {wall[k] / ref:.2f} x the reference "
+              f"({cpu[k] / ref_c:.2f})")
+    for k, label in (("async", "AsyncVectorEnv, 2 processes"), ("sync", "SyncVectorEnv, 2 envs, 1 process")):
+        print(f"vectorised {label:32s} {wall[k]:6.0f} steps/s            {wall[k] / wall['single']:.2f} x single (wall)")
+    print(f"what-if    numpy logsumexp in the filter    {wall['what-if']:6.0f} steps/s    ({cpu['what-if']:.0f})   "
+          f"{wall['what-if'] / wall['single']:.2f} x single ({cpu['what-if'] / cpu['single']:.2f})")
+    runs = [parts_run(m, n, 400 + i) for i in range(r)]
+    step_s = statistics.median(t for t, _ in runs)
+    print(f"parts of a step (median over runs; a step took {step_s * 1e3:.2f} ms of wall time with the timers on):")
+    for k in (*Parts.NAMES, "rest"):
+        v = statistics.median(p[k] for _, p in runs)
+        print(f"  {k:12s} {v * 1e3:7.3f} ms  {100 * v / step_s:5.1f} %")
+    lse = statistics.median(p["logsumexp calls"] for _, p in runs)
+    ins = inside_update(m, r)
+    print(f"inside one update (isolated, median; {100 * ins['off-grid fraction']:.0f} % of the particles off the "
+          f"image grid):")
+    for k in ("update", "lookup (ave, var)", "gradient_sq", "off-grid field model", "logsumexp"):
+        print(f"  {k:22s} {ins[k] * 1e3:7.3f} ms" + (f"  per call; {lse:.1f} calls per step (normalising, the depletion "
+                                                     f"guard's ESS, and its bisection when it acts)"
+                                                     if k == "logsumexp" else ""))
+    print(f"target >= 500 steps/s single: {'met' if wall['single'] >= 500 else 'not met'} ({wall['single']:.0f} "
+          f"wall, {cpu['single']:.0f} CPU)")
+
+
+if __name__ == "__main__":
+    main()
