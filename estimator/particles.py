@@ -269,17 +269,8 @@ class ParticleFilter:
         if self.jitter == "adaptive":
             self._resample_adaptive()
             return
-        w = self.weights
-        c = np.cumsum(w)
-        c[-1] = 1.0
         m = self.n
-        if self.resampler == "multinomial":
-            u = self.rng.random(m)
-        else:
-            u = (self.rng.random() + np.arange(m)) / m
-        idx = np.searchsorted(c, u, side="right")
-        idx = np.minimum(idx, m - 1)
-        p = self.particles[idx]
+        p = self.particles[self._indices()]
         if self.jitter_m > 0:
             p = p + self.rng.normal(0.0, self.jitter_m, p.shape)
         self.particles = self.prior.clip(p)
