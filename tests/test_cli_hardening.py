@@ -200,6 +200,7 @@ def test_a_table_into_a_folder_with_trials_is_refused_without_resume_or_overwrit
     assert (out / "trials.jsonl").read_text() == kept
 
 
+@pytest.mark.slow
 def test_overwrite_replaces_the_trials(capsys, tmp_path):
     out = tmp_path / "t"
     out.mkdir()

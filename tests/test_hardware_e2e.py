@@ -40,6 +40,7 @@ def run_cli(*args, timeout=120):
                           env=ENV, cwd=ROOT, timeout=timeout)
 
 
+@pytest.mark.slow
 def test_image_through_the_virtual_rig_equals_the_direct_backend(tmp_path):
     # Same seed on both sides: the rig's readings are the backend's own, carried as exact decimal
     # text over the sensor protocol, and every grid point (20 mm multiples) is exact at GRBL's 0.001 mm;
