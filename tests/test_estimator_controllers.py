@@ -113,7 +113,7 @@ def test_fast_agrees_with_exact_on_recorded_states_small():
 @pytest.mark.slow
 def test_fast_agrees_with_exact_on_recorded_states_full():
     scenes = ["large-delrin-fresh", "small-steel-fresh", "large-steel-salt", "small-delrin-salt"]
-    states = _recorded_states(scenes, 2500, [11, 12, 13, 14])
+    states = _recorded_states(scenes, 2500, [11, 12, 13, 14, 15, 16])    # runs of 3-4 decisions: ~80 states
     assert len(states) >= 60
     assert _agreement(states) >= 0.97
 
