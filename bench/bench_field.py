@@ -7,7 +7,7 @@ Reference, measured in the same run: the obvious implementation, one position, o
 one sensor at a time, the column's polarisation integrated down the water depth by scipy's
 adaptive quadrature (and its surface and floor mirrors when the scene has them), on a few
 hundred positions and scaled to 100,000. It is also the accuracy check: the maximum relative
-difference is printed (it is largest, a few 1e-3, where an emitter tip stands inside a column,
+difference is printed (it is largest, up to a few per cent, where an emitter tip stands inside a column,
 a pose the first-order model does not describe and the solver's quadrature, scaled on the
 sensors' distance, does not resolve). Prints the median of several runs and the speed-up against the reference.
 

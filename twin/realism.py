@@ -159,7 +159,8 @@ class RigState:
         f = self.field
         s = f.site_signal_v(ep, en, sa, sb, centres_m)
         if self.active:
-            s += float(f.potential(sa, ep, en) - f.potential(sb, ep, en)) + self.baseline_v
+            phi_a, phi_b = f.potential(np.stack([sa, sb]), ep, en)      # both sensors in one call
+            s += float(phi_a - phi_b) + self.baseline_v
         return float(s)
 
     def carriage_signal_v(self, reported_xy_m) -> float:
