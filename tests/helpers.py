@@ -2,7 +2,9 @@
 
 import contextlib
 
-from electrolocation.models.scene import parse_scene
+import numpy as np
+
+from electrolocation.models.scene import Box, parse_scene
 
 BASE = """
 [scene]
@@ -119,3 +121,25 @@ class RawPort:
 
     def close(self) -> None:
         self.ser.close()
+
+
+class Carriage:
+    """A minimal backend for the simulated GRBL controller: the carriage goes where it is told,
+    within +/-``half_width_m`` of the tank origin, and remembers every move."""
+
+    def __init__(self, half_width_m: float = 0.1):
+        h = float(half_width_m)
+        self.limits = Box(-h, h, -h, h)
+        self.xy = np.zeros(2)
+        self.moves = []
+
+    def position(self):
+        return self.xy.copy()
+
+    def move_to(self, xy):
+        xy = np.asarray(xy, float)
+        if not self.limits.contains(xy):
+            raise ValueError("outside")
+        self.xy = xy
+        self.moves.append(xy.copy())
+        return xy.copy()

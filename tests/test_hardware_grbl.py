@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 import time
 
-import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -23,8 +22,7 @@ from electrolocation.hardware.grbl_sim import GrblQuirks, GrblSim
 from electrolocation.hardware.link import RigError
 from electrolocation.hardware.link import ProtocolError, ReplyTimeout
 from electrolocation.hardware.virtual import PtyDevice
-from tests.helpers import served
-from electrolocation.models.scene import Box
+from tests.helpers import Carriage, served
 
 FRAME = MachineFrame(origin_mm=(-200.0, -150.0), sign=(1, -1))
 WIDE = SoftLimits(-399.0, -1.0, -399.0, -1.0)
@@ -34,24 +32,6 @@ def on_step(mm: float, steps_per_mm: float = 80.0) -> float:
     """Where GRBL puts a target sent with 3 decimals: the nearest whole step, halves away from zero."""
     v = round(mm, 3) * steps_per_mm
     return math.copysign(math.floor(abs(v) + 0.5), v) / steps_per_mm
-
-
-class Carriage:
-    """A minimal backend: the carriage goes where it is told (within +/-100 mm of the tank origin)."""
-
-    def __init__(self):
-        self.limits = Box(-0.1, 0.1, -0.1, 0.1)
-        self.xy = np.zeros(2)
-
-    def position(self):
-        return self.xy.copy()
-
-    def move_to(self, xy):
-        xy = np.asarray(xy, float)
-        if not self.limits.contains(xy):
-            raise ValueError("outside")
-        self.xy = xy
-        return self.xy.copy()
 
 
 def serve(quirks=None, settings=None, wco_mm=(0.0, 0.0, 0.0), homed=True, soft=WIDE, **client_kw):

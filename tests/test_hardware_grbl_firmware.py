@@ -13,7 +13,6 @@ import math
 import re
 import time
 
-import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -22,31 +21,10 @@ from electrolocation.hardware import grbl_protocol as gp
 from electrolocation.hardware.config import MachineFrame
 from electrolocation.hardware.grbl_sim import GrblQuirks, GrblSim
 from electrolocation.hardware.virtual import PtyDevice
-from electrolocation.models.scene import Box
-from tests.helpers import RawPort
+from tests.helpers import Carriage, RawPort
 
 BANNER = "Grbl 1.1h ['$' for help]"
 UNLOCK = "[MSG:'$H'|'$X' to unlock]"
-
-
-class Carriage:
-    """A world whose carriage goes where it is told, anywhere in +/-0.5 m of the tank origin."""
-
-    def __init__(self):
-        self.limits = Box(-0.5, 0.5, -0.5, 0.5)
-        self.xy = np.zeros(2)
-        self.moves = []
-
-    def position(self):
-        return self.xy.copy()
-
-    def move_to(self, xy):
-        xy = np.asarray(xy, float)
-        if not self.limits.contains(xy):
-            raise ValueError("outside")
-        self.xy = xy
-        self.moves.append(xy.copy())
-        return xy.copy()
 
 
 class Rig:
@@ -54,7 +32,7 @@ class Rig:
 
     def __init__(self, *, origin_mm=(-200.0, -150.0), settings=None, homed=True, wake=True, **quirks):
         quirks.setdefault("alarm_pause_s", 0.15)
-        self.world = Carriage()
+        self.world = Carriage(0.5)     # anywhere in +/-0.5 m of the tank origin
         self.sim = GrblSim(self.world, MachineFrame(origin_mm=origin_mm, sign=(1, 1)), settings=settings,
                            homed=homed, quirks=GrblQuirks(**quirks))
         self.dev = PtyDevice(self.sim, name="gantry")

@@ -16,28 +16,13 @@ from electrolocation.hardware.grbl_sim import GrblQuirks, GrblSim
 from electrolocation.hardware.link import RigError
 from electrolocation.hardware.rig import RigBackend, homing_needed
 from electrolocation.hardware.virtual import PtyDevice, VirtualRig
-from electrolocation.models.scene import Box, load_scene
+from tests.helpers import Carriage
+from electrolocation.models.scene import load_scene
 from electrolocation.twin.model_backend import ModelBackend
 
 FRAME = MachineFrame(origin_mm=(-200.0, -150.0), sign=(1, -1))
 WIDE = SoftLimits(-399.0, -1.0, -399.0, -1.0)
 PAUSE_S = 0.2                     # the firmware's 500 ms after ALARM:N, shortened
-
-
-class Carriage:
-    def __init__(self):
-        self.limits = Box(-0.1, 0.1, -0.1, 0.1)
-        self.xy = np.zeros(2)
-
-    def position(self):
-        return self.xy.copy()
-
-    def move_to(self, xy):
-        xy = np.asarray(xy, float)
-        if not self.limits.contains(xy):
-            raise ValueError("outside")
-        self.xy = xy
-        return xy.copy()
 
 
 class Timed:
