@@ -143,3 +143,14 @@ class Carriage:
         self.xy = xy
         self.moves.append(xy.copy())
         return xy.copy()
+
+
+def cli(capsys, *argv):
+    """Run ``electrolocate argv`` in this process: (exit status, stdout, stderr)."""
+    from electrolocation.lab.cli import main
+    try:
+        code = main(list(argv))
+    except SystemExit as exc:          # argparse: usage errors and --help
+        code = exc.code
+    out, err = capsys.readouterr()
+    return code, out, err

@@ -7,16 +7,8 @@ import json
 
 import pytest
 
-from electrolocation.lab.cli import main
+from tests.helpers import cli
 
-
-def cli(capsys, *argv):
-    try:
-        code = main(list(argv))
-    except SystemExit as exc:
-        code = exc.code
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 BAD = [

@@ -13,19 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from electrolocation.lab.cli import main
+from tests.helpers import cli
 
 ROOT = Path(__file__).resolve().parents[1]
 
-
-def cli(capsys, *argv):
-    """Run ``electrolocate argv`` in this process: (exit status, stdout, stderr)."""
-    try:
-        code = main(list(argv))
-    except SystemExit as exc:          # argparse: usage errors and --help
-        code = exc.code
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 # ----------------------------------------------------------------- coordinates with a space

@@ -10,18 +10,10 @@ import textwrap
 import numpy as np
 import pytest
 
-from electrolocation.lab.cli import main
+from tests.helpers import cli
 
 M = "200"
 
-
-def cli(capsys, *argv):
-    try:
-        code = main(list(argv))
-    except SystemExit as exc:
-        code = exc.code
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 # ----------------------------------------------------------------- without gymnasium
