@@ -95,18 +95,23 @@ class RandomWalk:
         return Decision(int(rng.integers(len(options_xy_m))))
 
 
-def _lookup(pf, rel, option_images):
-    """ave, var (K, M) at rel (K, M, 2): the filter's image, or each option's own."""
+def _lookup(pf, options_xy_m, option_images):
+    """ave, var (K, M) of every particle (M) seen from every option (K): the filter's image, or
+    each option's own, plus the known clutter's reading at each option if the filter has one."""
+    rel = pf.particles[None, :, :] - np.asarray(options_xy_m, float)[:, None, :]
     if option_images is None:
-        return pf.image.lookup(rel)
-    if len(option_images) != len(rel):
-        raise ValueError(f"option_images: {len(option_images)} image(s) for {len(rel)} option(s)")
-    ave, var = np.empty(rel.shape[:2]), np.empty(rel.shape[:2])
-    groups: dict[int, list[int]] = {}
-    for k, im in enumerate(option_images):
-        groups.setdefault(id(im), []).append(k)
-    for ks in groups.values():
-        ave[ks], var[ks] = option_images[ks[0]].lookup(rel[ks])
+        ave, var = pf.image.lookup(rel)
+    else:
+        if len(option_images) != len(rel):
+            raise ValueError(f"option_images: {len(option_images)} image(s) for {len(rel)} option(s)")
+        ave, var = np.empty(rel.shape[:2]), np.empty(rel.shape[:2])
+        groups: dict[int, list[int]] = {}
+        for k, im in enumerate(option_images):
+            groups.setdefault(id(im), []).append(k)
+        for ks in groups.values():
+            ave[ks], var[ks] = option_images[ks[0]].lookup(rel[ks])
+    if getattr(pf, "clutter", None) is not None:      # the known clutter's reading at each option
+        ave = pf.clutter.predict_ave(ave, options_xy_m, pf.image.rail_v)
     return ave, var
 
 
@@ -118,10 +123,7 @@ def _sd_base(pf, option_images) -> float:
 def _predictions(pf, options_xy_m, option_images=None):
     """ave, var (K, M) of every particle for every option, and (M, 4) centred moments."""
     p = pf.particles
-    rel = p[None, :, :] - np.asarray(options_xy_m, float)[:, None, :]
-    ave, var = _lookup(pf, rel, option_images)
-    if getattr(pf, "clutter", None) is not None:      # the known clutter's reading at each option
-        ave = pf.clutter.predict_ave(ave, options_xy_m, pf.image.rail_v)
+    ave, var = _lookup(pf, options_xy_m, option_images)
     q = p - p.mean(axis=0)
     mom = np.column_stack([np.ones(len(p)), q, (q ** 2).sum(axis=1)])
     return ave, var, mom
@@ -391,11 +393,7 @@ class InfoGain:
 
     def gains(self, pf, options_xy_m, option_images=None) -> np.ndarray:
         """(K,) expected information gain [nats] of each option."""
-        p = pf.particles
-        rel = p[None, :, :] - np.asarray(options_xy_m, float)[:, None, :]
-        ave, var = _lookup(pf, rel, option_images)
-        if getattr(pf, "clutter", None) is not None:      # the known clutter's reading at each option
-            ave = pf.clutter.predict_ave(ave, options_xy_m, pf.image.rail_v)
+        ave, var = _lookup(pf, options_xy_m, option_images)
         return mutual_information(ave, var, pf.weights, rail_v=pf.image.rail_v, method=self.method,
                                   sd_base=_sd_base(pf, option_images))
 
