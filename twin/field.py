@@ -98,11 +98,11 @@ from __future__ import annotations
 import math
 import os
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import replace
 
 import numpy as np
 
 from electrolocation.models.scene import Scene
+from electrolocation.twin import field_kernels
 
 _FOUR_PI = 4.0 * math.pi
 # Depth quadrature of a vertical column: Gauss-Legendre nodes on each side of the sensors'
@@ -113,6 +113,9 @@ _FOUR_PI = 4.0 * math.pi
 # 16 a side gave 4e-9 at 1.65x the cost, 8 gave 2e-6 at 0.8x.
 COLUMN_NODES = 10
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(COLUMN_NODES)
+# perturbation_fast's threads: numba's loops release the GIL, so blocks of poses run side by side
+FIELD_THREADS = max(1, min(2, os.cpu_count() or 1))
+THREAD_MIN_WORK = 20_000                 # pose-object terms below which one thread is quicker
 
 
 def contrast_sphere(sigma_t, sigma_w):
@@ -200,6 +203,12 @@ class FieldModel:
         solid = ~self.is_cylinder
         self._isotropic = bool(np.all([o.shape == "sphere" for o in objs if o.shape != "cylinder"]))
         self._iso_strength = self.tensors[solid, 0, 0] if solid.any() else np.zeros(0)
+        # the compiled loops' arguments (perturbation_fast)
+        self._solid_tensors = np.ascontiguousarray(self.tensors[solid])
+        self._column_strength = 0.5 * self.strength[self.is_cylinder]     # q = chi2 a^2 E_h / 2
+        self._column_radius = np.ascontiguousarray(self.radius_m[self.is_cylinder])
+        self._solid_centres = np.ascontiguousarray(self.centres_m[None, solid])
+        self._column_centres = np.ascontiguousarray(self.centres_m[None, self.is_cylinder])
         offs = scene.electrodes.offsets_m()
         self.offsets_m = offs
         self.electrode_z_m = float(offs["sensor_a"][2])
@@ -347,7 +356,7 @@ class FieldModel:
         pts = np.stack([sa, sb], axis=1)
         if centres_m is not None and np.ndim(centres_m) == 2 and single:
             centres_m = np.asarray(centres_m, float)
-        dphi = self.perturbation_blocked(pts, ep, en, centres_m)
+        dphi = self.perturbation_fast(pts, ep, en, centres_m)
         sig = dphi[:, 0] - dphi[:, 1]
         return float(sig[0]) if single else sig
 
@@ -371,160 +380,38 @@ class FieldModel:
         rel = np.atleast_2d(np.asarray(rel_xy_m, float))
         return self.carriage_signal_v(self.scene.truth_xy_m[None, :] - rel)
 
-    def perturbation_blocked(self, points, emitter_pos, emitter_neg, centres_m=None):
-        """:meth:`perturbation` in blocks of poses and objects: the same sum in bounded memory
-        (see :func:`perturbation_blocked`, below the class)."""
-        return perturbation_blocked(self, points, emitter_pos, emitter_neg, centres_m)
+    def perturbation_fast(self, points, emitter_pos, emitter_neg, centres_m=None):
+        """:meth:`perturbation`, summed by the compiled loops of :mod:`.field_kernels`: the same
+        terms (tests/test_field_kernels.py) in memory that does not grow with the objects, on up
+        to FIELD_THREADS threads over blocks of poses. Arguments and result as there."""
+        points = np.ascontiguousarray(points, dtype=float)
+        ep = np.ascontiguousarray(emitter_pos, dtype=float).reshape(-1, 3)
+        en = np.ascontiguousarray(emitter_neg, dtype=float).reshape(-1, 3)
+        if centres_m is None:
+            cs, cc = self._solid_centres, self._column_centres
+        else:
+            c = np.asarray(centres_m, float)
+            c = c[None] if c.ndim == 2 else c              # (1 or N, K, 3)
+            cs, cc = np.ascontiguousarray(c[:, ~self.is_cylinder]), np.ascontiguousarray(c[:, self.is_cylinder])
+        n = points.shape[0]
+        parts = []
+        if cs.shape[1]:
+            parts.append((field_kernels.solids, cs, (self._solid_tensors,)))
+        if cc.shape[1]:
+            parts.append((field_kernels.columns, cc, (self._column_strength, self._column_radius, _GL_X, _GL_W)))
+        out = np.zeros(points.shape[:2])
 
+        def run(s, t):
+            for kernel, centres, args in parts:
+                kernel(points[s:t], ep[s:t], en[s:t], centres if len(centres) == 1 else centres[s:t], *args,
+                       self.k, self.images, self.depth_m, out[s:t])
 
-# ------------------------------------------------------------------------------------ many objects
-#
-# Speed and memory only: nothing below changes what any object contributes, which stays
-# FieldModel.perturbation's. perturbation() builds (N, P, K) temporaries, 16 GiB for 100,000
-# poses x 2 sensors x 10,000 objects; perturbation_blocked() sums the same terms over blocks of
-# poses and objects, so no temporary exceeds BLOCK_ELEMENTS pose-object pairs (a few MB). Solid
-# objects (spheres, ellipsoids, meshes' ellipsoids) in free space are summed by _solid_block, the
-# same dipole terms written for contiguous (poses x objects) arrays, in place, with the strength sum
-# of spheres as one matrix product; it agrees with perturbation() to rounding
-# (tests/test_field_blocked.py). Vertical cylinders, and every object when the boundary images are
-# on, go through perturbation() itself on object blocks. Pose blocks run on up to FIELD_THREADS
-# threads (numpy releases the GIL in its loops).
-
-DIRECT_MAX_OBJECTS = 64                 # up to this many objects: perturbation() at once (today's scenes)
-BLOCK_ELEMENTS = 1 << 13                # pose-object pairs per block: a dozen (n, k) temporaries fit the L2 cache
-OBJECT_BLOCK = 256                      # objects per block
-FIELD_THREADS = max(1, min(2, os.cpu_count() or 1))
-
-
-class _Block:
-    """Objects summed together: their indices and, made when first needed, a sub-model of just
-    those objects (whose own perturbation() sums them)."""
-
-    def __init__(self, model: "FieldModel", idx: np.ndarray, direct: bool):
-        self.model, self.direct = model, direct
-        # a run of consecutive objects is taken as a slice (no copy)
-        contiguous = len(idx) > 0 and idx[-1] - idx[0] == len(idx) - 1
-        self.idx = slice(int(idx[0]), int(idx[-1]) + 1) if contiguous else idx
-        self.size = len(idx)
-        self._sub = None
-        if direct:                    # the polarisation tensors, as contiguous components
-            t = model.tensors[self.idx]
-            self.diag = np.ascontiguousarray(t[:, 0, 0])
-            self.iso = bool(np.all(t == self.diag[:, None, None] * np.eye(3)))
-            self.components = None if self.iso else [np.ascontiguousarray(t[:, i, j])
-                                                     for i in range(3) for j in range(3)]
-
-    def sub(self) -> "FieldModel":
-        if self._sub is None:
-            scene = self.model.scene
-            self._sub = FieldModel(replace(scene, objects=tuple(np.asarray(scene.objects, dtype=object)[self.idx])))
-        return self._sub
-
-
-def _object_blocks(model: "FieldModel", n_poses: int) -> list[_Block]:
-    """The objects in blocks: solids in free space summed directly (_solid_block), in blocks that
-    hold more objects the fewer the poses (one pose: 4 x BLOCK_ELEMENTS objects a block, so a
-    twin's single reading is a few numpy calls); cylinders, and every object when the boundary
-    images are on, by sub-models of OBJECT_BLOCK objects (cached on the model)."""
-    cache = model.__dict__.setdefault("_blocks_cache", {})
-    kb = max(OBJECT_BLOCK, (4 * BLOCK_ELEMENTS) // max(1, n_poses))
-    if kb not in cache:
-        generic = np.ones(len(model.names), bool) if model.images else np.asarray(model.is_cylinder, bool)
-        solid, gen = np.flatnonzero(~generic), np.flatnonzero(generic)
-        subs = cache.get("generic")
-        if subs is None:
-            subs = cache["generic"] = [_Block(model, gen[a:a + OBJECT_BLOCK], False)
-                                       for a in range(0, len(gen), OBJECT_BLOCK)]
-        cache[kb] = [_Block(model, solid[a:a + kb], True) for a in range(0, len(solid), kb)] + subs
-    return cache[kb]
-
-
-def _solid_block(model: "FieldModel", points, ep, en, centres, block: "_Block") -> np.ndarray:
-    """(n, P) summed dipole perturbation of a block of solid objects in free space (paper Eq. 1
-    and its tensor form): the terms of FieldModel.perturbation, on (n, k) contiguous arrays, in
-    place.
-
-    points (n, P, 3), ep/en (n, 3), centres (k, 3) of the block's objects.
-    """
-    n, n_pts = points.shape[:2]
-    k = len(centres)
-    cx, cy, cz = (np.ascontiguousarray(centres[:, i]) for i in range(3))
-    diag, iso = block.diag, block.iso
-    ex, ey, ez = (np.zeros((n, k)) for _ in range(3))
-    dx, dy, dz, w, r = (np.empty((n, k)) for _ in range(5))
-    for src, sign in ((ep, model.k), (en, -model.k)):
-        np.subtract(cx[None, :], src[:, 0:1], out=dx)
-        np.subtract(cy[None, :], src[:, 1:2], out=dy)
-        np.subtract(cz[None, :], src[:, 2:3], out=dz)
-        np.multiply(dx, dx, out=w)
-        w += np.multiply(dy, dy, out=r)
-        w += np.multiply(dz, dz, out=r)
-        np.sqrt(w, out=r)
-        w *= r
-        np.divide(sign, w, out=w)                      # +/- k / r^3
-        ex += np.multiply(dx, w, out=dx)
-        ey += np.multiply(dy, w, out=dy)
-        ez += np.multiply(dz, w, out=dz)
-    if iso:
-        px, py, pz = ex, ey, ez                        # times the strength, in the matrix product below
-    else:
-        a = block.components
-        px, py, pz = (np.empty((n, k)) for _ in range(3))
-        for i, pi in enumerate((px, py, pz)):
-            np.multiply(ex, a[3 * i], out=pi)
-            pi += np.multiply(ey, a[3 * i + 1], out=r)
-            pi += np.multiply(ez, a[3 * i + 2], out=r)
-    out = np.empty((n, n_pts))
-    for j in range(n_pts):
-        np.subtract(points[:, j, 0:1], cx[None, :], out=dx)
-        np.subtract(points[:, j, 1:2], cy[None, :], out=dy)
-        np.subtract(points[:, j, 2:3], cz[None, :], out=dz)
-        np.multiply(dx, dx, out=w)
-        w += np.multiply(dy, dy, out=r)
-        w += np.multiply(dz, dz, out=r)
-        np.sqrt(w, out=r)
-        w *= r                                         # r^3
-        dx *= px
-        dx += np.multiply(dy, py, out=dy)
-        dx += np.multiply(dz, pz, out=dz)
-        dx /= w
-        out[:, j] = dx @ diag if iso else dx.sum(axis=1)
-    return out
-
-
-def perturbation_blocked(model: "FieldModel", points, emitter_pos, emitter_neg, centres_m=None) -> np.ndarray:
-    """:meth:`FieldModel.perturbation`, summed over blocks of poses and objects (bounded memory,
-    the same result). Arguments and result as there."""
-    points = np.asarray(points, float)
-    n, k = points.shape[0], len(model.names)
-    if k <= DIRECT_MAX_OBJECTS:
-        return model.perturbation(points, emitter_pos, emitter_neg, centres_m)
-    ep = np.asarray(emitter_pos, float)
-    en = np.asarray(emitter_neg, float)
-    c = model.centres_m if centres_m is None else np.asarray(centres_m, float)
-    per_pose = c.ndim == 3                    # (N, K, 3): objects placed differently at each pose
-    jobs = []
-    blocks = _object_blocks(model, n)
-    for block in blocks:
-        nb = max(1, BLOCK_ELEMENTS // block.size)
-        jobs += [(block, s, min(n, s + nb)) for s in range(0, n, nb)]
-
-    def run(job):
-        block, s, t = job
-        cb = c[s:t][:, block.idx] if per_pose else c[block.idx]
-        if block.direct and not per_pose:
-            return s, t, _solid_block(model, points[s:t], ep[s:t], en[s:t], cb, block)
-        return s, t, block.sub().perturbation(points[s:t], ep[s:t], en[s:t], cb)
-
-    if FIELD_THREADS > 1 and len(jobs) > 1:
-        for block in blocks:                  # sub-models made here, not by two threads at once
-            if not block.direct or per_pose:
-                block.sub()
-        with ThreadPoolExecutor(FIELD_THREADS) as pool:
-            parts = list(pool.map(run, jobs))
-    else:
-        parts = [run(j) for j in jobs]
-    out = np.zeros(points.shape[:2])
-    for s, t, v in parts:                     # summed in a fixed order: the same on any thread count
-        out[s:t] += v
-    return out
+        work = n * (cs.shape[1] + 2 * COLUMN_NODES * cc.shape[1])
+        threads = FIELD_THREADS if work >= THREAD_MIN_WORK and n > 1 else 1
+        if threads == 1:
+            run(0, n)
+        else:
+            edges = np.linspace(0, n, threads + 1).astype(int)
+            with ThreadPoolExecutor(threads) as pool:
+                list(pool.map(run, edges[:-1], edges[1:]))
+        return out

@@ -1,0 +1,78 @@
+"""The compiled field sums (FieldModel.perturbation_fast, twin.field_kernels) against the numpy
+form, FieldModel.perturbation, which writes the same terms as array expressions: the same numbers
+to rounding, for every shape, with and without the boundary images, with objects moved (one
+placement for every pose, and one per pose), on one thread or two."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from electrolocation.models.scene import load_scene, parse_scene
+from electrolocation.twin import field
+from electrolocation.twin.field import FieldModel
+from tests.test_clutter import HEAD, table
+
+
+def _poses(fm, n, rng, spread=0.08):
+    xy = rng.uniform(-spread, spread, (n, 2))
+    c = np.column_stack([xy, np.zeros(n)])
+    o = fm.offsets_m
+    pts = np.stack([c + o["sensor_a"], c + o["sensor_b"]], axis=1)
+    return pts, c + o["emitter_pos"], c + o["emitter_neg"]
+
+
+def _close(fast, ref):
+    scale = np.max(np.abs(ref))
+    assert scale > 0
+    assert np.max(np.abs(fast - ref)) <= 1e-12 * scale
+
+
+@pytest.fixture(scope="module")
+def mixed():
+    """300 objects: spheres, ellipsoids in random orientation, cylinders; and a mesh target."""
+    return parse_scene(HEAD + table(count=300, x_mm="[-150, 150]", y_mm="[-150, 150]"), source="mixed.toml")
+
+
+@pytest.mark.parametrize("images", [False, True])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_compiled_sum_is_the_numpy_sum(mixed, monkeypatch, images, threads):
+    fm = FieldModel(replace(mixed, boundary_images=images))
+    assert fm.is_cylinder.any() and (~fm.is_cylinder).any()
+    pts, ep, en = _poses(fm, 400, np.random.default_rng(1))
+    monkeypatch.setattr(field, "FIELD_THREADS", threads)
+    monkeypatch.setattr(field, "THREAD_MIN_WORK", 0)
+    _close(fm.perturbation_fast(pts, ep, en), fm.perturbation(pts, ep, en))
+    rng = np.random.default_rng(2)
+    moved = fm.centres_m + rng.normal(0, 0.002, fm.centres_m.shape) * [1, 1, 0]
+    _close(fm.perturbation_fast(pts, ep, en, moved), fm.perturbation(pts, ep, en, moved))
+    per_pose = moved + rng.normal(0, 0.001, (len(pts),) + moved.shape)
+    _close(fm.perturbation_fast(pts, ep, en, per_pose), fm.perturbation(pts, ep, en, per_pose))
+
+
+@pytest.mark.parametrize("name", ["global-six-cylinders", "large-steel-fresh", "small-delrin-salt",
+                                  "capsule-steel-fresh", "clutter-20-large-delrin-fresh"])
+def test_every_built_in_kind_of_scene(name):
+    """The paper's scenes (columns and spheres in the mirrored tank), a mesh target's ellipsoid,
+    and clutter, over the whole workspace, the electrodes passing close to the objects."""
+    fm = FieldModel(load_scene(name))
+    pts, ep, en = _poses(fm, 500, np.random.default_rng(3), spread=0.15)
+    _close(fm.perturbation_fast(pts, ep, en), fm.perturbation(pts, ep, en))
+
+
+def test_one_pose_and_a_tilted_carriage():
+    """The twin's reading: one pose, electrodes off the carriage's rigid layout (a wobble)."""
+    fm = FieldModel(load_scene("global-six-cylinders"))
+    pts, ep, en = _poses(fm, 1, np.random.default_rng(4))
+    rng = np.random.default_rng(5)
+    pts = pts + rng.normal(0, 0.002, pts.shape)
+    ep, en = ep + rng.normal(0, 0.002, 3), en + rng.normal(0, 0.002, 3)
+    _close(fm.perturbation_fast(pts, ep, en), fm.perturbation(pts, ep, en))
+    assert fm.site_signal_v(ep[0], en[0], pts[0, 0], pts[0, 1]) == pytest.approx(
+        float(np.subtract(*fm.perturbation(pts, ep, en)[0])), rel=1e-12)
+
+
+def test_a_scene_with_no_objects_reads_nothing():
+    fm = FieldModel(replace(load_scene("large-steel-fresh"), objects=()))
+    pts, ep, en = _poses(fm, 3, np.random.default_rng(0))
+    assert np.array_equal(fm.perturbation_fast(pts, ep, en), np.zeros((3, 2)))

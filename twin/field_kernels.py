@@ -1,0 +1,192 @@
+"""Compiled loops for the field sums of :mod:`electrolocation.twin.field`.
+
+Speed only: these are the terms of ``FieldModel.perturbation`` (the numpy form, which stays the
+reference and the place the physics is written down), summed by loops that numba compiles to
+machine code, one carriage pose at a time, with no temporaries. numpy's form builds (poses x
+sensors x objects [x depth nodes]) arrays, so most of its time goes to memory and to the call
+overhead of small arrays (a twin's single reading); these loops keep every term in registers.
+
+* :func:`solids`: point dipoles (spheres, ellipsoids, the ellipsoids of meshes) in the emitters'
+  field at their centres, with their first mirror images when the tank's surface and floor are on;
+* :func:`columns`: vertical columns resolved in depth, by the same Gauss-Legendre nodes in
+  theta = atan((z - z_r) / rho_0), dense around the sensors' depth.
+
+Each loop over objects (or depth nodes) is written branch-free, with the number of mirror images a
+compile-time constant (one compiled loop for free space, one with the surface and floor), so the
+compiler vectorises it. Both add into ``out`` (poses x sensors). They release the GIL (``nogil``), so
+``FieldModel.perturbation_fast`` runs blocks of poses on threads, and they are cached on disk
+(``cache=True``: compiled once per install, a few seconds, then loaded). Tested against the numpy
+form to rounding (tests/test_field_kernels.py).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+def _kernels(n_img: int):
+    """The two loops with ``n_img`` images of each source and dipole (1: free space; 3: the
+    surface's and the floor's mirrors too), a constant the compiler unrolls."""
+    mirror = n_img == 3
+
+    @njit(nogil=True, cache=True, fastmath=True)
+    def solids(points, ep, en, centres, tensors, k, depth, out):
+        n, n_pts = points.shape[0], points.shape[1]
+        nc, n_obj = centres.shape[0], centres.shape[1]
+        px = np.empty(n_obj)
+        py = np.empty(n_obj)
+        pz = np.empty(n_obj)
+        for i in range(n):
+            c = centres[0 if nc == 1 else i]
+            ax, ay, az = ep[i, 0], ep[i, 1], ep[i, 2]
+            bx, by, bz = en[i, 0], en[i, 1], en[i, 2]
+            # the dipole moments: the polarisation tensor times the emitters' field at each centre
+            for o in range(n_obj):
+                cx, cy, cz = c[o, 0], c[o, 1], c[o, 2]
+                ux, uy, uz = cx - ax, cy - ay, cz - az
+                vx, vy, vz = cx - bx, cy - by, cz - bz
+                hu = ux * ux + uy * uy
+                hv = vx * vx + vy * vy
+                r2 = hu + uz * uz
+                gu = 1.0 / (r2 * math.sqrt(r2))
+                r2 = hv + vz * vz
+                gv = 1.0 / (r2 * math.sqrt(r2))
+                fz = uz * gu - vz * gv
+                if mirror:
+                    for zu, zv in ((cz + az, cz + bz), (cz + 2.0 * depth + az, cz + 2.0 * depth + bz)):
+                        r2 = hu + zu * zu
+                        g = 1.0 / (r2 * math.sqrt(r2))
+                        gu += g
+                        fz += zu * g
+                        r2 = hv + zv * zv
+                        g = 1.0 / (r2 * math.sqrt(r2))
+                        gv += g
+                        fz -= zv * g
+                fx = k * (ux * gu - vx * gv)
+                fy = k * (uy * gu - vy * gv)
+                fz *= k
+                t = tensors[o]
+                px[o] = t[0, 0] * fx + t[0, 1] * fy + t[0, 2] * fz
+                py[o] = t[1, 0] * fx + t[1, 1] * fy + t[1, 2] * fz
+                pz[o] = t[2, 0] * fx + t[2, 1] * fy + t[2, 2] * fz
+            # each sensor's potential: the dipoles' (and their mirrors') sum
+            for j in range(n_pts):
+                qx, qy, qz = points[i, j, 0], points[i, j, 1], points[i, j, 2]
+                acc = 0.0
+                for o in range(n_obj):
+                    dx = qx - c[o, 0]
+                    dy = qy - c[o, 1]
+                    dz = qz - c[o, 2]
+                    rho2 = dx * dx + dy * dy
+                    hor = dx * px[o] + dy * py[o]
+                    r2 = rho2 + dz * dz
+                    acc += (hor + dz * pz[o]) / (r2 * math.sqrt(r2))
+                    if mirror:
+                        for dzm in (qz + c[o, 2], qz + 2.0 * depth + c[o, 2]):
+                            r2 = rho2 + dzm * dzm
+                            acc += (hor - dzm * pz[o]) / (r2 * math.sqrt(r2))
+                out[i, j] += acc
+
+    @njit(nogil=True, cache=True, fastmath=True)
+    def columns(points, ep, en, centres, strength, radius, gl_x, gl_w, k, depth, out):
+        n, n_pts = points.shape[0], points.shape[1]
+        nc, n_col = centres.shape[0], centres.shape[1]
+        n_q = gl_x.shape[0]
+        zq = np.empty(2 * n_q)
+        wq = np.empty(2 * n_q)
+        qx = np.empty(2 * n_q)
+        qy = np.empty(2 * n_q)
+        for i in range(n):
+            c = centres[0 if nc == 1 else i]
+            ax, ay, az = ep[i, 0], ep[i, 1], ep[i, 2]
+            bx, by, bz = en[i, 0], en[i, 1], en[i, 2]
+            zr = 0.0
+            for j in range(n_pts):
+                zr += points[i, j, 2]
+            zr /= n_pts
+            for o in range(n_col):
+                cx, cy = c[o, 0], c[o, 1]
+                r0 = math.inf
+                for j in range(n_pts):
+                    r0 = min(r0, math.hypot(points[i, j, 0] - cx, points[i, j, 1] - cy))
+                r0 = max(r0, radius[o])
+                # the depth nodes: Gauss-Legendre in theta on each side of the sensors' depth
+                for side in range(2):
+                    lo = math.atan((-depth - zr) / r0) if side == 0 else 0.0
+                    hi = 0.0 if side == 0 else math.atan(-zr / r0)
+                    half = 0.5 * (hi - lo)
+                    mid = 0.5 * (hi + lo)
+                    for q in range(n_q):
+                        t = math.tan(half * gl_x[q] + mid)
+                        zq[side * n_q + q] = zr + r0 * t
+                        wq[side * n_q + q] = gl_w[q] * half * r0 * (1.0 + t * t)   # 1 / cos^2
+                # the line-dipole density at each node: the emitters' horizontal field on the axis
+                ux, uy = cx - ax, cy - ay
+                vx, vy = cx - bx, cy - by
+                hu = ux * ux + uy * uy
+                hv = vx * vx + vy * vy
+                scale = k * strength[o]
+                for q in range(2 * n_q):
+                    z = zq[q]
+                    dz = z - az
+                    r2 = hu + dz * dz
+                    gu = 1.0 / (r2 * math.sqrt(r2))
+                    dz = z - bz
+                    r2 = hv + dz * dz
+                    gv = 1.0 / (r2 * math.sqrt(r2))
+                    if mirror:
+                        for dzu, dzv in ((z + az, z + bz), (z + 2.0 * depth + az, z + 2.0 * depth + bz)):
+                            r2 = hu + dzu * dzu
+                            gu += 1.0 / (r2 * math.sqrt(r2))
+                            r2 = hv + dzv * dzv
+                            gv += 1.0 / (r2 * math.sqrt(r2))
+                    s = scale * wq[q]
+                    qx[q] = s * (ux * gu - vx * gv)
+                    qy[q] = s * (uy * gu - vy * gv)
+                # each sensor's potential: the line (and its mirrors) summed over the nodes
+                for j in range(n_pts):
+                    dx = points[i, j, 0] - cx
+                    dy = points[i, j, 1] - cy
+                    pz = points[i, j, 2]
+                    rho2 = dx * dx + dy * dy
+                    acc = 0.0
+                    for q in range(2 * n_q):
+                        z = zq[q]
+                        dz = pz - z
+                        r2 = rho2 + dz * dz
+                        g = 1.0 / (r2 * math.sqrt(r2))
+                        if mirror:
+                            for dzm in (pz + z, pz + 2.0 * depth + z):
+                                r2 = rho2 + dzm * dzm
+                                g += 1.0 / (r2 * math.sqrt(r2))
+                        acc += (dx * qx[q] + dy * qy[q]) * g
+                    out[i, j] += acc
+
+    return solids, columns
+
+
+_FREE = _kernels(1)
+_MIRRORED = _kernels(3)
+
+
+def solids(points, ep, en, centres, tensors, k, images, depth, out):
+    """Add the dipole perturbation of solid objects to ``out`` (n, P).
+
+    points (n, P, 3) sensor tips; ep, en (n, 3) emitter tips; centres (nc, K, 3) with nc = 1 (the
+    same for every pose) or n (per pose); tensors (K, 3, 3) polarisation tensors; k = I / (4 pi
+    sigma_w); images: the surface and floor mirrors (z flipped, moment's z flipped); depth [m].
+    """
+    (_MIRRORED if images else _FREE)[0](points, ep, en, centres, tensors, k, depth, out)
+
+
+def columns(points, ep, en, centres, strength, radius, gl_x, gl_w, k, images, depth, out):
+    """Add the depth-resolved perturbation of vertical columns to ``out`` (n, P).
+
+    centres (nc, Kc, 3) as in :func:`solids` (only x, y are used); strength (Kc,) the line-dipole
+    density factor chi2 a^2 / 2; radius (Kc,) the columns' radii, the least scale of the nodes;
+    gl_x, gl_w the Gauss-Legendre nodes and weights on [-1, 1] for each side of the sensor depth.
+    """
+    (_MIRRORED if images else _FREE)[1](points, ep, en, centres, strength, radius, gl_x, gl_w, k, depth, out)
