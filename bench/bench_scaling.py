@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import re
+import resource
 import statistics
 import sys
 import time
@@ -119,8 +120,10 @@ def main(argv=None) -> int:
         tracemalloc.stop()
         scaled = full * args.readings / n_check
         print(f"target check, {n_check} readings x {len(scene.objects)} objects: {full:.1f} s, so {scaled:.0f} s for "
-              f"{args.readings} (target <= 20 s), peak traced memory {peak / 2**20:.0f} MiB (target <= 2 GiB; blocks "
-              f"do not grow with the readings, the output does by 8 bytes a reading); one run, traced")
+              f"{args.readings} (target <= 20 s), peak traced memory {peak / 2**20:.0f} MiB, the process's peak resident "
+              f"set {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**10:.0f} MiB (target <= 2 GiB; the compiled "
+              f"sums keep three scratch arrays of the objects' length, untraced, and the output grows by 8 bytes a "
+              f"reading); one run, traced")
     if args.png:
         import matplotlib
         matplotlib.use("Agg")

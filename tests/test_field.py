@@ -150,3 +150,22 @@ def test_images_make_the_surface_and_floor_insulating():
         assert normal_derivative(on, z0) < 0.25 * normal_derivative(off, z0), z0
         # the induced dipole's own mirror (z component flipped) does its share
         assert normal_derivative(on, z0, emitters=False) < 0.1 * normal_derivative(off, z0, emitters=False), z0
+
+
+def test_potential_with_the_surface_and_floor_mirrors_closed_form():
+    """Each emitter tip and its two same-sign images, above the surface (z -> -z) and below the
+    floor (z -> -2D - z), at points under the carriage and broadcast against several poses."""
+    from dataclasses import replace
+    sc = replace(make_scene(sphere(material=STEEL)), boundary_images=True)
+    fm = FieldModel(sc)
+    d = sc.water_depth_m
+    ep = np.array([[0.0255, 0, -0.05], [0.03, 0.01, -0.04]])
+    en = np.array([[-0.0255, 0, -0.05], [-0.02, 0.01, -0.04]])
+    p = np.array([[0.04, 0.01, -0.05], [0.0, -0.02, -0.06]])
+    expect = np.zeros(2)
+    for src, sign in ((ep, 1.0), (en, -1.0)):
+        for z in (src[:, 2], -src[:, 2], -2 * d - src[:, 2]):
+            img = np.column_stack([src[:, :2], z])
+            expect += sign / np.linalg.norm(p - img, axis=1)
+    expect *= emitter_current_a(sc) / (4 * np.pi * sc.water_conductivity_s_per_m)
+    np.testing.assert_allclose(fm.potential(p, ep, en), expect, rtol=1e-12)

@@ -204,10 +204,10 @@ class FieldModel:
         self._isotropic = bool(np.all([o.shape == "sphere" for o in objs if o.shape != "cylinder"]))
         self._iso_strength = self.tensors[solid, 0, 0] if solid.any() else np.zeros(0)
         # the compiled loops' arguments (perturbation_fast)
-        self._solid_tensors = np.ascontiguousarray(self.tensors[solid])
+        self._solid_tensors = np.ascontiguousarray(self.tensors[solid].transpose(1, 2, 0))   # (3, 3, K)
         self._column_strength = 0.5 * self.strength[self.is_cylinder]     # q = chi2 a^2 E_h / 2
         self._column_radius = np.ascontiguousarray(self.radius_m[self.is_cylinder])
-        self._solid_centres = np.ascontiguousarray(self.centres_m[None, solid])
+        self._solid_centres = np.ascontiguousarray(self.centres_m[None, solid].transpose(0, 2, 1))   # (1, 3, K)
         self._column_centres = np.ascontiguousarray(self.centres_m[None, self.is_cylinder])
         offs = scene.electrodes.offsets_m()
         self.offsets_m = offs
@@ -226,10 +226,14 @@ class FieldModel:
     def potential(self, points, emitter_pos, emitter_neg):
         """Emitter potential [V] at (..., 3) points; emitters broadcast against points."""
         points = np.asarray(points, float)
+        px, py, pz = points[..., 0], points[..., 1], points[..., 2]
         phi = 0.0
         for src, sign in ((emitter_pos, 1.0), (emitter_neg, -1.0)):
-            for img in self._source_images(np.asarray(src, float)):
-                phi = phi + sign / np.linalg.norm(points - img, axis=-1)
+            src = np.asarray(src, float)
+            sz = src[..., 2]
+            h2 = (px - src[..., 0]) ** 2 + (py - src[..., 1]) ** 2
+            for z in ((sz, -sz, -2.0 * self.depth_m - sz) if self.images else (sz,)):   # _mirror_z's images
+                phi = phi + sign / np.sqrt(h2 + (pz - z) ** 2)
         return self.k * phi
 
     def field(self, points, emitter_pos, emitter_neg):
@@ -392,10 +396,11 @@ class FieldModel:
         else:
             c = np.asarray(centres_m, float)
             c = c[None] if c.ndim == 2 else c              # (1 or N, K, 3)
-            cs, cc = np.ascontiguousarray(c[:, ~self.is_cylinder]), np.ascontiguousarray(c[:, self.is_cylinder])
+            cs = np.ascontiguousarray(c[:, ~self.is_cylinder].transpose(0, 2, 1))
+            cc = np.ascontiguousarray(c[:, self.is_cylinder])
         n = points.shape[0]
         parts = []
-        if cs.shape[1]:
+        if cs.shape[2]:
             parts.append((field_kernels.solids, cs, (self._solid_tensors,)))
         if cc.shape[1]:
             parts.append((field_kernels.columns, cc, (self._column_strength, self._column_radius, _GL_X, _GL_W)))
@@ -406,7 +411,7 @@ class FieldModel:
                 kernel(points[s:t], ep[s:t], en[s:t], centres if len(centres) == 1 else centres[s:t], *args,
                        self.k, self.images, self.depth_m, out[s:t])
 
-        work = n * (cs.shape[1] + 2 * COLUMN_NODES * cc.shape[1])
+        work = n * (cs.shape[2] + 2 * COLUMN_NODES * cc.shape[1])
         threads = FIELD_THREADS if work >= THREAD_MIN_WORK and n > 1 else 1
         if threads == 1:
             run(0, n)

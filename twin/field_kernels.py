@@ -32,22 +32,23 @@ def _kernels(n_img: int):
     surface's and the floor's mirrors too), a constant the compiler unrolls."""
     mirror = n_img == 3
 
-    @njit(nogil=True, cache=True, fastmath=True)
+    @njit(nogil=True, cache=True, fastmath=True, error_model="numpy")
     def solids(points, ep, en, centres, tensors, k, depth, out):
         n, n_pts = points.shape[0], points.shape[1]
-        nc, n_obj = centres.shape[0], centres.shape[1]
+        nc, n_obj = centres.shape[0], centres.shape[2]
         px = np.empty(n_obj)
         py = np.empty(n_obj)
         pz = np.empty(n_obj)
+        t = tensors
         for i in range(n):
             c = centres[0 if nc == 1 else i]
+            cx, cy, cz = c[0], c[1], c[2]
             ax, ay, az = ep[i, 0], ep[i, 1], ep[i, 2]
             bx, by, bz = en[i, 0], en[i, 1], en[i, 2]
             # the dipole moments: the polarisation tensor times the emitters' field at each centre
             for o in range(n_obj):
-                cx, cy, cz = c[o, 0], c[o, 1], c[o, 2]
-                ux, uy, uz = cx - ax, cy - ay, cz - az
-                vx, vy, vz = cx - bx, cy - by, cz - bz
+                ux, uy, uz = cx[o] - ax, cy[o] - ay, cz[o] - az
+                vx, vy, vz = cx[o] - bx, cy[o] - by, cz[o] - bz
                 hu = ux * ux + uy * uy
                 hv = vx * vx + vy * vy
                 r2 = hu + uz * uz
@@ -56,7 +57,7 @@ def _kernels(n_img: int):
                 gv = 1.0 / (r2 * math.sqrt(r2))
                 fz = uz * gu - vz * gv
                 if mirror:
-                    for zu, zv in ((cz + az, cz + bz), (cz + 2.0 * depth + az, cz + 2.0 * depth + bz)):
+                    for zu, zv in ((cz[o] + az, cz[o] + bz), (cz[o] + 2.0 * depth + az, cz[o] + 2.0 * depth + bz)):
                         r2 = hu + zu * zu
                         g = 1.0 / (r2 * math.sqrt(r2))
                         gu += g
@@ -68,29 +69,28 @@ def _kernels(n_img: int):
                 fx = k * (ux * gu - vx * gv)
                 fy = k * (uy * gu - vy * gv)
                 fz *= k
-                t = tensors[o]
-                px[o] = t[0, 0] * fx + t[0, 1] * fy + t[0, 2] * fz
-                py[o] = t[1, 0] * fx + t[1, 1] * fy + t[1, 2] * fz
-                pz[o] = t[2, 0] * fx + t[2, 1] * fy + t[2, 2] * fz
+                px[o] = t[0, 0, o] * fx + t[0, 1, o] * fy + t[0, 2, o] * fz
+                py[o] = t[1, 0, o] * fx + t[1, 1, o] * fy + t[1, 2, o] * fz
+                pz[o] = t[2, 0, o] * fx + t[2, 1, o] * fy + t[2, 2, o] * fz
             # each sensor's potential: the dipoles' (and their mirrors') sum
             for j in range(n_pts):
                 qx, qy, qz = points[i, j, 0], points[i, j, 1], points[i, j, 2]
                 acc = 0.0
                 for o in range(n_obj):
-                    dx = qx - c[o, 0]
-                    dy = qy - c[o, 1]
-                    dz = qz - c[o, 2]
+                    dx = qx - cx[o]
+                    dy = qy - cy[o]
+                    dz = qz - cz[o]
                     rho2 = dx * dx + dy * dy
                     hor = dx * px[o] + dy * py[o]
                     r2 = rho2 + dz * dz
                     acc += (hor + dz * pz[o]) / (r2 * math.sqrt(r2))
                     if mirror:
-                        for dzm in (qz + c[o, 2], qz + 2.0 * depth + c[o, 2]):
+                        for dzm in (qz + cz[o], qz + 2.0 * depth + cz[o]):
                             r2 = rho2 + dzm * dzm
                             acc += (hor - dzm * pz[o]) / (r2 * math.sqrt(r2))
                 out[i, j] += acc
 
-    @njit(nogil=True, cache=True, fastmath=True)
+    @njit(nogil=True, cache=True, fastmath=True, error_model="numpy")
     def columns(points, ep, en, centres, strength, radius, gl_x, gl_w, k, depth, out):
         n, n_pts = points.shape[0], points.shape[1]
         nc, n_col = centres.shape[0], centres.shape[1]
@@ -175,8 +175,9 @@ _MIRRORED = _kernels(3)
 def solids(points, ep, en, centres, tensors, k, images, depth, out):
     """Add the dipole perturbation of solid objects to ``out`` (n, P).
 
-    points (n, P, 3) sensor tips; ep, en (n, 3) emitter tips; centres (nc, K, 3) with nc = 1 (the
-    same for every pose) or n (per pose); tensors (K, 3, 3) polarisation tensors; k = I / (4 pi
+    points (n, P, 3) sensor tips; ep, en (n, 3) emitter tips; centres (nc, 3, K), coordinates
+    first so that each runs contiguously over the objects, with nc = 1 (the same for every pose)
+    or n (per pose); tensors (3, 3, K) the polarisation tensors, likewise; k = I / (4 pi
     sigma_w); images: the surface and floor mirrors (z flipped, moment's z flipped); depth [m].
     """
     (_MIRRORED if images else _FREE)[0](points, ep, en, centres, tensors, k, depth, out)
