@@ -134,7 +134,7 @@ def main(argv=None) -> int:
         ax.loglog(k, [r[2] for r in rows], "s-", label="MjSpec build + compile [s]")
         ax.loglog(k, [0.92 / r[3] for r in rows], "^-", label="twin sense-move cycle, wall [s]")
         ax.loglog(k, [r[4] for r in rows], "d-", label="rerun scene logging [s]")
-        ax.loglog(k, k * rows[-1][1] * 1e-9 * 1e5 / k[-1], ":", color="grey", label="linear in the objects")
+        ax.loglog(k, k * rows[-1][1] * 1e-9 * 1e5, ":", color="grey", label="linear in the objects")
         ax.set_xlabel("objects in the scene")
         ax.set_ylabel("wall time [s]")
         ax.set_title("Cost against object count (medians; shared 2-core machine)", fontsize=9)

@@ -1,6 +1,8 @@
 """Field of the emitter pair and the perturbation of a scene's objects (paper section II).
 
-Pure numpy, SI units, vectorised over many carriage positions and many objects.
+SI units, vectorised over many carriage positions and many objects. The terms are written here
+in numpy (``FieldModel.perturbation``, the reference); ``perturbation_fast``, which every reading
+uses, sums the same terms by the compiled loops of :mod:`electrolocation.twin.field_kernels`.
 
 Emitters. The two emitter tips are point current electrodes, +I and -I, in water
 of conductivity sigma_w (an infinite medium, optionally with mirror images of
@@ -56,7 +58,7 @@ height on the axis:
     dphi(r) = int_{-D}^{0} q(z) . r_h / (|r_h|^2 + (z_r - z)^2)^(3/2) dz,
 
 by Gauss-Legendre quadrature in theta = atan((z - z_r) / rho_0), which takes out
-the kernel's peak at the sensor depth (16 nodes on each side of it, on the scale rho_0 of
+the kernel's peak at the sensor depth (COLUMN_NODES = 10 nodes on each side of it, on the scale rho_0 of
 the nearest sensor's distance from the axis; tested against
 scipy's adaptive quadrature). With ``boundary_images`` the insulating surface and
 floor add the column's first mirror images, as they do the emitters'. The 2-D form
