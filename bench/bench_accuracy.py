@@ -224,6 +224,13 @@ def main(argv=None) -> int:
     arms = arms_for([] if a.only_paper else controllers, rules, switching, paper=not a.no_paper, stop_mm=a.stop_mm)
     if not arms:
         raise SystemExit("bench_accuracy: no configurations to run (--no-paper with --only-paper)")
+    if a.docs:                                   # checked before the study runs, not after it
+        doc = Path(a.docs)
+        if not doc.is_file():
+            raise SystemExit(f"bench_accuracy: --docs {doc}: no such file")
+        text = doc.read_text(encoding="utf-8")
+        if BEGIN not in text or END not in text:
+            raise SystemExit(f"bench_accuracy: --docs {doc} has no {BEGIN} ... {END} section to replace")
     extra = {"ideal": True} if a.ideal else {}
     out = Path(a.out)
     started = time.perf_counter()
