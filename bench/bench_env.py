@@ -10,8 +10,11 @@ Target: >= 500 steps/s single at M = 2,500. Every figure is the median of ``--re
   backend and image, in readings per second (the same filter work without the environment);
 * single: ``gymnasium.make`` (its wrappers included) and the bare ``LocaliseEnv``;
 * parts: in one single-env run, the time spent in the backend (move and measurement), the filter's
-  update, the estimate (mean and P), the resampling, and the observation summary (observation
-  dict, histogram, info); the rest is the environment's bookkeeping and Gymnasium's wrappers;
+  update, the estimate (mean and P), the resampling, the observation summary (observation
+  dict, histogram, info), and the Cramer-Rao bookkeeping (``info["crb_mm"]`` each step, and
+  ``crb_belief_mm`` over the final belief at an episode's end); the rest is the environment's
+  bookkeeping and Gymnasium's wrappers. A part called inside another (the update's own P, for
+  its kernel bandwidth) counts in the outer one, so the parts add up to the step;
 * vectorised: ``AsyncVectorEnv`` with 2 processes (and ``SyncVectorEnv`` with 2, for comparison),
   in environment steps per second summed over the sub-envs;
 * what-if: the single env with ``scipy.special.logsumexp`` in ``estimator.particles`` replaced, in
@@ -69,12 +72,14 @@ def reference_readings_per_s(m: int, n_steps: int, seed: int) -> tuple[float, fl
 
 
 class Parts:
-    """Time spent in each part of a step, by wrapping the live objects' methods."""
+    """Time spent in each part of a step, by wrapping the live objects' methods; a timed call
+    inside another timed call counts in the outer one only."""
 
-    NAMES = ("backend", "update", "estimate", "resample", "observation")
+    NAMES = ("backend", "update", "estimate", "resample", "observation", "crb")
 
     def __init__(self):
         self.s = dict.fromkeys(self.NAMES, 0.0)
+        self.active = False
 
     def wrap(self, obj, attr, part):
         fn = getattr(obj, attr)
@@ -83,11 +88,14 @@ class Parts:
 
         @functools.wraps(fn)
         def timed(*a, **kw):
-            t = time.perf_counter()
+            if self.active:
+                return fn(*a, **kw)
+            self.active, t = True, time.perf_counter()
             try:
                 return fn(*a, **kw)
             finally:
                 self.s[part] += time.perf_counter() - t
+                self.active = False
         timed._bench_part = part
         setattr(obj, attr, timed)
 
@@ -100,6 +108,7 @@ class Parts:
         self.wrap(u._pf, "resample", "resample")
         self.wrap(u, "_obs", "observation")
         self.wrap(u, "_make_info", "observation")
+        self.wrap(u, "_bounds", "crb")
 
 
 def parts_run(m: int, n_steps: int, seed: int) -> tuple[float, dict]:
@@ -131,7 +140,9 @@ def _parts_run(m: int, n_steps: int, seed: int, calls) -> tuple[float, dict]:
         _, _, term, trunc, _ = env.step(env.action_space.sample())
         total += time.perf_counter() - t
         if term or trunc:
-            env.reset()
+            kept = dict(parts.s)
+            env.reset()                  # not a step: what the reset spends in the parts is not counted
+            parts.s = kept
             parts.instrument(u)
     env.close()
     per_step = {k: v / n_steps for k, v in parts.s.items()}

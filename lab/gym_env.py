@@ -275,7 +275,7 @@ class LocaliseEnv(gym.Env):
         self._backend.move_to(start)
         self.truth_xy_m = truth_of(self._backend, self.scene)        # the target as placed for this episode
         self._pf = new_filter(self.images, self.prior, rng, self.config)
-        self._gain_i, self._taken = 0, []
+        self._gain_i = 0
         if self.switching:                                           # as localise starts: the first gain
             self._backend.set_gain(self.images.gains[0])
         self._here = np.asarray(self._backend.position(), float)
@@ -283,6 +283,8 @@ class LocaliseEnv(gym.Env):
         self._reading_v = 0.0
         self._estimate, self._cov = self._pf.mean(), self._pf.cov()
         self._weighted = (self._pf.particles, self._pf.weights)
+        self._taken, self._j_prior, self._j_truth = [], crb.prior_information(self.prior), np.zeros((2, 2))
+        self._bounds(None, final=False)
         self._info = self._make_info(stopped=False, saturated=False, clip=(False, False), move_mm=np.zeros(2))
         if self.render_mode == "rerun":
             self._open_recording()
@@ -318,7 +320,6 @@ class LocaliseEnv(gym.Env):
         self._path.append(self._here.copy())
         sensed = sense_update(self._backend, self._pf, self._here, self.config,
                               image=self.images.images[self._gain_i] if self.switching else None)
-        self._taken.append(sensed.bound_step)
         self._n_readings += 1
         self._reading_v = float(np.mean(sensed.measurement.readings_v))
         self._estimate, self._cov = sensed.estimate_m, sensed.cov_m2
@@ -326,6 +327,7 @@ class LocaliseEnv(gym.Env):
         stopped = stop_reached(sensed.spread_m, self.config, sensed.particles_m, sensed.weights)
         truncated = not stopped and self._n_readings >= self.config.max_steps
         self._done = stopped or truncated
+        self._bounds(sensed.bound_step, final=self._done)
         self._info = self._make_info(stopped=stopped, saturated=bool(sensed.measurement.saturated),
                                      clip=(clipped_action, clipped_ws), move_mm=(self._here - was) * 1e3,
                                      final=self._done)
@@ -362,13 +364,26 @@ class LocaliseEnv(gym.Env):
                 "logdet_p": float(np.linalg.slogdet(p)[1]), "episode_seed": self.episode_seed}
         if self.reward == "entropy":
             info["entropy"] = grid_entropy(*self._weighted, self.prior)
-        info["crb_mm"] = _mm6(crb.bound_at(self._taken, self.prior, self.truth_xy_m))
+        info["crb_mm"] = self._crb_mm
         if final:
-            info["crb_belief_mm"] = _mm6(crb.bound_over_belief(self._taken, self.prior, *self._weighted))
+            info["crb_belief_mm"] = self._crb_belief_mm
         if self.switching:
             info["gain_index"] = int(self._gain_i)
             info["gain"] = float(self.images.gains[self._gain_i])
         return info
+
+    def _bounds(self, step, *, final: bool) -> None:
+        """The Cramer-Rao bookkeeping after a reading (``step``, the loop's ``Sensed.bound_step``;
+        None at reset): ``crb_mm`` at the truth, and at the episode's end ``crb_belief_mm`` over the
+        final belief. The information at the truth is a sum over the readings, so it is carried
+        from step to step and only the new reading's term is computed: the same additions in the
+        same order as ``crb.bound_at`` over all the steps, hence the same number."""
+        if step is not None:
+            self._taken.append(step)
+            self._j_truth = self._j_truth + crb.information([step], self.truth_xy_m)
+        self._crb_mm = _mm6(crb.bound_m(self._j_prior + self._j_truth))
+        self._crb_belief_mm = (_mm6(crb.bound_over_belief(self._taken, self.prior, *self._weighted)) if final
+                               else None)
 
     def _reward(self, before: dict, after: dict) -> float:
         if callable(self.reward):

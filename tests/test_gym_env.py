@@ -442,6 +442,22 @@ def test_the_bound_starts_at_the_priors_and_never_rises():
     assert bounds[-1] < bounds[0] and info["crb_belief_mm"] > 0
 
 
+
+def test_the_carried_bound_is_the_bound_recomputed_over_every_reading_so_far():
+    # the environment carries the information at the truth from step to step; recomputed from
+    # scratch over the path (one reading per place, the environment's image) it is the same number
+    from electrolocation.estimator import crb
+    env = make()
+    u = env.unwrapped
+    env.reset(seed=4)
+    policy, done, n = BaselinePolicy("min-variance"), False, 0
+    while not done:
+        _, _, term, trunc, info = env.step(policy(None, env))
+        steps = [crb.Step(u.image, xy, 1) for xy in u.path_m]
+        assert info["crb_mm"] == round(crb.bound_at(steps, u.prior, u.truth_xy_m) * 1e3, 6)
+        done, n = term or trunc, n + 1
+    assert n >= 3
+
 # ----------------------------------------------------------------- gain switching
 
 def test_gain_switching_adds_a_gain_choice_and_passes_check_env():
