@@ -55,6 +55,7 @@ from electrolocation.estimator.image import ElectricImage
 from electrolocation.models.scene import Box
 
 _LOG_2PI = float(np.log(2 * np.pi))
+_BATCH_POINTS = 100_000      # points per lookup in information(): a few MB of temporaries
 
 
 @dataclass(frozen=True)
@@ -86,8 +87,7 @@ def fisher_reading(image: ElectricImage, rel_xy_m) -> np.ndarray:
     """(..., 2, 2) Fisher information [1/m^2] of one reading about the truth, with the truth at
     ``rel_xy_m`` (..., 2) in the sensor frame (truth minus carriage)."""
     rel = np.asarray(rel_xy_m, float)
-    ave, var = image.lookup(rel)
-    g = image.gradient(rel)
+    ave, var, g = image.lookup_gradient(rel)
     k = censoring_factor(ave, np.sqrt(var), float(image.rail_v)) / var
     return k[..., None, None] * g[..., :, None] * g[..., None, :]
 
@@ -104,11 +104,21 @@ def information(steps: Sequence[Step], points_xy_m, weights=None) -> np.ndarray:
     pts = np.atleast_2d(np.asarray(points_xy_m, float))
     w = np.full(len(pts), 1.0 / len(pts)) if weights is None else np.asarray(weights, float) / np.sum(weights)
     total = np.zeros((2, 2))
-    for st in steps:
-        if st.n_readings <= 0:
-            continue
-        rel = pts - np.asarray(st.carriage_xy_m, float)[None, :]
-        total += st.n_readings * np.einsum("n,nij->ij", w, fisher_reading(st.image, rel))
+    todo = [st for st in steps if st.n_readings > 0]
+    # consecutive steps at the same image are looked up in one call (up to _BATCH_POINTS points: the
+    # off-grid model costs mostly per call); the sum is still taken step by step, in order
+    per_call = max(1, _BATCH_POINTS // len(pts))
+    i = 0
+    while i < len(todo):
+        j = i + 1
+        while j < len(todo) and j - i < per_call and todo[j].image is todo[i].image:
+            j += 1
+        run = todo[i:j]
+        rel = np.concatenate([pts - np.asarray(st.carriage_xy_m, float)[None, :] for st in run])
+        fisher = fisher_reading(run[0].image, rel).reshape(len(run), len(pts), 2, 2)
+        for st, f in zip(run, fisher):
+            total += st.n_readings * np.einsum("n,nij->ij", w, f)
+        i = j
     return total
 
 

@@ -6,7 +6,10 @@ On disk an image is an ``.npz`` with ``x_mm``, ``y_mm`` (1-D axes), ``ave_v`` an
 
 Interpolation (paper III-B: "off-grid values are interpolated") is bilinear and
 vectorised; on a regular grid it is done by index arithmetic, otherwise with
-``scipy.interpolate.RegularGridInterpolator`` (the same numbers, slower).
+``scipy.interpolate.RegularGridInterpolator`` (the same numbers, slower). The mean, the
+variance and the slopes of the mean (for the filter's kernel smoothing and the Cramer-Rao bound)
+are interpolated with the same weights, so a lookup of several of them computes the weights once
+(:meth:`ElectricImage.lookup_gradient_sq`, :meth:`ElectricImage.lookup_gradient`).
 
 Off-grid policy (a sensor-frame point outside the recorded grid):
 
@@ -103,9 +106,15 @@ class ElectricImage:
         return None
 
     @functools.cached_property
+    def _slopes(self) -> tuple[np.ndarray, np.ndarray]:
+        """d ave/dx and d ave/dy [V/m] on the grid (central differences, one-sided at the edges)."""
+        return tuple(np.gradient(self.ave_v, self.x_m, self.y_m))
+
+    @functools.cached_property
     def _rgi(self):
+        """The interpolator of an uneven grid: ave, var and the two slopes (:meth:`_bilinear`)."""
         from scipy.interpolate import RegularGridInterpolator
-        stack = np.stack([self.ave_v, self.var_v], axis=-1)
+        stack = np.stack([self.ave_v, self.var_v, *self._slopes], axis=-1)
         return RegularGridInterpolator((self.x_m, self.y_m), stack, method="linear",
                                        bounds_error=False, fill_value=np.nan)
 
@@ -116,6 +125,86 @@ class ElectricImage:
         return ((p[..., 0] >= self.x_m[0] - eps) & (p[..., 0] <= self.x_m[-1] + eps)
                 & (p[..., 1] >= self.y_m[0] - eps) & (p[..., 1] <= self.y_m[-1] + eps))
 
+    _TABLES = ("ave", "var", "gx", "gy")
+
+    def _bilinear(self, p, inside, names) -> list[np.ndarray]:
+        """The grid tables ``names`` (of ave, var, gx, gy: the slopes) interpolated bilinearly at
+        (N, 2) points, the weights computed once for all of them. A point off the grid gets a
+        value the caller replaces (the off-grid policy)."""
+        reg = self._regular
+        if reg is None:
+            out = self._rgi(np.where(inside[:, None], p, 0.0))
+            return [out[:, self._TABLES.index(n)] for n in names]
+        x0, dx, y0, dy = reg
+        nx, ny = self.ave_v.shape
+        fx = np.clip((p[:, 0] - x0) / dx, 0.0, nx - 1.0)
+        fy = np.clip((p[:, 1] - y0) / dy, 0.0, ny - 1.0)
+        ix = np.minimum(fx.astype(np.intp), nx - 2)
+        iy = np.minimum(fy.astype(np.intp), ny - 2)
+        tx, ty = fx - ix, fy - iy
+        w00, w10 = (1 - tx) * (1 - ty), tx * (1 - ty)
+        w01, w11 = (1 - tx) * ty, tx * ty
+        k00 = ix * ny + iy                      # the four corners in the flattened (row-major) table
+        k10, k01 = k00 + ny, k00 + 1
+        k11 = k10 + 1
+        tables = {"ave": self.ave_v, "var": self.var_v, "gx": self._slopes[0], "gy": self._slopes[1]}
+        out = []
+        for name in names:
+            a = tables[name].ravel()
+            out.append(w00 * a[k00] + w10 * a[k10] + w01 * a[k01] + w11 * a[k11])
+        return out
+
+    def _evaluate(self, rel_xy_m, *, values: bool = True, slope: str | None = None) -> list[np.ndarray]:
+        """What :meth:`lookup` (``values``), :meth:`gradient_sq` (``slope="sq"``) and
+        :meth:`gradient` (``slope="vector"``) return, in one pass over the points: the bilinear
+        weights once, and the off-grid model called once for every point it is needed at."""
+        p = np.asarray(rel_xy_m, float)
+        shape = p.shape[:-1]
+        p = p.reshape(-1, 2)
+        inside = self.inside(p)
+        names = (("ave", "var") if values else ()) + (("gx", "gy") if slope else ())
+        got = dict(zip(names, self._bilinear(p, inside, names)))
+        outside = ~inside
+        any_out = bool(outside.any())
+        model = any_out and self.off_grid == "model"
+        if model and (values or slope == "vector"):
+            q = p[outside]
+            shifts = []
+            if slope == "vector":                # central differences of the model, half a grid step
+                hx = 0.5 * float(np.min(np.diff(self.x_m)))
+                hy = 0.5 * float(np.min(np.diff(self.y_m)))
+                shifts = [np.array([hx, 0.0]), np.array([0.0, hy])]
+            pts = ([q] if values else []) + [q + sign * d for d in shifts for sign in (1.0, -1.0)]
+            m_ave, m_var = (np.asarray(v, float) for v in self.off_grid_model(np.concatenate(pts)))
+            nq = len(q)
+        out = []
+        if values:
+            ave, var = got["ave"], got["var"]
+            if any_out:
+                if self.off_grid == "baseline":
+                    ave = np.where(outside, 0.0, ave)
+                    var = np.where(outside, self.baseline_var_v2, var)
+                else:
+                    ave, var = ave.copy(), var.copy()
+                    ave[outside], var[outside] = m_ave[:nq], m_var[:nq]
+            var = np.maximum(var, self.var_floor_v2)
+            out += [ave.reshape(shape), var.reshape(shape)]
+        if slope == "sq":
+            gx, gy = got["gx"], got["gy"]
+            out.append(np.where(inside, gx ** 2 + gy ** 2, 0.0).reshape(shape))
+        elif slope == "vector":
+            g = np.column_stack([got["gx"], got["gy"]])
+            if any_out:
+                g[outside] = 0.0
+                if model:
+                    first = nq if values else 0
+                    for axis, h in ((0, shifts[0][0]), (1, shifts[1][1])):
+                        hi = m_ave[first + 2 * axis * nq:first + (2 * axis + 1) * nq]
+                        lo = m_ave[first + (2 * axis + 1) * nq:first + (2 * axis + 2) * nq]
+                        g[outside, axis] = (hi - lo) / (2 * h)
+            out.append(g.reshape(shape + (2,)))
+        return out
+
     def lookup(self, rel_xy_m) -> tuple[np.ndarray, np.ndarray]:
         """ave and var at sensor-frame points.
 
@@ -125,51 +214,12 @@ class ElectricImage:
             ave_v (...) [V] and var_v (...) [V^2], bilinear on the grid, the
             off-grid policy outside it, variance floored (module docstring).
         """
-        p = np.asarray(rel_xy_m, float)
-        shape = p.shape[:-1]
-        p = p.reshape(-1, 2)
-        inside = self.inside(p)
-        reg = self._regular
-        if reg is None:
-            out = self._rgi(np.where(inside[:, None], p, 0.0))
-            ave, var = out[:, 0], out[:, 1]
-        else:
-            x0, dx, y0, dy = reg
-            nx, ny = self.ave_v.shape
-            fx = np.clip((p[:, 0] - x0) / dx, 0.0, nx - 1.0)
-            fy = np.clip((p[:, 1] - y0) / dy, 0.0, ny - 1.0)
-            ix = np.minimum(fx.astype(np.intp), nx - 2)
-            iy = np.minimum(fy.astype(np.intp), ny - 2)
-            tx, ty = fx - ix, fy - iy
-            w00, w10 = (1 - tx) * (1 - ty), tx * (1 - ty)
-            w01, w11 = (1 - tx) * ty, tx * ty
-            a, v = self.ave_v, self.var_v
-            ave = w00 * a[ix, iy] + w10 * a[ix + 1, iy] + w01 * a[ix, iy + 1] + w11 * a[ix + 1, iy + 1]
-            var = w00 * v[ix, iy] + w10 * v[ix + 1, iy] + w01 * v[ix, iy + 1] + w11 * v[ix + 1, iy + 1]
-        if not inside.all():
-            out_idx = ~inside
-            if self.off_grid == "baseline":
-                ave = np.where(out_idx, 0.0, ave)
-                var = np.where(out_idx, self.baseline_var_v2, var)
-            else:
-                ave, var = ave.copy(), var.copy()
-                ave[out_idx], var[out_idx] = self.off_grid_model(p[out_idx])
-        var = np.maximum(var, self.var_floor_v2)
-        return ave.reshape(shape), var.reshape(shape)
-
-    @functools.cached_property
-    def _grad_images(self):
-        """Two images whose ave is d ave/dx and d ave/dy [V/m] (central differences)."""
-        gx, gy = np.gradient(self.ave_v, self.x_m, self.y_m)
-        return tuple(replace(self, ave_v=g, var_v=np.zeros_like(g), off_grid="baseline", var_floor_frac=0.0,
-                             off_grid_model=None)
-                     for g in (gx, gy))
+        ave, var = self._evaluate(rel_xy_m)
+        return ave, var
 
     def gradient_sq(self, rel_xy_m) -> np.ndarray:
         """|grad ave|^2 [V^2/m^2] at (..., 2) sensor-frame points (0 off the grid)."""
-        p = np.asarray(rel_xy_m, float)
-        gx, gy = (g.lookup(p)[0] for g in self._grad_images)
-        return np.where(self.inside(p), gx ** 2 + gy ** 2, 0.0)
+        return self._evaluate(rel_xy_m, values=False, slope="sq")[0]
 
     def gradient(self, rel_xy_m) -> np.ndarray:
         """(..., 2) d ave / d(x, y) [V/m] at (..., 2) sensor-frame points.
@@ -181,24 +231,19 @@ class ElectricImage:
         difference of the off-grid model (half a grid step). Used by the Cramer-Rao bound
         (``electrolocation.estimator.crb``).
         """
-        p = np.asarray(rel_xy_m, float)
-        shape = p.shape[:-1]
-        p = p.reshape(-1, 2)
-        gx, gy = (g.lookup(p)[0] for g in self._grad_images)
-        out = np.column_stack([gx, gy])
-        outside = ~self.inside(p)
-        if outside.any():
-            out[outside] = 0.0
-            if self.off_grid == "model":
-                q = p[outside]
-                hx = 0.5 * float(np.min(np.diff(self.x_m)))
-                hy = 0.5 * float(np.min(np.diff(self.y_m)))
-                for axis, h in ((0, hx), (1, hy)):
-                    d = np.zeros(2)
-                    d[axis] = h
-                    hi, lo = self.off_grid_model(q + d)[0], self.off_grid_model(q - d)[0]
-                    out[outside, axis] = (np.asarray(hi, float) - np.asarray(lo, float)) / (2 * h)
-        return out.reshape(shape + (2,))
+        return self._evaluate(rel_xy_m, values=False, slope="vector")[0]
+
+    def lookup_gradient_sq(self, rel_xy_m) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(:meth:`lookup`'s ave and var, :meth:`gradient_sq`) in one pass: the particle filter's
+        prediction with kernel smoothing."""
+        ave, var, gsq = self._evaluate(rel_xy_m, slope="sq")
+        return ave, var, gsq
+
+    def lookup_gradient(self, rel_xy_m) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(:meth:`lookup`'s ave and var, :meth:`gradient`) in one pass, with one call of the
+        off-grid model for both: the Cramer-Rao bound's Fisher information."""
+        ave, var, g = self._evaluate(rel_xy_m, slope="vector")
+        return ave, var, g
 
     def with_policy(self, *, off_grid: str | None = None, var_floor_frac: float | None = None) -> "ElectricImage":
         """A copy with another off-grid policy or variance floor."""

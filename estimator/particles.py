@@ -178,11 +178,14 @@ class ParticleFilter:
         or the filter's own)."""
         image = self.image if image is None else image
         rel = self.particles - np.asarray(carriage_xy_m, float)[None, :]
-        ave, var = image.lookup(rel)
+        if self.smooth:
+            ave, var, grad_sq = image.lookup_gradient_sq(rel)
+        else:
+            ave, var = image.lookup(rel)
         if self.clutter is not None:
             ave = self.clutter.predict_ave(ave, carriage_xy_m, self.image.rail_v)
         if self.smooth:
-            var = var + image.gradient_sq(rel) * self.bandwidth_m() ** 2
+            var = var + grad_sq * self.bandwidth_m() ** 2
         return ave, var
 
     def update(self, readings_v, carriage_xy_m, image: ElectricImage | None = None) -> UpdateInfo:

@@ -167,3 +167,26 @@ def test_a_single_update_is_efficient_too():
         errs.append(pf.mean()[0] - truth[0])
     bound_x = np.linalg.inv(closed_form_j(16))[0, 0]
     assert np.mean(np.square(errs)) == pytest.approx(bound_x, rel=0.25)
+
+
+def test_the_information_of_many_readings_is_the_sum_over_them_one_by_one(monkeypatch):
+    # information() looks consecutive steps at one image up in one call; the sum must still be the
+    # sum of each step's information (n_i times one reading's), taken in order: bit for bit
+    from electrolocation.models.scene import load_scene
+    from electrolocation.twin.images import model_gain_images
+    scene = load_scene("large-delrin-fresh")
+    images = model_gain_images(scene, (scene.amplifier.gain, 0.1 * scene.amplifier.gain)).images
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(-0.1, 0.1, (300, 2))                       # many off the image grid (the model there)
+    w = rng.uniform(0.0, 1.0, 300)
+    which = [0, 0, 0, 1, 1, 0, 0, 1, 0, 0, 0, 0]
+    steps = [crb.Step(images[k], rng.uniform(-0.05, 0.05, 2), 1 + i % 2) for i, k in enumerate(which)]
+    steps.insert(4, crb.Step(images[0], np.zeros(2), 0))            # a step whose readings were all NaN
+    for batch in (100_000, 700):                                    # runs of up to 12 steps, and of 2
+        monkeypatch.setattr(crb, "_BATCH_POINTS", batch)
+        want = np.zeros((2, 2))
+        for st in steps:
+            if st.n_readings:
+                f = crb.fisher_reading(st.image, pts - st.carriage_xy_m)
+                want = want + st.n_readings * np.einsum("n,nij->ij", w / w.sum(), f)
+        np.testing.assert_array_equal(crb.information(steps, pts, w), want)

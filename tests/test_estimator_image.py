@@ -32,6 +32,55 @@ def test_bilinear_matches_scipy_on_regular_and_irregular_grids():
         np.testing.assert_allclose(v, ref[:, 1], atol=1e-12)
 
 
+def test_the_one_pass_lookups_are_scipys_interpolation_of_the_slopes_with_the_off_grid_policy():
+    # lookup, gradient_sq, gradient and their one-pass forms (the filter's and the bound's) against
+    # an independent evaluation: scipy's interpolator of each table (ave, var, np.gradient's slopes),
+    # the off-grid policy applied by hand, and the model's central difference from separate calls
+    rng = np.random.default_rng(3)
+    ave, var = rng.normal(size=(13, 11)), rng.uniform(0.1, 0.3, size=(13, 11))
+    pts = rng.uniform([-0.08, -0.07], [0.08, 0.07], size=(400, 2))          # about half off the grid
+    scene = load_scene("large-steel-fresh")
+    images = [_image(ave, var, x=x, rail_v=10.0) for x in
+              (np.linspace(-0.06, 0.06, 13), np.sort(np.r_[-0.06, 0.06, rng.uniform(-0.059, 0.059, 11)]))]
+    images.append(model_image(scene))                                      # regular, off-grid policy "model"
+    for im in images:
+        inside = im.inside(pts)
+        assert 0.2 < inside.mean() < 0.8
+        gx, gy = np.gradient(im.ave_v, im.x_m, im.y_m)
+        ref = {k: RegularGridInterpolator((im.x_m, im.y_m), t)(np.where(inside[:, None], pts, 0.0))
+               for k, t in (("ave", im.ave_v), ("var", im.var_v), ("gx", gx), ("gy", gy))}
+        want_g = np.column_stack([ref["gx"], ref["gy"]])
+        want_g[~inside] = 0.0
+        if im.off_grid == "model":
+            q = pts[~inside]
+            m_ave, m_var = im.off_grid_model(q)
+            want_a, want_v = ref["ave"].copy(), ref["var"].copy()
+            want_a[~inside], want_v[~inside] = m_ave, m_var
+            h = 0.5 * (im.x_m[1] - im.x_m[0])
+            for axis in (0, 1):
+                d = np.zeros(2)
+                d[axis] = h
+                want_g[~inside, axis] = (im.off_grid_model(q + d)[0] - im.off_grid_model(q - d)[0]) / (2 * h)
+        else:
+            want_a = np.where(inside, ref["ave"], 0.0)
+            want_v = np.where(inside, ref["var"], im.baseline_var_v2)
+        want_v = np.maximum(want_v, im.var_floor_v2)
+        want_sq = np.where(inside, ref["gx"] ** 2 + ref["gy"] ** 2, 0.0)
+        a, v = im.lookup(pts)
+        a1, v1, sq = im.lookup_gradient_sq(pts)
+        a2, v2, g = im.lookup_gradient(pts)
+        for got, want in ((a, want_a), (v, want_v), (a1, want_a), (v1, want_v), (a2, want_a), (v2, want_v),
+                          (sq, want_sq), (im.gradient_sq(pts), want_sq), (g, want_g), (im.gradient(pts), want_g)):
+            np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
+        # the one-pass forms are the separate calls, bit for bit
+        np.testing.assert_array_equal(a1, a)
+        np.testing.assert_array_equal(v2, v)
+        np.testing.assert_array_equal(sq, im.gradient_sq(pts))
+        np.testing.assert_array_equal(g, im.gradient(pts))
+        a3, v3, g3 = im.lookup_gradient(pts.reshape(20, 20, 2))
+        assert a3.shape == (20, 20) and g3.shape == (20, 20, 2)
+        np.testing.assert_array_equal(g3.reshape(-1, 2), g)
+
 def test_linear_field_is_reproduced_exactly_and_shape_kept():
     x, y = np.linspace(-0.06, 0.06, 31), np.linspace(-0.05, 0.05, 26)
     X, Y = np.meshgrid(x, y, indexing="ij")
