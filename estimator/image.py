@@ -175,7 +175,7 @@ class ElectricImage:
                 hy = 0.5 * float(np.min(np.diff(self.y_m)))
                 shifts = [np.array([hx, 0.0]), np.array([0.0, hy])]
             pts = ([q] if values else []) + [q + sign * d for d in shifts for sign in (1.0, -1.0)]
-            m_ave, m_var = (np.asarray(v, float) for v in self.off_grid_model(np.concatenate(pts)))
+            m_ave, m_var = (np.asarray(v, float) for v in self.off_grid_model(np.concatenate(pts) if len(pts) > 1 else q))
             nq = len(q)
         out = []
         if values:
