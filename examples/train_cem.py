@@ -54,7 +54,9 @@ def score_job(job) -> list[float]:
     from electrolocation.lab.gym_policies import run_episode
     env = _ENVS.get(particles)
     if env is None:
-        env = _ENVS[particles] = gym.make(ENV_ID, scene=SCENE, n_particles=particles, reward="steps")
+        # the score is the "steps" return: the last step's bound over the belief is not read, so not computed
+        env = _ENVS[particles] = gym.make(ENV_ID, scene=SCENE, n_particles=particles, reward="steps",
+                                          belief_bound=False)
     policy = policy_from(np.asarray(theta), hidden)
     return [run_episode(env, policy, seed=int(s))["return"] for s in seeds]
 

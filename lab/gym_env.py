@@ -48,7 +48,8 @@ episode (``electrolocation.lab.backends.truth_of``: the scene's placement error,
 as ``locate`` scores it; ``ideal=True`` runs the ideal twin (every imperfection off, the target
 where the scene states it). ``info["crb_mm"]`` is the Cramer-Rao bound of the readings so far at
 that truth (the loop's bookkeeping, ``electrolocation.estimator.crb``); the last step of an
-episode adds ``crb_belief_mm``, the bound over the final belief, as in ``locate``'s record.
+episode adds ``crb_belief_mm``, the bound over the final belief, as in ``locate``'s record
+(``belief_bound=False`` leaves it out: it costs more than the rest of a long episode).
 """
 
 from __future__ import annotations
@@ -129,6 +130,10 @@ class LocaliseEnv(gym.Env):
         gain_switching: False (one gain), True (the precise profile's gains, 1 and 0.1 x the
             scene's), or the gain factors (1 first); the action then chooses the gain too.
         ideal: the ideal twin (``Scene.as_ideal``: every imperfection of the scene off).
+        belief_bound: add ``crb_belief_mm`` to the last step's info (default). Its cost is one
+            Fisher information per reading averaged over all M particles, the off-grid model's at
+            the particles off the image grid: more than the rest of a long episode's steps together.
+            False leaves it out, for a training loop that does not read it; nothing else changes.
         n_particles: M. observation, reward: see the module docstring.
         max_steps: readings before truncation (the paper's 35).
         render_mode: ``"rgb_array"`` (the Fig. 6 top view) or ``"rerun"`` (each episode streamed
@@ -141,7 +146,7 @@ class LocaliseEnv(gym.Env):
                  n_particles: int = 2500, gain_switching=False, observation: str = "belief",
                  reward="logdet", max_steps: int = LoopConfig.max_steps, paper_filter: bool = False,
                  ideal: bool = False, image_seed: int = 0, render_mode: str | None = None, rrd=None,
-                 connect: str | None = None):
+                 connect: str | None = None, belief_bound: bool = True):
         from electrolocation.models.scene import Scene, load_scene
         self.gain_factors = _gain_factors(gain_switching)
         for name, value, allowed in (("task", task, ("target", "map")), ("backend", backend, BACKENDS),
@@ -164,6 +169,7 @@ class LocaliseEnv(gym.Env):
             raise ValueError(f"LocaliseEnv: n_particles must be >= 2, got {n_particles!r}")
         self.backend_name, self.observation, self.reward = backend, observation, reward
         self.render_mode, self.rrd, self.connect = render_mode, rrd, connect
+        self.belief_bound = bool(belief_bound)
         self.images = as_gain_images(self._image(image, int(image_seed)))
         self.switching = len(self.images) > 1
         self.image = self.images.images[0]                 # the scene's gain, where an episode starts
@@ -365,7 +371,7 @@ class LocaliseEnv(gym.Env):
         if self.reward == "entropy":
             info["entropy"] = grid_entropy(*self._weighted, self.prior)
         info["crb_mm"] = self._crb_mm
-        if final:
+        if final and self.belief_bound:
             info["crb_belief_mm"] = self._crb_belief_mm
         if self.switching:
             info["gain_index"] = int(self._gain_i)
@@ -382,8 +388,8 @@ class LocaliseEnv(gym.Env):
             self._taken.append(step)
             self._j_truth = self._j_truth + crb.information([step], self.truth_xy_m)
         self._crb_mm = _mm6(crb.bound_m(self._j_prior + self._j_truth))
-        self._crb_belief_mm = (_mm6(crb.bound_over_belief(self._taken, self.prior, *self._weighted)) if final
-                               else None)
+        self._crb_belief_mm = (_mm6(crb.bound_over_belief(self._taken, self.prior, *self._weighted))
+                               if final and self.belief_bound else None)
 
     def _reward(self, before: dict, after: dict) -> float:
         if callable(self.reward):

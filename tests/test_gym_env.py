@@ -458,6 +458,18 @@ def test_the_carried_bound_is_the_bound_recomputed_over_every_reading_so_far():
         done, n = term or trunc, n + 1
     assert n >= 3
 
+
+def test_without_the_belief_bound_an_episode_is_the_same_but_for_that_key():
+    infos = []
+    for belief_bound in (True, False):
+        env = make(belief_bound=belief_bound)
+        infos.append(run_episode(env, BaselinePolicy("min-variance"), seed=5)["info"])
+    with_it, without = infos
+    assert with_it.pop("crb_belief_mm") > 0 and "crb_belief_mm" not in without
+    assert with_it.keys() == without.keys()
+    for k in with_it:
+        np.testing.assert_array_equal(with_it[k], without[k], err_msg=k)
+
 # ----------------------------------------------------------------- gain switching
 
 def test_gain_switching_adds_a_gain_choice_and_passes_check_env():
