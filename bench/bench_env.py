@@ -18,7 +18,9 @@ Target: >= 500 steps/s single at M = 2,500. Every figure is the median of ``--re
 * vectorised: ``AsyncVectorEnv`` with 2 processes (and ``SyncVectorEnv`` with 2, for comparison),
   in environment steps per second summed over the sub-envs;
 * what-if: the single env with ``scipy.special.logsumexp`` in ``estimator.particles`` replaced, in
-  this process only, by a plain numpy one (same maths, other rounding; the package keeps scipy's).
+  this process only, by a plain numpy one (same maths, other rounding; the package keeps scipy's);
+  and the single env with ``belief_bound=False`` (no ``crb_belief_mm`` at an episode's end, as
+  ``examples/train_cem.py`` trains).
 """
 
 from __future__ import annotations
@@ -231,6 +233,7 @@ def main():
         "async": lambda i: vec(gym.vector.AsyncVectorEnv, i),
         "sync": lambda i: vec(gym.vector.SyncVectorEnv, i),
         "what-if": what_if,
+        "no-belief-bound": lambda i: run_steps(gym.make(ENV_ID, n_particles=m, belief_bound=False), n, 200 + i),
     }
     got = {k: [] for k in kinds}
     for i in range(r):
@@ -247,6 +250,9 @@ def main():
         print(f"vectorised {label:32s} {wall[k]:6.0f} steps/s            {wall[k] / wall['single']:.2f} x single (wall)")
     print(f"what-if    numpy logsumexp in the filter    {wall['what-if']:6.0f} steps/s    ({cpu['what-if']:.0f})   "
           f"{wall['what-if'] / wall['single']:.2f} x single ({cpu['what-if'] / cpu['single']:.2f})")
+    print(f"what-if    belief_bound=False               {wall['no-belief-bound']:6.0f} steps/s    "
+          f"({cpu['no-belief-bound']:.0f})   {wall['no-belief-bound'] / wall['single']:.2f} x single "
+          f"({cpu['no-belief-bound'] / cpu['single']:.2f})")
     runs = [parts_run(m, n, 400 + i) for i in range(r)]
     step_s = statistics.median(t for t, _ in runs)
     print(f"parts of a step (median over runs; a step took {step_s * 1e3:.2f} ms of wall time with the timers on):")
