@@ -48,7 +48,8 @@ episode (``electrolocation.lab.backends.truth_of``: the scene's placement error,
 as ``locate`` scores it; ``ideal=True`` runs the ideal twin (every imperfection off, the target
 where the scene states it). ``info["crb_mm"]`` is the Cramer-Rao bound of the readings so far at
 that truth (the loop's bookkeeping, ``electrolocation.estimator.crb``); the last step of an
-episode adds ``crb_belief_mm``, the bound over the final belief, as in ``locate``'s record.
+episode adds ``crb_belief_mm``, the bound over the final belief, as in ``locate``'s record
+(``belief_bound=False`` leaves it out: it costs more than the rest of a long episode).
 """
 
 from __future__ import annotations
@@ -129,6 +130,10 @@ class LocaliseEnv(gym.Env):
         gain_switching: False (one gain), True (the precise profile's gains, 1 and 0.1 x the
             scene's), or the gain factors (1 first); the action then chooses the gain too.
         ideal: the ideal twin (``Scene.as_ideal``: every imperfection of the scene off).
+        belief_bound: add ``crb_belief_mm`` to the last step's info (default). Its cost is one
+            Fisher information per reading averaged over all M particles, the off-grid model's at
+            the particles off the image grid: more than the rest of a long episode's steps together.
+            False leaves it out, for a training loop that does not read it; nothing else changes.
         n_particles: M. observation, reward: see the module docstring.
         max_steps: readings before truncation (the paper's 35).
         render_mode: ``"rgb_array"`` (the Fig. 6 top view) or ``"rerun"`` (each episode streamed
@@ -141,7 +146,7 @@ class LocaliseEnv(gym.Env):
                  n_particles: int = 2500, gain_switching=False, observation: str = "belief",
                  reward="logdet", max_steps: int = LoopConfig.max_steps, paper_filter: bool = False,
                  ideal: bool = False, image_seed: int = 0, render_mode: str | None = None, rrd=None,
-                 connect: str | None = None):
+                 connect: str | None = None, belief_bound: bool = True):
         from electrolocation.models.scene import Scene, load_scene
         self.gain_factors = _gain_factors(gain_switching)
         for name, value, allowed in (("task", task, ("target", "map")), ("backend", backend, BACKENDS),
@@ -164,6 +169,7 @@ class LocaliseEnv(gym.Env):
             raise ValueError(f"LocaliseEnv: n_particles must be >= 2, got {n_particles!r}")
         self.backend_name, self.observation, self.reward = backend, observation, reward
         self.render_mode, self.rrd, self.connect = render_mode, rrd, connect
+        self.belief_bound = bool(belief_bound)
         self.images = as_gain_images(self._image(image, int(image_seed)))
         self.switching = len(self.images) > 1
         self.image = self.images.images[0]                 # the scene's gain, where an episode starts
@@ -275,7 +281,7 @@ class LocaliseEnv(gym.Env):
         self._backend.move_to(start)
         self.truth_xy_m = truth_of(self._backend, self.scene)        # the target as placed for this episode
         self._pf = new_filter(self.images, self.prior, rng, self.config)
-        self._gain_i, self._taken = 0, []
+        self._gain_i = 0
         if self.switching:                                           # as localise starts: the first gain
             self._backend.set_gain(self.images.gains[0])
         self._here = np.asarray(self._backend.position(), float)
@@ -283,6 +289,8 @@ class LocaliseEnv(gym.Env):
         self._reading_v = 0.0
         self._estimate, self._cov = self._pf.mean(), self._pf.cov()
         self._weighted = (self._pf.particles, self._pf.weights)
+        self._taken, self._j_prior, self._j_truth = [], crb.prior_information(self.prior), np.zeros((2, 2))
+        self._bounds(None, final=False)
         self._info = self._make_info(stopped=False, saturated=False, clip=(False, False), move_mm=np.zeros(2))
         if self.render_mode == "rerun":
             self._open_recording()
@@ -318,7 +326,6 @@ class LocaliseEnv(gym.Env):
         self._path.append(self._here.copy())
         sensed = sense_update(self._backend, self._pf, self._here, self.config,
                               image=self.images.images[self._gain_i] if self.switching else None)
-        self._taken.append(sensed.bound_step)
         self._n_readings += 1
         self._reading_v = float(np.mean(sensed.measurement.readings_v))
         self._estimate, self._cov = sensed.estimate_m, sensed.cov_m2
@@ -326,6 +333,7 @@ class LocaliseEnv(gym.Env):
         stopped = stop_reached(sensed.spread_m, self.config, sensed.particles_m, sensed.weights)
         truncated = not stopped and self._n_readings >= self.config.max_steps
         self._done = stopped or truncated
+        self._bounds(sensed.bound_step, final=self._done)
         self._info = self._make_info(stopped=stopped, saturated=bool(sensed.measurement.saturated),
                                      clip=(clipped_action, clipped_ws), move_mm=(self._here - was) * 1e3,
                                      final=self._done)
@@ -362,13 +370,26 @@ class LocaliseEnv(gym.Env):
                 "logdet_p": float(np.linalg.slogdet(p)[1]), "episode_seed": self.episode_seed}
         if self.reward == "entropy":
             info["entropy"] = grid_entropy(*self._weighted, self.prior)
-        info["crb_mm"] = _mm6(crb.bound_at(self._taken, self.prior, self.truth_xy_m))
-        if final:
-            info["crb_belief_mm"] = _mm6(crb.bound_over_belief(self._taken, self.prior, *self._weighted))
+        info["crb_mm"] = self._crb_mm
+        if final and self.belief_bound:
+            info["crb_belief_mm"] = self._crb_belief_mm
         if self.switching:
             info["gain_index"] = int(self._gain_i)
             info["gain"] = float(self.images.gains[self._gain_i])
         return info
+
+    def _bounds(self, step, *, final: bool) -> None:
+        """The Cramer-Rao bookkeeping after a reading (``step``, the loop's ``Sensed.bound_step``;
+        None at reset): ``crb_mm`` at the truth, and at the episode's end ``crb_belief_mm`` over the
+        final belief. The information at the truth is a sum over the readings, so it is carried
+        from step to step and only the new reading's term is computed: the same additions in the
+        same order as ``crb.bound_at`` over all the steps, hence the same number."""
+        if step is not None:
+            self._taken.append(step)
+            self._j_truth = self._j_truth + crb.information([step], self.truth_xy_m)
+        self._crb_mm = _mm6(crb.bound_m(self._j_prior + self._j_truth))
+        self._crb_belief_mm = (_mm6(crb.bound_over_belief(self._taken, self.prior, *self._weighted))
+                               if final and self.belief_bound else None)
 
     def _reward(self, before: dict, after: dict) -> float:
         if callable(self.reward):
