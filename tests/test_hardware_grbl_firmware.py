@@ -151,8 +151,13 @@ def test_homing_is_silent_then_one_merged_report_and_ends_at_minus_pulloff(rigs)
     end = texts.index("ok")
     sent = r.sim.log.realtime.count(b"?")
     reports = [t for t in texts[:end] if t.startswith("<")]
-    assert sent >= 20 and reports == texts[end - 1:end]   # one report, just before the ok, for every '?'
-    assert reports[0].startswith("<Home|MPos:-1.000,-1.000,0.000|FS:0,0")
+    # a '?' that arrives before the $H line is taken is answered at once, in Alarm (on a loaded
+    # machine the first few can); once homing runs, the '?'s get one report, just before the ok
+    early = [t for t in reports if t.startswith("<Alarm|")]
+    assert reports[:len(early)] == early
+    homing = reports[len(early):]
+    assert sent >= 20 and homing == texts[end - 1:end]
+    assert homing[0].startswith("<Home|MPos:-1.000,-1.000,0.000|FS:0,0")
     took = got[end][0] - t0
     assert expected - 0.02 <= took <= expected + 1.5, (took, expected)   # (late only on a loaded machine)
     assert r.report().startswith("<Idle|MPos:-1.000,-1.000,0.000|")
