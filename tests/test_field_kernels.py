@@ -76,3 +76,30 @@ def test_a_scene_with_no_objects_reads_nothing():
     fm = FieldModel(replace(load_scene("large-steel-fresh"), objects=()))
     pts, ep, en = _poses(fm, 3, np.random.default_rng(0))
     assert np.array_equal(fm.perturbation_fast(pts, ep, en), np.zeros((3, 2)))
+
+
+def test_warm_up_loads_the_signatures_real_readings_use():
+    """After warm_up(), a reading of a solid scene and of the column map (mirrors on and off)
+    compiles nothing more: the virtual rig's first reply does not wait for the compiler."""
+    import subprocess
+    import sys
+    code = """
+from dataclasses import replace
+import numpy as np
+from electrolocation.models.scene import load_scene
+from electrolocation.twin import field_kernels as fk
+from electrolocation.twin.field import FieldModel
+fk.warm_up()
+loops = fk._FREE + fk._MIRRORED
+before = [len(k.signatures) for k in loops]
+for name in ("large-steel-fresh", "global-six-cylinders"):
+    for images in (False, True):
+        fm = FieldModel(replace(load_scene(name), boundary_images=images))
+        fm.carriage_signal_v(np.array([[0.01, 0.02]]))
+        fm.site_signal_v(*(np.asarray(v) + 0.01 for v in fm.offsets_m.values()), fm.centres_m)
+print(before, [len(k.signatures) for k in loops])
+"""
+    import json
+    line = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    before, after = json.loads(line.replace("] [", "], [").join("[]"))
+    assert min(before) >= 1 and after == before, (before, after)

@@ -191,3 +191,18 @@ def columns(points, ep, en, centres, strength, radius, gl_x, gl_w, k, images, de
     gl_x, gl_w the Gauss-Legendre nodes and weights on [-1, 1] for each side of the sensor depth.
     """
     (_MIRRORED if images else _FREE)[1](points, ep, en, centres, strength, radius, gl_x, gl_w, k, depth, out)
+
+
+def warm_up() -> None:
+    """Load every compiled loop now (or compile it, the first time after an install: a few
+    seconds), so that the first reading does not pay for it. A server that must answer within a
+    timeout (``electrolocate virtual-rig``) calls this before it says it is ready."""
+    pts = np.array([[[0.02, 0.0, -0.05], [-0.02, 0.0, -0.05]]])
+    ep, en = np.array([[0.0, 0.02, -0.05]]), np.array([[0.0, -0.02, -0.05]])
+    centres = np.array([[[0.03], [0.03], [-0.07]]])              # (1, 3, K): one solid
+    axes = np.array([[[0.03, 0.03, 0.0]]])                       # (1, K, 3): one column
+    gl_x, gl_w = np.polynomial.legendre.leggauss(2)
+    out = np.zeros((1, 2))
+    for images in (False, True):
+        solids(pts, ep, en, centres, np.ones((3, 3, 1)), 1.0, images, 0.16, out)
+        columns(pts, ep, en, axes, np.ones(1), np.full(1, 0.005), gl_x, gl_w, 1.0, images, 0.16, out)

@@ -136,6 +136,8 @@ def _virtual_rig(args) -> int:
                   file=sys.stderr)
             return 2
         raise
+    from electrolocation.twin import field_kernels
+    field_kernels.warm_up()                      # the first reading answers within the board's timeout
     try:
         rig = VirtualRig(backend, gain=scene.amplifier.gain, gantry=args.only != "board", board=args.only != "gantry",
                          homed=args.homed, grbl_quirks=quirks, realtime=args.realtime, follow=follow)
