@@ -104,7 +104,6 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from electrolocation.models.scene import Scene
-from electrolocation.twin import field_kernels
 
 _FOUR_PI = 4.0 * math.pi
 # Depth quadrature of a vertical column: Gauss-Legendre nodes on each side of the sensors'
@@ -390,6 +389,7 @@ class FieldModel:
         """:meth:`perturbation`, summed by the compiled loops of :mod:`.field_kernels`: the same
         terms (tests/test_field_kernels.py) in memory that does not grow with the objects, on up
         to FIELD_THREADS threads over blocks of poses. Arguments and result as there."""
+        from electrolocation.twin import field_kernels   # numba (half a second), imported when first read
         points = np.ascontiguousarray(points, dtype=float)
         ep = np.ascontiguousarray(emitter_pos, dtype=float).reshape(-1, 3)
         en = np.ascontiguousarray(emitter_neg, dtype=float).reshape(-1, 3)
