@@ -17,9 +17,7 @@ Target: >= 500 steps/s single at M = 2,500. Every figure is the median of ``--re
   its kernel bandwidth) counts in the outer one, so the parts add up to the step;
 * vectorised: ``AsyncVectorEnv`` with 2 processes (and ``SyncVectorEnv`` with 2, for comparison),
   in environment steps per second summed over the sub-envs;
-* what-if: the single env with ``scipy.special.logsumexp`` in ``estimator.particles`` replaced, in
-  this process only, by a plain numpy one (same maths, other rounding; the package keeps scipy's);
-  and the single env with ``belief_bound=False`` (no ``crb_belief_mm`` at an episode's end, as
+* what-if: the single env with ``belief_bound=False`` (no ``crb_belief_mm`` at an episode's end, as
   ``examples/train_cem.py`` trains).
 """
 
@@ -35,7 +33,7 @@ import numpy as np
 import gymnasium as gym
 
 import electrolocation.lab.gym_env  # noqa: F401 - registers the ids
-from electrolocation.estimator import particles as particles_module
+from electrolocation.estimator import kernels
 from electrolocation.estimator.controllers import RandomWalk
 from electrolocation.estimator.loop import LoopConfig, localise
 from electrolocation.models.scene import load_scene
@@ -114,21 +112,7 @@ class Parts:
 
 
 def parts_run(m: int, n_steps: int, seed: int) -> tuple[float, dict]:
-    """(wall time per step, {part: wall time per step}); also logsumexp calls per step."""
-    calls = [0]
-    saved = particles_module.logsumexp
-
-    def counted(*a, **kw):
-        calls[0] += 1
-        return saved(*a, **kw)
-    particles_module.logsumexp = counted
-    try:
-        return _parts_run(m, n_steps, seed, calls)
-    finally:
-        particles_module.logsumexp = saved
-
-
-def _parts_run(m: int, n_steps: int, seed: int, calls) -> tuple[float, dict]:
+    """(wall time per step, {part: wall time per step})."""
     env = gym.make(ENV_ID, n_particles=m)
     u = env.unwrapped
     parts = Parts()
@@ -149,17 +133,7 @@ def _parts_run(m: int, n_steps: int, seed: int, calls) -> tuple[float, dict]:
     env.close()
     per_step = {k: v / n_steps for k, v in parts.s.items()}
     per_step["rest"] = total / n_steps - sum(per_step.values())
-    per_step["logsumexp calls"] = calls[0] / n_steps
     return total / n_steps, per_step
-
-
-def numpy_logsumexp(a, axis=None, b=None, keepdims=False, return_sign=False):
-    """The plain max-shifted logsumexp, for the 1-D use in the filter; -inf for an all -inf input."""
-    a = np.asarray(a, float)
-    m = np.max(a)
-    if not np.isfinite(m):
-        return m if m == -np.inf else np.nan
-    return float(m + np.log(np.sum(np.exp(a - m))))
 
 
 def inside_update(m: int, repeats: int) -> dict:
@@ -191,7 +165,7 @@ def inside_update(m: int, repeats: int) -> dict:
             out["lookup (ave, var)"].append(t(lambda: image.lookup(rel)))
             out["gradient_sq"].append(t(lambda: image.gradient_sq(rel)))
             out["off-grid field model"].append(t(lambda: image.off_grid_model(rel[~inside])) if (~inside).any() else 0.0)
-            out["logsumexp"].append(t(lambda: particles_module.logsumexp(log_w)))
+            out["logsumexp"].append(t(lambda: kernels.logsumexp(log_w)))
             pf.particles, pf.log_w = parts.copy(), log_w.copy()
             out["update"].append(t(lambda: pf.update(np.array([z]), here)))
     res = {k: statistics.median(v) for k, v in out.items()}
@@ -218,21 +192,12 @@ def main():
         finally:
             v.close()
 
-    def what_if(i):
-        saved = particles_module.logsumexp
-        particles_module.logsumexp = numpy_logsumexp
-        try:
-            return run_steps(gym.make(ENV_ID, n_particles=m), n, 200 + i)
-        finally:
-            particles_module.logsumexp = saved
-
     kinds = {
         "reference": lambda i: reference_readings_per_s(m, n, 100 + i),
         "single": lambda i: run_steps(gym.make(ENV_ID, n_particles=m), n, 200 + i),
         "bare": lambda i: run_steps(gym.make(ENV_ID, n_particles=m).unwrapped, n, 300 + i),
         "async": lambda i: vec(gym.vector.AsyncVectorEnv, i),
         "sync": lambda i: vec(gym.vector.SyncVectorEnv, i),
-        "what-if": what_if,
         "no-belief-bound": lambda i: run_steps(gym.make(ENV_ID, n_particles=m, belief_bound=False), n, 200 + i),
     }
     got = {k: [] for k in kinds}
@@ -248,8 +213,6 @@ def main():
               f"({cpu[k] / ref_c:.2f})")
     for k, label in (("async", "AsyncVectorEnv, 2 processes"), ("sync", "SyncVectorEnv, 2 envs, 1 process")):
         print(f"vectorised {label:32s} {wall[k]:6.0f} steps/s            {wall[k] / wall['single']:.2f} x single (wall)")
-    print(f"what-if    numpy logsumexp in the filter    {wall['what-if']:6.0f} steps/s    ({cpu['what-if']:.0f})   "
-          f"{wall['what-if'] / wall['single']:.2f} x single ({cpu['what-if'] / cpu['single']:.2f})")
     print(f"what-if    belief_bound=False               {wall['no-belief-bound']:6.0f} steps/s    "
           f"({cpu['no-belief-bound']:.0f})   {wall['no-belief-bound'] / wall['single']:.2f} x single "
           f"({cpu['no-belief-bound'] / cpu['single']:.2f})")
@@ -259,14 +222,11 @@ def main():
     for k in (*Parts.NAMES, "rest"):
         v = statistics.median(p[k] for _, p in runs)
         print(f"  {k:12s} {v * 1e3:7.3f} ms  {100 * v / step_s:5.1f} %")
-    lse = statistics.median(p["logsumexp calls"] for _, p in runs)
     ins = inside_update(m, r)
     print(f"inside one update (isolated, median; {100 * ins['off-grid fraction']:.0f} % of the particles off the "
           f"image grid):")
     for k in ("update", "lookup (ave, var)", "gradient_sq", "off-grid field model", "logsumexp"):
-        print(f"  {k:22s} {ins[k] * 1e3:7.3f} ms" + (f"  per call; {lse:.1f} calls per step (normalising, the depletion "
-                                                     f"guard's ESS, and its bisection when it acts)"
-                                                     if k == "logsumexp" else ""))
+        print(f"  {k:22s} {ins[k] * 1e3:7.3f} ms" + ("  per call" if k == "logsumexp" else ""))
     print(f"target >= 500 steps/s single: {'met' if wall['single'] >= 500 else 'not met'} ({wall['single']:.0f} "
           f"wall, {cpu['single']:.0f} CPU)")
 

@@ -137,8 +137,10 @@ def _trace(s):
 
 def _censored_sums(ave, sd, mom, rail):
     """(K, 4) sums for an observation at +rail and at -rail."""
-    hi = ndtr((ave - rail) / sd) @ mom
-    lo = ndtr((-rail - ave) / sd) @ mom
+    from electrolocation.estimator import kernels    # numba, imported when first needed
+    hi, lo = np.zeros((len(ave), mom.shape[1])), np.zeros((len(ave), mom.shape[1]))
+    kernels.censored_sums(np.ascontiguousarray(ave, dtype=float), np.ascontiguousarray(sd, dtype=float),
+                          np.ascontiguousarray(mom, dtype=float), float(rail), hi, lo)
     return hi, lo
 
 
@@ -185,27 +187,13 @@ def costs_fast(ave, var, mom, *, rail_v: float, sd_base: float | None = None, ov
     h = 2 * rail_v / (n_grid - 1)
     z0 = -rail_v
     # linear binning in z (grid h) and in log sd (classes class_step apart): all weights >= 0
-    fz = np.clip((ave - z0) / h, 0.0, n_grid - 1.0)
-    gz = np.minimum(fz.astype(np.intp), n_grid - 2)
-    tz = fz - gz
+    ave = np.ascontiguousarray(ave, dtype=float)
     fc = np.log(sd / base) / np.log1p(class_step)
     c_lo = int(np.floor(fc.min()))
     n_cls = int(np.floor(fc.max())) - c_lo + 2
-    gc = np.minimum(fc.astype(np.intp) - c_lo, n_cls - 2)
-    tc = fc - c_lo - gc
-    kk = np.arange(k_opts)[:, None]
-    size = k_opts * n_cls * n_grid
-    idx, wt = [], []
-    for dc, wc in ((0, 1 - tc), (1, tc)):
-        for dz, wz in ((0, 1 - tz), (1, tz)):
-            idx.append(((gc + dc) * k_opts * n_grid + kk * n_grid + gz + dz).ravel())
-            wt.append((wc * wz).ravel())
-    idx, wt = np.concatenate(idx), np.concatenate(wt)
-    binned = np.empty((n_cls, 4, k_opts * n_grid))
-    for j in range(4):
-        mj = np.tile(np.broadcast_to(mom[:, j][None, :], ave.shape).ravel(), 4)
-        binned[:, j, :] = np.bincount(idx, weights=wt * mj, minlength=size).reshape(n_cls, k_opts * n_grid)
-    binned = binned.reshape(n_cls, 4 * k_opts, n_grid)
+    from electrolocation.estimator import kernels    # numba, imported when first needed
+    binned = np.zeros((n_cls, 4 * k_opts, n_grid))
+    kernels.bin_linear(ave, fc, np.ascontiguousarray(mom), z0, h, 0.0, n_grid, c_lo, n_cls, binned)
     # table[j, k, g'] = sum_c sum_g binned[c, j, k, g] N(z_g'; z_g, sd_c): positive matrix products
     table = np.zeros((4 * k_opts, n_grid))
     for c in range(n_cls):
@@ -213,16 +201,11 @@ def costs_fast(ave, var, mom, *, rail_v: float, sd_base: float | None = None, ov
         if b[:k_opts].any():
             table += b @ _class_kernel(n_grid, h, base * (1 + class_step) ** (c + c_lo))
     table = table.reshape(4, k_opts, n_grid)
-    # read back at each voter's expected observation (a positive combination again)
-    sums = np.empty((k_opts, m, 4))
-    for j in range(4):
-        tj = table[j]
-        sums[..., j] = (1 - tz) * tj[kk, gz] + tz * tj[kk, gz + 1]
-    up = ave >= rail_v - RAIL_TOL_V
-    dn = ave <= -rail_v + RAIL_TOL_V
-    sums[up] = np.broadcast_to(hi[:, None, :], sums.shape)[up]
-    sums[dn] = np.broadcast_to(lo[:, None, :], sums.shape)[dn]
-    return _trace(sums)
+    # read back at each voter's expected observation (a positive combination again), the trace
+    out = np.empty((k_opts, m))
+    kernels.read_trace(ave, table, z0, h, n_grid, rail_v - RAIL_TOL_V, -rail_v + RAIL_TOL_V,
+                       np.ascontiguousarray(hi), np.ascontiguousarray(lo), out)
+    return out
 
 
 class MinVariance:
@@ -325,23 +308,13 @@ def _density_fast(ave, sd, w, n_grid_in, h, rail_v, base, class_step: float = 0.
     k_opts, m = ave.shape
     ext = int(min(np.ceil(max(float(np.abs(ave).max()) - rail_v, 0.0) / h), n_grid_in))
     n_grid = n_grid_in + 2 * ext
-    fz = np.clip((ave + rail_v) / h + ext, 0.0, n_grid - 1.0)
-    gz = np.minimum(fz.astype(np.intp), n_grid - 2)
-    tz = fz - gz
     fc = np.log(sd / base) / np.log1p(class_step)
     c_lo = int(np.floor(fc.min()))
     n_cls = int(np.floor(fc.max())) - c_lo + 2
-    gc = np.minimum(fc.astype(np.intp) - c_lo, n_cls - 2)
-    tc = fc - c_lo - gc
-    kk = np.arange(k_opts)[:, None]
-    ww = np.broadcast_to(w[None, :], ave.shape)
-    idx, wt = [], []
-    for dc, wc in ((0, 1 - tc), (1, tc)):
-        for dz, wz in ((0, 1 - tz), (1, tz)):
-            idx.append(((gc + dc) * k_opts * n_grid + kk * n_grid + gz + dz).ravel())
-            wt.append((wc * wz * ww).ravel())
-    binned = np.bincount(np.concatenate(idx), weights=np.concatenate(wt),
-                         minlength=n_cls * k_opts * n_grid).reshape(n_cls, k_opts, n_grid)
+    from electrolocation.estimator import kernels    # numba, imported when first needed
+    binned = np.zeros((n_cls, k_opts, n_grid))
+    kernels.bin_linear(np.ascontiguousarray(ave, dtype=float), fc, np.ascontiguousarray(w, dtype=float)[:, None],
+                       -rail_v, h, float(ext), n_grid, c_lo, n_cls, binned)
     out = np.zeros((k_opts, n_grid))
     for c in range(n_cls):
         b = binned[c]

@@ -5,8 +5,9 @@ On disk an image is an ``.npz`` with ``x_mm``, ``y_mm`` (1-D axes), ``ave_v`` an
 ``var_v`` (2-D, indexed [x, y]) and ``scene`` (the scene file's text).
 
 Interpolation (paper III-B: "off-grid values are interpolated") is bilinear and
-vectorised; on a regular grid it is done by index arithmetic, otherwise with
-``scipy.interpolate.RegularGridInterpolator`` (the same numbers, slower). The mean, the
+vectorised; on a regular grid it is done by index arithmetic in one compiled loop
+(:func:`electrolocation.estimator.kernels.bilinear`), otherwise with
+``scipy.interpolate.RegularGridInterpolator`` (the same numbers, slower; the loop is tested against it). The mean, the
 variance and the slopes of the mean (for the filter's kernel smoothing and the Cramer-Rao bound)
 are interpolated with the same weights, so a lookup of several of them computes the weights once
 (:meth:`ElectricImage.lookup_gradient_sq`, :meth:`ElectricImage.lookup_gradient`).
@@ -135,24 +136,16 @@ class ElectricImage:
         if reg is None:
             out = self._rgi(np.where(inside[:, None], p, 0.0))
             return [out[:, self._TABLES.index(n)] for n in names]
+        from electrolocation.estimator import kernels    # numba, imported when first needed
         x0, dx, y0, dy = reg
-        nx, ny = self.ave_v.shape
-        fx = np.clip((p[:, 0] - x0) / dx, 0.0, nx - 1.0)
-        fy = np.clip((p[:, 1] - y0) / dy, 0.0, ny - 1.0)
-        ix = np.minimum(fx.astype(np.intp), nx - 2)
-        iy = np.minimum(fy.astype(np.intp), ny - 2)
-        tx, ty = fx - ix, fy - iy
-        w00, w10 = (1 - tx) * (1 - ty), tx * (1 - ty)
-        w01, w11 = (1 - tx) * ty, tx * ty
-        k00 = ix * ny + iy                      # the four corners in the flattened (row-major) table
-        k10, k01 = k00 + ny, k00 + 1
-        k11 = k10 + 1
-        tables = {"ave": self.ave_v, "var": self.var_v, "gx": self._slopes[0], "gy": self._slopes[1]}
-        out = []
-        for name in names:
-            a = tables[name].ravel()
-            out.append(w00 * a[k00] + w10 * a[k10] + w01 * a[k01] + w11 * a[k11])
-        return out
+        out = np.empty((len(self._TABLES), len(p)))
+        kernels.bilinear(np.ascontiguousarray(p), x0, dx, y0, dy, self._stacked, out)
+        return [out[self._TABLES.index(n)] for n in names]
+
+    @functools.cached_property
+    def _stacked(self) -> np.ndarray:
+        """(4, nx, ny) the tables ave, var and the two slopes, contiguous, for the compiled lookup."""
+        return np.ascontiguousarray(np.stack([self.ave_v, self.var_v, *self._slopes]), dtype=float)
 
     def _evaluate(self, rel_xy_m, *, values: bool = True, slope: str | None = None) -> list[np.ndarray]:
         """What :meth:`lookup` (``values``), :meth:`gradient_sq` (``slope="sq"``) and

@@ -61,7 +61,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import log_ndtr, logsumexp
+from scipy.special import log_ndtr
 
 from electrolocation.estimator.image import ElectricImage
 from electrolocation.models.scene import Box
@@ -212,16 +212,16 @@ class ParticleFilter:
                 self.n_tempered += 1
         ll = (self.clutter.log_likelihood if self.clutter is not None else log_likelihood)(z, ave, var, rail_v=rail)
         ll = np.where(np.isnan(ll), -np.inf, ll)
+        from electrolocation.estimator import kernels    # numba, imported when first needed
         lw = self.log_w + ll
         lw = np.where(np.isnan(lw), -np.inf, lw)
-        total = logsumexp(lw)
-        beta = self._beta(ll, at_one=(lw, total))
+        beta = self._beta(ll)
         if beta < 1.0:
             temper /= beta
             ll = beta * ll
             lw = self.log_w + ll
             lw = np.where(np.isnan(lw), -np.inf, lw)
-            total = logsumexp(lw)
+        total = kernels.logsumexp(lw)
         fallback = not np.isfinite(total)
         if fallback:
             self.n_fallback += 1
@@ -231,23 +231,16 @@ class ParticleFilter:
         mx = float(np.max(np.where(np.isfinite(ll), ll, -np.inf)))
         return UpdateInfo(int(z.size), n_nan, n_cens, fallback, self.ess(), mx, temper)
 
-    def _beta(self, ll, at_one=None) -> float:
-        """Largest beta in (0, 1] with ESS(log_w + beta ll) >= ess_min_frac * M. ``at_one``: the
-        update's (log_w + ll, its logsumexp), reused for beta = 1 when it is the same array, that is
-        when no ll is +inf (NaN is -inf already)."""
+    def _beta(self, ll) -> float:
+        """Largest beta in (0, 1] with ESS(log_w + beta ll) >= ess_min_frac * M (bisection)."""
+        from electrolocation.estimator import kernels
         target = self.ess_min_frac * self.n
         if target <= 1.0 or not np.isfinite(ll).any():
             return 1.0
-        if at_one is not None and np.isposinf(ll).any():
-            at_one = None
+        ll = np.ascontiguousarray(ll, dtype=float)
 
         def ess(b):
-            if b == 1.0 and at_one is not None:
-                lw = at_one[0] - at_one[1]
-            else:
-                lw = self.log_w + b * np.where(np.isfinite(ll), ll, -np.inf)
-                lw = lw - logsumexp(lw)
-            return float(np.exp(-logsumexp(2 * lw)))
+            return kernels.ess_tempered(self.log_w, ll, b)
 
         if ess(1.0) >= target:
             return 1.0
@@ -298,7 +291,8 @@ class ParticleFilter:
             u = self.rng.random(m)
         else:
             u = (self.rng.random() + np.arange(m)) / m
-        return np.minimum(np.searchsorted(c, u, side="right"), m - 1)
+        from electrolocation.estimator import kernels    # numba, imported when first needed
+        return np.minimum(kernels.search_right(c, u), m - 1)
 
     def _resample_adaptive(self) -> None:
         """Resampling with the Liu-West kernel (module docstring): mean and covariance kept."""

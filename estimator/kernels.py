@@ -1,0 +1,201 @@
+"""Compiled loops for the estimator's hot paths: image lookups and the controllers' binned sums.
+
+Speed only. Each loop computes what a few lines of numpy in :mod:`electrolocation.estimator.image`
+and :mod:`electrolocation.estimator.controllers` compute, with the same operations in the same
+order where that is possible, but in one pass and without the temporaries: the numpy forms build
+several (options x particles) arrays per line, so their time goes to memory. Where the numpy form
+stays (the uneven-grid lookup, the ``exact`` methods), it is the reference these are tested against
+(tests/test_estimator_kernels.py).
+
+* :func:`bilinear`: the four tables of an image (mean, variance and the two slopes) interpolated
+  bilinearly at N points of a regular grid, by the index arithmetic of ``ElectricImage._bilinear``;
+* :func:`bin_linear`: the fast vote's and the information gain's linear binning of predictions in
+  z (grid ``h``) and in log sd (classes), with per-particle weights, scattered into
+  (class, weight x option, grid node) bins (``np.bincount`` in the numpy form);
+* :func:`read_trace`: the fast vote's read-back of the smoothed sums at each voter's expected
+  observation and the trace of the reweighted covariance, the censored sums at the rails;
+* :func:`censored_sums`: the votes' weight sums for an observation at a rail;
+* :func:`search_right`: the resampler's search of the cumulative weights;
+* :func:`logsumexp` and :func:`ess_tempered`: the particle filter's normalisation and its
+  depletion guard's effective sample size (``scipy.special.logsumexp`` costs about 0.2 ms a call
+  at M = 2,500 in argument handling, and the guard's bisection calls it up to 60 times).
+
+numba compiles them once per install (``cache=True``: a few seconds, then loaded from disk). The
+module is imported when first needed, so a process that never decides or looks up an image does
+not pay numba's import.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_SQRT_HALF = math.sqrt(0.5)
+# below this many sd the normal cdf is under 1e-340: zero in double precision
+_NDTR_ZERO = -40.0
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def bilinear(p, x0, dx, y0, dy, tables, out):
+    """out[t, n] = table t interpolated at point p[n] ((N, 2) [m]) of the regular grid with
+    origin (x0, y0) and steps (dx, dy); ``tables`` is (T, nx, ny). Points off the grid are clamped
+    to its edge (the caller applies the off-grid policy); a NaN point reads the corner (0, 0)."""
+    n_tab, nx, ny = tables.shape
+    for n in range(p.shape[0]):
+        fx = (p[n, 0] - x0) / dx
+        fy = (p[n, 1] - y0) / dy
+        fx = 0.0 if not (fx > 0.0) else (nx - 1.0 if fx > nx - 1.0 else fx)
+        fy = 0.0 if not (fy > 0.0) else (ny - 1.0 if fy > ny - 1.0 else fy)
+        ix = min(int(fx), nx - 2)
+        iy = min(int(fy), ny - 2)
+        tx, ty = fx - ix, fy - iy
+        w00, w10 = (1 - tx) * (1 - ty), tx * (1 - ty)
+        w01, w11 = (1 - tx) * ty, tx * ty
+        for t in range(n_tab):
+            a = tables[t]
+            out[t, n] = w00 * a[ix, iy] + w10 * a[ix + 1, iy] + w01 * a[ix, iy + 1] + w11 * a[ix + 1, iy + 1]
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def bin_linear(ave, fc, mom, z0, h, shift, n_grid, c_lo, n_cls, binned):
+    """Add every prediction into ``binned`` ((n_cls, J * K, n_grid), zeroed by the caller).
+
+    Prediction (k, i) has mean ``ave[k, i]`` and class coordinate ``fc[k, i]`` (log sd in class
+    steps); its grid coordinate is ``(ave - z0) / h + shift``, clipped to the grid. It goes to the
+    two classes and two nodes either side with linear weights, times ``mom[i, j]`` in row
+    ``j * K + k``: all weights >= 0."""
+    k_opts, m = ave.shape
+    n_mom = mom.shape[1]
+    for k in range(k_opts):
+        for i in range(m):
+            fz = (ave[k, i] - z0) / h + shift
+            fz = 0.0 if not (fz > 0.0) else (n_grid - 1.0 if fz > n_grid - 1.0 else fz)
+            gz = min(int(fz), n_grid - 2)
+            tz = fz - gz
+            gc = min(int(fc[k, i]) - c_lo, n_cls - 2)
+            tc = fc[k, i] - c_lo - gc
+            for dc in range(2):
+                wc = tc if dc else 1 - tc
+                for dz in range(2):
+                    wt = wc * (tz if dz else 1 - tz)
+                    for j in range(n_mom):
+                        binned[gc + dc, j * k_opts + k, gz + dz] += wt * mom[i, j]
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def read_trace(ave, table, z0, h, n_grid, rail_hi, rail_lo, hi, lo, out):
+    """out[k, i] = the trace of the covariance reweighted by voter i's expected observation
+    ``ave[k, i]`` at option k: the four smoothed sums ``table`` ((4, K, n_grid): weight, x, y,
+    |p|^2) read back by linear interpolation, or the censored sums ``hi`` / ``lo`` ((K, 4)) when
+    that observation is at or beyond ``rail_hi`` / ``rail_lo``."""
+    k_opts, m = ave.shape
+    for k in range(k_opts):
+        for i in range(m):
+            a = ave[k, i]
+            if a <= rail_lo:
+                s0, s1, s2, s3 = lo[k, 0], lo[k, 1], lo[k, 2], lo[k, 3]
+            elif a >= rail_hi:
+                s0, s1, s2, s3 = hi[k, 0], hi[k, 1], hi[k, 2], hi[k, 3]
+            else:
+                fz = (a - z0) / h
+                fz = 0.0 if not (fz > 0.0) else (n_grid - 1.0 if fz > n_grid - 1.0 else fz)
+                gz = min(int(fz), n_grid - 2)
+                tz = fz - gz
+                s0 = (1 - tz) * table[0, k, gz] + tz * table[0, k, gz + 1]
+                s1 = (1 - tz) * table[1, k, gz] + tz * table[1, k, gz + 1]
+                s2 = (1 - tz) * table[2, k, gz] + tz * table[2, k, gz + 1]
+                s3 = (1 - tz) * table[3, k, gz] + tz * table[3, k, gz + 1]
+            out[k, i] = s3 / s0 - (s1 / s0) ** 2 - (s2 / s0) ** 2
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def censored_sums(ave, sd, mom, rail, hi, lo):
+    """hi[k, j] += sum_i Phi((ave[k, i] - rail) / sd[k, i]) mom[i, j], and lo the same for the
+    mirror at -rail: the weight sums of an observation censored at each rail (``hi``, ``lo``
+    (K, J) zeroed by the caller). Phi by ``erfc``; terms more than 40 sd inside a rail are zero."""
+    k_opts, m = ave.shape
+    n_mom = mom.shape[1]
+    for k in range(k_opts):
+        for i in range(m):
+            x = (ave[k, i] - rail) / sd[k, i]
+            if x > _NDTR_ZERO:
+                p = 0.5 * math.erfc(-x * _SQRT_HALF)
+                for j in range(n_mom):
+                    hi[k, j] += p * mom[i, j]
+            x = (-rail - ave[k, i]) / sd[k, i]
+            if x > _NDTR_ZERO:
+                p = 0.5 * math.erfc(-x * _SQRT_HALF)
+                for j in range(n_mom):
+                    lo[k, j] += p * mom[i, j]
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def logsumexp(a):
+    """log(sum(exp(a))) of a 1-D array, shifted by its largest value; -inf if every entry is
+    -inf, +inf if one is +inf, NaN if one is NaN."""
+    top = -np.inf
+    for v in a:
+        if v != v:
+            return np.nan
+        if v > top:
+            top = v
+    if not math.isfinite(top):
+        return top
+    s = 0.0
+    for v in a:
+        s += math.exp(v - top)
+    return top + math.log(s)
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def ess_tempered(log_w, ll, beta):
+    """The effective sample size 1 / sum(w^2) of the weights exp(log_w + beta * ll), normalised,
+    with every non-finite ``ll`` counted as -inf (the particle filter's depletion guard); 0 if
+    no weight is left."""
+    lw = np.empty(len(log_w))
+    for i in range(len(lw)):
+        lw[i] = log_w[i] + beta * ll[i] if math.isfinite(ll[i]) else -np.inf
+    total = logsumexp(lw)
+    if not math.isfinite(total):
+        return 0.0
+    s2 = 0.0
+    for v in lw:
+        s2 += math.exp(2.0 * (v - total))
+    return 1.0 / s2
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def search_right(c, u):
+    """``np.searchsorted(c, u, side="right")`` for a sorted 1-D ``c``: for each u, the number of
+    entries of c that are <= u (binary search; numpy's costs about 0.4 ms for 2,500 unsorted
+    values at M = 2,500, most of a resampling)."""
+    out = np.empty(len(u), dtype=np.intp)
+    n = len(c)
+    for k in range(len(u)):
+        lo, hi = 0, n
+        v = u[k]
+        while lo < hi:
+            mid = (lo + hi) >> 1
+            if c[mid] <= v:
+                lo = mid + 1
+            else:
+                hi = mid
+        out[k] = lo
+    return out
+
+
+def warm_up() -> None:
+    """Load (or, the first time after an install, compile) every loop now."""
+    tables = np.zeros((4, 2, 2))
+    out = np.zeros((4, 1))
+    bilinear(np.zeros((1, 2)), 0.0, 1.0, 0.0, 1.0, tables, out)
+    ave, fc = np.zeros((1, 1)), np.zeros((1, 1))
+    binned = np.zeros((2, 4, 2))
+    bin_linear(ave, fc, np.ones((1, 4)), -1.0, 1.0, 0.0, 2, 0, 2, binned)
+    read_trace(ave, np.ones((4, 1, 2)), -1.0, 1.0, 2, 1.0, -1.0, np.ones((1, 4)), np.ones((1, 4)),
+               np.zeros((1, 1)))
+    censored_sums(ave, np.ones((1, 1)), np.ones((1, 4)), 1.0, np.zeros((1, 4)), np.zeros((1, 4)))
+    ess_tempered(np.zeros(2), np.zeros(2), 1.0)
+    search_right(np.zeros(2), np.zeros(2))

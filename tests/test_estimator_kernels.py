@@ -1,0 +1,167 @@
+"""The estimator's compiled loops (electrolocation.estimator.kernels) against a second method each:
+scipy's interpolator, numpy's bincount and searchsorted, scipy's ndtr and logsumexp."""
+
+import numpy as np
+import pytest
+from scipy.interpolate import RegularGridInterpolator
+from scipy.special import logsumexp as scipy_logsumexp
+from scipy.special import ndtr
+
+from electrolocation.estimator import kernels
+from electrolocation.estimator.controllers import costs_exact, costs_fast
+from electrolocation.estimator.image import ElectricImage
+
+
+def _grid_tables(rng, nx=13, ny=9):
+    x = -0.03 + 0.005 * np.arange(nx)
+    y = -0.02 + 0.005 * np.arange(ny)
+    return x, y, rng.normal(size=(4, nx, ny))
+
+
+def test_bilinear_matches_scipy_on_the_grid_and_clamps_off_it():
+    rng = np.random.default_rng(0)
+    x, y, tables = _grid_tables(rng)
+    p = np.column_stack([rng.uniform(x[0], x[-1], 500), rng.uniform(y[0], y[-1], 500)])
+    p = np.vstack([p, [[x[0], y[0]], [x[-1], y[-1]], [x[3], y[-1]], [x[-1], y[2]]]])    # corners and edges
+    out = np.empty((4, len(p)))
+    kernels.bilinear(p, x[0], x[1] - x[0], y[0], y[1] - y[0], tables, out)
+    for t in range(4):
+        ref = RegularGridInterpolator((x, y), tables[t], method="linear")(p)
+        np.testing.assert_allclose(out[t], ref, rtol=0, atol=1e-12)
+    # off the grid: the value at the nearest edge point (the caller applies the off-grid policy)
+    far = np.array([[x[-1] + 0.5, y[2]], [x[0] - 1.0, y[0] - 1.0], [np.nan, np.nan]])
+    out = np.empty((4, 3))
+    kernels.bilinear(far, x[0], x[1] - x[0], y[0], y[1] - y[0], tables, out)
+    np.testing.assert_allclose(out[:, 0], tables[:, -1, 2], atol=1e-12)
+    np.testing.assert_allclose(out[:, 1], tables[:, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(out[:, 2], tables[:, 0, 0], atol=1e-12)    # a NaN point reads a corner, safely
+
+
+def test_image_lookup_on_an_even_grid_matches_scipy():
+    """An image's lookup through the compiled loop: its mean, floored variance and slopes are
+    scipy's interpolation of the grid, np.gradient's slopes, inside the grid."""
+    rng = np.random.default_rng(1)
+    x, y, tables = _grid_tables(rng)
+    var = np.abs(tables[1]) + 0.1
+    im = ElectricImage(x_m=x, y_m=y, ave_v=tables[0], var_v=var, rail_v=10.0)
+    assert im._regular is not None
+    p = np.column_stack([rng.uniform(x[0], x[-1], 400), rng.uniform(y[0], y[-1], 400)])
+    ave, v, g = im.lookup_gradient(p)
+    rgi = lambda a: RegularGridInterpolator((x, y), a, method="linear")(p)    # noqa: E731
+    np.testing.assert_allclose(ave, rgi(tables[0]), atol=1e-12)
+    np.testing.assert_allclose(v, np.maximum(rgi(var), im.var_floor_v2), atol=1e-12)
+    gx, gy = np.gradient(tables[0], x, y)
+    np.testing.assert_allclose(g, np.column_stack([rgi(gx), rgi(gy)]), atol=1e-9)
+
+
+def _numpy_binning(ave, fc, mom, z0, h, shift, n_grid, c_lo, n_cls):
+    """The linear binning by np.bincount (the form the compiled loop replaced)."""
+    k_opts = ave.shape[0]
+    fz = np.clip((ave - z0) / h + shift, 0.0, n_grid - 1.0)
+    gz = np.minimum(fz.astype(np.intp), n_grid - 2)
+    tz = fz - gz
+    gc = np.minimum(fc.astype(np.intp) - c_lo, n_cls - 2)
+    tc = fc - c_lo - gc
+    kk = np.arange(k_opts)[:, None]
+    out = np.zeros((n_cls, mom.shape[1] * k_opts, n_grid))
+    for j in range(mom.shape[1]):
+        for dc, wc in ((0, 1 - tc), (1, tc)):
+            for dz, wz in ((0, 1 - tz), (1, tz)):
+                idx = ((gc + dc) * mom.shape[1] * k_opts * n_grid + (j * k_opts + kk) * n_grid + gz + dz).ravel()
+                out += np.bincount(idx, weights=(wc * wz * mom[None, :, j]).ravel(),
+                                   minlength=out.size).reshape(out.shape)
+    return out
+
+
+@pytest.mark.parametrize("n_mom, shift", [(4, 0.0), (1, 3.0)])
+def test_bin_linear_matches_bincount(n_mom, shift):
+    rng = np.random.default_rng(2)
+    k_opts, m, n_grid = 5, 300, 64
+    ave = rng.uniform(-12, 12, (k_opts, m))            # some beyond the grid: clipped to its ends
+    fc = rng.uniform(0, 4.5, (k_opts, m))
+    mom = rng.uniform(0.1, 2, (m, n_mom))
+    c_lo, n_cls = 0, 6
+    got = np.zeros((n_cls, n_mom * k_opts, n_grid))
+    kernels.bin_linear(ave, fc, mom, -10.0, 20.0 / (n_grid - 1), shift, n_grid, c_lo, n_cls, got)
+    ref = _numpy_binning(ave, fc, mom, -10.0, 20.0 / (n_grid - 1), shift, n_grid, c_lo, n_cls)
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12)
+    # every prediction's weight is spread, none lost: the bins sum to the weights
+    np.testing.assert_allclose(got.sum(axis=(0, 2)).reshape(n_mom, k_opts), np.tile(mom.sum(axis=0)[:, None], k_opts),
+                               rtol=1e-12)
+
+
+def test_read_trace_reads_back_and_takes_the_censored_sums_at_the_rails():
+    rng = np.random.default_rng(3)
+    k_opts, m, n_grid, rail = 3, 50, 40, 10.0
+    h = 2 * rail / (n_grid - 1)
+    ave = rng.uniform(-9.9, 9.9, (k_opts, m))
+    ave[0, :3] = [rail, rail + 1, -rail]
+    table = rng.uniform(0.5, 2.0, (4, k_opts, n_grid))
+    hi, lo = rng.uniform(0.5, 2, (k_opts, 4)), rng.uniform(0.5, 2, (k_opts, 4))
+    out = np.empty((k_opts, m))
+    kernels.read_trace(ave, table, -rail, h, n_grid, rail - 1e-6, -rail + 1e-6, hi, lo, out)
+    fz = (ave + rail) / h
+    gz = np.minimum(fz.astype(int), n_grid - 2)
+    tz = fz - gz
+    kk = np.arange(k_opts)[:, None]
+    s = np.stack([(1 - tz) * table[j][kk, gz] + tz * table[j][kk, gz + 1] for j in range(4)], axis=-1)
+    s[ave >= rail - 1e-6] = np.broadcast_to(hi[:, None], s.shape)[ave >= rail - 1e-6]
+    s[ave <= -rail + 1e-6] = np.broadcast_to(lo[:, None], s.shape)[ave <= -rail + 1e-6]
+    ref = s[..., 3] / s[..., 0] - (s[..., 1] / s[..., 0]) ** 2 - (s[..., 2] / s[..., 0]) ** 2
+    np.testing.assert_allclose(out, ref, rtol=1e-13)
+    assert out[0, 0] == pytest.approx(hi[0, 3] / hi[0, 0] - (hi[0, 1] / hi[0, 0]) ** 2 - (hi[0, 2] / hi[0, 0]) ** 2)
+    assert out[0, 2] == pytest.approx(lo[0, 3] / lo[0, 0] - (lo[0, 1] / lo[0, 0]) ** 2 - (lo[0, 2] / lo[0, 0]) ** 2)
+
+
+def test_censored_sums_match_ndtr():
+    rng = np.random.default_rng(4)
+    ave = rng.uniform(-12, 12, (4, 400))
+    sd = rng.uniform(0.05, 3, (4, 400))
+    mom = rng.uniform(-1, 2, (400, 4))
+    hi, lo = np.zeros((4, 4)), np.zeros((4, 4))
+    kernels.censored_sums(ave, sd, mom, 10.0, hi, lo)
+    np.testing.assert_allclose(hi, ndtr((ave - 10.0) / sd) @ mom, rtol=1e-11, atol=1e-300)
+    np.testing.assert_allclose(lo, ndtr((-10.0 - ave) / sd) @ mom, rtol=1e-11, atol=1e-300)
+
+
+def test_fast_costs_still_track_the_exact_ones():
+    """The whole fast vote through the compiled loops, against the all-pairs sum."""
+    rng = np.random.default_rng(5)
+    m = 400
+    p = rng.uniform(-0.05, 0.05, (m, 2))
+    ave = np.stack([np.tanh(30 * (p[:, 0] - c)) * 10.5 for c in (-0.02, 0.0, 0.03)])   # some at the rails
+    ave = np.clip(ave, -10, 10)
+    var = np.full_like(ave, 0.3 ** 2)
+    q = p - p.mean(axis=0)
+    mom = np.column_stack([np.ones(m), q, (q ** 2).sum(axis=1)])
+    fast = costs_fast(ave, var, mom, rail_v=10.0)
+    exact = costs_exact(ave, var, mom, rail_v=10.0)
+    np.testing.assert_allclose(fast, exact, rtol=0.02, atol=1e-7)
+
+
+def test_logsumexp_and_the_ess_match_numpy_and_scipy():
+    rng = np.random.default_rng(6)
+    a = rng.normal(0, 30, 2500)
+    assert kernels.logsumexp(a) == pytest.approx(float(scipy_logsumexp(a)), rel=1e-14)
+    a[::3] = -np.inf
+    assert kernels.logsumexp(a) == pytest.approx(float(scipy_logsumexp(a)), rel=1e-14)
+    assert kernels.logsumexp(np.full(4, -np.inf)) == -np.inf
+    assert kernels.logsumexp(np.array([0.0, np.inf])) == np.inf
+    assert np.isnan(kernels.logsumexp(np.array([0.0, np.nan])))
+    log_w = np.log(rng.dirichlet(np.ones(2500)))
+    ll = rng.normal(0, 5, 2500)
+    ll[:10] = [np.nan, np.inf, -np.inf] + [0.0] * 7
+    for beta in (1.0, 0.37, 1e-6):
+        lw = log_w + beta * np.where(np.isfinite(ll), ll, -np.inf)
+        w = np.exp(lw - scipy_logsumexp(lw))
+        assert kernels.ess_tempered(log_w, ll, beta) == pytest.approx(1.0 / np.sum(w ** 2), rel=1e-12)
+    assert kernels.ess_tempered(log_w, np.full(2500, -np.inf), 1.0) == 0.0
+
+
+def test_search_right_matches_searchsorted():
+    rng = np.random.default_rng(7)
+    for n in (1, 2, 7, 2500):
+        c = np.cumsum(rng.random(n))
+        c /= c[-1]
+        u = np.concatenate([rng.random(3000), c, [0.0, 1.0, 2.0, -1.0]])      # ties at every c
+        np.testing.assert_array_equal(kernels.search_right(c, u), np.searchsorted(c, u, side="right"))
