@@ -55,6 +55,7 @@ from electrolocation.estimator.image import ElectricImage
 from electrolocation.models.scene import Box
 
 _LOG_2PI = float(np.log(2 * np.pi))
+_KAPPA_ONE_SD = 12.0       # censoring_factor: kappa is exactly 1 this many sd inside both rails
 _BATCH_POINTS = 100_000      # points per lookup in information(): a few MB of temporaries
 
 
@@ -70,9 +71,14 @@ class Step:
 
 def censoring_factor(ave_v, sd_v, rail_v: float) -> np.ndarray:
     """kappa (module docstring): the fraction of a Gaussian's information about its mean left
-    after censoring at +/- rail_v. Broadcasts over ave_v and sd_v."""
-    ave = np.asarray(ave_v, float)
-    sd = np.asarray(sd_v, float)
+    after censoring at +/- rail_v. Broadcasts over ave_v and sd_v. More than 12 sd inside both
+    rails every censoring term is below 1e-30, so kappa is 1 to the last bit and is not computed."""
+    ave, sd = np.broadcast_arrays(np.asarray(ave_v, float), np.asarray(sd_v, float))
+    out = np.ones(ave.shape)
+    near = ~(rail_v - np.abs(ave) >= _KAPPA_ONE_SD * sd)          # NaN goes through the formula
+    if not near.any():
+        return out
+    ave, sd = ave[near], sd[near]
     a = (-rail_v - ave) / sd
     b = (rail_v - ave) / sd
     log_phi_a = -0.5 * a ** 2 - 0.5 * _LOG_2PI
@@ -80,7 +86,8 @@ def censoring_factor(ave_v, sd_v, rail_v: float) -> np.ndarray:
     inner = ndtr(b) - ndtr(a) - (b * np.exp(log_phi_b) - a * np.exp(log_phi_a))
     at_lo = np.exp(2 * log_phi_a - log_ndtr(a))
     at_hi = np.exp(2 * log_phi_b - log_ndtr(-b))
-    return np.clip(inner + at_lo + at_hi, 0.0, 1.0)
+    out[near] = np.clip(inner + at_lo + at_hi, 0.0, 1.0)
+    return out
 
 
 def fisher_reading(image: ElectricImage, rel_xy_m) -> np.ndarray:

@@ -75,6 +75,20 @@ def test_censoring_factor_matches_a_quadrature(mu, sd):
     assert 0.0 <= kappa <= 1.0
 
 
+def test_censoring_factor_is_one_far_inside_the_rails_and_keeps_its_shape():
+    """Far inside the rails (where it is not computed) kappa is 1: the quadrature says so at 12 sd;
+    near them, and for arrays mixing both, each entry is what it is alone."""
+    assert _censored_fisher_by_quadrature(10.0 - 12 * 0.4, 0.4, 10.0) * 0.4 ** 2 == pytest.approx(1.0, abs=1e-9)
+    mu = np.array([[0.0, 9.5, -9.8], [5.0, 10.0, -3.0]])
+    sd = np.array([[0.4, 0.4, 1.0], [0.4, 0.4, 2.4]])
+    k = crb.censoring_factor(mu, sd, 10.0)
+    assert k.shape == (2, 3) and k[0, 0] == 1.0 and k[1, 0] == 1.0
+    for idx in np.ndindex(k.shape):
+        assert k[idx] == pytest.approx(_censored_fisher_by_quadrature(mu[idx], sd[idx], 10.0) * sd[idx] ** 2,
+                                       rel=1e-4, abs=1e-7)
+    assert crb.censoring_factor(0.0, np.array([0.1, 0.2]), 10.0).shape == (2,)
+
+
 def test_a_saturated_lobe_carries_less_information():
     flat = np.linspace(-0.06, 0.06, 61)
     gx, _ = np.meshgrid(flat, flat, indexing="ij")

@@ -72,6 +72,24 @@ def test_one_pose_and_a_tilted_carriage():
         float(np.subtract(*fm.perturbation(pts, ep, en)[0])), rel=1e-12)
 
 
+@pytest.mark.parametrize("name", ["global-six-cylinders", "large-steel-fresh", "capsule-steel-fresh"])
+@pytest.mark.parametrize("images", [False, True])
+def test_the_one_pose_path_and_the_potential_difference(name, images):
+    """A twin's reading takes FieldModel.pose_signal_v and potential_difference_v: the numpy sums'
+    numbers, with the scene's centres and with moved ones (a cached set replaced when they move)."""
+    fm = FieldModel(replace(load_scene(name), boundary_images=images))
+    rng = np.random.default_rng(6)
+    pts, ep, en = _poses(fm, 6, rng, spread=0.12)
+    for i in range(len(pts)):
+        moved = fm.centres_m + rng.normal(0, 0.003, fm.centres_m.shape) * [1, 1, 0]
+        for centres in (None, moved, moved, fm.centres_m):
+            ref = fm.perturbation(pts[i:i + 1], ep[i:i + 1], en[i:i + 1], centres)[0]
+            got = fm.pose_signal_v(ep[i], en[i], pts[i, 0], pts[i, 1], centres)
+            assert got == pytest.approx(ref[0] - ref[1], rel=1e-12, abs=1e-15)
+        phi = fm.potential(pts[i], ep[i], en[i])
+        assert fm.potential_difference_v(pts[i, 0], pts[i, 1], ep[i], en[i]) == pytest.approx(phi[0] - phi[1], rel=1e-12)
+
+
 def test_a_scene_with_no_objects_reads_nothing():
     fm = FieldModel(replace(load_scene("large-steel-fresh"), objects=()))
     pts, ep, en = _poses(fm, 3, np.random.default_rng(0))
@@ -90,13 +108,14 @@ from electrolocation.models.scene import load_scene
 from electrolocation.twin import field_kernels as fk
 from electrolocation.twin.field import FieldModel
 fk.warm_up()
-loops = fk._FREE + fk._MIRRORED
+loops = fk._FREE + fk._MIRRORED + (fk.potential_difference,)
 before = [len(k.signatures) for k in loops]
 for name in ("large-steel-fresh", "global-six-cylinders"):
     for images in (False, True):
         fm = FieldModel(replace(load_scene(name), boundary_images=images))
         fm.carriage_signal_v(np.array([[0.01, 0.02]]))
         fm.site_signal_v(*(np.asarray(v) + 0.01 for v in fm.offsets_m.values()), fm.centres_m)
+        fm.potential_difference_v(*(np.asarray(v) + 0.01 for v in fm.offsets_m.values()))
 print(before, [len(k.signatures) for k in loops])
 """
     import json

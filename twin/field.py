@@ -210,6 +210,7 @@ class FieldModel:
         self._column_radius = np.ascontiguousarray(self.radius_m[self.is_cylinder])
         self._solid_centres = np.ascontiguousarray(self.centres_m[None, solid].transpose(0, 2, 1))   # (1, 3, K)
         self._column_centres = np.ascontiguousarray(self.centres_m[None, self.is_cylinder])
+        self._last_centres = None       # _prepared_centres: the last centres given, as the loops take them
         offs = scene.electrodes.offsets_m()
         self.offsets_m = offs
         self.electrode_z_m = float(offs["sensor_a"][2])
@@ -357,6 +358,8 @@ class FieldModel:
         All electrode arguments are (N, 3) (or (3,) for one pose). Returns (N,) or a float.
         """
         single = np.ndim(emitter_pos) == 1
+        if single and np.ndim(sensor_a) == 1:
+            return self.pose_signal_v(emitter_pos, emitter_neg, sensor_a, sensor_b, centres_m)
         ep, en, sa, sb = (np.atleast_2d(np.asarray(v, float)) for v in (emitter_pos, emitter_neg, sensor_a, sensor_b))
         pts = np.stack([sa, sb], axis=1)
         if centres_m is not None and np.ndim(centres_m) == 2 and single:
@@ -364,6 +367,47 @@ class FieldModel:
         dphi = self.perturbation_fast(pts, ep, en, centres_m)
         sig = dphi[:, 0] - dphi[:, 1]
         return float(sig[0]) if single else sig
+
+    def pose_signal_v(self, emitter_pos, emitter_neg, sensor_a, sensor_b, centres_m=None) -> float:
+        """:meth:`site_signal_v` for one pose (each tip (3,); ``centres_m`` (K, 3) or None): the
+        compiled loops called directly, without the batch's reshaping. A twin's reading."""
+        from electrolocation.twin import field_kernels
+        pts = np.empty((1, 2, 3))
+        pts[0, 0], pts[0, 1] = sensor_a, sensor_b
+        ep = np.asarray(emitter_pos, float).reshape(1, 3)
+        en = np.asarray(emitter_neg, float).reshape(1, 3)
+        cs, cc = self._prepared_centres(centres_m)
+        out = np.zeros((1, 2))
+        if cs.shape[2]:
+            field_kernels.solids(pts, ep, en, cs, self._solid_tensors, self.k, self.images, self.depth_m, out)
+        if cc.shape[1]:
+            field_kernels.columns(pts, ep, en, cc, self._column_strength, self._column_radius, _GL_X, _GL_W,
+                                  self.k, self.images, self.depth_m, out)
+        return float(out[0, 0] - out[0, 1])
+
+    def potential_difference_v(self, sensor_a, sensor_b, emitter_pos, emitter_neg) -> float:
+        """``potential(sensor_a) - potential(sensor_b)`` [V] for one pose (each (3,)), compiled."""
+        from electrolocation.twin import field_kernels
+        return float(field_kernels.potential_difference(
+            np.asarray(sensor_a, float), np.asarray(sensor_b, float), np.asarray(emitter_pos, float),
+            np.asarray(emitter_neg, float), self.k, self.images, self.depth_m))
+
+    def _prepared_centres(self, centres_m):
+        """(solid centres (1 or N, 3, Ks), column centres (1 or N, Kc, 3)) as the compiled loops take
+        them, for centres (K, 3) or (N, K, 3) or None (the scene's). The last (K, 3) set is kept:
+        a twin passes the same centres at every reading."""
+        if centres_m is None:
+            return self._solid_centres, self._column_centres
+        c = np.asarray(centres_m, float)
+        last = self._last_centres
+        if c.ndim == 2 and last is not None and last[0].shape == c.shape and np.array_equal(last[0], c):
+            return last[1], last[2]
+        c3 = c[None] if c.ndim == 2 else c              # (1 or N, K, 3)
+        cs = np.ascontiguousarray(c3[:, ~self.is_cylinder].transpose(0, 2, 1))
+        cc = np.ascontiguousarray(c3[:, self.is_cylinder])
+        if c.ndim == 2:
+            self._last_centres = (c.copy(), cs, cc)
+        return cs, cc
 
     def carriage_signal_v(self, carriage_xy_m, centres_m=None, *, chunk: int = 50_000):
         """Differential perturbation [V] with the carriage centre at (N, 2) positions."""
@@ -393,13 +437,7 @@ class FieldModel:
         points = np.ascontiguousarray(points, dtype=float)
         ep = np.ascontiguousarray(emitter_pos, dtype=float).reshape(-1, 3)
         en = np.ascontiguousarray(emitter_neg, dtype=float).reshape(-1, 3)
-        if centres_m is None:
-            cs, cc = self._solid_centres, self._column_centres
-        else:
-            c = np.asarray(centres_m, float)
-            c = c[None] if c.ndim == 2 else c              # (1 or N, K, 3)
-            cs = np.ascontiguousarray(c[:, ~self.is_cylinder].transpose(0, 2, 1))
-            cc = np.ascontiguousarray(c[:, self.is_cylinder])
+        cs, cc = self._prepared_centres(centres_m)
         n = points.shape[0]
         parts = []
         if cs.shape[2]:

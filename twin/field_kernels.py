@@ -193,6 +193,23 @@ def columns(points, ep, en, centres, strength, radius, gl_x, gl_w, k, images, de
     (_MIRRORED if images else _FREE)[1](points, ep, en, centres, strength, radius, gl_x, gl_w, k, depth, out)
 
 
+@njit(nogil=True, cache=True, error_model="numpy")
+def potential_difference(sa, sb, ep, en, k, images, depth):
+    """The emitters' own potential at sensor a less at sensor b [V], each (3,): the terms of
+    ``FieldModel.potential`` for one pose (the emitters and, with ``images``, their surface and
+    floor mirrors), without numpy's small-array overhead."""
+    out = 0.0
+    for sensor, s_sign in ((sa, 1.0), (sb, -1.0)):
+        for src, sign in ((ep, 1.0), (en, -1.0)):
+            sz = src[2]
+            h2 = (sensor[0] - src[0]) ** 2 + (sensor[1] - src[1]) ** 2
+            out += s_sign * sign / math.sqrt(h2 + (sensor[2] - sz) ** 2)
+            if images:
+                out += s_sign * sign / math.sqrt(h2 + (sensor[2] + sz) ** 2)
+                out += s_sign * sign / math.sqrt(h2 + (sensor[2] + 2.0 * depth + sz) ** 2)
+    return k * out
+
+
 def warm_up() -> None:
     """Load every compiled loop now (or compile it, the first time after an install: a few
     seconds), so that the first reading does not pay for it. A server that must answer within a
@@ -204,5 +221,6 @@ def warm_up() -> None:
     gl_x, gl_w = np.polynomial.legendre.leggauss(2)
     out = np.zeros((1, 2))
     for images in (False, True):
+        potential_difference(pts[0, 0], pts[0, 1], ep[0], en[0], 1.0, images, 0.16)
         solids(pts, ep, en, centres, np.ones((3, 3, 1)), 1.0, images, 0.16, out)
         columns(pts, ep, en, axes, np.ones(1), np.full(1, 0.005), gl_x, gl_w, 1.0, images, 0.16, out)

@@ -135,10 +135,11 @@ class RigState:
             return np.zeros(2)
         imp = self.imperfections
         xy = np.asarray(reported_xy_m, float).reshape(2)
-        err = -0.5 * imp.backlash_m * self.last_dir + imp.lead_error_per_m * xy
-        if imp.screw_wobble_m:
-            err = err + imp.screw_wobble_m * np.sin(2 * np.pi * xy / SCREW_LEAD_M + np.array(_WOBBLE_PHASE))
-        return err
+        err = [-0.5 * imp.backlash_m * float(self.last_dir[i]) + imp.lead_error_per_m * float(xy[i]) for i in (0, 1)]
+        if imp.screw_wobble_m:        # per axis, in scalars: a twin reading calls this every time
+            for i in (0, 1):
+                err[i] += imp.screw_wobble_m * math.sin(2 * math.pi * float(xy[i]) / SCREW_LEAD_M + _WOBBLE_PHASE[i])
+        return np.array(err)
 
     def true_tips(self, ep, en, sa, sb, reported_xy_m) -> tuple[np.ndarray, ...]:
         """The electrode tips (3,) each where they really are, from where the ideal geometry puts
@@ -159,8 +160,11 @@ class RigState:
         f = self.field
         s = f.site_signal_v(ep, en, sa, sb, centres_m)
         if self.active:
-            phi_a, phi_b = f.potential(np.stack([sa, sb]), ep, en)      # both sensors in one call
-            s += float(phi_a - phi_b) + self.baseline_v
+            if np.ndim(sa) == 1 and np.ndim(ep) == 1:
+                s += f.potential_difference_v(sa, sb, ep, en) + self.baseline_v
+            else:
+                phi_a, phi_b = f.potential(np.stack([sa, sb]), ep, en)      # both sensors in one call
+                s += float(phi_a - phi_b) + self.baseline_v
         return float(s)
 
     def carriage_signal_v(self, reported_xy_m) -> float:
