@@ -14,11 +14,10 @@ stays (the uneven-grid lookup, the ``exact`` methods), it is the reference these
   (class, weight x option, grid node) bins (``np.bincount`` in the numpy form);
 * :func:`read_trace`: the fast vote's read-back of the smoothed sums at each voter's expected
   observation and the trace of the reweighted covariance, the censored sums at the rails;
-* :func:`censored_sums`: the votes' weight sums for an observation at a rail;
-* :func:`search_right`: the resampler's search of the cumulative weights;
-* :func:`logsumexp` and :func:`ess_tempered`: the particle filter's normalisation and its
-  depletion guard's effective sample size (``scipy.special.logsumexp`` costs about 0.2 ms a call
-  at M = 2,500 in argument handling, and the guard's bisection calls it up to 60 times).
+* :func:`censored_sums`: the votes' weight sums for an observation at a rail.
+
+Each loop costs a process about 0.15 s to load from numba's cache on this machine, so only the
+loops that save much more than that per run are compiled; the filter's normalisation is numpy.
 
 numba compiles them once per install (``cache=True``: a few seconds, then loaded from disk). The
 module is imported when first needed, so a process that never decides or looks up an image does
@@ -131,61 +130,6 @@ def censored_sums(ave, sd, mom, rail, hi, lo):
                     lo[k, j] += p * mom[i, j]
 
 
-@njit(nogil=True, cache=True, error_model="numpy")
-def logsumexp(a):
-    """log(sum(exp(a))) of a 1-D array, shifted by its largest value; -inf if every entry is
-    -inf, +inf if one is +inf, NaN if one is NaN."""
-    top = -np.inf
-    for v in a:
-        if v != v:
-            return np.nan
-        if v > top:
-            top = v
-    if not math.isfinite(top):
-        return top
-    s = 0.0
-    for v in a:
-        s += math.exp(v - top)
-    return top + math.log(s)
-
-
-@njit(nogil=True, cache=True, error_model="numpy")
-def ess_tempered(log_w, ll, beta):
-    """The effective sample size 1 / sum(w^2) of the weights exp(log_w + beta * ll), normalised,
-    with every non-finite ``ll`` counted as -inf (the particle filter's depletion guard); 0 if
-    no weight is left."""
-    lw = np.empty(len(log_w))
-    for i in range(len(lw)):
-        lw[i] = log_w[i] + beta * ll[i] if math.isfinite(ll[i]) else -np.inf
-    total = logsumexp(lw)
-    if not math.isfinite(total):
-        return 0.0
-    s2 = 0.0
-    for v in lw:
-        s2 += math.exp(2.0 * (v - total))
-    return 1.0 / s2
-
-
-@njit(nogil=True, cache=True, error_model="numpy")
-def search_right(c, u):
-    """``np.searchsorted(c, u, side="right")`` for a sorted 1-D ``c``: for each u, the number of
-    entries of c that are <= u (binary search; numpy's costs about 0.4 ms for 2,500 unsorted
-    values at M = 2,500, most of a resampling)."""
-    out = np.empty(len(u), dtype=np.intp)
-    n = len(c)
-    for k in range(len(u)):
-        lo, hi = 0, n
-        v = u[k]
-        while lo < hi:
-            mid = (lo + hi) >> 1
-            if c[mid] <= v:
-                lo = mid + 1
-            else:
-                hi = mid
-        out[k] = lo
-    return out
-
-
 def warm_up() -> None:
     """Load (or, the first time after an install, compile) every loop now."""
     tables = np.zeros((4, 2, 2))
@@ -197,5 +141,3 @@ def warm_up() -> None:
     read_trace(ave, np.ones((4, 1, 2)), -1.0, 1.0, 2, 1.0, -1.0, np.ones((1, 4)), np.ones((1, 4)),
                np.zeros((1, 1)))
     censored_sums(ave, np.ones((1, 1)), np.ones((1, 4)), 1.0, np.zeros((1, 4)), np.zeros((1, 4)))
-    ess_tempered(np.zeros(2), np.zeros(2), 1.0)
-    search_right(np.zeros(2), np.zeros(2))

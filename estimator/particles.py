@@ -72,6 +72,16 @@ JITTERS = ("fixed", "adaptive")
 _LOG_2PI = float(np.log(2 * np.pi))
 
 
+def _logsumexp(a) -> float:
+    """log(sum(exp(a))) of a 1-D array, shifted by its largest entry: -inf if every entry is -inf,
+    +inf if one is +inf, NaN if one is NaN. The filter's only use, written out:
+    ``scipy.special.logsumexp`` spends about 0.4 ms a call at M = 2,500 handling its arguments."""
+    top = np.max(a)
+    if not np.isfinite(top):
+        return float(top)
+    return float(top + np.log(np.sum(np.exp(a - top))))
+
+
 def log_likelihood(z_v, ave_v, var_v, *, rail_v: float) -> np.ndarray:
     """Log-likelihood of readings for each particle.
 
@@ -212,7 +222,6 @@ class ParticleFilter:
                 self.n_tempered += 1
         ll = (self.clutter.log_likelihood if self.clutter is not None else log_likelihood)(z, ave, var, rail_v=rail)
         ll = np.where(np.isnan(ll), -np.inf, ll)
-        from electrolocation.estimator import kernels    # numba, imported when first needed
         lw = self.log_w + ll
         lw = np.where(np.isnan(lw), -np.inf, lw)
         beta = self._beta(ll)
@@ -221,7 +230,7 @@ class ParticleFilter:
             ll = beta * ll
             lw = self.log_w + ll
             lw = np.where(np.isnan(lw), -np.inf, lw)
-        total = kernels.logsumexp(lw)
+        total = _logsumexp(lw)
         fallback = not np.isfinite(total)
         if fallback:
             self.n_fallback += 1
@@ -233,14 +242,15 @@ class ParticleFilter:
 
     def _beta(self, ll) -> float:
         """Largest beta in (0, 1] with ESS(log_w + beta ll) >= ess_min_frac * M (bisection)."""
-        from electrolocation.estimator import kernels
         target = self.ess_min_frac * self.n
         if target <= 1.0 or not np.isfinite(ll).any():
             return 1.0
-        ll = np.ascontiguousarray(ll, dtype=float)
+        ll = np.where(np.isfinite(ll), ll, -np.inf)
 
         def ess(b):
-            return kernels.ess_tempered(self.log_w, ll, b)
+            lw = self.log_w + b * ll
+            total = _logsumexp(lw)
+            return float(1.0 / np.sum(np.exp(2.0 * (lw - total)))) if np.isfinite(total) else 0.0
 
         if ess(1.0) >= target:
             return 1.0
@@ -291,8 +301,7 @@ class ParticleFilter:
             u = self.rng.random(m)
         else:
             u = (self.rng.random() + np.arange(m)) / m
-        from electrolocation.estimator import kernels    # numba, imported when first needed
-        return np.minimum(kernels.search_right(c, u), m - 1)
+        return np.minimum(np.searchsorted(c, u, side="right"), m - 1)
 
     def _resample_adaptive(self) -> None:
         """Resampling with the Liu-West kernel (module docstring): mean and covariance kept."""

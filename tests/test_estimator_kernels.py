@@ -1,5 +1,5 @@
 """The estimator's compiled loops (electrolocation.estimator.kernels) against a second method each:
-scipy's interpolator, numpy's bincount and searchsorted, scipy's ndtr and logsumexp."""
+scipy's interpolator, numpy's bincount, scipy's ndtr; and the filter's logsumexp against scipy's."""
 
 import numpy as np
 import pytest
@@ -139,29 +139,13 @@ def test_fast_costs_still_track_the_exact_ones():
     np.testing.assert_allclose(fast, exact, rtol=0.02, atol=1e-7)
 
 
-def test_logsumexp_and_the_ess_match_numpy_and_scipy():
+def test_the_filters_logsumexp_matches_scipy():
+    from electrolocation.estimator.particles import _logsumexp
     rng = np.random.default_rng(6)
     a = rng.normal(0, 30, 2500)
-    assert kernels.logsumexp(a) == pytest.approx(float(scipy_logsumexp(a)), rel=1e-14)
+    assert _logsumexp(a) == pytest.approx(float(scipy_logsumexp(a)), rel=1e-14)
     a[::3] = -np.inf
-    assert kernels.logsumexp(a) == pytest.approx(float(scipy_logsumexp(a)), rel=1e-14)
-    assert kernels.logsumexp(np.full(4, -np.inf)) == -np.inf
-    assert kernels.logsumexp(np.array([0.0, np.inf])) == np.inf
-    assert np.isnan(kernels.logsumexp(np.array([0.0, np.nan])))
-    log_w = np.log(rng.dirichlet(np.ones(2500)))
-    ll = rng.normal(0, 5, 2500)
-    ll[:10] = [np.nan, np.inf, -np.inf] + [0.0] * 7
-    for beta in (1.0, 0.37, 1e-6):
-        lw = log_w + beta * np.where(np.isfinite(ll), ll, -np.inf)
-        w = np.exp(lw - scipy_logsumexp(lw))
-        assert kernels.ess_tempered(log_w, ll, beta) == pytest.approx(1.0 / np.sum(w ** 2), rel=1e-12)
-    assert kernels.ess_tempered(log_w, np.full(2500, -np.inf), 1.0) == 0.0
-
-
-def test_search_right_matches_searchsorted():
-    rng = np.random.default_rng(7)
-    for n in (1, 2, 7, 2500):
-        c = np.cumsum(rng.random(n))
-        c /= c[-1]
-        u = np.concatenate([rng.random(3000), c, [0.0, 1.0, 2.0, -1.0]])      # ties at every c
-        np.testing.assert_array_equal(kernels.search_right(c, u), np.searchsorted(c, u, side="right"))
+    assert _logsumexp(a) == pytest.approx(float(scipy_logsumexp(a)), rel=1e-14)
+    assert _logsumexp(np.full(4, -np.inf)) == -np.inf
+    assert _logsumexp(np.array([0.0, np.inf])) == np.inf
+    assert np.isnan(_logsumexp(np.array([0.0, np.nan])))
