@@ -234,11 +234,26 @@ def test_ctrl_c_during_a_move_holds_and_resets_the_controller():
         rig = RigBackend(vr.config(status_timeout_s=0.1), scene=scene)
         try:
             n = len(vr.grbl.log.realtime)
-            timer = threading.Timer(0.3, _thread.interrupt_main)   # Ctrl-C while the move runs
-            timer.start()
-            with pytest.raises(KeyboardInterrupt):
-                rig.move_to([0.02, 0.02])
-            timer.join()
+            held = threading.Event()
+
+            def ctrl_c():
+                # Ctrl-C while the move runs, again every 0.4 s until the controller has its feed hold:
+                # once in a full suite run a single interrupt was lost (the move ended normally).
+                time.sleep(0.3)
+                for _ in range(5):
+                    if gp.FEED_HOLD in vr.grbl.log.realtime[n:]:
+                        break
+                    _thread.interrupt_main()
+                    if held.wait(0.4):
+                        break
+            presser = threading.Thread(target=ctrl_c)
+            presser.start()
+            try:
+                with pytest.raises(KeyboardInterrupt):
+                    rig.move_to([0.02, 0.02])
+            finally:
+                held.set()
+                presser.join()
             rt = vr.grbl.log.realtime[n:]
             assert gp.FEED_HOLD in rt and gp.SOFT_RESET in rt[rt.index(gp.FEED_HOLD):]
             assert rig.gantry.needs_position     # the next move re-reads where the carriage is
