@@ -223,42 +223,55 @@ def test_any_board_reply_bytes_give_a_result_or_a_rig_error(scripted, reply):
         client.close()
 
 
-def test_ctrl_c_during_a_move_holds_and_resets_the_controller():
-    import _thread
-    import threading
-
-    from electrolocation.hardware.grbl_sim import GrblQuirks
-    scene = load_scene("small-delrin-fresh")
-    be = ModelBackend(scene, np.random.default_rng(0))
-    with VirtualRig(be, gain=scene.amplifier.gain, grbl_quirks=GrblQuirks(min_move_s=1.0)) as vr:
-        rig = RigBackend(vr.config(status_timeout_s=0.1), scene=scene)
+_CTRL_C_RUN = """
+import json, sys
+import numpy as np
+from electrolocation.hardware import grbl_protocol as gp
+from electrolocation.hardware.grbl_sim import GrblQuirks
+from electrolocation.hardware.rig import RigBackend
+from electrolocation.hardware.virtual import VirtualRig
+from electrolocation.models.scene import load_scene
+from electrolocation.twin.model_backend import ModelBackend
+scene = load_scene("small-delrin-fresh")
+be = ModelBackend(scene, np.random.default_rng(0))
+with VirtualRig(be, gain=scene.amplifier.gain, grbl_quirks=GrblQuirks(min_move_s=1.0)) as vr:
+    rig = RigBackend(vr.config(status_timeout_s=0.1), scene=scene)
+    try:
+        n = len(vr.grbl.log.realtime)
+        print("moving", flush=True)
         try:
-            n = len(vr.grbl.log.realtime)
-            held = threading.Event()
+            rig.move_to([0.02, 0.02])
+            interrupted = False
+        except KeyboardInterrupt:
+            interrupted = True
+        rt = vr.grbl.log.realtime[n:]
+        print(json.dumps({"interrupted": interrupted, "hold": gp.FEED_HOLD in rt,
+                          "reset_after_hold": gp.FEED_HOLD in rt and gp.SOFT_RESET in rt[rt.index(gp.FEED_HOLD):],
+                          "needs_position": rig.gantry.needs_position}), flush=True)
+    finally:
+        rig.close()
+"""
 
-            def ctrl_c():
-                # Ctrl-C while the move runs, again every 0.4 s until the controller has its feed hold:
-                # once in a full suite run a single interrupt was lost (the move ended normally).
-                time.sleep(0.3)
-                for _ in range(5):
-                    if gp.FEED_HOLD in vr.grbl.log.realtime[n:]:
-                        break
-                    _thread.interrupt_main()
-                    if held.wait(0.4):
-                        break
-            presser = threading.Thread(target=ctrl_c)
-            presser.start()
-            try:
-                with pytest.raises(KeyboardInterrupt):
-                    rig.move_to([0.02, 0.02])
-            finally:
-                held.set()
-                presser.join()
-            rt = vr.grbl.log.realtime[n:]
-            assert gp.FEED_HOLD in rt and gp.SOFT_RESET in rt[rt.index(gp.FEED_HOLD):]
-            assert rig.gantry.needs_position     # the next move re-reads where the carriage is
-        finally:
-            rig.close()
+
+def test_ctrl_c_during_a_move_holds_and_resets_the_controller():
+    """A real Ctrl-C (SIGINT) to a process whose rig is moving: the move raises KeyboardInterrupt
+    after a feed hold and a soft reset, and the next move re-reads where the carriage is. Its own
+    process: in a full suite run an interrupt simulated in the test process (``interrupt_main``)
+    was lost, every time, in a fresh clone."""
+    import json
+    proc = subprocess.Popen([sys.executable, "-c", _CTRL_C_RUN], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        assert proc.stdout.readline().strip() == "moving", proc.stderr.read()
+        time.sleep(0.3)                          # Ctrl-C while the move runs (it takes at least 1 s)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    got = json.loads(out.strip().splitlines()[-1])
+    assert got == {"interrupted": True, "hold": True, "reset_after_hold": True, "needs_position": True}, got
 
 
 def test_board_vanishing_mid_localisation_keeps_the_recording_and_the_history(tmp_path):
