@@ -225,7 +225,7 @@ def test_any_board_reply_bytes_give_a_result_or_a_rig_error(scripted, reply):
 
 _CTRL_C_RUN = """
 import json, signal, sys
-signal.signal(signal.SIGINT, signal.default_int_handler)    # as a terminal's process has it (see the test)
+signal.signal(signal.SIGINT, signal.default_int_handler)    # as a foreground process has it (see the test)
 import numpy as np
 from electrolocation.hardware import grbl_protocol as gp
 from electrolocation.hardware.grbl_sim import GrblQuirks
@@ -258,9 +258,10 @@ def test_ctrl_c_during_a_move_holds_and_resets_the_controller():
     """A real Ctrl-C (SIGINT) to a process whose rig is moving: the move raises KeyboardInterrupt
     after a feed hold and a soft reset, and the next move re-reads where the carriage is.
 
-    In its own process, with Python's SIGINT handler set first: in a fresh clone's full suite run
-    something leaves SIGINT ignored in the pytest process, where ``interrupt_main`` then does
-    nothing, and a child process inherits the ignored signal."""
+    In its own process, with Python's SIGINT handler set first: a suite started in the background
+    (``pytest &`` from a script) runs with SIGINT ignored, as POSIX shells start background jobs;
+    an interrupt simulated in the pytest process (``interrupt_main``) then does nothing, and a
+    child process inherits the ignored signal."""
     import json
     proc = subprocess.Popen([sys.executable, "-c", _CTRL_C_RUN], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
