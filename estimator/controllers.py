@@ -171,6 +171,14 @@ def _class_kernel(n_grid: int, h: float, sd: float) -> np.ndarray:
     return np.exp(-0.5 * (d / sd) ** 2) / sd
 
 
+def _sd_classes(sd, base: float, class_step: float) -> tuple[np.ndarray, int, int]:
+    """The sd classes of the binned sums: each prediction's class coordinate log(sd / base) in
+    steps of log(1 + class_step), the lowest class and the number of classes (one spare above)."""
+    fc = np.log(sd / base) / np.log1p(class_step)
+    c_lo = int(np.floor(fc.min()))
+    return fc, c_lo, int(np.floor(fc.max())) - c_lo + 2
+
+
 def costs_fast(ave, var, mom, *, rail_v: float, sd_base: float | None = None, oversample: float = 4.0,
                class_step: float = 0.15, max_grid: int = 1024) -> np.ndarray:
     """(K, M) the same costs as :func:`costs_exact`, by binned kernel sums (module docstring).
@@ -188,9 +196,7 @@ def costs_fast(ave, var, mom, *, rail_v: float, sd_base: float | None = None, ov
     z0 = -rail_v
     # linear binning in z (grid h) and in log sd (classes class_step apart): all weights >= 0
     ave = np.ascontiguousarray(ave, dtype=float)
-    fc = np.log(sd / base) / np.log1p(class_step)
-    c_lo = int(np.floor(fc.min()))
-    n_cls = int(np.floor(fc.max())) - c_lo + 2
+    fc, c_lo, n_cls = _sd_classes(sd, base, class_step)
     from electrolocation.estimator import kernels    # numba, imported when first needed
     binned = np.zeros((n_cls, 4 * k_opts, n_grid))
     kernels.bin_linear(ave, fc, np.ascontiguousarray(mom), z0, h, 0.0, n_grid, c_lo, n_cls, binned)
@@ -308,9 +314,7 @@ def _density_fast(ave, sd, w, n_grid_in, h, rail_v, base, class_step: float = 0.
     k_opts, m = ave.shape
     ext = int(min(np.ceil(max(float(np.abs(ave).max()) - rail_v, 0.0) / h), n_grid_in))
     n_grid = n_grid_in + 2 * ext
-    fc = np.log(sd / base) / np.log1p(class_step)
-    c_lo = int(np.floor(fc.min()))
-    n_cls = int(np.floor(fc.max())) - c_lo + 2
+    fc, c_lo, n_cls = _sd_classes(sd, base, class_step)
     from electrolocation.estimator import kernels    # numba, imported when first needed
     binned = np.zeros((n_cls, k_opts, n_grid))
     kernels.bin_linear(np.ascontiguousarray(ave, dtype=float), fc, np.ascontiguousarray(w, dtype=float)[:, None],

@@ -370,20 +370,12 @@ class FieldModel:
 
     def pose_signal_v(self, emitter_pos, emitter_neg, sensor_a, sensor_b, centres_m=None) -> float:
         """:meth:`site_signal_v` for one pose (each tip (3,); ``centres_m`` (K, 3) or None): the
-        compiled loops called directly, without the batch's reshaping. A twin's reading."""
-        from electrolocation.twin import field_kernels
+        compiled loops without the batch's reshaping. A twin's reading."""
         pts = np.empty((1, 2, 3))
         pts[0, 0], pts[0, 1] = sensor_a, sensor_b
-        ep = np.asarray(emitter_pos, float).reshape(1, 3)
-        en = np.asarray(emitter_neg, float).reshape(1, 3)
-        cs, cc = self._prepared_centres(centres_m)
-        out = np.zeros((1, 2))
-        if cs.shape[2]:
-            field_kernels.solids(pts, ep, en, cs, self._solid_tensors, self.k, self.images, self.depth_m, out)
-        if cc.shape[1]:
-            field_kernels.columns(pts, ep, en, cc, self._column_strength, self._column_radius, _GL_X, _GL_W,
-                                  self.k, self.images, self.depth_m, out)
-        return float(out[0, 0] - out[0, 1])
+        dphi = self.perturbation_fast(pts, np.asarray(emitter_pos, float).reshape(1, 3),
+                                      np.asarray(emitter_neg, float).reshape(1, 3), centres_m)
+        return float(dphi[0, 0] - dphi[0, 1])
 
     def potential_difference_v(self, sensor_a, sensor_b, emitter_pos, emitter_neg) -> float:
         """``potential(sensor_a) - potential(sensor_b)`` [V] for one pose (each (3,)), compiled."""

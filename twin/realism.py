@@ -160,11 +160,7 @@ class RigState:
         f = self.field
         s = f.site_signal_v(ep, en, sa, sb, centres_m)
         if self.active:
-            if np.ndim(sa) == 1 and np.ndim(ep) == 1:
-                s += f.potential_difference_v(sa, sb, ep, en) + self.baseline_v
-            else:
-                phi_a, phi_b = f.potential(np.stack([sa, sb]), ep, en)      # both sensors in one call
-                s += float(phi_a - phi_b) + self.baseline_v
+            s += f.potential_difference_v(sa, sb, ep, en) + self.baseline_v
         return float(s)
 
     def carriage_signal_v(self, reported_xy_m) -> float:
