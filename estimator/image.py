@@ -162,14 +162,21 @@ class ElectricImage:
         model = any_out and self.off_grid == "model"
         if model and (values or slope == "vector"):
             q = p[outside]
-            shifts = []
+            nq = len(q)
             if slope == "vector":                # central differences of the model, half a grid step
                 hx = 0.5 * float(np.min(np.diff(self.x_m)))
                 hy = 0.5 * float(np.min(np.diff(self.y_m)))
-                shifts = [np.array([hx, 0.0]), np.array([0.0, hy])]
-            pts = ([q] if values else []) + [q + sign * d for d in shifts for sign in (1.0, -1.0)]
-            m_ave, m_var = (np.asarray(v, float) for v in self.off_grid_model(np.concatenate(pts) if len(pts) > 1 else q))
-            nq = len(q)
+                # the points q (if values), q + (hx, 0), q - (hx, 0), q + (0, hy), q - (0, hy), one
+                # coordinate shifted in place (numpy's (n, 2) + (2,) broadcast is many times slower)
+                k0 = 1 if values else 0
+                pts = np.empty((k0 + 4, nq, 2))
+                pts[:] = q
+                for i, (axis, h) in enumerate(((0, hx), (0, -hx), (1, hy), (1, -hy))):
+                    pts[k0 + i, :, axis] += h
+                q_all = pts.reshape(-1, 2)
+            else:
+                q_all = q
+            m_ave, m_var = (np.asarray(v, float) for v in self.off_grid_model(q_all))
         out = []
         if values:
             ave, var = got["ave"], got["var"]
@@ -191,7 +198,7 @@ class ElectricImage:
                 g[outside] = 0.0
                 if model:
                     first = nq if values else 0
-                    for axis, h in ((0, shifts[0][0]), (1, shifts[1][1])):
+                    for axis, h in ((0, hx), (1, hy)):
                         hi = m_ave[first + 2 * axis * nq:first + (2 * axis + 1) * nq]
                         lo = m_ave[first + (2 * axis + 1) * nq:first + (2 * axis + 2) * nq]
                         g[outside, axis] = (hi - lo) / (2 * h)

@@ -130,6 +130,50 @@ def censored_sums(ave, sd, mom, rail, hi, lo):
                     lo[k, j] += p * mom[i, j]
 
 
+@njit(nogil=True, cache=True)
+def count_at_most(c, u, out):
+    """out[i] = the number of entries of ``c`` that are <= u[i]: ``np.searchsorted(c, u,
+    side="right")`` for a nondecreasing ``c`` (m,) with entries in [0, 1] (a cumulative weight) and
+    queries ``u`` in [0, 1], by buckets instead of a binary search. A bucket table over [0, 1]
+    (m buckets, one pass) gives each query a start, and a short walk gives the exact count (a start
+    that float rounding puts on the wrong side is walked back), so the result is searchsorted's
+    for any input. A binary search over a cumulative weight spends most of its time in branches
+    the processor mispredicts; this is one pass over c and one over u in expectation."""
+    m = c.shape[0]
+    n_b = m
+    start = np.empty(n_b + 1, np.int64)
+    j = 0
+    for b in range(n_b + 1):
+        edge = b / n_b
+        while j < m and c[j] <= edge:
+            j += 1
+        start[b] = j
+    for i in range(u.shape[0]):
+        x = u[i]
+        b = int(x * n_b) if x > 0.0 else 0
+        j = start[min(b, n_b)]
+        while j > 0 and c[j - 1] > x:
+            j -= 1
+        while j < m and c[j] <= x:
+            j += 1
+        out[i] = j
+
+
+@njit(nogil=True, cache=True)
+def gather_jitter_clip(particles, idx, noise, lo_x, hi_x, lo_y, hi_y, out):
+    """out[i] = clip(particles[idx[i]] + noise[i]) to the box [lo_x, hi_x] x [lo_y, hi_y]: the
+    fixed-jitter resampling's gather, jitter and ``Box.clip`` (``np.clip``: the larger of the value
+    and the lower edge, then the smaller of that and the upper edge) in one pass."""
+    for i in range(idx.shape[0]):
+        k = idx[i]
+        x = particles[k, 0] + noise[i, 0]
+        y = particles[k, 1] + noise[i, 1]
+        x = lo_x if x < lo_x else x
+        y = lo_y if y < lo_y else y
+        out[i, 0] = hi_x if x > hi_x else x
+        out[i, 1] = hi_y if y > hi_y else y
+
+
 def warm_up() -> None:
     """Load (or, the first time after an install, compile) every loop now."""
     tables = np.zeros((4, 2, 2))
@@ -141,3 +185,6 @@ def warm_up() -> None:
     read_trace(ave, np.ones((4, 1, 2)), -1.0, 1.0, 2, 1.0, -1.0, np.ones((1, 4)), np.ones((1, 4)),
                np.zeros((1, 1)))
     censored_sums(ave, np.ones((1, 1)), np.ones((1, 4)), 1.0, np.zeros((1, 4)), np.zeros((1, 4)))
+    idx = np.zeros(1, np.int64)
+    count_at_most(np.ones(1), np.zeros(1), idx)
+    gather_jitter_clip(np.zeros((1, 2)), idx, np.zeros((1, 2)), -1.0, 1.0, -1.0, 1.0, np.zeros((1, 2)))

@@ -41,7 +41,9 @@ the reading ``ave(p - c)`` with variance ``var(p - c)`` (the electric image).
   crosses it where there are none: the cloud collapses onto a wrong spot.
   ``smooth=False`` gives the paper's plain update.
 * Resampling: multinomial (the paper's roulette wheel) or systematic, then
-  1 mm Gaussian jitter (paper IV), clipped to the prior box (``jitter="fixed"``, default).
+  1 mm Gaussian jitter (paper IV), clipped to the prior box (``jitter="fixed"``, default). The
+  search, gather, jitter and clip are compiled loops (:mod:`electrolocation.estimator.kernels`)
+  that give numpy's numbers.
 * ``jitter="adaptive"``: a regularised resampling kernel that shrinks with the cloud instead
   (Liu and West's kernel for a static parameter, J. Liu and M. West, "Combined parameter and
   state estimation in simulation-based filtering", 2001). The target does not move, so the
@@ -285,14 +287,22 @@ class ParticleFilter:
         if self.jitter == "adaptive":
             self._resample_adaptive()
             return
+        from electrolocation.estimator import kernels    # numba, imported when first needed
         m = self.n
-        p = self.particles[self._indices()]
-        if self.jitter_m > 0:
-            p = p + self.rng.normal(0.0, self.jitter_m, p.shape)
-        self.particles = self.prior.clip(p)
+        idx = self._indices()
+        noise = self.rng.normal(0.0, self.jitter_m, (m, 2)) if self.jitter_m > 0 else np.zeros((m, 2))
+        p = np.empty((m, 2))
+        box = self.prior
+        kernels.gather_jitter_clip(np.ascontiguousarray(self.particles), idx, noise, box.x_min_m, box.x_max_m,
+                                   box.y_min_m, box.y_max_m, p)
+        self.particles = p
         self.log_w = np.full(m, -np.log(m))
 
     def _indices(self) -> np.ndarray:
+        """(M,) the resampled particles' indices: the first whose cumulative weight exceeds each
+        uniform draw (the paper's roulette wheel; ``np.searchsorted(c, u, side="right")``, by a
+        compiled bucket search that gives its numbers)."""
+        from electrolocation.estimator import kernels
         w = self.weights
         c = np.cumsum(w)
         c[-1] = 1.0
@@ -301,7 +311,9 @@ class ParticleFilter:
             u = self.rng.random(m)
         else:
             u = (self.rng.random() + np.arange(m)) / m
-        return np.minimum(np.searchsorted(c, u, side="right"), m - 1)
+        idx = np.empty(m, np.int64)
+        kernels.count_at_most(c, u, idx)
+        return np.minimum(idx, m - 1, out=idx)
 
     def _resample_adaptive(self) -> None:
         """Resampling with the Liu-West kernel (module docstring): mean and covariance kept."""

@@ -149,3 +149,41 @@ def test_the_filters_logsumexp_matches_scipy():
     assert _logsumexp(np.full(4, -np.inf)) == -np.inf
     assert _logsumexp(np.array([0.0, np.inf])) == np.inf
     assert np.isnan(_logsumexp(np.array([0.0, np.nan])))
+
+
+def _cumulative(w):
+    c = np.cumsum(w / w.sum())
+    c[-1] = 1.0
+    return c
+
+
+@pytest.mark.parametrize("kind", ["uniform", "peaked", "one", "zeros", "ties"])
+def test_count_at_most_is_searchsorted_right(kind):
+    """The resampling's bucket search gives numpy's binary search's indices, whatever the weights:
+    even ones, a peaked belief (most weights ~1e-300), all on one particle, runs of zero weight,
+    and queries exactly at cumulative values (ties) and at 0."""
+    rng = np.random.default_rng(3)
+    m = 2500
+    w = {"uniform": np.ones(m), "peaked": np.exp(-0.5 * rng.normal(0, 40, m) ** 2),
+         "one": np.where(np.arange(m) == 1234, 1.0, 0.0), "zeros": np.where(rng.random(m) < 0.7, 0.0, rng.random(m)),
+         "ties": np.ones(m)}[kind]
+    c = _cumulative(w)
+    u = rng.random(3 * m)
+    if kind == "ties":
+        u = np.concatenate([c[::7], [0.0], c[-2:], (np.arange(m) + 0.5) / m])
+    u = np.concatenate([u, [0.0, np.nextafter(1.0, 0.0)]])
+    got = np.empty(len(u), np.int64)
+    kernels.count_at_most(c, u, got)
+    np.testing.assert_array_equal(got, np.searchsorted(c, u, side="right"))
+
+
+def test_gather_jitter_clip_is_numpys():
+    rng = np.random.default_rng(4)
+    parts = rng.uniform(-0.07, 0.07, (1000, 2))
+    idx = rng.integers(0, 1000, 1000)
+    noise = rng.normal(0, 0.01, (1000, 2))
+    out = np.empty((1000, 2))
+    kernels.gather_jitter_clip(parts, idx, noise, -0.06, 0.06, -0.05, 0.04, out)
+    ref = np.clip(parts[idx] + noise, [-0.06, -0.05], [0.06, 0.04])
+    assert (ref == [-0.06, -0.05]).any() and (ref == [0.06, 0.04]).any()      # both edges reached
+    np.testing.assert_array_equal(out, ref)

@@ -96,6 +96,25 @@ def test_resampling_and_jitter(resampler):
     np.testing.assert_allclose(pf.weights, 1.0 / pf.n)
 
 
+@pytest.mark.parametrize("resampler", ["multinomial", "systematic"])
+def test_resampling_is_the_numpy_roulette_wheel_to_the_bit(resampler):
+    """The compiled search, gather, jitter and clip give what the numpy form gives from the same
+    random stream: cumulative weights, np.searchsorted, fancy indexing, normal jitter, Box.clip."""
+    pf = ParticleFilter(_ramp_image(), BOX, np.random.default_rng(5), n_particles=3000, resampler=resampler)
+    pf.log_w = -0.5 * (np.linalg.norm(pf.particles - [0.05, -0.05], axis=1) / 0.01) ** 2
+    pf.log_w -= np.log(np.sum(np.exp(pf.log_w)))
+    ref_rng = np.random.default_rng(6)
+    pf.rng = np.random.default_rng(6)
+    c = np.cumsum(np.exp(pf.log_w))
+    c[-1] = 1.0
+    u = ref_rng.random(pf.n) if resampler == "multinomial" else (ref_rng.random() + np.arange(pf.n)) / pf.n
+    p = pf.particles[np.minimum(np.searchsorted(c, u, side="right"), pf.n - 1)]
+    ref = BOX.clip(p + ref_rng.normal(0.0, pf.jitter_m, p.shape))
+    pf.resample()
+    assert (ref == [BOX.x_max_m, BOX.y_min_m]).any(axis=0).all()     # the clip is exercised
+    np.testing.assert_array_equal(pf.particles, ref)
+
+
 def test_kernel_smoothing_adds_gradient_times_bandwidth():
     """On the ramp |grad ave| = 200 V/m; a uniform 120 mm square has trace P = 2 * 0.12^2 / 12."""
     pf = ParticleFilter(_ramp_image(), BOX, np.random.default_rng(4), n_particles=10000)

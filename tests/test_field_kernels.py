@@ -90,6 +90,24 @@ def test_the_one_pose_path_and_the_potential_difference(name, images):
         assert fm.potential_difference_v(pts[i, 0], pts[i, 1], ep[i], en[i]) == pytest.approx(phi[0] - phi[1], rel=1e-12)
 
 
+@pytest.mark.parametrize("name", ["global-six-cylinders", "large-delrin-fresh"])
+def test_carriage_and_sensor_frame_signals_are_numpys_additions(name):
+    """carriage_signal_v and sensor_frame_signal_v build the electrode tips in a compiled loop:
+    the same numbers, to the bit, as numpy's ``carriage + offset`` tips given to site_signal_v,
+    and the sensor frame is the carriage at truth - rel. Chunks give the same numbers as one pass."""
+    fm = FieldModel(load_scene(name))
+    rng = np.random.default_rng(8)
+    xy = rng.uniform(-0.2, 0.2, (257, 2))
+    c = np.column_stack([xy, np.zeros(len(xy))])
+    o = fm.offsets_m
+    ref = fm.site_signal_v(c + o["emitter_pos"], c + o["emitter_neg"], c + o["sensor_a"], c + o["sensor_b"])
+    assert np.array_equal(fm.carriage_signal_v(xy), ref)
+    assert np.array_equal(fm.carriage_signal_v(xy, chunk=50), ref)
+    rel = rng.uniform(-0.2, 0.2, (64, 2))
+    assert np.array_equal(fm.sensor_frame_signal_v(rel), fm.carriage_signal_v(fm.scene.truth_xy_m[None, :] - rel))
+    assert np.array_equal(fm.carriage_signal_v(xy[0]), ref[:1])
+
+
 def test_a_scene_with_no_objects_reads_nothing():
     fm = FieldModel(replace(load_scene("large-steel-fresh"), objects=()))
     pts, ep, en = _poses(fm, 3, np.random.default_rng(0))
@@ -108,7 +126,7 @@ from electrolocation.models.scene import load_scene
 from electrolocation.twin import field_kernels as fk
 from electrolocation.twin.field import FieldModel
 fk.warm_up()
-loops = fk._FREE + fk._MIRRORED + (fk.potential_difference,)
+loops = fk._FREE + fk._MIRRORED + (fk.potential_difference, fk.carriage_poses)
 before = [len(k.signatures) for k in loops]
 for name in ("large-steel-fresh", "global-six-cylinders"):
     for images in (False, True):

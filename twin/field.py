@@ -403,14 +403,7 @@ class FieldModel:
 
     def carriage_signal_v(self, carriage_xy_m, centres_m=None, *, chunk: int = 50_000):
         """Differential perturbation [V] with the carriage centre at (N, 2) positions."""
-        xy = np.atleast_2d(np.asarray(carriage_xy_m, float))
-        out = np.empty(len(xy))
-        o = self.offsets_m
-        for s in range(0, len(xy), chunk):
-            c = np.column_stack([xy[s:s + chunk], np.zeros(len(xy[s:s + chunk]))])
-            out[s:s + chunk] = self.site_signal_v(c + o["emitter_pos"], c + o["emitter_neg"],
-                                                  c + o["sensor_a"], c + o["sensor_b"], centres_m)
-        return out
+        return self._carriage_signal(np.zeros(2), 1.0, carriage_xy_m, centres_m, chunk)
 
     def sensor_frame_signal_v(self, rel_xy_m):
         """Signal [V] with the truth (target, or map origin) at (N, 2) sensor-frame offsets.
@@ -418,8 +411,24 @@ class FieldModel:
         ``rel_xy_m`` is the target position minus the carriage centre, the
         coordinates of the paper's electric image ave(x_s, y_s) (section III-B).
         """
-        rel = np.atleast_2d(np.asarray(rel_xy_m, float))
-        return self.carriage_signal_v(self.scene.truth_xy_m[None, :] - rel)
+        return self._carriage_signal(np.asarray(self.scene.truth_xy_m, float), -1.0, rel_xy_m, None, 50_000)
+
+    def _carriage_signal(self, origin, sign, xy_m, centres_m, chunk: int) -> np.ndarray:
+        """The differential perturbation [V] with the carriage at ``origin + sign * xy_m`` ((N, 2)):
+        the electrode tips built by a compiled loop (``field_kernels.carriage_poses``), then
+        :meth:`perturbation_fast`, in chunks of ``chunk`` poses."""
+        from electrolocation.twin import field_kernels
+        xy = np.ascontiguousarray(np.atleast_2d(np.asarray(xy_m, float)))
+        offsets = np.array([self.offsets_m[k] for k in ("emitter_pos", "emitter_neg", "sensor_a", "sensor_b")])
+        out = np.empty(len(xy))
+        for s in range(0, len(xy), chunk):
+            part = xy[s:s + chunk]
+            n = len(part)
+            pts, ep, en = np.empty((n, 2, 3)), np.empty((n, 3)), np.empty((n, 3))
+            field_kernels.carriage_poses(origin, float(sign), part, offsets, pts, ep, en)
+            dphi = self.perturbation_fast(pts, ep, en, centres_m)
+            np.subtract(dphi[:, 0], dphi[:, 1], out=out[s:s + n])
+        return out
 
     def perturbation_fast(self, points, emitter_pos, emitter_neg, centres_m=None):
         """:meth:`perturbation`, summed by the compiled loops of :mod:`.field_kernels`: the same

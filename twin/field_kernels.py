@@ -193,6 +193,24 @@ def columns(points, ep, en, centres, strength, radius, gl_x, gl_w, k, images, de
     (_MIRRORED if images else _FREE)[1](points, ep, en, centres, strength, radius, gl_x, gl_w, k, depth, out)
 
 
+@njit(nogil=True, cache=True)
+def carriage_poses(origin, sign, xy, offsets, points, ep, en):
+    """The electrode tips of carriages at ``origin + sign * xy`` ((2,), +1 or -1, (n, 2)), at height 0,
+    with ``offsets`` (4, 3) the tips' offsets from the carriage centre (rows: emitter +, emitter -,
+    sensor a, sensor b): ``points`` (n, 2, 3) the sensors, ``ep``, ``en`` (n, 3) the emitters, as
+    :func:`solids` and :func:`columns` take them. The same additions as numpy's
+    ``carriage + offset``, in one pass: numpy's broadcast over the three coordinates runs an inner
+    loop of three, at many times the cost of the sums themselves."""
+    for i in range(xy.shape[0]):
+        cx = origin[0] + sign * xy[i, 0]
+        cy = origin[1] + sign * xy[i, 1]
+        for c, v in ((0, cx), (1, cy), (2, 0.0)):
+            ep[i, c] = v + offsets[0, c]
+            en[i, c] = v + offsets[1, c]
+            points[i, 0, c] = v + offsets[2, c]
+            points[i, 1, c] = v + offsets[3, c]
+
+
 @njit(nogil=True, cache=True, error_model="numpy")
 def potential_difference(sa, sb, ep, en, k, images, depth):
     """The emitters' own potential at sensor a less at sensor b [V], each (3,): the terms of
@@ -220,6 +238,8 @@ def warm_up() -> None:
     axes = np.array([[[0.03, 0.03, 0.0]]])                       # (1, K, 3): one column
     gl_x, gl_w = np.polynomial.legendre.leggauss(2)
     out = np.zeros((1, 2))
+    carriage_poses(np.zeros(2), 1.0, np.zeros((1, 2)), np.zeros((4, 3)), np.empty((1, 2, 3)), np.empty((1, 3)),
+                   np.empty((1, 3)))
     for images in (False, True):
         potential_difference(pts[0, 0], pts[0, 1], ep[0], en[0], 1.0, images, 0.16)
         solids(pts, ep, en, centres, np.ones((3, 3, 1)), 1.0, images, 0.16, out)
