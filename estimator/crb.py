@@ -107,36 +107,49 @@ def prior_information(prior: Box) -> np.ndarray:
 
 def information(steps: Sequence[Step], points_xy_m, weights=None) -> np.ndarray:
     """(2, 2) sum over steps of n_i times the Fisher information, averaged over ``points_xy_m``
-    ((N, 2) or (2,) candidate truths [m]) with ``weights`` (default equal)."""
+    ((N, 2) or (2,) candidate truths [m]) with ``weights`` (default equal).
+
+    The terms of :func:`fisher_reading`, summed without its (N, 2, 2) array: for each step the
+    weighted sums of k gx^2, k gx gy and k gy^2 over the points."""
     pts = np.atleast_2d(np.asarray(points_xy_m, float))
-    w = np.full(len(pts), 1.0 / len(pts)) if weights is None else np.asarray(weights, float) / np.sum(weights)
+    n_pts = len(pts)
+    w = np.full(n_pts, 1.0 / n_pts) if weights is None else np.asarray(weights, float) / np.sum(weights)
     total = np.zeros((2, 2))
     todo = [st for st in steps if st.n_readings > 0]
     # consecutive steps at the same image are looked up in one call (up to _BATCH_POINTS points: the
     # off-grid model costs mostly per call); the sum is still taken step by step, in order
-    per_call = max(1, _BATCH_POINTS // len(pts))
+    per_call = max(1, _BATCH_POINTS // n_pts)
+    px, py = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1])
     i = 0
     while i < len(todo):
         j = i + 1
         while j < len(todo) and j - i < per_call and todo[j].image is todo[i].image:
             j += 1
         run = todo[i:j]
-        rel = np.concatenate([pts - np.asarray(st.carriage_xy_m, float)[None, :] for st in run])
-        fisher = fisher_reading(run[0].image, rel).reshape(len(run), len(pts), 2, 2)
-        for st, f in zip(run, fisher):
-            total += st.n_readings * np.einsum("n,nij->ij", w, f)
+        carriage = np.array([st.carriage_xy_m for st in run], float).reshape(len(run), 2)
+        rel = np.empty((len(run), n_pts, 2))
+        np.subtract(px[None, :], carriage[:, :1], out=rel[..., 0])
+        np.subtract(py[None, :], carriage[:, 1:], out=rel[..., 1])
+        image = run[0].image
+        ave, var, g = image.lookup_gradient(rel.reshape(-1, 2))
+        kw = (censoring_factor(ave, np.sqrt(var), float(image.rail_v)) / var).reshape(len(run), n_pts) * w
+        gx, gy = g[:, 0].reshape(len(run), n_pts), g[:, 1].reshape(len(run), n_pts)
+        kgx = kw * gx
+        sums = np.column_stack([np.sum(kgx * gx, axis=1), np.sum(kgx * gy, axis=1), np.sum(kw * gy * gy, axis=1)])
+        for st, (sxx, sxy, syy) in zip(run, sums):
+            total += st.n_readings * np.array([[sxx, sxy], [sxy, syy]])
         i = j
     return total
 
 
 def bound_m(j) -> float:
-    """sqrt(trace J^-1) [m] for a (2, 2) information matrix; inf if J is singular."""
+    """sqrt(trace J^-1) [m] for a (2, 2) information matrix; inf if J is singular (or not
+    positive definite): trace J^-1 = (J_xx + J_yy) / det J."""
     j = np.asarray(j, float)
-    try:
-        c = np.linalg.inv(j)
-    except np.linalg.LinAlgError:
+    det = float(j[0, 0] * j[1, 1] - j[0, 1] * j[1, 0])
+    if not det > 0:
         return float("inf")
-    t = float(np.trace(c))
+    t = float(j[0, 0] + j[1, 1]) / det
     return float(np.sqrt(t)) if np.isfinite(t) and t >= 0 else float("inf")
 
 

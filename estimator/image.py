@@ -119,28 +119,41 @@ class ElectricImage:
         return RegularGridInterpolator((self.x_m, self.y_m), stack, method="linear",
                                        bounds_error=False, fill_value=np.nan)
 
+    _EDGE_TOL_M = 1e-12
+
     def inside(self, rel_xy_m) -> np.ndarray:
         """(..., 2) sensor-frame points -> (...) bool, on the recorded grid (edges included)."""
         p = np.asarray(rel_xy_m, float)
-        eps = 1e-12
-        return ((p[..., 0] >= self.x_m[0] - eps) & (p[..., 0] <= self.x_m[-1] + eps)
-                & (p[..., 1] >= self.y_m[0] - eps) & (p[..., 1] <= self.y_m[-1] + eps))
+        x_lo, x_hi, y_lo, y_hi = self._edges
+        return (p[..., 0] >= x_lo) & (p[..., 0] <= x_hi) & (p[..., 1] >= y_lo) & (p[..., 1] <= y_hi)
+
+    @functools.cached_property
+    def _edges(self) -> np.ndarray:
+        """(x_lo, x_hi, y_lo, y_hi) [m]: the grid's edges widened by the tolerance of :meth:`inside`."""
+        eps = self._EDGE_TOL_M
+        return np.array([self.x_m[0] - eps, self.x_m[-1] + eps, self.y_m[0] - eps, self.y_m[-1] + eps])
+
+    @functools.cached_property
+    def _half_steps(self) -> tuple[float, float]:
+        """Half the least grid step along x and y [m]: the off-grid model's central differences."""
+        return 0.5 * float(np.min(np.diff(self.x_m))), 0.5 * float(np.min(np.diff(self.y_m)))
 
     _TABLES = ("ave", "var", "gx", "gy")
 
-    def _bilinear(self, p, inside, names) -> list[np.ndarray]:
-        """The grid tables ``names`` (of ave, var, gx, gy: the slopes) interpolated bilinearly at
-        (N, 2) points, the weights computed once for all of them. A point off the grid gets a
-        value the caller replaces (the off-grid policy)."""
+    def _bilinear(self, p) -> tuple[np.ndarray, np.ndarray]:
+        """(inside (N,) bool: :meth:`inside`, (4, N) the tables ave, var, gx, gy (the slopes)
+        interpolated bilinearly at the (N, 2) points, the weights computed once for all four). A
+        point off the grid gets a value the caller replaces (the off-grid policy)."""
         reg = self._regular
         if reg is None:
-            out = self._rgi(np.where(inside[:, None], p, 0.0))
-            return [out[:, self._TABLES.index(n)] for n in names]
+            inside = self.inside(p)
+            return inside, np.ascontiguousarray(self._rgi(np.where(inside[:, None], p, 0.0)).T)
         from electrolocation.estimator import kernels    # numba, imported when first needed
         x0, dx, y0, dy = reg
         out = np.empty((len(self._TABLES), len(p)))
-        kernels.bilinear(np.ascontiguousarray(p), x0, dx, y0, dy, self._stacked, out)
-        return [out[self._TABLES.index(n)] for n in names]
+        inside = np.empty(len(p), bool)
+        kernels.bilinear(np.ascontiguousarray(p), x0, dx, y0, dy, self._edges, self._stacked, out, inside)
+        return inside, out
 
     @functools.cached_property
     def _stacked(self) -> np.ndarray:
@@ -154,9 +167,7 @@ class ElectricImage:
         p = np.asarray(rel_xy_m, float)
         shape = p.shape[:-1]
         p = p.reshape(-1, 2)
-        inside = self.inside(p)
-        names = (("ave", "var") if values else ()) + (("gx", "gy") if slope else ())
-        got = dict(zip(names, self._bilinear(p, inside, names)))
+        inside, tab = self._bilinear(p)
         outside = ~inside
         any_out = bool(outside.any())
         model = any_out and self.off_grid == "model"
@@ -164,8 +175,7 @@ class ElectricImage:
             q = p[outside]
             nq = len(q)
             if slope == "vector":                # central differences of the model, half a grid step
-                hx = 0.5 * float(np.min(np.diff(self.x_m)))
-                hy = 0.5 * float(np.min(np.diff(self.y_m)))
+                hx, hy = self._half_steps
                 # the points q (if values), q + (hx, 0), q - (hx, 0), q + (0, hy), q - (0, hy), one
                 # coordinate shifted in place (numpy's (n, 2) + (2,) broadcast is many times slower)
                 k0 = 1 if values else 0
@@ -179,21 +189,20 @@ class ElectricImage:
             m_ave, m_var = (np.asarray(v, float) for v in self.off_grid_model(q_all))
         out = []
         if values:
-            ave, var = got["ave"], got["var"]
+            ave, var = tab[0], tab[1]
             if any_out:
                 if self.off_grid == "baseline":
                     ave = np.where(outside, 0.0, ave)
                     var = np.where(outside, self.baseline_var_v2, var)
                 else:
-                    ave, var = ave.copy(), var.copy()
                     ave[outside], var[outside] = m_ave[:nq], m_var[:nq]
             var = np.maximum(var, self.var_floor_v2)
             out += [ave.reshape(shape), var.reshape(shape)]
         if slope == "sq":
-            gx, gy = got["gx"], got["gy"]
+            gx, gy = tab[2], tab[3]
             out.append(np.where(inside, gx ** 2 + gy ** 2, 0.0).reshape(shape))
         elif slope == "vector":
-            g = np.column_stack([got["gx"], got["gy"]])
+            g = tab[2:4].T                       # (N, 2), a view of the lookup's own tables
             if any_out:
                 g[outside] = 0.0
                 if model:

@@ -37,14 +37,19 @@ _NDTR_ZERO = -40.0
 
 
 @njit(nogil=True, cache=True, error_model="numpy")
-def bilinear(p, x0, dx, y0, dy, tables, out):
+def bilinear(p, x0, dx, y0, dy, edges, tables, out, inside):
     """out[t, n] = table t interpolated at point p[n] ((N, 2) [m]) of the regular grid with
     origin (x0, y0) and steps (dx, dy); ``tables`` is (T, nx, ny). Points off the grid are clamped
-    to its edge (the caller applies the off-grid policy); a NaN point reads the corner (0, 0)."""
+    to its edge (the caller applies the off-grid policy); a NaN point reads the corner (0, 0).
+    inside[n]: whether p[n] is within ``edges`` (x_lo, x_hi, y_lo, y_hi), edges included
+    (``ElectricImage.inside``'s test; False for a NaN point)."""
     n_tab, nx, ny = tables.shape
+    x_lo, x_hi, y_lo, y_hi = edges[0], edges[1], edges[2], edges[3]
     for n in range(p.shape[0]):
-        fx = (p[n, 0] - x0) / dx
-        fy = (p[n, 1] - y0) / dy
+        px, py = p[n, 0], p[n, 1]
+        inside[n] = px >= x_lo and px <= x_hi and py >= y_lo and py <= y_hi
+        fx = (px - x0) / dx
+        fy = (py - y0) / dy
         fx = 0.0 if not (fx > 0.0) else (nx - 1.0 if fx > nx - 1.0 else fx)
         fy = 0.0 if not (fy > 0.0) else (ny - 1.0 if fy > ny - 1.0 else fy)
         ix = min(int(fx), nx - 2)
@@ -53,8 +58,8 @@ def bilinear(p, x0, dx, y0, dy, tables, out):
         w00, w10 = (1 - tx) * (1 - ty), tx * (1 - ty)
         w01, w11 = (1 - tx) * ty, tx * ty
         for t in range(n_tab):
-            a = tables[t]
-            out[t, n] = w00 * a[ix, iy] + w10 * a[ix + 1, iy] + w01 * a[ix, iy + 1] + w11 * a[ix + 1, iy + 1]
+            out[t, n] = (w00 * tables[t, ix, iy] + w10 * tables[t, ix + 1, iy] + w01 * tables[t, ix, iy + 1]
+                         + w11 * tables[t, ix + 1, iy + 1])
 
 
 @njit(nogil=True, cache=True, error_model="numpy")
@@ -178,7 +183,7 @@ def warm_up() -> None:
     """Load (or, the first time after an install, compile) every loop now."""
     tables = np.zeros((4, 2, 2))
     out = np.zeros((4, 1))
-    bilinear(np.zeros((1, 2)), 0.0, 1.0, 0.0, 1.0, tables, out)
+    bilinear(np.zeros((1, 2)), 0.0, 1.0, 0.0, 1.0, np.array([0.0, 1.0, 0.0, 1.0]), tables, out, np.zeros(1, np.bool_))
     ave, fc = np.zeros((1, 1)), np.zeros((1, 1))
     binned = np.zeros((2, 4, 2))
     bin_linear(ave, fc, np.ones((1, 4)), -1.0, 1.0, 0.0, 2, 0, 2, binned)

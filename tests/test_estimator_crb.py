@@ -132,6 +132,16 @@ class LinearWorld(BackendBookkeeping):
         pass
 
 
+def test_bound_m_is_the_inverse_s_trace():
+    rng = np.random.default_rng(9)
+    for _ in range(20):
+        a = rng.normal(size=(2, 2))
+        j = a @ a.T + 1e-3 * np.eye(2)
+        assert crb.bound_m(j) == pytest.approx(np.sqrt(np.trace(np.linalg.inv(j))), rel=1e-12)
+    assert crb.bound_m(np.diag([1.0, 0.0])) == np.inf and crb.bound_m(np.zeros((2, 2))) == np.inf
+    assert crb.bound_m(np.array([[1.0, 2.0], [2.0, 1.0]])) == np.inf           # not positive definite
+
+
 def test_the_loop_reports_the_closed_form_bound():
     im = linear_image()
     rng = np.random.default_rng(3)
@@ -185,7 +195,8 @@ def test_a_single_update_is_efficient_too():
 
 def test_the_information_of_many_readings_is_the_sum_over_them_one_by_one(monkeypatch):
     # information() looks consecutive steps at one image up in one call; the sum must still be the
-    # sum of each step's information (n_i times one reading's), taken in order: bit for bit
+    # sum of each step's information (n_i times one reading's), taken in order: bit for bit against
+    # the steps one call each, and to rounding against the (N, 2, 2) Fisher tensors of fisher_reading
     from electrolocation.models.scene import load_scene
     from electrolocation.twin.images import model_gain_images
     scene = load_scene("large-delrin-fresh")
@@ -196,11 +207,14 @@ def test_the_information_of_many_readings_is_the_sum_over_them_one_by_one(monkey
     which = [0, 0, 0, 1, 1, 0, 0, 1, 0, 0, 0, 0]
     steps = [crb.Step(images[k], rng.uniform(-0.05, 0.05, 2), 1 + i % 2) for i, k in enumerate(which)]
     steps.insert(4, crb.Step(images[0], np.zeros(2), 0))            # a step whose readings were all NaN
+    one_by_one = np.zeros((2, 2))
+    tensors = np.zeros((2, 2))
+    for st in steps:
+        one_by_one = one_by_one + crb.information([st], pts, w)
+        if st.n_readings:
+            f = crb.fisher_reading(st.image, pts - st.carriage_xy_m)
+            tensors = tensors + st.n_readings * np.einsum("n,nij->ij", w / w.sum(), f)
+    np.testing.assert_allclose(one_by_one, tensors, rtol=1e-12, atol=0)
     for batch in (100_000, 700):                                    # runs of up to 12 steps, and of 2
         monkeypatch.setattr(crb, "_BATCH_POINTS", batch)
-        want = np.zeros((2, 2))
-        for st in steps:
-            if st.n_readings:
-                f = crb.fisher_reading(st.image, pts - st.carriage_xy_m)
-                want = want + st.n_readings * np.einsum("n,nij->ij", w / w.sum(), f)
-        np.testing.assert_array_equal(crb.information(steps, pts, w), want)
+        np.testing.assert_array_equal(crb.information(steps, pts, w), one_by_one)

@@ -23,15 +23,18 @@ def test_bilinear_matches_scipy_on_the_grid_and_clamps_off_it():
     x, y, tables = _grid_tables(rng)
     p = np.column_stack([rng.uniform(x[0], x[-1], 500), rng.uniform(y[0], y[-1], 500)])
     p = np.vstack([p, [[x[0], y[0]], [x[-1], y[-1]], [x[3], y[-1]], [x[-1], y[2]]]])    # corners and edges
-    out = np.empty((4, len(p)))
-    kernels.bilinear(p, x[0], x[1] - x[0], y[0], y[1] - y[0], tables, out)
+    out, inside = np.empty((4, len(p))), np.empty(len(p), bool)
+    edges = np.array([x[0], x[-1], y[0], y[-1]])
+    kernels.bilinear(p, x[0], x[1] - x[0], y[0], y[1] - y[0], edges, tables, out, inside)
+    assert inside.all()
     for t in range(4):
         ref = RegularGridInterpolator((x, y), tables[t], method="linear")(p)
         np.testing.assert_allclose(out[t], ref, rtol=0, atol=1e-12)
     # off the grid: the value at the nearest edge point (the caller applies the off-grid policy)
     far = np.array([[x[-1] + 0.5, y[2]], [x[0] - 1.0, y[0] - 1.0], [np.nan, np.nan]])
     out = np.empty((4, 3))
-    kernels.bilinear(far, x[0], x[1] - x[0], y[0], y[1] - y[0], tables, out)
+    kernels.bilinear(far, x[0], x[1] - x[0], y[0], y[1] - y[0], edges, tables, out, inside[:3])
+    assert not inside[:3].any()
     np.testing.assert_allclose(out[:, 0], tables[:, -1, 2], atol=1e-12)
     np.testing.assert_allclose(out[:, 1], tables[:, 0, 0], atol=1e-12)
     np.testing.assert_allclose(out[:, 2], tables[:, 0, 0], atol=1e-12)    # a NaN point reads a corner, safely
@@ -52,6 +55,13 @@ def test_image_lookup_on_an_even_grid_matches_scipy():
     np.testing.assert_allclose(v, np.maximum(rgi(var), im.var_floor_v2), atol=1e-12)
     gx, gy = np.gradient(tables[0], x, y)
     np.testing.assert_allclose(g, np.column_stack([rgi(gx), rgi(gy)]), atol=1e-9)
+    # the loop's own inside test is ElectricImage.inside's, at its 1e-12 m tolerance on every edge
+    edge = [[x[0] - 5e-13, 0.0], [x[0] - 5e-12, 0.0], [x[-1] + 5e-13, 0.0], [x[-1] + 5e-12, 0.0],
+            [0.0, y[0] - 5e-13], [0.0, y[0] - 5e-12], [0.0, y[-1] + 5e-13], [0.0, y[-1] + 5e-12], [np.nan, 0.0]]
+    q = np.vstack([p, edge, rng.uniform(-0.1, 0.1, (200, 2))])
+    inside, _ = im._bilinear(q)
+    np.testing.assert_array_equal(inside, im.inside(q))
+    assert inside[len(p):len(p) + 9].tolist() == [True, False] * 4 + [False]
 
 
 def _numpy_binning(ave, fc, mom, z0, h, shift, n_grid, c_lo, n_cls):

@@ -117,6 +117,17 @@ _GL_X, _GL_W = np.polynomial.legendre.leggauss(COLUMN_NODES)
 # perturbation_fast's threads: numba's loops release the GIL, so blocks of poses run side by side
 FIELD_THREADS = max(1, min(2, os.cpu_count() or 1))
 THREAD_MIN_WORK = 20_000                 # pose-object terms below which one thread is quicker
+_POOL: tuple[int, int, ThreadPoolExecutor] | None = None       # (process id, threads, the pool)
+
+
+def _thread_pool(threads: int) -> ThreadPoolExecutor:
+    """The threads of :meth:`FieldModel.perturbation_fast`, started once per process (a pool per
+    call cost more than a mid-sized batch's sums). A forked child (a worker process) starts its own:
+    threads do not survive a fork."""
+    global _POOL
+    if _POOL is None or _POOL[0] != os.getpid() or _POOL[1] != threads:
+        _POOL = (os.getpid(), threads, ThreadPoolExecutor(threads, thread_name_prefix="field"))
+    return _POOL[2]
 
 
 def contrast_sphere(sigma_t, sigma_w):
@@ -458,6 +469,5 @@ class FieldModel:
             run(0, n)
         else:
             edges = np.linspace(0, n, threads + 1).astype(int)
-            with ThreadPoolExecutor(threads) as pool:
-                list(pool.map(run, edges[:-1], edges[1:]))
+            list(_thread_pool(threads).map(run, edges[:-1], edges[1:]))
         return out
