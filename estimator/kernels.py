@@ -1,11 +1,12 @@
-"""Compiled loops for the estimator's hot paths: image lookups and the controllers' binned sums.
+"""Compiled loops for the estimator's hot paths: image lookups, the controllers' binned sums and the
+resampling.
 
-Speed only. Each loop computes what a few lines of numpy in :mod:`electrolocation.estimator.image`
-and :mod:`electrolocation.estimator.controllers` compute, with the same operations in the same
-order where that is possible, but in one pass and without the temporaries: the numpy forms build
-several (options x particles) arrays per line, so their time goes to memory. Where the numpy form
-stays (the uneven-grid lookup, the ``exact`` methods), it is the reference these are tested against
-(tests/test_estimator_kernels.py).
+Speed only. Each loop computes what a few lines of numpy in :mod:`electrolocation.estimator.image`,
+:mod:`electrolocation.estimator.controllers` and :mod:`electrolocation.estimator.particles` compute,
+with the same operations in the same order where that is possible, but in one pass and without the
+temporaries: the numpy forms build several (options x particles) arrays per line, so their time goes
+to memory. Where the numpy form stays (the uneven-grid lookup, the ``exact`` methods), it is the
+reference these are tested against (tests/test_estimator_kernels.py).
 
 * :func:`bilinear`: the four tables of an image (mean, variance and the two slopes) interpolated
   bilinearly at N points of a regular grid, by the index arithmetic of ``ElectricImage._bilinear``;
@@ -14,10 +15,14 @@ stays (the uneven-grid lookup, the ``exact`` methods), it is the reference these
   (class, weight x option, grid node) bins (``np.bincount`` in the numpy form);
 * :func:`read_trace`: the fast vote's read-back of the smoothed sums at each voter's expected
   observation and the trace of the reweighted covariance, the censored sums at the rails;
-* :func:`censored_sums`: the votes' weight sums for an observation at a rail.
+* :func:`censored_sums`: the votes' weight sums for an observation at a rail;
+* :func:`count_at_most` and :func:`gather_jitter_clip`: the resampling's search (the numbers of
+  ``np.searchsorted``), gather, jitter and clip.
 
-Each loop costs a process about 0.15 s to load from numba's cache on this machine, so only the
-loops that save much more than that per run are compiled; the filter's normalisation is numpy.
+What a process pays for them, measured on this machine: importing numba takes 0.4-0.7 s, the first
+compiled call about 0.8 s more (numba's typing registries, and its BLAS check, which imports
+scipy.linalg), and each further loop about 10 ms to load from numba's cache. The filter's
+normalisation stays numpy (a compiled logsumexp gained nothing measurable).
 
 numba compiles them once per install (``cache=True``: a few seconds, then loaded from disk). The
 module is imported when first needed, so a process that never decides or looks up an image does

@@ -32,7 +32,6 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import minimize
 from scipy.special import log_ndtr, ndtr
 
 from electrolocation.estimator.backend import UsageError
@@ -253,6 +252,7 @@ def calibrate(scene: Scene, image, *, free=DEFAULT_FREE) -> Calibration:
         x0 = min(tries, key=fit.nll)
     # derivative-free first (far from the optimum the saturated cells make the likelihood steep and
     # rough), then a gradient polish from there
+    from scipy.optimize import minimize        # half a second to import: only when a fit runs
     res = minimize(fit.nll, x0, method="Powell", bounds=fit.bounds, options=dict(maxiter=20000, xtol=1e-4, ftol=1e-9))
     polished = minimize(fit.nll, res.x, method="L-BFGS-B", bounds=fit.bounds, options=dict(maxiter=500))
     if polished.fun <= res.fun:

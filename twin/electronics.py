@@ -36,7 +36,6 @@ import math
 from dataclasses import replace
 
 import numpy as np
-from scipy.signal import lfilter
 
 from electrolocation.models.scene import Amplifier
 
@@ -102,6 +101,7 @@ class Electronics:
         switched = amp_out * ref
         if rng is not None:
             switched = switched + rng.standard_normal(n) * a.output_noise_v * scale
+        from scipy.signal import lfilter       # scipy.signal takes a process 1.5 s to import: only here
         y = lfilter([alpha], [1.0, -(1.0 - alpha)], switched)
         return float(np.clip(y[-1], -a.rail_v, a.rail_v))
 
