@@ -147,8 +147,10 @@ def count_at_most(c, u, out):
     queries ``u`` in [0, 1], by buckets instead of a binary search. A bucket table over [0, 1]
     (m buckets, one pass) gives each query a start, and a short walk gives the exact count (a start
     that float rounding puts on the wrong side is walked back), so the result is searchsorted's
-    for any input. A binary search over a cumulative weight spends most of its time in branches
-    the processor mispredicts; this is one pass over c and one over u in expectation."""
+    whatever the weights (zeros, ties, all on one); NaN is not supported (the filter's weights are
+    never NaN: its update turns a NaN log-weight into -inf). A binary search over a cumulative weight
+    spends most of its time in branches the processor mispredicts; this is one pass over c and
+    one over u in expectation."""
     m = c.shape[0]
     n_b = m
     start = np.empty(n_b + 1, np.int64)

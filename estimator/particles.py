@@ -293,8 +293,8 @@ class ParticleFilter:
         noise = self.rng.normal(0.0, self.jitter_m, (m, 2)) if self.jitter_m > 0 else np.zeros((m, 2))
         p = np.empty((m, 2))
         box = self.prior
-        kernels.gather_jitter_clip(np.ascontiguousarray(self.particles), idx, noise, box.x_min_m, box.x_max_m,
-                                   box.y_min_m, box.y_max_m, p)
+        kernels.gather_jitter_clip(np.ascontiguousarray(self.particles, dtype=float), idx, noise, float(box.x_min_m),
+                                   float(box.x_max_m), float(box.y_min_m), float(box.y_max_m), p)
         self.particles = p
         self.log_w = np.full(m, -np.log(m))
 

@@ -106,6 +106,10 @@ def test_carriage_and_sensor_frame_signals_are_numpys_additions(name):
     rel = rng.uniform(-0.2, 0.2, (64, 2))
     assert np.array_equal(fm.sensor_frame_signal_v(rel), fm.carriage_signal_v(fm.scene.truth_xy_m[None, :] - rel))
     assert np.array_equal(fm.carriage_signal_v(xy[0]), ref[:1])
+    # per-pose object centres (N, K, 3) go chunk by chunk with their poses
+    moved = fm.centres_m[None] + rng.normal(0, 0.003, (len(xy),) + fm.centres_m.shape) * [1, 1, 0]
+    ref = fm.site_signal_v(c + o["emitter_pos"], c + o["emitter_neg"], c + o["sensor_a"], c + o["sensor_b"], moved)
+    assert np.array_equal(fm.carriage_signal_v(xy, moved, chunk=50), ref)
 
 
 def test_a_scene_with_no_objects_reads_nothing():

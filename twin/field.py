@@ -117,6 +117,7 @@ _GL_X, _GL_W = np.polynomial.legendre.leggauss(COLUMN_NODES)
 # perturbation_fast's threads: numba's loops release the GIL, so blocks of poses run side by side
 FIELD_THREADS = max(1, min(2, os.cpu_count() or 1))
 THREAD_MIN_WORK = 20_000                 # pose-object terms below which one thread is quicker
+CHUNK_POSES = 50_000                     # poses per call of the compiled loops (memory: a few MB)
 _POOL: tuple[int, int, ThreadPoolExecutor] | None = None       # (process id, threads, the pool)
 
 
@@ -128,6 +129,20 @@ def _thread_pool(threads: int) -> ThreadPoolExecutor:
     if _POOL is None or _POOL[0] != os.getpid() or _POOL[1] != threads:
         _POOL = (os.getpid(), threads, ThreadPoolExecutor(threads, thread_name_prefix="field"))
     return _POOL[2]
+
+
+def _close_pool_before_fork() -> None:
+    """Join the idle threads before a fork (Gymnasium's AsyncVectorEnv forks its workers): forking
+    a process with threads alive is unsafe, and Python 3.12 warns about it. The next batch after
+    the fork starts the pool again."""
+    global _POOL
+    if _POOL is not None and _POOL[0] == os.getpid():
+        _POOL[2].shutdown(wait=True)
+    _POOL = None
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(before=_close_pool_before_fork)
 
 
 def contrast_sphere(sigma_t, sigma_w):
@@ -412,7 +427,7 @@ class FieldModel:
             self._last_centres = (c.copy(), cs, cc)
         return cs, cc
 
-    def carriage_signal_v(self, carriage_xy_m, centres_m=None, *, chunk: int = 50_000):
+    def carriage_signal_v(self, carriage_xy_m, centres_m=None, *, chunk: int = CHUNK_POSES):
         """Differential perturbation [V] with the carriage centre at (N, 2) positions."""
         return self._carriage_signal(np.zeros(2), 1.0, carriage_xy_m, centres_m, chunk)
 
@@ -422,12 +437,12 @@ class FieldModel:
         ``rel_xy_m`` is the target position minus the carriage centre, the
         coordinates of the paper's electric image ave(x_s, y_s) (section III-B).
         """
-        return self._carriage_signal(np.asarray(self.scene.truth_xy_m, float), -1.0, rel_xy_m, None, 50_000)
+        return self._carriage_signal(np.asarray(self.scene.truth_xy_m, float), -1.0, rel_xy_m, None, CHUNK_POSES)
 
     def _carriage_signal(self, origin, sign, xy_m, centres_m, chunk: int) -> np.ndarray:
         """The differential perturbation [V] with the carriage at ``origin + sign * xy_m`` ((N, 2)):
         the electrode tips built by a compiled loop (``field_kernels.carriage_poses``), then
-        :meth:`perturbation_fast`, in chunks of ``chunk`` poses."""
+        :meth:`perturbation_fast`, in chunks of ``chunk`` poses (per-pose centres (N, K, 3) chunked with them)."""
         from electrolocation.twin import field_kernels
         xy = np.ascontiguousarray(np.atleast_2d(np.asarray(xy_m, float)))
         offsets = np.array([self.offsets_m[k] for k in ("emitter_pos", "emitter_neg", "sensor_a", "sensor_b")])
@@ -437,7 +452,8 @@ class FieldModel:
             n = len(part)
             pts, ep, en = np.empty((n, 2, 3)), np.empty((n, 3)), np.empty((n, 3))
             field_kernels.carriage_poses(origin, float(sign), part, offsets, pts, ep, en)
-            dphi = self.perturbation_fast(pts, ep, en, centres_m)
+            centres = centres_m[s:s + n] if centres_m is not None and np.ndim(centres_m) == 3 else centres_m
+            dphi = self.perturbation_fast(pts, ep, en, centres)
             np.subtract(dphi[:, 0], dphi[:, 1], out=out[s:s + n])
         return out
 
