@@ -19,9 +19,11 @@ Off-grid policy (a sensor-frame point outside the recorded grid):
   within the linear range, |ave| < rail / 2). Far from the target the
   perturbation is below the noise, which is what the image edge shows.
 * ``"model"``: a model of the readings off the grid, handed in as ``off_grid_model``
-  (a function of sensor-frame points returning ave and var). The physics layer builds
-  it from the image's scene (``electrolocation.twin.images``: ``model_image`` and
-  ``load_image``); the estimator itself never imports the physics.
+  (a function of sensor-frame points returning ave and var; optionally with a
+  ``value_and_slope`` method that also returns the exact slope of ave, else the slope is a
+  central difference). The physics layer builds it from the image's scene
+  (``electrolocation.twin.images``: ``model_image`` and ``load_image``); the estimator itself
+  never imports the physics.
 
 Variance floor: every variance returned is at least ``var_floor_frac`` (0.5)
 times the baseline variance, and at least ``1e-8`` V^2. Ten readings per cell
@@ -171,22 +173,29 @@ class ElectricImage:
         outside = ~inside
         any_out = bool(outside.any())
         model = any_out and self.off_grid == "model"
+        exact_slope = None
         if model and (values or slope == "vector"):
             q = p[outside]
             nq = len(q)
-            if slope == "vector":                # central differences of the model, half a grid step
-                hx, hy = self._half_steps
-                # the points q (if values), q + (hx, 0), q - (hx, 0), q + (0, hy), q - (0, hy), one
-                # coordinate shifted in place (numpy's (n, 2) + (2,) broadcast is many times slower)
-                k0 = 1 if values else 0
-                pts = np.empty((k0 + 4, nq, 2))
-                pts[:] = q
-                for i, (axis, h) in enumerate(((0, hx), (0, -hx), (1, hy), (1, -hy))):
-                    pts[k0 + i, :, axis] += h
-                q_all = pts.reshape(-1, 2)
-            else:
-                q_all = q
-            m_ave, m_var = (np.asarray(v, float) for v in self.off_grid_model(q_all))
+            value_and_slope = getattr(self.off_grid_model, "value_and_slope", None) if slope == "vector" else None
+            if value_and_slope is not None:     # the model's own slope (point-dipole scenes)
+                got_exact = value_and_slope(q)
+                if got_exact is not None:
+                    m_ave, m_var, exact_slope = (np.asarray(v, float) for v in got_exact)
+            if exact_slope is None:
+                if slope == "vector":            # central differences of the model, half a grid step
+                    hx, hy = self._half_steps
+                    # the points q (if values), q + (hx, 0), q - (hx, 0), q + (0, hy), q - (0, hy), one
+                    # coordinate shifted in place (numpy's (n, 2) + (2,) broadcast is many times slower)
+                    k0 = 1 if values else 0
+                    pts = np.empty((k0 + 4, nq, 2))
+                    pts[:] = q
+                    for i, (axis, h) in enumerate(((0, hx), (0, -hx), (1, hy), (1, -hy))):
+                        pts[k0 + i, :, axis] += h
+                    q_all = pts.reshape(-1, 2)
+                else:
+                    q_all = q
+                m_ave, m_var = (np.asarray(v, float) for v in self.off_grid_model(q_all))
         out = []
         if values:
             ave, var = tab[0], tab[1]
@@ -203,7 +212,9 @@ class ElectricImage:
             out.append(np.where(inside, gx ** 2 + gy ** 2, 0.0).reshape(shape))
         elif slope == "vector":
             g = tab[2:4].T                       # (N, 2), a view of the lookup's own tables
-            if any_out:
+            if any_out and exact_slope is not None:
+                g[outside] = exact_slope
+            elif any_out:
                 g[outside] = 0.0
                 if model:
                     first = nq if values else 0
@@ -236,9 +247,10 @@ class ElectricImage:
         On the grid: the central-difference gradient images (one-sided at the edges, as
         ``np.gradient``), interpolated bilinearly, the same slopes :meth:`gradient_sq` gives the
         filter's kernel smoothing. Off the grid: the slope of what :meth:`lookup` returns
-        there: 0 for the ``"baseline"`` policy (a constant), and for ``"model"`` a central
-        difference of the off-grid model (half a grid step). Used by the Cramer-Rao bound
-        (``electrolocation.estimator.crb``).
+        there: 0 for the ``"baseline"`` policy (a constant); for ``"model"`` the model's own slope
+        where it gives one (its ``value_and_slope``: the physics layer's point-dipole scenes, spheres,
+        ellipsoids and meshes), else a central difference of the off-grid model (half a grid step).
+        Used by the Cramer-Rao bound (``electrolocation.estimator.crb``).
         """
         return self._evaluate(rel_xy_m, values=False, slope="vector")[0]
 

@@ -1,5 +1,7 @@
 """Electric image interpolation, off-grid policy, variance floor, model image."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.interpolate import RegularGridInterpolator
@@ -43,6 +45,9 @@ def test_the_one_pass_lookups_are_scipys_interpolation_of_the_slopes_with_the_of
     images = [_image(ave, var, x=x, rail_v=10.0) for x in
               (np.linspace(-0.06, 0.06, 13), np.sort(np.r_[-0.06, 0.06, rng.uniform(-0.059, 0.059, 11)]))]
     images.append(model_image(scene))                                      # regular, off-grid policy "model"
+    # the same model without its exact slope: the off-grid slope is then the half-step central difference
+    plain = images[-1].off_grid_model
+    images.append(replace(images[-1], off_grid_model=lambda q: plain(q)))
     for im in images:
         inside = im.inside(pts)
         assert 0.2 < inside.mean() < 0.8
@@ -56,7 +61,9 @@ def test_the_one_pass_lookups_are_scipys_interpolation_of_the_slopes_with_the_of
             m_ave, m_var = im.off_grid_model(q)
             want_a, want_v = ref["ave"].copy(), ref["var"].copy()
             want_a[~inside], want_v[~inside] = m_ave, m_var
-            h = 0.5 * (im.x_m[1] - im.x_m[0])
+            # the model's own slope, or else a central difference half a grid step wide
+            exact = hasattr(im.off_grid_model, "value_and_slope")
+            h = 1e-7 if exact else 0.5 * (im.x_m[1] - im.x_m[0])
             for axis in (0, 1):
                 d = np.zeros(2)
                 d[axis] = h
@@ -70,8 +77,11 @@ def test_the_one_pass_lookups_are_scipys_interpolation_of_the_slopes_with_the_of
         a1, v1, sq = im.lookup_gradient_sq(pts)
         a2, v2, g = im.lookup_gradient(pts)
         for got, want in ((a, want_a), (v, want_v), (a1, want_a), (v1, want_v), (a2, want_a), (v2, want_v),
-                          (sq, want_sq), (im.gradient_sq(pts), want_sq), (g, want_g), (im.gradient(pts), want_g)):
+                          (sq, want_sq), (im.gradient_sq(pts), want_sq)):
             np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
+        tol = 1e-6 if im.off_grid == "model" and exact else 1e-12        # a fine central difference's error
+        for got in (g, im.gradient(pts)):
+            np.testing.assert_allclose(got, want_g, rtol=tol, atol=tol * np.abs(want_g).max())
         # the one-pass forms are the separate calls, bit for bit
         np.testing.assert_array_equal(a1, a)
         np.testing.assert_array_equal(v2, v)

@@ -144,3 +144,38 @@ print(before, [len(k.signatures) for k in loops])
     line = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     before, after = json.loads(line.replace("] [", "], [").join("[]"))
     assert min(before) >= 1 and after == before, (before, after)
+
+
+@pytest.mark.parametrize("name", ["large-delrin-fresh", "small-steel-fresh", "capsule-steel-fresh",
+                                  "clutter-20-large-delrin-fresh"])
+@pytest.mark.parametrize("images", [False, True])
+def test_the_exact_slope_is_the_derivative_of_the_signal(name, images):
+    """sensor_frame_slope_v differentiates the compiled sums term by term: its signal is
+    sensor_frame_signal_v's, and its slope a fine central difference of it (spheres, an
+    ellipsoid's full tensor, many objects, with and without the surface and floor mirrors)."""
+    fm = FieldModel(replace(load_scene(name), boundary_images=images))
+    rel = np.random.default_rng(10).uniform(-0.12, 0.12, (200, 2))
+    signal, slope = fm.sensor_frame_slope_v(rel)
+    np.testing.assert_allclose(signal, fm.sensor_frame_signal_v(rel), rtol=1e-12, atol=1e-15)
+    h = 1e-6
+    fd = np.column_stack([(fm.sensor_frame_signal_v(rel + d) - fm.sensor_frame_signal_v(rel - d)) / (2 * h)
+                          for d in (np.array([h, 0.0]), np.array([0.0, h]))])
+    np.testing.assert_allclose(slope, fd, rtol=0, atol=1e-6 * np.abs(fd).max())
+
+
+def test_a_scene_with_columns_has_no_exact_slope_and_the_output_slope_is_zero_at_a_rail():
+    from electrolocation.twin.images import SceneModel
+    assert FieldModel(load_scene("global-six-cylinders")).sensor_frame_slope_v(np.zeros((3, 2))) is None
+    assert SceneModel(load_scene("global-six-cylinders")).value_and_slope(np.zeros((3, 2))) is None
+    model = SceneModel(load_scene("large-steel-fresh"))
+    rel = np.random.default_rng(11).uniform(-0.06, 0.06, (400, 2))
+    ave, var, d = model.value_and_slope(rel)
+    a_ref, v_ref = model(rel)
+    np.testing.assert_allclose(ave, a_ref, rtol=1e-12, atol=1e-15)       # the same sums, in another order
+    np.testing.assert_array_equal(var, v_ref)
+    rail = model.scene.amplifier.rail_v
+    at_rail = np.abs(ave) >= rail
+    assert at_rail.any() and (~at_rail).any()
+    assert np.all(d[at_rail] == 0.0)
+    _, slope = model._field.sensor_frame_slope_v(rel)
+    np.testing.assert_allclose(d[~at_rail], model.scene.amplifier.gain * slope[~at_rail], rtol=1e-15)

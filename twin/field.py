@@ -439,6 +439,30 @@ class FieldModel:
         """
         return self._carriage_signal(np.asarray(self.scene.truth_xy_m, float), -1.0, rel_xy_m, None, CHUNK_POSES)
 
+    def sensor_frame_slope_v(self, rel_xy_m):
+        """(signal [V] (N,), its slope d signal / d rel [V/m] (N, 2)) with the truth at (N, 2)
+        sensor-frame offsets: :meth:`sensor_frame_signal_v` and its exact derivative, differentiated
+        term by term in the compiled loop (``field_kernels.solids_slope``). None for a scene with
+        columns (their depth nodes move with the sensors; the caller takes central differences)."""
+        from electrolocation.twin import field_kernels
+        if self.is_cylinder.any():
+            return None
+        rel = np.ascontiguousarray(np.atleast_2d(np.asarray(rel_xy_m, float)))
+        offsets = np.array([self.offsets_m[k] for k in ("emitter_pos", "emitter_neg", "sensor_a", "sensor_b")])
+        n = len(rel)
+        signal, slope = np.empty(n), np.empty((n, 2))
+        for s in range(0, n, CHUNK_POSES):
+            part = rel[s:s + CHUNK_POSES]
+            m = len(part)
+            pts, ep, en = np.empty((m, 2, 3)), np.empty((m, 3)), np.empty((m, 3))
+            field_kernels.carriage_poses(np.asarray(self.scene.truth_xy_m, float), -1.0, part, offsets, pts, ep, en)
+            out, d = np.zeros((m, 2)), np.zeros((m, 2, 2))
+            field_kernels.solids_slope(pts, ep, en, self._solid_centres, self._solid_tensors, self.k, self.images,
+                                       self.depth_m, out, d)
+            signal[s:s + m] = out[:, 0] - out[:, 1]
+            slope[s:s + m] = d[:, 1] - d[:, 0]        # the carriage is at truth - rel: d/d rel = -d/d carriage
+        return signal, slope
+
     def _carriage_signal(self, origin, sign, xy_m, centres_m, chunk: int) -> np.ndarray:
         """The differential perturbation [V] with the carriage at ``origin + sign * xy_m`` ((N, 2)):
         the electrode tips built by a compiled loop (``field_kernels.carriage_poses``), then

@@ -165,7 +165,74 @@ def _kernels(n_img: int):
                         acc += (dx * qx[q] + dy * qy[q]) * g
                     out[i, j] += acc
 
-    return solids, columns
+    @njit(nogil=True, cache=True, fastmath=True, error_model="numpy")
+    def solids_slope(points, ep, en, centres, tensors, k, depth, out, slope):
+        """:func:`solids`, and in ``slope`` (n, P, 2) the derivative of each sensor's perturbation
+        with respect to a horizontal translation of the whole carriage (emitters and sensors
+        together; the objects stay): the same sums differentiated term by term."""
+        n, n_pts = points.shape[0], points.shape[1]
+        nc, n_obj = centres.shape[0], centres.shape[2]
+        t = tensors
+        for i in range(n):
+            c = centres[0 if nc == 1 else i]
+            ax, ay, az = ep[i, 0], ep[i, 1], ep[i, 2]
+            bx, by, bz = en[i, 0], en[i, 1], en[i, 2]
+            for o in range(n_obj):
+                cx, cy, cz = c[0, o], c[1, o], c[2, o]
+                # the emitters' field at the centre and its derivatives along the translation
+                # (w = c - source moves by -delta): F = k sum_sources sign w / |w|^3 over the images
+                f0 = f1 = f2 = 0.0
+                fx0 = fx1 = fx2 = fy0 = fy1 = fy2 = 0.0
+                for sx, sy, sz, sign in ((ax, ay, az, 1.0), (bx, by, bz, -1.0)):
+                    wx, wy = cx - sx, cy - sy
+                    h = wx * wx + wy * wy
+                    for m in range(3 if mirror else 1):
+                        wz = cz - sz if m == 0 else (cz + sz if m == 1 else cz + 2.0 * depth + sz)
+                        r2 = h + wz * wz
+                        g = sign / (r2 * math.sqrt(r2))
+                        g3 = 3.0 * g / r2                   # d g / d delta_x = w_x g3
+                        f0 += wx * g
+                        f1 += wy * g
+                        f2 += wz * g
+                        fx0 += wx * wx * g3 - g
+                        fx1 += wy * wx * g3
+                        fx2 += wz * wx * g3
+                        fy0 += wx * wy * g3
+                        fy1 += wy * wy * g3 - g
+                        fy2 += wz * wy * g3
+                # the dipole moment p = T F and its derivatives
+                p0 = k * (t[0, 0, o] * f0 + t[0, 1, o] * f1 + t[0, 2, o] * f2)
+                p1 = k * (t[1, 0, o] * f0 + t[1, 1, o] * f1 + t[1, 2, o] * f2)
+                p2 = k * (t[2, 0, o] * f0 + t[2, 1, o] * f1 + t[2, 2, o] * f2)
+                px0 = k * (t[0, 0, o] * fx0 + t[0, 1, o] * fx1 + t[0, 2, o] * fx2)
+                px1 = k * (t[1, 0, o] * fx0 + t[1, 1, o] * fx1 + t[1, 2, o] * fx2)
+                px2 = k * (t[2, 0, o] * fx0 + t[2, 1, o] * fx1 + t[2, 2, o] * fx2)
+                py0 = k * (t[0, 0, o] * fy0 + t[0, 1, o] * fy1 + t[0, 2, o] * fy2)
+                py1 = k * (t[1, 0, o] * fy0 + t[1, 1, o] * fy1 + t[1, 2, o] * fy2)
+                py2 = k * (t[2, 0, o] * fy0 + t[2, 1, o] * fy1 + t[2, 2, o] * fy2)
+                for j in range(n_pts):
+                    dx = points[i, j, 0] - cx
+                    dy = points[i, j, 1] - cy
+                    qz = points[i, j, 2]
+                    rho2 = dx * dx + dy * dy
+                    acc, gx, gy = 0.0, 0.0, 0.0
+                    for m in range(3 if mirror else 1):
+                        # the dipole and its mirrors: K = d . p~ / |d|^3, p~ = (px, py, +/-pz)
+                        dz = qz - cz if m == 0 else (qz + cz if m == 1 else qz + 2.0 * depth + cz)
+                        flip = 1.0 if m == 0 else -1.0
+                        r2 = rho2 + dz * dz
+                        inv3 = 1.0 / (r2 * math.sqrt(r2))
+                        dzs = dz * flip
+                        dp = dx * p0 + dy * p1 + dzs * p2
+                        acc += dp * inv3
+                        # d d_x / d delta_x = 1 (the sensor moves, the dipole does not)
+                        gx += (p0 + dx * px0 + dy * px1 + dzs * px2) * inv3 - 3.0 * dp * dx * inv3 / r2
+                        gy += (p1 + dx * py0 + dy * py1 + dzs * py2) * inv3 - 3.0 * dp * dy * inv3 / r2
+                    out[i, j] += acc
+                    slope[i, j, 0] += gx
+                    slope[i, j, 1] += gy
+
+    return solids, columns, solids_slope
 
 
 _FREE = _kernels(1)
@@ -191,6 +258,14 @@ def columns(points, ep, en, centres, strength, radius, gl_x, gl_w, k, images, de
     gl_x, gl_w the Gauss-Legendre nodes and weights on [-1, 1] for each side of the sensor depth.
     """
     (_MIRRORED if images else _FREE)[1](points, ep, en, centres, strength, radius, gl_x, gl_w, k, depth, out)
+
+
+def solids_slope(points, ep, en, centres, tensors, k, images, depth, out, slope):
+    """:func:`solids` into ``out`` (n, P), and into ``slope`` (n, P, 2) the derivative of each
+    sensor's perturbation with respect to a horizontal translation (x, y) of the carriage (its
+    emitters and sensors together): the off-grid model's exact slope, for the Cramer-Rao bound.
+    Arguments as :func:`solids`."""
+    (_MIRRORED if images else _FREE)[2](points, ep, en, centres, tensors, k, depth, out, slope)
 
 
 @njit(nogil=True, cache=True)
@@ -243,4 +318,5 @@ def warm_up() -> None:
     for images in (False, True):
         potential_difference(pts[0, 0], pts[0, 1], ep[0], en[0], 1.0, images, 0.16)
         solids(pts, ep, en, centres, np.ones((3, 3, 1)), 1.0, images, 0.16, out)
+        solids_slope(pts, ep, en, centres, np.ones((3, 3, 1)), 1.0, images, 0.16, out, np.zeros((1, 2, 2)))
         columns(pts, ep, en, axes, np.ones(1), np.full(1, 0.005), gl_x, gl_w, 1.0, images, 0.16, out)

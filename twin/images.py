@@ -39,6 +39,23 @@ class SceneModel:
         ave = np.asarray(ave, float)
         return ave, np.full(ave.shape, self._electronics.noise_v ** 2)
 
+    def value_and_slope(self, rel_xy_m):
+        """(ave (N,) [V], var (N,) [V^2], d ave / d rel (N, 2) [V/m]) at (N, 2) sensor-frame points:
+        :meth:`__call__` and the exact slope of ave (the gain times the signal's slope, 0 where the
+        output is at a rail). None for a scene with columns (``FieldModel.sensor_frame_slope_v``)."""
+        got = self._field.sensor_frame_slope_v(rel_xy_m)
+        if got is None:
+            return None
+        signal, slope = got
+        gain, rail = self._electronics.amp.gain, self._electronics.amp.rail_v
+        if self.linear:
+            ave = signal * gain
+            d = slope * gain
+        else:
+            ave = np.asarray(self._electronics.output_v(signal), float)
+            d = np.where((np.abs(gain * signal) < rail)[:, None], slope * gain, 0.0)
+        return ave, np.full(ave.shape, self._electronics.noise_v ** 2), d
+
     def __reduce__(self):
         return SceneModel, (self.scene, self.linear)
 
