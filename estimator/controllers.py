@@ -63,7 +63,6 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import ndtr, xlogy
 
 from electrolocation.estimator.particles import RAIL_TOL_V
 from electrolocation.models.scene import Box
@@ -277,6 +276,7 @@ def _trapezoid(n: int, h: float) -> np.ndarray:
 def conditional_entropy(ave, sd, rail_v: float) -> np.ndarray:
     """Entropy [nats] of one Gaussian N(ave, sd^2) censored at +/- rail: its density inside the
     rails plus its two atoms (broadcasts)."""
+    from scipy.special import ndtr, xlogy        # imported when used: scipy.special costs a CLI 0.4-0.8 s
     ave, sd = np.broadcast_arrays(np.asarray(ave, float), np.asarray(sd, float))
     out = np.log(sd) + 0.5 * np.log(2 * np.pi * np.e)      # a Gaussian far inside both rails
     near = (rail_v - np.abs(ave)) < 9.0 * sd                # the rest (Phi(-9) ~ 1e-19)
@@ -334,6 +334,7 @@ def mutual_information(ave, var, weights, *, rail_v: float, method: str = "fast"
     ``weights``: (M,) belief weights; ``sd_base``: a lower bound of every sd (fixes the grid)."""
     if method not in METHODS:
         raise ValueError(f"mutual_information: method must be one of {METHODS}, got {method!r}")
+    from scipy.special import ndtr, xlogy
     ave = np.asarray(ave, float)
     sd = np.sqrt(np.asarray(var, float))
     w = np.asarray(weights, float)

@@ -49,7 +49,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import log_ndtr, ndtr
 
 from electrolocation.estimator.image import ElectricImage
 from electrolocation.models.scene import Box
@@ -78,6 +77,7 @@ def censoring_factor(ave_v, sd_v, rail_v: float) -> np.ndarray:
     near = ~(rail_v - np.abs(ave) >= _KAPPA_ONE_SD * sd)          # NaN goes through the formula
     if not near.any():
         return out
+    from scipy.special import log_ndtr, ndtr     # imported when used: scipy.special costs a CLI 0.4-0.8 s
     ave, sd = ave[near], sd[near]
     a = (-rail_v - ave) / sd
     b = (rail_v - ave) / sd

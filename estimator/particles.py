@@ -63,7 +63,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import log_ndtr
 
 from electrolocation.estimator.image import ElectricImage
 from electrolocation.models.scene import Box
@@ -107,6 +106,8 @@ def log_likelihood(z_v, ave_v, var_v, *, rail_v: float) -> np.ndarray:
         n = free.size
         sq = s2 - 2 * ave * s1 + n * ave ** 2
         out += -0.5 * sq / sd ** 2 - n * np.log(sd) - 0.5 * n * _LOG_2PI
+    if hi.any() or lo.any():
+        from scipy.special import log_ndtr       # imported when used: scipy.special costs a CLI 0.4-0.8 s
     if hi.any():
         out += hi.sum() * log_ndtr((ave - rail_v) / sd)
     if lo.any():

@@ -32,7 +32,6 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
-from scipy.special import log_ndtr, ndtr
 
 from electrolocation.estimator.backend import UsageError
 from electrolocation.models.scene import Scene, parse_scene
@@ -117,6 +116,7 @@ def parse_free(text: str | None) -> tuple[str, ...]:
 
 def clipped_moments(mu, sd, rail):
     """Mean and variance of clip(N(mu, sd^2), -rail, rail), elementwise."""
+    from scipy.special import ndtr               # imported when used: scipy.special costs a CLI 0.4-0.8 s
     sd = np.maximum(sd, 1e-12)
     a, b = (-rail - mu) / sd, (rail - mu) / sd
     pa, pb = ndtr(a), ndtr(b)
@@ -195,6 +195,7 @@ class ImageFit:
         out = np.sum((self.ave[free] - m[free]) ** 2 / (2 * v[free] / n) + 0.5 * np.log(v[free] / n))
         out += np.sum((n - 1) * self.var[free] / (2 * v[free]) + 0.5 * (n - 1) * np.log(v[free]))
         if self.at_rail.any():
+            from scipy.special import log_ndtr
             hi = self.ave[self.at_rail] > 0
             z = (mu[self.at_rail] - self.rail) / sd
             zl = (-self.rail - mu[self.at_rail]) / sd
