@@ -239,6 +239,8 @@ class FieldModel:
         self._last_centres = None       # _prepared_centres: the last centres given, as the loops take them
         offs = scene.electrodes.offsets_m()
         self.offsets_m = offs
+        # (4, 3) the tips' offsets in the order field_kernels.carriage_poses takes them
+        self._tip_offsets = np.array([offs[k] for k in ("emitter_pos", "emitter_neg", "sensor_a", "sensor_b")])
         self.electrode_z_m = float(offs["sensor_a"][2])
 
     # ---------------------------------------------------------------- emitter field
@@ -447,39 +449,42 @@ class FieldModel:
         from electrolocation.twin import field_kernels
         if self.is_cylinder.any():
             return None
-        rel = np.ascontiguousarray(np.atleast_2d(np.asarray(rel_xy_m, float)))
-        offsets = np.array([self.offsets_m[k] for k in ("emitter_pos", "emitter_neg", "sensor_a", "sensor_b")])
-        n = len(rel)
-        signal, slope = np.empty(n), np.empty((n, 2))
-        for s in range(0, n, CHUNK_POSES):
-            part = rel[s:s + CHUNK_POSES]
-            m = len(part)
-            pts, ep, en = np.empty((m, 2, 3)), np.empty((m, 3)), np.empty((m, 3))
-            field_kernels.carriage_poses(np.asarray(self.scene.truth_xy_m, float), -1.0, part, offsets, pts, ep, en)
-            out, d = np.zeros((m, 2)), np.zeros((m, 2, 2))
+        rel = np.atleast_2d(np.asarray(rel_xy_m, float))
+        signal, slope = np.empty(len(rel)), np.empty((len(rel), 2))
+        for s, pts, ep, en in self._pose_chunks(np.asarray(self.scene.truth_xy_m, float), -1.0, rel, CHUNK_POSES):
+            out, d = np.zeros((len(pts), 2)), np.zeros((len(pts), 2, 2))
             field_kernels.solids_slope(pts, ep, en, self._solid_centres, self._solid_tensors, self.k, self.images,
                                        self.depth_m, out, d)
-            signal[s:s + m] = out[:, 0] - out[:, 1]
-            slope[s:s + m] = d[:, 1] - d[:, 0]        # the carriage is at truth - rel: d/d rel = -d/d carriage
+            signal[s:s + len(pts)] = out[:, 0] - out[:, 1]
+            slope[s:s + len(pts)] = d[:, 1] - d[:, 0]    # the carriage is at truth - rel: d/d rel = -d/d carriage
         return signal, slope
 
     def _carriage_signal(self, origin, sign, xy_m, centres_m, chunk: int) -> np.ndarray:
-        """The differential perturbation [V] with the carriage at ``origin + sign * xy_m`` ((N, 2)):
-        the electrode tips built by a compiled loop (``field_kernels.carriage_poses``), then
-        :meth:`perturbation_fast`, in chunks of ``chunk`` poses (per-pose centres (N, K, 3) chunked with them)."""
-        from electrolocation.twin import field_kernels
-        xy = np.ascontiguousarray(np.atleast_2d(np.asarray(xy_m, float)))
-        offsets = np.array([self.offsets_m[k] for k in ("emitter_pos", "emitter_neg", "sensor_a", "sensor_b")])
+        """The differential perturbation [V] with the carriage at ``origin + sign * xy_m`` ((N, 2)),
+        by :meth:`perturbation_fast` over :meth:`_pose_chunks` (per-pose centres (N, K, 3) chunked
+        with their poses)."""
+        xy = np.atleast_2d(np.asarray(xy_m, float))
         out = np.empty(len(xy))
-        for s in range(0, len(xy), chunk):
-            part = xy[s:s + chunk]
-            n = len(part)
-            pts, ep, en = np.empty((n, 2, 3)), np.empty((n, 3)), np.empty((n, 3))
-            field_kernels.carriage_poses(origin, float(sign), part, offsets, pts, ep, en)
+        for s, pts, ep, en in self._pose_chunks(origin, sign, xy, chunk):
+            n = len(pts)
             centres = centres_m[s:s + n] if centres_m is not None and np.ndim(centres_m) == 3 else centres_m
             dphi = self.perturbation_fast(pts, ep, en, centres)
             np.subtract(dphi[:, 0], dphi[:, 1], out=out[s:s + n])
         return out
+
+    def _pose_chunks(self, origin, sign: float, xy, chunk: int):
+        """Yield (start, sensor tips (n, 2, 3), emitter + (n, 3), emitter - (n, 3)) for the carriages
+        at ``origin + sign * xy`` ((N, 2)), ``chunk`` poses at a time, the tips built by a compiled
+        loop (``field_kernels.carriage_poses``: numpy's ``(N, 3) + (3,)`` broadcast cost more than
+        the field's sums)."""
+        from electrolocation.twin import field_kernels
+        xy = np.ascontiguousarray(xy, dtype=float)
+        for s in range(0, len(xy), chunk):
+            part = xy[s:s + chunk]
+            n = len(part)
+            pts, ep, en = np.empty((n, 2, 3)), np.empty((n, 3)), np.empty((n, 3))
+            field_kernels.carriage_poses(origin, float(sign), part, self._tip_offsets, pts, ep, en)
+            yield s, pts, ep, en
 
     def perturbation_fast(self, points, emitter_pos, emitter_neg, centres_m=None):
         """:meth:`perturbation`, summed by the compiled loops of :mod:`.field_kernels`: the same

@@ -33,8 +33,11 @@ class SceneModel:
 
     def __call__(self, rel_xy_m) -> tuple[np.ndarray, np.ndarray]:
         """(N, 2) sensor-frame points [m] -> ave (N,) [V], var (N,) [V^2]."""
-        rel = np.atleast_2d(np.asarray(rel_xy_m, float))
-        signal = self._field.sensor_frame_signal_v(rel)
+        return self._ave_var(self._field.sensor_frame_signal_v(np.atleast_2d(np.asarray(rel_xy_m, float))))
+
+    def _ave_var(self, signal) -> tuple[np.ndarray, np.ndarray]:
+        """(ave, var) for signals [V]: the output (the gain times the signal for a linear model, else
+        the electronics' clipped output) and the amplifier's noise variance."""
         ave = signal * self.scene.amplifier.gain if self.linear else self._electronics.output_v(signal)
         ave = np.asarray(ave, float)
         return ave, np.full(ave.shape, self._electronics.noise_v ** 2)
@@ -47,14 +50,12 @@ class SceneModel:
         if got is None:
             return None
         signal, slope = got
-        gain, rail = self._electronics.amp.gain, self._electronics.amp.rail_v
-        if self.linear:
-            ave = signal * gain
-            d = slope * gain
-        else:
-            ave = np.asarray(self._electronics.output_v(signal), float)
-            d = np.where((np.abs(gain * signal) < rail)[:, None], slope * gain, 0.0)
-        return ave, np.full(ave.shape, self._electronics.noise_v ** 2), d
+        ave, var = self._ave_var(signal)
+        gain = self.scene.amplifier.gain
+        d = slope * gain
+        if not self.linear:
+            d[~(np.abs(gain * signal) < self._electronics.amp.rail_v)] = 0.0    # flat at the rails
+        return ave, var, d
 
     def __reduce__(self):
         return SceneModel, (self.scene, self.linear)
