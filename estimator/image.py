@@ -173,29 +173,8 @@ class ElectricImage:
         outside = ~inside
         any_out = bool(outside.any())
         model = any_out and self.off_grid == "model"
-        exact_slope = None
         if model and (values or slope == "vector"):
-            q = p[outside]
-            nq = len(q)
-            value_and_slope = getattr(self.off_grid_model, "value_and_slope", None) if slope == "vector" else None
-            if value_and_slope is not None:     # the model's own slope (point-dipole scenes)
-                got_exact = value_and_slope(q)
-                if got_exact is not None:
-                    m_ave, m_var, exact_slope = (np.asarray(v, float) for v in got_exact)
-            if exact_slope is None:
-                if slope == "vector":            # central differences of the model, half a grid step
-                    hx, hy = self._half_steps
-                    # the points q (if values), q + (hx, 0), q - (hx, 0), q + (0, hy), q - (0, hy), one
-                    # coordinate shifted in place (numpy's (n, 2) + (2,) broadcast is many times slower)
-                    k0 = 1 if values else 0
-                    pts = np.empty((k0 + 4, nq, 2))
-                    pts[:] = q
-                    for i, (axis, h) in enumerate(((0, hx), (0, -hx), (1, hy), (1, -hy))):
-                        pts[k0 + i, :, axis] += h
-                    q_all = pts.reshape(-1, 2)
-                else:
-                    q_all = q
-                m_ave, m_var = (np.asarray(v, float) for v in self.off_grid_model(q_all))
+            m_ave, m_var, m_slope = self._off_grid_model_at(p[outside], values, slope == "vector")
         out = []
         if values:
             ave, var = tab[0], tab[1]
@@ -204,7 +183,7 @@ class ElectricImage:
                     ave = np.where(outside, 0.0, ave)
                     var = np.where(outside, self.baseline_var_v2, var)
                 else:
-                    ave[outside], var[outside] = m_ave[:nq], m_var[:nq]
+                    ave[outside], var[outside] = m_ave, m_var
             var = np.maximum(var, self.var_floor_v2)
             out += [ave.reshape(shape), var.reshape(shape)]
         if slope == "sq":
@@ -212,18 +191,40 @@ class ElectricImage:
             out.append(np.where(inside, gx ** 2 + gy ** 2, 0.0).reshape(shape))
         elif slope == "vector":
             g = tab[2:4].T                       # (N, 2), a view of the lookup's own tables
-            if any_out and exact_slope is not None:
-                g[outside] = exact_slope
-            elif any_out:
-                g[outside] = 0.0
-                if model:
-                    first = nq if values else 0
-                    for axis, h in ((0, hx), (1, hy)):
-                        hi = m_ave[first + 2 * axis * nq:first + (2 * axis + 1) * nq]
-                        lo = m_ave[first + (2 * axis + 1) * nq:first + (2 * axis + 2) * nq]
-                        g[outside, axis] = (hi - lo) / (2 * h)
+            if any_out:
+                g[outside] = m_slope if model else 0.0
             out.append(g.reshape(shape + (2,)))
         return out
+
+    def _off_grid_model_at(self, q, values: bool, slope: bool):
+        """The off-grid model at the (n, 2) points ``q``: (ave, var, d ave / d rel (n, 2)), the values
+        None unless ``values`` and the slope None unless ``slope``. The slope is the model's own
+        where it gives one (its ``value_and_slope``), else a central difference half a grid step
+        wide; the model is called once for every point it is needed at."""
+        if slope:
+            value_and_slope = getattr(self.off_grid_model, "value_and_slope", None)
+            got = value_and_slope(q) if value_and_slope is not None else None
+            if got is not None:                  # the model's own slope (point-dipole scenes)
+                return tuple(np.asarray(v, float) for v in got)
+        nq = len(q)
+        if not slope:
+            ave, var = (np.asarray(v, float) for v in self.off_grid_model(q))
+            return ave, var, None
+        hx, hy = self._half_steps
+        # the points q (if values), q + (hx, 0), q - (hx, 0), q + (0, hy), q - (0, hy), one coordinate
+        # shifted in place (numpy's (n, 2) + (2,) broadcast is many times slower)
+        k0 = 1 if values else 0
+        pts = np.empty((k0 + 4, nq, 2))
+        pts[:] = q
+        for i, (axis, h) in enumerate(((0, hx), (0, -hx), (1, hy), (1, -hy))):
+            pts[k0 + i, :, axis] += h
+        m_ave, m_var = (np.asarray(v, float) for v in self.off_grid_model(pts.reshape(-1, 2)))
+        d = np.empty((nq, 2))
+        for axis, h in ((0, hx), (1, hy)):
+            hi = m_ave[(k0 + 2 * axis) * nq:(k0 + 2 * axis + 1) * nq]
+            lo = m_ave[(k0 + 2 * axis + 1) * nq:(k0 + 2 * axis + 2) * nq]
+            d[:, axis] = (hi - lo) / (2 * h)
+        return (m_ave[:nq], m_var[:nq], d) if values else (None, None, d)
 
     def lookup(self, rel_xy_m) -> tuple[np.ndarray, np.ndarray]:
         """ave and var at sensor-frame points.

@@ -108,10 +108,10 @@ def log_likelihood(z_v, ave_v, var_v, *, rail_v: float) -> np.ndarray:
         out += -0.5 * sq / sd ** 2 - n * np.log(sd) - 0.5 * n * _LOG_2PI
     if hi.any() or lo.any():
         from scipy.special import log_ndtr       # imported when used: scipy.special costs a CLI 0.4-0.8 s
-    if hi.any():
-        out += hi.sum() * log_ndtr((ave - rail_v) / sd)
-    if lo.any():
-        out += lo.sum() * log_ndtr((-rail_v - ave) / sd)
+        if hi.any():
+            out += hi.sum() * log_ndtr((ave - rail_v) / sd)
+        if lo.any():
+            out += lo.sum() * log_ndtr((-rail_v - ave) / sd)
     return out
 
 
