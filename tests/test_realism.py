@@ -174,3 +174,34 @@ def test_the_twin_reads_through_the_same_imperfections():
         np.testing.assert_allclose(tw.truth_xy_m, rig.truth_xy_m)
     finally:
         tw.close()
+
+
+@pytest.mark.parametrize("scene_name", ["large-steel-fresh", "global-six-cylinders"])
+def test_the_twin_sensors_one_pose_path_is_true_tips_then_sites_signal_bit_for_bit(scene_name):
+    """RigState.pose_signal_v (the twin's field sensor, in scalars and views of one (4, 3) array)
+    gives the numbers of the general path it shortcuts: true_tips, then sites_signal_v through the
+    batch field sums (two poses, so that perturbation_fast runs), for every last-move direction."""
+    scene = only(load_scene(scene_name), sensor_misalignment_m=40e-6, backlash_m=0.2e-3,
+                 lead_error_per_m=1e-3, screw_wobble_m=20e-6, baseline_offset_sd_v=2e-6)
+    rig = RigState(scene, np.random.default_rng(3))
+    offs = scene.electrodes.offsets_m()
+    centres = np.array([o.position_m for o in rig.scene.objects])
+    for k, (x, y) in enumerate([(0.0312, -0.0207), (-0.047, 0.0113), (0.0021, 0.0555)]):
+        rig.moved([0.0, 0.0], [x * (-1) ** k, y * (-1) ** (k // 2)])     # a new backlash side each time
+        c = np.array([x, y, 0.0])
+        sites = np.array([c + offs[n] for n in ("emitter_pos", "emitter_neg", "sensor_a", "sensor_b")])
+        tips = rig.true_tips(*sites, [x, y])
+        batch = rig.field.site_signal_v(*(np.stack([t, t]) for t in tips), centres)   # (2,) through the batch
+        want = float(batch[0]) + (rig.field.potential_difference_v(tips[2], tips[3], tips[0], tips[1])
+                                  + rig.baseline_v)
+        assert want != 0.0
+        assert rig.pose_signal_v(sites, x, y, centres) == want
+
+
+def test_the_scalar_output_is_the_electronics_clip():
+    from electrolocation.twin.electronics import Electronics
+    e = Electronics(load_scene("large-steel-fresh").amplifier)
+    for s in (0.0, -0.0, 1.234e-5, -3e-4, 1.0, -1.0, float("inf"), -float("inf")):
+        assert e.output_scalar_v(s) == float(e.output_v(s))
+    assert math.isnan(e.output_scalar_v(float("nan"))) and np.isnan(e.output_v(float("nan")))
+    assert e.output_scalar_v(1.0) == e.amp.rail_v and e.output_scalar_v(-1.0) == -e.amp.rail_v

@@ -74,6 +74,15 @@ class Electronics:
         """Noise-free settled output [V] for a differential input amplitude [V]."""
         return np.clip(self.amp.gain * np.asarray(signal_v, float), -self.amp.rail_v, self.amp.rail_v)
 
+    def output_scalar_v(self, signal_v: float) -> float:
+        """:meth:`output_v` of one signal, in scalars (a twin's field sensor at every reading): the
+        same product and clip, NaN kept."""
+        a = self.amp
+        v = a.gain * float(signal_v)
+        if v != v:
+            return v
+        return min(max(v, -a.rail_v), a.rail_v)
+
     def is_saturated(self, volts, *, tol_v: float = 1e-9):
         return np.abs(np.asarray(volts, float)) >= self.amp.rail_v - tol_v
 

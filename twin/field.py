@@ -397,13 +397,32 @@ class FieldModel:
         return float(sig[0]) if single else sig
 
     def pose_signal_v(self, emitter_pos, emitter_neg, sensor_a, sensor_b, centres_m=None) -> float:
-        """:meth:`site_signal_v` for one pose (each tip (3,); ``centres_m`` (K, 3) or None): the
-        compiled loops without the batch's reshaping. A twin's reading."""
-        pts = np.empty((1, 2, 3))
-        pts[0, 0], pts[0, 1] = sensor_a, sensor_b
-        dphi = self.perturbation_fast(pts, np.asarray(emitter_pos, float).reshape(1, 3),
-                                      np.asarray(emitter_neg, float).reshape(1, 3), centres_m)
-        return float(dphi[0, 0] - dphi[0, 1])
+        """:meth:`site_signal_v` for one pose (each tip (3,); ``centres_m`` (K, 3) or None): a twin's
+        reading (:meth:`tips_signal_v`)."""
+        tips = np.empty((4, 3))
+        tips[0], tips[1], tips[2], tips[3] = emitter_pos, emitter_neg, sensor_a, sensor_b
+        return self.tips_signal_v(tips, centres_m)
+
+    def tips_signal_v(self, tips, centres_m=None) -> float:
+        """:meth:`pose_signal_v` with the tips as one C-contiguous (4, 3) float array, rows emitter +,
+        emitter -, sensor a, sensor b: the compiled loops called on views of it, without the batch's
+        reshaping and thread hand-off. The same terms in the same order as
+        :meth:`perturbation_fast` on one pose."""
+        from electrolocation.twin import field_kernels
+        pts, ep, en, out = tips[None, 2:4], tips[0:1], tips[1:2], np.zeros((1, 2))
+        cs, cc = self._prepared_centres(centres_m)
+        if cs.shape[2]:
+            field_kernels.solids(pts, ep, en, cs, self._solid_tensors, self.k, self.images, self.depth_m, out)
+        if cc.shape[1]:
+            field_kernels.columns(pts, ep, en, cc, self._column_strength, self._column_radius, _GL_X, _GL_W, self.k,
+                                  self.images, self.depth_m, out)
+        return float(out[0, 0] - out[0, 1])
+
+    def tips_potential_difference_v(self, tips) -> float:
+        """:meth:`potential_difference_v` for the (4, 3) tips of :meth:`tips_signal_v`."""
+        from electrolocation.twin import field_kernels
+        return float(field_kernels.potential_difference(tips[2], tips[3], tips[0], tips[1], self.k, self.images,
+                                                        self.depth_m))
 
     def potential_difference_v(self, sensor_a, sensor_b, emitter_pos, emitter_neg) -> float:
         """``potential(sensor_a) - potential(sensor_b)`` [V] for one pose (each (3,)), compiled."""
@@ -420,7 +439,8 @@ class FieldModel:
             return self._solid_centres, self._column_centres
         c = np.asarray(centres_m, float)
         last = self._last_centres
-        if c.ndim == 2 and last is not None and last[0].shape == c.shape and np.array_equal(last[0], c):
+        # the same bytes are the same centres (a bit-level test: cheaper than np.array_equal's)
+        if c.ndim == 2 and last is not None and last[0].shape == c.shape and last[0].tobytes() == c.tobytes():
             return last[1], last[2]
         c3 = c[None] if c.ndim == 2 else c              # (1 or N, K, 3)
         cs = np.ascontiguousarray(c3[:, ~self.is_cylinder].transpose(0, 2, 1))

@@ -133,13 +133,19 @@ class RigState:
         """(2,) where the carriage really is, less where it is reported [m]."""
         if not self.active:
             return np.zeros(2)
-        imp = self.imperfections
         xy = np.asarray(reported_xy_m, float).reshape(2)
-        err = [-0.5 * imp.backlash_m * float(self.last_dir[i]) + imp.lead_error_per_m * float(xy[i]) for i in (0, 1)]
-        if imp.screw_wobble_m:        # per axis, in scalars: a twin reading calls this every time
-            for i in (0, 1):
-                err[i] += imp.screw_wobble_m * math.sin(2 * math.pi * float(xy[i]) / SCREW_LEAD_M + _WOBBLE_PHASE[i])
-        return np.array(err)
+        return np.array(self._carriage_error(float(xy[0]), float(xy[1])))
+
+    def _carriage_error(self, x: float, y: float) -> tuple[float, float]:
+        """:meth:`carriage_error_m` in scalars (a twin reading calls it every time)."""
+        imp = self.imperfections
+        d = self.last_dir
+        err = [-0.5 * imp.backlash_m * float(d[0]) + imp.lead_error_per_m * x,
+               -0.5 * imp.backlash_m * float(d[1]) + imp.lead_error_per_m * y]
+        if imp.screw_wobble_m:        # per axis
+            err[0] += imp.screw_wobble_m * math.sin(2 * math.pi * x / SCREW_LEAD_M + _WOBBLE_PHASE[0])
+            err[1] += imp.screw_wobble_m * math.sin(2 * math.pi * y / SCREW_LEAD_M + _WOBBLE_PHASE[1])
+        return err[0], err[1]
 
     def true_tips(self, ep, en, sa, sb, reported_xy_m) -> tuple[np.ndarray, ...]:
         """The electrode tips (3,) each where they really are, from where the ideal geometry puts
@@ -161,6 +167,24 @@ class RigState:
         s = f.site_signal_v(ep, en, sa, sb, centres_m)
         if self.active:
             s += f.potential_difference_v(sa, sb, ep, en) + self.baseline_v
+        return float(s)
+
+    def pose_signal_v(self, sites, x_m: float, y_m: float, centres_m=None) -> float:
+        """:meth:`sites_signal_v` at :meth:`true_tips` of the electrode sites ``sites`` (4, 3), rows
+        emitter +, emitter -, sensor a, sensor b, with the carriage reported at (``x_m``, ``y_m``):
+        the twin's field sensor. The same sums as those two, the tips shifted in one (4, 3) array."""
+        if not self.active:
+            return self._field.tips_signal_v(np.array(sites, float), centres_m)
+        ex, ey = self._carriage_error(x_m, y_m)
+        tips = np.array(sites, float)
+        tips[:, 0] += ex                     # x + ex, y + ey, z + 0.0: true_tips' shift
+        tips[:, 1] += ey
+        half = 0.5 * self.imperfections.sensor_misalignment_m
+        tips[2, 0] += half                   # (sa + shift) + half and (sb + shift) - half
+        tips[3, 0] -= half
+        f = self.field
+        s = f.tips_signal_v(tips, centres_m)
+        s += f.tips_potential_difference_v(tips) + self.baseline_v
         return float(s)
 
     def carriage_signal_v(self, reported_xy_m) -> float:

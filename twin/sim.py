@@ -122,6 +122,13 @@ class Twin:
                s_sig, s_out, self._carriage_site) < 0:
             raise ValueError(f"scene {scene.name!r}: the assembled model lacks a named element the twin needs")
         self.timestep_s = float(m.opt.timestep)
+        # scalars and views for the per-reading paths (each ``model.opt`` and fancy index builds
+        # a new Python object: at a reading every 35 steps, that was as much time as the physics)
+        self._opt = m.opt
+        self._qx, self._qy = (int(i) for i in self._qadr)
+        self._vx, self._vy = (int(i) for i in self._vadr)
+        self._current_adr = m.actuator_actadr[self._act] + 2        # the dcmotors' current states
+        self._bodies_only = not self._object_is_geom.any()          # every object centre a body's xpos
         self._callback_error: Exception | None = None
         self._every_step = False
         self.model.opt.disableflags |= _DSBL_SENSOR
@@ -178,7 +185,7 @@ class Twin:
 
     def motor_current_a(self) -> np.ndarray:
         """(2,) the slides' motor currents now [A] (the dcmotor's third activation state)."""
-        return self.data.act[self.model.actuator_actadr[self._act] + 2].copy()
+        return self.data.act[self._current_adr]
 
     def velocity(self) -> np.ndarray:
         """(2,) carriage velocity [m/s]."""
@@ -216,9 +223,12 @@ class Twin:
         t0 = self.data.time
         n_max = int(math.ceil(timeout_s / self.timestep_s))
         done = 0
-        while True:
-            err = float(np.linalg.norm(self.position() - target))
-            speed = float(np.linalg.norm(self.velocity()))
+        qpos, qvel = self.data.qpos, self.data.qvel      # views of MjData's buffers, fixed for its life
+        qx, qy, vx, vy = self._qx, self._qy, self._vx, self._vy
+        tx, ty = float(target[0]), float(target[1])
+        while True:           # in scalars: this check runs every ``check_every`` steps of a move
+            err = math.hypot(float(qpos[qx]) - tx, float(qpos[qy]) - ty)
+            speed = math.hypot(float(qvel[vx]), float(qvel[vy]))
             if err <= tol_m and speed <= speed_tol_m_per_s:
                 return float(self.data.time - t0)
             if done >= n_max:
@@ -233,27 +243,27 @@ class Twin:
     # ------------------------------------------------------------------ sensing
     def _fill_sensors(self, d: mujoco.MjData) -> None:
         sites = d.site_xpos[self._site_ids]
-        centres = mjcf.object_centres(d, self._object_ids, self._object_is_geom)
+        centres = d.xpos[self._object_ids] if self._bodies_only else \
+            mjcf.object_centres(d, self._object_ids, self._object_is_geom)
         if self.rig is not None and self.rig.active:
-            tips = self.rig.true_tips(*sites, d.qpos[self._qadr])
-            s = self.rig.sites_signal_v(*tips, centres)
+            s = self.rig.pose_signal_v(sites, float(d.qpos[self._qx]), float(d.qpos[self._qy]), centres)
         else:
-            s = self.field.site_signal_v(sites[0], sites[1], sites[2], sites[3], centres)
+            s = self.field.tips_signal_v(sites, centres)
         d.sensordata[self._sig_adr] = s
-        d.sensordata[self._out_adr] = float(self.electronics.output_v(s))
+        d.sensordata[self._out_adr] = self.electronics.output_scalar_v(s)
 
     def sense(self) -> tuple[float, float]:
         """Evaluate the sensors at the current state: (field_signal [V], field_output [V])."""
-        m = self.model
         previous = mujoco.get_mjcb_sensor()
         if previous is not _dispatch:
             mujoco.set_mjcb_sensor(_dispatch)
-        flags = m.opt.disableflags
-        m.opt.disableflags = flags & ~_DSBL_SENSOR
+        opt = self._opt
+        flags = opt.disableflags
+        opt.disableflags = flags & ~_DSBL_SENSOR
         try:
-            mujoco.mj_forward(m, self.data)
+            mujoco.mj_forward(self.model, self.data)
         finally:
-            m.opt.disableflags = flags
+            opt.disableflags = flags
             if previous is not _dispatch:
                 mujoco.set_mjcb_sensor(previous)
         if self._callback_error is not None:
