@@ -45,6 +45,7 @@ value is one sample of it.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -112,6 +113,13 @@ def information(steps: Sequence[Step], points_xy_m, weights=None) -> np.ndarray:
     The terms of :func:`fisher_reading`, summed without its (N, 2, 2) array: for each step the
     weighted sums of k gx^2, k gx gy and k gy^2 over the points."""
     pts = np.atleast_2d(np.asarray(points_xy_m, float))
+    if len(pts) == 1 and weights is None:
+        return _information_at(steps, float(pts[0, 0]), float(pts[0, 1]))
+    return _information_over(steps, pts, weights)
+
+
+def _information_over(steps: Sequence[Step], pts, weights) -> np.ndarray:
+    """:func:`information` over (N, 2) points, looked up in batches."""
     n_pts = len(pts)
     w = np.full(n_pts, 1.0 / n_pts) if weights is None else np.asarray(weights, float) / np.sum(weights)
     total = np.zeros((2, 2))
@@ -140,6 +148,26 @@ def information(steps: Sequence[Step], points_xy_m, weights=None) -> np.ndarray:
             total += st.n_readings * np.array([[sxx, sxy], [sxy, syy]])
         i = j
     return total
+
+
+def _information_at(steps: Sequence[Step], x_m: float, y_m: float) -> np.ndarray:
+    """:func:`information` at one point, in scalars (the bound at the truth, every step): the
+    terms of :func:`_information_over` with one point of weight 1, in the same order, so the same
+    numbers (tests/test_estimator_crb.py) without its few dozen array calls."""
+    txx = txy = tyy = 0.0
+    for st in steps:
+        if st.n_readings <= 0:
+            continue
+        c = st.carriage_xy_m
+        ave, var, gx, gy = st.image.lookup_gradient_point(x_m - float(c[0]), y_m - float(c[1]))
+        sd, rail = math.sqrt(var), float(st.image.rail_v)
+        kappa = 1.0 if rail - abs(ave) >= _KAPPA_ONE_SD * sd else float(censoring_factor(ave, sd, rail))
+        kw = kappa / var * 1.0
+        kgx = kw * gx
+        txx += st.n_readings * (kgx * gx)
+        txy += st.n_readings * (kgx * gy)
+        tyy += st.n_readings * (kw * gy * gy)
+    return np.array([[txx, txy], [txy, tyy]])
 
 
 def bound_m(j) -> float:

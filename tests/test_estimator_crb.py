@@ -218,3 +218,27 @@ def test_the_information_of_many_readings_is_the_sum_over_them_one_by_one(monkey
     for batch in (100_000, 700):                                    # runs of up to 12 steps, and of 2
         monkeypatch.setattr(crb, "_BATCH_POINTS", batch)
         np.testing.assert_array_equal(crb.information(steps, pts, w), one_by_one)
+
+
+def test_the_information_at_one_point_is_the_batched_sum_bit_for_bit():
+    """The bound at the truth's scalar path (one point, no weights) gives the batched path's numbers,
+    with steps at two gains, saturated lobes (kappa < 1), readings skipped (0) and repeated (3),
+    points on and off the model image's grid."""
+    from electrolocation.models.scene import load_scene
+    from electrolocation.twin.images import model_gain_images
+    scene = load_scene("large-steel-fresh")
+    high, low = model_gain_images(scene, (scene.amplifier.gain, 0.1 * scene.amplifier.gain)).images
+    rng = np.random.default_rng(11)
+    steps = [crb.Step(im, rng.uniform(-0.05, 0.05, 2), n)
+             for im, n in zip([high, high, low, high, low, low, high], [1, 3, 1, 0, 2, 1, 1])]
+    kappas = []
+    for _ in range(30):
+        truth = rng.uniform(-0.07, 0.07, 2)
+        for st in steps:
+            ave, var, _ = st.image.lookup_gradient((truth - st.carriage_xy_m)[None])
+            kappas.append(float(crb.censoring_factor(ave, np.sqrt(var), st.image.rail_v)[0]))
+        at = crb.information(steps, truth)
+        over = crb._information_over(steps, truth[None], None)
+        np.testing.assert_array_equal(at, over)
+        assert at[0, 1] == at[1, 0] and at[0, 0] > 0
+    assert min(kappas) < 0.9 and max(kappas) == 1.0         # readings near a rail and clean ones were both met

@@ -152,3 +152,28 @@ def test_npz_round_trip(tmp_path):
     forced = ElectricImage.load(path, off_grid="baseline")
     np.testing.assert_array_equal(forced.lookup(p)[0], im.with_policy(off_grid="baseline").lookup(p)[0])
     assert back.rail_v == scene.amplifier.rail_v
+
+
+def test_the_scalar_lookup_of_one_point_is_the_array_lookup_bit_for_bit():
+    """lookup_gradient_point (the bound at the truth) against lookup_gradient on a (1, 2) array: on
+    and off the grid, at its edges and corners, for both off-grid policies (the model with its own
+    slope and without), on a regular grid and an uneven one (which takes the array path)."""
+    rng = np.random.default_rng(5)
+    ave = rng.normal(size=(13, 11))
+    var = rng.uniform(0.001, 0.3, size=(13, 11))
+    scene = load_scene("small-steel-fresh")
+    model = model_image(scene)                                     # the field model, exact slope
+    plain = replace(model, off_grid_model=lambda q: model.off_grid_model(q))     # central difference
+    uneven = _image(ave, var, x=np.sort(np.r_[-0.06, 0.06, rng.uniform(-0.059, 0.059, 11)]))
+    images = [_image(ave, var), _image(ave, var, var_floor_frac=0.0), model, plain, uneven]
+    for im in images:
+        x_lo, x_hi, y_lo, y_hi = im.x_m[0], im.x_m[-1], im.y_m[0], im.y_m[-1]
+        pts = [*rng.uniform([x_lo, y_lo], [x_hi, y_hi], (40, 2)), *rng.uniform(-2 * x_hi, 2 * x_hi, (20, 2)),
+               (x_lo, y_lo), (x_hi, y_hi), (x_lo, 0.0), (0.0, y_hi), (x_hi + 1e-13, 0.0), (x_hi + 1e-9, 0.0),
+               (im.x_m[3], im.y_m[2]), (-0.0, 0.0)]
+        for x, y in pts:
+            ave_a, var_a, g = im.lookup_gradient(np.array([[x, y]]))
+            got = im.lookup_gradient_point(float(x), float(y))
+            want = (ave_a[0], var_a[0], g[0, 0], g[0, 1])
+            assert all(type(v) is float and np.isfinite(v) for v in got), (x, y, got)
+            assert got == want, (im.off_grid, x, y, got, want)
