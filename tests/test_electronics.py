@@ -61,3 +61,18 @@ def test_the_two_modes_agree_in_every_built_in_scene_but_the_small_marine_ones(n
         assert samples.mean() < 0.5 * closed.mean()
     else:
         assert abs(samples.mean() - closed.mean()) <= 0.01 * 2.0 + 3 * sem, (samples.mean(), closed.mean(), sem)
+
+
+def test_one_scalar_reading_is_the_array_readings_draw_for_draw():
+    """Electronics.reading_v (the field-model backend's reading) against readings(s, 1, rng) from the
+    same generator state: the same number, bit for bit, inside and beyond the rails."""
+    from electrolocation.models.scene import load_scene
+    from electrolocation.twin.electronics import Electronics
+    e = Electronics(load_scene("large-steel-fresh").amplifier)
+    for s in (0.0, 1.7e-5, -2.3e-4, 5e-4, -1.0, 1.0):
+        for seed in range(5):
+            a, b = np.random.default_rng(seed), np.random.default_rng(seed)
+            want = float(e.readings(np.asarray(s), 1, a)[0])
+            assert e.reading_v(s, b) == want
+            assert a.random() == b.random()                         # the same draws consumed
+    assert e.reading_v(1.0, np.random.default_rng(0)) == e.amp.rail_v

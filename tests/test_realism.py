@@ -205,3 +205,12 @@ def test_the_scalar_output_is_the_electronics_clip():
         assert e.output_scalar_v(s) == float(e.output_v(s))
     assert math.isnan(e.output_scalar_v(float("nan"))) and np.isnan(e.output_v(float("nan")))
     assert e.output_scalar_v(1.0) == e.amp.rail_v and e.output_scalar_v(-1.0) == -e.amp.rail_v
+
+
+def test_the_interference_sum_is_numpys_sum_of_the_currents_magnitudes():
+    rig = RigState(only(load_scene("large-steel-fresh"), motor_interference_v_per_a=2e-6), np.random.default_rng(0))
+    c = rig.imperfections.motor_interference_v_per_a
+    rng = np.random.default_rng(2)
+    for current in (0.07, -0.03, np.array([0.0123, -0.0456]), rng.normal(0, 0.1, 2), np.array([-0.0, 0.0]),
+                    np.array([1e-300, -3e-310])):
+        assert rig.interference_sd_v(current) == c * float(np.sum(np.abs(current)))

@@ -44,6 +44,7 @@ from electrolocation.models.scene import Amplifier
 # datasheet figures 0.01-5 ms), then the RC low-pass moves from the old settled level to the new
 # one, e^(-t/tau): within 0.09 % after 7 tau, the settling a reading's window allows.
 GAIN_SWITCH_S = 1e-3
+SATURATION_TOL_V = 1e-9        # a reading this close to a rail counts as saturated (rounding)
 
 
 class Electronics:
@@ -83,7 +84,7 @@ class Electronics:
             return v
         return min(max(v, -a.rail_v), a.rail_v)
 
-    def is_saturated(self, volts, *, tol_v: float = 1e-9):
+    def is_saturated(self, volts, *, tol_v: float = SATURATION_TOL_V):
         return np.abs(np.asarray(volts, float)) >= self.amp.rail_v - tol_v
 
     def readings(self, signal_v, n: int, rng: np.random.Generator):
@@ -91,6 +92,15 @@ class Electronics:
         s = np.asarray(signal_v, float)
         noise = rng.standard_normal(s.shape + (int(n),)) * self.noise_v
         return np.clip(self.amp.gain * s[..., None] + noise, -self.amp.rail_v, self.amp.rail_v)
+
+    def reading_v(self, signal_v: float, rng: np.random.Generator) -> float:
+        """:meth:`readings` of one signal, one reading, in scalars: the same draw (one standard
+        normal from ``rng``), product and clip."""
+        a = self.amp
+        v = a.gain * float(signal_v) + float(rng.standard_normal((1,))[0]) * a.noise_v
+        if v != v:
+            return v
+        return min(max(v, -a.rail_v), a.rail_v)
 
     def reading_samples(self, signal_v: float, rng: np.random.Generator | None = None, *,
                         sample_rate_hz: float = 200e3, window_s: float | None = None) -> float:

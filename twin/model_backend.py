@@ -19,7 +19,7 @@ import math
 import numpy as np
 
 from electrolocation.estimator.backend import BackendBookkeeping, Measurement, check_limits
-from electrolocation.twin.electronics import Electronics
+from electrolocation.twin.electronics import SATURATION_TOL_V, Electronics
 from electrolocation.twin.field import FieldModel
 from electrolocation.twin.realism import RigState, settling_current_a
 from electrolocation.models.scene import Box, Scene
@@ -103,10 +103,14 @@ class ModelBackend(BackendBookkeeping):
                 else:
                     sd = self.rig.interference_sd_v(settling_current_a(self._since_move_s))
                     s = s + (self.rng.normal(0.0, sd) if sd > 0 else 0.0)
-                    r[i] = float(self.electronics.readings(np.asarray(s), 1, self.rng)[0])
+                    r[i] = self.electronics.reading_v(s, self.rng)
         dur = n * window
         self._measure_s += dur
-        return Measurement(readings_v=r, mean_v=float(r.mean()), var_v=float(r.var(ddof=1)) if n > 1 else 0.0,
+        if n == 1:            # the mean of one reading is the reading (r.mean() divides its sum by 1)
+            z = float(r[0])
+            return Measurement(readings_v=r, mean_v=z, var_v=0.0, duration_s=dur, position_m=self._pos.copy(),
+                               saturated=abs(z) >= self.electronics.amp.rail_v - SATURATION_TOL_V)
+        return Measurement(readings_v=r, mean_v=float(r.mean()), var_v=float(r.var(ddof=1)),
                            saturated=bool(np.any(self.electronics.is_saturated(r))), duration_s=dur,
                            position_m=self._pos.copy())
 

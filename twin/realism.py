@@ -33,6 +33,7 @@ draw for draw as before the imperfections existed.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import replace
 
@@ -188,18 +189,30 @@ class RigState:
         return float(s)
 
     def carriage_signal_v(self, reported_xy_m) -> float:
-        """The differential input [V] with the carriage reported at ``reported_xy_m`` (2,)."""
+        """The differential input [V] with the carriage reported at ``reported_xy_m`` (2,): the
+        electrode sites of the ideal geometry there (the carriage centre plus each tip's offset),
+        then :meth:`pose_signal_v`."""
         xy = np.asarray(reported_xy_m, float).reshape(2)
-        c = np.array([xy[0], xy[1], 0.0])
+        x, y = float(xy[0]), float(xy[1])
+        sites = self._tip_offsets.copy()     # (4, 3): offset + (x, y, 0), as the carriage + offset
+        sites[:, 0] += x
+        sites[:, 1] += y
+        return self.pose_signal_v(sites, x, y)
+
+    @functools.cached_property
+    def _tip_offsets(self) -> np.ndarray:
+        """(4, 3) the tips' offsets from the carriage centre, rows emitter +, emitter -, sensor a, sensor b."""
         o = self.scene.electrodes.offsets_m()
-        tips = self.true_tips(c + o["emitter_pos"], c + o["emitter_neg"], c + o["sensor_a"], c + o["sensor_b"], xy)
-        return self.sites_signal_v(*tips)
+        return np.array([o[k] for k in ("emitter_pos", "emitter_neg", "sensor_a", "sensor_b")], float)
 
     def interference_sd_v(self, motor_current_a) -> float:
         """Input-referred rms of the motors' interference on one reading."""
         if not self.active:
             return 0.0
-        return self.imperfections.motor_interference_v_per_a * float(np.sum(np.abs(motor_current_a)))
+        total = 0.0            # the sum of |current| over the motors, in order (np.sum's for so few)
+        for i, a in enumerate(np.ravel(motor_current_a)):
+            total = abs(float(a)) if i == 0 else total + abs(float(a))
+        return self.imperfections.motor_interference_v_per_a * total
 
     def describe(self) -> dict:
         """The run's draw, for its record (mm, degC, uV)."""
