@@ -105,6 +105,7 @@ class Parts:
         self.wrap(u._pf, "update", "update")
         self.wrap(u._pf, "mean", "estimate")
         self.wrap(u._pf, "cov", "estimate")
+        self.wrap(u._pf, "moments", "estimate")
         self.wrap(u._pf, "resample", "resample")
         self.wrap(u, "_obs", "observation")
         self.wrap(u, "_make_info", "observation")

@@ -17,7 +17,9 @@ reference these are tested against (tests/test_estimator_kernels.py).
   observation and the trace of the reweighted covariance, the censored sums at the rails;
 * :func:`censored_sums`: the votes' weight sums for an observation at a rail;
 * :func:`count_at_most` and :func:`gather_jitter_clip`: the resampling's search (the numbers of
-  ``np.searchsorted``), gather, jitter and clip.
+  ``np.searchsorted``), gather, jitter and clip;
+* :func:`square_histogram`: the weighted histogram of the particles around the carriage that the
+  Gymnasium environment observes (the numbers of ``np.bincount``).
 
 What a process pays for them, measured on this machine: importing numba takes 0.4-0.7 s, the first
 compiled call about 0.8 s more (numba's typing registries, and its BLAS check, which imports
@@ -186,6 +188,20 @@ def gather_jitter_clip(particles, idx, noise, lo_x, hi_x, lo_y, hi_y, out):
         out[i, 1] = hi_y if y > hi_y else y
 
 
+@njit(nogil=True, cache=True)
+def square_histogram(particles, weights, cx, cy, k, cells, out):
+    """out[ix, iy] += weights[i] for each particle (N, 2) whose cell coordinates
+    ``(p - c) * k + cells / 2`` lie in [0, cells) on both axes: the belief histogram around the
+    carriage (``gym_env.belief_histogram``), the particles added in their order, as
+    ``np.bincount`` adds them. ``out`` (cells, cells) is zeroed by the caller."""
+    half = cells / 2
+    for i in range(particles.shape[0]):
+        fx = (particles[i, 0] - cx) * k + half
+        fy = (particles[i, 1] - cy) * k + half
+        if fx >= 0 and fx < cells and fy >= 0 and fy < cells:
+            out[int(fx), int(fy)] += weights[i]
+
+
 def warm_up() -> None:
     """Load (or, the first time after an install, compile) every loop now."""
     tables = np.zeros((4, 2, 2))
@@ -200,3 +216,4 @@ def warm_up() -> None:
     idx = np.zeros(1, np.int64)
     count_at_most(np.ones(1), np.zeros(1), idx)
     gather_jitter_clip(np.zeros((1, 2)), idx, np.zeros((1, 2)), -1.0, 1.0, -1.0, 1.0, np.zeros((1, 2)))
+    square_histogram(np.zeros((1, 2)), np.ones(1), 0.0, 0.0, 1.0, 2, np.zeros((2, 2)))

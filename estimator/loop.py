@@ -172,8 +172,8 @@ def sense_update(backend, pf: ParticleFilter, here_xy_m, config: LoopConfig = Lo
     meas = backend.measure(config.n_readings)
     info = pf.update(meas.readings_v, here_xy_m, image=image)
     step = crb.Step(pf.image if image is None else image, np.array(here_xy_m, float), info.n_used)
-    particles, weights = pf.particles, pf.weights
-    estimate, cov = pf.mean(), pf.cov()
+    particles = pf.particles
+    weights, estimate, cov = pf.moments()
     spread = float(np.sqrt(max(np.trace(cov), 0.0)))
     pf.resample()
     return Sensed(meas, info, estimate, cov, spread, particles, weights, step)

@@ -275,9 +275,16 @@ class ParticleFilter:
 
     def cov(self) -> np.ndarray:
         """(2, 2) weighted covariance [m^2] (the paper's P)."""
-        w = self.weights
+        return self._cov(self.weights)
+
+    def _cov(self, w) -> np.ndarray:
         d = self.particles - w @ self.particles
         return (d * w[:, None]).T @ d
+
+    def moments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(weights (M,), :meth:`mean`, :meth:`cov`) with the weights computed once."""
+        w = self.weights
+        return w, w @ self.particles, self._cov(w)
 
     def spread_m(self) -> float:
         """sqrt(trace P) [m], the stopping statistic."""

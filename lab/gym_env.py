@@ -357,7 +357,8 @@ class LocaliseEnv(gym.Env):
                     "cov_mm2": np.array([p[0, 0], p[0, 1], p[1, 1]], f32),
                     "histogram": belief_histogram(*self._weighted, self._here).astype(f32)}
         space = self.observation_space.spaces
-        return {k: np.clip(v, space[k].low, space[k].high) for k, v in obs.items()}   # rounding only
+        # rounding only: np.clip's numbers by two ufuncs (np.clip's wrapper costs more on such small arrays)
+        return {k: np.minimum(np.maximum(v, space[k].low), space[k].high) for k, v in obs.items()}
 
     def _make_info(self, *, stopped: bool, saturated: bool, clip, move_mm, final: bool = False) -> dict:
         spread = float(np.sqrt(max(np.trace(self._cov), 0.0)))
@@ -484,12 +485,14 @@ def belief_histogram(particles_m, weights, carriage_xy_m, *, cells: int = HIST_C
                      half_width_mm: float = HIST_HALF_WIDTH_MM) -> np.ndarray:
     """(cells, cells) weight of the particles (M, 2) [m] in the square of +/- ``half_width_mm``
     centred on the carriage, [x, y] index; particles outside it count nowhere."""
-    p, c = np.asarray(particles_m), np.asarray(carriage_xy_m)
+    from electrolocation.estimator import kernels    # numba: the filter has loaded it already
+    p, c = np.ascontiguousarray(particles_m, dtype=float), np.asarray(carriage_xy_m, float)
     k = cells / (2 * half_width_mm * 1e-3)
-    fx, fy = (p[:, 0] - c[0]) * k + cells / 2, (p[:, 1] - c[1]) * k + cells / 2
-    ok = (fx >= 0) & (fx < cells) & (fy >= 0) & (fy < cells)      # then truncation is the floor
-    return np.bincount(fx[ok].astype(np.intp) * cells + fy[ok].astype(np.intp), weights=np.asarray(weights)[ok],
-                       minlength=cells * cells).reshape(cells, cells)
+    out = np.zeros((cells, cells))
+    # cell (floor((p - c) * k + cells / 2)) of each particle in the square, weights added in order
+    kernels.square_histogram(p, np.ascontiguousarray(weights, dtype=float), float(c[0]), float(c[1]), float(k),
+                             int(cells), out)
+    return out
 
 
 def grid_entropy(particles_m, weights, box, *, cell_mm: float = ENTROPY_CELL_MM) -> float:

@@ -197,3 +197,24 @@ def test_gather_jitter_clip_is_numpys():
     ref = np.clip(parts[idx] + noise, [-0.06, -0.05], [0.06, 0.04])
     assert (ref == [-0.06, -0.05]).any() and (ref == [0.06, 0.04]).any()      # both edges reached
     np.testing.assert_array_equal(out, ref)
+
+
+def test_square_histogram_is_numpys_bincount_bit_for_bit():
+    """The environment's belief histogram (kernels.square_histogram) against np.bincount of the
+    cells the particles fall in: particles inside, outside, on the cell edges and on the square's
+    edges (the upper edge excluded), weights of many magnitudes."""
+    rng = np.random.default_rng(8)
+    cells, half = 8, 0.06
+    k = cells / (2 * half)
+    c = np.array([0.0123, -0.0311])
+    p = c + rng.uniform(-0.09, 0.09, (3000, 2))
+    p[:40] = c + (rng.integers(-5, 6, (40, 2)) * (2 * half / cells))        # on cell edges, some on the rim
+    w = rng.lognormal(0.0, 4.0, len(p))
+    fx, fy = (p[:, 0] - c[0]) * k + cells / 2, (p[:, 1] - c[1]) * k + cells / 2
+    ok = (fx >= 0) & (fx < cells) & (fy >= 0) & (fy < cells)
+    want = np.bincount(fx[ok].astype(np.intp) * cells + fy[ok].astype(np.intp), weights=w[ok],
+                       minlength=cells * cells).reshape(cells, cells)
+    got = np.zeros((cells, cells))
+    kernels.square_histogram(p, w, float(c[0]), float(c[1]), k, cells, got)
+    assert 0 < ok.sum() < len(p)
+    np.testing.assert_array_equal(got, want)
