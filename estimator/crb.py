@@ -135,19 +135,53 @@ def _information_over(steps: Sequence[Step], pts, weights) -> np.ndarray:
             j += 1
         run = todo[i:j]
         carriage = np.array([st.carriage_xy_m for st in run], float).reshape(len(run), 2)
-        rel = np.empty((len(run), n_pts, 2))
-        np.subtract(px[None, :], carriage[:, :1], out=rel[..., 0])
-        np.subtract(py[None, :], carriage[:, 1:], out=rel[..., 1])
         image = run[0].image
-        ave, var, g = image.lookup_gradient(rel.reshape(-1, 2))
-        kw = (censoring_factor(ave, np.sqrt(var), float(image.rail_v)) / var).reshape(len(run), n_pts) * w
-        gx, gy = g[:, 0].reshape(len(run), n_pts), g[:, 1].reshape(len(run), n_pts)
-        kgx = kw * gx
-        sums = np.column_stack([np.sum(kgx * gx, axis=1), np.sum(kgx * gy, axis=1), np.sum(kw * gy * gy, axis=1)])
+        sums = (_run_sums_compiled(image, px, py, carriage, w) if image._regular is not None else
+                _run_sums(image, px, py, carriage, w))
         for st, (sxx, sxy, syy) in zip(run, sums):
             total += st.n_readings * np.array([[sxx, sxy], [sxy, syy]])
         i = j
     return total
+
+
+def _run_sums(image, px, py, carriage, w) -> np.ndarray:
+    """(S, 3) the sums of k gx^2, k gx gy and k gy^2 over the points (``px``, ``py``) with weights
+    ``w``, for each of the carriage positions (S, 2) at one image: one lookup of every point."""
+    n_run, n_pts = len(carriage), len(px)
+    rel = np.empty((n_run, n_pts, 2))
+    np.subtract(px[None, :], carriage[:, :1], out=rel[..., 0])
+    np.subtract(py[None, :], carriage[:, 1:], out=rel[..., 1])
+    ave, var, g = image.lookup_gradient(rel.reshape(-1, 2))
+    kw = (censoring_factor(ave, np.sqrt(var), float(image.rail_v)) / var).reshape(n_run, n_pts) * w
+    gx, gy = g[:, 0].reshape(n_run, n_pts), g[:, 1].reshape(n_run, n_pts)
+    kgx = kw * gx
+    return np.column_stack([np.sum(kgx * gx, axis=1), np.sum(kgx * gy, axis=1), np.sum(kw * gy * gy, axis=1)])
+
+
+def _run_sums_compiled(image, px, py, carriage, w) -> np.ndarray:
+    """:func:`_run_sums` on a regular grid: the points on the grid and far from the rails (kappa 1) in
+    one compiled pass (``kernels.fisher_sums``); the others (the off-grid policy's points, and those
+    near a rail) through the image's lookup and :func:`censoring_factor`, added per carriage position.
+    The same terms; the sums are taken in another order, so they agree with :func:`_run_sums` to
+    rounding (1e-15, relative; tests/test_estimator_crb.py)."""
+    from electrolocation.estimator import kernels    # numba, imported when first needed
+    x0, dx, y0, dy = image._regular
+    n_run = len(carriage)
+    sums = np.zeros((n_run, 3))
+    slow = np.empty((n_run, len(px)), np.bool_)
+    rail = float(image.rail_v)
+    kernels.fisher_sums(px, py, np.ascontiguousarray(carriage), x0, dx, y0, dy, image._edges, image._stacked,
+                        float(image.var_floor_v2), np.ascontiguousarray(w, dtype=float), rail, _KAPPA_ONE_SD, sums,
+                        slow)
+    si, ni = np.nonzero(slow)
+    if len(si):
+        rel = np.column_stack([px[ni] - carriage[si, 0], py[ni] - carriage[si, 1]])
+        ave, var, g = image.lookup_gradient(rel)
+        kw = censoring_factor(ave, np.sqrt(var), rail) / var * w[ni]
+        kgx = kw * g[:, 0]
+        for c, terms in enumerate((kgx * g[:, 0], kgx * g[:, 1], kw * g[:, 1] * g[:, 1])):
+            sums[:, c] += np.bincount(si, weights=terms, minlength=n_run)
+    return sums
 
 
 def _information_at(steps: Sequence[Step], x_m: float, y_m: float) -> np.ndarray:

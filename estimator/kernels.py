@@ -18,6 +18,8 @@ reference these are tested against (tests/test_estimator_kernels.py).
 * :func:`censored_sums`: the votes' weight sums for an observation at a rail;
 * :func:`count_at_most` and :func:`gather_jitter_clip`: the resampling's search (the numbers of
   ``np.searchsorted``), gather, jitter and clip;
+* :func:`fisher_sums`: the Cramer-Rao information's sums over the belief where the image's tables
+  are all it needs (on the grid, far from the rails), the rest marked for the numpy form;
 * :func:`square_histogram`: the weighted histogram of the particles around the carriage that the
   Gymnasium environment observes (the numbers of ``np.bincount``).
 
@@ -188,6 +190,61 @@ def gather_jitter_clip(particles, idx, noise, lo_x, hi_x, lo_y, hi_y, out):
         out[i, 1] = hi_y if y > hi_y else y
 
 
+@njit(nogil=True, cache=True, error_model="numpy")
+def fisher_sums(px, py, carriages, x0, dx, y0, dy, edges, tables, var_floor, w, rail, kappa_one_sd, sums, slow):
+    """The Cramer-Rao information's weighted sums over N points (``px``, ``py``) for each of S
+    carriage positions (``carriages`` (S, 2)), where it needs no more than the image's tables:
+    ``sums[s] += (k gx^2, k gx gy, k gy^2)`` with ``k = w / var`` for each point whose sensor-frame
+    position (point minus carriage) is on the regular grid and whose mean is ``kappa_one_sd``
+    standard deviations inside both rails (censoring factor 1). The lookup is :func:`bilinear`'s,
+    term for term, the variance floored at ``var_floor``. Every other point (off the grid, or near a
+    rail) is marked in ``slow`` (S, N) for the caller (the off-grid policy, the censoring factor)."""
+    n_tab, nx, ny = tables.shape
+    x_lo, x_hi, y_lo, y_hi = edges[0], edges[1], edges[2], edges[3]
+    for s in range(carriages.shape[0]):
+        cx, cy = carriages[s, 0], carriages[s, 1]
+        sxx = sums[s, 0]
+        sxy = sums[s, 1]
+        syy = sums[s, 2]
+        for n in range(px.shape[0]):
+            qx = px[n] - cx
+            qy = py[n] - cy
+            if not (qx >= x_lo and qx <= x_hi and qy >= y_lo and qy <= y_hi):
+                slow[s, n] = True
+                continue
+            fx = (qx - x0) / dx
+            fy = (qy - y0) / dy
+            fx = 0.0 if not (fx > 0.0) else (nx - 1.0 if fx > nx - 1.0 else fx)
+            fy = 0.0 if not (fy > 0.0) else (ny - 1.0 if fy > ny - 1.0 else fy)
+            ix = min(int(fx), nx - 2)
+            iy = min(int(fy), ny - 2)
+            tx, ty = fx - ix, fy - iy
+            w00, w10 = (1 - tx) * (1 - ty), tx * (1 - ty)
+            w01, w11 = (1 - tx) * ty, tx * ty
+            ave = (w00 * tables[0, ix, iy] + w10 * tables[0, ix + 1, iy] + w01 * tables[0, ix, iy + 1]
+                   + w11 * tables[0, ix + 1, iy + 1])
+            var = (w00 * tables[1, ix, iy] + w10 * tables[1, ix + 1, iy] + w01 * tables[1, ix, iy + 1]
+                   + w11 * tables[1, ix + 1, iy + 1])
+            var = var if var >= var_floor else var_floor
+            sd = math.sqrt(var)
+            if not (rail - abs(ave) >= kappa_one_sd * sd):
+                slow[s, n] = True
+                continue
+            slow[s, n] = False
+            gx = (w00 * tables[2, ix, iy] + w10 * tables[2, ix + 1, iy] + w01 * tables[2, ix, iy + 1]
+                  + w11 * tables[2, ix + 1, iy + 1])
+            gy = (w00 * tables[3, ix, iy] + w10 * tables[3, ix + 1, iy] + w01 * tables[3, ix, iy + 1]
+                  + w11 * tables[3, ix + 1, iy + 1])
+            kw = 1.0 / var * w[n]
+            kgx = kw * gx
+            sxx += kgx * gx
+            sxy += kgx * gy
+            syy += kw * gy * gy
+        sums[s, 0] = sxx
+        sums[s, 1] = sxy
+        sums[s, 2] = syy
+
+
 @njit(nogil=True, cache=True)
 def square_histogram(particles, weights, cx, cy, k, cells, out):
     """out[ix, iy] += weights[i] for each particle (N, 2) whose cell coordinates
@@ -217,3 +274,5 @@ def warm_up() -> None:
     count_at_most(np.ones(1), np.zeros(1), idx)
     gather_jitter_clip(np.zeros((1, 2)), idx, np.zeros((1, 2)), -1.0, 1.0, -1.0, 1.0, np.zeros((1, 2)))
     square_histogram(np.zeros((1, 2)), np.ones(1), 0.0, 0.0, 1.0, 2, np.zeros((2, 2)))
+    fisher_sums(np.zeros(1), np.zeros(1), np.zeros((1, 2)), 0.0, 1.0, 0.0, 1.0, np.array([0.0, 1.0, 0.0, 1.0]), tables,
+                1e-8, np.ones(1), 1.0, 12.0, np.zeros((1, 3)), np.zeros((1, 1), np.bool_))
