@@ -242,3 +242,38 @@ def test_the_information_at_one_point_is_the_batched_sum_bit_for_bit():
         np.testing.assert_array_equal(at, over)
         assert at[0, 1] == at[1, 0] and at[0, 0] > 0
     assert min(kappas) < 0.9 and max(kappas) == 1.0         # readings near a rail and clean ones were both met
+
+
+def test_the_compiled_sums_over_the_belief_are_the_numpy_sums_to_rounding():
+    """kernels.fisher_sums with the slow points through the lookup (crb._run_sums_compiled) against
+    the numpy form (crb._run_sums): every point looked up, the censoring factor for all. Points on
+    the grid far from the rails, near a rail (the large steel sphere saturates at the scene's gain)
+    and off the grid (the model there), with weights of many magnitudes and a zero; a NaN point makes
+    both NaN."""
+    from electrolocation.estimator import kernels
+    from electrolocation.models.scene import load_scene
+    from electrolocation.twin.images import model_gain_images
+    scene = load_scene("large-steel-fresh")
+    rng = np.random.default_rng(21)
+    pts = np.vstack([rng.uniform(-0.1, 0.1, (1500, 2)), rng.normal(0.0, 0.01, (500, 2))])
+    w = rng.lognormal(0.0, 3.0, len(pts))
+    w[7] = 0.0
+    w = w / w.sum()
+    px, py = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1])
+    carriage = rng.uniform(-0.05, 0.05, (6, 2))
+    near = 0
+    for image in model_gain_images(scene, (scene.amplifier.gain, 0.1 * scene.amplifier.gain)).images:
+        want = crb._run_sums(image, px, py, carriage, w)
+        got = crb._run_sums_compiled(image, px, py, carriage, w)
+        assert np.all(np.isfinite(want)) and np.all(want[:, [0, 2]] > 0)
+        np.testing.assert_allclose(got, want, rtol=1e-13, atol=0)
+        with_nan = np.r_[px, np.nan], np.r_[py, 0.0], np.r_[w, 0.1]
+        assert np.isnan(crb._run_sums(image, *with_nan[:2], carriage, with_nan[2])).all()
+        assert np.isnan(crb._run_sums_compiled(image, *with_nan[:2], carriage, with_nan[2])).all()
+        slow = np.empty((len(carriage), len(px)), np.bool_)
+        kernels.fisher_sums(px, py, carriage, *image._regular, image._edges, image._stacked, image.var_floor_v2, w,
+                            float(image.rail_v), 12.0, np.zeros((len(carriage), 3)), slow)
+        rel = pts[None] - carriage[:, None]
+        assert slow[~image.inside(rel)].all() and (~slow).sum() > 1000       # off the grid; the compiled sums
+        near += int(slow[image.inside(rel)].sum())
+    assert near > 0                                                          # and points near a rail
