@@ -163,7 +163,8 @@ def _run_sums_compiled(image, px, py, carriage, w) -> np.ndarray:
     one compiled pass (``kernels.fisher_sums``); the others (the off-grid policy's points, and those
     near a rail) through the image's lookup and :func:`censoring_factor`, added per carriage position.
     The same terms; the sums are taken in another order, so they agree with :func:`_run_sums` to
-    rounding (1e-15, relative; tests/test_estimator_crb.py)."""
+    rounding (measured: the diagonal to 4e-15 of itself, the cross term to 8e-16 of the diagonal's
+    scale, which it can cancel below; tests/test_estimator_crb.py)."""
     from electrolocation.estimator import kernels    # numba, imported when first needed
     x0, dx, y0, dy = image._regular
     n_run = len(carriage)

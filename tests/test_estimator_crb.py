@@ -240,6 +240,12 @@ def test_the_information_at_one_point_is_the_batched_sum_bit_for_bit():
         at = crb.information(steps, truth)
         over = crb._information_over(steps, truth[None], None)
         np.testing.assert_array_equal(at, over)
+        numpy_form = np.zeros((2, 2))                 # and the numpy form of the sums (crb._run_sums)
+        for st in steps:
+            if st.n_readings:
+                sxx, sxy, syy = crb._run_sums(st.image, truth[:1], truth[1:], st.carriage_xy_m[None], np.ones(1))[0]
+                numpy_form += st.n_readings * np.array([[sxx, sxy], [sxy, syy]])
+        np.testing.assert_array_equal(at, numpy_form)
         assert at[0, 1] == at[1, 0] and at[0, 0] > 0
     assert min(kappas) < 0.9 and max(kappas) == 1.0         # readings near a rail and clean ones were both met
 
@@ -266,7 +272,9 @@ def test_the_compiled_sums_over_the_belief_are_the_numpy_sums_to_rounding():
         want = crb._run_sums(image, px, py, carriage, w)
         got = crb._run_sums_compiled(image, px, py, carriage, w)
         assert np.all(np.isfinite(want)) and np.all(want[:, [0, 2]] > 0)
-        np.testing.assert_allclose(got, want, rtol=1e-13, atol=0)
+        # the diagonal to 1e-13 of itself, the cross term of the diagonal's scale (it can cancel)
+        np.testing.assert_allclose(got[:, [0, 2]], want[:, [0, 2]], rtol=1e-13, atol=0)
+        assert np.all(np.abs(got[:, 1] - want[:, 1]) <= 1e-13 * np.sqrt(want[:, 0] * want[:, 2]))
         with_nan = np.r_[px, np.nan], np.r_[py, 0.0], np.r_[w, 0.1]
         assert np.isnan(crb._run_sums(image, *with_nan[:2], carriage, with_nan[2])).all()
         assert np.isnan(crb._run_sums_compiled(image, *with_nan[:2], carriage, with_nan[2])).all()
