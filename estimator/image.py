@@ -232,41 +232,22 @@ class ElectricImage:
 
     def lookup_gradient_point(self, x_m: float, y_m: float) -> tuple[float, float, float, float]:
         """:meth:`lookup_gradient` at one sensor-frame point, in scalars: (ave, var, d ave/dx,
-        d ave/dy). The same arithmetic as the compiled lookup (and the off-grid policy's numbers),
-        without a dozen array calls for one point: the Cramer-Rao bound at the truth, every step."""
+        d ave/dy). The compiled lookup's cell arithmetic (``kernels.bilinear_point``) and the off-grid
+        policy's numbers, without a dozen array calls for one point: the Cramer-Rao bound at the
+        truth, every step."""
         reg = self._regular
         if reg is None or not (math.isfinite(x_m) and math.isfinite(y_m)):
             ave, var, g = self.lookup_gradient(np.array([[x_m, y_m]]))
             return float(ave[0]), float(var[0]), float(g[0, 0]), float(g[0, 1])
-        x_lo, x_hi, y_lo, y_hi = self._edges_list
+        x_lo, x_hi, y_lo, y_hi = self._edges.tolist()
         if x_m >= x_lo and x_m <= x_hi and y_m >= y_lo and y_m <= y_hi:
-            x0, dx, y0, dy = reg
-            nx, ny = len(self.x_m), len(self.y_m)
-            fx = (x_m - x0) / dx                  # kernels.bilinear, term for term
-            fy = (y_m - y0) / dy
-            fx = 0.0 if not (fx > 0.0) else (nx - 1.0 if fx > nx - 1.0 else fx)
-            fy = 0.0 if not (fy > 0.0) else (ny - 1.0 if fy > ny - 1.0 else fy)
-            ix = min(int(fx), nx - 2)
-            iy = min(int(fy), ny - 2)
-            tx, ty = fx - ix, fy - iy
-            w00, w10 = (1 - tx) * (1 - ty), tx * (1 - ty)
-            w01, w11 = (1 - tx) * ty, tx * ty
-            ave, var, gx, gy = (w00 * t[ix][iy] + w10 * t[ix + 1][iy] + w01 * t[ix][iy + 1] + w11 * t[ix + 1][iy + 1]
-                                for t in self._stacked_lists)
+            from electrolocation.estimator import kernels    # numba, imported when first needed
+            ave, var, gx, gy = kernels.bilinear_point(x_m, y_m, *reg, self._stacked)
             return ave, max(var, self.var_floor_v2), gx, gy
         if self.off_grid == "baseline":
             return 0.0, max(self.baseline_var_v2, self.var_floor_v2), 0.0, 0.0
         m_ave, m_var, m_slope = self._off_grid_model_at(np.array([[x_m, y_m]]), True, True)
         return float(m_ave[0]), max(float(m_var[0]), self.var_floor_v2), float(m_slope[0, 0]), float(m_slope[0, 1])
-
-    @functools.cached_property
-    def _stacked_lists(self) -> list:
-        """The four tables of :attr:`_stacked` as nested lists of floats (a scalar lookup's reads)."""
-        return self._stacked.tolist()
-
-    @functools.cached_property
-    def _edges_list(self) -> list[float]:
-        return [float(v) for v in self._edges]
 
     def lookup(self, rel_xy_m) -> tuple[np.ndarray, np.ndarray]:
         """ave and var at sensor-frame points.

@@ -46,6 +46,28 @@ _NDTR_ZERO = -40.0
 
 
 @njit(nogil=True, cache=True, error_model="numpy")
+def _cell(qx, qy, x0, dx, y0, dy, nx, ny):
+    """The bilinear cell of the point (qx, qy) on the regular grid with origin (x0, y0), steps (dx, dy)
+    and (nx, ny) nodes: (ix, iy, w00, w10, w01, w11). A point off the grid is clamped to its edge; a
+    NaN point reads the corner (0, 0)."""
+    fx = (qx - x0) / dx
+    fy = (qy - y0) / dy
+    fx = 0.0 if not (fx > 0.0) else (nx - 1.0 if fx > nx - 1.0 else fx)
+    fy = 0.0 if not (fy > 0.0) else (ny - 1.0 if fy > ny - 1.0 else fy)
+    ix = min(int(fx), nx - 2)
+    iy = min(int(fy), ny - 2)
+    tx, ty = fx - ix, fy - iy
+    return ix, iy, (1 - tx) * (1 - ty), tx * (1 - ty), (1 - tx) * ty, tx * ty
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def _at(tables, t, ix, iy, w00, w10, w01, w11):
+    """Table ``t`` of ``tables`` (T, nx, ny) interpolated in the cell :func:`_cell` gave."""
+    return (w00 * tables[t, ix, iy] + w10 * tables[t, ix + 1, iy] + w01 * tables[t, ix, iy + 1]
+            + w11 * tables[t, ix + 1, iy + 1])
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
 def bilinear(p, x0, dx, y0, dy, edges, tables, out, inside):
     """out[t, n] = table t interpolated at point p[n] ((N, 2) [m]) of the regular grid with
     origin (x0, y0) and steps (dx, dy); ``tables`` is (T, nx, ny). Points off the grid are clamped
@@ -57,18 +79,18 @@ def bilinear(p, x0, dx, y0, dy, edges, tables, out, inside):
     for n in range(p.shape[0]):
         px, py = p[n, 0], p[n, 1]
         inside[n] = px >= x_lo and px <= x_hi and py >= y_lo and py <= y_hi
-        fx = (px - x0) / dx
-        fy = (py - y0) / dy
-        fx = 0.0 if not (fx > 0.0) else (nx - 1.0 if fx > nx - 1.0 else fx)
-        fy = 0.0 if not (fy > 0.0) else (ny - 1.0 if fy > ny - 1.0 else fy)
-        ix = min(int(fx), nx - 2)
-        iy = min(int(fy), ny - 2)
-        tx, ty = fx - ix, fy - iy
-        w00, w10 = (1 - tx) * (1 - ty), tx * (1 - ty)
-        w01, w11 = (1 - tx) * ty, tx * ty
+        ix, iy, w00, w10, w01, w11 = _cell(px, py, x0, dx, y0, dy, nx, ny)
         for t in range(n_tab):
-            out[t, n] = (w00 * tables[t, ix, iy] + w10 * tables[t, ix + 1, iy] + w01 * tables[t, ix, iy + 1]
-                         + w11 * tables[t, ix + 1, iy + 1])
+            out[t, n] = _at(tables, t, ix, iy, w00, w10, w01, w11)
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def bilinear_point(qx, qy, x0, dx, y0, dy, tables):
+    """:func:`bilinear` of the four tables (ave, var, gx, gy) at one point, as a tuple of floats."""
+    n_tab, nx, ny = tables.shape
+    ix, iy, w00, w10, w01, w11 = _cell(qx, qy, x0, dx, y0, dy, nx, ny)
+    return (_at(tables, 0, ix, iy, w00, w10, w01, w11), _at(tables, 1, ix, iy, w00, w10, w01, w11),
+            _at(tables, 2, ix, iy, w00, w10, w01, w11), _at(tables, 3, ix, iy, w00, w10, w01, w11))
 
 
 @njit(nogil=True, cache=True, error_model="numpy")
@@ -197,7 +219,7 @@ def fisher_sums(px, py, carriages, x0, dx, y0, dy, edges, tables, var_floor, w, 
     ``sums[s] += (k gx^2, k gx gy, k gy^2)`` with ``k = w / var`` for each point whose sensor-frame
     position (point minus carriage) is on the regular grid and whose mean is ``kappa_one_sd``
     standard deviations inside both rails (censoring factor 1). The lookup is :func:`bilinear`'s,
-    term for term, the variance floored at ``var_floor``. Every other point (off the grid, or near a
+    (:func:`_cell`, :func:`_at`), the variance floored at ``var_floor``. Every other point (off the grid, or near a
     rail) is marked in ``slow`` (S, N) for the caller (the off-grid policy, the censoring factor)."""
     n_tab, nx, ny = tables.shape
     x_lo, x_hi, y_lo, y_hi = edges[0], edges[1], edges[2], edges[3]
@@ -212,29 +234,17 @@ def fisher_sums(px, py, carriages, x0, dx, y0, dy, edges, tables, var_floor, w, 
             if not (qx >= x_lo and qx <= x_hi and qy >= y_lo and qy <= y_hi):
                 slow[s, n] = True
                 continue
-            fx = (qx - x0) / dx
-            fy = (qy - y0) / dy
-            fx = 0.0 if not (fx > 0.0) else (nx - 1.0 if fx > nx - 1.0 else fx)
-            fy = 0.0 if not (fy > 0.0) else (ny - 1.0 if fy > ny - 1.0 else fy)
-            ix = min(int(fx), nx - 2)
-            iy = min(int(fy), ny - 2)
-            tx, ty = fx - ix, fy - iy
-            w00, w10 = (1 - tx) * (1 - ty), tx * (1 - ty)
-            w01, w11 = (1 - tx) * ty, tx * ty
-            ave = (w00 * tables[0, ix, iy] + w10 * tables[0, ix + 1, iy] + w01 * tables[0, ix, iy + 1]
-                   + w11 * tables[0, ix + 1, iy + 1])
-            var = (w00 * tables[1, ix, iy] + w10 * tables[1, ix + 1, iy] + w01 * tables[1, ix, iy + 1]
-                   + w11 * tables[1, ix + 1, iy + 1])
+            ix, iy, w00, w10, w01, w11 = _cell(qx, qy, x0, dx, y0, dy, nx, ny)
+            ave = _at(tables, 0, ix, iy, w00, w10, w01, w11)
+            var = _at(tables, 1, ix, iy, w00, w10, w01, w11)
             var = var if var >= var_floor else var_floor
             sd = math.sqrt(var)
             if not (rail - abs(ave) >= kappa_one_sd * sd):
                 slow[s, n] = True
                 continue
             slow[s, n] = False
-            gx = (w00 * tables[2, ix, iy] + w10 * tables[2, ix + 1, iy] + w01 * tables[2, ix, iy + 1]
-                  + w11 * tables[2, ix + 1, iy + 1])
-            gy = (w00 * tables[3, ix, iy] + w10 * tables[3, ix + 1, iy] + w01 * tables[3, ix, iy + 1]
-                  + w11 * tables[3, ix + 1, iy + 1])
+            gx = _at(tables, 2, ix, iy, w00, w10, w01, w11)
+            gy = _at(tables, 3, ix, iy, w00, w10, w01, w11)
             kw = 1.0 / var * w[n]
             kgx = kw * gx
             sxx += kgx * gx
@@ -274,5 +284,6 @@ def warm_up() -> None:
     count_at_most(np.ones(1), np.zeros(1), idx)
     gather_jitter_clip(np.zeros((1, 2)), idx, np.zeros((1, 2)), -1.0, 1.0, -1.0, 1.0, np.zeros((1, 2)))
     square_histogram(np.zeros((1, 2)), np.ones(1), 0.0, 0.0, 1.0, 2, np.zeros((2, 2)))
+    bilinear_point(0.0, 0.0, 0.0, 1.0, 0.0, 1.0, tables)
     fisher_sums(np.zeros(1), np.zeros(1), np.zeros((1, 2)), 0.0, 1.0, 0.0, 1.0, np.array([0.0, 1.0, 0.0, 1.0]), tables,
                 1e-8, np.ones(1), 1.0, 12.0, np.zeros((1, 3)), np.zeros((1, 1), np.bool_))
