@@ -170,15 +170,20 @@ class ElectricImage:
         """What :meth:`lookup` (``values``), :meth:`gradient_sq` (``slope="sq"``) and
         :meth:`gradient` (``slope="vector"``) return, in one pass over the points: the bilinear
         weights once, and the off-grid model called once for every point it is needed at."""
+        from electrolocation.estimator import kernels    # numba, imported when first needed
         p = np.asarray(rel_xy_m, float)
         shape = p.shape[:-1]
-        p = p.reshape(-1, 2)
+        p = np.ascontiguousarray(p.reshape(-1, 2))
         inside, tab = self._bilinear(p)
         outside = ~inside
         any_out = bool(outside.any())
         model = any_out and self.off_grid == "model"
         if model and (values or slope == "vector"):
-            m_ave, m_var, m_slope = self._off_grid_model_at(p[outside], values, slope == "vector")
+            # the points off the grid and where they are (p[outside], np.flatnonzero(outside)), in one pass
+            q, where = np.empty(p.shape), np.empty(len(p), np.int64)
+            k = kernels.rows_where(p, outside, q, where)
+            m_ave, m_var, m_slope = self._off_grid_model_at(q[:k], values, slope == "vector")
+            where = where[:k]
         out = []
         if values:
             ave, var = tab[0], tab[1]
@@ -187,7 +192,13 @@ class ElectricImage:
                     ave = np.where(outside, 0.0, ave)
                     var = np.where(outside, self.baseline_var_v2, var)
                 else:
-                    ave[outside], var[outside] = m_ave, m_var
+                    kernels.scatter(np.ascontiguousarray(m_ave, dtype=float), where, ave)    # ave[outside] = m_ave
+                    kernels.scatter(np.ascontiguousarray(m_var, dtype=float), where, var)
+            if slope == "sq":
+                # var floored (np.maximum) and the slope's square, where(inside, gx^2 + gy^2, 0), in one pass
+                var, gsq = np.ascontiguousarray(var), np.empty(len(p))     # var: this call's own array
+                kernels.floor_and_slope_sq(var, float(self.var_floor_v2), tab[2], tab[3], inside, gsq)
+                return [ave.reshape(shape), var.reshape(shape), gsq.reshape(shape)]
             var = np.maximum(var, self.var_floor_v2)
             out += [ave.reshape(shape), var.reshape(shape)]
         if slope == "sq":
@@ -196,7 +207,10 @@ class ElectricImage:
         elif slope == "vector":
             g = tab[2:4].T                       # (N, 2), a view of the lookup's own tables
             if any_out:
-                g[outside] = m_slope if model else 0.0
+                if model:
+                    g[where] = m_slope
+                else:
+                    g[outside] = 0.0
             out.append(g.reshape(shape + (2,)))
         return out
 

@@ -269,6 +269,116 @@ def square_histogram(particles, weights, cx, cy, k, cells, out):
             out[int(fx), int(fy)] += weights[i]
 
 
+# ------------------------------------------------------------------ the filter's update, row by row
+# numpy loops over an (N, 2) array's rows two numbers at a time when a (2,) or (N, 1) operand is
+# broadcast against it (about 20 times the cost of the same work on a flat array); these loops do
+# the same arithmetic, one operation per element as numpy does it, so the numbers are numpy's.
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def minus_point(p, cx, cy, out):
+    """out = p - (cx, cy) for (N, 2) points: ``p - c[None, :]``."""
+    for i in range(p.shape[0]):
+        out[i, 0] = p[i, 0] - cx
+        out[i, 1] = p[i, 1] - cy
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def deviations(p, mx, my, w, d, dw):
+    """d = p - (mx, my) and dw = d * w[:, None] for (N, 2) points and (N,) weights: the weighted
+    covariance's two factors, ``(d * w[:, None]).T @ d``."""
+    for i in range(p.shape[0]):
+        dx = p[i, 0] - mx
+        dy = p[i, 1] - my
+        d[i, 0] = dx
+        d[i, 1] = dy
+        dw[i, 0] = dx * w[i]
+        dw[i, 1] = dy * w[i]
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def rows_where(p, mask, q, idx):
+    """Copy the rows of ``p`` (N, 2) where ``mask`` is True into the first rows of ``q``, their
+    indices into ``idx``, in order (``p[mask]``, ``np.flatnonzero(mask)``); returns how many."""
+    k = 0
+    for i in range(p.shape[0]):
+        if mask[i]:
+            q[k, 0] = p[i, 0]
+            q[k, 1] = p[i, 1]
+            idx[k] = i
+            k += 1
+    return k
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def scatter(values, idx, out):
+    """out[idx[j]] = values[j] (``out[mask] = values``)."""
+    for j in range(idx.shape[0]):
+        out[idx[j]] = values[j]
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def floor_and_slope_sq(var, floor, gx, gy, inside, gsq):
+    """var = np.maximum(var, floor) in place (NaN kept), and gsq = where(inside, gx^2 + gy^2, 0)."""
+    for i in range(var.shape[0]):
+        v = var[i]
+        if not (v != v or v >= floor):
+            var[i] = floor
+        gsq[i] = gx[i] * gx[i] + gy[i] * gy[i] if inside[i] else 0.0
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def gaussian_loglik(ave, sd, log_sd, s1, s2, n, const, out):
+    """out += the log-likelihood of n readings with sum ``s1`` and sum of squares ``s2`` for each
+    particle's (ave, sd), ``log_sd`` = numpy's log(sd) and ``const`` = 0.5 n log(2 pi):
+    ``-0.5 * (s2 - 2 ave s1 + n ave^2) / sd^2 - n log(sd) - const``, in numpy's order."""
+    fn = float(n)
+    for i in range(ave.shape[0]):
+        a = ave[i]
+        sq = (s2 - (2.0 * a) * s1) + fn * (a * a)
+        out[i] += ((-0.5 * sq) / (sd[i] * sd[i]) - fn * log_sd[i]) - const
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def least_misfit(mean, ave, var, n):
+    """The smallest |mean - ave| / sqrt(var / n) over the particles, NaN skipped; inf if none is
+    finite (the update's test for a reading no particle explains)."""
+    fn = float(n)
+    best = np.inf
+    for i in range(ave.shape[0]):
+        r = abs(mean - ave[i]) / math.sqrt(var[i] / fn)
+        if r < best:
+            best = r
+    return best
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def add_log_likelihood(log_w, ll, lw):
+    """The update's weights: NaN log-likelihoods become -inf in ``ll`` (in place), lw = log_w + ll
+    with NaN as -inf. Returns (the largest finite log-likelihood, -inf if none; whether any is
+    finite; whether lw is not also log_w plus ll with +inf read as -inf: an ll of +inf, or a sum
+    that was NaN)."""
+    top = -np.inf
+    finite = False
+    other = False
+    for i in range(ll.shape[0]):
+        v = ll[i]
+        if v != v:
+            v = -np.inf
+            ll[i] = v
+        if math.isfinite(v):
+            finite = True
+            if v > top:
+                top = v
+        elif v > 0:
+            other = True
+        s = log_w[i] + v
+        if s != s:
+            s = -np.inf
+            other = True
+        lw[i] = s
+    return top, finite, other
+
+
 def warm_up() -> None:
     """Load (or, the first time after an install, compile) every loop now."""
     tables = np.zeros((4, 2, 2))
@@ -287,3 +397,12 @@ def warm_up() -> None:
     bilinear_point(0.0, 0.0, 0.0, 1.0, 0.0, 1.0, tables)
     fisher_sums(np.zeros(1), np.zeros(1), np.zeros((1, 2)), 0.0, 1.0, 0.0, 1.0, np.array([0.0, 1.0, 0.0, 1.0]), tables,
                 1e-8, np.ones(1), 1.0, 12.0, np.zeros((1, 3)), np.zeros((1, 1), np.bool_))
+    one, row = np.ones(1), np.zeros((1, 2))
+    minus_point(row, 0.0, 0.0, np.zeros((1, 2)))
+    deviations(row, 0.0, 0.0, one, np.zeros((1, 2)), np.zeros((1, 2)))
+    rows_where(row, np.ones(1, np.bool_), np.zeros((1, 2)), idx)
+    scatter(one, idx, np.zeros(1))
+    floor_and_slope_sq(np.ones(1), 1e-8, one, one, np.ones(1, np.bool_), np.zeros(1))
+    gaussian_loglik(one, one, np.zeros(1), 0.0, 0.0, 1, 0.0, np.zeros(1))
+    least_misfit(0.0, one, one, 1)
+    add_log_likelihood(np.zeros(1), np.zeros(1), np.zeros(1))

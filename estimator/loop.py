@@ -175,7 +175,7 @@ def sense_update(backend, pf: ParticleFilter, here_xy_m, config: LoopConfig = Lo
     particles = pf.particles
     weights, estimate, cov = pf.moments()
     spread = float(np.sqrt(max(np.trace(cov), 0.0)))
-    pf.resample()
+    pf.resample(weights)
     return Sensed(meas, info, estimate, cov, spread, particles, weights, step)
 
 

@@ -83,6 +83,12 @@ def _logsumexp(a) -> float:
     return float(top + np.log(np.sum(np.exp(a - top))))
 
 
+def _mean(x) -> float:
+    """``float(np.mean(x))`` of a 1-D array, without numpy's reduction for one entry (its sum
+    starts from +0.0, so -0.0 reads +0.0 there too)."""
+    return float(x[0]) + 0.0 if len(x) == 1 else float(np.mean(x))
+
+
 def log_likelihood(z_v, ave_v, var_v, *, rail_v: float) -> np.ndarray:
     """Log-likelihood of readings for each particle.
 
@@ -104,8 +110,14 @@ def log_likelihood(z_v, ave_v, var_v, *, rail_v: float) -> np.ndarray:
         # sum_r log N(z_r; ave, var) without an (R, M) array for R > 1
         s1, s2 = free.sum(), (free ** 2).sum()
         n = free.size
-        sq = s2 - 2 * ave * s1 + n * ave ** 2
-        out += -0.5 * sq / sd ** 2 - n * np.log(sd) - 0.5 * n * _LOG_2PI
+        if ave.ndim == 1 and ave.shape == sd.shape:
+            from electrolocation.estimator import kernels    # numba, imported when first needed
+            # the numpy form's arithmetic in one pass, its log taken by numpy
+            kernels.gaussian_loglik(np.ascontiguousarray(ave), np.ascontiguousarray(sd), np.log(sd), float(s1),
+                                    float(s2), n, 0.5 * n * _LOG_2PI, out)
+        else:
+            sq = s2 - 2 * ave * s1 + n * ave ** 2
+            out += -0.5 * sq / sd ** 2 - n * np.log(sd) - 0.5 * n * _LOG_2PI
     if hi.any() or lo.any():
         from scipy.special import log_ndtr       # imported when used: scipy.special costs a CLI 0.4-0.8 s
         if hi.any():
@@ -190,7 +202,13 @@ class ParticleFilter:
         """(M,) predicted ave [V] and var [V^2] with the carriage at (2,) position (with ``image``,
         or the filter's own)."""
         image = self.image if image is None else image
-        rel = self.particles - np.asarray(carriage_xy_m, float)[None, :]
+        c = np.asarray(carriage_xy_m, float)
+        if c.shape == (2,) and self.particles.ndim == 2:
+            from electrolocation.estimator import kernels    # numba, imported when first needed
+            rel = np.empty(self.particles.shape)
+            kernels.minus_point(self.particles, float(c[0]), float(c[1]), rel)     # self.particles - c[None, :]
+        else:
+            rel = self.particles - c[None, :]
         if self.smooth:
             ave, var, grad_sq = image.lookup_gradient_sq(rel)
         else:
@@ -216,46 +234,62 @@ class ParticleFilter:
         ave, var = self.predict(carriage_xy_m) if image is None else self.predict(carriage_xy_m, image)
         temper = 1.0
         free = z[np.abs(z) < rail - RAIL_TOL_V]
+        from electrolocation.estimator import kernels    # numba, imported when first needed
         if self.temper_sigma is not None and free.size:
-            r = np.abs(free.mean() - ave) / np.sqrt(var / free.size)
-            r_min = float(np.nanmin(r)) if np.isfinite(r).any() else np.inf
+            # the least of |mean - ave| / sqrt(var / n) over the particles, NaN skipped (inf if none is finite)
+            if ave.ndim == 1 and ave.shape == var.shape:
+                r_min = float(kernels.least_misfit(_mean(free), np.ascontiguousarray(ave, dtype=float),
+                                                   np.ascontiguousarray(var, dtype=float), free.size))
+            else:
+                r = np.abs(free.mean() - ave) / np.sqrt(var / free.size)
+                r_min = float(np.nanmin(r)) if np.isfinite(r).any() else np.inf
             if np.isfinite(r_min) and r_min > self.temper_sigma:
                 temper = (r_min / self.temper_sigma) ** 2
                 var = var * temper
                 self.n_tempered += 1
         ll = (self.clutter.log_likelihood if self.clutter is not None else log_likelihood)(z, ave, var, rail_v=rail)
-        ll = np.where(np.isnan(ll), -np.inf, ll)
-        lw = self.log_w + ll
-        lw = np.where(np.isnan(lw), -np.inf, lw)
-        beta = self._beta(ll)
+        # NaN log-likelihoods as -inf, lw = log_w + ll (NaN as -inf), and the best finite ll, in one pass
+        ll = np.array(np.broadcast_to(ll, self.log_w.shape), dtype=float)
+        lw = np.empty(self.n)
+        mx, any_finite, other = kernels.add_log_likelihood(np.ascontiguousarray(self.log_w, dtype=float), ll, lw)
+        total = _logsumexp(lw)
+        # the depletion guard's ESS at beta = 1 is that of this lw, unless an ll of +inf (which it reads as
+        # -inf) or a NaN sum made them differ
+        beta = self._beta(ll, any_finite, None if other else (lw, total))
         if beta < 1.0:
             temper /= beta
             ll = beta * ll
             lw = self.log_w + ll
             lw = np.where(np.isnan(lw), -np.inf, lw)
-        total = _logsumexp(lw)
+            total = _logsumexp(lw)
+            mx = np.max(np.where(np.isfinite(ll), ll, -np.inf))
         fallback = not np.isfinite(total)
         if fallback:
             self.n_fallback += 1
             self.log_w = np.full(self.n, -np.log(self.n))
         else:
             self.log_w = lw - total
-        mx = float(np.max(np.where(np.isfinite(ll), ll, -np.inf)))
-        return UpdateInfo(int(z.size), n_nan, n_cens, fallback, self.ess(), mx, temper)
+        return UpdateInfo(int(z.size), n_nan, n_cens, fallback, self.ess(), float(mx), temper)
 
-    def _beta(self, ll) -> float:
-        """Largest beta in (0, 1] with ESS(log_w + beta ll) >= ess_min_frac * M (bisection)."""
+    def _beta(self, ll, any_finite: bool | None = None, at_one=None) -> float:
+        """Largest beta in (0, 1] with ESS(log_w + beta ll) >= ess_min_frac * M (bisection).
+        ``any_finite``: whether ``ll`` has a finite entry, if known; ``at_one``: (log_w + ll, its
+        log-sum-exp), if known (the update's own, the same numbers ESS(1) would compute)."""
         target = self.ess_min_frac * self.n
-        if target <= 1.0 or not np.isfinite(ll).any():
+        if target <= 1.0 or not (np.isfinite(ll).any() if any_finite is None else any_finite):
             return 1.0
-        ll = np.where(np.isfinite(ll), ll, -np.inf)
+
+        def ess_of(lw, total):
+            return float(1.0 / np.sum(np.exp(2.0 * (lw - total)))) if np.isfinite(total) else 0.0
 
         def ess(b):
             lw = self.log_w + b * ll
-            total = _logsumexp(lw)
-            return float(1.0 / np.sum(np.exp(2.0 * (lw - total)))) if np.isfinite(total) else 0.0
+            return ess_of(lw, _logsumexp(lw))
 
-        if ess(1.0) >= target:
+        if at_one is not None and ess_of(*at_one) >= target:
+            return 1.0
+        ll = np.where(np.isfinite(ll), ll, -np.inf)
+        if at_one is None and ess(1.0) >= target:
             return 1.0
         lo, hi = 0.0, 1.0
         for _ in range(30):
@@ -277,27 +311,40 @@ class ParticleFilter:
         """(2, 2) weighted covariance [m^2] (the paper's P)."""
         return self._cov(self.weights)
 
-    def _cov(self, w) -> np.ndarray:
-        d = self.particles - w @ self.particles
+    def _cov(self, w, mean=None) -> np.ndarray:
+        """The covariance for weights ``w``, about their weighted mean ``mean`` (``w @ particles``
+        if not given): ``d = particles - mean``, ``(d * w[:, None]).T @ d``."""
+        p = self.particles
+        mu = w @ p if mean is None else mean
+        if p.ndim == 2 and p.shape[1] == 2 and p.flags.c_contiguous and p.dtype == np.float64:
+            from electrolocation.estimator import kernels    # numba, imported when first needed
+            # the two factors by a compiled loop, laid out as numpy lays them out (C order), so the
+            # product is the same call on the same numbers
+            d, dw = np.empty(p.shape), np.empty(p.shape)
+            kernels.deviations(p, float(mu[0]), float(mu[1]), np.ascontiguousarray(w, dtype=float), d, dw)
+            return dw.T @ d
+        d = p - mu
         return (d * w[:, None]).T @ d
 
     def moments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(weights (M,), :meth:`mean`, :meth:`cov`) with the weights computed once."""
+        """(weights (M,), :meth:`mean`, :meth:`cov`) with the weights and the mean computed once."""
         w = self.weights
-        return w, w @ self.particles, self._cov(w)
+        mean = w @ self.particles
+        return w, mean, self._cov(w, mean)
 
     def spread_m(self) -> float:
         """sqrt(trace P) [m], the stopping statistic."""
         return float(np.sqrt(max(np.trace(self.cov()), 0.0)))
 
-    def resample(self) -> None:
-        """Importance resampling, then jitter (fixed or adaptive); leaves equal weights."""
+    def resample(self, weights=None) -> None:
+        """Importance resampling, then jitter (fixed or adaptive); leaves equal weights. ``weights``:
+        :attr:`weights` if the caller has them already (the loop's :meth:`moments`)."""
         if self.jitter == "adaptive":
             self._resample_adaptive()
             return
         from electrolocation.estimator import kernels    # numba, imported when first needed
         m = self.n
-        idx = self._indices()
+        idx = self._indices(weights)
         noise = self.rng.normal(0.0, self.jitter_m, (m, 2)) if self.jitter_m > 0 else np.zeros((m, 2))
         p = np.empty((m, 2))
         box = self.prior
@@ -306,12 +353,12 @@ class ParticleFilter:
         self.particles = p
         self.log_w = np.full(m, -np.log(m))
 
-    def _indices(self) -> np.ndarray:
+    def _indices(self, weights=None) -> np.ndarray:
         """(M,) the resampled particles' indices: the first whose cumulative weight exceeds each
         uniform draw (the paper's roulette wheel; ``np.searchsorted(c, u, side="right")``, by a
         compiled bucket search that gives its numbers)."""
         from electrolocation.estimator import kernels
-        w = self.weights
+        w = self.weights if weights is None else weights
         c = np.cumsum(w)
         c[-1] = 1.0
         m = self.n

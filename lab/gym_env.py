@@ -327,7 +327,9 @@ class LocaliseEnv(gym.Env):
         sensed = sense_update(self._backend, self._pf, self._here, self.config,
                               image=self.images.images[self._gain_i] if self.switching else None)
         self._n_readings += 1
-        self._reading_v = float(np.mean(sensed.measurement.readings_v))
+        readings = np.asarray(sensed.measurement.readings_v, float).ravel()
+        # np.mean's number (for one reading: the reading, -0.0 as +0.0) without its reduction
+        self._reading_v = float(readings[0]) + 0.0 if len(readings) == 1 else float(np.mean(readings))
         self._estimate, self._cov = sensed.estimate_m, sensed.cov_m2
         self._weighted = (sensed.particles_m, sensed.weights)
         stopped = stop_reached(sensed.spread_m, self.config, sensed.particles_m, sensed.weights)

@@ -84,6 +84,7 @@ def test_the_one_pass_lookups_are_scipys_interpolation_of_the_slopes_with_the_of
             np.testing.assert_allclose(got, want_g, rtol=tol, atol=tol * np.abs(want_g).max())
         # the one-pass forms are the separate calls, bit for bit
         np.testing.assert_array_equal(a1, a)
+        np.testing.assert_array_equal(v1, v)      # the filter's fused floor against np.maximum's
         np.testing.assert_array_equal(v2, v)
         np.testing.assert_array_equal(sq, im.gradient_sq(pts))
         np.testing.assert_array_equal(g, im.gradient(pts))
@@ -177,3 +178,20 @@ def test_the_scalar_lookup_of_one_point_is_the_array_lookup_bit_for_bit():
             want = (ave_a[0], var_a[0], g[0, 0], g[0, 1])
             assert all(type(v) is float and np.isfinite(v) for v in got), (x, y, got)
             assert got == want, (im.off_grid, x, y, got, want)
+
+
+def test_the_filters_one_pass_lookup_is_the_separate_lookups_at_nan_edges_and_far_points():
+    """lookup_gradient_sq (the compiled gather of the off-grid points, scatter of the model's values,
+    variance floor and squared slope) against lookup and gradient_sq (numpy's boolean indexing,
+    np.maximum, np.where), to the bit, with NaN, the grid's edges and points far off it."""
+    im = model_image(load_scene("large-steel-fresh"))
+    e = float(im.x_m[-1])
+    pts = np.random.default_rng(4).uniform(-0.1, 0.1, size=(300, 2))
+    pts[:6] = [[np.nan, 0.0], [e, -e], [e + 1e-12, 0.0], [np.nextafter(e + 1e-12, 1.0), 0.0], [-0.0, 0.0], [0.5, 0.5]]
+    for image in (im, im.with_policy(off_grid="baseline")):
+        ave, var, gsq = image.lookup_gradient_sq(pts)
+        ref_a, ref_v = image.lookup(pts)
+        np.testing.assert_array_equal(ave, ref_a)
+        np.testing.assert_array_equal(var, ref_v)
+        np.testing.assert_array_equal(gsq, image.gradient_sq(pts))
+        assert np.isnan(ave[0]) == (image.off_grid == "model") and gsq[0] == 0.0 and gsq[3] == 0.0

@@ -218,3 +218,118 @@ def test_square_histogram_is_numpys_bincount_bit_for_bit():
     kernels.square_histogram(p, w, float(c[0]), float(c[1]), k, cells, got)
     assert 0 < ok.sum() < len(p)
     np.testing.assert_array_equal(got, want)
+
+
+# ---------------------------------------------------------------- the filter's update, row by row: numpy's numbers
+
+def _bits(a):
+    return np.ascontiguousarray(np.asarray(a, float)).view(np.int64)
+
+
+def _awkward(rng, n=400):
+    """Values with the cases the loops must treat as numpy does: zeros of both signs, NaN, +/-inf,
+    subnormals, and ordinary numbers of many scales."""
+    v = rng.normal(size=n) * 10.0 ** rng.integers(-6, 4, n)
+    v[:8] = [0.0, -0.0, np.nan, np.inf, -np.inf, 5e-324, -1e-310, 1e300]
+    return v
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_minus_point_and_deviations_are_numpys_broadcasts_bit_for_bit():
+    rng = np.random.default_rng(7)
+    p = np.column_stack([_awkward(rng), _awkward(rng)[::-1]])
+    c = np.array([0.013, -0.0])
+    out = np.empty_like(p)
+    kernels.minus_point(p, float(c[0]), float(c[1]), out)
+    np.testing.assert_array_equal(_bits(out), _bits(p - c[None, :]))
+    w = np.abs(_awkward(rng))
+    d, dw = np.empty_like(p), np.empty_like(p)
+    kernels.deviations(p, float(c[0]), float(c[1]), w, d, dw)
+    ref_d = p - c
+    np.testing.assert_array_equal(_bits(d), _bits(ref_d))
+    np.testing.assert_array_equal(_bits(dw), _bits(ref_d * w[:, None]))
+
+
+def test_rows_where_and_scatter_are_boolean_indexing():
+    rng = np.random.default_rng(8)
+    p = rng.normal(size=(300, 2))
+    mask = rng.random(300) < 0.4
+    q, idx = np.empty_like(p), np.empty(300, np.int64)
+    k = kernels.rows_where(p, mask, q, idx)
+    assert k == mask.sum()
+    np.testing.assert_array_equal(q[:k], p[mask])
+    np.testing.assert_array_equal(idx[:k], np.flatnonzero(mask))
+    out, ref = rng.normal(size=300), None
+    ref = out.copy()
+    vals = rng.normal(size=k)
+    ref[mask] = vals
+    kernels.scatter(vals, idx[:k], out)
+    np.testing.assert_array_equal(out, ref)
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_floor_and_slope_sq_is_maximum_and_where():
+    rng = np.random.default_rng(9)
+    var, gx, gy = _awkward(rng), _awkward(rng), _awkward(rng)
+    inside = rng.random(len(var)) < 0.7
+    floor = 1e-4
+    got, gsq = var.copy(), np.empty(len(var))
+    kernels.floor_and_slope_sq(got, floor, gx, gy, inside, gsq)
+    np.testing.assert_array_equal(_bits(got), _bits(np.maximum(var, floor)))
+    np.testing.assert_array_equal(_bits(gsq), _bits(np.where(inside, gx ** 2 + gy ** 2, 0.0)))
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_gaussian_loglik_is_the_numpy_form_bit_for_bit(n):
+    rng = np.random.default_rng(10 + n)
+    ave = _awkward(rng)
+    sd = np.abs(_awkward(rng))
+    free = rng.normal(size=n) * 2.0
+    s1, s2 = free.sum(), (free ** 2).sum()
+    const = 0.5 * n * np.log(2 * np.pi)
+    out = np.zeros(len(ave))
+    with np.errstate(all="ignore"):
+        kernels.gaussian_loglik(ave, sd, np.log(sd), float(s1), float(s2), n, const, out)
+        ref = np.zeros(len(ave))
+        sq = s2 - 2 * ave * s1 + n * ave ** 2
+        ref += -0.5 * sq / sd ** 2 - n * np.log(sd) - 0.5 * n * float(np.log(2 * np.pi))
+    np.testing.assert_array_equal(_bits(out), _bits(ref))
+
+
+def test_least_misfit_is_nanmin_of_the_misfits():
+    rng = np.random.default_rng(12)
+    ave, var = _awkward(rng), np.abs(_awkward(rng))
+    with np.errstate(all="ignore"):
+        for n, mean in ((1, 0.3), (4, -2.5), (2, np.inf)):
+            r = np.abs(mean - ave) / np.sqrt(var / n)
+            ref = float(np.nanmin(r)) if np.isfinite(r).any() else np.inf
+            assert kernels.least_misfit(mean, ave, var, n) == ref
+        assert kernels.least_misfit(0.0, np.full(3, np.nan), np.ones(3), 1) == np.inf     # nothing finite: inf
+
+
+def test_add_log_likelihood_is_the_numpy_form_and_says_when_the_guard_cannot_reuse_it():
+    rng = np.random.default_rng(13)
+    for case in range(4):
+        log_w = np.log(rng.dirichlet(np.ones(200)))
+        ll = rng.normal(size=200) * 30
+        ll[:3] = [np.nan, -np.inf, 0.0]
+        if case == 1:
+            ll[5] = np.inf                   # an ll of +inf: the guard reads it as -inf
+        if case == 2:
+            log_w[7], ll[7] = np.inf, -np.inf    # a NaN sum
+        if case == 3:
+            ll[:] = np.nan
+        ref_ll = np.where(np.isnan(ll), -np.inf, ll)
+        with np.errstate(invalid="ignore"):
+            ref_lw = log_w + ref_ll
+        ref_lw = np.where(np.isnan(ref_lw), -np.inf, ref_lw)
+        got_ll, lw = ll.copy(), np.empty(200)
+        top, finite, other = kernels.add_log_likelihood(log_w, got_ll, lw)
+        np.testing.assert_array_equal(_bits(got_ll), _bits(ref_ll))
+        np.testing.assert_array_equal(_bits(lw), _bits(ref_lw))
+        assert top == float(np.max(np.where(np.isfinite(ref_ll), ref_ll, -np.inf)))
+        assert finite == bool(np.isfinite(ref_ll).any())
+        # the guard's own ESS(1) arrays: log_w + where(isfinite(ll), ll, -inf)
+        with np.errstate(invalid="ignore"):
+            guard_lw = log_w + 1.0 * np.where(np.isfinite(ref_ll), ref_ll, -np.inf)
+        assert other == (not np.array_equal(guard_lw, lw, equal_nan=False)) == (case in (1, 2))

@@ -147,3 +147,80 @@ def test_depletion_guard_keeps_two_percent_effective():
     assert info.temper > 1 and pf.ess() == pytest.approx(50, rel=0.02)
     # the guard keeps the right place on top: the weighted mean x is still near 1.234 / 200
     assert pf.mean()[0] == pytest.approx(1.234 / 200, abs=0.002)
+
+
+def _numpy_update(pf, readings, carriage):
+    """The fixed-jitter filter's update in plain numpy, written out here as the reference for the
+    compiled loops that do its arithmetic (``estimator.kernels``): returns (log_w, temper, best ll)."""
+    from scipy.special import log_ndtr
+    z = np.atleast_1d(np.asarray(readings, float)).ravel()
+    z = z[np.isfinite(z)]
+    rail = pf.image.rail_v
+    ave, var, gsq = pf.image.lookup_gradient_sq(pf.particles - np.asarray(carriage, float)[None, :])
+    w = np.exp(pf.log_w)
+    d = pf.particles - w @ pf.particles
+    cov = (d * w[:, None]).T @ d
+    h = float(np.sqrt(0.25 * (6.0 * max(np.trace(cov), 0.0) / pf.n) + pf.jitter_m ** 2))
+    var = var + gsq * h ** 2
+    temper = 1.0
+    free = z[np.abs(z) < rail - 1e-6]
+    if free.size:
+        r = np.abs(free.mean() - ave) / np.sqrt(var / free.size)
+        r_min = float(np.nanmin(r)) if np.isfinite(r).any() else np.inf
+        if np.isfinite(r_min) and r_min > pf.temper_sigma:
+            temper = (r_min / pf.temper_sigma) ** 2
+            var = var * temper
+    sd = np.sqrt(var)
+    ll = np.zeros(len(ave))
+    if free.size:
+        s1, s2, n = free.sum(), (free ** 2).sum(), free.size
+        ll += -0.5 * (s2 - 2 * ave * s1 + n * ave ** 2) / sd ** 2 - n * np.log(sd) - 0.5 * n * np.log(2 * np.pi)
+    n_hi, n_lo = int((z >= rail - 1e-6).sum()), int((z <= -rail + 1e-6).sum())
+    if n_hi:
+        ll += n_hi * log_ndtr((ave - rail) / sd)
+    if n_lo:
+        ll += n_lo * log_ndtr((-rail - ave) / sd)
+    ll = np.where(np.isnan(ll), -np.inf, ll)
+
+    def lse(a):
+        top = np.max(a)
+        return float(top) if not np.isfinite(top) else float(top + np.log(np.sum(np.exp(a - top))))
+
+    def ess(b):
+        lw = pf.log_w + b * np.where(np.isfinite(ll), ll, -np.inf)
+        t = lse(lw)
+        return float(1.0 / np.sum(np.exp(2.0 * (lw - t)))) if np.isfinite(t) else 0.0
+
+    beta, target = 1.0, pf.ess_min_frac * pf.n
+    if target > 1.0 and np.isfinite(ll).any() and ess(1.0) < target:
+        lo, hi = 0.0, 1.0
+        for _ in range(30):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if ess(mid) >= target else (lo, mid)
+        beta = max(lo, 1e-12)
+        temper /= beta
+        ll = beta * ll
+    lw = pf.log_w + ll
+    lw = np.where(np.isnan(lw), -np.inf, lw)
+    return lw - lse(lw), temper, float(np.max(np.where(np.isfinite(ll), ll, -np.inf)))
+
+
+@pytest.mark.parametrize("case", ["plain", "three readings", "tempered", "depleting", "rail", "nan", "off the grid"])
+def test_update_is_its_numpy_form_bit_for_bit(case):
+    """The compiled update (relative positions, kernel width, misfit test, likelihood, weights and
+    the depletion guard's first ESS) against the same update in plain numpy, to the last bit."""
+    im = _ramp_image()
+    pf = ParticleFilter(im, BOX, np.random.default_rng(21), n_particles=1500)
+    pf.log_w = np.log(np.random.default_rng(22).dirichlet(np.ones(pf.n)))     # uneven weights
+    readings = {"plain": [1.7], "three readings": [1.7, 2.1, 0.9], "tempered": [9.9], "depleting": [1.234] * 400,
+                "rail": [10.0, 3.0], "nan": [np.nan, 2.0], "off the grid": [0.5]}[case]
+    carriage = np.array([0.1, -0.02]) if case == "off the grid" else np.array([0.004, -0.0])
+    if case == "tempered":
+        pf.particles[:, 0] = np.linspace(-0.01, 0.0, pf.n)
+    ref_lw, ref_temper, ref_mx = _numpy_update(pf, readings, carriage)
+    info = pf.update(readings, carriage)
+    np.testing.assert_array_equal(pf.log_w.view(np.int64), ref_lw.view(np.int64))
+    assert (info.temper, info.max_loglik) == (ref_temper, ref_mx)
+    assert (case == "tempered") == (ref_temper > 1) or case == "depleting"
+    if case == "depleting":
+        assert info.temper > 1                  # the guard acted
