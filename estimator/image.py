@@ -207,8 +207,9 @@ class ElectricImage:
         elif slope == "vector":
             g = tab[2:4].T                       # (N, 2), a view of the lookup's own tables
             if any_out:
-                if model:
-                    g[where] = m_slope
+                if model:                        # g[outside] = m_slope, by the tables' rows (g is their view)
+                    kernels.scatter(np.ascontiguousarray(m_slope[:, 0], dtype=float), where, tab[2])
+                    kernels.scatter(np.ascontiguousarray(m_slope[:, 1], dtype=float), where, tab[3])
                 else:
                     g[outside] = 0.0
             out.append(g.reshape(shape + (2,)))

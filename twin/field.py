@@ -476,7 +476,10 @@ class FieldModel:
             field_kernels.solids_slope(pts, ep, en, self._solid_centres, self._solid_tensors, self.k, self.images,
                                        self.depth_m, out, d)
             signal[s:s + len(pts)] = out[:, 0] - out[:, 1]
-            slope[s:s + len(pts)] = d[:, 1] - d[:, 0]    # the carriage is at truth - rel: d/d rel = -d/d carriage
+            # the carriage is at truth - rel: d/d rel = -d/d carriage; one column at a time (numpy loops
+            # over an (n, 2) difference of strided views two numbers at a time)
+            for axis in (0, 1):
+                np.subtract(d[:, 1, axis], d[:, 0, axis], out=slope[s:s + len(pts), axis])
         return signal, slope
 
     def _carriage_signal(self, origin, sign, xy_m, centres_m, chunk: int) -> np.ndarray:

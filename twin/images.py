@@ -54,7 +54,9 @@ class SceneModel:
         gain = self.scene.amplifier.gain
         d = slope * gain
         if not self.linear:
-            d[~(np.abs(gain * signal) < self._electronics.amp.rail_v)] = 0.0    # flat at the rails
+            flat = ~(np.abs(gain * signal) < self._electronics.amp.rail_v)       # flat at the rails
+            d[flat, 0] = 0.0
+            d[flat, 1] = 0.0
         return ave, var, d
 
     def __reduce__(self):
