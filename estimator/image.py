@@ -21,7 +21,7 @@ Off-grid policy (a sensor-frame point outside the recorded grid):
 * ``"model"``: a model of the readings off the grid, handed in as ``off_grid_model``
   (a function of sensor-frame points returning ave and var; optionally with a
   ``value_and_slope`` method that also returns the exact slope of ave, else the slope is a
-  central difference). The physics layer builds it from the image's scene
+  central difference, and a ``value_and_slope_point`` method, the same at one point in scalars). The physics layer builds it from the image's scene
   (``electrolocation.twin.images``: ``model_image`` and ``load_image``); the estimator itself
   never imports the physics.
 
@@ -261,6 +261,12 @@ class ElectricImage:
             return ave, max(var, self.var_floor_v2), gx, gy
         if self.off_grid == "baseline":
             return 0.0, max(self.baseline_var_v2, self.var_floor_v2), 0.0, 0.0
+        # the model's own one-point form where it has one (the physics layer's solid scenes)
+        point = getattr(self.off_grid_model, "value_and_slope_point", None)
+        got = point(x_m, y_m) if point is not None else None
+        if got is not None:
+            ave, var, gx, gy = got
+            return float(ave), max(float(var), self.var_floor_v2), float(gx), float(gy)
         m_ave, m_var, m_slope = self._off_grid_model_at(np.array([[x_m, y_m]]), True, True)
         return float(m_ave[0]), max(float(m_var[0]), self.var_floor_v2), float(m_slope[0, 0]), float(m_slope[0, 1])
 

@@ -195,3 +195,29 @@ def test_the_filters_one_pass_lookup_is_the_separate_lookups_at_nan_edges_and_fa
         np.testing.assert_array_equal(var, ref_v)
         np.testing.assert_array_equal(gsq, image.gradient_sq(pts))
         assert np.isnan(ave[0]) == (image.off_grid == "model") and gsq[0] == 0.0 and gsq[3] == 0.0
+
+
+def test_the_models_one_point_form_is_its_array_form_bit_for_bit():
+    """SceneModel.value_and_slope_point (the bound at the truth off the grid, every step) against
+    value_and_slope at the same point, and the image's point lookup that uses it against the array
+    lookup: every bit, on a solid scene (mirrors on and off, in the linear range and at a rail), the
+    linear model of a known-clutter target, and None for a scene with columns."""
+    for name in ("large-steel-fresh", "small-delrin-salt"):
+        scene = load_scene(name)
+        for sc in (scene, replace(scene, boundary_images=not scene.boundary_images)):
+            for linear in (False, True):
+                im = model_image(sc, linear=linear)
+                model = im.off_grid_model
+                pts = np.random.default_rng(5).uniform(-0.12, 0.12, size=(60, 2))
+                pts[0] = [0.0, 0.0]                        # at the target: saturated at this gain
+                ave, var, slope = model.value_and_slope(pts)
+                for k, (x, y) in enumerate(pts):
+                    got = model.value_and_slope_point(float(x), float(y))
+                    assert np.array_equal(np.array(got), np.array([ave[k], var[k], slope[k, 0], slope[k, 1]]))
+                    if not im.inside(pts[k]):
+                        a, v, g = im.lookup_gradient(pts[k:k + 1])
+                        assert im.lookup_gradient_point(float(x), float(y)) == (a[0], v[0], g[0, 0], g[0, 1])
+                if not linear:
+                    assert (np.abs(ave) >= sc.amplifier.rail_v - 1e-9).any()      # a rail was reached
+    cols = model_image(load_scene("global-six-cylinders")).off_grid_model
+    assert cols.value_and_slope_point(0.1, 0.1) is None

@@ -482,6 +482,22 @@ class FieldModel:
                 np.subtract(d[:, 1, axis], d[:, 0, axis], out=slope[s:s + len(pts), axis])
         return signal, slope
 
+    def sensor_frame_slope_point(self, x_m: float, y_m: float):
+        """:meth:`sensor_frame_slope_v` at one sensor-frame point, in scalars: (signal [V], d signal /
+        d x, d signal / d y [V/m]), the same compiled loops on one pose without the batch's chunking
+        and reshaping (the Cramer-Rao bound at the truth, every step). None for a scene with columns."""
+        from electrolocation.twin import field_kernels
+        if self.is_cylinder.any():
+            return None
+        pts, ep, en = np.empty((1, 2, 3)), np.empty((1, 3)), np.empty((1, 3))
+        field_kernels.carriage_poses(np.asarray(self.scene.truth_xy_m, float), -1.0, np.array([[x_m, y_m]], float),
+                                     self._tip_offsets, pts, ep, en)
+        out, d = np.zeros((1, 2)), np.zeros((1, 2, 2))
+        field_kernels.solids_slope(pts, ep, en, self._solid_centres, self._solid_tensors, self.k, self.images,
+                                   self.depth_m, out, d)
+        o, g = out.tolist()[0], d.tolist()[0]
+        return o[0] - o[1], g[1][0] - g[0][0], g[1][1] - g[0][1]
+
     def _carriage_signal(self, origin, sign, xy_m, centres_m, chunk: int) -> np.ndarray:
         """The differential perturbation [V] with the carriage at ``origin + sign * xy_m`` ((N, 2)),
         by :meth:`perturbation_fast` over :meth:`_pose_chunks` (per-pose centres (N, K, 3) chunked

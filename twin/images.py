@@ -59,6 +59,21 @@ class SceneModel:
             d[flat, 1] = 0.0
         return ave, var, d
 
+    def value_and_slope_point(self, x_m: float, y_m: float):
+        """:meth:`value_and_slope` at one sensor-frame point, in scalars: (ave [V], var [V^2],
+        d ave / dx, d ave / dy [V/m]), the same numbers (``FieldModel.sensor_frame_slope_point``,
+        ``Electronics.output_scalar_v``). None for a scene with columns."""
+        got = self._field.sensor_frame_slope_point(x_m, y_m)
+        if got is None:
+            return None
+        signal, sx, sy = got
+        gain = self.scene.amplifier.gain
+        ave = signal * gain if self.linear else self._electronics.output_scalar_v(signal)
+        dx, dy = sx * gain, sy * gain
+        if not self.linear and not abs(gain * signal) < self._electronics.amp.rail_v:
+            dx = dy = 0.0                                                       # flat at the rails
+        return ave, self._electronics.noise_v ** 2, dx, dy
+
     def __reduce__(self):
         return SceneModel, (self.scene, self.linear)
 
