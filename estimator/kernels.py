@@ -38,7 +38,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, uintp
 
 _SQRT_HALF = math.sqrt(0.5)
 # below this many sd the normal cdf is under 1e-340: zero in double precision
@@ -61,10 +61,19 @@ def _cell(qx, qy, x0, dx, y0, dy, nx, ny):
 
 
 @njit(nogil=True, cache=True, error_model="numpy")
-def _at(tables, t, ix, iy, w00, w10, w01, w11):
-    """Table ``t`` of ``tables`` (T, nx, ny) interpolated in the cell :func:`_cell` gave."""
-    return (w00 * tables[t, ix, iy] + w10 * tables[t, ix + 1, iy] + w01 * tables[t, ix, iy + 1]
-            + w11 * tables[t, ix + 1, iy + 1])
+def _corner(t, ix, iy, nx, ny):
+    """The flat index of node (ix, iy) of table ``t`` in C-contiguous (T, nx, ny) tables, unsigned
+    (an unsigned index skips the loads' negative-index wraparound: a third of the lookup's time)."""
+    return uintp(t) * uintp(nx * ny) + uintp(ix) * uintp(ny) + uintp(iy)
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def _at(flat, b, ny, w00, w10, w01, w11):
+    """The table whose cell corner :func:`_corner` gave (``b``) interpolated in the cell :func:`_cell`
+    gave, ``flat`` the tables flattened (C order) and ``ny`` their last dimension (unsigned):
+    ``w00 t[ix, iy] + w10 t[ix + 1, iy] + w01 t[ix, iy + 1] + w11 t[ix + 1, iy + 1]``."""
+    one = uintp(1)
+    return w00 * flat[b] + w10 * flat[b + ny] + w01 * flat[b + one] + w11 * flat[b + ny + one]
 
 
 @njit(nogil=True, cache=True, error_model="numpy")
@@ -75,22 +84,28 @@ def bilinear(p, x0, dx, y0, dy, edges, tables, out, inside):
     inside[n]: whether p[n] is within ``edges`` (x_lo, x_hi, y_lo, y_hi), edges included
     (``ElectricImage.inside``'s test; False for a NaN point)."""
     n_tab, nx, ny = tables.shape
+    flat, sy, size = tables.reshape(tables.size), uintp(ny), uintp(nx * ny)    # a view: C-contiguous tables
     x_lo, x_hi, y_lo, y_hi = edges[0], edges[1], edges[2], edges[3]
     for n in range(p.shape[0]):
         px, py = p[n, 0], p[n, 1]
         inside[n] = px >= x_lo and px <= x_hi and py >= y_lo and py <= y_hi
         ix, iy, w00, w10, w01, w11 = _cell(px, py, x0, dx, y0, dy, nx, ny)
+        b = _corner(0, ix, iy, nx, ny)
         for t in range(n_tab):
-            out[t, n] = _at(tables, t, ix, iy, w00, w10, w01, w11)
+            out[t, n] = _at(flat, b, sy, w00, w10, w01, w11)
+            b += size
 
 
 @njit(nogil=True, cache=True, error_model="numpy")
 def bilinear_point(qx, qy, x0, dx, y0, dy, tables):
     """:func:`bilinear` of the four tables (ave, var, gx, gy) at one point, as a tuple of floats."""
     n_tab, nx, ny = tables.shape
+    flat, sy = tables.reshape(tables.size), uintp(ny)
     ix, iy, w00, w10, w01, w11 = _cell(qx, qy, x0, dx, y0, dy, nx, ny)
-    return (_at(tables, 0, ix, iy, w00, w10, w01, w11), _at(tables, 1, ix, iy, w00, w10, w01, w11),
-            _at(tables, 2, ix, iy, w00, w10, w01, w11), _at(tables, 3, ix, iy, w00, w10, w01, w11))
+    return (_at(flat, _corner(0, ix, iy, nx, ny), sy, w00, w10, w01, w11),
+            _at(flat, _corner(1, ix, iy, nx, ny), sy, w00, w10, w01, w11),
+            _at(flat, _corner(2, ix, iy, nx, ny), sy, w00, w10, w01, w11),
+            _at(flat, _corner(3, ix, iy, nx, ny), sy, w00, w10, w01, w11))
 
 
 @njit(nogil=True, cache=True, error_model="numpy")
@@ -222,6 +237,7 @@ def fisher_sums(px, py, carriages, x0, dx, y0, dy, edges, tables, var_floor, w, 
     (:func:`_cell`, :func:`_at`), the variance floored at ``var_floor``. Every other point (off the grid, or near a
     rail) is marked in ``slow`` (S, N) for the caller (the off-grid policy, the censoring factor)."""
     n_tab, nx, ny = tables.shape
+    flat, sy = tables.reshape(tables.size), uintp(ny)
     x_lo, x_hi, y_lo, y_hi = edges[0], edges[1], edges[2], edges[3]
     for s in range(carriages.shape[0]):
         cx, cy = carriages[s, 0], carriages[s, 1]
@@ -235,16 +251,16 @@ def fisher_sums(px, py, carriages, x0, dx, y0, dy, edges, tables, var_floor, w, 
                 slow[s, n] = True
                 continue
             ix, iy, w00, w10, w01, w11 = _cell(qx, qy, x0, dx, y0, dy, nx, ny)
-            ave = _at(tables, 0, ix, iy, w00, w10, w01, w11)
-            var = _at(tables, 1, ix, iy, w00, w10, w01, w11)
+            ave = _at(flat, _corner(0, ix, iy, nx, ny), sy, w00, w10, w01, w11)
+            var = _at(flat, _corner(1, ix, iy, nx, ny), sy, w00, w10, w01, w11)
             var = var if var >= var_floor else var_floor
             sd = math.sqrt(var)
             if not (rail - abs(ave) >= kappa_one_sd * sd):
                 slow[s, n] = True
                 continue
             slow[s, n] = False
-            gx = _at(tables, 2, ix, iy, w00, w10, w01, w11)
-            gy = _at(tables, 3, ix, iy, w00, w10, w01, w11)
+            gx = _at(flat, _corner(2, ix, iy, nx, ny), sy, w00, w10, w01, w11)
+            gy = _at(flat, _corner(3, ix, iy, nx, ny), sy, w00, w10, w01, w11)
             kw = 1.0 / var * w[n]
             kgx = kw * gx
             sxx += kgx * gx

@@ -56,6 +56,12 @@ the reading ``ave(p - c)`` with variance ``var(p - c)`` (the electric image).
   kernel smoothing then uses this kernel's size instead of 1 mm.
 * Any update can weigh its readings with another image than the filter's own (``image=``):
   gain switching hands in the image of the gain a reading was taken at.
+
+Speed only: the update's arithmetic over the particles (the relative positions, the covariance's
+factors, the likelihood, the tempering's misfit test, the weights) runs in compiled loops
+(:mod:`electrolocation.estimator.kernels`) that do numpy's operations in numpy's order, with numpy's
+exp and log, so the numbers are the plain numpy form's (tests/test_estimator_particles.py keeps that
+form and checks the update against it bit for bit).
 """
 
 from __future__ import annotations
@@ -249,7 +255,9 @@ class ParticleFilter:
                 self.n_tempered += 1
         ll = (self.clutter.log_likelihood if self.clutter is not None else log_likelihood)(z, ave, var, rail_v=rail)
         # NaN log-likelihoods as -inf, lw = log_w + ll (NaN as -inf), and the best finite ll, in one pass
-        ll = np.array(np.broadcast_to(ll, self.log_w.shape), dtype=float)
+        ll = np.array(ll, dtype=float)
+        if ll.shape != self.log_w.shape:
+            ll = np.array(np.broadcast_to(ll, self.log_w.shape))
         lw = np.empty(self.n)
         mx, any_finite, other = kernels.add_log_likelihood(np.ascontiguousarray(self.log_w, dtype=float), ll, lw)
         total = _logsumexp(lw)
@@ -351,7 +359,8 @@ class ParticleFilter:
         kernels.gather_jitter_clip(np.ascontiguousarray(self.particles, dtype=float), idx, noise, float(box.x_min_m),
                                    float(box.x_max_m), float(box.y_min_m), float(box.y_max_m), p)
         self.particles = p
-        self.log_w = np.full(m, -np.log(m))
+        self.log_w = np.empty(m)
+        self.log_w.fill(-np.log(m))                      # np.full's number, without its wrapper
 
     def _indices(self, weights=None) -> np.ndarray:
         """(M,) the resampled particles' indices: the first whose cumulative weight exceeds each
