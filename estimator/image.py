@@ -49,6 +49,13 @@ class ImageError(ValueError):
     """An image file is missing keys or has inconsistent shapes."""
 
 
+def _per_point(values, shape) -> np.ndarray:
+    """``values`` as a float array of ``shape``: itself if it has that shape, else numpy's broadcast of
+    it (ValueError if it cannot be broadcast)."""
+    v = np.asarray(values, float)
+    return v if v.shape == shape else np.ascontiguousarray(np.broadcast_to(v, shape))
+
+
 @dataclass(frozen=True)
 class ElectricImage:
     x_m: np.ndarray          # (nx,) sensor-frame axis [m]
@@ -184,6 +191,10 @@ class ElectricImage:
             k = kernels.rows_where(p, outside, q, where)
             m_ave, m_var, m_slope = self._off_grid_model_at(q[:k], values, slope == "vector")
             where = where[:k]
+            # the compiled scatter reads one value per point: the model's output broadcast to the points,
+            # as numpy's assignment broadcast it (a wrong length raises, as it did)
+            m_ave, m_var, m_slope = (None if v is None else _per_point(v, (k,) if i < 2 else (k, 2))
+                                     for i, v in enumerate((m_ave, m_var, m_slope)))
         out = []
         if values:
             ave, var = tab[0], tab[1]

@@ -80,7 +80,8 @@ def _at(flat, b, ny, w00, w10, w01, w11):
 def bilinear(p, x0, dx, y0, dy, edges, tables, out, inside):
     """out[t, n] = table t interpolated at point p[n] ((N, 2) [m]) of the regular grid with
     origin (x0, y0) and steps (dx, dy); ``tables`` is (T, nx, ny). Points off the grid are clamped
-    to its edge (the caller applies the off-grid policy); a NaN point reads the corner (0, 0).
+    to its edge (the caller applies the off-grid policy); a NaN point reads the corner (0, 0). The
+    tables are C-contiguous with at least 2 nodes on each axis (``ElectricImage`` checks both).
     inside[n]: whether p[n] is within ``edges`` (x_lo, x_hi, y_lo, y_hi), edges included
     (``ElectricImage.inside``'s test; False for a NaN point)."""
     n_tab, nx, ny = tables.shape

@@ -209,12 +209,13 @@ class ParticleFilter:
         or the filter's own)."""
         image = self.image if image is None else image
         c = np.asarray(carriage_xy_m, float)
-        if c.shape == (2,) and self.particles.ndim == 2:
+        p = np.asarray(self.particles, float)
+        if c.size == 2 and p.ndim == 2 and p.shape[1] == 2:
             from electrolocation.estimator import kernels    # numba, imported when first needed
-            rel = np.empty(self.particles.shape)
-            kernels.minus_point(self.particles, float(c[0]), float(c[1]), rel)     # self.particles - c[None, :]
+            rel = np.empty(p.shape)
+            kernels.minus_point(p, float(c.flat[0]), float(c.flat[1]), rel)     # p - c[None, :]
         else:
-            rel = self.particles - c[None, :]
+            rel = p - c[None, :]
         if self.smooth:
             ave, var, grad_sq = image.lookup_gradient_sq(rel)
         else:
@@ -255,10 +256,12 @@ class ParticleFilter:
                 self.n_tempered += 1
         ll = (self.clutter.log_likelihood if self.clutter is not None else log_likelihood)(z, ave, var, rail_v=rail)
         # NaN log-likelihoods as -inf, lw = log_w + ll (NaN as -inf), and the best finite ll, in one pass
-        ll = np.array(ll, dtype=float)
+        ll = np.array(ll)                    # a copy, of its own float type (a float32 ll stays float32)
+        if ll.dtype.kind != "f":
+            ll = ll.astype(float)
         if ll.shape != self.log_w.shape:
             ll = np.array(np.broadcast_to(ll, self.log_w.shape))
-        lw = np.empty(self.n)
+        lw = np.empty(ll.shape)
         mx, any_finite, other = kernels.add_log_likelihood(np.ascontiguousarray(self.log_w, dtype=float), ll, lw)
         total = _logsumexp(lw)
         # the depletion guard's ESS at beta = 1 is that of this lw, unless an ll of +inf (which it reads as
@@ -322,7 +325,7 @@ class ParticleFilter:
     def _cov(self, w, mean=None) -> np.ndarray:
         """The covariance for weights ``w``, about their weighted mean ``mean`` (``w @ particles``
         if not given): ``d = particles - mean``, ``(d * w[:, None]).T @ d``."""
-        p = self.particles
+        p = np.asarray(self.particles)
         mu = w @ p if mean is None else mean
         if p.ndim == 2 and p.shape[1] == 2 and p.flags.c_contiguous and p.dtype == np.float64:
             from electrolocation.estimator import kernels    # numba, imported when first needed

@@ -188,13 +188,30 @@ def test_the_filters_one_pass_lookup_is_the_separate_lookups_at_nan_edges_and_fa
     e = float(im.x_m[-1])
     pts = np.random.default_rng(4).uniform(-0.1, 0.1, size=(300, 2))
     pts[:6] = [[np.nan, 0.0], [e, -e], [e + 1e-12, 0.0], [np.nextafter(e + 1e-12, 1.0), 0.0], [-0.0, 0.0], [0.5, 0.5]]
+    bits = lambda a: np.ascontiguousarray(a, dtype=float).view(np.int64)
     for image in (im, im.with_policy(off_grid="baseline")):
         ave, var, gsq = image.lookup_gradient_sq(pts)
         ref_a, ref_v = image.lookup(pts)
-        np.testing.assert_array_equal(ave, ref_a)
-        np.testing.assert_array_equal(var, ref_v)
-        np.testing.assert_array_equal(gsq, image.gradient_sq(pts))
+        np.testing.assert_array_equal(bits(ave), bits(ref_a))
+        np.testing.assert_array_equal(bits(var), bits(ref_v))
+        np.testing.assert_array_equal(bits(gsq), bits(image.gradient_sq(pts)))
+        # and the numpy form: the bilinear tables, the policy by boolean indexing, np.maximum, np.where
+        inside, tab = image._bilinear(pts)
+        want_a, want_v = tab[0].copy(), tab[1].copy()
+        if image.off_grid == "model":
+            want_a[~inside], want_v[~inside] = image.off_grid_model(pts[~inside])
+        else:
+            want_a, want_v = np.where(inside, want_a, 0.0), np.where(inside, want_v, image.baseline_var_v2)
+        np.testing.assert_array_equal(bits(ave), bits(want_a))
+        np.testing.assert_array_equal(bits(var), bits(np.maximum(want_v, image.var_floor_v2)))
+        np.testing.assert_array_equal(bits(gsq), bits(np.where(inside, tab[2] ** 2 + tab[3] ** 2, 0.0)))
         assert np.isnan(ave[0]) == (image.off_grid == "model") and gsq[0] == 0.0 and gsq[3] == 0.0
+    # a model that breaks its (N,) contract: a scalar variance is broadcast as numpy's assignment did,
+    # a wrong length raises before the compiled scatter reads past it
+    scalar = replace(im, off_grid_model=lambda q: (np.zeros(len(q)), 0.01))
+    assert np.all(scalar.lookup(pts)[1][~im.inside(pts)] == max(0.01, im.var_floor_v2))
+    with pytest.raises(ValueError):
+        replace(im, off_grid_model=lambda q: (np.zeros(len(q) + 3), np.ones(len(q) + 3))).lookup(pts)
 
 
 def test_the_models_one_point_form_is_its_array_form_bit_for_bit():

@@ -252,19 +252,20 @@ def test_minus_point_and_deviations_are_numpys_broadcasts_bit_for_bit():
 
 def test_rows_where_and_scatter_are_boolean_indexing():
     rng = np.random.default_rng(8)
-    p = rng.normal(size=(300, 2))
+    p = np.column_stack([_awkward(rng, 300), _awkward(rng, 300)[::-1]])
     mask = rng.random(300) < 0.4
+    mask[:8] = True
     q, idx = np.empty_like(p), np.empty(300, np.int64)
     k = kernels.rows_where(p, mask, q, idx)
     assert k == mask.sum()
-    np.testing.assert_array_equal(q[:k], p[mask])
+    np.testing.assert_array_equal(_bits(q[:k]), _bits(p[mask]))
     np.testing.assert_array_equal(idx[:k], np.flatnonzero(mask))
-    out, ref = rng.normal(size=300), None
+    out = rng.normal(size=300)
     ref = out.copy()
-    vals = rng.normal(size=k)
+    vals = _awkward(rng, k)
     ref[mask] = vals
     kernels.scatter(vals, idx[:k], out)
-    np.testing.assert_array_equal(out, ref)
+    np.testing.assert_array_equal(_bits(out), _bits(ref))
 
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
@@ -312,7 +313,7 @@ def test_add_log_likelihood_is_the_numpy_form_and_says_when_the_guard_cannot_reu
     for case in range(4):
         log_w = np.log(rng.dirichlet(np.ones(200)))
         ll = rng.normal(size=200) * 30
-        ll[:3] = [np.nan, -np.inf, 0.0]
+        ll[:5] = [np.nan, -np.inf, -0.0, 5e-324, -1e-310]
         if case == 1:
             ll[5] = np.inf                   # an ll of +inf: the guard reads it as -inf
         if case == 2:
@@ -327,7 +328,8 @@ def test_add_log_likelihood_is_the_numpy_form_and_says_when_the_guard_cannot_reu
         top, finite, other = kernels.add_log_likelihood(log_w, got_ll, lw)
         np.testing.assert_array_equal(_bits(got_ll), _bits(ref_ll))
         np.testing.assert_array_equal(_bits(lw), _bits(ref_lw))
-        assert top == float(np.max(np.where(np.isfinite(ref_ll), ref_ll, -np.inf)))
+        want_top = float(np.max(np.where(np.isfinite(ref_ll), ref_ll, -np.inf)))
+        assert np.float64(top).view(np.int64) == np.float64(want_top).view(np.int64)
         assert finite == bool(np.isfinite(ref_ll).any())
         # the guard's own ESS(1) arrays: log_w + where(isfinite(ll), ll, -inf)
         with np.errstate(invalid="ignore"):

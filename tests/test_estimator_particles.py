@@ -155,8 +155,20 @@ def _numpy_update(pf, readings, carriage):
     from scipy.special import log_ndtr
     z = np.atleast_1d(np.asarray(readings, float)).ravel()
     z = z[np.isfinite(z)]
-    rail = pf.image.rail_v
-    ave, var, gsq = pf.image.lookup_gradient_sq(pf.particles - np.asarray(carriage, float)[None, :])
+    im = pf.image
+    rail = im.rail_v
+    # the lookup's numpy form: the bilinear tables (the compiled loop, tested against scipy's
+    # interpolator in test_estimator_kernels.py), the off-grid policy by boolean indexing, the floor
+    # by np.maximum and the squared slope by np.where
+    rel = pf.particles - np.asarray(carriage, float)[None, :]
+    inside, tab = im._bilinear(rel)
+    ave, var = tab[0].copy(), tab[1].copy()
+    if im.off_grid == "model":
+        ave[~inside], var[~inside] = im.off_grid_model(rel[~inside])
+    else:
+        ave, var = np.where(inside, ave, 0.0), np.where(inside, var, im.baseline_var_v2)
+    var = np.maximum(var, im.var_floor_v2)
+    gsq = np.where(inside, tab[2] ** 2 + tab[3] ** 2, 0.0)
     w = np.exp(pf.log_w)
     d = pf.particles - w @ pf.particles
     cov = (d * w[:, None]).T @ d
@@ -205,22 +217,49 @@ def _numpy_update(pf, readings, carriage):
     return lw - lse(lw), temper, float(np.max(np.where(np.isfinite(ll), ll, -np.inf)))
 
 
-@pytest.mark.parametrize("case", ["plain", "three readings", "tempered", "depleting", "rail", "nan", "off the grid"])
+@pytest.mark.parametrize("case", ["plain", "three readings", "tempered", "depleting", "rail", "nan", "off the grid",
+                                  "model image"])
 def test_update_is_its_numpy_form_bit_for_bit(case):
-    """The compiled update (relative positions, kernel width, misfit test, likelihood, weights and
-    the depletion guard's first ESS) against the same update in plain numpy, to the last bit."""
-    im = _ramp_image()
+    """The compiled update (relative positions, lookup, kernel width, misfit test, likelihood, weights
+    and the depletion guard's first ESS) against the same update in plain numpy, to the last bit; on
+    the ramp image (off the grid: its baseline policy) and on a model image, whose off-grid particles
+    take the field model."""
+    if case == "model image":
+        from electrolocation.models.scene import load_scene
+        from electrolocation.twin.images import model_image
+        im = model_image(load_scene("large-steel-fresh"))
+    else:
+        im = _ramp_image()
     pf = ParticleFilter(im, BOX, np.random.default_rng(21), n_particles=1500)
     pf.log_w = np.log(np.random.default_rng(22).dirichlet(np.ones(pf.n)))     # uneven weights
     readings = {"plain": [1.7], "three readings": [1.7, 2.1, 0.9], "tempered": [9.9], "depleting": [1.234] * 400,
-                "rail": [10.0, 3.0], "nan": [np.nan, 2.0], "off the grid": [0.5]}[case]
-    carriage = np.array([0.1, -0.02]) if case == "off the grid" else np.array([0.004, -0.0])
+                "rail": [10.0, 3.0], "nan": [np.nan, 2.0], "off the grid": [0.5], "model image": [1.1]}[case]
+    carriage = np.array([0.1, -0.02]) if case in ("off the grid", "model image") else np.array([0.004, -0.0])
     if case == "tempered":
         pf.particles[:, 0] = np.linspace(-0.01, 0.0, pf.n)
+    if case == "model image":
+        assert 0.2 < (~im.inside(pf.particles - carriage)).mean() < 0.9       # the model's points are many
     ref_lw, ref_temper, ref_mx = _numpy_update(pf, readings, carriage)
     info = pf.update(readings, carriage)
     np.testing.assert_array_equal(pf.log_w.view(np.int64), ref_lw.view(np.int64))
-    assert (info.temper, info.max_loglik) == (ref_temper, ref_mx)
+    assert (info.temper, np.float64(info.max_loglik).view(np.int64)) == (ref_temper, np.float64(ref_mx).view(np.int64))
     assert (case == "tempered") == (ref_temper > 1) or case == "depleting"
     if case == "depleting":
         assert info.temper > 1                  # the guard acted
+
+
+def test_update_takes_the_carriage_and_particles_in_the_shapes_people_pass():
+    """A carriage as a tuple, a list or a (1, 2) row, and particles as a plain list: the same update
+    as the (2,) array with an (M, 2) array."""
+    im = _ramp_image()
+    results = []
+    for carriage, as_list in ((np.array([0.004, -0.002]), False), ((0.004, -0.002), False), ([[0.004, -0.002]], False),
+                              (np.array([0.004, -0.002]), True)):
+        pf = ParticleFilter(im, BOX, np.random.default_rng(23), n_particles=500)
+        if as_list:
+            pf.particles = pf.particles.tolist()
+        pf.update([1.3], carriage)
+        assert pf.log_w.shape == (500,)
+        results.append(pf.log_w)
+    for lw in results[1:]:
+        np.testing.assert_array_equal(lw.view(np.int64), results[0].view(np.int64))
