@@ -19,14 +19,28 @@ Target: >= 500 steps/s single at M = 2,500. Every figure is the median of ``--re
   in environment steps per second summed over the sub-envs;
 * what-if: the single env with ``belief_bound=False`` (no ``crb_belief_mm`` at an episode's end, as
   ``examples/train_cem.py`` trains).
+
+``--pair-with CHECKOUT`` measures a change instead: two worker processes, one importing this
+checkout's package and one another checkout's (a git worktree of the code before, say), take turns
+at blocks of 200 steps of ``gymnasium.make`` with random actions (the same seeds), ``--pairs`` blocks
+each, and the median of the per-pair ratios is printed. On a shared machine whose speed moves by more
+than a change within minutes, the pairs are the change's figure; single runs are not.
+
+    python bench/bench_env.py --pair-with ../old-checkout [--pairs 16] [--no-belief-bound]
 """
 
 from __future__ import annotations
 
 import argparse
 import functools
+import os
+import shutil
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -174,12 +188,103 @@ def inside_update(m: int, repeats: int) -> dict:
     return res
 
 
+BLOCK_STEPS = 200
+
+
+def pair_worker(m: int, belief_bound: bool) -> None:
+    """``--worker``: say which package it imported, warm up, then for each seed read from stdin run
+    BLOCK_STEPS steps of ``gymnasium.make`` with random actions and print their wall time [s]."""
+    from electrolocation.estimator import particles as imported
+    print(Path(imported.__file__).resolve().parents[1], flush=True)
+    env = gym.make(ENV_ID, n_particles=m, belief_bound=belief_bound)
+    run_steps(env, 100, 0)
+    for line in sys.stdin:
+        seed = int(line)
+        env.action_space.seed(seed)
+        env.reset(seed=seed)
+        t = time.perf_counter()
+        for _ in range(BLOCK_STEPS):
+            _, _, term, trunc, _ = env.step(env.action_space.sample())
+            if term or trunc:
+                env.reset()
+        print(time.perf_counter() - t, flush=True)
+
+
+def checkout_root(path) -> Path:
+    """A checkout's root (the folder holding ``estimator/`` and ``lab/gym_env.py``), or SystemExit."""
+    root = Path(path).expanduser().resolve()
+    if not ((root / "lab" / "gym_env.py").is_file() and (root / "estimator" / "particles.py").is_file()):
+        raise SystemExit(f"bench_env.py: --pair-with {path}: not a checkout of this project (no lab/gym_env.py "
+                         f"and estimator/particles.py under {root})")
+    return root
+
+
+def paired(other: Path, m: int, pairs: int, belief_bound: bool) -> None:
+    """Interleaved blocks of this checkout and ``other`` (module docstring), printed."""
+    roots = {"this": Path(__file__).resolve().parents[1], "other": other}
+    procs, tmp = {}, tempfile.mkdtemp(prefix="bench-env-pair-")
+    try:
+        for name, root in roots.items():
+            site = Path(tmp) / name
+            site.mkdir()
+            (site / "electrolocation").symlink_to(root, target_is_directory=True)     # the package is the root
+            cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--particles", str(m)]
+            if not belief_bound:
+                cmd.append("--no-belief-bound")
+            procs[name] = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=tmp,
+                                           env=dict(os.environ, PYTHONPATH=str(site)))
+        def answer(name):
+            line = procs[name].stdout.readline()
+            if not line:
+                raise SystemExit(f"bench_env.py: the {name} worker ({roots[name]}) stopped; its error is above")
+            return line.strip()
+
+        for name in procs:
+            got = Path(answer(name))
+            if got != roots[name]:
+                raise SystemExit(f"bench_env.py: the {name} worker imported {got}, not {roots[name]}")
+        times = {name: [] for name in procs}
+        for i in range(pairs):
+            for name, p in procs.items():
+                p.stdin.write(f"{1000 + i}\n")
+                p.stdin.flush()
+                times[name].append(float(answer(name)))
+    finally:
+        for p in procs.values():
+            if p.stdin:
+                p.stdin.close()
+            p.wait()
+        shutil.rmtree(tmp)          # removes the links, not what they point to
+    ratios = [o / t for t, o in zip(times["this"], times["other"])]
+    print(f"interleaved pairs: {pairs} blocks of {BLOCK_STEPS} steps each, gymnasium.make, M = {m}, "
+          f"belief_bound={belief_bound}")
+    for name in procs:
+        v = times[name]
+        print(f"  {name:5s} {roots[name]}: steps/s best {BLOCK_STEPS / min(v):.0f}, median "
+              f"{BLOCK_STEPS / statistics.median(v):.0f}")
+    print(f"  this checkout against the other: {statistics.median(ratios):.3f}x in the median pair "
+          f"(range {min(ratios):.3f}-{max(ratios):.3f})")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--particles", type=int, default=2500)
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--pair-with", metavar="CHECKOUT", help="measure this checkout against another one in "
+                    "interleaved pairs (module docstring)")
+    ap.add_argument("--pairs", type=int, default=16)
+    ap.add_argument("--no-belief-bound", action="store_true", help="with --pair-with: belief_bound=False")
+    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
+    if a.worker:
+        pair_worker(a.particles, not a.no_belief_bound)
+        return
+    if a.pair_with is not None:
+        if a.pairs < 1:
+            raise SystemExit(f"bench_env.py: --pairs must be >= 1, got {a.pairs}")
+        paired(checkout_root(a.pair_with), a.particles, a.pairs, not a.no_belief_bound)
+        return
     m, n, r = a.particles, a.steps, a.repeats
     print(f"M = {m}, {n} steps per run, median of {r} runs, model backend, scene {SCENE}, random actions")
     print("rates per second of wall time and, in brackets, of this process's CPU time (on a shared machine the "
