@@ -154,3 +154,17 @@ def cli(capsys, *argv):
         code = exc.code
     out, err = capsys.readouterr()
     return code, out, err
+
+
+def numpy_lookup_gradient_sq(image, rel):
+    """``image.lookup_gradient_sq(rel)`` in plain numpy, the reference the compiled lookup is checked
+    against bit for bit: the bilinear tables (the compiled loop, itself tested against scipy's
+    interpolator), the off-grid policy by boolean indexing, the variance floor by np.maximum and the
+    squared slope by np.where."""
+    inside, tab = image._bilinear(rel)
+    ave, var = tab[0].copy(), tab[1].copy()
+    if image.off_grid == "model":
+        ave[~inside], var[~inside] = image.off_grid_model(rel[~inside])
+    else:
+        ave, var = np.where(inside, ave, 0.0), np.where(inside, var, image.baseline_var_v2)
+    return ave, np.maximum(var, image.var_floor_v2), np.where(inside, tab[2] ** 2 + tab[3] ** 2, 0.0)

@@ -12,6 +12,7 @@ from electrolocation.twin.images import load_image, model_image
 from electrolocation.twin.electronics import Electronics
 from electrolocation.twin.field import FieldModel
 from electrolocation.models.scene import load_scene
+from tests.helpers import numpy_lookup_gradient_sq
 
 
 def _image(ave, var, x=None, y=None, **kw):
@@ -195,16 +196,11 @@ def test_the_filters_one_pass_lookup_is_the_separate_lookups_at_nan_edges_and_fa
         np.testing.assert_array_equal(bits(ave), bits(ref_a))
         np.testing.assert_array_equal(bits(var), bits(ref_v))
         np.testing.assert_array_equal(bits(gsq), bits(image.gradient_sq(pts)))
-        # and the numpy form: the bilinear tables, the policy by boolean indexing, np.maximum, np.where
-        inside, tab = image._bilinear(pts)
-        want_a, want_v = tab[0].copy(), tab[1].copy()
-        if image.off_grid == "model":
-            want_a[~inside], want_v[~inside] = image.off_grid_model(pts[~inside])
-        else:
-            want_a, want_v = np.where(inside, want_a, 0.0), np.where(inside, want_v, image.baseline_var_v2)
+        # and the numpy form
+        want_a, want_v, want_sq = numpy_lookup_gradient_sq(image, pts)
         np.testing.assert_array_equal(bits(ave), bits(want_a))
-        np.testing.assert_array_equal(bits(var), bits(np.maximum(want_v, image.var_floor_v2)))
-        np.testing.assert_array_equal(bits(gsq), bits(np.where(inside, tab[2] ** 2 + tab[3] ** 2, 0.0)))
+        np.testing.assert_array_equal(bits(var), bits(want_v))
+        np.testing.assert_array_equal(bits(gsq), bits(want_sq))
         assert np.isnan(ave[0]) == (image.off_grid == "model") and gsq[0] == 0.0 and gsq[3] == 0.0
     # a model that breaks its (N,) contract: a scalar variance is broadcast as numpy's assignment did,
     # a wrong length raises before the compiled scatter reads past it

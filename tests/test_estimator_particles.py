@@ -7,6 +7,7 @@ from scipy.stats import norm
 from electrolocation.estimator.image import ElectricImage
 from electrolocation.estimator.particles import ParticleFilter, log_likelihood
 from electrolocation.models.scene import Box
+from tests.helpers import numpy_lookup_gradient_sq
 
 BOX = Box(-0.06, 0.06, -0.06, 0.06)
 
@@ -157,18 +158,7 @@ def _numpy_update(pf, readings, carriage):
     z = z[np.isfinite(z)]
     im = pf.image
     rail = im.rail_v
-    # the lookup's numpy form: the bilinear tables (the compiled loop, tested against scipy's
-    # interpolator in test_estimator_kernels.py), the off-grid policy by boolean indexing, the floor
-    # by np.maximum and the squared slope by np.where
-    rel = pf.particles - np.asarray(carriage, float)[None, :]
-    inside, tab = im._bilinear(rel)
-    ave, var = tab[0].copy(), tab[1].copy()
-    if im.off_grid == "model":
-        ave[~inside], var[~inside] = im.off_grid_model(rel[~inside])
-    else:
-        ave, var = np.where(inside, ave, 0.0), np.where(inside, var, im.baseline_var_v2)
-    var = np.maximum(var, im.var_floor_v2)
-    gsq = np.where(inside, tab[2] ** 2 + tab[3] ** 2, 0.0)
+    ave, var, gsq = numpy_lookup_gradient_sq(im, pf.particles - np.asarray(carriage, float)[None, :])
     w = np.exp(pf.log_w)
     d = pf.particles - w @ pf.particles
     cov = (d * w[:, None]).T @ d
