@@ -199,15 +199,7 @@ def pair_worker(m: int, belief_bound: bool) -> None:
     env = gym.make(ENV_ID, n_particles=m, belief_bound=belief_bound)
     run_steps(env, 100, 0)
     for line in sys.stdin:
-        seed = int(line)
-        env.action_space.seed(seed)
-        env.reset(seed=seed)
-        t = time.perf_counter()
-        for _ in range(BLOCK_STEPS):
-            _, _, term, trunc, _ = env.step(env.action_space.sample())
-            if term or trunc:
-                env.reset()
-        print(time.perf_counter() - t, flush=True)
+        print(BLOCK_STEPS / run_steps(env, BLOCK_STEPS, int(line))[0], flush=True)
 
 
 def checkout_root(path) -> Path:

@@ -28,6 +28,12 @@ class BackendError(RuntimeError):
     """The backend failed (device gone, timeout, alarm). The message says where and what."""
 
 
+def readings_mean(readings_v) -> float:
+    """``float(np.mean(readings_v))`` of a 1-D array of readings; one reading is read without numpy's
+    reduction, as its number (the sum starts from +0.0, so -0.0 reads +0.0)."""
+    return float(readings_v[0]) + 0.0 if len(readings_v) == 1 else float(np.mean(readings_v))
+
+
 @dataclass(frozen=True)
 class Measurement:
     """n readings taken at one place.

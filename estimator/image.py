@@ -50,10 +50,10 @@ class ImageError(ValueError):
 
 
 def _per_point(values, shape) -> np.ndarray:
-    """``values`` as a float array of ``shape``: itself if it has that shape, else numpy's broadcast of
-    it (ValueError if it cannot be broadcast)."""
+    """``values`` as a C-contiguous float array of ``shape``: itself if it is one, else numpy's broadcast
+    of it (ValueError if it cannot be broadcast)."""
     v = np.asarray(values, float)
-    return v if v.shape == shape else np.ascontiguousarray(np.broadcast_to(v, shape))
+    return np.ascontiguousarray(v if v.shape == shape else np.broadcast_to(v, shape))
 
 
 @dataclass(frozen=True)
@@ -193,8 +193,9 @@ class ElectricImage:
             where = where[:k]
             # the compiled scatter reads one value per point: the model's output broadcast to the points,
             # as numpy's assignment broadcast it (a wrong length raises, as it did)
-            m_ave, m_var, m_slope = (None if v is None else _per_point(v, (k,) if i < 2 else (k, 2))
-                                     for i, v in enumerate((m_ave, m_var, m_slope)))
+            m_ave = None if m_ave is None else _per_point(m_ave, (k,))
+            m_var = None if m_var is None else _per_point(m_var, (k,))
+            m_slope = None if m_slope is None else _per_point(m_slope, (k, 2))
         out = []
         if values:
             ave, var = tab[0], tab[1]
@@ -203,8 +204,8 @@ class ElectricImage:
                     ave = np.where(outside, 0.0, ave)
                     var = np.where(outside, self.baseline_var_v2, var)
                 else:
-                    kernels.scatter(np.ascontiguousarray(m_ave, dtype=float), where, ave)    # ave[outside] = m_ave
-                    kernels.scatter(np.ascontiguousarray(m_var, dtype=float), where, var)
+                    kernels.scatter(m_ave, where, ave)    # ave[outside] = m_ave
+                    kernels.scatter(m_var, where, var)
             if slope == "sq":
                 # var floored (np.maximum) and the slope's square, where(inside, gx^2 + gy^2, 0), in one pass
                 var, gsq = np.ascontiguousarray(var), np.empty(len(p))     # var: this call's own array

@@ -70,6 +70,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from electrolocation.estimator.backend import readings_mean
 from electrolocation.estimator.image import ElectricImage
 from electrolocation.models.scene import Box
 
@@ -87,12 +88,6 @@ def _logsumexp(a) -> float:
     if not np.isfinite(top):
         return float(top)
     return float(top + np.log(np.sum(np.exp(a - top))))
-
-
-def _mean(x) -> float:
-    """``float(np.mean(x))`` of a 1-D array, without numpy's reduction for one entry (its sum
-    starts from +0.0, so -0.0 reads +0.0 there too)."""
-    return float(x[0]) + 0.0 if len(x) == 1 else float(np.mean(x))
 
 
 def log_likelihood(z_v, ave_v, var_v, *, rail_v: float) -> np.ndarray:
@@ -245,7 +240,7 @@ class ParticleFilter:
         if self.temper_sigma is not None and free.size:
             # the least of |mean - ave| / sqrt(var / n) over the particles, NaN skipped (inf if none is finite)
             if ave.ndim == 1 and ave.shape == var.shape:
-                r_min = float(kernels.least_misfit(_mean(free), np.ascontiguousarray(ave, dtype=float),
+                r_min = float(kernels.least_misfit(readings_mean(free), np.ascontiguousarray(ave, dtype=float),
                                                    np.ascontiguousarray(var, dtype=float), free.size))
             else:
                 r = np.abs(free.mean() - ave) / np.sqrt(var / free.size)
@@ -270,10 +265,8 @@ class ParticleFilter:
         if beta < 1.0:
             temper /= beta
             ll = beta * ll
-            lw = self.log_w + ll
-            lw = np.where(np.isnan(lw), -np.inf, lw)
+            mx, _, _ = kernels.add_log_likelihood(np.ascontiguousarray(self.log_w, dtype=float), ll, lw)
             total = _logsumexp(lw)
-            mx = np.max(np.where(np.isfinite(ll), ll, -np.inf))
         fallback = not np.isfinite(total)
         if fallback:
             self.n_fallback += 1

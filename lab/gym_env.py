@@ -66,6 +66,7 @@ except ImportError as exc:  # gymnasium is the optional extra [gym]
     raise ImportError("electrolocation.lab.gym_env needs gymnasium: pip install 'electrolocation[gym]'") from exc
 
 from electrolocation.estimator import crb
+from electrolocation.estimator.backend import readings_mean
 from electrolocation.estimator.loop import (LoopConfig, as_gain_images, new_filter, sense_update, stop_reached,
                                             switch_gain, trial_outcome)
 
@@ -327,9 +328,7 @@ class LocaliseEnv(gym.Env):
         sensed = sense_update(self._backend, self._pf, self._here, self.config,
                               image=self.images.images[self._gain_i] if self.switching else None)
         self._n_readings += 1
-        readings = np.asarray(sensed.measurement.readings_v, float).ravel()
-        # np.mean's number (for one reading: the reading, -0.0 as +0.0) without its reduction
-        self._reading_v = float(readings[0]) + 0.0 if len(readings) == 1 else float(np.mean(readings))
+        self._reading_v = readings_mean(np.asarray(sensed.measurement.readings_v, float).ravel())
         self._estimate, self._cov = sensed.estimate_m, sensed.cov_m2
         self._weighted = (sensed.particles_m, sensed.weights)
         stopped = stop_reached(sensed.spread_m, self.config, sensed.particles_m, sensed.weights)

@@ -253,3 +253,12 @@ def test_update_takes_the_carriage_and_particles_in_the_shapes_people_pass():
         results.append(pf.log_w)
     for lw in results[1:]:
         np.testing.assert_array_equal(lw.view(np.int64), results[0].view(np.int64))
+
+
+def test_readings_mean_is_numpys_mean_bit_for_bit():
+    """The one-reading shortcut (the filter's misfit test, the environment's observation, the
+    model backend's Measurement.mean_v) gives np.mean's number, -0.0 included."""
+    from electrolocation.estimator.backend import readings_mean
+    for r in ([-0.0], [0.0], [5e-324], [-7.3], [np.nan], [np.inf], [1.0, -0.0, 2.5], [-0.0, -0.0]):
+        a = np.array(r)
+        assert np.float64(readings_mean(a)).view(np.int64) == np.float64(np.mean(a)).view(np.int64), r

@@ -78,11 +78,12 @@ class Electronics:
     def output_scalar_v(self, signal_v: float) -> float:
         """:meth:`output_v` of one signal, in scalars (a twin's field sensor at every reading): the
         same product and clip, NaN kept."""
-        a = self.amp
-        v = a.gain * float(signal_v)
-        if v != v:
-            return v
-        return min(max(v, -a.rail_v), a.rail_v)
+        return self._clip_scalar(self.amp.gain * float(signal_v))
+
+    def _clip_scalar(self, v: float) -> float:
+        """np.clip of one output to the rails, NaN kept."""
+        rail = self.amp.rail_v
+        return v if v != v else min(max(v, -rail), rail)
 
     def is_saturated(self, volts, *, tol_v: float = SATURATION_TOL_V):
         return np.abs(np.asarray(volts, float)) >= self.amp.rail_v - tol_v
@@ -97,10 +98,7 @@ class Electronics:
         """:meth:`readings` of one signal, one reading, in scalars: the same draw (one standard
         normal from ``rng``), product and clip."""
         a = self.amp
-        v = a.gain * float(signal_v) + float(rng.standard_normal((1,))[0]) * a.noise_v
-        if v != v:
-            return v
-        return min(max(v, -a.rail_v), a.rail_v)
+        return self._clip_scalar(a.gain * float(signal_v) + float(rng.standard_normal((1,))[0]) * a.noise_v)
 
     def reading_samples(self, signal_v: float, rng: np.random.Generator | None = None, *,
                         sample_rate_hz: float = 200e3, window_s: float | None = None) -> float:

@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from electrolocation.estimator.backend import BackendBookkeeping, Measurement, check_limits
+from electrolocation.estimator.backend import BackendBookkeeping, Measurement, check_limits, readings_mean
 from electrolocation.twin.electronics import SATURATION_TOL_V, Electronics
 from electrolocation.twin.field import FieldModel
 from electrolocation.twin.realism import RigState, settling_current_a
@@ -106,9 +106,9 @@ class ModelBackend(BackendBookkeeping):
                     r[i] = self.electronics.reading_v(s, self.rng)
         dur = n * window
         self._measure_s += dur
-        if n == 1:            # the mean of one reading is the reading (r.mean() divides its sum by 1)
+        if n == 1:            # one reading: its mean without numpy's reduction, and its rail test in scalars
             z = float(r[0])
-            return Measurement(readings_v=r, mean_v=z, var_v=0.0, duration_s=dur, position_m=self._pos.copy(),
+            return Measurement(readings_v=r, mean_v=readings_mean(r), var_v=0.0, duration_s=dur, position_m=self._pos.copy(),
                                saturated=abs(z) >= self.electronics.amp.rail_v - SATURATION_TOL_V)
         return Measurement(readings_v=r, mean_v=float(r.mean()), var_v=float(r.var(ddof=1)),
                            saturated=bool(np.any(self.electronics.is_saturated(r))), duration_s=dur,

@@ -211,8 +211,8 @@ class RigState:
         if not self.active:
             return 0.0
         total = 0.0            # the sum of |current| over the motors, in order (np.sum's for so few)
-        for i, a in enumerate(np.ravel(motor_current_a)):
-            total = abs(float(a)) if i == 0 else total + abs(float(a))
+        for a in np.ravel(motor_current_a):
+            total += abs(float(a))
         return self.imperfections.motor_interference_v_per_a * total
 
     def describe(self) -> dict:

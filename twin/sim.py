@@ -128,7 +128,6 @@ class Twin:
         self._qx, self._qy = (int(i) for i in self._qadr)
         self._vx, self._vy = (int(i) for i in self._vadr)
         self._current_adr = m.actuator_actadr[self._act] + 2        # the dcmotors' current states
-        self._bodies_only = not self._object_is_geom.any()          # every object centre a body's xpos
         self._callback_error: Exception | None = None
         self._every_step = False
         self.model.opt.disableflags |= _DSBL_SENSOR
@@ -243,8 +242,7 @@ class Twin:
     # ------------------------------------------------------------------ sensing
     def _fill_sensors(self, d: mujoco.MjData) -> None:
         sites = d.site_xpos[self._site_ids]
-        centres = d.xpos[self._object_ids] if self._bodies_only else \
-            mjcf.object_centres(d, self._object_ids, self._object_is_geom)
+        centres = mjcf.object_centres(d, self._object_ids, self._object_is_geom)
         if self.rig is not None and self.rig.active:
             s = self.rig.pose_signal_v(sites, float(d.qpos[self._qx]), float(d.qpos[self._qy]), centres)
         else:
