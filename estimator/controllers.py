@@ -98,8 +98,12 @@ def _lookup(pf, options_xy_m, option_images):
     """ave, var (K, M) of every particle (M) seen from every option (K): the filter's image, or
     each option's own, plus the known clutter's reading at each option if the filter has one."""
     rel = pf.particles[None, :, :] - np.asarray(options_xy_m, float)[:, None, :]
+    look = getattr(pf, "lookup_relative", None)
+    if look is None:                        # a belief without it: the image's own lookup
+        def look(image, r):
+            return image.lookup(r)
     if option_images is None:
-        ave, var = pf.image.lookup(rel)
+        ave, var = look(pf.image, rel)
     else:
         if len(option_images) != len(rel):
             raise ValueError(f"option_images: {len(option_images)} image(s) for {len(rel)} option(s)")
@@ -108,7 +112,7 @@ def _lookup(pf, options_xy_m, option_images):
         for k, im in enumerate(option_images):
             groups.setdefault(id(im), []).append(k)
         for ks in groups.values():
-            ave[ks], var[ks] = option_images[ks[0]].lookup(rel[ks])
+            ave[ks], var[ks] = look(option_images[ks[0]], rel[ks])
     if getattr(pf, "clutter", None) is not None:      # the known clutter's reading at each option
         ave = pf.clutter.predict_ave(ave, options_xy_m, pf.image.rail_v)
     return ave, var

@@ -69,6 +69,9 @@ class ElectricImage:
     rail_v: float | None = None     # sensor rail [V]; default: the image scene's, else 10 V
     # off_grid="model": (N, 2) sensor-frame points [m] -> (ave (N,) [V], var (N,) [V^2])
     off_grid_model: Callable | None = field(default=None, compare=False, repr=False)
+    # the image at other heights of the target (electrolocation.estimator.depth.DepthLayers), for a
+    # belief that carries the target's height; None: the recorded height only
+    depth_layers: object = field(default=None, compare=False, repr=False)
 
     def __post_init__(self):
         if self.rail_v is None:

@@ -17,6 +17,10 @@ Beyond the paper (all off by default, where the loop is the paper's):
   present one the loop calls ``backend.set_gain`` (the settling it costs is the backend's
   time) before moving, and every reading is weighed with the image of the gain it was taken at.
   The loop starts by setting the first gain (the scene's).
+* ``depth_sd_m > 0``: the particles also carry the target's height, with that prior sd
+  (:mod:`electrolocation.estimator.depth`; every image must carry depth layers). The result
+  reports the height's estimate, ``depth_mm``, and the bound with the height unknown too,
+  ``crb_height_mm``.
 * Every result carries the Cramer-Rao bound of its readings (:mod:`electrolocation.estimator.crb`):
   ``crb_mm`` at the truth (when known) and ``crb_belief_mm`` over the final belief.
 
@@ -63,6 +67,7 @@ class LoopConfig:
     paper_filter: bool = False         # the paper's plain update: no smoothing, tempering or depletion guard
     stop_rule: str = "trace"           # "trace" (the paper's) or "unimodal" (and the cloud is one mode)
     jitter: str = "fixed"              # "fixed" (jitter_m, the paper's 1 mm) or "adaptive" (regularised kernel)
+    depth_sd_m: float = 0.0            # > 0: the target's height in the belief, this prior sd (estimator.depth)
 
     def __post_init__(self):
         if self.stop_rule not in STOP_RULES:
@@ -75,6 +80,8 @@ class LoopConfig:
         for name in ("stop_spread_m", "fail_error_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"LoopConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if not (np.isfinite(self.depth_sd_m) and self.depth_sd_m >= 0):
+            raise ValueError(f"LoopConfig.depth_sd_m must be >= 0 (0: the recorded height only), got {self.depth_sd_m!r}")
 
 
 @dataclass(frozen=True)
@@ -160,6 +167,13 @@ def new_filter(image, prior, rng: np.random.Generator, config: LoopConfig = Loop
         raise ValueError("gain switching with known clutter is not supported: the clutter's reading is "
                          "computed at the scene's gain only; use one gain, or clutter 'ignore'/'unknown'")
     plain = dict(smooth=False, temper_sigma=None, ess_min_frac=0.0) if config.paper_filter else {}
+    if config.depth_sd_m > 0:
+        from electrolocation.estimator.depth import DepthFilter, layers_of
+        for im in images.images:
+            layers_of(im)                          # every gain's image has its layers, before anything is drawn
+        return DepthFilter(images.images[0], prior, rng, depth_sd_m=config.depth_sd_m,
+                           n_particles=config.n_particles, jitter_m=config.jitter_m, resampler=config.resampler,
+                           jitter=config.jitter, clutter=clutter, **plain)
     return ParticleFilter(images.images[0], prior, rng, n_particles=config.n_particles, jitter_m=config.jitter_m,
                           resampler=config.resampler, jitter=config.jitter, clutter=clutter, **plain)
 
@@ -308,6 +322,12 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
     meta.update(bound_fields(taken, prior, truth_xy_m, *belief))
     if switching:
         meta["gains"] = [float(g) for g in gains_used]
+    if config.depth_sd_m > 0:          # the height's prior, its estimate at the last update, the bound with it
+        from electrolocation.estimator.depth import bound_with_height
+        meta["depth_sd_mm"] = float(config.depth_sd_m) * 1e3
+        meta["depth_mm"] = round(float(pf.depth_estimate_m) * 1e3, 4)
+        b = None if truth_xy_m is None else bound_with_height(taken, prior, truth_xy_m, config.depth_sd_m)
+        meta["crb_height_mm"] = None if b is None or not np.isfinite(b) else round(b * 1e3, 6)
     result = TrialResult(steps=steps, stopped=stopped, success=bool(success), estimate_m=estimate,
                          error_m=error, spread_m=spread, path_m=np.array(path), readings_v=readings,
                          move_time_s=_safe_clock(backend, "move_time_s") - m0,

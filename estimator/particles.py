@@ -221,6 +221,12 @@ class ParticleFilter:
             var = var + grad_sq * self.bandwidth_m() ** 2
         return ave, var
 
+    def lookup_relative(self, image: ElectricImage, rel_xy_m) -> tuple[np.ndarray, np.ndarray]:
+        """ave, var of every particle at (..., M, 2) sensor-frame points (the controllers'
+        predictions): ``image.lookup``. A belief over more than the position overrides it
+        (:class:`electrolocation.estimator.depth.DepthFilter`)."""
+        return image.lookup(rel_xy_m)
+
     def update(self, readings_v, carriage_xy_m, image: ElectricImage | None = None) -> UpdateInfo:
         """Weight the particles by readings taken with the carriage at ``carriage_xy_m``, predicted
         by ``image`` (default the filter's own; gain switching passes the image of the reading's gain)."""

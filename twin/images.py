@@ -125,6 +125,53 @@ def load_image(path: str | Path, *, off_grid: str | None = None,
                               model_for=lambda text: SceneModel(parse_scene(text, source=f"{path} (its scene)")))
 
 
+def with_depth_layers(image: ElectricImage, depth_sd_m: float, *, scene: Scene | None = None) -> ElectricImage:
+    """``image`` with :class:`~electrolocation.estimator.depth.DepthLayers` attached: itself at
+    the recorded height and, at each other offset ``dz`` of
+    :func:`~electrolocation.estimator.depth.layer_offsets_m` (+/- 3 ``depth_sd_m``), the image
+    plus the field model's change of the reading when the target (the scene's first object) is
+    ``dz`` higher: ``clip(ave + gain (s_dz - s_0), rails)``, with ``s`` the noise-free signal on
+    the image's grid. The recording's own features (the rig's offsets, its noise) are kept; the
+    variance is the image's. Off the grid a layer's model is the moved scene's, where the image's
+    policy is ``"model"``. ``scene``: the image's scene (default: parsed from its text, which
+    names the gain it was taken at)."""
+    from electrolocation.estimator.depth import DepthLayers, layer_offsets_m
+    from electrolocation.twin.realism import placed
+    if scene is None:
+        if not image.scene_text:
+            raise ValueError("with_depth_layers: the image names no scene; pass scene=")
+        scene = parse_scene(image.scene_text, source="the image's scene")
+    if not scene.objects:
+        raise ValueError(f"{scene.source}: the target's height needs a target (the scene has no objects)")
+    if scene.objects[0].shape == "cylinder":
+        raise ValueError(f"{scene.source}: the target's height needs a target of finite height "
+                         f"(its first object is a vertical cylinder, which spans the water)")
+    dz = layer_offsets_m(depth_sd_m)
+    gx, gy = np.meshgrid(image.x_m, image.y_m, indexing="ij")
+    rel = np.column_stack([gx.ravel(), gy.ravel()])
+    gain, rail = scene.amplifier.gain, float(image.rail_v)
+    s0 = FieldModel(scene).sensor_frame_signal_v(rel)
+    base = replace(image, depth_layers=None)
+    layers = []
+    for d in dz:
+        if d == 0.0:
+            layers.append(base)
+            continue
+        moved = placed(scene, (0.0, 0.0, float(d)))
+        change = gain * (FieldModel(moved).sensor_frame_signal_v(rel) - s0)
+        ave = np.clip(image.ave_v + change.reshape(image.ave_v.shape), -rail, rail)
+        model = SceneModel(moved) if image.off_grid == "model" else None
+        layers.append(replace(base, ave_v=ave, off_grid_model=model))
+    return replace(image, depth_layers=DepthLayers(dz, tuple(layers)))
+
+
+def with_depth_layers_all(images, depth_sd_m: float):
+    """:func:`with_depth_layers` of one image or of every image of a GainImages."""
+    if isinstance(images, GainImages):
+        return GainImages(images.gains, tuple(with_depth_layers(im, depth_sd_m) for im in images.images))
+    return with_depth_layers(images, depth_sd_m)
+
+
 _TABLE = re.compile(r"^\s*\[\s*([A-Za-z0-9_.]+)\s*\]", re.M)
 _GAIN_LINE = re.compile(r"^(\s*gain\s*=\s*)([^#\n]*?)(\s*(?:#.*)?)$", re.M)
 

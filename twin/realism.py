@@ -77,7 +77,7 @@ class RigState:
         if place_target and scene.task == "target":
             self.placement_m = np.array([*rng.normal(0.0, imp.placement_sd_m, 2),
                                          rng.normal(0.0, imp.placement_depth_sd_m)])
-        self.scene = _placed(scene, self.placement_m)
+        self.scene = placed(scene, self.placement_m)
         self.temperature_c = float(rng.normal(0.0, imp.temperature_drift_c_per_sqrt_s * math.sqrt(RUN_GAP_S)))
         self.baseline_v = float(rng.normal(0.0, imp.baseline_offset_sd_v))
         self._field = None
@@ -221,7 +221,7 @@ class RigState:
                 "temperature_c": round(self.temperature_c, 5), "baseline_uv": round(self.baseline_v * 1e6, 5)}
 
 
-def _placed(scene: Scene, offset_m) -> Scene:
+def placed(scene: Scene, offset_m) -> Scene:
     """``scene`` with its target moved by ``offset_m`` (3,) [m]."""
     if not np.any(offset_m):
         return scene
