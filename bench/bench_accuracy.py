@@ -11,6 +11,7 @@ plain ``table1 --seed S`` runs).
 
     PYTHONPATH=. python bench/bench_accuracy.py --out acc-study [--trials 50] [--seeds 0,1,2]
         [--conditions A,B] [--controllers A,B] [--stop-rules trace,unimodal] [--gain-switching off,on]
+        [--depth off,on] [--depth-sd 1]
         [--backend model|twin] [--workers 1] [--resume] [--ideal] [--docs docs/estimator.md]
         [--plot docs/accuracy.png] [--fisher docs/fisher.png]
 
@@ -49,10 +50,11 @@ BEGIN, END = "<!-- accuracy-study:begin -->", "<!-- accuracy-study:end -->"
 
 
 def arms_for(controllers, stop_rules, switching, precise=PROFILES["precise"], paper=True,
-             stop_mm: float | None = None) -> list[Arm]:
+             stop_mm: float | None = None, depth=(False,), depth_sd_mm: float = 1.0) -> list[Arm]:
     """The paper's two controllers at the paper's settings (and with the unimodal stop rule at the
     paper's threshold: the rule's own test, against confident wrong stops), then the grid at the
-    precise profile's threshold (or ``stop_mm``) and jitter."""
+    precise profile's threshold (or ``stop_mm``) and jitter; ``depth``: without and/or with the
+    target's height in the belief (prior sd ``depth_sd_mm``; label suffix ``.depth``)."""
     stop_mm = precise.stop_mm if stop_mm is None else float(stop_mm)
     out = []
     if paper:
@@ -62,15 +64,19 @@ def arms_for(controllers, stop_rules, switching, precise=PROFILES["precise"], pa
     for ctrl in controllers:
         for rule in stop_rules:
             for on in switching:
-                tag = "" if stop_mm == precise.stop_mm else f".T{stop_mm:g}"
-                out.append(Arm(f"{ctrl}.{rule}.{'gains' if on else 'one-gain'}{tag}", ctrl, stop_rule=rule,
-                               stop_mm=stop_mm, jitter=precise.jitter,
-                               gain_factors=precise.gain_factors if on else (1.0,)))
+                for with_depth in depth:
+                    tag = "" if stop_mm == precise.stop_mm else f".T{stop_mm:g}"
+                    tag += ".depth" if with_depth else ""
+                    out.append(Arm(f"{ctrl}.{rule}.{'gains' if on else 'one-gain'}{tag}", ctrl, stop_rule=rule,
+                                   stop_mm=stop_mm, jitter=precise.jitter,
+                                   gain_factors=precise.gain_factors if on else (1.0,),
+                                   depth_sd_mm=depth_sd_mm if with_depth else 0.0))
     return out
 
 
 def profile_label(precise=PROFILES["precise"]) -> str:
-    return f"{precise.controller}.{precise.stop_rule}.{'gains' if len(precise.gain_factors) > 1 else 'one-gain'}"
+    return (f"{precise.controller}.{precise.stop_rule}.{'gains' if len(precise.gain_factors) > 1 else 'one-gain'}"
+            + (".depth" if precise.depth_sd_mm > 0 else ""))
 
 
 def diameter_mm(condition: str) -> float:
@@ -96,6 +102,8 @@ def summarise(trials, arms) -> list[dict]:
             crbs = [t["crb_mm"] for t in ts if t.get("crb_mm") is not None]
             ratios = [t["error_mm"] / t["crb_mm"] for t in ts
                       if t.get("error_mm") is not None and t.get("crb_mm")]
+            ratios_h = [t["error_mm"] / t["crb_height_mm"] for t in ts
+                        if t.get("error_mm") is not None and t.get("crb_height_mm")]
             ds = sorted({sizes[t["condition"]] for t in ts})
             fails = sum(not t["success"] for t in ts)
             lost = sum(not t["stopped"] for t in ts)
@@ -105,6 +113,7 @@ def summarise(trials, arms) -> list[dict]:
                              median_error_mm=float(np.median(errs)) if errs else math.nan,
                              median_steps=float(np.median([t["steps"] for t in ts])),
                              median_ratio=float(np.median(ratios)) if ratios else math.nan,
+                             median_ratio_height=float(np.median(ratios_h)) if ratios_h else math.nan,
                              median_crb_mm=float(np.median(crbs)) if crbs else math.nan,
                              target_error_mm=TARGET_FRACTION * ds[0] if len(ds) == 1 else math.nan))
     return rows
@@ -141,10 +150,14 @@ def markdown(rows, arms, *, size_note: str, precise_label: str) -> str:
                 cells.append(f"{_f(g['median_error_mm'])} ({_ok(g['median_error_mm'], g['target_error_mm'])})")
         name = arm.label + (" **(= --profile precise)**" if arm.label == precise_label else "")
         stop = f"{arm.stop_rule} {arm.stop_mm:g} mm" + ("" if arm.jitter == "adaptive" else ", 1 mm jitter")
+        stop += f", height sd {arm.depth_sd_mm:g} mm" if arm.depth_sd_mm > 0 else ""
+        # the bound with the height unknown too (estimator.depth), beside the known height's
+        height = (f"; {_f(a['median_ratio_height'])} with the height unknown"
+                  if math.isfinite(a.get("median_ratio_height", math.nan)) else "")
         lines.append(f"| {name} | {arm.controller} | {stop} | {'1, ' + ', '.join(f'{f:g}' for f in arm.gain_factors[1:]) if len(arm.gain_factors) > 1 else '1'} "
                      f"| {cells[0]} | {cells[1]} | {a['median_steps']:.1f} ({_ok(a['median_steps'], TARGET_STEPS)}) "
                      f"| {a['failures']}/{a['n']} = {100 * a['failure_rate']:.1f} % ({_ok(a['failure_rate'], TARGET_FAILURES)}) "
-                     f"| {a['out_of_steps']} | {_f(a['median_ratio'])} ({_ok(a['median_ratio'], TARGET_RATIO)}) "
+                     f"| {a['out_of_steps']} | {_f(a['median_ratio'])} ({_ok(a['median_ratio'], TARGET_RATIO)}){height} "
                      f"| {_f(lg['median_crb_mm'] if lg else math.nan)} / {_f(sm['median_crb_mm'] if sm else math.nan)} "
                      f"| {'yes' if all(c == 'yes' for c in checks) else 'no'} |")
     return "\n".join(lines) + "\n"
@@ -194,6 +207,10 @@ def main(argv=None) -> int:
     ap.add_argument("--controllers", default=",".join(CONTROLLERS), help="grid controllers (default: all)")
     ap.add_argument("--stop-rules", default=",".join(STOP_RULES), help="default: trace,unimodal")
     ap.add_argument("--gain-switching", default="off,on", help="off, on or both (default off,on)")
+    ap.add_argument("--depth", default="off", help="the target's height in the belief: off, on or both "
+                    "(default off; estimator.depth)")
+    ap.add_argument("--depth-sd", type=float, default=1.0, help="its prior sd [mm] (default 1, the twin's "
+                    "placement_depth_sd)")
     ap.add_argument("--no-paper", action="store_true", help="leave out the paper's arms")
     ap.add_argument("--only-paper", action="store_true", help="the paper's arms alone, no grid")
     ap.add_argument("--stop-mm", type=float, default=None,
@@ -221,7 +238,11 @@ def main(argv=None) -> int:
     controllers = _csv_list(a.controllers, CONTROLLERS, "controller")
     rules = _csv_list(a.stop_rules, STOP_RULES, "stop rule")
     switching = [v == "on" for v in _csv_list(a.gain_switching, ("off", "on"), "gain-switching value")]
-    arms = arms_for([] if a.only_paper else controllers, rules, switching, paper=not a.no_paper, stop_mm=a.stop_mm)
+    depth = [v == "on" for v in _csv_list(a.depth, ("off", "on"), "depth value")]
+    if not (math.isfinite(a.depth_sd) and a.depth_sd > 0):
+        raise SystemExit(f"bench_accuracy: --depth-sd must be > 0, got {a.depth_sd}")
+    arms = arms_for([] if a.only_paper else controllers, rules, switching, paper=not a.no_paper, stop_mm=a.stop_mm,
+                    depth=depth, depth_sd_mm=a.depth_sd)
     if not arms:
         raise SystemExit("bench_accuracy: no configurations to run (--no-paper with --only-paper)")
     if a.docs:                                   # checked before the study runs, not after it

@@ -127,6 +127,17 @@ def main():
         print(f"  info-gain exact, {label:23s}: {t_ie * 1e3:9.1f} ms   choice {d_ie.index}")
         print(f"  info-gain fast,  {label:23s}: {t_if * 1e3:9.1f} ms   choice {d_if.index}   "
               f"{t_ie / t_if:.1f}x than exact, {t_if / t_fast:.2f}x min-variance fast (target <= 50 ms)")
+    # the same with the target's height in the belief (estimator.depth): each particle looked up in
+    # the two image layers around its height
+    from electrolocation.estimator.depth import DepthFilter
+    from electrolocation.twin.images import with_depth_layers
+    im_d, low_d = with_depth_layers(im, 1e-3), with_depth_layers(low, 1e-3)
+    pf_d = DepthFilter(im_d, scene.workspace, np.random.default_rng(0), depth_sd_m=1e-3, n_particles=len(particles))
+    pf_d.particles = particles
+    t_id, d_id = timed(lambda: InfoGain("fast").choose(pf_d, both, None, [im_d] * len(options) + [low_d] * len(options)),
+                       max(a.repeats, 20))
+    print(f"  info-gain fast,  32 options, height in belief: {t_id * 1e3:9.1f} ms   choice {d_id.index}   "
+          f"(target <= 50 ms)")
     sel = states[: a.states]
     same, n = agreement(sel, MinVariance)
     print(f"min-variance fast vs exact on {n} recorded belief states (M = {m}): same choice in "

@@ -73,6 +73,16 @@ def positive_float(text: str) -> float:
     return value
 
 
+def non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (np.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return value
+
+
 def add_backend_argument(p: argparse.ArgumentParser, default: str = "twin") -> None:
     p.add_argument("--backend", choices=sorted(BACKENDS), default=default,
                    help=f"where readings come from (default: {default})")

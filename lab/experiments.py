@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import os
 import sys
 import zlib
@@ -70,6 +71,7 @@ class TrialSpec:
     gain_factors: tuple[float, ...] = (1.0,)   # gain switching: the gains, as factors of the scene's
     gain_images: tuple = ()           # the ElectricImages of gain_factors[1:], shipped with the spec
     arm: str = ""                     # the label of the configuration this trial belongs to, if any
+    depth_sd_mm: float = 0.0          # > 0: the target's height in the belief, this prior sd (estimator.depth)
 
     @property
     def key(self) -> str:
@@ -87,6 +89,7 @@ class Arm:
     jitter: str = "fixed"
     gain_factors: tuple[float, ...] = (1.0,)
     paper_filter: bool = False
+    depth_sd_mm: float = 0.0          # > 0: the target's height in the belief (estimator.depth)
 
     def __post_init__(self):
         from electrolocation.estimator.controllers import CONTROLLERS
@@ -101,6 +104,20 @@ class Arm:
             raise ValueError(f"Arm {self.label!r}: the first gain factor must be 1, got {self.gain_factors}")
         if "/" in self.label:
             raise ValueError(f"Arm {self.label!r}: a label cannot hold '/'")
+        if not (math.isfinite(self.depth_sd_mm) and self.depth_sd_mm >= 0):
+            raise ValueError(f"Arm {self.label!r}: depth_sd_mm must be >= 0, got {self.depth_sd_mm!r}")
+
+
+def check_depth_scene(scene, *, where: str = "") -> None:
+    """UsageError unless the target's height can go in the belief for ``scene``: a target scene
+    whose target (its first object) has a finite height."""
+    what = where or f"scene {scene.name!r}"
+    if scene.task != "target":
+        raise UsageError(f"the target's height in the belief (--depth-sd): {what} is a map (task 'map'), "
+                         f"which has no one target to raise or lower")
+    if scene.objects and scene.objects[0].shape == "cylinder":
+        raise UsageError(f"the target's height in the belief (--depth-sd): {what}'s target is a vertical "
+                         f"cylinder, which spans the water")
 
 
 def gain_image_path(image_path: str, factor: float) -> str:
@@ -136,6 +153,9 @@ def run_trial(spec: TrialSpec) -> dict:
         extra = spec.gain_images or tuple(_load(spec.condition, gain_image_path(spec.image_path, f), spec.ideal)[1]
                                           for f in spec.gain_factors[1:])
         image = GainImages(tuple(scene.amplifier.gain * f for f in spec.gain_factors), (image, *extra))
+    if spec.depth_sd_mm > 0:
+        from electrolocation.twin.images import with_depth_layers_all
+        image = with_depth_layers_all(image, spec.depth_sd_mm * 1e-3)
     _, backend_rng, rng = streams(np.random.SeedSequence(list(spec.seed)))
     start = np.array(spec.start_mm) * 1e-3
     backend = build_backend(spec.backend, scene, backend_rng, start_xy_m=start, rig=spec.rig)
@@ -153,7 +173,7 @@ def run_trial(spec: TrialSpec) -> dict:
         res = localise(backend, image, scene.prior_box, make_controller(spec.controller, method=spec.method),
                        rng, config=LoopConfig(n_particles=spec.n_particles, paper_filter=spec.paper_filter,
                                               stop_rule=spec.stop_rule, stop_spread_m=spec.stop_mm * 1e-3,
-                                              jitter=spec.jitter),
+                                              jitter=spec.jitter, depth_sd_m=spec.depth_sd_mm * 1e-3),
                        truth_xy_m=truth_of(backend, scene), scene=scene, recorder=recorder)
     except BaseException as exc:
         failing = exc                      # the trial's own error (it goes on up)
@@ -185,6 +205,8 @@ def run_trial(spec: TrialSpec) -> dict:
                gain_factors=list(spec.gain_factors))
     if spec.arm:
         rec["arm"] = spec.arm
+    if spec.depth_sd_mm > 0:
+        rec["depth_sd_mm"] = float(spec.depth_sd_mm)
     if recording_error is not None:
         rec["recording_error"] = recording_error
     return rec
@@ -344,7 +366,8 @@ def table_trial_specs(conditions, trials: int, seed: int, controllers, *, backen
                                      arm.paper_filter, rrd, connect, scene_obj=scene, image_obj=image, rig=rig,
                                      ideal=ideal, key_prefix=f"{arm.label}/" if arm.label else "",
                                      stop_rule=arm.stop_rule, stop_mm=float(arm.stop_mm), jitter=arm.jitter,
-                                     gain_factors=arm.gain_factors, gain_images=extra, arm=arm.label))
+                                     gain_factors=arm.gain_factors, gain_images=extra, arm=arm.label,
+                                     depth_sd_mm=float(arm.depth_sd_mm)))
     return out
 
 
@@ -355,11 +378,12 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
               controllers=CONTROLLER_ORDER, paper_filter: bool = False, rrd_dir=None,
               first_rrd=None, rrd_connect: str | None = None, rig: str | None = None, ideal: bool = False,
               stop_rule: str = "trace", stop_mm: float = 10.0, jitter: str = "fixed",
-              gain_factors=(1.0,), arms=None) -> dict:
+              gain_factors=(1.0,), arms=None, depth_sd_mm: float = 0.0) -> dict:
     """Run a table's trials and write its files; returns {'rows', 'paths', 'trials', 'failures',
     'recording_errors'} (recordings that could not be completed, one line each).
 
-    ``stop_rule``, ``stop_mm``, ``jitter`` and ``gain_factors`` apply to every controller; or
+    ``stop_rule``, ``stop_mm``, ``jitter``, ``gain_factors`` and ``depth_sd_mm`` (the target's
+    height in the belief, :mod:`electrolocation.estimator.depth`) apply to every controller; or
     ``arms`` (a list of :class:`Arm`) replaces ``controllers`` and those four (and
     ``paper_filter``) with labelled configurations side by side.
 
@@ -383,7 +407,7 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
         raise UsageError(f"two conditions share a file name ({', '.join(conditions)}): their images and "
                          f"seeds would clash; rename one")
     settings = dict(stop_rule=stop_rule, stop_mm=float(stop_mm), jitter=jitter,
-                    gain_factors=tuple(float(f) for f in gain_factors))
+                    gain_factors=tuple(float(f) for f in gain_factors), depth_sd_mm=float(depth_sd_mm))
     labelled = arms is not None
     if arms is None:
         arms = [Arm("", c, paper_filter=paper_filter, **settings) for c in controllers]
@@ -391,6 +415,9 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
         arms = list(arms)
         if not arms or len({a.label for a in arms}) != len(arms) or not all(a.label for a in arms):
             raise UsageError("run_table: arms need distinct, non-empty labels")
+    if any(a.depth_sd_mm > 0 for a in arms):
+        for cond in conditions:      # the target's height needs a target of finite height, checked here
+            check_depth_scene(load_scene(cond), where=f"condition {cond!r}")
     factors = sorted({f for a in arms for f in a.gain_factors if f != 1.0})
     out = Path(out_dir)
     (out / "images").mkdir(parents=True, exist_ok=True)
@@ -401,9 +428,11 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
                     n_particles=n_particles, paper_filter=paper_filter,
                     scenes={c: load_scene(c).text for c in conditions}, **({"ideal": True} if ideal else {}))
     if labelled:
-        manifest["arms"] = [asdict(a) for a in arms]
+        # an arm's height prior enters only when it is on, so older studies resume as before
+        manifest["arms"] = [{k: v for k, v in asdict(a).items() if not (k == "depth_sd_mm" and v == 0.0)}
+                            for a in arms]
     else:
-        defaults = dict(stop_rule="trace", stop_mm=10.0, jitter="fixed", gain_factors=(1.0,))
+        defaults = dict(stop_rule="trace", stop_mm=10.0, jitter="fixed", gain_factors=(1.0,), depth_sd_mm=0.0)
         manifest.update({k: v for k, v in settings.items() if v != defaults[k]})
     log = TrialLog(out, resume=resume, overwrite=overwrite, manifest=manifest)
     # 1. images, in parallel, reused on resume; recorded on the workers, saved here, and

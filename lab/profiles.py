@@ -2,8 +2,10 @@
 
 ``--profile paper`` (the default) is the paper's protocol (section IV, V-D): min-variance voting
 (random walk beside it in the tables), one amplifier gain, stop when sqrt(trace P) <= 10 mm, the
-1 mm jitter. ``--profile precise`` is the configuration measured best against the accuracy
-targets in docs/estimator.md ("Beyond the paper: accuracy"). Any option given on the command
+1 mm jitter, the target at its recorded height. ``--profile precise`` is the configuration
+measured best against the accuracy targets in docs/estimator.md ("Beyond the paper: accuracy");
+its target height in the belief (``--depth-sd 1``) applies to target scenes only (a map has no
+one target; it is left off there, with a note). Any option given on the command
 line wins over its profile's value (``--profile precise --controller min-variance``).
 """
 
@@ -29,6 +31,7 @@ class Profile:
     stop_rule: str
     stop_mm: float
     jitter: str
+    depth_sd_mm: float = 0.0          # > 0: the target's height in the belief (estimator.depth)
 
     def __post_init__(self):
         if self.controller not in CONTROLLERS or not set(self.controllers) <= set(CONTROLLERS):
@@ -41,7 +44,8 @@ class Profile:
 
 PROFILES = {
     "paper": Profile("paper", "min-variance", ("random-walk", "min-variance"), (1.0,), "trace", 10.0, "fixed"),
-    "precise": Profile("precise", "info-gain", ("info-gain",), (1.0, 0.1), "unimodal", 1.5, "adaptive"),
+    "precise": Profile("precise", "info-gain", ("info-gain",), (1.0, 0.1), "unimodal", 1.5, "adaptive",
+                       depth_sd_mm=1.0),
 }
 
 
@@ -68,7 +72,7 @@ def parse_gains(text: str) -> tuple[float, ...]:
 
 def add_profile_arguments(p: argparse.ArgumentParser, *, table: bool = False) -> None:
     """--profile, --stop-mm, --stop-rule, --gains, --jitter (defaults: the profile's)."""
-    from electrolocation.lab.args import positive_float
+    from electrolocation.lab.args import non_negative_float, positive_float
     g = p.add_argument_group("estimator profile (any option given wins over the profile's value)")
     g.add_argument("--profile", choices=sorted(PROFILES), default="paper",
                    help="paper: the paper's protocol (default); precise: the configuration measured best "
@@ -82,26 +86,46 @@ def add_profile_arguments(p: argparse.ArgumentParser, *, table: bool = False) ->
                         "e.g. 1,0.1: the scene's gain and a tenth of it)")
     g.add_argument("--jitter", choices=JITTERS, default=None,
                    help="fixed: the paper's 1 mm after resampling; adaptive: a kernel that shrinks with the cloud")
+    g.add_argument("--depth-sd", type=non_negative_float, default=None, metavar="MM",
+                   help="> 0: the target's height in the belief too, with this prior sd in mm (how well its "
+                        "height is known, e.g. 1 for a target put back by hand); 0: the recorded height "
+                        "(paper, default)")
 
 
 def _describe(pr: Profile, table: bool) -> str:
     ctrl = ",".join(pr.controllers) if table else pr.controller
     return (f"{ctrl}, gains {','.join(f'{f:g}' for f in pr.gain_factors)}, stop rule {pr.stop_rule} at "
-            f"{pr.stop_mm:g} mm, jitter {pr.jitter}")
+            f"{pr.stop_mm:g} mm, jitter {pr.jitter}"
+            + (f", the target's height in the belief with sd {pr.depth_sd_mm:g} mm" if pr.depth_sd_mm > 0 else ""))
 
 
 def resolve_profile(args, *, table: bool = False) -> Profile:
     """Fill the options left unset from ``args.profile`` and return the profile. Sets
     ``args.controller`` (or ``args.controllers`` for a table, as 'A,B'), ``stop_mm``,
-    ``stop_rule``, ``gains`` and ``jitter``."""
+    ``stop_rule``, ``gains``, ``jitter`` and ``depth_sd``."""
     pr = PROFILES[getattr(args, "profile", None) or "paper"]
     if table:
         if getattr(args, "controllers", None) is None:
             args.controllers = ",".join(pr.controllers)
     elif getattr(args, "controller", None) is None:
         args.controller = pr.controller
+    args.depth_sd_from_profile = getattr(args, "depth_sd", None) is None
     for name, value in (("stop_mm", pr.stop_mm), ("stop_rule", pr.stop_rule), ("gains", pr.gain_factors),
-                        ("jitter", pr.jitter)):
+                        ("jitter", pr.jitter), ("depth_sd", pr.depth_sd_mm)):
         if getattr(args, name, None) is None:
             setattr(args, name, value)
     return pr
+
+
+def drop_profile_depth(args, scenes, command: str) -> None:
+    """The profile's target height applies to target scenes with a target of finite height; for
+    others (a map, a column target) it is left off, with a note. A ``--depth-sd`` given by hand is
+    not touched (it is refused there, by the command's checks)."""
+    import sys
+    if not (getattr(args, "depth_sd_from_profile", False) and (args.depth_sd or 0.0) > 0):
+        return
+    odd = [sc.name for sc in scenes if sc.task != "target" or (sc.objects and sc.objects[0].shape == "cylinder")]
+    if odd:
+        print(f"electrolocate {command}: note: the profile's target height in the belief is left off: "
+              f"{', '.join(odd)} {'has' if len(odd) == 1 else 'have'} no target of finite height", file=sys.stderr)
+        args.depth_sd = 0.0

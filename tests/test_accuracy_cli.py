@@ -25,6 +25,9 @@ BAD = [
     (["--gains", "1,0.5,0.2,0.1,0.05"], "at most"),
     (["--jitter", "wide"], "--jitter"),
     (["--controller", "info_gain"], "--controller"),
+    (["--depth-sd", "-1"], "--depth-sd"),
+    (["--depth-sd", "nan"], "--depth-sd"),
+    (["--depth-sd", "one"], "--depth-sd"),
 ]
 
 
@@ -90,3 +93,81 @@ def test_table1_with_the_precise_profile_records_an_image_per_gain(capsys, tmp_p
     code, text, err = cli(capsys, "table1", "--backend", "model", "--trials", "1", "--particles", "300",
                           "--conditions", "small-steel-fresh", "--out", str(out), "--no-progress", "--resume")
     assert code == 2 and "stop_rule" in err
+
+
+def test_locate_with_the_targets_height_in_the_belief(capsys):
+    """--depth-sd: the result carries the height's prior, its estimate and the bound with it; the
+    precise profile turns it on at 1 mm, --depth-sd 0 (or the paper profile) leaves it off."""
+    args = ["locate", "large-delrin-fresh", "--backend", "model", "--particles", "400",
+            "--start", "20,-10", "--json", "--image", "model"]
+    code, out, err = cli(capsys, *args, "--profile", "precise")
+    assert code == 0, err
+    rec = json.loads(out)
+    assert rec["depth_sd_mm"] == 1.0 and -3.0 <= rec["depth_mm"] <= 3.0
+    assert rec["crb_height_mm"] >= rec["crb_mm"] > 0           # an unknown nuisance never lowers the bound
+    code, out, err = cli(capsys, *args, "--depth-sd", "0.5")
+    assert code == 0, err
+    rec = json.loads(out)
+    assert rec["depth_sd_mm"] == 0.5 and -1.5 <= rec["depth_mm"] <= 1.5 and rec["controller"] == "min-variance"
+    for extra in (["--profile", "precise", "--depth-sd", "0"], []):
+        code, out, err = cli(capsys, *args, *extra)
+        assert code == 0, err
+        rec = json.loads(out)
+        assert "depth_mm" not in rec and "crb_height_mm" not in rec
+
+
+@pytest.mark.parametrize("extra,needle", [
+    (["global-six-cylinders"], "is a map"),
+    (["large-delrin-fresh", "--clutter", "ignore"], "do not combine"),
+])
+def test_the_targets_height_is_refused_where_it_cannot_apply(capsys, extra, needle):
+    code, out, err = cli(capsys, "locate", *extra, "--backend", "model", "--depth-sd", "1")
+    assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err, err
+
+
+def test_table2_refuses_the_height_before_any_work(capsys, tmp_path):
+    code, out, err = cli(capsys, "table2", "--backend", "model", "--depth-sd", "1", "--trials", "1",
+                         "--out", str(tmp_path / "t"), "--no-progress")
+    assert code == 2 and "is a map" in err, err
+    assert not (tmp_path / "t" / "trials.jsonl").exists()
+
+
+@pytest.mark.slow
+def test_table1_with_the_height_records_it_and_resumes_only_with_it(capsys, tmp_path):
+    out = tmp_path / "t"
+    base = ["table1", "--backend", "model", "--trials", "1", "--particles", "300", "--conditions",
+            "large-delrin-fresh", "--controllers", "min-variance", "--out", str(out), "--no-progress"]
+    code, text, err = cli(capsys, *base, "--depth-sd", "1")
+    assert code == 0, err
+    rows = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
+    assert rows[0]["depth_sd_mm"] == 1.0 and "depth_mm" in rows[0]
+    assert json.loads((out / "run.json").read_text())["depth_sd_mm"] == 1.0
+    code, text, err = cli(capsys, *base, "--resume")
+    assert code == 2 and "depth_sd_mm" in err
+
+
+def test_the_study_runs_arms_with_the_height_and_reports_its_bound():
+    """bench/bench_accuracy.py: --depth on adds '.depth' arms; their rows carry the median of
+    error / crb_height_mm beside error / crb_mm (medians of three made-up trials, by hand)."""
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bench"))
+    import bench_accuracy as ba
+    arms = ba.arms_for(["info-gain"], ["unimodal"], [True], paper=False, depth=(False, True), depth_sd_mm=0.5)
+    assert [a.label for a in arms] == ["info-gain.unimodal.gains", "info-gain.unimodal.gains.depth"]
+    assert [a.depth_sd_mm for a in arms] == [0.0, 0.5]
+    trials = [dict(arm=arms[1].label, condition="large-delrin-fresh", error_mm=e, crb_mm=c, crb_height_mm=h,
+                   steps=6, success=True, stopped=True)
+              for e, c, h in ((1.0, 0.5, 1.0), (0.6, 0.4, 0.6), (2.0, 0.5, 0.8))]
+    rows = {r["group"]: r for r in ba.summarise(trials, arms)}
+    assert rows["all"]["median_ratio"] == pytest.approx(2.0)          # 2.0, 1.5, 4.0
+    assert rows["all"]["median_ratio_height"] == pytest.approx(1.0)   # 1.0, 1.0, 2.5
+    md = ba.markdown(ba.summarise(trials, arms), arms, size_note="3 trials", precise_label="")
+    assert "height sd 0.5 mm" in md and "1.00 with the height unknown" in md
+
+
+def test_the_precise_profiles_height_is_left_off_for_a_map_with_a_note(capsys):
+    code, out, err = cli(capsys, "locate", "global-six-cylinders", "--backend", "model", "--profile", "precise",
+                         "--particles", "300", "--json", "--image", "model", "--start", "10,10")
+    assert code == 0, err
+    assert "height in the belief is left off" in err and "depth_mm" not in json.loads(out)

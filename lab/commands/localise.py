@@ -166,11 +166,27 @@ def check_clutter(args, scene) -> None:
                          f"too; use --image model, or an image of the target alone (--image FILE)")
 
 
+def check_depth(args, scene):
+    """``--depth-sd``: a target of finite height, and no clutter model beside it."""
+    from electrolocation.estimator.backend import UsageError
+    from electrolocation.lab.experiments import check_depth_scene
+    from electrolocation.lab.profiles import drop_profile_depth
+    drop_profile_depth(args, [scene], getattr(args, "command_name", "locate"))
+    if not (getattr(args, "depth_sd", None) or 0.0) > 0:
+        return
+    check_depth_scene(scene)
+    if getattr(args, "clutter", None) is not None:
+        raise UsageError(f"--depth-sd and --clutter {args.clutter} do not combine yet: the clutter's model "
+                         f"is built at the recorded height of the target only; give one of them "
+                         f"(--depth-sd 0 turns the precise profile's off)")
+
+
 def check_locate(args, scene):
     """Everything ``locate``/``demo`` could refuse, before any work: the shared options, the start,
     the outputs, and an image file (read here, returned, so it is read once)."""
     check_common(args)
     check_clutter(args, scene)
+    check_depth(args, scene)
     if getattr(args, "start", None) is not None:
         check_start(args.start, scene, args.rig if args.backend == "rig" else None)
     if getattr(args, "png", None):
@@ -205,6 +221,10 @@ def run_locate(args, scene, *, history=None, image=None):
     elif image is None:
         image = load_image_for(args.image, scene, args.backend, image_rng, quiet=getattr(args, "json", False),
                                rig=rig, gains=gains)
+    depth_sd_mm = float(getattr(args, "depth_sd", None) or 0.0)
+    if depth_sd_mm > 0:
+        from electrolocation.twin.images import with_depth_layers_all
+        image = with_depth_layers_all(image, depth_sd_mm * 1e-3)
     rec = TeeRecorder(history, recorder_from_args(args, scene))
     backend = None
     try:                 # the recording is closed (and its file completed) however this ends
@@ -216,7 +236,7 @@ def run_locate(args, scene, *, history=None, image=None):
                          paper_filter=bool(getattr(args, "paper_filter", False)),
                          stop_spread_m=float(getattr(args, "stop_mm", None) or 10.0) * 1e-3,
                          stop_rule=getattr(args, "stop_rule", None) or "trace",
-                         jitter=getattr(args, "jitter", None) or "fixed")
+                         jitter=getattr(args, "jitter", None) or "fixed", depth_sd_m=depth_sd_mm * 1e-3)
         try:
             res = localise(backend, image, scene.prior_box,
                            make_controller(args.controller, method=getattr(args, "method", "fast")), rng,
@@ -300,7 +320,7 @@ def cmd_demo(args) -> int:
     if args.ideal:
         scene = scene.as_ideal()
     ns = argparse.Namespace(**vars(args))
-    ns.start, ns.json, ns.method, ns.png = None, False, "fast", None
+    ns.start, ns.json, ns.method, ns.png, ns.command_name = None, False, "fast", None, "demo"
     out_dir = check_output_dir("--out", args.out)
     image = check_locate(ns, scene)
     hist = HistoryRecorder()

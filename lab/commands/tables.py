@@ -77,6 +77,14 @@ def cmd_table(args) -> int:
     conds = TABLE1_CONDITIONS if args.table == "table1" else TABLE2_CONDITIONS
     if args.conditions:
         conds = tuple(c.strip() for c in args.conditions.split(",") if c.strip())
+    from electrolocation.lab.profiles import drop_profile_depth
+    from electrolocation.models.scene import load_scene
+    if getattr(args, "depth_sd_from_profile", False) and args.depth_sd > 0:
+        try:
+            scenes = [load_scene(c) for c in conds]
+        except (ValueError, OSError):      # run_table names the bad condition
+            scenes = []
+        drop_profile_depth(args, scenes, args.table)
     ctrls = tuple(c.strip() for c in args.controllers.split(",") if c.strip())
     bad = [c for c in ctrls if c not in CONTROLLERS]
     if bad or not ctrls:
@@ -95,7 +103,7 @@ def cmd_table(args) -> int:
                     seed=args.seed, method=args.method, n_particles=args.particles,
                     progress=not args.no_progress, paper_filter=args.paper_filter, rrd_dir=args.rrd_dir,
                     first_rrd=args.rrd, rrd_connect=connect, rig=args.rig, ideal=args.ideal, stop_rule=args.stop_rule,
-                    stop_mm=args.stop_mm, jitter=args.jitter, gain_factors=args.gains)
+                    stop_mm=args.stop_mm, jitter=args.jitter, gain_factors=args.gains, depth_sd_mm=args.depth_sd)
     print(res["paths"]["md"].read_text(encoding="utf-8"))
     for v in res["paths"].values():
         print(f"wrote {v}")
