@@ -54,7 +54,8 @@ def arms_for(controllers, stop_rules, switching, precise=PROFILES["precise"], pa
     """The paper's two controllers at the paper's settings (and with the unimodal stop rule at the
     paper's threshold: the rule's own test, against confident wrong stops), then the grid at the
     precise profile's threshold (or ``stop_mm``) and jitter; ``depth``: without and/or with the
-    target's height in the belief (prior sd ``depth_sd_mm``; label suffix ``.depth``)."""
+    target's height in the belief (prior sd ``depth_sd_mm``; label suffix ``.depth``, or
+    ``.depth0.5`` at another sd)."""
     stop_mm = precise.stop_mm if stop_mm is None else float(stop_mm)
     out = []
     if paper:
@@ -66,7 +67,7 @@ def arms_for(controllers, stop_rules, switching, precise=PROFILES["precise"], pa
             for on in switching:
                 for with_depth in depth:
                     tag = "" if stop_mm == precise.stop_mm else f".T{stop_mm:g}"
-                    tag += ".depth" if with_depth else ""
+                    tag += _depth_tag(depth_sd_mm) if with_depth else ""
                     out.append(Arm(f"{ctrl}.{rule}.{'gains' if on else 'one-gain'}{tag}", ctrl, stop_rule=rule,
                                    stop_mm=stop_mm, jitter=precise.jitter,
                                    gain_factors=precise.gain_factors if on else (1.0,),
@@ -74,9 +75,14 @@ def arms_for(controllers, stop_rules, switching, precise=PROFILES["precise"], pa
     return out
 
 
+def _depth_tag(sd_mm: float) -> str:
+    """An arm label's suffix for the height in the belief: ``.depth`` at 1 mm, ``.depth0.5`` at 0.5."""
+    return ".depth" if sd_mm == 1.0 else f".depth{sd_mm:g}"
+
+
 def profile_label(precise=PROFILES["precise"]) -> str:
     return (f"{precise.controller}.{precise.stop_rule}.{'gains' if len(precise.gain_factors) > 1 else 'one-gain'}"
-            + (".depth" if precise.depth_sd_mm > 0 else ""))
+            + (_depth_tag(precise.depth_sd_mm) if precise.depth_sd_mm > 0 else ""))
 
 
 def diameter_mm(condition: str) -> float:

@@ -15,7 +15,8 @@ recorded (up positive, as the twin's placement):
   two layers around each particle. The physics layer builds them
   (``electrolocation.twin.images.with_depth_layers``): the recorded image plus the field model's
   change of the reading with the target's height, so the recording's own features are kept.
-* **Prior**: ``dz ~ N(0, depth_sd)``, clipped to the layers' range (+/- 3 sd). ``depth_sd`` is
+* **Prior**: ``dz ~ N(0, depth_sd)``, clipped to the layers' range (+/- 3 sd, cut where the
+  target would touch the electrodes or the floor). ``depth_sd`` is
   how well the user knows the target's height: for a target put back by hand, the placement's
   spread.
 * **Prediction**: the blend of the two layers' ave and var. With kernel smoothing a particle
@@ -37,7 +38,9 @@ each reading's slope ``(d ave/dx, d ave/dy, d ave/d dz)`` from the layers and th
 Gaussian prior ``1 / depth_sd^2``; the bound is ``sqrt`` of the trace of the x-y block of its
 inverse. An unknown nuisance never lowers the bound (the x-y block of J^-1 is at least the
 inverse of the x-y block of J). It is evaluated at the recorded height (dz = 0), where the
-prior is centred: the loop does not know the truth's height.
+prior is centred: the loop is handed the truth's x and y (what a trial is scored against), not
+its height. On an inner layer the height slope is the central difference of the two layers
+around it (the blend's own slope is one-sided at a layer).
 """
 
 from __future__ import annotations
@@ -51,18 +54,26 @@ from electrolocation.estimator.image import ElectricImage, ImageError
 from electrolocation.estimator.particles import ParticleFilter
 from electrolocation.models.scene import Box
 
-# the layers span +/- DEPTH_LAYER_SDS prior sd in steps of DEPTH_LAYER_STEP_SDS sd (7 layers)
+# the layers span +/- DEPTH_LAYER_SDS prior sd (cut where the target would leave the water or touch
+# the electrodes) in steps of one sd, at most DEPTH_LAYER_MAX_STEP_M: 7 layers at sd <= 1 mm
 DEPTH_LAYER_SDS = 3.0
-DEPTH_LAYER_STEP_SDS = 1.0
+DEPTH_LAYER_MAX_STEP_M = 1e-3
 
 
-def layer_offsets_m(depth_sd_m: float) -> np.ndarray:
-    """The heights [m] of the layers for a prior sd: -3 sd .. 3 sd in steps of 1 sd."""
+def layer_offsets_m(depth_sd_m: float, lowest_m: float = -np.inf, highest_m: float = np.inf) -> np.ndarray:
+    """The heights [m] of the layers for a prior sd: -3 sd .. 3 sd in steps of min(sd, 1 mm), cut
+    to [``lowest_m``, ``highest_m``] (where the target can physically be; the cut is a layer)."""
     sd = float(depth_sd_m)
     if not (np.isfinite(sd) and sd > 0):
-        raise ValueError(f"depth sd must be > 0, got {depth_sd_m!r}")
-    n = int(round(DEPTH_LAYER_SDS / DEPTH_LAYER_STEP_SDS))
-    return np.arange(-n, n + 1) * DEPTH_LAYER_STEP_SDS * sd
+        raise ValueError(f"depth sd must be a finite number > 0, got {depth_sd_m!r}")
+    if not (lowest_m <= 0.0 <= highest_m and lowest_m < highest_m):
+        raise ValueError(f"the target's height range [{lowest_m}, {highest_m}] m must hold 0 and have a width")
+    step = min(sd, DEPTH_LAYER_MAX_STEP_M)
+    lo, hi = max(-DEPTH_LAYER_SDS * sd, lowest_m), min(DEPTH_LAYER_SDS * sd, highest_m)
+    nodes = np.arange(-int(np.floor(-lo / step + 1e-9)), int(np.floor(hi / step + 1e-9)) + 1) * step
+    nodes = nodes[(nodes >= lo) & (nodes <= hi)]
+    ends = [v for v in (lo, hi) if np.min(np.abs(nodes - v)) > 1e-9 * step]
+    return np.unique(np.concatenate([nodes, ends]))
 
 
 @dataclass(frozen=True, eq=False)
@@ -216,15 +227,26 @@ def information_with_height(steps, truth_xy_m, depth_sd_m: float, dz_m: float = 
         if st.n_readings <= 0:
             continue
         layers = layers_of(st.image)
+        dz = layers.dz_m
         d = float(np.clip(dz_m, *layers.range_m))
-        k = int(np.clip(np.searchsorted(layers.dz_m, d, side="right") - 1, 0, len(layers.dz_m) - 2))
-        span = float(layers.dz_m[k + 1] - layers.dz_m[k])
-        a = (d - float(layers.dz_m[k])) / span
         rel = (t - np.asarray(st.carriage_xy_m, float).reshape(2))[None, :]
-        a0, v0, g0 = layers.images[k].lookup_gradient(rel)
-        a1, v1, g1 = layers.images[k + 1].lookup_gradient(rel)
-        ave, var = (1 - a) * a0[0] + a * a1[0], (1 - a) * v0[0] + a * v1[0]
-        g = np.array([*((1 - a) * g0[0] + a * g1[0]), (a1[0] - a0[0]) / span])
+        node = np.flatnonzero(np.abs(dz - d) <= 1e-12)
+        if len(node) and 0 < node[0] < len(dz) - 1:
+            # on an inner layer: its own values, and the height slope as the central difference
+            # of its neighbours (the blend's own slope is one-sided there)
+            n = int(node[0])
+            ave, var, gxy = (x[0] for x in layers.images[n].lookup_gradient(rel))
+            lo_ave = layers.images[n - 1].lookup(rel)[0][0]
+            hi_ave = layers.images[n + 1].lookup(rel)[0][0]
+            g = np.array([*gxy, (hi_ave - lo_ave) / (dz[n + 1] - dz[n - 1])])
+        else:
+            k = int(np.clip(np.searchsorted(dz, d, side="right") - 1, 0, len(dz) - 2))
+            span = float(dz[k + 1] - dz[k])
+            a = (d - float(dz[k])) / span
+            a0, v0, g0 = layers.images[k].lookup_gradient(rel)
+            a1, v1, g1 = layers.images[k + 1].lookup_gradient(rel)
+            ave, var = (1 - a) * a0[0] + a * a1[0], (1 - a) * v0[0] + a * v1[0]
+            g = np.array([*((1 - a) * g0[0] + a * g1[0]), (a1[0] - a0[0]) / span])
         kappa = float(crb.censoring_factor(ave, np.sqrt(var), float(st.image.rail_v)))
         j += st.n_readings * kappa / var * np.outer(g, g)
     return j

@@ -155,7 +155,7 @@ def run_trial(spec: TrialSpec) -> dict:
         image = GainImages(tuple(scene.amplifier.gain * f for f in spec.gain_factors), (image, *extra))
     if spec.depth_sd_mm > 0:
         from electrolocation.twin.images import with_depth_layers_all
-        image = with_depth_layers_all(image, spec.depth_sd_mm * 1e-3)
+        image = with_depth_layers_all(image, spec.depth_sd_mm * 1e-3, scene=scene)
     _, backend_rng, rng = streams(np.random.SeedSequence(list(spec.seed)))
     start = np.array(spec.start_mm) * 1e-3
     backend = build_backend(spec.backend, scene, backend_rng, start_xy_m=start, rig=spec.rig)

@@ -154,7 +154,7 @@ def test_the_study_runs_arms_with_the_height_and_reports_its_bound():
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bench"))
     import bench_accuracy as ba
     arms = ba.arms_for(["info-gain"], ["unimodal"], [True], paper=False, depth=(False, True), depth_sd_mm=0.5)
-    assert [a.label for a in arms] == ["info-gain.unimodal.gains", "info-gain.unimodal.gains.depth"]
+    assert [a.label for a in arms] == ["info-gain.unimodal.gains", "info-gain.unimodal.gains.depth0.5"]
     assert [a.depth_sd_mm for a in arms] == [0.0, 0.5]
     trials = [dict(arm=arms[1].label, condition="large-delrin-fresh", error_mm=e, crb_mm=c, crb_height_mm=h,
                    steps=6, success=True, stopped=True)
@@ -171,3 +171,22 @@ def test_the_precise_profiles_height_is_left_off_for_a_map_with_a_note(capsys):
                          "--particles", "300", "--json", "--image", "model", "--start", "10,10")
     assert code == 0, err
     assert "height in the belief is left off" in err and "depth_mm" not in json.loads(out)
+
+
+def test_the_height_with_an_image_file_that_names_no_scene_and_a_wide_prior(capsys, tmp_path):
+    """An npz without its scene takes the run's; a prior far wider than the tank allows is cut
+    where the target would touch the electrodes (3 mm above a Table I target) or the floor."""
+    import numpy as np
+    from electrolocation.models.scene import load_scene
+    from electrolocation.twin.images import model_image
+    im = model_image(load_scene("large-delrin-fresh"), off_grid="baseline")
+    path = tmp_path / "noscene.npz"
+    np.savez(path, x_mm=im.x_m * 1e3, y_mm=im.y_m * 1e3, ave_v=im.ave_v, var_v=im.var_v)
+    base = ["locate", "large-delrin-fresh", "--backend", "model", "--particles", "300", "--start", "20,-10",
+            "--json"]
+    code, out, err = cli(capsys, *base, "--depth-sd", "1", "--image", str(path))
+    assert code == 0, err
+    assert json.loads(out)["depth_sd_mm"] == 1.0
+    code, out, err = cli(capsys, *base, "--depth-sd", "50", "--image", "model")
+    assert code == 0, err
+    assert -77.0 < json.loads(out)["depth_mm"] <= 3.0 + 1e-9

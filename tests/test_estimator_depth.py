@@ -1,5 +1,7 @@
 """The target's height in the belief (estimator.depth, twin.images.with_depth_layers)."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -34,11 +36,17 @@ def layered(sd_m=1e-3):
     return bump_image(layers=DepthLayers(dz, tuple(bump_image(d) for d in dz)))
 
 
-def test_layer_offsets_span_three_sd_in_sd_steps():
+def test_layer_offsets_span_three_sd_in_sd_steps_of_at_most_a_millimetre():
     assert np.allclose(layer_offsets_m(1e-3), np.arange(-3, 4) * 1e-3)
     assert np.allclose(layer_offsets_m(0.5e-3), np.arange(-3, 4) * 0.5e-3)
-    with pytest.raises(ValueError, match="must be > 0"):
+    assert np.allclose(layer_offsets_m(2e-3), np.arange(-6, 7) * 1e-3)
+    # cut where the target would leave the water or touch the electrodes; the cut is a layer
+    assert np.allclose(layer_offsets_m(2e-3, -4.5e-3, 2.5e-3), [-4.5e-3, -4e-3, -3e-3, -2e-3, -1e-3, 0, 1e-3, 2e-3, 2.5e-3])
+    assert np.allclose(layer_offsets_m(1e-3, -np.inf, 0.0), np.arange(-3, 1) * 1e-3)
+    with pytest.raises(ValueError, match="must be a finite number > 0"):
         layer_offsets_m(0.0)
+    with pytest.raises(ValueError, match="hold 0"):
+        layer_offsets_m(1e-3, 1e-3, 2e-3)
 
 
 def test_layers_are_validated():
@@ -105,9 +113,57 @@ def test_resampling_keeps_the_heights_mean_and_variance():
     assert abs(mu1 - mu0) < 4 * np.sqrt(var0 / pf.n)
     assert abs(var1 / var0 - 1) < 0.05
     assert not np.array_equal(before, pf.particles)
-    # the heights went with their particles: a particle's new height stays near its parent's
-    idx = pf._last_idx
-    assert idx is not None and len(idx) == pf.n
+
+
+
+@pytest.mark.parametrize("jitter", ["fixed", "adaptive"])
+def test_the_heights_go_with_their_particles(jitter):
+    """Heights tied to x before resampling (dz = 0.05 x) stay tied after it: each particle keeps
+    its own parent's height, up to the kernels' small shrink and jitter (shuffled: no tie)."""
+    pf = DepthFilter(layered(2e-3), Box(-0.03, 0.03, -0.03, 0.03), np.random.default_rng(10),
+                     depth_sd_m=2e-3, n_particles=5000, jitter=jitter, jitter_m=1e-4)
+    pf.depth = 0.05 * pf.particles[:, 0]
+    w = np.exp(-((pf.particles[:, 0] - 0.01) / 0.01) ** 2)
+    pf.resample(w / w.sum())
+    assert np.corrcoef(pf.particles[:, 0], pf.depth)[0, 1] > 0.95
+
+
+def test_resampling_many_times_does_not_inflate_the_heights():
+    """Without the kernel's shrink every resampling would add h^2 = 1.9 % to the heights'
+    variance (1.46x after 20); with it the variance stays, up to the resampling's own noise."""
+    pf = DepthFilter(layered(2e-3), Box(-0.03, 0.03, -0.03, 0.03), np.random.default_rng(7),
+                     depth_sd_m=2e-3, n_particles=20000)
+    _, var0 = pf.depth_moments()
+    for _ in range(20):
+        pf.resample()
+    assert abs(pf.depth_moments()[1] / var0 - 1) < 0.15
+
+
+def test_the_height_kernel_widens_the_prediction_by_the_closed_form():
+    """var with heights spread minus var with the same heights' spread... the kernel term alone:
+    (d ave / d dz)^2 h_z^2 with d ave / d dz = 300 bump (the synthetic's closed form) and
+    h_z^2 = M^(-2/5) var(dz)."""
+    pf = DepthFilter(layered(), Box(-0.03, 0.03, -0.03, 0.03), np.random.default_rng(8), depth_sd_m=1e-3,
+                     n_particles=400)
+    c = np.array([0.004, -0.002])
+    with_kernel = pf.predict(c)[1]
+    ave, var, gsq, _ = layers_of(pf.image).evaluate(pf.particles - c, pf.depth, slope=True)
+    without = var + gsq * pf.bandwidth_m() ** 2
+    h_sq = 400 ** (-0.4) * np.var(pf.depth)
+    expect = (SCALE_PER_M * bump_at(pf.particles - c, 0.0)) ** 2 * h_sq
+    assert np.allclose(with_kernel - without, expect, rtol=0.05, atol=1e-3 * expect.max())   # bilinear, 2 mm grid
+    assert np.max(with_kernel - without) > 1e-4
+
+
+def test_the_height_estimate_is_the_weighted_mean_before_resampling():
+    pf = DepthFilter(layered(), Box(-0.03, 0.03, -0.03, 0.03), np.random.default_rng(9), depth_sd_m=1e-3,
+                     n_particles=500)
+    pf.update([bump_at(np.array([0.002, 0.0]), 1e-3)], np.zeros(2))
+    w = pf.weights
+    expect = float(w @ pf.depth)
+    assert abs(expect - float(np.mean(pf.depth))) > 1e-5              # the weights matter here
+    pf.resample(w)
+    assert pf.depth_estimate_m == pytest.approx(expect, rel=1e-12)
 
 
 def test_the_filter_finds_the_height_and_the_position():
@@ -143,21 +199,33 @@ def test_model_layers_match_the_moved_scenes_model_image():
     (where neither saturates), computed the second way: directly from the moved scene."""
     from electrolocation.twin.images import model_image, with_depth_layers
     from electrolocation.twin.realism import placed
-    scene = make_scene(sphere(z=-64.0, d=20.0, material="304"), gain=2e4)
+    scene = make_scene(sphere(z=-64.0, d=20.0, material="304"), gain=2e5)
     im = with_depth_layers(model_image(scene), 1e-3)
     layers = layers_of(im)
     assert np.allclose(layers.dz_m, np.arange(-3, 4) * 1e-3)
+    rail = scene.amplifier.rail_v
+    assert 0.05 < np.mean(np.abs(im.ave_v) >= rail) < 0.5          # a saturated lobe, and the rest
     for k, d in enumerate(layers.dz_m):
         direct = model_image(placed(scene, (0.0, 0.0, d)))
-        rail = scene.amplifier.rail_v
-        free = (np.abs(direct.ave_v) < 0.99 * rail) & (np.abs(im.ave_v) < 0.99 * rail)
-        assert free.mean() > 0.5
-        assert np.allclose(layers.images[k].ave_v[free], direct.ave_v[free], rtol=1e-9, atol=1e-12)
+        # every cell, the saturated ones too (a lower target leaves the rail)
+        assert np.allclose(layers.images[k].ave_v, direct.ave_v, rtol=1e-9, atol=1e-12)
         # off the grid, the moved scene's model
         far = np.array([[0.09, 0.0]])
         assert np.allclose(layers.images[k].lookup(far)[0], direct.lookup(far)[0], rtol=1e-9, atol=1e-15)
     # higher is closer to the sensors: a larger image
-    assert np.abs(layers.images[-1].ave_v).max() > np.abs(layers.images[0].ave_v).max()
+    assert np.abs(layers.images[-1].ave_v).sum() > np.abs(layers.images[0].ave_v).sum()
+
+
+def test_layers_stop_where_the_target_would_touch_the_electrodes():
+    """Table I's targets sit 3 mm under the tips: at a 2 mm sd the highest layer is +3 mm."""
+    from electrolocation.models.scene import load_scene
+    from electrolocation.twin.images import height_range_m, model_image, with_depth_layers
+    scene = load_scene("large-delrin-fresh")
+    lo, hi = height_range_m(scene)
+    assert hi == pytest.approx(3e-3, abs=1e-6) and lo < -0.05
+    dz = layers_of(with_depth_layers(model_image(scene), 2e-3)).dz_m
+    assert dz[-1] == pytest.approx(3e-3, abs=1e-6) and dz[0] == pytest.approx(-6e-3)
+    assert np.allclose(np.diff(dz), 1e-3, atol=1e-9)
 
 
 def test_layers_refuse_a_column_target():
@@ -210,3 +278,37 @@ def test_bound_with_the_height_is_never_below_the_known_heights_and_tends_to_it(
     j = g.T @ g / NOISE_V ** 2 + np.diag([12 / 0.06 ** 2, 12 / 0.06 ** 2, 1e6])
     inv = np.linalg.inv(j)
     assert wide == pytest.approx(np.sqrt(inv[0, 0] + inv[1, 1]), rel=0.03)   # bilinear slopes, 2 mm grid
+
+
+def test_the_bound_uses_the_central_height_slope_on_a_layer():
+    """Layers quadratic in dz, (1 + c dz + q dz^2) bump: at dz = 0 the height slope is c bump
+    exactly by the central difference; the blend's one-sided chord would give (c + q sd) bump."""
+    from electrolocation.estimator.depth import information_with_height
+    c, q = 300.0, 4e4
+    dz = layer_offsets_m(1e-3)
+    ims = tuple(ElectricImage(AXIS, AXIS.copy(), (1 + c * d + q * d * d) * BUMP, np.full(BUMP.shape, NOISE_V ** 2),
+                              rail_v=10.0) for d in dz)
+    im = replace(ims[3], depth_layers=DepthLayers(dz, ims))
+    truth, car = np.array([0.004, 0.0]), np.array([0.0, 0.0])
+    j = information_with_height(_steps(im, [car]), truth, 1e-3)
+    f = bump_at(truth - car, 0.0)
+    assert j[2, 2] - 1e6 == pytest.approx((c * f) ** 2 / NOISE_V ** 2, rel=1e-3)
+
+
+def test_the_information_between_layers_is_the_closed_forms():
+    """Between two layers of the linear synthetic (dz = 0.5 mm) the 3 x 3 information is the
+    closed form's: slopes ((1 + c dz) d bump/dx, (1 + c dz) d bump/dy, c bump) over the noise."""
+    from electrolocation.estimator.depth import information_with_height
+    im = layered()
+    cars = [np.array([-0.01, 0.0]), np.array([0.0, 0.012]), np.array([0.008, -0.004])]
+    truth, d = np.array([0.004, 0.001]), 0.5e-3
+    j = information_with_height(_steps(im, cars), truth, 1e-3, dz_m=d)
+    g = []
+    for c in cars:
+        r = truth - c
+        f = bump_at(r, 0.0)
+        g.append([-(1 + SCALE_PER_M * d) * r[0] / 0.015 ** 2 * f, -(1 + SCALE_PER_M * d) * r[1] / 0.015 ** 2 * f,
+                  SCALE_PER_M * f])
+    g = np.array(g)
+    expect = g.T @ g / NOISE_V ** 2 + np.diag([0.0, 0.0, 1e6])
+    assert np.allclose(j, expect, rtol=0.03, atol=1e-3 * np.abs(expect).max())

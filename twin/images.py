@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from electrolocation.estimator.image import ElectricImage, GainImages
+from electrolocation.estimator.particles import RAIL_TOL_V
 from electrolocation.models.scene import Scene, parse_scene
 from electrolocation.twin.electronics import Electronics
 from electrolocation.twin.field import FieldModel
@@ -131,8 +132,10 @@ def with_depth_layers(image: ElectricImage, depth_sd_m: float, *, scene: Scene |
     :func:`~electrolocation.estimator.depth.layer_offsets_m` (+/- 3 ``depth_sd_m``), the image
     plus the field model's change of the reading when the target (the scene's first object) is
     ``dz`` higher: ``clip(ave + gain (s_dz - s_0), rails)``, with ``s`` the noise-free signal on
-    the image's grid. The recording's own features (the rig's offsets, its noise) are kept; the
-    variance is the image's. Off the grid a layer's model is the moved scene's, where the image's
+    the image's grid; a cell at a rail (in the image or the model) starts from the model's
+    unclipped ``gain s_0`` instead, so a model image's layers are the moved scene's model image.
+    The recording's own features (the rig's offsets, its noise) are kept; the variance is the
+    image's. The heights stop where the target would touch the electrodes or the floor. Off the grid a layer's model is the moved scene's, where the image's
     policy is ``"model"``. ``scene``: the image's scene (default: parsed from its text, which
     names the gain it was taken at)."""
     from electrolocation.estimator.depth import DepthLayers, layer_offsets_m
@@ -146,11 +149,15 @@ def with_depth_layers(image: ElectricImage, depth_sd_m: float, *, scene: Scene |
     if scene.objects[0].shape == "cylinder":
         raise ValueError(f"{scene.source}: the target's height needs a target of finite height "
                          f"(its first object is a vertical cylinder, which spans the water)")
-    dz = layer_offsets_m(depth_sd_m)
+    dz = layer_offsets_m(depth_sd_m, *height_range_m(scene))
     gx, gy = np.meshgrid(image.x_m, image.y_m, indexing="ij")
     rel = np.column_stack([gx.ravel(), gy.ravel()])
     gain, rail = scene.amplifier.gain, float(image.rail_v)
-    s0 = FieldModel(scene).sensor_frame_signal_v(rel)
+    s0 = FieldModel(scene).sensor_frame_signal_v(rel).reshape(image.ave_v.shape)
+    # a saturated cell (at a rail in the image, or in the model) says only that the reading is beyond
+    # the rail: it starts from the model's unclipped reading, so a lower target can leave the rail
+    sat = (np.abs(image.ave_v) >= rail - RAIL_TOL_V) | ~(np.abs(gain * s0) < rail)
+    start = np.where(sat, gain * s0, image.ave_v)
     base = replace(image, depth_layers=None)
     layers = []
     for d in dz:
@@ -158,18 +165,34 @@ def with_depth_layers(image: ElectricImage, depth_sd_m: float, *, scene: Scene |
             layers.append(base)
             continue
         moved = placed(scene, (0.0, 0.0, float(d)))
-        change = gain * (FieldModel(moved).sensor_frame_signal_v(rel) - s0)
-        ave = np.clip(image.ave_v + change.reshape(image.ave_v.shape), -rail, rail)
+        change = gain * (FieldModel(moved).sensor_frame_signal_v(rel).reshape(image.ave_v.shape) - s0)
+        ave = np.clip(start + change, -rail, rail)
         model = SceneModel(moved) if image.off_grid == "model" else None
         layers.append(replace(base, ave_v=ave, off_grid_model=model))
     return replace(image, depth_layers=DepthLayers(dz, tuple(layers)))
 
 
-def with_depth_layers_all(images, depth_sd_m: float):
-    """:func:`with_depth_layers` of one image or of every image of a GainImages."""
+def height_range_m(scene: Scene) -> tuple[float, float]:
+    """How far [m] the target (the scene's first object) can go down and up from where it is: to
+    the floor, and to the electrode tips (a target above them would hit the carriage)."""
+    t = scene.objects[0]
+    if t.semi_axes_m is None:
+        half_z = t.radius_m
+    else:                                   # the vertical half-extent of the rotated ellipsoid
+        half_z = float(np.sqrt(np.sum((t.rotation_matrix[2] * np.asarray(t.semi_axes_m)) ** 2)))
+    z = t.position_m[2]
+    return (-scene.water_depth_m - (z - half_z)), max(-scene.electrodes.depth_m - (z + half_z), 0.0)
+
+
+def with_depth_layers_all(images, depth_sd_m: float, *, scene: Scene | None = None):
+    """:func:`with_depth_layers` of one image or of every image of a GainImages. ``scene``: the
+    run's scene, for an image whose file names none (at each image's gain)."""
+    def one(im, gain=None):
+        sc = None if im.scene_text or scene is None else (scene if gain is None else scene_at_gain(scene, gain))
+        return with_depth_layers(im, depth_sd_m, scene=sc)
     if isinstance(images, GainImages):
-        return GainImages(images.gains, tuple(with_depth_layers(im, depth_sd_m) for im in images.images))
-    return with_depth_layers(images, depth_sd_m)
+        return GainImages(images.gains, tuple(one(im, g) for g, im in zip(images.gains, images.images)))
+    return one(images)
 
 
 _TABLE = re.compile(r"^\s*\[\s*([A-Za-z0-9_.]+)\s*\]", re.M)

@@ -224,7 +224,7 @@ def run_locate(args, scene, *, history=None, image=None):
     depth_sd_mm = float(getattr(args, "depth_sd", None) or 0.0)
     if depth_sd_mm > 0:
         from electrolocation.twin.images import with_depth_layers_all
-        image = with_depth_layers_all(image, depth_sd_mm * 1e-3)
+        image = with_depth_layers_all(image, depth_sd_mm * 1e-3, scene=scene)
     rec = TeeRecorder(history, recorder_from_args(args, scene))
     backend = None
     try:                 # the recording is closed (and its file completed) however this ends
