@@ -11,7 +11,7 @@ plain ``table1 --seed S`` runs).
 
     PYTHONPATH=. python bench/bench_accuracy.py --out acc-study [--trials 50] [--seeds 0,1,2]
         [--conditions A,B] [--controllers A,B] [--stop-rules trace,unimodal] [--gain-switching off,on]
-        [--depth off,on] [--depth-sd 1]
+        [--depth off,on] [--depth-sd 1] [--refine off,on] [--image-step 1]
         [--backend model|twin] [--workers 1] [--resume] [--ideal] [--docs docs/estimator.md]
         [--plot docs/accuracy.png] [--fisher docs/fisher.png]
 
@@ -50,12 +50,14 @@ BEGIN, END = "<!-- accuracy-study:begin -->", "<!-- accuracy-study:end -->"
 
 
 def arms_for(controllers, stop_rules, switching, precise=PROFILES["precise"], paper=True,
-             stop_mm: float | None = None, depth=(False,), depth_sd_mm: float = 1.0) -> list[Arm]:
+             stop_mm: float | None = None, depth=(False,), depth_sd_mm: float = 1.0,
+             refine=(False,), image_step_mm: float = 1.0) -> list[Arm]:
     """The paper's two controllers at the paper's settings (and with the unimodal stop rule at the
     paper's threshold: the rule's own test, against confident wrong stops), then the grid at the
     precise profile's threshold (or ``stop_mm``) and jitter; ``depth``: without and/or with the
     target's height in the belief (prior sd ``depth_sd_mm``; label suffix ``.depth``, or
-    ``.depth0.5`` at another sd)."""
+    ``.depth0.5`` at another sd); ``refine``: with the image as recorded and/or refined with the
+    field model to ``image_step_mm`` (suffix ``.fine``, or ``.fine0.5``)."""
     stop_mm = precise.stop_mm if stop_mm is None else float(stop_mm)
     out = []
     if paper:
@@ -65,13 +67,15 @@ def arms_for(controllers, stop_rules, switching, precise=PROFILES["precise"], pa
     for ctrl in controllers:
         for rule in stop_rules:
             for on in switching:
-                for with_depth in depth:
+                for with_depth, fine in ((d, f) for d in depth for f in refine):
                     tag = "" if stop_mm == precise.stop_mm else f".T{stop_mm:g}"
                     tag += _depth_tag(depth_sd_mm) if with_depth else ""
+                    tag += _fine_tag(image_step_mm) if fine else ""
                     out.append(Arm(f"{ctrl}.{rule}.{'gains' if on else 'one-gain'}{tag}", ctrl, stop_rule=rule,
                                    stop_mm=stop_mm, jitter=precise.jitter,
                                    gain_factors=precise.gain_factors if on else (1.0,),
-                                   depth_sd_mm=depth_sd_mm if with_depth else 0.0))
+                                   depth_sd_mm=depth_sd_mm if with_depth else 0.0,
+                                   image_step_mm=image_step_mm if fine else 0.0))
     return out
 
 
@@ -80,9 +84,15 @@ def _depth_tag(sd_mm: float) -> str:
     return ".depth" if sd_mm == 1.0 else f".depth{sd_mm:g}"
 
 
+def _fine_tag(step_mm: float) -> str:
+    """An arm label's suffix for the refined image: ``.fine`` at 1 mm, ``.fine0.5`` at 0.5."""
+    return ".fine" if step_mm == 1.0 else f".fine{step_mm:g}"
+
+
 def profile_label(precise=PROFILES["precise"]) -> str:
     return (f"{precise.controller}.{precise.stop_rule}.{'gains' if len(precise.gain_factors) > 1 else 'one-gain'}"
-            + (_depth_tag(precise.depth_sd_mm) if precise.depth_sd_mm > 0 else ""))
+            + (_depth_tag(precise.depth_sd_mm) if precise.depth_sd_mm > 0 else "")
+            + (_fine_tag(precise.image_step_mm) if precise.image_step_mm > 0 else ""))
 
 
 def diameter_mm(condition: str) -> float:
@@ -157,6 +167,7 @@ def markdown(rows, arms, *, size_note: str, precise_label: str) -> str:
         name = arm.label + (" **(= --profile precise)**" if arm.label == precise_label else "")
         stop = f"{arm.stop_rule} {arm.stop_mm:g} mm" + ("" if arm.jitter == "adaptive" else ", 1 mm jitter")
         stop += f", height sd {arm.depth_sd_mm:g} mm" if arm.depth_sd_mm > 0 else ""
+        stop += f", image refined to {arm.image_step_mm:g} mm" if arm.image_step_mm > 0 else ""
         # the bound with the height unknown too (estimator.depth), beside the known height's
         height = (f"; {_f(a['median_ratio_height'])} with the height unknown"
                   if math.isfinite(a.get("median_ratio_height", math.nan)) else "")
@@ -217,6 +228,9 @@ def main(argv=None) -> int:
                     "(default off; estimator.depth)")
     ap.add_argument("--depth-sd", type=float, default=1.0, help="its prior sd [mm] (default 1, the twin's "
                     "placement_depth_sd)")
+    ap.add_argument("--refine", default="off", help="the image refined with the field model: off, on or both "
+                    "(default off; twin.images.refined)")
+    ap.add_argument("--image-step", type=float, default=1.0, help="the refined image's step [mm] (default 1)")
     ap.add_argument("--no-paper", action="store_true", help="leave out the paper's arms")
     ap.add_argument("--only-paper", action="store_true", help="the paper's arms alone, no grid")
     ap.add_argument("--stop-mm", type=float, default=None,
@@ -247,8 +261,11 @@ def main(argv=None) -> int:
     depth = [v == "on" for v in _csv_list(a.depth, ("off", "on"), "depth value")]
     if not (math.isfinite(a.depth_sd) and a.depth_sd > 0):
         raise SystemExit(f"bench_accuracy: --depth-sd must be > 0, got {a.depth_sd}")
+    refine = [v == "on" for v in _csv_list(a.refine, ("off", "on"), "refine value")]
+    if not (math.isfinite(a.image_step) and a.image_step > 0):
+        raise SystemExit(f"bench_accuracy: --image-step must be > 0, got {a.image_step}")
     arms = arms_for([] if a.only_paper else controllers, rules, switching, paper=not a.no_paper, stop_mm=a.stop_mm,
-                    depth=depth, depth_sd_mm=a.depth_sd)
+                    depth=depth, depth_sd_mm=a.depth_sd, refine=refine, image_step_mm=a.image_step)
     if not arms:
         raise SystemExit("bench_accuracy: no configurations to run (--no-paper with --only-paper)")
     if a.docs:                                   # checked before the study runs, not after it

@@ -138,6 +138,16 @@ def main():
                        max(a.repeats, 20))
     print(f"  info-gain fast,  32 options, height in belief: {t_id * 1e3:9.1f} ms   choice {d_id.index}   "
           f"(target <= 50 ms)")
+    # and with the images refined to 1 mm (twin.images.refined, the precise profile's): the same
+    # lookups on a 16x larger table
+    from electrolocation.twin.images import refined
+    im_f, low_f = (with_depth_layers(refined(x, 1e-3), 1e-3) for x in (im, low))
+    pf_f = DepthFilter(im_f, scene.workspace, np.random.default_rng(0), depth_sd_m=1e-3, n_particles=len(particles))
+    pf_f.particles = particles
+    t_if1, d_if1 = timed(lambda: InfoGain("fast").choose(pf_f, both, None, [im_f] * len(options) + [low_f] * len(options)),
+                         max(a.repeats, 20))
+    print(f"  info-gain fast,  32 options, height, 1 mm image: {t_if1 * 1e3:7.1f} ms   choice {d_if1.index}   "
+          f"(target <= 50 ms; the precise profile)")
     sel = states[: a.states]
     same, n = agreement(sel, MinVariance)
     print(f"min-variance fast vs exact on {n} recorded belief states (M = {m}): same choice in "

@@ -72,6 +72,7 @@ class TrialSpec:
     gain_images: tuple = ()           # the ElectricImages of gain_factors[1:], shipped with the spec
     arm: str = ""                     # the label of the configuration this trial belongs to, if any
     depth_sd_mm: float = 0.0          # > 0: the target's height in the belief, this prior sd (estimator.depth)
+    image_step_mm: float = 0.0        # > 0: the image refined to this step with the field model (twin.images.refined)
 
     @property
     def key(self) -> str:
@@ -90,6 +91,7 @@ class Arm:
     gain_factors: tuple[float, ...] = (1.0,)
     paper_filter: bool = False
     depth_sd_mm: float = 0.0          # > 0: the target's height in the belief (estimator.depth)
+    image_step_mm: float = 0.0        # > 0: the image refined to this step with the field model (twin.images.refined)
 
     def __post_init__(self):
         from electrolocation.estimator.controllers import CONTROLLERS
@@ -106,6 +108,8 @@ class Arm:
             raise ValueError(f"Arm {self.label!r}: a label cannot hold '/'")
         if not (math.isfinite(self.depth_sd_mm) and self.depth_sd_mm >= 0):
             raise ValueError(f"Arm {self.label!r}: depth_sd_mm must be >= 0, got {self.depth_sd_mm!r}")
+        if not (math.isfinite(self.image_step_mm) and self.image_step_mm >= 0):
+            raise ValueError(f"Arm {self.label!r}: image_step_mm must be >= 0, got {self.image_step_mm!r}")
 
 
 def check_depth_scene(scene, *, where: str = "") -> None:
@@ -153,6 +157,9 @@ def run_trial(spec: TrialSpec) -> dict:
         extra = spec.gain_images or tuple(_load(spec.condition, gain_image_path(spec.image_path, f), spec.ideal)[1]
                                           for f in spec.gain_factors[1:])
         image = GainImages(tuple(scene.amplifier.gain * f for f in spec.gain_factors), (image, *extra))
+    if spec.image_step_mm > 0:          # before the layers, which are built on the refined grid
+        from electrolocation.twin.images import refined_all
+        image = refined_all(image, spec.image_step_mm * 1e-3, scene=scene)
     if spec.depth_sd_mm > 0:
         from electrolocation.twin.images import with_depth_layers_all
         image = with_depth_layers_all(image, spec.depth_sd_mm * 1e-3, scene=scene)
@@ -207,6 +214,8 @@ def run_trial(spec: TrialSpec) -> dict:
         rec["arm"] = spec.arm
     if spec.depth_sd_mm > 0:
         rec["depth_sd_mm"] = float(spec.depth_sd_mm)
+    if spec.image_step_mm > 0:
+        rec["image_step_mm"] = float(spec.image_step_mm)
     if recording_error is not None:
         rec["recording_error"] = recording_error
     return rec
@@ -367,7 +376,8 @@ def table_trial_specs(conditions, trials: int, seed: int, controllers, *, backen
                                      ideal=ideal, key_prefix=f"{arm.label}/" if arm.label else "",
                                      stop_rule=arm.stop_rule, stop_mm=float(arm.stop_mm), jitter=arm.jitter,
                                      gain_factors=arm.gain_factors, gain_images=extra, arm=arm.label,
-                                     depth_sd_mm=float(arm.depth_sd_mm)))
+                                     depth_sd_mm=float(arm.depth_sd_mm),
+                                     image_step_mm=float(arm.image_step_mm)))
     return out
 
 
@@ -378,12 +388,13 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
               controllers=CONTROLLER_ORDER, paper_filter: bool = False, rrd_dir=None,
               first_rrd=None, rrd_connect: str | None = None, rig: str | None = None, ideal: bool = False,
               stop_rule: str = "trace", stop_mm: float = 10.0, jitter: str = "fixed",
-              gain_factors=(1.0,), arms=None, depth_sd_mm: float = 0.0) -> dict:
+              gain_factors=(1.0,), arms=None, depth_sd_mm: float = 0.0, image_step_mm: float = 0.0) -> dict:
     """Run a table's trials and write its files; returns {'rows', 'paths', 'trials', 'failures',
     'recording_errors'} (recordings that could not be completed, one line each).
 
-    ``stop_rule``, ``stop_mm``, ``jitter``, ``gain_factors`` and ``depth_sd_mm`` (the target's
-    height in the belief, :mod:`electrolocation.estimator.depth`) apply to every controller; or
+    ``stop_rule``, ``stop_mm``, ``jitter``, ``gain_factors``, ``depth_sd_mm`` (the target's
+    height in the belief, :mod:`electrolocation.estimator.depth`) and ``image_step_mm`` (the image
+    refined with the field model, :func:`electrolocation.twin.images.refined`) apply to every controller; or
     ``arms`` (a list of :class:`Arm`) replaces ``controllers`` and those four (and
     ``paper_filter``) with labelled configurations side by side.
 
@@ -407,7 +418,8 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
         raise UsageError(f"two conditions share a file name ({', '.join(conditions)}): their images and "
                          f"seeds would clash; rename one")
     settings = dict(stop_rule=stop_rule, stop_mm=float(stop_mm), jitter=jitter,
-                    gain_factors=tuple(float(f) for f in gain_factors), depth_sd_mm=float(depth_sd_mm))
+                    gain_factors=tuple(float(f) for f in gain_factors), depth_sd_mm=float(depth_sd_mm),
+                    image_step_mm=float(image_step_mm))
     labelled = arms is not None
     if arms is None:
         arms = [Arm("", c, paper_filter=paper_filter, **settings) for c in controllers]
@@ -418,6 +430,15 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     if any(a.depth_sd_mm > 0 for a in arms):
         for cond in conditions:      # the target's height needs a target of finite height, checked here
             check_depth_scene(load_scene(cond), where=f"condition {cond!r}")
+    steps = sorted({a.image_step_mm for a in arms if a.image_step_mm > 0})
+    if steps:
+        from electrolocation.twin.images import image_step_problem
+        for cond in conditions:      # the refined image's step against each condition's image grid
+            grid = load_scene(cond).image_grid.step_m
+            for step in steps:
+                problem = image_step_problem(step * 1e-3, grid, source=f"the image of condition {cond!r}")
+                if problem:
+                    raise UsageError(f"--image-step: {problem}")
     factors = sorted({f for a in arms for f in a.gain_factors if f != 1.0})
     out = Path(out_dir)
     (out / "images").mkdir(parents=True, exist_ok=True)
@@ -429,10 +450,12 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
                     scenes={c: load_scene(c).text for c in conditions}, **({"ideal": True} if ideal else {}))
     if labelled:
         # an arm's height prior enters only when it is on, so older studies resume as before
-        manifest["arms"] = [{k: v for k, v in asdict(a).items() if not (k == "depth_sd_mm" and v == 0.0)}
+        manifest["arms"] = [{k: v for k, v in asdict(a).items()
+                             if not (k in ("depth_sd_mm", "image_step_mm") and v == 0.0)}
                             for a in arms]
     else:
-        defaults = dict(stop_rule="trace", stop_mm=10.0, jitter="fixed", gain_factors=(1.0,), depth_sd_mm=0.0)
+        defaults = dict(stop_rule="trace", stop_mm=10.0, jitter="fixed", gain_factors=(1.0,), depth_sd_mm=0.0,
+                        image_step_mm=0.0)
         manifest.update({k: v for k, v in settings.items() if v != defaults[k]})
     log = TrialLog(out, resume=resume, overwrite=overwrite, manifest=manifest)
     # 1. images, in parallel, reused on resume; recorded on the workers, saved here, and

@@ -5,7 +5,8 @@
 1 mm jitter, the target at its recorded height. ``--profile precise`` is the configuration
 measured best against the accuracy targets in docs/estimator.md ("Beyond the paper: accuracy");
 its target height in the belief (``--depth-sd 1``) applies to target scenes only (a map has no
-one target; it is left off there, with a note). Any option given on the command
+one target; it is left off there, with a note), and so does its image refined to 1 mm with the
+field model (``--image-step 1``; not measured on maps). Any option given on the command
 line wins over its profile's value (``--profile precise --controller min-variance``).
 """
 
@@ -32,6 +33,7 @@ class Profile:
     stop_mm: float
     jitter: str
     depth_sd_mm: float = 0.0          # > 0: the target's height in the belief (estimator.depth)
+    image_step_mm: float = 0.0        # > 0: the image refined to this step with the field model (twin.images.refined)
 
     def __post_init__(self):
         if self.controller not in CONTROLLERS or not set(self.controllers) <= set(CONTROLLERS):
@@ -45,7 +47,7 @@ class Profile:
 PROFILES = {
     "paper": Profile("paper", "min-variance", ("random-walk", "min-variance"), (1.0,), "trace", 10.0, "fixed"),
     "precise": Profile("precise", "info-gain", ("info-gain",), (1.0, 0.1), "unimodal", 1.5, "adaptive",
-                       depth_sd_mm=1.0),
+                       depth_sd_mm=1.0, image_step_mm=1.0),
 }
 
 
@@ -90,19 +92,25 @@ def add_profile_arguments(p: argparse.ArgumentParser, *, table: bool = False) ->
                    help="> 0: the target's height in the belief too, with this prior sd in mm (how well its "
                         "height is known, e.g. 1 for a target put back by hand); 0: the recorded height "
                         "(paper, default)")
+    g.add_argument("--image-step", type=non_negative_float, default=None, metavar="MM",
+                   help="> 0: the electric image refined to cells this many mm apart with the field model's "
+                        "shape (the image minus the model's reading, interpolated, plus the model's on the "
+                        "finer cells; at most the image's own step, at least 0.25); 0: straight lines between "
+                        "the image's own cells (paper, default)")
 
 
 def _describe(pr: Profile, table: bool) -> str:
     ctrl = ",".join(pr.controllers) if table else pr.controller
     return (f"{ctrl}, gains {','.join(f'{f:g}' for f in pr.gain_factors)}, stop rule {pr.stop_rule} at "
             f"{pr.stop_mm:g} mm, jitter {pr.jitter}"
-            + (f", the target's height in the belief with sd {pr.depth_sd_mm:g} mm" if pr.depth_sd_mm > 0 else ""))
+            + (f", the target's height in the belief with sd {pr.depth_sd_mm:g} mm" if pr.depth_sd_mm > 0 else "")
+            + (f", the image refined to {pr.image_step_mm:g} mm" if pr.image_step_mm > 0 else ""))
 
 
 def resolve_profile(args, *, table: bool = False) -> Profile:
     """Fill the options left unset from ``args.profile`` and return the profile. Sets
     ``args.controller`` (or ``args.controllers`` for a table, as 'A,B'), ``stop_mm``,
-    ``stop_rule``, ``gains``, ``jitter`` and ``depth_sd``."""
+    ``stop_rule``, ``gains``, ``jitter``, ``depth_sd`` and ``image_step``."""
     pr = PROFILES[getattr(args, "profile", None) or "paper"]
     if table:
         if getattr(args, "controllers", None) is None:
@@ -110,8 +118,9 @@ def resolve_profile(args, *, table: bool = False) -> Profile:
     elif getattr(args, "controller", None) is None:
         args.controller = pr.controller
     args.depth_sd_from_profile = getattr(args, "depth_sd", None) is None
+    args.image_step_from_profile = getattr(args, "image_step", None) is None
     for name, value in (("stop_mm", pr.stop_mm), ("stop_rule", pr.stop_rule), ("gains", pr.gain_factors),
-                        ("jitter", pr.jitter), ("depth_sd", pr.depth_sd_mm)):
+                        ("jitter", pr.jitter), ("depth_sd", pr.depth_sd_mm), ("image_step", pr.image_step_mm)):
         if getattr(args, name, None) is None:
             setattr(args, name, value)
     return pr
@@ -129,3 +138,17 @@ def drop_profile_depth(args, scenes, command: str) -> None:
         print(f"electrolocate {command}: note: the profile's target height in the belief is left off: "
               f"{', '.join(odd)} {'has' if len(odd) == 1 else 'have'} no target of finite height", file=sys.stderr)
         args.depth_sd = 0.0
+
+
+def drop_profile_image_step(args, scenes, command: str) -> None:
+    """The profile's refined image was measured on target scenes (docs/estimator.md); for a map it
+    is left off, with a note. An ``--image-step`` given by hand is not touched."""
+    import sys
+    if not (getattr(args, "image_step_from_profile", False) and (args.image_step or 0.0) > 0):
+        return
+    maps = [sc.name for sc in scenes if sc.task != "target"]
+    if maps:
+        print(f"electrolocate {command}: note: the profile's refined image is left off: {', '.join(maps)} "
+              f"{'is a map' if len(maps) == 1 else 'are maps'}, where it was not measured "
+              f"(--image-step 1 turns it on)", file=sys.stderr)
+        args.image_step = 0.0

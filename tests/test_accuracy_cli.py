@@ -28,6 +28,10 @@ BAD = [
     (["--depth-sd", "-1"], "--depth-sd"),
     (["--depth-sd", "nan"], "--depth-sd"),
     (["--depth-sd", "one"], "--depth-sd"),
+    (["--image-step", "-1"], "--image-step"),
+    (["--image-step", "one"], "--image-step"),
+    (["--image-step", "8"], "coarser than the grid of the image"),
+    (["--image-step", "0.1"], ">= 0.25 mm"),
 ]
 
 
@@ -190,3 +194,69 @@ def test_the_height_with_an_image_file_that_names_no_scene_and_a_wide_prior(caps
     code, out, err = cli(capsys, *base, "--depth-sd", "50", "--image", "model")
     assert code == 0, err
     assert -77.0 < json.loads(out)["depth_mm"] <= 3.0 + 1e-9
+
+
+def test_locate_with_the_refined_image(capsys):
+    """--image-step: the precise profile refines the image to 1 mm, and says so in the record;
+    --image-step 0 (or the paper profile) leaves the image as it is; a step given by hand wins."""
+    args = ["locate", "small-steel-fresh", "--backend", "model", "--particles", "400",
+            "--start", "20,-10", "--json", "--image", "model"]
+    code, out, err = cli(capsys, *args, "--profile", "precise")
+    assert code == 0, err
+    rec = json.loads(out)
+    assert rec["image_step_mm"] == 1.0 and rec["depth_sd_mm"] == 1.0
+    code, out, err = cli(capsys, *args, "--image-step", "2")
+    assert code == 0, err
+    rec = json.loads(out)
+    assert rec["image_step_mm"] == 2.0 and rec["controller"] == "min-variance"
+    for extra in (["--profile", "precise", "--image-step", "0"], []):
+        code, out, err = cli(capsys, *args, *extra)
+        assert code == 0, err
+        assert "image_step_mm" not in json.loads(out)
+
+
+def test_the_refined_image_is_refused_with_clutter_and_left_off_for_a_map_with_a_note(capsys, tmp_path):
+    code, out, err = cli(capsys, "locate", "large-delrin-fresh", "--backend", "model", "--image-step", "1",
+                         "--clutter", "ignore")
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "do not combine" in err, err
+    code, out, err = cli(capsys, "locate", "global-six-cylinders", "--backend", "model", "--profile", "precise",
+                         "--particles", "300", "--json", "--image", "model", "--start", "10,10")
+    assert code == 0, err
+    assert "refined image is left off" in err and "image_step_mm" not in json.loads(out)
+    # an image file on a grid finer than the scene's: the check is against the file's own grid
+    from electrolocation.models.scene import load_scene
+    from electrolocation.twin.images import model_image
+    path = model_image(load_scene("large-delrin-fresh"), off_grid="baseline", step_m=2e-3).save(tmp_path / "f.npz")
+    code, out, err = cli(capsys, "locate", "large-delrin-fresh", "--backend", "model", "--image", str(path),
+                         "--image-step", "3")
+    assert code == 2 and "the image file" in err and "(2 mm)" in err, err
+
+
+@pytest.mark.slow
+def test_table1_with_the_refined_image_records_it_and_resumes_only_with_it(capsys, tmp_path):
+    out = tmp_path / "t"
+    base = ["table1", "--backend", "model", "--trials", "1", "--particles", "300", "--conditions",
+            "small-steel-fresh", "--controllers", "min-variance", "--out", str(out), "--no-progress"]
+    code, text, err = cli(capsys, *base, "--image-step", "1")
+    assert code == 0, err
+    rows = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
+    assert rows[0]["image_step_mm"] == 1.0
+    assert json.loads((out / "run.json").read_text())["image_step_mm"] == 1.0
+    code, text, err = cli(capsys, *base, "--resume")
+    assert code == 2 and "image_step_mm" in err
+
+
+def test_the_study_runs_arms_with_the_refined_image():
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bench"))
+    import bench_accuracy as ba
+    arms = ba.arms_for(["info-gain"], ["unimodal"], [True], paper=False, depth=(True,), refine=(False, True),
+                       image_step_mm=0.5)
+    assert [a.label for a in arms] == ["info-gain.unimodal.gains.depth", "info-gain.unimodal.gains.depth.fine0.5"]
+    assert [a.image_step_mm for a in arms] == [0.0, 0.5]
+    assert ba.profile_label().endswith(".depth.fine")
+    trials = [dict(arm=arms[1].label, condition="small-steel-fresh", error_mm=0.5, crb_mm=0.25, steps=6,
+                   success=True, stopped=True)]
+    md = ba.markdown(ba.summarise(trials, arms), arms, size_note="1 trial", precise_label="")
+    assert "image refined to 0.5 mm" in md

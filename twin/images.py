@@ -172,6 +172,93 @@ def with_depth_layers(image: ElectricImage, depth_sd_m: float, *, scene: Scene |
     return replace(image, depth_layers=DepthLayers(dz, tuple(layers)))
 
 
+MIN_IMAGE_STEP_M = 0.25e-3      # the finest refinement: 481 x 481 cells over a +/-60 mm image
+
+
+def image_step_problem(image_step_m: float, grid_step_m: float, *, source: str = "the image") -> str | None:
+    """Why ``image_step_m`` cannot refine an image whose cells are ``grid_step_m`` apart, or None."""
+    if not (np.isfinite(image_step_m) and image_step_m >= MIN_IMAGE_STEP_M):
+        return f"the refined image's step must be >= {MIN_IMAGE_STEP_M * 1e3:g} mm, got {image_step_m * 1e3:g} mm"
+    if image_step_m > grid_step_m * (1 + 1e-9):
+        return (f"the refined image's step ({image_step_m * 1e3:g} mm) is coarser than the grid of {source} "
+                f"({grid_step_m * 1e3:g} mm)")
+    return None
+
+
+def refined(image: ElectricImage, step_m: float, *, scene: Scene | None = None) -> ElectricImage:
+    """``image`` on a finer grid (``step_m``, the same extent), interpolated with the field model's
+    shape. The image's difference from the model's unclipped reading ``gain s`` on its own cells
+    is interpolated bilinearly, and the model's reading on the fine cells is added back:
+    ``clip(gain s_fine + bilinear(ave - gain s), rails)``. A cell at a rail says only that the
+    reading is beyond it, so its difference is taken from the nearest cell that is not (an image
+    at a rail everywhere is the model's). A steep image on the paper's 4 mm grid (a small steel
+    sphere's lobes are a few mm wide) is otherwise interpolated with straight lines between cells,
+    which cuts its peaks and shifts its slopes; the difference from the model (the rig's offsets,
+    a target a little off where the model has it, the model's own errors) is smoother than the
+    image. A model image refines to the model image at the fine step; a recording keeps its own
+    readings on its cells. The variance is interpolated bilinearly. ``scene``: the image's scene
+    (default: parsed from its text, which names the gain it was taken at). The image's depth
+    layers, if any, are dropped: attach them to the refined image (:func:`with_depth_layers`)."""
+    from scipy.interpolate import RegularGridInterpolator
+    from scipy.ndimage import distance_transform_edt
+    if scene is None:
+        if not image.scene_text:
+            raise ValueError("refined: the image names no scene; pass scene=")
+        scene = parse_scene(image.scene_text, source="the image's scene")
+    steps = np.concatenate([np.diff(image.x_m), np.diff(image.y_m)])
+    if not np.allclose(steps, steps[0], rtol=1e-6, atol=0):
+        raise ValueError("refined: the image's cells are not evenly spaced")
+    problem = image_step_problem(float(step_m), float(steps.min()))
+    if problem:
+        raise ValueError(f"refined: {problem}")
+
+    def axis(a):
+        n = int(np.ceil((a[-1] - a[0]) / step_m - 1e-9)) + 1          # a step of at most step_m
+        return np.linspace(a[0], a[-1], n)
+
+    fx, fy = axis(image.x_m), axis(image.y_m)
+    gain, rail = scene.amplifier.gain, float(image.rail_v)
+    field = FieldModel(scene)
+
+    def model_on(ax, ay):            # the unclipped reading gain * s on a grid
+        gx, gy = np.meshgrid(ax, ay, indexing="ij")
+        s = field.sensor_frame_signal_v(np.column_stack([gx.ravel(), gy.ravel()]))
+        return gain * s.reshape(len(ax), len(ay))
+
+    diff = image.ave_v - model_on(image.x_m, image.y_m)
+    at_rail = np.abs(image.ave_v) >= rail - RAIL_TOL_V
+    if at_rail.all():
+        diff = np.zeros_like(diff)
+    elif at_rail.any():              # each rail cell takes its nearest in-range cell's difference
+        nearest = distance_transform_edt(at_rail, return_distances=False, return_indices=True)
+        diff = diff[tuple(nearest)]
+    gx, gy = np.meshgrid(fx, fy, indexing="ij")
+    fine = np.column_stack([gx.ravel(), gy.ravel()])
+    both = RegularGridInterpolator((image.x_m, image.y_m), np.stack([diff, image.var_v], axis=-1),
+                                   method="linear")(fine).reshape(len(fx), len(fy), 2)
+    ave = np.clip(model_on(fx, fy) + both[..., 0], -rail, rail)
+    var = np.maximum(both[..., 1], 0.0)
+    return replace(image, x_m=fx, y_m=fy, ave_v=ave, var_v=var, depth_layers=None)
+
+
+def each_image(images, scene: Scene | None, fn):
+    """``fn(image, scene)`` of one image, or of every image of a GainImages. The scene passed is
+    None for an image that names its own (its file's text names the gain it was taken at), else
+    ``scene`` (the run's) at the image's gain."""
+    def one(im, gain=None):
+        sc = None if im.scene_text or scene is None else (scene if gain is None else scene_at_gain(scene, gain))
+        return fn(im, sc)
+    if isinstance(images, GainImages):
+        return GainImages(images.gains, tuple(one(im, g) for g, im in zip(images.gains, images.images)))
+    return one(images)
+
+
+def refined_all(images, step_m: float, *, scene: Scene | None = None):
+    """:func:`refined` of one image or of every image of a GainImages. ``scene``: the run's scene,
+    for an image whose file names none (at each image's gain)."""
+    return each_image(images, scene, lambda im, sc: refined(im, step_m, scene=sc))
+
+
 def height_range_m(scene: Scene) -> tuple[float, float]:
     """How far [m] the target (the scene's first object) can go down and up from where it is: to
     the floor, and to the electrode tips (a target above them would hit the carriage)."""
@@ -187,12 +274,7 @@ def height_range_m(scene: Scene) -> tuple[float, float]:
 def with_depth_layers_all(images, depth_sd_m: float, *, scene: Scene | None = None):
     """:func:`with_depth_layers` of one image or of every image of a GainImages. ``scene``: the
     run's scene, for an image whose file names none (at each image's gain)."""
-    def one(im, gain=None):
-        sc = None if im.scene_text or scene is None else (scene if gain is None else scene_at_gain(scene, gain))
-        return with_depth_layers(im, depth_sd_m, scene=sc)
-    if isinstance(images, GainImages):
-        return GainImages(images.gains, tuple(one(im, g) for g, im in zip(images.gains, images.images)))
-    return one(images)
+    return each_image(images, scene, lambda im, sc: with_depth_layers(im, depth_sd_m, scene=sc))
 
 
 _TABLE = re.compile(r"^\s*\[\s*([A-Za-z0-9_.]+)\s*\]", re.M)

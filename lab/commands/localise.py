@@ -181,12 +181,36 @@ def check_depth(args, scene):
                          f"(--depth-sd 0 turns the precise profile's off)")
 
 
+def check_image_step(args, scene, grid_step_m=None):
+    """``--image-step``: no finer than 0.25 mm, no coarser than the image's own grid (the scene's, or
+    ``grid_step_m``, an image file's), and no clutter model beside it (its images are the target's
+    alone, without the rails)."""
+    from electrolocation.estimator.backend import UsageError
+    from electrolocation.lab.profiles import drop_profile_image_step
+    from electrolocation.twin.images import image_step_problem
+    drop_profile_image_step(args, [scene], getattr(args, "command_name", "locate"))
+    step = getattr(args, "image_step", None) or 0.0
+    if not step > 0:
+        return
+    if getattr(args, "clutter", None) is not None:
+        raise UsageError(f"--image-step and --clutter {args.clutter} do not combine yet: the clutter's images "
+                         f"are the target's alone, without the rails; give one of them "
+                         f"(--image-step 0 turns the precise profile's off)")
+    grid, source = scene.image_grid.step_m, f"the image of scene {scene.name!r}"
+    if grid_step_m is not None:          # an image file's own grid
+        grid, source = grid_step_m, f"the image file {args.image}"
+    problem = image_step_problem(step * 1e-3, grid, source=source)
+    if problem:
+        raise UsageError(f"--image-step: {problem}")
+
+
 def check_locate(args, scene):
     """Everything ``locate``/``demo`` could refuse, before any work: the shared options, the start,
     the outputs, and an image file (read here, returned, so it is read once)."""
     check_common(args)
     check_clutter(args, scene)
     check_depth(args, scene)
+    check_image_step(args, scene)
     if getattr(args, "start", None) is not None:
         check_start(args.start, scene, args.rig if args.backend == "rig" else None)
     if getattr(args, "png", None):
@@ -197,9 +221,10 @@ def check_locate(args, scene):
             from electrolocation.twin.images import target_alone
             return read_image_for(args.image, target_alone(scene))
         gains = getattr(args, "gains", None) or (1.0,)
-        if len(gains) > 1:
-            return read_gain_images_for(args.image, scene, gains)
-        return read_image_for(args.image, scene)
+        image = read_gain_images_for(args.image, scene, gains) if len(gains) > 1 else read_image_for(args.image, scene)
+        for im in getattr(image, "images", (image,)):       # a file's own grid, which may differ from the scene's
+            check_image_step(args, scene, float(min(np.diff(im.x_m).min(), np.diff(im.y_m).min())))
+        return image
     return None
 
 
@@ -221,6 +246,10 @@ def run_locate(args, scene, *, history=None, image=None):
     elif image is None:
         image = load_image_for(args.image, scene, args.backend, image_rng, quiet=getattr(args, "json", False),
                                rig=rig, gains=gains)
+    image_step_mm = float(getattr(args, "image_step", None) or 0.0)
+    if image_step_mm > 0:               # before the layers, which are built on the refined grid
+        from electrolocation.twin.images import refined_all
+        image = refined_all(image, image_step_mm * 1e-3, scene=scene)
     depth_sd_mm = float(getattr(args, "depth_sd", None) or 0.0)
     if depth_sd_mm > 0:
         from electrolocation.twin.images import with_depth_layers_all
@@ -252,6 +281,8 @@ def run_locate(args, scene, *, history=None, image=None):
                start_mm=[float(v) * 1e3 for v in start], truth_mm=[float(v) * 1e3 for v in truth])
     out.update(profile=getattr(args, "profile", None) or "paper", stop_rule=cfg.stop_rule,
                stop_mm=cfg.stop_spread_m * 1e3, jitter=cfg.jitter, gain_factors=list(gains))
+    if image_step_mm > 0:
+        out["image_step_mm"] = image_step_mm
     draw = rig_draw(backend)
     if draw is not None:
         out["rig"] = draw

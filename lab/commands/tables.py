@@ -77,14 +77,16 @@ def cmd_table(args) -> int:
     conds = TABLE1_CONDITIONS if args.table == "table1" else TABLE2_CONDITIONS
     if args.conditions:
         conds = tuple(c.strip() for c in args.conditions.split(",") if c.strip())
-    from electrolocation.lab.profiles import drop_profile_depth
+    from electrolocation.lab.profiles import drop_profile_depth, drop_profile_image_step
     from electrolocation.models.scene import load_scene
-    if getattr(args, "depth_sd_from_profile", False) and args.depth_sd > 0:
+    if ((getattr(args, "depth_sd_from_profile", False) and args.depth_sd > 0)
+            or (getattr(args, "image_step_from_profile", False) and args.image_step > 0)):
         try:
             scenes = [load_scene(c) for c in conds]
         except (ValueError, OSError):      # run_table names the bad condition
             scenes = []
-        drop_profile_depth(args, scenes, args.table)
+        drop_profile_depth(args, scenes, args.table)        # each a no-op unless its value is the profile's
+        drop_profile_image_step(args, scenes, args.table)
     ctrls = tuple(c.strip() for c in args.controllers.split(",") if c.strip())
     bad = [c for c in ctrls if c not in CONTROLLERS]
     if bad or not ctrls:
@@ -103,7 +105,8 @@ def cmd_table(args) -> int:
                     seed=args.seed, method=args.method, n_particles=args.particles,
                     progress=not args.no_progress, paper_filter=args.paper_filter, rrd_dir=args.rrd_dir,
                     first_rrd=args.rrd, rrd_connect=connect, rig=args.rig, ideal=args.ideal, stop_rule=args.stop_rule,
-                    stop_mm=args.stop_mm, jitter=args.jitter, gain_factors=args.gains, depth_sd_mm=args.depth_sd)
+                    stop_mm=args.stop_mm, jitter=args.jitter, gain_factors=args.gains, depth_sd_mm=args.depth_sd,
+                    image_step_mm=args.image_step)
     print(res["paths"]["md"].read_text(encoding="utf-8"))
     for v in res["paths"].values():
         print(f"wrote {v}")
