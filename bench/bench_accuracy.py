@@ -224,12 +224,12 @@ def main(argv=None) -> int:
     ap.add_argument("--controllers", default=",".join(CONTROLLERS), help="grid controllers (default: all)")
     ap.add_argument("--stop-rules", default=",".join(STOP_RULES), help="default: trace,unimodal")
     ap.add_argument("--gain-switching", default="off,on", help="off, on or both (default off,on)")
-    ap.add_argument("--depth", default="off", help="the target's height in the belief: off, on or both "
-                    "(default off; estimator.depth)")
+    ap.add_argument("--depth", default="off", help="the target's height in the belief: off, on, or off,on "
+                    "for both (default off; estimator.depth)")
     ap.add_argument("--depth-sd", type=float, default=1.0, help="its prior sd [mm] (default 1, the twin's "
                     "placement_depth_sd)")
-    ap.add_argument("--refine", default="off", help="the image refined with the field model: off, on or both "
-                    "(default off; twin.images.refined)")
+    ap.add_argument("--refine", default="off", help="the image refined with the field model: off, on, or "
+                    "off,on for both (default off; twin.images.refined)")
     ap.add_argument("--image-step", type=float, default=1.0, help="the refined image's step [mm] (default 1)")
     ap.add_argument("--no-paper", action="store_true", help="leave out the paper's arms")
     ap.add_argument("--only-paper", action="store_true", help="the paper's arms alone, no grid")
@@ -262,8 +262,10 @@ def main(argv=None) -> int:
     if not (math.isfinite(a.depth_sd) and a.depth_sd > 0):
         raise SystemExit(f"bench_accuracy: --depth-sd must be > 0, got {a.depth_sd}")
     refine = [v == "on" for v in _csv_list(a.refine, ("off", "on"), "refine value")]
-    if not (math.isfinite(a.image_step) and a.image_step > 0):
-        raise SystemExit(f"bench_accuracy: --image-step must be > 0, got {a.image_step}")
+    from electrolocation.twin.images import image_step_problem
+    problem = image_step_problem(a.image_step * 1e-3, math.inf)
+    if problem:
+        raise SystemExit(f"bench_accuracy: --image-step: {problem}")
     arms = arms_for([] if a.only_paper else controllers, rules, switching, paper=not a.no_paper, stop_mm=a.stop_mm,
                     depth=depth, depth_sd_mm=a.depth_sd, refine=refine, image_step_mm=a.image_step)
     if not arms:

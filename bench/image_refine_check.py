@@ -2,10 +2,10 @@
 with the field model (``twin.images.refined``), when the recording and the model disagree about
 where the target is. Not a speed benchmark.
 
-The recording is the model image of the scene with its target moved (``--moves``: dx,dy,dz in
-mm), taken as if it were the nominal scene's; the truth is the moved scene's own field evaluated
+The recording is the model image of the scene with its target 1 or 2 mm higher or lower (a move
+sideways leaves a sensor-frame image as it is), taken as if it were the nominal scene's; the truth is the moved scene's own field evaluated
 directly at random points within the grid where the reading is in range. Prints the RMS error of
-each interpolation [V] per condition and move.
+each interpolation [V] per condition and height.
 
     PYTHONPATH=. python bench/image_refine_check.py [--conditions A,B] [--points 8000]
 """
@@ -25,7 +25,7 @@ from electrolocation.models.scene import load_scene  # noqa: E402
 from electrolocation.twin.images import SceneModel, model_image, refined  # noqa: E402
 from electrolocation.twin.realism import placed  # noqa: E402
 
-MOVES = ((0, 0, 1), (0, 0, -1), (0.5, 0, -2))
+MOVES = (1, -1, 2, -2)            # the target higher (+) or lower than the model has it [mm]
 
 
 def main(argv=None) -> int:
@@ -35,19 +35,19 @@ def main(argv=None) -> int:
     ap.add_argument("--step-mm", type=float, default=1.0, help="the refined image's step (default 1)")
     a = ap.parse_args(argv)
     print(f"RMS error between cells [V], {a.points} points where the reading is in range; refined to {a.step_mm:g} mm")
-    print(f"{'condition':20s} {'move dx,dy,dz [mm]':20s} {'straight lines':>15s} {'refined':>9s} {'ratio':>6s}")
+    print(f"{'condition':20s} {'height [mm]':12s} {'straight lines':>15s} {'refined':>9s} {'ratio':>6s}")
     for name in (c.strip() for c in a.conditions.split(",") if c.strip()):
         scene = load_scene(name)
         half = 0.95 * scene.image_grid.half_width_m
         pts = np.random.default_rng(1).uniform(-half, half, (a.points, 2))
         for move in MOVES:
-            moved = placed(scene, tuple(v * 1e-3 for v in move))
+            moved = placed(scene, (0.0, 0.0, move * 1e-3))
             rec = replace(model_image(moved, off_grid="baseline"), scene_text=scene.text)
             fine = refined(rec, a.step_mm * 1e-3)
             truth = SceneModel(moved)(pts)[0]
             inside = np.abs(truth) < scene.amplifier.rail_v - 0.1
             rms = [float(np.sqrt(np.mean((im.lookup(pts)[0] - truth)[inside] ** 2))) for im in (rec, fine)]
-            print(f"{name:20s} {','.join(f'{v:g}' for v in move):20s} {rms[0]:15.3f} {rms[1]:9.3f} {rms[1] / rms[0]:6.2f}")
+            print(f"{name:20s} {move:+12g} {rms[0]:15.3f} {rms[1]:9.3f} {rms[1] / rms[0]:6.2f}")
     return 0
 
 

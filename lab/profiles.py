@@ -141,14 +141,26 @@ def drop_profile_depth(args, scenes, command: str) -> None:
 
 
 def drop_profile_image_step(args, scenes, command: str) -> None:
-    """The profile's refined image was measured on target scenes (docs/estimator.md); for a map it
-    is left off, with a note. An ``--image-step`` given by hand is not touched."""
-    import sys
+    """The profile's refined image was measured on target scenes (docs/estimator.md); for a map,
+    or a scene whose image grid is already as fine as the step, it is left off, with a note. An
+    ``--image-step`` given by hand is not touched (the command's checks refuse what cannot apply)."""
+    from electrolocation.twin.images import image_step_problem
     if not (getattr(args, "image_step_from_profile", False) and (args.image_step or 0.0) > 0):
         return
     maps = [sc.name for sc in scenes if sc.task != "target"]
     if maps:
-        print(f"electrolocate {command}: note: the profile's refined image is left off: {', '.join(maps)} "
-              f"{'is a map' if len(maps) == 1 else 'are maps'}, where it was not measured "
-              f"(--image-step 1 turns it on)", file=sys.stderr)
-        args.image_step = 0.0
+        note_profile_image_step_off(args, command, f"{', '.join(maps)} {'is a map' if len(maps) == 1 else 'are maps'}, "
+                                                   f"where it was not measured (--image-step 1 turns it on)")
+        return
+    for sc in scenes:
+        problem = image_step_problem(args.image_step * 1e-3, sc.image_grid.step_m, source=f"the image of scene {sc.name!r}")
+        if problem:
+            note_profile_image_step_off(args, command, problem)
+            return
+
+
+def note_profile_image_step_off(args, command: str, why: str) -> None:
+    """Leave the profile's refined image off, saying why on stderr."""
+    import sys
+    print(f"electrolocate {command}: note: the profile's refined image is left off: {why}", file=sys.stderr)
+    args.image_step = 0.0

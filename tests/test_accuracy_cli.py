@@ -223,26 +223,89 @@ def test_the_refined_image_is_refused_with_clutter_and_left_off_for_a_map_with_a
                          "--particles", "300", "--json", "--image", "model", "--start", "10,10")
     assert code == 0, err
     assert "refined image is left off" in err and "image_step_mm" not in json.loads(out)
-    # an image file on a grid finer than the scene's: the check is against the file's own grid
+
+
+def test_the_refined_image_is_checked_against_an_image_files_own_grid(capsys, tmp_path):
+    """A file's own grid counts, not the scene's: an 8 mm file takes a 6 mm step, a 2 mm file
+    refuses 3 mm, a file with uneven cells refuses any step given by hand, in one line; for the
+    precise profile's 1 mm the file that cannot take it (uneven, or finer already) runs as it is,
+    with a note."""
+    from dataclasses import replace
+
+    import numpy as np
     from electrolocation.models.scene import load_scene
     from electrolocation.twin.images import model_image
-    path = model_image(load_scene("large-delrin-fresh"), off_grid="baseline", step_m=2e-3).save(tmp_path / "f.npz")
-    code, out, err = cli(capsys, "locate", "large-delrin-fresh", "--backend", "model", "--image", str(path),
-                         "--image-step", "3")
-    assert code == 2 and "the image file" in err and "(2 mm)" in err, err
+    scene = load_scene("large-delrin-fresh")
+    coarse = model_image(scene, off_grid="baseline", step_m=8e-3).save(tmp_path / "c.npz")
+    fine = model_image(scene, off_grid="baseline", step_m=2e-3).save(tmp_path / "f.npz")
+    finer = model_image(scene, off_grid="baseline", step_m=0.5e-3, half_width_m=0.03).save(tmp_path / "ff.npz")
+    im = model_image(scene, off_grid="baseline")
+    uneven = replace(im, x_m=np.concatenate([im.x_m[:-1], [im.x_m[-1] + 1e-3]])).save(tmp_path / "u.npz")
+    base = ["locate", "large-delrin-fresh", "--backend", "model", "--particles", "300", "--start", "20,-10", "--json"]
+    code, out, err = cli(capsys, *base, "--image", str(coarse), "--image-step", "6")
+    assert code == 0 and json.loads(out)["image_step_mm"] == 6.0, err
+    code, out, err = cli(capsys, *base, "--image", str(fine), "--image-step", "3")
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "the image file" in err and "(2 mm)" in err, err
+    code, out, err = cli(capsys, *base, "--image", str(uneven), "--image-step", "1")
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "not evenly spaced along x" in err, err
+    for path in (uneven, finer):
+        code, out, err = cli(capsys, *base, "--image", str(path), "--profile", "precise", "--gains", "1")
+        assert code == 0, err
+        assert "refined image is left off" in err and "image_step_mm" not in json.loads(out), err
+
+
+def test_locate_and_a_table_trial_use_the_refined_image(capsys, tmp_path):
+    """Refining the 4 mm model image to 1 mm gives the model image at 1 mm exactly, so a run on
+    the refined image is the run on a 1 mm model image file, reading for reading; and the same
+    for a table's trial."""
+    from electrolocation.lab.experiments import TrialSpec, run_trial
+    from electrolocation.models.scene import load_scene
+    from electrolocation.twin.images import model_image
+    scene = load_scene("small-steel-fresh")
+    path = model_image(scene, step_m=1e-3).save(tmp_path / "m1.npz")
+    base = ["locate", "small-steel-fresh", "--backend", "model", "--particles", "400", "--start", "15,-10",
+            "--json", "--seed", "3"]
+    code, out, err = cli(capsys, *base, "--image", "model", "--image-step", "1")
+    assert code == 0, err
+    refined_run = json.loads(out)
+    code, out, err = cli(capsys, *base, "--image", str(path))
+    assert code == 0, err
+    file_run = json.loads(out)
+    assert refined_run.pop("image_step_mm") == 1.0
+    for rec in (refined_run, file_run):
+        rec.pop("timing", None)
+        rec.pop("time_s", None)
+    keys = ("error_mm", "estimate_mm", "path_mm", "steps", "crb_mm", "readings_v")
+    assert {k: refined_run.get(k) for k in keys} == {k: file_run.get(k) for k in keys}
+    assert refined_run["path_mm"] and len(refined_run["path_mm"]) > 1
+    spec = dict(condition="small-steel-fresh", controller="min-variance", start_index=0, start_mm=(15.0, -10.0),
+                seed=(3, 1), backend="model", image_path="", n_particles=300, scene_obj=scene)
+    a = run_trial(TrialSpec(**spec, image_obj=model_image(scene), image_step_mm=1.0))
+    b = run_trial(TrialSpec(**spec, image_obj=model_image(scene, step_m=1e-3)))
+    assert a.pop("image_step_mm") == 1.0
+    assert {k: a[k] for k in keys if k in a} == {k: b[k] for k in keys if k in b} and a["path_mm"]
 
 
 @pytest.mark.slow
 def test_table1_with_the_refined_image_records_it_and_resumes_only_with_it(capsys, tmp_path):
-    out = tmp_path / "t"
+    """A folder made without the refinement has no image_step_mm in run.json (older folders resume
+    as before) and refuses a resume with it; one made with it records it and refuses one without."""
     base = ["table1", "--backend", "model", "--trials", "1", "--particles", "300", "--conditions",
-            "small-steel-fresh", "--controllers", "min-variance", "--out", str(out), "--no-progress"]
-    code, text, err = cli(capsys, *base, "--image-step", "1")
+            "small-steel-fresh", "--controllers", "min-variance", "--no-progress"]
+    plain, fine = tmp_path / "plain", tmp_path / "fine"
+    code, text, err = cli(capsys, *base, "--out", str(plain))
     assert code == 0, err
-    rows = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
+    assert "image_step_mm" not in json.loads((plain / "run.json").read_text())
+    assert "image_step_mm" not in json.loads((plain / "trials.jsonl").read_text().splitlines()[0])
+    code, text, err = cli(capsys, *base, "--out", str(plain), "--resume", "--image-step", "1")
+    assert code == 2 and "image_step_mm" in err
+    code, text, err = cli(capsys, *base, "--out", str(fine), "--image-step", "1")
+    assert code == 0, err
+    rows = [json.loads(line) for line in (fine / "trials.jsonl").read_text().splitlines()]
     assert rows[0]["image_step_mm"] == 1.0
-    assert json.loads((out / "run.json").read_text())["image_step_mm"] == 1.0
-    code, text, err = cli(capsys, *base, "--resume")
+    assert json.loads((fine / "run.json").read_text())["image_step_mm"] == 1.0
+    code, text, err = cli(capsys, *base, "--out", str(fine), "--resume")
     assert code == 2 and "image_step_mm" in err
 
 

@@ -48,7 +48,7 @@ def test_a_difference_linear_in_x_and_y_is_carried_exactly():
     rec = replace(base, ave_v=base.ave_v + plane(gx, gy), var_v=var)
     got = refined(rec, 1.5e-3)
     assert got.x_m[0] == base.x_m[0] and got.x_m[-1] == base.x_m[-1]
-    assert np.diff(got.x_m).max() <= 1.5e-3 + 1e-15 and np.allclose(np.diff(got.x_m), np.diff(got.x_m)[0])
+    assert np.allclose(np.diff(got.x_m), 4e-3 / 3, rtol=1e-9, atol=0)
     fx, fy = np.meshgrid(got.x_m, got.y_m, indexing="ij")
     want = SceneModel(scene)(np.column_stack([fx.ravel(), fy.ravel()]))[0].reshape(fx.shape) + plane(fx, fy)
     assert np.allclose(got.ave_v, want, rtol=0, atol=1e-9)
@@ -73,8 +73,40 @@ def test_a_cell_at_a_rail_takes_its_nearest_in_range_cells_difference():
     fx, fy = np.meshgrid(got.x_m, got.y_m, indexing="ij")
     fine = model(np.column_stack([fx.ravel(), fy.ravel()]))[0].reshape(fx.shape)
     assert np.allclose(got.ave_v, np.clip(fine + 0.3, -rail, rail), rtol=0, atol=1e-9)
-    everywhere = refined(replace(base, ave_v=np.full(base.ave_v.shape, rail)), 2e-3)
-    assert np.allclose(everywhere.ave_v, model_image(scene, step_m=2e-3).ave_v, rtol=0, atol=1e-12)
+
+
+def test_a_recording_keeps_its_own_readings_on_its_cells():
+    """A noisy recording (10 simulated readings a cell, rails included) refined to any step: each
+    cell is split evenly into steps of at most that (3 mm on a 4 mm grid: 2 mm), so the recorded
+    cells stay on the grid, and on them the refined image reads what was recorded, a rail cell
+    its rail (its nearest in-range difference alone could pull it off the rail)."""
+    scene = load_scene("small-steel-fresh")
+    rec = model_image(scene, n_readings=10, rng=np.random.default_rng(5), off_grid="baseline")
+    assert np.sum(np.abs(rec.ave_v) >= scene.amplifier.rail_v) > 10
+    for step, want in ((3e-3, 2e-3), (1e-3, 1e-3), (4e-3, 4e-3), (1.5e-3, 4e-3 / 3)):
+        got = refined(rec, step)
+        k = int(round(4e-3 / want))
+        assert np.allclose(np.diff(got.x_m), want, rtol=1e-9, atol=0) and np.allclose(np.diff(got.y_m), want, rtol=1e-9, atol=0)
+        assert np.allclose(got.x_m[::k], rec.x_m, rtol=0, atol=1e-15)
+        assert np.allclose(got.ave_v[::k, ::k], rec.ave_v, rtol=0, atol=1e-12), step
+        assert np.allclose(got.var_v[::k, ::k], rec.var_v, rtol=1e-12, atol=1e-15)
+    # a recording with the target 1 mm higher than the model has it: some rail cells' nearest
+    # in-range difference would put them below the rail
+    moved = replace(model_image(placed(scene, (0.0, 0.0, 1e-3)), off_grid="baseline"), scene_text=scene.text)
+    got = refined(moved, 1e-3)
+    assert np.allclose(got.ave_v[::4, ::4], moved.ave_v, rtol=0, atol=1e-12)
+
+
+def test_every_gain_is_refined_with_its_own_gains_model_when_the_files_name_no_scene():
+    """Images that name no scene take the run's, at each image's own gain."""
+    from electrolocation.estimator.image import GainImages
+    scene = load_scene("large-steel-salt")
+    gains = (scene.amplifier.gain, 0.1 * scene.amplifier.gain)
+    bare = model_gain_images(scene, gains, off_grid="baseline")
+    bare = GainImages(bare.gains, tuple(replace(im, scene_text="") for im in bare.images))
+    got = refined_all(bare, 1e-3, scene=scene)
+    for im, want in zip(got.images, model_gain_images(scene, gains, step_m=1e-3).images):
+        assert np.allclose(im.ave_v, want.ave_v, rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("condition", ["small-steel-fresh", "small-delrin-salt"])
@@ -115,8 +147,12 @@ def test_bad_steps_and_grids_are_refused():
         with pytest.raises(ValueError, match=">= 0.25 mm"):
             refined(im, bad)
     uneven = replace(im, x_m=np.concatenate([im.x_m[:-1], [im.x_m[-1] + 1e-3]]))
-    with pytest.raises(ValueError, match="not evenly spaced"):
+    with pytest.raises(ValueError, match="not evenly spaced along x"):
         refined(uneven, 1e-3)
+    wide_y = replace(im, y_m=im.y_m * 2)                 # 4 mm along x, 8 mm along y: each axis even
+    assert refined(wide_y, 2e-3).ave_v.shape == (61, 121)          # 31 cells of 4 mm, 31 of 8 mm, in 2 mm steps
+    with pytest.raises(ValueError, match=r"coarser than the grid of the image \(4 mm\)"):
+        refined(wide_y, 6e-3)
     with pytest.raises(ValueError, match="names no scene"):
         refined(replace(im, scene_text=""), 1e-3)
     assert refined(replace(im, scene_text=""), 1e-3, scene=scene).ave_v.shape == (121, 121)

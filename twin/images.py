@@ -185,36 +185,50 @@ def image_step_problem(image_step_m: float, grid_step_m: float, *, source: str =
     return None
 
 
+def refine_problem(image: ElectricImage, step_m: float, *, source: str = "the image") -> str | None:
+    """Why :func:`refined` cannot refine ``image`` to ``step_m``, or None: each axis evenly spaced,
+    the step no coarser than either axis's, and >= 0.25 mm."""
+    steps = []
+    for name, axis in (("x", image.x_m), ("y", image.y_m)):
+        d = np.diff(axis)
+        if not np.allclose(d, d[0], rtol=1e-6, atol=0):
+            return f"the cells of {source} are not evenly spaced along {name}, which a refinement needs"
+        steps.append(float(d.mean()))
+    return image_step_problem(float(step_m), min(steps), source=source)
+
+
 def refined(image: ElectricImage, step_m: float, *, scene: Scene | None = None) -> ElectricImage:
-    """``image`` on a finer grid (``step_m``, the same extent), interpolated with the field model's
-    shape. The image's difference from the model's unclipped reading ``gain s`` on its own cells
-    is interpolated bilinearly, and the model's reading on the fine cells is added back:
-    ``clip(gain s_fine + bilinear(ave - gain s), rails)``. A cell at a rail says only that the
-    reading is beyond it, so its difference is taken from the nearest cell that is not (an image
-    at a rail everywhere is the model's). A steep image on the paper's 4 mm grid (a small steel
-    sphere's lobes are a few mm wide) is otherwise interpolated with straight lines between cells,
-    which cuts its peaks and shifts its slopes; the difference from the model (the rig's offsets,
-    a target a little off where the model has it, the model's own errors) is smoother than the
-    image. A model image refines to the model image at the fine step; a recording keeps its own
-    readings on its cells. The variance is interpolated bilinearly. ``scene``: the image's scene
-    (default: parsed from its text, which names the gain it was taken at). The image's depth
-    layers, if any, are dropped: attach them to the refined image (:func:`with_depth_layers`)."""
+    """``image`` on a finer grid, interpolated with the field model's shape. The image's difference
+    from the model's unclipped reading ``gain s`` on its own cells is interpolated bilinearly, and
+    the model's reading on the fine cells is added back: ``clip(gain s_fine + bilinear(ave - gain s),
+    rails)``. Each axis's cells are split evenly into steps of at most ``step_m``, so the image's own
+    cells stay on the grid, and on them the recording keeps its own readings. A cell at a rail says
+    only that the reading is beyond it: its difference is the nearest in-range cell's, but no less
+    than what keeps the cell at its rail.
+
+    A steep image on the paper's 4 mm grid (a small steel sphere's lobes are a few mm wide) is
+    otherwise interpolated with straight lines between cells, which cuts its peaks and shifts its
+    slopes; the difference from the model (the rig's offsets, a target a little off where the
+    model has it, the model's own errors) is most often smoother than the image, though not always:
+    ``bench/image_refine_check.py`` measures both against the field between cells. A cell just
+    inside a rail in a noisy recording (a mean of readings some of which were clipped) carries the
+    clipping's bias into its difference. A model image refines to the model image at the fine
+    step. The variance is interpolated bilinearly. ``scene``: the image's scene (default: parsed
+    from its text, which names the gain it was taken at). The image's depth layers, if any, are
+    dropped: attach them to the refined image (:func:`with_depth_layers`)."""
     from scipy.interpolate import RegularGridInterpolator
     from scipy.ndimage import distance_transform_edt
     if scene is None:
         if not image.scene_text:
             raise ValueError("refined: the image names no scene; pass scene=")
         scene = parse_scene(image.scene_text, source="the image's scene")
-    steps = np.concatenate([np.diff(image.x_m), np.diff(image.y_m)])
-    if not np.allclose(steps, steps[0], rtol=1e-6, atol=0):
-        raise ValueError("refined: the image's cells are not evenly spaced")
-    problem = image_step_problem(float(step_m), float(steps.min()))
+    problem = refine_problem(image, step_m)
     if problem:
         raise ValueError(f"refined: {problem}")
 
-    def axis(a):
-        n = int(np.ceil((a[-1] - a[0]) / step_m - 1e-9)) + 1          # a step of at most step_m
-        return np.linspace(a[0], a[-1], n)
+    def axis(a):                     # each cell split into k equal steps of at most step_m
+        k = int(np.ceil((a[1] - a[0]) / step_m - 1e-9))
+        return np.linspace(a[0], a[-1], (len(a) - 1) * k + 1)
 
     fx, fy = axis(image.x_m), axis(image.y_m)
     gain, rail = scene.amplifier.gain, float(image.rail_v)
@@ -225,13 +239,17 @@ def refined(image: ElectricImage, step_m: float, *, scene: Scene | None = None) 
         s = field.sensor_frame_signal_v(np.column_stack([gx.ravel(), gy.ravel()]))
         return gain * s.reshape(len(ax), len(ay))
 
-    diff = image.ave_v - model_on(image.x_m, image.y_m)
-    at_rail = np.abs(image.ave_v) >= rail - RAIL_TOL_V
+    model = model_on(image.x_m, image.y_m)
+    diff = image.ave_v - model
+    high, low = image.ave_v >= rail - RAIL_TOL_V, image.ave_v <= -rail + RAIL_TOL_V
+    at_rail = high | low
     if at_rail.all():
         diff = np.zeros_like(diff)
     elif at_rail.any():              # each rail cell takes its nearest in-range cell's difference
         nearest = distance_transform_edt(at_rail, return_distances=False, return_indices=True)
         diff = diff[tuple(nearest)]
+    # and stays beyond its rail: the reading there is at least the rail
+    diff = np.where(high, np.maximum(diff, rail - model), np.where(low, np.minimum(diff, -rail - model), diff))
     gx, gy = np.meshgrid(fx, fy, indexing="ij")
     fine = np.column_stack([gx.ravel(), gy.ravel()])
     both = RegularGridInterpolator((image.x_m, image.y_m), np.stack([diff, image.var_v], axis=-1),

@@ -181,27 +181,44 @@ def check_depth(args, scene):
                          f"(--depth-sd 0 turns the precise profile's off)")
 
 
-def check_image_step(args, scene, grid_step_m=None):
-    """``--image-step``: no finer than 0.25 mm, no coarser than the image's own grid (the scene's, or
-    ``grid_step_m``, an image file's), and no clutter model beside it (its images are the target's
-    alone, without the rails)."""
+def check_image_step(args, scene, image=None):
+    """``--image-step``: no clutter model beside it (the clutter modes' images are of the target
+    alone, which the scene's field model, the target among its clutter, does not describe), and a
+    step the image can be refined to: the scene's image grid, or ``image``'s own (an image file,
+    or a GainImages of files), evenly spaced, no finer than the step. The profile's value is left
+    off, with a note, where it cannot apply; a value given by hand is refused there."""
     from electrolocation.estimator.backend import UsageError
-    from electrolocation.lab.profiles import drop_profile_image_step
-    from electrolocation.twin.images import image_step_problem
-    drop_profile_image_step(args, [scene], getattr(args, "command_name", "locate"))
+    from electrolocation.lab.profiles import drop_profile_image_step, note_profile_image_step_off
+    from electrolocation.twin.images import refine_problem
+    command = getattr(args, "command_name", "locate")
+    drop_profile_image_step(args, [scene], command)
     step = getattr(args, "image_step", None) or 0.0
     if not step > 0:
         return
     if getattr(args, "clutter", None) is not None:
-        raise UsageError(f"--image-step and --clutter {args.clutter} do not combine yet: the clutter's images "
-                         f"are the target's alone, without the rails; give one of them "
-                         f"(--image-step 0 turns the precise profile's off)")
-    grid, source = scene.image_grid.step_m, f"the image of scene {scene.name!r}"
-    if grid_step_m is not None:          # an image file's own grid
-        grid, source = grid_step_m, f"the image file {args.image}"
-    problem = image_step_problem(step * 1e-3, grid, source=source)
-    if problem:
-        raise UsageError(f"--image-step: {problem}")
+        raise UsageError(f"--image-step and --clutter {args.clutter} do not combine yet: the clutter modes use "
+                         f"an image of the target alone, which the scene's field model does not describe; give "
+                         f"one of them (--image-step 0 turns the precise profile's off)")
+    if image is None:
+        return                       # the scene's own grid: drop_profile_image_step and refused below
+    for im in getattr(image, "images", (image,)):
+        problem = refine_problem(im, step * 1e-3, source=f"the image file {args.image}")
+        if problem:
+            if getattr(args, "image_step_from_profile", False):
+                note_profile_image_step_off(args, command, problem)
+                return
+            raise UsageError(f"--image-step: {problem}")
+
+
+def check_image_step_for_scene(args, scene):
+    """``--image-step`` against the scene's own image grid (``--image model|record``)."""
+    from electrolocation.estimator.backend import UsageError
+    from electrolocation.twin.images import image_step_problem
+    step = getattr(args, "image_step", None) or 0.0
+    if step > 0:
+        problem = image_step_problem(step * 1e-3, scene.image_grid.step_m, source=f"the image of scene {scene.name!r}")
+        if problem:
+            raise UsageError(f"--image-step: {problem}")
 
 
 def check_locate(args, scene):
@@ -211,6 +228,8 @@ def check_locate(args, scene):
     check_clutter(args, scene)
     check_depth(args, scene)
     check_image_step(args, scene)
+    if args.image in ("model", "record"):
+        check_image_step_for_scene(args, scene)
     if getattr(args, "start", None) is not None:
         check_start(args.start, scene, args.rig if args.backend == "rig" else None)
     if getattr(args, "png", None):
@@ -222,8 +241,7 @@ def check_locate(args, scene):
             return read_image_for(args.image, target_alone(scene))
         gains = getattr(args, "gains", None) or (1.0,)
         image = read_gain_images_for(args.image, scene, gains) if len(gains) > 1 else read_image_for(args.image, scene)
-        for im in getattr(image, "images", (image,)):       # a file's own grid, which may differ from the scene's
-            check_image_step(args, scene, float(min(np.diff(im.x_m).min(), np.diff(im.y_m).min())))
+        check_image_step(args, scene, image)                # a file's own grid, which may differ from the scene's
         return image
     return None
 
@@ -356,7 +374,9 @@ def cmd_demo(args) -> int:
     image = check_locate(ns, scene)
     hist = HistoryRecorder()
     res, out, image = run_locate(ns, scene, history=hist, image=image)
-    written = [save_or_rescue(lambda p: save_image_png(image, scene, p, title=f"electric image, {scene.name}"),
+    written = [save_or_rescue(lambda p: save_image_png(image, scene, p, title=f"electric image, {scene.name}"
+                                                                 + (f", refined to {ns.image_step:g} mm"
+                                                                    if (ns.image_step or 0) > 0 else "")),
                               out_dir / "image.png", "the electric image figure"),
                save_or_rescue(lambda p: plot_sequence(hist, image, scene, p, truth_xy_m=np.array(out["truth_mm"]) * 1e-3,
                                                       title=f"{scene.name}, {args.controller}, backend {args.backend}"),
