@@ -138,7 +138,8 @@ class LocaliseEnv(gym.Env):
         n_particles: M. observation, reward: see the module docstring.
         max_steps: readings before truncation (the paper's 35).
         render_mode: ``"rgb_array"`` (the Fig. 6 top view) or ``"rerun"`` (each episode streamed
-            to ``rrd`` = FILE, written as FILE-<seed>.rrd, and/or a viewer at ``connect``).
+            to ``rrd`` = FILE, written as FILE-<seed>.rrd, and/or a viewer at ``connect``; with
+            neither, kept in memory: :meth:`recording_bytes` gives the last episode's).
     """
 
     metadata = {"render_modes": ["rgb_array", "rerun"], "render_fps": 2}
@@ -163,8 +164,6 @@ class LocaliseEnv(gym.Env):
         if self.scene.task != task:
             raise ValueError(f"LocaliseEnv: scene {self.scene.name!r} is a {self.scene.task} scene, this "
                              f"environment localises a {'single target' if task == 'target' else 'map'}")
-        if render_mode == "rerun" and not (rrd or connect):
-            raise ValueError("LocaliseEnv: render_mode='rerun' needs rrd=FILE.rrd and/or connect=URL")
         self.config = LoopConfig(n_particles=int(n_particles), max_steps=int(max_steps), paper_filter=paper_filter)
         if self.config.n_particles < 2:
             raise ValueError(f"LocaliseEnv: n_particles must be >= 2, got {n_particles!r}")
@@ -181,6 +180,7 @@ class LocaliseEnv(gym.Env):
                              if self.switching else move_space)
         self.observation_space = self._observation_space()
         self._backend = self._pf = self._rng = self._recorder = None
+        self._memory = self._memory_stream = self._last_rrd = None      # render_mode="rerun" in memory
         self._frame_grid = None
 
     # ------------------------------------------------------------------ set-up
@@ -409,6 +409,16 @@ class LocaliseEnv(gym.Env):
             return self._frame()
         return None                            # "rerun" streams as the episode runs
 
+    def recording_bytes(self) -> bytes:
+        """The last finished episode's recording as ``.rrd`` bytes, for ``render_mode="rerun"``
+        without ``rrd`` or ``connect``: it is kept in memory, one episode at a time, until the next
+        episode ends (write the bytes to a file to open it in the viewer). An episode is finished
+        when it terminates or is truncated, or at the next ``reset`` or ``close``."""
+        if self._last_rrd is None:
+            raise RuntimeError("LocaliseEnv.recording_bytes: no finished episode recorded in memory (it takes "
+                               "render_mode='rerun' with neither rrd nor connect, and an episode that ended)")
+        return self._last_rrd
+
     def _frame(self) -> np.ndarray:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
@@ -439,9 +449,16 @@ class LocaliseEnv(gym.Env):
         if self.rrd:
             p = Path(self.rrd)
             rrd = p.with_name(f"{p.stem}-{self.episode_seed}{p.suffix or '.rrd'}")
-        stream = open_recording(rrd=rrd, connect=self.connect, blueprint=default_blueprint(self.scene),
-                                name=f"{self.scene.name} episode {self.episode_seed}")
-        rec = RerunRecorder(stream, scene=self.scene, owns_stream=True, live=bool(self.connect))
+        name = f"{self.scene.name} episode {self.episode_seed}"
+        if rrd or self.connect:
+            stream = open_recording(rrd=rrd, connect=self.connect, blueprint=default_blueprint(self.scene), name=name)
+        else:                        # nowhere to write: the episode is kept in memory (recording_bytes)
+            from electrolocation.lab.recording import open_memory_recording
+            stream, self._memory = open_memory_recording(name=name, blueprint=default_blueprint(self.scene))
+            self._memory_stream = stream
+        # a memory stream is closed by finish_memory_recording (_close_recording), not the recorder
+        rec = RerunRecorder(stream, scene=self.scene, owns_stream=self._memory_stream is None,
+                            live=bool(self.connect))
         self._recorder, self._clock0 = rec, self._backend.clock_s
         rec.set_time(0, 0.0)
         rec.scene(self.scene, self._backend)
@@ -463,6 +480,10 @@ class LocaliseEnv(gym.Env):
         rec, self._recorder = self._recorder, None
         if rec is not None:
             rec.close()
+        if self._memory_stream is not None:
+            from electrolocation.lab.recording import finish_memory_recording
+            stream, memory, self._memory_stream, self._memory = self._memory_stream, self._memory, None, None
+            self._last_rrd = finish_memory_recording(stream, memory)
 
     # ------------------------------------------------------------------ end
     def _close_episode(self) -> None:

@@ -370,6 +370,33 @@ def open_recording(app_id: str = APP_ID, *, rrd=None, spawn: bool = False, conne
     return rec
 
 
+def open_memory_recording(app_id: str = APP_ID, *, name: str | None = None, blueprint=None):
+    """A new recording stream kept in memory: (stream, its rerun MemoryRecording). Finish it with
+    :func:`finish_memory_recording`, which gives the ``.rrd`` bytes."""
+    rec = rr.RecordingStream(app_id, recording_id=uuid.uuid4())
+    memory = rec.memory_recording()
+    if blueprint is not None:
+        rec.send_blueprint(blueprint)
+    if name:
+        rec.send_recording_name(name)
+    _OPEN_STREAMS.add(rec)
+    return rec, memory
+
+
+def finish_memory_recording(rec: rr.RecordingStream, memory) -> bytes:
+    """Everything logged to an :func:`open_memory_recording` stream, as ``.rrd`` bytes; the stream
+    is closed. It is flushed and drained before it is disconnected: in rerun-sdk 0.41 a disconnect
+    first leaves the memory recording empty (measured: 60 bytes, the header, for 50 rows)."""
+    try:
+        rec.flush()
+        data = bytes(memory.drain_as_bytes())
+        rec.disconnect()
+    finally:
+        _OPEN_STREAMS.discard(rec)
+        _free_closed_streams()
+    return data
+
+
 def _with_suffix(rrd, suffix: str | None):
     if not rrd or not suffix:
         return rrd

@@ -360,9 +360,28 @@ def test_rerun_mode_writes_one_recording_per_episode(tmp_path):
     assert env.render() is None
 
 
-def test_rerun_mode_needs_a_sink():
-    with pytest.raises(ValueError, match="rrd=FILE"):
-        LocaliseEnv(render_mode="rerun", n_particles=M)
+def test_rerun_mode_without_a_sink_keeps_the_last_episode_in_memory(tmp_path):
+    """With neither rrd nor connect the episode is recorded in memory: its bytes are the same
+    recording as the file sink's of the same episode (the rows of every entity, the steps), and a
+    plain gymnasium.make passes check_env's render check for both modes."""
+    from tests.rrd_read import read_rrd
+    env = make(render_mode="rerun")
+    with pytest.raises(RuntimeError, match="no finished episode"):
+        env.unwrapped.recording_bytes()
+    ep = run_episode(env, BaselinePolicy("random-walk"), seed=4)
+    (tmp_path / "mem.rrd").write_bytes(env.unwrapped.recording_bytes())
+    env.close()
+    filed = make(render_mode="rerun", rrd=str(tmp_path / "ep.rrd"))
+    run_episode(filed, BaselinePolicy("random-walk"), seed=4)
+    filed.close()
+    mem, ref = read_rrd(tmp_path / "mem.rrd", complete=False), read_rrd(tmp_path / "ep-4.rrd")
+    steps = ep["info"]["steps"]
+    assert list(mem.steps("sensor/volts")) == list(range(1, steps + 1))
+    assert sorted(mem.entities()) == sorted(ref.entities())
+    assert {k: len(v) for k, v in mem.rows.items()} == {k: len(v) for k, v in ref.rows.items()}
+    with pytest.raises(RuntimeError, match="no finished episode"):
+        make().unwrapped.recording_bytes()
+    quiet_check_env(make().unwrapped)
 
 
 # ----------------------------------------------------------------- backends and images
