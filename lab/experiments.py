@@ -35,7 +35,7 @@ import numpy as np
 
 from electrolocation.estimator.backend import UsageError
 from electrolocation.lab.backends import build_backend, rig_draw, streams, survey, truth_of
-from electrolocation.lab.stats import CONTROLLER_ORDER, table_rows, to_csv, to_markdown
+from electrolocation.lab.stats import CONTROLLER_ORDER, stop_words, table_rows, to_csv, to_markdown
 
 TABLE1_CONDITIONS = ("small-steel-fresh", "small-delrin-fresh", "large-steel-fresh", "large-delrin-fresh",
                      "small-steel-salt", "small-delrin-salt", "large-steel-salt", "large-delrin-salt")
@@ -400,8 +400,8 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
 
     ``executor_spec``: an :class:`electrolocation.lab.executors.ExecutorSpec` (local processes or a
     Dask cluster); default ``workers`` local processes. Recordings: every trial into
-    ``rrd_dir`` if given; otherwise the first trial of each condition (start 0,
-    min-variance) into ``first_rrd`` (a folder, or a FILE.rrd stem suffixed with the
+    ``rrd_dir`` if given; otherwise the first trial of each condition (start 0, min-variance, or
+    the first controller where min-variance does not run) into ``first_rrd`` (a folder, or a FILE.rrd stem suffixed with the
     condition; default ``OUT/recordings``), and streamed to ``rrd_connect`` if set.
     """
     from electrolocation.lab.executors import ExecutorSpec, run_keyed
@@ -498,11 +498,14 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
                            f"{bad[0].reason}")
     # 2. trials
 
+    running = [a.controller for a in arms]
+    recorded = "min-variance" if "min-variance" in running else running[0]
+
     def rrd_for(cond, ctrl, si):
         if rrd_dir is not None:
             from electrolocation.lab.recording import trial_rrd_path
             return str(trial_rrd_path(rrd_dir, Path(cond).stem, ctrl, si)), None
-        if si == 0 and ctrl == "min-variance":
+        if si == 0 and ctrl == recorded:
             return _first_rrd_path(first_rrd, out, cond), rrd_connect
         return None, None
 
@@ -534,8 +537,11 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     rows = table_rows(recs, controllers=columns, by=by)
     title = {"table1": "Table I: target electrolocation", "table2": "Table II: global localisation"}.get(table, table)
     paths = {"md": out / f"{table}.md", "csv": out / f"{table}.csv"}
+    rules = {(a.stop_rule, float(a.stop_mm)) for a in arms}
+    stop = (None if rules == {("trace", 10.0)} else stop_words(*rules.pop()) if len(rules) == 1
+            else "by its configuration's stop rule")
     md = to_markdown(rows, title=f"{title} (backend {backend}, {trials} starts per condition and controller)",
-                     table=table)
+                     table=table, stop=stop)
     if failures:
         md += (f"\n{len(failures)} trial(s) could not be run and are not counted above; "
                f"see failed.jsonl (`--resume` retries them).\n")

@@ -109,15 +109,32 @@ def describe(condition: str) -> tuple[str, str]:
 
 SUCCESS_RULE = ("A trial succeeds if it stops (sqrt(trace P) <= 10 mm) within 35 steps with its estimate "
                 "within 15 mm of the truth; otherwise it is a failure (paper V-D, VI-B).")
+
+
+def stop_words(stop_rule: str, stop_mm: float) -> str:
+    """A stop rule in words, for the success rule's sentence."""
+    words = f"sqrt(trace P) <= {stop_mm:g} mm"
+    return words + (" and the cloud is one mode" if stop_rule == "unimodal" else "")
+
+
+def success_rule(stop: str | None = None) -> str:
+    """The success rule's sentence; ``stop``: the run's stop rule in words (default: the paper's)."""
+    if stop is None:
+        return SUCCESS_RULE
+    return (f"A trial succeeds if it stops ({stop}) within 35 steps with its estimate within 15 mm of the "
+            f"truth; otherwise it is a failure (paper V-D, VI-B, with this run's stop rule).")
+
+
 _CRB_RULE = ("Error/CRB: a trial's error over the Cramer-Rao bound of its readings at the truth (crb_mm; "
              "about 0.83 for an efficient estimator).")
 _STAT_RULE = ("Mean error and mean steps: over the starts where every controller succeeded (paper VI-B); "
               "medians: over all trials, failures included.")
 
 
-def to_markdown(rows, *, title: str = "", table: str = "table1") -> str:
+def to_markdown(rows, *, title: str = "", table: str = "table1", stop: str | None = None) -> str:
     """A Table I-style table (target and water columns) or, for ``table="table2"``, a Table II-style
-    one (the map localisation: no target or water), each with its own legend."""
+    one (the map localisation: no target or water), each with its own legend. ``stop``: the run's
+    stop rule in words, where it is not the paper's (:func:`stop_words`)."""
     out = [title, ""] if title else []
     stats = ("| Success trials (failures) | Mean error [mm] | Median error [mm] | Mean steps | Median steps "
              "| Median error/CRB |")
@@ -133,7 +150,7 @@ def to_markdown(rows, *, title: str = "", table: str = "table1") -> str:
         else:
             tgt, water = ("Overall", "") if r.condition == "overall" else describe(r.condition)
             out.append(f"| {tgt} | {water} | {cells}")
-    out += ["", SUCCESS_RULE + " " + _STAT_RULE + " " + _CRB_RULE]
+    out += ["", success_rule(stop) + " " + _STAT_RULE + " " + _CRB_RULE]
     if table == "table2":
         out.append("Global localisation (paper VI-C): the carriage localises itself against the six-cylinder "
                    "map; the error is that of the estimated map origin.")

@@ -90,7 +90,12 @@ def test_table1_with_the_precise_profile_records_an_image_per_gain(capsys, tmp_p
     rows = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
     assert [r["controller"] for r in rows] == ["info-gain"]
     assert rows[0]["gain_factors"] == [1.0, 0.1] and rows[0]["stop_mm"] == 1.5 and rows[0]["crb_mm"] > 0
-    assert "Median error/CRB" in (out / "table1.md").read_text()
+    md = (out / "table1.md").read_text()
+    assert "Median error/CRB" in md
+    # the legend's success rule is this run's stop rule, not the paper's 10 mm
+    assert "if it stops (sqrt(trace P) <= 1.5 mm and the cloud is one mode)" in md and "<= 10 mm" not in md
+    # min-variance does not run: the default recording is the first controller's first trial
+    assert (out / "recordings" / "small-steel-fresh.rrd").exists()
     manifest = json.loads((out / "run.json").read_text())
     assert manifest["stop_rule"] == "unimodal" and manifest["gain_factors"] == [1.0, 0.1]
     # a resume with other settings is refused (the manifest holds them)

@@ -52,3 +52,13 @@ def test_no_paired_success_gives_nan_and_a_dash():
 def test_duplicates_are_refused():
     with pytest.raises(ValueError, match="duplicate"):
         table_rows([T("A", 0, "random-walk", True, 1.0, 3)] * 2)
+
+
+def test_the_legend_names_the_runs_stop_rule():
+    from electrolocation.lab.stats import SUCCESS_RULE, stop_words, success_rule
+    assert success_rule() == SUCCESS_RULE and "sqrt(trace P) <= 10 mm" in SUCCESS_RULE
+    assert stop_words("trace", 3.0) == "sqrt(trace P) <= 3 mm"
+    assert stop_words("unimodal", 1.5) == "sqrt(trace P) <= 1.5 mm and the cloud is one mode"
+    md = to_markdown([], stop=stop_words("unimodal", 1.5))
+    assert "if it stops (sqrt(trace P) <= 1.5 mm and the cloud is one mode) within 35 steps" in md
+    assert "<= 10 mm" not in md
