@@ -128,26 +128,19 @@ def main():
         print(f"  info-gain fast,  {label:23s}: {t_if * 1e3:9.1f} ms   choice {d_if.index}   "
               f"{t_ie / t_if:.1f}x than exact, {t_if / t_fast:.2f}x min-variance fast (target <= 50 ms)")
     # the same with the target's height in the belief (estimator.depth): each particle looked up in
-    # the two image layers around its height
+    # the two image layers around its height; then with the images refined to 1 mm as well
+    # (twin.images.refined, the precise profile's): the same lookups on a 16x larger table
     from electrolocation.estimator.depth import DepthFilter
-    from electrolocation.twin.images import with_depth_layers
-    im_d, low_d = with_depth_layers(im, 1e-3), with_depth_layers(low, 1e-3)
-    pf_d = DepthFilter(im_d, scene.workspace, np.random.default_rng(0), depth_sd_m=1e-3, n_particles=len(particles))
-    pf_d.particles = particles
-    t_id, d_id = timed(lambda: InfoGain("fast").choose(pf_d, both, None, [im_d] * len(options) + [low_d] * len(options)),
-                       max(a.repeats, 20))
-    print(f"  info-gain fast,  32 options, height in belief: {t_id * 1e3:9.1f} ms   choice {d_id.index}   "
-          f"(target <= 50 ms)")
-    # and with the images refined to 1 mm (twin.images.refined, the precise profile's): the same
-    # lookups on a 16x larger table
-    from electrolocation.twin.images import refined
-    im_f, low_f = (with_depth_layers(refined(x, 1e-3), 1e-3) for x in (im, low))
-    pf_f = DepthFilter(im_f, scene.workspace, np.random.default_rng(0), depth_sd_m=1e-3, n_particles=len(particles))
-    pf_f.particles = particles
-    t_if1, d_if1 = timed(lambda: InfoGain("fast").choose(pf_f, both, None, [im_f] * len(options) + [low_f] * len(options)),
-                         max(a.repeats, 20))
-    print(f"  info-gain fast,  32 options, height, 1 mm image: {t_if1 * 1e3:7.1f} ms   choice {d_if1.index}   "
-          f"(target <= 50 ms; the precise profile)")
+    from electrolocation.twin.images import refined, with_depth_layers
+    for label, prepare in (("height in belief", lambda x: x),
+                           ("height, 1 mm image (the precise profile)", lambda x: refined(x, 1e-3))):
+        im_d, low_d = (with_depth_layers(prepare(x), 1e-3) for x in (im, low))
+        pf_d = DepthFilter(im_d, scene.workspace, np.random.default_rng(0), depth_sd_m=1e-3, n_particles=len(particles))
+        pf_d.particles = particles
+        t_id, d_id = timed(lambda: InfoGain("fast").choose(pf_d, both, None, [im_d] * len(options) + [low_d] * len(options)),
+                           max(a.repeats, 20))
+        print(f"  info-gain fast,  32 options, {label}: {t_id * 1e3:9.1f} ms   choice {d_id.index}   "
+              f"(target <= 50 ms)")
     sel = states[: a.states]
     same, n = agreement(sel, MinVariance)
     print(f"min-variance fast vs exact on {n} recorded belief states (M = {m}): same choice in "

@@ -180,7 +180,7 @@ class LocaliseEnv(gym.Env):
                              if self.switching else move_space)
         self.observation_space = self._observation_space()
         self._backend = self._pf = self._rng = self._recorder = None
-        self._memory = self._memory_stream = self._last_rrd = None      # render_mode="rerun" in memory
+        self._memory = self._last_rrd = None      # render_mode="rerun" in memory: (stream, MemoryRecording), bytes
         self._frame_grid = None
 
     # ------------------------------------------------------------------ set-up
@@ -454,10 +454,10 @@ class LocaliseEnv(gym.Env):
             stream = open_recording(rrd=rrd, connect=self.connect, blueprint=default_blueprint(self.scene), name=name)
         else:                        # nowhere to write: the episode is kept in memory (recording_bytes)
             from electrolocation.lab.recording import open_memory_recording
-            stream, self._memory = open_memory_recording(name=name, blueprint=default_blueprint(self.scene))
-            self._memory_stream = stream
+            self._memory = open_memory_recording(name=name, blueprint=default_blueprint(self.scene))
+            stream = self._memory[0]
         # a memory stream is closed by finish_memory_recording (_close_recording), not the recorder
-        rec = RerunRecorder(stream, scene=self.scene, owns_stream=self._memory_stream is None,
+        rec = RerunRecorder(stream, scene=self.scene, owns_stream=self._memory is None,
                             live=bool(self.connect))
         self._recorder, self._clock0 = rec, self._backend.clock_s
         rec.set_time(0, 0.0)
@@ -480,10 +480,10 @@ class LocaliseEnv(gym.Env):
         rec, self._recorder = self._recorder, None
         if rec is not None:
             rec.close()
-        if self._memory_stream is not None:
+        if self._memory is not None:
             from electrolocation.lab.recording import finish_memory_recording
-            stream, memory, self._memory_stream, self._memory = self._memory_stream, self._memory, None, None
-            self._last_rrd = finish_memory_recording(stream, memory)
+            memory, self._memory = self._memory, None
+            self._last_rrd = finish_memory_recording(*memory)
 
     # ------------------------------------------------------------------ end
     def _close_episode(self) -> None:

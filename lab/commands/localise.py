@@ -184,12 +184,13 @@ def check_depth(args, scene):
 def check_image_step(args, scene, image=None):
     """``--image-step``: no clutter model beside it (the clutter modes' images are of the target
     alone, which the scene's field model, the target among its clutter, does not describe), and a
-    step the image can be refined to: the scene's image grid, or ``image``'s own (an image file,
-    or a GainImages of files), evenly spaced, no finer than the step. The profile's value is left
-    off, with a note, where it cannot apply; a value given by hand is refused there."""
+    step the image can be refined to: ``image``'s own grid (an image file, or a GainImages of
+    files), evenly spaced, no finer than the step, or without ``image`` the scene's image grid. The
+    profile's value is left off, with a note, where it cannot apply; a value given by hand is
+    refused there."""
     from electrolocation.estimator.backend import UsageError
     from electrolocation.lab.profiles import drop_profile_image_step, note_profile_image_step_off
-    from electrolocation.twin.images import refine_problem
+    from electrolocation.twin.images import image_step_problem, refine_problem
     command = getattr(args, "command_name", "locate")
     drop_profile_image_step(args, [scene], command)
     step = getattr(args, "image_step", None) or 0.0
@@ -200,25 +201,16 @@ def check_image_step(args, scene, image=None):
                          f"an image of the target alone, which the scene's field model does not describe; give "
                          f"one of them (--image-step 0 turns the precise profile's off)")
     if image is None:
-        return                       # the scene's own grid: drop_profile_image_step and refused below
-    for im in getattr(image, "images", (image,)):
-        problem = refine_problem(im, step * 1e-3, source=f"the image file {args.image}")
-        if problem:
-            if getattr(args, "image_step_from_profile", False):
-                note_profile_image_step_off(args, command, problem)
-                return
-            raise UsageError(f"--image-step: {problem}")
-
-
-def check_image_step_for_scene(args, scene):
-    """``--image-step`` against the scene's own image grid (``--image model|record``)."""
-    from electrolocation.estimator.backend import UsageError
-    from electrolocation.twin.images import image_step_problem
-    step = getattr(args, "image_step", None) or 0.0
-    if step > 0:
-        problem = image_step_problem(step * 1e-3, scene.image_grid.step_m, source=f"the image of scene {scene.name!r}")
-        if problem:
-            raise UsageError(f"--image-step: {problem}")
+        problems = [image_step_problem(step * 1e-3, scene.image_grid.step_m, source=f"the image of scene {scene.name!r}")]
+    else:
+        problems = [refine_problem(im, step * 1e-3, source=f"the image file {args.image}")
+                    for im in getattr(image, "images", (image,))]
+    problem = next((p for p in problems if p), None)
+    if problem:
+        if getattr(args, "image_step_from_profile", False):
+            note_profile_image_step_off(args, command, problem)
+            return
+        raise UsageError(f"--image-step: {problem}")
 
 
 def check_locate(args, scene):
@@ -227,9 +219,8 @@ def check_locate(args, scene):
     check_common(args)
     check_clutter(args, scene)
     check_depth(args, scene)
-    check_image_step(args, scene)
-    if args.image in ("model", "record"):
-        check_image_step_for_scene(args, scene)
+    if args.image in ("model", "record") or getattr(args, "clutter", None):
+        check_image_step(args, scene)          # an image file's own grid is checked once it is read
     if getattr(args, "start", None) is not None:
         check_start(args.start, scene, args.rig if args.backend == "rig" else None)
     if getattr(args, "png", None):
