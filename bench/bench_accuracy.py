@@ -71,6 +71,7 @@ def arms_for(controllers, stop_rules, switching, precise=PROFILES["precise"], pa
                     tag = "" if stop_mm == precise.stop_mm else f".T{stop_mm:g}"
                     tag += _depth_tag(depth_sd_mm) if with_depth else ""
                     tag += _fine_tag(image_step_mm) if fine else ""
+                    tag += _jitter_tag(precise.jitter)
                     out.append(Arm(f"{ctrl}.{rule}.{'gains' if on else 'one-gain'}{tag}", ctrl, stop_rule=rule,
                                    stop_mm=stop_mm, jitter=precise.jitter,
                                    gain_factors=precise.gain_factors if on else (1.0,),
@@ -89,10 +90,16 @@ def _fine_tag(step_mm: float) -> str:
     return ".fine" if step_mm == 1.0 else f".fine{step_mm:g}"
 
 
+def _jitter_tag(jitter: str) -> str:
+    """An arm label's suffix for the resampling: none for the adaptive kernel, ``.move`` for resample-move."""
+    return "" if jitter == "adaptive" else f".{jitter}"
+
+
 def profile_label(precise=PROFILES["precise"]) -> str:
     return (f"{precise.controller}.{precise.stop_rule}.{'gains' if len(precise.gain_factors) > 1 else 'one-gain'}"
             + (_depth_tag(precise.depth_sd_mm) if precise.depth_sd_mm > 0 else "")
-            + (_fine_tag(precise.image_step_mm) if precise.image_step_mm > 0 else ""))
+            + (_fine_tag(precise.image_step_mm) if precise.image_step_mm > 0 else "")
+            + _jitter_tag(precise.jitter))
 
 
 def diameter_mm(condition: str) -> float:
@@ -165,7 +172,8 @@ def markdown(rows, arms, *, size_note: str, precise_label: str) -> str:
                 checks.append(_ok(g["median_error_mm"], g["target_error_mm"]))
                 cells.append(f"{_f(g['median_error_mm'])} ({_ok(g['median_error_mm'], g['target_error_mm'])})")
         name = arm.label + (" **(= --profile precise)**" if arm.label == precise_label else "")
-        stop = f"{arm.stop_rule} {arm.stop_mm:g} mm" + ("" if arm.jitter == "adaptive" else ", 1 mm jitter")
+        stop = f"{arm.stop_rule} {arm.stop_mm:g} mm" + {"adaptive": "", "move": ", resample-move"}.get(arm.jitter,
+                                                                                          ", 1 mm jitter")
         stop += f", height sd {arm.depth_sd_mm:g} mm" if arm.depth_sd_mm > 0 else ""
         stop += f", image refined to {arm.image_step_mm:g} mm" if arm.image_step_mm > 0 else ""
         # the bound with the height unknown too (estimator.depth), beside the known height's

@@ -198,7 +198,38 @@ class DepthFilter(ParticleFilter):
         self._last_idx = idx
         return idx
 
+    def state(self) -> np.ndarray:
+        """(M, 3) x, y and the height offset [m]."""
+        return np.column_stack([self.particles, self.depth])
+
+    def _set_state(self, s: np.ndarray) -> None:
+        super()._set_state(s)
+        self.depth = np.array(s[:, 2])
+        self.depth_estimate_m = float(np.mean(self.depth))
+
+    def _take(self, idx: np.ndarray) -> None:
+        super()._take(idx)
+        self.depth = self.depth[idx]
+
+    _KEPT = ParticleFilter._KEPT + ("depth", "depth_estimate_m")
+
+    def _restart_extra(self) -> None:
+        self.depth = np.clip(self.rng.normal(0.0, self.depth_sd_m, self.n), *layers_of(self.image).range_m)
+
+    def log_prior(self, s: np.ndarray) -> np.ndarray:
+        """The box in x and y, the height's Gaussian prior cut to the layers' range."""
+        lo, hi = layers_of(self.image).range_m
+        dz = s[:, 2]
+        return np.where((dz >= lo) & (dz <= hi), super().log_prior(s) - 0.5 * (dz / self.depth_sd_m) ** 2, -np.inf)
+
+    def _exact_predict(self, s, carriage_xy_m, image):
+        rel = s[:, :2] - np.asarray(carriage_xy_m, float)[None, :]
+        return layers_of(image).evaluate(rel, s[:, 2])
+
     def resample(self, weights=None) -> None:
+        if self.jitter == "move":              # the heights move with x and y (ParticleFilter._resample_move)
+            super().resample(weights)
+            return
         w = self.weights if weights is None else np.asarray(weights, float)
         mu, var = self.depth_moments(w)
         self.depth_estimate_m = mu

@@ -10,7 +10,11 @@ Beyond the paper (all off by default, where the loop is the paper's):
 * ``stop_rule="unimodal"`` stops only when the spread is under the threshold and the cloud is
   one mode (:mod:`electrolocation.estimator.stopping`); ``stop_spread_m`` sets the threshold.
 * ``jitter="adaptive"``: the filter's regularised resampling kernel instead of the 1 mm jitter
-  (:mod:`electrolocation.estimator.particles`).
+  (:mod:`electrolocation.estimator.particles`). ``jitter="move"``: resample-move, the belief the
+  posterior of every reading so far (Metropolis-Hastings moves after resampling); the estimate,
+  P and the stop rule's cloud are taken after the moves, and when the spread is under the stop
+  threshold a second cloud from the prior with every reading checks it first
+  (``ParticleFilter.second_opinion``).
 * Gain switching: given a :class:`electrolocation.estimator.image.GainImages` instead of one
   image, each option is a move and a gain: the 16 positions once for every gain (option
   ``k`` is position ``k % 16`` at gain ``k // 16``). When the chosen gain differs from the
@@ -66,7 +70,7 @@ class LoopConfig:
     resampler: str = "multinomial"
     paper_filter: bool = False         # the paper's plain update: no smoothing, tempering or depletion guard
     stop_rule: str = "trace"           # "trace" (the paper's) or "unimodal" (and the cloud is one mode)
-    jitter: str = "fixed"              # "fixed" (jitter_m, the paper's 1 mm) or "adaptive" (regularised kernel)
+    jitter: str = "fixed"              # "fixed" (jitter_m, the paper's 1 mm), "adaptive" (regularised kernel), "move"
     depth_sd_m: float = 0.0            # > 0: the target's height in the belief, this prior sd (estimator.depth)
 
     def __post_init__(self):
@@ -188,8 +192,16 @@ def sense_update(backend, pf: ParticleFilter, here_xy_m, config: LoopConfig = Lo
     step = crb.Step(pf.image if image is None else image, np.array(here_xy_m, float), info.n_used)
     particles = pf.particles
     weights, estimate, cov = pf.moments()
-    spread = float(np.sqrt(max(np.trace(cov), 0.0)))
     pf.resample(weights)
+    if pf.jitter == "move":           # the moved cloud is the posterior of the readings; the weighted one only its proposal
+        particles = pf.particles
+        weights, estimate, cov = pf.moments()
+        # near a stop, a second cloud from the prior with every reading (ParticleFilter.second_opinion)
+        if np.sqrt(max(np.trace(cov), 0.0)) <= config.stop_spread_m and pf.second_opinion():
+            pf.resample()
+            particles = pf.particles
+            weights, estimate, cov = pf.moments()
+    spread = float(np.sqrt(max(np.trace(cov), 0.0)))
     return Sensed(meas, info, estimate, cov, spread, particles, weights, step)
 
 

@@ -54,6 +54,20 @@ the reading ``ave(p - c)`` with variance ``var(p - c)`` (the electric image).
   (Silverman's optimal bandwidth for a Gaussian kernel in 2-D; 0.27 at M = 2,500). The mean and
   covariance are kept; the fixed jitter's floor of sqrt(2) mm under sqrt(trace P) is gone. The
   kernel smoothing then uses this kernel's size instead of 1 mm.
+* ``jitter="move"``: resample-move (W. R. Gilks and C. Berzuini, "Following a moving target:
+  Monte Carlo inference for dynamic Bayesian models", 2001; N. Chopin, "A sequential particle
+  filter method for static models", 2002). The target does not move, so the exact posterior
+  after k readings is the prior times the likelihood of every reading taken, which the filter
+  can evaluate at any point: it keeps each update's carriage position, readings and image.
+  After resampling, each particle makes ``n_moves`` (3) Metropolis-Hastings steps on that
+  posterior (a Gaussian random walk with covariance 2.38^2 / d times the weighted cloud's P,
+  d the belief's dimension; the plain censored Gaussian likelihood, with neither the kernel
+  smoothing nor the tempering, which are approximations of the sequential update). The
+  smoothing, the tempering and the depletion guard still shape the importance weights, so a
+  cloud cannot collapse onto a wrong spot; the moves then bring it to the posterior of the
+  readings themselves. The other jitters only approximate that posterior, with a cloud several
+  times wider than the information in the readings (docs/estimator.md, "The belief's own
+  width"). The loop takes the estimate, P and the stop rule's cloud after the moves.
 * Any update can weigh its readings with another image than the filter's own (``image=``):
   gain switching hands in the image of the gain a reading was taken at.
 
@@ -76,7 +90,14 @@ from electrolocation.models.scene import Box
 
 RAIL_TOL_V = 1e-6
 RESAMPLERS = ("multinomial", "systematic")
-JITTERS = ("fixed", "adaptive")
+JITTERS = ("fixed", "adaptive", "move")
+# resample-move: 2.38^2 / d, the random walk's optimal scale for a Gaussian target (Roberts,
+# Gelman and Gilks 1997)
+MOVE_SCALE_SQ = 2.38 ** 2
+MOVE_ESS_FRAC = 0.5       # a tempering stage keeps at least half of M effective (the usual choice)
+MOVE_MAX_STAGES = 30      # then the rest of the reading's likelihood is taken at once
+MOVE_LOST_SIGMA = 5.0     # a reading no particle explains within this many sd: the cloud has lost the target
+MOVE_EVIDENCE_MARGIN = float(np.log(100.0))   # a second cloud replaces the first if it explains the readings 100x better
 _LOG_2PI = float(np.log(2 * np.pi))
 
 
@@ -147,7 +168,7 @@ class ParticleFilter:
     def __init__(self, image: ElectricImage, prior: Box, rng: np.random.Generator, *,
                  n_particles: int = 2500, jitter_m: float = 1e-3, resampler: str = "multinomial",
                  temper_sigma: float | None = 3.0, smooth: bool = True, ess_min_frac: float = 0.02,
-                 jitter: str = "fixed", clutter=None):
+                 jitter: str = "fixed", clutter=None, n_moves: int = 3):
         if n_particles < 2:
             raise ValueError(f"ParticleFilter: n_particles must be >= 2, got {n_particles}")
         if resampler not in RESAMPLERS:
@@ -156,7 +177,14 @@ class ParticleFilter:
             raise ValueError(f"ParticleFilter: jitter_m must be >= 0, got {jitter_m!r}")
         if jitter not in JITTERS:
             raise ValueError(f"ParticleFilter: jitter must be one of {JITTERS}, got {jitter!r}")
+        if int(n_moves) < 1:
+            raise ValueError(f"ParticleFilter: n_moves must be >= 1, got {n_moves!r}")
         self.jitter = jitter
+        self.n_moves = int(n_moves)
+        # resample-move: every update's (carriage (2,), finite readings, image), and each particle's
+        # log-likelihood of all of them; the moves' acceptance rate (the last resampling's)
+        self.history: list[tuple[np.ndarray, np.ndarray, ElectricImage]] = []
+        self.move_acceptance = float("nan")
         self.image = image
         # objects other than the target (electrolocation.estimator.clutter.ClutterModel); None: none
         self.clutter = clutter
@@ -170,6 +198,12 @@ class ParticleFilter:
         self.n_tempered = 0
         self.particles = prior.sample(rng, int(n_particles))
         self.log_w = np.full(int(n_particles), -np.log(n_particles))
+        self._prev_ll = np.zeros(int(n_particles))       # resample-move: every reading before the last's
+        self._last_ll = np.zeros(int(n_particles))       # and the last's
+        self.n_stages = 0                                # its tempering stages (beyond one a reading)
+        self.n_restarts = 0                              # and its starts again from the prior
+        self.n_second_opinions = 0                       # and the second clouds that replaced it (second_opinion)
+        self.log_evidence = 0.0                          # its estimate of log p(every reading so far)
         self.n_nan = 0
         self.n_fallback = 0
 
@@ -239,6 +273,10 @@ class ParticleFilter:
         n_cens = int((np.abs(z) >= rail - RAIL_TOL_V).sum())
         if z.size == 0:
             return UpdateInfo(0, n_nan, 0, False, self.ess(), float("nan"))
+        if self.jitter == "move":
+            fallback, power = self._update_move(z, carriage_xy_m, self.image if image is None else image)
+            return UpdateInfo(int(z.size), n_nan, n_cens, fallback, self.ess(),
+                              float(np.max(self._last_ll)), 1.0 / max(power, 1e-12))
         ave, var = self.predict(carriage_xy_m) if image is None else self.predict(carriage_xy_m, image)
         temper = 1.0
         free = z[np.abs(z) < rail - RAIL_TOL_V]
@@ -352,6 +390,9 @@ class ParticleFilter:
         if self.jitter == "adaptive":
             self._resample_adaptive()
             return
+        if self.jitter == "move":
+            self._resample_move(weights)
+            return
         from electrolocation.estimator import kernels    # numba, imported when first needed
         m = self.n
         idx = self._indices(weights)
@@ -392,3 +433,185 @@ class ParticleFilter:
         p = mu + (p - mu) @ a.T + self.rng.normal(0.0, 1.0, p.shape) @ root_q.T
         self.particles = self.prior.clip(p)
         self.log_w = np.full(self.n, -np.log(self.n))
+
+    # --- resample-move (jitter="move") -------------------------------------------------------
+
+    def state(self) -> np.ndarray:
+        """(M, d) what the belief is over: x, y [m] (a subclass adds its own columns)."""
+        return np.array(self.particles, float)
+
+    def _set_state(self, s: np.ndarray) -> None:
+        self.particles = np.ascontiguousarray(s[:, :2])
+
+    def _take(self, idx: np.ndarray) -> None:
+        """Keep the particles ``idx`` (resampling), with everything they carry."""
+        self.particles = np.ascontiguousarray(self.particles[idx])
+        self._prev_ll = self._prev_ll[idx]
+        self._last_ll = self._last_ll[idx]
+
+    def log_prior(self, s: np.ndarray) -> np.ndarray:
+        """(M,) the prior's log-density of states ``s`` up to a constant: 0 in the box, -inf out."""
+        b = self.prior
+        inside = ((s[:, 0] >= b.x_min_m) & (s[:, 0] <= b.x_max_m) & (s[:, 1] >= b.y_min_m) & (s[:, 1] <= b.y_max_m))
+        return np.where(inside, 0.0, -np.inf)
+
+    def _exact_predict(self, s: np.ndarray, carriage_xy_m, image: ElectricImage):
+        """ave, var of states ``s`` with the carriage at ``carriage_xy_m``: the image alone, with no
+        kernel smoothing."""
+        return image.lookup(s[:, :2] - np.asarray(carriage_xy_m, float)[None, :])
+
+    def _step_loglik(self, s, carriage_xy_m, z, image) -> np.ndarray:
+        """(M,) the log-likelihood of one update's readings ``z`` at states ``s`` (censored at the
+        rails, the clutter's likelihood if there is clutter; NaN as -inf)."""
+        ave, var = self._exact_predict(s, carriage_xy_m, image)
+        if self.clutter is not None:
+            ave = self.clutter.predict_ave(ave, carriage_xy_m, image.rail_v)
+            ll = self.clutter.log_likelihood(z, ave, var, rail_v=image.rail_v)
+        else:
+            ll = log_likelihood(z, ave, var, rail_v=image.rail_v)
+        ll = np.broadcast_to(np.asarray(ll, float), (len(s),))
+        return np.where(np.isnan(ll), -np.inf, ll)
+
+    def _loglik_parts(self, s) -> tuple[np.ndarray, np.ndarray]:
+        """(M,) log-likelihoods at states ``s`` of every reading before the last update's, and of the last's."""
+        prev = np.zeros(len(s))
+        for c, z, image in self.history[:-1]:
+            prev = prev + self._step_loglik(s, c, z, image)
+        c, z, image = self.history[-1]
+        return prev, self._step_loglik(s, c, z, image)
+
+    def _update_move(self, z, carriage_xy_m, image) -> tuple[bool, float]:
+        """The update of resample-move: the reading's likelihood brought in by tempering stages
+        (each the largest power that keeps an effective sample of ``MOVE_ESS_FRAC`` M, then
+        resampling and moves on the posterior at that power), the last stage's weights left for
+        the loop. A reading no particle explains within ``MOVE_LOST_SIGMA`` sd means the cloud has
+        lost the target: it starts again from the prior and tempers in every reading so far.
+        Returns (fallback, the first stage's power)."""
+        c = np.array(carriage_xy_m, float).reshape(2)
+        if self.history:                                   # the last update is one of the earlier readings now
+            self._prev_ll = self._prev_ll + self._last_ll
+        self.history.append((c, np.array(z, float), image))
+        s = self.state()
+        self._last_ll = self._step_loglik(s, c, z, image)
+        if self._lost(s, c, z, image):
+            self.n_restarts += 1
+            return self._from_the_prior()
+        return self._temper_in(everything=False)
+
+    def _from_the_prior(self) -> tuple[bool, float]:
+        """Draw the cloud afresh from the prior and temper every reading so far in."""
+        self.particles = self.prior.sample(self.rng, self.n)
+        self._restart_extra()
+        self.log_w = np.full(self.n, -np.log(self.n))
+        self.log_evidence = 0.0
+        self._prev_ll, self._last_ll = self._loglik_parts(self.state())
+        return self._temper_in(everything=True)
+
+    _KEPT = ("particles", "log_w", "_prev_ll", "_last_ll", "log_evidence")
+
+    def _kept(self) -> dict:
+        """What :meth:`second_opinion` puts back if the fresh cloud loses (a subclass adds its own)."""
+        return {k: getattr(self, k) for k in self._KEPT}
+
+    def second_opinion(self) -> bool:
+        """Before a stop: a second cloud drawn from the prior with every reading so far tempered in.
+        A cloud that lost the target's mode early (resampling can empty a mode that later readings
+        favour, and moves do not jump between modes) explains the readings far less well than one
+        that has it: the second cloud replaces this one if its estimate of p(readings) is larger by
+        a factor ``exp(MOVE_EVIDENCE_MARGIN)``. Returns whether it did. Resample-move only."""
+        if self.jitter != "move" or not self.history:
+            return False
+        kept = self._kept()
+        fallback, _ = self._from_the_prior()
+        if not fallback and self.log_evidence > kept["log_evidence"] + MOVE_EVIDENCE_MARGIN:
+            self.n_second_opinions += 1
+            return True
+        for k, v in kept.items():
+            setattr(self, k, v)
+        return False
+
+    def _lost(self, s, c, z, image) -> bool:
+        """Whether no particle explains the readings ``z`` within ``MOVE_LOST_SIGMA`` sd (the
+        least misfit of their mean, the readings at a rail left out)."""
+        free = z[np.abs(z) < image.rail_v - RAIL_TOL_V]
+        if not free.size:
+            return False
+        ave, var = self._exact_predict(s, c, image)
+        if self.clutter is not None:
+            ave = self.clutter.predict_ave(ave, c, image.rail_v)
+        r = np.abs(free.mean() - ave) / np.sqrt(var / free.size)
+        return bool(np.isfinite(r).any() and np.nanmin(r) > MOVE_LOST_SIGMA)
+
+    def _restart_extra(self) -> None:
+        """Draw afresh from the prior whatever a subclass's particles carry beside x and y."""
+
+    def _temper_in(self, *, everything: bool) -> tuple[bool, float]:
+        """Bring in the last reading's likelihood (or, ``everything``, every reading's, from the
+        prior) by tempering stages; returns (fallback, the first stage's power)."""
+        done, first, stages = 0.0, None, 0
+        while True:
+            inc = self._prev_ll + self._last_ll if everything else self._last_ll
+            rest = 1.0 - done
+            delta = rest * self._power_for(inc * rest, MOVE_ESS_FRAC)
+            first = delta if first is None else first
+            if stages >= MOVE_MAX_STAGES:
+                delta = rest
+            lw = self.log_w + delta * inc
+            total = _logsumexp(lw)
+            if not np.isfinite(total):
+                self.n_fallback += 1
+                self.log_w = np.full(self.n, -np.log(self.n))
+                return True, first
+            self.log_evidence += total             # log of this stage's share of p(readings)
+            self.log_w = lw - total
+            done += delta
+            if done >= 1.0 - 1e-12:
+                return False, first
+            stages += 1
+            self.n_stages += 1
+            self._resample_move(power_prev=done if everything else 1.0, power_last=done)
+
+    def _power_for(self, ll, frac) -> float:
+        """The largest beta in (0, 1] with ESS(log_w + beta ll) >= frac M (bisection)."""
+        keep = self.ess_min_frac
+        self.ess_min_frac = frac
+        try:
+            return self._beta(ll)
+        finally:
+            self.ess_min_frac = keep
+
+    def _resample_move(self, weights=None, power_prev: float = 1.0, power_last: float = 1.0) -> None:
+        """Resampling, then ``n_moves`` Metropolis-Hastings steps on the posterior of every reading
+        (the readings before the last update's at ``power_prev``, the last's at ``power_last``): a
+        Gaussian random walk scaled to the weighted cloud."""
+        w = self.weights if weights is None else np.asarray(weights, float)
+        s0 = self.state()
+        mu = w @ s0
+        d = s0 - mu
+        cov = (d * w[:, None]).T @ d
+        self._take(self._indices(w))
+        self.log_w = np.full(self.n, -np.log(self.n))
+        if not self.history:
+            return
+        s = self.state()
+        dim = s.shape[1]
+        lam, vec = np.linalg.eigh(0.5 * (cov + cov.T))
+        root = vec * np.sqrt(np.maximum(lam, 0.0) * MOVE_SCALE_SQ / dim)   # proposal step = root @ eps
+        lp = self.log_prior(s) + power_prev * self._prev_ll + power_last * self._last_ll
+        accepted = 0
+        for _ in range(self.n_moves):
+            prop = s + self.rng.standard_normal(s.shape) @ root.T
+            lp_prop = self.log_prior(prop)
+            prev, last = np.full(len(s), -np.inf), np.full(len(s), -np.inf)
+            ok = np.isfinite(lp_prop)
+            if ok.any():
+                prev[ok], last[ok] = self._loglik_parts(prop[ok])
+            lp_prop = lp_prop + power_prev * prev + power_last * last
+            take = (np.log(self.rng.random(len(s))) < lp_prop - lp) | (~np.isfinite(lp) & np.isfinite(lp_prop))
+            s[take] = prop[take]
+            lp[take] = lp_prop[take]
+            self._prev_ll[take] = prev[take]
+            self._last_ll[take] = last[take]
+            accepted += int(take.sum())
+        self.move_acceptance = accepted / float(self.n * self.n_moves)
+        self._set_state(s)

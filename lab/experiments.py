@@ -67,7 +67,7 @@ class TrialSpec:
     ideal: bool = False               # every imperfection of the scene off (--ideal)
     stop_rule: str = "trace"          # the loop's stop rule (estimator.stopping)
     stop_mm: float = 10.0             # its threshold on sqrt(trace P)
-    jitter: str = "fixed"             # "fixed" (1 mm) or "adaptive"
+    jitter: str = "fixed"             # "fixed" (1 mm), "adaptive" or "move" (resample-move)
     gain_factors: tuple[float, ...] = (1.0,)   # gain switching: the gains, as factors of the scene's
     gain_images: tuple = ()           # the ElectricImages of gain_factors[1:], shipped with the spec
     arm: str = ""                     # the label of the configuration this trial belongs to, if any

@@ -3,11 +3,14 @@
 ``--profile paper`` (the default) is the paper's protocol (section IV, V-D): min-variance voting
 (random walk beside it in the tables), one amplifier gain, stop when sqrt(trace P) <= 10 mm, the
 1 mm jitter, the target at its recorded height. ``--profile precise`` is the configuration
-measured best against the accuracy targets in docs/estimator.md ("Beyond the paper: accuracy");
-its target height in the belief (``--depth-sd 1``) applies to target scenes only (a map has no
-one target; it is left off there, with a note), and so does its image refined to 1 mm with the
-field model (``--image-step 1``; not measured on maps). Any option given on the command
-line wins over its profile's value (``--profile precise --controller min-variance``).
+measured best against the accuracy targets in docs/estimator.md ("Beyond the paper: accuracy"):
+info-gain with gain switching, resample-move (the belief the posterior of every reading so far),
+the unimodal stop at 0.35 mm, the image refined to 1 mm with the field model (``--image-step
+1``), and the target's height in the belief (``--depth-sd 1``), which applies to target scenes
+only (a map has no one target; it is left off there, with a note). On the six-cylinder map
+(Table II, 50 starts) resample-move and the refined image together gave the fewest failures and
+steps of the four combinations tried (docs/estimator.md). Any option given on the command line
+wins over its profile's value (``--profile precise --controller min-variance``).
 """
 
 from __future__ import annotations
@@ -46,7 +49,7 @@ class Profile:
 
 PROFILES = {
     "paper": Profile("paper", "min-variance", ("random-walk", "min-variance"), (1.0,), "trace", 10.0, "fixed"),
-    "precise": Profile("precise", "info-gain", ("info-gain",), (1.0, 0.1), "unimodal", 1.5, "adaptive",
+    "precise": Profile("precise", "info-gain", ("info-gain",), (1.0, 0.1), "unimodal", 0.35, "move",
                        depth_sd_mm=1.0, image_step_mm=1.0),
 }
 
@@ -87,7 +90,8 @@ def add_profile_arguments(p: argparse.ArgumentParser, *, table: bool = False) ->
                    help="amplifier gains to choose from, as factors of the scene's (paper: 1, no switching; "
                         "e.g. 1,0.1: the scene's gain and a tenth of it)")
     g.add_argument("--jitter", choices=JITTERS, default=None,
-                   help="fixed: the paper's 1 mm after resampling; adaptive: a kernel that shrinks with the cloud")
+                   help="fixed: the paper's 1 mm after resampling; adaptive: a kernel that shrinks with the cloud; "
+                        "move: resample-move, Metropolis-Hastings moves on the posterior of every reading so far")
     g.add_argument("--depth-sd", type=non_negative_float, default=None, metavar="MM",
                    help="> 0: the target's height in the belief too, with this prior sd in mm (how well its "
                         "height is known, e.g. 1 for a target put back by hand); 0: the recorded height "
@@ -141,16 +145,11 @@ def drop_profile_depth(args, scenes, command: str) -> None:
 
 
 def drop_profile_image_step(args, scenes, command: str) -> None:
-    """The profile's refined image was measured on target scenes (docs/estimator.md); for a map,
-    or a scene whose image grid is already as fine as the step, it is left off, with a note. An
-    ``--image-step`` given by hand is not touched (the command's checks refuse what cannot apply)."""
+    """The profile's refined image, for a scene whose image grid is already as fine as the step,
+    is left off, with a note. An ``--image-step`` given by hand is not touched (the command's
+    checks refuse what cannot apply)."""
     from electrolocation.twin.images import image_step_problem
     if not (getattr(args, "image_step_from_profile", False) and (args.image_step or 0.0) > 0):
-        return
-    maps = [sc.name for sc in scenes if sc.task != "target"]
-    if maps:
-        note_profile_image_step_off(args, command, f"{', '.join(maps)} {'is a map' if len(maps) == 1 else 'are maps'}, "
-                                                   f"where it was not measured (--image-step 1 turns it on)")
         return
     for sc in scenes:
         problem = image_step_problem(args.image_step * 1e-3, sc.image_grid.step_m, source=f"the image of scene {sc.name!r}")

@@ -67,7 +67,7 @@ def test_locate_with_the_precise_profile(capsys):
     assert code == 0, err
     rec = json.loads(out)
     assert rec["profile"] == "precise" and rec["controller"] == "info-gain"
-    assert rec["stop_rule"] == "unimodal" and rec["jitter"] == "adaptive" and rec["gain_factors"] == [1.0, 0.1]
+    assert rec["stop_rule"] == "unimodal" and rec["jitter"] == "move" and rec["gain_factors"] == [1.0, 0.1]
     assert len(rec["gains"]) == rec["steps"] and rec["crb_mm"] > 0 and rec["crb_belief_mm"] > 0
     # an option given wins over the profile's value
     code, out, err = cli(capsys, "locate", "small-steel-fresh", "--backend", "model", "--profile", "precise",
@@ -89,11 +89,11 @@ def test_table1_with_the_precise_profile_records_an_image_per_gain(capsys, tmp_p
     assert (out / "images" / "small-steel-fresh-gain0.1.npz").exists()
     rows = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
     assert [r["controller"] for r in rows] == ["info-gain"]
-    assert rows[0]["gain_factors"] == [1.0, 0.1] and rows[0]["stop_mm"] == 1.5 and rows[0]["crb_mm"] > 0
+    assert rows[0]["gain_factors"] == [1.0, 0.1] and rows[0]["stop_mm"] == 0.35 and rows[0]["crb_mm"] > 0
     md = (out / "table1.md").read_text()
     assert "Median error/CRB" in md
     # the legend's success rule is this run's stop rule, not the paper's 10 mm
-    assert "if it stops (sqrt(trace P) <= 1.5 mm and the cloud is one mode)" in md and "<= 10 mm" not in md
+    assert "if it stops (sqrt(trace P) <= 0.35 mm and the cloud is one mode)" in md and "<= 10 mm" not in md
     # min-variance does not run: the default recording is the first controller's first trial
     assert (out / "recordings" / "small-steel-fresh.rrd").exists()
     manifest = json.loads((out / "run.json").read_text())
@@ -163,7 +163,7 @@ def test_the_study_runs_arms_with_the_height_and_reports_its_bound():
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bench"))
     import bench_accuracy as ba
     arms = ba.arms_for(["info-gain"], ["unimodal"], [True], paper=False, depth=(False, True), depth_sd_mm=0.5)
-    assert [a.label for a in arms] == ["info-gain.unimodal.gains", "info-gain.unimodal.gains.depth0.5"]
+    assert [a.label for a in arms] == ["info-gain.unimodal.gains.move", "info-gain.unimodal.gains.depth0.5.move"]
     assert [a.depth_sd_mm for a in arms] == [0.0, 0.5]
     trials = [dict(arm=arms[1].label, condition="large-delrin-fresh", error_mm=e, crb_mm=c, crb_height_mm=h,
                    steps=6, success=True, stopped=True)
@@ -220,14 +220,16 @@ def test_locate_with_the_refined_image(capsys):
         assert "image_step_mm" not in json.loads(out)
 
 
-def test_the_refined_image_is_refused_with_clutter_and_left_off_for_a_map_with_a_note(capsys, tmp_path):
+def test_the_refined_image_is_refused_with_clutter_and_the_profile_refines_a_maps_image(capsys, tmp_path):
     code, out, err = cli(capsys, "locate", "large-delrin-fresh", "--backend", "model", "--image-step", "1",
                          "--clutter", "ignore")
     assert code == 2 and len(err.strip().splitlines()) == 1 and "do not combine" in err, err
     code, out, err = cli(capsys, "locate", "global-six-cylinders", "--backend", "model", "--profile", "precise",
                          "--particles", "300", "--json", "--image", "model", "--start", "10,10")
     assert code == 0, err
-    assert "refined image is left off" in err and "image_step_mm" not in json.loads(out)
+    rec = json.loads(out)
+    assert "refined image is left off" not in err and rec["image_step_mm"] == 1.0 and rec["jitter"] == "move"
+    assert "height in the belief is left off" in err and "depth_sd_mm" not in rec
 
 
 def test_the_refined_image_is_checked_against_an_image_files_own_grid(capsys, tmp_path):
@@ -321,10 +323,11 @@ def test_the_study_runs_arms_with_the_refined_image():
     import bench_accuracy as ba
     arms = ba.arms_for(["info-gain"], ["unimodal"], [True], paper=False, depth=(True,), refine=(False, True),
                        image_step_mm=0.5)
-    assert [a.label for a in arms] == ["info-gain.unimodal.gains.depth", "info-gain.unimodal.gains.depth.fine0.5"]
+    assert [a.label for a in arms] == ["info-gain.unimodal.gains.depth.move",
+                                         "info-gain.unimodal.gains.depth.fine0.5.move"]
     assert [a.image_step_mm for a in arms] == [0.0, 0.5]
-    assert ba.profile_label().endswith(".depth.fine")
+    assert ba.profile_label().endswith(".depth.fine.move")
     trials = [dict(arm=arms[1].label, condition="small-steel-fresh", error_mm=0.5, crb_mm=0.25, steps=6,
                    success=True, stopped=True)]
     md = ba.markdown(ba.summarise(trials, arms), arms, size_note="1 trial", precise_label="")
-    assert "image refined to 0.5 mm" in md
+    assert "image refined to 0.5 mm" in md and "resample-move" in md

@@ -156,3 +156,22 @@ def test_bad_steps_and_grids_are_refused():
     with pytest.raises(ValueError, match="names no scene"):
         refined(replace(im, scene_text=""), 1e-3)
     assert refined(replace(im, scene_text=""), 1e-3, scene=scene).ave_v.shape == (121, 121)
+
+
+def test_off_the_grid_the_refined_image_reads_the_field_model():
+    """A recording reads 0 V off its grid (the baseline policy); the refined image reads the field
+    model there, the gain times the field solver's signal directly, clipped at the rails. For the
+    small steel sphere in salt water at its high gain that is 0.7 V at (30, 42) mm, past the 40 mm edge
+    of the recording's 80 mm grid."""
+    from electrolocation.twin.field import FieldModel
+    scene = load_scene("small-steel-salt")
+    rec = model_image(scene, off_grid="baseline")
+    far = np.array([[0.03, 0.042], [-0.045, 0.002], [0.06, -0.06]])
+    assert np.all(np.abs(far).max(axis=1) > rec.x_m[-1])                   # off the recording's grid
+    assert np.array_equal(rec.lookup(far)[0], np.zeros(3))
+    got, var = refined(rec, 1e-3).lookup(far)
+    want = np.clip(scene.amplifier.gain * FieldModel(scene).sensor_frame_signal_v(far),
+                   -scene.amplifier.rail_v, scene.amplifier.rail_v)
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+    assert abs(got[0]) > 0.3
+    assert np.all(var > 0)

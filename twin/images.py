@@ -213,7 +213,10 @@ def refined(image: ElectricImage, step_m: float, *, scene: Scene | None = None) 
     ``bench/image_refine_check.py`` measures both against the field between cells. A cell just
     inside a rail in a noisy recording (a mean of readings some of which were clipped) carries the
     clipping's bias into its difference. A model image refines to the model image at the fine
-    step. The variance is interpolated bilinearly. ``scene``: the image's scene (default: parsed
+    step. The variance is interpolated bilinearly. Off the grid the refined image reads the field
+    model (``off_grid="model"``): a recording's edge is not where the field ends (a small steel
+    sphere in salt water at its high gain reads 0.7 V at (30, 42) mm, past its grid's 40 mm edge), and a filter that takes
+    the likelihood at its word is misled by the recording's 0 V out there. ``scene``: the image's scene (default: parsed
     from its text, which names the gain it was taken at). The image's depth layers, if any, are
     dropped: attach them to the refined image (:func:`with_depth_layers`)."""
     from scipy.interpolate import RegularGridInterpolator
@@ -256,7 +259,10 @@ def refined(image: ElectricImage, step_m: float, *, scene: Scene | None = None) 
                                    method="linear")(fine).reshape(len(fx), len(fy), 2)
     ave = np.clip(model_on(fx, fy) + both[..., 0], -rail, rail)
     var = np.maximum(both[..., 1], 0.0)
-    return replace(image, x_m=fx, y_m=fy, ave_v=ave, var_v=var, depth_layers=None)
+    # off the grid, the model too: a recording says nothing there (its "baseline" policy reads 0 V,
+    # where a strong target at a high gain still reads most of a volt past the grid's edge)
+    return replace(image, x_m=fx, y_m=fy, ave_v=ave, var_v=var, depth_layers=None, off_grid="model",
+                   off_grid_model=SceneModel(scene))
 
 
 def each_image(images, scene: Scene | None, fn):
