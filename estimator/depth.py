@@ -162,7 +162,7 @@ class DepthFilter(ParticleFilter):
             raise ValueError(f"DepthFilter: depth_sd_m must be > 0, got {depth_sd_m!r}")
         super().__init__(image, prior, rng, **kw)
         self.depth_sd_m = sd
-        self.depth = np.clip(rng.normal(0.0, sd, self.n), *layers.range_m)
+        self.depth = self._height_draws(self.n, layers.range_m)
         self.depth_estimate_m = float(np.mean(self.depth))
         self._last_idx = None
 
@@ -213,8 +213,22 @@ class DepthFilter(ParticleFilter):
 
     _KEPT = ParticleFilter._KEPT + ("depth", "depth_estimate_m")
 
+    def _height_draws(self, n: int, range_m) -> np.ndarray:
+        """(n,) heights from the prior: N(0, sd) clipped to the layers' range, or with resample-move,
+        whose moves take the prior as a truncated normal, that truncated normal (drawn again where
+        a draw falls outside)."""
+        d = self.rng.normal(0.0, self.depth_sd_m, n)
+        if self.jitter != "move":
+            return np.clip(d, *range_m)
+        lo, hi = range_m
+        out = (d < lo) | (d > hi)
+        while out.any():
+            d[out] = self.rng.normal(0.0, self.depth_sd_m, int(out.sum()))
+            out = (d < lo) | (d > hi)
+        return d
+
     def _restart_extra(self) -> None:
-        self.depth = np.clip(self.rng.normal(0.0, self.depth_sd_m, self.n), *layers_of(self.image).range_m)
+        self.depth = self._height_draws(self.n, layers_of(self.image).range_m)
 
     def log_prior(self, s: np.ndarray) -> np.ndarray:
         """The box in x and y, the height's Gaussian prior cut to the layers' range."""

@@ -141,8 +141,9 @@ class Sensed:
     """One sense step (:func:`sense_update`): the measurement and the belief just after its update.
 
     ``estimate_m`` and ``cov_m2`` are those of the weighted cloud before resampling (the loop's
-    convention); ``particles_m`` and ``weights`` are that weighted cloud (the filter itself holds
-    the resampled one afterwards); ``bound_step`` is the step's entry for the Cramer-Rao bound
+    convention; with resample-move, of the cloud after the moves, the posterior of the readings);
+    ``particles_m`` and ``weights`` are that cloud (the filter itself holds the resampled one
+    afterwards); ``bound_step`` is the step's entry for the Cramer-Rao bound
     (the image of the gain the readings were taken at, where, how many entered the update)."""
 
     measurement: object                # the backend's Measurement
@@ -150,8 +151,8 @@ class Sensed:
     estimate_m: np.ndarray             # (2,)
     cov_m2: np.ndarray                 # (2, 2)
     spread_m: float                    # sqrt(trace P)
-    particles_m: np.ndarray            # (M, 2) before resampling
-    weights: np.ndarray                # (M,) before resampling
+    particles_m: np.ndarray            # (M, 2) before resampling (resample-move: after the moves)
+    weights: np.ndarray                # (M,) before resampling (resample-move: after the moves)
     bound_step: crb.Step
 
 
@@ -208,7 +209,7 @@ def sense_update(backend, pf: ParticleFilter, here_xy_m, config: LoopConfig = Lo
 def stop_reached(spread_m: float, config: LoopConfig = LoopConfig(), particles_m=None, weights=None) -> bool:
     """``config``'s stop rule: ``"trace"``, sqrt(trace P) <= ``config.stop_spread_m`` (the paper's,
     10 mm); ``"unimodal"``, that and the weighted cloud (``particles_m``, ``weights``, as in
-    :class:`Sensed`, before resampling) is one mode (:mod:`electrolocation.estimator.stopping`)."""
+    :class:`Sensed`: before resampling, or after the moves) is one mode (:mod:`electrolocation.estimator.stopping`)."""
     if config.stop_rule == "trace":
         return bool(spread_m <= config.stop_spread_m)
     if particles_m is None or weights is None:

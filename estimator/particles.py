@@ -61,13 +61,20 @@ the reading ``ave(p - c)`` with variance ``var(p - c)`` (the electric image).
   can evaluate at any point: it keeps each update's carriage position, readings and image.
   After resampling, each particle makes ``n_moves`` (3) Metropolis-Hastings steps on that
   posterior (a Gaussian random walk with covariance 2.38^2 / d times the weighted cloud's P,
-  d the belief's dimension; the plain censored Gaussian likelihood, with neither the kernel
-  smoothing nor the tempering, which are approximations of the sequential update). The
-  smoothing, the tempering and the depletion guard still shape the importance weights, so a
-  cloud cannot collapse onto a wrong spot; the moves then bring it to the posterior of the
-  readings themselves. The other jitters only approximate that posterior, with a cloud several
-  times wider than the information in the readings (docs/estimator.md, "The belief's own
-  width"). The loop takes the estimate, P and the stop rule's cloud after the moves.
+  d the belief's dimension). The update itself is the plain censored Gaussian likelihood (the
+  clutter's, with clutter), brought in by tempering stages: the largest power of it that keeps
+  half of M effective, then resampling and moves at that power, until the power is 1. The kernel
+  smoothing, the misfit tempering and the depletion guard (and so ``smooth``, ``temper_sigma``,
+  ``ess_min_frac`` and the paper filter's switches) play no part: the stages do what they did,
+  keep a cloud from collapsing onto the few particles that fit, without widening the belief.
+  A consequence: a reading is taken at its word, and an outlier stays in the posterior (a
+  robust likelihood, the clutter's ``unknown`` mode, is the way to doubt readings). A reading
+  that no particle explains within ``MOVE_LOST_SIGMA`` sd (Gaussian likelihood only) starts the
+  cloud again from the prior with every reading; :meth:`ParticleFilter.second_opinion` does the
+  same on request and keeps whichever cloud explains the readings better (their estimates of
+  p(readings), ``log_evidence``). The other jitters only approximate the posterior, with a cloud
+  several times wider than the information in the readings (docs/estimator.md, "Resample-move").
+  The loop takes the estimate, P and the stop rule's cloud after the moves.
 * Any update can weigh its readings with another image than the filter's own (``image=``):
   gain switching hands in the image of the gain a reading was taken at.
 
@@ -274,9 +281,9 @@ class ParticleFilter:
         if z.size == 0:
             return UpdateInfo(0, n_nan, 0, False, self.ess(), float("nan"))
         if self.jitter == "move":
-            fallback, power = self._update_move(z, carriage_xy_m, self.image if image is None else image)
-            return UpdateInfo(int(z.size), n_nan, n_cens, fallback, self.ess(),
-                              float(np.max(self._last_ll)), 1.0 / max(power, 1e-12))
+            fallback, _ = self._update_move(z, carriage_xy_m, self.image if image is None else image)
+            # temper 1: the reading's whole likelihood is in the belief at the end of its stages
+            return UpdateInfo(int(z.size), n_nan, n_cens, fallback, self.ess(), float(np.max(self._last_ll)), 1.0)
         ave, var = self.predict(carriage_xy_m) if image is None else self.predict(carriage_xy_m, image)
         temper = 1.0
         free = z[np.abs(z) < rail - RAIL_TOL_V]
@@ -507,7 +514,8 @@ class ParticleFilter:
         self._prev_ll, self._last_ll = self._loglik_parts(self.state())
         return self._temper_in(everything=True)
 
-    _KEPT = ("particles", "log_w", "_prev_ll", "_last_ll", "log_evidence")
+    _KEPT = ("particles", "log_w", "_prev_ll", "_last_ll", "log_evidence", "n_fallback", "n_stages",
+             "move_acceptance")
 
     def _kept(self) -> dict:
         """What :meth:`second_opinion` puts back if the fresh cloud loses (a subclass adds its own)."""
@@ -534,8 +542,8 @@ class ParticleFilter:
         """Whether no particle explains the readings ``z`` within ``MOVE_LOST_SIGMA`` sd (the
         least misfit of their mean, the readings at a rail left out)."""
         free = z[np.abs(z) < image.rail_v - RAIL_TOL_V]
-        if not free.size:
-            return False
+        if not free.size or (self.clutter is not None and self.clutter.mode == "unknown"):
+            return False                # a robust likelihood expects readings many sd off
         ave, var = self._exact_predict(s, c, image)
         if self.clutter is not None:
             ave = self.clutter.predict_ave(ave, c, image.rail_v)
@@ -561,6 +569,7 @@ class ParticleFilter:
             if not np.isfinite(total):
                 self.n_fallback += 1
                 self.log_w = np.full(self.n, -np.log(self.n))
+                self.log_evidence = -np.inf        # no particle explains the readings
                 return True, first
             self.log_evidence += total             # log of this stage's share of p(readings)
             self.log_w = lw - total

@@ -1,6 +1,7 @@
-"""Resample-move (``jitter="move"``): the cloud against the posterior of the same readings by an
-independent quadrature on a grid, against the closed form of a linear-Gaussian case, the restart
-of a cloud that has lost the target, and the heights moving with x and y."""
+"""Resample-move (``jitter="move"``): the cloud and its evidence against the posterior of the same
+readings by an independent quadrature on a grid (in x and y, and with the height), against the
+closed form of a linear-Gaussian case, the restart of a cloud that has lost the target, and the
+second opinion, on the filter and through the loop."""
 
 import numpy as np
 import pytest
@@ -12,7 +13,8 @@ from electrolocation.estimator.particles import ParticleFilter
 from electrolocation.models.scene import Box
 
 from test_estimator_crb import PRIOR, SD_V, SLOPE_V_PER_M, linear_image
-from test_estimator_depth import layered
+from test_estimator_depth import bump_at, layered
+from electrolocation.estimator.particles import log_likelihood
 
 BUMP_V, BUMP_W_M, NOISE_V = 4.0, 8e-3, 0.1
 BOX = Box(-0.03, 0.03, -0.03, 0.03)
@@ -134,14 +136,102 @@ def test_a_cloud_that_lost_the_target_starts_again_from_the_prior():
     assert abs(pf.mean()[0] - xs.mean()) < 2e-4
 
 
-def test_the_heights_move_with_x_and_y():
-    """A depth filter with the moves: the state is (x, y, dz); proposals outside the layers or the
-    box are refused (the prior); the heights stay tied to their particles through resampling."""
+def test_the_evidence_is_the_integral_of_the_likelihood_over_the_prior():
+    """log_evidence, the product of the stages' mean weights, estimates log p(readings): the
+    likelihood of the six readings integrated over the uniform prior box on the 0.1 mm grid."""
+    image = bump_image()
+    rng = np.random.default_rng(21)
+    readings = _readings(image, np.array([0.004, -0.003]), [np.array(c) for c in (
+        [-0.01, 0.0], [0.0, 0.008], [0.012, -0.004], [0.002, -0.01], [-0.004, 0.0], [0.006, 0.002])], rng)
+    ax = np.arange(BOX.x_min_m, BOX.x_max_m + 1e-9, 1e-4)
+    gx, gy = np.meshgrid(ax, ax, indexing="ij")
+    pts = np.column_stack([gx.ravel(), gy.ravel()])
+    ll = np.zeros(len(pts))
+    for c, z in readings:
+        ave, var = image.lookup(pts - c)
+        ll += log_likelihood(np.array([z]), ave, var, rail_v=image.rail_v)
+    cell = 1e-4 ** 2 * (1.0 - 0.5 / len(ax)) ** 2      # the edge cells count half
+    box = (BOX.x_max_m - BOX.x_min_m) * (BOX.y_max_m - BOX.y_min_m)
+    log_z = float(np.log(np.sum(np.exp(ll - ll.max()))) + ll.max() + np.log(cell / box))
+    for seed in (1, 2):
+        pf = ParticleFilter(image, BOX, np.random.default_rng(seed), n_particles=4000, jitter="move")
+        for c, z in readings:
+            pf.update(np.array([z]), c)
+            pf.resample()
+        assert pf.log_evidence == pytest.approx(log_z, abs=0.35), (pf.log_evidence, log_z)
+
+
+def test_the_moved_cloud_with_the_height_is_the_posterior_in_three_dimensions():
+    """A bump that grows 30 % per mm of height, seven readings (0.3 V noise) around a target 0.6 mm high: the
+    moved cloud's x, y and height (means and spreads) are those of the posterior summed on a
+    grid (a coarse pass to find it, then cells of 0.3 posterior sd; the height's Gaussian prior)."""
+    from dataclasses import replace
+    from electrolocation.estimator.depth import DepthLayers
+    noise = 0.3                                       # V: a posterior of a few tenths of a mm in height
+    base = layered(1e-3)
+    lay = layers_of(base)
+    noisy = tuple(replace(im, var_v=np.full(im.var_v.shape, noise ** 2)) for im in lay.images)
+    image = replace(noisy[list(lay.dz_m).index(0.0)], depth_layers=DepthLayers(lay.dz_m, noisy))
+    truth, dz_true = np.array([0.005, -0.002]), 0.6e-3
+    rng = np.random.default_rng(31)
+    carriages = [truth + 0.015 * np.array([np.cos(a), np.sin(a)]) for a in np.linspace(0, 2 * np.pi, 7, endpoint=False)]
+    readings = [(c, float(bump_at(truth - c, dz_true) + noise * rng.standard_normal())) for c in carriages]
+
+    def moments(centre, half):
+        """Posterior mean and sd on a 41^3 grid of centre +/- half (x, y, dz), under the image the
+        filter weighs with (its layers' blend) and the height's Gaussian prior."""
+        axes = [np.linspace(m - h, m + h, 41) for m, h in zip(centre, half)]
+        x, y, dz = np.meshgrid(*axes, indexing="ij")
+        lp = -0.5 * (dz / 1e-3) ** 2
+        lay = layers_of(image)
+        for c, z in readings:
+            rel = np.stack([x.ravel() - c[0], y.ravel() - c[1]], axis=-1)
+            ave, var = lay.evaluate(rel, dz.ravel())
+            lp = lp - (0.5 * (z - ave) ** 2 / var).reshape(x.shape)
+        w = np.exp(lp - lp.max())
+        w /= w.sum()
+        mean = np.array([np.sum(w * v) for v in (x, y, dz)])
+        return mean, np.sqrt(np.array([np.sum(w * (v - m) ** 2) for v, m in zip((x, y, dz), mean)]))
+
+    want_mean, want_sd = moments((truth[0], truth[1], 0.0), (5e-3, 5e-3, 3e-3))     # coarse: where it is
+    want_mean, want_sd = moments(want_mean, 6 * want_sd)                             # fine: 0.3 sd cells
+    pf = DepthFilter(image, BOX, np.random.default_rng(32), depth_sd_m=1e-3, n_particles=4000, jitter="move")
+    for c, z in readings:
+        pf.update(np.array([z]), c)
+        pf.resample()
+    s = pf.state()
+    got_mean, got_sd = s.mean(axis=0), s.std(axis=0)
+    assert np.all(np.abs(got_mean - want_mean) < 0.25 * want_sd), (got_mean - want_mean) / want_sd
+    np.testing.assert_allclose(got_sd, want_sd, rtol=0.2)
+    assert want_sd[2] < 0.3e-3                                            # the readings do say the height
+
+
+def test_the_loop_asks_for_a_second_opinion_near_a_stop():
+    """sense_update on a cloud in the mirror mode, with the spread under the stop threshold: the
+    second cloud replaces it and the step's estimate is the target's mode."""
+    pf, x_hat = _mode_filter(True)
+    c = np.array([0.0003, 0.03])
+    sensed = sense_update(_Fixed(1000.0 * abs(0.005 - c[0])), pf, c,
+                          LoopConfig(n_particles=pf.n, jitter="move", stop_spread_m=0.05))
+    assert pf.n_second_opinions == 1
+    assert abs(sensed.estimate_m[0] - 0.005) < 5e-4 and np.sqrt(sensed.cov_m2[0, 0]) < 1e-3     # y: the box
+    kept, _ = _mode_filter(True)
+    sense_update(_Fixed(1000.0 * abs(0.005 - c[0])), kept, c,
+                 LoopConfig(n_particles=kept.n, jitter="move", stop_spread_m=1e-5))     # far from a stop
+    assert kept.n_second_opinions == 0 and kept.mean()[0] < 0
+
+
+def test_the_heights_prior_and_their_tie_to_their_particles():
+    """A depth filter with the moves: the state is (x, y, dz); the heights are drawn from the
+    truncated Gaussian the moves take as the prior (none at the layers' ends); proposals outside
+    the layers or the box are refused; with no reading yet resampling moves nothing, and the
+    heights stay tied to their particles."""
     pf = DepthFilter(layered(2e-3), BOX, np.random.default_rng(10), depth_sd_m=2e-3, n_particles=3000,
                      jitter="move")
     s = pf.state()
     assert s.shape == (3000, 3) and np.array_equal(s[:, 2], pf.depth)
     lo, hi = layers_of(pf.image).range_m
+    assert np.all((pf.depth > lo) & (pf.depth < hi))                     # truncated, not clipped
     out = np.array([[0.0, 0.0, hi + 1e-4], [0.0, 0.0, 0.0], [0.05, 0.0, 0.0]])
     lp = pf.log_prior(out)
     assert lp[0] == -np.inf and lp[2] == -np.inf and lp[1] == 0.0
@@ -149,6 +239,15 @@ def test_the_heights_move_with_x_and_y():
     w = np.exp(-((pf.particles[:, 0] - 0.01) / 0.01) ** 2)
     pf.resample(w / w.sum())                 # no readings yet: resampling alone, no moves
     assert np.array_equal(pf.depth, 0.05 * pf.particles[:, 0])
+    # readings that say nothing (the carriage far off the image): the moves keep the prior, a
+    # Gaussian of sd 1 mm cut at +/-3 sd (sd 0.986 mm), not the layers' uniform range (1.73 mm)
+    flat = DepthFilter(layered(1e-3), BOX, np.random.default_rng(11), depth_sd_m=1e-3, n_particles=3000,
+                       jitter="move")
+    for _ in range(8):
+        flat.update(np.zeros(1), np.array([0.2, 0.2]))
+        flat.resample()
+    assert flat.move_acceptance > 0.2
+    assert np.std(flat.depth) == pytest.approx(0.986e-3, rel=0.08)
 
 
 def v_image(slope=1000.0):
