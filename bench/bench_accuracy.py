@@ -1,7 +1,8 @@
 """The accuracy study: every controller x stop rule x gain switching over Table I, against the
 targets (median error <= 3 % of the diameter per sphere size, median steps <= 8, failures <= 2 %,
 median error / CRB <= 1.5), with the paper's two controllers at the paper's settings in the same
-run. Writes the docs/estimator.md table and the error-against-steps plot.
+run. The grid's arms resample as the precise profile does (resample-move; a label ends in
+``.move``). Writes the docs/estimator.md table and the error-against-steps plot.
 
 Each seed is one table run (``lab.experiments.run_table`` with labelled arms): its folder holds
 ``trials.jsonl``, ``run.json``, the recorded images (one per gain) and its own ``table1.md``;

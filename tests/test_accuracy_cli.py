@@ -15,6 +15,7 @@ BAD = [
     (["--stop-mm", "0"], "--stop-mm"),
     (["--stop-mm", "-1"], "--stop-mm"),
     (["--stop-mm", "nan"], "--stop-mm"),
+    (["--stop-mm", "inf"], "a finite number > 0"),
     (["--stop-mm", "ten"], "--stop-mm"),
     (["--stop-rule", "median"], "--stop-rule"),
     (["--profile", "fastest"], "--profile"),
