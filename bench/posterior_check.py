@@ -27,26 +27,24 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from electrolocation.estimator.depth import layers_of  # noqa: E402
 from electrolocation.estimator.image import GainImages  # noqa: E402
 from electrolocation.estimator.particles import log_likelihood  # noqa: E402
-from electrolocation.lab.experiments import condition_scene, gain_image_path  # noqa: E402
-from electrolocation.twin.images import load_image, refined_all, with_depth_layers_all  # noqa: E402
+from electrolocation.lab.experiments import condition_scene, gain_image_path, trial_image  # noqa: E402
+from electrolocation.twin.images import load_image  # noqa: E402
 
 HALF_M, CELL_M, DZ_STEP_SD = 5e-3, 0.05e-3, 0.25
 
 
 def trial_images(folder: Path, r: dict, cache: dict):
-    key = (r["condition"], tuple(r["gain_factors"]), r.get("image_step_mm", 0.0), r.get("depth_sd_mm", 0.0),
-           r.get("ideal", False))
+    """The images the trial ``r`` weighed its readings with (``lab.experiments.trial_image``)."""
+    if r.get("depth_sd_mm", 0.0) <= 0:
+        raise SystemExit("posterior_check: the trials must carry the target's height (depth_sd_mm)")
+    key = (r["condition"], tuple(r["gain_factors"]), r.get("image_step_mm", 0.0), r["depth_sd_mm"])
     if key not in cache:
         scene = condition_scene(r["condition"])
         path = str(folder / "images" / f"{r['condition']}.npz")
-        ims = [load_image(path)] + [load_image(gain_image_path(path, f)) for f in r["gain_factors"][1:]]
-        images = GainImages(tuple(scene.amplifier.gain * f for f in r["gain_factors"]), tuple(ims))
-        if r.get("image_step_mm", 0.0) > 0:
-            images = refined_all(images, r["image_step_mm"] * 1e-3, scene=scene)
-        if r.get("depth_sd_mm", 0.0) <= 0:
-            raise SystemExit("posterior_check: the trials must carry the target's height (depth_sd_mm)")
-        images = with_depth_layers_all(images, r["depth_sd_mm"] * 1e-3, scene=scene)
-        cache[key] = images
+        extra = tuple(load_image(gain_image_path(path, f)) for f in r["gain_factors"][1:])
+        images = trial_image(scene, load_image(path), extra, r["gain_factors"],
+                             image_step_mm=r.get("image_step_mm", 0.0), depth_sd_mm=r["depth_sd_mm"])
+        cache[key] = images if isinstance(images, GainImages) else GainImages.single(images)
     return cache[key]
 
 

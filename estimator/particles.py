@@ -281,7 +281,7 @@ class ParticleFilter:
         if z.size == 0:
             return UpdateInfo(0, n_nan, 0, False, self.ess(), float("nan"))
         if self.jitter == "move":
-            fallback, _ = self._update_move(z, carriage_xy_m, self.image if image is None else image)
+            fallback = self._update_move(z, carriage_xy_m, self.image if image is None else image)
             # temper 1: the reading's whole likelihood is in the belief at the end of its stages
             return UpdateInfo(int(z.size), n_nan, n_cens, fallback, self.ess(), float(np.max(self._last_ll)), 1.0)
         ave, var = self.predict(carriage_xy_m) if image is None else self.predict(carriage_xy_m, image)
@@ -326,11 +326,12 @@ class ParticleFilter:
             self.log_w = lw - total
         return UpdateInfo(int(z.size), n_nan, n_cens, fallback, self.ess(), float(mx), temper)
 
-    def _beta(self, ll, any_finite: bool | None = None, at_one=None) -> float:
-        """Largest beta in (0, 1] with ESS(log_w + beta ll) >= ess_min_frac * M (bisection).
-        ``any_finite``: whether ``ll`` has a finite entry, if known; ``at_one``: (log_w + ll, its
-        log-sum-exp), if known (the update's own, the same numbers ESS(1) would compute)."""
-        target = self.ess_min_frac * self.n
+    def _beta(self, ll, any_finite: bool | None = None, at_one=None, frac: float | None = None) -> float:
+        """Largest beta in (0, 1] with ESS(log_w + beta ll) >= frac * M (bisection; ``frac``
+        default ``ess_min_frac``). ``any_finite``: whether ``ll`` has a finite entry, if known;
+        ``at_one``: (log_w + ll, its log-sum-exp), if known (the update's own, the same numbers
+        ESS(1) would compute)."""
+        target = (self.ess_min_frac if frac is None else frac) * self.n
         if target <= 1.0 or not (np.isfinite(ll).any() if any_finite is None else any_finite):
             return 1.0
 
@@ -458,26 +459,31 @@ class ParticleFilter:
 
     def log_prior(self, s: np.ndarray) -> np.ndarray:
         """(M,) the prior's log-density of states ``s`` up to a constant: 0 in the box, -inf out."""
-        b = self.prior
-        inside = ((s[:, 0] >= b.x_min_m) & (s[:, 0] <= b.x_max_m) & (s[:, 1] >= b.y_min_m) & (s[:, 1] <= b.y_max_m))
-        return np.where(inside, 0.0, -np.inf)
+        return np.where(self.prior.contains(s[:, :2], tol_m=0.0), 0.0, -np.inf)
 
     def _exact_predict(self, s: np.ndarray, carriage_xy_m, image: ElectricImage):
         """ave, var of states ``s`` with the carriage at ``carriage_xy_m``: the image alone, with no
         kernel smoothing."""
         return image.lookup(s[:, :2] - np.asarray(carriage_xy_m, float)[None, :])
 
-    def _step_loglik(self, s, carriage_xy_m, z, image) -> np.ndarray:
-        """(M,) the log-likelihood of one update's readings ``z`` at states ``s`` (censored at the
-        rails, the clutter's likelihood if there is clutter; NaN as -inf)."""
+    def _step_predict(self, s, carriage_xy_m, image):
+        """ave, var of states ``s`` for a reading with the carriage at ``carriage_xy_m``: the image's,
+        with the clutter's reading added if there is clutter."""
         ave, var = self._exact_predict(s, carriage_xy_m, image)
         if self.clutter is not None:
             ave = self.clutter.predict_ave(ave, carriage_xy_m, image.rail_v)
-            ll = self.clutter.log_likelihood(z, ave, var, rail_v=image.rail_v)
-        else:
-            ll = log_likelihood(z, ave, var, rail_v=image.rail_v)
-        ll = np.broadcast_to(np.asarray(ll, float), (len(s),))
+        return ave, var
+
+    def _loglik_of(self, z, ave, var, image) -> np.ndarray:
+        """(M,) the log-likelihood of readings ``z`` predicted as ``ave``, ``var`` (censored at the
+        rails, the clutter's likelihood if there is clutter; NaN as -inf)."""
+        fn = self.clutter.log_likelihood if self.clutter is not None else log_likelihood
+        ll = np.broadcast_to(np.asarray(fn(z, ave, var, rail_v=image.rail_v), float), np.shape(ave))
         return np.where(np.isnan(ll), -np.inf, ll)
+
+    def _step_loglik(self, s, carriage_xy_m, z, image) -> np.ndarray:
+        """(M,) the log-likelihood of one update's readings ``z`` at states ``s``."""
+        return self._loglik_of(z, *self._step_predict(s, carriage_xy_m, image), image)
 
     def _loglik_parts(self, s) -> tuple[np.ndarray, np.ndarray]:
         """(M,) log-likelihoods at states ``s`` of every reading before the last update's, and of the last's."""
@@ -487,25 +493,25 @@ class ParticleFilter:
         c, z, image = self.history[-1]
         return prev, self._step_loglik(s, c, z, image)
 
-    def _update_move(self, z, carriage_xy_m, image) -> tuple[bool, float]:
+    def _update_move(self, z, carriage_xy_m, image) -> bool:
         """The update of resample-move: the reading's likelihood brought in by tempering stages
         (each the largest power that keeps an effective sample of ``MOVE_ESS_FRAC`` M, then
         resampling and moves on the posterior at that power), the last stage's weights left for
         the loop. A reading no particle explains within ``MOVE_LOST_SIGMA`` sd means the cloud has
         lost the target: it starts again from the prior and tempers in every reading so far.
-        Returns (fallback, the first stage's power)."""
+        Returns whether it fell back to uniform weights."""
         c = np.array(carriage_xy_m, float).reshape(2)
         if self.history:                                   # the last update is one of the earlier readings now
             self._prev_ll = self._prev_ll + self._last_ll
         self.history.append((c, np.array(z, float), image))
-        s = self.state()
-        self._last_ll = self._step_loglik(s, c, z, image)
-        if self._lost(s, c, z, image):
+        ave, var = self._step_predict(self.state(), c, image)
+        self._last_ll = self._loglik_of(z, ave, var, image)
+        if self._lost(z, ave, var, image):
             self.n_restarts += 1
             return self._from_the_prior()
         return self._temper_in(everything=False)
 
-    def _from_the_prior(self) -> tuple[bool, float]:
+    def _from_the_prior(self) -> bool:
         """Draw the cloud afresh from the prior and temper every reading so far in."""
         self.particles = self.prior.sample(self.rng, self.n)
         self._restart_extra()
@@ -530,7 +536,7 @@ class ParticleFilter:
         if self.jitter != "move" or not self.history:
             return False
         kept = self._kept()
-        fallback, _ = self._from_the_prior()
+        fallback = self._from_the_prior()
         if not fallback and self.log_evidence > kept["log_evidence"] + MOVE_EVIDENCE_MARGIN:
             self.n_second_opinions += 1
             return True
@@ -538,30 +544,26 @@ class ParticleFilter:
             setattr(self, k, v)
         return False
 
-    def _lost(self, s, c, z, image) -> bool:
-        """Whether no particle explains the readings ``z`` within ``MOVE_LOST_SIGMA`` sd (the
-        least misfit of their mean, the readings at a rail left out)."""
+    def _lost(self, z, ave, var, image) -> bool:
+        """Whether no particle, predicting ``ave``, ``var``, explains the readings ``z`` within
+        ``MOVE_LOST_SIGMA`` sd (the least misfit of their mean, the readings at a rail left out)."""
         free = z[np.abs(z) < image.rail_v - RAIL_TOL_V]
         if not free.size or (self.clutter is not None and self.clutter.mode == "unknown"):
             return False                # a robust likelihood expects readings many sd off
-        ave, var = self._exact_predict(s, c, image)
-        if self.clutter is not None:
-            ave = self.clutter.predict_ave(ave, c, image.rail_v)
         r = np.abs(free.mean() - ave) / np.sqrt(var / free.size)
         return bool(np.isfinite(r).any() and np.nanmin(r) > MOVE_LOST_SIGMA)
 
     def _restart_extra(self) -> None:
         """Draw afresh from the prior whatever a subclass's particles carry beside x and y."""
 
-    def _temper_in(self, *, everything: bool) -> tuple[bool, float]:
+    def _temper_in(self, *, everything: bool) -> bool:
         """Bring in the last reading's likelihood (or, ``everything``, every reading's, from the
-        prior) by tempering stages; returns (fallback, the first stage's power)."""
-        done, first, stages = 0.0, None, 0
+        prior) by tempering stages; returns whether it fell back to uniform weights."""
+        done, stages = 0.0, 0
         while True:
             inc = self._prev_ll + self._last_ll if everything else self._last_ll
             rest = 1.0 - done
-            delta = rest * self._power_for(inc * rest, MOVE_ESS_FRAC)
-            first = delta if first is None else first
+            delta = rest * self._beta(inc * rest, frac=MOVE_ESS_FRAC)
             if stages >= MOVE_MAX_STAGES:
                 delta = rest
             lw = self.log_w + delta * inc
@@ -570,24 +572,15 @@ class ParticleFilter:
                 self.n_fallback += 1
                 self.log_w = np.full(self.n, -np.log(self.n))
                 self.log_evidence = -np.inf        # no particle explains the readings
-                return True, first
+                return True
             self.log_evidence += total             # log of this stage's share of p(readings)
             self.log_w = lw - total
             done += delta
             if done >= 1.0 - 1e-12:
-                return False, first
+                return False
             stages += 1
             self.n_stages += 1
             self._resample_move(power_prev=done if everything else 1.0, power_last=done)
-
-    def _power_for(self, ll, frac) -> float:
-        """The largest beta in (0, 1] with ESS(log_w + beta ll) >= frac M (bisection)."""
-        keep = self.ess_min_frac
-        self.ess_min_frac = frac
-        try:
-            return self._beta(ll)
-        finally:
-            self.ess_min_frac = keep
 
     def _resample_move(self, weights=None, power_prev: float = 1.0, power_last: float = 1.0) -> None:
         """Resampling, then ``n_moves`` Metropolis-Hastings steps on the posterior of every reading

@@ -144,6 +144,22 @@ def _load(condition: str, image_path: str, ideal: bool):
     return condition_scene(condition, ideal), load_image(image_path)
 
 
+def trial_image(scene, image, gain_images, gain_factors, *, image_step_mm: float = 0.0, depth_sd_mm: float = 0.0):
+    """The image a trial weighs its readings with: ``image`` (at the scene's gain) and
+    ``gain_images`` (at ``gain_factors[1:]``) as a GainImages when there is more than one gain,
+    refined to ``image_step_mm`` and with depth layers for ``depth_sd_mm`` where those are > 0."""
+    if len(gain_factors) > 1:
+        from electrolocation.estimator.image import GainImages
+        image = GainImages(tuple(scene.amplifier.gain * f for f in gain_factors), (image, *gain_images))
+    if image_step_mm > 0:               # before the layers, which are built on the refined grid
+        from electrolocation.twin.images import refined_all
+        image = refined_all(image, image_step_mm * 1e-3, scene=scene)
+    if depth_sd_mm > 0:
+        from electrolocation.twin.images import with_depth_layers_all
+        image = with_depth_layers_all(image, depth_sd_mm * 1e-3, scene=scene)
+    return image
+
+
 def run_trial(spec: TrialSpec) -> dict:
     """Run one trial; returns its JSON record (TrialResult.to_json plus the spec)."""
     from electrolocation.estimator.controllers import make_controller
@@ -152,17 +168,12 @@ def run_trial(spec: TrialSpec) -> dict:
         scene, image = spec.scene_obj, spec.image_obj
     else:
         scene, image = _load(spec.condition, spec.image_path, spec.ideal)
+    extra = ()
     if len(spec.gain_factors) > 1:
-        from electrolocation.estimator.image import GainImages
         extra = spec.gain_images or tuple(_load(spec.condition, gain_image_path(spec.image_path, f), spec.ideal)[1]
                                           for f in spec.gain_factors[1:])
-        image = GainImages(tuple(scene.amplifier.gain * f for f in spec.gain_factors), (image, *extra))
-    if spec.image_step_mm > 0:          # before the layers, which are built on the refined grid
-        from electrolocation.twin.images import refined_all
-        image = refined_all(image, spec.image_step_mm * 1e-3, scene=scene)
-    if spec.depth_sd_mm > 0:
-        from electrolocation.twin.images import with_depth_layers_all
-        image = with_depth_layers_all(image, spec.depth_sd_mm * 1e-3, scene=scene)
+    image = trial_image(scene, image, extra, spec.gain_factors, image_step_mm=spec.image_step_mm,
+                        depth_sd_mm=spec.depth_sd_mm)
     _, backend_rng, rng = streams(np.random.SeedSequence(list(spec.seed)))
     start = np.array(spec.start_mm) * 1e-3
     backend = build_backend(spec.backend, scene, backend_rng, start_xy_m=start, rig=spec.rig)

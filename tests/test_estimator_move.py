@@ -29,16 +29,27 @@ def bump_image():
     return ElectricImage(x_m=ax, y_m=ax.copy(), ave_v=ave, var_v=np.full(gx.shape, NOISE_V ** 2), rail_v=100.0)
 
 
-def grid_posterior(image, readings):
-    """Mean (2,) and covariance (2, 2) of the posterior of ``readings`` [(carriage, z)] under a
-    uniform prior on BOX, summed on a 0.1 mm grid with the image's own bilinear lookup."""
+SIX_CARRIAGES = [np.array(c) for c in ([-0.01, 0.0], [0.0, 0.008], [0.012, -0.004], [0.002, -0.01],
+                                        [-0.004, 0.0], [0.006, 0.002])]
+
+
+def grid_loglik(image, readings):
+    """The 0.1 mm grid over BOX (its nodes, (N, 2)) and the log-likelihood of ``readings``
+    [(carriage, z)] at each node, with the image's own bilinear lookup."""
     ax = np.arange(BOX.x_min_m, BOX.x_max_m + 1e-9, 1e-4)
     gx, gy = np.meshgrid(ax, ax, indexing="ij")
     pts = np.column_stack([gx.ravel(), gy.ravel()])
-    lp = np.zeros(len(pts))
+    ll = np.zeros(len(pts))
     for c, z in readings:
         ave, var = image.lookup(pts - c)
-        lp += -0.5 * (z - ave) ** 2 / var - 0.5 * np.log(var)
+        ll += log_likelihood(np.array([z]), ave, var, rail_v=image.rail_v)
+    return pts, ll
+
+
+def grid_posterior(image, readings):
+    """Mean (2,) and covariance (2, 2) of the posterior of ``readings`` under a uniform prior on
+    BOX, summed on the grid of :func:`grid_loglik`."""
+    pts, lp = grid_loglik(image, readings)
     w = np.exp(lp - lp.max())
     w /= w.sum()
     mu = w @ pts
@@ -62,9 +73,7 @@ def test_the_moved_cloud_is_the_posterior_of_the_readings(seed):
     image = bump_image()
     rng = np.random.default_rng([seed, 99])
     truth = np.array([0.004, -0.003])
-    carriages = [np.array(c) for c in ([-0.01, 0.0], [0.0, 0.008], [0.012, -0.004], [0.002, -0.01],
-                                       [-0.004, 0.0], [0.006, 0.002])]
-    readings = _readings(image, truth, carriages, rng)
+    readings = _readings(image, truth, SIX_CARRIAGES, rng)
     mu, cov = grid_posterior(image, readings)
     spread = {}
     for jitter in ("move", "adaptive"):
@@ -141,18 +150,10 @@ def test_the_evidence_is_the_integral_of_the_likelihood_over_the_prior():
     likelihood of the six readings integrated over the uniform prior box on the 0.1 mm grid."""
     image = bump_image()
     rng = np.random.default_rng(21)
-    readings = _readings(image, np.array([0.004, -0.003]), [np.array(c) for c in (
-        [-0.01, 0.0], [0.0, 0.008], [0.012, -0.004], [0.002, -0.01], [-0.004, 0.0], [0.006, 0.002])], rng)
-    ax = np.arange(BOX.x_min_m, BOX.x_max_m + 1e-9, 1e-4)
-    gx, gy = np.meshgrid(ax, ax, indexing="ij")
-    pts = np.column_stack([gx.ravel(), gy.ravel()])
-    ll = np.zeros(len(pts))
-    for c, z in readings:
-        ave, var = image.lookup(pts - c)
-        ll += log_likelihood(np.array([z]), ave, var, rail_v=image.rail_v)
-    cell = 1e-4 ** 2 * (1.0 - 0.5 / len(ax)) ** 2      # the edge cells count half
-    box = (BOX.x_max_m - BOX.x_min_m) * (BOX.y_max_m - BOX.y_min_m)
-    log_z = float(np.log(np.sum(np.exp(ll - ll.max()))) + ll.max() + np.log(cell / box))
+    readings = _readings(image, np.array([0.004, -0.003]), SIX_CARRIAGES, rng)
+    _, ll = grid_loglik(image, readings)
+    # the prior is uniform in the box, as the grid's nodes are: p(readings) is the likelihood's mean over them
+    log_z = float(np.log(np.mean(np.exp(ll - ll.max()))) + ll.max())
     for seed in (1, 2):
         pf = ParticleFilter(image, BOX, np.random.default_rng(seed), n_particles=4000, jitter="move")
         for c, z in readings:
