@@ -200,25 +200,26 @@ def refine_problem(image: ElectricImage, step_m: float, *, source: str = "the im
 def refined(image: ElectricImage, step_m: float, *, scene: Scene | None = None) -> ElectricImage:
     """``image`` on a finer grid, interpolated with the field model's shape. The image's difference
     from the model's unclipped reading ``gain s`` on its own cells is interpolated bilinearly, and
-    the model's reading on the fine cells is added back: ``clip(gain s_fine + bilinear(ave - gain s),
-    rails)``. Each axis's cells are split evenly into steps of at most ``step_m``, so the image's own
-    cells stay on the grid, and on them the recording keeps its own readings. A cell at a rail says
-    only that the reading is beyond it: its difference is the nearest in-range cell's, but no less
-    than what keeps the cell at its rail.
+    the model's reading on the fine cells is added back:
+    ``clip(gain s_fine + bilinear(ave - gain s), rails)``. Each axis's cells are split evenly into
+    steps of at most ``step_m``, so the image's own cells stay on the grid, and on them the recording keeps its own readings. A cell at
+    a rail says only that the reading is beyond it: its difference is the nearest in-range cell's,
+    but no less than what keeps the cell at its rail.
 
     A steep image on the paper's 4 mm grid (a small steel sphere's lobes are a few mm wide) is
     otherwise interpolated with straight lines between cells, which cuts its peaks and shifts its
-    slopes; the difference from the model (the rig's offsets, a target a little off where the
-    model has it, the model's own errors) is most often smoother than the image, though not always:
+    slopes; the difference from the model (the rig's offsets, a target a little off where the model
+    has it, the model's own errors) is most often smoother than the image, though not always:
     ``bench/image_refine_check.py`` measures both against the field between cells. A cell just
     inside a rail in a noisy recording (a mean of readings some of which were clipped) carries the
-    clipping's bias into its difference. A model image refines to the model image at the fine
-    step. The variance is interpolated bilinearly. Off the grid the refined image reads the field
-    model (``off_grid="model"``): a recording's edge is not where the field ends (a small steel
-    sphere in salt water at its high gain reads 0.7 V at (30, 42) mm, past its grid's 40 mm edge), and a filter that takes
-    the likelihood at its word is misled by the recording's 0 V out there. ``scene``: the image's scene (default: parsed
-    from its text, which names the gain it was taken at). The image's depth layers, if any, are
-    dropped: attach them to the refined image (:func:`with_depth_layers`)."""
+    clipping's bias into its difference. A model image refines to the model image at the fine step.
+    The variance is interpolated bilinearly. Off the grid the refined image reads the field model
+    (``off_grid="model"``): a recording's edge is not where the field ends (a small steel sphere in
+    salt water at its high gain reads 0.7 V at (30, 42) mm, past its grid's 40 mm edge), and a
+    filter that takes the likelihood at its word is misled by the recording's 0 V out there.
+    ``scene``: the image's scene (default: parsed from its text, which names the gain it was taken
+    at). The image's depth layers, if any, are dropped: attach them to the refined image
+    (:func:`with_depth_layers`)."""
     from scipy.interpolate import RegularGridInterpolator
     from scipy.ndimage import distance_transform_edt
     if scene is None:
