@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import functools
 import math
+import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -364,13 +365,13 @@ class ElectricImage:
                           (str(z["off_grid"]) if "off_grid" in z.files else "baseline"),
                           var_floor_frac=var_floor_frac if var_floor_frac is not None else
                           (float(z["var_floor_frac"]) if "var_floor_frac" in z.files else 0.5))
-        except (OSError, ValueError) as exc:
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:   # a truncated, damaged or empty file
             if isinstance(exc, ImageError):
                 raise
             if isinstance(exc, FileNotFoundError):
                 raise ImageError(f"{path}: no such electric image file") from None
-            raise ImageError(f"{path}: not an electric image (.npz from `electrolocate image`): "
-                             f"{type(exc).__name__}") from None
+            raise ImageError(f"{path}: not an electric image (.npz from `electrolocate image`), or a damaged one: "
+                             f"{type(exc).__name__}: {exc}") from None
         if kw["off_grid"] == "model":
             if model_for is None or not kw["scene_text"]:
                 raise ImageError(f"{path}: off-grid policy 'model' needs a model of the image's scene "

@@ -27,7 +27,7 @@ def add_commands(sub) -> None:
                    help="how the next move is chosen (default: the profile's; paper: min-variance)")
     p.add_argument("--method", choices=("fast", "exact"), default="fast",
                    help="min-variance, expected-variance and info-gain method (default: fast)")
-    p.add_argument("--seed", type=int, default=0, help="seed of every random stream (default 0)")
+    p.add_argument("--seed", type=int_at_least(0), default=0, help="seed of every random stream (default 0)")
     p.add_argument("--start", type=parse_xy_mm, metavar="X_MM,Y_MM",
                    help="carriage start [mm], e.g. --start -20,15 (default: drawn uniformly in the start box)")
     p.add_argument("--image", default="model", metavar="model|record|FILE.npz", help=IMAGE_HELP + " (default: model)")
@@ -55,7 +55,7 @@ def add_commands(sub) -> None:
                                    "image.png, localisation.png and result.json. " + SUCCESS_RULE)
     p.add_argument("--out", default="electrolocate-demo", metavar="DIR",
                    help="where the pictures and result.json go (default: electrolocate-demo)")
-    p.add_argument("--seed", type=int, default=0, help="(default 0)")
+    p.add_argument("--seed", type=int_at_least(0), default=0, help="(default 0)")
     p.add_argument("--controller", choices=CONTROLLERS, default=None,
                    help="(default: the profile's; paper: min-variance)")
     p.add_argument("--image", default="record", metavar="model|record|FILE.npz",

@@ -37,7 +37,7 @@ def add_commands(sub) -> None:
                    help="readings at most for 'information' (default 150)")
     p.add_argument("--spacing-mm", type=float, default=20.0,
                    help="raster row and column spacing (default 20 mm: 121 readings over 200 mm)")
-    p.add_argument("--seed", type=int, default=0, help="(default 0)")
+    p.add_argument("--seed", type=int_at_least(0), default=0, help="(default 0)")
     p.add_argument("--start", type=parse_xy_mm, metavar="X_MM,Y_MM", default=None,
                    help="carriage start [mm] (default: the workspace centre)")
     p.add_argument("--json", action="store_true",

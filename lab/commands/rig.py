@@ -19,7 +19,7 @@ def add_commands(sub) -> None:
                     "(readings from the twin's sensor). Prints the two port paths, then serves until Ctrl-C. "
                     "Run 'electrolocate locate SCENE --backend rig --rig FILE' against it.")
     p.add_argument("scene", metavar="SCENE", help="scene name (models/scenes) or path to a scene .toml")
-    p.add_argument("--seed", type=int, default=0, help="seed of the twin's noise (default 0)")
+    p.add_argument("--seed", type=int_at_least(0), default=0, help="seed of the twin's noise (default 0)")
     p.add_argument("--backend", choices=("twin", "model"), default="twin",
                    help="what moves and measures behind the ports: the MuJoCo twin, or the field model "
                         "without dynamics (default: twin)")

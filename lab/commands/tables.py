@@ -40,7 +40,7 @@ def add_commands(sub) -> None:
         p.add_argument("--controllers", default=None, metavar="A,B",
                        help=f"controllers to compare (default: the profile's; paper: random-walk,min-variance; "
                             f"any of {', '.join(CONTROLLERS)})")
-        p.add_argument("--seed", type=int, default=0, help="(default 0)")
+        p.add_argument("--seed", type=int_at_least(0), default=0, help="(default 0)")
         p.add_argument("--method", choices=("fast", "exact"), default="fast", help="(default: fast)")
         p.add_argument("--particles", type=int_at_least(10), default=2500, help="particles M (default 2500)")
         p.add_argument("--conditions", metavar="A,B", help="only these scenes (default: the paper's)")

@@ -20,7 +20,7 @@ def add_commands(sub) -> None:
     p.add_argument("--at", required=True, type=parse_xy_mm, metavar="X_MM,Y_MM",
                    help="carriage centre in the tank frame [mm], e.g. --at -30,10")
     p.add_argument("--noise-free", action="store_true", help="no noise: the settled output")
-    p.add_argument("--seed", type=int, default=0, help="(default 0)")
+    p.add_argument("--seed", type=int_at_least(0), default=0, help="(default 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     add_ideal_argument(p)
     p.set_defaults(func=cmd_reading)
@@ -30,7 +30,7 @@ def add_commands(sub) -> None:
     p.add_argument("--out", required=True, metavar="FILE.npz", help="where the image goes")
     p.add_argument("--step-mm", type=positive_float, default=None, help="grid step (default: the scene's, 4 mm)")
     p.add_argument("--readings", type=int_at_least(2), default=10, help="readings per grid point (default 10)")
-    p.add_argument("--seed", type=int, default=0, help="(default 0)")
+    p.add_argument("--seed", type=int_at_least(0), default=0, help="(default 0)")
     p.add_argument("--png", metavar="FILE", help="also draw the image like the paper's Fig. 5")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_backend_argument(p, default="twin")
