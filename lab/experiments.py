@@ -35,6 +35,7 @@ import numpy as np
 
 from electrolocation.estimator.backend import UsageError
 from electrolocation.lab.backends import build_backend, rig_draw, streams, survey, truth_of
+from electrolocation.lab.outputs import json_text
 from electrolocation.lab.stats import CONTROLLER_ORDER, stop_words, table_rows, to_csv, to_markdown
 
 TABLE1_CONDITIONS = ("small-steel-fresh", "small-delrin-fresh", "large-steel-fresh", "large-delrin-fresh",
@@ -330,7 +331,7 @@ class TrialLog:
 
     def _check_manifest(self, path: Path, manifest: dict, resume: bool) -> None:
         """The settings a run's trials depend on; a resume must use the same ones."""
-        manifest = json.loads(json.dumps(manifest))  # as it reads back (tuples -> lists)
+        manifest = json.loads(json_text(manifest))  # as it reads back (tuples -> lists)
         if resume and path.exists():
             old = json.loads(path.read_text(encoding="utf-8"))
             diff = sorted(k for k in set(old) | set(manifest) if old.get(k) != manifest.get(k))
@@ -339,17 +340,17 @@ class TrialLog:
                 raise UsageError(f"{path.parent}: --resume with other settings than the run it would continue "
                                  f"({', '.join(f'{k}: {old.get(k)!r} -> {manifest.get(k)!r}' for k in diff)}); "
                                  f"use the same ones, or another --out")
-        path.write_text(json.dumps(manifest, indent=1), encoding="utf-8")
+        path.write_text(json_text(manifest, indent=1), encoding="utf-8")
 
     def write(self, key: str, record: dict) -> None:
-        self._fh.write(json.dumps(record) + "\n")
+        self._fh.write(json_text(record) + "\n")
         self._fh.flush()
         os.fsync(self._fh.fileno())
 
     def fail(self, failure) -> None:
         self.failures.append(failure)
         with self.failed_path.open("a", encoding="utf-8") as fh:
-            fh.write(json.dumps({"key": failure.key, "reason": failure.reason, "attempts": failure.attempts}) + "\n")
+            fh.write(json_text({"key": failure.key, "reason": failure.reason, "attempts": failure.attempts}) + "\n")
 
     def records(self) -> list[dict]:
         return read_trials(self.path)

@@ -24,6 +24,7 @@ import numpy as np
 from electrolocation.estimator.backend import UsageError
 from electrolocation.estimator.controllers import CONTROLLERS, make_controller
 from electrolocation.estimator.loop import choose_move
+from electrolocation.lab.outputs import json_text
 
 FEATURES_VERSION = "belief-v1"
 SCALE_MM = 60.0                    # half the workspace of the Table I scenes: features of order 1
@@ -138,7 +139,7 @@ def _save(policy, path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez(path, kind=np.array(policy.kind), features=np.array(FEATURES_VERSION),
-             meta=np.array(json.dumps(policy.meta)), **policy.params())
+             meta=np.array(json_text(policy.meta)), **policy.params())
     return path
 
 

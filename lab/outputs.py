@@ -100,3 +100,31 @@ def save_or_rescue(write: Callable[[Path], object], path, what: str) -> tuple[Pa
         print(f"electrolocate: could not write {what} to {str(path)!r} ({exc.strerror or exc}); "
               f"it is saved in {tmp}", file=sys.stderr)
         return Path(tmp), False
+
+
+def jsonable(obj):
+    """``obj`` with every non-finite float (NaN, +/-inf: "not known", "no value") as None, numpy
+    scalars and arrays as Python numbers and lists: what JSON can say (it has no NaN)."""
+    import math
+
+    import numpy as np
+    if isinstance(obj, dict):
+        return {k: jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return jsonable(obj.tolist())
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    return obj
+
+
+def json_text(obj, **kw) -> str:
+    """``json.dumps`` of :func:`jsonable` ``(obj)``: strict JSON, a non-finite number as ``null``.
+    Every JSON the commands print or write goes through here."""
+    import json
+    return json.dumps(jsonable(obj), allow_nan=False, **kw)

@@ -90,3 +90,112 @@ def test_a_damaged_image_is_refused_in_one_line(capsys, tmp_path, no_work, damag
     line = _one_line(err)
     assert code == 2 and path in line and "damaged" in line
     assert not (tmp_path / "d").exists()
+
+
+# ----------------------------------------------------------------- 12. strict JSON everywhere
+
+def _refuse_constant(name):
+    raise ValueError(f"not JSON: {name}")
+
+
+def strict(text: str):
+    """``json.loads`` that refuses NaN, Infinity and -Infinity (Python's json accepts them)."""
+    return json.loads(text, parse_constant=_refuse_constant)
+
+
+def _walk(obj):
+    if isinstance(obj, dict):
+        for v in obj.values():
+            yield from _walk(v)
+    elif isinstance(obj, list):
+        for v in obj:
+            yield from _walk(v)
+    else:
+        yield obj
+
+
+def test_the_strict_parser_refuses_what_python_writes_for_nan():
+    for bad in ('{"a": NaN}', '[Infinity]', '[-Infinity]'):
+        with pytest.raises(ValueError):
+            strict(bad)
+    assert strict('{"a": null}') == {"a": None}
+
+
+def test_json_text_writes_non_finite_numbers_as_null():
+    from electrolocation.lab.outputs import json_text
+    obj = {"nan": math.nan, "inf": np.float64("inf"), "ninf": -math.inf, "ok": np.float32(1.5), "n": np.int64(3),
+           "arr": np.array([1.0, np.nan]), "nested": [{"x": (np.nan, 2)}], "flag": np.bool_(True)}
+    back = strict(json_text(obj))
+    assert back == {"nan": None, "inf": None, "ninf": None, "ok": 1.5, "n": 3, "arr": [1.0, None],
+                    "nested": [{"x": [None, 2]}], "flag": True}
+
+
+def test_nothing_in_lab_writes_json_but_through_json_text():
+    """One function turns non-finite floats into null; every writer goes through it."""
+    offenders = [f"{p.relative_to(ROOT)}:{i}" for p in sorted((ROOT / "lab").rglob("*.py"))
+                 for i, line in enumerate(p.read_text().splitlines(), 1)
+                 if re.search(r"\bjson\.dumps?\(", line) and p.name != "outputs.py"]
+    assert not offenders, offenders
+
+
+@pytest.mark.parametrize("argv", [
+    ["reading", "large-delrin-fresh", "--at", "-30,10"],
+    ["locate", "large-delrin-fresh", "--backend", "model", "--particles", "300"],
+    ["map", "global-six-cylinders", "--steps", "10"],          # few readings: nothing matched, no mean error
+])
+def test_every_json_option_prints_strict_json(capsys, argv):
+    code, out, err = cli(capsys, *argv, "--json")
+    assert code in (0, 1), err
+    strict(out)
+
+
+def test_map_json_says_null_for_a_mean_error_of_no_matched_object(capsys):
+    code, out, err = cli(capsys, "map", "global-six-cylinders", "--steps", "10", "--json")
+    score = strict(out)["score"]
+    assert score["matched"] == 0 and score["mean_error_mm"] is None
+
+
+def test_calibrate_json_is_strict(capsys, tmp_path):
+    from electrolocation.models.scene import load_scene
+    from electrolocation.twin.images import model_image
+    img = model_image(load_scene("large-delrin-fresh")).save(tmp_path / "i.npz")
+    code, out, err = cli(capsys, "calibrate", "large-delrin-fresh", "--image", str(img), "--json")
+    assert code == 0, err
+    assert "params" in strict(out)
+
+
+def test_demo_result_json_is_strict(capsys, tmp_path):
+    code, _, err = cli(capsys, "demo", "--backend", "model", "--image", "model", "--out", str(tmp_path / "d"))
+    assert code in (0, 1), err
+    strict((tmp_path / "d" / "result.json").read_text())
+
+
+def test_a_tables_run_json_and_trials_are_strict(capsys, tmp_path):
+    code, _, err = cli(capsys, "table1", "--backend", "model", "--trials", "1", "--out", str(tmp_path / "t"),
+                       "--conditions", "small-steel-fresh", "--controllers", "min-variance", "--particles", "200",
+                       "--no-progress")
+    assert code == 0, err
+    strict((tmp_path / "t" / "run.json").read_text())
+    for line in (tmp_path / "t" / "trials.jsonl").read_text().splitlines():
+        strict(line)
+
+
+def test_a_trial_log_writes_nan_as_null(tmp_path):
+    """A trial whose truth is unknown (a rig) has no error: its record says null, and reads back."""
+    from electrolocation.lab.experiments import TrialLog
+    log = TrialLog(tmp_path, resume=False, manifest={"x": math.nan})
+    with log:
+        log.write("a/000/min-variance", {"key": "a/000/min-variance", "error_mm": math.nan, "spread_mm": math.inf})
+    log.release()
+    rec = strict((tmp_path / "trials.jsonl").read_text().splitlines()[0])
+    assert rec["error_mm"] is None and rec["spread_mm"] is None
+    strict((tmp_path / "run.json").read_text())
+
+
+def test_evaluate_episodes_are_strict(capsys, tmp_path):
+    pytest.importorskip("gymnasium")
+    code, _, err = cli(capsys, "evaluate", "min-variance", "--episodes", "1", "--particles", "200",
+                       "--out", str(tmp_path / "e"), "--no-progress")
+    assert code == 0, err
+    for line in (tmp_path / "e" / "episodes.jsonl").read_text().splitlines():
+        strict(line)

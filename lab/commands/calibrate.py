@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import json
-
 from electrolocation.lab.calibration import DEFAULT_FREE, PARAMS
+from electrolocation.lab.outputs import json_text
 
 
 def add_commands(sub) -> None:
@@ -43,7 +42,7 @@ def cmd_calibrate(args) -> int:
     cal = calibrate(scene, image, free=free)
     code = 0
     if args.json:
-        print(json.dumps(cal.to_json()))
+        print(json_text(cal.to_json()))
     else:
         print(f"{scene.name} fitted to {args.image}: residual {cal.residual:.2f} (was {cal.start_residual:.2f} "
               f"with the scene as given; 1 means explained down to the noise)")

@@ -8,11 +8,11 @@ Needs gymnasium (the optional extra ``[gym]``); without it the command says so (
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
 from electrolocation.lab.args import int_at_least
+from electrolocation.lab.outputs import json_text
 from electrolocation.lab.profiles import parse_gains
 from electrolocation.lab.stats import SUCCESS_RULE
 
@@ -122,7 +122,7 @@ def episode_job(job) -> dict:
     """One episode (a picklable, module-level function of its job, for the executors)."""
     env_id, kwargs, spec, label, index, seed = job
     from electrolocation.lab.gym_policies import load_policy, run_episode
-    key = (env_id, json.dumps(kwargs, sort_keys=True))
+    key = (env_id, json_text(kwargs, sort_keys=True))
     env = _ENVS.get(key)
     if env is None:
         env = _ENVS[key] = _gym().make(env_id, **kwargs)
@@ -164,7 +164,7 @@ def cmd_evaluate(args) -> int:
                      table="table2" if args.env.endswith("MapLocalise-v0") else "table1")
     if failures:
         md += f"\n{len(failures)} episode(s) could not be run and are not counted above: {failures[0].reason}\n"
-    lines = "".join(json.dumps(r) + "\n" for r in recs)
+    lines = "".join(json_text(r) + "\n" for r in recs)
     written = [save_or_rescue(lambda p: p.write_text(lines, encoding="utf-8"), out / "episodes.jsonl", "episodes.jsonl"),
                save_or_rescue(lambda p: p.write_text(md, encoding="utf-8"), out / "evaluate.md", "evaluate.md"),
                save_or_rescue(lambda p: p.write_text(to_csv(rows), encoding="utf-8"), out / "evaluate.csv",

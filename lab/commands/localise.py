@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import sys
 
 import numpy as np
@@ -10,6 +9,7 @@ import numpy as np
 from electrolocation.estimator.controllers import CONTROLLERS
 from electrolocation.lab.args import (add_backend_argument, add_ideal_argument, add_recording_arguments, check_common,
                                       int_at_least, parse_xy_mm, scene_from_args)
+from electrolocation.lab.outputs import json_text
 from electrolocation.lab.profiles import add_profile_arguments, resolve_profile
 from electrolocation.lab.stats import SUCCESS_RULE
 
@@ -325,7 +325,7 @@ def cmd_locate(args) -> int:
                                                            title=title), args.png, "the --png figure")
         code = 0 if ok else 1
     if args.json:
-        print(json.dumps(out))
+        print(json_text(out))
     else:
         verdict = "SUCCESS" if res.success else "FAILURE"
         print(f"{scene.name} / {args.controller} / backend {args.backend}: {verdict} after {res.steps} steps, "
@@ -372,7 +372,7 @@ def cmd_demo(args) -> int:
                save_or_rescue(lambda p: plot_sequence(hist, image, scene, p, truth_xy_m=np.array(out["truth_mm"]) * 1e-3,
                                                       title=f"{scene.name}, {args.controller}, backend {args.backend}"),
                               out_dir / "localisation.png", "the localisation figure"),
-               save_or_rescue(lambda p: p.write_text(json.dumps(out, indent=1), encoding="utf-8"),
+               save_or_rescue(lambda p: p.write_text(json_text(out, indent=1), encoding="utf-8"),
                               out_dir / "result.json", "result.json")]
     verdict = "SUCCESS" if res.success else "FAILURE"
     print(f"{scene.name}: {verdict} in {res.steps} steps, error {out['error_mm']:.1f} mm "

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import json
 import sys
 
 import numpy as np
 
 from electrolocation.lab.args import (add_backend_argument, add_recording_arguments, check_common, int_at_least,
                                       parse_xy_mm)
+from electrolocation.lab.outputs import json_text
 
 
 def add_commands(sub) -> None:
@@ -115,7 +115,7 @@ def cmd_map(args) -> int:
         where, ok = save_or_rescue(lambda p: plot_map(result, scene, p, title=title), args.png, "the --png figure")
         code = 0 if ok else 1
     if args.json:
-        print(json.dumps(out))
+        print(json_text(out))
     else:
         print(f"{scene.name} / {args.controller} / backend {args.backend}: {len(out['objects'])} object(s) found "
               f"in {out['steps']} readings")

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import json
 import sys
 
 import numpy as np
 
 from electrolocation.lab.args import (add_backend_argument, add_ideal_argument, add_recording_arguments, check_common,
                                       int_at_least, parse_xy_mm, positive_float, scene_from_args)
+from electrolocation.lab.outputs import json_text
 
 
 def add_commands(sub) -> None:
@@ -105,7 +105,7 @@ def cmd_reading(args) -> int:
            "noise_v": 0.0 if args.noise_free else el.noise_v, "at_mm": [float(v) for v in args.at * 1e3],
            "scene": scene.name}
     if args.json:
-        print(json.dumps(out))
+        print(json_text(out))
     else:
         sat = " (saturated)" if out["saturated"] else ""
         print(f"{volts:+.4f} V{sat}  at ({out['at_mm'][0]:g}, {out['at_mm'][1]:g}) mm in {scene.name}")
