@@ -58,11 +58,16 @@ def _probe_folder(option: str, folder: Path, shown: Path) -> None:
                 pass
 
 
-def check_output_file(option: str, path) -> Path:
-    """``path`` can be written as a file: not a folder, in a folder that is or can be made writable."""
+def check_output_file(option: str, path, *, overwrite: bool | None = None, what: str = "a file") -> Path:
+    """``path`` can be written as a file: not a folder, in a folder that is or can be made writable.
+    With ``overwrite`` False (a command that has ``--overwrite``), an existing file is refused:
+    it may hold work that took long to make."""
     p = Path(path)
     if str(path) == "" or p.is_dir():
         raise OutputError(f"{option} {str(path)!r}: is a folder, expected a file name")
+    if p.exists() and overwrite is False:
+        raise OutputError(f"{option} {str(p)!r}: already holds {what}; --overwrite replaces it, or choose another "
+                          f"{option}")
     if p.exists():
         try:
             with open(p, "ab"):            # appending keeps what is there
@@ -74,11 +79,17 @@ def check_output_file(option: str, path) -> Path:
     return p
 
 
-def check_output_dir(option: str, path) -> Path:
-    """``path`` is, or can be made, a writable folder."""
+def check_output_dir(option: str, path, *, holds: tuple[str, ...] = (), what: str = "an earlier run",
+                     overwrite: bool = False) -> Path:
+    """``path`` is, or can be made, a writable folder. Unless ``overwrite``, a folder that already
+    holds one of the files ``holds`` (an earlier run's results) is refused."""
     p = Path(path)
     if p.exists() and not p.is_dir():
         raise OutputError(f"{option} {str(p)!r}: is a file, expected a folder")
+    found = [name for name in holds if (p / name).exists()]
+    if found and not overwrite:
+        raise OutputError(f"{option} {str(p)!r}: already holds {what} ({p / found[0]}); --overwrite replaces it, "
+                          f"or choose another {option}")
     _probe_folder(option, p, p)
     return p
 

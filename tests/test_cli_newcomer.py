@@ -199,3 +199,69 @@ def test_evaluate_episodes_are_strict(capsys, tmp_path):
     assert code == 0, err
     for line in (tmp_path / "e" / "episodes.jsonl").read_text().splitlines():
         strict(line)
+
+
+# ----------------------------------------------------------------- 6. no silent overwrites
+
+def test_image_over_an_existing_file_is_refused_without_overwrite(capsys, tmp_path, no_work):
+    kept = tmp_path / "i.npz"
+    kept.write_bytes(b"a four-minute survey")
+    code, _, err = cli(capsys, "image", "small-steel-fresh", "--backend", "model", "--out", str(kept))
+    line = _one_line(err)
+    assert code == 2 and "--overwrite" in line and str(kept) in line
+    assert kept.read_bytes() == b"a four-minute survey"
+
+
+def test_image_overwrite_replaces_the_file(capsys, tmp_path):
+    from electrolocation.estimator.image import ElectricImage
+    out = tmp_path / "i.npz"
+    out.write_bytes(b"old")
+    code, _, err = cli(capsys, "image", "small-steel-fresh", "--backend", "model", "--out", str(out), "--step-mm",
+                       "20", "--readings", "2", "--no-progress", "--overwrite")
+    assert code == 0, err
+    assert ElectricImage.load(out).ave_v.shape == (5, 5)
+
+
+@pytest.mark.parametrize("name", ["result.json", "image.png", "localisation.png"])
+def test_a_second_demo_into_the_same_folder_is_refused_without_overwrite(capsys, tmp_path, no_work, name):
+    out = tmp_path / "d"
+    out.mkdir()
+    (out / name).write_text("the first demo's")
+    code, _, err = cli(capsys, "demo", "--backend", "model", "--out", str(out))
+    line = _one_line(err)
+    assert code == 2 and "--overwrite" in line and str(out) in line
+    assert (out / name).read_text() == "the first demo's"
+
+
+def test_demo_overwrite_replaces_the_first_demo(capsys, tmp_path):
+    out = tmp_path / "d"
+    out.mkdir()
+    (out / "result.json").write_text("{}")
+    code, _, err = cli(capsys, "demo", "--backend", "model", "--image", "model", "--out", str(out), "--overwrite")
+    assert code in (0, 1), err
+    assert "steps" in strict((out / "result.json").read_text())
+
+
+def test_evaluate_still_refuses_a_folder_with_an_evaluation(capsys, tmp_path, no_work):
+    pytest.importorskip("gymnasium")
+    (tmp_path / "episodes.jsonl").write_text("{}\n")
+    code, _, err = cli(capsys, "evaluate", "min-variance", "--out", str(tmp_path))
+    assert code == 2 and "--overwrite" in _one_line(err) and "evaluation" in err
+
+
+# ----------------------------------------------------------------- 4. image --out names the file written
+
+@pytest.mark.parametrize("name", ["x.txt", "x", "x.npz.bak"])
+def test_image_out_without_npz_is_refused_before_the_survey(capsys, tmp_path, no_work, name):
+    code, _, err = cli(capsys, "image", "small-steel-fresh", "--backend", "model", "--out", str(tmp_path / name))
+    line = _one_line(err)
+    assert code == 2 and ".npz" in line and name in line
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_image_says_the_file_it_wrote(capsys, tmp_path):
+    out = tmp_path / "x.npz"
+    code, stdout, err = cli(capsys, "image", "small-steel-fresh", "--backend", "model", "--out", str(out),
+                            "--step-mm", "20", "--readings", "2", "--no-progress")
+    assert code == 0, err
+    assert f"wrote {out} " in stdout and out.exists() and [p.name for p in tmp_path.iterdir()] == ["x.npz"]

@@ -103,10 +103,7 @@ def check_evaluate(args):
         if "gain_switching" in kwargs and isinstance(policy, (LinearPolicy, MLPPolicy)):
             raise UsageError(f"--gains: the parameter file {spec!r} holds a policy that chooses a move only; with "
                              f"gain switching the action is {{'move': ..., 'gain': ...}}; run it without --gains")
-    out = check_output_dir("--out", args.out)
-    if (out / "episodes.jsonl").exists() and not args.overwrite:
-        raise UsageError(f"{out} already holds an evaluation ({out / 'episodes.jsonl'}); --overwrite replaces it, "
-                         f"or choose another --out")
+    check_output_dir("--out", args.out, holds=("episodes.jsonl",), what="an evaluation", overwrite=args.overwrite)
     return kwargs, labels
 
 

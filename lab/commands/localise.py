@@ -54,7 +54,9 @@ def add_commands(sub) -> None:
                        description="Record the default scene's electric image, localise the sphere, and write "
                                    "image.png, localisation.png and result.json. " + SUCCESS_RULE)
     p.add_argument("--out", default="electrolocate-demo", metavar="DIR",
-                   help="where the pictures and result.json go (default: electrolocate-demo)")
+                   help="where the pictures and result.json go (default: electrolocate-demo); a folder that "
+                        "already holds a demo's result.json or pictures is refused without --overwrite")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier demo's files in --out")
     p.add_argument("--seed", type=int_at_least(0), default=0, help="(default 0)")
     p.add_argument("--controller", choices=CONTROLLERS, default=None,
                    help="(default: the profile's; paper: min-variance)")
@@ -347,6 +349,9 @@ def _mm(v) -> str:
     return "-" if v is None else f"{v:.2f} mm"
 
 
+DEMO_FILES = ("result.json", "image.png", "localisation.png")
+
+
 def cmd_demo(args) -> int:
     import argparse
 
@@ -361,7 +366,7 @@ def cmd_demo(args) -> int:
         scene = scene.as_ideal()
     ns = argparse.Namespace(**vars(args))
     ns.start, ns.json, ns.method, ns.png, ns.command_name = None, False, "fast", None, "demo"
-    out_dir = check_output_dir("--out", args.out)
+    out_dir = check_output_dir("--out", args.out, holds=DEMO_FILES, what="a demo", overwrite=args.overwrite)
     image = check_locate(ns, scene)
     hist = HistoryRecorder()
     res, out, image = run_locate(ns, scene, history=hist, image=image)

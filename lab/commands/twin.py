@@ -27,7 +27,9 @@ def add_commands(sub) -> None:
 
     p = sub.add_parser("image", help="record an electric image on the paper's protocol (V-C)")
     p.add_argument("scene", metavar="SCENE", help="built-in scene name or path to a TOML file")
-    p.add_argument("--out", required=True, metavar="FILE.npz", help="where the image goes")
+    p.add_argument("--out", required=True, metavar="FILE.npz",
+                   help="where the image goes (a name ending in .npz; an existing file is refused without --overwrite)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out (and --png)")
     p.add_argument("--step-mm", type=positive_float, default=None, help="grid step (default: the scene's, 4 mm)")
     p.add_argument("--readings", type=int_at_least(2), default=10, help="readings per grid point (default 10)")
     p.add_argument("--seed", type=int_at_least(0), default=0, help="(default 0)")
@@ -123,9 +125,11 @@ def cmd_image(args) -> int:
     if args.step_mm is not None and not args.step_mm <= 2 * scene.image_grid.half_width_m * 1e3:
         raise UsageError(f"--step-mm must be in (0, {2*scene.image_grid.half_width_m*1e3:g}], got {args.step_mm:g}")
     check_common(args)
-    check_output_file("--out", args.out)
+    if not str(args.out).endswith(".npz"):          # numpy would add the suffix: the file would not be --out
+        raise UsageError(f"--out {args.out!r}: an electric image is an .npz file; give a name ending in .npz")
+    check_output_file("--out", args.out, overwrite=args.overwrite, what="an electric image")
     if args.png:
-        check_output_file("--png", args.png)
+        check_output_file("--png", args.png, overwrite=args.overwrite, what="a figure")
     rng = backend_stream(args.seed)  # the stream a virtual rig started with the same --seed draws from
     args.limits = scene.survey_box
     args.place_target = False           # the survey defines the image's frame: the target where the scene puts it
