@@ -4,10 +4,11 @@ Each area registers its own subcommands (``COMMAND_MODULES``, each with
 ``add_commands(subparsers)``; a parser sets ``func(args) -> int``). Heavy modules are imported
 inside the commands, so a command pulls in only what it needs.
 
-Exit status, the same for every command: 0 success; 1 a run that failed (a device or a trial
-failed, a recording or an output could not be completed); 2 a usage or input error (a bad
-option value, scene, image, rig config, output path), reported in one line before any work;
-130 interrupted.
+Exit status, the same for every command: 0 success (the command ran to its end); 1 a run that
+failed (a device failed, a trial could not be run, a recording or an output could not be
+completed); 2 a usage or input error (a bad option value, scene, image, rig config, output path),
+reported in one line before any work; 130 interrupted. A localisation whose verdict is FAILURE is
+a result, not a failed run: exit 0, with ``"success": false`` in ``locate --json``.
 """
 
 from __future__ import annotations
@@ -39,7 +40,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="electrolocate",
         description="Robotic active electrolocation: digital twin, electric images, particle-filter "
-                    "localisation. Exit status: 0 success, 1 a failed run, 2 a usage or input error.")
+                    "localisation. Exit status: 0 the command ran to its end, 1 a failed run (a device failed, a trial "
+                    "could not be run, an output could not be written), 2 a usage or input error, 130 interrupted. "
+                    "A localisation whose verdict is FAILURE still exits 0: a script tests \"success\" in "
+                    "locate --json (or the demo's result.json).")
     parser.add_argument("--version", action="version", version=f"electrolocate {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True

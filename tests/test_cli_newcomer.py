@@ -265,3 +265,26 @@ def test_image_says_the_file_it_wrote(capsys, tmp_path):
                             "--step-mm", "20", "--readings", "2", "--no-progress")
     assert code == 0, err
     assert f"wrote {out} " in stdout and out.exists() and [p.name for p in tmp_path.iterdir()] == ["x.npz"]
+
+
+# ----------------------------------------------------------------- 9. a FAILURE's exit status
+
+def test_a_localisation_failure_is_a_result_exit_0_with_success_false(capsys):
+    """It cannot stop (a 0.01 mm stop threshold): FAILURE after 35 steps, which the run reports,
+    not a run that failed."""
+    code, out, err = cli(capsys, "locate", "large-delrin-fresh", "--backend", "model", "--particles", "200",
+                         "--stop-mm", "0.01", "--json")
+    res = strict(out)
+    assert code == 0, err
+    assert res["success"] is False and res["steps"] == 35
+
+
+def test_the_readme_and_help_say_which_exit_code_a_script_tests(capsys):
+    readme = " ".join((ROOT / "README.md").read_text().split())
+    para = readme[readme.index("**Exit status**"):][:1600]
+    assert "a trial could not be run" in para
+    assert "FAILURE" in para and '`"success"`' in para and "exit `0`" in para
+    for argv in ([ "--help"], ["locate", "--help"], ["demo", "--help"]):
+        code, out, _ = cli(capsys, *argv)
+        flat = " ".join(out.split())
+        assert code == 0 and "FAILURE" in flat and '"success"' in flat and "0" in flat, argv

@@ -17,11 +17,15 @@ IMAGE_HELP = ("electric image: 'model' (the field solver's, the paper's future-w
               "(survey the grid with this backend first), or an npz from 'electrolocate image' (it must have "
               "been made for this scene's setup; with --gains, one npz per gain, comma-separated)")
 
+VERDICT_EXIT = (" A FAILURE is a result, not a failed run: the exit status is 0 whatever the verdict (1 only "
+                "if the run itself failed, e.g. a device); a script tests \"success\" in --json (demo: "
+                "result.json).")
+
 
 def add_commands(sub) -> None:
     p = sub.add_parser("locate", help="localise the target (or the map origin) with the particle filter",
                        description="One localisation (paper section IV): sense, update the belief, move, until "
-                                   "sqrt(trace P) <= 10 mm or 35 steps. " + SUCCESS_RULE)
+                                   "sqrt(trace P) <= 10 mm or 35 steps. " + SUCCESS_RULE + VERDICT_EXIT)
     p.add_argument("scene", metavar="SCENE", help="built-in scene name or path to a TOML file")
     p.add_argument("--controller", choices=CONTROLLERS, default=None,
                    help="how the next move is chosen (default: the profile's; paper: min-variance)")
@@ -52,7 +56,7 @@ def add_commands(sub) -> None:
 
     p = sub.add_parser("demo", help="full localisation on the default scene, with its pictures",
                        description="Record the default scene's electric image, localise the sphere, and write "
-                                   "image.png, localisation.png and result.json. " + SUCCESS_RULE)
+                                   "image.png, localisation.png and result.json. " + SUCCESS_RULE + VERDICT_EXIT)
     p.add_argument("--out", default="electrolocate-demo", metavar="DIR",
                    help="where the pictures and result.json go (default: electrolocate-demo); a folder that "
                         "already holds a demo's result.json or pictures is refused without --overwrite")
