@@ -86,7 +86,7 @@ def non_negative_float(text: str) -> float:
 def add_backend_argument(p: argparse.ArgumentParser, default: str = "twin") -> None:
     p.add_argument("--backend", choices=sorted(BACKENDS), default=default,
                    help=f"where readings come from (default: {default})")
-    p.add_argument("--rig", metavar="RIG.toml", help="rig config file, needed with --backend rig")
+    p.add_argument("--rig", metavar="RIG.toml", help="rig config file, needed with --backend rig (and only with it)")
 
 
 def add_ideal_argument(p: argparse.ArgumentParser) -> None:
@@ -111,8 +111,12 @@ def add_recording_arguments(p: argparse.ArgumentParser) -> None:
 
 def check_common(args) -> None:
     """Checks every command's shared options before any work: ``--backend rig`` has ``--rig``
-    (a readable config), ``--rrd`` can be written, ``--connect`` is a viewer URL."""
+    (a readable config) and ``--rig`` has ``--backend rig``, ``--rrd`` can be written, ``--connect``
+    is a viewer URL."""
     from electrolocation.estimator.backend import UsageError
+    if getattr(args, "rig", None) and getattr(args, "backend", None) != "rig":
+        raise UsageError(f"--rig {args.rig} goes with --backend rig (this run's backend is {args.backend}, which "
+                         f"would ignore it); add --backend rig, or leave --rig out")
     if getattr(args, "backend", None) == "rig" and "rig" in vars(args):
         if not args.rig:
             raise UsageError("--backend rig needs --rig RIG.toml (start from hardware/rig.example.toml)")

@@ -288,3 +288,22 @@ def test_the_readme_and_help_say_which_exit_code_a_script_tests(capsys):
         code, out, _ = cli(capsys, *argv)
         flat = " ".join(out.split())
         assert code == 0 and "FAILURE" in flat and '"success"' in flat and "0" in flat, argv
+
+
+# ----------------------------------------------------------------- 5. --rig without --backend rig
+
+@pytest.mark.parametrize("argv", [
+    ["locate", "large-delrin-fresh"],
+    ["locate", "large-delrin-fresh", "--backend", "model"],
+    ["demo", "--out", "{tmp}/d"],
+    ["image", "large-delrin-fresh", "--out", "{tmp}/i.npz"],
+    ["map", "global-six-cylinders"],
+    ["table1", "--trials", "1", "--out", "{tmp}/t"],
+])
+def test_rig_without_backend_rig_is_refused_not_ignored(capsys, tmp_path, no_work, argv):
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    rig = str(ROOT / "hardware" / "rig.example.toml")
+    code, _, err = cli(capsys, *argv, "--rig", rig)
+    line = _one_line(err)
+    assert code == 2 and "--rig" in line and "--backend rig" in line
+    assert list(tmp_path.iterdir()) == []
