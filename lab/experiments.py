@@ -541,11 +541,22 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
                   on_progress=bar.update)
     bar.close()
     failures = log.failures
-    recs = [t for t in log.records() if t["key"] in wanted_keys]  # a resume with fewer starts: only these
+    found = log.records()
+    recs = [t for t in found if t["key"] in wanted_keys]  # a resume with fewer starts: only these
+    columns = [a.label for a in arms] if labelled else list(controllers)
+    if resume and not labelled:
+        # a resume with other controllers adds columns: the folder's earlier controllers keep
+        # their rows (the same starts, which depend on the condition and seed only)
+        earlier = [t for t in found if t["key"] not in wanted_keys and t["controller"] not in columns
+                   and t["condition"] in conditions and int(t["start_index"]) < trials]
+        if earlier:
+            from electrolocation.estimator.controllers import CONTROLLERS
+            every = set(columns) | {t["controller"] for t in earlier}
+            columns = [c for c in CONTROLLERS if c in every] + sorted(every - set(CONTROLLERS))
+            recs += earlier
     recs.sort(key=lambda t: (list(conditions).index(t["condition"]), t["start_index"], t.get("arm", ""),
                              t["controller"]))
     by = "arm" if labelled else "controller"
-    columns = [a.label for a in arms] if labelled else list(controllers)
     rows = table_rows(recs, controllers=columns, by=by)
     title = {"table1": "Table I: target electrolocation", "table2": "Table II: global localisation"}.get(table, table)
     paths = {"md": out / f"{table}.md", "csv": out / f"{table}.csv"}
@@ -566,7 +577,7 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     paths["summary"] = plot_summary(recs, out / "summary.png", controllers=columns, by=by)
     log.release()
     return {"rows": rows, "paths": paths, "trials": recs, "failures": failures,
-            "recording_errors": recording_errors}
+            "recording_errors": recording_errors, "columns": columns}
 
 
 def _record_image_job(job):

@@ -307,3 +307,43 @@ def test_rig_without_backend_rig_is_refused_not_ignored(capsys, tmp_path, no_wor
     line = _one_line(err)
     assert code == 2 and "--rig" in line and "--backend rig" in line
     assert list(tmp_path.iterdir()) == []
+
+
+# ----------------------------------------------------------------- 7. --resume with other controllers
+
+def _table_args(out, controllers, *extra):
+    return ["table1", "--backend", "model", "--trials", "1", "--conditions", "small-steel-fresh", "--controllers",
+            controllers, "--particles", "200", "--out", str(out), "--no-progress", *extra]
+
+
+def test_a_resume_with_another_controller_keeps_the_earlier_rows(capsys, tmp_path):
+    out = tmp_path / "t"
+    code, _, err = cli(capsys, *_table_args(out, "random-walk,min-variance"))
+    assert code == 0, err
+    code, _, err = cli(capsys, *_table_args(out, "info-gain", "--resume"))
+    assert code == 0, err
+    assert "random-walk, min-variance" in err and "note" in err
+    rows = [line.split(",") for line in (out / "table1.csv").read_text().splitlines()[1:]]
+    assert [r[1] for r in rows] == ["random-walk", "min-variance", "info-gain"]
+    assert all(r[2] == "1" for r in rows)                      # one trial each, none dropped
+    trials = [strict(line) for line in (out / "trials.jsonl").read_text().splitlines()]
+    assert len({tuple(t["start_mm"]) for t in trials}) == 1     # one start, shared by the three
+    md = (out / "table1.md").read_text()
+    assert all(f"| {name} |" in md for name in ("rnd wlk", "min var", "info gain"))
+
+
+# ----------------------------------------------------------------- 8. the README's Python scores as the CLI does
+
+def test_the_readmes_python_example_scores_against_the_target_as_placed(tmp_path, monkeypatch):
+    """The CLI scores against the backend's truth (lab.backends.truth_of: the target as the run's
+    imperfections placed it); the README's snippet must too, or its error is another number."""
+    readme = (ROOT / "README.md").read_text()
+    code = re.search(r"```python\n(.*?)```", readme[readme.index("### From Python"):], re.S).group(1)
+    monkeypatch.chdir(tmp_path)
+    ns: dict = {}
+    exec(compile(code, "README.md", "exec"), ns)
+    from electrolocation.lab.backends import truth_of
+    backend, scene, result = ns["backend"], ns["scene"], ns["result"]
+    placed = truth_of(backend, scene)
+    assert np.linalg.norm(placed - scene.truth_xy_m) > 1e-4        # the placement moved it: the two differ
+    assert result.error_m == pytest.approx(np.linalg.norm(result.estimate_m - placed), abs=1e-12)

@@ -110,6 +110,10 @@ def cmd_table(args) -> int:
     print(res["paths"]["md"].read_text(encoding="utf-8"))
     for v in res["paths"].values():
         print(f"wrote {v}")
+    earlier = [c for c in res["columns"] if c not in ctrls]
+    if earlier:
+        print(f"electrolocate {args.table}: note: the table also has the rows of {', '.join(earlier)}, whose "
+              f"trials were already in {args.out} (the same starts)", file=sys.stderr)
     code = 0
     if res["failures"]:
         print(f"electrolocate {args.table}: {len(res['failures'])} trial(s) failed to run; "
