@@ -423,8 +423,13 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
         raise ValueError(f"trials must be >= 1, got {trials}")
     if backend == "rig" and ex_spec.kind != "inline":
         raise UsageError("a rig runs one trial at a time: use --workers 1 (and no --scheduler) with --backend rig")
+    task = {"table1": "target", "table2": "map"}.get(table)
     for cond in conditions:          # a typo stops the run here, not inside a worker
-        load_scene(cond)
+        found = load_scene(cond).task
+        if task is not None and found != task:   # Table I's columns are a target's, Table II's a map's
+            raise UsageError(f"--conditions {cond}: a {found} scene, but {table} localises "
+                             f"{'one target (Table I)' if task == 'target' else 'a map (Table II)'}; "
+                             f"{'table2' if task == 'target' else 'table1'} takes {found} scenes")
     stems = [Path(c).stem for c in conditions]
     if len(set(stems)) != len(stems):
         raise UsageError(f"two conditions share a file name ({', '.join(conditions)}): their images and "

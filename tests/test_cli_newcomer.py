@@ -347,3 +347,16 @@ def test_the_readmes_python_example_scores_against_the_target_as_placed(tmp_path
     placed = truth_of(backend, scene)
     assert np.linalg.norm(placed - scene.truth_xy_m) > 1e-4        # the placement moved it: the two differ
     assert result.error_m == pytest.approx(np.linalg.norm(result.estimate_m - placed), abs=1e-12)
+
+
+# ----------------------------------------------------------------- 11. a scene of the other table's task
+
+@pytest.mark.parametrize("table,cond,task", [("table1", "global-six-cylinders", "map"),
+                                             ("table2", "large-delrin-fresh", "target"),
+                                             ("table2", "global-six-cylinders,small-steel-fresh", "target")])
+def test_a_table_refuses_a_scene_of_the_other_task(capsys, tmp_path, no_work, table, cond, task):
+    code, _, err = cli(capsys, table, "--backend", "model", "--trials", "1", "--conditions", cond,
+                       "--out", str(tmp_path / "t"))
+    line = _one_line(err)
+    assert code == 2 and f"a {task} scene" in line and table in line
+    assert not (tmp_path / "t").exists()            # no run.json, no images/

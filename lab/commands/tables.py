@@ -43,7 +43,9 @@ def add_commands(sub) -> None:
         p.add_argument("--seed", type=int_at_least(0), default=0, help="(default 0)")
         p.add_argument("--method", choices=("fast", "exact"), default="fast", help="(default: fast)")
         p.add_argument("--particles", type=int_at_least(10), default=2500, help="particles M (default 2500)")
-        p.add_argument("--conditions", metavar="A,B", help="only these scenes (default: the paper's)")
+        p.add_argument("--conditions", metavar="A,B",
+                       help=f"only these scenes (default: the paper's), each a "
+                            f"{'target' if name == 'table1' else 'map'} scene")
         p.add_argument("--paper-filter", action="store_true",
                        help="the paper's plain update (no kernel smoothing, tempering or depletion guard)")
         add_profile_arguments(p, table=True)
