@@ -75,6 +75,10 @@ def survey(backend_name: str, scene, rng, *, n_readings: int = 10, rig=None, pro
     ``gain``: set the amplifier to this total gain first (``backend.set_gain``; on the rig, the
     board's GAIN command), for an image at another gain than the backend starts with."""
     from electrolocation.estimator.survey import record_image
+    if progress:                     # the bar's first line: how long it will take
+        import sys
+        line = survey_plan(scene, n_readings=n_readings, simulated=backend_name != "rig")[0][0]
+        print(f"electrolocate: {line}", file=sys.stderr, flush=True)
     b = build_backend(backend_name, scene, rng, limits=scene.survey_box, rig=rig, place_target=False)
     try:
         if gain is not None:
@@ -96,3 +100,40 @@ def rig_draw(backend) -> dict | None:
     rig = getattr(backend, "rig", None)
     describe = getattr(rig, "describe", None)
     return describe() if callable(describe) and getattr(rig, "active", False) else None
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    if seconds < 2 * 3600:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def survey_plan(scene, *, step_m: float | None = None, n_readings: int = 10,
+                simulated: bool = False) -> tuple[list[str], float]:
+    """What a survey of ``scene``'s image grid will do, said before it starts: (lines, step used [m]).
+
+    The first line is the survey's size and its time: points x readings x the time a reading
+    takes (the amplifier's measurement window, 7 low-pass time constants; a rig takes that per
+    reading, and a move to each point besides; ``simulated``: the twin or the model, which
+    simulate the same and compute faster, and say so).
+    A second line, only when the step asked for does not divide the grid's width, says the step
+    used: the grid always runs from edge to edge, +/- the half-width, in equal steps."""
+    from dataclasses import replace
+    grid = scene.image_grid if step_m is None else replace(scene.image_grid, step_m=float(step_m))
+    ax = grid.axis_m()
+    used = float(ax[1] - ax[0])
+    n = len(ax) ** 2
+    window = scene.amplifier.window_s
+    lines = [f"survey of {scene.name}: {n:,} points ({len(ax)} x {len(ax)}, {used * 1e3:.4g} mm apart) x "
+             f"{n_readings} readings x {window * 1e3:.3g} ms a reading = {_duration(n * n_readings * window)} of "
+             f"readings on a rig, plus a move to each point"
+             + ("; simulated here, and computed faster (the progress bar estimates the computation)"
+                if simulated else "")]
+    if step_m is not None and abs(used - step_m) > 1e-9 * step_m:
+        width = 2 * grid.half_width_m * 1e3
+        lines.append(f"note: --step-mm {step_m * 1e3:g} does not divide the grid's width, {width:g} mm "
+                     f"(+/-{width / 2:g} mm): the grid is {len(ax)} points {used * 1e3:.4g} mm apart, the step "
+                     f"nearest {step_m * 1e3:g} mm that spans it edge to edge")
+    return lines, used

@@ -360,3 +360,63 @@ def test_a_table_refuses_a_scene_of_the_other_task(capsys, tmp_path, no_work, ta
     line = _one_line(err)
     assert code == 2 and f"a {task} scene" in line and table in line
     assert not (tmp_path / "t").exists()            # no run.json, no images/
+
+
+# ----------------------------------------------------------------- 10. the grid step, 14. the survey said first
+
+def test_a_step_that_divides_the_width_is_used_as_asked(capsys, tmp_path):
+    from electrolocation.estimator.image import ElectricImage
+    out = tmp_path / "i.npz"
+    code, stdout, err = cli(capsys, "image", "small-steel-fresh", "--backend", "model", "--step-mm", "16",
+                            "--readings", "2", "--out", str(out), "--no-progress")
+    assert code == 0, err
+    img = ElectricImage.load(out)
+    assert np.diff(img.x_m) == pytest.approx(0.016) and "note" not in err    # 80 mm / 16 mm = 5 steps
+    assert "16 mm apart" in stdout
+
+
+def test_a_step_that_does_not_divide_the_width_is_said_in_one_line(capsys, tmp_path):
+    """small-steel-fresh's grid is +/-40 mm: 12 mm does not divide 80 mm; 7 steps of 80/7 mm do."""
+    from electrolocation.estimator.image import ElectricImage
+    from electrolocation.models.scene import load_scene
+    width_mm = 2 * load_scene("small-steel-fresh").image_grid.half_width_m * 1e3
+    used = width_mm / round(width_mm / 12)
+    out = tmp_path / "i.npz"
+    code, stdout, err = cli(capsys, "image", "small-steel-fresh", "--backend", "model", "--step-mm", "12",
+                            "--readings", "2", "--out", str(out), "--no-progress")
+    assert code == 0, err
+    notes = [line for line in err.splitlines() if "does not divide" in line]
+    assert len(notes) == 1 and "--step-mm 12" in notes[0] and f"{used:.4g} mm apart" in notes[0]
+    assert np.diff(ElectricImage.load(out).x_m) * 1e3 == pytest.approx(used)
+    assert f"{used:.4g} mm apart" in stdout
+
+
+def test_image_help_gives_the_limits(capsys):
+    code, out, _ = cli(capsys, "image", "--help")
+    flat = " ".join(out.split())
+    assert code == 0
+    readings = flat[flat.rindex("--readings"):][:200]
+    assert "at least 2" in readings
+    step = flat[flat.rindex("--step-mm"):][:300]
+    assert "> 0" in step and "at most the grid's width" in step
+
+
+def test_a_survey_says_its_size_and_time_before_it_starts(capsys, tmp_path, monkeypatch):
+    """0.5 mm over large-delrin-fresh's +/-60 mm: 241 x 241 = 58,081 points, each 10 readings of one
+    measurement window (7 low-pass time constants); said before the first point is visited."""
+    import electrolocation.estimator.survey as survey
+    from electrolocation.models.scene import load_scene
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(survey, "record_image", interrupted)
+    scene = load_scene("large-delrin-fresh")
+    n = (round(2 * scene.image_grid.half_width_m / 0.5e-3) + 1) ** 2
+    hours = n * 10 * 7 * scene.amplifier.lowpass_tau_s / 3600
+    code, _, err = cli(capsys, "image", "large-delrin-fresh", "--backend", "model", "--step-mm", "0.5",
+                       "--out", str(tmp_path / "i.npz"))
+    assert code == 130
+    first = err.splitlines()[0]
+    assert n == 58081 and "58,081 points" in first and "10 readings" in first
+    assert f"{hours:.1f} h" in first and "simulated here" in first
+    assert "interrupted" in err.splitlines()[-1]

@@ -30,8 +30,12 @@ def add_commands(sub) -> None:
     p.add_argument("--out", required=True, metavar="FILE.npz",
                    help="where the image goes (a name ending in .npz; an existing file is refused without --overwrite)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out (and --png)")
-    p.add_argument("--step-mm", type=positive_float, default=None, help="grid step (default: the scene's, 4 mm)")
-    p.add_argument("--readings", type=int_at_least(2), default=10, help="readings per grid point (default 10)")
+    p.add_argument("--step-mm", type=positive_float, default=None,
+                   help="grid step, > 0 and at most the grid's width (twice the scene's [image] half_width_mm, "
+                        "80-360 mm in the built-in scenes); a step that does not divide the width is rounded to "
+                        "the nearest that does, and said (default: the scene's, 4 mm)")
+    p.add_argument("--readings", type=int_at_least(2), default=10,
+                   help="readings per grid point, at least 2 (a variance needs two) (default 10)")
     p.add_argument("--seed", type=int_at_least(0), default=0, help="(default 0)")
     p.add_argument("--png", metavar="FILE", help="also draw the image like the paper's Fig. 5")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -130,6 +134,11 @@ def cmd_image(args) -> int:
     check_output_file("--out", args.out, overwrite=args.overwrite, what="an electric image")
     if args.png:
         check_output_file("--png", args.png, overwrite=args.overwrite, what="a figure")
+    from electrolocation.lab.backends import survey_plan
+    lines, _ = survey_plan(scene, step_m=None if args.step_mm is None else args.step_mm * 1e-3,
+                           n_readings=args.readings, simulated=args.backend != "rig")
+    for line in lines:               # before the survey: its size, its time, the step it uses
+        print(f"electrolocate image: {line}", file=sys.stderr, flush=True)
     rng = backend_stream(args.seed)  # the stream a virtual rig started with the same --seed draws from
     args.limits = scene.survey_box
     args.place_target = False           # the survey defines the image's frame: the target where the scene puts it
@@ -145,8 +154,8 @@ def cmd_image(args) -> int:
             backend.close()
         recorder.close()
     where, ok = save_or_rescue(img.save, args.out, "the electric image")
-    print(f"wrote {where} ({len(img.x_m)} x {len(img.y_m)} points, {args.readings} readings each, "
-          f"backend {args.backend})")
+    print(f"wrote {where} ({len(img.x_m)} x {len(img.y_m)} points {(img.x_m[1] - img.x_m[0]) * 1e3:.4g} mm apart, "
+          f"{args.readings} readings each, backend {args.backend})")
     if args.png:
         where_png, ok_png = save_or_rescue(lambda p: save_image_png(img, scene, p), args.png, "the image figure")
         print(f"wrote {where_png}")
