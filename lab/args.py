@@ -19,18 +19,23 @@ _UNSIGNED = r"(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 _NUMBER = rf"[-+]?{_UNSIGNED}"
 _XY = re.compile(rf"^\s*{_NUMBER}\s*,\s*{_NUMBER}\s*$")
 _NEGATIVE_NUMBER = re.compile(rf"^-{_UNSIGNED}$")
+# a value that starts like a negative number (no option does: they start with a letter), so a
+# malformed one (-30,10,5, -5x5) reaches the option's own check and its message, not argparse's
+# "expected one argument"
+_STARTS_NEGATIVE = re.compile(r"^-(?:\d|\.\d)")
 
 
 def join_negative_values(argv: list[str], options_with_values: set[str]) -> list[str]:
     """``['--at', '-30,10']`` -> ``['--at=-30,10']`` for every option that takes a value, when
-    the value is a number or an X,Y pair that argparse would take for an option."""
+    the value starts with a minus and a digit (a number, an X,Y pair, or a malformed value of
+    either), which argparse would take for an option."""
     out: list[str] = []
     i = 0
     while i < len(argv):
         tok = argv[i]
         if tok in options_with_values and i + 1 < len(argv):
             nxt = argv[i + 1]
-            if nxt.startswith("-") and (_XY.match(nxt) or _NEGATIVE_NUMBER.match(nxt)):
+            if _XY.match(nxt) or _NEGATIVE_NUMBER.match(nxt) or _STARTS_NEGATIVE.match(nxt):
                 out.append(f"{tok}={nxt}")
                 i += 2
                 continue

@@ -420,3 +420,19 @@ def test_a_survey_says_its_size_and_time_before_it_starts(capsys, tmp_path, monk
     assert n == 58081 and "58,081 points" in first and "10 readings" in first
     assert f"{hours:.1f} h" in first and "simulated here" in first
     assert "interrupted" in err.splitlines()[-1]
+
+
+# ----------------------------------------------------------------- 13. what an option expects
+
+@pytest.mark.parametrize("argv,option,expects", [
+    (["reading", "large-delrin-fresh", "--at", "-30,10,5"], "--at", "X_MM,Y_MM"),
+    (["locate", "large-delrin-fresh", "--backend", "model", "--start", "-20"], "--start", "X_MM,Y_MM"),
+    (["map", "global-six-cylinders", "--start", "-20,1,2"], "--start", "X_MM,Y_MM"),
+    (["view", "large-delrin-fresh", "--png", "{tmp}/v.png", "--size", "-5x5"], "--size", "16..1920 x 16..1080"),
+    (["image", "large-delrin-fresh", "--out", "{tmp}/i.npz", "--step-mm", "-4x"], "--step-mm", "a number"),
+])
+def test_a_malformed_negative_value_gets_the_options_own_message(capsys, tmp_path, no_work, argv, option, expects):
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    code, _, err = cli(capsys, *argv)
+    line = _one_line(err)
+    assert code == 2 and option in line and expects in line and "expected one argument" not in line

@@ -49,7 +49,8 @@ def add_commands(sub) -> None:
     p.add_argument("--png", metavar="FILE", help="render headless to FILE instead of opening a viewer")
     p.add_argument("--camera", default="overview", choices=["overview", "closeup", "top"],
                    help="(default: overview)")
-    p.add_argument("--size", default="960x720", metavar="WxH", help="PNG size (default 960x720)")
+    p.add_argument("--size", default="960x720", metavar="WxH",
+                   help="PNG size in pixels, within 16..1920 x 16..1080 (default 960x720)")
     p.add_argument("--at", type=parse_xy_mm, default=None, metavar="X_MM,Y_MM",
                    help="carriage position [mm] (default: the tank centre)")
     p.set_defaults(func=cmd_view)
@@ -62,12 +63,13 @@ def cmd_view(args) -> int:
     scene = load_scene(args.scene)
     if args.png:
         from electrolocation.lab.outputs import check_output_file
+        expects = "expected WxH, a width and a height in pixels within 16..1920 x 16..1080 (e.g. 960x720)"
         try:
             w, h = (int(v) for v in args.size.lower().split("x"))
         except ValueError:
-            raise UsageError(f"--size must be WxH, got {args.size!r}") from None
+            raise UsageError(f"--size {args.size!r}: {expects}") from None
         if not (16 <= w <= 1920 and 16 <= h <= 1080):
-            raise UsageError(f"--size must be within 16..1920 x 16..1080, got {args.size!r}")
+            raise UsageError(f"--size {args.size!r}: {expects}")
         check_output_file("--png", args.png)
     if args.at is not None and not bool(scene.tank_box.contains(args.at)):
         raise UsageError(f"--at {args.at[0]*1e3:g},{args.at[1]*1e3:g}: puts the electrodes outside the tank")
