@@ -79,7 +79,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     rows = [json.loads(line) for line in (a.folder / "trials.jsonl").read_text().splitlines() if line.strip()]
     rows = [r for r in rows if r.get("depth_sd_mm", 0) > 0 and (a.arm is None or r.get("arm") == a.arm)
-            and r.get("error_mm") is not None and "rig" in r]
+            and r.get("error_mm") is not None and ("imperfections" in r or "rig" in r)]
     if a.limit:
         rows = rows[:a.limit]
     if not rows:
@@ -87,7 +87,8 @@ def main(argv=None) -> int:
     cache, out = {}, []
     for r in rows:
         mean, spread = grid_posterior(r, trial_images(a.folder, r, cache))
-        truth = np.array(r["rig"]["placement_mm"][:2]) * 1e-3
+        draw = r.get("imperfections", r.get("rig"))          # "rig" in folders made before the rename
+        truth = np.array(draw["placement_mm"][:2]) * 1e-3
         out.append((r["condition"].startswith("small"), r["error_mm"], r["spread_mm"],
                     float(np.linalg.norm(mean - truth)) * 1e3, spread * 1e3, r["crb_height_mm"]))
     o = np.array(out, float)

@@ -93,7 +93,10 @@ def main(argv=None) -> int:
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
-        print("electrolocate: interrupted", file=sys.stderr)
+        resumable = getattr(args, "resume", None) is not None and getattr(args, "out", None)
+        hint = (f"; the finished trials are kept in {args.out}: the same command with --resume carries the run on"
+                if resumable else "")
+        print(f"electrolocate: interrupted{hint}", file=sys.stderr)
         return 130
     except BrokenPipeError:  # e.g. piped into `head`
         sys.stderr.close()

@@ -36,7 +36,7 @@ import numpy as np
 from electrolocation.estimator.backend import UsageError
 from electrolocation.lab.backends import build_backend, rig_draw, streams, survey, truth_of
 from electrolocation.lab.outputs import json_text
-from electrolocation.lab.stats import CONTROLLER_ORDER, stop_words, table_rows, to_csv, to_markdown
+from electrolocation.lab.stats import CONTROLLER_ORDER, counted, stop_words, table_rows, to_csv, to_markdown
 
 TABLE1_CONDITIONS = ("small-steel-fresh", "small-delrin-fresh", "large-steel-fresh", "large-delrin-fresh",
                      "small-steel-salt", "small-delrin-salt", "large-steel-salt", "large-delrin-salt")
@@ -219,7 +219,7 @@ def run_trial(spec: TrialSpec) -> dict:
                backend=spec.backend, method=spec.method, scene=scene.name, paper_filter=spec.paper_filter)
     draw = rig_draw(backend)
     if draw is not None:
-        rec["rig"] = draw
+        rec["imperfections"] = draw      # this run's draw of the scene's imperfections
     rec.update(stop_rule=spec.stop_rule, stop_mm=spec.stop_mm, jitter=spec.jitter,
                gain_factors=list(spec.gain_factors))
     if spec.arm:
@@ -568,7 +568,7 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     rules = {(a.stop_rule, float(a.stop_mm)) for a in arms}
     stop = (None if rules == {("trace", 10.0)} else stop_words(*rules.pop()) if len(rules) == 1
             else "by its configuration's stop rule")
-    md = to_markdown(rows, title=f"{title} (backend {backend}, {trials} starts per condition and controller)",
+    md = to_markdown(rows, title=f"{title} (backend {backend}, {counted(trials, 'start')} per condition and controller)",
                      table=table, stop=stop)
     if failures:
         md += (f"\n{len(failures)} trial(s) could not be run and are not counted above; "

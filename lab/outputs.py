@@ -94,6 +94,16 @@ def check_output_dir(option: str, path, *, holds: tuple[str, ...] = (), what: st
     return p
 
 
+def check_resume(path) -> None:
+    """``--resume`` into ``path``: it must hold a run to carry on (its ``run.json`` or
+    ``trials.jsonl``); a missing or empty folder is most often a mistyped ``--out``."""
+    p = Path(path)
+    if not ((p / "run.json").exists() or (p / "trials.jsonl").exists()):
+        what = "does not exist" if not p.exists() else "holds no run (no run.json or trials.jsonl)"
+        raise OutputError(f"--resume: {str(p)!r} {what}, so there is nothing to carry on; check --out, or leave "
+                          f"--resume out to start a run there")
+
+
 def save_or_rescue(write: Callable[[Path], object], path, what: str) -> tuple[Path, bool]:
     """``write(path)``; if that fails, ``write`` to a temporary file instead and say so on stderr.
 

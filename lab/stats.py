@@ -94,6 +94,11 @@ def table_rows(trials, *, controllers=CONTROLLER_ORDER, by: str = "controller") 
     return rows
 
 
+def counted(n: int, word: str) -> str:
+    """'1 start', '2 starts': a count and its noun."""
+    return f"{n} {word}{'' if n == 1 else 's'}"
+
+
 def _f(v, nd=1):
     return "-" if not math.isfinite(v) else f"{v:.{nd}f}"
 

@@ -23,12 +23,14 @@ def no_work(monkeypatch):
     import electrolocation.estimator.survey as survey
     import electrolocation.lab.executors as executors
     import electrolocation.lab.mapping as mapping
+    import electrolocation.lab.sweep as sweep     # imported here, so it binds the real run_keyed first
 
     def refuse(*a, **k):
         raise AssertionError("work started before the input was checked")
     monkeypatch.setattr(survey, "record_image", refuse)
     monkeypatch.setattr(loop, "localise", refuse)
     monkeypatch.setattr(executors, "run_keyed", refuse)
+    monkeypatch.setattr(sweep, "run_keyed", refuse)
     monkeypatch.setattr(mapping, "run_map", refuse)
 
 
@@ -436,3 +438,91 @@ def test_a_malformed_negative_value_gets_the_options_own_message(capsys, tmp_pat
     code, _, err = cli(capsys, *argv)
     line = _one_line(err)
     assert code == 2 and option in line and expects in line and "expected one argument" not in line
+
+
+# ----------------------------------------------------------------- 18. wording and messages
+
+def test_counted_says_one_start_and_two_starts():
+    from electrolocation.lab.stats import counted
+    assert [counted(n, "start") for n in (0, 1, 2)] == ["0 starts", "1 start", "2 starts"]
+
+
+def test_a_one_start_table_says_1_start(capsys, tmp_path):
+    code, out, err = cli(capsys, *_table_args(tmp_path / "t", "min-variance"))
+    assert code == 0, err
+    title = (tmp_path / "t" / "table1.md").read_text().splitlines()[0]
+    assert "1 start per condition" in title and "1 starts" not in title
+
+
+def test_rig_check_says_no_minus_zero(capsys, tmp_path):
+    from electrolocation.hardware.virtual import VirtualRig
+    from electrolocation.models.scene import load_scene
+    from electrolocation.twin.model_backend import ModelBackend
+    scene = load_scene("small-delrin-fresh")
+    with VirtualRig(ModelBackend(scene, np.random.default_rng(0)), gain=scene.amplifier.gain) as vr:
+        vr.write_config(tmp_path / "rig.toml")
+        code, out, err = cli(capsys, "rig-check", str(tmp_path / "rig.toml"), "--goto", "0,0", "--measure", "1")
+    assert code == 0, err
+    assert "reached tank (0.000, 0.000) mm" in out and "-0.000" not in out
+    assert "1 reading:" in out
+
+
+def test_mm3_rounds_a_tiny_negative_to_zero():
+    from electrolocation.lab.commands.rig import _mm3
+    assert _mm3(-0.0004, -1e-12) == "(0.000, 0.000)" and _mm3(-0.0006, 12.3456) == "(-0.001, 12.346)"
+
+
+def test_the_imperfections_draw_is_not_called_rig_on_the_model_backend(capsys):
+    code, out, err = cli(capsys, "locate", "large-delrin-fresh", "--backend", "model", "--particles", "300", "--json")
+    res = strict(out)
+    assert code == 0, err
+    assert "rig" not in res and set(res["imperfections"]) >= {"placement_mm", "temperature_c", "baseline_uv"}
+
+
+def test_the_demo_line_gives_the_cramer_rao_bound_as_locate_does(capsys, tmp_path):
+    code, out, err = cli(capsys, "demo", "--backend", "model", "--image", "model", "--out", str(tmp_path / "d"))
+    assert code in (0, 1), err
+    res = strict((tmp_path / "d" / "result.json").read_text())
+    assert f"Cramer-Rao bound {res['crb_mm']:.2f} mm" in out.splitlines()[0]
+
+
+@pytest.mark.parametrize("argv", [
+    ["table1", "--backend", "model", "--trials", "1"],
+    ["sweep", str(ROOT / "models" / "sweeps" / "gain-x-controller.toml")],
+])
+@pytest.mark.parametrize("made", [False, True])
+def test_resume_into_a_folder_without_a_run_is_refused(capsys, tmp_path, no_work, argv, made):
+    out = tmp_path / "typo"
+    if made:
+        out.mkdir()
+    code, _, err = cli(capsys, *argv, "--out", str(out), "--resume")
+    line = _one_line(err)
+    assert code == 2 and "--resume" in line and str(out) in line
+    assert out.exists() == made and (not made or list(out.iterdir()) == [])
+
+
+@pytest.mark.parametrize("command", ["table1", "sweep"])
+def test_ctrl_c_in_a_run_suggests_resume(capsys, tmp_path, monkeypatch, command):
+    import electrolocation.lab.executors as executors
+    import electrolocation.lab.sweep as sweep
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(executors, "run_keyed", interrupted)
+    monkeypatch.setattr(sweep, "run_keyed", interrupted)
+    argv = (["table1", "--backend", "model", "--trials", "1"] if command == "table1"
+            else ["sweep", str(ROOT / "models" / "sweeps" / "gain-x-controller.toml")])
+    code, _, err = cli(capsys, *argv, "--out", str(tmp_path / "t"), "--no-progress")
+    assert code == 130
+    last = err.strip().splitlines()[-1]
+    assert "interrupted" in last and "--resume" in last and str(tmp_path / "t") in last
+
+
+def test_ctrl_c_elsewhere_does_not_suggest_resume(capsys, monkeypatch):
+    import electrolocation.estimator.loop as loop
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(loop, "localise", interrupted)
+    code, _, err = cli(capsys, "locate", "large-delrin-fresh", "--backend", "model")
+    assert code == 130 and "interrupted" in err and "--resume" not in err

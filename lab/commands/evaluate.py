@@ -14,7 +14,7 @@ from pathlib import Path
 from electrolocation.lab.args import int_at_least
 from electrolocation.lab.outputs import json_text
 from electrolocation.lab.profiles import parse_gains
-from electrolocation.lab.stats import SUCCESS_RULE
+from electrolocation.lab.stats import SUCCESS_RULE, counted
 
 ENV_DEFAULT = "electrolocation/Localise-v0"
 POLICY_HELP = ("a baseline (random-walk, min-variance, expected-variance, info-gain), module:callable (a policy "
@@ -156,8 +156,9 @@ def cmd_evaluate(args) -> int:
     recs = [records[k] for k in jobs if k in records]          # policy by policy, episode by episode
     rows = table_rows(recs, controllers=tuple(labels))
     scene = recs[0]["condition"] if recs else (args.scene or _default_scene(args.env))
-    md = to_markdown(rows, title=f"{args.env} on {scene}: {args.episodes} episodes per policy (seeds {args.seed}.."
-                                 f"{args.seed + args.episodes - 1}), backend {args.backend}, M = {args.particles}",
+    seeds = f"seed {args.seed}" if args.episodes == 1 else f"seeds {args.seed}..{args.seed + args.episodes - 1}"
+    md = to_markdown(rows, title=f"{args.env} on {scene}: {counted(args.episodes, 'episode')} per policy ({seeds}), "
+                                 f"backend {args.backend}, M = {args.particles}",
                      table="table2" if args.env.endswith("MapLocalise-v0") else "table1")
     if failures:
         md += f"\n{len(failures)} episode(s) could not be run and are not counted above: {failures[0].reason}\n"

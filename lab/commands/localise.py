@@ -11,7 +11,7 @@ from electrolocation.lab.args import (add_backend_argument, add_ideal_argument, 
                                       int_at_least, parse_xy_mm, scene_from_args)
 from electrolocation.lab.outputs import json_text
 from electrolocation.lab.profiles import add_profile_arguments, resolve_profile
-from electrolocation.lab.stats import SUCCESS_RULE
+from electrolocation.lab.stats import SUCCESS_RULE, counted
 
 IMAGE_HELP = ("electric image: 'model' (the field solver's, the paper's future-work option), 'record' "
               "(survey the grid with this backend first), or an npz from 'electrolocate image' (it must have "
@@ -300,7 +300,7 @@ def run_locate(args, scene, *, history=None, image=None):
         out["image_step_mm"] = image_step_mm
     draw = rig_draw(backend)
     if draw is not None:
-        out["rig"] = draw
+        out["imperfections"] = draw      # this run's draw of the scene's imperfections (any backend)
     return res, out, first_image(image)
 
 
@@ -334,7 +334,7 @@ def cmd_locate(args) -> int:
         print(json_text(out))
     else:
         verdict = "SUCCESS" if res.success else "FAILURE"
-        print(f"{scene.name} / {args.controller} / backend {args.backend}: {verdict} after {res.steps} steps, "
+        print(f"{scene.name} / {args.controller} / backend {args.backend}: {verdict} after {counted(res.steps, 'step')}, "
               f"estimate ({out['estimate_mm'][0]:.1f}, {out['estimate_mm'][1]:.1f}) mm, "
               f"error {out['error_mm']:.1f} mm (Cramer-Rao bound {_mm(out.get('crb_mm'))}), "
               f"spread {out['spread_mm']:.1f} mm, "
@@ -349,8 +349,8 @@ def cmd_locate(args) -> int:
     return code
 
 
-def _mm(v) -> str:
-    return "-" if v is None else f"{v:.2f} mm"
+def _mm(v, nd: int = 2) -> str:
+    return "-" if v is None else f"{v:.{nd}f} mm"
 
 
 DEMO_FILES = ("result.json", "image.png", "localisation.png")
@@ -384,7 +384,7 @@ def cmd_demo(args) -> int:
                save_or_rescue(lambda p: p.write_text(json_text(out, indent=1), encoding="utf-8"),
                               out_dir / "result.json", "result.json")]
     verdict = "SUCCESS" if res.success else "FAILURE"
-    print(f"{scene.name}: {verdict} in {res.steps} steps, error {out['error_mm']:.1f} mm "
-          f"(start {out['start_mm'][0]:.0f}, {out['start_mm'][1]:.0f} mm)")
+    print(f"{scene.name}: {verdict} in {counted(res.steps, 'step')}, error {_mm(out['error_mm'], 1)} "
+          f"(Cramer-Rao bound {_mm(out.get('crb_mm'))}), start ({out['start_mm'][0]:.0f}, {out['start_mm'][1]:.0f}) mm")
     print(f"wrote {written[0][0]} (electric image), {written[1][0]} (Fig. 6-style sequence), {written[2][0]}")
     return 0 if all(ok for _, ok in written) else 1

@@ -9,6 +9,7 @@ import numpy as np
 from electrolocation.lab.args import (add_backend_argument, add_recording_arguments, check_common, int_at_least,
                                       parse_xy_mm)
 from electrolocation.lab.outputs import json_text
+from electrolocation.lab.stats import counted
 
 
 def add_commands(sub) -> None:
@@ -111,14 +112,14 @@ def cmd_map(args) -> int:
     out.update(scene=scene.name, backend=args.backend, seed=args.seed)
     code = 0
     if args.png:
-        title = f"{scene.name}: {len(result.objects)} found, {result.steps} readings ({args.controller})"
+        title = f"{scene.name}: {len(result.objects)} found, {counted(result.steps, 'reading')} ({args.controller})"
         where, ok = save_or_rescue(lambda p: plot_map(result, scene, p, title=title), args.png, "the --png figure")
         code = 0 if ok else 1
     if args.json:
         print(json_text(out))
     else:
         print(f"{scene.name} / {args.controller} / backend {args.backend}: {len(out['objects'])} object(s) found "
-              f"in {out['steps']} readings")
+              f"in {counted(out['steps'], 'reading')}")
         for o in out["objects"]:
             print(f"  ({o['x_mm']:7.1f}, {o['y_mm']:7.1f}) mm  sd {o['sd_mm']:4.1f} mm  depth {o['depth_mm']:.0f} mm"
                   f"{'' if o['depth_resolved'] else ' (not resolved)'}  {o['contrast']}, "

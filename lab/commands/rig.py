@@ -9,6 +9,12 @@ import sys
 import time
 
 from electrolocation.lab.args import int_at_least, parse_xy_mm
+from electrolocation.lab.stats import counted
+
+
+def _mm3(x_mm: float, y_mm: float) -> str:
+    """'(x, y)' to the micrometre, without a "-0.000" for a value that rounds to zero."""
+    return "(" + ", ".join(f"{round(float(v), 3) + 0.0:.3f}" for v in (x_mm, y_mm)) + ")"
 
 
 def add_commands(sub) -> None:
@@ -210,21 +216,20 @@ def _rig_check(args) -> int:
         for warning in rig.warnings:
             print(f"  warning: {warning}")
         mm = g.position_mm()
-        xy = cfg.frame.to_tank_m(mm) + 0.0   # no "-0.000"
+        xy = cfg.frame.to_tank_m(mm)
         untrusted = f" (not to be trusted until homed: {g.position_lost})" if getattr(g, "position_lost", None) else ""
-        print(f"  position: machine ({mm[0]:.3f}, {mm[1]:.3f}) mm = tank ({xy[0]*1e3:.3f}, {xy[1]*1e3:.3f}) mm"
-              f"{untrusted}")
+        print(f"  position: machine {_mm3(mm[0], mm[1])} mm = tank {_mm3(xy[0] * 1e3, xy[1] * 1e3)} mm{untrusted}")
         print(f"board {cfg.board.port}: " + " ".join(f"{k}={v}" for k, v in rig.board.ident.fields))
         lim = rig.limits
         print(f"limits (tank frame): x [{lim.x_min_m*1e3:g}, {lim.x_max_m*1e3:g}] mm, "
               f"y [{lim.y_min_m*1e3:g}, {lim.y_max_m*1e3:g}] mm")
         if args.goto is not None:
             reached = rig.move_to(args.goto)
-            print(f"reached tank ({reached[0]*1e3:.3f}, {reached[1]*1e3:.3f}) mm")
+            print(f"reached tank {_mm3(reached[0] * 1e3, reached[1] * 1e3)} mm")
         if args.measure:
             m = rig.measure(args.measure)
             sat = " (saturated)" if m.saturated else ""
-            print(f"{args.measure} readings: mean {m.mean_v:+.4f} V, sd {m.var_v ** 0.5:.4f} V{sat}")
+            print(f"{counted(args.measure, 'reading')}: mean {m.mean_v:+.4f} V, sd {m.var_v ** 0.5:.4f} V{sat}")
         return 0
     finally:
         rig.close()

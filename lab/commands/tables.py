@@ -23,7 +23,7 @@ def _add_run_arguments(p, *, out_required: bool = False, out_default: str | None
                    help="run trials on a Dask cluster (local:N starts a LocalCluster of N workers)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--resume", action="store_true", help="carry on the run in DIR: skip the trials already in "
-                                                         "DIR/trials.jsonl")
+                                                         "DIR/trials.jsonl (a DIR without a run is refused)")
     g.add_argument("--overwrite", action="store_true", help="replace the trials already in DIR (without it, and "
                                                             "without --resume, a folder with trials is refused)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -74,7 +74,7 @@ def _executor(args):
 def cmd_table(args) -> int:
     from electrolocation.estimator.backend import UsageError
     from electrolocation.lab.experiments import TABLE1_CONDITIONS, TABLE2_CONDITIONS, run_table
-    from electrolocation.lab.outputs import check_output_dir
+    from electrolocation.lab.outputs import check_output_dir, check_resume
     resolve_profile(args, table=True)
     conds = TABLE1_CONDITIONS if args.table == "table1" else TABLE2_CONDITIONS
     if args.conditions:
@@ -96,6 +96,8 @@ def cmd_table(args) -> int:
     ex_spec = _executor(args)
     check_common(args)
     check_output_dir("--out", args.out)
+    if args.resume:
+        check_resume(args.out)
     if args.rrd_dir:
         check_output_dir("--rrd-dir", args.rrd_dir)
     connect = args.connect
@@ -131,7 +133,7 @@ def cmd_table(args) -> int:
 def cmd_sweep(args) -> int:
     from dataclasses import replace
 
-    from electrolocation.lab.outputs import check_output_dir
+    from electrolocation.lab.outputs import check_output_dir, check_resume
     from electrolocation.lab.sweep import run_sweep
     from electrolocation.lab.sweep_spec import load_sweep
     sweep = load_sweep(args.sweep_file)
@@ -139,6 +141,8 @@ def cmd_sweep(args) -> int:
         sweep = replace(sweep, backend=args.backend)
     ex_spec = _executor(args)
     check_output_dir("--out", args.out)
+    if args.resume:
+        check_resume(args.out)
     res = run_sweep(sweep, args.out, executor_spec=ex_spec, resume=args.resume, overwrite=args.overwrite,
                     progress=not args.no_progress)
     print(res["paths"]["md"].read_text(encoding="utf-8"))
