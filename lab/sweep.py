@@ -58,13 +58,11 @@ def sweep_specs(sweep: Sweep, images: dict[int, ElectricImage]) -> tuple[dict[st
                 cell = {"params": dict(params), "n_particles": m}
                 for si, st in enumerate(starts):
                     for ctrl in sweep.controllers:
-                        method = "exact" if ctrl == "min-variance-exact" else "fast"
-                        controller = "min-variance" if ctrl == "min-variance-exact" else ctrl
-                        s = TrialSpec(condition=sweep.scene.name, controller=controller, start_index=si,
+                        s = TrialSpec(condition=sweep.scene.name, controller=ctrl, start_index=si,
                                       start_mm=(float(st[0] * 1e3), float(st[1] * 1e3)),
                                       seed=(seed, stable_id(label), m, si, stable_id(ctrl)),
                                       backend=sweep.backend, image_path="",
-                                      method=method, n_particles=m, scene_obj=scene, image_obj=images[vi],
+                                      method=sweep.method, n_particles=m, scene_obj=scene, image_obj=images[vi],
                                       key_prefix=f"{label};M={m};seed={seed};{ctrl}/")
                         specs[s.key] = s
                         cells[s.key] = {**cell, "controller": ctrl, "sweep_seed": seed}

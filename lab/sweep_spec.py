@@ -5,7 +5,8 @@ A sweep file (TOML) looks like::
     [sweep]
     name = "gain-x-controller"
     scene = "large-delrin-fresh"        # built-in name, or a path relative to this file
-    controllers = ["random-walk", "min-variance"]
+    controllers = ["random-walk", "min-variance"]   # any of the CLI's: also expected-variance, info-gain
+    method = "fast"                     # or "exact": min-variance's, expected-variance's, info-gain's
     particles = [2500]
     trials = 20                         # start positions per cell, the same in every cell
     seeds = [0]                         # each seed draws its own set of starts
@@ -32,9 +33,10 @@ import tomllib
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from electrolocation.estimator.controllers import CONTROLLERS    # the same controllers as every command
 from electrolocation.models.scene import IMPERFECTION_KEYS, Scene, SceneError, builtin_scenes, load_scene
 
-CONTROLLERS = ("random-walk", "min-variance", "min-variance-exact", "expected-variance")
+METHODS = ("fast", "exact")
 
 
 def _gain(scene, v):
@@ -115,6 +117,7 @@ class Sweep:
     image_readings: int
     source: str
     text: str
+    method: str = "fast"               # min-variance's, expected-variance's and info-gain's (--method)
 
     def variants(self) -> list[tuple[tuple[tuple[str, float], ...], Scene]]:
         """Every combination of the grid's values, with the scene it makes."""
@@ -132,7 +135,7 @@ class Sweep:
                 for m in self.particles]
 
 
-_KEYS = {"name": str, "scene": str, "controllers": list, "particles": list, "trials": int,
+_KEYS = {"name": str, "scene": str, "controllers": list, "method": str, "particles": list, "trials": int,
          "seeds": list, "backend": str, "image": str, "image_readings": int}
 
 
@@ -165,8 +168,14 @@ def parse_sweep(text: str, source: str = "<string>") -> Sweep:
     scene = load_scene(scene_ref)
     controllers = tuple(sw.get("controllers", ["random-walk", "min-variance"]))
     for c in controllers:
+        if c == "min-variance-exact":
+            raise fail("sweep.controllers", "'min-variance-exact' is now controllers = [\"min-variance\"] with "
+                                            "method = \"exact\" (as --method exact everywhere else)")
         if c not in CONTROLLERS:
             raise fail("sweep.controllers", f"unknown controller {c!r}; expected one of {list(CONTROLLERS)}")
+    method = sw.get("method", "fast")
+    if method not in METHODS:
+        raise fail("sweep.method", f"expected one of {list(METHODS)}, got {method!r}")
     particles = tuple(sw.get("particles", [2500]))
     if not particles or not all(isinstance(m, int) and not isinstance(m, bool) and m >= 10 for m in particles):
         raise fail("sweep.particles", f"expected whole numbers >= 10, got {list(particles)!r}")
@@ -202,7 +211,7 @@ def parse_sweep(text: str, source: str = "<string>") -> Sweep:
         raise fail("grid.target.diameter_mm", f"only for a sphere or cylinder target, not a {scene.target.shape}")
     return Sweep(name=sw.get("name", Path(source).stem), scene=scene, grid=tuple(grid), controllers=controllers,
                  particles=particles, trials=trials, seeds=seeds, backend=sw.get("backend", "twin"), image=image,
-                 image_readings=readings, source=source, text=text)
+                 image_readings=readings, source=source, text=text, method=method)
 
 
 def load_sweep(path: str | Path) -> Sweep:

@@ -526,3 +526,51 @@ def test_ctrl_c_elsewhere_does_not_suggest_resume(capsys, monkeypatch):
     monkeypatch.setattr(loop, "localise", interrupted)
     code, _, err = cli(capsys, "locate", "large-delrin-fresh", "--backend", "model")
     assert code == 130 and "interrupted" in err and "--resume" not in err
+
+
+# ----------------------------------------------------------------- 16. the sweep speaks as the other commands do
+
+SWEEP = """
+[sweep]
+scene = "large-delrin-fresh"
+controllers = {controllers}
+{extra}
+trials = 1
+image = "model"
+"""
+
+
+def _locate_controllers():
+    from electrolocation.lab.cli import build_parser
+    sub = next(a for a in build_parser()._actions if a.__class__.__name__ == "_SubParsersAction")
+    return next(a for a in sub.choices["locate"]._actions if "--controller" in a.option_strings).choices
+
+
+def test_the_sweep_takes_the_controllers_every_other_command_takes():
+    from electrolocation.lab.sweep_spec import parse_sweep
+    ctrls = list(_locate_controllers())
+    assert "info-gain" in ctrls
+    sweep = parse_sweep(SWEEP.format(controllers=json.dumps(ctrls), extra=""))
+    assert list(sweep.controllers) == ctrls and sweep.method == "fast"
+
+
+def test_the_sweeps_method_goes_to_every_trial_and_the_old_name_is_explained():
+    from electrolocation.lab.sweep import sweep_specs
+    from electrolocation.lab.sweep_spec import parse_sweep
+    from electrolocation.models.scene import SceneError
+    sweep = parse_sweep(SWEEP.format(controllers='["min-variance", "info-gain"]', extra='method = "exact"'))
+    specs, _ = sweep_specs(sweep, {0: None})
+    assert {(s.controller, s.method) for s in specs.values()} == {("min-variance", "exact"), ("info-gain", "exact")}
+    with pytest.raises(SceneError, match='method = "exact"'):
+        parse_sweep(SWEEP.format(controllers='["min-variance-exact"]', extra=""))
+    with pytest.raises(SceneError, match="sweep.method"):
+        parse_sweep(SWEEP.format(controllers='["min-variance"]', extra='method = "slow"'))
+
+
+def test_the_readme_lists_every_sweep_grid_key():
+    from electrolocation.models.scene import IMPERFECTION_KEYS
+    readme = " ".join((ROOT / "README.md").read_text().split())
+    section = readme[readme.index("A sweep file is a grid"):readme.index("## Learned policies")]
+    missing = [k for k in IMPERFECTION_KEYS if f"imperfections.{k}" not in section and f"`.{k}`" not in section]
+    assert not missing and "`imperfections.<key>`" in section
+    assert all(c in section for c in _locate_controllers())
