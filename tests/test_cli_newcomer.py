@@ -574,3 +574,16 @@ def test_the_readme_lists_every_sweep_grid_key():
     missing = [k for k in IMPERFECTION_KEYS if f"imperfections.{k}" not in section and f"`.{k}`" not in section]
     assert not missing and "`imperfections.<key>`" in section
     assert all(c in section for c in _locate_controllers())
+
+
+# ----------------------------------------------------------------- 17. the clutter scene's electrodes
+
+def test_the_clutter_scenes_target_setup_is_table_ones():
+    """clutter-20-large-delrin-fresh is Table I's large Delrin sphere with stones around it: the
+    same electrodes (40 ohm tips) and so the same emitter current."""
+    from electrolocation.models.scene import load_scene
+    from electrolocation.twin.field import emitter_current_a
+    clutter, table1 = load_scene("clutter-20-large-delrin-fresh"), load_scene("large-delrin-fresh")
+    assert clutter.electrodes.interface_impedance_ohm == 40.0
+    assert clutter.electrodes == table1.electrodes and clutter.amplifier == table1.amplifier
+    assert emitter_current_a(clutter) == emitter_current_a(table1)
