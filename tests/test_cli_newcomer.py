@@ -587,3 +587,39 @@ def test_the_clutter_scenes_target_setup_is_table_ones():
     assert clutter.electrodes.interface_impedance_ohm == 40.0
     assert clutter.electrodes == table1.electrodes and clutter.amplifier == table1.amplifier
     assert emitter_current_a(clutter) == emitter_current_a(table1)
+
+
+# ----------------------------------------------------------------- 19. reading a recording back
+
+def test_the_readmes_rrd_example_reads_back_what_locate_recorded(capsys, tmp_path, monkeypatch):
+    """The README's example, run on a recording of `locate --rrd`: its steps, readings and final
+    spread are the ones `locate --json` reports for the same run."""
+    monkeypatch.chdir(tmp_path)
+    code, out, err = cli(capsys, "locate", "large-delrin-fresh", "--backend", "model", "--particles", "300",
+                         "--rrd", "run.rrd", "--json")
+    assert code == 0, err
+    res = strict(out)
+    readme = (ROOT / "README.md").read_text()
+    code_text = re.search(r"```python\n(.*?)```", readme[readme.index("### Reading a recording back"):], re.S).group(1)
+    ns: dict = {}
+    exec(compile(code_text, "README.md", "exec"), ns)
+    printed = capsys.readouterr().out
+    assert list(ns["steps"]) == list(range(res["steps"] + 1))          # the prior, then one update a step
+    assert ns["volts"] == pytest.approx([v for r in res["readings_v"] for v in r])
+    assert ns["spread"][-1] == pytest.approx(res["spread_mm"])
+    assert f"{res['steps']} readings" in printed
+
+
+def test_an_unfinished_recording_is_refused(tmp_path):
+    from electrolocation.lab.rrd import IncompleteRecording, read_rrd
+    src = tmp_path / "whole.rrd"
+    import rerun as rr
+    rec = rr.RecordingStream("electrolocation-test")
+    rec.save(str(src))
+    rec.log("x", rr.Scalars([1.0]))
+    rec.flush()
+    data = src.read_bytes()
+    cut = tmp_path / "cut.rrd"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(IncompleteRecording, match="not finished"):
+        read_rrd(cut)
