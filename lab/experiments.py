@@ -400,13 +400,15 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
               controllers=CONTROLLER_ORDER, paper_filter: bool = False, rrd_dir=None,
               first_rrd=None, rrd_connect: str | None = None, rig: str | None = None, ideal: bool = False,
               stop_rule: str = "trace", stop_mm: float = 10.0, jitter: str = "fixed",
-              gain_factors=(1.0,), arms=None, depth_sd_mm: float = 0.0, image_step_mm: float = 0.0) -> dict:
+              gain_factors=(1.0,), arms=None, depth_sd_mm: float = 0.0, image_step_mm: float = 0.0,
+              profile: str | None = None) -> dict:
     """Run a table's trials and write its files; returns {'rows', 'paths', 'trials', 'failures',
     'recording_errors'} (recordings that could not be completed, one line each).
 
     ``stop_rule``, ``stop_mm``, ``jitter``, ``gain_factors``, ``depth_sd_mm`` (the target's
     height in the belief, :mod:`electrolocation.estimator.depth`) and ``image_step_mm`` (the image
-    refined with the field model, :func:`electrolocation.twin.images.refined`) apply to every controller; or
+    refined with the field model, :func:`electrolocation.twin.images.refined`) apply to every controller
+    (``profile``, the profile's name, only titles the figures); or
     ``arms`` (a list of :class:`Arm`) replaces ``controllers`` and those four (and
     ``paper_filter``) with labelled configurations side by side.
 
@@ -577,9 +579,24 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     paths["csv"].write_text(to_csv(rows), encoding="utf-8")
     from electrolocation.lab.figures import plot_images
     from electrolocation.lab.figures_loc import plot_summary
-    imgs = {Path(c).stem: (images[c], condition_scene(c, ideal)) for c in conditions}
-    paths["images"] = plot_images(imgs, out / "images.png")
-    paths["summary"] = plot_summary(recs, out / "summary.png", controllers=columns, by=by)
+    imgs = {}
+    for c in conditions:                # each condition's image, then the ones at its other gains
+        scene_c = condition_scene(c, ideal)
+        imgs[Path(c).stem] = (images[c], scene_c)
+        if factors:
+            from electrolocation.twin.images import scene_at_gain
+            for f in factors:
+                imgs[f"{Path(c).stem}, gain x{f:g}"] = (gain_imgs[c][f], scene_at_gain(scene_c, scene_c.amplifier.gain * f))
+    what = f"backend {backend}" + (f", profile {profile}" if profile else "")
+    n_read = sorted({int(im.n_readings) for im in images.values() if im.n_readings})
+    grid = sorted({round(float(im.x_m[1] - im.x_m[0]) * 1e3, 3) for im in images.values()})
+    paths["images"] = plot_images(imgs, out / "images.png",
+                                  title=f"{title}: the electric images ({what}; {'/'.join(f'{g:g}' for g in grid)} mm grid"
+                                        + (f", {'/'.join(map(str, n_read))} readings a point" if n_read else "")
+                                        + (f"; each condition at gain x1 and x{', x'.join(f'{f:g}' for f in factors)}"
+                                           if factors else "") + ")")
+    paths["summary"] = plot_summary(recs, out / "summary.png", controllers=columns, by=by,
+                                    title=f"{title} ({what}, {counted(trials, 'start')} per condition)")
     log.release()
     return {"rows": rows, "paths": paths, "trials": recs, "failures": failures,
             "recording_errors": recording_errors, "columns": columns}

@@ -89,9 +89,10 @@ def plot_image(ax, image: ElectricImage, scene, *, title: str | None = None, rai
                    linewidths=0.45, alpha=0.7)
     ax.thinned_contours = thinned
     if scene.task == "map":
-        for o in scene.objects:
+        for k, o in enumerate(scene.objects):
             ax.add_patch(plt.Circle((o.position_m[0] * 1e3, o.position_m[1] * 1e3), o.radius_m * 1e3,
-                                    fill=False, color="gold", lw=1.2))
+                                    fill=False, color="gold", lw=1.2,
+                                    label=None if k else "objects, as placed in the scene"))
     elif show_electrodes:
         offs = scene.electrodes.offsets_m()
         emit = np.array([offs[k][:2] for k in ("emitter_pos", "emitter_neg")]) * 1e3
@@ -137,8 +138,8 @@ def save_image_png(image: ElectricImage, scene, path: str | Path, *, title: str 
     return path
 
 
-def plot_images(images: dict, path: str | Path, *, ncols: int = 4) -> Path:
-    """A Fig. 5-style panel: ``images`` maps a label to (ElectricImage, Scene)."""
+def plot_images(images: dict, path: str | Path, *, ncols: int = 4, title: str = "") -> Path:
+    """A Fig. 5-style panel: ``images`` maps a label to (ElectricImage, Scene); ``title`` over it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     n = len(images)
@@ -158,6 +159,9 @@ def plot_images(images: dict, path: str | Path, *, ncols: int = 4) -> Path:
     if art is not None:
         fig.colorbar(art, ax=axes, shrink=0.8, label="sensor output [V]")
     _contour_note(fig, axes.flat)
+    if title:                           # wrapped to the figure's width (about 13 characters an inch at 9 pt)
+        import textwrap
+        fig.suptitle(textwrap.fill(title, width=int(fig.get_figwidth() * 13)), fontsize=9)
     fig.savefig(path)
     plt.close(fig)
     return path

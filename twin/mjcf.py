@@ -266,7 +266,28 @@ def _add_scene_dressing(spec: mujoco.MjSpec, scene: Scene) -> None:
     spec.worldbody.add_camera(name="overview", pos=[0.0, -1.05, 0.75], xyaxes=[1, 0, 0, 0, 0.58, 0.81])
     spec.worldbody.add_camera(name="closeup", pos=[0.28, -0.42, 0.30],
                               xyaxes=[0.8321, 0.5547, 0.0, -0.3221, 0.4831, 0.8142])
-    spec.worldbody.add_camera(name="top", pos=[0.0, 0.0, 1.2], xyaxes=[1, 0, 0, 0, 1, 0])
+    cx, cy, z = top_camera_pose(scene)
+    spec.worldbody.add_camera(name="top", pos=[cx, cy, z], xyaxes=[1, 0, 0, 0, 1, 0])
+
+
+TOP_FOVY_DEG = 45.0          # MuJoCo's default camera field of view (vertical)
+
+
+def top_camera_pose(scene: Scene) -> tuple[float, float, float]:
+    """Where the "top" camera looks straight down from: over the workspace's centre, high enough
+    that its field of view holds the workspace, the carriage's reach (its 45 mm breadboard) and
+    every object, with a margin, and no more: the whole 750 mm tank makes a 12 mm cylinder a
+    dot of a few pixels. At most the whole tank."""
+    ws = scene.workspace
+    cx, cy = (ws.x_min_m + ws.x_max_m) / 2, (ws.y_min_m + ws.y_max_m) / 2
+    reach = 0.045 + 0.02
+    half = max(ws.x_max_m - cx, ws.y_max_m - cy) + reach
+    for o in scene.objects:
+        x, y = o.position_m[0] - cx, o.position_m[1] - cy
+        half = max(half, abs(x) + o.radius_m + 0.02, abs(y) + o.radius_m + 0.02)
+    half = min(half, max(scene.tank_size_m) / 2 + 0.05)
+    # the field of view's half-height at the water surface, plus the objects' depth below it
+    return float(cx), float(cy), float(half / np.tan(np.radians(TOP_FOVY_DEG / 2)))
 
 
 def build_spec(scene: Scene) -> mujoco.MjSpec:

@@ -328,7 +328,9 @@ def cmd_locate(args) -> int:
         title = f"{scene.name}, {args.controller}"
         truth = np.array(out["truth_mm"]) * 1e-3
         where, ok = save_or_rescue(lambda p: plot_sequence(hist, image, scene, p, truth_xy_m=truth,
-                                                           title=title), args.png, "the --png figure")
+                                                           title=title, gains=out.get("gains"),
+                                                           gain_factors=out.get("gain_factors")),
+                                   args.png, "the --png figure")
         code = 0 if ok else 1
     if args.json:
         print(json_text(out))
@@ -379,7 +381,9 @@ def cmd_demo(args) -> int:
                                                                     if (ns.image_step or 0) > 0 else "")),
                               out_dir / "image.png", "the electric image figure"),
                save_or_rescue(lambda p: plot_sequence(hist, image, scene, p, truth_xy_m=np.array(out["truth_mm"]) * 1e-3,
-                                                      title=f"{scene.name}, {args.controller}, backend {args.backend}"),
+                                                      title=f"{scene.name}, {args.controller}, backend {args.backend}",
+                                                      gains=out.get("gains"),
+                                                      gain_factors=out.get("gain_factors")),
                               out_dir / "localisation.png", "the localisation figure"),
                save_or_rescue(lambda p: p.write_text(json_text(out, indent=1), encoding="utf-8"),
                               out_dir / "result.json", "result.json")]

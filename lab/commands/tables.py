@@ -110,7 +110,7 @@ def cmd_table(args) -> int:
                     progress=not args.no_progress, paper_filter=args.paper_filter, rrd_dir=args.rrd_dir,
                     first_rrd=args.rrd, rrd_connect=connect, rig=args.rig, ideal=args.ideal, stop_rule=args.stop_rule,
                     stop_mm=args.stop_mm, jitter=args.jitter, gain_factors=args.gains, depth_sd_mm=args.depth_sd,
-                    image_step_mm=args.image_step)
+                    image_step_mm=args.image_step, profile=getattr(args, "profile", None) or "paper")
     print(res["paths"]["md"].read_text(encoding="utf-8"))
     for v in res["paths"].values():
         print(f"wrote {v}")

@@ -48,11 +48,13 @@ def add_commands(sub) -> None:
     p.add_argument("scene", metavar="SCENE", help="built-in scene name or path to a TOML file")
     p.add_argument("--png", metavar="FILE", help="render headless to FILE instead of opening a viewer")
     p.add_argument("--camera", default="overview", choices=["overview", "closeup", "top"],
-                   help="(default: overview)")
+                   help="overview (the tank from the front, above), closeup (the carriage), top (straight down "
+                        "over the workspace and the objects) (default: overview)")
     p.add_argument("--size", default="960x720", metavar="WxH",
                    help="PNG size in pixels, within 16..1920 x 16..1080 (default 960x720)")
     p.add_argument("--at", type=parse_xy_mm, default=None, metavar="X_MM,Y_MM",
-                   help="carriage position [mm] (default: the tank centre)")
+                   help="carriage position [mm] (default: the workspace's far corner, +x +y, behind the objects "
+                        "as the overview camera sees them, so the carriage hides none of them)")
     p.set_defaults(func=cmd_view)
 
 
@@ -73,6 +75,8 @@ def cmd_view(args) -> int:
         check_output_file("--png", args.png)
     if args.at is not None and not bool(scene.tank_box.contains(args.at)):
         raise UsageError(f"--at {args.at[0]*1e3:g},{args.at[1]*1e3:g}: puts the electrodes outside the tank")
+    if args.at is None:             # over the target (the tank centre) the carriage would hide it
+        args.at = np.array([scene.workspace.x_max_m, scene.workspace.y_max_m])
     try:
         if args.png:
             render.render_png(scene, args.png, width=w, height=h, camera=args.camera, start_xy_m=args.at)
