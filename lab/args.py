@@ -107,11 +107,19 @@ def add_recording_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--rrd", metavar="FILE", help="write a rerun recording to FILE")
     g.add_argument("--spawn", action="store_true", help="open a rerun viewer and stream to it")
     g.add_argument("--connect", metavar="URL", help="stream to a running rerun viewer at URL")
+    from electrolocation.lab.web import DEFAULT_WEB_PORT, parse_serve_web
+    g.add_argument("--serve-web", nargs="?", const="", default=None, type=parse_serve_web, metavar="HOST:PORT",
+                   help=f"serve rerun's web viewer on PORT (default {DEFAULT_WEB_PORT}) and the run's gRPC stream "
+                        f"on PORT+1, and print the URL to open from another machine; HOST is the name in that "
+                        f"URL (default: this machine's address). Both ports listen on every interface "
+                        f"(0.0.0.0). After the run it serves until Ctrl-C if stdin is a terminal, else it exits. "
+                        f"Goes with --rrd, --spawn and --connect (docs/rerun.md)")
 
 
 def check_common(args) -> None:
     """Checks every command's shared options before any work: ``--backend rig`` has ``--rig``
-    (a readable config), ``--rrd`` can be written, ``--connect`` is a viewer URL."""
+    (a readable config), ``--rrd`` can be written, ``--connect`` is a viewer URL, ``--serve-web``'s
+    two ports are free (nothing is served yet: the first recording starts it)."""
     from electrolocation.estimator.backend import UsageError
     if getattr(args, "backend", None) == "rig" and "rig" in vars(args):
         if not args.rig:
@@ -124,3 +132,6 @@ def check_common(args) -> None:
     if getattr(args, "connect", None):
         from electrolocation.lab.recording import check_connect_url
         check_connect_url(args.connect)
+    if getattr(args, "serve_web", None) is not None:
+        from electrolocation.lab.web import check_serve_web
+        check_serve_web(args.serve_web)

@@ -7,7 +7,8 @@ inside the commands, so a command pulls in only what it needs.
 Exit status, the same for every command: 0 success; 1 a run that failed (a device or a trial
 failed, a recording or an output could not be completed); 2 a usage or input error (a bad
 option value, scene, image, rig config, output path), reported in one line before any work;
-130 interrupted.
+130 interrupted. With ``--serve-web`` the process keeps serving the page after the run until Ctrl-C
+when stdin is a terminal, then exits with the run's status.
 """
 
 from __future__ import annotations
@@ -87,7 +88,11 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(_join(argv, parser))
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        web = sys.modules.get("electrolocation.lab.web")   # --serve-web: the page stays up after the run
+        if web is not None:
+            web.keep_serving()
+        return code
     except KeyboardInterrupt:
         print("electrolocate: interrupted", file=sys.stderr)
         return 130

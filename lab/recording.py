@@ -6,7 +6,9 @@ here logs to rerun's global stream. The entity paths and timelines are listed in
 ``docs/rerun.md`` and named in :mod:`electrolocation.lab.rerun_scene`.
 
 The commands build their recorder with :func:`recorder_from_args` (``--rrd``, ``--spawn``,
-``--connect``); with none of them they get a recorder that does nothing and costs nothing.
+``--connect``, ``--serve-web``); with none of them they get a recorder that does nothing and costs
+nothing. ``--serve-web`` (:mod:`electrolocation.lab.web`) is one more viewer URL: the process's own
+gRPC proxy, which a browser reads.
 ``table1 --rrd-dir DIR`` uses :func:`recorder_for_trial`.
 
 Everything goes through rerun's public API: static data with ``rec.log(..., static=True)``,
@@ -331,10 +333,11 @@ def check_connect_url(url: str, *, port: int = VIEWER_PORT) -> None:
                              f"expected e.g. rerun+http://127.0.0.1:{port}/proxy") from None
 
 
-def open_recording(app_id: str = APP_ID, *, rrd=None, spawn: bool = False, connect: str | None = None,
+def open_recording(app_id: str = APP_ID, *, rrd=None, spawn: bool = False, connect=None,
                    name: str | None = None, blueprint=None,
                    port: int = VIEWER_PORT) -> rr.RecordingStream | None:
-    """A new recording stream (fresh recording id) to a file, a spawned viewer and/or a viewer URL.
+    """A new recording stream (fresh recording id) to a file, a spawned viewer and/or viewer URLs
+    (``connect``: one URL or several; each gets the whole stream).
 
     Returns None when nothing could be opened: no sink asked for, or only ``spawn`` where no
     viewer can run (a one-line note goes to stderr). Raises UsageError (an OutputError) for a
@@ -351,8 +354,9 @@ def open_recording(app_id: str = APP_ID, *, rrd=None, spawn: bool = False, conne
         url = spawn_viewer(port)
         if url:
             urls.append(url)
-    if connect and connect not in urls:
-        urls.append(connect)
+    for url in [connect] if isinstance(connect, str) else list(connect or ()):
+        if url and url not in urls:
+            urls.append(url)
     for url in urls:
         check_connect_url(url, port=port)
         sinks.append(rr.GrpcSink(url))
@@ -408,24 +412,38 @@ def _safe(text: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in str(text))
 
 
+def viewer_urls(args, connect=None):
+    """The viewer URLs a command streams to: ``connect`` (default ``--connect``; a URL, several,
+    or None) and, with ``--serve-web``, this process's gRPC proxy, which is started here (and its
+    page's URL printed) if it is not yet. A tuple, or None if there is none."""
+    connect = getattr(args, "connect", None) if connect is None else connect
+    urls = [connect] if isinstance(connect, str) else list(connect or ())
+    addr = getattr(args, "serve_web", None)
+    if addr is not None:
+        from electrolocation.lab.web import serve
+        urls.append(serve(addr).url)
+    return tuple(u for u in urls if u) or None
+
+
 def recorder_from_args(args, scene=None, *, app_id: str = APP_ID, suffix: str | None = None):
-    """The recorder a command asked for with ``--rrd`` / ``--spawn`` / ``--connect``.
+    """The recorder a command asked for with ``--rrd`` / ``--spawn`` / ``--connect`` /
+    ``--serve-web`` (several together: one stream to each).
 
     Returns :class:`NoRecording` when none is set (or only ``--spawn`` where no viewer can
     run), else a :class:`RerunRecorder` that owns its stream; ``close()`` it (or use it in a
     ``with``) and its file is complete. ``suffix`` (e.g. a condition name) goes into the file
     name, ``run.rrd`` -> ``run-<suffix>.rrd``, and into the recording's name.
     """
-    rrd, spawn, connect = getattr(args, "rrd", None), bool(getattr(args, "spawn", False)), \
-        getattr(args, "connect", None)
-    if not (rrd or spawn or connect):
+    rrd, spawn = getattr(args, "rrd", None), bool(getattr(args, "spawn", False))
+    if not (rrd or spawn or getattr(args, "connect", None) or getattr(args, "serve_web", None) is not None):
         return NoRecording()
+    connect = viewer_urls(args)
     name = " ".join(p for p in (getattr(args, "command", None) or app_id, getattr(scene, "name", None), suffix) if p)
     rec = open_recording(app_id, rrd=_with_suffix(rrd, suffix), spawn=spawn, connect=connect, name=name,
                          blueprint=rs.default_blueprint(scene))
     if rec is None:
         return NoRecording()
-    # a viewer watches only if one was reached: --connect, or --spawn where a viewer runs
+    # a viewer watches only if one was reached: --connect or --serve-web, or --spawn where a viewer runs
     live = bool(connect) or (spawn and can_show_viewer())
     return RerunRecorder(rec, scene=scene, owns_stream=True, live=live)
 

@@ -96,10 +96,16 @@ def cmd_table(args) -> int:
     check_output_dir("--out", args.out)
     if args.rrd_dir:
         check_output_dir("--rrd-dir", args.rrd_dir)
+    if args.serve_web is not None and args.rrd_dir:
+        raise UsageError("--serve-web streams the first trial of each condition; with --rrd-dir every trial "
+                         "goes to its file and none to a viewer: choose one")
     connect = args.connect
     if args.spawn:
         from electrolocation.lab.recording import spawn_viewer
         connect = spawn_viewer() or connect
+    if args.serve_web is not None:
+        from electrolocation.lab.recording import viewer_urls
+        connect = viewer_urls(args, connect)
     res = run_table(conds, args.out, table=args.table, trials=args.trials, executor_spec=ex_spec,
                     controllers=ctrls, resume=args.resume, overwrite=args.overwrite, backend=args.backend,
                     seed=args.seed, method=args.method, n_particles=args.particles,
