@@ -25,6 +25,7 @@ import signal
 import socket
 import sys
 import threading
+import time
 import uuid
 from dataclasses import dataclass
 from urllib.parse import quote
@@ -165,15 +166,39 @@ class WebServer:
         # the proxy belongs to a stream of its own that logs nothing and lives as long as the
         # process: the runs' recordings come and go (a table opens one per condition) and
         # rerun shuts a proxy down when the stream that serves it is disconnected
+        from electrolocation.estimator.backend import UsageError
         self._hub = rr.RecordingStream("electrolocation-web", recording_id=uuid.uuid4())
         rr.serve_grpc(grpc_port=addr.grpc_port, recording=self._hub, server_memory_limit=SERVER_MEMORY_LIMIT,
                       cors_allow_origin=[f"http://*:{addr.web_port}"])   # the page, from any host name
-        rr.serve_web_viewer(web_port=addr.web_port, open_browser=False)
+        # the ports were free when checked; a program that took one since is said in one line
+        # (serve_grpc only logs a failure to listen, from its own thread, so it is looked for)
+        try:
+            rr.serve_web_viewer(web_port=addr.web_port, open_browser=False)
+        except RuntimeError as exc:
+            raise UsageError(f"--serve-web: the web viewer's port {addr.web_port}: {exc}") from None
+        if not _listening(addr.grpc_port, timeout_s=5.0):
+            raise UsageError(f"--serve-web: the gRPC proxy did not start on port {addr.grpc_port} "
+                             f"(rerun's log line above says why)")
 
     @property
     def url(self) -> str:
         """What a recording of this process streams to."""
         return self.addr.local_grpc_url
+
+
+def _listening(port: int, *, timeout_s: float) -> bool:
+    """Whether this process listens on ``port`` within ``timeout_s`` (psutil, a rerun-sdk
+    dependency, lists the process's own sockets; another program's listener does not count)."""
+    import psutil
+    me = psutil.Process()
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if any(c.status == psutil.CONN_LISTEN and c.laddr and c.laddr.port == port
+               for c in me.net_connections(kind="tcp")):
+            return True
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
 
 
 _SERVER: WebServer | None = None

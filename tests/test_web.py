@@ -255,3 +255,22 @@ def test_a_run_served_to_a_browser_arrives_there(tmp_path):
         assert page.column(entity, next(iter(filed.rows[entity][0].values))) == \
             filed.column(entity, next(iter(filed.rows[entity][0].values)))
     assert port_in_use(port) is None and port_in_use(port + 1) is None     # Ctrl-C stopped both servers
+
+
+@pytest.mark.parametrize("busy_offset, says", [(0, "web viewer's port"), (1, "gRPC proxy did not start")])
+def test_a_port_taken_after_the_check_is_said_in_one_line(busy_offset, says):
+    """Between the check and the start another program may take a port: rerun's web server
+    raises, its gRPC server only logs from its thread; both become one UsageError line."""
+    from electrolocation.estimator.backend import UsageError
+    from electrolocation.lab.web import WebServer
+    port = _free_pair()
+    holder = subprocess.Popen([sys.executable, "-c", "import socket, sys, time; s = socket.socket(); "
+                               f"s.bind(('127.0.0.1', {port + busy_offset})); s.listen(); print(1, flush=True); "
+                               "sys.stdin.read()"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "1"
+        with pytest.raises(UsageError, match=says):
+            WebServer(parse_serve_web(f"127.0.0.1:{port}"))
+    finally:
+        holder.stdin.close()
+        holder.wait(timeout=10)
