@@ -208,7 +208,7 @@ def test_a_run_served_to_a_browser_arrives_there(tmp_path):
     try:
         url = err.wait_for("watch in a browser: ", 60).split("watch in a browser: ", 1)[1].strip()
         assert url.startswith(f"http://127.0.0.1:{port}/?url=")
-        browser = Chromium(tmp_path / "chromium-profile", width=1024, height=640)
+        browser = Chromium(tmp_path / "chromium-profile", width=800, height=480)
         browser.send("Page.enable")
         browser.send("Network.enable")
         browser.send("Page.navigate", url=url)
