@@ -146,7 +146,7 @@ def check_serve_web(addr: WebAddress) -> None:
     for what, port in (("the web viewer's port", addr.web_port), ("the gRPC proxy's port", addr.grpc_port)):
         why = port_in_use(port)
         if why is not None:
-            raise UsageError(f"--serve-web: {what} {port} is in use ({why}); "
+            raise UsageError(f"--serve-web: {what} {port} cannot be listened on ({why}); "
                              f"choose another, e.g. --serve-web :{_free_pair_hint(addr.web_port)}")
 
 

@@ -90,7 +90,8 @@ def test_an_address_in_use_is_refused_in_one_line_before_any_work(tmp_path):
                                capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
         assert p.returncode == 2, p.stderr
         lines = p.stderr.strip().splitlines()
-        assert len(lines) == 1 and f"{what}'s port {port + busy_offset} is in use" in lines[0], p.stderr
+        assert len(lines) == 1 and f"{what}'s port {port + busy_offset} cannot be listened on" in lines[0], p.stderr
+        assert "in use" in lines[0] and "--serve-web :" in lines[0]
         assert p.stdout == "" and not (tmp_path / "run.rrd").exists()
         assert time.monotonic() - t0 < 60
 
