@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import base64
+import ipaddress
 import json
 import os
 import pty
@@ -36,6 +37,13 @@ from tests.browser import INSTALL, Chromium, chromium_path
 from tests.rrd_read import read_rrd
 
 CLI = [sys.executable, "-m", "electrolocation.lab.cli"]
+
+
+def _is_ipv4(text: str) -> bool:
+    try:
+        return ipaddress.ip_address(text).version == 4
+    except ValueError:
+        return False
 
 
 def _free_pair() -> int:
@@ -196,11 +204,15 @@ def test_a_run_served_to_a_browser_arrives_there(tmp_path):
     if chromium_path() is None:
         pytest.skip(f"headless Chromium is needed for the browser test: {INSTALL} (as root)")
     port = _free_pair()
+    # the page as another machine opens it: by this machine's network address, not localhost (the
+    # proxy must accept a page of another origin than localhost, which rerun's does not by default)
+    host = this_machine_address()
+    host = host if _is_ipv4(host) else "127.0.0.1"
     rrd = tmp_path / "run.rrd"
     primary, replica = pty.openpty()          # stdin a terminal: the page stays up until Ctrl-C
     proc = subprocess.Popen([*CLI, "locate", "large-delrin-fresh", "--backend", "model", "--image", "model",
                              "--particles", "500", "--start", "30,-25", "--json", "--rrd", str(rrd),
-                             "--serve-web", f"127.0.0.1:{port}"],
+                             "--serve-web", f"{host}:{port}"],
                             stdin=replica, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     os.close(replica)
@@ -208,7 +220,11 @@ def test_a_run_served_to_a_browser_arrives_there(tmp_path):
     browser = None
     try:
         url = err.wait_for("watch in a browser: ", 60).split("watch in a browser: ", 1)[1].strip()
-        assert url.startswith(f"http://127.0.0.1:{port}/?url=")
+        assert url.startswith(f"http://{host}:{port}/?url=")
+        import psutil       # the docs' word: both servers listen on every interface, whatever HOST is
+        listening = {c.laddr.port: c.laddr.ip for c in psutil.Process(proc.pid).net_connections(kind="tcp")
+                     if c.status == psutil.CONN_LISTEN}
+        assert listening.get(port) == "0.0.0.0" and listening.get(port + 1) == "0.0.0.0", listening
         browser = Chromium(tmp_path / "chromium-profile", width=800, height=480)
         browser.send("Page.enable")
         browser.send("Network.enable")
@@ -226,7 +242,7 @@ def test_a_run_served_to_a_browser_arrives_there(tmp_path):
             shutil.copyfile(shot, os.environ["WEB_VIEWER_SCREENSHOT"])
         proxied = [e["params"]["request"]["url"] for e in browser.events
                    if e.get("method") == "Network.requestWillBeSent"
-                   and f"127.0.0.1:{port + 1}/" in e["params"]["request"]["url"]]
+                   and f"{host}:{port + 1}/" in e["params"]["request"]["url"]]
     finally:
         if browser is not None:
             browser.close()
