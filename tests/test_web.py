@@ -195,7 +195,7 @@ def _page_recording(browser, path: Path, done, timeout_s: float):
                     return last
         else:
             last = got["error"]
-        time.sleep(1.0)                   # each look costs the page a frame or two
+        time.sleep(2.0)                   # each look costs the page a frame or two
     raise AssertionError(f"the page's recording is not all there after {timeout_s:g} s; last: "
                          f"{dict((k, len(v)) for k, v in last.rows.items()) if hasattr(last, 'rows') else last}")
 
@@ -219,13 +219,13 @@ def test_a_run_served_to_a_browser_arrives_there(tmp_path):
     out, err = _Lines(proc.stdout), _Lines(proc.stderr)
     browser = None
     try:
+        browser = Chromium(tmp_path / "chromium-profile", width=640, height=400)   # starts beside the run
         url = err.wait_for("watch in a browser: ", 60).split("watch in a browser: ", 1)[1].strip()
         assert url.startswith(f"http://{host}:{port}/?url=")
         import psutil       # the docs' word: both servers listen on every interface, whatever HOST is
         listening = {c.laddr.port: c.laddr.ip for c in psutil.Process(proc.pid).net_connections(kind="tcp")
                      if c.status == psutil.CONN_LISTEN}
         assert listening.get(port) == "0.0.0.0" and listening.get(port + 1) == "0.0.0.0", listening
-        browser = Chromium(tmp_path / "chromium-profile", width=800, height=480)
         browser.send("Page.enable")
         browser.send("Network.enable")
         browser.send("Page.navigate", url=url)
