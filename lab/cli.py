@@ -9,6 +9,8 @@ failed (a device failed, a trial could not be run, a recording or an output coul
 completed); 2 a usage or input error (a bad option value, scene, image, rig config, output path),
 reported in one line before any work; 130 interrupted. A localisation whose verdict is FAILURE is
 a result, not a failed run: exit 0, with ``"success": false`` in ``locate --json``.
+With ``--serve-web`` the process keeps serving the page after the run until Ctrl-C
+when stdin is a terminal, then exits with the run's status.
 """
 
 from __future__ import annotations
@@ -91,7 +93,11 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(_join(argv, parser))
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        web = sys.modules.get("electrolocation.lab.web")   # --serve-web: the page stays up after the run
+        if web is not None:
+            web.keep_serving()
+        return code
     except KeyboardInterrupt:
         resumable = getattr(args, "resume", None) is not None and getattr(args, "out", None)
         hint = (f"; the finished trials are kept in {args.out}: the same command with --resume carries the run on"
