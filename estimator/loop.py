@@ -72,6 +72,7 @@ class LoopConfig:
     stop_rule: str = "trace"           # "trace" (the paper's) or "unimodal" (and the cloud is one mode)
     jitter: str = "fixed"              # "fixed" (jitter_m, the paper's 1 mm), "adaptive" (regularised kernel), "move"
     depth_sd_m: float = 0.0            # > 0: the target's height in the belief, this prior sd (estimator.depth)
+    compiled: bool = False             # the filter's step by compiled loops (estimator.filter_kernels), its numpy form the reference
 
     def __post_init__(self):
         if self.stop_rule not in STOP_RULES:
@@ -180,7 +181,8 @@ def new_filter(image, prior, rng: np.random.Generator, config: LoopConfig = Loop
                            n_particles=config.n_particles, jitter_m=config.jitter_m, resampler=config.resampler,
                            jitter=config.jitter, clutter=clutter, **plain)
     return ParticleFilter(images.images[0], prior, rng, n_particles=config.n_particles, jitter_m=config.jitter_m,
-                          resampler=config.resampler, jitter=config.jitter, clutter=clutter, **plain)
+                          resampler=config.resampler, jitter=config.jitter, clutter=clutter,
+                          compiled=config.compiled, **plain)
 
 
 def sense_update(backend, pf: ParticleFilter, here_xy_m, config: LoopConfig = LoopConfig(), *,

@@ -175,7 +175,7 @@ class ParticleFilter:
     def __init__(self, image: ElectricImage, prior: Box, rng: np.random.Generator, *,
                  n_particles: int = 2500, jitter_m: float = 1e-3, resampler: str = "multinomial",
                  temper_sigma: float | None = 3.0, smooth: bool = True, ess_min_frac: float = 0.02,
-                 jitter: str = "fixed", clutter=None, n_moves: int = 3):
+                 jitter: str = "fixed", clutter=None, n_moves: int = 3, compiled: bool = False):
         if n_particles < 2:
             raise ValueError(f"ParticleFilter: n_particles must be >= 2, got {n_particles}")
         if resampler not in RESAMPLERS:
@@ -188,6 +188,9 @@ class ParticleFilter:
             raise ValueError(f"ParticleFilter: n_moves must be >= 1, got {n_moves!r}")
         self.jitter = jitter
         self.n_moves = int(n_moves)
+        # the whole step by compiled loops (electrolocation.estimator.filter_kernels) where the filter is
+        # their case (fixed jitter, no clutter, x and y only); the numpy form below stays the reference
+        self.compiled = bool(compiled)
         # resample-move: every update's (carriage (2,), finite readings, image), and each particle's
         # log-likelihood of all of them; the moves' acceptance rate (the last resampling's)
         self.history: list[tuple[np.ndarray, np.ndarray, ElectricImage]] = []
@@ -280,6 +283,8 @@ class ParticleFilter:
         n_cens = int((np.abs(z) >= rail - RAIL_TOL_V).sum())
         if z.size == 0:
             return UpdateInfo(0, n_nan, 0, False, self.ess(), float("nan"))
+        if self._is_compiled():
+            return self._update_compiled(z, n_nan, n_cens, carriage_xy_m, self.image if image is None else image)
         if self.jitter == "move":
             fallback = self._update_move(z, carriage_xy_m, self.image if image is None else image)
             # temper 1: the reading's whole likelihood is in the belief at the end of its stages
@@ -384,6 +389,15 @@ class ParticleFilter:
 
     def moments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(weights (M,), :meth:`mean`, :meth:`cov`) with the weights and the mean computed once."""
+        if self._is_compiled():
+            from electrolocation.estimator import filter_kernels
+            cached = getattr(self, "_compiled_moments", None)
+            if cached is not None and cached[0] is self.log_w and cached[1] is self.particles:
+                return cached[2].copy(), cached[3].copy(), cached[4].copy()
+            w = np.empty(self.n)
+            mx, my, pxx, pxy, pyy = filter_kernels.moments(np.ascontiguousarray(self.particles, dtype=float),
+                                                           np.ascontiguousarray(self.log_w, dtype=float), w)
+            return w, np.array([mx, my]), np.array([[pxx, pxy], [pxy, pyy]])
         w = self.weights
         mean = w @ self.particles
         return w, mean, self._cov(w, mean)
@@ -401,6 +415,9 @@ class ParticleFilter:
         if self.jitter == "move":
             self._resample_move(weights)
             return
+        if self._is_compiled():
+            self._resample_compiled(weights)
+            return
         from electrolocation.estimator import kernels    # numba, imported when first needed
         m = self.n
         idx = self._indices(weights)
@@ -412,6 +429,73 @@ class ParticleFilter:
         self.particles = p
         self.log_w = np.empty(m)
         self.log_w.fill(-np.log(m))                      # np.full's number, without its wrapper
+
+    # --- the compiled step (compiled=True; electrolocation.estimator.filter_kernels) ---------------
+
+    def _is_compiled(self) -> bool:
+        """Whether this filter's step runs on the compiled loops: asked for, and their case (fixed
+        jitter, no clutter, a belief over x and y alone)."""
+        return (self.compiled and self.jitter == "fixed" and self.clutter is None
+                and type(self).predict is ParticleFilter.predict)
+
+    def _uniforms(self) -> np.ndarray:
+        """The resampling's draws, as :meth:`_indices` draws them."""
+        m = self.n
+        if self.resampler == "multinomial":
+            return self.rng.random(m)
+        return (self.rng.random() + np.arange(m)) / m
+
+    def _jitter_draws(self) -> np.ndarray:
+        m = self.n
+        return self.rng.normal(0.0, self.jitter_m, (m, 2)) if self.jitter_m > 0 else np.zeros((m, 2))
+
+    def _update_compiled(self, z, n_nan, n_cens, carriage_xy_m, image) -> UpdateInfo:
+        """:meth:`update` by ``filter_kernels.step`` (one episode, no resampling): the image's own
+        lookup, then the compiled passes."""
+        from electrolocation.estimator import filter_kernels
+        c = np.asarray(carriage_xy_m, float).reshape(2)
+        rel = np.asarray(self.particles, float) - c[None, :]
+        if self.smooth:
+            ave, var, gsq = image.lookup_gradient_sq(rel)
+        else:
+            (ave, var), gsq = image.lookup(rel), np.zeros(self.n)
+        s1, s2, mean, n_free, n_hi, n_lo = filter_kernels.reading_sums(z, float(image.rail_v), RAIL_TOL_V)
+        log_w = np.array(self.log_w, dtype=float)[None, :]
+        particles = np.ascontiguousarray(self.particles, dtype=float)[None]
+        one = np.ones(1, np.bool_)
+        mom, flags, stats, w = filter_kernels.step(
+            np.ascontiguousarray(ave, dtype=float)[None], np.array(var, dtype=float)[None],
+            np.ascontiguousarray(gsq, dtype=float)[None], log_w, particles, one, np.array([[s1, s2, mean]]),
+            np.array([[n_free, n_hi, n_lo]], np.int64), rail=float(image.rail_v), jitter_sq=self.jitter_m ** 2,
+            smooth=self.smooth, temper_sigma=-1.0 if self.temper_sigma is None else float(self.temper_sigma),
+            ess_min_frac=self.ess_min_frac, resample=False, u=np.zeros((1, 0)), noise=np.zeros((1, 0, 2)),
+            box=np.zeros(4), carriages=c[None], hist_k=1.0, hist=np.zeros((1, 0, 0)), weights=True)
+        self.log_w = log_w[0]
+        # the moments of these weights, as the batched environment's step computes them (moments() returns
+        # them while the cloud is unchanged)
+        mx, my, pxx, pxy, pyy = mom[0]
+        self._compiled_moments = (self.log_w, self.particles, w[0], np.array([mx, my]),
+                                  np.array([[pxx, pxy], [pxy, pyy]]))
+        fallback, tempered = bool(flags[0, 0]), bool(flags[0, 1])
+        self.n_tempered += int(tempered)
+        self.n_fallback += int(fallback)
+        return UpdateInfo(int(z.size), n_nan, n_cens, fallback, float(stats[0, 2]), float(stats[0, 1]),
+                          float(stats[0, 0]))
+
+    def _resample_compiled(self, weights=None) -> None:
+        """:meth:`resample` (fixed jitter) by ``filter_kernels.resample_one``, with the same draws."""
+        from electrolocation.estimator import filter_kernels
+        m = self.n
+        w = self.weights if weights is None else np.ascontiguousarray(weights, dtype=float)
+        u = self._uniforms()
+        noise = self._jitter_draws()
+        out = np.empty((m, 2))
+        box = self.prior
+        filter_kernels.resample_one(np.ascontiguousarray(self.particles, dtype=float), w, u, noise,
+                                    float(box.x_min_m), float(box.x_max_m), float(box.y_min_m), float(box.y_max_m),
+                                    np.empty(m), np.empty(m, np.int64), out)
+        self.particles = out
+        self.log_w = np.full(m, -np.log(m))
 
     def _indices(self, weights=None) -> np.ndarray:
         """(M,) the resampled particles' indices: the first whose cumulative weight exceeds each

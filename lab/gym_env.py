@@ -135,6 +135,9 @@ class LocaliseEnv(gym.Env):
             Fisher information per reading averaged over all M particles, the off-grid model's at
             the particles off the image grid: more than the rest of a long episode's steps together.
             False leaves it out, for a training loop that does not read it; nothing else changes.
+        compiled: the filter's step by the compiled loops (``electrolocation.estimator.filter_kernels``:
+            the same draws and decisions, the numbers to rounding); False (default) is the numpy form,
+            the reference ``locate`` runs.
         n_particles: M. observation, reward: see the module docstring.
         max_steps: readings before truncation (the paper's 35).
         render_mode: ``"rgb_array"`` (the Fig. 6 top view) or ``"rerun"`` (each episode streamed
@@ -148,7 +151,7 @@ class LocaliseEnv(gym.Env):
                  n_particles: int = 2500, gain_switching=False, observation: str = "belief",
                  reward="logdet", max_steps: int = LoopConfig.max_steps, paper_filter: bool = False,
                  ideal: bool = False, image_seed: int = 0, render_mode: str | None = None, rrd=None,
-                 connect: str | None = None, belief_bound: bool = True):
+                 connect: str | None = None, belief_bound: bool = True, compiled: bool = False):
         from electrolocation.models.scene import Scene, load_scene
         self.gain_factors = _gain_factors(gain_switching)
         for name, value, allowed in (("task", task, ("target", "map")), ("backend", backend, BACKENDS),
@@ -164,7 +167,8 @@ class LocaliseEnv(gym.Env):
         if self.scene.task != task:
             raise ValueError(f"LocaliseEnv: scene {self.scene.name!r} is a {self.scene.task} scene, this "
                              f"environment localises a {'single target' if task == 'target' else 'map'}")
-        self.config = LoopConfig(n_particles=int(n_particles), max_steps=int(max_steps), paper_filter=paper_filter)
+        self.config = LoopConfig(n_particles=int(n_particles), max_steps=int(max_steps), paper_filter=paper_filter,
+                                 compiled=bool(compiled))
         if self.config.n_particles < 2:
             raise ValueError(f"LocaliseEnv: n_particles must be >= 2, got {n_particles!r}")
         self.backend_name, self.observation, self.reward = backend, observation, reward
@@ -533,4 +537,5 @@ def grid_entropy(particles_m, weights, box, *, cell_mm: float = ENTROPY_CELL_MM)
 for _id, _task in ((LOCALISE_ID, "target"), (MAP_LOCALISE_ID, "map")):
     if _id not in gym.registry:
         gym.register(id=_id, entry_point="electrolocation.lab.gym_env:LocaliseEnv",
+                     vector_entry_point="electrolocation.lab.gym_vector:BatchLocaliseEnv",
                      max_episode_steps=LoopConfig.max_steps, kwargs={"task": _task})

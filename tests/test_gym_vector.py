@@ -1,0 +1,140 @@
+"""The batched environment (electrolocation.lab.gym_vector.BatchLocaliseEnv): N episodes in one step,
+against N single environments on the same seeds and actions, and Gymnasium's vector API."""
+
+import numpy as np
+import pytest
+
+gym = pytest.importorskip("gymnasium")
+
+from electrolocation.lab.gym_env import LOCALISE_ID, MAP_LOCALISE_ID, LocaliseEnv  # noqa: E402
+from electrolocation.lab.gym_vector import BatchLocaliseEnv  # noqa: E402
+
+M = 300
+
+
+def _run_singles(n, seed, actions, **kw):
+    """N single environments reset with seed + i, stepped with ``actions`` (T, N, 2), each reset
+    without a seed after it ends (a vector env's next-step autoreset): per step (obs, reward, term, trunc, info)."""
+    envs = [LocaliseEnv(n_particles=M, belief_bound=False, **kw) for _ in range(n)]
+    first = [e.reset(seed=seed + i) for i, e in enumerate(envs)]
+    done = [False] * n
+    steps = []
+    for a in actions:
+        row = []
+        for i, e in enumerate(envs):
+            if done[i]:
+                o, info = e.reset()
+                row.append((o, 0.0, False, False, info))
+                done[i] = False
+            else:
+                o, r, te, tr, info = e.step(a[i])
+                row.append((o, r, te, tr, info))
+                done[i] = te or tr
+        steps.append(row)
+    return first, steps
+
+
+def _actions(n, t, seed=3):
+    return np.random.default_rng(seed).uniform(-12, 12, (t, n, 2))     # some beyond the box: clipped
+
+
+@pytest.mark.parametrize("task", ["target", "map"])
+def test_the_batch_is_n_compiled_single_envs_bit_for_bit(task):
+    """Sub-env i of the batch, reset with seed s, gives the compiled single env's episode on seed s + i:
+    observations, rewards, terminations, truncations and infos to the bit, through autoresets."""
+    n, t = 3, 45
+    actions = _actions(n, t)
+    venv = BatchLocaliseEnv(n, task=task, n_particles=M)
+    obs, infos = venv.reset(seed=40)
+    first, steps = _run_singles(n, 40, actions, task=task, compiled=True)
+    for i in range(n):
+        for key, v in first[i][0].items():
+            np.testing.assert_array_equal(obs[key][i], v)
+    ended = 0
+    for k, a in enumerate(actions):
+        obs, rew, term, trunc, infos = venv.step(a)
+        for i in range(n):
+            o, r, te, tr, info = steps[k][i]
+            for key, v in o.items():
+                np.testing.assert_array_equal(obs[key][i], v, err_msg=f"step {k}, env {i}, {key}")
+            assert (rew[i], term[i], trunc[i]) == (r, te, tr)
+            for key in ("error_mm", "spread_mm", "steps", "success", "stopped", "episode_seed"):
+                assert infos[key][i] == info[key] and infos["_" + key][i]
+            assert infos["crb_mm"][i] == (np.nan if info["crb_mm"] is None else info["crb_mm"]) or \
+                (np.isnan(infos["crb_mm"][i]) and info["crb_mm"] is None)
+            ended += int(te or tr)
+    assert ended >= 2                    # the run went through episodes' ends and autoresets
+
+
+def test_the_batch_is_the_numpy_env_to_rounding():
+    """Against the default single environment (the numpy filter): the same stops and steps, the
+    observations to float32 rounding, the rewards to 1e-9."""
+    n, t = 2, 12
+    actions = _actions(n, t, seed=8)
+    venv = BatchLocaliseEnv(n, n_particles=M)
+    venv.reset(seed=70)
+    _, steps = _run_singles(n, 70, actions)
+    for k, a in enumerate(actions):
+        obs, rew, term, trunc, _ = venv.step(a)
+        for i in range(n):
+            o, r, te, tr, _ = steps[k][i]
+            assert (term[i], trunc[i]) == (te, tr)
+            assert rew[i] == pytest.approx(r, rel=1e-9, abs=1e-9)
+            for key, v in o.items():
+                np.testing.assert_allclose(obs[key][i], v, rtol=1e-6, atol=1e-6, err_msg=f"step {k}, env {i}, {key}")
+
+
+def test_make_vec_gives_the_batch_and_its_spaces_hold_what_it_returns():
+    for env_id in (LOCALISE_ID, MAP_LOCALISE_ID):
+        venv = gym.make_vec(f"electrolocation.lab.gym_env:{env_id}", num_envs=4, vectorization_mode="vector_entry_point",
+                            n_particles=M)
+        try:
+            assert isinstance(venv.unwrapped, BatchLocaliseEnv) and venv.num_envs == 4
+            assert venv.unwrapped.config.max_steps == 35
+            obs, _ = venv.reset(seed=1)
+            assert venv.observation_space.contains(obs)
+            venv.action_space.seed(2)
+            for _ in range(10):
+                obs, rew, term, trunc, _ = venv.step(venv.action_space.sample())
+                assert venv.observation_space.contains(obs)
+                assert rew.shape == term.shape == trunc.shape == (4,)
+        finally:
+            venv.close()
+
+
+def test_gymnasiums_vector_wrappers_accept_it():
+    """RecordEpisodeStatistics checks the autoreset mode and counts the episodes' returns and lengths;
+    the lengths are the single environment's steps."""
+    from gymnasium.wrappers.vector import RecordEpisodeStatistics
+    venv = RecordEpisodeStatistics(BatchLocaliseEnv(2, n_particles=M, reward="steps"))
+    venv.reset(seed=5)
+    rng = np.random.default_rng(0)
+    seen = []
+    for _ in range(40):
+        _, _, term, trunc, info = venv.step(rng.uniform(-10, 10, (2, 2)))
+        if "episode" in info:
+            for i in np.flatnonzero(info["_episode"]):
+                seen.append((int(info["episode"]["l"][i]), float(info["episode"]["r"][i])))
+    assert seen
+    for length, ret in seen:
+        assert 1 <= length <= 35 and ret <= -length
+
+
+@pytest.mark.parametrize("kw,msg", [({"backend": "twin"}, "model backend"), ({"reward": "entropy"}, "reward"),
+                                    ({"gain_switching": True}, "gain switching"), ({"num_envs": 0}, "num_envs"),
+                                    ({"render_mode": "rgb_array"}, "render")])
+def test_what_it_does_not_batch_is_refused_in_one_line(kw, msg):
+    kw = {"num_envs": 2, **kw}
+    with pytest.raises(ValueError, match=msg):
+        BatchLocaliseEnv(n_particles=M, **kw)
+
+
+def test_the_sub_envs_belief_stays_live():
+    """The sub-environments' filters hold the batch's particles, so their belief accessor (the
+    baselines' view) is the batch's cloud."""
+    venv = BatchLocaliseEnv(2, n_particles=M)
+    venv.reset(seed=0)
+    venv.step(np.zeros((2, 2)))
+    for i in range(2):
+        b = venv.envs[i].belief
+        assert np.shares_memory(b.pf.particles, venv.particles) and b.n_readings == 1
