@@ -18,7 +18,15 @@ Target: >= 500 steps/s single at M = 2,500. Every figure is the median of ``--re
 * vectorised: ``AsyncVectorEnv`` with 2 processes (and ``SyncVectorEnv`` with 2, for comparison),
   in environment steps per second summed over the sub-envs;
 * what-if: the single env with ``belief_bound=False`` (no ``crb_belief_mm`` at an episode's end, as
-  ``examples/train_cem.py`` trains).
+  ``examples/train_cem.py`` trains);
+* compiled: the single env on the compiled filter (``compiled=True``, ``estimator.filter_kernels``), with
+  and without the final bound, against the numpy filter's single env above (the reference);
+* batched: ``BatchLocaliseEnv`` (``lab.gym_vector``) of ``--batch`` (64) episodes at M and at M = 500,
+  in environment steps per second summed over the episodes, against the single env.
+
+``--kinds single,compiled,...`` runs only those kinds (the reference, ``single``, always runs). The load
+average is printed at the start and the end: on a shared machine the ratios are the figures.
+Targets (issue 33): >= 5,000 steps/s single at M = 2,500; >= 20,000 steps/s batched with 64 episodes.
 
 ``--pair-with CHECKOUT`` measures a change instead: two worker processes, one importing this
 checkout's package and one another checkout's (a git worktree of the code before, say), take turns
@@ -268,6 +276,9 @@ def main():
     ap.add_argument("--pairs", type=int, default=16)
     ap.add_argument("--no-belief-bound", action="store_true", help="with --pair-with: belief_bound=False")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--kinds", default=None, help="comma-separated kinds to run (default all; module docstring)")
+    ap.add_argument("--batch", type=int, default=64, help="episodes of the batched environment")
+    ap.add_argument("--no-parts", action="store_true", help="skip the parts of a step and the inside of an update")
     a = ap.parse_args()
     if a.worker:
         pair_worker(a.particles, not a.no_belief_bound)
@@ -278,10 +289,22 @@ def main():
         paired(checkout_root(a.pair_with), a.particles, a.pairs, not a.no_belief_bound)
         return
     m, n, r = a.particles, a.steps, a.repeats
+    print(f"load average at the start: {' '.join(f'{v:.2f}' for v in os.getloadavg())} ({os.cpu_count()} cores)")
     print(f"M = {m}, {n} steps per run, median of {r} runs, model backend, scene {SCENE}, random actions")
     print("rates per second of wall time and, in brackets, of this process's CPU time (on a shared machine the "
           "second is what the code costs, the first what it got); the runs of each kind are interleaved, so that "
           "a change of load falls on all of them")
+
+    def batched(m_, i):
+        from electrolocation.lab.gym_vector import BatchLocaliseEnv
+        v = BatchLocaliseEnv(a.batch, n_particles=m_)
+        v.action_space.seed(600 + i)
+        v.reset(seed=600 + i * a.batch)
+        v.step(v.action_space.sample())                    # the compiled loops loaded
+        try:
+            return run_steps(v, max(10, n // 4), 600 + i * a.batch)
+        finally:
+            v.close()
 
     def vec(cls, i):
         v = cls([functools.partial(gym.make, ENV_ID, n_particles=m) for _ in range(2)])
@@ -297,7 +320,18 @@ def main():
         "async": lambda i: vec(gym.vector.AsyncVectorEnv, i),
         "sync": lambda i: vec(gym.vector.SyncVectorEnv, i),
         "no-belief-bound": lambda i: run_steps(gym.make(ENV_ID, n_particles=m, belief_bound=False), n, 200 + i),
+        "compiled": lambda i: run_steps(gym.make(ENV_ID, n_particles=m, compiled=True), n, 200 + i),
+        "compiled-no-belief-bound": lambda i: run_steps(gym.make(ENV_ID, n_particles=m, compiled=True,
+                                                                 belief_bound=False), n, 200 + i),
+        "batched": lambda i: batched(m, i),
+        "batched-500": lambda i: batched(500, i),
     }
+    if a.kinds:
+        want = {"reference", "single", *a.kinds.split(",")}
+        unknown = want - set(kinds)
+        if unknown:
+            raise SystemExit(f"bench_env.py: --kinds: unknown {sorted(unknown)}; choose from {', '.join(kinds)}")
+        kinds = {k: v for k, v in kinds.items() if k in want}
     got = {k: [] for k in kinds}
     for i in range(r):
         for k, fn in kinds.items():
@@ -305,15 +339,31 @@ def main():
     wall = {k: statistics.median(v[0] for v in got[k]) for k in kinds}
     cpu = {k: statistics.median(v[1] for v in got[k]) for k in kinds}
     ref, ref_c = wall["reference"], cpu["reference"]
+    single, single_c = wall["single"], cpu["single"]
     print(f"reference  localise (random walk)          {ref:6.0f} readings/s ({ref_c:.0f})")
-    for k, label in (("single", "gymnasium.make"), ("bare", "LocaliseEnv (no wrappers)")):
-        print(f"single     {label:32s} {wall[k]:6.0f} steps/s    ({cpu[k]:.0f})   {wall[k] / ref:.2f} x the reference "
-              f"({cpu[k] / ref_c:.2f})")
+    rows = (("single", "single", "gymnasium.make (numpy filter)"), ("single", "bare", "LocaliseEnv (no wrappers)"),
+            ("what-if", "no-belief-bound", "belief_bound=False"),
+            ("compiled", "compiled", "gymnasium.make, compiled=True"),
+            ("compiled", "compiled-no-belief-bound", "compiled, belief_bound=False"),
+            ("batched", "batched", f"BatchLocaliseEnv {a.batch} x M={m}"),
+            ("batched", "batched-500", f"BatchLocaliseEnv {a.batch} x M=500"))
+    for group, k, label in rows:
+        if k in wall:
+            print(f"{group:10s} {label:32s} {wall[k]:7.0f} steps/s ({cpu[k]:.0f} CPU)   {wall[k] / single:5.2f} x "
+                  f"single ({cpu[k] / single_c:.2f} CPU)")
     for k, label in (("async", "AsyncVectorEnv, 2 processes"), ("sync", "SyncVectorEnv, 2 envs, 1 process")):
-        print(f"vectorised {label:32s} {wall[k]:6.0f} steps/s            {wall[k] / wall['single']:.2f} x single (wall)")
-    print(f"what-if    belief_bound=False               {wall['no-belief-bound']:6.0f} steps/s    "
-          f"({cpu['no-belief-bound']:.0f})   {wall['no-belief-bound'] / wall['single']:.2f} x single "
-          f"({cpu['no-belief-bound'] / cpu['single']:.2f})")
+        if k in wall:
+            print(f"vectorised {label:32s} {wall[k]:7.0f} steps/s            {wall[k] / single:.2f} x single (wall)")
+    print(f"load average at the end: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+    if "compiled-no-belief-bound" in wall:
+        v = wall["compiled-no-belief-bound"]
+        print(f"target >= 5,000 steps/s single (compiled, no final bound): {'met' if v >= 5000 else 'not met'} "
+              f"({v:.0f} wall, {cpu['compiled-no-belief-bound']:.0f} CPU)")
+    if "batched" in wall:
+        print(f"target >= 20,000 steps/s batched, {a.batch} episodes at M = {m}: "
+              f"{'met' if wall['batched'] >= 20000 else 'not met'} ({wall['batched']:.0f} wall, {cpu['batched']:.0f} CPU)")
+    if a.no_parts:
+        return
     runs = [parts_run(m, n, 400 + i) for i in range(r)]
     step_s = statistics.median(t for t, _ in runs)
     print(f"parts of a step (median over runs; a step took {step_s * 1e3:.2f} ms of wall time with the timers on):")
@@ -325,8 +375,6 @@ def main():
           f"image grid):")
     for k in ("update", "lookup (ave, var)", "gradient_sq", "off-grid field model", "logsumexp"):
         print(f"  {k:22s} {ins[k] * 1e3:7.3f} ms" + ("  per call" if k == "logsumexp" else ""))
-    print(f"target >= 500 steps/s single: {'met' if wall['single'] >= 500 else 'not met'} ({wall['single']:.0f} "
-          f"wall, {cpu['single']:.0f} CPU)")
 
 
 if __name__ == "__main__":

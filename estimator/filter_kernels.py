@@ -377,7 +377,17 @@ def step(ave, var, gsq, log_w, particles, active, sums, counts, *, rail, jitter_
 
 
 def reading_sums(z, rail: float, tol: float):
-    """(s1, s2, mean, n_free, n_hi, n_lo) of the finite readings ``z`` (the update's split at the rails)."""
+    """(s1, s2, mean, n_free, n_hi, n_lo) of the finite readings ``z`` (the update's split at the rails:
+    numpy's sums and ``readings_mean``; one reading in scalars, the same numbers)."""
+    if len(z) == 1:
+        v = float(z[0])
+        if not math.isfinite(v):
+            return 0.0, 0.0, 0.0, 0, 0, 0
+        if v >= rail - tol:
+            return 0.0, 0.0, 0.0, 0, 1, 0
+        if v <= -rail + tol:
+            return 0.0, 0.0, 0.0, 0, 0, 1
+        return v + 0.0, v * v, v + 0.0, 1, 0, 0      # numpy's sum starts from +0.0
     z = np.asarray(z, float).ravel()
     z = z[np.isfinite(z)]
     hi = z >= rail - tol

@@ -20,6 +20,12 @@ and expected-variance on the same episodes, and writes the Table I-style statist
 ``--out``: ``policy.npz`` (``electrolocate evaluate OUT/policy.npz`` runs it again),
 ``learning_curve.png``, ``evaluate.md``, ``evaluate.csv``, ``episodes.jsonl``, ``training.json``.
 
+Training steps every candidate's episodes of an iteration together in the batched environment
+(``electrolocation.lab.gym_vector.BatchLocaliseEnv``, autoreset disabled: each episode runs once), in
+this process (``--workers`` serves the evaluation); its episodes are the single environment's on the same seeds, on the compiled
+filter (the numpy filter's to rounding, so the same returns). ``--no-batched`` scores each candidate
+on single environments of the numpy filter instead, the reference.
+
 Seeded by ``--seed`` (the CEM's own draws) and the episode seeds; with ``--workers 1`` and with
 2 the same numbers come out. No deep-learning dependency: numpy only.
 """
@@ -61,6 +67,42 @@ def score_job(job) -> list[float]:
     return [run_episode(env, policy, seed=int(s))["return"] for s in seeds]
 
 
+def score_batch_job(job) -> dict:
+    """The "steps" returns of several candidates on their episodes, stepped together in one batched
+    environment (autoreset disabled: each episode runs once). ``job``: ({key: theta}, hidden, seeds,
+    particles); returns {key: [return per seed]}."""
+    thetas, hidden, seeds, particles = job
+    from electrolocation.lab.gym_vector import BatchLocaliseEnv
+    keys = list(thetas)
+    n = len(keys) * len(seeds)
+    env = _ENVS.get(("batch", particles, n))
+    if env is None:
+        env = _ENVS[("batch", particles, n)] = BatchLocaliseEnv(n, scene=SCENE, n_particles=particles, reward="steps",
+                                                                autoreset_mode="disabled")
+    policies = [policy_from(np.asarray(thetas[k]), hidden) for k in keys]
+    owner = np.repeat(np.arange(len(keys)), len(seeds))          # sub-env i: candidate owner[i], seed i % E
+    obs, _ = env.reset(seed=[int(s) for _ in keys for s in seeds])
+    returns, done = np.zeros(n), np.zeros(n, bool)
+    while not done.all():
+        actions = np.zeros((n, 2))
+        for i in np.flatnonzero(~done):
+            o = {key: v[i] for key, v in obs.items()}
+            actions[i] = policies[owner[i]](o)
+        obs, reward, term, trunc, _ = env.step(actions)
+        returns += np.where(done, 0.0, reward)
+        done |= term | trunc
+    per = returns.reshape(len(keys), len(seeds))
+    return {k: [float(v) for v in per[c]] for c, k in enumerate(keys)}
+
+
+def run_batched(jobs: dict) -> dict:
+    """:func:`run_jobs`'s answer, every candidate's episodes in one batch (:func:`score_batch_job`), in
+    this process: a worker pool started each iteration would cost more than the batch."""
+    keys = list(jobs)
+    _, hidden, seeds, particles = jobs[keys[0]]
+    return score_batch_job(({k: jobs[k][0] for k in keys}, hidden, seeds, particles))
+
+
 def run_jobs(jobs: dict, workers: int) -> dict:
     from electrolocation.lab.executors import ExecutorSpec, run_keyed
     out, failures = {}, []
@@ -83,7 +125,7 @@ def train(a) -> tuple[np.ndarray, list[dict]]:
         thetas = mean + std * rng.standard_normal((a.population, n))
         jobs = {f"{it}/{k:03d}": (thetas[k], a.hidden, seeds, a.particles) for k in range(a.population)}
         jobs[f"{it}/mean"] = (mean.copy(), a.hidden, seeds, a.particles)      # the current mean, for the curve
-        res = run_jobs(jobs, a.workers)
+        res = run_batched(jobs) if a.batched else run_jobs(jobs, a.workers)
         scores = np.array([np.mean(res[f"{it}/{k:03d}"]) for k in range(a.population)])
         elite = np.argsort(-scores, kind="stable")[:a.elite]
         extra = a.extra_std * max(0.0, 1.0 - it / max(1, a.iterations - 1))
@@ -166,6 +208,8 @@ def main(argv=None):
     ap.add_argument("--hidden", type=int, default=0, help="hidden units (0: the linear policy)")
     ap.add_argument("--eval-episodes", type=int, default=200)
     ap.add_argument("--eval-particles", type=int, default=2500)
+    ap.add_argument("--batched", action=argparse.BooleanOptionalAction, default=True,
+                    help="train on the batched environment (default) or on single numpy-filter envs (--no-batched)")
     a = ap.parse_args(argv)
     if not (1 <= a.elite <= a.population):
         ap.error(f"--elite must be in 1..--population, got {a.elite}")

@@ -20,7 +20,11 @@ actions (tests/test_gym_vector.py), and those of the default numpy filter to rou
 
 An episode that ends is reset by the next ``step`` (its action is ignored, its reward 0,
 terminated and truncated False, as Gymnasium's own vector environments do in ``NEXT_STEP`` mode),
-from the sub-environment's own generator, as ``LocaliseEnv.reset()`` without a seed.
+from the sub-environment's own generator, as ``LocaliseEnv.reset()`` without a seed. With
+``autoreset_mode="disabled"`` (Gymnasium's ``DISABLED``) an episode that ended is not stepped again
+(its observation stays its last, its reward 0, terminated and truncated False, its action ignored)
+until ``reset`` resets it: every sub-environment, or those of ``options={"reset_mask": mask}``. A
+batch of episodes of different lengths then costs their steps, not N times the longest.
 
 Limits: the model backend, one gain, the ``"logdet"`` and ``"steps"`` rewards, no rendering, and
 no ``crb_belief_mm`` (the single environment's ``belief_bound=False``); anything else is refused
@@ -44,7 +48,9 @@ from electrolocation.estimator.particles import RAIL_TOL_V
 from electrolocation.lab.gym_env import (HIST_CELLS, HIST_HALF_WIDTH_MM, LOGDET_FLOOR_MM2, MAX_MOVE_MM, MOVE_TOL_MM,
                                          LocaliseEnv, _mm6)
 
-INFO_KEYS = ("error_mm", "spread_mm", "success", "stopped", "steps", "crb_mm", "reading_v", "episode_seed")
+INFO_TYPES = {"error_mm": float, "spread_mm": float, "success": bool, "stopped": bool, "steps": np.int64,
+              "crb_mm": float, "reading_v": float, "episode_seed": np.int64}
+INFO_KEYS = tuple(INFO_TYPES)
 
 
 class BatchLocaliseEnv(gym.vector.VectorEnv):
@@ -63,8 +69,15 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
     def __init__(self, num_envs: int = 8, scene=None, *, task: str = "target", backend: str = "model", image="model",
                  n_particles: int = 2500, observation: str = "belief", reward="logdet", max_steps: int | None = None,
                  max_episode_steps: int | None = None, paper_filter: bool = False, ideal: bool = False,
-                 image_seed: int = 0, gain_switching=False, render_mode: str | None = None):
+                 image_seed: int = 0, gain_switching=False, render_mode: str | None = None,
+                 autoreset_mode="next-step"):
         n = int(num_envs)
+        modes = {"next-step": AutoresetMode.NEXT_STEP, "disabled": AutoresetMode.DISABLED}
+        mode = getattr(autoreset_mode, "value", autoreset_mode)
+        if mode not in modes:
+            raise ValueError(f"BatchLocaliseEnv: autoreset_mode must be 'next-step' or 'disabled', got {autoreset_mode!r}")
+        self.metadata = {**self.metadata, "autoreset_mode": modes[mode]}
+        self._disabled = mode == "disabled"
         if n < 1:
             raise ValueError(f"BatchLocaliseEnv: num_envs must be >= 1, got {num_envs!r}")
         if backend != "model":
@@ -96,7 +109,11 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
         m = self.config.n_particles
         self.particles = np.zeros((n, m, 2))
         self.log_w = np.full((n, m), -np.log(m))
-        self._autoreset = np.zeros(n, bool)
+        self._autoreset = np.zeros(n, bool)     # ended: reset by the next step (next-step), or skipped (disabled)
+        self._last_obs = [None] * n             # each sub-environment's last observation (disabled mode)
+        self._logdet = np.zeros(n)              # each episode's ln det(P + floor) after its last step
+        ws = first.workspace                   # the model backend's limits: the scene's workspace
+        self._workspace = (np.array([ws.x_min_m, ws.y_min_m]), np.array([ws.x_max_m, ws.y_max_m]))
         self._started = False
         box = first.prior
         self._box = np.array([box.x_min_m, box.x_max_m, box.y_min_m, box.y_max_m], float)
@@ -105,6 +122,13 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
 
     # ------------------------------------------------------------------ reset
     def reset(self, *, seed=None, options: dict | None = None):
+        options = dict(options or {})
+        mask = options.pop("reset_mask", None)
+        if mask is not None:
+            mask = np.asarray(mask, bool).reshape(-1)
+            if mask.shape != (self.num_envs,):
+                raise ValueError(f"BatchLocaliseEnv.reset: reset_mask must have {self.num_envs} entries, got {mask.shape}")
+        options = options or None
         if seed is None:
             seeds = [None] * self.num_envs
         elif isinstance(seed, (int, np.integer)):
@@ -113,12 +137,19 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
             seeds = list(seed)
             if len(seeds) != self.num_envs:
                 raise ValueError(f"BatchLocaliseEnv.reset: {len(seeds)} seeds for {self.num_envs} sub-environments")
-        obs, infos = [], {}
+        if mask is not None and not self._started:
+            raise RuntimeError("BatchLocaliseEnv.reset: the first reset resets every sub-environment (no reset_mask)")
+        which = np.ones(self.num_envs, bool) if mask is None else mask
+        obs, cols = [], {key: np.zeros(self.num_envs, dt) for key, dt in INFO_TYPES.items()}
         for i, s in enumerate(seeds):
-            o, info = self._reset_one(i, s, options)
-            obs.append(o)
-            infos = self._add_info(infos, {k: info[k] for k in INFO_KEYS if k in info} | _none_as_nan(info), i)
-        self._autoreset[:] = False
+            if which[i]:
+                o, info = self._reset_one(i, s, options)
+                self._last_obs[i] = o
+                for key in INFO_TYPES:
+                    cols[key][i] = np.nan if info[key] is None else info[key]
+            obs.append(self._last_obs[i])
+        infos = cols | {"_" + key: which.copy() for key in cols}
+        self._autoreset[which] = False
         self._started = True
         return self._stack(obs), infos
 
@@ -127,6 +158,7 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
         o, info = env.reset(seed=seed, options=options)
         self.particles[i] = env._pf.particles
         self.log_w[i] = env._pf.log_w
+        self._logdet[i] = info["logdet_p"]
         self._bind(i)
         return o, info
 
@@ -140,65 +172,61 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
         if not self._started:
             raise RuntimeError("BatchLocaliseEnv.step: call reset() first")
         from electrolocation.estimator import filter_kernels
-        a = np.asarray(actions, float).reshape(self.num_envs, -1)
-        if a.shape[1] != 2 or not np.all(np.isfinite(a)):
-            raise ValueError(f"BatchLocaliseEnv.step: actions must be ({self.num_envs}, 2) finite moves in mm, "
-                             f"got shape {np.shape(actions)}")
         n, m, cfg = self.num_envs, self.config.n_particles, self.config
+        a = np.asarray(actions, float)
+        if a.shape != (n, 2) or not np.all(np.isfinite(a)):
+            raise ValueError(f"BatchLocaliseEnv.step: actions must be ({n}, 2) finite moves in mm, got "
+                             f"shape {np.shape(actions)}")
         rewards = np.zeros(n)
         term, trunc = np.zeros(n, bool), np.zeros(n, bool)
-        stepping = ~self._autoreset
-        reset_obs = {}
-        for i in np.flatnonzero(self._autoreset):
-            reset_obs[i] = self._reset_one(i, None)
-        idx = np.flatnonzero(stepping)
+        reset_obs = {} if self._disabled else {int(i): self._reset_one(int(i), None)
+                                                for i in np.flatnonzero(self._autoreset)}
+        idx = np.flatnonzero(~self._autoreset)
         k = len(idx)
+        envs = [self.envs[i] for i in idx]
+        # the single environment's move, clip and workspace test (LocaliseEnv.step), for every episode at once
+        move = np.clip(a[idx], -MAX_MOVE_MM, MAX_MOVE_MM)
+        clipped_action = np.any(np.abs(a[idx] - move) > MOVE_TOL_MM, axis=1)
+        was = np.array([e._here for e in envs]).reshape(k, 2)
+        target = was + move / 1000.0
+        ws = self._workspace
+        inside = np.clip(target, ws[0], ws[1])
+        clipped_ws = np.any(np.abs(target - inside) > MOVE_TOL_MM * 1e-3, axis=1)
         here = np.empty((k, 2))
         sums, counts = np.zeros((k, 3)), np.zeros((k, 3), np.int64)
         u, noise = np.empty((k, m)), np.empty((k, m, 2))
-        before, moved, clips, meas, n_used = [], [], [], [], []
+        meas, n_used = [], np.zeros(k, np.int64)
         rail = float(self.image.rail_v)
-        for j, i in enumerate(idx):
-            env = self.envs[i]
-            move = np.clip(a[i], -MAX_MOVE_MM, MAX_MOVE_MM)
-            clipped_action = bool(np.any(np.abs(a[i] - move) > MOVE_TOL_MM))
-            target = env._here + move / 1000.0
-            inside = env._backend.limits.clip(target)
-            clipped_ws = bool(np.any(np.abs(target - inside) > MOVE_TOL_MM * 1e-3))
-            before.append(env._info)
-            was = env._here.copy()
-            if not (env._n_readings == 0 and np.array_equal(inside, env._here)):
-                env._here = np.asarray(env._backend.move_to(inside), float)
+        for j, env in enumerate(envs):
+            if not (env._n_readings == 0 and np.array_equal(inside[j], env._here)):
+                env._here = np.asarray(env._backend.move_to(inside[j]), float)
             env._path.append(env._here.copy())
             here[j] = env._here
             mz = env._backend.measure(cfg.n_readings)
             meas.append(mz)
-            z = np.atleast_1d(np.asarray(mz.readings_v, float)).ravel()
-            finite = z[np.isfinite(z)]
-            env._pf.n_nan += int(z.size - finite.size)
-            s1, s2, mean, nf, nh, nl = filter_kernels.reading_sums(finite, rail, RAIL_TOL_V)
-            sums[j] = s1, s2, mean
-            counts[j] = nf, nh, nl
-            n_used.append(int(finite.size))
+            z = mz.readings_v
+            s1, s2, mean, nf, nh, nl = filter_kernels.reading_sums(z, rail, RAIL_TOL_V)
+            sums[j, 0], sums[j, 1], sums[j, 2] = s1, s2, mean
+            counts[j, 0], counts[j, 1], counts[j, 2] = nf, nh, nl
+            used = nf + nh + nl
+            n_used[j] = used
             pf = env._pf
+            pf.n_nan += len(z) - used
             u[j] = pf._uniforms()                 # the draws of the single environment's step, in its order
             noise[j] = pf._jitter_draws()
-            moved.append(was)
-            clips.append((clipped_action, clipped_ws))
         if k:
             rel = self.particles[idx] - here[:, None, :]
-            smooth = self.envs[0]._pf.smooth
-            if smooth:
+            pf0 = self.envs[0]._pf
+            if pf0.smooth:
                 ave, var, gsq = self.image.lookup_gradient_sq(rel.reshape(-1, 2))
             else:
                 (ave, var), gsq = self.image.lookup(rel.reshape(-1, 2)), np.zeros(k * m)
             parts, log_w = np.ascontiguousarray(self.particles[idx]), np.ascontiguousarray(self.log_w[idx])
             hist = np.zeros((k, HIST_CELLS, HIST_CELLS))
-            pf0 = self.envs[0]._pf
             mom, flags, stats, _ = filter_kernels.step(
                 np.ascontiguousarray(ave, dtype=float).reshape(k, m), np.array(var, dtype=float).reshape(k, m),
                 np.ascontiguousarray(gsq, dtype=float).reshape(k, m), log_w, parts, np.ones(k, np.bool_), sums, counts,
-                rail=rail, jitter_sq=pf0.jitter_m ** 2, smooth=smooth,
+                rail=rail, jitter_sq=pf0.jitter_m ** 2, smooth=pf0.smooth,
                 temper_sigma=-1.0 if pf0.temper_sigma is None else float(pf0.temper_sigma),
                 ess_min_frac=pf0.ess_min_frac, resample=True, u=u, noise=noise, box=self._box, carriages=here,
                 hist_k=self._hist_k, hist=hist)
@@ -208,71 +236,117 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
             cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 0], cov[:, 1, 1] = mom[:, 2], mom[:, 3], mom[:, 3], mom[:, 4]
             spread = np.sqrt(np.maximum(cov[:, 0, 0] + cov[:, 1, 1], 0.0))
             logdet = np.linalg.slogdet(cov * 1e6 + LOGDET_FLOOR_MM2 * np.eye(2))[1]
-        obs_rows = {}
-        infos: dict = {}
-        for j, i in enumerate(idx):
-            env = self.envs[i]
+            truth_terms = self._truth_information(envs, here, n_used)
+        cols = {key: np.zeros(n, dt) for key, dt in INFO_TYPES.items()}
+        for j, env in enumerate(envs):
+            i = idx[j]
             pf = env._pf
             self._bind(i)
             pf.n_tempered += int(flags[j, 1])
             pf.n_fallback += int(flags[j, 0])
             env._n_readings += 1
-            env._reading_v = readings_mean(np.asarray(meas[j].readings_v, float).ravel())
+            env._reading_v = readings_mean(meas[j].readings_v)
             env._estimate, env._cov = est[j].copy(), cov[j].copy()
             stopped = bool(spread[j] <= cfg.stop_spread_m)
             truncated = not stopped and env._n_readings >= cfg.max_steps
             env._done = stopped or truncated
-            step = crb.Step(env.image, here[j].copy(), n_used[j])
-            env._taken.append(step)
-            env._j_truth = env._j_truth + crb.information([step], env.truth_xy_m)
+            env._taken.append(crb.Step(env.image, here[j].copy(), int(n_used[j])))
+            env._j_truth = env._j_truth + truth_terms[j]
             env._crb_mm = _mm6(crb.bound_m(env._j_prior + env._j_truth))
             error, success = trial_outcome(env._estimate, env.truth_xy_m, stopped, cfg)
-            info = {"error_mm": error * 1e3, "spread_mm": float(spread[j]) * 1e3, "success": success,
-                    "stopped": stopped, "steps": env._n_readings, "crb_mm": env._crb_mm,
-                    "reading_v": env._reading_v, "episode_seed": env.episode_seed}
-            after_logdet = float(logdet[j])
-            # the single environment's info, for its belief accessor and its next step's reward
-            env._info = {**info, "logdet_p": after_logdet, "saturated": bool(meas[j].saturated),
-                         "clipped": bool(clips[j][0] or clips[j][1]), "clipped_action": clips[j][0],
-                         "clipped_workspace": clips[j][1], "move_mm": (env._here - moved[j]) * 1e3,
-                         "estimate_mm": env._estimate * 1e3}
+            after = float(logdet[j])
             if self.reward_kind == "logdet":
-                rewards[i] = before[j]["logdet_p"] - after_logdet
+                rewards[i] = self._logdet[i] - after
             else:
                 rewards[i] = -1.0 - (cfg.max_steps if (stopped and not success) else 0.0)
+            self._logdet[i] = after
+            env._info = {"logdet_p": after, "steps": env._n_readings, "stopped": stopped, "success": success,
+                         "error_mm": error * 1e3, "spread_mm": float(spread[j]) * 1e3, "crb_mm": env._crb_mm,
+                         "saturated": bool(meas[j].saturated), "clipped": bool(clipped_action[j] or clipped_ws[j]),
+                         "estimate_mm": env._estimate * 1e3, "reading_v": env._reading_v,
+                         "episode_seed": env.episode_seed}
             term[i], trunc[i] = stopped, truncated
-            obs_rows[i] = (j, env)
-            infos = self._add_info(infos, _none_as_nan(info), i)
-        for i, (o, info) in reset_obs.items():
-            infos = self._add_info(infos, _none_as_nan({k_: info[k_] for k_ in INFO_KEYS if k_ in info}), i)
-        obs = self._batch_obs(obs_rows, reset_obs, here if k else None, est if k else None,
+            for key, v in ((key, env._info[key]) for key in INFO_TYPES):
+                cols[key][i] = np.nan if v is None else v
+        for i, (_, info) in reset_obs.items():
+            for key in INFO_TYPES:
+                v = info[key]
+                cols[key][i] = np.nan if v is None else v
+        mask = np.ones(n, bool)
+        if self._disabled:
+            mask[self._autoreset] = False
+        infos = {key: col for key, col in cols.items()} | {"_" + key: mask for key in cols}
+        obs = self._batch_obs(idx, envs, reset_obs, here if k else None, est if k else None,
                               cov if k else None, hist if k else None)
-        self._autoreset = term | trunc
+        if self._disabled:
+            skipped = self._autoreset.copy()
+            for i in np.flatnonzero(skipped):
+                for key in obs:
+                    obs[key][i] = self._last_obs[i][key]
+            self._autoreset = skipped | term | trunc
+        else:
+            self._autoreset = term | trunc
+        for i in (*idx, *reset_obs):
+            self._last_obs[i] = {key: obs[key][i] for key in obs}
         return obs, rewards, term, trunc, infos
+
+    def _truth_information(self, envs, here, n_used) -> np.ndarray:
+        """(k, 2, 2) each reading's term of the information at the episode's truth: ``crb.information``'s
+        numbers at one point (``crb._information_at``: the image's compiled one-point lookup on the grid,
+        the off-grid policy's one-point form elsewhere), the points on the grid looked up together."""
+        from electrolocation.estimator import kernels
+        from electrolocation.estimator.crb import _KAPPA_ONE_SD, censoring_factor
+        im = self.image
+        k = len(envs)
+        rel = np.array([e.truth_xy_m for e in envs]).reshape(k, 2) - here
+        out = np.zeros((k, 2, 2))
+        reg = im._regular
+        vals = np.empty((4, k))
+        if reg is not None and k:
+            x0, dx, y0, dy = reg
+            inside = np.empty(k, bool)
+            kernels.bilinear(np.ascontiguousarray(rel), x0, dx, y0, dy, im._edges, im._stacked, vals, inside)
+            vals[1] = np.where(vals[1] >= im.var_floor_v2, vals[1], im.var_floor_v2)   # max(var, floor), as the point form
+        else:
+            inside = np.zeros(k, bool)
+        rail = float(im.rail_v)
+        for j in range(k):
+            if n_used[j] <= 0:
+                continue
+            if inside[j] and np.isfinite(rel[j]).all():
+                ave, var, gx, gy = (float(v) for v in vals[:, j])
+            else:
+                ave, var, gx, gy = im.lookup_gradient_point(float(rel[j, 0]), float(rel[j, 1]))
+            sd = float(np.sqrt(var))
+            kappa = 1.0 if rail - abs(ave) >= _KAPPA_ONE_SD * sd else float(censoring_factor(ave, sd, rail))
+            kw = kappa / var * 1.0
+            kgx = kw * gx
+            nr = int(n_used[j])
+            txx, txy, tyy = 0.0 + nr * (kgx * gx), 0.0 + nr * (kgx * gy), 0.0 + nr * (kw * gy * gy)
+            out[j] = ((txx, txy), (txy, tyy))
+        return out
 
     # ------------------------------------------------------------------ observations
     def _stack(self, obs_list) -> dict:
         return {key: np.stack([o[key] for o in obs_list]) for key in self.single_observation_space.spaces}
 
-    def _batch_obs(self, rows, reset_obs, here, est, cov, hist) -> dict:
+    def _batch_obs(self, idx, envs, reset_obs, here, est, cov, hist) -> dict:
         """The observations of the stepped sub-environments (``LocaliseEnv._obs``'s, built from the batch's
         arrays) and of the ones just reset (their own)."""
         f32 = np.float32
         space = self.single_observation_space.spaces
         out = {key: np.zeros((self.num_envs, *sp.shape), sp.dtype) for key, sp in space.items()}
-        if rows:
-            ii = np.fromiter(rows, int, len(rows))
-            jj = np.array([rows[i][0] for i in ii])
-            vals = {"reading_v": np.array([[rows[i][1]._reading_v] for i in ii], f32),
-                    "carriage_mm": (here[jj] * 1e3).astype(f32),
-                    "n_readings": np.array([[rows[i][1]._n_readings] for i in ii], f32)}
+        if len(idx):
+            vals = {"reading_v": np.array([[e._reading_v] for e in envs], f32),
+                    "carriage_mm": (here * 1e3).astype(f32),
+                    "n_readings": np.array([[e._n_readings] for e in envs], f32)}
             if self.observation == "belief":
-                p = cov[jj] * 1e6
-                vals |= {"mean_mm": (est[jj] * 1e3).astype(f32),
+                p = cov * 1e6
+                vals |= {"mean_mm": (est * 1e3).astype(f32),
                          "cov_mm2": np.stack([p[:, 0, 0], p[:, 0, 1], p[:, 1, 1]], axis=1).astype(f32),
-                         "histogram": hist[jj].astype(f32)}
+                         "histogram": hist.astype(f32)}
             for key, v in vals.items():
-                out[key][ii] = np.minimum(np.maximum(v, space[key].low), space[key].high)
+                out[key][idx] = np.minimum(np.maximum(v, space[key].low), space[key].high)
         for i, (o, _) in reset_obs.items():
             for key in out:
                 out[key][i] = o[key]
@@ -281,11 +355,3 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
     def close_extras(self, **kwargs) -> None:
         for env in self.envs:
             env.close()
-
-
-def _none_as_nan(info: dict) -> dict:
-    """The info's ``crb_mm`` as a float (NaN for an infinite bound, which the single environment says as None)."""
-    out = dict(info)
-    if "crb_mm" in out:
-        out["crb_mm"] = float("nan") if out["crb_mm"] is None else float(out["crb_mm"])
-    return {k: out[k] for k in INFO_KEYS if k in out}

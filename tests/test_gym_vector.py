@@ -84,6 +84,41 @@ def test_the_batch_is_the_numpy_env_to_rounding():
                 np.testing.assert_allclose(obs[key][i], v, rtol=1e-6, atol=1e-6, err_msg=f"step {k}, env {i}, {key}")
 
 
+def test_with_autoreset_disabled_an_ended_episode_waits_for_its_reset():
+    """autoreset_mode="disabled": each sub-env runs its single env's episode once, then stands still
+    (no step, reward 0) until reset with a mask resets it alone, from its own generator."""
+    n, t = 3, 40
+    actions = _actions(n, t, seed=11)
+    venv = BatchLocaliseEnv(n, n_particles=M, reward="steps", autoreset_mode="disabled")
+    venv.reset(seed=90)
+    singles = [LocaliseEnv(n_particles=M, belief_bound=False, compiled=True, reward="steps") for _ in range(n)]
+    for i, e in enumerate(singles):
+        e.reset(seed=90 + i)
+    done = [False] * n
+    for a in actions:
+        obs, rew, term, trunc, info = venv.step(a)
+        for i, e in enumerate(singles):
+            if done[i]:
+                assert (rew[i], term[i], trunc[i], info["_steps"][i]) == (0.0, False, False, False)
+                assert venv.envs[i]._n_readings == last[i]
+                continue
+            o, r, te, tr, _ = e.step(a[i])
+            assert (rew[i], term[i], trunc[i]) == (r, te, tr)
+            for key, v in o.items():
+                np.testing.assert_array_equal(obs[key][i], v)
+            done[i] = te or tr
+        last = [env._n_readings for env in venv.envs]
+    assert all(done)
+    mask = np.array([True, False, False])
+    obs, info = venv.reset(options={"reset_mask": mask})
+    o, _ = singles[0].reset()
+    for key, v in o.items():
+        np.testing.assert_array_equal(obs[key][0], v)
+    assert list(info["_steps"]) == [True, False, False]
+    _, rew, *_ = venv.step(np.zeros((n, 2)))
+    assert rew[0] == -1.0 and rew[1] == rew[2] == 0.0
+
+
 def test_make_vec_gives_the_batch_and_its_spaces_hold_what_it_returns():
     for env_id in (LOCALISE_ID, MAP_LOCALISE_ID):
         venv = gym.make_vec(f"electrolocation.lab.gym_env:{env_id}", num_envs=4, vectorization_mode="vector_entry_point",
