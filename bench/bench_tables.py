@@ -8,12 +8,17 @@ runs every controller with gain switching (an image per gain recorded), the accu
 workload (target <= 6 min).
 
     PYTHONPATH=. python bench/bench_tables.py [--backend twin] [--workers 2] [--trials 50] [--out DIR]
-        [--controllers A,B] [--profile paper|precise] [--gains 1,0.1]
+        [--controllers A,B] [--profile paper|precise] [--gains 1,0.1] [--tables table1]
+
+``--tables table1`` runs Table I alone: 8 conditions x 50 starts x the paper's 2 controllers (random
+walk, min-variance) with recorded images, issue 33's target of <= 90 s with 2 workers. The load
+average is printed at the start and the end (the machine is shared: compare runs minutes apart).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import subprocess
 import sys
@@ -31,14 +36,20 @@ def main():
     ap.add_argument("--controllers", default=None, help="passed on to table1/table2")
     ap.add_argument("--profile", default=None, help="passed on to table1/table2")
     ap.add_argument("--gains", default=None, help="passed on to table1/table2")
+    ap.add_argument("--tables", default="table1,table2", help="which tables (default both)")
     a = ap.parse_args()
+    tables = [t for t in a.tables.split(",") if t]
+    if not tables or any(t not in ("table1", "table2") for t in tables):
+        raise SystemExit(f"bench_tables.py: --tables must name table1 and/or table2, got {a.tables!r}")
+    print(f"load average at the start: {' '.join(f'{v:.2f}' for v in os.getloadavg())} ({os.cpu_count()} cores)")
     passed = [arg for name in ("controllers", "profile", "gains") if getattr(a, name)
               for arg in (f"--{name}", getattr(a, name))]
     heavy = bool(a.gains and "," in a.gains) or a.profile == "precise"
-    target = "<= 6 min, all controllers with gain switching" if heavy else "<= 15 min"
+    target = ("<= 6 min, all controllers with gain switching" if heavy else
+              "<= 90 s" if tables == ["table1"] else "<= 15 min")
     out = Path(a.out or tempfile.mkdtemp(prefix="bench-tables-"))
     total = 0.0
-    for table in ("table1", "table2"):
+    for table in tables:
         t = time.perf_counter()
         r = subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", table, "--backend", a.backend,
                             "--workers", str(a.workers), "--trials", str(a.trials), "--out", str(out / table),
@@ -53,6 +64,7 @@ def main():
     peak_kib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     print(f"total {total:7.1f} s = {total / 60:.1f} min (target {target}); "
           f"peak RSS of the largest process {peak_kib / 1024:.0f} MiB (target <= 2048 MiB)")
+    print(f"load average at the end: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
     print(f"outputs in {out}")
 
 

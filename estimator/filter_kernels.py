@@ -182,6 +182,39 @@ def likelihood_stage(ave, var, gsq, log_w, particles, active, sums, counts, rail
 
 
 @njit(nogil=True, cache=True, error_model="numpy")
+def history_loglik(ave, var, sums, counts, rail, prev, last):
+    """Resample-move's likelihood of every reading taken, at n states: ``ave``, ``var`` (H, n) the
+    image's prediction of each of the H updates' readings (``sums`` (H, 3): their free readings' sum
+    and sum of squares; ``counts`` (H, 3) int: free, high-rail, low-rail), each update's censored
+    Gaussian log-likelihood with NaN as -inf (``ParticleFilter._loglik_of``), summed over the first
+    H - 1 updates in their order into ``prev`` and the last one's into ``last`` (both (n,), ``prev``
+    zeroed by the caller)."""
+    n_h, n = ave.shape
+    for h in range(n_h):
+        s1, s2 = sums[h, 0], sums[h, 1]
+        n_free, n_hi, n_lo = counts[h, 0], counts[h, 1], counts[h, 2]
+        fn = float(n_free)
+        const = 0.5 * fn * _LOG_2PI
+        for i in range(n):
+            a = ave[h, i]
+            sd = math.sqrt(var[h, i])
+            v = 0.0
+            if n_free > 0:
+                sq = (s2 - (2.0 * a) * s1) + fn * (a * a)
+                v += ((-0.5 * sq) / (sd * sd) - fn * math.log(sd)) - const
+            if n_hi > 0:
+                v += n_hi * log_ndtr((a - rail) / sd)
+            if n_lo > 0:
+                v += n_lo * log_ndtr((-rail - a) / sd)
+            if v != v:
+                v = -np.inf
+            if h == n_h - 1:
+                last[i] = v
+            else:
+                prev[i] = prev[i] + v
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
 def _ess_at(log_w, ll, beta, lw):
     """ESS of log_w + beta ll (``ll`` with every non-finite entry as -inf, ``lw`` the scratch for
     it); 0 if its log-sum-exp is not finite. By scalar exps: the depletion guard's bisection only."""
@@ -412,3 +445,5 @@ def warm_up() -> None:
     moments(np.zeros((m, 2)), z2[0], np.empty(m))
     resample_one(np.zeros((m, 2)), np.full(m, 0.25), np.full(m, 0.5), np.zeros((m, 2)), -1.0, 1.0, -1.0, 1.0,
                  np.empty(m), np.empty(m, np.int64), np.empty((m, 2)))
+    history_loglik(np.zeros((2, m)), np.ones((2, m)), np.zeros((2, 3)), np.ones((2, 3), np.int64), 10.0, np.zeros(m),
+                   np.zeros(m))

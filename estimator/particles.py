@@ -571,11 +571,40 @@ class ParticleFilter:
 
     def _loglik_parts(self, s) -> tuple[np.ndarray, np.ndarray]:
         """(M,) log-likelihoods at states ``s`` of every reading before the last update's, and of the last's."""
+        if self._move_compiled():
+            return self._loglik_parts_compiled(s)
         prev = np.zeros(len(s))
         for c, z, image in self.history[:-1]:
             prev = prev + self._step_loglik(s, c, z, image)
         c, z, image = self.history[-1]
         return prev, self._step_loglik(s, c, z, image)
+
+    def _move_compiled(self) -> bool:
+        """Whether resample-move's likelihood of the readings runs on the compiled loop: asked for
+        (``compiled=True``), no clutter, a belief over x and y alone, and every update at one image."""
+        return (self.compiled and self.clutter is None and type(self)._exact_predict is ParticleFilter._exact_predict
+                and all(im is self.history[0][2] for _, _, im in self.history))
+
+    def _loglik_parts_compiled(self, s) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_loglik_parts` with one lookup of the states from every update's carriage position and
+        the likelihoods summed by ``filter_kernels.history_loglik`` (in the same order)."""
+        from electrolocation.estimator import filter_kernels
+        image = self.history[0][2]
+        n_h, n = len(self.history), len(s)
+        carriages = np.array([c for c, _, _ in self.history], float).reshape(n_h, 2)
+        rel = np.asarray(s, float)[None, :, :2] - carriages[:, None, :]
+        ave, var = image.lookup(rel.reshape(-1, 2))
+        sums, counts = np.zeros((n_h, 3)), np.zeros((n_h, 3), np.int64)
+        rail = float(image.rail_v)
+        for h, (_, z, _) in enumerate(self.history):
+            s1, s2, _, nf, nh, nl = filter_kernels.reading_sums(z, rail, RAIL_TOL_V)
+            sums[h, 0], sums[h, 1] = s1, s2
+            counts[h] = nf, nh, nl
+        prev, last = np.zeros(n), np.empty(n)
+        filter_kernels.history_loglik(np.ascontiguousarray(ave, dtype=float).reshape(n_h, n),
+                                      np.ascontiguousarray(var, dtype=float).reshape(n_h, n), sums, counts, rail,
+                                      prev, last)
+        return prev, last
 
     def _update_move(self, z, carriage_xy_m, image) -> bool:
         """The update of resample-move: the reading's likelihood brought in by tempering stages

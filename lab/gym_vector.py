@@ -50,7 +50,6 @@ from electrolocation.lab.gym_env import (HIST_CELLS, HIST_HALF_WIDTH_MM, LOGDET_
 
 INFO_TYPES = {"error_mm": float, "spread_mm": float, "success": bool, "stopped": bool, "steps": np.int64,
               "crb_mm": float, "reading_v": float, "episode_seed": np.int64}
-INFO_KEYS = tuple(INFO_TYPES)
 
 
 class BatchLocaliseEnv(gym.vector.VectorEnv):

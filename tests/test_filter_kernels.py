@@ -144,3 +144,49 @@ def test_compiled_is_used_only_where_it_is_the_filter():
     assert ParticleFilter(im, BOX, np.random.default_rng(0), compiled=True)._is_compiled()
     for kw in ({"jitter": "adaptive"}, {"jitter": "move"}):
         assert not ParticleFilter(im, BOX, np.random.default_rng(0), compiled=True, **kw)._is_compiled()
+
+
+def test_resample_moves_on_the_compiled_likelihood_are_the_numpy_moves():
+    """Resample-move with compiled=True: the likelihood of every reading at the proposals by one lookup
+    and a compiled sum (the numpy form's terms in its order). Three updates from the same seed: the
+    same tempering stages, acceptances and moved particles to rounding, the evidence to 1e-12."""
+    im = _ramp_image(sd=0.05)
+    out = []
+    for compiled in (False, True):
+        pf = ParticleFilter(im, BOX, np.random.default_rng(12), n_particles=600, jitter="move", compiled=compiled)
+        for z, c in (([1.5], (0.0, 0.0)), ([10.0], (-0.02, 0.01)), ([0.7, 0.9], (0.003, -0.004))):
+            pf.update(z, np.array(c))
+            pf.resample()
+        assert pf._move_compiled() == compiled
+        out.append(pf)
+    a, b = out
+    assert (a.n_stages, a.n_restarts) == (b.n_stages, b.n_restarts) and a.n_stages > 0
+    assert a.move_acceptance == b.move_acceptance
+    np.testing.assert_allclose(b.particles, a.particles, rtol=0, atol=1e-13)     # metres: 1e-12 of the box
+    assert b.log_evidence == pytest.approx(a.log_evidence, rel=1e-12)
+    np.testing.assert_allclose(b._prev_ll, a._prev_ll, rtol=1e-12)
+    np.testing.assert_allclose(b._last_ll, a._last_ll, rtol=1e-12)
+
+
+def test_a_precise_trial_takes_the_same_steps_on_both_paths():
+    """The precise profile's filter (resample-move, the unimodal stop) in a seeded trial on a model
+    image: the compiled likelihood of the moves against the numpy one, in the same run."""
+    from electrolocation.estimator.controllers import make_controller
+    from electrolocation.estimator.loop import LoopConfig, localise
+    from electrolocation.models.scene import load_scene
+    from electrolocation.twin.images import model_image
+    from electrolocation.twin.model_backend import ModelBackend
+    scene = load_scene("small-steel-fresh")
+    image = model_image(scene)
+    res = []
+    for compiled in (False, True):
+        rng = np.random.default_rng(4)
+        b = ModelBackend(scene, np.random.default_rng(44), start_xy_m=scene.start_box.sample(rng, 1)[0])
+        cfg = LoopConfig(jitter="move", stop_rule="unimodal", stop_spread_m=0.00035, n_particles=1000,
+                         compiled=compiled)
+        res.append(localise(b, image, scene.prior_box, make_controller("info-gain"), rng, config=cfg,
+                            truth_xy_m=b.truth_xy_m))
+    a, b = res
+    assert (a.steps, a.stopped) == (b.steps, b.stopped)
+    np.testing.assert_array_equal(a.path_m, b.path_m)
+    np.testing.assert_allclose(b.estimate_m, a.estimate_m, rtol=0, atol=1e-12)

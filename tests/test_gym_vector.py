@@ -60,8 +60,8 @@ def test_the_batch_is_n_compiled_single_envs_bit_for_bit(task):
             assert (rew[i], term[i], trunc[i]) == (r, te, tr)
             for key in ("error_mm", "spread_mm", "steps", "success", "stopped", "episode_seed"):
                 assert infos[key][i] == info[key] and infos["_" + key][i]
-            assert infos["crb_mm"][i] == (np.nan if info["crb_mm"] is None else info["crb_mm"]) or \
-                (np.isnan(infos["crb_mm"][i]) and info["crb_mm"] is None)
+            want = np.nan if info["crb_mm"] is None else info["crb_mm"]
+            np.testing.assert_array_equal(infos["crb_mm"][i], want)
             ended += int(te or tr)
     assert ended >= 2                    # the run went through episodes' ends and autoresets
 
