@@ -173,3 +173,10 @@ def test_the_sub_envs_belief_stays_live():
     for i in range(2):
         b = venv.envs[i].belief
         assert np.shares_memory(b.pf.particles, venv.particles) and b.n_readings == 1
+
+
+def test_gymnasiums_env_checker_passes_for_the_compiled_sub_env():
+    """Gymnasium 1.x has no checker for a vector environment; its check_env runs on the sub-environment
+    the batch is made of (the single environment on the compiled filter)."""
+    from tests.test_gym_env import quiet_check_env
+    quiet_check_env(gym.make(f"electrolocation.lab.gym_env:{LOCALISE_ID}", n_particles=M, compiled=True).unwrapped)
