@@ -83,6 +83,12 @@ factors, the likelihood, the tempering's misfit test, the weights) runs in compi
 (:mod:`electrolocation.estimator.kernels`) that do numpy's operations in numpy's order, with numpy's
 exp and log, so the numbers are the plain numpy form's (tests/test_estimator_particles.py keeps that
 form and checks the update against it bit for bit).
+
+``compiled=True`` (``LoopConfig.compiled``): the fixed-jitter filter's whole step (after the image's
+lookup: kernel width, tempering, likelihood, weights, guard, moments, resampling) and resample-move's
+likelihood of every reading by the compiled passes of :mod:`electrolocation.estimator.filter_kernels`,
+with the same numpy draws in the same order; its numbers are this form's to rounding (1e-12), not to
+the bit, so this form stays the default and the reference (tests/test_filter_kernels.py).
 """
 
 from __future__ import annotations
