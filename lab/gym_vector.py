@@ -30,7 +30,8 @@ Limits: the model backend, one gain, the ``"logdet"`` and ``"steps"`` rewards, n
 no ``crb_belief_mm`` (the single environment's ``belief_bound=False``); anything else is refused
 when the environment is made. The infos hold ``error_mm``, ``spread_mm``, ``success``, ``stopped``,
 ``steps``, ``crb_mm`` (NaN where the single environment says None), ``reading_v`` and
-``episode_seed`` per sub-environment, each with its ``_key`` mask.
+``episode_seed`` per sub-environment, each with its ``_key`` mask (a sub-environment's own ``LocaliseEnv``
+info is its reset's; its filter, ``belief`` and counters are kept live).
 """
 
 from __future__ import annotations
@@ -109,7 +110,7 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
         self.particles = np.zeros((n, m, 2))
         self.log_w = np.full((n, m), -np.log(m))
         self._autoreset = np.zeros(n, bool)     # ended: reset by the next step (next-step), or skipped (disabled)
-        self._last_obs = [None] * n             # each sub-environment's last observation (disabled mode)
+        self._prev_obs = None                   # the last observations returned (disabled mode, masked resets)
         self._logdet = np.zeros(n)              # each episode's ln det(P + floor) after its last step
         ws = first.workspace                   # the model backend's limits: the scene's workspace
         self._workspace = (np.array([ws.x_min_m, ws.y_min_m]), np.array([ws.x_max_m, ws.y_max_m]))
@@ -139,18 +140,22 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
         if mask is not None and not self._started:
             raise RuntimeError("BatchLocaliseEnv.reset: the first reset resets every sub-environment (no reset_mask)")
         which = np.ones(self.num_envs, bool) if mask is None else mask
-        obs, cols = [], {key: np.zeros(self.num_envs, dt) for key, dt in INFO_TYPES.items()}
+        obs = {key: np.zeros((self.num_envs, *sp.shape), sp.dtype) for key, sp in
+               self.single_observation_space.spaces.items()} if mask is None else \
+            {key: v.copy() for key, v in self._prev_obs.items()}
+        cols = {key: np.zeros(self.num_envs, dt) for key, dt in INFO_TYPES.items()}
         for i, s in enumerate(seeds):
             if which[i]:
                 o, info = self._reset_one(i, s, options)
-                self._last_obs[i] = o
+                for key in obs:
+                    obs[key][i] = o[key]
                 for key in INFO_TYPES:
                     cols[key][i] = np.nan if info[key] is None else info[key]
-            obs.append(self._last_obs[i])
         infos = cols | {"_" + key: which.copy() for key in cols}
         self._autoreset[which] = False
         self._started = True
-        return self._stack(obs), infos
+        self._prev_obs = {key: v.copy() for key, v in obs.items()}
+        return obs, infos
 
     def _reset_one(self, i: int, seed, options=None):
         env = self.envs[i]
@@ -211,7 +216,10 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
             n_used[j] = used
             pf = env._pf
             pf.n_nan += len(z) - used
-            u[j] = pf._uniforms()                 # the draws of the single environment's step, in its order
+            if pf.resampler == "multinomial":    # the draws of the single environment's step, in its order
+                pf.rng.random(out=u[j])
+            else:
+                u[j] = pf._uniforms()
             noise[j] = pf._jitter_draws()
         if k:
             rel = self.particles[idx] - here[:, None, :]
@@ -249,7 +257,6 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
             stopped = bool(spread[j] <= cfg.stop_spread_m)
             truncated = not stopped and env._n_readings >= cfg.max_steps
             env._done = stopped or truncated
-            env._taken.append(crb.Step(env.image, here[j].copy(), int(n_used[j])))
             env._j_truth = env._j_truth + truth_terms[j]
             env._crb_mm = _mm6(crb.bound_m(env._j_prior + env._j_truth))
             error, success = trial_outcome(env._estimate, env.truth_xy_m, stopped, cfg)
@@ -259,14 +266,12 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
             else:
                 rewards[i] = -1.0 - (cfg.max_steps if (stopped and not success) else 0.0)
             self._logdet[i] = after
-            env._info = {"logdet_p": after, "steps": env._n_readings, "stopped": stopped, "success": success,
-                         "error_mm": error * 1e3, "spread_mm": float(spread[j]) * 1e3, "crb_mm": env._crb_mm,
-                         "saturated": bool(meas[j].saturated), "clipped": bool(clipped_action[j] or clipped_ws[j]),
-                         "estimate_mm": env._estimate * 1e3, "reading_v": env._reading_v,
-                         "episode_seed": env.episode_seed}
             term[i], trunc[i] = stopped, truncated
-            for key, v in ((key, env._info[key]) for key in INFO_TYPES):
-                cols[key][i] = np.nan if v is None else v
+            for key, v in (("error_mm", error * 1e3), ("spread_mm", float(spread[j]) * 1e3), ("success", success),
+                           ("stopped", stopped), ("steps", env._n_readings), ("reading_v", env._reading_v),
+                           ("episode_seed", env.episode_seed)):
+                cols[key][i] = v
+            cols["crb_mm"][i] = np.nan if env._crb_mm is None else env._crb_mm
         for i, (_, info) in reset_obs.items():
             for key in INFO_TYPES:
                 v = info[key]
@@ -279,14 +284,12 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
                               cov if k else None, hist if k else None)
         if self._disabled:
             skipped = self._autoreset.copy()
-            for i in np.flatnonzero(skipped):
-                for key in obs:
-                    obs[key][i] = self._last_obs[i][key]
+            for key in obs:
+                obs[key][skipped] = self._prev_obs[key][skipped]
             self._autoreset = skipped | term | trunc
         else:
             self._autoreset = term | trunc
-        for i in (*idx, *reset_obs):
-            self._last_obs[i] = {key: obs[key][i] for key in obs}
+        self._prev_obs = {key: v.copy() for key, v in obs.items()}
         return obs, rewards, term, trunc, infos
 
     def _truth_information(self, envs, here, n_used) -> np.ndarray:
@@ -326,9 +329,6 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
         return out
 
     # ------------------------------------------------------------------ observations
-    def _stack(self, obs_list) -> dict:
-        return {key: np.stack([o[key] for o in obs_list]) for key in self.single_observation_space.spaces}
-
     def _batch_obs(self, idx, envs, reset_obs, here, est, cov, hist) -> dict:
         """The observations of the stepped sub-environments (``LocaliseEnv._obs``'s, built from the batch's
         arrays) and of the ones just reset (their own)."""
