@@ -7,7 +7,9 @@ imports it for you):
 * ``electrolocation/Localise-v0``: one target, like Table I (default scene ``large-delrin-fresh``);
 * ``electrolocation/MapLocalise-v0``: the six-cylinder map, like Table II (``global-six-cylinders``).
 
-Both have ``max_episode_steps = 35``, the paper's limit. An episode is the paper's trial, with
+Both have ``max_episode_steps = 35``, the paper's limit, and the batched environment
+(``electrolocation.lab.gym_vector.BatchLocaliseEnv``) as their ``vector_entry_point``
+(``gymnasium.make_vec(id, num_envs=N, vectorization_mode="vector_entry_point")``). An episode is the paper's trial, with
 the project's own pieces: the particle filter, the 20 mm move square, the backends, the images,
 and the stop and success rules of ``electrolocation.estimator.loop``. One environment step is
 one paper step: move by the action, take a reading there, update the belief. The episode
