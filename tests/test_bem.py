@@ -53,8 +53,8 @@ def series_reading(tips, centre, a, st):
                        - sphere_series(tips[:, 3], tips[:, k], centre, a, st, SW)) for k, sign in ((0, 1.0), (1, -1.0)))
 
 
-def bem_reading(solver, tips):
-    d = solver.perturbation(tips[:, 2:4], tips[:, 0:2], np.array([1.0, -1.0]))
+def bem_reading(solver, tips, check=True):
+    d = solver.perturbation(tips[:, 2:4], tips[:, 0:2], np.array([1.0, -1.0]), check=check)
     return d[:, 0] - d[:, 1]
 
 
@@ -80,7 +80,9 @@ def test_sphere_near_the_emitters_matches_the_series(st):
     tips = carriage_tips(scan())
     exact = series_reading(tips, c, A, st)
     s = bem.BemSolver([bem.sphere_body("s", c, A, st, panels=720)], SW)
-    err = np.abs(bem_reading(s, tips) - exact).max() / np.abs(exact).max()
+    # 720 panels are coarser than the clearance rule allows for 0.5 % (a gap of 1.1 panel sizes):
+    # unchecked here, with the looser bound that panel count gives
+    err = np.abs(bem_reading(s, tips, check=False) - exact).max() / np.abs(exact).max()
     assert err < 0.012          # 720 panels: 0.9 % (steel) and 0.4 % (Delrin) of the peak measured
 
 

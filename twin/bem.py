@@ -7,29 +7,34 @@ Standalone: a scene's objects become :class:`BemBody` surfaces (:func:`body_from
 right-hand side (the emitters' incident field at that pose) and an evaluation at the sensors.
 docs/bem.md has the validation, the convergence tables and the speed figures.
 
-Formulation (indirect, single layer). In water of conductivity s_w an object of conductivity s_t
-with closed surface Gamma (outward normal n) in the incident potential phi (point emitters,
-phi = sum_s q_s / |r - r_s|, q = I / (4 pi s_w) in V m as ``FieldModel.k``) perturbs it by
+Formulation (the potential's own equation, a double layer). In water of conductivity s_w, an
+object of conductivity s_t with closed surface Gamma (outward normal n) in the incident potential
+phi (point emitters, phi = sum_s q_s / |r - r_s|, q = I / (4 pi s_w) in V m as ``FieldModel.k``):
+s_w Laplace(u - phi) = -div((s - s_w) grad u), and integrating by parts over the object,
 
-    dphi(r) = S mu (r) = int_Gamma G(r, y) mu(y) dy,      G = 1 / (4 pi |r - y|) (+ its images).
+    dphi(r) = u(r) - phi(r) = -kappa D u (r),   D u (r) = int_Gamma u(y) dn_y G(r, y) dy,
+    kappa = (s_t - s_w) / s_w,   G = 1 / (4 pi |r - y|) (+ its images).
 
-Continuity of the potential holds by construction; continuity of the current, s_t dn u- = s_w dn u+,
-with the single layer's jump dn(S mu)+- = -+ mu / 2 + K' mu, gives the second-kind equation
+On Gamma, with D's jump (the exterior limit is K u + u / 2), for nu = kappa u:
 
-    mu / 2 + lambda K' mu = -lambda dn(phi),   lambda = (s_t - s_w) / (s_t + s_w) in [-1, 1],
-    K' mu(x) = int dn_x G(x, y) mu(y) dy,
+    nu + 2 lambda K nu = 2 lambda phi,     lambda = (s_t - s_w) / (s_t + s_w) in [-1, 1],
+    dphi(r) = -D nu (r),
 
-lambda per object (-1 an insulator, +1 a perfect conductor). No net current leaves an object, so
-int mu = 0 over each one; at lambda = 1 the operator has the equilibrium density in its null space
-and that condition picks the floating conductor's solution, so it is added to every object's rows
-(a rank-one term per object, exact for the continuous solution at every lambda).
+lambda per object (-1 an insulator, +1 a perfect conductor). K's kernel is the solid angle: for a
+constant density on a flat triangle, int dn_y G = -Omega / (4 pi), exact (Van Oosterom and
+Strackee), so the operator, the Gauss identity K 1 = -1/2 and every evaluation, however near the
+surface, are exact for the polyhedron. A constant density on one object is (1 - lambda) times
+itself under the operator and adds nothing outside it (D 1 = 0 there), so at lambda -> 1 (a
+floating conductor) the matrix is nearly singular along it with no effect on dphi: a rank-one term
+per object (the density's mean added to its rows) keeps it regular and moves the density only
+along those constants.
 
-Discretisation: flat triangles, a constant density per panel (P0), collocation at the centroids.
-On its own flat panel dn_x G is zero; every other panel is integrated by a 1-, 7-, 28-, 112- or
-448-point rule (Dunavant's degree-5 rule on 4^L sub-triangles) chosen by its distance from the
-collocation or evaluation point against its size (``_LEVEL_RATIOS``). Solved by LU (scipy),
-factorised once per geometry: a direct solve has no convergence to fail, and its residual is
-checked once on a test right-hand side (:class:`BemError` if it is not small).
+Discretisation: flat triangles (spheres and ellipsoids scaled to the exact volume, columns'
+polygons to the exact cross-section: the inscribed ones lack an O(h^2) share of the
+polarisability), a constant density per panel (P0), collocation at the centroids, the incident
+potential sampled there. Solved by LU (scipy), factorised once per geometry: a direct solve has no
+iteration to fail to converge; its residual is checked on a test right-hand side (BemError if it
+is not small, e.g. degenerate panels).
 
 Insulating planes. The water surface (z = 0) and the tank floor (z = -D) are Neumann boundaries:
 with one plane G(r, y) = 1/|r - y| + 1/|r - y''| (y'' the mirror), exact; with two, the image
@@ -55,20 +60,20 @@ import numpy as np
 import scipy.linalg
 
 _FOUR_PI = 4.0 * math.pi
-# Quadrature level of a panel seen from a point at distance d from its centroid, h its longest
-# edge: level L (0..4) while d / h > _LEVEL_RATIOS[L]; L = 0 is the centroid, 1 Dunavant's 7-point
-# degree-5 rule, 2..4 that rule on 4, 16, 64 sub-triangles. Chosen so that a sphere's perfect-
-# conductor dipole moment changes by < 1e-4 when every ratio is doubled (docs/bem.md).
-_LEVEL_RATIOS = (8.0, 3.0, 1.2, 0.5)
 # Default reflections of the two-plane image series (surface and floor). Each further pair of
 # reflections moves the images another 2 D away; 8 changes a 2,000-panel sphere's readings by
 # < 1e-4 of the peak against 16, a column's by < 1e-3 (docs/bem.md).
 IMAGE_ORDER = 8
-# An electrode nearer to a panel's centroid than this many times the panel's size is refused
-# (BemError: the mesh is too coarse there), as is one inside an object. A constant density per
-# panel cannot follow the charge an electrode that near induces: the sphere's readings are within
-# 0.5 % of the peak at a gap of 1.9 panel sizes and 1.9 % at 1.2 (docs/bem.md).
-MIN_CLEARANCE_RATIO = 1.0
+# An electrode nearer to a panel's centroid than this many times the panel's size (its longest
+# edge) is refused (BemError: the mesh is too coarse there for 0.5 % of the peak), as is one inside
+# an object. A constant density per panel cannot follow the charge an electrode that near induces:
+# the 12.7 mm sphere 3 mm under the tips is within 0.51 % of the series' peak at a gap of 1.5 panel
+# sizes, 0.33 % at 1.9, 0.92 % at 1.1 (docs/bem.md's convergence table).
+MIN_CLEARANCE_RATIO = 1.5
+# Beyond this many panel sizes a panel's solid angle is taken by its centroid rule (a point
+# dipole A n): 4 changes the 2,000-panel sphere's readings by < 1e-4 of the peak against the exact
+# angles everywhere, at a third of the cost (docs/bem.md).
+FAR_RATIO = 8.0
 # Residual of the factorised solve on a test right-hand side above which the solve is refused.
 RESIDUAL_TOL = 1e-8
 
@@ -94,8 +99,20 @@ def _omega(x0, x1, x2, tri, j, s, c):
     return 2.0 * math.atan2(det, den)
 
 
+@nb.njit(cache=True, inline="always")
+def _s_omega(x0, x1, x2, tri, cen, an, size, j, s, c):
+    """s Omega of panel j's image (z -> s z + c) seen from x: the exact solid angle within FAR_RATIO
+    panel sizes, beyond it the centroid rule A n' . (y - x) / |y - x|^3 (n' = the image's normal,
+    (n_x, n_y, s n_z))."""
+    d0, d1, d2 = cen[j, 0] - x0, cen[j, 1] - x1, s * cen[j, 2] + c - x2
+    r2 = d0 * d0 + d1 * d1 + d2 * d2
+    if r2 > (FAR_RATIO * size[j]) ** 2:
+        return (d0 * an[j, 0] + d1 * an[j, 1] + s * d2 * an[j, 2]) / (r2 * math.sqrt(r2))
+    return s * _omega(x0, x1, x2, tri, j, s, c)
+
+
 @nb.njit(cache=True, parallel=True)
-def _assemble(cen, lam, tri, images):
+def _assemble(cen, lam, tri, an, size, images):
     """The collocation matrix I + 2 lam_i K (M, M): K[i, j] = int_{T_j and images} dn_y G(x_i, y) dy
     = -s Omega_j(x_i) / (4 pi) (an image's reflection reverses its vertices' turn: the sign s)."""
     m = cen.shape[0]
@@ -108,7 +125,7 @@ def _assemble(cen, lam, tri, images):
             for j in range(m):
                 if g == 0 and j == i:
                     continue                    # a point on the panel's own plane: Omega = 0
-                a[i, j] += f * s * _omega(x0, x1, x2, tri, j, s, c)
+                a[i, j] += f * _s_omega(x0, x1, x2, tri, cen, an, size, j, s, c)
         a[i, i] += 1.0
     return a
 
@@ -129,7 +146,7 @@ def _incident(cen, src, q, images):
 
 
 @nb.njit(cache=True, parallel=True)
-def _perturbation(pts, nu, tri, images):
+def _perturbation(pts, nu, tri, cen, an, size, images):
     """dphi = -D nu (N, P) at points pts (N, P, 3) for pose k's density nu[:, k] (M, N):
     sum_j nu_j s Omega_j(x) / (4 pi), exact for a constant density on a flat panel."""
     n, p, m = pts.shape[0], pts.shape[1], tri.shape[0]
@@ -141,7 +158,7 @@ def _perturbation(pts, nu, tri, images):
             for g in range(images.shape[0]):
                 s, c = images[g, 0], images[g, 1]
                 for j in range(m):
-                    tot += nu[j, k] * s * _omega(x0, x1, x2, tri, j, s, c)
+                    tot += nu[j, k] * _s_omega(x0, x1, x2, tri, cen, an, size, j, s, c)
             out[k, a] = tot / (4.0 * math.pi)
     return out
 
@@ -460,18 +477,22 @@ class BemSolver:
         planes: heights [m] of horizontal insulating planes: () free space, (0,) the water surface,
             (0, -D) the surface and the floor (image series of ``image_order`` reflections).
         image_order: reflections kept with two planes (``IMAGE_ORDER``).
+        clearance_ratio: electrodes nearer a panel than this many panel sizes are refused
+            (``MIN_CLEARANCE_RATIO``, the 0.5 % rule; lower it to accept a coarser mesh's error).
 
     Raises :class:`BemError` (one line naming the object) before any assembly for a surface that is
     not closed, self-intersects, crosses another body, or pierces a plane.
     """
 
-    def __init__(self, bodies, sigma_w: float, *, planes=(), image_order: int = IMAGE_ORDER):
+    def __init__(self, bodies, sigma_w: float, *, planes=(), image_order: int = IMAGE_ORDER,
+                 clearance_ratio: float = MIN_CLEARANCE_RATIO):
         bodies = list(bodies)
         if not bodies:
             raise BemError("no bodies to solve")
         if not (math.isfinite(sigma_w) and sigma_w > 0):
             raise BemError(f"water conductivity must be > 0, got {sigma_w!r}")
         self.bodies, self.sigma_w, self.planes = bodies, float(sigma_w), tuple(float(p) for p in planes)
+        self.clearance_ratio = float(clearance_ratio)
         if len(self.planes) > 2:
             raise BemError(f"at most two planes (surface and floor), got {self.planes}")
         for b in bodies:
@@ -490,7 +511,8 @@ class BemSolver:
         sig = np.array([b.conductivity_s_per_m for b in bodies])
         lam_body = (sig - self.sigma_w) / (sig + self.sigma_w)
         self.lam = lam_body[self.body_of_panel]
-        a = _assemble(self.centroids, self.lam, self._tri, self.images)
+        self._an = np.ascontiguousarray(self.normals * self.areas[:, None])
+        a = _assemble(self.centroids, self.lam, self._tri, self._an, self.panel_size, self.images)
         # the constant density on a body is (1 - lam) times itself under the operator and adds nothing
         # outside it (D 1 = 0 there): a rank-one term per body keeps the matrix regular as lam -> 1 and
         # changes the density only by such constants (module docstring)
@@ -528,7 +550,8 @@ class BemSolver:
     def potential(self, points, nu) -> np.ndarray:
         """dphi (N, P) [V] at points (N, P, 3) from pose k's density nu[:, k] (M, N)."""
         pts = np.ascontiguousarray(points, dtype=float)
-        return _perturbation(pts, np.ascontiguousarray(nu, dtype=float), self._tri, self.images)
+        return _perturbation(pts, np.ascontiguousarray(nu, dtype=float), self._tri, self.centroids, self._an,
+                             self.panel_size, self.images)
 
     def perturbation(self, points, sources, strengths, *, check: bool = True) -> np.ndarray:
         """The objects' perturbation dphi (N, P) [V] at points (N, P, 3) [m] for N poses of point
@@ -556,8 +579,8 @@ class BemSolver:
 
     def check_clear(self, points) -> None:
         """:class:`BemError` naming the object if a point (an electrode) lies inside one, or nearer its
-        panels than ``MIN_CLEARANCE_RATIO`` of their size (too near for the quadrature: a finer
-        mesh is needed there)."""
+        panels' centroids than ``clearance_ratio`` times their size (the mesh is too coarse there
+        for 0.5 % of the peak)."""
         pts = np.asarray(points, float).reshape(-1, 3)
         ins = self.inside(pts)
         if (ins >= 0).any():
@@ -566,11 +589,11 @@ class BemSolver:
                            "lies inside it")
         from scipy.spatial import cKDTree
         d, j = cKDTree(self.centroids).query(pts)
-        near = d < MIN_CLEARANCE_RATIO * self.panel_size[j]
+        near = d < self.clearance_ratio * self.panel_size[j]
         if near.any():
             i = int(np.argmax(near))
             raise BemError(f"object {self.bodies[self.body_of_panel[j[i]]].name!r}: an electrode "
-                           f"{d[i] * 1e3:.2f} mm from its surface is nearer than {MIN_CLEARANCE_RATIO} of its panels "
+                           f"{d[i] * 1e3:.2f} mm from its surface is nearer than {self.clearance_ratio:g} of its panels "
                            f"({self.panel_size[j[i]] * 1e3:.2f} mm): the mesh is too coarse there")
 
     # -- fixed carriage, many readings
@@ -587,7 +610,7 @@ class BemSolver:
         bad = self.inside(tips.reshape(-1, 3)).reshape(len(xy), 4).max(axis=1) >= 0
         from scipy.spatial import cKDTree
         d, j = cKDTree(self.centroids).query(tips.reshape(-1, 3))
-        bad |= (d < MIN_CLEARANCE_RATIO * self.panel_size[j]).reshape(len(xy), 4).any(axis=1)
+        bad |= (d < self.clearance_ratio * self.panel_size[j]).reshape(len(xy), 4).any(axis=1)
         vals = np.full(len(xy), np.nan)
         good = np.flatnonzero(~bad)
         q = np.array([strength_v_m, -strength_v_m])

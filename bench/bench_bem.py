@@ -1,0 +1,193 @@
+"""Boundary-element benchmark (twin.bem, issue 29's speed targets), each figure beside the Eq. 1 path
+(``FieldModel(scene).carriage_signal_v``) measured in the same run.
+
+- set-up (assembly + LU) of a 2,000-panel sphere, the large-steel-fresh target with the tank's
+  surface and floor (target <= 10 s);
+- ms per reading, direct solves: one pose, and a batch of 1,000 poses (target <= 1 ms);
+- the carriage table (twin.bem.BemSolver.carriage_table): build time, ms per reading from it, and
+  its interpolation error against direct solves at random poses;
+- the six-column map (global-six-cylinders, each column floor to surface, open at the two
+  insulating planes, rings graded about the electrodes' depth): set-up, table over the workspace,
+  then 100,000 readings (target <= 5 s after set-up);
+- ``--convergence``: the sphere against the Legendre series by panel count, and the two-plane
+  image series by order (the tables of docs/bem.md).
+
+    python bench/bench_bem.py [--repeats 3] [--map-step-mm 2] [--convergence]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+from numpy.polynomial import legendre
+
+from electrolocation.models.scene import load_scene
+from electrolocation.twin import bem
+from electrolocation.twin.field import FieldModel
+
+TIPS = ("emitter_pos", "emitter_neg", "sensor_a", "sensor_b")
+
+
+def timed(fn, repeats):
+    out, times = None, []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t)
+    return out, statistics.median(times)
+
+
+def offsets(scene):
+    o = scene.electrodes.offsets_m()
+    return np.array([o[k] for k in TIPS])
+
+
+def carriage_tips(offs, xy):
+    return offs[None] + np.c_[xy, np.zeros(len(xy))][:, None]
+
+
+def direct(solver, offs, k, xy, check=False):
+    t = carriage_tips(offs, xy)
+    d = solver.perturbation(t[:, 2:4], t[:, 0:2], np.array([k, -k]), check=check)
+    return d[:, 0] - d[:, 1]
+
+
+def series(points, source, centre, a, st, sw, nmax=80):
+    """The sphere's Legendre series for a unit point source (as tests/test_bem.py)."""
+    r, d = points - centre, source - centre
+    rn, dn = np.linalg.norm(r, axis=-1), np.linalg.norm(d, axis=-1)
+    cg = np.sum(r * d, axis=-1) / (rn * dn)
+    out = 0.0
+    for n in range(1, nmax + 1):
+        c = np.zeros(n + 1)
+        c[n] = 1.0
+        out = out + n * (sw - st) / (n * st + (n + 1) * sw) * (a / (dn * rn)) * (a * a / (dn * rn)) ** n * legendre.legval(cg, c)
+    return out
+
+
+def convergence(sw=0.016):
+    offs = np.array([[0.0255, 0, -0.05], [-0.0255, 0, -0.05], [0, 0.0255, -0.05], [0, -0.0255, -0.05]])
+    xs = np.linspace(-0.04, 0.04, 17)
+    gx, gy = np.meshgrid(xs, xs)
+    tips = carriage_tips(offs, np.stack([gx.ravel(), gy.ravel()], axis=1))
+    print("sphere 3 mm under the tips, free space, against the series: max |error| / peak over a 17 x 17 scan")
+    print("| radius | material | panels | panel size / gap | error / peak | set-up s |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for a in (0.0127, 0.01905):
+        c = np.array([0, 0, -0.053 - a])
+        for name, st in (("steel", 1 / 60e-8), ("Delrin", 1e-13)):
+            exact = sum(sg * (series(tips[:, 2], tips[:, k], c, a, st, sw) - series(tips[:, 3], tips[:, k], c, a, st, sw))
+                        for k, sg in ((0, 1.0), (1, -1.0)))
+            for panels in (320, 720, 1280, 2000, 3380, 4500):
+                t = time.perf_counter()
+                s = bem.BemSolver([bem.sphere_body("s", c, a, st, panels=panels)], sw)
+                ts = time.perf_counter() - t
+                got = s.perturbation(tips[:, 2:4], tips[:, 0:2], np.array([1.0, -1.0]), check=False)
+                err = np.abs(got[:, 0] - got[:, 1] - exact).max() / np.abs(exact).max()
+                print(f"| {a * 1e3:.2f} mm | {name} | {s.panels} | {s.panel_size.mean() / 0.003:.2f} | {err * 100:.2f} % | {ts:.2f} |")
+    print("\nimage series (surface and floor, D = 160 mm), 2,000-panel large steel sphere and one column: "
+          "max change of the readings against order 16, / peak")
+    sc = load_scene("large-steel-fresh")
+    col = load_scene("global-six-cylinders").objects[4]
+    offs = offsets(sc)
+    xy = np.random.default_rng(0).uniform(-0.05, 0.05, size=(60, 2))
+    for label, body in (("sphere", bem.body_from_object(sc.target, panels=2000)),
+                        ("column", bem.body_from_object(col, depth_m=0.16, focus_z_m=-0.05))):
+        rows = {}
+        pts = xy + (np.array(col.position_m[:2]) + [0.0, 0.04] if label == "column" else 0.0)
+        for order in (1, 2, 4, 8, 16):
+            s = bem.BemSolver([body], sw, planes=(0.0, -0.16), image_order=order)
+            rows[order] = direct(s, offs, 1.0, pts)
+        peak = np.abs(rows[16]).max()
+        print(label, {o: f"{np.abs(r - rows[16]).max() / peak:.1e}" for o, r in rows.items() if o != 16})
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--map-step-mm", type=float, default=2.0)
+    ap.add_argument("--convergence", action="store_true")
+    args = ap.parse_args(argv)
+    if args.convergence:
+        convergence()
+        return
+    rng = np.random.default_rng(0)
+    r = args.repeats
+
+    # ---- one 2,000-panel object
+    sc = load_scene("large-steel-fresh")
+    fm = FieldModel(sc)
+    offs, k, d = offsets(sc), fm.k, sc.water_depth_m
+    body = bem.body_from_object(sc.target, panels=2000)
+    # 2,000 panels put the tips 1.27 panel sizes from this sphere: 0.44 % of the peak (steel, the
+    # convergence table), under the 1.5 of the default rule, so the rule is relaxed to 1.25 here
+    make = lambda: bem.BemSolver([body], sc.water_conductivity_s_per_m, planes=(0.0, -d), clearance_ratio=1.25)  # noqa: E731
+    t = time.perf_counter()
+    solver = make()
+    first = time.perf_counter() - t
+    solver, setup = timed(make, r)
+    xy1 = np.array([[0.011, -0.007]])
+    fm.carriage_signal_v(xy1)
+    _, eq1_one = timed(lambda: fm.carriage_signal_v(xy1), 20)
+    _, bem_one = timed(lambda: direct(solver, offs, k, xy1, check=True), 5)
+    xyb = rng.uniform(-0.06, 0.06, size=(1000, 2))
+    _, eq1_batch = timed(lambda: fm.carriage_signal_v(xyb), 5)
+    _, bem_batch = timed(lambda: direct(solver, offs, k, xyb), r)
+    print(f"large-steel-fresh target, {solver.panels} panels, surface and floor ({len(solver.images)} image maps)")
+    print(f"  set-up (assembly + LU): {setup:.2f} s median (first in this process, numba's cache loaded: {first:.2f} s)")
+    print(f"  one reading, direct: {bem_one * 1e3:.2f} ms; Eq. 1 {eq1_one * 1e6:.1f} us; ratio {bem_one / eq1_one:.0f}x")
+    print(f"  1,000 readings, direct: {bem_batch / 1e3 * 1e3:.3f} ms a reading; Eq. 1 {eq1_batch / 1e3 * 1e6:.2f} us; "
+          f"ratio {bem_batch / eq1_batch:.0f}x")
+    step = 1e-3
+    xs = np.arange(-0.06, 0.06 + step / 2, step)
+    table, build = timed(lambda: solver.carriage_table(offs, k, xs, xs), 1)
+    xyr = rng.uniform(-0.06, 0.06, size=(100_000, 2))
+    _, tab_read = timed(lambda: table.signal_v(xyr), r)
+    _, eq1_read = timed(lambda: fm.carriage_signal_v(xyr), r)
+    chk = rng.uniform(-0.059, 0.059, size=(300, 2))
+    ref = direct(solver, offs, k, chk)
+    peak = np.nanmax(np.abs(table.values_v))
+    err = np.abs(table.signal_v(chk) - ref) / peak
+    print(f"  carriage table, {len(xs)}^2 poses at {step * 1e3:.0f} mm: built in {build:.1f} s "
+          f"({build / table.values_v.size * 1e3:.2f} ms a pose)")
+    print(f"  100,000 readings from it: {tab_read:.3f} s ({tab_read / 1e5 * 1e6:.2f} us a reading); Eq. 1 {eq1_read:.3f} s; "
+          f"ratio {tab_read / eq1_read:.2f}x")
+    print(f"  its error against direct solves at 300 random poses: median {np.median(err):.1e}, max {err.max():.1e} of the peak")
+
+    # ---- the six-column map
+    sc = load_scene("global-six-cylinders")
+    fm = FieldModel(sc)
+    offs, k, d = offsets(sc), fm.k, sc.water_depth_m
+    bodies = [bem.body_from_object(o, depth_m=d, focus_z_m=-sc.electrodes.depth_m) for o in sc.objects]
+    solver, setup = timed(lambda: bem.BemSolver(bodies, sc.water_conductivity_s_per_m, planes=(0.0, -d)), 1)
+    step = args.map_step_mm * 1e-3
+    xs = np.arange(sc.workspace.x_min_m, sc.workspace.x_max_m + step / 2, step)
+    ys = np.arange(sc.workspace.y_min_m, sc.workspace.y_max_m + step / 2, step)
+    table, build = timed(lambda: solver.carriage_table(offs, k, xs, ys), 1)
+    xyr = np.c_[rng.uniform(sc.workspace.x_min_m, sc.workspace.x_max_m, 100_000), rng.uniform(sc.workspace.y_min_m, sc.workspace.y_max_m, 100_000)]
+    vals, tab_read = timed(lambda: table.signal_v(xyr), r)
+    eq1, eq1_read = timed(lambda: fm.carriage_signal_v(xyr), r)
+    valid = np.isfinite(vals)
+    chk = xyr[valid][:300]
+    ref = direct(solver, offs, k, chk)
+    peak = np.nanmax(np.abs(table.values_v))
+    err = np.abs(table.signal_v(chk) - ref) / peak
+    print(f"global-six-cylinders: {solver.panels} panels (six columns, floor to surface), {len(solver.images)} image maps")
+    print(f"  set-up (assembly + LU): {setup:.2f} s")
+    print(f"  carriage table, {len(xs)} x {len(ys)} poses at {step * 1e3:g} mm: built in {build:.1f} s; "
+          f"{np.isnan(table.values_v).mean() * 100:.1f} % of the poses put a tip inside a column or within a panel of it (NaN)")
+    print(f"  100,000 readings: {tab_read:.3f} s from the table; Eq. 1 {eq1_read:.3f} s; ratio {tab_read / eq1_read:.2f}x; "
+          f"{(~valid).mean() * 100:.1f} % NaN")
+    print(f"  table error against direct solves at 300 random valid poses: median {np.median(err):.1e}, "
+          f"max {err.max():.1e} of the peak")
+    both = valid & np.isfinite(eq1)
+    print(f"  Eq. 1 (line dipoles) against the BEM over the valid poses: median |difference| "
+          f"{np.median(np.abs(eq1[both] - vals[both])) / peak:.1e} of the BEM peak, BEM peak / Eq. 1 peak "
+          f"{peak / np.abs(eq1[both]).max():.2f}")
+
+
+if __name__ == "__main__":
+    main()
