@@ -12,7 +12,7 @@
 - ``--convergence``: the sphere against the Legendre series by panel count, and the two-plane
   image series by order (the tables of docs/bem.md).
 
-    python bench/bench_bem.py [--repeats 3] [--map-step-mm 2] [--convergence]
+    python bench/bench_bem.py [--repeats 3] [--map-step-mm 2] [--sphere-step-mm 2] [--convergence]
 """
 
 from __future__ import annotations
@@ -109,6 +109,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--map-step-mm", type=float, default=2.0)
+    ap.add_argument("--sphere-step-mm", type=float, default=2.0)
     ap.add_argument("--convergence", action="store_true")
     args = ap.parse_args(argv)
     if args.convergence:
@@ -141,7 +142,7 @@ def main(argv=None):
     print(f"  one reading, direct: {bem_one * 1e3:.2f} ms; Eq. 1 {eq1_one * 1e6:.1f} us; ratio {bem_one / eq1_one:.0f}x")
     print(f"  1,000 readings, direct: {bem_batch / 1e3 * 1e3:.3f} ms a reading; Eq. 1 {eq1_batch / 1e3 * 1e6:.2f} us; "
           f"ratio {bem_batch / eq1_batch:.0f}x")
-    step = 1e-3
+    step = args.sphere_step_mm * 1e-3
     xs = np.arange(-0.06, 0.06 + step / 2, step)
     table, build = timed(lambda: solver.carriage_table(offs, k, xs, xs), 1)
     xyr = rng.uniform(-0.06, 0.06, size=(100_000, 2))
@@ -151,7 +152,7 @@ def main(argv=None):
     ref = direct(solver, offs, k, chk)
     peak = np.nanmax(np.abs(table.values_v))
     err = np.abs(table.signal_v(chk) - ref) / peak
-    print(f"  carriage table, {len(xs)}^2 poses at {step * 1e3:.0f} mm: built in {build:.1f} s "
+    print(f"  carriage table, {len(xs)}^2 poses at {step * 1e3:g} mm: built in {build:.1f} s "
           f"({build / table.values_v.size * 1e3:.2f} ms a pose)")
     print(f"  100,000 readings from it: {tab_read:.3f} s ({tab_read / 1e5 * 1e6:.2f} us a reading); Eq. 1 {eq1_read:.3f} s; "
           f"ratio {tab_read / eq1_read:.2f}x")
@@ -175,10 +176,13 @@ def main(argv=None):
     ref = direct(solver, offs, k, chk)
     peak = np.nanmax(np.abs(table.values_v))
     err = np.abs(table.signal_v(chk) - ref) / peak
+    tips = carriage_tips(offs, np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2))
+    inside = (solver.inside(tips.reshape(-1, 3)).reshape(-1, 4) >= 0).any(axis=1).mean()
     print(f"global-six-cylinders: {solver.panels} panels (six columns, floor to surface), {len(solver.images)} image maps")
     print(f"  set-up (assembly + LU): {setup:.2f} s")
     print(f"  carriage table, {len(xs)} x {len(ys)} poses at {step * 1e3:g} mm: built in {build:.1f} s; "
-          f"{np.isnan(table.values_v).mean() * 100:.1f} % of the poses put a tip inside a column or within a panel of it (NaN)")
+          f"{np.isnan(table.values_v).mean() * 100:.1f} % of the poses put a tip inside a column ({inside * 100:.1f} %) or "
+          f"nearer than the clearance rule allows (NaN)")
     print(f"  100,000 readings: {tab_read:.3f} s from the table; Eq. 1 {eq1_read:.3f} s; ratio {tab_read / eq1_read:.2f}x; "
           f"{(~valid).mean() * 100:.1f} % NaN")
     print(f"  table error against direct solves at 300 random valid poses: median {np.median(err):.1e}, "

@@ -233,3 +233,22 @@ def test_electrodes_inside_or_too_near_an_object_are_refused():
         s.perturbation(np.array([[[0.0, 0.0, -0.08]]]), src, [1.0, -1.0])
     with pytest.raises(bem.BemError, match="'ball'.*too coarse"):
         s.perturbation(np.array([[[0.0, 0.0, -0.0695]]]), src, [1.0, -1.0])
+
+
+def test_carriage_table_interpolation_is_exact_for_quadratics_and_falls_back_beside_nan():
+    # Keys' cubic convolution (a = -1/2) reproduces polynomials of degree 2; bilinear, degree 1
+    xs, ys = np.linspace(-0.02, 0.02, 11), np.linspace(-0.01, 0.03, 9)
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    quad = lambda x, y: 3 * x * x + 2 * x * y - y * y + 0.5 * x + 1.0   # noqa: E731
+    table = bem.CarriageTable(xs, ys, quad(gx, gy))
+    rng = np.random.default_rng(2)
+    xy = np.c_[rng.uniform(xs[1], xs[-2], 50), rng.uniform(ys[1], ys[-2], 50)]
+    np.testing.assert_allclose(table.signal_v(xy), quad(xy[:, 0], xy[:, 1]), rtol=1e-12, atol=1e-15)
+    lin = lambda x, y: 2 * x - 3 * y + 0.1     # noqa: E731
+    v = lin(gx, gy)
+    v[5, 4] = np.nan
+    table = bem.CarriageTable(xs, ys, v)
+    beside = np.array([[xs[6] + 0.3 * (xs[7] - xs[6]), ys[4] + 0.5 * (ys[5] - ys[4])]])  # a corner-free cell
+    np.testing.assert_allclose(table.signal_v(beside), lin(*beside[0]), rtol=1e-12)
+    touching = np.array([[xs[5] + 0.2 * (xs[6] - xs[5]), ys[4] + 0.1 * (ys[5] - ys[4])]])
+    assert np.isnan(table.signal_v(touching)).all()

@@ -78,6 +78,19 @@ FAR_RATIO = 8.0
 RESIDUAL_TOL = 1e-8
 
 
+# numba's parallel loops hand out their outer iterations to threads; below this many (poses, or
+# points for the inside test) one thread is quicker: waking the others took ~20 ms for one pose on
+# the shared 2-core machine, against ~1 ms for the sums themselves.
+PARALLEL_MIN = 16
+
+
+def _run(kernel, outer: int, *args):
+    """``kernel(*args)`` on numba's threads, or its serial twin when ``outer`` iterations are too few."""
+    if outer >= PARALLEL_MIN:
+        return kernel(*args)
+    return _SERIAL[kernel](*args)
+
+
 class BemError(ValueError):
     """Bad input to the boundary-element solve (the message names the object and the problem)."""
 
@@ -130,49 +143,87 @@ def _assemble(cen, lam, tri, an, size, images):
     return a
 
 
+@nb.njit(cache=True)
+def _incident_pose(k, cen, src, q, images, out):
+    """Pose k of :func:`_incident`."""
+    for s in range(src.shape[1]):
+        for g in range(images.shape[0]):
+            sx, sy, sz = src[k, s, 0], src[k, s, 1], images[g, 0] * src[k, s, 2] + images[g, 1]
+            for i in range(cen.shape[0]):
+                out[i, k] += q[k, s] / math.sqrt((cen[i, 0] - sx) ** 2 + (cen[i, 1] - sy) ** 2 + (cen[i, 2] - sz) ** 2)
+
+
 @nb.njit(cache=True, parallel=True)
 def _incident(cen, src, q, images):
     """phi (M, N) at the centroids for N poses of point sources src (N, S, 3), strengths q (N, S),
     phi = q / |r - r_s| with the images of each source."""
-    m, n, ns = cen.shape[0], src.shape[0], src.shape[1]
-    out = np.zeros((m, n))
-    for k in nb.prange(n):
-        for s in range(ns):
-            for g in range(images.shape[0]):
-                sx, sy, sz = src[k, s, 0], src[k, s, 1], images[g, 0] * src[k, s, 2] + images[g, 1]
-                for i in range(m):
-                    out[i, k] += q[k, s] / math.sqrt((cen[i, 0] - sx) ** 2 + (cen[i, 1] - sy) ** 2 + (cen[i, 2] - sz) ** 2)
+    out = np.zeros((cen.shape[0], src.shape[0]))
+    for k in nb.prange(src.shape[0]):
+        _incident_pose(k, cen, src, q, images, out)
     return out
+
+
+@nb.njit(cache=True)
+def _incident_serial(cen, src, q, images):
+    out = np.zeros((cen.shape[0], src.shape[0]))
+    for k in range(src.shape[0]):
+        _incident_pose(k, cen, src, q, images, out)
+    return out
+
+
+@nb.njit(cache=True)
+def _perturbation_pose(k, pts, nu, tri, cen, an, size, images, out):
+    """Pose k of :func:`_perturbation`."""
+    for a in range(pts.shape[1]):
+        x0, x1, x2 = pts[k, a, 0], pts[k, a, 1], pts[k, a, 2]
+        tot = 0.0
+        for g in range(images.shape[0]):
+            s, c = images[g, 0], images[g, 1]
+            for j in range(tri.shape[0]):
+                tot += nu[j, k] * _s_omega(x0, x1, x2, tri, cen, an, size, j, s, c)
+        out[k, a] = tot / (4.0 * math.pi)
 
 
 @nb.njit(cache=True, parallel=True)
 def _perturbation(pts, nu, tri, cen, an, size, images):
     """dphi = -D nu (N, P) at points pts (N, P, 3) for pose k's density nu[:, k] (M, N):
     sum_j nu_j s Omega_j(x) / (4 pi), exact for a constant density on a flat panel."""
-    n, p, m = pts.shape[0], pts.shape[1], tri.shape[0]
-    out = np.zeros((n, p))
-    for k in nb.prange(n):
-        for a in range(p):
-            x0, x1, x2 = pts[k, a, 0], pts[k, a, 1], pts[k, a, 2]
-            tot = 0.0
-            for g in range(images.shape[0]):
-                s, c = images[g, 0], images[g, 1]
-                for j in range(m):
-                    tot += nu[j, k] * _s_omega(x0, x1, x2, tri, cen, an, size, j, s, c)
-            out[k, a] = tot / (4.0 * math.pi)
+    out = np.zeros((pts.shape[0], pts.shape[1]))
+    for k in nb.prange(pts.shape[0]):
+        _perturbation_pose(k, pts, nu, tri, cen, an, size, images, out)
     return out
+
+
+@nb.njit(cache=True)
+def _perturbation_serial(pts, nu, tri, cen, an, size, images):
+    out = np.zeros((pts.shape[0], pts.shape[1]))
+    for k in range(pts.shape[0]):
+        _perturbation_pose(k, pts, nu, tri, cen, an, size, images, out)
+    return out
+
+
+@nb.njit(cache=True)
+def _winding_point(k, pts, tri, out):
+    tot = 0.0
+    for j in range(tri.shape[0]):
+        tot += _omega(pts[k, 0], pts[k, 1], pts[k, 2], tri, j, 1.0, 0.0)
+    out[k] = tot / (4.0 * math.pi)
 
 
 @nb.njit(cache=True, parallel=True)
 def _winding(pts, tri):
     """Winding number of closed outward surfaces about each point (N,): 1 inside, 0 outside."""
-    n = pts.shape[0]
-    out = np.zeros(n)
-    for k in nb.prange(n):
-        tot = 0.0
-        for j in range(tri.shape[0]):
-            tot += _omega(pts[k, 0], pts[k, 1], pts[k, 2], tri, j, 1.0, 0.0)
-        out[k] = tot / (4.0 * math.pi)
+    out = np.zeros(pts.shape[0])
+    for k in nb.prange(pts.shape[0]):
+        _winding_point(k, pts, tri, out)
+    return out
+
+
+@nb.njit(cache=True)
+def _winding_serial(pts, tri):
+    out = np.zeros(pts.shape[0])
+    for k in range(pts.shape[0]):
+        _winding_point(k, pts, tri, out)
     return out
 
 
@@ -218,6 +269,9 @@ def _first_crossing(tv, tf, sv, sf, same):
                 if _seg_hits_tri(p, q, sv[sf[j, 0]], sv[sf[j, 1]], sv[sf[j, 2]]):
                     return i, j
     return -1, -1
+
+
+_SERIAL = {_incident: _incident_serial, _perturbation: _perturbation_serial, _winding: _winding_serial}
 
 
 # ---------------------------------------------------------------- bodies
@@ -540,7 +594,7 @@ class BemSolver:
         strengths (S,) or (N, S) [V m] (phi = q / |r - r_s|, with the sources' images)."""
         src = np.ascontiguousarray(sources, dtype=float)
         q = np.ascontiguousarray(np.broadcast_to(np.asarray(strengths, float), src.shape[:2]))
-        return _incident(self.centroids, src, q, self.images)
+        return _run(_incident, len(src), self.centroids, src, q, self.images)
 
     def density(self, phi) -> np.ndarray:
         """The double-layer density nu (M, K) for the incident potential at the centroids (M, K)."""
@@ -550,8 +604,8 @@ class BemSolver:
     def potential(self, points, nu) -> np.ndarray:
         """dphi (N, P) [V] at points (N, P, 3) from pose k's density nu[:, k] (M, N)."""
         pts = np.ascontiguousarray(points, dtype=float)
-        return _perturbation(pts, np.ascontiguousarray(nu, dtype=float), self._tri, self.centroids, self._an,
-                             self.panel_size, self.images)
+        return _run(_perturbation, len(pts), pts, np.ascontiguousarray(nu, dtype=float), self._tri, self.centroids,
+                    self._an, self.panel_size, self.images)
 
     def perturbation(self, points, sources, strengths, *, check: bool = True) -> np.ndarray:
         """The objects' perturbation dphi (N, P) [V] at points (N, P, 3) [m] for N poses of point
@@ -573,7 +627,7 @@ class BemSolver:
         pts = np.ascontiguousarray(np.asarray(points, float).reshape(-1, 3))
         out = np.full(len(pts), -1)
         for k, tri in enumerate(self._closed):
-            w = _winding(pts, tri)
+            w = _run(_winding, len(pts) // 4, pts, tri)
             out[(out < 0) & (w > 0.5)] = k
         return out
 
@@ -644,7 +698,9 @@ class CarriageTable:
                          0.5 * t3 - 0.5 * t2], axis=-1)
 
     def signal_v(self, xy_m) -> np.ndarray:
-        """Readings [V] at carriage positions (N, 2); NaN outside the grid."""
+        """Readings [V] at carriage positions (N, 2); NaN outside the grid. A reading whose 4 x 4
+        stencil touches a NaN node (a pose too near an object) falls back to the bilinear form of its
+        cell's corners (second order), NaN only if one of those is NaN."""
         xy = np.atleast_2d(np.asarray(xy_m, float))
         fx = (xy[:, 0] - self.x_m[0]) / self._hx
         fy = (xy[:, 1] - self.y_m[0]) / self._hy
@@ -652,13 +708,19 @@ class CarriageTable:
         ok = (fx >= 0) & (fx <= nx - 1) & (fy >= 0) & (fy <= ny - 1)
         ix = np.clip(np.floor(fx).astype(int), 0, nx - 2)
         iy = np.clip(np.floor(fy).astype(int), 0, ny - 2)
-        wx, wy = self._weights(fx - ix), self._weights(fy - iy)
+        tx, ty = fx - ix, fy - iy
+        wx, wy = self._weights(tx), self._weights(ty)
         out = np.zeros(len(xy))
         p = self._padded
         for a in range(4):
             row = p[ix + a]                                  # padded index ix + a is node ix + a - 1
             for b in range(4):
                 out += wx[:, a] * wy[:, b] * row[np.arange(len(xy)), iy + b]
+        bad = np.isnan(out)
+        if bad.any():
+            v, i, j, u, w = self.values_v, ix[bad], iy[bad], tx[bad], ty[bad]
+            out[bad] = ((1 - u) * (1 - w) * v[i, j] + u * (1 - w) * v[i + 1, j] + (1 - u) * w * v[i, j + 1]
+                        + u * w * v[i + 1, j + 1])
         out[~ok] = np.nan
         return out
 
