@@ -252,3 +252,10 @@ def test_carriage_table_interpolation_is_exact_for_quadratics_and_falls_back_bes
     np.testing.assert_allclose(table.signal_v(beside), lin(*beside[0]), rtol=1e-12)
     touching = np.array([[xs[5] + 0.2 * (xs[6] - xs[5]), ys[4] + 0.1 * (ys[5] - ys[4])]])
     assert np.isnan(table.signal_v(touching)).all()
+
+
+def test_a_solve_whose_residual_is_not_small_is_refused(monkeypatch):
+    # the LU solve's residual on a test right-hand side is ~1e-15; a tolerance below it must refuse
+    monkeypatch.setattr(bem, "RESIDUAL_TOL", 0.0)
+    with pytest.raises(bem.BemError, match="'ball'.*does not converge"):
+        bem.BemSolver([bem.sphere_body("ball", (0, 0, -0.08), 0.01, STEEL, panels=180)], SW)

@@ -32,7 +32,8 @@ along those constants.
 Discretisation: flat triangles (spheres and ellipsoids scaled to the exact volume, columns'
 polygons to the exact cross-section: the inscribed ones lack an O(h^2) share of the
 polarisability), a constant density per panel (P0), collocation at the centroids, the incident
-potential sampled there. Solved by LU (scipy), factorised once per geometry: a direct solve has no
+potential sampled there; a panel beyond ``FAR_RATIO`` panel sizes of the point by its centroid rule
+(a point dipole A n). Solved by LU (scipy), factorised once per geometry: a direct solve has no
 iteration to fail to converge; its residual is checked on a test right-hand side (BemError if it
 is not small, e.g. degenerate panels).
 
@@ -275,6 +276,13 @@ _SERIAL = {_incident: _incident_serial, _perturbation: _perturbation_serial, _wi
 
 
 # ---------------------------------------------------------------- bodies
+# A column's mesh: sides of its polygon, and the growth of its rings' height away from the
+# electrodes' depth (square panels there). The induced charge spreads along the whole column (the
+# slab confines the current), so the far rings matter: with the tips 1.5 panel sizes from a 15.9 mm
+# brass column the readings differ from a 24-sided, 1.1-growth mesh's by 0.8 % at (16, 1.1), 4 % at
+# (16, 1.25), 1.5 % at (24, 1.25) (docs/bem.md).
+COLUMN_SECTIONS = 16
+COLUMN_GROWTH = 1.1
 @dataclass(frozen=True)
 class BemBody:
     """One object's surface: flat triangles (outward-oriented) and its conductivity.
@@ -440,8 +448,8 @@ def column_heights(depth_m: float, step_m: float, focus_z_m: float | None = None
     return np.unique(np.concatenate([down, up]))
 
 
-def column_body(name, xy_m, radius_m, depth_m, conductivity_s_per_m, *, sections: int = 16,
-                focus_z_m: float | None = None, growth: float = 1.25) -> BemBody:
+def column_body(name, xy_m, radius_m, depth_m, conductivity_s_per_m, *, sections: int = COLUMN_SECTIONS,
+                focus_z_m: float | None = None, growth: float = COLUMN_GROWTH) -> BemBody:
     """A vertical column from the floor (z = -D) to the surface (z = 0): its side only, open at the
     two insulating planes (use it with ``planes=(0, -D)``); rings graded about ``focus_z_m``."""
     step = 2 * math.pi * radius_m / sections
