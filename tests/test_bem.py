@@ -259,3 +259,18 @@ def test_a_solve_whose_residual_is_not_small_is_refused(monkeypatch):
     monkeypatch.setattr(bem, "RESIDUAL_TOL", 0.0)
     with pytest.raises(bem.BemError, match="'ball'.*does not converge"):
         bem.BemSolver([bem.sphere_body("ball", (0, 0, -0.08), 0.01, STEEL, panels=180)], SW)
+
+
+def test_scene_spheres_and_ellipsoids_become_their_surfaces():
+    from electrolocation.models.scene import SceneObject
+    rot = Rotation.from_euler("zyx", [30, 10, -20], degrees=True).as_matrix()
+    e = SceneObject(name="egg", shape="ellipsoid", position_m=(0.01, -0.02, -0.08), radius_m=0.015,
+                    conductivity_s_per_m=STEEL, semi_axes_m=(0.015, 0.008, 0.006), rotation=tuple(rot.ravel()))
+    b = bem.body_from_object(e, panels=500)
+    local = (b.vertices - e.position_m) @ rot / np.array(e.semi_axes_m)     # body frame, unit sphere
+    # on the ellipsoid, up to the volume-matching scale (the inscribed polyhedron's deficit, < 1 %)
+    np.testing.assert_allclose(np.linalg.norm(local, axis=1), 1.0, atol=0.01)
+    s = load_scene("large-steel-fresh").target
+    sb = bem.body_from_object(s, panels=500)
+    assert len(sb.faces) == 500 and sb.conductivity_s_per_m == s.conductivity_s_per_m
+    np.testing.assert_allclose(np.linalg.norm(sb.vertices - s.position_m, axis=1), s.radius_m, rtol=0.01)

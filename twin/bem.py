@@ -61,9 +61,9 @@ import numpy as np
 import scipy.linalg
 
 _FOUR_PI = 4.0 * math.pi
-# Default reflections of the two-plane image series (surface and floor). Each further pair of
-# reflections moves the images another 2 D away; 8 changes a 2,000-panel sphere's readings by
-# < 1e-4 of the peak against 16, a column's by < 1e-3 (docs/bem.md).
+# Default reflections of the two-plane image series (surface and floor): 17 copies. The emitter
+# pair is a 2-D dipole in the slab, so the series' tail falls only as 1/order^2: order 8 is 2.2e-4
+# of the peak from order 16 for the 2,000-panel large sphere, 1.3e-5 for a column (docs/bem.md).
 IMAGE_ORDER = 8
 # An electrode nearer to a panel's centroid than this many times the panel's size (its longest
 # edge) is refused (BemError: the mesh is too coarse there for 0.5 % of the peak), as is one inside
@@ -278,9 +278,9 @@ _SERIAL = {_incident: _incident_serial, _perturbation: _perturbation_serial, _wi
 # ---------------------------------------------------------------- bodies
 # A column's mesh: sides of its polygon, and the growth of its rings' height away from the
 # electrodes' depth (square panels there). The induced charge spreads along the whole column (the
-# slab confines the current), so the far rings matter: with the tips 1.5 panel sizes from a 15.9 mm
-# brass column the readings differ from a 24-sided, 1.1-growth mesh's by 0.8 % at (16, 1.1), 4 % at
-# (16, 1.25), 1.5 % at (24, 1.25) (docs/bem.md).
+# slab confines the current), so the far rings matter: with a tip 4 mm from a 15.9 mm brass column
+# the readings differ from a 24-sided, 1.1-growth mesh's by 0.8 % of the peak at (16, 1.1), 4 % at
+# (16, 1.25), 1.5 % at (24, 1.25); 0.5 % at (16, 1.1) at the clearance rule's 6.6 mm (docs/bem.md).
 COLUMN_SECTIONS = 16
 COLUMN_GROWTH = 1.1
 @dataclass(frozen=True)
