@@ -274,3 +274,19 @@ def test_scene_spheres_and_ellipsoids_become_their_surfaces():
     sb = bem.body_from_object(s, panels=500)
     assert len(sb.faces) == 500 and sb.conductivity_s_per_m == s.conductivity_s_per_m
     np.testing.assert_allclose(np.linalg.norm(sb.vertices - s.position_m, axis=1), s.radius_m, rtol=0.01)
+
+
+def test_capsule_and_finite_cylinder_reach_their_limits():
+    # a capsule with no straight part is a sphere (trimesh's inscribed mesh: ~2 % short of chi a^3)
+    a = 0.005
+    cap = bem.BemSolver([bem.capsule_body("cap", (0, 0, -0.08), 2 * a + 1e-9, a, np.eye(3), 1e30, count=24)], SW)
+    p = cap.dipole_moment(cap.density(-(cap.centroids @ np.eye(3))))
+    np.testing.assert_allclose(np.diag(p), a**3, rtol=0.04)
+    # a long closed cylinder across the field polarises per unit length as the 2-D one, chi2 a^2 E / 2,
+    # with an end correction that shrinks as a / L
+    excess = []
+    for length in (10 * a, 20 * a):
+        cyl = bem.BemSolver([bem.cylinder_body("cyl", (0, 0, -0.08), length, a, np.eye(3), 1e30, sections=12)], SW)
+        px = cyl.dipole_moment(cyl.density(-cyl.centroids[:, :1]))[0, 0]
+        excess.append(px / (a * a * length / 2) - 1)
+    assert abs(excess[1]) < 0.05 and abs(excess[1]) < abs(excess[0])
