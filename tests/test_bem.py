@@ -290,3 +290,21 @@ def test_capsule_and_finite_cylinder_reach_their_limits():
         px = cyl.dipole_moment(cyl.density(-cyl.centroids[:, :1]))[0, 0]
         excess.append(px / (a * a * length / 2) - 1)
     assert abs(excess[1]) < 0.05 and abs(excess[1]) < abs(excess[0])
+
+
+def test_a_scene_becomes_its_solver():
+    from dataclasses import replace
+
+    from electrolocation.twin.field import FieldModel
+    scene = load_scene("small-delrin-fresh")
+    s = bem.scene_solver(scene, panels=500)
+    assert s.panels == 500 and len(s.images) == 1 + 2 * bem.IMAGE_ORDER     # the surface and the floor
+    free = replace(scene, boundary_images=False)
+    s = bem.scene_solver(free, panels=500)
+    assert len(s.images) == 1
+    fm = FieldModel(free)
+    xy = np.array([[0.06, 0.02], [-0.055, -0.03]])
+    t = bem.tip_offsets(free)[None] + np.c_[xy, np.zeros(2)][:, None]
+    d = s.perturbation(t[:, 2:4], t[:, 0:2], [fm.k, -fm.k])
+    # far from the small sphere (a / d ~ 0.1) Eq. 1 is the series' first term (0.4 % measured)
+    np.testing.assert_allclose(d[:, 0] - d[:, 1], fm.carriage_signal_v(xy), rtol=0.02)

@@ -511,6 +511,25 @@ def body_from_object(obj, *, panels: int = 2000, depth_m: float | None = None,
     raise BemError(f"object {obj.name!r}: no boundary-element surface for shape {obj.shape!r}")
 
 
+def tip_offsets(scene) -> np.ndarray:
+    """(4, 3) the carriage's tip offsets [m], rows emitter +, emitter -, sensor a, sensor b (the
+    order of :meth:`BemSolver.carriage_table`)."""
+    o = scene.electrodes.offsets_m()
+    return np.array([o[k] for k in ("emitter_pos", "emitter_neg", "sensor_a", "sensor_b")])
+
+
+def scene_solver(scene, *, panels: int = 2000, **solver_options) -> "BemSolver":
+    """The solver of a :class:`~electrolocation.models.scene.Scene`'s objects: each through
+    :func:`body_from_object` (columns graded about the electrodes' depth), in the scene's water, with
+    the surface and floor as insulating planes when ``[tank] boundary_images`` is on (here the image
+    series to ``image_order``, not FieldModel's first mirrors; a scene with columns needs them on)."""
+    depth = scene.water_depth_m
+    bodies = [body_from_object(o, panels=panels, depth_m=depth, focus_z_m=-scene.electrodes.depth_m)
+              for o in scene.objects]
+    planes = (0.0, -depth) if scene.boundary_images else ()
+    return BemSolver(bodies, scene.water_conductivity_s_per_m, planes=planes, **solver_options)
+
+
 # ---------------------------------------------------------------- images
 def image_maps(planes, order: int = IMAGE_ORDER) -> np.ndarray:
     """The z maps z -> s z + c ((G, 2) rows (s, c), the identity first) of the reflections in the
