@@ -37,6 +37,12 @@ MATERIALS_S_PER_M: dict[str, float] = {
 }
 
 SHAPES = ("sphere", "cylinder", "ellipsoid", "mesh")
+# [field] model: "dipole", the paper's Eq. 1 for every object and the tank's first-order mirrors
+# (the default of a scene file that does not say: old files read as they always did); "exact", the
+# most exact model the twin has for each object (electrolocation.twin.field: a sphere's full
+# multipole series and the surface and floor reflected to convergence; other shapes keep Eq. 1's
+# dipole model for now, and say so in every run's metadata).
+FIELD_MODELS = ("dipole", "exact")
 
 
 class SceneError(ValueError):
@@ -320,6 +326,11 @@ class Scene:
     description: str = ""
     boundary_images: bool = False
     imperfections: Imperfections = Imperfections()
+    # the field model of the twin's readings ([field] model, FIELD_MODELS) and, if it differs, of
+    # the estimator's model image (--image model; [field] image_model): "exact" / "dipole" is the
+    # model mismatch a real rig imposes on an estimator that images with Eq. 1
+    field_model: str = "dipole"
+    image_field_model: str | None = None
     # "target": the first object is a target to localise (Table I);
     # "map": the whole layout is a map the robot localises itself in (Table II).
     task: str = "target"
@@ -331,6 +342,9 @@ class Scene:
             raise ValueError(f"Scene {self.name!r}: water conductivity must be > 0")
         if self.task not in ("target", "map"):
             raise ValueError(f"Scene {self.name!r}: task must be 'target' or 'map', got {self.task!r}")
+        for what, v in (("field_model", self.field_model), ("image_field_model", self.image_field_model)):
+            if v is not None and v not in FIELD_MODELS:
+                raise ValueError(f"Scene {self.name!r}: {what} must be one of {FIELD_MODELS}, got {v!r}")
 
     @property
     def target(self) -> SceneObject:
@@ -370,6 +384,17 @@ class Scene:
         """No imperfection is simulated (``[imperfections] enabled = false``, or all zero)."""
         return not self.imperfections.active
 
+    @property
+    def image_model(self) -> str:
+        """The field model of the estimator's model image: ``image_field_model``, else the twin's."""
+        return self.image_field_model or self.field_model
+
+    def for_model_image(self) -> "Scene":
+        """This scene as the estimator's model image sees it: its field model is ``image_model``."""
+        if self.image_model == self.field_model:
+            return self
+        return replace(self, field_model=self.image_model, image_field_model=None)
+
     def as_ideal(self) -> "Scene":
         """This scene with every imperfection off (``--ideal``)."""
         return replace(self, imperfections=Imperfections.ideal())
@@ -381,6 +406,7 @@ _SCHEMA: dict[str, dict[str, type | tuple]] = {
     "scene": {"name": str, "description": str, "task": str},
     "water": {"conductivity_us_per_cm": (int, float), "depth_mm": (int, float)},
     "tank": {"size_mm": list, "boundary_images": bool},
+    "field": {"model": str, "image_model": str},
     "electrodes": {"emitter_spacing_mm": (int, float), "sensor_spacing_mm": (int, float),
                    "depth_mm": (int, float), "wire_diameter_mm": (int, float),
                    "exposed_length_mm": (int, float), "interface_impedance_ohm": (int, float),
@@ -605,11 +631,20 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
     task = sc.get("task", "target")
     if task not in ("target", "map"):
         raise _fail(source, "scene.task", f"expected 'target' or 'map', got {task!r}")
+    fd = raw.get("field", {})
+    for key in ("model", "image_model"):
+        if key in fd and fd[key] not in FIELD_MODELS:
+            raise _fail(source, f"field.{key}", f"expected one of {list(FIELD_MODELS)}, got {fd[key]!r}")
+    field_model = fd.get("model", "dipole")
+    image_field_model = fd.get("image_model")
+    if image_field_model == field_model:
+        image_field_model = None
     return Scene(name=sc["name"], description=sc.get("description", ""),
                  water_conductivity_s_per_m=sigma_w, tank_size_m=tank_m, water_depth_m=depth,
                  electrodes=electrodes, amplifier=amp, objects=tuple(objects), workspace=workspace,
                  start_box=start_box, image_grid=grid, boundary_images=tk.get("boundary_images", False),
-                 imperfections=imperfections, task=task, source=source, text=text)
+                 imperfections=imperfections, task=task, source=source, text=text, field_model=field_model,
+                 image_field_model=image_field_model)
 
 
 def _rotation(source, where, euler) -> np.ndarray:

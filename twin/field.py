@@ -68,6 +68,19 @@ surface and the floor. Over the six-cylinder map, where the 2-D reading is over 
 its peak (and no electrode touches a column), the depth-resolved one is 0.15-0.9 of it, a
 median of about 0.5 (tests/test_field_shapes.py).
 
+Field models (``[field] model``, electrolocation.models.scene.FIELD_MODELS). ``"dipole"``: every
+object as above and the tank's first-order mirrors, the paper's Eq. 1 (bit for bit the model of
+every release before the key existed, and the default of a scene file that does not say).
+``"exact"``: a sphere takes its exact multipole series for the two point sources
+(electrolocation.twin.sphere; n = 1 is Eq. 1), summed to a stated tolerance, with the surface and
+floor reflected to convergence (below). Ellipsoids, meshes and columns keep the dipole models above
+in either mode, first-order mirrors included: each object's model is named in every run's metadata
+(:func:`field_metadata`), never silently. At the built-in scenes' gap (the sphere's top 3 mm under
+the tips) Eq. 1 is far off for the 38.1 mm spheres: the exact image's peak is 2.2x Eq. 1's (steel)
+and 2.6x (Delrin), its error a median 70-76 % where the reading exceeds a tenth of its peak; 2 %
+and 7-9 % for the 12.7 mm spheres (docs/physics.md has the map of its error against size and gap).
+``[field] image_model`` sets the estimator's model image apart from the twin (Scene.image_model).
+
 A scene's perturbation is the sum over its objects: first order, object-object
 interaction (the dipole of one object polarising another) is neglected. For two
 objects a distance s apart that term is smaller by about (a/s)^3.
@@ -87,9 +100,25 @@ found on its rig ("within roughly 45 mm", VI-B; docs/fidelity.md). The Table I
 and Table II scenes have them on, as the real tank does; the many-object clutter
 scenes keep them off (the mirrors triple the terms of their field sums);
 ``[tank] boundary_images = false`` gives the paper's free-space model (Eq. 1,
-Fig. 3(A)), and is the default of a scene file that does not say. The images are
-not iterated (a second reflection is smaller by another factor of ~(D / 2D)^2);
-the walls, 375 mm away, are neglected always (below 0.1 %).
+Fig. 3(A)), and is the default of a scene file that does not say. In ``"dipole"`` mode the
+images are not iterated. That is not negligible against the model's own tolerance: reflected to
+convergence, the exact spheres' readings move by up to 1.0 % of the image's peak (38.1 mm
+spheres; 0.5 % for the 12.7 mm ones), a median 1.2-1.4 % where the reading exceeds a tenth of its
+peak (0.5-0.6 %), below the ~1e-3-of-peak noise only at the image's edge. The walls, 375 mm away,
+are neglected always (below 0.1 %).
+
+Reflections to convergence (``"exact"``, exact spheres). The surface and floor make the images
+z -> eps z + 2 m D of every point (twin.sphere.reflection_group); the sphere sees the emitters
+with all their images, and its response is mirrored with all of them, which makes both planes
+carry no current. Eq. 1's term factorises (the dipole in the total field, seen at every image of
+the sensors) and is summed over DIPOLE_REFLECTIONS = 128 reflections: its tail falls like
+1/R^2, and 128 is within 1e-6 of the peak of 512. The higher multipoles go pair by pair over
+MULTIPOLE_REFLECTIONS = 4 (within 4e-6 of the peak of 8). Against a plain brute-force image sum
+(64 orders a side, every pair's full series, extrapolated in the order) the readings agree to
+2e-5 of the peak (tests/test_sphere_series.py). Neglected: the mirrored sphere polarising the
+sphere again, a relative (a / 2h)^3 with h the distance to the nearer plane (~3 % for the 38.1 mm
+spheres 53 mm under the surface, 0.1 % for the 12.7 mm ones). The emitters' own potential at the
+sensors (:meth:`FieldModel.potential`, the misalignment baseline) keeps its first-order mirrors.
 
 The differential signal is dphi(sensor_a) - dphi(sensor_b): with no object
 both sensors sit on the emitters' bisector and read the same potential.
@@ -103,7 +132,8 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from electrolocation.models.scene import Scene
+from electrolocation.models.scene import Scene, SceneError
+from electrolocation.twin import sphere
 
 _FOUR_PI = 4.0 * math.pi
 # Depth quadrature of a vertical column: Gauss-Legendre nodes on each side of the sensors'
@@ -119,6 +149,13 @@ FIELD_THREADS = max(1, min(2, os.cpu_count() or 1))
 THREAD_MIN_WORK = 20_000                 # pose-object terms below which one thread is quicker
 CHUNK_POSES = 50_000                     # poses per call of the compiled loops (memory: a few MB)
 _POOL: tuple[int, int, ThreadPoolExecutor] | None = None       # (process id, threads, the pool)
+SPHERE_WORK = 50                         # an exact sphere's cost in point-dipole terms (the thread rule)
+# The exact spheres' reflections in the mirrored tank (module docstring, "Boundaries"): Eq. 1's term
+# over 128 reflections (257 images of each emitter and of each sensor; its tail falls like 1/R^2,
+# 128 against 512: below 1e-6 of the image's peak) and the higher multipoles over 4 (9 and 9;
+# against 8: below 4e-6 of the peak). docs/physics.md has the convergence table.
+DIPOLE_REFLECTIONS = 128
+MULTIPOLE_REFLECTIONS = 4
 
 
 def _thread_pool(threads: int) -> ThreadPoolExecutor:
@@ -143,6 +180,50 @@ def _close_pool_before_fork() -> None:
 
 if hasattr(os, "register_at_fork"):
     os.register_at_fork(before=_close_pool_before_fork)
+
+
+OBJECT_MODELS = {
+    "sphere-series": "the sphere's exact multipole series (twin.sphere), reflections to convergence",
+    "dipole": "Eq. 1's point dipole, first-order mirrors",
+    "ellipsoid-dipole": "the ellipsoid's polarisation tensor (a point dipole), first-order mirrors",
+    "mesh-ellipsoid-dipole": "the inertia-equivalent ellipsoid's point dipole, first-order mirrors",
+    "column-line-dipoles": "a depth-resolved line of 2-D dipoles, first-order mirrors",
+}
+
+
+def object_models(scene: Scene) -> tuple[str, ...]:
+    """The field model each object of ``scene`` is read with (keys of OBJECT_MODELS): under
+    ``[field] model = "exact"`` a sphere takes its exact series; every other shape keeps its dipole
+    model in either mode (a boundary-element solve is the exact path for them, not yet here)."""
+    out = []
+    for o in scene.objects:
+        if o.shape == "sphere":
+            out.append("sphere-series" if scene.field_model == "exact" else "dipole")
+        else:
+            out.append({"cylinder": "column-line-dipoles", "ellipsoid": "ellipsoid-dipole",
+                        "mesh": "mesh-ellipsoid-dipole"}[o.shape])
+    return tuple(out)
+
+
+def field_metadata(scene: Scene) -> dict:
+    """What every run.json, image and ``--json`` says about the field: the twin's model, the model
+    image's, each object's model (counted; the target's by name) and the tank's reflections."""
+    models = object_models(scene)
+    counts: dict[str, int] = {}
+    for m in models:
+        counts[m] = counts.get(m, 0) + 1
+    if not scene.boundary_images:
+        refl = "none (free space)"
+    elif scene.field_model == "exact" and "sphere-series" in counts:
+        refl = (f"surface and floor: exact spheres to convergence ({DIPOLE_REFLECTIONS} reflections for Eq. 1's "
+                f"term, {MULTIPOLE_REFLECTIONS} for the higher multipoles); other objects first-order mirrors")
+    else:
+        refl = "surface and floor, first-order mirrors"
+    out = {"model": scene.field_model, "image_model": scene.image_model, "objects": counts,
+           "reflections": refl}
+    if scene.objects:
+        out["target"] = f"{scene.objects[0].name}: {models[0]}"
+    return out
 
 
 def contrast_sphere(sigma_t, sigma_w):
@@ -223,12 +304,17 @@ class FieldModel:
         self.radius_m = np.array([o.radius_m for o in objs], dtype=float)
         sig = np.array([o.conductivity_s_per_m for o in objs], dtype=float)
         self.is_cylinder = np.array([o.shape == "cylinder" for o in objs], dtype=bool)
+        # [field] model = "exact": spheres take the full series (electrolocation.twin.sphere); every
+        # other object keeps its dipole model (object_models names each)
+        self.model = scene.field_model
+        self.is_exact_sphere = np.array([self.model == "exact" and o.shape == "sphere" for o in objs], dtype=bool)
         # cylinders: dphi = s E_h.r_h/|r_h|^2 with s = chi2 a^2; solids: dphi = (A E).r/|r|^3
         self.strength = contrast_cylinder(sig, self.sigma_w) * self.radius_m**2
         self.tensors = np.array([np.zeros((3, 3)) if o.shape == "cylinder" else polarisation_tensor(o, self.sigma_w)
                                  for o in objs]).reshape(-1, 3, 3)
-        solid = ~self.is_cylinder
-        self._isotropic = bool(np.all([o.shape == "sphere" for o in objs if o.shape != "cylinder"]))
+        solid = ~self.is_cylinder & ~self.is_exact_sphere        # the point dipoles
+        self.is_dipole_solid = solid
+        self._isotropic = bool(np.all([o.shape == "sphere" for o, s in zip(objs, solid) if s]))
         self._iso_strength = self.tensors[solid, 0, 0] if solid.any() else np.zeros(0)
         # the compiled loops' arguments (perturbation_fast)
         self._solid_tensors = np.ascontiguousarray(self.tensors[solid].transpose(1, 2, 0))   # (3, 3, K)
@@ -237,11 +323,43 @@ class FieldModel:
         self._solid_centres = np.ascontiguousarray(self.centres_m[None, solid].transpose(0, 2, 1))   # (1, 3, K)
         self._column_centres = np.ascontiguousarray(self.centres_m[None, self.is_cylinder])
         self._last_centres = None       # _prepared_centres: the last centres given, as the loops take them
+        self._setup_exact_spheres(scene, objs)
         offs = scene.electrodes.offsets_m()
         self.offsets_m = offs
         # (4, 3) the tips' offsets in the order field_kernels.carriage_poses takes them
         self._tip_offsets = np.array([offs[k] for k in ("emitter_pos", "emitter_neg", "sensor_a", "sensor_b")])
         self.electrode_z_m = float(offs["sensor_a"][2])
+
+    def _setup_exact_spheres(self, scene: Scene, objs) -> None:
+        """The exact spheres' arguments of ``field_kernels.spheres``: each sphere's c_n table, the
+        truncation's bound and tolerances, and the tank's reflection group (module docstring)."""
+        ex = self.is_exact_sphere
+        spheres = [o for o, e in zip(objs, ex) if e]
+        coef = [sphere.coefficients(o.conductivity_s_per_m, self.sigma_w, o.radius_m,
+                                    surface_impedance_ohm_m2=getattr(o, "surface_impedance_ohm_m2", 0.0))
+                for o in spheres]
+        self._sphere_coef = np.ascontiguousarray(np.real(np.array(coef)).reshape(len(spheres), sphere.N_MAX + 1))
+        self._sphere_cstar = np.array([sphere.c_star(c) for c in coef], float)
+        self._sphere_radius = np.ascontiguousarray(self.radius_m[ex])
+        self._sphere_centres = np.ascontiguousarray(self.centres_m[None, ex].transpose(0, 2, 1))   # (1, 3, Ks)
+        self.dipole_reflections = DIPOLE_REFLECTIONS if self.images else 0
+        self.multipole_reflections = MULTIPOLE_REFLECTIONS if self.images else 0
+        eps, shift, _ = sphere.reflection_group(self.dipole_reflections, self.depth_m)
+        self._group = (np.ascontiguousarray(eps), np.ascontiguousarray(shift))
+        self._g1, self._g2 = len(eps), sphere.group_size(self.multipole_reflections)
+        self._abs_tol = sphere.ABS_TOL_NOISE * scene.amplifier.input_noise_v
+        z_e = -scene.electrodes.depth_m
+        for o in spheres:       # the closest the electrodes' plane comes: the series' ratio x there
+            gap = abs(o.position_m[2] - z_e)
+            if not sphere.max_ratio_ok((o.radius_m / gap) ** 2):
+                raise SceneError(f"{scene.source}: [objects] ({o.name}) the sphere's surface is {1e3 * (gap - o.radius_m):.3g} mm "
+                                 f"from the electrodes' plane, closer than the exact series' tolerance allows "
+                                 f"(x = (a / gap)^2 <= {sphere.X_MAX}: at least {1e3 * (o.radius_m / math.sqrt(sphere.X_MAX) - o.radius_m):.3g} mm); "
+                                 f"move it down or use [field] model = \"dipole\"")
+
+    def object_models(self) -> tuple[str, ...]:
+        """The field model of each object, in the scene's order (what every run's metadata lists)."""
+        return object_models(self.scene)
 
     # ---------------------------------------------------------------- emitter field
     def _source_images(self, src):
@@ -299,10 +417,17 @@ class FieldModel:
         if c.ndim == 2:
             c = np.broadcast_to(c[None], (points.shape[0],) + c.shape)
         cyl = self.is_cylinder
-        sph = ~cyl
+        sph = self.is_dipole_solid
         out = np.zeros(points.shape[:2])
         if cyl.any():
             out += self._columns(points, ep, en, c[:, cyl])
+        for o in np.flatnonzero(self.is_exact_sphere):
+            j = int(np.flatnonzero(np.flatnonzero(self.is_exact_sphere) == o)[0])
+            for i in range(points.shape[0]):
+                out[i] += sphere.tank_perturbation(
+                    self.k, c[i, o], self.radius_m[o], self._sphere_coef[j], np.stack([ep[i, 0], en[i, 0]]), points[i],
+                    dipole_order=self.dipole_reflections, multipole_order=self.multipole_reflections,
+                    depth_m=self.depth_m, abs_tol=self._abs_tol)
         if sph.any():
             e_f = self.field(c[:, sph], ep, en)                   # (N,Ks,3) at each centre
             if self._isotropic:
@@ -410,9 +535,11 @@ class FieldModel:
         :meth:`perturbation_fast` on one pose."""
         from electrolocation.twin import field_kernels
         pts, ep, en, out = tips[None, 2:4], tips[0:1], tips[1:2], np.zeros((1, 2))
-        cs, cc = self._prepared_centres(centres_m)
+        cs, cx, cc = self._prepared_centres(centres_m)
         if cs.shape[2]:
             field_kernels.solids(pts, ep, en, cs, self._solid_tensors, self.k, self.images, self.depth_m, out)
+        if cx.shape[2]:
+            self._spheres(pts, ep, en, cx, out)
         if cc.shape[1]:
             field_kernels.columns(pts, ep, en, cc, self._column_strength, self._column_radius, _GL_X, _GL_W, self.k,
                                   self.images, self.depth_m, out)
@@ -436,18 +563,26 @@ class FieldModel:
         them, for centres (K, 3) or (N, K, 3) or None (the scene's). The last (K, 3) set is kept:
         a twin passes the same centres at every reading."""
         if centres_m is None:
-            return self._solid_centres, self._column_centres
+            return self._solid_centres, self._sphere_centres, self._column_centres
         c = np.asarray(centres_m, float)
         last = self._last_centres
         # the same bytes are the same centres (a bit-level test: cheaper than np.array_equal's)
         if c.ndim == 2 and last is not None and last[0].shape == c.shape and last[0].tobytes() == c.tobytes():
-            return last[1], last[2]
+            return last[1], last[2], last[3]
         c3 = c[None] if c.ndim == 2 else c              # (1 or N, K, 3)
-        cs = np.ascontiguousarray(c3[:, ~self.is_cylinder].transpose(0, 2, 1))
+        cs = np.ascontiguousarray(c3[:, self.is_dipole_solid].transpose(0, 2, 1))
+        cx = np.ascontiguousarray(c3[:, self.is_exact_sphere].transpose(0, 2, 1))
         cc = np.ascontiguousarray(c3[:, self.is_cylinder])
         if c.ndim == 2:
-            self._last_centres = (c.copy(), cs, cc)
-        return cs, cc
+            self._last_centres = (c.copy(), cs, cx, cc)
+        return cs, cx, cc
+
+    def _spheres(self, pts, ep, en, centres, out, slope=None) -> None:
+        """Add the exact spheres' series (``field_kernels.spheres``) at ``centres`` (1 or n, 3, Ks)."""
+        from electrolocation.twin import field_kernels
+        field_kernels.spheres(pts, ep, en, centres, self._sphere_radius, self._sphere_coef, self._sphere_cstar,
+                              self.k, self._group[0], self._group[1], self._g1, self._g2, sphere.REL_TOL,
+                              self._abs_tol, out, slope)
 
     def carriage_signal_v(self, carriage_xy_m, centres_m=None, *, chunk: int = CHUNK_POSES):
         """Differential perturbation [V] with the carriage centre at (N, 2) positions."""
@@ -473,8 +608,11 @@ class FieldModel:
         signal, slope = np.empty(len(rel)), np.empty((len(rel), 2))
         for s, pts, ep, en in self._pose_chunks(np.asarray(self.scene.truth_xy_m, float), -1.0, rel, CHUNK_POSES):
             out, d = np.zeros((len(pts), 2)), np.zeros((len(pts), 2, 2))
-            field_kernels.solids_slope(pts, ep, en, self._solid_centres, self._solid_tensors, self.k, self.images,
-                                       self.depth_m, out, d)
+            if self._solid_centres.shape[2]:
+                field_kernels.solids_slope(pts, ep, en, self._solid_centres, self._solid_tensors, self.k, self.images,
+                                           self.depth_m, out, d)
+            if self._sphere_centres.shape[2]:
+                self._spheres(pts, ep, en, self._sphere_centres, out, d)
             signal[s:s + len(pts)] = out[:, 0] - out[:, 1]
             # the carriage is at truth - rel: d/d rel = -d/d carriage; one column at a time (numpy loops
             # over an (n, 2) difference of strided views two numbers at a time)
@@ -493,8 +631,11 @@ class FieldModel:
         field_kernels.carriage_poses(np.asarray(self.scene.truth_xy_m, float), -1.0, np.array([[x_m, y_m]], float),
                                      self._tip_offsets, pts, ep, en)
         out, d = np.zeros((1, 2)), np.zeros((1, 2, 2))
-        field_kernels.solids_slope(pts, ep, en, self._solid_centres, self._solid_tensors, self.k, self.images,
-                                   self.depth_m, out, d)
+        if self._solid_centres.shape[2]:
+            field_kernels.solids_slope(pts, ep, en, self._solid_centres, self._solid_tensors, self.k, self.images,
+                                       self.depth_m, out, d)
+        if self._sphere_centres.shape[2]:
+            self._spheres(pts, ep, en, self._sphere_centres, out, d)
         o, g = out.tolist()[0], d.tolist()[0]
         return o[0] - o[1], g[1][0] - g[0][0], g[1][1] - g[0][1]
 
@@ -533,7 +674,7 @@ class FieldModel:
         points = np.ascontiguousarray(points, dtype=float)
         ep = np.ascontiguousarray(emitter_pos, dtype=float).reshape(-1, 3)
         en = np.ascontiguousarray(emitter_neg, dtype=float).reshape(-1, 3)
-        cs, cc = self._prepared_centres(centres_m)
+        cs, cx, cc = self._prepared_centres(centres_m)
         n = points.shape[0]
         parts = []
         if cs.shape[2]:
@@ -546,8 +687,10 @@ class FieldModel:
             for kernel, centres, args in parts:
                 kernel(points[s:t], ep[s:t], en[s:t], centres if len(centres) == 1 else centres[s:t], *args,
                        self.k, self.images, self.depth_m, out[s:t])
+            if cx.shape[2]:
+                self._spheres(points[s:t], ep[s:t], en[s:t], cx if len(cx) == 1 else cx[s:t], out[s:t])
 
-        work = n * (cs.shape[2] + 2 * COLUMN_NODES * cc.shape[1])
+        work = n * (cs.shape[2] + 2 * COLUMN_NODES * cc.shape[1] + SPHERE_WORK * cx.shape[2])
         threads = FIELD_THREADS if work >= THREAD_MIN_WORK and n > 1 else 1
         if threads == 1:
             run(0, n)

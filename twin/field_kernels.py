@@ -320,3 +320,118 @@ def warm_up() -> None:
         solids(pts, ep, en, centres, np.ones((3, 3, 1)), 1.0, images, 0.16, out)
         solids_slope(pts, ep, en, centres, np.ones((3, 3, 1)), 1.0, images, 0.16, out, np.zeros((1, 2, 2)))
         columns(pts, ep, en, axes, np.ones(1), np.full(1, 0.005), gl_x, gl_w, 1.0, images, 0.16, out)
+
+
+@njit(nogil=True, cache=True, fastmath=True, error_model="numpy")
+def _spheres(points, ep, en, centres, radius, coef, cstar, k, eps, shift, g1, g2, rel_tol, abs_tol, out, slope,
+             want_slope):
+    """The exact sphere series (electrolocation.twin.sphere.tank_perturbation), and with ``want_slope``
+    its derivative along a horizontal translation of the carriage, differentiated term by term."""
+    n, n_pts = points.shape[0], points.shape[1]
+    nc, n_obj = centres.shape[0], centres.shape[2]
+    n_max = coef.shape[1] - 1
+    for i in range(n):
+        c = centres[0 if nc == 1 else i]
+        ax, ay, az = ep[i, 0], ep[i, 1], ep[i, 2]
+        bx, by, bz = en[i, 0], en[i, 1], en[i, 2]
+        for o in range(n_obj):
+            cx, cy, cz = c[0, o], c[1, o], c[2, o]
+            a = radius[o]
+            cs = cstar[o]
+            # Eq. 1's term over every image: U = sum sign u / |u|^3 (u = source image - centre) and,
+            # as the carriage moves by delta (u moves by +delta), its derivatives
+            ux_ = uy_ = uz_ = 0.0
+            uxx = uyx = uzx = uxy = uyy = uzy = 0.0
+            for g in range(g1):
+                for sx, sy, sz, sign in ((ax, ay, az, 1.0), (bx, by, bz, -1.0)):
+                    wx, wy = sx - cx, sy - cy
+                    wz = eps[g] * sz + shift[g] - cz
+                    d2 = wx * wx + wy * wy + wz * wz
+                    w = sign / (d2 * math.sqrt(d2))
+                    ux_ += wx * w
+                    uy_ += wy * w
+                    uz_ += wz * w
+                    if want_slope:
+                        w3 = 3.0 * w / d2
+                        uxx += w - wx * wx * w3
+                        uyx -= wy * wx * w3
+                        uzx -= wz * wx * w3
+                        uxy -= wx * wy * w3
+                        uyy += w - wy * wy * w3
+                        uzy -= wz * wy * w3
+            pre = k * coef[o, 1] * a * a * a
+            for j in range(n_pts):
+                qx, qy, qz = points[i, j, 0], points[i, j, 1], points[i, j, 2]
+                vx, vy = qx - cx, qy - cy
+                acc, gx, gy = 0.0, 0.0, 0.0
+                for h in range(g1):
+                    vz = eps[h] * qz + shift[h] - cz
+                    r2 = vx * vx + vy * vy + vz * vz
+                    inv3 = 1.0 / (r2 * math.sqrt(r2))
+                    dot = ux_ * vx + uy_ * vy + uz_ * vz
+                    acc += dot * inv3
+                    if want_slope:
+                        gx += (uxx * vx + uyx * vy + uzx * vz + ux_) * inv3 - 3.0 * dot * vx * inv3 / r2
+                        gy += (uxy * vx + uyy * vy + uzy * vz + uy_) * inv3 - 3.0 * dot * vy * inv3 / r2
+                val, dvx, dvy = pre * acc, pre * gx, pre * gy
+                # the higher multipoles, n >= 2, pair by pair, each to its own order
+                for h in range(g2):
+                    vz = eps[h] * qz + shift[h] - cz
+                    rho2 = vx * vx + vy * vy + vz * vz
+                    rho = math.sqrt(rho2)
+                    for g in range(g2):
+                        for sx, sy, sz, sign in ((ax, ay, az, 1.0), (bx, by, bz, -1.0)):
+                            wx, wy = sx - cx, sy - cy
+                            wz = eps[g] * sz + shift[g] - cz
+                            d2 = wx * wx + wy * wy + wz * wz
+                            dr = math.sqrt(d2) * rho
+                            x = a * a / dr
+                            f = a / dr
+                            amp = k * cs * f
+                            thr = max(rel_tol * amp * x, abs_tol)
+                            tail = amp * x * x / (1.0 - x)
+                            if tail <= thr:
+                                continue
+                            mu = (wx * vx + wy * vy + wz * vz) / dr
+                            qlx = wx / d2 + vx / rho2          # d ln(d rho) / d delta
+                            qly = wy / d2 + vy / rho2
+                            mux = (wx + vx) / dr - mu * qlx     # d mu / d delta
+                            muy = (wy + vy) / dr - mu * qly
+                            p0, p1, dp0, dp1 = 1.0, mu, 0.0, 1.0
+                            xn = x
+                            s, sgx, sgy = 0.0, 0.0, 0.0
+                            for m in range(2, n_max + 1):
+                                pm = ((2 * m - 1) * mu * p1 - (m - 1) * p0) / m
+                                dpm = dp0 + (2 * m - 1) * p1             # P'_m = P'_(m-2) + (2m - 1) P_(m-1)
+                                xn *= x
+                                t = coef[o, m] * xn
+                                s += t * pm
+                                if want_slope:
+                                    sgx += t * (dpm * mux - (m + 1) * qlx * pm)
+                                    sgy += t * (dpm * muy - (m + 1) * qly * pm)
+                                p0, p1, dp0, dp1 = p1, pm, dp1, dpm
+                                tail *= x
+                                if tail <= thr:
+                                    break
+                            sc = sign * k * f
+                            val += sc * s
+                            dvx += sc * sgx
+                            dvy += sc * sgy
+                out[i, j] += val
+                if want_slope:
+                    slope[i, j, 0] += dvx
+                    slope[i, j, 1] += dvy
+
+
+def spheres(points, ep, en, centres, radius, coef, cstar, k, eps, shift, g1, g2, rel_tol, abs_tol, out, slope=None):
+    """Add the exact sphere series (electrolocation.twin.sphere) to ``out`` (n, P), and with ``slope``
+    (n, P, 2) its derivative along a horizontal translation of the carriage, as :func:`solids_slope`.
+
+    centres (nc, 3, K) as :func:`solids`; radius (K,); coef (K, N + 1) the real c_n table of each
+    sphere; cstar (K,) max_n |c_n|; eps, shift the reflection group's maps z -> eps z + shift, sorted
+    by their number of reflections (electrolocation.twin.sphere.reflection_group); g1 how many of
+    them carry Eq. 1's term, g2 (<= g1) how many the higher multipoles; rel_tol, abs_tol the
+    series' truncation rule."""
+    want = slope is not None
+    _spheres(points, ep, en, centres, radius, coef, cstar, k, eps, shift, int(g1), int(g2), float(rel_tol),
+             float(abs_tol), out, slope if want else np.zeros((1, 1, 2)), want)

@@ -1,0 +1,198 @@
+"""The exact field of a sphere in the emitters' field: the Legendre series whose first term is Eq. 1.
+
+This is the readable numpy reference of the ``"exact"`` field model (``[field] model = "exact"``);
+:func:`electrolocation.twin.field_kernels.spheres` sums the same terms in compiled loops for every
+reading (tested against this module to 1e-12).
+
+Free space. A point current source of strength k = I / (4 pi sigma_w) at s outside a sphere of
+radius a and conductivity sigma_t centred at c; d = |s - c|, and an observation point at r with
+rho = |r - c| (both outside). Expanding 1/|r - s| about c and matching, at rho = a, the potential
+and the normal current sigma d phi / d rho of each Legendre order n (the textbook transmission
+problem; e.g. Jackson, Classical Electrodynamics, sec. 3.3 and 4.4), the sphere adds outside
+
+    dphi(r) = k sum_{n>=1} c_n (a / (d rho)) (a^2 / (d rho))^n P_n(cos gamma),
+    c_n = n (sigma_w - sigma_t) / (n sigma_t + (n + 1) sigma_w),
+
+gamma the angle between s - c and r - c. The n = 0 term is absent: it is the net current leaving
+the sphere, zero because the sphere holds no source. Its n = 1 term, c_1 a^3 cos(gamma) / (d^2
+rho^2) = chi a^3 E_f . (r - c) / |r - c|^3 with E_f = k (c - s) / d^3, is Eq. 1 exactly.
+
+Truncation. With x = a^2 / (d rho) < 1 (both points outside the sphere) and |P_n| <= 1, the n-th
+term is at most A x^n, A = k c* a / (d rho), c* = max_n |c_n| (<= 2 |c_1| for a plain sphere: the
+ratio c_n / c_1 = n (sigma_t + 2 sigma_w) / (n sigma_t + (n + 1) sigma_w) lies in [1, 2)). The sum
+stops at the first N with the tail bound A x^(N+1) / (1 - x) at most
+
+    max(REL_TOL * A x, abs_tol),  REL_TOL = 1e-6,
+
+per (source, observation) pair: a millionth of that pair's largest possible Eq. 1 term, or an
+absolute floor in volts (``abs_tol``; the field model passes ABS_TOL_NOISE = 1e-6 of the scene's
+input-referred noise, so a pair whose higher terms cannot reach a millionth of the noise costs one
+term, Eq. 1: the near/far rule of the many-object scenes). At the built-in scenes' closest
+approach (sphere top 3 mm under a tip, x = 0.746 for the 38.1 mm sphere) that is about 50 terms;
+a pebble 0.1 m away (x ~ 1e-3) needs one. The series is not summed past N_MAX = 1024 terms, enough
+for x <= 0.98 (a tip at least ~1 % of the radius from the surface); the field model refuses a
+sphere closer to the electrodes' plane (:func:`max_ratio_ok`).
+
+The metal-water interface: see :func:`coefficients` (``surface_impedance``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+REL_TOL = 1e-6           # per pair: the tail at most 1e-6 of that pair's Eq. 1 amplitude (noise is ~1e-3 of the peak)
+ABS_TOL_NOISE = 1e-6     # per pair: or at most 1e-6 of the input-referred noise of one reading [fraction]
+N_MAX = 1024             # the most terms summed: the tolerance holds for x = a^2 / (d rho) <= X_MAX
+X_MAX = 0.98             # 0.98^1024 / 0.02 = 5e-8 < REL_TOL; the largest x the field model accepts
+
+
+def coefficients(sigma_t: float, sigma_w: float, radius_m: float, n_max: int = N_MAX,
+                 surface_impedance_ohm_m2: complex = 0.0) -> np.ndarray:
+    """c_n for n = 0..n_max (c_0 = 0), complex if the interface impedance is.
+
+    ``surface_impedance_ohm_m2`` Z_s: a metal's double layer, an impedance per unit area in series
+    with the metal at its surface. The current density through the surface J = sigma_t E_n(inside)
+    also drops J Z_s across the layer, so the potential jumps: phi_out - phi_in = Z_s J. For the
+    n-th multipole inside, phi_in = B r^n P_n, J = -sigma_t n B a^(n-1) P_n at r = a, so the outside
+    sees the potential B a^n (1 + sigma_t n Z_s / a) for the radial current sigma_t n B a^(n-1): the
+    same as a plain sphere of conductivity
+
+        sigma_n = sigma_t / (1 + n sigma_t Z_s / a)
+
+    for that multipole (potential and current continuous). Z_s -> 0 gives sigma_t; Z_s -> inf gives
+    0, the insulator. Each order sees its own effective conductivity, so c_n uses sigma_n.
+    """
+    n = np.arange(n_max + 1, dtype=float)
+    zs = complex(surface_impedance_ohm_m2)
+    if math.isinf(sigma_t) and zs == 0:                  # a perfect conductor: c_n = -1
+        return np.where(n > 0, -1.0, 0.0)
+    if zs == 0:
+        st = np.full(n.shape, float(sigma_t))
+    elif not math.isfinite(abs(zs)):
+        st = np.zeros(n.shape)
+    else:
+        st = sigma_t / (1.0 + n * sigma_t * zs / radius_m)
+    c = n * (sigma_w - st) / (n * st + (n + 1.0) * sigma_w)
+    return c if np.iscomplexobj(c) else c.astype(float)
+
+
+def c_star(coef) -> float:
+    """max_n |c_n|, the bound of the truncation rule."""
+    return float(np.max(np.abs(np.asarray(coef)[1:])))
+
+
+def max_ratio_ok(x: float) -> bool:
+    """Whether the series meets its tolerance within N_MAX terms at ratio x = a^2 / (d rho)."""
+    return x <= X_MAX
+
+
+def perturbation(k: float, centre, radius_m: float, coef, sources, signs, points, *,
+                 rel_tol: float = REL_TOL, abs_tol: float = 0.0, n_from: int = 1) -> np.ndarray:
+    """The sphere's potential [V] at (P, 3) ``points`` for point sources of strength ``signs`` (S,)
+    times k at (S, 3) ``sources``, summed over the sources: the series above, each (source, point)
+    pair to its own truncation order. ``coef`` the (real) c_n table; ``n_from`` = 2 leaves out Eq. 1's
+    term (the higher multipoles alone). Returns (P,)."""
+    c = np.asarray(centre, float)
+    coef = np.asarray(coef, float)
+    u = np.asarray(sources, float)[:, None, :] - c                     # (S, 1, 3)
+    v = np.asarray(points, float)[None, :, :] - c                      # (1, P, 3)
+    d = np.linalg.norm(u, axis=-1)
+    rho = np.linalg.norm(v, axis=-1)
+    mu = np.clip((u * v).sum(-1) / (d * rho), -1.0, 1.0)               # cos gamma, (S, P)
+    x = radius_m ** 2 / (d * rho)
+    amp = k * c_star(coef) * radius_m / (d * rho)
+    threshold = np.maximum(rel_tol * amp * x, abs_tol)
+    total = np.zeros(mu.shape)
+    active = np.ones(mu.shape, bool)                 # the pairs whose tail is still above the threshold
+    p_prev, p_n = np.ones(mu.shape), mu.copy()        # P_0, P_1
+    x_n = x.copy()
+    for n in range(1, len(coef)):
+        if n > 1:
+            p_prev, p_n = p_n, ((2 * n - 1) * mu * p_n - (n - 1) * p_prev) / n
+            x_n = x_n * x
+        if n >= n_from:
+            total += np.where(active, coef[n] * x_n * p_n, 0.0)
+        active &= amp * x_n * x / (1.0 - x) > threshold              # the tail after term n
+        if not active.any():
+            break
+    return k * (np.asarray(signs, float)[:, None] * (radius_m / (d * rho)) * total).sum(axis=0)
+
+
+def series_order(x, coef, *, rel_tol: float = REL_TOL) -> np.ndarray:
+    """The number of terms N the rule sums at ratio x (relative tolerance only): the least N >= 1
+    with x^N / (1 - x) <= rel_tol (docs/physics.md's convergence table)."""
+    x = np.asarray(x, float)
+    n = np.ceil(np.log(rel_tol * (1.0 - x)) / np.log(x))
+    return np.clip(n, 1, len(coef) - 1).astype(int)
+
+
+# ------------------------------------------------------------------------------ the tank's mirrors
+
+def reflection_group(order: int, depth_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The images of the insulating surface (z = 0) and floor (z = -D): the maps z -> eps z + 2 m D
+    (x, y kept) that an even or odd number of reflections makes, with at most ``order`` reflections,
+    sorted by that number (the identity first, then the surface's and the floor's first mirrors, ...).
+    Returns (eps (G,), shift [m] (G,), reflections (G,)). eps = -1, m = 0 is the surface; eps = -1,
+    m = -1 the floor; eps = +1, m = -1 the floor's image of the surface's image; and so on."""
+    rows = []
+    for m in range(-order, order + 1):
+        for eps in (1, -1):
+            refl = 2 * abs(m) if eps == 1 else (2 * m + 1 if m >= 0 else -2 * m - 1)
+            if refl <= order:
+                rows.append((refl, -eps, abs(m), eps, 2.0 * m * depth_m))
+    rows.sort()
+    eps = np.array([r[3] for r in rows], float)
+    shift = np.array([r[4] for r in rows], float)
+    refl = np.array([r[0] for r in rows], int)
+    return eps, shift, refl
+
+
+def group_size(order: int) -> int:
+    """How many maps :func:`reflection_group` has with at most ``order`` reflections (2 order + 1)."""
+    return 2 * order + 1
+
+
+def _apply(group, pts):
+    eps, shift = group[0], group[1]
+    p = np.asarray(pts, float)
+    out = np.broadcast_to(p, (len(eps),) + p.shape).copy()
+    out[..., 2] = eps.reshape((-1,) + (1,) * (p.ndim - 1)) * p[..., 2] + shift.reshape((-1,) + (1,) * (p.ndim - 1))
+    return out
+
+
+def tank_perturbation(k: float, centre, radius_m: float, coef, emitters, points, *, dipole_order: int,
+                      multipole_order: int, depth_m: float, rel_tol: float = REL_TOL,
+                      abs_tol: float = 0.0) -> np.ndarray:
+    """The sphere's potential [V] at (P, 3) ``points`` for the emitter pair ``emitters`` ((2, 3): +k,
+    -k) between the insulating surface and floor: every source image and every image of the
+    sphere's response (its field mirrored, z -> eps z + 2 m D), to two orders.
+
+    The emitters' field with all its images polarises the sphere; the sphere's field, mirrored in
+    the surface and floor over and over, is what satisfies the no-current condition on both planes.
+    Neglected: the mirrored sphere's field polarising the sphere again (a relative order (a / 2h)^3,
+    h the sphere's distance to the nearer plane; 3 % for the 38.1 mm spheres, 0.1 % for the small).
+
+    * Eq. 1's term, n = 1, factorises: the dipole chi a^3 E(c), E from the emitters' images to
+      ``dipole_order`` reflections, seen at the points' images to ``dipole_order`` reflections.
+      Its tail falls like 1/order^2.
+    * The higher multipoles, n >= 2: every (source image, point image) pair with each to
+      ``multipole_order`` reflections, by :func:`perturbation` (n_from = 2). Their tail falls faster.
+    """
+    c = np.asarray(centre, float)
+    pts = np.asarray(points, float)
+    g1 = reflection_group(dipole_order, depth_m)
+    g2 = reflection_group(multipole_order, depth_m)
+    em = np.asarray(emitters, float)
+    src = _apply(g1, em)                                                     # (G1, 2, 3)
+    w = c - src
+    e_f = k * (np.array([1.0, -1.0])[None, :, None] * w / np.linalg.norm(w, axis=-1, keepdims=True) ** 3).sum((0, 1))
+    obs = _apply(g1, pts) - c                                                 # (G1, P, 3)
+    out = -coef[1] * radius_m ** 3 * ((obs @ e_f) / np.linalg.norm(obs, axis=-1) ** 3).sum(0)    # chi = -c_1
+    s2 = _apply(g2, em).reshape(-1, 3)
+    signs = np.tile([1.0, -1.0], len(g2[0]))
+    for image in _apply(g2, pts):                                             # (P, 3) each
+        out = out + perturbation(k, c, radius_m, coef, s2, signs, image, rel_tol=rel_tol, abs_tol=abs_tol,
+                                 n_from=2)
+    return out
