@@ -72,6 +72,9 @@ class ElectricImage:
     # the image at other heights of the target (electrolocation.estimator.depth.DepthLayers), for a
     # belief that carries the target's height; None: the recorded height only
     depth_layers: object = field(default=None, compare=False, repr=False)
+    # how the image was made, as JSON (saved as the npz's "meta"): the field model of a model
+    # image, the twin's for a recording on it (electrolocation.twin.field.field_metadata)
+    meta_json: str = field(default="", compare=False, repr=False)
 
     def __post_init__(self):
         if self.rail_v is None:
@@ -341,7 +344,7 @@ class ElectricImage:
         np.savez_compressed(path, x_mm=self.x_m * 1e3, y_mm=self.y_m * 1e3, ave_v=self.ave_v,
                             var_v=self.var_v, scene=np.array(self.scene_text),
                             n_readings=np.array(self.n_readings), off_grid=np.array(self.off_grid),
-                            var_floor_frac=np.array(self.var_floor_frac))
+                            var_floor_frac=np.array(self.var_floor_frac), meta=np.array(self.meta_json))
         return path
 
     @classmethod
@@ -363,7 +366,8 @@ class ElectricImage:
                           off_grid=off_grid if off_grid is not None else
                           (str(z["off_grid"]) if "off_grid" in z.files else "baseline"),
                           var_floor_frac=var_floor_frac if var_floor_frac is not None else
-                          (float(z["var_floor_frac"]) if "var_floor_frac" in z.files else 0.5))
+                          (float(z["var_floor_frac"]) if "var_floor_frac" in z.files else 0.5),
+                          meta_json=str(z["meta"]) if "meta" in z.files else "")
         except (OSError, ValueError) as exc:
             if isinstance(exc, ImageError):
                 raise

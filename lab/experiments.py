@@ -282,6 +282,14 @@ def read_trials(path: Path) -> list[dict]:
     return out
 
 
+def _field_metadata(scene) -> dict:
+    from electrolocation.twin.field import field_metadata
+    return field_metadata(scene)
+
+
+INFORMATIONAL = ("field",)      # run.json keys derived from others (the scenes' field models)
+
+
 class TrialLog:
     """``trials.jsonl`` and ``failed.jsonl`` of an output folder.
 
@@ -333,7 +341,9 @@ class TrialLog:
         manifest = json.loads(json.dumps(manifest))  # as it reads back (tuples -> lists)
         if resume and path.exists():
             old = json.loads(path.read_text(encoding="utf-8"))
-            diff = sorted(k for k in set(old) | set(manifest) if old.get(k) != manifest.get(k))
+            # "field" says what the scenes' texts already pin; a folder written before it was recorded resumes
+            diff = sorted(k for k in set(old) | set(manifest) if old.get(k) != manifest.get(k)
+                          and not (k in INFORMATIONAL and k not in old))
             if diff:
                 self._lock.close()
                 raise UsageError(f"{path.parent}: --resume with other settings than the run it would continue "
@@ -458,7 +468,8 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     # paper's enter only when they are not the default, so older folders resume as before.
     manifest = dict(table=table, conditions=list(conditions), seed=seed, backend=backend, method=method,
                     n_particles=n_particles, paper_filter=paper_filter,
-                    scenes={c: load_scene(c).text for c in conditions}, **({"ideal": True} if ideal else {}))
+                    scenes={c: load_scene(c).text for c in conditions}, **({"ideal": True} if ideal else {}),
+                    field={c: _field_metadata(load_scene(c)) for c in conditions})
     if labelled:
         # an arm's height prior enters only when it is on, so older studies resume as before
         manifest["arms"] = [{k: v for k, v in asdict(a).items()

@@ -76,7 +76,9 @@ def run_sweep(sweep: Sweep, out_dir, *, executor_spec: ExecutorSpec = ExecutorSp
               progress: bool = True) -> dict:
     out = Path(out_dir)
     (out / "images").mkdir(parents=True, exist_ok=True)
-    log = TrialLog(out, resume=resume, overwrite=overwrite, manifest={"sweep": sweep.text, "backend": sweep.backend})
+    from electrolocation.twin.field import field_metadata
+    log = TrialLog(out, resume=resume, overwrite=overwrite, manifest={"sweep": sweep.text, "backend": sweep.backend,
+                                                                      "field": field_metadata(sweep.scene)})
     (out / "sweep.toml").write_text(sweep.text, encoding="utf-8")
 
     # 1. one image per scene variant (reused on resume)

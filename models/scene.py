@@ -43,6 +43,16 @@ SHAPES = ("sphere", "cylinder", "ellipsoid", "mesh")
 # multipole series and the surface and floor reflected to convergence; other shapes keep Eq. 1's
 # dipole model for now, and say so in every run's metadata).
 FIELD_MODELS = ("dipole", "exact")
+# The exact sphere series meets its tolerance within its N_MAX = 1024 terms for a ratio
+# x = a^2 / (d rho) <= SERIES_X_MAX (electrolocation.twin.sphere), so under the exact model a
+# sphere must keep a gap of at least a (1 / sqrt(SERIES_X_MAX) - 1), 1 % of its radius, from the
+# electrodes' plane. Beyond it the series is still summed (to N_MAX terms), short of its tolerance.
+SERIES_X_MAX = 0.98
+
+
+def series_min_gap_m(radius_m: float) -> float:
+    """The least gap [m] between an exact sphere's surface and the electrodes' plane."""
+    return radius_m * (1.0 / math.sqrt(SERIES_X_MAX) - 1.0)
 
 
 class SceneError(ValueError):
@@ -395,6 +405,27 @@ class Scene:
             return self
         return replace(self, field_model=self.image_model, image_field_model=None)
 
+    def with_field(self, model: str, image_model: str | None = None) -> "Scene":
+        """This scene with ``[field] model`` (and ``image_model``) set, its text rewritten to match,
+        so that an image made for it, whose model is rebuilt from that text, reads the same field."""
+        for v in (model, image_model):
+            if v is not None and v not in FIELD_MODELS:
+                raise ValueError(f"Scene.with_field: expected one of {FIELD_MODELS}, got {v!r}")
+        text = self.text
+        if text:
+            lines, out, skip = text.splitlines(), [], False
+            for line in lines:                       # drop the old [field] table
+                head = line.strip()
+                if head.startswith("["):
+                    skip = head.split("#")[0].strip() == "[field]"
+                if not skip:
+                    out.append(line)
+            text = "\n".join(out).rstrip("\n") + f'\n\n[field]\nmodel = "{model}"\n'
+            if image_model is not None and image_model != model:
+                text += f'image_model = "{image_model}"\n'
+        return replace(self, field_model=model, image_field_model=None if image_model == model else image_model,
+                       text=text)
+
     def as_ideal(self) -> "Scene":
         """This scene with every imperfection off (``--ideal``)."""
         return replace(self, imperfections=Imperfections.ideal())
@@ -639,6 +670,14 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
     image_field_model = fd.get("image_model")
     if image_field_model == field_model:
         image_field_model = None
+    if "exact" in (field_model, image_field_model):
+        for i, o in enumerate(objects):
+            gap = -electrodes.depth_m - (o.position_m[2] + o.radius_m)
+            if o.shape == "sphere" and gap < series_min_gap_m(o.radius_m):
+                raise _fail(source, f"objects[{i}] ({o.name}).position_mm",
+                            f"the sphere's top is {gap * 1e3:.3g} mm under the electrode tips, closer than the exact "
+                            f"series' tolerance allows ({series_min_gap_m(o.radius_m) * 1e3:.2g} mm, [field] model = "
+                            f"\"exact\"); move it down or use model = \"dipole\"")
     return Scene(name=sc["name"], description=sc.get("description", ""),
                  water_conductivity_s_per_m=sigma_w, tank_size_m=tank_m, water_depth_m=depth,
                  electrodes=electrodes, amplifier=amp, objects=tuple(objects), workspace=workspace,

@@ -217,15 +217,21 @@ def test_model_layers_match_the_moved_scenes_model_image():
 
 
 def test_layers_stop_where_the_target_would_touch_the_electrodes():
-    """Table I's targets sit 3 mm under the tips: at a 2 mm sd the highest layer is +3 mm."""
-    from electrolocation.models.scene import load_scene
+    """Table I's targets sit 3 mm under the tips: at a 2 mm sd the highest layer is +3 mm with Eq. 1,
+    and 1 % of the radius less with the exact series (the gap its tolerance needs, 0.19 mm)."""
+    from dataclasses import replace
+
+    from electrolocation.models.scene import load_scene, series_min_gap_m
     from electrolocation.twin.images import height_range_m, model_image, with_depth_layers
-    scene = load_scene("large-delrin-fresh")
-    lo, hi = height_range_m(scene)
-    assert hi == pytest.approx(3e-3, abs=1e-6) and lo < -0.05
-    dz = layers_of(with_depth_layers(model_image(scene), 2e-3)).dz_m
-    assert dz[-1] == pytest.approx(3e-3, abs=1e-6) and dz[0] == pytest.approx(-6e-3)
-    assert np.allclose(np.diff(dz), 1e-3, atol=1e-9)
+    exact = load_scene("large-delrin-fresh")
+    gap = series_min_gap_m(exact.target.radius_m)
+    assert gap == pytest.approx(exact.target.radius_m * 0.0102, rel=0.01)
+    for scene, top in ((exact.with_field("dipole"), 3e-3), (exact, 3e-3 - gap)):
+        lo, hi = height_range_m(scene)
+        assert hi == pytest.approx(top, abs=1e-6) and lo < -0.05
+        dz = layers_of(with_depth_layers(model_image(scene), 2e-3)).dz_m
+        assert dz[-1] == pytest.approx(top, abs=1e-6) and dz[0] == pytest.approx(-6e-3)
+        assert np.allclose(np.diff(dz[:-1]), 1e-3, atol=1e-9)
 
 
 def test_layers_refuse_a_column_target():

@@ -67,7 +67,16 @@ def test_contour_lines_never_merge_into_a_band_on_steep_slopes():
 
     from electrolocation.models.scene import load_scene
     from electrolocation.twin.images import model_image
-    scene = load_scene("large-steel-fresh")
+    # Eq. 1's image, whose 1.5 V lines are readable; the exact one is steeper at its lobes, and the
+    # figure leaves its 1.5 V lines out (the spacing rule below is checked on both)
+    for scene in (load_scene("large-steel-fresh").with_field("dipole"), load_scene("large-steel-fresh")):
+        _check_contour_spacing(scene, paper_levels=scene.field_model == "dipole")
+
+
+def _check_contour_spacing(scene, *, paper_levels):
+    from scipy.interpolate import RegularGridInterpolator
+
+    from electrolocation.twin.images import model_image
     image = model_image(scene)
     fig, ax = plt.subplots()
     plot_image(ax, image, scene)
@@ -77,7 +86,10 @@ def test_contour_lines_never_merge_into_a_band_on_steep_slopes():
     gap = 0.01 * (x[-1] - x[0])
     lines = _drawn_lines(ax)
     levels = {lv for lv, _, _ in lines}
-    assert {0.5, 1.5, -0.5} <= levels and {2.0, -2.0} <= levels      # the paper's 0.5 V where readable
+    if paper_levels:
+        assert {0.5, 1.5, -0.5} <= levels and {2.0, -2.0} <= levels      # the paper's 0.5 V where readable
+    else:
+        assert {0.5, -0.5} <= levels
     for level, step, verts in lines:
         inside = (verts[:, 0] > x[0]) & (verts[:, 0] < x[-1]) & (verts[:, 1] > y[0]) & (verts[:, 1] < y[-1])
         s = slope(verts[inside])

@@ -322,10 +322,14 @@ def test_an_episode_ends_at_the_papers_stop_and_after_35_readings():
     env = make(n_particles=100)
     ep = run_episode(env, BaselinePolicy("min-variance"), seed=0)
     assert ep["info"]["stopped"] and ep["info"]["spread_mm"] <= 10
-    env = make()
+    # staying in the far corner teaches nothing: truncated at 35. With Eq. 1's field: on the exact
+    # one the default scene's filter, fed 19 readings at one place, collapses onto a wrong patch
+    # (a wrong stop, docs/physics.md), which is not what this test is about
+    from electrolocation.models.scene import DEFAULT_SCENE, load_scene
+    env = make(scene=load_scene(DEFAULT_SCENE).with_field("dipole"))
     env.reset(seed=0, options={"start_mm": (-60.0, -60.0)})
     n = 0
-    while True:                  # staying in the far corner teaches nothing: truncated at 35
+    while True:
         _, _, te, tr, info = env.step(np.zeros(2))
         n += 1
         if te or tr:

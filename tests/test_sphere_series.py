@@ -105,7 +105,7 @@ def test_truncation_meets_its_stated_bound(rng):
         full = sphere.perturbation(K, C, A, coef, src[None], np.ones(1), pts, rel_tol=1e-15)
         bound = sphere.REL_TOL * K * sphere.c_star(coef) * A ** 3 / (d * rho) ** 2
         assert np.all(np.abs(got - full) <= bound)
-    assert list(sphere.series_order([1e-7, 0.1, 0.746], coef)) == [1, 7, 52]
+    assert list(sphere.series_order([1e-13, 0.1, 0.746], coef, rel_tol=1e-6)) == [1, 7, 52]
 
 
 def test_surface_impedance_limits():
@@ -242,6 +242,8 @@ def test_exact_image_symmetries():
 
 def test_a_sphere_too_close_to_the_electrodes_is_refused():
     text = load_scene("large-steel-fresh").text.replace("position_mm = [0, 0, -72.05]", "position_mm = [0, 0, -69.2]")
-    text = text.replace("[tank]", '[field]\nmodel = "exact"\n\n[tank]', 1)
-    with pytest.raises(SceneError, match=r"close.toml: \[objects\] \(target\).*exact series"):
-        FieldModel(parse_scene(text, source="close.toml"))
+    assert 'model = "exact"' in text
+    with pytest.raises(SceneError, match=r"close.toml: \[objects\[0\] \(target\).position_mm\] the sphere's top is "
+                                         r"0.15 mm under the electrode tips, closer than the exact series"):
+        parse_scene(text, source="close.toml")
+    assert parse_scene(text.replace('model = "exact"', 'model = "dipole"'), source="close.toml").field_model == "dipole"

@@ -335,10 +335,11 @@ class FieldModel:
         truncation's bound and tolerances, and the tank's reflection group (module docstring)."""
         ex = self.is_exact_sphere
         spheres = [o for o, e in zip(objs, ex) if e]
-        coef = [sphere.coefficients(o.conductivity_s_per_m, self.sigma_w, o.radius_m,
-                                    surface_impedance_ohm_m2=getattr(o, "surface_impedance_ohm_m2", 0.0))
-                for o in spheres]
-        self._sphere_coef = np.ascontiguousarray(np.real(np.array(coef)).reshape(len(spheres), sphere.N_MAX + 1))
+        z_e = -scene.electrodes.depth_m
+        width = max([sphere.table_order(o.radius_m, abs(z_e - o.position_m[2]) - o.radius_m) for o in spheres],
+                    default=1)
+        coef = [self._sphere_coefficients(o, width) for o in spheres]
+        self._sphere_coef = np.ascontiguousarray(np.array(coef, float).reshape(len(spheres), width + 1))
         self._sphere_cstar = np.array([sphere.c_star(c) for c in coef], float)
         self._sphere_radius = np.ascontiguousarray(self.radius_m[ex])
         self._sphere_centres = np.ascontiguousarray(self.centres_m[None, ex].transpose(0, 2, 1))   # (1, 3, Ks)
@@ -348,14 +349,10 @@ class FieldModel:
         self._group = (np.ascontiguousarray(eps), np.ascontiguousarray(shift))
         self._g1, self._g2 = len(eps), sphere.group_size(self.multipole_reflections)
         self._abs_tol = sphere.ABS_TOL_NOISE * scene.amplifier.input_noise_v
-        z_e = -scene.electrodes.depth_m
-        for o in spheres:       # the closest the electrodes' plane comes: the series' ratio x there
-            gap = abs(o.position_m[2] - z_e)
-            if not sphere.max_ratio_ok((o.radius_m / gap) ** 2):
-                raise SceneError(f"{scene.source}: [objects] ({o.name}) the sphere's surface is {1e3 * (gap - o.radius_m):.3g} mm "
-                                 f"from the electrodes' plane, closer than the exact series' tolerance allows "
-                                 f"(x = (a / gap)^2 <= {sphere.X_MAX}: at least {1e3 * (o.radius_m / math.sqrt(sphere.X_MAX) - o.radius_m):.3g} mm); "
-                                 f"move it down or use [field] model = \"dipole\"")
+
+    def _sphere_coefficients(self, o, width: int) -> np.ndarray:
+        """The in-phase c_n (n = 0..width) of one exact sphere."""
+        return np.real(sphere.coefficients(o.conductivity_s_per_m, self.sigma_w, o.radius_m, n_max=width))
 
     def object_models(self) -> tuple[str, ...]:
         """The field model of each object, in the scene's order (what every run's metadata lists)."""

@@ -16,9 +16,23 @@ import numpy as np
 
 from electrolocation.estimator.image import ElectricImage, GainImages
 from electrolocation.estimator.particles import RAIL_TOL_V
-from electrolocation.models.scene import Scene, parse_scene
+from electrolocation.models.scene import Scene, parse_scene, series_min_gap_m
 from electrolocation.twin.electronics import Electronics
-from electrolocation.twin.field import FieldModel
+from electrolocation.twin.field import FieldModel, field_metadata
+
+
+def image_field(scene: Scene) -> FieldModel:
+    """The field model of the estimator's model images of ``scene``: its ``[field] image_model``
+    (Scene.for_model_image), which may differ from the twin's ``model``: an exact twin imaged with
+    Eq. 1 is the model mismatch a real rig imposes on the paper's estimator."""
+    return FieldModel(scene.for_model_image())
+
+
+def model_image_meta(scene: Scene) -> str:
+    """The JSON a model image carries (ElectricImage.meta_json): the field it was computed with."""
+    import json
+    return json.dumps({"made_by": "field model", "field": {**field_metadata(scene.for_model_image()),
+                                                           "twin_model": scene.field_model}})
 
 
 class SceneModel:
@@ -29,7 +43,7 @@ class SceneModel:
     def __init__(self, scene: Scene, linear: bool = False):
         self.scene = scene
         self.linear = bool(linear)          # gain only, no rails (a known-clutter target image)
-        self._field = FieldModel(scene)
+        self._field = image_field(scene)
         self._electronics = Electronics(scene.amplifier, scene.electrodes.drive_hz)
 
     def __call__(self, rel_xy_m) -> tuple[np.ndarray, np.ndarray]:
@@ -98,7 +112,7 @@ def model_image(scene: Scene, *, step_m: float | None = None, half_width_m: floa
     gx, gy = np.meshgrid(axis, axis, indexing="ij")
     rel = np.column_stack([gx.ravel(), gy.ravel()])
     elec = Electronics(scene.amplifier, scene.electrodes.drive_hz)
-    signal = FieldModel(scene).sensor_frame_signal_v(rel)
+    signal = image_field(scene).sensor_frame_signal_v(rel)
     if n_readings:
         if rng is None:
             raise ValueError("model_image: n_readings needs an rng")
@@ -114,7 +128,7 @@ def model_image(scene: Scene, *, step_m: float | None = None, half_width_m: floa
         var = np.full(ave.shape, elec.noise_v ** 2)
     return ElectricImage(x_m=axis, y_m=axis.copy(), ave_v=ave.reshape(n, n), var_v=var.reshape(n, n),
                          scene_text=scene.text, n_readings=int(n_readings), off_grid=off_grid,
-                         rail_v=scene.amplifier.rail_v,
+                         rail_v=scene.amplifier.rail_v, meta_json=model_image_meta(scene),
                          off_grid_model=SceneModel(scene, linear) if off_grid == "model" else None)
 
 
@@ -153,7 +167,7 @@ def with_depth_layers(image: ElectricImage, depth_sd_m: float, *, scene: Scene |
     gx, gy = np.meshgrid(image.x_m, image.y_m, indexing="ij")
     rel = np.column_stack([gx.ravel(), gy.ravel()])
     gain, rail = scene.amplifier.gain, float(image.rail_v)
-    s0 = FieldModel(scene).sensor_frame_signal_v(rel).reshape(image.ave_v.shape)
+    s0 = image_field(scene).sensor_frame_signal_v(rel).reshape(image.ave_v.shape)
     # a saturated cell (at a rail in the image, or in the model) says only that the reading is beyond
     # the rail: it starts from the model's unclipped reading, so a lower target can leave the rail
     sat = (np.abs(image.ave_v) >= rail - RAIL_TOL_V) | ~(np.abs(gain * s0) < rail)
@@ -165,7 +179,7 @@ def with_depth_layers(image: ElectricImage, depth_sd_m: float, *, scene: Scene |
             layers.append(base)
             continue
         moved = placed(scene, (0.0, 0.0, float(d)))
-        change = gain * (FieldModel(moved).sensor_frame_signal_v(rel).reshape(image.ave_v.shape) - s0)
+        change = gain * (image_field(moved).sensor_frame_signal_v(rel).reshape(image.ave_v.shape) - s0)
         ave = np.clip(start + change, -rail, rail)
         model = SceneModel(moved) if image.off_grid == "model" else None
         layers.append(replace(base, ave_v=ave, off_grid_model=model))
@@ -236,7 +250,7 @@ def refined(image: ElectricImage, step_m: float, *, scene: Scene | None = None) 
 
     fx, fy = axis(image.x_m), axis(image.y_m)
     gain, rail = scene.amplifier.gain, float(image.rail_v)
-    field = FieldModel(scene)
+    field = image_field(scene)
 
     def model_on(ax, ay):            # the unclipped reading gain * s on a grid
         gx, gy = np.meshgrid(ax, ay, indexing="ij")
@@ -293,7 +307,9 @@ def height_range_m(scene: Scene) -> tuple[float, float]:
     else:                                   # the vertical half-extent of the rotated ellipsoid
         half_z = float(np.sqrt(np.sum((t.rotation_matrix[2] * np.asarray(t.semi_axes_m)) ** 2)))
     z = t.position_m[2]
-    return (-scene.water_depth_m - (z - half_z)), max(-scene.electrodes.depth_m - (z + half_z), 0.0)
+    # an exact sphere stops where its series would fall short of its tolerance (1 % of its radius)
+    gap = series_min_gap_m(t.radius_m) if t.shape == "sphere" and "exact" in (scene.field_model, scene.image_model) else 0.0
+    return (-scene.water_depth_m - (z - half_z)), max(-scene.electrodes.depth_m - (z + half_z) - gap, 0.0)
 
 
 def with_depth_layers_all(images, depth_sd_m: float, *, scene: Scene | None = None):
@@ -363,7 +379,7 @@ class ClutterBackground:
     def __init__(self, scene: Scene):
         from dataclasses import replace
         self.scene = scene
-        self._field = FieldModel(replace(scene, objects=scene.objects[1:])) if len(scene.objects) > 1 else None
+        self._field = image_field(replace(scene, objects=scene.objects[1:])) if len(scene.objects) > 1 else None
         self._gain = scene.amplifier.gain
         self._cache: dict[tuple[float, float], float] = {}
 

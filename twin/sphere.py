@@ -22,16 +22,23 @@ term is at most A x^n, A = k c* a / (d rho), c* = max_n |c_n| (<= 2 |c_1| for a 
 ratio c_n / c_1 = n (sigma_t + 2 sigma_w) / (n sigma_t + (n + 1) sigma_w) lies in [1, 2)). The sum
 stops at the first N with the tail bound A x^(N+1) / (1 - x) at most
 
-    max(REL_TOL * A x, abs_tol),  REL_TOL = 1e-6,
+    max(REL_TOL * A x, abs_tol),  REL_TOL = 1e-12,
 
-per (source, observation) pair: a millionth of that pair's largest possible Eq. 1 term, or an
-absolute floor in volts (``abs_tol``; the field model passes ABS_TOL_NOISE = 1e-6 of the scene's
+per (source, observation) pair: 1e-12 of that pair's largest possible Eq. 1 term, or an absolute
+floor in volts (``abs_tol``; the field model passes ABS_TOL_NOISE = 1e-6 of the scene's
 input-referred noise, so a pair whose higher terms cannot reach a millionth of the noise costs one
-term, Eq. 1: the near/far rule of the many-object scenes). At the built-in scenes' closest
-approach (sphere top 3 mm under a tip, x = 0.746 for the 38.1 mm sphere) that is about 50 terms;
-a pebble 0.1 m away (x ~ 1e-3) needs one. The series is not summed past N_MAX = 1024 terms, enough
-for x <= 0.98 (a tip at least ~1 % of the radius from the surface); the field model refuses a
-sphere closer to the electrodes' plane (:func:`max_ratio_ok`).
+term, Eq. 1: the near/far rule of the many-object scenes). The noise is ~1e-3 of an image's peak,
+so 1e-6 would do for accuracy; 1e-12 is for smoothness: a pair's order changes where its tail
+crosses the tolerance, a step in the reading of up to the tolerance, and the finite differences of
+a calibration's curvature (lab.calibration) or of a slope check magnify such steps by 1/h or
+1/h^2. At the built-in scenes' closest approach (sphere top 3 mm under a tip, x = 0.746 for the
+38.1 mm sphere) that is about 100 terms; a pebble 0.1 m away (x ~ 1e-3) needs one. The series
+is not summed past N_MAX = 2048 terms, enough for x <= X_MAX = 0.98 (a tip at least ~1 % of the
+radius from the surface); the scene loader refuses an exact sphere closer to the electrodes' plane
+(models.scene.series_min_gap_m), and the target's height layers stop there
+(twin.images.height_range_m). The field model sizes each scene's table of c_n to the order its
+spheres need 3 mm closer than placed (:func:`table_order`: a target placed by hand a little high);
+closer still, the series is summed to the table's end, short of its tolerance.
 
 The metal-water interface: see :func:`coefficients` (``surface_impedance``).
 """
@@ -42,10 +49,13 @@ import math
 
 import numpy as np
 
-REL_TOL = 1e-6           # per pair: the tail at most 1e-6 of that pair's Eq. 1 amplitude (noise is ~1e-3 of the peak)
+from electrolocation.models.scene import SERIES_X_MAX
+
+REL_TOL = 1e-12          # per pair: the tail at most 1e-12 of that pair's Eq. 1 amplitude (module docstring)
 ABS_TOL_NOISE = 1e-6     # per pair: or at most 1e-6 of the input-referred noise of one reading [fraction]
-N_MAX = 1024             # the most terms summed: the tolerance holds for x = a^2 / (d rho) <= X_MAX
-X_MAX = 0.98             # 0.98^1024 / 0.02 = 5e-8 < REL_TOL; the largest x the field model accepts
+N_MAX = 2048             # the most terms summed: the tolerance holds for x = a^2 / (d rho) <= X_MAX
+X_MAX = SERIES_X_MAX     # 0.98^1561 / 0.02 < 1e-12 = REL_TOL; the scene loader keeps the spheres within it
+TABLE_MARGIN_M = 3e-3    # the table of c_n covers a sphere 3 mm closer to the electrodes than placed
 
 
 def coefficients(sigma_t: float, sigma_w: float, radius_m: float, n_max: int = N_MAX,
@@ -78,14 +88,18 @@ def coefficients(sigma_t: float, sigma_w: float, radius_m: float, n_max: int = N
     return c if np.iscomplexobj(c) else c.astype(float)
 
 
+def table_order(radius_m: float, gap_m: float) -> int:
+    """The terms a sphere's table needs: the order of the rule at x = (a / (a + g))^2, g its gap
+    to the electrodes' plane less TABLE_MARGIN_M (no less than the loader's least gap)."""
+    from electrolocation.models.scene import series_min_gap_m
+    g = max(gap_m - TABLE_MARGIN_M, series_min_gap_m(radius_m))
+    x = (radius_m / (radius_m + g)) ** 2
+    return int(min(N_MAX, max(2, np.ceil(np.log(REL_TOL * (1.0 - x)) / np.log(x)))))
+
+
 def c_star(coef) -> float:
     """max_n |c_n|, the bound of the truncation rule."""
     return float(np.max(np.abs(np.asarray(coef)[1:])))
-
-
-def max_ratio_ok(x: float) -> bool:
-    """Whether the series meets its tolerance within N_MAX terms at ratio x = a^2 / (d rho)."""
-    return x <= X_MAX
 
 
 def perturbation(k: float, centre, radius_m: float, coef, sources, signs, points, *,

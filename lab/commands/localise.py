@@ -292,6 +292,8 @@ def run_locate(args, scene, *, history=None, image=None):
                stop_mm=cfg.stop_spread_m * 1e3, jitter=cfg.jitter, gain_factors=list(gains))
     if image_step_mm > 0:
         out["image_step_mm"] = image_step_mm
+    from electrolocation.twin.field import field_metadata
+    out["field"] = field_metadata(scene)
     draw = rig_draw(backend)
     if draw is not None:
         out["rig"] = draw

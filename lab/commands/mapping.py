@@ -108,7 +108,8 @@ def cmd_map(args) -> int:
         recorder.close()
     truth = truth_xy_m(scene) if getattr(backend, "simulated", True) else None
     out = result.to_json(truth, config=config)
-    out.update(scene=scene.name, backend=args.backend, seed=args.seed)
+    from electrolocation.twin.field import field_metadata
+    out.update(scene=scene.name, backend=args.backend, seed=args.seed, field=field_metadata(scene))
     code = 0
     if args.png:
         title = f"{scene.name}: {len(result.objects)} found, {result.steps} readings ({args.controller})"

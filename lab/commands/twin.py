@@ -88,6 +88,7 @@ def cmd_scenes(args) -> int:
 def cmd_reading(args) -> int:
     from electrolocation.estimator.backend import UsageError
     from electrolocation.twin.electronics import Electronics
+    from electrolocation.twin.field import field_metadata
     from electrolocation.twin.realism import RigState
     scene = scene_from_args(args)
     box = scene.tank_box
@@ -103,7 +104,7 @@ def cmd_reading(args) -> int:
         volts = float(el.readings(np.asarray(signal), 1, rng)[0])
     out = {"volts": volts, "saturated": bool(el.is_saturated(volts)), "signal_v": signal,
            "noise_v": 0.0 if args.noise_free else el.noise_v, "at_mm": [float(v) for v in args.at * 1e3],
-           "scene": scene.name}
+           "scene": scene.name, "field": field_metadata(scene)}
     if args.json:
         print(json.dumps(out))
     else:
