@@ -479,6 +479,9 @@ def scene_mismatch(image: ElectricImage, scene) -> tuple[list[str], list[str]]:
     if (theirs.amplifier.input_noise_v, theirs.amplifier.output_noise_v) != \
             (scene.amplifier.input_noise_v, scene.amplifier.output_noise_v):
         warnings.append("its amplifier noise settings differ")
+    if getattr(theirs, "field_model", "dipole") != getattr(scene, "field_model", "dipole"):
+        warnings.append(f"it was made with the {theirs.field_model!r} field model, the scene says "
+                        f"{scene.field_model!r} ([field] model)")
     if theirs.name != scene.name and not errors:
         warnings.append(f"it was recorded for scene {theirs.name!r}, not {scene.name!r} (the setups agree)")
     return errors, warnings

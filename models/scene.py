@@ -37,6 +37,20 @@ MATERIALS_S_PER_M: dict[str, float] = {
 }
 
 SHAPES = ("sphere", "cylinder", "ellipsoid", "mesh")
+
+# A metal's double layer, the interface impedance in series with the metal at its surface
+# ([[objects]] interface = "double-layer"; electrolocation.twin.sphere.coefficients):
+# Z_s = R_ct / (1 + j w R_ct C_dl) per unit area. Defaults for stainless steel, per water:
+# - C_dl, the double-layer capacitance: 30 uF/cm^2, range 20-50 uF/cm^2 (metal electrodes in aqueous
+#   electrolytes, 10-40 uF/cm^2: Bard & Faulkner, Electrochemical Methods, 2nd ed., sec. 13.3;
+#   impedance spectra of passive stainless steel in NaCl solutions put it at 20-50 uF/cm^2).
+# - R_ct, the charge-transfer (polarisation) resistance of passive stainless steel: fresh water
+#   ~1e5 ohm cm^2 (range 1e4-1e6), marine ~3e4 ohm cm^2 (range 1e3-1e5), the order of corrosion
+#   studies' linear-polarisation figures for 300- and 400-series steels. At 1 kHz the capacitance's
+#   1/(w C_dl) = 5.3 ohm cm^2 shorts it, so R_ct barely matters there.
+# Fresh is below 1 S/m (the paper's 160 uS/cm), marine above (56,000 uS/cm).
+DOUBLE_LAYER_DEFAULTS = {"fresh": (30e-6 / 1e-4, 1e5 * 1e-4), "marine": (30e-6 / 1e-4, 3e4 * 1e-4)}   # (F/m^2, ohm m^2)
+INTERFACES = ("none", "double-layer")
 # [field] model: "dipole", the paper's Eq. 1 for every object and the tank's first-order mirrors
 # (the default of a scene file that does not say: old files read as they always did); "exact", the
 # most exact model the twin has for each object (electrolocation.twin.field: a sphere's full
@@ -194,6 +208,10 @@ class SceneObject:
     mesh_file: str | None = None
     mesh_scale: float = 1e-3
     group: str | None = None   # objects built and drawn together (a [[clutter]] table's name), see models.clutter
+    # the metal-water interface (INTERFACES): its double layer's capacitance [F/m^2] and charge-transfer
+    # resistance [ohm m^2], or None (no interface impedance: the plain conductor)
+    double_layer_f_per_m2: float | None = None
+    charge_transfer_ohm_m2: float | None = None
 
     def __post_init__(self):
         if self.shape not in SHAPES:
@@ -452,7 +470,8 @@ _SCHEMA: dict[str, dict[str, type | tuple]] = {
 }
 _OBJECT_KEYS = {"name": str, "shape": str, "material": str, "conductivity_us_per_cm": (int, float),
                 "diameter_mm": (int, float), "position_mm": list, "semi_axes_mm": list,
-                "euler_deg": list, "mesh": str, "mesh_unit_mm": (int, float), "group": str}
+                "euler_deg": list, "mesh": str, "mesh_unit_mm": (int, float), "group": str,
+                "interface": str, "double_layer_uf_per_cm2": (int, float), "charge_transfer_ohm_cm2": (int, float)}
 _REQUIRED = {"scene": ("name",), "water": ("conductivity_us_per_cm", "depth_mm"),
              "amplifier": ("gain", "input_noise_uv", "output_noise_mv"),
              "workspace": ("x_mm", "y_mm"), "image": ("half_width_mm", "step_mm")}
@@ -638,9 +657,11 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
         if name in names:
             raise _fail(source, f"{where}.name", f"duplicate object name {name!r}")
         names.add(name)
+        c_dl, r_ct = _interface(source, where, o, sigma_w, field_model=raw.get("field", {}).get("model", "dipole"))
         obj = SceneObject(name=name, shape=o["shape"], position_m=pos, radius_m=radius,
                           conductivity_s_per_m=sigma_t, material=o.get("material"), semi_axes_m=semi,
-                          rotation=rot, mesh_file=mesh_file, mesh_scale=mesh_scale, group=o.get("group"))
+                          rotation=rot, mesh_file=mesh_file, mesh_scale=mesh_scale, group=o.get("group"),
+                          double_layer_f_per_m2=c_dl, charge_transfer_ohm_m2=r_ct)
         objects.append(obj)
     # overlaps and generated clutter (models.clutter): spatial look-ups, not every pair
     from electrolocation.models import clutter
@@ -684,6 +705,27 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
                  start_box=start_box, image_grid=grid, boundary_images=tk.get("boundary_images", False),
                  imperfections=imperfections, task=task, source=source, text=text, field_model=field_model,
                  image_field_model=image_field_model)
+
+
+def _interface(source, where, o, sigma_w, *, field_model) -> tuple[float | None, float | None]:
+    """An object's interface keys -> (C_dl [F/m^2], R_ct [ohm m^2]) or (None, None)."""
+    kind = o.get("interface", "none")
+    if kind not in INTERFACES:
+        raise _fail(source, f"{where}.interface", f"expected one of {list(INTERFACES)}, got {kind!r}")
+    given = [k for k in ("double_layer_uf_per_cm2", "charge_transfer_ohm_cm2") if k in o]
+    if kind == "none":
+        if given:
+            raise _fail(source, f"{where}.{given[0]}", 'needs interface = "double-layer"')
+        return None, None
+    if o["shape"] != "sphere" or field_model != "exact":
+        raise _fail(source, f"{where}.interface", 'a double layer is modelled for a sphere under [field] model = '
+                                                  '"exact" only')
+    c_dl, r_ct = DOUBLE_LAYER_DEFAULTS["fresh" if sigma_w < 1.0 else "marine"]
+    if "double_layer_uf_per_cm2" in o:
+        c_dl = _positive(source, f"{where}.double_layer_uf_per_cm2", o["double_layer_uf_per_cm2"]) * 1e-6 / 1e-4
+    if "charge_transfer_ohm_cm2" in o:
+        r_ct = _positive(source, f"{where}.charge_transfer_ohm_cm2", o["charge_transfer_ohm_cm2"]) * 1e-4
+    return c_dl, r_ct
 
 
 def _rotation(source, where, euler) -> np.ndarray:

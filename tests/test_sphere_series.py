@@ -247,3 +247,56 @@ def test_a_sphere_too_close_to_the_electrodes_is_refused():
                                          r"0.15 mm under the electrode tips, closer than the exact series"):
         parse_scene(text, source="close.toml")
     assert parse_scene(text.replace('model = "exact"', 'model = "dipole"'), source="close.toml").field_model == "dipole"
+
+
+def test_the_interface_is_a_thin_resistive_shell():
+    """Independent of the per-order derivation: a sphere of sigma_t inside a concentric shell of
+    thickness t and conductivity sigma_s = t / Z_s (the coated sphere's dipole, Maxwell's
+    formula: sigma_eff = sigma_s ((st + 2 ss) + 2 f (st - ss)) / ((st + 2 ss) - f (st - ss)), f the
+    volume fraction of the core) tends, as t -> 0, to n = 1's sigma_t / (1 + sigma_t Z_s / a)."""
+    st, sw, zs = 1 / 60e-8, 5.6, 3e-4
+    t = A * 1e-7
+    ss = t / zs
+    f = ((A - t) / A) ** 3
+    eff = ss * ((st + 2 * ss) + 2 * f * (st - ss)) / ((st + 2 * ss) - f * (st - ss))
+    shell_c1 = (sw - eff) / (eff + 2 * sw)
+    assert sphere.coefficients(st, sw, A, 4, zs)[1] == pytest.approx(shell_c1, rel=1e-5)
+
+
+def test_the_detected_contrast_of_a_double_layer():
+    """The synchronous detector's weights 8 / (pi^2 k^2) sum to 1: a resistive layer (C_dl = 0) reads
+    as the plain coefficients at that resistance; a shorting capacitance as the bare metal. The
+    fundamental alone puts a 12.7 mm steel sphere's in-phase contrast in salt water at 0.005-0.64
+    for C_dl = 20-50 uF/cm^2 (the project's fidelity estimate); the square wave's harmonics, which
+    the layer passes better, lift what the rig reads, and fresh water is unaffected."""
+    st, a = 1 / 60e-8, 6.35e-3
+    r = sphere.detected_coefficients(st, 5.6, a, 0.0, 2e-4, 1000.0, n_max=8)
+    assert np.allclose(r, sphere.coefficients(st, 5.6, a, 8, 2e-4), rtol=1e-12, atol=1e-15)
+    short = sphere.detected_coefficients(st, 5.6, a, 1e6, 1.0, 1000.0, n_max=8)
+    assert np.allclose(short, sphere.coefficients(st, 5.6, a, 8), atol=1e-6)
+    fundamental = [-sphere.coefficients(st, 5.6, a, 2, complex(sphere.double_layer_impedance(c * 1e-2, 3.0, 1e3)))[1].real
+                   for c in (20, 50)]
+    assert fundamental == pytest.approx([0.0051, 0.640], abs=5e-4)
+    detected = [-sphere.detected_coefficients(st, 5.6, a, c * 1e-2, 3.0, 1e3, n_max=2)[1] for c in (20, 50)]
+    assert fundamental[0] < detected[0] < detected[1] < 1 and detected[1] > fundamental[1]
+    assert -sphere.detected_coefficients(st, 0.016, a, 0.3, 10.0, 1e3, n_max=2)[1] > 0.9999
+
+
+def test_the_interface_keys():
+    text = load_scene("small-steel-salt").text.replace('material = "440C"', 'material = "440C"\ninterface = "double-layer"\n'
+                                                      'double_layer_uf_per_cm2 = 20', 1)
+    sc = parse_scene(text, source="dl.toml")
+    t = sc.target
+    assert t.double_layer_f_per_m2 == pytest.approx(0.2) and t.charge_transfer_ohm_m2 == pytest.approx(3.0)
+    fm, plain = FieldModel(sc), FieldModel(load_scene("small-steel-salt"))
+    c1 = sphere.detected_coefficients(t.conductivity_s_per_m, fm.sigma_w, t.radius_m, 0.2, 3.0, 1e3, n_max=2)[1]
+    assert fm._sphere_coef[0, 1] == pytest.approx(c1, rel=1e-12)
+    far = np.array([[0.03, 0.035]])
+    # the reading falls with the contrast (not in proportion: the higher orders' contrasts fall further)
+    assert 0 < fm.sensor_frame_signal_v(far)[0] / plain.sensor_frame_signal_v(far)[0] < -c1 < 0.5
+    with pytest.raises(SceneError, match=r"dl.toml: \[objects\[0\] \(target\).interface\] expected one of"):
+        parse_scene(text.replace('"double-layer"', '"oxide"'), source="dl.toml")
+    with pytest.raises(SceneError, match=r"for a sphere under \[field\] model = \"exact\" only"):
+        parse_scene(text.replace('model = "exact"', 'model = "dipole"'), source="dl.toml")
+    with pytest.raises(SceneError, match=r"double_layer_uf_per_cm2\] needs interface"):
+        parse_scene(text.replace('interface = "double-layer"\n', ''), source="dl.toml")

@@ -351,8 +351,12 @@ class FieldModel:
         self._abs_tol = sphere.ABS_TOL_NOISE * scene.amplifier.input_noise_v
 
     def _sphere_coefficients(self, o, width: int) -> np.ndarray:
-        """The in-phase c_n (n = 0..width) of one exact sphere."""
-        return np.real(sphere.coefficients(o.conductivity_s_per_m, self.sigma_w, o.radius_m, n_max=width))
+        """The in-phase c_n (n = 0..width) of one exact sphere: the plain sphere's, or with a double
+        layer (``[[objects]] interface``) what the synchronous detector's in-phase output sees."""
+        if o.double_layer_f_per_m2 is None:
+            return sphere.coefficients(o.conductivity_s_per_m, self.sigma_w, o.radius_m, n_max=width)
+        return sphere.detected_coefficients(o.conductivity_s_per_m, self.sigma_w, o.radius_m, o.double_layer_f_per_m2,
+                                            o.charge_transfer_ohm_m2, self.scene.electrodes.drive_hz, n_max=width)
 
     def object_models(self) -> tuple[str, ...]:
         """The field model of each object, in the scene's order (what every run's metadata lists)."""

@@ -88,6 +88,36 @@ def coefficients(sigma_t: float, sigma_w: float, radius_m: float, n_max: int = N
     return c if np.iscomplexobj(c) else c.astype(float)
 
 
+def double_layer_impedance(c_dl_f_per_m2: float, r_ct_ohm_m2: float, freq_hz) -> np.ndarray:
+    """Z_s [ohm m^2] of a double layer: R_ct in parallel with C_dl, at ``freq_hz``."""
+    w = 2.0 * np.pi * np.asarray(freq_hz, float)
+    return r_ct_ohm_m2 / (1.0 + 1j * w * r_ct_ohm_m2 * c_dl_f_per_m2)
+
+
+SQUARE_HARMONICS = 199      # the drive's odd harmonics summed; the rest (2e-3 of the weight) taken at Z_s = 0
+
+
+def detected_coefficients(sigma_t: float, sigma_w: float, radius_m: float, c_dl_f_per_m2: float,
+                          r_ct_ohm_m2: float, drive_hz: float, n_max: int = N_MAX) -> np.ndarray:
+    """The c_n the rig's in-phase output sees for a sphere with a double layer, driven by a square wave.
+
+    The drive is a square wave (paper III-A), sum over odd k of (4 / (pi k)) sin(k w t); the
+    synchronous detector multiplies by the same square wave and averages (electrolocation.twin.electronics),
+    so a response H_k at each harmonic reads sum_k 8 / (pi^2 k^2) Re H_k (weights summing to 1; a
+    resistive H gives itself back). Each order n's response is c_n at Z_s(k w): the in-phase output
+    uses the weighted sum of Re c_n(k w). The harmonics above SQUARE_HARMONICS (2e-3 of the weight)
+    are taken together at the next one's Z_s (exact for a resistive layer; the capacitance has all
+    but shorted it there)."""
+    k = np.arange(1, SQUARE_HARMONICS + 1, 2, dtype=float)
+    w = 8.0 / (np.pi ** 2 * k ** 2)
+    out = np.zeros(n_max + 1)
+    for kk, wk in zip(k, w):
+        zs = complex(double_layer_impedance(c_dl_f_per_m2, r_ct_ohm_m2, kk * drive_hz))
+        out += wk * np.real(coefficients(sigma_t, sigma_w, radius_m, n_max, zs))
+    zs = complex(double_layer_impedance(c_dl_f_per_m2, r_ct_ohm_m2, (SQUARE_HARMONICS + 2) * drive_hz))
+    return out + (1.0 - w.sum()) * np.real(coefficients(sigma_t, sigma_w, radius_m, n_max, zs))
+
+
 def table_order(radius_m: float, gap_m: float) -> int:
     """The terms a sphere's table needs: the order of the rule at x = (a / (a + g))^2, g its gap
     to the electrodes' plane less TABLE_MARGIN_M (no less than the loader's least gap)."""
