@@ -10,7 +10,8 @@
    and the twin's one-pose path (FieldModel.tips_signal_v). Target: <= 20 us.
 2. The twin (MuJoCo, TwinBackend) on the Table I scenes large-steel-fresh and small-delrin-salt
    with the exact model against the same scene with "dipole": simulated seconds per wall second
-   over a sense-move cycle (bench/bench_twin.py's: a 10 mm move and 10 readings). Target: >= 200x.
+   over a sense-move cycle (bench/bench_twin.py's: a 10 mm move and 10 readings, here along the
+   line from (-55, 0) to (45, 0) mm and back, over the target). Target: >= 200x.
 
 Every figure is a median over ``--runs`` runs, each exact figure beside its Eq. 1 reference and
 their ratio.
@@ -30,7 +31,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_twin import cycle_ratio  # noqa: E402
 
-from electrolocation.models.scene import load_scene  # noqa: E402
+from electrolocation.models.scene import Box, load_scene  # noqa: E402
 from electrolocation.twin.backend import TwinBackend  # noqa: E402
 from electrolocation.twin.field import FieldModel  # noqa: E402
 
@@ -84,7 +85,8 @@ def main(argv=None) -> int:
         got = {}
         for model in ("exact", "dipole"):
             scene = load_scene(name).with_field(model)
-            b = TwinBackend(scene, np.random.default_rng(0), limits=scene.survey_box)
+            # the cycle walks 100 mm along x from 10 mm inside the limits' edge: over the target
+            b = TwinBackend(scene, np.random.default_rng(0), limits=Box(-0.065, 0.065, -0.065, 0.065))
             got[model] = statistics.median(cycle_ratio(b, args.cycles)[0] for _ in range(args.runs))
             b.close()
         print(f"{name:22s} {got['exact']:9.0f}x {got['dipole']:9.0f}x {got['exact'] / got['dipole']:6.2f}x  "

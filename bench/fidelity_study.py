@@ -363,7 +363,9 @@ def write_docs(args, out: Path, rel: dict, t_ideal, t_default, sens, prior, timi
           f"starts per sensitivity bar and `--prior-trials {args.prior_trials}` on the "
           f"**{args.sensitivity_backend}** backend (the field model behind the twin's sensor, without MuJoCo's "
           f"carriage dynamics; the imperfections are simulated identically in both, `twin/realism.py`), "
-          f"seed {args.seed}.", ""]
+          f"seed {args.seed}.", "",
+          f"Field model of the Table I scenes: `[field] model = \"{load_scene(LDF).field_model}\"` "
+          "([docs/physics.md](physics.md)).", ""]
     parts = {k: v for k, v in timing.items() if k != "clock"}
     if parts:
         tot = sum(v["wall_s"] for v in parts.values())
