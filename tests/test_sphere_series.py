@@ -300,3 +300,28 @@ def test_the_interface_keys():
         parse_scene(text.replace('model = "exact"', 'model = "dipole"'), source="dl.toml")
     with pytest.raises(SceneError, match=r"double_layer_uf_per_cm2\] needs interface"):
         parse_scene(text.replace('interface = "double-layer"\n', ''), source="dl.toml")
+
+
+def test_the_near_far_rule():
+    """A far sphere (field.far_sphere) is read with Eq. 1: its series' higher multipoles stay below
+    FAR_NOISE_FRACTION of the input noise with a tip right above it. Checked on the gravel bed: the
+    38.1 mm target is near, the pebbles far, and for the largest pebbles the series with a sensor
+    and an emitter straight above it differs from Eq. 1 by less than the bound."""
+    sc = load_scene("gravel-10000-large-steel-fresh")
+    models = field.object_models(sc)
+    assert models[0] == "sphere-series"
+    pebbles = [o for o, m in zip(sc.objects, models) if o.shape == "sphere" and m == "sphere-far-dipole"]
+    assert len(pebbles) == sum(o.shape == "sphere" for o in sc.objects[1:]) > 2000
+    fm = FieldModel(sc)
+    assert fm.is_exact_sphere.sum() == 1
+    bound = field.FAR_NOISE_FRACTION * sc.amplifier.input_noise_v
+    for o in sorted(pebbles, key=lambda o: o.radius_m / abs(o.position_m[2] + 0.05))[-5:]:
+        c = np.array(o.position_m)
+        above = np.array([c[0], c[1], -0.05])
+        coef = sphere.coefficients(o.conductivity_s_per_m, fm.sigma_w, o.radius_m)
+        src, pt = above[None], (above + [1e-4, 0, 0])[None]
+        exact = sphere.perturbation(fm.k, c, o.radius_m, coef, src, np.ones(1), pt, rel_tol=1e-14)[0]
+        first = coef.copy()
+        first[2:] = 0
+        eq1 = sphere.perturbation(fm.k, c, o.radius_m, first, src, np.ones(1), pt)[0]
+        assert 0 < abs(exact - eq1) <= bound

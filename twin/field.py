@@ -80,6 +80,9 @@ the tips) Eq. 1 is far off for the 38.1 mm spheres: the exact image's peak is 2.
 and 2.6x (Delrin), its error a median 70-76 % where the reading exceeds a tenth of its peak; 2 %
 and 7-9 % for the 12.7 mm spheres (docs/physics.md has the map of its error against size and gap).
 ``[field] image_model`` sets the estimator's model image apart from the twin (Scene.image_model).
+Near and far: a sphere whose higher multipoles stay below FAR_NOISE_FRACTION of the input noise
+wherever the electrodes go (:func:`far_sphere`) is read with Eq. 1 (its series to that tolerance),
+by the dipole loop, with first-order mirrors: a 10,000-pebble bed costs what Eq. 1 costs.
 
 A scene's perturbation is the sum over its objects: first order, object-object
 interaction (the dipole of one object polarising another) is neglected. For two
@@ -184,6 +187,8 @@ if hasattr(os, "register_at_fork"):
 
 OBJECT_MODELS = {
     "sphere-series": "the sphere's exact multipole series (twin.sphere), reflections to convergence",
+    "sphere-far-dipole": "a far sphere under the exact model: Eq. 1, its higher multipoles below FAR_NOISE_FRACTION "
+                         "of the input noise wherever the electrodes go; first-order mirrors",
     "dipole": "Eq. 1's point dipole, first-order mirrors",
     "ellipsoid-dipole": "the ellipsoid's polarisation tensor (a point dipole), first-order mirrors",
     "mesh-ellipsoid-dipole": "the inertia-equivalent ellipsoid's point dipole, first-order mirrors",
@@ -191,14 +196,43 @@ OBJECT_MODELS = {
 }
 
 
+# The near/far rule of the exact model: a sphere whose higher multipoles (n >= 2) stay below this
+# fraction of the scene's input-referred noise even with a tip straight above it (the series' tail
+# bound at its closest approach, the electrodes' plane) is read with Eq. 1's dipole kernel, which
+# is its series to that tolerance. 1e-2 of 0.3 uV is 3 nV: a 4-8 mm pebble 90 mm under the tips
+# (at most 0.3 nV) is far; the 38.1 mm sphere under the gravel scene's tips (7 uV) is near.
+FAR_NOISE_FRACTION = 1e-2
+
+
+def far_sphere(scene: Scene, obj, k: float | None = None) -> bool:
+    """Whether an exact-model sphere is far (FAR_NOISE_FRACTION): its series' tail after n = 1,
+    A x^2 / (1 - x) with A = k c* a / g^2, x = a^2 / g^2, g its centre's height over or under the
+    electrodes' plane, is below that fraction of the input noise. A sphere with a double layer is
+    never far (its orders' contrasts differ)."""
+    if obj.shape != "sphere" or scene.field_model != "exact" or obj.double_layer_f_per_m2 is not None:
+        return False
+    if k is None:
+        k = emitter_current_a(scene) / (_FOUR_PI * scene.water_conductivity_s_per_m)
+    g = abs(obj.position_m[2] + scene.electrodes.depth_m)
+    a = obj.radius_m
+    x = a * a / (g * g)
+    cs = sphere.c_star(sphere.coefficients(obj.conductivity_s_per_m, scene.water_conductivity_s_per_m, a, n_max=8))
+    return bool(x < 1 and k * cs * a / (g * g) * x * x / (1 - x) <= FAR_NOISE_FRACTION * scene.amplifier.input_noise_v)
+
+
 def object_models(scene: Scene) -> tuple[str, ...]:
     """The field model each object of ``scene`` is read with (keys of OBJECT_MODELS): under
-    ``[field] model = "exact"`` a sphere takes its exact series; every other shape keeps its dipole
-    model in either mode (a boundary-element solve is the exact path for them, not yet here)."""
+    ``[field] model = "exact"`` a sphere takes its exact series (a far one Eq. 1, FAR_NOISE_FRACTION);
+    every other shape keeps its dipole model in either mode (a boundary-element solve is the exact
+    path for them, not yet here)."""
     out = []
+    k = emitter_current_a(scene) / (_FOUR_PI * scene.water_conductivity_s_per_m)
     for o in scene.objects:
         if o.shape == "sphere":
-            out.append("sphere-series" if scene.field_model == "exact" else "dipole")
+            if scene.field_model != "exact":
+                out.append("dipole")
+            else:
+                out.append("sphere-far-dipole" if far_sphere(scene, o, k) else "sphere-series")
         else:
             out.append({"cylinder": "column-line-dipoles", "ellipsoid": "ellipsoid-dipole",
                         "mesh": "mesh-ellipsoid-dipole"}[o.shape])
@@ -307,7 +341,8 @@ class FieldModel:
         # [field] model = "exact": spheres take the full series (electrolocation.twin.sphere); every
         # other object keeps its dipole model (object_models names each)
         self.model = scene.field_model
-        self.is_exact_sphere = np.array([self.model == "exact" and o.shape == "sphere" for o in objs], dtype=bool)
+        self.is_exact_sphere = np.array([self.model == "exact" and o.shape == "sphere" and not far_sphere(scene, o, self.k)
+                                         for o in objs], dtype=bool)
         # cylinders: dphi = s E_h.r_h/|r_h|^2 with s = chi2 a^2; solids: dphi = (A E).r/|r|^3
         self.strength = contrast_cylinder(sig, self.sigma_w) * self.radius_m**2
         self.tensors = np.array([np.zeros((3, 3)) if o.shape == "cylinder" else polarisation_tensor(o, self.sigma_w)
