@@ -115,3 +115,20 @@ def test_an_exact_twin_with_an_eq1_model_image(tmp_path):
 def test_reading_json_names_the_field():
     d = json.loads(run("reading", "large-steel-fresh", "--at", "30,-22", "--noise-free", "--json", "--ideal").stdout)
     assert d["field"]["model"] == "exact" and d["field"]["target"] == "target: sphere-series"
+
+
+def test_a_recording_names_the_twins_field_and_an_old_run_folder_resumes(tmp_path):
+    from electrolocation.lab.backends import survey
+    from electrolocation.lab.experiments import TrialLog
+    scene = load_scene("small-delrin-fresh").as_ideal()
+    img = survey("model", scene, np.random.default_rng(0), n_readings=2)
+    meta = json.loads(img.meta_json)
+    assert meta["made_by"] == "recorded on the model backend" and meta["field"]["model"] == "exact"
+    # a run folder written before run.json named the field resumes; a changed field is refused
+    old = {"table": "table1", "scenes": {"x": "text"}}
+    TrialLog(tmp_path, resume=False, manifest=old)._lock.close()
+    TrialLog(tmp_path, resume=True, manifest={**old, "field": {"x": field_metadata(scene)}})._lock.close()
+    assert json.loads((tmp_path / "run.json").read_text())["field"]["x"]["model"] == "exact"
+    from electrolocation.estimator.backend import UsageError
+    with pytest.raises(UsageError, match="field"):
+        TrialLog(tmp_path, resume=True, manifest={**old, "field": {"x": field_metadata(scene.with_field("dipole"))}})
