@@ -38,6 +38,36 @@ MATERIALS_S_PER_M: dict[str, float] = {
 
 SHAPES = ("sphere", "cylinder", "ellipsoid", "mesh")
 
+# A metal's double layer, the interface impedance in series with the metal at its surface
+# ([[objects]] interface = "double-layer"; electrolocation.twin.sphere.coefficients):
+# Z_s = R_ct / (1 + j w R_ct C_dl) per unit area. Defaults for stainless steel, per water:
+# - C_dl, the double-layer capacitance: 30 uF/cm^2, range 20-50 uF/cm^2 (metal electrodes in aqueous
+#   electrolytes, 10-40 uF/cm^2: Bard & Faulkner, Electrochemical Methods, 2nd ed., sec. 13.3;
+#   impedance spectra of passive stainless steel in NaCl solutions put it at 20-50 uF/cm^2).
+# - R_ct, the charge-transfer (polarisation) resistance of passive stainless steel: fresh water
+#   ~1e5 ohm cm^2 (range 1e4-1e6), marine ~3e4 ohm cm^2 (range 1e3-1e5), the order of corrosion
+#   studies' linear-polarisation figures for 300- and 400-series steels. At 1 kHz the capacitance's
+#   1/(w C_dl) = 5.3 ohm cm^2 shorts it, so R_ct barely matters there.
+# Fresh is below 1 S/m (the paper's 160 uS/cm), marine above (56,000 uS/cm).
+DOUBLE_LAYER_DEFAULTS = {"fresh": (30e-6 / 1e-4, 1e5 * 1e-4), "marine": (30e-6 / 1e-4, 3e4 * 1e-4)}   # (F/m^2, ohm m^2)
+INTERFACES = ("none", "double-layer")
+# [field] model: "dipole", the paper's Eq. 1 for every object and the tank's first-order mirrors
+# (the default of a scene file that does not say: old files read as they always did); "exact", the
+# most exact model the twin has for each object (electrolocation.twin.field: a sphere's full
+# multipole series and the surface and floor reflected to convergence; other shapes keep Eq. 1's
+# dipole model for now, and say so in every run's metadata).
+FIELD_MODELS = ("dipole", "exact")
+# The exact sphere series meets its tolerance within its N_MAX = 1024 terms for a ratio
+# x = a^2 / (d rho) <= SERIES_X_MAX (electrolocation.twin.sphere), so under the exact model a
+# sphere must keep a gap of at least a (1 / sqrt(SERIES_X_MAX) - 1), 1 % of its radius, from the
+# electrodes' plane. Beyond it the series is still summed (to N_MAX terms), short of its tolerance.
+SERIES_X_MAX = 0.98
+
+
+def series_min_gap_m(radius_m: float) -> float:
+    """The least gap [m] between an exact sphere's surface and the electrodes' plane."""
+    return radius_m * (1.0 / math.sqrt(SERIES_X_MAX) - 1.0)
+
 
 class SceneError(ValueError):
     """A scene file or value is invalid. The message names file, key and problem."""
@@ -178,6 +208,10 @@ class SceneObject:
     mesh_file: str | None = None
     mesh_scale: float = 1e-3
     group: str | None = None   # objects built and drawn together (a [[clutter]] table's name), see models.clutter
+    # the metal-water interface (INTERFACES): its double layer's capacitance [F/m^2] and charge-transfer
+    # resistance [ohm m^2], or None (no interface impedance: the plain conductor)
+    double_layer_f_per_m2: float | None = None
+    charge_transfer_ohm_m2: float | None = None
 
     def __post_init__(self):
         if self.shape not in SHAPES:
@@ -320,6 +354,11 @@ class Scene:
     description: str = ""
     boundary_images: bool = False
     imperfections: Imperfections = Imperfections()
+    # the field model of the twin's readings ([field] model, FIELD_MODELS) and, if it differs, of
+    # the estimator's model image (--image model; [field] image_model): "exact" / "dipole" is the
+    # model mismatch a real rig imposes on an estimator that images with Eq. 1
+    field_model: str = "dipole"
+    image_field_model: str | None = None
     # "target": the first object is a target to localise (Table I);
     # "map": the whole layout is a map the robot localises itself in (Table II).
     task: str = "target"
@@ -331,6 +370,9 @@ class Scene:
             raise ValueError(f"Scene {self.name!r}: water conductivity must be > 0")
         if self.task not in ("target", "map"):
             raise ValueError(f"Scene {self.name!r}: task must be 'target' or 'map', got {self.task!r}")
+        for what, v in (("field_model", self.field_model), ("image_field_model", self.image_field_model)):
+            if v is not None and v not in FIELD_MODELS:
+                raise ValueError(f"Scene {self.name!r}: {what} must be one of {FIELD_MODELS}, got {v!r}")
 
     @property
     def target(self) -> SceneObject:
@@ -370,6 +412,38 @@ class Scene:
         """No imperfection is simulated (``[imperfections] enabled = false``, or all zero)."""
         return not self.imperfections.active
 
+    @property
+    def image_model(self) -> str:
+        """The field model of the estimator's model image: ``image_field_model``, else the twin's."""
+        return self.image_field_model or self.field_model
+
+    def for_model_image(self) -> "Scene":
+        """This scene as the estimator's model image sees it: its field model is ``image_model``."""
+        if self.image_model == self.field_model:
+            return self
+        return replace(self, field_model=self.image_model, image_field_model=None)
+
+    def with_field(self, model: str, image_model: str | None = None) -> "Scene":
+        """This scene with ``[field] model`` (and ``image_model``) set, its text rewritten to match,
+        so that an image made for it, whose model is rebuilt from that text, reads the same field."""
+        for v in (model, image_model):
+            if v is not None and v not in FIELD_MODELS:
+                raise ValueError(f"Scene.with_field: expected one of {FIELD_MODELS}, got {v!r}")
+        text = self.text
+        if text:
+            lines, out, skip = text.splitlines(), [], False
+            for line in lines:                       # drop the old [field] table
+                head = line.strip()
+                if head.startswith("["):
+                    skip = head.split("#")[0].strip() == "[field]"
+                if not skip:
+                    out.append(line)
+            text = "\n".join(out).rstrip("\n") + f'\n\n[field]\nmodel = "{model}"\n'
+            if image_model is not None and image_model != model:
+                text += f'image_model = "{image_model}"\n'
+        return replace(self, field_model=model, image_field_model=None if image_model == model else image_model,
+                       text=text)
+
     def as_ideal(self) -> "Scene":
         """This scene with every imperfection off (``--ideal``)."""
         return replace(self, imperfections=Imperfections.ideal())
@@ -381,6 +455,7 @@ _SCHEMA: dict[str, dict[str, type | tuple]] = {
     "scene": {"name": str, "description": str, "task": str},
     "water": {"conductivity_us_per_cm": (int, float), "depth_mm": (int, float)},
     "tank": {"size_mm": list, "boundary_images": bool},
+    "field": {"model": str, "image_model": str},
     "electrodes": {"emitter_spacing_mm": (int, float), "sensor_spacing_mm": (int, float),
                    "depth_mm": (int, float), "wire_diameter_mm": (int, float),
                    "exposed_length_mm": (int, float), "interface_impedance_ohm": (int, float),
@@ -395,7 +470,8 @@ _SCHEMA: dict[str, dict[str, type | tuple]] = {
 }
 _OBJECT_KEYS = {"name": str, "shape": str, "material": str, "conductivity_us_per_cm": (int, float),
                 "diameter_mm": (int, float), "position_mm": list, "semi_axes_mm": list,
-                "euler_deg": list, "mesh": str, "mesh_unit_mm": (int, float), "group": str}
+                "euler_deg": list, "mesh": str, "mesh_unit_mm": (int, float), "group": str,
+                "interface": str, "double_layer_uf_per_cm2": (int, float), "charge_transfer_ohm_cm2": (int, float)}
 _REQUIRED = {"scene": ("name",), "water": ("conductivity_us_per_cm", "depth_mm"),
              "amplifier": ("gain", "input_noise_uv", "output_noise_mv"),
              "workspace": ("x_mm", "y_mm"), "image": ("half_width_mm", "step_mm")}
@@ -581,9 +657,11 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
         if name in names:
             raise _fail(source, f"{where}.name", f"duplicate object name {name!r}")
         names.add(name)
+        c_dl, r_ct = _interface(source, where, o, sigma_w, field_model=raw.get("field", {}).get("model", "dipole"))
         obj = SceneObject(name=name, shape=o["shape"], position_m=pos, radius_m=radius,
                           conductivity_s_per_m=sigma_t, material=o.get("material"), semi_axes_m=semi,
-                          rotation=rot, mesh_file=mesh_file, mesh_scale=mesh_scale, group=o.get("group"))
+                          rotation=rot, mesh_file=mesh_file, mesh_scale=mesh_scale, group=o.get("group"),
+                          double_layer_f_per_m2=c_dl, charge_transfer_ohm_m2=r_ct)
         objects.append(obj)
     # overlaps and generated clutter (models.clutter): spatial look-ups, not every pair
     from electrolocation.models import clutter
@@ -605,11 +683,49 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
     task = sc.get("task", "target")
     if task not in ("target", "map"):
         raise _fail(source, "scene.task", f"expected 'target' or 'map', got {task!r}")
+    fd = raw.get("field", {})
+    for key in ("model", "image_model"):
+        if key in fd and fd[key] not in FIELD_MODELS:
+            raise _fail(source, f"field.{key}", f"expected one of {list(FIELD_MODELS)}, got {fd[key]!r}")
+    field_model = fd.get("model", "dipole")
+    image_field_model = fd.get("image_model")
+    if image_field_model == field_model:
+        image_field_model = None
+    if "exact" in (field_model, image_field_model):
+        for i, o in enumerate(objects):
+            gap = -electrodes.depth_m - (o.position_m[2] + o.radius_m)
+            if o.shape == "sphere" and gap < series_min_gap_m(o.radius_m):
+                raise _fail(source, f"objects[{i}] ({o.name}).position_mm",
+                            f"the sphere's top is {gap * 1e3:.3g} mm under the electrode tips, closer than the exact "
+                            f"series' tolerance allows ({series_min_gap_m(o.radius_m) * 1e3:.2g} mm, [field] model = "
+                            f"\"exact\"); move it down or use model = \"dipole\"")
     return Scene(name=sc["name"], description=sc.get("description", ""),
                  water_conductivity_s_per_m=sigma_w, tank_size_m=tank_m, water_depth_m=depth,
                  electrodes=electrodes, amplifier=amp, objects=tuple(objects), workspace=workspace,
                  start_box=start_box, image_grid=grid, boundary_images=tk.get("boundary_images", False),
-                 imperfections=imperfections, task=task, source=source, text=text)
+                 imperfections=imperfections, task=task, source=source, text=text, field_model=field_model,
+                 image_field_model=image_field_model)
+
+
+def _interface(source, where, o, sigma_w, *, field_model) -> tuple[float | None, float | None]:
+    """An object's interface keys -> (C_dl [F/m^2], R_ct [ohm m^2]) or (None, None)."""
+    kind = o.get("interface", "none")
+    if kind not in INTERFACES:
+        raise _fail(source, f"{where}.interface", f"expected one of {list(INTERFACES)}, got {kind!r}")
+    given = [k for k in ("double_layer_uf_per_cm2", "charge_transfer_ohm_cm2") if k in o]
+    if kind == "none":
+        if given:
+            raise _fail(source, f"{where}.{given[0]}", 'needs interface = "double-layer"')
+        return None, None
+    if o["shape"] != "sphere" or field_model != "exact":
+        raise _fail(source, f"{where}.interface", 'a double layer is modelled for a sphere under [field] model = '
+                                                  '"exact" only')
+    c_dl, r_ct = DOUBLE_LAYER_DEFAULTS["fresh" if sigma_w < 1.0 else "marine"]
+    if "double_layer_uf_per_cm2" in o:
+        c_dl = _positive(source, f"{where}.double_layer_uf_per_cm2", o["double_layer_uf_per_cm2"]) * 1e-6 / 1e-4
+    if "charge_transfer_ohm_cm2" in o:
+        r_ct = _positive(source, f"{where}.charge_transfer_ohm_cm2", o["charge_transfer_ohm_cm2"]) * 1e-4
+    return c_dl, r_ct
 
 
 def _rotation(source, where, euler) -> np.ndarray:
