@@ -86,13 +86,13 @@ def survey(backend_name: str, scene, rng, *, n_readings: int = 10, rig=None, pro
         image = record_image(b, scene, n_readings=n_readings, rng=rng, progress=progress)
     finally:
         b.close()
-    import json
     from dataclasses import replace
+    from electrolocation.lab.outputs import json_text
     from electrolocation.twin.field import field_metadata
     made = {"made_by": f"recorded on the {backend_name} backend"}
     if getattr(b, "simulated", True):
         made["field"] = field_metadata(scene)
-    return replace(image, meta_json=json.dumps(made))
+    return replace(image, meta_json=json_text(made))
 
 
 def truth_of(backend, scene) -> np.ndarray:
