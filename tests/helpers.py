@@ -168,3 +168,87 @@ def numpy_lookup_gradient_sq(image, rel):
     else:
         ave, var = np.where(inside, ave, 0.0), np.where(inside, var, image.baseline_var_v2)
     return ave, np.maximum(var, image.var_floor_v2), np.where(inside, tab[2] ** 2 + tab[3] ** 2, 0.0)
+
+
+# --- the virtual rig's devices, for tests that are not about a timeout --------------------------------
+
+# Every client timeout a test does not test, set to what a loaded machine needs. A simulated device
+# is a thread (in this process, or in a `virtual-rig` child) that has to be scheduled before it
+# answers; with both cores busy and a dozen runnable processes that can take well over a second.
+# These values only bound a wait for a reply that does come, so they cost nothing when the machine
+# is idle; a test of a timeout (a device that does not answer) sets its own, short one.
+PATIENT_S = 15.0
+PATIENT_GRBL = dict(status_timeout_s=0.5, reply_timeout_s=PATIENT_S, boot_timeout_s=5.0)
+PATIENT = dict(PATIENT_GRBL, board_timeout_s=PATIENT_S)     # a rig config's (RigConfig) names
+
+
+def wait_until_ready(ports: dict, timeout_s: float = 60.0) -> None:
+    """Block until each device of a `virtual-rig` answers on its port: the board an ``ID``, the gantry
+    a ``?`` (answered in any state but homing and a critical alarm, and it changes nothing). Its
+    readiness made explicit: a child process still being scheduled on a loaded machine answers late,
+    and the first reply a test then waits for must not be the one that times out."""
+    import time
+
+    from electrolocation.hardware.board import BoardClient
+    from electrolocation.hardware.grbl_protocol import STATUS_QUERY
+    end = time.monotonic() + timeout_s
+    if "board" in ports:
+        board = BoardClient(ports["board"], timeout_s=timeout_s)
+        try:
+            board.connect()
+        finally:
+            board.close()
+    if "gantry" in ports:
+        port = RawPort(ports["gantry"])
+        try:
+            while time.monotonic() < end:
+                port.send(STATUS_QUERY)
+                if any(text.startswith("<") for _, text in port.lines(1.0, lambda t: t.startswith("<"))):
+                    return
+            raise AssertionError(f"the virtual gantry on {ports['gantry']} did not answer '?' in {timeout_s:g} s")
+        finally:
+            port.close()
+
+
+def spawn_virtual_rig(*args: str, timeout_s: float = 120.0):
+    """Start ``electrolocate virtual-rig ARGS`` in a child process; return (process, ports, printed
+    lines) once it has printed its ports and "serving" and each device answers (``wait_until_ready``).
+    ``ports``: {"gantry": path, "board": path, "config": path} as printed. The caller stops it."""
+    import os
+    import subprocess
+    import sys
+    import threading
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    p = subprocess.Popen([sys.executable, "-m", "electrolocation.lab.cli", "virtual-rig", *args],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=root)
+    printed: list[str] = []
+    done = threading.Event()
+
+    def read():                          # readline blocks: read in a thread, wait with a deadline here
+        for line in p.stdout:
+            printed.append(line.rstrip("\n"))
+            if line.startswith("serving"):
+                break
+        done.set()
+
+    threading.Thread(target=read, daemon=True).start()
+    if not done.wait(timeout_s) or not printed or not printed[-1].startswith("serving"):
+        p.kill()
+        out, err = p.communicate(timeout=10)
+        raise AssertionError(f"virtual-rig {' '.join(args)} did not start (exit {p.returncode}): "
+                             f"printed {printed!r}; stderr: {err.strip()!r}")
+    ports = {}
+    for line in printed[:-1]:
+        key, sep, value = line.partition(": ")
+        if sep and key in ("gantry", "board", "config"):
+            ports[key] = value.split(" (")[0].strip()
+    try:
+        wait_until_ready({k: v for k, v in ports.items() if k in ("gantry", "board")})
+    except BaseException:
+        p.kill()
+        p.wait(10)
+        raise
+    return p, ports, printed

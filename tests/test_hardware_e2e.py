@@ -6,7 +6,6 @@ import math
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -15,23 +14,16 @@ import pytest
 from electrolocation.estimator.image import ElectricImage
 
 from electrolocation.twin.images import model_image
+from tests.helpers import PATIENT, spawn_virtual_rig
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
 
 
 def start_virtual_rig(scene: str, config: Path, seed: int, backend: str = "model", *extra) -> subprocess.Popen:
-    p = subprocess.Popen([sys.executable, "-m", "electrolocation.lab.cli", "virtual-rig", scene, "--backend", backend,
-                          "--seed", str(seed), "--write-config", str(config), *extra],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
-    t = time.monotonic()
-    while time.monotonic() - t < 60:
-        line = p.stdout.readline()
-        if not line or line.startswith("serving"):
-            break
-    if not config.exists():
-        p.kill()
-        raise AssertionError(f"virtual-rig did not start: {p.stderr.read()}")
+    p, _, _ = spawn_virtual_rig(scene, "--backend", backend, "--seed", str(seed), "--write-config", str(config),
+                                *extra)
+    assert config.exists()
     return p
 
 
@@ -90,7 +82,7 @@ def test_sense_move_sequence_through_the_virtual_rig_matches_the_direct_twin():
     rng = np.random.default_rng(2)
     try:
         with VirtualRig(behind, gain=scene.amplifier.gain, homed=True) as vr:
-            rig = RigBackend(vr.config(status_timeout_s=0.2, home=False), scene=scene)
+            rig = RigBackend(vr.config(**PATIENT, home=False), scene=scene)
             try:
                 assert np.allclose(rig.position(), direct.position(), atol=1e-6)
                 for _ in range(8):
@@ -192,7 +184,7 @@ def test_localisation_through_the_virtual_rig_ends_at_the_direct_twins_estimate(
         behind = TwinBackend(scene, np.random.default_rng(seed), start_xy_m=start)
         try:
             with VirtualRig(behind, gain=scene.amplifier.gain, homed=True) as vr:   # homing would move it
-                rig = RigBackend(vr.config(status_timeout_s=0.2, home=False), scene=scene)
+                rig = RigBackend(vr.config(**PATIENT, home=False), scene=scene)
                 try:
                     b = localise(rig, image, scene.prior_box, make_controller("min-variance"),
                                  np.random.default_rng(1000 + seed), config=cfg, truth_xy_m=scene.truth_xy_m)

@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,8 +18,8 @@ from electrolocation.hardware.rig import RigBackend
 from electrolocation.hardware.virtual import PtyDevice, VirtualRig
 from electrolocation.twin.model_backend import ModelBackend
 from electrolocation.models.scene import load_scene
+from tests.helpers import PATIENT, spawn_virtual_rig
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 class Mute:
@@ -78,22 +76,53 @@ def test_partial_line_then_silence_is_a_timeout_not_a_hang():
 
 
 def _spawn_virtual_rig(only: str) -> tuple[subprocess.Popen, dict]:
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    p = subprocess.Popen([sys.executable, "-m", "electrolocation.lab.cli", "virtual-rig", "small-delrin-fresh",
-                          "--backend", "model", "--only", only, "--homed"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
-    ports = {}
-    t = time.monotonic()
-    while time.monotonic() - t < 30:
-        line = p.stdout.readline()
-        if not line:
-            break
-        if line.startswith("serving"):
-            return p, ports
-        key, _, path = line.strip().partition(": ")
-        ports[key] = path
-    p.kill()
-    raise AssertionError(f"virtual-rig did not start: {p.stderr.read()}")
+    proc, ports, _ = spawn_virtual_rig("small-delrin-fresh", "--backend", "model", "--only", only, "--homed")
+    return proc, ports
+
+
+class FirstReplyLate:
+    """A simulated device whose first reply comes ``late_s`` after its question, as a device thread
+    that a loaded machine has not yet scheduled (or a child process still starting) answers."""
+
+    def __init__(self, sim, late_s: float):
+        self.sim, self.late_s, self.answered = sim, late_s, False
+
+    def attach(self, write):
+        def delayed(data):
+            if not self.answered:
+                time.sleep(self.late_s)
+                self.answered = True
+            write(data)
+        self.sim.attach(delayed)
+
+    def receive(self, data):
+        self.sim.receive(data)
+
+    def stop(self):
+        self.sim.stop()
+
+
+def test_a_device_slow_to_give_its_first_reply_is_waited_for_where_no_timeout_is_tested():
+    """The board-fault tests once allowed the board 0.5 s for its first reply (``ID``), and a loaded
+    machine took longer: ``ReplyTimeout ... (sent 'ID')``. Their timeouts are now the helpers'
+    PATIENT ones; with a first reply 1.5 s late the short timeout still times out (it works), the
+    patient one waits."""
+    from electrolocation.hardware.board_sim import BoardSim
+    scene = load_scene("small-delrin-fresh")
+    be = ModelBackend(scene, np.random.default_rng(0))
+    for timeout_s, fails in ((0.5, True), (PATIENT["board_timeout_s"], False)):
+        dev = PtyDevice(FirstReplyLate(BoardSim(be, gain=scene.amplifier.gain), 1.5), name="late-board")
+        client = BoardClient(dev.path, timeout_s=timeout_s)
+        try:
+            if fails:
+                with pytest.raises(ReplyTimeout, match="'ID'"):
+                    client.connect()
+            else:
+                assert client.connect().protocol == "EBP"
+                assert client.measure(2).n == 2
+        finally:
+            client.close()
+            dev.close()
 
 
 def test_board_disappears_mid_run_and_the_gantry_gets_a_feed_hold():
@@ -103,7 +132,7 @@ def test_board_disappears_mid_run_and_the_gantry_gets_a_feed_hold():
     vr = VirtualRig(be, gain=scene.amplifier.gain, board=False)
     rig = None
     try:
-        cfg = vr.config(board=PortConfig(ports["board"]), status_timeout_s=0.1, board_timeout_s=0.5)
+        cfg = vr.config(board=PortConfig(ports["board"]), **PATIENT)   # not a timeout test: the board is killed
         rig = RigBackend(cfg, scene=scene)
         record = []
         with pytest.raises(DeviceGone) as exc:
@@ -133,7 +162,7 @@ def test_gantry_disappears_mid_move_gives_a_clear_error():
     vr = VirtualRig(be, gain=scene.amplifier.gain, gantry=False)
     rig = None
     try:
-        cfg = vr.config(gantry=PortConfig(ports["gantry"]), status_timeout_s=0.1)
+        cfg = vr.config(gantry=PortConfig(ports["gantry"]), **PATIENT)
         rig = RigBackend(cfg, scene=scene)
         rig.move_to([0.01, 0.0])
         proc.send_signal(signal.SIGKILL)
@@ -235,11 +264,19 @@ from electrolocation.models.scene import load_scene
 from electrolocation.twin.model_backend import ModelBackend
 scene = load_scene("small-delrin-fresh")
 be = ModelBackend(scene, np.random.default_rng(0))
-with VirtualRig(be, gain=scene.amplifier.gain, grbl_quirks=GrblQuirks(min_move_s=1.0)) as vr:
-    rig = RigBackend(vr.config(status_timeout_s=0.1), scene=scene)
+import threading, time
+# the move lasts 60 s unless interrupted: the parent's Ctrl-C comes in while it runs, however slow the machine
+with VirtualRig(be, gain=scene.amplifier.gain, grbl_quirks=GrblQuirks(min_move_s=60.0)) as vr:
+    rig = RigBackend(vr.config(status_timeout_s=2.0, reply_timeout_s=15.0, boot_timeout_s=15.0), scene=scene)
+
+    def say_when_moving():           # "moving" once the controller's stepper runs the block, not before
+        while vr.grbl.stepper.leg is None:
+            time.sleep(0.005)
+        print("moving", flush=True)
+
     try:
         n = len(vr.grbl.log.realtime)
-        print("moving", flush=True)
+        threading.Thread(target=say_when_moving, daemon=True).start()
         try:
             rig.move_to([0.02, 0.02])
             interrupted = False
@@ -267,8 +304,7 @@ def test_ctrl_c_during_a_move_holds_and_resets_the_controller():
                             text=True)
     try:
         assert proc.stdout.readline().strip() == "moving", proc.stderr.read()
-        time.sleep(0.3)                          # Ctrl-C while the move runs (it takes at least 1 s)
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(signal.SIGINT)          # Ctrl-C while the move runs (it is said once it has started)
         out, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
@@ -305,8 +341,7 @@ def test_board_vanishing_mid_localisation_keeps_the_recording_and_the_history(tm
     rec = TeeRecorder(hist, rerun, KillAfterTwoReadings())
     rig = None
     try:
-        rig = RigBackend(vr.config(board=PortConfig(ports["board"]), status_timeout_s=0.1, board_timeout_s=0.5),
-                         scene=scene)
+        rig = RigBackend(vr.config(board=PortConfig(ports["board"]), **PATIENT), scene=scene)
         with pytest.raises(LocaliseAborted, match="sensor board") as info:
             localise(rig, model_image(scene), scene.prior_box, make_controller("random-walk"),
                      np.random.default_rng(1), config=LoopConfig(n_particles=300, stop_spread_m=1e-6),

@@ -10,7 +10,6 @@ import argparse
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +18,7 @@ import pytest
 from electrolocation.hardware.config import load_rig_config
 from electrolocation.hardware.grbl_sim import GrblQuirks, GrblSim
 from electrolocation.hardware.rig import RigBackend
+from tests.helpers import PATIENT, spawn_virtual_rig
 from electrolocation.hardware.virtual import VIRTUAL_FRAME, PtyDevice, VirtualRig
 from electrolocation.models.scene import load_scene
 from electrolocation.twin.model_backend import ModelBackend
@@ -58,8 +58,7 @@ def real_gantry(scene, tmp_path):
     probe = VirtualRig(ModelBackend(scene, np.random.default_rng(0)), gain=scene.amplifier.gain, gantry=False,
                        board=False)
     path = tmp_path / "real-rig.toml"
-    probe.write_config(path, gantry_port=dev.path, board_port="/dev/null", status_timeout_s=0.1,
-                       boot_timeout_s=1.5, reply_timeout_s=0.5, board_timeout_s=0.5)
+    probe.write_config(path, gantry_port=dev.path, board_port="/dev/null", **PATIENT)
     yield world, sim, path
     dev.close()
 
@@ -89,19 +88,10 @@ def test_virtual_rig_follow_from_the_command_line(scene, real_gantry, tmp_path):
     from electrolocation.lab.commands.rig import _world
     world, sim, path = real_gantry
     out = tmp_path / "rehearsal.toml"
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    proc = subprocess.Popen([sys.executable, "-m", "electrolocation.lab.cli", "virtual-rig", "small-delrin-fresh",
-                             "--backend", "model", "--ideal", "--follow", str(path), "--write-config", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+    proc, _, printed = spawn_virtual_rig("small-delrin-fresh", "--backend", "model", "--ideal", "--follow", str(path),
+                                         "--write-config", str(out))
     try:
-        printed = []
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            line = proc.stdout.readline()
-            if not line or line.startswith("serving"):
-                break
-            printed.append(line)
-        assert out.exists(), proc.stderr.read() if proc.poll() is not None else printed
+        assert out.exists(), printed
         assert any("relay to" in p for p in printed)
         cfg = load_rig_config(out)
         assert cfg.frame == load_rig_config(path).frame            # the real rig's frame and limits

@@ -22,7 +22,7 @@ from electrolocation.hardware.grbl_sim import GrblQuirks, GrblSim
 from electrolocation.hardware.link import RigError
 from electrolocation.hardware.link import ProtocolError, ReplyTimeout
 from electrolocation.hardware.virtual import PtyDevice
-from tests.helpers import Carriage, served
+from tests.helpers import PATIENT_GRBL, Carriage, served
 
 FRAME = MachineFrame(origin_mm=(-200.0, -150.0), sign=(1, -1))
 WIDE = SoftLimits(-399.0, -1.0, -399.0, -1.0)
@@ -37,8 +37,7 @@ def on_step(mm: float, steps_per_mm: float = 80.0) -> float:
 def serve(quirks=None, settings=None, wco_mm=(0.0, 0.0, 0.0), homed=True, soft=WIDE, **client_kw):
     sim = GrblSim(Carriage(), FRAME, quirks=quirks, settings=settings, wco_mm=wco_mm, homed=homed)
     dev = PtyDevice(sim, name="gantry")
-    kw = dict(status_timeout_s=0.1, status_retries=3, boot_timeout_s=1.5, reply_timeout_s=0.5, poll_s=0.01,
-              move_margin_s=2.0)
+    kw = dict(PATIENT_GRBL, status_retries=3, poll_s=0.01, move_margin_s=2.0)
     kw.update(client_kw)
     client = GrblClient(dev.path, soft_limits=soft, **kw)
     return sim, dev, client
@@ -324,10 +323,12 @@ def test_moves_reach_their_targets_whatever_the_quirks(rig_factory, idle, drops,
 
 
 def test_a_move_slowed_by_the_max_rates_is_waited_for(rig_factory):
-    # feed 6000 mm/min asked, but $110 = $111 = 1200 mm/min: GRBL takes 30 mm in 1.5 s. The
-    # client's time-out must allow for that (it allowed 1.5 x the feed's 0.3 s + margin).
+    # feed 6000 mm/min asked, but $110 = $111 = 1200 mm/min: GRBL takes 60 mm in 3 s. The
+    # client's time-out must allow for that: from the feed alone it would be 1.5 x 0.6 s + the 1.5 s
+    # margin = 2.4 s, too short; from the max rates 1.5 x 3 s + 1.5 s = 6 s, with 3 s to spare for a
+    # loaded machine.
     sim, dev, client = rig_factory(quirks=GrblQuirks(realtime=True), settings={110: 1200.0, 111: 1200.0},
-                                   move_margin_s=0.3)
+                                   move_margin_s=1.5)
     client.connect()
     assert client.settings()[110] == 1200.0
     client.command("$111 = 1200")                        # a rate set later is kept as well
@@ -338,8 +339,8 @@ def test_a_move_slowed_by_the_max_rates_is_waited_for(rig_factory):
     client.command("$111=1200")
     client.move_to(-190.0, -150.0, feed_mm_per_min=6000)
     t0 = time.monotonic()
-    assert client.move_to(-160.0, -150.0, feed_mm_per_min=6000) == pytest.approx((-160.0, -150.0), abs=1e-3)
-    assert time.monotonic() - t0 >= 1.5 - 0.05          # the simulated controller did take its time
+    assert client.move_to(-130.0, -150.0, feed_mm_per_min=6000) == pytest.approx((-130.0, -150.0), abs=1e-3)
+    assert time.monotonic() - t0 >= 3.0 - 0.05          # the simulated controller did take its time
 
 
 def test_travel_time_caps_each_axis_at_its_max_rate():

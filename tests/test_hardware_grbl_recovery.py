@@ -16,7 +16,7 @@ from electrolocation.hardware.grbl_sim import GrblQuirks, GrblSim
 from electrolocation.hardware.link import RigError
 from electrolocation.hardware.rig import RigBackend, homing_needed
 from electrolocation.hardware.virtual import PtyDevice, VirtualRig
-from tests.helpers import Carriage
+from tests.helpers import PATIENT, PATIENT_GRBL, Carriage
 from electrolocation.models.scene import load_scene
 from electrolocation.twin.model_backend import ModelBackend
 
@@ -56,8 +56,8 @@ def gantry():
         sim = GrblSim(Carriage(), FRAME, settings=settings, quirks=q, homed=homed)
         timed = Timed(sim)
         dev = PtyDevice(sim, name="gantry")
-        client = GrblClient(dev.path, soft_limits=WIDE, status_timeout_s=0.1, boot_timeout_s=1.5,
-                            reply_timeout_s=0.5, poll_s=0.01, move_margin_s=2.0, alarm_timeout_s=2.0)
+        client = GrblClient(dev.path, soft_limits=WIDE, **PATIENT_GRBL, poll_s=0.01, move_margin_s=2.0,
+                            alarm_timeout_s=2.0)
         made.append((dev, client))
         return sim, timed, client
 
@@ -145,7 +145,7 @@ def busy_virtual_rig(scene):
 
 
 def cfg_kw(**kw):
-    return dict(status_timeout_s=0.1, boot_timeout_s=1.5, reply_timeout_s=0.5, board_timeout_s=0.5, **kw)
+    return dict(PATIENT, **kw)
 
 
 def test_the_rig_says_when_connecting_cut_a_motion_short(scene, tmp_path):

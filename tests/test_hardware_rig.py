@@ -16,6 +16,7 @@ from electrolocation.hardware.rig import RigBackend
 from electrolocation.hardware.virtual import VirtualRig
 from electrolocation.twin.model_backend import ModelBackend
 from electrolocation.models.scene import Box, load_scene
+from tests.helpers import PATIENT
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "hardware" / "rig.example.toml"
 
@@ -30,7 +31,7 @@ def scene():
 def make_rig(scene, seed=0, quirks=None, **cfg):
     be = ModelBackend(scene, np.random.default_rng(seed))
     vr = VirtualRig(be, gain=scene.amplifier.gain, grbl_quirks=quirks)
-    kw = dict(status_timeout_s=0.1, boot_timeout_s=1.5, reply_timeout_s=0.5, board_timeout_s=0.5)
+    kw = dict(PATIENT)
     kw.update(cfg)
     rig = RigBackend(vr.config(**kw), scene=scene)
     return be, vr, rig
@@ -202,7 +203,7 @@ def test_the_contract_holds_over_the_virtual_rig_with_the_mujoco_twin(scene):
     be = _world(argparse.Namespace(backend="twin", seed=0), scene)
     try:
         with VirtualRig(be, gain=scene.amplifier.gain) as vr:
-            r = RigBackend(vr.config(status_timeout_s=0.2), scene=scene)
+            r = RigBackend(vr.config(**PATIENT), scene=scene)
             try:
                 check_backend(r)
                 # GRBL reports its step counters (open loop), not where the carriage settled: the target
@@ -224,7 +225,7 @@ def test_a_realtime_virtual_rig_takes_a_real_rigs_time(scene):
     be = ModelBackend(scene, np.random.default_rng(0))
     ref = ModelBackend(scene, np.random.default_rng(0)).measure(5).duration_s
     with VirtualRig(be, gain=scene.amplifier.gain, homed=True, realtime=True) as vr:
-        r = RigBackend(vr.config(feed_mm_per_min=1500.0, status_timeout_s=0.1), scene=scene)
+        r = RigBackend(vr.config(feed_mm_per_min=1500.0, **PATIENT), scene=scene)
         try:
             r.move_to([0.0, 0.0])
             m0, t0 = r.move_time_s, r.measure_time_s
