@@ -252,6 +252,16 @@ def trial_outcome(estimate_m, truth_xy_m, stopped: bool, config: LoopConfig = Lo
     return error, bool(stopped and error <= config.fail_error_m)
 
 
+def _log_events(backend, rec) -> None:
+    """What the backend says happened (a rig's ``take_events``: an operator's feed hold), on the
+    recorder's ``event`` if it has one."""
+    take, log = getattr(backend, "take_events", None), getattr(rec, "event", None)
+    if take is not None:
+        for text in take():
+            if log is not None:
+                log(text)
+
+
 def localise(backend, image, prior, controller, rng: np.random.Generator, *,
              config: LoopConfig = LoopConfig(), truth_xy_m=None, recorder=None, scene=None,
              clutter=None) -> TrialResult:
@@ -324,10 +334,12 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
             here = np.asarray(backend.move_to(options[decision.index]), float)
             rec.set_time(step, backend.clock_s - clock0)
             rec.carriage(here, backend)
+            _log_events(backend, rec)
             path.append(here.copy())
             rec.path(np.array(path))
     except BackendError as exc:
         aborted = exc
+        _log_events(backend, rec)
     error, success = trial_outcome(estimate, truth_xy_m, stopped, config)
     if aborted is not None:
         steps, success = len(readings), False

@@ -40,6 +40,9 @@ class Recorder(Protocol):
     def path(self, path_xy_m) -> None:
         """After each move: (n, 2) the path so far."""
 
+    # Optional (the loop calls it only if present): ``event(text)`` after each move, one call per
+    # line of what the backend said happened (a rig's operator holding the gantry, and its end).
+
 
 class NullRecorder:
     """Records nothing."""
@@ -71,6 +74,9 @@ class NullRecorder:
     def path(self, path_xy_m):
         pass
 
+    def event(self, text):
+        pass
+
 
 class HistoryRecorder(NullRecorder):
     """Keeps the beliefs and decisions in memory (for Fig. 6 and for tests)."""
@@ -79,6 +85,7 @@ class HistoryRecorder(NullRecorder):
         self.beliefs: list[dict] = []
         self.decisions: list[dict] = []
         self.carriages: list = []
+        self.events: list = []             # (step, text)
         self._step = 0
 
     def set_time(self, step, sim_time_s):
@@ -92,6 +99,9 @@ class HistoryRecorder(NullRecorder):
                                  estimate=estimate_xy_m.copy(), cov=cov_m2.copy(), spread=spread_m,
                                  carriage=self.carriages[-1][1] if self.carriages else None))
 
+    def event(self, text):
+        self.events.append((self._step, str(text)))
+
     def options(self, options_xy_m, choice_index, votes_or_none):
         self.decisions.append(dict(step=self._step, options=options_xy_m.copy(), choice=choice_index,
                                    votes=None if votes_or_none is None else votes_or_none.copy()))
@@ -100,12 +110,12 @@ class HistoryRecorder(NullRecorder):
 class TeeRecorder:
     """Passes every call on to several recorders (e.g. a PNG history and a rerun recording)."""
 
-    _METHODS = ("set_time", "scene", "image", "truth", "carriage", "reading", "belief", "options", "path")
+    _METHODS = ("set_time", "scene", "image", "truth", "carriage", "reading", "belief", "options", "path", "event")
 
     def __init__(self, *recorders):
         self.recorders = tuple(r for r in recorders if r is not None)
         for name in self._METHODS:
-            calls = [getattr(r, name) for r in self.recorders]
+            calls = [getattr(r, name) for r in self.recorders if hasattr(r, name)]
 
             def fan(*args, _calls=calls, **kw):
                 for c in _calls:

@@ -90,6 +90,8 @@ class RigConfig:
     boot_timeout_s: float = 2.5
     board_timeout_s: float = 5.0   # per board reply line (a measurement adds n x its window)
     board_retries: int = 3         # re-sends after a corrupted board reply
+    operator_hold: str = "wait"    # a feed hold the client did not send: "wait" for the resume, or "stop" the run
+    operator_hold_timeout_s: float = 600.0   # how long "wait" waits for the operator's resume
     source: str = "<memory>"
 
     def __post_init__(self):
@@ -101,7 +103,11 @@ class RigConfig:
             raise RigConfigError(f"{self.source}: [gantry] home must be true, false or \"once\", got {self.home!r}")
         if not (math.isfinite(self.feed_mm_per_min) and self.feed_mm_per_min > 0):
             raise RigConfigError(f"{self.source}: [gantry] feed_mm_per_min must be > 0, got {self.feed_mm_per_min!r}")
-        for name in ("status_timeout_s", "reply_timeout_s", "boot_timeout_s", "board_timeout_s"):
+        if self.operator_hold not in ("wait", "stop"):
+            raise RigConfigError(f"{self.source}: [gantry] operator_hold must be \"wait\" or \"stop\", "
+                                 f"got {self.operator_hold!r}")
+        for name in ("status_timeout_s", "reply_timeout_s", "boot_timeout_s", "board_timeout_s",
+                     "operator_hold_timeout_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise RigConfigError(f"{self.source}: {name} must be > 0, got {v!r}")
@@ -153,7 +159,7 @@ def _limits(doc: dict, section: str, source: str) -> SoftLimits:
 
 KEYS = {
     "gantry": {"port", "baud", "feed_mm_per_min", "home", "unlock", "status_timeout_ms", "status_retries",
-               "reply_timeout_s", "boot_timeout_s"},
+               "reply_timeout_s", "boot_timeout_s", "operator_hold", "operator_hold_timeout_s"},
     "board": {"port", "baud", "gain", "reply_timeout_s", "retries"},
     "frame": {"tank_origin_machine_mm", "tank_axes_in_machine"},
     "workspace": {"x_mm", "y_mm"},
@@ -214,6 +220,8 @@ def parse_rig_config(text: str, source: str = "<memory>") -> RigConfig:
             boot_timeout_s=_get(g, "boot_timeout_s", float, source, "gantry", 2.5),
             board_timeout_s=_get(b, "reply_timeout_s", float, source, "board", 5.0),
             board_retries=_get(b, "retries", int, source, "board", 3),
+            operator_hold=_get(g, "operator_hold", str, source, "gantry", "wait"),
+            operator_hold_timeout_s=_get(g, "operator_hold_timeout_s", float, source, "gantry", 600.0),
             source=source)
     except ValueError as exc:
         if isinstance(exc, RigConfigError):
@@ -245,7 +253,8 @@ def format_rig_config(cfg: RigConfig, *, comment: str = "") -> str:
             f"feed_mm_per_min = {cfg.feed_mm_per_min!r}\nhome = {_toml_home(cfg.home)}\n"
             f"unlock = {str(cfg.unlock).lower()}\nstatus_timeout_ms = {cfg.status_timeout_s * 1e3!r}\n"
             f"status_retries = {cfg.status_retries}\nreply_timeout_s = {cfg.reply_timeout_s!r}\n"
-            f"boot_timeout_s = {cfg.boot_timeout_s!r}\n\n"
+            f"boot_timeout_s = {cfg.boot_timeout_s!r}\noperator_hold = \"{cfg.operator_hold}\"\n"
+            f"operator_hold_timeout_s = {cfg.operator_hold_timeout_s!r}\n\n"
             f"[board]\nport = \"{cfg.board.port}\"\nbaud = {cfg.board.baud}\n{gain}"
             f"reply_timeout_s = {cfg.board_timeout_s!r}\nretries = {cfg.board_retries}\n\n"
             f"[frame]\ntank_origin_machine_mm = [{cfg.frame.origin_mm[0]!r}, {cfg.frame.origin_mm[1]!r}]\n"

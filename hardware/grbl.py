@@ -32,7 +32,12 @@ The quirks of real firmware it handles:
   controller someone else left running) raises ALARM:3: :meth:`wake` keeps it in
   :attr:`GrblClient.wake_alarm` instead of dropping it;
 * a report may give ``WPos`` rather than ``MPos``: the last ``WCO`` is kept and
-  machine positions are MPos = WPos + WCO.
+  machine positions are MPos = WPos + WCO;
+* a feed hold the client did not send (``Hold`` in a report while a move runs) is the operator's
+  (a ``!`` from a pendant, a terminal or a hold button): with ``operator_hold="wait"`` the client
+  waits for the resume (``~``: Run again) and carries on, or for a reset (a clear error, the
+  position re-read), at most ``operator_hold_timeout_s``; with ``"stop"`` the move is abandoned.
+  Either way it is said in :attr:`GrblClient.events`.
 
 Moves are in machine coordinates [mm]. Every target is checked against the
 client's soft limits before a single byte is written; the frame mapping from the
@@ -49,6 +54,9 @@ from electrolocation.hardware import grbl_protocol as gp
 from electrolocation.hardware.link import (DeviceGone, LineLink, ProtocolError, ReplyTimeout, RigError, SoftLimitError,
                            describe)
 
+OPERATOR_HOLD_MODES = ("wait", "stop")
+ON_TARGET_MM = 0.05       # a move's end within this of its target: it ran out (0.0005 mm printing + half a step of
+                          # 1/80-1/400 mm here; a feed hold stops v^2/2a = 0.4 mm or more short at 20 mm/s, 500 mm/s^2)
 CRITICAL_ALARMS = (1, 2)  # hard and soft limit: GRBL ignores everything but a reset after these
 POSITION_LOST_ALARMS = (1, 3, 6, 7, 8, 9, 10)   # sudden stop, or counters left mid-homing
 RESET_PROMPT = "Reset to continue"
@@ -70,6 +78,14 @@ class GrblAlarm(RigError):
         self.meaning = gp.alarm_meaning(code) if code is not None else "the controller is in the Alarm state"
         tag = f"ALARM:{code}: " if code is not None else ""
         super().__init__(f"GRBL {tag}{self.meaning}{detail}", port=port, command=command)
+
+
+class GrblReset(RigError):
+    """The controller printed its banner in mid-command: it was reset (by someone else, or by itself)."""
+
+
+class _MoveEnded(Exception):
+    """Raised inside the wait for a move's end when the move is known to have ended on target."""
 
 
 class GrblVersionError(ProtocolError):
@@ -116,12 +132,18 @@ class GrblClient:
         alarm_timeout_s: after ``ALARM:N``, how long to wait for ``[MSG:Reset to continue]`` (critical
             alarms) or for the banner of the firmware's own reset (the others); the firmware pauses 500 ms.
         reset_tries: soft resets sent (each waiting ``boot_timeout_s`` for the banner) before giving up.
+        operator_hold: a feed hold the client did not send, in mid-move: ``"wait"`` for the operator's
+            resume or reset, ``"stop"`` the move with an error.
+        operator_hold_timeout_s: how long ``"wait"`` waits for that resume before it gives up.
     """
 
     def __init__(self, url: str, *, soft_limits: SoftLimits, baud: int = 115200, reply_timeout_s: float = 2.0,
                  status_timeout_s: float = 0.25, status_retries: int = 4, boot_timeout_s: float = 2.5,
                  poll_s: float = 0.1, move_margin_s: float = 10.0, home_timeout_s: float = 120.0,
-                 settle_s: float = 0.2, alarm_timeout_s: float = 2.0, reset_tries: int = 3):
+                 settle_s: float = 0.2, alarm_timeout_s: float = 2.0, reset_tries: int = 3,
+                 operator_hold: str = "wait", operator_hold_timeout_s: float = 600.0):
+        if operator_hold not in OPERATOR_HOLD_MODES:
+            raise ValueError(f"operator_hold must be one of {OPERATOR_HOLD_MODES}, got {operator_hold!r}")
         self.url = url
         self.baud = baud
         self.soft_limits = soft_limits
@@ -135,6 +157,10 @@ class GrblClient:
         self.settle_s = settle_s
         self.alarm_timeout_s = alarm_timeout_s
         self.reset_tries = int(reset_tries)
+        self.operator_hold = operator_hold
+        self.operator_hold_timeout_s = float(operator_hold_timeout_s)
+        self.events: list[str] = []            # what happened that a run's record should say (an operator's hold)
+        self.in_motion = False                 # a move was sent and the controller has not been reset since
         self.link: LineLink | None = None
         self.welcome: gp.Welcome | None = None
         self.last_status: gp.Status | None = None
@@ -270,7 +296,7 @@ class GrblClient:
         elif isinstance(msg, gp.Welcome):
             self.needs_position = True
             self._modal_set = False
-            raise RigError("the gantry controller reset itself unexpectedly (banner in mid-command)",
+            raise GrblReset("the gantry controller reset itself unexpectedly (banner in mid-command)",
                            port=self.url, command=command, reply=describe(line))
         return msg
 
@@ -296,6 +322,7 @@ class GrblClient:
                 if welcome is None:
                     detail = "; the controller did not reset itself after the alarm (no banner)"
             if welcome is not None:
+                self.in_motion = False                 # the controller was reset: nothing moves now
                 self.needs_position = True
                 self._modal_set = False
                 xy = self.position_mm()
@@ -434,6 +461,7 @@ class GrblClient:
             raise ValueError(f"feed rate must be > 0 mm/min, got {feed_mm_per_min!r}")
         self._require_link()
         line = f"G53 G1 X{x_mm:.3f} Y{y_mm:.3f} F{feed_mm_per_min:.0f}"
+        self.in_motion = False
         try:
             if self.needs_position:
                 self.position_mm()
@@ -448,8 +476,9 @@ class GrblClient:
             if not self._modal_set:
                 self.command("G21 G90")
                 self._modal_set = True
+            self.in_motion = True
             self.command(line)
-            self._wait_motion_end(line, timeout_s=expected_s * 1.5 + self.move_margin_s)
+            self._wait_motion_end(line, timeout_s=expected_s * 1.5 + self.move_margin_s, target_mm=(x_mm, y_mm))
             reached = self.position_mm()
             for _ in range(3):    # a report made before the dwell's ok may come in after it: ask again
                 if self.last_status.state != "Run":
@@ -459,12 +488,17 @@ class GrblClient:
             if self.last_status.state != "Idle":
                 raise RigError(f"the move ended in state {self.last_status.state}, not Idle", port=self.url,
                                command=line)
+            self.in_motion = False
             return reached
         except BaseException:
-            self.abort()
+            if self.in_motion:         # not after a refusal (nothing sent) or a reset that ended the move already
+                self.abort()
+            else:
+                self.needs_position = True
+            self.in_motion = False
             raise
 
-    def _wait_motion_end(self, move_line: str, *, timeout_s: float) -> None:
+    def _wait_motion_end(self, move_line: str, *, timeout_s: float, target_mm=None) -> None:
         """Send ``G4 P0`` and poll ``?`` until its ``ok``: GRBL answers a dwell only once motion has ended."""
         link = self._require_link()
         link.write_line("G4 P0")
@@ -494,12 +528,98 @@ class GrblClient:
                     if msg.state == "Alarm":
                         raise GrblAlarm(None, port=self.url, command=command, detail=" during the move")
                     if msg.state in ("Hold", "Door"):
-                        raise RigError(f"the move was stopped: controller in {msg.state} state", port=self.url,
-                                       command=command)
+                        # the client sends no '!' while it waits: this hold is the operator's
+                        try:
+                            held_s = self._operator_hold(msg, command, target_mm)
+                        except _MoveEnded:
+                            return
+                        end += held_s                           # the hold's time is not the move's
+                        answered = True
+                        break
             unanswered = 0 if answered else unanswered + 1
             if unanswered > self.status_retries:
                 raise ReplyTimeout(f"the gantry controller stopped answering: {unanswered} status queries "
                                    "unanswered during a move", port=self.url, command=command)
+
+    def _operator_hold(self, report: gp.Status, command: str, target_mm) -> float:
+        """A hold (or a safety door) the client did not ask for, in mid-move: stop (``operator_hold =
+        "stop"``), or wait for the operator's resume and return how long the hold lasted. A reset
+        during the hold (the banner, or the dwell's ``ok`` with the carriage short of the target) and
+        a hold longer than ``operator_hold_timeout_s`` raise, with the position re-read after a reset."""
+        link = self._require_link()
+        t0 = time.monotonic()
+        pos = report.machine_mm(self.wco_mm)
+        where = f" at ({pos[0]:.3f}, {pos[1]:.3f}) mm" if pos else ""
+        word = "feed hold" if report.state == "Hold" else "safety door"
+        if self.operator_hold == "stop":
+            self.events.append(f"{self.url}: the operator's {word}{where} stopped the move (operator_hold = \"stop\")")
+            raise RigError(f"the move was stopped: controller in {report.state} state (a {word} the client did not "
+                           "send; operator_hold = \"stop\")", port=self.url, command=command)
+        self.events.append(f"{self.url}: {word} by the operator{where}: waiting for a resume (~) or a reset, "
+                           f"at most {self.operator_hold_timeout_s:g} s")
+
+        def reset_by_operator(seen: str):
+            self.in_motion = False
+            self.needs_position = True
+            self._modal_set = False
+            if seen != "banner":
+                self._await_banner(self.boot_timeout_s, command)
+            try:
+                xy = self.position_mm()
+                at = f"; the position was re-read: ({xy[0]:.3f}, {xy[1]:.3f}) mm"
+            except RigError as exc:
+                at = f"; the position could not be re-read: {exc}"
+            self.events.append(f"{self.url}: the operator reset the controller during the {word}{at}")
+            return RigError(f"the controller was reset during the operator's {word} after "
+                            f"{time.monotonic() - t0:.1f} s: the move was abandoned{at}", port=self.url,
+                            command=command)
+
+        while True:
+            if time.monotonic() - t0 > self.operator_hold_timeout_s:
+                self.events.append(f"{self.url}: no resume within {self.operator_hold_timeout_s:g} s of the "
+                                   f"operator's {word}: the move is abandoned")
+                raise RigError(f"the operator's {word} lasted more than operator_hold_timeout_s = "
+                               f"{self.operator_hold_timeout_s:g} s with no resume (~); the move was abandoned",
+                               port=self.url, command=command)
+            link.write(gp.STATUS_QUERY, command="?")
+            sent = time.monotonic()
+            while True:
+                raw = link.read_line(sent + max(self.poll_s, 0.05) - time.monotonic(), command=command)
+                if raw is None:
+                    break
+                try:
+                    msg = self._parse(raw, command)
+                except GrblAlarm:
+                    self.in_motion = False              # _on_alarm has reset it and re-read the position
+                    self.events.append(f"{self.url}: the controller raised an alarm during the operator's {word}")
+                    raise
+                except GrblReset:                       # the banner: the operator reset it
+                    raise reset_by_operator("banner") from None
+                if isinstance(msg, gp.Error):
+                    raise GrblCommandError(msg.code, port=self.url, command=command)
+                if isinstance(msg, gp.Ok):              # the dwell ended: the move ran out, or a reset cut it
+                    try:
+                        st = self.status()
+                    except GrblReset:
+                        raise reset_by_operator("banner") from None
+                    here = st.machine_mm(self.wco_mm)
+                    # on target: within the client's 3 decimals and the controller's whole steps; a hold
+                    # decelerates over far more than that, so a carriage held and reset is short of it
+                    if (st.state == "Idle" and target_mm is not None and here is not None
+                            and max(abs(here[0] - target_mm[0]), abs(here[1] - target_mm[1])) <= ON_TARGET_MM):
+                        self.events.append(f"{self.url}: the move ended on target after the operator's {word} "
+                                           f"({time.monotonic() - t0:.1f} s)")
+                        raise _MoveEnded
+                    raise reset_by_operator("ok")
+                if isinstance(msg, gp.Status):
+                    if msg.state == "Alarm":
+                        self.in_motion = False
+                        raise GrblAlarm(None, port=self.url, command=command, detail=f" during the operator's {word}")
+                    if msg.state not in ("Hold", "Door"):
+                        held = time.monotonic() - t0
+                        self.events.append(f"{self.url}: resumed after the operator's {word} ({held:.1f} s); "
+                                           "the move carries on")
+                        return held
 
     def abort(self) -> None:
         """Feed hold (``!``), wait briefly for the hold to complete, then soft reset. Best effort:

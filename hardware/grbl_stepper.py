@@ -192,7 +192,9 @@ class Stepper:
             while self.leg is leg and not sim._stopped:
                 now = time.monotonic()
                 if leg.alarm_at is not None and now >= leg.alarm_at and leg.hold_t is None:
-                    sim._raise_alarm(leg.alarm_code, now=now)
+                    # at its own time, however late this thread woke (a loaded machine): the counters
+                    # stop where the carriage was then
+                    sim._raise_alarm(leg.alarm_code, now=leg.alarm_at)
                     return
                 if leg.done(now):
                     if leg.hold_t is not None and leg.s_at(now) < leg.block.length_mm:

@@ -66,7 +66,8 @@ class RigBackend(BackendBookkeeping):
         c = config
         self.gantry = GrblClient(c.gantry.port, soft_limits=c.soft_limits, baud=c.gantry.baud,
                                  reply_timeout_s=c.reply_timeout_s, status_timeout_s=c.status_timeout_s,
-                                 status_retries=c.status_retries, boot_timeout_s=c.boot_timeout_s)
+                                 status_retries=c.status_retries, boot_timeout_s=c.boot_timeout_s,
+                                 operator_hold=c.operator_hold, operator_hold_timeout_s=c.operator_hold_timeout_s)
         self.board = BoardClient(c.board.port, baud=c.board.baud, timeout_s=c.board_timeout_s,
                                  retries=c.board_retries)
         self._t0 = time.monotonic()
@@ -175,6 +176,12 @@ class RigBackend(BackendBookkeeping):
                            f"needs the gains its electric images were made for", port=self.board.url,
                            command=f"GAIN {float(gain)!r}")
         return dt
+
+    def take_events(self) -> list[str]:
+        """What happened on the rig since the last call that a run's record should say (an operator's
+        feed hold and its end); the loop logs them on its recorder (``Recorder.event``)."""
+        out, self.gantry.events = self.gantry.events, []
+        return out
 
     @property
     def clock_s(self) -> float:

@@ -208,6 +208,9 @@ class RerunRecorder:
     def path(self, path_xy_m) -> None:
         self._emit(rs.PATH, rr.LineStrips2D, strips=[np.array(path_xy_m, float)])
 
+    def event(self, text: str) -> None:
+        self._emit(rs.EVENTS, rr.TextLog, text=[str(text)], level=["WARN"])
+
     # --------------------------------------------------------------- lifetime
     def close(self, *, timeout_s: float = 10.0) -> None:
         """Send the rows kept; if this recorder owns the stream, deliver it to its viewer and

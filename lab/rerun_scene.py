@@ -38,6 +38,7 @@ CHOICE = "robot/choice"
 WORKSPACE = "robot/workspace"
 VOLTS = "sensor/volts"
 SATURATED = "sensor/saturated"
+EVENTS = "rig/events"              # what the rig said happened (an operator's feed hold), a TextLog per line
 IMAGE_AVE = "image/ave"
 IMAGE_VAR = "image/var"
 TRUTH = "truth/target"

@@ -170,6 +170,20 @@ def numpy_lookup_gradient_sq(image, rel):
     return ave, np.maximum(var, image.var_floor_v2), np.where(inside, tab[2] ** 2 + tab[3] ** 2, 0.0)
 
 
+def _grbl_frame():
+    from electrolocation.hardware.config import MachineFrame
+    return MachineFrame(origin_mm=(-200.0, -150.0), sign=(1, -1))
+
+
+def _grbl_soft():
+    from electrolocation.hardware.grbl import SoftLimits
+    return SoftLimits(-399.0, -1.0, -399.0, -1.0)
+
+
+GRBL_FRAME = _grbl_frame()        # the tank origin at machine (-200, -150) mm, tank +y along machine -y
+GRBL_SOFT = _grbl_soft()          # soft limits inside the virtual controller's 400 mm travel
+
+
 # --- the virtual rig's devices, for tests that are not about a timeout --------------------------------
 
 # Every client timeout a test does not test, set to what a loaded machine needs. A simulated device
@@ -252,3 +266,32 @@ def spawn_virtual_rig(*args: str, timeout_s: float = 120.0):
         p.wait(10)
         raise
     return p, ports, printed
+
+
+def serve_grbl(quirks=None, settings=None, wco_mm=(0.0, 0.0, 0.0), homed=True, soft=None, frame=None,
+               backend=None, **client_kw):
+    """The virtual GRBL (``GrblSim`` in front of a :class:`Carriage`, or ``backend``) on a pseudo-terminal,
+    and a ``GrblClient`` for it with the PATIENT timeouts (``client_kw`` overrides them; nothing is
+    connected yet): (sim, device, client). Use it through :func:`served`, which closes them."""
+    from electrolocation.hardware.grbl import GrblClient
+    from electrolocation.hardware.grbl_sim import GrblSim
+    from electrolocation.hardware.virtual import PtyDevice
+    sim = GrblSim(backend if backend is not None else Carriage(), frame if frame is not None else GRBL_FRAME,
+                  quirks=quirks, settings=settings, wco_mm=wco_mm, homed=homed)
+    dev = PtyDevice(sim, name="gantry")
+    kw = dict(PATIENT_GRBL, status_retries=3, poll_s=0.01, move_margin_s=2.0)
+    kw.update(client_kw)
+    client = GrblClient(dev.path, soft_limits=soft if soft is not None else GRBL_SOFT, **kw)
+    return sim, dev, client
+
+
+def wait_for(pred, timeout_s: float = 30.0, every_s: float = 0.005) -> bool:
+    """Poll ``pred()`` until it is true (True) or ``timeout_s`` has passed (False). The timeout only
+    bounds a wait for something that does happen: generous, for a loaded machine."""
+    import time
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(every_s)
+    return bool(pred())

@@ -10,7 +10,6 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from electrolocation.hardware import grbl_protocol as gp
-from electrolocation.hardware.config import MachineFrame
 from electrolocation.hardware.grbl import (
     GrblAlarm,
     GrblClient,
@@ -22,10 +21,9 @@ from electrolocation.hardware.grbl_sim import GrblQuirks, GrblSim
 from electrolocation.hardware.link import RigError
 from electrolocation.hardware.link import ProtocolError, ReplyTimeout
 from electrolocation.hardware.virtual import PtyDevice
-from tests.helpers import PATIENT_GRBL, Carriage, served
+from tests.helpers import GRBL_FRAME, GRBL_SOFT, Carriage, serve_grbl, served
 
-FRAME = MachineFrame(origin_mm=(-200.0, -150.0), sign=(1, -1))
-WIDE = SoftLimits(-399.0, -1.0, -399.0, -1.0)
+FRAME, WIDE = GRBL_FRAME, GRBL_SOFT
 
 
 def on_step(mm: float, steps_per_mm: float = 80.0) -> float:
@@ -34,13 +32,7 @@ def on_step(mm: float, steps_per_mm: float = 80.0) -> float:
     return math.copysign(math.floor(abs(v) + 0.5), v) / steps_per_mm
 
 
-def serve(quirks=None, settings=None, wco_mm=(0.0, 0.0, 0.0), homed=True, soft=WIDE, **client_kw):
-    sim = GrblSim(Carriage(), FRAME, quirks=quirks, settings=settings, wco_mm=wco_mm, homed=homed)
-    dev = PtyDevice(sim, name="gantry")
-    kw = dict(PATIENT_GRBL, status_retries=3, poll_s=0.01, move_margin_s=2.0)
-    kw.update(client_kw)
-    client = GrblClient(dev.path, soft_limits=soft, **kw)
-    return sim, dev, client
+serve = serve_grbl        # the virtual GRBL on a pseudo-terminal and a client: tests.helpers
 
 
 @pytest.fixture
@@ -278,7 +270,22 @@ def test_alarm_mid_move_raises_with_grbl_meaning(rig_factory):
     with pytest.raises(GrblAlarm) as exc:
         client.move_to(-190.0, -150.0, feed_mm_per_min=6000)
     assert exc.value.code == 1 and "Hard limit has been triggered" in str(exc.value)
-    assert gp.FEED_HOLD in sim.log.realtime
+    # The alarm's recovery reset the controller and re-read the position: nothing is in motion, so no
+    # abort follows (no second '!' and reset, no second banner): one reset after the move, the recovery's.
+    rt = sim.log.realtime
+    assert gp.FEED_HOLD not in rt and rt.count(gp.SOFT_RESET) == 2          # the connect's, the recovery's
+    assert "re-read" in str(exc.value) and not client.in_motion
+
+
+def test_a_move_refused_in_the_alarm_state_sends_nothing_not_even_an_abort(rig_factory):
+    sim, dev, client = rig_factory(homed=False)                  # powered up: Alarm until homed
+    client.connect()
+    n_bytes, n_rt = len(sim.log.received), len(sim.log.realtime)
+    with pytest.raises(GrblAlarm, match="home"):
+        client.move_to(-190.0, -150.0, feed_mm_per_min=6000)
+    got = sim.log.realtime[n_rt:]
+    assert gp.FEED_HOLD not in got and gp.SOFT_RESET not in got               # no abort: nothing moved
+    assert set(bytes(sim.log.received[n_bytes:])) <= set(gp.STATUS_QUERY)     # only '?' to read the state
 
 
 def test_garbage_from_the_controller_is_a_protocol_error_not_a_hang():

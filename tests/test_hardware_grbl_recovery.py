@@ -116,9 +116,9 @@ def test_a_controller_that_never_asks_for_a_reset_is_reset_anyway_a_bounded_numb
 def test_connecting_to_a_moving_controller_reports_the_alarm3_its_reset_raises(gantry):
     sim, timed, client = gantry(quirks=GrblQuirks(realtime=True))
     sim.receive(b"G53 G1 X-100 Y-150 F600\n")           # someone else's long move (10 s), under way
-    deadline = time.monotonic() + 5
-    while sim.stepper.leg is None and time.monotonic() < deadline:
-        time.sleep(0.01)
+    deadline = time.monotonic() + 30
+    while sim.mpos_mm()[0] < -199.0 and time.monotonic() < deadline:   # moving: 1 mm along, whatever the speed
+        time.sleep(0.005)
     client.connect()
     assert client.wake_alarm == 3, sim.log.lines
     assert client.position_lost.startswith("ALARM:3") and client.last_status.state == "Alarm"
