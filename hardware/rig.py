@@ -93,17 +93,18 @@ class RigBackend(BackendBookkeeping):
                 raise RigError("the controller reports inches ($13=1); set $13=0", port=g.url)
             self.warnings = feed_warnings(self.config, s)
             cut_short = g.wake_alarm is not None
-            if cut_short:
-                self.warnings.append(
-                    f"{g.url}: the controller was busy when connected: the soft reset raised "
-                    f"ALARM:{g.wake_alarm} ({g.position_lost or 'see GRBL alarm codes'}); its position is unknown "
-                    "until it is homed")
+            busy = (f"{g.url}: the controller was busy when connected: the soft reset raised "
+                    f"ALARM:{g.wake_alarm} ({g.position_lost or 'see GRBL alarm codes'})")
             state = g.last_status.state if g.last_status is not None else "unknown"
             reason = homing_needed(self.config.home, s, state)
+            if cut_short and not reason:
+                self.warnings.append(f"{busy}; its position is unknown until it is homed")
             if reason:
                 t = time.monotonic()
                 g.home()
                 self.notes.append(f"homed ($H, {time.monotonic() - t:.1f} s): {reason}")
+                if cut_short:                    # what is true at the end: homed, so the position is known
+                    self.warnings.append(f"{busy}; homed since, so its position is known again")
             elif g.last_status is not None and g.last_status.state == "Alarm":
                 if not self.config.unlock:
                     why = " after the reset cut a motion short (ALARM:3)" if cut_short else ""

@@ -137,9 +137,9 @@ def busy_virtual_rig(scene):
     vr = VirtualRig(ModelBackend(scene, np.random.default_rng(0)), gain=scene.amplifier.gain, homed=True,
                     grbl_quirks=GrblQuirks(realtime=True, alarm_pause_s=PAUSE_S))
     vr.grbl.receive(b"G53 G1 X-450 Y-350 F300\n")       # 57 mm at 5 mm/s: 11 s
-    deadline = time.monotonic() + 2
+    deadline = time.monotonic() + 30
     while vr.grbl.stepper.leg is None and time.monotonic() < deadline:
-        time.sleep(0.01)
+        time.sleep(0.005)
     vr.grbl.quirks.realtime = False                      # (the move under way keeps its pace; homing is instant)
     return vr
 
@@ -177,6 +177,18 @@ def test_rig_check_prints_the_cut_short_motion_and_the_untrusted_position(scene,
     out = capsys.readouterr().out
     assert "warning:" in out and "ALARM:3" in out
     assert "not to be trusted until homed" in out
+
+
+def test_rig_check_after_homing_a_busy_controller_says_only_what_is_true_at_the_end(scene, tmp_path, capsys):
+    from electrolocation.lab.commands.rig import _rig_check
+    with busy_virtual_rig(scene) as vr:                 # home = "once": the ALARM:3 the wake raised homes it
+        path = tmp_path / "rig.toml"
+        vr.write_config(path, **cfg_kw(home="once"))
+        assert _rig_check(argparse.Namespace(rig=str(path), goto=None, measure=None)) == 0
+    out = capsys.readouterr().out
+    assert "homed ($H" in out and "ALARM:3" in out              # both happened, and are said
+    assert "unknown until it is homed" not in out and "not to be trusted" not in out
+    assert "homed since, so its position is known again" in out
 
 
 # --- home = "once" --------------------------------------------------------------------------------------
