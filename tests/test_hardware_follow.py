@@ -119,3 +119,34 @@ def test_follow_needs_a_readable_rig_config_and_not_only_gantry(tmp_path):
     assert p.returncode == 2 and "missing.toml" in p.stderr
     p = run("--follow", str(tmp_path / "missing.toml"), "--only", "gantry")
     assert p.returncode == 2 and "--only gantry" in p.stderr
+
+
+def test_virtual_rig_only_board_without_follow_says_its_readings_cannot_follow():
+    proc, ports, _ = spawn_virtual_rig("small-delrin-fresh", "--backend", "model", "--only", "board")
+    proc.terminate()
+    _, err = proc.communicate(timeout=30)
+    assert "--only board without --follow" in err and "cannot follow a real gantry" in err
+    assert len([line for line in err.splitlines() if "warning" in line]) == 1
+
+
+def test_rig_check_measure_warns_of_a_board_whose_readings_do_not_follow_the_gantry(scene, tmp_path, capsys):
+    """The gantry moves one world, the board reads another whose carriage never moves (what
+    `virtual-rig --only board` without --follow serves in front of a real gantry): rig-check --measure
+    says so in one line. With the board reading the gantry's own world (near the target, where a
+    5-10 mm move changes the reading by far more than its noise), nothing is said."""
+    from tests.helpers import cli
+    gantry_world = ModelBackend(scene, np.random.default_rng(1))
+    still_world = ModelBackend(scene, np.random.default_rng(2))
+    with VirtualRig(gantry_world, gain=scene.amplifier.gain, homed=True, board=True) as moving, \
+            VirtualRig(still_world, gain=scene.amplifier.gain, homed=True, gantry=False) as still:
+        apart, together = tmp_path / "apart.toml", tmp_path / "together.toml"
+        moving.write_config(apart, board_port=still.board_path, **PATIENT)
+        moving.write_config(together, **PATIENT)
+        for extra in (("--goto", "10,10"), ()):        # a --goto, or rig-check's own probe move and back
+            code, out, err = cli(capsys, "rig-check", str(apart), *extra, "--measure", "10")
+            assert code == 0, err
+            warned = [line for line in out.splitlines() if "did not change while the carriage moved" in line]
+            assert len(warned) == 1 and "--follow" in warned[0], out
+            code, out, err = cli(capsys, "rig-check", str(together), *extra, "--measure", "10")
+            assert code == 0, err
+            assert "did not change" not in out, out

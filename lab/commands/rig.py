@@ -150,6 +150,10 @@ def _virtual_rig(args) -> int:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, _term)
+    if args.only == "board" and follow is None:
+        print("electrolocate virtual-rig: warning: --only board without --follow: the board reads a twin whose "
+              "carriage never moves, so its readings cannot follow a real gantry; serve it with --follow RIG.toml "
+              "(the real gantry's config) to have the twin follow the carriage", file=sys.stderr, flush=True)
     try:
         if rig.gantry_path:
             following = f" (relay to {follow.gantry.port})" if follow is not None else ""
@@ -180,8 +184,27 @@ def add_rig_check(sub) -> None:
     p.add_argument("rig", metavar="RIG.toml", help="rig config file")
     p.add_argument("--goto", type=parse_xy_mm, metavar="X_MM,Y_MM",
                    help="move the carriage there (tank frame, mm), e.g. --goto -30,10")
-    p.add_argument("--measure", type=int_at_least(1), metavar="N", help="take N readings where the carriage is")
+    p.add_argument("--measure", type=int_at_least(1), metavar="N",
+                   help="take N readings where the carriage is; also N readings before the --goto (or, without "
+                        "--goto, %(probe)g mm away and back) to check that the readings change as the carriage "
+                        "moves (a board that does not follow the gantry is warned of)" % {"probe": PROBE_MM})
     p.set_defaults(func=_rig_check)
+
+
+PROBE_MM = 5.0          # rig-check --measure without --goto: the probe move that checks the board follows
+
+
+def readings_follow(a, b, moved_mm: float) -> str | None:
+    """None if two measurements (readings, mean, var) taken ``moved_mm`` apart differ, else the one-line warning:
+    their means within 3 standard errors of each other (or identical, with a single reading each)."""
+    na, nb = len(a.readings_v), len(b.readings_v)
+    se = ((a.var_v / na if na > 1 else 0.0) + (b.var_v / nb if nb > 1 else 0.0)) ** 0.5
+    diff = abs(a.mean_v - b.mean_v)
+    if diff > 3.0 * se and diff > 0.0:
+        return None
+    return (f"the board's readings did not change while the carriage moved {moved_mm:.1f} mm (mean {a.mean_v:+.4f} V "
+            f"-> {b.mean_v:+.4f} V, within 3 standard errors): with no target near the carriage that is expected; "
+            "otherwise the board is not reading where the carriage is (a virtual board without --follow?)")
 
 
 KEY_SETTINGS = {10: "status report mask (1: MPos)", 13: "report inches (must be 0)", 20: "soft limits",
@@ -218,13 +241,31 @@ def _rig_check(args) -> int:
         lim = rig.limits
         print(f"limits (tank frame): x [{lim.x_min_m*1e3:g}, {lim.x_max_m*1e3:g}] mm, "
               f"y [{lim.y_min_m*1e3:g}, {lim.y_max_m*1e3:g}] mm")
+        import numpy as np
+        before = here = None
+        if args.measure:
+            here = np.asarray(rig.position(), float)
+            before = rig.measure(args.measure)
         if args.goto is not None:
             reached = rig.move_to(args.goto)
             print(f"reached tank ({reached[0]*1e3:.3f}, {reached[1]*1e3:.3f}) mm")
         if args.measure:
-            m = rig.measure(args.measure)
+            moved = float(np.linalg.norm(np.asarray(rig.position(), float) - here)) * 1e3
+            m = rig.measure(args.measure) if args.goto is not None else before
+            probe = None
+            if moved < 1.0:                  # no --goto (or one to where it was): a short probe move and back
+                centre = np.array([(lim.x_min_m + lim.x_max_m) / 2, (lim.y_min_m + lim.y_max_m) / 2])
+                step = centre - here
+                step = step / np.linalg.norm(step) if np.linalg.norm(step) > 1e-9 else np.array([1.0, 1.0]) / 2 ** 0.5
+                away = np.clip(here + step * PROBE_MM * 1e-3, [lim.x_min_m, lim.y_min_m], [lim.x_max_m, lim.y_max_m])
+                moved = float(np.linalg.norm(np.asarray(rig.move_to(away), float) - here)) * 1e3
+                probe = rig.measure(args.measure)
+                rig.move_to(here)
             sat = " (saturated)" if m.saturated else ""
             print(f"{args.measure} readings: mean {m.mean_v:+.4f} V, sd {m.var_v ** 0.5:.4f} V{sat}")
+            warning = readings_follow(before, probe if probe is not None else m, moved) if moved >= 1.0 else None
+            if warning:
+                print(f"  warning: {warning}")
         return 0
     finally:
         rig.close()
