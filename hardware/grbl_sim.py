@@ -74,6 +74,7 @@ class GrblSimLog:
     lines: list = field(default_factory=list)                 # every complete line that came in
     realtime: list = field(default_factory=list)              # real-time bytes in order
     dropped: int = 0                                          # bytes lost to a full receive buffer
+    holds: list = field(default_factory=list)                 # (time, MPos) where each feed hold was taken
 
 
 class GrblSim:
@@ -118,6 +119,7 @@ class GrblSim:
         self._step_control_hold = False
         self._soft_limit = False
         self._mcu_blocked = False
+        self._mcu_blocked_until = 0.0          # an interrupt's delay (st_go_idle's $1 in mc_reset) ends then
         self.blocked = False                   # in the critical-alarm lock, waiting for a reset
         self.faults: list[Exception] = []      # simulator bugs met while running a line (said on the port too)
         self.state = "Alarm" if (int(self.settings[22]) and not homed) else "Idle"
@@ -250,6 +252,12 @@ class GrblSim:
                     self._exec_alarm = 6
             else:
                 self._exec_alarm = 3
+                # st_go_idle, called from mc_reset inside the serial interrupt: with an alarm set it
+                # waits the $1 step-idle delay (even $1 = 255: the alarm forces it), not in homing.
+                # Nothing else runs meanwhile, so ALARM:3 comes $1 ms after the reset (25.8 ms measured
+                # on the firmware with $1 = 25). Realtime only, as every other motion delay.
+                if self.quirks.realtime:
+                    self._mcu_blocked_until = now + int(self.settings[1]) / 1000.0
             st.kill(now)
         self._cv.notify_all()
 
@@ -328,7 +336,8 @@ class GrblSim:
         """``protocol_exec_rt_system``: alarms, reset, status report, hold, cycle start and stop."""
         while True:
             with self._cv:           # the alarm and the reset read together: an alarm raised with its reset
-                while self._mcu_blocked and not self._stopped:     # must not slip between the two
+                # must not slip between the two; and nothing runs while an interrupt waits ($1 delays)
+                while (self._mcu_blocked or time.monotonic() < self._mcu_blocked_until) and not self._stopped:
                     self._cv.wait(0.005)
                 alarm = self._exec_alarm
                 if alarm:

@@ -27,6 +27,29 @@ from electrolocation.hardware.grbl_motion import Block, Profile, axis_settings, 
 
 PLANNER_BLOCKS = 15            # BLOCK_BUFFER_SIZE - 1
 
+# The segment buffer (stepper.c). The main program cuts the executing block into step segments of
+# DT_SEGMENT = 1 / (ACCELERATION_TICKS_PER_SECOND * 60) min = 10 ms each (config.h: 100 ticks/s),
+# counted from the block's start, and keeps the ring of SEGMENT_BUFFER_SIZE = 6 entries (stepper.h)
+# full: the ring holds SIZE - 1 = 5 segments when full (next head == tail), the one the step interrupt
+# is executing (at the tail) and 4 queued behind it. A feed hold (protocol.c: st_update_plan_block_
+# parameters, STEP_CONTROL_EXECUTE_HOLD) re-plans only what is prepared next: the deceleration at the
+# block's acceleration ($120/$121 along its direction) starts from the speed at the end of the last
+# prepared segment. So after '!' the carriage finishes the executing segment and the 4 queued ones at
+# the planned speed (40-50 ms, by where in its segment the '!' lands), then stops over v^2 / 2a:
+# at F3000 (50 mm/s, 500 mm/s^2) 2.00-2.50 + 2.50 = 4.50-5.00 mm, at F1200 (20 mm/s) 0.80-1.00 +
+# 0.40 = 1.20-1.40 mm. (GRBL 1.1h measured: 4.54 and 1.31 mm.)
+DT_SEGMENT_S = 1.0 / 100.0
+SEGMENT_BUFFER_SIZE = 6
+SEGMENTS_QUEUED = SEGMENT_BUFFER_SIZE - 2       # behind the executing one
+
+
+def hold_decel_start_s(elapsed_s: float, duration_s: float) -> float:
+    """When (from the block's start) a feed hold taken ``elapsed_s`` into a block starts to decelerate:
+    the end of the executing segment and of the ``SEGMENTS_QUEUED`` prepared behind it, or the block's
+    end if that comes first (its own deceleration to rest is then the hold's)."""
+    executing = math.floor(max(0.0, elapsed_s) / DT_SEGMENT_S + 1e-9)
+    return min(duration_s, (executing + 1 + SEGMENTS_QUEUED) * DT_SEGMENT_S)
+
 
 @dataclass
 class Leg:
@@ -44,7 +67,7 @@ class Leg:
     alarm_code: int = 0
 
     def s_at(self, now: float) -> float:
-        if self.hold_t is None:
+        if self.hold_t is None or now < self.hold_t:          # (the prepared segments still run)
             return self.profile.s(now - self.t0)
         tau = min(now - self.hold_t, self.hold_stop_s)
         return min(self.block.length_mm, self.hold_s + self.hold_v * tau - 0.5 * self.hold_a_finite * tau * tau)
@@ -58,7 +81,7 @@ class Leg:
         return 0.0 if math.isinf(self.hold_a) or self.hold_v == 0 else self.hold_v / self.hold_a
 
     def speed_at(self, now: float) -> float:
-        if self.hold_t is not None:
+        if self.hold_t is not None and now >= self.hold_t:
             tau = now - self.hold_t
             return max(0.0, self.hold_v - self.hold_a_finite * tau) if tau < self.hold_stop_s else 0.0
         if not self.realtime_speed:
@@ -103,13 +126,19 @@ class Stepper:
         self.sim._cv.notify_all()
 
     def hold(self, now: float) -> None:
-        """Decelerate to a stop (feed hold, jog cancel): at the block's acceleration in realtime, at once otherwise."""
+        """Decelerate to a stop (feed hold, jog cancel). In realtime as the firmware does: the prepared
+        segments first (:func:`hold_decel_start_s`), then at the block's acceleration; otherwise at once."""
         self.holding = True
         leg = self.leg
         if leg is not None and leg.hold_t is None:
-            leg.hold_s, leg.hold_v = leg.s_at(now), leg.speed_at(now)
-            leg.hold_a = leg.block.accel_mm_s2 if self.sim.quirks.realtime else math.inf
-            leg.hold_t = now
+            self.sim.log.holds.append((now, tuple(float(v) for v in self.position_mm(now))))
+            if self.sim.quirks.realtime:
+                t = hold_decel_start_s(now - leg.t0, leg.profile.duration_s)
+                leg.hold_s, leg.hold_v = leg.profile.s(t), leg.profile.v(t)
+                leg.hold_a, leg.hold_t = leg.block.accel_mm_s2, leg.t0 + t
+            else:
+                leg.hold_s, leg.hold_v = leg.s_at(now), leg.speed_at(now)
+                leg.hold_a, leg.hold_t = math.inf, now
         self.sim._cv.notify_all()
 
     def kill(self, now: float) -> None:

@@ -442,3 +442,78 @@ def test_realtime_pacing_at_the_firmwares_own_rates(rigs):
     t0 = r.port.send(b"G1 X-11 F3000\nG4 P0\n")
     t_ok = [t for t, text in r.port.lines(2.0) if text == "ok"][-1]
     assert 0.325 - 0.01 <= t_ok - t0 <= 0.325 + 0.5
+
+
+# --- stopping after a feed hold, and the reset in motion -------------------------------------------------
+
+DT_SEGMENT_S = 0.010      # stepper.c: DT_SEGMENT = 1 / (ACCELERATION_TICKS_PER_SECOND * 60) min, 100 ticks/s (config.h)
+QUEUED = 6 - 2            # stepper.h SEGMENT_BUFFER_SIZE = 6: a full ring holds 5, the executing one and 4 queued
+
+
+@pytest.mark.parametrize("feed, firmware_mm", [(3000, 4.54), (1200, 1.31)])
+def test_a_feed_hold_finishes_the_prepared_segments_then_decelerates_as_the_firmware(rigs, feed, firmware_mm):
+    """After '!' GRBL 1.1h runs out the step segments it has prepared (the executing 10 ms segment and
+    the 4 queued behind it: 40-50 ms at the programmed speed, by where in its segment the '!' lands),
+    then decelerates at $120 = 500 mm/s^2: v (4..5) DT + v^2 / 2a. The firmware's measured stops lie
+    in that band; the band at F1200 is within 0.2 mm of the firmware's 1.31 mm throughout, at F3000
+    the 0.5 mm of its segment phase wide (the firmware's 4.54 mm: a '!' 9.2 ms into a segment).
+    A hold without the segments stops after v^2 / 2a alone: 2.50 and 0.40 mm."""
+    v, a = feed / 60.0, 500.0
+    lo, hi = v * QUEUED * DT_SEGMENT_S + v * v / (2 * a), v * (QUEUED + 1) * DT_SEGMENT_S + v * v / (2 * a)
+    assert lo <= firmware_mm <= hi                            # the mechanism explains the measurement
+    if feed == 1200:
+        assert max(abs(lo - firmware_mm), abs(hi - firmware_mm)) <= 0.2
+    r = rigs(realtime=True)
+    r.cmd("G21 G90")
+    r.port.send(f"G1 X-100 F{feed}\n".encode())               # 100 mm: seconds of cruise
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and not (r.report().startswith("<Run") and mpos(r.report())[0] > -195.0):
+        pass                                                   # cruising: past the 2.5 mm of acceleration
+    r.port.send(gp.FEED_HOLD)
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and not r.report().startswith("<Hold:0"):
+        pass
+    final = mpos(r.report())[0]
+    _, at = r.sim.log.holds[-1]                                # where the carriage was when the '!' was taken
+    step = 1 / 80 + 0.0005                                     # a whole step, printed to 0.001 mm
+    assert lo - step <= final - at[0] <= hi + step, (final - at[0], lo, hi)
+    assert r.report().startswith("<Hold:0")
+    r.port.send(gp.CYCLE_START)                                # and it resumes to the target
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and not r.report().startswith("<Idle"):
+        pass
+    assert mpos(r.report())[0] == -100.0
+
+
+def test_the_hold_band_over_the_segment_phase_with_explicit_times():
+    # No clock: the simulator's own hold start for a '!' at every phase of a cruising segment, against
+    # the closed form v (5 DT - phase) + v^2 / 2a.
+    from electrolocation.hardware.grbl_motion import Profile
+    from electrolocation.hardware.grbl_stepper import hold_decel_start_s
+    for feed in (3000, 1200):
+        v, a = feed / 60.0, 500.0
+        prof = Profile.rest_to_rest(100.0, v, a)
+        for k in range(20):
+            phase = k * DT_SEGMENT_S / 20
+            tau = 50 * DT_SEGMENT_S + phase                      # 0.5 s in: cruising
+            t = hold_decel_start_s(tau, prof.duration_s)
+            stop = prof.s(t) + prof.v(t) ** 2 / (2 * a) - prof.s(tau)
+            assert stop == pytest.approx(v * ((QUEUED + 1) * DT_SEGMENT_S - phase) + v * v / (2 * a), abs=1e-9)
+    prof = Profile.rest_to_rest(10.0, 50.0, 500.0)             # a '!' 20 ms before the end: the block ends first
+    assert hold_decel_start_s(prof.duration_s - 0.02, prof.duration_s) == prof.duration_s
+
+
+@pytest.mark.parametrize("idle_ms", [25, 100])
+def test_alarm3_comes_after_the_step_idle_delay_of_a_reset_in_motion(rigs, idle_ms):
+    # mc_reset (in the serial interrupt) calls st_go_idle with the alarm set, which waits $1 ms before
+    # anything else runs: ALARM:3 comes $1 ms after the reset at the earliest (firmware, $1 = 25: 25.8 ms).
+    r = rigs(realtime=True, settings={1: idle_ms})
+    r.cmd("G21 G90")
+    r.port.send(b"G1 X-100 F600\n")
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and not r.report().startswith("<Run"):
+        pass
+    t0 = r.port.send(b"\x18")
+    lines = r.port.lines(30.0, lambda t: t == "ALARM:3")
+    assert lines and lines[-1][1] == "ALARM:3"
+    assert lines[-1][0] - t0 >= idle_ms / 1000.0 - 0.001       # a lower bound: a loaded machine only adds
