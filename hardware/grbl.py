@@ -55,8 +55,10 @@ from electrolocation.hardware.link import (DeviceGone, LineLink, ProtocolError, 
                            describe)
 
 OPERATOR_HOLD_MODES = ("wait", "stop")
-ON_TARGET_MM = 0.05       # a move's end within this of its target: it ran out (0.0005 mm printing + half a step of
-                          # 1/80-1/400 mm here; a feed hold stops v^2/2a = 0.4 mm or more short at 20 mm/s, 500 mm/s^2)
+# A move that ran out ends within the client's 3 decimals (0.0005 mm) and half a step (1/160 mm at
+# 80 steps/mm) of its target; one held and then reset short of it is off by at least the rest of its
+# deceleration, which a hold taken with more than this left to go cannot cover.
+ON_TARGET_MM = 0.05
 CRITICAL_ALARMS = (1, 2)  # hard and soft limit: GRBL ignores everything but a reset after these
 POSITION_LOST_ALARMS = (1, 3, 6, 7, 8, 9, 10)   # sudden stop, or counters left mid-homing
 RESET_PROMPT = "Reset to continue"
