@@ -66,7 +66,8 @@ class RigBackend(BackendBookkeeping):
         c = config
         self.gantry = GrblClient(c.gantry.port, soft_limits=c.soft_limits, baud=c.gantry.baud,
                                  reply_timeout_s=c.reply_timeout_s, status_timeout_s=c.status_timeout_s,
-                                 status_retries=c.status_retries, boot_timeout_s=c.boot_timeout_s)
+                                 status_retries=c.status_retries, boot_timeout_s=c.boot_timeout_s,
+                                 operator_hold=c.operator_hold, operator_hold_timeout_s=c.operator_hold_timeout_s)
         self.board = BoardClient(c.board.port, baud=c.board.baud, timeout_s=c.board_timeout_s,
                                  retries=c.board_retries)
         self._t0 = time.monotonic()
@@ -92,17 +93,18 @@ class RigBackend(BackendBookkeeping):
                 raise RigError("the controller reports inches ($13=1); set $13=0", port=g.url)
             self.warnings = feed_warnings(self.config, s)
             cut_short = g.wake_alarm is not None
-            if cut_short:
-                self.warnings.append(
-                    f"{g.url}: the controller was busy when connected: the soft reset raised "
-                    f"ALARM:{g.wake_alarm} ({g.position_lost or 'see GRBL alarm codes'}); its position is unknown "
-                    "until it is homed")
+            busy = (f"{g.url}: the controller was busy when connected: the soft reset raised "
+                    f"ALARM:{g.wake_alarm} ({g.position_lost or 'see GRBL alarm codes'})")
             state = g.last_status.state if g.last_status is not None else "unknown"
             reason = homing_needed(self.config.home, s, state)
+            if cut_short and not reason:
+                self.warnings.append(f"{busy}; its position is unknown until it is homed")
             if reason:
                 t = time.monotonic()
                 g.home()
                 self.notes.append(f"homed ($H, {time.monotonic() - t:.1f} s): {reason}")
+                if cut_short:                    # what is true at the end: homed, so the position is known
+                    self.warnings.append(f"{busy}; homed since, so its position is known again")
             elif g.last_status is not None and g.last_status.state == "Alarm":
                 if not self.config.unlock:
                     why = " after the reset cut a motion short (ALARM:3)" if cut_short else ""
@@ -175,6 +177,12 @@ class RigBackend(BackendBookkeeping):
                            f"needs the gains its electric images were made for", port=self.board.url,
                            command=f"GAIN {float(gain)!r}")
         return dt
+
+    def take_events(self) -> list[str]:
+        """What happened on the rig since the last call that a run's record should say (an operator's
+        feed hold and its end); the loop logs them on its recorder (``Recorder.event``)."""
+        out, self.gantry.events = self.gantry.events, []
+        return out
 
     @property
     def clock_s(self) -> float:

@@ -168,3 +168,130 @@ def numpy_lookup_gradient_sq(image, rel):
     else:
         ave, var = np.where(inside, ave, 0.0), np.where(inside, var, image.baseline_var_v2)
     return ave, np.maximum(var, image.var_floor_v2), np.where(inside, tab[2] ** 2 + tab[3] ** 2, 0.0)
+
+
+def _grbl_frame():
+    from electrolocation.hardware.config import MachineFrame
+    return MachineFrame(origin_mm=(-200.0, -150.0), sign=(1, -1))
+
+
+def _grbl_soft():
+    from electrolocation.hardware.grbl import SoftLimits
+    return SoftLimits(-399.0, -1.0, -399.0, -1.0)
+
+
+GRBL_FRAME = _grbl_frame()        # the tank origin at machine (-200, -150) mm, tank +y along machine -y
+GRBL_SOFT = _grbl_soft()          # soft limits inside the virtual controller's 400 mm travel
+
+
+# --- the virtual rig's devices, for tests that are not about a timeout --------------------------------
+
+# Every client timeout a test does not test, set to what a loaded machine needs. A simulated device
+# is a thread (in this process, or in a `virtual-rig` child) that has to be scheduled before it
+# answers; with both cores busy and a dozen runnable processes that can take well over a second.
+# These values only bound a wait for a reply that does come, so they cost nothing when the machine
+# is idle; a test of a timeout (a device that does not answer) sets its own, short one.
+PATIENT_S = 15.0
+PATIENT_GRBL = dict(status_timeout_s=0.5, reply_timeout_s=PATIENT_S, boot_timeout_s=5.0)
+PATIENT = dict(PATIENT_GRBL, board_timeout_s=PATIENT_S)     # a rig config's (RigConfig) names
+
+
+def wait_until_ready(ports: dict, timeout_s: float = 60.0) -> None:
+    """Block until each device of a `virtual-rig` answers on its port: the board an ``ID``, the gantry
+    a ``?`` (answered in any state but homing and a critical alarm, and it changes nothing). Its
+    readiness made explicit: a child process still being scheduled on a loaded machine answers late,
+    and the first reply a test then waits for must not be the one that times out."""
+    import time
+
+    from electrolocation.hardware.board import BoardClient
+    from electrolocation.hardware.grbl_protocol import STATUS_QUERY
+    end = time.monotonic() + timeout_s
+    if "board" in ports:
+        board = BoardClient(ports["board"], timeout_s=timeout_s)
+        try:
+            board.connect()
+        finally:
+            board.close()
+    if "gantry" in ports:
+        port = RawPort(ports["gantry"])
+        try:
+            while time.monotonic() < end:
+                port.send(STATUS_QUERY)
+                if any(text.startswith("<") for _, text in port.lines(1.0, lambda t: t.startswith("<"))):
+                    return
+            raise AssertionError(f"the virtual gantry on {ports['gantry']} did not answer '?' in {timeout_s:g} s")
+        finally:
+            port.close()
+
+
+def spawn_virtual_rig(*args: str, timeout_s: float = 120.0):
+    """Start ``electrolocate virtual-rig ARGS`` in a child process; return (process, ports, printed
+    lines) once it has printed its ports and "serving" and each device answers (``wait_until_ready``).
+    ``ports``: {"gantry": path, "board": path, "config": path} as printed. The caller stops it."""
+    import os
+    import subprocess
+    import sys
+    import threading
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    p = subprocess.Popen([sys.executable, "-m", "electrolocation.lab.cli", "virtual-rig", *args],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=root)
+    printed: list[str] = []
+    done = threading.Event()
+
+    def read():                          # readline blocks: read in a thread, wait with a deadline here
+        for line in p.stdout:
+            printed.append(line.rstrip("\n"))
+            if line.startswith("serving"):
+                break
+        done.set()
+
+    threading.Thread(target=read, daemon=True).start()
+    if not done.wait(timeout_s) or not printed or not printed[-1].startswith("serving"):
+        p.kill()
+        out, err = p.communicate(timeout=10)
+        raise AssertionError(f"virtual-rig {' '.join(args)} did not start (exit {p.returncode}): "
+                             f"printed {printed!r}; stderr: {err.strip()!r}")
+    ports = {}
+    for line in printed[:-1]:
+        key, sep, value = line.partition(": ")
+        if sep and key in ("gantry", "board", "config"):
+            ports[key] = value.split(" (")[0].strip()
+    try:
+        wait_until_ready({k: v for k, v in ports.items() if k in ("gantry", "board")})
+    except BaseException:
+        p.kill()
+        p.wait(10)
+        raise
+    return p, ports, printed
+
+
+def serve_grbl(quirks=None, settings=None, wco_mm=(0.0, 0.0, 0.0), homed=True, soft=None, frame=None,
+               backend=None, **client_kw):
+    """The virtual GRBL (``GrblSim`` in front of a :class:`Carriage`, or ``backend``) on a pseudo-terminal,
+    and a ``GrblClient`` for it with the PATIENT timeouts (``client_kw`` overrides them; nothing is
+    connected yet): (sim, device, client). Use it through :func:`served`, which closes them."""
+    from electrolocation.hardware.grbl import GrblClient
+    from electrolocation.hardware.grbl_sim import GrblSim
+    from electrolocation.hardware.virtual import PtyDevice
+    sim = GrblSim(backend if backend is not None else Carriage(), frame if frame is not None else GRBL_FRAME,
+                  quirks=quirks, settings=settings, wco_mm=wco_mm, homed=homed)
+    dev = PtyDevice(sim, name="gantry")
+    kw = dict(PATIENT_GRBL, status_retries=3, poll_s=0.01, move_margin_s=2.0)
+    kw.update(client_kw)
+    client = GrblClient(dev.path, soft_limits=soft if soft is not None else GRBL_SOFT, **kw)
+    return sim, dev, client
+
+
+def wait_for(pred, timeout_s: float = 30.0, every_s: float = 0.005) -> bool:
+    """Poll ``pred()`` until it is true (True) or ``timeout_s`` has passed (False). The timeout only
+    bounds a wait for something that does happen: generous, for a loaded machine."""
+    import time
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(every_s)
+    return bool(pred())

@@ -10,7 +10,6 @@ import argparse
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +18,7 @@ import pytest
 from electrolocation.hardware.config import load_rig_config
 from electrolocation.hardware.grbl_sim import GrblQuirks, GrblSim
 from electrolocation.hardware.rig import RigBackend
+from tests.helpers import PATIENT, spawn_virtual_rig
 from electrolocation.hardware.virtual import VIRTUAL_FRAME, PtyDevice, VirtualRig
 from electrolocation.models.scene import load_scene
 from electrolocation.twin.model_backend import ModelBackend
@@ -58,8 +58,7 @@ def real_gantry(scene, tmp_path):
     probe = VirtualRig(ModelBackend(scene, np.random.default_rng(0)), gain=scene.amplifier.gain, gantry=False,
                        board=False)
     path = tmp_path / "real-rig.toml"
-    probe.write_config(path, gantry_port=dev.path, board_port="/dev/null", status_timeout_s=0.1,
-                       boot_timeout_s=1.5, reply_timeout_s=0.5, board_timeout_s=0.5)
+    probe.write_config(path, gantry_port=dev.path, board_port="/dev/null", **PATIENT)
     yield world, sim, path
     dev.close()
 
@@ -89,19 +88,10 @@ def test_virtual_rig_follow_from_the_command_line(scene, real_gantry, tmp_path):
     from electrolocation.lab.commands.rig import _world
     world, sim, path = real_gantry
     out = tmp_path / "rehearsal.toml"
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    proc = subprocess.Popen([sys.executable, "-m", "electrolocation.lab.cli", "virtual-rig", "small-delrin-fresh",
-                             "--backend", "model", "--ideal", "--follow", str(path), "--write-config", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+    proc, _, printed = spawn_virtual_rig("small-delrin-fresh", "--backend", "model", "--ideal", "--follow", str(path),
+                                         "--write-config", str(out))
     try:
-        printed = []
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            line = proc.stdout.readline()
-            if not line or line.startswith("serving"):
-                break
-            printed.append(line)
-        assert out.exists(), proc.stderr.read() if proc.poll() is not None else printed
+        assert out.exists(), printed
         assert any("relay to" in p for p in printed)
         cfg = load_rig_config(out)
         assert cfg.frame == load_rig_config(path).frame            # the real rig's frame and limits
@@ -129,3 +119,34 @@ def test_follow_needs_a_readable_rig_config_and_not_only_gantry(tmp_path):
     assert p.returncode == 2 and "missing.toml" in p.stderr
     p = run("--follow", str(tmp_path / "missing.toml"), "--only", "gantry")
     assert p.returncode == 2 and "--only gantry" in p.stderr
+
+
+def test_virtual_rig_only_board_without_follow_says_its_readings_cannot_follow():
+    proc, ports, _ = spawn_virtual_rig("small-delrin-fresh", "--backend", "model", "--only", "board")
+    proc.terminate()
+    _, err = proc.communicate(timeout=30)
+    assert "--only board without --follow" in err and "cannot follow a real gantry" in err
+    assert len([line for line in err.splitlines() if "warning" in line]) == 1
+
+
+def test_rig_check_measure_warns_of_a_board_whose_readings_do_not_follow_the_gantry(scene, tmp_path, capsys):
+    """The gantry moves one world, the board reads another whose carriage never moves (what
+    `virtual-rig --only board` without --follow serves in front of a real gantry): rig-check --measure
+    says so in one line. With the board reading the gantry's own world (near the target, where a
+    5-10 mm move changes the reading by far more than its noise), nothing is said."""
+    from tests.helpers import cli
+    gantry_world = ModelBackend(scene, np.random.default_rng(1))
+    still_world = ModelBackend(scene, np.random.default_rng(2))
+    with VirtualRig(gantry_world, gain=scene.amplifier.gain, homed=True, board=True) as moving, \
+            VirtualRig(still_world, gain=scene.amplifier.gain, homed=True, gantry=False) as still:
+        apart, together = tmp_path / "apart.toml", tmp_path / "together.toml"
+        moving.write_config(apart, board_port=still.board_path, **PATIENT)
+        moving.write_config(together, **PATIENT)
+        for extra in (("--goto", "10,10"), ()):        # a --goto, or rig-check's own probe move and back
+            code, out, err = cli(capsys, "rig-check", str(apart), *extra, "--measure", "10")
+            assert code == 0, err
+            warned = [line for line in out.splitlines() if "did not change while the carriage moved" in line]
+            assert len(warned) == 1 and "--follow" in warned[0], out
+            code, out, err = cli(capsys, "rig-check", str(together), *extra, "--measure", "10")
+            assert code == 0, err
+            assert "did not change" not in out, out

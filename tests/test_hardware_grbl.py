@@ -10,7 +10,6 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from electrolocation.hardware import grbl_protocol as gp
-from electrolocation.hardware.config import MachineFrame
 from electrolocation.hardware.grbl import (
     GrblAlarm,
     GrblClient,
@@ -22,10 +21,9 @@ from electrolocation.hardware.grbl_sim import GrblQuirks, GrblSim
 from electrolocation.hardware.link import RigError
 from electrolocation.hardware.link import ProtocolError, ReplyTimeout
 from electrolocation.hardware.virtual import PtyDevice
-from tests.helpers import Carriage, served
+from tests.helpers import GRBL_FRAME, GRBL_SOFT, Carriage, serve_grbl, served
 
-FRAME = MachineFrame(origin_mm=(-200.0, -150.0), sign=(1, -1))
-WIDE = SoftLimits(-399.0, -1.0, -399.0, -1.0)
+FRAME, WIDE = GRBL_FRAME, GRBL_SOFT
 
 
 def on_step(mm: float, steps_per_mm: float = 80.0) -> float:
@@ -34,14 +32,7 @@ def on_step(mm: float, steps_per_mm: float = 80.0) -> float:
     return math.copysign(math.floor(abs(v) + 0.5), v) / steps_per_mm
 
 
-def serve(quirks=None, settings=None, wco_mm=(0.0, 0.0, 0.0), homed=True, soft=WIDE, **client_kw):
-    sim = GrblSim(Carriage(), FRAME, quirks=quirks, settings=settings, wco_mm=wco_mm, homed=homed)
-    dev = PtyDevice(sim, name="gantry")
-    kw = dict(status_timeout_s=0.1, status_retries=3, boot_timeout_s=1.5, reply_timeout_s=0.5, poll_s=0.01,
-              move_margin_s=2.0)
-    kw.update(client_kw)
-    client = GrblClient(dev.path, soft_limits=soft, **kw)
-    return sim, dev, client
+serve = serve_grbl        # the virtual GRBL on a pseudo-terminal and a client: tests.helpers
 
 
 @pytest.fixture
@@ -279,7 +270,22 @@ def test_alarm_mid_move_raises_with_grbl_meaning(rig_factory):
     with pytest.raises(GrblAlarm) as exc:
         client.move_to(-190.0, -150.0, feed_mm_per_min=6000)
     assert exc.value.code == 1 and "Hard limit has been triggered" in str(exc.value)
-    assert gp.FEED_HOLD in sim.log.realtime
+    # The alarm's recovery reset the controller and re-read the position: nothing is in motion, so no
+    # abort follows (no second '!' and reset, no second banner): one reset after the move, the recovery's.
+    rt = sim.log.realtime
+    assert gp.FEED_HOLD not in rt and rt.count(gp.SOFT_RESET) == 2          # the connect's, the recovery's
+    assert "re-read" in str(exc.value) and not client.in_motion
+
+
+def test_a_move_refused_in_the_alarm_state_sends_nothing_not_even_an_abort(rig_factory):
+    sim, dev, client = rig_factory(homed=False)                  # powered up: Alarm until homed
+    client.connect()
+    n_bytes, n_rt = len(sim.log.received), len(sim.log.realtime)
+    with pytest.raises(GrblAlarm, match="home"):
+        client.move_to(-190.0, -150.0, feed_mm_per_min=6000)
+    got = sim.log.realtime[n_rt:]
+    assert gp.FEED_HOLD not in got and gp.SOFT_RESET not in got               # no abort: nothing moved
+    assert set(bytes(sim.log.received[n_bytes:])) <= set(gp.STATUS_QUERY)     # only '?' to read the state
 
 
 def test_garbage_from_the_controller_is_a_protocol_error_not_a_hang():
@@ -324,10 +330,12 @@ def test_moves_reach_their_targets_whatever_the_quirks(rig_factory, idle, drops,
 
 
 def test_a_move_slowed_by_the_max_rates_is_waited_for(rig_factory):
-    # feed 6000 mm/min asked, but $110 = $111 = 1200 mm/min: GRBL takes 30 mm in 1.5 s. The
-    # client's time-out must allow for that (it allowed 1.5 x the feed's 0.3 s + margin).
+    # feed 6000 mm/min asked, but $110 = $111 = 1200 mm/min: GRBL takes 60 mm in 3 s. The
+    # client's time-out must allow for that: from the feed alone it would be 1.5 x 0.6 s + the 1.5 s
+    # margin = 2.4 s, too short; from the max rates 1.5 x 3 s + 1.5 s = 6 s, with 3 s to spare for a
+    # loaded machine.
     sim, dev, client = rig_factory(quirks=GrblQuirks(realtime=True), settings={110: 1200.0, 111: 1200.0},
-                                   move_margin_s=0.3)
+                                   move_margin_s=1.5)
     client.connect()
     assert client.settings()[110] == 1200.0
     client.command("$111 = 1200")                        # a rate set later is kept as well
@@ -338,8 +346,8 @@ def test_a_move_slowed_by_the_max_rates_is_waited_for(rig_factory):
     client.command("$111=1200")
     client.move_to(-190.0, -150.0, feed_mm_per_min=6000)
     t0 = time.monotonic()
-    assert client.move_to(-160.0, -150.0, feed_mm_per_min=6000) == pytest.approx((-160.0, -150.0), abs=1e-3)
-    assert time.monotonic() - t0 >= 1.5 - 0.05          # the simulated controller did take its time
+    assert client.move_to(-130.0, -150.0, feed_mm_per_min=6000) == pytest.approx((-130.0, -150.0), abs=1e-3)
+    assert time.monotonic() - t0 >= 3.0 - 0.05          # the simulated controller did take its time
 
 
 def test_travel_time_caps_each_axis_at_its_max_rate():

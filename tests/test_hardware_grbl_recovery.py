@@ -16,7 +16,7 @@ from electrolocation.hardware.grbl_sim import GrblQuirks, GrblSim
 from electrolocation.hardware.link import RigError
 from electrolocation.hardware.rig import RigBackend, homing_needed
 from electrolocation.hardware.virtual import PtyDevice, VirtualRig
-from tests.helpers import Carriage
+from tests.helpers import PATIENT, PATIENT_GRBL, Carriage
 from electrolocation.models.scene import load_scene
 from electrolocation.twin.model_backend import ModelBackend
 
@@ -56,8 +56,8 @@ def gantry():
         sim = GrblSim(Carriage(), FRAME, settings=settings, quirks=q, homed=homed)
         timed = Timed(sim)
         dev = PtyDevice(sim, name="gantry")
-        client = GrblClient(dev.path, soft_limits=WIDE, status_timeout_s=0.1, boot_timeout_s=1.5,
-                            reply_timeout_s=0.5, poll_s=0.01, move_margin_s=2.0, alarm_timeout_s=2.0)
+        client = GrblClient(dev.path, soft_limits=WIDE, **PATIENT_GRBL, poll_s=0.01, move_margin_s=2.0,
+                            alarm_timeout_s=2.0)
         made.append((dev, client))
         return sim, timed, client
 
@@ -116,9 +116,9 @@ def test_a_controller_that_never_asks_for_a_reset_is_reset_anyway_a_bounded_numb
 def test_connecting_to_a_moving_controller_reports_the_alarm3_its_reset_raises(gantry):
     sim, timed, client = gantry(quirks=GrblQuirks(realtime=True))
     sim.receive(b"G53 G1 X-100 Y-150 F600\n")           # someone else's long move (10 s), under way
-    deadline = time.monotonic() + 5
-    while sim.stepper.leg is None and time.monotonic() < deadline:
-        time.sleep(0.01)
+    deadline = time.monotonic() + 30
+    while sim.mpos_mm()[0] < -199.0 and time.monotonic() < deadline:   # moving: 1 mm along, whatever the speed
+        time.sleep(0.005)
     client.connect()
     assert client.wake_alarm == 3, sim.log.lines
     assert client.position_lost.startswith("ALARM:3") and client.last_status.state == "Alarm"
@@ -137,15 +137,15 @@ def busy_virtual_rig(scene):
     vr = VirtualRig(ModelBackend(scene, np.random.default_rng(0)), gain=scene.amplifier.gain, homed=True,
                     grbl_quirks=GrblQuirks(realtime=True, alarm_pause_s=PAUSE_S))
     vr.grbl.receive(b"G53 G1 X-450 Y-350 F300\n")       # 57 mm at 5 mm/s: 11 s
-    deadline = time.monotonic() + 2
+    deadline = time.monotonic() + 30
     while vr.grbl.stepper.leg is None and time.monotonic() < deadline:
-        time.sleep(0.01)
+        time.sleep(0.005)
     vr.grbl.quirks.realtime = False                      # (the move under way keeps its pace; homing is instant)
     return vr
 
 
 def cfg_kw(**kw):
-    return dict(status_timeout_s=0.1, boot_timeout_s=1.5, reply_timeout_s=0.5, board_timeout_s=0.5, **kw)
+    return dict(PATIENT, **kw)
 
 
 def test_the_rig_says_when_connecting_cut_a_motion_short(scene, tmp_path):
@@ -177,6 +177,18 @@ def test_rig_check_prints_the_cut_short_motion_and_the_untrusted_position(scene,
     out = capsys.readouterr().out
     assert "warning:" in out and "ALARM:3" in out
     assert "not to be trusted until homed" in out
+
+
+def test_rig_check_after_homing_a_busy_controller_says_only_what_is_true_at_the_end(scene, tmp_path, capsys):
+    from electrolocation.lab.commands.rig import _rig_check
+    with busy_virtual_rig(scene) as vr:                 # home = "once": the ALARM:3 the wake raised homes it
+        path = tmp_path / "rig.toml"
+        vr.write_config(path, **cfg_kw(home="once"))
+        assert _rig_check(argparse.Namespace(rig=str(path), goto=None, measure=None)) == 0
+    out = capsys.readouterr().out
+    assert "homed ($H" in out and "ALARM:3" in out              # both happened, and are said
+    assert "unknown until it is homed" not in out and "not to be trusted" not in out
+    assert "homed since, so its position is known again" in out
 
 
 # --- home = "once" --------------------------------------------------------------------------------------
