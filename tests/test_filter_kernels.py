@@ -110,6 +110,21 @@ def test_the_compiled_resampling_takes_the_numpy_indices_for_the_same_draws(resa
     assert out[0][2] == out[1][2]                   # the same draws were taken
 
 
+@pytest.fixture
+def compiled_calls(monkeypatch):
+    """How often each compiled path of ParticleFilter ran (a trial given compiled=True that ran the
+    numpy filter throughout would otherwise agree with it trivially)."""
+    calls = {"update": 0, "move": 0}
+    for name, key in (("_update_compiled", "update"), ("_loglik_parts_compiled", "move")):
+        original = getattr(ParticleFilter, name)
+
+        def counted(self, *a, _original=original, _key=key, **kw):
+            calls[_key] += 1
+            return _original(self, *a, **kw)
+        monkeypatch.setattr(ParticleFilter, name, counted)
+    return calls
+
+
 def _trial(controller, seed, compiled, scene_name="large-delrin-fresh"):
     from electrolocation.estimator.controllers import make_controller
     from electrolocation.estimator.loop import LoopConfig, localise
@@ -124,11 +139,15 @@ def _trial(controller, seed, compiled, scene_name="large-delrin-fresh"):
 
 
 @pytest.mark.parametrize("controller", ["random-walk", "min-variance"])
-def test_seeded_trials_take_the_same_steps_on_both_paths(controller):
+def test_seeded_trials_take_the_same_steps_on_both_paths(controller, compiled_calls):
     """The compiled filter in a whole trial, against the numpy filter in the same run: the same
     readings, path and stop, the estimate and spread to rounding."""
     for seed in range(3):
-        a, b = _trial(controller, seed, False), _trial(controller, seed, True)
+        a = _trial(controller, seed, False)
+        assert compiled_calls["update"] == 0
+        b = _trial(controller, seed, True)
+        assert compiled_calls["update"] == b.steps          # every update of the second trial was compiled
+        compiled_calls["update"] = 0
         assert (a.steps, a.stopped, a.success) == (b.steps, b.stopped, b.success)
         np.testing.assert_array_equal(a.path_m, b.path_m)
         assert [list(r) for r in a.readings_v] == [list(r) for r in b.readings_v]
@@ -168,7 +187,7 @@ def test_resample_moves_on_the_compiled_likelihood_are_the_numpy_moves():
     np.testing.assert_allclose(b._last_ll, a._last_ll, rtol=1e-12)
 
 
-def test_a_precise_trial_takes_the_same_steps_on_both_paths():
+def test_a_precise_trial_takes_the_same_steps_on_both_paths(compiled_calls):
     """The precise profile's filter (resample-move, the unimodal stop) in a seeded trial on a model
     image: the compiled likelihood of the moves against the numpy one, in the same run."""
     from electrolocation.estimator.controllers import make_controller
@@ -178,7 +197,7 @@ def test_a_precise_trial_takes_the_same_steps_on_both_paths():
     from electrolocation.twin.model_backend import ModelBackend
     scene = load_scene("small-steel-fresh")
     image = model_image(scene)
-    res = []
+    res, moves = [], []
     for compiled in (False, True):
         rng = np.random.default_rng(4)
         b = ModelBackend(scene, np.random.default_rng(44), start_xy_m=scene.start_box.sample(rng, 1)[0])
@@ -186,6 +205,8 @@ def test_a_precise_trial_takes_the_same_steps_on_both_paths():
                          compiled=compiled)
         res.append(localise(b, image, scene.prior_box, make_controller("info-gain"), rng, config=cfg,
                             truth_xy_m=b.truth_xy_m))
+        moves.append(compiled_calls["move"])
+    assert moves[0] == 0 and moves[1] > 0                 # the second trial's moves ran the compiled likelihood
     a, b = res
     assert (a.steps, a.stopped) == (b.steps, b.stopped)
     np.testing.assert_array_equal(a.path_m, b.path_m)
