@@ -4,7 +4,7 @@ Speed only. :class:`electrolocation.estimator.particles.ParticleFilter` in its n
 ``compiled=False``) is the reference, and the place the filter is written down; these loops do the
 same arithmetic for the filter's common case (fixed 1 mm jitter, no clutter, no height, any readings
 including censored ones), with ``compiled=True``, and for the batched Gymnasium environment
-(``electrolocation.lab.gym_vector``), which steps N episodes in one call of :func:`batch_step`.
+(``electrolocation.lab.gym_vector``), which steps N episodes in one call of :func:`step`.
 
 What is the same and what is not:
 
@@ -36,7 +36,7 @@ import math
 import numpy as np
 from numba import njit
 
-from electrolocation.estimator.kernels import count_at_most
+from electrolocation.estimator.kernels import count_at_most, gather_jitter_clip
 
 _LOG_2PI = math.log(2 * math.pi)
 _SQRT_HALF = math.sqrt(0.5)
@@ -110,6 +110,27 @@ def _weights_of(log_w, w):
 
 
 @njit(nogil=True, cache=True, error_model="numpy")
+def censored_loglik(a, var, s1, s2, n_free, n_hi, n_lo, rail, const):
+    """One particle's censored Gaussian log-likelihood of an update's readings (``ParticleFilter._loglik_of``)
+    from their sums: ``n_free`` free readings with sum ``s1`` and sum of squares ``s2`` (``const`` is
+    ``n_free log(2 pi) / 2``), ``n_hi`` and ``n_lo`` at the high and low rail, the prediction ``a`` with
+    variance ``var``; NaN as -inf."""
+    sd = math.sqrt(var)
+    fn = float(n_free)
+    v = 0.0
+    if n_free > 0:
+        sq = (s2 - (2.0 * a) * s1) + fn * (a * a)
+        v += ((-0.5 * sq) / (sd * sd) - fn * math.log(sd)) - const
+    if n_hi > 0:
+        v += n_hi * log_ndtr((a - rail) / sd)
+    if n_lo > 0:
+        v += n_lo * log_ndtr((-rail - a) / sd)
+    if v != v:
+        v = -np.inf
+    return v
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
 def likelihood_stage(ave, var, gsq, log_w, particles, active, sums, counts, rail, jitter_sq, smooth, temper_sigma,
                      ll, lw, top, stats, flags):
     """The update's first pass for each active episode with readings: the bandwidth from the cloud's
@@ -153,18 +174,7 @@ def likelihood_stage(ave, var, gsq, log_w, particles, active, sums, counts, rail
         best_ll = -np.inf
         best_lw = -np.inf
         for i in range(m):
-            a = a_e[i]
-            sd = math.sqrt(v_e[i])
-            v = 0.0
-            if n_free > 0:
-                sq = (s2 - (2.0 * a) * s1) + fn * (a * a)
-                v += ((-0.5 * sq) / (sd * sd) - fn * math.log(sd)) - const
-            if n_hi > 0:
-                v += n_hi * log_ndtr((a - rail) / sd)
-            if n_lo > 0:
-                v += n_lo * log_ndtr((-rail - a) / sd)
-            if v != v:
-                v = -np.inf
+            v = censored_loglik(a_e[i], v_e[i], s1, s2, n_free, n_hi, n_lo, rail, const)
             if math.isfinite(v) and v > best_ll:
                 best_ll = v
             ll[e, i] = v
@@ -193,21 +203,9 @@ def history_loglik(ave, var, sums, counts, rail, prev, last):
     for h in range(n_h):
         s1, s2 = sums[h, 0], sums[h, 1]
         n_free, n_hi, n_lo = counts[h, 0], counts[h, 1], counts[h, 2]
-        fn = float(n_free)
-        const = 0.5 * fn * _LOG_2PI
+        const = 0.5 * float(n_free) * _LOG_2PI
         for i in range(n):
-            a = ave[h, i]
-            sd = math.sqrt(var[h, i])
-            v = 0.0
-            if n_free > 0:
-                sq = (s2 - (2.0 * a) * s1) + fn * (a * a)
-                v += ((-0.5 * sq) / (sd * sd) - fn * math.log(sd)) - const
-            if n_hi > 0:
-                v += n_hi * log_ndtr((a - rail) / sd)
-            if n_lo > 0:
-                v += n_lo * log_ndtr((-rail - a) / sd)
-            if v != v:
-                v = -np.inf
+            v = censored_loglik(ave[h, i], var[h, i], s1, s2, n_free, n_hi, n_lo, rail, const)
             if h == n_h - 1:
                 last[i] = v
             else:
@@ -363,16 +361,9 @@ def resample_one(p, w, u, noise, lo_x, hi_x, lo_y, hi_y, c, idx, out):
     c[m - 1] = 1.0
     count_at_most(c, u, idx)
     for i in range(u.shape[0]):
-        k = idx[i]
-        if k > m - 1:
-            k = m - 1
-            idx[i] = k
-        x = p[k, 0] + noise[i, 0]
-        y = p[k, 1] + noise[i, 1]
-        x = lo_x if x < lo_x else x
-        y = lo_y if y < lo_y else y
-        out[i, 0] = hi_x if x > hi_x else x
-        out[i, 1] = hi_y if y > hi_y else y
+        if idx[i] > m - 1:
+            idx[i] = m - 1
+    gather_jitter_clip(p, idx, noise, lo_x, hi_x, lo_y, hi_y, out)
 
 
 @njit(nogil=True, cache=True, error_model="numpy")
