@@ -36,7 +36,7 @@ import math
 import numpy as np
 from numba import njit
 
-from electrolocation.estimator.kernels import count_at_most, gather_jitter_clip
+from electrolocation.estimator.kernels import count_at_most, gather_jitter_clip, square_histogram
 
 _LOG_2PI = math.log(2 * math.pi)
 _SQRT_HALF = math.sqrt(0.5)
@@ -339,7 +339,7 @@ def weights_stage(ex, lw, top, ll, log_w, particles, active, counts, ess_min_fra
         if cells > 0:
             he = hist[e]
             he[:, :] = 0.0
-            histogram_one(p, w, carriages[e, 0], carriages[e, 1], hist_k, cells, he)
+            square_histogram(p, w, carriages[e, 0], carriages[e, 1], hist_k, cells, he)
         if resample:
             resample_one(p, w, u[e], noise[e], box[0], box[1], box[2], box[3], c, idx, out)
             for i in range(m):
@@ -364,17 +364,6 @@ def resample_one(p, w, u, noise, lo_x, hi_x, lo_y, hi_y, c, idx, out):
         if idx[i] > m - 1:
             idx[i] = m - 1
     gather_jitter_clip(p, idx, noise, lo_x, hi_x, lo_y, hi_y, out)
-
-
-@njit(nogil=True, cache=True, error_model="numpy")
-def histogram_one(p, w, cx, cy, k, cells, out):
-    """The environment's belief histogram (``gym_env.belief_histogram``): out[ix, iy] += w[i]."""
-    half = cells / 2
-    for i in range(p.shape[0]):
-        fx = (p[i, 0] - cx) * k + half
-        fy = (p[i, 1] - cy) * k + half
-        if fx >= 0 and fx < cells and fy >= 0 and fy < cells:
-            out[int(fx), int(fy)] += w[i]
 
 
 def step(ave, var, gsq, log_w, particles, active, sums, counts, *, rail, jitter_sq, smooth, temper_sigma,

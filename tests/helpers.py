@@ -3,6 +3,7 @@
 import contextlib
 
 import numpy as np
+import pytest
 
 from electrolocation.models.scene import Box, parse_scene
 
@@ -168,3 +169,21 @@ def numpy_lookup_gradient_sq(image, rel):
     else:
         ave, var = np.where(inside, ave, 0.0), np.where(inside, var, image.baseline_var_v2)
     return ave, np.maximum(var, image.var_floor_v2), np.where(inside, tab[2] ** 2 + tab[3] ** 2, 0.0)
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """Fails the test if a survey, a localisation, a map or a table starts."""
+    import electrolocation.estimator.loop as loop
+    import electrolocation.estimator.survey as survey
+    import electrolocation.lab.executors as executors
+    import electrolocation.lab.mapping as mapping
+    import electrolocation.lab.sweep as sweep     # imported here, so it binds the real run_keyed first
+
+    def refuse(*a, **k):
+        raise AssertionError("work started before the input was checked")
+    monkeypatch.setattr(survey, "record_image", refuse)
+    monkeypatch.setattr(loop, "localise", refuse)
+    monkeypatch.setattr(executors, "run_keyed", refuse)
+    monkeypatch.setattr(sweep, "run_keyed", refuse)
+    monkeypatch.setattr(mapping, "run_map", refuse)

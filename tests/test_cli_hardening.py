@@ -13,10 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.helpers import cli
+from tests.helpers import cli, no_work  # noqa: F401 (a fixture)
 
 ROOT = Path(__file__).resolve().parents[1]
-
 
 
 # ----------------------------------------------------------------- coordinates with a space
@@ -55,20 +54,6 @@ def _under_a_file(tmp_path, *parts) -> str:
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder")
     return str(blocker.joinpath(*parts))
-
-
-@pytest.fixture
-def no_work(monkeypatch):
-    """Fails the test if a survey, a localisation or a table starts."""
-    import electrolocation.estimator.loop as loop
-    import electrolocation.estimator.survey as survey
-    import electrolocation.lab.executors as executors
-
-    def refuse(*a, **k):
-        raise AssertionError("work started before the outputs were checked")
-    monkeypatch.setattr(survey, "record_image", refuse)
-    monkeypatch.setattr(loop, "localise", refuse)
-    monkeypatch.setattr(executors, "run_keyed", refuse)
 
 
 @pytest.mark.parametrize("argv,option", [

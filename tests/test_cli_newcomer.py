@@ -11,27 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.helpers import cli
+from tests.helpers import cli, no_work  # noqa: F401 (a fixture)
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture
-def no_work(monkeypatch):
-    """Fails the test if a survey, a localisation, a map or a table starts."""
-    import electrolocation.estimator.loop as loop
-    import electrolocation.estimator.survey as survey
-    import electrolocation.lab.executors as executors
-    import electrolocation.lab.mapping as mapping
-    import electrolocation.lab.sweep as sweep     # imported here, so it binds the real run_keyed first
-
-    def refuse(*a, **k):
-        raise AssertionError("work started before the input was checked")
-    monkeypatch.setattr(survey, "record_image", refuse)
-    monkeypatch.setattr(loop, "localise", refuse)
-    monkeypatch.setattr(executors, "run_keyed", refuse)
-    monkeypatch.setattr(sweep, "run_keyed", refuse)
-    monkeypatch.setattr(mapping, "run_map", refuse)
 
 
 def _one_line(err: str) -> str:
