@@ -32,6 +32,10 @@ from urllib.parse import quote
 
 DEFAULT_WEB_PORT = 9090            # rerun's own default for its web viewer
 SERVER_MEMORY_LIMIT = "1GiB"       # what the proxy keeps for a late browser (rerun's default)
+# how long the gRPC proxy may take to listen: its server starts on a thread of its own, which a busy
+# machine can keep waiting for seconds; the wait ends as soon as it listens, so only a port taken
+# since the check waits this long before it is said
+GRPC_START_TIMEOUT_S = 30.0
 _HOSTNAME = re.compile(r"^(?=.{1,253}$)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?"
                        r"(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*$")
 _ALL_INTERFACES = ("0.0.0.0", "::", "[::]", "*")
@@ -188,7 +192,7 @@ class WebServer:
             rr.serve_web_viewer(web_port=addr.web_port, open_browser=False)
         except RuntimeError as exc:
             raise UsageError(f"--serve-web: the web viewer's port {addr.web_port}: {exc}") from None
-        if not _listening(addr.grpc_port, timeout_s=5.0):
+        if not _listening(addr.grpc_port, timeout_s=GRPC_START_TIMEOUT_S):
             raise UsageError(f"--serve-web: the gRPC proxy did not start on port {addr.grpc_port} "
                              f"(rerun's log line above says why)")
 

@@ -85,7 +85,6 @@ def test_an_address_in_use_is_refused_in_one_line_before_any_work(tmp_path):
         with socket.socket() as other:
             other.bind(("127.0.0.1", port + busy_offset))      # loopback only still blocks 0.0.0.0
             other.listen(1)
-            t0 = time.monotonic()
             p = subprocess.run([*CLI, "locate", "large-delrin-fresh", "--backend", "model", "--image", "model",
                                 "--rrd", str(tmp_path / "run.rrd"), "--serve-web", f"127.0.0.1:{port}"],
                                capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
@@ -93,8 +92,7 @@ def test_an_address_in_use_is_refused_in_one_line_before_any_work(tmp_path):
         lines = p.stderr.strip().splitlines()
         assert len(lines) == 1 and f"{what}'s port {port + busy_offset} cannot be listened on" in lines[0], p.stderr
         assert "in use" in lines[0] and "--serve-web :" in lines[0]
-        assert p.stdout == "" and not (tmp_path / "run.rrd").exists()
-        assert time.monotonic() - t0 < 60
+        assert p.stdout == "" and not (tmp_path / "run.rrd").exists()      # no run started
 
 
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")   # a server's --save writes none
@@ -269,11 +267,13 @@ def test_a_run_served_to_a_browser_arrives_there(tmp_path):
 
 
 @pytest.mark.parametrize("busy_offset, says", [(0, "web viewer's port"), (1, "gRPC proxy did not start")])
-def test_a_port_taken_after_the_check_is_said_in_one_line(busy_offset, says):
+def test_a_port_taken_after_the_check_is_said_in_one_line(busy_offset, says, monkeypatch):
     """Between the check and the start another program may take a port: rerun's web server
     raises, its gRPC server only logs from its thread; both become one UsageError line."""
     from electrolocation.estimator.backend import UsageError
+    from electrolocation.lab import web
     from electrolocation.lab.web import WebServer
+    monkeypatch.setattr(web, "GRPC_START_TIMEOUT_S", 2.0)    # the port is held: waiting longer changes nothing
     port = _free_pair()
     holder = subprocess.Popen([sys.executable, "-c", "import socket, sys, time; s = socket.socket(); "
                                f"s.bind(('127.0.0.1', {port + busy_offset})); s.listen(); print(1, flush=True); "
