@@ -29,8 +29,8 @@ batch of episodes of different lengths then costs their steps, not N times the l
 Limits: the model backend, one gain, the ``"logdet"`` and ``"steps"`` rewards, no rendering, and
 no ``crb_belief_mm`` (the single environment's ``belief_bound=False``); anything else is refused
 when the environment is made. The infos hold ``error_mm``, ``spread_mm``, ``success``, ``stopped``,
-``steps``, ``crb_mm`` (NaN where the single environment says None), ``reading_v`` and
-``episode_seed`` per sub-environment, each with its ``_key`` mask (a sub-environment's own ``LocaliseEnv``
+``steps``, ``crb_mm`` (NaN where the single environment says None), ``reading_v``,
+``episode_seed``, ``clipped``, ``clipped_action`` and ``clipped_workspace`` per sub-environment, each with its ``_key`` mask (a sub-environment's own ``LocaliseEnv``
 info is its reset's; its filter, ``belief`` and counters are kept live).
 """
 
@@ -50,7 +50,8 @@ from electrolocation.lab.gym_env import (HIST_CELLS, HIST_HALF_WIDTH_MM, LOGDET_
                                          LocaliseEnv, _mm6)
 
 INFO_TYPES = {"error_mm": float, "spread_mm": float, "success": bool, "stopped": bool, "steps": np.int64,
-              "crb_mm": float, "reading_v": float, "episode_seed": np.int64}
+              "crb_mm": float, "reading_v": float, "episode_seed": np.int64, "clipped": bool, "clipped_action": bool,
+              "clipped_workspace": bool}
 
 
 class BatchLocaliseEnv(gym.vector.VectorEnv):
@@ -191,8 +192,7 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
         # the single environment's move, clip and workspace test (LocaliseEnv.step), for every episode at once
         move = np.clip(a[idx], -MAX_MOVE_MM, MAX_MOVE_MM)
         clipped_action = np.any(np.abs(a[idx] - move) > MOVE_TOL_MM, axis=1)
-        was = np.array([e._here for e in envs]).reshape(k, 2)
-        target = was + move / 1000.0
+        target = np.array([e._here for e in envs]).reshape(k, 2) + move / 1000.0
         ws = self._workspace
         inside = np.clip(target, ws[0], ws[1])
         clipped_ws = np.any(np.abs(target - inside) > MOVE_TOL_MM * 1e-3, axis=1)
@@ -269,7 +269,8 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
             term[i], trunc[i] = stopped, truncated
             for key, v in (("error_mm", error * 1e3), ("spread_mm", float(spread[j]) * 1e3), ("success", success),
                            ("stopped", stopped), ("steps", env._n_readings), ("reading_v", env._reading_v),
-                           ("episode_seed", env.episode_seed)):
+                           ("episode_seed", env.episode_seed), ("clipped", clipped_action[j] or clipped_ws[j]),
+                           ("clipped_action", clipped_action[j]), ("clipped_workspace", clipped_ws[j])):
                 cols[key][i] = v
             cols["crb_mm"][i] = np.nan if env._crb_mm is None else env._crb_mm
         for i, (_, info) in reset_obs.items():

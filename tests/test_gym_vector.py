@@ -50,7 +50,7 @@ def test_the_batch_is_n_compiled_single_envs_bit_for_bit(task):
     for i in range(n):
         for key, v in first[i][0].items():
             np.testing.assert_array_equal(obs[key][i], v)
-    ended = 0
+    ended, clipped = 0, []
     for k, a in enumerate(actions):
         obs, rew, term, trunc, infos = venv.step(a)
         for i in range(n):
@@ -58,12 +58,15 @@ def test_the_batch_is_n_compiled_single_envs_bit_for_bit(task):
             for key, v in o.items():
                 np.testing.assert_array_equal(obs[key][i], v, err_msg=f"step {k}, env {i}, {key}")
             assert (rew[i], term[i], trunc[i]) == (r, te, tr)
-            for key in ("error_mm", "spread_mm", "steps", "success", "stopped", "episode_seed"):
-                assert infos[key][i] == info[key] and infos["_" + key][i]
+            for key in ("error_mm", "spread_mm", "steps", "success", "stopped", "episode_seed", "reading_v",
+                        "clipped", "clipped_action", "clipped_workspace"):
+                assert infos[key][i] == info[key] and infos["_" + key][i], (k, i, key)
             want = np.nan if info["crb_mm"] is None else info["crb_mm"]
             np.testing.assert_array_equal(infos["crb_mm"][i], want)
             ended += int(te or tr)
+            clipped += [(info["clipped_action"], info["clipped_workspace"])]
     assert ended >= 2                    # the run went through episodes' ends and autoresets
+    assert (True, False) in clipped and (False, False) in clipped     # the clip infos were seen both ways
 
 
 def test_the_batch_is_the_numpy_env_to_rounding():
