@@ -33,7 +33,6 @@ Seeded by ``--seed`` (the CEM's own draws) and the episode seeds; with ``--worke
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -228,7 +227,8 @@ def main(argv=None):
     t1 = time.perf_counter()
     recs, md = evaluate(path, a)
     t_eval = time.perf_counter() - t1
-    (a.out / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs), encoding="utf-8")
+    from electrolocation.lab.outputs import json_text     # strict JSON: a NaN (an unknown bound) as null
+    (a.out / "episodes.jsonl").write_text("".join(json_text(r) + "\n" for r in recs), encoding="utf-8")
     (a.out / "evaluate.md").write_text(md, encoding="utf-8")
     objective = {label: float(np.mean([steps_objective(r) for r in recs if r["controller"] == label]))
                  for label in ("learned", *BASELINES)}
@@ -236,9 +236,9 @@ def main(argv=None):
                f"CEM, linear policy, {SCENE}: {a.population} candidates x {a.episodes} episodes, M = {a.particles}"
                if not a.hidden else f"CEM, MLP ({a.hidden} hidden), {SCENE}", episodes=a.eval_episodes,
                particles=a.eval_particles)
-    (a.out / "training.json").write_text(json.dumps({"curve": curve, "evaluation_objective": objective,
-                                                      "train_s": t_train, "evaluate_s": t_eval,
-                                                      "settings": policy.meta}, indent=1), encoding="utf-8")
+    (a.out / "training.json").write_text(json_text({"curve": curve, "evaluation_objective": objective,
+                                                     "train_s": t_train, "evaluate_s": t_eval,
+                                                     "settings": policy.meta}, indent=1), encoding="utf-8")
     print(md)
     print("mean return (-(readings) - 35 per wrong stop):",
           ", ".join(f"{k} {v:.2f}" for k, v in objective.items()))

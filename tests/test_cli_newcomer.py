@@ -115,8 +115,10 @@ def test_json_text_writes_non_finite_numbers_as_null():
 
 
 def test_nothing_in_lab_writes_json_but_through_json_text():
-    """One function turns non-finite floats into null; every writer goes through it."""
-    offenders = [f"{p.relative_to(ROOT)}:{i}" for p in sorted((ROOT / "lab").rglob("*.py"))
+    """One function turns non-finite floats into null; every writer goes through it (the commands'
+    and the examples' a user runs; bench/ keeps its own files)."""
+    offenders = [f"{p.relative_to(ROOT)}:{i}"
+                 for p in sorted([*(ROOT / "lab").rglob("*.py"), *(ROOT / "examples").rglob("*.py")])
                  for i, line in enumerate(p.read_text().splitlines(), 1)
                  if re.search(r"\bjson\.dumps?\(", line) and p.name != "outputs.py"]
     assert not offenders, offenders

@@ -199,5 +199,9 @@ def test_the_cem_example_runs_end_to_end_on_tiny_settings(tmp_path):
     assert isinstance(load_policy(str(out / "policy.npz")), LinearPolicy)
     table = (out / "evaluate.md").read_text()
     assert all(f"| {c} |" in table for c in ("learned", "rnd wlk", "min var", "exp var"))
-    curve = json.loads((out / "training.json").read_text())["curve"]
+    def no_nan(c):
+        raise AssertionError(f"not strict JSON: {c}")
+    for line in (out / "episodes.jsonl").read_text().splitlines():
+        json.loads(line, parse_constant=no_nan)
+    curve = json.loads((out / "training.json").read_text(), parse_constant=no_nan)["curve"]
     assert [c["iteration"] for c in curve] == [0, 1] and all(c["best"] >= c["elite_mean"] for c in curve)
