@@ -13,7 +13,8 @@ of the README's "Entity paths" table) into rows on the ``step`` and ``sim_time``
 
 Values are what Arrow's ``to_pylist`` gives: a Scalars row is ``[value]``, a Points2D row a list of
 ``[x, y]``. A file that was never finished (no footer index: the writer was killed) is refused
-with :class:`IncompleteRecording`, unless ``complete=False``.
+with :class:`IncompleteRecording`, unless ``complete=False``; a missing file raises
+``FileNotFoundError``, and a file that is no recording at all :class:`NotARecording`.
 """
 
 from __future__ import annotations
@@ -27,6 +28,13 @@ import numpy as np
 
 class IncompleteRecording(ValueError):
     """The file has no RRD footer: its writer never finished it."""
+
+
+class NotARecording(ValueError):
+    """The file is not a rerun recording (it does not start with the RRD magic bytes)."""
+
+
+_RRD_MAGIC = b"RRF"         # how every .rrd file starts (rerun-sdk 0.41 writes "RRF2"; the digit is the version)
 
 
 @dataclass
@@ -58,8 +66,16 @@ def _reader(path, complete: bool = True):
     """A reader for a complete file: rerun only warns about a file without its footer index
     (one that was never finished); here that is an error, unless ``complete=False`` (a file
     rerun writes without one, as a server's ``--save`` does)."""
+    from pathlib import Path
+
     from rerun import bindings
     from rerun.chunk import RrdReader
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{path}: no such recording file" + (" (a folder)" if p.is_dir() else ""))
+    with p.open("rb") as fh:
+        if fh.read(len(_RRD_MAGIC)) != _RRD_MAGIC:
+            raise NotARecording(f"{path}: not a rerun recording (.rrd)")
     if not complete:
         return RrdReader(str(path))
     if not bindings.check_for_rrd_footer(str(path)):

@@ -607,3 +607,14 @@ def test_an_unfinished_recording_is_refused(tmp_path):
     cut.write_bytes(data[: len(data) // 2])
     with pytest.raises(IncompleteRecording, match="not finished"):
         read_rrd(cut)
+
+
+def test_a_missing_file_or_another_kind_of_file_is_not_called_an_unfinished_recording(tmp_path):
+    from electrolocation.lab.rrd import IncompleteRecording, NotARecording, read_rrd
+    with pytest.raises(FileNotFoundError, match="no such recording"):
+        read_rrd(tmp_path / "none.rrd")
+    other = tmp_path / "image.npz"
+    np.savez(other, a=np.zeros(3))
+    with pytest.raises(NotARecording, match="not a rerun recording") as caught:
+        read_rrd(other)
+    assert not isinstance(caught.value, IncompleteRecording)
