@@ -398,7 +398,7 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
               method: str = "fast",
               n_particles: int = 2500, executor_spec=None, progress: bool = True,
               controllers=CONTROLLER_ORDER, paper_filter: bool = False, rrd_dir=None,
-              first_rrd=None, rrd_connect: str | None = None, rig: str | None = None, ideal: bool = False,
+              first_rrd=None, rrd_connect=None, rig: str | None = None, ideal: bool = False,
               stop_rule: str = "trace", stop_mm: float = 10.0, jitter: str = "fixed",
               gain_factors=(1.0,), arms=None, depth_sd_mm: float = 0.0, image_step_mm: float = 0.0,
               profile: str | None = None) -> dict:
@@ -416,7 +416,8 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     Dask cluster); default ``workers`` local processes. Recordings: every trial into
     ``rrd_dir`` if given; otherwise the first trial of each condition (start 0, min-variance, or
     the first controller where min-variance does not run) into ``first_rrd`` (a folder, or a FILE.rrd stem suffixed with the
-    condition; default ``OUT/recordings``), and streamed to ``rrd_connect`` if set.
+    condition; default ``OUT/recordings``), and streamed to ``rrd_connect`` if set (a URL, or a function
+    that returns one, called once the run's checks have passed: a viewer to spawn, a page to serve).
     """
     from electrolocation.lab.executors import ExecutorSpec, run_keyed
     from electrolocation.models.scene import load_scene
@@ -477,6 +478,12 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
                         image_step_mm=0.0)
         manifest.update({k: v for k, v in settings.items() if v != defaults[k]})
     log = TrialLog(out, resume=resume, overwrite=overwrite, manifest=manifest)
+    if callable(rrd_connect):        # the run starts: now its viewers may
+        try:
+            rrd_connect = rrd_connect()
+        except BaseException:
+            log.release()
+            raise
     # 1. images, in parallel, reused on resume; recorded on the workers, saved here, and
     #    shipped inside every trial's spec (a remote worker needs no shared disk)
     from electrolocation.twin.images import load_image

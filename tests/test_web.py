@@ -33,6 +33,7 @@ import pytest
 from electrolocation.lab import rerun_scene as rs
 from electrolocation.lab.web import DEFAULT_WEB_PORT, parse_serve_web, port_in_use, this_machine_address
 from tests.browser import INSTALL, Chromium, chromium_path
+from tests.helpers import no_work  # noqa: F401 (a fixture)
 from tests.rrd_read import read_rrd
 
 CLI = [sys.executable, "-m", "electrolocation.lab.cli"]
@@ -122,6 +123,30 @@ def _entities(path) -> set:
         return read_rrd(path, complete=False).entities()
     except Exception:  # noqa: BLE001 - absent or still being written
         return set()
+
+
+@pytest.mark.parametrize("refused", ["a folder with trials", "a scene of the other task"])
+def test_a_refused_table_serves_no_page_and_spawns_no_viewer(capsys, tmp_path, monkeypatch, no_work, refused):
+    """The table's own checks (its folder, its conditions) come before any viewer starts: a refused
+    run says one line, and neither serves a page nor spawns a viewer (both started before them)."""
+    from electrolocation.lab import recording, web
+    from tests.helpers import cli
+
+    def started(*a, **k):
+        raise AssertionError("a viewer or a web page was started before the run's checks")
+    monkeypatch.setattr(recording, "spawn_viewer", started)
+    monkeypatch.setattr(web, "serve", started)
+    out = tmp_path / "t1"
+    cond = "large-delrin-fresh"
+    if refused == "a folder with trials":
+        out.mkdir()
+        (out / "trials.jsonl").write_text(json.dumps({"key": "large-delrin-fresh/min-variance/0"}) + "\n")
+    else:
+        cond = "global-six-cylinders"
+    code, stdout, err = cli(capsys, "table1", "--backend", "model", "--trials", "1", "--conditions", cond,
+                            "--out", str(out), "--no-progress", "--spawn", "--serve-web", f"127.0.0.1:{_free_pair()}")
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1 and "watch in a browser" not in err, err
 
 
 def test_serve_web_with_rrd_dir_is_refused():

@@ -103,13 +103,19 @@ def cmd_table(args) -> int:
     if args.serve_web is not None and args.rrd_dir:
         raise UsageError("--serve-web streams the first trial of each condition; with --rrd-dir every trial "
                          "goes to its file and none to a viewer: choose one")
-    connect = args.connect
-    if args.spawn:
-        from electrolocation.lab.recording import spawn_viewer
-        connect = spawn_viewer() or connect
-    if args.serve_web is not None:
-        from electrolocation.lab.recording import viewer_urls
-        connect = viewer_urls(args, connect)
+
+    def connect():
+        """The viewers the run streams to, started by run_table once its own checks passed (the
+        folder, the conditions): a refused run spawns no viewer and serves no page."""
+        urls = args.connect
+        if args.spawn:
+            from electrolocation.lab.recording import spawn_viewer
+            urls = spawn_viewer() or urls
+        if args.serve_web is not None:
+            from electrolocation.lab.recording import viewer_urls
+            urls = viewer_urls(args, urls)
+        return urls
+
     res = run_table(conds, args.out, table=args.table, trials=args.trials, executor_spec=ex_spec,
                     controllers=ctrls, resume=args.resume, overwrite=args.overwrite, backend=args.backend,
                     seed=args.seed, method=args.method, n_particles=args.particles,
