@@ -280,7 +280,7 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
         mask = np.ones(n, bool)
         if self._disabled:
             mask[self._autoreset] = False
-        infos = {key: col for key, col in cols.items()} | {"_" + key: mask for key in cols}
+        infos = dict(cols) | {"_" + key: mask.copy() for key in cols}
         obs = self._batch_obs(idx, envs, reset_obs, here if k else None, est if k else None,
                               cov if k else None, hist if k else None)
         if self._disabled:

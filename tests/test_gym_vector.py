@@ -183,3 +183,13 @@ def test_gymnasiums_env_checker_passes_for_the_compiled_sub_env():
     the batch is made of (the single environment on the compiled filter)."""
     from tests.test_gym_env import quiet_check_env
     quiet_check_env(gym.make(f"electrolocation.lab.gym_env:{LOCALISE_ID}", n_particles=M, compiled=True).unwrapped)
+
+
+def test_each_info_mask_is_its_own_array():
+    """A wrapper that edits one key's mask (Gymnasium's own vector envs give each key its own) leaves
+    the others alone."""
+    venv = BatchLocaliseEnv(2, n_particles=M)
+    venv.reset(seed=0)
+    _, _, _, _, infos = venv.step(np.zeros((2, 2)))
+    infos["_steps"][0] = False
+    assert infos["_error_mm"][0] and infos["_crb_mm"][0]
