@@ -30,7 +30,8 @@ Limits: the model backend, one gain, the ``"logdet"`` and ``"steps"`` rewards, n
 no ``crb_belief_mm`` (the single environment's ``belief_bound=False``); anything else is refused
 when the environment is made. The infos hold ``error_mm``, ``spread_mm``, ``success``, ``stopped``,
 ``steps``, ``crb_mm`` (NaN where the single environment says None), ``reading_v``,
-``episode_seed``, ``clipped``, ``clipped_action`` and ``clipped_workspace`` per sub-environment, each with its ``_key`` mask (a sub-environment's own ``LocaliseEnv``
+``episode_seed``, ``clipped``, ``clipped_action`` and ``clipped_workspace`` per sub-environment,
+each with its ``_key`` mask (a sub-environment's own ``LocaliseEnv``
 info is its reset's; its filter, ``belief`` and counters are kept live).
 """
 
@@ -113,8 +114,6 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
         self._autoreset = np.zeros(n, bool)     # ended: reset by the next step (next-step), or skipped (disabled)
         self._prev_obs = None                   # the last observations returned (disabled mode, masked resets)
         self._logdet = np.zeros(n)              # each episode's ln det(P + floor) after its last step
-        ws = first.workspace                   # the model backend's limits: the scene's workspace
-        self._workspace = (np.array([ws.x_min_m, ws.y_min_m]), np.array([ws.x_max_m, ws.y_max_m]))
         self._started = False
         box = first.prior
         self._box = np.array([box.x_min_m, box.x_max_m, box.y_min_m, box.y_max_m], float)
@@ -193,8 +192,11 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
         move = np.clip(a[idx], -MAX_MOVE_MM, MAX_MOVE_MM)
         clipped_action = np.any(np.abs(a[idx] - move) > MOVE_TOL_MM, axis=1)
         target = np.array([e._here for e in envs]).reshape(k, 2) + move / 1000.0
-        ws = self._workspace
-        inside = np.clip(target, ws[0], ws[1])
+        # each backend's own limits (LocaliseEnv.step's Box.clip), where the gantry may go
+        lims = [e._backend.limits for e in envs]
+        lo = np.array([[b.x_min_m, b.y_min_m] for b in lims]).reshape(k, 2)
+        hi = np.array([[b.x_max_m, b.y_max_m] for b in lims]).reshape(k, 2)
+        inside = np.clip(target, lo, hi)
         clipped_ws = np.any(np.abs(target - inside) > MOVE_TOL_MM * 1e-3, axis=1)
         here = np.empty((k, 2))
         sums, counts = np.zeros((k, 3)), np.zeros((k, 3), np.int64)

@@ -193,3 +193,16 @@ def test_each_info_mask_is_its_own_array():
     _, _, _, _, infos = venv.step(np.zeros((2, 2)))
     infos["_steps"][0] = False
     assert infos["_error_mm"][0] and infos["_crb_mm"][0]
+
+
+def test_a_move_stops_at_its_backends_limits():
+    """The batch clips each move to that sub-environment's backend limits (where its gantry may go),
+    as LocaliseEnv.step does, not to a box of its own."""
+    from electrolocation.models.scene import Box
+    venv = BatchLocaliseEnv(2, n_particles=M)
+    venv.reset(seed=0)
+    x, y = venv.envs[0]._here
+    venv.envs[0]._backend._limits = Box(x - 0.002, x + 0.002, y - 0.002, y + 0.002)
+    obs, _, _, _, infos = venv.step(np.full((2, 2), 10.0))
+    np.testing.assert_allclose(obs["carriage_mm"][0], [(x + 0.002) * 1e3, (y + 0.002) * 1e3], atol=1e-3)
+    assert infos["clipped_workspace"][0] and not infos["clipped_action"][0]
