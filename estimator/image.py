@@ -358,6 +358,9 @@ class ElectricImage:
                 missing = [k for k in ("x_mm", "y_mm", "ave_v", "var_v") if k not in z.files]
                 if missing:
                     raise ImageError(f"{path}: not an electric image, missing keys {missing}")
+                for k in ("x_mm", "y_mm", "ave_v", "var_v"):
+                    if z[k].dtype.kind not in "fiu":     # text or objects: numpy's arithmetic would raise TypeError
+                        raise ImageError(f"{path}: not an electric image, {k} holds {z[k].dtype} values, not numbers")
                 kw = dict(x_m=z["x_mm"] / 1e3, y_m=z["y_mm"] / 1e3, ave_v=z["ave_v"], var_v=z["var_v"],
                           scene_text=str(z["scene"]) if "scene" in z.files else "",
                           n_readings=int(z["n_readings"]) if "n_readings" in z.files else 0,

@@ -76,6 +76,21 @@ def test_a_damaged_image_is_refused_in_one_line(capsys, tmp_path, no_work, damag
     assert not (tmp_path / "d").exists()
 
 
+@pytest.mark.parametrize("key", ["ave_v", "x_mm"])
+def test_an_image_with_text_for_numbers_is_refused_in_one_line(capsys, tmp_path, no_work, key):
+    """An npz whose arrays are text (a hand-made file) is named, not a TypeError traceback."""
+    from electrolocation.models.scene import load_scene
+    from electrolocation.twin.images import model_image
+    good = model_image(load_scene("large-delrin-fresh")).save(tmp_path / "good.npz")
+    data = dict(np.load(good))
+    data[key] = data[key].astype(str)
+    bad = tmp_path / "text.npz"
+    np.savez(bad, **data)
+    code, _, err = cli(capsys, "locate", "large-delrin-fresh", "--backend", "model", "--image", str(bad))
+    line = _one_line(err)
+    assert code == 2 and str(bad) in line and key in line and "not numbers" in line
+
+
 # ----------------------------------------------------------------- 12. strict JSON everywhere
 
 def _refuse_constant(name):
