@@ -157,6 +157,18 @@ def cli(capsys, *argv):
     return code, out, err
 
 
+def rig_check(capsys, tmp_path, *argv):
+    """``electrolocate rig-check RIG.toml argv`` against a virtual rig of small-delrin-fresh on the
+    field model: (exit status, stdout, stderr)."""
+    from electrolocation.hardware.virtual import VirtualRig
+    from electrolocation.models.scene import load_scene
+    from electrolocation.twin.model_backend import ModelBackend
+    scene = load_scene("small-delrin-fresh")
+    with VirtualRig(ModelBackend(scene, np.random.default_rng(0)), gain=scene.amplifier.gain) as vr:
+        vr.write_config(tmp_path / "rig.toml")
+        return cli(capsys, "rig-check", str(tmp_path / "rig.toml"), *argv)
+
+
 def numpy_lookup_gradient_sq(image, rel):
     """``image.lookup_gradient_sq(rel)`` in plain numpy, the reference the compiled lookup is checked
     against bit for bit: the bilinear tables (the compiled loop, itself tested against scipy's

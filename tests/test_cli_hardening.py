@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.helpers import cli, no_work  # noqa: F401 (a fixture)
+from tests.helpers import cli, no_work, rig_check  # noqa: F401 (a fixture)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -36,13 +36,7 @@ def test_locate_takes_a_negative_start_after_a_space(capsys, start):
 
 
 def test_rig_check_goes_to_a_negative_position_after_a_space(capsys, tmp_path):
-    from electrolocation.hardware.virtual import VirtualRig
-    from electrolocation.models.scene import load_scene
-    from electrolocation.twin.model_backend import ModelBackend
-    scene = load_scene("small-delrin-fresh")
-    with VirtualRig(ModelBackend(scene, np.random.default_rng(0)), gain=scene.amplifier.gain) as vr:
-        vr.write_config(tmp_path / "rig.toml")
-        code, out, err = cli(capsys, "rig-check", str(tmp_path / "rig.toml"), "--goto", "-30,10", "--measure", "2")
+    code, out, err = rig_check(capsys, tmp_path, "--goto", "-30,10", "--measure", "2")
     assert code == 0, err
     reached = re.search(r"reached tank \((\S+), (\S+)\) mm", out)
     assert reached and [float(v) for v in reached.groups()] == pytest.approx([-30.0, 10.0], abs=0.01)

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.helpers import cli, no_work  # noqa: F401 (a fixture)
+from tests.helpers import cli, no_work, rig_check  # noqa: F401 (a fixture)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -454,13 +454,7 @@ def test_a_one_start_table_says_1_start(capsys, tmp_path):
 
 
 def test_rig_check_says_no_minus_zero(capsys, tmp_path):
-    from electrolocation.hardware.virtual import VirtualRig
-    from electrolocation.models.scene import load_scene
-    from electrolocation.twin.model_backend import ModelBackend
-    scene = load_scene("small-delrin-fresh")
-    with VirtualRig(ModelBackend(scene, np.random.default_rng(0)), gain=scene.amplifier.gain) as vr:
-        vr.write_config(tmp_path / "rig.toml")
-        code, out, err = cli(capsys, "rig-check", str(tmp_path / "rig.toml"), "--goto", "0,0", "--measure", "1")
+    code, out, err = rig_check(capsys, tmp_path, "--goto", "0,0", "--measure", "1")
     assert code == 0, err
     assert "reached tank (0.000, 0.000) mm" in out and "-0.000" not in out
     assert "1 reading:" in out
