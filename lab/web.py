@@ -27,7 +27,7 @@ import sys
 import threading
 import time
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from urllib.parse import quote
 
 DEFAULT_WEB_PORT = 9090            # rerun's own default for its web viewer
@@ -47,6 +47,7 @@ class WebAddress:
 
     host: str
     web_port: int
+    host_given: bool = field(default=False, compare=False)   # HOST was typed (a hint keeps it)
 
     @property
     def grpc_port(self) -> int:
@@ -117,9 +118,10 @@ def parse_serve_web(text: str) -> WebAddress:
                                          f"or give HOST:PORT")
     if host and host not in _ALL_INTERFACES and not (_HOSTNAME.match(host) or _is_ip(host)):
         raise argparse.ArgumentTypeError(f"{text!r}: {host!r} is not a host name or an IP address")
-    if not host or host in _ALL_INTERFACES:
+    given = bool(host) and host not in _ALL_INTERFACES
+    if not given:
         host = this_machine_address()
-    return WebAddress(host, int(port_text) if port_text else DEFAULT_WEB_PORT)
+    return WebAddress(host, int(port_text) if port_text else DEFAULT_WEB_PORT, host_given=given)
 
 
 def _names_a_scene(text: str) -> bool:
@@ -163,7 +165,8 @@ def check_serve_web(addr: WebAddress) -> None:
         why = port_in_use(port)
         if why is not None:
             raise UsageError(f"--serve-web: {what} {port} cannot be listened on ({why}); "
-                             f"choose another, e.g. --serve-web :{_free_pair_hint(addr.web_port)}")
+                             f"choose another, e.g. --serve-web "
+                             f"{_url_host(addr.host) if addr.host_given else ''}:{_free_pair_hint(addr.web_port)}")
 
 
 def _free_pair_hint(port: int) -> int:

@@ -92,7 +92,7 @@ def test_an_address_in_use_is_refused_in_one_line_before_any_work(tmp_path):
         assert p.returncode == 2, p.stderr
         lines = p.stderr.strip().splitlines()
         assert len(lines) == 1 and f"{what}'s port {port + busy_offset} cannot be listened on" in lines[0], p.stderr
-        assert "in use" in lines[0] and "--serve-web :" in lines[0]
+        assert "in use" in lines[0] and "--serve-web 127.0.0.1:" in lines[0]      # the HOST given, another port
         assert p.stdout == "" and not (tmp_path / "run.rrd").exists()      # no run started
 
 
@@ -310,3 +310,18 @@ def test_a_port_taken_after_the_check_is_said_in_one_line(busy_offset, says, mon
     finally:
         holder.stdin.close()
         holder.wait(timeout=10)
+
+
+@pytest.mark.parametrize("typed, hint", [("127.0.0.1:{port}", "--serve-web 127.0.0.1:"), (":{port}", "--serve-web :"),
+                                         ("0.0.0.0:{port}", "--serve-web :")])
+def test_the_hint_for_a_port_in_use_keeps_the_host_typed(typed, hint):
+    from electrolocation.estimator.backend import UsageError
+    from electrolocation.lab.web import check_serve_web
+    port = _free_pair()
+    with socket.socket() as other:
+        other.bind(("127.0.0.1", port))
+        other.listen(1)
+        with pytest.raises(UsageError) as caught:
+            check_serve_web(parse_serve_web(typed.format(port=port)))
+    said = str(caught.value)
+    assert hint in said and f"{hint}{port}" not in said     # another port, the host as typed (or none)
