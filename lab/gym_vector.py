@@ -29,8 +29,9 @@ batch of episodes of different lengths then costs their steps, not N times the l
 Limits: the model backend, one gain, the ``"logdet"`` and ``"steps"`` rewards, no rendering, and
 no ``crb_belief_mm`` (the single environment's ``belief_bound=False``); anything else is refused
 when the environment is made. The infos hold ``error_mm``, ``spread_mm``, ``success``, ``stopped``,
-``steps``, ``crb_mm`` (NaN where the single environment says None), ``reading_v`` and
-``episode_seed`` per sub-environment, each with its ``_key`` mask (a sub-environment's own ``LocaliseEnv``
+``steps``, ``crb_mm`` (NaN where the single environment says None), ``reading_v``,
+``episode_seed``, ``clipped``, ``clipped_action`` and ``clipped_workspace`` per sub-environment,
+each with its ``_key`` mask (a sub-environment's own ``LocaliseEnv``
 info is its reset's; its filter, ``belief`` and counters are kept live).
 """
 
@@ -50,7 +51,8 @@ from electrolocation.lab.gym_env import (HIST_CELLS, HIST_HALF_WIDTH_MM, LOGDET_
                                          LocaliseEnv, _mm6)
 
 INFO_TYPES = {"error_mm": float, "spread_mm": float, "success": bool, "stopped": bool, "steps": np.int64,
-              "crb_mm": float, "reading_v": float, "episode_seed": np.int64}
+              "crb_mm": float, "reading_v": float, "episode_seed": np.int64, "clipped": bool, "clipped_action": bool,
+              "clipped_workspace": bool}
 
 
 class BatchLocaliseEnv(gym.vector.VectorEnv):
@@ -112,8 +114,6 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
         self._autoreset = np.zeros(n, bool)     # ended: reset by the next step (next-step), or skipped (disabled)
         self._prev_obs = None                   # the last observations returned (disabled mode, masked resets)
         self._logdet = np.zeros(n)              # each episode's ln det(P + floor) after its last step
-        ws = first.workspace                   # the model backend's limits: the scene's workspace
-        self._workspace = (np.array([ws.x_min_m, ws.y_min_m]), np.array([ws.x_max_m, ws.y_max_m]))
         self._started = False
         box = first.prior
         self._box = np.array([box.x_min_m, box.x_max_m, box.y_min_m, box.y_max_m], float)
@@ -191,10 +191,12 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
         # the single environment's move, clip and workspace test (LocaliseEnv.step), for every episode at once
         move = np.clip(a[idx], -MAX_MOVE_MM, MAX_MOVE_MM)
         clipped_action = np.any(np.abs(a[idx] - move) > MOVE_TOL_MM, axis=1)
-        was = np.array([e._here for e in envs]).reshape(k, 2)
-        target = was + move / 1000.0
-        ws = self._workspace
-        inside = np.clip(target, ws[0], ws[1])
+        target = np.array([e._here for e in envs]).reshape(k, 2) + move / 1000.0
+        # each backend's own limits (LocaliseEnv.step's Box.clip), where the gantry may go
+        lims = [e._backend.limits for e in envs]
+        lo = np.array([[b.x_min_m, b.y_min_m] for b in lims]).reshape(k, 2)
+        hi = np.array([[b.x_max_m, b.y_max_m] for b in lims]).reshape(k, 2)
+        inside = np.clip(target, lo, hi)
         clipped_ws = np.any(np.abs(target - inside) > MOVE_TOL_MM * 1e-3, axis=1)
         here = np.empty((k, 2))
         sums, counts = np.zeros((k, 3)), np.zeros((k, 3), np.int64)
@@ -269,7 +271,8 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
             term[i], trunc[i] = stopped, truncated
             for key, v in (("error_mm", error * 1e3), ("spread_mm", float(spread[j]) * 1e3), ("success", success),
                            ("stopped", stopped), ("steps", env._n_readings), ("reading_v", env._reading_v),
-                           ("episode_seed", env.episode_seed)):
+                           ("episode_seed", env.episode_seed), ("clipped", clipped_action[j] or clipped_ws[j]),
+                           ("clipped_action", clipped_action[j]), ("clipped_workspace", clipped_ws[j])):
                 cols[key][i] = v
             cols["crb_mm"][i] = np.nan if env._crb_mm is None else env._crb_mm
         for i, (_, info) in reset_obs.items():
@@ -279,7 +282,7 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
         mask = np.ones(n, bool)
         if self._disabled:
             mask[self._autoreset] = False
-        infos = {key: col for key, col in cols.items()} | {"_" + key: mask for key in cols}
+        infos = dict(cols) | {"_" + key: mask.copy() for key in cols}
         obs = self._batch_obs(idx, envs, reset_obs, here if k else None, est if k else None,
                               cov if k else None, hist if k else None)
         if self._disabled:

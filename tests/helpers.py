@@ -3,6 +3,7 @@
 import contextlib
 
 import numpy as np
+import pytest
 
 from electrolocation.models.scene import Box, parse_scene
 
@@ -156,6 +157,18 @@ def cli(capsys, *argv):
     return code, out, err
 
 
+def rig_check(capsys, tmp_path, *argv):
+    """``electrolocate rig-check RIG.toml argv`` against a virtual rig of small-delrin-fresh on the
+    field model: (exit status, stdout, stderr)."""
+    from electrolocation.hardware.virtual import VirtualRig
+    from electrolocation.models.scene import load_scene
+    from electrolocation.twin.model_backend import ModelBackend
+    scene = load_scene("small-delrin-fresh")
+    with VirtualRig(ModelBackend(scene, np.random.default_rng(0)), gain=scene.amplifier.gain) as vr:
+        vr.write_config(tmp_path / "rig.toml")
+        return cli(capsys, "rig-check", str(tmp_path / "rig.toml"), *argv)
+
+
 def numpy_lookup_gradient_sq(image, rel):
     """``image.lookup_gradient_sq(rel)`` in plain numpy, the reference the compiled lookup is checked
     against bit for bit: the bilinear tables (the compiled loop, itself tested against scipy's
@@ -295,3 +308,21 @@ def wait_for(pred, timeout_s: float = 30.0, every_s: float = 0.005) -> bool:
             return True
         time.sleep(every_s)
     return bool(pred())
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """Fails the test if a survey, a localisation, a map or a table starts."""
+    import electrolocation.estimator.loop as loop
+    import electrolocation.estimator.survey as survey
+    import electrolocation.lab.executors as executors
+    import electrolocation.lab.mapping as mapping
+    import electrolocation.lab.sweep as sweep     # imported here, so it binds the real run_keyed first
+
+    def refuse(*a, **k):
+        raise AssertionError("work started before the input was checked")
+    monkeypatch.setattr(survey, "record_image", refuse)
+    monkeypatch.setattr(loop, "localise", refuse)
+    monkeypatch.setattr(executors, "run_keyed", refuse)
+    monkeypatch.setattr(sweep, "run_keyed", refuse)
+    monkeypatch.setattr(mapping, "run_map", refuse)

@@ -13,10 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.helpers import cli
+from tests.helpers import cli, no_work, rig_check  # noqa: F401 (a fixture)
 
 ROOT = Path(__file__).resolve().parents[1]
-
 
 
 # ----------------------------------------------------------------- coordinates with a space
@@ -37,13 +36,7 @@ def test_locate_takes_a_negative_start_after_a_space(capsys, start):
 
 
 def test_rig_check_goes_to_a_negative_position_after_a_space(capsys, tmp_path):
-    from electrolocation.hardware.virtual import VirtualRig
-    from electrolocation.models.scene import load_scene
-    from electrolocation.twin.model_backend import ModelBackend
-    scene = load_scene("small-delrin-fresh")
-    with VirtualRig(ModelBackend(scene, np.random.default_rng(0)), gain=scene.amplifier.gain) as vr:
-        vr.write_config(tmp_path / "rig.toml")
-        code, out, err = cli(capsys, "rig-check", str(tmp_path / "rig.toml"), "--goto", "-30,10", "--measure", "2")
+    code, out, err = rig_check(capsys, tmp_path, "--goto", "-30,10", "--measure", "2")
     assert code == 0, err
     reached = re.search(r"reached tank \((\S+), (\S+)\) mm", out)
     assert reached and [float(v) for v in reached.groups()] == pytest.approx([-30.0, 10.0], abs=0.01)
@@ -55,20 +48,6 @@ def _under_a_file(tmp_path, *parts) -> str:
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder")
     return str(blocker.joinpath(*parts))
-
-
-@pytest.fixture
-def no_work(monkeypatch):
-    """Fails the test if a survey, a localisation or a table starts."""
-    import electrolocation.estimator.loop as loop
-    import electrolocation.estimator.survey as survey
-    import electrolocation.lab.executors as executors
-
-    def refuse(*a, **k):
-        raise AssertionError("work started before the outputs were checked")
-    monkeypatch.setattr(survey, "record_image", refuse)
-    monkeypatch.setattr(loop, "localise", refuse)
-    monkeypatch.setattr(executors, "run_keyed", refuse)
 
 
 @pytest.mark.parametrize("argv,option", [

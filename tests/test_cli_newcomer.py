@@ -11,27 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.helpers import cli
+from tests.helpers import cli, no_work, rig_check  # noqa: F401 (a fixture)
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture
-def no_work(monkeypatch):
-    """Fails the test if a survey, a localisation, a map or a table starts."""
-    import electrolocation.estimator.loop as loop
-    import electrolocation.estimator.survey as survey
-    import electrolocation.lab.executors as executors
-    import electrolocation.lab.mapping as mapping
-    import electrolocation.lab.sweep as sweep     # imported here, so it binds the real run_keyed first
-
-    def refuse(*a, **k):
-        raise AssertionError("work started before the input was checked")
-    monkeypatch.setattr(survey, "record_image", refuse)
-    monkeypatch.setattr(loop, "localise", refuse)
-    monkeypatch.setattr(executors, "run_keyed", refuse)
-    monkeypatch.setattr(sweep, "run_keyed", refuse)
-    monkeypatch.setattr(mapping, "run_map", refuse)
 
 
 def _one_line(err: str) -> str:
@@ -94,6 +76,21 @@ def test_a_damaged_image_is_refused_in_one_line(capsys, tmp_path, no_work, damag
     assert not (tmp_path / "d").exists()
 
 
+@pytest.mark.parametrize("key", ["ave_v", "x_mm"])
+def test_an_image_with_text_for_numbers_is_refused_in_one_line(capsys, tmp_path, no_work, key):
+    """An npz whose arrays are text (a hand-made file) is named, not a TypeError traceback."""
+    from electrolocation.models.scene import load_scene
+    from electrolocation.twin.images import model_image
+    good = model_image(load_scene("large-delrin-fresh")).save(tmp_path / "good.npz")
+    data = dict(np.load(good))
+    data[key] = data[key].astype(str)
+    bad = tmp_path / "text.npz"
+    np.savez(bad, **data)
+    code, _, err = cli(capsys, "locate", "large-delrin-fresh", "--backend", "model", "--image", str(bad))
+    line = _one_line(err)
+    assert code == 2 and str(bad) in line and key in line and "not numbers" in line
+
+
 # ----------------------------------------------------------------- 12. strict JSON everywhere
 
 def _refuse_constant(name):
@@ -133,8 +130,10 @@ def test_json_text_writes_non_finite_numbers_as_null():
 
 
 def test_nothing_in_lab_writes_json_but_through_json_text():
-    """One function turns non-finite floats into null; every writer goes through it."""
-    offenders = [f"{p.relative_to(ROOT)}:{i}" for p in sorted((ROOT / "lab").rglob("*.py"))
+    """One function turns non-finite floats into null; every writer goes through it (the commands'
+    and the examples' a user runs; bench/ keeps its own files)."""
+    offenders = [f"{p.relative_to(ROOT)}:{i}"
+                 for p in sorted([*(ROOT / "lab").rglob("*.py"), *(ROOT / "examples").rglob("*.py")])
                  for i, line in enumerate(p.read_text().splitlines(), 1)
                  if re.search(r"\bjson\.dumps?\(", line) and p.name != "outputs.py"]
     assert not offenders, offenders
@@ -455,13 +454,7 @@ def test_a_one_start_table_says_1_start(capsys, tmp_path):
 
 
 def test_rig_check_says_no_minus_zero(capsys, tmp_path):
-    from electrolocation.hardware.virtual import VirtualRig
-    from electrolocation.models.scene import load_scene
-    from electrolocation.twin.model_backend import ModelBackend
-    scene = load_scene("small-delrin-fresh")
-    with VirtualRig(ModelBackend(scene, np.random.default_rng(0)), gain=scene.amplifier.gain) as vr:
-        vr.write_config(tmp_path / "rig.toml")
-        code, out, err = cli(capsys, "rig-check", str(tmp_path / "rig.toml"), "--goto", "0,0", "--measure", "1")
+    code, out, err = rig_check(capsys, tmp_path, "--goto", "0,0", "--measure", "1")
     assert code == 0, err
     assert "reached tank (0.000, 0.000) mm" in out and "-0.000" not in out
     assert "1 reading:" in out
@@ -623,3 +616,14 @@ def test_an_unfinished_recording_is_refused(tmp_path):
     cut.write_bytes(data[: len(data) // 2])
     with pytest.raises(IncompleteRecording, match="not finished"):
         read_rrd(cut)
+
+
+def test_a_missing_file_or_another_kind_of_file_is_not_called_an_unfinished_recording(tmp_path):
+    from electrolocation.lab.rrd import IncompleteRecording, NotARecording, read_rrd
+    with pytest.raises(FileNotFoundError, match="no such recording"):
+        read_rrd(tmp_path / "none.rrd")
+    other = tmp_path / "image.npz"
+    np.savez(other, a=np.zeros(3))
+    with pytest.raises(NotARecording, match="not a rerun recording") as caught:
+        read_rrd(other)
+    assert not isinstance(caught.value, IncompleteRecording)

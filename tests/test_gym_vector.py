@@ -50,7 +50,7 @@ def test_the_batch_is_n_compiled_single_envs_bit_for_bit(task):
     for i in range(n):
         for key, v in first[i][0].items():
             np.testing.assert_array_equal(obs[key][i], v)
-    ended = 0
+    ended, clipped = 0, []
     for k, a in enumerate(actions):
         obs, rew, term, trunc, infos = venv.step(a)
         for i in range(n):
@@ -58,12 +58,15 @@ def test_the_batch_is_n_compiled_single_envs_bit_for_bit(task):
             for key, v in o.items():
                 np.testing.assert_array_equal(obs[key][i], v, err_msg=f"step {k}, env {i}, {key}")
             assert (rew[i], term[i], trunc[i]) == (r, te, tr)
-            for key in ("error_mm", "spread_mm", "steps", "success", "stopped", "episode_seed"):
-                assert infos[key][i] == info[key] and infos["_" + key][i]
+            for key in ("error_mm", "spread_mm", "steps", "success", "stopped", "episode_seed", "reading_v",
+                        "clipped", "clipped_action", "clipped_workspace"):
+                assert infos[key][i] == info[key] and infos["_" + key][i], (k, i, key)
             want = np.nan if info["crb_mm"] is None else info["crb_mm"]
             np.testing.assert_array_equal(infos["crb_mm"][i], want)
             ended += int(te or tr)
+            clipped += [(info["clipped_action"], info["clipped_workspace"])]
     assert ended >= 2                    # the run went through episodes' ends and autoresets
+    assert (True, False) in clipped and (False, False) in clipped     # the clip infos were seen both ways
 
 
 def test_the_batch_is_the_numpy_env_to_rounding():
@@ -180,3 +183,26 @@ def test_gymnasiums_env_checker_passes_for_the_compiled_sub_env():
     the batch is made of (the single environment on the compiled filter)."""
     from tests.test_gym_env import quiet_check_env
     quiet_check_env(gym.make(f"electrolocation.lab.gym_env:{LOCALISE_ID}", n_particles=M, compiled=True).unwrapped)
+
+
+def test_each_info_mask_is_its_own_array():
+    """A wrapper that edits one key's mask (Gymnasium's own vector envs give each key its own) leaves
+    the others alone."""
+    venv = BatchLocaliseEnv(2, n_particles=M)
+    venv.reset(seed=0)
+    _, _, _, _, infos = venv.step(np.zeros((2, 2)))
+    infos["_steps"][0] = False
+    assert infos["_error_mm"][0] and infos["_crb_mm"][0]
+
+
+def test_a_move_stops_at_its_backends_limits():
+    """The batch clips each move to that sub-environment's backend limits (where its gantry may go),
+    as LocaliseEnv.step does, not to a box of its own."""
+    from electrolocation.models.scene import Box
+    venv = BatchLocaliseEnv(2, n_particles=M)
+    venv.reset(seed=0)
+    x, y = venv.envs[0]._here
+    venv.envs[0]._backend._limits = Box(x - 0.002, x + 0.002, y - 0.002, y + 0.002)
+    obs, _, _, _, infos = venv.step(np.full((2, 2), 10.0))
+    np.testing.assert_allclose(obs["carriage_mm"][0], [(x + 0.002) * 1e3, (y + 0.002) * 1e3], atol=1e-3)
+    assert infos["clipped_workspace"][0] and not infos["clipped_action"][0]

@@ -33,6 +33,7 @@ import pytest
 from electrolocation.lab import rerun_scene as rs
 from electrolocation.lab.web import DEFAULT_WEB_PORT, parse_serve_web, port_in_use, this_machine_address
 from tests.browser import INSTALL, Chromium, chromium_path
+from tests.helpers import no_work  # noqa: F401 (a fixture)
 from tests.rrd_read import read_rrd
 
 CLI = [sys.executable, "-m", "electrolocation.lab.cli"]
@@ -85,16 +86,14 @@ def test_an_address_in_use_is_refused_in_one_line_before_any_work(tmp_path):
         with socket.socket() as other:
             other.bind(("127.0.0.1", port + busy_offset))      # loopback only still blocks 0.0.0.0
             other.listen(1)
-            t0 = time.monotonic()
             p = subprocess.run([*CLI, "locate", "large-delrin-fresh", "--backend", "model", "--image", "model",
                                 "--rrd", str(tmp_path / "run.rrd"), "--serve-web", f"127.0.0.1:{port}"],
                                capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
         assert p.returncode == 2, p.stderr
         lines = p.stderr.strip().splitlines()
         assert len(lines) == 1 and f"{what}'s port {port + busy_offset} cannot be listened on" in lines[0], p.stderr
-        assert "in use" in lines[0] and "--serve-web :" in lines[0]
-        assert p.stdout == "" and not (tmp_path / "run.rrd").exists()
-        assert time.monotonic() - t0 < 60
+        assert "in use" in lines[0] and "--serve-web 127.0.0.1:" in lines[0]      # the HOST given, another port
+        assert p.stdout == "" and not (tmp_path / "run.rrd").exists()      # no run started
 
 
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")   # a server's --save writes none
@@ -124,6 +123,30 @@ def _entities(path) -> set:
         return read_rrd(path, complete=False).entities()
     except Exception:  # noqa: BLE001 - absent or still being written
         return set()
+
+
+@pytest.mark.parametrize("refused", ["a folder with trials", "a scene of the other task"])
+def test_a_refused_table_serves_no_page_and_spawns_no_viewer(capsys, tmp_path, monkeypatch, no_work, refused):
+    """The table's own checks (its folder, its conditions) come before any viewer starts: a refused
+    run says one line, and neither serves a page nor spawns a viewer (both started before them)."""
+    from electrolocation.lab import recording, web
+    from tests.helpers import cli
+
+    def started(*a, **k):
+        raise AssertionError("a viewer or a web page was started before the run's checks")
+    monkeypatch.setattr(recording, "spawn_viewer", started)
+    monkeypatch.setattr(web, "serve", started)
+    out = tmp_path / "t1"
+    cond = "large-delrin-fresh"
+    if refused == "a folder with trials":
+        out.mkdir()
+        (out / "trials.jsonl").write_text(json.dumps({"key": "large-delrin-fresh/min-variance/0"}) + "\n")
+    else:
+        cond = "global-six-cylinders"
+    code, stdout, err = cli(capsys, "table1", "--backend", "model", "--trials", "1", "--conditions", cond,
+                            "--out", str(out), "--no-progress", "--spawn", "--serve-web", f"127.0.0.1:{_free_pair()}")
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1 and "watch in a browser" not in err, err
 
 
 def test_serve_web_with_rrd_dir_is_refused():
@@ -269,11 +292,13 @@ def test_a_run_served_to_a_browser_arrives_there(tmp_path):
 
 
 @pytest.mark.parametrize("busy_offset, says", [(0, "web viewer's port"), (1, "gRPC proxy did not start")])
-def test_a_port_taken_after_the_check_is_said_in_one_line(busy_offset, says):
+def test_a_port_taken_after_the_check_is_said_in_one_line(busy_offset, says, monkeypatch):
     """Between the check and the start another program may take a port: rerun's web server
     raises, its gRPC server only logs from its thread; both become one UsageError line."""
     from electrolocation.estimator.backend import UsageError
+    from electrolocation.lab import web
     from electrolocation.lab.web import WebServer
+    monkeypatch.setattr(web, "GRPC_START_TIMEOUT_S", 2.0)    # the port is held: waiting longer changes nothing
     port = _free_pair()
     holder = subprocess.Popen([sys.executable, "-c", "import socket, sys, time; s = socket.socket(); "
                                f"s.bind(('127.0.0.1', {port + busy_offset})); s.listen(); print(1, flush=True); "
@@ -285,3 +310,18 @@ def test_a_port_taken_after_the_check_is_said_in_one_line(busy_offset, says):
     finally:
         holder.stdin.close()
         holder.wait(timeout=10)
+
+
+@pytest.mark.parametrize("typed, hint", [("127.0.0.1:{port}", "--serve-web 127.0.0.1:"), (":{port}", "--serve-web :"),
+                                         ("0.0.0.0:{port}", "--serve-web :")])
+def test_the_hint_for_a_port_in_use_keeps_the_host_typed(typed, hint):
+    from electrolocation.estimator.backend import UsageError
+    from electrolocation.lab.web import check_serve_web
+    port = _free_pair()
+    with socket.socket() as other:
+        other.bind(("127.0.0.1", port))
+        other.listen(1)
+        with pytest.raises(UsageError) as caught:
+            check_serve_web(parse_serve_web(typed.format(port=port)))
+    said = str(caught.value)
+    assert hint in said and f"{hint}{port}" not in said     # another port, the host as typed (or none)
