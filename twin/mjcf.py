@@ -290,8 +290,13 @@ def top_camera_pose(scene: Scene) -> tuple[float, float, float]:
     return float(cx), float(cy), float(half / np.tan(np.radians(TOP_FOVY_DEG / 2)))
 
 
-def build_spec(scene: Scene) -> mujoco.MjSpec:
-    """The scene's MjSpec: gantry (unprefixed), tank (``tank/``), objects (``object/<name>``)."""
+def build_spec(scene: Scene, *, sensor_plugin: bool = False, field=None, electronics=None) -> mujoco.MjSpec:
+    """The scene's MjSpec: gantry (unprefixed), tank (``tank/``), objects (``object/<name>``).
+
+    ``sensor_plugin``: the field sensors ``field_signal``/``field_output`` are the engine plugin's
+    (:mod:`electrolocation.twin.plugin`, which must be loaded), configured inside the model from
+    ``field`` (a FieldModel) and ``electronics`` (default: the scene's); otherwise they are user
+    sensors that :mod:`electrolocation.twin.sim`'s Python callback fills."""
     spec = mujoco.MjSpec.from_file(str(gantry_path()))
     spec.modelname = f"electrolocation_{scene.name}"
     _check_slides(spec, scene)
@@ -313,6 +318,15 @@ def build_spec(scene: Scene) -> mujoco.MjSpec:
     spec.attach(tank, prefix=TANK_PREFIX, frame=spec.worldbody.add_frame(name="tank_mount"))
     _fit_tank(spec, scene)
     _add_scene_dressing(spec, scene)
+    if sensor_plugin:
+        from electrolocation.twin import plugin
+        from electrolocation.twin.electronics import Electronics
+        from electrolocation.twin.field import FieldModel
+
+        plugin.configure_spec(spec, scene, field if field is not None else FieldModel(scene),
+                              electronics if electronics is not None else
+                              Electronics(scene.amplifier, scene.electrodes.drive_hz),
+                              signal_sensor=FIELD_SENSOR, output_sensor=OUTPUT_SENSOR)
     return spec
 
 
@@ -331,9 +345,10 @@ def compile_spec(spec: mujoco.MjSpec) -> mujoco.MjModel:
         mujoco.set_mjcb_sensor(callback)
 
 
-def build_model(scene: Scene) -> mujoco.MjModel:
-    """Compile the scene. Raises ValueError naming the scene if MuJoCo refuses it."""
-    spec = build_spec(scene)
+def build_model(scene: Scene, **spec_options) -> mujoco.MjModel:
+    """Compile the scene (``spec_options`` as :func:`build_spec`'s). Raises ValueError naming the
+    scene if MuJoCo refuses it."""
+    spec = build_spec(scene, **spec_options)
     try:
         return compile_spec(spec)
     except ValueError as exc:

@@ -9,16 +9,26 @@ summed over every object in the scene. ``field_output`` is the same after the
 amplifier's gain and rails (noise free). Noise is added by the backend
 (:mod:`electrolocation.twin.backend`) from the run's generator.
 
-MuJoCo has one sensor callback per process (``mujoco.set_mjcb_sensor``); this
-module has a single dispatcher that looks the calling ``MjModel`` up in a
-registry of live twins (keyed by the model object's id, held weakly), so several
-twins, of different scenes, can run in one process. A model that is not
-registered gets its user sensors left at zero. The dispatcher is installed only
-while it is needed (during :meth:`Twin.sense`, or while a twin has
-``sensors_every_step`` on) and the previous callback is put back afterwards,
-because while any Python sensor callback is installed MuJoCo cannot compile a
-model with user sensors (the compiler's forward pass has no Python model to pass):
-:func:`electrolocation.twin.mjcf.compile_spec` lifts it for the compile.
+Two ways to compute it, chosen per model (``Twin.sensor_path``):
+
+* ``"plugin"`` (the default when it is available and covers the scene): the sensors are the
+  engine plugin ``electrolocation.field`` (:mod:`electrolocation.twin.plugin`, C, built at
+  install), one instance per model, configured inside the model. Nothing goes through Python at
+  a reading, no process-wide callback is involved, and twins in threads are independent.
+* ``"callback"`` (the fallback: no plugin built, ``ELECTROLOCATION_NO_PLUGIN=1``, a rig with
+  imperfections active, or a scene the plugin does not cover yet): ``user`` sensors filled by a
+  Python ``mjcb_sensor``. MuJoCo has one sensor callback per process; this
+  module has a single dispatcher that looks the calling ``MjModel`` up in a
+  registry of live twins (keyed by the model object's id, held weakly), so several
+  twins, of different scenes, can run in one process. A model that is not
+  registered gets its user sensors left at zero. The dispatcher is installed only
+  while it is needed (during :meth:`Twin.sense`, or while a twin has
+  ``sensors_every_step`` on) and the previous callback is put back afterwards,
+  because while any Python sensor callback is installed MuJoCo cannot compile a
+  model with user sensors (the compiler's forward pass has no Python model to pass):
+  :func:`electrolocation.twin.mjcf.compile_spec` lifts it for the compile.
+
+Both compute the same terms (tests/test_twin_plugin.py holds them to 1e-12).
 
 Speed. Evaluating the field in Python at every ``mj_step`` would cost far more than
 the step itself (see ``bench/bench_twin.py``), and nothing reads the sensor while the
@@ -38,6 +48,7 @@ import mujoco
 import numpy as np
 
 from electrolocation.twin import mjcf
+from electrolocation.twin import plugin as field_plugin
 from electrolocation.twin.electronics import Electronics
 from electrolocation.twin.field import FieldModel
 from electrolocation.models.scene import Scene
@@ -94,15 +105,33 @@ class Twin:
     ``x`` and ``y`` measure exactly that (qpos = 0 at the tank centre).
     """
 
-    def __init__(self, scene: Scene, *, start_xy_m=None, rig=None):
+    def __init__(self, scene: Scene, *, start_xy_m=None, rig=None, sensor: str = "auto"):
         """``rig``: a :class:`electrolocation.twin.realism.RigState` whose imperfections the field
-        sensor reads with (true electrode positions, misalignment, the water now, the baseline)."""
+        sensor reads with (true electrode positions, misalignment, the water now, the baseline).
+        ``sensor``: ``"auto"`` (the engine plugin where it is available and covers this twin, else
+        the Python callback), ``"plugin"`` (ValueError if it cannot) or ``"callback"``."""
+        if sensor not in ("auto", "plugin", "callback"):
+            raise ValueError(f"Twin: sensor must be 'auto', 'plugin' or 'callback', got {sensor!r}")
         self.scene = scene
         self.rig = rig
-        self.model = mjcf.build_model(scene)
-        self.data = mujoco.MjData(self.model)
         self.field = FieldModel(scene)
         self.electronics = Electronics(scene.amplifier, scene.electrodes.drive_hz)
+        use_plugin, why = False, ""
+        if sensor != "callback":
+            ok, why = field_plugin.covers(scene, rig)
+            if ok and not field_plugin.available():
+                ok, why = False, field_plugin.unavailable_reason()
+                if sensor == "auto":
+                    field_plugin.warn_fallback_once()
+            if sensor == "plugin" and not ok:
+                raise ValueError(f"scene {scene.name!r}: the field sensor plugin cannot serve this twin: {why}")
+            use_plugin = ok
+        #: "plugin" or "callback": how this twin's field sensors are computed; and why not the plugin
+        self.sensor_path = "plugin" if use_plugin else "callback"
+        self.sensor_path_reason = "" if use_plugin else (why or "asked for the callback")
+        self.model = mjcf.build_model(scene, sensor_plugin=use_plugin, field=self.field, electronics=self.electronics)
+        self.data = mujoco.MjData(self.model)
+        self._plugin_state = field_plugin.state_address(self.model) if use_plugin else -1
         m = self.model
         obj = mujoco.mjtObj
         self._site_ids = np.array([mujoco.mj_name2id(m, obj.mjOBJ_SITE, n) for n in mjcf.ELECTRODE_SITES])
@@ -131,7 +160,8 @@ class Twin:
         self._callback_error: Exception | None = None
         self._every_step = False
         self.model.opt.disableflags |= _DSBL_SENSOR
-        _REGISTRY[id(self.model)] = self
+        if not use_plugin:
+            _REGISTRY[id(self.model)] = self
         self._closed = False
         self.reset(np.zeros(2) if start_xy_m is None else start_xy_m)
 
@@ -150,10 +180,14 @@ class Twin:
         self._every_step = bool(on)
         if on:
             self.model.opt.disableflags &= ~_DSBL_SENSOR
-            install_dispatcher()
+            if self._plugin_state < 0:
+                install_dispatcher()
+            else:
+                self._sync_amplifier()
         else:
             self.model.opt.disableflags |= _DSBL_SENSOR
-            _release_dispatcher()
+            if self._plugin_state < 0:
+                _release_dispatcher()
 
     def reset(self, xy_m) -> None:
         """Put the carriage at rest at ``xy_m`` (an initial condition, not a move); time = 0."""
@@ -198,6 +232,8 @@ class Twin:
 
     def step(self, n: int = 1) -> None:
         if n > 0:
+            if self._every_step and self._plugin_state >= 0:
+                self._sync_amplifier()
             mujoco.mj_step(self.model, self.data, nstep=int(n))
 
     def hold(self, duration_s: float) -> float:
@@ -250,8 +286,25 @@ class Twin:
         d.sensordata[self._sig_adr] = s
         d.sensordata[self._out_adr] = self.electronics.output_scalar_v(s)
 
+    def _sync_amplifier(self) -> None:
+        """The plugin's state [gain, rail] from ``self.electronics`` (its gain can be switched)."""
+        amp, st, a = self.electronics.amp, self.data.plugin_state, self._plugin_state
+        st[a] = amp.gain
+        st[a + 1] = amp.rail_v
+
     def sense(self) -> tuple[float, float]:
         """Evaluate the sensors at the current state: (field_signal [V], field_output [V])."""
+        if self._plugin_state >= 0:
+            self._sync_amplifier()
+            opt = self._opt
+            flags = opt.disableflags
+            opt.disableflags = flags & ~_DSBL_SENSOR
+            try:
+                mujoco.mj_forward(self.model, self.data)
+            finally:
+                opt.disableflags = flags
+            sd = self.data.sensordata
+            return float(sd[self._sig_adr]), float(sd[self._out_adr])
         previous = mujoco.get_mjcb_sensor()
         if previous is not _dispatch:
             mujoco.set_mjcb_sensor(_dispatch)

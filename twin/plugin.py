@@ -1,0 +1,158 @@
+"""The field sensor as a MuJoCo engine plugin (``electrolocation.field``, ``twin/plugin/field_sensor.c``).
+
+The plugin is a shared library built at ``pip install`` (``setup.py``) against the installed
+mujoco's headers and engine library, and loaded with ``mujoco.mj_loadPluginLibrary``. A model
+that uses it carries its whole configuration: the scalars (the emitters' potential scale
+k = I / (4 pi sigma_w), the water depth, the mirrors, the amplifier's gain and rails, the
+electrode sites, the objects' body or geom names) as plugin attributes, the arrays (each
+solid's polarisation tensor, each column's strength and radius, the depth quadrature's
+Gauss-Legendre nodes) as ``<custom><numeric>`` fields, all written with 17 significant digits, so
+the numbers the plugin reads are the bits :class:`electrolocation.twin.field.FieldModel` uses.
+Each model is its own plugin instance with its own per-``MjData`` scratch: twins in threads
+do not share anything, and nothing goes through MuJoCo's one process-wide ``mjcb_sensor``.
+
+What it covers (:func:`covers` decides per model; the Python callback serves the rest, never a
+silently different field): today's main field model, i.e. solid objects (spheres, ellipsoids,
+meshes' equivalent ellipsoids) as point dipoles and vertical columns by the depth quadrature, in
+free space or with the surface's and floor's first-order mirrors, plus the amplifier's gain and
+rails. Not (yet): a twin whose rig has imperfections active (``RigState.pose_signal_v``: true
+electrode positions, drifting water, baseline), and any other scene field model (e.g. an exact
+sphere series), which :func:`covers` refuses by name.
+
+Fallback. If the library was not built (no compiler, a failed build), is hidden
+(``ELECTROLOCATION_NO_PLUGIN=1``), or does not match the running engine, the twin keeps the
+Python callback and one warning line says why, once per process.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import math
+import os
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+PLUGIN_NAME = "electrolocation.field"
+INSTANCE_NAME = "field"
+DATA_PREFIX = "field/"
+HIDE_ENV = "ELECTROLOCATION_NO_PLUGIN"
+_LIB_STEM = "_field_plugin"
+# the scene field models this plugin computes; a scene naming another keeps the callback
+FIELD_MODELS = ("dipole",)
+
+_log = logging.getLogger(__name__)
+_state: dict = {}      # {"loaded": bool, "reason": str, "warned": bool}
+
+
+def library_path() -> Path | None:
+    """The built plugin library beside this module (``twin/_field_plugin*.so``), or None."""
+    here = Path(__file__).resolve().parent
+    for suffix in (".so", ".dylib", ".dll", ".pyd"):
+        found = sorted(here.glob(f"{_LIB_STEM}*{suffix}"))
+        if found:
+            return found[0]
+    return None
+
+
+def _load() -> tuple[bool, str]:
+    if os.environ.get(HIDE_ENV, "") not in ("", "0"):
+        return False, f"{HIDE_ENV} is set"
+    path = library_path()
+    if path is None:
+        return False, "its library was not built at install (no compiler, or the build failed)"
+    try:
+        lib = ctypes.CDLL(str(path))        # runs its registration (the engine is already loaded)
+        if not lib.electrolocation_field_registered():
+            return False, (f"{path.name} was built against mujoco headers "
+                           f"{lib.electrolocation_field_header_version()}, the engine is {mujoco.mj_version()}")
+        mujoco.mj_loadPluginLibrary(str(path))
+    except (OSError, AttributeError) as exc:
+        return False, f"{path.name} does not load: {exc}"
+    return True, ""
+
+
+def available() -> bool:
+    """Whether the plugin is loaded in this process (loads it the first time)."""
+    if "loaded" not in _state:
+        _state["loaded"], _state["reason"] = _load()
+    return _state["loaded"]
+
+
+def unavailable_reason() -> str:
+    available()
+    return _state["reason"]
+
+
+def warn_fallback_once() -> None:
+    """One warning line per process that the twin's sensor runs as the Python callback."""
+    if not _state.get("warned"):
+        _state["warned"] = True
+        _log.warning("electrolocation: the field sensor plugin is not available (%s); "
+                     "using the slower Python sensor callback", unavailable_reason())
+
+
+def covers(scene, rig=None) -> tuple[bool, str]:
+    """(whether the plugin computes this twin's sensor exactly, why not)."""
+    if rig is not None and getattr(rig, "active", False):
+        return False, "the rig's imperfections are active (RigState.pose_signal_v is Python only)"
+    model = getattr(scene, "field_model", "dipole")
+    if model not in FIELD_MODELS:
+        return False, f"the scene's field model {model!r} is not in the plugin yet"
+    for o in scene.objects:
+        if any(ch.isspace() for ch in o.name):
+            return False, f"object name {o.name!r} has whitespace"
+    return True, ""
+
+
+def _num(x: float) -> str:
+    """A float as text that reads back to the same bits."""
+    x = float(x)
+    if math.isinf(x):
+        return "inf" if x > 0 else "-inf"
+    return repr(x)
+
+
+def configure_spec(spec: mujoco.MjSpec, scene, field, electronics, *, signal_sensor: str,
+                   output_sensor: str) -> None:
+    """Make ``spec``'s two user sensors ``signal_sensor``/``output_sensor`` the plugin's sensors
+    of one new instance configured from ``field`` (:class:`FieldModel`) and ``electronics``."""
+    from electrolocation.twin import field as field_mod
+    from electrolocation.twin import mjcf
+
+    solid_words, column_words = [], []
+    for o in scene.objects:
+        word = ("geom:" if o.group is not None else "body:") + mjcf.object_body_name(o.name)
+        (column_words if o.shape == "cylinder" else solid_words).append(word)
+    tensors = field.tensors[~field.is_cylinder].reshape(-1)                    # (Ks, 3, 3) row-major
+    cols = np.stack([field._column_strength, field._column_radius], axis=1).reshape(-1)
+    gl = np.concatenate([field_mod._GL_X, field_mod._GL_W])
+    for name, data in (("solid_tensors", tensors), ("column_params", cols), ("gauss_legendre", gl)):
+        if len(data):
+            spec.add_numeric(name=DATA_PREFIX + name, data=[float(v) for v in data], size=len(data))
+    spec.activate_plugin(PLUGIN_NAME)
+    amp = electronics.amp
+    inst = spec.add_plugin(name=INSTANCE_NAME, plugin_name=PLUGIN_NAME, active=True)
+    inst.config = {
+        "k": _num(field.k), "depth": _num(field.depth_m), "images": "1" if field.images else "0",
+        "gain": _num(amp.gain), "rail": _num(amp.rail_v),
+        "sites": " ".join(mjcf.ELECTRODE_SITES), "solids": " ".join(solid_words),
+        "columns": " ".join(column_words), "data": DATA_PREFIX,
+    }
+    for name in (signal_sensor, output_sensor):
+        s = spec.sensor(name)
+        if s is None:
+            raise ValueError(f"the model has no sensor {name!r} to give the plugin")
+        s.type = mujoco.mjtSensor.mjSENS_PLUGIN
+        s.plugin = inst
+        s.dim = 0              # the plugin says (nsensordata)
+
+
+def state_address(model: mujoco.MjModel) -> int:
+    """The address of the instance's [gain, rail] in ``data.plugin_state``."""
+    pid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_PLUGIN, INSTANCE_NAME)
+    if pid < 0:
+        raise ValueError("the model has no field plugin instance")
+    return int(model.plugin_stateadr[pid])

@@ -1,0 +1,488 @@
+// The electrolocation field sensor as a MuJoCo engine plugin ("electrolocation.field").
+//
+// It computes, inside mj_forward's position stage, what the Python field path computes
+// (electrolocation.twin.field.FieldModel.tips_signal_v, summed as twin/field_kernels.py sums it):
+// the emitter pair's field (point currents, with the insulating surface's and floor's first-order
+// mirrors when `images` is on), solid objects as point dipoles through their polarisation tensors
+// (spheres by Eq. 1, ellipsoids and meshes' equivalent ellipsoids), vertical columns as a line of
+// dipoles by the depth quadrature, and the differential reading dphi(sensor_a) - dphi(sensor_b).
+// The amplifier's gain and rails make the second output. The physics and its sources are written
+// down in twin/field.py; this file repeats the sums only, term for term in the same order.
+//
+// Configuration (all inside the model, so the MJCF file is self-contained):
+//   attributes  k       I / (4 pi sigma_w) [V m], the emitters' potential scale
+//               depth   the water depth D [m] (the floor's mirror plane is z = -D)
+//               images  1: the surface and floor mirrors; 0: free space
+//               gain    the amplifier's initial gain [V/V] (the state can change it)
+//               rail    the amplifier's rails [V]
+//               sites   the four electrode sites: emitter +, emitter -, sensor a, sensor b
+//               solids  whitespace-separated "body:NAME" or "geom:NAME", one per solid object
+//               columns the same for the vertical columns (only their x, y are read)
+//               data    the prefix of the <custom><numeric> fields below
+//   numerics    <data>solid_tensors   9 per solid: the row-major polarisation tensor A [m^3]
+//               <data>column_params   2 per column: q factor chi2 a^2 / 2 [m^2], radius a [m]
+//               <data>gauss_legendre  2 Q: Q nodes on [-1, 1], then their Q weights
+// Sensors: the instance's plugin sensors, in model order: the first reads the differential
+// signal [V], the second (optional) the amplifier's output [V]; each of dimension 1.
+// State (plugin_state, 2 per instance): [gain, rail], reset from the attributes.
+// Per-data scratch and resolved ids live in plugin_data (init/destroy/copy); nothing is global,
+// so two models (or two MjData of one model) in two threads are independent.
+//
+// The field models the plugin covers are the ones listed above (today's main field model);
+// electrolocation.twin.plugin decides per model and keeps the Python callback for the rest.
+
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include <mujoco/mujoco.h>
+
+#define PLUGIN_NAME "electrolocation.field"
+#define NSTATE 2
+
+static const mjtNum kEmpty[1] = {0.0};
+static const char* const kAttributes[] = {"k", "depth", "images", "gain", "rail",
+                                          "sites", "solids", "columns", "data"};
+
+typedef struct {
+  mjtNum k, depth;
+  int images;
+  int site[4];            // emitter +, emitter -, sensor a, sensor b
+  int nsolid, ncolumn, nq;
+  int* solid_id;          // body or geom id of each solid
+  int* solid_is_geom;
+  int* column_id;
+  int* column_is_geom;
+  const mjtNum* tensors;  // (nsolid, 9) in m->numeric_data
+  const mjtNum* colpar;   // (ncolumn, 2)
+  const mjtNum* gl_x;     // (nq)
+  const mjtNum* gl_w;     // (nq)
+  int sensor_adr[2];      // -1: absent
+  // scratch, per data
+  mjtNum *px, *py, *pz;   // (nsolid) dipole moments
+  mjtNum *zq, *wq, *qx, *qy;   // (2 nq) column nodes
+} FieldData;
+
+// ------------------------------------------------------------------------------ configuration
+static int read_number(const mjModel* m, int instance, const char* name, mjtNum* out) {
+  const char* s = mj_getPluginConfig(m, instance, name);
+  if (!s || !*s) {
+    mju_warning(PLUGIN_NAME ": attribute '%s' is missing", name);
+    return -1;
+  }
+  char* end;
+  *out = strtod(s, &end);
+  while (*end == ' ') end++;
+  if (*end) {
+    mju_warning(PLUGIN_NAME ": attribute '%s' is not a number: '%s'", name, s);
+    return -1;
+  }
+  return 0;
+}
+
+static int count_words(const char* s) {
+  int n = 0;
+  while (*s) {
+    while (*s == ' ' || *s == '\t' || *s == '\n') s++;
+    if (!*s) break;
+    n++;
+    while (*s && *s != ' ' && *s != '\t' && *s != '\n') s++;
+  }
+  return n;
+}
+
+// The ids of "body:NAME" / "geom:NAME" words in `s`; -1 on a bad or unknown word.
+static int resolve_objects(const mjModel* m, const char* what, const char* s, int n, int* id,
+                           int* is_geom) {
+  char word[1024];
+  for (int i = 0; i < n; i++) {
+    while (*s == ' ' || *s == '\t' || *s == '\n') s++;
+    int len = 0;
+    while (s[len] && s[len] != ' ' && s[len] != '\t' && s[len] != '\n') len++;
+    if (len >= (int)sizeof(word)) {
+      mju_warning(PLUGIN_NAME ": a name in '%s' is too long", what);
+      return -1;
+    }
+    memcpy(word, s, len);
+    word[len] = 0;
+    s += len;
+    if (!strncmp(word, "body:", 5)) {
+      is_geom[i] = 0;
+      id[i] = mj_name2id(m, mjOBJ_BODY, word + 5);
+    } else if (!strncmp(word, "geom:", 5)) {
+      is_geom[i] = 1;
+      id[i] = mj_name2id(m, mjOBJ_GEOM, word + 5);
+    } else {
+      mju_warning(PLUGIN_NAME ": '%s' in '%s' is neither body:NAME nor geom:NAME", word, what);
+      return -1;
+    }
+    if (id[i] < 0) {
+      mju_warning(PLUGIN_NAME ": the model has no %s", word);
+      return -1;
+    }
+  }
+  return 0;
+}
+
+static const mjtNum* numeric(const mjModel* m, const char* prefix, const char* field, int size) {
+  char name[1024];
+  snprintf(name, sizeof(name), "%s%s", prefix, field);
+  int id = mj_name2id(m, mjOBJ_NUMERIC, name);
+  if (id < 0) {
+    if (size == 0) return kEmpty;   // an empty field need not exist (never read)
+    mju_warning(PLUGIN_NAME ": the model has no numeric '%s'", name);
+    return NULL;
+  }
+  if (size >= 0 && m->numeric_size[id] != size) {
+    mju_warning(PLUGIN_NAME ": numeric '%s' has %d values, %d expected", name,
+                m->numeric_size[id], size);
+    return NULL;
+  }
+  return m->numeric_data + m->numeric_adr[id];
+}
+
+static void free_data(FieldData* f) {
+  if (!f) return;
+  free(f->solid_id);
+  free(f->solid_is_geom);
+  free(f->column_id);
+  free(f->column_is_geom);
+  free(f->px);
+  free(f->py);
+  free(f->pz);
+  free(f->zq);
+  free(f->wq);
+  free(f->qx);
+  free(f->qy);
+  free(f);
+}
+
+static int alloc_scratch(FieldData* f) {
+  int ns = f->nsolid > 0 ? f->nsolid : 1, nc = f->ncolumn > 0 ? f->ncolumn : 1;
+  int q2 = 2 * (f->nq > 0 ? f->nq : 1);
+  f->solid_id = calloc(ns, sizeof(int));
+  f->solid_is_geom = calloc(ns, sizeof(int));
+  f->column_id = calloc(nc, sizeof(int));
+  f->column_is_geom = calloc(nc, sizeof(int));
+  f->px = calloc(ns, sizeof(mjtNum));
+  f->py = calloc(ns, sizeof(mjtNum));
+  f->pz = calloc(ns, sizeof(mjtNum));
+  f->zq = calloc(q2, sizeof(mjtNum));
+  f->wq = calloc(q2, sizeof(mjtNum));
+  f->qx = calloc(q2, sizeof(mjtNum));
+  f->qy = calloc(q2, sizeof(mjtNum));
+  return (f->solid_id && f->solid_is_geom && f->column_id && f->column_is_geom && f->px && f->py &&
+          f->pz && f->zq && f->wq && f->qx && f->qy) ? 0 : -1;
+}
+
+static FieldData* create(const mjModel* m, int instance) {
+  FieldData* f = calloc(1, sizeof(FieldData));
+  if (!f) return NULL;
+  mjtNum images;
+  if (read_number(m, instance, "k", &f->k) || read_number(m, instance, "depth", &f->depth) ||
+      read_number(m, instance, "images", &images)) {
+    free_data(f);
+    return NULL;
+  }
+  f->images = images != 0;
+  const char* sites = mj_getPluginConfig(m, instance, "sites");
+  const char* solids = mj_getPluginConfig(m, instance, "solids");
+  const char* columns = mj_getPluginConfig(m, instance, "columns");
+  const char* prefix = mj_getPluginConfig(m, instance, "data");
+  if (!sites) sites = "emitter_pos emitter_neg sensor_a sensor_b";
+  if (!solids) solids = "";
+  if (!columns) columns = "";
+  if (!prefix) prefix = "";
+  f->nsolid = count_words(solids);
+  f->ncolumn = count_words(columns);
+  char gl_name[1024];
+  snprintf(gl_name, sizeof(gl_name), "%sgauss_legendre", prefix);
+  int gl_id = mj_name2id(m, mjOBJ_NUMERIC, gl_name);
+  if (f->ncolumn && (gl_id < 0 || m->numeric_size[gl_id] < 2 || m->numeric_size[gl_id] % 2)) {
+    mju_warning(PLUGIN_NAME ": numeric '%s' (Q nodes, then Q weights) is missing or odd", gl_name);
+    free_data(f);
+    return NULL;
+  }
+  if (gl_id >= 0) {
+    f->nq = m->numeric_size[gl_id] / 2;
+    f->gl_x = m->numeric_data + m->numeric_adr[gl_id];
+    f->gl_w = f->gl_x + f->nq;
+  }
+  if (alloc_scratch(f)) {
+    free_data(f);
+    return NULL;
+  }
+  f->tensors = numeric(m, prefix, "solid_tensors", 9 * f->nsolid);
+  f->colpar = numeric(m, prefix, "column_params", 2 * f->ncolumn);
+  if (!f->tensors || !f->colpar ||
+      resolve_objects(m, "solids", solids, f->nsolid, f->solid_id, f->solid_is_geom) ||
+      resolve_objects(m, "columns", columns, f->ncolumn, f->column_id, f->column_is_geom)) {
+    free_data(f);
+    return NULL;
+  }
+  if (count_words(sites) != 4) {
+    mju_warning(PLUGIN_NAME ": 'sites' must name four sites, got '%s'", sites);
+    free_data(f);
+    return NULL;
+  }
+  const char* s = sites;
+  for (int i = 0; i < 4; i++) {
+    while (*s == ' ' || *s == '\t' || *s == '\n') s++;
+    int len = 0;
+    while (s[len] && s[len] != ' ' && s[len] != '\t' && s[len] != '\n') len++;
+    char word[1024];
+    if (len >= (int)sizeof(word)) len = sizeof(word) - 1;
+    memcpy(word, s, len);
+    word[len] = 0;
+    s += len;
+    f->site[i] = mj_name2id(m, mjOBJ_SITE, word);
+    if (f->site[i] < 0) {
+      mju_warning(PLUGIN_NAME ": the model has no site '%s'", word);
+      free_data(f);
+      return NULL;
+    }
+  }
+  int nfound = 0;
+  f->sensor_adr[0] = f->sensor_adr[1] = -1;
+  for (int j = 0; j < m->nsensor; j++) {
+    if (m->sensor_type[j] == mjSENS_PLUGIN && m->sensor_plugin[j] == instance) {
+      if (nfound >= 2) {
+        mju_warning(PLUGIN_NAME ": more than two sensors use one instance");
+        free_data(f);
+        return NULL;
+      }
+      f->sensor_adr[nfound++] = m->sensor_adr[j];
+    }
+  }
+  return f;
+}
+
+// ------------------------------------------------------------------------------ the field sums
+// Each kind of object (or field model) is one function adding its perturbation at the two
+// sensors to out[2]; a new kind is a new function and a line in compute().
+
+static inline const mjtNum* centre(const mjData* d, int id, int is_geom) {
+  return is_geom ? d->geom_xpos + 3 * id : d->xpos + 3 * id;
+}
+
+// Solid objects as point dipoles p = A E(c) (twin/field_kernels.py's `solids`).
+static void add_solids(const FieldData* f, const mjData* d, const mjtNum* ep, const mjtNum* en,
+                       const mjtNum pts[2][3], mjtNum out[2]) {
+  const mjtNum k = f->k, depth = f->depth;
+  const mjtNum ax = ep[0], ay = ep[1], az = ep[2], bx = en[0], by = en[1], bz = en[2];
+  mjtNum *px = f->px, *py = f->py, *pz = f->pz;
+  for (int o = 0; o < f->nsolid; o++) {
+    const mjtNum* c = centre(d, f->solid_id[o], f->solid_is_geom[o]);
+    mjtNum ux = c[0] - ax, uy = c[1] - ay, uz = c[2] - az;
+    mjtNum vx = c[0] - bx, vy = c[1] - by, vz = c[2] - bz;
+    mjtNum hu = ux * ux + uy * uy, hv = vx * vx + vy * vy;
+    mjtNum r2 = hu + uz * uz;
+    mjtNum gu = 1.0 / (r2 * sqrt(r2));
+    r2 = hv + vz * vz;
+    mjtNum gv = 1.0 / (r2 * sqrt(r2));
+    mjtNum fz = uz * gu - vz * gv;
+    if (f->images) {
+      mjtNum zus[2] = {c[2] + az, c[2] + 2.0 * depth + az};
+      mjtNum zvs[2] = {c[2] + bz, c[2] + 2.0 * depth + bz};
+      for (int i = 0; i < 2; i++) {
+        mjtNum zu = zus[i], zv = zvs[i], g;
+        r2 = hu + zu * zu;
+        g = 1.0 / (r2 * sqrt(r2));
+        gu += g;
+        fz += zu * g;
+        r2 = hv + zv * zv;
+        g = 1.0 / (r2 * sqrt(r2));
+        gv += g;
+        fz -= zv * g;
+      }
+    }
+    mjtNum fx = k * (ux * gu - vx * gv), fy = k * (uy * gu - vy * gv);
+    fz *= k;
+    const mjtNum* t = f->tensors + 9 * o;
+    px[o] = t[0] * fx + t[1] * fy + t[2] * fz;
+    py[o] = t[3] * fx + t[4] * fy + t[5] * fz;
+    pz[o] = t[6] * fx + t[7] * fy + t[8] * fz;
+  }
+  for (int j = 0; j < 2; j++) {
+    mjtNum qx = pts[j][0], qy = pts[j][1], qz = pts[j][2], acc = 0.0;
+    for (int o = 0; o < f->nsolid; o++) {
+      const mjtNum* c = centre(d, f->solid_id[o], f->solid_is_geom[o]);
+      mjtNum dx = qx - c[0], dy = qy - c[1], dz = qz - c[2];
+      mjtNum rho2 = dx * dx + dy * dy, hor = dx * px[o] + dy * py[o];
+      mjtNum r2 = rho2 + dz * dz;
+      acc += (hor + dz * pz[o]) / (r2 * sqrt(r2));
+      if (f->images) {
+        mjtNum dzm[2] = {qz + c[2], qz + 2.0 * depth + c[2]};
+        for (int i = 0; i < 2; i++) {
+          r2 = rho2 + dzm[i] * dzm[i];
+          acc += (hor - dzm[i] * pz[o]) / (r2 * sqrt(r2));
+        }
+      }
+    }
+    out[j] += acc;
+  }
+}
+
+// Vertical columns by the depth quadrature (twin/field_kernels.py's `columns`).
+static void add_columns(const FieldData* f, const mjData* d, const mjtNum* ep, const mjtNum* en,
+                        const mjtNum pts[2][3], mjtNum out[2]) {
+  const mjtNum k = f->k, depth = f->depth;
+  const int nq = f->nq;
+  const mjtNum ax = ep[0], ay = ep[1], az = ep[2], bx = en[0], by = en[1], bz = en[2];
+  mjtNum *zq = f->zq, *wq = f->wq, *qxs = f->qx, *qys = f->qy;
+  mjtNum zr = 0.0;
+  for (int j = 0; j < 2; j++) zr += pts[j][2];
+  zr /= 2;
+  for (int o = 0; o < f->ncolumn; o++) {
+    const mjtNum* c = centre(d, f->column_id[o], f->column_is_geom[o]);
+    const mjtNum cx = c[0], cy = c[1];
+    const mjtNum strength = f->colpar[2 * o], radius = f->colpar[2 * o + 1];
+    mjtNum r0 = INFINITY;
+    for (int j = 0; j < 2; j++) r0 = fmin(r0, hypot(pts[j][0] - cx, pts[j][1] - cy));
+    r0 = fmax(r0, radius);
+    for (int side = 0; side < 2; side++) {
+      mjtNum lo = side == 0 ? atan((-depth - zr) / r0) : 0.0;
+      mjtNum hi = side == 0 ? 0.0 : atan(-zr / r0);
+      mjtNum half = 0.5 * (hi - lo), mid = 0.5 * (hi + lo);
+      for (int q = 0; q < nq; q++) {
+        mjtNum t = tan(half * f->gl_x[q] + mid);
+        zq[side * nq + q] = zr + r0 * t;
+        wq[side * nq + q] = f->gl_w[q] * half * r0 * (1.0 + t * t);
+      }
+    }
+    mjtNum ux = cx - ax, uy = cy - ay, vx = cx - bx, vy = cy - by;
+    mjtNum hu = ux * ux + uy * uy, hv = vx * vx + vy * vy;
+    mjtNum scale = k * strength;
+    for (int q = 0; q < 2 * nq; q++) {
+      mjtNum z = zq[q], dz = z - az;
+      mjtNum r2 = hu + dz * dz;
+      mjtNum gu = 1.0 / (r2 * sqrt(r2));
+      dz = z - bz;
+      r2 = hv + dz * dz;
+      mjtNum gv = 1.0 / (r2 * sqrt(r2));
+      if (f->images) {
+        mjtNum dzu[2] = {z + az, z + 2.0 * depth + az}, dzv[2] = {z + bz, z + 2.0 * depth + bz};
+        for (int i = 0; i < 2; i++) {
+          r2 = hu + dzu[i] * dzu[i];
+          gu += 1.0 / (r2 * sqrt(r2));
+          r2 = hv + dzv[i] * dzv[i];
+          gv += 1.0 / (r2 * sqrt(r2));
+        }
+      }
+      mjtNum s = scale * wq[q];
+      qxs[q] = s * (ux * gu - vx * gv);
+      qys[q] = s * (uy * gu - vy * gv);
+    }
+    for (int j = 0; j < 2; j++) {
+      mjtNum dx = pts[j][0] - cx, dy = pts[j][1] - cy, pz = pts[j][2];
+      mjtNum rho2 = dx * dx + dy * dy, acc = 0.0;
+      for (int q = 0; q < 2 * nq; q++) {
+        mjtNum z = zq[q], dz = pz - z;
+        mjtNum r2 = rho2 + dz * dz;
+        mjtNum g = 1.0 / (r2 * sqrt(r2));
+        if (f->images) {
+          mjtNum dzm[2] = {pz + z, pz + 2.0 * depth + z};
+          for (int i = 0; i < 2; i++) {
+            r2 = rho2 + dzm[i] * dzm[i];
+            g += 1.0 / (r2 * sqrt(r2));
+          }
+        }
+        acc += (dx * qxs[q] + dy * qys[q]) * g;
+      }
+      out[j] += acc;
+    }
+  }
+}
+
+// ------------------------------------------------------------------------------ the plugin
+static int nstate(const mjModel* m, int instance) {
+  (void)m;
+  (void)instance;
+  return NSTATE;
+}
+
+static int nsensordata(const mjModel* m, int instance, int sensor_id) {
+  (void)m;
+  (void)instance;
+  (void)sensor_id;
+  return 1;
+}
+
+static void reset(const mjModel* m, mjtNum* plugin_state, void* plugin_data, int instance) {
+  (void)plugin_data;
+  mjtNum gain = 1.0, rail = INFINITY;
+  const char* s = mj_getPluginConfig(m, instance, "gain");
+  if (s && *s) gain = strtod(s, NULL);
+  s = mj_getPluginConfig(m, instance, "rail");
+  if (s && *s) rail = strtod(s, NULL);
+  plugin_state[0] = gain;
+  plugin_state[1] = rail;
+}
+
+static int init(const mjModel* m, mjData* d, int instance) {
+  FieldData* f = create(m, instance);
+  if (!f) return -1;
+  d->plugin_data[instance] = (uintptr_t)f;
+  reset(m, d->plugin_state + m->plugin_stateadr[instance], f, instance);
+  return 0;
+}
+
+static void destroy(mjData* d, int instance) {
+  free_data((FieldData*)d->plugin_data[instance]);
+  d->plugin_data[instance] = 0;
+}
+
+static void copy(mjData* dest, const mjModel* m, const mjData* src, int instance) {
+  (void)src;
+  // the configuration is the model's; only the scratch is per data: build a fresh one
+  FieldData* f = create(m, instance);
+  dest->plugin_data[instance] = (uintptr_t)f;
+}
+
+static void compute(const mjModel* m, mjData* d, int instance, int capability_bit) {
+  (void)capability_bit;
+  FieldData* f = (FieldData*)d->plugin_data[instance];
+  if (!f) return;
+  const mjtNum* ep = d->site_xpos + 3 * f->site[0];
+  const mjtNum* en = d->site_xpos + 3 * f->site[1];
+  mjtNum pts[2][3];
+  for (int j = 0; j < 2; j++) mju_copy3(pts[j], d->site_xpos + 3 * f->site[2 + j]);
+  mjtNum out[2] = {0.0, 0.0};
+  if (f->nsolid) add_solids(f, d, ep, en, pts, out);
+  if (f->ncolumn) add_columns(f, d, ep, en, pts, out);
+  mjtNum signal = out[0] - out[1];
+  const mjtNum* state = d->plugin_state + m->plugin_stateadr[instance];
+  mjtNum v = state[0] * signal, rail = state[1];
+  if (v == v) v = v < -rail ? -rail : (v > rail ? rail : v);   // np.clip, NaN kept
+  if (f->sensor_adr[0] >= 0) d->sensordata[f->sensor_adr[0]] = signal;
+  if (f->sensor_adr[1] >= 0) d->sensordata[f->sensor_adr[1]] = v;
+}
+
+// 1 when the library registered its plugin (the engine it is loaded into is the one its headers
+// describe), for electrolocation.twin.plugin to check through ctypes.
+static int registered = 0;
+int electrolocation_field_registered(void) { return registered; }
+int electrolocation_field_header_version(void) { return mjVERSION_HEADER; }
+
+mjPLUGIN_LIB_INIT(electrolocation_field) {
+  if (mj_version() / 1000 != mjVERSION_HEADER / 1000) {   // another minor release: another ABI
+    return;
+  }
+  mjpPlugin plugin;
+  mjp_defaultPlugin(&plugin);
+  plugin.name = PLUGIN_NAME;
+  plugin.capabilityflags |= mjPLUGIN_SENSOR;
+  plugin.nattribute = sizeof(kAttributes) / sizeof(kAttributes[0]);
+  plugin.attributes = kAttributes;
+  plugin.needstage = mjSTAGE_POS;
+  plugin.nstate = nstate;
+  plugin.nsensordata = nsensordata;
+  plugin.init = init;
+  plugin.destroy = destroy;
+  plugin.copy = copy;
+  plugin.reset = reset;
+  plugin.compute = compute;
+  mjp_registerPlugin(&plugin);
+  registered = 1;
+}
