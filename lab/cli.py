@@ -25,6 +25,7 @@ COMMAND_MODULES = (
     "electrolocation.lab.commands.rig",
     "electrolocation.lab.commands.mapping",
     "electrolocation.lab.commands.evaluate",
+    "electrolocation.lab.commands.export",
 )
 
 
