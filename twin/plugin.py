@@ -81,13 +81,6 @@ def available() -> bool:
     return _state["loaded"]
 
 
-def load_for_mujoco() -> None:
-    """The ``mujoco.plugins`` entry point (pyproject.toml): ``import mujoco`` in any process where
-    this package is installed loads the plugin, so ``python -m mujoco.viewer --mjcf=...`` opens an
-    exported model. Quiet: the twin says why it falls back, when a twin is built."""
-    available()
-
-
 def unavailable_reason() -> str:
     available()
     return _state["reason"]

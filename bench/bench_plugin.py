@@ -1,0 +1,67 @@
+"""Readings per second through the field sensor plugin against the Python sensor callback.
+
+    PYTHONPATH=. python bench/bench_plugin.py [--runs 5] [--readings 2000]
+
+A reading is ``Twin.sense()`` (one ``mj_forward`` with sensors on) at a pose moved between
+readings (``Twin.reset`` to a random position in the workspace, not timed: the same for both), on
+one core (the process is pinned to one CPU where the OS allows it). Both twins are built in this
+one process from the same scene, one with ``sensor="plugin"``, one with ``sensor="callback"``;
+the figures are medians over ``--runs`` runs, and the ratio is plugin / callback. Scenes: the
+large steel sphere (one solid with mirrors), the six-cylinder map (columns by the depth quadrature,
+mirrors) and a 200-object lattice (``electrolocation.twin.mjcf.crowded_scene``). Target: >= 5x.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+
+import numpy as np
+
+from electrolocation.models.scene import load_scene
+from electrolocation.twin.mjcf import crowded_scene
+from electrolocation.twin.sim import Twin
+
+
+def readings_per_s(twin: Twin, poses: np.ndarray) -> float:
+    busy = 0.0
+    for xy in poses:
+        twin.reset(xy)
+        t0 = time.perf_counter()
+        twin.sense()
+        busy += time.perf_counter() - t0
+    return len(poses) / busy
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--readings", type=int, default=2000)
+    args = ap.parse_args()
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    scenes = [load_scene("large-steel-fresh"), load_scene("global-six-cylinders"),
+              crowded_scene(load_scene("large-steel-fresh"), 200)]
+    rng = np.random.default_rng(0)
+    print(f"{'scene':34s} {'plugin /s':>11s} {'callback /s':>12s} {'ratio':>7s}")
+    for scene in scenes:
+        plug, call = Twin(scene, sensor="plugin"), Twin(scene, sensor="callback")
+        ws = scene.workspace
+        poses = np.column_stack([rng.uniform(ws.x_min_m, ws.x_max_m, args.readings),
+                                 rng.uniform(ws.y_min_m, ws.y_max_m, args.readings)])
+        readings_per_s(plug, poses[:50])
+        readings_per_s(call, poses[:50])               # warm: numba's loops loaded
+        p, c = [], []
+        for _ in range(args.runs):
+            p.append(readings_per_s(plug, poses))
+            c.append(readings_per_s(call, poses))
+        mp, mc = statistics.median(p), statistics.median(c)
+        print(f"{scene.name:34s} {mp:11.0f} {mc:12.0f} {mp / mc:6.1f}x")
+        plug.close()
+        call.close()
+
+
+if __name__ == "__main__":
+    main()
