@@ -57,6 +57,7 @@ _REGISTRY: "weakref.WeakValueDictionary[int, Twin]" = weakref.WeakValueDictionar
 _STAGE_POS = int(mujoco.mjtStage.mjSTAGE_POS)
 _DSBL_SENSOR = int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
 _previous = None
+_kinematics, _sensor_pos = mujoco.mj_kinematics, mujoco.mj_sensorPos
 
 
 class SettleError(RuntimeError):
@@ -132,6 +133,8 @@ class Twin:
         self.model = mjcf.build_model(scene, sensor_plugin=use_plugin, field=self.field, electronics=self.electronics)
         self.data = mujoco.MjData(self.model)
         self._plugin_state = field_plugin.state_address(self.model) if use_plugin else -1
+        self._plugin_state_view = self.data.plugin_state       # views of MjData's buffers, fixed for its life
+        self._sensordata = self.data.sensordata
         m = self.model
         obj = mujoco.mjtObj
         self._site_ids = np.array([mujoco.mj_name2id(m, obj.mjOBJ_SITE, n) for n in mjcf.ELECTRODE_SITES])
@@ -288,22 +291,30 @@ class Twin:
 
     def _sync_amplifier(self) -> None:
         """The plugin's state [gain, rail] from ``self.electronics`` (its gain can be switched)."""
-        amp, st, a = self.electronics.amp, self.data.plugin_state, self._plugin_state
+        amp, st, a = self.electronics.amp, self._plugin_state_view, self._plugin_state
         st[a] = amp.gain
         st[a + 1] = amp.rail_v
 
     def sense(self) -> tuple[float, float]:
-        """Evaluate the sensors at the current state: (field_signal [V], field_output [V])."""
+        """Evaluate the sensors at the current state: (field_signal [V], field_output [V]).
+
+        The plugin's path runs the position stage's kinematics and sensors only
+        (``mj_kinematics``, ``mj_sensorPos``: the field reads nothing else, the model has no
+        velocity or acceleration sensor, and the next ``mj_step`` recomputes everything); the
+        callback's runs ``mj_forward``."""
         if self._plugin_state >= 0:
-            self._sync_amplifier()
-            opt = self._opt
+            amp, st, a = self.electronics.amp, self._plugin_state_view, self._plugin_state
+            st[a] = amp.gain
+            st[a + 1] = amp.rail_v
+            m, d, opt = self.model, self.data, self._opt
             flags = opt.disableflags
             opt.disableflags = flags & ~_DSBL_SENSOR
             try:
-                mujoco.mj_forward(self.model, self.data)
+                _kinematics(m, d)
+                _sensor_pos(m, d)
             finally:
                 opt.disableflags = flags
-            sd = self.data.sensordata
+            sd = self._sensordata
             return float(sd[self._sig_adr]), float(sd[self._out_adr])
         previous = mujoco.get_mjcb_sensor()
         if previous is not _dispatch:
