@@ -62,6 +62,8 @@ typedef struct {
   // scratch, per data
   mjtNum *px, *py, *pz;   // (nsolid) dipole moments
   mjtNum *zq, *wq, *qx, *qy;   // (2 nq) column nodes
+  mjtNum *cx, *cy, *cz;   // (nsolid) the solids' centres now
+  mjtNum* term;           // (max(nsolid, 2 nq)) one sensor's terms before their sum
 } FieldData;
 
 // ------------------------------------------------------------------------------ configuration
@@ -155,6 +157,10 @@ static void free_data(FieldData* f) {
   free(f->wq);
   free(f->qx);
   free(f->qy);
+  free(f->cx);
+  free(f->cy);
+  free(f->cz);
+  free(f->term);
   free(f);
 }
 
@@ -172,7 +178,11 @@ static int alloc_scratch(FieldData* f) {
   f->wq = calloc(q2, sizeof(mjtNum));
   f->qx = calloc(q2, sizeof(mjtNum));
   f->qy = calloc(q2, sizeof(mjtNum));
-  return (f->solid_id && f->solid_is_geom && f->column_id && f->column_is_geom && f->px && f->py &&
+  f->cx = calloc(ns, sizeof(mjtNum));
+  f->cy = calloc(ns, sizeof(mjtNum));
+  f->cz = calloc(ns, sizeof(mjtNum));
+  f->term = calloc(ns > q2 ? ns : q2, sizeof(mjtNum));
+  return (f->cx && f->cy && f->cz && f->term && f->solid_id && f->solid_is_geom && f->column_id && f->column_is_geom && f->px && f->py &&
           f->pz && f->zq && f->wq && f->qx && f->qy) ? 0 : -1;
 }
 
@@ -266,71 +276,100 @@ static inline const mjtNum* centre(const mjData* d, int id, int is_geom) {
   return is_geom ? d->geom_xpos + 3 * id : d->xpos + 3 * id;
 }
 
-// Solid objects as point dipoles p = A E(c) (twin/field_kernels.py's `solids`).
-static void add_solids(const FieldData* f, const mjData* d, const mjtNum* ep, const mjtNum* en,
-                       const mjtNum pts[2][3], mjtNum out[2]) {
+// Solid objects as point dipoles p = A E(c) (twin/field_kernels.py's `solids`). `images` is a
+// constant at each call site (always_inline), so each loop is compiled without the branch and
+// the per-object terms go to the scratch array `term` before a plain sum: the loops vectorise.
+static inline __attribute__((always_inline)) void solids_n(
+    const FieldData* f, const mjData* d, const mjtNum* ep, const mjtNum* en,
+    const mjtNum pts[2][3], mjtNum out[2], const int images) {
   const mjtNum k = f->k, depth = f->depth;
   const mjtNum ax = ep[0], ay = ep[1], az = ep[2], bx = en[0], by = en[1], bz = en[2];
-  mjtNum *px = f->px, *py = f->py, *pz = f->pz;
-  for (int o = 0; o < f->nsolid; o++) {
+  mjtNum *px = f->px, *py = f->py, *pz = f->pz, *term = f->term;
+  mjtNum *cx = f->cx, *cy = f->cy, *cz = f->cz;
+  const int n = f->nsolid;
+  for (int o = 0; o < n; o++) {
     const mjtNum* c = centre(d, f->solid_id[o], f->solid_is_geom[o]);
-    mjtNum ux = c[0] - ax, uy = c[1] - ay, uz = c[2] - az;
-    mjtNum vx = c[0] - bx, vy = c[1] - by, vz = c[2] - bz;
+    cx[o] = c[0];
+    cy[o] = c[1];
+    cz[o] = c[2];
+  }
+  const mjtNum* t = f->tensors;
+  for (int o = 0; o < n; o++) {
+    mjtNum ux = cx[o] - ax, uy = cy[o] - ay, uz = cz[o] - az;
+    mjtNum vx = cx[o] - bx, vy = cy[o] - by, vz = cz[o] - bz;
     mjtNum hu = ux * ux + uy * uy, hv = vx * vx + vy * vy;
     mjtNum r2 = hu + uz * uz;
     mjtNum gu = 1.0 / (r2 * sqrt(r2));
     r2 = hv + vz * vz;
     mjtNum gv = 1.0 / (r2 * sqrt(r2));
     mjtNum fz = uz * gu - vz * gv;
-    if (f->images) {
-      mjtNum zus[2] = {c[2] + az, c[2] + 2.0 * depth + az};
-      mjtNum zvs[2] = {c[2] + bz, c[2] + 2.0 * depth + bz};
-      for (int i = 0; i < 2; i++) {
-        mjtNum zu = zus[i], zv = zvs[i], g;
-        r2 = hu + zu * zu;
-        g = 1.0 / (r2 * sqrt(r2));
-        gu += g;
-        fz += zu * g;
-        r2 = hv + zv * zv;
-        g = 1.0 / (r2 * sqrt(r2));
-        gv += g;
-        fz -= zv * g;
-      }
+    if (images) {
+      mjtNum zu = cz[o] + az, zv = cz[o] + bz, g;
+      r2 = hu + zu * zu;
+      g = 1.0 / (r2 * sqrt(r2));
+      gu += g;
+      fz += zu * g;
+      r2 = hv + zv * zv;
+      g = 1.0 / (r2 * sqrt(r2));
+      gv += g;
+      fz -= zv * g;
+      zu = cz[o] + 2.0 * depth + az;
+      zv = cz[o] + 2.0 * depth + bz;
+      r2 = hu + zu * zu;
+      g = 1.0 / (r2 * sqrt(r2));
+      gu += g;
+      fz += zu * g;
+      r2 = hv + zv * zv;
+      g = 1.0 / (r2 * sqrt(r2));
+      gv += g;
+      fz -= zv * g;
     }
     mjtNum fx = k * (ux * gu - vx * gv), fy = k * (uy * gu - vy * gv);
     fz *= k;
-    const mjtNum* t = f->tensors + 9 * o;
-    px[o] = t[0] * fx + t[1] * fy + t[2] * fz;
-    py[o] = t[3] * fx + t[4] * fy + t[5] * fz;
-    pz[o] = t[6] * fx + t[7] * fy + t[8] * fz;
+    px[o] = t[9 * o + 0] * fx + t[9 * o + 1] * fy + t[9 * o + 2] * fz;
+    py[o] = t[9 * o + 3] * fx + t[9 * o + 4] * fy + t[9 * o + 5] * fz;
+    pz[o] = t[9 * o + 6] * fx + t[9 * o + 7] * fy + t[9 * o + 8] * fz;
   }
   for (int j = 0; j < 2; j++) {
-    mjtNum qx = pts[j][0], qy = pts[j][1], qz = pts[j][2], acc = 0.0;
-    for (int o = 0; o < f->nsolid; o++) {
-      const mjtNum* c = centre(d, f->solid_id[o], f->solid_is_geom[o]);
-      mjtNum dx = qx - c[0], dy = qy - c[1], dz = qz - c[2];
+    const mjtNum qx = pts[j][0], qy = pts[j][1], qz = pts[j][2];
+    for (int o = 0; o < n; o++) {
+      mjtNum dx = qx - cx[o], dy = qy - cy[o], dz = qz - cz[o];
       mjtNum rho2 = dx * dx + dy * dy, hor = dx * px[o] + dy * py[o];
       mjtNum r2 = rho2 + dz * dz;
-      acc += (hor + dz * pz[o]) / (r2 * sqrt(r2));
-      if (f->images) {
-        mjtNum dzm[2] = {qz + c[2], qz + 2.0 * depth + c[2]};
-        for (int i = 0; i < 2; i++) {
-          r2 = rho2 + dzm[i] * dzm[i];
-          acc += (hor - dzm[i] * pz[o]) / (r2 * sqrt(r2));
-        }
+      mjtNum v = (hor + dz * pz[o]) / (r2 * sqrt(r2));
+      if (images) {
+        mjtNum dzm = qz + cz[o];
+        r2 = rho2 + dzm * dzm;
+        v += (hor - dzm * pz[o]) / (r2 * sqrt(r2));
+        dzm = qz + 2.0 * depth + cz[o];
+        r2 = rho2 + dzm * dzm;
+        v += (hor - dzm * pz[o]) / (r2 * sqrt(r2));
       }
+      term[o] = v;
     }
+    mjtNum acc = 0.0;
+    for (int o = 0; o < n; o++) acc += term[o];
     out[j] += acc;
   }
 }
 
-// Vertical columns by the depth quadrature (twin/field_kernels.py's `columns`).
-static void add_columns(const FieldData* f, const mjData* d, const mjtNum* ep, const mjtNum* en,
-                        const mjtNum pts[2][3], mjtNum out[2]) {
+static void add_solids(const FieldData* f, const mjData* d, const mjtNum* ep, const mjtNum* en,
+                       const mjtNum pts[2][3], mjtNum out[2]) {
+  if (f->images) {
+    solids_n(f, d, ep, en, pts, out, 1);
+  } else {
+    solids_n(f, d, ep, en, pts, out, 0);
+  }
+}
+
+// Vertical columns by the depth quadrature (twin/field_kernels.py's `columns`), in the same form.
+static inline __attribute__((always_inline)) void columns_n(
+    const FieldData* f, const mjData* d, const mjtNum* ep, const mjtNum* en,
+    const mjtNum pts[2][3], mjtNum out[2], const int images) {
   const mjtNum k = f->k, depth = f->depth;
-  const int nq = f->nq;
+  const int nq = f->nq, n2 = 2 * f->nq;
   const mjtNum ax = ep[0], ay = ep[1], az = ep[2], bx = en[0], by = en[1], bz = en[2];
-  mjtNum *zq = f->zq, *wq = f->wq, *qxs = f->qx, *qys = f->qy;
+  mjtNum *zq = f->zq, *wq = f->wq, *qxs = f->qx, *qys = f->qy, *term = f->term;
   mjtNum zr = 0.0;
   for (int j = 0; j < 2; j++) zr += pts[j][2];
   zr /= 2;
@@ -351,47 +390,64 @@ static void add_columns(const FieldData* f, const mjData* d, const mjtNum* ep, c
         wq[side * nq + q] = f->gl_w[q] * half * r0 * (1.0 + t * t);
       }
     }
-    mjtNum ux = cx - ax, uy = cy - ay, vx = cx - bx, vy = cy - by;
-    mjtNum hu = ux * ux + uy * uy, hv = vx * vx + vy * vy;
-    mjtNum scale = k * strength;
-    for (int q = 0; q < 2 * nq; q++) {
+    const mjtNum ux = cx - ax, uy = cy - ay, vx = cx - bx, vy = cy - by;
+    const mjtNum hu = ux * ux + uy * uy, hv = vx * vx + vy * vy;
+    const mjtNum scale = k * strength;
+    for (int q = 0; q < n2; q++) {
       mjtNum z = zq[q], dz = z - az;
       mjtNum r2 = hu + dz * dz;
       mjtNum gu = 1.0 / (r2 * sqrt(r2));
       dz = z - bz;
       r2 = hv + dz * dz;
       mjtNum gv = 1.0 / (r2 * sqrt(r2));
-      if (f->images) {
-        mjtNum dzu[2] = {z + az, z + 2.0 * depth + az}, dzv[2] = {z + bz, z + 2.0 * depth + bz};
-        for (int i = 0; i < 2; i++) {
-          r2 = hu + dzu[i] * dzu[i];
-          gu += 1.0 / (r2 * sqrt(r2));
-          r2 = hv + dzv[i] * dzv[i];
-          gv += 1.0 / (r2 * sqrt(r2));
-        }
+      if (images) {
+        mjtNum e = z + az;
+        r2 = hu + e * e;
+        gu += 1.0 / (r2 * sqrt(r2));
+        e = z + bz;
+        r2 = hv + e * e;
+        gv += 1.0 / (r2 * sqrt(r2));
+        e = z + 2.0 * depth + az;
+        r2 = hu + e * e;
+        gu += 1.0 / (r2 * sqrt(r2));
+        e = z + 2.0 * depth + bz;
+        r2 = hv + e * e;
+        gv += 1.0 / (r2 * sqrt(r2));
       }
       mjtNum s = scale * wq[q];
       qxs[q] = s * (ux * gu - vx * gv);
       qys[q] = s * (uy * gu - vy * gv);
     }
     for (int j = 0; j < 2; j++) {
-      mjtNum dx = pts[j][0] - cx, dy = pts[j][1] - cy, pz = pts[j][2];
-      mjtNum rho2 = dx * dx + dy * dy, acc = 0.0;
-      for (int q = 0; q < 2 * nq; q++) {
+      const mjtNum dx = pts[j][0] - cx, dy = pts[j][1] - cy, pz = pts[j][2];
+      const mjtNum rho2 = dx * dx + dy * dy;
+      for (int q = 0; q < n2; q++) {
         mjtNum z = zq[q], dz = pz - z;
         mjtNum r2 = rho2 + dz * dz;
         mjtNum g = 1.0 / (r2 * sqrt(r2));
-        if (f->images) {
-          mjtNum dzm[2] = {pz + z, pz + 2.0 * depth + z};
-          for (int i = 0; i < 2; i++) {
-            r2 = rho2 + dzm[i] * dzm[i];
-            g += 1.0 / (r2 * sqrt(r2));
-          }
+        if (images) {
+          mjtNum e = pz + z;
+          r2 = rho2 + e * e;
+          g += 1.0 / (r2 * sqrt(r2));
+          e = pz + 2.0 * depth + z;
+          r2 = rho2 + e * e;
+          g += 1.0 / (r2 * sqrt(r2));
         }
-        acc += (dx * qxs[q] + dy * qys[q]) * g;
+        term[q] = (dx * qxs[q] + dy * qys[q]) * g;
       }
+      mjtNum acc = 0.0;
+      for (int q = 0; q < n2; q++) acc += term[q];
       out[j] += acc;
     }
+  }
+}
+
+static void add_columns(const FieldData* f, const mjData* d, const mjtNum* ep, const mjtNum* en,
+                        const mjtNum pts[2][3], mjtNum out[2]) {
+  if (f->images) {
+    columns_n(f, d, ep, en, pts, out, 1);
+  } else {
+    columns_n(f, d, ep, en, pts, out, 0);
   }
 }
 
