@@ -220,3 +220,28 @@ def test_install_without_a_compiler_still_installs(tmp_path):
     assert r.returncode == 0, r.stderr
     assert r.stdout.split()[0] == "callback"
     assert len([ln for ln in r.stderr.splitlines() if ln.strip()]) == 1
+
+
+def test_exported_model_renders_headless(tmp_path):
+    from electrolocation.twin import export
+    paths = export.export_scene(load_scene("global-six-cylinders"), tmp_path / "six", start_xy_m=[0.03, -0.02])
+    code = (
+        "import sys, mujoco, numpy as np\n"
+        f"mujoco.mj_loadPluginLibrary({str(paths['library'])!r})\n"
+        f"m = mujoco.MjModel.from_xml_path({str(paths['xml'])!r}); d = mujoco.MjData(m)\n"
+        "mujoco.mj_resetDataKeyframe(m, d, 0); mujoco.mj_forward(m, d)\n"
+        "r = mujoco.Renderer(m, 240, 320); r.update_scene(d, camera='top'); img = r.render()\n"
+        f"np.save({str(tmp_path / 'img.npy')!r}, img)\n"
+        "print(repr(float(d.sensordata[0])))\n")
+    env = dict(os.environ, ELECTROLOCATION_NO_PLUGIN="1", MUJOCO_GL="egl")
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    if r.returncode != 0 and ("EGL" in r.stderr or "GL" in r.stderr):
+        pytest.skip(f"no headless GL here: {r.stderr.strip().splitlines()[-1]}")
+    assert r.returncode == 0, r.stderr
+    img = np.load(tmp_path / "img.npy")
+    assert img.shape == (240, 320, 3) and img.std() > 5          # a picture, not a blank frame
+    twin = Twin(load_scene("global-six-cylinders"), start_xy_m=[0.03, -0.02])
+    try:
+        assert float(r.stdout) == pytest.approx(twin.sense()[0], rel=1e-9)
+    finally:
+        twin.close()
