@@ -98,17 +98,35 @@ def test_default_twin_uses_the_plugin_and_no_process_callback():
         twin.close()
 
 
-def test_a_rig_with_imperfections_keeps_the_callback():
+@pytest.mark.parametrize("name", ["large-steel-fresh", "global-six-cylinders"])
+def test_a_rig_with_imperfections_reads_the_same_through_the_plugin(name):
+    """RigState.pose_signal_v (carriage error, misalignment, drifting water, baseline) in C: two rigs
+    drawn from one seed, advanced alike, one twin on each path."""
     from electrolocation.twin.realism import RigState
-    scene = load_scene("large-steel-fresh")
-    rig = RigState(scene, np.random.default_rng(1))
-    if not rig.active:
-        pytest.skip("the scene's rig has no imperfections")
-    twin = Twin(scene, rig=rig)
+    scene = load_scene(name)
+    rigs = [RigState(scene, np.random.default_rng(5)) for _ in range(2)]
+    assert rigs[0].active and rigs[0].imperfections.sensor_misalignment_m != 0
+    a = Twin(rigs[0].scene, rig=rigs[0], sensor="plugin")
+    b = Twin(rigs[1].scene, rig=rigs[1], sensor="callback")
+    assert a.sensor_path == "plugin"
+    fields = set()
     try:
-        assert twin.sensor_path == "callback" and "imperfections" in twin.sensor_path_reason
+        prev = np.zeros(2)
+        for xy in POSES[1:]:
+            for rig, twin in zip(rigs, (a, b)):
+                rig.moved(prev, xy)
+                rig.advance(30.0)          # the water and the baseline drift
+                twin.reset(xy)
+            fields.add(id(rigs[0].field))
+            (sa, oa), (sb, ob) = a.sense(), b.sense()
+            assert sa == pytest.approx(sb, rel=1e-12, abs=0.0) and oa == pytest.approx(ob, rel=1e-12, abs=0.0)
+            # an independent form: the rig's own reference, the tips shifted by true_tips
+            assert sa == pytest.approx(rigs[0].carriage_signal_v(a.position()), rel=1e-9)
+            prev = xy
+        assert len(fields) > 1                # the plugin followed a rebuilt field
     finally:
-        twin.close()
+        a.close()
+        b.close()
 
 
 def test_two_twins_in_two_threads_read_their_own_scenes():

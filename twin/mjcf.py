@@ -290,12 +290,14 @@ def top_camera_pose(scene: Scene) -> tuple[float, float, float]:
     return float(cx), float(cy), float(half / np.tan(np.radians(TOP_FOVY_DEG / 2)))
 
 
-def build_spec(scene: Scene, *, sensor_plugin: bool = False, field=None, electronics=None) -> mujoco.MjSpec:
+def build_spec(scene: Scene, *, sensor_plugin: bool = False, field=None, electronics=None,
+               rig=None) -> mujoco.MjSpec:
     """The scene's MjSpec: gantry (unprefixed), tank (``tank/``), objects (``object/<name>``).
 
     ``sensor_plugin``: the field sensors ``field_signal``/``field_output`` are the engine plugin's
     (:mod:`electrolocation.twin.plugin`, which must be loaded), configured inside the model from
-    ``field`` (a FieldModel) and ``electronics`` (default: the scene's); otherwise they are user
+    ``field`` (a FieldModel), ``electronics`` (default: the scene's) and ``rig`` (a RigState, whose
+    imperfections the sensor then reads with); otherwise they are user
     sensors that :mod:`electrolocation.twin.sim`'s Python callback fills."""
     spec = mujoco.MjSpec.from_file(str(gantry_path()))
     spec.modelname = f"electrolocation_{scene.name}"
@@ -326,7 +328,7 @@ def build_spec(scene: Scene, *, sensor_plugin: bool = False, field=None, electro
         plugin.configure_spec(spec, scene, field if field is not None else FieldModel(scene),
                               electronics if electronics is not None else
                               Electronics(scene.amplifier, scene.electrodes.drive_hz),
-                              signal_sensor=FIELD_SENSOR, output_sensor=OUTPUT_SENSOR)
+                              signal_sensor=FIELD_SENSOR, output_sensor=OUTPUT_SENSOR, rig=rig)
     return spec
 
 

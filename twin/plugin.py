@@ -15,9 +15,11 @@ What it covers (:func:`covers` decides per model; the Python callback serves the
 silently different field): today's main field model, i.e. solid objects (spheres, ellipsoids,
 meshes' equivalent ellipsoids) as point dipoles and vertical columns by the depth quadrature, in
 free space or with the surface's and floor's first-order mirrors, plus the amplifier's gain and
-rails. Not (yet): a twin whose rig has imperfections active (``RigState.pose_signal_v``: true
-electrode positions, drifting water, baseline), and any other scene field model (e.g. an exact
-sphere series), which :func:`covers` refuses by name.
+rails. A rig with imperfections active is covered too (``RigState.pose_signal_v``): its carriage error
+(backlash, lead error, screw wobble) and sensor misalignment are attributes, its last move's
+direction, baseline and the field at the water's conductivity now (k, tensors, column strengths)
+are the instance's state, which the twin copies from the rig at each reading. Not (yet): any
+other scene field model (e.g. an exact sphere series), which :func:`covers` refuses by name.
 
 Fallback. If the library was not built (no compiler, a failed build), is hidden
 (``ELECTROLOCATION_NO_PLUGIN=1``), or does not match the running engine, the twin keeps the
@@ -96,8 +98,6 @@ def warn_fallback_once() -> None:
 
 def covers(scene, rig=None) -> tuple[bool, str]:
     """(whether the plugin computes this twin's sensor exactly, why not)."""
-    if rig is not None and getattr(rig, "active", False):
-        return False, "the rig's imperfections are active (RigState.pose_signal_v is Python only)"
     model = getattr(scene, "field_model", "dipole")
     if model not in FIELD_MODELS:
         return False, f"the scene's field model {model!r} is not in the plugin yet"
@@ -115,10 +115,18 @@ def _num(x: float) -> str:
     return repr(x)
 
 
+# plugin_state: [gain, rail, last move's direction x, y, baseline, k, tensors (9 per solid),
+# column strengths (1 per column)] (twin/plugin/field_sensor.c)
+S_GAIN, S_RAIL, S_DIRX, S_DIRY, S_BASELINE, S_K, S_FIELD = range(7)
+
+
 def configure_spec(spec: mujoco.MjSpec, scene, field, electronics, *, signal_sensor: str,
-                   output_sensor: str) -> None:
+                   output_sensor: str, rig=None) -> None:
     """Make ``spec``'s two user sensors ``signal_sensor``/``output_sensor`` the plugin's sensors
-    of one new instance configured from ``field`` (:class:`FieldModel`) and ``electronics``."""
+    of one new instance configured from ``field`` (:class:`FieldModel`) and ``electronics``, and,
+    for a ``rig`` (:class:`electrolocation.twin.realism.RigState`) with imperfections active, its
+    carriage error and sensor misalignment (its drifting water, baseline and last move's
+    direction are the plugin's state, which the twin keeps up to date: :func:`sync_rig`)."""
     from electrolocation.twin import field as field_mod
     from electrolocation.twin import mjcf
 
@@ -141,6 +149,14 @@ def configure_spec(spec: mujoco.MjSpec, scene, field, electronics, *, signal_sen
         "sites": " ".join(mjcf.ELECTRODE_SITES), "solids": " ".join(solid_words),
         "columns": " ".join(column_words), "data": DATA_PREFIX,
     }
+    if rig is not None and rig.active:
+        from electrolocation.twin import realism
+        imp = rig.imperfections
+        inst.config = dict(inst.config, **{
+            "rig": "1", "joints": " ".join(mjcf.SLIDE_JOINTS), "misalignment": _num(imp.sensor_misalignment_m),
+            "carriage_error": " ".join(_num(v) for v in (imp.backlash_m, imp.lead_error_per_m, imp.screw_wobble_m,
+                                                         realism.SCREW_LEAD_M, *realism._WOBBLE_PHASE)),
+        })
     for name in (signal_sensor, output_sensor):
         s = spec.sensor(name)
         if s is None:
@@ -148,6 +164,15 @@ def configure_spec(spec: mujoco.MjSpec, scene, field, electronics, *, signal_sen
         s.type = mujoco.mjtSensor.mjSENS_PLUGIN
         s.plugin = inst
         s.dim = 0              # the plugin says (nsensordata)
+
+
+def write_field(state: np.ndarray, adr: int, field) -> None:
+    """The field part of the plugin's state from ``field`` (a FieldModel): k, the solids' tensors,
+    the columns' strengths (what a change of the water's conductivity changes)."""
+    ks = int((~field.is_cylinder).sum())
+    state[adr + S_K] = field.k
+    state[adr + S_FIELD:adr + S_FIELD + 9 * ks] = field.tensors[~field.is_cylinder].reshape(-1)
+    state[adr + S_FIELD + 9 * ks:adr + S_FIELD + 9 * ks + len(field._column_strength)] = field._column_strength
 
 
 def state_address(model: mujoco.MjModel) -> int:

@@ -15,8 +15,8 @@ Two ways to compute it, chosen per model (``Twin.sensor_path``):
   engine plugin ``electrolocation.field`` (:mod:`electrolocation.twin.plugin`, C, built at
   install), one instance per model, configured inside the model. Nothing goes through Python at
   a reading, no process-wide callback is involved, and twins in threads are independent.
-* ``"callback"`` (the fallback: no plugin built, ``ELECTROLOCATION_NO_PLUGIN=1``, a rig with
-  imperfections active, or a scene the plugin does not cover yet): ``user`` sensors filled by a
+* ``"callback"`` (the fallback: no plugin built, ``ELECTROLOCATION_NO_PLUGIN=1``, or a scene the
+  plugin does not cover yet): ``user`` sensors filled by a
   Python ``mjcb_sensor``. MuJoCo has one sensor callback per process; this
   module has a single dispatcher that looks the calling ``MjModel`` up in a
   registry of live twins (keyed by the model object's id, held weakly), so several
@@ -130,11 +130,14 @@ class Twin:
         #: "plugin" or "callback": how this twin's field sensors are computed; and why not the plugin
         self.sensor_path = "plugin" if use_plugin else "callback"
         self.sensor_path_reason = "" if use_plugin else (why or "asked for the callback")
-        self.model = mjcf.build_model(scene, sensor_plugin=use_plugin, field=self.field, electronics=self.electronics)
+        self.model = mjcf.build_model(scene, sensor_plugin=use_plugin, field=self.field, electronics=self.electronics,
+                                      rig=rig)
         self.data = mujoco.MjData(self.model)
         self._plugin_state = field_plugin.state_address(self.model) if use_plugin else -1
         self._plugin_state_view = self.data.plugin_state       # views of MjData's buffers, fixed for its life
         self._sensordata = self.data.sensordata
+        self._rig_active = rig is not None and rig.active
+        self._synced_field = None          # the rig's FieldModel last copied into the plugin's state
         m = self.model
         obj = mujoco.mjtObj
         self._site_ids = np.array([mujoco.mj_name2id(m, obj.mjOBJ_SITE, n) for n in mjcf.ELECTRODE_SITES])
@@ -197,6 +200,7 @@ class Twin:
         xy = np.asarray(xy_m, float).reshape(2)
         self._check_range(xy)
         mujoco.mj_resetDataKeyframe(self.model, self.data, 0)
+        self._synced_field = None          # the reset gave the plugin's state the configured field
         self.data.qpos[self._qadr] = xy
         self.data.ctrl[self._act] = self.gear * xy
         # dcmotor activations are [slew-limited setpoint, integrator, current] (mujoco 4.0.1):
@@ -290,10 +294,21 @@ class Twin:
         d.sensordata[self._out_adr] = self.electronics.output_scalar_v(s)
 
     def _sync_amplifier(self) -> None:
-        """The plugin's state [gain, rail] from ``self.electronics`` (its gain can be switched)."""
+        """The plugin's state from the twin: [gain, rail] from ``self.electronics`` (its gain can be
+        switched) and, with a rig, its last move's direction, its baseline and its field at the
+        water's conductivity now (copied when the rig rebuilds it)."""
         amp, st, a = self.electronics.amp, self._plugin_state_view, self._plugin_state
         st[a] = amp.gain
         st[a + 1] = amp.rail_v
+        if self._rig_active:
+            rig = self.rig
+            st[a + 2] = rig.last_dir[0]
+            st[a + 3] = rig.last_dir[1]
+            st[a + 4] = rig.baseline_v
+            f = rig.field
+            if f is not self._synced_field:
+                field_plugin.write_field(st, a, f)
+                self._synced_field = f
 
     def sense(self) -> tuple[float, float]:
         """Evaluate the sensors at the current state: (field_signal [V], field_output [V]).
@@ -303,9 +318,7 @@ class Twin:
         velocity or acceleration sensor, and the next ``mj_step`` recomputes everything); the
         callback's runs ``mj_forward``."""
         if self._plugin_state >= 0:
-            amp, st, a = self.electronics.amp, self._plugin_state_view, self._plugin_state
-            st[a] = amp.gain
-            st[a + 1] = amp.rail_v
+            self._sync_amplifier()
             m, d, opt = self.model, self.data, self._opt
             flags = opt.disableflags
             opt.disableflags = flags & ~_DSBL_SENSOR

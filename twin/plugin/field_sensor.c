@@ -31,6 +31,7 @@
 // The field models the plugin covers are the ones listed above (today's main field model);
 // electrolocation.twin.plugin decides per model and keeps the Python callback for the rest.
 
+#define _GNU_SOURCE   // M_PI
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -39,11 +40,14 @@
 #include <mujoco/mujoco.h>
 
 #define PLUGIN_NAME "electrolocation.field"
-#define NSTATE 2
+// plugin_state: [gain, rail, last move's direction x, y, baseline, k, tensors (9 per solid),
+// column strengths (1 per column)]; the field part so that a rig's drifting water can rebuild it
+enum { S_GAIN = 0, S_RAIL, S_DIRX, S_DIRY, S_BASELINE, S_K, S_FIELD };
 
 static const mjtNum kEmpty[1] = {0.0};
 static const char* const kAttributes[] = {"k", "depth", "images", "gain", "rail",
-                                          "sites", "solids", "columns", "data"};
+                                          "sites", "solids", "columns", "data",
+                                          "rig", "joints", "carriage_error", "misalignment"};
 
 typedef struct {
   mjtNum k, depth;
@@ -59,6 +63,10 @@ typedef struct {
   const mjtNum* gl_x;     // (nq)
   const mjtNum* gl_w;     // (nq)
   int sensor_adr[2];      // -1: absent
+  int rig;                // the rig's imperfections: carriage error, misalignment, baseline
+  int qadr[2];            // the x and y slides' qpos addresses (the reported carriage position)
+  mjtNum err[6];          // backlash, lead error, screw wobble [m], screw lead [m], wobble phases
+  mjtNum misalignment;    // sensor a's offset along +x less sensor b's [m]
   // scratch, per data
   mjtNum *px, *py, *pz;   // (nsolid) dipole moments
   mjtNum *zq, *wq, *qx, *qy;   // (2 nq) column nodes
@@ -253,6 +261,35 @@ static FieldData* create(const mjModel* m, int instance) {
       return NULL;
     }
   }
+  mjtNum rig = 0.0;
+  if (mj_getPluginConfig(m, instance, "rig") && *mj_getPluginConfig(m, instance, "rig") &&
+      read_number(m, instance, "rig", &rig)) {
+    free_data(f);
+    return NULL;
+  }
+  f->rig = rig != 0;
+  if (f->rig) {
+    const char* joints = mj_getPluginConfig(m, instance, "joints");
+    const char* err = mj_getPluginConfig(m, instance, "carriage_error");
+    char jx[256], jy[256];
+    if (!joints || sscanf(joints, "%255s %255s", jx, jy) != 2 || !err ||
+        sscanf(err, "%lf %lf %lf %lf %lf %lf", f->err, f->err + 1, f->err + 2, f->err + 3,
+               f->err + 4, f->err + 5) != 6 ||
+        read_number(m, instance, "misalignment", &f->misalignment)) {
+      mju_warning(PLUGIN_NAME ": rig=1 needs 'joints' (two names), 'carriage_error' (6 numbers) "
+                  "and 'misalignment'");
+      free_data(f);
+      return NULL;
+    }
+    int ix = mj_name2id(m, mjOBJ_JOINT, jx), iy = mj_name2id(m, mjOBJ_JOINT, jy);
+    if (ix < 0 || iy < 0) {
+      mju_warning(PLUGIN_NAME ": the model has no joint '%s' or '%s'", jx, jy);
+      free_data(f);
+      return NULL;
+    }
+    f->qadr[0] = m->jnt_qposadr[ix];
+    f->qadr[1] = m->jnt_qposadr[iy];
+  }
   int nfound = 0;
   f->sensor_adr[0] = f->sensor_adr[1] = -1;
   for (int j = 0; j < m->nsensor; j++) {
@@ -280,9 +317,9 @@ static inline const mjtNum* centre(const mjData* d, int id, int is_geom) {
 // constant at each call site (always_inline), so each loop is compiled without the branch and
 // the per-object terms go to the scratch array `term` before a plain sum: the loops vectorise.
 static inline __attribute__((always_inline)) void solids_n(
-    const FieldData* f, const mjData* d, const mjtNum* ep, const mjtNum* en,
+    const FieldData* f, const mjData* d, const mjtNum* st, const mjtNum* ep, const mjtNum* en,
     const mjtNum pts[2][3], mjtNum out[2], const int images) {
-  const mjtNum k = f->k, depth = f->depth;
+  const mjtNum k = st[S_K], depth = f->depth;
   const mjtNum ax = ep[0], ay = ep[1], az = ep[2], bx = en[0], by = en[1], bz = en[2];
   mjtNum *px = f->px, *py = f->py, *pz = f->pz, *term = f->term;
   mjtNum *cx = f->cx, *cy = f->cy, *cz = f->cz;
@@ -293,7 +330,7 @@ static inline __attribute__((always_inline)) void solids_n(
     cy[o] = c[1];
     cz[o] = c[2];
   }
-  const mjtNum* t = f->tensors;
+  const mjtNum* t = st + S_FIELD;
   for (int o = 0; o < n; o++) {
     mjtNum ux = cx[o] - ax, uy = cy[o] - ay, uz = cz[o] - az;
     mjtNum vx = cx[o] - bx, vy = cy[o] - by, vz = cz[o] - bz;
@@ -353,20 +390,21 @@ static inline __attribute__((always_inline)) void solids_n(
   }
 }
 
-static void add_solids(const FieldData* f, const mjData* d, const mjtNum* ep, const mjtNum* en,
-                       const mjtNum pts[2][3], mjtNum out[2]) {
+static void add_solids(const FieldData* f, const mjData* d, const mjtNum* st, const mjtNum* ep,
+                       const mjtNum* en, const mjtNum pts[2][3], mjtNum out[2]) {
   if (f->images) {
-    solids_n(f, d, ep, en, pts, out, 1);
+    solids_n(f, d, st, ep, en, pts, out, 1);
   } else {
-    solids_n(f, d, ep, en, pts, out, 0);
+    solids_n(f, d, st, ep, en, pts, out, 0);
   }
 }
 
 // Vertical columns by the depth quadrature (twin/field_kernels.py's `columns`), in the same form.
 static inline __attribute__((always_inline)) void columns_n(
-    const FieldData* f, const mjData* d, const mjtNum* ep, const mjtNum* en,
+    const FieldData* f, const mjData* d, const mjtNum* st, const mjtNum* ep, const mjtNum* en,
     const mjtNum pts[2][3], mjtNum out[2], const int images) {
-  const mjtNum k = f->k, depth = f->depth;
+  const mjtNum k = st[S_K], depth = f->depth;
+  const mjtNum* strengths = st + S_FIELD + 9 * f->nsolid;
   const int nq = f->nq, n2 = 2 * f->nq;
   const mjtNum ax = ep[0], ay = ep[1], az = ep[2], bx = en[0], by = en[1], bz = en[2];
   mjtNum *zq = f->zq, *wq = f->wq, *qxs = f->qx, *qys = f->qy, *term = f->term;
@@ -376,7 +414,7 @@ static inline __attribute__((always_inline)) void columns_n(
   for (int o = 0; o < f->ncolumn; o++) {
     const mjtNum* c = centre(d, f->column_id[o], f->column_is_geom[o]);
     const mjtNum cx = c[0], cy = c[1];
-    const mjtNum strength = f->colpar[2 * o], radius = f->colpar[2 * o + 1];
+    const mjtNum strength = strengths[o], radius = f->colpar[2 * o + 1];
     mjtNum r0 = INFINITY;
     for (int j = 0; j < 2; j++) r0 = fmin(r0, hypot(pts[j][0] - cx, pts[j][1] - cy));
     r0 = fmax(r0, radius);
@@ -442,20 +480,45 @@ static inline __attribute__((always_inline)) void columns_n(
   }
 }
 
-static void add_columns(const FieldData* f, const mjData* d, const mjtNum* ep, const mjtNum* en,
-                        const mjtNum pts[2][3], mjtNum out[2]) {
+static void add_columns(const FieldData* f, const mjData* d, const mjtNum* st, const mjtNum* ep,
+                        const mjtNum* en, const mjtNum pts[2][3], mjtNum out[2]) {
   if (f->images) {
-    columns_n(f, d, ep, en, pts, out, 1);
+    columns_n(f, d, st, ep, en, pts, out, 1);
   } else {
-    columns_n(f, d, ep, en, pts, out, 0);
+    columns_n(f, d, st, ep, en, pts, out, 0);
   }
+}
+
+// The emitters' own potential at sensor a less at sensor b (field_kernels.potential_difference):
+// zero on the ideal geometry's bisector, not with misaligned sensors.
+static mjtNum potential_difference(const FieldData* f, const mjtNum k, const mjtNum* sa,
+                                   const mjtNum* sb, const mjtNum* ep, const mjtNum* en) {
+  const mjtNum* sensors[2] = {sa, sb};
+  const mjtNum* sources[2] = {ep, en};
+  mjtNum out = 0.0;
+  for (int i = 0; i < 2; i++) {
+    const mjtNum s_sign = i == 0 ? 1.0 : -1.0;
+    for (int j = 0; j < 2; j++) {
+      const mjtNum sign = j == 0 ? 1.0 : -1.0;
+      const mjtNum* p = sensors[i];
+      const mjtNum* src = sources[j];
+      const mjtNum sz = src[2];
+      const mjtNum h2 = (p[0] - src[0]) * (p[0] - src[0]) + (p[1] - src[1]) * (p[1] - src[1]);
+      out += s_sign * sign / sqrt(h2 + (p[2] - sz) * (p[2] - sz));
+      if (f->images) {
+        out += s_sign * sign / sqrt(h2 + (p[2] + sz) * (p[2] + sz));
+        out += s_sign * sign / sqrt(h2 + (p[2] + 2.0 * f->depth + sz) * (p[2] + 2.0 * f->depth + sz));
+      }
+    }
+  }
+  return k * out;
 }
 
 // ------------------------------------------------------------------------------ the plugin
 static int nstate(const mjModel* m, int instance) {
-  (void)m;
-  (void)instance;
-  return NSTATE;
+  const char* solids = mj_getPluginConfig(m, instance, "solids");
+  const char* columns = mj_getPluginConfig(m, instance, "columns");
+  return S_FIELD + 9 * (solids ? count_words(solids) : 0) + (columns ? count_words(columns) : 0);
 }
 
 static int nsensordata(const mjModel* m, int instance, int sensor_id) {
@@ -466,14 +529,21 @@ static int nsensordata(const mjModel* m, int instance, int sensor_id) {
 }
 
 static void reset(const mjModel* m, mjtNum* plugin_state, void* plugin_data, int instance) {
-  (void)plugin_data;
   mjtNum gain = 1.0, rail = INFINITY;
   const char* s = mj_getPluginConfig(m, instance, "gain");
   if (s && *s) gain = strtod(s, NULL);
   s = mj_getPluginConfig(m, instance, "rail");
   if (s && *s) rail = strtod(s, NULL);
-  plugin_state[0] = gain;
-  plugin_state[1] = rail;
+  plugin_state[S_GAIN] = gain;
+  plugin_state[S_RAIL] = rail;
+  plugin_state[S_DIRX] = plugin_state[S_DIRY] = plugin_state[S_BASELINE] = 0.0;
+  s = mj_getPluginConfig(m, instance, "k");
+  plugin_state[S_K] = s ? strtod(s, NULL) : 0.0;
+  const FieldData* f = (const FieldData*)plugin_data;
+  if (f) {        // the configured field (init calls reset again once its data exists)
+    mju_copy(plugin_state + S_FIELD, f->tensors, 9 * f->nsolid);
+    for (int o = 0; o < f->ncolumn; o++) plugin_state[S_FIELD + 9 * f->nsolid + o] = f->colpar[2 * o];
+  }
 }
 
 static int init(const mjModel* m, mjData* d, int instance) {
@@ -500,16 +570,33 @@ static void compute(const mjModel* m, mjData* d, int instance, int capability_bi
   (void)capability_bit;
   FieldData* f = (FieldData*)d->plugin_data[instance];
   if (!f) return;
-  const mjtNum* ep = d->site_xpos + 3 * f->site[0];
-  const mjtNum* en = d->site_xpos + 3 * f->site[1];
-  mjtNum pts[2][3];
-  for (int j = 0; j < 2; j++) mju_copy3(pts[j], d->site_xpos + 3 * f->site[2 + j]);
+  const mjtNum* st = d->plugin_state + m->plugin_stateadr[instance];
+  mjtNum tips[4][3];
+  for (int i = 0; i < 4; i++) mju_copy3(tips[i], d->site_xpos + 3 * f->site[i]);
+  if (f->rig) {
+    // where the carriage really is less where it is reported (RigState._carriage_error)
+    const mjtNum x = d->qpos[f->qadr[0]], y = d->qpos[f->qadr[1]];
+    mjtNum ex = -0.5 * f->err[0] * st[S_DIRX] + f->err[1] * x;
+    mjtNum ey = -0.5 * f->err[0] * st[S_DIRY] + f->err[1] * y;
+    if (f->err[2] != 0.0) {
+      ex += f->err[2] * sin(2 * M_PI * x / f->err[3] + f->err[4]);
+      ey += f->err[2] * sin(2 * M_PI * y / f->err[3] + f->err[5]);
+    }
+    for (int i = 0; i < 4; i++) {
+      tips[i][0] += ex;
+      tips[i][1] += ey;
+    }
+    const mjtNum half = 0.5 * f->misalignment;
+    tips[2][0] += half;
+    tips[3][0] -= half;
+  }
+  const mjtNum pts[2][3] = {{tips[2][0], tips[2][1], tips[2][2]}, {tips[3][0], tips[3][1], tips[3][2]}};
   mjtNum out[2] = {0.0, 0.0};
-  if (f->nsolid) add_solids(f, d, ep, en, pts, out);
-  if (f->ncolumn) add_columns(f, d, ep, en, pts, out);
+  if (f->nsolid) add_solids(f, d, st, tips[0], tips[1], pts, out);
+  if (f->ncolumn) add_columns(f, d, st, tips[0], tips[1], pts, out);
   mjtNum signal = out[0] - out[1];
-  const mjtNum* state = d->plugin_state + m->plugin_stateadr[instance];
-  mjtNum v = state[0] * signal, rail = state[1];
+  if (f->rig) signal += potential_difference(f, st[S_K], tips[2], tips[3], tips[0], tips[1]) + st[S_BASELINE];
+  mjtNum v = st[S_GAIN] * signal, rail = st[S_RAIL];
   if (v == v) v = v < -rail ? -rail : (v > rail ? rail : v);   // np.clip, NaN kept
   if (f->sensor_adr[0] >= 0) d->sensordata[f->sensor_adr[0]] = signal;
   if (f->sensor_adr[1] >= 0) d->sensordata[f->sensor_adr[1]] = v;
