@@ -7,8 +7,10 @@ readings (``Twin.reset`` to a random position in the workspace, not timed: the s
 one core (the process is pinned to one CPU where the OS allows it). Both twins are built in this
 one process from the same scene, one with ``sensor="plugin"``, one with ``sensor="callback"``;
 the figures are medians over ``--runs`` runs, and the ratio is plugin / callback. Scenes: the
-large steel sphere (one solid with mirrors), the six-cylinder map (columns by the depth quadrature,
-mirrors) and a 200-object lattice (``electrolocation.twin.mjcf.crowded_scene``). Target: >= 5x.
+large steel sphere (one solid with mirrors), the same with the rig's imperfections on (a
+``RigState`` as ``TwinBackend`` makes: carriage error, misalignment, drifting water, baseline; the
+default backend's path), the six-cylinder map (columns by the depth quadrature, mirrors) and a
+200-object lattice (``electrolocation.twin.mjcf.crowded_scene``). Target: >= 5x.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import numpy as np
 
 from electrolocation.models.scene import load_scene
 from electrolocation.twin.mjcf import crowded_scene
+from electrolocation.twin.realism import RigState
 from electrolocation.twin.sim import Twin
 
 
@@ -42,12 +45,16 @@ def main() -> None:
     args = ap.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
-    scenes = [load_scene("large-steel-fresh"), load_scene("global-six-cylinders"),
-              crowded_scene(load_scene("large-steel-fresh"), 200)]
+    steel = load_scene("large-steel-fresh")
+    cases = [(steel.name, steel, False), (steel.name + " + rig", steel, True),
+             ("global-six-cylinders", load_scene("global-six-cylinders"), False),
+             ("200-object lattice", crowded_scene(steel, 200), False)]
     rng = np.random.default_rng(0)
     print(f"{'scene':34s} {'plugin /s':>11s} {'callback /s':>12s} {'ratio':>7s}")
-    for scene in scenes:
-        plug, call = Twin(scene, sensor="plugin"), Twin(scene, sensor="callback")
+    for label, scene, with_rig in cases:
+        rigs = [RigState(scene, np.random.default_rng(1)) if with_rig else None for _ in range(2)]
+        plug = Twin(rigs[0].scene if with_rig else scene, rig=rigs[0], sensor="plugin")
+        call = Twin(rigs[1].scene if with_rig else scene, rig=rigs[1], sensor="callback")
         ws = scene.workspace
         poses = np.column_stack([rng.uniform(ws.x_min_m, ws.x_max_m, args.readings),
                                  rng.uniform(ws.y_min_m, ws.y_max_m, args.readings)])
@@ -58,7 +65,7 @@ def main() -> None:
             p.append(readings_per_s(plug, poses))
             c.append(readings_per_s(call, poses))
         mp, mc = statistics.median(p), statistics.median(c)
-        print(f"{scene.name:34s} {mp:11.0f} {mc:12.0f} {mp / mc:6.1f}x")
+        print(f"{label:34s} {mp:11.0f} {mc:12.0f} {mp / mc:6.1f}x")
         plug.close()
         call.close()
 

@@ -263,3 +263,16 @@ def test_exported_model_renders_headless(tmp_path):
         assert float(r.stdout) == pytest.approx(twin.sense()[0], rel=1e-9)
     finally:
         twin.close()
+
+
+def test_a_field_model_the_plugin_lacks_keeps_the_callback():
+    scene = load_scene("large-steel-fresh")
+    ok, why = plugin.covers(scene)
+    assert ok, why
+
+    class Other:                       # a scene naming a field model the plugin has not got
+        def __getattr__(self, name):
+            return "sphere-series" if name == "field_model" else getattr(scene, name)
+
+    ok, why = plugin.covers(Other())
+    assert not ok and "sphere-series" in why

@@ -98,9 +98,12 @@ def warn_fallback_once() -> None:
 
 def covers(scene, rig=None) -> tuple[bool, str]:
     """(whether the plugin computes this twin's sensor exactly, why not)."""
-    model = getattr(scene, "field_model", "dipole")
+    # the scene's field model, wherever a scene file names it ([field] model); none named: today's
+    model = getattr(scene, "field_model", None) or getattr(getattr(scene, "field", None), "model", None) or "dipole"
     if model not in FIELD_MODELS:
         return False, f"the scene's field model {model!r} is not in the plugin yet"
+    if scene.boundary_images not in (True, False):      # e.g. converged reflections: not first order
+        return False, f"boundary images {scene.boundary_images!r}: the plugin has the first-order mirrors only"
     for o in scene.objects:
         if any(ch.isspace() for ch in o.name):
             return False, f"object name {o.name!r} has whitespace"

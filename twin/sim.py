@@ -200,7 +200,9 @@ class Twin:
         xy = np.asarray(xy_m, float).reshape(2)
         self._check_range(xy)
         mujoco.mj_resetDataKeyframe(self.model, self.data, 0)
-        self._synced_field = None          # the reset gave the plugin's state the configured field
+        if self._plugin_state >= 0:        # the reset gave the plugin's state the configured field
+            self._synced_field = None
+            self._sync_amplifier()
         self.data.qpos[self._qadr] = xy
         self.data.ctrl[self._act] = self.gear * xy
         # dcmotor activations are [slew-limited setpoint, integrator, current] (mujoco 4.0.1):
