@@ -200,9 +200,10 @@ class Twin:
         xy = np.asarray(xy_m, float).reshape(2)
         self._check_range(xy)
         mujoco.mj_resetDataKeyframe(self.model, self.data, 0)
-        if self._plugin_state >= 0:        # the reset gave the plugin's state the configured field
-            self._synced_field = None
-            self._sync_amplifier()
+        if self._synced_field is not None:   # the reset gave the plugin's state the configured field:
+            # put back the one in use (not rig.field: when the rig rebuilds its field for the drifting
+            # water depends on when it is asked, and the callback's path asks at readings only)
+            field_plugin.write_field(self._plugin_state_view, self._plugin_state, self._synced_field)
         self.data.qpos[self._qadr] = xy
         self.data.ctrl[self._act] = self.gear * xy
         # dcmotor activations are [slew-limited setpoint, integrator, current] (mujoco 4.0.1):

@@ -6,8 +6,12 @@
 // mirrors when `images` is on), solid objects as point dipoles through their polarisation tensors
 // (spheres by Eq. 1, ellipsoids and meshes' equivalent ellipsoids), vertical columns as a line of
 // dipoles by the depth quadrature, and the differential reading dphi(sensor_a) - dphi(sensor_b).
-// The amplifier's gain and rails make the second output. The physics and its sources are written
-// down in twin/field.py; this file repeats the sums only, term for term in the same order.
+// The amplifier's gain and rails make the second output. With `rig` on, the rig's imperfections
+// as electrolocation.twin.realism.RigState.pose_signal_v applies them: the carriage error
+// (backlash on the last move's side, lead error, screw wobble), the sensors' misalignment, the
+// emitters' own potential difference between the misaligned sensors, and the baseline offset.
+// The physics and its sources are written down in twin/field.py and twin/realism.py; this file
+// repeats the sums only, term for term in the same order.
 //
 // Configuration (all inside the model, so the MJCF file is self-contained):
 //   attributes  k       I / (4 pi sigma_w) [V m], the emitters' potential scale
@@ -19,12 +23,19 @@
 //               solids  whitespace-separated "body:NAME" or "geom:NAME", one per solid object
 //               columns the same for the vertical columns (only their x, y are read)
 //               data    the prefix of the <custom><numeric> fields below
+//               rig     1: the rig's imperfections (then the next three); 0 or absent: none
+//               joints  the x and y slide joints (their qpos is the reported carriage position)
+//               carriage_error  backlash [m], lead error [m/m], screw wobble [m], screw lead [m],
+//                               the wobble's phases on x and y [rad]
+//               misalignment    sensor a's offset along +x less sensor b's [m]
 //   numerics    <data>solid_tensors   9 per solid: the row-major polarisation tensor A [m^3]
 //               <data>column_params   2 per column: q factor chi2 a^2 / 2 [m^2], radius a [m]
 //               <data>gauss_legendre  2 Q: Q nodes on [-1, 1], then their Q weights
 // Sensors: the instance's plugin sensors, in model order: the first reads the differential
 // signal [V], the second (optional) the amplifier's output [V]; each of dimension 1.
-// State (plugin_state, 2 per instance): [gain, rail], reset from the attributes.
+// State (plugin_state): [gain, rail, the last move's direction on x and y (-1, 0, +1), baseline [V],
+// k, the solids' tensors (9 each), the columns' q factors (1 each)], reset from the attributes
+// and numerics; the owner updates it as the run goes (a gain switch, a move, the drifting water).
 // Per-data scratch and resolved ids live in plugin_data (init/destroy/copy); nothing is global,
 // so two models (or two MjData of one model) in two threads are independent.
 //
@@ -50,7 +61,7 @@ static const char* const kAttributes[] = {"k", "depth", "images", "gain", "rail"
                                           "rig", "joints", "carriage_error", "misalignment"};
 
 typedef struct {
-  mjtNum k, depth;
+  mjtNum k, depth;        // k: the configured value (the state's is the one in use)
   int images;
   int site[4];            // emitter +, emitter -, sensor a, sensor b
   int nsolid, ncolumn, nq;
