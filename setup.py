@@ -78,10 +78,10 @@ setup(
     ext_modules=[Extension(
         "electrolocation.twin._field_plugin",
         sources=["twin/plugin/field_sensor.c"],
-        # built at install for this machine, so its own instruction set (-march=native: 1.6x on the
-        # 200-object lattice's field sums, bench/bench_plugin.py); IEEE arithmetic otherwise (no
-        # -ffast-math: the terms are summed in the order the Python path sums them)
-        extra_compile_args=["-O3", "-std=c11", "-march=native", "-fno-math-errno", "-fno-trapping-math"],
+        # portable flags (no -march=native, which measured 1.6x on the 200-object lattice's sums but
+        # makes a wheel or a shared install fail on an older CPU); IEEE arithmetic (no -ffast-math:
+        # the terms are summed in the order the Python path sums them)
+        extra_compile_args=["-O3", "-std=c11", "-fno-math-errno", "-fno-trapping-math"],
         py_limited_api=False,
     )],
     cmdclass={"build_ext": OptionalBuildExt},

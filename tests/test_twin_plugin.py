@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _mixed(images: bool):
     """Spheres (conductor, insulator), a rotated ellipsoid, grouped objects and two columns."""
-    base = load_scene("large-steel-fresh")
+    base = load_scene("large-steel-fresh").with_field("dipole")
     c = 0.5 ** 0.5
     rot = (c, -c, 0.0, c, c, 0.0, 0.0, 0.0, 1.0)
     objs = (
@@ -68,7 +68,7 @@ def test_plugin_agrees_with_the_callback_and_the_numpy_reference(images):
 
 
 def test_amplifier_state_follows_a_gain_switch():
-    scene = load_scene("small-steel-fresh")
+    scene = load_scene("small-steel-fresh").with_field("dipole")
     twin = Twin(scene, start_xy_m=[0.01, 0.012], sensor="plugin")
     try:
         s, o = twin.sense()
@@ -81,7 +81,7 @@ def test_amplifier_state_follows_a_gain_switch():
 
 
 def test_default_twin_uses_the_plugin_and_no_process_callback():
-    twin = Twin(load_scene("large-delrin-fresh"), start_xy_m=[0.01, 0.0])
+    twin = Twin(load_scene("large-delrin-fresh").with_field("dipole"), start_xy_m=[0.01, 0.0])
     try:
         assert twin.sensor_path == "plugin"
         seen = []
@@ -103,7 +103,7 @@ def test_a_rig_with_imperfections_reads_the_same_through_the_plugin(name):
     """RigState.pose_signal_v (carriage error, misalignment, drifting water, baseline) in C: two rigs
     drawn from one seed, advanced alike, one twin on each path."""
     from electrolocation.twin.realism import RigState
-    scene = load_scene(name)
+    scene = load_scene(name).with_field("dipole")
     rigs = [RigState(scene, np.random.default_rng(5)) for _ in range(2)]
     assert rigs[0].active and rigs[0].imperfections.sensor_misalignment_m != 0
     a = Twin(rigs[0].scene, rig=rigs[0], sensor="plugin")
@@ -130,7 +130,7 @@ def test_a_rig_with_imperfections_reads_the_same_through_the_plugin(name):
 
 
 def test_two_twins_in_two_threads_read_their_own_scenes():
-    scenes = [load_scene("small-steel-fresh"), load_scene("global-six-cylinders")]
+    scenes = [load_scene("small-steel-fresh").with_field("dipole"), load_scene("global-six-cylinders")]
     twins = [Twin(s, sensor="plugin") for s in scenes]
     rng = np.random.default_rng(3)
     paths = [rng.uniform(-0.04, 0.04, (40, 2)) for _ in twins]
@@ -186,13 +186,15 @@ def test_fallback_when_the_library_is_hidden_agrees_and_warns_once(tmp_path):
 
 def test_export_loads_steps_and_reads_the_twins_value(tmp_path):
     out = tmp_path / "tank"
-    r = subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", "export", "large-steel-fresh",
+    scene_file = tmp_path / "large-steel-fresh.toml"       # Eq. 1's field: the plugin's (the series is not in it yet)
+    scene_file.write_text(load_scene("large-steel-fresh").with_field("dipole").text)
+    r = subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", "export", str(scene_file),
                         "--out", str(out), "--at", "20,10"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     xml = out / "large-steel-fresh.xml"
     assert 'file="' not in xml.read_text()                        # self-contained: no asset files
     assert "README.txt" in os.listdir(out) and "view.py" in os.listdir(out)
-    twin = Twin(load_scene("large-steel-fresh"), start_xy_m=[0.02, 0.01])
+    twin = Twin(load_scene("large-steel-fresh").with_field("dipole"), start_xy_m=[0.02, 0.01])
     try:
         want = twin.sense()
     finally:
@@ -267,12 +269,23 @@ def test_exported_model_renders_headless(tmp_path):
 
 def test_a_field_model_the_plugin_lacks_keeps_the_callback():
     scene = load_scene("large-steel-fresh")
-    ok, why = plugin.covers(scene)
+    ok, why = plugin.covers(scene.with_field("dipole"))
+    assert ok, why
+    ok, why = plugin.covers(scene)              # exact: the sphere's series, not in the plugin yet
+    assert not ok and "sphere-series" in why, why
+    twin = Twin(scene, start_xy_m=[0.01, 0.0])
+    try:
+        assert twin.sensor_path == "callback"
+        assert twin.sense()[0] == pytest.approx(
+            FieldModel(scene).carriage_signal_v(np.array([[0.01, 0.0]]))[0], rel=1e-12)
+    finally:
+        twin.close()
+    ok, why = plugin.covers(load_scene("global-six-cylinders"))    # exact, but columns only
     assert ok, why
 
     class Other:                       # a scene naming a field model the plugin has not got
         def __getattr__(self, name):
-            return "sphere-series" if name == "field_model" else getattr(scene, name)
+            return "multipole" if name == "field_model" else getattr(scene, name)
 
     ok, why = plugin.covers(Other())
-    assert not ok and "sphere-series" in why
+    assert not ok and "multipole" in why

@@ -84,7 +84,8 @@ def export_scene(scene, out_dir, *, start_xy_m=None) -> dict:
                            f"export needs it (reinstall with a C compiler: pip install .)")
     ok, why = field_plugin.covers(scene)
     if not ok:
-        raise RuntimeError(f"scene {scene.name!r}: the field sensor plugin does not cover it: {why}")
+        raise RuntimeError(f"scene {scene.name!r}: the field sensor plugin does not cover it: {why} "
+                           f"(a copy of the scene with [field] model = \"dipole\" exports with Eq. 1's field)")
     out = Path(out_dir)
     spec = mjcf.build_spec(scene, sensor_plugin=True)
     if start_xy_m is not None:

@@ -44,6 +44,8 @@ HIDE_ENV = "ELECTROLOCATION_NO_PLUGIN"
 _LIB_STEM = "_field_plugin"
 # the scene field models this plugin computes; a scene naming another keeps the callback
 FIELD_MODELS = ("dipole",)
+# the objects' models (twin.field.object_models) the plugin computes, whatever the scene's field model
+OBJECT_MODELS = ("dipole", "sphere-far-dipole", "column-line-dipoles", "ellipsoid-dipole", "mesh-ellipsoid-dipole")
 
 _log = logging.getLogger(__name__)
 _state: dict = {}      # {"loaded": bool, "reason": str, "warned": bool}
@@ -99,8 +101,16 @@ def warn_fallback_once() -> None:
 def covers(scene, rig=None) -> tuple[bool, str]:
     """(whether the plugin computes this twin's sensor exactly, why not)."""
     # the scene's field model, wherever a scene file names it ([field] model); none named: today's
-    model = getattr(scene, "field_model", None) or getattr(getattr(scene, "field", None), "model", None) or "dipole"
-    if model not in FIELD_MODELS:
+    model = getattr(scene, "field_model", None) or "dipole"
+    if model == "exact":
+        # under the exact model a sphere whose higher multipoles matter takes its series (and the
+        # tank's reflections to convergence), which the plugin has not got; every other object (far
+        # spheres, ellipsoids, meshes, columns) keeps the dipole model the plugin computes
+        from electrolocation.twin.field import object_models
+        lacking = sorted({m for m in object_models(scene) if m not in OBJECT_MODELS})
+        if lacking:
+            return False, f"the exact field's {', '.join(lacking)} objects are not in the plugin yet"
+    elif model not in FIELD_MODELS:
         return False, f"the scene's field model {model!r} is not in the plugin yet"
     if scene.boundary_images not in (True, False):      # e.g. converged reflections: not first order
         return False, f"boundary images {scene.boundary_images!r}: the plugin has the first-order mirrors only"
