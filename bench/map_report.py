@@ -54,7 +54,7 @@ min_separation_mm = 25
 
 def main(argv=None) -> int:
     from electrolocation.lab.mapping import MapConfig, plot_map, run_map, truth_xy_m
-    from electrolocation.twin.images import map_atoms
+    from electrolocation.lab.mapping import map_dictionary
     from electrolocation.twin.model_backend import ModelBackend
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--counts", default="2,3,5,8")
@@ -71,7 +71,7 @@ def main(argv=None) -> int:
     for n in counts:
         for seed in range(args.seeds):
             scene = map_scene(n, seed)
-            atoms = map_atoms(scene)
+            atoms = map_dictionary(scene)
             for ctrl in ("information", "raster"):
                 cfg = MapConfig(controller=ctrl, max_steps=args.steps)
                 backend = ModelBackend(scene, np.random.default_rng([seed, n, 1]), start_xy_m=[0.0, 0.0])

@@ -33,7 +33,14 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linear_sum_assignment, least_squares
 
-DETECT_CHI2 = 25.0          # chi^2 drop for a detection: (5 sigma)^2
+DETECT_CHI2 = 25.0          # the former fixed threshold, (5 sigma)^2; now detection_threshold()
+FALSE_ALARM = 0.01          # probability of one spurious object per map under the noise model
+RESOLUTION_CELL_M = 0.010   # independent candidate positions: one per 10 mm square (an image's core is 20-40 mm wide)
+MODEL_ERROR = 0.20          # the dictionary's relative error (depth between levels, near field, shape); docs/clutter.md
+REACH_M = 0.020             # sensing reach beyond the readings: the explored area is their bounding box grown by it
+MERGE_M = 0.010             # atoms closer than this are one object (the smallest objects mapped are 12.7 mm across)
+MAX_SD_M = 0.005            # an object whose position's sd exceeds this is not localised, so not reported (a third of 15 mm)
+EDGE_M = 0.001              # an object fitted within this of the explored area's edge is not reported
 PRIOR_AMPLITUDE = 3.0       # prior sd of a candidate's amplitude, in reference spheres
 
 
@@ -50,6 +57,10 @@ class Atoms:
     images: tuple = field(repr=False)
     reference: str = ""
     strength_m3: float = 1.0
+    kinds: tuple = ()            # per level: "sphere" (default) or "column" (a vertical cylinder through the water)
+
+    def kind(self, level: int) -> str:
+        return self.kinds[level] if self.kinds else "sphere"
 
     def reading(self, level: int, rel_xy_m) -> np.ndarray:
         return self.images[level].lookup(rel_xy_m)[0]
@@ -99,11 +110,51 @@ def design(atoms: Atoms, grid_xy_m, carriage_xy_m) -> np.ndarray:
     return np.stack([atoms.reading(level, rel) for level in range(len(atoms.depths_m))])
 
 
-def _refine(objects, atoms, c, z, sigma_v, rail_v) -> list[FoundObject]:
-    """All objects' positions and amplitudes together, by least squares on the clipped sum."""
+def explored_box(carriage_xy_m, reach_m: float):
+    """(x_min, x_max, y_min, y_max) [m]: the bounding box of the readings grown by ``reach_m``, the
+    sensing reach. An object's position is bounded to it during the fit."""
+    c = np.atleast_2d(np.asarray(carriage_xy_m, float))
+    return (float(c[:, 0].min() - reach_m), float(c[:, 0].max() + reach_m),
+            float(c[:, 1].min() - reach_m), float(c[:, 1].max() + reach_m))
+
+
+def in_box(xy_m, box, tol_m: float = 0.0) -> np.ndarray:
+    xy = np.atleast_2d(np.asarray(xy_m, float))
+    return ((xy[:, 0] >= box[0] - tol_m) & (xy[:, 0] <= box[1] + tol_m)
+            & (xy[:, 1] >= box[2] - tol_m) & (xy[:, 1] <= box[3] + tol_m))
+
+
+def detection_threshold(box, n_levels: int, *, false_alarm: float = FALSE_ALARM,
+                        cell_m: float = RESOLUTION_CELL_M) -> float:
+    """The likelihood-ratio threshold for one more object (module docstring): under the noise model
+    with no further object, 2 log LR for the best of M independent candidates (M = levels x the
+    explored area's resolution cells) exceeds it with probability ``false_alarm`` (Bonferroni over
+    the M candidates, each a chi^2 with 1 degree of freedom: its amplitude)."""
+    from scipy.stats import chi2
+    area = max(box[1] - box[0], cell_m) * max(box[3] - box[2], cell_m)
+    m = max(1.0, n_levels * area / cell_m ** 2)
+    return float(chi2.isf(false_alarm / m, df=1))
+
+
+def noise_variance(readings_v, sigma_v: float, model_error: float) -> np.ndarray:
+    """(N,) the variance of each reading about the dictionary's prediction: the amplifier's noise
+    plus the dictionary's own relative error (``model_error`` times the reading), which is what an
+    object between depth levels, or a shape not quite the atom's, leaves behind."""
+    z = np.asarray(readings_v, float)
+    return sigma_v ** 2 + (model_error * z) ** 2
+
+
+def _solve(objects, atoms, c, z, sd, rail_v, box):
+    """All objects' positions and amplitudes together, by least squares on the clipped sum, the
+    positions bounded to ``box``. Returns (objects, chi^2, covariance of the parameters or None)."""
     if not objects:
-        return objects
+        r = (np.clip(np.zeros(len(z)), -rail_v, rail_v) - z) / sd
+        return [], float(r @ r), None
+    lo = np.tile([box[0], box[2], -np.inf], len(objects))
+    hi = np.tile([box[1], box[3], np.inf], len(objects))
+    eps = 1e-6
     x0 = np.concatenate([[*o.xy_m, o.amplitude] for o in objects])
+    x0 = np.clip(x0, lo + eps, hi - eps)
 
     def parts(x):
         rel = [x[3 * i:3 * i + 2][None, :] - c for i in range(len(objects))]
@@ -112,64 +163,139 @@ def _refine(objects, atoms, c, z, sigma_v, rail_v) -> list[FoundObject]:
     def resid(x):
         _, reads = parts(x)
         total = sum(x[3 * i + 2] * r for i, r in enumerate(reads))
-        return (np.clip(total, -rail_v, rail_v) - z) / sigma_v
+        return (np.clip(total, -rail_v, rail_v) - z) / sd
 
     def jacobian(x):
         rel, reads = parts(x)
         total = sum(x[3 * i + 2] * r for i, r in enumerate(reads))
-        inside = (np.abs(total) < rail_v)[:, None] / sigma_v      # the rails flatten the sum
+        inside = (np.abs(total) < rail_v)[:, None] / sd[:, None]     # the rails flatten the sum
         cols = []
         for i, o in enumerate(objects):
             g = atoms.gradient(o.level, rel[i])                     # d reading / d object position
             cols += [x[3 * i + 2] * g[:, 0:1], x[3 * i + 2] * g[:, 1:2], reads[i][:, None]]
         return np.hstack(cols) * inside
 
-    sol = least_squares(resid, x0, jac=jacobian, x_scale=np.tile([0.005, 0.005, 1.0], len(objects)),
-                        max_nfev=50 * len(x0))
-    jac = sol.jac
-    try:
-        cov = np.linalg.pinv(jac.T @ jac)
-    except np.linalg.LinAlgError:
-        cov = np.full((len(x0), len(x0)), np.nan)
+    sol = least_squares(resid, x0, jac=jacobian, bounds=(lo, hi), method="trf",
+                        x_scale=np.tile([0.005, 0.005, 1.0], len(objects)), max_nfev=50 * len(x0))
+    info = sol.jac.T @ sol.jac                                      # the Fisher information (Gauss-Newton)
+    cov = None
+    if np.all(np.isfinite(info)):
+        # the pseudo-inverse: a direction the readings do not constrain gets variance 0, which
+        # _valid() refuses (an object in it is not reported), and leaves the others' marginals
+        cov = np.linalg.pinv(info, rcond=1e-12)
     out = []
     for i, o in enumerate(objects):
-        out.append(FoundObject(sol.x[3 * i:3 * i + 2].copy(), o.level, float(sol.x[3 * i + 2]),
-                               cov[3 * i:3 * i + 2, 3 * i:3 * i + 2].copy(), o.depth_resolved))
-    return out
+        p = np.full((2, 2), np.nan) if cov is None else cov[3 * i:3 * i + 2, 3 * i:3 * i + 2].copy()
+        out.append(FoundObject(sol.x[3 * i:3 * i + 2].copy(), o.level, float(sol.x[3 * i + 2]), p,
+                               o.depth_resolved))
+    return out, float(2 * sol.cost), cov
+
+
+def _refine(objects, atoms, c, z, sigma_v, rail_v, box=None, sd=None) -> list[FoundObject]:
+    """All objects' positions and amplitudes together (see :func:`_solve`)."""
+    c = np.atleast_2d(np.asarray(c, float))
+    sd = np.full(len(z), sigma_v) if sd is None else sd
+    box = (-np.inf, np.inf, -np.inf, np.inf) if box is None else box
+    return _solve(objects, atoms, c, np.asarray(z, float), sd, rail_v, box)[0]
+
+
+def _valid(o: FoundObject, box, edge_m: float) -> str | None:
+    """Why ``o`` cannot be reported, or None."""
+    if not np.all(np.isfinite(o.cov_m2)):
+        return "its position is not constrained by the readings (singular Fisher information)"
+    ev = np.linalg.eigvalsh(o.cov_m2)
+    if ev.min() <= 1e-12:          # an sd below 1 um: a direction the readings do not constrain
+        return "its position's covariance is not positive definite"
+    if not in_box(o.xy_m, (box[0] + edge_m, box[1] - edge_m, box[2] + edge_m, box[3] - edge_m))[0]:
+        return "the fit puts it on the edge of the explored area (the evidence points beyond the readings)"
+    return None
 
 
 def fit_map(carriage_xy_m, readings_v, atoms: Atoms, grid_xy_m, *, sigma_v: float, rail_v: float,
-            max_objects: int = 10, detect_chi2: float = DETECT_CHI2, design_matrix=None,
-            refine_each: bool = True) -> list[FoundObject]:
+            max_objects: int = 10, detect_chi2: float | None = None, design_matrix=None,
+            refine_each: bool = True, reach_m: float = REACH_M, model_error: float = MODEL_ERROR,
+            false_alarm: float = FALSE_ALARM, notes: list | None = None) -> list[FoundObject]:
     """The objects that explain the readings (module docstring), strongest first.
 
     carriage_xy_m: (N, 2) where each reading was taken; readings_v: (N,) [V]. ``refine_each``
-    False refines once, after the greedy search (quicker, for the explorer's interim maps).
+    False refines once, after the greedy search, and skips the pruning (quicker, for the
+    explorer's interim maps). ``detect_chi2``: the threshold on 2 log LR for one more object
+    (default :func:`detection_threshold` at ``false_alarm``). ``notes``: if a list, each object
+    the fit found but does not report is appended to it as (xy_m, reason).
     """
     c = np.atleast_2d(np.asarray(carriage_xy_m, float))
     z = np.asarray(readings_v, float)
-    a = design(atoms, grid_xy_m, c) if design_matrix is None else design_matrix      # (L, N, G)
+    box = explored_box(c, reach_m)
+    inside = in_box(grid_xy_m, box)
+    grid = grid_xy_m[inside]
+    a = design(atoms, grid, c) if design_matrix is None else design_matrix[:, :, inside]      # (L, N, G)
+    sd = np.sqrt(noise_variance(z, sigma_v, model_error))
+    thr = detection_threshold(box, len(atoms.depths_m), false_alarm=false_alarm) if detect_chi2 is None \
+        else float(detect_chi2)
     free = np.abs(z) < rail_v - 1e-6              # amplitudes from the readings inside the rails
+    w = (1.0 / sd ** 2)[free]
     objects: list[FoundObject] = []
     for _ in range(max_objects):
         r = (z - predict(objects, atoms, c, rail_v))[free]
         af = a[:, free, :]
-        num = np.einsum("lng,n->lg", af, r)
-        den = np.einsum("lng,lng->lg", af, af) + 1e-30
-        gain = num * num / den / sigma_v ** 2       # chi^2 drop with the best amplitude
+        num = np.einsum("lng,n->lg", af, w * r)
+        den = np.einsum("lng,lng,n->lg", af, af, w) + 1e-30
+        gain = num * num / den                     # drop in chi^2 (2 log LR) with the best amplitude
         # candidates on top of an object already found explain nothing new
         for o in objects:
-            gain[:, np.linalg.norm(grid_xy_m - o.xy_m, axis=1) < 0.006] = 0.0
+            gain[:, np.linalg.norm(grid - o.xy_m, axis=1) < 0.006] = 0.0
+        if gain.size == 0:
+            break
         level, g = np.unravel_index(int(np.argmax(gain)), gain.shape)
-        if gain[level, g] < detect_chi2:
+        if gain[level, g] < thr:
             break
         others = np.delete(gain[:, g], level)
         resolved = bool(len(others) == 0 or gain[level, g] - others.max() >= 4.0)   # 2 sigma between levels
-        objects.append(FoundObject(grid_xy_m[g].copy(), int(level), float(num[level, g] / den[level, g]),
+        objects.append(FoundObject(grid[g].copy(), int(level), float(num[level, g] / den[level, g]),
                                    depth_resolved=resolved))
         if refine_each:
-            objects = _refine(objects, atoms, c, z, sigma_v, rail_v)
-    return objects if refine_each else _refine(objects, atoms, c, z, sigma_v, rail_v)
+            objects = _solve(objects, atoms, c, z, sd, rail_v, box)[0]
+    objects, chi2, _ = _solve(objects, atoms, c, z, sd, rail_v, box)
+    if not refine_each:
+        return objects
+    # model selection, backwards: each object must lower chi^2 by the threshold against the best
+    # fit with it left out (the likelihood ratio against one object fewer); the weakest goes first
+    while objects:
+        drops = []
+        fits = []
+        for k in range(len(objects)):
+            rest, chi2_k, _ = _solve(objects[:k] + objects[k + 1:], atoms, c, z, sd, rail_v, box)
+            drops.append(chi2_k - chi2)
+            fits.append((rest, chi2_k))
+        k = int(np.argmin(drops))
+        reason = None if drops[k] >= thr else f"2 log LR {drops[k]:.1f} against one object fewer, below {thr:.1f}"
+        if reason is None:
+            bad = [(i, _valid(o, box, EDGE_M)) for i, o in enumerate(objects)]
+            bad = [(i, why) for i, why in bad if why]
+            if not bad:
+                break
+            k, reason = bad[0]
+            fits[k] = _solve(objects[:k] + objects[k + 1:], atoms, c, z, sd, rail_v, box)[:2]
+        if notes is not None:
+            notes.append((objects[k].xy_m.copy(), reason))
+        objects, chi2 = fits[k]
+    # atoms closer than MERGE_M are one object seen through a dictionary that cannot express it
+    # exactly (between depth levels, or in the near field): reported once, at the strongest atom
+    objects = sorted(objects, key=lambda o: -abs(o.amplitude))
+    out: list[FoundObject] = []
+    for o in objects:
+        near = [p for p in out if np.linalg.norm(p.xy_m - o.xy_m) < MERGE_M]
+        if near:
+            near[0].depth_resolved = False
+            if notes is not None:
+                notes.append((o.xy_m.copy(), f"within {MERGE_M * 1e3:.0f} mm of a stronger atom: part of the same object"))
+            continue
+        if o.sd_m() > MAX_SD_M:
+            if notes is not None:
+                notes.append((o.xy_m.copy(), f"its position's sd {o.sd_m() * 1e3:.1f} mm exceeds {MAX_SD_M * 1e3:.0f} mm"))
+            continue
+        out.append(o)
+    return out
 
 
 def amplitude_variances(a_levels, sigma_v: float, prior_sd: float = PRIOR_AMPLITUDE) -> np.ndarray:

@@ -16,7 +16,38 @@ import numpy as np
 
 from electrolocation.estimator import mapping as em
 
+MAP_REFERENCE_D_M = 0.0127           # the dictionary's reference diameter (electrolocation.twin.images.MAP_REFERENCE_DIAMETER_M)
+
 MAP_CONTROLLERS = ("information", "raster")
+SPHERE_DEPTHS_M = (0.012, 0.017, 0.022, 0.028, 0.035, 0.044, 0.055)   # centres below the tips: levels ~25 % apart
+MODELLED_SHAPES = ("sphere", "cylinder")      # what the dictionary can express (a cylinder is a vertical column)
+
+
+def map_dictionary(scene, *, columns: bool = True):
+    """The map's dictionary for ``scene``'s water and electrodes: a 12.7 mm perfect-conductor sphere
+    at each of SPHERE_DEPTHS_M below the tips (electrolocation.twin.images.map_atoms) and, with
+    ``columns``, a 12.7 mm perfect-conductor vertical column through the water (its image from the
+    same field model, linear, gain applied, no rails)."""
+    from dataclasses import replace
+
+    from electrolocation.models.scene import ImageGrid, SceneObject
+    from electrolocation.twin.images import MAP_REFERENCE_DIAMETER_M, MAP_REFERENCE_SIGMA_S_PER_M, map_atoms, model_image
+    spheres = map_atoms(scene, depths_below_tips_m=SPHERE_DEPTHS_M)
+    if not columns:
+        return replace(spheres, kinds=("sphere",) * len(spheres.depths_m))
+    col = SceneObject(name="reference column", shape="cylinder", position_m=(0.0, 0.0, -scene.water_depth_m / 2),
+                      radius_m=MAP_REFERENCE_DIAMETER_M / 2, conductivity_s_per_m=MAP_REFERENCE_SIGMA_S_PER_M)
+    s = replace(scene, objects=(col,), task="target", text="", name=f"{scene.name} (map column reference)",
+                image_grid=ImageGrid(0.12, 0.002))
+    image = model_image(s, off_grid="baseline", linear=True)
+    return replace(spheres, depths_m=spheres.depths_m + (float("nan"),), images=spheres.images + (image,),
+                   kinds=("sphere",) * len(spheres.depths_m) + ("column",),
+                   reference=spheres.reference + "; a 12.7 mm perfect-conductor column through the water")
+
+
+def unmodelled(scene) -> list[str]:
+    """One phrase per object of ``scene`` the dictionary cannot express (its shape)."""
+    return [f"{o.name!r} ({o.shape})" for o in scene.objects if o.shape not in MODELLED_SHAPES]
 
 
 @dataclass(frozen=True)
@@ -33,7 +64,9 @@ class MapConfig:
     grid_step_m: float = 0.003           # candidate objects for the fit
     explore_step_m: float = 0.006        # candidate objects for the information gain
     margin_m: float = 0.020              # candidates this far beyond the workspace
-    detect_chi2: float = em.DETECT_CHI2
+    false_alarm: float = em.FALSE_ALARM  # probability of a spurious object per map under the noise model
+    model_error: float = em.MODEL_ERROR  # the dictionary's relative error, added to the noise
+    reach_m: float = em.REACH_M          # the explored area: the readings' bounding box grown by this
     match_mm: float = 15.0               # precision/recall threshold (the paper's failure distance)
     ospa_cutoff_mm: float = 20.0
 
@@ -53,21 +86,36 @@ class MapResult:
     steps: int
     atoms: object = field(repr=False, default=None)
     gains: list = field(default_factory=list)
+    rejected: list = field(default_factory=list)     # (xy_m, reason): fitted, not reported
+    warnings: list = field(default_factory=list)
+
+    def explored_box_m(self, config=None):
+        return em.explored_box(self.path_m, (config or MapConfig()).reach_m)
 
     def to_json(self, truth_xy_m=None, *, config: MapConfig = MapConfig()) -> dict:
         objs = []
         for o in sorted(self.objects, key=lambda o: -abs(o.amplitude)):
-            strength = o.amplitude * self.atoms.strength_m3
-            contrast = "conductor" if strength > 0 else "insulator"
-            chi = 1.0 if strength > 0 else 0.5          # a perfect conductor / insulator (Eq. 1 bounds)
-            sd = np.sqrt(np.clip(np.diag(o.cov_m2), 0, None)) if np.all(np.isfinite(o.cov_m2)) else [np.nan] * 2
-            objs.append({"x_mm": float(o.xy_m[0]) * 1e3, "y_mm": float(o.xy_m[1]) * 1e3, "sd_mm": o.sd_m() * 1e3,
-                         "sd_x_mm": float(sd[0]) * 1e3, "sd_y_mm": float(sd[1]) * 1e3,
-                         "depth_mm": float(self.atoms.depths_m[o.level]) * 1e3, "depth_resolved": o.depth_resolved,
-                         "contrast": contrast, "strength_mm3": float(strength) * 1e9,
-                         "diameter_mm_if_ideal": 2e3 * float((abs(strength) / chi) ** (1 / 3))})
+            kind = self.atoms.kind(o.level)
+            sd = np.sqrt(np.diag(o.cov_m2))
+            if kind == "column":        # a 2-D dipole: strength ~ contrast a^2, contrast +1 / -1 (conductor / insulator)
+                diameter = 1e3 * MAP_REFERENCE_D_M * float(np.sqrt(abs(o.amplitude)))
+                depth, strength = None, None
+            else:
+                strength = float(o.amplitude * self.atoms.strength_m3) * 1e9
+                chi = 1.0 if o.amplitude > 0 else 0.5    # a perfect conductor / insulator (Eq. 1 bounds)
+                diameter = 2.0 * float((abs(strength) / chi) ** (1 / 3))
+                depth = float(self.atoms.depths_m[o.level]) * 1e3
+            objs.append({"class": kind, "x_mm": float(o.xy_m[0]) * 1e3, "y_mm": float(o.xy_m[1]) * 1e3,
+                         "sd_mm": o.sd_m() * 1e3, "sd_x_mm": float(sd[0]) * 1e3, "sd_y_mm": float(sd[1]) * 1e3,
+                         "depth_mm": depth, "depth_resolved": o.depth_resolved,
+                         "contrast": "conductor" if o.amplitude > 0 else "insulator", "strength_mm3": strength,
+                         "diameter_mm_if_ideal": diameter})
         out = {"objects": objs, "steps": int(self.steps), "controller": config.controller,
-               "path_mm": (self.path_m * 1e3).round(3).tolist()}
+               "path_mm": (self.path_m * 1e3).round(3).tolist(),
+               "explored_mm": [round(v * 1e3, 3) for v in self.explored_box_m(config)],
+               "not_reported": [{"x_mm": float(xy[0]) * 1e3, "y_mm": float(xy[1]) * 1e3, "reason": why}
+                                for xy, why in self.rejected],
+               "warnings": list(self.warnings)}
         if truth_xy_m is not None:
             out["score"] = score(np.array([[o["x_mm"], o["y_mm"]] for o in objs]).reshape(-1, 2),
                                  np.asarray(truth_xy_m, float) * 1e3, config)
@@ -120,7 +168,8 @@ def run_map(backend, scene, atoms, rng: np.random.Generator, config: MapConfig =
         else:
             if step % config.refit_every == 0:
                 found = em.fit_map(np.array(path), np.array(z), atoms, fine, sigma_v=sigma, rail_v=rail,
-                                   max_objects=config.max_objects, detect_chi2=config.detect_chi2,
+                                   max_objects=config.max_objects, false_alarm=config.false_alarm,
+                                   model_error=config.model_error, reach_m=config.reach_m,
                                    design_matrix=np.stack(rows_fine, axis=1), refine_each=False)
             variances = 1.0 / (1.0 / em.PRIOR_AMPLITUDE ** 2 + sum_sq / sigma ** 2)
             from electrolocation.estimator.controllers import make_options
@@ -136,10 +185,16 @@ def run_map(backend, scene, atoms, rng: np.random.Generator, config: MapConfig =
         rec.set_time(step, backend.clock_s - clock0)
         rec.carriage(here, backend)
         rec.path(np.array(path + [here]))
+    rejected: list = []
     found = em.fit_map(np.array(path), np.array(z), atoms, fine, sigma_v=sigma, rail_v=rail,
-                       max_objects=config.max_objects, detect_chi2=config.detect_chi2,
-                       design_matrix=np.stack(rows_fine, axis=1))
-    return MapResult(found, np.array(path), np.array(z), len(z), atoms, gains)
+                       max_objects=config.max_objects, false_alarm=config.false_alarm,
+                       model_error=config.model_error, reach_m=config.reach_m,
+                       design_matrix=np.stack(rows_fine, axis=1), notes=rejected)
+    warn = []
+    if unmodelled(scene):
+        warn.append("the map's dictionary has spheres and vertical columns only; not modelled: "
+                    + ", ".join(unmodelled(scene)) + " (each is fitted as the atoms that explain its reading best)")
+    return MapResult(found, np.array(path), np.array(z), len(z), atoms, gains, rejected, warn)
 
 
 def truth_xy_m(scene) -> np.ndarray:
@@ -163,6 +218,9 @@ def plot_map(result: MapResult, scene, path, *, title: str = "") -> None:
         conductor = o.conductivity_s_per_m > scene.water_conductivity_s_per_m
         ax.add_patch(Circle((o.position_m[0] * 1e3, o.position_m[1] * 1e3), o.radius_m * 1e3,
                             color="goldenrod" if conductor else "tan", alpha=0.45, lw=0))
+    bx = np.array(result.explored_box_m()) * 1e3
+    ax.add_patch(Rectangle((bx[0], bx[2]), bx[1] - bx[0], bx[3] - bx[2], fill=False, ls="--", color="tab:green",
+                           lw=0.8, label="explored area (readings + 20 mm reach)"))
     p = result.path_m * 1e3
     ax.plot(p[:, 0], p[:, 1], "-", color="0.55", lw=0.7)
     ax.plot(p[:, 0], p[:, 1], ".", color="darkorange", ms=3, label=f"readings ({len(p)})")
@@ -173,6 +231,8 @@ def plot_map(result: MapResult, scene, path, *, title: str = "") -> None:
         if e is not None:
             ax.plot(e[:, 0] * 1e3, e[:, 1] * 1e3, color="tab:blue", lw=1)
     ax.plot([], [], "o", color="tan", alpha=0.6, label="truth (drawn to size)")
+    ax.set_xlim(min(bx[0], ws.x_min_m * 1e3) - 10, max(bx[1], ws.x_max_m * 1e3) + 10)
+    ax.set_ylim(min(bx[2], ws.y_min_m * 1e3) - 10, max(bx[3], ws.y_max_m * 1e3) + 10)
     ax.set_aspect("equal")
     ax.set_xlabel("x [mm]")
     ax.set_ylabel("y [mm]")

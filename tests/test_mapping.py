@@ -142,3 +142,89 @@ def test_bad_options_are_one_line_exit_2(capsys, argv, words):
     code = main(argv)
     _, err = capsys.readouterr()
     assert code == 2 and words in err and len(err.strip().splitlines()) == 1
+
+
+# ----------------------------------------------------------------- misreports (issue 30, section 2)
+
+THREE_SMALL_STEEL = TWO.split("[[objects]]")[0] + "".join(f"""
+[[objects]]
+name = "steel_{k}"
+shape = "sphere"
+material = "440C"
+diameter_mm = 12.7
+position_mm = [{x}, {y}, -60]
+""" for k, (x, y) in enumerate([(25, 20), (-25, 15), (0, -25)]))
+
+
+def _map_json(capsys, argv):
+    code = main(argv + ["--json"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    assert "NaN" not in out and "Infinity" not in out
+    return json.loads(out)
+
+
+def _explored_and_sane(res):
+    """Every reported object inside the explored area (the readings' box + the 20 mm reach) with a
+    finite, positive sd."""
+    path = np.array(res["path_mm"])
+    lo, hi = path.min(axis=0) - 20.0, path.max(axis=0) + 20.0
+    for o in res["objects"]:
+        assert lo[0] <= o["x_mm"] <= hi[0] and lo[1] <= o["y_mm"] <= hi[1], o
+        assert np.isfinite(o["sd_mm"]) and o["sd_mm"] > 0, o
+
+
+def test_one_sphere_maps_to_one_object(capsys):
+    """large-steel-fresh, default settings: one sphere, one object (three were reported, one at
+    (91.4, -42.5) mm, where no reading was taken)."""
+    res = _map_json(capsys, ["map", "large-steel-fresh"])
+    _explored_and_sane(res)
+    assert len(res["objects"]) == 1
+    assert res["score"]["precision"] == 1.0 and res["score"]["recall"] == 1.0
+
+
+@pytest.mark.xfail(strict=True, reason="not yet met: 12.7 mm spheres 3.65 mm under the tips at gain 50000 saturate the "
+                   "rails near each sphere and are in the near field the dipole dictionary cannot express "
+                   "(docs/clutter.md, what limits it)")
+def test_three_small_spheres_no_phantoms(tmp_path, capsys):
+    """Three 12.7 mm steel spheres: all three found, nothing that is not there."""
+    scene = tmp_path / "three.toml"
+    scene.write_text(THREE_SMALL_STEEL)
+    res = _map_json(capsys, ["map", str(scene)])
+    _explored_and_sane(res)
+    assert res["score"]["recall"] == 1.0 and res["score"]["precision"] == 1.0, res["score"]
+
+
+@pytest.mark.slow
+def test_six_columns_nothing_kilometres_away(capsys):
+    """global-six-cylinders, default settings: no object outside the explored area, no sd 0 (5 of
+    10 objects were reported kilometres away, sd 0.0 mm)."""
+    res = _map_json(capsys, ["map", "global-six-cylinders"])
+    _explored_and_sane(res)
+    assert res["score"]["found"] <= 8
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="not yet met: 4 of 6 columns matched, 3 spurious (docs/clutter.md)")
+def test_six_columns_precision_and_recall(capsys):
+    res = _map_json(capsys, ["map", "global-six-cylinders"])
+    assert res["score"]["recall"] >= 0.95 and res["score"]["precision"] >= 0.95, res["score"]
+
+
+def test_unmodelled_shape_is_named_in_a_warning(tmp_path, capsys):
+    """An ellipsoid is not in the dictionary: the warning names it, and what is reported stays in
+    the explored area."""
+    text = TWO.replace('''shape = "sphere"
+material = "delrin"
+diameter_mm = 25.4''', '''shape = "ellipsoid"
+material = "delrin"
+semi_axes_mm = [20, 8, 8]''')
+    scene = tmp_path / "ell.toml"
+    scene.write_text(text)
+    code = main(["map", str(scene), "--controller", "raster", "--spacing-mm", "12.5", "--json"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    assert "not modelled" in err and "'delrin' (ellipsoid)" in err
+    res = json.loads(out)
+    assert any("ellipsoid" in w for w in res["warnings"])
+    _explored_and_sane(res)

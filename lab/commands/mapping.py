@@ -25,9 +25,9 @@ def add_commands(sub) -> None:
 
     p = sub.add_parser("map", help="find every object in a scene: explore, fit, score against the truth",
                        description="Map an unknown number of objects (docs/clutter.md): each step one reading, then "
-                                   "a move; the objects are found by a greedy fit of a dictionary of sphere images "
+                                   "a move; the objects are found by a greedy fit of a dictionary of sphere and column images "
                                    "at a few depths, refined by least squares, and stop when no further object "
-                                   "lowers chi^2 by 25 (5 sigma). Scored against the scene's objects with OSPA and "
+                                   "lowers chi^2 by the likelihood-ratio threshold (a 1 % false-alarm chance per map under the noise model). Scored against the scene's objects with OSPA and "
                                    "matched precision/recall at 15 mm.")
     p.add_argument("scene", metavar="SCENE", help="built-in scene name or path to a TOML file")
     p.add_argument("--max-objects", type=int_at_least(1), default=10, help="most objects to report (default 10)")
@@ -77,11 +77,10 @@ def cmd_scene(args) -> int:
 def cmd_map(args) -> int:
     from electrolocation.estimator.backend import UsageError
     from electrolocation.lab.backends import build_backend, streams
-    from electrolocation.lab.mapping import MapConfig, log_map, plot_map, run_map, truth_xy_m
+    from electrolocation.lab.mapping import MapConfig, log_map, map_dictionary, plot_map, run_map, truth_xy_m
     from electrolocation.lab.outputs import check_output_file, save_or_rescue
     from electrolocation.lab.recording import recorder_from_args
     from electrolocation.models.scene import load_scene
-    from electrolocation.twin.images import map_atoms
     scene = load_scene(args.scene)
     check_common(args)
     if args.png:
@@ -93,7 +92,7 @@ def cmd_map(args) -> int:
         raise UsageError(f"--start {start[0] * 1e3:g},{start[1] * 1e3:g}: outside the workspace of scene {scene.name!r}")
     config = MapConfig(controller=args.controller, max_objects=args.max_objects, max_steps=args.steps,
                        raster_spacing_m=args.spacing_mm * 1e-3)
-    atoms = map_atoms(scene)
+    atoms = map_dictionary(scene)
     _, backend_rng, rng = streams(args.seed)
     recorder = recorder_from_args(args, scene)
     backend = None
@@ -111,6 +110,8 @@ def cmd_map(args) -> int:
     out = result.to_json(truth, config=config)
     out.update(scene=scene.name, backend=args.backend, seed=args.seed)
     code = 0
+    for w in result.warnings:
+        print(f"warning: {w}", file=sys.stderr)
     if args.png:
         title = f"{scene.name}: {len(result.objects)} found, {counted(result.steps, 'reading')} ({args.controller})"
         where, ok = save_or_rescue(lambda p: plot_map(result, scene, p, title=title), args.png, "the --png figure")
@@ -121,8 +122,9 @@ def cmd_map(args) -> int:
         print(f"{scene.name} / {args.controller} / backend {args.backend}: {len(out['objects'])} object(s) found "
               f"in {counted(out['steps'], 'reading')}")
         for o in out["objects"]:
-            print(f"  ({o['x_mm']:7.1f}, {o['y_mm']:7.1f}) mm  sd {o['sd_mm']:4.1f} mm  depth {o['depth_mm']:.0f} mm"
-                  f"{'' if o['depth_resolved'] else ' (not resolved)'}  {o['contrast']}, "
+            where_z = ("column" if o["depth_mm"] is None else f"depth {o['depth_mm']:.0f} mm"
+                       + ("" if o["depth_resolved"] else " (not resolved)"))
+            print(f"  ({o['x_mm']:7.1f}, {o['y_mm']:7.1f}) mm  sd {o['sd_mm']:4.1f} mm  {where_z}  {o['contrast']}, "
                   f"{o['diameter_mm_if_ideal']:.0f} mm if ideal")
         if "score" in out:
             s = out["score"]
