@@ -232,53 +232,85 @@ def fit_map(carriage_xy_m, readings_v, atoms: Atoms, grid_xy_m, *, sigma_v: floa
     sd = np.sqrt(noise_variance(z, sigma_v, model_error))
     thr = detection_threshold(box, len(atoms.depths_m), false_alarm=false_alarm) if detect_chi2 is None \
         else float(detect_chi2)
-    free = np.abs(z) < rail_v - 1e-6              # amplitudes from the readings inside the rails
-    w = (1.0 / sd ** 2)[free]
-    objects: list[FoundObject] = []
-    for _ in range(max_objects):
-        r = (z - predict(objects, atoms, c, rail_v))[free]
-        af = a[:, free, :]
-        num = np.einsum("lng,n->lg", af, w * r)
-        den = np.einsum("lng,lng,n->lg", af, af, w) + 1e-30
-        gain = num * num / den                     # drop in chi^2 (2 log LR) with the best amplitude
-        # candidates on top of an object already found explain nothing new
-        for o in objects:
-            gain[:, np.linalg.norm(grid - o.xy_m, axis=1) < 0.006] = 0.0
-        if gain.size == 0:
-            break
-        level, g = np.unravel_index(int(np.argmax(gain)), gain.shape)
-        if gain[level, g] < thr:
-            break
-        others = np.delete(gain[:, g], level)
-        resolved = bool(len(others) == 0 or gain[level, g] - others.max() >= 4.0)   # 2 sigma between levels
-        objects.append(FoundObject(grid[g].copy(), int(level), float(num[level, g] / den[level, g]),
-                                   depth_resolved=resolved))
-        if refine_each:
-            objects = _solve(objects, atoms, c, z, sd, rail_v, box)[0]
-    objects, chi2, _ = _solve(objects, atoms, c, z, sd, rail_v, box)
+
+    def search(free):
+        w = (1.0 / sd ** 2)[free]
+        objects: list[FoundObject] = []
+        for _ in range(max_objects):
+            r = (z - predict(objects, atoms, c, rail_v))[free]
+            af = a[:, free, :]
+            num = np.einsum("lng,n->lg", af, w * r)
+            den = np.einsum("lng,lng,n->lg", af, af, w) + 1e-30
+            gain = num * num / den                     # drop in chi^2 (2 log LR) with the best amplitude
+            # candidates on top of an object already found explain nothing new
+            for o in objects:
+                gain[:, np.linalg.norm(grid - o.xy_m, axis=1) < 0.006] = 0.0
+            if gain.size == 0:
+                break
+            level, g = np.unravel_index(int(np.argmax(gain)), gain.shape)
+            if gain[level, g] < thr:
+                break
+            others = np.delete(gain[:, g], level)
+            resolved = bool(len(others) == 0 or gain[level, g] - others.max() >= 4.0)   # 2 sigma between levels
+            if not refine_each:
+                objects.append(FoundObject(grid[g].copy(), int(level), float(num[level, g] / den[level, g]),
+                                           depth_resolved=resolved))
+                continue
+            # the level by the joint fit of all readings (the rails' too), not by the greedy gain alone
+            best = None
+            for lv in range(a.shape[0]):
+                trial = objects + [FoundObject(grid[g].copy(), lv, float(num[lv, g] / den[lv, g]), depth_resolved=resolved)]
+                fit, chi2_lv, _ = _solve(trial, atoms, c, z, sd, rail_v, box)
+                if best is None or chi2_lv < best[1]:
+                    best = (fit, chi2_lv)
+            objects = best[0]
+        objects, chi2, _ = _solve(objects, atoms, c, z, sd, rail_v, box)
+        if not refine_each:
+            return objects, chi2, []
+        # model selection, backwards: each object must lower chi^2 by the threshold against the best
+        # fit with it left out (the likelihood ratio against one object fewer); the weakest goes first
+        dropped = []
+        while objects:
+            drops = []
+            fits = []
+            for k in range(len(objects)):
+                rest, chi2_k, _ = _solve(objects[:k] + objects[k + 1:], atoms, c, z, sd, rail_v, box)
+                drops.append(chi2_k - chi2)
+                fits.append((rest, chi2_k))
+            k = int(np.argmin(drops))
+            reason = None if drops[k] >= thr else f"2 log LR {drops[k]:.1f} against one object fewer, below {thr:.1f}"
+            if reason is None:
+                bad = [(i, _valid(o, box, EDGE_M)) for i, o in enumerate(objects)]
+                bad = [(i, why) for i, why in bad if why]
+                if not bad:
+                    break
+                k, reason = bad[0]
+                fits[k] = _solve(objects[:k] + objects[k + 1:], atoms, c, z, sd, rail_v, box)[:2]
+            dropped.append((objects[k].xy_m.copy(), reason))
+            objects, chi2 = fits[k]
+        # each object's level once more, given the others (a greedy choice made early can be bettered)
+        for k in range(len(objects)):
+            for lv in range(len(atoms.depths_m)):
+                if lv == objects[k].level:
+                    continue
+                trial = list(objects)
+                trial[k] = FoundObject(objects[k].xy_m.copy(), lv, objects[k].amplitude, depth_resolved=objects[k].depth_resolved)
+                fit, chi2_lv, _ = _solve(trial, atoms, c, z, sd, rail_v, box)
+                if chi2_lv < chi2 - 1e-9:
+                    objects, chi2 = fit, chi2_lv
+        return objects, chi2, dropped
+
+    # the forward search's candidates scored on the readings inside the rails, and on all readings
+    # (a reading at a rail still says which sign and at least how much): the model of the better
+    # penalised likelihood, chi^2 + threshold x objects (the rule the pruning applies), is kept
+    runs = [search(np.abs(z) < rail_v - 1e-6)]
+    if refine_each and np.any(np.abs(z) >= rail_v - 1e-6):
+        runs.append(search(np.ones(len(z), bool)))
+    objects, chi2, dropped = min(runs, key=lambda r: r[1] + thr * len(r[0]))
     if not refine_each:
         return objects
-    # model selection, backwards: each object must lower chi^2 by the threshold against the best
-    # fit with it left out (the likelihood ratio against one object fewer); the weakest goes first
-    while objects:
-        drops = []
-        fits = []
-        for k in range(len(objects)):
-            rest, chi2_k, _ = _solve(objects[:k] + objects[k + 1:], atoms, c, z, sd, rail_v, box)
-            drops.append(chi2_k - chi2)
-            fits.append((rest, chi2_k))
-        k = int(np.argmin(drops))
-        reason = None if drops[k] >= thr else f"2 log LR {drops[k]:.1f} against one object fewer, below {thr:.1f}"
-        if reason is None:
-            bad = [(i, _valid(o, box, EDGE_M)) for i, o in enumerate(objects)]
-            bad = [(i, why) for i, why in bad if why]
-            if not bad:
-                break
-            k, reason = bad[0]
-            fits[k] = _solve(objects[:k] + objects[k + 1:], atoms, c, z, sd, rail_v, box)[:2]
-        if notes is not None:
-            notes.append((objects[k].xy_m.copy(), reason))
-        objects, chi2 = fits[k]
+    if notes is not None:
+        notes.extend(dropped)
     # atoms closer than MERGE_M are one object seen through a dictionary that cannot express it
     # exactly (between depth levels, or in the near field): reported once, at the strongest atom
     objects = sorted(objects, key=lambda o: -abs(o.amplitude))

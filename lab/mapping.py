@@ -19,7 +19,7 @@ from electrolocation.estimator import mapping as em
 MAP_REFERENCE_D_M = 0.0127           # the dictionary's reference diameter (electrolocation.twin.images.MAP_REFERENCE_DIAMETER_M)
 
 MAP_CONTROLLERS = ("information", "raster")
-SPHERE_DEPTHS_M = (0.012, 0.017, 0.022, 0.028, 0.035, 0.044, 0.055)   # centres below the tips: levels ~25 % apart
+SPHERE_DEPTHS_M = (0.0075, 0.009, 0.0105, 0.012, 0.014, 0.017, 0.020, 0.024, 0.029, 0.035, 0.044, 0.055)   # centres below the tips, ~15-25 % apart
 MODELLED_SHAPES = ("sphere", "cylinder")      # what the dictionary can express (a cylinder is a vertical column)
 
 

@@ -183,9 +183,6 @@ def test_one_sphere_maps_to_one_object(capsys):
     assert res["score"]["precision"] == 1.0 and res["score"]["recall"] == 1.0
 
 
-@pytest.mark.xfail(strict=True, reason="not yet met: 12.7 mm spheres 3.65 mm under the tips at gain 50000 saturate the "
-                   "rails near each sphere and are in the near field the dipole dictionary cannot express "
-                   "(docs/clutter.md, what limits it)")
 def test_three_small_spheres_no_phantoms(tmp_path, capsys):
     """Three 12.7 mm steel spheres: all three found, nothing that is not there."""
     scene = tmp_path / "three.toml"
@@ -197,18 +194,14 @@ def test_three_small_spheres_no_phantoms(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_six_columns_nothing_kilometres_away(capsys):
-    """global-six-cylinders, default settings: no object outside the explored area, no sd 0 (5 of
-    10 objects were reported kilometres away, sd 0.0 mm)."""
+    """global-six-cylinders, default settings: no object outside the explored area, no sd 0, the
+    six columns and nothing else within 15 mm (5 of 10 objects were reported kilometres away, sd 0.0 mm)."""
     res = _map_json(capsys, ["map", "global-six-cylinders"])
     _explored_and_sane(res)
-    assert res["score"]["found"] <= 8
-
-
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="not yet met: 4 of 6 columns matched, 3 spurious (docs/clutter.md)")
-def test_six_columns_precision_and_recall(capsys):
-    res = _map_json(capsys, ["map", "global-six-cylinders"])
     assert res["score"]["recall"] >= 0.95 and res["score"]["precision"] >= 0.95, res["score"]
+
+
+
 
 
 def test_unmodelled_shape_is_named_in_a_warning(tmp_path, capsys):
