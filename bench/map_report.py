@@ -53,8 +53,7 @@ min_separation_mm = 25
 
 
 def main(argv=None) -> int:
-    from electrolocation.lab.mapping import MapConfig, plot_map, run_map, truth_xy_m
-    from electrolocation.lab.mapping import map_dictionary
+    from electrolocation.lab.mapping import MapConfig, map_dictionary, plot_map, run_map, truth_xy_m
     from electrolocation.twin.model_backend import ModelBackend
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--counts", default="2,3,5,8")
