@@ -8,12 +8,19 @@ an object is (x, y, level, amplitude): its reading with the carriage at c is
 amplitude x image_level(object - c). The sum is clipped at the rails.
 
 Finding the objects (:func:`fit_map`) is greedy, like CLEAN in radio astronomy or matching
-pursuit: on a grid of candidate positions at every level, the candidate that explains most of
-the residual (the largest drop in chi^2 with its best amplitude) is added, all objects found so
-far are refined together by least squares (scipy.optimize.least_squares, positions continuous,
-with the rails), and the search goes on in the new residual. It stops when the best candidate
-lowers chi^2 by less than ``detect_chi2`` (25: a 5-sigma detection), or at ``max_objects``. Each
-object's position uncertainty is the Laplace approximation sigma^2 (J^T J)^-1 at the optimum.
+pursuit, inside the *explored area* (:func:`explored_box`: the readings' bounding box grown by the
+sensing reach, REACH_M): on a grid of candidate positions at every level there, the candidate that
+explains most of the residual (the largest drop in chi^2 with its best amplitude) is added, its
+level chosen by the joint least-squares fit of all objects found so far (scipy.optimize.least_squares,
+positions continuous and bounded to the explored area, the rails applied), and the search goes on
+in the new residual. Chi^2 is under a noise model of the amplifier's noise plus the dictionary's
+relative error (:func:`noise_variance`, MODEL_ERROR). The rule for an object: 2 log LR against the
+best fit with one object fewer is at least the threshold of :func:`detection_threshold` (a
+FALSE_ALARM chance per map that noise alone passes it, Bonferroni over the candidates). The forward
+search stops below it (or at ``max_objects``), then the weakest object is removed while it is below
+it, and each object's level is revisited. An object whose covariance, the inverse of the fit's
+Fisher information, is singular, or whose sd exceeds MAX_SD_M, or that sits on the explored area's
+edge, is not reported; atoms closer than MERGE_M are reported as one object.
 
 Exploring (:func:`information_gain`): each step, the candidate move whose reading is expected to
 tell most: the mutual information between the reading and (a) the amplitude of every candidate
