@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import functools
 import math
+import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -368,13 +369,13 @@ class ElectricImage:
                           var_floor_frac=var_floor_frac if var_floor_frac is not None else
                           (float(z["var_floor_frac"]) if "var_floor_frac" in z.files else 0.5),
                           meta_json=str(z["meta"]) if "meta" in z.files else "")
-        except (OSError, ValueError) as exc:
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:   # a truncated, damaged or empty file
             if isinstance(exc, ImageError):
                 raise
             if isinstance(exc, FileNotFoundError):
                 raise ImageError(f"{path}: no such electric image file") from None
-            raise ImageError(f"{path}: not an electric image (.npz from `electrolocate image`): "
-                             f"{type(exc).__name__}") from None
+            raise ImageError(f"{path}: not an electric image (.npz from `electrolocate image`), or a damaged one: "
+                             f"{type(exc).__name__}: {exc}") from None
         if kw["off_grid"] == "model":
             if model_for is None or not kw["scene_text"]:
                 raise ImageError(f"{path}: off-grid policy 'model' needs a model of the image's scene "

@@ -19,18 +19,23 @@ _UNSIGNED = r"(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 _NUMBER = rf"[-+]?{_UNSIGNED}"
 _XY = re.compile(rf"^\s*{_NUMBER}\s*,\s*{_NUMBER}\s*$")
 _NEGATIVE_NUMBER = re.compile(rf"^-{_UNSIGNED}$")
+# a value that starts like a negative number (no option does: they start with a letter), so a
+# malformed one (-30,10,5, -5x5) reaches the option's own check and its message, not argparse's
+# "expected one argument"
+_STARTS_NEGATIVE = re.compile(r"^-(?:\d|\.\d)")
 
 
 def join_negative_values(argv: list[str], options_with_values: set[str]) -> list[str]:
     """``['--at', '-30,10']`` -> ``['--at=-30,10']`` for every option that takes a value, when
-    the value is a number or an X,Y pair that argparse would take for an option."""
+    the value starts with a minus and a digit (a number, an X,Y pair, or a malformed value of
+    either), which argparse would take for an option."""
     out: list[str] = []
     i = 0
     while i < len(argv):
         tok = argv[i]
         if tok in options_with_values and i + 1 < len(argv):
             nxt = argv[i + 1]
-            if nxt.startswith("-") and (_XY.match(nxt) or _NEGATIVE_NUMBER.match(nxt)):
+            if _XY.match(nxt) or _NEGATIVE_NUMBER.match(nxt) or _STARTS_NEGATIVE.match(nxt):
                 out.append(f"{tok}={nxt}")
                 i += 2
                 continue
@@ -86,7 +91,7 @@ def non_negative_float(text: str) -> float:
 def add_backend_argument(p: argparse.ArgumentParser, default: str = "twin") -> None:
     p.add_argument("--backend", choices=sorted(BACKENDS), default=default,
                    help=f"where readings come from (default: {default})")
-    p.add_argument("--rig", metavar="RIG.toml", help="rig config file, needed with --backend rig")
+    p.add_argument("--rig", metavar="RIG.toml", help="rig config file, needed with --backend rig (and only with it)")
 
 
 def add_ideal_argument(p: argparse.ArgumentParser) -> None:
@@ -107,12 +112,24 @@ def add_recording_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--rrd", metavar="FILE", help="write a rerun recording to FILE")
     g.add_argument("--spawn", action="store_true", help="open a rerun viewer and stream to it")
     g.add_argument("--connect", metavar="URL", help="stream to a running rerun viewer at URL")
+    from electrolocation.lab.web import DEFAULT_WEB_PORT, parse_serve_web
+    g.add_argument("--serve-web", nargs="?", const="", default=None, type=parse_serve_web, metavar="HOST:PORT",
+                   help=f"serve rerun's web viewer on PORT (default {DEFAULT_WEB_PORT}) and the run's gRPC stream "
+                        f"on PORT+1, and print the URL to open from another machine; HOST is the name in that "
+                        f"URL (default: this machine's address). Both ports listen on every interface "
+                        f"(0.0.0.0). After the run it serves until Ctrl-C if stdin is a terminal, else it exits. "
+                        f"Goes with --rrd, --spawn and --connect (docs/rerun.md)")
 
 
 def check_common(args) -> None:
     """Checks every command's shared options before any work: ``--backend rig`` has ``--rig``
-    (a readable config), ``--rrd`` can be written, ``--connect`` is a viewer URL."""
+    (a readable config) and ``--rig`` has ``--backend rig``, ``--rrd`` can be written, ``--connect``
+    is a viewer URL, ``--serve-web``'s two ports are free (nothing is served yet: the first recording
+    starts it)."""
     from electrolocation.estimator.backend import UsageError
+    if getattr(args, "rig", None) and getattr(args, "backend", None) != "rig":
+        raise UsageError(f"--rig {args.rig} goes with --backend rig (this run's backend is {args.backend}, which "
+                         f"would ignore it); add --backend rig, or leave --rig out")
     if getattr(args, "backend", None) == "rig" and "rig" in vars(args):
         if not args.rig:
             raise UsageError("--backend rig needs --rig RIG.toml (start from hardware/rig.example.toml)")
@@ -124,3 +141,6 @@ def check_common(args) -> None:
     if getattr(args, "connect", None):
         from electrolocation.lab.recording import check_connect_url
         check_connect_url(args.connect)
+    if getattr(args, "serve_web", None) is not None:
+        from electrolocation.lab.web import check_serve_web
+        check_serve_web(args.serve_web)

@@ -35,7 +35,8 @@ import numpy as np
 
 from electrolocation.estimator.backend import UsageError
 from electrolocation.lab.backends import build_backend, rig_draw, streams, survey, truth_of
-from electrolocation.lab.stats import CONTROLLER_ORDER, stop_words, table_rows, to_csv, to_markdown
+from electrolocation.lab.outputs import json_text
+from electrolocation.lab.stats import CONTROLLER_ORDER, counted, stop_words, table_rows, to_csv, to_markdown
 
 TABLE1_CONDITIONS = ("small-steel-fresh", "small-delrin-fresh", "large-steel-fresh", "large-delrin-fresh",
                      "small-steel-salt", "small-delrin-salt", "large-steel-salt", "large-delrin-salt")
@@ -218,7 +219,7 @@ def run_trial(spec: TrialSpec) -> dict:
                backend=spec.backend, method=spec.method, scene=scene.name, paper_filter=spec.paper_filter)
     draw = rig_draw(backend)
     if draw is not None:
-        rec["rig"] = draw
+        rec["imperfections"] = draw      # this run's draw of the scene's imperfections
     rec.update(stop_rule=spec.stop_rule, stop_mm=spec.stop_mm, jitter=spec.jitter,
                gain_factors=list(spec.gain_factors))
     if spec.arm:
@@ -338,7 +339,7 @@ class TrialLog:
 
     def _check_manifest(self, path: Path, manifest: dict, resume: bool) -> None:
         """The settings a run's trials depend on; a resume must use the same ones."""
-        manifest = json.loads(json.dumps(manifest))  # as it reads back (tuples -> lists)
+        manifest = json.loads(json_text(manifest))  # as it reads back (tuples -> lists)
         if resume and path.exists():
             old = json.loads(path.read_text(encoding="utf-8"))
             # "field" says what the scenes' texts already pin; a folder written before it was recorded resumes
@@ -349,17 +350,17 @@ class TrialLog:
                 raise UsageError(f"{path.parent}: --resume with other settings than the run it would continue "
                                  f"({', '.join(f'{k}: {old.get(k)!r} -> {manifest.get(k)!r}' for k in diff)}); "
                                  f"use the same ones, or another --out")
-        path.write_text(json.dumps(manifest, indent=1), encoding="utf-8")
+        path.write_text(json_text(manifest, indent=1), encoding="utf-8")
 
     def write(self, key: str, record: dict) -> None:
-        self._fh.write(json.dumps(record) + "\n")
+        self._fh.write(json_text(record) + "\n")
         self._fh.flush()
         os.fsync(self._fh.fileno())
 
     def fail(self, failure) -> None:
         self.failures.append(failure)
         with self.failed_path.open("a", encoding="utf-8") as fh:
-            fh.write(json.dumps({"key": failure.key, "reason": failure.reason, "attempts": failure.attempts}) + "\n")
+            fh.write(json_text({"key": failure.key, "reason": failure.reason, "attempts": failure.attempts}) + "\n")
 
     def records(self) -> list[dict]:
         return read_trials(self.path)
@@ -409,13 +410,15 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
               controllers=CONTROLLER_ORDER, paper_filter: bool = False, rrd_dir=None,
               first_rrd=None, rrd_connect: str | None = None, rig: str | None = None, ideal: bool = False,
               stop_rule: str = "trace", stop_mm: float = 10.0, jitter: str = "fixed",
-              gain_factors=(1.0,), arms=None, depth_sd_mm: float = 0.0, image_step_mm: float = 0.0) -> dict:
+              gain_factors=(1.0,), arms=None, depth_sd_mm: float = 0.0, image_step_mm: float = 0.0,
+              profile: str | None = None) -> dict:
     """Run a table's trials and write its files; returns {'rows', 'paths', 'trials', 'failures',
     'recording_errors'} (recordings that could not be completed, one line each).
 
     ``stop_rule``, ``stop_mm``, ``jitter``, ``gain_factors``, ``depth_sd_mm`` (the target's
     height in the belief, :mod:`electrolocation.estimator.depth`) and ``image_step_mm`` (the image
-    refined with the field model, :func:`electrolocation.twin.images.refined`) apply to every controller; or
+    refined with the field model, :func:`electrolocation.twin.images.refined`) apply to every controller
+    (``profile``, the profile's name, only titles the figures); or
     ``arms`` (a list of :class:`Arm`) replaces ``controllers`` and those four (and
     ``paper_filter``) with labelled configurations side by side.
 
@@ -432,8 +435,13 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
         raise ValueError(f"trials must be >= 1, got {trials}")
     if backend == "rig" and ex_spec.kind != "inline":
         raise UsageError("a rig runs one trial at a time: use --workers 1 (and no --scheduler) with --backend rig")
+    task = {"table1": "target", "table2": "map"}.get(table)
     for cond in conditions:          # a typo stops the run here, not inside a worker
-        load_scene(cond)
+        found = load_scene(cond).task
+        if task is not None and found != task:   # Table I's columns are a target's, Table II's a map's
+            raise UsageError(f"--conditions {cond}: a {found} scene, but {table} localises "
+                             f"{'one target (Table I)' if task == 'target' else 'a map (Table II)'}; "
+                             f"{'table2' if task == 'target' else 'table1'} takes {found} scenes")
     stems = [Path(c).stem for c in conditions]
     if len(set(stems)) != len(stems):
         raise UsageError(f"two conditions share a file name ({', '.join(conditions)}): their images and "
@@ -551,18 +559,29 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
                   on_progress=bar.update)
     bar.close()
     failures = log.failures
-    recs = [t for t in log.records() if t["key"] in wanted_keys]  # a resume with fewer starts: only these
+    found = log.records()
+    recs = [t for t in found if t["key"] in wanted_keys]  # a resume with fewer starts: only these
+    columns = [a.label for a in arms] if labelled else list(controllers)
+    if resume and not labelled:
+        # a resume with other controllers adds columns: the folder's earlier controllers keep
+        # their rows (the same starts, which depend on the condition and seed only)
+        earlier = [t for t in found if t["key"] not in wanted_keys and t["controller"] not in columns
+                   and t["condition"] in conditions and int(t["start_index"]) < trials]
+        if earlier:
+            from electrolocation.estimator.controllers import CONTROLLERS
+            every = set(columns) | {t["controller"] for t in earlier}
+            columns = [c for c in CONTROLLERS if c in every] + sorted(every - set(CONTROLLERS))
+            recs += earlier
     recs.sort(key=lambda t: (list(conditions).index(t["condition"]), t["start_index"], t.get("arm", ""),
                              t["controller"]))
     by = "arm" if labelled else "controller"
-    columns = [a.label for a in arms] if labelled else list(controllers)
     rows = table_rows(recs, controllers=columns, by=by)
     title = {"table1": "Table I: target electrolocation", "table2": "Table II: global localisation"}.get(table, table)
     paths = {"md": out / f"{table}.md", "csv": out / f"{table}.csv"}
     rules = {(a.stop_rule, float(a.stop_mm)) for a in arms}
     stop = (None if rules == {("trace", 10.0)} else stop_words(*rules.pop()) if len(rules) == 1
             else "by its configuration's stop rule")
-    md = to_markdown(rows, title=f"{title} (backend {backend}, {trials} starts per condition and controller)",
+    md = to_markdown(rows, title=f"{title} (backend {backend}, {counted(trials, 'start')} per condition and controller)",
                      table=table, stop=stop)
     if failures:
         md += (f"\n{len(failures)} trial(s) could not be run and are not counted above; "
@@ -571,12 +590,27 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     paths["csv"].write_text(to_csv(rows), encoding="utf-8")
     from electrolocation.lab.figures import plot_images
     from electrolocation.lab.figures_loc import plot_summary
-    imgs = {Path(c).stem: (images[c], condition_scene(c, ideal)) for c in conditions}
-    paths["images"] = plot_images(imgs, out / "images.png")
-    paths["summary"] = plot_summary(recs, out / "summary.png", controllers=columns, by=by)
+    imgs = {}
+    for c in conditions:                # each condition's image, then the ones at its other gains
+        scene_c = condition_scene(c, ideal)
+        imgs[Path(c).stem] = (images[c], scene_c)
+        if factors:
+            from electrolocation.twin.images import scene_at_gain
+            for f in factors:
+                imgs[f"{Path(c).stem}, gain x{f:g}"] = (gain_imgs[c][f], scene_at_gain(scene_c, scene_c.amplifier.gain * f))
+    what = f"backend {backend}" + (f", profile {profile}" if profile else "")
+    n_read = sorted({int(im.n_readings) for im in images.values() if im.n_readings})
+    grid = sorted({round(float(im.x_m[1] - im.x_m[0]) * 1e3, 3) for im in images.values()})
+    paths["images"] = plot_images(imgs, out / "images.png",
+                                  title=f"{title}: the electric images ({what}; {'/'.join(f'{g:g}' for g in grid)} mm grid"
+                                        + (f", {'/'.join(map(str, n_read))} readings a point" if n_read else "")
+                                        + (f"; each condition at gain x1 and x{', x'.join(f'{f:g}' for f in factors)}"
+                                           if factors else "") + ")")
+    paths["summary"] = plot_summary(recs, out / "summary.png", controllers=columns, by=by,
+                                    title=f"{title} ({what}, {counted(trials, 'start')} per condition)")
     log.release()
     return {"rows": rows, "paths": paths, "trials": recs, "failures": failures,
-            "recording_errors": recording_errors}
+            "recording_errors": recording_errors, "columns": columns}
 
 
 def _record_image_job(job):

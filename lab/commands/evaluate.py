@@ -8,13 +8,13 @@ Needs gymnasium (the optional extra ``[gym]``); without it the command says so (
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
 from electrolocation.lab.args import int_at_least
+from electrolocation.lab.outputs import json_text
 from electrolocation.lab.profiles import parse_gains
-from electrolocation.lab.stats import SUCCESS_RULE
+from electrolocation.lab.stats import SUCCESS_RULE, counted
 
 ENV_DEFAULT = "electrolocation/Localise-v0"
 POLICY_HELP = ("a baseline (random-walk, min-variance, expected-variance, info-gain), module:callable (a policy "
@@ -103,10 +103,7 @@ def check_evaluate(args):
         if "gain_switching" in kwargs and isinstance(policy, (LinearPolicy, MLPPolicy)):
             raise UsageError(f"--gains: the parameter file {spec!r} holds a policy that chooses a move only; with "
                              f"gain switching the action is {{'move': ..., 'gain': ...}}; run it without --gains")
-    out = check_output_dir("--out", args.out)
-    if (out / "episodes.jsonl").exists() and not args.overwrite:
-        raise UsageError(f"{out} already holds an evaluation ({out / 'episodes.jsonl'}); --overwrite replaces it, "
-                         f"or choose another --out")
+    check_output_dir("--out", args.out, holds=("episodes.jsonl",), what="an evaluation", overwrite=args.overwrite)
     return kwargs, labels
 
 
@@ -122,7 +119,7 @@ def episode_job(job) -> dict:
     """One episode (a picklable, module-level function of its job, for the executors)."""
     env_id, kwargs, spec, label, index, seed = job
     from electrolocation.lab.gym_policies import load_policy, run_episode
-    key = (env_id, json.dumps(kwargs, sort_keys=True))
+    key = (env_id, json_text(kwargs, sort_keys=True))
     env = _ENVS.get(key)
     if env is None:
         env = _ENVS[key] = _gym().make(env_id, **kwargs)
@@ -159,12 +156,13 @@ def cmd_evaluate(args) -> int:
     recs = [records[k] for k in jobs if k in records]          # policy by policy, episode by episode
     rows = table_rows(recs, controllers=tuple(labels))
     scene = recs[0]["condition"] if recs else (args.scene or _default_scene(args.env))
-    md = to_markdown(rows, title=f"{args.env} on {scene}: {args.episodes} episodes per policy (seeds {args.seed}.."
-                                 f"{args.seed + args.episodes - 1}), backend {args.backend}, M = {args.particles}",
+    seeds = f"seed {args.seed}" if args.episodes == 1 else f"seeds {args.seed}..{args.seed + args.episodes - 1}"
+    md = to_markdown(rows, title=f"{args.env} on {scene}: {counted(args.episodes, 'episode')} per policy ({seeds}), "
+                                 f"backend {args.backend}, M = {args.particles}",
                      table="table2" if args.env.endswith("MapLocalise-v0") else "table1")
     if failures:
         md += f"\n{len(failures)} episode(s) could not be run and are not counted above: {failures[0].reason}\n"
-    lines = "".join(json.dumps(r) + "\n" for r in recs)
+    lines = "".join(json_text(r) + "\n" for r in recs)
     written = [save_or_rescue(lambda p: p.write_text(lines, encoding="utf-8"), out / "episodes.jsonl", "episodes.jsonl"),
                save_or_rescue(lambda p: p.write_text(md, encoding="utf-8"), out / "evaluate.md", "evaluate.md"),
                save_or_rescue(lambda p: p.write_text(to_csv(rows), encoding="utf-8"), out / "evaluate.csv",

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import sys
 
 import numpy as np
@@ -10,24 +9,29 @@ import numpy as np
 from electrolocation.estimator.controllers import CONTROLLERS
 from electrolocation.lab.args import (add_backend_argument, add_ideal_argument, add_recording_arguments, check_common,
                                       int_at_least, parse_xy_mm, scene_from_args)
+from electrolocation.lab.outputs import json_text
 from electrolocation.lab.profiles import add_profile_arguments, resolve_profile
-from electrolocation.lab.stats import SUCCESS_RULE
+from electrolocation.lab.stats import SUCCESS_RULE, counted
 
 IMAGE_HELP = ("electric image: 'model' (the field solver's, the paper's future-work option), 'record' "
               "(survey the grid with this backend first), or an npz from 'electrolocate image' (it must have "
               "been made for this scene's setup; with --gains, one npz per gain, comma-separated)")
 
+VERDICT_EXIT = (" A FAILURE is a result, not a failed run: the exit status is 0 whatever the verdict (1 only "
+                "if the run itself failed, e.g. a device); a script tests \"success\" in --json (demo: "
+                "result.json).")
+
 
 def add_commands(sub) -> None:
     p = sub.add_parser("locate", help="localise the target (or the map origin) with the particle filter",
                        description="One localisation (paper section IV): sense, update the belief, move, until "
-                                   "sqrt(trace P) <= 10 mm or 35 steps. " + SUCCESS_RULE)
+                                   "sqrt(trace P) <= 10 mm or 35 steps. " + SUCCESS_RULE + VERDICT_EXIT)
     p.add_argument("scene", metavar="SCENE", help="built-in scene name or path to a TOML file")
     p.add_argument("--controller", choices=CONTROLLERS, default=None,
                    help="how the next move is chosen (default: the profile's; paper: min-variance)")
     p.add_argument("--method", choices=("fast", "exact"), default="fast",
                    help="min-variance, expected-variance and info-gain method (default: fast)")
-    p.add_argument("--seed", type=int, default=0, help="seed of every random stream (default 0)")
+    p.add_argument("--seed", type=int_at_least(0), default=0, help="seed of every random stream (default 0)")
     p.add_argument("--start", type=parse_xy_mm, metavar="X_MM,Y_MM",
                    help="carriage start [mm], e.g. --start -20,15 (default: drawn uniformly in the start box)")
     p.add_argument("--image", default="model", metavar="model|record|FILE.npz", help=IMAGE_HELP + " (default: model)")
@@ -52,10 +56,12 @@ def add_commands(sub) -> None:
 
     p = sub.add_parser("demo", help="full localisation on the default scene, with its pictures",
                        description="Record the default scene's electric image, localise the sphere, and write "
-                                   "image.png, localisation.png and result.json. " + SUCCESS_RULE)
+                                   "image.png, localisation.png and result.json. " + SUCCESS_RULE + VERDICT_EXIT)
     p.add_argument("--out", default="electrolocate-demo", metavar="DIR",
-                   help="where the pictures and result.json go (default: electrolocate-demo)")
-    p.add_argument("--seed", type=int, default=0, help="(default 0)")
+                   help="where the pictures and result.json go (default: electrolocate-demo); a folder that "
+                        "already holds a demo's result.json or pictures is refused without --overwrite")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier demo's files in --out")
+    p.add_argument("--seed", type=int_at_least(0), default=0, help="(default 0)")
     p.add_argument("--controller", choices=CONTROLLERS, default=None,
                    help="(default: the profile's; paper: min-variance)")
     p.add_argument("--image", default="record", metavar="model|record|FILE.npz",
@@ -296,7 +302,7 @@ def run_locate(args, scene, *, history=None, image=None):
     out["field"] = field_metadata(scene)
     draw = rig_draw(backend)
     if draw is not None:
-        out["rig"] = draw
+        out["imperfections"] = draw      # this run's draw of the scene's imperfections (any backend)
     return res, out, first_image(image)
 
 
@@ -324,13 +330,15 @@ def cmd_locate(args) -> int:
         title = f"{scene.name}, {args.controller}"
         truth = np.array(out["truth_mm"]) * 1e-3
         where, ok = save_or_rescue(lambda p: plot_sequence(hist, image, scene, p, truth_xy_m=truth,
-                                                           title=title), args.png, "the --png figure")
+                                                           title=title, gains=out.get("gains"),
+                                                           gain_factors=out.get("gain_factors")),
+                                   args.png, "the --png figure")
         code = 0 if ok else 1
     if args.json:
-        print(json.dumps(out))
+        print(json_text(out))
     else:
         verdict = "SUCCESS" if res.success else "FAILURE"
-        print(f"{scene.name} / {args.controller} / backend {args.backend}: {verdict} after {res.steps} steps, "
+        print(f"{scene.name} / {args.controller} / backend {args.backend}: {verdict} after {counted(res.steps, 'step')}, "
               f"estimate ({out['estimate_mm'][0]:.1f}, {out['estimate_mm'][1]:.1f}) mm, "
               f"error {out['error_mm']:.1f} mm (Cramer-Rao bound {_mm(out.get('crb_mm'))}), "
               f"spread {out['spread_mm']:.1f} mm, "
@@ -345,8 +353,11 @@ def cmd_locate(args) -> int:
     return code
 
 
-def _mm(v) -> str:
-    return "-" if v is None else f"{v:.2f} mm"
+def _mm(v, nd: int = 2) -> str:
+    return "-" if v is None else f"{v:.{nd}f} mm"
+
+
+DEMO_FILES = ("result.json", "image.png", "localisation.png")
 
 
 def cmd_demo(args) -> int:
@@ -363,7 +374,7 @@ def cmd_demo(args) -> int:
         scene = scene.as_ideal()
     ns = argparse.Namespace(**vars(args))
     ns.start, ns.json, ns.method, ns.png, ns.command_name = None, False, "fast", None, "demo"
-    out_dir = check_output_dir("--out", args.out)
+    out_dir = check_output_dir("--out", args.out, holds=DEMO_FILES, what="a demo", overwrite=args.overwrite)
     image = check_locate(ns, scene)
     hist = HistoryRecorder()
     res, out, image = run_locate(ns, scene, history=hist, image=image)
@@ -372,12 +383,14 @@ def cmd_demo(args) -> int:
                                                                     if (ns.image_step or 0) > 0 else "")),
                               out_dir / "image.png", "the electric image figure"),
                save_or_rescue(lambda p: plot_sequence(hist, image, scene, p, truth_xy_m=np.array(out["truth_mm"]) * 1e-3,
-                                                      title=f"{scene.name}, {args.controller}, backend {args.backend}"),
+                                                      title=f"{scene.name}, {args.controller}, backend {args.backend}",
+                                                      gains=out.get("gains"),
+                                                      gain_factors=out.get("gain_factors")),
                               out_dir / "localisation.png", "the localisation figure"),
-               save_or_rescue(lambda p: p.write_text(json.dumps(out, indent=1), encoding="utf-8"),
+               save_or_rescue(lambda p: p.write_text(json_text(out, indent=1), encoding="utf-8"),
                               out_dir / "result.json", "result.json")]
     verdict = "SUCCESS" if res.success else "FAILURE"
-    print(f"{scene.name}: {verdict} in {res.steps} steps, error {out['error_mm']:.1f} mm "
-          f"(start {out['start_mm'][0]:.0f}, {out['start_mm'][1]:.0f} mm)")
+    print(f"{scene.name}: {verdict} in {counted(res.steps, 'step')}, error {_mm(out['error_mm'], 1)} "
+          f"(Cramer-Rao bound {_mm(out.get('crb_mm'))}), start ({out['start_mm'][0]:.0f}, {out['start_mm'][1]:.0f}) mm")
     print(f"wrote {written[0][0]} (electric image), {written[1][0]} (Fig. 6-style sequence), {written[2][0]}")
     return 0 if all(ok for _, ok in written) else 1

@@ -23,7 +23,7 @@ def _add_run_arguments(p, *, out_required: bool = False, out_default: str | None
                    help="run trials on a Dask cluster (local:N starts a LocalCluster of N workers)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--resume", action="store_true", help="carry on the run in DIR: skip the trials already in "
-                                                         "DIR/trials.jsonl")
+                                                         "DIR/trials.jsonl (a DIR without a run is refused)")
     g.add_argument("--overwrite", action="store_true", help="replace the trials already in DIR (without it, and "
                                                             "without --resume, a folder with trials is refused)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -40,10 +40,12 @@ def add_commands(sub) -> None:
         p.add_argument("--controllers", default=None, metavar="A,B",
                        help=f"controllers to compare (default: the profile's; paper: random-walk,min-variance; "
                             f"any of {', '.join(CONTROLLERS)})")
-        p.add_argument("--seed", type=int, default=0, help="(default 0)")
+        p.add_argument("--seed", type=int_at_least(0), default=0, help="(default 0)")
         p.add_argument("--method", choices=("fast", "exact"), default="fast", help="(default: fast)")
         p.add_argument("--particles", type=int_at_least(10), default=2500, help="particles M (default 2500)")
-        p.add_argument("--conditions", metavar="A,B", help="only these scenes (default: the paper's)")
+        p.add_argument("--conditions", metavar="A,B",
+                       help=f"only these scenes (default: the paper's), each a "
+                            f"{'target' if name == 'table1' else 'map'} scene")
         p.add_argument("--paper-filter", action="store_true",
                        help="the paper's plain update (no kernel smoothing, tempering or depletion guard)")
         add_profile_arguments(p, table=True)
@@ -72,7 +74,7 @@ def _executor(args):
 def cmd_table(args) -> int:
     from electrolocation.estimator.backend import UsageError
     from electrolocation.lab.experiments import TABLE1_CONDITIONS, TABLE2_CONDITIONS, run_table
-    from electrolocation.lab.outputs import check_output_dir
+    from electrolocation.lab.outputs import check_output_dir, check_resume
     resolve_profile(args, table=True)
     conds = TABLE1_CONDITIONS if args.table == "table1" else TABLE2_CONDITIONS
     if args.conditions:
@@ -94,22 +96,34 @@ def cmd_table(args) -> int:
     ex_spec = _executor(args)
     check_common(args)
     check_output_dir("--out", args.out)
+    if args.resume:
+        check_resume(args.out)
     if args.rrd_dir:
         check_output_dir("--rrd-dir", args.rrd_dir)
+    if args.serve_web is not None and args.rrd_dir:
+        raise UsageError("--serve-web streams the first trial of each condition; with --rrd-dir every trial "
+                         "goes to its file and none to a viewer: choose one")
     connect = args.connect
     if args.spawn:
         from electrolocation.lab.recording import spawn_viewer
         connect = spawn_viewer() or connect
+    if args.serve_web is not None:
+        from electrolocation.lab.recording import viewer_urls
+        connect = viewer_urls(args, connect)
     res = run_table(conds, args.out, table=args.table, trials=args.trials, executor_spec=ex_spec,
                     controllers=ctrls, resume=args.resume, overwrite=args.overwrite, backend=args.backend,
                     seed=args.seed, method=args.method, n_particles=args.particles,
                     progress=not args.no_progress, paper_filter=args.paper_filter, rrd_dir=args.rrd_dir,
                     first_rrd=args.rrd, rrd_connect=connect, rig=args.rig, ideal=args.ideal, stop_rule=args.stop_rule,
                     stop_mm=args.stop_mm, jitter=args.jitter, gain_factors=args.gains, depth_sd_mm=args.depth_sd,
-                    image_step_mm=args.image_step)
+                    image_step_mm=args.image_step, profile=getattr(args, "profile", None) or "paper")
     print(res["paths"]["md"].read_text(encoding="utf-8"))
     for v in res["paths"].values():
         print(f"wrote {v}")
+    earlier = [c for c in res["columns"] if c not in ctrls]
+    if earlier:
+        print(f"electrolocate {args.table}: note: the table also has the rows of {', '.join(earlier)}, whose "
+              f"trials were already in {args.out} (the same starts)", file=sys.stderr)
     code = 0
     if res["failures"]:
         print(f"electrolocate {args.table}: {len(res['failures'])} trial(s) failed to run; "
@@ -125,7 +139,7 @@ def cmd_table(args) -> int:
 def cmd_sweep(args) -> int:
     from dataclasses import replace
 
-    from electrolocation.lab.outputs import check_output_dir
+    from electrolocation.lab.outputs import check_output_dir, check_resume
     from electrolocation.lab.sweep import run_sweep
     from electrolocation.lab.sweep_spec import load_sweep
     sweep = load_sweep(args.sweep_file)
@@ -133,6 +147,8 @@ def cmd_sweep(args) -> int:
         sweep = replace(sweep, backend=args.backend)
     ex_spec = _executor(args)
     check_output_dir("--out", args.out)
+    if args.resume:
+        check_resume(args.out)
     res = run_sweep(sweep, args.out, executor_spec=ex_spec, resume=args.resume, overwrite=args.overwrite,
                     progress=not args.no_progress)
     print(res["paths"]["md"].read_text(encoding="utf-8"))
