@@ -57,6 +57,14 @@ INTERFACES = ("none", "double-layer")
 # multipole series and the surface and floor reflected to convergence; other shapes keep Eq. 1's
 # dipole model for now, and say so in every run's metadata).
 FIELD_MODELS = ("dipole", "exact")
+# [field] shapes / spheres (only with model = "exact"; electrolocation.twin.field, docs/physics.md):
+# "bem" solves the ellipsoids and meshes (shapes) or the spheres too (spheres) by the boundary-element
+# method (electrolocation.twin.bem), together, so that they polarise each other. Off by default: a
+# direct BEM reading costs 2-7 ms against Eq. 1's ~10 us (docs/bem.md), too slow for the built-in
+# scenes' trials and tables; columns always keep their line dipoles (the BEM refuses the poses
+# near them that the map needs).
+FIELD_SHAPES = ("dipole", "bem")
+FIELD_SPHERES = ("series", "bem")
 # The exact sphere series meets its tolerance within its N_MAX = 1024 terms for a ratio
 # x = a^2 / (d rho) <= SERIES_X_MAX (electrolocation.twin.sphere), so under the exact model a
 # sphere must keep a gap of at least a (1 / sqrt(SERIES_X_MAX) - 1), 1 % of its radius, from the
@@ -359,6 +367,10 @@ class Scene:
     # model mismatch a real rig imposes on an estimator that images with Eq. 1
     field_model: str = "dipole"
     image_field_model: str | None = None
+    # under field_model "exact": the ellipsoids' and meshes' model ([field] shapes, FIELD_SHAPES) and
+    # the spheres' ([field] spheres, FIELD_SPHERES); "bem" is the boundary-element solve
+    field_shapes: str = "dipole"
+    field_spheres: str = "series"
     # "target": the first object is a target to localise (Table I);
     # "map": the whole layout is a map the robot localises itself in (Table II).
     task: str = "target"
@@ -373,6 +385,9 @@ class Scene:
         for what, v in (("field_model", self.field_model), ("image_field_model", self.image_field_model)):
             if v is not None and v not in FIELD_MODELS:
                 raise ValueError(f"Scene {self.name!r}: {what} must be one of {FIELD_MODELS}, got {v!r}")
+        if self.field_shapes not in FIELD_SHAPES or self.field_spheres not in FIELD_SPHERES:
+            raise ValueError(f"Scene {self.name!r}: field shapes / spheres must be one of {FIELD_SHAPES} / "
+                             f"{FIELD_SPHERES}, got {self.field_shapes!r} / {self.field_spheres!r}")
 
     @property
     def target(self) -> SceneObject:
@@ -439,10 +454,16 @@ class Scene:
                 if not skip:
                     out.append(line)
             text = "\n".join(out).rstrip("\n") + f'\n\n[field]\nmodel = "{model}"\n'
+            if model == "exact" and self.field_shapes != "dipole":
+                text += f'shapes = "{self.field_shapes}"\n'
+            if model == "exact" and self.field_spheres != "series":
+                text += f'spheres = "{self.field_spheres}"\n'
             if image_model is not None and image_model != model:
                 text += f'image_model = "{image_model}"\n'
+        keep = model == "exact"          # shapes / spheres are keys of the exact model only
         return replace(self, field_model=model, image_field_model=None if image_model == model else image_model,
-                       text=text)
+                       text=text, field_shapes=self.field_shapes if keep else "dipole",
+                       field_spheres=self.field_spheres if keep else "series")
 
     def as_ideal(self) -> "Scene":
         """This scene with every imperfection off (``--ideal``)."""
@@ -455,7 +476,7 @@ _SCHEMA: dict[str, dict[str, type | tuple]] = {
     "scene": {"name": str, "description": str, "task": str},
     "water": {"conductivity_us_per_cm": (int, float), "depth_mm": (int, float)},
     "tank": {"size_mm": list, "boundary_images": bool},
-    "field": {"model": str, "image_model": str},
+    "field": {"model": str, "image_model": str, "shapes": str, "spheres": str},
     "electrodes": {"emitter_spacing_mm": (int, float), "sensor_spacing_mm": (int, float),
                    "depth_mm": (int, float), "wire_diameter_mm": (int, float),
                    "exposed_length_mm": (int, float), "interface_impedance_ohm": (int, float),
@@ -689,6 +710,11 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
             raise _fail(source, f"field.{key}", f"expected one of {list(FIELD_MODELS)}, got {fd[key]!r}")
     field_model = fd.get("model", "dipole")
     image_field_model = fd.get("image_model")
+    for key, allowed, default in (("shapes", FIELD_SHAPES, "dipole"), ("spheres", FIELD_SPHERES, "series")):
+        if key in fd and fd[key] not in allowed:
+            raise _fail(source, f"field.{key}", f"expected one of {list(allowed)}, got {fd[key]!r}")
+        if fd.get(key, default) != default and field_model != "exact":
+            raise _fail(source, f"field.{key}", f'{fd[key]!r} needs model = "exact" (the dipole model is Eq. 1 for every object)')
     if image_field_model == field_model:
         image_field_model = None
     if "exact" in (field_model, image_field_model):
@@ -704,7 +730,8 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
                  electrodes=electrodes, amplifier=amp, objects=tuple(objects), workspace=workspace,
                  start_box=start_box, image_grid=grid, boundary_images=tk.get("boundary_images", False),
                  imperfections=imperfections, task=task, source=source, text=text, field_model=field_model,
-                 image_field_model=image_field_model)
+                 image_field_model=image_field_model, field_shapes=fd.get("shapes", "dipole"),
+                 field_spheres=fd.get("spheres", "series"))
 
 
 def _interface(source, where, o, sigma_w, *, field_model) -> tuple[float | None, float | None]:

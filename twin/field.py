@@ -193,7 +193,22 @@ OBJECT_MODELS = {
     "ellipsoid-dipole": "the ellipsoid's polarisation tensor (a point dipole), first-order mirrors",
     "mesh-ellipsoid-dipole": "the inertia-equivalent ellipsoid's point dipole, first-order mirrors",
     "column-line-dipoles": "a depth-resolved line of 2-D dipoles, first-order mirrors",
+    "bem": "a boundary-element solve of the object's own surface (twin.bem), jointly with the scene's other bem "
+           "objects (they polarise each other), the surface and floor by the image series (bem.IMAGE_ORDER "
+           "reflections); summed with the other objects' terms",
 }
+
+# The boundary-element objects ([field] shapes / spheres = "bem", docs/physics.md): each object's
+# surface starts at BEM_PANELS panels (docs/bem.md: a sphere within 0.5 % of the series' peak at
+# 2,000) and is refined, up to BEM_MAX_PANELS for all of them together, until no electrode on the
+# electrodes' plane can come nearer a panel than bem.MIN_CLEARANCE_RATIO panel sizes (the solver's
+# 0.5 % rule); beyond that the scene is refused. 8,000 panels is a 512 MB matrix and ~30 s of set-up
+# on the 2-core machine. Columns are never bem (their carriage poses beside the column are refused
+# by that rule: 48 % of the six-column map's grid, docs/bem.md).
+BEM_PANELS = 2000
+BEM_MAX_PANELS = 8000
+BEM_SOLVERS = 4                         # solvers kept for moved objects (each a factorised matrix)
+BEM_CHUNK = 256                         # poses per batched solve (the densities: M x 256 floats)
 
 
 # The near/far rule of the exact model: a sphere whose higher multipoles (n >= 2) stay below this
@@ -220,15 +235,29 @@ def far_sphere(scene: Scene, obj, k: float | None = None) -> bool:
     return bool(x < 1 and k * cs * a / (g * g) * x * x / (1 - x) <= FAR_NOISE_FRACTION * scene.amplifier.input_noise_v)
 
 
+def is_bem_object(scene: Scene, obj) -> bool:
+    """Whether ``obj`` is read by the boundary-element solve: under ``[field] model = "exact"``, an
+    ellipsoid or mesh with ``[field] shapes = "bem"``, a sphere with ``[field] spheres = "bem"``
+    (never a column)."""
+    if scene.field_model != "exact":
+        return False
+    if obj.shape == "sphere":
+        return scene.field_spheres == "bem"
+    return obj.shape in ("ellipsoid", "mesh") and scene.field_shapes == "bem"
+
+
 def object_models(scene: Scene) -> tuple[str, ...]:
     """The field model each object of ``scene`` is read with (keys of OBJECT_MODELS): under
-    ``[field] model = "exact"`` a sphere takes its exact series (a far one Eq. 1, FAR_NOISE_FRACTION);
-    every other shape keeps its dipole model in either mode (a boundary-element solve is the exact
-    path for them, not yet here)."""
+    ``[field] model = "exact"`` a sphere takes its exact series (a far one Eq. 1, FAR_NOISE_FRACTION),
+    or the boundary-element solve with ``[field] spheres = "bem"``; ellipsoids and meshes the
+    boundary-element solve with ``[field] shapes = "bem"``, else their dipole model, as columns
+    always (:func:`is_bem_object`)."""
     out = []
     k = emitter_current_a(scene) / (_FOUR_PI * scene.water_conductivity_s_per_m)
     for o in scene.objects:
-        if o.shape == "sphere":
+        if is_bem_object(scene, o):
+            out.append("bem")
+        elif o.shape == "sphere":
             if scene.field_model != "exact":
                 out.append("dipole")
             else:
@@ -253,8 +282,13 @@ def field_metadata(scene: Scene) -> dict:
                 f"term, {MULTIPOLE_REFLECTIONS} for the higher multipoles); other objects first-order mirrors")
     else:
         refl = "surface and floor, first-order mirrors"
+    if scene.boundary_images and "bem" in counts:
+        from electrolocation.twin.bem import IMAGE_ORDER
+        refl += f"; bem objects: the two-plane image series, {IMAGE_ORDER} reflections"
     out = {"model": scene.field_model, "image_model": scene.image_model, "objects": counts,
            "reflections": refl}
+    if scene.field_model == "exact":
+        out["shapes"], out["spheres"] = scene.field_shapes, scene.field_spheres
     if scene.objects:
         out["target"] = f"{scene.objects[0].name}: {models[0]}"
     return out
@@ -341,13 +375,14 @@ class FieldModel:
         # [field] model = "exact": spheres take the full series (electrolocation.twin.sphere); every
         # other object keeps its dipole model (object_models names each)
         self.model = scene.field_model
+        self.is_bem = np.array([is_bem_object(scene, o) for o in objs], dtype=bool)
         self.is_exact_sphere = np.array([self.model == "exact" and o.shape == "sphere" and not far_sphere(scene, o, self.k)
-                                         for o in objs], dtype=bool)
+                                         for o in objs], dtype=bool) & ~self.is_bem
         # cylinders: dphi = s E_h.r_h/|r_h|^2 with s = chi2 a^2; solids: dphi = (A E).r/|r|^3
         self.strength = contrast_cylinder(sig, self.sigma_w) * self.radius_m**2
         self.tensors = np.array([np.zeros((3, 3)) if o.shape == "cylinder" else polarisation_tensor(o, self.sigma_w)
                                  for o in objs]).reshape(-1, 3, 3)
-        solid = ~self.is_cylinder & ~self.is_exact_sphere        # the point dipoles
+        solid = ~self.is_cylinder & ~self.is_exact_sphere & ~self.is_bem        # the point dipoles
         self.is_dipole_solid = solid
         self._isotropic = bool(np.all([o.shape == "sphere" for o, s in zip(objs, solid) if s]))
         self._iso_strength = self.tensors[solid, 0, 0] if solid.any() else np.zeros(0)
@@ -364,6 +399,11 @@ class FieldModel:
         # (4, 3) the tips' offsets in the order field_kernels.carriage_poses takes them
         self._tip_offsets = np.array([offs[k] for k in ("emitter_pos", "emitter_neg", "sensor_a", "sensor_b")])
         self.electrode_z_m = float(offs["sensor_a"][2])
+        self._bem_solvers: dict = {}
+        self.bem_panels = 0
+        if self.is_bem.any():
+            self._bem_centres = self.centres_m[self.is_bem].copy()
+            self._bem_solver(self._bem_centres)          # set up (and refuse a bad mesh) before any reading
 
     def _setup_exact_spheres(self, scene: Scene, objs) -> None:
         """The exact spheres' arguments of ``field_kernels.spheres``: each sphere's c_n table, the
@@ -392,6 +432,92 @@ class FieldModel:
             return sphere.coefficients(o.conductivity_s_per_m, self.sigma_w, o.radius_m, n_max=width)
         return sphere.detected_coefficients(o.conductivity_s_per_m, self.sigma_w, o.radius_m, o.double_layer_f_per_m2,
                                             o.charge_transfer_ohm_m2, self.scene.electrodes.drive_hz, n_max=width)
+
+    # ---------------------------------------------------------------- boundary-element objects
+    def _bem_solver(self, centres):
+        """The :class:`~electrolocation.twin.bem.BemSolver` of the bem objects at ``centres`` (Kb, 3),
+        assembled and factorised once per placement (BEM_SOLVERS kept). Each body is refined from
+        BEM_PANELS until an electrode on the electrodes' plane stays MIN_CLEARANCE_RATIO panel sizes
+        from every panel (the solver's 0.5 % rule), BEM_MAX_PANELS in all. Raises SceneError (one line
+        naming the scene file, the object and, for a mesh, its file) for a bad mesh or a scene the
+        rule cannot meet."""
+        from dataclasses import replace
+        from electrolocation.twin import bem
+        key = np.round(np.asarray(centres, float), 9).tobytes()
+        got = self._bem_solvers.get(key)
+        if got is not None:
+            return got
+        objs = [replace(o, position_m=tuple(float(v) for v in c))
+                for o, c in zip([o for o, b in zip(self.scene.objects, self.is_bem) if b], centres)]
+        z_e = self.electrode_z_m
+        bodies = []
+        try:
+            for o in objs:
+                panels = BEM_PANELS
+                while True:
+                    b = bem.body_from_object(o, panels=panels)
+                    tri = b.triangles()
+                    edges = np.stack([tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 1], tri[:, 0] - tri[:, 2]], axis=1)
+                    size = np.linalg.norm(edges, axis=2).max(axis=1)
+                    gap = z_e - tri.mean(axis=1)[:, 2]          # no tip on the plane comes nearer a centroid
+                    need = float((bem.MIN_CLEARANCE_RATIO * size / np.maximum(gap, 1e-12)).max())
+                    if need <= 1.0:
+                        break
+                    more = int(math.ceil(len(tri) * need * need * 1.1))
+                    if more > BEM_MAX_PANELS or panels >= BEM_MAX_PANELS:
+                        raise bem.BemError(
+                            f"object {o.name!r}: its top is {(z_e - tri[:, :, 2].max()) * 1e3:.2f} mm under the electrode "
+                            f"tips, too near for its {len(tri)}-panel surface (the 0.5 % rule needs "
+                            f"{bem.MIN_CLEARANCE_RATIO:g} panel sizes, about {more} panels, more than {BEM_MAX_PANELS}); "
+                            "move it down or use the dipole model")
+                    panels = more
+                bodies.append(b)
+            total = sum(len(b.faces) for b in bodies)
+            if total > BEM_MAX_PANELS:
+                raise bem.BemError(f"objects {[o.name for o in objs]}: {total} boundary-element panels together, "
+                                   f"more than {BEM_MAX_PANELS} (a {total}^2 matrix); use the dipole model for some")
+            planes = (0.0, -self.depth_m) if self.images else ()
+            solver = bem.BemSolver(bodies, self.sigma_w, planes=planes)
+        except (bem.BemError, ValueError, OSError) as exc:
+            msg = str(exc)
+            for o in objs:
+                if o.mesh_file and repr(o.name) in msg:
+                    msg = f"{msg} (mesh file {o.mesh_file})"
+                    break
+            raise SceneError(f"{self.scene.source}: [field] boundary-element model: {msg}") from None
+        if len(self._bem_solvers) >= BEM_SOLVERS:
+            self._bem_solvers.pop(next(iter(self._bem_solvers)))
+        self._bem_solvers[key] = solver
+        self.bem_panels = solver.panels
+        return solver
+
+    def _bem_add(self, pts, ep, en, centres, out) -> None:
+        """Add the bem objects' perturbation at sensor points ``pts`` (n, P, 3) for emitters ``ep``,
+        ``en`` (n, 3) into ``out`` (n, P): one joint solve of all of them. ``centres`` are all the
+        objects' centres (K, 3), (n, K, 3) or None (the scene's). Moved objects: a common horizontal
+        move is the tips moved the other way (the planes are horizontal); any other gets its own
+        solver (:meth:`_bem_solver`)."""
+        n = len(pts)
+        if centres is None:
+            groups = [(slice(0, n), np.zeros(3), self._bem_centres)]
+        else:
+            c = np.asarray(centres, float)
+            c = c[None] if c.ndim == 2 else c
+            groups = []
+            for i in range(len(c)) if len(c) > 1 else [None]:
+                cb = (c[0] if i is None else c[i])[self.is_bem]
+                d = cb - self._bem_centres
+                sl = slice(0, n) if i is None else slice(i, i + 1)
+                if np.all(np.abs(d - d[0]) < 1e-12) and abs(d[0, 2]) < 1e-12:
+                    groups.append((sl, d[0], self._bem_centres))
+                else:
+                    groups.append((sl, np.zeros(3), cb))
+        q = np.array([self.k, -self.k])
+        for sl, shift, cb in groups:
+            solver = self._bem_solver(cb)
+            p, src = pts[sl] - shift, np.stack([ep[sl], en[sl]], axis=1) - shift
+            for s in range(0, len(p), BEM_CHUNK):
+                out[sl][s:s + BEM_CHUNK] += solver.perturbation(p[s:s + BEM_CHUNK], src[s:s + BEM_CHUNK], q, check=False)
 
     def object_models(self) -> tuple[str, ...]:
         """The field model of each object, in the scene's order (what every run's metadata lists)."""
@@ -464,6 +590,8 @@ class FieldModel:
                     self.k, c[i, o], self.radius_m[o], self._sphere_coef[j], np.stack([ep[i, 0], en[i, 0]]), points[i],
                     dipole_order=self.dipole_reflections, multipole_order=self.multipole_reflections,
                     depth_m=self.depth_m, abs_tol=self._abs_tol)
+        if self.is_bem.any():
+            self._bem_add(points, ep[:, 0], en[:, 0], None if centres_m is None else c, out)
         if sph.any():
             e_f = self.field(c[:, sph], ep, en)                   # (N,Ks,3) at each centre
             if self._isotropic:
@@ -579,6 +707,8 @@ class FieldModel:
         if cc.shape[1]:
             field_kernels.columns(pts, ep, en, cc, self._column_strength, self._column_radius, _GL_X, _GL_W, self.k,
                                   self.images, self.depth_m, out)
+        if self._bem_solvers:
+            self._bem_add(pts, ep, en, centres_m, out)
         return float(out[0, 0] - out[0, 1])
 
     def tips_potential_difference_v(self, tips) -> float:
@@ -636,9 +766,10 @@ class FieldModel:
         """(signal [V] (N,), its slope d signal / d rel [V/m] (N, 2)) with the truth at (N, 2)
         sensor-frame offsets: :meth:`sensor_frame_signal_v` and its exact derivative, differentiated
         term by term in the compiled loop (``field_kernels.solids_slope``). None for a scene with
-        columns (their depth nodes move with the sensors; the caller takes central differences)."""
+        columns (their depth nodes move with the sensors) or boundary-element objects (the caller takes
+        central differences)."""
         from electrolocation.twin import field_kernels
-        if self.is_cylinder.any():
+        if self.is_cylinder.any() or self.is_bem.any():
             return None
         rel = np.atleast_2d(np.asarray(rel_xy_m, float))
         signal, slope = np.empty(len(rel)), np.empty((len(rel), 2))
@@ -659,9 +790,10 @@ class FieldModel:
     def sensor_frame_slope_point(self, x_m: float, y_m: float):
         """:meth:`sensor_frame_slope_v` at one sensor-frame point, in scalars: (signal [V], d signal /
         d x, d signal / d y [V/m]), the same compiled loops on one pose without the batch's chunking
-        and reshaping (the Cramer-Rao bound at the truth, every step). None for a scene with columns."""
+        and reshaping (the Cramer-Rao bound at the truth, every step). None for a scene with columns or
+        boundary-element objects."""
         from electrolocation.twin import field_kernels
-        if self.is_cylinder.any():
+        if self.is_cylinder.any() or self.is_bem.any():
             return None
         pts, ep, en = np.empty((1, 2, 3)), np.empty((1, 3)), np.empty((1, 3))
         field_kernels.carriage_poses(np.asarray(self.scene.truth_xy_m, float), -1.0, np.array([[x_m, y_m]], float),
@@ -733,4 +865,6 @@ class FieldModel:
         else:
             edges = np.linspace(0, n, threads + 1).astype(int)
             list(_thread_pool(threads).map(run, edges[:-1], edges[1:]))
+        if self._bem_solvers:              # numba's own threads, after the others' sums
+            self._bem_add(points, ep, en, centres_m, out)
         return out
