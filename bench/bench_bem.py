@@ -9,10 +9,15 @@
 - the six-column map (global-six-cylinders, each column floor to surface, open at the two
   insulating planes, rings graded about the electrodes' depth): set-up, table over the workspace,
   then 100,000 readings (target <= 5 s after set-up);
+- the FieldModel path (``[field] spheres / shapes = "bem"``, twin.field): readings a second of a
+  boundary-element object through ``FieldModel.tips_signal_v`` (the twin's one-pose reading) and
+  ``carriage_signal_v`` (a batch of 1,000), each as a ratio to the same scene's Eq. 1 path
+  (``model = "dipole"``) in the same run: the 12.7 mm steel sphere (2,000 panels) and the capsule
+  mesh (refined to the clearance rule); ``--field-model`` runs only this;
 - ``--convergence``: the sphere against the Legendre series by panel count, and the two-plane
   image series by order (the tables of docs/bem.md).
 
-    python bench/bench_bem.py [--repeats 3] [--map-step-mm 2] [--sphere-step-mm 2] [--convergence]
+    python bench/bench_bem.py [--repeats 3] [--map-step-mm 2] [--sphere-step-mm 2] [--convergence] [--field-model]
 """
 
 from __future__ import annotations
@@ -105,15 +110,48 @@ def convergence(sw=0.016):
         print(label, {o: f"{np.abs(r - rows[16]).max() / peak:.1e}" for o, r in rows.items() if o != 16})
 
 
+def field_model_path(repeats: int) -> None:
+    """Readings a second through FieldModel for a bem object, against Eq. 1's path in the same run."""
+    from dataclasses import replace
+    from electrolocation.models.scene import parse_scene
+    rng = np.random.default_rng(1)
+    print("FieldModel path: readings a second, a boundary-element object against Eq. 1 (model = \"dipole\")")
+    print("| scene, key | panels | set-up s | one-pose readings/s (tips_signal_v) | ratio to Eq. 1 | "
+          "batched readings/s (1,000) | ratio to Eq. 1 |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for name, key in (("small-steel-fresh", 'spheres = "bem"'), ("capsule-steel-fresh", 'shapes = "bem"')):
+        sc = load_scene(name)
+        bem_sc = parse_scene(sc.text.replace('model = "exact"', f'model = "exact"\n{key}', 1), source=sc.source)
+        t = time.perf_counter()
+        fm = FieldModel(bem_sc)
+        setup = time.perf_counter() - t
+        eq1 = FieldModel(replace(sc, field_model="dipole"))
+        xy = rng.uniform(-0.04, 0.04, (1000, 2))
+        tips = [np.ascontiguousarray(fm._tip_offsets + np.array([*p, 0.0])) for p in xy[:20]]
+        for f in (fm, eq1):
+            f.tips_signal_v(tips[0])
+            f.carriage_signal_v(xy[:10])
+        _, one = timed(lambda: [fm.tips_signal_v(t) for t in tips], repeats)
+        _, one_eq1 = timed(lambda: [eq1.tips_signal_v(t) for t in tips], repeats)
+        _, batch = timed(lambda: fm.carriage_signal_v(xy), repeats)
+        _, batch_eq1 = timed(lambda: eq1.carriage_signal_v(xy), repeats)
+        r1, r1e, rb, rbe = 20 / one, 20 / one_eq1, 1000 / batch, 1000 / batch_eq1
+        print(f"| {name}, {key} | {fm.bem_panels} | {setup:.1f} | {r1:.0f} | 1/{r1e / r1:.0f} | {rb:.0f} | 1/{rbe / rb:.0f} |")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--map-step-mm", type=float, default=2.0)
     ap.add_argument("--sphere-step-mm", type=float, default=2.0)
     ap.add_argument("--convergence", action="store_true")
+    ap.add_argument("--field-model", action="store_true", help="only the FieldModel path's readings a second")
     args = ap.parse_args(argv)
     if args.convergence:
         convergence()
+        return
+    if args.field_model:
+        field_model_path(args.repeats)
         return
     rng = np.random.default_rng(0)
     r = args.repeats
@@ -191,6 +229,8 @@ def main(argv=None):
     print(f"  Eq. 1 (line dipoles) against the BEM over the valid poses: median |difference| "
           f"{np.median(np.abs(eq1[both] - vals[both])) / peak:.1e} of the BEM peak, BEM peak / Eq. 1 peak "
           f"{peak / np.abs(eq1[both]).max():.2f}")
+    print()
+    field_model_path(r)
 
 
 if __name__ == "__main__":
