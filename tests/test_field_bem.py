@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from electrolocation.models.scene import SceneError, load_scene, parse_scene
+from electrolocation.models.scene import Box, ImageGrid, SceneError, load_scene, parse_scene
 from electrolocation.twin.field import FieldModel, field_metadata, object_models, polarisation_tensor
 
 OBJECT = """[[objects]]
@@ -33,6 +33,12 @@ def _ellipsoid_text(obj: str = OBJECT) -> str:
     return text.replace('model = "exact"', 'model = "exact"\nshapes = "bem"', 1)
 
 
+@pytest.fixture(autouse=True)
+def _cache(tmp_path, monkeypatch):
+    """The carriage tables go to a fresh folder, never the user's cache."""
+    monkeypatch.setenv("ELECTROLOCATION_CACHE", str(tmp_path / "cache"))
+
+
 def _bem_scene(name: str, key: str) -> object:
     sc = load_scene(name)
     return parse_scene(sc.text.replace('model = "exact"', f'model = "exact"\n{key}', 1), source=sc.source)
@@ -44,7 +50,7 @@ def test_ellipsoid_far_from_the_tips_is_its_closed_form_tensor():
     exterior's higher terms ~ (a1^2 - a3^2) / r^2 < 0.4 %, the 2,000-panel mesh's ~0.3 %)."""
     sc = parse_scene(_ellipsoid_text(), source="ellipsoid.toml")
     assert object_models(sc) == ("bem",)
-    fm = FieldModel(sc)
+    fm = FieldModel(sc, bem_table=False)
     obj, c = sc.objects[0], np.array(sc.objects[0].position_m)
     tensor = polarisation_tensor(obj, fm.sigma_w)
     assert np.abs(tensor - np.diag(np.diag(tensor))).max() > 0.1 * np.abs(tensor).max()   # a rotated tensor
@@ -69,7 +75,7 @@ def test_bem_sphere_matches_the_series_through_field_model():
     series = FieldModel(load_scene("small-steel-fresh"))
     sc = _bem_scene("small-steel-fresh", 'spheres = "bem"')
     assert object_models(sc) == ("bem",) and field_metadata(sc)["target"] == "target: bem"
-    fm = FieldModel(sc)
+    fm = FieldModel(sc, bem_table=False)
     xs = np.linspace(-0.03, 0.03, 7)
     gx, gy = np.meshgrid(xs, xs)
     xy = np.stack([gx.ravel(), gy.ravel()], axis=1)
@@ -90,12 +96,12 @@ def test_moved_bem_object_is_the_solve_at_its_new_place():
     """A horizontal move of the bem objects is the carriage moved the other way; any other move
     gets its own solver: both against a model built with the object there."""
     sc = _bem_scene("small-steel-fresh", 'spheres = "bem"')
-    fm = FieldModel(sc)
+    fm = FieldModel(sc, bem_table=False)
     xy = np.array([[0.004, -0.007], [0.015, 0.01]])
     for shift in ((0.003, -0.002, 0.0), (0.0, 0.0, -0.004)):
         obj = sc.objects[0]
         moved = replace(obj, position_m=tuple(p + d for p, d in zip(obj.position_m, shift)))
-        want = FieldModel(replace(sc, objects=(moved,))).carriage_signal_v(xy)
+        want = FieldModel(replace(sc, objects=(moved,)), bem_table=False).carriage_signal_v(xy)
         got = fm.carriage_signal_v(xy, centres_m=np.array([moved.position_m]))
         assert np.allclose(got, want, rtol=1e-9, atol=1e-12 * np.abs(want).max())
 
@@ -132,7 +138,29 @@ def test_bad_mesh_is_refused_in_one_line_naming_the_file_and_object(tmp_path):
     sc = parse_scene(text, source="crossed.toml")
     assert object_models(sc) == ("bem",)
     with pytest.raises(SceneError) as err:
-        FieldModel(sc)
+        FieldModel(sc, bem_table=False)
     msg = str(err.value)
     assert "\n" not in msg and "crossed.toml" in msg and "'spindle'" in msg and str(path) in msg
     assert "self-intersects" in msg
+
+
+def test_carriage_table_is_the_direct_solve_and_is_cached_by_geometry(tmp_path):
+    """The table built at set-up (a small box here) reads within 1e-3 of the peak of direct solves
+    (docs/bem.md: 3.7e-4 at 2 mm); a second model of the same geometry loads it from the cache,
+    the same numbers; another geometry builds its own; off-table poses are direct solves."""
+    sc = _bem_scene("small-steel-fresh", 'spheres = "bem"')
+    sc = replace(sc, workspace=Box(-0.01, 0.01, -0.01, 0.01), image_grid=ImageGrid(0.008, 0.004))
+    fm = FieldModel(sc)
+    assert fm.bem_table_source.startswith("built")
+    direct = FieldModel(sc, bem_table=False)
+    xy = np.random.default_rng(5).uniform(-0.009, 0.009, (40, 2))
+    got, want = fm.carriage_signal_v(xy), direct.carriage_signal_v(xy)
+    assert np.abs(got - want).max() < 1e-3 * np.abs(want).max()
+    tips = np.ascontiguousarray(fm._tip_offsets + np.array([*xy[3], 0.0]))
+    assert fm.tips_signal_v(tips) == pytest.approx(got[3], rel=1e-12)
+    again = FieldModel(sc)
+    assert again.bem_table_source.startswith("cache") and np.array_equal(again.carriage_signal_v(xy), got)
+    far = np.array([[0.03, -0.02]])                     # off the table: a direct solve
+    assert fm.carriage_signal_v(far)[0] == pytest.approx(direct.carriage_signal_v(far)[0], rel=1e-12)
+    lower = replace(sc, objects=(replace(sc.objects[0], position_m=(0.0, 0.0, -0.07)),))
+    assert FieldModel(lower).bem_table_source.startswith("built")

@@ -209,6 +209,22 @@ BEM_PANELS = 2000
 BEM_MAX_PANELS = 8000
 BEM_SOLVERS = 4                         # solvers kept for moved objects (each a factorised matrix)
 BEM_CHUNK = 256                         # poses per batched solve (the densities: M x 256 floats)
+# The bem objects' carriage table (twin.bem.CarriageTable, built at set-up over the workspace and the
+# image's survey box, CACHE_DIR on disk keyed by a hash of the geometry): 2 mm steps, within 3.7e-4 of
+# the peak of direct solves, a median 1.2e-5 (docs/bem.md). A reading off the table (another carriage
+# height, moved objects, tips out of their rigid pattern, outside the box) is a direct solve.
+BEM_TABLE_STEP_M = 0.002
+BEM_TABLE_VERSION = 1                   # part of the cache key: bump when the solve's numbers change
+
+
+def cache_dir():
+    """Where the bem tables are kept: $ELECTROLOCATION_CACHE, else $XDG_CACHE_HOME/electrolocation,
+    else ~/.cache/electrolocation."""
+    from pathlib import Path
+    if os.environ.get("ELECTROLOCATION_CACHE"):
+        return Path(os.environ["ELECTROLOCATION_CACHE"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "electrolocation"
 
 
 # The near/far rule of the exact model: a sphere whose higher multipoles (n >= 2) stay below this
@@ -359,7 +375,9 @@ class FieldModel:
     passes the bodies' current positions.
     """
 
-    def __init__(self, scene: Scene):
+    def __init__(self, scene: Scene, *, bem_table: bool = True):
+        """``bem_table``: build (or load from :func:`cache_dir`) the bem objects' carriage table at
+        set-up; False reads them by direct solves only."""
         self.scene = scene
         self.sigma_w = scene.water_conductivity_s_per_m
         self.current_a = emitter_current_a(scene)
@@ -404,6 +422,10 @@ class FieldModel:
         if self.is_bem.any():
             self._bem_centres = self.centres_m[self.is_bem].copy()
             self._bem_solver(self._bem_centres)          # set up (and refuse a bad mesh) before any reading
+        self._bem_table = None
+        self.bem_table_source = None                      # "built" / "cache" (its path), for the record
+        if self._bem_solvers and bem_table:
+            self._bem_table = self._bem_table_setup()
 
     def _setup_exact_spheres(self, scene: Scene, objs) -> None:
         """The exact spheres' arguments of ``field_kernels.spheres``: each sphere's c_n table, the
@@ -490,6 +512,69 @@ class FieldModel:
         self._bem_solvers[key] = solver
         self.bem_panels = solver.panels
         return solver
+
+    def _bem_table_setup(self):
+        """The bem objects' :class:`~electrolocation.twin.bem.CarriageTable` over the workspace and the
+        survey box (BEM_TABLE_STEP_M), loaded from :func:`cache_dir` if a table of this very geometry
+        (bodies, conductivities, planes, images, tips, drive, grid: a SHA-256 of them) was built
+        before, else built (batched solves) and saved there."""
+        import hashlib
+        import warnings
+        from electrolocation.twin import bem
+        solver = self._bem_solver(self._bem_centres)
+        boxes = [self.scene.workspace, self.scene.survey_box]
+        h = BEM_TABLE_STEP_M
+        lo = np.floor(np.array([min(b.x_min_m for b in boxes), min(b.y_min_m for b in boxes)]) / h) * h - 2 * h
+        hi = np.ceil(np.array([max(b.x_max_m for b in boxes), max(b.y_max_m for b in boxes)]) / h) * h + 2 * h
+        x = lo[0] + h * np.arange(int(round((hi[0] - lo[0]) / h)) + 1)
+        y = lo[1] + h * np.arange(int(round((hi[1] - lo[1]) / h)) + 1)
+        digest = hashlib.sha256()
+        for part in (solver._tri, solver.lam, solver.images, self._tip_offsets, x, y,
+                     np.array([self.k, self.sigma_w, bem.FAR_RATIO, BEM_TABLE_VERSION], float)):
+            digest.update(np.ascontiguousarray(part, dtype=float).tobytes())
+        path = cache_dir() / f"bem-table-{digest.hexdigest()[:32]}.npz"
+        try:
+            with np.load(path) as z:
+                values = z["values_v"]
+            if values.shape == (len(x), len(y)):
+                self.bem_table_source = f"cache ({path})"
+                return bem.CarriageTable(x, y, values)
+        except (OSError, ValueError, KeyError):
+            pass
+        table = solver.carriage_table(self._tip_offsets, self.k, x, y)
+        self.bem_table_source = f"built ({len(x)} x {len(y)} poses)"
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(path.name + f".{os.getpid()}.tmp.npz")
+            np.savez(tmp, values_v=table.values_v)
+            os.replace(tmp, path)
+            self.bem_table_source += f", saved to {path}"
+        except OSError as exc:
+            warnings.warn(f"the boundary-element carriage table could not be cached in {path.parent}: {exc}")
+        return table
+
+    def _bem_diff(self, pts, ep, en, centres) -> np.ndarray:
+        """The bem objects' differential reading dphi(a) - dphi(b) (n,) at sensors ``pts`` (n, 2, 3)
+        for emitters ``ep``, ``en`` (n, 3): from the carriage table where the tips are the carriage's
+        rigid pattern at its height and the objects where they were set up, else direct solves."""
+        n = len(pts)
+        out = np.full(n, np.nan)
+        table = self._bem_table
+        if table is not None and (centres is None or (np.ndim(centres) == 2 and np.array_equal(
+                np.asarray(centres, float)[self.is_bem], self._bem_centres))):
+            xy = ep - self._tip_offsets[0]
+            rigid = ((np.abs(xy[:, 2]) < 1e-12) & (np.abs(en - self._tip_offsets[1] - xy).max(axis=1) < 1e-12)
+                     & (np.abs(pts[:, 0] - self._tip_offsets[2] - xy).max(axis=1) < 1e-12)
+                     & (np.abs(pts[:, 1] - self._tip_offsets[3] - xy).max(axis=1) < 1e-12))
+            if rigid.any():
+                out[rigid] = table.signal_v(xy[rigid, :2])
+        todo = np.flatnonzero(np.isnan(out))
+        if len(todo):
+            d = np.zeros((len(todo), 2))
+            c = centres if centres is None or np.ndim(centres) == 2 else np.asarray(centres)[todo]
+            self._bem_add(pts[todo], ep[todo], en[todo], c, d)
+            out[todo] = d[:, 0] - d[:, 1]
+        return out
 
     def _bem_add(self, pts, ep, en, centres, out) -> None:
         """Add the bem objects' perturbation at sensor points ``pts`` (n, P, 3) for emitters ``ep``,
@@ -681,8 +766,10 @@ class FieldModel:
         pts = np.stack([sa, sb], axis=1)
         if centres_m is not None and np.ndim(centres_m) == 2 and single:
             centres_m = np.asarray(centres_m, float)
-        dphi = self.perturbation_fast(pts, ep, en, centres_m)
+        dphi = self.perturbation_fast(pts, ep, en, centres_m, bem=False)
         sig = dphi[:, 0] - dphi[:, 1]
+        if self._bem_solvers:
+            sig = sig + self._bem_diff(pts, ep, en, centres_m)
         return float(sig[0]) if single else sig
 
     def pose_signal_v(self, emitter_pos, emitter_neg, sensor_a, sensor_b, centres_m=None) -> float:
@@ -708,7 +795,7 @@ class FieldModel:
             field_kernels.columns(pts, ep, en, cc, self._column_strength, self._column_radius, _GL_X, _GL_W, self.k,
                                   self.images, self.depth_m, out)
         if self._bem_solvers:
-            self._bem_add(pts, ep, en, centres_m, out)
+            return float(out[0, 0] - out[0, 1] + self._bem_diff(pts, ep, en, centres_m)[0])
         return float(out[0, 0] - out[0, 1])
 
     def tips_potential_difference_v(self, tips) -> float:
@@ -816,8 +903,10 @@ class FieldModel:
         for s, pts, ep, en in self._pose_chunks(origin, sign, xy, chunk):
             n = len(pts)
             centres = centres_m[s:s + n] if centres_m is not None and np.ndim(centres_m) == 3 else centres_m
-            dphi = self.perturbation_fast(pts, ep, en, centres)
+            dphi = self.perturbation_fast(pts, ep, en, centres, bem=False)
             np.subtract(dphi[:, 0], dphi[:, 1], out=out[s:s + n])
+            if self._bem_solvers:
+                out[s:s + n] += self._bem_diff(pts, ep, en, centres)
         return out
 
     def _pose_chunks(self, origin, sign: float, xy, chunk: int):
@@ -834,10 +923,12 @@ class FieldModel:
             field_kernels.carriage_poses(origin, float(sign), part, self._tip_offsets, pts, ep, en)
             yield s, pts, ep, en
 
-    def perturbation_fast(self, points, emitter_pos, emitter_neg, centres_m=None):
+    def perturbation_fast(self, points, emitter_pos, emitter_neg, centres_m=None, *, bem: bool = True):
         """:meth:`perturbation`, summed by the compiled loops of :mod:`.field_kernels`: the same
         terms (tests/test_field_kernels.py) in memory that does not grow with the objects, on up
-        to FIELD_THREADS threads over blocks of poses. Arguments and result as there."""
+        to FIELD_THREADS threads over blocks of poses. Arguments and result as there; ``bem=False``
+        leaves out the boundary-element objects (the differential readings add them from their
+        carriage table, :meth:`_bem_diff`)."""
         from electrolocation.twin import field_kernels   # numba (half a second), imported when first read
         points = np.ascontiguousarray(points, dtype=float)
         ep = np.ascontiguousarray(emitter_pos, dtype=float).reshape(-1, 3)
@@ -865,6 +956,6 @@ class FieldModel:
         else:
             edges = np.linspace(0, n, threads + 1).astype(int)
             list(_thread_pool(threads).map(run, edges[:-1], edges[1:]))
-        if self._bem_solvers:              # numba's own threads, after the others' sums
+        if bem and self._bem_solvers:              # numba's own threads, after the others' sums
             self._bem_add(points, ep, en, centres_m, out)
         return out
