@@ -37,7 +37,12 @@ def _with_field(text: str, body: str) -> str:
 
 @pytest.mark.parametrize("name", sorted(FROZEN))
 def test_dipole_is_the_old_code_bit_for_bit(name):
-    fm = FieldModel(replace(load_scene(name), field_model="dipole"))
+    sc = load_scene(name)
+    if name == "clutter-20-large-delrin-fresh":
+        # its tips went from 1 kOhm to 40 Ohm after the pin (a scene change, not the code's): the pin's
+        # scene is that one at its old impedance
+        sc = replace(sc, electrodes=replace(sc.electrodes, interface_impedance_ohm=1000.0))
+    fm = FieldModel(replace(sc, field_model="dipole"))
     readings, slope = FROZEN[name]
     assert fm.carriage_signal_v(XY).tolist() == readings
     if slope is not None:
