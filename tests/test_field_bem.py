@@ -159,7 +159,8 @@ def test_carriage_table_is_the_direct_solve_and_is_cached_by_geometry(tmp_path):
     tips = np.ascontiguousarray(fm._tip_offsets + np.array([*xy[3], 0.0]))
     assert fm.tips_signal_v(tips) == pytest.approx(got[3], rel=1e-12)
     again = FieldModel(sc)
-    assert again.bem_table_source.startswith("cache") and np.array_equal(again.carriage_signal_v(xy), got)
+    assert again.bem_table_source.startswith("cache") and not again._bem_solvers     # no assembly
+    assert np.array_equal(again.carriage_signal_v(xy), got)
     far = np.array([[0.03, -0.02]])                     # off the table: a direct solve
     assert fm.carriage_signal_v(far)[0] == pytest.approx(direct.carriage_signal_v(far)[0], rel=1e-12)
     lower = replace(sc, objects=(replace(sc.objects[0], position_m=(0.0, 0.0, -0.07)),))

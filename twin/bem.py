@@ -702,6 +702,37 @@ class BemSolver:
         return CarriageTable(x, y, vals.reshape(len(x), len(y)))
 
 
+@nb.njit(cache=True)
+def _keys_weights(t, w):
+    t2, t3 = t * t, t * t * t
+    w[0] = -0.5 * t3 + t2 - 0.5 * t
+    w[1] = 1.5 * t3 - 2.5 * t2 + 1
+    w[2] = -1.5 * t3 + 2 * t2 + 0.5 * t
+    w[3] = 0.5 * t3 - 0.5 * t2
+
+
+@nb.njit(cache=True)
+def _table_point(values, padded, x0, y0, hx, hy, x, y):
+    """:meth:`CarriageTable.signal_v` at one carriage position, the same sums in the same order."""
+    nx, ny = values.shape
+    fx, fy = (x - x0) / hx, (y - y0) / hy
+    if not (fx >= 0 and fx <= nx - 1 and fy >= 0 and fy <= ny - 1):
+        return math.nan
+    ix, iy = min(max(int(math.floor(fx)), 0), nx - 2), min(max(int(math.floor(fy)), 0), ny - 2)
+    tx, ty = fx - ix, fy - iy
+    wx, wy = np.empty(4), np.empty(4)
+    _keys_weights(tx, wx)
+    _keys_weights(ty, wy)
+    out = 0.0
+    for a in range(4):
+        for b in range(4):
+            out += wx[a] * wy[b] * padded[ix + a, iy + b]
+    if math.isnan(out):
+        out = ((1 - tx) * (1 - ty) * values[ix, iy] + tx * (1 - ty) * values[ix + 1, iy]
+               + (1 - tx) * ty * values[ix, iy + 1] + tx * ty * values[ix + 1, iy + 1])
+    return out
+
+
 @dataclass
 class CarriageTable:
     """A reading tabulated on a uniform carriage-pose grid, read by cubic convolution (Keys,
@@ -723,6 +754,11 @@ class CarriageTable:
         t2, t3 = t * t, t * t * t
         return np.stack([-0.5 * t3 + t2 - 0.5 * t, 1.5 * t3 - 2.5 * t2 + 1, -1.5 * t3 + 2 * t2 + 0.5 * t,
                          0.5 * t3 - 0.5 * t2], axis=-1)
+
+    def signal_point(self, x_m: float, y_m: float) -> float:
+        """:meth:`signal_v` at one carriage position, compiled (no array set-up): NaN outside the grid."""
+        return _table_point(self.values_v, self._padded, float(self.x_m[0]), float(self.y_m[0]), float(self._hx),
+                            float(self._hy), float(x_m), float(y_m))
 
     def signal_v(self, xy_m) -> np.ndarray:
         """Readings [V] at carriage positions (N, 2); NaN outside the grid. A reading whose 4 x 4

@@ -418,14 +418,18 @@ class FieldModel:
         self._tip_offsets = np.array([offs[k] for k in ("emitter_pos", "emitter_neg", "sensor_a", "sensor_b")])
         self.electrode_z_m = float(offs["sensor_a"][2])
         self._bem_solvers: dict = {}
-        self.bem_panels = 0
-        if self.is_bem.any():
-            self._bem_centres = self.centres_m[self.is_bem].copy()
-            self._bem_solver(self._bem_centres)          # set up (and refuse a bad mesh) before any reading
         self._bem_table = None
+        self.bem_panels = 0
         self.bem_table_source = None                      # "built" / "cache" (its path), for the record
-        if self._bem_solvers and bem_table:
-            self._bem_table = self._bem_table_setup()
+        self.has_bem = bool(self.is_bem.any())
+        if self.has_bem:
+            self._bem_centres = self.centres_m[self.is_bem].copy()
+            self._bem_at_setup = self._bem_bodies(self._bem_centres)   # refuse a bad mesh before any reading
+            self.bem_panels = sum(len(b.faces) for b in self._bem_at_setup)
+            if bem_table:
+                self._bem_table = self._bem_table_setup()
+            else:
+                self._bem_solver(self._bem_centres)
 
     def _setup_exact_spheres(self, scene: Scene, objs) -> None:
         """The exact spheres' arguments of ``field_kernels.spheres``: each sphere's c_n table, the
@@ -463,12 +467,30 @@ class FieldModel:
         from every panel (the solver's 0.5 % rule), BEM_MAX_PANELS in all. Raises SceneError (one line
         naming the scene file, the object and, for a mesh, its file) for a bad mesh or a scene the
         rule cannot meet."""
-        from dataclasses import replace
         from electrolocation.twin import bem
         key = np.round(np.asarray(centres, float), 9).tobytes()
         got = self._bem_solvers.get(key)
         if got is not None:
             return got
+        same = np.array_equal(np.asarray(centres, float), self._bem_centres)
+        bodies = self._bem_at_setup if same else self._bem_bodies(centres)
+        planes = (0.0, -self.depth_m) if self.images else ()
+        try:
+            solver = bem.BemSolver(bodies, self.sigma_w, planes=planes)
+        except bem.BemError as exc:
+            raise SceneError(f"{self.scene.source}: [field] boundary-element model: {exc}") from None
+        if len(self._bem_solvers) >= BEM_SOLVERS:
+            self._bem_solvers.pop(next(iter(self._bem_solvers)))
+        self._bem_solvers[key] = solver
+        return solver
+
+    def _bem_bodies(self, centres):
+        """The bem objects' surfaces at ``centres`` (Kb, 3), refined to the clearance rule and checked
+        (closed, outward, not self-intersecting, not crossing each other or the planes) as
+        :class:`~electrolocation.twin.bem.BemSolver` checks them, without its assembly; SceneError
+        as :meth:`_bem_solver`."""
+        from dataclasses import replace
+        from electrolocation.twin import bem
         objs = [replace(o, position_m=tuple(float(v) for v in c))
                 for o, c in zip([o for o, b in zip(self.scene.objects, self.is_bem) if b], centres)]
         z_e = self.electrode_z_m
@@ -499,7 +521,9 @@ class FieldModel:
                 raise bem.BemError(f"objects {[o.name for o in objs]}: {total} boundary-element panels together, "
                                    f"more than {BEM_MAX_PANELS} (a {total}^2 matrix); use the dipole model for some")
             planes = (0.0, -self.depth_m) if self.images else ()
-            solver = bem.BemSolver(bodies, self.sigma_w, planes=planes)
+            for b in bodies:
+                bem._check_body(b, planes)
+            bem._check_overlaps(bodies)
         except (bem.BemError, ValueError, OSError) as exc:
             msg = str(exc)
             for o in objs:
@@ -507,11 +531,7 @@ class FieldModel:
                     msg = f"{msg} (mesh file {o.mesh_file})"
                     break
             raise SceneError(f"{self.scene.source}: [field] boundary-element model: {msg}") from None
-        if len(self._bem_solvers) >= BEM_SOLVERS:
-            self._bem_solvers.pop(next(iter(self._bem_solvers)))
-        self._bem_solvers[key] = solver
-        self.bem_panels = solver.panels
-        return solver
+        return bodies
 
     def _bem_table_setup(self):
         """The bem objects' :class:`~electrolocation.twin.bem.CarriageTable` over the workspace and the
@@ -521,7 +541,7 @@ class FieldModel:
         import hashlib
         import warnings
         from electrolocation.twin import bem
-        solver = self._bem_solver(self._bem_centres)
+        bodies = self._bem_at_setup
         boxes = [self.scene.workspace, self.scene.survey_box]
         h = BEM_TABLE_STEP_M
         lo = np.floor(np.array([min(b.x_min_m for b in boxes), min(b.y_min_m for b in boxes)]) / h) * h - 2 * h
@@ -529,7 +549,9 @@ class FieldModel:
         x = lo[0] + h * np.arange(int(round((hi[0] - lo[0]) / h)) + 1)
         y = lo[1] + h * np.arange(int(round((hi[1] - lo[1]) / h)) + 1)
         digest = hashlib.sha256()
-        for part in (solver._tri, solver.lam, solver.images, self._tip_offsets, x, y,
+        planes = (0.0, -self.depth_m) if self.images else ()
+        for part in (np.concatenate([b.triangles().ravel() for b in bodies]), [b.conductivity_s_per_m for b in bodies],
+                     bem.image_maps(planes), self._tip_offsets, x, y,
                      np.array([self.k, self.sigma_w, bem.FAR_RATIO, BEM_TABLE_VERSION], float)):
             digest.update(np.ascontiguousarray(part, dtype=float).tobytes())
         path = cache_dir() / f"bem-table-{digest.hexdigest()[:32]}.npz"
@@ -541,7 +563,7 @@ class FieldModel:
                 return bem.CarriageTable(x, y, values)
         except (OSError, ValueError, KeyError):
             pass
-        table = solver.carriage_table(self._tip_offsets, self.k, x, y)
+        table = self._bem_solver(self._bem_centres).carriage_table(self._tip_offsets, self.k, x, y)
         self.bem_table_source = f"built ({len(x)} x {len(y)} poses)"
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -553,6 +575,10 @@ class FieldModel:
             warnings.warn(f"the boundary-element carriage table could not be cached in {path.parent}: {exc}")
         return table
 
+    def _bem_same_centres(self, centres) -> bool:
+        """Whether (K, 3) centres put the bem objects where they were set up (the table's geometry)."""
+        return np.ndim(centres) == 2 and np.array_equal(np.asarray(centres, float)[self.is_bem], self._bem_centres)
+
     def _bem_diff(self, pts, ep, en, centres) -> np.ndarray:
         """The bem objects' differential reading dphi(a) - dphi(b) (n,) at sensors ``pts`` (n, 2, 3)
         for emitters ``ep``, ``en`` (n, 3): from the carriage table where the tips are the carriage's
@@ -560,8 +586,7 @@ class FieldModel:
         n = len(pts)
         out = np.full(n, np.nan)
         table = self._bem_table
-        if table is not None and (centres is None or (np.ndim(centres) == 2 and np.array_equal(
-                np.asarray(centres, float)[self.is_bem], self._bem_centres))):
+        if table is not None and (centres is None or self._bem_same_centres(centres)):
             xy = ep - self._tip_offsets[0]
             rigid = ((np.abs(xy[:, 2]) < 1e-12) & (np.abs(en - self._tip_offsets[1] - xy).max(axis=1) < 1e-12)
                      & (np.abs(pts[:, 0] - self._tip_offsets[2] - xy).max(axis=1) < 1e-12)
@@ -768,7 +793,7 @@ class FieldModel:
             centres_m = np.asarray(centres_m, float)
         dphi = self.perturbation_fast(pts, ep, en, centres_m, bem=False)
         sig = dphi[:, 0] - dphi[:, 1]
-        if self._bem_solvers:
+        if self.has_bem:
             sig = sig + self._bem_diff(pts, ep, en, centres_m)
         return float(sig[0]) if single else sig
 
@@ -794,7 +819,16 @@ class FieldModel:
         if cc.shape[1]:
             field_kernels.columns(pts, ep, en, cc, self._column_strength, self._column_radius, _GL_X, _GL_W, self.k,
                                   self.images, self.depth_m, out)
-        if self._bem_solvers:
+        if self.has_bem:
+            table = self._bem_table
+            if table is not None and (centres_m is None or self._bem_same_centres(centres_m)):
+                o = self._tip_offsets
+                x, y, z = tips[0, 0] - o[0, 0], tips[0, 1] - o[0, 1], tips[0, 2] - o[0, 2]
+                if abs(z) < 1e-12 and all(abs(tips[r, 0] - o[r, 0] - x) < 1e-12 and abs(tips[r, 1] - o[r, 1] - y) < 1e-12
+                                          and abs(tips[r, 2] - o[r, 2] - z) < 1e-12 for r in (1, 2, 3)):
+                    v = table.signal_point(x, y)
+                    if v == v:                                   # not NaN: on the table
+                        return float(out[0, 0] - out[0, 1] + v)
             return float(out[0, 0] - out[0, 1] + self._bem_diff(pts, ep, en, centres_m)[0])
         return float(out[0, 0] - out[0, 1])
 
@@ -905,7 +939,7 @@ class FieldModel:
             centres = centres_m[s:s + n] if centres_m is not None and np.ndim(centres_m) == 3 else centres_m
             dphi = self.perturbation_fast(pts, ep, en, centres, bem=False)
             np.subtract(dphi[:, 0], dphi[:, 1], out=out[s:s + n])
-            if self._bem_solvers:
+            if self.has_bem:
                 out[s:s + n] += self._bem_diff(pts, ep, en, centres)
         return out
 
@@ -956,6 +990,6 @@ class FieldModel:
         else:
             edges = np.linspace(0, n, threads + 1).astype(int)
             list(_thread_pool(threads).map(run, edges[:-1], edges[1:]))
-        if bem and self._bem_solvers:              # numba's own threads, after the others' sums
+        if bem and self.has_bem:              # numba's own threads, after the others' sums
             self._bem_add(points, ep, en, centres_m, out)
         return out
