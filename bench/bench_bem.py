@@ -111,32 +111,55 @@ def convergence(sw=0.016):
 
 
 def field_model_path(repeats: int) -> None:
-    """Readings a second through FieldModel for a bem object, against Eq. 1's path in the same run."""
+    """Readings a second through FieldModel for a bem object, against Eq. 1's path in the same run:
+    by direct solves (``bem_table=False``) and from the carriage table (built in a fresh cache
+    folder, then loaded from it)."""
+    import os
+    import tempfile
     from dataclasses import replace
     from electrolocation.models.scene import parse_scene
     rng = np.random.default_rng(1)
-    print("FieldModel path: readings a second, a boundary-element object against Eq. 1 (model = \"dipole\")")
-    print("| scene, key | panels | set-up s | one-pose readings/s (tips_signal_v) | ratio to Eq. 1 | "
-          "batched readings/s (1,000) | ratio to Eq. 1 |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
-    for name, key in (("small-steel-fresh", 'spheres = "bem"'), ("capsule-steel-fresh", 'shapes = "bem"')):
-        sc = load_scene(name)
-        bem_sc = parse_scene(sc.text.replace('model = "exact"', f'model = "exact"\n{key}', 1), source=sc.source)
-        t = time.perf_counter()
-        fm = FieldModel(bem_sc)
-        setup = time.perf_counter() - t
-        eq1 = FieldModel(replace(sc, field_model="dipole"))
-        xy = rng.uniform(-0.04, 0.04, (1000, 2))
-        tips = [np.ascontiguousarray(fm._tip_offsets + np.array([*p, 0.0])) for p in xy[:20]]
-        for f in (fm, eq1):
-            f.tips_signal_v(tips[0])
-            f.carriage_signal_v(xy[:10])
-        _, one = timed(lambda: [fm.tips_signal_v(t) for t in tips], repeats)
-        _, one_eq1 = timed(lambda: [eq1.tips_signal_v(t) for t in tips], repeats)
-        _, batch = timed(lambda: fm.carriage_signal_v(xy), repeats)
-        _, batch_eq1 = timed(lambda: eq1.carriage_signal_v(xy), repeats)
-        r1, r1e, rb, rbe = 20 / one, 20 / one_eq1, 1000 / batch, 1000 / batch_eq1
-        print(f"| {name}, {key} | {fm.bem_panels} | {setup:.1f} | {r1:.0f} | 1/{r1e / r1:.0f} | {rb:.0f} | 1/{rbe / rb:.0f} |")
+    print("FieldModel path: readings a second of a boundary-element object, ratio to Eq. 1 (model = \"dipole\")")
+    print("| scene, key | panels | path | set-up s | one-pose readings/s (tips_signal_v) | ratio to Eq. 1 | "
+          "batched readings/s | ratio to Eq. 1 |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    old = os.environ.get("ELECTROLOCATION_CACHE")
+    with tempfile.TemporaryDirectory() as cache:
+        os.environ["ELECTROLOCATION_CACHE"] = cache
+        try:
+            for name, key in (("small-steel-fresh", 'spheres = "bem"'), ("capsule-steel-fresh", 'shapes = "bem"')):
+                sc = load_scene(name)
+                bem_sc = parse_scene(sc.text.replace('model = "exact"', f'model = "exact"\n{key}', 1), source=sc.source)
+                eq1 = FieldModel(replace(sc, field_model="dipole"))
+                t = time.perf_counter()
+                direct = FieldModel(bem_sc, bem_table=False)
+                t_direct = time.perf_counter() - t
+                t = time.perf_counter()
+                FieldModel(bem_sc)
+                t_build = time.perf_counter() - t
+                t = time.perf_counter()
+                tab = FieldModel(bem_sc)
+                t_cached = time.perf_counter() - t
+                for fm, label, setup, n_batch in ((direct, "direct", f"{t_direct:.1f}", 1000),
+                                                  (tab, "table", f"{t_build:.1f} built, {t_cached:.2f} cached", 100_000)):
+                    xy = rng.uniform(-0.04, 0.04, (n_batch, 2))
+                    n_one = 20 if label == "direct" else 2000
+                    tips = [np.ascontiguousarray(fm._tip_offsets + np.array([*p, 0.0])) for p in xy[:n_one]]
+                    for f in (fm, eq1):
+                        f.tips_signal_v(tips[0])
+                        f.carriage_signal_v(xy[:10])
+                    _, one = timed(lambda: [fm.tips_signal_v(t) for t in tips], repeats)
+                    _, one_eq1 = timed(lambda: [eq1.tips_signal_v(t) for t in tips], repeats)
+                    _, batch = timed(lambda: fm.carriage_signal_v(xy), repeats)
+                    _, batch_eq1 = timed(lambda: eq1.carriage_signal_v(xy), repeats)
+                    r1, r1e, rb, rbe = n_one / one, n_one / one_eq1, n_batch / batch, n_batch / batch_eq1
+                    print(f"| {name}, {key} | {fm.bem_panels} | {label} | {setup} | {r1:,.0f} | 1/{r1e / r1:,.1f} | "
+                          f"{rb:,.0f} ({n_batch:,}) | 1/{rbe / rb:,.1f} |")
+        finally:
+            if old is None:
+                os.environ.pop("ELECTROLOCATION_CACHE", None)
+            else:
+                os.environ["ELECTROLOCATION_CACHE"] = old
 
 
 def main(argv=None):

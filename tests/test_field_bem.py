@@ -165,3 +165,12 @@ def test_carriage_table_is_the_direct_solve_and_is_cached_by_geometry(tmp_path):
     assert fm.carriage_signal_v(far)[0] == pytest.approx(direct.carriage_signal_v(far)[0], rel=1e-12)
     lower = replace(sc, objects=(replace(sc.objects[0], position_m=(0.0, 0.0, -0.07)),))
     assert FieldModel(lower).bem_table_source.startswith("built")
+
+
+def test_too_many_bem_objects_are_refused_before_any_solve():
+    """spheres = "bem" on the 20-pebble clutter scene: 21 objects of 2,000 panels each exceed
+    BEM_MAX_PANELS; one line, before any surface is built."""
+    sc = _bem_scene("clutter-20-large-delrin-fresh", 'spheres = "bem"')
+    with pytest.raises(SceneError) as err:
+        FieldModel(sc, bem_table=False)
+    assert "\n" not in str(err.value) and "more than 8000" in str(err.value) and "more" in str(err.value)

@@ -495,7 +495,12 @@ class FieldModel:
                 for o, c in zip([o for o, b in zip(self.scene.objects, self.is_bem) if b], centres)]
         z_e = self.electrode_z_m
         bodies = []
+        names = [o.name for o in objs]
+        named = f"{names[:4]}" + (f" and {len(names) - 4} more" if len(names) > 4 else "")
         try:
+            if len(objs) * BEM_PANELS > BEM_MAX_PANELS:
+                raise bem.BemError(f"objects {named}: {len(objs)} boundary-element objects of at least {BEM_PANELS} "
+                                   f"panels each, more than {BEM_MAX_PANELS} together; use the dipole model for some")
             for o in objs:
                 panels = BEM_PANELS
                 while True:
@@ -518,7 +523,7 @@ class FieldModel:
                 bodies.append(b)
             total = sum(len(b.faces) for b in bodies)
             if total > BEM_MAX_PANELS:
-                raise bem.BemError(f"objects {[o.name for o in objs]}: {total} boundary-element panels together, "
+                raise bem.BemError(f"objects {named}: {total} boundary-element panels together, "
                                    f"more than {BEM_MAX_PANELS} (a {total}^2 matrix); use the dipole model for some")
             planes = (0.0, -self.depth_m) if self.images else ()
             for b in bodies:
