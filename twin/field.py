@@ -74,8 +74,11 @@ every release before the key existed, and the default of a scene file that does 
 ``"exact"``: a sphere takes its exact multipole series for the two point sources
 (electrolocation.twin.sphere; n = 1 is Eq. 1), summed to a stated tolerance, with the surface and
 floor reflected to convergence (below). Ellipsoids, meshes and columns keep the dipole models above
-in either mode, first-order mirrors included: each object's model is named in every run's metadata
-(:func:`field_metadata`), never silently. At the built-in scenes' gap (the sphere's top 3 mm under
+in either mode, first-order mirrors included, unless ``[field] shapes = "bem"`` (``spheres = "bem"``
+for the spheres too) puts the ellipsoids and meshes into one boundary-element solve
+(electrolocation.twin.bem: jointly, so they polarise each other; summed with the other objects'
+terms; read from a carriage table built at set-up and cached on disk, :func:`cache_dir`; columns
+never). Each object's model is named in every run's metadata (:func:`field_metadata`), never silently. At the built-in scenes' gap (the sphere's top 3 mm under
 the tips) Eq. 1 is far off for the 38.1 mm spheres: the exact image's peak is 2.2x Eq. 1's (steel)
 and 2.6x (Delrin), its error a median 70-76 % where the reading exceeds a tenth of its peak; 2 %
 and 7-9 % for the 12.7 mm spheres (docs/physics.md has the map of its error against size and gap).
