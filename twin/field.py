@@ -542,18 +542,24 @@ class FieldModel:
         return bodies
 
     def _bem_table_setup(self):
-        """The bem objects' :class:`~electrolocation.twin.bem.CarriageTable` over the workspace and the
-        survey box (BEM_TABLE_STEP_M), loaded from :func:`cache_dir` if a table of this very geometry
+        """The bem objects' :class:`~electrolocation.twin.bem.CarriageTable` over the workspace, the
+        survey box and the estimator's off-grid model's reach (BEM_TABLE_STEP_M), loaded from :func:`cache_dir` if a table of this very geometry
         (bodies, conductivities, planes, images, tips, drive, grid: a SHA-256 of them) was built
         before, else built (batched solves) and saved there."""
         import hashlib
         import warnings
         from electrolocation.twin import bem
         bodies = self._bem_at_setup
-        boxes = [self.scene.workspace, self.scene.survey_box]
+        sc = self.scene
+        ws, pr, t = sc.workspace, sc.prior_box, np.asarray(sc.truth_xy_m, float)
+        # the carriages the readings ask for: the workspace, the survey box, and the estimator's
+        # off-grid model at every particle - carriage offset (truth - (particle - carriage))
+        lo = np.minimum.reduce([[ws.x_min_m, ws.y_min_m], [sc.survey_box.x_min_m, sc.survey_box.y_min_m],
+                                t - [pr.x_max_m, pr.y_max_m] + [ws.x_min_m, ws.y_min_m]])
+        hi = np.maximum.reduce([[ws.x_max_m, ws.y_max_m], [sc.survey_box.x_max_m, sc.survey_box.y_max_m],
+                                t - [pr.x_min_m, pr.y_min_m] + [ws.x_max_m, ws.y_max_m]])
         h = BEM_TABLE_STEP_M
-        lo = np.floor(np.array([min(b.x_min_m for b in boxes), min(b.y_min_m for b in boxes)]) / h) * h - 2 * h
-        hi = np.ceil(np.array([max(b.x_max_m for b in boxes), max(b.y_max_m for b in boxes)]) / h) * h + 2 * h
+        lo, hi = np.floor(lo / h) * h - 2 * h, np.ceil(hi / h) * h + 2 * h
         x = lo[0] + h * np.arange(int(round((hi[0] - lo[0]) / h)) + 1)
         y = lo[1] + h * np.arange(int(round((hi[1] - lo[1]) / h)) + 1)
         digest = hashlib.sha256()
