@@ -36,6 +36,7 @@ from __future__ import annotations
 import functools
 import math
 import zipfile
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -372,7 +373,7 @@ class ElectricImage:
                           var_floor_frac=var_floor_frac if var_floor_frac is not None else
                           (float(z["var_floor_frac"]) if "var_floor_frac" in z.files else 0.5),
                           meta_json=str(z["meta"]) if "meta" in z.files else "")
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:   # a truncated, damaged or empty file
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:   # a truncated, damaged or empty file
             if isinstance(exc, ImageError):
                 raise
             if isinstance(exc, FileNotFoundError):
