@@ -150,10 +150,15 @@ def test_every_json_option_prints_strict_json(capsys, argv):
     strict(out)
 
 
-def test_map_json_says_null_for_a_mean_error_of_no_matched_object(capsys):
-    code, out, err = cli(capsys, "map", "global-six-cylinders", "--steps", "10", "--json")
-    score = strict(out)["score"]
-    assert score["matched"] == 0 and score["mean_error_mm"] is None
+def test_map_json_says_null_for_a_mean_error_of_no_matched_object():
+    """A map that matched nothing has no mean error: null in its JSON (it was NaN). The score of
+    an empty map, written as map --json writes it."""
+    import numpy as np
+
+    from electrolocation.lab.mapping import score
+    from electrolocation.lab.outputs import json_text
+    s = strict(json_text({"score": score(np.empty((0, 2)), np.array([[10.0, -20.0], [30.0, 5.0]]))}))["score"]
+    assert s["matched"] == 0 and s["mean_error_mm"] is None and s["precision"] is None and s["recall"] == 0.0
 
 
 def test_calibrate_json_is_strict(capsys, tmp_path):
