@@ -225,6 +225,24 @@ def test_export_refuses_a_file_as_folder(tmp_path):
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
 
 
+def test_export_refuses_an_unwritable_or_occupied_folder_in_one_line(tmp_path):
+    """An --out that cannot be written (a traceback before) and a folder with an earlier export (its
+    files were replaced without a word) get one line and exit 2; --overwrite replaces."""
+    def export(*argv):
+        return subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", "export", "global-six-cylinders",
+                               *argv], capture_output=True, text=True, timeout=300)
+    r = export("--out", "/proc/electrolocation-export")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "cannot write" in r.stderr, r.stderr
+    out = tmp_path / "tank"
+    assert export("--out", str(out)).returncode == 0
+    (out / "README.txt").write_text("my notes")
+    r = export("--out", str(out))
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--overwrite" in r.stderr, r.stderr
+    assert (out / "README.txt").read_text() == "my notes"
+    assert export("--out", str(out), "--overwrite").returncode == 0
+    assert (out / "README.txt").read_text() != "my notes"
+
+
 @pytest.mark.slow
 def test_install_without_a_compiler_still_installs(tmp_path):
     venv = tmp_path / "venv"

@@ -11,7 +11,9 @@ from electrolocation.lab.args import parse_xy_mm
 def add_commands(sub) -> None:
     p = sub.add_parser("export", help="write a scene's MJCF, its plugin library and a viewer launcher to a folder")
     p.add_argument("scene", metavar="SCENE", help="built-in scene name or path to a TOML file")
-    p.add_argument("--out", required=True, metavar="DIR", help="the folder to write (created; files in it are replaced)")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="the folder to write (created); one that already holds an export is refused without --overwrite")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier export's files in --out")
     p.add_argument("--at", type=parse_xy_mm, default=None, metavar="X_MM,Y_MM",
                    help="the carriage's home position [mm] in the exported model (default: the tank centre)")
     p.set_defaults(func=cmd_export)
@@ -24,10 +26,13 @@ def cmd_export(args) -> int:
     from electrolocation.models.scene import load_scene
     from electrolocation.twin import export
 
+    from electrolocation.lab.outputs import check_output_dir
+
     scene = load_scene(args.scene)
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {args.out}: exists and is not a folder")
+    # a folder that holds an earlier export (its README.txt or view.py) is refused, as every command
+    # refuses one holding its results; an unwritable one is said in one line before any work
+    out = check_output_dir("--out", args.out, holds=("README.txt", "view.py", f"{scene.name}.xml"),
+                           what="an export", overwrite=args.overwrite)
     if args.at is not None:
         ws = scene.workspace
         if not (ws.x_min_m <= args.at[0] <= ws.x_max_m and ws.y_min_m <= args.at[1] <= ws.y_max_m):
