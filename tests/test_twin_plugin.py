@@ -40,6 +40,22 @@ def _mixed(images: bool):
     return replace(base, name=f"mixed-{images}", objects=objs, boundary_images=images)
 
 
+def _mixed_exact():
+    """The exact field: a near steel sphere and a near one with a double layer (both their series), a far
+    small sphere (Eq. 1) and a column, with the tank's reflections."""
+    from electrolocation.models.scene import DOUBLE_LAYER_DEFAULTS
+    base = load_scene("large-steel-fresh")
+    c_dl, r_ct = DOUBLE_LAYER_DEFAULTS["fresh"]
+    objs = (
+        SceneObject("steel", "sphere", (0.03, 0.02, -0.07), 0.0125, MATERIALS_S_PER_M["440C"]),
+        SceneObject("layer", "sphere", (-0.04, 0.01, -0.065), 0.01, MATERIALS_S_PER_M["440C"],
+                    double_layer_f_per_m2=c_dl, charge_transfer_ohm_m2=r_ct),
+        SceneObject("far", "sphere", (0.06, -0.05, -0.12), 0.002, MATERIALS_S_PER_M["440C"]),
+        SceneObject("col", "cylinder", (0.05, 0.06, -0.08), 0.006, MATERIALS_S_PER_M["440C"]),
+    )
+    return replace(base, name="mixed-exact", objects=objs)
+
+
 POSES = np.array([[0.0, 0.0], [0.012, -0.02], [-0.03, 0.025], [0.045, 0.03], [-0.05, -0.04], [0.02, 0.05]])
 
 
@@ -67,6 +83,35 @@ def test_plugin_agrees_with_the_callback_and_the_numpy_reference(images):
         b.close()
 
 
+@pytest.mark.parametrize("name", ["large-steel-fresh", "small-delrin-salt", "mixed-exact"])
+def test_plugin_reads_the_exact_sphere_series_as_the_callback(name):
+    """The exact spheres' series with the tank's reflections (field_kernels.spheres) in C, against the
+    callback to 1e-12 and against the numpy series (twin/sphere.py's tank_perturbation) to 1e-9."""
+    from electrolocation.twin.field import object_models
+    scene = _mixed_exact() if name == "mixed-exact" else load_scene(name)
+    models = object_models(scene)
+    assert scene.field_model == "exact" and "sphere-series" in models
+    if name == "mixed-exact":
+        assert models == ("sphere-series", "sphere-series", "sphere-far-dipole", "column-line-dipoles")
+    a, b = Twin(scene, sensor="plugin"), Twin(scene, sensor="callback")
+    assert a.sensor_path == "plugin" and b.sensor_path == "callback"
+    ref = FieldModel(scene)
+    try:
+        for xy in POSES[1:]:
+            a.reset(xy)
+            b.reset(xy)
+            (sa, oa), (sb, ob) = a.sense(), b.sense()
+            tips = a.data.site_xpos[a._site_ids]
+            dphi = ref.perturbation(tips[None, 2:4], tips[None, 0], tips[None, 1], a.object_centres_m())
+            assert abs(sa) > 1e-9
+            assert sa == pytest.approx(sb, rel=1e-12, abs=0.0)
+            assert oa == pytest.approx(ob, rel=1e-12, abs=0.0)
+            assert sa == pytest.approx(dphi[0, 0] - dphi[0, 1], rel=1e-9, abs=0.0)
+    finally:
+        a.close()
+        b.close()
+
+
 def test_amplifier_state_follows_a_gain_switch():
     scene = load_scene("small-steel-fresh").with_field("dipole")
     twin = Twin(scene, start_xy_m=[0.01, 0.012], sensor="plugin")
@@ -80,8 +125,9 @@ def test_amplifier_state_follows_a_gain_switch():
         twin.close()
 
 
-def test_default_twin_uses_the_plugin_and_no_process_callback():
-    twin = Twin(load_scene("large-delrin-fresh").with_field("dipole"), start_xy_m=[0.01, 0.0])
+@pytest.mark.parametrize("field", ["dipole", "exact"])
+def test_default_twin_uses_the_plugin_and_no_process_callback(field):
+    twin = Twin(load_scene("large-delrin-fresh").with_field(field), start_xy_m=[0.01, 0.0])
     try:
         assert twin.sensor_path == "plugin"
         seen = []
@@ -98,12 +144,14 @@ def test_default_twin_uses_the_plugin_and_no_process_callback():
         twin.close()
 
 
-@pytest.mark.parametrize("name", ["large-steel-fresh", "global-six-cylinders"])
-def test_a_rig_with_imperfections_reads_the_same_through_the_plugin(name):
+@pytest.mark.parametrize("name, field", [("large-steel-fresh", "dipole"), ("global-six-cylinders", "dipole"),
+                                         ("large-steel-fresh", "exact")])
+def test_a_rig_with_imperfections_reads_the_same_through_the_plugin(name, field):
     """RigState.pose_signal_v (carriage error, misalignment, drifting water, baseline) in C: two rigs
-    drawn from one seed, advanced alike, one twin on each path."""
+    drawn from one seed, advanced alike, one twin on each path (exact: the drifting water changes the
+    sphere's c_n too)."""
     from electrolocation.twin.realism import RigState
-    scene = load_scene(name).with_field("dipole")
+    scene = load_scene(name).with_field(field)
     rigs = [RigState(scene, np.random.default_rng(5)) for _ in range(2)]
     assert rigs[0].active and rigs[0].imperfections.sensor_misalignment_m != 0
     a = Twin(rigs[0].scene, rig=rigs[0], sensor="plugin")
@@ -184,17 +232,18 @@ def test_fallback_when_the_library_is_hidden_agrees_and_warns_once(tmp_path):
     assert len(lines) == 1 and "plugin is not available" in lines[0] and plugin.HIDE_ENV in lines[0], lines
 
 
-def test_export_loads_steps_and_reads_the_twins_value(tmp_path):
+@pytest.mark.parametrize("field", ["dipole", "exact"])
+def test_export_loads_steps_and_reads_the_twins_value(tmp_path, field):
     out = tmp_path / "tank"
-    scene_file = tmp_path / "large-steel-fresh.toml"       # Eq. 1's field: the plugin's (the series is not in it yet)
-    scene_file.write_text(load_scene("large-steel-fresh").with_field("dipole").text)
+    scene_file = tmp_path / "large-steel-fresh.toml"       # Eq. 1's field, or the exact sphere series
+    scene_file.write_text(load_scene("large-steel-fresh").with_field(field).text)
     r = subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", "export", str(scene_file),
                         "--out", str(out), "--at", "20,10"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     xml = out / "large-steel-fresh.xml"
     assert 'file="' not in xml.read_text()                        # self-contained: no asset files
     assert "README.txt" in os.listdir(out) and "view.py" in os.listdir(out)
-    twin = Twin(load_scene("large-steel-fresh").with_field("dipole"), start_xy_m=[0.02, 0.01])
+    twin = Twin(load_scene("large-steel-fresh").with_field(field), start_xy_m=[0.02, 0.01])
     try:
         want = twin.sense()
     finally:
@@ -271,9 +320,9 @@ def test_a_field_model_the_plugin_lacks_keeps_the_callback():
     scene = load_scene("large-steel-fresh")
     ok, why = plugin.covers(scene.with_field("dipole"))
     assert ok, why
-    ok, why = plugin.covers(scene)              # exact: the sphere's series, not in the plugin yet
-    assert not ok and "sphere-series" in why, why
-    twin = Twin(scene, start_xy_m=[0.01, 0.0])
+    ok, why = plugin.covers(scene)              # exact: the sphere's series, in the plugin
+    assert ok, why
+    twin = Twin(scene, start_xy_m=[0.01, 0.0], sensor="callback")
     try:
         assert twin.sensor_path == "callback"
         assert twin.sense()[0] == pytest.approx(

@@ -45,7 +45,8 @@ _LIB_STEM = "_field_plugin"
 # the scene field models this plugin computes; a scene naming another keeps the callback
 FIELD_MODELS = ("dipole",)
 # the objects' models (twin.field.object_models) the plugin computes, whatever the scene's field model
-OBJECT_MODELS = ("dipole", "sphere-far-dipole", "column-line-dipoles", "ellipsoid-dipole", "mesh-ellipsoid-dipole")
+OBJECT_MODELS = ("dipole", "sphere-far-dipole", "sphere-series", "column-line-dipoles", "ellipsoid-dipole",
+                 "mesh-ellipsoid-dipole")
 
 _log = logging.getLogger(__name__)
 _state: dict = {}      # {"loaded": bool, "reason": str, "warned": bool}
@@ -143,14 +144,19 @@ def configure_spec(spec: mujoco.MjSpec, scene, field, electronics, *, signal_sen
     from electrolocation.twin import field as field_mod
     from electrolocation.twin import mjcf
 
-    solid_words, column_words = [], []
-    for o in scene.objects:
+    solid_words, column_words, sphere_words = [], [], []
+    for o, series in zip(scene.objects, field.is_exact_sphere):
         word = ("geom:" if o.group is not None else "body:") + mjcf.object_body_name(o.name)
-        (column_words if o.shape == "cylinder" else solid_words).append(word)
-    tensors = field.tensors[~field.is_cylinder].reshape(-1)                    # (Ks, 3, 3) row-major
+        (column_words if o.shape == "cylinder" else sphere_words if series else solid_words).append(word)
+    tensors = field.tensors[field.is_dipole_solid].reshape(-1)                 # (Ks, 3, 3) row-major
     cols = np.stack([field._column_strength, field._column_radius], axis=1).reshape(-1)
     gl = np.concatenate([field_mod._GL_X, field_mod._GL_W])
-    for name, data in (("solid_tensors", tensors), ("column_params", cols), ("gauss_legendre", gl)):
+    arrays = [("solid_tensors", tensors), ("column_params", cols), ("gauss_legendre", gl)]
+    if sphere_words:        # the exact spheres' series (field_kernels.spheres' arguments)
+        arrays += [("sphere_radius", field._sphere_radius), ("sphere_coef", field._sphere_coef.reshape(-1)),
+                   ("sphere_cstar", field._sphere_cstar),
+                   ("sphere_group", np.concatenate([field._group[0], field._group[1]]))]
+    for name, data in arrays:
         if len(data):
             spec.add_numeric(name=DATA_PREFIX + name, data=[float(v) for v in data], size=len(data))
     spec.activate_plugin(PLUGIN_NAME)
@@ -162,6 +168,11 @@ def configure_spec(spec: mujoco.MjSpec, scene, field, electronics, *, signal_sen
         "sites": " ".join(mjcf.ELECTRODE_SITES), "solids": " ".join(solid_words),
         "columns": " ".join(column_words), "data": DATA_PREFIX,
     }
+    if sphere_words:
+        from electrolocation.twin import sphere
+        inst.config = dict(inst.config, spheres=" ".join(sphere_words), series=" ".join(
+            [str(field._sphere_coef.shape[1] - 1), str(int(field._g1)), str(int(field._g2)),
+             _num(sphere.REL_TOL), _num(field._abs_tol)]))
     if rig is not None and rig.active:
         from electrolocation.twin import realism
         imp = rig.imperfections
@@ -181,11 +192,19 @@ def configure_spec(spec: mujoco.MjSpec, scene, field, electronics, *, signal_sen
 
 def write_field(state: np.ndarray, adr: int, field) -> None:
     """The field part of the plugin's state from ``field`` (a FieldModel): k, the solids' tensors,
-    the columns' strengths (what a change of the water's conductivity changes)."""
-    ks = int((~field.is_cylinder).sum())
+    the columns' strengths, the exact spheres' c_n tables and their max |c_n| (what a change of the
+    water's conductivity changes)."""
+    ks = int(field.is_dipole_solid.sum())
     state[adr + S_K] = field.k
-    state[adr + S_FIELD:adr + S_FIELD + 9 * ks] = field.tensors[~field.is_cylinder].reshape(-1)
-    state[adr + S_FIELD + 9 * ks:adr + S_FIELD + 9 * ks + len(field._column_strength)] = field._column_strength
+    a = adr + S_FIELD
+    state[a:a + 9 * ks] = field.tensors[field.is_dipole_solid].reshape(-1)
+    a += 9 * ks
+    state[a:a + len(field._column_strength)] = field._column_strength
+    a += len(field._column_strength)
+    if field.is_exact_sphere.any():
+        coef = field._sphere_coef.reshape(-1)
+        state[a:a + len(coef)] = coef
+        state[a + len(coef):a + len(coef) + len(field._sphere_cstar)] = field._sphere_cstar
 
 
 def state_address(model: mujoco.MjModel) -> int:

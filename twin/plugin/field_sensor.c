@@ -58,13 +58,25 @@ enum { S_GAIN = 0, S_RAIL, S_DIRX, S_DIRY, S_BASELINE, S_K, S_FIELD };
 static const mjtNum kEmpty[1] = {0.0};
 static const char* const kAttributes[] = {"k", "depth", "images", "gain", "rail",
                                           "sites", "solids", "columns", "data",
-                                          "rig", "joints", "carriage_error", "misalignment"};
+                                          "rig", "joints", "carriage_error", "misalignment",
+                                          "spheres", "series"};
 
 typedef struct {
   mjtNum k, depth;        // k: the configured value (the state's is the one in use)
   int images;
   int site[4];            // emitter +, emitter -, sensor a, sensor b
   int nsolid, ncolumn, nq;
+  int nsphere;            // the exact spheres (their series; twin/field_kernels.py's `spheres`)
+  int norder;             // N: each sphere's c_n table holds n = 0..N
+  int g1, g2;             // how many of the reflection group's maps carry Eq. 1's term, the n >= 2 ones
+  mjtNum rel_tol, abs_tol;   // the series' truncation rule
+  int* sphere_id;
+  int* sphere_is_geom;
+  const mjtNum* sphere_radius;   // (nsphere)
+  const mjtNum* sphere_coef;     // (nsphere, N + 1) the configured c_n (the state's are the ones in use)
+  const mjtNum* sphere_cstar;    // (nsphere) max_n |c_n|
+  const mjtNum* eps;             // (g1) the reflection group's maps z -> eps z + shift
+  const mjtNum* shift;           // (g1)
   int* solid_id;          // body or geom id of each solid
   int* solid_is_geom;
   int* column_id;
@@ -169,6 +181,8 @@ static void free_data(FieldData* f) {
   free(f->solid_is_geom);
   free(f->column_id);
   free(f->column_is_geom);
+  free(f->sphere_id);
+  free(f->sphere_is_geom);
   free(f->px);
   free(f->py);
   free(f->pz);
@@ -190,6 +204,9 @@ static int alloc_scratch(FieldData* f) {
   f->solid_is_geom = calloc(ns, sizeof(int));
   f->column_id = calloc(nc, sizeof(int));
   f->column_is_geom = calloc(nc, sizeof(int));
+  int nx = f->nsphere > 0 ? f->nsphere : 1;
+  f->sphere_id = calloc(nx, sizeof(int));
+  f->sphere_is_geom = calloc(nx, sizeof(int));
   f->px = calloc(ns, sizeof(mjtNum));
   f->py = calloc(ns, sizeof(mjtNum));
   f->pz = calloc(ns, sizeof(mjtNum));
@@ -201,8 +218,39 @@ static int alloc_scratch(FieldData* f) {
   f->cy = calloc(ns, sizeof(mjtNum));
   f->cz = calloc(ns, sizeof(mjtNum));
   f->term = calloc(ns > q2 ? ns : q2, sizeof(mjtNum));
-  return (f->cx && f->cy && f->cz && f->term && f->solid_id && f->solid_is_geom && f->column_id && f->column_is_geom && f->px && f->py &&
+  return (f->cx && f->cy && f->cz && f->term && f->solid_id && f->solid_is_geom && f->column_id && f->column_is_geom && f->sphere_id && f->sphere_is_geom && f->px && f->py &&
           f->pz && f->zq && f->wq && f->qx && f->qy) ? 0 : -1;
+}
+
+// "series": N g1 g2 rel_tol abs_tol (the exact spheres' table order, reflection group sizes and
+// truncation rule).
+static int parse_series(const char* s, int* norder, int* g1, int* g2, mjtNum* rel, mjtNum* abs_tol) {
+  double v[5];
+  char* end;
+  if (!s) return -1;
+  for (int i = 0; i < 5; i++) {
+    v[i] = strtod(s, &end);
+    if (end == s) return -1;
+    s = end;
+  }
+  while (*s == ' ') s++;
+  if (*s || v[0] < 1 || v[1] < 1 || v[2] < 0 || v[2] > v[1]) return -1;
+  *norder = (int)v[0];
+  *g1 = (int)v[1];
+  *g2 = (int)v[2];
+  if (rel) *rel = v[3];
+  if (abs_tol) *abs_tol = v[4];
+  return 0;
+}
+
+static int read_series(const mjModel* m, int instance, FieldData* f) {
+  const char* s = mj_getPluginConfig(m, instance, "series");
+  if (parse_series(s, &f->norder, &f->g1, &f->g2, &f->rel_tol, &f->abs_tol)) {
+    mju_warning(PLUGIN_NAME ": 'series' must be 'N g1 g2 rel_tol abs_tol' (N >= 1, 0 <= g2 <= g1), got '%s'",
+                s ? s : "");
+    return -1;
+  }
+  return 0;
 }
 
 static FieldData* create(const mjModel* m, int instance) {
@@ -225,6 +273,13 @@ static FieldData* create(const mjModel* m, int instance) {
   if (!prefix) prefix = "";
   f->nsolid = count_words(solids);
   f->ncolumn = count_words(columns);
+  const char* spheres = mj_getPluginConfig(m, instance, "spheres");
+  if (!spheres) spheres = "";
+  f->nsphere = count_words(spheres);
+  if (f->nsphere && read_series(m, instance, f)) {
+    free_data(f);
+    return NULL;
+  }
   char gl_name[1024];
   snprintf(gl_name, sizeof(gl_name), "%sgauss_legendre", prefix);
   int gl_id = mj_name2id(m, mjOBJ_NUMERIC, gl_name);
@@ -246,10 +301,21 @@ static FieldData* create(const mjModel* m, int instance) {
   f->colpar = numeric(m, prefix, "column_params", 2 * f->ncolumn);
   if (!f->tensors || !f->colpar ||
       resolve_objects(m, "solids", solids, f->nsolid, f->solid_id, f->solid_is_geom) ||
-      resolve_objects(m, "columns", columns, f->ncolumn, f->column_id, f->column_is_geom)) {
+      resolve_objects(m, "columns", columns, f->ncolumn, f->column_id, f->column_is_geom) ||
+      resolve_objects(m, "spheres", spheres, f->nsphere, f->sphere_id, f->sphere_is_geom)) {
     free_data(f);
     return NULL;
   }
+  f->sphere_radius = numeric(m, prefix, "sphere_radius", f->nsphere);
+  f->sphere_coef = numeric(m, prefix, "sphere_coef", f->nsphere * (f->norder + 1));
+  f->sphere_cstar = numeric(m, prefix, "sphere_cstar", f->nsphere);
+  const mjtNum* group = numeric(m, prefix, "sphere_group", f->nsphere ? 2 * f->g1 : 0);
+  if (!f->sphere_radius || !f->sphere_coef || !f->sphere_cstar || !group) {
+    free_data(f);
+    return NULL;
+  }
+  f->eps = group;
+  f->shift = group + f->g1;
   if (count_words(sites) != 4) {
     mju_warning(PLUGIN_NAME ": 'sites' must name four sites, got '%s'", sites);
     free_data(f);
@@ -500,6 +566,84 @@ static void add_columns(const FieldData* f, const mjData* d, const mjtNum* st, c
   }
 }
 
+// The exact spheres' series (twin/field_kernels.py's `spheres`, the value only: electrolocation.twin.
+// sphere.tank_perturbation), term for term in the same order: Eq. 1's term summed over the first g1
+// maps of the reflection group for the sources and for the sensor, then the multipoles n >= 2 of each
+// (sensor image, source image) pair of the first g2 maps, each pair's series to its own order by the
+// truncation rule (the tail bound amp x^2/(1 - x) against max(rel_tol amp x, abs_tol)).
+static void add_spheres(const FieldData* f, const mjData* d, const mjtNum* st, const mjtNum* ep,
+                        const mjtNum* en, const mjtNum pts[2][3], mjtNum out[2]) {
+  const mjtNum k = st[S_K];
+  const mjtNum* coefs = st + S_FIELD + 9 * f->nsolid + f->ncolumn;
+  const mjtNum* cstars = coefs + f->nsphere * (f->norder + 1);
+  const int g1 = f->g1, g2 = f->g2, n_max = f->norder;
+  const mjtNum* eps = f->eps;
+  const mjtNum* shift = f->shift;
+  const mjtNum rel_tol = f->rel_tol, abs_tol = f->abs_tol;
+  const mjtNum* src[2] = {ep, en};
+  const mjtNum sgn[2] = {1.0, -1.0};
+  for (int o = 0; o < f->nsphere; o++) {
+    const mjtNum* c = centre(d, f->sphere_id[o], f->sphere_is_geom[o]);
+    const mjtNum cx = c[0], cy = c[1], cz = c[2];
+    const mjtNum a = f->sphere_radius[o], cs = cstars[o];
+    const mjtNum* coef = coefs + o * (n_max + 1);
+    mjtNum ux = 0.0, uy = 0.0, uz = 0.0;
+    for (int g = 0; g < g1; g++) {
+      for (int e = 0; e < 2; e++) {
+        const mjtNum wx = src[e][0] - cx, wy = src[e][1] - cy;
+        const mjtNum wz = eps[g] * src[e][2] + shift[g] - cz;
+        const mjtNum d2 = wx * wx + wy * wy + wz * wz;
+        const mjtNum w = sgn[e] / (d2 * sqrt(d2));
+        ux += wx * w;
+        uy += wy * w;
+        uz += wz * w;
+      }
+    }
+    const mjtNum pre = k * coef[1] * a * a * a;
+    for (int j = 0; j < 2; j++) {
+      const mjtNum qx = pts[j][0], qy = pts[j][1], qz = pts[j][2];
+      const mjtNum vx = qx - cx, vy = qy - cy;
+      mjtNum acc = 0.0;
+      for (int h = 0; h < g1; h++) {
+        const mjtNum vz = eps[h] * qz + shift[h] - cz;
+        const mjtNum r2 = vx * vx + vy * vy + vz * vz;
+        acc += (ux * vx + uy * vy + uz * vz) * (1.0 / (r2 * sqrt(r2)));
+      }
+      mjtNum val = pre * acc;
+      for (int h = 0; h < g2; h++) {
+        const mjtNum vz = eps[h] * qz + shift[h] - cz;
+        const mjtNum rho = sqrt(vx * vx + vy * vy + vz * vz);
+        for (int g = 0; g < g2; g++) {
+          for (int e = 0; e < 2; e++) {
+            const mjtNum wx = src[e][0] - cx, wy = src[e][1] - cy;
+            const mjtNum wz = eps[g] * src[e][2] + shift[g] - cz;
+            const mjtNum d2 = wx * wx + wy * wy + wz * wz;
+            const mjtNum dr = sqrt(d2) * rho;
+            const mjtNum x = a * a / dr, fa = a / dr;
+            const mjtNum amp = k * cs * fa;
+            const mjtNum thr = fmax(rel_tol * amp * x, abs_tol);
+            mjtNum tail = amp * x * x / (1.0 - x);
+            if (tail <= thr) continue;
+            const mjtNum mu = (wx * vx + wy * vy + wz * vz) / dr;
+            mjtNum p0 = 1.0, p1 = mu, xn = x, sum = 0.0;
+            for (int n = 2; n <= n_max; n++) {
+              const mjtNum pn = ((2 * n - 1) * mu * p1 - (n - 1) * p0) / n;
+              xn *= x;
+              sum += coef[n] * xn * pn;
+              p0 = p1;
+              p1 = pn;
+              tail *= x;
+              if (tail <= thr) break;
+            }
+            val += sgn[e] * k * fa * sum;
+          }
+        }
+      }
+      out[j] += val;
+    }
+  }
+}
+
 // The emitters' own potential at sensor a less at sensor b (field_kernels.potential_difference):
 // zero on the ideal geometry's bisector, not with misaligned sensors.
 static mjtNum potential_difference(const FieldData* f, const mjtNum k, const mjtNum* sa,
@@ -529,7 +673,12 @@ static mjtNum potential_difference(const FieldData* f, const mjtNum k, const mjt
 static int nstate(const mjModel* m, int instance) {
   const char* solids = mj_getPluginConfig(m, instance, "solids");
   const char* columns = mj_getPluginConfig(m, instance, "columns");
-  return S_FIELD + 9 * (solids ? count_words(solids) : 0) + (columns ? count_words(columns) : 0);
+  const char* spheres = mj_getPluginConfig(m, instance, "spheres");
+  int nx = spheres ? count_words(spheres) : 0, norder = 0, g1, g2;
+  if (nx && parse_series(mj_getPluginConfig(m, instance, "series"), &norder, &g1, &g2, NULL, NULL)) nx = 0;
+  // (a bad 'series' fails at init, with its warning)
+  return S_FIELD + 9 * (solids ? count_words(solids) : 0) + (columns ? count_words(columns) : 0) +
+         nx * (norder + 2);
 }
 
 static int nsensordata(const mjModel* m, int instance, int sensor_id) {
@@ -554,6 +703,9 @@ static void reset(const mjModel* m, mjtNum* plugin_state, void* plugin_data, int
   if (f) {        // the configured field (init calls reset again once its data exists)
     mju_copy(plugin_state + S_FIELD, f->tensors, 9 * f->nsolid);
     for (int o = 0; o < f->ncolumn; o++) plugin_state[S_FIELD + 9 * f->nsolid + o] = f->colpar[2 * o];
+    mjtNum* sp = plugin_state + S_FIELD + 9 * f->nsolid + f->ncolumn;
+    mju_copy(sp, f->sphere_coef, f->nsphere * (f->norder + 1));
+    mju_copy(sp + f->nsphere * (f->norder + 1), f->sphere_cstar, f->nsphere);
   }
 }
 
@@ -604,6 +756,7 @@ static void compute(const mjModel* m, mjData* d, int instance, int capability_bi
   const mjtNum pts[2][3] = {{tips[2][0], tips[2][1], tips[2][2]}, {tips[3][0], tips[3][1], tips[3][2]}};
   mjtNum out[2] = {0.0, 0.0};
   if (f->nsolid) add_solids(f, d, st, tips[0], tips[1], pts, out);
+  if (f->nsphere) add_spheres(f, d, st, tips[0], tips[1], pts, out);
   if (f->ncolumn) add_columns(f, d, st, tips[0], tips[1], pts, out);
   mjtNum signal = out[0] - out[1];
   if (f->rig) signal += potential_difference(f, st[S_K], tips[2], tips[3], tips[0], tips[1]) + st[S_BASELINE];
