@@ -338,3 +338,20 @@ def test_a_field_model_the_plugin_lacks_keeps_the_callback():
 
     ok, why = plugin.covers(Other())
     assert not ok and "multipole" in why
+
+
+def test_the_plugins_field_keeps_its_partition_when_the_rigs_field_moves_a_sphere():
+    """write_field in the configured partition: a field whose far-sphere call differs (here the whole
+    dipole model: no series) still fills the configured sphere's c_n slots, at its own water."""
+    exact = _mixed_exact()
+    layout = FieldModel(exact)
+    other = FieldModel(exact.with_field("dipole"))
+    assert layout.is_exact_sphere.sum() == 2 and not other.is_exact_sphere.any()
+    ks, kc = int(layout.is_dipole_solid.sum()), len(layout._column_strength)
+    n = plugin.S_FIELD + 9 * ks + kc + layout._sphere_coef.size + len(layout._sphere_cstar)
+    want, got = np.full(n, np.nan), np.full(n, np.nan)
+    plugin.write_field(want, 0, layout)
+    plugin.write_field(got, 0, other, layout)
+    np.testing.assert_array_equal(got[plugin.S_K:], want[plugin.S_K:])
+    a = plugin.S_FIELD + 9 * ks + kc
+    np.testing.assert_array_equal(got[a:a + layout._sphere_coef.size], layout._sphere_coef.reshape(-1))

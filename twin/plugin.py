@@ -190,21 +190,34 @@ def configure_spec(spec: mujoco.MjSpec, scene, field, electronics, *, signal_sen
         s.dim = 0              # the plugin says (nsensordata)
 
 
-def write_field(state: np.ndarray, adr: int, field) -> None:
+def write_field(state: np.ndarray, adr: int, field, layout=None) -> None:
     """The field part of the plugin's state from ``field`` (a FieldModel): k, the solids' tensors,
     the columns' strengths, the exact spheres' c_n tables and their max |c_n| (what a change of the
-    water's conductivity changes)."""
-    ks = int(field.is_dipole_solid.sum())
+    water's conductivity changes), in the objects' partition of ``layout`` (the FieldModel the
+    instance was configured from; default ``field``). The two differ only where the drifting water
+    moved a sphere across the far-sphere bound (field.far_sphere): the plugin keeps the model it was
+    built with, at the new water (the two models differ there by less than FAR_NOISE_FRACTION of the
+    input noise)."""
+    lay = field if layout is None else layout
     state[adr + S_K] = field.k
     a = adr + S_FIELD
-    state[a:a + 9 * ks] = field.tensors[field.is_dipole_solid].reshape(-1)
-    a += 9 * ks
+    tensors = field.tensors[lay.is_dipole_solid].reshape(-1)
+    state[a:a + len(tensors)] = tensors
+    a += len(tensors)
     state[a:a + len(field._column_strength)] = field._column_strength
     a += len(field._column_strength)
-    if field.is_exact_sphere.any():
-        coef = field._sphere_coef.reshape(-1)
+    if lay.is_exact_sphere.any():
+        if np.array_equal(lay.is_exact_sphere, field.is_exact_sphere) and field._sphere_coef.shape == lay._sphere_coef.shape:
+            coef, cstar = field._sphere_coef, field._sphere_cstar
+        else:
+            from electrolocation.twin import sphere
+            width = lay._sphere_coef.shape[1] - 1
+            coef = np.array([field._sphere_coefficients(o, width)
+                             for o, e in zip(field.scene.objects, lay.is_exact_sphere) if e], float)
+            cstar = np.array([sphere.c_star(c) for c in coef], float)
+        coef = coef.reshape(-1)
         state[a:a + len(coef)] = coef
-        state[a + len(coef):a + len(coef) + len(field._sphere_cstar)] = field._sphere_cstar
+        state[a + len(coef):a + len(coef) + len(cstar)] = cstar
 
 
 def state_address(model: mujoco.MjModel) -> int:

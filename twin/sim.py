@@ -203,7 +203,7 @@ class Twin:
         if self._synced_field is not None:   # the reset gave the plugin's state the configured field:
             # put back the one in use (not rig.field: when the rig rebuilds its field for the drifting
             # water depends on when it is asked, and the callback's path asks at readings only)
-            field_plugin.write_field(self._plugin_state_view, self._plugin_state, self._synced_field)
+            field_plugin.write_field(self._plugin_state_view, self._plugin_state, self._synced_field, self.field)
         self.data.qpos[self._qadr] = xy
         self.data.ctrl[self._act] = self.gear * xy
         # dcmotor activations are [slew-limited setpoint, integrator, current] (mujoco 4.0.1):
@@ -310,7 +310,7 @@ class Twin:
             st[a + 4] = rig.baseline_v
             f = rig.field
             if f is not self._synced_field:
-                field_plugin.write_field(st, a, f)
+                field_plugin.write_field(st, a, f, self.field)
                 self._synced_field = f
 
     def sense(self) -> tuple[float, float]:
