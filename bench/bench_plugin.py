@@ -7,9 +7,11 @@ readings (``Twin.reset`` to a random position in the workspace, not timed: the s
 one core (the process is pinned to one CPU where the OS allows it). Both twins are built in this
 one process from the same scene, one with ``sensor="plugin"``, one with ``sensor="callback"``;
 the figures are medians over ``--runs`` runs, and the ratio is plugin / callback. Scenes: the
-large steel sphere (one solid with mirrors), the same with the rig's imperfections on (a
+large steel sphere by its exact series with the tank's reflections (the scene's ``[field] model =
+"exact"``) and by Eq. 1 with the first-order mirrors (``"dipole"``), the exact one with the rig's
+imperfections on (a
 ``RigState`` as ``TwinBackend`` makes: carriage error, misalignment, drifting water, baseline; the
-default backend's path), the six-cylinder map (columns by the depth quadrature, mirrors) and a
+default backend's path), the small delrin sphere in salt water (exact series), the six-cylinder map (columns by the depth quadrature, mirrors) and a
 200-object lattice (``electrolocation.twin.mjcf.crowded_scene``). Target: >= 5x.
 """
 
@@ -46,7 +48,9 @@ def main() -> None:
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     steel = load_scene("large-steel-fresh")
-    cases = [(steel.name, steel, False), (steel.name + " + rig", steel, True),
+    cases = [(steel.name + " (exact series)", steel, False), (steel.name + " (Eq. 1)", steel.with_field("dipole"), False),
+             (steel.name + " (exact) + rig", steel, True),
+             ("small-delrin-salt (exact series)", load_scene("small-delrin-salt"), False),
              ("global-six-cylinders", load_scene("global-six-cylinders"), False),
              ("200-object lattice", crowded_scene(steel, 200), False)]
     rng = np.random.default_rng(0)

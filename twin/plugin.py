@@ -6,20 +6,23 @@ that uses it carries its whole configuration: the scalars (the emitters' potenti
 k = I / (4 pi sigma_w), the water depth, the mirrors, the amplifier's gain and rails, the
 electrode sites, the objects' body or geom names) as plugin attributes, the arrays (each
 solid's polarisation tensor, each column's strength and radius, the depth quadrature's
-Gauss-Legendre nodes) as ``<custom><numeric>`` fields, all written with 17 significant digits, so
+Gauss-Legendre nodes, each exact sphere's radius, c_n table and max |c_n|, the tank's reflection
+group) as ``<custom><numeric>`` fields, all written with 17 significant digits, so
 the numbers the plugin reads are the bits :class:`electrolocation.twin.field.FieldModel` uses.
 Each model is its own plugin instance with its own per-``MjData`` scratch: twins in threads
 do not share anything, and nothing goes through MuJoCo's one process-wide ``mjcb_sensor``.
 
 What it covers (:func:`covers` decides per model; the Python callback serves the rest, never a
-silently different field): today's main field model, i.e. solid objects (spheres, ellipsoids,
-meshes' equivalent ellipsoids) as point dipoles and vertical columns by the depth quadrature, in
-free space or with the surface's and floor's first-order mirrors, plus the amplifier's gain and
-rails. A rig with imperfections active is covered too (``RigState.pose_signal_v``): its carriage error
+silently different field): both scene field models: solid objects (spheres, ellipsoids, meshes'
+equivalent ellipsoids) as point dipoles and vertical columns by the depth quadrature, in free space
+or with the surface's and floor's first-order mirrors, and under ``[field] model = "exact"`` each
+near sphere's exact series with the tank's reflection group (``field_kernels.spheres``' sums, its
+c_n tables, double layers' included, in ``sphere_coef``), plus the amplifier's gain and rails. A rig with imperfections active is covered too (``RigState.pose_signal_v``): its carriage error
 (backlash, lead error, screw wobble) and sensor misalignment are attributes, its last move's
 direction, baseline and the field at the water's conductivity now (k, tensors, column strengths)
-are the instance's state, which the twin copies from the rig at each reading. Not (yet): any
-other scene field model (e.g. an exact sphere series), which :func:`covers` refuses by name.
+are the instance's state, which the twin copies from the rig at each reading (the exact spheres'
+c_n with them). Not (yet): any other scene field model or object model, which :func:`covers`
+refuses by name.
 
 Fallback. If the library was not built (no compiler, a failed build), is hidden
 (``ELECTROLOCATION_NO_PLUGIN=1``), or does not match the running engine, the twin keeps the
@@ -43,7 +46,7 @@ DATA_PREFIX = "field/"
 HIDE_ENV = "ELECTROLOCATION_NO_PLUGIN"
 _LIB_STEM = "_field_plugin"
 # the scene field models this plugin computes; a scene naming another keeps the callback
-FIELD_MODELS = ("dipole",)
+FIELD_MODELS = ("dipole", "exact")
 # the objects' models (twin.field.object_models) the plugin computes, whatever the scene's field model
 OBJECT_MODELS = ("dipole", "sphere-far-dipole", "sphere-series", "column-line-dipoles", "ellipsoid-dipole",
                  "mesh-ellipsoid-dipole")
@@ -103,16 +106,16 @@ def covers(scene, rig=None) -> tuple[bool, str]:
     """(whether the plugin computes this twin's sensor exactly, why not)."""
     # the scene's field model, wherever a scene file names it ([field] model); none named: today's
     model = getattr(scene, "field_model", None) or "dipole"
+    if model not in FIELD_MODELS:
+        return False, f"the scene's field model {model!r} is not in the plugin yet"
     if model == "exact":
-        # under the exact model a sphere whose higher multipoles matter takes its series (and the
-        # tank's reflections to convergence), which the plugin has not got; every other object (far
-        # spheres, ellipsoids, meshes, columns) keeps the dipole model the plugin computes
+        # under the exact model a near sphere takes its series (and the tank's reflections to
+        # convergence: add_spheres); every other object (far spheres, ellipsoids, meshes, columns)
+        # keeps its dipole model; an object model the plugin has not got keeps the callback
         from electrolocation.twin.field import object_models
         lacking = sorted({m for m in object_models(scene) if m not in OBJECT_MODELS})
         if lacking:
             return False, f"the exact field's {', '.join(lacking)} objects are not in the plugin yet"
-    elif model not in FIELD_MODELS:
-        return False, f"the scene's field model {model!r} is not in the plugin yet"
     if scene.boundary_images not in (True, False):      # e.g. converged reflections: not first order
         return False, f"boundary images {scene.boundary_images!r}: the plugin has the first-order mirrors only"
     for o in scene.objects:
@@ -130,7 +133,8 @@ def _num(x: float) -> str:
 
 
 # plugin_state: [gain, rail, last move's direction x, y, baseline, k, tensors (9 per solid),
-# column strengths (1 per column)] (twin/plugin/field_sensor.c)
+# column strengths (1 per column), exact spheres' c_n (N + 1 each), their max |c_n| (1 each)]
+# (twin/plugin/field_sensor.c)
 S_GAIN, S_RAIL, S_DIRX, S_DIRY, S_BASELINE, S_K, S_FIELD = range(7)
 
 

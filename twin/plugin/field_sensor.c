@@ -77,6 +77,8 @@ typedef struct {
   const mjtNum* sphere_cstar;    // (nsphere) max_n |c_n|
   const mjtNum* eps;             // (g1) the reflection group's maps z -> eps z + shift
   const mjtNum* shift;           // (g1)
+  mjtNum* inv_n;                 // (N + 1) 1 / n, the Legendre recurrence's divisor
+  mjtNum *sw;                    // (2 g1, 5) each source image's wx, wy, wz, d2, sqrt(d2)
   int* solid_id;          // body or geom id of each solid
   int* solid_is_geom;
   int* column_id;
@@ -183,6 +185,8 @@ static void free_data(FieldData* f) {
   free(f->column_is_geom);
   free(f->sphere_id);
   free(f->sphere_is_geom);
+  free(f->inv_n);
+  free(f->sw);
   free(f->px);
   free(f->py);
   free(f->pz);
@@ -207,6 +211,10 @@ static int alloc_scratch(FieldData* f) {
   int nx = f->nsphere > 0 ? f->nsphere : 1;
   f->sphere_id = calloc(nx, sizeof(int));
   f->sphere_is_geom = calloc(nx, sizeof(int));
+  f->inv_n = calloc(f->norder + 1, sizeof(mjtNum));
+  f->sw = calloc(10 * (f->g1 > 0 ? f->g1 : 1), sizeof(mjtNum));
+  if (f->inv_n)
+    for (int n = 1; n <= f->norder; n++) f->inv_n[n] = 1.0 / n;
   f->px = calloc(ns, sizeof(mjtNum));
   f->py = calloc(ns, sizeof(mjtNum));
   f->pz = calloc(ns, sizeof(mjtNum));
@@ -218,7 +226,7 @@ static int alloc_scratch(FieldData* f) {
   f->cy = calloc(ns, sizeof(mjtNum));
   f->cz = calloc(ns, sizeof(mjtNum));
   f->term = calloc(ns > q2 ? ns : q2, sizeof(mjtNum));
-  return (f->cx && f->cy && f->cz && f->term && f->solid_id && f->solid_is_geom && f->column_id && f->column_is_geom && f->sphere_id && f->sphere_is_geom && f->px && f->py &&
+  return (f->cx && f->cy && f->cz && f->term && f->solid_id && f->solid_is_geom && f->column_id && f->column_is_geom && f->sphere_id && f->sphere_is_geom && f->inv_n && f->sw && f->px && f->py &&
           f->pz && f->zq && f->wq && f->qx && f->qy) ? 0 : -1;
 }
 
@@ -580,6 +588,7 @@ static void add_spheres(const FieldData* f, const mjData* d, const mjtNum* st, c
   const mjtNum* eps = f->eps;
   const mjtNum* shift = f->shift;
   const mjtNum rel_tol = f->rel_tol, abs_tol = f->abs_tol;
+  const mjtNum* inv_n = f->inv_n;
   const mjtNum* src[2] = {ep, en};
   const mjtNum sgn[2] = {1.0, -1.0};
   for (int o = 0; o < f->nsphere; o++) {
@@ -588,12 +597,20 @@ static void add_spheres(const FieldData* f, const mjData* d, const mjtNum* st, c
     const mjtNum a = f->sphere_radius[o], cs = cstars[o];
     const mjtNum* coef = coefs + o * (n_max + 1);
     mjtNum ux = 0.0, uy = 0.0, uz = 0.0;
+    mjtNum* sw = f->sw;
     for (int g = 0; g < g1; g++) {
       for (int e = 0; e < 2; e++) {
         const mjtNum wx = src[e][0] - cx, wy = src[e][1] - cy;
         const mjtNum wz = eps[g] * src[e][2] + shift[g] - cz;
         const mjtNum d2 = wx * wx + wy * wy + wz * wz;
-        const mjtNum w = sgn[e] / (d2 * sqrt(d2));
+        const mjtNum sd = sqrt(d2);
+        mjtNum* q = sw + 5 * (2 * g + e);
+        q[0] = wx;
+        q[1] = wy;
+        q[2] = wz;
+        q[3] = d2;
+        q[4] = sd;
+        const mjtNum w = sgn[e] / (d2 * sd);
         ux += wx * w;
         uy += wy * w;
         uz += wz * w;
@@ -615,10 +632,9 @@ static void add_spheres(const FieldData* f, const mjData* d, const mjtNum* st, c
         const mjtNum rho = sqrt(vx * vx + vy * vy + vz * vz);
         for (int g = 0; g < g2; g++) {
           for (int e = 0; e < 2; e++) {
-            const mjtNum wx = src[e][0] - cx, wy = src[e][1] - cy;
-            const mjtNum wz = eps[g] * src[e][2] + shift[g] - cz;
-            const mjtNum d2 = wx * wx + wy * wy + wz * wz;
-            const mjtNum dr = sqrt(d2) * rho;
+            const mjtNum* q = sw + 5 * (2 * g + e);
+            const mjtNum wx = q[0], wy = q[1], wz = q[2];
+            const mjtNum dr = q[4] * rho;
             const mjtNum x = a * a / dr, fa = a / dr;
             const mjtNum amp = k * cs * fa;
             const mjtNum thr = fmax(rel_tol * amp * x, abs_tol);
@@ -627,7 +643,8 @@ static void add_spheres(const FieldData* f, const mjData* d, const mjtNum* st, c
             const mjtNum mu = (wx * vx + wy * vy + wz * vz) / dr;
             mjtNum p0 = 1.0, p1 = mu, xn = x, sum = 0.0;
             for (int n = 2; n <= n_max; n++) {
-              const mjtNum pn = ((2 * n - 1) * mu * p1 - (n - 1) * p0) / n;
+              // numba's fastmath form of ((2n - 1) mu p1 - (n - 1) p0) / n: times a reciprocal
+              const mjtNum pn = ((2 * n - 1) * mu * p1 - (n - 1) * p0) * inv_n[n];
               xn *= x;
               sum += coef[n] * xn * pn;
               p0 = p1;
