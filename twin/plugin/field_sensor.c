@@ -78,7 +78,7 @@ typedef struct {
   const mjtNum* eps;             // (g1) the reflection group's maps z -> eps z + shift
   const mjtNum* shift;           // (g1)
   mjtNum* inv_n;                 // (N + 1) 1 / n, the Legendre recurrence's divisor
-  mjtNum *sw;                    // (2 g1, 5) each source image's wx, wy, wz, d2, sqrt(d2)
+  mjtNum* sw;                    // (7 g1) the source images' wz, |w|, 1 / |w|^3 (each emitter), terms
   int* solid_id;          // body or geom id of each solid
   int* solid_is_geom;
   int* column_id;
@@ -212,7 +212,7 @@ static int alloc_scratch(FieldData* f) {
   f->sphere_id = calloc(nx, sizeof(int));
   f->sphere_is_geom = calloc(nx, sizeof(int));
   f->inv_n = calloc(f->norder + 1, sizeof(mjtNum));
-  f->sw = calloc(10 * (f->g1 > 0 ? f->g1 : 1), sizeof(mjtNum));
+  f->sw = calloc(7 * (f->g1 > 0 ? f->g1 : 1), sizeof(mjtNum));
   if (f->inv_n)
     for (int n = 1; n <= f->norder; n++) f->inv_n[n] = 1.0 / n;
   f->px = calloc(ns, sizeof(mjtNum));
@@ -589,52 +589,59 @@ static void add_spheres(const FieldData* f, const mjData* d, const mjtNum* st, c
   const mjtNum* shift = f->shift;
   const mjtNum rel_tol = f->rel_tol, abs_tol = f->abs_tol;
   const mjtNum* inv_n = f->inv_n;
-  const mjtNum* src[2] = {ep, en};
   const mjtNum sgn[2] = {1.0, -1.0};
   for (int o = 0; o < f->nsphere; o++) {
     const mjtNum* c = centre(d, f->sphere_id[o], f->sphere_is_geom[o]);
     const mjtNum cx = c[0], cy = c[1], cz = c[2];
     const mjtNum a = f->sphere_radius[o], cs = cstars[o];
     const mjtNum* coef = coefs + o * (n_max + 1);
-    mjtNum ux = 0.0, uy = 0.0, uz = 0.0;
-    mjtNum* sw = f->sw;
+    // each source image's wz, |w| and sign / |w|^3, in loops without a sum (they vectorise), then
+    // the sums in numba's order (g, then emitter +, -)
+    mjtNum *wz0 = f->sw, *wz1 = wz0 + g1, *sd0 = wz1 + g1, *sd1 = sd0 + g1, *w0 = sd1 + g1, *w1 = w0 + g1;
+    mjtNum* term = w1 + g1;
+    const mjtNum wx0 = ep[0] - cx, wy0 = ep[1] - cy, wx1 = en[0] - cx, wy1 = en[1] - cy;
+    const mjtNum h0 = wx0 * wx0 + wy0 * wy0, h1 = wx1 * wx1 + wy1 * wy1;
+    const mjtNum ez0 = ep[2], ez1 = en[2];
     for (int g = 0; g < g1; g++) {
-      for (int e = 0; e < 2; e++) {
-        const mjtNum wx = src[e][0] - cx, wy = src[e][1] - cy;
-        const mjtNum wz = eps[g] * src[e][2] + shift[g] - cz;
-        const mjtNum d2 = wx * wx + wy * wy + wz * wz;
-        const mjtNum sd = sqrt(d2);
-        mjtNum* q = sw + 5 * (2 * g + e);
-        q[0] = wx;
-        q[1] = wy;
-        q[2] = wz;
-        q[3] = d2;
-        q[4] = sd;
-        const mjtNum w = sgn[e] / (d2 * sd);
-        ux += wx * w;
-        uy += wy * w;
-        uz += wz * w;
-      }
+      const mjtNum z0 = eps[g] * ez0 + shift[g] - cz, z1 = eps[g] * ez1 + shift[g] - cz;
+      const mjtNum d0 = h0 + z0 * z0, d1 = h1 + z1 * z1;
+      const mjtNum s0 = sqrt(d0), s1 = sqrt(d1);
+      wz0[g] = z0;
+      wz1[g] = z1;
+      sd0[g] = s0;
+      sd1[g] = s1;
+      w0[g] = 1.0 / (d0 * s0);
+      w1[g] = -1.0 / (d1 * s1);
+    }
+    mjtNum ux = 0.0, uy = 0.0, uz = 0.0;
+    for (int g = 0; g < g1; g++) {
+      ux += wx0 * w0[g];
+      uy += wy0 * w0[g];
+      uz += wz0[g] * w0[g];
+      ux += wx1 * w1[g];
+      uy += wy1 * w1[g];
+      uz += wz1[g] * w1[g];
     }
     const mjtNum pre = k * coef[1] * a * a * a;
     for (int j = 0; j < 2; j++) {
       const mjtNum qx = pts[j][0], qy = pts[j][1], qz = pts[j][2];
       const mjtNum vx = qx - cx, vy = qy - cy;
-      mjtNum acc = 0.0;
+      const mjtNum hv = vx * vx + vy * vy, uh = ux * vx + uy * vy;
       for (int h = 0; h < g1; h++) {
         const mjtNum vz = eps[h] * qz + shift[h] - cz;
-        const mjtNum r2 = vx * vx + vy * vy + vz * vz;
-        acc += (ux * vx + uy * vy + uz * vz) * (1.0 / (r2 * sqrt(r2)));
+        const mjtNum r2 = hv + vz * vz;
+        term[h] = (uh + uz * vz) * (1.0 / (r2 * sqrt(r2)));
       }
+      mjtNum acc = 0.0;
+      for (int h = 0; h < g1; h++) acc += term[h];
       mjtNum val = pre * acc;
       for (int h = 0; h < g2; h++) {
         const mjtNum vz = eps[h] * qz + shift[h] - cz;
         const mjtNum rho = sqrt(vx * vx + vy * vy + vz * vz);
         for (int g = 0; g < g2; g++) {
           for (int e = 0; e < 2; e++) {
-            const mjtNum* q = sw + 5 * (2 * g + e);
-            const mjtNum wx = q[0], wy = q[1], wz = q[2];
-            const mjtNum dr = q[4] * rho;
+            const mjtNum wx = e ? wx1 : wx0, wy = e ? wy1 : wy0, wz = e ? wz1[g] : wz0[g];
+            const mjtNum dr = (e ? sd1[g] : sd0[g]) * rho;
             const mjtNum x = a * a / dr, fa = a / dr;
             const mjtNum amp = k * cs * fa;
             const mjtNum thr = fmax(rel_tol * amp * x, abs_tol);
