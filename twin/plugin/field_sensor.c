@@ -4,8 +4,9 @@
 // (electrolocation.twin.field.FieldModel.tips_signal_v, summed as twin/field_kernels.py sums it):
 // the emitter pair's field (point currents, with the insulating surface's and floor's first-order
 // mirrors when `images` is on), solid objects as point dipoles through their polarisation tensors
-// (spheres by Eq. 1, ellipsoids and meshes' equivalent ellipsoids), vertical columns as a line of
-// dipoles by the depth quadrature, and the differential reading dphi(sensor_a) - dphi(sensor_b).
+// (spheres by Eq. 1, ellipsoids and meshes' equivalent ellipsoids), the exact spheres by their
+// Legendre series with the tank's reflection group (field_kernels.spheres), vertical columns as a
+// line of dipoles by the depth quadrature, and the differential reading dphi(sensor_a) - dphi(sensor_b).
 // The amplifier's gain and rails make the second output. With `rig` on, the rig's imperfections
 // as electrolocation.twin.realism.RigState.pose_signal_v applies them: the carriage error
 // (backlash on the last move's side, lead error, screw wobble), the sensors' misalignment, the
@@ -22,6 +23,10 @@
 //               sites   the four electrode sites: emitter +, emitter -, sensor a, sensor b
 //               solids  whitespace-separated "body:NAME" or "geom:NAME", one per solid object
 //               columns the same for the vertical columns (only their x, y are read)
+//               spheres the same for the exact spheres (their series)
+//               series  N g1 g2 rel_tol abs_tol: the spheres' c_n tables hold n = 0..N; the first g1
+//                       maps of the reflection group carry Eq. 1's term, the first g2 the n >= 2
+//                       ones; the truncation rule's relative tolerance and absolute floor [V]
 //               data    the prefix of the <custom><numeric> fields below
 //               rig     1: the rig's imperfections (then the next three); 0 or absent: none
 //               joints  the x and y slide joints (their qpos is the reported carriage position)
@@ -31,10 +36,15 @@
 //   numerics    <data>solid_tensors   9 per solid: the row-major polarisation tensor A [m^3]
 //               <data>column_params   2 per column: q factor chi2 a^2 / 2 [m^2], radius a [m]
 //               <data>gauss_legendre  2 Q: Q nodes on [-1, 1], then their Q weights
+//               <data>sphere_radius   1 per exact sphere: its radius a [m]
+//               <data>sphere_coef     N + 1 per exact sphere: its real c_n, n = 0..N
+//               <data>sphere_cstar    1 per exact sphere: max_n |c_n|
+//               <data>sphere_group    2 g1: the maps z -> eps z + shift, g1 eps, then g1 shifts [m]
 // Sensors: the instance's plugin sensors, in model order: the first reads the differential
 // signal [V], the second (optional) the amplifier's output [V]; each of dimension 1.
 // State (plugin_state): [gain, rail, the last move's direction on x and y (-1, 0, +1), baseline [V],
-// k, the solids' tensors (9 each), the columns' q factors (1 each)], reset from the attributes
+// k, the solids' tensors (9 each), the columns' q factors (1 each), the exact spheres' c_n (N + 1
+// each), their max |c_n| (1 each)], reset from the attributes
 // and numerics; the owner updates it as the run goes (a gain switch, a move, the drifting water).
 // Per-data scratch and resolved ids live in plugin_data (init/destroy/copy); nothing is global,
 // so two models (or two MjData of one model) in two threads are independent.
@@ -52,7 +62,8 @@
 
 #define PLUGIN_NAME "electrolocation.field"
 // plugin_state: [gain, rail, last move's direction x, y, baseline, k, tensors (9 per solid),
-// column strengths (1 per column)]; the field part so that a rig's drifting water can rebuild it
+// column strengths (1 per column), spheres' c_n (N + 1 each), max |c_n| (1 each)]; the field part
+// so that a rig's drifting water can rebuild it
 enum { S_GAIN = 0, S_RAIL, S_DIRX, S_DIRY, S_BASELINE, S_K, S_FIELD };
 
 static const mjtNum kEmpty[1] = {0.0};
