@@ -6,20 +6,23 @@ that uses it carries its whole configuration: the scalars (the emitters' potenti
 k = I / (4 pi sigma_w), the water depth, the mirrors, the amplifier's gain and rails, the
 electrode sites, the objects' body or geom names) as plugin attributes, the arrays (each
 solid's polarisation tensor, each column's strength and radius, the depth quadrature's
-Gauss-Legendre nodes) as ``<custom><numeric>`` fields, all written with 17 significant digits, so
+Gauss-Legendre nodes, each exact sphere's radius, c_n table and max |c_n|, the tank's reflection
+group) as ``<custom><numeric>`` fields, all written with 17 significant digits, so
 the numbers the plugin reads are the bits :class:`electrolocation.twin.field.FieldModel` uses.
 Each model is its own plugin instance with its own per-``MjData`` scratch: twins in threads
 do not share anything, and nothing goes through MuJoCo's one process-wide ``mjcb_sensor``.
 
 What it covers (:func:`covers` decides per model; the Python callback serves the rest, never a
-silently different field): today's main field model, i.e. solid objects (spheres, ellipsoids,
-meshes' equivalent ellipsoids) as point dipoles and vertical columns by the depth quadrature, in
-free space or with the surface's and floor's first-order mirrors, plus the amplifier's gain and
-rails. A rig with imperfections active is covered too (``RigState.pose_signal_v``): its carriage error
+silently different field): both scene field models: solid objects (spheres, ellipsoids, meshes'
+equivalent ellipsoids) as point dipoles and vertical columns by the depth quadrature, in free space
+or with the surface's and floor's first-order mirrors, and under ``[field] model = "exact"`` each
+near sphere's exact series with the tank's reflection group (``field_kernels.spheres``' sums, its
+c_n tables, double layers' included, in ``sphere_coef``), plus the amplifier's gain and rails. A rig with imperfections active is covered too (``RigState.pose_signal_v``): its carriage error
 (backlash, lead error, screw wobble) and sensor misalignment are attributes, its last move's
 direction, baseline and the field at the water's conductivity now (k, tensors, column strengths)
-are the instance's state, which the twin copies from the rig at each reading. Not (yet): any
-other scene field model (e.g. an exact sphere series), which :func:`covers` refuses by name.
+are the instance's state, which the twin copies from the rig at each reading (the exact spheres'
+c_n with them). Not (yet): any other scene field model or object model, which :func:`covers`
+refuses by name.
 
 Fallback. If the library was not built (no compiler, a failed build), is hidden
 (``ELECTROLOCATION_NO_PLUGIN=1``), or does not match the running engine, the twin keeps the
@@ -43,9 +46,10 @@ DATA_PREFIX = "field/"
 HIDE_ENV = "ELECTROLOCATION_NO_PLUGIN"
 _LIB_STEM = "_field_plugin"
 # the scene field models this plugin computes; a scene naming another keeps the callback
-FIELD_MODELS = ("dipole",)
+FIELD_MODELS = ("dipole", "exact")
 # the objects' models (twin.field.object_models) the plugin computes, whatever the scene's field model
-OBJECT_MODELS = ("dipole", "sphere-far-dipole", "column-line-dipoles", "ellipsoid-dipole", "mesh-ellipsoid-dipole")
+OBJECT_MODELS = ("dipole", "sphere-far-dipole", "sphere-series", "column-line-dipoles", "ellipsoid-dipole",
+                 "mesh-ellipsoid-dipole")
 
 _log = logging.getLogger(__name__)
 _state: dict = {}      # {"loaded": bool, "reason": str, "warned": bool}
@@ -102,16 +106,16 @@ def covers(scene, rig=None) -> tuple[bool, str]:
     """(whether the plugin computes this twin's sensor exactly, why not)."""
     # the scene's field model, wherever a scene file names it ([field] model); none named: today's
     model = getattr(scene, "field_model", None) or "dipole"
+    if model not in FIELD_MODELS:
+        return False, f"the scene's field model {model!r} is not in the plugin yet"
     if model == "exact":
-        # under the exact model a sphere whose higher multipoles matter takes its series (and the
-        # tank's reflections to convergence), which the plugin has not got; every other object (far
-        # spheres, ellipsoids, meshes, columns) keeps the dipole model the plugin computes
+        # under the exact model a near sphere takes its series (and the tank's reflections to
+        # convergence: add_spheres); every other object (far spheres, ellipsoids, meshes, columns)
+        # keeps its dipole model; an object model the plugin has not got keeps the callback
         from electrolocation.twin.field import object_models
         lacking = sorted({m for m in object_models(scene) if m not in OBJECT_MODELS})
         if lacking:
             return False, f"the exact field's {', '.join(lacking)} objects are not in the plugin yet"
-    elif model not in FIELD_MODELS:
-        return False, f"the scene's field model {model!r} is not in the plugin yet"
     if scene.boundary_images not in (True, False):      # e.g. converged reflections: not first order
         return False, f"boundary images {scene.boundary_images!r}: the plugin has the first-order mirrors only"
     for o in scene.objects:
@@ -129,7 +133,8 @@ def _num(x: float) -> str:
 
 
 # plugin_state: [gain, rail, last move's direction x, y, baseline, k, tensors (9 per solid),
-# column strengths (1 per column)] (twin/plugin/field_sensor.c)
+# column strengths (1 per column), exact spheres' c_n (N + 1 each), their max |c_n| (1 each)]
+# (twin/plugin/field_sensor.c)
 S_GAIN, S_RAIL, S_DIRX, S_DIRY, S_BASELINE, S_K, S_FIELD = range(7)
 
 
@@ -143,14 +148,19 @@ def configure_spec(spec: mujoco.MjSpec, scene, field, electronics, *, signal_sen
     from electrolocation.twin import field as field_mod
     from electrolocation.twin import mjcf
 
-    solid_words, column_words = [], []
-    for o in scene.objects:
+    solid_words, column_words, sphere_words = [], [], []
+    for o, series in zip(scene.objects, field.is_exact_sphere):
         word = ("geom:" if o.group is not None else "body:") + mjcf.object_body_name(o.name)
-        (column_words if o.shape == "cylinder" else solid_words).append(word)
-    tensors = field.tensors[~field.is_cylinder].reshape(-1)                    # (Ks, 3, 3) row-major
+        (column_words if o.shape == "cylinder" else sphere_words if series else solid_words).append(word)
+    tensors = field.tensors[field.is_dipole_solid].reshape(-1)                 # (Ks, 3, 3) row-major
     cols = np.stack([field._column_strength, field._column_radius], axis=1).reshape(-1)
     gl = np.concatenate([field_mod._GL_X, field_mod._GL_W])
-    for name, data in (("solid_tensors", tensors), ("column_params", cols), ("gauss_legendre", gl)):
+    arrays = [("solid_tensors", tensors), ("column_params", cols), ("gauss_legendre", gl)]
+    if sphere_words:        # the exact spheres' series (field_kernels.spheres' arguments)
+        arrays += [("sphere_radius", field._sphere_radius), ("sphere_coef", field._sphere_coef.reshape(-1)),
+                   ("sphere_cstar", field._sphere_cstar),
+                   ("sphere_group", np.concatenate([field._group[0], field._group[1]]))]
+    for name, data in arrays:
         if len(data):
             spec.add_numeric(name=DATA_PREFIX + name, data=[float(v) for v in data], size=len(data))
     spec.activate_plugin(PLUGIN_NAME)
@@ -162,6 +172,11 @@ def configure_spec(spec: mujoco.MjSpec, scene, field, electronics, *, signal_sen
         "sites": " ".join(mjcf.ELECTRODE_SITES), "solids": " ".join(solid_words),
         "columns": " ".join(column_words), "data": DATA_PREFIX,
     }
+    if sphere_words:
+        from electrolocation.twin import sphere
+        inst.config = dict(inst.config, spheres=" ".join(sphere_words), series=" ".join(
+            [str(field._sphere_coef.shape[1] - 1), str(int(field._g1)), str(int(field._g2)),
+             _num(sphere.REL_TOL), _num(field._abs_tol)]))
     if rig is not None and rig.active:
         from electrolocation.twin import realism
         imp = rig.imperfections
@@ -179,13 +194,34 @@ def configure_spec(spec: mujoco.MjSpec, scene, field, electronics, *, signal_sen
         s.dim = 0              # the plugin says (nsensordata)
 
 
-def write_field(state: np.ndarray, adr: int, field) -> None:
+def write_field(state: np.ndarray, adr: int, field, layout=None) -> None:
     """The field part of the plugin's state from ``field`` (a FieldModel): k, the solids' tensors,
-    the columns' strengths (what a change of the water's conductivity changes)."""
-    ks = int((~field.is_cylinder).sum())
+    the columns' strengths, the exact spheres' c_n tables and their max |c_n| (what a change of the
+    water's conductivity changes), in the objects' partition of ``layout`` (the FieldModel the
+    instance was configured from; default ``field``). The two differ only where the drifting water
+    moved a sphere across the far-sphere bound (field.far_sphere): the plugin keeps the model it was
+    built with, at the new water (the two models differ there by less than FAR_NOISE_FRACTION of the
+    input noise)."""
+    lay = field if layout is None else layout
     state[adr + S_K] = field.k
-    state[adr + S_FIELD:adr + S_FIELD + 9 * ks] = field.tensors[~field.is_cylinder].reshape(-1)
-    state[adr + S_FIELD + 9 * ks:adr + S_FIELD + 9 * ks + len(field._column_strength)] = field._column_strength
+    a = adr + S_FIELD
+    tensors = field.tensors[lay.is_dipole_solid].reshape(-1)
+    state[a:a + len(tensors)] = tensors
+    a += len(tensors)
+    state[a:a + len(field._column_strength)] = field._column_strength
+    a += len(field._column_strength)
+    if lay.is_exact_sphere.any():
+        if np.array_equal(lay.is_exact_sphere, field.is_exact_sphere) and field._sphere_coef.shape == lay._sphere_coef.shape:
+            coef, cstar = field._sphere_coef, field._sphere_cstar
+        else:
+            from electrolocation.twin import sphere
+            width = lay._sphere_coef.shape[1] - 1
+            coef = np.array([field._sphere_coefficients(o, width)
+                             for o, e in zip(field.scene.objects, lay.is_exact_sphere) if e], float)
+            cstar = np.array([sphere.c_star(c) for c in coef], float)
+        coef = coef.reshape(-1)
+        state[a:a + len(coef)] = coef
+        state[a + len(coef):a + len(coef) + len(cstar)] = cstar
 
 
 def state_address(model: mujoco.MjModel) -> int:

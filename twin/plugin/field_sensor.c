@@ -4,8 +4,9 @@
 // (electrolocation.twin.field.FieldModel.tips_signal_v, summed as twin/field_kernels.py sums it):
 // the emitter pair's field (point currents, with the insulating surface's and floor's first-order
 // mirrors when `images` is on), solid objects as point dipoles through their polarisation tensors
-// (spheres by Eq. 1, ellipsoids and meshes' equivalent ellipsoids), vertical columns as a line of
-// dipoles by the depth quadrature, and the differential reading dphi(sensor_a) - dphi(sensor_b).
+// (spheres by Eq. 1, ellipsoids and meshes' equivalent ellipsoids), the exact spheres by their
+// Legendre series with the tank's reflection group (field_kernels.spheres), vertical columns as a
+// line of dipoles by the depth quadrature, and the differential reading dphi(sensor_a) - dphi(sensor_b).
 // The amplifier's gain and rails make the second output. With `rig` on, the rig's imperfections
 // as electrolocation.twin.realism.RigState.pose_signal_v applies them: the carriage error
 // (backlash on the last move's side, lead error, screw wobble), the sensors' misalignment, the
@@ -22,6 +23,10 @@
 //               sites   the four electrode sites: emitter +, emitter -, sensor a, sensor b
 //               solids  whitespace-separated "body:NAME" or "geom:NAME", one per solid object
 //               columns the same for the vertical columns (only their x, y are read)
+//               spheres the same for the exact spheres (their series)
+//               series  N g1 g2 rel_tol abs_tol: the spheres' c_n tables hold n = 0..N; the first g1
+//                       maps of the reflection group carry Eq. 1's term, the first g2 the n >= 2
+//                       ones; the truncation rule's relative tolerance and absolute floor [V]
 //               data    the prefix of the <custom><numeric> fields below
 //               rig     1: the rig's imperfections (then the next three); 0 or absent: none
 //               joints  the x and y slide joints (their qpos is the reported carriage position)
@@ -31,10 +36,15 @@
 //   numerics    <data>solid_tensors   9 per solid: the row-major polarisation tensor A [m^3]
 //               <data>column_params   2 per column: q factor chi2 a^2 / 2 [m^2], radius a [m]
 //               <data>gauss_legendre  2 Q: Q nodes on [-1, 1], then their Q weights
+//               <data>sphere_radius   1 per exact sphere: its radius a [m]
+//               <data>sphere_coef     N + 1 per exact sphere: its real c_n, n = 0..N
+//               <data>sphere_cstar    1 per exact sphere: max_n |c_n|
+//               <data>sphere_group    2 g1: the maps z -> eps z + shift, g1 eps, then g1 shifts [m]
 // Sensors: the instance's plugin sensors, in model order: the first reads the differential
 // signal [V], the second (optional) the amplifier's output [V]; each of dimension 1.
 // State (plugin_state): [gain, rail, the last move's direction on x and y (-1, 0, +1), baseline [V],
-// k, the solids' tensors (9 each), the columns' q factors (1 each)], reset from the attributes
+// k, the solids' tensors (9 each), the columns' q factors (1 each), the exact spheres' c_n (N + 1
+// each), their max |c_n| (1 each)], reset from the attributes
 // and numerics; the owner updates it as the run goes (a gain switch, a move, the drifting water).
 // Per-data scratch and resolved ids live in plugin_data (init/destroy/copy); nothing is global,
 // so two models (or two MjData of one model) in two threads are independent.
@@ -52,19 +62,34 @@
 
 #define PLUGIN_NAME "electrolocation.field"
 // plugin_state: [gain, rail, last move's direction x, y, baseline, k, tensors (9 per solid),
-// column strengths (1 per column)]; the field part so that a rig's drifting water can rebuild it
+// column strengths (1 per column), spheres' c_n (N + 1 each), max |c_n| (1 each)]; the field part
+// so that a rig's drifting water can rebuild it
 enum { S_GAIN = 0, S_RAIL, S_DIRX, S_DIRY, S_BASELINE, S_K, S_FIELD };
 
 static const mjtNum kEmpty[1] = {0.0};
 static const char* const kAttributes[] = {"k", "depth", "images", "gain", "rail",
                                           "sites", "solids", "columns", "data",
-                                          "rig", "joints", "carriage_error", "misalignment"};
+                                          "rig", "joints", "carriage_error", "misalignment",
+                                          "spheres", "series"};
 
 typedef struct {
   mjtNum k, depth;        // k: the configured value (the state's is the one in use)
   int images;
   int site[4];            // emitter +, emitter -, sensor a, sensor b
   int nsolid, ncolumn, nq;
+  int nsphere;            // the exact spheres (their series; twin/field_kernels.py's `spheres`)
+  int norder;             // N: each sphere's c_n table holds n = 0..N
+  int g1, g2;             // how many of the reflection group's maps carry Eq. 1's term, the n >= 2 ones
+  mjtNum rel_tol, abs_tol;   // the series' truncation rule
+  int* sphere_id;
+  int* sphere_is_geom;
+  const mjtNum* sphere_radius;   // (nsphere)
+  const mjtNum* sphere_coef;     // (nsphere, N + 1) the configured c_n (the state's are the ones in use)
+  const mjtNum* sphere_cstar;    // (nsphere) max_n |c_n|
+  const mjtNum* eps;             // (g1) the reflection group's maps z -> eps z + shift
+  const mjtNum* shift;           // (g1)
+  mjtNum* inv_n;                 // (N + 1) 1 / n, the Legendre recurrence's divisor
+  mjtNum* sw;                    // (7 g1) the source images' wz, |w|, 1 / |w|^3 (each emitter), terms
   int* solid_id;          // body or geom id of each solid
   int* solid_is_geom;
   int* column_id;
@@ -169,6 +194,10 @@ static void free_data(FieldData* f) {
   free(f->solid_is_geom);
   free(f->column_id);
   free(f->column_is_geom);
+  free(f->sphere_id);
+  free(f->sphere_is_geom);
+  free(f->inv_n);
+  free(f->sw);
   free(f->px);
   free(f->py);
   free(f->pz);
@@ -190,6 +219,13 @@ static int alloc_scratch(FieldData* f) {
   f->solid_is_geom = calloc(ns, sizeof(int));
   f->column_id = calloc(nc, sizeof(int));
   f->column_is_geom = calloc(nc, sizeof(int));
+  int nx = f->nsphere > 0 ? f->nsphere : 1;
+  f->sphere_id = calloc(nx, sizeof(int));
+  f->sphere_is_geom = calloc(nx, sizeof(int));
+  f->inv_n = calloc(f->norder + 1, sizeof(mjtNum));
+  f->sw = calloc(7 * (f->g1 > 0 ? f->g1 : 1), sizeof(mjtNum));
+  if (f->inv_n)
+    for (int n = 1; n <= f->norder; n++) f->inv_n[n] = 1.0 / n;
   f->px = calloc(ns, sizeof(mjtNum));
   f->py = calloc(ns, sizeof(mjtNum));
   f->pz = calloc(ns, sizeof(mjtNum));
@@ -201,8 +237,39 @@ static int alloc_scratch(FieldData* f) {
   f->cy = calloc(ns, sizeof(mjtNum));
   f->cz = calloc(ns, sizeof(mjtNum));
   f->term = calloc(ns > q2 ? ns : q2, sizeof(mjtNum));
-  return (f->cx && f->cy && f->cz && f->term && f->solid_id && f->solid_is_geom && f->column_id && f->column_is_geom && f->px && f->py &&
+  return (f->cx && f->cy && f->cz && f->term && f->solid_id && f->solid_is_geom && f->column_id && f->column_is_geom && f->sphere_id && f->sphere_is_geom && f->inv_n && f->sw && f->px && f->py &&
           f->pz && f->zq && f->wq && f->qx && f->qy) ? 0 : -1;
+}
+
+// "series": N g1 g2 rel_tol abs_tol (the exact spheres' table order, reflection group sizes and
+// truncation rule).
+static int parse_series(const char* s, int* norder, int* g1, int* g2, mjtNum* rel, mjtNum* abs_tol) {
+  double v[5];
+  char* end;
+  if (!s) return -1;
+  for (int i = 0; i < 5; i++) {
+    v[i] = strtod(s, &end);
+    if (end == s) return -1;
+    s = end;
+  }
+  while (*s == ' ') s++;
+  if (*s || v[0] < 1 || v[1] < 1 || v[2] < 0 || v[2] > v[1]) return -1;
+  *norder = (int)v[0];
+  *g1 = (int)v[1];
+  *g2 = (int)v[2];
+  if (rel) *rel = v[3];
+  if (abs_tol) *abs_tol = v[4];
+  return 0;
+}
+
+static int read_series(const mjModel* m, int instance, FieldData* f) {
+  const char* s = mj_getPluginConfig(m, instance, "series");
+  if (parse_series(s, &f->norder, &f->g1, &f->g2, &f->rel_tol, &f->abs_tol)) {
+    mju_warning(PLUGIN_NAME ": 'series' must be 'N g1 g2 rel_tol abs_tol' (N >= 1, 0 <= g2 <= g1), got '%s'",
+                s ? s : "");
+    return -1;
+  }
+  return 0;
 }
 
 static FieldData* create(const mjModel* m, int instance) {
@@ -225,6 +292,13 @@ static FieldData* create(const mjModel* m, int instance) {
   if (!prefix) prefix = "";
   f->nsolid = count_words(solids);
   f->ncolumn = count_words(columns);
+  const char* spheres = mj_getPluginConfig(m, instance, "spheres");
+  if (!spheres) spheres = "";
+  f->nsphere = count_words(spheres);
+  if (f->nsphere && read_series(m, instance, f)) {
+    free_data(f);
+    return NULL;
+  }
   char gl_name[1024];
   snprintf(gl_name, sizeof(gl_name), "%sgauss_legendre", prefix);
   int gl_id = mj_name2id(m, mjOBJ_NUMERIC, gl_name);
@@ -246,10 +320,21 @@ static FieldData* create(const mjModel* m, int instance) {
   f->colpar = numeric(m, prefix, "column_params", 2 * f->ncolumn);
   if (!f->tensors || !f->colpar ||
       resolve_objects(m, "solids", solids, f->nsolid, f->solid_id, f->solid_is_geom) ||
-      resolve_objects(m, "columns", columns, f->ncolumn, f->column_id, f->column_is_geom)) {
+      resolve_objects(m, "columns", columns, f->ncolumn, f->column_id, f->column_is_geom) ||
+      resolve_objects(m, "spheres", spheres, f->nsphere, f->sphere_id, f->sphere_is_geom)) {
     free_data(f);
     return NULL;
   }
+  f->sphere_radius = numeric(m, prefix, "sphere_radius", f->nsphere);
+  f->sphere_coef = numeric(m, prefix, "sphere_coef", f->nsphere * (f->norder + 1));
+  f->sphere_cstar = numeric(m, prefix, "sphere_cstar", f->nsphere);
+  const mjtNum* group = numeric(m, prefix, "sphere_group", f->nsphere ? 2 * f->g1 : 0);
+  if (!f->sphere_radius || !f->sphere_coef || !f->sphere_cstar || !group) {
+    free_data(f);
+    return NULL;
+  }
+  f->eps = group;
+  f->shift = group + f->g1;
   if (count_words(sites) != 4) {
     mju_warning(PLUGIN_NAME ": 'sites' must name four sites, got '%s'", sites);
     free_data(f);
@@ -500,6 +585,100 @@ static void add_columns(const FieldData* f, const mjData* d, const mjtNum* st, c
   }
 }
 
+// The exact spheres' series (twin/field_kernels.py's `spheres`, the value only: electrolocation.twin.
+// sphere.tank_perturbation), term for term in the same order: Eq. 1's term summed over the first g1
+// maps of the reflection group for the sources and for the sensor, then the multipoles n >= 2 of each
+// (sensor image, source image) pair of the first g2 maps, each pair's series to its own order by the
+// truncation rule (the tail bound amp x^2/(1 - x) against max(rel_tol amp x, abs_tol)).
+static void add_spheres(const FieldData* f, const mjData* d, const mjtNum* st, const mjtNum* ep,
+                        const mjtNum* en, const mjtNum pts[2][3], mjtNum out[2]) {
+  const mjtNum k = st[S_K];
+  const mjtNum* coefs = st + S_FIELD + 9 * f->nsolid + f->ncolumn;
+  const mjtNum* cstars = coefs + f->nsphere * (f->norder + 1);
+  const int g1 = f->g1, g2 = f->g2, n_max = f->norder;
+  const mjtNum* eps = f->eps;
+  const mjtNum* shift = f->shift;
+  const mjtNum rel_tol = f->rel_tol, abs_tol = f->abs_tol;
+  const mjtNum* inv_n = f->inv_n;
+  const mjtNum sgn[2] = {1.0, -1.0};
+  for (int o = 0; o < f->nsphere; o++) {
+    const mjtNum* c = centre(d, f->sphere_id[o], f->sphere_is_geom[o]);
+    const mjtNum cx = c[0], cy = c[1], cz = c[2];
+    const mjtNum a = f->sphere_radius[o], cs = cstars[o];
+    const mjtNum* coef = coefs + o * (n_max + 1);
+    // each source image's wz, |w| and sign / |w|^3, in loops without a sum (they vectorise), then
+    // the sums in numba's order (g, then emitter +, -)
+    mjtNum *wz0 = f->sw, *wz1 = wz0 + g1, *sd0 = wz1 + g1, *sd1 = sd0 + g1, *w0 = sd1 + g1, *w1 = w0 + g1;
+    mjtNum* term = w1 + g1;
+    const mjtNum wx0 = ep[0] - cx, wy0 = ep[1] - cy, wx1 = en[0] - cx, wy1 = en[1] - cy;
+    const mjtNum h0 = wx0 * wx0 + wy0 * wy0, h1 = wx1 * wx1 + wy1 * wy1;
+    const mjtNum ez0 = ep[2], ez1 = en[2];
+    for (int g = 0; g < g1; g++) {
+      const mjtNum z0 = eps[g] * ez0 + shift[g] - cz, z1 = eps[g] * ez1 + shift[g] - cz;
+      const mjtNum d0 = h0 + z0 * z0, d1 = h1 + z1 * z1;
+      const mjtNum s0 = sqrt(d0), s1 = sqrt(d1);
+      wz0[g] = z0;
+      wz1[g] = z1;
+      sd0[g] = s0;
+      sd1[g] = s1;
+      w0[g] = 1.0 / (d0 * s0);
+      w1[g] = -1.0 / (d1 * s1);
+    }
+    mjtNum ux = 0.0, uy = 0.0, uz = 0.0;
+    for (int g = 0; g < g1; g++) {
+      ux += wx0 * w0[g];
+      uy += wy0 * w0[g];
+      uz += wz0[g] * w0[g];
+      ux += wx1 * w1[g];
+      uy += wy1 * w1[g];
+      uz += wz1[g] * w1[g];
+    }
+    const mjtNum pre = k * coef[1] * a * a * a;
+    for (int j = 0; j < 2; j++) {
+      const mjtNum qx = pts[j][0], qy = pts[j][1], qz = pts[j][2];
+      const mjtNum vx = qx - cx, vy = qy - cy;
+      const mjtNum hv = vx * vx + vy * vy, uh = ux * vx + uy * vy;
+      for (int h = 0; h < g1; h++) {
+        const mjtNum vz = eps[h] * qz + shift[h] - cz;
+        const mjtNum r2 = hv + vz * vz;
+        term[h] = (uh + uz * vz) * (1.0 / (r2 * sqrt(r2)));
+      }
+      mjtNum acc = 0.0;
+      for (int h = 0; h < g1; h++) acc += term[h];
+      mjtNum val = pre * acc;
+      for (int h = 0; h < g2; h++) {
+        const mjtNum vz = eps[h] * qz + shift[h] - cz;
+        const mjtNum rho = sqrt(vx * vx + vy * vy + vz * vz);
+        for (int g = 0; g < g2; g++) {
+          for (int e = 0; e < 2; e++) {
+            const mjtNum wx = e ? wx1 : wx0, wy = e ? wy1 : wy0, wz = e ? wz1[g] : wz0[g];
+            const mjtNum dr = (e ? sd1[g] : sd0[g]) * rho;
+            const mjtNum x = a * a / dr, fa = a / dr;
+            const mjtNum amp = k * cs * fa;
+            const mjtNum thr = fmax(rel_tol * amp * x, abs_tol);
+            mjtNum tail = amp * x * x / (1.0 - x);
+            if (tail <= thr) continue;
+            const mjtNum mu = (wx * vx + wy * vy + wz * vz) / dr;
+            mjtNum p0 = 1.0, p1 = mu, xn = x, sum = 0.0;
+            for (int n = 2; n <= n_max; n++) {
+              // numba's fastmath form of ((2n - 1) mu p1 - (n - 1) p0) / n: times a reciprocal
+              const mjtNum pn = ((2 * n - 1) * mu * p1 - (n - 1) * p0) * inv_n[n];
+              xn *= x;
+              sum += coef[n] * xn * pn;
+              p0 = p1;
+              p1 = pn;
+              tail *= x;
+              if (tail <= thr) break;
+            }
+            val += sgn[e] * k * fa * sum;
+          }
+        }
+      }
+      out[j] += val;
+    }
+  }
+}
+
 // The emitters' own potential at sensor a less at sensor b (field_kernels.potential_difference):
 // zero on the ideal geometry's bisector, not with misaligned sensors.
 static mjtNum potential_difference(const FieldData* f, const mjtNum k, const mjtNum* sa,
@@ -529,7 +708,12 @@ static mjtNum potential_difference(const FieldData* f, const mjtNum k, const mjt
 static int nstate(const mjModel* m, int instance) {
   const char* solids = mj_getPluginConfig(m, instance, "solids");
   const char* columns = mj_getPluginConfig(m, instance, "columns");
-  return S_FIELD + 9 * (solids ? count_words(solids) : 0) + (columns ? count_words(columns) : 0);
+  const char* spheres = mj_getPluginConfig(m, instance, "spheres");
+  int nx = spheres ? count_words(spheres) : 0, norder = 0, g1, g2;
+  if (nx && parse_series(mj_getPluginConfig(m, instance, "series"), &norder, &g1, &g2, NULL, NULL)) nx = 0;
+  // (a bad 'series' fails at init, with its warning)
+  return S_FIELD + 9 * (solids ? count_words(solids) : 0) + (columns ? count_words(columns) : 0) +
+         nx * (norder + 2);
 }
 
 static int nsensordata(const mjModel* m, int instance, int sensor_id) {
@@ -554,6 +738,9 @@ static void reset(const mjModel* m, mjtNum* plugin_state, void* plugin_data, int
   if (f) {        // the configured field (init calls reset again once its data exists)
     mju_copy(plugin_state + S_FIELD, f->tensors, 9 * f->nsolid);
     for (int o = 0; o < f->ncolumn; o++) plugin_state[S_FIELD + 9 * f->nsolid + o] = f->colpar[2 * o];
+    mjtNum* sp = plugin_state + S_FIELD + 9 * f->nsolid + f->ncolumn;
+    mju_copy(sp, f->sphere_coef, f->nsphere * (f->norder + 1));
+    mju_copy(sp + f->nsphere * (f->norder + 1), f->sphere_cstar, f->nsphere);
   }
 }
 
@@ -604,6 +791,7 @@ static void compute(const mjModel* m, mjData* d, int instance, int capability_bi
   const mjtNum pts[2][3] = {{tips[2][0], tips[2][1], tips[2][2]}, {tips[3][0], tips[3][1], tips[3][2]}};
   mjtNum out[2] = {0.0, 0.0};
   if (f->nsolid) add_solids(f, d, st, tips[0], tips[1], pts, out);
+  if (f->nsphere) add_spheres(f, d, st, tips[0], tips[1], pts, out);
   if (f->ncolumn) add_columns(f, d, st, tips[0], tips[1], pts, out);
   mjtNum signal = out[0] - out[1];
   if (f->rig) signal += potential_difference(f, st[S_K], tips[2], tips[3], tips[0], tips[1]) + st[S_BASELINE];
