@@ -373,3 +373,23 @@ def test_the_plugins_field_keeps_its_partition_when_the_rigs_field_moves_a_spher
     np.testing.assert_array_equal(got[plugin.S_K:], want[plugin.S_K:])
     a = plugin.S_FIELD + 9 * ks + kc
     np.testing.assert_array_equal(got[a:a + layout._sphere_coef.size], layout._sphere_coef.reshape(-1))
+
+
+def test_auto_keeps_the_callback_for_many_exact_spheres():
+    """More exact-series spheres than AUTO_MAX_SERIES_SPHERES: "auto" takes the callback (faster
+    there), saying why; a twin that asks for the plugin still gets it."""
+    scene = load_scene("debris-1000-small-steel-fresh")
+    assert plugin.series_spheres(scene) > plugin.AUTO_MAX_SERIES_SPHERES
+    assert plugin.series_spheres(scene.with_field("dipole")) == 0
+    twin = Twin(scene)
+    try:
+        assert twin.sensor_path == "callback" and "exact series" in twin.sensor_path_reason
+    finally:
+        twin.close()
+    if plugin.available():
+        twin = Twin(scene, sensor="plugin")
+        try:
+            assert twin.sensor_path == "plugin"
+        finally:
+            twin.close()
+    assert plugin.series_spheres(load_scene("large-steel-fresh")) == 1

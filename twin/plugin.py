@@ -102,6 +102,21 @@ def warn_fallback_once() -> None:
                      "using the slower Python sensor callback", unavailable_reason())
 
 
+# "auto" keeps the callback for a scene with more spheres on their exact series than this: the
+# plugin's series loops, built with portable flags, read one exact sphere 2.2x faster than the
+# callback's numba loops but a lattice of 100 exact spheres 2x slower (bench/bench_plugin.py, one
+# core); the crossover between 1 and 100 is not measured, and 10 is a round number inside it
+AUTO_MAX_SERIES_SPHERES = 10
+
+
+def series_spheres(scene) -> int:
+    """How many of ``scene``'s objects are read by the exact sphere series (twin.field.object_models)."""
+    if (getattr(scene, "field_model", None) or "dipole") != "exact":
+        return 0
+    from electrolocation.twin.field import object_models
+    return sum(m == "sphere-series" for m in object_models(scene))
+
+
 def covers(scene, rig=None) -> tuple[bool, str]:
     """(whether the plugin computes this twin's sensor exactly, why not)."""
     # the scene's field model, wherever a scene file names it ([field] model); none named: today's
