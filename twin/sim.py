@@ -120,9 +120,10 @@ class Twin:
         use_plugin, why = False, ""
         if sensor != "callback":
             ok, why = field_plugin.covers(scene, rig)
-            if ok and sensor == "auto" and field_plugin.series_spheres(scene) > field_plugin.AUTO_MAX_SERIES_SPHERES:
-                ok, why = False, (f"{field_plugin.series_spheres(scene)} spheres on their exact series: the compiled "
-                                  f"callback is faster there (bench/bench_plugin.py)")
+            n_series = field_plugin.series_spheres(scene) if ok and sensor == "auto" else 0
+            if n_series > field_plugin.AUTO_MAX_SERIES_SPHERES:
+                ok, why = False, (f"{n_series} spheres on their exact series: the compiled callback is faster "
+                                  f"there (bench/bench_plugin.py)")
             if ok and not field_plugin.available():
                 ok, why = False, field_plugin.unavailable_reason()
                 if sensor == "auto":
