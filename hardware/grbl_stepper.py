@@ -10,7 +10,8 @@ The world (a :class:`electrolocation.estimator.backend.Backend`) is only ever mo
 thread: to each block's end when the block starts, and, whenever the stepper is idle, to where the
 counters are (after a reset or a jog cancel stopped a block part-way, or after homing).
 
-Everything here runs under the simulator's lock (``sim._cv``) except the calls into the world.
+It works on the simulator's :class:`~electrolocation.hardware.grbl_state.GrblState` (``g``), under its
+lock (``g.cv``), except the calls into the world; a limit it meets goes to the ``on_alarm`` it is given.
 """
 
 from __future__ import annotations
@@ -95,10 +96,12 @@ class Leg:
 
 
 class Stepper:
-    """Planner queue plus stepper for one :class:`~electrolocation.hardware.grbl_sim.GrblSim`."""
+    """Planner queue plus stepper for one simulated controller's state ``g``, moving ``backend``'s carriage
+    (through ``frame``) and calling ``on_alarm(code, now)`` for a limit met on the way."""
 
-    def __init__(self, sim, steps, world_at):
-        self.sim = sim
+    def __init__(self, g, backend, frame, steps, world_at, on_alarm):
+        self.g = g
+        self.backend, self.frame, self.on_alarm = backend, frame, on_alarm
         self.steps = tuple(int(s) for s in steps)   # sys_position
         self.queue: deque = deque()                 # (Block, time queued)
         self.leg: Leg | None = None
@@ -108,8 +111,8 @@ class Stepper:
         self.world_clip = False                     # the next sync may be clipped to the world's reach
         self.busy_world = False                     # a call into the world is under way
         self.world_paused = False                   # homing: the world follows only at the end
-        self._thread = threading.Thread(target=self._run, name="grbl-sim-stepper", daemon=True)
-        self._thread.start()
+        self.thread = threading.Thread(target=self._run, name="grbl-sim-stepper", daemon=True)
+        self.thread.start()
 
     # --- called by the simulator, under its lock --------------------------------------------------
 
@@ -123,7 +126,7 @@ class Stepper:
 
     def start(self) -> None:
         self.stepping, self.holding = True, False
-        self.sim._cv.notify_all()
+        self.g.cv.notify_all()
 
     def hold(self, now: float) -> None:
         """Decelerate to a stop (feed hold, jog cancel). In realtime as the firmware does: the prepared
@@ -131,15 +134,15 @@ class Stepper:
         self.holding = True
         leg = self.leg
         if leg is not None and leg.hold_t is None:
-            self.sim.log.holds.append((now, tuple(float(v) for v in self.position_mm(now))))
-            if self.sim.quirks.realtime:
+            self.g.log.holds.append((now, tuple(float(v) for v in self.position_mm(now))))
+            if self.g.quirks.realtime:
                 t = hold_decel_start_s(now - leg.t0, leg.profile.duration_s)
                 leg.hold_s, leg.hold_v = leg.profile.s(t), leg.profile.v(t)
                 leg.hold_a, leg.hold_t = leg.block.accel_mm_s2, leg.t0 + t
             else:
                 leg.hold_s, leg.hold_v = leg.s_at(now), leg.speed_at(now)
                 leg.hold_a, leg.hold_t = math.inf, now
-        self.sim._cv.notify_all()
+        self.g.cv.notify_all()
 
     def kill(self, now: float) -> None:
         """``st_go_idle`` from a reset: the counters stop where they are, no deceleration."""
@@ -147,45 +150,45 @@ class Stepper:
             self.steps = self.leg.block.steps_at(self.leg.s_at(now))
             self.leg = None
         self.stepping = self.holding = False
-        self.sim._cv.notify_all()
+        self.g.cv.notify_all()
 
     def flush(self) -> None:
         """``plan_reset``: every queued block dropped (the counters stay)."""
         self.queue.clear()
-        self.sim._cv.notify_all()
+        self.g.cv.notify_all()
 
     def set_position(self, steps, *, clip: bool) -> None:
         self.steps = tuple(int(s) for s in steps)
         self.world_clip = clip
-        self.sim._cv.notify_all()
+        self.g.cv.notify_all()
 
     def world_synced(self) -> bool:
         return not self.busy_world and self.world_at is not None and np.allclose(
-            self.world_at, self.sim._phys_mm(self.steps)[:2], atol=1e-9)
+            self.world_at, self.g.phys_mm(self.steps)[:2], atol=1e-9)
 
     # --- the thread ---------------------------------------------------------------------------------
 
     def _run(self) -> None:
-        sim = self.sim
-        while not sim._stopped:
-            with sim._cv:
-                while not sim._stopped:
+        g = self.g
+        while not g.stopped:
+            with g.cv:
+                while not g.stopped:
                     if self.stepping and self.leg is None and (self.holding or not self.queue):
                         break                                       # the cycle ends
                     if self.stepping and self.queue and not self.holding:
                         break                                       # the next block
                     if not self.stepping and self.leg is None and not self.world_paused and not self.world_synced():
                         break                                       # the world goes where the counters are
-                    sim._cv.wait(0.05)
-                if sim._stopped:
+                    g.cv.wait(0.05)
+                if g.stopped:
                     return
                 if self.stepping and self.queue and not self.holding:
                     leg = self._begin_leg()
-                    target = sim._phys_mm(leg.block.end)[:2]
+                    target = g.phys_mm(leg.block.end)[:2]
                 elif self.stepping:
                     leg, target = None, None
                 else:
-                    leg, target = None, sim._phys_mm(self.steps)[:2]
+                    leg, target = None, g.phys_mm(self.steps)[:2]
                 self.busy_world = target is not None
             if leg is not None:
                 self._carry_out(leg, target)
@@ -195,7 +198,7 @@ class Stepper:
                 self._end_cycle()
 
     def _begin_leg(self) -> Leg:
-        q = self.sim.quirks
+        q = self.g.quirks
         block, _ = self.queue[0]
         if q.realtime:
             prof = Profile.rest_to_rest(block.length_mm, block.speed_mm_s, block.accel_mm_s2)
@@ -210,75 +213,75 @@ class Stepper:
         return leg
 
     def _carry_out(self, leg: Leg, target) -> None:
-        sim = self.sim
+        g = self.g
         refused = None
         if leg.alarm_at is None:
             refused = self._world_goto(target, clip=False)
-        with sim._cv:
+        with g.cv:
             if refused is not None and self.leg is leg:       # the world cannot go there: a limit switch
-                sim._raise_alarm(1, now=leg.t0)
+                self.on_alarm(1, leg.t0)
                 return
-            while self.leg is leg and not sim._stopped:
+            while self.leg is leg and not g.stopped:
                 now = time.monotonic()
                 if leg.alarm_at is not None and now >= leg.alarm_at and leg.hold_t is None:
                     # at its own time, however late this thread woke (a loaded machine): the counters
                     # stop where the carriage was then
-                    sim._raise_alarm(leg.alarm_code, now=leg.alarm_at)
+                    self.on_alarm(leg.alarm_code, leg.alarm_at)
                     return
                 if leg.done(now):
                     if leg.hold_t is not None and leg.s_at(now) < leg.block.length_mm:
                         self.steps = leg.block.steps_at(leg.s_at(now))     # stopped part-way: the rest waits
-                        self.queue[0] = (leg.block.rest(self.steps, axis_settings(sim.settings, 100)), time.monotonic())
+                        self.queue[0] = (leg.block.rest(self.steps, axis_settings(g.settings, 100)), time.monotonic())
                     else:
                         self.steps = leg.block.end
                         self.queue.popleft()
                     self.leg = None
-                    sim._cv.notify_all()
+                    g.cv.notify_all()
                     return
                 wake = leg.hold_t + leg.hold_stop_s if leg.hold_t is not None else leg.t0 + leg.profile.duration_s
                 if leg.alarm_at is not None:
                     wake = min(wake, leg.alarm_at)
-                sim._cv.wait(min(0.01, max(0.0, wake - now)) or 1e-4)
+                g.cv.wait(min(0.01, max(0.0, wake - now)) or 1e-4)
 
     def _end_cycle(self) -> None:
         """The segment buffer ran dry: ``st_go_idle`` waits ``$1`` ms with the main program stopped
         (realtime only), then ``EXEC_CYCLE_STOP``."""
-        sim = self.sim
-        idle_ms = int(sim.settings[1])
-        if sim.quirks.realtime and idle_ms != 255:
-            with sim._cv:
-                sim._mcu_blocked = True
+        g = self.g
+        idle_ms = int(g.settings[1])
+        if g.quirks.realtime and idle_ms != 255:
+            with g.cv:
+                g.mcu_blocked = True
             time.sleep(idle_ms / 1000.0)
-            with sim._cv:
-                sim._mcu_blocked = False
-        with sim._cv:
+            with g.cv:
+                g.mcu_blocked = False
+        with g.cv:
             if self.stepping and self.leg is None:
                 self.stepping = False
-                sim._rt_flags.add("cycle_stop")
-            sim._cv.notify_all()
+                g.rt_flags.add("cycle_stop")
+            g.cv.notify_all()
 
     def _world_goto(self, xy_mm, *, clip: bool):
         """Move the world's carriage to machine ``xy_mm`` (clipped to its reach if ``clip``).
         Returns None, or the exception if the world refused the target."""
-        sim = self.sim
-        tank = sim.frame.to_tank_m(np.asarray(xy_mm, float))
+        g = self.g
+        tank = self.frame.to_tank_m(np.asarray(xy_mm, float))
         if clip:
-            lim = sim.backend.limits
+            lim = self.backend.limits
             tank = np.array([min(max(tank[0], lim.x_min_m), lim.x_max_m), min(max(tank[1], lim.y_min_m), lim.y_max_m)])
         failure = None
         try:
-            sim.backend.move_to(tank)
+            self.backend.move_to(tank)
         except ValueError as exc:                      # outside the world's travel: as a limit switch would
             failure = exc
         except Exception as exc:  # noqa: BLE001 - the world failed (a twin that did not settle): said
-            sim._out(f"[MSG:backend fault: {str(exc)[:80]}]")
+            g.out(f"[MSG:backend fault: {str(exc)[:80]}]")
             failure = exc
-        with sim._cv:
+        with g.cv:
             self.world_at = tuple(float(v) for v in xy_mm)
             self.world_clip = False
             self.busy_world = False
-            sim._cv.notify_all()
+            g.cv.notify_all()
         return failure
 
     def position_mm(self, now: float) -> np.ndarray:
-        return mm_of(self.steps_now(now), axis_settings(self.sim.settings, 100))
+        return mm_of(self.steps_now(now), axis_settings(self.g.settings, 100))

@@ -1,7 +1,7 @@
 """The simulated controller's commands: ``$`` lines (``system.c``, ``settings.c``) and the execution of a
 checked G-code block (step 4 of ``gcode.c``), in the firmware's order, with its error codes.
 
-Functions of the :class:`~electrolocation.hardware.grbl_sim.GrblSim` they are given (``sim``); the
+Functions of the simulator's :class:`~electrolocation.hardware.grbl_state.GrblState` (``g``); the
 waits they make (planner space, synchronisation, dwells) go through the simulator's check points, so
 a reset or a status request is serviced there as the firmware services it.
 """
@@ -9,14 +9,16 @@ a reset or a status request is serviced there as the firmware services it.
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
 from electrolocation.hardware import grbl_control as mc
 from electrolocation.hardware import grbl_format as fmt
 from electrolocation.hardware import grbl_gcode as gc
-
-N_STARTUP_LINE = 2
+from electrolocation.hardware import grbl_realtime as rt
+from electrolocation.hardware.grbl_realtime import Abort
+from electrolocation.hardware.grbl_state import DEFAULT_SETTINGS, N_STARTUP_LINE, GrblState
 
 
 # --- settings (settings_store_global_setting) ----------------------------------------------------------
@@ -55,103 +57,130 @@ def store_setting(settings: dict, parameter: int, value: float) -> int:
 
 # --- $ lines ----------------------------------------------------------------------------------------------
 
-def system_line(sim, line: str) -> int:
+def system_line(g: GrblState, line: str) -> int:
     """``system_execute_line`` for a pre-processed line starting with ``$``."""
-    from electrolocation.hardware.grbl_sim import DEFAULT_SETTINGS  # the build's compiled-in defaults
-    state = sim.state
+    state = g.machine_state
     c1 = line[1] if len(line) > 1 else ""
     if c1 == "":
-        sim._out(fmt.HELP)
+        g.out(fmt.HELP)
         return 0
     if c1 == "J":
         if state not in ("Idle", "Jog"):
             return 8
         if line[2:3] != "=":
             return 3
-        return execute_gcode(sim, line, jog=True)
+        return execute_gcode(g, line, jog=True)
     if c1 in "$GCX":
         if len(line) != 2:
             return 3
-        if c1 == "$":
-            if state in ("Run", "Hold"):
-                return 8
-            for text in fmt.setting_lines(sim.settings):
-                sim._out(text)
-        elif c1 == "G":
-            sim._out(fmt.gcode_modes_line(sim.parser, bool(int(sim.settings[13]))))
-        elif c1 == "C":
-            if state == "Check":
-                with sim._cv:
-                    sim._mc_reset_now()
-                sim._out(f"[MSG:{fmt.MESSAGES['disabled']}]")
-            else:
-                if state != "Idle":
-                    return 8
-                sim.state = "Check"
-                sim._out(f"[MSG:{fmt.MESSAGES['enabled']}]")
-        elif c1 == "X":
-            if state == "Alarm":
-                sim._out(f"[MSG:{fmt.MESSAGES['unlock']}]")
-                sim.state = "Idle"
-        return 0
+        return _any_state_command(g, c1)
     if state not in ("Idle", "Alarm"):
         return 8
-    if c1 == "#":
-        if len(line) != 2:
-            return 3
-        for text in fmt.ngc_lines(sim.coords, sim.parser, bool(int(sim.settings[13]))):
-            sim._out(text)
+    if c1 in "#HSIR":
+        return {"#": _ngc_report, "H": _home, "S": _sleep, "I": _build_info, "R": _restore}[c1](g, line)
+    return _store_line_or_setting(g, line)
+
+
+def _any_state_command(g: GrblState, c1: str) -> int:
+    """``$$``, ``$G``, ``$C`` and ``$X``: the commands heard in any state (``$$`` not in motion)."""
+    state = g.machine_state
+    if c1 == "$":
+        if state in ("Run", "Hold"):
+            return 8
+        for text in fmt.setting_lines(g.settings):
+            g.out(text)
+    elif c1 == "G":
+        g.out(fmt.gcode_modes_line(g.parser, bool(int(g.settings[13]))))
+    elif c1 == "C":
+        if state == "Check":
+            with g.cv:
+                rt.mc_reset(g, time.monotonic())
+            g.out(f"[MSG:{fmt.MESSAGES['disabled']}]")
+        else:
+            if state != "Idle":
+                return 8
+            g.machine_state = "Check"
+            g.out(f"[MSG:{fmt.MESSAGES['enabled']}]")
+    elif c1 == "X":
+        if state == "Alarm":
+            g.out(f"[MSG:{fmt.MESSAGES['unlock']}]")
+            g.machine_state = "Idle"
+    return 0
+
+
+def _ngc_report(g: GrblState, line: str) -> int:
+    """``$#``: the stored offsets."""
+    if len(line) != 2:
+        return 3
+    for text in fmt.ngc_lines(g.coords, g.parser, bool(int(g.settings[13]))):
+        g.out(text)
+    return 0
+
+
+def _home(g: GrblState, line: str) -> int:
+    """``$H``: the homing cycle, then the startup lines."""
+    if not int(g.settings[22]):
+        return 5
+    if len(line) != 2:                             # HOMING_SINGLE_AXIS_COMMANDS is off
+        return 3
+    g.machine_state = "Home"
+    mc.home(g)
+    g.machine_state = "Idle"
+    rt.step_idle_delay(g)
+    run_startup_lines(g)
+    return 0
+
+
+def _sleep(g: GrblState, line: str) -> int:
+    """``$SLP``."""
+    if line != "$SLP":
+        return 3
+    with g.cv:
+        g.rt_flags.add("sleep")
+    return 0
+
+
+def _build_info(g: GrblState, line: str) -> int:
+    """``$I`` (report) and ``$I=text`` (store)."""
+    if len(line) == 2:
+        for text in fmt.build_info_lines(g.quirks.version, g.build_info):
+            g.out(text)
         return 0
-    if c1 == "H":
-        if not int(sim.settings[22]):
-            return 5
-        if len(line) != 2:                             # HOMING_SINGLE_AXIS_COMMANDS is off
-            return 3
-        sim.state = "Home"
-        mc.home(sim)
-        sim.state = "Idle"
-        sim._step_idle_delay()
-        sim._run_startup_lines()
-        return 0
-    if c1 == "S":
-        if line != "$SLP":
-            return 3
-        with sim._cv:
-            sim._rt_flags.add("sleep")
-        return 0
-    if c1 == "I":
-        if len(line) == 2:
-            for text in fmt.build_info_lines(sim.quirks.version, sim.build_info):
-                sim._out(text)
-            return 0
-        if line[2] != "=":
-            return 3
-        sim.build_info = line[3:]
-        return 0
-    if c1 == "R":
-        if not (line.startswith("$RST=") and len(line) == 6) or line[5] not in "$#*":
-            return 3
-        if line[5] in "$*":
-            sim.settings.clear()
-            sim.settings.update(DEFAULT_SETTINGS)
-        if line[5] in "#*":
-            for i in sim.coords:
-                sim.coords[i] = np.zeros(3)
-        if line[5] == "*":
-            sim.startup_lines = [""] * N_STARTUP_LINE
-            sim.build_info = ""
-        sim._out(f"[MSG:{fmt.MESSAGES['restore']}]")
-        with sim._cv:
-            sim._mc_reset_now()
-        return 0
+    if line[2] != "=":
+        return 3
+    g.build_info = line[3:]
+    return 0
+
+
+def _restore(g: GrblState, line: str) -> int:
+    """``$RST=$`` (settings), ``$RST=#`` (offsets), ``$RST=*`` (everything); then a reset."""
+    if not (line.startswith("$RST=") and len(line) == 6) or line[5] not in "$#*":
+        return 3
+    if line[5] in "$*":
+        g.settings.clear()
+        g.settings.update(DEFAULT_SETTINGS)
+    if line[5] in "#*":
+        for i in g.coords:
+            g.coords[i] = np.zeros(3)
+    if line[5] == "*":
+        g.startup_lines = [""] * N_STARTUP_LINE
+        g.build_info = ""
+    g.out(f"[MSG:{fmt.MESSAGES['restore']}]")
+    with g.cv:
+        rt.mc_reset(g, time.monotonic())
+    return 0
+
+
+def _store_line_or_setting(g: GrblState, line: str) -> int:
+    """``$N`` (list the startup lines), ``$Nn=line`` (store one, checked first) and ``$n=value``."""
     store_line = False
     i = 1
-    if c1 == "N":
+    if line[1] == "N":
         if len(line) == 2:
-            for n, text in enumerate(sim.startup_lines):
-                sim._out(f"$N{n}={text}")
+            for n, text in enumerate(g.startup_lines):
+                g.out(f"$N{n}={text}")
             return 0
-        if state != "Idle":
+        if g.machine_state != "Idle":
             return 8
         store_line, i = True, 2
     got = gc.read_float(line, i)
@@ -163,13 +192,13 @@ def system_line(sim, line: str) -> int:
     i += 1
     if store_line:
         text = line[i:]
-        status = execute_gcode(sim, text)
+        status = execute_gcode(g, text)
         if status:
             return status
         n = math.trunc(parameter)
         if not 0 <= n < N_STARTUP_LINE:
             return 3                       # (the firmware would write past its two slots)
-        sim.startup_lines[n] = text
+        g.startup_lines[n] = text
         return 0
     got = gc.read_float(line, i)
     if got is None:
@@ -177,139 +206,198 @@ def system_line(sim, line: str) -> int:
     value, i = got
     if i != len(line) or parameter > 255:
         return 3
-    before = dict(sim.settings)
-    status = store_setting(sim.settings, int(parameter), value)
-    if status == 0 and int(parameter) == 13 and before[13] != sim.settings[13]:
-        wco_change(sim)
+    before = dict(g.settings)
+    status = store_setting(g.settings, int(parameter), value)
+    if status == 0 and int(parameter) == 13 and before[13] != g.settings[13]:
+        wco_change(g)
     return status
 
 
 # --- G-code execution (gc_execute_line step 4) -------------------------------------------------------------
 
-def wco_change(sim) -> None:
+def wco_change(g: GrblState) -> None:
     """``system_flag_wco_change``: synchronise (FORCE_BUFFER_SYNC_DURING_WCO_CHANGE), then WCO on the next report."""
-    mc.buffer_synchronize(sim)
-    sim.counters.wco = 0
+    mc.buffer_synchronize(g)
+    g.counters.wco = 0
 
 
-def _spindle_sync(sim, spindle: int, rpm: float) -> None:
-    if sim.state == "Check":
+def _spindle_sync(g: GrblState, spindle: int, rpm: float) -> None:
+    if g.machine_state == "Check":
         return
-    mc.buffer_synchronize(sim)
-    _spindle_set(sim, spindle, rpm)
+    mc.buffer_synchronize(g)
+    _spindle_set(g, spindle, rpm)
 
 
-def _spindle_set(sim, spindle: int, rpm: float) -> None:
+def _spindle_set(g: GrblState, spindle: int, rpm: float) -> None:
     """``spindle_set_state``: the speed reported (``sys.spindle_speed``) is clamped to [$31, $30]."""
-    lo, hi = float(sim.settings[31]), float(sim.settings[30])
+    lo, hi = float(g.settings[31]), float(g.settings[30])
     if spindle == 0:
-        sim.spindle_rpm = 0.0
+        g.spindle_rpm = 0.0
     elif lo >= hi or rpm >= hi:
-        sim.spindle_rpm = hi
+        g.spindle_rpm = hi
     elif rpm <= lo:
-        sim.spindle_rpm = 0.0 if rpm == 0.0 else lo
+        g.spindle_rpm = 0.0 if rpm == 0.0 else lo
     else:
-        sim.spindle_rpm = rpm
-    sim.counters.ovr = 0
+        g.spindle_rpm = rpm
+    g.counters.ovr = 0
 
 
-def execute_gcode(sim, line: str, *, jog: bool = False) -> int:
-    """``gc_execute_line``: parse and check the block, then carry it out."""
-    p = sim.parser
-    b = gc.parse_block(line, p, sim.coords, jog=jog)
+def execute_gcode(g: GrblState, line: str, *, jog: bool = False) -> int:
+    """``gc_execute_line``: parse and check the block, then carry it out (step 4, in the firmware's order)."""
+    b = gc.parse_block(line, g.parser, g.coords, jog=jog)
     if isinstance(b, int):
         return b
     if isinstance(b, gc.NotModelled):
-        sim._out(f"[MSG:virtual controller: {b.what} not modelled]")
+        g.out(f"[MSG:virtual controller: {b.what} not modelled]")
         return 20
-    q = sim.quirks
+    q = g.quirks
     if q.error_on_move is not None and b.axis_command == gc.AXIS_MOTION and not jog:
         code, q.error_on_move = q.error_on_move, None
         return code
     if jog:
-        if int(sim.settings[20]) and mc.outside_travel(sim, b.xyz):
-            return 15
-        mc.mc_line(sim, b.xyz, feed_mm_per_min=b.f, jog=True)
-        with sim._cv:
-            if sim.state == "Idle" and sim.stepper.queue:
-                sim.state = "Jog"
-                sim.stepper.start()
+        return _execute_jog(g, b)
+    check = g.machine_state == "Check"
+    _execute_modes(g, b, check)
+    _execute_non_modal(g, b)
+    p = g.parser
+    p.modal.motion = b.modal.motion                                         # [20]
+    if p.modal.motion != gc.MOTION_NONE and b.axis_command == gc.AXIS_MOTION:
+        if p.modal.motion == gc.LINEAR:
+            mc.mc_line(g, b.xyz, feed_mm_per_min=b.f, inverse_time=bool(p.modal.feed_mode))
+        else:
+            mc.mc_line(g, b.xyz, rapid=True)
         p.position = b.xyz.copy()
-        return 0
-    check = sim.state == "Check"
+    if b.modal.program_flow:                                                # [21]
+        _execute_program_flow(g, b, check)
+    return 0
+
+
+def _execute_jog(g: GrblState, b: gc.ParsedBlock) -> int:
+    """``$J=``: the travel check ($20), then the jog's one block, started at once."""
+    if int(g.settings[20]) and mc.outside_travel(g, b.xyz):
+        return 15
+    mc.mc_line(g, b.xyz, feed_mm_per_min=b.f, jog=True)
+    with g.cv:
+        if g.machine_state == "Idle" and g.stepper.queue:
+            g.machine_state = "Jog"
+            g.stepper.start()
+    g.parser.position = b.xyz.copy()
+    return 0
+
+
+def _execute_modes(g: GrblState, b: gc.ParsedBlock, check: bool) -> None:
+    """Step 4's [2]-[17]: feed mode and rate, spindle, tool, coolant, dwell, plane, units, tool length
+    offset, coordinate system, distance mode."""
+    p = g.parser
     p.modal.feed_mode = b.modal.feed_mode                                  # [2]
     p.feed_rate = b.f                                                       # [3]
     if p.spindle_speed != b.s:                                              # [4]
         if p.modal.spindle != 0:
-            _spindle_sync(sim, p.modal.spindle, b.s)
+            _spindle_sync(g, p.modal.spindle, b.s)
         p.spindle_speed = b.s
     p.tool = b.t                                                            # [5] (0 when no T word)
     if p.modal.spindle != b.modal.spindle:                                  # [7]
-        _spindle_sync(sim, b.modal.spindle, p.spindle_speed)
+        _spindle_sync(g, b.modal.spindle, p.spindle_speed)
         p.modal.spindle = b.modal.spindle
     if p.modal.coolant != b.modal.coolant:                                  # [8]
         if not check:
-            mc.buffer_synchronize(sim)
-            sim.counters.ovr = 0
+            mc.buffer_synchronize(g)
+            g.counters.ovr = 0
         p.modal.coolant = b.modal.coolant
     if b.non_modal == gc.DWELL:                                             # [10]
-        mc.dwell(sim, b.p)
-        with sim._cv:
-            sim._stale_run = q.run_reports_after_dwell
+        mc.dwell(g, b.p)
+        with g.cv:
+            g.stale_run = g.quirks.run_reports_after_dwell
     p.modal.plane, p.modal.units = b.modal.plane, b.modal.units             # [11], [12]
     if b.axis_command == gc.AXIS_TLO:                                       # [14]
         p.modal.tool_length = b.modal.tool_length
         z = 0.0 if b.modal.tool_length == 0 else float(b.xyz[gc.TLO_AXIS])
         if p.tool_length_offset != z:
             p.tool_length_offset = z
-            wco_change(sim)
+            wco_change(g)
     if p.modal.coord_select != b.modal.coord_select:                        # [15]
         p.modal.coord_select = b.modal.coord_select
         p.coord_system = b.coord_system.copy()
-        wco_change(sim)
+        wco_change(g)
     p.modal.distance = b.modal.distance                                     # [17]
-    nm = b.non_modal                                                        # [19]
+
+
+def _execute_non_modal(g: GrblState, b: gc.ParsedBlock) -> None:
+    """Step 4's [19]: G10, G28/G30 (go and set), G92, G92.1."""
+    p = g.parser
+    nm = b.non_modal
     if nm == gc.SET_COORD_DATA:
-        mc.buffer_synchronize(sim)                                            # EEPROM write
-        sim.coords[b.coord_index] = b.ijk.copy()
+        mc.buffer_synchronize(g)                                            # EEPROM write
+        g.coords[b.coord_index] = b.ijk.copy()
         if p.modal.coord_select == b.coord_index:
             p.coord_system = b.ijk.copy()
-            wco_change(sim)
+            wco_change(g)
     elif nm in (gc.GO_HOME_0, gc.GO_HOME_1):
         if b.axis_command:
-            mc.mc_line(sim, b.xyz, rapid=True)
-        mc.mc_line(sim, b.ijk, rapid=True)
+            mc.mc_line(g, b.xyz, rapid=True)
+        mc.mc_line(g, b.ijk, rapid=True)
         p.position = b.ijk.copy()
     elif nm in (gc.SET_HOME_0, gc.SET_HOME_1):
-        mc.buffer_synchronize(sim)
-        sim.coords[6 if nm == gc.SET_HOME_0 else 7] = p.position.copy()
+        mc.buffer_synchronize(g)
+        g.coords[6 if nm == gc.SET_HOME_0 else 7] = p.position.copy()
     elif nm == gc.SET_COORD_OFFSET:
         p.coord_offset = b.xyz.copy()
-        wco_change(sim)
+        wco_change(g)
     elif nm == gc.RESET_COORD_OFFSET:
         p.coord_offset = np.zeros(3)
-        wco_change(sim)
-    p.modal.motion = b.modal.motion                                         # [20]
-    if p.modal.motion != gc.MOTION_NONE and b.axis_command == gc.AXIS_MOTION:
-        if p.modal.motion == gc.LINEAR:
-            mc.mc_line(sim, b.xyz, feed_mm_per_min=b.f, inverse_time=bool(p.modal.feed_mode))
-        else:
-            mc.mc_line(sim, b.xyz, rapid=True)
-        p.position = b.xyz.copy()
-    if b.modal.program_flow:                                                # [21]
-        mc.buffer_synchronize(sim)
-        if b.modal.program_flow == gc.PROGRAM_PAUSED:
-            if not check:
-                with sim._cv:
-                    sim._rt_flags.add("hold")
-                sim._checkpoint()
-        else:
-            m = p.modal
-            m.motion, m.plane, m.distance, m.feed_mode, m.coord_select = gc.LINEAR, 0, 0, 0, 0
-            m.spindle, m.coolant = 0, 0
-            if not check:
-                p.coord_system = np.array(sim.coords[0], float)
-                wco_change(sim)
-                _spindle_set(sim, 0, 0.0)
-            sim._out(f"[MSG:{fmt.MESSAGES['pgm_end']}]")
-    return 0
+        wco_change(g)
+
+
+def _execute_program_flow(g: GrblState, b: gc.ParsedBlock, check: bool) -> None:
+    """Step 4's [21]: M0 (a feed hold) or M2/M30 (the program's end: the modes reset)."""
+    p = g.parser
+    mc.buffer_synchronize(g)
+    if b.modal.program_flow == gc.PROGRAM_PAUSED:
+        if not check:
+            with g.cv:
+                g.rt_flags.add("hold")
+            rt.checkpoint(g)
+    else:
+        m = p.modal
+        m.motion, m.plane, m.distance, m.feed_mode, m.coord_select = gc.LINEAR, 0, 0, 0, 0
+        m.spindle, m.coolant = 0, 0
+        if not check:
+            p.coord_system = np.array(g.coords[0], float)
+            wco_change(g)
+            _spindle_set(g, 0, 0.0)
+        g.out(f"[MSG:{fmt.MESSAGES['pgm_end']}]")
+
+
+def run_line(g: GrblState, raw: bytes):
+    """One line from the receive ring: the firmware's filter, then a ``$`` line or a G-code block.
+    The status to answer (0: ``ok``, N: ``error:N``), or None for no answer."""
+    line, overflow = gc.preprocess(raw)
+    if overflow:
+        return 11
+    if line == "":
+        return 0 if g.quirks.empty_line_ok else None
+    if line[0] == "$":
+        return system_line(g, line)
+    if g.machine_state in ("Alarm", "Jog"):
+        return 9
+    return execute_gcode(g, line)
+
+
+def fault(g: GrblState, exc: Exception) -> int:
+    """A bug in the simulator met while running a line: kept, said on the port, answered ``error:20``."""
+    g.faults.append(exc)
+    g.out(f"[MSG:simulator fault: {type(exc).__name__}: {str(exc)[:60]}]")
+    return 20
+
+
+def run_startup_lines(g: GrblState) -> None:
+    """``system_execute_startup``: each stored ``$N`` line, reported as ``>line:ok``."""
+    for text in g.startup_lines:
+        if text:
+            try:
+                status = execute_gcode(g, text)
+            except Abort:
+                raise
+            except Exception as exc:  # noqa: BLE001 - a bug in the simulator must not kill the port silently
+                status = fault(g, exc)
+            g.out(f">{text}:" + ("ok" if status == 0 else f"error:{status}"))

@@ -413,7 +413,7 @@ def test_any_bytes_give_replies_or_firmware_errors_never_a_hang_or_a_traceback(r
     assert BANNER in r.port.ask(b"\x18", lambda t: t == BANNER, timeout_s=3.0)
     for _, text in r.port.got:
         gp.parse_line(text.encode())                      # every line is a GRBL 1.1 message
-    assert r.sim.faults == [] and r.sim._main.is_alive() and r.sim.stepper._thread.is_alive()
+    assert r.sim.faults == [] and r.sim.alive
 
 
 def test_the_receive_buffer_holds_128_bytes_while_the_main_program_is_busy(rigs):
@@ -422,7 +422,7 @@ def test_the_receive_buffer_holds_128_bytes_while_the_main_program_is_busy(rigs)
     r = rigs()
     r.port.send(b"G4 P0.3\n")
     deadline = time.monotonic() + 2
-    while (r.sim._lines or r.sim._main_idle) and time.monotonic() < deadline:   # the dwell has begun
+    while (r.sim.gstate.lines or r.sim.gstate.main_idle) and time.monotonic() < deadline:   # the dwell has begun
         time.sleep(0.002)
     r.port.send(b"G91G0X1\n" * 20)
     got = [t for _, t in r.port.lines(1.0)]

@@ -30,7 +30,7 @@ class Timed:
 
     def __init__(self, sim):
         self.sim, self.events = sim, []
-        rx, out = sim.receive, sim._out
+        rx, out = sim.receive, sim.gstate.out
 
         def receive(data):
             for b in data:
@@ -40,7 +40,7 @@ class Timed:
         def emit(text):
             self.events.append((time.monotonic(), "out", text))
             out(text)
-        sim.receive, sim._out = receive, emit
+        sim.receive, sim.gstate.out = receive, emit
 
     def first(self, kind, what, after=0.0):
         return next(t for t, k, w in self.events if k == kind and w == what and t >= after)
@@ -105,8 +105,8 @@ def test_a_controller_that_never_asks_for_a_reset_is_reset_anyway_a_bounded_numb
     # alarm_timeout_s for it, then resets, and re-sends the reset while no banner comes.
     sim, timed, client = gantry(settings={130: 180.0})
     client.connect()
-    real_out = sim._out
-    sim._out = lambda text: None if text == "[MSG:Reset to continue]" else real_out(text)
+    real_out = sim.gstate.out
+    sim.gstate.out = lambda text: None if text == "[MSG:Reset to continue]" else real_out(text)
     client.alarm_timeout_s = 0.3
     with pytest.raises(GrblAlarm) as exc:
         client.move_to(-190.0, -150.0, feed_mm_per_min=6000)
