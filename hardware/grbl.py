@@ -48,73 +48,14 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
 
 from electrolocation.hardware import grbl_protocol as gp
+from electrolocation.hardware.grbl_errors import (OPERATOR_HOLD_MODES, POSITION_LOST_ALARMS, RESET_PROMPT,
+                                                  GrblAlarm, GrblCommandError, GrblReset,
+                                                  GrblVersionError, MoveEnded, SoftLimits)
+from electrolocation.hardware.grbl_recovery import recover_from_alarm, wait_out_operator_hold
 from electrolocation.hardware.link import (DeviceGone, LineLink, ProtocolError, ReplyTimeout, RigError, SoftLimitError,
-                           describe)
-
-OPERATOR_HOLD_MODES = ("wait", "stop")
-# A move that ran out ends within the client's 3 decimals (0.0005 mm) and half a step (1/160 mm at
-# 80 steps/mm) of its target; one held and then reset short of it is off by at least the rest of its
-# deceleration, which a hold taken with more than this left to go cannot cover.
-ON_TARGET_MM = 0.05
-CRITICAL_ALARMS = (1, 2)  # hard and soft limit: GRBL ignores everything but a reset after these
-POSITION_LOST_ALARMS = (1, 3, 6, 7, 8, 9, 10)   # sudden stop, or counters left mid-homing
-RESET_PROMPT = "Reset to continue"
-
-
-class GrblCommandError(RigError):
-    """GRBL answered ``error:N``. ``code`` and ``meaning`` are GRBL 1.1's."""
-
-    def __init__(self, code: int, *, port: str, command: str):
-        self.code, self.meaning = code, gp.error_meaning(code)
-        super().__init__(f"GRBL error:{code}: {self.meaning}", port=port, command=command)
-
-
-class GrblAlarm(RigError):
-    """GRBL raised ``ALARM:N`` (or reports the Alarm state). ``code`` and ``meaning`` are GRBL 1.1's."""
-
-    def __init__(self, code: int | None, *, port: str, command: str = "", detail: str = ""):
-        self.code = code
-        self.meaning = gp.alarm_meaning(code) if code is not None else "the controller is in the Alarm state"
-        tag = f"ALARM:{code}: " if code is not None else ""
-        super().__init__(f"GRBL {tag}{self.meaning}{detail}", port=port, command=command)
-
-
-class GrblReset(RigError):
-    """The controller printed its banner in mid-command: it was reset (by someone else, or by itself)."""
-
-
-class _MoveEnded(Exception):
-    """Raised inside the wait for a move's end when the move is known to have ended on target."""
-
-
-class GrblVersionError(ProtocolError):
-    """The controller is not GRBL 1.1."""
-
-
-@dataclass(frozen=True)
-class SoftLimits:
-    """The rectangle the carriage may be commanded to, in machine coordinates [mm]."""
-
-    x_min_mm: float
-    x_max_mm: float
-    y_min_mm: float
-    y_max_mm: float
-
-    def __post_init__(self):
-        vals = (self.x_min_mm, self.x_max_mm, self.y_min_mm, self.y_max_mm)
-        if not all(math.isfinite(v) for v in vals) or not (self.x_min_mm < self.x_max_mm
-                                                           and self.y_min_mm < self.y_max_mm):
-            raise ValueError(f"SoftLimits: need finite x_min < x_max and y_min < y_max, got {self}")
-
-    def contains(self, x_mm: float, y_mm: float) -> bool:
-        return bool(self.x_min_mm <= x_mm <= self.x_max_mm and self.y_min_mm <= y_mm <= self.y_max_mm)
-
-    def __str__(self) -> str:
-        return (f"x [{self.x_min_mm:g}, {self.x_max_mm:g}] mm, y [{self.y_min_mm:g}, {self.y_max_mm:g}] mm "
-                "(machine coordinates)")
+                                           describe)
 
 
 class GrblClient:
@@ -173,7 +114,7 @@ class GrblClient:
         self.wake_alarm: int | None = None     # an ALARM:N the wake's reset raised (3: it cut a motion short)
         self.position_lost: str | None = None  # why the reported position is not to be trusted, until homed
         self._alarms_seen: list[int] = []
-        self._modal_set = False
+        self.modal_set = False
 
     # --- connection ----------------------------------------------------------
 
@@ -190,9 +131,9 @@ class GrblClient:
 
         A controller that was moving answers the reset with ``ALARM:3`` (motion cut short) before
         its banner: that is kept in :attr:`wake_alarm` and the position is marked as lost."""
-        self._require_link()
+        self.require_link()
         self._alarms_seen = []
-        welcome = self._reset_until_banner("soft reset (0x18)", tries=2)
+        welcome = self.reset_until_banner("soft reset (0x18)", tries=2)
         if welcome is None:
             raise ReplyTimeout(f"no GRBL banner within {self.boot_timeout_s:g} s of two soft resets "
                                "(is this a GRBL controller, at the right baud rate?)",
@@ -200,7 +141,7 @@ class GrblClient:
         # A controller that was still booting when the port opened prints a second banner (its boot one
         # and the reset's, in either order): take every banner until the line has been quiet a moment.
         while True:
-            later = self._await_banner(self.settle_s, "soft reset (0x18)")
+            later = self.await_banner(self.settle_s, "soft reset (0x18)")
             if later is None:
                 break
             welcome = later
@@ -210,16 +151,16 @@ class GrblClient:
         self.welcome = welcome
         self.wake_alarm = self._alarms_seen[-1] if self._alarms_seen else None
         if self.wake_alarm is not None:
-            self._note_alarm(self.wake_alarm)
+            self.note_alarm(self.wake_alarm)
         self.needs_position = True
-        self._modal_set = False
+        self.modal_set = False
         return welcome
 
-    def _note_alarm(self, code: int) -> None:
+    def note_alarm(self, code: int) -> None:
         if code in POSITION_LOST_ALARMS:
             self.position_lost = f"ALARM:{code}: {gp.alarm_meaning(code)}"
 
-    def _await_banner(self, timeout_s: float, command: str) -> gp.Welcome | None:
+    def await_banner(self, timeout_s: float, command: str) -> gp.Welcome | None:
         """Read until the banner (None if it does not come within ``timeout_s``). Alarms on the way are
         noted; a ``[MSG:Reset to continue]`` means the controller now waits for a reset, so one is sent
         (and the wait extended by ``boot_timeout_s``), at most ``reset_tries`` times."""
@@ -244,44 +185,28 @@ class GrblClient:
                     self.link.write(gp.SOFT_RESET, command=command)
                     end = max(end, time.monotonic() + self.boot_timeout_s)
 
-    def _reset_until_banner(self, command: str, *, tries: int) -> gp.Welcome | None:
+    def reset_until_banner(self, command: str, *, tries: int) -> gp.Welcome | None:
         """Soft resets until a banner comes, at most ``tries``, each waiting ``boot_timeout_s``."""
         for _ in range(max(1, tries)):
             self.link.write(gp.SOFT_RESET, command=command)
-            welcome = self._await_banner(self.boot_timeout_s, command)
+            welcome = self.await_banner(self.boot_timeout_s, command)
             if welcome is not None:
                 return welcome
         return None
-
-    def _await_reset_prompt(self, timeout_s: float, command: str) -> bool:
-        """After ALARM:1/2: read until ``[MSG:Reset to continue]`` (True) or ``timeout_s`` (False)."""
-        end = time.monotonic() + timeout_s
-        while True:
-            line = self.link.read_line(end - time.monotonic(), command=command)
-            if line is None:
-                return False
-            try:
-                msg = gp.parse_line(line)
-            except gp.GrblParseError:
-                continue
-            if isinstance(msg, gp.Feedback):
-                self.messages.append(f"[{msg.kind}:{msg.text}]")
-                if msg.text == RESET_PROMPT:
-                    return True
 
     def close(self) -> None:
         if self.link is not None:
             self.link.close()
             self.link = None
 
-    def _require_link(self) -> LineLink:
+    def require_link(self) -> LineLink:
         if self.link is None:
             raise RigError("the gantry controller is not connected (call connect())", port=self.url)
         return self.link
 
     # --- reading lines ---------------------------------------------------------
 
-    def _parse(self, line: bytes, command: str):
+    def parse_reply(self, line: bytes, command: str):
         try:
             msg = gp.parse_line(line)
         except gp.GrblParseError as exc:
@@ -297,45 +222,14 @@ class GrblClient:
             self._on_alarm(msg.code, command)  # raises
         elif isinstance(msg, gp.Welcome):
             self.needs_position = True
-            self._modal_set = False
+            self.modal_set = False
             raise GrblReset("the gantry controller reset itself unexpectedly (banner in mid-command)",
                            port=self.url, command=command, reply=describe(line))
         return msg
 
     def _on_alarm(self, code: int, command: str):
-        """Handle ``ALARM:N``: see the controller through its reset, re-read the position, raise.
-
-        ALARM:1/2: GRBL pauses ~500 ms, prints ``[MSG:Reset to continue]`` and only then listens for a
-        reset (one sent earlier is thrown away): wait for the message, then reset, re-sending the
-        reset while no banner comes. Any other alarm: GRBL resets itself after the pause; wait for
-        the banner. The pending line's ``ok``, which comes after the reset, is passed over."""
-        detail = ""
-        what = "soft reset (0x18) after ALARM"
-        self._note_alarm(code)
-        try:
-            if code in CRITICAL_ALARMS:
-                prompted = self._await_reset_prompt(self.alarm_timeout_s, what)
-                welcome = self._reset_until_banner(what, tries=self.reset_tries)
-                if welcome is None:
-                    seen = "" if prompted else f" ([MSG:{RESET_PROMPT}] did not come within {self.alarm_timeout_s:g} s)"
-                    detail = f"; no banner after {self.reset_tries} soft resets{seen}"
-            else:
-                welcome = self._await_banner(self.alarm_timeout_s + self.boot_timeout_s, what)
-                if welcome is None:
-                    detail = "; the controller did not reset itself after the alarm (no banner)"
-            if welcome is not None:
-                self.in_motion = False                 # the controller was reset: nothing moves now
-                self.needs_position = True
-                self._modal_set = False
-                xy = self.position_mm()
-                state = self.last_status.state if self.last_status else "unknown"
-                lost = " (likely wrong: the motion was stopped dead)" if code in POSITION_LOST_ALARMS else ""
-                detail = (f"; the controller was reset and its position re-read: ({xy[0]:.3f}, {xy[1]:.3f}) mm{lost}; "
-                          f"it is locked ({state}) until you home it ($H, home = true in the rig config) "
-                          "or unlock it ($X, unlock = true)")
-        except RigError as exc:
-            detail = f"; recovery after the alarm failed: {exc}"
-        raise GrblAlarm(code, port=self.url, command=command, detail=detail)
+        """``ALARM:N``: :func:`~electrolocation.hardware.grbl_recovery.recover_from_alarm` (raises GrblAlarm)."""
+        recover_from_alarm(self, code, command)
 
     # --- commands ----------------------------------------------------------------
 
@@ -345,7 +239,7 @@ class GrblClient:
         Raises GrblCommandError on ``error:N``, GrblAlarm on ``ALARM:N``, ReplyTimeout if
         neither comes within ``timeout_s`` (default ``reply_timeout_s``).
         """
-        link = self._require_link()
+        link = self.require_link()
         timeout_s = self.reply_timeout_s if timeout_s is None else timeout_s
         link.write_line(line)
         got = []
@@ -355,7 +249,7 @@ class GrblClient:
             if raw is None:
                 raise ReplyTimeout(f"no reply from the gantry controller within {timeout_s:g} s",
                                    port=self.url, command=line)
-            msg = self._parse(raw, line)
+            msg = self.parse_reply(raw, line)
             if isinstance(msg, gp.Ok):
                 self._note_setting(line)
                 return got
@@ -372,9 +266,9 @@ class GrblClient:
             # GRBL resets itself after $RST=: bytes sent before its banner are thrown away
             self.max_rates_mm_per_min = (None, None)
             self.needs_position = True
-            self._modal_set = False
+            self.modal_set = False
             try:
-                if self._await_banner(self.boot_timeout_s, line) is not None:
+                if self.await_banner(self.boot_timeout_s, line) is not None:
                     self.settings()
             except RigError:
                 pass                       # not known: a move's time-out is then the feed's
@@ -396,7 +290,7 @@ class GrblClient:
 
     def status(self) -> gp.Status:
         """Ask ``?`` and return the report; re-send after ``status_timeout_s``, a bounded number of times."""
-        link = self._require_link()
+        link = self.require_link()
         for _ in range(self.status_retries + 1):
             link.write(gp.STATUS_QUERY, command="?")
             end = time.monotonic() + self.status_timeout_s
@@ -404,7 +298,7 @@ class GrblClient:
                 raw = link.read_line(end - time.monotonic(), command="?")
                 if raw is None:
                     break
-                msg = self._parse(raw, "?")
+                msg = self.parse_reply(raw, "?")
                 if isinstance(msg, gp.Status):
                     return msg
         raise ReplyTimeout(f"no status report after {self.status_retries + 1} tries of "
@@ -432,7 +326,7 @@ class GrblClient:
         except BaseException:
             self.abort()
             raise
-        self._modal_set = False
+        self.modal_set = False
         self.position_lost = None
         return self.position_mm()
 
@@ -461,7 +355,7 @@ class GrblClient:
         self.check_target(x_mm, y_mm)
         if not (math.isfinite(feed_mm_per_min) and feed_mm_per_min > 0):
             raise ValueError(f"feed rate must be > 0 mm/min, got {feed_mm_per_min!r}")
-        self._require_link()
+        self.require_link()
         line = f"G53 G1 X{x_mm:.3f} Y{y_mm:.3f} F{feed_mm_per_min:.0f}"
         self.in_motion = False
         try:
@@ -475,9 +369,9 @@ class GrblClient:
                 expected_s = gp.travel_time_s(start, (x_mm, y_mm), feed_mm_per_min, *self.max_rates_mm_per_min)
             else:                                                     # position unknown: 1 m at worst
                 expected_s = 60.0 * 1000.0 / min([feed_mm_per_min] + [r for r in self.max_rates_mm_per_min if r])
-            if not self._modal_set:
+            if not self.modal_set:
                 self.command("G21 G90")
-                self._modal_set = True
+                self.modal_set = True
             self.in_motion = True
             self.command(line)
             self._wait_motion_end(line, timeout_s=expected_s * 1.5 + self.move_margin_s, target_mm=(x_mm, y_mm))
@@ -502,7 +396,7 @@ class GrblClient:
 
     def _wait_motion_end(self, move_line: str, *, timeout_s: float, target_mm=None) -> None:
         """Send ``G4 P0`` and poll ``?`` until its ``ok``: GRBL answers a dwell only once motion has ended."""
-        link = self._require_link()
+        link = self.require_link()
         link.write_line("G4 P0")
         command = f"G4 P0 after {move_line}"
         end = time.monotonic() + timeout_s
@@ -520,7 +414,7 @@ class GrblClient:
                 raw = link.read_line(until - time.monotonic(), command=command)
                 if raw is None:
                     break
-                msg = self._parse(raw, command)
+                msg = self.parse_reply(raw, command)
                 if isinstance(msg, gp.Ok):
                     return
                 if isinstance(msg, gp.Error):
@@ -533,7 +427,7 @@ class GrblClient:
                         # the client sends no '!' while it waits: this hold is the operator's
                         try:
                             held_s = self._operator_hold(msg, command, target_mm)
-                        except _MoveEnded:
+                        except MoveEnded:
                             return
                         end += held_s                           # the hold's time is not the move's
                         answered = True
@@ -544,84 +438,8 @@ class GrblClient:
                                    "unanswered during a move", port=self.url, command=command)
 
     def _operator_hold(self, report: gp.Status, command: str, target_mm) -> float:
-        """A hold (or a safety door) the client did not ask for, in mid-move: stop (``operator_hold =
-        "stop"``), or wait for the operator's resume and return how long the hold lasted. A reset
-        during the hold (the banner, or the dwell's ``ok`` with the carriage short of the target) and
-        a hold longer than ``operator_hold_timeout_s`` raise, with the position re-read after a reset."""
-        link = self._require_link()
-        t0 = time.monotonic()
-        pos = report.machine_mm(self.wco_mm)
-        where = f" at ({pos[0]:.3f}, {pos[1]:.3f}) mm" if pos else ""
-        word = "feed hold" if report.state == "Hold" else "safety door"
-        if self.operator_hold == "stop":
-            self.events.append(f"{self.url}: the operator's {word}{where} stopped the move (operator_hold = \"stop\")")
-            raise RigError(f"the move was stopped: controller in {report.state} state (a {word} the client did not "
-                           "send; operator_hold = \"stop\")", port=self.url, command=command)
-        self.events.append(f"{self.url}: {word} by the operator{where}: waiting for a resume (~) or a reset, "
-                           f"at most {self.operator_hold_timeout_s:g} s")
-
-        def reset_by_operator(seen: str):
-            self.in_motion = False
-            self.needs_position = True
-            self._modal_set = False
-            if seen != "banner":
-                self._await_banner(self.boot_timeout_s, command)
-            try:
-                xy = self.position_mm()
-                at = f"; the position was re-read: ({xy[0]:.3f}, {xy[1]:.3f}) mm"
-            except RigError as exc:
-                at = f"; the position could not be re-read: {exc}"
-            self.events.append(f"{self.url}: the operator reset the controller during the {word}{at}")
-            return RigError(f"the controller was reset during the operator's {word} after "
-                            f"{time.monotonic() - t0:.1f} s: the move was abandoned{at}", port=self.url,
-                            command=command)
-
-        while True:
-            if time.monotonic() - t0 > self.operator_hold_timeout_s:
-                self.events.append(f"{self.url}: no resume within {self.operator_hold_timeout_s:g} s of the "
-                                   f"operator's {word}: the move is abandoned")
-                raise RigError(f"the operator's {word} lasted more than operator_hold_timeout_s = "
-                               f"{self.operator_hold_timeout_s:g} s with no resume (~); the move was abandoned",
-                               port=self.url, command=command)
-            link.write(gp.STATUS_QUERY, command="?")
-            sent = time.monotonic()
-            while True:
-                raw = link.read_line(sent + max(self.poll_s, 0.05) - time.monotonic(), command=command)
-                if raw is None:
-                    break
-                try:
-                    msg = self._parse(raw, command)
-                except GrblAlarm:
-                    self.in_motion = False              # _on_alarm has reset it and re-read the position
-                    self.events.append(f"{self.url}: the controller raised an alarm during the operator's {word}")
-                    raise
-                except GrblReset:                       # the banner: the operator reset it
-                    raise reset_by_operator("banner") from None
-                if isinstance(msg, gp.Error):
-                    raise GrblCommandError(msg.code, port=self.url, command=command)
-                if isinstance(msg, gp.Ok):              # the dwell ended: the move ran out, or a reset cut it
-                    try:
-                        st = self.status()
-                    except GrblReset:
-                        raise reset_by_operator("banner") from None
-                    here = st.machine_mm(self.wco_mm)
-                    # on target: within the client's 3 decimals and the controller's whole steps; a hold
-                    # decelerates over far more than that, so a carriage held and reset is short of it
-                    if (st.state == "Idle" and target_mm is not None and here is not None
-                            and max(abs(here[0] - target_mm[0]), abs(here[1] - target_mm[1])) <= ON_TARGET_MM):
-                        self.events.append(f"{self.url}: the move ended on target after the operator's {word} "
-                                           f"({time.monotonic() - t0:.1f} s)")
-                        raise _MoveEnded
-                    raise reset_by_operator("ok")
-                if isinstance(msg, gp.Status):
-                    if msg.state == "Alarm":
-                        self.in_motion = False
-                        raise GrblAlarm(None, port=self.url, command=command, detail=f" during the operator's {word}")
-                    if msg.state not in ("Hold", "Door"):
-                        held = time.monotonic() - t0
-                        self.events.append(f"{self.url}: resumed after the operator's {word} ({held:.1f} s); "
-                                           "the move carries on")
-                        return held
+        """A hold the client did not send, in mid-move (:mod:`~electrolocation.hardware.grbl_recovery`)."""
+        return wait_out_operator_hold(self, report, command, target_mm)
 
     def abort(self) -> None:
         """Feed hold (``!``), wait briefly for the hold to complete, then soft reset. Best effort:
@@ -646,15 +464,15 @@ class GrblClient:
                     break
             self._alarms_seen = []
             link.write(gp.SOFT_RESET, command="soft reset (0x18)")
-            self._await_banner(min(self.boot_timeout_s, 1.0) + self.alarm_timeout_s, "soft reset (0x18)")
+            self.await_banner(min(self.boot_timeout_s, 1.0) + self.alarm_timeout_s, "soft reset (0x18)")
             for code in self._alarms_seen:          # ALARM:3: the reset stopped a motion dead
-                self._note_alarm(code)
+                self.note_alarm(code)
             link.drain(quiet_s=0.05, max_s=0.3)
         except (RigError, OSError):
             pass
         finally:
             self.needs_position = True
-            self._modal_set = False
+            self.modal_set = False
 
 
 __all__ = ["GrblClient", "GrblCommandError", "GrblAlarm", "GrblVersionError", "SoftLimits", "DeviceGone",
