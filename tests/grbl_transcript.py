@@ -32,9 +32,8 @@ from electrolocation.hardware import grbl_gcode as gc
 from electrolocation.hardware import grbl_motion as gm
 from electrolocation.hardware import grbl_stepper as gs
 from electrolocation.hardware.config import MachineFrame
-from electrolocation.hardware.grbl_sim import DEFAULT_SETTINGS, GrblQuirks, GrblSim
-from electrolocation.hardware.virtual import PtyDevice
-from tests.helpers import Carriage, RawPort
+from electrolocation.hardware.grbl_sim import DEFAULT_SETTINGS, GrblQuirks
+from tests.helpers import Carriage, RawPort, serve_grbl
 
 TRANSCRIPT = Path(__file__).parent / "data" / "grbl_transcript.txt"
 BANNER = "Grbl 1.1h ['$' for help]"
@@ -71,9 +70,9 @@ class _Session:
     def __init__(self, **quirks):
         quirks.setdefault("alarm_pause_s", 0.1)
         self.world = Carriage(0.5)
-        self.sim = GrblSim(self.world, MachineFrame(origin_mm=(-200.0, -150.0), sign=(1, 1)),
-                           quirks=GrblQuirks(**quirks))
-        self.dev = PtyDevice(self.sim, name="gantry")
+        frame = MachineFrame(origin_mm=(-200.0, -150.0), sign=(1, 1))
+        self.sim, self.dev, _ = serve_grbl(backend=self.world, frame=frame, quirks=GrblQuirks(**quirks), homed=False,
+                                           client=False)
         self.port = RawPort(self.dev.path)
         self.out: list[str] = []
         self.at = np.zeros(3)               # the machine position of the last report after motion
@@ -298,7 +297,8 @@ def record_pure() -> list[str]:
             p.modal.units = int(inches)
             text, overflow = gc.preprocess(line.encode())
             jog = text.startswith("$J=")
-            out.append(f"parse {'G20 ' if inches else ''}{line!r} -> {_block(gc.parse_block(text, p, coords, jog=jog))}")
+            got = gc.parse_block(text, p, coords, jog=jog)
+            out.append(f"parse {'G20 ' if inches else ''}{line!r} -> {_block(got)}")
     for line in BAD_BLOCKS:
         text, overflow = gc.preprocess(line.encode())
         if text.startswith("$") and not text.startswith("$J="):
@@ -321,7 +321,8 @@ def record_pure() -> list[str]:
             continue
         prof = gm.Profile.rest_to_rest(b.length_mm, b.speed_mm_s, b.accel_mm_s2)
         out.append(f"plan {start} -> {target} {kw}: end={b.end} L={float(b.length_mm)!r} a={float(b.accel_mm_s2)!r} "
-                   f"v={float(b.speed_mm_s)!r} T={float(prof.duration_s)!r} s(T/3)={float(prof.s(prof.duration_s / 3))!r}")
+                   f"v={float(b.speed_mm_s)!r} T={float(prof.duration_s)!r} "
+                   f"s(T/3)={float(prof.s(prof.duration_s / 3))!r}")
     out.append("# the segment buffer's feed hold (10 mm at F3000 and at F1200, '!' at various times)")
     for feed in (3000.0, 1200.0):
         b = gm.plan_block((0, 0, 0), (10.0, 0.0, 0.0), settings, feed_mm_per_min=feed)

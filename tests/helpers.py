@@ -63,8 +63,8 @@ def make_scene(*objects, water=160, gain=5e4, images="false", task="target", nam
 
 @contextlib.contextmanager
 def served(serve):
-    """A factory of (simulator, pseudo-terminal device, client) triples from ``serve(**kw)``,
-    all closed on exit (client first, then the device)."""
+    """A factory of (simulator, pseudo-terminal device, client) triples from ``serve(**kw)``
+    (:func:`serve_grbl` for a gantry), all closed on exit (client first, then the device)."""
     made = []
 
     def make(**kw):
@@ -76,7 +76,8 @@ def served(serve):
         yield make
     finally:
         for dev, client in made:
-            client.close()
+            if client is not None:
+                client.close()
             dev.close()
 
 
@@ -282,20 +283,27 @@ def spawn_virtual_rig(*args: str, timeout_s: float = 120.0):
 
 
 def serve_grbl(quirks=None, settings=None, wco_mm=(0.0, 0.0, 0.0), homed=True, soft=None, frame=None,
-               backend=None, **client_kw):
-    """The virtual GRBL (``GrblSim`` in front of a :class:`Carriage`, or ``backend``) on a pseudo-terminal,
-    and a ``GrblClient`` for it with the PATIENT timeouts (``client_kw`` overrides them; nothing is
-    connected yet): (sim, device, client). Use it through :func:`served`, which closes them."""
+               backend=None, *, client=True, name="gantry", prepare=None, **client_kw):
+    """The tests' one fake gantry: the virtual GRBL (``GrblSim`` in front of a :class:`Carriage`, or
+    ``backend``, through ``frame``, default GRBL_FRAME) on a pseudo-terminal, and a ``GrblClient`` for it
+    with the PATIENT timeouts (``client_kw`` overrides them; nothing is connected yet): (sim, device,
+    client). ``client=False``: no client, (sim, device, None), for a test that speaks to the port itself
+    (``RawPort(device.path)``). ``prepare(sim)`` runs before the device serves the simulator (to wrap its
+    ``receive`` or ``gstate.out``). Use it through :func:`served`, which closes them."""
     from electrolocation.hardware.grbl import GrblClient
     from electrolocation.hardware.grbl_sim import GrblSim
     from electrolocation.hardware.virtual import PtyDevice
     sim = GrblSim(backend if backend is not None else Carriage(), frame if frame is not None else GRBL_FRAME,
                   quirks=quirks, settings=settings, wco_mm=wco_mm, homed=homed)
-    dev = PtyDevice(sim, name="gantry")
+    if prepare is not None:
+        prepare(sim)
+    dev = PtyDevice(sim, name=name)
+    if not client:
+        return sim, dev, None
     kw = dict(PATIENT_GRBL, status_retries=3, poll_s=0.01, move_margin_s=2.0)
     kw.update(client_kw)
-    client = GrblClient(dev.path, soft_limits=soft if soft is not None else GRBL_SOFT, **kw)
-    return sim, dev, client
+    made = GrblClient(dev.path, soft_limits=soft if soft is not None else GRBL_SOFT, **kw)
+    return sim, dev, made
 
 
 def wait_for(pred, timeout_s: float = 30.0, every_s: float = 0.005) -> bool:

@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 
 from electrolocation.hardware.config import load_rig_config
-from electrolocation.hardware.grbl_sim import GrblQuirks, GrblSim
+from electrolocation.hardware.grbl_sim import GrblQuirks
 from electrolocation.hardware.rig import RigBackend
-from tests.helpers import PATIENT, spawn_virtual_rig
-from electrolocation.hardware.virtual import VIRTUAL_FRAME, PtyDevice, VirtualRig
+from tests.helpers import PATIENT, serve_grbl, spawn_virtual_rig
+from electrolocation.hardware.virtual import VIRTUAL_FRAME, VirtualRig
 from electrolocation.models.scene import load_scene
 from electrolocation.twin.model_backend import ModelBackend
 
@@ -52,9 +52,8 @@ def scene():
 def real_gantry(scene, tmp_path):
     """A controller on a pseudo-terminal, and a rig config for it (the virtual rig's frame and limits)."""
     world = Gantry(scene.tank_box)
-    sim = GrblSim(world, VIRTUAL_FRAME, settings={130: 800.0, 131: 800.0}, homed=True,
-                  quirks=GrblQuirks(alarm_pause_s=0.1))
-    dev = PtyDevice(sim, name="real-gantry")
+    sim, dev, _ = serve_grbl(backend=world, frame=VIRTUAL_FRAME, settings={130: 800.0, 131: 800.0}, homed=True,
+                             quirks=GrblQuirks(alarm_pause_s=0.1), client=False, name="real-gantry")
     probe = VirtualRig(ModelBackend(scene, np.random.default_rng(0)), gain=scene.amplifier.gain, gantry=False,
                        board=False)
     path = tmp_path / "real-rig.toml"

@@ -19,9 +19,8 @@ from hypothesis import strategies as st
 
 from electrolocation.hardware import grbl_protocol as gp
 from electrolocation.hardware.config import MachineFrame
-from electrolocation.hardware.grbl_sim import GrblQuirks, GrblSim
-from electrolocation.hardware.virtual import PtyDevice
-from tests.helpers import Carriage, RawPort
+from electrolocation.hardware.grbl_sim import GrblQuirks
+from tests.helpers import Carriage, RawPort, serve_grbl
 
 BANNER = "Grbl 1.1h ['$' for help]"
 UNLOCK = "[MSG:'$H'|'$X' to unlock]"
@@ -33,9 +32,8 @@ class Rig:
     def __init__(self, *, origin_mm=(-200.0, -150.0), settings=None, homed=True, wake=True, **quirks):
         quirks.setdefault("alarm_pause_s", 0.15)
         self.world = Carriage(0.5)     # anywhere in +/-0.5 m of the tank origin
-        self.sim = GrblSim(self.world, MachineFrame(origin_mm=origin_mm, sign=(1, 1)), settings=settings,
-                           homed=homed, quirks=GrblQuirks(**quirks))
-        self.dev = PtyDevice(self.sim, name="gantry")
+        self.sim, self.dev, _ = serve_grbl(backend=self.world, frame=MachineFrame(origin_mm=origin_mm, sign=(1, 1)),
+                                           settings=settings, homed=homed, quirks=GrblQuirks(**quirks), client=False)
         self.port = RawPort(self.dev.path)
         if wake:
             assert BANNER in self.port.ask(b"\x18", lambda t: t == BANNER)

@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 
 from electrolocation.hardware.config import MachineFrame, RigConfigError, format_rig_config, parse_rig_config
-from electrolocation.hardware.grbl import GrblAlarm, GrblClient, SoftLimits
-from electrolocation.hardware.grbl_sim import GrblQuirks, GrblSim
+from electrolocation.hardware.grbl import GrblAlarm, SoftLimits
+from electrolocation.hardware.grbl_sim import GrblQuirks
 from electrolocation.hardware.link import RigError
 from electrolocation.hardware.rig import RigBackend, homing_needed
-from electrolocation.hardware.virtual import PtyDevice, VirtualRig
-from tests.helpers import PATIENT, PATIENT_GRBL, Carriage
+from electrolocation.hardware.virtual import VirtualRig
+from tests.helpers import PATIENT, serve_grbl, served
 from electrolocation.models.scene import load_scene
 from electrolocation.twin.model_backend import ModelBackend
 
@@ -48,23 +48,17 @@ class Timed:
 
 @pytest.fixture
 def gantry():
-    made = []
+    with served(serve_grbl) as serve:
+        def make(*, quirks=None, settings=None, homed=True):
+            q = quirks or GrblQuirks()
+            q.alarm_pause_s = PAUSE_S
+            timed = []
+            sim, dev, client = serve(quirks=q, settings=settings, homed=homed, frame=FRAME, soft=WIDE,
+                                     prepare=lambda s: timed.append(Timed(s)), status_retries=4,
+                                     alarm_timeout_s=2.0)
+            return sim, timed[0], client
 
-    def make(*, quirks=None, settings=None, homed=True):
-        q = quirks or GrblQuirks()
-        q.alarm_pause_s = PAUSE_S
-        sim = GrblSim(Carriage(), FRAME, settings=settings, quirks=q, homed=homed)
-        timed = Timed(sim)
-        dev = PtyDevice(sim, name="gantry")
-        client = GrblClient(dev.path, soft_limits=WIDE, **PATIENT_GRBL, poll_s=0.01, move_margin_s=2.0,
-                            alarm_timeout_s=2.0)
-        made.append((dev, client))
-        return sim, timed, client
-
-    yield make
-    for dev, client in made:
-        client.close()
-        dev.close()
+        yield make
 
 
 def test_after_alarm2_the_client_resets_only_once_the_controller_listens_and_rereads_the_position(gantry):
