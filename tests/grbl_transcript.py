@@ -38,7 +38,8 @@ from tests.helpers import Carriage, RawPort, serve_grbl
 TRANSCRIPT = Path(__file__).parent / "data" / "grbl_transcript.txt"
 BANNER = "Grbl 1.1h ['$' for help]"
 UNLOCK = "[MSG:'$H'|'$X' to unlock]"
-MOVING_S = 1.0             # min_move_s while a report is taken in mid-move: far longer than a report's trip
+MOVING_S = 2.0             # min_move_s while a report is taken in mid-move: far longer than a report's trip
+SETTLE_S = 0.5             # for a hold or a jog cancel to complete (a few ms; generous, for a loaded machine)
 PATIENT_S = 20.0           # a reply that does come, on a loaded machine
 
 _MPOS = re.compile(r"(MPos|WPos):([-\d.]+),([-\d.]+),([-\d.]+)")
@@ -189,7 +190,7 @@ def _port_script(s: _Session) -> None:
     s.pause(0.3)
     s.report_between(start, target)
     s.rt("!", b"!")
-    s.pause(0.3)
+    s.pause(SETTLE_S)
     s.report_between(start, target)
     s.rt("~", b"~")
     s.cmd("G4 P0")
@@ -227,7 +228,7 @@ def _port_script(s: _Session) -> None:
     s.pause(0.3)
     s.report_between(start, target)
     s.rt("0x85", b"\x85")
-    s.pause(0.3)
+    s.pause(SETTLE_S)
     s.report_between(start, target)
     s.sim.quirks.min_move_s = 0.0
     s.cmd("G4 P0")
