@@ -19,9 +19,8 @@ from hypothesis import strategies as st
 
 from electrolocation.hardware import grbl_protocol as gp
 from electrolocation.hardware.config import MachineFrame
-from electrolocation.hardware.grbl_sim import GrblQuirks, GrblSim
-from electrolocation.hardware.virtual import PtyDevice
-from tests.helpers import Carriage, RawPort
+from electrolocation.hardware.grbl_sim import GrblQuirks
+from tests.helpers import Carriage, RawPort, serve_grbl
 
 BANNER = "Grbl 1.1h ['$' for help]"
 UNLOCK = "[MSG:'$H'|'$X' to unlock]"
@@ -33,9 +32,8 @@ class Rig:
     def __init__(self, *, origin_mm=(-200.0, -150.0), settings=None, homed=True, wake=True, **quirks):
         quirks.setdefault("alarm_pause_s", 0.15)
         self.world = Carriage(0.5)     # anywhere in +/-0.5 m of the tank origin
-        self.sim = GrblSim(self.world, MachineFrame(origin_mm=origin_mm, sign=(1, 1)), settings=settings,
-                           homed=homed, quirks=GrblQuirks(**quirks))
-        self.dev = PtyDevice(self.sim, name="gantry")
+        self.sim, self.dev, _ = serve_grbl(backend=self.world, frame=MachineFrame(origin_mm=origin_mm, sign=(1, 1)),
+                                           settings=settings, homed=homed, quirks=GrblQuirks(**quirks), client=False)
         self.port = RawPort(self.dev.path)
         if wake:
             assert BANNER in self.port.ask(b"\x18", lambda t: t == BANNER)
@@ -413,7 +411,7 @@ def test_any_bytes_give_replies_or_firmware_errors_never_a_hang_or_a_traceback(r
     assert BANNER in r.port.ask(b"\x18", lambda t: t == BANNER, timeout_s=3.0)
     for _, text in r.port.got:
         gp.parse_line(text.encode())                      # every line is a GRBL 1.1 message
-    assert r.sim.faults == [] and r.sim._main.is_alive() and r.sim.stepper._thread.is_alive()
+    assert r.sim.faults == [] and r.sim.alive
 
 
 def test_the_receive_buffer_holds_128_bytes_while_the_main_program_is_busy(rigs):
@@ -422,7 +420,7 @@ def test_the_receive_buffer_holds_128_bytes_while_the_main_program_is_busy(rigs)
     r = rigs()
     r.port.send(b"G4 P0.3\n")
     deadline = time.monotonic() + 2
-    while (r.sim._lines or r.sim._main_idle) and time.monotonic() < deadline:   # the dwell has begun
+    while (r.sim.gstate.lines or r.sim.gstate.main_idle) and time.monotonic() < deadline:   # the dwell has begun
         time.sleep(0.002)
     r.port.send(b"G91G0X1\n" * 20)
     got = [t for _, t in r.port.lines(1.0)]
