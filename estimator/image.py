@@ -43,6 +43,8 @@ from pathlib import Path
 
 import numpy as np
 
+from electrolocation.models.scene import SceneError, parse_scene
+
 OFF_GRID_POLICIES = ("baseline", "model")
 ABS_VAR_FLOOR_V2 = 1e-8
 
@@ -169,7 +171,7 @@ class ElectricImage:
             # would give it NaN), as the regular grid's clamp reads it
             lo, hi = (self.x_m[0], self.y_m[0]), (self.x_m[-1], self.y_m[-1])
             return inside, np.ascontiguousarray(self._rgi(np.where(inside[:, None], np.clip(p, lo, hi), 0.0)).T)
-        from electrolocation.estimator import kernels    # numba, imported when first needed
+        from electrolocation.estimator import kernels  # numba, imported when first needed
         x0, dx, y0, dy = reg
         out = np.empty((len(self._TABLES), len(p)))
         inside = np.empty(len(p), bool)
@@ -185,7 +187,7 @@ class ElectricImage:
         """What :meth:`lookup` (``values``), :meth:`gradient_sq` (``slope="sq"``) and
         :meth:`gradient` (``slope="vector"``) return, in one pass over the points: the bilinear
         weights once, and the off-grid model called once for every point it is needed at."""
-        from electrolocation.estimator import kernels    # numba, imported when first needed
+        from electrolocation.estimator import kernels  # numba, imported when first needed
         p = np.asarray(rel_xy_m, float)
         shape = p.shape[:-1]
         p = np.ascontiguousarray(p.reshape(-1, 2))
@@ -276,7 +278,7 @@ class ElectricImage:
             return float(ave[0]), float(var[0]), float(g[0, 0]), float(g[0, 1])
         x_lo, x_hi, y_lo, y_hi = self._edges.tolist()
         if x_m >= x_lo and x_m <= x_hi and y_m >= y_lo and y_m <= y_hi:
-            from electrolocation.estimator import kernels    # numba, imported when first needed
+            from electrolocation.estimator import kernels  # numba, imported when first needed
             ave, var, gx, gy = kernels.bilinear_point(x_m, y_m, *reg, self._stacked)
             return ave, max(var, self.var_floor_v2), gx, gy
         if self.off_grid == "baseline":
@@ -434,7 +436,6 @@ class GainImages:
 def _rail_from_scene(text: str) -> float:
     if not text:
         return 10.0
-    from electrolocation.models.scene import parse_scene
     return parse_scene(text, source="<image scene>").amplifier.rail_v
 
 
@@ -448,7 +449,6 @@ def scene_mismatch(image: ElectricImage, scene) -> tuple[list[str], list[str]]:
     model. Warnings: a different scene name, or noise settings (a different noise draw is
     what a recording is). An image without its scene text gives one warning.
     """
-    from electrolocation.models.scene import SceneError, parse_scene
     if not image.scene_text:
         return [], ["the image does not say which scene it was recorded for (no 'scene' in the npz)"]
     try:

@@ -21,11 +21,12 @@ from __future__ import annotations
 import concurrent.futures as cf
 import contextlib
 import logging
+import multiprocessing as mp
+import os
 import traceback
 from collections.abc import Callable, Iterator, Mapping
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
-
 
 _ONE_THREAD = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -39,7 +40,6 @@ def _one_blas_thread_for_children() -> Iterator[None]:
     so the setting must already be in the environment it inherits: set it here,
     in the parent, while the pool starts its workers, and put it back after.
     """
-    import os
     saved = {v: os.environ.get(v) for v in _ONE_THREAD}
     for v in _ONE_THREAD:
         os.environ[v] = "1"
@@ -112,7 +112,6 @@ def open_executor(spec: ExecutorSpec) -> Iterator[cf.Executor]:
         if spec.kind == "inline":
             yield InlineExecutor()
             return
-        import multiprocessing as mp
         # spawn: a clean interpreter per worker (no inherited MuJoCo callbacks or threads)
         ex = cf.ProcessPoolExecutor(max_workers=spec.workers, mp_context=mp.get_context("spawn"))
         try:

@@ -12,6 +12,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from electrolocation.estimator.crb import information_map  # noqa: E402
+from electrolocation.models.scene import load_scene
+from electrolocation.twin.images import model_image, scene_at_gain
 
 
 def plot_information_maps(conditions, path, *, low_factor: float = 0.1, step_mm: float = 1.0) -> Path:
@@ -20,8 +22,6 @@ def plot_information_maps(conditions, path, *, low_factor: float = 0.1, step_mm:
     gain; the smallest eigenvalue of a five-reading cross (5 mm arms) at the scene's gain; trace I
     at ``low_factor`` times the gain. Shown as the rms error one reading would leave,
     1/sqrt(information) [mm]: dark is informative. Noise-free model images at each gain."""
-    from electrolocation.models.scene import load_scene
-    from electrolocation.twin.images import model_image, scene_at_gain
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     n = len(conditions)

@@ -12,11 +12,15 @@ a finished survey or run is never lost.
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import sys
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+
+import numpy as np
 
 from electrolocation.estimator.backend import UsageError
 
@@ -126,9 +130,7 @@ def save_or_rescue(write: Callable[[Path], object], path, what: str) -> tuple[Pa
 def jsonable(obj):
     """``obj`` with every non-finite float (NaN, +/-inf: "not known", "no value") as None, numpy
     scalars and arrays as Python numbers and lists: what JSON can say (it has no NaN)."""
-    import math
 
-    import numpy as np
     if isinstance(obj, dict):
         return {k: jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
@@ -147,5 +149,4 @@ def jsonable(obj):
 def json_text(obj, **kw) -> str:
     """``json.dumps`` of :func:`jsonable` ``(obj)``: strict JSON, a non-finite number as ``null``.
     Every JSON the commands print or write goes through here."""
-    import json
     return json.dumps(jsonable(obj), allow_nan=False, **kw)

@@ -18,7 +18,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 import rerun.encodings as rre
 
-from electrolocation.models.scene import Scene
+from electrolocation.models.scene import Scene, mesh_ellipsoid
 
 # ----------------------------------------------------------------- entity paths
 WORLD = "world"
@@ -285,7 +285,6 @@ def _object_archetype(obj, depth_m: float, rgba):
         # principal-axes part to place the mesh itself, centre of mass at position_m.
         import trimesh
 
-        from electrolocation.models.scene import mesh_ellipsoid
         mesh = trimesh.load(obj.mesh_file, force="mesh")
         mesh.apply_scale(obj.mesh_scale)
         _, principal = mesh_ellipsoid(obj.mesh_file, scale_m=obj.mesh_scale)

@@ -22,6 +22,7 @@ from __future__ import annotations
 import warnings
 from collections import defaultdict
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -66,7 +67,6 @@ def _reader(path, complete: bool = True):
     """A reader for a complete file: rerun only warns about a file without its footer index
     (one that was never finished); here that is an error, unless ``complete=False`` (a file
     rerun writes without one, as a server's ``--save`` does)."""
-    from pathlib import Path
 
     from rerun import bindings
     from rerun.chunk import RrdReader

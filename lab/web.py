@@ -20,6 +20,7 @@ is there to read the page), and exits with the run's status otherwise (CI, a pip
 
 from __future__ import annotations
 
+import argparse
 import re
 import signal
 import socket
@@ -28,7 +29,10 @@ import threading
 import time
 import uuid
 from dataclasses import dataclass, field
+from importlib import resources
 from urllib.parse import quote
+
+from electrolocation.estimator.backend import UsageError
 
 DEFAULT_WEB_PORT = 9090            # rerun's own default for its web viewer
 SERVER_MEMORY_LIMIT = "1GiB"       # what the proxy keeps for a late browser (rerun's default)
@@ -90,7 +94,6 @@ def this_machine_address() -> str:
 def parse_serve_web(text: str) -> WebAddress:
     """``--serve-web``'s value: empty, ``HOST``, ``PORT``, ``:PORT`` or ``HOST:PORT``
     (an IPv6 host in brackets). Raises argparse.ArgumentTypeError naming what is wrong."""
-    import argparse
     text = (text or "").strip()
     host, port_text = "", ""
     if text.startswith("["):                                   # [v6]:PORT or [v6]
@@ -127,7 +130,6 @@ def parse_serve_web(text: str) -> WebAddress:
 def _names_a_scene(text: str) -> bool:
     """Whether a bare ``--serve-web`` value is the command's SCENE, taken as the option's value
     (``locate --serve-web large-delrin-fresh``): a built-in scene's name or a scene file."""
-    from importlib import resources
     if text.endswith(".toml"):
         return True
     return resources.files("electrolocation.models.scenes").joinpath(f"{text}.toml").is_file()
@@ -160,7 +162,6 @@ def port_in_use(port: int) -> str | None:
 
 def check_serve_web(addr: WebAddress) -> None:
     """Raise UsageError if the web viewer's port or the proxy's is taken (nothing is served)."""
-    from electrolocation.estimator.backend import UsageError
     for what, port in (("the web viewer's port", addr.web_port), ("the gRPC proxy's port", addr.grpc_port)):
         why = port_in_use(port)
         if why is not None:
@@ -185,7 +186,6 @@ class WebServer:
         # the proxy belongs to a stream of its own that logs nothing and lives as long as the
         # process: the runs' recordings come and go (a table opens one per condition) and
         # rerun shuts a proxy down when the stream that serves it is disconnected
-        from electrolocation.estimator.backend import UsageError
         self._hub = rr.RecordingStream("electrolocation-web", recording_id=uuid.uuid4())
         rr.serve_grpc(grpc_port=addr.grpc_port, recording=self._hub, server_memory_limit=SERVER_MEMORY_LIMIT,
                       cors_allow_origin=[f"http://*:{addr.web_port}"])   # the page, from any host name

@@ -60,6 +60,8 @@ import numba as nb
 import numpy as np
 import scipy.linalg
 
+from electrolocation.models.scene import mesh_ellipsoid
+
 _FOUR_PI = 4.0 * math.pi
 # Default reflections of the two-plane image series (surface and floor): 17 copies. The emitter
 # pair is a 2-D dipole in the slab, so the series' tail falls only as 1/order^2: order 8 is 2.2e-4
@@ -495,7 +497,6 @@ def body_from_object(obj, *, panels: int = 2000, depth_m: float | None = None,
             raise BemError(f"object {obj.name!r}: a column needs the water depth (depth_m)")
         return column_body(obj.name, obj.position_m[:2], obj.radius_m, depth_m, st, focus_z_m=focus_z_m)
     if obj.shape == "mesh":
-        from electrolocation.models.scene import mesh_ellipsoid
         import trimesh
         _, body_rot = mesh_ellipsoid(obj.mesh_file, scale_m=obj.mesh_scale)
         rot = obj.rotation_matrix @ body_rot.T
