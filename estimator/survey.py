@@ -65,7 +65,7 @@ def record_image(backend: Backend, scene, *, n_readings: int = 10, rng=None, pro
             recorder.carriage(reached, backend)
             recorder.reading(m)
     img = ElectricImage(x_m=ax.copy(), y_m=ax.copy(), ave_v=ave, var_v=var,
-                        scene_text=scene.text, n_readings=int(n_readings))
+                        scene_text=scene.to_toml(), n_readings=int(n_readings))
     if recorder is not None:
         recorder.image(img)
     return img

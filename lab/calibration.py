@@ -298,7 +298,7 @@ def calibrate(scene: Scene, image, *, free=DEFAULT_FREE) -> Calibration:
 
 def calibrated_text(scene: Scene, cal: Calibration, *, image_path: str) -> str:
     """The scene file of the fitted scene: the original file's tables with the fitted keys set."""
-    raw = tomllib.loads(scene.text)
+    raw = tomllib.loads(scene.to_toml())
     raw.setdefault("scene", {})["name"] = f"{scene.name}-calibrated"
     raw["scene"]["description"] = f"{scene.description} (calibrated from {Path(image_path).name})".strip()
     target = raw["objects"][0]

@@ -477,7 +477,7 @@ def run_table(conditions, out_dir, *, table: str = "table1", trials: int = 50, w
     # paper's enter only when they are not the default, so older folders resume as before.
     manifest = dict(table=table, conditions=list(conditions), seed=seed, backend=backend, method=method,
                     n_particles=n_particles, paper_filter=paper_filter,
-                    scenes={c: load_scene(c).text for c in conditions}, **({"ideal": True} if ideal else {}),
+                    scenes={c: load_scene(c).to_toml() for c in conditions}, **({"ideal": True} if ideal else {}),
                     field={c: _field_metadata(load_scene(c)) for c in conditions})
     if labelled:
         # an arm's height prior enters only when it is on, so older studies resume as before

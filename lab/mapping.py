@@ -37,7 +37,7 @@ def map_dictionary(scene, *, columns: bool = True):
         return replace(spheres, kinds=("sphere",) * len(spheres.depths_m))
     col = SceneObject(name="reference column", shape="cylinder", position_m=(0.0, 0.0, -scene.water_depth_m / 2),
                       radius_m=MAP_REFERENCE_DIAMETER_M / 2, conductivity_s_per_m=MAP_REFERENCE_SIGMA_S_PER_M)
-    s = replace(scene, objects=(col,), task="target", text="", name=f"{scene.name} (map column reference)",
+    s = replace(scene, objects=(col,), task="target", clutter=(), name=f"{scene.name} (map column reference)",
                 image_grid=ImageGrid(0.12, 0.002))
     image = model_image(s, off_grid="baseline", linear=True)
     return replace(spheres, depths_m=spheres.depths_m + (float("nan"),), images=spheres.images + (image,),

@@ -40,7 +40,7 @@ METHODS = ("fast", "exact")
 
 
 def _gain(scene, v):
-    return replace(scene, amplifier=replace(scene.amplifier, gain=float(v)))
+    return scene.replace("amplifier.gain", float(v))
 
 
 def _input_noise(scene, v):

@@ -41,10 +41,13 @@ from __future__ import annotations
 
 import math
 import re
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from electrolocation.models.scene import MATERIALS_S_PER_M, SceneError, SceneObject
+from electrolocation.models.scene_data import SceneObject
+from electrolocation.models.scene_toml import toml_value
+from electrolocation.models.schema import MATERIALS_S_PER_M, SceneError
 
 MAX_OBJECTS = 20_000          # per scene, explicit and generated together
 BATCH = 1024                  # candidates drawn at a time (fixed: the first k objects never depend on count)
@@ -58,6 +61,33 @@ _KEYS = {"name": str, "count": int, "seed": int, "x_mm": list, "y_mm": list, "de
          "diameter_mm": list, "shapes": list, "shape_weights": list, "aspect": list, "materials": list,
          "material_weights": list, "conductivity_us_per_cm": list, "min_separation_mm": (int, float)}
 _REQUIRED = ("count", "seed", "x_mm", "y_mm", "depth_mm", "diameter_mm")
+
+
+@dataclass(frozen=True)
+class ClutterTable:
+    """One [[clutter]] table as checked, its defaults filled in (file units): what a scene keeps
+    (``Scene.clutter``) and writes back (:meth:`file_values`); its objects follow from it."""
+
+    name: str
+    count: int
+    seed: int
+    x_mm: tuple[float, float]
+    y_mm: tuple[float, float]
+    depth_mm: tuple[float, float]
+    diameter_mm: tuple[float, float]
+    shapes: tuple[str, ...] = ("sphere",)
+    shape_weights: tuple[float, ...] | None = None
+    aspect: tuple[float, float] = (0.5, 1.0)
+    materials: tuple[str, ...] | None = None
+    material_weights: tuple[float, ...] | None = None
+    conductivity_us_per_cm: tuple[float, float] | None = None
+    min_separation_mm: float = 0.0
+
+    def file_values(self) -> dict:
+        """The table as a scene file writes it (keys left at their default are written too, but for
+        the weights, whose default is "equal")."""
+        d = {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+        return {k: v for k, v in d.items() if v is not None}
 
 
 class _Where:
@@ -186,6 +216,12 @@ class _Table:
                 raise w.fail("depth_mm", f"the band is {bottom - top:g} mm thick, thinner than the largest "
                                          f"object ({self.d_mm[1]:g} mm)")
         self._check_room()
+        weights = lambda key: None if key not in raw else tuple(float(v) for v in raw[key])  # noqa: E731
+        self.spec = ClutterTable(name=self.name, count=self.count, seed=self.seed, x_mm=self.x_mm, y_mm=self.y_mm,
+                                 depth_mm=self.depth_mm, diameter_mm=self.d_mm, shapes=self.shapes,
+                                 shape_weights=weights("shape_weights"), aspect=self.aspect,
+                                 materials=self.materials, material_weights=weights("material_weights"),
+                                 conductivity_us_per_cm=self.sigma_us, min_separation_mm=self.sep_mm)
 
     def _check_room(self) -> None:
         """Refuse at once a count that could not fit even in a closest packing."""
@@ -280,9 +316,8 @@ def _cat(*parts: dict) -> dict:
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
-def generate(table: _Table, placed: list, water_depth_m: float) -> list[tuple[SceneObject, dict]]:
-    """The table's objects, kept clear of ``placed`` (the scene's objects so far), each with its
-    values as an [[objects]] table would give them."""
+def generate(table: _Table, placed: list, water_depth_m: float) -> list[SceneObject]:
+    """The table's objects, kept clear of ``placed`` (the scene's objects so far)."""
     from scipy.spatial import cKDTree
     w = table.w
     rng = np.random.default_rng(table.seed)
@@ -321,7 +356,7 @@ def _sub(c: dict) -> dict:
     return dict(x=c["x"], y=c["y"], z=c["z"], r=c["d"] / 2, cyl=c["cylinder"])
 
 
-def _objects(table: _Table, kept: list[dict]) -> list[tuple[SceneObject, dict]]:
+def _objects(table: _Table, kept: list[dict]) -> list[SceneObject]:
     out = []
     k = 0
     for c in kept:
@@ -332,51 +367,30 @@ def _objects(table: _Table, kept: list[dict]) -> list[tuple[SceneObject, dict]]:
                 sigma = MATERIALS_S_PER_M[material]
             else:
                 material, sigma = None, float(c["sigma"][i]) * 1e-4
-            semi = rot = None
+            semi = rot = euler = None
             if shape == "ellipsoid":
                 semi = tuple(float(v) * 1e-3 for v in c["semi"][i])
                 radius = max(semi)
                 rot = tuple(float(v) for v in c["rot"][i].ravel())
+                euler = tuple(float(v) for v in c["euler"][i])
             else:
                 radius = float(c["d"][i]) * 1e-3 / 2
             pos = (float(c["x"][i]) * 1e-3, float(c["y"][i]) * 1e-3, float(c["z"][i]) * 1e-3)
-            obj = SceneObject(name=f"{table.name}_{k:05d}", shape=shape, position_m=pos, radius_m=radius,
-                              conductivity_s_per_m=sigma, material=material, semi_axes_m=semi, rotation=rot,
-                              group=table.name)
-            out.append((obj, _file_values(shape, c, i, material)))
+            out.append(SceneObject(name=f"{table.name}_{k:05d}", shape=shape, position_m=pos, radius_m=radius,
+                                   conductivity_s_per_m=sigma, material=material, semi_axes_m=semi, rotation=rot,
+                                   group=table.name, euler_deg=euler))
             k += 1
     return out
 
 
-def _file_values(shape: str, c: dict, i: int, material) -> dict:
-    """The object as an [[objects]] table would give it (the rounded file values)."""
-    d = {"shape": shape}
-    if material is not None:
-        d["material"] = material
-    else:
-        d["conductivity_us_per_cm"] = float(c["sigma"][i])
-    if shape == "ellipsoid":
-        d["semi_axes_mm"] = [float(v) for v in c["semi"][i]]
-        d["euler_deg"] = [float(v) for v in c["euler"][i]]
-    else:
-        d["diameter_mm"] = float(c["d"][i])
-    d["position_mm"] = [float(c["x"][i]), float(c["y"][i])] if shape == "cylinder" else \
-        [float(c["x"][i]), float(c["y"][i]), float(c["z"][i])]
-    return d
-
-
-def clutter_objects(raw_tables, *, source: str, placed: list, tank_m, water_depth_m: float,
-                    electrode_depth_m: float) -> list[SceneObject]:
-    """Every [[clutter]] table's objects, in table order, clear of ``placed`` and of each other."""
-    return [o for o, _ in _generate_all(raw_tables, source=source, placed=placed, tank_m=tank_m,
-                                        water_depth_m=water_depth_m, electrode_depth_m=electrode_depth_m)]
-
-
-def _generate_all(raw_tables, *, source, placed, tank_m, water_depth_m, electrode_depth_m):
+def clutter_tables(raw_tables, *, source: str, placed: list, tank_m, water_depth_m: float,
+                   electrode_depth_m: float) -> tuple[tuple[ClutterTable, ...], list[SceneObject]]:
+    """The [[clutter]] tables, checked, and their objects in table order, clear of ``placed`` and of
+    each other."""
     if not isinstance(raw_tables, list):
         raise SceneError(f"{source}: [clutter] expected [[clutter]] tables (an array of tables)")
+    tables: list[ClutterTable] = []
     out: list[SceneObject] = []
-    pairs: list[tuple[SceneObject, dict]] = []
     names = {o.name for o in placed}
     total = len(placed)
     for n, raw in enumerate(raw_tables):
@@ -389,10 +403,15 @@ def _generate_all(raw_tables, *, source, placed, tank_m, water_depth_m, electrod
         if any(nm.startswith(table.name + "_") for nm in names) or table.name in {t.group for t in out}:
             raise w.fail("name", f"another table or object already uses the name {table.name!r}")
         made = generate(table, placed + out, water_depth_m)
-        pairs += made
-        out += [o for o, _ in made]
-        names |= {o.name for o, _ in made}
-    return pairs
+        tables.append(table.spec)
+        out += made
+        names |= {o.name for o in made}
+    return tuple(tables), out
+
+
+def clutter_objects(raw_tables, **kw) -> list[SceneObject]:
+    """Every [[clutter]] table's objects (:func:`clutter_tables`, keywords passed on)."""
+    return clutter_tables(raw_tables, **kw)[1]
 
 
 def first_overlap(objects) -> tuple[int, int] | None:
@@ -422,52 +441,17 @@ def first_overlap(objects) -> tuple[int, int] | None:
 
 # ------------------------------------------------------------------------------- expanding
 
-_HEADER = re.compile(r"^\s*\[\[?\s*([A-Za-z0-9_.\"'-]+)\s*\]\]?\s*(#.*)?$")
-
-
-def _toml_value(v) -> str:
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    return repr(float(v)) if isinstance(v, float) else str(v)
-
-
 def expand_scene_text(scene) -> str:
-    """The scene's file with each [[clutter]] table replaced by the [[objects]] it generated.
-
-    The tables stay as comments (what was generated from what); the objects follow at the end,
-    each with its table in ``group``. Loading the result gives the same objects.
-    """
-    lines = scene.text.splitlines()
-    out, in_clutter = [], False
-    for line in lines:
-        m = _HEADER.match(line)
-        if m:
-            in_clutter = m.group(1) == "clutter"
-            if in_clutter:
-                out.append("# expanded below into [[objects]]: " + line.strip())
-                continue
-        out.append("# " + line if in_clutter and line.strip() else line)
-    import tomllib
-    raw = tomllib.loads(scene.text).get("clutter", [])
-    n_generated = sum(t["count"] for t in raw)
-    placed = list(scene.objects[:len(scene.objects) - n_generated])
-    generated = _generate_all(raw, source=scene.source, placed=placed, tank_m=scene.tank_size_m,
-                              water_depth_m=scene.water_depth_m, electrode_depth_m=scene.electrodes.depth_m)
-    if [o.name for o, _ in generated] != [o.name for o in scene.objects[len(placed):]]:
-        raise SceneError(f"{scene.source}: the scene's objects are not the ones its [[clutter]] tables make")
-    if generated:
-        out += ["", f"# {len(generated)} objects generated from the [[clutter]] tables above "
-                    f"(electrolocate scene --expand)"]
-    for o, values in generated:
-        vals = {"name": o.name, "group": o.group, **values}
-        out.append("")
-        out.append("[[objects]]")
-        out += [f"{k} = {_toml_value(v)}" for k, v in vals.items()]
-    return "\n".join(out) + "\n"
+    """The scene's TOML (``Scene.to_toml``) with each [[clutter]] table replaced by the [[objects]] it
+    generated, each with its table in ``group``; the tables stay as comments at the top (what was
+    generated from what). Loading the result gives the same objects."""
+    if not scene.clutter:
+        return scene.to_toml()
+    head = [f"# {sum(t.count for t in scene.clutter)} objects generated from these [[clutter]] tables, written "
+            f"below as [[objects]] (electrolocate scene --expand):"]
+    for t in scene.clutter:
+        head += ["# [[clutter]]"] + [f"#   {k} = {toml_value(v)}" for k, v in t.file_values().items()]
+    return "\n".join(head) + "\n" + replace(scene, clutter=()).to_toml()
 
 
 def object_counts(scene) -> dict[str, int]:

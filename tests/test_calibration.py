@@ -40,7 +40,7 @@ NO_IMPERFECTIONS = {k: 0 for k in IMPERFECTION_KEYS if k != "conductivity_temp_c
 
 def truth_text(name: str, *, gain_factor: float, dx_mm: float, dy_mm: float, dz_mm: float, misalign_um: float) -> str:
     """A built-in scene as a rig differs from it: another gain, the target off, misaligned sensors."""
-    raw = tomllib.loads(load_scene(name).text)
+    raw = tomllib.loads(load_scene(name).to_toml())
     raw["amplifier"]["gain"] *= gain_factor
     x, y, z = raw["objects"][0]["position_mm"]
     raw["objects"][0]["position_mm"] = [x + dx_mm, y + dy_mm, z + dz_mm]

@@ -221,7 +221,7 @@ def test_an_image_of_the_same_setup_with_another_noise_draw_is_only_a_warning(ca
 def test_a_renamed_scene_with_the_same_setup_is_a_warning(capsys, tmp_path):
     from electrolocation.models.scene import load_scene
     from electrolocation.twin.images import model_image
-    text = load_scene("large-delrin-fresh").text.replace('name = "large-delrin-fresh"', 'name = "my-copy"')
+    text = Path(load_scene("large-delrin-fresh").source).read_text(encoding="utf-8").replace('name = "large-delrin-fresh"', 'name = "my-copy"')
     copy = tmp_path / "copy.toml"
     copy.write_text(text)
     img = str(model_image(load_scene("large-delrin-fresh")).save(tmp_path / "i.npz"))

@@ -3,6 +3,7 @@ against closed forms (the ellipsoid's polarisation tensor in a uniform field) an
 exact sphere series through FieldModel), the dipole mode untouched, the metadata naming "bem", and a
 bad mesh refused in one line before any reading."""
 
+from pathlib import Path
 from dataclasses import replace
 
 import numpy as np
@@ -26,7 +27,7 @@ position_mm = [0, 0, -150]
 def _ellipsoid_text(obj: str = OBJECT) -> str:
     """The capsule scene in free space (a 400 mm deep tank, no mirrors) with ``obj`` for its target,
     the ellipsoids and meshes by the boundary-element solve."""
-    text = load_scene("capsule-steel-fresh").text
+    text = Path(load_scene("capsule-steel-fresh").source).read_text(encoding="utf-8")
     head, tail = text.split("[[objects]]", 1)
     text = head + obj + "[workspace]" + tail.split("[workspace]", 1)[1]
     text = text.replace("depth_mm = 160", "depth_mm = 400", 1).replace("boundary_images = true", "boundary_images = false", 1)
@@ -41,7 +42,7 @@ def _cache(tmp_path, monkeypatch):
 
 def _bem_scene(name: str, key: str) -> object:
     sc = load_scene(name)
-    return parse_scene(sc.text.replace('model = "exact"', f'model = "exact"\n{key}', 1), source=sc.source)
+    return parse_scene(Path(sc.source).read_text(encoding="utf-8").replace('model = "exact"', f'model = "exact"\n{key}', 1), source=sc.source)
 
 
 def test_ellipsoid_far_from_the_tips_is_its_closed_form_tensor():
@@ -108,18 +109,18 @@ def test_moved_bem_object_is_the_solve_at_its_new_place():
 
 def test_bem_keys_need_the_exact_model_and_the_dipole_mode_ignores_nothing():
     sc = load_scene("capsule-steel-fresh")
-    text = sc.text.replace('model = "exact"', 'model = "dipole"\nshapes = "bem"', 1)
+    text = Path(sc.source).read_text(encoding="utf-8").replace('model = "exact"', 'model = "dipole"\nshapes = "bem"', 1)
     with pytest.raises(SceneError) as err:
         parse_scene(text, source="capsule.toml")
     assert "field.shapes" in str(err.value) and "\n" not in str(err.value)
     with pytest.raises(SceneError, match="field.spheres"):
-        parse_scene(sc.text.replace('model = "exact"', 'model = "exact"\nspheres = "boundary"', 1), source="c.toml")
+        parse_scene(Path(sc.source).read_text(encoding="utf-8").replace('model = "exact"', 'model = "exact"\nspheres = "boundary"', 1), source="c.toml")
     # the keys' defaults change nothing: the exact model as before (meshes their dipoles)
     assert object_models(sc) == ("mesh-ellipsoid-dipole",)
     assert "shapes" in field_metadata(sc) and field_metadata(sc)["shapes"] == "dipole"
     # with_field keeps the keys under "exact" and drops them for "dipole"
     bem = _bem_scene("small-steel-fresh", 'spheres = "bem"')
-    assert parse_scene(bem.with_field("exact").text, source="x.toml").field_spheres == "bem"
+    assert parse_scene(bem.with_field("exact").to_toml(), source="x.toml").field_spheres == "bem"
     dip = bem.with_field("dipole")
     assert dip.field_spheres == "series" and object_models(dip) == ("dipole",)
 

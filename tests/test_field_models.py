@@ -64,7 +64,7 @@ def test_dipole_free_space_is_eq1_written_from_the_paper():
 
 
 def test_a_file_that_does_not_say_is_dipole_and_a_bad_value_is_one_line():
-    text = load_scene("large-steel-fresh").text
+    text = Path(load_scene("large-steel-fresh").source).read_text(encoding="utf-8")
     bare = "\n".join(line for line in text.splitlines() if not line.startswith(("[field]", "model =", "image_model =")))
     assert parse_scene(bare, source="old.toml").field_model == "dipole"
     with pytest.raises(SceneError) as exc:
@@ -99,7 +99,7 @@ def test_an_exact_twin_with_an_eq1_model_image(tmp_path):
     """[field] image_model = "dipole": the twin reads the exact series, the estimator's model image
     is Eq. 1's, and the image says so in its metadata (saved and read back)."""
     exact = load_scene("small-steel-fresh")
-    text = _with_field(exact.text, 'model = "exact"\nimage_model = "dipole"')
+    text = _with_field(Path(exact.source).read_text(encoding="utf-8"), 'model = "exact"\nimage_model = "dipole"')
     mixed = parse_scene(text, source="mixed.toml")
     assert (mixed.field_model, mixed.image_model) == ("exact", "dipole")
     img = model_image(mixed)

@@ -135,12 +135,10 @@ def test_gain_images_check_themselves():
         gi.image_for(7.0)
 
 
-def test_scene_at_gain_rewrites_the_text_and_nothing_else():
-    from dataclasses import replace
+def test_scene_at_gain_changes_the_gain_and_nothing_else():
     from electrolocation.models.scene import parse_scene
     scene = load_scene("large-steel-salt")
     low = scene_at_gain(scene, scene.amplifier.gain / 10)
-    again = parse_scene(low.text, source="x")
-    assert again.amplifier.gain == pytest.approx(scene.amplifier.gain / 10)
-    assert replace(again, text="", source="") == replace(scene.with_amplifier(gain=scene.amplifier.gain / 10),
-                                                         text="", source="")
+    again = parse_scene(low.to_toml(), source=scene.source)       # the text an image of it stores
+    assert again.amplifier.gain == scene.amplifier.gain / 10
+    assert again == low == scene.with_amplifier(gain=scene.amplifier.gain / 10)

@@ -92,7 +92,7 @@ def test_a_recording_keeps_its_own_readings_on_its_cells():
         assert np.allclose(got.var_v[::k, ::k], rec.var_v, rtol=1e-12, atol=1e-15)
     # a recording with the target 1 mm higher than the model has it: some rail cells' nearest
     # in-range difference would put them below the rail
-    moved = replace(model_image(placed(scene, (0.0, 0.0, 1e-3)), off_grid="baseline"), scene_text=scene.text)
+    moved = replace(model_image(placed(scene, (0.0, 0.0, 1e-3)), off_grid="baseline"), scene_text=scene.to_toml())
     got = refined(moved, 1e-3)
     assert np.allclose(got.ave_v[::4, ::4], moved.ave_v, rtol=0, atol=1e-12)
 
@@ -116,7 +116,7 @@ def test_between_cells_a_refined_recording_is_nearer_the_truth(condition):
     (evaluated directly) than straight lines between the cells are, by half at least."""
     scene = load_scene(condition)
     moved = placed(scene, (0.0, 0.0, 1e-3))
-    rec = replace(model_image(moved, off_grid="baseline"), scene_text=scene.text)      # taken as the nominal's
+    rec = replace(model_image(moved, off_grid="baseline"), scene_text=scene.to_toml())      # taken as the nominal's
     got = refined(rec, 1e-3)
     half = 0.95 * scene.image_grid.half_width_m
     pts = np.random.default_rng(3).uniform(-half, half, (4000, 2))

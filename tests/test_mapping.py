@@ -180,7 +180,7 @@ def test_one_sphere_maps_to_one_object(tmp_path, capsys):
     12.7 mm atom is the 38.1 mm sphere's image scaled (Eq. 1 scales with a^3), so one atom fits it."""
     from electrolocation.models.scene import load_scene
     scene = tmp_path / "large-steel-fresh-dipole.toml"
-    scene.write_text(load_scene("large-steel-fresh").with_field("dipole").text)
+    scene.write_text(load_scene("large-steel-fresh").with_field("dipole").to_toml())
     res = _map_json(capsys, ["map", str(scene)])
     _explored_and_sane(res)
     assert len(res["objects"]) == 1

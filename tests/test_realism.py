@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import math
 from dataclasses import replace
 
@@ -37,7 +39,7 @@ def test_with_every_magnitude_zero_a_scene_is_ideal_and_draws_nothing():
 
 
 def test_a_scene_file_sets_and_zeroes_imperfections_by_key(tmp_path):
-    text = load_scene("large-delrin-fresh").text + "\n[imperfections]\nsensor_misalignment_um = 12\nbacklash_mm = 0\n"
+    text = Path(load_scene("large-delrin-fresh").source).read_text(encoding="utf-8") + "\n[imperfections]\nsensor_misalignment_um = 12\nbacklash_mm = 0\n"
     s = parse_scene(text, source="x.toml")
     assert s.imperfections.sensor_misalignment_m == pytest.approx(12e-6) and s.imperfections.backlash_m == 0.0
     with pytest.raises(ValueError, match=r"imperfections.backlash_mm.*>= 0"):

@@ -3,6 +3,7 @@ Kelvin image of a perfect conductor, the point-and-line image of an insulator, E
 the compiled loops against the numpy reference; the slope against central differences; the tank's
 reflections against a brute-force image sum and the image's symmetries."""
 
+from pathlib import Path
 from dataclasses import replace
 
 import numpy as np
@@ -241,7 +242,7 @@ def test_exact_image_symmetries():
 
 
 def test_a_sphere_too_close_to_the_electrodes_is_refused():
-    text = load_scene("large-steel-fresh").text.replace("position_mm = [0, 0, -72.05]", "position_mm = [0, 0, -69.2]")
+    text = Path(load_scene("large-steel-fresh").source).read_text(encoding="utf-8").replace("position_mm = [0, 0, -72.05]", "position_mm = [0, 0, -69.2]")
     assert 'model = "exact"' in text
     with pytest.raises(SceneError, match=r"close.toml: \[objects\[0\] \(target\).position_mm\] the sphere's top is "
                                          r"0.15 mm under the electrode tips, closer than the exact series"):
@@ -283,7 +284,7 @@ def test_the_detected_contrast_of_a_double_layer():
 
 
 def test_the_interface_keys():
-    text = load_scene("small-steel-salt").text.replace('material = "440C"', 'material = "440C"\ninterface = "double-layer"\n'
+    text = Path(load_scene("small-steel-salt").source).read_text(encoding="utf-8").replace('material = "440C"', 'material = "440C"\ninterface = "double-layer"\n'
                                                       'double_layer_uf_per_cm2 = 20', 1)
     sc = parse_scene(text, source="dl.toml")
     t = sc.target

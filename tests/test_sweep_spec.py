@@ -77,3 +77,22 @@ def test_close_grid_values_stay_apart():
                      + '[grid]\n"amplifier.gain" = [1234567, 1234568]\n')
     specs, _ = sweep_specs(sw, {0: None, 1: None})
     assert len(specs) == 2 * 2 * 3  # 2 gains x 2 controllers x 3 starts
+
+
+def test_a_sweep_variants_saved_image_names_its_own_gain(tmp_path):
+    """The image .npz of a sweep cell at gain 1e5 says 1e5 (it said the base scene's gain before)."""
+    import dataclasses
+
+    from electrolocation.lab.sweep import _variant_image
+    from electrolocation.models.scene import parse_scene
+    from electrolocation.twin.images import load_image
+    sweep = parse_sweep('[sweep]\nscene = "small-delrin-fresh"\nimage = "model"\n'
+                        '[grid]\n"amplifier.gain" = [2.5e4, 1e5]\n', source="<test>")
+    assert load_scene("small-delrin-fresh").amplifier.gain not in (2.5e4, 1e5)
+    for params, scene in sweep.variants():
+        gain = dict(params)["amplifier.gain"]
+        assert scene.amplifier.gain == gain
+        _variant_image((scene, "model", "twin", (1, 2), 2)).save(tmp_path / "v.npz")
+        saved = load_image(tmp_path / "v.npz")
+        assert parse_scene(saved.scene_text).amplifier.gain == gain
+        assert parse_scene(saved.scene_text) == dataclasses.replace(scene, source="<string>")

@@ -236,7 +236,7 @@ def test_fallback_when_the_library_is_hidden_agrees_and_warns_once(tmp_path):
 def test_export_loads_steps_and_reads_the_twins_value(tmp_path, field):
     out = tmp_path / "tank"
     scene_file = tmp_path / "large-steel-fresh.toml"       # Eq. 1's field, or the exact sphere series
-    scene_file.write_text(load_scene("large-steel-fresh").with_field(field).text)
+    scene_file.write_text(load_scene("large-steel-fresh").with_field(field).to_toml())
     r = subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", "export", str(scene_file),
                         "--out", str(out), "--at", "20,10"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr

@@ -3,34 +3,49 @@ mathematical model" instead of recorded, and the field model behind the ``"model
 policy of :class:`electrolocation.estimator.image.ElectricImage`.
 
 The estimator only ever sees an ``ElectricImage``; this module is where the field solver and
-the electronics chain turn a scene into one.
+the electronics chain turn a scene into one. Each transform (:func:`model_image` with ``gains``,
+:func:`refined`, :func:`with_depth_layers`) takes one image or a
+:class:`~electrolocation.estimator.image.GainImages` (one image per gain), and returns the same
+kind. An image made here stores its scene's ``to_toml()``, which names the gain it was made at.
+
+scipy's interpolation is imported where it is used (a lazy load, as the field's numba kernels).
 """
 
 from __future__ import annotations
 
-import re
+import json
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
+from electrolocation.estimator.clutter import ClutterModel
+from electrolocation.estimator.depth import DepthLayers, layer_offsets_m
 from electrolocation.estimator.image import ElectricImage, GainImages
+from electrolocation.estimator.mapping import Atoms
 from electrolocation.estimator.particles import RAIL_TOL_V
-from electrolocation.models.scene import Scene, parse_scene, series_min_gap_m
+from electrolocation.models.scene import ImageGrid, Scene, SceneObject, parse_scene, series_min_gap_m
 from electrolocation.twin.electronics import Electronics
-from electrolocation.twin.field import FieldModel, field_metadata
+from electrolocation.twin.field import FieldModel, contrast_sphere, field_metadata
+from electrolocation.twin.realism import placed
+
+__all__ = ["SceneModel", "model_image", "load_image", "refined", "with_depth_layers", "scene_at_gain",
+           "height_range_m", "MIN_IMAGE_STEP_M", "image_step_problem", "refine_problem",
+           "target_alone", "ClutterBackground", "clutter_setup",
+           "MAP_REFERENCE_DIAMETER_M", "MAP_REFERENCE_SIGMA_S_PER_M", "map_atoms",
+           # aliases of the above, kept for their callers: each transform takes one image or a GainImages
+           "refined_all", "with_depth_layers_all", "model_gain_images"]
 
 
-def image_field(scene: Scene) -> FieldModel:
+def _image_field(scene: Scene) -> FieldModel:
     """The field model of the estimator's model images of ``scene``: its ``[field] image_model``
     (Scene.for_model_image), which may differ from the twin's ``model``: an exact twin imaged with
     Eq. 1 is the model mismatch a real rig imposes on the paper's estimator."""
     return FieldModel(scene.for_model_image())
 
 
-def model_image_meta(scene: Scene) -> str:
+def _model_image_meta(scene: Scene) -> str:
     """The JSON a model image carries (ElectricImage.meta_json): the field it was computed with."""
-    import json
     return json.dumps({"made_by": "field model", "field": {**field_metadata(scene.for_model_image()),
                                                            "twin_model": scene.field_model}})
 
@@ -43,7 +58,7 @@ class SceneModel:
     def __init__(self, scene: Scene, linear: bool = False):
         self.scene = scene
         self.linear = bool(linear)          # gain only, no rails (a known-clutter target image)
-        self._field = image_field(scene)
+        self._field = _image_field(scene)
         self._electronics = Electronics(scene.amplifier, scene.electrodes.drive_hz)
 
     def __call__(self, rel_xy_m) -> tuple[np.ndarray, np.ndarray]:
@@ -93,10 +108,11 @@ class SceneModel:
         return SceneModel, (self.scene, self.linear)
 
 
-def model_image(scene: Scene, *, step_m: float | None = None, half_width_m: float | None = None,
+def model_image(scene: Scene, *, gains=None, step_m: float | None = None, half_width_m: float | None = None,
                 n_readings: int = 0, rng: np.random.Generator | None = None,
-                off_grid: str = "model", linear: bool = False) -> ElectricImage:
-    """An image computed from the field solver instead of recorded.
+                off_grid: str = "model", linear: bool = False) -> ElectricImage | GainImages:
+    """An image computed from the field solver instead of recorded; with ``gains`` (total gains),
+    a GainImages of one such image at each (``scene_at_gain``).
 
     Noise-free by default: ave is the settled electronics output (clipped at the rails) and
     var the amplifier's noise variance. With ``n_readings`` and ``rng`` each cell instead holds
@@ -105,6 +121,11 @@ def model_image(scene: Scene, *, step_m: float | None = None, half_width_m: floa
     ave is the gain times the signal, without the rails (for known clutter, whose reading is
     added before the rails clip the sum: electrolocation.estimator.clutter).
     """
+    if gains is not None:
+        gains = tuple(float(g) for g in gains)
+        return GainImages(gains, tuple(model_image(scene_at_gain(scene, g), step_m=step_m, half_width_m=half_width_m,
+                                                   n_readings=n_readings, rng=rng, off_grid=off_grid, linear=linear)
+                                       for g in gains))
     step = scene.image_grid.step_m if step_m is None else float(step_m)
     half = scene.image_grid.half_width_m if half_width_m is None else float(half_width_m)
     n = int(round(2 * half / step)) + 1
@@ -112,7 +133,7 @@ def model_image(scene: Scene, *, step_m: float | None = None, half_width_m: floa
     gx, gy = np.meshgrid(axis, axis, indexing="ij")
     rel = np.column_stack([gx.ravel(), gy.ravel()])
     elec = Electronics(scene.amplifier, scene.electrodes.drive_hz)
-    signal = image_field(scene).sensor_frame_signal_v(rel)
+    signal = _image_field(scene).sensor_frame_signal_v(rel)
     if n_readings:
         if rng is None:
             raise ValueError("model_image: n_readings needs an rng")
@@ -127,8 +148,8 @@ def model_image(scene: Scene, *, step_m: float | None = None, half_width_m: floa
         ave = elec.output_v(signal)
         var = np.full(ave.shape, elec.noise_v ** 2)
     return ElectricImage(x_m=axis, y_m=axis.copy(), ave_v=ave.reshape(n, n), var_v=var.reshape(n, n),
-                         scene_text=scene.text, n_readings=int(n_readings), off_grid=off_grid,
-                         rail_v=scene.amplifier.rail_v, meta_json=model_image_meta(scene),
+                         scene_text=scene.to_toml(), n_readings=int(n_readings), off_grid=off_grid,
+                         rail_v=scene.amplifier.rail_v, meta_json=_model_image_meta(scene),
                          off_grid_model=SceneModel(scene, linear) if off_grid == "model" else None)
 
 
@@ -140,7 +161,14 @@ def load_image(path: str | Path, *, off_grid: str | None = None,
                               model_for=lambda text: SceneModel(parse_scene(text, source=f"{path} (its scene)")))
 
 
-def with_depth_layers(image: ElectricImage, depth_sd_m: float, *, scene: Scene | None = None) -> ElectricImage:
+def with_depth_layers(images, depth_sd_m: float, *, scene: Scene | None = None):
+    """One image, or each image of a GainImages, with the target's height layers
+    (:func:`_with_depth_layers_one`). ``scene``: for an image that names no scene of its own (an
+    image made or recorded here names its own), the run's scene, at each image's gain."""
+    return _per_image(images, scene, lambda im, sc: _with_depth_layers_one(im, depth_sd_m, sc))
+
+
+def _with_depth_layers_one(image: ElectricImage, depth_sd_m: float, scene: Scene | None) -> ElectricImage:
     """``image`` with :class:`~electrolocation.estimator.depth.DepthLayers` attached: itself at
     the recorded height and, at each other offset ``dz`` of
     :func:`~electrolocation.estimator.depth.layer_offsets_m` (+/- 3 ``depth_sd_m``), the image
@@ -152,8 +180,6 @@ def with_depth_layers(image: ElectricImage, depth_sd_m: float, *, scene: Scene |
     image's. The heights stop where the target would touch the electrodes or the floor. Off the grid a layer's model is the moved scene's, where the image's
     policy is ``"model"``. ``scene``: the image's scene (default: parsed from its text, which
     names the gain it was taken at)."""
-    from electrolocation.estimator.depth import DepthLayers, layer_offsets_m
-    from electrolocation.twin.realism import placed
     if scene is None:
         if not image.scene_text:
             raise ValueError("with_depth_layers: the image names no scene; pass scene=")
@@ -167,7 +193,7 @@ def with_depth_layers(image: ElectricImage, depth_sd_m: float, *, scene: Scene |
     gx, gy = np.meshgrid(image.x_m, image.y_m, indexing="ij")
     rel = np.column_stack([gx.ravel(), gy.ravel()])
     gain, rail = scene.amplifier.gain, float(image.rail_v)
-    s0 = image_field(scene).sensor_frame_signal_v(rel).reshape(image.ave_v.shape)
+    s0 = _image_field(scene).sensor_frame_signal_v(rel).reshape(image.ave_v.shape)
     # a saturated cell (at a rail in the image, or in the model) says only that the reading is beyond
     # the rail: it starts from the model's unclipped reading, so a lower target can leave the rail
     sat = (np.abs(image.ave_v) >= rail - RAIL_TOL_V) | ~(np.abs(gain * s0) < rail)
@@ -179,7 +205,7 @@ def with_depth_layers(image: ElectricImage, depth_sd_m: float, *, scene: Scene |
             layers.append(base)
             continue
         moved = placed(scene, (0.0, 0.0, float(d)))
-        change = gain * (image_field(moved).sensor_frame_signal_v(rel).reshape(image.ave_v.shape) - s0)
+        change = gain * (_image_field(moved).sensor_frame_signal_v(rel).reshape(image.ave_v.shape) - s0)
         ave = np.clip(start + change, -rail, rail)
         model = SceneModel(moved) if image.off_grid == "model" else None
         layers.append(replace(base, ave_v=ave, off_grid_model=model))
@@ -211,7 +237,14 @@ def refine_problem(image: ElectricImage, step_m: float, *, source: str = "the im
     return image_step_problem(float(step_m), min(steps), source=source)
 
 
-def refined(image: ElectricImage, step_m: float, *, scene: Scene | None = None) -> ElectricImage:
+def refined(images, step_m: float, *, scene: Scene | None = None):
+    """One image, or each image of a GainImages, on a finer grid (:func:`_refined_one`). ``scene``:
+    for an image that names no scene of its own (an image made or recorded here names its own), the
+    run's scene, at each image's gain."""
+    return _per_image(images, scene, lambda im, sc: _refined_one(im, step_m, sc))
+
+
+def _refined_one(image: ElectricImage, step_m: float, scene: Scene | None) -> ElectricImage:
     """``image`` on a finer grid, interpolated with the field model's shape. The image's difference
     from the model's unclipped reading ``gain s`` on its own cells is interpolated bilinearly, and
     the model's reading on the fine cells is added back:
@@ -234,7 +267,7 @@ def refined(image: ElectricImage, step_m: float, *, scene: Scene | None = None) 
     ``scene``: the image's scene (default: parsed from its text, which names the gain it was taken
     at). The image's depth layers, if any, are dropped: attach them to the refined image
     (:func:`with_depth_layers`)."""
-    from scipy.interpolate import RegularGridInterpolator
+    from scipy.interpolate import RegularGridInterpolator      # scipy: a lazy load (module docstring)
     from scipy.ndimage import distance_transform_edt
     if scene is None:
         if not image.scene_text:
@@ -250,7 +283,7 @@ def refined(image: ElectricImage, step_m: float, *, scene: Scene | None = None) 
 
     fx, fy = axis(image.x_m), axis(image.y_m)
     gain, rail = scene.amplifier.gain, float(image.rail_v)
-    field = image_field(scene)
+    field = _image_field(scene)
 
     def model_on(ax, ay):            # the unclipped reading gain * s on a grid
         gx, gy = np.meshgrid(ax, ay, indexing="ij")
@@ -280,10 +313,10 @@ def refined(image: ElectricImage, step_m: float, *, scene: Scene | None = None) 
                    off_grid_model=SceneModel(scene))
 
 
-def each_image(images, scene: Scene | None, fn):
-    """``fn(image, scene)`` of one image, or of every image of a GainImages. The scene passed is
-    None for an image that names its own (its file's text names the gain it was taken at), else
-    ``scene`` (the run's) at the image's gain."""
+def _per_image(images, scene: Scene | None, fn):
+    """``fn(image, scene)`` of one image, or of every image of a GainImages (a GainImages back). The
+    scene passed is None for an image that names its own (its text names the gain it was taken at),
+    else ``scene`` (the run's) at the image's gain."""
     def one(im, gain=None):
         sc = None if im.scene_text or scene is None else (scene if gain is None else scene_at_gain(scene, gain))
         return fn(im, sc)
@@ -292,10 +325,8 @@ def each_image(images, scene: Scene | None, fn):
     return one(images)
 
 
-def refined_all(images, step_m: float, *, scene: Scene | None = None):
-    """:func:`refined` of one image or of every image of a GainImages. ``scene``: the run's scene,
-    for an image whose file names none (at each image's gain)."""
-    return each_image(images, scene, lambda im, sc: refined(im, step_m, scene=sc))
+refined_all = refined                      # the names of the GainImages forms, kept for their callers
+with_depth_layers_all = with_depth_layers
 
 
 def height_range_m(scene: Scene) -> tuple[float, float]:
@@ -312,51 +343,20 @@ def height_range_m(scene: Scene) -> tuple[float, float]:
     return (-scene.water_depth_m - (z - half_z)), max(-scene.electrodes.depth_m - (z + half_z) - gap, 0.0)
 
 
-def with_depth_layers_all(images, depth_sd_m: float, *, scene: Scene | None = None):
-    """:func:`with_depth_layers` of one image or of every image of a GainImages. ``scene``: the
-    run's scene, for an image whose file names none (at each image's gain)."""
-    return each_image(images, scene, lambda im, sc: with_depth_layers(im, depth_sd_m, scene=sc))
-
-
-_TABLE = re.compile(r"^\s*\[\s*([A-Za-z0-9_.]+)\s*\]", re.M)
-_GAIN_LINE = re.compile(r"^(\s*gain\s*=\s*)([^#\n]*?)(\s*(?:#.*)?)$", re.M)
-
-
 def scene_at_gain(scene: Scene, gain: float) -> Scene:
-    """The scene with its amplifier at another total ``gain``, its text rewritten to match (an
-    image made for it names the gain it was made at, and an image's model is rebuilt from that
-    text). Every other field is the scene's own (a scene changed in memory stays so); only the
-    ``gain`` line of the text's ``[amplifier]`` table changes, checked by parsing it again."""
+    """The scene with its amplifier at another total ``gain`` (``scene.replace("amplifier.gain", gain)``);
+    every other field is the scene's own, and an image made for it names that gain (its ``to_toml()``)."""
     g = float(gain)
     if not (np.isfinite(g) and g > 0):
         raise ValueError(f"scene_at_gain: gain must be > 0, got {gain!r}")
     if g == scene.amplifier.gain:
         return scene
-    if not scene.text:
-        return scene.with_amplifier(gain=g)
-    text = scene.text
-    heads = list(_TABLE.finditer(text))
-    for i, h in enumerate(heads):
-        if h.group(1) == "amplifier":
-            end = heads[i + 1].start() if i + 1 < len(heads) else len(text)
-            body = text[h.end():end]
-            m = _GAIN_LINE.search(body)
-            if m is None:
-                break
-            body = body[:m.start(2)] + repr(g) + body[m.end(2):]
-            new_text = text[:h.end()] + body + text[end:]
-            out = replace(scene.with_amplifier(gain=g), text=new_text)
-            if parse_scene(new_text, source=scene.source).amplifier != out.amplifier:
-                break
-            return out
-    raise ValueError(f"{scene.source}: could not set the amplifier gain in the scene's text (no single "
-                     f"'gain = ...' line in its [amplifier] table)")
+    return scene.replace("amplifier.gain", g)
 
 
 def model_gain_images(scene: Scene, gains, **kw) -> GainImages:
-    """Model images (:func:`model_image`, keywords passed on) of ``scene`` at each total gain."""
-    gains = tuple(float(g) for g in gains)
-    return GainImages(gains, tuple(model_image(scene_at_gain(scene, g), **kw) for g in gains))
+    """``model_image(scene, gains=gains, **kw)``, the name kept for its callers."""
+    return model_image(scene, gains=gains, **kw)
 
 
 # ------------------------------------------------------------------------------ a target among clutter
@@ -364,8 +364,7 @@ def model_gain_images(scene: Scene, gains, **kw) -> GainImages:
 def target_alone(scene: Scene) -> Scene:
     """The scene with its target only (the first object): what a target's image is made of
     when the other objects are clutter (the paper records each target's image alone, V-C)."""
-    from dataclasses import replace
-    return replace(scene, objects=scene.objects[:1], text="", name=f"{scene.name} (target alone)")
+    return replace(scene, objects=scene.objects[:1], clutter=(), name=f"{scene.name} (target alone)")
 
 
 class ClutterBackground:
@@ -377,9 +376,8 @@ class ClutterBackground:
     """
 
     def __init__(self, scene: Scene):
-        from dataclasses import replace
         self.scene = scene
-        self._field = image_field(replace(scene, objects=scene.objects[1:])) if len(scene.objects) > 1 else None
+        self._field = _image_field(replace(scene, objects=scene.objects[1:])) if len(scene.objects) > 1 else None
         self._gain = scene.amplifier.gain
         self._cache: dict[tuple[float, float], float] = {}
 
@@ -405,7 +403,6 @@ def clutter_setup(scene: Scene, mode: str, *, image=None):
     ``image``: an image of the target alone to use (ignore/unknown); default the model's. Known
     clutter needs the model's image without rails, so it always makes its own.
     """
-    from electrolocation.estimator.clutter import ClutterModel
     alone = target_alone(scene)
     if mode == "known":
         return model_image(alone, linear=True), ClutterModel("known", background=ClutterBackground(scene))
@@ -424,11 +421,6 @@ def map_atoms(scene: Scene, *, depths_below_tips_m=(0.012, 0.022, 0.035, 0.055),
     electrodes: the image, gain applied and no rails, of a 12.7 mm perfect conductor with its
     centre at each depth below the electrode tips (levels that fit the water), on a 2 mm grid of
     +/-120 mm (beyond it a reference sphere reads below a tenth of the noise at the default gain)."""
-    from dataclasses import replace
-
-    from electrolocation.estimator.mapping import Atoms
-    from electrolocation.models.scene import ImageGrid, SceneObject
-    from electrolocation.twin.field import contrast_sphere
     a = MAP_REFERENCE_DIAMETER_M / 2
     depths, images = [], []
     for d in depths_below_tips_m:
@@ -437,7 +429,7 @@ def map_atoms(scene: Scene, *, depths_below_tips_m=(0.012, 0.022, 0.035, 0.055),
             continue
         ref = SceneObject(name="reference", shape="sphere", position_m=(0.0, 0.0, z), radius_m=a,
                           conductivity_s_per_m=MAP_REFERENCE_SIGMA_S_PER_M)
-        s = replace(scene, objects=(ref,), task="target", text="", name=f"{scene.name} (map reference)",
+        s = replace(scene, objects=(ref,), task="target", clutter=(), name=f"{scene.name} (map reference)",
                     image_grid=ImageGrid(half_width_m, step_m))
         depths.append(-z)
         images.append(model_image(s, off_grid="baseline", linear=True))

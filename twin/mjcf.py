@@ -385,4 +385,4 @@ def crowded_scene(base: Scene, n_objects: int = 200, *, pitch_m: float = 0.022) 
                                     conductivity_s_per_m=MATERIALS_S_PER_M["delrin"], material="delrin"))
     return replace(base, name=f"{base.name}-crowded-{n_objects}", objects=tuple(objs),
                    description=f"{n_objects} generated objects on a {pitch_m*1e3:g} mm lattice (benchmark)",
-                   text="", source=f"crowded_scene({base.name!r}, {n_objects})")
+                   clutter=(), source=f"crowded_scene({base.name!r}, {n_objects})")
