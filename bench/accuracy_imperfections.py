@@ -30,7 +30,7 @@ def variant_scenes(out: Path) -> list[Path]:
     paths = []
     for base in BASES:
         scene = load_scene(base)
-        if "[imperfections]" in scene.text:
+        if "[imperfections]" in Path(scene.source).read_text(encoding="utf-8"):
             raise SystemExit(f"{base}: its scene file has its own [imperfections] table; edit this script")
         tables = {"none": "enabled = false\n", "all": ""}
         for key in keys:
@@ -39,7 +39,7 @@ def variant_scenes(out: Path) -> list[Path]:
             tables[key] = "\n".join(lines) + "\n"
         for tag, table in tables.items():
             p = out / f"{base}--{tag}.toml"
-            text = scene.text.replace(f'name = "{scene.name}"', f'name = "{scene.name}--{tag}"', 1)
+            text = Path(scene.source).read_text(encoding="utf-8").replace(f'name = "{scene.name}"', f'name = "{scene.name}--{tag}"', 1)
             p.write_text(text + "\n[imperfections]\n" + table)
             load_scene(p)                       # it must load
             paths.append(p)

@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from pathlib import Path
 
 import numpy as np
 from numpy.polynomial import legendre
@@ -129,7 +130,7 @@ def field_model_path(repeats: int) -> None:
         try:
             for name, key in (("small-steel-fresh", 'spheres = "bem"'), ("capsule-steel-fresh", 'shapes = "bem"')):
                 sc = load_scene(name)
-                bem_sc = parse_scene(sc.text.replace('model = "exact"', f'model = "exact"\n{key}', 1), source=sc.source)
+                bem_sc = parse_scene(Path(sc.source).read_text(encoding="utf-8").replace('model = "exact"', f'model = "exact"\n{key}', 1), source=sc.source)
                 eq1 = FieldModel(replace(sc, field_model="dipole"))
                 t = time.perf_counter()
                 direct = FieldModel(bem_sc, bem_table=False)

@@ -40,7 +40,7 @@ def gravel(k: int):
     base = load_scene("gravel-10000-large-steel-fresh")
     if k <= 1:
         return replace(base, objects=base.objects[:1], text="")
-    return parse_scene(re.sub(r"(?m)^count = \d+", f"count = {k - 1}", base.text), source=f"gravel({k})")
+    return parse_scene(re.sub(r"(?m)^count = \d+", f"count = {k - 1}", Path(base.source).read_text(encoding="utf-8")), source=f"gravel({k})")
 
 
 def med(f, repeats):

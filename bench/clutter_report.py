@@ -37,7 +37,7 @@ def scene_with(count: int):
     base = load_scene(SCENE)
     if count == 0:
         return replace(base, objects=base.objects[:1])
-    text = re.sub(r"(?m)^count = \d+", f"count = {count}", base.text)
+    text = re.sub(r"(?m)^count = \d+", f"count = {count}", Path(base.source).read_text(encoding="utf-8"))
     return parse_scene(text, source=f"{base.source} (count {count})")
 
 

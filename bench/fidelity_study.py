@@ -151,7 +151,7 @@ def part_prior(out: Path, args) -> list[dict]:
     d = out / "prior"
     scene = load_scene(LDF)
     widths = (60.0, 100.0)
-    log = TrialLog(d, resume=args.resume, manifest=dict(scene=scene.text, seed=args.seed, widths=widths,
+    log = TrialLog(d, resume=args.resume, manifest=dict(scene=scene.to_toml(), seed=args.seed, widths=widths,
                                                         backend=args.sensitivity_backend))
     p = d / "image.npz"
     if args.resume and p.exists():

@@ -42,7 +42,7 @@ def main(argv=None) -> int:
         pts = np.random.default_rng(1).uniform(-half, half, (a.points, 2))
         for move in MOVES:
             moved = placed(scene, (0.0, 0.0, move * 1e-3))
-            rec = replace(model_image(moved, off_grid="baseline"), scene_text=scene.text)
+            rec = replace(model_image(moved, off_grid="baseline"), scene_text=scene.to_toml())
             fine = refined(rec, a.step_mm * 1e-3)
             truth = SceneModel(moved)(pts)[0]
             inside = np.abs(truth) < scene.amplifier.rail_v - 0.1

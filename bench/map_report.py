@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def map_scene(n: int, seed: int):
     from electrolocation.models.scene import load_scene, parse_scene
-    base = load_scene("large-delrin-fresh").text
+    base = Path(load_scene("large-delrin-fresh").source).read_text(encoding="utf-8")
     head, tail = base.split("[[objects]]")[0], "[workspace]" + base.split("[workspace]")[1]
     tail = tail.replace("x_mm = [-60, 60]", "x_mm = [-100, 100]").replace("y_mm = [-60, 60]", "y_mm = [-100, 100]")
     text = head + """

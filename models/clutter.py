@@ -35,6 +35,10 @@ same objects.
 
 Errors name the table and the key, in the loader's style:
 ``scene.toml: [clutter[0] (stones).count] 30000 is over the maximum of 20000 objects``.
+
+A scene keeps each table as a :class:`ClutterTable` (``Scene.clutter``) beside the objects it made,
+and writes the table back, not the objects (``Scene.to_toml``). scipy's k-d tree and rotations are
+imported where they are used (lazy loads: a scene without clutter or ellipsoids never needs them).
 """
 
 from __future__ import annotations

@@ -31,7 +31,7 @@ def load_scene(name):
 
 def dipole_file(tmp_path, name) -> str:
     path = tmp_path / f"{name}.toml"
-    path.write_text(load_scene(name).text, encoding="utf-8")
+    path.write_text(load_scene(name).to_toml(), encoding="utf-8")
     return str(path)
 
 

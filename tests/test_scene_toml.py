@@ -281,3 +281,27 @@ def test_objects_changed_without_their_clutter_tables_are_refused_by_the_writer(
 
 def test_models_dir_holds_the_mesh_asset():
     assert (models_dir() / "assets" / "capsule_30x12mm.stl").is_file()
+
+
+# --------------------------------------------------------------------------- the house
+
+ROOT = Path(__file__).resolve().parents[1]
+LAZY = ("scipy", "trimesh")        # the documented lazy loads: heavy, and needed by few scenes' loads
+
+
+def test_models_and_twin_images_import_at_the_top_and_stay_short():
+    import ast
+    bad = []
+    for path in [*sorted((ROOT / "models").rglob("*.py")), ROOT / "twin" / "images.py"]:
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        for fn in ast.walk(tree):
+            if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                for node in ast.walk(fn):
+                    if isinstance(node, ast.Import | ast.ImportFrom):
+                        names = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""]
+                        if not all(n.split(".")[0] in LAZY for n in names):
+                            bad.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+        n_lines = len(path.read_text(encoding="utf-8").splitlines())
+        if n_lines > 500:
+            bad.append(f"{path.relative_to(ROOT)}: {n_lines} lines")
+    assert bad == []
