@@ -39,7 +39,7 @@ def gravel(k: int):
     from electrolocation.models.scene import load_scene, parse_scene
     base = load_scene("gravel-10000-large-steel-fresh")
     if k <= 1:
-        return replace(base, objects=base.objects[:1], text="")
+        return replace(base, objects=base.objects[:1], clutter=())
     return parse_scene(re.sub(r"(?m)^count = \d+", f"count = {k - 1}", Path(base.source).read_text(encoding="utf-8")), source=f"gravel({k})")
 
 

@@ -418,6 +418,14 @@ def _replaced(scene: Scene, key: str, value) -> Scene:
         raise SceneError(f"{where} not a setting Scene.replace knows; expected one of "
                          f"{sorted([*SETTINGS, *LISTS])}")
     try:
+        if key in ("field.model", "field.image_model"):       # as the loader: the exact model's keys go with it
+            model, image = (value, scene.image_field_model) if key == "field.model" else (scene.field_model, value)
+            if model != "exact" and any(o.double_layer_f_per_m2 is not None for o in scene.objects):
+                raise ValueError('an object has a double layer, which is modelled under model = "exact" only')
+            return scene.with_field(model, image)
+        if key in ("field.shapes", "field.spheres") and scene.field_model != "exact" and \
+                value != {"field.shapes": "dipole", "field.spheres": "series"}[key]:
+            raise ValueError(f'{value!r} needs model = "exact" (the dipole model is Eq. 1 for every object)')
         return _set(scene, [(path.split("."), v) for path, v in changes])
     except ValueError as exc:
         raise SceneError(f"{where} {exc}") from None

@@ -261,7 +261,7 @@ def test_replace_names_a_bad_key_or_value():
         scene.replace("amplifier.gain", "high")
     with pytest.raises(SceneError, match=r"\[workspace\.x_mm\] expected a list of 2 numbers"):
         scene.replace("workspace.x_mm", 5)
-    with pytest.raises(SceneError, match=r"\[field\.model\] .*must be one of"):
+    with pytest.raises(SceneError, match=r"\[field\.model\] .*expected one of"):
         scene.replace("field.model", "multipole")
     assert {*SETTINGS, *LISTS} >= {f"imperfections.{k}" for k in IMPERFECTION_KEYS}
 
@@ -305,3 +305,20 @@ def test_models_and_twin_images_import_at_the_top_and_stay_short():
         if n_lines > 500:
             bad.append(f"{path.relative_to(ROOT)}: {n_lines} lines")
     assert bad == []
+
+
+def test_replace_of_the_field_model_is_the_loaders():
+    """The exact model's keys (shapes, spheres) go with it, as the loader has them."""
+    dipole = parse_scene(synthetic(clutter=False, exact=False), source="x.toml")
+    exact = dipole.replace("field.model", "exact")
+    assert exact.image_field_model is None          # image_model = model: not said, as the loader has it
+    bem = exact.replace("field.shapes", "bem")
+    assert bem.field_shapes == "bem"
+    back = bem.replace("field.model", "dipole")
+    assert (back.field_model, back.field_shapes, back.field_spheres) == ("dipole", "dipole", "series")
+    for s in (exact, bem, back):
+        assert_round_trip(s)
+    with pytest.raises(SceneError, match=r"\[field\.shapes\] .*needs model"):
+        back.replace("field.shapes", "bem")
+    with pytest.raises(SceneError, match=r"\[field\.model\] an object has a double layer"):
+        parse_scene(synthetic(), source="x.toml").replace("field.model", "dipole")
