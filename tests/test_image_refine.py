@@ -175,3 +175,28 @@ def test_off_the_grid_the_refined_image_reads_the_field_model():
     np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
     assert abs(got[0]) > 0.3
     assert np.all(var > 0)
+
+
+def test_one_transform_takes_one_image_or_a_gain_images():
+    """model_image(gains=), refined and with_depth_layers each take one image or a GainImages and give
+    back the same kind; each image of a GainImages is transformed as it would be alone, and names the
+    gain it was made at."""
+    from electrolocation.estimator.image import GainImages
+    from electrolocation.models.scene import parse_scene
+    from electrolocation.twin import images
+    scene = load_scene("small-steel-fresh")
+    gains = (scene.amplifier.gain, scene.amplifier.gain / 10)
+    both = model_image(scene, gains=gains)
+    assert isinstance(both, GainImages) and both.gains == gains
+    assert [parse_scene(im.scene_text).amplifier.gain for im in both.images] == list(gains)
+    fine = refined(both, 2e-3)
+    layered = with_depth_layers(both, 1e-3)
+    assert isinstance(fine, GainImages) and isinstance(layered, GainImages)
+    for one, f, lay in zip(both.images, fine.images, layered.images):
+        np.testing.assert_array_equal(f.ave_v, refined(one, 2e-3).ave_v)
+        alone = with_depth_layers(one, 1e-3).depth_layers
+        np.testing.assert_array_equal(lay.depth_layers.dz_m, alone.dz_m)
+        for a, b in zip(lay.depth_layers.images, alone.images):
+            np.testing.assert_array_equal(a.ave_v, b.ave_v)
+    assert images.refined_all is refined and images.with_depth_layers_all is with_depth_layers
+    assert set(images.__all__) <= set(dir(images))
