@@ -55,7 +55,7 @@ import numpy as np
 import gymnasium as gym
 
 import electrolocation.lab.gym_env  # noqa: F401 - registers the ids
-from electrolocation.estimator import particles as particles_module
+from electrolocation.estimator import likelihood as likelihood_module
 from electrolocation.estimator.controllers import RandomWalk
 from electrolocation.estimator.loop import LoopConfig, localise
 from electrolocation.models.scene import load_scene
@@ -188,7 +188,7 @@ def inside_update(m: int, repeats: int) -> dict:
             out["lookup (ave, var)"].append(t(lambda: image.lookup(rel)))
             out["gradient_sq"].append(t(lambda: image.gradient_sq(rel)))
             out["off-grid field model"].append(t(lambda: image.off_grid_model(rel[~inside])) if (~inside).any() else 0.0)
-            out["logsumexp"].append(t(lambda: particles_module._logsumexp(log_w)))
+            out["logsumexp"].append(t(lambda: likelihood_module.logsumexp(log_w)))
             pf.particles, pf.log_w = parts.copy(), log_w.copy()
             out["update"].append(t(lambda: pf.update(np.array([z]), here)))
     res = {k: statistics.median(v) for k, v in out.items()}

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from electrolocation.estimator.depth import DepthFilter, DepthLayers, layer_offsets_m, layers_of
+from electrolocation.estimator.importance import PaperFilter
 from electrolocation.estimator.image import ElectricImage, ImageError
 from electrolocation.estimator.loop import LoopConfig, new_filter
 from electrolocation.models.scene import Box
@@ -190,8 +191,9 @@ def test_loop_refuses_the_height_without_layers_and_bad_settings():
     with pytest.raises(ValueError, match="depth_sd_m"):
         LoopConfig(depth_sd_m=-1e-3)
     pf = new_filter(layered(), box, rng, LoopConfig(depth_sd_m=1e-3))
-    assert isinstance(pf, DepthFilter)
-    assert type(new_filter(layered(), box, rng, LoopConfig())).__name__ == "ParticleFilter"
+    assert isinstance(pf, PaperFilter) and pf.height is not None and pf.state().shape == (pf.n, 3)
+    plain = new_filter(layered(), box, rng, LoopConfig())
+    assert isinstance(plain, PaperFilter) and plain.height is None and plain.state().shape == (plain.n, 2)
 
 
 def test_model_layers_match_the_moved_scenes_model_image():

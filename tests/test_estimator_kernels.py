@@ -150,7 +150,7 @@ def test_fast_costs_still_track_the_exact_ones():
 
 
 def test_the_filters_logsumexp_matches_scipy():
-    from electrolocation.estimator.particles import _logsumexp
+    from electrolocation.estimator.likelihood import logsumexp as _logsumexp
     rng = np.random.default_rng(6)
     a = rng.normal(0, 30, 2500)
     assert _logsumexp(a) == pytest.approx(float(scipy_logsumexp(a)), rel=1e-14)

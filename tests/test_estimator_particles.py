@@ -67,7 +67,7 @@ def test_nan_outlier_and_underflow_never_break_the_cloud():
     np.testing.assert_array_equal(pf.log_w, before)
     info = pf.update([1e6], np.zeros(2))               # far from anything predicted
     assert np.all(np.isfinite(pf.weights)) and pf.weights.sum() == pytest.approx(1.0)
-    pf.predict = lambda c: (np.full(pf.n, np.nan), np.full(pf.n, np.nan))
+    pf.predict = lambda c, image=None: (np.full(pf.n, np.nan), np.full(pf.n, np.nan))
     info = pf.update([0.0], np.zeros(2))
     assert info.uniform_fallback and pf.n_fallback == 1
     np.testing.assert_allclose(pf.weights, 1.0 / pf.n)

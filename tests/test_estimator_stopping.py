@@ -102,6 +102,6 @@ def test_the_adaptive_kernel_keeps_mean_and_covariance_and_has_no_floor():
 
 def test_the_adaptive_kernel_is_capped_at_the_paper_jitter_for_a_broad_cloud():
     pf = _tight_filter("adaptive", sd=0.02)
-    q, lam, _ = pf._kernel(pf.cov())
+    q, lam, _ = pf.kernel(pf.cov())
     assert np.all(q <= 1e-6 + 1e-15) and np.all(q > 0)
     assert pf.bandwidth_m() <= np.sqrt(0.25 * 6 * np.trace(pf.cov()) / M + 1e-6) + 1e-12

@@ -7,6 +7,8 @@ import pytest
 from scipy.special import log_ndtr as scipy_log_ndtr
 
 from electrolocation.estimator import filter_kernels
+from electrolocation.estimator.importance import PaperFilter
+from electrolocation.estimator.move import MoveFilter
 from electrolocation.estimator.particles import ParticleFilter
 from tests.test_estimator_particles import BOX, _numpy_update, _ramp_image
 
@@ -54,7 +56,7 @@ def test_the_compiled_update_is_the_numpy_update_to_1e_12(case):
         pf.particles[:, 0] = np.linspace(-0.01, 0.0, pf.n)
     ref_lw, ref_temper, ref_mx = _numpy_update(pf, readings, carriage)
     info = pf.update(readings, carriage)
-    assert pf._is_compiled()
+    assert pf.is_compiled()
     _close_log_w(pf.log_w, ref_lw)
     assert info.temper == pytest.approx(ref_temper, rel=1e-12)
     assert info.max_loglik == pytest.approx(ref_mx, rel=1e-12, abs=1e-12)
@@ -112,16 +114,17 @@ def test_the_compiled_resampling_takes_the_numpy_indices_for_the_same_draws(resa
 
 @pytest.fixture
 def compiled_calls(monkeypatch):
-    """How often each compiled path of ParticleFilter ran (a trial given compiled=True that ran the
-    numpy filter throughout would otherwise agree with it trivially)."""
+    """How often each compiled path ran (the paper filter's update, resample-move's likelihood of the
+    readings): a trial given compiled=True that ran the numpy filter throughout would otherwise agree
+    with it trivially."""
     calls = {"update": 0, "move": 0}
-    for name, key in (("_update_compiled", "update"), ("_loglik_parts_compiled", "move")):
-        original = getattr(ParticleFilter, name)
+    for cls, name, key in ((PaperFilter, "_update_compiled", "update"), (MoveFilter, "_loglik_parts_compiled", "move")):
+        original = getattr(cls, name)
 
         def counted(self, *a, _original=original, _key=key, **kw):
             calls[_key] += 1
             return _original(self, *a, **kw)
-        monkeypatch.setattr(ParticleFilter, name, counted)
+        monkeypatch.setattr(cls, name, counted)
     return calls
 
 
@@ -160,9 +163,9 @@ def test_compiled_is_used_only_where_it_is_the_filter():
     """Adaptive jitter, resample-move and clutter keep the numpy form (the compiled loops are the
     fixed-jitter filter's)."""
     im = _ramp_image()
-    assert ParticleFilter(im, BOX, np.random.default_rng(0), compiled=True)._is_compiled()
+    assert ParticleFilter(im, BOX, np.random.default_rng(0), compiled=True).is_compiled()
     for kw in ({"jitter": "adaptive"}, {"jitter": "move"}):
-        assert not ParticleFilter(im, BOX, np.random.default_rng(0), compiled=True, **kw)._is_compiled()
+        assert not ParticleFilter(im, BOX, np.random.default_rng(0), compiled=True, **kw).is_compiled()
 
 
 def test_resample_moves_on_the_compiled_likelihood_are_the_numpy_moves():
@@ -176,7 +179,7 @@ def test_resample_moves_on_the_compiled_likelihood_are_the_numpy_moves():
         for z, c in (([1.5], (0.0, 0.0)), ([10.0], (-0.02, 0.01)), ([0.7, 0.9], (0.003, -0.004))):
             pf.update(z, np.array(c))
             pf.resample()
-        assert pf._move_compiled() == compiled
+        assert pf.move_compiled() == compiled
         out.append(pf)
     a, b = out
     assert (a.n_stages, a.n_restarts) == (b.n_stages, b.n_restarts) and a.n_stages > 0
