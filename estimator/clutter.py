@@ -29,6 +29,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.special import gammaln, stdtr
 
+from electrolocation.estimator.likelihood import RAIL_TOL_V, log_likelihood
+
 CLUTTER_MODES = ("known", "unknown", "ignore")
 STUDENT_NU = 4.0        # docs/clutter.md: fitted to clutter residuals, 3-6 over 5-50 stones; 4 for all
 
@@ -68,7 +70,6 @@ class ClutterModel:
         """Log-likelihood per particle: Student-t for ``unknown``, else the filter's Gaussian."""
         if self.mode == "unknown":
             return log_likelihood_t(z_v, ave_v, var_v, rail_v=rail_v, nu=self.nu)
-        from electrolocation.estimator.particles import log_likelihood
         return log_likelihood(z_v, ave_v, var_v, rail_v=rail_v)
 
 
@@ -82,7 +83,6 @@ def log_likelihood_t(z_v, ave_v, var_v, *, rail_v: float, nu: float = STUDENT_NU
     Returns:
         (...) log-likelihoods.
     """
-    from electrolocation.estimator.particles import RAIL_TOL_V
     z = np.atleast_1d(np.asarray(z_v, float))
     ave = np.asarray(ave_v, float)
     sd = np.sqrt(np.asarray(var_v, float))

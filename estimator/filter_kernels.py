@@ -1,6 +1,6 @@
 """The particle filter's whole step compiled: update, moments and resampling in one pass per episode.
 
-Speed only. :class:`electrolocation.estimator.particles.ParticleFilter` in its numpy form (the default,
+Speed only. :class:`electrolocation.estimator.importance.PaperFilter` in its numpy form (the default,
 ``compiled=False``) is the reference, and the place the filter is written down; these loops do the
 same arithmetic for the filter's common case (fixed 1 mm jitter, no clutter, no height, any readings
 including censored ones), with ``compiled=True``, and for the batched Gymnasium environment
@@ -21,7 +21,8 @@ What is the same and what is not:
   1e-12 relative, tests/test_filter_kernels.py), not to the bit: a seeded trial on the compiled path
   takes the same steps and path unless a decision falls within rounding of a tie.
 
-The step, per episode (the reference's, in ``ParticleFilter.predict / update / moments / resample``):
+The step, per episode (the reference's, in ``PaperFilter.predict / weigh / moments / resample``, over
+:mod:`electrolocation.estimator.likelihood`):
 bandwidth h from the cloud's covariance, var + |grad|^2 h^2 (kernel smoothing), the misfit
 tempering (best particle at ``temper_sigma`` sd), the censored Gaussian likelihood of the readings,
 the weights by log-sum-exp with NaN as -inf, the depletion guard (bisection on beta), the uniform
@@ -36,6 +37,7 @@ import math
 import numpy as np
 from numba import njit
 
+from electrolocation.estimator.backend import readings_mean
 from electrolocation.estimator.kernels import count_at_most, gather_jitter_clip, square_histogram
 
 _LOG_2PI = math.log(2 * math.pi)
@@ -111,10 +113,10 @@ def _weights_of(log_w, w):
 
 @njit(nogil=True, cache=True, error_model="numpy")
 def censored_loglik(a, var, s1, s2, n_free, n_hi, n_lo, rail, const):
-    """One particle's censored Gaussian log-likelihood of an update's readings (``ParticleFilter._loglik_of``)
-    from their sums: ``n_free`` free readings with sum ``s1`` and sum of squares ``s2`` (``const`` is
-    ``n_free log(2 pi) / 2``), ``n_hi`` and ``n_lo`` at the high and low rail, the prediction ``a`` with
-    variance ``var``; NaN as -inf."""
+    """One particle's censored Gaussian log-likelihood of an update's readings
+    (``likelihood.reading_log_likelihood``) from their sums: ``n_free`` free readings with sum ``s1``
+    and sum of squares ``s2`` (``const`` is ``n_free log(2 pi) / 2``), ``n_hi`` and ``n_lo`` at the
+    high and low rail, the prediction ``a`` with variance ``var``; NaN as -inf."""
     sd = math.sqrt(var)
     fn = float(n_free)
     v = 0.0
@@ -196,8 +198,8 @@ def history_loglik(ave, var, sums, counts, rail, prev, last):
     """Resample-move's likelihood of every reading taken, at n states: ``ave``, ``var`` (H, n) the
     image's prediction of each of the H updates' readings (``sums`` (H, 3): their free readings' sum
     and sum of squares; ``counts`` (H, 3) int: free, high-rail, low-rail), each update's censored
-    Gaussian log-likelihood with NaN as -inf (``ParticleFilter._loglik_of``), summed over the first
-    H - 1 updates in their order into ``prev`` and the last one's into ``last`` (both (n,), ``prev``
+    Gaussian log-likelihood with NaN as -inf (``likelihood.reading_log_likelihood``), summed over the
+    first H - 1 updates in their order into ``prev`` and the last one's into ``last`` (both (n,), ``prev``
     zeroed by the caller)."""
     n_h, n = ave.shape
     for h in range(n_h):
@@ -242,9 +244,10 @@ def weights_stage(ex, lw, top, ll, log_w, particles, active, counts, ess_min_fra
     effective, by bisection, when the whole likelihood would keep fewer), the uniform fallback, the
     normalised log-weights into ``log_w``; then the weighted cloud's moments into ``moments[e]`` (mean
     x, mean y, P_xx, P_xy, P_yy), its ESS into ``stats[e, 2]``, its histogram around ``carriages[e]``
-    into ``hist[e]`` (if ``hist`` has cells), the weights into ``w_out[e]`` (if it has M columns), and with ``resample`` the roulette wheel on the draws
-    ``u[e]``, the gather, the jitter ``noise[e]``, the clip to ``box`` and equal weights. An episode
-    without readings keeps its weights (the reference's update returns early)."""
+    into ``hist[e]`` (if ``hist`` has cells), the weights into ``w_out[e]`` (if it has M columns), and
+    with ``resample`` the roulette wheel on the draws ``u[e]``, the gather, the jitter ``noise[e]``,
+    the clip to ``box`` and equal weights. An episode without readings keeps its weights (the
+    reference's update returns early)."""
     n_ep, m = log_w.shape
     w = np.empty(m)
     scratch = np.empty(m)
@@ -350,7 +353,7 @@ def weights_stage(ex, lw, top, ll, log_w, particles, active, counts, ess_min_fra
 
 @njit(nogil=True, cache=True, error_model="numpy")
 def resample_one(p, w, u, noise, lo_x, hi_x, lo_y, hi_y, c, idx, out):
-    """The roulette wheel for weights ``w`` and uniforms ``u`` (the reference's ``_indices``: cumulative
+    """The roulette wheel for weights ``w`` and uniforms ``u`` (the reference's ``Belief.indices``: cumulative
     weight with its last entry set to 1, the count of entries <= each draw, capped at M - 1), then
     the gather, the jitter ``noise`` and the clip to the box into ``out`` (``c``, ``idx``: scratch)."""
     m = w.shape[0]
@@ -407,7 +410,6 @@ def reading_sums(z, rail: float, tol: float):
     lo = z <= -rail + tol
     free = z[~(hi | lo)]
     if free.size:
-        from electrolocation.estimator.backend import readings_mean
         s1, s2, mean = float(free.sum()), float((free ** 2).sum()), float(readings_mean(free))
     else:
         s1 = s2 = mean = 0.0

@@ -164,7 +164,8 @@ class ImportanceFilter(Belief):
         self.depth_estimate_m = mu
         idx = self.resample_xy(weights)
         if idx is None:
-            raise RuntimeError(f"{type(self).__name__}.resample: the x-y resampling drew no indices to carry the heights")
+            raise RuntimeError(f"{type(self).__name__}.resample: the x-y resampling drew no indices "
+                               f"to carry the heights")
         self.depth = self.height.resample(self.rng, self.depth[idx], mu, var)
 
 

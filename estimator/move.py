@@ -46,7 +46,8 @@ MOVE_SCALE_SQ = 2.38 ** 2
 MOVE_ESS_FRAC = 0.5       # a tempering stage keeps at least half of M effective (the usual choice)
 MOVE_MAX_STAGES = 30      # then the rest of the reading's likelihood is taken at once
 MOVE_LOST_SIGMA = 5.0     # a reading no particle explains within this many sd: the cloud has lost the target
-MOVE_EVIDENCE_MARGIN = float(np.log(100.0))   # a second cloud replaces the first if it explains the readings 100x better
+# a second cloud replaces the first if it explains the readings 100x better
+MOVE_EVIDENCE_MARGIN = float(np.log(100.0))
 
 
 def _filter_kernels():
@@ -68,8 +69,9 @@ class MoveFilter(Belief):
         # every update's (carriage (2,), finite readings, image)
         self.history: list[tuple[np.ndarray, np.ndarray, ElectricImage]] = []
         self.move_acceptance = float("nan")              # the last resampling's acceptance rate
-        self._prev_ll = np.zeros(self.n)                 # each particle's log-likelihood of every reading before the last's
-        self._last_ll = np.zeros(self.n)                 # and of the last's
+        # each particle's log-likelihood of the readings before the last update's, and of the last's
+        self._prev_ll = np.zeros(self.n)
+        self._last_ll = np.zeros(self.n)
         self.n_stages = 0                                # tempering stages (beyond one a reading)
         self.n_restarts = 0                              # starts again from the prior
         self.n_second_opinions = 0                       # second clouds that replaced the first (second_opinion)
