@@ -46,6 +46,9 @@ class Belief:
     (M,) height offsets ``depth`` [m]). A base class: the filters subclass it."""
 
     jitter = ""              # the filter's name in LoopConfig.jitter's vocabulary ("fixed", "adaptive", "move")
+    # the height's prior drawn as the truncated normal (a filter whose moves take the prior's density),
+    # else the normal clipped to the layers' range
+    truncated_height_prior = False
 
     def __init__(self, image: ElectricImage, prior: Box, rng: np.random.Generator, *, n_particles: int = 2500,
                  resampler: str = "multinomial", clutter=None, compiled: bool = False,
@@ -68,7 +71,7 @@ class Belief:
         self.particles = prior.sample(rng, int(n_particles))
         self.log_w = np.full(int(n_particles), -np.log(n_particles))
         if height is not None:           # drawn after x and y
-            self.depth = height.draw(rng, self.n, truncated=self.jitter == "move")
+            self.depth = height.draw(rng, self.n, truncated=self.truncated_height_prior)
             self.depth_estimate_m = float(np.mean(self.depth))
         self.n_nan = 0
         self.n_fallback = 0

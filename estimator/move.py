@@ -60,6 +60,7 @@ class MoveFilter(Belief):
     """Resample-move (module docstring) over x, y (and the height with ``height``)."""
 
     jitter = "move"
+    truncated_height_prior = True          # the moves' prior density is the truncated normal
 
     def __init__(self, image: ElectricImage, prior, rng: np.random.Generator, *, n_moves: int = 3, **kw):
         if int(n_moves) < 1:
@@ -184,7 +185,7 @@ class MoveFilter(Belief):
         """Draw the cloud afresh from the prior and temper every reading so far in."""
         self.particles = self.prior.sample(self.rng, self.n)
         if self.height is not None:
-            self.depth = self.height.draw(self.rng, self.n, truncated=True)
+            self.depth = self.height.draw(self.rng, self.n, truncated=self.truncated_height_prior)
         self.equal_weights()
         self.log_evidence = 0.0
         self._prev_ll, self._last_ll = self.loglik_parts(self.state())
