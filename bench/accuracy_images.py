@@ -25,15 +25,16 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from electrolocation.lab.experiments import TABLE1_CONDITIONS, TrialSpec, run_trial  # noqa: E402
-from electrolocation.lab.profiles import PROFILES  # noqa: E402
+from electrolocation.lab.experiments import TABLE1_CONDITIONS  # noqa: E402
+from electrolocation.lab.profiles import load_profile  # noqa: E402
+from electrolocation.lab.trial import TrialSpec, run_spec  # noqa: E402
 from electrolocation.models.scene import load_scene  # noqa: E402
 from electrolocation.twin.images import model_image, scene_at_gain  # noqa: E402
 
 
 def trial(job):
     cond, i, kind, ideal = job
-    pr = PROFILES["precise"]
+    pr = load_profile("precise")[0]
     scene = load_scene(cond)
     scene = scene.as_ideal() if ideal else scene
     g = scene.amplifier.gain
@@ -44,11 +45,9 @@ def trial(job):
         ims = [model_image(scene_at_gain(scene, f * g), n_readings=n,
                            rng=np.random.default_rng([i, 9, k])) for k, f in enumerate(pr.gain_factors)]
     start = tuple(float(v) * 1e3 for v in scene.start_box.sample(np.random.default_rng([i, 7]), 1)[0])
-    spec = TrialSpec(condition=cond, controller=pr.controller, start_index=i, start_mm=start, seed=(i, 3),
-                     backend="model", image_path="", scene_obj=scene, image_obj=ims[0], gain_images=tuple(ims[1:]),
-                     gain_factors=pr.gain_factors, stop_rule=pr.stop_rule, stop_mm=pr.stop_mm, jitter=pr.jitter,
-                     depth_sd_mm=pr.depth_sd_mm, image_step_mm=pr.image_step_mm)
-    r = run_trial(spec)
+    spec = TrialSpec(condition=cond, start_index=i, start_mm=start, seed=(i, 3), backend="model", config=pr,
+                     scene_obj=scene, image_obj=ims[0], gain_images=tuple(ims[1:]))
+    r = run_spec(spec)
     return r["error_mm"], r["crb_mm"], r.get("crb_height_mm"), r["steps"], r["success"]
 
 

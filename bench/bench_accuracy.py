@@ -41,7 +41,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from electrolocation.estimator.controllers import CONTROLLERS  # noqa: E402
 from electrolocation.estimator.stopping import STOP_RULES  # noqa: E402
 from electrolocation.lab.experiments import TABLE1_CONDITIONS, Arm, read_trials, run_table  # noqa: E402
-from electrolocation.lab.profiles import PROFILES  # noqa: E402
+from electrolocation.estimator.config import EstimatorConfig  # noqa: E402
+from electrolocation.lab.profiles import load_profile  # noqa: E402
+
+PRECISE = load_profile("precise")[0]
 
 TARGET_FRACTION = 0.03          # median error <= 3 % of the diameter (the journal version's figure)
 TARGET_STEPS = 8
@@ -50,34 +53,38 @@ TARGET_RATIO = 1.5
 BEGIN, END = "<!-- accuracy-study:begin -->", "<!-- accuracy-study:end -->"
 
 
-def arms_for(controllers, stop_rules, switching, precise=PROFILES["precise"], paper=True,
+def arms_for(controllers, stop_rules, switching, precise=PRECISE, paper=True,
              stop_mm: float | None = None, depth=(False,), depth_sd_mm: float = 1.0,
-             refine=(False,), image_step_mm: float = 1.0) -> list[Arm]:
+             refine=(False,), image_step_mm: float = 1.0, n_particles: int = 2500) -> list[Arm]:
     """The paper's two controllers at the paper's settings (and with the unimodal stop rule at the
     paper's threshold: the rule's own test, against confident wrong stops), then the grid at the
     precise profile's threshold (or ``stop_mm``) and jitter; ``depth``: without and/or with the
     target's height in the belief (prior sd ``depth_sd_mm``; label suffix ``.depth``, or
     ``.depth0.5`` at another sd); ``refine``: with the image as recorded and/or refined with the
     field model to ``image_step_mm`` (suffix ``.fine``, or ``.fine0.5``)."""
-    stop_mm = precise.stop_mm if stop_mm is None else float(stop_mm)
+    stop_mm = precise.stop_spread_mm if stop_mm is None else float(stop_mm)
+    m = n_particles
     out = []
     if paper:
-        out += [Arm("paper-random-walk", "random-walk"), Arm("paper-min-variance", "min-variance"),
-                Arm("paper-random-walk.unimodal", "random-walk", stop_rule="unimodal"),
-                Arm("paper-min-variance.unimodal", "min-variance", stop_rule="unimodal")]
+        out += [Arm("paper-random-walk", EstimatorConfig(controller="random-walk", n_particles=m)),
+                Arm("paper-min-variance", EstimatorConfig(controller="min-variance", n_particles=m)),
+                Arm("paper-random-walk.unimodal", EstimatorConfig(controller="random-walk", stop_rule="unimodal",
+                                                                  n_particles=m)),
+                Arm("paper-min-variance.unimodal", EstimatorConfig(controller="min-variance", stop_rule="unimodal",
+                                                                   n_particles=m))]
     for ctrl in controllers:
         for rule in stop_rules:
             for on in switching:
                 for with_depth, fine in ((d, f) for d in depth for f in refine):
-                    tag = "" if stop_mm == precise.stop_mm else f".T{stop_mm:g}"
+                    tag = "" if stop_mm == precise.stop_spread_mm else f".T{stop_mm:g}"
                     tag += _depth_tag(depth_sd_mm) if with_depth else ""
                     tag += _fine_tag(image_step_mm) if fine else ""
                     tag += _jitter_tag(precise.jitter)
-                    out.append(Arm(f"{ctrl}.{rule}.{'gains' if on else 'one-gain'}{tag}", ctrl, stop_rule=rule,
-                                   stop_mm=stop_mm, jitter=precise.jitter,
-                                   gain_factors=precise.gain_factors if on else (1.0,),
-                                   depth_sd_mm=depth_sd_mm if with_depth else 0.0,
-                                   image_step_mm=image_step_mm if fine else 0.0))
+                    out.append(Arm(f"{ctrl}.{rule}.{'gains' if on else 'one-gain'}{tag}", EstimatorConfig(
+                        controller=ctrl, stop_rule=rule, stop_spread_mm=stop_mm, jitter=precise.jitter,
+                        gain_factors=precise.gain_factors if on else (1.0,),
+                        depth_sd_mm=depth_sd_mm if with_depth else 0.0,
+                        image_step_mm=image_step_mm if fine else 0.0, n_particles=m)))
     return out
 
 
@@ -96,7 +103,7 @@ def _jitter_tag(jitter: str) -> str:
     return "" if jitter == "adaptive" else f".{jitter}"
 
 
-def profile_label(precise=PROFILES["precise"]) -> str:
+def profile_label(precise=PRECISE) -> str:
     return (f"{precise.controller}.{precise.stop_rule}.{'gains' if len(precise.gain_factors) > 1 else 'one-gain'}"
             + (_depth_tag(precise.depth_sd_mm) if precise.depth_sd_mm > 0 else "")
             + (_fine_tag(precise.image_step_mm) if precise.image_step_mm > 0 else "")
@@ -131,8 +138,8 @@ def summarise(trials, arms) -> list[dict]:
             ds = sorted({sizes[t["condition"]] for t in ts})
             fails = sum(not t["success"] for t in ts)
             lost = sum(not t["stopped"] for t in ts)
-            rows.append(dict(arm=arm.label, controller=arm.controller, stop_rule=arm.stop_rule,
-                             stop_mm=arm.stop_mm, gains=len(arm.gain_factors) > 1, group=g, n=len(ts),
+            rows.append(dict(arm=arm.label, controller=arm.config.controller, stop_rule=arm.config.stop_rule,
+                             stop_mm=arm.config.stop_spread_mm, gains=len(arm.config.gain_factors) > 1, group=g, n=len(ts),
                              failures=fails, out_of_steps=lost, failure_rate=fails / len(ts),
                              median_error_mm=float(np.median(errs)) if errs else math.nan,
                              median_steps=float(np.median([t["steps"] for t in ts])),
@@ -173,14 +180,14 @@ def markdown(rows, arms, *, size_note: str, precise_label: str) -> str:
                 checks.append(_ok(g["median_error_mm"], g["target_error_mm"]))
                 cells.append(f"{_f(g['median_error_mm'])} ({_ok(g['median_error_mm'], g['target_error_mm'])})")
         name = arm.label + (" **(= --profile precise)**" if arm.label == precise_label else "")
-        stop = f"{arm.stop_rule} {arm.stop_mm:g} mm" + {"adaptive": "", "move": ", resample-move"}.get(arm.jitter,
+        stop = f"{arm.config.stop_rule} {arm.config.stop_spread_mm:g} mm" + {"adaptive": "", "move": ", resample-move"}.get(arm.config.jitter,
                                                                                           ", 1 mm jitter")
-        stop += f", height sd {arm.depth_sd_mm:g} mm" if arm.depth_sd_mm > 0 else ""
-        stop += f", image refined to {arm.image_step_mm:g} mm" if arm.image_step_mm > 0 else ""
+        stop += f", height sd {arm.config.depth_sd_mm:g} mm" if arm.config.depth_sd_mm > 0 else ""
+        stop += f", image refined to {arm.config.image_step_mm:g} mm" if arm.config.image_step_mm > 0 else ""
         # the bound with the height unknown too (estimator.depth), beside the known height's
         height = (f"; {_f(a['median_ratio_height'])} with the height unknown"
                   if math.isfinite(a.get("median_ratio_height", math.nan)) else "")
-        lines.append(f"| {name} | {arm.controller} | {stop} | {'1, ' + ', '.join(f'{f:g}' for f in arm.gain_factors[1:]) if len(arm.gain_factors) > 1 else '1'} "
+        lines.append(f"| {name} | {arm.config.controller} | {stop} | {'1, ' + ', '.join(f'{f:g}' for f in arm.config.gain_factors[1:]) if len(arm.config.gain_factors) > 1 else '1'} "
                      f"| {cells[0]} | {cells[1]} | {a['median_steps']:.1f} ({_ok(a['median_steps'], TARGET_STEPS)}) "
                      f"| {a['failures']}/{a['n']} = {100 * a['failure_rate']:.1f} % ({_ok(a['failure_rate'], TARGET_FAILURES)}) "
                      f"| {a['out_of_steps']} | {_f(a['median_ratio'])} ({_ok(a['median_ratio'], TARGET_RATIO)}){height} "
@@ -243,7 +250,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-paper", action="store_true", help="leave out the paper's arms")
     ap.add_argument("--only-paper", action="store_true", help="the paper's arms alone, no grid")
     ap.add_argument("--stop-mm", type=float, default=None,
-                    help=f"the grid's stop threshold (default: the precise profile's, {PROFILES['precise'].stop_mm:g} mm)")
+                    help=f"the grid's stop threshold (default: the precise profile's, {PRECISE.stop_spread_mm:g} mm)")
     ap.add_argument("--backend", default="model", choices=("model", "twin"),
                     help="model (default: the field model, the twin's reference, ~10x faster) or twin (MuJoCo)")
     ap.add_argument("--particles", type=int, default=2500)
@@ -276,7 +283,8 @@ def main(argv=None) -> int:
     if problem:
         raise SystemExit(f"bench_accuracy: --image-step: {problem}")
     arms = arms_for([] if a.only_paper else controllers, rules, switching, paper=not a.no_paper, stop_mm=a.stop_mm,
-                    depth=depth, depth_sd_mm=a.depth_sd, refine=refine, image_step_mm=a.image_step)
+                    depth=depth, depth_sd_mm=a.depth_sd, refine=refine, image_step_mm=a.image_step,
+                    n_particles=a.particles)
     if not arms:
         raise SystemExit("bench_accuracy: no configurations to run (--no-paper with --only-paper)")
     if a.docs:                                   # checked before the study runs, not after it
@@ -296,7 +304,7 @@ def main(argv=None) -> int:
             t = time.perf_counter()
             res = run_table(conditions, folder, table="table1", trials=a.trials, workers=a.workers,
                             resume=a.resume and (folder / "trials.jsonl").exists(), backend=a.backend, seed=seed,
-                            n_particles=a.particles, arms=arms, progress=sys.stderr.isatty(), **extra)
+                            arms=arms, progress=sys.stderr.isatty(), **extra)
             print(f"seed {seed}: {len(res['trials'])} trials in {time.perf_counter() - t:.0f} s"
                   + (f", {len(res['failures'])} could not be run" if res["failures"] else ""))
         wanted = {a_.label for a_ in arms}

@@ -33,7 +33,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from reference_minvar import reference_decision  # noqa: E402
 
 from electrolocation.estimator.controllers import InfoGain, MinVariance  # noqa: E402
-from electrolocation.estimator.loop import LoopConfig, localise  # noqa: E402
+from electrolocation.estimator.config import EstimatorConfig
+from electrolocation.estimator.loop import localise  # noqa: E402
 from electrolocation.estimator.particles import ParticleFilter  # noqa: E402
 from electrolocation.estimator.recorder import HistoryRecorder  # noqa: E402
 from electrolocation.models.scene import load_scene  # noqa: E402
@@ -49,7 +50,7 @@ def recorded_states(scenes, n_states, m, max_steps=12, controller=None, gains=Fa
     out = []
     s = 100 if controller is None else 300 + 50 * gains
     controller = controller or MinVariance("fast")
-    config = config or LoopConfig(n_particles=m, max_steps=max_steps)
+    config = config or EstimatorConfig(n_particles=m, max_steps=max_steps)
     while len(out) < n_states:
         for name in scenes:
             scene = load_scene(name)
@@ -145,7 +146,7 @@ def main():
     same, n = agreement(sel, MinVariance)
     print(f"min-variance fast vs exact on {n} recorded belief states (M = {m}): same choice in "
           f"{same}/{n} = {100 * same / n:.1f} %")
-    cfg = LoopConfig(n_particles=m, max_steps=12, jitter="adaptive", stop_rule="unimodal", stop_spread_m=0.0015)
+    cfg = EstimatorConfig(n_particles=m, max_steps=12, jitter="adaptive", stop_rule="unimodal", stop_spread_mm=1.5)
     for gains in (False, True):
         st = recorded_states(SCENES, a.states, m, controller=InfoGain("fast"), gains=gains, config=cfg)[: a.states]
         same, n = agreement(st, InfoGain)

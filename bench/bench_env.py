@@ -57,7 +57,8 @@ import gymnasium as gym
 import electrolocation.lab.gym_env  # noqa: F401 - registers the ids
 from electrolocation.estimator import particles as particles_module
 from electrolocation.estimator.controllers import RandomWalk
-from electrolocation.estimator.loop import LoopConfig, localise
+from electrolocation.estimator.config import EstimatorConfig
+from electrolocation.estimator.loop import localise
 from electrolocation.models.scene import load_scene
 from electrolocation.twin.images import model_image
 from electrolocation.twin.model_backend import ModelBackend
@@ -88,7 +89,7 @@ def reference_readings_per_s(m: int, n_steps: int, seed: int) -> tuple[float, fl
     readings, t, c = 0, time.perf_counter(), time.process_time()
     while readings < n_steps:
         b = ModelBackend(scene, rng, start_xy_m=scene.start_box.sample(rng, 1)[0])
-        res = localise(b, image, scene.prior_box, RandomWalk(), rng, config=LoopConfig(n_particles=m))
+        res = localise(b, image, scene.prior_box, RandomWalk(), rng, config=EstimatorConfig(n_particles=m))
         readings += res.steps
     return readings / (time.perf_counter() - t), readings / (time.process_time() - c)
 

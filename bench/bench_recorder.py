@@ -39,7 +39,8 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from electrolocation.estimator.controllers import make_controller  # noqa: E402
-from electrolocation.estimator.loop import LoopConfig, localise  # noqa: E402
+from electrolocation.estimator.config import EstimatorConfig
+from electrolocation.estimator.loop import localise  # noqa: E402
 from electrolocation.lab.args import parse_xy_mm  # noqa: E402
 from electrolocation.lab.backends import make_backend  # noqa: E402
 from electrolocation.lab.experiments import TABLE1_CONDITIONS, starts_for, stable_id  # noqa: E402
@@ -62,7 +63,7 @@ def one_run(scene, image, backend_name, n_particles, start_xy_m, seed, controlle
         rec = RerunRecorder(open_recording(rrd=rrd, blueprint=default_blueprint(scene)), scene=scene,
                             owns_stream=True, live=live)
     res = localise(backend, image, scene.prior_box, make_controller(controller), rng,
-                   config=LoopConfig(n_particles=n_particles), truth_xy_m=scene.truth_xy_m, recorder=rec,
+                   config=EstimatorConfig(n_particles=n_particles), truth_xy_m=scene.truth_xy_m, recorder=rec,
                    scene=scene)
     if rec is not None:
         rec.close()

@@ -2,7 +2,7 @@
 
 Runs the two commands as a user would, with ``--workers`` (default 2), and
 prints wall time per table, the total, and the peak resident memory of the
-largest process (parent or a worker). ``--controllers``, ``--profile`` and ``--gains`` are
+largest process (parent or a worker). ``--controllers``, ``--profile`` and ``--gains`` (as ``--set gain_factors=``) are
 passed on: ``--controllers random-walk,min-variance,expected-variance,info-gain --gains 1,0.1``
 runs every controller with gain switching (an image per gain recorded), the accuracy issue's
 workload (target <= 6 min).
@@ -42,8 +42,8 @@ def main():
     if not tables or any(t not in ("table1", "table2") for t in tables):
         raise SystemExit(f"bench_tables.py: --tables must name table1 and/or table2, got {a.tables!r}")
     print(f"load average at the start: {' '.join(f'{v:.2f}' for v in os.getloadavg())} ({os.cpu_count()} cores)")
-    passed = [arg for name in ("controllers", "profile", "gains") if getattr(a, name)
-              for arg in (f"--{name}", getattr(a, name))]
+    passed = [arg for name in ("controllers", "profile") if getattr(a, name) for arg in (f"--{name}", getattr(a, name))]
+    passed += ["--set", f"gain_factors={a.gains}"] if a.gains else []
     heavy = bool(a.gains and "," in a.gains) or a.profile == "precise"
     target = ("<= 6 min, all controllers with gain switching" if heavy else
               "<= 90 s" if tables == ["table1"] else "<= 15 min")

@@ -43,7 +43,8 @@ def scene_with(count: int):
 
 def run(args) -> list[dict]:
     from electrolocation.estimator.controllers import make_controller
-    from electrolocation.estimator.loop import LoopConfig, localise
+    from electrolocation.estimator.config import EstimatorConfig
+    from electrolocation.estimator.loop import localise
     from electrolocation.twin.images import clutter_setup
     from electrolocation.twin.model_backend import ModelBackend
     out = []
@@ -60,7 +61,7 @@ def run(args) -> list[dict]:
                     b_rng, rng = (np.random.default_rng(c) for c in ss.spawn(2))
                     backend = ModelBackend(scene, b_rng, start_xy_m=start)
                     res = localise(backend, image, scene.prior_box, make_controller(ctrl), rng,
-                                   config=LoopConfig(n_particles=args.particles), truth_xy_m=scene.truth_xy_m,
+                                   config=EstimatorConfig(n_particles=args.particles), truth_xy_m=scene.truth_xy_m,
                                    clutter=clutter)
                     rec = dict(count=count, mode=mode, controller=ctrl, start=i, success=bool(res.success),
                                error_mm=res.error_m * 1e3, steps=res.steps)

@@ -27,14 +27,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from electrolocation.estimator.depth import layers_of  # noqa: E402
 from electrolocation.estimator.image import GainImages  # noqa: E402
 from electrolocation.estimator.particles import log_likelihood  # noqa: E402
-from electrolocation.lab.experiments import condition_scene, gain_image_path, trial_image  # noqa: E402
+from electrolocation.estimator.config import EstimatorConfig  # noqa: E402
+from electrolocation.lab.trial import condition_scene, gain_image_path, trial_image  # noqa: E402
 from electrolocation.twin.images import load_image  # noqa: E402
 
 HALF_M, CELL_M, DZ_STEP_SD = 5e-3, 0.05e-3, 0.25
 
 
 def trial_images(folder: Path, r: dict, cache: dict):
-    """The images the trial ``r`` weighed its readings with (``lab.experiments.trial_image``)."""
+    """The images the trial ``r`` weighed its readings with (``lab.trial.trial_image``)."""
     if r.get("depth_sd_mm", 0.0) <= 0:
         raise SystemExit("posterior_check: the trials must carry the target's height (depth_sd_mm)")
     key = (r["condition"], tuple(r["gain_factors"]), r.get("image_step_mm", 0.0), r["depth_sd_mm"])
@@ -42,8 +43,12 @@ def trial_images(folder: Path, r: dict, cache: dict):
         scene = condition_scene(r["condition"])
         path = str(folder / "images" / f"{r['condition']}.npz")
         extra = tuple(load_image(gain_image_path(path, f)) for f in r["gain_factors"][1:])
-        images = trial_image(scene, load_image(path), extra, r["gain_factors"],
-                             image_step_mm=r.get("image_step_mm", 0.0), depth_sd_mm=r["depth_sd_mm"])
+        image = load_image(path)
+        if len(r["gain_factors"]) > 1:
+            image = GainImages(tuple(scene.amplifier.gain * f for f in r["gain_factors"]), (image, *extra))
+        images = trial_image(scene, image, EstimatorConfig(gain_factors=r["gain_factors"],
+                                                           image_step_mm=r.get("image_step_mm", 0.0),
+                                                           depth_sd_mm=r["depth_sd_mm"]))
         cache[key] = images if isinstance(images, GainImages) else GainImages.single(images)
     return cache[key]
 

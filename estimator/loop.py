@@ -48,46 +48,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from electrolocation.estimator import crb
+from electrolocation.estimator.backend import BackendError
 from electrolocation.estimator.controllers import make_options
+from electrolocation.estimator.config import EstimatorConfig
+from electrolocation.estimator.depth import DepthFilter, bound_with_height, layers_of
 from electrolocation.estimator.image import GainImages
-from electrolocation.estimator.particles import JITTERS, ParticleFilter
+from electrolocation.estimator.particles import ParticleFilter
 from electrolocation.estimator.recorder import NullRecorder
-from electrolocation.estimator.stopping import STOP_RULES, should_stop
-
-STOP_SPREAD_M = 0.010
-FAIL_ERROR_M = 0.015
-MAX_STEPS = 35
-
-
-@dataclass(frozen=True)
-class LoopConfig:
-    n_particles: int = 2500
-    max_steps: int = MAX_STEPS
-    stop_spread_m: float = STOP_SPREAD_M
-    fail_error_m: float = FAIL_ERROR_M
-    n_readings: int = 1                # readings per step (the paper's one reading z_i)
-    jitter_m: float = 1e-3
-    resampler: str = "multinomial"
-    paper_filter: bool = False         # the paper's plain update: no smoothing, tempering or depletion guard
-    stop_rule: str = "trace"           # "trace" (the paper's) or "unimodal" (and the cloud is one mode)
-    jitter: str = "fixed"              # "fixed" (jitter_m, the paper's 1 mm), "adaptive" (regularised kernel), "move"
-    depth_sd_m: float = 0.0            # > 0: the target's height in the belief, this prior sd (estimator.depth)
-    compiled: bool = False             # the filter's step by compiled loops (estimator.filter_kernels), its numpy form the reference
-
-    def __post_init__(self):
-        if self.stop_rule not in STOP_RULES:
-            raise ValueError(f"LoopConfig.stop_rule must be one of {STOP_RULES}, got {self.stop_rule!r}")
-        if self.jitter not in JITTERS:
-            raise ValueError(f"LoopConfig.jitter must be one of {JITTERS}, got {self.jitter!r}")
-        for name in ("n_particles", "max_steps", "n_readings"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"LoopConfig.{name} must be >= 1, got {getattr(self, name)!r}")
-        for name in ("stop_spread_m", "fail_error_m"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"LoopConfig.{name} must be > 0, got {getattr(self, name)!r}")
-        if not (np.isfinite(self.depth_sd_m) and self.depth_sd_m >= 0):
-            raise ValueError(f"LoopConfig.depth_sd_m must be >= 0 (0: the recorded height only), got {self.depth_sd_m!r}")
-
+from electrolocation.estimator.stopping import should_stop
 
 @dataclass(frozen=True)
 class TrialResult:
@@ -162,7 +130,7 @@ def as_gain_images(image) -> GainImages:
     return image if isinstance(image, GainImages) else GainImages.single(image)
 
 
-def new_filter(image, prior, rng: np.random.Generator, config: LoopConfig = LoopConfig(), *,
+def new_filter(image, prior, rng: np.random.Generator, config: EstimatorConfig = EstimatorConfig(), *,
                clutter=None) -> ParticleFilter:
     """The particle filter a run starts from: M particles uniform over ``prior``, drawn from ``rng``,
     with ``config``'s jitter and filter settings and ``clutter``'s likelihood. ``image``: an
@@ -174,7 +142,6 @@ def new_filter(image, prior, rng: np.random.Generator, config: LoopConfig = Loop
                          "computed at the scene's gain only; use one gain, or clutter 'ignore'/'unknown'")
     plain = dict(smooth=False, temper_sigma=None, ess_min_frac=0.0) if config.paper_filter else {}
     if config.depth_sd_m > 0:
-        from electrolocation.estimator.depth import DepthFilter, layers_of
         for im in images.images:
             layers_of(im)                          # every gain's image has its layers, before anything is drawn
         return DepthFilter(images.images[0], prior, rng, depth_sd_m=config.depth_sd_m,
@@ -185,7 +152,7 @@ def new_filter(image, prior, rng: np.random.Generator, config: LoopConfig = Loop
                           compiled=config.compiled, **plain)
 
 
-def sense_update(backend, pf: ParticleFilter, here_xy_m, config: LoopConfig = LoopConfig(), *,
+def sense_update(backend, pf: ParticleFilter, here_xy_m, config: EstimatorConfig = EstimatorConfig(), *,
                  image=None) -> Sensed:
     """Measure where the carriage is (``config.n_readings`` readings), update the belief, resample.
     ``image``: the image of the gain the backend is at now (gain switching); None weighs the
@@ -208,7 +175,7 @@ def sense_update(backend, pf: ParticleFilter, here_xy_m, config: LoopConfig = Lo
     return Sensed(meas, info, estimate, cov, spread, particles, weights, step)
 
 
-def stop_reached(spread_m: float, config: LoopConfig = LoopConfig(), particles_m=None, weights=None) -> bool:
+def stop_reached(spread_m: float, config: EstimatorConfig = EstimatorConfig(), particles_m=None, weights=None) -> bool:
     """``config``'s stop rule: ``"trace"``, sqrt(trace P) <= ``config.stop_spread_m`` (the paper's,
     10 mm); ``"unimodal"``, that and the weighted cloud (``particles_m``, ``weights``, as in
     :class:`Sensed`: before resampling, or after the moves) is one mode (:mod:`electrolocation.estimator.stopping`)."""
@@ -245,7 +212,7 @@ def switch_gain(backend, images: GainImages, gain_i: int, new_gain: int) -> int:
     return int(new_gain)
 
 
-def trial_outcome(estimate_m, truth_xy_m, stopped: bool, config: LoopConfig = LoopConfig()) -> tuple[float, bool]:
+def trial_outcome(estimate_m, truth_xy_m, stopped: bool, config: EstimatorConfig = EstimatorConfig()) -> tuple[float, bool]:
     """(error [m], success): success is a stop with the estimate within ``config.fail_error_m``
     (15 mm) of the truth; without a truth the error is NaN and success is the stop alone."""
     if truth_xy_m is None:
@@ -265,7 +232,7 @@ def _log_events(backend, rec) -> None:
 
 
 def localise(backend, image, prior, controller, rng: np.random.Generator, *,
-             config: LoopConfig = LoopConfig(), truth_xy_m=None, recorder=None, scene=None,
+             config: EstimatorConfig = EstimatorConfig(), truth_xy_m=None, recorder=None, scene=None,
              clutter=None) -> TrialResult:
     """Run the sense-move loop from wherever the backend's carriage is.
 
@@ -282,7 +249,6 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
         clutter: electrolocation.estimator.clutter.ClutterModel, objects other than the target
             (known clutter's readings, or a robust likelihood); default none.
     """
-    from electrolocation.estimator.backend import BackendError
     rec = recorder or NullRecorder()
     m0, t0 = backend.move_time_s, backend.measure_time_s
     clock0 = backend.clock_s
@@ -350,7 +316,6 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
     if switching:
         meta["gains"] = [float(g) for g in gains_used]
     if config.depth_sd_m > 0:          # the height's prior, its estimate at the last update, the bound with it
-        from electrolocation.estimator.depth import bound_with_height
         meta["depth_sd_mm"] = float(config.depth_sd_m) * 1e3
         meta["depth_mm"] = round(float(pf.depth_estimate_m) * 1e3, 4)
         b = None if truth_xy_m is None else bound_with_height(taken, prior, truth_xy_m, config.depth_sd_m)

@@ -54,8 +54,12 @@ episode adds ``crb_belief_mm``, the bound over the final belief, as in ``locate`
 (``belief_bound=False`` leaves it out: it costs more than the rest of a long episode).
 """
 
+# Over 500 lines: one environment, its spaces, rewards and rendering; the module docstring is the
+# spaces' and rewards' reference (docs/gym.md), and the batched form is gym_vector.py.
+
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -66,11 +70,22 @@ try:
     from gymnasium import spaces
 except ImportError as exc:  # gymnasium is the optional extra [gym]
     raise ImportError("electrolocation.lab.gym_env needs gymnasium: pip install 'electrolocation[gym]'") from exc
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
 from electrolocation.estimator import crb
-from electrolocation.estimator.backend import readings_mean
-from electrolocation.estimator.loop import (LoopConfig, as_gain_images, new_filter, sense_update, stop_reached,
-                                            switch_gain, trial_outcome)
+from electrolocation.estimator.backend import WorkspaceError, readings_mean
+from electrolocation.estimator.config import ConfigError, EstimatorConfig
+from electrolocation.estimator.image import GainImages, check_image_for_scene
+from electrolocation.estimator.loop import as_gain_images, new_filter, sense_update, stop_reached, switch_gain, trial_outcome
+from electrolocation.lab.backends import build_backend, streams, truth_of
+from electrolocation.lab.commands.localise import load_image_for, read_gain_images_for
+from electrolocation.lab.figures_loc import draw_belief, top_view_extent_mm
+from electrolocation.lab.recording import (RerunRecorder, finish_memory_recording, open_memory_recording,
+                                           open_recording)
+from electrolocation.lab.rerun_scene import default_blueprint
+from electrolocation.models.scene import Scene, load_scene
+from electrolocation.twin.images import load_image
 
 LOCALISE_ID = "electrolocation/Localise-v0"
 MAP_LOCALISE_ID = "electrolocation/MapLocalise-v0"
@@ -100,24 +115,33 @@ class Belief:
     gain_index: int = 0             # the gain the backend is at (an index into images.gains)
 
 
-def _gain_factors(gain_switching) -> tuple[float, ...]:
-    """``gain_switching`` as gain factors: False, one gain; True, the precise profile's (1, 0.1);
-    or the factors themselves (1 first), checked as ``--gains`` checks them."""
-    import argparse
+PRECISE_GAINS = (1.0, 0.1)       # gain_switching=True: the precise profile's (models/profiles/precise.toml)
 
-    from electrolocation.lab.profiles import PROFILES, parse_gains
-    if gain_switching is False or gain_switching is None:
-        return (1.0,)
-    if gain_switching is True:
-        return PROFILES["precise"].gain_factors
+
+def env_config(config=None, *, gain_switching=None, **settings) -> EstimatorConfig:
+    """The environment's EstimatorConfig: ``config`` (an EstimatorConfig or a dict of its keys;
+    default the paper's) with the settings given (None: the config's) and ``gain_switching`` as
+    ``gain_factors``: False, one gain; True, the precise profile's (1, 0.1); or the factors (1
+    first). The settings an episode does not apply (a refined image, the height, clutter) are
+    refused. ValueError naming the setting."""
     try:
-        factors = parse_gains(",".join(str(float(f)) for f in gain_switching))
-    except (TypeError, ValueError, argparse.ArgumentTypeError) as exc:
-        raise ValueError(f"LocaliseEnv: gain_switching must be True/False or gain factors including 1, "
-                         f"got {gain_switching!r} ({exc})") from None
-    if len(factors) < 2:
-        raise ValueError(f"LocaliseEnv: gain_switching needs at least two gain factors, got {gain_switching!r}")
-    return factors
+        base = config if isinstance(config, EstimatorConfig) else EstimatorConfig.from_dict(dict(config or {}))
+        given = {k: v for k, v in settings.items() if v is not None}
+        if gain_switching is True:
+            given["gain_factors"] = PRECISE_GAINS
+        elif gain_switching not in (None, False):
+            given["gain_factors"] = sorted(gain_switching, key=lambda f: f != 1.0)
+            if len(given["gain_factors"]) < 2:
+                raise ConfigError(f"gain_switching needs at least two gain factors, got {gain_switching!r}")
+        elif gain_switching is False:
+            given["gain_factors"] = (1.0,)
+        cfg = EstimatorConfig.from_dict(given, base=base)
+    except ConfigError as exc:
+        raise ValueError(f"LocaliseEnv: {exc}") from None
+    off = [k for k in ("image_step_mm", "depth_sd_mm") if getattr(cfg, k) > 0] + (["clutter"] if cfg.clutter != "none" else [])
+    if off:
+        raise ValueError(f"LocaliseEnv: {', '.join(off)} not applied by the environment yet; leave them at the paper's")
+    return cfg
 
 
 class LocaliseEnv(gym.Env):
@@ -130,8 +154,11 @@ class LocaliseEnv(gym.Env):
         image: ``"model"`` (the field solver's), ``"record"`` (surveyed once with the backend
             when the environment is made, seed ``image_seed``), or an image file for the scene
             (with gain switching: one file per gain, comma-separated, or a GainImages).
+        config: an EstimatorConfig, or a dict of its keys (default: the paper's); the settings
+            below, where given, override it (:func:`env_config`).
         gain_switching: False (one gain), True (the precise profile's gains, 1 and 0.1 x the
             scene's), or the gain factors (1 first); the action then chooses the gain too.
+            Default: the config's ``gain_factors``.
         ideal: the ideal twin (``Scene.as_ideal``: every imperfection of the scene off).
         belief_bound: add ``crb_belief_mm`` to the last step's info (default). Its cost is one
             Fisher information per reading averaged over all M particles, the off-grid model's at
@@ -150,12 +177,13 @@ class LocaliseEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array", "rerun"], "render_fps": 2}
 
     def __init__(self, scene=None, *, task: str = "target", backend: str = "model", image="model",
-                 n_particles: int = 2500, gain_switching=False, observation: str = "belief",
-                 reward="logdet", max_steps: int = LoopConfig.max_steps, paper_filter: bool = False,
+                 config=None, n_particles: int | None = None, gain_switching=None, observation: str = "belief",
+                 reward="logdet", max_steps: int | None = None, paper_filter: bool | None = None,
                  ideal: bool = False, image_seed: int = 0, render_mode: str | None = None, rrd=None,
-                 connect: str | None = None, belief_bound: bool = True, compiled: bool = False):
-        from electrolocation.models.scene import Scene, load_scene
-        self.gain_factors = _gain_factors(gain_switching)
+                 connect: str | None = None, belief_bound: bool = True, compiled: bool | None = None):
+        self.config = env_config(config, gain_switching=gain_switching, n_particles=n_particles,
+                                 max_steps=max_steps, paper_filter=paper_filter, compiled=compiled)
+        self.gain_factors = self.config.gain_factors
         for name, value, allowed in (("task", task, ("target", "map")), ("backend", backend, BACKENDS),
                                      ("observation", observation, OBSERVATIONS),
                                      ("render_mode", render_mode, (None, *self.metadata["render_modes"]))):
@@ -169,10 +197,6 @@ class LocaliseEnv(gym.Env):
         if self.scene.task != task:
             raise ValueError(f"LocaliseEnv: scene {self.scene.name!r} is a {self.scene.task} scene, this "
                              f"environment localises a {'single target' if task == 'target' else 'map'}")
-        self.config = LoopConfig(n_particles=int(n_particles), max_steps=int(max_steps), paper_filter=paper_filter,
-                                 compiled=bool(compiled))
-        if self.config.n_particles < 2:
-            raise ValueError(f"LocaliseEnv: n_particles must be >= 2, got {n_particles!r}")
         self.backend_name, self.observation, self.reward = backend, observation, reward
         self.render_mode, self.rrd, self.connect = render_mode, rrd, connect
         self.belief_bound = bool(belief_bound)
@@ -191,12 +215,7 @@ class LocaliseEnv(gym.Env):
 
     # ------------------------------------------------------------------ set-up
     def _image(self, spec, image_seed: int):
-        import warnings
 
-        from electrolocation.estimator.image import check_image_for_scene
-        from electrolocation.lab.backends import streams
-        from electrolocation.lab.commands.localise import load_image_for
-        from electrolocation.estimator.image import GainImages
         spec = str(spec) if isinstance(spec, Path) else spec
         if spec in ("model", "record"):
             return load_image_for(spec, self.scene, self.backend_name, streams(image_seed)[0], quiet=True,
@@ -211,10 +230,8 @@ class LocaliseEnv(gym.Env):
             if not isinstance(spec, str):
                 raise ValueError("LocaliseEnv: with gain_switching, image must be 'model', 'record', image files "
                                  "(one per gain, comma-separated) or a GainImages")
-            from electrolocation.lab.commands.localise import read_gain_images_for
             return read_gain_images_for(spec, self.scene, self.gain_factors)
         if isinstance(spec, str):
-            from electrolocation.twin.images import load_image
             image, source = load_image(spec), f"LocaliseEnv image={spec!r}"
         else:
             image, source = spec, "LocaliseEnv: the image given"    # an ElectricImage
@@ -266,8 +283,6 @@ class LocaliseEnv(gym.Env):
 
     # ------------------------------------------------------------------ episode
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        from electrolocation.estimator.backend import WorkspaceError
-        from electrolocation.lab.backends import build_backend, streams, truth_of
         super().reset(seed=seed)
         if seed is None:                       # the next episode, from the environment's own generator
             seed = int(self.np_random.integers(2 ** 63 - 1))
@@ -426,10 +441,7 @@ class LocaliseEnv(gym.Env):
         return self._last_rrd
 
     def _frame(self) -> np.ndarray:
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
 
-        from electrolocation.lab.figures_loc import draw_belief, top_view_extent_mm
         if self._pf is None:
             raise RuntimeError("LocaliseEnv.render: call reset() first")
         fig = Figure(figsize=(4.8, 4.8), dpi=100, layout="constrained")
@@ -449,8 +461,6 @@ class LocaliseEnv(gym.Env):
         return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
 
     def _open_recording(self) -> None:
-        from electrolocation.lab.recording import RerunRecorder, open_recording
-        from electrolocation.lab.rerun_scene import default_blueprint
         rrd = None
         if self.rrd:
             p = Path(self.rrd)
@@ -459,7 +469,6 @@ class LocaliseEnv(gym.Env):
         if rrd or self.connect:
             stream = open_recording(rrd=rrd, connect=self.connect, blueprint=default_blueprint(self.scene), name=name)
         else:                        # nowhere to write: the episode is kept in memory (recording_bytes)
-            from electrolocation.lab.recording import open_memory_recording
             self._memory = open_memory_recording(name=name, blueprint=default_blueprint(self.scene))
             stream = self._memory[0]
         # a memory stream is closed by finish_memory_recording (_close_recording), not the recorder
@@ -487,7 +496,6 @@ class LocaliseEnv(gym.Env):
         if rec is not None:
             rec.close()
         if self._memory is not None:
-            from electrolocation.lab.recording import finish_memory_recording
             memory, self._memory = self._memory, None
             self._last_rrd = finish_memory_recording(*memory)
 
@@ -540,4 +548,4 @@ for _id, _task in ((LOCALISE_ID, "target"), (MAP_LOCALISE_ID, "map")):
     if _id not in gym.registry:
         gym.register(id=_id, entry_point="electrolocation.lab.gym_env:LocaliseEnv",
                      vector_entry_point="electrolocation.lab.gym_vector:BatchLocaliseEnv",
-                     max_episode_steps=LoopConfig.max_steps, kwargs={"task": _task})
+                     max_episode_steps=EstimatorConfig.max_steps, kwargs={"task": _task})

@@ -62,15 +62,15 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
         num_envs: N.
         max_episode_steps: readings before truncation (Gymnasium's ``make_vec`` passes the id's 35);
             ``max_steps`` is the same (the single environment's name); the two must agree if both are given.
-        The rest: :class:`LocaliseEnv`'s (``scene``, ``task``, ``image``, ``n_particles``,
+        The rest: :class:`LocaliseEnv`'s (``scene``, ``task``, ``image``, ``config``, ``n_particles``,
             ``observation``, ``reward``, ``paper_filter``, ``ideal``, ``image_seed``).
     """
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
 
     def __init__(self, num_envs: int = 8, scene=None, *, task: str = "target", backend: str = "model", image="model",
-                 n_particles: int = 2500, observation: str = "belief", reward="logdet", max_steps: int | None = None,
-                 max_episode_steps: int | None = None, paper_filter: bool = False, ideal: bool = False,
+                 config=None, n_particles: int | None = None, observation: str = "belief", reward="logdet", max_steps: int | None = None,
+                 max_episode_steps: int | None = None, paper_filter: bool | None = None, ideal: bool = False,
                  image_seed: int = 0, gain_switching=False, render_mode: str | None = None,
                  autoreset_mode="next-step"):
         n = int(num_envs)
@@ -93,7 +93,7 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
         if max_steps is not None and max_episode_steps is not None and int(max_steps) != int(max_episode_steps):
             raise ValueError(f"BatchLocaliseEnv: max_steps {max_steps} and max_episode_steps {max_episode_steps} differ")
         steps = max_steps if max_steps is not None else max_episode_steps
-        kw = dict(task=task, backend="model", n_particles=n_particles, observation=observation, reward=reward,
+        kw = dict(task=task, backend="model", config=config, n_particles=n_particles, observation=observation, reward=reward,
                   paper_filter=paper_filter, ideal=ideal, image_seed=image_seed, belief_bound=False, compiled=True)
         if steps is not None:
             kw["max_steps"] = int(steps)

@@ -1,165 +1,204 @@
-"""Estimator profiles: the settings that decide how a run localises, under one name.
+"""The estimator's settings on the command line: ``--profile``, ``--config``, ``--set`` and shortcuts.
 
-``--profile paper`` (the default) is the paper's protocol (section IV, V-D): min-variance voting
-(random walk beside it in the tables), one amplifier gain, stop when sqrt(trace P) <= 10 mm, the
-1 mm jitter, the target at its recorded height. ``--profile precise`` is the configuration
-measured best against the accuracy targets in docs/estimator.md ("Beyond the paper: accuracy"):
-info-gain with gain switching, resample-move (the belief the posterior of every reading so far),
-the unimodal stop at 0.35 mm, the image refined to 1 mm with the field model (``--image-step
-1``), and the target's height in the belief (``--depth-sd 1``), which applies to target scenes
-only (a map has no one target; it is left off there, with a note). On the six-cylinder map
-(Table II, 50 starts) resample-move and the refined image together gave the fewest failures and
-steps of the four combinations tried (docs/estimator.md). Any option given on the command line
-wins over its profile's value (``--profile precise --controller min-variance``).
+A run's :class:`~electrolocation.estimator.config.EstimatorConfig` is built in this order, each
+step overriding the one before: the profile (``--profile NAME``, a file of
+``models/profiles/``; default ``paper``), a command's own default (``demo``'s controller), the
+file ``--config FILE.toml`` (the same flat keys), every ``--set key=value`` in order, then the
+shortcuts ``--controller`` and ``--particles`` (each a ``--set`` of ``controller`` and
+``n_particles``). A bad key or value is refused in one line naming it (exit 2), before any work.
+
+What a run takes from its profile, and not from the user, may be left off where it cannot apply
+(the target's height on a map, a refined image on a grid already that fine), with a note: see
+:meth:`Settings.soften`. A value set by hand is refused there instead, by the command's checks.
 """
 
 from __future__ import annotations
 
-import argparse
-import math
-from dataclasses import dataclass
+import sys
+import tomllib
+from dataclasses import dataclass, replace
 
+from electrolocation.estimator.backend import UsageError
+from electrolocation.estimator.config import KEYS, ConfigError, EstimatorConfig
 from electrolocation.estimator.controllers import CONTROLLERS
-from electrolocation.estimator.particles import JITTERS
-from electrolocation.estimator.stopping import STOP_RULES
+from electrolocation.lab.args import int_at_least
+from electrolocation.lab.stats import stop_words
+from electrolocation.models.profiles import builtin_profiles, read_profile
 
-MAX_GAINS = 4
+PROFILES = tuple(builtin_profiles())
+DEFAULT_PROFILE = "paper"
+
+
+def load_profile(name_or_path: str, *, source: str | None = None) -> tuple[EstimatorConfig, tuple[str, ...], dict]:
+    """(config, the controllers a table compares, the keys as written) of a profile or settings
+    file; ConfigError naming the file and key."""
+    where = source or str(name_or_path)
+    raw = _read(name_or_path)
+    compare = raw.pop("compare", None)
+    config = EstimatorConfig.from_dict(raw, source=where)
+    return config, (config.controller,) if compare is None else _compare(compare, where), raw
+
+
+def _read(name_or_path) -> dict:
+    try:
+        return read_profile(name_or_path)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def _compare(compare, where: str) -> tuple[str, ...]:
+    names = (compare,) if isinstance(compare, str) else tuple(compare) if isinstance(compare, list) else None
+    bad = [c for c in names or () if c not in CONTROLLERS]
+    if not names or bad:
+        raise ConfigError(f"{where}: compare must list controllers, any of {', '.join(CONTROLLERS)}; got {compare!r}")
+    return names
+
+
+def parse_set(text: str) -> tuple[str, object]:
+    """``key=value`` -> (key, value): the value read as TOML (``1``, ``0.35``, ``true``, ``[1, 0.1]``),
+    else as a bare word or list (``move``, ``1,0.1``); the schema checks it."""
+    key, eq, value = str(text).partition("=")
+    key, value = key.strip(), value.strip()
+    if not eq or not key:
+        raise UsageError(f"--set {text!r}: expected KEY=VALUE, e.g. --set stop_spread_mm=5 (the settings: "
+                         f"{', '.join(KEYS)})")
+    try:
+        return key, tomllib.loads(f"v = {value}")["v"]
+    except tomllib.TOMLDecodeError:
+        return key, value
+
+
+def describe_profiles(*, table: bool = False) -> str:
+    """Each built-in profile in a few words (its stop rule and what differs from the paper's)."""
+    out = []
+    base = EstimatorConfig()
+    for name in PROFILES:
+        cfg, compare, _ = load_profile(name)
+        ctrl = ",".join(compare) if table else cfg.controller
+        diff = [f"{k}={_show(getattr(cfg, k))}" for k in cfg.differences(base) if k != "controller"]
+        out.append(f"{name}: {ctrl}, until {stop_words(cfg.stop_rule, cfg.stop_spread_mm)} or {cfg.max_steps} steps"
+                   + (f" ({', '.join(diff)})" if diff else ""))
+    return "; ".join(out)
+
+
+def _show(v) -> str:
+    return ",".join(f"{f:g}" for f in v) if isinstance(v, tuple) else f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def add_config_arguments(p, *, several: bool = False, controller_help: str = "", controller: bool = True) -> None:
+    """--profile, --config, --set, and the shortcuts --controller (a comma list if ``several``;
+    none if not ``controller``) and --particles."""
+    g = p.add_argument_group("estimator settings (profile, then --config, then --set, then the shortcuts; "
+                             "docs/estimator.md lists every key)")
+    g.add_argument("--profile", choices=PROFILES, default=DEFAULT_PROFILE,
+                   help=f"named settings (models/profiles/NAME.toml; default {DEFAULT_PROFILE}): "
+                        + describe_profiles(table=several))
+    g.add_argument("--config", metavar="FILE.toml", help="settings from a TOML file of the same keys, over the profile's")
+    g.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="set_values",
+                   help=f"one setting (repeatable), over the file's: e.g. --set stop_spread_mm=5 --set jitter=move "
+                        f"--set gain_factors=1,0.1. Keys: {', '.join(KEYS)}")
+    names = ["--controller", "--controllers"] if several else ["--controller"]
+    if controller:
+        g.add_argument(*names, dest="controller", default=None, metavar="A,B" if several else "NAME",
+                       help=(controller_help or ("controllers to compare, comma-separated (default: the profile's "
+                                                 "'compare'; paper: random-walk,min-variance)" if several else
+                                                 "how the next move is chosen (default: the profile's; paper: "
+                                                 "min-variance)"))
+                       + f"; any of {', '.join(CONTROLLERS)}. Same as --set controller=NAME")
+    else:
+        p.set_defaults(controller=None)
+    g.add_argument("--particles", type=int_at_least(10), default=None, metavar="M",
+                   help="particles M (default: the profile's; paper: 2500). Same as --set n_particles=M")
 
 
 @dataclass(frozen=True)
-class Profile:
-    name: str
-    controller: str                   # locate, demo
-    controllers: tuple[str, ...]      # table1, table2
-    gain_factors: tuple[float, ...]   # amplifier gains, as factors of the scene's; the first is where a run starts
-    stop_rule: str
-    stop_mm: float
-    jitter: str
-    depth_sd_mm: float = 0.0          # > 0: the target's height in the belief (estimator.depth)
-    image_step_mm: float = 0.0        # > 0: the image refined to this step with the field model (twin.images.refined)
+class Settings:
+    """A run's estimator settings: the config, the controllers a table compares (each a config
+    with that controller), the profile's name and the keys set by hand (not the profile's)."""
 
-    def __post_init__(self):
-        if self.controller not in CONTROLLERS or not set(self.controllers) <= set(CONTROLLERS):
-            raise ValueError(f"Profile {self.name!r}: unknown controller")
-        if self.stop_rule not in STOP_RULES or self.jitter not in JITTERS:
-            raise ValueError(f"Profile {self.name!r}: bad stop rule or jitter")
-        if self.gain_factors[0] != 1.0 or not self.stop_mm > 0:
-            raise ValueError(f"Profile {self.name!r}: the first gain factor must be 1 and stop_mm > 0")
+    config: EstimatorConfig
+    controllers: tuple[str, ...]
+    profile: str
+    given: frozenset
+
+    def configs(self) -> list[EstimatorConfig]:
+        """One config per controller compared."""
+        return [replace(self.config, controller=c) for c in self.controllers]
+
+    def soften(self, scenes, command: str) -> "Settings":
+        """The profile's target height and refined image left off, with a note, for scenes they
+        cannot apply to: no target of finite height (a map, a column target), an image grid
+        already as fine as the step. A value set by hand is kept (the command refuses it)."""
+        cfg = self.config
+        if cfg.depth_sd_mm > 0 and "depth_sd_mm" not in self.given:
+            odd = [sc.name for sc in scenes if sc.task != "target" or (sc.objects and sc.objects[0].shape == "cylinder")]
+            if odd:
+                note(command, f"the profile's target height in the belief is left off: {', '.join(odd)} "
+                              f"{'has' if len(odd) == 1 else 'have'} no target of finite height")
+                cfg = replace(cfg, depth_sd_mm=0.0)
+        if cfg.image_step_mm > 0 and "image_step_mm" not in self.given:
+            # lazy: twin.images loads the field model, which the command line's start-up does without
+            from electrolocation.twin.images import image_step_problem
+            for sc in scenes:
+                problem = image_step_problem(cfg.image_step_mm * 1e-3, sc.image_grid.step_m,
+                                             source=f"the image of scene {sc.name!r}")
+                if problem:
+                    note(command, f"the profile's refined image is left off: {problem}")
+                    cfg = replace(cfg, image_step_mm=0.0)
+                    break
+        return replace(self, config=cfg)
+
+    def without_image_step(self, command: str, why: str) -> "Settings":
+        note(command, f"the profile's refined image is left off: {why}")
+        return replace(self, config=replace(self.config, image_step_mm=0.0))
 
 
-PROFILES = {
-    "paper": Profile("paper", "min-variance", ("random-walk", "min-variance"), (1.0,), "trace", 10.0, "fixed"),
-    "precise": Profile("precise", "info-gain", ("info-gain",), (1.0, 0.1), "unimodal", 0.35, "move",
-                       depth_sd_mm=1.0, image_step_mm=1.0),
-}
+def note(command: str, text: str) -> None:
+    print(f"electrolocate {command}: note: {text}", file=sys.stderr)
 
 
-def parse_gains(text: str) -> tuple[float, ...]:
-    """``--gains 1,0.1`` -> (1.0, 0.1): amplifier gains as factors of the scene's, 1 first."""
-    parts = [p.strip() for p in str(text).split(",")]
+def settings_from_args(args, *, several: bool = False, defaults: dict | None = None) -> Settings:
+    """The run's settings from --profile, --config, --set and the shortcuts (module docstring);
+    ``defaults``: the command's own, over the profile's. Each source's keys and values are checked
+    on their own (the message names the source), the combination once, at the end. UsageError
+    (exit 2) naming a bad key or value."""
+    profile = args.profile
     try:
-        vals = [float(p) for p in parts]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected factors of the scene's gain separated by commas, e.g. 1,0.1; "
-                                         f"got {text!r}") from None
-    if not all(math.isfinite(v) and v > 0 for v in vals):
-        raise argparse.ArgumentTypeError(f"every gain factor must be > 0, got {text!r}")
-    if len(set(vals)) != len(vals):
-        raise argparse.ArgumentTypeError(f"a gain factor is repeated in {text!r}")
-    if 1.0 not in vals:
-        raise argparse.ArgumentTypeError(f"the factors must include 1 (the scene's gain, where a run starts), "
-                                         f"got {text!r}")
-    if len(vals) > MAX_GAINS:
-        raise argparse.ArgumentTypeError(f"at most {MAX_GAINS} gains, got {len(vals)} in {text!r}")
-    vals.remove(1.0)
-    return (1.0, *vals)
+        _, compare, values = load_profile(profile, source=f"--profile {profile}")
+        values = {**values, **(defaults or {})}
+        given: dict = {}
+        sources: list[tuple[str, dict]] = []
+        path = args.config
+        if path:
+            raw = _read(path)
+            file_compare = raw.pop("compare", None)
+            sources.append((f"--config {path}", raw))
+            if file_compare is not None:
+                compare = _compare(file_compare, f"--config {path}")
+        for text in args.set_values:
+            key, value = parse_set(text)
+            sources.append((f"--set {text}", {key: value}))
+        controllers = None
+        shortcut = args.controller
+        if shortcut is not None:
+            names = tuple(c.strip() for c in str(shortcut).split(",") if c.strip())
+            bad = [c for c in names if c not in CONTROLLERS]
+            if bad or not names or (len(names) > 1 and not several):
+                raise ConfigError(f"--controller {shortcut}: " + (f"unknown controller(s) {', '.join(bad)}" if bad
+                                                                  else "one controller here" if names
+                                                                  else "no controller given")
+                                  + f"; choose from {', '.join(CONTROLLERS)}")
+            sources.append(("--controller", {"controller": names[0]}))
+            controllers = names
+        if args.particles is not None:
+            sources.append(("--particles", {"n_particles": args.particles}))
+        for source, d in sources:
+            EstimatorConfig.from_dict(d, source=source)      # its keys and values, named by their source
+            given.update(d)
+        config = EstimatorConfig.from_dict({**values, **given}, source="the settings")
+    except ConfigError as exc:
+        raise UsageError(str(exc)) from None
+    if controllers is None:
+        controllers = (config.controller,) if "controller" in given else compare
+    return Settings(config, tuple(controllers) if several else (config.controller,), profile, frozenset(given))
 
-
-def add_profile_arguments(p: argparse.ArgumentParser, *, table: bool = False) -> None:
-    """--profile, --stop-mm, --stop-rule, --gains, --jitter (defaults: the profile's)."""
-    from electrolocation.lab.args import non_negative_float, positive_float
-    g = p.add_argument_group("estimator profile (any option given wins over the profile's value)")
-    g.add_argument("--profile", choices=sorted(PROFILES), default="paper",
-                   help="paper: the paper's protocol (default); precise: the configuration measured best "
-                        "against the accuracy targets (" + _describe(PROFILES["precise"], table) + ")")
-    g.add_argument("--stop-mm", type=positive_float, default=None, metavar="T",
-                   help="stop when sqrt(trace P) <= T mm (paper: 10)")
-    g.add_argument("--stop-rule", choices=STOP_RULES, default=None,
-                   help="trace: the spread alone (paper); unimodal: and the cloud is one mode")
-    g.add_argument("--gains", type=parse_gains, default=None, metavar="F1,F2",
-                   help="amplifier gains to choose from, as factors of the scene's (paper: 1, no switching; "
-                        "e.g. 1,0.1: the scene's gain and a tenth of it)")
-    g.add_argument("--jitter", choices=JITTERS, default=None,
-                   help="fixed: the paper's 1 mm after resampling; adaptive: a kernel that shrinks with the cloud; "
-                        "move: resample-move, Metropolis-Hastings moves on the posterior of every reading so far")
-    g.add_argument("--depth-sd", type=non_negative_float, default=None, metavar="MM",
-                   help="> 0: the target's height in the belief too, with this prior sd in mm (how well its "
-                        "height is known, e.g. 1 for a target put back by hand); 0: the recorded height "
-                        "(paper, default)")
-    g.add_argument("--image-step", type=non_negative_float, default=None, metavar="MM",
-                   help="> 0: the electric image refined to cells this many mm apart with the field model's "
-                        "shape (the image minus the model's reading, interpolated, plus the model's on the "
-                        "finer cells; at most the image's own step, at least 0.25); 0: straight lines between "
-                        "the image's own cells (paper, default)")
-
-
-def _describe(pr: Profile, table: bool) -> str:
-    ctrl = ",".join(pr.controllers) if table else pr.controller
-    return (f"{ctrl}, gains {','.join(f'{f:g}' for f in pr.gain_factors)}, stop rule {pr.stop_rule} at "
-            f"{pr.stop_mm:g} mm, jitter {pr.jitter}"
-            + (f", the target's height in the belief with sd {pr.depth_sd_mm:g} mm" if pr.depth_sd_mm > 0 else "")
-            + (f", the image refined to {pr.image_step_mm:g} mm" if pr.image_step_mm > 0 else ""))
-
-
-def resolve_profile(args, *, table: bool = False) -> Profile:
-    """Fill the options left unset from ``args.profile`` and return the profile. Sets
-    ``args.controller`` (or ``args.controllers`` for a table, as 'A,B'), ``stop_mm``,
-    ``stop_rule``, ``gains``, ``jitter``, ``depth_sd`` and ``image_step``."""
-    pr = PROFILES[getattr(args, "profile", None) or "paper"]
-    if table:
-        if getattr(args, "controllers", None) is None:
-            args.controllers = ",".join(pr.controllers)
-    elif getattr(args, "controller", None) is None:
-        args.controller = pr.controller
-    args.depth_sd_from_profile = getattr(args, "depth_sd", None) is None
-    args.image_step_from_profile = getattr(args, "image_step", None) is None
-    for name, value in (("stop_mm", pr.stop_mm), ("stop_rule", pr.stop_rule), ("gains", pr.gain_factors),
-                        ("jitter", pr.jitter), ("depth_sd", pr.depth_sd_mm), ("image_step", pr.image_step_mm)):
-        if getattr(args, name, None) is None:
-            setattr(args, name, value)
-    return pr
-
-
-def drop_profile_depth(args, scenes, command: str) -> None:
-    """The profile's target height applies to target scenes with a target of finite height; for
-    others (a map, a column target) it is left off, with a note. A ``--depth-sd`` given by hand is
-    not touched (it is refused there, by the command's checks)."""
-    import sys
-    if not (getattr(args, "depth_sd_from_profile", False) and (args.depth_sd or 0.0) > 0):
-        return
-    odd = [sc.name for sc in scenes if sc.task != "target" or (sc.objects and sc.objects[0].shape == "cylinder")]
-    if odd:
-        print(f"electrolocate {command}: note: the profile's target height in the belief is left off: "
-              f"{', '.join(odd)} {'has' if len(odd) == 1 else 'have'} no target of finite height", file=sys.stderr)
-        args.depth_sd = 0.0
-
-
-def drop_profile_image_step(args, scenes, command: str) -> None:
-    """The profile's refined image, for a scene whose image grid is already as fine as the step,
-    is left off, with a note. An ``--image-step`` given by hand is not touched (the command's
-    checks refuse what cannot apply)."""
-    from electrolocation.twin.images import image_step_problem
-    if not (getattr(args, "image_step_from_profile", False) and (args.image_step or 0.0) > 0):
-        return
-    for sc in scenes:
-        problem = image_step_problem(args.image_step * 1e-3, sc.image_grid.step_m, source=f"the image of scene {sc.name!r}")
-        if problem:
-            note_profile_image_step_off(args, command, problem)
-            return
-
-
-def note_profile_image_step_off(args, command: str, why: str) -> None:
-    """Leave the profile's refined image off, saying why on stderr."""
-    import sys
-    print(f"electrolocate {command}: note: the profile's refined image is left off: {why}", file=sys.stderr)
-    args.image_step = 0.0

@@ -23,11 +23,15 @@ from pathlib import Path
 
 import numpy as np
 
-from electrolocation.lab.executors import ExecutorSpec, run_keyed
-from electrolocation.lab.experiments import TableError, TrialLog, TrialSpec, _bar, run_trial, stable_id
+from electrolocation.estimator.config import EstimatorConfig
 from electrolocation.estimator.image import ElectricImage
-from electrolocation.twin.images import model_image, load_image
+from electrolocation.lab.backends import survey
+from electrolocation.lab.executors import ExecutorSpec, run_keyed
+from electrolocation.lab.experiments import TableError, TrialLog, _bar, stable_id
 from electrolocation.lab.sweep_spec import Sweep
+from electrolocation.lab.trial import TrialSpec, run_spec
+from electrolocation.twin.field import field_metadata
+from electrolocation.twin.images import load_image, model_image
 
 
 def _variant_image(job) -> ElectricImage:
@@ -36,7 +40,6 @@ def _variant_image(job) -> ElectricImage:
         # off the grid: the baseline policy, as for a recorded image (a variant's own scene
         # text does not exist, so the image could not re-create its model on reload)
         return model_image(scene, off_grid="baseline")
-    from electrolocation.lab.experiments import survey
     return survey(backend, scene, np.random.default_rng(np.random.SeedSequence(list(seed))), n_readings=n)
 
 
@@ -46,26 +49,30 @@ def variant_label(params) -> str:
 
 
 def sweep_specs(sweep: Sweep, images: dict[int, ElectricImage]) -> tuple[dict[str, TrialSpec], dict[str, dict]]:
-    """Every trial of the sweep, keyed by cell, seed, start and controller; and each key's cell."""
+    """Every trial of the sweep, keyed by cell, seed, start and controller; and each key's cell.
+    The estimator grid's variants of a scene variant share its image, starts and seeds."""
     specs, cells = {}, {}
     variants = sweep.variants()
+    settings = sweep.estimator_variants()
     for seed in sweep.seeds:
         rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5EEB]))
         starts = sweep.scene.start_box.sample(rng, sweep.trials)
         for vi, (params, scene) in enumerate(variants):
-            label = variant_label(params)
-            for m in sweep.particles:
-                cell = {"params": dict(params), "n_particles": m}
-                for si, st in enumerate(starts):
-                    for ctrl in sweep.controllers:
-                        s = TrialSpec(condition=sweep.scene.name, controller=ctrl, start_index=si,
-                                      start_mm=(float(st[0] * 1e3), float(st[1] * 1e3)),
-                                      seed=(seed, stable_id(label), m, si, stable_id(ctrl)),
-                                      backend=sweep.backend, image_path="",
-                                      method=sweep.method, n_particles=m, scene_obj=scene, image_obj=images[vi],
-                                      key_prefix=f"{label};M={m};seed={seed};{ctrl}/")
-                        specs[s.key] = s
-                        cells[s.key] = {**cell, "controller": ctrl, "sweep_seed": seed}
+            scene_label = variant_label(params)
+            for eparams, values in settings:
+                label = variant_label(params + eparams)
+                for m in sweep.particles:
+                    cell = {"params": dict(params + eparams), "n_particles": m}
+                    for si, st in enumerate(starts):
+                        for ctrl in sweep.controllers:
+                            s = TrialSpec(condition=sweep.scene.name, start_index=si,
+                                          start_mm=(float(st[0] * 1e3), float(st[1] * 1e3)),
+                                          seed=(seed, stable_id(scene_label), m, si, stable_id(ctrl)),
+                                          backend=sweep.backend, config=sweep.config(values, ctrl, m),
+                                          scene_obj=scene, image_obj=images[vi],
+                                          key_prefix=f"{label};M={m};seed={seed};{ctrl}/")
+                            specs[s.key] = s
+                            cells[s.key] = {**cell, "controller": ctrl, "sweep_seed": seed}
     return specs, cells
 
 
@@ -74,7 +81,6 @@ def run_sweep(sweep: Sweep, out_dir, *, executor_spec: ExecutorSpec = ExecutorSp
               progress: bool = True) -> dict:
     out = Path(out_dir)
     (out / "images").mkdir(parents=True, exist_ok=True)
-    from electrolocation.twin.field import field_metadata
     log = TrialLog(out, resume=resume, overwrite=overwrite, manifest={"sweep": sweep.text, "backend": sweep.backend,
                                                                       "field": field_metadata(sweep.scene)})
     (out / "sweep.toml").write_text(sweep.text, encoding="utf-8")
@@ -107,7 +113,7 @@ def run_sweep(sweep: Sweep, out_dir, *, executor_spec: ExecutorSpec = ExecutorSp
     specs = {k: s for k, s in all_specs.items() if k not in log.done}
     bar = _bar(len(specs), "trials", progress)
     with log:
-        run_keyed(run_trial, specs, executor_spec=executor_spec,
+        run_keyed(run_spec, specs, executor_spec=executor_spec,
                   on_result=lambda key, rec: log.write(key, {**rec, **cell_of[key]}), on_failure=log.fail,
                   on_progress=bar.update)
     bar.close()
@@ -129,7 +135,7 @@ def summarise(recs, param_names) -> list[dict]:
     rate, median error (all trials, failures included) and median steps."""
     cells: dict[tuple, list] = {}
     for r in recs:
-        key = (tuple(float(r["params"][k]) for k in param_names), r["controller"], int(r["n_particles"]))
+        key = (tuple(_value(r["params"][k]) for k in param_names), r["controller"], int(r["n_particles"]))
         cells.setdefault(key, []).append(r)
     rows = []
     for key in sorted(cells):
@@ -141,6 +147,15 @@ def summarise(recs, param_names) -> list[dict]:
                      "median_error_mm": float(np.median(errs)) if errs else float("nan"),
                      "median_steps": float(np.median([r["steps"] for r in rs]))})
     return rows
+
+
+def _value(v):
+    """A grid value as a row shows it: a number as a float, a list (gain factors) as a tuple, a name as it is."""
+    if isinstance(v, bool) or isinstance(v, str):
+        return v
+    if isinstance(v, (list, tuple)):
+        return tuple(float(x) for x in v)
+    return float(v)
 
 
 def summary_csv(rows) -> str:

@@ -17,7 +17,13 @@ A sweep file (TOML) looks like::
     [grid]                              # every combination of these values is one scene variant
     "amplifier.gain" = [2.5e4, 5e4, 1e5]
 
-Grid keys speak the scene file's units: ``amplifier.gain``,
+    [estimator]                         # settings of every cell (electrolocation.estimator.config keys)
+    jitter = "adaptive"
+
+Grid keys are a scene's or the estimator's. ``estimator.<key>`` is any setting of
+:class:`electrolocation.estimator.config.EstimatorConfig` but the controller (``controllers``
+above): e.g. ``"estimator.stop_spread_mm" = [5, 10]``; its variants share their scene's image,
+starts and per-trial seeds, so they are compared trial by trial. Scene keys speak the scene file's units: ``amplifier.gain``,
 ``amplifier.input_noise_uv``, ``amplifier.output_noise_mv``,
 ``water.conductivity_us_per_cm``, ``target.diameter_mm`` (a sphere keeps its top
 where it was, so the gap under the electrodes stays the paper's 3 mm) and
@@ -33,10 +39,12 @@ import tomllib
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from electrolocation.estimator.config import KEYS, ConfigError, EstimatorConfig
 from electrolocation.estimator.controllers import CONTROLLERS    # the same controllers as every command
 from electrolocation.models.scene import IMPERFECTION_KEYS, Scene, SceneError, builtin_scenes, load_scene
 
 METHODS = ("fast", "exact")
+ESTIMATOR = "estimator."             # grid keys of the estimator's settings
 
 
 def _gain(scene, v):
@@ -99,7 +107,7 @@ class Cell:
 
     @property
     def label(self) -> str:
-        p = ",".join(f"{k}={v:g}" for k, v in self.params)
+        p = ",".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in self.params)
         return f"{p}|{self.controller}|M={self.n_particles}"
 
 
@@ -118,12 +126,33 @@ class Sweep:
     source: str
     text: str
     method: str = "fast"               # min-variance's, expected-variance's and info-gain's (--method)
+    estimator: tuple = ()              # ((key, value), ...): the [estimator] table, every cell's settings
+
+    @property
+    def scene_grid(self):
+        return tuple((k, v) for k, v in self.grid if not k.startswith(ESTIMATOR))
+
+    @property
+    def estimator_grid(self):
+        return tuple((k, v) for k, v in self.grid if k.startswith(ESTIMATOR))
+
+    def estimator_variants(self) -> list[tuple[tuple[tuple[str, object], ...], dict]]:
+        """Every combination of the estimator grid's values, with the settings it makes (the
+        [estimator] table's and the grid's; the cell adds controller, method and particles)."""
+        keys = [k for k, _ in self.estimator_grid]
+        return [(tuple(zip(keys, values)), {**dict(self.estimator), **{k[len(ESTIMATOR):]: v for k, v in zip(keys, values)}})
+                for values in itertools.product(*(vals for _, vals in self.estimator_grid))]
+
+    def config(self, settings: dict, controller: str, n_particles: int) -> EstimatorConfig:
+        """A cell's EstimatorConfig."""
+        return EstimatorConfig.from_dict({**settings, "controller": controller, "method": self.method,
+                                          "n_particles": n_particles})
 
     def variants(self) -> list[tuple[tuple[tuple[str, float], ...], Scene]]:
-        """Every combination of the grid's values, with the scene it makes."""
-        keys = [k for k, _ in self.grid]
+        """Every combination of the scene grid's values, with the scene it makes."""
+        keys = [k for k, _ in self.scene_grid]
         out = []
-        for values in itertools.product(*(vals for _, vals in self.grid)):
+        for values in itertools.product(*(vals for _, vals in self.scene_grid)):
             scene = self.scene
             for k, v in zip(keys, values):
                 scene = PARAMETERS[k][0](scene, v)
@@ -131,8 +160,8 @@ class Sweep:
         return out
 
     def cells(self) -> list[Cell]:
-        return [Cell(params, c, m) for params, _ in self.variants() for c in self.controllers
-                for m in self.particles]
+        return [Cell(params + eparams, c, m) for params, _ in self.variants() for eparams, _ in self.estimator_variants()
+                for c in self.controllers for m in self.particles]
 
 
 _KEYS = {"name": str, "scene": str, "controllers": list, "method": str, "particles": list, "trials": int,
@@ -148,8 +177,8 @@ def parse_sweep(text: str, source: str = "<string>") -> Sweep:
     except tomllib.TOMLDecodeError as exc:
         raise SceneError(f"{source}: not valid TOML: {exc}") from None
     for t in raw:
-        if t not in ("sweep", "grid"):
-            raise fail(t, "unknown table; expected 'sweep' and 'grid'")
+        if t not in ("sweep", "grid", "estimator"):
+            raise fail(t, "unknown table; expected 'sweep', 'grid' and 'estimator'")
     sw = raw.get("sweep")
     if not isinstance(sw, dict):
         raise fail("sweep", "missing [sweep] table")
@@ -191,9 +220,34 @@ def parse_sweep(text: str, source: str = "<string>") -> Sweep:
     readings = sw.get("image_readings", 10)
     if readings < 2:
         raise fail("sweep.image_readings", f"must be >= 2, got {readings}")
+    fixed = raw.get("estimator", {})
+    if not isinstance(fixed, dict) or {"controller", "method", "n_particles"} & set(fixed):
+        raise fail("estimator", "a table of settings other than controller, method and n_particles (the [sweep] "
+                                "table's controllers, method and particles)")
+    try:
+        EstimatorConfig.from_dict(fixed)
+    except ConfigError as exc:
+        raise fail("estimator", str(exc)) from None
     grid_raw = raw.get("grid", {})
     grid = []
     for k, vals in grid_raw.items():
+        if k.startswith(ESTIMATOR):
+            key = k[len(ESTIMATOR):]
+            if key not in KEYS or key in ("controller", "method", "n_particles"):
+                raise fail(f"grid.{k}", f"unknown estimator setting; expected one of "
+                                        f"{', '.join(x for x in KEYS if x not in ('controller', 'method', 'n_particles'))}"
+                                        f" (controllers, method and particles are the [sweep] table's)")
+            if not isinstance(vals, list) or not vals:
+                raise fail(f"grid.{k}", f"expected a non-empty list of values, got {vals!r}")
+            for v in vals:
+                try:
+                    EstimatorConfig.from_dict({**fixed, key: v})
+                except ConfigError as exc:
+                    raise fail(f"grid.{k}", f"value {v!r}: {exc}") from None
+            if len({repr(v) for v in vals}) != len(vals):
+                raise fail(f"grid.{k}", f"repeated values in {vals!r}")
+            grid.append((k, tuple(tuple(v) if isinstance(v, list) else v for v in vals)))
+            continue
         if k not in PARAMETERS:
             raise fail(f"grid.{k}", f"unknown parameter; expected one of {sorted(PARAMETERS)}")
         if not isinstance(vals, list) or not vals or not all(
@@ -211,7 +265,8 @@ def parse_sweep(text: str, source: str = "<string>") -> Sweep:
         raise fail("grid.target.diameter_mm", f"only for a sphere or cylinder target, not a {scene.target.shape}")
     return Sweep(name=sw.get("name", Path(source).stem), scene=scene, grid=tuple(grid), controllers=controllers,
                  particles=particles, trials=trials, seeds=seeds, backend=sw.get("backend", "twin"), image=image,
-                 image_readings=readings, source=source, text=text, method=method)
+                 image_readings=readings, source=source, text=text, method=method,
+                 estimator=tuple(fixed.items()))
 
 
 def load_sweep(path: str | Path) -> Sweep:

@@ -316,13 +316,17 @@ def no_work(monkeypatch):
     import electrolocation.estimator.loop as loop
     import electrolocation.estimator.survey as survey
     import electrolocation.lab.executors as executors
+    import electrolocation.lab.experiments as experiments
     import electrolocation.lab.mapping as mapping
     import electrolocation.lab.sweep as sweep     # imported here, so it binds the real run_keyed first
+    import electrolocation.lab.trial as trial
 
     def refuse(*a, **k):
         raise AssertionError("work started before the input was checked")
     monkeypatch.setattr(survey, "record_image", refuse)
     monkeypatch.setattr(loop, "localise", refuse)
+    monkeypatch.setattr(trial, "localise", refuse)        # where run_trial looks it up
     monkeypatch.setattr(executors, "run_keyed", refuse)
+    monkeypatch.setattr(experiments, "run_keyed", refuse)
     monkeypatch.setattr(sweep, "run_keyed", refuse)
     monkeypatch.setattr(mapping, "run_map", refuse)

@@ -1,5 +1,5 @@
-"""The accuracy options on the command line: --profile, --stop-mm, --stop-rule, --gains, --jitter,
---controller info-gain. Bad values exit 2 with one line before any work; the precise profile runs."""
+"""The accuracy settings on the command line: --profile, --set stop_spread_mm/stop_rule/gain_factors/
+jitter/depth_sd_mm/image_step_mm, --controller info-gain. Bad values exit 2 with one line before any work; the precise profile runs."""
 
 from __future__ import annotations
 
@@ -12,27 +12,27 @@ from tests.helpers import cli
 
 
 BAD = [
-    (["--stop-mm", "0"], "--stop-mm"),
-    (["--stop-mm", "-1"], "--stop-mm"),
-    (["--stop-mm", "nan"], "--stop-mm"),
-    (["--stop-mm", "inf"], "a finite number > 0"),
-    (["--stop-mm", "ten"], "--stop-mm"),
-    (["--stop-rule", "median"], "--stop-rule"),
+    (["--set", "stop_spread_mm=0"], "stop_spread_mm"),
+    (["--set", "stop_spread_mm=-1"], "stop_spread_mm"),
+    (["--set", "stop_spread_mm=nan"], "stop_spread_mm"),
+    (["--set", "stop_spread_mm=inf"], "a finite number > 0"),
+    (["--set", "stop_spread_mm=ten"], "stop_spread_mm"),
+    (["--set", "stop_rule=median"], "stop_rule"),
     (["--profile", "fastest"], "--profile"),
-    (["--gains", "0.1"], "must include 1"),
-    (["--gains", "1,0"], "> 0"),
-    (["--gains", "1,1"], "repeated"),
-    (["--gains", "1,x"], "--gains"),
-    (["--gains", "1,0.5,0.2,0.1,0.05"], "at most"),
-    (["--jitter", "wide"], "--jitter"),
+    (["--set", "gain_factors=0.1"], "must include 1"),
+    (["--set", "gain_factors=1,0"], "> 0"),
+    (["--set", "gain_factors=1,1"], "repeated"),
+    (["--set", "gain_factors=1,x"], "gain_factors"),
+    (["--set", "gain_factors=1,0.5,0.2,0.1,0.05"], "at most"),
+    (["--set", "jitter=wide"], "jitter"),
     (["--controller", "info_gain"], "--controller"),
-    (["--depth-sd", "-1"], "--depth-sd"),
-    (["--depth-sd", "nan"], "--depth-sd"),
-    (["--depth-sd", "one"], "--depth-sd"),
-    (["--image-step", "-1"], "--image-step"),
-    (["--image-step", "one"], "--image-step"),
-    (["--image-step", "8"], "coarser than the grid of the image"),
-    (["--image-step", "0.1"], ">= 0.25 mm"),
+    (["--set", "depth_sd_mm=-1"], "depth_sd_mm"),
+    (["--set", "depth_sd_mm=nan"], "depth_sd_mm"),
+    (["--set", "depth_sd_mm=one"], "depth_sd_mm"),
+    (["--set", "image_step_mm=-1"], "image_step_mm"),
+    (["--set", "image_step_mm=one"], "image_step_mm"),
+    (["--set", "image_step_mm=8"], "coarser than the grid of the image"),
+    (["--set", "image_step_mm=0.1"], ">= 0.25 mm"),
 ]
 
 
@@ -40,8 +40,8 @@ BAD = [
 @pytest.mark.parametrize("extra,needle", BAD)
 def test_bad_values_exit_2_with_one_line(capsys, tmp_path, command, extra, needle):
     if command in ("table1", "table2") and extra[0] == "--controller":
-        extra = ["--controllers", "info-gain,bogus"]
-        needle = "--controllers"
+        extra = ["--controllers", "info-gain,bogus"]       # the old spelling, an alias of --controller
+        needle = "--controller"
     head = [command, "large-delrin-fresh"] if command == "locate" else [command]
     out_opt = ["--out", str(tmp_path / "o")] if command != "locate" else []
     code, out, err = cli(capsys, *head, "--backend", "model", *out_opt, *extra)
@@ -56,7 +56,7 @@ def test_gain_switching_with_one_image_file_says_what_it_needs(capsys, tmp_path)
     from electrolocation.models.scene import load_scene
     from electrolocation.twin.images import model_image
     path = model_image(load_scene("small-steel-fresh"), off_grid="baseline").save(tmp_path / "im.npz")
-    code, out, err = cli(capsys, "locate", "small-steel-fresh", "--backend", "model", "--gains", "1,0.1",
+    code, out, err = cli(capsys, "locate", "small-steel-fresh", "--backend", "model", "--set", "gain_factors=1,0.1",
                          "--image", str(path))
     assert code == 2 and len(err.strip().splitlines()) == 1
     assert "no electric image for gain" in err and "one npz per gain" in err
@@ -73,7 +73,7 @@ def test_locate_with_the_precise_profile(capsys):
     # an option given wins over the profile's value
     code, out, err = cli(capsys, "locate", "small-steel-fresh", "--backend", "model", "--profile", "precise",
                          "--particles", "400", "--start", "20,-10", "--json", "--image", "model",
-                         "--controller", "expected-variance", "--gains", "1", "--stop-mm", "4")
+                         "--controller", "expected-variance", "--set", "gain_factors=1", "--set", "stop_spread_mm=4")
     rec = json.loads(out)
     assert rec["controller"] == "expected-variance" and rec["gain_factors"] == [1.0] and rec["stop_mm"] == 4.0
     assert "gains" not in rec and rec["stop_rule"] == "unimodal"
@@ -115,11 +115,11 @@ def test_locate_with_the_targets_height_in_the_belief(capsys):
     rec = json.loads(out)
     assert rec["depth_sd_mm"] == 1.0 and -3.0 <= rec["depth_mm"] <= 3.0
     assert rec["crb_height_mm"] >= rec["crb_mm"] > 0           # an unknown nuisance never lowers the bound
-    code, out, err = cli(capsys, *args, "--depth-sd", "0.5")
+    code, out, err = cli(capsys, *args, "--set", "depth_sd_mm=0.5")
     assert code == 0, err
     rec = json.loads(out)
     assert rec["depth_sd_mm"] == 0.5 and -1.5 <= rec["depth_mm"] <= 1.5 and rec["controller"] == "min-variance"
-    for extra in (["--profile", "precise", "--depth-sd", "0"], []):
+    for extra in (["--profile", "precise", "--set", "depth_sd_mm=0"], []):
         code, out, err = cli(capsys, *args, *extra)
         assert code == 0, err
         rec = json.loads(out)
@@ -128,15 +128,15 @@ def test_locate_with_the_targets_height_in_the_belief(capsys):
 
 @pytest.mark.parametrize("extra,needle", [
     (["global-six-cylinders"], "is a map"),
-    (["large-delrin-fresh", "--clutter", "ignore"], "do not combine"),
+    (["large-delrin-fresh", "--set", "clutter=ignore"], "do not combine"),
 ])
 def test_the_targets_height_is_refused_where_it_cannot_apply(capsys, extra, needle):
-    code, out, err = cli(capsys, "locate", *extra, "--backend", "model", "--depth-sd", "1")
+    code, out, err = cli(capsys, "locate", *extra, "--backend", "model", "--set", "depth_sd_mm=1")
     assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err, err
 
 
 def test_table2_refuses_the_height_before_any_work(capsys, tmp_path):
-    code, out, err = cli(capsys, "table2", "--backend", "model", "--depth-sd", "1", "--trials", "1",
+    code, out, err = cli(capsys, "table2", "--backend", "model", "--set", "depth_sd_mm=1", "--trials", "1",
                          "--out", str(tmp_path / "t"), "--no-progress")
     assert code == 2 and "is a map" in err, err
     assert not (tmp_path / "t" / "trials.jsonl").exists()
@@ -147,7 +147,7 @@ def test_table1_with_the_height_records_it_and_resumes_only_with_it(capsys, tmp_
     out = tmp_path / "t"
     base = ["table1", "--backend", "model", "--trials", "1", "--particles", "300", "--conditions",
             "large-delrin-fresh", "--controllers", "min-variance", "--out", str(out), "--no-progress"]
-    code, text, err = cli(capsys, *base, "--depth-sd", "1")
+    code, text, err = cli(capsys, *base, "--set", "depth_sd_mm=1")
     assert code == 0, err
     rows = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
     assert rows[0]["depth_sd_mm"] == 1.0 and "depth_mm" in rows[0]
@@ -165,7 +165,7 @@ def test_the_study_runs_arms_with_the_height_and_reports_its_bound():
     import bench_accuracy as ba
     arms = ba.arms_for(["info-gain"], ["unimodal"], [True], paper=False, depth=(False, True), depth_sd_mm=0.5)
     assert [a.label for a in arms] == ["info-gain.unimodal.gains.move", "info-gain.unimodal.gains.depth0.5.move"]
-    assert [a.depth_sd_mm for a in arms] == [0.0, 0.5]
+    assert [a.config.depth_sd_mm for a in arms] == [0.0, 0.5]
     trials = [dict(arm=arms[1].label, condition="large-delrin-fresh", error_mm=e, crb_mm=c, crb_height_mm=h,
                    steps=6, success=True, stopped=True)
               for e, c, h in ((1.0, 0.5, 1.0), (0.6, 0.4, 0.6), (2.0, 0.5, 0.8))]
@@ -194,10 +194,10 @@ def test_the_height_with_an_image_file_that_names_no_scene_and_a_wide_prior(caps
     np.savez(path, x_mm=im.x_m * 1e3, y_mm=im.y_m * 1e3, ave_v=im.ave_v, var_v=im.var_v)
     base = ["locate", "large-delrin-fresh", "--backend", "model", "--particles", "300", "--start", "20,-10",
             "--json"]
-    code, out, err = cli(capsys, *base, "--depth-sd", "1", "--image", str(path))
+    code, out, err = cli(capsys, *base, "--set", "depth_sd_mm=1", "--image", str(path))
     assert code == 0, err
     assert json.loads(out)["depth_sd_mm"] == 1.0
-    code, out, err = cli(capsys, *base, "--depth-sd", "50", "--image", "model")
+    code, out, err = cli(capsys, *base, "--set", "depth_sd_mm=50", "--image", "model")
     assert code == 0, err
     assert -77.0 < json.loads(out)["depth_mm"] <= 3.0 + 1e-9
 
@@ -211,19 +211,19 @@ def test_locate_with_the_refined_image(capsys):
     assert code == 0, err
     rec = json.loads(out)
     assert rec["image_step_mm"] == 1.0 and rec["depth_sd_mm"] == 1.0
-    code, out, err = cli(capsys, *args, "--image-step", "2")
+    code, out, err = cli(capsys, *args, "--set", "image_step_mm=2")
     assert code == 0, err
     rec = json.loads(out)
     assert rec["image_step_mm"] == 2.0 and rec["controller"] == "min-variance"
-    for extra in (["--profile", "precise", "--image-step", "0"], []):
+    for extra in (["--profile", "precise", "--set", "image_step_mm=0"], []):
         code, out, err = cli(capsys, *args, *extra)
         assert code == 0, err
         assert "image_step_mm" not in json.loads(out)
 
 
 def test_the_refined_image_is_refused_with_clutter_and_the_profile_refines_a_maps_image(capsys, tmp_path):
-    code, out, err = cli(capsys, "locate", "large-delrin-fresh", "--backend", "model", "--image-step", "1",
-                         "--clutter", "ignore")
+    code, out, err = cli(capsys, "locate", "large-delrin-fresh", "--backend", "model", "--set", "image_step_mm=1",
+                         "--set", "clutter=ignore")
     assert code == 2 and len(err.strip().splitlines()) == 1 and "do not combine" in err, err
     code, out, err = cli(capsys, "locate", "global-six-cylinders", "--backend", "model", "--profile", "precise",
                          "--particles", "300", "--json", "--image", "model", "--start", "10,10")
@@ -250,15 +250,15 @@ def test_the_refined_image_is_checked_against_an_image_files_own_grid(capsys, tm
     im = model_image(scene, off_grid="baseline")
     uneven = replace(im, x_m=np.concatenate([im.x_m[:-1], [im.x_m[-1] + 1e-3]])).save(tmp_path / "u.npz")
     base = ["locate", "large-delrin-fresh", "--backend", "model", "--particles", "300", "--start", "20,-10", "--json"]
-    code, out, err = cli(capsys, *base, "--image", str(coarse), "--image-step", "6")
+    code, out, err = cli(capsys, *base, "--image", str(coarse), "--set", "image_step_mm=6")
     assert code == 0 and json.loads(out)["image_step_mm"] == 6.0, err
-    code, out, err = cli(capsys, *base, "--image", str(fine), "--image-step", "3")
+    code, out, err = cli(capsys, *base, "--image", str(fine), "--set", "image_step_mm=3")
     assert code == 2 and len(err.strip().splitlines()) == 1, err
     assert "the image file" in err and "(2 mm)" in err, err
-    code, out, err = cli(capsys, *base, "--image", str(uneven), "--image-step", "1")
+    code, out, err = cli(capsys, *base, "--image", str(uneven), "--set", "image_step_mm=1")
     assert code == 2 and len(err.strip().splitlines()) == 1 and "not evenly spaced along x" in err, err
     for path in (uneven, finer):
-        code, out, err = cli(capsys, *base, "--image", str(path), "--profile", "precise", "--gains", "1")
+        code, out, err = cli(capsys, *base, "--image", str(path), "--profile", "precise", "--set", "gain_factors=1")
         assert code == 0, err
         assert "refined image is left off" in err and "image_step_mm" not in json.loads(out), err
 
@@ -267,14 +267,15 @@ def test_locate_and_a_table_trial_use_the_refined_image(capsys, tmp_path):
     """Refining the 4 mm model image to 1 mm gives the model image at 1 mm exactly, so a run on
     the refined image is the run on a 1 mm model image file, reading for reading; and the same
     for a table's trial."""
-    from electrolocation.lab.experiments import TrialSpec, run_trial
+    from electrolocation.estimator.config import EstimatorConfig
+    from electrolocation.lab.trial import TrialSpec, run_spec
     from electrolocation.models.scene import load_scene
     from electrolocation.twin.images import model_image
     scene = load_scene("small-steel-fresh")
     path = model_image(scene, step_m=1e-3).save(tmp_path / "m1.npz")
     base = ["locate", "small-steel-fresh", "--backend", "model", "--particles", "400", "--start", "15,-10",
             "--json", "--seed", "3"]
-    code, out, err = cli(capsys, *base, "--image", "model", "--image-step", "1")
+    code, out, err = cli(capsys, *base, "--image", "model", "--set", "image_step_mm=1")
     assert code == 0, err
     refined_run = json.loads(out)
     code, out, err = cli(capsys, *base, "--image", str(path))
@@ -287,10 +288,12 @@ def test_locate_and_a_table_trial_use_the_refined_image(capsys, tmp_path):
     keys = ("error_mm", "estimate_mm", "path_mm", "steps", "crb_mm", "readings_v")
     assert {k: refined_run.get(k) for k in keys} == {k: file_run.get(k) for k in keys}
     assert refined_run["path_mm"] and len(refined_run["path_mm"]) > 1
-    spec = dict(condition="small-steel-fresh", controller="min-variance", start_index=0, start_mm=(15.0, -10.0),
-                seed=(3, 1), backend="model", image_path="", n_particles=300, scene_obj=scene)
-    a = run_trial(TrialSpec(**spec, image_obj=model_image(scene), image_step_mm=1.0))
-    b = run_trial(TrialSpec(**spec, image_obj=model_image(scene, step_m=1e-3)))
+    spec = dict(condition="small-steel-fresh", start_index=0, start_mm=(15.0, -10.0), seed=(3, 1), backend="model",
+                scene_obj=scene)
+    cfg = EstimatorConfig(controller="min-variance", n_particles=300)
+    a = run_spec(TrialSpec(**spec, config=EstimatorConfig(**{**cfg.to_dict(), "image_step_mm": 1.0}),
+                           image_obj=model_image(scene)))
+    b = run_spec(TrialSpec(**spec, config=cfg, image_obj=model_image(scene, step_m=1e-3)))
     assert a.pop("image_step_mm") == 1.0
     assert {k: a[k] for k in keys if k in a} == {k: b[k] for k in keys if k in b} and a["path_mm"]
 
@@ -306,9 +309,9 @@ def test_table1_with_the_refined_image_records_it_and_resumes_only_with_it(capsy
     assert code == 0, err
     assert "image_step_mm" not in json.loads((plain / "run.json").read_text())
     assert "image_step_mm" not in json.loads((plain / "trials.jsonl").read_text().splitlines()[0])
-    code, text, err = cli(capsys, *base, "--out", str(plain), "--resume", "--image-step", "1")
+    code, text, err = cli(capsys, *base, "--out", str(plain), "--resume", "--set", "image_step_mm=1")
     assert code == 2 and "image_step_mm" in err
-    code, text, err = cli(capsys, *base, "--out", str(fine), "--image-step", "1")
+    code, text, err = cli(capsys, *base, "--out", str(fine), "--set", "image_step_mm=1")
     assert code == 0, err
     rows = [json.loads(line) for line in (fine / "trials.jsonl").read_text().splitlines()]
     assert rows[0]["image_step_mm"] == 1.0
@@ -326,7 +329,7 @@ def test_the_study_runs_arms_with_the_refined_image():
                        image_step_mm=0.5)
     assert [a.label for a in arms] == ["info-gain.unimodal.gains.depth.move",
                                          "info-gain.unimodal.gains.depth.fine0.5.move"]
-    assert [a.image_step_mm for a in arms] == [0.0, 0.5]
+    assert [a.config.image_step_mm for a in arms] == [0.0, 0.5]
     assert ba.profile_label().endswith(".depth.fine.move")
     trials = [dict(arm=arms[1].label, condition="small-steel-fresh", error_mm=0.5, crb_mm=0.25, steps=6,
                    success=True, stopped=True)]

@@ -279,7 +279,7 @@ def test_a_localisation_failure_is_a_result_exit_0_with_success_false(capsys):
     """It cannot stop (a 0.01 mm stop threshold): FAILURE after 35 steps, which the run reports,
     not a run that failed."""
     code, out, err = cli(capsys, "locate", "large-delrin-fresh", "--backend", "model", "--particles", "200",
-                         "--stop-mm", "0.01", "--json")
+                         "--set", "stop_spread_mm=0.01", "--json")
     res = strict(out)
     assert code == 0, err
     assert res["success"] is False and res["steps"] == 35
@@ -502,11 +502,13 @@ def test_resume_into_a_folder_without_a_run_is_refused(capsys, tmp_path, no_work
 @pytest.mark.parametrize("command", ["table1", "sweep"])
 def test_ctrl_c_in_a_run_suggests_resume(capsys, tmp_path, monkeypatch, command):
     import electrolocation.lab.executors as executors
+    import electrolocation.lab.experiments as experiments
     import electrolocation.lab.sweep as sweep
 
     def interrupted(*a, **k):
         raise KeyboardInterrupt
     monkeypatch.setattr(executors, "run_keyed", interrupted)
+    monkeypatch.setattr(experiments, "run_keyed", interrupted)
     monkeypatch.setattr(sweep, "run_keyed", interrupted)
     argv = (["table1", "--backend", "model", "--trials", "1"] if command == "table1"
             else ["sweep", str(ROOT / "models" / "sweeps" / "gain-x-controller.toml")])
@@ -517,11 +519,11 @@ def test_ctrl_c_in_a_run_suggests_resume(capsys, tmp_path, monkeypatch, command)
 
 
 def test_ctrl_c_elsewhere_does_not_suggest_resume(capsys, monkeypatch):
-    import electrolocation.estimator.loop as loop
+    import electrolocation.lab.trial as trial
 
     def interrupted(*a, **k):
         raise KeyboardInterrupt
-    monkeypatch.setattr(loop, "localise", interrupted)
+    monkeypatch.setattr(trial, "localise", interrupted)      # where run_trial looks it up
     code, _, err = cli(capsys, "locate", "large-delrin-fresh", "--backend", "model")
     assert code == 130 and "interrupted" in err and "--resume" not in err
 

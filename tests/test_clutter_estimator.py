@@ -9,7 +9,8 @@ from scipy import stats
 
 from electrolocation.estimator.clutter import ClutterModel, log_likelihood_t
 from electrolocation.estimator.controllers import _predictions
-from electrolocation.estimator.loop import LoopConfig, localise
+from electrolocation.estimator.config import EstimatorConfig
+from electrolocation.estimator.loop import localise
 from electrolocation.estimator.particles import ParticleFilter
 from electrolocation.models.scene import load_scene
 from electrolocation.twin.electronics import Electronics
@@ -85,5 +86,5 @@ def test_a_localisation_runs_in_each_mode(scene, mode):
     backend = ModelBackend(scene, np.random.default_rng(4), start_xy_m=[0.02, 0.01])
     from electrolocation.estimator.controllers import make_controller
     res = localise(backend, image, scene.prior_box, make_controller("min-variance"), rng,
-                   config=LoopConfig(n_particles=400, max_steps=12), truth_xy_m=scene.truth_xy_m, clutter=cm)
+                   config=EstimatorConfig(n_particles=400, max_steps=12), truth_xy_m=scene.truth_xy_m, clutter=cm)
     assert 1 <= res.steps <= 12 and np.all(np.isfinite(res.estimate_m))

@@ -8,7 +8,8 @@ from scipy.stats import norm
 
 from electrolocation.estimator.controllers import (MinVariance, RandomWalk, _predictions, costs_exact, make_options)
 from electrolocation.twin.images import model_image
-from electrolocation.estimator.loop import LoopConfig, localise
+from electrolocation.estimator.config import EstimatorConfig
+from electrolocation.estimator.loop import localise
 from electrolocation.estimator.particles import ParticleFilter
 from electrolocation.estimator.recorder import HistoryRecorder
 from electrolocation.twin.model_backend import ModelBackend
@@ -85,7 +86,7 @@ def _recorded_states(scenes, n_particles, seeds):
             b = ModelBackend(scene, rng, start_xy_m=start)
             h = HistoryRecorder()
             localise(b, im, scene.prior_box, MinVariance("fast"), rng, recorder=h,
-                     config=LoopConfig(n_particles=n_particles, max_steps=12))
+                     config=EstimatorConfig(n_particles=n_particles, max_steps=12))
             by_step = {bl["step"]: bl for bl in h.beliefs}
             for d in h.decisions:
                 states.append((im, by_step[d["step"]]["particles"], d["options"]))
@@ -202,8 +203,8 @@ def _recorded_states_of(controller, scenes, n_particles, seeds, gains=False):
             b = ModelBackend(scene, rng, start_xy_m=scene.start_box.sample(rng, 1)[0])
             h = HistoryRecorder()
             localise(b, im, scene.prior_box, controller, rng, recorder=h,
-                     config=LoopConfig(n_particles=n_particles, max_steps=12, jitter="adaptive",
-                                       stop_spread_m=0.003))
+                     config=EstimatorConfig(n_particles=n_particles, max_steps=12, jitter="adaptive",
+                                       stop_spread_mm=3))
             by_step = {bl["step"]: bl for bl in h.beliefs}
             for d in h.decisions:
                 images = None

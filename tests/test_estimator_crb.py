@@ -11,7 +11,8 @@ from electrolocation.estimator import crb
 from electrolocation.estimator.backend import BackendBookkeeping, Measurement, check_limits
 from electrolocation.estimator.controllers import RandomWalk
 from electrolocation.estimator.image import ElectricImage
-from electrolocation.estimator.loop import LoopConfig, localise
+from electrolocation.estimator.config import EstimatorConfig
+from electrolocation.estimator.loop import localise
 from electrolocation.estimator.particles import ParticleFilter
 from electrolocation.models.scene import Box
 
@@ -146,7 +147,7 @@ def test_the_loop_reports_the_closed_form_bound():
     im = linear_image()
     rng = np.random.default_rng(3)
     truth = [0.012, -0.02]
-    cfg = LoopConfig(n_particles=500, max_steps=6, n_readings=3, stop_spread_m=1e-9)
+    cfg = EstimatorConfig(n_particles=500, max_steps=6, n_readings=3, stop_spread_mm=1e-06)
     res = localise(LinearWorld(truth, rng), im, PRIOR, RandomWalk(), rng, config=cfg, truth_xy_m=truth)
     assert res.steps == 6
     expected = np.sqrt(np.trace(np.linalg.inv(closed_form_j(18)))) * 1e3
@@ -160,7 +161,7 @@ def _mc_mse_x(jitter, trials=100, m=1000, steps=6, n=3, seed=0):
     errs = []
     for t in range(trials):
         rng = np.random.default_rng([seed, t])
-        cfg = LoopConfig(n_particles=m, max_steps=steps, n_readings=n, stop_spread_m=1e-9, paper_filter=True,
+        cfg = EstimatorConfig(n_particles=m, max_steps=steps, n_readings=n, stop_spread_mm=1e-06, paper_filter=True,
                          jitter=jitter)
         res = localise(LinearWorld(truth, rng), im, PRIOR, RandomWalk(), rng, config=cfg, truth_xy_m=truth)
         errs.append(res.estimate_m[0] - truth[0])

@@ -7,7 +7,8 @@ import pytest
 
 from electrolocation.estimator.depth import DepthFilter, DepthLayers, layer_offsets_m, layers_of
 from electrolocation.estimator.image import ElectricImage, ImageError
-from electrolocation.estimator.loop import LoopConfig, new_filter
+from electrolocation.estimator.config import EstimatorConfig
+from electrolocation.estimator.loop import new_filter
 from electrolocation.models.scene import Box
 
 from tests.helpers import make_scene, sphere
@@ -186,12 +187,12 @@ def test_loop_refuses_the_height_without_layers_and_bad_settings():
     rng = np.random.default_rng(6)
     box = Box(-0.03, 0.03, -0.03, 0.03)
     with pytest.raises(ImageError, match="depth layers"):
-        new_filter(bump_image(), box, rng, LoopConfig(depth_sd_m=1e-3))
+        new_filter(bump_image(), box, rng, EstimatorConfig(depth_sd_mm=1))
     with pytest.raises(ValueError, match="depth_sd_m"):
-        LoopConfig(depth_sd_m=-1e-3)
-    pf = new_filter(layered(), box, rng, LoopConfig(depth_sd_m=1e-3))
+        EstimatorConfig(depth_sd_mm=-1)
+    pf = new_filter(layered(), box, rng, EstimatorConfig(depth_sd_mm=1))
     assert isinstance(pf, DepthFilter)
-    assert type(new_filter(layered(), box, rng, LoopConfig())).__name__ == "ParticleFilter"
+    assert type(new_filter(layered(), box, rng, EstimatorConfig())).__name__ == "ParticleFilter"
 
 
 def test_model_layers_match_the_moved_scenes_model_image():

@@ -6,7 +6,8 @@ import pytest
 from electrolocation.estimator.controllers import MinVariance, RandomWalk
 from electrolocation.estimator.image import ElectricImage
 from electrolocation.twin.images import model_image
-from electrolocation.estimator.loop import LoopConfig, localise
+from electrolocation.estimator.config import EstimatorConfig
+from electrolocation.estimator.loop import localise
 from electrolocation.estimator.recorder import HistoryRecorder
 from electrolocation.twin.model_backend import ModelBackend
 from electrolocation.models.scene import load_scene
@@ -25,7 +26,7 @@ def test_converges_on_a_noise_free_model_image(large_steel, start_mm):
     rng = np.random.default_rng(7)
     b = ModelBackend(scene, rng, start_xy_m=np.array(start_mm) * 1e-3, noise_free=True)
     res = localise(b, im, scene.prior_box, MinVariance("fast"), rng, truth_xy_m=scene.truth_xy_m,
-                   config=LoopConfig(n_particles=1500))
+                   config=EstimatorConfig(n_particles=1500))
     assert res.stopped and res.success, (res.steps, res.error_m)
     # the readings were taken where the path says
     assert len(res.readings_v) == res.steps == len(res.path_m)
@@ -35,7 +36,7 @@ def _trial(scene, im, seed, controller):
     rng = np.random.default_rng(seed)
     b = ModelBackend(scene, rng, start_xy_m=[0.03, -0.02])
     return localise(b, im, scene.prior_box, controller, rng, truth_xy_m=scene.truth_xy_m,
-                    config=LoopConfig(n_particles=800))
+                    config=EstimatorConfig(n_particles=800))
 
 
 def test_same_seed_same_trial(large_steel):
@@ -55,7 +56,7 @@ def test_stops_on_the_first_reading_when_it_is_decisive(large_steel):
     rng = np.random.default_rng(0)
     b = ModelBackend(scene, rng, start_xy_m=[0.0, 0.0])
     res = localise(b, im, scene.prior_box, RandomWalk(), rng, truth_xy_m=scene.truth_xy_m,
-                   config=LoopConfig(n_particles=500, stop_spread_m=0.2))
+                   config=EstimatorConfig(n_particles=500, stop_spread_mm=200))
     assert res.steps == 1 and res.stopped and len(res.path_m) == 1 and res.move_time_s == 0
 
 
@@ -68,7 +69,7 @@ def test_fails_after_max_steps_without_information():
     b = ModelBackend(scene, rng, start_xy_m=[0.05, 0.05])
     h = HistoryRecorder()
     res = localise(b, flat, scene.prior_box, RandomWalk(), rng, truth_xy_m=scene.truth_xy_m,
-                   config=LoopConfig(n_particles=500), recorder=h)
+                   config=EstimatorConfig(n_particles=500), recorder=h)
     assert res.steps == 35 and not res.stopped and not res.success
     assert len(res.path_m) == 35 and len(h.decisions) == 34    # no move after the last reading
 
@@ -79,14 +80,15 @@ def test_fails_when_the_final_error_exceeds_15_mm(large_steel):
     rng = np.random.default_rng(2)
     b = ModelBackend(scene, rng, start_xy_m=[0.02, 0.02], noise_free=True)
     res = localise(b, im, scene.prior_box, MinVariance(), rng, truth_xy_m=scene.truth_xy_m + [0.02, 0.0],
-                   config=LoopConfig(n_particles=1000))
+                   config=EstimatorConfig(n_particles=1000))
     assert res.stopped and res.error_m > 0.015 and not res.success
 
 
 def test_a_backend_fault_mid_run_keeps_the_result_up_to_the_last_step():
     from electrolocation.estimator.backend import BackendError
     from electrolocation.estimator.controllers import make_controller
-    from electrolocation.estimator.loop import LocaliseAborted, LoopConfig, localise
+    from electrolocation.estimator.config import EstimatorConfig
+    from electrolocation.estimator.loop import LocaliseAborted, localise
     from electrolocation.estimator.recorder import HistoryRecorder
     from electrolocation.twin.model_backend import ModelBackend
     from electrolocation.models.scene import load_scene
@@ -106,7 +108,7 @@ def test_a_backend_fault_mid_run_keeps_the_result_up_to_the_last_step():
     hist = HistoryRecorder()
     with pytest.raises(LocaliseAborted, match="disappeared") as info:
         localise(b, model_image(scene), scene.prior_box, make_controller("random-walk"), rng,
-                 config=LoopConfig(n_particles=300, stop_spread_m=1e-6), truth_xy_m=scene.truth_xy_m,
+                 config=EstimatorConfig(n_particles=300, stop_spread_mm=0.001), truth_xy_m=scene.truth_xy_m,
                  recorder=hist)
     part = info.value.partial
     assert part.steps == 2 and len(part.readings_v) == 2 and not part.success and not part.stopped

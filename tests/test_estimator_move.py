@@ -8,7 +8,8 @@ import pytest
 
 from electrolocation.estimator.depth import DepthFilter, layers_of
 from electrolocation.estimator.image import ElectricImage
-from electrolocation.estimator.loop import LoopConfig, sense_update
+from electrolocation.estimator.config import EstimatorConfig
+from electrolocation.estimator.loop import sense_update
 from electrolocation.estimator.particles import ParticleFilter
 from electrolocation.models.scene import Box
 
@@ -79,7 +80,7 @@ def test_the_moved_cloud_is_the_posterior_of_the_readings(seed):
     for jitter in ("move", "adaptive"):
         pf = ParticleFilter(image, BOX, np.random.default_rng([seed, 5]), n_particles=4000, jitter=jitter)
         for c, z in readings:
-            sense_update(_Fixed(z), pf, c, LoopConfig(n_particles=4000, jitter=jitter))
+            sense_update(_Fixed(z), pf, c, EstimatorConfig(n_particles=4000, jitter=jitter))
         w, m, p = pf.moments()
         spread[jitter] = np.sqrt(np.trace(p))
         if jitter == "move":
@@ -213,12 +214,12 @@ def test_the_loop_asks_for_a_second_opinion_near_a_stop():
     pf, x_hat = _mode_filter(True)
     c = np.array([0.0003, 0.03])
     sensed = sense_update(_Fixed(1000.0 * abs(0.005 - c[0])), pf, c,
-                          LoopConfig(n_particles=pf.n, jitter="move", stop_spread_m=0.05))
+                          EstimatorConfig(n_particles=pf.n, jitter="move", stop_spread_mm=50))
     assert pf.n_second_opinions == 1
     assert abs(sensed.estimate_m[0] - 0.005) < 5e-4 and np.sqrt(sensed.cov_m2[0, 0]) < 1e-3     # y: the box
     kept, _ = _mode_filter(True)
     sense_update(_Fixed(1000.0 * abs(0.005 - c[0])), kept, c,
-                 LoopConfig(n_particles=kept.n, jitter="move", stop_spread_m=1e-5))     # far from a stop
+                 EstimatorConfig(n_particles=kept.n, jitter="move", stop_spread_mm=0.01))     # far from a stop
     assert kept.n_second_opinions == 0 and kept.mean()[0] < 0
 
 

@@ -127,7 +127,8 @@ def compiled_calls(monkeypatch):
 
 def _trial(controller, seed, compiled, scene_name="large-delrin-fresh"):
     from electrolocation.estimator.controllers import make_controller
-    from electrolocation.estimator.loop import LoopConfig, localise
+    from electrolocation.estimator.config import EstimatorConfig
+    from electrolocation.estimator.loop import localise
     from electrolocation.models.scene import load_scene
     from electrolocation.twin.images import model_image
     from electrolocation.twin.model_backend import ModelBackend
@@ -135,7 +136,7 @@ def _trial(controller, seed, compiled, scene_name="large-delrin-fresh"):
     rng = np.random.default_rng(seed)
     b = ModelBackend(scene, np.random.default_rng(1000 + seed), start_xy_m=scene.start_box.sample(rng, 1)[0])
     return localise(b, model_image(scene), scene.prior_box, make_controller(controller), rng,
-                    config=LoopConfig(compiled=compiled), truth_xy_m=b.truth_xy_m)
+                    config=EstimatorConfig(compiled=compiled), truth_xy_m=b.truth_xy_m)
 
 
 @pytest.mark.parametrize("controller", ["random-walk", "min-variance"])
@@ -191,7 +192,8 @@ def test_a_precise_trial_takes_the_same_steps_on_both_paths(compiled_calls):
     """The precise profile's filter (resample-move, the unimodal stop) in a seeded trial on a model
     image: the compiled likelihood of the moves against the numpy one, in the same run."""
     from electrolocation.estimator.controllers import make_controller
-    from electrolocation.estimator.loop import LoopConfig, localise
+    from electrolocation.estimator.config import EstimatorConfig
+    from electrolocation.estimator.loop import localise
     from electrolocation.models.scene import load_scene
     from electrolocation.twin.images import model_image
     from electrolocation.twin.model_backend import ModelBackend
@@ -201,7 +203,7 @@ def test_a_precise_trial_takes_the_same_steps_on_both_paths(compiled_calls):
     for compiled in (False, True):
         rng = np.random.default_rng(4)
         b = ModelBackend(scene, np.random.default_rng(44), start_xy_m=scene.start_box.sample(rng, 1)[0])
-        cfg = LoopConfig(jitter="move", stop_rule="unimodal", stop_spread_m=0.00035, n_particles=1000,
+        cfg = EstimatorConfig(jitter="move", stop_rule="unimodal", stop_spread_mm=0.35, n_particles=1000,
                          compiled=compiled)
         res.append(localise(b, image, scene.prior_box, make_controller("info-gain"), rng, config=cfg,
                             truth_xy_m=b.truth_xy_m))

@@ -7,7 +7,8 @@ from scipy.signal import lfilter
 
 from electrolocation.estimator.controllers import Decision, make_options
 from electrolocation.estimator.image import GainImages, ImageError
-from electrolocation.estimator.loop import LoopConfig, localise
+from electrolocation.estimator.config import EstimatorConfig
+from electrolocation.estimator.loop import localise
 from electrolocation.estimator.particles import ParticleFilter
 from electrolocation.estimator.recorder import HistoryRecorder
 from electrolocation.models.scene import Amplifier, load_scene
@@ -100,7 +101,7 @@ def test_the_filter_weighs_each_reading_with_the_image_of_its_gain():
     seed = 3
     b = ModelBackend(scene, np.random.default_rng(99), start_xy_m=start, noise_free=True)
     res = localise(b, images, scene.prior_box, ctrl, np.random.default_rng(seed), recorder=hist,
-                   config=LoopConfig(n_particles=400, max_steps=2, stop_spread_m=1e-9), truth_xy_m=scene.truth_xy_m)
+                   config=EstimatorConfig(n_particles=400, max_steps=2, stop_spread_mm=1e-06), truth_xy_m=scene.truth_xy_m)
     assert res.to_json()["gains"] == [g, g / 10]
     assert ctrl.calls[0][:16] == [images.images[0]] * 16 and ctrl.calls[0][16:] == [images.images[1]] * 16
     # the second reading is the low-gain one (not saturated), the first saturated

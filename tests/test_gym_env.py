@@ -152,13 +152,14 @@ def test_a_start_can_be_given_and_is_checked():
 # ----------------------------------------------------------------- the baselines are locate
 
 def _locate(scene_name, controller, seed, start=None, gains=None, ideal=False):
+    from electrolocation.estimator.config import EstimatorConfig
     from electrolocation.lab.commands.localise import run_locate
     from electrolocation.models.scene import load_scene
-    ns = argparse.Namespace(seed=seed, start=start, image="model", backend="model", controller=controller,
-                            method="fast", particles=M, readings=1, resampler="multinomial", paper_filter=False,
-                            json=True, rrd=None, spawn=False, connect=None, gains=gains)
+    ns = argparse.Namespace(seed=seed, start=start, image="model", backend="model", rig=None, json=True, rrd=None,
+                            spawn=False, connect=None)
+    config = EstimatorConfig(controller=controller, n_particles=M, gain_factors=gains or (1.0,))
     scene = load_scene(scene_name)
-    return run_locate(ns, scene.as_ideal() if ideal else scene)[1]
+    return run_locate(ns, scene.as_ideal() if ideal else scene, config)[1]
 
 
 def _same_trial(ep, want):

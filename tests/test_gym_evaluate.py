@@ -92,11 +92,11 @@ def test_evaluate_writes_the_table_and_its_episodes_are_locates_runs(capsys, tmp
 @needs_gym
 def test_evaluate_with_gains_runs_info_gain_as_locate_gains_does(capsys, tmp_path):
     out = tmp_path / "ev"
-    code, _, err = cli(capsys, "evaluate", "info-gain", "--gains", "1,0.1", "--episodes", "1", "--seed", "2",
+    code, _, err = cli(capsys, "evaluate", "info-gain", "--set", "gain_factors=1,0.1", "--episodes", "1", "--seed", "2",
                        "--particles", M, "--out", str(out), "--no-progress")
     assert code == 0, err
     (e,) = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-    want = _locate_json(capsys, "info-gain", 2, "--gains", "1,0.1")
+    want = _locate_json(capsys, "info-gain", 2, "--set", "gain_factors=1,0.1")
     assert (e["steps"], e["success"]) == (want["steps"], want["success"])
     np.testing.assert_allclose(e["path_mm"], want["path_mm"], rtol=0, atol=1e-9)
     assert e["crb_mm"] == pytest.approx(want["crb_mm"], rel=1e-9)
@@ -107,7 +107,7 @@ def test_evaluate_with_gains_runs_info_gain_as_locate_gains_does(capsys, tmp_pat
 def test_evaluate_refuses_a_move_only_policy_file_with_gains(capsys, tmp_path):
     from electrolocation.lab.gym_policies import N_FEATURES, LinearPolicy
     path = LinearPolicy(np.zeros((2, N_FEATURES))).save(tmp_path / "linear.npz")
-    code, _, err = cli(capsys, "evaluate", str(path), "--gains", "1,0.1", "--out", str(tmp_path / "ev"))
+    code, _, err = cli(capsys, "evaluate", str(path), "--set", "gain_factors=1,0.1", "--out", str(tmp_path / "ev"))
     assert code == 2 and "chooses a move only" in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "ev").exists()
 

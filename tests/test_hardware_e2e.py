@@ -163,7 +163,8 @@ def test_localisation_through_the_virtual_rig_ends_at_the_direct_twins_estimate(
     # GRBL drives and reports it; the serial path must then add nothing at all: same steps, same path,
     # same estimate.
     from electrolocation.estimator.controllers import make_controller
-    from electrolocation.estimator.loop import LoopConfig, localise
+    from electrolocation.estimator.config import EstimatorConfig
+    from electrolocation.estimator.loop import localise
     from electrolocation.hardware.rig import RigBackend
     from electrolocation.hardware.virtual import VIRTUAL_FRAME, VirtualRig
     from electrolocation.twin.backend import TwinBackend
@@ -171,7 +172,7 @@ def test_localisation_through_the_virtual_rig_ends_at_the_direct_twins_estimate(
 
     scene = load_scene("small-steel-fresh").as_ideal()      # transport only: the ideal twin
     image = model_image(scene)
-    cfg = LoopConfig(n_particles=1000)
+    cfg = EstimatorConfig(n_particles=1000)
     for seed in (0, 1):
         start = scene.start_box.sample(np.random.default_rng(100 + seed), 1)[0]
         direct = TwinBackend(scene, np.random.default_rng(seed), start_xy_m=start)

@@ -317,7 +317,8 @@ def test_ctrl_c_during_a_move_holds_and_resets_the_controller():
 def test_board_vanishing_mid_localisation_keeps_the_recording_and_the_history(tmp_path):
     from electrolocation.estimator.controllers import make_controller
     from electrolocation.twin.images import model_image
-    from electrolocation.estimator.loop import LocaliseAborted, LoopConfig, localise
+    from electrolocation.estimator.config import EstimatorConfig
+    from electrolocation.estimator.loop import LocaliseAborted, localise
     from electrolocation.estimator.recorder import HistoryRecorder, TeeRecorder
     from electrolocation.lab.recording import RerunRecorder, open_recording
 
@@ -344,7 +345,7 @@ def test_board_vanishing_mid_localisation_keeps_the_recording_and_the_history(tm
         rig = RigBackend(vr.config(board=PortConfig(ports["board"]), **PATIENT), scene=scene)
         with pytest.raises(LocaliseAborted, match="sensor board") as info:
             localise(rig, model_image(scene), scene.prior_box, make_controller("random-walk"),
-                     np.random.default_rng(1), config=LoopConfig(n_particles=300, stop_spread_m=1e-6),
+                     np.random.default_rng(1), config=EstimatorConfig(n_particles=300, stop_spread_mm=0.001),
                      truth_xy_m=scene.truth_xy_m, recorder=rec, scene=scene)
         assert isinstance(info.value.__cause__, DeviceGone)
         # the result record up to the last finished step comes with the error

@@ -9,7 +9,8 @@ import pytest
 
 from electrolocation.estimator.controllers import Decision, make_controller
 from electrolocation.estimator.image import GainImages
-from electrolocation.estimator.loop import (LoopConfig, choose_move, localise, new_filter, sense_update,
+from electrolocation.estimator.config import EstimatorConfig
+from electrolocation.estimator.loop import (choose_move, localise, new_filter, sense_update,
                                             stop_reached, switch_gain, trial_outcome)
 from electrolocation.models.scene import load_scene
 from electrolocation.twin.images import model_gain_images
@@ -37,12 +38,12 @@ class Pick:
 
 
 def test_the_trace_rule_is_the_spread_against_the_threshold():
-    cfg = LoopConfig(stop_spread_m=0.010)
+    cfg = EstimatorConfig(stop_spread_mm=10)
     assert stop_reached(0.010, cfg) and not stop_reached(0.0100001, cfg)
 
 
 def test_the_unimodal_rule_needs_the_cloud_and_refuses_two_modes():
-    cfg = LoopConfig(stop_rule="unimodal", stop_spread_m=0.010)
+    cfg = EstimatorConfig(stop_rule="unimodal", stop_spread_mm=10)
     with pytest.raises(ValueError, match="weighted cloud"):
         stop_reached(0.001, cfg)
     rng = np.random.default_rng(0)
@@ -54,12 +55,12 @@ def test_the_unimodal_rule_needs_the_cloud_and_refuses_two_modes():
         spread = float(np.sqrt(np.trace(np.cov(cloud.T, bias=True))))
         assert spread < 0.010
         assert stop_reached(spread, cfg, cloud, w) is stops
-        assert stop_reached(spread, LoopConfig(), cloud, w)          # the paper's rule stops on both
+        assert stop_reached(spread, EstimatorConfig(), cloud, w)          # the paper's rule stops on both
 
 
 def test_choose_move_offers_every_position_at_every_gain(setup):
     scene, images = setup
-    pf = new_filter(images, scene.prior_box, np.random.default_rng(1), LoopConfig(n_particles=M))
+    pf = new_filter(images, scene.prior_box, np.random.default_rng(1), EstimatorConfig(n_particles=M))
     here = np.array([0.01, -0.02])
     pick = Pick(20)
     options, decision, gain = choose_move(pf, here, scene.workspace, pick, np.random.default_rng(2), images)
@@ -81,7 +82,7 @@ def test_switch_gain_sets_the_backend_only_on_a_change(setup):
 
 def test_new_filter_starts_at_the_first_gain_and_refuses_known_clutter_with_switching(setup):
     scene, images = setup
-    pf = new_filter(images, scene.prior_box, np.random.default_rng(0), LoopConfig(n_particles=M))
+    pf = new_filter(images, scene.prior_box, np.random.default_rng(0), EstimatorConfig(n_particles=M))
     assert pf.image is images.images[0] and pf.n == M
     with pytest.raises(ValueError, match="known clutter"):
         new_filter(images, scene.prior_box, np.random.default_rng(0), clutter=SimpleNamespace(mode="known"))
@@ -90,7 +91,7 @@ def test_new_filter_starts_at_the_first_gain_and_refuses_known_clutter_with_swit
 def test_sense_update_books_the_reading_with_its_gains_image(setup):
     scene, images = setup
     backend = ModelBackend(scene, np.random.default_rng(0), start_xy_m=[0.03, 0.03])
-    pf = new_filter(images, scene.prior_box, np.random.default_rng(0), LoopConfig(n_particles=M))
+    pf = new_filter(images, scene.prior_box, np.random.default_rng(0), EstimatorConfig(n_particles=M))
     here = np.asarray(backend.position(), float)
     s0 = sense_update(backend, pf, here)
     assert s0.bound_step.image is images.images[0] and s0.bound_step.n_readings == 1
@@ -116,7 +117,7 @@ def test_the_steps_driven_by_hand_are_localise(setup, controller):
     """The environment's way (steps one at a time) and localise's, on the precise settings: gain
     switching, the unimodal stop and the adaptive kernel (the random walk switches gains)."""
     scene, images = setup
-    cfg = LoopConfig(n_particles=M, stop_rule="unimodal", stop_spread_m=0.0015, jitter="adaptive")
+    cfg = EstimatorConfig(n_particles=M, stop_rule="unimodal", stop_spread_mm=1.5, jitter="adaptive")
     ctrl = make_controller(controller)
 
     def backend():

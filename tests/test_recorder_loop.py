@@ -30,7 +30,7 @@ def trial(request, tmp_path_factory):
     path = tmp_path_factory.mktemp("loop") / "trial.rrd"
     with RerunRecorder(open_recording(rrd=path), owns_stream=True, live=False) as rec:
         res = loop.localise(backend, image, scene.prior_box, make_controller(request.param), rng,
-                            config=loop.LoopConfig(n_particles=M), truth_xy_m=scene.truth_xy_m,
+                            config=EstimatorConfig(n_particles=M), truth_xy_m=scene.truth_xy_m,
                             recorder=rec, scene=scene)
     return scene, res, read_rrd(path), request.param
 

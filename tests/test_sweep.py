@@ -97,3 +97,34 @@ def test_resume_with_other_settings_is_refused(tmp_path):
     other = parse_sweep(TINY.format(trials=1).replace("seeds = [3]", "seeds = [4]"))
     with pytest.raises(UsageError, match="other settings"):
         run_sweep(other, tmp_path, resume=True, progress=False)
+
+
+def test_an_estimator_setting_is_a_grid_key_and_its_variants_share_starts_and_seeds(tmp_path):
+    """``"estimator.stop_spread_mm"`` varies the config, not the scene: one image per scene variant,
+    and the two thresholds run the same starts with the same seeds. A trial that stops at 10 mm
+    with a spread s <= 5 mm would stop at the same step at 5 mm (the trace rule is a threshold on
+    the same spread), so where the 10 mm run's final spread is under 5 mm both rows are equal."""
+    text = TINY.format(trials=2).replace('controllers = ["random-walk", "min-variance"]', 'controllers = ["min-variance"]')
+    text = text.replace('"amplifier.gain" = [2.5e4, 1e5]', '"estimator.stop_spread_mm" = [10.0, 5.0]')
+    sweep = parse_sweep(text + '[estimator]\njitter = "fixed"\n')
+    res = run_sweep(sweep, tmp_path, progress=False)
+    assert len(list((tmp_path / "images").glob("*.npz"))) == 1
+    by = {}
+    for t in res["trials"]:
+        by.setdefault(t["start_index"], {})[t["params"]["estimator.stop_spread_mm"]] = t
+    for runs in by.values():
+        wide, narrow = runs[10.0], runs[5.0]
+        assert (wide["stop_mm"], narrow["stop_mm"]) == (10.0, 5.0)
+        assert wide["seed"] == narrow["seed"] and wide["start_mm"] == narrow["start_mm"]
+        assert narrow["steps"] >= wide["steps"]
+        if wide["spread_mm"] <= 5.0:
+            assert narrow["path_mm"] == wide["path_mm"]
+    assert {r["estimator.stop_spread_mm"] for r in res["rows"]} == {10.0, 5.0}
+
+
+def test_a_bad_estimator_grid_key_is_named():
+    from electrolocation.models.scene import SceneError
+    with pytest.raises(SceneError, match="grid.estimator.n_particle"):
+        parse_sweep(TINY.format(trials=1) + '"estimator.n_particle" = [1]\n', source="s.toml")
+    with pytest.raises(SceneError, match="stop_spread_mm must be a finite number > 0"):
+        parse_sweep(TINY.format(trials=1) + '"estimator.stop_spread_mm" = [0]\n', source="s.toml")

@@ -11,9 +11,10 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from electrolocation.estimator.config import EstimatorConfig
 from electrolocation.lab.args import int_at_least
 from electrolocation.lab.outputs import json_text
-from electrolocation.lab.profiles import parse_gains
+from electrolocation.lab.profiles import add_config_arguments, settings_from_args
 from electrolocation.lab.stats import SUCCESS_RULE, counted
 
 ENV_DEFAULT = "electrolocation/Localise-v0"
@@ -39,10 +40,7 @@ def add_commands(sub) -> None:
     p.add_argument("--backend", choices=("model", "twin"), default="model", help="(default: model)")
     p.add_argument("--image", default="model", metavar="model|record|FILE.npz",
                    help="electric image (default: model; record surveys it once with --backend, seed 0)")
-    p.add_argument("--particles", type=int_at_least(10), default=2500, help="particles M (default 2500)")
-    p.add_argument("--gains", type=parse_gains, default=None, metavar="F1,F2",
-                   help="gain switching: amplifier gains as factors of the scene's, 1 first (e.g. 1,0.1); the "
-                        "action chooses a move and a gain (a baseline's options are the moves at every gain)")
+    add_config_arguments(p, controller=False)
     p.add_argument("--ideal", action="store_true", help="the ideal twin: every imperfection of the scene off")
     p.add_argument("--out", default="evaluate-out", metavar="DIR",
                    help="output folder: evaluate.md, evaluate.csv, episodes.jsonl (default: evaluate-out)")
@@ -73,9 +71,14 @@ def check_evaluate(args):
     from electrolocation.lab.outputs import check_output_dir
     if args.env not in ENV_IDS:
         raise UsageError(f"--env {args.env!r}: not an electrolocation environment; choose from {', '.join(ENV_IDS)}")
-    kwargs = dict(backend=args.backend, image=args.image, n_particles=args.particles)
-    if args.gains and len(args.gains) > 1:
-        kwargs["gain_switching"] = list(args.gains)
+    config = settings_from_args(args).config
+    kwargs = dict(backend=args.backend, image=args.image, n_particles=config.n_particles)
+    if config.switching:
+        kwargs["gain_switching"] = list(config.gain_factors)
+    rest = {k: v for k, v in config.to_dict().items()
+            if k not in ("controller", "n_particles", "gain_factors") and v != EstimatorConfig().to_dict()[k]}
+    if rest:
+        kwargs["config"] = rest
     if args.ideal:
         kwargs["ideal"] = True
     if args.scene:
@@ -92,7 +95,7 @@ def check_evaluate(args):
         scene = load_scene(args.scene or _default_scene(args.env))
         scene = scene.as_ideal() if args.ideal else scene
         if "gain_switching" in kwargs:
-            read_gain_images_for(args.image, scene, args.gains)
+            read_gain_images_for(args.image, scene, config.gain_factors)
         else:
             read_image_for(args.image, scene)
     labels = [policy_label(p) for p in args.policies]
@@ -101,8 +104,8 @@ def check_evaluate(args):
     for spec in args.policies:
         policy = load_policy(spec)
         if "gain_switching" in kwargs and isinstance(policy, (LinearPolicy, MLPPolicy)):
-            raise UsageError(f"--gains: the parameter file {spec!r} holds a policy that chooses a move only; with "
-                             f"gain switching the action is {{'move': ..., 'gain': ...}}; run it without --gains")
+            raise UsageError(f"gain_factors: the parameter file {spec!r} holds a policy that chooses a move only; "
+                             f"with gain switching the action is {{'move': ..., 'gain': ...}}; run it with one gain")
     check_output_dir("--out", args.out, holds=("episodes.jsonl",), what="an evaluation", overwrite=args.overwrite)
     return kwargs, labels
 
@@ -158,7 +161,7 @@ def cmd_evaluate(args) -> int:
     scene = recs[0]["condition"] if recs else (args.scene or _default_scene(args.env))
     seeds = f"seed {args.seed}" if args.episodes == 1 else f"seeds {args.seed}..{args.seed + args.episodes - 1}"
     md = to_markdown(rows, title=f"{args.env} on {scene}: {counted(args.episodes, 'episode')} per policy ({seeds}), "
-                                 f"backend {args.backend}, M = {args.particles}",
+                                 f"backend {args.backend}, M = {kwargs['n_particles']}",
                      table="table2" if args.env.endswith("MapLocalise-v0") else "table1")
     if failures:
         md += f"\n{len(failures)} episode(s) could not be run and are not counted above: {failures[0].reason}\n"

@@ -5,11 +5,10 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from electrolocation.estimator.controllers import CONTROLLERS
 from electrolocation.lab.args import (add_backend_argument, add_ideal_argument, add_recording_arguments, check_common,
                                       int_at_least)
-from electrolocation.lab.profiles import add_profile_arguments, resolve_profile
-from electrolocation.lab.stats import SUCCESS_RULE
+from electrolocation.lab.profiles import add_config_arguments, settings_from_args
+from electrolocation.lab.stats import success_rule
 
 
 def _add_run_arguments(p, *, out_required: bool = False, out_default: str | None = None) -> None:
@@ -29,26 +28,23 @@ def _add_run_arguments(p, *, out_required: bool = False, out_default: str | None
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
+# the stop rule in force is the settings' (each profile's below), not the paper's alone
+STOPS_BY_RULE = success_rule("by the stop rule of its settings")
+
+
 def add_commands(sub) -> None:
     for name, helptext in (("table1", "Table I: the eight target conditions, both controllers"),
                            ("table2", "Table II: global localisation in the six-cylinder map")):
-        p = sub.add_parser(name, help=helptext, description=helptext + ". " + SUCCESS_RULE)
+        p = sub.add_parser(name, help=helptext, description=helptext + ". " + STOPS_BY_RULE)
         p.add_argument("--trials", type=int_at_least(1), default=50,
                        help="start positions per condition (default 50)")
         _add_run_arguments(p, out_default=f"{name}-out")
         p.add_argument("--rrd-dir", metavar="DIR", help="write a rerun recording of every trial into DIR")
-        p.add_argument("--controllers", default=None, metavar="A,B",
-                       help=f"controllers to compare (default: the profile's; paper: random-walk,min-variance; "
-                            f"any of {', '.join(CONTROLLERS)})")
         p.add_argument("--seed", type=int_at_least(0), default=0, help="(default 0)")
-        p.add_argument("--method", choices=("fast", "exact"), default="fast", help="(default: fast)")
-        p.add_argument("--particles", type=int_at_least(10), default=2500, help="particles M (default 2500)")
         p.add_argument("--conditions", metavar="A,B",
                        help=f"only these scenes (default: the paper's), each a "
                             f"{'target' if name == 'table1' else 'map'} scene")
-        p.add_argument("--paper-filter", action="store_true",
-                       help="the paper's plain update (no kernel smoothing, tempering or depletion guard)")
-        add_profile_arguments(p, table=True)
+        add_config_arguments(p, several=True)
         add_backend_argument(p, default="twin")
         add_ideal_argument(p)
         add_recording_arguments(p)
@@ -75,24 +71,17 @@ def cmd_table(args) -> int:
     from electrolocation.estimator.backend import UsageError
     from electrolocation.lab.experiments import TABLE1_CONDITIONS, TABLE2_CONDITIONS, run_table
     from electrolocation.lab.outputs import check_output_dir, check_resume
-    resolve_profile(args, table=True)
+    from electrolocation.models.scene import load_scene
+    settings = settings_from_args(args, several=True)
     conds = TABLE1_CONDITIONS if args.table == "table1" else TABLE2_CONDITIONS
     if args.conditions:
         conds = tuple(c.strip() for c in args.conditions.split(",") if c.strip())
-    from electrolocation.lab.profiles import drop_profile_depth, drop_profile_image_step
-    from electrolocation.models.scene import load_scene
-    if ((getattr(args, "depth_sd_from_profile", False) and args.depth_sd > 0)
-            or (getattr(args, "image_step_from_profile", False) and args.image_step > 0)):
+    if settings.config.depth_sd_mm > 0 or settings.config.image_step_mm > 0:
         try:
             scenes = [load_scene(c) for c in conds]
         except (ValueError, OSError):      # run_table names the bad condition
             scenes = []
-        drop_profile_depth(args, scenes, args.table)        # each a no-op unless its value is the profile's
-        drop_profile_image_step(args, scenes, args.table)
-    ctrls = tuple(c.strip() for c in args.controllers.split(",") if c.strip())
-    bad = [c for c in ctrls if c not in CONTROLLERS]
-    if bad or not ctrls:
-        raise UsageError(f"--controllers: unknown controller(s) {bad}; choose from {', '.join(CONTROLLERS)}")
+        settings = settings.soften(scenes, args.table)    # a no-op unless a value is the profile's
     ex_spec = _executor(args)
     check_common(args)
     check_output_dir("--out", args.out)
@@ -116,17 +105,14 @@ def cmd_table(args) -> int:
             urls = viewer_urls(args, urls)
         return urls
 
-    res = run_table(conds, args.out, table=args.table, trials=args.trials, executor_spec=ex_spec,
-                    controllers=ctrls, resume=args.resume, overwrite=args.overwrite, backend=args.backend,
-                    seed=args.seed, method=args.method, n_particles=args.particles,
-                    progress=not args.no_progress, paper_filter=args.paper_filter, rrd_dir=args.rrd_dir,
-                    first_rrd=args.rrd, rrd_connect=connect, rig=args.rig, ideal=args.ideal, stop_rule=args.stop_rule,
-                    stop_mm=args.stop_mm, jitter=args.jitter, gain_factors=args.gains, depth_sd_mm=args.depth_sd,
-                    image_step_mm=args.image_step, profile=getattr(args, "profile", None) or "paper")
+    res = run_table(conds, args.out, configs=settings.configs(), table=args.table, trials=args.trials,
+                    executor_spec=ex_spec, resume=args.resume, overwrite=args.overwrite, backend=args.backend,
+                    seed=args.seed, progress=not args.no_progress, rrd_dir=args.rrd_dir, first_rrd=args.rrd,
+                    rrd_connect=connect, rig=args.rig, ideal=args.ideal, profile=settings.profile)
     print(res["paths"]["md"].read_text(encoding="utf-8"))
     for v in res["paths"].values():
         print(f"wrote {v}")
-    earlier = [c for c in res["columns"] if c not in ctrls]
+    earlier = [c for c in res["columns"] if c not in settings.controllers]
     if earlier:
         print(f"electrolocate {args.table}: note: the table also has the rows of {', '.join(earlier)}, whose "
               f"trials were already in {args.out} (the same starts)", file=sys.stderr)
