@@ -1,5 +1,8 @@
 """Arguments the commands share: coordinates, counts, backends, recordings.
 
+Imports of what only some commands need (the rig's config, rerun, the web viewer) stay inside the
+functions: every command loads this module at start-up.
+
 Coordinates are typed the way people type them: ``--at -30,10`` works as well as
 ``--at=-30,10`` (argparse alone takes a value that starts with ``-`` for an option;
 :func:`join_negative_values` fixes that before parsing).
@@ -12,7 +15,10 @@ import re
 
 import numpy as np
 
+from electrolocation.estimator.backend import UsageError
 from electrolocation.lab.backends import BACKENDS
+from electrolocation.lab.outputs import check_output_file
+from electrolocation.models.scene import load_scene
 
 # an X,Y value: two numbers separated by a comma (either may be negative)
 _UNSIGNED = r"(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
@@ -102,7 +108,6 @@ def add_ideal_argument(p: argparse.ArgumentParser) -> None:
 
 def scene_from_args(args, key: str = "scene"):
     """The scene the command names, ideal with ``--ideal``."""
-    from electrolocation.models.scene import load_scene
     scene = load_scene(getattr(args, key))
     return scene.as_ideal() if getattr(args, "ideal", False) else scene
 
@@ -126,7 +131,6 @@ def check_common(args) -> None:
     (a readable config) and ``--rig`` has ``--backend rig``, ``--rrd`` can be written, ``--connect``
     is a viewer URL, ``--serve-web``'s two ports are free (nothing is served yet: the first recording
     starts it)."""
-    from electrolocation.estimator.backend import UsageError
     if getattr(args, "rig", None) and getattr(args, "backend", None) != "rig":
         raise UsageError(f"--rig {args.rig} goes with --backend rig (this run's backend is {args.backend}, which "
                          f"would ignore it); add --backend rig, or leave --rig out")
@@ -136,7 +140,6 @@ def check_common(args) -> None:
         from electrolocation.hardware.config import load_rig_config
         load_rig_config(args.rig)
     if getattr(args, "rrd", None):
-        from electrolocation.lab.outputs import check_output_file
         check_output_file("--rrd", args.rrd)
     if getattr(args, "connect", None):
         from electrolocation.lab.recording import check_connect_url

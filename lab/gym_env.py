@@ -130,14 +130,17 @@ def env_config(config=None, *, gain_switching=None, **settings) -> EstimatorConf
         if gain_switching is True:
             given["gain_factors"] = PRECISE_GAINS
         elif gain_switching not in (None, False):
-            given["gain_factors"] = sorted(gain_switching, key=lambda f: f != 1.0)
-            if len(given["gain_factors"]) < 2:
+            factors = EstimatorConfig(gain_factors=gain_switching).gain_factors
+            if len(factors) < 2:
                 raise ConfigError(f"gain_switching needs at least two gain factors, got {gain_switching!r}")
+            given["gain_factors"] = factors
         elif gain_switching is False:
             given["gain_factors"] = (1.0,)
         cfg = EstimatorConfig.from_dict(given, base=base)
-    except ConfigError as exc:
-        raise ValueError(f"LocaliseEnv: {exc}") from None
+    except (ConfigError, TypeError) as exc:
+        what = ("gain_switching must be True/False or gain factors including 1: "
+                if gain_switching not in (None, False, True) else "")
+        raise ValueError(f"LocaliseEnv: {what}{exc}") from None
     off = [k for k in ("image_step_mm", "depth_sd_mm") if getattr(cfg, k) > 0] + (["clutter"] if cfg.clutter != "none" else [])
     if off:
         raise ValueError(f"LocaliseEnv: {', '.join(off)} not applied by the environment yet; leave them at the paper's")

@@ -98,7 +98,7 @@ def test_table1_with_the_precise_profile_records_an_image_per_gain(capsys, tmp_p
     # min-variance does not run: the default recording is the first controller's first trial
     assert (out / "recordings" / "small-steel-fresh.rrd").exists()
     manifest = json.loads((out / "run.json").read_text())
-    assert manifest["stop_rule"] == "unimodal" and manifest["gain_factors"] == [1.0, 0.1]
+    assert manifest["estimator"]["stop_rule"] == "unimodal" and manifest["estimator"]["gain_factors"] == [1.0, 0.1]
     # a resume with other settings is refused (the manifest holds them)
     code, text, err = cli(capsys, "table1", "--backend", "model", "--trials", "1", "--particles", "300",
                           "--conditions", "small-steel-fresh", "--out", str(out), "--no-progress", "--resume")
@@ -151,7 +151,7 @@ def test_table1_with_the_height_records_it_and_resumes_only_with_it(capsys, tmp_
     assert code == 0, err
     rows = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
     assert rows[0]["depth_sd_mm"] == 1.0 and "depth_mm" in rows[0]
-    assert json.loads((out / "run.json").read_text())["depth_sd_mm"] == 1.0
+    assert json.loads((out / "run.json").read_text())["estimator"]["depth_sd_mm"] == 1.0
     code, text, err = cli(capsys, *base, "--resume")
     assert code == 2 and "depth_sd_mm" in err
 
@@ -300,14 +300,14 @@ def test_locate_and_a_table_trial_use_the_refined_image(capsys, tmp_path):
 
 @pytest.mark.slow
 def test_table1_with_the_refined_image_records_it_and_resumes_only_with_it(capsys, tmp_path):
-    """A folder made without the refinement has no image_step_mm in run.json (older folders resume
-    as before) and refuses a resume with it; one made with it records it and refuses one without."""
+    """run.json holds the config as written, image_step_mm 0 without the refinement; a resume with
+    it is refused, and a folder made with it records it and refuses one without."""
     base = ["table1", "--backend", "model", "--trials", "1", "--particles", "300", "--conditions",
             "small-steel-fresh", "--controllers", "min-variance", "--no-progress"]
     plain, fine = tmp_path / "plain", tmp_path / "fine"
     code, text, err = cli(capsys, *base, "--out", str(plain))
     assert code == 0, err
-    assert "image_step_mm" not in json.loads((plain / "run.json").read_text())
+    assert json.loads((plain / "run.json").read_text())["estimator"]["image_step_mm"] == 0.0
     assert "image_step_mm" not in json.loads((plain / "trials.jsonl").read_text().splitlines()[0])
     code, text, err = cli(capsys, *base, "--out", str(plain), "--resume", "--set", "image_step_mm=1")
     assert code == 2 and "image_step_mm" in err
@@ -315,7 +315,7 @@ def test_table1_with_the_refined_image_records_it_and_resumes_only_with_it(capsy
     assert code == 0, err
     rows = [json.loads(line) for line in (fine / "trials.jsonl").read_text().splitlines()]
     assert rows[0]["image_step_mm"] == 1.0
-    assert json.loads((fine / "run.json").read_text())["image_step_mm"] == 1.0
+    assert json.loads((fine / "run.json").read_text())["estimator"]["image_step_mm"] == 1.0
     code, text, err = cli(capsys, *base, "--out", str(fine), "--resume")
     assert code == 2 and "image_step_mm" in err
 

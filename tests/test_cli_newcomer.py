@@ -541,9 +541,10 @@ image = "model"
 
 
 def _locate_controllers():
-    from electrolocation.lab.cli import build_parser
-    sub = next(a for a in build_parser()._actions if a.__class__.__name__ == "_SubParsersAction")
-    return next(a for a in sub.choices["locate"]._actions if "--controller" in a.option_strings).choices
+    """The names --controller takes (the config's, which every command checks against)."""
+    from electrolocation.estimator.config import EstimatorConfig
+    from electrolocation.estimator.controllers import CONTROLLERS
+    return tuple(c for c in CONTROLLERS if EstimatorConfig(controller=c).controller == c)
 
 
 def test_the_sweep_takes_the_controllers_every_other_command_takes():
@@ -560,7 +561,8 @@ def test_the_sweeps_method_goes_to_every_trial_and_the_old_name_is_explained():
     from electrolocation.models.scene import SceneError
     sweep = parse_sweep(SWEEP.format(controllers='["min-variance", "info-gain"]', extra='method = "exact"'))
     specs, _ = sweep_specs(sweep, {0: None})
-    assert {(s.controller, s.method) for s in specs.values()} == {("min-variance", "exact"), ("info-gain", "exact")}
+    assert {(s.controller, s.config.method) for s in specs.values()} == {("min-variance", "exact"),
+                                                                         ("info-gain", "exact")}
     with pytest.raises(SceneError, match='method = "exact"'):
         parse_sweep(SWEEP.format(controllers='["min-variance-exact"]', extra=""))
     with pytest.raises(SceneError, match="sweep.method"):

@@ -68,8 +68,10 @@ def test_demo_runs(tmp_path):
 
 @pytest.mark.slow
 def test_a_condition_draws_the_same_trials_alone_or_with_others(tmp_path):
+    from electrolocation.estimator.config import EstimatorConfig
     from electrolocation.lab.experiments import run_table
-    kw = dict(trials=2, backend="model", progress=False, n_particles=300)
+    kw = dict(trials=2, backend="model", progress=False,
+              configs=[EstimatorConfig(controller=c, n_particles=300) for c in ("random-walk", "min-variance")])
     both = run_table(("small-steel-fresh", "large-delrin-fresh"), tmp_path / "both", **kw)["trials"]
     alone = run_table(("large-delrin-fresh",), tmp_path / "alone", **kw)["trials"]
     pick = {t["key"]: (t["start_mm"], t["steps"], t["estimate_mm"]) for t in both
@@ -126,8 +128,10 @@ def test_two_runs_cannot_share_an_output_folder(tmp_path):
 @pytest.mark.slow
 def test_table_resume_with_another_seed_is_refused_and_fewer_starts_reported(tmp_path):
     from electrolocation.estimator.backend import UsageError
+    from electrolocation.estimator.config import EstimatorConfig
     from electrolocation.lab.experiments import run_table
-    kw = dict(backend="model", progress=False, n_particles=200)
+    kw = dict(backend="model", progress=False,
+              configs=[EstimatorConfig(controller=c, n_particles=200) for c in ("random-walk", "min-variance")])
     run_table(("large-delrin-fresh",), tmp_path, trials=2, seed=0, **kw)
     with pytest.raises(UsageError, match="seed"):
         run_table(("large-delrin-fresh",), tmp_path, trials=2, seed=5, resume=True, **kw)

@@ -75,17 +75,19 @@ def test_the_maps_outlines_are_in_the_legend(tmp_path, saved):
 
 
 def test_a_precise_table_shows_every_gains_image_with_a_title(tmp_path, monkeypatch):
-    import electrolocation.lab.figures as figures
+    import electrolocation.lab.experiments as experiments
     from electrolocation.lab.experiments import run_table
     got = {}
-    real = figures.plot_images
+    real = experiments.plot_images
 
     def keep(images, path, **kw):
         got.update(labels=list(images), title=kw.get("title", ""))
         return real(images, path, **kw)
-    monkeypatch.setattr(figures, "plot_images", keep)
-    run_table(("small-steel-fresh",), tmp_path / "t", trials=1, backend="model", controllers=("min-variance",),
-              n_particles=200, progress=False, gain_factors=(1.0, 0.1), profile="precise")
+    monkeypatch.setattr(experiments, "plot_images", keep)      # where run_table looks it up
+    from electrolocation.estimator.config import EstimatorConfig
+    run_table(("small-steel-fresh",), tmp_path / "t", trials=1, backend="model",
+              configs=[EstimatorConfig(controller="min-variance", n_particles=200, gain_factors=(1.0, 0.1))],
+              progress=False, profile="precise")
     assert got["labels"] == ["small-steel-fresh", "small-steel-fresh, gain x0.1"]
     assert "profile precise" in got["title"] and "x0.1" in got["title"] and "backend model" in got["title"]
 

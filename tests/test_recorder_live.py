@@ -140,9 +140,10 @@ def test_a_viewer_that_cannot_be_reached_is_reported_and_the_trials_and_files_ke
     """table1 --connect to a port nobody listens on: the trials run and are counted, the
     recording file is complete, and the failure is returned (so that the command says it and
     exits 1), not lost."""
+    from electrolocation.estimator.config import EstimatorConfig
     from electrolocation.lab.experiments import run_table
     res = run_table(("large-delrin-fresh",), tmp_path / "t", trials=1, backend="model", progress=False,
-                    n_particles=300, controllers=("min-variance",),
+                    configs=[EstimatorConfig(controller="min-variance", n_particles=300)],
                     rrd_connect=f"rerun+http://127.0.0.1:{_free_port()}/proxy")
     assert len(res["trials"]) == 1 and not res["failures"]
     assert len(res["recording_errors"]) == 1, res["recording_errors"]
@@ -166,9 +167,10 @@ def test_a_worker_trial_keeps_its_result_when_its_viewer_cannot_be_reached(tmp_p
     """A trial whose recording is finished in the trial (worker processes do) reports the
     failure in its record instead of failing."""
     from electrolocation.lab.executors import ExecutorSpec
+    from electrolocation.estimator.config import EstimatorConfig
     from electrolocation.lab.experiments import run_table
     res = run_table(("large-delrin-fresh",), tmp_path / "t", trials=1, backend="model", progress=False,
-                    n_particles=300, controllers=("min-variance",), executor_spec=ExecutorSpec(inline=False),
+                    configs=[EstimatorConfig(controller="min-variance", n_particles=300)], executor_spec=ExecutorSpec(inline=False),
                     rrd_connect=f"rerun+http://127.0.0.1:{_free_port()}/proxy")
     assert len(res["trials"]) == 1 and not res["failures"]
     assert len(res["recording_errors"]) == 1 and "viewer did not get" in res["recording_errors"][0]

@@ -12,6 +12,7 @@ from electrolocation.lab import rerun_scene as rs
 from electrolocation.lab.recording import RerunRecorder, open_recording
 
 loop = pytest.importorskip("electrolocation.estimator.loop")
+from electrolocation.estimator.config import EstimatorConfig  # noqa: E402
 from electrolocation.estimator.controllers import make_controller  # noqa: E402
 from electrolocation.twin.images import model_image
 from electrolocation.twin.model_backend import ModelBackend  # noqa: E402
