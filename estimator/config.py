@@ -46,6 +46,7 @@ class EstimatorConfig:
     fail_error_mm: float = 15.0        # a stop further than this from the truth is a failure (paper V-D: 15 mm); > 0
     jitter: str = "fixed"              # "fixed" (jitter_mm after resampling, the paper's), "adaptive" (regularised kernel), "move" (resample-move)
     jitter_mm: float = 1.0             # the fixed jitter's sd (paper IV: 1 mm); > 0
+    n_moves: int = 3                   # resample-move (jitter "move"): Metropolis-Hastings steps per particle after each resampling; >= 1
     resampler: str = "multinomial"     # "multinomial" (the paper's) or "systematic"
     paper_filter: bool = False         # the paper's plain update: no kernel smoothing, tempering or depletion guard
     gain_factors: tuple[float, ...] = (1.0,)   # amplifier gains to choose from, as factors of the scene's; 1 first (where a run starts)
@@ -61,7 +62,7 @@ class EstimatorConfig:
                               ("jitter", JITTERS), ("resampler", RESAMPLERS), ("clutter", CLUTTER_MODES)):
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
-        for name, lowest in (("n_particles", 10), ("n_readings", 1), ("max_steps", 1)):
+        for name, lowest in (("n_particles", 10), ("n_readings", 1), ("max_steps", 1), ("n_moves", 1)):
             if getattr(self, name) < lowest:
                 raise ConfigError(f"{name} must be >= {lowest}, got {getattr(self, name)}")
         for name in ("stop_spread_mm", "fail_error_mm", "jitter_mm"):

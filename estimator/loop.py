@@ -146,9 +146,9 @@ def new_filter(image, prior, rng: np.random.Generator, config: EstimatorConfig =
             layers_of(im)                          # every gain's image has its layers, before anything is drawn
         return DepthFilter(images.images[0], prior, rng, depth_sd_m=config.depth_sd_m,
                            n_particles=config.n_particles, jitter_m=config.jitter_m, resampler=config.resampler,
-                           jitter=config.jitter, clutter=clutter, **plain)
+                           jitter=config.jitter, n_moves=config.n_moves, clutter=clutter, **plain)
     return ParticleFilter(images.images[0], prior, rng, n_particles=config.n_particles, jitter_m=config.jitter_m,
-                          resampler=config.resampler, jitter=config.jitter, clutter=clutter,
+                          resampler=config.resampler, jitter=config.jitter, n_moves=config.n_moves, clutter=clutter,
                           compiled=config.compiled, **plain)
 
 

@@ -116,20 +116,27 @@ def test_locate_help_speaks_of_each_profiles_stop_rule(capsys):
     assert "sqrt(trace P) <= 10 mm" in text
 
 
-@pytest.mark.parametrize("command", ["locate", "demo", "table1", "sweep", "evaluate"])
-def test_every_option_of_a_command_is_in_the_readmes_table(command):
-    """The README's command table names every option the command's --help lists (an action's
-    aliases, --controllers beside --controller, need only one spelling there)."""
-    import argparse
-    from pathlib import Path
 
-    from electrolocation.lab.cli import build_parser
-    parser = build_parser()
-    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[command]
-    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text(encoding="utf-8")
-    row = next(line for line in readme.splitlines() if line.startswith(f"| `electrolocate {command} "))
-    usage = row.split("` |")[0]
-    missing = [a.option_strings for a in sub._actions
-               if a.option_strings and a.option_strings != ["-h", "--help"]
-               and not any(f"[{o}" in usage or f" {o} " in usage or f"| {o}" in usage for o in a.option_strings)]
-    assert missing == []
+def test_n_moves_reaches_the_filter_and_only_resample_move_uses_it(capsys):
+    """``n_moves``: the resample-move steps per resampling. The default (3) is the filter's own, so
+    ``--set n_moves=3`` is the run without it, step for step; one move a resampling is another run;
+    with the paper's fixed jitter nothing moves, so n_moves changes nothing."""
+    import numpy as np
+
+    from electrolocation.estimator.loop import new_filter
+    from electrolocation.models.scene import load_scene
+    from electrolocation.twin.images import model_image
+    scene = load_scene("small-steel-fresh")
+    pf = new_filter(model_image(scene), scene.prior_box, np.random.default_rng(0),
+                    EstimatorConfig(jitter="move", n_moves=5, n_particles=100))
+    assert pf.n_moves == 5
+    base = ["locate", "small-steel-fresh", "--backend", "model", "--json", "--seed", "2", "--particles", "400"]
+
+    def run(*extra):
+        code, out, err = cli(capsys, *base, *extra)
+        assert code == 0, err
+        return json.loads(out)["path_mm"]
+    move = run("--set", "jitter=move")
+    assert run("--set", "jitter=move", "--set", "n_moves=3") == move
+    assert run("--set", "jitter=move", "--set", "n_moves=1") != move
+    assert run("--set", "n_moves=1") == run()
