@@ -279,7 +279,7 @@ def test_a_localisation_failure_is_a_result_exit_0_with_success_false(capsys):
     """It cannot stop (a 0.01 mm stop threshold): FAILURE after 35 steps, which the run reports,
     not a run that failed."""
     code, out, err = cli(capsys, "locate", "large-delrin-fresh", "--backend", "model", "--particles", "200",
-                         "--stop-mm", "0.01", "--json")
+                         "--set", "stop_spread_mm=0.01", "--json")
     res = strict(out)
     assert code == 0, err
     assert res["success"] is False and res["steps"] == 35
@@ -502,11 +502,13 @@ def test_resume_into_a_folder_without_a_run_is_refused(capsys, tmp_path, no_work
 @pytest.mark.parametrize("command", ["table1", "sweep"])
 def test_ctrl_c_in_a_run_suggests_resume(capsys, tmp_path, monkeypatch, command):
     import electrolocation.lab.executors as executors
+    import electrolocation.lab.experiments as experiments
     import electrolocation.lab.sweep as sweep
 
     def interrupted(*a, **k):
         raise KeyboardInterrupt
     monkeypatch.setattr(executors, "run_keyed", interrupted)
+    monkeypatch.setattr(experiments, "run_keyed", interrupted)
     monkeypatch.setattr(sweep, "run_keyed", interrupted)
     argv = (["table1", "--backend", "model", "--trials", "1"] if command == "table1"
             else ["sweep", str(ROOT / "models" / "sweeps" / "gain-x-controller.toml")])
@@ -517,11 +519,11 @@ def test_ctrl_c_in_a_run_suggests_resume(capsys, tmp_path, monkeypatch, command)
 
 
 def test_ctrl_c_elsewhere_does_not_suggest_resume(capsys, monkeypatch):
-    import electrolocation.estimator.loop as loop
+    import electrolocation.lab.trial as trial
 
     def interrupted(*a, **k):
         raise KeyboardInterrupt
-    monkeypatch.setattr(loop, "localise", interrupted)
+    monkeypatch.setattr(trial, "localise", interrupted)      # where run_trial looks it up
     code, _, err = cli(capsys, "locate", "large-delrin-fresh", "--backend", "model")
     assert code == 130 and "interrupted" in err and "--resume" not in err
 
@@ -539,9 +541,10 @@ image = "model"
 
 
 def _locate_controllers():
-    from electrolocation.lab.cli import build_parser
-    sub = next(a for a in build_parser()._actions if a.__class__.__name__ == "_SubParsersAction")
-    return next(a for a in sub.choices["locate"]._actions if "--controller" in a.option_strings).choices
+    """The names --controller takes (the config's, which every command checks against)."""
+    from electrolocation.estimator.config import EstimatorConfig
+    from electrolocation.estimator.controllers import CONTROLLERS
+    return tuple(c for c in CONTROLLERS if EstimatorConfig(controller=c).controller == c)
 
 
 def test_the_sweep_takes_the_controllers_every_other_command_takes():
@@ -558,7 +561,8 @@ def test_the_sweeps_method_goes_to_every_trial_and_the_old_name_is_explained():
     from electrolocation.models.scene import SceneError
     sweep = parse_sweep(SWEEP.format(controllers='["min-variance", "info-gain"]', extra='method = "exact"'))
     specs, _ = sweep_specs(sweep, {0: None})
-    assert {(s.controller, s.method) for s in specs.values()} == {("min-variance", "exact"), ("info-gain", "exact")}
+    assert {(s.controller, s.config.method) for s in specs.values()} == {("min-variance", "exact"),
+                                                                         ("info-gain", "exact")}
     with pytest.raises(SceneError, match='method = "exact"'):
         parse_sweep(SWEEP.format(controllers='["min-variance-exact"]', extra=""))
     with pytest.raises(SceneError, match="sweep.method"):

@@ -8,7 +8,8 @@ import pytest
 from electrolocation.estimator.depth import DepthFilter, DepthLayers, layer_offsets_m, layers_of
 from electrolocation.estimator.importance import PaperFilter
 from electrolocation.estimator.image import ElectricImage, ImageError
-from electrolocation.estimator.loop import LoopConfig, new_filter
+from electrolocation.estimator.config import EstimatorConfig
+from electrolocation.estimator.loop import new_filter
 from electrolocation.models.scene import Box
 
 from tests.helpers import make_scene, sphere
@@ -187,12 +188,12 @@ def test_loop_refuses_the_height_without_layers_and_bad_settings():
     rng = np.random.default_rng(6)
     box = Box(-0.03, 0.03, -0.03, 0.03)
     with pytest.raises(ImageError, match="depth layers"):
-        new_filter(bump_image(), box, rng, LoopConfig(depth_sd_m=1e-3))
+        new_filter(bump_image(), box, rng, EstimatorConfig(depth_sd_mm=1))
     with pytest.raises(ValueError, match="depth_sd_m"):
-        LoopConfig(depth_sd_m=-1e-3)
-    pf = new_filter(layered(), box, rng, LoopConfig(depth_sd_m=1e-3))
+        EstimatorConfig(depth_sd_mm=-1)
+    pf = new_filter(layered(), box, rng, EstimatorConfig(depth_sd_mm=1))
     assert isinstance(pf, PaperFilter) and pf.height is not None and pf.state().shape == (pf.n, 3)
-    plain = new_filter(layered(), box, rng, LoopConfig())
+    plain = new_filter(layered(), box, rng, EstimatorConfig())
     assert isinstance(plain, PaperFilter) and plain.height is None and plain.state().shape == (plain.n, 2)
 
 

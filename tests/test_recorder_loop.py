@@ -12,6 +12,7 @@ from electrolocation.lab import rerun_scene as rs
 from electrolocation.lab.recording import RerunRecorder, open_recording
 
 loop = pytest.importorskip("electrolocation.estimator.loop")
+from electrolocation.estimator.config import EstimatorConfig  # noqa: E402
 from electrolocation.estimator.controllers import make_controller  # noqa: E402
 from electrolocation.twin.images import model_image
 from electrolocation.twin.model_backend import ModelBackend  # noqa: E402
@@ -30,7 +31,7 @@ def trial(request, tmp_path_factory):
     path = tmp_path_factory.mktemp("loop") / "trial.rrd"
     with RerunRecorder(open_recording(rrd=path), owns_stream=True, live=False) as rec:
         res = loop.localise(backend, image, scene.prior_box, make_controller(request.param), rng,
-                            config=loop.LoopConfig(n_particles=M), truth_xy_m=scene.truth_xy_m,
+                            config=EstimatorConfig(n_particles=M), truth_xy_m=scene.truth_xy_m,
                             recorder=rec, scene=scene)
     return scene, res, read_rrd(path), request.param
 
