@@ -202,21 +202,47 @@ def _brute_force_tank(fm, scene, carriage, order):
     signs = np.repeat([1.0, -1.0], len(src) // 2)
     va = sphere.perturbation(fm.k, c, a, coef, src, signs, images(carriage + o["sensor_a"]), rel_tol=1e-9).sum()
     vb = sphere.perturbation(fm.k, c, a, coef, src, signs, images(carriage + o["sensor_b"]), rel_tol=1e-9).sum()
-    return va - vb
+    # the dipole polarised again by its own images: p = chi a^3 (E0 + G p), G the images' dipole
+    # field at the centre as a 3 x 3 matrix (3 n n^T - 1) R / |R|^5 . diag(1, 1, eps), solved
+    chi = -coef[1]
+    w = c - src
+    e0 = fm.k * (signs[:, None] * w / np.linalg.norm(w, axis=1)[:, None] ** 3).sum(0)
+    g = np.zeros((3, 3))
+    for m in range(-4 * order, 4 * order + 1):
+        for e in (1, -1):
+            if m == 0 and e == 1:
+                continue
+            r = c - np.array([c[0], c[1], e * c[2] + 2 * m * d])
+            n = r / np.linalg.norm(r)
+            g += (3 * np.outer(n, n) - np.eye(3)) @ np.diag([1.0, 1.0, e]) / np.linalg.norm(r) ** 3
+    p0 = chi * a ** 3 * e0
+    dp = np.linalg.solve(np.eye(3) - chi * a ** 3 * g, p0) - p0
+
+    def dipole(p):
+        out = 0.0
+        for q, s in ((carriage + o["sensor_a"], 1.0), (carriage + o["sensor_b"], -1.0)):
+            for m in range(-order, order + 1):
+                for e in (1, -1):
+                    r = q - np.array([c[0], c[1], e * c[2] + 2 * m * d])
+                    out += s * (p * [1.0, 1.0, e]) @ r / np.linalg.norm(r) ** 3
+        return out
+    return va - vb + dipole(dp)
 
 
 @pytest.mark.parametrize("name", ["large-steel-fresh", "small-delrin-fresh"])
 def test_reflections_converge_to_the_brute_force_image_sum(name):
     """The field model's truncated reflections (Eq. 1's term over 128, the multipoles over 4) against
     a plain image sum over 64 orders on each side with every pair's full series, extrapolated in the
-    order (its tail falls like 1 / order^2: S + (S - S_half) / 3). Within 2e-5 of the peak; the
-    first-order mirrors are 20x or more further off."""
+    order (its tail falls like 1 / order^2: S + (S - S_half) / 3), the sphere's dipole polarised
+    again by its images by a 3 x 3 solve. Within 2e-5 of the peak; the first-order mirrors are 20x
+    or more further off, and leaving out the self-polarisation 5x or more."""
     sc = replace(load_scene(name), field_model="exact", boundary_images=True)
     fm = FieldModel(sc)
     first = FieldModel(replace(sc, field_model="dipole"))
     grid = np.linspace(-0.04, 0.04, 9)
     peak = np.max(np.abs(fm.carriage_signal_v(np.array([[x, y] for x in grid for y in grid]))))
-    worst_exact = worst_first = 0.0
+    worst_exact = worst_first = worst_plain = 0.0
+    centre, o = np.array(sc.target.position_m), fm.offsets_m
     for xy in ([0.012, 0.02], [-0.027, 0.031], [0.004, -0.011]):
         carriage = np.array([*xy, 0.0])
         s, s_half = _brute_force_tank(fm, sc, carriage, 64), _brute_force_tank(fm, sc, carriage, 32)
@@ -224,8 +250,14 @@ def test_reflections_converge_to_the_brute_force_image_sum(name):
         got = fm.carriage_signal_v(np.array([xy]))[0]
         worst_exact = max(worst_exact, abs(got - truth) / peak)
         worst_first = max(worst_first, abs(first.carriage_signal_v(np.array([xy]))[0] - truth) / peak)
+        plain = sphere.tank_perturbation(
+            fm.k, centre, sc.target.radius_m, fm._sphere_coef[0], np.stack([carriage + o["emitter_pos"], carriage + o["emitter_neg"]]),
+            np.stack([carriage + o["sensor_a"], carriage + o["sensor_b"]]), dipole_order=fm.dipole_reflections,
+            multipole_order=fm.multipole_reflections, depth_m=fm.depth_m, abs_tol=fm._abs_tol, self_consistent=False)
+        worst_plain = max(worst_plain, abs(plain[0] - plain[1] - truth) / peak)
     assert worst_exact < 2e-5
     assert worst_first > 20 * worst_exact
+    assert worst_plain > 5 * worst_exact
 
 
 def test_exact_image_symmetries():

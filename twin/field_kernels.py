@@ -325,7 +325,8 @@ def warm_up() -> None:
 @njit(nogil=True, cache=True, fastmath=True, error_model="numpy")
 def _spheres(points, ep, en, centres, radius, coef, cstar, k, eps, shift, g1, g2, rel_tol, abs_tol, out, slope,
              want_slope):
-    """The exact sphere series (electrolocation.twin.sphere.tank_perturbation), and with ``want_slope``
+    """The exact sphere series (electrolocation.twin.sphere.tank_perturbation, its dipole polarised
+    again by its own images), and with ``want_slope``
     its derivative along a horizontal translation of the carriage, differentiated term by term."""
     n, n_pts = points.shape[0], points.shape[1]
     nc, n_obj = centres.shape[0], centres.shape[2]
@@ -359,6 +360,26 @@ def _spheres(points, ep, en, centres, radius, coef, cstar, k, eps, shift, g1, g2
                         uxy -= wx * wy * w3
                         uyy += w - wy * wy * w3
                         uzy -= wz * wy * w3
+            # the dipole polarised again by its own images (twin.sphere.dipole_factors): the field of
+            # its images at the centre, G = diag(gh, gh, gz), over the same maps (the identity first)
+            gh = gz = 0.0
+            for g in range(1, g1):
+                rz = abs(eps[g] * cz + shift[g] - cz)
+                r3 = 1.0 / (rz * rz * rz)
+                gh -= r3
+                gz += 2.0 * eps[g] * r3
+            a3c = coef[o, 1] * a * a * a
+            fh = 1.0 / (1.0 + a3c * gh)
+            fz = 1.0 / (1.0 + a3c * gz)
+            ux_ *= fh
+            uy_ *= fh
+            uz_ *= fz
+            uxx *= fh
+            uyx *= fh
+            uzx *= fz
+            uxy *= fh
+            uyy *= fh
+            uzy *= fz
             pre = k * coef[o, 1] * a * a * a
             for j in range(n_pts):
                 qx, qy, qz = points[i, j, 0], points[i, j, 1], points[i, j, 2]

@@ -206,17 +206,43 @@ def _apply(group, pts):
     return out
 
 
+def image_coupling(group, centre_z_m: float) -> np.ndarray:
+    """(g_h, g_z) [1/m^3]: the field at the sphere's centre of its own dipole's images, per unit
+    dipole, for the maps of ``group`` (:func:`reflection_group`; the identity, its first map, left
+    out). Every image of the centre lies on the vertical through it, a distance R = |eps z + 2 m D
+    - z| away, and the image of p is (p_x, p_y, eps p_z); a dipole q a distance R along z gives
+    (3 (q . z) z - q) / R^3 at the centre, so the field is diagonal: g_h = -sum 1 / R^3 for each
+    horizontal component and g_z = +2 sum eps / R^3 for the vertical one. One insulating plane a
+    depth h away (eps = -1, R = 2 h): g_h = -1 / (2 h)^3, g_z = -2 / (2 h)^3, both against p."""
+    eps, shift = np.asarray(group[0], float)[1:], np.asarray(group[1], float)[1:]
+    r3 = np.abs(eps * centre_z_m + shift - centre_z_m) ** 3
+    return np.array([-(1.0 / r3).sum(), (2.0 * eps / r3).sum()])
+
+
+def dipole_factors(c1: float, radius_m: float, coupling) -> np.ndarray:
+    """(f_h, f_z): the sphere's dipole polarised again by its own images, p = chi a^3 (E0 + G p)
+    with chi = -c_1 and G = diag(g_h, g_h, g_z) (:func:`image_coupling`), solved:
+    p_i = chi a^3 E0_i f_i, f_i = 1 / (1 + c_1 a^3 g_i). Free space (G = 0): exactly 1."""
+    g = np.asarray(coupling, float)
+    return 1.0 / (1.0 + c1 * radius_m ** 3 * g)
+
+
 def tank_perturbation(k: float, centre, radius_m: float, coef, emitters, points, *, dipole_order: int,
                       multipole_order: int, depth_m: float, rel_tol: float = REL_TOL,
-                      abs_tol: float = 0.0) -> np.ndarray:
+                      abs_tol: float = 0.0, self_consistent: bool = True) -> np.ndarray:
     """The sphere's potential [V] at (P, 3) ``points`` for the emitter pair ``emitters`` ((2, 3): +k,
     -k) between the insulating surface and floor: every source image and every image of the
     sphere's response (its field mirrored, z -> eps z + 2 m D), to two orders.
 
     The emitters' field with all its images polarises the sphere; the sphere's field, mirrored in
     the surface and floor over and over, is what satisfies the no-current condition on both planes.
-    Neglected: the mirrored sphere's field polarising the sphere again (a relative order (a / 2h)^3,
-    h the sphere's distance to the nearer plane; 3 % for the 38.1 mm spheres, 0.1 % for the small).
+    With ``self_consistent`` the sphere's dipole is polarised again by its own dipole's images
+    (:func:`dipole_factors`, the images of the dipole to ``dipole_order`` reflections): the dipole
+    moment changes by -2 chi (a / 2h)^3 (vertical) and -chi (a / 2h)^3 (horizontal) near one plane
+    a depth h away. Neglected: the higher multipoles' part of that interaction (the sphere's
+    multipoles' images polarising it, and its dipole's images' gradient polarising its multipoles),
+    smaller than the dipole's part by a factor of order a^2 / (2 h d), d the distance from the
+    centre to the nearest electrode (~0.1 for a 38.1 mm sphere 3 mm under the tips; docs/physics.md).
 
     * Eq. 1's term, n = 1, factorises: the dipole chi a^3 E(c), E from the emitters' images to
       ``dipole_order`` reflections, seen at the points' images to ``dipole_order`` reflections.
@@ -232,6 +258,9 @@ def tank_perturbation(k: float, centre, radius_m: float, coef, emitters, points,
     src = _apply(g1, em)                                                     # (G1, 2, 3)
     w = c - src
     e_f = k * (np.array([1.0, -1.0])[None, :, None] * w / np.linalg.norm(w, axis=-1, keepdims=True) ** 3).sum((0, 1))
+    if self_consistent:
+        f_h, f_z = dipole_factors(coef[1], radius_m, image_coupling(g1, c[2]))
+        e_f = e_f * np.array([f_h, f_h, f_z])
     obs = _apply(g1, pts) - c                                                 # (G1, P, 3)
     out = -coef[1] * radius_m ** 3 * ((obs @ e_f) / np.linalg.norm(obs, axis=-1) ** 3).sum(0)    # chi = -c_1
     s2 = _apply(g2, em).reshape(-1, 3)

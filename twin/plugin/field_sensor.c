@@ -5,7 +5,8 @@
 // the emitter pair's field (point currents, with the insulating surface's and floor's first-order
 // mirrors when `images` is on), solid objects as point dipoles through their polarisation tensors
 // (spheres by Eq. 1, ellipsoids and meshes' equivalent ellipsoids), the exact spheres by their
-// Legendre series with the tank's reflection group (field_kernels.spheres), vertical columns as a
+// Legendre series with the tank's reflection group and their dipole polarised again by its own
+// images (field_kernels.spheres), vertical columns as a
 // line of dipoles by the depth quadrature, and the differential reading dphi(sensor_a) - dphi(sensor_b).
 // The amplifier's gain and rails make the second output. With `rig` on, the rig's imperfections
 // as electrolocation.twin.realism.RigState.pose_signal_v applies them: the carriage error
@@ -587,7 +588,9 @@ static void add_columns(const FieldData* f, const mjData* d, const mjtNum* st, c
 
 // The exact spheres' series (twin/field_kernels.py's `spheres`, the value only: electrolocation.twin.
 // sphere.tank_perturbation), term for term in the same order: Eq. 1's term summed over the first g1
-// maps of the reflection group for the sources and for the sensor, then the multipoles n >= 2 of each
+// maps of the reflection group for the sources and for the sensor (the dipole scaled by its own
+// images' polarisation, computed here from the same maps and c_1, so a moved sphere or a drifted
+// water's c_n needs no other data), then the multipoles n >= 2 of each
 // (sensor image, source image) pair of the first g2 maps, each pair's series to its own order by the
 // truncation rule (the tail bound amp x^2/(1 - x) against max(rel_tol amp x, abs_tol)).
 static void add_spheres(const FieldData* f, const mjData* d, const mjtNum* st, const mjtNum* ep,
@@ -633,6 +636,20 @@ static void add_spheres(const FieldData* f, const mjData* d, const mjtNum* st, c
       uy += wy1 * w1[g];
       uz += wz1[g] * w1[g];
     }
+    // the dipole polarised again by its own images (twin.sphere.dipole_factors, numba's loop): the
+    // field of its images at the centre, G = diag(gh, gh, gz), over the same maps (identity first)
+    mjtNum gh = 0.0, gz = 0.0;
+    for (int g = 1; g < g1; g++) {
+      const mjtNum rz = fabs(eps[g] * cz + shift[g] - cz);
+      const mjtNum r3 = 1.0 / (rz * rz * rz);
+      gh -= r3;
+      gz += 2.0 * eps[g] * r3;
+    }
+    const mjtNum a3c = coef[1] * a * a * a;
+    const mjtNum fh = 1.0 / (1.0 + a3c * gh), fz = 1.0 / (1.0 + a3c * gz);
+    ux *= fh;
+    uy *= fh;
+    uz *= fz;
     const mjtNum pre = k * coef[1] * a * a * a;
     for (int j = 0; j < 2; j++) {
       const mjtNum qx = pts[j][0], qy = pts[j][1], qz = pts[j][2];
