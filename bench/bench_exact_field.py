@@ -1,6 +1,6 @@
 """The exact sphere field's cost: us per sphere-reading, and the twin's real-time factor with it.
 
-    PYTHONPATH=. python bench/bench_exact_field.py [--runs 5] [--cycles 20]
+    PYTHONPATH=. python bench/bench_exact_field.py [--runs 5] [--cycles 20] [--field-only]
 
 1. us per sphere-reading (one carriage pose, both sensors, one sphere) of the exact series
    (twin.sphere, field_kernels.spheres) against Eq. 1 (field_kernels.solids), measured in this
@@ -65,6 +65,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--cycles", type=int, default=20)
+    ap.add_argument("--field-only", action="store_true", help="part 1 only (the field's cost), not the twin")
     args = ap.parse_args(argv)
     rng = np.random.default_rng(0)
     xy = rng.uniform(-0.06, 0.06, (20_000, 2))
@@ -78,6 +79,8 @@ def main(argv=None) -> int:
         t_ex = (one_pose_us if one else batch_us)(ex, xy, args.runs)
         t_dp = (one_pose_us if one else batch_us)(dp, xy, args.runs)
         print(f"{label:36s} {t_ex:7.2f} us {t_dp:7.3f} us {t_ex / t_dp:6.1f}x  {'ok' if t_ex <= 20 else 'MISSED'}")
+    if args.field_only:
+        return 0
 
     print(f"\n2. the twin, sense-move cycle (10 mm move + 10 readings), median of {args.runs} runs x {args.cycles} cycles")
     print(f"{'scene':22s} {'exact':>10s} {'Eq. 1':>10s} {'ratio':>7s}  target >= 200x")

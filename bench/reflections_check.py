@@ -166,5 +166,71 @@ def main(names=SCENES) -> None:
                   f"(self-consistent term's largest change {np.abs(scc - conv).max() / noise:.2f} noise sd)")
 
 
+
+
+def walls(names=SCENES, order: int = 2) -> None:
+    """The glass side walls (the scene's size_mm, the tank centred on the origin), insulating:
+    every point and its surface/floor images also mirrored in x -> eps_x x + 2 m_x W_x and likewise
+    in y (up to ``order`` wall reflections each way). Only Eq. 1's term is mirrored in the walls: the
+    higher multipoles' wall images are 0.7 m away, where x = a^2 / (d rho) < 1e-3. Prints the walls'
+    change as a fraction of the exact image's peak."""
+    for name in names:
+        sc = load_scene(name)
+        o = sc.objects[0]
+        c = np.asarray(o.position_m, float)
+        a = o.radius_m
+        sw, st = sc.water_conductivity_s_per_m, o.conductivity_s_per_m
+        chi = (st - sw) / (st + 2 * sw)
+        k = emitter_current_a(sc) / (4 * np.pi * sw)
+        offs = sc.electrodes.offsets_m()
+        ax = sc.image_grid.axis_m()
+        xx, yy = np.meshgrid(ax, ax, indexing="ij")
+        car = np.stack([xx.ravel(), yy.ravel(), np.zeros(xx.size)], 1)
+        ep, en = car + offs["emitter_pos"], car + offs["emitter_neg"]
+        sa, sb = car + offs["sensor_a"], car + offs["sensor_b"]
+        mz = maps(CONVERGED, sc.water_depth_m)
+        wx, wy = sc.tank_size_m
+        def hmap(p, ex, sx, ey, sy):
+            q = p.copy()
+            q[..., 0] = ex * p[..., 0] + sx
+            q[..., 1] = ey * p[..., 1] + sy
+            return q
+
+        def wall_maps(width):
+            # the walls at +-W/2: x -> x + 2 m W (2 |m| reflections), x -> (2 m + 1) W - x (|2 m + 1|)
+            out = []
+            for m in range(-order, order + 1):
+                if 2 * abs(m) <= order:
+                    out.append((1.0, 2.0 * m * width))
+                refl = 2 * abs(m) + 1 if m >= 0 else 2 * abs(m) - 1
+                if refl <= order:
+                    out.append((-1.0, (2.0 * m + 1.0) * width))        # x -> (2m + 1) W - x
+            return out
+
+        hmaps = [(ex, sx, ey, sy) for ex, sx in wall_maps(wx) for ey, sy in wall_maps(wy)]
+
+        def reading(with_walls):
+            hm = hmaps if with_walls else [(1.0, 0.0, 1.0, 0.0)]
+            e = np.zeros(ep.shape)
+            for src, sign in ((ep, 1.0), (en, -1.0)):
+                for h in hm:
+                    w = c - image(hmap(src, *h), mz)
+                    e += sign * k * (w / np.linalg.norm(w, axis=-1, keepdims=True) ** 3).sum(0)
+            p = chi * a ** 3 * e
+            out = np.zeros(len(car))
+            for pts, s in ((sa, 1.0), (sb, -1.0)):
+                for ex, sx, ey, sy in hm:
+                    # the dipole's wall image: centre mapped, moment's x (y) flipped by ex (ey)
+                    cw = np.array([ex * c[0] + sx, ey * c[1] + sy, c[2]])
+                    out += s * dipole_potential(p * [ex, ey, 1.0], cw, pts, mz)
+            return out
+
+        base, wall = reading(False), reading(True)
+        d = np.abs(wall - base)
+        print(f"{name:20s} walls {wx * 1e3:.0f} x {wy * 1e3:.0f} mm: largest change {d.max() / np.abs(base).max():.2e} of "
+              f"the Eq. 1 peak ({d.max() * 1e9:.2f} nV; the exact peak is larger, so less of it)")
+
+
 if __name__ == "__main__":
-    main(sys.argv[1:] or SCENES)
+    args = [a for a in sys.argv[1:] if not a.startswith("--")]
+    (walls if "--walls" in sys.argv else main)(args or SCENES)

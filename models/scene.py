@@ -361,6 +361,7 @@ class Scene:
     image_grid: ImageGrid
     description: str = ""
     boundary_images: bool = False
+    side_walls: bool = False        # [tank] side_walls: the glass walls (tank_size_m) mirrored too (twin.field)
     imperfections: Imperfections = Imperfections()
     # the field model of the twin's readings ([field] model, FIELD_MODELS) and, if it differs, of
     # the estimator's model image (--image model; [field] image_model): "exact" / "dipole" is the
@@ -475,7 +476,7 @@ class Scene:
 _SCHEMA: dict[str, dict[str, type | tuple]] = {
     "scene": {"name": str, "description": str, "task": str},
     "water": {"conductivity_us_per_cm": (int, float), "depth_mm": (int, float)},
-    "tank": {"size_mm": list, "boundary_images": bool},
+    "tank": {"size_mm": list, "boundary_images": bool, "side_walls": bool},
     "field": {"model": str, "image_model": str, "shapes": str, "spheres": str},
     "electrodes": {"emitter_spacing_mm": (int, float), "sensor_spacing_mm": (int, float),
                    "depth_mm": (int, float), "wire_diameter_mm": (int, float),
@@ -729,6 +730,7 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
                  water_conductivity_s_per_m=sigma_w, tank_size_m=tank_m, water_depth_m=depth,
                  electrodes=electrodes, amplifier=amp, objects=tuple(objects), workspace=workspace,
                  start_box=start_box, image_grid=grid, boundary_images=tk.get("boundary_images", False),
+                 side_walls=tk.get("side_walls", False),
                  imperfections=imperfections, task=task, source=source, text=text, field_model=field_model,
                  image_field_model=image_field_model, field_shapes=fd.get("shapes", "dipole"),
                  field_spheres=fd.get("spheres", "series"))

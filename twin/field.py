@@ -121,9 +121,12 @@ the sensors) and is summed over DIPOLE_REFLECTIONS = 128 reflections: its tail f
 1/R^2, and 128 is within 1e-6 of the peak of 512. The higher multipoles go pair by pair over
 MULTIPOLE_REFLECTIONS = 4 (within 4e-6 of the peak of 8). Against a plain brute-force image sum
 (64 orders a side, every pair's full series, extrapolated in the order) the readings agree to
-2e-5 of the peak (tests/test_sphere_series.py). Neglected: the mirrored sphere polarising the
-sphere again, a relative (a / 2h)^3 with h the distance to the nearer plane (~3 % for the 38.1 mm
-spheres 53 mm under the surface, 0.1 % for the 12.7 mm ones). The emitters' own potential at the
+2e-5 of the peak (tests/test_sphere_series.py). The sphere's dipole is polarised again by its own
+images (twin.sphere.dipole_factors: p = chi a^3 (E0 + G p), G the images' field at the centre,
+diagonal, from the same maps): for the 38.1 mm steel sphere its dipole changes by 0.4-0.65 % and
+the readings by up to 5.5e-4 of the peak, a tenth of a reading's noise. Neglected: the higher
+multipoles' part of that interaction, a factor ~a^2 / (2 h d) ~ 0.1 smaller (docs/physics.md).
+The emitters' own potential at the
 sensors (:meth:`FieldModel.potential`, the misalignment baseline) keeps its first-order mirrors.
 
 The differential signal is dphi(sensor_a) - dphi(sensor_b): with no object
@@ -162,6 +165,9 @@ SPHERE_WORK = 50                         # an exact sphere's cost in point-dipol
 # against 8: below 4e-6 of the peak). docs/physics.md has the convergence table.
 DIPOLE_REFLECTIONS = 128
 MULTIPOLE_REFLECTIONS = 4
+# [tank] side_walls: whole cells of the walls' image lattice on each side (twin.sphere.wall_group;
+# docs/physics.md has the convergence)
+WALL_CELLS = 4
 
 
 def _thread_pool(threads: int) -> ThreadPoolExecutor:
@@ -298,12 +304,16 @@ def field_metadata(scene: Scene) -> dict:
         refl = "none (free space)"
     elif scene.field_model == "exact" and "sphere-series" in counts:
         refl = (f"surface and floor: exact spheres to convergence ({DIPOLE_REFLECTIONS} reflections for Eq. 1's "
-                f"term, {MULTIPOLE_REFLECTIONS} for the higher multipoles); other objects first-order mirrors")
+                f"term, {MULTIPOLE_REFLECTIONS} for the higher multipoles, the dipole polarised again by its images); "
+                f"other objects first-order mirrors")
     else:
         refl = "surface and floor, first-order mirrors"
     if scene.boundary_images and "bem" in counts:
         from electrolocation.twin.bem import IMAGE_ORDER
         refl += f"; bem objects: the two-plane image series, {IMAGE_ORDER} reflections"
+    if getattr(scene, "side_walls", False):
+        refl += (f"; side walls {scene.tank_size_m[0] * 1e3:.0f} x {scene.tank_size_m[1] * 1e3:.0f} mm: the exact "
+                 f"spheres' Eq. 1 term, {WALL_CELLS} image cells a side")
     out = {"model": scene.field_model, "image_model": scene.image_model, "objects": counts,
            "reflections": refl}
     if scene.field_model == "exact":
@@ -453,6 +463,13 @@ class FieldModel:
         self._group = (np.ascontiguousarray(eps), np.ascontiguousarray(shift))
         self._g1, self._g2 = len(eps), sphere.group_size(self.multipole_reflections)
         self._abs_tol = sphere.ABS_TOL_NOISE * scene.amplifier.input_noise_v
+        # [tank] side_walls: the glass walls' images for Eq. 1's term of the exact spheres (module
+        # docstring, "Side walls"); they need the surface and floor (each wall image is a line of them)
+        self.side_walls = bool(getattr(scene, "side_walls", False))
+        if self.side_walls and not (self.images and self.model == "exact"):
+            raise SceneError(f"{scene.source}: [tank] side_walls needs boundary_images = true and [field] model = "
+                             f"\"exact\" (the walls mirror the exact spheres' field, with its surface and floor images)")
+        self._walls = sphere.wall_group(WALL_CELLS, scene.tank_size_m) if self.side_walls else None
 
     def _sphere_coefficients(self, o, width: int) -> np.ndarray:
         """The in-phase c_n (n = 0..width) of one exact sphere: the plain sphere's, or with a double
@@ -713,7 +730,7 @@ class FieldModel:
                 out[i] += sphere.tank_perturbation(
                     self.k, c[i, o], self.radius_m[o], self._sphere_coef[j], np.stack([ep[i, 0], en[i, 0]]), points[i],
                     dipole_order=self.dipole_reflections, multipole_order=self.multipole_reflections,
-                    depth_m=self.depth_m, abs_tol=self._abs_tol)
+                    depth_m=self.depth_m, abs_tol=self._abs_tol, walls=self._walls)
         if self.is_bem.any():
             self._bem_add(points, ep[:, 0], en[:, 0], None if centres_m is None else c, out)
         if sph.any():
@@ -883,7 +900,7 @@ class FieldModel:
         from electrolocation.twin import field_kernels
         field_kernels.spheres(pts, ep, en, centres, self._sphere_radius, self._sphere_coef, self._sphere_cstar,
                               self.k, self._group[0], self._group[1], self._g1, self._g2, sphere.REL_TOL,
-                              self._abs_tol, out, slope)
+                              self._abs_tol, out, slope, walls=self._walls, depth=self.depth_m)
 
     def carriage_signal_v(self, carriage_xy_m, centres_m=None, *, chunk: int = CHUNK_POSES):
         """Differential perturbation [V] with the carriage centre at (N, 2) positions."""

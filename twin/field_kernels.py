@@ -323,8 +323,8 @@ def warm_up() -> None:
 
 
 @njit(nogil=True, cache=True, fastmath=True, error_model="numpy")
-def _spheres(points, ep, en, centres, radius, coef, cstar, k, eps, shift, g1, g2, rel_tol, abs_tol, out, slope,
-             want_slope):
+def _spheres(points, ep, en, centres, radius, coef, cstar, k, eps, shift, g1, g2, rel_tol, abs_tol, walls, wall_scale,
+             out, slope, want_slope):
     """The exact sphere series (electrolocation.twin.sphere.tank_perturbation, its dipole polarised
     again by its own images), and with ``want_slope``
     its derivative along a horizontal translation of the carriage, differentiated term by term."""
@@ -360,6 +360,23 @@ def _spheres(points, ep, en, centres, radius, coef, cstar, k, eps, shift, g1, g2
                         uxy -= wx * wy * w3
                         uyy += w - wy * wy * w3
                         uzy -= wz * wy * w3
+            # the side walls' images, each a vertical line of surface and floor images: 2 t / (D |t|^2)
+            # (twin.sphere.wall_lines), t = the image's horizontal offset from the centre
+            for m in range(walls.shape[0]):
+                exw, sxw, eyw, syw = walls[m, 0], walls[m, 1], walls[m, 2], walls[m, 3]
+                for sx, sy, sign in ((ax, ay, 1.0), (bx, by, -1.0)):
+                    tx = exw * sx + sxw - cx
+                    ty = eyw * sy + syw - cy
+                    r2 = tx * tx + ty * ty
+                    q = sign * wall_scale / r2
+                    ux_ += tx * q
+                    uy_ += ty * q
+                    if want_slope:
+                        q2 = 2.0 * q / r2
+                        uxx += exw * (q - tx * tx * q2)
+                        uyx -= exw * tx * ty * q2
+                        uxy -= eyw * tx * ty * q2
+                        uyy += eyw * (q - ty * ty * q2)
             # the dipole polarised again by its own images (twin.sphere.dipole_factors): the field of
             # its images at the centre, G = diag(gh, gh, gz), over the same maps (the identity first)
             gh = gz = 0.0
@@ -394,6 +411,17 @@ def _spheres(points, ep, en, centres, radius, coef, cstar, k, eps, shift, g1, g2
                     if want_slope:
                         gx += (uxx * vx + uyx * vy + uzx * vz + ux_) * inv3 - 3.0 * dot * vx * inv3 / r2
                         gy += (uxy * vx + uyy * vy + uzy * vz + uy_) * inv3 - 3.0 * dot * vy * inv3 / r2
+                for m in range(walls.shape[0]):
+                    exw, eyw = walls[m, 0], walls[m, 2]
+                    tx = exw * qx + walls[m, 1] - cx
+                    ty = eyw * qy + walls[m, 3] - cy
+                    r2 = tx * tx + ty * ty
+                    inv = wall_scale / r2
+                    dot = ux_ * tx + uy_ * ty
+                    acc += dot * inv
+                    if want_slope:
+                        gx += (uxx * tx + uyx * ty + exw * ux_ - 2.0 * dot * exw * tx / r2) * inv
+                        gy += (uxy * tx + uyy * ty + eyw * uy_ - 2.0 * dot * eyw * ty / r2) * inv
                 val, dvx, dvy = pre * acc, pre * gx, pre * gy
                 # the higher multipoles, n >= 2, pair by pair, each to its own order
                 for h in range(g2):
@@ -444,7 +472,11 @@ def _spheres(points, ep, en, centres, radius, coef, cstar, k, eps, shift, g1, g2
                     slope[i, j, 1] += dvy
 
 
-def spheres(points, ep, en, centres, radius, coef, cstar, k, eps, shift, g1, g2, rel_tol, abs_tol, out, slope=None):
+_NO_WALLS = np.zeros((0, 4))
+
+
+def spheres(points, ep, en, centres, radius, coef, cstar, k, eps, shift, g1, g2, rel_tol, abs_tol, out, slope=None,
+            walls=None, depth=1.0):
     """Add the exact sphere series (electrolocation.twin.sphere) to ``out`` (n, P), and with ``slope``
     (n, P, 2) its derivative along a horizontal translation of the carriage, as :func:`solids_slope`.
 
@@ -452,7 +484,9 @@ def spheres(points, ep, en, centres, radius, coef, cstar, k, eps, shift, g1, g2,
     sphere; cstar (K,) max_n |c_n|; eps, shift the reflection group's maps z -> eps z + shift, sorted
     by their number of reflections (electrolocation.twin.sphere.reflection_group); g1 how many of
     them carry Eq. 1's term, g2 (<= g1) how many the higher multipoles; rel_tol, abs_tol the
-    series' truncation rule."""
+    series' truncation rule; walls (M, 4) the side walls' images (twin.sphere.wall_group) or None,
+    depth [m] the water's (their lines' spacing)."""
     want = slope is not None
+    w = _NO_WALLS if walls is None else np.ascontiguousarray(walls, dtype=float)
     _spheres(points, ep, en, centres, radius, coef, cstar, k, eps, shift, int(g1), int(g2), float(rel_tol),
-             float(abs_tol), out, slope if want else np.zeros((1, 1, 2)), want)
+             float(abs_tol), w, 2.0 / float(depth), out, slope if want else np.zeros((1, 1, 2)), want)

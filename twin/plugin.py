@@ -131,6 +131,8 @@ def covers(scene, rig=None) -> tuple[bool, str]:
         lacking = sorted({m for m in object_models(scene) if m not in OBJECT_MODELS})
         if lacking:
             return False, f"the exact field's {', '.join(lacking)} objects are not in the plugin yet"
+    if getattr(scene, "side_walls", False):
+        return False, "[tank] side_walls: the side walls' images are in the Python field only, not the plugin yet"
     if scene.boundary_images not in (True, False):      # e.g. converged reflections: not first order
         return False, f"boundary images {scene.boundary_images!r}: the plugin has the first-order mirrors only"
     for o in scene.objects:

@@ -206,6 +206,38 @@ def _apply(group, pts):
     return out
 
 
+def wall_group(cells: int, size_m) -> np.ndarray:
+    """The images of the tank's four insulating side walls (x = +-W_x / 2, y = +-W_y / 2, the tank
+    centred on the origin), whole cells of the image lattice: in x the maps x -> x + 2 k W_x and
+    x -> (2 k + 1) W_x - x for |k| <= ``cells`` (a cell's pair has no net horizontal dipole, so the
+    lattice sum converges absolutely), likewise in y, every combination but the identity.
+    Returns (M, 4): rows (eps_x, shift_x, eps_y, shift_y), x -> eps_x x + shift_x."""
+    def one(w):
+        return [(1.0, 2.0 * k * w) for k in range(-cells, cells + 1)] + \
+               [(-1.0, (2.0 * k + 1.0) * w) for k in range(-cells, cells + 1)]
+    rows = [(ex, sx, ey, sy) for ex, sx in one(float(size_m[0])) for ey, sy in one(float(size_m[1]))
+            if not (ex == 1.0 and sx == 0.0 and ey == 1.0 and sy == 0.0)]
+    return np.array(rows, float).reshape(-1, 4)
+
+
+def wall_lines(walls, points, centre, depth_m: float) -> np.ndarray:
+    """sum over the wall images w of (2 / D) t / |t|^2, t = w(point)_h - c_h (horizontal), for (P, 3)
+    ``points``: each wall image of a point carries the whole vertical line of its surface and floor
+    images, and an infinite line of point sources spaced 2 D (each parity; D the water depth) is, at
+    a horizontal distance R, (2 / (2 D)) t / |t|^2 per parity to within ~exp(-pi R / D) (Poisson's
+    sum; R >= ~0.6 m in the built-in tank: 1e-5 of the walls' term). Returns (P, 3), z = 0."""
+    w = np.asarray(walls, float)
+    p = np.asarray(points, float)
+    c = np.asarray(centre, float)
+    tx = w[:, None, 0] * p[None, :, 0] + w[:, None, 1] - c[0]
+    ty = w[:, None, 2] * p[None, :, 1] + w[:, None, 3] - c[1]
+    r2 = tx * tx + ty * ty
+    out = np.zeros(p.shape)
+    out[:, 0] = (2.0 / depth_m) * (tx / r2).sum(0)
+    out[:, 1] = (2.0 / depth_m) * (ty / r2).sum(0)
+    return out
+
+
 def image_coupling(group, centre_z_m: float) -> np.ndarray:
     """(g_h, g_z) [1/m^3]: the field at the sphere's centre of its own dipole's images, per unit
     dipole, for the maps of ``group`` (:func:`reflection_group`; the identity, its first map, left
@@ -229,7 +261,7 @@ def dipole_factors(c1: float, radius_m: float, coupling) -> np.ndarray:
 
 def tank_perturbation(k: float, centre, radius_m: float, coef, emitters, points, *, dipole_order: int,
                       multipole_order: int, depth_m: float, rel_tol: float = REL_TOL,
-                      abs_tol: float = 0.0, self_consistent: bool = True) -> np.ndarray:
+                      abs_tol: float = 0.0, self_consistent: bool = True, walls=None) -> np.ndarray:
     """The sphere's potential [V] at (P, 3) ``points`` for the emitter pair ``emitters`` ((2, 3): +k,
     -k) between the insulating surface and floor: every source image and every image of the
     sphere's response (its field mirrored, z -> eps z + 2 m D), to two orders.
@@ -249,6 +281,10 @@ def tank_perturbation(k: float, centre, radius_m: float, coef, emitters, points,
       Its tail falls like 1/order^2.
     * The higher multipoles, n >= 2: every (source image, point image) pair with each to
       ``multipole_order`` reflections, by :func:`perturbation` (n_from = 2). Their tail falls faster.
+    * ``walls`` (:func:`wall_group`): the side walls' images, Eq. 1's term only, each with its whole
+      vertical line of surface and floor images (:func:`wall_lines`), for the emitters' field at the
+      centre and for the dipole seen at the points. The multipoles' wall images are left out: at
+      ~0.6 m they are a fraction x = a^2 / (d rho) ~ 0.02 of the walls' dipole term.
     """
     c = np.asarray(centre, float)
     pts = np.asarray(points, float)
@@ -258,11 +294,15 @@ def tank_perturbation(k: float, centre, radius_m: float, coef, emitters, points,
     src = _apply(g1, em)                                                     # (G1, 2, 3)
     w = c - src
     e_f = k * (np.array([1.0, -1.0])[None, :, None] * w / np.linalg.norm(w, axis=-1, keepdims=True) ** 3).sum((0, 1))
+    if walls is not None and len(walls):
+        e_f = e_f - k * (wall_lines(walls, em[:1], c, depth_m)[0] - wall_lines(walls, em[1:], c, depth_m)[0])
     if self_consistent:
         f_h, f_z = dipole_factors(coef[1], radius_m, image_coupling(g1, c[2]))
         e_f = e_f * np.array([f_h, f_h, f_z])
     obs = _apply(g1, pts) - c                                                 # (G1, P, 3)
     out = -coef[1] * radius_m ** 3 * ((obs @ e_f) / np.linalg.norm(obs, axis=-1) ** 3).sum(0)    # chi = -c_1
+    if walls is not None and len(walls):
+        out = out - coef[1] * radius_m ** 3 * (wall_lines(walls, pts, c, depth_m) @ e_f)
     s2 = _apply(g2, em).reshape(-1, 3)
     signs = np.tile([1.0, -1.0], len(g2[0]))
     for image in _apply(g2, pts):                                             # (P, 3) each
