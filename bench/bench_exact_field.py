@@ -7,7 +7,8 @@
    run on the same poses: a batch of 20,000 poses over the large steel sphere's image (the carriage
    within +/-60 mm, the tips passing 3 mm over the sphere), free space and in the mirrored tank
    (the exact model's reflections to convergence against the dipole model's first-order mirrors),
-   and the twin's one-pose path (FieldModel.tips_signal_v). Target: <= 20 us.
+   and the twin's one-pose path (FieldModel.tips_signal_v); and with ``[tank] side_walls`` (the
+   Eq. 1 reference has no walls). Target: <= 20 us.
 2. The twin (MuJoCo, TwinBackend) on the Table I scenes large-steel-fresh and small-delrin-salt
    with the exact model against the same scene with "dipole": simulated seconds per wall second
    over a sense-move cycle (bench/bench_twin.py's: a 10 mm move and 10 readings, here along the
@@ -72,9 +73,12 @@ def main(argv=None) -> int:
     base = load_scene("large-steel-fresh")
     print(f"1. us per sphere-reading (large-steel-fresh, {len(xy)} poses within +/-60 mm; median of {args.runs})")
     print(f"{'path':36s} {'exact':>9s} {'Eq. 1':>9s} {'ratio':>7s}  target <= 20 us")
-    for label, images, one in (("batch, free space", False, False), ("batch, mirrored tank", True, False),
-                               ("one pose (twin), mirrored tank", True, True)):
-        ex = FieldModel(replace(base, field_model="exact", boundary_images=images))
+    for label, images, one, walls in (("batch, free space", False, False, False),
+                                      ("batch, mirrored tank", True, False, False),
+                                      ("one pose (twin), mirrored tank", True, True, False),
+                                      ("batch, mirrored tank + side walls", True, False, True),
+                                      ("one pose, mirrored tank + side walls", True, True, True)):
+        ex = FieldModel(replace(base, field_model="exact", boundary_images=images, side_walls=walls))
         dp = FieldModel(replace(base, field_model="dipole", boundary_images=images))
         t_ex = (one_pose_us if one else batch_us)(ex, xy, args.runs)
         t_dp = (one_pose_us if one else batch_us)(dp, xy, args.runs)

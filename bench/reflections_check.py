@@ -168,12 +168,17 @@ def main(names=SCENES) -> None:
 
 
 
-def walls(names=SCENES, order: int = 2) -> None:
-    """The glass side walls (the scene's size_mm, the tank centred on the origin), insulating:
-    every point and its surface/floor images also mirrored in x -> eps_x x + 2 m_x W_x and likewise
-    in y (up to ``order`` wall reflections each way). Only Eq. 1's term is mirrored in the walls: the
-    higher multipoles' wall images are 0.7 m away, where x = a^2 / (d rho) < 1e-3. Prints the walls'
-    change as a fraction of the exact image's peak."""
+def walls(names=SCENES, cells: int = 2) -> None:
+    """The glass side walls (the scene's size_mm, the tank centred on the origin), insulating, by
+    3-D point images: every point and its surface/floor images also mirrored in x -> x + 2 k W_x and
+    x -> (2 k + 1) W_x - x (whole cells, |k| <= ``cells``), likewise in y. Only Eq. 1's term is
+    mirrored in the walls (the multipoles' wall images, 0.6 m away, are a fraction a^2 / (d rho) ~
+    0.02 of it). Prints the walls' change against the same sum without them, as a fraction of the
+    Eq. 1 image's peak, and in volts (the twin's exact peak is larger: 2.2x for the 38.1 mm steel)."""
+    def axis(w):
+        return [(1.0, 2.0 * k * w) for k in range(-cells, cells + 1)] + \
+               [(-1.0, (2.0 * k + 1.0) * w) for k in range(-cells, cells + 1)]
+
     for name in names:
         sc = load_scene(name)
         o = sc.objects[0]
@@ -190,24 +195,13 @@ def walls(names=SCENES, order: int = 2) -> None:
         sa, sb = car + offs["sensor_a"], car + offs["sensor_b"]
         mz = maps(CONVERGED, sc.water_depth_m)
         wx, wy = sc.tank_size_m
+        hmaps = [(ex, sx, ey, sy) for ex, sx in axis(wx) for ey, sy in axis(wy)]
+
         def hmap(p, ex, sx, ey, sy):
             q = p.copy()
             q[..., 0] = ex * p[..., 0] + sx
             q[..., 1] = ey * p[..., 1] + sy
             return q
-
-        def wall_maps(width):
-            # the walls at +-W/2: x -> x + 2 m W (2 |m| reflections), x -> (2 m + 1) W - x (|2 m + 1|)
-            out = []
-            for m in range(-order, order + 1):
-                if 2 * abs(m) <= order:
-                    out.append((1.0, 2.0 * m * width))
-                refl = 2 * abs(m) + 1 if m >= 0 else 2 * abs(m) - 1
-                if refl <= order:
-                    out.append((-1.0, (2.0 * m + 1.0) * width))        # x -> (2m + 1) W - x
-            return out
-
-        hmaps = [(ex, sx, ey, sy) for ex, sx in wall_maps(wx) for ey, sy in wall_maps(wy)]
 
         def reading(with_walls):
             hm = hmaps if with_walls else [(1.0, 0.0, 1.0, 0.0)]
@@ -220,15 +214,15 @@ def walls(names=SCENES, order: int = 2) -> None:
             out = np.zeros(len(car))
             for pts, s in ((sa, 1.0), (sb, -1.0)):
                 for ex, sx, ey, sy in hm:
-                    # the dipole's wall image: centre mapped, moment's x (y) flipped by ex (ey)
+                    # the dipole's wall image: its centre mapped, its moment's x (y) flipped by ex (ey)
                     cw = np.array([ex * c[0] + sx, ey * c[1] + sy, c[2]])
                     out += s * dipole_potential(p * [ex, ey, 1.0], cw, pts, mz)
             return out
 
         base, wall = reading(False), reading(True)
         d = np.abs(wall - base)
-        print(f"{name:20s} walls {wx * 1e3:.0f} x {wy * 1e3:.0f} mm: largest change {d.max() / np.abs(base).max():.2e} of "
-              f"the Eq. 1 peak ({d.max() * 1e9:.2f} nV; the exact peak is larger, so less of it)")
+        print(f"{name:20s} walls {wx * 1e3:.0f} x {wy * 1e3:.0f} mm, {cells} cells a side: largest change "
+              f"{d.max() / np.abs(base).max():.2e} of the Eq. 1 peak, {d.max() * 1e6:.2f} uV", flush=True)
 
 
 if __name__ == "__main__":

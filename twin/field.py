@@ -110,8 +110,9 @@ Fig. 3(A)), and is the default of a scene file that does not say. In ``"dipole"`
 images are not iterated. That is not negligible against the model's own tolerance: reflected to
 convergence, the exact spheres' readings move by up to 1.0 % of the image's peak (38.1 mm
 spheres; 0.5 % for the 12.7 mm ones), a median 1.2-1.4 % where the reading exceeds a tenth of its
-peak (0.5-0.6 %), below the ~1e-3-of-peak noise only at the image's edge. The walls, 375 mm away,
-are neglected always (below 0.1 %).
+peak (0.5-0.6 %), below the ~1e-3-of-peak noise only at the image's edge (the same change is 2.2 %
+of Eq. 1's smaller peak: docs/physics.md). The side walls are off unless ``[tank] side_walls``
+(below).
 
 Reflections to convergence (``"exact"``, exact spheres). The surface and floor make the images
 z -> eps z + 2 m D of every point (twin.sphere.reflection_group); the sphere sees the emitters
@@ -128,6 +129,20 @@ the readings by up to 5.5e-4 of the peak, a tenth of a reading's noise. Neglecte
 multipoles' part of that interaction, a factor ~a^2 / (2 h d) ~ 0.1 smaller (docs/physics.md).
 The emitters' own potential at the
 sensors (:meth:`FieldModel.potential`, the misalignment baseline) keeps its first-order mirrors.
+
+Side walls (``[tank] side_walls = true``; needs the surface and floor and the exact model). The
+four glass walls (x = +-W_x / 2, y = +-W_y / 2, the scene's ``size_mm``) are insulating too. Between
+the surface and floor the far field is two-dimensional (it falls like 1/r^2, not 1/r^3), so walls
+375 mm away are not far: they move the built-in scenes' exact readings by 0.36-0.75 % of the peak
+(1.3 noise sd at the 38.1 mm steel sphere). Each wall image (twin.sphere.wall_group: whole cells of
+the image lattice, WALL_CELLS = 4 a side, within 3e-5 of the peak of 16) carries its whole line of
+surface and floor images, summed in closed form, 2 t / (D |t|^2) (twin.sphere.wall_lines; to
+~exp(-pi R / D), 1e-5 of the walls' term, at R >= 0.6 m); it enters Eq. 1's term of the exact
+spheres, for the emitters' field at the centre and for the dipole seen at the sensors. Left out:
+the walls' images of the higher multipoles (~2 % of the walls' term, ~1.5e-4 of the peak), of the
+other objects and in the dipole's self-polarisation (~3 % of it, 2e-5 of the peak). Tested against a plain 3-D image
+sum (tests/test_side_walls.py). The MuJoCo plugin has not got them: such a twin reads through the
+callback (``Twin.sensor_path_reason`` says so).
 
 The differential signal is dphi(sensor_a) - dphi(sensor_b): with no object
 both sensors sit on the emitters' bisector and read the same potential.
