@@ -1,13 +1,14 @@
 """The exact sphere field's cost: us per sphere-reading, and the twin's real-time factor with it.
 
-    PYTHONPATH=. python bench/bench_exact_field.py [--runs 5] [--cycles 20]
+    PYTHONPATH=. python bench/bench_exact_field.py [--runs 5] [--cycles 20] [--field-only]
 
 1. us per sphere-reading (one carriage pose, both sensors, one sphere) of the exact series
    (twin.sphere, field_kernels.spheres) against Eq. 1 (field_kernels.solids), measured in this
    run on the same poses: a batch of 20,000 poses over the large steel sphere's image (the carriage
    within +/-60 mm, the tips passing 3 mm over the sphere), free space and in the mirrored tank
    (the exact model's reflections to convergence against the dipole model's first-order mirrors),
-   and the twin's one-pose path (FieldModel.tips_signal_v). Target: <= 20 us.
+   and the twin's one-pose path (FieldModel.tips_signal_v); and with ``[tank] side_walls`` (the
+   Eq. 1 reference has no walls). Target: <= 20 us.
 2. The twin (MuJoCo, TwinBackend) on the Table I scenes large-steel-fresh and small-delrin-salt
    with the exact model against the same scene with "dipole": simulated seconds per wall second
    over a sense-move cycle (bench/bench_twin.py's: a 10 mm move and 10 readings, here along the
@@ -65,19 +66,25 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--cycles", type=int, default=20)
+    ap.add_argument("--field-only", action="store_true", help="part 1 only (the field's cost), not the twin")
     args = ap.parse_args(argv)
     rng = np.random.default_rng(0)
     xy = rng.uniform(-0.06, 0.06, (20_000, 2))
     base = load_scene("large-steel-fresh")
     print(f"1. us per sphere-reading (large-steel-fresh, {len(xy)} poses within +/-60 mm; median of {args.runs})")
     print(f"{'path':36s} {'exact':>9s} {'Eq. 1':>9s} {'ratio':>7s}  target <= 20 us")
-    for label, images, one in (("batch, free space", False, False), ("batch, mirrored tank", True, False),
-                               ("one pose (twin), mirrored tank", True, True)):
-        ex = FieldModel(replace(base, field_model="exact", boundary_images=images))
+    for label, images, one, walls in (("batch, free space", False, False, False),
+                                      ("batch, mirrored tank", True, False, False),
+                                      ("one pose (twin), mirrored tank", True, True, False),
+                                      ("batch, mirrored tank + side walls", True, False, True),
+                                      ("one pose, mirrored tank + side walls", True, True, True)):
+        ex = FieldModel(replace(base, field_model="exact", boundary_images=images, side_walls=walls))
         dp = FieldModel(replace(base, field_model="dipole", boundary_images=images))
         t_ex = (one_pose_us if one else batch_us)(ex, xy, args.runs)
         t_dp = (one_pose_us if one else batch_us)(dp, xy, args.runs)
         print(f"{label:36s} {t_ex:7.2f} us {t_dp:7.3f} us {t_ex / t_dp:6.1f}x  {'ok' if t_ex <= 20 else 'MISSED'}")
+    if args.field_only:
+        return 0
 
     print(f"\n2. the twin, sense-move cycle (10 mm move + 10 readings), median of {args.runs} runs x {args.cycles} cycles")
     print(f"{'scene':22s} {'exact':>10s} {'Eq. 1':>10s} {'ratio':>7s}  target >= 200x")

@@ -255,6 +255,7 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
                  water_conductivity_s_per_m=sigma_w, tank_size_m=tank_m, water_depth_m=depth,
                  electrodes=electrodes, amplifier=amp, objects=tuple(objects), workspace=workspace,
                  start_box=start_box, image_grid=grid, boundary_images=tk.get("boundary_images", False),
+                 side_walls=tk.get("side_walls", False),
                  imperfections=imperfections, task=task, source=source, clutter=tables, field_model=field_model,
                  image_field_model=image_field_model, field_shapes=fd.get("shapes", "dipole"),
                  field_spheres=fd.get("spheres", "series"))

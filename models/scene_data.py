@@ -282,6 +282,7 @@ class Scene:
     image_grid: ImageGrid
     description: str = ""
     boundary_images: bool = False
+    side_walls: bool = False        # [tank] side_walls: the glass walls (tank_size_m) mirrored too (twin.field)
     imperfections: Imperfections = Imperfections()
     # the field model of the twin's readings ([field] model, FIELD_MODELS) and, if it differs, of
     # the estimator's model image (--image model; [field] image_model): "exact" / "dipole" is the

@@ -31,7 +31,7 @@ from electrolocation.models.schema import LISTS, MATERIALS_S_PER_M, SETTINGS, mo
 _ORDER = ("scene", "water", "field", "tank", "electrodes", "amplifier", "objects", "clutter", "imperfections",
           "workspace", "start", "image")
 # keys written only when they differ from the loader's default
-_DEFAULTS = {"field.model": "dipole", "field.image_model": None, "field.shapes": "dipole", "field.spheres": "series"}
+_DEFAULTS = {"tank.side_walls": False, "field.model": "dipole", "field.image_model": None, "field.shapes": "dipole", "field.spheres": "series"}
 
 
 def file_number(si: float, scale: float) -> float:

@@ -97,7 +97,7 @@ IMPERFECTION_KEYS = {
 TABLE_KEYS: dict[str, dict[str, type | tuple]] = {
     "scene": {"name": str, "description": str, "task": str},
     "water": {"conductivity_us_per_cm": (int, float), "depth_mm": (int, float)},
-    "tank": {"size_mm": list, "boundary_images": bool},
+    "tank": {"size_mm": list, "boundary_images": bool, "side_walls": bool},
     "field": {"model": str, "image_model": str, "shapes": str, "spheres": str},
     "electrodes": {"emitter_spacing_mm": (int, float), "sensor_spacing_mm": (int, float),
                    "depth_mm": (int, float), "wire_diameter_mm": (int, float),
@@ -130,6 +130,7 @@ SETTINGS: dict[str, tuple[str, float | None]] = {
     "water.conductivity_us_per_cm": ("water_conductivity_s_per_m", 1e-4),
     "water.depth_mm": ("water_depth_m", 1e-3),
     "tank.boundary_images": ("boundary_images", None),
+    "tank.side_walls": ("side_walls", None),
     "field.model": ("field_model", None),
     "field.image_model": ("image_field_model", None),
     "field.shapes": ("field_shapes", None),

@@ -206,23 +206,85 @@ def _apply(group, pts):
     return out
 
 
+def wall_group(cells: int, size_m) -> np.ndarray:
+    """The images of the tank's four insulating side walls (x = +-W_x / 2, y = +-W_y / 2, the tank
+    centred on the origin), whole cells of the image lattice: in x the maps x -> x + 2 k W_x and
+    x -> (2 k + 1) W_x - x for |k| <= ``cells`` (a cell's pair has no net horizontal dipole, so the
+    lattice sum converges absolutely), likewise in y, every combination but the identity.
+    Returns (M, 4): rows (eps_x, shift_x, eps_y, shift_y), x -> eps_x x + shift_x."""
+    def one(w):
+        return [(1.0, 2.0 * k * w) for k in range(-cells, cells + 1)] + \
+               [(-1.0, (2.0 * k + 1.0) * w) for k in range(-cells, cells + 1)]
+    rows = [(ex, sx, ey, sy) for ex, sx in one(float(size_m[0])) for ey, sy in one(float(size_m[1]))
+            if not (ex == 1.0 and sx == 0.0 and ey == 1.0 and sy == 0.0)]
+    return np.array(rows, float).reshape(-1, 4)
+
+
+def wall_lines(walls, points, centre, depth_m: float) -> np.ndarray:
+    """sum over the wall images w of (2 / D) t / |t|^2, t = w(point)_h - c_h (horizontal), for (P, 3)
+    ``points``: each wall image of a point carries the whole vertical line of its surface and floor
+    images, and an infinite line of point sources spaced 2 D (each parity; D the water depth) is, at
+    a horizontal distance R, (2 / (2 D)) t / |t|^2 per parity to within ~exp(-pi R / D) (Poisson's
+    sum; R >= ~0.6 m in the built-in tank: 1e-5 of the walls' term). Returns (P, 3), z = 0."""
+    w = np.asarray(walls, float)
+    p = np.asarray(points, float)
+    c = np.asarray(centre, float)
+    tx = w[:, None, 0] * p[None, :, 0] + w[:, None, 1] - c[0]
+    ty = w[:, None, 2] * p[None, :, 1] + w[:, None, 3] - c[1]
+    r2 = tx * tx + ty * ty
+    out = np.zeros(p.shape)
+    out[:, 0] = (2.0 / depth_m) * (tx / r2).sum(0)
+    out[:, 1] = (2.0 / depth_m) * (ty / r2).sum(0)
+    return out
+
+
+def image_coupling(group, centre_z_m: float) -> np.ndarray:
+    """(g_h, g_z) [1/m^3]: the field at the sphere's centre of its own dipole's images, per unit
+    dipole, for the maps of ``group`` (:func:`reflection_group`; the identity, its first map, left
+    out). Every image of the centre lies on the vertical through it, a distance R = |eps z + 2 m D
+    - z| away, and the image of p is (p_x, p_y, eps p_z); a dipole q a distance R along z gives
+    (3 (q . z) z - q) / R^3 at the centre, so the field is diagonal: g_h = -sum 1 / R^3 for each
+    horizontal component and g_z = +2 sum eps / R^3 for the vertical one. One insulating plane a
+    depth h away (eps = -1, R = 2 h): g_h = -1 / (2 h)^3, g_z = -2 / (2 h)^3, both against p."""
+    eps, shift = np.asarray(group[0], float)[1:], np.asarray(group[1], float)[1:]
+    r3 = np.abs(eps * centre_z_m + shift - centre_z_m) ** 3
+    return np.array([-(1.0 / r3).sum(), (2.0 * eps / r3).sum()])
+
+
+def dipole_factors(c1: float, radius_m: float, coupling) -> np.ndarray:
+    """(f_h, f_z): the sphere's dipole polarised again by its own images, p = chi a^3 (E0 + G p)
+    with chi = -c_1 and G = diag(g_h, g_h, g_z) (:func:`image_coupling`), solved:
+    p_i = chi a^3 E0_i f_i, f_i = 1 / (1 + c_1 a^3 g_i). Free space (G = 0): exactly 1."""
+    g = np.asarray(coupling, float)
+    return 1.0 / (1.0 + c1 * radius_m ** 3 * g)
+
+
 def tank_perturbation(k: float, centre, radius_m: float, coef, emitters, points, *, dipole_order: int,
                       multipole_order: int, depth_m: float, rel_tol: float = REL_TOL,
-                      abs_tol: float = 0.0) -> np.ndarray:
+                      abs_tol: float = 0.0, self_consistent: bool = True, walls=None) -> np.ndarray:
     """The sphere's potential [V] at (P, 3) ``points`` for the emitter pair ``emitters`` ((2, 3): +k,
     -k) between the insulating surface and floor: every source image and every image of the
     sphere's response (its field mirrored, z -> eps z + 2 m D), to two orders.
 
     The emitters' field with all its images polarises the sphere; the sphere's field, mirrored in
     the surface and floor over and over, is what satisfies the no-current condition on both planes.
-    Neglected: the mirrored sphere's field polarising the sphere again (a relative order (a / 2h)^3,
-    h the sphere's distance to the nearer plane; 3 % for the 38.1 mm spheres, 0.1 % for the small).
+    With ``self_consistent`` the sphere's dipole is polarised again by its own dipole's images
+    (:func:`dipole_factors`, the images of the dipole to ``dipole_order`` reflections): the dipole
+    moment changes by -2 chi (a / 2h)^3 (vertical) and -chi (a / 2h)^3 (horizontal) near one plane
+    a depth h away. Neglected: the higher multipoles' part of that interaction (the sphere's
+    multipoles' images polarising it, and its dipole's images' gradient polarising its multipoles),
+    smaller than the dipole's part by a factor of order a^2 / (2 h d), d the distance from the
+    centre to the nearest electrode (~0.1 for a 38.1 mm sphere 3 mm under the tips; docs/physics.md).
 
     * Eq. 1's term, n = 1, factorises: the dipole chi a^3 E(c), E from the emitters' images to
       ``dipole_order`` reflections, seen at the points' images to ``dipole_order`` reflections.
       Its tail falls like 1/order^2.
     * The higher multipoles, n >= 2: every (source image, point image) pair with each to
       ``multipole_order`` reflections, by :func:`perturbation` (n_from = 2). Their tail falls faster.
+    * ``walls`` (:func:`wall_group`): the side walls' images, Eq. 1's term only, each with its whole
+      vertical line of surface and floor images (:func:`wall_lines`), for the emitters' field at the
+      centre and for the dipole seen at the points. The multipoles' wall images are left out: at
+      ~0.6 m they are a fraction x = a^2 / (d rho) ~ 0.02 of the walls' dipole term.
     """
     c = np.asarray(centre, float)
     pts = np.asarray(points, float)
@@ -232,8 +294,15 @@ def tank_perturbation(k: float, centre, radius_m: float, coef, emitters, points,
     src = _apply(g1, em)                                                     # (G1, 2, 3)
     w = c - src
     e_f = k * (np.array([1.0, -1.0])[None, :, None] * w / np.linalg.norm(w, axis=-1, keepdims=True) ** 3).sum((0, 1))
+    if walls is not None and len(walls):
+        e_f = e_f - k * (wall_lines(walls, em[:1], c, depth_m)[0] - wall_lines(walls, em[1:], c, depth_m)[0])
+    if self_consistent:
+        f_h, f_z = dipole_factors(coef[1], radius_m, image_coupling(g1, c[2]))
+        e_f = e_f * np.array([f_h, f_h, f_z])
     obs = _apply(g1, pts) - c                                                 # (G1, P, 3)
     out = -coef[1] * radius_m ** 3 * ((obs @ e_f) / np.linalg.norm(obs, axis=-1) ** 3).sum(0)    # chi = -c_1
+    if walls is not None and len(walls):
+        out = out - coef[1] * radius_m ** 3 * (wall_lines(walls, pts, c, depth_m) @ e_f)
     s2 = _apply(g2, em).reshape(-1, 3)
     signs = np.tile([1.0, -1.0], len(g2[0]))
     for image in _apply(g2, pts):                                             # (P, 3) each
