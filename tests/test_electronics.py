@@ -46,8 +46,10 @@ def test_sample_level_noise_matches_closed_form_statistics():
 def test_the_two_modes_agree_in_every_built_in_scene_but_the_small_marine_ones(name):
     """A 2 V reading, 1,200 times in each mode: the means agree within 1 % (plus the sampling
     error of the means) wherever the amplified per-sample input noise stays inside the rails;
-    in the small-sphere marine scenes (gain 1e6: ~19 V rms a sample) the rails clip it sample
-    by sample and the sample-level reading falls to about 0.8 V (README, twin.electronics)."""
+    in the small-sphere marine scenes (gain 6e5: ~11 V rms a sample) the rails clip it sample
+    by sample and the sample-level reading is the mean of a clipped Gaussian instead, about
+    1.24 V (README, twin.electronics): E clip(mu + s Z) = mu (Phi(b) - Phi(a)) + s (phi(a) - phi(b))
+    + rail (1 - Phi(b)) - rail Phi(a), a, b = (-/+rail - mu) / s, the switch's sign undoing the drive's."""
     from electrolocation.models.scene import load_scene
     s = load_scene(name)
     el = Electronics(s.amplifier)
@@ -58,7 +60,17 @@ def test_the_two_modes_agree_in_every_built_in_scene_but_the_small_marine_ones(n
     samples = np.array([el.reading_samples(sig, rng) for _ in range(n)])
     sem = np.hypot(closed.std(), samples.std()) / np.sqrt(n)
     if name.startswith("small") and name.endswith("salt"):
-        assert samples.mean() < 0.5 * closed.mean()
+        import math
+
+        from scipy.stats import norm
+        a_ = s.amplifier
+        alpha = 1.0 - math.exp(-(1.0 / 200e3) / a_.lowpass_tau_s)
+        sd = a_.gain * a_.input_noise_v * math.sqrt((2.0 - alpha) / alpha)    # one sample's amplified noise
+        lo, hi = (-a_.rail_v - 2.0) / sd, (a_.rail_v - 2.0) / sd
+        clipped = (2.0 * (norm.cdf(hi) - norm.cdf(lo)) + sd * (norm.pdf(lo) - norm.pdf(hi))
+                   + a_.rail_v * (1 - norm.cdf(hi)) - a_.rail_v * norm.cdf(lo))
+        assert clipped < 0.75 * 2.0                       # the rails do clip: not the closed form's 2 V
+        assert abs(samples.mean() - clipped) <= 0.02 * 2.0 + 3 * sem, (samples.mean(), clipped, sem)
     else:
         assert abs(samples.mean() - closed.mean()) <= 0.01 * 2.0 + 3 * sem, (samples.mean(), closed.mean(), sem)
 

@@ -161,8 +161,8 @@ def test_bad_steps_and_grids_are_refused():
 def test_off_the_grid_the_refined_image_reads_the_field_model():
     """A recording reads 0 V off its grid (the baseline policy); the refined image reads the field
     model there, the gain times the field solver's signal directly, clipped at the rails. For the
-    small steel sphere in salt water at its high gain that is 0.7 V at (30, 42) mm, past the 40 mm edge
-    of the recording's 80 mm grid."""
+    small steel sphere in salt water at its high gain (6e5) on the exact field that is -0.2 V at
+    (30, 42) mm, past the 40 mm edge of the recording's 80 mm grid: not 0, so the check is not vacuous."""
     from electrolocation.twin.field import FieldModel
     scene = load_scene("small-steel-salt")
     rec = model_image(scene, off_grid="baseline")
@@ -173,5 +173,5 @@ def test_off_the_grid_the_refined_image_reads_the_field_model():
     want = np.clip(scene.amplifier.gain * FieldModel(scene).sensor_frame_signal_v(far),
                    -scene.amplifier.rail_v, scene.amplifier.rail_v)
     np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
-    assert abs(got[0]) > 0.3
+    assert abs(got[0]) > 0.1
     assert np.all(var > 0)

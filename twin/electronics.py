@@ -26,8 +26,9 @@ Two modes, which agree (tests/test_electronics.py):
   ~63x the per-reading noise (200 kHz into a 10 ms filter), and the rails clip
   it sample by sample: the two modes agree only while gain x input noise x 63
   stays well inside the rail. They agree within 1 % in every built-in scene but
-  the two small-sphere marine ones (gain 1e6: 19 V rms a sample), where a 2.0 V
-  signal reads about 0.8 V sample by sample. The backends use the closed form.
+  the two small-sphere marine ones (gain 6e5: 11 V rms a sample), where a 2.0 V
+  signal reads about 1.24 V sample by sample (a clipped Gaussian's mean). The backends use
+  the closed form.
 """
 
 from __future__ import annotations
