@@ -15,7 +15,9 @@ run in this process; the starts are Table I's (`lab.experiments.starts_for`, see
 in every pairing, and trial i has seed 1000 + i in each. Trials go to OUT/trials.jsonl as they
 finish (an interrupted run carries on where it stopped). Printed: per condition and pairing the
 median error against the median Cramer-Rao bound (`crb_mm`, at the truth, from the trial's own
-readings), the median per-trial ratio, the failures and the median steps.
+readings and the estimator's own image: for the Eq. 1 pairing the bound Eq. 1 believes in), the
+median per-trial ratio, the same error against the exact pairing's bound from the same start, the
+failures and the median steps.
 """
 
 from __future__ import annotations
@@ -69,8 +71,9 @@ def run_one(scene_path: str, image: str, start_m, seed: int) -> dict:
 
 
 def report(rows: list[dict]) -> None:
-    print("| condition | pairing | trials | median error | median crb_mm | median error / crb | failures | median steps |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| condition | pairing | trials | median error | median crb_mm | median error / crb | "
+          "median error / the exact pairing's crb (same start) | failures | median steps |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for cond in dict.fromkeys(r["condition"] for r in rows):
         for p in PAIRINGS:
             rs = [r for r in rows if r["condition"] == cond and r["pairing"] == p]
@@ -78,8 +81,13 @@ def report(rows: list[dict]) -> None:
                 continue
             err = np.array([r["error_mm"] for r in rs])
             crb = np.array([r["crb_mm"] if r.get("crb_mm") else np.nan for r in rs])
+            # crb_mm is the bound of the estimator's own image at the truth: for "dipole" the bound
+            # Eq. 1 believes in; the exact pairing's (same start, same seed) is the true field's
+            ref = {r["start_index"]: r.get("crb_mm") for r in rows if r["condition"] == cond and r["pairing"] == "exact"}
+            vs_exact = [r["error_mm"] / ref[r["start_index"]] for r in rs if ref.get(r["start_index"])]
             print(f"| {cond} | {p} | {len(rs)} | {np.median(err):.2f} mm | {np.nanmedian(crb):.2f} mm | "
-                  f"{np.nanmedian(err / crb):.2f} | {sum(not r['success'] for r in rs)}/{len(rs)} | "
+                  f"{np.nanmedian(err / crb):.2f} | {np.median(vs_exact) if vs_exact else float('nan'):.2f} | "
+                  f"{sum(not r['success'] for r in rs)}/{len(rs)} | "
                   f"{np.median([r['steps'] for r in rs]):.0f} |")
 
 
