@@ -40,43 +40,145 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linear_sum_assignment, least_squares
 
-DETECT_CHI2 = 25.0          # the former fixed threshold, (5 sigma)^2; now detection_threshold()
 FALSE_ALARM = 0.01          # probability of one spurious object per map under the noise model
 RESOLUTION_CELL_M = 0.010   # independent candidate positions: one per 10 mm square (an image's core is 20-40 mm wide)
-MODEL_ERROR = 0.20          # the dictionary's relative error (depth between levels, near field, shape); docs/clutter.md
+MODEL_ERROR = 0.20          # the dictionary's relative error against the twin's field (measured: docs/clutter.md)
 REACH_M = 0.020             # sensing reach beyond the readings: the explored area is their bounding box grown by it
 MERGE_M = 0.010             # atoms closer than this are one object (the smallest objects mapped are 12.7 mm across)
 MAX_SD_M = 0.005            # an object whose position's sd exceeds this is not localised, so not reported (a third of 15 mm)
 EDGE_M = 0.001              # an object fitted within this of the explored area's edge is not reported
-PRIOR_AMPLITUDE = 3.0       # prior sd of a candidate's amplitude, in reference spheres
+PRIOR_AMPLITUDE = 3.0       # prior sd of a candidate's amplitude, in reference objects
+TOP_ATOMS = 4               # atoms tried by a joint fit at each choice, the best by their one-object gain (+ each class's best)
+
+
+class AtomImage:
+    """An atom's reading [V] on a sensor-frame grid, read between the cells by a bicubic spline (smooth
+    slopes for the least squares), 0 beyond the grid (where a reference object reads below the noise)."""
+
+    def __init__(self, x_m, y_m, values):
+        from scipy.interpolate import RectBivariateSpline
+        self.x_m, self.y_m = np.asarray(x_m, float), np.asarray(y_m, float)
+        self.values = np.asarray(values, float)
+        self._spline = RectBivariateSpline(self.x_m, self.y_m, self.values, kx=3, ky=3)
+
+    def _eval(self, rel_xy_m, dx=0, dy=0):
+        rel = np.asarray(rel_xy_m, float)
+        p = rel.reshape(-1, 2)
+        ok = ((p[:, 0] >= self.x_m[0]) & (p[:, 0] <= self.x_m[-1]) & (p[:, 1] >= self.y_m[0])
+              & (p[:, 1] <= self.y_m[-1]))
+        out = np.zeros(len(p))
+        if ok.any():
+            out[ok] = self._spline.ev(p[ok, 0], p[ok, 1], dx=dx, dy=dy)
+        return out.reshape(rel.shape[:-1])
+
+    def lookup(self, rel_xy_m):
+        return (self._eval(rel_xy_m),)
+
+    def gradient(self, rel_xy_m) -> np.ndarray:
+        return np.stack([self._eval(rel_xy_m, dx=1), self._eval(rel_xy_m, dy=1)], axis=-1)
+
+
+@dataclass(frozen=True)
+class Atom:
+    """One reference object of the dictionary. ``images``: one image, or a capsule's three (M, C, S),
+    whose reading at yaw y is M + cos(2y) C + sin(2y) S (electrolocation.twin.map_atoms). ``material``:
+    "conductor" or "insulator" (a perfect contrast: the amplitude is >= 0, 1 the reference itself), or
+    "" (either: the amplitude's sign says which, as for a column, whose image is linear in chi2 a^2)."""
+
+    kind: str                          # "sphere", "capsule" or "column"
+    material: str = ""
+    diameter_m: float = float("nan")   # the reference's (a capsule's: its short axis)
+    depth_m: float = float("nan")      # its centre below the surface (nan for a column)
+    aspect: float = 1.0                # a capsule's length over diameter
+    images: tuple = field(default=(), repr=False)
+
+    @property
+    def signed(self) -> bool:
+        return self.material == ""
+
+    @property
+    def has_yaw(self) -> bool:
+        return len(self.images) == 3
 
 
 @dataclass(frozen=True)
 class Atoms:
-    """The dictionary: one image per depth level of a reference object.
+    """The dictionary: reference objects' images (:class:`Atom`), from the physics layer.
 
-    ``images[l].lookup(rel)`` is the reading [V] (gain applied, no rails) of the reference object
-    at depth ``depths_m[l]`` with the carriage at offset -rel; ``reference`` says what amplitude 1
-    is (e.g. "12.7 mm perfect conductor"), ``strength_m3`` its chi a^3.
+    ``entries[l]`` is atom ``l``; ``screen``: the atoms the forward search's grid of candidates is
+    scored with (the others are tried where it finds a candidate). The older form, one image per
+    depth level of a reference sphere (``depths_m``, ``images``, ``kinds``: "sphere" or "column",
+    ``images[l].lookup(rel)[0]`` the reading [V] with the carriage at offset -rel), makes signed atoms
+    of it; ``reference`` says what amplitude 1 is, ``strength_m3`` its chi a^3.
     """
 
-    depths_m: tuple
-    images: tuple = field(repr=False)
+    depths_m: tuple = ()
+    images: tuple = field(default=(), repr=False)
     reference: str = ""
     strength_m3: float = 1.0
-    kinds: tuple = ()            # per level: "sphere" (default) or "column" (a vertical cylinder through the water)
+    kinds: tuple = ()
+    entries: tuple = field(default=(), repr=False)
+    screen: tuple = ()
+
+    def __post_init__(self):
+        if not self.entries:
+            kinds = self.kinds or ("sphere",) * len(self.images)
+            ents = tuple(Atom(kind=k, material="", depth_m=float(d), images=(im,))
+                         for k, d, im in zip(kinds, self.depths_m, self.images))
+            object.__setattr__(self, "entries", ents)
+        object.__setattr__(self, "depths_m", tuple(e.depth_m for e in self.entries))
+        object.__setattr__(self, "images", tuple(e.images[0] for e in self.entries))
+        object.__setattr__(self, "kinds", tuple(e.kind for e in self.entries))
+        if not self.screen:
+            object.__setattr__(self, "screen", tuple(range(len(self.entries))))
+
+    @classmethod
+    def from_atoms(cls, entries, *, reference: str = "", screen=None) -> "Atoms":
+        """``screen`` default: the smallest conductor sphere at each depth (signed in the search, so it
+        finds insulators too) and every column; the other atoms are chosen where a candidate is found."""
+        entries = tuple(entries)
+        if screen is None:
+            spheres = [e for e in entries if e.kind == "sphere"]
+            d0 = min((e.diameter_m for e in spheres), default=None)
+            screen = tuple(i for i, e in enumerate(entries)
+                           if e.kind == "column" or (e.kind == "sphere" and e.diameter_m == d0
+                                                     and e.material in ("conductor", "")))
+            if not screen:
+                screen = tuple(range(len(entries)))
+        return cls(reference=reference, entries=entries, screen=tuple(screen))
+
+    def __len__(self) -> int:
+        return len(self.entries)
 
     def kind(self, level: int) -> str:
-        return self.kinds[level] if self.kinds else "sphere"
+        return self.entries[level].kind
 
-    def reading(self, level: int, rel_xy_m) -> np.ndarray:
-        return self.images[level].lookup(rel_xy_m)[0]
+    def reading(self, level: int, rel_xy_m, yaw_rad: float = 0.0) -> np.ndarray:
+        e = self.entries[level]
+        r = e.images[0].lookup(rel_xy_m)[0]
+        if e.has_yaw:
+            r = r + np.cos(2 * yaw_rad) * e.images[1].lookup(rel_xy_m)[0] + np.sin(2 * yaw_rad) * e.images[2].lookup(rel_xy_m)[0]
+        return r
 
-    def gradient(self, level: int, rel_xy_m, h_m: float = 2e-4) -> np.ndarray:
-        """(..., 2) d reading / d rel [V/m] by central differences."""
+    def yaw_slope(self, level: int, rel_xy_m, yaw_rad: float) -> np.ndarray:
+        """d reading / d yaw [V/rad] (0 for an atom without a yaw)."""
+        e = self.entries[level]
+        if not e.has_yaw:
+            return np.zeros(np.asarray(rel_xy_m).shape[:-1])
+        return (-2 * np.sin(2 * yaw_rad) * e.images[1].lookup(rel_xy_m)[0]
+                + 2 * np.cos(2 * yaw_rad) * e.images[2].lookup(rel_xy_m)[0])
+
+    def gradient(self, level: int, rel_xy_m, h_m: float = 2e-4, yaw_rad: float = 0.0) -> np.ndarray:
+        """(..., 2) d reading / d rel [V/m]: the spline's own slope, else central differences."""
+        e = self.entries[level]
         rel = np.asarray(rel_xy_m, float)
-        gx = (self.reading(level, rel + [h_m, 0]) - self.reading(level, rel - [h_m, 0])) / (2 * h_m)
-        gy = (self.reading(level, rel + [0, h_m]) - self.reading(level, rel - [0, h_m])) / (2 * h_m)
+        if all(hasattr(im, "gradient") for im in e.images):
+            g = e.images[0].gradient(rel)
+            if e.has_yaw:
+                g = g + np.cos(2 * yaw_rad) * e.images[1].gradient(rel) + np.sin(2 * yaw_rad) * e.images[2].gradient(rel)
+            return g
+        gx = (self.reading(level, rel + [h_m, 0], yaw_rad) - self.reading(level, rel - [h_m, 0], yaw_rad)) / (2 * h_m)
+        gy = (self.reading(level, rel + [0, h_m], yaw_rad) - self.reading(level, rel - [0, h_m], yaw_rad)) / (2 * h_m)
         return np.stack([gx, gy], axis=-1)
 
 
@@ -87,10 +189,21 @@ class FoundObject:
     amplitude: float
     cov_m2: np.ndarray = field(default_factory=lambda: np.full((2, 2), np.nan))
     depth_resolved: bool = False
+    yaw_rad: float = 0.0
+    amplitude_sd: float = float("nan")
+    yaw_sd_rad: float = float("nan")
+    identity: dict | None = None       # :func:`identify`: class probabilities, size and depth with their sd
 
     def sd_m(self) -> float:
         """sqrt(trace P) of the position, the paper's spread statistic for one object."""
         return float(np.sqrt(max(np.trace(self.cov_m2), 0.0))) if np.all(np.isfinite(self.cov_m2)) else float("nan")
+
+
+def _copy(o: FoundObject, **kw) -> FoundObject:
+    d = dict(xy_m=o.xy_m.copy(), level=o.level, amplitude=o.amplitude, depth_resolved=o.depth_resolved,
+             yaw_rad=o.yaw_rad)
+    d.update(kw)
+    return FoundObject(**d)
 
 
 def predict(objects, atoms: Atoms, carriage_xy_m, rail_v: float) -> np.ndarray:
@@ -98,7 +211,7 @@ def predict(objects, atoms: Atoms, carriage_xy_m, rail_v: float) -> np.ndarray:
     c = np.atleast_2d(np.asarray(carriage_xy_m, float))
     total = np.zeros(len(c))
     for o in objects:
-        total += o.amplitude * atoms.reading(o.level, o.xy_m[None, :] - c)
+        total += o.amplitude * atoms.reading(o.level, o.xy_m[None, :] - c, o.yaw_rad)
     return np.clip(total, -rail_v, rail_v)
 
 
@@ -111,10 +224,10 @@ def candidate_grid(box, step_m: float, margin_m: float) -> np.ndarray:
 
 
 def design(atoms: Atoms, grid_xy_m, carriage_xy_m) -> np.ndarray:
-    """(L, N, G) reading of a reference object at each level and grid point, for each carriage position."""
+    """(S, N, G) reading of each screening atom (``atoms.screen``) at each grid point, for each carriage position."""
     c = np.atleast_2d(np.asarray(carriage_xy_m, float))
     rel = grid_xy_m[None, :, :] - c[:, None, :]
-    return np.stack([atoms.reading(level, rel) for level in range(len(atoms.depths_m))])
+    return np.stack([atoms.reading(level, rel) for level in atoms.screen])
 
 
 def explored_box(carriage_xy_m, reach_m: float):
@@ -134,7 +247,7 @@ def in_box(xy_m, box, tol_m: float = 0.0) -> np.ndarray:
 def detection_threshold(box, n_levels: int, *, false_alarm: float = FALSE_ALARM,
                         cell_m: float = RESOLUTION_CELL_M) -> float:
     """The likelihood-ratio threshold for one more object (module docstring): under the noise model
-    with no further object, 2 log LR for the best of M independent candidates (M = levels x the
+    with no further object, 2 log LR for the best of M independent candidates (M = atoms x the
     explored area's resolution cells) exceeds it with probability ``false_alarm`` (Bonferroni over
     the M candidates, each a chi^2 with 1 degree of freedom: its amplitude)."""
     from scipy.stats import chi2
@@ -146,44 +259,60 @@ def detection_threshold(box, n_levels: int, *, false_alarm: float = FALSE_ALARM,
 def noise_variance(readings_v, sigma_v: float, model_error: float) -> np.ndarray:
     """(N,) the variance of each reading about the dictionary's prediction: the amplifier's noise
     plus the dictionary's own relative error (``model_error`` times the reading), which is what an
-    object between depth levels, or a shape not quite the atom's, leaves behind."""
+    object between the atoms' sizes and depths, or a shape not quite the atom's, leaves behind."""
     z = np.asarray(readings_v, float)
     return sigma_v ** 2 + (model_error * z) ** 2
 
 
 def _solve(objects, atoms, c, z, sd, rail_v, box):
-    """All objects' positions and amplitudes together, by least squares on the clipped sum, the
-    positions bounded to ``box``. Returns (objects, chi^2, covariance of the parameters or None)."""
+    """All objects' positions, amplitudes (and a capsule's yaw) together, by least squares on the
+    clipped sum, the positions bounded to ``box``, a perfect-contrast atom's amplitude to >= 0.
+    Returns (objects, chi^2, covariance of the parameters or None)."""
     if not objects:
         r = (np.clip(np.zeros(len(z)), -rail_v, rail_v) - z) / sd
         return [], float(r @ r), None
-    lo = np.tile([box[0], box[2], -np.inf], len(objects))
-    hi = np.tile([box[1], box[3], np.inf], len(objects))
+    blocks, k = [], 0
+    lo, hi, x0, scale = [], [], [], []
+    for o in objects:
+        e = atoms.entries[o.level]
+        n = 4 if e.has_yaw else 3
+        blocks.append((k, n))
+        k += n
+        amp0 = o.amplitude if e.signed else max(o.amplitude, 1e-3)
+        lo += [box[0], box[2], -np.inf if e.signed else 0.0] + ([-np.inf] if e.has_yaw else [])
+        hi += [box[1], box[3], np.inf] + ([np.inf] if e.has_yaw else [])
+        x0 += [o.xy_m[0], o.xy_m[1], amp0] + ([o.yaw_rad] if e.has_yaw else [])
+        scale += [0.005, 0.005, max(abs(amp0), 0.1)] + ([0.3] if e.has_yaw else [])
+    lo, hi, x0 = np.array(lo), np.array(hi), np.array(x0)
     eps = 1e-6
-    x0 = np.concatenate([[*o.xy_m, o.amplitude] for o in objects])
-    x0 = np.clip(x0, lo + eps, hi - eps)
+    x0 = np.minimum(np.maximum(x0, lo + eps), hi - eps)
 
     def parts(x):
-        rel = [x[3 * i:3 * i + 2][None, :] - c for i in range(len(objects))]
-        return rel, [atoms.reading(o.level, r) for o, r in zip(objects, rel)]
+        out = []
+        for o, (i, n) in zip(objects, blocks):
+            rel = x[i:i + 2][None, :] - c
+            yaw = x[i + 3] if n == 4 else 0.0
+            out.append((rel, yaw, atoms.reading(o.level, rel, yaw)))
+        return out
 
     def resid(x):
-        _, reads = parts(x)
-        total = sum(x[3 * i + 2] * r for i, r in enumerate(reads))
+        total = sum(x[i + 2] * r for (i, _), (_, _, r) in zip(blocks, parts(x)))
         return (np.clip(total, -rail_v, rail_v) - z) / sd
 
     def jacobian(x):
-        rel, reads = parts(x)
-        total = sum(x[3 * i + 2] * r for i, r in enumerate(reads))
+        ps = parts(x)
+        total = sum(x[i + 2] * r for (i, _), (_, _, r) in zip(blocks, ps))
         inside = (np.abs(total) < rail_v)[:, None] / sd[:, None]     # the rails flatten the sum
         cols = []
-        for i, o in enumerate(objects):
-            g = atoms.gradient(o.level, rel[i])                     # d reading / d object position
-            cols += [x[3 * i + 2] * g[:, 0:1], x[3 * i + 2] * g[:, 1:2], reads[i][:, None]]
+        for o, (i, n), (rel, yaw, r) in zip(objects, blocks, ps):
+            g = atoms.gradient(o.level, rel, yaw_rad=yaw)              # d reading / d object position
+            cols += [x[i + 2] * g[:, 0:1], x[i + 2] * g[:, 1:2], r[:, None]]
+            if n == 4:
+                cols.append(x[i + 2] * atoms.yaw_slope(o.level, rel, yaw)[:, None])
         return np.hstack(cols) * inside
 
     sol = least_squares(resid, x0, jac=jacobian, bounds=(lo, hi), method="trf",
-                        x_scale=np.tile([0.005, 0.005, 1.0], len(objects)), max_nfev=50 * len(x0))
+                        x_scale=np.array(scale), max_nfev=50 * len(x0))
     info = sol.jac.T @ sol.jac                                      # the Fisher information (Gauss-Newton)
     cov = None
     if np.all(np.isfinite(info)):
@@ -191,10 +320,14 @@ def _solve(objects, atoms, c, z, sd, rail_v, box):
         # _valid() refuses (an object in it is not reported), and leaves the others' marginals
         cov = np.linalg.pinv(info, rcond=1e-12)
     out = []
-    for i, o in enumerate(objects):
-        p = np.full((2, 2), np.nan) if cov is None else cov[3 * i:3 * i + 2, 3 * i:3 * i + 2].copy()
-        out.append(FoundObject(sol.x[3 * i:3 * i + 2].copy(), o.level, float(sol.x[3 * i + 2]), p,
-                               o.depth_resolved))
+    for o, (i, n) in zip(objects, blocks):
+        p = np.full((2, 2), np.nan) if cov is None else cov[i:i + 2, i:i + 2].copy()
+        amp_sd = float("nan") if cov is None else float(np.sqrt(max(cov[i + 2, i + 2], 0.0)))
+        yaw = float(sol.x[i + 3]) if n == 4 else 0.0
+        yaw = (yaw + np.pi / 2) % np.pi - np.pi / 2                  # a capsule's yaw is modulo 180 degrees
+        yaw_sd = float(np.sqrt(max(cov[i + 3, i + 3], 0.0))) if (n == 4 and cov is not None) else float("nan")
+        out.append(FoundObject(sol.x[i:i + 2].copy(), o.level, float(sol.x[i + 2]), p, o.depth_resolved,
+                               yaw, amp_sd, yaw_sd))
     return out, float(2 * sol.cost), cov
 
 
@@ -204,6 +337,41 @@ def _refine(objects, atoms, c, z, sigma_v, rail_v, box=None, sd=None) -> list[Fo
     sd = np.full(len(z), sigma_v) if sd is None else sd
     box = (-np.inf, np.inf, -np.inf, np.inf) if box is None else box
     return _solve(objects, atoms, c, np.asarray(z, float), sd, rail_v, box)[0]
+
+
+def rank_atoms(atoms: Atoms, xy_m, c, residual_v, weight, top: int = TOP_ATOMS) -> list[tuple[int, float, float, float]]:
+    """The atoms most worth a joint fit for one more object at ``xy_m``: (level, gain, amplitude, yaw)
+    by each atom's one-object drop in chi^2 on ``residual_v`` (weights ``weight``, 1 / variance),
+    its amplitude (and a capsule's yaw) by linear least squares; a perfect-contrast atom whose best
+    amplitude is negative is out. The ``top`` best, and the best of each (kind, material) not among them."""
+    rel = np.asarray(xy_m, float)[None, :] - c
+    scored = []
+    for lv, e in enumerate(atoms.entries):
+        cols = [im.lookup(rel)[0] for im in e.images]
+        yaw = 0.0
+        if e.has_yaw:
+            x = np.column_stack(cols)
+            m = x.T @ (weight[:, None] * x) + 1e-30 * np.eye(3)
+            beta = np.linalg.lstsq(m, x.T @ (weight * residual_v), rcond=None)[0]
+            yaw = 0.5 * float(np.arctan2(beta[2], beta[1]))
+            col = cols[0] + np.cos(2 * yaw) * cols[1] + np.sin(2 * yaw) * cols[2]
+        else:
+            col = cols[0]
+        den = float(col @ (weight * col)) + 1e-30
+        num = float(col @ (weight * residual_v))
+        amp = num / den
+        if not e.signed and amp <= 0:
+            continue
+        scored.append((lv, num * num / den, amp, yaw))
+    scored.sort(key=lambda s: -s[1])
+    out = scored[:top]
+    have = {(atoms.entries[s[0]].kind, atoms.entries[s[0]].material) for s in out}
+    for s in scored[top:]:
+        key = (atoms.entries[s[0]].kind, atoms.entries[s[0]].material)
+        if key not in have:
+            have.add(key)
+            out.append(s)
+    return out
 
 
 def _valid(o: FoundObject, box, edge_m: float) -> str | None:
@@ -218,27 +386,129 @@ def _valid(o: FoundObject, box, edge_m: float) -> str | None:
     return None
 
 
+def object_size_m(atom: Atom, amplitude: float) -> float:
+    """The diameter [m] of an object that reads ``amplitude`` times the atom, taken as the atom's
+    contrast (a perfect conductor or insulator; a column's sign says which): a sphere or capsule
+    scales as its volume (Eq. 1: chi a^3; the atom's shape is the reference's), a column as
+    chi2 a^2. A weaker contrast reads as a smaller object: size and contrast are one number once
+    the object is far enough for its image to be the dipole's."""
+    a = abs(float(amplitude))
+    return atom.diameter_m * (np.sqrt(a) if atom.kind == "column" else np.cbrt(a))
+
+
+def class_name(atom: Atom, amplitude: float) -> tuple[str, str]:
+    """(class, material) of an object fitted with ``atom``."""
+    material = atom.material or ("conductor" if amplitude > 0 else "insulator")
+    return atom.kind, material
+
+
+EXTRA_PARAMETER_CHI2 = 2.0      # the penalty of a capsule's yaw in the class weights (Akaike: 2 per parameter)
+
+
+def identify(objects, atoms: Atoms, c, z, sd, rail_v, box, *, top: int = TOP_ATOMS) -> list[FoundObject]:
+    """Each object's class, size, depth and yaw with their sd: the joint fit with the object's atom
+    replaced by each of the atoms :func:`rank_atoms` puts first at its position (the other objects
+    refitted too), weighted by exp(-chi^2 / 2) (a capsule's yaw costs EXTRA_PARAMETER_CHI2, uniform
+    prior over the atoms tried): P(class) is the weight of its atoms; the size's and depth's mean and
+    sd are over the atoms, each with its Fisher sd (the size's from the amplitude's); the yaw's is the
+    Fisher sd of the best capsule fit."""
+    objects = list(objects)
+    for k, o in enumerate(objects):
+        others = objects[:k] + objects[k + 1:]
+        free = np.abs(z) < rail_v - 1e-6
+        r = (z - predict(others, atoms, c, rail_v))[free]
+        alts = {o.level: (o, None)}
+        for lv, _, amp, yaw in rank_atoms(atoms, o.xy_m, c[free], r, 1.0 / sd[free] ** 2, top):
+            if lv in alts:
+                continue
+            trial = list(objects)
+            trial[k] = FoundObject(o.xy_m.copy(), lv, amp, depth_resolved=o.depth_resolved, yaw_rad=yaw)
+            fit, chi2_lv, _ = _solve(trial, atoms, c, z, sd, rail_v, box)
+            alts[lv] = (fit[k], chi2_lv)
+        _, chi2_o, _ = _solve(objects, atoms, c, z, sd, rail_v, box)
+        alts[o.level] = (o, chi2_o)
+        rows = []
+        for lv, (f, chi2_lv) in alts.items():
+            e = atoms.entries[lv]
+            pen = chi2_lv + (EXTRA_PARAMETER_CHI2 if e.has_yaw else 0.0)
+            d = object_size_m(e, f.amplitude)
+            rel_sd = f.amplitude_sd / abs(f.amplitude) if abs(f.amplitude) > 0 else np.inf
+            d_sd = d * rel_sd / (2.0 if e.kind == "column" else 3.0)
+            rows.append((pen, lv, f, d, d_sd))
+        best = min(r_[0] for r_ in rows)
+        w = np.array([np.exp(-0.5 * (r_[0] - best)) for r_ in rows])
+        w /= w.sum()
+        probs: dict = {}
+        for wi, (_, lv, f, _, _) in zip(w, rows):
+            key = "/".join(class_name(atoms.entries[lv], f.amplitude))
+            probs[key] = probs.get(key, 0.0) + float(wi)
+        chosen = class_name(atoms.entries[o.level], o.amplitude)
+        same = [(wi, r_) for wi, r_ in zip(w, rows) if class_name(atoms.entries[r_[1]], r_[2].amplitude) == chosen]
+        ws = np.array([s[0] for s in same])
+        ws = ws / ws.sum()
+        ds = np.array([s[1][3] for s in same])
+        dsd = np.array([s[1][4] for s in same])
+        d_mean = float(ws @ ds)
+        d_var = float(ws @ (np.where(np.isfinite(dsd), dsd, 0.0) ** 2 + (ds - d_mean) ** 2))
+        depths = np.array([atoms.entries[s[1][1]].depth_m for s in same])
+        if np.all(np.isfinite(depths)):
+            dep_mean = float(ws @ depths)
+            dep_sd = float(np.sqrt(ws @ (depths - dep_mean) ** 2))
+        else:
+            dep_mean, dep_sd = float("nan"), float("nan")
+        e = atoms.entries[o.level]
+        o.identity = {"class": chosen[0], "material": chosen[1], "p_class": float(probs["/".join(chosen)]),
+                      "p": probs, "diameter_m": d_mean, "diameter_sd_m": float(np.sqrt(d_var)),
+                      "depth_m": dep_mean, "depth_sd_m": dep_sd, "aspect": e.aspect if e.has_yaw else None,
+                      "yaw_rad": o.yaw_rad if e.has_yaw else None, "yaw_sd_rad": o.yaw_sd_rad if e.has_yaw else None,
+                      "atoms_tried": len(rows)}
+        o.depth_resolved = bool(np.isfinite(dep_sd) and dep_sd < 0.003)
+    return objects
+
+
 def fit_map(carriage_xy_m, readings_v, atoms: Atoms, grid_xy_m, *, sigma_v: float, rail_v: float,
             max_objects: int = 10, detect_chi2: float | None = None, design_matrix=None,
             refine_each: bool = True, reach_m: float = REACH_M, model_error: float = MODEL_ERROR,
-            false_alarm: float = FALSE_ALARM, notes: list | None = None) -> list[FoundObject]:
+            false_alarm: float = FALSE_ALARM, notes: list | None = None,
+            identify_objects: bool = True) -> list[FoundObject]:
     """The objects that explain the readings (module docstring), strongest first.
 
     carriage_xy_m: (N, 2) where each reading was taken; readings_v: (N,) [V]. ``refine_each``
     False refines once, after the greedy search, and skips the pruning (quicker, for the
     explorer's interim maps). ``detect_chi2``: the threshold on 2 log LR for one more object
-    (default :func:`detection_threshold` at ``false_alarm``). ``notes``: if a list, each object
-    the fit found but does not report is appended to it as (xy_m, reason).
+    (default :func:`detection_threshold` at ``false_alarm``). ``design_matrix``: (S, N, G) of the
+    screening atoms (:func:`design`). ``notes``: if a list, each object the fit found but does not
+    report is appended to it as (xy_m, reason).
     """
     c = np.atleast_2d(np.asarray(carriage_xy_m, float))
     z = np.asarray(readings_v, float)
     box = explored_box(c, reach_m)
     inside = in_box(grid_xy_m, box)
     grid = grid_xy_m[inside]
-    a = design(atoms, grid, c) if design_matrix is None else design_matrix[:, :, inside]      # (L, N, G)
+    a = design(atoms, grid, c) if design_matrix is None else design_matrix[:, :, inside]      # (S, N, G)
     sd = np.sqrt(noise_variance(z, sigma_v, model_error))
-    thr = detection_threshold(box, len(atoms.depths_m), false_alarm=false_alarm) if detect_chi2 is None \
+    thr = detection_threshold(box, len(atoms.screen), false_alarm=false_alarm) if detect_chi2 is None \
         else float(detect_chi2)
+
+    def choose(objects, k, xy, free, current=None):
+        """The best joint fit with object ``k`` (appended if k == len(objects)) at ``xy``, its atom
+        among :func:`rank_atoms`'s; ``current``: (fit, chi^2) to beat."""
+        others = objects[:k] + objects[k + 1:]
+        r = (z - predict(others, atoms, c, rail_v))[free]
+        best = current
+        for lv, _, amp, yaw in rank_atoms(atoms, xy, c[free], r, 1.0 / sd[free] ** 2):
+            trial = list(objects)
+            new = FoundObject(np.asarray(xy, float).copy(), lv, amp, yaw_rad=yaw)
+            if k == len(objects):
+                trial.append(new)
+            else:
+                if lv == objects[k].level:
+                    continue
+                trial[k] = new
+            fit, chi2_lv, _ = _solve(trial, atoms, c, z, sd, rail_v, box)
+            if best is None or chi2_lv < best[1] - 1e-9:
+                best = (fit, chi2_lv)
+        return best
 
     def search(free):
         w = (1.0 / sd ** 2)[free]
@@ -257,20 +527,14 @@ def fit_map(carriage_xy_m, readings_v, atoms: Atoms, grid_xy_m, *, sigma_v: floa
             level, g = np.unravel_index(int(np.argmax(gain)), gain.shape)
             if gain[level, g] < thr:
                 break
-            others = np.delete(gain[:, g], level)
-            resolved = bool(len(others) == 0 or gain[level, g] - others.max() >= 4.0)   # 2 sigma between levels
             if not refine_each:
-                objects.append(FoundObject(grid[g].copy(), int(level), float(num[level, g] / den[level, g]),
-                                           depth_resolved=resolved))
+                objects.append(FoundObject(grid[g].copy(), int(atoms.screen[level]), float(num[level, g] / den[level, g])))
                 continue
-            # the level by the joint fit of all readings (the rails' too), not by the greedy gain alone
-            best = None
-            for lv in range(a.shape[0]):
-                trial = objects + [FoundObject(grid[g].copy(), lv, float(num[lv, g] / den[lv, g]), depth_resolved=resolved)]
-                fit, chi2_lv, _ = _solve(trial, atoms, c, z, sd, rail_v, box)
-                if best is None or chi2_lv < best[1]:
-                    best = (fit, chi2_lv)
-            objects = best[0]
+            # the atom by the joint fit of all readings (the rails' too), among those the residual favours
+            got = choose(objects, len(objects), grid[g], free)
+            if got is None:
+                break
+            objects = got[0]
         objects, chi2, _ = _solve(objects, atoms, c, z, sd, rail_v, box)
         if not refine_each:
             return objects, chi2, []
@@ -295,16 +559,9 @@ def fit_map(carriage_xy_m, readings_v, atoms: Atoms, grid_xy_m, *, sigma_v: floa
                 fits[k] = _solve(objects[:k] + objects[k + 1:], atoms, c, z, sd, rail_v, box)[:2]
             dropped.append((objects[k].xy_m.copy(), reason))
             objects, chi2 = fits[k]
-        # each object's level once more, given the others (a greedy choice made early can be bettered)
+        # each object's atom once more, given the others (a choice made early can be bettered)
         for k in range(len(objects)):
-            for lv in range(len(atoms.depths_m)):
-                if lv == objects[k].level:
-                    continue
-                trial = list(objects)
-                trial[k] = FoundObject(objects[k].xy_m.copy(), lv, objects[k].amplitude, depth_resolved=objects[k].depth_resolved)
-                fit, chi2_lv, _ = _solve(trial, atoms, c, z, sd, rail_v, box)
-                if chi2_lv < chi2 - 1e-9:
-                    objects, chi2 = fit, chi2_lv
+            objects, chi2 = choose(objects, k, objects[k].xy_m, free, (objects, chi2))
         return objects, chi2, dropped
 
     # the forward search's candidates scored on the readings inside the rails, and on all readings
@@ -319,7 +576,7 @@ def fit_map(carriage_xy_m, readings_v, atoms: Atoms, grid_xy_m, *, sigma_v: floa
     if notes is not None:
         notes.extend(dropped)
     # atoms closer than MERGE_M are one object seen through a dictionary that cannot express it
-    # exactly (between depth levels, or in the near field): reported once, at the strongest atom
+    # exactly: reported once, at the strongest atom
     objects = sorted(objects, key=lambda o: -abs(o.amplitude))
     out: list[FoundObject] = []
     for o in objects:
@@ -334,6 +591,8 @@ def fit_map(carriage_xy_m, readings_v, atoms: Atoms, grid_xy_m, *, sigma_v: floa
                 notes.append((o.xy_m.copy(), f"its position's sd {o.sd_m() * 1e3:.1f} mm exceeds {MAX_SD_M * 1e3:.0f} mm"))
             continue
         out.append(o)
+    if identify_objects and out:
+        out = identify(out, atoms, c, z, sd, rail_v, box)
     return out
 
 
@@ -351,7 +610,7 @@ def information_gain(options_xy_m, atoms: Atoms, grid_xy_m, variances, found, *,
     for o in found:
         if not np.all(np.isfinite(o.cov_m2)):
             continue
-        j = o.amplitude * atoms.gradient(o.level, o.xy_m[None, :] - opts)     # (K, 2)
+        j = o.amplitude * atoms.gradient(o.level, o.xy_m[None, :] - opts, yaw_rad=o.yaw_rad)     # (K, 2)
         # log det(I + P j j^T / s^2) = log(1 + j^T P j / s^2)
         pin += 0.5 * np.log1p(np.einsum("ki,ij,kj->k", j, o.cov_m2, j) / sigma_v ** 2)
     return explore + pin

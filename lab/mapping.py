@@ -16,38 +16,58 @@ import numpy as np
 
 from electrolocation.estimator import mapping as em
 
-MAP_REFERENCE_D_M = 0.0127           # the dictionary's reference diameter (electrolocation.twin.images.MAP_REFERENCE_DIAMETER_M)
-
 MAP_CONTROLLERS = ("information", "raster")
-SPHERE_DEPTHS_M = (0.0075, 0.009, 0.0105, 0.012, 0.014, 0.017, 0.020, 0.024, 0.029, 0.035, 0.044, 0.055)   # centres below the tips, ~15-25 % apart
-MODELLED_SHAPES = ("sphere", "cylinder")      # what the dictionary can express (a cylinder is a vertical column)
 
 
-def map_dictionary(scene, *, columns: bool = True):
-    """The map's dictionary for ``scene``'s water and electrodes: a 12.7 mm perfect-conductor sphere
-    at each of SPHERE_DEPTHS_M below the tips (electrolocation.twin.images.map_atoms) and, with
-    ``columns``, a 12.7 mm perfect-conductor vertical column through the water (its image from the
-    same field model, linear, gain applied, no rails)."""
-    from dataclasses import replace
+def map_dictionary(scene, *, columns: bool = True, capsules: bool = True):
+    """The map's dictionary for ``scene``'s water, tank, electrodes, field model and gain
+    (electrolocation.twin.map_atoms): spheres of four sizes, each a perfect conductor and a perfect
+    insulator, at eight gaps under the tips; with ``capsules``, a flat capsule (each contrast, six
+    gaps, its yaw fitted); with ``columns``, a vertical column through the water."""
+    from electrolocation.twin.map_atoms import default_spec, dictionary
+    return dictionary(scene, spec=default_spec(columns=columns, capsules=capsules))
 
-    from electrolocation.models.scene import ImageGrid, SceneObject
-    from electrolocation.twin.images import MAP_REFERENCE_DIAMETER_M, MAP_REFERENCE_SIGMA_S_PER_M, map_atoms, model_image
-    spheres = map_atoms(scene, depths_below_tips_m=SPHERE_DEPTHS_M)
-    if not columns:
-        return replace(spheres, kinds=("sphere",) * len(spheres.depths_m))
-    col = SceneObject(name="reference column", shape="cylinder", position_m=(0.0, 0.0, -scene.water_depth_m / 2),
-                      radius_m=MAP_REFERENCE_DIAMETER_M / 2, conductivity_s_per_m=MAP_REFERENCE_SIGMA_S_PER_M)
-    s = replace(scene, objects=(col,), task="target", text="", name=f"{scene.name} (map column reference)",
-                image_grid=ImageGrid(0.12, 0.002))
-    image = model_image(s, off_grid="baseline", linear=True)
-    return replace(spheres, depths_m=spheres.depths_m + (float("nan"),), images=spheres.images + (image,),
-                   kinds=("sphere",) * len(spheres.depths_m) + ("column",),
-                   reference=spheres.reference + "; a 12.7 mm perfect-conductor column through the water")
+
+CAPSULE_AXIS_TOL = 0.15         # a capsule: its two short semi-axes within 15 % of each other ...
+CAPSULE_TILT_DEG = 10.0         # ... and its long axis within 10 degrees of horizontal
+
+
+def object_class(o) -> str | None:
+    """The dictionary's class of a scene object ("sphere", "capsule", "column"), or None where the
+    dictionary cannot express it: an ellipsoid or mesh (its inertia-equivalent ellipsoid, as the
+    field models it) is a capsule if it is a flat prolate spheroid (CAPSULE_AXIS_TOL, CAPSULE_TILT_DEG)."""
+    if o.shape == "sphere":
+        return "sphere"
+    if o.shape == "cylinder":
+        return "column"
+    ax = np.asarray(o.semi_axes_m, float)
+    order = np.argsort(ax)[::-1]
+    long_, s1, s2 = ax[order]
+    if abs(s1 - s2) > CAPSULE_AXIS_TOL * max(s1, s2) or long_ < 1.3 * s1:
+        return None
+    u = o.rotation_matrix[:, order[0]]
+    tilt = np.degrees(np.arcsin(min(1.0, abs(u[2]))))
+    return "capsule" if tilt <= CAPSULE_TILT_DEG else None
+
+
+def object_yaw_deg(o) -> float | None:
+    """A capsule's yaw [deg] in [-90, 90): its long axis against the tank's x axis (modulo 180)."""
+    if object_class(o) != "capsule":
+        return None
+    ax = np.asarray(o.semi_axes_m, float)
+    u = o.rotation_matrix[:, int(np.argmax(ax))]
+    return float((np.degrees(np.arctan2(u[1], u[0])) + 90.0) % 180.0 - 90.0)
 
 
 def unmodelled(scene) -> list[str]:
-    """One phrase per object of ``scene`` the dictionary cannot express (its shape)."""
-    return [f"{o.name!r} ({o.shape})" for o in scene.objects if o.shape not in MODELLED_SHAPES]
+    """One phrase per object of ``scene`` the dictionary cannot express, naming what is not modelled."""
+    out = []
+    for o in scene.objects:
+        if object_class(o) is not None:
+            continue
+        what = f"mesh {o.mesh_file}" if o.shape == "mesh" and o.mesh_file else o.shape
+        out.append(f"{o.name!r} ({what}: its equivalent ellipsoid is not a flat capsule)")
+    return out
 
 
 @dataclass(frozen=True)
@@ -92,25 +112,12 @@ class MapResult:
     def explored_box_m(self, config=None):
         return em.explored_box(self.path_m, (config or MapConfig()).reach_m)
 
-    def to_json(self, truth_xy_m=None, *, config: MapConfig = MapConfig()) -> dict:
-        objs = []
-        for o in sorted(self.objects, key=lambda o: -abs(o.amplitude)):
-            kind = self.atoms.kind(o.level)
-            sd = np.sqrt(np.diag(o.cov_m2))
-            if kind == "column":        # a 2-D dipole: strength ~ contrast a^2, contrast +1 / -1 (conductor / insulator)
-                diameter = 1e3 * MAP_REFERENCE_D_M * float(np.sqrt(abs(o.amplitude)))
-                depth, strength = None, None
-            else:
-                strength = float(o.amplitude * self.atoms.strength_m3) * 1e9
-                chi = 1.0 if o.amplitude > 0 else 0.5    # a perfect conductor / insulator (Eq. 1 bounds)
-                diameter = 2.0 * float((abs(strength) / chi) ** (1 / 3))
-                depth = float(self.atoms.depths_m[o.level]) * 1e3
-            objs.append({"class": kind, "x_mm": float(o.xy_m[0]) * 1e3, "y_mm": float(o.xy_m[1]) * 1e3,
-                         "sd_mm": o.sd_m() * 1e3, "sd_x_mm": float(sd[0]) * 1e3, "sd_y_mm": float(sd[1]) * 1e3,
-                         "depth_mm": depth, "depth_resolved": o.depth_resolved,
-                         "contrast": "conductor" if o.amplitude > 0 else "insulator", "strength_mm3": strength,
-                         "diameter_mm_if_ideal": diameter})
+    def to_json(self, truth_xy_m=None, *, config: MapConfig = MapConfig(), truth: list | None = None) -> dict:
+        """``truth_xy_m``: (T, 2) [m] the objects' positions, for the score; ``truth``: their
+        :func:`truth_objects`, for the score of class, size and yaw too."""
+        objs = [object_json(o, self.atoms) for o in sorted(self.objects, key=lambda o: -abs(o.amplitude))]
         out = {"objects": objs, "steps": int(self.steps), "controller": config.controller,
+               "dictionary": getattr(self.atoms, "reference", ""),
                "path_mm": (self.path_m * 1e3).round(3).tolist(),
                "explored_mm": [round(v * 1e3, 3) for v in self.explored_box_m(config)],
                "not_reported": [{"x_mm": float(xy[0]) * 1e3, "y_mm": float(xy[1]) * 1e3, "reason": why}
@@ -118,17 +125,79 @@ class MapResult:
                "warnings": list(self.warnings)}
         if truth_xy_m is not None:
             out["score"] = score(np.array([[o["x_mm"], o["y_mm"]] for o in objs]).reshape(-1, 2),
-                                 np.asarray(truth_xy_m, float) * 1e3, config)
+                                 np.asarray(truth_xy_m, float) * 1e3, config, found=objs, truth=truth)
         return out
 
 
-def score(found_mm, truth_mm, config: MapConfig = MapConfig()) -> dict:
+def _finite(v, scale=1.0):
+    """A float for JSON: None where it is not finite."""
+    if v is None:
+        return None
+    v = float(v) * scale
+    return v if np.isfinite(v) else None
+
+
+def object_json(o, atoms) -> dict:
+    """One found object as JSON: position and sd, class (sphere, capsule, column), material (the
+    atom's contrast), P(class), diameter and depth with their sd, a capsule's aspect and yaw with
+    its sd (estimator.mapping.identify)."""
+    e = atoms.entries[o.level]
+    kind, material = em.class_name(e, o.amplitude)
+    ident = o.identity or {}
+    sd = np.sqrt(np.diag(o.cov_m2))
+    d = ident.get("diameter_m", em.object_size_m(e, o.amplitude))
+    yaw = ident.get("yaw_rad")
+    return {"class": kind, "material": material, "p_class": _finite(ident.get("p_class")),
+            "x_mm": float(o.xy_m[0]) * 1e3, "y_mm": float(o.xy_m[1]) * 1e3,
+            "sd_mm": o.sd_m() * 1e3, "sd_x_mm": float(sd[0]) * 1e3, "sd_y_mm": float(sd[1]) * 1e3,
+            "diameter_mm": _finite(d, 1e3), "diameter_sd_mm": _finite(ident.get("diameter_sd_m"), 1e3),
+            "depth_mm": None if kind == "column" else _finite(ident.get("depth_m", e.depth_m), 1e3),
+            "depth_sd_mm": None if kind == "column" else _finite(ident.get("depth_sd_m"), 1e3),
+            "depth_resolved": bool(o.depth_resolved),
+            "aspect": _finite(e.aspect) if e.has_yaw else None,
+            "yaw_deg": _finite(np.degrees(yaw)) if yaw is not None else None,
+            "yaw_sd_deg": _finite(np.degrees(ident["yaw_sd_rad"])) if ident.get("yaw_sd_rad") is not None else None,
+            "amplitude": float(o.amplitude), "atom": {"kind": e.kind, "material": e.material,
+                                                      "diameter_mm": _finite(e.diameter_m, 1e3),
+                                                      "depth_mm": _finite(e.depth_m, 1e3)}}
+
+
+def truth_objects(scene) -> list[dict]:
+    """Each scene object's class (object_class; None where the dictionary cannot express it),
+    diameter [mm] (a sphere's or column's; a capsule's short axis, twice its middle semi-axis) and yaw."""
+    out = []
+    for o in scene.objects:
+        cls = object_class(o)
+        if o.shape in ("sphere", "cylinder"):
+            d = 2e3 * o.radius_m
+        else:
+            d = 2e3 * float(np.sort(np.asarray(o.semi_axes_m))[1])
+        out.append({"name": o.name, "class": cls, "diameter_mm": d, "yaw_deg": object_yaw_deg(o),
+                    "conductor": bool(o.conductivity_s_per_m > scene.water_conductivity_s_per_m)})
+    return out
+
+
+def score(found_mm, truth_mm, config: MapConfig = MapConfig(), *, found=None, truth=None) -> dict:
     pr = em.precision_recall(found_mm, truth_mm, threshold=config.match_mm)
-    return {"ospa_mm": em.ospa(found_mm, truth_mm, cutoff=config.ospa_cutoff_mm),
-            "ospa_cutoff_mm": config.ospa_cutoff_mm, "threshold_mm": config.match_mm,
-            "precision": pr["precision"], "recall": pr["recall"], "matched": pr["matched"],
-            "found": int(len(np.reshape(found_mm, (-1, 2)))), "truth": int(len(np.reshape(truth_mm, (-1, 2)))),
-            "mean_error_mm": pr["mean_error"]}
+    out = {"ospa_mm": em.ospa(found_mm, truth_mm, cutoff=config.ospa_cutoff_mm),
+           "ospa_cutoff_mm": config.ospa_cutoff_mm, "threshold_mm": config.match_mm,
+           "precision": _finite(pr["precision"]), "recall": _finite(pr["recall"]), "matched": pr["matched"],
+           "found": int(len(np.reshape(found_mm, (-1, 2)))), "truth": int(len(np.reshape(truth_mm, (-1, 2)))),
+           "mean_error_mm": _finite(pr["mean_error"])}
+    if found is not None and truth is not None and pr["pairs"]:
+        cls, mat, derr, yerr = [], [], [], []
+        for i, j, _ in pr["pairs"]:
+            f, t = found[i], truth[j]
+            cls.append(f["class"] == t["class"])
+            mat.append((f["material"] == "conductor") == t["conductor"])
+            if f["diameter_mm"] is not None and f["class"] == t["class"]:
+                derr.append(abs(f["diameter_mm"] - t["diameter_mm"]) / t["diameter_mm"])
+            if f["yaw_deg"] is not None and t["yaw_deg"] is not None:
+                yerr.append(abs((f["yaw_deg"] - t["yaw_deg"] + 90.0) % 180.0 - 90.0))
+        out.update(class_right=float(np.mean(cls)), material_right=float(np.mean(mat)),
+                   diameter_error_median=_finite(np.median(derr)) if derr else None,
+                   yaw_error_deg_median=_finite(np.median(yerr)) if yerr else None)
+    return out
 
 
 def run_map(backend, scene, atoms, rng: np.random.Generator, config: MapConfig = MapConfig(),
@@ -149,7 +218,7 @@ def run_map(backend, scene, atoms, rng: np.random.Generator, config: MapConfig =
     raster = em.raster_path(ws, config.raster_spacing_m) if config.controller == "raster" else None
     if raster is not None:
         here = np.asarray(backend.move_to(raster[0]), float)
-    path, z, rows_fine, sum_sq = [], [], [], np.zeros((len(atoms.depths_m), len(coarse)))
+    path, z, rows_fine, sum_sq = [], [], [], np.zeros((len(atoms.screen), len(coarse)))
     found: list = []
     gains: list = []
     limit = len(raster) if raster is not None else config.max_steps
@@ -192,9 +261,17 @@ def run_map(backend, scene, atoms, rng: np.random.Generator, config: MapConfig =
                        design_matrix=np.stack(rows_fine, axis=1), notes=rejected)
     warn = []
     if unmodelled(scene):
-        warn.append("the map's dictionary has spheres and vertical columns only; not modelled: "
+        warn.append("the map's dictionary has spheres, flat capsules and vertical columns only; not modelled: "
                     + ", ".join(unmodelled(scene)) + " (each is fitted as the atoms that explain its reading best)")
     return MapResult(found, np.array(path), np.array(z), len(z), atoms, gains, rejected, warn)
+
+
+def run_scene(backend, scene):
+    """The scene as this run placed it (a target scene's first object moved by its placement
+    error, twin.realism), for the score; ``scene`` itself for a backend without one."""
+    rig = getattr(backend, "rig", None)
+    placed = getattr(rig, "scene", None)
+    return placed if placed is not None and len(placed.objects) == len(scene.objects) else scene
 
 
 def truth_xy_m(scene) -> np.ndarray:

@@ -114,8 +114,11 @@ def test_map_end_to_end_on_two_objects(tmp_path, capsys):
     assert res["steps"] == 81 and res["score"]["recall"] == 1.0 and res["score"]["precision"] == 1.0
     found = sorted(res["objects"], key=lambda o: o["x_mm"])
     assert found[0]["x_mm"] == pytest.approx(-25, abs=2) and found[0]["y_mm"] == pytest.approx(-20, abs=2)
-    assert found[0]["contrast"] == "insulator" and found[1]["contrast"] == "conductor"
-    assert all(0 < o["sd_mm"] < 5 for o in found)
+    # the class, material and size from the scene's truth: a 25.4 mm Delrin and a 19.05 mm steel sphere
+    assert [o["class"] for o in found] == ["sphere", "sphere"]
+    assert found[0]["material"] == "insulator" and found[1]["material"] == "conductor"
+    assert found[0]["diameter_mm"] == pytest.approx(25.4, rel=0.15) and found[1]["diameter_mm"] == pytest.approx(19.05, rel=0.15)
+    assert all(0 < o["sd_mm"] < 5 and 0 < o["diameter_sd_mm"] < 10 for o in found)
     assert png.stat().st_size > 10_000
     from tests.rrd_read import read_rrd
     r = read_rrd(rrd)
@@ -187,13 +190,19 @@ def test_one_sphere_maps_to_one_object(tmp_path, capsys):
     assert res["score"]["precision"] == 1.0 and res["score"]["recall"] == 1.0
 
 
-@pytest.mark.xfail(strict=True, reason="on the exact field the 38.1 mm sphere's near field is not a scaled 12.7 mm "
-                                       "atom: the dictionary has one size, and the fit reports it as two objects "
-                                       "(issue 30: atoms of several sizes)")
 def test_one_sphere_maps_to_one_object_on_the_exact_field(capsys):
+    """large-steel-fresh on its exact field (a 38.1 mm steel sphere 3 mm under the tips, whose near
+    field is not a scaled 12.7 mm sphere's: with one atom size it came out as two objects): one
+    object, a conductor sphere, its diameter that of the scene's sphere."""
+    from electrolocation.models.scene import load_scene
+    truth = load_scene("large-steel-fresh").objects[0]
     res = _map_json(capsys, ["map", "large-steel-fresh"])
     _explored_and_sane(res)
     assert len(res["objects"]) == 1
+    o = res["objects"][0]
+    assert (o["class"], o["material"]) == ("sphere", "conductor")
+    assert o["diameter_mm"] == pytest.approx(2e3 * truth.radius_m, rel=0.15)
+    assert res["score"]["mean_error_mm"] < 3.0       # from the sphere as this run placed it
 
 
 def test_three_small_spheres_no_phantoms(tmp_path, capsys):
@@ -218,19 +227,50 @@ def test_six_columns_nothing_kilometres_away(capsys):
 
 
 def test_unmodelled_shape_is_named_in_a_warning(tmp_path, capsys):
-    """An ellipsoid is not in the dictionary: the warning names it, and what is reported stays in
-    the explored area."""
+    """A flat triaxial ellipsoid (semi-axes 20, 12, 5 mm) is neither a sphere, a capsule nor a column:
+    the warning names it, and what is reported stays in the explored area with a finite sd."""
     text = TWO.replace('''shape = "sphere"
 material = "delrin"
 diameter_mm = 25.4''', '''shape = "ellipsoid"
 material = "delrin"
-semi_axes_mm = [20, 8, 8]''')
+semi_axes_mm = [20, 12, 5]''')
     scene = tmp_path / "ell.toml"
     scene.write_text(text)
     code = main(["map", str(scene), "--controller", "raster", "--spacing-mm", "12.5", "--json"])
     out, err = capsys.readouterr()
     assert code == 0, err
-    assert "not modelled" in err and "'delrin' (ellipsoid)" in err
+    assert "not modelled" in err and "'delrin' (ellipsoid" in err
     res = json.loads(out)
-    assert any("ellipsoid" in w for w in res["warnings"])
+    assert any("'delrin' (ellipsoid" in w for w in res["warnings"])
     _explored_and_sane(res)
+
+
+def test_a_flat_ellipsoid_is_a_capsule_and_is_not_warned_about(tmp_path):
+    from electrolocation.lab.mapping import object_class, object_yaw_deg, unmodelled
+    from electrolocation.models.scene import load_scene, parse_scene
+    cap = load_scene("capsule-steel-fresh")
+    assert object_class(cap.objects[0]) == "capsule" and unmodelled(cap) == []
+    assert object_yaw_deg(cap.objects[0]) == pytest.approx(30.0, abs=1e-6)      # the scene's euler_deg [0, 90, 30]
+    tilted = parse_scene(TWO.replace('''shape = "sphere"
+material = "delrin"
+diameter_mm = 25.4''', '''shape = "ellipsoid"
+material = "delrin"
+semi_axes_mm = [20, 8, 8]
+euler_deg = [0, 45, 0]'''), source="tilted")
+    assert object_class(tilted.objects[1]) is None and "'delrin'" in unmodelled(tilted)[0]
+
+
+def test_capsule_at_its_yaw(capsys):
+    """capsule-steel-fresh: the 30 x 12 mm steel capsule yawed 30 degrees (its STL's equivalent
+    ellipsoid, as the field models it) is found as one conductor capsule at its position and yaw."""
+    from electrolocation.lab.mapping import object_yaw_deg
+    from electrolocation.models.scene import load_scene
+    t = load_scene("capsule-steel-fresh").objects[0]
+    res = _map_json(capsys, ["map", "capsule-steel-fresh", "--controller", "raster", "--spacing-mm", "10"])
+    _explored_and_sane(res)
+    assert len(res["objects"]) == 1, res["objects"]
+    o = res["objects"][0]
+    assert (o["class"], o["material"]) == ("capsule", "conductor")
+    assert res["score"]["mean_error_mm"] < 3.0       # from the capsule as this run placed it
+    assert abs((o["yaw_deg"] - object_yaw_deg(t) + 90) % 180 - 90) < 5.0
+    assert 0 < o["yaw_sd_deg"] < 5.0 and np.isfinite(o["yaw_sd_deg"])

@@ -74,10 +74,34 @@ def cmd_scene(args) -> int:
     return 0 if ok else 1
 
 
+def _rate(v) -> str:
+    return "n/a" if v is None else f"{v:.2f}"
+
+
+def _pm(v, sd, unit, fmt=".1f") -> str:
+    if v is None:
+        return "?"
+    return f"{v:{fmt}}" + (f" +/- {sd:{fmt}}" if sd is not None else "") + f" {unit}"
+
+
+def object_line(o: dict) -> str:
+    """One found object for the terminal: where, its sd, class and material with P(class), size
+    (and a capsule's yaw) with their sd, depth."""
+    where = f"({o['x_mm']:7.1f}, {o['y_mm']:7.1f}) mm  sd {o['sd_mm']:4.1f} mm"
+    p = "" if o["p_class"] is None else f" (p {o['p_class']:.2f})"
+    what = f"{o['material']} {o['class']}{p}, diameter {_pm(o['diameter_mm'], o['diameter_sd_mm'], 'mm')}"
+    if o["class"] == "capsule":
+        what += f", aspect {o['aspect']:.2g}, yaw {_pm(o['yaw_deg'], o['yaw_sd_deg'], 'deg', '.0f')}"
+    if o["depth_mm"] is not None:
+        what += f", centre {_pm(o['depth_mm'], o['depth_sd_mm'], 'mm deep', '.0f')}"
+    return f"{where}  {what}"
+
+
 def cmd_map(args) -> int:
     from electrolocation.estimator.backend import UsageError
     from electrolocation.lab.backends import build_backend, streams
-    from electrolocation.lab.mapping import MapConfig, log_map, map_dictionary, plot_map, run_map, truth_xy_m
+    from electrolocation.lab.mapping import (MapConfig, log_map, map_dictionary, plot_map, run_map, run_scene,
+                                             truth_objects, truth_xy_m)
     from electrolocation.lab.outputs import check_output_file, save_or_rescue
     from electrolocation.lab.recording import recorder_from_args
     from electrolocation.models.scene import load_scene
@@ -100,14 +124,15 @@ def cmd_map(args) -> int:
         backend = build_backend(args.backend, scene, backend_rng, start_xy_m=start, rig=args.rig)
         backend.move_to(start)
         result = run_map(backend, scene, atoms, rng, config, recorder=recorder)
+        placed = run_scene(backend, scene)
         if hasattr(recorder, "rec"):
             log_map(recorder, result, scene)
     finally:
         if backend is not None:
             backend.close()
         recorder.close()
-    truth = truth_xy_m(scene) if getattr(backend, "simulated", True) else None
-    out = result.to_json(truth, config=config)
+    truth = truth_xy_m(placed) if getattr(backend, "simulated", True) else None
+    out = result.to_json(truth, config=config, truth=truth_objects(placed) if truth is not None else None)
     from electrolocation.twin.field import field_metadata
     out.update(scene=scene.name, backend=args.backend, seed=args.seed, field=field_metadata(scene))
     code = 0
@@ -115,7 +140,7 @@ def cmd_map(args) -> int:
         print(f"warning: {w}", file=sys.stderr)
     if args.png:
         title = f"{scene.name}: {len(result.objects)} found, {counted(result.steps, 'reading')} ({args.controller})"
-        where, ok = save_or_rescue(lambda p: plot_map(result, scene, p, title=title), args.png, "the --png figure")
+        where, ok = save_or_rescue(lambda p: plot_map(result, placed, p, title=title), args.png, "the --png figure")
         code = 0 if ok else 1
     if args.json:
         print(json_text(out))
@@ -123,14 +148,12 @@ def cmd_map(args) -> int:
         print(f"{scene.name} / {args.controller} / backend {args.backend}: {len(out['objects'])} object(s) found "
               f"in {counted(out['steps'], 'reading')}")
         for o in out["objects"]:
-            where_z = ("column" if o["depth_mm"] is None else f"depth {o['depth_mm']:.0f} mm"
-                       + ("" if o["depth_resolved"] else " (not resolved)"))
-            print(f"  ({o['x_mm']:7.1f}, {o['y_mm']:7.1f}) mm  sd {o['sd_mm']:4.1f} mm  {where_z}  {o['contrast']}, "
-                  f"{o['diameter_mm_if_ideal']:.0f} mm if ideal")
+            print("  " + object_line(o))
         if "score" in out:
             s = out["score"]
-            print(f"score: OSPA {s['ospa_mm']:.1f} mm (cutoff {s['ospa_cutoff_mm']:g}), precision {s['precision']:.2f}, "
-                  f"recall {s['recall']:.2f} at {s['threshold_mm']:g} mm ({s['matched']} of {s['truth']} matched)")
+            print(f"score: OSPA {s['ospa_mm']:.1f} mm (cutoff {s['ospa_cutoff_mm']:g}), precision {_rate(s['precision'])}, "
+                  f"recall {_rate(s['recall'])} at {s['threshold_mm']:g} mm ({s['matched']} of {s['truth']} matched)"
+                  + (f"; class right {s['class_right']:.2f}" if "class_right" in s else ""))
         if args.png:
             print(f"wrote {where}")
     return code
