@@ -1,13 +1,28 @@
-"""Mapping every object: detection, position error and steps on 2, 3, 5 and 8 objects, for the
-information-seeking explorer and the raster baseline (electrolocate map).
+"""Mapping every object: detection, position error, class and size on 2, 3, 5 and 8 spheres and on
+the Table II six-column map, for the information-seeking explorer and the raster baseline
+(electrolocate map), on the scenes' exact field; and the dictionary's own error against that field.
 
-    python bench/map_report.py [--counts 2,3,5,8] [--seeds 2] [--steps 150] [--out map-report] [--docs]
+    python bench/map_report.py [--counts 2,3,5,8] [--seeds 3] [--steps 150] [--six-seeds 3]
+                               [--controllers information,raster] [--atom-error 40] [--out map-report] [--docs]
 
-Each scene: spheres of 12.7-25.4 mm, steel or Delrin, their tops 3-15 mm below the electrode tips,
-at least 25 mm apart, within +/-80 mm, in the large-Delrin scene's water and amplifier, workspace
-+/-100 mm; the first a 19.05 mm steel sphere, the others from a [[clutter]] table with the seed.
-Readings from the field-model backend. Writes OUT/maps.jsonl and OUT/map.md; with --docs the table
-goes into docs/clutter.md (between its MAP_TABLE markers) and the last 5-object map to docs/map.png.
+Each sphere scene: spheres of 12.7-25.4 mm, steel or Delrin, wholly 3-30 mm below the electrode
+tips, at least 25 mm apart, within +/-80 mm, in the large-Delrin scene's water, amplifier and exact
+field, workspace +/-100 mm; the first a 19.05 mm steel sphere, the others from a [[clutter]] table
+with the seed. Readings from the field-model backend (the twin's physics and imperfections without
+its dynamics); the truth is each run's placed scene. Precision and recall are pooled over the
+seeds (matched / reported, matched / present, at 15 mm); OSPA (cutoff 20 mm, p = 1) is the mean.
+
+``--atom-error N``: N spheres of random diameter (12.7-38.1 mm), gap (3-20 mm) and contrast
+(perfect conductor or insulator) and N/4 flat capsules at a random yaw and gap, off the
+dictionary's grid, each read under a 4 mm raster of +/-60 mm at unit gain with the scene's exact
+field (the gaps where a 12.7 mm sphere reads at least 30x the input noise; deeper, near 25-30 mm,
+the image's central lobe vanishes, its shape changes by 10 % per mm of depth, but it reads at the
+noise, where a relative error does not matter); the best one-object fit of the dictionary (estimator.mapping: the atom, its position,
+amplitude and yaw) leaves a residual whose rms over the readings above a tenth of the peak, as a
+fraction of theirs, is the dictionary's relative error (the noise model's MODEL_ERROR).
+
+Writes OUT/maps.jsonl and OUT/map.md; with --docs the tables go into docs/clutter.md (between its
+MAP_TABLE and ATOM_ERROR markers) and the last 5-object maps to docs/map-<controller>.png.
 """
 
 from __future__ import annotations
@@ -52,65 +67,170 @@ min_separation_mm = 25
     return parse_scene(text + tail, source=f"map-{n}-seed{seed}")
 
 
-def main(argv=None) -> int:
-    from electrolocation.lab.mapping import MapConfig, map_dictionary, plot_map, run_map, truth_xy_m
+def run_one(scene, label, n, seed, ctrl, steps, atoms):
+    from electrolocation.lab.mapping import MapConfig, run_map, run_scene, truth_objects, truth_xy_m
     from electrolocation.twin.model_backend import ModelBackend
+    cfg = MapConfig(controller=ctrl, max_steps=steps)
+    backend = ModelBackend(scene, np.random.default_rng([seed, n, 1]), start_xy_m=[0.0, 0.0])
+    t0 = time.perf_counter()
+    res = run_map(backend, scene, atoms, np.random.default_rng([seed, n, 2]), cfg)
+    placed = run_scene(backend, scene)
+    j = res.to_json(truth_xy_m(placed), config=cfg, truth=truth_objects(placed))
+    s = j["score"]
+    rec = dict(scene=label, n=n, seed=seed, controller=ctrl, steps=j["steps"], wall_s=round(time.perf_counter() - t0, 1),
+               **{k: s.get(k) for k in ("ospa_mm", "precision", "recall", "matched", "found", "truth", "mean_error_mm",
+                                        "class_right", "material_right", "diameter_error_median")})
+    return rec, res, placed, j
+
+
+def table(recs, rows) -> list[str]:
+    lines = ["| scene | explorer | recall (pooled) | precision (pooled) | OSPA (c = 20 mm, mean) | position error "
+             "(matched, mean) | class / material right | diameter error (median) | readings (median) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for label, ctrl in rows:
+        r = [x for x in recs if x["scene"] == label and x["controller"] == ctrl]
+        if not r:
+            continue
+        m, f, t = (sum(x[k] for x in r) for k in ("matched", "found", "truth"))
+        err = [x["mean_error_mm"] for x in r if x["mean_error_mm"] is not None]
+        cls = [x["class_right"] for x in r if x["class_right"] is not None]
+        mat = [x["material_right"] for x in r if x["material_right"] is not None]
+        de = [x["diameter_error_median"] for x in r if x["diameter_error_median"] is not None]
+        lines.append(f"| {label} | {ctrl} | {m}/{t} = {m / t:.2f} | {m}/{f} = {(m / f if f else float('nan')):.2f} | "
+                     f"{np.mean([x['ospa_mm'] for x in r]):.1f} mm | {np.mean(err) if err else float('nan'):.1f} mm | "
+                     f"{np.mean(cls) if cls else float('nan'):.2f} / {np.mean(mat) if mat else float('nan'):.2f} | "
+                     f"{100 * np.median(de) if de else float('nan'):.0f} % | {np.median([x['steps'] for x in r]):.0f} |")
+    return lines
+
+
+def atom_error(n: int, seed: int = 0) -> tuple[str, dict]:
+    """The dictionary's relative error against the exact field (module docstring)."""
+    from electrolocation.estimator import mapping as em
+    from electrolocation.models.scene import load_scene
+    from electrolocation.twin import map_atoms as ma
+    scene = load_scene("large-delrin-fresh").with_amplifier(gain=1.0)
+    atoms = ma.dictionary(scene)
+    rng = np.random.default_rng(seed)
+    ax = np.arange(-0.06, 0.06 + 1e-9, 0.004)
+    gx, gy = np.meshgrid(ax, ax, indexing="ij")
+    c = np.column_stack([gx.ravel(), gy.ravel()])
+    rows = []
+    for k in range(n + n // 4):
+        centre = rng.uniform(-0.003, 0.003, 2)
+        conductor = bool(rng.integers(2))
+        gap = rng.uniform(0.003, 0.020)
+        if k < n:
+            d = rng.uniform(0.0127, 0.0381)
+            obj = ma.sphere_object(scene, d, gap, conductor)
+            label = f"sphere {d * 1e3:.1f} mm"
+        else:
+            d, yaw = ma.CAPSULE_DIAMETER_M, rng.uniform(-np.pi / 2, np.pi / 2)
+            obj = ma.capsule_object(scene, d, ma.CAPSULE_ASPECTS[0], gap, yaw, conductor)
+            label = "capsule"
+        z = ma._signal(scene, obj, centre[None, :] - c)
+        peak = np.abs(z).max()
+        sigma = 1e-3 * peak
+        sd = np.full(len(z), sigma)
+        best = None
+        for lv, _, amp, yaw0 in em.rank_atoms(atoms, centre, c, z, 1.0 / sd ** 2, top=6):
+            fit, chi2, _ = em._solve([em.FoundObject(centre.copy(), lv, amp, yaw_rad=yaw0)], atoms, c, z, sd, np.inf,
+                                     (-np.inf, np.inf, -np.inf, np.inf))
+            if best is None or chi2 < best[1]:
+                best = (fit, chi2)
+        o = best[0][0]
+        resid = z - em.predict([o], atoms, c, np.inf)
+        strong = np.abs(z) > 0.1 * peak
+        rel = float(np.sqrt(np.sum(resid[strong] ** 2) / np.sum(z[strong] ** 2)))
+        rows.append(dict(label=label, conductor=conductor, gap_mm=gap * 1e3, rel=rel,
+                         pos_err_mm=float(np.linalg.norm(o.xy_m - centre) * 1e3),
+                         kind=atoms.entries[o.level].kind))
+        print(json.dumps(rows[-1]), flush=True)
+    sph = np.array([r["rel"] for r in rows if r["label"] != "capsule"])
+    cap = np.array([r["rel"] for r in rows if r["label"] == "capsule"])
+    allr = np.array([r["rel"] for r in rows])
+    stats = dict(median=float(np.median(allr)), p90=float(np.percentile(allr, 90)), max=float(allr.max()))
+    md = (f"| objects | relative error: median | 90th percentile | max | position of the fit (median) |\n"
+          f"| --- | --- | --- | --- | --- |\n"
+          f"| {len(sph)} spheres, 12.7-38.1 mm, gaps 3-20 mm | {np.median(sph):.3f} | {np.percentile(sph, 90):.3f} | "
+          f"{sph.max():.3f} | {np.median([r['pos_err_mm'] for r in rows if r['label'] != 'capsule']):.2f} mm |\n"
+          f"| {len(cap)} capsules, random yaw, gaps 3-20 mm | {np.median(cap):.3f} | {np.percentile(cap, 90):.3f} | "
+          f"{cap.max():.3f} | {np.median([r['pos_err_mm'] for r in rows if r['label'] == 'capsule']):.2f} mm |\n"
+          f"| all | {stats['median']:.3f} | {stats['p90']:.3f} | {stats['max']:.3f} | |\n")
+    return md, stats
+
+
+def main(argv=None) -> int:
+    from electrolocation.lab.mapping import map_dictionary, plot_map
+    from electrolocation.models.scene import load_scene
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--counts", default="2,3,5,8")
-    ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--six-seeds", type=int, default=3, help="runs of global-six-cylinders (0: none)")
     ap.add_argument("--steps", type=int, default=150)
+    ap.add_argument("--controllers", default="information,raster")
+    ap.add_argument("--atom-error", type=int, default=0, help="spheres for the dictionary's error (0: skip)")
     ap.add_argument("--out", default="map-report")
     ap.add_argument("--docs", action="store_true")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    counts = [int(c) for c in args.counts.split(",")]
-    recs, t_all = [], time.perf_counter()
+    counts = [int(c) for c in args.counts.split(",") if c]
+    ctrls = [c for c in args.controllers.split(",") if c]
+    t_all = time.perf_counter()
+    md = ""
+    if args.atom_error:
+        amd, stats = atom_error(args.atom_error)
+        (out / "atom-error.md").write_text(amd, encoding="utf-8")
+        print(amd)
+        if args.docs:
+            _into_docs("ATOM_ERROR", amd)
+    recs = []
     log = (out / "maps.jsonl").open("w", encoding="utf-8")
-    for n in counts:
-        for seed in range(args.seeds):
-            scene = map_scene(n, seed)
-            atoms = map_dictionary(scene)
-            for ctrl in ("information", "raster"):
-                cfg = MapConfig(controller=ctrl, max_steps=args.steps)
-                backend = ModelBackend(scene, np.random.default_rng([seed, n, 1]), start_xy_m=[0.0, 0.0])
-                t0 = time.perf_counter()
-                res = run_map(backend, scene, atoms, np.random.default_rng([seed, n, 2]), cfg)
-                j = res.to_json(truth_xy_m(scene), config=cfg)
-                rec = dict(n=n, seed=seed, controller=ctrl, steps=j["steps"], wall_s=time.perf_counter() - t0,
-                           **{k: j["score"][k] for k in ("ospa_mm", "precision", "recall", "matched", "found",
-                                                         "mean_error_mm")})
-                recs.append(rec)
-                log.write(json.dumps(rec) + "\n")
-                log.flush()
-                print(json.dumps(rec), flush=True)
-                if args.docs and n == 5 and seed == args.seeds - 1:
-                    plot_map(res, scene, ROOT / "docs" / f"map-{ctrl}.png",
-                             title=f"5 objects, {ctrl}: {j['score']['matched']} of 5 found within 15 mm, "
-                                   f"{j['score']['found']} reported, {j['steps']} readings")
+    jobs = [(f"{n} spheres", n, seed, lambda n=n, seed=seed: map_scene(n, seed)) for n in counts for seed in range(args.seeds)]
+    jobs += [("global-six-cylinders", 6, seed, lambda: load_scene("global-six-cylinders")) for seed in range(args.six_seeds)]
+    for label, n, seed, make in jobs:
+        scene = make()
+        atoms = map_dictionary(scene)
+        for ctrl in ctrls:
+            rec, res, placed, j = run_one(scene, label, n, seed, ctrl, args.steps, atoms)
+            recs.append(rec)
+            log.write(json.dumps(rec) + "\n")
+            log.flush()
+            print(json.dumps(rec), flush=True)
+            if args.docs and n == 5 and seed == args.seeds - 1 and label.endswith("spheres"):
+                plot_map(res, placed, ROOT / "docs" / f"map-{ctrl}.png",
+                         title=f"5 objects, {ctrl}: {j['score']['matched']} of 5 found within 15 mm, "
+                               f"{j['score']['found']} reported, {j['steps']} readings")
+            if args.docs and label == "global-six-cylinders" and seed == 0 and ctrl == "information":
+                plot_map(res, placed, ROOT / "docs" / "map-six-columns.png",
+                         title=f"global-six-cylinders: {j['score']['matched']} of 6 found, {j['score']['found']} "
+                               f"reported, {j['steps']} readings")
     log.close()
-    lines = ["| objects | explorer | detection (recall) | precision | position error (matched, mean) | OSPA (c = 20 mm) "
-             "| readings (median) |", "| --- | --- | --- | --- | --- | --- | --- |"]
-    for n in counts:
-        for ctrl in ("information", "raster"):
-            r = [x for x in recs if x["n"] == n and x["controller"] == ctrl]
-            err = [x["mean_error_mm"] for x in r if np.isfinite(x["mean_error_mm"])]
-            lines.append(f"| {n} | {ctrl} | {sum(x['matched'] for x in r)}/{n * len(r)} | "
-                         f"{np.mean([x['precision'] for x in r]):.2f} | "
-                         f"{np.mean(err) if err else float('nan'):.1f} mm | {np.mean([x['ospa_mm'] for x in r]):.1f} mm | "
-                         f"{np.median([x['steps'] for x in r]):.0f} |")
-    md = "\n".join(lines) + (f"\n\n{args.seeds} scenes (seeds) per count, field-model backend, at most {args.steps} "
-                             f"readings for the explorer, 121 for the raster; {time.perf_counter() - t_all:.0f} s on "
-                             f"one core of a shared 2-core machine.\n")
-    (out / "map.md").write_text(md, encoding="utf-8")
-    print(md)
-    if args.docs:
-        doc = ROOT / "docs" / "clutter.md"
-        text = doc.read_text(encoding="utf-8")
-        a, b = "<!-- MAP_TABLE -->", "<!-- /MAP_TABLE -->"
-        if a in text and b in text:
-            doc.write_text(text[:text.index(a) + len(a)] + "\n" + md + text[text.index(b):], encoding="utf-8")
+    if recs:
+        labels = [f"{n} spheres" for n in counts] + (["global-six-cylinders"] if args.six_seeds else [])
+        lines = table(recs, [(lab, c) for lab in labels for c in ctrls])
+        pooled = []
+        for c in ctrls:
+            r = [x for x in recs if x["controller"] == c]
+            m, f, t = (sum(x[k] for x in r) for k in ("matched", "found", "truth"))
+            pooled.append(f"{c}: recall {m}/{t} = {m / t:.3f}, precision {m}/{f} = {m / f if f else float('nan'):.3f}")
+        md = "\n".join(lines) + (f"\n\nPooled over every row: " + "; ".join(pooled) + f". {args.seeds} scenes (seeds) "
+                                 f"per sphere count, {args.six_seeds} runs (seeds) of the six-column map; field-model "
+                                 f"backend, exact field; at most {args.steps} readings for the explorer, 121 for the "
+                                 f"raster; {time.perf_counter() - t_all:.0f} s on a shared 2-core machine.\n")
+        (out / "map.md").write_text(md, encoding="utf-8")
+        print(md)
+        if args.docs:
+            _into_docs("MAP_TABLE", md)
     return 0
+
+
+def _into_docs(marker: str, md: str) -> None:
+    doc = ROOT / "docs" / "clutter.md"
+    text = doc.read_text(encoding="utf-8")
+    a, b = f"<!-- {marker} -->", f"<!-- /{marker} -->"
+    if a in text and b in text:
+        doc.write_text(text[:text.index(a) + len(a)] + "\n" + md + text[text.index(b):], encoding="utf-8")
 
 
 if __name__ == "__main__":

@@ -42,7 +42,7 @@ from scipy.optimize import linear_sum_assignment, least_squares
 
 FALSE_ALARM = 0.01          # probability of one spurious object per map under the noise model
 RESOLUTION_CELL_M = 0.010   # independent candidate positions: one per 10 mm square (an image's core is 20-40 mm wide)
-MODEL_ERROR = 0.20          # the dictionary's relative error against the twin's field (measured: docs/clutter.md)
+MODEL_ERROR = 0.07          # the dictionary's relative error against the exact field: the 90th percentile of the best atom's residual over off-grid spheres and capsules (bench/map_report.py --atom-error 40: median 0.017, max 0.12; docs/clutter.md)
 REACH_M = 0.020             # sensing reach beyond the readings: the explored area is their bounding box grown by it
 MERGE_M = 0.010             # atoms closer than this are one object (the smallest objects mapped are 12.7 mm across)
 MAX_SD_M = 0.005            # an object whose position's sd exceeds this is not localised, so not reported (a third of 15 mm)
@@ -339,7 +339,8 @@ def _refine(objects, atoms, c, z, sigma_v, rail_v, box=None, sd=None) -> list[Fo
     return _solve(objects, atoms, c, np.asarray(z, float), sd, rail_v, box)[0]
 
 
-def rank_atoms(atoms: Atoms, xy_m, c, residual_v, weight, top: int = TOP_ATOMS) -> list[tuple[int, float, float, float]]:
+def rank_atoms(atoms: Atoms, xy_m, c, residual_v, weight, top: int = TOP_ATOMS,
+               allowed=None) -> list[tuple[int, float, float, float]]:
     """The atoms most worth a joint fit for one more object at ``xy_m``: (level, gain, amplitude, yaw)
     by each atom's one-object drop in chi^2 on ``residual_v`` (weights ``weight``, 1 / variance),
     its amplitude (and a capsule's yaw) by linear least squares; a perfect-contrast atom whose best
@@ -347,22 +348,31 @@ def rank_atoms(atoms: Atoms, xy_m, c, residual_v, weight, top: int = TOP_ATOMS) 
     rel = np.asarray(xy_m, float)[None, :] - c
     scored = []
     for lv, e in enumerate(atoms.entries):
+        if allowed is not None and not allowed[lv]:
+            continue
         cols = [im.lookup(rel)[0] for im in e.images]
         yaw = 0.0
         if e.has_yaw:
+            # the yaw of the unconstrained three-image fit, that turned by 90 degrees, and every 30 degrees
             x = np.column_stack(cols)
             m = x.T @ (weight[:, None] * x) + 1e-30 * np.eye(3)
             beta = np.linalg.lstsq(m, x.T @ (weight * residual_v), rcond=None)[0]
-            yaw = 0.5 * float(np.arctan2(beta[2], beta[1]))
-            col = cols[0] + np.cos(2 * yaw) * cols[1] + np.sin(2 * yaw) * cols[2]
+            y0 = 0.5 * float(np.arctan2(beta[2], beta[1]))
+            yaws = [y0, y0 + np.pi / 2] + list(np.radians(np.arange(-90.0, 90.0, 30.0)))
         else:
-            col = cols[0]
-        den = float(col @ (weight * col)) + 1e-30
-        num = float(col @ (weight * residual_v))
-        amp = num / den
-        if not e.signed and amp <= 0:
-            continue
-        scored.append((lv, num * num / den, amp, yaw))
+            yaws = [0.0]
+        best = None
+        for yaw in yaws:
+            col = cols[0] + (np.cos(2 * yaw) * cols[1] + np.sin(2 * yaw) * cols[2] if e.has_yaw else 0.0)
+            den = float(col @ (weight * col)) + 1e-30
+            num = float(col @ (weight * residual_v))
+            amp = num / den
+            if not e.signed and amp <= 0:
+                continue
+            if best is None or num * num / den > best[1]:
+                best = (lv, num * num / den, amp, float((yaw + np.pi / 2) % np.pi - np.pi / 2))
+        if best is not None:
+            scored.append(best)
     scored.sort(key=lambda s: -s[1])
     out = scored[:top]
     have = {(atoms.entries[s[0]].kind, atoms.entries[s[0]].material) for s in out}
@@ -402,6 +412,20 @@ def class_name(atom: Atom, amplitude: float) -> tuple[str, str]:
     return atom.kind, material
 
 
+def neighbours(atoms: Atoms, level: int) -> tuple[int | None, int | None]:
+    """The atoms of the same kind, material, size and aspect just above and just below ``level``
+    in depth (None where there is none)."""
+    e = atoms.entries[level]
+    fam = [(a.depth_m, i) for i, a in enumerate(atoms.entries)
+           if (a.kind, a.material, a.diameter_m, a.aspect) == (e.kind, e.material, e.diameter_m, e.aspect)
+           or (i == level)]
+    fam = sorted(f for f in fam if np.isfinite(f[0]) or f[1] == level)
+    idx = [i for _, i in fam].index(level)
+    above = fam[idx - 1][1] if idx > 0 else None
+    below = fam[idx + 1][1] if idx + 1 < len(fam) else None
+    return above, below
+
+
 EXTRA_PARAMETER_CHI2 = 2.0      # the penalty of a capsule's yaw in the class weights (Akaike: 2 per parameter)
 
 
@@ -413,19 +437,22 @@ def identify(objects, atoms: Atoms, c, z, sd, rail_v, box, *, top: int = TOP_ATO
     sd are over the atoms, each with its Fisher sd (the size's from the amplitude's); the yaw's is the
     Fisher sd of the best capsule fit."""
     objects = list(objects)
+    _, chi2_o, _ = _solve(objects, atoms, c, z, sd, rail_v, box)
     for k, o in enumerate(objects):
         others = objects[:k] + objects[k + 1:]
         free = np.abs(z) < rail_v - 1e-6
         r = (z - predict(others, atoms, c, rail_v))[free]
         alts = {o.level: (o, None)}
-        for lv, _, amp, yaw in rank_atoms(atoms, o.xy_m, c[free], r, 1.0 / sd[free] ** 2, top):
+        ranked = [(lv, amp, yaw) for lv, _, amp, yaw in rank_atoms(atoms, o.xy_m, c[free], r, 1.0 / sd[free] ** 2, top)]
+        nb = neighbours(atoms, o.level)
+        ranked += [(lv, o.amplitude, o.yaw_rad) for lv in nb if lv is not None]
+        for lv, amp, yaw in ranked:
             if lv in alts:
                 continue
             trial = list(objects)
             trial[k] = FoundObject(o.xy_m.copy(), lv, amp, depth_resolved=o.depth_resolved, yaw_rad=yaw)
             fit, chi2_lv, _ = _solve(trial, atoms, c, z, sd, rail_v, box)
             alts[lv] = (fit[k], chi2_lv)
-        _, chi2_o, _ = _solve(objects, atoms, c, z, sd, rail_v, box)
         alts[o.level] = (o, chi2_o)
         rows = []
         for lv, (f, chi2_lv) in alts.items():
@@ -451,9 +478,16 @@ def identify(objects, atoms: Atoms, c, z, sd, rail_v, box, *, top: int = TOP_ATO
         d_mean = float(ws @ ds)
         d_var = float(ws @ (np.where(np.isfinite(dsd), dsd, 0.0) ** 2 + (ds - d_mean) ** 2))
         depths = np.array([atoms.entries[s[1][1]].depth_m for s in same])
+        # the dictionary's depth steps: the truth is anywhere between the chosen atom's neighbours'
+        # midpoints, uniformly (variance (half their span)^2 / 12), and the size moves with it
+        up, down = (alts[lv][0] if lv is not None else o for lv in nb)
+        eu, ed = (atoms.entries[f.level] for f in (up, down))
+        half_span_depth = 0.5 * abs(eu.depth_m - ed.depth_m) if np.isfinite(eu.depth_m - ed.depth_m) else 0.0
+        half_span_d = 0.5 * abs(object_size_m(eu, up.amplitude) - object_size_m(ed, down.amplitude))
+        d_var += half_span_d ** 2 / 12.0
         if np.all(np.isfinite(depths)):
             dep_mean = float(ws @ depths)
-            dep_sd = float(np.sqrt(ws @ (depths - dep_mean) ** 2))
+            dep_sd = float(np.sqrt(ws @ (depths - dep_mean) ** 2 + half_span_depth ** 2 / 12.0))
         else:
             dep_mean, dep_sd = float("nan"), float("nan")
         e = atoms.entries[o.level]
@@ -490,13 +524,21 @@ def fit_map(carriage_xy_m, readings_v, atoms: Atoms, grid_xy_m, *, sigma_v: floa
     thr = detection_threshold(box, len(atoms.screen), false_alarm=false_alarm) if detect_chi2 is None \
         else float(detect_chi2)
 
-    def choose(objects, k, xy, free, current=None):
+    # the forward search adds spheres and columns only: a capsule's yaw and anisotropy fit a piece of
+    # two objects' images as well, and a greedy step taken on that is not undone; a capsule replaces
+    # an object where the revisits find it better
+    no_yaw = np.array([not e.has_yaw for e in atoms.entries])
+
+    def choose(objects, k, xy, free, current=None, allowed=None):
         """The best joint fit with object ``k`` (appended if k == len(objects)) at ``xy``, its atom
-        among :func:`rank_atoms`'s; ``current``: (fit, chi^2) to beat."""
+        among :func:`rank_atoms`'s (of the ``allowed`` atoms); ``current``: (fit, chi^2) to beat."""
         others = objects[:k] + objects[k + 1:]
         r = (z - predict(others, atoms, c, rail_v))[free]
         best = current
-        for lv, _, amp, yaw in rank_atoms(atoms, xy, c[free], r, 1.0 / sd[free] ** 2):
+        # a capsule's yaw is one parameter more: it must lower chi^2 by EXTRA_PARAMETER_CHI2 more
+        pen = lambda lv: EXTRA_PARAMETER_CHI2 if atoms.entries[lv].has_yaw else 0.0      # noqa: E731
+        best_pen = None if current is None else current[1] + pen(objects[k].level)
+        for lv, _, amp, yaw in rank_atoms(atoms, xy, c[free], r, 1.0 / sd[free] ** 2, allowed=allowed):
             trial = list(objects)
             new = FoundObject(np.asarray(xy, float).copy(), lv, amp, yaw_rad=yaw)
             if k == len(objects):
@@ -506,8 +548,8 @@ def fit_map(carriage_xy_m, readings_v, atoms: Atoms, grid_xy_m, *, sigma_v: floa
                     continue
                 trial[k] = new
             fit, chi2_lv, _ = _solve(trial, atoms, c, z, sd, rail_v, box)
-            if best is None or chi2_lv < best[1] - 1e-9:
-                best = (fit, chi2_lv)
+            if best is None or chi2_lv + pen(lv) < best_pen - 1e-9:
+                best, best_pen = (fit, chi2_lv), chi2_lv + pen(lv)
         return best
 
     def search(free):
@@ -531,16 +573,24 @@ def fit_map(carriage_xy_m, readings_v, atoms: Atoms, grid_xy_m, *, sigma_v: floa
                 objects.append(FoundObject(grid[g].copy(), int(atoms.screen[level]), float(num[level, g] / den[level, g])))
                 continue
             # the atom by the joint fit of all readings (the rails' too), among those the residual favours
-            got = choose(objects, len(objects), grid[g], free)
+            got = choose(objects, len(objects), grid[g], free, allowed=no_yaw)
             if got is None:
                 break
             objects = got[0]
         objects, chi2, _ = _solve(objects, atoms, c, z, sd, rail_v, box)
         if not refine_each:
             return objects, chi2, []
-        # model selection, backwards: each object must lower chi^2 by the threshold against the best
-        # fit with it left out (the likelihood ratio against one object fewer); the weakest goes first
         dropped = []
+        for _ in range(2):
+            objects, chi2 = prune(objects, chi2, dropped)
+            # each object's atom once more, given the others (a choice made early can be bettered)
+            for k in range(len(objects)):
+                objects, chi2 = choose(objects, k, objects[k].xy_m, free, (objects, chi2))
+        return objects, chi2, dropped
+
+    def prune(objects, chi2, dropped):
+        """Model selection, backwards: each object must lower chi^2 by the threshold against the best
+        fit with it left out (the likelihood ratio against one object fewer); the weakest goes first."""
         while objects:
             drops = []
             fits = []
@@ -559,10 +609,7 @@ def fit_map(carriage_xy_m, readings_v, atoms: Atoms, grid_xy_m, *, sigma_v: floa
                 fits[k] = _solve(objects[:k] + objects[k + 1:], atoms, c, z, sd, rail_v, box)[:2]
             dropped.append((objects[k].xy_m.copy(), reason))
             objects, chi2 = fits[k]
-        # each object's atom once more, given the others (a choice made early can be bettered)
-        for k in range(len(objects)):
-            objects, chi2 = choose(objects, k, objects[k].xy_m, free, (objects, chi2))
-        return objects, chi2, dropped
+        return objects, chi2
 
     # the forward search's candidates scored on the readings inside the rails, and on all readings
     # (a reading at a rail still says which sign and at least how much): the model of the better

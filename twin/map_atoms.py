@@ -40,17 +40,19 @@ from dataclasses import replace
 import numpy as np
 
 SPHERE_DIAMETERS_M = (0.0127, 0.01905, 0.0254, 0.0381)   # the paper's 1/2", 1" and 1.5" balls and the 3/4" between
-SPHERE_GAPS_M = (0.003, 0.005, 0.008, 0.012, 0.017, 0.024, 0.033, 0.045)   # top below the tips; ~1.4x apart
+# tops below the tips, their centres ~1.15x apart in depth below the tips for the 12.7 mm sphere (at 1.3x apart
+# the best atom left 10-16 % of a deep sphere's image, whose width follows its centre's depth)
+SPHERE_GAPS_M = (0.003, 0.004, 0.0055, 0.007, 0.009, 0.0115, 0.0145, 0.018, 0.022, 0.027, 0.033, 0.040, 0.048)
 MAX_CENTRE_BELOW_TIPS_M = 0.060    # deeper objects read below the noise at the built-in gains (docs/clutter.md)
 CAPSULE_DIAMETER_M = 0.012         # the capsule scene's 30 x 12 mm capsule (models/assets/capsule_30x12mm.stl)
 CAPSULE_ASPECTS = (2.64,)          # length over diameter of its inertia-equivalent ellipsoid (34.1 / 12.9 mm)
-CAPSULE_GAPS_M = (0.003, 0.005, 0.008, 0.012, 0.017, 0.024)
+CAPSULE_GAPS_M = (0.003, 0.004, 0.0055, 0.007, 0.009, 0.0115, 0.0145, 0.018, 0.022, 0.027, 0.033)
 COLUMN_DIAMETER_M = 0.0127         # the reference column (chi2 a^2 scales it exactly)
 CONDUCTOR_S_PER_M = 1e8            # a perfect conductor (chi = 1; 440C is 1.7e6 S/m, 1e8 of fresh water's)
 INSULATOR_S_PER_M = 0.0            # a perfect insulator (chi = -1/2; Delrin is 1e-13 S/m)
 HALF_WIDTH_M = 0.12                # beyond +/-120 mm a reference sphere reads below a tenth of the noise
 STEP_M = 0.002
-VERSION = 1                        # part of the cache key: bump when the numbers change
+VERSION = 2                        # part of the cache key: bump when the numbers change
 
 
 def _ref_scene(scene, obj, half_width_m, step_m):
