@@ -48,34 +48,53 @@ MERGE_M = 0.010             # atoms closer than this are one object (the smalles
 MAX_SD_M = 0.005            # an object whose position's sd exceeds this is not localised, so not reported (a third of 15 mm)
 EDGE_M = 0.001              # an object fitted within this of the explored area's edge is not reported
 PRIOR_AMPLITUDE = 3.0       # prior sd of a candidate's amplitude, in reference objects
-TOP_ATOMS = 4               # atoms tried by a joint fit at each choice, the best by their one-object gain (+ each class's best)
+TOP_ATOMS = 3               # atoms tried by a joint fit at each choice, the best by their one-object gain (+ each class's best)
 
 
 class AtomImage:
-    """An atom's reading [V] on a sensor-frame grid, read between the cells by a bicubic spline (smooth
-    slopes for the least squares), 0 beyond the grid (where a reference object reads below the noise)."""
+    """An atom's reading [V] on an evenly spaced sensor-frame grid, read between the cells by cubic
+    B-splines (scipy.ndimage.map_coordinates on prefiltered coefficients: smooth slopes for the least
+    squares), 0 beyond the grid (where a reference object reads below the noise). The slopes are the
+    bicubic interpolating spline's on the grid (scipy's RectBivariateSpline), interpolated alike."""
 
     def __init__(self, x_m, y_m, values):
         from scipy.interpolate import RectBivariateSpline
+        from scipy.ndimage import spline_filter
         self.x_m, self.y_m = np.asarray(x_m, float), np.asarray(y_m, float)
         self.values = np.asarray(values, float)
-        self._spline = RectBivariateSpline(self.x_m, self.y_m, self.values, kx=3, ky=3)
+        self._x0, self._dx = float(self.x_m[0]), float(self.x_m[1] - self.x_m[0])
+        self._y0, self._dy = float(self.y_m[0]), float(self.y_m[1] - self.y_m[0])
+        if not (np.allclose(np.diff(self.x_m), self._dx) and np.allclose(np.diff(self.y_m), self._dy)):
+            raise ValueError("AtomImage: the grid must be evenly spaced")
+        sp = RectBivariateSpline(self.x_m, self.y_m, self.values, kx=3, ky=3)
+        grids = (self.values, sp(self.x_m, self.y_m, dx=1), sp(self.x_m, self.y_m, dy=1))
+        self._coef = [spline_filter(g, order=3, mode="nearest") for g in grids]
 
-    def _eval(self, rel_xy_m, dx=0, dy=0):
+    def _coords(self, rel_xy_m):
         rel = np.asarray(rel_xy_m, float)
         p = rel.reshape(-1, 2)
-        ok = ((p[:, 0] >= self.x_m[0]) & (p[:, 0] <= self.x_m[-1]) & (p[:, 1] >= self.y_m[0])
-              & (p[:, 1] <= self.y_m[-1]))
-        out = np.zeros(len(p))
-        if ok.any():
-            out[ok] = self._spline.ev(p[ok, 0], p[ok, 1], dx=dx, dy=dy)
-        return out.reshape(rel.shape[:-1])
+        ix = (p[:, 0] - self._x0) / self._dx
+        iy = (p[:, 1] - self._y0) / self._dy
+        ok = (ix >= 0) & (ix <= len(self.x_m) - 1) & (iy >= 0) & (iy <= len(self.y_m) - 1)
+        return rel.shape[:-1], ok, ix[ok], iy[ok], len(p)
 
     def lookup(self, rel_xy_m):
-        return (self._eval(rel_xy_m),)
+        from scipy.ndimage import map_coordinates
+        shape, ok, ix, iy, n = self._coords(rel_xy_m)
+        out = np.zeros(n)
+        if ok.any():
+            out[ok] = map_coordinates(self._coef[0], np.vstack([ix, iy]), order=3, mode="nearest", prefilter=False)
+        return (out.reshape(shape),)
 
     def gradient(self, rel_xy_m) -> np.ndarray:
-        return np.stack([self._eval(rel_xy_m, dx=1), self._eval(rel_xy_m, dy=1)], axis=-1)
+        from scipy.ndimage import map_coordinates
+        shape, ok, ix, iy, n = self._coords(rel_xy_m)
+        out = np.zeros((n, 2))
+        if ok.any():
+            xy = np.vstack([ix, iy])
+            for k in (0, 1):
+                out[ok, k] = map_coordinates(self._coef[1 + k], xy, order=3, mode="nearest", prefilter=False)
+        return out.reshape(shape + (2,))
 
 
 @dataclass(frozen=True)
@@ -264,7 +283,7 @@ def noise_variance(readings_v, sigma_v: float, model_error: float) -> np.ndarray
     return sigma_v ** 2 + (model_error * z) ** 2
 
 
-def _solve(objects, atoms, c, z, sd, rail_v, box):
+def _solve(objects, atoms, c, z, sd, rail_v, box, nfev_per_parameter: int = 50):
     """All objects' positions, amplitudes (and a capsule's yaw) together, by least squares on the
     clipped sum, the positions bounded to ``box``, a perfect-contrast atom's amplitude to >= 0.
     Returns (objects, chi^2, covariance of the parameters or None)."""
@@ -287,12 +306,20 @@ def _solve(objects, atoms, c, z, sd, rail_v, box):
     eps = 1e-6
     x0 = np.minimum(np.maximum(x0, lo + eps), hi - eps)
 
+    last = {}
+
     def parts(x):
+        # the residual and the Jacobian are asked at the same x in turn: the readings are computed once
+        key = x.tobytes()
+        if key in last:
+            return last[key]
         out = []
         for o, (i, n) in zip(objects, blocks):
             rel = x[i:i + 2][None, :] - c
             yaw = x[i + 3] if n == 4 else 0.0
             out.append((rel, yaw, atoms.reading(o.level, rel, yaw)))
+        last.clear()
+        last[key] = out
         return out
 
     def resid(x):
@@ -312,7 +339,7 @@ def _solve(objects, atoms, c, z, sd, rail_v, box):
         return np.hstack(cols) * inside
 
     sol = least_squares(resid, x0, jac=jacobian, bounds=(lo, hi), method="trf",
-                        x_scale=np.array(scale), max_nfev=50 * len(x0))
+                        x_scale=np.array(scale), max_nfev=nfev_per_parameter * len(x0))
     info = sol.jac.T @ sol.jac                                      # the Fisher information (Gauss-Newton)
     cov = None
     if np.all(np.isfinite(info)):
@@ -538,7 +565,13 @@ def fit_map(carriage_xy_m, readings_v, atoms: Atoms, grid_xy_m, *, sigma_v: floa
         # a capsule's yaw is one parameter more: it must lower chi^2 by EXTRA_PARAMETER_CHI2 more
         pen = lambda lv: EXTRA_PARAMETER_CHI2 if atoms.entries[lv].has_yaw else 0.0      # noqa: E731
         best_pen = None if current is None else current[1] + pen(objects[k].level)
-        for lv, _, amp, yaw in rank_atoms(atoms, xy, c[free], r, 1.0 / sd[free] ** 2, allowed=allowed):
+        cands = [(lv, amp, yaw) for lv, _, amp, yaw in rank_atoms(atoms, xy, c[free], r, 1.0 / sd[free] ** 2,
+                                                                allowed=allowed)]
+        if k < len(objects):         # and the atoms one depth step above and below: a walk in depth
+            o = objects[k]
+            cands += [(lv, o.amplitude, o.yaw_rad) for lv in neighbours(atoms, o.level)
+                      if lv is not None and lv not in [c_[0] for c_ in cands]]
+        for lv, amp, yaw in cands:
             trial = list(objects)
             new = FoundObject(np.asarray(xy, float).copy(), lv, amp, yaw_rad=yaw)
             if k == len(objects):
@@ -577,15 +610,20 @@ def fit_map(carriage_xy_m, readings_v, atoms: Atoms, grid_xy_m, *, sigma_v: floa
             if got is None:
                 break
             objects = got[0]
-        objects, chi2, _ = _solve(objects, atoms, c, z, sd, rail_v, box)
+        # an interim map (refine_each False) is for the explorer: a few iterations do
+        objects, chi2, _ = _solve(objects, atoms, c, z, sd, rail_v, box, 50 if refine_each else 5)
         if not refine_each:
             return objects, chi2, []
         dropped = []
-        for _ in range(2):
+        for _ in range(4):
             objects, chi2 = prune(objects, chi2, dropped)
-            # each object's atom once more, given the others (a choice made early can be bettered)
+            # each object's atom once more, given the others (a choice made early can be bettered);
+            # pruned and revisited again if any changed
+            before = [o.level for o in objects]
             for k in range(len(objects)):
                 objects, chi2 = choose(objects, k, objects[k].xy_m, free, (objects, chi2))
+            if [o.level for o in objects] == before:
+                break
         return objects, chi2, dropped
 
     def prune(objects, chi2, dropped):

@@ -177,6 +177,7 @@ def _explored_and_sane(res):
         assert np.isfinite(o["sd_mm"]) and o["sd_mm"] > 0, o
 
 
+@pytest.mark.slow
 def test_one_sphere_maps_to_one_object(tmp_path, capsys):
     """large-steel-fresh with Eq. 1's field, default settings: one sphere, one object (three were
     reported, one at (91.4, -42.5) mm, where no reading was taken). Under Eq. 1 the dictionary's
@@ -190,13 +191,17 @@ def test_one_sphere_maps_to_one_object(tmp_path, capsys):
     assert res["score"]["precision"] == 1.0 and res["score"]["recall"] == 1.0
 
 
-def test_one_sphere_maps_to_one_object_on_the_exact_field(capsys):
+@pytest.mark.parametrize("argv", [
+    pytest.param([], marks=pytest.mark.slow, id="default-settings"),
+    pytest.param(["--controller", "raster", "--spacing-mm", "15"], id="raster-15mm"),
+])
+def test_one_sphere_maps_to_one_object_on_the_exact_field(capsys, argv):
     """large-steel-fresh on its exact field (a 38.1 mm steel sphere 3 mm under the tips, whose near
     field is not a scaled 12.7 mm sphere's: with one atom size it came out as two objects): one
     object, a conductor sphere, its diameter that of the scene's sphere."""
     from electrolocation.models.scene import load_scene
     truth = load_scene("large-steel-fresh").objects[0]
-    res = _map_json(capsys, ["map", "large-steel-fresh"])
+    res = _map_json(capsys, ["map", "large-steel-fresh", *argv])
     _explored_and_sane(res)
     assert len(res["objects"]) == 1
     o = res["objects"][0]
@@ -205,6 +210,7 @@ def test_one_sphere_maps_to_one_object_on_the_exact_field(capsys):
     assert res["score"]["mean_error_mm"] < 3.0       # from the sphere as this run placed it
 
 
+@pytest.mark.slow
 def test_three_small_spheres_no_phantoms(tmp_path, capsys):
     """Three 12.7 mm steel spheres: all three found, nothing that is not there."""
     scene = tmp_path / "three.toml"
@@ -260,13 +266,14 @@ euler_deg = [0, 45, 0]'''), source="tilted")
     assert object_class(tilted.objects[1]) is None and "'delrin'" in unmodelled(tilted)[0]
 
 
+@pytest.mark.slow
 def test_capsule_at_its_yaw(capsys):
     """capsule-steel-fresh: the 30 x 12 mm steel capsule yawed 30 degrees (its STL's equivalent
     ellipsoid, as the field models it) is found as one conductor capsule at its position and yaw."""
     from electrolocation.lab.mapping import object_yaw_deg
     from electrolocation.models.scene import load_scene
     t = load_scene("capsule-steel-fresh").objects[0]
-    res = _map_json(capsys, ["map", "capsule-steel-fresh", "--controller", "raster", "--spacing-mm", "10"])
+    res = _map_json(capsys, ["map", "capsule-steel-fresh", "--controller", "raster", "--spacing-mm", "12.5"])
     _explored_and_sane(res)
     assert len(res["objects"]) == 1, res["objects"]
     o = res["objects"][0]
