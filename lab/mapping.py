@@ -301,9 +301,20 @@ def plot_map(result: MapResult, scene, path, *, title: str = "") -> None:
     p = result.path_m * 1e3
     ax.plot(p[:, 0], p[:, 1], "-", color="0.55", lw=0.7)
     ax.plot(p[:, 0], p[:, 1], ".", color="darkorange", ms=3, label=f"readings ({len(p)})")
+    from matplotlib.patches import Ellipse
     for k, o in enumerate(result.objects):
         ax.plot(o.xy_m[0] * 1e3, o.xy_m[1] * 1e3, "x", color="tab:blue", ms=9, mew=2,
-                label="found (95 % ellipse)" if k == 0 else None)
+                label="found (95 % ellipse; its class and size dashed)" if k == 0 else None)
+        j = object_json(o, result.atoms)
+        if j["diameter_mm"] is not None:          # the estimated object to scale, and what it is
+            d = j["diameter_mm"]
+            if j["class"] == "capsule":
+                ax.add_patch(Ellipse((j["x_mm"], j["y_mm"]), d * j["aspect"], d, angle=j["yaw_deg"] or 0.0,
+                                     fill=False, ls="--", color="tab:blue", lw=0.8))
+            else:
+                ax.add_patch(Circle((j["x_mm"], j["y_mm"]), d / 2, fill=False, ls="--", color="tab:blue", lw=0.8))
+            ax.annotate(f"{j['material'][:4]}. {j['class']} {d:.0f} mm", (j["x_mm"], j["y_mm"]),
+                        xytext=(6, -10), textcoords="offset points", fontsize=6, color="tab:blue")
         e = covariance_ellipse(o.xy_m, o.cov_m2)
         if e is not None:
             ax.plot(e[:, 0] * 1e3, e[:, 1] * 1e3, color="tab:blue", lw=1)
