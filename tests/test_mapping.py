@@ -177,7 +177,6 @@ def _explored_and_sane(res):
         assert np.isfinite(o["sd_mm"]) and o["sd_mm"] > 0, o
 
 
-@pytest.mark.slow
 def test_one_sphere_maps_to_one_object(tmp_path, capsys):
     """large-steel-fresh with Eq. 1's field, default settings: one sphere, one object (three were
     reported, one at (91.4, -42.5) mm, where no reading was taken). Under Eq. 1 the dictionary's
@@ -192,7 +191,7 @@ def test_one_sphere_maps_to_one_object(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("argv", [
-    pytest.param([], marks=pytest.mark.slow, id="default-settings"),
+    pytest.param([], id="default-settings"),
     pytest.param(["--controller", "raster", "--spacing-mm", "15"], id="raster-15mm"),
 ])
 def test_one_sphere_maps_to_one_object_on_the_exact_field(capsys, argv):
@@ -210,7 +209,6 @@ def test_one_sphere_maps_to_one_object_on_the_exact_field(capsys, argv):
     assert res["score"]["mean_error_mm"] < 3.0       # from the sphere as this run placed it
 
 
-@pytest.mark.slow
 def test_three_small_spheres_no_phantoms(tmp_path, capsys):
     """Three 12.7 mm steel spheres: all three found, nothing that is not there."""
     scene = tmp_path / "three.toml"
