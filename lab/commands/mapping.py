@@ -81,7 +81,7 @@ def _rate(v) -> str:
 def _pm(v, sd, unit, fmt=".1f") -> str:
     if v is None:
         return "?"
-    return f"{v:{fmt}}" + (f" +/- {sd:{fmt}}" if sd is not None else "") + f" {unit}"
+    return f"{v:{fmt}}" + (f" +/- {sd:.2g}" if sd is not None else "") + f" {unit}"     # an sd below 0.5 is not "0"
 
 
 def object_line(o: dict) -> str:
