@@ -9,6 +9,8 @@ gantry would, so consecutive stops are one grid step apart.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from electrolocation.estimator.backend import Backend
@@ -41,7 +43,6 @@ def record_image(backend: Backend, scene, *, n_readings: int = 10, rng=None, pro
         raise ValueError(f"record_image: need n_readings >= 2 for a variance, got {n_readings}")
     grid = scene.image_grid
     if step_m is not None:
-        from dataclasses import replace
         grid = replace(grid, step_m=float(step_m))
     ax = grid.axis_m()
     truth = scene.truth_xy_m

@@ -10,10 +10,15 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import sys
+from dataclasses import replace
 
 import numpy as np
 
 from electrolocation.estimator.backend import UsageError
+from electrolocation.estimator.survey import record_image
+from electrolocation.lab.outputs import json_text
+from electrolocation.twin.field import field_metadata
 
 BACKENDS = {
     "twin": "electrolocation.twin.backend:backend_from_args",
@@ -74,9 +79,7 @@ def survey(backend_name: str, scene, rng, *, n_readings: int = 10, rig=None, pro
     """Record ``scene``'s electric image with a fresh backend of that name over its survey box.
     ``gain``: set the amplifier to this total gain first (``backend.set_gain``; on the rig, the
     board's GAIN command), for an image at another gain than the backend starts with."""
-    from electrolocation.estimator.survey import record_image
     if progress:                     # the bar's first line: how long it will take
-        import sys
         line = survey_plan(scene, n_readings=n_readings, simulated=backend_name != "rig")[0][0]
         print(f"electrolocate: {line}", file=sys.stderr, flush=True)
     b = build_backend(backend_name, scene, rng, limits=scene.survey_box, rig=rig, place_target=False)
@@ -86,9 +89,6 @@ def survey(backend_name: str, scene, rng, *, n_readings: int = 10, rig=None, pro
         image = record_image(b, scene, n_readings=n_readings, rng=rng, progress=progress)
     finally:
         b.close()
-    from dataclasses import replace
-    from electrolocation.lab.outputs import json_text
-    from electrolocation.twin.field import field_metadata
     made = {"made_by": f"recorded on the {backend_name} backend"}
     if getattr(b, "simulated", True):
         made["field"] = field_metadata(scene)
@@ -127,7 +127,6 @@ def survey_plan(scene, *, step_m: float | None = None, n_readings: int = 10,
     simulate the same and compute faster, and say so).
     A second line, only when the step asked for does not divide the grid's width, says the step
     used: the grid always runs from edge to edge, +/- the half-width, in equal steps."""
-    from dataclasses import replace
     grid = scene.image_grid if step_m is None else replace(scene.image_grid, step_m=float(step_m))
     ax = grid.axis_m()
     used = float(ax[1] - ax[0])

@@ -22,7 +22,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from electrolocation.models.scene import IMPERFECTION_KEYS, Imperfections
+from electrolocation.estimator.controllers import make_controller
+from electrolocation.estimator.loop import localise
+from electrolocation.lab.backends import build_backend, streams, truth_of
+from electrolocation.models.scene import IMPERFECTION_KEYS, Box, Imperfections
 
 # The paper's stated figures (Table I text, VI-B and VII), large Delrin sphere in fresh water.
 PAPER = {
@@ -182,10 +185,6 @@ class PriorJob:
 def run_prior_trial(job: PriorJob) -> dict:
     """One trial whose particles start uniform in +/-half_width_mm around the workspace centre
     (the scene's prior is its workspace; the paper does not state its own)."""
-    from electrolocation.estimator.controllers import make_controller
-    from electrolocation.estimator.loop import localise
-    from electrolocation.lab.backends import build_backend, streams, truth_of
-    from electrolocation.models.scene import Box
     _, backend_rng, rng = streams(np.random.SeedSequence(list(job.seed)))
     start = np.array(job.start_mm) * 1e-3
     backend = build_backend(job.backend, job.scene, backend_rng, start_xy_m=start)

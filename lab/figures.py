@@ -17,11 +17,12 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
+import textwrap
+
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from electrolocation.estimator.image import ElectricImage  # noqa: E402
-
 
 FINE_STEP_V = 0.5          # the paper's contour spacing (Figs. 3 and 5: "dashed lines at 500 mV")
 COARSE_STEP_V = 2.0        # where 0.5 V lines would crowd
@@ -160,7 +161,6 @@ def plot_images(images: dict, path: str | Path, *, ncols: int = 4, title: str = 
         fig.colorbar(art, ax=axes, shrink=0.8, label="sensor output [V]")
     _contour_note(fig, axes.flat)
     if title:                           # wrapped to the figure's width (about 13 characters an inch at 9 pt)
-        import textwrap
         fig.suptitle(textwrap.fill(title, width=int(fig.get_figwidth() * 13)), fontsize=9)
     fig.savefig(path)
     plt.close(fig)

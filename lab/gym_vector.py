@@ -300,7 +300,6 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
         numbers at one point (``crb._information_at``: the image's compiled one-point lookup on the grid,
         the off-grid policy's one-point form elsewhere), the points on the grid looked up together."""
         from electrolocation.estimator import kernels
-        from electrolocation.estimator.crb import _KAPPA_ONE_SD, censoring_factor
         im = self.image
         k = len(envs)
         rel = np.array([e.truth_xy_m for e in envs]).reshape(k, 2) - here
@@ -323,7 +322,7 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
             else:
                 ave, var, gx, gy = im.lookup_gradient_point(float(rel[j, 0]), float(rel[j, 1]))
             sd = float(np.sqrt(var))
-            kappa = 1.0 if rail - abs(ave) >= _KAPPA_ONE_SD * sd else float(censoring_factor(ave, sd, rail))
+            kappa = 1.0 if rail - abs(ave) >= crb._KAPPA_ONE_SD * sd else float(crb.censoring_factor(ave, sd, rail))
             kw = kappa / var * 1.0
             kgx = kw * gx
             nr = int(n_used[j])

@@ -17,6 +17,7 @@ import numpy as np
 from electrolocation.estimator import mapping as em
 from electrolocation.estimator.controllers import make_options
 from electrolocation.estimator.recorder import NullRecorder
+from electrolocation.lab.recording import covariance_ellipse
 from electrolocation.twin.map_atoms import default_spec, dictionary
 
 MAP_CONTROLLERS = ("information", "raster")
@@ -286,7 +287,6 @@ def plot_map(result: MapResult, scene, path, *, title: str = "") -> None:
     import matplotlib.pyplot as plt
     from matplotlib.patches import Circle, Rectangle
 
-    from electrolocation.lab.recording import covariance_ellipse
     fig, ax = plt.subplots(figsize=(6.4, 6.0))
     ws = scene.workspace
     ax.add_patch(Rectangle((ws.x_min_m * 1e3, ws.y_min_m * 1e3), (ws.x_max_m - ws.x_min_m) * 1e3,
@@ -337,7 +337,6 @@ def log_map(recorder, result: MapResult, scene) -> None:
     import rerun as rr
 
     from electrolocation.lab import rerun_scene as rs
-    from electrolocation.lab.recording import covariance_ellipse
     rec = recorder.rec
     t = truth_xy_m(scene)
     rec.log(rs.TRUTH_OBJECTS, rr.Points2D(t, colors=[(220, 30, 30, 255)], radii=[-6.0],

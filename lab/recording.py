@@ -32,8 +32,10 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 
+from electrolocation.estimator.backend import UsageError
 from electrolocation.estimator.recorder import NullRecorder
 from electrolocation.lab import rerun_scene as rs
+from electrolocation.lab.outputs import check_output_file
 
 APP_ID = "electrolocation"
 VIEWER_PORT = 9876
@@ -328,7 +330,6 @@ def spawn_viewer(port: int = VIEWER_PORT) -> str | None:
 
 def check_connect_url(url: str, *, port: int = VIEWER_PORT) -> None:
     """Raise UsageError if ``url`` is not a rerun viewer URL (nothing is connected)."""
-    from electrolocation.estimator.backend import UsageError
     try:
         rr.GrpcSink(url)
     except RuntimeError as exc:
@@ -346,7 +347,6 @@ def open_recording(app_id: str = APP_ID, *, rrd=None, spawn: bool = False, conne
     viewer can run (a one-line note goes to stderr). Raises UsageError (an OutputError) for a
     malformed ``connect`` URL or an unwritable ``rrd`` path, before any stream exists.
     """
-    from electrolocation.lab.outputs import check_output_file
     sinks = []
     if rrd:
         check_output_file("--rrd", rrd)

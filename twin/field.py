@@ -150,9 +150,13 @@ both sensors sit on the emitters' bisector and read the same potential.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
+import warnings
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 
@@ -244,7 +248,6 @@ BEM_TABLE_VERSION = 1                   # part of the cache key: bump when the s
 def cache_dir():
     """Where the bem tables are kept: $ELECTROLOCATION_CACHE, else $XDG_CACHE_HOME/electrolocation,
     else ~/.cache/electrolocation."""
-    from pathlib import Path
     if os.environ.get("ELECTROLOCATION_CACHE"):
         return Path(os.environ["ELECTROLOCATION_CACHE"])
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
@@ -524,7 +527,6 @@ class FieldModel:
         (closed, outward, not self-intersecting, not crossing each other or the planes) as
         :class:`~electrolocation.twin.bem.BemSolver` checks them, without its assembly; SceneError
         as :meth:`_bem_solver`."""
-        from dataclasses import replace
         from electrolocation.twin import bem
         objs = [replace(o, position_m=tuple(float(v) for v in c))
                 for o, c in zip([o for o, b in zip(self.scene.objects, self.is_bem) if b], centres)]
@@ -578,8 +580,6 @@ class FieldModel:
         survey box and the estimator's off-grid model's reach (BEM_TABLE_STEP_M), loaded from :func:`cache_dir` if a table of this very geometry
         (bodies, conductivities, planes, images, tips, drive, grid: a SHA-256 of them) was built
         before, else built (batched solves) and saved there."""
-        import hashlib
-        import warnings
         from electrolocation.twin import bem
         bodies = self._bem_at_setup
         sc = self.scene
@@ -1009,7 +1009,7 @@ class FieldModel:
         to FIELD_THREADS threads over blocks of poses. Arguments and result as there; ``bem=False``
         leaves out the boundary-element objects (the differential readings add them from their
         carriage table, :meth:`_bem_diff`)."""
-        from electrolocation.twin import field_kernels   # numba (half a second), imported when first read
+        from electrolocation.twin import field_kernels  # numba (half a second), imported when first read
         points = np.ascontiguousarray(points, dtype=float)
         ep = np.ascontiguousarray(emitter_pos, dtype=float).reshape(-1, 3)
         en = np.ascontiguousarray(emitter_neg, dtype=float).reshape(-1, 3)

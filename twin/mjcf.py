@@ -38,7 +38,9 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from electrolocation.models.scene import Scene, SceneObject, models_dir
+from electrolocation.models.scene import MATERIALS_S_PER_M, Scene, SceneObject, mesh_ellipsoid, models_dir
+from electrolocation.twin.electronics import Electronics
+from electrolocation.twin.field import FieldModel
 
 ELECTRODE_SITES = ("emitter_pos", "emitter_neg", "sensor_a", "sensor_b")
 CARRIAGE_SITE = "carriage_centre"
@@ -148,7 +150,6 @@ def _mesh_vertices_principal(obj: SceneObject) -> tuple[np.ndarray, np.ndarray]:
     """
     import trimesh
 
-    from electrolocation.models.scene import mesh_ellipsoid
 
     mesh = trimesh.load(obj.mesh_file, force="mesh")
     mesh.apply_scale(obj.mesh_scale)
@@ -322,8 +323,6 @@ def build_spec(scene: Scene, *, sensor_plugin: bool = False, field=None, electro
     _add_scene_dressing(spec, scene)
     if sensor_plugin:
         from electrolocation.twin import plugin
-        from electrolocation.twin.electronics import Electronics
-        from electrolocation.twin.field import FieldModel
 
         plugin.configure_spec(spec, scene, field if field is not None else FieldModel(scene),
                               electronics if electronics is not None else
@@ -364,7 +363,6 @@ def crowded_scene(base: Scene, n_objects: int = 200, *, pitch_m: float = 0.022) 
     Delrin vertical cylinders, ``pitch_m`` apart, centred on the tank; the lattice
     must fit within the tank with the object radii.
     """
-    from electrolocation.models.scene import MATERIALS_S_PER_M
 
     n_side = math.ceil(math.sqrt(n_objects))
     half = (n_side - 1) * pitch_m / 2

@@ -40,6 +40,10 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from electrolocation.twin import field as field_mod
+from electrolocation.twin import mjcf, realism, sphere
+from electrolocation.twin.field import object_models
+
 PLUGIN_NAME = "electrolocation.field"
 INSTANCE_NAME = "field"
 DATA_PREFIX = "field/"
@@ -113,7 +117,6 @@ def series_spheres(scene) -> int:
     """How many of ``scene``'s objects are read by the exact sphere series (twin.field.object_models)."""
     if (getattr(scene, "field_model", None) or "dipole") != "exact":
         return 0
-    from electrolocation.twin.field import object_models
     return sum(m == "sphere-series" for m in object_models(scene))
 
 
@@ -127,7 +130,6 @@ def covers(scene, rig=None) -> tuple[bool, str]:
         # under the exact model a near sphere takes its series (and the tank's reflections to
         # convergence: add_spheres); every other object (far spheres, ellipsoids, meshes, columns)
         # keeps its dipole model; an object model the plugin has not got keeps the callback
-        from electrolocation.twin.field import object_models
         lacking = sorted({m for m in object_models(scene) if m not in OBJECT_MODELS})
         if lacking:
             return False, f"the exact field's {', '.join(lacking)} objects are not in the plugin yet"
@@ -162,8 +164,6 @@ def configure_spec(spec: mujoco.MjSpec, scene, field, electronics, *, signal_sen
     for a ``rig`` (:class:`electrolocation.twin.realism.RigState`) with imperfections active, its
     carriage error and sensor misalignment (its drifting water, baseline and last move's
     direction are the plugin's state, which the twin keeps up to date: :func:`sync_rig`)."""
-    from electrolocation.twin import field as field_mod
-    from electrolocation.twin import mjcf
 
     solid_words, column_words, sphere_words = [], [], []
     for o, series in zip(scene.objects, field.is_exact_sphere):
@@ -190,12 +190,10 @@ def configure_spec(spec: mujoco.MjSpec, scene, field, electronics, *, signal_sen
         "columns": " ".join(column_words), "data": DATA_PREFIX,
     }
     if sphere_words:
-        from electrolocation.twin import sphere
         inst.config = dict(inst.config, spheres=" ".join(sphere_words), series=" ".join(
             [str(field._sphere_coef.shape[1] - 1), str(int(field._g1)), str(int(field._g2)),
              _num(sphere.REL_TOL), _num(field._abs_tol)]))
     if rig is not None and rig.active:
-        from electrolocation.twin import realism
         imp = rig.imperfections
         inst.config = dict(inst.config, **{
             "rig": "1", "joints": " ".join(mjcf.SLIDE_JOINTS), "misalignment": _num(imp.sensor_misalignment_m),
@@ -231,7 +229,6 @@ def write_field(state: np.ndarray, adr: int, field, layout=None) -> None:
         if np.array_equal(lay.is_exact_sphere, field.is_exact_sphere) and field._sphere_coef.shape == lay._sphere_coef.shape:
             coef, cstar = field._sphere_coef, field._sphere_cstar
         else:
-            from electrolocation.twin import sphere
             width = lay._sphere_coef.shape[1] - 1
             coef = np.array([field._sphere_coefficients(o, width)
                              for o, e in zip(field.scene.objects, lay.is_exact_sphere) if e], float)

@@ -49,7 +49,7 @@ import math
 
 import numpy as np
 
-from electrolocation.models.scene import SERIES_X_MAX
+from electrolocation.models.scene import SERIES_X_MAX, series_min_gap_m
 
 REL_TOL = 1e-12          # per pair: the tail at most 1e-12 of that pair's Eq. 1 amplitude (module docstring)
 ABS_TOL_NOISE = 1e-6     # per pair: or at most 1e-6 of the input-referred noise of one reading [fraction]
@@ -121,7 +121,6 @@ def detected_coefficients(sigma_t: float, sigma_w: float, radius_m: float, c_dl_
 def table_order(radius_m: float, gap_m: float) -> int:
     """The terms a sphere's table needs: the order of the rule at x = (a / (a + g))^2, g its gap
     to the electrodes' plane less TABLE_MARGIN_M (no less than the loader's least gap)."""
-    from electrolocation.models.scene import series_min_gap_m
     g = max(gap_m - TABLE_MARGIN_M, series_min_gap_m(radius_m))
     x = (radius_m / (radius_m + g)) ** 2
     return int(min(N_MAX, max(2, np.ceil(np.log(REL_TOL * (1.0 - x)) / np.log(x)))))
