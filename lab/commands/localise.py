@@ -51,12 +51,13 @@ def add_commands(sub) -> None:
                         "already holds a demo's result.json or pictures is refused without --overwrite")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier demo's files in --out")
     p.add_argument("--seed", type=int_at_least(0), default=0, help="(default 0)")
-    # info-gain, not the paper profile's min-variance: on the exact field (the built-in scenes'
-    # [field] model) min-variance voting drives the carriage into the workspace's corner and stays
-    # there on 2 of the demo's first 6 seeds (0 and 2), as it did in 11 of 50 Table I starts for
-    # this scene (docs/physics.md); info-gain found the sphere on all 6 in 3-6 steps
+    # info-gain, not the paper profile's min-variance: min-variance voting drives the carriage to the
+    # workspace's edge and stays there on some starts (2 of the demo's first 6 seeds; 12 of 150 Table I
+    # starts of this scene ran out of steps so). Not the exact field's doing: particles no candidate
+    # move can see still vote, for the move that prunes the cloud's edge, outward (docs/physics.md,
+    # bench/minvar_corner.py); info-gain found the sphere on all 6 in 3-6 steps
     demo_controller = ("(default: info-gain, over the profile's; --controller min-variance for the paper's, which "
-                       "on the exact field gets stuck at the workspace's edge on some starts, docs/physics.md)")
+                       "gets stuck at the workspace's edge on some starts, docs/physics.md)")
     p.add_argument("--image", default="record", metavar="model|record|FILE.npz",
                    help=IMAGE_HELP + " (default: record)")
     add_config_arguments(p, controller_help=demo_controller)
