@@ -52,8 +52,8 @@ def add_commands(sub) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an earlier demo's files in --out")
     p.add_argument("--seed", type=int_at_least(0), default=0, help="(default 0)")
     # info-gain, not the paper profile's min-variance: min-variance voting drives the carriage to the
-    # workspace's edge and stays there on some starts (2 of the demo's first 6 seeds; 12 of 150 Table I
-    # starts of this scene ran out of steps so). Not the exact field's doing: particles no candidate
+    # workspace's edge and stays there on some starts (12 of 150 Table I starts of this scene ran out of
+    # steps so; of the demo's first 6 seeds, seed 2 stops 17.4 mm off). Not the exact field's doing: particles no candidate
     # move can see still vote, for the move that prunes the cloud's edge, outward (docs/physics.md,
     # bench/minvar_corner.py); info-gain found the sphere on all 6 in 3-6 steps
     demo_controller = ("(default: info-gain, over the profile's; --controller min-variance for the paper's, which "
