@@ -11,7 +11,7 @@ from tests.rrd_read import read_rrd
 from electrolocation.lab import rerun_scene as rs
 from electrolocation.lab.recording import RerunRecorder, open_recording
 
-loop = pytest.importorskip("electrolocation.estimator.loop")
+from electrolocation.estimator import loop  # noqa: E402
 from electrolocation.estimator.config import EstimatorConfig  # noqa: E402
 from electrolocation.estimator.controllers import make_controller  # noqa: E402
 from electrolocation.twin.images import model_image

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from matplotlib.path import Path as PolyPath
 
+from electrolocation.estimator import recorder as recorder_module
 from electrolocation.estimator.backend import UsageError
 from electrolocation.lab.args import add_recording_arguments
 from tests.helpers import make_scene, sphere
@@ -29,7 +30,7 @@ def scene():
 
 
 def test_no_recording_arguments_give_a_null_recorder(scene):
-    er = pytest.importorskip("electrolocation.estimator.recorder")
+    er = recorder_module
     rec = recorder_from_args(_args(), app_id="electrolocation", scene=scene)
     assert isinstance(rec, er.NullRecorder) and isinstance(rec, er.Recorder)
     with rec:
@@ -180,7 +181,7 @@ def test_a_forgotten_close_still_completes_the_file(tmp_path):
 
 
 def test_both_recorders_satisfy_the_estimators_protocol(scene, tmp_path):
-    er = pytest.importorskip("electrolocation.estimator.recorder")
+    er = recorder_module
     rec = RerunRecorder(trec.open_recording(rrd=tmp_path / "p.rrd"), owns_stream=True)
     assert isinstance(rec, er.Recorder) and isinstance(NoRecording(), er.Recorder)
     rec.close()
