@@ -147,6 +147,13 @@ class Carriage:
         return xy.copy()
 
 
+def central_slope(fm, rel, h: float = 1e-6) -> np.ndarray:
+    """(N, 2) central differences of ``fm.sensor_frame_signal_v`` at the sensor-frame points ``rel``
+    along x and y (step ``h`` m): the independent reference the field's analytic slopes are held to."""
+    return np.column_stack([(fm.sensor_frame_signal_v(rel + d) - fm.sensor_frame_signal_v(rel - d)) / (2 * h)
+                            for d in (np.array([h, 0.0]), np.array([0.0, h]))])
+
+
 def cli(capsys, *argv):
     """Run ``electrolocate argv`` in this process: (exit status, stdout, stderr)."""
     from electrolocation.lab.cli import main

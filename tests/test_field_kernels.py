@@ -11,6 +11,7 @@ import pytest
 from electrolocation.models.scene import load_scene, parse_scene
 from electrolocation.twin import field
 from electrolocation.twin.field import FieldModel
+from tests.helpers import central_slope
 from tests.test_clutter import HEAD, table
 
 
@@ -157,9 +158,7 @@ def test_the_exact_slope_is_the_derivative_of_the_signal(name, images):
     rel = np.random.default_rng(10).uniform(-0.12, 0.12, (200, 2))
     signal, slope = fm.sensor_frame_slope_v(rel)
     np.testing.assert_allclose(signal, fm.sensor_frame_signal_v(rel), rtol=1e-12, atol=1e-15)
-    h = 1e-6
-    fd = np.column_stack([(fm.sensor_frame_signal_v(rel + d) - fm.sensor_frame_signal_v(rel - d)) / (2 * h)
-                          for d in (np.array([h, 0.0]), np.array([0.0, h]))])
+    fd = central_slope(fm, rel)
     np.testing.assert_allclose(slope, fd, rtol=0, atol=1e-6 * np.abs(fd).max())
 
 

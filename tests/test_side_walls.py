@@ -15,6 +15,7 @@ from electrolocation.twin import field as field_mod
 from electrolocation.twin import plugin as field_plugin
 from electrolocation.twin import sphere
 from electrolocation.twin.field import FieldModel
+from tests.helpers import central_slope
 
 
 def _brute_walls(fm, scene, carriage, cells, z_order=400):
@@ -97,11 +98,9 @@ def test_walls_numpy_reference_and_slope(monkeypatch):
     assert np.max(np.abs(fast - ref)) <= 1e-12 * np.max(np.abs(ref))
     rel = np.random.default_rng(4).uniform(-0.05, 0.05, (20, 2))
     _, slope = fm.sensor_frame_slope_v(rel)
-    h = 1e-6
+    fd = central_slope(fm, rel)
     for axis in (0, 1):
-        step = np.zeros(2)
-        step[axis] = h
-        cd = (fm.sensor_frame_signal_v(rel + step) - fm.sensor_frame_signal_v(rel - step)) / (2 * h)
+        cd = fd[:, axis]
         assert np.max(np.abs(slope[:, axis] - cd)) <= 1e-6 * np.max(np.abs(cd))
 
 

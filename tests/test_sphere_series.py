@@ -12,6 +12,7 @@ import pytest
 from electrolocation.models.scene import SceneError, load_scene, parse_scene
 from electrolocation.twin import field, sphere
 from electrolocation.twin.field import FieldModel
+from tests.helpers import central_slope
 from tests.test_clutter import HEAD, table
 
 K = 0.33                                   # V m: any source strength (the potential is linear in it)
@@ -179,11 +180,9 @@ def test_exact_slope_is_the_central_difference(images, monkeypatch):
     rel = np.random.default_rng(4).uniform(-0.05, 0.05, (40, 2))
     signal, slope = fm.sensor_frame_slope_v(rel)
     assert np.allclose(signal, fm.sensor_frame_signal_v(rel), rtol=0, atol=1e-15)
-    h = 1e-6
+    fd = central_slope(fm, rel)
     for axis in (0, 1):
-        step = np.zeros(2)
-        step[axis] = h
-        cd = (fm.sensor_frame_signal_v(rel + step) - fm.sensor_frame_signal_v(rel - step)) / (2 * h)
+        cd = fd[:, axis]
         assert np.max(np.abs(slope[:, axis] - cd)) <= 1e-6 * np.max(np.abs(cd))
     s, sx, sy = fm.sensor_frame_slope_point(*rel[7])
     assert (s, sx, sy) == pytest.approx((signal[7], slope[7, 0], slope[7, 1]), rel=1e-12)
