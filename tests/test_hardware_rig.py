@@ -159,13 +159,23 @@ def test_nothing_is_sent_for_a_target_outside_the_limits(shared_rig, x, y):
     be, vr, r = shared_rig
     lim = r.limits
     inside = lim.x_min_m <= x <= lim.x_max_m and lim.y_min_m <= y <= lim.y_max_m
-    n = len(vr.grbl.log.received)
     if inside:   # GRBL moves to whole steps (80/mm) and prints 3 decimals: half a step and half a digit
         assert r.move_to([x, y]) == pytest.approx([x, y], abs=(0.5 / 80 + 0.5e-3) * 1e-3)
     else:
-        with pytest.raises(WorkspaceError):
-            r.move_to([x, y])
-        assert len(vr.grbl.log.received) == n
+        # what the client writes, counted as it writes it (the bytes still go to the gantry): the
+        # simulator logs its input on a thread of its own, so on a busy machine the last status
+        # poll of the move before may reach its log after this test has read it
+        written = []
+        link = r.gantry.link
+        real_write = link.write
+        link.write = lambda data, **kw: (written.append(data), real_write(data, **kw))[1]
+        n_lines = len(vr.grbl.log.lines)
+        try:
+            with pytest.raises(WorkspaceError):
+                r.move_to([x, y])
+        finally:
+            del link.write
+        assert written == [] and len(vr.grbl.log.lines) == n_lines
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
