@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from electrolocation.estimator.height import Height
+from electrolocation.estimator.identity import Identity
 from electrolocation.estimator.image import ElectricImage
 from electrolocation.estimator.likelihood import RAIL_TOL_V, _kernels, weighted_cov
 from electrolocation.models.scene import Box
@@ -52,7 +53,7 @@ class Belief:
 
     def __init__(self, image: ElectricImage, prior: Box, rng: np.random.Generator, *, n_particles: int = 2500,
                  resampler: str = "multinomial", clutter=None, compiled: bool = False,
-                 height: Height | None = None):
+                 height: Height | None = None, identity: Identity | None = None):
         name = type(self).__name__
         if n_particles < 2:
             raise ValueError(f"{name}: n_particles must be >= 2, got {n_particles}")
@@ -68,11 +69,16 @@ class Belief:
         # numpy form stays the reference
         self.compiled = bool(compiled)
         self.height = height
+        if height is not None and identity is not None:
+            raise ValueError(f"{name}: the target's height and its properties in one belief are not supported yet")
+        self.identity = identity
         self.particles = prior.sample(rng, int(n_particles))
         self.log_w = np.full(int(n_particles), -np.log(n_particles))
         if height is not None:           # drawn after x and y
             self.depth = height.draw(rng, self.n, truncated=self.truncated_height_prior)
             self.depth_estimate_m = float(np.mean(self.depth))
+        if identity is not None:         # drawn after x and y
+            self.log_d, self.cls = identity.draw(rng, self.n)
         self.n_nan = 0
         self.n_fallback = 0
 
@@ -87,10 +93,19 @@ class Belief:
         return np.exp(self.log_w)
 
     def state(self) -> np.ndarray:
-        """(M, d) what the belief is over: x, y [m], and the height offset [m] with a height."""
+        """(M, d) what the belief is over: x, y [m], and the height offset [m] with a height, or the
+        log diameter [log m] and the class (an index, as a float: the last column) with an identity."""
+        if self.identity is not None:
+            return np.column_stack([self.particles, self.log_d, self.cls.astype(float)])
         if self.height is None:
             return np.array(self.particles, float)
         return np.column_stack([self.particles, self.depth])
+
+    def identity_summary(self, weights=None) -> dict | None:
+        """The identity of the weighted cloud (:meth:`Identity.summary`), None without one."""
+        if self.identity is None:
+            return None
+        return self.identity.summary(self.log_d, self.cls, self.weights if weights is None else weights)
 
     def ess(self) -> float:
         return float(1.0 / np.sum(self.weights ** 2))
@@ -135,6 +150,8 @@ class Belief:
     def lookup_relative(self, image: ElectricImage, rel_xy_m) -> tuple[np.ndarray, np.ndarray]:
         """ave, var of every particle at (..., M, 2) sensor-frame points (the controllers'
         predictions): ``image.lookup``, or with a height its layers at each particle's height."""
+        if self.identity is not None:
+            return self.identity.evaluate(image, rel_xy_m, self.log_d, self.cls)
         if self.height is None:
             return image.lookup(rel_xy_m)
         return self.height.evaluate(image, rel_xy_m, self.depth)
@@ -143,6 +160,8 @@ class Belief:
         """ave, var of states ``s`` (M, d) with the carriage at ``carriage_xy_m``: the image alone
         (its layers at each state's height), no kernel smoothing, no clutter."""
         rel = s[:, :2] - np.asarray(carriage_xy_m, float)[None, :]
+        if self.identity is not None:
+            return self.identity.evaluate(image, rel, s[:, 2], s[:, 3].astype(np.int64))
         if self.height is None:
             return image.lookup(rel)
         return self.height.evaluate(image, rel, s[:, 2])

@@ -54,6 +54,12 @@ class EstimatorConfig:
     image_step_mm: float = 0.0         # > 0: the image refined to this step with the field model (twin.images.refined); 0: the image's own
     clutter: str = "none"              # objects besides the target: "none" (in the model image), "known", "unknown", "ignore" (docs/clutter.md)
     compiled: bool = False             # the filter's step by compiled loops (estimator.filter_kernels); the numpy form is the reference
+    # with a scene's [identify] (the target's diameter and class in the belief, estimator.identity) the stop
+    # rule also asks that the class be this probable (issue 30: decided at 99 %); in (0.5, 1]
+    stop_class_p: float = 0.99
+    # ... and the diameter's sd at most this fraction of the diameter (2 %: a 5 % median error target,
+    # issue 30, is 2.5 sd of a 2 % belief; the half-normal median of a 2 % sd is 1.35 %); > 0
+    stop_diameter_frac: float = 0.02
 
     def __post_init__(self):
         for f in fields(self):
@@ -68,6 +74,10 @@ class EstimatorConfig:
         for name in ("stop_spread_mm", "fail_error_mm", "jitter_mm"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ConfigError(f"{name} must be a finite number > 0, got {getattr(self, name)!r}")
+        if not (math.isfinite(self.stop_class_p) and 0.5 < self.stop_class_p <= 1.0):
+            raise ConfigError(f"stop_class_p must be a probability in (0.5, 1], got {self.stop_class_p!r}")
+        if not (math.isfinite(self.stop_diameter_frac) and self.stop_diameter_frac > 0):
+            raise ConfigError(f"stop_diameter_frac must be a finite number > 0, got {self.stop_diameter_frac!r}")
         for name in ("depth_sd_mm", "image_step_mm"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ConfigError(f"{name} must be a finite number >= 0 (0: off), got {getattr(self, name)!r}")

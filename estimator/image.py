@@ -76,6 +76,9 @@ class ElectricImage:
     # the image at other heights of the target (electrolocation.estimator.depth.DepthLayers), for a
     # belief that carries the target's height; None: the recorded height only
     depth_layers: object = field(default=None, compare=False, repr=False)
+    # the target at other diameters and material classes (electrolocation.estimator.identity.PropertyLayers),
+    # for a belief that carries the target's properties; None: the image's own object only
+    property_layers: object = field(default=None, compare=False, repr=False)
     # how the image was made, as JSON (saved as the npz's "meta"): the field model of a model
     # image, the twin's for a recording on it (electrolocation.twin.field.field_metadata)
     meta_json: str = field(default="", compare=False, repr=False)

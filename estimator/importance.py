@@ -94,7 +94,12 @@ class ImportanceFilter(Belief):
         reading added, the kernel smoothing's variance added."""
         image = self.image if image is None else image
         rel = self.relative(carriage_xy_m)
-        if self.height is None:
+        if self.identity is not None:
+            if self.smooth:
+                ave, var, grad_sq, dave = self.identity.evaluate(image, rel, self.log_d, self.cls, slope=True)
+            else:
+                ave, var = self.identity.evaluate(image, rel, self.log_d, self.cls)
+        elif self.height is None:
             if self.smooth:
                 ave, var, grad_sq = image.lookup_gradient_sq(rel)
             else:
@@ -109,6 +114,8 @@ class ImportanceFilter(Belief):
             var = var + grad_sq * self.bandwidth_m() ** 2
             if self.height is not None:
                 var = var + dave ** 2 * self.height.kernel_sq(self.depth, self.weights)
+            if self.identity is not None:
+                var = var + dave ** 2 * self.identity.kernel_sq(self.log_d, self.cls, self.weights)
         return ave, var
 
     def weigh(self, z, n_nan: int, n_cens: int, carriage_xy_m, image: ElectricImage) -> UpdateInfo:
@@ -157,6 +164,16 @@ class ImportanceFilter(Belief):
         """Importance resampling, then the kernel (:meth:`resample_xy`), then with a height the
         height's kernel; leaves equal weights. ``weights``: :attr:`weights` if the caller has them
         already (the loop's :meth:`moments`)."""
+        if self.identity is not None:
+            w = self.weights if weights is None else np.asarray(weights, float)
+            moments = self.identity.class_moments(self.log_d, self.cls, w)
+            idx = self.resample_xy(weights)
+            if idx is None:
+                raise RuntimeError(f"{type(self).__name__}.resample: the x-y resampling drew no indices "
+                                   f"to carry the properties")
+            self.cls = self.cls[idx]
+            self.log_d = self.identity.resample(self.rng, self.log_d[idx], self.cls, moments)
+            return
         if self.height is None:
             self.resample_xy(weights)
             return
@@ -209,7 +226,7 @@ class PaperFilter(ImportanceFilter):
     def is_compiled(self) -> bool:
         """Whether this filter's step runs on the compiled loops: asked for, and their case (no
         clutter, a belief over x and y alone)."""
-        return self.compiled and self.clutter is None and self.height is None
+        return self.compiled and self.clutter is None and self.height is None and self.identity is None
 
     def weigh(self, z, n_nan: int, n_cens: int, carriage_xy_m, image: ElectricImage) -> UpdateInfo:
         if self.is_compiled():

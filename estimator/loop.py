@@ -52,6 +52,7 @@ from electrolocation.estimator.backend import BackendError
 from electrolocation.estimator.controllers import make_options
 from electrolocation.estimator.config import EstimatorConfig
 from electrolocation.estimator.depth import DepthFilter, bound_with_height, layers_of
+from electrolocation.estimator.identity import decided, identity_json, properties_of
 from electrolocation.estimator.image import GainImages
 from electrolocation.estimator.particles import ParticleFilter
 from electrolocation.estimator.recorder import NullRecorder
@@ -123,6 +124,7 @@ class Sensed:
     particles_m: np.ndarray            # (M, 2) before resampling (resample-move: after the moves)
     weights: np.ndarray                # (M,) before resampling (resample-move: after the moves)
     bound_step: crb.Step
+    identity: dict | None = None       # the same cloud's identity (Identity.summary), with an [identify]
 
 
 def as_gain_images(image) -> GainImages:
@@ -141,6 +143,16 @@ def new_filter(image, prior, rng: np.random.Generator, config: EstimatorConfig =
         raise ValueError("gain switching with known clutter is not supported: the clutter's reading is "
                          "computed at the scene's gain only; use one gain, or clutter 'ignore'/'unknown'")
     plain = dict(smooth=False, temper_sigma=None, ess_min_frac=0.0) if config.paper_filter else {}
+    if getattr(images.images[0], "property_layers", None) is not None:
+        from electrolocation.estimator.identity import Identity
+        for im in images.images:
+            properties_of(im)                      # every gain's image has its layers, before anything is drawn
+        if config.depth_sd_m > 0 or clutter is not None:
+            raise ValueError("the target's properties in the belief do not combine with its height (depth_sd_mm) "
+                             "or with clutter yet")
+        return ParticleFilter(images.images[0], prior, rng, n_particles=config.n_particles, jitter_m=config.jitter_m,
+                              resampler=config.resampler, jitter=config.jitter, n_moves=config.n_moves,
+                              identity=Identity(images.images[0]), **plain)
     if config.depth_sd_m > 0:
         for im in images.images:
             layers_of(im)                          # every gain's image has its layers, before anything is drawn
@@ -162,6 +174,7 @@ def sense_update(backend, pf: ParticleFilter, here_xy_m, config: EstimatorConfig
     step = crb.Step(pf.image if image is None else image, np.array(here_xy_m, float), info.n_used)
     particles = pf.particles
     weights, estimate, cov = pf.moments()
+    ident = pf.identity_summary(weights) if getattr(pf, "identity", None) is not None else None
     pf.resample(weights)
     if pf.jitter == "move":           # the moved cloud is the posterior of the readings; the weighted one only its proposal
         particles = pf.particles
@@ -171,14 +184,21 @@ def sense_update(backend, pf: ParticleFilter, here_xy_m, config: EstimatorConfig
             pf.resample()
             particles = pf.particles
             weights, estimate, cov = pf.moments()
+        if ident is not None:
+            ident = pf.identity_summary(weights)
     spread = float(np.sqrt(max(np.trace(cov), 0.0)))
-    return Sensed(meas, info, estimate, cov, spread, particles, weights, step)
+    return Sensed(meas, info, estimate, cov, spread, particles, weights, step, ident)
 
 
-def stop_reached(spread_m: float, config: EstimatorConfig = EstimatorConfig(), particles_m=None, weights=None) -> bool:
+def stop_reached(spread_m: float, config: EstimatorConfig = EstimatorConfig(), particles_m=None, weights=None,
+                 identity: dict | None = None) -> bool:
     """``config``'s stop rule: ``"trace"``, sqrt(trace P) <= ``config.stop_spread_m`` (the paper's,
     10 mm); ``"unimodal"``, that and the weighted cloud (``particles_m``, ``weights``, as in
-    :class:`Sensed`: before resampling, or after the moves) is one mode (:mod:`electrolocation.estimator.stopping`)."""
+    :class:`Sensed`: before resampling, or after the moves) is one mode (:mod:`electrolocation.estimator.stopping`).
+    With an ``identity`` (the belief carries the target's properties) also its class at least
+    ``config.stop_class_p`` probable and its diameter's sd at most ``config.stop_diameter_frac`` of it."""
+    if not decided(identity, config.stop_class_p, config.stop_diameter_frac):
+        return False
     if config.stop_rule == "trace":
         return bool(spread_m <= config.stop_spread_m)
     if particles_m is None or weights is None:
@@ -233,7 +253,7 @@ def _log_events(backend, rec) -> None:
 
 def localise(backend, image, prior, controller, rng: np.random.Generator, *,
              config: EstimatorConfig = EstimatorConfig(), truth_xy_m=None, recorder=None, scene=None,
-             clutter=None) -> TrialResult:
+             clutter=None, truth_properties=None) -> TrialResult:
     """Run the sense-move loop from wherever the backend's carriage is.
 
     Args:
@@ -248,6 +268,8 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
         recorder: electrolocation.estimator.recorder.Recorder; default records nothing.
         clutter: electrolocation.estimator.clutter.ClutterModel, objects other than the target
             (known clutter's readings, or a robust likelihood); default none.
+        truth_properties: (diameter [m], class name) of the target, if known, for the bound of
+            the diameter when the belief carries the target's properties (an image with property layers).
     """
     rec = recorder or NullRecorder()
     m0, t0 = backend.move_time_s, backend.measure_time_s
@@ -274,6 +296,7 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
     aborted = None
     taken: list[crb.Step] = []
     gains_used: list[float] = []
+    identity = pf.identity_summary() if getattr(pf, "identity", None) is not None else None
     try:
         if switching:
             backend.set_gain(images.gains[0])
@@ -288,8 +311,11 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
             n_cens += sensed.update.n_censored
             estimate, cov, spread = sensed.estimate_m, sensed.cov_m2, sensed.spread_m
             belief = (sensed.particles_m, sensed.weights)
+            identity = sensed.identity
             rec.belief(pf.particles, estimate, cov, spread)
-            if stop_reached(spread, config, *belief):
+            if identity is not None and hasattr(rec, "identity"):
+                rec.identity(identity, pf)
+            if stop_reached(spread, config, *belief, identity=identity):
                 stopped = True
                 break
             if step == config.max_steps:
@@ -315,6 +341,9 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
     meta.update(bound_fields(taken, prior, truth_xy_m, *belief))
     if switching:
         meta["gains"] = [float(g) for g in gains_used]
+    if identity is not None:           # the target's properties: the belief's, and the bound of the diameter
+        meta["identity"] = identity_json(identity)
+        meta.update(bound_properties(taken, prior, truth_xy_m, truth_properties, images.images[0]))
     if config.depth_sd_m > 0:          # the height's prior, its estimate at the last update, the bound with it
         meta["depth_sd_mm"] = float(config.depth_sd_m) * 1e3
         meta["depth_mm"] = round(float(pf.depth_estimate_m) * 1e3, 4)
@@ -337,6 +366,33 @@ def bound_fields(steps, prior, truth_xy_m, particles, weights) -> dict:
         return round(float(v) * 1e3, 6) if np.isfinite(v) else None
     at_truth = None if truth_xy_m is None else mm(crb.bound_at(steps, prior, truth_xy_m))
     return {"crb_mm": at_truth, "crb_belief_mm": mm(crb.bound_over_belief(steps, prior, particles, weights))}
+
+
+def bound_properties(steps, prior, truth_xy_m, truth_properties, image) -> dict:
+    """With the target's properties in the belief: ``crb_diameter_mm``, the bound on the diameter's
+    error at the truth (the 3 x 3 information of x, y and log diameter, the class known; the
+    diameter's sd is d times the log diameter's), and ``crb_identify_mm``, the bound on the position
+    with the diameter unknown too. None where the truth is unknown or its class is not a candidate."""
+    from electrolocation.estimator.identity import information
+    out = {"crb_diameter_mm": None, "crb_identify_mm": None}
+    if truth_xy_m is None or truth_properties is None:
+        return out
+    d_m, name = truth_properties
+    layers = properties_of(image)
+    if name not in layers.classes:
+        return out
+    j = information(steps, truth_xy_m, float(np.log(d_m)), layers.classes.index(name), layers.range)
+    j[:2, :2] += crb.prior_information(prior)
+    try:
+        inv = np.linalg.inv(j)
+    except np.linalg.LinAlgError:
+        return out
+    if np.isfinite(inv[2, 2]) and inv[2, 2] >= 0:
+        out["crb_diameter_mm"] = round(float(d_m * np.sqrt(inv[2, 2])) * 1e3, 6)
+    t = float(inv[0, 0] + inv[1, 1])
+    if np.isfinite(t) and t >= 0:
+        out["crb_identify_mm"] = round(float(np.sqrt(t)) * 1e3, 6)
+    return out
 
 
 def _safe_clock(backend, name: str) -> float:

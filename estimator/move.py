@@ -83,6 +83,9 @@ class MoveFilter(Belief):
     def set_state(self, s: np.ndarray) -> None:
         """Put the (M, d) states ``s`` in the cloud (the height's estimate: their mean)."""
         self.particles = np.ascontiguousarray(s[:, :2])
+        if self.identity is not None:
+            self.log_d = np.array(s[:, 2])
+            self.cls = s[:, 3].astype(np.int64)
         if self.height is not None:
             self.depth = np.array(s[:, 2])
             self.depth_estimate_m = float(np.mean(self.depth))
@@ -94,11 +97,15 @@ class MoveFilter(Belief):
         self._last_ll = self._last_ll[idx]
         if self.height is not None:
             self.depth = self.depth[idx]
+        if self.identity is not None:
+            self.log_d, self.cls = self.log_d[idx], self.cls[idx]
 
     def log_prior(self, s: np.ndarray) -> np.ndarray:
         """(M,) the prior's log-density of states ``s`` up to a constant: 0 in the box, -inf out;
         with the height, its Gaussian cut to the layers' range."""
         xy = np.where(self.prior.contains(s[:, :2], tol_m=0.0), 0.0, -np.inf)
+        if self.identity is not None:
+            return self.identity.log_prior(s[:, 2], s[:, 3].astype(np.int64), xy)
         return xy if self.height is None else self.height.log_prior(s[:, 2], xy)
 
     def step_predict(self, s, carriage_xy_m, image):
@@ -127,7 +134,7 @@ class MoveFilter(Belief):
     def move_compiled(self) -> bool:
         """Whether the likelihood of the readings runs on the compiled loop: asked for
         (``compiled=True``), no clutter, a belief over x and y alone, and every update at one image."""
-        return (self.compiled and self.clutter is None and self.height is None
+        return (self.compiled and self.clutter is None and self.height is None and self.identity is None
                 and all(im is self.history[0][2] for _, _, im in self.history))
 
     def _loglik_parts_compiled(self, s) -> tuple[np.ndarray, np.ndarray]:
@@ -186,6 +193,8 @@ class MoveFilter(Belief):
         self.particles = self.prior.sample(self.rng, self.n)
         if self.height is not None:
             self.depth = self.height.draw(self.rng, self.n, truncated=self.truncated_height_prior)
+        if self.identity is not None:
+            self.log_d, self.cls = self.identity.draw(self.rng, self.n)
         self.equal_weights()
         self.log_evidence = 0.0
         self._prev_ll, self._last_ll = self.loglik_parts(self.state())
@@ -197,6 +206,8 @@ class MoveFilter(Belief):
                  "move_acceptance"]
         if self.height is not None:
             names += ["depth", "depth_estimate_m"]
+        if self.identity is not None:
+            names += ["log_d", "cls"]
         return {k: getattr(self, k) for k in names}
 
     def second_opinion(self) -> bool:
@@ -260,6 +271,10 @@ class MoveFilter(Belief):
             return
         s = self.state()
         dim = s.shape[1]
+        if self.identity is not None:      # the class column is discrete: no random walk (its own step below)
+            cov[3, :] = 0.0
+            cov[:, 3] = 0.0
+            dim -= 1
         lam, vec = np.linalg.eigh(0.5 * (cov + cov.T))
         root = vec * np.sqrt(np.maximum(lam, 0.0) * MOVE_SCALE_SQ / dim)   # proposal step = root @ eps
         lp = self.log_prior(s) + power_prev * self._prev_ll + power_last * self._last_ll
@@ -279,4 +294,25 @@ class MoveFilter(Belief):
             self._last_ll[take] = last[take]
             accepted += int(take.sum())
         self.move_acceptance = accepted / float(self.n * self.n_moves)
+        if self.identity is not None and self.identity.n_classes > 1:
+            self._class_step(s, lp, power_prev, power_last)
         self.set_state(s)
+
+    def _class_step(self, s, lp, power_prev: float, power_last: float) -> None:
+        """One Metropolis-Hastings step on the class: each particle proposes one of the other
+        classes, drawn uniformly (a symmetric proposal), with its position and diameter kept."""
+        k = self.identity.n_classes
+        cls = s[:, 3].astype(np.int64)
+        prop = s.copy()
+        prop[:, 3] = (cls + self.rng.integers(1, k, size=len(s))) % k
+        lp_prop = self.log_prior(prop)
+        prev, last = np.full(len(s), -np.inf), np.full(len(s), -np.inf)
+        ok = np.isfinite(lp_prop)
+        if ok.any():
+            prev[ok], last[ok] = self.loglik_parts(prop[ok])
+        lp_prop = lp_prop + power_prev * prev + power_last * last
+        take = (np.log(self.rng.random(len(s))) < lp_prop - lp) | (~np.isfinite(lp) & np.isfinite(lp_prop))
+        s[take] = prop[take]
+        lp[take] = lp_prop[take]
+        self._prev_ll[take] = prev[take]
+        self._last_ll[take] = last[take]

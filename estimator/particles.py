@@ -41,6 +41,7 @@ import numpy as np
 
 from electrolocation.estimator.belief import RESAMPLERS, Belief, UpdateInfo
 from electrolocation.estimator.height import Height
+from electrolocation.estimator.identity import Identity
 from electrolocation.estimator.image import ElectricImage
 from electrolocation.estimator.importance import AdaptiveFilter, ImportanceFilter, PaperFilter
 from electrolocation.estimator.likelihood import RAIL_TOL_V, log_likelihood
@@ -56,10 +57,12 @@ JITTERS = tuple(FILTERS)
 
 
 def make_filter(image: ElectricImage, prior: Box, rng: np.random.Generator, *, kind: str = "fixed",
-                depth_sd_m: float = 0.0, **settings) -> Belief:
+                depth_sd_m: float = 0.0, identify: bool = False, **settings) -> Belief:
     """The filter ``kind`` (a key of :data:`FILTERS`) with M particles drawn from ``prior`` by ``rng``:
     over x and y, or with ``depth_sd_m > 0`` also over the target's height (prior sd ``depth_sd_m``
-    [m]; ``image`` must carry depth layers). ``settings`` are the class's keywords (``n_particles``,
+    [m]; ``image`` must carry depth layers), and with ``identify`` over the target's diameter and
+    material class (:mod:`~electrolocation.estimator.identity`; ``image`` must carry property
+    layers). ``settings`` are the class's keywords (``n_particles``,
     ``resampler``, ``clutter``, ``compiled``; ``jitter_m``, ``smooth``, ``temper_sigma``,
     ``ess_min_frac`` for the importance filters; ``n_moves`` for resample-move): a keyword the
     class does not take is a TypeError."""
@@ -68,13 +71,15 @@ def make_filter(image: ElectricImage, prior: Box, rng: np.random.Generator, *, k
     if not (np.isfinite(depth_sd_m) and depth_sd_m >= 0):
         raise ValueError(f"make_filter: depth_sd_m must be >= 0 (0: no height), got {depth_sd_m!r}")
     height = Height(image, depth_sd_m) if depth_sd_m > 0 else None
-    return FILTERS[kind](image, prior, rng, height=height, **settings)
+    identity = Identity(image) if identify else None
+    return FILTERS[kind](image, prior, rng, height=height, identity=identity, **settings)
 
 
 def ParticleFilter(image: ElectricImage, prior: Box, rng: np.random.Generator, *, n_particles: int = 2500,  # noqa: N802
                    jitter_m: float = 1e-3, resampler: str = "multinomial", temper_sigma: float | None = 3.0,
                    smooth: bool = True, ess_min_frac: float = 0.02, jitter: str = "fixed", clutter=None,
-                   n_moves: int = 3, compiled: bool = False, height: Height | None = None) -> Belief:
+                   n_moves: int = 3, compiled: bool = False, height: Height | None = None,
+                   identity: Identity | None = None) -> Belief:
     """The filter ``jitter`` names, built from the keywords every filter used to share: a
     :class:`PaperFilter` ("fixed"), an :class:`AdaptiveFilter` or a :class:`MoveFilter` ("move").
     The classes (and :func:`make_filter`) are the API; this keeps the calls of before working.
@@ -92,6 +97,8 @@ def ParticleFilter(image: ElectricImage, prior: Box, rng: np.random.Generator, *
     if int(n_moves) < 1:
         raise ValueError(f"ParticleFilter: n_moves must be >= 1, got {n_moves!r}")
     common = dict(n_particles=n_particles, resampler=resampler, clutter=clutter, compiled=compiled, height=height)
+    if identity is not None:             # only when asked: a filter class of before needs no new keyword
+        common["identity"] = identity
     if jitter == "move":
         return MoveFilter(image, prior, rng, n_moves=n_moves, **common)
     return FILTERS[jitter](image, prior, rng, jitter_m=jitter_m, temper_sigma=temper_sigma, smooth=smooth,

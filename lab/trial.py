@@ -29,6 +29,7 @@ from electrolocation.lab.backends import build_backend, rig_draw, streams, truth
 from electrolocation.lab.recording import RecordingError, RerunRecorder, open_recording
 from electrolocation.lab.rerun_scene import default_blueprint
 from electrolocation.models.scene import load_scene
+from electrolocation.twin.identify_images import truth_properties, with_property_layers
 from electrolocation.twin.images import load_image, refined_all, with_depth_layers_all
 
 
@@ -46,11 +47,14 @@ class Trial:
 
 def trial_image(scene, image, config: EstimatorConfig):
     """``image`` (an ElectricImage, or a GainImages at ``config.gain_factors``) refined to
-    ``config.image_step_mm`` and with depth layers for ``config.depth_sd_mm``, where those are > 0."""
+    ``config.image_step_mm`` and with depth layers for ``config.depth_sd_mm``, where those are > 0,
+    and with the target's property layers where the scene has an ``[identify]`` table."""
     if config.image_step_mm > 0:               # before the layers, which are built on the refined grid
         image = refined_all(image, config.image_step_mm * 1e-3, scene=scene)
     if config.depth_sd_mm > 0:
         image = with_depth_layers_all(image, config.depth_sd_mm * 1e-3, scene=scene)
+    if scene.identify is not None:             # the target's properties in the belief: its images at other sizes
+        image = with_property_layers(image, scene=scene)
     return image
 
 
@@ -79,7 +83,8 @@ def run_trial(scene, image, config: EstimatorConfig, start, seeds, backend: str,
         truth = truth_of(be, scene)
         try:
             res = localise(be, image, scene.prior_box, make_controller(config.controller, method=config.method),
-                           rng, config=config, truth_xy_m=truth, recorder=recorder, scene=scene, clutter=clutter)
+                           rng, config=config, truth_xy_m=truth, recorder=recorder, scene=scene, clutter=clutter,
+                           truth_properties=truth_properties(scene))
         except LocaliseAborted as exc:
             if not keep_partial:
                 raise

@@ -16,9 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from electrolocation.models import clutter
-from electrolocation.models.scene_data import Amplifier, Box, Electrodes, ImageGrid, Imperfections, Scene, SceneObject
+from electrolocation.models.scene_data import (Amplifier, Box, Electrodes, Identify, ImageGrid, Imperfections, Scene,
+                                               SceneObject)
 from electrolocation.models.schema import (DOUBLE_LAYER_DEFAULTS, FIELD_MODELS, FIELD_SHAPES, FIELD_SPHERES,
-                                           IMPERFECTION_KEYS, INTERFACES, MATERIALS_S_PER_M, OBJECT_KEYS, REQUIRED_KEYS,
+                                           IDENTIFY_CLASSES, IMPERFECTION_KEYS, INTERFACES, MATERIALS_S_PER_M, OBJECT_KEYS, REQUIRED_KEYS,
                                            SHAPES, TABLE_KEYS, SceneError, fail, models_dir, series_min_gap_m)
 
 
@@ -251,6 +252,8 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
                             f"the sphere's top is {gap * 1e3:.3g} mm under the electrode tips, closer than the exact "
                             f"series' tolerance allows ({series_min_gap_m(o.radius_m) * 1e3:.2g} mm, [field] model = "
                             f"\"exact\"); move it down or use model = \"dipole\"")
+    identify = _identify(source, raw.get("identify"), objects, task, electrodes, depth,
+                         exact="exact" in (field_model, image_field_model))
     return Scene(name=sc["name"], description=sc.get("description", ""),
                  water_conductivity_s_per_m=sigma_w, tank_size_m=tank_m, water_depth_m=depth,
                  electrodes=electrodes, amplifier=amp, objects=tuple(objects), workspace=workspace,
@@ -258,7 +261,47 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
                  side_walls=tk.get("side_walls", False),
                  imperfections=imperfections, task=task, source=source, clutter=tables, field_model=field_model,
                  image_field_model=image_field_model, field_shapes=fd.get("shapes", "dipole"),
-                 field_spheres=fd.get("spheres", "series"))
+                 field_spheres=fd.get("spheres", "series"), identify=identify)
+
+
+def _identify(source, raw, objects, task, electrodes, water_depth_m, *, exact: bool):
+    """The [identify] table (models.scene_data.Identify), or None; every problem one SceneError
+    naming the file and the key."""
+    if raw is None:
+        return None
+    if task != "target":
+        raise fail(source, "identify", "a map (task 'map') has no one target to identify")
+    if not objects:
+        raise fail(source, "identify", "the scene has no target (no [[objects]])")
+    t = objects[0]
+    if t.shape != "sphere":
+        raise fail(source, "identify", f"the target is a {t.shape}; identification covers spheres (diameter and "
+                                       f"material class) so far")
+    for key in ("classes", "diameter_mm"):
+        if key not in raw:
+            raise fail(source, f"identify.{key}", "missing required key")
+    classes = raw["classes"]
+    if not (classes and all(isinstance(c, str) for c in classes)):
+        raise fail(source, "identify.classes", f"expected a list of class names from {list(IDENTIFY_CLASSES)}, "
+                                               f"got {classes!r}")
+    lo, hi = _pair(source, "identify.diameter_mm", raw["diameter_mm"], positive=True)
+    try:
+        ident = Identify(tuple(classes), (lo * 1e-3, hi * 1e-3), raw.get("hold", "top"))
+    except ValueError as exc:
+        raise fail(source, "identify", str(exc)) from None
+    r_max = ident.diameter_range_m[1] / 2
+    top = t.position_m[2] + t.radius_m
+    centre = top - r_max if ident.hold == "top" else t.position_m[2]
+    gap = -electrodes.depth_m - (centre + r_max)
+    need = series_min_gap_m(r_max) if exact else 0.0
+    if gap < need:
+        raise fail(source, "identify.diameter_mm", f"the largest candidate ({hi:g} mm, held by its "
+                                                   f"{ident.hold}) would reach {gap * 1e3:.3g} mm from the electrode "
+                                                   f"tips, closer than {need * 1e3:.2g} mm")
+    if centre - r_max < -water_depth_m:
+        raise fail(source, "identify.diameter_mm", f"the largest candidate ({hi:g} mm, held by its {ident.hold}) "
+                                                   f"would go through the tank's floor")
+    return ident
 
 
 def _interface(source, where, o, sigma_w, *, field_model) -> tuple[float | None, float | None]:

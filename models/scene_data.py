@@ -14,8 +14,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from electrolocation.models.scene_toml import to_toml
-from electrolocation.models.schema import (FIELD_MODELS, FIELD_SHAPES, FIELD_SPHERES, LISTS, SETTINGS, SHAPES, TABLE_KEYS,
-                                           SceneError)
+from electrolocation.models.schema import (FIELD_MODELS, FIELD_SHAPES, FIELD_SPHERES, IDENTIFY_CLASSES, IDENTIFY_HOLDS,
+                                           LISTS, SETTINGS, SHAPES, TABLE_KEYS, SceneError)
 
 
 @dataclass(frozen=True)
@@ -253,6 +253,30 @@ class Imperfections:
 
 
 @dataclass(frozen=True)
+class Identify:
+    """The ``[identify]`` table: the target is not known, and its properties go in the belief
+    (electrolocation.estimator.identity). ``classes``: the material classes it can be
+    (``schema.IDENTIFY_CLASSES``), equally likely a priori; ``diameter_range_m``: its diameter,
+    uniform in log diameter over this range; ``hold``: where a candidate of another size sits
+    (``schema.IDENTIFY_HOLDS``: its top where the scene's target's top is, or its centre)."""
+
+    classes: tuple[str, ...]
+    diameter_range_m: tuple[float, float]
+    hold: str = "top"
+
+    def __post_init__(self):
+        if not self.classes or len(set(self.classes)) != len(self.classes) or \
+                any(c not in IDENTIFY_CLASSES for c in self.classes):
+            raise ValueError(f"classes must be one or more of {list(IDENTIFY_CLASSES)}, each once, got {list(self.classes)}")
+        lo, hi = self.diameter_range_m
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
+            raise ValueError(f"diameter_mm must be [low, high] with 0 < low < high, got "
+                             f"[{lo * 1e3:g}, {hi * 1e3:g}]")
+        if self.hold not in IDENTIFY_HOLDS:
+            raise ValueError(f"hold must be one of {list(IDENTIFY_HOLDS)}, got {self.hold!r}")
+
+
+@dataclass(frozen=True)
 class ImageGrid:
     """The electric-image grid (paper V-C): target positions in the sensor frame [m]."""
 
@@ -299,6 +323,8 @@ class Scene:
     # the [[clutter]] tables (models.clutter.ClutterTable) whose objects end ``objects``, in order:
     # the scene file says them so (Scene.to_toml), and its loader makes the objects again
     clutter: tuple = ()
+    # the [identify] table (Identify): the target's size and material unknown, in the belief; None: known
+    identify: Identify | None = None
     # where the scene was read from (errors name it); not written into its TOML
     source: str = "<memory>"
 

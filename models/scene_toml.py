@@ -2,7 +2,7 @@
 
 The text is written from the dataclass, every table the loader reads ([scene], [water], [field],
 [tank], [electrodes], [amplifier], [[objects]], [[clutter]], [imperfections], [workspace], [start],
-[image]), in the file's units, so that ``parse_scene(scene.to_toml()) == scene`` (with the same
+[image], [identify]), in the file's units, so that ``parse_scene(scene.to_toml()) == scene`` (with the same
 ``source``). It is the text an image stores for its scene and a run folder's ``run.json`` names.
 
 Numbers are exact: each is written as the shortest decimal that the loader's own arithmetic
@@ -29,7 +29,7 @@ from electrolocation.models.schema import LISTS, MATERIALS_S_PER_M, SETTINGS, mo
 
 # the tables in the order a scene file is written (the built-in files' order)
 _ORDER = ("scene", "water", "field", "tank", "electrodes", "amplifier", "objects", "clutter", "imperfections",
-          "workspace", "start", "image")
+          "workspace", "start", "image", "identify")
 # keys written only when they differ from the loader's default
 _DEFAULTS = {"tank.side_walls": False, "field.model": "dipole", "field.image_model": None, "field.shapes": "dipole", "field.spheres": "series"}
 
@@ -106,6 +106,11 @@ def scene_tables(scene) -> dict:
     tables["objects"] = [object_table(o, scene.water_depth_m) for o in explicit]
     if scene.clutter:
         tables["clutter"] = [t.file_values() for t in scene.clutter]
+    if scene.identify is not None:
+        ident = scene.identify
+        tables["identify"] = {"classes": list(ident.classes),
+                              "diameter_mm": [file_number(v, 1e-3) for v in ident.diameter_range_m],
+                              "hold": ident.hold}
     return {name: tables[name] for name in _ORDER if name in tables}
 
 

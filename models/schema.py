@@ -30,6 +30,17 @@ MATERIALS_S_PER_M: dict[str, float] = {
 
 SHAPES = ("sphere", "cylinder", "ellipsoid", "mesh")
 
+# [identify] (an unknown target: its size and material in the belief; electrolocation.estimator.identity):
+# the material classes a candidate can be, each modelled by one material of MATERIALS_S_PER_M. A metal
+# in fresh water and a plastic are both far from the water's 0.016 S/m, so each class's contrast
+# factor (sigma - sigma_w) / (sigma + 2 sigma_w) is its limit to 1e-7: +1 (a perfect conductor) and
+# -1/2 (a perfect insulator); another metal or plastic of the class reads the same.
+IDENTIFY_CLASSES: dict[str, str] = {"conductor": "440C", "insulator": "delrin"}
+# "top": every candidate's top where the scene's target's top is (the rig's stand and the paper's
+# 3 mm gap under the electrode tips, Fig. 3: what an experimenter sets, whatever the object);
+# "centre": every candidate's centre at the target's centre
+IDENTIFY_HOLDS = ("top", "centre")
+
 # A metal's double layer, the interface impedance in series with the metal at its surface
 # ([[objects]] interface = "double-layer"; electrolocation.twin.sphere.coefficients):
 # Z_s = R_ct / (1 + j w R_ct C_dl) per unit area. Defaults for stainless steel, per water:
@@ -110,6 +121,7 @@ TABLE_KEYS: dict[str, dict[str, type | tuple]] = {
     "start": {"x_mm": list, "y_mm": list},
     "image": {"half_width_mm": (int, float), "step_mm": (int, float)},
     "imperfections": {"enabled": bool, **{k: (int, float) for k in IMPERFECTION_KEYS}},
+    "identify": {"classes": list, "diameter_mm": list, "hold": str},
 }
 OBJECT_KEYS = {"name": str, "shape": str, "material": str, "conductivity_us_per_cm": (int, float),
                "diameter_mm": (int, float), "position_mm": list, "semi_axes_mm": list,

@@ -163,6 +163,25 @@ def check_clutter(args, scene, config) -> None:
                          f"clutter too; use --image model, or an image of the target alone (--image FILE)")
 
 
+def check_identify(args, scene, config) -> None:
+    """A scene with ``[identify]`` (the target's size and material in the belief) against the
+    settings and --image, before any work: the filter predicts with the model's images of every
+    candidate, so the image is the model's; the height, clutter and the compiled step do not
+    combine with it yet."""
+    from electrolocation.estimator.backend import UsageError
+    if scene.identify is None:
+        return
+    where = f"{scene.source}: [identify]"
+    if args.image != "model":
+        raise UsageError(f"{where} the target is unknown, so its image is the field model's for every candidate; "
+                         f"use --image model, not {args.image!r}")
+    for bad, why in ((config.depth_sd_mm > 0, f"depth_sd_mm={config.depth_sd_mm:g} (the target's height)"),
+                     (config.clutter != "none", f"clutter={config.clutter}"),
+                     (config.compiled, "compiled=true")):
+        if bad:
+            raise UsageError(f"{where} does not combine with {why} yet; leave it off")
+
+
 def check_image_step(args, scene, settings, image=None):
     """``image_step_mm``: a step the image can be refined to: ``image``'s own grid (an image file,
     or a GainImages of files), evenly spaced, no finer than the step, or without ``image`` the
@@ -197,6 +216,7 @@ def check_locate(args, scene, settings):
     settings = settings.soften([scene], args.command_name)
     config = settings.config
     check_clutter(args, scene, config)
+    check_identify(args, scene, config)
     if config.depth_sd_mm > 0:
         check_depth_scene(scene)
     if args.image in ("model", "record") or config.clutter != "none":

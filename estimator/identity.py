@@ -1,0 +1,292 @@
+"""The target's properties as dimensions of the filters' state: what it is, as well as where.
+
+Beyond the paper (off unless a scene has an ``[identify]`` table). Today a filter takes the
+target's size and material as known: its image is the image of that one object. With an
+:class:`Identity`, each particle also carries the target's **diameter** (a continuous column,
+``log_d``, its natural log in metres) and its **material class** (a discrete column, ``cls``, an
+index into the classes the scene lists: conductor, insulator), and predicts the readings of the
+object it stands for. It is built the way the target's height is (:mod:`electrolocation.estimator.height`):
+
+* **Property layers** (:class:`PropertyLayers`, attached to an image as its ``property_layers``):
+  the model image of the target at a grid of diameters for each class, blended linearly in log
+  diameter between the two layers around each particle's diameter (:meth:`PropertyLayers.evaluate`).
+  The physics layer builds them from the scene's field model
+  (``electrolocation.twin.images.with_property_layers``): the exact sphere series separates a
+  sphere's size from its contrast in the near field, where Eq. 1's point dipole (chi a^3) cannot.
+* **Prior** (:meth:`Identity.draw`, :meth:`Identity.log_prior`): the classes equally likely, the
+  diameter uniform in log diameter over the scene's range (scale-free: a 10 mm and a 40 mm sphere
+  are a priori as likely as a 20 mm and an 80 mm one).
+* **Prediction** (:meth:`Identity.evaluate`): the blend of the particle's class's two layers;
+  with kernel smoothing also ``(d ave / d log_d)^2 h_u^2`` (:meth:`Identity.kernel_sq`).
+* **Resampling** for the importance filters (:meth:`Identity.resample`): the properties go with
+  their particles, then the log diameters get Liu and West's 1-D kernel within each class (toward
+  that class's weighted mean, keeping its variance); the class is kept. Resample-move moves the log
+  diameter with x and y in its random walk and proposes the other classes in a Metropolis-Hastings
+  step of its own (:mod:`electrolocation.estimator.move`).
+* The estimate, P and the trace stop rule stay over x and y; the loop's stop rule adds that the
+  class is decided and the diameter known well enough (:func:`decided`), and the result reports
+  the identity (:meth:`Identity.summary`).
+
+The controllers predict every particle with its own properties (``Belief.lookup_relative``), so
+info-gain's mutual information between the next reading and the particle is the information about
+the joint state: position, size and class.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from electrolocation.estimator.image import ElectricImage, ImageError
+
+# the layers: log-diameter nodes at most this far apart (8 %: the blend's error on a reading that
+# grows as d^3 is (3 * 0.08)^2 / 8 = 0.7 % between nodes, under one reading's noise near the target)
+LAYER_MAX_STEP_LOG = 0.08
+
+
+@dataclass(frozen=True, eq=False)
+class PropertyLayers:
+    """The target's image at several diameters for each material class: ``images[c][k]`` is class
+    ``classes[c]`` at diameter ``exp(log_d[k])`` [m] (``log_d`` strictly increasing, the same for
+    every class). ``contrasts[c]``: the class's contrast factor (sigma - sigma_w) / (sigma + 2 sigma_w),
+    reported with the identity."""
+
+    classes: tuple[str, ...]
+    log_d: np.ndarray
+    images: tuple[tuple[ElectricImage, ...], ...]
+    contrasts: tuple[float, ...]
+
+    def __post_init__(self):
+        u = np.asarray(self.log_d, float).ravel()
+        object.__setattr__(self, "log_d", u)
+        object.__setattr__(self, "classes", tuple(self.classes))
+        object.__setattr__(self, "images", tuple(tuple(row) for row in self.images))
+        object.__setattr__(self, "contrasts", tuple(float(c) for c in self.contrasts))
+        if not self.classes or len(self.images) != len(self.classes) or len(self.contrasts) != len(self.classes):
+            raise ImageError(f"PropertyLayers: one row of images and one contrast per class, got {len(self.classes)} "
+                             f"class(es), {len(self.images)} row(s), {len(self.contrasts)} contrast(s)")
+        if len(u) < 2 or not (np.all(np.isfinite(u)) and np.all(np.diff(u) > 0)):
+            raise ImageError(f"PropertyLayers.log_d must hold >= 2 finite, strictly increasing values, got {u}")
+        for row in self.images:
+            if len(row) != len(u) or not all(isinstance(im, ElectricImage) for im in row):
+                raise ImageError("PropertyLayers: each class needs one ElectricImage per diameter")
+        if len({float(im.rail_v) for row in self.images for im in row}) != 1:
+            raise ImageError("PropertyLayers: the layers have different rails")
+
+    @property
+    def range(self) -> tuple[float, float]:
+        """(lowest, highest) log diameter [log m]."""
+        return float(self.log_d[0]), float(self.log_d[-1])
+
+    def evaluate(self, rel_xy_m, log_d, cls, *, slope: bool = False):
+        """ave, var (and with ``slope`` |grad ave|^2 and d ave / d log_d) at (..., M, 2) sensor-frame
+        points for M targets of log diameters ``log_d`` (M,) (clipped to the range) and classes
+        ``cls`` (M,) (indices), the same for every leading index: the linear blend of the class's two
+        layers around the diameter. The points are grouped by (class, pair of layers), so each
+        layer is looked up once per group."""
+        rel = np.asarray(rel_xy_m, float)
+        if rel.ndim == 1:
+            rel = rel[None, :]
+        shape = rel.shape[:-1]
+        m = shape[-1]
+        rel = rel.reshape(-1, m, 2)
+        u = np.clip(np.broadcast_to(np.asarray(log_d, float), (m,)), *self.range)
+        c = np.broadcast_to(np.asarray(cls, np.int64), (m,))
+        n_k = len(self.log_d)
+        k = np.clip(np.searchsorted(self.log_d, u, side="right") - 1, 0, n_k - 2)
+        span = self.log_d[k + 1] - self.log_d[k]
+        a = (u - self.log_d[k]) / span
+        key = c * (n_k - 1) + k
+        lead = len(rel)
+        ave, var = np.empty((lead, m)), np.empty((lead, m))
+        gsq, dave = (np.empty((lead, m)), np.empty((lead, m))) if slope else (None, None)
+        for j in np.unique(key):
+            ci, kj = divmod(int(j), n_k - 1)
+            sel = np.flatnonzero(key == j)
+            pts = rel[:, sel, :].reshape(-1, 2)
+            aj = a[sel][None, :]
+            lo, hi = self.images[ci][kj], self.images[ci][kj + 1]
+            if slope:
+                a0, v0, g0 = (x.reshape(lead, -1) for x in lo.lookup_gradient_sq(pts))
+                a1, v1, g1 = (x.reshape(lead, -1) for x in hi.lookup_gradient_sq(pts))
+                gsq[:, sel] = (1.0 - aj) * g0 + aj * g1
+                dave[:, sel] = (a1 - a0) / span[sel][None, :]
+            else:
+                a0, v0 = (x.reshape(lead, -1) for x in lo.lookup(pts))
+                a1, v1 = (x.reshape(lead, -1) for x in hi.lookup(pts))
+            ave[:, sel] = (1.0 - aj) * a0 + aj * a1
+            var[:, sel] = (1.0 - aj) * v0 + aj * v1
+        out = [ave.reshape(shape), var.reshape(shape)]
+        if slope:
+            out += [gsq.reshape(shape), dave.reshape(shape)]
+        return tuple(out)
+
+    def value_and_gradient(self, rel_xy_m, log_d: float, cls: int):
+        """(ave, var, (d ave/dx, d ave/dy, d ave/d log_d)) at one sensor-frame point (2,) for one
+        target: the x-y slope blended from the two layers' gradients, the log-diameter slope the
+        central difference of the layers around it on an inner node, else the blend's own (the
+        Cramer-Rao bound's slopes, :func:`information`)."""
+        rel = np.asarray(rel_xy_m, float).reshape(1, 2)
+        u = float(np.clip(log_d, *self.range))
+        nodes, row = self.log_d, self.images[int(cls)]
+        on = np.flatnonzero(np.abs(nodes - u) <= 1e-12)
+        if len(on) and 0 < on[0] < len(nodes) - 1:
+            n = int(on[0])
+            ave, var, gxy = (x[0] for x in row[n].lookup_gradient(rel))
+            du = (row[n + 1].lookup(rel)[0][0] - row[n - 1].lookup(rel)[0][0]) / (nodes[n + 1] - nodes[n - 1])
+            return float(ave), float(var), np.array([*gxy, du])
+        k = int(np.clip(np.searchsorted(nodes, u, side="right") - 1, 0, len(nodes) - 2))
+        span = float(nodes[k + 1] - nodes[k])
+        a = (u - float(nodes[k])) / span
+        a0, v0, g0 = row[k].lookup_gradient(rel)
+        a1, v1, g1 = row[k + 1].lookup_gradient(rel)
+        g = np.array([*((1 - a) * g0[0] + a * g1[0]), (a1[0] - a0[0]) / span])
+        return float((1 - a) * a0[0] + a * a1[0]), float((1 - a) * v0[0] + a * v1[0]), g
+
+
+def properties_of(image: ElectricImage) -> PropertyLayers:
+    layers = getattr(image, "property_layers", None)
+    if layers is None:
+        raise ImageError("the target's properties in the belief need an image with property layers "
+                         "(electrolocation.twin.images.with_property_layers builds them from the scene's [identify])")
+    return layers
+
+
+def layer_log_diameters(d_min_m: float, d_max_m: float, max_step: float = LAYER_MAX_STEP_LOG) -> np.ndarray:
+    """The layers' log diameters [log m]: evenly spaced from ``d_min_m`` to ``d_max_m``, at most
+    ``max_step`` apart (at least 2)."""
+    lo, hi = float(np.log(d_min_m)), float(np.log(d_max_m))
+    if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+        raise ValueError(f"layer_log_diameters: need 0 < d_min < d_max, got {d_min_m!r}, {d_max_m!r}")
+    return np.linspace(lo, hi, max(2, int(np.ceil((hi - lo) / max_step - 1e-9)) + 1))
+
+
+def weighted_moments(x: np.ndarray, w: np.ndarray) -> tuple[float, float]:
+    s = float(w.sum())
+    if not s > 0:
+        return float("nan"), float("nan")
+    mu = float(w @ x) / s
+    return mu, float(w @ (x - mu) ** 2) / s
+
+
+class Identity:
+    """The diameter and class as state columns: the prior (classes equally likely, log diameter
+    uniform over the layers' range), the prediction from an image's layers, the resampling kernel
+    and the summary (module docstring). Holds no particles: the filter keeps them (``log_d``, ``cls``)."""
+
+    def __init__(self, image: ElectricImage):
+        layers = properties_of(image)
+        self.classes = layers.classes
+        self.contrasts = layers.contrasts
+        self.range = layers.range
+
+    @property
+    def n_classes(self) -> int:
+        return len(self.classes)
+
+    def draw(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """(n,) log diameters and (n,) classes from the prior (the log diameters drawn first)."""
+        u = rng.uniform(*self.range, n)
+        return u, rng.integers(self.n_classes, size=n)
+
+    def log_prior(self, log_d: np.ndarray, cls: np.ndarray, xy_log_prior: np.ndarray) -> np.ndarray:
+        """(M,) the log prior of states with these properties and x-y log prior ``xy_log_prior``:
+        unchanged within the range (the prior is flat in log diameter and over the classes), -inf out."""
+        lo, hi = self.range
+        ok = (log_d >= lo) & (log_d <= hi) & (cls >= 0) & (cls < self.n_classes)
+        return np.where(ok, xy_log_prior, -np.inf)
+
+    @staticmethod
+    def evaluate(image: ElectricImage, rel_xy_m, log_d, cls, *, slope: bool = False):
+        """``image``'s property layers at sensor-frame points for targets of these properties
+        (:meth:`PropertyLayers.evaluate`)."""
+        return properties_of(image).evaluate(rel_xy_m, log_d, cls, slope=slope)
+
+    def kernel_sq(self, log_d: np.ndarray, cls: np.ndarray, w: np.ndarray) -> float:
+        """h_u^2 [log^2]: Silverman's 1-D bandwidth times the log diameters' weighted variance
+        within each class, averaged over the classes by their weight."""
+        return float(len(log_d)) ** (-2.0 / 5.0) * self._within_var(log_d, cls, w)
+
+    def _within_var(self, log_d, cls, w) -> float:
+        total = 0.0
+        for c in range(self.n_classes):
+            sel = cls == c
+            wc = w[sel]
+            if wc.sum() > 0:
+                total += float(wc.sum()) * weighted_moments(log_d[sel], wc)[1]
+        return total / max(float(w.sum()), 1e-300)
+
+    def class_moments(self, log_d, cls, w) -> list[tuple[float, float]]:
+        """Each class's (weighted mean, weighted variance) of the log diameters (NaN for a class
+        with no weight)."""
+        return [weighted_moments(log_d[cls == c], w[cls == c]) for c in range(self.n_classes)]
+
+    def resample(self, rng: np.random.Generator, log_d: np.ndarray, cls: np.ndarray, moments) -> np.ndarray:
+        """Liu and West's 1-D kernel on the resampled log diameters (their particles' indices taken
+        already), within each class toward its mean ``moments[c]`` (from before the resampling),
+        keeping its variance; the normals drawn for every particle at once."""
+        n = len(log_d)
+        h_sq = float(n) ** (-2.0 / 5.0)
+        eps = rng.standard_normal(n)
+        out = np.array(log_d, float)
+        for c, (mu, var) in enumerate(moments):
+            sel = cls == c
+            if not sel.any() or not np.isfinite(mu):
+                continue
+            out[sel] = mu + np.sqrt(1.0 - h_sq) * (log_d[sel] - mu) + np.sqrt(h_sq * max(var, 0.0)) * eps[sel]
+        return np.clip(out, *self.range)
+
+    def summary(self, log_d, cls, weights) -> dict:
+        """The identity of a weighted cloud: every class's probability, the most probable class,
+        and within it the diameter's weighted mean and sd [m]."""
+        w = np.asarray(weights, float)
+        w = w / w.sum()
+        p = np.array([float(w[cls == c].sum()) for c in range(self.n_classes)])
+        best = int(np.argmax(p))
+        sel = cls == best
+        d = np.exp(np.asarray(log_d, float)[sel])
+        mu, var = weighted_moments(d, w[sel])
+        return {"class": self.classes[best], "p_class": float(p[best]),
+                "p_classes": {name: float(v) for name, v in zip(self.classes, p)},
+                "diameter_m": mu, "diameter_sd_m": float(np.sqrt(max(var, 0.0))),
+                "contrast": self.contrasts[best]}
+
+
+def decided(summary: dict | None, p_class: float, diameter_frac: float) -> bool:
+    """Whether an identity (:meth:`Identity.summary`) is settled: its class at least ``p_class``
+    probable and its diameter's sd at most ``diameter_frac`` of the diameter. No identity: True."""
+    if summary is None:
+        return True
+    return bool(summary["p_class"] >= p_class and summary["diameter_sd_m"] <= diameter_frac * summary["diameter_m"])
+
+
+def identity_json(summary: dict | None) -> dict | None:
+    """The result's ``identity`` (mm; null where not estimated: aspect and yaw are spheres' none)."""
+    if summary is None:
+        return None
+    return {"class": summary["class"], "p_class": round(summary["p_class"], 6),
+            "p_classes": {k: round(v, 6) for k, v in summary["p_classes"].items()},
+            "diameter_mm": round(summary["diameter_m"] * 1e3, 4),
+            "diameter_sd_mm": round(summary["diameter_sd_m"] * 1e3, 4),
+            "contrast": round(summary["contrast"], 6), "aspect": None, "yaw_deg": None, "yaw_sd_deg": None}
+
+
+def information(steps, truth_xy_m, log_d: float, cls: int, log_d_range: tuple[float, float]) -> np.ndarray:
+    """(3, 3) information about (x, y, log_d) of the readings taken (``crb.Step``, every image with
+    property layers) at the truth (2,) of log diameter ``log_d`` and class ``cls`` (known), plus the
+    log diameter's prior: the uniform range's variance as a Gaussian's (12 / W^2, as the x-y box's).
+    The x-y prior is the caller's (:func:`electrolocation.estimator.crb.bound_with_properties`)."""
+    from electrolocation.estimator.crb import censoring_factor
+    lo, hi = log_d_range
+    j = np.zeros((3, 3))
+    j[2, 2] = 12.0 / (hi - lo) ** 2
+    t = np.asarray(truth_xy_m, float).reshape(2)
+    for st in steps:
+        if st.n_readings <= 0:
+            continue
+        rel = t - np.asarray(st.carriage_xy_m, float).reshape(2)
+        ave, var, g = properties_of(st.image).value_and_gradient(rel, log_d, cls)
+        kappa = float(censoring_factor(ave, np.sqrt(var), float(st.image.rail_v)))
+        j += st.n_readings * kappa / var * np.outer(g, g)
+    return j
