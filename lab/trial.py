@@ -53,7 +53,10 @@ def trial_image(scene, image, config: EstimatorConfig):
         image = refined_all(image, config.image_step_mm * 1e-3, scene=scene)
     if config.depth_sd_mm > 0:
         image = with_depth_layers_all(image, config.depth_sd_mm * 1e-3, scene=scene)
-    if scene.identify is not None:             # the target's properties in the belief: its images at other sizes
+    first = image.images[0] if isinstance(image, GainImages) else image
+    if scene.identify is not None and getattr(first, "property_layers", None) is None:
+        # the target's properties in the belief: its images at other sizes and materials (an image
+        # handed in with its layers, a study's built once per scene, keeps them)
         image = with_property_layers(image, scene=scene)
     return image
 

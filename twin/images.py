@@ -309,7 +309,7 @@ def _refined_one(image: ElectricImage, step_m: float, scene: Scene | None) -> El
     var = np.maximum(both[..., 1], 0.0)
     # off the grid, the model too: a recording says nothing there (its "baseline" policy reads 0 V,
     # where a strong target at a high gain still reads most of a volt past the grid's edge)
-    return replace(image, x_m=fx, y_m=fy, ave_v=ave, var_v=var, depth_layers=None, off_grid="model",
+    return replace(image, x_m=fx, y_m=fy, ave_v=ave, var_v=var, depth_layers=None, property_layers=None, off_grid="model",
                    off_grid_model=SceneModel(scene))
 
 

@@ -1,0 +1,134 @@
+"""What is it: identification in locate on the unknown-object scenes, against issue 30's targets.
+
+    python bench/identify_report.py [--objects unknown-small-steel-fresh,...] [--starts 50] [--seed 0]
+                                    [--ideal] [--workers 2] [--profile precise] [--set KEY=VALUE ...]
+                                    [--out identify-report]
+
+Each object is a built-in scene with an [identify] table (models/scenes/unknown-*.toml: the 12.7,
+19.05 and 38.1 mm spheres, steel and Delrin, fresh water, 3 mm under the electrode tips; the belief
+starts from classes {conductor, insulator} and a diameter log-uniform over 10-45 mm). Each start
+is a run of ``locate`` on the field-model backend (the twin's physics and, without ``--ideal``, its
+imperfections, without its dynamics), started where the estimator stream draws it in the start box,
+with the profile's settings (default ``precise``, less the target's height, which does not combine
+with the properties yet; the property layers are built once per object on the profile's refined
+grid). Per object it reports the issue's targets: the median position error as a % of the
+diameter (<= 3 %), the median diameter error (<= 5 %), the class right (>= 99 %), the median
+steps (<= 15), and beside them the stops, the median diameter sd and the diameter's Cramer-Rao
+bound (median), and the seconds per trial. Writes OUT/trials.jsonl and OUT/identify.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+OBJECTS = ("unknown-small-steel-fresh", "unknown-small-delrin-fresh", "unknown-medium-steel-fresh",
+           "unknown-medium-delrin-fresh", "unknown-large-steel-fresh", "unknown-large-delrin-fresh")
+
+
+def config_of(profile: str, sets: tuple[str, ...]):
+    from electrolocation.estimator.config import EstimatorConfig
+    from electrolocation.lab.profiles import load_profile
+    _, _, values = load_profile(profile, source=f"--profile {profile}")
+    values = {**values, "depth_sd_mm": 0.0}
+    for s in sets:
+        k, _, v = s.partition("=")
+        values[k.strip()] = v.strip()
+    return EstimatorConfig.from_dict(values)
+
+
+@functools.lru_cache(maxsize=2)
+def prepared(name: str, ideal: bool, profile: str, sets: tuple[str, ...]):
+    """(scene, image with its property layers, the config with the refinement done) for an object."""
+    from electrolocation.lab.trial import trial_image
+    from electrolocation.models.scene import load_scene
+    from electrolocation.twin.images import model_image
+    scene = load_scene(name)
+    scene = scene.as_ideal() if ideal else scene
+    cfg = config_of(profile, sets)
+    gains = tuple(scene.amplifier.gain * f for f in cfg.gain_factors)
+    image = model_image(scene, gains=gains) if len(gains) > 1 else model_image(scene)
+    image = trial_image(scene, image, cfg)
+    return scene, image, replace(cfg, image_step_mm=0.0)
+
+
+def one(job) -> dict:
+    name, i, seed, ideal, profile, sets = job
+    from electrolocation.lab.trial import run_trial
+    from electrolocation.twin.identify_images import truth_properties
+    t0 = time.process_time()
+    scene, image, cfg = prepared(name, ideal, profile, sets)
+    t1 = time.process_time()
+    trial = run_trial(scene, image, cfg, None, (seed, i), "model")
+    rec = trial.result.to_json()
+    d_true, cls_true = truth_properties(scene)
+    ident = rec["identity"]
+    rec.update(object=name, start_index=i, seed=[seed, i], start_mm=[float(v) * 1e3 for v in trial.start_m],
+               diameter_true_mm=d_true * 1e3, class_true=cls_true, cpu_s=time.process_time() - t1,
+               build_cpu_s=t1 - t0,
+               position_error_pct=100.0 * rec["error_mm"] / (d_true * 1e3),
+               diameter_error_pct=100.0 * abs(ident["diameter_mm"] / (d_true * 1e3) - 1.0),
+               class_right=ident["class"] == cls_true)
+    return rec
+
+
+def table(rows: list[dict]) -> str:
+    out = ["| object | trials | position error, median [% of D] (<= 3) | diameter error, median [%] (<= 5) | "
+           "class right [%] (>= 99) | median steps (<= 15) | stopped | diameter sd, median [mm] | "
+           "diameter CRB, median [mm] | position error median [mm] | CPU s / trial |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
+    names = list(dict.fromkeys(r["object"] for r in rows))
+    for name in [*names, "all"]:
+        rs = [r for r in rows if name in ("all", r["object"])]
+        med = lambda k: float(np.median([r[k] for r in rs]))          # noqa: E731
+        crb = [r["crb_diameter_mm"] for r in rs if r.get("crb_diameter_mm") is not None]
+        out.append(f"| {name} | {len(rs)} | {med('position_error_pct'):.2f} | {med('diameter_error_pct'):.2f} | "
+                   f"{100.0 * np.mean([r['class_right'] for r in rs]):.1f} | {med('steps'):.0f} | "
+                   f"{sum(r['stopped'] for r in rs)}/{len(rs)} | "
+                   f"{float(np.median([r['identity']['diameter_sd_mm'] for r in rs])):.3f} | "
+                   f"{(float(np.median(crb)) if crb else float('nan')):.3f} | {med('error_mm'):.3f} | "
+                   f"{med('cpu_s'):.1f} |")
+    return "\n".join(out)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--objects", default=",".join(OBJECTS))
+    ap.add_argument("--starts", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--ideal", action="store_true", help="every imperfection of the twin off")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--profile", default="precise")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--out", default="identify-report")
+    args = ap.parse_args(argv)
+    names = [n.strip() for n in args.objects.split(",") if n.strip()]
+    config_of(args.profile, tuple(args.set))              # a bad setting: refused before any work
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    # object by object, so that a worker builds each object's layers once
+    jobs = [(n, i, args.seed, args.ideal, args.profile, tuple(args.set)) for n in names for i in range(args.starts)]
+    rows = []
+    t0 = time.time()
+    with ProcessPoolExecutor(args.workers) as ex, open(out / "trials.jsonl", "w") as f:
+        for rec in ex.map(one, jobs, chunksize=max(1, args.starts // max(args.workers, 1))):
+            rows.append(rec)
+            f.write(json.dumps(rec) + "\n")
+            f.flush()
+    text = (f"{len(rows)} trials, profile {args.profile} (less the height), {'ideal' if args.ideal else 'default'} "
+            f"twin (field-model backend), seed {args.seed}, {time.time() - t0:.0f} s on {args.workers} worker(s)\n\n"
+            + table(rows))
+    (out / "identify.md").write_text(text + "\n", encoding="utf-8")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
