@@ -314,7 +314,7 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
             identity = sensed.identity
             rec.belief(pf.particles, estimate, cov, spread)
             if identity is not None and hasattr(rec, "identity"):
-                rec.identity(identity, pf)
+                rec.identity(identity, np.exp(pf.log_d), pf.weights, estimate)
             if stop_reached(spread, config, *belief, identity=identity):
                 stopped = True
                 break

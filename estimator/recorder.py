@@ -110,7 +110,8 @@ class HistoryRecorder(NullRecorder):
 class TeeRecorder:
     """Passes every call on to several recorders (e.g. a PNG history and a rerun recording)."""
 
-    _METHODS = ("set_time", "scene", "image", "truth", "carriage", "reading", "belief", "options", "path", "event")
+    _METHODS = ("set_time", "scene", "image", "truth", "carriage", "reading", "belief", "options", "path", "event",
+                "identity")
 
     def __init__(self, *recorders):
         self.recorders = tuple(r for r in recorders if r is not None)

@@ -77,13 +77,16 @@ def draw_belief(ax, image, scene, carriage_xy_m, particles_m, path_m, *, truth_x
 
 
 def plot_sequence(history, image, scene, path, *, truth_xy_m=None, panels: int = 9,
-                  title: str = "", gains=None, gain_factors=None) -> Path:
+                  title: str = "", gains=None, gain_factors=None, identity: dict | None = None) -> Path:
     """Fig. 6: up to ``panels`` beliefs from a HistoryRecorder, with path and contours.
 
     ``gains``: the amplifier gain of each reading (a run's ``gains``), marked on the path where
     more than one was used; ``gain_factors``: the gains the run could choose (as factors of the
     scene's), each in the legend, "not used" for one it never chose. The last panel gets an inset zoomed on the final cloud when the cloud
-    is too small to see in the window (a spread under 2 % of its width)."""
+    is too small to see in the window (a spread under 2 % of its width). ``identity``: a run's
+    (``--json``'s ``identity``, the target's properties in the belief): the estimated object drawn
+    to scale on the last panel, its outline at the estimated diameter (dashed: the diameter +/- 2 sd), coloured
+    by its class, with the class, its probability and the diameter with its sd."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     beliefs = history.beliefs
@@ -110,6 +113,8 @@ def plot_sequence(history, image, scene, path, *, truth_xy_m=None, panels: int =
                     title=f"({chr(65 + n)}) {label}, spread {b['spread'] * 1e3:.1f} mm", ext=ext, grid_m=grid_m)
         if switching:
             _mark_gains(ax, np.array(upto).reshape(-1, 2), gain_of, offered)
+        if last and identity is not None:
+            _draw_identity(ax, b["estimate"], identity)
         if last and b["spread"] * 1e3 < 0.02 * (ext[1] - ext[0]):
             _zoom_inset(ax, b, scene, truth_xy_m)
             zoomed = True
@@ -127,6 +132,26 @@ def plot_sequence(history, image, scene, path, *, truth_xy_m=None, panels: int =
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+CLASS_COLOURS = {"conductor": "tab:orange", "insulator": "tab:cyan"}
+
+
+def _draw_identity(ax, estimate_m, identity: dict) -> None:
+    """The estimated object at the estimate, to scale (top view of a sphere: a circle of its
+    diameter), and a label of what it is."""
+    from matplotlib.patches import Circle
+    x, y = (float(v) * 1e3 for v in estimate_m)
+    d, sd = float(identity["diameter_mm"]), float(identity["diameter_sd_mm"])
+    colour = CLASS_COLOURS.get(identity["class"], "tab:red")
+    ax.add_patch(Circle((x, y), d / 2, fill=False, lw=1.4, ec=colour, zorder=6))
+    for r in (d / 2 - sd, d / 2 + sd):          # radius -/+ sd: the diameter -/+ 2 sd
+        if r > 0:
+            ax.add_patch(Circle((x, y), r, fill=False, lw=0.7, ls="--", ec=colour, zorder=6))
+    ax.annotate(f"{identity['class']} (p {identity['p_class']:.2f})\n{d:.2f} +/- {sd:.2f} mm",
+                (x, y + d / 2), xytext=(0, 4), textcoords="offset points", ha="center", va="bottom",
+                fontsize=6.5, color=colour, zorder=7,
+                bbox={"boxstyle": "round,pad=0.2", "fc": "white", "ec": colour, "alpha": 0.85, "lw": 0.6})
 
 
 GAIN_STYLES = ({"marker": "*", "color": "tab:orange"}, {"marker": "v", "color": "tab:purple"},

@@ -200,6 +200,33 @@ class RerunRecorder:
         self._emit(rs.COVARIANCE, rr.LineStrips2D, strips=[] if outline is None else [outline])
         self._emit(rs.SPREAD, rr.Scalars, scalars=np.array([float(spread_m) * 1e3]))
 
+    def identity(self, summary: dict, diameters_m, weights, estimate_xy_m) -> None:
+        """The belief's identity at this step (a scene with ``[identify]``): each class's
+        probability and the diameter's estimate and sd as scalars, the diameter's marginal as a bar
+        chart (40 bins over the prior's range, mm), and the estimated object as a 3-D sphere at the
+        estimate, coloured by its class."""
+        for name, p in summary["p_classes"].items():
+            self._emit(f"{rs.IDENTITY}/p_class/{name}", rr.Scalars, scalars=np.array([float(p)]))
+        self._emit(f"{rs.IDENTITY}/diameter_mm", rr.Scalars, scalars=np.array([summary["diameter_m"] * 1e3]))
+        self._emit(f"{rs.IDENTITY}/diameter_sd_mm", rr.Scalars, scalars=np.array([summary["diameter_sd_m"] * 1e3]))
+        ident = getattr(self._scene, "identify", None)
+        d = np.asarray(diameters_m, float) * 1e3
+        lo, hi = (np.array(ident.diameter_range_m) * 1e3) if ident is not None else (float(d.min()), float(d.max()) + 1e-9)
+        hist, _ = np.histogram(d, bins=40, range=(lo, hi), weights=np.asarray(weights, float))
+        self.rec.set_time(rs.STEP, sequence=self._rows.step)
+        self.rec.set_time(rs.SIM_TIME, duration=self._rows.t_s)
+        self.rec.log(f"{rs.IDENTITY}/diameter_marginal", rr.BarChart(hist.astype(np.float32)))
+        r = summary["diameter_m"] / 2
+        z = 0.0
+        if self._scene is not None and self._scene.objects:
+            t = self._scene.objects[0]
+            z = t.position_m[2] + t.radius_m - r if (ident is None or ident.hold == "top") else t.position_m[2]
+        est = np.asarray(estimate_xy_m, float).reshape(2)
+        colour = rs.CLASS_RGBA.get(summary["class"], (220, 60, 60, 160))
+        self.rec.log(rs.IDENTITY_OBJECT, rr.Ellipsoids3D(centers=[[est[0], est[1], z]], half_sizes=[[r, r, r]],
+                                                         colors=[colour], labels=[f"{summary['class']} "
+                                                                                  f"{2 * r * 1e3:.1f} mm"]))
+
     def options(self, options_xy_m, choice_index: int, votes_or_none) -> None:
         opts = np.array(options_xy_m, float)
         if votes_or_none is None:

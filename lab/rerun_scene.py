@@ -43,6 +43,9 @@ IMAGE_AVE = "image/ave"
 IMAGE_VAR = "image/var"
 TRUTH = "truth/target"
 TRUTH_OBJECTS = "truth/objects"    # the map command: every true object, one batch
+IDENTITY = "identity"              # a scene with [identify]: identity/p_class/<class>, identity/diameter_mm, ...
+IDENTITY_OBJECT = "world/identity"  # the estimated object, a 3-D sphere of its class's colour
+CLASS_RGBA = {"conductor": (230, 140, 30, 170), "insulator": (40, 190, 220, 170)}
 FOUND = "found"                    # the map command: found/<k> each found object, found/<k>/ellipse
 
 STEP = "step"            # timeline: sense-move step (sequence); 0 is the prior

@@ -296,9 +296,17 @@ def test_locate_identifies_a_delrin_sphere_on_the_exact_field(tmp_path):
     path.write_text(unknown_scene_text())
     r = run_cli("locate", str(path), "--backend", "model", "--ideal", "--json", "--seed", "2",
                 "--controller", "info-gain", "--set", "jitter=move", "--set", "stop_spread_mm=1",
-                "--set", "stop_diameter_frac=0.04", "--particles", "1500")
+                "--set", "stop_diameter_frac=0.04", "--particles", "1500", "--png", str(tmp_path / "seq.png"),
+                "--rrd", str(tmp_path / "run.rrd"))
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
+    # the picture, and the recording's identity belief at every step
+    assert (tmp_path / "seq.png").stat().st_size > 10_000
+    from electrolocation.lab.rrd import read_rrd
+    rec = read_rrd(tmp_path / "run.rrd")
+    for entity in ("identity/p_class/conductor", "identity/p_class/insulator", "identity/diameter_mm",
+                   "identity/diameter_sd_mm", "identity/diameter_marginal", "world/identity"):
+        assert list(rec.steps(entity)) == list(range(1, out["steps"] + 1)), entity
     ident = out["identity"]
     assert ident["class"] == "insulator" and ident["p_class"] >= 0.99
     assert abs(ident["diameter_mm"] / 12.7 - 1) < 0.08, ident

@@ -300,7 +300,8 @@ def cmd_locate(args) -> int:
         truth = np.array(out["truth_mm"]) * 1e-3
         where, ok = save_or_rescue(lambda p: plot_sequence(hist, image, scene, p, truth_xy_m=truth,
                                                            title=title, gains=out.get("gains"),
-                                                           gain_factors=out.get("gain_factors")),
+                                                           gain_factors=out.get("gain_factors"),
+                                                           identity=out.get("identity")),
                                    args.png, "the --png figure")
         code = 0 if ok else 1
     if args.json:
