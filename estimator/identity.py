@@ -38,6 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from electrolocation.estimator.crb import censoring_factor
 from electrolocation.estimator.image import ElectricImage, ImageError
 
 # the layers: log-diameter nodes at most this far apart (8 %: the blend's error on a reading that
@@ -277,7 +278,6 @@ def information(steps, truth_xy_m, log_d: float, cls: int, log_d_range: tuple[fl
     property layers) at the truth (2,) of log diameter ``log_d`` and class ``cls`` (known), plus the
     log diameter's prior: the uniform range's variance as a Gaussian's (12 / W^2, as the x-y box's).
     The x-y prior is the caller's (:func:`electrolocation.estimator.crb.bound_with_properties`)."""
-    from electrolocation.estimator.crb import censoring_factor
     lo, hi = log_d_range
     j = np.zeros((3, 3))
     j[2, 2] = 12.0 / (hi - lo) ** 2

@@ -52,7 +52,7 @@ from electrolocation.estimator.backend import BackendError
 from electrolocation.estimator.controllers import make_options
 from electrolocation.estimator.config import EstimatorConfig
 from electrolocation.estimator.depth import DepthFilter, bound_with_height, layers_of
-from electrolocation.estimator.identity import decided, identity_json, properties_of
+from electrolocation.estimator.identity import Identity, decided, identity_json, information, properties_of
 from electrolocation.estimator.image import GainImages
 from electrolocation.estimator.particles import ParticleFilter
 from electrolocation.estimator.recorder import NullRecorder
@@ -144,7 +144,6 @@ def new_filter(image, prior, rng: np.random.Generator, config: EstimatorConfig =
                          "computed at the scene's gain only; use one gain, or clutter 'ignore'/'unknown'")
     plain = dict(smooth=False, temper_sigma=None, ess_min_frac=0.0) if config.paper_filter else {}
     if getattr(images.images[0], "property_layers", None) is not None:
-        from electrolocation.estimator.identity import Identity
         for im in images.images:
             properties_of(im)                      # every gain's image has its layers, before anything is drawn
         if config.depth_sd_m > 0 or clutter is not None:
@@ -373,7 +372,6 @@ def bound_properties(steps, prior, truth_xy_m, truth_properties, image) -> dict:
     error at the truth (the 3 x 3 information of x, y and log diameter, the class known; the
     diameter's sd is d times the log diameter's), and ``crb_identify_mm``, the bound on the position
     with the diameter unknown too. None where the truth is unknown or its class is not a candidate."""
-    from electrolocation.estimator.identity import information
     out = {"crb_diameter_mm": None, "crb_identify_mm": None}
     if truth_xy_m is None or truth_properties is None:
         return out
