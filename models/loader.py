@@ -17,7 +17,7 @@ import numpy as np
 
 from electrolocation.models import clutter
 from electrolocation.models.scene_data import Amplifier, Box, Electrodes, ImageGrid, Imperfections, Scene, SceneObject
-from electrolocation.models.schema import (DOUBLE_LAYER_DEFAULTS, FIELD_MODELS, FIELD_SHAPES, FIELD_SPHERES,
+from electrolocation.models.schema import (DETECTORS, DOUBLE_LAYER_DEFAULTS, FIELD_MODELS, FIELD_SHAPES, FIELD_SPHERES,
                                            IMPERFECTION_KEYS, INTERFACES, MATERIALS_S_PER_M, OBJECT_KEYS, REQUIRED_KEYS,
                                            SHAPES, TABLE_KEYS, SceneError, fail, models_dir, series_min_gap_m)
 
@@ -112,6 +112,7 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
         output_noise_v=_positive(source, "amplifier.output_noise_mv", am["output_noise_mv"], allow_zero=True) * 1e-3,
         rail_v=_positive(source, "amplifier.rail_v", am.get("rail_v", 10.0)),
         lowpass_tau_s=_positive(source, "amplifier.lowpass_tau_ms", am.get("lowpass_tau_ms", 10.0)) * 1e-3,
+        detector=_detector(source, am.get("detector", "in-phase")),
     )
 
     half_x, half_y = tank_m[0] / 2, tank_m[1] / 2
@@ -159,14 +160,14 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
         need = {"sphere": "diameter_mm", "cylinder": "diameter_mm", "ellipsoid": "semi_axes_mm", "mesh": "mesh"}
         if need[o["shape"]] not in o:
             raise fail(source, f"{where}.{need[o['shape']]}", f"missing required key for a {o['shape']}")
-        if ("material" in o) == ("conductivity_us_per_cm" in o):
-            raise fail(source, where, "give exactly one of 'material' or 'conductivity_us_per_cm'")
+        if ("material" in o) + ("conductivity_us_per_cm" in o) + ("resistance_kohm" in o) != 1:
+            raise fail(source, where, "give exactly one of 'material', 'conductivity_us_per_cm' or 'resistance_kohm'")
         if "material" in o:
             if o["material"] not in MATERIALS_S_PER_M:
                 raise fail(source, f"{where}.material",
                             f"unknown material {o['material']!r}; known: {sorted(MATERIALS_S_PER_M)}")
             sigma_t = MATERIALS_S_PER_M[o["material"]]
-        else:
+        elif "conductivity_us_per_cm" in o:
             sigma_t = _positive(source, f"{where}.conductivity_us_per_cm", o["conductivity_us_per_cm"], allow_zero=True) * 1e-4
         semi, rot, mesh_file, mesh_scale, euler = None, None, None, 1e-3, None
         if o["shape"] in ("sphere", "cylinder"):
@@ -184,6 +185,8 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
                 rot = rot @ body_rot
             radius = max(semi)
             rot = tuple(float(v) for v in np.asarray(rot).ravel())
+        sigma_t, eps_t = _bulk_rc(source, where, o, radius, sigma_t if "resistance_kohm" not in o else None,
+                                  field_model=raw.get("field", {}).get("model", "dipole"))
         pos_raw = o["position_mm"]
         if o["shape"] == "cylinder" and isinstance(pos_raw, list) and len(pos_raw) == 2:
             pos_raw = [*pos_raw, -depth * 1e3 / 2]
@@ -207,7 +210,8 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
         obj = SceneObject(name=name, shape=o["shape"], position_m=pos, radius_m=radius,
                           conductivity_s_per_m=sigma_t, material=o.get("material"), semi_axes_m=semi,
                           rotation=rot, mesh_file=mesh_file, mesh_scale=mesh_scale, group=o.get("group"),
-                          double_layer_f_per_m2=c_dl, charge_transfer_ohm_m2=r_ct, euler_deg=euler)
+                          double_layer_f_per_m2=c_dl, charge_transfer_ohm_m2=r_ct, euler_deg=euler,
+                          permittivity_f_per_m=eps_t)
         objects.append(obj)
     # overlaps and generated clutter (models.clutter): spatial look-ups, not every pair
     hit = clutter.first_overlap(objects)
@@ -259,6 +263,31 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
                  imperfections=imperfections, task=task, source=source, clutter=tables, field_model=field_model,
                  image_field_model=image_field_model, field_shapes=fd.get("shapes", "dipole"),
                  field_spheres=fd.get("spheres", "series"))
+
+
+def _detector(source, value) -> str:
+    if not isinstance(value, str) or value not in DETECTORS:
+        raise fail(source, "amplifier.detector", f"expected one of {list(DETECTORS)}, got {value!r}")
+    return value
+
+
+def _bulk_rc(source, where, o, radius_m, sigma_t, *, field_model) -> tuple[float, float | None]:
+    """An object's R-C keys -> (sigma_t [S/m], eps_t [F/m] or None). ``resistance_kohm`` (in place of a
+    material or conductivity) and ``capacitance_nf`` are efish-physics-model's R = 2 / (pi a sigma_t) and
+    C = pi a eps_t / 2 of a sphere of radius a (models.schema, twin.sphere.rc_sphere)."""
+    if "capacitance_nf" not in o and "resistance_kohm" not in o:
+        return sigma_t, None
+    key = "capacitance_nf" if "capacitance_nf" in o else "resistance_kohm"
+    if o["shape"] != "sphere" or field_model != "exact":
+        raise fail(source, f"{where}.{key}", 'an R-C contrast (a bulk capacitance) is modelled for a sphere under '
+                                             '[field] model = "exact" only')
+    if "capacitance_nf" not in o:
+        raise fail(source, f"{where}.resistance_kohm", "needs capacitance_nf (an R-C object; else give its "
+                                                       "conductivity_us_per_cm)")
+    if "resistance_kohm" in o:
+        sigma_t = 2.0 / (math.pi * radius_m * _positive(source, f"{where}.resistance_kohm", o["resistance_kohm"]) * 1e3)
+    eps_t = 2.0 * _positive(source, f"{where}.capacitance_nf", o["capacitance_nf"]) * 1e-9 / (math.pi * radius_m)
+    return sigma_t, eps_t
 
 
 def _interface(source, where, o, sigma_w, *, field_model) -> tuple[float | None, float | None]:

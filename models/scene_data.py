@@ -14,7 +14,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from electrolocation.models.scene_toml import to_toml
-from electrolocation.models.schema import (FIELD_MODELS, FIELD_SHAPES, FIELD_SPHERES, LISTS, SETTINGS, SHAPES, TABLE_KEYS,
+from electrolocation.models.schema import (DETECTORS, FIELD_MODELS, FIELD_SHAPES, FIELD_SPHERES, LISTS, SETTINGS, SHAPES, TABLE_KEYS,
                                            SceneError)
 
 
@@ -101,6 +101,7 @@ class Amplifier:
     output_noise_v: float           # noise added downstream of the amplifier, rms
     rail_v: float = 10.0            # paper III-B / VI-A: the output saturates at +/-10 V
     lowpass_tau_s: float = 0.010    # RC low-pass after the analog switch; our choice
+    detector: str = "in-phase"      # the detector's output read: "in-phase" (the rig's) or "quadrature" (DETECTORS)
 
     def __post_init__(self):
         if not (math.isfinite(self.gain) and self.gain > 0):
@@ -109,6 +110,8 @@ class Amplifier:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"Amplifier.{name} must be >= 0, got {v!r}")
+        if self.detector not in DETECTORS:
+            raise ValueError(f"Amplifier.detector must be one of {list(DETECTORS)}, got {self.detector!r}")
         for name in ("rail_v", "lowpass_tau_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -156,8 +159,14 @@ class SceneObject:
     double_layer_f_per_m2: float | None = None
     charge_transfer_ohm_m2: float | None = None
     euler_deg: tuple[float, float, float] | None = None
+    # the bulk capacitance (the R-C contrast, schema.DETECTORS' neighbour note): the sphere's permittivity
+    # eps_t [F/m] (efish's C = pi a eps_t / 2), or None (a resistive object)
+    permittivity_f_per_m: float | None = None
 
     def __post_init__(self):
+        if self.permittivity_f_per_m is not None and not (math.isfinite(self.permittivity_f_per_m)
+                                                          and self.permittivity_f_per_m > 0):
+            raise ValueError(f"SceneObject {self.name!r}: permittivity must be > 0, got {self.permittivity_f_per_m!r}")
         if self.shape not in SHAPES:
             raise ValueError(f"SceneObject {self.name!r}: shape must be one of {SHAPES}, got {self.shape!r}")
         if not (math.isfinite(self.radius_m) and self.radius_m > 0):
@@ -423,6 +432,8 @@ def _replaced(scene: Scene, key: str, value) -> Scene:
             model, image = (value, scene.image_field_model) if key == "field.model" else (scene.field_model, value)
             if model != "exact" and any(o.double_layer_f_per_m2 is not None for o in scene.objects):
                 raise ValueError('an object has a double layer, which is modelled under model = "exact" only')
+            if model != "exact" and any(o.permittivity_f_per_m is not None for o in scene.objects):
+                raise ValueError('an object has a bulk capacitance, which is modelled under model = "exact" only')
             return scene.with_field(model, image)
         if key in ("field.shapes", "field.spheres") and scene.field_model != "exact" and \
                 value != {"field.shapes": "dipole", "field.spheres": "series"}[key]:

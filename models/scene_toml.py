@@ -132,6 +132,8 @@ def object_table(o, water_depth_m: float) -> dict:
         d["interface"] = "double-layer"
         d["double_layer_uf_per_cm2"] = _exact(o.double_layer_f_per_m2, lambda f: f * 1e-6 / 1e-4)
         d["charge_transfer_ohm_cm2"] = file_number(o.charge_transfer_ohm_m2, 1e-4)
+    if o.permittivity_f_per_m is not None:     # the loader's eps_t = 2 C / (pi a), C in nF
+        d["capacitance_nf"] = _exact(o.permittivity_f_per_m, lambda c: 2.0 * c * 1e-9 / (math.pi * o.radius_m))
     return d
 
 

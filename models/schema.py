@@ -43,6 +43,15 @@ SHAPES = ("sphere", "cylinder", "ellipsoid", "mesh")
 # Fresh is below 1 S/m (the paper's 160 uS/cm), marine above (56,000 uS/cm).
 DOUBLE_LAYER_DEFAULTS = {"fresh": (30e-6 / 1e-4, 1e5 * 1e-4), "marine": (30e-6 / 1e-4, 3e4 * 1e-4)}   # (F/m^2, ohm m^2)
 INTERFACES = ("none", "double-layer")
+# An object's bulk capacitance, the R-C contrast (``[[objects]] capacitance_nf``, with ``resistance_kohm``
+# or the material / conductivity for its resistance; electrolocation.twin.sphere.rc_sphere): a sphere given
+# as efish-physics-model's "worm", R = 2 / (pi a sigma_t) and C = pi a eps_t / 2. Living tissue and coated
+# or painted metal; efish's worms span 1-100 kOhm and 1-100 nF at 0.5-1.5 cm radius. Under [field] model =
+# "exact" only, as the double layer.
+# [amplifier] detector: the synchronous detector's output the reading is, "in-phase" (the rig's, the
+# default) or "quadrature" (the square-wave reference a quarter period earlier: zero for a resistive object,
+# the R-C and double-layer objects' phase shift; electrolocation.twin.sphere.detected_coefficients).
+DETECTORS = ("in-phase", "quadrature")
 # [field] model: "dipole", the paper's Eq. 1 for every object and the tank's first-order mirrors
 # (the default of a scene file that does not say: old files read as they always did); "exact", the
 # most exact model the twin has for each object (electrolocation.twin.field: a sphere's full
@@ -105,7 +114,7 @@ TABLE_KEYS: dict[str, dict[str, type | tuple]] = {
                    "drive_v_rms": (int, float), "drive_hz": (int, float)},
     "amplifier": {"gain": (int, float), "input_noise_uv": (int, float),
                   "output_noise_mv": (int, float), "rail_v": (int, float),
-                  "lowpass_tau_ms": (int, float)},
+                  "lowpass_tau_ms": (int, float), "detector": str},
     "workspace": {"x_mm": list, "y_mm": list},
     "start": {"x_mm": list, "y_mm": list},
     "image": {"half_width_mm": (int, float), "step_mm": (int, float)},
@@ -114,7 +123,8 @@ TABLE_KEYS: dict[str, dict[str, type | tuple]] = {
 OBJECT_KEYS = {"name": str, "shape": str, "material": str, "conductivity_us_per_cm": (int, float),
                "diameter_mm": (int, float), "position_mm": list, "semi_axes_mm": list,
                "euler_deg": list, "mesh": str, "mesh_unit_mm": (int, float), "group": str,
-               "interface": str, "double_layer_uf_per_cm2": (int, float), "charge_transfer_ohm_cm2": (int, float)}
+               "interface": str, "double_layer_uf_per_cm2": (int, float), "charge_transfer_ohm_cm2": (int, float),
+               "capacitance_nf": (int, float), "resistance_kohm": (int, float)}
 REQUIRED_KEYS = {"scene": ("name",), "water": ("conductivity_us_per_cm", "depth_mm"),
                  "amplifier": ("gain", "input_noise_uv", "output_noise_mv"),
                  "workspace": ("x_mm", "y_mm"), "image": ("half_width_mm", "step_mm")}
@@ -143,6 +153,7 @@ SETTINGS: dict[str, tuple[str, float | None]] = {
     "amplifier.output_noise_mv": ("amplifier.output_noise_v", 1e-3),
     "amplifier.rail_v": ("amplifier.rail_v", 1.0),
     "amplifier.lowpass_tau_ms": ("amplifier.lowpass_tau_s", 1e-3),
+    "amplifier.detector": ("amplifier.detector", None),
     "image.half_width_mm": ("image_grid.half_width_m", 1e-3),
     "image.step_mm": ("image_grid.step_m", 1e-3),
     "imperfections.enabled": ("imperfections.enabled", None),

@@ -103,13 +103,22 @@ class FieldModel(EmitterField, ColumnTerms, BemObjects):
         # [field] model = "exact": spheres take the full series (electrolocation.twin.sphere); every
         # other object keeps its dipole model (object_models names each)
         self.model = scene.field_model
-        self.is_bem = np.array([is_bem_object(scene, o) for o in objs], dtype=bool)
+        # [amplifier] detector = "quadrature": the reading is the detector's quadrature output. Every
+        # object but a sphere with a double layer or a bulk capacitance (the R-C contrast) is resistive,
+        # its quadrature zero: such objects keep their places (and models in the metadata) at zero
+        # strength, a bem object as a zero point dipole (no solve)
+        self.detector = scene.amplifier.detector
+        self.quadrature = self.detector == "quadrature"
+        self.is_bem = np.array([is_bem_object(scene, o) and not self.quadrature for o in objs], dtype=bool)
         self.is_exact_sphere = np.array([self.model == "exact" and o.shape == "sphere" and not far_sphere(scene, o, self.k)
                                          for o in objs], dtype=bool) & ~self.is_bem
         # cylinders: dphi = s E_h.r_h/|r_h|^2 with s = chi2 a^2; solids: dphi = (A E).r/|r|^3
         self.strength = contrast_cylinder(sig, self.sigma_w) * self.radius_m**2
         self.tensors = np.array([np.zeros((3, 3)) if o.shape == "cylinder" else polarisation_tensor(o, self.sigma_w)
                                  for o in objs]).reshape(-1, 3, 3)
+        if self.quadrature:
+            self.strength = np.zeros_like(self.strength)
+            self.tensors = np.zeros_like(self.tensors)
         solid = ~self.is_cylinder & ~self.is_exact_sphere & ~self.is_bem        # the point dipoles
         self.is_dipole_solid = solid
         self._isotropic = bool(np.all([o.shape == "sphere" for o, s in zip(objs, solid) if s]))
@@ -169,12 +178,18 @@ class FieldModel(EmitterField, ColumnTerms, BemObjects):
         self._walls = sphere.wall_group(WALL_CELLS, scene.tank_size_m) if self.side_walls else None
 
     def _sphere_coefficients(self, o, width: int) -> np.ndarray:
-        """The in-phase c_n (n = 0..width) of one exact sphere: the plain sphere's, or with a double
-        layer (``[[objects]] interface``) what the synchronous detector's in-phase output sees."""
-        if o.double_layer_f_per_m2 is None:
+        """The detected c_n (n = 0..width) of one exact sphere: the plain sphere's, or with a double
+        layer (``[[objects]] interface``) or a bulk capacitance (``capacitance_nf``, the R-C contrast) what
+        the synchronous detector's output sees (``[amplifier] detector``: in-phase, or quadrature, zero
+        for a resistive sphere; sphere.detected_coefficients)."""
+        reactive = o.double_layer_f_per_m2 is not None or o.permittivity_f_per_m is not None
+        if not reactive:
+            if self.quadrature:
+                return np.zeros(width + 1)
             return sphere.coefficients(o.conductivity_s_per_m, self.sigma_w, o.radius_m, n_max=width)
         return sphere.detected_coefficients(o.conductivity_s_per_m, self.sigma_w, o.radius_m, o.double_layer_f_per_m2,
-                                            o.charge_transfer_ohm_m2, self.scene.electrodes.drive_hz, n_max=width)
+                                            o.charge_transfer_ohm_m2, self.scene.electrodes.drive_hz, n_max=width,
+                                            permittivity_f_per_m=o.permittivity_f_per_m, detector=self.detector)
 
     def object_models(self) -> tuple[str, ...]:
         """The field model of each object, in the scene's order (what every run's metadata lists)."""
@@ -236,12 +251,18 @@ class FieldModel(EmitterField, ColumnTerms, BemObjects):
     def tips_potential_difference_v(self, tips) -> float:
         """:meth:`potential_difference_v` for the (4, 3) tips of :meth:`tips_signal_v`."""
         from electrolocation.twin import field_kernels
+        if self.quadrature:
+            return 0.0
         return float(field_kernels.potential_difference(tips[2], tips[3], tips[0], tips[1], self.k, self.images,
                                                         self.depth_m))
 
     def potential_difference_v(self, sensor_a, sensor_b, emitter_pos, emitter_neg) -> float:
-        """``potential(sensor_a) - potential(sensor_b)`` [V] for one pose (each (3,)), compiled."""
+        """``potential(sensor_a) - potential(sensor_b)`` [V] for one pose (each (3,)), compiled. Zero
+        under the quadrature detector: the water is resistive (its own displacement current, w eps_w /
+        sigma_w ~ 3e-4 at 1 kHz in fresh water, is left out)."""
         from electrolocation.twin import field_kernels
+        if self.quadrature:
+            return 0.0
         return float(field_kernels.potential_difference(
             np.asarray(sensor_a, float), np.asarray(sensor_b, float), np.asarray(emitter_pos, float),
             np.asarray(emitter_neg, float), self.k, self.images, self.depth_m))

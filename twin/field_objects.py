@@ -111,8 +111,9 @@ def far_sphere(scene: Scene, obj, k: float | None = None) -> bool:
     """Whether an exact-model sphere is far (FAR_NOISE_FRACTION): its series' tail after n = 1,
     A x^2 / (1 - x) with A = k c* a / g^2, x = a^2 / g^2, g its centre's height over or under the
     electrodes' plane, is below that fraction of the input noise. A sphere with a double layer is
-    never far (its orders' contrasts differ)."""
-    if obj.shape != "sphere" or scene.field_model != "exact" or obj.double_layer_f_per_m2 is not None:
+    never far (its orders' contrasts differ), nor one with a bulk capacitance (its contrast is complex)."""
+    if obj.shape != "sphere" or scene.field_model != "exact" or obj.double_layer_f_per_m2 is not None \
+            or obj.permittivity_f_per_m is not None:
         return False
     if k is None:
         k = emitter_current_a(scene) / (_FOUR_PI * scene.water_conductivity_s_per_m)
@@ -179,6 +180,8 @@ def field_metadata(scene: Scene) -> dict:
                  f"spheres' Eq. 1 term, {WALL_CELLS} image cells a side")
     out = {"model": scene.field_model, "image_model": scene.image_model, "objects": counts,
            "reflections": refl}
+    if scene.amplifier.detector != "in-phase":        # said only when not the rig's (the records before it)
+        out["detector"] = scene.amplifier.detector
     if scene.field_model == "exact":
         out["shapes"], out["spheres"] = scene.field_shapes, scene.field_spheres
     if scene.objects:

@@ -133,6 +133,11 @@ def covers(scene, rig=None) -> tuple[bool, str]:
         lacking = sorted({m for m in object_models(scene) if m not in OBJECT_MODELS})
         if lacking:
             return False, f"the exact field's {', '.join(lacking)} objects are not in the plugin yet"
+    if scene.amplifier.detector == "quadrature" and (rig is not None and rig.active):
+        # the misaligned sensors' share of the emitters' own potential is in phase (the water is
+        # resistive): the plugin adds it, the quadrature output has none (FieldModel.potential_difference_v)
+        return False, ("[amplifier] detector = \"quadrature\" with the rig's imperfections: the emitters' own "
+                       "potential, in phase, is left out in the Python field only, not the plugin yet")
     if getattr(scene, "side_walls", False):
         return False, "[tank] side_walls: the side walls' images are in the Python field only, not the plugin yet"
     if scene.boundary_images not in (True, False):      # e.g. converged reflections: not first order

@@ -76,6 +76,9 @@ def coefficients(sigma_t: float, sigma_w: float, radius_m: float, n_max: int = N
     """
     n = np.arange(n_max + 1, dtype=float)
     zs = complex(surface_impedance_ohm_m2)
+    if isinstance(sigma_t, complex) or isinstance(sigma_w, complex):   # an R-C object's complex conductivities
+        st = sigma_t / (1.0 + n * sigma_t * zs / radius_m) if zs != 0 else np.full(n.shape, complex(sigma_t))
+        return n * (sigma_w - st) / (n * st + (n + 1.0) * sigma_w)
     if math.isinf(sigma_t) and zs == 0:                  # a perfect conductor: c_n = -1
         return np.where(n > 0, -1.0, 0.0)
     if zs == 0:
@@ -95,27 +98,82 @@ def double_layer_impedance(c_dl_f_per_m2: float, r_ct_ohm_m2: float, freq_hz) ->
 
 
 SQUARE_HARMONICS = 199      # the drive's odd harmonics summed; the rest (2e-3 of the weight) taken at Z_s = 0
+# An object's bulk capacitance (the R-C contrast, ``[[objects]] capacitance_nf``): the water's own permittivity
+# enters its complex conductivity sigma_w + j w eps_w, as efish-physics-model's C_w does
+# (objects/Worm_SmallSpherical.py). Water's relative permittivity: 80.1 at 20 C, 78.4 at 25 C, 87.9 at 0 C
+# (CRC Handbook); salt lowers it a little (about 72-75 in sea water). At 1 kHz w eps_w / sigma_w is 3e-4
+# in the paper's fresh water (160 uS/cm), so it matters only in the R-C contrast's high-frequency limit.
+WATER_REL_PERMITTIVITY = 80.0
+EPS0_F_PER_M = 8.8541878128e-12     # the vacuum permittivity (CODATA 2018)
+DETECTORS = ("in-phase", "quadrature")
+# An R-C object's harmonics: its contrast relaxes with tau = (eps_t + 2 eps_w) / (sigma_t + 2 sigma_w), which
+# for a small tau is still moving past the 199th harmonic. Summed to the 1999th, the detected n = 1 term is
+# within 2e-9 of the square wave's time-domain closed form for tau >= 20 us and within 1e-5 for tau = 0.3 us
+# (tests/test_rc_contrast.py); set-up cost ~10 ms a sphere.
+RC_HARMONICS = 1999
 
 
-def detected_coefficients(sigma_t: float, sigma_w: float, radius_m: float, c_dl_f_per_m2: float,
-                          r_ct_ohm_m2: float, drive_hz: float, n_max: int = N_MAX) -> np.ndarray:
-    """The c_n the rig's in-phase output sees for a sphere with a double layer, driven by a square wave.
+def rc_sphere(resistance_ohm: float, capacitance_f: float, radius_m: float) -> tuple[float, float]:
+    """(sigma_t [S/m], eps_t [F/m]) of a sphere of radius a given as efish-physics-model's R and C:
+    R = 2 / (pi a sigma_t), C = pi a eps_t / 2 (objects/Worm_SmallSpherical.py,
+    initiate_electrical_properties), so that the dipole's contrast is (Y - Y_w) / (Y + 2 Y_w) with
+    Y = 1 / R + j w C and the water's Y_w = 1 / R_w + j w C_w of the same form."""
+    return 2.0 / (math.pi * radius_m * resistance_ohm), 2.0 * capacitance_f / (math.pi * radius_m)
 
-    The drive is a square wave (paper III-A), sum over odd k of (4 / (pi k)) sin(k w t); the
-    synchronous detector multiplies by the same square wave and averages (electrolocation.twin.electronics),
-    so a response H_k at each harmonic reads sum_k 8 / (pi^2 k^2) Re H_k (weights summing to 1; a
-    resistive H gives itself back). Each order n's response is c_n at Z_s(k w): the in-phase output
-    uses the weighted sum of Re c_n(k w). The harmonics above SQUARE_HARMONICS (2e-3 of the weight)
-    are taken together at the next one's Z_s (exact for a resistive layer; the capacitance has all
-    but shorted it there)."""
-    k = np.arange(1, SQUARE_HARMONICS + 1, 2, dtype=float)
+
+def rc_contrast(sigma_t: float, eps_t: float, sigma_w: float, freq_hz, *,
+                eps_w: float = WATER_REL_PERMITTIVITY * EPS0_F_PER_M) -> np.ndarray:
+    """Eq. 1's complex contrast chi(w) = (s_t - s_w) / (s_t + 2 s_w), s = sigma + j w eps, of an object
+    with a bulk capacitance (the R-C contrast) at ``freq_hz``."""
+    w = 2.0 * np.pi * np.asarray(freq_hz, float)
+    st, sw = sigma_t + 1j * w * eps_t, sigma_w + 1j * w * eps_w
+    return (st - sw) / (st + 2.0 * sw)
+
+
+def detected_coefficients(sigma_t: float, sigma_w: float, radius_m: float, c_dl_f_per_m2: float | None,
+                          r_ct_ohm_m2: float | None, drive_hz: float, n_max: int = N_MAX, *,
+                          permittivity_f_per_m: float | None = None, detector: str = "in-phase") -> np.ndarray:
+    """The c_n the rig's synchronous detector sees for a sphere with a double layer (``c_dl_f_per_m2``,
+    ``r_ct_ohm_m2``; None: none) and/or a bulk capacitance (``permittivity_f_per_m``, eps_t; None: a
+    resistive sphere), driven by a square wave.
+
+    The drive is a square wave (paper III-A), sum over odd k of (4 / (pi k)) sin(k w t); a response
+    H_k at each harmonic is Re H_k sin(k w t) + Im H_k cos(k w t). The in-phase detector multiplies by
+    the same square wave and averages (electrolocation.twin.electronics), so it reads
+    sum_k 8 / (pi^2 k^2) Re H_k (weights summing to 1; a resistive H gives itself back). The quadrature
+    detector (``detector = "quadrature"``) multiplies by the square wave a quarter period earlier,
+    sign(cos w t) = sum over odd k of (4 / (pi k)) (-1)^((k-1)/2) cos(k w t), and reads
+    sum_k 8 / (pi^2 k^2) (-1)^((k-1)/2) Im H_k: zero for a resistive object, positive where H leads
+    (a capacitive object's contrast, which rises with the frequency, leads). Each order n's response is c_n at Z_s(k w) and sigma_t + j k w eps_t (the water
+    sigma_w + j k w eps_w then: WATER_REL_PERMITTIVITY). The in-phase output's harmonics above
+    SQUARE_HARMONICS (RC_HARMONICS for an R-C object; 2e-3 of the weight, 2e-4) are taken together at the next one (exact for a resistive
+    object; a double layer's capacitance has all but shorted it there, an R-C object's contrast is
+    within 1/(k w tau) of its high-frequency limit); the quadrature's, of alternating sign, are left
+    out (the next term is 2e-5 of the weight)."""
+    if detector not in DETECTORS:
+        raise ValueError(f"detector {detector!r}: expected one of {list(DETECTORS)}")
+    top = SQUARE_HARMONICS if permittivity_f_per_m is None else RC_HARMONICS
+    k = np.arange(1, top + 1, 2, dtype=float)
     w = 8.0 / (np.pi ** 2 * k ** 2)
+    eps_w = WATER_REL_PERMITTIVITY * EPS0_F_PER_M
+
+    def at(harmonic: float) -> np.ndarray:
+        f = harmonic * drive_hz
+        zs = 0.0 if c_dl_f_per_m2 is None else complex(double_layer_impedance(c_dl_f_per_m2, r_ct_ohm_m2, f))
+        if permittivity_f_per_m is None:
+            return coefficients(sigma_t, sigma_w, radius_m, n_max, zs)
+        om = 2.0 * math.pi * f
+        return coefficients(complex(sigma_t, om * permittivity_f_per_m), complex(sigma_w, om * eps_w), radius_m,
+                            n_max, zs)
+
     out = np.zeros(n_max + 1)
+    if detector == "quadrature":
+        for kk, wk in zip(k, w):
+            out += wk * (1.0 if kk % 4 == 1 else -1.0) * np.imag(at(kk))
+        return out
     for kk, wk in zip(k, w):
-        zs = complex(double_layer_impedance(c_dl_f_per_m2, r_ct_ohm_m2, kk * drive_hz))
-        out += wk * np.real(coefficients(sigma_t, sigma_w, radius_m, n_max, zs))
-    zs = complex(double_layer_impedance(c_dl_f_per_m2, r_ct_ohm_m2, (SQUARE_HARMONICS + 2) * drive_hz))
-    return out + (1.0 - w.sum()) * np.real(coefficients(sigma_t, sigma_w, radius_m, n_max, zs))
+        out += wk * np.real(at(kk))
+    return out + (1.0 - w.sum()) * np.real(at(top + 2))
 
 
 def table_order(radius_m: float, gap_m: float) -> int:

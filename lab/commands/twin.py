@@ -22,6 +22,10 @@ def add_commands(sub) -> None:
     p.add_argument("--noise-free", action="store_true", help="no noise: the settled output")
     p.add_argument("--seed", type=int_at_least(0), default=0, help="(default 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--quadrature", action="store_true",
+                   help="read the synchronous detector's quadrature (90 degree) output instead of the in-phase one "
+                        "the rig reads: the scene's [amplifier] detector = \"quadrature\" (zero for resistive objects; "
+                        "an object's bulk capacitance or double layer shows there, docs/physics.md)")
     add_ideal_argument(p)
     p.set_defaults(func=cmd_reading)
 
@@ -103,6 +107,8 @@ def cmd_reading(args) -> int:
     from electrolocation.twin.field import field_metadata
     from electrolocation.twin.realism import RigState
     scene = scene_from_args(args)
+    if args.quadrature:
+        scene = scene.replace("amplifier.detector", "quadrature")
     box = scene.tank_box
     if not bool(box.contains(args.at)):
         raise UsageError(f"--at {args.at[0]*1e3:g},{args.at[1]*1e3:g} mm puts the electrodes outside the tank "
@@ -121,7 +127,8 @@ def cmd_reading(args) -> int:
         print(json_text(out))
     else:
         sat = " (saturated)" if out["saturated"] else ""
-        print(f"{volts:+.4f} V{sat}  at ({out['at_mm'][0]:g}, {out['at_mm'][1]:g}) mm in {scene.name}")
+        quad = " (quadrature output)" if scene.amplifier.detector == "quadrature" else ""
+        print(f"{volts:+.4f} V{sat}{quad}  at ({out['at_mm'][0]:g}, {out['at_mm'][1]:g}) mm in {scene.name}")
     return 0
 
 
