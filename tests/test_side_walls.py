@@ -111,6 +111,25 @@ def test_walls_need_the_exact_model_and_the_mirrors():
             FieldModel(bad)
 
 
-def test_walls_keep_the_callback_and_say_why():
-    ok, why = field_plugin.covers(replace(load_scene("large-steel-fresh"), side_walls=True))
-    assert not ok and "side_walls" in why
+@pytest.mark.parametrize("name", ["large-steel-fresh", "small-delrin-salt"])
+def test_the_plugin_reads_the_walls_as_the_callback(name):
+    """The walls' images in C (twin/plugin/field_sensor.c's add_spheres), against the callback to
+    1e-12 at poses where the walls move the reading (their term is over 1e-3 of it)."""
+    from electrolocation.twin.sim import Twin
+    sc = replace(load_scene(name), side_walls=True)
+    ok, why = field_plugin.covers(sc)
+    assert ok, why
+    a, b = Twin(sc, sensor="plugin"), Twin(sc, sensor="callback")
+    assert a.sensor_path == "plugin" and b.sensor_path == "callback"
+    off = FieldModel(replace(sc, side_walls=False))
+    try:
+        for xy in ([0.004, 0.011], [0.012, -0.02], [0.03, 0.01], [-0.02, 0.045], [0.055, -0.05]):
+            a.reset(np.array(xy))
+            b.reset(np.array(xy))
+            (sa, oa), (sb, ob) = a.sense(), b.sense()
+            assert sa == pytest.approx(sb, rel=1e-12, abs=0.0) and oa == pytest.approx(ob, rel=1e-12, abs=0.0)
+            without = off.carriage_signal_v(np.array([xy]))[0]
+            assert abs(sa - without) > 1e-3 * abs(sa)
+    finally:
+        a.close()
+        b.close()

@@ -63,8 +63,8 @@ surface and floor images, summed in closed form, 2 t / (D |t|^2) (twin.sphere.wa
 spheres, for the emitters' field at the centre and for the dipole seen at the sensors. Left out:
 the walls' images of the higher multipoles (~2 % of the walls' term, ~1.5e-4 of the peak), of the
 other objects and in the dipole's self-polarisation (~3 % of it, 2e-5 of the peak). Tested against a plain 3-D image
-sum (tests/test_side_walls.py). The MuJoCo plugin has not got them: such a twin reads through the
-callback (``Twin.sensor_path_reason`` says so).
+sum (tests/test_side_walls.py). The MuJoCo plugin sums the same wall images (twin/plugin/field_sensor.c,
+the ``walls`` attribute), held to the callback to 1e-12.
 """
 
 from __future__ import annotations

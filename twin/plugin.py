@@ -138,8 +138,6 @@ def covers(scene, rig=None) -> tuple[bool, str]:
         # resistive): the plugin adds it, the quadrature output has none (FieldModel.potential_difference_v)
         return False, ("[amplifier] detector = \"quadrature\" with the rig's imperfections: the emitters' own "
                        "potential, in phase, is left out in the Python field only, not the plugin yet")
-    if getattr(scene, "side_walls", False):
-        return False, "[tank] side_walls: the side walls' images are in the Python field only, not the plugin yet"
     if scene.boundary_images not in (True, False):      # e.g. converged reflections: not first order
         return False, f"boundary images {scene.boundary_images!r}: the plugin has the first-order mirrors only"
     for o in scene.objects:
@@ -182,6 +180,8 @@ def configure_spec(spec: mujoco.MjSpec, scene, field, electronics, *, signal_sen
         arrays += [("sphere_radius", field._sphere_radius), ("sphere_coef", field._sphere_coef.reshape(-1)),
                    ("sphere_cstar", field._sphere_cstar),
                    ("sphere_group", np.concatenate([field._group[0], field._group[1]]))]
+        if field._walls is not None:       # [tank] side_walls: the walls' images (field_kernels.spheres' walls)
+            arrays.append(("sphere_walls", np.asarray(field._walls, float).reshape(-1)))
     for name, data in arrays:
         if len(data):
             spec.add_numeric(name=DATA_PREFIX + name, data=[float(v) for v in data], size=len(data))
@@ -198,6 +198,8 @@ def configure_spec(spec: mujoco.MjSpec, scene, field, electronics, *, signal_sen
         inst.config = dict(inst.config, spheres=" ".join(sphere_words), series=" ".join(
             [str(field._sphere_coef.shape[1] - 1), str(int(field._g1)), str(int(field._g2)),
              _num(sphere.REL_TOL), _num(field._abs_tol)]))
+        if field._walls is not None:
+            inst.config = dict(inst.config, walls=f"{len(field._walls)} {_num(2.0 / float(field.depth_m))}")
     if rig is not None and rig.active:
         imp = rig.imperfections
         inst.config = dict(inst.config, **{

@@ -28,6 +28,9 @@
 //               series  N g1 g2 rel_tol abs_tol: the spheres' c_n tables hold n = 0..N; the first g1
 //                       maps of the reflection group carry Eq. 1's term, the first g2 the n >= 2
 //                       ones; the truncation rule's relative tolerance and absolute floor [V]
+//               walls   M scale: the side walls' images of the exact spheres' Eq. 1 term
+//                       (twin.sphere.wall_group; absent: none): M images, each a vertical line of
+//                       surface and floor images summed in closed form, scale = 2 / D
 //               data    the prefix of the <custom><numeric> fields below
 //               rig     1: the rig's imperfections (then the next three); 0 or absent: none
 //               joints  the x and y slide joints (their qpos is the reported carriage position)
@@ -41,6 +44,8 @@
 //               <data>sphere_coef     N + 1 per exact sphere: its real c_n, n = 0..N
 //               <data>sphere_cstar    1 per exact sphere: max_n |c_n|
 //               <data>sphere_group    2 g1: the maps z -> eps z + shift, g1 eps, then g1 shifts [m]
+//               <data>sphere_walls    4 M: each wall image's map x -> ex x + sx, y -> ey y + sy,
+//                                     as (ex, sx, ey, sy) (with 'walls')
 // Sensors: the instance's plugin sensors, in model order: the first reads the differential
 // signal [V], the second (optional) the amplifier's output [V]; each of dimension 1.
 // State (plugin_state): [gain, rail, the last move's direction on x and y (-1, 0, +1), baseline [V],
@@ -71,7 +76,7 @@ static const mjtNum kEmpty[1] = {0.0};
 static const char* const kAttributes[] = {"k", "depth", "images", "gain", "rail",
                                           "sites", "solids", "columns", "data",
                                           "rig", "joints", "carriage_error", "misalignment",
-                                          "spheres", "series"};
+                                          "spheres", "series", "walls"};
 
 typedef struct {
   mjtNum k, depth;        // k: the configured value (the state's is the one in use)
@@ -87,6 +92,9 @@ typedef struct {
   const mjtNum* sphere_radius;   // (nsphere)
   const mjtNum* sphere_coef;     // (nsphere, N + 1) the configured c_n (the state's are the ones in use)
   const mjtNum* sphere_cstar;    // (nsphere) max_n |c_n|
+  int nwall;                     // the side walls' images (0: no walls)
+  mjtNum wall_scale;             // 2 / D: a wall image's line of surface and floor images, 2 t / (D |t|^2)
+  const mjtNum* walls;           // (nwall, 4) ex, sx, ey, sy
   const mjtNum* eps;             // (g1) the reflection group's maps z -> eps z + shift
   const mjtNum* shift;           // (g1)
   mjtNum* inv_n;                 // (N + 1) 1 / n, the Legendre recurrence's divisor
@@ -336,6 +344,22 @@ static FieldData* create(const mjModel* m, int instance) {
   }
   f->eps = group;
   f->shift = group + f->g1;
+  const char* walls = mj_getPluginConfig(m, instance, "walls");
+  if (walls && *walls) {
+    double nw = 0.0, scale = 0.0;
+    if (!f->nsphere || sscanf(walls, "%lf %lf", &nw, &scale) != 2 || nw < 1 || !(scale > 0)) {
+      mju_warning(PLUGIN_NAME ": 'walls' must be 'M scale' (M >= 1, scale > 0) with exact spheres, got '%s'", walls);
+      free_data(f);
+      return NULL;
+    }
+    f->nwall = (int)nw;
+    f->wall_scale = scale;
+    f->walls = numeric(m, prefix, "sphere_walls", 4 * f->nwall);
+    if (!f->walls) {
+      free_data(f);
+      return NULL;
+    }
+  }
   if (count_words(sites) != 4) {
     mju_warning(PLUGIN_NAME ": 'sites' must name four sites, got '%s'", sites);
     free_data(f);
@@ -636,6 +660,18 @@ static void add_spheres(const FieldData* f, const mjData* d, const mjtNum* st, c
       uy += wy1 * w1[g];
       uz += wz1[g] * w1[g];
     }
+    // the side walls' images (field_kernels' loop, twin.sphere.wall_lines): each a vertical line of
+    // surface and floor images, 2 t / (D |t|^2), t the image's horizontal offset from the centre
+    for (int w = 0; w < f->nwall; w++) {
+      const mjtNum* wm = f->walls + 4 * w;
+      for (int e = 0; e < 2; e++) {
+        const mjtNum* src = e ? en : ep;
+        const mjtNum tx = wm[0] * src[0] + wm[1] - cx, ty = wm[2] * src[1] + wm[3] - cy;
+        const mjtNum q = sgn[e] * f->wall_scale / (tx * tx + ty * ty);
+        ux += tx * q;
+        uy += ty * q;
+      }
+    }
     // the dipole polarised again by its own images (twin.sphere.dipole_factors, numba's loop): the
     // field of its images at the centre, G = diag(gh, gh, gz), over the same maps (identity first)
     mjtNum gh = 0.0, gz = 0.0;
@@ -662,6 +698,11 @@ static void add_spheres(const FieldData* f, const mjData* d, const mjtNum* st, c
       }
       mjtNum acc = 0.0;
       for (int h = 0; h < g1; h++) acc += term[h];
+      for (int w = 0; w < f->nwall; w++) {
+        const mjtNum* wm = f->walls + 4 * w;
+        const mjtNum tx = wm[0] * qx + wm[1] - cx, ty = wm[2] * qy + wm[3] - cy;
+        acc += (ux * tx + uy * ty) * (f->wall_scale / (tx * tx + ty * ty));
+      }
       mjtNum val = pre * acc;
       for (int h = 0; h < g2; h++) {
         const mjtNum vz = eps[h] * qz + shift[h] - cz;
