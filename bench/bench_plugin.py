@@ -11,7 +11,7 @@ large steel sphere by its exact series with the tank's reflections (the scene's 
 "exact"``) and by Eq. 1 with the first-order mirrors (``"dipole"``), the exact one with the rig's
 imperfections on (a
 ``RigState`` as ``TwinBackend`` makes: carriage error, misalignment, drifting water, baseline; the
-default backend's path), the small delrin sphere in salt water (exact series), the six-cylinder map (columns by the depth quadrature, mirrors) and a
+default backend's path), the exact one with ``[tank] side_walls`` (the walls' images), the small delrin sphere in salt water (exact series), the six-cylinder map (columns by the depth quadrature, mirrors) and a
 200-object lattice (``electrolocation.twin.mjcf.crowded_scene``). Target: >= 5x.
 """
 
@@ -21,6 +21,7 @@ import argparse
 import os
 import statistics
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -50,6 +51,7 @@ def main() -> None:
     steel = load_scene("large-steel-fresh")
     cases = [(steel.name + " (exact series)", steel, False), (steel.name + " (Eq. 1)", steel.with_field("dipole"), False),
              (steel.name + " (exact) + rig", steel, True),
+             (steel.name + " (exact) + side walls", replace(steel, side_walls=True), False),
              ("small-delrin-salt (exact series)", load_scene("small-delrin-salt"), False),
              ("global-six-cylinders", load_scene("global-six-cylinders"), False),
              ("200-object lattice", crowded_scene(steel, 200), False)]

@@ -16,6 +16,14 @@ importable from this module:
 
 The differential signal is dphi(sensor_a) - dphi(sensor_b): with no object
 both sensors sit on the emitters' bisector and read the same potential.
+
+The detector (``[amplifier] detector``). A reading is the synchronous detector's in-phase output, as
+the rig's is: every resistive object's contrast is real, and a sphere with a double layer
+(``interface = "double-layer"``) or a bulk capacitance (``capacitance_nf``, the R-C contrast) enters
+with the c_n the in-phase output sees over the square wave's harmonics (twin.sphere.detected_coefficients).
+``"quadrature"`` reads the 90-degree output instead: those spheres' quadrature c_n, every other object
+zero (resistive), and none of the emitters' own potential (in phase). The exact-sphere tables are the
+numbers the MuJoCo plugin reads, so it computes either channel as this module does.
 """
 
 from __future__ import annotations
