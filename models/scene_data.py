@@ -159,7 +159,7 @@ class SceneObject:
     double_layer_f_per_m2: float | None = None
     charge_transfer_ohm_m2: float | None = None
     euler_deg: tuple[float, float, float] | None = None
-    # the bulk capacitance (the R-C contrast, schema.DETECTORS' neighbour note): the sphere's permittivity
+    # the bulk capacitance (the R-C contrast, models.schema's note above DETECTORS): the sphere's permittivity
     # eps_t [F/m] (efish's C = pi a eps_t / 2), or None (a resistive object)
     permittivity_f_per_m: float | None = None
 

@@ -46,8 +46,9 @@ INTERFACES = ("none", "double-layer")
 # An object's bulk capacitance, the R-C contrast (``[[objects]] capacitance_nf``, with ``resistance_kohm``
 # or the material / conductivity for its resistance; electrolocation.twin.sphere.rc_sphere): a sphere given
 # as efish-physics-model's "worm", R = 2 / (pi a sigma_t) and C = pi a eps_t / 2. Living tissue and coated
-# or painted metal; efish's worms span 1-100 kOhm and 1-100 nF at 0.5-1.5 cm radius. Under [field] model =
-# "exact" only, as the double layer.
+# or painted metal. efish's own examples: a 1 cm worm of 10 kOhm and 10 nF (example-simulation.ipynb), a
+# 0.75 cm one of 2.5 kOhm and 50 nF (figures/figures.ipynb). Under [field] model = "exact" only, as the
+# double layer.
 # [amplifier] detector: the synchronous detector's output the reading is, "in-phase" (the rig's, the
 # default) or "quadrature" (the square-wave reference a quarter period earlier: zero for a resistive object,
 # the R-C and double-layer objects' phase shift; electrolocation.twin.sphere.detected_coefficients).
