@@ -27,7 +27,7 @@ def serpentine(nx: int, ny: int) -> list[tuple[int, int]]:
 
 
 def record_image(backend: Backend, scene, *, n_readings: int = 10, rng=None, progress: bool = False,
-                 step_m: float | None = None, recorder=None) -> ElectricImage:
+                 step_m: float | None = None, recorder=None, batched: bool = False) -> ElectricImage:
     """Drive ``backend`` over the scene's image grid and return the mean/variance image.
 
     Args:
@@ -38,6 +38,11 @@ def record_image(backend: Backend, scene, *, n_readings: int = 10, rng=None, pro
         step_m: grid step override (default the scene's).
         recorder: an :class:`electrolocation.estimator.recorder.Recorder`; each grid stop is one step
             (carriage and readings), and the finished image is logged at the end.
+        batched: let a backend that offers it (``measure_poses(poses, n, on_pose=...)``, the MuJoCo
+            twin on its field plugin: :mod:`electrolocation.twin.batch`) run the whole path as one
+            batch, the same image bit for bit (off by default: one path is a chain of moves, which
+            the batch steps no faster, docs/twin.md); a backend without it, or a recorder (which
+            logs each stop as it happens), goes pose by pose.
     """
     if n_readings < 2:
         raise ValueError(f"record_image: need n_readings >= 2 for a variance, got {n_readings}")
@@ -56,7 +61,19 @@ def record_image(backend: Backend, scene, *, n_readings: int = 10, rng=None, pro
     if recorder is not None:
         recorder.set_time(0, backend.clock_s)
         recorder.scene(scene, backend)
-    for k, (i, j) in enumerate(it):
+    batch = getattr(backend, "measure_poses", None) if batched and recorder is None else None
+    done = None
+    if batch is not None:          # the backend's own batch of the whole path, the same readings
+        bar = it if progress else None
+        done = batch([truth - np.array([ax[i], ax[j]]) for i, j in order], n_readings,
+                     on_pose=None if bar is None else (lambda k: bar.update(1)))
+        if done is not None:
+            if bar is not None:
+                bar.close()
+            for (i, j), m in zip(order, done):
+                ave[i, j] = m.mean_v
+                var[i, j] = m.var_v
+    for k, (i, j) in enumerate(it if done is None else ()):
         reached = backend.move_to(truth - np.array([ax[i], ax[j]]))
         m = backend.measure(n_readings)
         ave[i, j] = m.mean_v

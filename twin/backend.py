@@ -109,6 +109,18 @@ class TwinBackend(BackendBookkeeping):
                            saturated=bool(np.any(self.electronics.is_saturated(r))), duration_s=duration,
                            position_m=self.twin.position())
 
+    def measure_poses(self, poses, n: int, *, nthread: int | None = None, on_pose=None):
+        """``[self.measure(n) for p in poses if self.move_to(p) is not None]``: the Measurements of a
+        move to each pose and ``n`` readings there, computed in native batches
+        (:mod:`electrolocation.twin.batch`: the carriage by ``mujoco.rollout``, the readings through
+        the field plugin in ``nthread`` threads), the same bit for bit; None where that cannot run
+        (the twin on the Python callback), for the caller to go pose by pose."""
+        from electrolocation.twin import batch
+
+        if not batch.available(self)[0]:
+            return None
+        return batch.run_poses([self], [list(poses)], n, nthread=nthread, on_pose=on_pose)[0]
+
     @property
     def clock_s(self) -> float:
         return self.twin.time_s - self._t0

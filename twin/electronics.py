@@ -92,8 +92,19 @@ class Electronics:
     def readings(self, signal_v, n: int, rng: np.random.Generator):
         """n noisy readings per signal (closed form): (..., n) volts."""
         s = np.asarray(signal_v, float)
-        noise = rng.standard_normal(s.shape + (int(n),)) * self.noise_v
-        return np.clip(self.amp.gain * s[..., None] + noise, -self.amp.rail_v, self.amp.rail_v)
+        return self.noisy_readings(s, self.noise_draw(s.shape + (int(n),), rng))
+
+    def noise_draw(self, shape, rng: np.random.Generator) -> np.ndarray:
+        """The output noise of :meth:`readings` for readings of ``shape`` (signals' shape + (n,)),
+        drawn before the signals are known (a batch of twin readings: twin.batch): the same draw."""
+        return rng.standard_normal(shape) * self.noise_v
+
+    def noisy_readings(self, signal_v, noise_v, *, amp: Amplifier | None = None) -> np.ndarray:
+        """:meth:`readings` of the signals with that ``noise_v`` (:meth:`noise_draw`; shape signals' + (n,)),
+        at ``amp`` (default the amplifier now): the same product, sum and clip."""
+        a = self.amp if amp is None else amp
+        s = np.asarray(signal_v, float)
+        return np.clip(a.gain * s[..., None] + noise_v, -a.rail_v, a.rail_v)
 
     def reading_v(self, signal_v: float, rng: np.random.Generator) -> float:
         """:meth:`readings` of one signal, one reading, in scalars: the same draw (one standard
