@@ -104,6 +104,28 @@ def test_two_threads_give_the_one_threads_images_and_the_single_surveys():
 
 
 @needs_plugin
+def test_readings_in_a_rollout_on_one_and_two_threads_are_the_twins():
+    """One path whose readings go through one-step rollouts in native threads (read_in_rollout):
+    one thread, two threads and the pose-by-pose measure, the same readings."""
+    scene = condition_scene("global-six-cylinders", False)
+    poses = [[0.0, 0.0], [0.01, 0.0], [0.01, 0.012], [-0.02, 0.004]]
+    got = []
+    for nthread in (1, 2, None):
+        b = TwinBackend(scene, np.random.default_rng(8), limits=scene.survey_box)
+        if nthread is None:
+            ms = []
+            for p in poses:
+                b.move_to(p)
+                ms.append(b.measure(4))
+        else:
+            ms = batch.run_poses([b], [poses], 4, nthread=nthread, read_in_rollout=True)[0]
+        got.append(np.concatenate([m.readings_v for m in ms]))
+        b.close()
+    assert np.array_equal(got[0], got[1]) and np.array_equal(got[0], got[2])
+    assert np.ptp(got[0]) > 0
+
+
+@needs_plugin
 def test_rollout_of_the_physics_copy_steps_as_the_twin():
     """The carriage's rollout (the twin's model without its sensors) against the twin's own mj_step."""
     scene = condition_scene("small-steel-fresh", False)

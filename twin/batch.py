@@ -4,18 +4,18 @@ What :class:`electrolocation.twin.backend.TwinBackend` does pose by pose (``move
 ``measure(n)``), :func:`run_poses` does for a list of poses, on one or several backends at once,
 with the same result bit for bit (tests/test_twin_batch.py compares whole images):
 
-1. **The carriage** (physics only). For each round, every backend's next pose is one open-loop
-   rollout (``mujoco.rollout.Rollout``) from its current state with its setpoint held
-   (``move_to`` commands the setpoint once and steps until settled; the readings' windows hold it):
-   the settling check (``Twin.move_to``'s, every ``check_every`` steps, ``math.hypot``) is applied
-   to the recorded states afterwards, and the readings' states are those one window, two windows,
-   ... after it settled. The rollout steps a copy of the model without the field sensors (its state
-   is time, qpos, qvel and the motors' activations, 11 numbers instead of the plugin's state's
-   1,500 or so; the physics is the same model's, tests compare the states bit for bit), sensors off
-   as ``Twin`` steps them. A rollout longer than the pose needed is cut where it settled plus its
-   windows; a shorter one is continued from its last state (``mujoco.rollout`` starts a rollout
-   with a cleared warm start; this model's constraint solver, for the slides' friction, lands on
-   the same bits either way: tests/test_twin_batch.py).
+1. **The carriage** (physics only). Each pose is open-loop rollouts (``mujoco.rollout.Rollout``)
+   from the path's current state with its setpoint held (``move_to`` commands the setpoint once
+   and steps until settled; the readings' windows hold it): the settling check (``Twin.move_to``'s,
+   every ``check_every`` steps, ``math.hypot``) is applied to the recorded states, and the readings'
+   states are those one window, two windows, ... after it settled. The rollouts step a copy of the
+   model without the field sensors (its state is time, qpos, qvel and the motors' activations, 11
+   numbers instead of the plugin's state's 1,500 or so; the same physics, tests compare the states
+   bit for bit), sensors off as ``Twin`` steps them. A pose's rollouts never run past its end (the
+   first is its readings' windows long, then to its next settling check plus those windows, then to
+   where it settled plus them), so each continues from the last one's ``MjData`` with its warm start
+   (``initial_warmstart``): the slides' friction is a constraint solved from it, and a rollout begun
+   from a recorded state with a cleared warm start drifted by 1e-11 m within a pose.
 2. **The run's own state, in order** (Python, no physics): the rig's moves and drifting water and
    baseline (``RigState.moved``/``advance``), the motors' interference and the amplifier's noise are
    drawn from the run's generator in the order ``TwinBackend`` draws them. None of those draws
@@ -23,11 +23,18 @@ with the same result bit for bit (tests/test_twin_batch.py compares whole images
    amplifier's), so the readings need not be known yet. What the field sensor will read with at each
    reading (the plugin's state: gain, rails, the last move's direction, the baseline and the field at
    the water now, as ``Twin.sense`` would have set it) is noted.
-3. **The readings**: one batch through the engine plugin in native threads (a rollout of one step
-   from each reading's state, the plugin's state included, with the sensors on: the sensor's value is
-   computed at that state in the step's position stage, exactly ``Twin.sense``'s
-   ``mj_kinematics`` + ``mj_sensorPos``). Then the readings' noise and rails as
-   ``Electronics.readings``.
+3. **The readings** through the engine plugin, each at its reading's state with the plugin's state
+   noted for it: ``Twin.sense``'s own position stage (``mj_kinematics``, ``mj_sensorPos``) on a
+   scratch ``MjData``, or (``read_in_rollout``) one batch of one-step rollouts with the sensors on
+   in native threads, whose step computes the sensor in the same position stage (the same values;
+   each item also pays the rollout's reset and a whole step, so on two cores it is the slower).
+   Then the readings' noise and rails as ``Electronics.readings``.
+
+Several paths (several backends) are stepped side by side, one Python thread each:
+``mujoco.rollout`` releases the GIL while it steps. One path's poses cannot be: each pose starts
+where the last one ended (and its warm start: each rollout of a pose ends exactly where the next
+begins, and continues from the last one's MjData). So one survey is as fast as the pose-by-pose
+path, whose cost is the same ``mj_step`` calls (bench/bench_rollout.py, docs/twin.md).
 
 It needs the twin on the field sensor plugin (``Twin.sensor_path == "plugin"``); on the Python
 callback (no plugin built, ``ELECTROLOCATION_NO_PLUGIN=1``) :func:`available` says why not and the
@@ -51,6 +58,7 @@ _FULL = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
 _PHYS = int(mujoco.mjtState.mjSTATE_TIME) | int(mujoco.mjtState.mjSTATE_PHYSICS)
 _CTRL = int(mujoco.mjtState.mjSTATE_CTRL)
 _DSBL_SENSOR = int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+_kinematics, _sensor_pos = mujoco.mj_kinematics, mujoco.mj_sensorPos
 HIDE_ENV = "ELECTROLOCATION_NO_ROLLOUT"
 READING_CHUNK = 512          # readings per sensor batch (each carries the plugin's whole state)
 
@@ -128,7 +136,7 @@ def _physics_model(backend) -> mujoco.MjModel:
 
 
 def run_poses(backends, poses, n_readings: int, *, nthread: int | None = None,
-              on_pose=None) -> list[list[Measurement]]:
+              on_pose=None, read_in_rollout: bool = False) -> list[list[Measurement]]:
     """For each backend (TwinBackend on the plugin) and its list of poses, the Measurements of
     ``b.move_to(p)`` then ``b.measure(n_readings)`` at each pose in turn (``position_m`` where the
     carriage is after the readings, as measure's), each backend left where that would leave it (its
@@ -136,7 +144,9 @@ def run_poses(backends, poses, n_readings: int, *, nthread: int | None = None,
     backend. ``nthread``: native threads (default :func:`default_threads`): one path's readings are
     read in that many; several paths are stepped side by side, one per thread (a path's poses are a
     chain: each starts where the last one ended). ``on_pose(k)`` is called as each pose is stepped
-    (a progress bar)."""
+    (a progress bar). ``read_in_rollout``: the readings through one-step rollouts in ``nthread``
+    native threads rather than each at its state in the position stage (the same values; slower
+    on this machine, :func:`_read`)."""
     backends = list(backends)
     if len(poses) != len(backends):
         raise ValueError(f"run_poses: {len(backends)} backends but {len(poses)} lists of poses")
@@ -151,27 +161,33 @@ def run_poses(backends, poses, n_readings: int, *, nthread: int | None = None,
     nthread = default_threads() if nthread is None else max(1, int(nthread))
     chains = [_Chain(b, p, n_readings) for b, p in zip(backends, poses)]
     if len(chains) == 1:
-        _run_chain(chains[0], nthread, on_pose)
+        _run_chain(chains[0], nthread, on_pose, read_in_rollout)
     else:
         from concurrent.futures import ThreadPoolExecutor
 
         # mujoco.rollout releases the GIL while it steps: paths in Python threads step in parallel
         with ThreadPoolExecutor(max_workers=min(nthread, len(chains))) as pool:
-            for f in [pool.submit(_run_chain, c, 1, on_pose) for c in chains]:
+            for f in [pool.submit(_run_chain, c, 1, on_pose, read_in_rollout) for c in chains]:
                 f.result()
     return [c.measurements for c in chains]
 
 
-def _run_chain(c, nthread, on_pose) -> None:
-    """One path, pose by pose, its readings in batches of READING_CHUNK, ``nthread`` threads for them."""
-    with mj_rollout.Rollout(nthread=0) as steps, mj_rollout.Rollout(nthread=nthread if nthread > 1 else 0) as reads:
-        for k in range(len(c.poses)):
-            _pose(steps, c, k)
-            if on_pose is not None:
-                on_pose(k)
-            if len(c.readings) >= READING_CHUNK:
-                _read(reads, c, max(1, reads.nthread))
-        _read(reads, c, max(1, reads.nthread))
+def _run_chain(c, nthread, on_pose, read_in_rollout=False) -> None:
+    """One path, pose by pose, its readings in batches of READING_CHUNK (read as :func:`_read` says;
+    ``read_in_rollout``: through a rollout on ``nthread`` threads)."""
+    with mj_rollout.Rollout(nthread=0) as steps:
+        reads = mj_rollout.Rollout(nthread=nthread if nthread > 1 else 0) if read_in_rollout else None
+        try:
+            for k in range(len(c.poses)):
+                _pose(steps, c, k)
+                if on_pose is not None:
+                    on_pose(k)
+                if len(c.readings) >= READING_CHUNK:
+                    _read(reads, c, nthread)
+            _read(reads, c, nthread)
+        finally:
+            if reads is not None:
+                reads.close()
     _finish(c)
 
 
@@ -294,28 +310,50 @@ def _take(p) -> None:
 
 
 def _read(reads, c, nthread) -> None:
-    """The chain's noted readings' field sensor values, one batch through the plugin in native threads."""
+    """The chain's noted readings' field sensor values through the plugin, each at its state.
+
+    ``reads`` None (the default path): each reading on a scratch MjData of the twin's model, the
+    position stage only (``mj_setState``, the plugin's state, ``mj_kinematics``, ``mj_sensorPos``:
+    ``Twin.sense``'s own calls). A ``mujoco.rollout.Rollout``: one batch of one-step rollouts with the
+    sensors on, in its native threads; the same values (a step's position stage is those calls), but
+    each item also pays the rollout's reset and a whole step, about 4x a reading's cost
+    (bench/bench_rollout.py), more than two threads win back on two cores."""
     if not c.readings:
         return
     m = c.twin.model
     n_phys, n_full = len(c.readings[0][0]), mujoco.mj_stateSize(m, _FULL)
     if n_full != n_phys + m.npluginstate:
         raise RuntimeError("the model's full physics state is not its physics, then its plugins' state")
-    states = np.empty((len(c.readings), n_full))
-    states[:, :n_phys] = [r[0] for r in c.readings]
-    states[:, n_phys:] = np.asarray(c.field_states)[[r[1] for r in c.readings]]
-    a = n_phys + c.twin._plugin_state
-    scalars = np.array([r[2] for r in c.readings])
-    states[:, a:a + scalars.shape[1]] = scalars
-    ctrls = np.stack([r[3] for r in c.readings])[:, None, :]
+    a = c.twin._plugin_state
+    sig = c.twin._sig_adr
     flags = m.opt.disableflags
     m.opt.disableflags = flags & ~_DSBL_SENSOR
     try:
-        _, sd = reads.rollout(m, _datas(c.b, m, nthread), states, ctrls, nstep=1)
+        if reads is None:
+            d = _datas(c.b, m, 1)[0]
+            ps, sd = d.plugin_state, d.sensordata
+            version = -1
+            for x, v, scalars, _, j, i in c.readings:
+                mujoco.mj_setState(m, d, x, _PHYS)
+                if v != version:
+                    ps[:] = c.field_states[v]
+                    version = v
+                ps[a:a + len(scalars)] = scalars
+                _kinematics(m, d)
+                _sensor_pos(m, d)
+                c.measurements[j]["signals"][i] = sd[sig]
+        else:
+            states = np.empty((len(c.readings), n_full))
+            states[:, :n_phys] = [r[0] for r in c.readings]
+            states[:, n_phys:] = np.asarray(c.field_states)[[r[1] for r in c.readings]]
+            scalars = np.array([r[2] for r in c.readings])
+            states[:, n_phys + a:n_phys + a + scalars.shape[1]] = scalars
+            ctrls = np.stack([r[3] for r in c.readings])[:, None, :]
+            _, sd = reads.rollout(m, _datas(c.b, m, nthread), states, ctrls, nstep=1)
+            for (_, _, _, _, j, i), v in zip(c.readings, sd[:, 0, sig]):
+                c.measurements[j]["signals"][i] = v
     finally:
         m.opt.disableflags = flags
-    for (_, _, _, _, j, i), v in zip(c.readings, sd[:, 0, c.twin._sig_adr]):
-        c.measurements[j]["signals"][i] = v
     c.readings = []
 
 
