@@ -71,10 +71,15 @@ def test_measure_poses_matches_move_and_measure_noise_free():
             for p in poses:
                 b.move_to(p)
                 ms.append(b.measure(3))
-        runs.append((ms, b.clock_s, b.n_moves))
+        left = (b.twin.data.qpos.copy(), b.twin.data.qvel.copy(), b.twin.data.act.copy(),
+                b.twin.data.qacc_warmstart.copy(), b.twin.data.ctrl.copy())
+        b.move_to([0.02, 0.03])        # and on pose by pose from where the batch left the twin
+        ms.append(b.measure(3))
+        runs.append((ms, b.clock_s, b.n_moves, left))
         b.close()
-    (ref, c0, n0), (got, c1, n1) = runs
+    (ref, c0, n0, left0), (got, c1, n1, left1) = runs
     assert (c0, n0) == (c1, n1)
+    assert all(np.array_equal(a, g) for a, g in zip(left0, left1))       # the warm start included
     for a, g in zip(ref, got):
         assert np.array_equal(a.readings_v, g.readings_v) and np.array_equal(a.position_m, g.position_m)
         assert (a.mean_v, a.var_v, a.saturated, a.duration_s) == (g.mean_v, g.var_v, g.saturated, g.duration_s)
@@ -123,6 +128,31 @@ def test_readings_in_a_rollout_on_one_and_two_threads_are_the_twins():
         b.close()
     assert np.array_equal(got[0], got[1]) and np.array_equal(got[0], got[2])
     assert np.ptp(got[0]) > 0
+
+
+@needs_plugin
+def test_a_rollout_goes_on_exactly_only_with_its_warm_start():
+    """Why each pose's rollouts continue from the last one's MjData: split at step 180 of the first
+    survey move of small-steel-salt, the second half with the warm start the first left is the one
+    rollout's to the bit; with the cleared warm start a rollout starts from, it is not."""
+    scene = condition_scene("small-steel-salt", False)
+    b = TwinBackend(scene, np.random.default_rng(11), limits=scene.survey_box, place_target=False)
+    m = batch._physics_model(b)
+    spec = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    x0 = np.empty(mujoco.mj_stateSize(m, spec))
+    mujoco.mj_getState(b.twin.model, b.twin.data, x0, int(mujoco.mjtState.mjSTATE_TIME) | int(mujoco.mjtState.mjSTATE_PHYSICS))
+    b.twin.command(scene.truth_xy_m + [0.04, 0.04])
+    ctrl = b.twin.data.ctrl.copy()[None, None]
+    b.close()
+    d = mujoco.MjData(m)
+    with mujoco.rollout.Rollout(nthread=0) as r:
+        whole, _ = r.rollout(m, d, x0[None], ctrl, nstep=360)
+        first, _ = r.rollout(m, d, x0[None], ctrl, nstep=180)
+        ws = d.qacc_warmstart.copy()
+        warm, _ = r.rollout(m, d, first[:, -1], ctrl, nstep=180, initial_warmstart=ws[None])
+        cold, _ = r.rollout(m, d, first[:, -1], ctrl, nstep=180)
+    assert np.array_equal(warm[0, -1], whole[0, -1])
+    assert not np.array_equal(cold[0, -1], whole[0, -1])
 
 
 @needs_plugin

@@ -374,6 +374,7 @@ def _finish(c) -> None:
     c.measurements = out
     twin = c.twin
     mujoco.mj_setState(twin.model, twin.data, c.x, _PHYS)
+    twin.data.qacc_warmstart[:] = c.warmstart          # so that stepping on goes on as it would have
     if c.poses:
         twin.data.ctrl[twin._act] = twin.gear * check_limits(c.b._limits, c.poses[-1])
     last = c.field_states[-1].copy()
@@ -392,9 +393,9 @@ def survey_images(backends, scenes, *, n_readings: int = 10, step_m: float | Non
                   nthread: int | None = None, on_pose=None) -> list:
     """Each backend's electric image of its scene, as
     :func:`electrolocation.estimator.survey.record_image` records it pose by pose (the same
-    serpentine path, the same image bit for bit), all the paths stepped together: one rollout per
-    round of poses over every path, in ``nthread`` native threads (each path is a chain of moves,
-    so it is the paths, not one path's poses, that run side by side)."""
+    serpentine path, the same image bit for bit), the paths side by side in up to ``nthread``
+    threads (:func:`run_poses`: each path is a chain of moves, so it is the paths, not one path's
+    poses, that run side by side)."""
     from dataclasses import replace
 
     from electrolocation.estimator.image import ElectricImage
