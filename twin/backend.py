@@ -20,6 +20,7 @@ import numpy as np
 
 from electrolocation.estimator.backend import BackendBookkeeping, BackendError, Measurement, check_limits
 from electrolocation.models.scene import Box, Scene
+from electrolocation.twin import batch
 from electrolocation.twin.realism import RigState
 from electrolocation.twin.sim import SettleError, Twin
 
@@ -115,8 +116,6 @@ class TwinBackend(BackendBookkeeping):
         (:mod:`electrolocation.twin.batch`: the carriage by ``mujoco.rollout``, the readings through
         the field plugin in ``nthread`` threads), the same bit for bit; None where that cannot run
         (the twin on the Python callback), for the caller to go pose by pose."""
-        from electrolocation.twin import batch
-
         if not batch.available(self)[0]:
             return None
         return batch.run_poses([self], [list(poses)], n, nthread=nthread, on_pose=on_pose)[0]

@@ -45,12 +45,16 @@ from __future__ import annotations
 
 import math
 import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 
 import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
 from electrolocation.estimator.backend import BackendError, Measurement, check_limits
+from electrolocation.estimator.image import ElectricImage
+from electrolocation.estimator.survey import serpentine
 from electrolocation.twin import mjcf
 from electrolocation.twin import plugin as field_plugin
 
@@ -163,8 +167,6 @@ def run_poses(backends, poses, n_readings: int, *, nthread: int | None = None,
     if len(chains) == 1:
         _run_chain(chains[0], nthread, on_pose, read_in_rollout)
     else:
-        from concurrent.futures import ThreadPoolExecutor
-
         # mujoco.rollout releases the GIL while it steps: paths in Python threads step in parallel
         with ThreadPoolExecutor(max_workers=min(nthread, len(chains))) as pool:
             for f in [pool.submit(_run_chain, c, 1, on_pose, read_in_rollout) for c in chains]:
@@ -396,11 +398,6 @@ def survey_images(backends, scenes, *, n_readings: int = 10, step_m: float | Non
     serpentine path, the same image bit for bit), the paths side by side in up to ``nthread``
     threads (:func:`run_poses`: each path is a chain of moves, so it is the paths, not one path's
     poses, that run side by side)."""
-    from dataclasses import replace
-
-    from electrolocation.estimator.image import ElectricImage
-    from electrolocation.estimator.survey import serpentine
-
     if n_readings < 2:
         raise ValueError(f"record_image: need n_readings >= 2 for a variance, got {n_readings}")
     backends, scenes = list(backends), list(scenes)
