@@ -20,6 +20,7 @@ import numpy as np
 
 from electrolocation.estimator.backend import BackendBookkeeping, BackendError, Measurement, check_limits
 from electrolocation.models.scene import Box, Scene
+from electrolocation.twin import batch
 from electrolocation.twin.realism import RigState
 from electrolocation.twin.sim import SettleError, Twin
 
@@ -108,6 +109,16 @@ class TwinBackend(BackendBookkeeping):
         return Measurement(readings_v=r, mean_v=float(r.mean()), var_v=float(r.var(ddof=1)) if n > 1 else 0.0,
                            saturated=bool(np.any(self.electronics.is_saturated(r))), duration_s=duration,
                            position_m=self.twin.position())
+
+    def measure_poses(self, poses, n: int, *, nthread: int | None = None, on_pose=None):
+        """``[self.measure(n) for p in poses if self.move_to(p) is not None]``: the Measurements of a
+        move to each pose and ``n`` readings there, computed in native batches
+        (:mod:`electrolocation.twin.batch`: the carriage by ``mujoco.rollout``, the readings through
+        the field plugin in ``nthread`` threads), the same bit for bit; None where that cannot run
+        (the twin on the Python callback), for the caller to go pose by pose."""
+        if not batch.available(self)[0]:
+            return None
+        return batch.run_poses([self], [list(poses)], n, nthread=nthread, on_pose=on_pose)[0]
 
     @property
     def clock_s(self) -> float:
