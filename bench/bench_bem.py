@@ -62,7 +62,7 @@ def direct(solver, offs, k, xy, check=False):
 
 
 def series(points, source, centre, a, st, sw, nmax=80):
-    """The sphere's Legendre series for a unit point source (as tests/test_bem.py)."""
+    """The sphere's Legendre series for a unit point source (as tests/twin/test_bem.py)."""
     r, d = points - centre, source - centre
     rn, dn = np.linalg.norm(r, axis=-1), np.linalg.norm(d, axis=-1)
     cg = np.sum(r * d, axis=-1) / (rn * dn)

@@ -31,7 +31,7 @@ Two methods give the same decision rule:
   cost is exactly the weighted variance under slightly smoothed Gaussian
   weights (the grid hats widen them by about 0.5 %), with no cancellation. Censored
   observations do not depend on the voter and are summed directly.
-  Agreement with ``exact`` is measured by tests/test_estimator_controllers.py
+  Agreement with ``exact`` is measured by tests/estimator/test_controllers.py
   and bench/bench_controller.py on belief states from real runs.
 
 ``info-gain`` (beyond the paper; section IV says controller #2 "attempts to maximize the

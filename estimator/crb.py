@@ -164,7 +164,7 @@ def _run_sums_compiled(image, px, py, carriage, w) -> np.ndarray:
     near a rail) through the image's lookup and :func:`censoring_factor`, added per carriage position.
     The same terms; the sums are taken in another order, so they agree with :func:`_run_sums` to
     rounding (measured: the diagonal to 4e-15 of itself, the cross term to 8e-16 of the diagonal's
-    scale, which it can cancel below; tests/test_estimator_crb.py)."""
+    scale, which it can cancel below; tests/estimator/test_crb.py)."""
     from electrolocation.estimator import kernels    # numba, imported when first needed
     x0, dx, y0, dy = image._regular
     n_run = len(carriage)
@@ -188,7 +188,7 @@ def _run_sums_compiled(image, px, py, carriage, w) -> np.ndarray:
 def _information_at(steps: Sequence[Step], x_m: float, y_m: float) -> np.ndarray:
     """:func:`information` at one point, in scalars (the bound at the truth, every step): the
     terms of :func:`_information_over` with one point of weight 1, in the same order, so the same
-    numbers (tests/test_estimator_crb.py) without its few dozen array calls."""
+    numbers (tests/estimator/test_crb.py) without its few dozen array calls."""
     txx = txy = tyy = 0.0
     for st in steps:
         if st.n_readings <= 0:

@@ -18,7 +18,7 @@ What is the same and what is not:
   a few per cent of arguments), the sums are sequential (numpy's are pairwise, its matrix products
   BLAS's), and the censored likelihood's ``log Phi`` is :func:`log_ndtr` below (scipy's in the
   reference). The numbers therefore agree with the reference to rounding (tests hold them to
-  1e-12 relative, tests/test_filter_kernels.py), not to the bit: a seeded trial on the compiled path
+  1e-12 relative, tests/estimator/test_filter_kernels.py), not to the bit: a seeded trial on the compiled path
   takes the same steps and path unless a decision falls within rounding of a tie.
 
 The step, per episode (the reference's, in ``PaperFilter.predict / weigh / moments / resample``, over

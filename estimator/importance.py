@@ -35,7 +35,7 @@ kernel on x and y, then (with a height) the height's own kernel
   gather, jitter and clip are compiled loops that give numpy's numbers. ``compiled=True``: the whole
   step (after the image's lookup) by :mod:`electrolocation.estimator.filter_kernels`, with the same
   draws in the same order; its numbers are this form's to rounding (1e-12), not to the bit, so this
-  form stays the default and the reference (tests/test_filter_kernels.py). Its case: x and y only,
+  form stays the default and the reference (tests/estimator/test_filter_kernels.py). Its case: x and y only,
   no clutter.
 * :class:`AdaptiveFilter`: Liu and West's regularised kernel for a static parameter (J. Liu and
   M. West, "Combined parameter and state estimation in simulation-based filtering", 2001). With P

@@ -6,7 +6,7 @@ Speed only. Each loop computes what a few lines of numpy in :mod:`electrolocatio
 with the same operations in the same order where that is possible, but in one pass and without the
 temporaries: the numpy forms build several (options x particles) arrays per line, so their time goes
 to memory. Where the numpy form stays (the uneven-grid lookup, the ``exact`` methods), it is the
-reference these are tested against (tests/test_estimator_kernels.py).
+reference these are tested against (tests/estimator/test_kernels.py).
 
 * :func:`bilinear`: the four tables of an image (mean, variance and the two slopes) interpolated
   bilinearly at N points of a regular grid, by the index arithmetic of ``ElectricImage._bilinear``;

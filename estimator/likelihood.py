@@ -20,7 +20,7 @@ this module, and nothing here knows which filter asks:
 
 Speed only: the one-dimensional cases run compiled loops (:mod:`electrolocation.estimator.kernels`)
 that do numpy's operations in numpy's order, so the numbers are the plain numpy form's, which each
-function also holds for the other shapes (tests/test_estimator_particles.py checks them bit for bit).
+function also holds for the other shapes (tests/estimator/test_particles.py checks them bit for bit).
 numba and scipy.special are imported where first used (:func:`_kernels`, :func:`_log_ndtr`): a command
 that never weighs a reading does not pay their start-up (numba ~0.5 s, scipy.special 0.4-0.8 s).
 """

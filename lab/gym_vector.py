@@ -16,7 +16,7 @@ sub-environment ``i`` the seed ``s + i`` (a list gives each its own), each draws
 ``LocaliseEnv.reset`` does (the reset is the sub-environment's own), and a step's random draws come
 from each episode's estimator stream in the single environment's order. So sub-environment ``i``
 gives the observations, rewards and infos of ``LocaliseEnv(compiled=True)`` on the same seed and
-actions (tests/test_gym_vector.py), and those of the default numpy filter to rounding.
+actions (tests/lab/test_gym_vector.py), and those of the default numpy filter to rounding.
 
 An episode that ends is reset by the next ``step`` (its action is ignored, its reward 0,
 terminated and truncated False, as Gymnasium's own vector environments do in ``NEXT_STEP`` mode),

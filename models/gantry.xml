@@ -57,7 +57,7 @@
              m r^2 / 2 = 0.197 kg * (4 mm)^2 / 2) = 2.65e-6 kg m^2 at the motor shaft.
              controller = "kp ki kd slewmax Imax Vmax" in motor torque space [N m/rad, N m/(rad s),
              N m s/rad, rad/s, rad s, V], our tuning: a 10 mm step settles to 0.1 mm in about
-             0.22 s with about 0.03 mm overshoot (tests/test_twin_actuation.py); slewmax
+             0.22 s with about 0.03 mm overshoot (tests/twin/test_actuation.py); slewmax
              (0.25 m/s at the carriage, 196 rad/s) ramps large moves as a trajectory generator
              would; the integrator removes the friction's steady-state error, and Imax (enough
              to hold 1.5x the frictionloss) bounds it against wind-up and overshoot. -->

@@ -8,7 +8,7 @@ says why::
     python tests/golden.py            # record every run into tests/data/golden/
     python tests/golden.py locate     # record one
 
-``tests/test_golden.py`` replays them (the full Table I is marked slow).
+``tests/project/test_golden.py`` replays them (the full Table I is marked slow).
 """
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ G-code parser on a list of blocks, the planner, homing cycles, the segment buffe
 status-report formatter.
 
 ``python -m tests.grbl_transcript --write`` writes the transcript again (only when a change of
-behaviour is meant, and said in its commit); the test ``tests/test_hardware_grbl_transcript.py``
+behaviour is meant, and said in its commit); the test ``tests/hardware/test_grbl_transcript.py``
 replays the script and compares.
 """
 

@@ -13,7 +13,7 @@ sigma_in, amplified by G, plus noise sigma_out from the stages downstream.
 Both are given as the rms of one time-averaged reading; one reading's noise
 is sqrt((G sigma_in)^2 + sigma_out^2).
 
-Two modes, which agree (tests/test_electronics.py):
+Two modes, which agree (tests/twin/test_electronics.py):
 
 * ``closed form`` (default): a square wave times its own reference is a constant,
   and clipping a square wave clips its amplitude, so the settled low-pass output

@@ -6,7 +6,7 @@ The folder holds:
 * ``<scene>.xml``: the MJCF, with the field sensor plugin's instance and its configuration
   (attributes and ``<custom><numeric>`` fields, :mod:`electrolocation.twin.plugin`); mesh targets
   are inline (``<mesh vertex=...>``) and the tank and gantry name no files, so there are no
-  other assets (tests/test_twin_plugin.py checks that the MJCF names no file);
+  other assets (tests/twin/test_plugin.py checks that the MJCF names no file);
 * ``plugin/<library>``: a copy of the built plugin library (its original path is in the README);
 * ``view.py``: loads that library with ``mujoco.mj_loadPluginLibrary`` and opens the viewer;
 * ``README.txt``: how to open it.

@@ -66,7 +66,7 @@ with E_h at the electrode depth, used before, overstates the reading: the field 
 point emitters falls off above and below their depth, and the column ends at the
 surface and the floor. Over the six-cylinder map, where the 2-D reading is over a tenth of
 its peak (and no electrode touches a column), the depth-resolved one is 0.15-0.9 of it, a
-median of about 0.5 (tests/test_field_shapes.py).
+median of about 0.5 (tests/twin/test_field_shapes.py).
 
 Field models (``[field] model``, electrolocation.models.scene.FIELD_MODELS). ``"dipole"``: every
 object as above and the tank's first-order mirrors, the paper's Eq. 1 (bit for bit the model of
@@ -122,7 +122,7 @@ the sensors) and is summed over DIPOLE_REFLECTIONS = 128 reflections: its tail f
 1/R^2, and 128 is within 1e-6 of the peak of 512. The higher multipoles go pair by pair over
 MULTIPOLE_REFLECTIONS = 4 (within 4e-6 of the peak of 8). Against a plain brute-force image sum
 (64 orders a side, every pair's full series, extrapolated in the order) the readings agree to
-2e-5 of the peak (tests/test_sphere_series.py). The sphere's dipole is polarised again by its own
+2e-5 of the peak (tests/twin/test_sphere_series.py). The sphere's dipole is polarised again by its own
 images (twin.sphere.dipole_factors: p = chi a^3 (E0 + G p), G the images' field at the centre,
 diagonal, from the same maps): for the 38.1 mm steel sphere its dipole changes by 0.4-0.65 % and
 the readings by up to 5.5e-4 of the peak, a tenth of a reading's noise. Neglected: the higher
@@ -141,7 +141,7 @@ surface and floor images, summed in closed form, 2 t / (D |t|^2) (twin.sphere.wa
 spheres, for the emitters' field at the centre and for the dipole seen at the sensors. Left out:
 the walls' images of the higher multipoles (~2 % of the walls' term, ~1.5e-4 of the peak), of the
 other objects and in the dipole's self-polarisation (~3 % of it, 2e-5 of the peak). Tested against a plain 3-D image
-sum (tests/test_side_walls.py). The MuJoCo plugin has not got them: such a twin reads through the
+sum (tests/twin/test_side_walls.py). The MuJoCo plugin has not got them: such a twin reads through the
 callback (``Twin.sensor_path_reason`` says so).
 
 The differential signal is dphi(sensor_a) - dphi(sensor_b): with no object
@@ -167,7 +167,7 @@ _FOUR_PI = 4.0 * math.pi
 # Depth quadrature of a vertical column: Gauss-Legendre nodes on each side of the sensors'
 # depth, in theta = atan((z - z_r) / rho_0), rho_0 the nearest sensor's distance from the axis
 # (module docstring). 10 a side: within 1e-5 of scipy's adaptive quadrature at every pose of
-# tests/test_field_shapes.py, and within 4e-7 of the map's peak over 150 random poses of the
+# tests/twin/test_field_shapes.py, and within 4e-7 of the map's peak over 150 random poses of the
 # six-column map (bench/bench_field.py's reference), far below the noise (~1e-3 of the peak);
 # 16 a side gave 4e-9 at 1.65x the cost, 8 gave 2e-6 at 0.8x.
 COLUMN_NODES = 10
@@ -1005,7 +1005,7 @@ class FieldModel:
 
     def perturbation_fast(self, points, emitter_pos, emitter_neg, centres_m=None, *, bem: bool = True):
         """:meth:`perturbation`, summed by the compiled loops of :mod:`.field_kernels`: the same
-        terms (tests/test_field_kernels.py) in memory that does not grow with the objects, on up
+        terms (tests/twin/test_field_kernels.py) in memory that does not grow with the objects, on up
         to FIELD_THREADS threads over blocks of poses. Arguments and result as there; ``bem=False``
         leaves out the boundary-element objects (the differential readings add them from their
         carriage table, :meth:`_bem_diff`)."""

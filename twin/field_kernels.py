@@ -16,7 +16,7 @@ compile-time constant (one compiled loop for free space, one with the surface an
 compiler vectorises it. Both add into ``out`` (poses x sensors). They release the GIL (``nogil``), so
 ``FieldModel.perturbation_fast`` runs blocks of poses on threads, and they are cached on disk
 (``cache=True``: compiled once per install, a few seconds, then loaded). Tested against the numpy
-form to rounding (tests/test_field_kernels.py).
+form to rounding (tests/twin/test_field_kernels.py).
 """
 
 from __future__ import annotations

@@ -152,7 +152,7 @@ class RigState:
         """The electrode tips (3,) each where they really are, from where the ideal geometry puts
         them with the carriage at its reported position: shifted by the carriage's error, and the
         sensors by the misalignment. With :meth:`sites_signal_v`, the reference form of
-        :meth:`pose_signal_v` (the twin's reading), which tests/test_realism.py holds it to."""
+        :meth:`pose_signal_v` (the twin's reading), which tests/twin/test_realism.py holds it to."""
         if not self.active:
             return ep, en, sa, sb
         err = self.carriage_error_m(reported_xy_m)

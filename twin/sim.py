@@ -28,7 +28,7 @@ Two ways to compute it, chosen per model (``Twin.sensor_path``):
   model with user sensors (the compiler's forward pass has no Python model to pass):
   :func:`electrolocation.twin.mjcf.compile_spec` lifts it for the compile.
 
-Both compute the same terms (tests/test_twin_plugin.py holds them to 1e-12).
+Both compute the same terms (tests/twin/test_plugin.py holds them to 1e-12).
 
 Speed. Evaluating the field in Python at every ``mj_step`` would cost far more than
 the step itself (see ``bench/bench_twin.py``), and nothing reads the sensor while the
@@ -212,7 +212,7 @@ class Twin:
         self.data.ctrl[self._act] = self.gear * xy
         # dcmotor activations are [slew-limited setpoint, integrator, current] (mujoco 4.0.1):
         # start the slew limiter at the setpoint, or it would ramp in from zero
-        # (tests/test_twin_actuation.py checks that a reset carriage stays put).
+        # (tests/twin/test_actuation.py checks that a reset carriage stays put).
         self.data.act[self.model.actuator_actadr[self._act]] = self.gear * xy
         mujoco.mj_forward(self.model, self.data)
 
