@@ -1,11 +1,21 @@
-"""Small inline scenes and device fixtures for tests."""
+"""The tests' shared pieces: small inline scenes, the CLI runners (``cli`` in this process, ``run_cli``
+in a child process), the fake rig (``serve_grbl`` / ``served``, ``spawn_virtual_rig``) and the
+synthetic electric image (``synthetic_image``)."""
 
 import contextlib
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from electrolocation.estimator.image import ElectricImage
 from electrolocation.models.scene import Box, parse_scene
+
+ROOT = Path(__file__).resolve().parents[1]      # the repository
+CLI = [sys.executable, "-m", "electrolocation.lab.cli"]     # electrolocate, as a child process
 
 BASE = """
 [scene]
@@ -165,6 +175,34 @@ def cli(capsys, *argv):
     return code, out, err
 
 
+def run_cli(*args, check=False, timeout=300, **kw) -> subprocess.CompletedProcess:
+    """Run ``electrolocate ARGS`` in a child process, as a user would (``python -m
+    electrolocation.lab.cli``): the CompletedProcess, its stdout and stderr as text. ``check``: an
+    AssertionError naming the exit status and both outputs unless it exits 0. ``kw`` go to
+    ``subprocess.run`` (``env``, ``cwd``, ``input``). The timeout only bounds a run that does end
+    (generous, for a loaded machine), like PATIENT_S below."""
+    p = subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout, **kw)
+    if check and p.returncode != 0:
+        raise AssertionError(f"exit {p.returncode}\n{p.stdout}\n{p.stderr}")
+    return p
+
+
+def synthetic_image(ave, axis, *, sd_v=None, var_v=None, **kw) -> ElectricImage:
+    """The tests' one hand-made electric image: the square grid ``axis`` x ``axis`` (sensor frame, m),
+    ``ave`` the mean (an array on the grid, or a function of the grid's ``(gx, gy)``, ``meshgrid``
+    with ``indexing="ij"``) and a uniform variance, ``sd_v ** 2`` or ``var_v``; ``kw`` (``rail_v``,
+    ``var_floor_frac``, ``depth_layers``, ...) go to ElectricImage."""
+    axis = np.asarray(axis, float)
+    if callable(ave):
+        gx, gy = np.meshgrid(axis, axis, indexing="ij")
+        ave = ave(gx, gy)
+    ave = np.asarray(ave, float)
+    if (sd_v is None) == (var_v is None):
+        raise ValueError("give one of sd_v or var_v")
+    var = np.full(ave.shape, sd_v ** 2 if var_v is None else var_v)
+    return ElectricImage(axis, axis.copy(), ave, var, **kw)
+
+
 def rig_check(capsys, tmp_path, *argv):
     """``electrolocate rig-check RIG.toml argv`` against a virtual rig of small-delrin-fresh on the
     field model: (exit status, stdout, stderr)."""
@@ -249,16 +287,11 @@ def spawn_virtual_rig(*args: str, timeout_s: float = 120.0):
     """Start ``electrolocate virtual-rig ARGS`` in a child process; return (process, ports, printed
     lines) once it has printed its ports and "serving" and each device answers (``wait_until_ready``).
     ``ports``: {"gantry": path, "board": path, "config": path} as printed. The caller stops it."""
-    import os
-    import subprocess
-    import sys
     import threading
-    from pathlib import Path
 
-    root = Path(__file__).resolve().parents[1]
-    env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    p = subprocess.Popen([sys.executable, "-m", "electrolocation.lab.cli", "virtual-rig", *args],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=root)
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    p = subprocess.Popen([*CLI, "virtual-rig", *args],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
     printed: list[str] = []
     done = threading.Event()
 

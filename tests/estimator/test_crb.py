@@ -10,11 +10,11 @@ from scipy.stats import norm
 from electrolocation.estimator import crb
 from electrolocation.estimator.backend import BackendBookkeeping, Measurement, check_limits
 from electrolocation.estimator.controllers import RandomWalk
-from electrolocation.estimator.image import ElectricImage
 from electrolocation.estimator.config import EstimatorConfig
 from electrolocation.estimator.loop import localise
 from electrolocation.estimator.particles import ParticleFilter
 from electrolocation.models.scene import Box
+from tests.helpers import synthetic_image
 
 SLOPE_V_PER_M = 100.0      # 0.1 V/mm along x, nothing along y
 SD_V = 0.4
@@ -23,9 +23,7 @@ PRIOR = Box(-0.06, 0.06, -0.06, 0.06)
 
 def linear_image(slope=SLOPE_V_PER_M, sd=SD_V, rail=1e3):
     """ave = slope * x_s everywhere the particles can be (+/-200 mm), var = sd^2, rails far away."""
-    ax = np.linspace(-0.2, 0.2, 101)
-    gx, _ = np.meshgrid(ax, ax, indexing="ij")
-    return ElectricImage(x_m=ax, y_m=ax.copy(), ave_v=slope * gx, var_v=np.full(gx.shape, sd ** 2), rail_v=rail)
+    return synthetic_image(lambda gx, gy: slope * gx, np.linspace(-0.2, 0.2, 101), sd_v=sd, rail_v=rail)
 
 
 def closed_form_j(n_readings):
@@ -91,10 +89,8 @@ def test_censoring_factor_is_one_far_inside_the_rails_and_keeps_its_shape():
 
 
 def test_a_saturated_lobe_carries_less_information():
-    flat = np.linspace(-0.06, 0.06, 61)
-    gx, _ = np.meshgrid(flat, flat, indexing="ij")
-    steep = ElectricImage(x_m=flat, y_m=flat.copy(), ave_v=np.clip(400.0 * gx, -10, 10),
-                          var_v=np.full(gx.shape, 0.16), rail_v=10.0)
+    steep = synthetic_image(lambda gx, gy: np.clip(400.0 * gx, -10, 10), np.linspace(-0.06, 0.06, 61), var_v=0.16,
+                            rail_v=10.0)
     tr_lin, _ = crb.information_map(steep, np.array([0.0, 0.0]))
     tr_near, _ = crb.information_map(steep, np.array([0.0245, 0.0]))    # ave = 9.8 V, the slope intact
     tr_sat, _ = crb.information_map(steep, np.array([0.04, 0.0]))       # on the plateau

@@ -7,12 +7,12 @@ import pytest
 
 from electrolocation.estimator.depth import DepthFilter, DepthLayers, layer_offsets_m, layers_of
 from electrolocation.estimator.importance import PaperFilter
-from electrolocation.estimator.image import ElectricImage, ImageError
+from electrolocation.estimator.image import ImageError
 from electrolocation.estimator.config import EstimatorConfig
 from electrolocation.estimator.loop import new_filter
 from electrolocation.models.scene import Box
 
-from tests.helpers import make_scene, sphere
+from tests.helpers import make_scene, sphere, synthetic_image
 
 AXIS = np.linspace(-0.06, 0.06, 61)            # 2 mm grid
 GX, GY = np.meshgrid(AXIS, AXIS, indexing="ij")
@@ -28,9 +28,7 @@ def bump_at(rel_xy_m, dz_m):
 
 
 def bump_image(dz_m=0.0, layers=None):
-    ave = (1.0 + SCALE_PER_M * dz_m) * BUMP
-    return ElectricImage(AXIS, AXIS.copy(), ave, np.full(ave.shape, NOISE_V ** 2), rail_v=10.0,
-                         depth_layers=layers)
+    return synthetic_image((1.0 + SCALE_PER_M * dz_m) * BUMP, AXIS, sd_v=NOISE_V, rail_v=10.0, depth_layers=layers)
 
 
 def layered(sd_m=1e-3):
@@ -295,8 +293,7 @@ def test_the_bound_uses_the_central_height_slope_on_a_layer():
     from electrolocation.estimator.depth import information_with_height
     c, q = 300.0, 4e4
     dz = layer_offsets_m(1e-3)
-    ims = tuple(ElectricImage(AXIS, AXIS.copy(), (1 + c * d + q * d * d) * BUMP, np.full(BUMP.shape, NOISE_V ** 2),
-                              rail_v=10.0) for d in dz)
+    ims = tuple(synthetic_image((1 + c * d + q * d * d) * BUMP, AXIS, sd_v=NOISE_V, rail_v=10.0) for d in dz)
     im = replace(ims[3], depth_layers=DepthLayers(dz, ims))
     truth, car = np.array([0.004, 0.0]), np.array([0.0, 0.0])
     j = information_with_height(_steps(im, [car]), truth, 1e-3)

@@ -4,13 +4,13 @@ import numpy as np
 import pytest
 
 from electrolocation.estimator.controllers import MinVariance, RandomWalk
-from electrolocation.estimator.image import ElectricImage
 from electrolocation.twin.images import model_image
 from electrolocation.estimator.config import EstimatorConfig
 from electrolocation.estimator.loop import localise
 from electrolocation.estimator.recorder import HistoryRecorder
 from electrolocation.twin.model_backend import ModelBackend
 from electrolocation.models.scene import load_scene
+from tests.helpers import synthetic_image
 
 
 @pytest.fixture(scope="module")
@@ -63,8 +63,7 @@ def test_stops_on_the_first_reading_when_it_is_decisive(large_steel):
 def test_fails_after_max_steps_without_information():
     """An all-zero image carries no information: the spread stays near the prior's."""
     scene = load_scene("large-delrin-fresh")
-    ax = np.linspace(-0.12, 0.12, 25)
-    flat = ElectricImage(x_m=ax, y_m=ax, ave_v=np.zeros((25, 25)), var_v=np.full((25, 25), 0.16))
+    flat = synthetic_image(np.zeros((25, 25)), np.linspace(-0.12, 0.12, 25), var_v=0.16)
     rng = np.random.default_rng(1)
     b = ModelBackend(scene, rng, start_xy_m=[0.05, 0.05])
     h = HistoryRecorder()

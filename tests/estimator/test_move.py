@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from electrolocation.estimator.depth import DepthFilter, layers_of
-from electrolocation.estimator.image import ElectricImage
 from electrolocation.estimator.config import EstimatorConfig
 from electrolocation.estimator.loop import sense_update
 from electrolocation.estimator.particles import ParticleFilter
@@ -16,6 +15,7 @@ from electrolocation.models.scene import Box
 from tests.estimator.test_crb import PRIOR, SD_V, SLOPE_V_PER_M, linear_image
 from tests.estimator.test_depth import bump_at, layered
 from electrolocation.estimator.particles import log_likelihood
+from tests.helpers import synthetic_image
 
 BUMP_V, BUMP_W_M, NOISE_V = 4.0, 8e-3, 0.1
 BOX = Box(-0.03, 0.03, -0.03, 0.03)
@@ -23,11 +23,10 @@ BOX = Box(-0.03, 0.03, -0.03, 0.03)
 
 def bump_image():
     """ave = a dipole-like pair of Gaussian lobes (a steep, two-signed image like a sphere's), var = sd^2."""
-    ax = np.linspace(-0.08, 0.08, 321)          # 0.5 mm cells
-    gx, gy = np.meshgrid(ax, ax, indexing="ij")
-    ave = BUMP_V * (np.exp(-((gx - 0.01) ** 2 + gy ** 2) / BUMP_W_M ** 2)
-                    - np.exp(-((gx + 0.01) ** 2 + gy ** 2) / BUMP_W_M ** 2))
-    return ElectricImage(x_m=ax, y_m=ax.copy(), ave_v=ave, var_v=np.full(gx.shape, NOISE_V ** 2), rail_v=100.0)
+    def ave(gx, gy):
+        return BUMP_V * (np.exp(-((gx - 0.01) ** 2 + gy ** 2) / BUMP_W_M ** 2)
+                         - np.exp(-((gx + 0.01) ** 2 + gy ** 2) / BUMP_W_M ** 2))
+    return synthetic_image(ave, np.linspace(-0.08, 0.08, 321), sd_v=NOISE_V, rail_v=100.0)   # 0.5 mm cells
 
 
 SIX_CARRIAGES = [np.array(c) for c in ([-0.01, 0.0], [0.0, 0.008], [0.012, -0.004], [0.002, -0.01],
@@ -254,10 +253,7 @@ def test_the_heights_prior_and_their_tie_to_their_particles():
 
 def v_image(slope=1000.0):
     """ave = slope * |x_s| (1 V/mm), var = sd^2: two mirror modes for a carriage in line with the target."""
-    ax = np.linspace(-0.2, 0.2, 101)
-    gx, _ = np.meshgrid(ax, ax, indexing="ij")
-    return ElectricImage(x_m=ax, y_m=ax.copy(), ave_v=slope * np.abs(gx), var_v=np.full(gx.shape, SD_V ** 2),
-                         rail_v=1e3)
+    return synthetic_image(lambda gx, gy: slope * np.abs(gx), np.linspace(-0.2, 0.2, 101), sd_v=SD_V, rail_v=1e3)
 
 
 def _mode_filter(keep_mirror: bool):

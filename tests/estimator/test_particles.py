@@ -4,20 +4,17 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
-from electrolocation.estimator.image import ElectricImage
 from electrolocation.estimator.particles import ParticleFilter, log_likelihood
 from electrolocation.models.scene import Box
-from tests.helpers import numpy_lookup_gradient_sq
+from tests.helpers import numpy_lookup_gradient_sq, synthetic_image
 
 BOX = Box(-0.06, 0.06, -0.06, 0.06)
 
 
 def _ramp_image(rail=10.0, sd=0.4):
     """ave = 200 V/m * x_s, clipped at the rail: readings identify x only."""
-    ax = np.linspace(-0.12, 0.12, 61)
-    X, _ = np.meshgrid(ax, ax, indexing="ij")
-    return ElectricImage(x_m=ax, y_m=ax.copy(), ave_v=np.clip(200.0 * X, -rail, rail),
-                         var_v=np.full(X.shape, sd ** 2), rail_v=rail, var_floor_frac=0.0)
+    return synthetic_image(lambda gx, gy: np.clip(200.0 * gx, -rail, rail), np.linspace(-0.12, 0.12, 61), sd_v=sd,
+                           rail_v=rail, var_floor_frac=0.0)
 
 
 def test_log_likelihood_gaussian_and_censored_match_scipy():

@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +13,7 @@ import pytest
 from electrolocation.estimator.image import ElectricImage
 
 from electrolocation.twin.images import model_image
+from tests import helpers
 from tests.helpers import PATIENT, spawn_virtual_rig
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -27,9 +27,9 @@ def start_virtual_rig(scene: str, config: Path, seed: int, backend: str = "model
     return p
 
 
-def run_cli(*args, timeout=120):
-    return subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", *args], capture_output=True, text=True,
-                          env=ENV, cwd=ROOT, timeout=timeout)
+def run_cli(*args, **kw):
+    """The shared runner (tests.helpers.run_cli) from the repository, with it first on PYTHONPATH."""
+    return helpers.run_cli(*args, env=ENV, cwd=ROOT, **kw)
 
 
 @pytest.mark.slow
@@ -206,7 +206,7 @@ def test_table1_runs_over_the_virtual_rig(tmp_path):
     try:
         out = tmp_path / "t1"
         r = run_cli("table1", "--backend", "rig", "--rig", str(cfg), "--trials", "1", "--conditions",
-                    "small-delrin-fresh", "--out", str(out), "--no-progress", "--particles", "500", timeout=300)
+                    "small-delrin-fresh", "--out", str(out), "--no-progress", "--particles", "500")
         assert r.returncode == 0, r.stderr
         lines = (out / "trials.jsonl").read_text().splitlines()
         assert len(lines) == 2 and (out / "images" / "small-delrin-fresh.npz").exists()

@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +16,7 @@ import pytest
 from electrolocation.hardware.config import load_rig_config
 from electrolocation.hardware.grbl_sim import GrblQuirks
 from electrolocation.hardware.rig import RigBackend
-from tests.helpers import PATIENT, serve_grbl, spawn_virtual_rig
+from tests.helpers import PATIENT, run_cli, serve_grbl, spawn_virtual_rig
 from electrolocation.hardware.virtual import VIRTUAL_FRAME, VirtualRig
 from electrolocation.models.scene import load_scene
 from electrolocation.twin.model_backend import ModelBackend
@@ -111,9 +109,8 @@ def test_virtual_rig_follow_from_the_command_line(scene, real_gantry, tmp_path):
 
 def test_follow_needs_a_readable_rig_config_and_not_only_gantry(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    run = lambda *a: subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", "virtual-rig",   # noqa: E731
-                                     "small-delrin-fresh", "--backend", "model", *a], capture_output=True,
-                                    text=True, env=env, cwd=ROOT, timeout=60)
+    def run(*a):
+        return run_cli("virtual-rig", "small-delrin-fresh", "--backend", "model", *a, env=env, cwd=ROOT, timeout=60)
     p = run("--follow", str(tmp_path / "missing.toml"))
     assert p.returncode == 2 and "missing.toml" in p.stderr
     p = run("--follow", str(tmp_path / "missing.toml"), "--only", "gantry")

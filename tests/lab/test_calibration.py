@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 import time
 import tomllib
 from pathlib import Path
@@ -19,6 +18,7 @@ from electrolocation.models.scene import IMPERFECTION_KEYS, parse_scene
 from electrolocation.models.scene import load_scene as _load_scene
 from electrolocation.twin.images import load_image
 from electrolocation.twin.model_backend import ModelBackend
+from tests.helpers import CLI, run_cli
 
 def load_scene(name):
     """The built-in scene with Eq. 1's field ([field] model = "dipole"). These tests are about the
@@ -122,23 +122,20 @@ def test_calibrate_through_the_virtual_rig(tmp_path):
     truth.write_text(truth_text("large-delrin-fresh", gain_factor=0.8, dx_mm=-1.5, dy_mm=1.0, dz_mm=0.5,
                                 misalign_um=10.0))
     cfg = tmp_path / "rig.toml"
-    cli = [sys.executable, "-m", "electrolocation.lab.cli"]
-    rig = subprocess.Popen([*cli, "virtual-rig", str(truth), "--backend", "model", "--write-config", str(cfg)],
+    rig = subprocess.Popen([*CLI, "virtual-rig", str(truth), "--backend", "model", "--write-config", str(cfg)],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60
         while not cfg.exists() and time.monotonic() < deadline:
             time.sleep(0.1)
         assert cfg.exists(), rig.stderr.read() if rig.poll() is not None else "virtual-rig did not start"
-        rec = subprocess.run([*cli, "image", "large-delrin-fresh", "--backend", "rig", "--rig", str(cfg), "--out",
-                              str(tmp_path / "rig.npz"), "--step-mm", "8", "--no-progress"],
-                             capture_output=True, text=True, timeout=300)
+        rec = run_cli("image", "large-delrin-fresh", "--backend", "rig", "--rig", str(cfg), "--out",
+                      str(tmp_path / "rig.npz"), "--step-mm", "8", "--no-progress")
         assert rec.returncode == 0, rec.stderr
     finally:
         rig.terminate()
         rig.wait(20)
-    fit = subprocess.run([*cli, "calibrate", "large-delrin-fresh", "--image", str(tmp_path / "rig.npz"), "--json"],
-                         capture_output=True, text=True, timeout=300)
+    fit = run_cli("calibrate", "large-delrin-fresh", "--image", str(tmp_path / "rig.npz"), "--json")
     assert fit.returncode == 0, fit.stderr
     p = json.loads(fit.stdout)["params"]
     true_gain = load_scene("large-delrin-fresh").amplifier.gain * 0.8

@@ -1,29 +1,21 @@
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from electrolocation.twin.field import FieldModel
 from electrolocation.models.scene import load_scene
-
-
-def run(*args, check=True):
-    p = subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", *args], capture_output=True, text=True, timeout=120)
-    if check and p.returncode != 0:
-        raise AssertionError(f"exit {p.returncode}\n{p.stdout}\n{p.stderr}")
-    return p
+from tests.helpers import run_cli
 
 
 def test_scenes_lists_builtins():
-    out = run("scenes").stdout.splitlines()
+    out = run_cli("scenes", check=True).stdout.splitlines()
     assert any(line.startswith("large-delrin-fresh") for line in out)
     assert len(out) >= 9
 
 
 def test_reading_json_noise_free_matches_field_model():
-    p = run("reading", "large-steel-fresh", "--at", "30,-22", "--noise-free", "--json", "--ideal")
+    p = run_cli("reading", "large-steel-fresh", "--at", "30,-22", "--noise-free", "--json", "--ideal", check=True)
     d = json.loads(p.stdout)
     s = load_scene("large-steel-fresh")
     sig = FieldModel(s).carriage_signal_v(np.array([[0.030, -0.022]]))[0]
@@ -32,34 +24,34 @@ def test_reading_json_noise_free_matches_field_model():
 
 
 def test_reading_on_symmetry_axis_is_zero():
-    d = json.loads(run("reading", "large-steel-fresh", "--at", "0,33", "--noise-free", "--json", "--ideal").stdout)
+    d = json.loads(run_cli("reading", "large-steel-fresh", "--at", "0,33", "--noise-free", "--json", "--ideal", check=True).stdout)
     assert d["volts"] == pytest.approx(0.0, abs=1e-9)
 
 
 def test_reading_saturates_near_metal():
-    d = json.loads(run("reading", "large-steel-fresh", "--at", "10,15", "--noise-free", "--json").stdout)
+    d = json.loads(run_cli("reading", "large-steel-fresh", "--at", "10,15", "--noise-free", "--json", check=True).stdout)
     assert d["saturated"] is True and abs(d["volts"]) == 10.0
 
 
 def test_reading_bad_position_is_clear():
-    p = run("reading", "large-steel-fresh", "--at", "1000,0", check=False)
+    p = run_cli("reading", "large-steel-fresh", "--at", "1000,0")
     assert p.returncode == 2 and "outside the tank" in p.stderr
-    p = run("reading", "large-steel-fresh", "--at", "abc", check=False)
+    p = run_cli("reading", "large-steel-fresh", "--at", "abc")
     assert p.returncode == 2 and "X_MM,Y_MM" in p.stderr
 
 
 def test_bad_scene_file_is_one_clear_line(tmp_path):
     f = tmp_path / "broken.toml"
     f.write_text("[water]\nconductivity_us_per_cm = -3\ndepth_mm = 160\n")
-    p = run("reading", str(f), "--at", "0,0", check=False)
+    p = run_cli("reading", str(f), "--at", "0,0")
     assert p.returncode == 2
     assert "broken.toml" in p.stderr and "Traceback" not in p.stderr
 
 
 def test_image_npz_round_trip(tmp_path):
     out, png = tmp_path / "img.npz", tmp_path / "img.png"
-    run("image", "small-steel-fresh", "--out", str(out), "--step-mm", "8", "--readings", "4",
-        "--backend", "model", "--png", str(png))
+    run_cli("image", "small-steel-fresh", "--out", str(out), "--step-mm", "8", "--readings", "4",
+            "--backend", "model", "--png", str(png), check=True)
     z = np.load(out)
     assert set(z.files) >= {"x_mm", "y_mm", "ave_v", "var_v", "scene"}
     assert z["x_mm"].ndim == 1 and z["ave_v"].shape == (len(z["x_mm"]), len(z["y_mm"]))
@@ -74,7 +66,6 @@ def test_image_npz_round_trip(tmp_path):
 def test_view_without_display_says_so_in_one_line(monkeypatch):
     import os
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    p = subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", "view", "large-steel-fresh"], capture_output=True,
-                       text=True, timeout=120, env=env)
+    p = run_cli("view", "large-steel-fresh", env=env)
     assert p.returncode == 1
     assert p.stderr.strip().count("\n") == 0 and "no display" in p.stderr and "--png" in p.stderr

@@ -1,21 +1,16 @@
 """The estimator's commands, run as a user would (subprocess, model backend)."""
 
 import json
-import subprocess
-import sys
 
 import pytest
 
-
-def run(*args, timeout=240):
-    return subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", *args], capture_output=True, text=True,
-                          timeout=timeout)
+from tests.helpers import run_cli
 
 
 def test_locate_json_and_png(tmp_path):
     png = tmp_path / "seq.png"
-    r = run("locate", "large-steel-fresh", "--controller", "min-variance", "--backend", "model",
-            "--seed", "3", "--start", "30,-20", "--json", "--png", str(png))
+    r = run_cli("locate", "large-steel-fresh", "--controller", "min-variance", "--backend", "model",
+                "--seed", "3", "--start", "30,-20", "--json", "--png", str(png))
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     for key in ("steps", "error_mm", "success", "estimate_mm", "path_mm", "readings_v", "move_time_s",
@@ -24,15 +19,15 @@ def test_locate_json_and_png(tmp_path):
     assert out["path_mm"][0] == [30.0, -20.0]
     assert len(out["readings_v"]) == out["steps"] == len(out["path_mm"])
     assert png.stat().st_size > 10_000
-    again = json.loads(run("locate", "large-steel-fresh", "--controller", "min-variance", "--backend", "model",
-                           "--seed", "3", "--start", "30,-20", "--json").stdout)
+    again = json.loads(run_cli("locate", "large-steel-fresh", "--controller", "min-variance", "--backend", "model",
+                               "--seed", "3", "--start", "30,-20", "--json").stdout)
     assert again == out
 
 
 def test_locate_unknown_scene_and_missing_backend_say_so():
-    r = run("locate", "no-such-scene", "--backend", "model")
+    r = run_cli("locate", "no-such-scene", "--backend", "model")
     assert r.returncode == 2 and "no-such-scene" in r.stderr
-    r = run("locate", "--help")
+    r = run_cli("locate", "--help")
     assert "--rrd" in r.stdout and "--controller" in r.stdout
 
 
@@ -40,7 +35,7 @@ def test_table_writes_files_and_resumes(tmp_path):
     out = tmp_path / "t"
     args = ("table1", "--backend", "model", "--trials", "2", "--particles", "400", "--workers", "1",
             "--conditions", "small-steel-fresh", "--out", str(out), "--no-progress")
-    r = run(*args)
+    r = run_cli(*args)
     assert r.returncode == 0, r.stderr
     lines = (out / "trials.jsonl").read_text().splitlines()
     assert len(lines) == 4
@@ -54,14 +49,14 @@ def test_table_writes_files_and_resumes(tmp_path):
     for name in ("table1.md", "table1.csv", "images.png", "summary.png", "images/small-steel-fresh.npz"):
         assert (out / name).exists(), name
     assert "Small S" in (out / "table1.md").read_text()
-    r = run(*args, "--resume")
+    r = run_cli(*args, "--resume")
     assert r.returncode == 0, r.stderr
     assert (out / "trials.jsonl").read_text().splitlines() == lines     # nothing re-run
 
 
 @pytest.mark.slow
 def test_demo_runs(tmp_path):
-    r = run("demo", "--backend", "model", "--out", str(tmp_path / "d"))
+    r = run_cli("demo", "--backend", "model", "--out", str(tmp_path / "d"))
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "d" / "localisation.png").exists() and (tmp_path / "d" / "image.png").exists()
 
@@ -91,10 +86,7 @@ def test_a_condition_draws_the_same_trials_alone_or_with_others(tmp_path):
     (["table1", "--trials", "0", "--backend", "model"], "--trials: must be >= 1", 2),
 ])
 def test_bad_input_gives_one_line_not_a_traceback(tmp_path, argv, needle, code):
-    import subprocess
-    import sys
-    p = subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", *argv, *(["--out", str(tmp_path / "o")]
-                        if argv[0] == "table1" else [])], capture_output=True, text=True, timeout=120)
+    p = run_cli(*argv, *(["--out", str(tmp_path / "o")] if argv[0] == "table1" else []))
     assert p.returncode == code, p.stderr
     assert needle in p.stderr and "Traceback" not in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1
@@ -103,15 +95,12 @@ def test_bad_input_gives_one_line_not_a_traceback(tmp_path, argv, needle, code):
 def test_a_start_outside_the_rigs_workspace_is_refused_before_anything_connects(tmp_path):
     # the rig's [workspace] (tank x in [-60, 0] mm here) is narrower than the scene's: a start in
     # the scene's but not the rig's is refused at once, naming the file, before any survey or port
-    import subprocess
-    import sys
     from pathlib import Path
     example = Path(__file__).resolve().parents[2] / "hardware" / "rig.example.toml"
     rig = tmp_path / "narrow.toml"
     rig.write_text(example.read_text().replace("x_mm = [-270.0, -150.0]", "x_mm = [-270.0, -210.0]"))
-    p = subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", "locate", "large-delrin-fresh", "--backend", "rig",
-                        "--rig", str(rig), "--start", "30,0", "--image", "record"],
-                       capture_output=True, text=True, timeout=120)
+    p = run_cli("locate", "large-delrin-fresh", "--backend", "rig", "--rig", str(rig), "--start", "30,0", "--image",
+                "record")
     assert p.returncode == 2, p.stderr
     assert "--start 30,0" in p.stderr and str(rig) in p.stderr and "[workspace]" in p.stderr, p.stderr
 

@@ -13,6 +13,7 @@ from electrolocation.lab.fidelity import (SENSITIVITY, binomial_sd, failure_kind
                                           reliable_stats, sensitivity_levels, sweep_text, wilson_interval)
 from electrolocation.lab.sweep_spec import parse_sweep
 from electrolocation.models.scene import Imperfections
+from tests.helpers import synthetic_image
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -20,10 +21,8 @@ ROOT = Path(__file__).resolve().parents[2]
 def _image(reliable):
     """A 31 x 31 image on the paper's 4 mm grid (+/-60 mm): 1 V with sd 0.1 V where ``reliable(x_mm,
     y_mm)``, 0.1 V (one sd) elsewhere."""
-    ax = np.linspace(-0.06, 0.06, 31)
-    X, Y = np.meshgrid(ax * 1e3, ax * 1e3, indexing="ij")
-    ave = np.where(reliable(X, Y), 1.0, 0.1)
-    return ElectricImage(ax, ax.copy(), ave, np.full_like(ave, 0.01), rail_v=10.0)
+    return synthetic_image(lambda gx, gy: np.where(reliable(gx * 1e3, gy * 1e3), 1.0, 0.1), np.linspace(-0.06, 0.06, 31),
+                           var_v=0.01, rail_v=10.0)
 
 
 def test_reliable_square_inside_45_mm():

@@ -1,16 +1,13 @@
-import subprocess
-import sys
-
 import numpy as np
 
+from tests.helpers import run_cli
 from tests.rrd_read import read_rrd
 
 
 def test_image_recording_has_every_stop_and_the_image(tmp_path):
     npz, rrd = tmp_path / "img.npz", tmp_path / "img.rrd"
-    p = subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", "image", "small-steel-fresh", "--out", str(npz),
-                        "--step-mm", "16", "--readings", "3", "--backend", "model", "--rrd", str(rrd)],
-                       capture_output=True, text=True, timeout=120)
+    p = run_cli("image", "small-steel-fresh", "--out", str(npz), "--step-mm", "16", "--readings", "3", "--backend",
+                "model", "--rrd", str(rrd))
     assert p.returncode == 0, p.stderr
     z = np.load(npz)
     n = z["ave_v"].size

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import rerun as rr
 
-from tests.helpers import make_scene, sphere
+from tests.helpers import make_scene, run_cli, sphere
 from tests.rrd_read import read_blueprint, read_rrd
 from tests.lab.test_recorder_rrd import M, drive
 from electrolocation.lab import rerun_scene as rs
@@ -112,9 +112,8 @@ def rerun_server(save_path):
 def test_connect_streams_a_whole_localisation_to_a_running_server(tmp_path):
     saved = tmp_path / "server.rrd"
     with rerun_server(saved) as url:
-        out = subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", "locate", "large-delrin-fresh",
-                              "--backend", "model", "--start", "30,-25", "--json", "--particles", "500",
-                              "--connect", url], capture_output=True, text=True, timeout=300)
+        out = run_cli("locate", "large-delrin-fresh", "--backend", "model", "--start", "30,-25", "--json",
+                      "--particles", "500", "--connect", url)
         assert out.returncode == 0, out.stderr
         res = json.loads(out.stdout)
         deadline = time.monotonic() + 20           # the server writes what it has received

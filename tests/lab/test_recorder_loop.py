@@ -1,12 +1,11 @@
 """A real localisation recorded to .rrd, checked against its result record (issue 5, section 4)."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
+from tests.helpers import run_cli
 from tests.rrd_read import read_rrd
 from electrolocation.lab import rerun_scene as rs
 from electrolocation.lab.recording import RerunRecorder, open_recording
@@ -81,9 +80,8 @@ def test_votes_only_for_min_variance(trial):
 @pytest.mark.skipif(not hasattr(loop, "localise"), reason="no loop")
 def test_locate_cli_writes_a_recording(tmp_path):
     out = tmp_path / "cli.rrd"
-    p = subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", "locate", "large-delrin-fresh", "--backend", "model", "--image", "model",
-                        "--particles", "400", "--seed", "3", "--json", "--rrd", str(out)],
-                       capture_output=True, text=True, timeout=300)
+    p = run_cli("locate", "large-delrin-fresh", "--backend", "model", "--image", "model",
+                "--particles", "400", "--seed", "3", "--json", "--rrd", str(out))
     if "not supported" in p.stderr or "not wired" in p.stderr:
         pytest.skip(f"recording not wired into the CLI yet: {p.stderr.strip()}")
     assert p.returncode == 0, p.stderr

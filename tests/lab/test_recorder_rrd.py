@@ -8,8 +8,7 @@ expected values are the ones the sequence itself handed over.
 import numpy as np
 import pytest
 
-from electrolocation.estimator.image import ElectricImage
-from tests.helpers import cylinder, make_scene, sphere
+from tests.helpers import cylinder, make_scene, sphere, synthetic_image
 from tests.rrd_read import read_blueprint, read_rrd
 from electrolocation.lab import rerun_scene as rs
 from electrolocation.twin.model_backend import ModelBackend
@@ -19,9 +18,8 @@ M = 300
 
 
 def _image(scene):
-    ax = scene.image_grid.axis_m()
-    x, y = np.meshgrid(ax, ax, indexing="ij")
-    return ElectricImage(ax, ax, np.tanh(40 * x) * np.exp(-(y / 0.03) ** 2), np.full(x.shape, 0.16))
+    return synthetic_image(lambda x, y: np.tanh(40 * x) * np.exp(-(y / 0.03) ** 2), scene.image_grid.axis_m(),
+                           var_v=0.16)
 
 
 def drive(recorder, scene, rng, *, n_steps=6, votes=True):

@@ -33,10 +33,10 @@ import pytest
 from electrolocation.lab import rerun_scene as rs
 from electrolocation.lab.web import DEFAULT_WEB_PORT, parse_serve_web, port_in_use, this_machine_address
 from tests.browser import INSTALL, Chromium, chromium_path
+from tests.helpers import CLI, run_cli
 from tests.helpers import no_work  # noqa: F401 (a fixture)
 from tests.rrd_read import read_rrd
 
-CLI = [sys.executable, "-m", "electrolocation.lab.cli"]
 
 
 def _free_pair() -> int:
@@ -86,9 +86,8 @@ def test_an_address_in_use_is_refused_in_one_line_before_any_work(tmp_path):
         with socket.socket() as other:
             other.bind(("127.0.0.1", port + busy_offset))      # loopback only still blocks 0.0.0.0
             other.listen(1)
-            p = subprocess.run([*CLI, "locate", "large-delrin-fresh", "--backend", "model", "--image", "model",
-                                "--rrd", str(tmp_path / "run.rrd"), "--serve-web", f"127.0.0.1:{port}"],
-                               capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
+            p = run_cli("locate", "large-delrin-fresh", "--backend", "model", "--image", "model",
+                        "--rrd", str(tmp_path / "run.rrd"), "--serve-web", f"127.0.0.1:{port}", stdin=subprocess.DEVNULL)
         assert p.returncode == 2, p.stderr
         lines = p.stderr.strip().splitlines()
         assert len(lines) == 1 and f"{what}'s port {port + busy_offset} cannot be listened on" in lines[0], p.stderr
@@ -104,11 +103,10 @@ def test_a_table_with_serve_web_exits_when_its_run_ends(tmp_path):
     saved = tmp_path / "server.rrd"
     port = _free_pair()
     with rerun_server(saved) as url:
-        p = subprocess.run([*CLI, "table1", "--backend", "model", "--trials", "1", "--particles", "300",
-                            "--conditions", "large-delrin-fresh", "--controllers", "min-variance",
-                            "--out", str(tmp_path / "t1"), "--no-progress", "--connect", url,
-                            "--serve-web", f"127.0.0.1:{port}"],
-                           capture_output=True, text=True, timeout=240, stdin=subprocess.DEVNULL)
+        p = run_cli("table1", "--backend", "model", "--trials", "1", "--particles", "300",
+                    "--conditions", "large-delrin-fresh", "--controllers", "min-variance",
+                    "--out", str(tmp_path / "t1"), "--no-progress", "--connect", url,
+                    "--serve-web", f"127.0.0.1:{port}", stdin=subprocess.DEVNULL)
         assert p.returncode == 0, p.stderr
         assert f"http://127.0.0.1:{port}/?url=" in p.stderr
         deadline = time.monotonic() + 20
@@ -150,9 +148,8 @@ def test_a_refused_table_serves_no_page_and_spawns_no_viewer(capsys, tmp_path, m
 
 
 def test_serve_web_with_rrd_dir_is_refused():
-    p = subprocess.run([*CLI, "table1", "--backend", "model", "--trials", "1", "--rrd-dir", "x",
-                        "--serve-web", f"127.0.0.1:{_free_pair()}"],
-                       capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
+    p = run_cli("table1", "--backend", "model", "--trials", "1", "--rrd-dir", "x",
+                "--serve-web", f"127.0.0.1:{_free_pair()}", stdin=subprocess.DEVNULL)
     assert p.returncode == 2 and "--rrd-dir" in p.stderr and len(p.stderr.strip().splitlines()) == 1
 
 

@@ -11,7 +11,7 @@ import pytest
 from electrolocation.models.scene import SceneError, builtin_scenes, load_scene, parse_scene
 from electrolocation.twin.field import FieldModel, field_metadata, object_models
 from electrolocation.twin.images import model_image
-from tests.lab.test_cli_foundation import run
+from tests.helpers import run_cli
 
 # Readings [V] of main before the field models existed (commit 8108629, every scene then read with
 # Eq. 1 and first-order mirrors), with the carriage at XY, and the slope point (signal, d/dx, d/dy)
@@ -118,7 +118,8 @@ def test_an_exact_twin_with_an_eq1_model_image(tmp_path):
 
 
 def test_reading_json_names_the_field():
-    d = json.loads(run("reading", "large-steel-fresh", "--at", "30,-22", "--noise-free", "--json", "--ideal").stdout)
+    d = json.loads(run_cli("reading", "large-steel-fresh", "--at", "30,-22", "--noise-free", "--json", "--ideal",
+                          check=True).stdout)
     assert d["field"]["model"] == "exact" and d["field"]["target"] == "target: sphere-series"
 
 

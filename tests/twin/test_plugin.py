@@ -18,6 +18,7 @@ from electrolocation.models.scene import MATERIALS_S_PER_M, SceneObject, load_sc
 from electrolocation.twin import mjcf, plugin
 from electrolocation.twin.field import FieldModel
 from electrolocation.twin.sim import Twin
+from tests.helpers import run_cli
 
 pytestmark = pytest.mark.skipif(not plugin.available(), reason=f"plugin not built: {plugin.unavailable_reason()}")
 ROOT = Path(__file__).resolve().parents[2]
@@ -237,8 +238,7 @@ def test_export_loads_steps_and_reads_the_twins_value(tmp_path, field):
     out = tmp_path / "tank"
     scene_file = tmp_path / "large-steel-fresh.toml"       # Eq. 1's field, or the exact sphere series
     scene_file.write_text(load_scene("large-steel-fresh").with_field(field).to_toml())
-    r = subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", "export", str(scene_file),
-                        "--out", str(out), "--at", "20,10"], capture_output=True, text=True, timeout=300)
+    r = run_cli("export", str(scene_file), "--out", str(out), "--at", "20,10")
     assert r.returncode == 0, r.stderr
     xml = out / "large-steel-fresh.xml"
     assert 'file="' not in xml.read_text()                        # self-contained: no asset files
@@ -269,8 +269,7 @@ def test_export_loads_steps_and_reads_the_twins_value(tmp_path, field):
 def test_export_refuses_a_file_as_folder(tmp_path):
     f = tmp_path / "f"
     f.write_text("x")
-    r = subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", "export", "large-steel-fresh", "--out", str(f)],
-                       capture_output=True, text=True, timeout=120)
+    r = run_cli("export", "large-steel-fresh", "--out", str(f))
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
 
 
@@ -278,8 +277,7 @@ def test_export_refuses_an_unwritable_or_occupied_folder_in_one_line(tmp_path):
     """An --out that cannot be written (a traceback before) and a folder with an earlier export (its
     files were replaced without a word) get one line and exit 2; --overwrite replaces."""
     def export(*argv):
-        return subprocess.run([sys.executable, "-m", "electrolocation.lab.cli", "export", "global-six-cylinders",
-                               *argv], capture_output=True, text=True, timeout=300)
+        return run_cli("export", "global-six-cylinders", *argv)
     r = export("--out", "/proc/electrolocation-export")
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "cannot write" in r.stderr, r.stderr
     out = tmp_path / "tank"
