@@ -3,6 +3,7 @@ in a child process), the fake rig (``serve_grbl`` / ``served``, ``spawn_virtual_
 synthetic electric image (``synthetic_image``)."""
 
 import contextlib
+import io
 import os
 import subprocess
 import sys
@@ -165,14 +166,25 @@ def central_slope(fm, rel, h: float = 1e-6) -> np.ndarray:
 
 
 def cli(capsys, *argv):
-    """Run ``electrolocate argv`` in this process: (exit status, stdout, stderr)."""
+    """Run ``electrolocate argv`` in this process: (exit status, stdout, stderr). ``capsys=None`` (a
+    module- or session-scoped fixture, which has no capsys): the same streams caught by swapping
+    ``sys.stdout`` and ``sys.stderr``, as capsys does."""
+    if capsys is not None:
+        code = _main(argv)
+        out, err = capsys.readouterr()
+        return code, out, err
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = _main(argv)
+    return code, out.getvalue(), err.getvalue()
+
+
+def _main(argv):
     from electrolocation.lab.cli import main
     try:
-        code = main(list(argv))
+        return main(list(argv))
     except SystemExit as exc:          # argparse: usage errors and --help
-        code = exc.code
-    out, err = capsys.readouterr()
-    return code, out, err
+        return exc.code
 
 
 def run_cli(*args, check=False, timeout=300, **kw) -> subprocess.CompletedProcess:

@@ -48,7 +48,8 @@ def module_level_imports(tree: ast.Module) -> set[str]:
 
 
 def test_the_import_graph_has_no_cycle():
-    graph = {name: module_level_imports(tree) & set(modules()) for name, tree in modules().items()}
+    trees = modules()                    # parsed once (it was parsed again for every module)
+    graph = {name: module_level_imports(tree) & set(trees) for name, tree in trees.items()}
     done, path = set(), []
 
     def visit(name):

@@ -5,7 +5,7 @@ import pytest
 
 from electrolocation.twin.field import FieldModel
 from electrolocation.models.scene import load_scene
-from tests.helpers import run_cli
+from tests.helpers import cli, run_cli
 
 
 def test_scenes_lists_builtins():
@@ -23,29 +23,38 @@ def test_reading_json_noise_free_matches_field_model():
     assert d["saturated"] is (abs(d["volts"]) >= 10)
 
 
-def test_reading_on_symmetry_axis_is_zero():
-    d = json.loads(run_cli("reading", "large-steel-fresh", "--at", "0,33", "--noise-free", "--json", "--ideal", check=True).stdout)
+# The readings and refusals below run the same command line in this process (tests.helpers.cli):
+# the exit status and streams a child would give, without an interpreter's start-up each.
+
+def _reading_json(capsys, *argv):
+    code, out, err = cli(capsys, "reading", *argv)
+    assert code == 0, err
+    return json.loads(out)
+
+
+def test_reading_on_symmetry_axis_is_zero(capsys):
+    d = _reading_json(capsys, "large-steel-fresh", "--at", "0,33", "--noise-free", "--json", "--ideal")
     assert d["volts"] == pytest.approx(0.0, abs=1e-9)
 
 
-def test_reading_saturates_near_metal():
-    d = json.loads(run_cli("reading", "large-steel-fresh", "--at", "10,15", "--noise-free", "--json", check=True).stdout)
+def test_reading_saturates_near_metal(capsys):
+    d = _reading_json(capsys, "large-steel-fresh", "--at", "10,15", "--noise-free", "--json")
     assert d["saturated"] is True and abs(d["volts"]) == 10.0
 
 
-def test_reading_bad_position_is_clear():
-    p = run_cli("reading", "large-steel-fresh", "--at", "1000,0")
-    assert p.returncode == 2 and "outside the tank" in p.stderr
-    p = run_cli("reading", "large-steel-fresh", "--at", "abc")
-    assert p.returncode == 2 and "X_MM,Y_MM" in p.stderr
+def test_reading_bad_position_is_clear(capsys):
+    code, _, err = cli(capsys, "reading", "large-steel-fresh", "--at", "1000,0")
+    assert code == 2 and "outside the tank" in err
+    code, _, err = cli(capsys, "reading", "large-steel-fresh", "--at", "abc")
+    assert code == 2 and "X_MM,Y_MM" in err
 
 
-def test_bad_scene_file_is_one_clear_line(tmp_path):
+def test_bad_scene_file_is_one_clear_line(capsys, tmp_path):
     f = tmp_path / "broken.toml"
     f.write_text("[water]\nconductivity_us_per_cm = -3\ndepth_mm = 160\n")
-    p = run_cli("reading", str(f), "--at", "0,0")
-    assert p.returncode == 2
-    assert "broken.toml" in p.stderr and "Traceback" not in p.stderr
+    code, _, err = cli(capsys, "reading", str(f), "--at", "0,0")
+    assert code == 2
+    assert "broken.toml" in err and "Traceback" not in err
 
 
 def test_image_npz_round_trip(tmp_path):

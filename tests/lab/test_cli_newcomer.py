@@ -170,10 +170,18 @@ def test_calibrate_json_is_strict(capsys, tmp_path):
     assert "params" in strict(out)
 
 
-def test_demo_result_json_is_strict(capsys, tmp_path):
-    code, _, err = cli(capsys, "demo", "--backend", "model", "--image", "model", "--out", str(tmp_path / "d"))
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    """``demo --backend model --image model`` once for the tests that read it: (exit status, stdout,
+    stderr, its --out folder)."""
+    folder = tmp_path_factory.mktemp("demo") / "d"
+    return (*cli(None, "demo", "--backend", "model", "--image", "model", "--out", str(folder)), folder)
+
+
+def test_demo_result_json_is_strict(demo_run):
+    code, _, err, folder = demo_run
     assert code in (0, 1), err
-    strict((tmp_path / "d" / "result.json").read_text())
+    strict((folder / "result.json").read_text())
 
 
 def test_a_tables_run_json_and_trials_are_strict(capsys, tmp_path):
@@ -477,10 +485,10 @@ def test_the_imperfections_draw_is_not_called_rig_on_the_model_backend(capsys):
     assert "rig" not in res and set(res["imperfections"]) >= {"placement_mm", "temperature_c", "baseline_uv"}
 
 
-def test_the_demo_line_gives_the_cramer_rao_bound_as_locate_does(capsys, tmp_path):
-    code, out, err = cli(capsys, "demo", "--backend", "model", "--image", "model", "--out", str(tmp_path / "d"))
+def test_the_demo_line_gives_the_cramer_rao_bound_as_locate_does(demo_run):
+    code, out, err, folder = demo_run
     assert code in (0, 1), err
-    res = strict((tmp_path / "d" / "result.json").read_text())
+    res = strict((folder / "result.json").read_text())
     assert f"Cramer-Rao bound {res['crb_mm']:.2f} mm" in out.splitlines()[0]
 
 

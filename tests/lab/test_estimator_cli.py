@@ -1,13 +1,15 @@
-"""The estimator's commands, run as a user would (subprocess, model backend)."""
+"""The estimator's commands, run as a user would (a child process, the model backend); the checks of
+bad input run the same command line in this process (``tests.helpers.cli``: the exit status and
+stderr the child would give, without its interpreter's start-up)."""
 
 import json
 
 import pytest
 
-from tests.helpers import run_cli
+from tests.helpers import cli, run_cli
 
 
-def test_locate_json_and_png(tmp_path):
+def test_locate_json_and_png(capsys, tmp_path):
     png = tmp_path / "seq.png"
     r = run_cli("locate", "large-steel-fresh", "--controller", "min-variance", "--backend", "model",
                 "--seed", "3", "--start", "30,-20", "--json", "--png", str(png))
@@ -19,9 +21,10 @@ def test_locate_json_and_png(tmp_path):
     assert out["path_mm"][0] == [30.0, -20.0]
     assert len(out["readings_v"]) == out["steps"] == len(out["path_mm"])
     assert png.stat().st_size > 10_000
-    again = json.loads(run_cli("locate", "large-steel-fresh", "--controller", "min-variance", "--backend", "model",
-                               "--seed", "3", "--start", "30,-20", "--json").stdout)
-    assert again == out
+    code, again, err = cli(capsys, "locate", "large-steel-fresh", "--controller", "min-variance", "--backend", "model",
+                           "--seed", "3", "--start", "30,-20", "--json")      # the same run in this process
+    assert code == 0, err
+    assert json.loads(again) == out
 
 
 def test_locate_unknown_scene_and_missing_backend_say_so():
@@ -85,24 +88,25 @@ def test_a_condition_draws_the_same_trials_alone_or_with_others(tmp_path):
     (["table1", "--conditions", "large-delrn-fresh", "--backend", "model"], "large-delrn-fresh", 2),
     (["table1", "--trials", "0", "--backend", "model"], "--trials: must be >= 1", 2),
 ])
-def test_bad_input_gives_one_line_not_a_traceback(tmp_path, argv, needle, code):
-    p = run_cli(*argv, *(["--out", str(tmp_path / "o")] if argv[0] == "table1" else []))
-    assert p.returncode == code, p.stderr
-    assert needle in p.stderr and "Traceback" not in p.stderr
-    assert len(p.stderr.strip().splitlines()) == 1
+def test_bad_input_gives_one_line_not_a_traceback(capsys, tmp_path, argv, needle, code):
+    # in this process: an exception would fail the test where the child process printed a traceback
+    got, _, err = cli(capsys, *argv, *(["--out", str(tmp_path / "o")] if argv[0] == "table1" else []))
+    assert got == code, err
+    assert needle in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
 
 
-def test_a_start_outside_the_rigs_workspace_is_refused_before_anything_connects(tmp_path):
+def test_a_start_outside_the_rigs_workspace_is_refused_before_anything_connects(capsys, tmp_path):
     # the rig's [workspace] (tank x in [-60, 0] mm here) is narrower than the scene's: a start in
     # the scene's but not the rig's is refused at once, naming the file, before any survey or port
     from pathlib import Path
     example = Path(__file__).resolve().parents[2] / "hardware" / "rig.example.toml"
     rig = tmp_path / "narrow.toml"
     rig.write_text(example.read_text().replace("x_mm = [-270.0, -150.0]", "x_mm = [-270.0, -210.0]"))
-    p = run_cli("locate", "large-delrin-fresh", "--backend", "rig", "--rig", str(rig), "--start", "30,0", "--image",
-                "record")
-    assert p.returncode == 2, p.stderr
-    assert "--start 30,0" in p.stderr and str(rig) in p.stderr and "[workspace]" in p.stderr, p.stderr
+    code, _, err = cli(capsys, "locate", "large-delrin-fresh", "--backend", "rig", "--rig", str(rig), "--start", "30,0",
+                       "--image", "record")
+    assert code == 2, err
+    assert "--start 30,0" in err and str(rig) in err and "[workspace]" in err, err
 
 
 def test_two_runs_cannot_share_an_output_folder(tmp_path):

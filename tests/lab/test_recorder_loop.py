@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from tests.helpers import run_cli
+from tests.helpers import cli
 from tests.rrd_read import read_rrd
 from electrolocation.lab import rerun_scene as rs
 from electrolocation.lab.recording import RerunRecorder, open_recording
@@ -78,14 +78,14 @@ def test_votes_only_for_min_variance(trial):
 
 
 @pytest.mark.skipif(not hasattr(loop, "localise"), reason="no loop")
-def test_locate_cli_writes_a_recording(tmp_path):
+def test_locate_cli_writes_a_recording(capsys, tmp_path):
     out = tmp_path / "cli.rrd"
-    p = run_cli("locate", "large-delrin-fresh", "--backend", "model", "--image", "model",
-                "--particles", "400", "--seed", "3", "--json", "--rrd", str(out))
-    if "not supported" in p.stderr or "not wired" in p.stderr:
-        pytest.skip(f"recording not wired into the CLI yet: {p.stderr.strip()}")
-    assert p.returncode == 0, p.stderr
-    res = json.loads(p.stdout.strip().splitlines()[-1])
+    code, stdout, stderr = cli(capsys, "locate", "large-delrin-fresh", "--backend", "model", "--image", "model",
+                               "--particles", "400", "--seed", "3", "--json", "--rrd", str(out))
+    if "not supported" in stderr or "not wired" in stderr:
+        pytest.skip(f"recording not wired into the CLI yet: {stderr.strip()}")
+    assert code == 0, stderr
+    res = json.loads(stdout.strip().splitlines()[-1])
     r = read_rrd(out)
     assert sorted(r.steps(rs.VOLTS)) == list(range(1, res["steps"] + 1))
     logged = [row.values["Scalars:scalars"][0] for row in sorted(r.rows[rs.VOLTS], key=lambda row: row.step)]

@@ -33,7 +33,7 @@ import pytest
 from electrolocation.lab import rerun_scene as rs
 from electrolocation.lab.web import DEFAULT_WEB_PORT, parse_serve_web, port_in_use, this_machine_address
 from tests.browser import INSTALL, Chromium, chromium_path
-from tests.helpers import CLI, run_cli
+from tests.helpers import CLI, cli, run_cli
 from tests.helpers import no_work  # noqa: F401 (a fixture)
 from tests.rrd_read import read_rrd
 
@@ -78,21 +78,22 @@ def test_a_bad_address_is_refused_naming_the_problem(text, says):
         parse_serve_web(text)
 
 
-def test_an_address_in_use_is_refused_in_one_line_before_any_work(tmp_path):
+def test_an_address_in_use_is_refused_in_one_line_before_any_work(capsys, tmp_path, no_work):
     """A port another program listens on, on either of the two ports and on any address (rerun
-    listens on all), gets one line naming it and exit 2; no run starts, nothing is written."""
+    listens on all), gets one line naming it and exit 2; no run starts, nothing is written (the
+    command run in this process, as a child would run it)."""
     for busy_offset, what in ((0, "web viewer"), (1, "gRPC proxy")):
         port = _free_pair()
         with socket.socket() as other:
             other.bind(("127.0.0.1", port + busy_offset))      # loopback only still blocks 0.0.0.0
             other.listen(1)
-            p = run_cli("locate", "large-delrin-fresh", "--backend", "model", "--image", "model",
-                        "--rrd", str(tmp_path / "run.rrd"), "--serve-web", f"127.0.0.1:{port}", stdin=subprocess.DEVNULL)
-        assert p.returncode == 2, p.stderr
-        lines = p.stderr.strip().splitlines()
-        assert len(lines) == 1 and f"{what}'s port {port + busy_offset} cannot be listened on" in lines[0], p.stderr
+            code, out, err = cli(capsys, "locate", "large-delrin-fresh", "--backend", "model", "--image", "model",
+                                 "--rrd", str(tmp_path / "run.rrd"), "--serve-web", f"127.0.0.1:{port}")
+        assert code == 2, err
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and f"{what}'s port {port + busy_offset} cannot be listened on" in lines[0], err
         assert "in use" in lines[0] and "--serve-web 127.0.0.1:" in lines[0]      # the HOST given, another port
-        assert p.stdout == "" and not (tmp_path / "run.rrd").exists()      # no run started
+        assert out == "" and not (tmp_path / "run.rrd").exists()      # no run started
 
 
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")   # a server's --save writes none
@@ -147,10 +148,10 @@ def test_a_refused_table_serves_no_page_and_spawns_no_viewer(capsys, tmp_path, m
     assert len(err.strip().splitlines()) == 1 and "watch in a browser" not in err, err
 
 
-def test_serve_web_with_rrd_dir_is_refused():
-    p = run_cli("table1", "--backend", "model", "--trials", "1", "--rrd-dir", "x",
-                "--serve-web", f"127.0.0.1:{_free_pair()}", stdin=subprocess.DEVNULL)
-    assert p.returncode == 2 and "--rrd-dir" in p.stderr and len(p.stderr.strip().splitlines()) == 1
+def test_serve_web_with_rrd_dir_is_refused(capsys, no_work):
+    code, _, err = cli(capsys, "table1", "--backend", "model", "--trials", "1", "--rrd-dir", "x",
+                       "--serve-web", f"127.0.0.1:{_free_pair()}")
+    assert code == 2 and "--rrd-dir" in err and len(err.strip().splitlines()) == 1
 
 
 # ------------------------------------------------------------------- in a browser

@@ -11,7 +11,7 @@ import pytest
 from electrolocation.models.scene import SceneError, builtin_scenes, load_scene, parse_scene
 from electrolocation.twin.field import FieldModel, field_metadata, object_models
 from electrolocation.twin.images import model_image
-from tests.helpers import run_cli
+from tests.helpers import cli
 
 # Readings [V] of main before the field models existed (commit 8108629, every scene then read with
 # Eq. 1 and first-order mirrors), with the carriage at XY, and the slope point (signal, d/dx, d/dy)
@@ -117,9 +117,10 @@ def test_an_exact_twin_with_an_eq1_model_image(tmp_path):
     assert back.off_grid_model(np.array([[0.0111, 0.0123]]))[0] == eq1.off_grid_model(np.array([[0.0111, 0.0123]]))[0]
 
 
-def test_reading_json_names_the_field():
-    d = json.loads(run_cli("reading", "large-steel-fresh", "--at", "30,-22", "--noise-free", "--json", "--ideal",
-                          check=True).stdout)
+def test_reading_json_names_the_field(capsys):
+    code, out, err = cli(capsys, "reading", "large-steel-fresh", "--at", "30,-22", "--noise-free", "--json", "--ideal")
+    assert code == 0, err
+    d = json.loads(out)
     assert d["field"]["model"] == "exact" and d["field"]["target"] == "target: sphere-series"
 
 

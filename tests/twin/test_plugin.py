@@ -18,7 +18,7 @@ from electrolocation.models.scene import MATERIALS_S_PER_M, SceneObject, load_sc
 from electrolocation.twin import mjcf, plugin
 from electrolocation.twin.field import FieldModel
 from electrolocation.twin.sim import Twin
-from tests.helpers import run_cli
+from tests.helpers import cli, run_cli
 
 pytestmark = pytest.mark.skipif(not plugin.available(), reason=f"plugin not built: {plugin.unavailable_reason()}")
 ROOT = Path(__file__).resolve().parents[2]
@@ -266,27 +266,30 @@ def test_export_loads_steps_and_reads_the_twins_value(tmp_path, field):
     assert s20 == pytest.approx(want[0], rel=1e-3)
 
 
-def test_export_refuses_a_file_as_folder(tmp_path):
+# The refusals run the command line in this process (tests.helpers.cli: the exit status and stderr a
+# child gives, without an interpreter's start-up each); the export above runs as a user runs it.
+
+def test_export_refuses_a_file_as_folder(capsys, tmp_path):
     f = tmp_path / "f"
     f.write_text("x")
-    r = run_cli("export", "large-steel-fresh", "--out", str(f))
-    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+    code, _, err = cli(capsys, "export", "large-steel-fresh", "--out", str(f))
+    assert code == 2 and len(err.strip().splitlines()) == 1
 
 
-def test_export_refuses_an_unwritable_or_occupied_folder_in_one_line(tmp_path):
+def test_export_refuses_an_unwritable_or_occupied_folder_in_one_line(capsys, tmp_path):
     """An --out that cannot be written (a traceback before) and a folder with an earlier export (its
     files were replaced without a word) get one line and exit 2; --overwrite replaces."""
     def export(*argv):
-        return run_cli("export", "global-six-cylinders", *argv)
-    r = export("--out", "/proc/electrolocation-export")
-    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "cannot write" in r.stderr, r.stderr
+        return cli(capsys, "export", "global-six-cylinders", *argv)
+    code, _, err = export("--out", "/proc/electrolocation-export")
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "cannot write" in err, err
     out = tmp_path / "tank"
-    assert export("--out", str(out)).returncode == 0
+    assert export("--out", str(out))[0] == 0
     (out / "README.txt").write_text("my notes")
-    r = export("--out", str(out))
-    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--overwrite" in r.stderr, r.stderr
+    code, _, err = export("--out", str(out))
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "--overwrite" in err, err
     assert (out / "README.txt").read_text() == "my notes"
-    assert export("--out", str(out), "--overwrite").returncode == 0
+    assert export("--out", str(out), "--overwrite")[0] == 0
     assert (out / "README.txt").read_text() != "my notes"
 
 
