@@ -34,7 +34,7 @@ def test_locate_unknown_scene_and_missing_backend_say_so():
     assert "--rrd" in r.stdout and "--controller" in r.stdout
 
 
-def test_table_writes_files_and_resumes(tmp_path):
+def test_table_writes_files_and_resumes(capsys, tmp_path):
     out = tmp_path / "t"
     args = ("table1", "--backend", "model", "--trials", "2", "--particles", "400", "--workers", "1",
             "--conditions", "small-steel-fresh", "--out", str(out), "--no-progress")
@@ -52,8 +52,8 @@ def test_table_writes_files_and_resumes(tmp_path):
     for name in ("table1.md", "table1.csv", "images.png", "summary.png", "images/small-steel-fresh.npz"):
         assert (out / name).exists(), name
     assert "Small S" in (out / "table1.md").read_text()
-    r = run_cli(*args, "--resume")
-    assert r.returncode == 0, r.stderr
+    code, _, err = cli(capsys, *args, "--resume")         # resumed in this process
+    assert code == 0, err
     assert (out / "trials.jsonl").read_text().splitlines() == lines     # nothing re-run
 
 
