@@ -2,7 +2,7 @@
 
 What :class:`electrolocation.twin.backend.TwinBackend` does pose by pose (``move_to``, then
 ``measure(n)``), :func:`run_poses` does for a list of poses, on one or several backends at once,
-with the same result bit for bit (tests/test_twin_batch.py compares whole images):
+with the same result bit for bit (tests/twin/test_batch.py compares whole images):
 
 1. **The carriage** (physics only). Each pose is open-loop rollouts (``mujoco.rollout.Rollout``)
    from the path's current state with its setpoint held (``move_to`` commands the setpoint once

@@ -389,7 +389,7 @@ class FieldModel(EmitterField, ColumnTerms, BemObjects):
 
     def perturbation_fast(self, points, emitter_pos, emitter_neg, centres_m=None, *, bem: bool = True):
         """:meth:`perturbation`, summed by the compiled loops of :mod:`.field_kernels`: the same
-        terms (tests/test_field_kernels.py) in memory that does not grow with the objects, on up
+        terms (tests/twin/test_field_kernels.py) in memory that does not grow with the objects, on up
         to FIELD_THREADS threads over blocks of poses. Arguments and result as there; ``bem=False``
         leaves out the boundary-element objects (the differential readings add them from their
         carriage table, :meth:`_bem_diff`)."""

@@ -22,7 +22,7 @@ with E_h at the electrode depth, used before, overstates the reading: the field 
 point emitters falls off above and below their depth, and the column ends at the
 surface and the floor. Over the six-cylinder map, where the 2-D reading is over a tenth of
 its peak (and no electrode touches a column), the depth-resolved one is 0.15-0.9 of it, a
-median of about 0.5 (tests/test_field_shapes.py).
+median of about 0.5 (tests/twin/test_field_shapes.py).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import numpy as np
 # Depth quadrature of a vertical column: Gauss-Legendre nodes on each side of the sensors'
 # depth, in theta = atan((z - z_r) / rho_0), rho_0 the nearest sensor's distance from the axis
 # (module docstring). 10 a side: within 1e-5 of scipy's adaptive quadrature at every pose of
-# tests/test_field_shapes.py, and within 4e-7 of the map's peak over 150 random poses of the
+# tests/twin/test_field_shapes.py, and within 4e-7 of the map's peak over 150 random poses of the
 # six-column map (bench/bench_field.py's reference), far below the noise (~1e-3 of the peak);
 # 16 a side gave 4e-9 at 1.65x the cost, 8 gave 2e-6 at 0.8x.
 COLUMN_NODES = 10

@@ -44,7 +44,7 @@ the sensors) and is summed over DIPOLE_REFLECTIONS = 128 reflections: its tail f
 1/R^2, and 128 is within 1e-6 of the peak of 512. The higher multipoles go pair by pair over
 MULTIPOLE_REFLECTIONS = 4 (within 4e-6 of the peak of 8). Against a plain brute-force image sum
 (64 orders a side, every pair's full series, extrapolated in the order) the readings agree to
-2e-5 of the peak (tests/test_sphere_series.py). The sphere's dipole is polarised again by its own
+2e-5 of the peak (tests/twin/test_sphere_series.py). The sphere's dipole is polarised again by its own
 images (twin.sphere.dipole_factors: p = chi a^3 (E0 + G p), G the images' field at the centre,
 diagonal, from the same maps): for the 38.1 mm steel sphere its dipole changes by 0.4-0.65 % and
 the readings by up to 5.5e-4 of the peak, a tenth of a reading's noise. Neglected: the higher
@@ -63,7 +63,7 @@ surface and floor images, summed in closed form, 2 t / (D |t|^2) (twin.sphere.wa
 spheres, for the emitters' field at the centre and for the dipole seen at the sensors. Left out:
 the walls' images of the higher multipoles (~2 % of the walls' term, ~1.5e-4 of the peak), of the
 other objects and in the dipole's self-polarisation (~3 % of it, 2e-5 of the peak). Tested against a plain 3-D image
-sum (tests/test_side_walls.py). The MuJoCo plugin sums the same wall images (twin/plugin/field_sensor.c,
+sum (tests/twin/test_side_walls.py). The MuJoCo plugin sums the same wall images (twin/plugin/field_sensor.c,
 the ``walls`` attribute), held to the callback to 1e-12.
 """
 

@@ -109,7 +109,7 @@ DETECTORS = ("in-phase", "quadrature")
 # An R-C object's harmonics: its contrast relaxes with tau = (eps_t + 2 eps_w) / (sigma_t + 2 sigma_w), which
 # for a small tau is still moving past the 199th harmonic. Summed to the 1999th, the detected n = 1 term is
 # within 2e-9 of the square wave's time-domain closed form for tau >= 20 us and within 1e-5 for tau = 0.3 us
-# (tests/test_rc_contrast.py); set-up cost ~10 ms a sphere.
+# (tests/twin/test_rc_contrast.py); set-up cost ~10 ms a sphere.
 RC_HARMONICS = 1999
 
 
