@@ -4,6 +4,10 @@
 - set-up (assembly + LU) of a 2,000-panel sphere, the large-steel-fresh target with the tank's
   surface and floor (target <= 10 s);
 - ms per reading, direct solves: one pose, and a batch of 1,000 poses (target <= 1 ms);
+- the reduced response (twin.bem.BemSolver.reduce, a low-rank form of the solve for the emitters in
+  the electrodes' region): its set-up, ms per direct reading (one pose, checked; a batch of 1,000)
+  and its error against the full LU solve at random poses with every tip moved by +-1 mm (a
+  misaligned rig, off the carriage table); ``--reduced`` runs only the one-object part;
 - the carriage table (twin.bem.BemSolver.carriage_table): build time, ms per reading from it, and
   its interpolation error against direct solves at random poses;
 - the six-column map (global-six-cylinders, each column floor to surface, open at the two
@@ -17,7 +21,7 @@
 - ``--convergence``: the sphere against the Legendre series by panel count, and the two-plane
   image series by order (the tables of docs/bem.md).
 
-    python bench/bench_bem.py [--repeats 3] [--map-step-mm 2] [--sphere-step-mm 2] [--convergence] [--field-model]
+    python bench/bench_bem.py [--repeats 3] [--map-step-mm 2] [--sphere-step-mm 2] [--convergence] [--field-model] [--reduced]
 """
 
 from __future__ import annotations
@@ -170,6 +174,7 @@ def main(argv=None):
     ap.add_argument("--sphere-step-mm", type=float, default=2.0)
     ap.add_argument("--convergence", action="store_true")
     ap.add_argument("--field-model", action="store_true", help="only the FieldModel path's readings a second")
+    ap.add_argument("--reduced", action="store_true", help="only the one-object part (direct, reduced, table)")
     args = ap.parse_args(argv)
     if args.convergence:
         convergence()
@@ -204,6 +209,33 @@ def main(argv=None):
     print(f"  one reading, direct: {bem_one * 1e3:.2f} ms; Eq. 1 {eq1_one * 1e6:.1f} us; ratio {bem_one / eq1_one:.0f}x")
     print(f"  1,000 readings, direct: {bem_batch / 1e3 * 1e3:.3f} ms a reading; Eq. 1 {eq1_batch / 1e3 * 1e6:.2f} us; "
           f"ratio {bem_batch / eq1_batch:.0f}x")
+    # the reduced response: sources in the workspace plus the tips' spread, the tips' plane +- 2 mm
+    ze = offs[0, 2]
+    lo, hi = np.array([-0.09, -0.09, ze - 0.002]), np.array([0.09, 0.09, ze + 0.002])
+    t = time.perf_counter()
+    red = solver.reduce(lo, hi)
+    red_setup = time.perf_counter() - t
+    red_one_t = [offs + np.array([*p, 0.0]) for p in rng.uniform(-0.05, 0.05, (20, 2))]
+    one = lambda: [direct(red, t, k, np.zeros((1, 2)), check=True) for t in red_one_t]  # noqa: E731
+    lu_one = lambda: [direct(solver, t, k, np.zeros((1, 2)), check=True) for t in red_one_t]  # noqa: E731
+    one()
+    _, red_one = timed(one, max(r, 5))
+    _, lu_one_t = timed(lu_one, max(r, 5))
+    red_one, lu_one_t = red_one / len(red_one_t), lu_one_t / len(red_one_t)
+    _, red_batch = timed(lambda: direct(red, offs, k, xyb), r)
+    jit = rng.uniform(-0.001, 0.001, (300, 4, 3))
+    tips = carriage_tips(offs, rng.uniform(-0.06, 0.06, (300, 2))) + jit
+    tips = tips[solver.clear_mask(tips.reshape(-1, 3)).reshape(-1, 4).all(axis=1)]
+    q = np.array([k, -k])
+    full = np.subtract(*solver.perturbation(tips[:, 2:4], tips[:, 0:2], q, check=False).T)
+    got = np.subtract(*red.perturbation(tips[:, 2:4], tips[:, 0:2], q, check=False).T)
+    rerr = np.abs(got - full) / np.abs(full).max()
+    print(f"  reduced response: set-up {red_setup:.2f} s (rank {red.rank}, {red.samples} sample sources, rtol "
+          f"{red.rtol:g}); one reading, checked: {red_one * 1e3:.3f} ms, ratio {red_one / eq1_one:.0f}x to Eq. 1 "
+          f"(the LU's, same poses: {lu_one_t * 1e3:.2f} ms, {lu_one_t / red_one:.1f}x the reduced)")
+    print(f"  1,000 readings, reduced: {red_batch / 1e3 * 1e3:.3f} ms a reading; ratio {red_batch / eq1_batch:.0f}x to Eq. 1")
+    print(f"  its error against the full LU solve at {len(tips)} random poses, tips moved +-1 mm: median "
+          f"{np.median(rerr):.1e}, max {rerr.max():.1e} of the peak")
     step = args.sphere_step_mm * 1e-3
     xs = np.arange(-0.06, 0.06 + step / 2, step)
     table, build = timed(lambda: solver.carriage_table(offs, k, xs, xs), 1)
@@ -219,6 +251,8 @@ def main(argv=None):
     print(f"  100,000 readings from it: {tab_read:.3f} s ({tab_read / 1e5 * 1e6:.2f} us a reading); Eq. 1 {eq1_read:.3f} s; "
           f"ratio {tab_read / eq1_read:.2f}x")
     print(f"  its error against direct solves at 300 random poses: median {np.median(err):.1e}, max {err.max():.1e} of the peak")
+    if args.reduced:
+        return
 
     # ---- the six-column map
     sc = load_scene("global-six-cylinders")

@@ -48,7 +48,10 @@ Fixed geometry, many readings. The carriage moves in x, y at a fixed height with
 rigidly offset, so a scene's reading is a function of the carriage's (x, y) alone:
 :meth:`BemSolver.carriage_table` solves it on a pose grid (batched right-hand sides) and
 :class:`CarriageTable` interpolates it (cubic convolution, 16 nodes a reading); its error is
-measured against direct solves (docs/bem.md).
+measured against direct solves (docs/bem.md). A reading off that pattern (a misaligned rig) is a
+direct solve: :meth:`BemSolver.reduce` gives its low-rank form for emitters in the electrodes'
+region (:class:`~electrolocation.twin.bem_response.ReducedResponse`, O(M r) instead of the LU's
+O(M^2), within a stated tolerance of the full solve).
 """
 
 from __future__ import annotations
@@ -64,6 +67,7 @@ from electrolocation.twin.bem_mesh import (COLUMN_GROWTH, COLUMN_SECTIONS, BemBo
                                            _check_body, _check_overlaps, body_from_object, capsule_body,
                                            column_body, column_heights, cylinder_body, ellipsoid_body,
                                            geodesic_sphere, mesh_body, sphere_body)
+from electrolocation.twin.bem_response import RESPONSE_RTOL, RESPONSE_SAMPLES, ReducedResponse  # noqa: F401
 from electrolocation.twin.bem_table import CarriageTable  # noqa: F401
 
 _FOUR_PI = 4.0 * math.pi
@@ -179,6 +183,9 @@ class BemSolver:
             raise BemError(f"bodies {[b.name for b in bodies]}: the factorised solve does not converge "
                            f"(relative residual {res:.1e} > {RESIDUAL_TOL:.0e}): degenerate panels?")
         self._closed = [np.ascontiguousarray(b.closed_triangles()) for b in bodies]
+        # each body's bounding box (a point outside it is outside the body: no winding sum)
+        self._boxes = [(t.reshape(-1, 3).min(axis=0), t.reshape(-1, 3).max(axis=0)) for t in self._closed]
+        self._tree = None
 
 
     @property
@@ -224,9 +231,26 @@ class BemSolver:
         pts = np.ascontiguousarray(np.asarray(points, float).reshape(-1, 3))
         out = np.full(len(pts), -1)
         for k, tri in enumerate(self._closed):
-            w = _run(_winding, len(pts) // 4, pts, tri)
-            out[(out < 0) & (w > 0.5)] = k
+            lo, hi = self._boxes[k]
+            cand = np.flatnonzero((out < 0) & ((pts >= lo) & (pts <= hi)).all(axis=1))   # outside its box: outside it
+            if len(cand):
+                w = _run(_winding, len(cand) // 4, np.ascontiguousarray(pts[cand]), tri)
+                out[cand[w > 0.5]] = k
         return out
+
+    def _nearest_panel(self, pts):
+        """(distance, panel) of each point's nearest panel centroid (a k-d tree built once)."""
+        if self._tree is None:
+            from scipy.spatial import cKDTree
+            self._tree = cKDTree(self.centroids)
+        return self._tree.query(pts)
+
+    def clear_mask(self, points) -> np.ndarray:
+        """(N,) whether each point lies in the water and ``clearance_ratio`` panel sizes or more from
+        every panel's centroid (what :meth:`check_clear` accepts)."""
+        pts = np.asarray(points, float).reshape(-1, 3)
+        d, j = self._nearest_panel(pts)
+        return (self.inside(pts) < 0) & (d >= self.clearance_ratio * self.panel_size[j])
 
     def check_clear(self, points) -> None:
         """:class:`BemError` naming the object if a point (an electrode) lies inside one, or nearer its
@@ -238,14 +262,19 @@ class BemSolver:
             i = int(np.argmax(ins >= 0))
             raise BemError(f"object {self.bodies[ins[i]].name!r}: an electrode at {np.round(pts[i] * 1e3, 2).tolist()} mm "
                            "lies inside it")
-        from scipy.spatial import cKDTree
-        d, j = cKDTree(self.centroids).query(pts)
+        d, j = self._nearest_panel(pts)
         near = d < self.clearance_ratio * self.panel_size[j]
         if near.any():
             i = int(np.argmax(near))
             raise BemError(f"object {self.bodies[self.body_of_panel[j[i]]].name!r}: an electrode "
                            f"{d[i] * 1e3:.2f} mm from its surface is nearer than {self.clearance_ratio:g} of its panels "
                            f"({self.panel_size[j[i]] * 1e3:.2f} mm): the mesh is too coarse there")
+
+    def reduce(self, lo_m, hi_m, **options) -> ReducedResponse:
+        """The low-rank response for sources (emitters) in the box ``lo_m``..``hi_m`` (3,) [m]
+        (:class:`~electrolocation.twin.bem_response.ReducedResponse`: a direct reading in O(M r)
+        instead of the LU solve's O(M^2); ``rtol``, ``samples``, ``rng``)."""
+        return ReducedResponse(self, lo_m, hi_m, **options)
 
     # -- fixed carriage, many readings
     def carriage_table(self, tip_offsets_m, strength_v_m: float, x_m, y_m, *, chunk: int = 512) -> "CarriageTable":
@@ -258,10 +287,7 @@ class BemSolver:
         gx, gy = np.meshgrid(x, y, indexing="ij")
         xy = np.stack([gx.ravel(), gy.ravel()], axis=1)
         tips = np.asarray(tip_offsets_m, float)[None] + np.concatenate([xy, np.zeros((len(xy), 1))], axis=1)[:, None]
-        bad = self.inside(tips.reshape(-1, 3)).reshape(len(xy), 4).max(axis=1) >= 0
-        from scipy.spatial import cKDTree
-        d, j = cKDTree(self.centroids).query(tips.reshape(-1, 3))
-        bad |= (d < self.clearance_ratio * self.panel_size[j]).reshape(len(xy), 4).any(axis=1)
+        bad = ~self.clear_mask(tips.reshape(-1, 3)).reshape(len(xy), 4).all(axis=1)
         vals = np.full(len(xy), np.nan)
         good = np.flatnonzero(~bad)
         q = np.array([strength_v_m, -strength_v_m])
