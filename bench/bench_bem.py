@@ -19,9 +19,13 @@
   (``model = "dipole"``) in the same run: the 12.7 mm steel sphere (2,000 panels) and the capsule
   mesh (refined to the clearance rule); ``--field-model`` runs only this;
 - ``--convergence``: the sphere against the Legendre series by panel count, and the two-plane
-  image series by order (the tables of docs/bem.md).
+  image series by order (the tables of docs/bem.md);
+- ``--columns``: the refined column meshes (``column_body(fine_sections=...)``): the map's refused
+  poses under the clearance rule for each (no solve), and their self-convergence on the map's brass
+  column against a much finer mesh (``--columns-reference`` its sides, fine sides and growth).
 
     python bench/bench_bem.py [--repeats 3] [--map-step-mm 2] [--sphere-step-mm 2] [--convergence] [--field-model] [--reduced]
+    python bench/bench_bem.py --columns [--columns-reference 64 128 1.08]
 """
 
 from __future__ import annotations
@@ -115,6 +119,59 @@ def convergence(sw=0.016):
         print(label, {o: f"{np.abs(r - rows[16]).max() / peak:.1e}" for o, r in rows.items() if o != 16})
 
 
+COLUMN_MESHES = (("16 sides, growth 1.1 (the default)", {}), ("16, growth 1.05", dict(growth=1.05)),
+                 ("24, growth 1.05", dict(sections=24, growth=1.05)), ("16, fine 32, growth 1.1", dict(fine_sections=32)),
+                 ("16, fine 32, growth 1.05 (REFINED_COLUMN)", bem.REFINED_COLUMN),
+                 ("16, fine 64, growth 1.05", dict(fine_sections=64, growth=1.05)),
+                 ("32, fine 64, growth 1.05", dict(sections=32, fine_sections=64, growth=1.05)))
+
+
+def columns(reference=(64, 128, 1.08)):
+    """The refined columns: the map's refused poses per mesh, and the brass column's convergence."""
+    sc = load_scene("global-six-cylinders")
+    offs, d, ze = offsets(sc), sc.water_depth_m, -sc.electrodes.depth_m
+    step = 0.002
+    xs = np.arange(sc.workspace.x_min_m, sc.workspace.x_max_m + step / 2, step)
+    ys = np.arange(sc.workspace.y_min_m, sc.workspace.y_max_m + step / 2, step)
+    tips = carriage_tips(offs, np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)).reshape(-1, 3)
+    print(f"the map's {len(xs)} x {len(ys)} poses at 2 mm, refused by the clearance rule ({bem.MIN_CLEARANCE_RATIO:g} panel sizes)")
+    print("| six columns' mesh | panels | refused | a tip inside a column | too near |")
+    print("| --- | --- | --- | --- | --- |")
+    for label, cfg in COLUMN_MESHES:
+        bodies = bem.scene_bodies(sc, column_mesh=cfg)
+        cl = bem.Clearance(bodies, bem.MIN_CLEARANCE_RATIO)
+        ins = (cl.inside(tips) >= 0).reshape(-1, 4).any(axis=1)
+        bad = ~cl.clear_mask(tips).reshape(-1, 4).all(axis=1)
+        print(f"| {label} | {sum(len(b.faces) for b in bodies):,} | {bad.mean() * 100:.1f} % | {ins.mean() * 100:.1f} % | "
+              f"{(bad & ~ins).mean() * 100:.1f} % |")
+    col = next(o for o in sc.objects if o.name == "brass_16mm")
+    c, a = np.array(col.position_m[:2]), col.radius_m
+    gaps = np.array([1.5, 2.5, 4, 6, 9, 14]) * 1e-3
+    # the carriage placed so that sensor a stands at each gap from the surface, in two directions
+    t = np.array([offs + np.array([*(c + (a + g) * np.array([np.cos(th), np.sin(th)]) - offs[2, :2]), 0.0])
+                  for g in gaps for th in (0.0, 2.0)])
+
+    def read(cfg):
+        s = bem.BemSolver([bem.column_body("c", c, a, d, col.conductivity_s_per_m, focus_z_m=ze, **cfg)],
+                          sc.water_conductivity_s_per_m, planes=(0.0, -d), clearance_ratio=0.0)
+        v = s.perturbation(t[:, 2:4], t[:, 0:2], np.array([1.0, -1.0]), check=False)
+        dist, j = s._nearest_panel(t[:, 2])
+        return v[:, 0] - v[:, 1], s.panels, (dist / s.panel_size[j])[::2]
+
+    ns, nf, gr = reference
+    ref, nref, _ = read(dict(sections=int(ns), fine_sections=int(nf), growth=float(gr)))
+    peak = np.abs(ref).max()
+    print(f"\nbrass column (15.9 mm), sensor a at a gap from its surface (two directions), both planes: the "
+          f"largest difference from a {int(ns)}-sided mesh, {int(nf)} sides near the electrodes, growth {gr:g} "
+          f"({nref:,} panels), / the largest reading; (gap / panel size at 1.5 and 4 mm)")
+    print("| mesh (panels) | " + " | ".join(f"gap {g * 1e3:g} mm" for g in gaps) + " | gap / size |")
+    print("| --- " * (len(gaps) + 2) + "|")
+    for label, cfg in COLUMN_MESHES:
+        v, n, ratio = read(cfg)
+        e = np.abs(v - ref).reshape(len(gaps), 2).max(axis=1) / peak
+        print(f"| {label} ({n:,}) | " + " | ".join(f"{x * 100:.2f} %" for x in e) + f" | {ratio[0]:.2f}, {ratio[2]:.2f} |")
+
+
 def field_model_path(repeats: int) -> None:
     """Readings a second through FieldModel for a bem object, against Eq. 1's path in the same run:
     by direct solves (``bem_table=False``) and from the carriage table (built in a fresh cache
@@ -175,12 +232,18 @@ def main(argv=None):
     ap.add_argument("--convergence", action="store_true")
     ap.add_argument("--field-model", action="store_true", help="only the FieldModel path's readings a second")
     ap.add_argument("--reduced", action="store_true", help="only the one-object part (direct, reduced, table)")
+    ap.add_argument("--columns", action="store_true", help="the refined column meshes: refused poses, convergence")
+    ap.add_argument("--columns-reference", type=float, nargs=3, default=(64, 128, 1.08),
+                    metavar=("SIDES", "FINE", "GROWTH"), help="the reference mesh of --columns")
     args = ap.parse_args(argv)
     if args.convergence:
         convergence()
         return
     if args.field_model:
         field_model_path(args.repeats)
+        return
+    if args.columns:
+        columns(args.columns_reference)
         return
     rng = np.random.default_rng(0)
     r = args.repeats

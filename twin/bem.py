@@ -63,7 +63,8 @@ import scipy.linalg
 
 from electrolocation.twin.bem_kernels import (FAR_RATIO, PARALLEL_MIN, _assemble, _incident, _perturbation,  # noqa: F401
                                               _run, _winding)
-from electrolocation.twin.bem_mesh import (COLUMN_GROWTH, COLUMN_SECTIONS, BemBody, BemError,  # noqa: F401
+from electrolocation.twin.bem_mesh import (COLUMN_FINE_HALF_HEIGHT_M, COLUMN_GROWTH, COLUMN_SECTIONS,  # noqa: F401
+                                           REFINED_COLUMN, BemBody, BemError, Clearance, column_rings,
                                            _check_body, _check_overlaps, body_from_object, capsule_body,
                                            column_body, column_heights, cylinder_body, ellipsoid_body,
                                            geodesic_sphere, mesh_body, sphere_body)
@@ -92,15 +93,21 @@ def tip_offsets(scene) -> np.ndarray:
     return np.array([o[k] for k in ("emitter_pos", "emitter_neg", "sensor_a", "sensor_b")])
 
 
-def scene_solver(scene, *, panels: int = 2000, **solver_options) -> "BemSolver":
+def scene_bodies(scene, *, panels: int = 2000, column_mesh: dict | None = None) -> list:
+    """Every object of a scene as its :class:`BemBody` (:func:`body_from_object`; columns from the
+    floor to the surface, graded about the electrodes' depth, ``column_mesh`` their options)."""
+    return [body_from_object(o, panels=panels, depth_m=scene.water_depth_m, focus_z_m=-scene.electrodes.depth_m,
+                             column_mesh=column_mesh) for o in scene.objects]
+
+
+def scene_solver(scene, *, panels: int = 2000, column_mesh: dict | None = None, **solver_options) -> "BemSolver":
     """The solver of a :class:`~electrolocation.models.scene.Scene`'s objects: each through
     :func:`body_from_object` (columns graded about the electrodes' depth), in the scene's water, with
     the surface and floor as insulating planes when ``[tank] boundary_images`` is on (here the image
-    series to ``image_order``, not FieldModel's first mirrors; a scene with columns needs them on)."""
-    depth = scene.water_depth_m
-    bodies = [body_from_object(o, panels=panels, depth_m=depth, focus_z_m=-scene.electrodes.depth_m)
-              for o in scene.objects]
-    planes = (0.0, -depth) if scene.boundary_images else ()
+    series to ``image_order``, not FieldModel's first mirrors; a scene with columns needs them on).
+    ``column_mesh``: the columns' mesh options (:func:`column_body`; ``REFINED_COLUMN``)."""
+    bodies = scene_bodies(scene, panels=panels, column_mesh=column_mesh)
+    planes = (0.0, -scene.water_depth_m) if scene.boundary_images else ()
     return BemSolver(bodies, scene.water_conductivity_s_per_m, planes=planes, **solver_options)
 
 
@@ -182,10 +189,7 @@ class BemSolver:
         if not res < RESIDUAL_TOL:
             raise BemError(f"bodies {[b.name for b in bodies]}: the factorised solve does not converge "
                            f"(relative residual {res:.1e} > {RESIDUAL_TOL:.0e}): degenerate panels?")
-        self._closed = [np.ascontiguousarray(b.closed_triangles()) for b in bodies]
-        # each body's bounding box (a point outside it is outside the body: no winding sum)
-        self._boxes = [(t.reshape(-1, 3).min(axis=0), t.reshape(-1, 3).max(axis=0)) for t in self._closed]
-        self._tree = None
+        self._clearance = Clearance(bodies, self.clearance_ratio)
 
 
     @property
@@ -228,29 +232,15 @@ class BemSolver:
     # -- checks
     def inside(self, points) -> np.ndarray:
         """(N,) index of the body each point lies in, -1 for the water."""
-        pts = np.ascontiguousarray(np.asarray(points, float).reshape(-1, 3))
-        out = np.full(len(pts), -1)
-        for k, tri in enumerate(self._closed):
-            lo, hi = self._boxes[k]
-            cand = np.flatnonzero((out < 0) & ((pts >= lo) & (pts <= hi)).all(axis=1))   # outside its box: outside it
-            if len(cand):
-                w = _run(_winding, len(cand) // 4, np.ascontiguousarray(pts[cand]), tri)
-                out[cand[w > 0.5]] = k
-        return out
+        return self._clearance.inside(points)
 
     def _nearest_panel(self, pts):
-        """(distance, panel) of each point's nearest panel centroid (a k-d tree built once)."""
-        if self._tree is None:
-            from scipy.spatial import cKDTree
-            self._tree = cKDTree(self.centroids)
-        return self._tree.query(pts)
+        return self._clearance.nearest(pts)
 
     def clear_mask(self, points) -> np.ndarray:
         """(N,) whether each point lies in the water and ``clearance_ratio`` panel sizes or more from
         every panel's centroid (what :meth:`check_clear` accepts)."""
-        pts = np.asarray(points, float).reshape(-1, 3)
-        d, j = self._nearest_panel(pts)
-        return (self.inside(pts) < 0) & (d >= self.clearance_ratio * self.panel_size[j])
+        return self._clearance.clear_mask(points)
 
     def check_clear(self, points) -> None:
         """:class:`BemError` naming the object if a point (an electrode) lies inside one, or nearer its

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from electrolocation.models.scene import mesh_ellipsoid
-from electrolocation.twin.bem_kernels import _first_crossing, _winding
+from electrolocation.twin.bem_kernels import _first_crossing, _run, _winding
 
 
 class BemError(ValueError):
@@ -24,9 +24,24 @@ class BemError(ValueError):
 # electrodes' depth (square panels there). The induced charge spreads along the whole column (the
 # slab confines the current), so the far rings matter: with a tip 4 mm from a 15.9 mm brass column
 # the readings differ from a 24-sided, 1.1-growth mesh's by 0.8 % of the peak at (16, 1.1), 4 % at
-# (16, 1.25), 1.5 % at (24, 1.25); 0.5 % at (16, 1.1) at the clearance rule's 6.6 mm (docs/bem.md).
+# (16, 1.25), 1.5 % at (24, 1.25). Against a 15,000-panel mesh (64 sides, 128 by the electrodes,
+# growth 1.08) the default (16, 1.1) is 2.5 % off at 4 mm and 1.8 % at 6 mm, the clearance rule's
+# 6.6 mm: the 24-sided reference was not converged (docs/bem.md's refined-column table).
 COLUMN_SECTIONS = 16
 COLUMN_GROWTH = 1.1
+# A refined column (``column_body(fine_sections=...)``): the height about the electrodes' depth over
+# which its panels keep the fine sides and stay square [m]. A tip at a gap g from the surface sees
+# the charge it induces spread over a few g along the column; the clearance rule's gaps are 2-7 mm
+# (docs/bem.md's refined-column table).
+COLUMN_FINE_HALF_HEIGHT_M = 0.006
+# The refined column (``column_mesh=REFINED_COLUMN``): 32 sides within COLUMN_FINE_HALF_HEIGHT_M of the
+# electrodes' depth (panels of 2.2 mm on the 15.9 mm column, so the clearance rule refuses only 3.3
+# mm from its surface, against 6.6 mm at 16 sides), 16 beyond, the rings growing by 1.05: 1,472
+# panels for the 15.9 mm brass column, within 1.0 % of the peak of a 15,000-panel mesh at gaps of
+# 1.5-4 mm, 0.7 % at 6 mm, 0.4 % at 14 mm (docs/bem.md's refined-column table; the default mesh
+# 3.6 %, 2.5 %, 1.8 %, 1.1 % there; two such references differ by up to 0.3 %). The growth matters as much as the sides: the charge a tip induces
+# spreads along the whole column (the slab confines the current).
+REFINED_COLUMN = {"sections": 16, "fine_sections": 32, "growth": 1.05}
 @dataclass(frozen=True)
 class BemBody:
     """One object's surface: flat triangles (outward-oriented) and its conductivity.
@@ -50,6 +65,48 @@ class BemBody:
 
     def closed_triangles(self) -> np.ndarray:
         return self.vertices[np.concatenate([self.faces, self.closure])] if self.open else self.triangles()
+
+
+class Clearance:
+    """The clearance rule of a set of bodies, without their solve: a point is refused inside a body
+    or nearer a panel's centroid than ``clearance_ratio`` times the panel's size (its longest edge).
+    What :meth:`BemSolver.check_clear` applies; usable before any assembly (e.g. to count a map's
+    refused poses for a mesh)."""
+
+    def __init__(self, bodies, clearance_ratio: float):
+        tri = np.concatenate([b.triangles() for b in bodies])
+        edges = np.stack([tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 1], tri[:, 0] - tri[:, 2]], axis=1)
+        self.centroids, self.panel_size = tri.mean(axis=1), np.linalg.norm(edges, axis=2).max(axis=1)
+        self.clearance_ratio = float(clearance_ratio)
+        self._closed = [np.ascontiguousarray(b.closed_triangles()) for b in bodies]
+        # each body's bounding box (a point outside it is outside the body: no winding sum)
+        self._boxes = [(t.reshape(-1, 3).min(axis=0), t.reshape(-1, 3).max(axis=0)) for t in self._closed]
+        self._tree = None
+
+    def inside(self, points) -> np.ndarray:
+        """(N,) index of the body each point lies in, -1 for the water."""
+        pts = np.ascontiguousarray(np.asarray(points, float).reshape(-1, 3))
+        out = np.full(len(pts), -1)
+        for k, tri in enumerate(self._closed):
+            lo, hi = self._boxes[k]
+            cand = np.flatnonzero((out < 0) & ((pts >= lo) & (pts <= hi)).all(axis=1))
+            if len(cand):
+                w = _run(_winding, len(cand) // 4, np.ascontiguousarray(pts[cand]), tri)
+                out[cand[w > 0.5]] = k
+        return out
+
+    def nearest(self, points):
+        """(distance, panel) of each point's nearest panel centroid (a k-d tree built once)."""
+        if self._tree is None:
+            from scipy.spatial import cKDTree
+            self._tree = cKDTree(self.centroids)
+        return self._tree.query(np.asarray(points, float).reshape(-1, 3))
+
+    def clear_mask(self, points) -> np.ndarray:
+        """(N,) whether each point is accepted (in the water, far enough from every panel)."""
+        pts = np.asarray(points, float).reshape(-1, 3)
+        d, j = self.nearest(pts)
+        return (self.inside(pts) < 0) & (d >= self.clearance_ratio * self.panel_size[j])
 
 
 def geodesic_sphere(frequency: int) -> tuple[np.ndarray, np.ndarray]:
@@ -192,10 +249,83 @@ def column_heights(depth_m: float, step_m: float, focus_z_m: float | None = None
     return np.unique(np.concatenate([down, up]))
 
 
+def column_rings(depth_m: float, radius_m: float, focus_z_m: float, sections: int, growth: float,
+                 fine_sections: int, fine_half_height_m: float) -> list[tuple[float, int]]:
+    """(height, sides) of a refined column's rings from -D to 0: ``fine_sections`` sides and square
+    panels within ``fine_half_height_m`` of ``focus_z_m`` (the electrodes' depth), then the sides
+    halving ring by ring (square panels) down to ``sections``, then the rings' height growing by
+    ``growth`` a ring as in :func:`column_heights`."""
+    width = 2 * math.pi * radius_m / fine_sections
+
+    def side(length):
+        out, pos, h, n = [(0.0, fine_sections)], 0.0, width, fine_sections
+        while pos + h < length - 0.5 * h:
+            pos += h
+            if pos > fine_half_height_m:
+                if n > sections:                   # coarsen at once: square panels of twice the side
+                    n //= 2
+                    h = 2 * math.pi * radius_m / n
+                else:
+                    h *= growth
+            out.append((pos, n))
+        return out + [(length, n)]
+
+    down = [(focus_z_m - t, n) for t, n in side(depth_m + focus_z_m)][::-1]
+    up = [(focus_z_m + t, n) for t, n in side(-focus_z_m)]
+    return down + up[1:]
+
+
+def _graded_tube(rings):
+    """The side of a vertical cylinder whose rings (height, sides) may halve or double their sides
+    from one to the next (a band of three triangles per coarse side bridges them), outward faces;
+    each ring's polygon scaled to the circle's area as in :func:`_tube` (unit radius)."""
+    v, starts = [], []
+    for z, n in rings:
+        starts.append(len(v))
+        rad = math.sqrt(2 * math.pi / (n * math.sin(2 * math.pi / n)))
+        v += [(rad * math.cos(2 * math.pi * k / n), rad * math.sin(2 * math.pi * k / n), z) for k in range(n)]
+    f = []
+    for i in range(len(rings) - 1):
+        (_, n0), (_, n1) = rings[i], rings[i + 1]
+        lo = lambda k: starts[i] + k % n0          # noqa: E731
+        up = lambda k: starts[i + 1] + k % n1      # noqa: E731
+        if n1 == n0:
+            for k in range(n0):
+                f += [(lo(k), lo(k + 1), up(k + 1)), (lo(k), up(k + 1), up(k))]
+        elif n1 == 2 * n0:
+            for k in range(n0):
+                f += [(lo(k), lo(k + 1), up(2 * k + 1)), (lo(k), up(2 * k + 1), up(2 * k)),
+                      (lo(k + 1), up(2 * k + 2), up(2 * k + 1))]
+        elif n0 == 2 * n1:
+            for k in range(n1):
+                f += [(lo(2 * k), lo(2 * k + 1), up(k)), (lo(2 * k + 1), up(k + 1), up(k)),
+                      (lo(2 * k + 1), lo(2 * k + 2), up(k + 1))]
+        else:
+            raise ValueError(f"rings of {n0} and {n1} sides cannot be joined")
+    return np.array(v), np.array(f, dtype=np.int64), starts
+
+
 def column_body(name, xy_m, radius_m, depth_m, conductivity_s_per_m, *, sections: int = COLUMN_SECTIONS,
-                focus_z_m: float | None = None, growth: float = COLUMN_GROWTH) -> BemBody:
+                focus_z_m: float | None = None, growth: float = COLUMN_GROWTH, fine_sections: int | None = None,
+                fine_half_height_m: float = COLUMN_FINE_HALF_HEIGHT_M) -> BemBody:
     """A vertical column from the floor (z = -D) to the surface (z = 0): its side only, open at the
-    two insulating planes (use it with ``planes=(0, -D)``); rings graded about ``focus_z_m``."""
+    two insulating planes (use it with ``planes=(0, -D)``); rings graded about ``focus_z_m``.
+    ``fine_sections`` (a power-of-two multiple of ``sections``, with a focus): that many sides and
+    square panels within ``fine_half_height_m`` of the focus, coarsening away from it
+    (:func:`column_rings`), so that electrodes can come nearer under the clearance rule."""
+    if fine_sections is not None and fine_sections != sections:
+        ratio = fine_sections // sections
+        if focus_z_m is None or fine_sections % sections or ratio & (ratio - 1):
+            raise BemError(f"object {name!r}: fine_sections must be sections times a power of two, with a focus "
+                           f"(got {fine_sections}, {sections}, focus {focus_z_m})")
+        rings = column_rings(depth_m, radius_m, focus_z_m, sections, growth, fine_sections, fine_half_height_m)
+        v, f, starts = _graded_tube(rings)
+        v[:, :2] *= radius_m
+        nv, top, nb, nt = len(v), starts[-1], rings[0][1], rings[-1][1]
+        v = np.vstack([v, [[0, 0, -depth_m], [0, 0, 0.0]]])
+        caps = [(nv, (k + 1) % nb, k) for k in range(nb)] + [(nv + 1, top + k, top + (k + 1) % nt) for k in range(nt)]
+        v[:, :2] += np.asarray(xy_m, float)[:2]
+        return BemBody(name, v, f, float(conductivity_s_per_m), closure=np.array(caps, dtype=np.int64))
     step = 2 * math.pi * radius_m / sections
     zs = column_heights(depth_m, step, focus_z_m, growth)
     v, f = _tube(radius_m, zs, sections)
@@ -218,8 +348,8 @@ def mesh_body(name, path, scale_m, position_m, rotation, conductivity_s_per_m, *
     return BemBody(name, v @ r.T + np.asarray(position_m, float), f, float(conductivity_s_per_m))
 
 
-def body_from_object(obj, *, panels: int = 2000, depth_m: float | None = None,
-                     focus_z_m: float | None = None) -> BemBody:
+def body_from_object(obj, *, panels: int = 2000, depth_m: float | None = None, focus_z_m: float | None = None,
+                     column_mesh: dict | None = None) -> BemBody:
     """A :class:`~electrolocation.models.scene.SceneObject` as a surface.
 
     sphere: :func:`sphere_body` of ``panels``; ellipsoid: :func:`ellipsoid_body` (semi-axes along the
@@ -227,7 +357,9 @@ def body_from_object(obj, *, panels: int = 2000, depth_m: float | None = None,
     ``panels`` panels, in the pose the scene gives it (the loader's rotation is the scene's Euler
     rotation times the inertia axes, which are undone here); cylinder: :func:`column_body` from the
     floor to the surface (``depth_m`` needed), rings graded about ``focus_z_m`` (the electrodes'
-    depth, if given), for a solver with ``planes=(0, -depth_m)``.
+    depth, if given), for a solver with ``planes=(0, -depth_m)``; ``column_mesh`` its options
+    (:func:`column_body`'s ``sections``, ``growth``, ``fine_sections``, ``fine_half_height_m``; e.g.
+    ``REFINED_COLUMN``).
     """
     st = obj.conductivity_s_per_m
     if obj.shape == "sphere":
@@ -237,7 +369,8 @@ def body_from_object(obj, *, panels: int = 2000, depth_m: float | None = None,
     if obj.shape == "cylinder":
         if depth_m is None:
             raise BemError(f"object {obj.name!r}: a column needs the water depth (depth_m)")
-        return column_body(obj.name, obj.position_m[:2], obj.radius_m, depth_m, st, focus_z_m=focus_z_m)
+        return column_body(obj.name, obj.position_m[:2], obj.radius_m, depth_m, st, focus_z_m=focus_z_m,
+                           **(column_mesh or {}))
     if obj.shape == "mesh":
         import trimesh
         _, body_rot = mesh_ellipsoid(obj.mesh_file, scale_m=obj.mesh_scale)
