@@ -22,10 +22,12 @@
   image series by order (the tables of docs/bem.md);
 - ``--columns``: the refined column meshes (``column_body(fine_sections=...)``): the map's refused
   poses under the clearance rule for each (no solve), and their self-convergence on the map's brass
-  column against a much finer mesh (``--columns-reference`` its sides, fine sides and growth).
+  column against a much finer mesh (``--columns-reference`` its sides, fine sides and growth);
+  ``--columns-map``: the six-column map with those columns (8,960 panels) against the line dipoles.
 
     python bench/bench_bem.py [--repeats 3] [--map-step-mm 2] [--sphere-step-mm 2] [--convergence] [--field-model] [--reduced]
     python bench/bench_bem.py --columns [--columns-reference 64 128 1.08]
+    python bench/bench_bem.py --columns-map
 """
 
 from __future__ import annotations
@@ -172,6 +174,45 @@ def columns(reference=(64, 128, 1.08)):
         print(f"| {label} ({n:,}) | " + " | ".join(f"{x * 100:.2f} %" for x in e) + f" | {ratio[0]:.2f}, {ratio[2]:.2f} |")
 
 
+def columns_map(step_mm: float = 4.0) -> None:
+    """The six-column map with the default and the REFINED_COLUMN columns: set-up, the readings on a
+    pose grid by direct (LU) solves, against the line-dipole Eq. 1 path (FieldModel) on the same
+    valid poses, and the two meshes against each other where both accept the pose."""
+    sc = load_scene("global-six-cylinders")
+    fm = FieldModel(sc)
+    offs, k = offsets(sc), fm.k
+    step = step_mm * 1e-3
+    xs = np.arange(sc.workspace.x_min_m, sc.workspace.x_max_m + step / 2, step)
+    ys = np.arange(sc.workspace.y_min_m, sc.workspace.y_max_m + step / 2, step)
+    xy = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+    eq1 = fm.carriage_signal_v(xy)
+    out = {}
+    for label, mesh in (("default columns", None), ("REFINED_COLUMN", bem.REFINED_COLUMN)):
+        t = time.perf_counter()
+        solver = bem.scene_solver(sc, column_mesh=mesh)
+        setup = time.perf_counter() - t
+        ok = solver.clear_mask(carriage_tips(offs, xy).reshape(-1, 3)).reshape(-1, 4).all(axis=1)
+        t = time.perf_counter()
+        vals = np.full(len(xy), np.nan)
+        idx = np.flatnonzero(ok)
+        for i in range(0, len(idx), 256):
+            vals[idx[i:i + 256]] = direct(solver, offs, k, xy[idx[i:i + 256]])
+        solve = time.perf_counter() - t
+        peak = np.nanmax(np.abs(vals))
+        diff = np.abs(eq1[ok] - vals[ok])
+        print(f"global-six-cylinders, {label}: {solver.panels:,} panels, set-up {setup:.0f} s; {len(xs)} x {len(ys)} "
+              f"poses at {step_mm:g} mm, {(~ok).mean() * 100:.1f} % refused; {ok.sum()} readings by LU in {solve:.0f} s")
+        print(f"  Eq. 1 (line dipoles) against it over its valid poses: median |difference| {np.median(diff) / peak:.1e} "
+              f"of the BEM peak, max {diff.max() / peak:.2f}; BEM peak / Eq. 1 peak {peak / np.abs(eq1[ok]).max():.2f}")
+        out[label] = (vals, peak)
+        del solver
+    (a, pa), (b, pb) = out.values()
+    both = np.isfinite(a) & np.isfinite(b)
+    e = np.abs(a[both] - b[both]) / pb
+    print(f"  the two meshes at the {both.sum()} poses both accept: median |difference| {np.median(e):.1e}, max {e.max():.1e} "
+          f"of the refined peak")
+
+
 def field_model_path(repeats: int) -> None:
     """Readings a second through FieldModel for a bem object, against Eq. 1's path in the same run:
     by direct solves (``bem_table=False``) and from the carriage table (built in a fresh cache
@@ -233,6 +274,8 @@ def main(argv=None):
     ap.add_argument("--field-model", action="store_true", help="only the FieldModel path's readings a second")
     ap.add_argument("--reduced", action="store_true", help="only the one-object part (direct, reduced, table)")
     ap.add_argument("--columns", action="store_true", help="the refined column meshes: refused poses, convergence")
+    ap.add_argument("--columns-map", action="store_true", help="the six-column map with refined BEM columns "
+                    "against the line dipoles (4 mm poses; minutes)")
     ap.add_argument("--columns-reference", type=float, nargs=3, default=(64, 128, 1.08),
                     metavar=("SIDES", "FINE", "GROWTH"), help="the reference mesh of --columns")
     args = ap.parse_args(argv)
@@ -244,6 +287,9 @@ def main(argv=None):
         return
     if args.columns:
         columns(args.columns_reference)
+        return
+    if args.columns_map:
+        columns_map()
         return
     rng = np.random.default_rng(0)
     r = args.repeats

@@ -34,7 +34,7 @@ from electrolocation.twin.bem_mesh import BemError
 # tests hold 1e-4 of the peak.
 RESPONSE_RTOL = 1e-6
 # Sample sources drawn in the region (half uniform in its box, half near the bodies). 3,000 gave the
-# figures above (1,500 gave a basis of the same rank within 15 %); the rank (~200) is far below it.
+# figures above (1,500 gave a basis of the same rank within 15 %); the rank (~300) is far below it.
 RESPONSE_SAMPLES = 3000
 # "Near the bodies": the half of the samples within this distance of a panel's centroid [m], where the
 # incident field on the surface varies fastest (the carriage's tips come to 3 mm of the large spheres;
