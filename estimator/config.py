@@ -47,6 +47,9 @@ class EstimatorConfig:
     jitter: str = "fixed"              # "fixed" (jitter_mm after resampling, the paper's), "adaptive" (regularised kernel), "move" (resample-move)
     jitter_mm: float = 1.0             # the fixed jitter's sd (paper IV: 1 mm); > 0
     n_moves: int = 3                   # resample-move (jitter "move"): Metropolis-Hastings steps per particle after each resampling; >= 1
+    second_opinion_factor: float = 100.0   # resample-move: near a stop, a second cloud from the prior replaces the first if its
+                                           # estimate of p(readings) is this many times larger (100: Jeffreys' "decisive" Bayes
+                                           # factor, Theory of Probability 1961, app. B); >= 1 (1: the better-explaining cloud wins)
     resampler: str = "multinomial"     # "multinomial" (the paper's) or "systematic"
     paper_filter: bool = False         # the paper's plain update: no kernel smoothing, tempering or depletion guard
     gain_factors: tuple[float, ...] = (1.0,)   # amplifier gains to choose from, as factors of the scene's; 1 first (where a run starts)
@@ -68,6 +71,9 @@ class EstimatorConfig:
         for name in ("stop_spread_mm", "fail_error_mm", "jitter_mm"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ConfigError(f"{name} must be a finite number > 0, got {getattr(self, name)!r}")
+        if not (math.isfinite(self.second_opinion_factor) and self.second_opinion_factor >= 1):
+            raise ConfigError(f"second_opinion_factor must be a finite number >= 1 (how many times better the second "
+                              f"cloud explains the readings), got {self.second_opinion_factor!r}")
         for name in ("depth_sd_mm", "image_step_mm"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ConfigError(f"{name} must be a finite number >= 0 (0: off), got {getattr(self, name)!r}")

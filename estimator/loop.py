@@ -14,7 +14,7 @@ Beyond the paper (all off by default, where the loop is the paper's):
   posterior of every reading so far (Metropolis-Hastings moves after resampling); the estimate,
   P and the stop rule's cloud are taken after the moves, and when the spread is under the stop
   threshold a second cloud from the prior with every reading checks it first
-  (``ParticleFilter.second_opinion``).
+  (``MoveFilter.second_opinion``).
 * Gain switching: given a :class:`electrolocation.estimator.image.GainImages` instead of one
   image, each option is a move and a gain: the 16 positions once for every gain (option
   ``k`` is position ``k % 16`` at gain ``k // 16``). When the chosen gain differs from the
@@ -51,9 +51,9 @@ from electrolocation.estimator import crb
 from electrolocation.estimator.backend import BackendError
 from electrolocation.estimator.controllers import make_options
 from electrolocation.estimator.config import EstimatorConfig
-from electrolocation.estimator.depth import DepthFilter, bound_with_height, layers_of
+from electrolocation.estimator.depth import bound_with_height, layers_of
 from electrolocation.estimator.image import GainImages
-from electrolocation.estimator.particles import ParticleFilter
+from electrolocation.estimator.particles import Belief, make_filter
 from electrolocation.estimator.recorder import NullRecorder
 from electrolocation.estimator.stopping import should_stop
 
@@ -130,29 +130,35 @@ def as_gain_images(image) -> GainImages:
     return image if isinstance(image, GainImages) else GainImages.single(image)
 
 
+def filter_settings(config: EstimatorConfig) -> dict:
+    """The keywords ``config``'s filter class takes (:data:`electrolocation.estimator.particles.FILTERS`
+    ``[config.jitter]``): where an estimator setting reaches the filter. A new filter setting is
+    one entry here, beside its field in EstimatorConfig and its keyword in the class."""
+    settings = dict(n_particles=config.n_particles, resampler=config.resampler, compiled=config.compiled)
+    if config.jitter == "move":
+        return dict(settings, n_moves=config.n_moves, second_opinion_factor=config.second_opinion_factor)
+    plain = dict(smooth=False, temper_sigma=None, ess_min_frac=0.0) if config.paper_filter else {}
+    return dict(settings, jitter_m=config.jitter_m, **plain)
+
+
 def new_filter(image, prior, rng: np.random.Generator, config: EstimatorConfig = EstimatorConfig(), *,
-               clutter=None) -> ParticleFilter:
+               clutter=None) -> Belief:
     """The particle filter a run starts from: M particles uniform over ``prior``, drawn from ``rng``,
-    with ``config``'s jitter and filter settings and ``clutter``'s likelihood. ``image``: an
-    ElectricImage, or a GainImages (gain switching; the filter holds the first gain's image).
-    Gain switching with known clutter is refused (ValueError) before anything is drawn."""
+    with ``config``'s filter and its settings (:func:`filter_settings`) and ``clutter``'s likelihood.
+    ``image``: an ElectricImage, or a GainImages (gain switching; the filter holds the first gain's
+    image). Gain switching with known clutter is refused (ValueError) before anything is drawn."""
     images = as_gain_images(image)
     if len(images) > 1 and clutter is not None and clutter.mode == "known":
         raise ValueError("gain switching with known clutter is not supported: the clutter's reading is "
                          "computed at the scene's gain only; use one gain, or clutter 'ignore'/'unknown'")
-    plain = dict(smooth=False, temper_sigma=None, ess_min_frac=0.0) if config.paper_filter else {}
     if config.depth_sd_m > 0:
         for im in images.images:
             layers_of(im)                          # every gain's image has its layers, before anything is drawn
-        return DepthFilter(images.images[0], prior, rng, depth_sd_m=config.depth_sd_m,
-                           n_particles=config.n_particles, jitter_m=config.jitter_m, resampler=config.resampler,
-                           jitter=config.jitter, n_moves=config.n_moves, clutter=clutter, **plain)
-    return ParticleFilter(images.images[0], prior, rng, n_particles=config.n_particles, jitter_m=config.jitter_m,
-                          resampler=config.resampler, jitter=config.jitter, n_moves=config.n_moves, clutter=clutter,
-                          compiled=config.compiled, **plain)
+    return make_filter(images.images[0], prior, rng, kind=config.jitter, depth_sd_m=config.depth_sd_m,
+                       clutter=clutter, **filter_settings(config))
 
 
-def sense_update(backend, pf: ParticleFilter, here_xy_m, config: EstimatorConfig = EstimatorConfig(), *,
+def sense_update(backend, pf: Belief, here_xy_m, config: EstimatorConfig = EstimatorConfig(), *,
                  image=None) -> Sensed:
     """Measure where the carriage is (``config.n_readings`` readings), update the belief, resample.
     ``image``: the image of the gain the backend is at now (gain switching); None weighs the
@@ -166,7 +172,7 @@ def sense_update(backend, pf: ParticleFilter, here_xy_m, config: EstimatorConfig
     if pf.jitter == "move":           # the moved cloud is the posterior of the readings; the weighted one only its proposal
         particles = pf.particles
         weights, estimate, cov = pf.moments()
-        # near a stop, a second cloud from the prior with every reading (ParticleFilter.second_opinion)
+        # near a stop, a second cloud from the prior with every reading (MoveFilter.second_opinion)
         if np.sqrt(max(np.trace(cov), 0.0)) <= config.stop_spread_m and pf.second_opinion():
             pf.resample()
             particles = pf.particles
@@ -187,7 +193,7 @@ def stop_reached(spread_m: float, config: EstimatorConfig = EstimatorConfig(), p
     return bool(should_stop(config.stop_rule, spread_m, config.stop_spread_m, particles_m, weights))
 
 
-def choose_move(pf: ParticleFilter, here_xy_m, limits, controller, rng: np.random.Generator, images=None):
+def choose_move(pf: Belief, here_xy_m, limits, controller, rng: np.random.Generator, images=None):
     """Draw the 16 options around the carriage and let ``controller`` pick.
 
     Returns (options, Decision, gain index). With ``images`` a GainImages of more than one gain,

@@ -22,8 +22,9 @@ of the readings before the last update (``_prev_ll``) and of the last's (``_last
   clutter's ``unknown`` mode, is the way to doubt readings). A reading no particle explains within
   ``MOVE_LOST_SIGMA`` sd (:func:`~electrolocation.estimator.likelihood.least_misfit`; Gaussian
   likelihood only) starts the cloud again from the prior with every reading;
-  :meth:`MoveFilter.second_opinion` does the same on request and keeps whichever cloud explains
-  the readings better (their estimates of p(readings), ``log_evidence``).
+  :meth:`MoveFilter.second_opinion` does the same on request and keeps the fresh cloud if it
+  explains the readings ``second_opinion_factor`` (100) times better (their estimates of
+  p(readings), ``log_evidence``).
 * The loop takes the estimate, P and the stop rule's cloud after the moves.
 
 ``compiled=True``: the likelihood of every reading at the proposals by one image lookup and the
@@ -46,8 +47,9 @@ MOVE_SCALE_SQ = 2.38 ** 2
 MOVE_ESS_FRAC = 0.5       # a tempering stage keeps at least half of M effective (the usual choice)
 MOVE_MAX_STAGES = 30      # then the rest of the reading's likelihood is taken at once
 MOVE_LOST_SIGMA = 5.0     # a reading no particle explains within this many sd: the cloud has lost the target
-# a second cloud replaces the first if it explains the readings 100x better
-MOVE_EVIDENCE_MARGIN = float(np.log(100.0))
+# a second cloud replaces the first if it explains the readings this many times better (the
+# default of EstimatorConfig.second_opinion_factor, where its source and range are)
+SECOND_OPINION_FACTOR = 100.0
 
 
 def _filter_kernels():
@@ -62,11 +64,16 @@ class MoveFilter(Belief):
     jitter = "move"
     truncated_height_prior = True          # the moves' prior density is the truncated normal
 
-    def __init__(self, image: ElectricImage, prior, rng: np.random.Generator, *, n_moves: int = 3, **kw):
+    def __init__(self, image: ElectricImage, prior, rng: np.random.Generator, *, n_moves: int = 3,
+                 second_opinion_factor: float = SECOND_OPINION_FACTOR, **kw):
         if int(n_moves) < 1:
             raise ValueError(f"MoveFilter: n_moves must be >= 1, got {n_moves!r}")
+        if not (np.isfinite(second_opinion_factor) and second_opinion_factor >= 1):
+            raise ValueError(f"MoveFilter: second_opinion_factor must be >= 1, got {second_opinion_factor!r}")
         super().__init__(image, prior, rng, **kw)
         self.n_moves = int(n_moves)
+        # log of how many times better a second cloud must explain the readings to replace this one
+        self.evidence_margin = float(np.log(second_opinion_factor))
         # every update's (carriage (2,), finite readings, image)
         self.history: list[tuple[np.ndarray, np.ndarray, ElectricImage]] = []
         self.move_acceptance = float("nan")              # the last resampling's acceptance rate
@@ -204,12 +211,12 @@ class MoveFilter(Belief):
         A cloud that lost the target's mode early (resampling can empty a mode that later readings
         favour, and moves do not jump between modes) explains the readings far less well than one
         that has it: the second cloud replaces this one if its estimate of p(readings) is larger by
-        a factor ``exp(MOVE_EVIDENCE_MARGIN)``. Returns whether it did."""
+        a factor ``second_opinion_factor`` (100). Returns whether it did."""
         if not self.history:
             return False
         kept = self._kept()
         fallback = self._from_the_prior()
-        if not fallback and self.log_evidence > kept["log_evidence"] + MOVE_EVIDENCE_MARGIN:
+        if not fallback and self.log_evidence > kept["log_evidence"] + self.evidence_margin:
             self.n_second_opinions += 1
             return True
         for k, v in kept.items():
