@@ -41,7 +41,9 @@ from electrolocation.lab.figures import plot_images
 from electrolocation.lab.figures_loc import plot_summary
 from electrolocation.lab.outputs import json_text
 from electrolocation.lab.recording import trial_rrd_path
-from electrolocation.lab.stats import CONTROLLER_ORDER, counted, stop_words, table_rows, to_csv, to_markdown
+from electrolocation.lab.stats import (
+    CONTROLLER_ORDER, RULE_OF_SETTINGS, counted, rule_in_force, table_rows, to_csv, to_markdown,
+)
 from electrolocation.lab.trial import TrialSpec, condition_scene, gain_image_path, run_spec
 from electrolocation.models.scene import load_scene
 from electrolocation.twin.field import field_metadata
@@ -425,11 +427,10 @@ def run_table(conditions, out_dir, *, configs=None, arms=None, table: str = "tab
     rows = table_rows(recs, controllers=columns, by=by)
     title = {"table1": "Table I: target electrolocation", "table2": "Table II: global localisation"}.get(table, table)
     paths = {"md": out / f"{table}.md", "csv": out / f"{table}.csv"}
-    rules = {(a.config.stop_rule, a.config.stop_spread_mm) for a in arms}
-    stop = (None if rules == {("trace", 10.0)} else stop_words(*rules.pop()) if len(rules) == 1
-            else "by its configuration's stop rule")
+    rules = {(a.config.stop_rule, a.config.stop_spread_mm, a.config.max_steps, a.config.fail_error_mm) for a in arms}
+    rule = rule_in_force(arms[0].config) if len(rules) == 1 else RULE_OF_SETTINGS
     md = to_markdown(rows, title=f"{title} (backend {backend}, {counted(trials, 'start')} per condition and controller)",
-                     table=table, stop=stop)
+                     table=table, rule=rule)
     if failures:
         md += (f"\n{len(failures)} trial(s) could not be run and are not counted above; "
                f"see failed.jsonl (`--resume` retries them).\n")

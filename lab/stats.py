@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from electrolocation.estimator.config import EstimatorConfig
+
 CONTROLLER_ORDER = ("random-walk", "min-variance")
 SHORT = {"random-walk": "rnd wlk", "min-variance": "min var", "expected-variance": "exp var",
          "info-gain": "info gain"}
@@ -112,8 +114,7 @@ def describe(condition: str) -> tuple[str, str]:
     return condition, ""
 
 
-SUCCESS_RULE = ("A trial succeeds if it stops (sqrt(trace P) <= 10 mm) within 35 steps with its estimate "
-                "within 15 mm of the truth; otherwise it is a failure (paper V-D, VI-B).")
+_PAPER = EstimatorConfig()        # the paper's protocol: its stop, step limit and error bound
 
 
 def stop_words(stop_rule: str, stop_mm: float) -> str:
@@ -122,12 +123,35 @@ def stop_words(stop_rule: str, stop_mm: float) -> str:
     return words + (" and the cloud is one mode" if stop_rule == "unimodal" else "")
 
 
-def success_rule(stop: str | None = None) -> str:
-    """The success rule's sentence; ``stop``: the run's stop rule in words (default: the paper's)."""
-    if stop is None:
+SUCCESS_RULE = (f"A trial succeeds if it stops ({stop_words(_PAPER.stop_rule, _PAPER.stop_spread_mm)}) within "
+                f"{_PAPER.max_steps} steps with its estimate within {_PAPER.fail_error_mm:g} mm of the truth; "
+                f"otherwise it is a failure (paper V-D, VI-B).")
+# for a command's help, where the settings are not known yet: the rule is that of the settings in force
+RULE_OF_SETTINGS = (f"A trial succeeds if it stops by the stop rule of its settings within their max_steps steps "
+                    f"with its estimate within their fail_error_mm of the truth; otherwise it is a failure (paper "
+                    f"V-D, VI-B: {stop_words(_PAPER.stop_rule, _PAPER.stop_spread_mm)}, {_PAPER.max_steps} steps, "
+                    f"{_PAPER.fail_error_mm:g} mm).")
+
+
+def success_rule(stop: str | None = None, *, max_steps: int = _PAPER.max_steps,
+                 fail_error_mm: float = _PAPER.fail_error_mm) -> str:
+    """The success rule's sentence; ``stop``: the run's stop rule in words (default: the paper's),
+    ``max_steps`` and ``fail_error_mm`` the run's (default: the paper's). The paper's rule is
+    :data:`SUCCESS_RULE`; :func:`rule_in_force` is a config's."""
+    paper = (max_steps, fail_error_mm) == (_PAPER.max_steps, _PAPER.fail_error_mm)
+    if stop is None and paper:
         return SUCCESS_RULE
-    return (f"A trial succeeds if it stops ({stop}) within 35 steps with its estimate within 15 mm of the "
-            f"truth; otherwise it is a failure (paper V-D, VI-B, with this run's stop rule).")
+    stop = stop_words(_PAPER.stop_rule, _PAPER.stop_spread_mm) if stop is None else stop
+    return (f"A trial succeeds if it stops ({stop}) within {max_steps} steps with its estimate within "
+            f"{fail_error_mm:g} mm of the truth; otherwise it is a failure (paper V-D, VI-B, with this run's "
+            f"{'stop rule' if paper else 'rules'}).")
+
+
+def rule_in_force(config: EstimatorConfig) -> str:
+    """The success rule of a run with ``config`` (the paper's sentence for the paper's rules)."""
+    paper_stop = (config.stop_rule, config.stop_spread_mm) == (_PAPER.stop_rule, _PAPER.stop_spread_mm)
+    return success_rule(None if paper_stop else stop_words(config.stop_rule, config.stop_spread_mm),
+                        max_steps=config.max_steps, fail_error_mm=config.fail_error_mm)
 
 
 _CRB_RULE = ("Error/CRB: a trial's error over the Cramer-Rao bound of its readings at the truth (crb_mm; "
@@ -136,10 +160,12 @@ _STAT_RULE = ("Mean error and mean steps: over the starts where every controller
               "medians: over all trials, failures included.")
 
 
-def to_markdown(rows, *, title: str = "", table: str = "table1", stop: str | None = None) -> str:
+def to_markdown(rows, *, title: str = "", table: str = "table1", stop: str | None = None,
+                rule: str | None = None) -> str:
     """A Table I-style table (target and water columns) or, for ``table="table2"``, a Table II-style
-    one (the map localisation: no target or water), each with its own legend. ``stop``: the run's
-    stop rule in words, where it is not the paper's (:func:`stop_words`)."""
+    one (the map localisation: no target or water), each with its own legend. ``rule``: the run's
+    success rule (:func:`rule_in_force`); or ``stop``, its stop rule in words where it is not the
+    paper's (:func:`stop_words`), with the paper's step limit and error bound."""
     out = [title, ""] if title else []
     stats = ("| Success trials (failures) | Mean error [mm] | Median error [mm] | Mean steps | Median steps "
              "| Median error/CRB |")
@@ -155,7 +181,7 @@ def to_markdown(rows, *, title: str = "", table: str = "table1", stop: str | Non
         else:
             tgt, water = ("Overall", "") if r.condition == "overall" else describe(r.condition)
             out.append(f"| {tgt} | {water} | {cells}")
-    out += ["", success_rule(stop) + " " + _STAT_RULE + " " + _CRB_RULE]
+    out += ["", (rule or success_rule(stop)) + " " + _STAT_RULE + " " + _CRB_RULE]
     if table == "table2":
         out.append("Global localisation (paper VI-C): the carriage localises itself against the six-cylinder "
                    "map; the error is that of the estimated map origin.")

@@ -15,7 +15,7 @@ from electrolocation.estimator.config import EstimatorConfig
 from electrolocation.lab.args import int_at_least
 from electrolocation.lab.outputs import json_text
 from electrolocation.lab.profiles import add_config_arguments, settings_from_args
-from electrolocation.lab.stats import SUCCESS_RULE, counted
+from electrolocation.lab.stats import RULE_OF_SETTINGS, counted, rule_in_force
 
 ENV_DEFAULT = "electrolocation/Localise-v0"
 POLICY_HELP = ("a baseline (random-walk, min-variance, expected-variance, info-gain), module:callable (a policy "
@@ -27,7 +27,7 @@ def add_commands(sub) -> None:
     p = sub.add_parser("evaluate", help="run policies on the Gymnasium environment; Table I-style statistics",
                        description="Run each POLICY for --episodes episodes of a Gymnasium environment (episode i "
                                    "with seed --seed + i, the streams of `locate --seed`) and write Table I-style "
-                                   "statistics. " + SUCCESS_RULE + " Needs gymnasium: pip install "
+                                   "statistics. " + RULE_OF_SETTINGS + " Needs gymnasium: pip install "
                                    "'electrolocation[gym]'.")
     p.add_argument("policies", nargs="+", metavar="POLICY", help=POLICY_HELP)
     p.add_argument("--env", default=ENV_DEFAULT, metavar="ID",
@@ -162,7 +162,8 @@ def cmd_evaluate(args) -> int:
     seeds = f"seed {args.seed}" if args.episodes == 1 else f"seeds {args.seed}..{args.seed + args.episodes - 1}"
     md = to_markdown(rows, title=f"{args.env} on {scene}: {counted(args.episodes, 'episode')} per policy ({seeds}), "
                                  f"backend {args.backend}, M = {kwargs['n_particles']}",
-                     table="table2" if args.env.endswith("MapLocalise-v0") else "table1")
+                     table="table2" if args.env.endswith("MapLocalise-v0") else "table1",
+                     rule=rule_in_force(settings_from_args(args).config))
     if failures:
         md += f"\n{len(failures)} episode(s) could not be run and are not counted above: {failures[0].reason}\n"
     lines = "".join(json_text(r) + "\n" for r in recs)

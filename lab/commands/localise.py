@@ -10,7 +10,7 @@ from electrolocation.lab.args import (add_backend_argument, add_ideal_argument, 
                                       int_at_least, parse_xy_mm, scene_from_args)
 from electrolocation.lab.outputs import json_text
 from electrolocation.lab.profiles import add_config_arguments, describe_profiles, settings_from_args
-from electrolocation.lab.stats import counted, success_rule
+from electrolocation.lab.stats import RULE_OF_SETTINGS, counted
 
 IMAGE_HELP = ("electric image: 'model' (the field solver's, the paper's future-work option), 'record' "
               "(survey the grid with this backend first), or an npz from 'electrolocate image' (it must have "
@@ -22,7 +22,7 @@ VERDICT_EXIT = (" A FAILURE is a result, not a failed run: the exit status is 0 
 
 
 # the stop rule in force is the settings' (each profile's below), not the paper's alone
-STOPS_BY_RULE = success_rule("by the stop rule of its settings")
+STOPS_BY_RULE = RULE_OF_SETTINGS
 
 
 def add_commands(sub) -> None:

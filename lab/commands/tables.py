@@ -8,7 +8,7 @@ from pathlib import Path
 from electrolocation.lab.args import (add_backend_argument, add_ideal_argument, add_recording_arguments, check_common,
                                       int_at_least)
 from electrolocation.lab.profiles import add_config_arguments, settings_from_args
-from electrolocation.lab.stats import success_rule
+from electrolocation.lab.stats import RULE_OF_SETTINGS
 
 
 def _add_run_arguments(p, *, out_required: bool = False, out_default: str | None = None) -> None:
@@ -29,7 +29,7 @@ def _add_run_arguments(p, *, out_required: bool = False, out_default: str | None
 
 
 # the stop rule in force is the settings' (each profile's below), not the paper's alone
-STOPS_BY_RULE = success_rule("by the stop rule of its settings")
+STOPS_BY_RULE = RULE_OF_SETTINGS
 
 
 def add_commands(sub) -> None:
