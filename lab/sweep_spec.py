@@ -7,7 +7,7 @@ A sweep file (TOML) looks like::
     scene = "large-delrin-fresh"        # built-in name, or a path relative to this file
     controllers = ["random-walk", "min-variance"]   # any of the CLI's: also expected-variance, info-gain
     method = "fast"                     # or "exact": min-variance's, expected-variance's, info-gain's
-    particles = [2500]
+    particles = [2500]                  # default: EstimatorConfig's n_particles (the paper's 2500)
     trials = 20                         # start positions per cell, the same in every cell
     seeds = [0]                         # each seed draws its own set of starts
     backend = "twin"                    # where images are recorded and trials run
@@ -40,10 +40,10 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from electrolocation.estimator.config import KEYS, ConfigError, EstimatorConfig
-from electrolocation.estimator.controllers import CONTROLLERS    # the same controllers as every command
+from electrolocation.estimator.controllers import CONTROLLERS, METHODS    # the same controllers as every command
 from electrolocation.models.scene import IMPERFECTION_KEYS, Scene, SceneError, builtin_scenes, load_scene
 
-METHODS = ("fast", "exact")
+_PAPER = EstimatorConfig()           # a sweep's defaults: the paper's (the [sweep] table's particles and method)
 ESTIMATOR = "estimator."             # grid keys of the estimator's settings
 
 
@@ -202,10 +202,10 @@ def parse_sweep(text: str, source: str = "<string>") -> Sweep:
                                             "method = \"exact\" (as --method exact everywhere else)")
         if c not in CONTROLLERS:
             raise fail("sweep.controllers", f"unknown controller {c!r}; expected one of {list(CONTROLLERS)}")
-    method = sw.get("method", "fast")
+    method = sw.get("method", _PAPER.method)
     if method not in METHODS:
         raise fail("sweep.method", f"expected one of {list(METHODS)}, got {method!r}")
-    particles = tuple(sw.get("particles", [2500]))
+    particles = tuple(sw.get("particles", [_PAPER.n_particles]))
     if not particles or not all(isinstance(m, int) and not isinstance(m, bool) and m >= 10 for m in particles):
         raise fail("sweep.particles", f"expected whole numbers >= 10, got {list(particles)!r}")
     trials = sw.get("trials", 10)
