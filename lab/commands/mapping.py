@@ -11,6 +11,9 @@ from electrolocation.lab.args import (add_backend_argument, add_recording_argume
 from electrolocation.lab.outputs import json_text
 from electrolocation.lab.stats import counted
 
+# the map's explorers: lab.mapping.MAP_CONTROLLERS, written here so that --help does not load the map
+EXPLORERS = ("information", "raster")
+
 
 def add_commands(sub) -> None:
     p = sub.add_parser("scene", help="a scene's objects and clutter tables; --expand writes every object out",
@@ -31,9 +34,12 @@ def add_commands(sub) -> None:
                                    "matched precision/recall at 15 mm.")
     p.add_argument("scene", metavar="SCENE", help="built-in scene name or path to a TOML file")
     p.add_argument("--max-objects", type=int_at_least(1), default=10, help="most objects to report (default 10)")
-    p.add_argument("--controller", choices=("information", "raster"), default="information",
-                   help="exploration: 'information' (each move the candidate of most expected information, "
-                        "default) or 'raster' (a boustrophedon, the baseline)")
+    p.add_argument("--explorer", choices=EXPLORERS, default=None,
+                   help="how the map is explored: 'information' (each move the candidate of most expected "
+                        "information, default) or 'raster' (a boustrophedon, the baseline)")
+    # the former name, kept for the scripts that use it: elsewhere --controller is the estimator's
+    p.add_argument("--controller", dest="old_explorer", choices=EXPLORERS, default=None,
+                   help="the former name of --explorer (works, with a warning)")
     p.add_argument("--steps", type=int_at_least(2), default=150,
                    help="readings at most for 'information' (default 150)")
     p.add_argument("--spacing-mm", type=float, default=20.0,
@@ -97,6 +103,18 @@ def object_line(o: dict) -> str:
     return f"{where}  {what}"
 
 
+def explorer_of(args) -> str:
+    """--explorer, or its former name --controller with one warning line; both given: refused."""
+    from electrolocation.estimator.backend import UsageError
+    if args.old_explorer is None:
+        return args.explorer or EXPLORERS[0]
+    if args.explorer is not None:
+        raise UsageError("map: --controller is the former name of --explorer; give --explorer alone")
+    print(f"warning: map --controller is now --explorer (--controller is the estimator's elsewhere); "
+          f"use --explorer {args.old_explorer}", file=sys.stderr)
+    return args.old_explorer
+
+
 def cmd_map(args) -> int:
     from electrolocation.estimator.backend import UsageError
     from electrolocation.lab.backends import build_backend, streams
@@ -107,6 +125,7 @@ def cmd_map(args) -> int:
     from electrolocation.models.scene import load_scene
     scene = load_scene(args.scene)
     check_common(args)
+    explorer = explorer_of(args)
     if args.png:
         check_output_file("--png", args.png)
     if not (np.isfinite(args.spacing_mm) and 2.0 <= args.spacing_mm <= 100.0):
@@ -114,7 +133,7 @@ def cmd_map(args) -> int:
     start = scene.workspace.center_m if args.start is None else args.start
     if not bool(scene.workspace.contains(start)):
         raise UsageError(f"--start {start[0] * 1e3:g},{start[1] * 1e3:g}: outside the workspace of scene {scene.name!r}")
-    config = MapConfig(controller=args.controller, max_objects=args.max_objects, max_steps=args.steps,
+    config = MapConfig(controller=explorer, max_objects=args.max_objects, max_steps=args.steps,
                        raster_spacing_m=args.spacing_mm * 1e-3)
     atoms = map_dictionary(scene)
     _, backend_rng, rng = streams(args.seed)
@@ -139,13 +158,13 @@ def cmd_map(args) -> int:
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
     if args.png:
-        title = f"{scene.name}: {len(result.objects)} found, {counted(result.steps, 'reading')} ({args.controller})"
+        title = f"{scene.name}: {len(result.objects)} found, {counted(result.steps, 'reading')} ({explorer})"
         where, ok = save_or_rescue(lambda p: plot_map(result, placed, p, title=title), args.png, "the --png figure")
         code = 0 if ok else 1
     if args.json:
         print(json_text(out))
     else:
-        print(f"{scene.name} / {args.controller} / backend {args.backend}: {len(out['objects'])} object(s) found "
+        print(f"{scene.name} / {explorer} / backend {args.backend}: {len(out['objects'])} object(s) found "
               f"in {counted(out['steps'], 'reading')}")
         for o in out["objects"]:
             print("  " + object_line(o))
