@@ -9,8 +9,8 @@ with one line naming both. A config is written as a flat TOML table or dict of t
 are in mm where a person writes them and converted once, here (the ``*_m`` properties).
 
 Adding a setting: a field here (default, comment with its source and range, a rule in
-``__post_init__`` if it needs one), and the code that uses it (``estimator.loop.new_filter`` for
-the filter's). The command line (``--set``), the profiles, ``run.json``, ``--resume``'s comparison
+``__post_init__`` if it needs one), and the code that uses it (for a filter's, its class's keyword
+and one entry in ``estimator.loop.filter_settings``). The command line (``--set``), the profiles, ``run.json``, ``--resume``'s comparison
 and the sweep's grid all take it from this schema.
 """
 
