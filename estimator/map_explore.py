@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from electrolocation.estimator.map_dictionary import Atoms
-from electrolocation.estimator.map_model import PRIOR_AMPLITUDE, design
+from electrolocation.estimator.map_model import PRIOR_AMPLITUDE, design, object_gradient
 
 
 def amplitude_variances(a_levels, sigma_v: float, prior_sd: float = PRIOR_AMPLITUDE) -> np.ndarray:
@@ -23,7 +23,7 @@ def information_gain(options_xy_m, atoms: Atoms, grid_xy_m, variances, found, *,
     for o in found:
         if not np.all(np.isfinite(o.cov_m2)):
             continue
-        j = o.amplitude * atoms.gradient(o.level, o.xy_m[None, :] - opts, yaw_rad=o.yaw_rad)     # (K, 2)
+        j = o.amplitude * object_gradient(atoms, o, o.xy_m[None, :] - opts, o.yaw_rad)     # (K, 2)
         # log det(I + P j j^T / s^2) = log(1 + j^T P j / s^2)
         pin += 0.5 * np.log1p(np.einsum("ki,ij,kj->k", j, o.cov_m2, j) / sigma_v ** 2)
     return explore + pin

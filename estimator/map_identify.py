@@ -7,19 +7,23 @@ import numpy as np
 
 from electrolocation.estimator.map_dictionary import Atoms
 from electrolocation.estimator.map_model import (EXTRA_PARAMETER_CHI2, TOP_ATOMS, FoundObject, _solve, class_name,
-                                                 neighbours, object_size_m, predict, rank_atoms)
+                                                 neighbours, object_depth_m, object_size_m, predict,
+                                                 rank_atoms)
 
 
-def identify(objects, atoms: Atoms, c, z, sd, rail_v, box, *, top: int = TOP_ATOMS) -> list[FoundObject]:
+def identify(objects, atoms: Atoms, c, z, sd, rail_v, box, *, top: int = TOP_ATOMS, only=None) -> list[FoundObject]:
     """Each object's class, size, depth and yaw with their sd: the joint fit with the object's atom
     replaced by each of the atoms :func:`rank_atoms` puts first at its position (the other objects
     refitted too), weighted by exp(-chi^2 / 2) (a capsule's yaw costs EXTRA_PARAMETER_CHI2, uniform
     prior over the atoms tried): P(class) is the weight of its atoms; the size's and depth's mean and
     sd are over the atoms, each with its Fisher sd (the size's from the amplitude's); the yaw's is the
-    Fisher sd of the best capsule fit."""
+    Fisher sd of the best capsule fit. ``objects`` is the whole model (every atom the fit kept);
+    ``only``: the indices of those to identify (default all), the others staying in the model."""
     objects = list(objects)
     _, chi2_o, _ = _solve(objects, atoms, c, z, sd, rail_v, box)
     for k, o in enumerate(objects):
+        if only is not None and k not in only:
+            continue
         others = objects[:k] + objects[k + 1:]
         free = np.abs(z) < rail_v - 1e-6
         r = (z - predict(others, atoms, c, rail_v))[free]
@@ -53,12 +57,13 @@ def identify(objects, atoms: Atoms, c, z, sd, rail_v, box, *, top: int = TOP_ATO
         chosen = class_name(atoms.entries[o.level], o.amplitude)
         same = [(wi, r_) for wi, r_ in zip(w, rows) if class_name(atoms.entries[r_[1]], r_[2].amplitude) == chosen]
         ws = np.array([s[0] for s in same])
-        ws = ws / ws.sum()
+        # all of the chosen class's weight underflowed (an alternative is far better): its atoms alike
+        ws = ws / ws.sum() if ws.sum() > 0 else np.full(len(ws), 1.0 / len(ws))
         ds = np.array([s[1][3] for s in same])
         dsd = np.array([s[1][4] for s in same])
         d_mean = float(ws @ ds)
         d_var = float(ws @ (np.where(np.isfinite(dsd), dsd, 0.0) ** 2 + (ds - d_mean) ** 2))
-        depths = np.array([atoms.entries[s[1][1]].depth_m for s in same])
+        depths = np.array([object_depth_m(atoms, s[1][2]) for s in same])
         # the dictionary's depth steps: the truth is anywhere between the chosen atom's neighbours'
         # midpoints, uniformly (variance (half their span)^2 / 12), and the size moves with it
         up, down = (alts[lv][0] if lv is not None else o for lv in nb)

@@ -34,6 +34,8 @@ class FoundObject:
     amplitude_sd: float = float("nan")
     yaw_sd_rad: float = float("nan")
     identity: dict | None = None       # :func:`identify`: class probabilities, size and depth with their sd
+    level2: int | None = None          # the depth neighbour of ``level`` the object lies towards (:func:`interpolate_depth`)
+    depth_t: float = 0.0               # its image (1 - t) x level's + t x level2's: its depth between the two atoms'
 
     def sd_m(self) -> float:
         """sqrt(trace P) of the position, the paper's spread statistic for one object."""
@@ -42,7 +44,7 @@ class FoundObject:
 
 def _copy(o: FoundObject, **kw) -> FoundObject:
     d = dict(xy_m=o.xy_m.copy(), level=o.level, amplitude=o.amplitude, depth_resolved=o.depth_resolved,
-             yaw_rad=o.yaw_rad)
+             yaw_rad=o.yaw_rad, level2=o.level2, depth_t=o.depth_t)
     d.update(kw)
     return FoundObject(**d)
 
@@ -52,8 +54,37 @@ def predict(objects, atoms: Atoms, carriage_xy_m, rail_v: float) -> np.ndarray:
     c = np.atleast_2d(np.asarray(carriage_xy_m, float))
     total = np.zeros(len(c))
     for o in objects:
-        total += o.amplitude * atoms.reading(o.level, o.xy_m[None, :] - c, o.yaw_rad)
+        total += o.amplitude * object_reading(atoms, o, o.xy_m[None, :] - c, o.yaw_rad)
     return np.clip(total, -rail_v, rail_v)
+
+
+def _mixed(atoms: Atoms, o: FoundObject, t: float, method: str, rel, yaw: float):
+    f = getattr(atoms, method)
+    out = f(o.level, rel, yaw_rad=yaw) if method != "reading" else f(o.level, rel, yaw)
+    if o.level2 is None:
+        return out
+    other = f(o.level2, rel, yaw_rad=yaw) if method != "reading" else f(o.level2, rel, yaw)
+    return (1.0 - t) * out + t * other
+
+
+def object_reading(atoms: Atoms, o: FoundObject, rel_xy_m, yaw_rad: float, t: float | None = None) -> np.ndarray:
+    """The reading of one object of amplitude 1 at offsets ``rel_xy_m``: its atom's image, or, for an
+    object between two depths of the dictionary (``level2``), the images of the two atoms around
+    it interpolated linearly in depth, (1 - t) x level's + t x level2's (:func:`interpolate_depth`)."""
+    return _mixed(atoms, o, o.depth_t if t is None else t, "reading", rel_xy_m, yaw_rad)
+
+
+def object_gradient(atoms: Atoms, o: FoundObject, rel_xy_m, yaw_rad: float) -> np.ndarray:
+    """(..., 2) d :func:`object_reading` / d rel [V/m]."""
+    return _mixed(atoms, o, o.depth_t, "gradient", rel_xy_m, yaw_rad)
+
+
+def object_depth_m(atoms: Atoms, o: FoundObject) -> float:
+    """The object's centre below the surface [m]: its atom's depth, or between the two atoms' (nan for a column)."""
+    d = atoms.entries[o.level].depth_m
+    if o.level2 is None:
+        return float(d)
+    return float((1.0 - o.depth_t) * d + o.depth_t * atoms.entries[o.level2].depth_m)
 
 
 def candidate_grid(box, step_m: float, margin_m: float) -> np.ndarray:
@@ -116,14 +147,18 @@ def _solve(objects, atoms, c, z, sd, rail_v, box, nfev_per_parameter: int = 50):
     lo, hi, x0, scale = [], [], [], []
     for o in objects:
         e = atoms.entries[o.level]
-        n = 4 if e.has_yaw else 3
-        blocks.append((k, n))
+        mix = o.level2 is not None
+        # parameters: x, y, amplitude, [depth t between level and level2], [yaw]
+        ti = 3 if mix else None
+        yi = (4 if mix else 3) if e.has_yaw else None
+        n = 3 + mix + e.has_yaw
+        blocks.append((k, n, ti, yi))
         k += n
         amp0 = o.amplitude if e.signed else max(o.amplitude, 1e-3)
-        lo += [box[0], box[2], -np.inf if e.signed else 0.0] + ([-np.inf] if e.has_yaw else [])
-        hi += [box[1], box[3], np.inf] + ([np.inf] if e.has_yaw else [])
-        x0 += [o.xy_m[0], o.xy_m[1], amp0] + ([o.yaw_rad] if e.has_yaw else [])
-        scale += [0.005, 0.005, max(abs(amp0), 0.1)] + ([0.3] if e.has_yaw else [])
+        lo += [box[0], box[2], -np.inf if e.signed else 0.0] + ([0.0] if mix else []) + ([-np.inf] if e.has_yaw else [])
+        hi += [box[1], box[3], np.inf] + ([1.0] if mix else []) + ([np.inf] if e.has_yaw else [])
+        x0 += [o.xy_m[0], o.xy_m[1], amp0] + ([o.depth_t] if mix else []) + ([o.yaw_rad] if e.has_yaw else [])
+        scale += [0.005, 0.005, max(abs(amp0), 0.1)] + ([0.3] if mix else []) + ([0.3] if e.has_yaw else [])
     lo, hi, x0 = np.array(lo), np.array(hi), np.array(x0)
     eps = 1e-6
     x0 = np.minimum(np.maximum(x0, lo + eps), hi - eps)
@@ -136,28 +171,31 @@ def _solve(objects, atoms, c, z, sd, rail_v, box, nfev_per_parameter: int = 50):
         if key in last:
             return last[key]
         out = []
-        for o, (i, n) in zip(objects, blocks):
+        for o, (i, n, ti, yi) in zip(objects, blocks):
             rel = x[i:i + 2][None, :] - c
-            yaw = x[i + 3] if n == 4 else 0.0
-            out.append((rel, yaw, atoms.reading(o.level, rel, yaw)))
+            yaw = x[i + yi] if yi is not None else 0.0
+            t = x[i + ti] if ti is not None else 0.0
+            out.append((rel, yaw, t, object_reading(atoms, o, rel, yaw, t)))
         last.clear()
         last[key] = out
         return out
 
     def resid(x):
-        total = sum(x[i + 2] * r for (i, _), (_, _, r) in zip(blocks, parts(x)))
+        total = sum(x[b[0] + 2] * p[-1] for b, p in zip(blocks, parts(x)))
         return (np.clip(total, -rail_v, rail_v) - z) / sd
 
     def jacobian(x):
         ps = parts(x)
-        total = sum(x[i + 2] * r for (i, _), (_, _, r) in zip(blocks, ps))
+        total = sum(x[b[0] + 2] * p[-1] for b, p in zip(blocks, ps))
         inside = (np.abs(total) < rail_v)[:, None] / sd[:, None]     # the rails flatten the sum
         cols = []
-        for o, (i, n), (rel, yaw, r) in zip(objects, blocks, ps):
-            g = atoms.gradient(o.level, rel, yaw_rad=yaw)              # d reading / d object position
+        for o, (i, n, ti, yi), (rel, yaw, t, r) in zip(objects, blocks, ps):
+            g = _mixed(atoms, o, t, "gradient", rel, yaw)               # d reading / d object position
             cols += [x[i + 2] * g[:, 0:1], x[i + 2] * g[:, 1:2], r[:, None]]
-            if n == 4:
-                cols.append(x[i + 2] * atoms.yaw_slope(o.level, rel, yaw)[:, None])
+            if ti is not None:
+                cols.append(x[i + 2] * (atoms.reading(o.level2, rel, yaw) - atoms.reading(o.level, rel, yaw))[:, None])
+            if yi is not None:
+                cols.append(x[i + 2] * _mixed(atoms, o, t, "yaw_slope", rel, yaw)[:, None])
         return np.hstack(cols) * inside
 
     sol = least_squares(resid, x0, jac=jacobian, bounds=(lo, hi), method="trf",
@@ -169,14 +207,15 @@ def _solve(objects, atoms, c, z, sd, rail_v, box, nfev_per_parameter: int = 50):
         # _valid() refuses (an object in it is not reported), and leaves the others' marginals
         cov = np.linalg.pinv(info, rcond=1e-12)
     out = []
-    for o, (i, n) in zip(objects, blocks):
+    for o, (i, n, ti, yi) in zip(objects, blocks):
         p = np.full((2, 2), np.nan) if cov is None else cov[i:i + 2, i:i + 2].copy()
         amp_sd = float("nan") if cov is None else float(np.sqrt(max(cov[i + 2, i + 2], 0.0)))
-        yaw = float(sol.x[i + 3]) if n == 4 else 0.0
+        yaw = float(sol.x[i + yi]) if yi is not None else 0.0
         yaw = (yaw + np.pi / 2) % np.pi - np.pi / 2                  # a capsule's yaw is modulo 180 degrees
-        yaw_sd = float(np.sqrt(max(cov[i + 3, i + 3], 0.0))) if (n == 4 and cov is not None) else float("nan")
+        yaw_sd = float(np.sqrt(max(cov[i + yi, i + yi], 0.0))) if (yi is not None and cov is not None) else float("nan")
         out.append(FoundObject(sol.x[i:i + 2].copy(), o.level, float(sol.x[i + 2]), p, o.depth_resolved,
-                               yaw, amp_sd, yaw_sd))
+                               yaw, amp_sd, yaw_sd, level2=o.level2,
+                               depth_t=float(sol.x[i + ti]) if ti is not None else 0.0))
     return out, float(2 * sol.cost), cov
 
 
@@ -276,3 +315,41 @@ def neighbours(atoms: Atoms, level: int) -> tuple[int | None, int | None]:
 
 
 EXTRA_PARAMETER_CHI2 = 2.0      # the penalty of a capsule's yaw in the class weights (Akaike: 2 per parameter)
+
+
+def interpolate_depth(objects, k, atoms: Atoms, c, z, sd, rail_v, box, chi2):
+    """Object ``k``'s depth made continuous between the dictionary's steps: its image becomes
+    (1 - t) x its atom's + t x the neighbour's in depth (:func:`neighbours`) on the side the residual
+    points to (where it grows with t), t in [0, 1] fitted with the rest (:func:`_solve`). A sphere's
+    image changes smoothly with its depth, so between two depths 1.15x apart the interpolated image
+    is the object's own to second order, where the nearer atom alone leaves its first-order error:
+    a 38.1 mm sphere 1 mm between two atoms' depths leaves a systematic residual on its image's
+    shoulders (40-60 mm out, 1-5 sigma readings the relative model error hardly covers) that a small
+    object at the explored area's edge would otherwise take up. No penalty: the depth is a parameter of
+    the object already, only no longer on a grid. Returns (objects, chi^2), the fit with the
+    interpolation where it lowers chi^2, else the objects as given; ``level`` is kept the nearer atom."""
+    o = objects[k]
+    e = atoms.entries[o.level]
+    if e.signed or o.level2 is not None:
+        return objects, chi2
+    nbs = [lv for lv in neighbours(atoms, o.level) if lv is not None]
+    if not nbs:
+        return objects, chi2
+    pred = predict(objects, atoms, c, rail_v)
+    free = np.abs(pred) < rail_v - 1e-6
+    rel = o.xy_m[None, :] - c[free]
+    here = atoms.reading(o.level, rel, o.yaw_rad)
+    w_r = ((z - pred) / sd ** 2)[free]
+    slope = [float(w_r @ (o.amplitude * (atoms.reading(lv, rel, o.yaw_rad) - here))) for lv in nbs]
+    j = int(np.argmax(slope))
+    if slope[j] <= 0:
+        return objects, chi2
+    trial = list(objects)
+    trial[k] = _copy(o, level2=nbs[j], depth_t=0.25)
+    fit, chi2_new, _ = _solve(trial, atoms, c, z, sd, rail_v, box)
+    if not chi2_new < chi2 - 1e-9:
+        return objects, chi2
+    f = fit[k]
+    if f.depth_t > 0.5:                 # nearer the neighbour: that is its atom
+        f.level, f.level2, f.depth_t = f.level2, f.level, 1.0 - f.depth_t
+    return fit, chi2_new

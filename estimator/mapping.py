@@ -13,7 +13,9 @@ sensing reach, REACH_M): on a grid of candidate positions at every level there, 
 explains most of the residual (the largest drop in chi^2 with its best amplitude) is added, its
 level chosen by the joint least-squares fit of all objects found so far (scipy.optimize.least_squares,
 positions continuous and bounded to the explored area, the rails applied), and the search goes on
-in the new residual. Chi^2 is under a noise model of the amplifier's noise plus the dictionary's
+in the new residual. Once an object's atom is chosen its depth is made continuous between the
+dictionary's steps (:func:`interpolate_depth`: its image interpolated between its atom's and the
+neighbour's in depth). Chi^2 is under a noise model of the amplifier's noise plus the dictionary's
 relative error (:func:`noise_variance`, MODEL_ERROR). The rule for an object: 2 log LR against the
 best fit with one object fewer is at least the threshold of :func:`detection_threshold` (a
 FALSE_ALARM chance per map that noise alone passes it, Bonferroni over the candidates). The forward
@@ -50,7 +52,8 @@ from electrolocation.estimator.map_identify import identify  # noqa: F401
 from electrolocation.estimator.map_model import (  # noqa: F401
     EDGE_M, EXTRA_PARAMETER_CHI2, FALSE_ALARM, MAX_SD_M, MERGE_M, MODEL_ERROR, PRIOR_AMPLITUDE, REACH_M,
     RESOLUTION_CELL_M, TOP_ATOMS, FoundObject, _copy, _refine, _solve, _valid, candidate_grid, class_name, design,
-    detection_threshold, explored_box, in_box, neighbours, noise_variance, object_size_m, predict, rank_atoms)
+    detection_threshold, explored_box, in_box, interpolate_depth, neighbours, noise_variance, object_depth_m,
+    object_gradient, object_reading, object_size_m, predict, rank_atoms)
 from electrolocation.estimator.map_score import ospa, precision_recall  # noqa: F401
 
 
@@ -58,7 +61,7 @@ def fit_map(carriage_xy_m, readings_v, atoms: Atoms, grid_xy_m, *, sigma_v: floa
             max_objects: int = 10, detect_chi2: float | None = None, design_matrix=None,
             refine_each: bool = True, reach_m: float = REACH_M, model_error: float = MODEL_ERROR,
             false_alarm: float = FALSE_ALARM, notes: list | None = None,
-            identify_objects: bool = True) -> list[FoundObject]:
+            identify_objects: bool = True, depth_between_atoms: bool = True) -> list[FoundObject]:
     """The objects that explain the readings (module docstring), strongest first.
 
     carriage_xy_m: (N, 2) where each reading was taken; readings_v: (N,) [V]. ``refine_each``
@@ -66,7 +69,8 @@ def fit_map(carriage_xy_m, readings_v, atoms: Atoms, grid_xy_m, *, sigma_v: floa
     explorer's interim maps). ``detect_chi2``: the threshold on 2 log LR for one more object
     (default :func:`detection_threshold` at ``false_alarm``). ``design_matrix``: (S, N, G) of the
     screening atoms (:func:`design`). ``notes``: if a list, each object the fit found but does not
-    report is appended to it as (xy_m, reason).
+    report is appended to it as (xy_m, reason). ``depth_between_atoms``: each sphere's or capsule's
+    depth continuous between the dictionary's steps (:func:`interpolate_depth`) once its atom is chosen.
     """
     c = np.atleast_2d(np.asarray(carriage_xy_m, float))
     z = np.asarray(readings_v, float)
@@ -110,6 +114,8 @@ def fit_map(carriage_xy_m, readings_v, atoms: Atoms, grid_xy_m, *, sigma_v: floa
             fit, chi2_lv, _ = _solve(trial, atoms, c, z, sd, rail_v, box)
             if best is None or chi2_lv + pen(lv) < best_pen - 1e-9:
                 best, best_pen = (fit, chi2_lv), chi2_lv + pen(lv)
+        if best is not None and depth_between_atoms:
+            best = interpolate_depth(best[0], k, atoms, c, z, sd, rail_v, box, best[1])
         return best
 
     def search(free):
@@ -188,8 +194,11 @@ def fit_map(carriage_xy_m, readings_v, atoms: Atoms, grid_xy_m, *, sigma_v: floa
     if notes is not None:
         notes.extend(dropped)
     # atoms closer than MERGE_M are one object seen through a dictionary that cannot express it
-    # exactly: reported once, at the strongest atom
-    objects = sorted(objects, key=lambda o: -abs(o.amplitude))
+    # exactly: reported once, at the strongest atom, the one whose image explains most of the readings
+    # (its sum of (reading / sd)^2; amplitudes are in different atoms' units)
+    strength = [float(np.sum((o.amplitude * object_reading(atoms, o, o.xy_m[None, :] - c, o.yaw_rad) / sd) ** 2))
+                for o in objects]
+    objects = [objects[i] for i in np.argsort(strength, kind="stable")[::-1]]
     out: list[FoundObject] = []
     for o in objects:
         near = [p for p in out if np.linalg.norm(p.xy_m - o.xy_m) < MERGE_M]
@@ -204,5 +213,8 @@ def fit_map(carriage_xy_m, readings_v, atoms: Atoms, grid_xy_m, *, sigma_v: floa
             continue
         out.append(o)
     if identify_objects and out:
-        out = identify(out, atoms, c, z, sd, rail_v, box)
+        # identified within the whole model: an atom merged into a stronger one still explains its part
+        keep = [i for i, o in enumerate(objects) if any(o is p for p in out)]
+        ided = identify(objects, atoms, c, z, sd, rail_v, box, only=set(keep))
+        out = [ided[i] for i in keep]
     return out

@@ -26,7 +26,7 @@ MAP_CONTROLLERS = ("information", "raster")
 def map_dictionary(scene, *, columns: bool = True, capsules: bool = True):
     """The map's dictionary for ``scene``'s water, tank, electrodes, field model and gain
     (electrolocation.twin.map_atoms): spheres of four sizes, each a perfect conductor and a perfect
-    insulator, at eight gaps under the tips; with ``capsules``, a flat capsule (each contrast, six
+    insulator, at 15 gaps under the tips; with ``capsules``, a flat capsule (each contrast, 11
     gaps, its yaw fitted); with ``columns``, a vertical column through the water."""
     return dictionary(scene, spec=default_spec(columns=columns, capsules=capsules))
 

@@ -95,3 +95,32 @@ def test_fit_tells_a_capsule_from_a_sphere_on_the_twins_field():
         i = o.identity
         assert np.isfinite(i["diameter_sd_m"]) and i["diameter_sd_m"] > 0 and i["p_class"] > 0.5
     assert 0 < k.identity["yaw_sd_rad"] < np.radians(5.0)
+
+
+def test_depth_between_two_atoms_is_interpolated():
+    """A 38.1 mm steel sphere with its top 6.25 mm under the tips, between the atoms' 5.5 and 7 mm: its
+    reading (the field model's exact series at that depth, an independent computation) is fitted by
+    either atom alone with a residual of first order in the depth step, and by the two interpolated
+    (estimator.map_model.interpolate_depth) with one of second order: below a third of the better
+    atom's, and the depth found between the two, within 0.3 mm of the sphere's."""
+    scene = load_scene("large-steel-fresh").with_amplifier(gain=1.0)
+    gaps = [0.0055, 0.007]
+    atoms = ma.dictionary(scene, cache=False, spec={**ma.default_spec(columns=False, capsules=False),
+                                                     "sphere_diameters_m": [0.0381], "sphere_gaps_m": gaps})
+    c = -_points(300, seed=3, half=0.07)                 # carriage positions, the sphere at the origin
+    z = ma._signal(scene, ma.sphere_object(scene, 0.0381, 0.00625, True), -c)
+    sd = np.full(len(z), 1e-3 * np.abs(z).max())
+    box = (-0.1, 0.1, -0.1, 0.1)
+    by = {round(e.depth_m - scene.electrodes.depth_m - 0.0381 / 2, 5): lv for lv, e in enumerate(atoms.entries)
+          if e.material == "conductor"}
+    alone = {}
+    for g in gaps:
+        fit, chi2, _ = em._solve([em.FoundObject(np.array([0.001, -0.001]), by[round(g, 5)], 1.0)], atoms, c, z, sd, 1e9, box)
+        alone[g] = (fit, chi2)
+    g_best = min(alone, key=lambda g: alone[g][1])
+    fit, chi2 = em.interpolate_depth(alone[g_best][0], 0, atoms, c, z, sd, 1e9, box, alone[g_best][1])
+    assert fit[0].level2 is not None and 0 < fit[0].depth_t <= 0.5
+    assert chi2 < alone[g_best][1] / 9              # the residual's rms below a third
+    true_depth = scene.electrodes.depth_m + 0.00625 + 0.0381 / 2
+    assert em.object_depth_m(atoms, fit[0]) == pytest.approx(true_depth, abs=3e-4)
+    assert np.linalg.norm(fit[0].xy_m) < 1e-4 and fit[0].amplitude == pytest.approx(1.0, abs=0.05)

@@ -191,10 +191,13 @@ def test_one_sphere_maps_to_one_object(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("argv", [
-    pytest.param([], id="default-settings", marks=pytest.mark.xfail(strict=True, reason=(
-        "at the gains recalibrated on the exact field (60,000, was 50,000) seed 0 also reports an 8 mm insulator "
-        "at (-63, 45) mm, on the explored area's edge, beside the sphere; seeds 1 and 2 report the one sphere. "
-        "A false alarm the 1 % per map rule should not give this often: not analysed yet"))),
+    # seed 0 placed the sphere 3.5 mm deeper than set, between two atoms' depths: with the depth on the
+    # dictionary's grid it also reported an 8 mm insulator at (-63, 45) mm, on the explored area's edge,
+    # taking up the nearer atom's residual on the sphere's shoulders (2 log LR 26.7 against 21.3; with
+    # the depth interpolated, 15.5); seed 7 placed it 3 mm higher, its top at the tips, above every atom:
+    # it came out as an insulator
+    pytest.param([], id="default-settings"),
+    pytest.param(["--seed", "7"], id="seed-7-sphere-at-the-tips"),
     pytest.param(["--controller", "raster", "--spacing-mm", "15"], id="raster-15mm"),
 ])
 def test_one_sphere_maps_to_one_object_on_the_exact_field(capsys, argv):

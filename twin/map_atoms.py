@@ -45,8 +45,12 @@ from electrolocation.twin.field import FieldModel, cache_dir, emitter_current_a
 
 SPHERE_DIAMETERS_M = (0.0127, 0.01905, 0.0254, 0.0381)   # the paper's 1/2", 1" and 1.5" balls and the 3/4" between
 # tops below the tips, their centres ~1.15x apart in depth below the tips for the 12.7 mm sphere (at 1.3x apart
-# the best atom left 10-16 % of a deep sphere's image, whose width follows its centre's depth)
-SPHERE_GAPS_M = (0.003, 0.004, 0.0055, 0.007, 0.009, 0.0115, 0.0145, 0.018, 0.022, 0.027, 0.033, 0.040, 0.048)
+# the best atom left 10-16 % of a deep sphere's image, whose width follows its centre's depth); from 1 mm: a
+# target set at the paper's 3 mm gap is placed by hand to within 1 mm sd in depth (models.scene_data,
+# placement_depth_sd_m), so gaps down to 0-1 mm occur (3 sd), and a sphere shallower than the shallowest atom is
+# an image sharper than any in the dictionary (a 38.1 mm steel sphere at a 0 mm gap came out as a conductor
+# and a larger insulator on top of each other)
+SPHERE_GAPS_M = (0.001, 0.002, 0.003, 0.004, 0.0055, 0.007, 0.009, 0.0115, 0.0145, 0.018, 0.022, 0.027, 0.033, 0.040, 0.048)
 MAX_CENTRE_BELOW_TIPS_M = 0.060    # deeper objects read below the noise at the built-in gains (docs/clutter.md)
 CAPSULE_DIAMETER_M = 0.012         # the capsule scene's 30 x 12 mm capsule (models/assets/capsule_30x12mm.stl)
 CAPSULE_ASPECTS = (2.64,)          # length over diameter of its inertia-equivalent ellipsoid (34.1 / 12.9 mm)
