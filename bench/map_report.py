@@ -2,7 +2,7 @@
 the Table II six-column map, for the information-seeking explorer and the raster baseline
 (electrolocate map), on the scenes' exact field; and the dictionary's own error against that field.
 
-    python bench/map_report.py [--counts 2,3,5,8] [--seeds 3] [--steps 150] [--six-seeds 3]
+    python bench/map_report.py [--counts 2,3,5,8] [--seeds 3] [--steps 150] [--six-seeds 3] [--scenes A,B --scene-seeds 3]
                                [--controllers information,raster] [--atom-error 40] [--out map-report] [--docs]
 
 Each sphere scene: spheres of 12.7-25.4 mm, steel or Delrin, wholly 3-30 mm below the electrode
@@ -21,8 +21,9 @@ noise, where a relative error does not matter); the best one-object fit of the d
 amplitude and yaw) leaves a residual whose rms over the readings above a tenth of the peak, as a
 fraction of theirs, is the dictionary's relative error (the noise model's MODEL_ERROR).
 
-Writes OUT/maps.jsonl and OUT/map.md; with --docs the tables go into docs/clutter.md (between its
-MAP_TABLE and ATOM_ERROR markers) and the last 5-object maps to docs/map-<controller>.png.
+The reported sd are checked against the errors (each matched object's error over its sd, position per
+axis, diameter, capsule yaw: the share within 1 and 1.96 sd). Writes OUT/maps.jsonl and OUT/map.md; with
+--docs the tables go into docs/clutter.md (between its MAP_TABLE, SD_CALIBRATION and ATOM_ERROR markers) and the last 5-object maps to docs/map-<controller>.png.
 """
 
 from __future__ import annotations
@@ -79,8 +80,48 @@ def run_one(scene, label, n, seed, ctrl, steps, atoms):
     s = j["score"]
     rec = dict(scene=label, n=n, seed=seed, controller=ctrl, steps=j["steps"], wall_s=round(time.perf_counter() - t0, 1),
                **{k: s.get(k) for k in ("ospa_mm", "precision", "recall", "matched", "found", "truth", "mean_error_mm",
-                                        "class_right", "material_right", "diameter_error_median")})
+                                        "class_right", "material_right", "diameter_error_median")},
+               **calibration(j, truth_xy_m(placed), truth_objects(placed)))
     return rec, res, placed, j
+
+
+def calibration(j: dict, truth_m, truth: list) -> dict:
+    """Each matched object's errors over its reported sd (z-scores): the position per axis, the
+    diameter (its class right) and a capsule's yaw; a calibrated sd gives |z| <= 1.96 for 95 % of them."""
+    from electrolocation.estimator import mapping as em
+    found = j["objects"]
+    xy = np.array([[o["x_mm"], o["y_mm"]] for o in found]).reshape(-1, 2)
+    t = np.asarray(truth_m, float).reshape(-1, 2) * 1e3
+    pairs = em.precision_recall(xy, t, threshold=15.0)["pairs"] if len(xy) and len(t) else []
+    zp, zd, zy, zpf, zyf = [], [], [], [], []
+    for i, k, _ in pairs:
+        o, tr = found[i], truth[k]
+        zp += [(o["x_mm"] - t[k, 0]) / o["sd_x_mm"], (o["y_mm"] - t[k, 1]) / o["sd_y_mm"]]
+        f = o.get("fisher_sd")
+        if f:
+            zpf += [(o["x_mm"] - t[k, 0]) / f["sd_x_mm"], (o["y_mm"] - t[k, 1]) / f["sd_y_mm"]]
+            if o["yaw_deg"] is not None and tr["yaw_deg"] is not None and f["yaw_sd_deg"]:
+                zyf.append(((o["yaw_deg"] - tr["yaw_deg"] + 90.0) % 180.0 - 90.0) / f["yaw_sd_deg"])
+        if o["class"] == tr["class"] and o["diameter_mm"] is not None and o["diameter_sd_mm"]:
+            zd.append((o["diameter_mm"] - tr["diameter_mm"]) / o["diameter_sd_mm"])
+        if o["yaw_deg"] is not None and tr["yaw_deg"] is not None and o["yaw_sd_deg"]:
+            zy.append(((o["yaw_deg"] - tr["yaw_deg"] + 90.0) % 180.0 - 90.0) / o["yaw_sd_deg"])
+    return dict(z_position=zp, z_diameter=zd, z_yaw=zy, z_position_fisher=zpf, z_yaw_fisher=zyf)
+
+
+def calibration_table(recs) -> str:
+    """Coverage of the reported sd: the share of matched objects whose error is within 1.96 sd (95 %
+    if the sd is right) and within 1 sd (68 %), and the median |error| / sd (0.67 if right)."""
+    lines = ["| quantity | errors | within 1 sd (68 % if right) | within 1.96 sd (95 %) | median abs(error) / sd (0.67) |",
+             "| --- | --- | --- | --- | --- |"]
+    for key, name in (("z_position", "position (x and y)"), ("z_position_fisher", "position, the Fisher sd alone"),
+                      ("z_diameter", "diameter (class right)"), ("z_yaw", "capsule yaw"),
+                      ("z_yaw_fisher", "capsule yaw, the Fisher sd alone")):
+        z = np.abs(np.concatenate([np.asarray(r.get(key, []), float) for r in recs] + [np.zeros(0)]))
+        z = z[np.isfinite(z)]
+        if len(z):
+            lines.append(f"| {name} | {len(z)} | {np.mean(z <= 1.0):.2f} | {np.mean(z <= 1.96):.2f} | {np.median(z):.2f} |")
+    return "\n".join(lines) + "\n"
 
 
 def table(recs, rows) -> list[str]:
@@ -166,6 +207,8 @@ def main(argv=None) -> int:
     ap.add_argument("--counts", default="2,3,5,8")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--six-seeds", type=int, default=3, help="runs of global-six-cylinders (0: none)")
+    ap.add_argument("--scenes", default="", help="built-in scenes mapped too, comma-separated (e.g. large-steel-fresh)")
+    ap.add_argument("--scene-seeds", type=int, default=3, help="runs of each --scenes scene")
     ap.add_argument("--steps", type=int, default=150)
     ap.add_argument("--controllers", default="information,raster")
     ap.add_argument("--atom-error", type=int, default=0, help="spheres for the dictionary's error (0: skip)")
@@ -188,6 +231,9 @@ def main(argv=None) -> int:
     log = (out / "maps.jsonl").open("w", encoding="utf-8")
     jobs = [(f"{n} spheres", n, seed, lambda n=n, seed=seed: map_scene(n, seed)) for n in counts for seed in range(args.seeds)]
     jobs += [("global-six-cylinders", 6, seed, lambda: load_scene("global-six-cylinders")) for seed in range(args.six_seeds)]
+    extra = [name for name in args.scenes.split(",") if name]
+    jobs += [(name, len(load_scene(name).objects), seed, lambda name=name: load_scene(name))
+             for name in extra for seed in range(args.scene_seeds)]
     for label, n, seed, make in jobs:
         scene = make()
         atoms = map_dictionary(scene)
@@ -207,7 +253,7 @@ def main(argv=None) -> int:
                                f"reported, {j['steps']} readings")
     log.close()
     if recs:
-        labels = [f"{n} spheres" for n in counts] + (["global-six-cylinders"] if args.six_seeds else [])
+        labels = [f"{n} spheres" for n in counts] + (["global-six-cylinders"] if args.six_seeds else []) + extra
         lines = table(recs, [(lab, c) for lab in labels for c in ctrls])
         pooled = []
         for c in ctrls:
@@ -218,10 +264,13 @@ def main(argv=None) -> int:
                                  f"per sphere count, {args.six_seeds} runs (seeds) of the six-column map; field-model "
                                  f"backend, exact field; at most {args.steps} readings for the explorer, 121 for the "
                                  f"raster; {time.perf_counter() - t_all:.0f} s on a shared 2-core machine.\n")
-        (out / "map.md").write_text(md, encoding="utf-8")
+        cal = calibration_table(recs)
+        (out / "map.md").write_text(md + "\n" + cal, encoding="utf-8")
         print(md)
+        print(cal)
         if args.docs:
             _into_docs("MAP_TABLE", md)
+            _into_docs("SD_CALIBRATION", cal)
     return 0
 
 

@@ -20,6 +20,7 @@ MERGE_M = 0.010             # atoms closer than this are one object (the smalles
 MAX_SD_M = 0.005            # an object whose position's sd exceeds this is not localised, so not reported (a third of 15 mm)
 EDGE_M = 0.001              # an object fitted within this of the explored area's edge is not reported
 PRIOR_AMPLITUDE = 3.0       # prior sd of a candidate's amplitude, in reference objects
+MODEL_ERROR_LENGTH_M = 0.040  # the dictionary's error is smooth over an image's core (20-40 mm wide): readings closer than this share some of it (the bandwidth of spatial_covariance's Bartlett kernel, twice the error's 20 mm correlation: the kernel falls linearly to 0 where the correlation has not)
 TOP_ATOMS = 3               # atoms tried by a joint fit at each choice, the best by their one-object gain (+ each class's best)
 
 
@@ -34,6 +35,7 @@ class FoundObject:
     amplitude_sd: float = float("nan")
     yaw_sd_rad: float = float("nan")
     identity: dict | None = None       # :func:`identify`: class probabilities, size and depth with their sd
+    fisher: dict | None = None         # with a spatial covariance (:func:`_solve`): the Fisher sd it replaced
     level2: int | None = None          # the depth neighbour of ``level`` the object lies towards (:func:`interpolate_depth`)
     depth_t: float = 0.0               # its image (1 - t) x level's + t x level2's: its depth between the two atoms'
 
@@ -136,10 +138,12 @@ def noise_variance(readings_v, sigma_v: float, model_error: float) -> np.ndarray
     return sigma_v ** 2 + (model_error * z) ** 2
 
 
-def _solve(objects, atoms, c, z, sd, rail_v, box, nfev_per_parameter: int = 50):
+def _solve(objects, atoms, c, z, sd, rail_v, box, nfev_per_parameter: int = 50, spatial_m: float | None = None):
     """All objects' positions, amplitudes (and a capsule's yaw) together, by least squares on the
     clipped sum, the positions bounded to ``box``, a perfect-contrast atom's amplitude to >= 0.
-    Returns (objects, chi^2, covariance of the parameters or None)."""
+    Returns (objects, chi^2, covariance of the parameters or None). ``spatial_m``: each object's sd
+    also from the residuals' spatial covariance over that length (:func:`spatial_covariance`),
+    the larger of it and the Fisher sd reported."""
     if not objects:
         r = (np.clip(np.zeros(len(z)), -rail_v, rail_v) - z) / sd
         return [], float(r @ r), None
@@ -206,6 +210,7 @@ def _solve(objects, atoms, c, z, sd, rail_v, box, nfev_per_parameter: int = 50):
         # the pseudo-inverse: a direction the readings do not constrain gets variance 0, which
         # _valid() refuses (an object in it is not reported), and leaves the others' marginals
         cov = np.linalg.pinv(info, rcond=1e-12)
+    robust = None if (cov is None or spatial_m is None) else spatial_covariance(sol.jac, sol.fun, c, cov, spatial_m)
     out = []
     for o, (i, n, ti, yi) in zip(objects, blocks):
         p = np.full((2, 2), np.nan) if cov is None else cov[i:i + 2, i:i + 2].copy()
@@ -213,10 +218,41 @@ def _solve(objects, atoms, c, z, sd, rail_v, box, nfev_per_parameter: int = 50):
         yaw = float(sol.x[i + yi]) if yi is not None else 0.0
         yaw = (yaw + np.pi / 2) % np.pi - np.pi / 2                  # a capsule's yaw is modulo 180 degrees
         yaw_sd = float(np.sqrt(max(cov[i + yi, i + yi], 0.0))) if (yi is not None and cov is not None) else float("nan")
+        fisher = None
+        if robust is not None:
+            # the larger of the two: the position's ellipse keeps the Fisher shape, scaled up where the
+            # spatial estimate is larger; the amplitude's and yaw's variances each the larger
+            fisher = {"cov_m2": p.copy(), "amplitude_sd": amp_sd, "yaw_sd_rad": yaw_sd}
+            tr_f, tr_r = np.trace(p), np.trace(robust[i:i + 2, i:i + 2])
+            if tr_f > 0 and tr_r > tr_f:
+                p = p * (tr_r / tr_f)
+            amp_sd = float(np.sqrt(max(cov[i + 2, i + 2], robust[i + 2, i + 2], 0.0)))
+            if yi is not None:
+                yaw_sd = float(np.sqrt(max(cov[i + yi, i + yi], robust[i + yi, i + yi], 0.0)))
         out.append(FoundObject(sol.x[i:i + 2].copy(), o.level, float(sol.x[i + 2]), p, o.depth_resolved,
-                               yaw, amp_sd, yaw_sd, level2=o.level2,
+                               yaw, amp_sd, yaw_sd, fisher=fisher, level2=o.level2,
                                depth_t=float(sol.x[i + ti]) if ti is not None else 0.0))
     return out, float(2 * sol.cost), cov
+
+
+def spatial_covariance(jac, resid, c, cov, length_m: float) -> np.ndarray:
+    """The parameters' covariance from the residuals, allowing them to be correlated between readings
+    closer than ``length_m`` (Conley 1999's spatial HAC estimator, a sandwich): cov J^T (K o r r^T) J cov,
+    J and r the whitened Jacobian and residuals at the fit, cov the inverse Fisher information,
+    K_nm = (1 - |dx| / L)+ (1 - |dy| / L)+ the product Bartlett kernel of the carriage positions
+    (positive semi-definite), scaled by N / (N - P) for the parameters fitted. Why: the noise model
+    treats the dictionary's error (MODEL_ERROR) as independent between readings, but an object off the
+    atoms' grid leaves the same error on every reading of its image's core, which does not average
+    out over them; and a residual larger than the noise model says (an object not quite the atom's)
+    widens it too. With the noise model right and no correlation it is the Fisher covariance on
+    average (K = I: the heteroscedasticity-robust sandwich)."""
+    c = np.atleast_2d(np.asarray(c, float))
+    n, p = jac.shape
+    k = (np.clip(1.0 - np.abs(c[:, None, 0] - c[None, :, 0]) / length_m, 0.0, None)
+         * np.clip(1.0 - np.abs(c[:, None, 1] - c[None, :, 1]) / length_m, 0.0, None))
+    jr = jac * resid[:, None]
+    meat = jr.T @ k @ jr * (n / max(n - p, 1))
+    return cov @ meat @ cov
 
 
 def _refine(objects, atoms, c, z, sigma_v, rail_v, box=None, sd=None) -> list[FoundObject]:

@@ -50,10 +50,10 @@ from electrolocation.estimator.map_dictionary import Atom, AtomImage, Atoms  # n
 from electrolocation.estimator.map_explore import amplitude_variances, information_gain, raster_path  # noqa: F401
 from electrolocation.estimator.map_identify import identify  # noqa: F401
 from electrolocation.estimator.map_model import (  # noqa: F401
-    EDGE_M, EXTRA_PARAMETER_CHI2, FALSE_ALARM, MAX_SD_M, MERGE_M, MODEL_ERROR, PRIOR_AMPLITUDE, REACH_M,
+    EDGE_M, EXTRA_PARAMETER_CHI2, FALSE_ALARM, MAX_SD_M, MERGE_M, MODEL_ERROR, MODEL_ERROR_LENGTH_M, PRIOR_AMPLITUDE, REACH_M,
     RESOLUTION_CELL_M, TOP_ATOMS, FoundObject, _copy, _refine, _solve, _valid, candidate_grid, class_name, design,
     detection_threshold, explored_box, in_box, interpolate_depth, neighbours, noise_variance, object_depth_m,
-    object_gradient, object_reading, object_size_m, predict, rank_atoms)
+    object_gradient, object_reading, object_size_m, predict, rank_atoms, spatial_covariance)
 from electrolocation.estimator.map_score import ospa, precision_recall  # noqa: F401
 
 
@@ -61,7 +61,8 @@ def fit_map(carriage_xy_m, readings_v, atoms: Atoms, grid_xy_m, *, sigma_v: floa
             max_objects: int = 10, detect_chi2: float | None = None, design_matrix=None,
             refine_each: bool = True, reach_m: float = REACH_M, model_error: float = MODEL_ERROR,
             false_alarm: float = FALSE_ALARM, notes: list | None = None,
-            identify_objects: bool = True, depth_between_atoms: bool = True) -> list[FoundObject]:
+            identify_objects: bool = True, depth_between_atoms: bool = True,
+            spatial_m: float | None = MODEL_ERROR_LENGTH_M) -> list[FoundObject]:
     """The objects that explain the readings (module docstring), strongest first.
 
     carriage_xy_m: (N, 2) where each reading was taken; readings_v: (N,) [V]. ``refine_each``
@@ -71,6 +72,8 @@ def fit_map(carriage_xy_m, readings_v, atoms: Atoms, grid_xy_m, *, sigma_v: floa
     screening atoms (:func:`design`). ``notes``: if a list, each object the fit found but does not
     report is appended to it as (xy_m, reason). ``depth_between_atoms``: each sphere's or capsule's
     depth continuous between the dictionary's steps (:func:`interpolate_depth`) once its atom is chosen.
+    ``spatial_m``: the reported sd the larger of the Fisher sd and the residuals' spatial covariance
+    over that length (:func:`spatial_covariance`; None: the Fisher sd).
     """
     c = np.atleast_2d(np.asarray(carriage_xy_m, float))
     z = np.asarray(readings_v, float)
@@ -212,6 +215,13 @@ def fit_map(carriage_xy_m, readings_v, atoms: Atoms, grid_xy_m, *, sigma_v: floa
                 notes.append((o.xy_m.copy(), f"its position's sd {o.sd_m() * 1e3:.1f} mm exceeds {MAX_SD_M * 1e3:.0f} mm"))
             continue
         out.append(o)
+    if out and spatial_m:
+        # the reported sd: the Fisher sd or, where larger, the residuals' spatial covariance
+        robust = _solve(objects, atoms, c, z, sd, rail_v, box, 5, spatial_m=spatial_m)[0]
+        for i, o in enumerate(objects):
+            if any(o is p for p in out):
+                o.cov_m2, o.amplitude_sd, o.yaw_sd_rad, o.fisher = (robust[i].cov_m2, robust[i].amplitude_sd,
+                                                                   robust[i].yaw_sd_rad, robust[i].fisher)
     if identify_objects and out:
         # identified within the whole model: an atom merged into a stronger one still explains its part
         keep = [i for i, o in enumerate(objects) if any(o is p for p in out)]

@@ -160,9 +160,21 @@ def object_json(o, atoms) -> dict:
             "aspect": _finite(e.aspect) if e.has_yaw else None,
             "yaw_deg": _finite(np.degrees(yaw)) if yaw is not None else None,
             "yaw_sd_deg": _finite(np.degrees(ident["yaw_sd_rad"])) if ident.get("yaw_sd_rad") is not None else None,
+            "fisher_sd": _fisher_json(o),
             "amplitude": float(o.amplitude), "atom": {"kind": e.kind, "material": e.material,
                                                       "diameter_mm": _finite(e.diameter_m, 1e3),
                                                       "depth_mm": _finite(e.depth_m, 1e3)}}
+
+
+def _fisher_json(o) -> dict | None:
+    """The Fisher sd (the noise model's, readings independent) that the reported sd replaced where it was
+    smaller (estimator.map_model.spatial_covariance), for comparison; None if the sd are the Fisher sd."""
+    f = o.fisher
+    if not f:
+        return None
+    sd = np.sqrt(np.clip(np.diag(f["cov_m2"]), 0.0, None))
+    return {"sd_x_mm": _finite(sd[0], 1e3), "sd_y_mm": _finite(sd[1], 1e3),
+            "yaw_sd_deg": _finite(np.degrees(f["yaw_sd_rad"])) if np.isfinite(f["yaw_sd_rad"]) else None}
 
 
 def truth_objects(scene) -> list[dict]:

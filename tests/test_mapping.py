@@ -68,6 +68,53 @@ def test_the_fit_finds_objects_in_exact_readings():
     assert got[0].amplitude == pytest.approx(-2.0, rel=1e-2) and got[1].amplitude == pytest.approx(1.5, rel=1e-2)
 
 
+def _toy_atoms():
+    """One atom with an analytic image (x y exp(-r^2 / 2 s^2), antisymmetric like a sphere's): the
+    statistics of the fit without the physics."""
+    ax = np.arange(-0.08, 0.08 + 1e-9, 0.002)
+    gx, gy = np.meshgrid(ax, ax, indexing="ij")
+    s = 0.015
+    img = em.AtomImage(ax, ax, 4.0 * gx * gy / s ** 2 * np.exp(-(gx ** 2 + gy ** 2) / (2 * s ** 2)))
+    return em.Atoms.from_atoms([em.Atom(kind="sphere", material="conductor", diameter_m=0.0127, depth_m=0.06,
+                                        images=(img,))])
+
+
+def test_spatial_sd_covers_a_correlated_model_error():
+    """Readings of one object whose image carries a smooth relative error (a random field of 20 mm
+    correlation, 15 % rms, as an object off the dictionary's grid leaves) plus white noise: over 60
+    draws the Fisher sd, which takes the error as independent between readings, covers the position's
+    error far less often than its 95 % says; the spatial covariance (estimator.map_model.
+    spatial_covariance) covers it at about the stated rate, and is never below the Fisher sd."""
+    atoms = _toy_atoms()
+    from electrolocation.models.scene import Box
+    c = em.raster_path(Box(-0.05, 0.05, -0.05, 0.05), 0.005)
+    truth = np.array([0.004, -0.003])
+    sigma, rel_err, length = 0.05, 0.15, 0.020
+    box = (-0.07, 0.07, -0.07, 0.07)
+    rng = np.random.default_rng(11)
+    hit = {"fisher": 0, "spatial": 0}
+    n = 60
+    for _ in range(n):
+        # a smooth random field by random Fourier features, rms 1, correlation length ~ ``length``
+        k = rng.normal(0.0, 1.0 / length, (64, 2))
+        ph = rng.uniform(0, 2 * np.pi, 64)
+        field = np.sqrt(2.0 / 64) * np.cos(c @ k.T + ph).sum(axis=1)
+        z0 = 2.0 * atoms.reading(0, truth[None, :] - c)
+        z = z0 * (1.0 + rel_err * field) + rng.normal(0.0, sigma, len(c))
+        sd = np.sqrt(em.noise_variance(z, sigma, 0.15))       # the error's size known, its correlation not
+        start = [em.FoundObject(truth + rng.normal(0, 5e-4, 2), 0, 1.8)]
+        fit = em._solve(start, atoms, c, z, sd, 1e9, box, spatial_m=em.MODEL_ERROR_LENGTH_M)[0][0]
+        err = fit.xy_m - truth
+        f_sd = np.sqrt(np.diag(fit.fisher["cov_m2"]))
+        s_sd = np.sqrt(np.diag(fit.cov_m2))
+        assert np.all(s_sd >= f_sd * (1 - 1e-9)) and np.all(np.isfinite(s_sd)) and np.all(s_sd > 0)
+        hit["fisher"] += int(np.all(np.abs(err) <= 1.96 * f_sd))
+        hit["spatial"] += int(np.all(np.abs(err) <= 1.96 * s_sd))
+    # both axes within 1.96 sd: 0.90 if each is right and they are independent
+    assert hit["fisher"] / n < 0.75, hit
+    assert 0.80 <= hit["spatial"] / n <= 1.0, hit
+
+
 # ----------------------------------------------------------------- the command
 
 TWO = """
