@@ -75,7 +75,7 @@ def test_fit_tells_a_capsule_from_a_sphere_on_the_twins_field():
     cap = replace(ma.capsule_object(base, 0.0129, 2.64, 0.004, np.radians(40.0), True), name="steel capsule",
                   conductivity_s_per_m=1.0 / 60e-8)
     cap = replace(cap, position_m=(0.028, 0.025, cap.position_m[2]))
-    scene = replace(base, objects=(sphere, cap), text="", imperfections=replace(base.imperfections, enabled=False))
+    scene = replace(base, objects=(sphere, cap), imperfections=replace(base.imperfections, enabled=False))
     c = em.raster_path(Box(-0.07, 0.07, -0.07, 0.07), 0.01)
     sigma, rail = scene.amplifier.noise_v, scene.amplifier.rail_v
     z = np.clip(FieldModel(scene).carriage_signal_v(c) * scene.amplifier.gain, -rail, rail)
