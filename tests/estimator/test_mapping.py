@@ -153,7 +153,7 @@ def test_map_end_to_end_on_two_objects(tmp_path, capsys):
     scene = tmp_path / "two.toml"
     scene.write_text(TWO)
     png, rrd = tmp_path / "map.png", tmp_path / "map.rrd"
-    code = main(["map", str(scene), "--controller", "raster", "--spacing-mm", "12.5", "--json",
+    code = main(["map", str(scene), "--explorer", "raster", "--spacing-mm", "12.5", "--json",
                  "--png", str(png), "--rrd", str(rrd)])
     out, err = capsys.readouterr()
     assert code == 0, err
@@ -245,7 +245,7 @@ def test_one_sphere_maps_to_one_object(tmp_path, capsys):
     # it came out as an insulator
     pytest.param([], id="default-settings"),
     pytest.param(["--seed", "7"], id="seed-7-sphere-at-the-tips"),
-    pytest.param(["--controller", "raster", "--spacing-mm", "15"], id="raster-15mm"),
+    pytest.param(["--explorer", "raster", "--spacing-mm", "15"], id="raster-15mm"),
 ])
 def test_one_sphere_maps_to_one_object_on_the_exact_field(capsys, argv):
     """large-steel-fresh on its exact field (a 38.1 mm steel sphere 3 mm under the tips, whose near
@@ -293,7 +293,7 @@ material = "delrin"
 semi_axes_mm = [20, 12, 5]''')
     scene = tmp_path / "ell.toml"
     scene.write_text(text)
-    code = main(["map", str(scene), "--controller", "raster", "--spacing-mm", "12.5", "--json"])
+    code = main(["map", str(scene), "--explorer", "raster", "--spacing-mm", "12.5", "--json"])
     out, err = capsys.readouterr()
     assert code == 0, err
     assert "not modelled" in err and "'delrin' (ellipsoid" in err
@@ -324,7 +324,7 @@ def test_capsule_at_its_yaw(capsys):
     from electrolocation.lab.mapping import object_yaw_deg
     from electrolocation.models.scene import load_scene
     t = load_scene("capsule-steel-fresh").objects[0]
-    res = _map_json(capsys, ["map", "capsule-steel-fresh", "--controller", "raster", "--spacing-mm", "12.5"])
+    res = _map_json(capsys, ["map", "capsule-steel-fresh", "--explorer", "raster", "--spacing-mm", "12.5"])
     _explored_and_sane(res)
     assert len(res["objects"]) == 1, res["objects"]
     o = res["objects"][0]
