@@ -4,6 +4,10 @@
 - set-up (assembly + LU) of a 2,000-panel sphere, the large-steel-fresh target with the tank's
   surface and floor (target <= 10 s);
 - ms per reading, direct solves: one pose, and a batch of 1,000 poses (target <= 1 ms);
+- the reduced response (twin.bem.BemSolver.reduce, a low-rank form of the solve for the emitters in
+  the electrodes' region): its set-up, ms per direct reading (one pose, checked; a batch of 1,000)
+  and its error against the full LU solve at random poses with every tip moved by +-1 mm (a
+  misaligned rig, off the carriage table); ``--reduced`` runs only the one-object part;
 - the carriage table (twin.bem.BemSolver.carriage_table): build time, ms per reading from it, and
   its interpolation error against direct solves at random poses;
 - the six-column map (global-six-cylinders, each column floor to surface, open at the two
@@ -15,9 +19,15 @@
   (``model = "dipole"``) in the same run: the 12.7 mm steel sphere (2,000 panels) and the capsule
   mesh (refined to the clearance rule); ``--field-model`` runs only this;
 - ``--convergence``: the sphere against the Legendre series by panel count, and the two-plane
-  image series by order (the tables of docs/bem.md).
+  image series by order (the tables of docs/bem.md);
+- ``--columns``: the refined column meshes (``column_body(fine_sections=...)``): the map's refused
+  poses under the clearance rule for each (no solve), and their self-convergence on the map's brass
+  column against a much finer mesh (``--columns-reference`` its sides, fine sides and growth);
+  ``--columns-map``: the six-column map with those columns (8,960 panels) against the line dipoles.
 
-    python bench/bench_bem.py [--repeats 3] [--map-step-mm 2] [--sphere-step-mm 2] [--convergence] [--field-model]
+    python bench/bench_bem.py [--repeats 3] [--map-step-mm 2] [--sphere-step-mm 2] [--convergence] [--field-model] [--reduced]
+    python bench/bench_bem.py --columns [--columns-reference 64 128 1.08]
+    python bench/bench_bem.py --columns-map
 """
 
 from __future__ import annotations
@@ -62,7 +72,7 @@ def direct(solver, offs, k, xy, check=False):
 
 
 def series(points, source, centre, a, st, sw, nmax=80):
-    """The sphere's Legendre series for a unit point source (as tests/test_bem.py)."""
+    """The sphere's Legendre series for a unit point source (as tests/twin/test_bem.py)."""
     r, d = points - centre, source - centre
     rn, dn = np.linalg.norm(r, axis=-1), np.linalg.norm(d, axis=-1)
     cg = np.sum(r * d, axis=-1) / (rn * dn)
@@ -109,6 +119,98 @@ def convergence(sw=0.016):
             rows[order] = direct(s, offs, 1.0, pts)
         peak = np.abs(rows[16]).max()
         print(label, {o: f"{np.abs(r - rows[16]).max() / peak:.1e}" for o, r in rows.items() if o != 16})
+
+
+COLUMN_MESHES = (("16 sides, growth 1.1 (the default)", {}), ("16, growth 1.05", dict(growth=1.05)),
+                 ("24, growth 1.05", dict(sections=24, growth=1.05)), ("16, fine 32, growth 1.1", dict(fine_sections=32)),
+                 ("16, fine 32, growth 1.05 (REFINED_COLUMN)", bem.REFINED_COLUMN),
+                 ("16, fine 64, growth 1.05", dict(fine_sections=64, growth=1.05)),
+                 ("32, fine 64, growth 1.05", dict(sections=32, fine_sections=64, growth=1.05)))
+
+
+def columns(reference=(64, 128, 1.08)):
+    """The refined columns: the map's refused poses per mesh, and the brass column's convergence."""
+    sc = load_scene("global-six-cylinders")
+    offs, d, ze = offsets(sc), sc.water_depth_m, -sc.electrodes.depth_m
+    step = 0.002
+    xs = np.arange(sc.workspace.x_min_m, sc.workspace.x_max_m + step / 2, step)
+    ys = np.arange(sc.workspace.y_min_m, sc.workspace.y_max_m + step / 2, step)
+    tips = carriage_tips(offs, np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)).reshape(-1, 3)
+    print(f"the map's {len(xs)} x {len(ys)} poses at 2 mm, refused by the clearance rule ({bem.MIN_CLEARANCE_RATIO:g} panel sizes)")
+    print("| six columns' mesh | panels | refused | a tip inside a column | too near |")
+    print("| --- | --- | --- | --- | --- |")
+    for label, cfg in COLUMN_MESHES:
+        bodies = bem.scene_bodies(sc, column_mesh=cfg)
+        cl = bem.Clearance(bodies, bem.MIN_CLEARANCE_RATIO)
+        ins = (cl.inside(tips) >= 0).reshape(-1, 4).any(axis=1)
+        bad = ~cl.clear_mask(tips).reshape(-1, 4).all(axis=1)
+        print(f"| {label} | {sum(len(b.faces) for b in bodies):,} | {bad.mean() * 100:.1f} % | {ins.mean() * 100:.1f} % | "
+              f"{(bad & ~ins).mean() * 100:.1f} % |")
+    col = next(o for o in sc.objects if o.name == "brass_16mm")
+    c, a = np.array(col.position_m[:2]), col.radius_m
+    gaps = np.array([1.5, 2.5, 4, 6, 9, 14]) * 1e-3
+    # the carriage placed so that sensor a stands at each gap from the surface, in two directions
+    t = np.array([offs + np.array([*(c + (a + g) * np.array([np.cos(th), np.sin(th)]) - offs[2, :2]), 0.0])
+                  for g in gaps for th in (0.0, 2.0)])
+
+    def read(cfg):
+        s = bem.BemSolver([bem.column_body("c", c, a, d, col.conductivity_s_per_m, focus_z_m=ze, **cfg)],
+                          sc.water_conductivity_s_per_m, planes=(0.0, -d), clearance_ratio=0.0)
+        v = s.perturbation(t[:, 2:4], t[:, 0:2], np.array([1.0, -1.0]), check=False)
+        dist, j = s._nearest_panel(t[:, 2])
+        return v[:, 0] - v[:, 1], s.panels, (dist / s.panel_size[j])[::2]
+
+    ns, nf, gr = reference
+    ref, nref, _ = read(dict(sections=int(ns), fine_sections=int(nf), growth=float(gr)))
+    peak = np.abs(ref).max()
+    print(f"\nbrass column (15.9 mm), sensor a at a gap from its surface (two directions), both planes: the "
+          f"largest difference from a {int(ns)}-sided mesh, {int(nf)} sides near the electrodes, growth {gr:g} "
+          f"({nref:,} panels), / the largest reading; (gap / panel size at 1.5 and 4 mm)")
+    print("| mesh (panels) | " + " | ".join(f"gap {g * 1e3:g} mm" for g in gaps) + " | gap / size |")
+    print("| --- " * (len(gaps) + 2) + "|")
+    for label, cfg in COLUMN_MESHES:
+        v, n, ratio = read(cfg)
+        e = np.abs(v - ref).reshape(len(gaps), 2).max(axis=1) / peak
+        print(f"| {label} ({n:,}) | " + " | ".join(f"{x * 100:.2f} %" for x in e) + f" | {ratio[0]:.2f}, {ratio[2]:.2f} |")
+
+
+def columns_map(step_mm: float = 4.0) -> None:
+    """The six-column map with the default and the REFINED_COLUMN columns: set-up, the readings on a
+    pose grid by direct (LU) solves, against the line-dipole Eq. 1 path (FieldModel) on the same
+    valid poses, and the two meshes against each other where both accept the pose."""
+    sc = load_scene("global-six-cylinders")
+    fm = FieldModel(sc)
+    offs, k = offsets(sc), fm.k
+    step = step_mm * 1e-3
+    xs = np.arange(sc.workspace.x_min_m, sc.workspace.x_max_m + step / 2, step)
+    ys = np.arange(sc.workspace.y_min_m, sc.workspace.y_max_m + step / 2, step)
+    xy = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+    eq1 = fm.carriage_signal_v(xy)
+    out = {}
+    for label, mesh in (("default columns", None), ("REFINED_COLUMN", bem.REFINED_COLUMN)):
+        t = time.perf_counter()
+        solver = bem.scene_solver(sc, column_mesh=mesh)
+        setup = time.perf_counter() - t
+        ok = solver.clear_mask(carriage_tips(offs, xy).reshape(-1, 3)).reshape(-1, 4).all(axis=1)
+        t = time.perf_counter()
+        vals = np.full(len(xy), np.nan)
+        idx = np.flatnonzero(ok)
+        for i in range(0, len(idx), 256):
+            vals[idx[i:i + 256]] = direct(solver, offs, k, xy[idx[i:i + 256]])
+        solve = time.perf_counter() - t
+        peak = np.nanmax(np.abs(vals))
+        diff = np.abs(eq1[ok] - vals[ok])
+        print(f"global-six-cylinders, {label}: {solver.panels:,} panels, set-up {setup:.0f} s; {len(xs)} x {len(ys)} "
+              f"poses at {step_mm:g} mm, {(~ok).mean() * 100:.1f} % refused; {ok.sum()} readings by LU in {solve:.0f} s")
+        print(f"  Eq. 1 (line dipoles) against it over its valid poses: median |difference| {np.median(diff) / peak:.1e} "
+              f"of the BEM peak, max {diff.max() / peak:.2f}; BEM peak / Eq. 1 peak {peak / np.abs(eq1[ok]).max():.2f}")
+        out[label] = (vals, peak)
+        del solver
+    (a, pa), (b, pb) = out.values()
+    both = np.isfinite(a) & np.isfinite(b)
+    e = np.abs(a[both] - b[both]) / pb
+    print(f"  the two meshes at the {both.sum()} poses both accept: median |difference| {np.median(e):.1e}, max {e.max():.1e} "
+          f"of the refined peak")
 
 
 def field_model_path(repeats: int) -> None:
@@ -170,12 +272,24 @@ def main(argv=None):
     ap.add_argument("--sphere-step-mm", type=float, default=2.0)
     ap.add_argument("--convergence", action="store_true")
     ap.add_argument("--field-model", action="store_true", help="only the FieldModel path's readings a second")
+    ap.add_argument("--reduced", action="store_true", help="only the one-object part (direct, reduced, table)")
+    ap.add_argument("--columns", action="store_true", help="the refined column meshes: refused poses, convergence")
+    ap.add_argument("--columns-map", action="store_true", help="the six-column map with refined BEM columns "
+                    "against the line dipoles (4 mm poses; minutes)")
+    ap.add_argument("--columns-reference", type=float, nargs=3, default=(64, 128, 1.08),
+                    metavar=("SIDES", "FINE", "GROWTH"), help="the reference mesh of --columns")
     args = ap.parse_args(argv)
     if args.convergence:
         convergence()
         return
     if args.field_model:
         field_model_path(args.repeats)
+        return
+    if args.columns:
+        columns(args.columns_reference)
+        return
+    if args.columns_map:
+        columns_map()
         return
     rng = np.random.default_rng(0)
     r = args.repeats
@@ -204,6 +318,33 @@ def main(argv=None):
     print(f"  one reading, direct: {bem_one * 1e3:.2f} ms; Eq. 1 {eq1_one * 1e6:.1f} us; ratio {bem_one / eq1_one:.0f}x")
     print(f"  1,000 readings, direct: {bem_batch / 1e3 * 1e3:.3f} ms a reading; Eq. 1 {eq1_batch / 1e3 * 1e6:.2f} us; "
           f"ratio {bem_batch / eq1_batch:.0f}x")
+    # the reduced response: sources in the workspace plus the tips' spread, the tips' plane +- 2 mm
+    ze = offs[0, 2]
+    lo, hi = np.array([-0.09, -0.09, ze - 0.002]), np.array([0.09, 0.09, ze + 0.002])
+    t = time.perf_counter()
+    red = solver.reduce(lo, hi)
+    red_setup = time.perf_counter() - t
+    red_one_t = [offs + np.array([*p, 0.0]) for p in rng.uniform(-0.05, 0.05, (20, 2))]
+    one = lambda: [direct(red, t, k, np.zeros((1, 2)), check=True) for t in red_one_t]  # noqa: E731
+    lu_one = lambda: [direct(solver, t, k, np.zeros((1, 2)), check=True) for t in red_one_t]  # noqa: E731
+    one()
+    _, red_one = timed(one, max(r, 5))
+    _, lu_one_t = timed(lu_one, max(r, 5))
+    red_one, lu_one_t = red_one / len(red_one_t), lu_one_t / len(red_one_t)
+    _, red_batch = timed(lambda: direct(red, offs, k, xyb), r)
+    jit = rng.uniform(-0.001, 0.001, (300, 4, 3))
+    tips = carriage_tips(offs, rng.uniform(-0.06, 0.06, (300, 2))) + jit
+    tips = tips[solver.clear_mask(tips.reshape(-1, 3)).reshape(-1, 4).all(axis=1)]
+    q = np.array([k, -k])
+    full = np.subtract(*solver.perturbation(tips[:, 2:4], tips[:, 0:2], q, check=False).T)
+    got = np.subtract(*red.perturbation(tips[:, 2:4], tips[:, 0:2], q, check=False).T)
+    rerr = np.abs(got - full) / np.abs(full).max()
+    print(f"  reduced response: set-up {red_setup:.2f} s (rank {red.rank}, {red.samples} sample sources, rtol "
+          f"{red.rtol:g}); one reading, checked: {red_one * 1e3:.3f} ms, ratio {red_one / eq1_one:.0f}x to Eq. 1 "
+          f"(the LU's, same poses: {lu_one_t * 1e3:.2f} ms, {lu_one_t / red_one:.1f}x the reduced)")
+    print(f"  1,000 readings, reduced: {red_batch / 1e3 * 1e3:.3f} ms a reading; ratio {red_batch / eq1_batch:.0f}x to Eq. 1")
+    print(f"  its error against the full LU solve at {len(tips)} random poses, tips moved +-1 mm: median "
+          f"{np.median(rerr):.1e}, max {rerr.max():.1e} of the peak")
     step = args.sphere_step_mm * 1e-3
     xs = np.arange(-0.06, 0.06 + step / 2, step)
     table, build = timed(lambda: solver.carriage_table(offs, k, xs, xs), 1)
@@ -219,6 +360,8 @@ def main(argv=None):
     print(f"  100,000 readings from it: {tab_read:.3f} s ({tab_read / 1e5 * 1e6:.2f} us a reading); Eq. 1 {eq1_read:.3f} s; "
           f"ratio {tab_read / eq1_read:.2f}x")
     print(f"  its error against direct solves at 300 random poses: median {np.median(err):.1e}, max {err.max():.1e} of the peak")
+    if args.reduced:
+        return
 
     # ---- the six-column map
     sc = load_scene("global-six-cylinders")
