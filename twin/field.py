@@ -145,6 +145,7 @@ class FieldModel(EmitterField, ColumnTerms, BemObjects):
         self._tip_offsets = np.array([offs[k] for k in ("emitter_pos", "emitter_neg", "sensor_a", "sensor_b")])
         self.electrode_z_m = float(offs["sensor_a"][2])
         self._bem_solvers: dict = {}
+        self._bem_reduced: dict = {}    # solver -> its direct poses so far, then its ReducedResponse
         self._bem_table = None
         self.bem_panels = 0
         self.bem_table_source = None                      # "built" / "cache" (its path), for the record

@@ -33,6 +33,15 @@ BEM_CHUNK = 256                         # poses per batched solve (the densities
 # height, moved objects, tips out of their rigid pattern, outside the box) is a direct solve.
 BEM_TABLE_STEP_M = 0.002
 BEM_TABLE_VERSION = 1                   # part of the cache key: bump when the solve's numbers change
+# Direct readings (off the table) through the solver's reduced response (twin.bem.BemSolver.reduce,
+# docs/bem.md: within 1.3e-5 of the LU solve's peak, ~0.9 ms a reading against ~3 ms at 2,000 panels)
+# for emitters in the box of the table's carriages plus the emitters' offsets, +-BEM_REDUCED_MARGIN_M
+# (a misaligned rig's tips); emitters outside it take the full LU solve. The reduced form costs ~1.2 s
+# to build at 2,000 panels (a minute at 5,000), the price of ~500 LU readings, so a solver builds it
+# once it has served BEM_REDUCE_AFTER direct poses (the rent-or-buy rule: at most twice the better
+# of the two costs); a run of a few off-table readings never pays for it.
+BEM_REDUCE_AFTER = 512
+BEM_REDUCED_MARGIN_M = 0.005
 
 
 def cache_dir():
@@ -68,9 +77,31 @@ class BemObjects:
         except bem.BemError as exc:
             raise SceneError(f"{self.scene.source}: [field] boundary-element model: {exc}") from None
         if len(self._bem_solvers) >= BEM_SOLVERS:
-            self._bem_solvers.pop(next(iter(self._bem_solvers)))
+            self._bem_reduced.pop(self._bem_solvers.pop(next(iter(self._bem_solvers))), None)
         self._bem_solvers[key] = solver
         return solver
+
+    def _bem_emitter_box(self):
+        """(lo, hi) (3,) [m]: the box the emitters take over the table's carriages (the workspace, the
+        survey box, the off-grid model's reach), +-BEM_REDUCED_MARGIN_M, on the electrodes' plane."""
+        lo, hi = self._bem_carriage_box()
+        em = self._tip_offsets[:2]
+        m = BEM_REDUCED_MARGIN_M
+        return (np.r_[lo + em[:, :2].min(axis=0) - m, em[:, 2].min() - m],
+                np.r_[hi + em[:, :2].max(axis=0) + m, em[:, 2].max() + m])
+
+    def _bem_reader(self, solver, poses: int):
+        """The solver, or its reduced response once it has served BEM_REDUCE_AFTER direct poses
+        (built then, over :meth:`_bem_emitter_box`); both take ``perturbation(points, sources, q)``
+        (the reduced one solves emitters outside its box by the full LU)."""
+        got = self._bem_reduced.get(solver)
+        if isinstance(got, int) or got is None:
+            n = (got or 0) + poses
+            if n < BEM_REDUCE_AFTER:
+                self._bem_reduced[solver] = n
+                return solver
+            got = self._bem_reduced[solver] = solver.reduce(*self._bem_emitter_box())
+        return got
 
     def _bem_bodies(self, centres):
         """The bem objects' surfaces at ``centres`` (Kb, 3), refined to the clearance rule and checked
@@ -125,6 +156,19 @@ class BemObjects:
             raise SceneError(f"{self.scene.source}: [field] boundary-element model: {msg}") from None
         return bodies
 
+    def _bem_carriage_box(self):
+        """(lo, hi) (2,) [m]: the carriages the readings ask for (the workspace, the survey box, and
+        the estimator's off-grid model at every particle - carriage offset, truth - (particle -
+        carriage)), on the table's BEM_TABLE_STEP_M grid with two steps' margin."""
+        sc = self.scene
+        ws, pr, t = sc.workspace, sc.prior_box, np.asarray(sc.truth_xy_m, float)
+        lo = np.minimum.reduce([[ws.x_min_m, ws.y_min_m], [sc.survey_box.x_min_m, sc.survey_box.y_min_m],
+                                t - [pr.x_max_m, pr.y_max_m] + [ws.x_min_m, ws.y_min_m]])
+        hi = np.maximum.reduce([[ws.x_max_m, ws.y_max_m], [sc.survey_box.x_max_m, sc.survey_box.y_max_m],
+                                t - [pr.x_min_m, pr.y_min_m] + [ws.x_max_m, ws.y_max_m]])
+        h = BEM_TABLE_STEP_M
+        return np.floor(lo / h) * h - 2 * h, np.ceil(hi / h) * h + 2 * h
+
     def _bem_table_setup(self):
         """The bem objects' :class:`~electrolocation.twin.bem.CarriageTable` over the workspace, the
         survey box and the estimator's off-grid model's reach (BEM_TABLE_STEP_M), loaded from :func:`cache_dir` if a table of this very geometry
@@ -132,16 +176,8 @@ class BemObjects:
         before, else built (batched solves) and saved there."""
         from electrolocation.twin import bem
         bodies = self._bem_at_setup
-        sc = self.scene
-        ws, pr, t = sc.workspace, sc.prior_box, np.asarray(sc.truth_xy_m, float)
-        # the carriages the readings ask for: the workspace, the survey box, and the estimator's
-        # off-grid model at every particle - carriage offset (truth - (particle - carriage))
-        lo = np.minimum.reduce([[ws.x_min_m, ws.y_min_m], [sc.survey_box.x_min_m, sc.survey_box.y_min_m],
-                                t - [pr.x_max_m, pr.y_max_m] + [ws.x_min_m, ws.y_min_m]])
-        hi = np.maximum.reduce([[ws.x_max_m, ws.y_max_m], [sc.survey_box.x_max_m, sc.survey_box.y_max_m],
-                                t - [pr.x_min_m, pr.y_min_m] + [ws.x_max_m, ws.y_max_m]])
+        lo, hi = self._bem_carriage_box()
         h = BEM_TABLE_STEP_M
-        lo, hi = np.floor(lo / h) * h - 2 * h, np.ceil(hi / h) * h + 2 * h
         x = lo[0] + h * np.arange(int(round((hi[0] - lo[0]) / h)) + 1)
         y = lo[1] + h * np.arange(int(round((hi[1] - lo[1]) / h)) + 1)
         digest = hashlib.sha256()
@@ -220,7 +256,7 @@ class BemObjects:
                     groups.append((sl, np.zeros(3), cb))
         q = np.array([self.k, -self.k])
         for sl, shift, cb in groups:
-            solver = self._bem_solver(cb)
             p, src = pts[sl] - shift, np.stack([ep[sl], en[sl]], axis=1) - shift
+            reader = self._bem_reader(self._bem_solver(cb), len(p))
             for s in range(0, len(p), BEM_CHUNK):
-                out[sl][s:s + BEM_CHUNK] += solver.perturbation(p[s:s + BEM_CHUNK], src[s:s + BEM_CHUNK], q, check=False)
+                out[sl][s:s + BEM_CHUNK] += reader.perturbation(p[s:s + BEM_CHUNK], src[s:s + BEM_CHUNK], q, check=False)

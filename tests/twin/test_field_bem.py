@@ -175,3 +175,44 @@ def test_too_many_bem_objects_are_refused_before_any_solve():
     with pytest.raises(SceneError) as err:
         FieldModel(sc, bem_table=False)
     assert "\n" not in str(err.value) and "more than 8000" in str(err.value) and "more" in str(err.value)
+
+
+def test_off_table_readings_through_the_reduced_response_equal_the_full_solve(monkeypatch):
+    """A misaligned rig's readings (every tip moved by up to 1 mm, off the carriage's pattern) are
+    direct solves; once a solver has served BEM_REDUCE_AFTER of them they go through its reduced
+    response (BemSolver.reduce over the emitters' box): within the stated 1e-4 of the peak of the
+    full LU solve of the same equations, and emitters outside the box take the full solve exactly."""
+    from electrolocation.twin import field_bem_objects
+    from electrolocation.twin.bem_response import ReducedResponse
+    sc = _bem_scene("small-steel-fresh", 'spheres = "bem"')
+    fm = FieldModel(sc, bem_table=False)
+    solver = fm._bem_solver(fm._bem_centres)
+    rng = np.random.default_rng(11)
+    n = 120
+    xy = rng.uniform(-0.04, 0.04, (n, 2))
+    tips = fm._tip_offsets[None] + np.c_[xy, np.zeros(n)][:, None] + rng.uniform(-1e-3, 1e-3, (n, 4, 3))
+    tips = tips[solver.clear_mask(tips.reshape(-1, 3)).reshape(n, 4).all(axis=1)]
+    assert len(tips) > 80
+    d = solver.perturbation(tips[:, 2:4], tips[:, 0:2], np.array([fm.k, -fm.k]), check=False)
+    full = d[:, 0] - d[:, 1]
+    peak = np.abs(full).max()
+    # below the threshold: the LU itself
+    first = fm.site_signal_v(tips[:3, 0], tips[:3, 1], tips[:3, 2], tips[:3, 3])
+    assert not isinstance(fm._bem_reduced[solver], ReducedResponse)
+    assert np.allclose(first, full[:3], rtol=1e-10, atol=0)
+    monkeypatch.setattr(field_bem_objects, "BEM_REDUCE_AFTER", 0)
+    got = fm.site_signal_v(tips[:, 0], tips[:, 1], tips[:, 2], tips[:, 3])
+    red = fm._bem_reduced[solver]
+    assert isinstance(red, ReducedResponse) and 0 < red.rank < solver.panels
+    assert red.contains(tips[:, :2]).all()
+    assert np.abs(got - full).max() < 1e-4 * peak
+    assert np.abs(got - full).max() > 0                       # the reduced form, not the LU
+    # the twin's one-pose reading takes the same path (its products compiled in float32, not the BLAS's)
+    one = np.ascontiguousarray(tips[0])
+    assert abs(fm.tips_signal_v(one) - full[0]) < 1e-4 * peak
+    # emitters out of the box (a carriage 10 mm lower): the full solve
+    low = tips[:4] + np.array([0.0, 0.0, -0.01])
+    assert not red.contains(low[:, :2]).any()
+    d = solver.perturbation(low[:, 2:4], low[:, 0:2], np.array([fm.k, -fm.k]), check=False)
+    got = fm.site_signal_v(low[:, 0], low[:, 1], low[:, 2], low[:, 3])
+    assert np.allclose(got, d[:, 0] - d[:, 1], rtol=1e-10, atol=0)
