@@ -17,7 +17,7 @@ import numpy as np
 
 from electrolocation.models import clutter
 from electrolocation.models.scene_data import Amplifier, Box, Electrodes, ImageGrid, Imperfections, Scene, SceneObject
-from electrolocation.models.schema import (DETECTORS, DOUBLE_LAYER_DEFAULTS, FIELD_MODELS, FIELD_SHAPES, FIELD_SPHERES,
+from electrolocation.models.schema import (DETECTORS, DOUBLE_LAYER_DEFAULTS, FIELD_COLUMNS, FIELD_MODELS, FIELD_SHAPES, FIELD_SPHERES,
                                            IMPERFECTION_KEYS, INTERFACES, MATERIALS_S_PER_M, OBJECT_KEYS, REQUIRED_KEYS,
                                            SHAPES, TABLE_KEYS, SceneError, fail, models_dir, series_min_gap_m)
 
@@ -240,7 +240,8 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
             raise fail(source, f"field.{key}", f"expected one of {list(FIELD_MODELS)}, got {fd[key]!r}")
     field_model = fd.get("model", "dipole")
     image_field_model = fd.get("image_model")
-    for key, allowed, default in (("shapes", FIELD_SHAPES, "dipole"), ("spheres", FIELD_SPHERES, "series")):
+    for key, allowed, default in (("shapes", FIELD_SHAPES, "dipole"), ("spheres", FIELD_SPHERES, "series"),
+                                  ("columns", FIELD_COLUMNS, "dipole")):
         if key in fd and fd[key] not in allowed:
             raise fail(source, f"field.{key}", f"expected one of {list(allowed)}, got {fd[key]!r}")
         if fd.get(key, default) != default and field_model != "exact":
@@ -262,7 +263,7 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
                  side_walls=tk.get("side_walls", False),
                  imperfections=imperfections, task=task, source=source, clutter=tables, field_model=field_model,
                  image_field_model=image_field_model, field_shapes=fd.get("shapes", "dipole"),
-                 field_spheres=fd.get("spheres", "series"))
+                 field_spheres=fd.get("spheres", "series"), field_columns=fd.get("columns", "dipole"))
 
 
 def _detector(source, value) -> str:

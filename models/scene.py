@@ -23,11 +23,12 @@ This module is the one place to import the scene from; it is made of:
 from electrolocation.models.loader import (DEFAULT_SCENE, builtin_scenes, load_scene, mesh_ellipsoid, parse_scene,
                                            scenes_dir)
 from electrolocation.models.scene_data import Amplifier, Box, Electrodes, ImageGrid, Imperfections, Scene, SceneObject
-from electrolocation.models.schema import (DOUBLE_LAYER_DEFAULTS, FIELD_MODELS, FIELD_SHAPES, FIELD_SPHERES,
+from electrolocation.models.schema import (DOUBLE_LAYER_DEFAULTS, FIELD_COLUMNS, FIELD_MODELS, FIELD_SHAPES, FIELD_SPHERES,
                                            IMPERFECTION_KEYS, INTERFACES, MATERIALS_S_PER_M, SERIES_X_MAX, SHAPES,
                                            SceneError, models_dir, series_min_gap_m)
 
-__all__ = ["Amplifier", "Box", "DEFAULT_SCENE", "DOUBLE_LAYER_DEFAULTS", "Electrodes", "FIELD_MODELS", "FIELD_SHAPES",
+__all__ = ["Amplifier", "Box", "DEFAULT_SCENE", "DOUBLE_LAYER_DEFAULTS", "Electrodes", "FIELD_COLUMNS", "FIELD_MODELS",
+           "FIELD_SHAPES",
            "FIELD_SPHERES", "IMPERFECTION_KEYS", "INTERFACES", "ImageGrid", "Imperfections", "MATERIALS_S_PER_M",
            "SERIES_X_MAX", "SHAPES", "Scene", "SceneError", "SceneObject", "builtin_scenes", "load_scene",
            "mesh_ellipsoid", "models_dir", "parse_scene", "scenes_dir", "series_min_gap_m"]

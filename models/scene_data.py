@@ -14,7 +14,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from electrolocation.models.scene_toml import to_toml
-from electrolocation.models.schema import (DETECTORS, FIELD_MODELS, FIELD_SHAPES, FIELD_SPHERES, LISTS, SETTINGS, SHAPES, TABLE_KEYS,
+from electrolocation.models.schema import (DETECTORS, FIELD_COLUMNS, FIELD_MODELS, FIELD_SHAPES, FIELD_SPHERES, LISTS, SETTINGS, SHAPES, TABLE_KEYS,
                                            SceneError)
 
 
@@ -302,6 +302,9 @@ class Scene:
     # the spheres' ([field] spheres, FIELD_SPHERES); "bem" is the boundary-element solve
     field_shapes: str = "dipole"
     field_spheres: str = "series"
+    # and the vertical columns' ([field] columns, FIELD_COLUMNS): "dipole" the depth-resolved line
+    # dipoles, "bem" the boundary-element solve with the refined column mesh (docs/bem.md)
+    field_columns: str = "dipole"
     # "target": the first object is a target to localise (Table I);
     # "map": the whole layout is a map the robot localises itself in (Table II).
     task: str = "target"
@@ -322,6 +325,8 @@ class Scene:
         if self.field_shapes not in FIELD_SHAPES or self.field_spheres not in FIELD_SPHERES:
             raise ValueError(f"Scene {self.name!r}: field shapes / spheres must be one of {FIELD_SHAPES} / "
                              f"{FIELD_SPHERES}, got {self.field_shapes!r} / {self.field_spheres!r}")
+        if self.field_columns not in FIELD_COLUMNS:
+            raise ValueError(f"Scene {self.name!r}: field columns must be one of {FIELD_COLUMNS}, got {self.field_columns!r}")
 
     @property
     def target(self) -> SceneObject:
@@ -398,7 +403,8 @@ class Scene:
         keep = model == "exact"          # shapes / spheres are keys of the exact model only
         return replace(self, field_model=model, image_field_model=None if image_model == model else image_model,
                        field_shapes=self.field_shapes if keep else "dipole",
-                       field_spheres=self.field_spheres if keep else "series")
+                       field_spheres=self.field_spheres if keep else "series",
+                       field_columns=self.field_columns if keep else "dipole")
 
     def as_ideal(self) -> "Scene":
         """This scene with every imperfection off (``--ideal``)."""
@@ -435,8 +441,8 @@ def _replaced(scene: Scene, key: str, value) -> Scene:
             if model != "exact" and any(o.permittivity_f_per_m is not None for o in scene.objects):
                 raise ValueError('an object has a bulk capacitance, which is modelled under model = "exact" only')
             return scene.with_field(model, image)
-        if key in ("field.shapes", "field.spheres") and scene.field_model != "exact" and \
-                value != {"field.shapes": "dipole", "field.spheres": "series"}[key]:
+        if key in ("field.shapes", "field.spheres", "field.columns") and scene.field_model != "exact" and \
+                value != {"field.shapes": "dipole", "field.spheres": "series", "field.columns": "dipole"}[key]:
             raise ValueError(f'{value!r} needs model = "exact" (the dipole model is Eq. 1 for every object)')
         return _set(scene, [(path.split("."), v) for path, v in changes])
     except ValueError as exc:

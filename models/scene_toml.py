@@ -95,6 +95,7 @@ def scene_tables(scene) -> dict:
     if scene.field_model != "exact":       # shapes / spheres are keys of the exact model only
         field.pop("shapes", None)
         field.pop("spheres", None)
+        field.pop("columns", None)
     tables["field"] = {"model": scene.field_model, **field}
     n_generated = sum(t.count for t in scene.clutter)
     explicit = scene.objects[:len(scene.objects) - n_generated]

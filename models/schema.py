@@ -67,6 +67,8 @@ FIELD_MODELS = ("dipole", "exact")
 # near them that the map needs).
 FIELD_SHAPES = ("dipole", "bem")
 FIELD_SPHERES = ("series", "bem")
+# [field] columns: the vertical columns as depth-resolved line dipoles, or in the boundary-element solve
+FIELD_COLUMNS = ("dipole", "bem")
 # The exact sphere series meets its tolerance within its N_MAX = 1024 terms for a ratio
 # x = a^2 / (d rho) <= SERIES_X_MAX (electrolocation.twin.sphere), so under the exact model a
 # sphere must keep a gap of at least a (1 / sqrt(SERIES_X_MAX) - 1), 1 % of its radius, from the
@@ -108,7 +110,7 @@ TABLE_KEYS: dict[str, dict[str, type | tuple]] = {
     "scene": {"name": str, "description": str, "task": str},
     "water": {"conductivity_us_per_cm": (int, float), "depth_mm": (int, float)},
     "tank": {"size_mm": list, "boundary_images": bool, "side_walls": bool},
-    "field": {"model": str, "image_model": str, "shapes": str, "spheres": str},
+    "field": {"model": str, "image_model": str, "shapes": str, "spheres": str, "columns": str},
     "electrodes": {"emitter_spacing_mm": (int, float), "sensor_spacing_mm": (int, float),
                    "depth_mm": (int, float), "wire_diameter_mm": (int, float),
                    "exposed_length_mm": (int, float), "interface_impedance_ohm": (int, float),
@@ -146,6 +148,7 @@ SETTINGS: dict[str, tuple[str, float | None]] = {
     "field.image_model": ("image_field_model", None),
     "field.shapes": ("field_shapes", None),
     "field.spheres": ("field_spheres", None),
+    "field.columns": ("field_columns", None),
     **{f"electrodes.{key}": (f"electrodes.{key.removesuffix('_mm') + '_m' if key.endswith('_mm') else key}",
                              1e-3 if key.endswith("_mm") else 1.0)
        for key in TABLE_KEYS["electrodes"]},

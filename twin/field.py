@@ -107,7 +107,7 @@ class FieldModel(EmitterField, ColumnTerms, BemObjects):
         self.centres_m = np.array([o.position_m for o in objs], dtype=float).reshape(-1, 3)
         self.radius_m = np.array([o.radius_m for o in objs], dtype=float)
         sig = np.array([o.conductivity_s_per_m for o in objs], dtype=float)
-        self.is_cylinder = np.array([o.shape == "cylinder" for o in objs], dtype=bool)
+        is_column = np.array([o.shape == "cylinder" for o in objs], dtype=bool)
         # [field] model = "exact": spheres take the full series (electrolocation.twin.sphere); every
         # other object keeps its dipole model (object_models names each)
         self.model = scene.field_model
@@ -118,10 +118,14 @@ class FieldModel(EmitterField, ColumnTerms, BemObjects):
         self.detector = scene.amplifier.detector
         self.quadrature = self.detector == "quadrature"
         self.is_bem = np.array([is_bem_object(scene, o) and not self.quadrature for o in objs], dtype=bool)
+        # the columns read by line dipoles (the bem columns' line dipoles are kept for the poses their
+        # mesh cannot serve: BemObjects._bem_add)
+        self.is_cylinder = is_column & ~self.is_bem
         self.is_exact_sphere = np.array([self.model == "exact" and o.shape == "sphere" and not far_sphere(scene, o, self.k)
                                          for o in objs], dtype=bool) & ~self.is_bem
         # cylinders: dphi = s E_h.r_h/|r_h|^2 with s = chi2 a^2; solids: dphi = (A E).r/|r|^3
         self.strength = contrast_cylinder(sig, self.sigma_w) * self.radius_m**2
+        self._bem_column = is_column & self.is_bem
         self.tensors = np.array([np.zeros((3, 3)) if o.shape == "cylinder" else polarisation_tensor(o, self.sigma_w)
                                  for o in objs]).reshape(-1, 3, 3)
         if self.quadrature:
@@ -150,6 +154,10 @@ class FieldModel(EmitterField, ColumnTerms, BemObjects):
         self.bem_panels = 0
         self.bem_table_source = None                      # "built" / "cache" (its path), for the record
         self.has_bem = bool(self.is_bem.any())
+        bc = self._bem_column[self.is_bem] if self.has_bem else np.zeros(0, bool)
+        self._bem_column_of_bem = bc                       # which bem objects are columns
+        self._bem_column_strength = np.ascontiguousarray(0.5 * self.strength[self._bem_column])
+        self._bem_column_radius = np.ascontiguousarray(self.radius_m[self._bem_column])
         if self.has_bem:
             self._bem_centres = self.centres_m[self.is_bem].copy()
             self._bem_at_setup = self._bem_bodies(self._bem_centres)   # refuse a bad mesh before any reading

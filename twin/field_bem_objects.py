@@ -15,16 +15,25 @@ from pathlib import Path
 import numpy as np
 
 from electrolocation.models.scene import SceneError
+from electrolocation.twin.field_columns import COLUMN_NODES
 
 # The boundary-element objects ([field] shapes / spheres = "bem", docs/physics.md): each object's
 # surface starts at BEM_PANELS panels (docs/bem.md: a sphere within 0.5 % of the series' peak at
 # 2,000) and is refined, up to BEM_MAX_PANELS for all of them together, until no electrode on the
 # electrodes' plane can come nearer a panel than bem.MIN_CLEARANCE_RATIO panel sizes (the solver's
 # 0.5 % rule); beyond that the scene is refused. 8,000 panels is a 512 MB matrix and ~30 s of set-up
-# on the 2-core machine. Columns are never bem (their carriage poses beside the column are refused
-# by that rule: 48 % of the six-column map's grid, docs/bem.md).
+# on the 2-core machine.
 BEM_PANELS = 2000
 BEM_MAX_PANELS = 8000
+# Columns ([field] columns = "bem"): each from the floor to the surface with the mesh refined by the
+# electrodes (bem.REFINED_COLUMN: within ~1 % of a converged mesh's peak at its 3.3 mm clearance,
+# docs/bem.md; the six Table II columns are 8,960 panels). Their carriage poses with a tip inside a
+# column or nearer than the clearance rule cannot be served by the mesh (31 % of the six-column map's
+# 2 mm grid, 16 % of it inside a column): there the columns are read by their line dipoles
+# (twin.field_columns), the model they have without this key. A scene with bem columns may hold
+# BEM_MAX_COLUMN_PANELS in all (a 10,000^2 matrix is 800 MB, its LU a copy of it).
+BEM_COLUMN_MESH = None                  # None: bem.REFINED_COLUMN (kept a name for the tests' coarser mesh)
+BEM_MAX_COLUMN_PANELS = 10000
 BEM_SOLVERS = 4                         # solvers kept for moved objects (each a factorised matrix)
 BEM_CHUNK = 256                         # poses per batched solve (the densities: M x 256 floats)
 # The bem objects' carriage table (twin.bem.CarriageTable, built at set-up over the workspace and the
@@ -115,11 +124,24 @@ class BemObjects:
         bodies = []
         names = [o.name for o in objs]
         named = f"{names[:4]}" + (f" and {len(names) - 4} more" if len(names) > 4 else "")
+        columns = [o for o in objs if o.shape == "cylinder"]
+        solids = [o for o in objs if o.shape != "cylinder"]
         try:
-            if len(objs) * BEM_PANELS > BEM_MAX_PANELS:
+            if columns and solids:
+                raise bem.BemError(f'objects {[o.name for o in columns][:2]} and {[o.name for o in solids][:2]}: '
+                                   'columns = "bem" with other boundary-element objects is not supported (the poses '
+                                   'beside a column fall back to its line dipoles, which the joint solve cannot split); '
+                                   'use shapes / spheres = "dipole" / "series" here')
+            if columns and not self.images:
+                raise bem.BemError(f'columns = "bem" needs [tank] boundary_images = true (a column ends on the surface '
+                                   'and the floor, insulating planes of the solve)')
+            if len(solids) * BEM_PANELS > BEM_MAX_PANELS:
                 raise bem.BemError(f"objects {named}: {len(objs)} boundary-element objects of at least {BEM_PANELS} "
                                    f"panels each, more than {BEM_MAX_PANELS} together; use the dipole model for some")
-            for o in objs:
+            for o in columns:
+                bodies.append(bem.body_from_object(o, depth_m=self.depth_m, focus_z_m=z_e,
+                                                   column_mesh=BEM_COLUMN_MESH or bem.REFINED_COLUMN))
+            for o in solids:
                 panels = BEM_PANELS
                 while True:
                     b = bem.body_from_object(o, panels=panels)
@@ -140,9 +162,10 @@ class BemObjects:
                     panels = more
                 bodies.append(b)
             total = sum(len(b.faces) for b in bodies)
-            if total > BEM_MAX_PANELS:
-                raise bem.BemError(f"objects {named}: {total} boundary-element panels together, "
-                                   f"more than {BEM_MAX_PANELS} (a {total}^2 matrix); use the dipole model for some")
+            if total > (BEM_MAX_COLUMN_PANELS if columns else BEM_MAX_PANELS):
+                raise bem.BemError(f"objects {named}: {total} boundary-element panels together, more than "
+                                   f"{BEM_MAX_COLUMN_PANELS if columns else BEM_MAX_PANELS} (a {total}^2 matrix); "
+                                   "use the dipole model for some")
             planes = (0.0, -self.depth_m) if self.images else ()
             for b in bodies:
                 bem._check_body(b, planes)
@@ -257,6 +280,36 @@ class BemObjects:
         q = np.array([self.k, -self.k])
         for sl, shift, cb in groups:
             p, src = pts[sl] - shift, np.stack([ep[sl], en[sl]], axis=1) - shift
-            reader = self._bem_reader(self._bem_solver(cb), len(p))
+            solver = self._bem_solver(cb)
+            o = out[sl]
+            if self._bem_column_of_bem.any():
+                # poses the columns' mesh cannot serve (a tip inside a column or nearer than the
+                # clearance rule): the columns' line dipoles there (BEM_COLUMN_MESH's comment)
+                ok = solver.clear_mask(np.concatenate([p, src], axis=1).reshape(-1, 3)).reshape(len(p), -1).all(axis=1)
+                bad = np.flatnonzero(~ok)
+                if len(bad):
+                    self._bem_line_dipoles(p[bad], src[bad, 0], src[bad, 1], cb, o, bad)
+                keep = np.flatnonzero(ok)
+                if len(keep) < len(p):
+                    p, src = p[keep], src[keep]
+            else:
+                keep = None
+            reader = self._bem_reader(solver, len(p))
             for s in range(0, len(p), BEM_CHUNK):
-                out[sl][s:s + BEM_CHUNK] += reader.perturbation(p[s:s + BEM_CHUNK], src[s:s + BEM_CHUNK], q, check=False)
+                d = reader.perturbation(p[s:s + BEM_CHUNK], src[s:s + BEM_CHUNK], q, check=False)
+                if keep is None or len(keep) == len(o):
+                    o[s:s + BEM_CHUNK] += d
+                else:
+                    o[keep[s:s + BEM_CHUNK]] += d
+
+    def _bem_line_dipoles(self, pts, ep, en, cb, out, rows) -> None:
+        """Add the bem columns' line dipoles (twin.field_columns, the model without ``[field] columns
+        = "bem"``) at ``pts`` (n, P, 3) into ``out[rows]``, the columns at ``cb`` (Kb, 3)."""
+        from electrolocation.twin import field_kernels
+        gl_x, gl_w = np.polynomial.legendre.leggauss(COLUMN_NODES)       # the line dipoles' own quadrature
+        cc = np.ascontiguousarray(np.asarray(cb, float)[self._bem_column_of_bem][None])
+        d = np.zeros((len(pts), pts.shape[1]))
+        field_kernels.columns(np.ascontiguousarray(pts), np.ascontiguousarray(ep), np.ascontiguousarray(en), cc,
+                              self._bem_column_strength, self._bem_column_radius, gl_x, gl_w, self.k,
+                              self.images, self.depth_m, d)
+        out[rows] += d

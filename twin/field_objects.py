@@ -127,11 +127,13 @@ def far_sphere(scene: Scene, obj, k: float | None = None) -> bool:
 def is_bem_object(scene: Scene, obj) -> bool:
     """Whether ``obj`` is read by the boundary-element solve: under ``[field] model = "exact"``, an
     ellipsoid or mesh with ``[field] shapes = "bem"``, a sphere with ``[field] spheres = "bem"``
-    (never a column)."""
+    a vertical column with ``[field] columns = "bem"``."""
     if scene.field_model != "exact":
         return False
     if obj.shape == "sphere":
         return scene.field_spheres == "bem"
+    if obj.shape == "cylinder":
+        return getattr(scene, "field_columns", "dipole") == "bem"
     return obj.shape in ("ellipsoid", "mesh") and scene.field_shapes == "bem"
 
 
@@ -139,8 +141,8 @@ def object_models(scene: Scene) -> tuple[str, ...]:
     """The field model each object of ``scene`` is read with (keys of OBJECT_MODELS): under
     ``[field] model = "exact"`` a sphere takes its exact series (a far one Eq. 1, FAR_NOISE_FRACTION),
     or the boundary-element solve with ``[field] spheres = "bem"``; ellipsoids and meshes the
-    boundary-element solve with ``[field] shapes = "bem"``, else their dipole model, as columns
-    always (:func:`is_bem_object`)."""
+    boundary-element solve with ``[field] shapes = "bem"``, else their dipole model; columns their
+    line dipoles, or the boundary-element solve with ``[field] columns = "bem"`` (:func:`is_bem_object`)."""
     out = []
     k = emitter_current_a(scene) / (_FOUR_PI * scene.water_conductivity_s_per_m)
     for o in scene.objects:
@@ -184,6 +186,8 @@ def field_metadata(scene: Scene) -> dict:
         out["detector"] = scene.amplifier.detector
     if scene.field_model == "exact":
         out["shapes"], out["spheres"] = scene.field_shapes, scene.field_spheres
+        if getattr(scene, "field_columns", "dipole") != "dipole":     # said only when on (the records before it)
+            out["columns"] = scene.field_columns
     if scene.objects:
         out["target"] = f"{scene.objects[0].name}: {models[0]}"
     return out
