@@ -150,6 +150,7 @@ class FieldModel(EmitterField, ColumnTerms, BemObjects):
         self.electrode_z_m = float(offs["sensor_a"][2])
         self._bem_solvers: dict = {}
         self._bem_reduced: dict = {}    # solver -> its direct poses so far, then its ReducedResponse
+        self._bem_clear_at_setup = None  # the clearance rule of the set-up placement (BemObjects._bem_clearance)
         self._bem_table = None
         self.bem_panels = 0
         self.bem_table_source = None                      # "built" / "cache" (its path), for the record

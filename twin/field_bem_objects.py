@@ -280,27 +280,40 @@ class BemObjects:
         q = np.array([self.k, -self.k])
         for sl, shift, cb in groups:
             p, src = pts[sl] - shift, np.stack([ep[sl], en[sl]], axis=1) - shift
-            solver = self._bem_solver(cb)
             o = out[sl]
             if self._bem_column_of_bem.any():
                 # poses the columns' mesh cannot serve (a tip inside a column or nearer than the
-                # clearance rule): the columns' line dipoles there (BEM_COLUMN_MESH's comment)
-                ok = solver.clear_mask(np.concatenate([p, src], axis=1).reshape(-1, 3)).reshape(len(p), -1).all(axis=1)
+                # clearance rule): the columns' line dipoles there (BEM_COLUMN_MESH's comment); the
+                # rule without a solve, so that such poses alone assemble nothing
+                ok = self._bem_clearance(cb).clear_mask(
+                    np.concatenate([p, src], axis=1).reshape(-1, 3)).reshape(len(p), -1).all(axis=1)
                 bad = np.flatnonzero(~ok)
                 if len(bad):
                     self._bem_line_dipoles(p[bad], src[bad, 0], src[bad, 1], cb, o, bad)
                 keep = np.flatnonzero(ok)
+                if len(keep) == 0:
+                    continue
                 if len(keep) < len(p):
                     p, src = p[keep], src[keep]
             else:
                 keep = None
-            reader = self._bem_reader(solver, len(p))
+            reader = self._bem_reader(self._bem_solver(cb), len(p))
             for s in range(0, len(p), BEM_CHUNK):
                 d = reader.perturbation(p[s:s + BEM_CHUNK], src[s:s + BEM_CHUNK], q, check=False)
                 if keep is None or len(keep) == len(o):
                     o[s:s + BEM_CHUNK] += d
                 else:
                     o[keep[s:s + BEM_CHUNK]] += d
+
+    def _bem_clearance(self, cb):
+        """The solver's clearance rule (:class:`~electrolocation.twin.bem.Clearance`) for the bem objects
+        at ``cb`` (Kb, 3), without assembling a solver for the set-up's placement."""
+        from electrolocation.twin import bem
+        if np.array_equal(np.asarray(cb, float), self._bem_centres):
+            if self._bem_clear_at_setup is None:
+                self._bem_clear_at_setup = bem.Clearance(self._bem_at_setup, bem.MIN_CLEARANCE_RATIO)
+            return self._bem_clear_at_setup
+        return self._bem_solver(cb)._clearance
 
     def _bem_line_dipoles(self, pts, ep, en, cb, out, rows) -> None:
         """Add the bem columns' line dipoles (twin.field_columns, the model without ``[field] columns

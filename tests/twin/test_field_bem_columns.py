@@ -109,6 +109,11 @@ def test_poses_the_mesh_cannot_serve_are_the_line_dipoles_and_the_table_is_cache
     assert abs(got[2] - want[2]) > 1e-6 * abs(want[2])            # the BEM where the mesh serves
     # the twin's one-pose reading takes the same fallback
     assert direct.tips_signal_v(np.ascontiguousarray(tips[0])) == pytest.approx(want[0], rel=1e-12)
+    # a reading at refused poses alone assembles no solver (the rule without a solve)
+    fresh = FieldModel(sc, bem_table=False)
+    fresh._bem_solvers.clear()
+    np.testing.assert_allclose(fresh.carriage_signal_v(xy[:2]), want[:2], rtol=1e-12, atol=0)
+    assert not fresh._bem_solvers
     fm = FieldModel(sc)
     assert fm.bem_table_source.startswith("built")
     t = fm._bem_table
