@@ -15,16 +15,25 @@ from pathlib import Path
 import numpy as np
 
 from electrolocation.models.scene import SceneError
+from electrolocation.twin.field_columns import COLUMN_NODES
 
 # The boundary-element objects ([field] shapes / spheres = "bem", docs/physics.md): each object's
 # surface starts at BEM_PANELS panels (docs/bem.md: a sphere within 0.5 % of the series' peak at
 # 2,000) and is refined, up to BEM_MAX_PANELS for all of them together, until no electrode on the
 # electrodes' plane can come nearer a panel than bem.MIN_CLEARANCE_RATIO panel sizes (the solver's
 # 0.5 % rule); beyond that the scene is refused. 8,000 panels is a 512 MB matrix and ~30 s of set-up
-# on the 2-core machine. Columns are never bem (their carriage poses beside the column are refused
-# by that rule: 48 % of the six-column map's grid, docs/bem.md).
+# on the 2-core machine.
 BEM_PANELS = 2000
 BEM_MAX_PANELS = 8000
+# Columns ([field] columns = "bem"): each from the floor to the surface with the mesh refined by the
+# electrodes (bem.REFINED_COLUMN: within ~1 % of a converged mesh's peak at its 3.3 mm clearance,
+# docs/bem.md; the six Table II columns are 8,960 panels). Their carriage poses with a tip inside a
+# column or nearer than the clearance rule cannot be served by the mesh (31 % of the six-column map's
+# 2 mm grid, 16 % of it inside a column): there the columns are read by their line dipoles
+# (twin.field_columns), the model they have without this key. A scene with bem columns may hold
+# BEM_MAX_COLUMN_PANELS in all (a 10,000^2 matrix is 800 MB, its LU a copy of it).
+BEM_COLUMN_MESH = None                  # None: bem.REFINED_COLUMN (kept a name for the tests' coarser mesh)
+BEM_MAX_COLUMN_PANELS = 10000
 BEM_SOLVERS = 4                         # solvers kept for moved objects (each a factorised matrix)
 BEM_CHUNK = 256                         # poses per batched solve (the densities: M x 256 floats)
 # The bem objects' carriage table (twin.bem.CarriageTable, built at set-up over the workspace and the
@@ -33,6 +42,15 @@ BEM_CHUNK = 256                         # poses per batched solve (the densities
 # height, moved objects, tips out of their rigid pattern, outside the box) is a direct solve.
 BEM_TABLE_STEP_M = 0.002
 BEM_TABLE_VERSION = 1                   # part of the cache key: bump when the solve's numbers change
+# Direct readings (off the table) through the solver's reduced response (twin.bem.BemSolver.reduce,
+# docs/bem.md: within 1.3e-5 of the LU solve's peak, ~0.9 ms a reading against ~3 ms at 2,000 panels)
+# for emitters in the box of the table's carriages plus the emitters' offsets, +-BEM_REDUCED_MARGIN_M
+# (a misaligned rig's tips); emitters outside it take the full LU solve. The reduced form costs ~1.2 s
+# to build at 2,000 panels (a minute at 5,000), the price of ~500 LU readings, so a solver builds it
+# once it has served BEM_REDUCE_AFTER direct poses (the rent-or-buy rule: at most twice the better
+# of the two costs); a run of a few off-table readings never pays for it.
+BEM_REDUCE_AFTER = 512
+BEM_REDUCED_MARGIN_M = 0.005
 
 
 def cache_dir():
@@ -68,9 +86,31 @@ class BemObjects:
         except bem.BemError as exc:
             raise SceneError(f"{self.scene.source}: [field] boundary-element model: {exc}") from None
         if len(self._bem_solvers) >= BEM_SOLVERS:
-            self._bem_solvers.pop(next(iter(self._bem_solvers)))
+            self._bem_reduced.pop(self._bem_solvers.pop(next(iter(self._bem_solvers))), None)
         self._bem_solvers[key] = solver
         return solver
+
+    def _bem_emitter_box(self):
+        """(lo, hi) (3,) [m]: the box the emitters take over the table's carriages (the workspace, the
+        survey box, the off-grid model's reach), +-BEM_REDUCED_MARGIN_M, on the electrodes' plane."""
+        lo, hi = self._bem_carriage_box()
+        em = self._tip_offsets[:2]
+        m = BEM_REDUCED_MARGIN_M
+        return (np.r_[lo + em[:, :2].min(axis=0) - m, em[:, 2].min() - m],
+                np.r_[hi + em[:, :2].max(axis=0) + m, em[:, 2].max() + m])
+
+    def _bem_reader(self, solver, poses: int):
+        """The solver, or its reduced response once it has served BEM_REDUCE_AFTER direct poses
+        (built then, over :meth:`_bem_emitter_box`); both take ``perturbation(points, sources, q)``
+        (the reduced one solves emitters outside its box by the full LU)."""
+        got = self._bem_reduced.get(solver)
+        if isinstance(got, int) or got is None:
+            n = (got or 0) + poses
+            if n < BEM_REDUCE_AFTER:
+                self._bem_reduced[solver] = n
+                return solver
+            got = self._bem_reduced[solver] = solver.reduce(*self._bem_emitter_box())
+        return got
 
     def _bem_bodies(self, centres):
         """The bem objects' surfaces at ``centres`` (Kb, 3), refined to the clearance rule and checked
@@ -84,11 +124,24 @@ class BemObjects:
         bodies = []
         names = [o.name for o in objs]
         named = f"{names[:4]}" + (f" and {len(names) - 4} more" if len(names) > 4 else "")
+        columns = [o for o in objs if o.shape == "cylinder"]
+        solids = [o for o in objs if o.shape != "cylinder"]
         try:
-            if len(objs) * BEM_PANELS > BEM_MAX_PANELS:
+            if columns and solids:
+                raise bem.BemError(f'objects {[o.name for o in columns][:2]} and {[o.name for o in solids][:2]}: '
+                                   'columns = "bem" with other boundary-element objects is not supported (the poses '
+                                   'beside a column fall back to its line dipoles, which the joint solve cannot split); '
+                                   'use shapes / spheres = "dipole" / "series" here')
+            if columns and not self.images:
+                raise bem.BemError(f'columns = "bem" needs [tank] boundary_images = true (a column ends on the surface '
+                                   'and the floor, insulating planes of the solve)')
+            if len(solids) * BEM_PANELS > BEM_MAX_PANELS:
                 raise bem.BemError(f"objects {named}: {len(objs)} boundary-element objects of at least {BEM_PANELS} "
                                    f"panels each, more than {BEM_MAX_PANELS} together; use the dipole model for some")
-            for o in objs:
+            for o in columns:
+                bodies.append(bem.body_from_object(o, depth_m=self.depth_m, focus_z_m=z_e,
+                                                   column_mesh=BEM_COLUMN_MESH or bem.REFINED_COLUMN))
+            for o in solids:
                 panels = BEM_PANELS
                 while True:
                     b = bem.body_from_object(o, panels=panels)
@@ -109,9 +162,10 @@ class BemObjects:
                     panels = more
                 bodies.append(b)
             total = sum(len(b.faces) for b in bodies)
-            if total > BEM_MAX_PANELS:
-                raise bem.BemError(f"objects {named}: {total} boundary-element panels together, "
-                                   f"more than {BEM_MAX_PANELS} (a {total}^2 matrix); use the dipole model for some")
+            if total > (BEM_MAX_COLUMN_PANELS if columns else BEM_MAX_PANELS):
+                raise bem.BemError(f"objects {named}: {total} boundary-element panels together, more than "
+                                   f"{BEM_MAX_COLUMN_PANELS if columns else BEM_MAX_PANELS} (a {total}^2 matrix); "
+                                   "use the dipole model for some")
             planes = (0.0, -self.depth_m) if self.images else ()
             for b in bodies:
                 bem._check_body(b, planes)
@@ -125,6 +179,19 @@ class BemObjects:
             raise SceneError(f"{self.scene.source}: [field] boundary-element model: {msg}") from None
         return bodies
 
+    def _bem_carriage_box(self):
+        """(lo, hi) (2,) [m]: the carriages the readings ask for (the workspace, the survey box, and
+        the estimator's off-grid model at every particle - carriage offset, truth - (particle -
+        carriage)), on the table's BEM_TABLE_STEP_M grid with two steps' margin."""
+        sc = self.scene
+        ws, pr, t = sc.workspace, sc.prior_box, np.asarray(sc.truth_xy_m, float)
+        lo = np.minimum.reduce([[ws.x_min_m, ws.y_min_m], [sc.survey_box.x_min_m, sc.survey_box.y_min_m],
+                                t - [pr.x_max_m, pr.y_max_m] + [ws.x_min_m, ws.y_min_m]])
+        hi = np.maximum.reduce([[ws.x_max_m, ws.y_max_m], [sc.survey_box.x_max_m, sc.survey_box.y_max_m],
+                                t - [pr.x_min_m, pr.y_min_m] + [ws.x_max_m, ws.y_max_m]])
+        h = BEM_TABLE_STEP_M
+        return np.floor(lo / h) * h - 2 * h, np.ceil(hi / h) * h + 2 * h
+
     def _bem_table_setup(self):
         """The bem objects' :class:`~electrolocation.twin.bem.CarriageTable` over the workspace, the
         survey box and the estimator's off-grid model's reach (BEM_TABLE_STEP_M), loaded from :func:`cache_dir` if a table of this very geometry
@@ -132,16 +199,8 @@ class BemObjects:
         before, else built (batched solves) and saved there."""
         from electrolocation.twin import bem
         bodies = self._bem_at_setup
-        sc = self.scene
-        ws, pr, t = sc.workspace, sc.prior_box, np.asarray(sc.truth_xy_m, float)
-        # the carriages the readings ask for: the workspace, the survey box, and the estimator's
-        # off-grid model at every particle - carriage offset (truth - (particle - carriage))
-        lo = np.minimum.reduce([[ws.x_min_m, ws.y_min_m], [sc.survey_box.x_min_m, sc.survey_box.y_min_m],
-                                t - [pr.x_max_m, pr.y_max_m] + [ws.x_min_m, ws.y_min_m]])
-        hi = np.maximum.reduce([[ws.x_max_m, ws.y_max_m], [sc.survey_box.x_max_m, sc.survey_box.y_max_m],
-                                t - [pr.x_min_m, pr.y_min_m] + [ws.x_max_m, ws.y_max_m]])
+        lo, hi = self._bem_carriage_box()
         h = BEM_TABLE_STEP_M
-        lo, hi = np.floor(lo / h) * h - 2 * h, np.ceil(hi / h) * h + 2 * h
         x = lo[0] + h * np.arange(int(round((hi[0] - lo[0]) / h)) + 1)
         y = lo[1] + h * np.arange(int(round((hi[1] - lo[1]) / h)) + 1)
         digest = hashlib.sha256()
@@ -220,7 +279,50 @@ class BemObjects:
                     groups.append((sl, np.zeros(3), cb))
         q = np.array([self.k, -self.k])
         for sl, shift, cb in groups:
-            solver = self._bem_solver(cb)
             p, src = pts[sl] - shift, np.stack([ep[sl], en[sl]], axis=1) - shift
+            o = out[sl]
+            if self._bem_column_of_bem.any():
+                # poses the columns' mesh cannot serve (a tip inside a column or nearer than the
+                # clearance rule): the columns' line dipoles there (BEM_COLUMN_MESH's comment); the
+                # rule without a solve, so that such poses alone assemble nothing
+                ok = self._bem_clearance(cb).clear_mask(
+                    np.concatenate([p, src], axis=1).reshape(-1, 3)).reshape(len(p), -1).all(axis=1)
+                bad = np.flatnonzero(~ok)
+                if len(bad):
+                    self._bem_line_dipoles(p[bad], src[bad, 0], src[bad, 1], cb, o, bad)
+                keep = np.flatnonzero(ok)
+                if len(keep) == 0:
+                    continue
+                if len(keep) < len(p):
+                    p, src = p[keep], src[keep]
+            else:
+                keep = None
+            reader = self._bem_reader(self._bem_solver(cb), len(p))
             for s in range(0, len(p), BEM_CHUNK):
-                out[sl][s:s + BEM_CHUNK] += solver.perturbation(p[s:s + BEM_CHUNK], src[s:s + BEM_CHUNK], q, check=False)
+                d = reader.perturbation(p[s:s + BEM_CHUNK], src[s:s + BEM_CHUNK], q, check=False)
+                if keep is None or len(keep) == len(o):
+                    o[s:s + BEM_CHUNK] += d
+                else:
+                    o[keep[s:s + BEM_CHUNK]] += d
+
+    def _bem_clearance(self, cb):
+        """The solver's clearance rule (:class:`~electrolocation.twin.bem.Clearance`) for the bem objects
+        at ``cb`` (Kb, 3), without assembling a solver for the set-up's placement."""
+        from electrolocation.twin import bem
+        if np.array_equal(np.asarray(cb, float), self._bem_centres):
+            if self._bem_clear_at_setup is None:
+                self._bem_clear_at_setup = bem.Clearance(self._bem_at_setup, bem.MIN_CLEARANCE_RATIO)
+            return self._bem_clear_at_setup
+        return self._bem_solver(cb)._clearance
+
+    def _bem_line_dipoles(self, pts, ep, en, cb, out, rows) -> None:
+        """Add the bem columns' line dipoles (twin.field_columns, the model without ``[field] columns
+        = "bem"``) at ``pts`` (n, P, 3) into ``out[rows]``, the columns at ``cb`` (Kb, 3)."""
+        from electrolocation.twin import field_kernels
+        gl_x, gl_w = np.polynomial.legendre.leggauss(COLUMN_NODES)       # the line dipoles' own quadrature
+        cc = np.ascontiguousarray(np.asarray(cb, float)[self._bem_column_of_bem][None])
+        d = np.zeros((len(pts), pts.shape[1]))
+        field_kernels.columns(np.ascontiguousarray(pts), np.ascontiguousarray(ep), np.ascontiguousarray(en), cc,
+                              self._bem_column_strength, self._bem_column_radius, gl_x, gl_w, self.k,
+                              self.images, self.depth_m, d)
+        out[rows] += d
