@@ -288,18 +288,7 @@ class MoveFilter(Belief):
         accepted = 0
         for _ in range(self.n_moves):
             prop = s + self.rng.standard_normal(s.shape) @ root.T
-            lp_prop = self.log_prior(prop)
-            prev, last = np.full(len(s), -np.inf), np.full(len(s), -np.inf)
-            ok = np.isfinite(lp_prop)
-            if ok.any():
-                prev[ok], last[ok] = self.loglik_parts(prop[ok])
-            lp_prop = lp_prop + power_prev * prev + power_last * last
-            take = (np.log(self.rng.random(len(s))) < lp_prop - lp) | (~np.isfinite(lp) & np.isfinite(lp_prop))
-            s[take] = prop[take]
-            lp[take] = lp_prop[take]
-            self._prev_ll[take] = prev[take]
-            self._last_ll[take] = last[take]
-            accepted += int(take.sum())
+            accepted += self._accept(s, lp, prop, power_prev, power_last)
         self.move_acceptance = accepted / float(self.n * self.n_moves)
         if self.identity is not None and self.identity.n_classes > 1:
             self._class_step(s, lp, power_prev, power_last)
@@ -312,6 +301,12 @@ class MoveFilter(Belief):
         cls = s[:, 3].astype(np.int64)
         prop = s.copy()
         prop[:, 3] = (cls + self.rng.integers(1, k, size=len(s))) % k
+        self._accept(s, lp, prop, power_prev, power_last)
+
+    def _accept(self, s, lp, prop, power_prev: float, power_last: float) -> int:
+        """The Metropolis-Hastings test of a symmetric proposal ``prop`` against the particles ``s``
+        (log target ``lp``, updated in place with ``s`` and the cached log-likelihoods); a proposal
+        wins outright where the current state has no finite target. Returns how many moved."""
         lp_prop = self.log_prior(prop)
         prev, last = np.full(len(s), -np.inf), np.full(len(s), -np.inf)
         ok = np.isfinite(lp_prop)
@@ -323,3 +318,4 @@ class MoveFilter(Belief):
         lp[take] = lp_prop[take]
         self._prev_ll[take] = prev[take]
         self._last_ll[take] = last[take]
+        return int(take.sum())

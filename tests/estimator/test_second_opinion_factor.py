@@ -18,6 +18,7 @@ from electrolocation.estimator.image import ElectricImage
 from electrolocation.estimator.likelihood import log_likelihood
 from electrolocation.estimator.loop import new_filter
 from electrolocation.models.scene import Box
+from tests.helpers import cli
 
 SD_V = 0.4                        # the image's reading sd [V]
 SLOPE_V_PER_M = 1000.0            # 1 V/mm
@@ -92,16 +93,6 @@ def test_the_factor_reaches_the_filter_and_decides_the_second_opinion():
 def test_a_factor_out_of_range_is_refused(value):
     with pytest.raises(ConfigError, match="second_opinion_factor"):
         EstimatorConfig(second_opinion_factor=value)
-
-
-def cli(capsys, *argv):
-    from electrolocation.lab.cli import main
-    try:
-        code = main(list(argv))
-    except SystemExit as exc:
-        code = exc.code
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def test_set_refuses_a_bad_factor_in_one_line(capsys):

@@ -5,16 +5,7 @@ warning line naming the new option; both together are refused in one line before
 from argparse import Namespace
 
 from electrolocation.lab.commands.mapping import EXPLORERS, explorer_of
-
-
-def cli(capsys, *argv):
-    from electrolocation.lab.cli import main
-    try:
-        code = main(list(argv))
-    except SystemExit as exc:
-        code = exc.code
-    out, err = capsys.readouterr()
-    return code, out, err
+from tests.helpers import cli
 
 
 def test_the_explorers_are_the_maps():

@@ -6,16 +6,7 @@ import pytest
 
 from electrolocation.estimator.config import EstimatorConfig
 from electrolocation.lab.stats import RULE_OF_SETTINGS, SUCCESS_RULE, rule_in_force
-
-
-def cli(capsys, *argv):
-    from electrolocation.lab.cli import main
-    try:
-        code = main(list(argv))
-    except SystemExit as exc:
-        code = exc.code
-    out, err = capsys.readouterr()
-    return code, out, err
+from tests.helpers import cli
 
 
 def test_the_papers_settings_give_the_papers_sentence():
