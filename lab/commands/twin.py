@@ -24,8 +24,8 @@ def add_commands(sub) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--quadrature", action="store_true",
                    help="read the synchronous detector's quadrature (90 degree) output instead of the in-phase one "
-                        "the rig reads: the scene's [amplifier] detector = \"quadrature\" (zero for resistive objects; "
-                        "an object's bulk capacitance or double layer shows there, docs/physics.md)")
+                        "the rig reads: the scene's [amplifier] detector = \"quadrature\" (zero for resistive objects, but for "
+                        "the run's baseline offset, which the twin adds in either channel unless --ideal; an object's bulk capacitance or double layer shows there, docs/physics.md)")
     add_ideal_argument(p)
     p.set_defaults(func=cmd_reading)
 
