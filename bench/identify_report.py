@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import multiprocessing
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
@@ -31,6 +32,8 @@ import numpy as np
 
 OBJECTS = ("unknown-small-steel-fresh", "unknown-small-delrin-fresh", "unknown-medium-steel-fresh",
            "unknown-medium-delrin-fresh", "unknown-large-steel-fresh", "unknown-large-delrin-fresh")
+# the elongated objects ([identify] yaw = true: the yaw in the belief, shape, size and material known)
+YAW_OBJECTS = ("unknown-capsule-steel-fresh", "unknown-capsule-delrin-fresh")
 
 
 def config_of(profile: str, sets: tuple[str, ...]):
@@ -44,7 +47,7 @@ def config_of(profile: str, sets: tuple[str, ...]):
     return EstimatorConfig.from_dict(values)
 
 
-@functools.lru_cache(maxsize=2)
+@functools.lru_cache(maxsize=8)
 def prepared(name: str, ideal: bool, profile: str, sets: tuple[str, ...]):
     """(scene, image with its property layers, the config with the refinement done) for an object."""
     from electrolocation.lab.trial import trial_image
@@ -68,14 +71,20 @@ def one(job) -> dict:
     t1 = time.process_time()
     trial = run_trial(scene, image, cfg, None, (seed, i), "model")
     rec = trial.result.to_json()
-    d_true, cls_true = truth_properties(scene)
     ident = rec["identity"]
     rec.update(object=name, start_index=i, seed=[seed, i], start_mm=[float(v) * 1e3 for v in trial.start_m],
-               diameter_true_mm=d_true * 1e3, class_true=cls_true, cpu_s=time.process_time() - t1,
-               build_cpu_s=t1 - t0,
-               position_error_pct=100.0 * rec["error_mm"] / (d_true * 1e3),
-               diameter_error_pct=100.0 * abs(ident["diameter_mm"] / (d_true * 1e3) - 1.0),
-               class_right=ident["class"] == cls_true)
+               cpu_s=time.process_time() - t1, build_cpu_s=t1 - t0)
+    if scene.identify.yaw:            # (yaw, class): the yaw's error on the half-turn circle; D the known width
+        yaw_true, cls_true = truth_properties(scene)
+        d_true = ident["diameter_mm"] * 1e-3
+        err = abs((ident["yaw_deg"] - np.degrees(yaw_true) + 90.0) % 180.0 - 90.0) if ident["yaw_deg"] is not None \
+            else 90.0
+        rec.update(yaw_true_deg=float(np.degrees(yaw_true)), yaw_error_deg=float(err), diameter_error_pct=0.0)
+    else:
+        d_true, cls_true = truth_properties(scene)
+        rec.update(diameter_error_pct=100.0 * abs(ident["diameter_mm"] / (d_true * 1e3) - 1.0))
+    rec.update(diameter_true_mm=d_true * 1e3, class_true=cls_true,
+               position_error_pct=100.0 * rec["error_mm"] / (d_true * 1e3), class_right=ident["class"] == cls_true)
     return rec
 
 
@@ -98,6 +107,27 @@ def table(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
+def yaw_table(rows: list[dict]) -> str:
+    """The elongated objects' table: the yaw's error (<= 5 degrees, median), the position's as a %
+    of the known width D and in mm, the steps, the stops, the yaw's sd and Cramer-Rao bound."""
+    out = ["| object | trials | yaw error, median [deg] (<= 5) | yaw error, 90th pct [deg] | position error, median "
+           "[% of D] (<= 3) | position error median [mm] | median steps (<= 15) | stopped | yaw sd, median [deg] | "
+           "yaw CRB, median [deg] | CPU s / trial |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
+    names = list(dict.fromkeys(r["object"] for r in rows))
+    for name in names + (["all"] if len(names) > 1 else []):
+        rs = [r for r in rows if name in ("all", r["object"])]
+        med = lambda k: float(np.median([r[k] for r in rs]))          # noqa: E731
+        crb = [r["crb_yaw_deg"] for r in rs if r.get("crb_yaw_deg") is not None]
+        sd = [r["identity"]["yaw_sd_deg"] for r in rs if r["identity"]["yaw_sd_deg"] is not None]
+        out.append(f"| {name} | {len(rs)} | {med('yaw_error_deg'):.2f} | "
+                   f"{float(np.percentile([r['yaw_error_deg'] for r in rs], 90)):.2f} | "
+                   f"{med('position_error_pct'):.2f} | {med('error_mm'):.3f} | {med('steps'):.0f} | "
+                   f"{sum(r['stopped'] for r in rs)}/{len(rs)} | {(float(np.median(sd)) if sd else float('nan')):.2f} | "
+                   f"{(float(np.median(crb)) if crb else float('nan')):.2f} | {med('cpu_s'):.1f} |")
+    return "\n".join(out)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--objects", default=",".join(OBJECTS))
@@ -117,14 +147,19 @@ def main(argv=None) -> int:
     jobs = [(n, i, args.seed, args.ideal, args.profile, tuple(args.set)) for n in names for i in range(args.starts)]
     rows = []
     t0 = time.time()
-    with ProcessPoolExecutor(args.workers) as ex, open(out / "trials.jsonl", "w") as f:
+    for n in dict.fromkeys(names):         # the layers built once here, before the workers fork (they inherit them)
+        prepared(n, args.ideal, args.profile, tuple(args.set))
+    with ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("fork")) as ex, \
+            open(out / "trials.jsonl", "w") as f:
         for rec in ex.map(one, jobs, chunksize=max(1, args.starts // max(args.workers, 1))):
             rows.append(rec)
             f.write(json.dumps(rec) + "\n")
             f.flush()
+    spheres = [r for r in rows if "yaw_error_deg" not in r]
+    yawed = [r for r in rows if "yaw_error_deg" in r]
     text = (f"{len(rows)} trials, profile {args.profile} (less the height), {'ideal' if args.ideal else 'default'} "
             f"twin (field-model backend), seed {args.seed}, {time.time() - t0:.0f} s on {args.workers} worker(s)\n\n"
-            + table(rows))
+            + "\n\n".join(([table(spheres)] if spheres else []) + ([yaw_table(yawed)] if yawed else [])))
     (out / "identify.md").write_text(text + "\n", encoding="utf-8")
     print(text)
     return 0

@@ -63,6 +63,9 @@ class EstimatorConfig:
     # ... and the diameter's sd at most this fraction of the diameter (2 %: a 5 % median error target,
     # issue 30, is 2.5 sd of a 2 % belief; the half-normal median of a 2 % sd is 1.35 %); > 0
     stop_diameter_frac: float = 0.02
+    # ... and with [identify] yaw = true an elongated target's yaw's circular sd at most this [deg] (2: a
+    # 5-degree median target, issue 30, is 2.5 sd; the half-normal median of a 2-degree sd is 1.35); > 0
+    stop_yaw_sd_deg: float = 2.0
 
     def __post_init__(self):
         for f in fields(self):
@@ -81,6 +84,8 @@ class EstimatorConfig:
             raise ConfigError(f"stop_class_p must be a probability in (0.5, 1], got {self.stop_class_p!r}")
         if not (math.isfinite(self.stop_diameter_frac) and self.stop_diameter_frac > 0):
             raise ConfigError(f"stop_diameter_frac must be a finite number > 0, got {self.stop_diameter_frac!r}")
+        if not (math.isfinite(self.stop_yaw_sd_deg) and self.stop_yaw_sd_deg > 0):
+            raise ConfigError(f"stop_yaw_sd_deg must be a finite number > 0, got {self.stop_yaw_sd_deg!r}")
         if not (math.isfinite(self.second_opinion_factor) and self.second_opinion_factor >= 1):
             raise ConfigError(f"second_opinion_factor must be a finite number >= 1 (how many times better the second "
                               f"cloud explains the readings), got {self.second_opinion_factor!r}")

@@ -199,8 +199,9 @@ def stop_reached(spread_m: float, config: EstimatorConfig = EstimatorConfig(), p
     10 mm); ``"unimodal"``, that and the weighted cloud (``particles_m``, ``weights``, as in
     :class:`Sensed`: before resampling, or after the moves) is one mode (:mod:`electrolocation.estimator.stopping`).
     With an ``identity`` (the belief carries the target's properties) also its class at least
-    ``config.stop_class_p`` probable and its diameter's sd at most ``config.stop_diameter_frac`` of it."""
-    if not decided(identity, config.stop_class_p, config.stop_diameter_frac):
+    ``config.stop_class_p`` probable and its diameter's sd at most ``config.stop_diameter_frac`` of it,
+    and an elongated target's yaw's circular sd at most ``config.stop_yaw_sd_deg``."""
+    if not decided(identity, config.stop_class_p, config.stop_diameter_frac, np.radians(config.stop_yaw_sd_deg)):
         return False
     if config.stop_rule == "trace":
         return bool(spread_m <= config.stop_spread_m)
@@ -317,7 +318,7 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
             identity = sensed.identity
             rec.belief(pf.particles, estimate, cov, spread)
             if identity is not None and hasattr(rec, "identity"):
-                rec.identity(identity, np.exp(pf.log_d), pf.weights, estimate)
+                rec.identity(identity, pf.identity.recorded(pf.log_d), pf.weights, estimate)
             if stop_reached(spread, config, *belief, identity=identity):
                 stopped = True
                 break
@@ -382,6 +383,20 @@ def bound_properties(steps, prior, truth_xy_m, truth_properties, image) -> dict:
     d_m, name = truth_properties
     layers = properties_of(image)
     if name not in layers.classes:
+        return out
+    if getattr(layers, "kind", "diameter") == "yaw":      # (yaw [rad], class): the bound on the yaw instead
+        out = {"crb_yaw_deg": None, "crb_identify_mm": None}
+        j = information(steps, truth_xy_m, float(d_m), 0, layers.range)
+        j[:2, :2] += crb.prior_information(prior)
+        try:
+            inv = np.linalg.inv(j)
+        except np.linalg.LinAlgError:
+            return out
+        if np.isfinite(inv[2, 2]) and inv[2, 2] >= 0:
+            out["crb_yaw_deg"] = round(float(np.degrees(np.sqrt(inv[2, 2]))), 6)
+        t = float(inv[0, 0] + inv[1, 1])
+        if np.isfinite(t) and t >= 0:
+            out["crb_identify_mm"] = round(float(np.sqrt(t)) * 1e3, 6)
         return out
     j = information(steps, truth_xy_m, float(np.log(d_m)), layers.classes.index(name), layers.range)
     j[:2, :2] += crb.prior_information(prior)

@@ -271,6 +271,8 @@ class MoveFilter(Belief):
         (the readings before the last update's at ``power_prev``, the last's at ``power_last``): a
         Gaussian random walk scaled to the weighted cloud."""
         w = self.weights if weights is None else np.asarray(weights, float)
+        if self.identity is not None:    # a yaw as offsets from its circular mean (a diameter as it is)
+            self.log_d = self.identity.centred(self.log_d, w)
         cov = weighted_cov(self.state(), w)
         self.take(self.indices(w))
         self.equal_weights()

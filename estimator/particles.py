@@ -41,7 +41,7 @@ import numpy as np
 
 from electrolocation.estimator.belief import RESAMPLERS, Belief, UpdateInfo
 from electrolocation.estimator.height import Height
-from electrolocation.estimator.identity import Identity
+from electrolocation.estimator.identity import Identity, make_identity
 from electrolocation.estimator.image import ElectricImage
 from electrolocation.estimator.importance import AdaptiveFilter, ImportanceFilter, PaperFilter
 from electrolocation.estimator.likelihood import RAIL_TOL_V, log_likelihood
@@ -71,7 +71,7 @@ def make_filter(image: ElectricImage, prior: Box, rng: np.random.Generator, *, k
     if not (np.isfinite(depth_sd_m) and depth_sd_m >= 0):
         raise ValueError(f"make_filter: depth_sd_m must be >= 0 (0: no height), got {depth_sd_m!r}")
     height = Height(image, depth_sd_m) if depth_sd_m > 0 else None
-    identity = Identity(image) if identify else None
+    identity = make_identity(image) if identify else None
     return FILTERS[kind](image, prior, rng, height=height, identity=identity, **settings)
 
 

@@ -140,10 +140,21 @@ CLASS_COLOURS = {"conductor": "tab:orange", "insulator": "tab:cyan"}
 def _draw_identity(ax, estimate_m, identity: dict) -> None:
     """The estimated object at the estimate, to scale (top view of a sphere: a circle of its
     diameter), and a label of what it is."""
-    from matplotlib.patches import Circle
+    from matplotlib.patches import Circle, Ellipse
     x, y = (float(v) * 1e3 for v in estimate_m)
     d, sd = float(identity["diameter_mm"]), float(identity["diameter_sd_mm"])
     colour = CLASS_COLOURS.get(identity["class"], "tab:red")
+    if identity.get("yaw_deg") is not None:      # an elongated target: its outline (known size) at the yaw, +/- sd
+        yaw, ysd, length = float(identity["yaw_deg"]), identity.get("yaw_sd_deg"), d * float(identity["aspect"])
+        ax.add_patch(Ellipse((x, y), length, d, angle=yaw, fill=False, lw=1.4, ec=colour, zorder=6))
+        for a in ((yaw - ysd, yaw + ysd) if ysd is not None else ()):
+            ax.add_patch(Ellipse((x, y), length, d, angle=a, fill=False, lw=0.7, ls="--", ec=colour, zorder=6))
+        sd_text = f"{ysd:.1f}" if ysd is not None else "?"
+        ax.annotate(f"{identity['class']}, {length:.1f} x {d:.1f} mm\nyaw {yaw:.1f} +/- {sd_text} deg",
+                    (x, y + length / 2), xytext=(0, 4), textcoords="offset points", ha="center", va="bottom",
+                    fontsize=6.5, color=colour, zorder=7,
+                    bbox={"boxstyle": "round,pad=0.2", "fc": "white", "ec": colour, "alpha": 0.85, "lw": 0.6})
+        return
     ax.add_patch(Circle((x, y), d / 2, fill=False, lw=1.4, ec=colour, zorder=6))
     for r in (d / 2 - sd, d / 2 + sd):          # radius -/+ sd: the diameter -/+ 2 sd
         if r > 0:

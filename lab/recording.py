@@ -207,6 +207,9 @@ class RerunRecorder:
         estimate, coloured by its class."""
         for name, p in summary["p_classes"].items():
             self._emit(f"{rs.IDENTITY}/p_class/{name}", rr.Scalars, scalars=np.array([float(p)]))
+        if "yaw_rad" in summary:           # an elongated target's yaw ([identify] yaw = true): diameters_m are the yaws
+            self._yaw(summary, diameters_m, weights, estimate_xy_m)
+            return
         self._emit(f"{rs.IDENTITY}/diameter_mm", rr.Scalars, scalars=np.array([summary["diameter_m"] * 1e3]))
         self._emit(f"{rs.IDENTITY}/diameter_sd_mm", rr.Scalars, scalars=np.array([summary["diameter_sd_m"] * 1e3]))
         ident = getattr(self._scene, "identify", None)
@@ -226,6 +229,31 @@ class RerunRecorder:
         self.rec.log(rs.IDENTITY_OBJECT, rr.Ellipsoids3D(centers=[[est[0], est[1], z]], half_sizes=[[r, r, r]],
                                                          colors=[colour], labels=[f"{summary['class']} "
                                                                                   f"{2 * r * 1e3:.1f} mm"]))
+
+    def _yaw(self, summary: dict, yaws_rad, weights, estimate_xy_m) -> None:
+        """The yaw's estimate and sd [deg] as scalars, its marginal (36 bins over 0-180 degrees) as a
+        bar chart, and the estimated object as a 3-D ellipsoid (its known size) turned to the estimate."""
+        yaw, sd = summary["yaw_rad"], summary["yaw_sd_rad"]
+        if np.isfinite(yaw):
+            self._emit(f"{rs.IDENTITY}/yaw_deg", rr.Scalars, scalars=np.array([float(np.degrees(yaw))]))
+        if np.isfinite(sd):
+            self._emit(f"{rs.IDENTITY}/yaw_sd_deg", rr.Scalars, scalars=np.array([float(np.degrees(sd))]))
+        hist, _ = np.histogram(np.degrees(np.mod(np.asarray(yaws_rad, float), np.pi)), bins=36, range=(0.0, 180.0),
+                               weights=np.asarray(weights, float))
+        self.rec.set_time(rs.STEP, sequence=self._rows.step)
+        self.rec.set_time(rs.SIM_TIME, duration=self._rows.t_s)
+        self.rec.log(f"{rs.IDENTITY}/yaw_marginal", rr.BarChart(hist.astype(np.float32)))
+        if not np.isfinite(yaw):
+            return
+        r = summary["diameter_m"] / 2
+        z = self._scene.objects[0].position_m[2] if self._scene is not None and self._scene.objects else 0.0
+        est = np.asarray(estimate_xy_m, float).reshape(2)
+        colour = rs.CLASS_RGBA.get(summary["class"], (220, 60, 60, 160))
+        half = 0.5 * float(yaw)            # a turn about z by the yaw, as a quaternion (x, y, z, w)
+        self.rec.log(rs.IDENTITY_OBJECT, rr.Ellipsoids3D(
+            centers=[[est[0], est[1], z]], half_sizes=[[r * summary["aspect"], r, r]],
+            quaternions=[[0.0, 0.0, float(np.sin(half)), float(np.cos(half))]], colors=[colour],
+            labels=[f"{summary['class']} yaw {np.degrees(yaw):.1f} +/- {np.degrees(sd):.1f} deg"]))
 
     def options(self, options_xy_m, choice_index: int, votes_or_none) -> None:
         opts = np.array(options_xy_m, float)

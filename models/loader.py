@@ -281,9 +281,11 @@ def _identify(source, raw, objects, task, electrodes, water_depth_m, *, exact: b
     if not objects:
         raise fail(source, "identify", "the scene has no target (no [[objects]])")
     t = objects[0]
+    if "yaw" in raw:
+        return _identify_yaw(source, raw, t)
     if t.shape != "sphere":
-        raise fail(source, "identify", f"the target is a {t.shape}; identification covers spheres (diameter and "
-                                       f"material class) so far")
+        raise fail(source, "identify", f"the target is a {t.shape}; its diameter and material class are identified "
+                                       f"for spheres so far (an elongated target's yaw: yaw = true)")
     for key in ("classes", "diameter_mm"):
         if key not in raw:
             raise fail(source, f"identify.{key}", "missing required key")
@@ -309,6 +311,43 @@ def _identify(source, raw, objects, task, electrodes, water_depth_m, *, exact: b
         raise fail(source, "identify.diameter_mm", f"the largest candidate ({hi:g} mm, held by its {ident.hold}) "
                                                    f"would go through the tank's floor")
     return ident
+
+
+# [identify] yaw = true: the target's long axis is horizontal within this [rad] (a capsule lying on the
+# stand) and longer than its other axes by at least this factor (a yaw to find: a sphere has none)
+YAW_LEVEL_TOL_RAD = 1e-6
+YAW_MIN_ELONGATION = 1.05
+
+
+def target_yaw_rad(obj) -> float:
+    """The yaw [rad, in [0, pi)] of an ellipsoid's or mesh's long axis (its largest semi-axis's
+    direction in the tank frame, projected on the horizontal): the angle from +x toward +y."""
+    a = np.asarray(obj.rotation_matrix, float)[:, int(np.argmax(obj.semi_axes_m))]
+    return float(np.mod(np.arctan2(a[1], a[0]), np.pi))
+
+
+def _identify_yaw(source, raw, t):
+    """[identify] yaw = true: the checks of an elongated target whose yaw goes in the belief."""
+    if raw["yaw"] is not True:
+        raise fail(source, "identify.yaw", f"expected true (the target's yaw in the belief) or no key, got {raw['yaw']!r}")
+    extra = [k for k in ("classes", "diameter_mm", "hold") if k in raw]
+    if extra:
+        raise fail(source, f"identify.{extra[0]}", "not with yaw = true: the yaw is estimated for a target of known "
+                                                   "material and size (leave out classes, diameter_mm and hold)")
+    if t.shape not in ("ellipsoid", "mesh"):
+        raise fail(source, "identify.yaw", f"the target is a {t.shape}; a yaw needs an elongated target "
+                                           f"(an ellipsoid or a mesh)")
+    semi = np.asarray(t.semi_axes_m, float)
+    k = int(np.argmax(semi))
+    axis = np.asarray(t.rotation_matrix, float)[:, k]
+    if abs(axis[2]) > YAW_LEVEL_TOL_RAD:
+        raise fail(source, "identify.yaw", f"the target's long axis is tilted {np.degrees(np.arcsin(min(1.0, abs(axis[2])))):.3g} "
+                                           f"degrees from the horizontal; the yaw is estimated for a target lying flat")
+    if semi[k] < YAW_MIN_ELONGATION * float(np.delete(semi, k).max()):
+        raise fail(source, "identify.yaw", f"the target's long axis ({2e3 * semi[k]:.3g} mm) is not longer than its others "
+                                           f"({2e3 * float(np.delete(semi, k).max()):.3g} mm) by {YAW_MIN_ELONGATION:g}x: "
+                                           f"it has no yaw to find")
+    return Identify(yaw=True)
 
 
 def _detector(source, value) -> str:

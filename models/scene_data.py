@@ -267,16 +267,29 @@ class Identify:
     (electrolocation.estimator.identity). ``classes``: the material classes it can be
     (``schema.IDENTIFY_CLASSES``), equally likely a priori; ``diameter_range_m``: its diameter,
     uniform in log diameter over this range; ``hold``: where a candidate of another size sits
-    (``schema.IDENTIFY_HOLDS``: its top where the scene's target's top is, or its centre)."""
+    (``schema.IDENTIFY_HOLDS``: its top where the scene's target's top is, or its centre).
 
-    classes: tuple[str, ...]
-    diameter_range_m: tuple[float, float]
+    ``yaw``: instead, the yaw of an elongated target lying flat (an ellipsoid or mesh whose long
+    axis is horizontal) in the belief, uniform over [0, 180) degrees (a half-turn about the
+    vertical leaves such an object as it was), its shape, size and material known: ``classes`` and
+    ``diameter_range_m`` are then empty (estimator.identity.YawLayers)."""
+
+    classes: tuple[str, ...] = ()
+    diameter_range_m: tuple[float, float] | None = None
     hold: str = "top"
+    yaw: bool = False
 
     def __post_init__(self):
+        if self.yaw:
+            if self.classes or self.diameter_range_m is not None:
+                raise ValueError("yaw = true estimates the yaw of a target of known material and size: "
+                                 "leave out classes and diameter_mm")
+            return
         if not self.classes or len(set(self.classes)) != len(self.classes) or \
                 any(c not in IDENTIFY_CLASSES for c in self.classes):
             raise ValueError(f"classes must be one or more of {list(IDENTIFY_CLASSES)}, each once, got {list(self.classes)}")
+        if self.diameter_range_m is None:
+            raise ValueError("diameter_mm is required (or yaw = true)")
         lo, hi = self.diameter_range_m
         if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
             raise ValueError(f"diameter_mm must be [low, high] with 0 < low < high, got "

@@ -109,9 +109,12 @@ def scene_tables(scene) -> dict:
         tables["clutter"] = [t.file_values() for t in scene.clutter]
     if scene.identify is not None:
         ident = scene.identify
-        tables["identify"] = {"classes": list(ident.classes),
-                              "diameter_mm": [file_number(v, 1e-3) for v in ident.diameter_range_m],
-                              "hold": ident.hold}
+        if ident.yaw:
+            tables["identify"] = {"yaw": True}
+        else:
+            tables["identify"] = {"classes": list(ident.classes),
+                                  "diameter_mm": [file_number(v, 1e-3) for v in ident.diameter_range_m],
+                                  "hold": ident.hold}
     return {name: tables[name] for name in _ORDER if name in tables}
 
 

@@ -133,7 +133,7 @@ TABLE_KEYS: dict[str, dict[str, type | tuple]] = {
     "start": {"x_mm": list, "y_mm": list},
     "image": {"half_width_mm": (int, float), "step_mm": (int, float)},
     "imperfections": {"enabled": bool, **{k: (int, float) for k in IMPERFECTION_KEYS}},
-    "identify": {"classes": list, "diameter_mm": list, "hold": str},
+    "identify": {"classes": list, "diameter_mm": list, "hold": str, "yaw": bool},
 }
 OBJECT_KEYS = {"name": str, "shape": str, "material": str, "conductivity_us_per_cm": (int, float),
                "diameter_mm": (int, float), "position_mm": list, "semi_axes_mm": list,
