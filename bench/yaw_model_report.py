@@ -7,8 +7,8 @@ layers' nodes, it reads the twin (``twin.field.FieldModel`` of the scene, as the
 it: the boundary-element solve and its carriage table) at random sensor-frame points, clipped at the
 rails as a reading is, and against it:
 
-* ``layers``: the filter's model (``twin.identify_images.nested_yaw_layers``: the solve at 13 yaw
-  nodes, the trigonometric interpolant in 2 psi, bilinear on a 2 mm grid within the image's
+* ``layers``: the filter's model (``twin.identify_images.nested_yaw_layers``: the solve at 9 yaw
+  nodes, the trigonometric interpolant in 2 psi, bilinear on a 1.5 mm grid within the image's
   half-width, 6 mm beyond, then the ellipsoid's dipole);
 * ``layers, h <= 1``: the same with the yaw harmonics above the first dropped (the yaw dependence
   of the dipole regime, A(psi) = R A0 R^T linear in cos 2 psi and sin 2 psi, with the solve's near field);
@@ -58,7 +58,7 @@ def rows_for(name: str, n: int, rng: np.random.Generator) -> list[str]:
     for where, pts in (("inner", inner), ("outer", outer)):
         u = np.full(len(pts), yaw)
         want = np.clip(gain * twin.sensor_frame_signal_v(pts), -rail, rail)
-        models = {"layers (13 yaw nodes, the solve)": lay.evaluate(pts, u, 0)[0],
+        models = {"layers (9 yaw nodes, the solve)": lay.evaluate(pts, u, 0)[0],
                   "layers, h <= 1 (the tensor's yaw dependence)": trunc.evaluate(pts, u, 0)[0],
                   "dipole (the ellipsoid's tensor)": np.clip(gain * dip.sensor_frame_signal_v(pts), -rail, rail)}
         for label, got in models.items():

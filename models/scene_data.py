@@ -267,12 +267,9 @@ class Identify:
     (electrolocation.estimator.identity). ``classes``: the material classes it can be
     (``schema.IDENTIFY_CLASSES``), equally likely a priori; ``diameter_range_m``: its diameter,
     uniform in log diameter over this range; ``hold``: where a candidate of another size sits
-    (``schema.IDENTIFY_HOLDS``: its top where the scene's target's top is, or its centre).
-
-    ``yaw``: instead, the yaw of an elongated target lying flat (an ellipsoid or mesh whose long
-    axis is horizontal) in the belief, uniform over [0, 180) degrees (a half-turn about the
-    vertical leaves such an object as it was), its shape, size and material known: ``classes`` and
-    ``diameter_range_m`` are then empty (estimator.identity.YawLayers)."""
+    (``schema.IDENTIFY_HOLDS``: its top where the scene's target's top is, or its centre). ``yaw``:
+    instead, the yaw of a flat-lying ellipsoid or mesh, uniform over [0, 180) degrees, its shape,
+    size and material known (``classes``, ``diameter_range_m`` empty; estimator.identity.YawLayers)."""
 
     classes: tuple[str, ...] = ()
     diameter_range_m: tuple[float, float] | None = None

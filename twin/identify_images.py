@@ -28,18 +28,19 @@ __all__ = ["candidate_scene", "truth_properties", "with_property_layers", "with_
            "yawed_signal_v"]
 
 # [identify] yaw = true: the target's image at YAW_NODES yaws psi_k = k pi / N over its period (N odd: the
-# trigonometric interpolant in 2 psi holds harmonics up to 6 exactly, estimator.identity.yaw_coefficients).
-# The 30 x 12 mm capsule 3 mm under the tips (boundary-element solve, 24 yaws): its readings' harmonics
-# in 2 psi are 0.49, 0.22, 0.030, 0.0050, 7.6e-4, 1.1e-4, 1.6e-5, 3e-6 of the peak (h = 0..7), so 13
-# nodes leave ~2e-6 of the peak (0.4 mV at the 214 V unclipped peak; a reading's noise is 0.4 V), and the
-# dipole regime's tensor (h <= 1) alone would leave 3 % (docs/estimator.md, "Yaw").
-YAW_NODES = 13
+# trigonometric interpolant in 2 psi holds harmonics up to (N - 1) / 2 exactly,
+# estimator.identity.yaw_coefficients). The 30 x 12 mm capsule 3 mm under the tips (boundary-element
+# solve, 24 yaws): its readings' harmonics in 2 psi are 0.49, 0.22, 0.030, 0.0050, 7.6e-4, 1.1e-4,
+# 1.6e-5 of the peak (h = 0..6), so 9 nodes (h <= 4) leave ~1.3e-4 of the 193 V unclipped peak where
+# it is largest (0.025 V; a reading's noise is 0.4 V), and the dipole regime's tensor (h <= 1) alone
+# would leave 3 % (docs/estimator.md, "The yaw of an elongated target").
+YAW_NODES = 9
 # ... on a grid of this step [m] over the image's own half-width, read bilinearly: on the ellipsoid's
 # dipole (which the solve resembles in shape) 2 mm cells leave 1.4 % of the points more than one
-# reading's noise sd off (at most 7 sd, where the output leaves the rails), 1 mm cells 0.2 % (at most
-# 1.6 sd), the refinement the sphere images take (the precise profile's image_step_mm). 97 x 97 x 13 =
-# 122,000 boundary-element readings (~3 ms each on the 2-core machine): minutes, so they are cached
-YAW_LAYER_STEP_M = 0.001
+# reading's noise sd off (at most 7 sd, where the output leaves the rails), 1.5 mm cells 0.9 % (at most
+# 3.1 sd), 1 mm 0.2 % (at most 1.6 sd). 1.5 mm: 65 x 65 x 9 = 38,000 boundary-element readings (~3 ms
+# each on the 2-core machine, and shared), which are cached (nested_yaw_layers)
+YAW_LAYER_STEP_M = 0.0015
 
 
 def candidate_scene(scene: Scene, diameter_m: float, cls: str) -> Scene:
@@ -208,10 +209,10 @@ def yaw_layers(scene: Scene, *, gain: float | None = None, half_width_m: float |
 # the yaw layers' outer grid: this many times the image's half-width at this step [m] (the particles'
 # offsets from the carriage reach the workspace's half-width plus the prior box's, 90 mm), the dipole
 # beyond it; the inertia-equivalent ellipsoid's dipole is up to 5 noise sd off the solve at 45 mm
-# from the capsule (docs/estimator.md, "Yaw"). On the dipole, 4 mm cells there leave at most 0.32
-# noise sd (6 mm: 0.67)
+# from the capsule (docs/estimator.md, "Yaw"). On the dipole, 6 mm cells there leave at most 0.67
+# noise sd (4 mm: 0.32)
 YAW_OUTER_FACTOR = 2.0
-YAW_OUTER_STEP_M = 0.004
+YAW_OUTER_STEP_M = 0.006
 
 
 YAW_LAYERS_VERSION = 1                 # part of the cache key: bump when the layers' numbers change
@@ -245,7 +246,7 @@ def nested_yaw_layers(scene: Scene) -> YawLayers:
     """The yaw layers the filter reads, at the scene's gain: :func:`yaw_layers` on the image's
     half-width at YAW_LAYER_STEP_M, off that grid on YAW_OUTER_FACTOR times it at YAW_OUTER_STEP_M,
     off that the ellipsoid's dipole; one solver for both grids. Kept in :func:`cache_dir` (the
-    boundary-element set-up and 45,000 readings take minutes on the 2-core machine) and loaded
+    boundary-element set-up and 48,000 readings take minutes on the 2-core machine) and loaded
     from there when every input is the same (:func:`_yaw_cache_path`)."""
     path = _yaw_cache_path(scene)
     hw = scene.image_grid.half_width_m

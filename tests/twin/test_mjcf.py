@@ -10,6 +10,16 @@ from electrolocation.twin.sim import Twin
 
 SCENES = sorted(builtin_scenes())
 
+
+def _bem(name):
+    sc = load_scene(name)
+    return sc.field_model == "exact" and "bem" in (sc.field_shapes, sc.field_spheres, sc.field_columns)
+
+
+# a scene read by the boundary-element solve (the unknown capsules) sets up its solver and builds its
+# carriage table when its twin is made: minutes from a fresh clone (no cache), so its run is slow-marked
+RUN_SCENES = [pytest.param(n, marks=pytest.mark.slow) if _bem(n) else n for n in SCENES]
+
 # every element type a scene may hold, with its count attribute on MjModel
 _NAMED = [(mujoco.mjtObj.mjOBJ_BODY, "nbody"), (mujoco.mjtObj.mjOBJ_JOINT, "njnt"),
           (mujoco.mjtObj.mjOBJ_GEOM, "ngeom"), (mujoco.mjtObj.mjOBJ_SITE, "nsite"),
@@ -20,7 +30,7 @@ _NAMED = [(mujoco.mjtObj.mjOBJ_BODY, "nbody"), (mujoco.mjtObj.mjOBJ_JOINT, "njnt
           (mujoco.mjtObj.mjOBJ_KEY, "nkey")]
 
 
-@pytest.mark.parametrize("name", SCENES)
+@pytest.mark.parametrize("name", RUN_SCENES)
 def test_scene_compiles_and_runs_without_warnings(name):
     twin = Twin(load_scene(name))
     try:

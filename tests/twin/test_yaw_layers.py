@@ -100,8 +100,8 @@ def test_the_layers_between_nodes_are_the_twin(tmp_path, monkeypatch):
         want = np.clip(gain * twin.sensor_frame_signal_v(pts), -rail, rail)
         got = lay.evaluate(pts, np.full(len(pts), yaw), 0)[0]
         err = np.abs(got - want) / noise
-        # the bilinear 1 mm cells where the output leaves the rails: a few points near 1.6 sd
-        assert np.median(err) < 0.05 and np.percentile(err, 99) < 1.0 and err.max() < 2.5, (np.median(err), err.max())
+        # the bilinear 1.5 mm cells where the output leaves the rails: a few points up to ~3 sd
+        assert np.median(err) < 0.05 and np.percentile(err, 99) < 1.0 and err.max() < 4.0, (np.median(err), err.max())
 
 
 def test_another_gain_scales_the_layers(tmp_path, monkeypatch):
@@ -158,7 +158,7 @@ def test_the_boundary_element_layers_between_nodes_are_the_twin(tmp_path, monkey
     pts = REL[:400]
     want = np.clip(gain * twin.sensor_frame_signal_v(pts), -rail, rail)
     err = np.abs(lay.evaluate(pts, np.full(len(pts), yaw), 0)[0] - want) / np.sqrt(lay.noise_var)
-    assert np.median(err) < 0.05 and np.percentile(err, 99) < 1.0 and err.max() < 2.5, (np.median(err), err.max())
+    assert np.median(err) < 0.05 and np.percentile(err, 99) < 1.0 and err.max() < 4.0, (np.median(err), err.max())
 
 
 def test_locate_finds_the_yaw_through_the_command_line(tmp_path):
