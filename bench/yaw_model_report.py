@@ -61,6 +61,8 @@ def rows_for(name: str, n: int, rng: np.random.Generator) -> list[str]:
         models = {"layers (9 yaw nodes, the solve)": lay.evaluate(pts, u, 0)[0],
                   "layers, h <= 1 (the tensor's yaw dependence)": trunc.evaluate(pts, u, 0)[0],
                   "dipole (the ellipsoid's tensor)": np.clip(gain * dip.sensor_frame_signal_v(pts), -rail, rail)}
+        if where == "outer":           # the truncation is the inner grid's: beyond it the rows would be the layers'
+            models.pop("layers, h <= 1 (the tensor's yaw dependence)")
         for label, got in models.items():
             e = np.abs(got - want) / sd
             out.append(f"| {name} | {where} ({len(pts)} points) | {label} | {np.median(e):.3f} | "
