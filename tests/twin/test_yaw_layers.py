@@ -148,8 +148,9 @@ def test_a_half_turn_reads_the_same_in_the_boundary_element_solve():
 
 
 @pytest.mark.slow
-def test_the_boundary_element_layers_between_nodes_are_the_twin(tmp_path, monkeypatch):
-    monkeypatch.setenv("ELECTROLOCATION_CACHE", str(tmp_path))
+def test_the_boundary_element_layers_between_nodes_are_the_twin():
+    # the layers from the user's cache if built before (keyed by everything they depend on), else
+    # built here (minutes)
     sc = capsule("bem")
     yaw, _ = truth_properties(sc)
     lay = nested_yaw_layers(sc)
