@@ -34,7 +34,7 @@ the joint state: position, size and class.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -467,7 +467,6 @@ class YawLayers:
             off = off.scaled(factor, noise_var)
         elif off is not None:
             off = ScaledModel(off, float(factor))
-        from dataclasses import replace
         return replace(self, coef=self.coef * float(factor), noise_var=float(noise_var), off_grid_model=off)
 
     def __call__(self, rel_xy_m, yaw):

@@ -20,8 +20,8 @@ from electrolocation.models.loader import target_yaw_rad
 from electrolocation.models.scene import MATERIALS_S_PER_M, Scene, SceneObject
 from electrolocation.models.schema import IDENTIFY_CLASSES
 from electrolocation.twin.electronics import Electronics
-from electrolocation.twin.field import contrast_sphere
-from electrolocation.twin.field import FieldModel
+from electrolocation.twin import field_bem_objects as fb
+from electrolocation.twin.field import FieldModel, contrast_sphere
 from electrolocation.twin.images import SceneModel, _image_field, scene_at_gain
 
 __all__ = ["candidate_scene", "truth_properties", "with_property_layers", "with_yaw_layers", "yaw_reference",
@@ -222,7 +222,6 @@ def _yaw_cache_path(scene: Scene) -> Path:
     """Where :func:`nested_yaw_layers` keeps a scene's layers: a SHA-256 of everything they depend
     on (the target turned to yaw 0, its mesh file's bytes, the water, tank, electrodes, drive and
     gain, the field model, the grids, the solver's panel rule) in :func:`cache_dir`."""
-    from electrolocation.twin import field_bem_objects as fb
     ref = yaw_reference(scene)
     t = ref.objects[0]
     digest = hashlib.sha256()
