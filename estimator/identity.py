@@ -27,6 +27,13 @@ object it stands for. It is built the way the target's height is (:mod:`electrol
   class is decided and the diameter known well enough (:func:`decided`), and the result reports
   the identity (:meth:`Identity.summary`).
 
+An elongated target's **yaw** (``[identify] yaw = true``, its class, size and aspect known):
+:class:`YawLayers` (the image at every yaw, the trigonometric interpolant in twice the yaw of the
+unclipped output at equally spaced yaw nodes, built by the physics layer,
+``electrolocation.twin.identify_images.with_yaw_layers``) and :class:`YawIdentity` (the yaw in the
+continuous column: a uniform prior over the half-turn, the circular kernel, mean and sd on the
+doubled angle); :func:`make_identity` picks the one the image's layers are for.
+
 The controllers predict every particle with its own properties (``Belief.lookup_relative``), so
 info-gain's mutual information between the next reading and the particle is the information about
 the joint state: position, size and class.
