@@ -69,8 +69,10 @@ class Belief:
         # numpy form stays the reference
         self.compiled = bool(compiled)
         self.height = height
-        if height is not None and identity is not None:
-            raise ValueError(f"{name}: the target's height and its properties in one belief are not supported yet")
+        if identity is not None and identity.has_height != (height is not None):
+            raise ValueError(f"{name}: the image's property layers {'run' if identity.has_height else 'do not run'} "
+                             f"over the target's height, but the belief {'has no' if height is None else 'has a'} "
+                             f"height: build the layers with the height's prior (with_property_layers(depth_sd_m=...))")
         self.identity = identity
         self.particles = prior.sample(rng, int(n_particles))
         self.log_w = np.full(int(n_particles), -np.log(n_particles))
@@ -94,8 +96,11 @@ class Belief:
 
     def state(self) -> np.ndarray:
         """(M, d) what the belief is over: x, y [m], and the height offset [m] with a height, or the
-        log diameter [log m] and the class (an index, as a float: the last column) with an identity."""
+        log diameter [log m] and the class (an index, as a float: the last column) with an identity;
+        with both, x, y, the height, the log diameter and the class."""
         if self.identity is not None:
+            if self.height is not None:
+                return np.column_stack([self.particles, self.depth, self.log_d, self.cls.astype(float)])
             return np.column_stack([self.particles, self.log_d, self.cls.astype(float)])
         if self.height is None:
             return np.array(self.particles, float)
@@ -151,7 +156,8 @@ class Belief:
         """ave, var of every particle at (..., M, 2) sensor-frame points (the controllers'
         predictions): ``image.lookup``, or with a height its layers at each particle's height."""
         if self.identity is not None:
-            return self.identity.evaluate(image, rel_xy_m, self.log_d, self.cls)
+            dz = None if self.height is None else self.depth
+            return self.identity.evaluate(image, rel_xy_m, self.log_d, self.cls, dz=dz)
         if self.height is None:
             return image.lookup(rel_xy_m)
         return self.height.evaluate(image, rel_xy_m, self.depth)
@@ -160,8 +166,9 @@ class Belief:
         """ave, var of states ``s`` (M, d) with the carriage at ``carriage_xy_m``: the image alone
         (its layers at each state's height), no kernel smoothing, no clutter."""
         rel = s[:, :2] - np.asarray(carriage_xy_m, float)[None, :]
-        if self.identity is not None:
-            return self.identity.evaluate(image, rel, s[:, 2], s[:, 3].astype(np.int64))
+        if self.identity is not None:      # the log diameter and the class are the last two columns
+            dz = None if self.height is None else s[:, 2]
+            return self.identity.evaluate(image, rel, s[:, -2], s[:, -1].astype(np.int64), dz=dz)
         if self.height is None:
             return image.lookup(rel)
         return self.height.evaluate(image, rel, s[:, 2])

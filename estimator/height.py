@@ -135,12 +135,18 @@ class Height:
     resampling kernel (module docstring). Holds no particles: the filter keeps them (``depth``)."""
 
     def __init__(self, image: ElectricImage, sd_m: float):
-        layers = layers_of(image)
         sd = float(sd_m)
+        props = getattr(image, "property_layers", None)
+        if props is not None and props.has_height:
+            # the target's properties in the belief too: its height axis is the property layers'
+            # (electrolocation.estimator.identity.PropertyLayers.dz_m)
+            range_m = props.height_range_m
+        else:
+            range_m = layers_of(image).range_m
         if not (np.isfinite(sd) and sd > 0):
             raise ValueError(f"the height's prior sd must be > 0, got {sd_m!r}")
         self.sd_m = sd
-        self.range_m = layers.range_m
+        self.range_m = range_m
 
     def draw(self, rng: np.random.Generator, n: int, *, truncated: bool) -> np.ndarray:
         """(n,) heights from the prior: N(0, sd) clipped to the range, or (``truncated``) that

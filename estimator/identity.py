@@ -51,41 +51,86 @@ class PropertyLayers:
     """The target's image at several diameters for each material class: ``images[c][k]`` is class
     ``classes[c]`` at diameter ``exp(log_d[k])`` [m] (``log_d`` strictly increasing, the same for
     every class). ``contrasts[c]``: the class's contrast factor (sigma - sigma_w) / (sigma + 2 sigma_w),
-    reported with the identity."""
+    reported with the identity.
+
+    With the target's height in the belief too (``dz_m``, the heights [m] of its layers, strictly
+    increasing and holding 0, as :class:`~electrolocation.estimator.height.DepthLayers`'), each
+    ``images[c][k]`` is a tuple of images, ``images[c][k][j]`` the candidate ``dz_m[j]`` higher
+    than it is held (the scene's ``[identify] hold``): a 2-D grid over (log diameter, height) per
+    class, blended bilinearly (:meth:`evaluate`)."""
 
     classes: tuple[str, ...]
     log_d: np.ndarray
-    images: tuple[tuple[ElectricImage, ...], ...]
+    images: tuple
     contrasts: tuple[float, ...]
+    dz_m: np.ndarray | None = None
 
     def __post_init__(self):
         u = np.asarray(self.log_d, float).ravel()
         object.__setattr__(self, "log_d", u)
         object.__setattr__(self, "classes", tuple(self.classes))
-        object.__setattr__(self, "images", tuple(tuple(row) for row in self.images))
         object.__setattr__(self, "contrasts", tuple(float(c) for c in self.contrasts))
+        if self.dz_m is None:
+            object.__setattr__(self, "images", tuple(tuple(row) for row in self.images))
+        else:
+            dz = np.asarray(self.dz_m, float).ravel()
+            if len(dz) < 2 or not (np.all(np.isfinite(dz)) and np.all(np.diff(dz) > 0)) or not np.any(dz == 0.0):
+                raise ImageError(f"PropertyLayers.dz_m must hold >= 2 finite, strictly increasing heights and 0, got {dz}")
+            object.__setattr__(self, "dz_m", dz)
+            object.__setattr__(self, "images", tuple(tuple(tuple(col) for col in row) for row in self.images))
         if not self.classes or len(self.images) != len(self.classes) or len(self.contrasts) != len(self.classes):
             raise ImageError(f"PropertyLayers: one row of images and one contrast per class, got {len(self.classes)} "
                              f"class(es), {len(self.images)} row(s), {len(self.contrasts)} contrast(s)")
         if len(u) < 2 or not (np.all(np.isfinite(u)) and np.all(np.diff(u) > 0)):
             raise ImageError(f"PropertyLayers.log_d must hold >= 2 finite, strictly increasing values, got {u}")
         for row in self.images:
-            if len(row) != len(u) or not all(isinstance(im, ElectricImage) for im in row):
+            if len(row) != len(u):
                 raise ImageError("PropertyLayers: each class needs one ElectricImage per diameter")
-        if len({float(im.rail_v) for row in self.images for im in row}) != 1:
+            cells = row if self.dz_m is None else [im for col in row for im in col]
+            if self.dz_m is not None and any(len(col) != len(self.dz_m) for col in row):
+                raise ImageError("PropertyLayers: each class and diameter needs one ElectricImage per height")
+            if not all(isinstance(im, ElectricImage) for im in cells):
+                raise ImageError("PropertyLayers: each class needs one ElectricImage per diameter")
+        if len({float(im.rail_v) for im in self.all_images()}) != 1:
             raise ImageError("PropertyLayers: the layers have different rails")
+
+    def all_images(self):
+        """Every layer's image, one after another."""
+        for row in self.images:
+            for cell in row:
+                yield from ((cell,) if self.dz_m is None else cell)
 
     @property
     def range(self) -> tuple[float, float]:
         """(lowest, highest) log diameter [log m]."""
         return float(self.log_d[0]), float(self.log_d[-1])
 
-    def evaluate(self, rel_xy_m, log_d, cls, *, slope: bool = False):
+    @property
+    def has_height(self) -> bool:
+        """Whether the layers also run over the target's height (``dz_m``)."""
+        return self.dz_m is not None
+
+    @property
+    def height_range_m(self) -> tuple[float, float]:
+        """(lowest, highest) height offset [m] of the layers (with a height axis)."""
+        if self.dz_m is None:
+            raise ImageError("these property layers have no height axis (built without the target's height)")
+        return float(self.dz_m[0]), float(self.dz_m[-1])
+
+    def evaluate(self, rel_xy_m, log_d, cls, *, dz=None, slope: bool = False):
         """ave, var (and with ``slope`` |grad ave|^2 and d ave / d log_d) at (..., M, 2) sensor-frame
         points for M targets of log diameters ``log_d`` (M,) (clipped to the range) and classes
         ``cls`` (M,) (indices), the same for every leading index: the linear blend of the class's two
         layers around the diameter. The points are grouped by (class, pair of layers), so each
-        layer is looked up once per group."""
+        layer is looked up once per group. Layers with a height axis need the targets' heights
+        ``dz`` (M,) [m] (clipped to theirs): the bilinear blend of the four layers around (log d,
+        dz), and with ``slope`` also d ave / d dz (a fifth array)."""
+        if self.dz_m is not None:
+            if dz is None:
+                raise ImageError("these property layers run over the target's height too: evaluate needs dz")
+            return self._evaluate_2d(rel_xy_m, log_d, cls, dz, slope)
+        if dz is not None:
+            raise ImageError("these property layers have no height axis: evaluate takes no dz")
         rel = np.asarray(rel_xy_m, float)
         if rel.ndim == 1:
             rel = rel[None, :]
@@ -123,11 +168,65 @@ class PropertyLayers:
             out += [gsq.reshape(shape), dave.reshape(shape)]
         return tuple(out)
 
-    def value_and_gradient(self, rel_xy_m, log_d: float, cls: int):
+    def _cells(self, u, z):
+        """The (log d, dz) cell of each target: the lower nodes' indices and the fractions."""
+        n_k, n_j = len(self.log_d), len(self.dz_m)
+        k = np.clip(np.searchsorted(self.log_d, u, side="right") - 1, 0, n_k - 2)
+        j = np.clip(np.searchsorted(self.dz_m, z, side="right") - 1, 0, n_j - 2)
+        su, sz = self.log_d[k + 1] - self.log_d[k], self.dz_m[j + 1] - self.dz_m[j]
+        return k, j, (u - self.log_d[k]) / su, (z - self.dz_m[j]) / sz, su, sz
+
+    def _evaluate_2d(self, rel_xy_m, log_d, cls, dz, slope: bool):
+        """:meth:`evaluate` on layers over (log d, dz): each target's four layers around it, grouped
+        by (class, cell), blended bilinearly (weights (1-a)(1-b), a(1-b), (1-a)b, ab)."""
+        rel = np.asarray(rel_xy_m, float)
+        if rel.ndim == 1:
+            rel = rel[None, :]
+        shape = rel.shape[:-1]
+        m = shape[-1]
+        rel = rel.reshape(-1, m, 2)
+        u = np.clip(np.broadcast_to(np.asarray(log_d, float), (m,)), *self.range)
+        z = np.clip(np.broadcast_to(np.asarray(dz, float), (m,)), *self.height_range_m)
+        c = np.broadcast_to(np.asarray(cls, np.int64), (m,))
+        k, j, a, b, su, sz = self._cells(u, z)
+        n_k, n_j = len(self.log_d) - 1, len(self.dz_m) - 1
+        key = (c * n_k + k) * n_j + j
+        lead = len(rel)
+        ave, var = np.empty((lead, m)), np.empty((lead, m))
+        gsq, du, dzs = (np.empty((lead, m)), np.empty((lead, m)), np.empty((lead, m))) if slope else (None,) * 3
+        for g in np.unique(key):
+            ck, jj = divmod(int(g), n_j)
+            ci, kk = divmod(ck, n_k)
+            sel = np.flatnonzero(key == g)
+            pts = rel[:, sel, :].reshape(-1, 2)
+            ag, bg = a[sel][None, :], b[sel][None, :]
+            corners = (self.images[ci][kk][jj], self.images[ci][kk + 1][jj],
+                       self.images[ci][kk][jj + 1], self.images[ci][kk + 1][jj + 1])
+            wts = ((1.0 - ag) * (1.0 - bg), ag * (1.0 - bg), (1.0 - ag) * bg, ag * bg)
+            looked = [tuple(x.reshape(lead, -1) for x in (im.lookup_gradient_sq(pts) if slope else im.lookup(pts)))
+                      for im in corners]
+            ave[:, sel] = sum(w * r[0] for w, r in zip(wts, looked))
+            var[:, sel] = sum(w * r[1] for w, r in zip(wts, looked))
+            if slope:
+                (a00, _, g00), (a10, _, g10), (a01, _, g01), (a11, _, g11) = looked
+                gsq[:, sel] = wts[0] * g00 + wts[1] * g10 + wts[2] * g01 + wts[3] * g11
+                du[:, sel] = ((1.0 - bg) * (a10 - a00) + bg * (a11 - a01)) / su[sel][None, :]
+                dzs[:, sel] = ((1.0 - ag) * (a01 - a00) + ag * (a11 - a10)) / sz[sel][None, :]
+        out = [ave.reshape(shape), var.reshape(shape)]
+        if slope:
+            out += [gsq.reshape(shape), du.reshape(shape), dzs.reshape(shape)]
+        return tuple(out)
+
+    def value_and_gradient(self, rel_xy_m, log_d: float, cls: int, dz: float | None = None):
         """(ave, var, (d ave/dx, d ave/dy, d ave/d log_d)) at one sensor-frame point (2,) for one
         target: the x-y slope blended from the two layers' gradients, the log-diameter slope the
         central difference of the layers around it on an inner node, else the blend's own (the
-        Cramer-Rao bound's slopes, :func:`information`)."""
+        Cramer-Rao bound's slopes, :func:`information`). Layers with a height axis need the
+        target's height ``dz`` [m], and the slope gains d ave / d dz, taken the same way."""
+        if self.dz_m is not None:
+            if dz is None:
+                raise ImageError("these property layers run over the target's height too: value_and_gradient needs dz")
+            return self._value_and_gradient_2d(rel_xy_m, log_d, cls, dz)
         rel = np.asarray(rel_xy_m, float).reshape(1, 2)
         u = float(np.clip(log_d, *self.range))
         nodes, row = self.log_d, self.images[int(cls)]
@@ -144,6 +243,39 @@ class PropertyLayers:
         a1, v1, g1 = row[k + 1].lookup_gradient(rel)
         g = np.array([*((1 - a) * g0[0] + a * g1[0]), (a1[0] - a0[0]) / span])
         return float((1 - a) * a0[0] + a * a1[0]), float((1 - a) * v0[0] + a * v1[0]), g
+
+    def _value_and_gradient_2d(self, rel_xy_m, log_d: float, cls: int, dz: float):
+        """:meth:`value_and_gradient` on layers over (log d, dz): (ave, var, (d/dx, d/dy, d/d log_d,
+        d/d dz)); each property's slope the central difference of the nodes around it where the
+        target sits on an inner node of that axis, else the bilinear blend's own."""
+        rel = np.asarray(rel_xy_m, float).reshape(1, 2)
+        u = float(np.clip(log_d, *self.range))
+        z = float(np.clip(dz, *self.height_range_m))
+        row = self.images[int(cls)]
+
+        def at(uu, zz):
+            kk, jj, aa, bb, _, _ = self._cells(np.array([uu]), np.array([zz]))
+            k, j, a, b = int(kk[0]), int(jj[0]), float(aa[0]), float(bb[0])
+            out = [(1 - a) * (1 - b), a * (1 - b), (1 - a) * b, a * b]
+            cells = (row[k][j], row[k + 1][j], row[k][j + 1], row[k + 1][j + 1])
+            looked = [im.lookup_gradient(rel) for im in cells]
+            ave = sum(w * r[0][0] for w, r in zip(out, looked))
+            var = sum(w * r[1][0] for w, r in zip(out, looked))
+            gxy = sum(w * r[2][0] for w, r in zip(out, looked))
+            return float(ave), float(var), np.asarray(gxy, float)
+
+        def slope(nodes, v, f):
+            on = np.flatnonzero(np.abs(nodes - v) <= 1e-12)
+            if len(on) and 0 < on[0] < len(nodes) - 1:
+                n = int(on[0])
+                return (f(nodes[n + 1]) - f(nodes[n - 1])) / (nodes[n + 1] - nodes[n - 1])
+            k = int(np.clip(np.searchsorted(nodes, v, side="right") - 1, 0, len(nodes) - 2))
+            return (f(nodes[k + 1]) - f(nodes[k])) / (nodes[k + 1] - nodes[k])
+
+        ave, var, gxy = at(u, z)
+        du = slope(self.log_d, u, lambda uu: at(float(uu), z)[0])
+        dzs = slope(self.dz_m, z, lambda zz: at(u, float(zz))[0])
+        return ave, var, np.array([*gxy, du, dzs])
 
 
 def properties_of(image: ElectricImage) -> PropertyLayers:
@@ -181,6 +313,7 @@ class Identity:
         self.classes = layers.classes
         self.contrasts = layers.contrasts
         self.range = layers.range
+        self.has_height = layers.has_height
 
     @property
     def n_classes(self) -> int:
@@ -199,10 +332,12 @@ class Identity:
         return np.where(ok, xy_log_prior, -np.inf)
 
     @staticmethod
-    def evaluate(image: ElectricImage, rel_xy_m, log_d, cls, *, slope: bool = False):
-        """``image``'s property layers at sensor-frame points for targets of these properties
-        (:meth:`PropertyLayers.evaluate`)."""
-        return properties_of(image).evaluate(rel_xy_m, log_d, cls, slope=slope)
+    def evaluate(image: ElectricImage, rel_xy_m, log_d, cls, *, dz=None, slope: bool = False):
+        """``image``'s property layers at sensor-frame points for targets of these properties (and
+        heights ``dz``, layers with a height axis) (:meth:`PropertyLayers.evaluate`)."""
+        if dz is None:
+            return properties_of(image).evaluate(rel_xy_m, log_d, cls, slope=slope)
+        return properties_of(image).evaluate(rel_xy_m, log_d, cls, dz=dz, slope=slope)
 
     def kernel_sq(self, log_d: np.ndarray, cls: np.ndarray, w: np.ndarray) -> float:
         """h_u^2 [log^2]: Silverman's 1-D bandwidth times the log diameters' weighted variance
@@ -273,20 +408,33 @@ def identity_json(summary: dict | None) -> dict | None:
             "contrast": round(summary["contrast"], 6), "aspect": None, "yaw_deg": None, "yaw_sd_deg": None}
 
 
-def information(steps, truth_xy_m, log_d: float, cls: int, log_d_range: tuple[float, float]) -> np.ndarray:
+def information(steps, truth_xy_m, log_d: float, cls: int, log_d_range: tuple[float, float], *,
+                depth_sd_m: float | None = None, dz_m: float = 0.0) -> np.ndarray:
     """(3, 3) information about (x, y, log_d) of the readings taken (``crb.Step``, every image with
     property layers) at the truth (2,) of log diameter ``log_d`` and class ``cls`` (known), plus the
     log diameter's prior: the uniform range's variance as a Gaussian's (12 / W^2, as the x-y box's).
+    With the target's height in the belief too (``depth_sd_m``, layers with a height axis): (4, 4)
+    about (x, y, log_d, dz) at height ``dz_m``, plus the height's Gaussian prior 1 / depth_sd^2.
     The x-y prior is the caller's (:func:`electrolocation.estimator.crb.bound_with_properties`)."""
     lo, hi = log_d_range
-    j = np.zeros((3, 3))
+    n = 3 if depth_sd_m is None else 4
+    j = np.zeros((n, n))
     j[2, 2] = 12.0 / (hi - lo) ** 2
+    if depth_sd_m is not None:
+        sd = float(depth_sd_m)
+        if not (np.isfinite(sd) and sd > 0):
+            raise ValueError(f"information: depth_sd_m must be > 0, got {depth_sd_m!r}")
+        j[3, 3] = 1.0 / sd ** 2
     t = np.asarray(truth_xy_m, float).reshape(2)
     for st in steps:
         if st.n_readings <= 0:
             continue
         rel = t - np.asarray(st.carriage_xy_m, float).reshape(2)
-        ave, var, g = properties_of(st.image).value_and_gradient(rel, log_d, cls)
+        layers = properties_of(st.image)
+        if depth_sd_m is None:
+            ave, var, g = layers.value_and_gradient(rel, log_d, cls)
+        else:
+            ave, var, g = layers.value_and_gradient(rel, log_d, cls, dz=dz_m)
         kappa = float(censoring_factor(ave, np.sqrt(var), float(st.image.rail_v)))
         j += st.n_readings * kappa / var * np.outer(g, g)
     return j

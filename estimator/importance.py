@@ -94,7 +94,14 @@ class ImportanceFilter(Belief):
         reading added, the kernel smoothing's variance added."""
         image = self.image if image is None else image
         rel = self.relative(carriage_xy_m)
-        if self.identity is not None:
+        dave_dz = None
+        if self.identity is not None and self.height is not None:
+            if self.smooth:
+                ave, var, grad_sq, dave, dave_dz = self.identity.evaluate(image, rel, self.log_d, self.cls,
+                                                                          dz=self.depth, slope=True)
+            else:
+                ave, var = self.identity.evaluate(image, rel, self.log_d, self.cls, dz=self.depth)
+        elif self.identity is not None:
             if self.smooth:
                 ave, var, grad_sq, dave = self.identity.evaluate(image, rel, self.log_d, self.cls, slope=True)
             else:
@@ -113,7 +120,7 @@ class ImportanceFilter(Belief):
         if self.smooth:
             var = var + grad_sq * self.bandwidth_m() ** 2
             if self.height is not None:
-                var = var + dave ** 2 * self.height.kernel_sq(self.depth, self.weights)
+                var = var + (dave if dave_dz is None else dave_dz) ** 2 * self.height.kernel_sq(self.depth, self.weights)
             if self.identity is not None:
                 var = var + dave ** 2 * self.identity.kernel_sq(self.log_d, self.cls, self.weights)
         return ave, var
@@ -167,12 +174,17 @@ class ImportanceFilter(Belief):
         if self.identity is not None:
             w = self.weights if weights is None else np.asarray(weights, float)
             moments = self.identity.class_moments(self.log_d, self.cls, w)
+            if self.height is not None:
+                mu, var = self.depth_moments(w)
+                self.depth_estimate_m = mu
             idx = self.resample_xy(weights)
             if idx is None:
                 raise RuntimeError(f"{type(self).__name__}.resample: the x-y resampling drew no indices "
                                    f"to carry the properties")
             self.cls = self.cls[idx]
             self.log_d = self.identity.resample(self.rng, self.log_d[idx], self.cls, moments)
+            if self.height is not None:      # the heights' kernel after the diameters' (its normals last)
+                self.depth = self.height.resample(self.rng, self.depth[idx], mu, var)
             return
         if self.height is None:
             self.resample_xy(weights)

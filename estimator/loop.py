@@ -156,9 +156,17 @@ def new_filter(image, prior, rng: np.random.Generator, config: EstimatorConfig =
     if getattr(images.images[0], "property_layers", None) is not None:
         for im in images.images:
             properties_of(im)                      # every gain's image has its layers, before anything is drawn
-        if config.depth_sd_m > 0 or clutter is not None or config.compiled:
-            raise ValueError("the target's properties in the belief do not combine with its height (depth_sd_mm), "
-                             "with clutter or with the compiled filter yet")
+        if clutter is not None or config.compiled:
+            raise ValueError("the target's properties in the belief do not combine with clutter or with the "
+                             "compiled filter yet")
+        for im in images.images:                   # the height (depth_sd_mm > 0) is the layers' own axis
+            if properties_of(im).has_height != (config.depth_sd_m > 0):
+                raise ValueError(f"the image's property layers {'run' if properties_of(im).has_height else 'do not run'} "
+                                 f"over the target's height, but depth_sd_mm is {config.depth_sd_m * 1e3:g}: build them "
+                                 f"with the config's (electrolocation.lab.trial.trial_image)")
+        if config.depth_sd_m > 0:
+            return make_filter(images.images[0], prior, rng, kind=config.jitter, identify=True,
+                               depth_sd_m=config.depth_sd_m, **filter_settings(config))
         return make_filter(images.images[0], prior, rng, kind=config.jitter, identify=True, **filter_settings(config))
     if config.depth_sd_m > 0:
         for im in images.images:
@@ -346,12 +354,14 @@ def localise(backend, image, prior, controller, rng: np.random.Generator, *,
         meta["gains"] = [float(g) for g in gains_used]
     if identity is not None:           # the target's properties: the belief's, and the bound of the diameter
         meta["identity"] = identity_json(identity)
-        meta.update(bound_properties(taken, prior, truth_xy_m, truth_properties, images.images[0]))
+        meta.update(bound_properties(taken, prior, truth_xy_m, truth_properties, images.images[0],
+                                     depth_sd_m=config.depth_sd_m if config.depth_sd_m > 0 else None))
     if config.depth_sd_m > 0:          # the height's prior, its estimate at the last update, the bound with it
         meta["depth_sd_mm"] = float(config.depth_sd_m) * 1e3
         meta["depth_mm"] = round(float(pf.depth_estimate_m) * 1e3, 4)
-        b = None if truth_xy_m is None else bound_with_height(taken, prior, truth_xy_m, config.depth_sd_m)
-        meta["crb_height_mm"] = None if b is None or not np.isfinite(b) else round(b * 1e3, 6)
+        if identity is None:           # with the properties, bound_properties gave it (the diameter known)
+            b = None if truth_xy_m is None else bound_with_height(taken, prior, truth_xy_m, config.depth_sd_m)
+            meta["crb_height_mm"] = None if b is None or not np.isfinite(b) else round(b * 1e3, 6)
     result = TrialResult(steps=steps, stopped=stopped, success=bool(success), estimate_m=estimate,
                          error_m=error, spread_m=spread, path_m=np.array(path), readings_v=readings,
                          move_time_s=_safe_clock(backend, "move_time_s") - m0,
@@ -371,29 +381,49 @@ def bound_fields(steps, prior, truth_xy_m, particles, weights) -> dict:
     return {"crb_mm": at_truth, "crb_belief_mm": mm(crb.bound_over_belief(steps, prior, particles, weights))}
 
 
-def bound_properties(steps, prior, truth_xy_m, truth_properties, image) -> dict:
+def bound_properties(steps, prior, truth_xy_m, truth_properties, image, *, depth_sd_m: float | None = None) -> dict:
     """With the target's properties in the belief: ``crb_diameter_mm``, the bound on the diameter's
     error at the truth (the 3 x 3 information of x, y and log diameter, the class known; the
     diameter's sd is d times the log diameter's), and ``crb_identify_mm``, the bound on the position
-    with the diameter unknown too. None where the truth is unknown or its class is not a candidate."""
+    with the diameter unknown too. None where the truth is unknown or its class is not a candidate.
+    With the height in the belief too (``depth_sd_m``): the 4 x 4 information of x, y, log d and
+    the height (at the height it is held at, where the prior is centred), so both bounds have the
+    height unknown too, and ``crb_height_mm``, the position's bound with the height unknown and the
+    diameter known (the 4 x 4 less its log-d row and column)."""
     out = {"crb_diameter_mm": None, "crb_identify_mm": None}
+    if depth_sd_m is not None:
+        out["crb_height_mm"] = None
     if truth_xy_m is None or truth_properties is None:
         return out
     d_m, name = truth_properties
     layers = properties_of(image)
     if name not in layers.classes:
         return out
-    j = information(steps, truth_xy_m, float(np.log(d_m)), layers.classes.index(name), layers.range)
+    j = information(steps, truth_xy_m, float(np.log(d_m)), layers.classes.index(name), layers.range,
+                    **({} if depth_sd_m is None else {"depth_sd_m": depth_sd_m}))
     j[:2, :2] += crb.prior_information(prior)
-    try:
-        inv = np.linalg.inv(j)
-    except np.linalg.LinAlgError:
+
+    def inverse(m):
+        try:
+            return np.linalg.inv(m)
+        except np.linalg.LinAlgError:
+            return None
+
+    def xy_bound(inv):
+        t = float(inv[0, 0] + inv[1, 1])
+        return round(float(np.sqrt(t)) * 1e3, 6) if np.isfinite(t) and t >= 0 else None
+
+    if depth_sd_m is not None:
+        keep = [0, 1, 3]
+        sub = inverse(j[np.ix_(keep, keep)])
+        if sub is not None:
+            out["crb_height_mm"] = xy_bound(sub)
+    inv = inverse(j)
+    if inv is None:
         return out
     if np.isfinite(inv[2, 2]) and inv[2, 2] >= 0:
         out["crb_diameter_mm"] = round(float(d_m * np.sqrt(inv[2, 2])) * 1e3, 6)
-    t = float(inv[0, 0] + inv[1, 1])
-    if np.isfinite(t) and t >= 0:
-        out["crb_identify_mm"] = round(float(np.sqrt(t)) * 1e3, 6)
+    out["crb_identify_mm"] = xy_bound(inv)
     return out
 
 

@@ -90,9 +90,9 @@ class MoveFilter(Belief):
     def set_state(self, s: np.ndarray) -> None:
         """Put the (M, d) states ``s`` in the cloud (the height's estimate: their mean)."""
         self.particles = np.ascontiguousarray(s[:, :2])
-        if self.identity is not None:
-            self.log_d = np.array(s[:, 2])
-            self.cls = s[:, 3].astype(np.int64)
+        if self.identity is not None:          # the last two columns (Belief.state)
+            self.log_d = np.array(s[:, -2])
+            self.cls = s[:, -1].astype(np.int64)
         if self.height is not None:
             self.depth = np.array(s[:, 2])
             self.depth_estimate_m = float(np.mean(self.depth))
@@ -112,7 +112,9 @@ class MoveFilter(Belief):
         with the height, its Gaussian cut to the layers' range."""
         xy = np.where(self.prior.contains(s[:, :2], tol_m=0.0), 0.0, -np.inf)
         if self.identity is not None:
-            return self.identity.log_prior(s[:, 2], s[:, 3].astype(np.int64), xy)
+            if self.height is not None:
+                xy = self.height.log_prior(s[:, 2], xy)
+            return self.identity.log_prior(s[:, -2], s[:, -1].astype(np.int64), xy)
         return xy if self.height is None else self.height.log_prior(s[:, 2], xy)
 
     def step_predict(self, s, carriage_xy_m, image):
@@ -278,9 +280,9 @@ class MoveFilter(Belief):
             return
         s = self.state()
         dim = s.shape[1]
-        if self.identity is not None:      # the class column is discrete: no random walk (its own step below)
-            cov[3, :] = 0.0
-            cov[:, 3] = 0.0
+        if self.identity is not None:      # the class column (the last) is discrete: no random walk (its own step below)
+            cov[-1, :] = 0.0
+            cov[:, -1] = 0.0
             dim -= 1
         lam, vec = np.linalg.eigh(0.5 * (cov + cov.T))
         root = vec * np.sqrt(np.maximum(lam, 0.0) * MOVE_SCALE_SQ / dim)   # proposal step = root @ eps
@@ -298,9 +300,9 @@ class MoveFilter(Belief):
         """One Metropolis-Hastings step on the class: each particle proposes one of the other
         classes, drawn uniformly (a symmetric proposal), with its position and diameter kept."""
         k = self.identity.n_classes
-        cls = s[:, 3].astype(np.int64)
+        cls = s[:, -1].astype(np.int64)
         prop = s.copy()
-        prop[:, 3] = (cls + self.rng.integers(1, k, size=len(s))) % k
+        prop[:, -1] = (cls + self.rng.integers(1, k, size=len(s))) % k
         self._accept(s, lp, prop, power_prev, power_last)
 
     def _accept(self, s, lp, prop, power_prev: float, power_last: float) -> int:

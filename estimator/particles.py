@@ -70,8 +70,13 @@ def make_filter(image: ElectricImage, prior: Box, rng: np.random.Generator, *, k
         raise ValueError(f"make_filter: kind must be one of {JITTERS}, got {kind!r}")
     if not (np.isfinite(depth_sd_m) and depth_sd_m >= 0):
         raise ValueError(f"make_filter: depth_sd_m must be >= 0 (0: no height), got {depth_sd_m!r}")
-    height = Height(image, depth_sd_m) if depth_sd_m > 0 else None
     identity = Identity(image) if identify else None
+    if identity is not None and identity.has_height != (depth_sd_m > 0):
+        raise ValueError(f"make_filter: the image's property layers {'run' if identity.has_height else 'do not run'} "
+                         f"over the target's height, but the belief {'has a' if depth_sd_m > 0 else 'has no'} height "
+                         f"(depth_sd_m {depth_sd_m:g}): build the layers with the height's prior "
+                         f"(electrolocation.twin.identify_images.with_property_layers(depth_sd_m=...))")
+    height = Height(image, depth_sd_m) if depth_sd_m > 0 else None
     return FILTERS[kind](image, prior, rng, height=height, identity=identity, **settings)
 
 

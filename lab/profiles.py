@@ -136,13 +136,6 @@ class Settings:
                 note(command, f"the profile's target height in the belief is left off: {', '.join(odd)} "
                               f"{'has' if len(odd) == 1 else 'have'} no target of finite height")
                 cfg = replace(cfg, depth_sd_mm=0.0)
-        if cfg.depth_sd_mm > 0 and "depth_sd_mm" not in self.given:
-            unknown = [sc.name for sc in scenes if getattr(sc, "identify", None) is not None]
-            if unknown:
-                note(command, f"the profile's target height in the belief is left off: {', '.join(unknown)} "
-                              f"{'has' if len(unknown) == 1 else 'have'} an [identify] table (the target's size and "
-                              f"material in the belief), which does not combine with the height yet")
-                cfg = replace(cfg, depth_sd_mm=0.0)
         if cfg.image_step_mm > 0 and "image_step_mm" not in self.given:
             # lazy: twin.images loads the field model, which the command line's start-up does without
             from electrolocation.twin.images import image_step_problem

@@ -48,16 +48,20 @@ class Trial:
 def trial_image(scene, image, config: EstimatorConfig):
     """``image`` (an ElectricImage, or a GainImages at ``config.gain_factors``) refined to
     ``config.image_step_mm`` and with depth layers for ``config.depth_sd_mm``, where those are > 0,
-    and with the target's property layers where the scene has an ``[identify]`` table."""
+    or, where the scene has an ``[identify]`` table, with the target's property layers instead
+    (over the height too with ``config.depth_sd_mm > 0``)."""
     if config.image_step_mm > 0:               # before the layers, which are built on the refined grid
         image = refined_all(image, config.image_step_mm * 1e-3, scene=scene)
+    if scene.identify is not None:
+        # the target's properties in the belief: its images at other sizes and materials, and with
+        # depth_sd_mm > 0 each at other heights too, the layers' own height axis (an image handed in
+        # with its layers, a study's built once per scene, keeps them)
+        first = image.images[0] if isinstance(image, GainImages) else image
+        if getattr(first, "property_layers", None) is None:
+            image = with_property_layers(image, scene=scene, depth_sd_m=config.depth_sd_mm * 1e-3)
+        return image
     if config.depth_sd_mm > 0:
         image = with_depth_layers_all(image, config.depth_sd_mm * 1e-3, scene=scene)
-    first = image.images[0] if isinstance(image, GainImages) else image
-    if scene.identify is not None and getattr(first, "property_layers", None) is None:
-        # the target's properties in the belief: its images at other sizes and materials (an image
-        # handed in with its layers, a study's built once per scene, keeps them)
-        image = with_property_layers(image, scene=scene)
     return image
 
 

@@ -166,8 +166,8 @@ def check_clutter(args, scene, config) -> None:
 def check_identify(args, scene, config) -> None:
     """A scene with ``[identify]`` (the target's size and material in the belief) against the
     settings and --image, before any work: the filter predicts with the model's images of every
-    candidate, so the image is the model's; the height, clutter and the compiled step do not
-    combine with it yet."""
+    candidate, so the image is the model's; clutter and the compiled step do not combine with it
+    yet (the height does: depth_sd_mm > 0 puts it in the property layers)."""
     from electrolocation.estimator.backend import UsageError
     if scene.identify is None:
         return
@@ -175,8 +175,7 @@ def check_identify(args, scene, config) -> None:
     if args.image != "model":
         raise UsageError(f"{where} the target is unknown, so its image is the field model's for every candidate; "
                          f"use --image model, not {args.image!r}")
-    for bad, why in ((config.depth_sd_mm > 0, f"depth_sd_mm={config.depth_sd_mm:g} (the target's height)"),
-                     (config.clutter != "none", f"clutter={config.clutter}"),
+    for bad, why in ((config.clutter != "none", f"clutter={config.clutter}"),
                      (config.compiled, "compiled=true")):
         if bad:
             raise UsageError(f"{where} does not combine with {why} yet; leave it off")

@@ -277,7 +277,7 @@ def test_locate_refuses_what_does_not_combine_in_one_line(tmp_path):
     path = tmp_path / "unknown.toml"
     path.write_text(unknown_scene_text())
     for extra, says in ((["--image", "record"], "use --image model"),
-                        (["--set", "depth_sd_mm=1"], "depth_sd_mm=1"),
+                        (["--set", "clutter=unknown"], "clutter=unknown"),
                         (["--set", "compiled=true"], "compiled=true")):
         r = run_cli("locate", str(path), "--backend", "model", *extra)
         assert r.returncode == 2, (extra, r.stderr)
