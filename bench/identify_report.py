@@ -9,9 +9,10 @@ Each object is a built-in scene with an [identify] table (models/scenes/unknown-
 starts from classes {conductor, insulator} and a diameter log-uniform over 10-45 mm). Each start
 is a run of ``locate`` on the field-model backend (the twin's physics and, without ``--ideal``, its
 imperfections, without its dynamics), started where the estimator stream draws it in the start box,
-with the profile's settings (default ``precise``, less the target's height, which does not combine
-with the properties yet; the property layers are built once per object on the profile's refined
-grid). Per object it reports the issue's targets: the median position error as a % of the
+with the profile's settings (default ``precise``: with its target's height in the belief, 1 mm sd,
+the twin's ``placement_depth_sd``, the layers run over (log diameter, height) per class;
+``--set depth_sd_mm=0`` takes the height as held; the property layers are built once per object
+on the profile's refined grid, their CPU seconds reported). Per object it reports the issue's targets: the median position error as a % of the
 diameter (<= 3 %), the median diameter error (<= 5 %), the class right (>= 99 %), the median
 steps (<= 15), and beside them the stops, the median diameter sd and the diameter's Cramer-Rao
 bound (median), and the seconds per trial. Writes OUT/trials.jsonl and OUT/identify.md.
@@ -37,7 +38,6 @@ def config_of(profile: str, sets: tuple[str, ...]):
     from electrolocation.estimator.config import EstimatorConfig
     from electrolocation.lab.profiles import load_profile
     _, _, values = load_profile(profile, source=f"--profile {profile}")
-    values = {**values, "depth_sd_mm": 0.0}
     for s in sets:
         k, _, v = s.partition("=")
         values[k.strip()] = v.strip()
@@ -82,8 +82,8 @@ def one(job) -> dict:
 def table(rows: list[dict]) -> str:
     out = ["| object | trials | position error, median [% of D] (<= 3) | diameter error, median [%] (<= 5) | "
            "class right [%] (>= 99) | median steps (<= 15) | stopped | diameter sd, median [mm] | "
-           "diameter CRB, median [mm] | position error median [mm] | CPU s / trial |",
-           "|---|---|---|---|---|---|---|---|---|---|---|"]
+           "diameter CRB, median [mm] | position error median [mm] | CPU s / trial | layers' build, CPU s |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     names = list(dict.fromkeys(r["object"] for r in rows))
     for name in [*names, "all"]:
         rs = [r for r in rows if name in ("all", r["object"])]
@@ -94,7 +94,7 @@ def table(rows: list[dict]) -> str:
                    f"{sum(r['stopped'] for r in rs)}/{len(rs)} | "
                    f"{float(np.median([r['identity']['diameter_sd_mm'] for r in rs])):.3f} | "
                    f"{(float(np.median(crb)) if crb else float('nan')):.3f} | {med('error_mm'):.3f} | "
-                   f"{med('cpu_s'):.1f} |")
+                   f"{med('cpu_s'):.1f} | {max(r.get('build_cpu_s', 0.0) for r in rs):.1f} |")
     return "\n".join(out)
 
 
@@ -122,7 +122,9 @@ def main(argv=None) -> int:
             rows.append(rec)
             f.write(json.dumps(rec) + "\n")
             f.flush()
-    text = (f"{len(rows)} trials, profile {args.profile} (less the height), {'ideal' if args.ideal else 'default'} "
+    cfg = config_of(args.profile, tuple(args.set))
+    height = f"the height in the belief, sd {cfg.depth_sd_mm:g} mm" if cfg.depth_sd_mm > 0 else "the height as held"
+    text = (f"{len(rows)} trials, profile {args.profile} ({height}), {'ideal' if args.ideal else 'default'} "
             f"twin (field-model backend), seed {args.seed}, {time.time() - t0:.0f} s on {args.workers} worker(s)\n\n"
             + table(rows))
     (out / "identify.md").write_text(text + "\n", encoding="utf-8")

@@ -23,6 +23,12 @@ object it stands for. It is built the way the target's height is (:mod:`electrol
   that class's weighted mean, keeping its variance); the class is kept. Resample-move moves the log
   diameter with x and y in its random walk and proposes the other classes in a Metropolis-Hastings
   step of its own (:mod:`electrolocation.estimator.move`).
+* **With the height** (``depth_sd_m > 0``): the layers also run over the target's height
+  (``PropertyLayers.dz_m``, each candidate moved up by each of the height's layer offsets) and a
+  particle blends the four layers around its (log d, dz) bilinearly; the height is the
+  :class:`~electrolocation.estimator.height.Height` column beside the properties (``Belief.state``:
+  x, y, dz, log d, class), its prior the held point's N(0, sd) (docs/estimator.md, "The height and
+  the properties in one belief"). The bounds then take the 4 x 4 information of (x, y, log d, dz).
 * The estimate, P and the trace stop rule stay over x and y; the loop's stop rule adds that the
   class is decided and the diameter known well enough (:func:`decided`), and the result reports
   the identity (:meth:`Identity.summary`).

@@ -22,7 +22,8 @@ Beyond the paper (all off by default, where the loop is the paper's):
   time) before moving, and every reading is weighed with the image of the gain it was taken at.
   The loop starts by setting the first gain (the scene's).
 * ``depth_sd_m > 0``: the particles also carry the target's height, with that prior sd
-  (:mod:`electrolocation.estimator.depth`; every image must carry depth layers). The result
+  (:mod:`electrolocation.estimator.depth`; every image must carry depth layers, or with the
+  target's properties in the belief, property layers over the height too). The result
   reports the height's estimate, ``depth_mm``, and the bound with the height unknown too,
   ``crb_height_mm``.
 * Every result carries the Cramer-Rao bound of its readings (:mod:`electrolocation.estimator.crb`):
