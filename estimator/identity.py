@@ -183,8 +183,9 @@ class PropertyLayers:
         return k, j, (u - self.log_d[k]) / su, (z - self.dz_m[j]) / sz, su, sz
 
     def _evaluate_2d(self, rel_xy_m, log_d, cls, dz, slope: bool):
-        """:meth:`evaluate` on layers over (log d, dz): each target's four layers around it, grouped
-        by (class, cell), blended bilinearly (weights (1-a)(1-b), a(1-b), (1-a)b, ab)."""
+        """:meth:`evaluate` on layers over (log d, dz): each target's four layers around it blended
+        bilinearly (weights (1-a)(1-b), a(1-b), (1-a)b, ab). The points are grouped by layer image
+        (each target is in four groups, one per corner), so each image is looked up once."""
         rel = np.asarray(rel_xy_m, float)
         if rel.ndim == 1:
             rel = rel[None, :]
@@ -195,29 +196,38 @@ class PropertyLayers:
         z = np.clip(np.broadcast_to(np.asarray(dz, float), (m,)), *self.height_range_m)
         c = np.broadcast_to(np.asarray(cls, np.int64), (m,))
         k, j, a, b, su, sz = self._cells(u, z)
-        n_k, n_j = len(self.log_d) - 1, len(self.dz_m) - 1
-        key = (c * n_k + k) * n_j + j
+        n_k, n_j = len(self.log_d), len(self.dz_m)
+        # the four corners: (dk, dj), the weight, and the signs of d/d log d and d/d dz
+        corners = ((0, 0, (1.0 - a) * (1.0 - b), -(1.0 - b), -(1.0 - a)), (1, 0, a * (1.0 - b), 1.0 - b, -a),
+                   (0, 1, (1.0 - a) * b, -b, 1.0 - a), (1, 1, a * b, b, a))
+        pt = np.concatenate([np.arange(m)] * 4)
+        img = np.concatenate([(c * n_k + k + dk) * n_j + j + dj for dk, dj, *_ in corners])
+        wt = np.concatenate([w for _, _, w, _, _ in corners])
+        su_w = np.concatenate([cu / su for _, _, _, cu, _ in corners]) if slope else None
+        sz_w = np.concatenate([cz / sz for _, _, _, _, cz in corners]) if slope else None
+        order = np.argsort(img, kind="stable")
+        starts = np.flatnonzero(np.r_[True, np.diff(img[order]) != 0])
+        ends = np.r_[starts[1:], len(order)]
         lead = len(rel)
-        ave, var = np.empty((lead, m)), np.empty((lead, m))
-        gsq, du, dzs = (np.empty((lead, m)), np.empty((lead, m)), np.empty((lead, m))) if slope else (None,) * 3
-        for g in np.unique(key):
-            ck, jj = divmod(int(g), n_j)
+        ave, var = np.zeros((lead, m)), np.zeros((lead, m))
+        gsq, du, dzs = (np.zeros((lead, m)), np.zeros((lead, m)), np.zeros((lead, m))) if slope else (None,) * 3
+        for s0, s1 in zip(starts, ends):
+            rows = order[s0:s1]
+            sel = pt[rows]                         # each target at most once per image
+            ck, jj = divmod(int(img[rows[0]]), n_j)
             ci, kk = divmod(ck, n_k)
-            sel = np.flatnonzero(key == g)
+            im = self.images[ci][kk][jj]
             pts = rel[:, sel, :].reshape(-1, 2)
-            ag, bg = a[sel][None, :], b[sel][None, :]
-            corners = (self.images[ci][kk][jj], self.images[ci][kk + 1][jj],
-                       self.images[ci][kk][jj + 1], self.images[ci][kk + 1][jj + 1])
-            wts = ((1.0 - ag) * (1.0 - bg), ag * (1.0 - bg), (1.0 - ag) * bg, ag * bg)
-            looked = [tuple(x.reshape(lead, -1) for x in (im.lookup_gradient_sq(pts) if slope else im.lookup(pts)))
-                      for im in corners]
-            ave[:, sel] = sum(w * r[0] for w, r in zip(wts, looked))
-            var[:, sel] = sum(w * r[1] for w, r in zip(wts, looked))
+            w = wt[rows][None, :]
             if slope:
-                (a00, _, g00), (a10, _, g10), (a01, _, g01), (a11, _, g11) = looked
-                gsq[:, sel] = wts[0] * g00 + wts[1] * g10 + wts[2] * g01 + wts[3] * g11
-                du[:, sel] = ((1.0 - bg) * (a10 - a00) + bg * (a11 - a01)) / su[sel][None, :]
-                dzs[:, sel] = ((1.0 - ag) * (a01 - a00) + ag * (a11 - a10)) / sz[sel][None, :]
+                a0, v0, g0 = (x.reshape(lead, -1) for x in im.lookup_gradient_sq(pts))
+                gsq[:, sel] += w * g0
+                du[:, sel] += su_w[rows][None, :] * a0
+                dzs[:, sel] += sz_w[rows][None, :] * a0
+            else:
+                a0, v0 = (x.reshape(lead, -1) for x in im.lookup(pts))
+            ave[:, sel] += w * a0
+            var[:, sel] += w * v0
         out = [ave.reshape(shape), var.reshape(shape)]
         if slope:
             out += [gsq.reshape(shape), du.reshape(shape), dzs.reshape(shape)]
