@@ -103,10 +103,15 @@ def rt_system(g: GrblState) -> None:
         g.out(f"ALARM:{alarm}")
         g.stop_evt.wait(g.quirks.alarm_pause_s)       # nothing else runs; a reset now is lost
         if alarm in (1, 2):
-            g.out(f"[MSG:{fmt.MESSAGES['reset']}]")
+            # The firmware queues the message for its serial port and clears the reset flag at once:
+            # the flag is clear long before the host can read the message, so a reset sent in answer
+            # to it is always heard. Clearing it first here keeps that: printing first would lose a
+            # reset that arrives (on a loaded machine) between the print and the clear.
             with g.cv:
                 g.exec_reset = False                      # "Disable any existing reset"
                 g.blocked = True
+            g.out(f"[MSG:{fmt.MESSAGES['reset']}]")
+            with g.cv:
                 while not g.exec_reset and not g.stopped:
                     g.cv.wait(0.05)
                 g.blocked = False

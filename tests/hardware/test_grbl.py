@@ -273,7 +273,8 @@ def test_alarm_mid_move_raises_with_grbl_meaning(rig_factory):
     # The alarm's recovery reset the controller and re-read the position: nothing is in motion, so no
     # abort follows (no second '!' and reset, no second banner): one reset after the move, the recovery's.
     rt = sim.log.realtime
-    assert gp.FEED_HOLD not in rt and rt.count(gp.SOFT_RESET) == 2          # the connect's, the recovery's
+    assert gp.FEED_HOLD not in rt and rt.count(gp.SOFT_RESET) == 2, (       # the connect's, the recovery's
+        [b for b in rt if b != gp.STATUS_QUERY], client.messages, str(exc.value), sim.log.lines[-12:])
     assert "re-read" in str(exc.value) and not client.in_motion
 
 
