@@ -76,7 +76,8 @@ from matplotlib.figure import Figure
 from electrolocation.estimator import crb
 from electrolocation.estimator.backend import WorkspaceError, readings_mean
 from electrolocation.estimator.config import ConfigError, EstimatorConfig
-from electrolocation.estimator.image import GainImages, check_image_for_scene
+from electrolocation.estimator.image import GainImages
+from electrolocation.estimator.image_scene import check_image_for_scene
 from electrolocation.estimator.loop import as_gain_images, new_filter, sense_update, stop_reached, switch_gain, trial_outcome
 from electrolocation.lab.backends import build_backend, streams, truth_of
 from electrolocation.lab.commands.localise import load_image_for, read_gain_images_for

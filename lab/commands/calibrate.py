@@ -23,7 +23,7 @@ def add_commands(sub) -> None:
 
 
 def cmd_calibrate(args) -> int:
-    from electrolocation.estimator.image import check_image_for_scene
+    from electrolocation.estimator.image_scene import check_image_for_scene
     from electrolocation.lab.calibration import calibrate, calibrated_text, parse_free
     from electrolocation.lab.outputs import check_output_file, save_or_rescue
     from electrolocation.models.scene import load_scene

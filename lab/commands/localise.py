@@ -94,7 +94,8 @@ def load_image_for(spec: str, scene, backend_name: str, rng, *, quiet=False, rig
 def read_gain_images_for(spec: str, scene, gains):
     """``--image A.npz,B.npz`` with ``--gains``: one file per gain, each matched to its gain by the
     scene it was made for."""
-    from electrolocation.estimator.image import GainImages, ImageError, check_image_for_scene
+    from electrolocation.estimator.image import GainImages, ImageError
+    from electrolocation.estimator.image_scene import check_image_for_scene
     from electrolocation.models.scene import SceneError, parse_scene
     from electrolocation.twin.images import load_image, scene_at_gain
     absolute = [scene.amplifier.gain * f for f in gains]
@@ -122,7 +123,7 @@ def read_gain_images_for(spec: str, scene, gains):
 def read_image_for(path: str, scene):
     """An image file for ``scene``: an error if it was made for another setup, a warning if only
     its name or noise settings differ."""
-    from electrolocation.estimator.image import check_image_for_scene
+    from electrolocation.estimator.image_scene import check_image_for_scene
     from electrolocation.twin.images import load_image
     img = load_image(path)
     for warning in check_image_for_scene(img, scene, source=f"--image {path}"):
