@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from dataclasses import replace
 
 import numpy as np
@@ -194,7 +195,7 @@ def dictionary(scene, *, spec: dict | None = None, cache: bool = True):
         if cache:
             try:
                 path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_suffix(".tmp.npz")
+                tmp = path.with_name(path.name + f".{os.getpid()}.tmp.npz")   # two processes may build it at once
                 np.savez(tmp, signals=data["signals"], meta=np.array(data["meta"]))
                 tmp.replace(path)
             except OSError:
