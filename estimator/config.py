@@ -57,6 +57,10 @@ class EstimatorConfig:
     image_step_mm: float = 0.0         # > 0: the image refined to this step with the field model (twin.images.refined); 0: the image's own
     clutter: str = "none"              # objects besides the target: "none" (in the model image), "known", "unknown", "ignore" (docs/clutter.md)
     compiled: bool = False             # the filter's step by compiled loops (estimator.filter_kernels); the numpy form is the reference
+    # > 0: a model image's off-grid model tabulated at this step over the reach of the prior from the workspace
+    # (estimator.image.OffGridTable; speed, bilinear between the nodes: ~5e-4 V at 1 mm for the large Delrin sphere,
+    # 1e-3 of its noise sd); 0: the model at every point. Applied by the Gymnasium environments; >= 0
+    off_grid_table_mm: float = 0.0
     # with a scene's [identify] (the target's diameter and class in the belief, estimator.identity) the stop
     # rule also asks that the class be this probable (issue 30: decided at 99 %); in (0.5, 1]
     stop_class_p: float = 0.99
@@ -84,7 +88,7 @@ class EstimatorConfig:
         if not (math.isfinite(self.second_opinion_factor) and self.second_opinion_factor >= 1):
             raise ConfigError(f"second_opinion_factor must be a finite number >= 1 (how many times better the second "
                               f"cloud explains the readings), got {self.second_opinion_factor!r}")
-        for name in ("depth_sd_mm", "image_step_mm"):
+        for name in ("depth_sd_mm", "image_step_mm", "off_grid_table_mm"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ConfigError(f"{name} must be a finite number >= 0 (0: off), got {getattr(self, name)!r}")
         g = self.gain_factors

@@ -24,6 +24,14 @@ Off-grid policy (a sensor-frame point outside the recorded grid):
   central difference, and a ``value_and_slope_point`` method, the same at one point in scalars). The physics layer builds it from the image's scene
   (``electrolocation.twin.images``: ``model_image`` and ``load_image``); the estimator itself
   never imports the physics.
+* ``"model"`` with the model tabulated (:meth:`ElectricImage.with_off_grid_table`, opt-in: the
+  ``off_grid_table_mm`` setting): the model's ave and var computed once at the nodes of a regular
+  grid over a given reach (:class:`OffGridTable`) and interpolated bilinearly between them, the
+  model itself beyond the reach; the slopes stay the model's own. Speed only: an exact sphere's
+  series costs microseconds a point, and most of a broad cloud is off the grid. Approximate: the
+  bilinear error of a smooth far field (at 1 mm nodes about 5e-4 V at worst for the large Delrin
+  sphere, a thousandth of its 0.4 V noise sd; tests/estimator/test_image.py holds a table to its
+  closed-form bound).
 
 Variance floor: every variance returned is at least ``var_floor_frac`` (0.5)
 times the baseline variance, and at least ``1e-8`` V^2. Ten readings per cell
@@ -58,6 +66,47 @@ def _per_point(values, shape) -> np.ndarray:
     of it (ValueError if it cannot be broadcast)."""
     v = np.asarray(values, float)
     return np.ascontiguousarray(v if v.shape == shape else np.broadcast_to(v, shape))
+
+
+class OffGridTable:
+    """An off-grid model (a callable of (N, 2) sensor-frame points giving ave and var) tabulated at
+    the nodes ``x_m`` x ``y_m`` of a regular grid and interpolated bilinearly there
+    (:func:`electrolocation.estimator.kernels.bilinear`), the model itself at points beyond the
+    nodes; every other attribute (``value_and_slope``, ``value_and_slope_point``: the exact slopes)
+    is the model's. The module docstring says when it is used and how close it is."""
+
+    def __init__(self, model: Callable, x_m, y_m):
+        x, y = np.asarray(x_m, float), np.asarray(y_m, float)
+        if len(x) < 2 or len(y) < 2 or not (np.allclose(np.diff(x), x[1] - x[0]) and np.allclose(np.diff(y), y[1] - y[0])):
+            raise ImageError("OffGridTable: the nodes must be two evenly spaced axes of at least 2 points each")
+        self.model, self.x_m, self.y_m = model, x, y
+        nodes = np.stack(np.meshgrid(x, y, indexing="ij"), axis=-1).reshape(-1, 2)
+        ave, var = (np.asarray(v, float) for v in model(nodes))
+        self.tables = np.ascontiguousarray(np.stack([_per_point(ave, (len(nodes),)), _per_point(var, (len(nodes),))])
+                                           .reshape(2, len(x), len(y)))
+        self._grid = (float(x[0]), float((x[-1] - x[0]) / (len(x) - 1)), float(y[0]),
+                      float((y[-1] - y[0]) / (len(y) - 1)))
+        self._edges = np.array([x[0], x[-1], y[0], y[-1]], float)
+
+    def covers(self, x_lo, x_hi, y_lo, y_hi) -> bool:
+        """Whether the nodes span the box [x_lo, x_hi] x [y_lo, y_hi] [m]."""
+        return bool(self.x_m[0] <= x_lo and self.x_m[-1] >= x_hi and self.y_m[0] <= y_lo and self.y_m[-1] >= y_hi)
+
+    def __call__(self, rel_xy_m) -> tuple[np.ndarray, np.ndarray]:
+        from electrolocation.estimator import kernels  # numba, imported when first needed
+        q = np.ascontiguousarray(np.asarray(rel_xy_m, float).reshape(-1, 2))
+        out, inside = np.empty((2, len(q))), np.empty(len(q), bool)
+        kernels.bilinear(q, *self._grid, self._edges, self.tables, out, inside)
+        if not inside.all():                       # beyond the nodes (or NaN): the model's own numbers
+            far = ~inside
+            ave, var = (np.asarray(v, float) for v in self.model(q[far]))
+            out[0, far], out[1, far] = ave, var
+        return out[0], out[1]
+
+    def __getattr__(self, name):
+        if name == "model":                        # not set yet (unpickling): no recursion
+            raise AttributeError(name)
+        return getattr(self.model, name)
 
 
 @dataclass(frozen=True)
@@ -344,6 +393,26 @@ class ElectricImage:
         if var_floor_frac is not None:
             kw["var_floor_frac"] = var_floor_frac
         return replace(self, **kw)
+
+    def with_off_grid_table(self, reach, step_m: float) -> "ElectricImage":
+        """A copy whose off-grid model is tabulated (:class:`OffGridTable`) at ``step_m`` nodes over the
+        sensor-frame box ``reach`` (x_lo, x_hi, y_lo, y_hi) [m], widened to whole steps; itself if the
+        policy is not ``"model"`` or its model is a table already covering ``reach``."""
+        x_lo, x_hi, y_lo, y_hi = (float(v) for v in reach)
+        if not (math.isfinite(step_m) and step_m > 0):
+            raise ImageError(f"ElectricImage.with_off_grid_table: the step must be > 0, got {step_m!r}")
+        if self.off_grid != "model":
+            return self
+        model = self.off_grid_model
+        if isinstance(model, OffGridTable):
+            if model.covers(x_lo, x_hi, y_lo, y_hi):
+                return self
+            model = model.model
+
+        def axis(lo, hi):
+            n = max(1, math.ceil((hi - lo) / step_m - 1e-9))
+            return lo + step_m * np.arange(n + 1)
+        return replace(self, off_grid_model=OffGridTable(model, axis(x_lo, x_hi), axis(y_lo, y_hi)))
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)

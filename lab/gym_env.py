@@ -167,6 +167,10 @@ class LocaliseEnv(gym.Env):
             Fisher information per reading averaged over all M particles, the off-grid model's at
             the particles off the image grid: more than the rest of a long episode's steps together.
             False leaves it out, for a training loop that does not read it; nothing else changes.
+        off_grid_table_mm: > 0, a model image's off-grid model tabulated at this step once, when the
+            environment is made (``EstimatorConfig.off_grid_table_mm``; about 0.25 s at 1 mm for a sphere
+            scene), and read bilinearly: speed, the likelihood of far particles to ~1e-3 of the noise sd.
+            Default: the config's (0: the model at every point, as ``locate``).
         compiled: the filter's step by the compiled loops (``electrolocation.estimator.filter_kernels``:
             the same draws and decisions, the numbers to rounding); False (default) is the numpy form,
             the reference ``locate`` runs.
@@ -183,9 +187,11 @@ class LocaliseEnv(gym.Env):
                  config=None, n_particles: int | None = None, gain_switching=None, observation: str = "belief",
                  reward="logdet", max_steps: int | None = None, paper_filter: bool | None = None,
                  ideal: bool = False, image_seed: int = 0, render_mode: str | None = None, rrd=None,
-                 connect: str | None = None, belief_bound: bool = True, compiled: bool | None = None):
+                 connect: str | None = None, belief_bound: bool = True, compiled: bool | None = None,
+                 off_grid_table_mm: float | None = None):
         self.config = env_config(config, gain_switching=gain_switching, n_particles=n_particles,
-                                 max_steps=max_steps, paper_filter=paper_filter, compiled=compiled)
+                                 max_steps=max_steps, paper_filter=paper_filter, compiled=compiled,
+                                 off_grid_table_mm=off_grid_table_mm)
         self.gain_factors = self.config.gain_factors
         for name, value, allowed in (("task", task, ("target", "map")), ("backend", backend, BACKENDS),
                                      ("observation", observation, OBSERVATIONS),
@@ -203,10 +209,11 @@ class LocaliseEnv(gym.Env):
         self.backend_name, self.observation, self.reward = backend, observation, reward
         self.render_mode, self.rrd, self.connect = render_mode, rrd, connect
         self.belief_bound = bool(belief_bound)
-        self.images = as_gain_images(self._image(image, int(image_seed)))
+        self.workspace, self.prior = self.scene.workspace, self.scene.prior_box
+        self.images = tabulated(as_gain_images(self._image(image, int(image_seed))), self.prior, self.workspace,
+                                self.config.off_grid_table_mm * 1e-3)
         self.switching = len(self.images) > 1
         self.image = self.images.images[0]                 # the scene's gain, where an episode starts
-        self.workspace, self.prior = self.scene.workspace, self.scene.prior_box
         self.truth_xy_m = np.asarray(self.scene.truth_xy_m, float)   # until reset places the target
         move_space = spaces.Box(-MAX_MOVE_MM, MAX_MOVE_MM, (2,), np.float64)
         self.action_space = (spaces.Dict({"move": move_space, "gain": spaces.Discrete(len(self.images))})
@@ -513,6 +520,17 @@ class LocaliseEnv(gym.Env):
         self._close_episode()
         self._pf = None
         super().close()
+
+
+def tabulated(images: GainImages, prior, workspace, step_m: float) -> GainImages:
+    """``images`` with their off-grid models tabulated at ``step_m`` nodes (``off_grid_table_mm``;
+    ``ElectricImage.with_off_grid_table``) over every particle of ``prior`` seen from every carriage
+    position in ``workspace``; ``images`` itself if ``step_m`` is 0."""
+    if step_m <= 0:
+        return images
+    reach = (prior.x_min_m - workspace.x_max_m, prior.x_max_m - workspace.x_min_m,
+             prior.y_min_m - workspace.y_max_m, prior.y_max_m - workspace.y_min_m)
+    return GainImages(images.gains, tuple(im.with_off_grid_table(reach, step_m) for im in images.images))
 
 
 def _mm6(v) -> float | None:

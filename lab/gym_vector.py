@@ -63,7 +63,7 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
         max_episode_steps: readings before truncation (Gymnasium's ``make_vec`` passes the id's 35);
             ``max_steps`` is the same (the single environment's name); the two must agree if both are given.
         The rest: :class:`LocaliseEnv`'s (``scene``, ``task``, ``image``, ``config``, ``n_particles``,
-            ``observation``, ``reward``, ``paper_filter``, ``ideal``, ``image_seed``).
+            ``observation``, ``reward``, ``paper_filter``, ``ideal``, ``image_seed``, ``off_grid_table_mm``).
     """
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
@@ -72,7 +72,7 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
                  config=None, n_particles: int | None = None, observation: str = "belief", reward="logdet", max_steps: int | None = None,
                  max_episode_steps: int | None = None, paper_filter: bool | None = None, ideal: bool = False,
                  image_seed: int = 0, gain_switching=False, render_mode: str | None = None,
-                 autoreset_mode="next-step"):
+                 autoreset_mode="next-step", off_grid_table_mm: float | None = None):
         n = int(num_envs)
         modes = {"next-step": AutoresetMode.NEXT_STEP, "disabled": AutoresetMode.DISABLED}
         mode = getattr(autoreset_mode, "value", autoreset_mode)
@@ -94,7 +94,8 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
             raise ValueError(f"BatchLocaliseEnv: max_steps {max_steps} and max_episode_steps {max_episode_steps} differ")
         steps = max_steps if max_steps is not None else max_episode_steps
         kw = dict(task=task, backend="model", config=config, n_particles=n_particles, observation=observation, reward=reward,
-                  paper_filter=paper_filter, ideal=ideal, image_seed=image_seed, belief_bound=False, compiled=True)
+                  paper_filter=paper_filter, ideal=ideal, image_seed=image_seed, belief_bound=False, compiled=True,
+                  off_grid_table_mm=off_grid_table_mm)
         if steps is not None:
             kw["max_steps"] = int(steps)
         first = LocaliseEnv(scene, image=image, **kw)

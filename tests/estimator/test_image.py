@@ -234,3 +234,93 @@ def test_the_models_one_point_form_is_its_array_form_bit_for_bit():
                     assert (np.abs(ave) >= sc.amplifier.rail_v - 1e-9).any()      # a rail was reached
     cols = model_image(load_scene("global-six-cylinders")).off_grid_model
     assert cols.value_and_slope_point(0.1, 0.1) is None
+
+
+# --- the off-grid model tabulated (OffGridTable, ElectricImage.with_off_grid_table) -------------------------
+
+class _Quadratic:
+    """ave = a x^2 + b y^2 + c x y + d, var = 0.01 + x^2, with an exact slope the table must pass on."""
+
+    def __init__(self, a, b, c, d):
+        self.k, self.calls = (a, b, c, d), 0
+
+    def __call__(self, q):
+        self.calls += 1
+        a, b, c, d = self.k
+        x, y = q[:, 0], q[:, 1]
+        return a * x * x + b * y * y + c * x * y + d, 0.01 + x * x
+
+    def value_and_slope(self, q):
+        ave, var = self(q)
+        a, b, c, _ = self.k
+        return ave, var, np.column_stack([2 * a * q[:, 0] + c * q[:, 1], 2 * b * q[:, 1] + c * q[:, 0]])
+
+
+def _far_image(model, step_m=0.004):
+    ax = np.arange(-0.02, 0.02 + step_m / 2, step_m)
+    gx, gy = np.meshgrid(ax, ax, indexing="ij")
+    ave, var = model(np.column_stack([gx.ravel(), gy.ravel()]))
+    return ElectricImage(ax, ax.copy(), ave.reshape(gx.shape), var.reshape(gx.shape), off_grid="model",
+                         off_grid_model=model, rail_v=10.0)
+
+
+def test_the_off_grid_table_is_the_bilinear_interpolant_of_the_model_within_its_closed_form_error():
+    # bilinear interpolation reproduces x y and constants exactly; on a cell of sides hx, hy its error for
+    # a x^2 + b y^2 is a tx (1 - tx) hx^2 + b ty (1 - ty) hy^2 (the chord above a convex curve), at most (|f_xx| hx^2 + |f_yy| hy^2) / 8 (the midpoint; f_xx = 2 a)
+    a, b, c, d, h = 3.0, -2.0, 5.0, 0.25, 0.002
+    model = _Quadratic(a, b, c, d)
+    im = _far_image(model).with_off_grid_table((-0.08, 0.08, -0.08, 0.08), h)
+    table = im.off_grid_model
+    rng = np.random.default_rng(3)
+    q = rng.uniform(-0.08, 0.08, (4000, 2))
+    got_a, got_v = table(q)
+    want_a, want_v = model(q)
+    tx = np.modf((q[:, 0] - table.x_m[0]) / h)[0]
+    ty = np.modf((q[:, 1] - table.y_m[0]) / h)[0]
+    closed = (a * tx * (1 - tx) + b * ty * (1 - ty)) * h * h
+    np.testing.assert_allclose(got_a - want_a, closed, atol=1e-12)
+    assert np.abs(got_a - want_a).max() <= (2 * abs(a) + 2 * abs(b)) * h * h / 8 + 1e-12
+    np.testing.assert_allclose(got_v - want_v, tx * (1 - tx) * h * h, atol=1e-12)
+    # at the nodes the model's own numbers
+    nodes = np.column_stack([table.x_m[[0, 7, 40]], table.y_m[[3, 80, 11]]])
+    np.testing.assert_allclose(table(nodes)[0], model(nodes)[0], rtol=0, atol=1e-13)
+    # the image reads the table off its grid and its own tables on it
+    far = np.array([[0.05, -0.03], [-0.07, 0.071]])
+    np.testing.assert_allclose(im.lookup(far)[0], table(far)[0], rtol=0, atol=0)
+    on = np.array([[0.003, -0.011]])
+    assert im.lookup(on)[0][0] == _far_image(model).lookup(on)[0][0]
+
+
+def test_the_off_grid_table_passes_on_the_models_slopes_and_its_numbers_beyond_the_nodes():
+    model = _Quadratic(1.0, 1.0, 0.0, 0.0)
+    base = _far_image(model)
+    im = base.with_off_grid_table((-0.05, 0.05, -0.05, 0.05), 0.005)
+    beyond = np.array([[0.2, 0.0], [0.01, -0.3], [np.nan, 0.0]])
+    got, want = im.off_grid_model(beyond), model(beyond)
+    np.testing.assert_array_equal(got[0], want[0])        # the model's own numbers (NaN as the model gives it)
+    np.testing.assert_array_equal(got[1], want[1])
+    assert im.off_grid_model.value_and_slope.__self__ is model      # the exact slopes, the model's
+    q = np.array([[0.031, 0.042]])
+    np.testing.assert_array_equal(im.lookup_gradient(q)[2], base.lookup_gradient(q)[2])
+    assert im.lookup_gradient_point(0.031, 0.042) == base.lookup_gradient_point(0.031, 0.042)
+    # a table covering the reach is kept; a wider reach tabulates the model (not the table) again
+    assert im.with_off_grid_table((-0.04, 0.04, -0.04, 0.04), 0.005) is im
+    wider = im.with_off_grid_table((-0.1, 0.1, -0.1, 0.1), 0.005)
+    assert wider.off_grid_model.model is model and wider.off_grid_model.covers(-0.1, 0.1, -0.1, 0.1)
+    # the baseline policy has no model to tabulate; a bad step is refused
+    plain = base.with_policy(off_grid="baseline")
+    assert plain.with_off_grid_table((-0.1, 0.1, -0.1, 0.1), 0.005) is plain
+    with pytest.raises(ImageError, match="step must be > 0"):
+        base.with_off_grid_table((-0.1, 0.1, -0.1, 0.1), 0.0)
+
+
+def test_the_large_delrin_spheres_table_at_1_mm_is_far_below_its_noise():
+    # the environments' setting: the exact sphere's far field between 1 mm nodes, against its own model, a
+    # thousandth of the amplifier's noise sd (the approximation must not be what the likelihood sees)
+    im = model_image(load_scene("large-delrin-fresh"))
+    reach = (0.06, 0.09, -0.03, 0.03)
+    table = im.with_off_grid_table(reach, 1e-3).off_grid_model
+    q = np.random.default_rng(5).uniform((0.06, -0.03), (0.09, 0.03), (300, 2))
+    got, want = table(q)[0], im.off_grid_model(q)[0]
+    sd = float(np.sqrt(im.off_grid_model(q[:1])[1][0]))
+    assert np.abs(got - want).max() < 2e-3 * sd

@@ -564,3 +564,30 @@ def test_the_docs_describe_the_wired_hooks():
     assert "until the accuracy work" not in doc and "NotImplementedError" not in doc
     for word in ("crb_mm", "gain_switching", "truth_of", "ideal", "info-gain"):
         assert word in doc, word
+
+
+def test_the_off_grid_table_covers_the_reach_and_moves_only_the_far_particles_likelihood_a_little():
+    """off_grid_table_mm: the image's off-grid model tabulated once over every particle of the prior seen
+    from every carriage position; the draws, the readings and the on-grid predictions are the plain
+    environment's to the bit, the far ones within 0.2 % of the noise sd, the first estimate to 0.05 mm."""
+    from electrolocation.estimator.image import OffGridTable
+    env, plain = LocaliseEnv(n_particles=M, off_grid_table_mm=1.0), LocaliseEnv(n_particles=M)
+    table = env.image.off_grid_model
+    pr, ws = env.prior, env.workspace
+    assert isinstance(table, OffGridTable)
+    assert table.covers(pr.x_min_m - ws.x_max_m, pr.x_max_m - ws.x_min_m, pr.y_min_m - ws.y_max_m, pr.y_max_m - ws.y_min_m)
+    env.reset(seed=5)
+    plain.reset(seed=5)
+    np.testing.assert_array_equal(env._pf.particles, plain._pf.particles)
+    rel = env._pf.particles - env._here
+    inside = env.image.inside(rel)
+    assert 0 < inside.sum() < M
+    (a, v), (b, w) = env.image.lookup(rel), plain.image.lookup(rel)
+    np.testing.assert_array_equal(a[inside], b[inside])
+    sd = np.sqrt(w[~inside])
+    assert np.all(np.abs(a[~inside] - b[~inside]) < 2e-3 * sd)
+    np.testing.assert_allclose(v, w, rtol=1e-12)
+    o1, *_, i1 = env.step(np.array([4.0, -3.0]))
+    o2, *_, i2 = plain.step(np.array([4.0, -3.0]))
+    assert i1["reading_v"] == i2["reading_v"]
+    assert np.abs(o1["mean_mm"] - o2["mean_mm"]).max() < 0.05
