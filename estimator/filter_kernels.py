@@ -10,9 +10,12 @@ What is the same and what is not:
 
 * The image lookup is the image's own (``ElectricImage.lookup_gradient_sq``, called by the caller
   once for every particle of every episode): the same numbers.
-* The random draws are numpy's, made by the caller from each episode's ``Generator`` in the
-  reference's order (the resampling's uniforms, then the jitter's normals), so a seeded episode
-  draws the same stream; the search is ``np.searchsorted``'s count (:func:`kernels.count_at_most`
+* The random draws are numpy's, from each episode's ``Generator`` in the reference's order (the
+  resampling's uniforms, then the jitter's normals), so a seeded episode draws the same stream: by
+  :func:`draw_resampling`, which draws them in compiled code from the ``Generator`` itself (numba's
+  support of numpy's Generator runs numpy's own algorithms on its bit generator: the same numbers
+  and the same state after, tests/estimator/test_filter_kernels.py), or made by the caller and
+  handed in (``u``, ``noise``: the injected draws the tests compare with); the search is ``np.searchsorted``'s count (:func:`kernels.count_at_most`
   on the same cumulative weights), so the same weights give the same indices.
 * exp and log are the C library's (numpy's are its own SIMD forms, which differ in the last bit for
   a few per cent of arguments), the sums are sequential (numpy's are pairwise, its matrix products
@@ -369,6 +372,30 @@ def resample_one(p, w, u, noise, lo_x, hi_x, lo_y, hi_y, c, idx, out):
     gather_jitter_clip(p, idx, noise, lo_x, hi_x, lo_y, hi_y, out)
 
 
+@njit(nogil=True, cache=True)
+def draw_resampling(rng, systematic, jitter_m, u, noise):
+    """A resampling's draws from the ``Generator`` ``rng``, numpy's numbers in the reference's order
+    (``Belief.uniforms``, then ``PaperFilter.jitter_draws``): into ``u`` (M,) the M uniforms
+    (multinomial) or one uniform's shifted grid ``(u0 + i) / M`` (``systematic``), then into ``noise``
+    (M, 2) the jitter's normals of sd ``jitter_m``, row by row (C order), or zeros without jitter."""
+    m = u.shape[0]
+    if systematic:
+        u0 = rng.random()
+        for i in range(m):
+            u[i] = (u0 + i) / m
+    else:
+        for i in range(m):
+            u[i] = rng.random()
+    if jitter_m > 0.0:
+        for i in range(m):
+            noise[i, 0] = rng.normal(0.0, jitter_m)
+            noise[i, 1] = rng.normal(0.0, jitter_m)
+    else:
+        for i in range(m):
+            noise[i, 0] = 0.0
+            noise[i, 1] = 0.0
+
+
 def step(ave, var, gsq, log_w, particles, active, sums, counts, *, rail, jitter_sq, smooth, temper_sigma,
          ess_min_frac, resample, u, noise, box, carriages, hist_k, hist, weights=False):
     """N episodes' filter steps (module docstring): :func:`likelihood_stage`, numpy's exp of every
@@ -425,6 +452,7 @@ def warm_up() -> None:
          resample=True, u=np.full((n, m), 0.5), noise=np.zeros((n, m, 2)), box=np.array([-1.0, 1.0, -1.0, 1.0]),
          carriages=np.zeros((n, 2)), hist_k=1.0, hist=np.zeros((n, 2, 2)))
     moments(np.zeros((m, 2)), z2[0], np.empty(m))
+    draw_resampling(np.random.default_rng(0), False, 1e-3, np.empty(m), np.empty((m, 2)))
     resample_one(np.zeros((m, 2)), np.full(m, 0.25), np.full(m, 0.5), np.zeros((m, 2)), -1.0, 1.0, -1.0, 1.0,
                  np.empty(m), np.empty(m, np.int64), np.empty((m, 2)))
     history_loglik(np.zeros((2, m)), np.ones((2, m)), np.zeros((2, 3)), np.ones((2, 3), np.int64), 10.0, np.zeros(m),

@@ -200,10 +200,6 @@ class PaperFilter(ImportanceFilter):
         m = self.n
         return self.rng.normal(0.0, self.jitter_m, (m, 2)) if self.jitter_m > 0 else np.zeros((m, 2))
 
-    # the batched Gymnasium environment (lab.gym_vector) draws a step's numbers by these two names
-    _uniforms = Belief.uniforms
-    _jitter_draws = jitter_draws
-
     def resample_xy(self, weights=None) -> np.ndarray | None:
         if self.is_compiled():
             self._resample_compiled(weights)
@@ -278,14 +274,16 @@ class PaperFilter(ImportanceFilter):
                           float(stats[0, 0]))
 
     def _resample_compiled(self, weights=None) -> None:
-        """:meth:`resample_xy` by ``filter_kernels.resample_one``, with the same draws."""
+        """:meth:`resample_xy` by ``filter_kernels.resample_one``, with the same draws (numpy's, in its
+        order, drawn from the filter's Generator in compiled code: ``filter_kernels.draw_resampling``)."""
         m = self.n
+        fk = _filter_kernels()
         w = self.weights if weights is None else np.ascontiguousarray(weights, dtype=float)
-        u = self.uniforms()
-        noise = self.jitter_draws()
+        u, noise = np.empty(m), np.empty((m, 2))
+        fk.draw_resampling(self.rng, self.resampler == "systematic", float(self.jitter_m), u, noise)
         out = np.empty((m, 2))
         box = self.prior
-        _filter_kernels().resample_one(np.ascontiguousarray(self.particles, dtype=float), w, u, noise,
+        fk.resample_one(np.ascontiguousarray(self.particles, dtype=float), w, u, noise,
                                        float(box.x_min_m), float(box.x_max_m), float(box.y_min_m),
                                        float(box.y_max_m), np.empty(m), np.empty(m, np.int64), out)
         self.particles = out

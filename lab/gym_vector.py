@@ -219,11 +219,8 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
             n_used[j] = used
             pf = env._pf
             pf.n_nan += len(z) - used
-            if pf.resampler == "multinomial":    # the draws of the single environment's step, in its order
-                pf.rng.random(out=u[j])
-            else:
-                u[j] = pf._uniforms()
-            noise[j] = pf._jitter_draws()
+            # the draws of the single environment's step, numpy's in its order (drawn in compiled code)
+            filter_kernels.draw_resampling(pf.rng, pf.resampler == "systematic", float(pf.jitter_m), u[j], noise[j])
         if k:
             rel = self.particles[idx] - here[:, None, :]
             pf0 = self.envs[0]._pf

@@ -112,6 +112,28 @@ def test_the_compiled_resampling_takes_the_numpy_indices_for_the_same_draws(resa
     assert out[0][2] == out[1][2]                   # the same draws were taken
 
 
+@pytest.mark.parametrize("bits", [np.random.PCG64, np.random.MT19937, np.random.Philox, np.random.SFC64])
+@pytest.mark.parametrize("resampler", ["multinomial", "systematic"])
+@pytest.mark.parametrize("jitter_m", [1e-3, 0.0])
+def test_the_compiled_draws_are_numpys_from_the_same_generator(bits, resampler, jitter_m):
+    """draw_resampling draws from the Generator inside compiled code: the numbers of the numpy form's
+    Belief.uniforms and PaperFilter.jitter_draws on a twin generator, bit for bit, and the generator
+    left in the same state (its next draws are the same)."""
+    m = 1001
+    ref = PaperFilter(_ramp_image(), BOX, np.random.Generator(bits(11)), n_particles=m, resampler=resampler,
+                      jitter_m=jitter_m)
+    rng = np.random.Generator(bits(11))
+    BOX.sample(rng, m)                               # the filter's prior draw, on the twin
+    u_ref, noise_ref = ref.uniforms(), ref.jitter_draws()
+    u, noise = np.empty(m), np.full((m, 2), np.nan)
+    filter_kernels.draw_resampling(rng, resampler == "systematic", jitter_m, u, noise)
+    np.testing.assert_array_equal(u, u_ref)
+    np.testing.assert_array_equal(noise, noise_ref)
+    for draw in ("normal", "random", "integers"):     # the same state: the next draws of every kind agree
+        args = (0, 2 ** 40, 7) if draw == "integers" else (7,)
+        np.testing.assert_array_equal(getattr(rng, draw)(*args), getattr(ref.rng, draw)(*args))
+
+
 @pytest.fixture
 def compiled_calls(monkeypatch):
     """How often each compiled path ran (the paper filter's update, resample-move's likelihood of the
