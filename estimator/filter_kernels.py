@@ -8,8 +8,12 @@ including censored ones), with ``compiled=True``, and for the batched Gymnasium 
 
 What is the same and what is not:
 
-* The image lookup is the image's own (``ElectricImage.lookup_gradient_sq``, called by the caller
-  once for every particle of every episode): the same numbers.
+* The image lookup gives the image's own numbers (``ElectricImage.lookup_gradient_sq`` of every
+  particle of every episode): by :func:`lookup_sq`, one compiled pass over the particles (the
+  relative position, the bilinear cell and its four tables, the off-grid policy, the variance floor,
+  the slope's square) where the image's grid is regular and its off-grid policy is the baseline or a
+  tabulated model (``off_grid_table_mm``), with the image's own kernels' cell arithmetic; else the
+  image's own lookup.
 * The random draws are numpy's, from each episode's ``Generator`` in the reference's order (the
   resampling's uniforms, then the jitter's normals), so a seeded episode draws the same stream: by
   :func:`draw_resampling`, which draws them in compiled code from the ``Generator`` itself (numba's
@@ -41,7 +45,8 @@ import numpy as np
 from numba import njit
 
 from electrolocation.estimator.backend import readings_mean
-from electrolocation.estimator.kernels import count_at_most, gather_jitter_clip, square_histogram
+from electrolocation.estimator.image import OffGridTable
+from electrolocation.estimator.kernels import _at, _cell, _corner, count_at_most, gather_jitter_clip, square_histogram
 
 _LOG_2PI = math.log(2 * math.pi)
 _SQRT_HALF = math.sqrt(0.5)
@@ -370,6 +375,91 @@ def resample_one(p, w, u, noise, lo_x, hi_x, lo_y, hi_y, c, idx, out):
         if idx[i] > m - 1:
             idx[i] = m - 1
     gather_jitter_clip(p, idx, noise, lo_x, hi_x, lo_y, hi_y, out)
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def _lookup_pass(p, c, x0, dx, y0, dy, edges, tables, far_grid, far_edges, far_tables, table, baseline_var, floor,
+                 ave, var, gsq, rest):
+    """ave, var, gsq (E, M) at every particle ``p[e, i] - c[e]``: ``ElectricImage._evaluate(slope="sq")``'s
+    numbers (``kernels.bilinear``'s cell arithmetic on the image's ``tables`` (4, nx, ny); off the grid
+    (``edges``) the baseline's (0, ``baseline_var``) or, with ``table``, the tabulated model's bilinear
+    numbers on ``far_tables`` (2, nx, ny); the variance floored, NaN kept; the slope's square on the grid,
+    0 off it). A point off the table (or NaN) is left for the model: its flat index goes into ``rest``;
+    returns how many."""
+    n_ep, m = p.shape[0], p.shape[1]
+    _, nx, ny = tables.shape
+    flat, sy, size = tables.reshape(tables.size), np.uintp(ny), np.uintp(nx * ny)
+    _, fnx, fny = far_tables.shape
+    fflat, fsy, fsize = far_tables.reshape(far_tables.size), np.uintp(fny), np.uintp(fnx * fny)
+    fx0, fdx, fy0, fdy = far_grid[0], far_grid[1], far_grid[2], far_grid[3]
+    k = 0
+    for e in range(n_ep):
+        cx, cy = c[e, 0], c[e, 1]
+        for i in range(m):
+            px = p[e, i, 0] - cx
+            py = p[e, i, 1] - cy
+            ix, iy, w00, w10, w01, w11 = _cell(px, py, x0, dx, y0, dy, nx, ny)
+            if px >= edges[0] and px <= edges[1] and py >= edges[2] and py <= edges[3]:
+                b = _corner(0, ix, iy, nx, ny)
+                a = _at(flat, b, sy, w00, w10, w01, w11)
+                v = _at(flat, b + size, sy, w00, w10, w01, w11)
+                gx = _at(flat, b + size + size, sy, w00, w10, w01, w11)
+                gy = _at(flat, b + size + size + size, sy, w00, w10, w01, w11)
+                g = gx * gx + gy * gy
+            elif not table:
+                a, v, g = 0.0, baseline_var, 0.0
+            elif px >= far_edges[0] and px <= far_edges[1] and py >= far_edges[2] and py <= far_edges[3]:
+                jx, jy, u00, u10, u01, u11 = _cell(px, py, fx0, fdx, fy0, fdy, fnx, fny)
+                b = _corner(0, jx, jy, fnx, fny)
+                a = _at(fflat, b, fsy, u00, u10, u01, u11)
+                v = _at(fflat, b + fsize, fsy, u00, u10, u01, u11)
+                g = 0.0
+            else:
+                rest[k] = e * m + i
+                k += 1
+                a, v, g = np.nan, np.nan, 0.0
+            if not (v != v or v >= floor):
+                v = floor
+            ave[e, i] = a
+            var[e, i] = v
+            gsq[e, i] = g
+    return k
+
+
+def lookup_sq(image, particles, carriages):
+    """(ave, var, gsq), each (E, M): ``image.lookup_gradient_sq(particles[e] - carriages[e])`` for every
+    episode e of ``particles`` (E, M, 2) and ``carriages`` (E, 2), the same numbers: one compiled pass
+    (:func:`_lookup_pass`) where the image's grid is regular and its off-grid policy the baseline or a
+    tabulated model, the model itself for the points beyond its table; else the image's own lookup."""
+    p = np.ascontiguousarray(particles, dtype=float)
+    c = np.ascontiguousarray(carriages, dtype=float).reshape(-1, 2)
+    n_ep, m = p.shape[0], p.shape[1]
+    reg = image._regular
+    model = image.off_grid_model
+    table = image.off_grid == "model" and isinstance(model, OffGridTable)
+    if reg is None or not (image.off_grid == "baseline" or table):
+        rel = (p - c[:, None, :]).reshape(-1, 2)
+        ave, var, gsq = image.lookup_gradient_sq(rel)
+        return (np.ascontiguousarray(ave, dtype=float).reshape(n_ep, m), np.array(var, dtype=float).reshape(n_ep, m),
+                np.ascontiguousarray(gsq, dtype=float).reshape(n_ep, m))
+    ave, var, gsq = np.empty((n_ep, m)), np.empty((n_ep, m)), np.empty((n_ep, m))
+    rest = np.empty(n_ep * m, np.int64)
+    if table:
+        far_grid, far_edges, far_tables = np.array(model._grid), model._edges, model.tables
+    else:
+        far_grid, far_edges, far_tables = np.zeros(4), np.zeros(4), np.zeros((2, 2, 2))
+    floor = float(image.var_floor_v2)
+    baseline = float(image.baseline_var_v2) if not table else 0.0
+    x0, dx, y0, dy = reg
+    k = _lookup_pass(p, c, x0, dx, y0, dy, image._edges, image._stacked, far_grid, far_edges, far_tables, table,
+                     baseline, floor, ave, var, gsq, rest)
+    if k:                                     # beyond the table (or NaN): the model's own numbers, floored
+        where = rest[:k]
+        e, i = where // m, where % m
+        m_ave, m_var = (np.asarray(v, float) for v in model.model((p[e, i] - c[e]).reshape(-1, 2)))
+        ave.reshape(-1)[where] = m_ave
+        var.reshape(-1)[where] = np.maximum(m_var, floor)
+    return ave, var, gsq
 
 
 @njit(nogil=True, cache=True)

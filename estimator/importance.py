@@ -241,22 +241,17 @@ class PaperFilter(ImportanceFilter):
         return w, np.array([mx, my]), np.array([[pxx, pxy], [pxy, pyy]])
 
     def _update_compiled(self, z, n_nan, n_cens, carriage_xy_m, image) -> UpdateInfo:
-        """:meth:`weigh` by ``filter_kernels.step`` (one episode, no resampling): the image's own
-        lookup, then the compiled passes."""
+        """:meth:`weigh` by ``filter_kernels.step`` (one episode, no resampling): the image's numbers
+        (``filter_kernels.lookup_sq``), then the compiled passes."""
         fk = _filter_kernels()
         c = np.asarray(carriage_xy_m, float).reshape(2)
-        rel = np.asarray(self.particles, float) - c[None, :]
-        if self.smooth:
-            ave, var, gsq = image.lookup_gradient_sq(rel)
-        else:
-            (ave, var), gsq = image.lookup(rel), np.zeros(self.n)
+        particles = np.ascontiguousarray(self.particles, dtype=float)[None]
+        ave, var, gsq = fk.lookup_sq(image, particles, c[None])     # gsq unused without smoothing
         s1, s2, mean, n_free, n_hi, n_lo = fk.reading_sums(z, float(image.rail_v), RAIL_TOL_V)
         log_w = np.array(self.log_w, dtype=float)[None, :]
-        particles = np.ascontiguousarray(self.particles, dtype=float)[None]
         one = np.ones(1, np.bool_)
         mom, flags, stats, w = fk.step(
-            np.ascontiguousarray(ave, dtype=float)[None], np.array(var, dtype=float)[None],
-            np.ascontiguousarray(gsq, dtype=float)[None], log_w, particles, one, np.array([[s1, s2, mean]]),
+            ave, var, gsq, log_w, particles, one, np.array([[s1, s2, mean]]),
             np.array([[n_free, n_hi, n_lo]], np.int64), rail=float(image.rail_v), jitter_sq=self.jitter_m ** 2,
             smooth=self.smooth, temper_sigma=-1.0 if self.temper_sigma is None else float(self.temper_sigma),
             ess_min_frac=self.ess_min_frac, resample=False, u=np.zeros((1, 0)), noise=np.zeros((1, 0, 2)),

@@ -222,17 +222,12 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
             # the draws of the single environment's step, numpy's in its order (drawn in compiled code)
             filter_kernels.draw_resampling(pf.rng, pf.resampler == "systematic", float(pf.jitter_m), u[j], noise[j])
         if k:
-            rel = self.particles[idx] - here[:, None, :]
             pf0 = self.envs[0]._pf
-            if pf0.smooth:
-                ave, var, gsq = self.image.lookup_gradient_sq(rel.reshape(-1, 2))
-            else:
-                (ave, var), gsq = self.image.lookup(rel.reshape(-1, 2)), np.zeros(k * m)
             parts, log_w = np.ascontiguousarray(self.particles[idx]), np.ascontiguousarray(self.log_w[idx])
+            ave, var, gsq = filter_kernels.lookup_sq(self.image, parts, here)    # gsq unused without smoothing
             hist = np.zeros((k, HIST_CELLS, HIST_CELLS))
             mom, flags, stats, _ = filter_kernels.step(
-                np.ascontiguousarray(ave, dtype=float).reshape(k, m), np.array(var, dtype=float).reshape(k, m),
-                np.ascontiguousarray(gsq, dtype=float).reshape(k, m), log_w, parts, np.ones(k, np.bool_), sums, counts,
+                ave, var, gsq, log_w, parts, np.ones(k, np.bool_), sums, counts,
                 rail=rail, jitter_sq=pf0.jitter_m ** 2, smooth=pf0.smooth,
                 temper_sigma=-1.0 if pf0.temper_sigma is None else float(pf0.temper_sigma),
                 ess_min_frac=pf0.ess_min_frac, resample=True, u=u, noise=noise, box=self._box, carriages=here,

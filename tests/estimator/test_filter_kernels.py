@@ -134,6 +134,32 @@ def test_the_compiled_draws_are_numpys_from_the_same_generator(bits, resampler, 
         np.testing.assert_array_equal(getattr(rng, draw)(*args), getattr(ref.rng, draw)(*args))
 
 
+@pytest.mark.parametrize("kind", ["table", "baseline", "model", "uneven"])
+def test_the_compiled_lookup_is_the_images_lookup_bit_for_bit(kind):
+    """filter_kernels.lookup_sq (one pass over every episode's particles) against the image's own
+    lookup_gradient_sq of each episode's relative positions: on the grid, off it (the baseline, the
+    table), beyond the table (the model), at NaN; the cases it does not cover go to the image itself."""
+    from electrolocation.models.scene import load_scene
+    from electrolocation.twin.images import model_image
+    im = model_image(load_scene("large-delrin-fresh"))
+    im = {"table": im.with_off_grid_table((-0.09, 0.09, -0.09, 0.09), 2e-3), "baseline": im.with_policy(off_grid="baseline"),
+          "model": im, "uneven": im.with_policy(off_grid="baseline")}[kind]
+    if kind == "uneven":
+        from dataclasses import replace
+        x = im.x_m.copy()
+        x[1:-1] += np.linspace(-1e-4, 1e-4, len(x) - 2)
+        im = replace(im, x_m=x)
+    rng = np.random.default_rng(2)
+    particles = rng.uniform(-0.06, 0.06, (3, 400, 2))
+    particles[0, 5] = (np.nan, 0.0)
+    carriages = np.array([[0.0, 0.0], [0.055, -0.05], [-0.06, 0.06]])      # the last sees points beyond the table
+    got = filter_kernels.lookup_sq(im, particles, carriages)
+    for e in range(3):
+        want = im.lookup_gradient_sq(particles[e] - carriages[e])
+        for g, w in zip(got, want):
+            np.testing.assert_array_equal(g[e], w)
+
+
 @pytest.fixture
 def compiled_calls(monkeypatch):
     """How often each compiled path ran (the paper filter's update, resample-move's likelihood of the
