@@ -22,7 +22,9 @@ Target: >= 500 steps/s single at M = 2,500. Every figure is the median of ``--re
 * compiled: the single env on the compiled filter (``compiled=True``, ``estimator.filter_kernels``), with
   and without the final bound, against the numpy filter's single env above (the reference);
 * batched: ``BatchLocaliseEnv`` (``lab.gym_vector``) of ``--batch`` (64) episodes at M and at M = 500,
-  in environment steps per second summed over the episodes, against the single env.
+  in environment steps per second summed over the episodes, against the single env;
+* table: the kinds ending ``-table`` (and ``table-no-belief-bound``, the numpy filter) with the image's
+  off-grid model tabulated at 1 mm (``off_grid_table_mm``, ``estimator.image.OffGridTable``).
 
 ``--kinds single,compiled,...`` runs only those kinds (the reference, ``single``, always runs). The load
 average is printed at the start and the end: on a shared machine the ratios are the figures.
@@ -64,6 +66,7 @@ from electrolocation.twin.images import model_image
 from electrolocation.twin.model_backend import ModelBackend
 
 ENV_ID = "electrolocation.lab.gym_env:electrolocation/Localise-v0"
+TABLE_MM = 1.0          # the tabulated off-grid model's step (off_grid_table_mm) of the "-table" kinds
 SCENE = "large-delrin-fresh"
 
 
@@ -296,9 +299,9 @@ def main():
           "second is what the code costs, the first what it got); the runs of each kind are interleaved, so that "
           "a change of load falls on all of them")
 
-    def batched(m_, i):
+    def batched(m_, i, table=0.0):
         from electrolocation.lab.gym_vector import BatchLocaliseEnv
-        v = BatchLocaliseEnv(a.batch, n_particles=m_)
+        v = BatchLocaliseEnv(a.batch, n_particles=m_, off_grid_table_mm=table)
         v.action_space.seed(600 + i)
         v.reset(seed=600 + i * a.batch)
         v.step(v.action_space.sample())                    # the compiled loops loaded
@@ -324,8 +327,14 @@ def main():
         "compiled": lambda i: run_steps(gym.make(ENV_ID, n_particles=m, compiled=True), n, 200 + i),
         "compiled-no-belief-bound": lambda i: run_steps(gym.make(ENV_ID, n_particles=m, compiled=True,
                                                                  belief_bound=False), n, 200 + i),
+        "table-no-belief-bound": lambda i: run_steps(gym.make(ENV_ID, n_particles=m, belief_bound=False,
+                                                              off_grid_table_mm=TABLE_MM), n, 200 + i),
+        "compiled-table": lambda i: run_steps(gym.make(ENV_ID, n_particles=m, compiled=True, belief_bound=False,
+                                                       off_grid_table_mm=TABLE_MM), n, 200 + i),
         "batched": lambda i: batched(m, i),
         "batched-500": lambda i: batched(500, i),
+        "batched-table": lambda i: batched(m, i, TABLE_MM),
+        "batched-500-table": lambda i: batched(500, i, TABLE_MM),
     }
     if a.kinds:
         want = {"reference", "single", *a.kinds.split(",")}
@@ -346,8 +355,12 @@ def main():
             ("what-if", "no-belief-bound", "belief_bound=False"),
             ("compiled", "compiled", "gymnasium.make, compiled=True"),
             ("compiled", "compiled-no-belief-bound", "compiled, belief_bound=False"),
+            ("table", "table-no-belief-bound", f"belief_bound=False, table {TABLE_MM:g} mm"),
+            ("compiled", "compiled-table", f"compiled, no bound, table {TABLE_MM:g} mm"),
             ("batched", "batched", f"BatchLocaliseEnv {a.batch} x M={m}"),
-            ("batched", "batched-500", f"BatchLocaliseEnv {a.batch} x M=500"))
+            ("batched", "batched-500", f"BatchLocaliseEnv {a.batch} x M=500"),
+            ("batched", "batched-table", f"Batch {a.batch} x M={m}, table"),
+            ("batched", "batched-500-table", f"Batch {a.batch} x M=500, table"))
     for group, k, label in rows:
         if k in wall:
             print(f"{group:10s} {label:32s} {wall[k]:7.0f} steps/s ({cpu[k]:.0f} CPU)   {wall[k] / single:5.2f} x "
@@ -356,13 +369,15 @@ def main():
         if k in wall:
             print(f"vectorised {label:32s} {wall[k]:7.0f} steps/s            {wall[k] / single:.2f} x single (wall)")
     print(f"load average at the end: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
-    if "compiled-no-belief-bound" in wall:
-        v = wall["compiled-no-belief-bound"]
-        print(f"target >= 5,000 steps/s single (compiled, no final bound): {'met' if v >= 5000 else 'not met'} "
-              f"({v:.0f} wall, {cpu['compiled-no-belief-bound']:.0f} CPU)")
-    if "batched" in wall:
-        print(f"target >= 20,000 steps/s batched, {a.batch} episodes at M = {m}: "
-              f"{'met' if wall['batched'] >= 20000 else 'not met'} ({wall['batched']:.0f} wall, {cpu['batched']:.0f} CPU)")
+    for k in ("compiled-no-belief-bound", "compiled-table"):
+        if k in wall:
+            v = wall[k]
+            print(f"target >= 5,000 steps/s single ({k}): {'met' if v >= 5000 else 'not met'} "
+                  f"({v:.0f} wall, {cpu[k]:.0f} CPU)")
+    for k in ("batched", "batched-table", "batched-500-table"):
+        if k in wall:
+            print(f"target >= 20,000 steps/s batched, {a.batch} episodes ({k}): "
+                  f"{'met' if wall[k] >= 20000 else 'not met'} ({wall[k]:.0f} wall, {cpu[k]:.0f} CPU)")
     if a.no_parts:
         return
     runs = [parts_run(m, n, 400 + i) for i in range(r)]

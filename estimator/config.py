@@ -59,7 +59,7 @@ class EstimatorConfig:
     compiled: bool = False             # the filter's step by compiled loops (estimator.filter_kernels); the numpy form is the reference
     # > 0: a model image's off-grid model tabulated at this step over the reach of the prior from the workspace
     # (estimator.image.OffGridTable; speed, bilinear between the nodes: ~5e-4 V at 1 mm for the large Delrin sphere,
-    # 1e-3 of its noise sd); 0: the model at every point. Applied by the Gymnasium environments; >= 0
+    # 1e-3 of its noise sd); 0: the model at every point. Applied to a trial's image and the Gymnasium environments'; >= 0
     off_grid_table_mm: float = 0.0
     # with a scene's [identify] (the target's diameter and class in the belief, estimator.identity) the stop
     # rule also asks that the class be this probable (issue 30: decided at 99 %); in (0.5, 1]

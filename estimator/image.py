@@ -42,7 +42,9 @@ saturated cell has almost none; an over-confident cell would veto the truth.
 from __future__ import annotations
 
 import functools
+import hashlib
 import math
+import pickle
 import zipfile
 import zlib
 from collections.abc import Callable
@@ -107,6 +109,35 @@ class OffGridTable:
         if name == "model":                        # not set yet (unpickling): no recursion
             raise AttributeError(name)
         return getattr(self.model, name)
+
+
+# the tables built in this process, by what they tabulate (a table run's worker builds each condition's
+# once, not once per trial: every trial's image arrives as its own unpickled copy)
+_TABLES: dict = {}
+_MAX_TABLES = 16
+
+
+def _table_key(model, reach, step_m):
+    """What a table of ``model`` over ``reach`` at ``step_m`` depends on: the model as pickled (a
+    scene's model pickles as its scene), or None for a model that does not pickle (not cached)."""
+    try:
+        blob = pickle.dumps(model, protocol=4)
+    except (pickle.PicklingError, TypeError, AttributeError):
+        return None
+    return hashlib.sha256(blob).hexdigest(), tuple(round(v, 12) for v in reach), round(float(step_m), 12)
+
+
+def tabulate_off_grid(image, prior, workspace, step_m: float):
+    """``image`` (an ElectricImage or a GainImages) with its off-grid model tabulated at ``step_m`` nodes
+    (:meth:`ElectricImage.with_off_grid_table`; the ``off_grid_table_mm`` setting) over every particle
+    of ``prior`` seen from every carriage position in ``workspace`` (Boxes); itself if ``step_m`` is 0."""
+    if step_m <= 0:
+        return image
+    reach = (prior.x_min_m - workspace.x_max_m, prior.x_max_m - workspace.x_min_m,
+             prior.y_min_m - workspace.y_max_m, prior.y_max_m - workspace.y_min_m)
+    if isinstance(image, GainImages):
+        return GainImages(image.gains, tuple(im.with_off_grid_table(reach, step_m) for im in image.images))
+    return image.with_off_grid_table(reach, step_m)
 
 
 @dataclass(frozen=True)
@@ -412,7 +443,15 @@ class ElectricImage:
         def axis(lo, hi):
             n = max(1, math.ceil((hi - lo) / step_m - 1e-9))
             return lo + step_m * np.arange(n + 1)
-        return replace(self, off_grid_model=OffGridTable(model, axis(x_lo, x_hi), axis(y_lo, y_hi)))
+        key = _table_key(model, (x_lo, x_hi, y_lo, y_hi), step_m)
+        table = _TABLES.get(key) if key is not None else None
+        if table is None:
+            table = OffGridTable(model, axis(x_lo, x_hi), axis(y_lo, y_hi))
+            if key is not None:
+                while len(_TABLES) >= _MAX_TABLES:
+                    _TABLES.pop(next(iter(_TABLES)))
+                _TABLES[key] = table
+        return replace(self, off_grid_model=table)
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)

@@ -76,7 +76,7 @@ from matplotlib.figure import Figure
 from electrolocation.estimator import crb
 from electrolocation.estimator.backend import WorkspaceError, readings_mean
 from electrolocation.estimator.config import ConfigError, EstimatorConfig
-from electrolocation.estimator.image import GainImages, check_image_for_scene
+from electrolocation.estimator.image import GainImages, check_image_for_scene, tabulate_off_grid
 from electrolocation.estimator.loop import as_gain_images, new_filter, sense_update, stop_reached, switch_gain, trial_outcome
 from electrolocation.lab.backends import build_backend, streams, truth_of
 from electrolocation.lab.commands.localise import load_image_for, read_gain_images_for
@@ -210,8 +210,8 @@ class LocaliseEnv(gym.Env):
         self.render_mode, self.rrd, self.connect = render_mode, rrd, connect
         self.belief_bound = bool(belief_bound)
         self.workspace, self.prior = self.scene.workspace, self.scene.prior_box
-        self.images = tabulated(as_gain_images(self._image(image, int(image_seed))), self.prior, self.workspace,
-                                self.config.off_grid_table_mm * 1e-3)
+        self.images = tabulate_off_grid(as_gain_images(self._image(image, int(image_seed))), self.prior,
+                                        self.workspace, self.config.off_grid_table_mm * 1e-3)
         self.switching = len(self.images) > 1
         self.image = self.images.images[0]                 # the scene's gain, where an episode starts
         self.truth_xy_m = np.asarray(self.scene.truth_xy_m, float)   # until reset places the target
@@ -520,17 +520,6 @@ class LocaliseEnv(gym.Env):
         self._close_episode()
         self._pf = None
         super().close()
-
-
-def tabulated(images: GainImages, prior, workspace, step_m: float) -> GainImages:
-    """``images`` with their off-grid models tabulated at ``step_m`` nodes (``off_grid_table_mm``;
-    ``ElectricImage.with_off_grid_table``) over every particle of ``prior`` seen from every carriage
-    position in ``workspace``; ``images`` itself if ``step_m`` is 0."""
-    if step_m <= 0:
-        return images
-    reach = (prior.x_min_m - workspace.x_max_m, prior.x_max_m - workspace.x_min_m,
-             prior.y_min_m - workspace.y_max_m, prior.y_max_m - workspace.y_min_m)
-    return GainImages(images.gains, tuple(im.with_off_grid_table(reach, step_m) for im in images.images))
 
 
 def _mm6(v) -> float | None:

@@ -23,7 +23,7 @@ import numpy as np
 
 from electrolocation.estimator.config import EstimatorConfig
 from electrolocation.estimator.controllers import make_controller
-from electrolocation.estimator.image import GainImages
+from electrolocation.estimator.image import GainImages, tabulate_off_grid
 from electrolocation.estimator.loop import LocaliseAborted, TrialResult, localise
 from electrolocation.lab.backends import build_backend, rig_draw, streams, truth_of
 from electrolocation.lab.recording import RecordingError, RerunRecorder, open_recording
@@ -47,12 +47,15 @@ class Trial:
 
 def trial_image(scene, image, config: EstimatorConfig):
     """``image`` (an ElectricImage, or a GainImages at ``config.gain_factors``) refined to
-    ``config.image_step_mm`` and with depth layers for ``config.depth_sd_mm``, where those are > 0,
+    ``config.image_step_mm``, with depth layers for ``config.depth_sd_mm`` and its off-grid model
+    tabulated at ``config.off_grid_table_mm``, where those are > 0,
     and with the target's property layers where the scene has an ``[identify]`` table."""
     if config.image_step_mm > 0:               # before the layers, which are built on the refined grid
         image = refined_all(image, config.image_step_mm * 1e-3, scene=scene)
     if config.depth_sd_mm > 0:
         image = with_depth_layers_all(image, config.depth_sd_mm * 1e-3, scene=scene)
+    # the off-grid model tabulated (opt-in, off_grid_table_mm; built once per process and image)
+    image = tabulate_off_grid(image, scene.prior_box, scene.workspace, config.off_grid_table_mm * 1e-3)
     first = image.images[0] if isinstance(image, GainImages) else image
     if scene.identify is not None and getattr(first, "property_layers", None) is None:
         # the target's properties in the belief: its images at other sizes and materials (an image
@@ -196,6 +199,8 @@ def run_spec(spec: TrialSpec) -> dict:
         rec["depth_sd_mm"] = cfg.depth_sd_mm
     if cfg.image_step_mm > 0:
         rec["image_step_mm"] = cfg.image_step_mm
+    if cfg.off_grid_table_mm > 0:
+        rec["off_grid_table_mm"] = cfg.off_grid_table_mm
     if recording_error is not None:
         rec["recording_error"] = recording_error
     return rec

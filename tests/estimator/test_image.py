@@ -324,3 +324,22 @@ def test_the_large_delrin_spheres_table_at_1_mm_is_far_below_its_noise():
     got, want = table(q)[0], im.off_grid_model(q)[0]
     sd = float(np.sqrt(im.off_grid_model(q[:1])[1][0]))
     assert np.abs(got - want).max() < 2e-3 * sd
+
+
+def test_a_table_is_built_once_per_process_for_every_copy_of_an_image():
+    """A table run's worker gets each trial's image as its own unpickled copy: the table of the same model
+    over the same reach is built once and shared (a model that does not pickle is tabulated each time)."""
+    import pickle
+    from electrolocation.estimator.image import tabulate_off_grid
+    from electrolocation.models.scene import Box
+    im = model_image(load_scene("small-delrin-fresh"))
+    box = Box(-0.03, 0.03, -0.03, 0.03)
+    a = tabulate_off_grid(pickle.loads(pickle.dumps(im)), box, box, 2e-3)
+    b = tabulate_off_grid(pickle.loads(pickle.dumps(im)), box, box, 2e-3)
+    assert a is not b and a.off_grid_model is b.off_grid_model
+    assert a.off_grid_model.covers(-0.06, 0.06, -0.06, 0.06)
+    assert tabulate_off_grid(im, box, box, 1e-3).off_grid_model is not a.off_grid_model     # another step
+    assert tabulate_off_grid(im, box, box, 0.0) is im
+    local = replace(im, off_grid_model=lambda q: im.off_grid_model(q))
+    assert (tabulate_off_grid(local, box, box, 2e-3).off_grid_model is not
+            tabulate_off_grid(local, box, box, 2e-3).off_grid_model)

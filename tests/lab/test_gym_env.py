@@ -591,3 +591,17 @@ def test_the_off_grid_table_covers_the_reach_and_moves_only_the_far_particles_li
     o2, *_, i2 = plain.step(np.array([4.0, -3.0]))
     assert i1["reading_v"] == i2["reading_v"]
     assert np.abs(o1["mean_mm"] - o2["mean_mm"]).max() < 0.05
+
+
+def test_a_trial_tabulates_its_image_with_off_grid_table_mm():
+    """run_trial (locate, the tables) applies the setting to the trial's image; 0 leaves the model."""
+    from electrolocation.estimator.config import EstimatorConfig
+    from electrolocation.estimator.image import OffGridTable
+    from electrolocation.lab.trial import trial_image
+    from electrolocation.models.scene import load_scene
+    from electrolocation.twin.images import model_image
+    scene = load_scene("large-delrin-fresh")
+    im = model_image(scene)
+    assert trial_image(scene, im, EstimatorConfig()) is im
+    got = trial_image(scene, im, EstimatorConfig(off_grid_table_mm=2.0))
+    assert isinstance(got.off_grid_model, OffGridTable) and got.off_grid_model.model is im.off_grid_model
