@@ -8,11 +8,13 @@ runs every controller with gain switching (an image per gain recorded), the accu
 workload (target <= 6 min).
 
     PYTHONPATH=. python bench/bench_tables.py [--backend twin] [--workers 2] [--trials 50] [--out DIR]
-        [--controllers A,B] [--profile paper|precise] [--gains 1,0.1] [--tables table1]
+        [--controllers A,B] [--profile paper|precise] [--gains 1,0.1] [--tables table1] [--set KEY=VALUE]
 
 ``--tables table1`` runs Table I alone: 8 conditions x 50 starts x the paper's 2 controllers (random
 walk, min-variance) with recorded images, issue 33's target of <= 90 s with 2 workers. The load
 average is printed at the start and the end (the machine is shared: compare runs minutes apart).
+``--set off_grid_table_mm=1`` runs the tables with the images' off-grid model tabulated at 1 mm (opt-in:
+the trials' numbers move by the table's interpolation, docs/estimator.md).
 """
 
 from __future__ import annotations
@@ -37,6 +39,8 @@ def main():
     ap.add_argument("--profile", default=None, help="passed on to table1/table2")
     ap.add_argument("--gains", default=None, help="passed on to table1/table2")
     ap.add_argument("--tables", default="table1,table2", help="which tables (default both)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="an estimator setting passed on (repeatable), e.g. off_grid_table_mm=1")
     a = ap.parse_args()
     tables = [t for t in a.tables.split(",") if t]
     if not tables or any(t not in ("table1", "table2") for t in tables):
@@ -44,6 +48,7 @@ def main():
     print(f"load average at the start: {' '.join(f'{v:.2f}' for v in os.getloadavg())} ({os.cpu_count()} cores)")
     passed = [arg for name in ("controllers", "profile") if getattr(a, name) for arg in (f"--{name}", getattr(a, name))]
     passed += ["--set", f"gain_factors={a.gains}"] if a.gains else []
+    passed += [arg for kv in a.set for arg in ("--set", kv)]
     heavy = bool(a.gains and "," in a.gains) or a.profile == "precise"
     target = ("<= 6 min, all controllers with gain switching" if heavy else
               "<= 90 s" if tables == ["table1"] else "<= 15 min")

@@ -24,7 +24,9 @@ Training steps every candidate's episodes of an iteration together in the batche
 (``electrolocation.lab.gym_vector.BatchLocaliseEnv``, autoreset disabled: each episode runs once), in
 this process (``--workers`` serves the evaluation); its episodes are the single environment's on the same seeds, on the compiled
 filter (the numpy filter's to rounding, so the same returns). ``--no-batched`` scores each candidate
-on single environments of the numpy filter instead, the reference.
+on single environments of the numpy filter instead, the reference. ``--off-grid-table-mm 1`` tabulates
+the image's off-grid model (``off_grid_table_mm``) for the training and the evaluation: faster, and
+the numbers move by the table's interpolation.
 
 Seeded by ``--seed`` (the CEM's own draws) and the episode seeds; with ``--workers 1`` and with
 2 the same numbers come out. No deep-learning dependency: numpy only.
@@ -53,15 +55,15 @@ def policy_from(theta, hidden: int):
 
 def score_job(job) -> list[float]:
     """The "steps" returns of one candidate on its episodes (a picklable job for the executors)."""
-    theta, hidden, seeds, particles = job
+    theta, hidden, seeds, particles, table = job
     import gymnasium as gym
 
     from electrolocation.lab.gym_policies import run_episode
-    env = _ENVS.get(particles)
+    env = _ENVS.get((particles, table))
     if env is None:
         # the score is the "steps" return: the last step's bound over the belief is not read, so not computed
-        env = _ENVS[particles] = gym.make(ENV_ID, scene=SCENE, n_particles=particles, reward="steps",
-                                          belief_bound=False)
+        env = _ENVS[(particles, table)] = gym.make(ENV_ID, scene=SCENE, n_particles=particles, reward="steps",
+                                                   belief_bound=False, off_grid_table_mm=table)
     policy = policy_from(np.asarray(theta), hidden)
     return [run_episode(env, policy, seed=int(s))["return"] for s in seeds]
 
@@ -69,15 +71,15 @@ def score_job(job) -> list[float]:
 def score_batch_job(job) -> dict:
     """The "steps" returns of several candidates on their episodes, stepped together in one batched
     environment (autoreset disabled: each episode runs once). ``job``: ({key: theta}, hidden, seeds,
-    particles); returns {key: [return per seed]}."""
-    thetas, hidden, seeds, particles = job
+    particles, off_grid_table_mm); returns {key: [return per seed]}."""
+    thetas, hidden, seeds, particles, table = job
     from electrolocation.lab.gym_vector import BatchLocaliseEnv
     keys = list(thetas)
     n = len(keys) * len(seeds)
-    env = _ENVS.get(("batch", particles, n))
+    env = _ENVS.get(("batch", particles, n, table))
     if env is None:
-        env = _ENVS[("batch", particles, n)] = BatchLocaliseEnv(n, scene=SCENE, n_particles=particles, reward="steps",
-                                                                autoreset_mode="disabled")
+        env = _ENVS[("batch", particles, n, table)] = BatchLocaliseEnv(
+            n, scene=SCENE, n_particles=particles, reward="steps", autoreset_mode="disabled", off_grid_table_mm=table)
     policies = [policy_from(np.asarray(thetas[k]), hidden) for k in keys]
     owner = np.repeat(np.arange(len(keys)), len(seeds))          # sub-env i: candidate owner[i], seed i % E
     obs, _ = env.reset(seed=[int(s) for _ in keys for s in seeds])
@@ -98,8 +100,8 @@ def run_batched(jobs: dict) -> dict:
     """:func:`run_jobs`'s answer, every candidate's episodes in one batch (:func:`score_batch_job`), in
     this process: a worker pool started each iteration would cost more than the batch."""
     keys = list(jobs)
-    _, hidden, seeds, particles = jobs[keys[0]]
-    return score_batch_job(({k: jobs[k][0] for k in keys}, hidden, seeds, particles))
+    _, hidden, seeds, particles, table = jobs[keys[0]]
+    return score_batch_job(({k: jobs[k][0] for k in keys}, hidden, seeds, particles, table))
 
 
 def run_jobs(jobs: dict, workers: int) -> dict:
@@ -122,8 +124,9 @@ def train(a) -> tuple[np.ndarray, list[dict]]:
         t0 = time.perf_counter()
         seeds = TRAIN_SEED0 + it * a.episodes + np.arange(a.episodes)
         thetas = mean + std * rng.standard_normal((a.population, n))
-        jobs = {f"{it}/{k:03d}": (thetas[k], a.hidden, seeds, a.particles) for k in range(a.population)}
-        jobs[f"{it}/mean"] = (mean.copy(), a.hidden, seeds, a.particles)      # the current mean, for the curve
+        job = (a.hidden, seeds, a.particles, a.off_grid_table_mm)
+        jobs = {f"{it}/{k:03d}": (thetas[k], *job) for k in range(a.population)}
+        jobs[f"{it}/mean"] = (mean.copy(), *job)      # the current mean, for the curve
         res = run_batched(jobs) if a.batched else run_jobs(jobs, a.workers)
         scores = np.array([np.mean(res[f"{it}/{k:03d}"]) for k in range(a.population)])
         elite = np.argsort(-scores, kind="stable")[:a.elite]
@@ -176,6 +179,8 @@ def evaluate(policy_path: Path, a) -> tuple[list[dict], str]:
     from electrolocation.lab.stats import table_rows, to_csv, to_markdown
     specs = [(str(policy_path), "learned"), *[(b, b) for b in BASELINES]]
     kwargs = dict(scene=SCENE, backend="model", image="model", n_particles=a.eval_particles)
+    if a.off_grid_table_mm > 0:
+        kwargs["off_grid_table_mm"] = a.off_grid_table_mm
     jobs = {f"{label}/{i:04d}": ("electrolocation/Localise-v0", kwargs, spec, label, i, i)
             for spec, label in specs for i in range(a.eval_episodes)}
     records, failures = {}, []
@@ -209,7 +214,13 @@ def main(argv=None):
     ap.add_argument("--eval-particles", type=int, default=2500)
     ap.add_argument("--batched", action=argparse.BooleanOptionalAction, default=True,
                     help="train on the batched environment (default) or on single numpy-filter envs (--no-batched)")
+    ap.add_argument("--off-grid-table-mm", type=float, default=0.0,
+                    help="> 0: the image's off-grid model tabulated at this step, training and evaluation "
+                         "(off_grid_table_mm: speed, the likelihood of far particles to ~1e-3 of the noise sd); "
+                         "0: the model at every point, this page's numbers")
     a = ap.parse_args(argv)
+    if not (a.off_grid_table_mm >= 0):
+        ap.error(f"--off-grid-table-mm must be >= 0, got {a.off_grid_table_mm}")
     if not (1 <= a.elite <= a.population):
         ap.error(f"--elite must be in 1..--population, got {a.elite}")
     from electrolocation.lab.outputs import check_output_dir

@@ -182,7 +182,8 @@ def test_a_file_that_is_not_a_policy_is_named(tmp_path):
 # ----------------------------------------------------------------- the CEM example
 
 @needs_gym
-def test_the_cem_example_runs_end_to_end_on_tiny_settings(tmp_path):
+@pytest.mark.parametrize("extra", [[], ["--off-grid-table-mm", "2", "--no-batched"], ["--off-grid-table-mm", "2"]])
+def test_the_cem_example_runs_end_to_end_on_tiny_settings(tmp_path, extra):
     import importlib.util as iu
     from pathlib import Path
 
@@ -193,7 +194,7 @@ def test_the_cem_example_runs_end_to_end_on_tiny_settings(tmp_path):
     spec.loader.exec_module(mod)
     out = tmp_path / "cem"
     mod.main(["--out", str(out), "--workers", "1", "--iterations", "2", "--population", "3", "--elite", "1",
-              "--episodes", "1", "--particles", "50", "--eval-episodes", "2", "--eval-particles", "50"])
+              "--episodes", "1", "--particles", "50", "--eval-episodes", "2", "--eval-particles", "50", *extra])
     for name in ("policy.npz", "learning_curve.png", "evaluate.md", "evaluate.csv", "episodes.jsonl", "training.json"):
         assert (out / name).stat().st_size > 0, name
     assert isinstance(load_policy(str(out / "policy.npz")), LinearPolicy)
