@@ -17,6 +17,8 @@ Target: >= 500 steps/s single at M = 2,500. Every figure is the median of ``--re
   its kernel bandwidth) counts in the outer one, so the parts add up to the step;
 * vectorised: ``AsyncVectorEnv`` with 2 processes (and ``SyncVectorEnv`` with 2, for comparison),
   in environment steps per second summed over the sub-envs;
+* compiled parts: the compiled single env's step split by exclusive CPU timers (:func:`compiled_parts`),
+  without and with the off-grid table;
 * what-if: the single env with ``belief_bound=False`` (no ``crb_belief_mm`` at an episode's end, as
   ``examples/train_cem.py`` trains);
 * compiled: the single env on the compiled filter (``compiled=True``, ``estimator.filter_kernels``), with
@@ -161,6 +163,74 @@ def parts_run(m: int, n_steps: int, seed: int) -> tuple[float, dict]:
     per_step = {k: v / n_steps for k, v in parts.s.items()}
     per_step["rest"] = total / n_steps - sum(per_step.values())
     return total / n_steps, per_step
+
+
+def compiled_parts(m: int, n_steps: int, seed: int, table_mm: float) -> tuple[float, dict]:
+    """(CPU time per step, {part: CPU time per step}) of the compiled single env (``compiled=True``,
+    ``belief_bound=False``, ``off_grid_table_mm=table_mm``) by exclusive timers: a part called inside
+    another is taken out of the outer one (the lookup out of the update, the model out of the lookup),
+    so the parts and "rest" (the loop, Gymnasium's wrappers, the env's own glue) add up to the step."""
+    from electrolocation.estimator import filter_kernels, image as image_module, importance
+    from electrolocation.lab import gym_env
+    from electrolocation.twin import model_backend
+    wrapped = [(image_module.ElectricImage, "_off_grid_model_at", "off-grid model (exact)"),
+               (image_module.OffGridTable, "__call__", "off-grid table"),
+               (image_module.ElectricImage, "_evaluate", "image lookup (numpy glue)"),
+               (filter_kernels, "lookup_sq", "lookup (compiled pass)"),
+               (filter_kernels, "step", "filter step (compiled)"),
+               (filter_kernels, "draw_resampling", "draws (compiled)"),
+               (filter_kernels, "resample_one", "resampling (compiled)"),
+               (importance.PaperFilter, "_update_compiled", "update glue"),
+               (importance.PaperFilter, "_resample_compiled", "resampling glue"),
+               (model_backend.ModelBackend, "measure", "backend measure"),
+               (model_backend.ModelBackend, "move_to", "backend move"),
+               (gym_env.LocaliseEnv, "_bounds", "Cramer-Rao at the truth"),
+               (gym_env.LocaliseEnv, "_obs", "observation"),
+               (gym_env.LocaliseEnv, "_make_info", "info"),
+               (gym_env.LocaliseEnv, "reset", "reset (per step)")]
+    spent, stack, saved = {}, [], []
+
+    def wrap(owner, attr, name):
+        fn = owner.__dict__[attr] if isinstance(owner, type) else getattr(owner, attr)
+        saved.append((owner, attr, fn))
+
+        @functools.wraps(fn)
+        def timed(*a, **kw):
+            t = time.process_time()
+            stack.append(name)
+            try:
+                return fn(*a, **kw)
+            finally:
+                dt = time.process_time() - t
+                stack.pop()
+                spent[name] = spent.get(name, 0.0) + dt
+                if stack:
+                    spent[stack[-1]] = spent.get(stack[-1], 0.0) - dt
+        setattr(owner, attr, timed)
+
+    env = gym.make(ENV_ID, n_particles=m, compiled=True, belief_bound=False, off_grid_table_mm=table_mm)
+    env.action_space.seed(seed)
+    env.reset(seed=seed)
+    for _ in range(20):                                   # warm: the compiled loops loaded
+        _, _, term, trunc, _ = env.step(env.action_space.sample())
+        if term or trunc:
+            env.reset()
+    for w in wrapped:
+        wrap(*w)
+    try:
+        c = time.process_time()
+        for _ in range(n_steps):
+            _, _, term, trunc, _ = env.step(env.action_space.sample())
+            if term or trunc:
+                env.reset()
+        total = time.process_time() - c
+    finally:
+        for owner, attr, fn in reversed(saved):
+            setattr(owner, attr, fn)
+        env.close()
+    per = {k: v / n_steps for k, v in spent.items()}
+    per["rest"] = total / n_steps - sum(per.values())
+    return total / n_steps, per
 
 
 def inside_update(m: int, repeats: int) -> dict:
@@ -380,6 +450,15 @@ def main():
                   f"{'met' if wall[k] >= 20000 else 'not met'} ({wall[k]:.0f} wall, {cpu[k]:.0f} CPU)")
     if a.no_parts:
         return
+    for table_mm in (0.0, TABLE_MM):
+        runs = [compiled_parts(m, n, 450 + i, table_mm) for i in range(r)]
+        step_s = statistics.median(t for t, _ in runs)
+        names = sorted({k for _, p in runs for k in p}, key=lambda k: -statistics.median(p.get(k, 0.0) for _, p in runs))
+        print(f"parts of a compiled single-env step, belief_bound=False, off_grid_table_mm={table_mm:g} (exclusive "
+              f"CPU time, median over runs; a step took {step_s * 1e6:.0f} us of CPU with the timers on):")
+        for k in names:
+            v = statistics.median(p.get(k, 0.0) for _, p in runs)
+            print(f"  {k:28s} {v * 1e6:8.1f} us  {100 * v / step_s:5.1f} %")
     runs = [parts_run(m, n, 400 + i) for i in range(r)]
     step_s = statistics.median(t for t, _ in runs)
     print(f"parts of a step (median over runs; a step took {step_s * 1e3:.2f} ms of wall time with the timers on):")
