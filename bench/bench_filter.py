@@ -45,6 +45,12 @@ def time_step(pf, state, compiled: bool) -> dict:
     parts, log_w, here, z, rng = state
     pf.compiled = compiled
     pf.particles, pf.log_w, pf.rng = parts.copy(), log_w.copy(), copy.deepcopy(rng)
+    if compiled:
+        # a generator's first pass into compiled code costs ~50 us more than the next ones (numba's
+        # unboxing of a new Generator object); an episode pays it once, on its first step, so the copy
+        # made here is passed in once, drawing nothing, before the timing
+        from electrolocation.estimator import filter_kernels
+        filter_kernels.draw_resampling(pf.rng, False, 0.0, np.empty(0), np.empty((0, 2)))
     out = {}
     t = time.process_time()
     if compiled:
