@@ -27,7 +27,8 @@ Off-grid policy (a sensor-frame point outside the recorded grid):
 * ``"model"`` with the model tabulated (:meth:`ElectricImage.with_off_grid_table`, opt-in: the
   ``off_grid_table_mm`` setting): the model's ave and var computed once at the nodes of a regular
   grid over a given reach (:class:`OffGridTable`) and interpolated bilinearly between them, the
-  model itself beyond the reach; the slopes stay the model's own. Speed only: an exact sphere's
+  model itself beyond the reach; the slopes stay the model's own where it gives them
+  (``value_and_slope``; else central differences, now of the table). Speed only: an exact sphere's
   series costs microseconds a point, and most of a broad cloud is off the grid. Approximate: the
   bilinear error of a smooth far field (at 1 mm nodes about 5e-4 V at worst for the large Delrin
   sphere, a thousandth of its 0.4 V noise sd; tests/estimator/test_image.py holds a table to its

@@ -33,8 +33,8 @@ kernel on x and y, then (with a height) the height's own kernel
 
 * :class:`PaperFilter`: 1 mm Gaussian jitter (paper IV), clipped to the prior box. The search,
   gather, jitter and clip are compiled loops that give numpy's numbers. ``compiled=True``: the whole
-  step (after the image's lookup) by :mod:`electrolocation.estimator.filter_kernels`, with the same
-  draws in the same order; its numbers are this form's to rounding (1e-12), not to the bit, so this
+  step (the image's lookup in one pass, with its numbers) by :mod:`electrolocation.estimator.filter_kernels`,
+  with the same draws in the same order (drawn in compiled code from the same Generator); its numbers are this form's to rounding (1e-12), not to the bit, so this
   form stays the default and the reference (tests/estimator/test_filter_kernels.py). Its case: x and y only,
   no clutter.
 * :class:`AdaptiveFilter`: Liu and West's regularised kernel for a static parameter (J. Liu and
