@@ -17,12 +17,16 @@ Target: >= 500 steps/s single at M = 2,500. Every figure is the median of ``--re
   its kernel bandwidth) counts in the outer one, so the parts add up to the step;
 * vectorised: ``AsyncVectorEnv`` with 2 processes (and ``SyncVectorEnv`` with 2, for comparison),
   in environment steps per second summed over the sub-envs;
+* compiled parts: the compiled single env's step split by exclusive CPU timers (:func:`compiled_parts`),
+  without and with the off-grid table;
 * what-if: the single env with ``belief_bound=False`` (no ``crb_belief_mm`` at an episode's end, as
   ``examples/train_cem.py`` trains);
 * compiled: the single env on the compiled filter (``compiled=True``, ``estimator.filter_kernels``), with
   and without the final bound, against the numpy filter's single env above (the reference);
 * batched: ``BatchLocaliseEnv`` (``lab.gym_vector``) of ``--batch`` (64) episodes at M and at M = 500,
-  in environment steps per second summed over the episodes, against the single env.
+  in environment steps per second summed over the episodes, against the single env;
+* table: the kinds ending ``-table`` (and ``table-no-belief-bound``, the numpy filter) with the image's
+  off-grid model tabulated at 1 mm (``off_grid_table_mm``, ``estimator.image.OffGridTable``).
 
 ``--kinds single,compiled,...`` runs only those kinds (the reference, ``single``, always runs). The load
 average is printed at the start and the end: on a shared machine the ratios are the figures.
@@ -64,6 +68,7 @@ from electrolocation.twin.images import model_image
 from electrolocation.twin.model_backend import ModelBackend
 
 ENV_ID = "electrolocation.lab.gym_env:electrolocation/Localise-v0"
+TABLE_MM = 1.0          # the tabulated off-grid model's step (off_grid_table_mm) of the "-table" kinds
 SCENE = "large-delrin-fresh"
 
 
@@ -158,6 +163,74 @@ def parts_run(m: int, n_steps: int, seed: int) -> tuple[float, dict]:
     per_step = {k: v / n_steps for k, v in parts.s.items()}
     per_step["rest"] = total / n_steps - sum(per_step.values())
     return total / n_steps, per_step
+
+
+def compiled_parts(m: int, n_steps: int, seed: int, table_mm: float) -> tuple[float, dict]:
+    """(CPU time per step, {part: CPU time per step}) of the compiled single env (``compiled=True``,
+    ``belief_bound=False``, ``off_grid_table_mm=table_mm``) by exclusive timers: a part called inside
+    another is taken out of the outer one (the lookup out of the update, the model out of the lookup),
+    so the parts and "rest" (the loop, Gymnasium's wrappers, the env's own glue) add up to the step."""
+    from electrolocation.estimator import filter_kernels, image as image_module, importance
+    from electrolocation.lab import gym_env
+    from electrolocation.twin import model_backend
+    wrapped = [(image_module.ElectricImage, "_off_grid_model_at", "off-grid model (exact)"),
+               (image_module.OffGridTable, "__call__", "off-grid table"),
+               (image_module.ElectricImage, "_evaluate", "image lookup (numpy glue)"),
+               (filter_kernels, "lookup_sq", "lookup (compiled pass)"),
+               (filter_kernels, "step", "filter step (compiled)"),
+               (filter_kernels, "draw_resampling", "draws (compiled)"),
+               (filter_kernels, "resample_one", "resampling (compiled)"),
+               (importance.PaperFilter, "_update_compiled", "update glue"),
+               (importance.PaperFilter, "_resample_compiled", "resampling glue"),
+               (model_backend.ModelBackend, "measure", "backend measure"),
+               (model_backend.ModelBackend, "move_to", "backend move"),
+               (gym_env.LocaliseEnv, "_bounds", "Cramer-Rao at the truth"),
+               (gym_env.LocaliseEnv, "_obs", "observation"),
+               (gym_env.LocaliseEnv, "_make_info", "info"),
+               (gym_env.LocaliseEnv, "reset", "reset (per step)")]
+    spent, stack, saved = {}, [], []
+
+    def wrap(owner, attr, name):
+        fn = owner.__dict__[attr] if isinstance(owner, type) else getattr(owner, attr)
+        saved.append((owner, attr, fn))
+
+        @functools.wraps(fn)
+        def timed(*a, **kw):
+            t = time.process_time()
+            stack.append(name)
+            try:
+                return fn(*a, **kw)
+            finally:
+                dt = time.process_time() - t
+                stack.pop()
+                spent[name] = spent.get(name, 0.0) + dt
+                if stack:
+                    spent[stack[-1]] = spent.get(stack[-1], 0.0) - dt
+        setattr(owner, attr, timed)
+
+    env = gym.make(ENV_ID, n_particles=m, compiled=True, belief_bound=False, off_grid_table_mm=table_mm)
+    env.action_space.seed(seed)
+    env.reset(seed=seed)
+    for _ in range(20):                                   # warm: the compiled loops loaded
+        _, _, term, trunc, _ = env.step(env.action_space.sample())
+        if term or trunc:
+            env.reset()
+    for w in wrapped:
+        wrap(*w)
+    try:
+        c = time.process_time()
+        for _ in range(n_steps):
+            _, _, term, trunc, _ = env.step(env.action_space.sample())
+            if term or trunc:
+                env.reset()
+        total = time.process_time() - c
+    finally:
+        for owner, attr, fn in reversed(saved):
+            setattr(owner, attr, fn)
+        env.close()
+    per = {k: v / n_steps for k, v in spent.items()}
+    per["rest"] = total / n_steps - sum(per.values())
+    return total / n_steps, per
 
 
 def inside_update(m: int, repeats: int) -> dict:
@@ -296,9 +369,9 @@ def main():
           "second is what the code costs, the first what it got); the runs of each kind are interleaved, so that "
           "a change of load falls on all of them")
 
-    def batched(m_, i):
+    def batched(m_, i, table=0.0):
         from electrolocation.lab.gym_vector import BatchLocaliseEnv
-        v = BatchLocaliseEnv(a.batch, n_particles=m_)
+        v = BatchLocaliseEnv(a.batch, n_particles=m_, off_grid_table_mm=table)
         v.action_space.seed(600 + i)
         v.reset(seed=600 + i * a.batch)
         v.step(v.action_space.sample())                    # the compiled loops loaded
@@ -324,8 +397,14 @@ def main():
         "compiled": lambda i: run_steps(gym.make(ENV_ID, n_particles=m, compiled=True), n, 200 + i),
         "compiled-no-belief-bound": lambda i: run_steps(gym.make(ENV_ID, n_particles=m, compiled=True,
                                                                  belief_bound=False), n, 200 + i),
+        "table-no-belief-bound": lambda i: run_steps(gym.make(ENV_ID, n_particles=m, belief_bound=False,
+                                                              off_grid_table_mm=TABLE_MM), n, 200 + i),
+        "compiled-table": lambda i: run_steps(gym.make(ENV_ID, n_particles=m, compiled=True, belief_bound=False,
+                                                       off_grid_table_mm=TABLE_MM), n, 200 + i),
         "batched": lambda i: batched(m, i),
         "batched-500": lambda i: batched(500, i),
+        "batched-table": lambda i: batched(m, i, TABLE_MM),
+        "batched-500-table": lambda i: batched(500, i, TABLE_MM),
     }
     if a.kinds:
         want = {"reference", "single", *a.kinds.split(",")}
@@ -346,8 +425,12 @@ def main():
             ("what-if", "no-belief-bound", "belief_bound=False"),
             ("compiled", "compiled", "gymnasium.make, compiled=True"),
             ("compiled", "compiled-no-belief-bound", "compiled, belief_bound=False"),
+            ("table", "table-no-belief-bound", f"belief_bound=False, table {TABLE_MM:g} mm"),
+            ("compiled", "compiled-table", f"compiled, no bound, table {TABLE_MM:g} mm"),
             ("batched", "batched", f"BatchLocaliseEnv {a.batch} x M={m}"),
-            ("batched", "batched-500", f"BatchLocaliseEnv {a.batch} x M=500"))
+            ("batched", "batched-500", f"BatchLocaliseEnv {a.batch} x M=500"),
+            ("batched", "batched-table", f"Batch {a.batch} x M={m}, table"),
+            ("batched", "batched-500-table", f"Batch {a.batch} x M=500, table"))
     for group, k, label in rows:
         if k in wall:
             print(f"{group:10s} {label:32s} {wall[k]:7.0f} steps/s ({cpu[k]:.0f} CPU)   {wall[k] / single:5.2f} x "
@@ -356,15 +439,26 @@ def main():
         if k in wall:
             print(f"vectorised {label:32s} {wall[k]:7.0f} steps/s            {wall[k] / single:.2f} x single (wall)")
     print(f"load average at the end: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
-    if "compiled-no-belief-bound" in wall:
-        v = wall["compiled-no-belief-bound"]
-        print(f"target >= 5,000 steps/s single (compiled, no final bound): {'met' if v >= 5000 else 'not met'} "
-              f"({v:.0f} wall, {cpu['compiled-no-belief-bound']:.0f} CPU)")
-    if "batched" in wall:
-        print(f"target >= 20,000 steps/s batched, {a.batch} episodes at M = {m}: "
-              f"{'met' if wall['batched'] >= 20000 else 'not met'} ({wall['batched']:.0f} wall, {cpu['batched']:.0f} CPU)")
+    for k in ("compiled-no-belief-bound", "compiled-table"):
+        if k in wall:
+            v = wall[k]
+            print(f"target >= 5,000 steps/s single ({k}): {'met' if v >= 5000 else 'not met'} "
+                  f"({v:.0f} wall, {cpu[k]:.0f} CPU)")
+    for k in ("batched", "batched-table", "batched-500-table"):
+        if k in wall:
+            print(f"target >= 20,000 steps/s batched, {a.batch} episodes ({k}): "
+                  f"{'met' if wall[k] >= 20000 else 'not met'} ({wall[k]:.0f} wall, {cpu[k]:.0f} CPU)")
     if a.no_parts:
         return
+    for table_mm in (0.0, TABLE_MM):
+        runs = [compiled_parts(m, n, 450 + i, table_mm) for i in range(r)]
+        step_s = statistics.median(t for t, _ in runs)
+        names = sorted({k for _, p in runs for k in p}, key=lambda k: -statistics.median(p.get(k, 0.0) for _, p in runs))
+        print(f"parts of a compiled single-env step, belief_bound=False, off_grid_table_mm={table_mm:g} (exclusive "
+              f"CPU time, median over runs; a step took {step_s * 1e6:.0f} us of CPU with the timers on):")
+        for k in names:
+            v = statistics.median(p.get(k, 0.0) for _, p in runs)
+            print(f"  {k:28s} {v * 1e6:8.1f} us  {100 * v / step_s:5.1f} %")
     runs = [parts_run(m, n, 400 + i) for i in range(r)]
     step_s = statistics.median(t for t, _ in runs)
     print(f"parts of a step (median over runs; a step took {step_s * 1e3:.2f} ms of wall time with the timers on):")

@@ -8,11 +8,18 @@ including censored ones), with ``compiled=True``, and for the batched Gymnasium 
 
 What is the same and what is not:
 
-* The image lookup is the image's own (``ElectricImage.lookup_gradient_sq``, called by the caller
-  once for every particle of every episode): the same numbers.
-* The random draws are numpy's, made by the caller from each episode's ``Generator`` in the
-  reference's order (the resampling's uniforms, then the jitter's normals), so a seeded episode
-  draws the same stream; the search is ``np.searchsorted``'s count (:func:`kernels.count_at_most`
+* The image lookup gives the image's own numbers (``ElectricImage.lookup_gradient_sq`` of every
+  particle of every episode): by :func:`lookup_sq`, one compiled pass over the particles (the
+  relative position, the bilinear cell and its four tables, the off-grid policy, the variance floor,
+  the slope's square) where the image's grid is regular and its off-grid policy is the baseline or a
+  tabulated model (``off_grid_table_mm``), with the image's own kernels' cell arithmetic; else the
+  image's own lookup.
+* The random draws are numpy's, from each episode's ``Generator`` in the reference's order (the
+  resampling's uniforms, then the jitter's normals), so a seeded episode draws the same stream: by
+  :func:`draw_resampling`, which draws them in compiled code from the ``Generator`` itself (numba's
+  support of numpy's Generator runs numpy's own algorithms on its bit generator: the same numbers
+  and the same state after, tests/estimator/test_filter_kernels.py), or made by the caller and
+  handed in (``u``, ``noise``: the injected draws the tests compare with); the search is ``np.searchsorted``'s count (:func:`kernels.count_at_most`
   on the same cumulative weights), so the same weights give the same indices.
 * exp and log are the C library's (numpy's are its own SIMD forms, which differ in the last bit for
   a few per cent of arguments), the sums are sequential (numpy's are pairwise, its matrix products
@@ -30,6 +37,10 @@ fallback, the weighted mean and covariance, the histogram of the weighted cloud 
 (the environment's observation), then the roulette wheel, the gather, the jitter and the clip.
 """
 
+# Over 500 lines: the filter's whole compiled step (lookup, likelihood, weights, moments, draws and
+# resampling) is one chain of njit functions that call each other and share their array layouts;
+# each has its numpy reference in estimator.importance / estimator.likelihood.
+
 from __future__ import annotations
 
 import math
@@ -38,7 +49,8 @@ import numpy as np
 from numba import njit
 
 from electrolocation.estimator.backend import readings_mean
-from electrolocation.estimator.kernels import count_at_most, gather_jitter_clip, square_histogram
+from electrolocation.estimator.image import OffGridTable
+from electrolocation.estimator.kernels import _at, _cell, _corner, count_at_most, gather_jitter_clip, square_histogram
 
 _LOG_2PI = math.log(2 * math.pi)
 _SQRT_HALF = math.sqrt(0.5)
@@ -369,6 +381,115 @@ def resample_one(p, w, u, noise, lo_x, hi_x, lo_y, hi_y, c, idx, out):
     gather_jitter_clip(p, idx, noise, lo_x, hi_x, lo_y, hi_y, out)
 
 
+@njit(nogil=True, cache=True, error_model="numpy")
+def _lookup_pass(p, c, x0, dx, y0, dy, edges, tables, far_grid, far_edges, far_tables, table, baseline_var, floor,
+                 ave, var, gsq, rest):
+    """ave, var, gsq (E, M) at every particle ``p[e, i] - c[e]``: ``ElectricImage._evaluate(slope="sq")``'s
+    numbers (``kernels.bilinear``'s cell arithmetic on the image's ``tables`` (4, nx, ny); off the grid
+    (``edges``) the baseline's (0, ``baseline_var``) or, with ``table``, the tabulated model's bilinear
+    numbers on ``far_tables`` (2, nx, ny); the variance floored, NaN kept; the slope's square on the grid,
+    0 off it). A point off the table (or NaN) is left for the model: its flat index goes into ``rest``;
+    returns how many."""
+    n_ep, m = p.shape[0], p.shape[1]
+    _, nx, ny = tables.shape
+    flat, sy, size = tables.reshape(tables.size), np.uintp(ny), np.uintp(nx * ny)
+    _, fnx, fny = far_tables.shape
+    fflat, fsy, fsize = far_tables.reshape(far_tables.size), np.uintp(fny), np.uintp(fnx * fny)
+    fx0, fdx, fy0, fdy = far_grid[0], far_grid[1], far_grid[2], far_grid[3]
+    k = 0
+    for e in range(n_ep):
+        cx, cy = c[e, 0], c[e, 1]
+        for i in range(m):
+            px = p[e, i, 0] - cx
+            py = p[e, i, 1] - cy
+            ix, iy, w00, w10, w01, w11 = _cell(px, py, x0, dx, y0, dy, nx, ny)
+            if px >= edges[0] and px <= edges[1] and py >= edges[2] and py <= edges[3]:
+                b = _corner(0, ix, iy, nx, ny)
+                a = _at(flat, b, sy, w00, w10, w01, w11)
+                v = _at(flat, b + size, sy, w00, w10, w01, w11)
+                gx = _at(flat, b + size + size, sy, w00, w10, w01, w11)
+                gy = _at(flat, b + size + size + size, sy, w00, w10, w01, w11)
+                g = gx * gx + gy * gy
+            elif not table:
+                a, v, g = 0.0, baseline_var, 0.0
+            elif px >= far_edges[0] and px <= far_edges[1] and py >= far_edges[2] and py <= far_edges[3]:
+                jx, jy, u00, u10, u01, u11 = _cell(px, py, fx0, fdx, fy0, fdy, fnx, fny)
+                b = _corner(0, jx, jy, fnx, fny)
+                a = _at(fflat, b, fsy, u00, u10, u01, u11)
+                v = _at(fflat, b + fsize, fsy, u00, u10, u01, u11)
+                g = 0.0
+            else:
+                rest[k] = e * m + i
+                k += 1
+                a, v, g = np.nan, np.nan, 0.0
+            if not (v != v or v >= floor):
+                v = floor
+            ave[e, i] = a
+            var[e, i] = v
+            gsq[e, i] = g
+    return k
+
+
+def lookup_sq(image, particles, carriages):
+    """(ave, var, gsq), each (E, M): ``image.lookup_gradient_sq(particles[e] - carriages[e])`` for every
+    episode e of ``particles`` (E, M, 2) and ``carriages`` (E, 2), the same numbers: one compiled pass
+    (:func:`_lookup_pass`) where the image's grid is regular and its off-grid policy the baseline or a
+    tabulated model, the model itself for the points beyond its table; else the image's own lookup."""
+    p = np.ascontiguousarray(particles, dtype=float)
+    c = np.ascontiguousarray(carriages, dtype=float).reshape(-1, 2)
+    n_ep, m = p.shape[0], p.shape[1]
+    reg = image._regular
+    model = image.off_grid_model
+    table = image.off_grid == "model" and isinstance(model, OffGridTable)
+    if reg is None or not (image.off_grid == "baseline" or table):
+        rel = (p - c[:, None, :]).reshape(-1, 2)
+        ave, var, gsq = image.lookup_gradient_sq(rel)
+        return (np.ascontiguousarray(ave, dtype=float).reshape(n_ep, m), np.array(var, dtype=float).reshape(n_ep, m),
+                np.ascontiguousarray(gsq, dtype=float).reshape(n_ep, m))
+    ave, var, gsq = np.empty((n_ep, m)), np.empty((n_ep, m)), np.empty((n_ep, m))
+    rest = np.empty(n_ep * m, np.int64)
+    if table:
+        far_grid, far_edges, far_tables = np.array(model._grid), model._edges, model.tables
+    else:
+        far_grid, far_edges, far_tables = np.zeros(4), np.zeros(4), np.zeros((2, 2, 2))
+    floor = float(image.var_floor_v2)
+    baseline = float(image.baseline_var_v2) if not table else 0.0
+    x0, dx, y0, dy = reg
+    k = _lookup_pass(p, c, x0, dx, y0, dy, image._edges, image._stacked, far_grid, far_edges, far_tables, table,
+                     baseline, floor, ave, var, gsq, rest)
+    if k:                                     # beyond the table (or NaN): the model's own numbers, floored
+        where = rest[:k]
+        e, i = where // m, where % m
+        m_ave, m_var = (np.asarray(v, float) for v in model.model((p[e, i] - c[e]).reshape(-1, 2)))
+        ave.reshape(-1)[where] = m_ave
+        var.reshape(-1)[where] = np.maximum(m_var, floor)
+    return ave, var, gsq
+
+
+@njit(nogil=True, cache=True)
+def draw_resampling(rng, systematic, jitter_m, u, noise):
+    """A resampling's draws from the ``Generator`` ``rng``, numpy's numbers in the reference's order
+    (``Belief.uniforms``, then ``PaperFilter.jitter_draws``): into ``u`` (M,) the M uniforms
+    (multinomial) or one uniform's shifted grid ``(u0 + i) / M`` (``systematic``), then into ``noise``
+    (M, 2) the jitter's normals of sd ``jitter_m``, row by row (C order), or zeros without jitter."""
+    m = u.shape[0]
+    if systematic:
+        u0 = rng.random()
+        for i in range(m):
+            u[i] = (u0 + i) / m
+    else:
+        for i in range(m):
+            u[i] = rng.random()
+    if jitter_m > 0.0:
+        for i in range(m):
+            noise[i, 0] = rng.normal(0.0, jitter_m)
+            noise[i, 1] = rng.normal(0.0, jitter_m)
+    else:
+        for i in range(m):
+            noise[i, 0] = 0.0
+            noise[i, 1] = 0.0
+
+
 def step(ave, var, gsq, log_w, particles, active, sums, counts, *, rail, jitter_sq, smooth, temper_sigma,
          ess_min_frac, resample, u, noise, box, carriages, hist_k, hist, weights=False):
     """N episodes' filter steps (module docstring): :func:`likelihood_stage`, numpy's exp of every
@@ -425,6 +546,7 @@ def warm_up() -> None:
          resample=True, u=np.full((n, m), 0.5), noise=np.zeros((n, m, 2)), box=np.array([-1.0, 1.0, -1.0, 1.0]),
          carriages=np.zeros((n, 2)), hist_k=1.0, hist=np.zeros((n, 2, 2)))
     moments(np.zeros((m, 2)), z2[0], np.empty(m))
+    draw_resampling(np.random.default_rng(0), False, 1e-3, np.empty(m), np.empty((m, 2)))
     resample_one(np.zeros((m, 2)), np.full(m, 0.25), np.full(m, 0.5), np.zeros((m, 2)), -1.0, 1.0, -1.0, 1.0,
                  np.empty(m), np.empty(m, np.int64), np.empty((m, 2)))
     history_loglik(np.zeros((2, m)), np.ones((2, m)), np.zeros((2, 3)), np.ones((2, 3), np.int64), 10.0, np.zeros(m),
