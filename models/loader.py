@@ -248,6 +248,15 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
             raise fail(source, f"field.{key}", f"expected one of {list(allowed)}, got {fd[key]!r}")
         if fd.get(key, default) != default and field_model != "exact":
             raise fail(source, f"field.{key}", f'{fd[key]!r} needs model = "exact" (the dipole model is Eq. 1 for every object)')
+    if fd.get("columns") == "series" and field_model == "exact":
+        # the series is the column between the two insulating planes; the side walls' images of a
+        # column and its emitters are not that geometry (electrolocation.twin.column_series)
+        if not tk.get("boundary_images", False):
+            raise fail(source, "field.columns", '"series" needs [tank] boundary_images = true (the column spans the '
+                       'water between the insulating surface and floor)')
+        if tk.get("side_walls", False):
+            raise fail(source, "field.columns", '"series" with [tank] side_walls = true is not supported (the walls\' '
+                       'images break the column-between-two-planes geometry the series solves)')
     if image_field_model == field_model:
         image_field_model = None
     if "exact" in (field_model, image_field_model):

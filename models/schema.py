@@ -78,8 +78,11 @@ FIELD_MODELS = ("dipole", "exact")
 # near them that the map needs).
 FIELD_SHAPES = ("dipole", "bem")
 FIELD_SPHERES = ("series", "bem")
-# [field] columns: the vertical columns as depth-resolved line dipoles, or in the boundary-element solve
-FIELD_COLUMNS = ("dipole", "bem")
+# [field] columns: the vertical columns as depth-resolved line dipoles ("dipole"), in the boundary-element
+# solve ("bem"), or by the exact series of a column spanning the slab between the insulating surface and
+# floor ("series": the cosine series in depth and modified Bessel functions, electrolocation.twin.column_series;
+# needs [tank] boundary_images, and not with side_walls)
+FIELD_COLUMNS = ("dipole", "bem", "series")
 # The exact sphere series meets its tolerance within its N_MAX = 1024 terms for a ratio
 # x = a^2 / (d rho) <= SERIES_X_MAX (electrolocation.twin.sphere), so under the exact model a
 # sphere must keep a gap of at least a (1 / sqrt(SERIES_X_MAX) - 1), 1 % of its radius, from the

@@ -12,6 +12,8 @@ importable from this module:
 - :mod:`electrolocation.twin.field_objects`: Eq. 1's contrasts, ellipsoids and meshes, the field
   models (``[field] model``), the near/far rule, reflections to convergence and the side walls;
 - :mod:`electrolocation.twin.field_columns`: the depth-resolved vertical columns;
+- :mod:`electrolocation.twin.column_series`: a column's exact series between the surface and floor
+  (``[field] columns = "series"``);
 - :mod:`electrolocation.twin.field_bem_objects`: the boundary-element objects' solvers and table.
 
 The differential signal is dphi(sensor_a) - dphi(sensor_b): with no object
@@ -37,6 +39,7 @@ from electrolocation.models.scene import Scene, SceneError
 from electrolocation.twin import sphere
 from electrolocation.twin.field_bem_objects import (BEM_CHUNK, BEM_MAX_PANELS, BEM_PANELS, BEM_SOLVERS,
                                                     BEM_TABLE_STEP_M, BEM_TABLE_VERSION, BemObjects, cache_dir)
+from electrolocation.twin.column_series import ColumnSeries
 from electrolocation.twin.field_columns import _GL_W, _GL_X, COLUMN_NODES, ColumnTerms
 from electrolocation.twin.field_objects import (DIPOLE_REFLECTIONS, FAR_NOISE_FRACTION, MULTIPOLE_REFLECTIONS,
                                                 OBJECT_MODELS, WALL_CELLS, contrast_cylinder, contrast_sphere,
@@ -60,6 +63,7 @@ THREAD_MIN_WORK = 20_000                 # pose-object terms below which one thr
 CHUNK_POSES = 50_000                     # poses per call of the compiled loops (memory: a few MB)
 _POOL: tuple[int, int, ThreadPoolExecutor] | None = None       # (process id, threads, the pool)
 SPHERE_WORK = 50                         # an exact sphere's cost in point-dipole terms (the thread rule)
+SERIES_COLUMN_WORK = 500                 # a series column's, roughly (tens of modes x orders a pair)
 
 
 def _thread_pool(threads: int) -> ThreadPoolExecutor:
@@ -86,7 +90,7 @@ if hasattr(os, "register_at_fork"):
     os.register_at_fork(before=_close_pool_before_fork)
 
 
-class FieldModel(EmitterField, ColumnTerms, BemObjects):
+class FieldModel(EmitterField, ColumnTerms, ColumnSeries, BemObjects):
     """The field solver for one scene.
 
     Objects can be moved (``centres_m``) without rebuilding: the MuJoCo sensor
@@ -120,7 +124,13 @@ class FieldModel(EmitterField, ColumnTerms, BemObjects):
         self.is_bem = np.array([is_bem_object(scene, o) and not self.quadrature for o in objs], dtype=bool)
         # the columns read by line dipoles (the bem columns' line dipoles are kept for the poses their
         # mesh cannot serve: BemObjects._bem_add)
-        self.is_cylinder = is_column & ~self.is_bem
+        # [field] columns = "series": the columns' exact series (twin.column_series)
+        series_cols = self.model == "exact" and getattr(scene, "field_columns", "dipole") == "series"
+        self.is_series_column = is_column & ~self.is_bem & series_cols
+        if self.is_series_column.any() and (not self.images or getattr(scene, "side_walls", False)):
+            raise SceneError(f"{scene.source}: [field] columns = \"series\" needs [tank] boundary_images = true and "
+                             f"no side_walls (the column between the insulating surface and floor)")
+        self.is_cylinder = is_column & ~self.is_bem & ~self.is_series_column
         self.is_exact_sphere = np.array([self.model == "exact" and o.shape == "sphere" and not far_sphere(scene, o, self.k)
                                          for o in objs], dtype=bool) & ~self.is_bem
         # cylinders: dphi = s E_h.r_h/|r_h|^2 with s = chi2 a^2; solids: dphi = (A E).r/|r|^3
@@ -141,8 +151,10 @@ class FieldModel(EmitterField, ColumnTerms, BemObjects):
         self._column_radius = np.ascontiguousarray(self.radius_m[self.is_cylinder])
         self._solid_centres = np.ascontiguousarray(self.centres_m[None, solid].transpose(0, 2, 1))   # (1, 3, K)
         self._column_centres = np.ascontiguousarray(self.centres_m[None, self.is_cylinder])
+        self._series_centres = np.ascontiguousarray(self.centres_m[None, self.is_series_column])
         self._last_centres = None       # _prepared_centres: the last centres given, as the loops take them
         self._setup_exact_spheres(scene, objs)
+        self._setup_series_columns(scene, objs)
         offs = scene.electrodes.offsets_m()
         self.offsets_m = offs
         # (4, 3) the tips' offsets in the order field_kernels.carriage_poses takes them
@@ -245,9 +257,11 @@ class FieldModel(EmitterField, ColumnTerms, BemObjects):
         :meth:`perturbation_fast` on one pose."""
         from electrolocation.twin import field_kernels
         pts, ep, en, out = tips[None, 2:4], tips[0:1], tips[1:2], np.zeros((1, 2))
-        cs, cx, cc = self._prepared_centres(centres_m)
+        cs, cx, cc, cz = self._prepared_centres(centres_m)
         if cs.shape[2]:
             field_kernels.solids(pts, ep, en, cs, self._solid_tensors, self.k, self.images, self.depth_m, out)
+        if cz.shape[1]:
+            self._series_columns(pts, ep, en, cz, out)
         if cx.shape[2]:
             self._spheres(pts, ep, en, cx, out)
         if cc.shape[1]:
@@ -290,19 +304,20 @@ class FieldModel(EmitterField, ColumnTerms, BemObjects):
         them, for centres (K, 3) or (N, K, 3) or None (the scene's). The last (K, 3) set is kept:
         a twin passes the same centres at every reading."""
         if centres_m is None:
-            return self._solid_centres, self._sphere_centres, self._column_centres
+            return self._solid_centres, self._sphere_centres, self._column_centres, self._series_centres
         c = np.asarray(centres_m, float)
         last = self._last_centres
         # the same bytes are the same centres (a bit-level test: cheaper than np.array_equal's)
         if c.ndim == 2 and last is not None and last[0].shape == c.shape and last[0].tobytes() == c.tobytes():
-            return last[1], last[2], last[3]
+            return last[1], last[2], last[3], last[4]
         c3 = c[None] if c.ndim == 2 else c              # (1 or N, K, 3)
         cs = np.ascontiguousarray(c3[:, self.is_dipole_solid].transpose(0, 2, 1))
         cx = np.ascontiguousarray(c3[:, self.is_exact_sphere].transpose(0, 2, 1))
         cc = np.ascontiguousarray(c3[:, self.is_cylinder])
+        cz = np.ascontiguousarray(c3[:, self.is_series_column])
         if c.ndim == 2:
-            self._last_centres = (c.copy(), cs, cx, cc)
-        return cs, cx, cc
+            self._last_centres = (c.copy(), cs, cx, cc, cz)
+        return cs, cx, cc, cz
 
     def _spheres(self, pts, ep, en, centres, out, slope=None) -> None:
         """Add the exact spheres' series (``field_kernels.spheres``) at ``centres`` (1 or n, 3, Ks)."""
@@ -330,7 +345,7 @@ class FieldModel(EmitterField, ColumnTerms, BemObjects):
         columns (their depth nodes move with the sensors) or boundary-element objects (the caller takes
         central differences)."""
         from electrolocation.twin import field_kernels
-        if self.is_cylinder.any() or self.is_bem.any():
+        if self.is_cylinder.any() or self.is_series_column.any() or self.is_bem.any():
             return None
         rel = np.atleast_2d(np.asarray(rel_xy_m, float))
         signal, slope = np.empty(len(rel)), np.empty((len(rel), 2))
@@ -354,7 +369,7 @@ class FieldModel(EmitterField, ColumnTerms, BemObjects):
         and reshaping (the Cramer-Rao bound at the truth, every step). None for a scene with columns or
         boundary-element objects."""
         from electrolocation.twin import field_kernels
-        if self.is_cylinder.any() or self.is_bem.any():
+        if self.is_cylinder.any() or self.is_series_column.any() or self.is_bem.any():
             return None
         pts, ep, en = np.empty((1, 2, 3)), np.empty((1, 3)), np.empty((1, 3))
         field_kernels.carriage_poses(np.asarray(self.scene.truth_xy_m, float), -1.0, np.array([[x_m, y_m]], float),
@@ -407,7 +422,7 @@ class FieldModel(EmitterField, ColumnTerms, BemObjects):
         points = np.ascontiguousarray(points, dtype=float)
         ep = np.ascontiguousarray(emitter_pos, dtype=float).reshape(-1, 3)
         en = np.ascontiguousarray(emitter_neg, dtype=float).reshape(-1, 3)
-        cs, cx, cc = self._prepared_centres(centres_m)
+        cs, cx, cc, cz = self._prepared_centres(centres_m)
         n = points.shape[0]
         parts = []
         if cs.shape[2]:
@@ -422,8 +437,11 @@ class FieldModel(EmitterField, ColumnTerms, BemObjects):
                        self.k, self.images, self.depth_m, out[s:t])
             if cx.shape[2]:
                 self._spheres(points[s:t], ep[s:t], en[s:t], cx if len(cx) == 1 else cx[s:t], out[s:t])
+            if cz.shape[1]:
+                self._series_columns(points[s:t], ep[s:t], en[s:t], cz if len(cz) == 1 else cz[s:t], out[s:t])
 
-        work = n * (cs.shape[2] + 2 * COLUMN_NODES * cc.shape[1] + SPHERE_WORK * cx.shape[2])
+        work = n * (cs.shape[2] + 2 * COLUMN_NODES * cc.shape[1] + SPHERE_WORK * cx.shape[2]
+                    + SERIES_COLUMN_WORK * cz.shape[1])
         threads = FIELD_THREADS if work >= THREAD_MIN_WORK and n > 1 else 1
         if threads == 1:
             run(0, n)

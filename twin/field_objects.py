@@ -93,6 +93,9 @@ OBJECT_MODELS = {
     "ellipsoid-dipole": "the ellipsoid's polarisation tensor (a point dipole), first-order mirrors",
     "mesh-ellipsoid-dipole": "the inertia-equivalent ellipsoid's point dipole, first-order mirrors",
     "column-line-dipoles": "a depth-resolved line of 2-D dipoles, first-order mirrors",
+    "column-series": "the exact series of a column spanning the slab (twin.column_series): the cosine series in "
+                     "depth (the surface's and floor's images to convergence) and the modified-Bessel transmission "
+                     "series at its surface, each column alone in the emitters' field",
     "bem": "a boundary-element solve of the object's own surface (twin.bem), jointly with the scene's other bem "
            "objects (they polarise each other), the surface and floor by the image series (bem.IMAGE_ORDER "
            "reflections); summed with the other objects' terms",
@@ -142,7 +145,8 @@ def object_models(scene: Scene) -> tuple[str, ...]:
     ``[field] model = "exact"`` a sphere takes its exact series (a far one Eq. 1, FAR_NOISE_FRACTION),
     or the boundary-element solve with ``[field] spheres = "bem"``; ellipsoids and meshes the
     boundary-element solve with ``[field] shapes = "bem"``, else their dipole model; columns their
-    line dipoles, or the boundary-element solve with ``[field] columns = "bem"`` (:func:`is_bem_object`)."""
+    line dipoles, the boundary-element solve with ``[field] columns = "bem"`` (:func:`is_bem_object`), or
+    their exact series with ``[field] columns = "series"`` (twin.column_series)."""
     out = []
     k = emitter_current_a(scene) / (_FOUR_PI * scene.water_conductivity_s_per_m)
     for o in scene.objects:
@@ -153,6 +157,9 @@ def object_models(scene: Scene) -> tuple[str, ...]:
                 out.append("dipole")
             else:
                 out.append("sphere-far-dipole" if far_sphere(scene, o, k) else "sphere-series")
+        elif o.shape == "cylinder" and scene.field_model == "exact" and \
+                getattr(scene, "field_columns", "dipole") == "series":
+            out.append("column-series")
         else:
             out.append({"cylinder": "column-line-dipoles", "ellipsoid": "ellipsoid-dipole",
                         "mesh": "mesh-ellipsoid-dipole"}[o.shape])
@@ -174,6 +181,8 @@ def field_metadata(scene: Scene) -> dict:
                 f"other objects first-order mirrors")
     else:
         refl = "surface and floor, first-order mirrors"
+    if scene.boundary_images and "column-series" in counts:
+        refl += "; series columns: the surface and floor to convergence (the cosine series in depth)"
     if scene.boundary_images and "bem" in counts:
         from electrolocation.twin.bem import IMAGE_ORDER
         refl += f"; bem objects: the two-plane image series, {IMAGE_ORDER} reflections"

@@ -149,6 +149,8 @@ class EmitterField:
         out = np.zeros(points.shape[:2])
         if cyl.any():
             out += self._columns(points, ep, en, c[:, cyl])
+        if self.is_series_column.any():           # the compiled series is its own reference (twin.column_series)
+            self._series_columns(points, ep[:, 0], en[:, 0], np.ascontiguousarray(c[:, self.is_series_column]), out)
         for o in np.flatnonzero(self.is_exact_sphere):
             j = int(np.flatnonzero(np.flatnonzero(self.is_exact_sphere) == o)[0])
             for i in range(points.shape[0]):

@@ -1,0 +1,293 @@
+"""The exact field of a vertical column spanning the water between the insulating surface and floor
+(paper section VI-C), for the point emitters: the cosine series in depth and, term by term, the
+modified-Bessel series of the transmission problem at the column's surface (``[field] columns =
+"series"``, :class:`ColumnSeries`, a part of :class:`electrolocation.twin.field.FieldModel`).
+
+Derivation
+----------
+The water is the slab -D <= z <= 0, conductivity sigma_w, with insulating (Neumann) planes at the
+surface z = 0 and the floor z = -D. A current I enters at the emitter tip (rho_s, theta_s, z_s)
+(cylindrical coordinates about the column's axis). The functions cos(k_n z), k_n = n pi / D,
+n = 0, 1, ..., are the Neumann eigenfunctions of the slab (d/dz vanishes on both planes), with
+int cos^2 = D for n = 0 and D / 2 for n >= 1. Expanding div(sigma grad phi) = -I delta(r - r_s)
+in them gives, mode by mode, (grad_h^2 - k_n^2) phi_n = -(I / (sigma_w N_n)) cos(k_n z_s)
+delta_2(r_h - r_s), whose free 2-D Green's functions are -ln(rho) / (2 pi) (n = 0) and
+K_0(k_n rho) / (2 pi). So, without the column,
+
+    phi_0 = I / (2 pi sigma_w D) [ -ln|r_h - r_s| + 2 sum_{n>=1} cos(k_n z) cos(k_n z_s) K_0(k_n |r_h - r_s|) ],
+
+which is the image series of both planes (every image +I, at z_s + 2 j D and -z_s + 2 j D) summed
+to convergence, up to a constant (Poisson's summation formula; tested against the image sum).
+
+A column of radius a and conductivity sigma_t spanning the slab is invariant along z and meets both
+planes at right angles, so the same cos(k_n z) separate the problem inside it too, and the two
+transmission conditions at rho = a (phi continuous, sigma d phi / d rho continuous) hold mode by mode
+and, by Graf's addition theorem, angular order by order:
+
+    K_0(k |r_h - r_s|) = sum_m eps_m I_m(k rho) K_m(k rho_s) cos(m (theta - theta_s)),  rho < rho_s,
+    eps_0 = 1, eps_m = 2.
+
+Outside, order m of mode n gains R_m K_m(k rho) K_m(k rho_s); inside it is T_m I_m(k rho)
+K_m(k rho_s). With x = k a and primes d/dx, the two conditions give
+
+    R_m = (sigma_t - sigma_w) I_m'(x) I_m(x) / (sigma_w K_m'(x) I_m(x) - sigma_t K_m(x) I_m'(x)).
+
+(Perfect insulator: R_m = -I_m' / K_m', d phi / d rho = 0; perfect conductor: R_m = -I_m / K_m,
+phi = 0 at rho = a in every mode n >= 1, the column an equipotential; the n = 0 mode's constant is
+its potential.) The n = 0 mode is the 2-D transmission problem of the Laplace equation:
+-ln|r_h - r_s| = -ln rho_s + sum_{m>=1} (rho / rho_s)^m cos(m dtheta) / m, each order scattered
+with R = -chi2, chi2 = (sigma_t - sigma_w) / (sigma_t + sigma_w), and the order m = 0 not at all
+(a constant; the column carries no net current). That series sums in closed form: the line source's
+image in the circle,
+
+    phi_sc,0 = I / (2 pi sigma_w D) chi2 ln |1 - t e^{i dtheta}|,  t = a^2 / (rho_s rho),
+
+whose first order -chi2 a^2 E_h . r_h / ... is the 2-D dipole chi2 a^2 E_h . r_h / rho^2 of the
+line-dipole model (twin.field_columns) in the field of the n = 0 mode. The scattered potential at
+the sensor (rho, theta, z) is therefore
+
+    phi_sc = I / (2 pi sigma_w D) { chi2 ln|1 - t e^{i dtheta}|
+             + 2 sum_{n>=1} cos(k_n z) cos(k_n z_s) sum_{m>=0} eps_m R_m(k_n a) K_m(k_n rho_s) K_m(k_n rho) cos(m dtheta) }.
+
+It is symmetric in (source, sensor): reciprocity. The twin sums it for the emitters' +I and -I
+(I = twin.field_sources.emitter_current_a: the 2 V drive through the water's spreading resistance
+and each tip's interface impedance, so I / (2 pi sigma_w D) = 2 k / D with the FieldModel's
+k = I / (4 pi sigma_w)) at both sensing tips; the reading is the difference, sensor a minus b. Each
+column is solved in the emitters' field alone (single scattering, as the line dipoles and the
+spheres are): columns do not polarise each other here (the joint BEM does; the map's columns are
+60 mm or more apart, radii 5-13 mm).
+
+Numerics
+--------
+R_m alone under- and overflows (I_m(x) ~ (x/2)^m / m!), so the series is summed in bounded factors:
+S_m = R_m K_m(x)^2 (-> -chi2 / (2 m) for small x) and Lambda_m(rho) = K_m(k rho) / K_m(k a) (<= 1),
+the term eps_m S_m Lambda_m(rho_s) Lambda_m(rho) cos(m dtheta). With u_m = I_{m+1} / I_m (backward
+recurrence u_{m-1} = 1 / (2 m / x + u_m), started well above the orders used: Miller's algorithm)
+and q_m = K_m / K_{m-1} (forward recurrence q_{m+1} = 1 / q_m + 2 m / x from K_1 / K_0 = k1e / k0e,
+stable for K), I_m' / I_m = u_m + m / x, K_m' / K_m = m / x - q_{m+1} and the Wronskian gives
+I_m K_m = 1 / (x (q_{m+1} + u_m)), so
+
+    S_m = (beta - 1) g_I I_m K_m / (g_K - beta g_I),  beta = sigma_t / sigma_w, g_I = I_m'/I_m, g_K = K_m'/K_m,
+
+finite for beta from 0 to 1e12 (aluminium in fresh water: 2e9). The column's table (S and q(k_n a)
+for every n, m) is built once per scene; a reading takes K_0, K_1 at each tip's k_n rho
+(scipy.special's k0e, k1e through their Cython entries, inside the compiled loop) and recurs in m.
+
+Convergence. In m: for large m, S_m Lambda_m Lambda_m ~ -chi2 t^m / m, geometric in
+t = a^2 / (rho_s rho) < 1 (at fixed n the terms decrease monotonically in m); the sum stops when a
+term, times the geometric tail 1 / (1 - ratio of the last two terms), is below the tolerance. In n:
+K_m(k rho_s) K_m(k rho) / K_m(k a)^2 ~ exp(-k_n (rho_s + rho - 2 a)), so the n-series converges
+geometrically with ratio r = exp(-pi (rho_s + rho - 2 a) / D), however the depths fall: the factor
+cos(k_n z) cos(k_n z_s) does not decay, and with source and sensor at the same depth (the
+electrodes all are) it is cos^2 >= 0, every term of one sign, the slowest case; the series then needs
+about D ln(1 / tol) / (pi (rho_s + rho - 2 a)) terms (the map's 160 mm water, tips 40 mm from a
+column's surface: ~30 terms to 1e-12; at the clearance CLEARANCE_M from the surface on both sides:
+~700). It stops when the bound on the rest of the terms (2 B_n r / (1 - r), B_n the m-sum of absolute
+terms) is below the tolerance. The tolerance is absolute: ABS_TOL_NOISE of the scene's input noise
+per (emitter, sensor, column) term, as the exact spheres' (twin.sphere). Tested against the brute-
+force image sum of the slab at the column's surface (the boundary conditions), the limits, the 2-D
+closed form, reciprocity and the joint BEM (tests/twin/test_column_series.py).
+
+A tip nearer a column's surface than CLEARANCE_M is read as if at that distance (on the same
+bearing): the electrodes cannot be there (the wires would cross the column), the series needs
+~(D / clearance) terms there, and the map's image grid still reads every pose. The line dipoles
+evaluate such poses as they are; the BEM gives them its line dipoles.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+
+import numpy as np
+from numba import njit
+from numba.extending import get_cython_function_address
+
+# A tip within this distance of a column's surface [m] is read at it (module docstring): 1 mm,
+# about three of the tip wire's 0.38 mm diameters; a real carriage keeps far more (the wires reach
+# 50 mm down and would hit the column)
+CLEARANCE_M = 1e-3
+# per (emitter, sensor, column) term: the series' tail at most this fraction of the scene's input-
+# referred noise (0.3 uV in the map: 3e-13 V), as the exact spheres' twin.sphere.ABS_TOL_NOISE
+ABS_TOL_NOISE = 1e-6
+# the table's reach: mode n up to N where exp(-k_N 2 CLEARANCE) < TABLE_TAIL, order m up to M where
+# (a / (a + CLEARANCE))^(2 M) < TABLE_TAIL (both tips at the clearance: the slowest pair)
+TABLE_TAIL = 1e-14
+
+_DBL = ctypes.CFUNCTYPE(ctypes.c_double, ctypes.c_double)
+_k0e = _DBL(get_cython_function_address("scipy.special.cython_special", "k0e"))
+_k1e = _DBL(get_cython_function_address("scipy.special.cython_special", "k1e"))
+
+
+def contrast_2d(sigma_t, sigma_w):
+    """chi2 = (sigma_t - sigma_w) / (sigma_t + sigma_w), the n = 0 mode's reflection (-chi2)."""
+    return (np.asarray(sigma_t, float) - sigma_w) / (np.asarray(sigma_t, float) + sigma_w)
+
+
+def table_size(radius_m: float, depth_m: float) -> tuple[int, int]:
+    """(N, M): the highest mode n and order m the column's table holds (TABLE_TAIL)."""
+    n = int(math.ceil(-math.log(TABLE_TAIL) * depth_m / (math.pi * 2.0 * CLEARANCE_M))) + 2
+    t = (radius_m / (radius_m + CLEARANCE_M)) ** 2
+    m = int(math.ceil(math.log(TABLE_TAIL) / math.log(t))) + 2
+    return n, m
+
+
+def column_table(radius_m: float, sigma_t: float, sigma_w: float, depth_m: float, n_max: int | None = None,
+                 m_max: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The column's table: (S (N + 1, M + 1), q (N + 1, M + 2), k0e (N + 1,)) at x_n = k_n a, row
+    n = 0 unused (the closed form): S[n, m] = R_m(x_n) K_m(x_n)^2, q[n, m] = K_m / K_{m-1} (x_n)
+    for m >= 1, k0e[n] = K_0(x_n) e^{x_n} (module docstring)."""
+    from scipy.special import k0e, k1e
+    n_def, m_def = table_size(radius_m, depth_m)
+    n_max = n_def if n_max is None else n_max
+    m_max = m_def if m_max is None else m_max
+    n = np.arange(n_max + 1)
+    x = np.maximum(n, 1) * math.pi / depth_m * radius_m          # row 0 a placeholder (x_1)
+    # q_m, m = 1 .. M + 1 (forward; K dominant)
+    q = np.zeros((n_max + 1, m_max + 2))
+    q[:, 1] = k1e(x) / k0e(x)
+    for m in range(1, m_max + 1):
+        q[:, m + 1] = 1.0 / q[:, m] + 2.0 * m / x
+    # u_m = I_{m+1} / I_m, m = 0 .. M (backward from well above, Miller)
+    start = m_max + 40 + int(2 * x.max() + 0.5 * math.sqrt(x.max()) * 10)
+    u = np.zeros_like(x)
+    us = np.zeros((n_max + 1, m_max + 1))
+    for m in range(start, 0, -1):
+        u = 1.0 / (2.0 * m / x + u)                            # u_{m-1}
+        if m - 1 <= m_max:
+            us[:, m - 1] = u
+    mm = np.arange(m_max + 1)[None, :]
+    g_i = us + mm / x[:, None]
+    g_k = mm / x[:, None] - q[:, 1:m_max + 2]
+    ik = 1.0 / (x[:, None] * (q[:, 1:m_max + 2] + us))
+    beta = sigma_t / sigma_w
+    if math.isinf(beta):
+        s = -ik
+    else:
+        s = (beta - 1.0) * g_i * ik / (g_k - beta * g_i)
+    s[0] = 0.0
+    q[0] = 0.0
+    return np.ascontiguousarray(s), np.ascontiguousarray(q), np.ascontiguousarray(k0e(x))
+
+
+# not cached on disk: numba cannot cache a function that calls through ctypes (scipy's k0e, k1e); it
+# compiles in ~2 s, once per process, when a scene with series columns is first read
+@njit(nogil=True, error_model="numpy")
+def _pair(rs, ts, zs, rp, tp, zp, a, chi2, s, q, k0a, depth, tol):
+    """The bracket of the module docstring's phi_sc for one source (rho_s, theta_s, z_s) and one
+    sensor (rho_p, theta_p, z_p) about one column (radius a, table s, q, k0a), to ``tol`` absolute
+    (in the bracket's units). Returns (value, converged)."""
+    dth = tp - ts
+    c1 = math.cos(dth)
+    t = a * a / (rs * rp)
+    total = 0.5 * chi2 * math.log(1.0 - 2.0 * t * c1 + t * t)
+    n_tab, m_tab = s.shape[0] - 1, s.shape[1] - 1
+    r_n = math.exp(-math.pi * (rs + rp - 2.0 * a) / depth)
+    tail_n = 2.0 * r_n / (1.0 - r_n)
+    ok = True
+    for n in range(1, n_tab + 1):
+        kn = n * math.pi / depth
+        xs, xp = kn * rs, kn * rp
+        cz = math.cos(kn * zs) * math.cos(kn * zp)
+        # Lambda_0 = K_0(k rho) / K_0(k a), the scaled functions' ratio times exp(-k (rho - a))
+        la_s = _k0e(xs) / k0a[n] * math.exp(-(xs - kn * a))
+        la_p = _k0e(xp) / k0a[n] * math.exp(-(xp - kn * a))
+        qs = _k1e(xs) / _k0e(xs)
+        qp = _k1e(xp) / _k0e(xp)
+        cm_prev, cm = c1, 1.0          # cos(-dth), cos(0)
+        acc = s[n, 0] * la_s * la_p
+        bound = abs(acc)
+        last = abs(acc)
+        m_done = False
+        for m in range(1, m_tab + 1):
+            if m > 1:
+                qs = 1.0 / qs + 2.0 * (m - 1) / xs
+                qp = 1.0 / qp + 2.0 * (m - 1) / xp
+            la_s *= qs / q[n, m]
+            la_p *= qp / q[n, m]
+            cm_prev, cm = cm, 2.0 * c1 * cm - cm_prev
+            term = 2.0 * s[n, m] * la_s * la_p
+            acc += term * cm
+            mag = abs(term)
+            bound += mag
+            if mag == 0.0 or (m > 1 and mag < last and mag / (1.0 - mag / last) < 0.25 * tol):
+                m_done = True
+                break
+            last = mag
+        if not m_done:
+            ok = False
+        total += 2.0 * cz * acc
+        # the rest of the modes bounded by the geometric tail once the modes decay as exp(-k_n gap)
+        if bound * tail_n < 0.5 * tol and kn * (rs + rp - 2.0 * a) >= 1.0:
+            return total, ok
+    return total, False
+
+
+@njit(nogil=True, error_model="numpy")
+def series(points, ep, en, centres, radius, chi2, s_tab, q_tab, k0a_tab, k, depth, clearance, abs_tol, out):
+    """Add the columns' exact series at ``points`` (N, P, 3) for the emitters ep, en (N, 3) into
+    ``out`` (N, P): ``centres`` (1 or N, Kc, 3), per column its radius, chi2 and table (s_tab
+    (Kc, N + 1, M + 1), q_tab (Kc, N + 1, M + 2), k0a_tab (Kc, N + 1)); ``k`` = I / (4 pi sigma_w).
+    Returns the number of (emitter, sensor, column) terms that did not meet ``abs_tol`` (0)."""
+    n_pose, n_pts = points.shape[0], points.shape[1]
+    nc, n_col = centres.shape[0], centres.shape[1]
+    pref = 2.0 * k / depth                 # I / (2 pi sigma_w D)
+    tol = abs_tol / pref
+    bad = 0
+    for i in range(n_pose):
+        c = centres[0 if nc == 1 else i]
+        for j in range(n_col):
+            a = radius[j]
+            cx, cy = c[j, 0], c[j, 1]
+            rmin = a + clearance
+            for e in range(2):
+                src = ep[i] if e == 0 else en[i]
+                sign = 1.0 if e == 0 else -1.0
+                rs = math.hypot(src[0] - cx, src[1] - cy)
+                ts = math.atan2(src[1] - cy, src[0] - cx)
+                rs = max(rs, rmin)
+                for p in range(n_pts):
+                    rp = math.hypot(points[i, p, 0] - cx, points[i, p, 1] - cy)
+                    tp = math.atan2(points[i, p, 1] - cy, points[i, p, 0] - cx)
+                    rp = max(rp, rmin)
+                    v, ok = _pair(rs, ts, src[2], rp, tp, points[i, p, 2], a, chi2[j], s_tab[j], q_tab[j],
+                                  k0a_tab[j], depth, tol)
+                    if not ok:
+                        bad += 1
+                    out[i, p] += sign * pref * v
+    return bad
+
+
+class ColumnSeries:
+    """The columns read by their exact series (``[field] columns = "series"``): their tables and the
+    compiled sum, read from the FieldModel's attributes (``is_series_column``, ``radius_m``,
+    ``sigma_w``, ``depth_m``, ``k``)."""
+
+    def _setup_series_columns(self, scene, objs) -> None:
+        sel = self.is_series_column
+        cols = [o for o, e in zip(objs, sel) if e]
+        self._series_radius = np.ascontiguousarray(self.radius_m[sel])
+        self._series_chi2 = np.ascontiguousarray(contrast_2d([o.conductivity_s_per_m for o in cols], self.sigma_w)
+                                                 if cols else np.zeros(0))
+        if self.quadrature:                    # a column is resistive: no quadrature output
+            self._series_chi2 = np.zeros_like(self._series_chi2)
+        n_max = max([table_size(o.radius_m, self.depth_m)[0] for o in cols], default=1)
+        m_max = max([table_size(o.radius_m, self.depth_m)[1] for o in cols], default=1)
+        s, q, k0 = np.zeros((len(cols), n_max + 1, m_max + 1)), np.zeros((len(cols), n_max + 1, m_max + 2)), \
+            np.ones((len(cols), n_max + 1))
+        for j, o in enumerate(cols):
+            if not self.quadrature:
+                s[j], q[j], k0[j] = column_table(o.radius_m, o.conductivity_s_per_m, self.sigma_w, self.depth_m,
+                                                 n_max, m_max)
+            else:
+                _, q[j], k0[j] = column_table(o.radius_m, o.conductivity_s_per_m, self.sigma_w, self.depth_m,
+                                              n_max, m_max)
+        self._series_s, self._series_q, self._series_k0 = s, q, k0
+        self._series_tol = ABS_TOL_NOISE * scene.amplifier.input_noise_v
+
+    def _series_columns(self, pts, ep, en, centres, out) -> None:
+        """Add the series columns at ``centres`` (1 or n, Kc, 3) into ``out`` (n, P)."""
+        bad = series(pts, ep, en, centres, self._series_radius, self._series_chi2, self._series_s, self._series_q,
+                     self._series_k0, self.k, self.depth_m, CLEARANCE_M, self._series_tol, out)
+        if bad:
+            raise RuntimeError(f"column series: {bad} terms short of their tolerance (the table's reach)")
