@@ -214,3 +214,74 @@ def test_field_model_reads_the_series_and_the_reference_path_agrees():
         from dataclasses import replace
         parts = parts + FieldModel(replace(sc, objects=tuple(keep))).carriage_signal_v(xy)
     np.testing.assert_allclose(parts, batch, rtol=1e-10, atol=1e-16)
+
+
+def _one_column(columns: str, keep: str, box_mm: int = 200) -> str:
+    """The six-column map with only the column ``keep`` and ``columns`` under [field]."""
+    text = Path(load_scene("global-six-cylinders").source).read_text(encoding="utf-8")
+    head, rest = text.split("[[objects]]", 1)
+    objs = ["[[objects]]" + o for o in ("[[objects]]" + rest.split("[workspace]", 1)[0]).split("[[objects]]")[1:]]
+    objs = [o for o in objs if f'"{keep}"' in o]
+    tail = (f"[workspace]\nx_mm = [-{box_mm}, {box_mm}]\ny_mm = [-{box_mm}, {box_mm}]\n\n[start]\n"
+            f"x_mm = [-{box_mm // 2}, {box_mm // 2}]\ny_mm = [-{box_mm // 2}, {box_mm // 2}]\n\n"
+            f"[image]\nhalf_width_mm = {int(box_mm * 1.6)}\nstep_mm = 4\n")
+    return head.replace('model = "exact"', f'model = "exact"\n{columns}', 1) + "".join(objs) + tail
+
+
+def _ring(sc, lo, hi, n=20, seed=4):
+    c = np.array(sc.objects[0].position_m[:2])
+    rng = np.random.default_rng(seed)
+    ang, rho = rng.uniform(0, 2 * np.pi, n), rng.uniform(lo, hi, n)
+    return c + np.c_[rho * np.cos(ang), rho * np.sin(ang)]
+
+
+@pytest.fixture()
+def _cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("ELECTROLOCATION_CACHE", str(tmp_path / "cache"))
+
+
+@pytest.mark.parametrize("name", ["brass_16mm", "graphite_10mm"])
+def test_a_conducting_column_is_the_bem_near_and_far_and_not_its_line_dipoles(name, _cache):
+    """The joint BEM of the refined column mesh (an independent method: panels, the image series of
+    the planes) against the series for the map's conductors, the carriage 50-60 mm and 120-160 mm
+    from the axis (every tip clear of the mesh): within 1.5 % of the BEM's peak of the ring
+    (measured 0.1-0.6 %). The line dipoles miss the current along the column (its m = 0 modes, the
+    column an equipotential across the emitters' depth-varying potential): their peak 0.01-0.13 of it."""
+    ser = FieldModel(parse_scene(_one_column('columns = "series"', name), source="s.toml"))
+    bem_fm = FieldModel(parse_scene(_one_column('columns = "bem"', name), source="b.toml"), bem_table=False)
+    line = FieldModel(parse_scene(_one_column("", name), source="l.toml"))
+    for lo, hi in ((0.05, 0.06), (0.12, 0.16)):
+        xy = _ring(ser.scene, lo, hi)
+        s, b, ln = ser.carriage_signal_v(xy), bem_fm.carriage_signal_v(xy), line.carriage_signal_v(xy)
+        tips = bem_fm._tip_offsets[None] + np.c_[xy, np.zeros(len(xy))][:, None]
+        assert bem_fm._bem_solver(bem_fm._bem_centres).clear_mask(tips.reshape(-1, 3)).all()
+        peak = np.abs(b).max()
+        assert np.abs(s - b).max() < 0.015 * peak
+        assert np.abs(ln).max() < 0.2 * peak
+
+
+def test_an_insulating_column_is_the_bem_near_and_the_converged_bem_far():
+    """The 19 mm PVC column. Near (the carriage 50-60 mm from the axis) the series, the BEM and the
+    line dipoles agree within a few % of the peak (measured 1.8 %, 6 %). Far (120-160 mm) the BEM's
+    own image series of the planes (bem.IMAGE_ORDER = 8 reflections) is short: its peak is 1.18 of
+    the series', moving to it as the order grows (16: 1.02, 32: 0.98, 64: 0.97; the rest the mesh),
+    while the line dipoles (first mirrors only) read 4 times the series there."""
+    from electrolocation.twin import bem
+    sc = parse_scene(_one_column('columns = "series"', "pvc_19mm"), source="s.toml")
+    ser = FieldModel(sc)
+    line = FieldModel(parse_scene(_one_column("", "pvc_19mm"), source="l.toml"))
+    near, far = _ring(sc, 0.05, 0.06), _ring(sc, 0.12, 0.16)
+
+    def bem_reading(order, xy):
+        sol = bem.scene_solver(sc, column_mesh=bem.REFINED_COLUMN, image_order=order)
+        tips = ser._tip_offsets[None] + np.c_[xy, np.zeros(len(xy))][:, None]
+        d = sol.perturbation(tips[:, 2:4], tips[:, 0:2], np.array([ser.k, -ser.k]), check=True)
+        return d[:, 0] - d[:, 1]
+
+    s, b = ser.carriage_signal_v(near), bem_reading(bem.IMAGE_ORDER, near)
+    assert np.abs(s - b).max() < 0.03 * np.abs(b).max()
+    assert np.abs(line.carriage_signal_v(near) - b).max() < 0.10 * np.abs(b).max()
+    s = ser.carriage_signal_v(far)
+    errs = [np.abs(bem_reading(order, far) - s).max() / np.abs(s).max() for order in (8, 32)]
+    assert errs[1] < 0.05 and errs[0] > 2 * errs[1]
+    assert np.abs(line.carriage_signal_v(far)).max() > 3 * np.abs(s).max()
