@@ -285,3 +285,20 @@ def test_an_insulating_column_is_the_bem_near_and_the_converged_bem_far():
     errs = [np.abs(bem_reading(order, far) - s).max() / np.abs(s).max() for order in (8, 32)]
     assert errs[1] < 0.05 and errs[0] > 2 * errs[1]
     assert np.abs(line.carriage_signal_v(far)).max() > 3 * np.abs(s).max()
+
+
+def test_the_twin_reads_series_columns_through_the_callback():
+    # the C plugin has no Bessel functions: covers() keeps the Python callback (the compiled series)
+    # for this choice, in one line naming the object model, and the twin's reading is FieldModel's
+    from electrolocation.twin import plugin
+    from electrolocation.twin.sim import Twin
+    sc = parse_scene(_six('columns = "series"'), source="six.toml").as_ideal()
+    ok, why = plugin.covers(sc)
+    assert not ok and "column-series" in why
+    twin = Twin(sc, start_xy_m=[0.01, -0.02])
+    try:
+        assert twin.sensor_path == "callback" and "column-series" in twin.sensor_path_reason
+        assert twin.sense()[0] == pytest.approx(FieldModel(sc).carriage_signal_v(np.array([[0.01, -0.02]]))[0],
+                                                rel=1e-12)
+    finally:
+        twin.close()
