@@ -75,14 +75,16 @@ for every n, m) is built once per scene; a reading takes K_0, K_1 at each tip's 
 
 Convergence. In m: for large m, S_m Lambda_m Lambda_m ~ -chi2 t^m / m, geometric in
 t = a^2 / (rho_s rho) < 1 (at fixed n the terms decrease monotonically in m); the sum stops when a
-term, times the geometric tail 1 / (1 - ratio of the last two terms), is below the tolerance. In n:
+term, times the geometric tail 1 / (1 - ratio of the last two terms), is below the mode's share of
+the tolerance (a quarter of it over the most modes the n-series can take, below). In n:
 K_m(k rho_s) K_m(k rho) / K_m(k a)^2 ~ exp(-k_n (rho_s + rho - 2 a)), so the n-series converges
 geometrically with ratio r = exp(-pi (rho_s + rho - 2 a) / D), however the depths fall: the factor
 cos(k_n z) cos(k_n z_s) does not decay, and with source and sensor at the same depth (the
 electrodes all are) it is cos^2 >= 0, every term of one sign, the slowest case; the series then needs
-about D ln(1 / tol) / (pi (rho_s + rho - 2 a)) terms (the map's 160 mm water, tips 40 mm from a
-column's surface: ~30 terms to 1e-12; at the clearance CLEARANCE_M from the surface on both sides:
-~700). It stops when the bound on the rest of the terms (2 B_n r / (1 - r), B_n the m-sum of absolute
+about D ln(1 / tol) / (pi (rho_s + rho - 2 a)) terms (the map's 160 mm water, a relative 1e-12:
+both tips 40 mm from a column's surface 17 modes and at most 10 orders, 20 mm 35 and 14, 5 mm 144
+and 39, at the clearance CLEARANCE_M = 1 mm 740 and 165; the estimate within 10 %,
+tests/twin/test_column_series.py). It stops when the bound on the rest of the terms (2 B_n r / (1 - r), B_n the m-sum of absolute
 terms) is below the tolerance. The tolerance is absolute: ABS_TOL_NOISE of the scene's input noise
 per (emitter, sensor, column) term, as the exact spheres' (twin.sphere). Tested against the brute-
 force image sum of the slab at the column's surface (the boundary conditions), the limits, the 2-D
@@ -176,7 +178,7 @@ def column_table(radius_m: float, sigma_t: float, sigma_w: float, depth_m: float
 def _pair(rs, ts, zs, rp, tp, zp, a, chi2, s, q, k0a, depth, tol):
     """The bracket of the module docstring's phi_sc for one source (rho_s, theta_s, z_s) and one
     sensor (rho_p, theta_p, z_p) about one column (radius a, table s, q, k0a), to ``tol`` absolute
-    (in the bracket's units). Returns (value, converged)."""
+    (in the bracket's units). Returns (value, converged, modes n summed, the most orders m in a mode)."""
     dth = tp - ts
     c1 = math.cos(dth)
     t = a * a / (rs * rp)
@@ -184,7 +186,11 @@ def _pair(rs, ts, zs, rp, tp, zp, a, chi2, s, q, k0a, depth, tol):
     n_tab, m_tab = s.shape[0] - 1, s.shape[1] - 1
     r_n = math.exp(-math.pi * (rs + rp - 2.0 * a) / depth)
     tail_n = 2.0 * r_n / (1.0 - r_n)
+    # each mode's order sum stops within its share of a quarter of the tolerance: the modes summed
+    # are at most ~ln(1e16) / (pi gap / D) (module docstring)
+    tol_m = 0.25 * tol / max(1.0, 36.8 * depth / (math.pi * (rs + rp - 2.0 * a)))
     ok = True
+    m_most = 0
     for n in range(1, n_tab + 1):
         kn = n * math.pi / depth
         xs, xp = kn * rs, kn * rp
@@ -210,17 +216,18 @@ def _pair(rs, ts, zs, rp, tp, zp, a, chi2, s, q, k0a, depth, tol):
             acc += term * cm
             mag = abs(term)
             bound += mag
-            if mag == 0.0 or (m > 1 and mag < last and mag / (1.0 - mag / last) < 0.25 * tol):
+            if mag == 0.0 or (m > 1 and mag < last and mag / (1.0 - mag / last) < tol_m):
                 m_done = True
                 break
             last = mag
         if not m_done:
             ok = False
+        m_most = max(m_most, m)
         total += 2.0 * cz * acc
         # the rest of the modes bounded by the geometric tail once the modes decay as exp(-k_n gap)
         if bound * tail_n < 0.5 * tol and kn * (rs + rp - 2.0 * a) >= 1.0:
-            return total, ok
-    return total, False
+            return total, ok, n, m_most
+    return total, False, n_tab, m_most
 
 
 @njit(nogil=True, error_model="numpy")
@@ -250,7 +257,7 @@ def series(points, ep, en, centres, radius, chi2, s_tab, q_tab, k0a_tab, k, dept
                     rp = math.hypot(points[i, p, 0] - cx, points[i, p, 1] - cy)
                     tp = math.atan2(points[i, p, 1] - cy, points[i, p, 0] - cx)
                     rp = max(rp, rmin)
-                    v, ok = _pair(rs, ts, src[2], rp, tp, points[i, p, 2], a, chi2[j], s_tab[j], q_tab[j],
+                    v, ok, _, _ = _pair(rs, ts, src[2], rp, tp, points[i, p, 2], a, chi2[j], s_tab[j], q_tab[j],
                                   k0a_tab[j], depth, tol)
                     if not ok:
                         bad += 1

@@ -138,6 +138,8 @@ def _key(scene, spec) -> str:
                  electrodes=repr(s.electrodes), boundary=s.boundary_images, field=s.field_model,
                  shapes=getattr(s, "field_shapes", None), spheres=getattr(s, "field_spheres", None),
                  current=emitter_current_a(s), tank=repr(getattr(s, "tank_size_m", None)))
+    if getattr(s, "field_columns", "dipole") != "dipole":      # said only when on: the cached atoms before it keep their keys
+        parts["columns"] = s.field_columns
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=repr).encode()).hexdigest()[:24]
 
 

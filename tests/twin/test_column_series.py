@@ -302,3 +302,20 @@ def test_the_twin_reads_series_columns_through_the_callback():
                                                 rel=1e-12)
     finally:
         twin.close()
+
+
+def test_the_series_stops_within_its_tolerance_and_as_the_estimate_says():
+    # both tips at the electrodes' depth (cos^2: the slowest case), 5 and 40 mm from the surface of
+    # the map's aluminium column: the sum to tol against the sum to 1e-6 tol differs by less than
+    # tol, and the modes summed are D ln(1 / tol) / (pi (rho_s + rho - 2 a)) within 15 %
+    a, sig = 0.01225, 3.5e7
+    s, q, k0 = cs.column_table(a, sig, SW, D)
+    chi2 = float(cs.contrast_2d(sig, SW))
+    for gap in (0.005, 0.04):
+        r = a + gap
+        for tol in (1e-6, 1e-10):
+            v, ok, n, _ = cs._pair(r, 0.0, -0.05, r, 0.7, -0.05, a, chi2, s, q, k0, D, tol)
+            fine, ok2, _, _ = cs._pair(r, 0.0, -0.05, r, 0.7, -0.05, a, chi2, s, q, k0, D, tol * 1e-6)
+            assert ok and ok2 and abs(v - fine) < tol
+            est = D * np.log(1 / tol) / (np.pi * 2 * gap)
+            assert abs(n - est) < 0.15 * est + 2
