@@ -52,10 +52,30 @@ the sensor (rho, theta, z) is therefore
 It is symmetric in (source, sensor): reciprocity. The twin sums it for the emitters' +I and -I
 (I = twin.field_sources.emitter_current_a: the 2 V drive through the water's spreading resistance
 and each tip's interface impedance, so I / (2 pi sigma_w D) = 2 k / D with the FieldModel's
-k = I / (4 pi sigma_w)) at both sensing tips; the reading is the difference, sensor a minus b. Each
-column is solved in the emitters' field alone (single scattering, as the line dipoles and the
-spheres are): columns do not polarise each other here (the joint BEM does; the map's columns are
-60 mm or more apart, radii 5-13 mm).
+k = I / (4 pi sigma_w)) at both sensing tips; the reading is the difference, sensor a minus b.
+
+Several columns (:class:`Interaction`). The columns polarise each other, and in the map it matters:
+a conductor's n >= 1, m = 0 response (the charge that runs along it, the column an equipotential
+across the emitters' depth-varying potential) reaches the next column as exp(-pi d / D), d / D ~ 0.4
+there, and changes the readings by up to 60 % of their peak near the brass column (measured against
+the joint BEM). Mode by mode the problem stays separable: column j's outgoing coefficients b_j (in
+the basis K_m(k rho_j) / K_m(k a_j) e^{i m theta_j}, orders -M..M) are its reflections R'_m =
+R_m K_m / I_m (k a_j) of the regular field about it (basis I_l(k rho_j) / I_l(k a_j) e^{i l theta_j}):
+the emitters' (coefficients alpha_j, from Graf's theorem as above) and the other columns' outgoing
+waves, translated by Graf's addition theorem
+
+    K_m(k rho_i) e^{i m theta_i} = sum_l (-1)^l K_{m-l}(k d_ij) e^{i (m-l) beta_ij} I_l(k rho_j) e^{i l theta_j},
+
+d_ij e^{i beta_ij} = c_j - c_i (rho_j < d_ij); for n = 0 the Laplace form, (a_i / rho_i)^|m| e^{i m
+theta_i} = a_i^|m| (conj) (c_j - c_i + z_j)^-|m| expanded binomially (the constant dropped: it does
+not scatter). So b = (1 - R T)^-1 R alpha, and the change from the single columns' b = R alpha is
+W alpha with W_n = (1 - R T)^-1 R T R, one matrix a mode, built once per layout of the columns. The
+interaction's modes fall as exp(-k_n g), g the least gap between two columns' surfaces, and its orders as
+(a / (d - a))^m, so N = ln(1 / INTERACTION_TOL) D / (pi g) modes and M = ln(INTERACTION_TOL) /
+ln(max a / (d - a)) orders (the map: 30 modes, 18 orders, W 222 x 222 a mode). Tested against the
+joint BEM of two columns (within 0.5 % of the peak where single scattering is off by 60 %) and for
+reciprocity. The line dipoles and the exact spheres take no interaction; a sphere and a column
+do not interact here either.
 
 Numerics
 --------
@@ -291,10 +311,172 @@ class ColumnSeries:
                                               n_max, m_max)
         self._series_s, self._series_q, self._series_k0 = s, q, k0
         self._series_tol = ABS_TOL_NOISE * scene.amplifier.input_noise_v
+        self._series_sigma = np.array([o.conductivity_s_per_m for o in cols], float)
 
     def _series_columns(self, pts, ep, en, centres, out) -> None:
-        """Add the series columns at ``centres`` (1 or n, Kc, 3) into ``out`` (n, P)."""
+        """Add the series columns at ``centres`` (1 or n, Kc, 3) into ``out`` (n, P): each column's
+        series, then (two or more columns) their interaction (:class:`Interaction`)."""
         bad = series(pts, ep, en, centres, self._series_radius, self._series_chi2, self._series_s, self._series_q,
                      self._series_k0, self.k, self.depth_m, CLEARANCE_M, self._series_tol, out)
         if bad:
             raise RuntimeError(f"column series: {bad} terms short of their tolerance (the table's reach)")
+        if centres.shape[1] < 2 or self.quadrature:
+            return
+        pref = 2.0 * self.k / self.depth_m
+        if len(centres) == 1:
+            groups = [(slice(None), centres[0])]
+        else:                                   # per-pose centres: one interaction per distinct layout
+            flat = np.ascontiguousarray(centres[:, :, :2]).reshape(len(centres), -1)
+            _, first, inv = np.unique(flat, axis=0, return_index=True, return_inverse=True)
+            groups = [(np.flatnonzero(inv.ravel() == g), centres[f]) for g, f in enumerate(first)]
+        for idx, cen in groups:
+            inter = self._series_interaction(cen)
+            p, a, b = pts[idx], ep[idx], en[idx]
+            for s0 in range(0, len(p), INTERACTION_CHUNK):
+                sl = slice(s0, s0 + INTERACTION_CHUNK)
+                corr = inter.correction(p[sl], a[sl], b[sl])
+                if isinstance(idx, slice):
+                    out[sl] += pref * corr
+                else:
+                    out[idx[sl]] += pref * corr
+
+    def _series_interaction(self, centres) -> "Interaction":
+        """The :class:`Interaction` of the series columns at ``centres`` (Kc, 3), built once per layout
+        (a twin passes the same centres every reading; a trial's placement moves them)."""
+        key = np.ascontiguousarray(centres[:, :2]).tobytes()
+        cache = self.__dict__.setdefault("_series_interactions", {})
+        if key not in cache:
+            if len(cache) > 8:
+                cache.clear()
+            cache[key] = Interaction(centres[:, :2], self._series_radius, self._series_sigma, self.sigma_w,
+                                     self.depth_m)
+        return cache[key]
+
+
+# Columns polarise each other (module docstring, "Several columns"): the modes and orders of the
+# interaction, from the tolerance of its terms relative to the single columns' (INTERACTION_TOL)
+INTERACTION_TOL = 1e-10
+INTERACTION_MAX_ORDER = 40
+INTERACTION_CHUNK = 4000               # poses a block (memory: (poses, 2, Kc, 2 M + 1) complex arrays)
+
+
+class Interaction:
+    """The columns' mutual polarisation, mode by mode (module docstring, "Several columns"): for each
+    mode n up to ``n_modes`` the matrix W_n = (1 - R T)^-1 R T R that turns the regular coefficients
+    of the emitters' field about every column into the change of the columns' outgoing coefficients
+    that the other columns cause (R the columns' reflections, T the translations between them, both
+    in bases normalised at each column's surface)."""
+
+    def __init__(self, centres_xy, radii, sigmas, sigma_w: float, depth_m: float):
+        from scipy.special import comb, ive, kve
+        c = np.asarray(centres_xy, float).reshape(-1, 2)
+        a = np.asarray(radii, float)
+        beta = np.asarray(sigmas, float) / sigma_w
+        self.centres, self.radii, self.depth = c, a, depth_m
+        nc = len(a)
+        dz = c[:, None, :] - c[None, :, :]
+        d = np.hypot(dz[..., 0], dz[..., 1])
+        off = ~np.eye(nc, dtype=bool)
+        gap = (d - a[:, None] - a[None, :])[off].min()
+        ratio = max(float(max(a[i], a[j]) / (d[i, j] - max(a[i], a[j]))) for i in range(nc) for j in range(nc) if i != j)
+        self.n_modes = int(math.ceil(math.log(1 / INTERACTION_TOL) * depth_m / (math.pi * gap)))
+        self.m_max = min(INTERACTION_MAX_ORDER, int(math.ceil(math.log(INTERACTION_TOL) / math.log(ratio))))
+        mq = np.arange(-self.m_max, self.m_max + 1)
+        q = len(mq)
+        chi2 = contrast_2d(sigmas, sigma_w)
+        self.W = np.zeros((self.n_modes + 1, nc * q, nc * q), complex)
+        for n in range(self.n_modes + 1):
+            r = np.zeros((nc, q), complex)
+            t = np.zeros((nc * q, nc * q), complex)
+            if n == 0:
+                r[:] = np.where(mq == 0, 0.0, -chi2[:, None])
+            else:
+                k = n * math.pi / depth_m
+                am = np.abs(mq)
+                x = k * a[:, None]
+                ii, kk = ive(am, x), kve(am, x)
+                di = (ive(am - 1, x) + ive(am + 1, x)) / 2
+                dk = -(kve(am - 1, x) + kve(am + 1, x)) / 2
+                b = beta[:, None]
+                with np.errstate(invalid="ignore"):
+                    rs = np.where(np.isinf(b), -ii / kk, (b - 1) * di * ii / (dk * ii - b * kk * di))   # R e^{-2x}
+                r[:] = rs * kk / ii
+            for j in range(nc):
+                for i in range(nc):
+                    if i == j:
+                        continue
+                    u = complex(c[j, 0] - c[i, 0], c[j, 1] - c[i, 1])
+                    blk = np.zeros((q, q), complex)        # [l, m]: regular order l at j from outgoing m at i
+                    if n == 0:
+                        for mi, m in enumerate(mq):
+                            if m == 0:
+                                continue
+                            for lp in range(1, self.m_max + 1):
+                                v = a[i] ** abs(m) * a[j] ** lp * (-1) ** lp * comb(abs(m) + lp - 1, lp)
+                                if m > 0:
+                                    blk[-lp + self.m_max, mi] = v * np.conj(u) ** (-m - lp)
+                                else:
+                                    blk[lp + self.m_max, mi] = v * u ** (-abs(m) - lp)
+                    else:
+                        k = n * math.pi / depth_m
+                        du, ang = abs(u), np.angle(u)
+                        ll, mm = np.meshgrid(mq, mq, indexing="ij")
+                        blk = ((-1.0) ** np.abs(ll) * kve(np.abs(mm - ll), k * du) * np.exp(1j * (mm - ll) * ang)
+                               * ive(np.abs(ll), k * a[j]) / kve(np.abs(mm), k * a[i])
+                               * math.exp(-k * (du - a[i] - a[j])))
+                    t[j * q:(j + 1) * q, i * q:(i + 1) * q] = blk
+            rd = r.reshape(-1)
+            rt = rd[:, None] * t
+            self.W[n] = np.linalg.solve(np.eye(nc * q) - rt, rt * rd[None, :])
+        self.orders = mq
+        # the columns' own factors of the incident and outgoing bases (module docstring)
+        am = np.abs(mq)
+        kn = np.arange(self.n_modes + 1)[:, None, None] * math.pi / depth_m
+        self._ive_a = ive(am, kn * a[None, :, None])                             # (N + 1, Kc, Q)
+        self._kve_a = kve(am, kn * a[None, :, None])
+        self._alpha0 = np.where(am == 0, 0.0, 1.0 / (2 * np.maximum(am, 1)))
+
+    def correction(self, points, ep, en, clearance: float = CLEARANCE_M) -> np.ndarray:
+        """(N, P) the bracket's change by the columns' interaction (module docstring), for the sensors
+        ``points`` (N, P, 3) and the emitters ep, en (N, 3) (+1, -1)."""
+        from scipy.special import k0e, k1e
+        c, a, depth, mq = self.centres, self.radii, self.depth, self.orders
+        am = np.abs(mq)
+        n_pose, n_pts = points.shape[:2]
+        srcs = np.stack([ep, en], axis=1)                                       # (N, 2, 3)
+
+        def polar(p):                                                          # (N, S, 3) -> (N, S, Kc)
+            dx = p[..., None, 0] - c[:, 0]
+            dy = p[..., None, 1] - c[:, 1]
+            return np.maximum(np.hypot(dx, dy), a + clearance), np.arctan2(dy, dx)
+
+        def k_orders(x):
+            """K_m(x) e^x, m = 0 .. M, by the forward recurrence (stable for K): (..., M + 1)."""
+            ks = np.empty(x.shape + (self.m_max + 1,))
+            ks[..., 0] = k0e(x)
+            if self.m_max:
+                ks[..., 1] = k1e(x)
+            for m in range(1, self.m_max):
+                ks[..., m + 1] = ks[..., m - 1] + (2.0 * m / x) * ks[..., m]
+            return ks[..., am]
+
+        rs, ts = polar(srcs)
+        rp, tp = polar(points)
+        phase_s = np.exp(-1j * mq * ts[..., None])
+        phase_s[:, 1] *= -1.0                                                   # the - emitter
+        phase_p = np.exp(1j * mq * tp[..., None])
+        out = np.zeros((n_pose, n_pts))
+        for n in range(self.n_modes + 1):
+            if n == 0:
+                alpha = self._alpha0 * (a[:, None] / rs[..., None]) ** am
+                gam = (a[:, None] / rp[..., None]) ** am
+            else:
+                k = n * math.pi / depth
+                alpha = (np.cos(k * srcs[..., 2])[..., None, None] * k_orders(k * rs) * self._ive_a[n]
+                         * np.exp(-k * (rs - a))[..., None])
+                gam = (2 * np.cos(k * points[..., 2])[..., None, None] * k_orders(k * rp) / self._kve_a[n]
+                       * np.exp(-k * (rp - a))[..., None])
+            alpha = (alpha * phase_s).sum(axis=1).reshape(n_pose, -1)            # (N, Kc Q)
+            db = alpha @ self.W[n].T
+            out += np.einsum("npq,nq->np", (gam * phase_p).reshape(n_pose, n_pts, -1), db).real
+        return out

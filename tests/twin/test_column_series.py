@@ -206,14 +206,36 @@ def test_field_model_reads_the_series_and_the_reference_path_agrees():
     tips = fm._tip_offsets[None] + np.c_[xy, np.zeros(len(xy))][:, None]
     ref = fm.perturbation(tips[:, 2:4], tips[:, 0], tips[:, 1])
     np.testing.assert_allclose(ref[:, 0] - ref[:, 1], batch, rtol=1e-12, atol=1e-18)
-    # a column's reading is the sum of each column's alone (single scattering), and a column moved
-    # to the origin of its own frame reads the same as in place (only relative positions enter)
+    # the reading is each column's alone plus their interaction (twin.column_series.Interaction),
+    # which matters in the map: the conductors' induced line charges reach exp(-pi d / D) far
+    from dataclasses import replace
     parts = 0.0
-    for name in [o.name for o in sc.objects]:
-        keep = [o for o in sc.objects if o.name == name]
-        from dataclasses import replace
-        parts = parts + FieldModel(replace(sc, objects=tuple(keep))).carriage_signal_v(xy)
-    np.testing.assert_allclose(parts, batch, rtol=1e-10, atol=1e-16)
+    for o in sc.objects:
+        parts = parts + FieldModel(replace(sc, objects=(o,))).carriage_signal_v(xy)
+    inter = cs.Interaction(fm.centres_m[:, :2], fm.radius_m, [o.conductivity_s_per_m for o in sc.objects], fm.sigma_w,
+                           fm.depth_m)
+    corr = inter.correction(tips[:, 2:4], tips[:, 0], tips[:, 1]) * 2 * fm.k / fm.depth_m
+    np.testing.assert_allclose(parts + corr[:, 0] - corr[:, 1], batch, rtol=1e-10, atol=1e-16)
+    assert np.abs(corr[:, 0] - corr[:, 1]).max() > 0.05 * np.abs(batch).max()      # measured 9 %
+
+
+def test_the_interaction_is_reciprocal_and_fades_with_distance():
+    # swapping emitters and sensors leaves the interaction's four-terminal reading as it is (a check
+    # of the translations' signs and orders); two columns 0.4 m apart hardly interact (exp(-pi d / D))
+    ep, en = np.array([[0.02, 0.005, -0.03]]), np.array([[-0.03, 0.03, -0.06]])
+    sa, sb = np.array([0.0, -0.015, -0.05]), np.array([0.045, -0.02, -0.11])
+    for sig in ((3.5e7, 1e-13), (1.6e6, 0.3), (1e12, 1e12)):
+        inter = cs.Interaction([[0.03, 0.04], [-0.04, -0.035]], [0.012, 0.008], sig, SW, D)
+        fwd = inter.correction(np.stack([sa, sb])[None], ep, en)[0]
+        rev = inter.correction(np.stack([ep[0], en[0]])[None], sa[None], sb[None])[0]
+        assert abs(fwd[0] - fwd[1]) > 1e-4
+        assert abs((fwd[0] - fwd[1]) - (rev[0] - rev[1])) < 1e-9 * abs(fwd[0] - fwd[1])
+    near = cs.Interaction([[0.03, 0.0], [-0.04, 0.0]], [0.012, 0.008], (1e12, 1e12), SW, D)
+    far = cs.Interaction([[0.03, 0.0], [0.43, 0.0]], [0.012, 0.008], (1e12, 1e12), SW, D)
+    pts = np.array([[[0.0, 0.02, -0.05], [0.0, -0.02, -0.05]]])
+    e1, e2 = np.array([[-0.0, 0.05, -0.05]]), np.array([[0.06, -0.03, -0.05]])
+    a, b = near.correction(pts, e1, e2)[0], far.correction(pts, e1, e2)[0]
+    assert abs(b[0] - b[1]) < 1e-3 * abs(a[0] - a[1])
 
 
 def _one_column(columns: str, keep: str, box_mm: int = 200) -> str:
@@ -319,3 +341,26 @@ def test_the_series_stops_within_its_tolerance_and_as_the_estimate_says():
             assert ok and ok2 and abs(v - fine) < tol
             est = D * np.log(1 / tol) / (np.pi * 2 * gap)
             assert abs(n - est) < 0.15 * est + 2
+
+
+
+def test_several_columns_are_the_joint_bem(_cache):
+    """The map's brass and aluminium columns 69 mm apart, the carriage where the tips pass 3.5-8.5 mm
+    from the brass column's surface: the joint BEM (both columns in one solve) against the series
+    with their interaction, within 1.5 % of the BEM's largest reading (measured 0.5 %); each column
+    alone (single scattering) is off by up to 60 % of it there."""
+    keep = ("brass_16mm", "aluminium_24mm")
+    text = _one_column('columns = "series"', keep[0])
+    other = _one_column('columns = "series"', keep[1])
+    obj = "[[objects]]" + other.split("[[objects]]", 1)[1].split("[workspace]")[0]
+    both = text.replace("[workspace]", obj + "[workspace]", 1)
+    ser = FieldModel(parse_scene(both, source="s.toml"))
+    bem_fm = FieldModel(parse_scene(both.replace('columns = "series"', 'columns = "bem"'), source="b.toml"),
+                        bem_table=False)
+    xy = np.array([[-28.92, 3.82], [-25.67, 16.29], [-11.73, 27.96], [35.53, 16.72], [32.66, 20.07]]) * 1e-3
+    s, b = ser.carriage_signal_v(xy), bem_fm.carriage_signal_v(xy)
+    peak = np.abs(b).max()
+    assert np.abs(s - b).max() < 0.015 * peak
+    from dataclasses import replace
+    single = sum(FieldModel(replace(ser.scene, objects=(o,))).carriage_signal_v(xy) for o in ser.scene.objects)
+    assert np.abs(single - b).max() > 0.3 * peak
