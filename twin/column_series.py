@@ -477,6 +477,7 @@ class Interaction:
                 gam = (2 * np.cos(k * points[..., 2])[..., None, None] * k_orders(k * rp) / self._kve_a[n]
                        * np.exp(-k * (rp - a))[..., None])
             alpha = (alpha * phase_s).sum(axis=1).reshape(n_pose, -1)            # (N, Kc Q)
-            db = alpha @ self.W[n].T
+            # a few poses: einsum (BLAS's threads cost milliseconds a call on a busy machine); a batch: BLAS
+            db = np.einsum("nq,pq->np", alpha, self.W[n]) if n_pose < 32 else alpha @ self.W[n].T
             out += np.einsum("npq,nq->np", (gam * phase_p).reshape(n_pose, n_pts, -1), db).real
         return out
