@@ -22,7 +22,9 @@ c_n tables, double layers' included, in ``sphere_coef``), plus the amplifier's g
 direction, baseline and the field at the water's conductivity now (k, tensors, column strengths)
 are the instance's state, which the twin copies from the rig at each reading (the exact spheres'
 c_n with them). Not (yet): any other scene field model or object model, which :func:`covers`
-refuses by name.
+refuses by name: among them the columns' exact series (``[field] columns = "series"``,
+``column-series``), which needs K_0 and K_1 at every tip and mode and the columns' complex interaction
+matrices: the twin reads it through the Python callback (twin.column_series, compiled by numba).
 
 Fallback. If the library was not built (no compiler, a failed build), is hidden
 (``ELECTROLOCATION_NO_PLUGIN=1``), or does not match the running engine, the twin keeps the
