@@ -312,6 +312,12 @@ class ColumnSeries:
         self._series_s, self._series_q, self._series_k0 = s, q, k0
         self._series_tol = ABS_TOL_NOISE * scene.amplifier.input_noise_v
         self._series_sigma = np.array([o.conductivity_s_per_m for o in cols], float)
+        if len(cols) > 1 and not self.quadrature:          # the interaction at set-up: a bad layout refused first
+            try:
+                self._series_interaction(self._series_centres[0])
+            except ValueError as exc:
+                from electrolocation.models.scene import SceneError
+                raise SceneError(f"{scene.source}: [field] columns = \"series\": {exc}") from None
 
     def _series_columns(self, pts, ep, en, centres, out) -> None:
         """Add the series columns at ``centres`` (1 or n, Kc, 3) into ``out`` (n, P): each column's
@@ -349,7 +355,7 @@ class ColumnSeries:
             if len(cache) > 8:
                 cache.clear()
             cache[key] = Interaction(centres[:, :2], self._series_radius, self._series_sigma, self.sigma_w,
-                                     self.depth_m)
+                                     self.depth_m, names=[n for n, e in zip(self.names, self.is_series_column) if e])
         return cache[key]
 
 
@@ -357,6 +363,9 @@ class ColumnSeries:
 # interaction, from the tolerance of its terms relative to the single columns' (INTERACTION_TOL)
 INTERACTION_TOL = 1e-10
 INTERACTION_MAX_ORDER = 40
+# two columns nearer than this (surface to surface) are refused: the interaction would take more than
+# ln(1e10) D / (pi g) ~ 120 modes of (Kc (2 M + 1))^2 complex matrices (160 mm of water)
+INTERACTION_MIN_GAP_M = 0.01
 INTERACTION_CHUNK = 4000               # poses a block (memory: (poses, 2, Kc, 2 M + 1) complex arrays)
 
 
@@ -367,7 +376,7 @@ class Interaction:
     that the other columns cause (R the columns' reflections, T the translations between them, both
     in bases normalised at each column's surface)."""
 
-    def __init__(self, centres_xy, radii, sigmas, sigma_w: float, depth_m: float):
+    def __init__(self, centres_xy, radii, sigmas, sigma_w: float, depth_m: float, names=None):
         from scipy.special import comb, ive, kve
         c = np.asarray(centres_xy, float).reshape(-1, 2)
         a = np.asarray(radii, float)
@@ -377,10 +386,17 @@ class Interaction:
         dz = c[:, None, :] - c[None, :, :]
         d = np.hypot(dz[..., 0], dz[..., 1])
         off = ~np.eye(nc, dtype=bool)
-        gap = (d - a[:, None] - a[None, :])[off].min()
+        gaps = d - a[:, None] - a[None, :]
+        gap = gaps[off].min()
+        self.n_modes = int(math.ceil(math.log(1 / INTERACTION_TOL) * depth_m / (math.pi * max(gap, 1e-300))))
+        if gap < INTERACTION_MIN_GAP_M:
+            i, j = np.argwhere(off & (gaps == gap))[0]
+            ni, nj = (names[i], names[j]) if names is not None else (i, j)
+            raise ValueError(f"columns {ni!r} and {nj!r} are {gap * 1e3:.3g} mm apart (surface to surface), nearer than the "
+                             f"series' interaction serves ({INTERACTION_MIN_GAP_M * 1e3:.3g} mm: {self.n_modes} modes)")
         ratio = max(float(max(a[i], a[j]) / (d[i, j] - max(a[i], a[j]))) for i in range(nc) for j in range(nc) if i != j)
-        self.n_modes = int(math.ceil(math.log(1 / INTERACTION_TOL) * depth_m / (math.pi * gap)))
-        self.m_max = min(INTERACTION_MAX_ORDER, int(math.ceil(math.log(INTERACTION_TOL) / math.log(ratio))))
+        self.m_max = INTERACTION_MAX_ORDER if ratio >= 0.5 else \
+            min(INTERACTION_MAX_ORDER, int(math.ceil(math.log(INTERACTION_TOL) / math.log(ratio))))
         mq = np.arange(-self.m_max, self.m_max + 1)
         q = len(mq)
         chi2 = contrast_2d(sigmas, sigma_w)

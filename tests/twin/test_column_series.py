@@ -364,3 +364,9 @@ def test_several_columns_are_the_joint_bem(_cache):
     from dataclasses import replace
     single = sum(FieldModel(replace(ser.scene, objects=(o,))).carriage_signal_v(xy) for o in ser.scene.objects)
     assert np.abs(single - b).max() > 0.3 * peak
+
+
+def test_columns_too_near_each_other_are_refused_in_one_line():
+    text = _six('columns = "series"').replace("position_mm = [8, 4]", "position_mm = [-30, 38]")   # brass by aluminium
+    with pytest.raises(SceneError, match=r"'aluminium_24mm' and 'brass_16mm' are .* mm apart"):
+        FieldModel(parse_scene(text, source="six.toml"))
