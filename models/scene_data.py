@@ -327,7 +327,8 @@ class Scene:
     field_shapes: str = "dipole"
     field_spheres: str = "series"
     # and the vertical columns' ([field] columns, FIELD_COLUMNS): "dipole" the depth-resolved line
-    # dipoles, "bem" the boundary-element solve with the refined column mesh (docs/bem.md)
+    # dipoles, "bem" the boundary-element solve with the refined column mesh (docs/bem.md), "series"
+    # their exact series between the surface and floor (electrolocation.twin.column_series)
     field_columns: str = "dipole"
     # "target": the first object is a target to localise (Table I);
     # "map": the whole layout is a map the robot localises itself in (Table II).
