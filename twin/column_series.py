@@ -72,7 +72,7 @@ not scatter). So b = (1 - R T)^-1 R alpha, and the change from the single column
 W alpha with W_n = (1 - R T)^-1 R T R, one matrix a mode, built once per layout of the columns. The
 interaction's modes fall as exp(-k_n g), g the least gap between two columns' surfaces, and its orders as
 (a / (d - a))^m, so N = ln(1 / INTERACTION_TOL) D / (pi g) modes and M = ln(INTERACTION_TOL) /
-ln(max a / (d - a)) orders (the map: 30 modes, 18 orders, W 222 x 222 a mode). Tested against the
+ln(max a / (d - a)) orders (the map: 21 modes, 13 orders, W 162 x 162 a mode). Tested against the
 joint BEM of two columns (within 0.5 % of the peak where single scattering is off by 60 %) and for
 reciprocity. The line dipoles and the exact spheres take no interaction; a sphere and a column
 do not interact here either.
@@ -340,7 +340,8 @@ class ColumnSeries:
             p, a, b = pts[idx], ep[idx], en[idx]
             for s0 in range(0, len(p), INTERACTION_CHUNK):
                 sl = slice(s0, s0 + INTERACTION_CHUNK)
-                corr = inter.correction(p[sl], a[sl], b[sl])
+                corr = inter.correction_compiled(p[sl], a[sl], b[sl]) if len(p[sl]) < 32 else \
+                    inter.correction(p[sl], a[sl], b[sl])
                 if isinstance(idx, slice):
                     out[sl] += pref * corr
                 else:
@@ -360,8 +361,10 @@ class ColumnSeries:
 
 
 # Columns polarise each other (module docstring, "Several columns"): the modes and orders of the
-# interaction, from the tolerance of its terms relative to the single columns' (INTERACTION_TOL)
-INTERACTION_TOL = 1e-10
+# interaction, from the tolerance of its terms relative to the single columns' (INTERACTION_TOL).
+# 1e-7 of the map's 3.6 mV peak is 0.4 nV, a thousandth of the 0.3 uV input noise (1e-10 took 30
+# modes and 18 orders in the map, 3.2 times the work, for changes below 1e-7 of the peak)
+INTERACTION_TOL = 1e-7
 INTERACTION_MAX_ORDER = 40
 # two columns nearer than this (surface to surface) are refused: the interaction would take more than
 # ln(1e10) D / (pi g) ~ 120 modes of (Kc (2 M + 1))^2 complex matrices (160 mm of water)
@@ -452,6 +455,16 @@ class Interaction:
         self._kve_a = kve(am, kn * a[None, :, None])
         self._alpha0 = np.where(am == 0, 0.0, 1.0 / (2 * np.maximum(am, 1)))
 
+    def correction_compiled(self, points, ep, en, clearance: float = CLEARANCE_M) -> np.ndarray:
+        """:meth:`correction` by the compiled loop (a few poses: a twin's reading)."""
+        out = np.zeros(np.shape(points)[:2])
+        _interaction_poses(np.ascontiguousarray(points, dtype=float), np.ascontiguousarray(ep, dtype=float),
+                           np.ascontiguousarray(en, dtype=float), np.ascontiguousarray(self.centres),
+                           np.ascontiguousarray(self.radii), self.W, np.ascontiguousarray(self._ive_a),
+                           np.ascontiguousarray(self._kve_a), np.ascontiguousarray(self._alpha0, dtype=float),
+                           np.ascontiguousarray(self.orders), self.depth, clearance, out)
+        return out
+
     def correction(self, points, ep, en, clearance: float = CLEARANCE_M) -> np.ndarray:
         """(N, P) the bracket's change by the columns' interaction (module docstring), for the sensors
         ``points`` (N, P, 3) and the emitters ep, en (N, 3) (+1, -1)."""
@@ -497,3 +510,90 @@ class Interaction:
             db = np.einsum("nq,pq->np", alpha, self.W[n]) if n_pose < 32 else alpha @ self.W[n].T
             out += np.einsum("npq,nq->np", (gam * phase_p).reshape(n_pose, n_pts, -1), db).real
         return out
+
+
+@njit(nogil=True, fastmath=True, error_model="numpy")
+def _interaction_poses(points, ep, en, cxy, radii, w, ive_a, kve_a, alpha0, mq, depth, clearance, out):
+    """:meth:`Interaction.correction` as a compiled loop over poses (a twin's reading: no numpy call
+    per mode), the same terms: add the bracket's change into ``out`` (N, P)."""
+    n_pose, n_pts = points.shape[0], points.shape[1]
+    nc, q = cxy.shape[0], mq.shape[0]
+    m_max = (q - 1) // 2
+    n_modes = w.shape[0] - 1
+    ns = 2 + n_pts
+    rho = np.empty((ns, nc))
+    zz = np.empty(ns)
+    ph = np.empty((ns, nc, q), np.complex128)
+    kk = np.empty(m_max + 1)
+    alpha = np.empty(nc * q, np.complex128)
+    dbv = np.empty(nc * q, np.complex128)
+    for i in range(n_pose):
+        for t in range(ns):
+            if t == 0:
+                px, py, pz = ep[i, 0], ep[i, 1], ep[i, 2]
+            elif t == 1:
+                px, py, pz = en[i, 0], en[i, 1], en[i, 2]
+            else:
+                px, py, pz = points[i, t - 2, 0], points[i, t - 2, 1], points[i, t - 2, 2]
+            zz[t] = pz
+            for j in range(nc):
+                dx, dy = px - cxy[j, 0], py - cxy[j, 1]
+                rho[t, j] = max(math.hypot(dx, dy), radii[j] + clearance)
+                th = math.atan2(dy, dx)
+                sgn = -1.0 if t < 2 else 1.0               # sources e^{-i m th}, sensors e^{+i m th}
+                for k in range(q):
+                    ph[t, j, k] = complex(math.cos(sgn * mq[k] * th), math.sin(sgn * mq[k] * th))
+        for n in range(n_modes + 1):
+            kn = n * math.pi / depth
+            for k in range(nc * q):
+                alpha[k] = 0.0
+            for t in range(2):
+                sign = 1.0 if t == 0 else -1.0
+                cz = 1.0 if n == 0 else math.cos(kn * zz[t])
+                for j in range(nc):
+                    a = radii[j]
+                    r = rho[t, j]
+                    if n > 0:
+                        x = kn * r
+                        kk[0] = _k0e(x)
+                        if m_max > 0:
+                            kk[1] = _k1e(x)
+                        for m in range(1, m_max):
+                            kk[m + 1] = kk[m - 1] + (2.0 * m / x) * kk[m]
+                        damp = math.exp(-kn * (r - a))
+                    for k in range(q):
+                        am = abs(mq[k])
+                        if n == 0:
+                            v = alpha0[k] * (a / r) ** am
+                        else:
+                            v = cz * kk[am] * ive_a[n, j, k] * damp
+                        alpha[j * q + k] += sign * v * ph[t, j, k]
+            wn = w[n]
+            for row in range(nc * q):
+                acc_c = 0.0j
+                for c in range(nc * q):
+                    acc_c += wn[row, c] * alpha[c]
+                dbv[row] = acc_c
+            for p in range(n_pts):
+                t = 2 + p
+                cz = 1.0 if n == 0 else 2.0 * math.cos(kn * zz[t])
+                acc = 0.0
+                for j in range(nc):
+                    a = radii[j]
+                    r = rho[t, j]
+                    if n > 0:
+                        x = kn * r
+                        kk[0] = _k0e(x)
+                        if m_max > 0:
+                            kk[1] = _k1e(x)
+                        for m in range(1, m_max):
+                            kk[m + 1] = kk[m - 1] + (2.0 * m / x) * kk[m]
+                        damp = math.exp(-kn * (r - a))
+                    for k in range(q):
+                        am = abs(mq[k])
+                        if n == 0:
+                            g = (a / r) ** am
+                        else:
+                            g = cz * kk[am] / kve_a[n, j, k] * damp
+                        acc += (g * ph[t, j, k] * dbv[j * q + k]).real
+                out[i, p] += acc

@@ -370,3 +370,15 @@ def test_columns_too_near_each_other_are_refused_in_one_line():
     text = _six('columns = "series"').replace("position_mm = [8, 4]", "position_mm = [-30, 38]")   # brass by aluminium
     with pytest.raises(SceneError, match=r"'aluminium_24mm' and 'brass_16mm' are .* mm apart"):
         FieldModel(parse_scene(text, source="six.toml"))
+
+
+def test_the_compiled_interaction_is_the_numpy_one():
+    # a twin's reading takes the compiled loop, a batch numpy's: the same terms
+    sc = parse_scene(_six('columns = "series"'), source="six.toml")
+    fm = FieldModel(sc)
+    inter = fm._series_interaction(fm._series_centres[0])
+    xy = np.random.default_rng(5).uniform(-0.1, 0.1, (12, 2))
+    tips = fm._tip_offsets[None] + np.c_[xy, np.zeros(len(xy))][:, None]
+    a = inter.correction(tips[:, 2:4], tips[:, 0], tips[:, 1])
+    b = inter.correction_compiled(tips[:, 2:4], tips[:, 0], tips[:, 1])
+    np.testing.assert_allclose(b, a, rtol=1e-10, atol=1e-12 * np.abs(a).max())
