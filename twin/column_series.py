@@ -285,6 +285,10 @@ def series(points, ep, en, centres, radius, chi2, s_tab, q_tab, k0a_tab, k, dept
     return bad
 
 
+_INTERACTIONS: dict = {}       # the layouts' Interaction, per process (ColumnSeries._series_interaction)
+_TABLES: dict = {}             # the columns' tables, per process (ColumnSeries._setup_series_columns)
+
+
 class ColumnSeries:
     """The columns read by their exact series (``[field] columns = "series"``): their tables and the
     compiled sum, read from the FieldModel's attributes (``is_series_column``, ``radius_m``,
@@ -303,12 +307,14 @@ class ColumnSeries:
         s, q, k0 = np.zeros((len(cols), n_max + 1, m_max + 1)), np.zeros((len(cols), n_max + 1, m_max + 2)), \
             np.ones((len(cols), n_max + 1))
         for j, o in enumerate(cols):
+            key = (o.radius_m, o.conductivity_s_per_m, self.sigma_w, self.depth_m, n_max, m_max)
+            if key not in _TABLES:
+                if len(_TABLES) > 32:
+                    _TABLES.clear()
+                _TABLES[key] = column_table(*key)
+            s_j, q[j], k0[j] = _TABLES[key]
             if not self.quadrature:
-                s[j], q[j], k0[j] = column_table(o.radius_m, o.conductivity_s_per_m, self.sigma_w, self.depth_m,
-                                                 n_max, m_max)
-            else:
-                _, q[j], k0[j] = column_table(o.radius_m, o.conductivity_s_per_m, self.sigma_w, self.depth_m,
-                                              n_max, m_max)
+                s[j] = s_j
         self._series_s, self._series_q, self._series_k0 = s, q, k0
         self._series_tol = ABS_TOL_NOISE * scene.amplifier.input_noise_v
         self._series_sigma = np.array([o.conductivity_s_per_m for o in cols], float)
@@ -350,14 +356,15 @@ class ColumnSeries:
     def _series_interaction(self, centres) -> "Interaction":
         """The :class:`Interaction` of the series columns at ``centres`` (Kc, 3), built once per layout
         (a twin passes the same centres every reading; a trial's placement moves them)."""
-        key = np.ascontiguousarray(centres[:, :2]).tobytes()
-        cache = self.__dict__.setdefault("_series_interactions", {})
-        if key not in cache:
-            if len(cache) > 8:
-                cache.clear()
-            cache[key] = Interaction(centres[:, :2], self._series_radius, self._series_sigma, self.sigma_w,
-                                     self.depth_m, names=[n for n, e in zip(self.names, self.is_series_column) if e])
-        return cache[key]
+        key = (np.ascontiguousarray(centres[:, :2]).tobytes(), self._series_radius.tobytes(),
+               self._series_sigma.tobytes(), float(self.sigma_w), float(self.depth_m), INTERACTION_TOL)
+        if key not in _INTERACTIONS:          # per process: a table's trials build a FieldModel each
+            if len(_INTERACTIONS) > 8:
+                _INTERACTIONS.clear()
+            _INTERACTIONS[key] = Interaction(centres[:, :2], self._series_radius, self._series_sigma, self.sigma_w,
+                                             self.depth_m,
+                                             names=[n for n, e in zip(self.names, self.is_series_column) if e])
+        return _INTERACTIONS[key]
 
 
 # Columns polarise each other (module docstring, "Several columns"): the modes and orders of the
