@@ -42,8 +42,8 @@ image in the circle,
 
     phi_sc,0 = I / (2 pi sigma_w D) chi2 ln |1 - t e^{i dtheta}|,  t = a^2 / (rho_s rho),
 
-whose first order -chi2 a^2 E_h . r_h / ... is the 2-D dipole chi2 a^2 E_h . r_h / rho^2 of the
-line-dipole model (twin.field_columns) in the field of the n = 0 mode. The scattered potential at
+whose first order in t, -chi2 t cos(dtheta), is the 2-D dipole chi2 a^2 E_h . r_h / rho^2 of the
+line-dipole model (twin.field_columns) in the field E_h of the n = 0 mode (the depth-averaged field). The scattered potential at
 the sensor (rho, theta, z) is therefore
 
     phi_sc = I / (2 pi sigma_w D) { chi2 ln|1 - t e^{i dtheta}|
