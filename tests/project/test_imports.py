@@ -15,11 +15,12 @@ EXEMPT = ("lab/commands/", "lab/cli.py", "lab/args.py", "lab/profiles.py")
 # Gymnasium, Dask, progress bars, the serial port, scipy's submodules, numba
 LAZY_LIBRARIES = {"matplotlib", "trimesh", "mujoco", "rerun", "gymnasium", "dask", "distributed",
                   "tqdm", "serial", "scipy", "numba", "PIL", "pyarrow", "psutil"}
-# our modules that load numba (the compiled loops; the boundary-element solve, needed only by a
+# our modules that load numba (the compiled loops, the columns' series loops; the boundary-element solve, needed only by a
 # scene with [field] shapes/spheres = "bem"), MuJoCo (the twin) or rerun's viewer and servers
 LAZY_OURS = {
     "electrolocation.estimator.kernels", "electrolocation.estimator.filter_kernels",
-    "electrolocation.twin.field_kernels", "electrolocation.twin.bem", "electrolocation.twin.sim",
+    "electrolocation.twin.field_kernels", "electrolocation.twin.column_kernels", "electrolocation.twin.bem",
+    "electrolocation.twin.sim",
     "electrolocation.twin.render", "electrolocation.twin.plugin", "electrolocation.lab.rerun_scene",
     "electrolocation.lab.web",
 }

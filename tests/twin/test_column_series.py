@@ -11,6 +11,7 @@ import pytest
 from scipy.special import iv, ive, ivp, kv, kve
 
 from electrolocation.models.scene import SceneError, load_scene, parse_scene
+from electrolocation.twin import column_kernels as ck
 from electrolocation.twin import column_series as cs
 from electrolocation.twin.field import FieldModel, field_metadata, object_models
 
@@ -23,7 +24,7 @@ def _scattered(a, sigma_t, ep, en, pts, depth=D, clearance=0.0, tol=1e-16):
     ``en`` (k = 1), one column of radius ``a`` on the z axis."""
     s, q, k0 = cs.column_table(a, sigma_t, SW, depth)
     out = np.zeros((1, len(pts)))
-    bad = cs.series(np.asarray(pts, float)[None], np.asarray(ep, float)[None], np.asarray(en, float)[None],
+    bad = ck.series(np.asarray(pts, float)[None], np.asarray(ep, float)[None], np.asarray(en, float)[None],
                     np.zeros((1, 1, 3)), np.array([a]), cs.contrast_2d([sigma_t], SW), s[None], q[None], k0[None],
                     1.0, depth, clearance, tol, out)
     assert bad == 0
@@ -336,8 +337,8 @@ def test_the_series_stops_within_its_tolerance_and_as_the_estimate_says():
     for gap in (0.005, 0.04):
         r = a + gap
         for tol in (1e-6, 1e-10):
-            v, ok, n, _ = cs._pair(r, 0.0, -0.05, r, 0.7, -0.05, a, chi2, s, q, k0, D, tol)
-            fine, ok2, _, _ = cs._pair(r, 0.0, -0.05, r, 0.7, -0.05, a, chi2, s, q, k0, D, tol * 1e-6)
+            v, ok, n, _ = ck._pair(r, 0.0, -0.05, r, 0.7, -0.05, a, chi2, s, q, k0, D, tol)
+            fine, ok2, _, _ = ck._pair(r, 0.0, -0.05, r, 0.7, -0.05, a, chi2, s, q, k0, D, tol * 1e-6)
             assert ok and ok2 and abs(v - fine) < tol
             est = D * np.log(1 / tol) / (np.pi * 2 * gap)
             assert abs(n - est) < 0.15 * est + 2
