@@ -102,10 +102,11 @@ geometrically with ratio r = exp(-pi (rho_s + rho - 2 a) / D), however the depth
 cos(k_n z) cos(k_n z_s) does not decay, and with source and sensor at the same depth (the
 electrodes all are) it is cos^2 >= 0, every term of one sign, the slowest case; the series then needs
 about D ln(1 / tol) / (pi (rho_s + rho - 2 a)) terms (the map's 160 mm water, a relative 1e-12:
-both tips 40 mm from a column's surface 17 modes and at most 10 orders, 20 mm 35 and 14, 5 mm 144
-and 39, at the clearance CLEARANCE_M = 1 mm 740 and 165; the estimate within 10 %,
-tests/twin/test_column_series.py). It stops when the bound on the rest of the terms (2 B_n r / (1 - r), B_n the m-sum of absolute
-terms) is below the tolerance. The tolerance is absolute: ABS_TOL_NOISE of the scene's input noise
+both tips 40 mm from a column's surface 17 modes and at most 11 orders, 20 mm 35 and 16, 5 mm 148
+and 46, at the clearance CLEARANCE_M = 1 mm 782 and 207 (the map's aluminium column); the estimate
+within 15 %, tests/twin/test_column_series.py). It stops when the bound on the rest of the terms
+(2 B_n r / (1 - r), B_n the m-sum of absolute terms) is below the tolerance and k_n (rho_s + rho -
+2 a) >= 1 (past the modes that do not yet decay). The loops are compiled (twin.column_kernels). The tolerance is absolute: ABS_TOL_NOISE of the scene's input noise
 per (emitter, sensor, column) term, as the exact spheres' (twin.sphere). Tested against the brute-
 force image sum of the slab at the column's surface (the boundary conditions), the limits, the 2-D
 closed form, reciprocity and the joint BEM (tests/twin/test_column_series.py).
