@@ -1,4 +1,5 @@
-"""Build the field sensor's MuJoCo engine plugin (twin/plugin/field_sensor.c) at ``pip install``.
+"""Build the field sensor's MuJoCo engine plugin (twin/plugin/field_sensor.c, with the boundary-element
+objects' carriage table in twin/plugin/bem_sensor.c) at ``pip install``.
 
 Everything else about the package is in pyproject.toml; this file only adds the one optional
 C extension. Why a plain setuptools extension and not scikit-build-core: the plugin is one C
@@ -77,7 +78,8 @@ class OptionalBuildExt(build_ext):
 setup(
     ext_modules=[Extension(
         "electrolocation.twin._field_plugin",
-        sources=["twin/plugin/field_sensor.c"],
+        sources=["twin/plugin/field_sensor.c", "twin/plugin/bem_sensor.c"],
+        depends=["twin/plugin/bem_sensor.h"],
         # portable flags (no -march=native, which measured 1.6x on the 200-object lattice's sums but
         # makes a wheel or a shared install fail on an older CPU); IEEE arithmetic (no -ffast-math:
         # the terms are summed in the order the Python path sums them)

@@ -81,6 +81,9 @@ def available(backend) -> tuple[bool, str]:
         return False, "not a MuJoCo twin backend"
     if twin.sensor_path != "plugin":
         return False, f"the twin's field sensor is the Python callback ({twin.sensor_path_reason})"
+    if twin._bem_fill:
+        return False, ("the twin's boundary-element objects: the plugin reads their carriage table only, and "
+                       "the poses off it are read by the Python path, which a native batch cannot call")
     if twin.sensors_every_step:
         return False, "the twin evaluates its sensors at every step"
     return True, ""

@@ -21,8 +21,16 @@ c_n tables, double layers' included, in ``sphere_coef``), plus the amplifier's g
 (backlash, lead error, screw wobble) and sensor misalignment are attributes, its last move's
 direction, baseline and the field at the water's conductivity now (k, tensors, column strengths)
 are the instance's state, which the twin copies from the rig at each reading (the exact spheres'
-c_n with them). Not (yet): any other scene field model or object model, which :func:`covers`
-refuses by name.
+c_n with them). Boundary-element objects (``[field] spheres / shapes / columns = "bem"``): their carriage table
+(``CarriageTable``: the values, NaN nodes apart as ``bem_nan`` indices, the grid's origin and steps,
+the tips' offsets, the objects' set-up centres) travels as numerics and ``twin/plugin/bem_sensor.c``
+reads it in ``bem_table._table_point``'s operations (Keys cubic convolution, the bilinear fallback
+by a NaN node); where the table does not serve a pose (an object moved, the tips out of the
+carriage's rigid pattern, off the grid, a NaN reading: FieldModel's direct solves) the plugin
+reads NaN and :class:`electrolocation.twin.sim.Twin` reads that pose by the Python path. Not
+(yet): any other scene field model or object model, the bem objects with the rig's imperfections
+(misaligned sensors are off the table at every reading; the drifting water is a new table), which
+:func:`covers` refuses by name.
 
 Fallback. If the library was not built (no compiler, a failed build), is hidden
 (``ELECTROLOCATION_NO_PLUGIN=1``), or does not match the running engine, the twin keeps the
@@ -53,7 +61,7 @@ _LIB_STEM = "_field_plugin"
 FIELD_MODELS = ("dipole", "exact")
 # the objects' models (twin.field.object_models) the plugin computes, whatever the scene's field model
 OBJECT_MODELS = ("dipole", "sphere-far-dipole", "sphere-series", "column-line-dipoles", "ellipsoid-dipole",
-                 "mesh-ellipsoid-dipole")
+                 "mesh-ellipsoid-dipole", "bem")
 
 _log = logging.getLogger(__name__)
 _state: dict = {}      # {"loaded": bool, "reason": str, "warned": bool}
@@ -130,9 +138,15 @@ def covers(scene, rig=None) -> tuple[bool, str]:
         # under the exact model a near sphere takes its series (and the tank's reflections to
         # convergence: add_spheres); every other object (far spheres, ellipsoids, meshes, columns)
         # keeps its dipole model; an object model the plugin has not got keeps the callback
-        lacking = sorted({m for m in object_models(scene) if m not in OBJECT_MODELS})
+        models = object_models(scene)
+        lacking = sorted({m for m in models if m not in OBJECT_MODELS})
         if lacking:
             return False, f"the exact field's {', '.join(lacking)} objects are not in the plugin yet"
+        if "bem" in models and rig is not None and rig.active:
+            # the plugin carries the set-up's carriage table only: misaligned sensors are off its rigid
+            # pattern (direct solves every reading), and the drifting water is a new table per 1e-4
+            return False, ("boundary-element objects with the rig's imperfections: the misaligned sensors' "
+                           "direct solves and the drifting water's tables are not in the plugin yet")
     if scene.amplifier.detector == "quadrature" and (rig is not None and rig.active):
         # the misaligned sensors' share of the emitters' own potential is in phase (the water is
         # resistive): the plugin adds it, the quadrature output has none (FieldModel.potential_difference_v)
@@ -168,10 +182,11 @@ def configure_spec(spec: mujoco.MjSpec, scene, field, electronics, *, signal_sen
     carriage error and sensor misalignment (its drifting water, baseline and last move's
     direction are the plugin's state, which the twin keeps up to date: :func:`sync_rig`)."""
 
-    solid_words, column_words, sphere_words = [], [], []
-    for o, series in zip(scene.objects, field.is_exact_sphere):
+    solid_words, column_words, sphere_words, bem_words = [], [], [], []
+    for o, series, on_bem in zip(scene.objects, field.is_exact_sphere, field.is_bem):
         word = ("geom:" if o.group is not None else "body:") + mjcf.object_body_name(o.name)
-        (column_words if o.shape == "cylinder" else sphere_words if series else solid_words).append(word)
+        (bem_words if on_bem else column_words if o.shape == "cylinder" else sphere_words if series
+         else solid_words).append(word)
     tensors = field.tensors[field.is_dipole_solid].reshape(-1)                 # (Ks, 3, 3) row-major
     cols = np.stack([field._column_strength, field._column_radius], axis=1).reshape(-1)
     gl = np.concatenate([field_mod._GL_X, field_mod._GL_W])
@@ -182,6 +197,18 @@ def configure_spec(spec: mujoco.MjSpec, scene, field, electronics, *, signal_sen
                    ("sphere_group", np.concatenate([field._group[0], field._group[1]]))]
         if field._walls is not None:       # [tank] side_walls: the walls' images (field_kernels.spheres' walls)
             arrays.append(("sphere_walls", np.asarray(field._walls, float).reshape(-1)))
+    if bem_words:           # the boundary-element objects' carriage table (twin/plugin/bem_sensor.c)
+        table = field._bem_table
+        if table is None:
+            raise ValueError("the field sensor plugin reads boundary-element objects from their carriage table: "
+                             "the FieldModel was built without it (bem_table=False)")
+        nx, ny = table.values_v.shape
+        arrays += [("bem_centres", field._bem_centres.reshape(-1)), ("bem_offsets", field._tip_offsets.reshape(-1)),
+                   ("bem_grid", np.array([table.x_m[0], table.y_m[0], table._hx, table._hy, nx, ny], float)),
+                   # the NaN nodes (poses too near an object) as their flat indices and 0 in the table:
+                   # MuJoCo's XML reader warns at a NaN
+                   ("bem_table", np.nan_to_num(table.values_v.reshape(-1), nan=0.0)),
+                   ("bem_nan", np.flatnonzero(np.isnan(table.values_v.reshape(-1))).astype(float))]
     for name, data in arrays:
         if len(data):
             spec.add_numeric(name=DATA_PREFIX + name, data=[float(v) for v in data], size=len(data))
@@ -194,6 +221,8 @@ def configure_spec(spec: mujoco.MjSpec, scene, field, electronics, *, signal_sen
         "sites": " ".join(mjcf.ELECTRODE_SITES), "solids": " ".join(solid_words),
         "columns": " ".join(column_words), "data": DATA_PREFIX,
     }
+    if bem_words:
+        inst.config = dict(inst.config, bem=" ".join(bem_words))
     if sphere_words:
         inst.config = dict(inst.config, spheres=" ".join(sphere_words), series=" ".join(
             [str(field._sphere_coef.shape[1] - 1), str(int(field._g1)), str(int(field._g2)),

@@ -141,6 +141,10 @@ class Twin:
         self._plugin_state_view = self.data.plugin_state       # views of MjData's buffers, fixed for its life
         self._sensordata = self.data.sensordata
         self._rig_active = rig is not None and rig.active
+        # the plugin reads boundary-element objects from their carriage table only and leaves NaN
+        # where it does not serve the pose (moved objects, off the grid, a stencil by an object):
+        # sense() reads those poses by the Python path (twin/plugin/bem_sensor.c)
+        self._bem_fill = bool(use_plugin and self.field.has_bem)
         self._synced_field = None          # the rig's FieldModel last copied into the plugin's state
         m = self.model
         obj = mujoco.mjtObj
@@ -335,6 +339,8 @@ class Twin:
             finally:
                 opt.disableflags = flags
             sd = self._sensordata
+            if self._bem_fill and sd[self._sig_adr] != sd[self._sig_adr]:
+                self._fill_sensors(d)
             return float(sd[self._sig_adr]), float(sd[self._out_adr])
         previous = mujoco.get_mjcb_sensor()
         if previous is not _dispatch:

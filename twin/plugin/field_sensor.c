@@ -37,6 +37,8 @@
 //               carriage_error  backlash [m], lead error [m/m], screw wobble [m], screw lead [m],
 //                               the wobble's phases on x and y [rad]
 //               misalignment    sensor a's offset along +x less sensor b's [m]
+//               bem     the boundary-element objects, "body:NAME" / "geom:NAME" (absent: none):
+//                       their carriage table, bem_sensor.c (its numerics are described there)
 //   numerics    <data>solid_tensors   9 per solid: the row-major polarisation tensor A [m^3]
 //               <data>column_params   2 per column: q factor chi2 a^2 / 2 [m^2], radius a [m]
 //               <data>gauss_legendre  2 Q: Q nodes on [-1, 1], then their Q weights
@@ -66,6 +68,8 @@
 
 #include <mujoco/mujoco.h>
 
+#include "bem_sensor.h"   // the boundary-element objects' carriage table
+
 #define PLUGIN_NAME "electrolocation.field"
 // plugin_state: [gain, rail, last move's direction x, y, baseline, k, tensors (9 per solid),
 // column strengths (1 per column), spheres' c_n (N + 1 each), max |c_n| (1 each)]; the field part
@@ -76,7 +80,7 @@ static const mjtNum kEmpty[1] = {0.0};
 static const char* const kAttributes[] = {"k", "depth", "images", "gain", "rail",
                                           "sites", "solids", "columns", "data",
                                           "rig", "joints", "carriage_error", "misalignment",
-                                          "spheres", "series", "walls"};
+                                          "spheres", "series", "walls", "bem"};
 
 typedef struct {
   mjtNum k, depth;        // k: the configured value (the state's is the one in use)
@@ -117,6 +121,7 @@ typedef struct {
   mjtNum *zq, *wq, *qx, *qy;   // (2 nq) column nodes
   mjtNum *cx, *cy, *cz;   // (nsolid) the solids' centres now
   mjtNum* term;           // (max(nsolid, 2 nq)) one sensor's terms before their sum
+  BemTable* bem;          // the boundary-element objects' table (bem_sensor.c), NULL: none
 } FieldData;
 
 // ------------------------------------------------------------------------------ configuration
@@ -218,6 +223,7 @@ static void free_data(FieldData* f) {
   free(f->cy);
   free(f->cz);
   free(f->term);
+  bem_free(f->bem);
   free(f);
 }
 
@@ -413,6 +419,10 @@ static FieldData* create(const mjModel* m, int instance) {
   }
   int nfound = 0;
   f->sensor_adr[0] = f->sensor_adr[1] = -1;
+  if (bem_create(m, instance, prefix, &f->bem)) {
+    free_data(f);
+    return NULL;
+  }
   for (int j = 0; j < m->nsensor; j++) {
     if (m->sensor_type[j] == mjSENS_PLUGIN && m->sensor_plugin[j] == instance) {
       if (nfound >= 2) {
@@ -852,6 +862,7 @@ static void compute(const mjModel* m, mjData* d, int instance, int capability_bi
   if (f->nsphere) add_spheres(f, d, st, tips[0], tips[1], pts, out);
   if (f->ncolumn) add_columns(f, d, st, tips[0], tips[1], pts, out);
   mjtNum signal = out[0] - out[1];
+  if (f->bem) signal += bem_signal(f->bem, d, (const mjtNum(*)[3])tips);   // NaN: not on the table
   if (f->rig) signal += potential_difference(f, st[S_K], tips[2], tips[3], tips[0], tips[1]) + st[S_BASELINE];
   mjtNum v = st[S_GAIN] * signal, rail = st[S_RAIL];
   if (v == v) v = v < -rail ? -rail : (v > rail ? rail : v);   // np.clip, NaN kept
