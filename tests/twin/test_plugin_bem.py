@@ -275,3 +275,24 @@ def test_what_the_plugin_does_not_carry_is_refused_by_name(sphere_twins):
     assert not ok and "boundary-element objects" in why
     # and without bem objects the same scene is the plugin's (the refusal is the bem objects')
     assert plugin.covers(replace(sc, field_spheres="series"), rig)[0]
+
+
+def test_export_command_writes_the_bem_scene_with_its_table(sphere_twins, tmp_path):
+    """``electrolocate export SCENE --out DIR`` of a bem scene file: the MJCF it writes carries the
+    table and compiles with the live sensor, whose reading at the home pose is FieldModel's."""
+    from tests.helpers import cli
+    sc, a, b = sphere_twins
+    scene_file = tmp_path / "bem-sphere.toml"
+    scene_file.write_text(sphere_text(), encoding="utf-8")
+    code, out, err = cli(None, "export", str(scene_file), "--out", str(tmp_path / "out"), "--at", "5,-4")
+    assert code == 0, err
+    xml = next((tmp_path / "out").glob("*.xml"))
+    m = mujoco.MjModel.from_xml_path(str(xml))
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 0)
+    mujoco.mj_forward(m, d)
+    assert np.allclose(d.qpos[:2], [0.005, -0.004])
+    sites = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, n) for n in ("emitter_pos", "emitter_neg", "sensor_a",
+                                                                          "sensor_b")]
+    want = a.field.tips_signal_v(np.ascontiguousarray(d.site_xpos[sites]), np.array([sc.objects[0].position_m]))
+    assert float(d.sensordata[0]) == pytest.approx(want, rel=1e-12, abs=0.0) and want != 0.0
