@@ -63,7 +63,7 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
         max_episode_steps: readings before truncation (Gymnasium's ``make_vec`` passes the id's 35);
             ``max_steps`` is the same (the single environment's name); the two must agree if both are given.
         The rest: :class:`LocaliseEnv`'s (``scene``, ``task``, ``image``, ``config``, ``n_particles``,
-            ``observation``, ``reward``, ``paper_filter``, ``ideal``, ``image_seed``).
+            ``observation``, ``reward``, ``paper_filter``, ``ideal``, ``image_seed``, ``off_grid_table_mm``).
     """
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
@@ -72,7 +72,7 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
                  config=None, n_particles: int | None = None, observation: str = "belief", reward="logdet", max_steps: int | None = None,
                  max_episode_steps: int | None = None, paper_filter: bool | None = None, ideal: bool = False,
                  image_seed: int = 0, gain_switching=False, render_mode: str | None = None,
-                 autoreset_mode="next-step"):
+                 autoreset_mode="next-step", off_grid_table_mm: float | None = None):
         n = int(num_envs)
         modes = {"next-step": AutoresetMode.NEXT_STEP, "disabled": AutoresetMode.DISABLED}
         mode = getattr(autoreset_mode, "value", autoreset_mode)
@@ -94,7 +94,8 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
             raise ValueError(f"BatchLocaliseEnv: max_steps {max_steps} and max_episode_steps {max_episode_steps} differ")
         steps = max_steps if max_steps is not None else max_episode_steps
         kw = dict(task=task, backend="model", config=config, n_particles=n_particles, observation=observation, reward=reward,
-                  paper_filter=paper_filter, ideal=ideal, image_seed=image_seed, belief_bound=False, compiled=True)
+                  paper_filter=paper_filter, ideal=ideal, image_seed=image_seed, belief_bound=False, compiled=True,
+                  off_grid_table_mm=off_grid_table_mm)
         if steps is not None:
             kw["max_steps"] = int(steps)
         first = LocaliseEnv(scene, image=image, **kw)
@@ -218,23 +219,15 @@ class BatchLocaliseEnv(gym.vector.VectorEnv):
             n_used[j] = used
             pf = env._pf
             pf.n_nan += len(z) - used
-            if pf.resampler == "multinomial":    # the draws of the single environment's step, in its order
-                pf.rng.random(out=u[j])
-            else:
-                u[j] = pf._uniforms()
-            noise[j] = pf._jitter_draws()
+            # the draws of the single environment's step, numpy's in its order (drawn in compiled code)
+            filter_kernels.draw_resampling(pf.rng, pf.resampler == "systematic", float(pf.jitter_m), u[j], noise[j])
         if k:
-            rel = self.particles[idx] - here[:, None, :]
             pf0 = self.envs[0]._pf
-            if pf0.smooth:
-                ave, var, gsq = self.image.lookup_gradient_sq(rel.reshape(-1, 2))
-            else:
-                (ave, var), gsq = self.image.lookup(rel.reshape(-1, 2)), np.zeros(k * m)
             parts, log_w = np.ascontiguousarray(self.particles[idx]), np.ascontiguousarray(self.log_w[idx])
+            ave, var, gsq = filter_kernels.lookup_sq(self.image, parts, here)    # gsq unused without smoothing
             hist = np.zeros((k, HIST_CELLS, HIST_CELLS))
             mom, flags, stats, _ = filter_kernels.step(
-                np.ascontiguousarray(ave, dtype=float).reshape(k, m), np.array(var, dtype=float).reshape(k, m),
-                np.ascontiguousarray(gsq, dtype=float).reshape(k, m), log_w, parts, np.ones(k, np.bool_), sums, counts,
+                ave, var, gsq, log_w, parts, np.ones(k, np.bool_), sums, counts,
                 rail=rail, jitter_sq=pf0.jitter_m ** 2, smooth=pf0.smooth,
                 temper_sigma=-1.0 if pf0.temper_sigma is None else float(pf0.temper_sigma),
                 ess_min_frac=pf0.ess_min_frac, resample=True, u=u, noise=noise, box=self._box, carriages=here,
