@@ -24,6 +24,15 @@ Off-grid policy (a sensor-frame point outside the recorded grid):
   central difference, and a ``value_and_slope_point`` method, the same at one point in scalars). The physics layer builds it from the image's scene
   (``electrolocation.twin.images``: ``model_image`` and ``load_image``); the estimator itself
   never imports the physics.
+* ``"model"`` with the model tabulated (:meth:`ElectricImage.with_off_grid_table`, opt-in: the
+  ``off_grid_table_mm`` setting): the model's ave and var computed once at the nodes of a regular
+  grid over a given reach (:class:`OffGridTable`) and interpolated bilinearly between them, the
+  model itself beyond the reach; the slopes stay the model's own where it gives them
+  (``value_and_slope``; else central differences, now of the table). Speed only: an exact sphere's
+  series costs microseconds a point, and most of a broad cloud is off the grid. Approximate: the
+  bilinear error of a smooth far field (at 1 mm nodes about 5e-4 V at worst for the large Delrin
+  sphere, a thousandth of its 0.4 V noise sd; tests/estimator/test_image.py holds a table to its
+  closed-form bound).
 
 Variance floor: every variance returned is at least ``var_floor_frac`` (0.5)
 times the baseline variance, and at least ``1e-8`` V^2. Ten readings per cell
@@ -31,10 +40,16 @@ give a variance estimate that can be several times too small by chance, and a
 saturated cell has almost none; an over-confident cell would veto the truth.
 """
 
+# Over 500 lines: the image, its lookups, its two off-grid policies and the off-grid table, which
+# ElectricImage builds (with_off_grid_table) and the compiled filter reads attribute by attribute
+# (estimator.filter_kernels.lookup_sq); whether an image fits a scene is estimator.image_scene.
+
 from __future__ import annotations
 
 import functools
+import hashlib
 import math
+import pickle
 import zipfile
 import zlib
 from collections.abc import Callable
@@ -58,6 +73,76 @@ def _per_point(values, shape) -> np.ndarray:
     of it (ValueError if it cannot be broadcast)."""
     v = np.asarray(values, float)
     return np.ascontiguousarray(v if v.shape == shape else np.broadcast_to(v, shape))
+
+
+class OffGridTable:
+    """An off-grid model (a callable of (N, 2) sensor-frame points giving ave and var) tabulated at
+    the nodes ``x_m`` x ``y_m`` of a regular grid and interpolated bilinearly there
+    (:func:`electrolocation.estimator.kernels.bilinear`), the model itself at points beyond the
+    nodes; every other attribute (``value_and_slope``, ``value_and_slope_point``: the exact slopes)
+    is the model's. The module docstring says when it is used and how close it is."""
+
+    def __init__(self, model: Callable, x_m, y_m):
+        x, y = np.asarray(x_m, float), np.asarray(y_m, float)
+        if len(x) < 2 or len(y) < 2 or not (np.allclose(np.diff(x), x[1] - x[0]) and np.allclose(np.diff(y), y[1] - y[0])):
+            raise ImageError("OffGridTable: the nodes must be two evenly spaced axes of at least 2 points each")
+        self.model, self.x_m, self.y_m = model, x, y
+        nodes = np.stack(np.meshgrid(x, y, indexing="ij"), axis=-1).reshape(-1, 2)
+        ave, var = (np.asarray(v, float) for v in model(nodes))
+        self.tables = np.ascontiguousarray(np.stack([_per_point(ave, (len(nodes),)), _per_point(var, (len(nodes),))])
+                                           .reshape(2, len(x), len(y)))
+        self._grid = (float(x[0]), float((x[-1] - x[0]) / (len(x) - 1)), float(y[0]),
+                      float((y[-1] - y[0]) / (len(y) - 1)))
+        self._edges = np.array([x[0], x[-1], y[0], y[-1]], float)
+
+    def covers(self, x_lo, x_hi, y_lo, y_hi) -> bool:
+        """Whether the nodes span the box [x_lo, x_hi] x [y_lo, y_hi] [m]."""
+        return bool(self.x_m[0] <= x_lo and self.x_m[-1] >= x_hi and self.y_m[0] <= y_lo and self.y_m[-1] >= y_hi)
+
+    def __call__(self, rel_xy_m) -> tuple[np.ndarray, np.ndarray]:
+        from electrolocation.estimator import kernels  # numba, imported when first needed
+        q = np.ascontiguousarray(np.asarray(rel_xy_m, float).reshape(-1, 2))
+        out, inside = np.empty((2, len(q))), np.empty(len(q), bool)
+        kernels.bilinear(q, *self._grid, self._edges, self.tables, out, inside)
+        if not inside.all():                       # beyond the nodes (or NaN): the model's own numbers
+            far = ~inside
+            ave, var = (np.asarray(v, float) for v in self.model(q[far]))
+            out[0, far], out[1, far] = ave, var
+        return out[0], out[1]
+
+    def __getattr__(self, name):
+        if name == "model":                        # not set yet (unpickling): no recursion
+            raise AttributeError(name)
+        return getattr(self.model, name)
+
+
+# the tables built in this process, by what they tabulate (a table run's worker builds each condition's
+# once, not once per trial: every trial's image arrives as its own unpickled copy)
+_TABLES: dict = {}
+_MAX_TABLES = 16
+
+
+def _table_key(model, reach, step_m):
+    """What a table of ``model`` over ``reach`` at ``step_m`` depends on: the model as pickled (a
+    scene's model pickles as its scene), or None for a model that does not pickle (not cached)."""
+    try:
+        blob = pickle.dumps(model, protocol=4)
+    except (pickle.PicklingError, TypeError, AttributeError):
+        return None
+    return hashlib.sha256(blob).hexdigest(), tuple(round(v, 12) for v in reach), round(float(step_m), 12)
+
+
+def tabulate_off_grid(image, prior, workspace, step_m: float):
+    """``image`` (an ElectricImage or a GainImages) with its off-grid model tabulated at ``step_m`` nodes
+    (:meth:`ElectricImage.with_off_grid_table`; the ``off_grid_table_mm`` setting) over every particle
+    of ``prior`` seen from every carriage position in ``workspace`` (Boxes); itself if ``step_m`` is 0."""
+    if step_m <= 0:
+        return image
+    reach = (prior.x_min_m - workspace.x_max_m, prior.x_max_m - workspace.x_min_m,
+             prior.y_min_m - workspace.y_max_m, prior.y_max_m - workspace.y_min_m)
+    if isinstance(image, GainImages):
+        return GainImages(image.gains, tuple(im.with_off_grid_table(reach, step_m) for im in image.images))
+    return image.with_off_grid_table(reach, step_m)
 
 
 @dataclass(frozen=True)
@@ -345,6 +430,34 @@ class ElectricImage:
             kw["var_floor_frac"] = var_floor_frac
         return replace(self, **kw)
 
+    def with_off_grid_table(self, reach, step_m: float) -> "ElectricImage":
+        """A copy whose off-grid model is tabulated (:class:`OffGridTable`) at ``step_m`` nodes over the
+        sensor-frame box ``reach`` (x_lo, x_hi, y_lo, y_hi) [m], widened to whole steps; itself if the
+        policy is not ``"model"`` or its model is a table already covering ``reach``."""
+        x_lo, x_hi, y_lo, y_hi = (float(v) for v in reach)
+        if not (math.isfinite(step_m) and step_m > 0):
+            raise ImageError(f"ElectricImage.with_off_grid_table: the step must be > 0, got {step_m!r}")
+        if self.off_grid != "model":
+            return self
+        model = self.off_grid_model
+        if isinstance(model, OffGridTable):
+            if model.covers(x_lo, x_hi, y_lo, y_hi):
+                return self
+            model = model.model
+
+        def axis(lo, hi):
+            n = max(1, math.ceil((hi - lo) / step_m - 1e-9))
+            return lo + step_m * np.arange(n + 1)
+        key = _table_key(model, (x_lo, x_hi, y_lo, y_hi), step_m)
+        table = _TABLES.get(key) if key is not None else None
+        if table is None:
+            table = OffGridTable(model, axis(x_lo, x_hi), axis(y_lo, y_hi))
+            if key is not None:
+                while len(_TABLES) >= _MAX_TABLES:
+                    _TABLES.pop(next(iter(_TABLES)))
+                _TABLES[key] = table
+        return replace(self, off_grid_model=table)
+
     def save(self, path: str | Path) -> Path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -440,64 +553,3 @@ def _rail_from_scene(text: str) -> float:
     if not text:
         return 10.0
     return parse_scene(text, source="<image scene>").amplifier.rail_v
-
-
-def scene_mismatch(image: ElectricImage, scene) -> tuple[list[str], list[str]]:
-    """How ``image`` (recorded, or made, for the scene in its ``scene_text``) differs from ``scene``.
-
-    Returns (errors, warnings). Errors: differences that change what the readings mean, so the
-    image cannot predict this scene's readings: the task (a map image for a target scene, or
-    the reverse), the objects (number, shape, size, orientation, conductivity, position), the
-    electrode geometry and drive, the water, the amplifier's gain and rails, the boundary
-    model. Warnings: a different scene name, or noise settings (a different noise draw is
-    what a recording is). An image without its scene text gives one warning.
-    """
-    if not image.scene_text:
-        return [], ["the image does not say which scene it was recorded for (no 'scene' in the npz)"]
-    try:
-        theirs = parse_scene(image.scene_text, source="<the image's scene>")
-    except SceneError as exc:
-        return [], [f"the image's own scene could not be read ({exc})"]
-    errors, warnings = [], []
-
-    def differs(va, vb) -> bool:
-        if isinstance(va, str) or va is None or vb is None:
-            return va != vb
-        va, vb = np.ravel(np.asarray(va, float)), np.ravel(np.asarray(vb, float))
-        return va.shape != vb.shape or not np.allclose(va, vb, rtol=1e-9, atol=1e-12)
-
-    if theirs.task != scene.task:
-        errors.append(f"it is a {theirs.task} image ({theirs.name!r}), the scene is a {scene.task} scene")
-    if len(theirs.objects) != len(scene.objects):
-        errors.append(f"its scene has {len(theirs.objects)} object(s), this one {len(scene.objects)}")
-    else:
-        for a, b in zip(theirs.objects, scene.objects):
-            diff = [k for k in ("shape", "radius_m", "semi_axes_m", "rotation", "conductivity_s_per_m",
-                                "position_m") if differs(getattr(a, k), getattr(b, k))]
-            if diff:
-                errors.append(f"object {b.name!r} differs in {', '.join(diff)}")
-    for what, va, vb in (("the electrode geometry or drive", theirs.electrodes, scene.electrodes),
-                         ("the water conductivity", theirs.water_conductivity_s_per_m, scene.water_conductivity_s_per_m),
-                         ("the water depth", theirs.water_depth_m, scene.water_depth_m),
-                         ("the amplifier gain", theirs.amplifier.gain, scene.amplifier.gain),
-                         ("the amplifier rails", theirs.amplifier.rail_v, scene.amplifier.rail_v),
-                         ("the boundary model", theirs.boundary_images, scene.boundary_images)):
-        if va != vb:
-            errors.append(f"{what} differs")
-    if (theirs.amplifier.input_noise_v, theirs.amplifier.output_noise_v) != \
-            (scene.amplifier.input_noise_v, scene.amplifier.output_noise_v):
-        warnings.append("its amplifier noise settings differ")
-    if getattr(theirs, "field_model", "dipole") != getattr(scene, "field_model", "dipole"):
-        warnings.append(f"it was made with the {theirs.field_model!r} field model, the scene says "
-                        f"{scene.field_model!r} ([field] model)")
-    if theirs.name != scene.name and not errors:
-        warnings.append(f"it was recorded for scene {theirs.name!r}, not {scene.name!r} (the setups agree)")
-    return errors, warnings
-
-
-def check_image_for_scene(image: ElectricImage, scene, *, source: str = "the image") -> list[str]:
-    """Raise ImageError if ``image`` cannot serve ``scene`` (:func:`scene_mismatch`); return the warnings."""
-    errors, warnings = scene_mismatch(image, scene)
-    if errors:
-        raise ImageError(f"{source} was made for another setup than scene {scene.name!r}: {'; '.join(errors)}")
-    return warnings

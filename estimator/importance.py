@@ -33,8 +33,8 @@ kernel on x and y, then (with a height) the height's own kernel
 
 * :class:`PaperFilter`: 1 mm Gaussian jitter (paper IV), clipped to the prior box. The search,
   gather, jitter and clip are compiled loops that give numpy's numbers. ``compiled=True``: the whole
-  step (after the image's lookup) by :mod:`electrolocation.estimator.filter_kernels`, with the same
-  draws in the same order; its numbers are this form's to rounding (1e-12), not to the bit, so this
+  step (the image's lookup in one pass, with its numbers) by :mod:`electrolocation.estimator.filter_kernels`,
+  with the same draws in the same order (drawn in compiled code from the same Generator); its numbers are this form's to rounding (1e-12), not to the bit, so this
   form stays the default and the reference (tests/estimator/test_filter_kernels.py). Its case: x and y only,
   no clutter.
 * :class:`AdaptiveFilter`: Liu and West's regularised kernel for a static parameter (J. Liu and
@@ -94,7 +94,14 @@ class ImportanceFilter(Belief):
         reading added, the kernel smoothing's variance added."""
         image = self.image if image is None else image
         rel = self.relative(carriage_xy_m)
-        if self.identity is not None:
+        dave_dz = None
+        if self.identity is not None and self.height is not None:
+            if self.smooth:
+                ave, var, grad_sq, dave, dave_dz = self.identity.evaluate(image, rel, self.log_d, self.cls,
+                                                                          dz=self.depth, slope=True)
+            else:
+                ave, var = self.identity.evaluate(image, rel, self.log_d, self.cls, dz=self.depth)
+        elif self.identity is not None:
             if self.smooth:
                 ave, var, grad_sq, dave = self.identity.evaluate(image, rel, self.log_d, self.cls, slope=True)
             else:
@@ -113,7 +120,7 @@ class ImportanceFilter(Belief):
         if self.smooth:
             var = var + grad_sq * self.bandwidth_m() ** 2
             if self.height is not None:
-                var = var + dave ** 2 * self.height.kernel_sq(self.depth, self.weights)
+                var = var + (dave if dave_dz is None else dave_dz) ** 2 * self.height.kernel_sq(self.depth, self.weights)
             if self.identity is not None:
                 var = var + dave ** 2 * self.identity.kernel_sq(self.log_d, self.cls, self.weights)
         return ave, var
@@ -167,12 +174,17 @@ class ImportanceFilter(Belief):
         if self.identity is not None:
             w = self.weights if weights is None else np.asarray(weights, float)
             moments = self.identity.class_moments(self.log_d, self.cls, w)
+            if self.height is not None:
+                mu, var = self.depth_moments(w)
+                self.depth_estimate_m = mu
             idx = self.resample_xy(weights)
             if idx is None:
                 raise RuntimeError(f"{type(self).__name__}.resample: the x-y resampling drew no indices "
                                    f"to carry the properties")
             self.cls = self.cls[idx]
             self.log_d = self.identity.resample(self.rng, self.log_d[idx], self.cls, moments)
+            if self.height is not None:      # the heights' kernel after the diameters' (its normals last)
+                self.depth = self.height.resample(self.rng, self.depth[idx], mu, var)
             return
         if self.height is None:
             self.resample_xy(weights)
@@ -199,10 +211,6 @@ class PaperFilter(ImportanceFilter):
         """(M, 2) the jitter's normals [m] (zeros without jitter)."""
         m = self.n
         return self.rng.normal(0.0, self.jitter_m, (m, 2)) if self.jitter_m > 0 else np.zeros((m, 2))
-
-    # the batched Gymnasium environment (lab.gym_vector) draws a step's numbers by these two names
-    _uniforms = Belief.uniforms
-    _jitter_draws = jitter_draws
 
     def resample_xy(self, weights=None) -> np.ndarray | None:
         if self.is_compiled():
@@ -245,22 +253,17 @@ class PaperFilter(ImportanceFilter):
         return w, np.array([mx, my]), np.array([[pxx, pxy], [pxy, pyy]])
 
     def _update_compiled(self, z, n_nan, n_cens, carriage_xy_m, image) -> UpdateInfo:
-        """:meth:`weigh` by ``filter_kernels.step`` (one episode, no resampling): the image's own
-        lookup, then the compiled passes."""
+        """:meth:`weigh` by ``filter_kernels.step`` (one episode, no resampling): the image's numbers
+        (``filter_kernels.lookup_sq``), then the compiled passes."""
         fk = _filter_kernels()
         c = np.asarray(carriage_xy_m, float).reshape(2)
-        rel = np.asarray(self.particles, float) - c[None, :]
-        if self.smooth:
-            ave, var, gsq = image.lookup_gradient_sq(rel)
-        else:
-            (ave, var), gsq = image.lookup(rel), np.zeros(self.n)
+        particles = np.ascontiguousarray(self.particles, dtype=float)[None]
+        ave, var, gsq = fk.lookup_sq(image, particles, c[None])     # gsq unused without smoothing
         s1, s2, mean, n_free, n_hi, n_lo = fk.reading_sums(z, float(image.rail_v), RAIL_TOL_V)
         log_w = np.array(self.log_w, dtype=float)[None, :]
-        particles = np.ascontiguousarray(self.particles, dtype=float)[None]
         one = np.ones(1, np.bool_)
         mom, flags, stats, w = fk.step(
-            np.ascontiguousarray(ave, dtype=float)[None], np.array(var, dtype=float)[None],
-            np.ascontiguousarray(gsq, dtype=float)[None], log_w, particles, one, np.array([[s1, s2, mean]]),
+            ave, var, gsq, log_w, particles, one, np.array([[s1, s2, mean]]),
             np.array([[n_free, n_hi, n_lo]], np.int64), rail=float(image.rail_v), jitter_sq=self.jitter_m ** 2,
             smooth=self.smooth, temper_sigma=-1.0 if self.temper_sigma is None else float(self.temper_sigma),
             ess_min_frac=self.ess_min_frac, resample=False, u=np.zeros((1, 0)), noise=np.zeros((1, 0, 2)),
@@ -278,14 +281,16 @@ class PaperFilter(ImportanceFilter):
                           float(stats[0, 0]))
 
     def _resample_compiled(self, weights=None) -> None:
-        """:meth:`resample_xy` by ``filter_kernels.resample_one``, with the same draws."""
+        """:meth:`resample_xy` by ``filter_kernels.resample_one``, with the same draws (numpy's, in its
+        order, drawn from the filter's Generator in compiled code: ``filter_kernels.draw_resampling``)."""
         m = self.n
+        fk = _filter_kernels()
         w = self.weights if weights is None else np.ascontiguousarray(weights, dtype=float)
-        u = self.uniforms()
-        noise = self.jitter_draws()
+        u, noise = np.empty(m), np.empty((m, 2))
+        fk.draw_resampling(self.rng, self.resampler == "systematic", float(self.jitter_m), u, noise)
         out = np.empty((m, 2))
         box = self.prior
-        _filter_kernels().resample_one(np.ascontiguousarray(self.particles, dtype=float), w, u, noise,
+        fk.resample_one(np.ascontiguousarray(self.particles, dtype=float), w, u, noise,
                                        float(box.x_min_m), float(box.x_max_m), float(box.y_min_m),
                                        float(box.y_max_m), np.empty(m), np.empty(m, np.int64), out)
         self.particles = out

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from dataclasses import replace
 
 import numpy as np
@@ -138,6 +139,8 @@ def _key(scene, spec) -> str:
                  electrodes=repr(s.electrodes), boundary=s.boundary_images, field=s.field_model,
                  shapes=getattr(s, "field_shapes", None), spheres=getattr(s, "field_spheres", None),
                  current=emitter_current_a(s), tank=repr(getattr(s, "tank_size_m", None)))
+    if getattr(s, "field_columns", "dipole") != "dipole":      # said only when on: the cached atoms before it keep their keys
+        parts["columns"] = s.field_columns
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=repr).encode()).hexdigest()[:24]
 
 
@@ -194,7 +197,7 @@ def dictionary(scene, *, spec: dict | None = None, cache: bool = True):
         if cache:
             try:
                 path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_suffix(".tmp.npz")
+                tmp = path.with_name(path.name + f".{os.getpid()}.tmp.npz")   # two processes may build it at once
                 np.savez(tmp, signals=data["signals"], meta=np.array(data["meta"]))
                 tmp.replace(path)
             except OSError:

@@ -94,7 +94,8 @@ def load_image_for(spec: str, scene, backend_name: str, rng, *, quiet=False, rig
 def read_gain_images_for(spec: str, scene, gains):
     """``--image A.npz,B.npz`` with ``--gains``: one file per gain, each matched to its gain by the
     scene it was made for."""
-    from electrolocation.estimator.image import GainImages, ImageError, check_image_for_scene
+    from electrolocation.estimator.image import GainImages, ImageError
+    from electrolocation.estimator.image_scene import check_image_for_scene
     from electrolocation.models.scene import SceneError, parse_scene
     from electrolocation.twin.images import load_image, scene_at_gain
     absolute = [scene.amplifier.gain * f for f in gains]
@@ -122,7 +123,7 @@ def read_gain_images_for(spec: str, scene, gains):
 def read_image_for(path: str, scene):
     """An image file for ``scene``: an error if it was made for another setup, a warning if only
     its name or noise settings differ."""
-    from electrolocation.estimator.image import check_image_for_scene
+    from electrolocation.estimator.image_scene import check_image_for_scene
     from electrolocation.twin.images import load_image
     img = load_image(path)
     for warning in check_image_for_scene(img, scene, source=f"--image {path}"):
@@ -166,8 +167,8 @@ def check_clutter(args, scene, config) -> None:
 def check_identify(args, scene, config) -> None:
     """A scene with ``[identify]`` (the target's size and material in the belief) against the
     settings and --image, before any work: the filter predicts with the model's images of every
-    candidate, so the image is the model's; the height, clutter and the compiled step do not
-    combine with it yet."""
+    candidate, so the image is the model's; clutter and the compiled step do not combine with it
+    yet (the height does: depth_sd_mm > 0 puts it in the property layers)."""
     from electrolocation.estimator.backend import UsageError
     if scene.identify is None:
         return
@@ -175,9 +176,10 @@ def check_identify(args, scene, config) -> None:
     if args.image != "model":
         raise UsageError(f"{where} the target is unknown, so its image is the field model's for every candidate; "
                          f"use --image model, not {args.image!r}")
-    for bad, why in ((config.depth_sd_mm > 0, f"depth_sd_mm={config.depth_sd_mm:g} (the target's height)"),
-                     (config.clutter != "none", f"clutter={config.clutter}"),
-                     (config.compiled, "compiled=true")):
+    for bad, why in ((config.clutter != "none", f"clutter={config.clutter}"),
+                     (config.compiled, "compiled=true"),
+                     (scene.identify.yaw and config.depth_sd_mm > 0,
+                      f"yaw = true and depth_sd_mm={config.depth_sd_mm:g} (the yaw with the target's height)")):
         if bad:
             raise UsageError(f"{where} does not combine with {why} yet; leave it off")
 

@@ -112,6 +112,54 @@ def test_the_compiled_resampling_takes_the_numpy_indices_for_the_same_draws(resa
     assert out[0][2] == out[1][2]                   # the same draws were taken
 
 
+@pytest.mark.parametrize("bits", [np.random.PCG64, np.random.MT19937, np.random.Philox, np.random.SFC64])
+@pytest.mark.parametrize("resampler", ["multinomial", "systematic"])
+@pytest.mark.parametrize("jitter_m", [1e-3, 0.0])
+def test_the_compiled_draws_are_numpys_from_the_same_generator(bits, resampler, jitter_m):
+    """draw_resampling draws from the Generator inside compiled code: the numbers of the numpy form's
+    Belief.uniforms and PaperFilter.jitter_draws on a twin generator, bit for bit, and the generator
+    left in the same state (its next draws are the same)."""
+    m = 1001
+    ref = PaperFilter(_ramp_image(), BOX, np.random.Generator(bits(11)), n_particles=m, resampler=resampler,
+                      jitter_m=jitter_m)
+    rng = np.random.Generator(bits(11))
+    BOX.sample(rng, m)                               # the filter's prior draw, on the twin
+    u_ref, noise_ref = ref.uniforms(), ref.jitter_draws()
+    u, noise = np.empty(m), np.full((m, 2), np.nan)
+    filter_kernels.draw_resampling(rng, resampler == "systematic", jitter_m, u, noise)
+    np.testing.assert_array_equal(u, u_ref)
+    np.testing.assert_array_equal(noise, noise_ref)
+    for draw in ("normal", "random", "integers"):     # the same state: the next draws of every kind agree
+        args = (0, 2 ** 40, 7) if draw == "integers" else (7,)
+        np.testing.assert_array_equal(getattr(rng, draw)(*args), getattr(ref.rng, draw)(*args))
+
+
+@pytest.mark.parametrize("kind", ["table", "baseline", "model", "uneven"])
+def test_the_compiled_lookup_is_the_images_lookup_bit_for_bit(kind):
+    """filter_kernels.lookup_sq (one pass over every episode's particles) against the image's own
+    lookup_gradient_sq of each episode's relative positions: on the grid, off it (the baseline, the
+    table), beyond the table (the model), at NaN; the cases it does not cover go to the image itself."""
+    from electrolocation.models.scene import load_scene
+    from electrolocation.twin.images import model_image
+    im = model_image(load_scene("large-delrin-fresh"))
+    im = {"table": im.with_off_grid_table((-0.09, 0.09, -0.09, 0.09), 2e-3), "baseline": im.with_policy(off_grid="baseline"),
+          "model": im, "uneven": im.with_policy(off_grid="baseline")}[kind]
+    if kind == "uneven":
+        from dataclasses import replace
+        x = im.x_m.copy()
+        x[1:-1] += np.linspace(-1e-4, 1e-4, len(x) - 2)
+        im = replace(im, x_m=x)
+    rng = np.random.default_rng(2)
+    particles = rng.uniform(-0.06, 0.06, (3, 400, 2))
+    particles[0, 5] = (np.nan, 0.0)
+    carriages = np.array([[0.0, 0.0], [0.055, -0.05], [-0.06, 0.06]])      # the last sees points beyond the table
+    got = filter_kernels.lookup_sq(im, particles, carriages)
+    for e in range(3):
+        want = im.lookup_gradient_sq(particles[e] - carriages[e])
+        for g, w in zip(got, want):
+            np.testing.assert_array_equal(g[e], w)
+
+
 @pytest.fixture
 def compiled_calls(monkeypatch):
     """How often each compiled path ran (the paper filter's update, resample-move's likelihood of the
