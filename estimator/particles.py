@@ -41,7 +41,8 @@ import numpy as np
 
 from electrolocation.estimator.belief import RESAMPLERS, Belief, UpdateInfo
 from electrolocation.estimator.height import Height
-from electrolocation.estimator.identity import Identity, make_identity
+from electrolocation.estimator.identity import Identity
+from electrolocation.estimator.identity_yaw import make_identity
 from electrolocation.estimator.image import ElectricImage
 from electrolocation.estimator.importance import AdaptiveFilter, ImportanceFilter, PaperFilter
 from electrolocation.estimator.likelihood import RAIL_TOL_V, log_likelihood

@@ -18,6 +18,9 @@ per-step rows kept as columns and sent with ``rec.send_columns`` (each row carri
 call per entity when it closes. ``close()`` returns once the file is complete.
 """
 
+# Over 500 lines: the recorder and the ways its stream is opened (file, spawned or running viewer,
+# memory) share the stream's finishing and the at-exit close, which must see every stream opened here.
+
 from __future__ import annotations
 
 import atexit

@@ -267,9 +267,9 @@ class Identify:
     (electrolocation.estimator.identity). ``classes``: the material classes it can be
     (``schema.IDENTIFY_CLASSES``), equally likely a priori; ``diameter_range_m``: its diameter,
     uniform in log diameter over this range; ``hold``: where a candidate of another size sits
-    (``schema.IDENTIFY_HOLDS``: its top where the scene's target's top is, or its centre). ``yaw``:
-    instead, the yaw of a flat-lying ellipsoid or mesh, uniform over [0, 180) degrees, its shape,
-    size and material known (``classes``, ``diameter_range_m`` empty; estimator.identity.YawLayers)."""
+    (``schema.IDENTIFY_HOLDS``: its top where the scene's target's top is, or its centre). ``yaw``: instead,
+    a flat ellipsoid's or mesh's yaw, uniform over [0, 180) degrees, its shape, size and material known
+    (``classes``, ``diameter_range_m`` empty; estimator.identity_yaw.YawLayers)."""
 
     classes: tuple[str, ...] = ()
     diameter_range_m: tuple[float, float] | None = None
@@ -279,8 +279,7 @@ class Identify:
     def __post_init__(self):
         if self.yaw:
             if self.classes or self.diameter_range_m is not None:
-                raise ValueError("yaw = true estimates the yaw of a target of known material and size: "
-                                 "leave out classes and diameter_mm")
+                raise ValueError("yaw = true is for a target of known material and size: leave out classes and diameter_mm")
             return
         if not self.classes or len(set(self.classes)) != len(self.classes) or \
                 any(c not in IDENTIFY_CLASSES for c in self.classes):

@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from electrolocation.estimator.height import layer_offsets_m
-from electrolocation.estimator.identity import PropertyLayers, YawLayers, layer_log_diameters, yaw_coefficients
+from electrolocation.estimator.identity import PropertyLayers, layer_log_diameters
+from electrolocation.estimator.identity_yaw import YawLayers, yaw_coefficients
 from electrolocation.estimator.image import ElectricImage, GainImages
 from electrolocation.models.loader import target_yaw_rad
 from electrolocation.models.scene import MATERIALS_S_PER_M, Scene, SceneObject
@@ -31,7 +32,7 @@ __all__ = ["candidate_heights_m", "candidate_scene", "truth_properties", "with_p
 
 # [identify] yaw = true: the target's image at YAW_NODES yaws psi_k = k pi / N over its period (N odd: the
 # trigonometric interpolant in 2 psi holds harmonics up to (N - 1) / 2 exactly,
-# estimator.identity.yaw_coefficients). The 30 x 12 mm capsule 3 mm under the tips (boundary-element
+# estimator.identity_yaw.yaw_coefficients). The 30 x 12 mm capsule 3 mm under the tips (boundary-element
 # solve, 24 yaws): its readings' harmonics in 2 psi are 0.49, 0.22, 0.030, 0.0050, 7.6e-4, 1.1e-4,
 # 1.6e-5 of the peak (h = 0..6), so 9 nodes (h <= 4) leave ~1.3e-4 of the 193 V unclipped peak where
 # it is largest (0.025 V; a reading's noise is 0.4 V), and the dipole regime's tensor (h <= 1) alone
@@ -215,7 +216,7 @@ class YawDipoleModel:
 def yaw_layers(scene: Scene, *, gain: float | None = None, half_width_m: float | None = None,
                step_m: float = YAW_LAYER_STEP_M, nodes: int = YAW_NODES, field: FieldModel | None = None,
                off_grid_model=None) -> YawLayers:
-    """The :class:`~electrolocation.estimator.identity.YawLayers` of ``scene``'s target (``[identify]
+    """The :class:`~electrolocation.estimator.identity_yaw.YawLayers` of ``scene``'s target (``[identify]
     yaw = true``): its unclipped output at ``nodes`` yaws on a grid of ``step_m`` over
     ``half_width_m`` (the image's), computed with the scene's own model of the target (the
     boundary-element solve where ``[field] shapes = "bem"``) on the target turned to yaw 0

@@ -9,9 +9,9 @@ bound against a hand-summed information; the stop rule's yaw sd; the identity's 
 import numpy as np
 import pytest
 
-from electrolocation.estimator.identity import (YawIdentity, YawLayers, circular_moments, decided, identity_json,
-                                                 information, make_identity, wrap_half_turn, yaw_basis,
-                                                 yaw_coefficients)
+from electrolocation.estimator.identity import decided, identity_json, information
+from electrolocation.estimator.identity_yaw import (YawIdentity, YawLayers, circular_moments, make_identity,
+                                                     wrap_half_turn, yaw_basis, yaw_coefficients)
 from electrolocation.estimator.image import ElectricImage, ImageError
 from electrolocation.estimator.particles import make_filter
 from electrolocation.models.scene import Box
@@ -236,3 +236,28 @@ def test_the_stop_needs_the_yaw_decided_and_the_json_reports_it(image):
     assert abs(js["yaw_deg"] - 40.0) < 0.3 and abs(js["yaw_sd_deg"] - 1.0) < 0.15
     assert js["aspect"] == 2.5 and js["diameter_mm"] == 12.0 and js["diameter_sd_mm"] == 0.0
     assert js["known"] == ["class", "diameter", "aspect"]
+
+
+def test_the_yaw_and_the_targets_height_do_not_combine_yet(capsys):
+    """A yaw = true scene: the precise profile's target height (depth_sd_mm = 1) is left off with a
+    note, since yaw layers are of the one height; the same height set by hand is refused in one line
+    naming the scene file, before any image is built."""
+    from electrolocation.lab.profiles import Settings, load_profile
+    from electrolocation.models.scene import load_scene
+    from tests.helpers import cli
+
+    scene = load_scene("unknown-capsule-steel-fresh")
+    config, controllers, _ = load_profile("precise")
+    assert config.depth_sd_mm > 0
+    softened = Settings(config, controllers, "precise", frozenset()).soften([scene], "locate")
+    assert softened.config.depth_sd_mm == 0
+    note = capsys.readouterr().err
+    assert "unknown-capsule-steel-fresh" in note and "yaw" in note and "height" in note
+    kept = Settings(config, controllers, "precise", frozenset({"depth_sd_mm"})).soften([scene], "locate")
+    assert kept.config.depth_sd_mm == config.depth_sd_mm
+
+    code, out, err = cli(capsys, "locate", "unknown-capsule-steel-fresh", "--profile", "precise",
+                         "--set", "depth_sd_mm=1")
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert code == 2 and len(lines) == 1, err
+    assert str(scene.source) in lines[0] and "yaw = true" in lines[0] and "depth_sd_mm=1" in lines[0]

@@ -11,7 +11,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from electrolocation.estimator.identity import wrap_half_turn, yaw_basis, yaw_coefficients
+from electrolocation.estimator.identity_yaw import wrap_half_turn, yaw_basis, yaw_coefficients
 from electrolocation.models.loader import target_yaw_rad
 from electrolocation.models.scene import load_scene
 from electrolocation.twin.field import FieldModel
