@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import base64
 import json
+import os
 import shutil
+import signal
 import subprocess
 import time
 import urllib.request
@@ -51,7 +53,9 @@ class Chromium:
              "--enable-unsafe-swiftshader",
              f"--user-data-dir={self.profile}", "--remote-debugging-port=0", f"--window-size={width},{height}",
              "about:blank"],
-            stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT)
+            # its own process group: Chromium's helpers (the network service holds the page's sockets)
+            # go with it at close()
+            stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True)
         self._id = 0
         self.events: list[dict] = []
         try:
@@ -150,6 +154,12 @@ class Chromium:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(timeout=5)
+        # any helper process left (a renderer, the network service with the page's connections open)
+        # would keep a server the test then stops waiting for its clients: the whole group goes
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
         self._log.close()
 
     def __enter__(self):
