@@ -225,11 +225,18 @@ def test_a_run_served_to_a_browser_arrives_there(tmp_path):
     host = "127.0.0.2"
     rrd = tmp_path / "run.rrd"
     primary, replica = pty.openpty()          # stdin a terminal: the page stays up until Ctrl-C
-    proc = subprocess.Popen([*CLI, "locate", "large-delrin-fresh", "--backend", "model", "--image", "model",
-                             "--particles", "500", "--start", "30,-25", "--json", "--rrd", str(rrd),
-                             "--serve-web", f"{host}:{port}"],
-                            stdin=replica, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+    # the run stops at Ctrl-C as a foreground process does: a SIGINT this process ignores (SIG_IGN, which
+    # an exec keeps; seen in a test worker, the child's /proc status then has SIGINT and SIGQUIT in
+    # SigIgn, as C's system() leaves them while it runs) would leave the child deaf to it
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        proc = subprocess.Popen([*CLI, "locate", "large-delrin-fresh", "--backend", "model", "--image", "model",
+                                 "--particles", "500", "--start", "30,-25", "--json", "--rrd", str(rrd),
+                                 "--serve-web", f"{host}:{port}"],
+                                stdin=replica, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                start_new_session=True)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     os.close(replica)
     out, err = _Lines(proc.stdout), _Lines(proc.stderr)
     browser = None
