@@ -111,6 +111,17 @@ def series(points, ep, en, centres, radius, chi2, s_tab, q_tab, k0a_tab, k, dept
 
 
 @njit(nogil=True, fastmath=True, error_model="numpy")
+def scaled_k_orders(x, m_max, kk):
+    """``kk[m]`` = K_m(x) e^x for m = 0..m_max: scipy's k0e and k1e, then the upward recurrence
+    K_{m+1} = K_{m-1} + (2 m / x) K_m (stable upward for K; the numpy form is column_series')."""
+    kk[0] = _k0e(x)
+    if m_max > 0:
+        kk[1] = _k1e(x)
+    for m in range(1, m_max):
+        kk[m + 1] = kk[m - 1] + (2.0 * m / x) * kk[m]
+
+
+@njit(nogil=True, fastmath=True, error_model="numpy")
 def interaction_poses(points, ep, en, cxy, radii, w, ive_a, kve_a, alpha0, mq, depth, clearance, out):
     """:meth:`Interaction.correction` as a compiled loop over poses (a twin's reading: no numpy call
     per mode), the same terms: add the bracket's change into ``out`` (N, P)."""
@@ -152,12 +163,7 @@ def interaction_poses(points, ep, en, cxy, radii, w, ive_a, kve_a, alpha0, mq, d
                     a = radii[j]
                     r = rho[t, j]
                     if n > 0:
-                        x = kn * r
-                        kk[0] = _k0e(x)
-                        if m_max > 0:
-                            kk[1] = _k1e(x)
-                        for m in range(1, m_max):
-                            kk[m + 1] = kk[m - 1] + (2.0 * m / x) * kk[m]
+                        scaled_k_orders(kn * r, m_max, kk)
                         damp = math.exp(-kn * (r - a))
                     for k in range(q):
                         am = abs(mq[k])
@@ -180,12 +186,7 @@ def interaction_poses(points, ep, en, cxy, radii, w, ive_a, kve_a, alpha0, mq, d
                     a = radii[j]
                     r = rho[t, j]
                     if n > 0:
-                        x = kn * r
-                        kk[0] = _k0e(x)
-                        if m_max > 0:
-                            kk[1] = _k1e(x)
-                        for m in range(1, m_max):
-                            kk[m + 1] = kk[m - 1] + (2.0 * m / x) * kk[m]
+                        scaled_k_orders(kn * r, m_max, kk)
                         damp = math.exp(-kn * (r - a))
                     for k in range(q):
                         am = abs(mq[k])
