@@ -22,6 +22,7 @@
 //                                 reader warns at a NaN
 
 #include "bem_sensor.h"
+#include "words.h"
 
 #include <math.h>
 #include <stdio.h>
@@ -86,14 +87,8 @@ int bem_create(const mjModel* m, int instance, const char* prefix, BemTable** ou
   }
   const char* s = words;
   for (int i = 0; i < t->n; i++) {
-    while (*s == ' ' || *s == '\t' || *s == '\n') s++;
-    int len = 0;
-    while (s[len] && s[len] != ' ' && s[len] != '\t' && s[len] != '\n') len++;
     char word[1024];
-    if (len >= (int)sizeof(word)) len = sizeof(word) - 1;
-    memcpy(word, s, len);
-    word[len] = 0;
-    s += len;
+    next_word(&s, word, (int)sizeof(word));
     int geom = strncmp(word, "geom:", 5) == 0, body = strncmp(word, "body:", 5) == 0;
     t->is_geom[i] = geom;
     t->id[i] = (geom || body) ? mj_name2id(m, geom ? mjOBJ_GEOM : mjOBJ_BODY, word + 5) : -1;

@@ -69,6 +69,7 @@
 #include <mujoco/mujoco.h>
 
 #include "bem_sensor.h"   // the boundary-element objects' carriage table
+#include "words.h"
 
 #define PLUGIN_NAME "electrolocation.field"
 // plugin_state: [gain, rail, last move's direction x, y, baseline, k, tensors (9 per solid),
@@ -373,14 +374,8 @@ static FieldData* create(const mjModel* m, int instance) {
   }
   const char* s = sites;
   for (int i = 0; i < 4; i++) {
-    while (*s == ' ' || *s == '\t' || *s == '\n') s++;
-    int len = 0;
-    while (s[len] && s[len] != ' ' && s[len] != '\t' && s[len] != '\n') len++;
     char word[1024];
-    if (len >= (int)sizeof(word)) len = sizeof(word) - 1;
-    memcpy(word, s, len);
-    word[len] = 0;
-    s += len;
+    next_word(&s, word, (int)sizeof(word));
     f->site[i] = mj_name2id(m, mjOBJ_SITE, word);
     if (f->site[i] < 0) {
       mju_warning(PLUGIN_NAME ": the model has no site '%s'", word);
